@@ -1,0 +1,188 @@
+//! `delaytrack`: delay-tolerant distributed target tracking. A thin front end: it parses the
+//! arguments, calls the library's command functions, prints a short summary, and maps errors to
+//! exit codes (2 for bad input, 1 for failures).
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clap::{Args, Parser, Subcommand};
+use delaytrack::commands::{self, CommandError, Ui};
+use delaytrack::scenario::Overrides;
+
+#[derive(Parser)]
+#[command(name = "delaytrack", version, about = "Delay-tolerant distributed target tracking with linear TDOA over sensor networks", long_about = None)]
+struct Cli {
+    /// No progress bars.
+    #[arg(long, short, global = true)]
+    quiet: bool,
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+/// Options shared by every command that runs a scenario.
+#[derive(Args, Clone)]
+struct ScenarioArgs {
+    /// Scenario TOML file (default: the built-in paper scenario, ipc_config/paper.toml).
+    #[arg(long, value_name = "FILE")]
+    scenario: Option<PathBuf>,
+    /// Number of time steps (overrides the scenario).
+    #[arg(long)]
+    steps: Option<u64>,
+    /// Number of Monte Carlo trials (overrides the scenario).
+    #[arg(long)]
+    trials: Option<u64>,
+    /// Seed of the truth and measurement noise (overrides the scenario).
+    #[arg(long)]
+    seed: Option<u64>,
+    /// Override every link's delay: constant:D, zero, uniform:TAUBAR[:SEED].
+    #[arg(long, value_name = "SPEC")]
+    delays: Option<String>,
+    /// Override the gain method: lmi, tuned, file.
+    #[arg(long, value_name = "METHOD")]
+    gain: Option<String>,
+}
+
+impl ScenarioArgs {
+    fn overrides(&self) -> Overrides {
+        Overrides {
+            steps: self.steps,
+            trials: self.trials,
+            seed: self.seed,
+            delays: self.delays.clone(),
+            gain: self.gain.clone(),
+        }
+    }
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Monte Carlo simulation of the distributed filter; writes truth, estimates, measurements, MSE and a summary.
+    Simulate {
+        #[command(flatten)]
+        sc: ScenarioArgs,
+        /// Output folder.
+        #[arg(long, default_value = "out")]
+        out: PathBuf,
+    },
+    /// Observability, spectral radii (delay-free, augmented, worst case), Theorem 1, largest stable uniform delay.
+    Analyze {
+        #[command(flatten)]
+        sc: ScenarioArgs,
+        /// Print one JSON object instead of text.
+        #[arg(long)]
+        json: bool,
+        /// Scan uniform delays up to this bound.
+        #[arg(long, default_value_t = 100)]
+        scan_max: usize,
+    },
+    /// Design gains and write them to a gains file (read by a scenario's `file` gain method).
+    Design {
+        #[command(flatten)]
+        sc: ScenarioArgs,
+        /// Design method: lmi (needs the `lmi` feature) or tuned.
+        #[arg(long)]
+        method: String,
+        /// LMI decay bound alpha (default: best found by bisection).
+        #[arg(long)]
+        alpha: Option<f64>,
+        /// Gains file to write.
+        #[arg(long, default_value = "gains.json")]
+        out: PathBuf,
+    },
+    /// Run the filter on recorded measurements (trial,step,sensor,neighbor,value) and write estimates.csv.
+    Filter {
+        #[command(flatten)]
+        sc: ScenarioArgs,
+        /// Recorded measurements CSV.
+        #[arg(long, value_name = "FILE")]
+        measurements: PathBuf,
+        /// Output folder.
+        #[arg(long, default_value = "out-filter")]
+        out: PathBuf,
+    },
+}
+
+fn run(cli: Cli) -> Result<(), CommandError> {
+    let ui = Ui { quiet: cli.quiet };
+    match cli.cmd {
+        Cmd::Simulate { sc, out } => {
+            let s = commands::load(sc.scenario.as_deref(), &sc.overrides())?;
+            let r = commands::simulate(&s, &out, ui)?;
+            println!(
+                "scenario         {} ({} sensors, taubar {}, max delay {}, gains {})",
+                r.scenario,
+                s.n(),
+                r.taubar,
+                r.max_delay,
+                r.gains_method
+            );
+            println!("trials x steps   {} x {}", r.trials, r.steps);
+            println!(
+                "steady-state MSE {:.6e} (+/- {:.2e}, 95%, last half of the steps)",
+                r.steady_state_mse, r.steady_state_mse_ci95
+            );
+            println!("final MSE        {:.6e}", r.final_mse);
+            println!("rho delay-free   {:.6}", r.rho_delay_free);
+            println!("rho augmented    {:.6} ({})", r.rho_augmented, if r.stable { "stable" } else { "UNSTABLE" });
+            println!("elapsed          {:.2} s; files in {}", r.elapsed_s, out.display());
+        }
+        Cmd::Analyze { sc, json, scan_max } => {
+            let s = commands::load(sc.scenario.as_deref(), &sc.overrides())?;
+            let (r, g) = commands::analyze_scenario(&s, scan_max, ui)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&r).map_err(|e| CommandError::Failed(e.to_string()))?);
+            } else {
+                println!("gains                      {}", g.record.method);
+                println!("observable (W(x)F, Dbar_H)  {} (PBH margin {:.3e})", r.observable, r.observability_margin);
+                println!("rho(Fhat) delay-free       {:.6}", r.rho_delay_free);
+                println!("rho augmented (actual)     {:.6}  (max delay {})", r.rho_augmented, r.max_delay);
+                println!("rho augmented (all taubar) {:.6}  (taubar {})", r.rho_augmented_worst, r.taubar);
+                let lhs: Vec<String> = r.theorem1.iter().map(|p| format!("{}:{:.4}", p.tau, p.lhs)).collect();
+                println!("Theorem 1 lhs (tau:lhs)    {}", lhs.join(" "));
+                match (r.max_uniform_delay, r.first_unstable_uniform_delay) {
+                    (Some(d), None) => {
+                        println!("max uniform delay          >= {d} (stable at every uniform delay 0..={d} scanned)")
+                    }
+                    (Some(d), Some(u)) => println!("max uniform delay          {d} (unstable at {u})"),
+                    _ => println!("max uniform delay          none (unstable even without delay)"),
+                }
+                println!("verdict: {}", r.verdict);
+            }
+        }
+        Cmd::Design { mut sc, method, alpha, out } => {
+            sc.gain = Some(method);
+            let mut s = commands::load(sc.scenario.as_deref(), &sc.overrides())?;
+            if alpha.is_some() {
+                s.spec.gains.alpha = alpha;
+            }
+            let g = commands::design(&s, &out, ui)?;
+            println!("wrote {} gains for {} sensors to {}", g.method, g.gains.len(), out.display());
+            for (k, v) in &g.info {
+                if k != "delays" {
+                    println!("  {k:<16} {v}");
+                }
+            }
+        }
+        Cmd::Filter { sc, measurements, out } => {
+            let s = commands::load(sc.scenario.as_deref(), &sc.overrides())?;
+            let p = commands::replay(&s, &measurements, &out, ui)?;
+            println!("wrote {}", p.display());
+        }
+    }
+    Ok(())
+}
+
+fn main() -> ExitCode {
+    tracing_subscriber::fmt()
+        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()))
+        .with_writer(std::io::stderr)
+        .init();
+    let cli = Cli::parse();
+    match run(cli) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e}");
+            ExitCode::from(e.exit_code() as u8)
+        }
+    }
+}

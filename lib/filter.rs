@@ -1,0 +1,308 @@
+//! One sensor's delay-aware consensus filter (paper eq. 12-13, DESIGN section 3).
+//!
+//! At step `k = 1, 2, ...` sensor `i` computes
+//!
+//! ```text
+//! prior_i(k) = w_ii F xhat_i(k-1) + sum_{j in N_i} w_ij F^(tau_ij+1) xhat_j(k-1-tau_ij)
+//! xhat_i(k)  = prior_i(k) + K_i H_i^T (y_i(k) - H_i prior_i(k))
+//! ```
+//!
+//! with the erratum of DESIGN section 3 (`k-1-tau`, not `k-tau`). Estimates stamped `m <= 0`
+//! are the common initial estimate `xhat_0` (DESIGN section 2).
+//!
+//! [`SensorFilter`] is free of global state and I/O: the in-process simulator and the
+//! `sensor-node` process both feed it with [`SensorFilter::deliver`] and advance it with
+//! [`SensorFilter::step`].
+#![allow(non_snake_case)]
+
+use std::collections::VecDeque;
+
+use nalgebra::{DMatrix, Matrix6, Vector6};
+use thiserror::Error;
+
+/// A filter step could not run, or a delivered estimate was refused.
+#[derive(Debug, Error, PartialEq)]
+pub enum FilterError {
+    #[error("sensor {sensor}: received an estimate from {from}, which is not a neighbour")]
+    UnknownNeighbor { sensor: usize, from: usize },
+    #[error("sensor {sensor}: estimate from {from} stamped {stamp} arrived after stamp {last} (out of order)")]
+    OutOfOrder { sensor: usize, from: usize, stamp: i64, last: i64 },
+    #[error("sensor {sensor}: step {step} needs the estimate of {from} stamped {stamp}, which has not arrived")]
+    Missing { sensor: usize, step: u64, from: usize, stamp: i64 },
+    #[error("sensor {sensor}: measurement has {got} values, expected {expected} (one per neighbour)")]
+    MeasurementShape { sensor: usize, expected: usize, got: usize },
+    #[error("sensor {sensor}: non-finite {what} at step {step}")]
+    NotFinite { sensor: usize, step: u64, what: &'static str },
+    #[error("sensor {sensor}: more than {cap} estimates from {from} waiting; the link delay is exceeded")]
+    Overflow { sensor: usize, from: usize, cap: usize },
+}
+
+/// How a delayed neighbour estimate is brought to the current step.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum DelayCompensation {
+    /// `F^(tau_ij + 1)`: the paper's eq. (12).
+    Exact,
+    /// `F` as if the estimate were current: the naive baseline.
+    Naive,
+}
+
+/// One incoming link `j -> i` as the filter sees it.
+#[derive(Debug, Clone)]
+struct Link {
+    from: usize,
+    w: f64,
+    tau: usize,
+    /// `F^(tau+1)` (or `F` for the naive baseline).
+    Phi: Matrix6<f64>,
+    /// Pending estimates, stamps strictly increasing.
+    buffer: VecDeque<(i64, Vector6<f64>)>,
+    last_stamp: i64,
+}
+
+/// Everything that defines one sensor's filter.
+#[derive(Debug, Clone)]
+pub struct SensorSpec {
+    pub id: usize,
+    /// Transition matrix `F` of the target model.
+    pub F: Matrix6<f64>,
+    /// Self weight `w_ii`.
+    pub w_ii: f64,
+    /// Incoming links `(j, w_ij, tau_ij)`, in the order of the rows of `H`.
+    pub links: Vec<(usize, f64, usize)>,
+    /// `H_i`, one row per neighbour (eq. 7).
+    pub H: DMatrix<f64>,
+    /// Gain `K_i`.
+    pub K: Matrix6<f64>,
+    /// Common initial estimate `xhat_0`.
+    pub xhat_0: Vector6<f64>,
+    pub compensation: DelayCompensation,
+}
+
+/// The delay-aware consensus filter of one sensor (eq. 12-13).
+#[derive(Debug, Clone)]
+pub struct SensorFilter {
+    id: usize,
+    F: Matrix6<f64>,
+    w_ii: f64,
+    links: Vec<Link>,
+    H: DMatrix<f64>,
+    /// `K_i H_i^T` (6 x |N_i|), fixed.
+    KHt: DMatrix<f64>,
+    xhat_0: Vector6<f64>,
+    xhat: Vector6<f64>,
+    /// The step the next call to `step` computes.
+    k: u64,
+}
+
+impl SensorFilter {
+    pub fn new(spec: SensorSpec) -> Self {
+        let links = spec
+            .links
+            .iter()
+            .map(|&(from, w, tau)| {
+                let p = match spec.compensation {
+                    DelayCompensation::Exact => tau + 1,
+                    DelayCompensation::Naive => 1,
+                };
+                let mut Phi = Matrix6::identity();
+                for _ in 0..p {
+                    Phi = spec.F * Phi;
+                }
+                Link { from, w, tau, Phi, buffer: VecDeque::new(), last_stamp: 0 }
+            })
+            .collect();
+        let KHt = DMatrix::from_fn(6, spec.H.nrows(), |r, c| (0..6).map(|a| spec.K[(r, a)] * spec.H[(c, a)]).sum());
+        SensorFilter {
+            id: spec.id,
+            F: spec.F,
+            w_ii: spec.w_ii,
+            links,
+            H: spec.H,
+            KHt,
+            xhat_0: spec.xhat_0,
+            xhat: spec.xhat_0,
+            k: 1,
+        }
+    }
+
+    pub fn id(&self) -> usize {
+        self.id
+    }
+
+    /// The step the next [`SensorFilter::step`] computes (starts at 1).
+    pub fn next_step(&self) -> u64 {
+        self.k
+    }
+
+    /// The newest estimate `xhat_i(k-1)`.
+    pub fn estimate(&self) -> &Vector6<f64> {
+        &self.xhat
+    }
+
+    /// Neighbours in link order.
+    pub fn neighbors(&self) -> impl Iterator<Item = usize> + '_ {
+        self.links.iter().map(|l| l.from)
+    }
+
+    /// The stamp of `from`'s estimate that step `k` uses: `k - 1 - tau_ij` (DESIGN section 3).
+    pub fn due_stamp(&self, k: u64, tau: usize) -> i64 {
+        k as i64 - 1 - tau as i64
+    }
+
+    /// Hands the filter a neighbour's estimate stamped `stamp` (the step it was computed at).
+    /// Estimates stamped `<= 0` are ignored: by convention they are `xhat_0`.
+    pub fn deliver(&mut self, from: usize, stamp: i64, xhat: Vector6<f64>) -> Result<(), FilterError> {
+        let sensor = self.id;
+        let k = self.k;
+        let Some(link) = self.links.iter_mut().find(|l| l.from == from) else {
+            return Err(FilterError::UnknownNeighbor { sensor, from });
+        };
+        if stamp <= 0 {
+            return Ok(());
+        }
+        if stamp <= link.last_stamp {
+            return Err(FilterError::OutOfOrder { sensor, from, stamp, last: link.last_stamp });
+        }
+        if xhat.iter().any(|v| !v.is_finite()) {
+            return Err(FilterError::NotFinite { sensor, step: k, what: "neighbour estimate" });
+        }
+        let cap = link.tau + 2;
+        if link.buffer.len() >= cap {
+            return Err(FilterError::Overflow { sensor, from, cap });
+        }
+        link.last_stamp = stamp;
+        link.buffer.push_back((stamp, xhat));
+        Ok(())
+    }
+
+    /// The first neighbour whose estimate for the next step is missing, with the stamp needed.
+    pub fn missing(&self) -> Option<(usize, i64)> {
+        self.links.iter().find_map(|l| {
+            let due = self.due_stamp(self.k, l.tau);
+            let ok = due <= 0 || l.buffer.front().is_some_and(|&(s, _)| s == due);
+            (!ok).then_some((l.from, due))
+        })
+    }
+
+    /// One step of eq. (12)-(13) with the measurement `y_i(k)` (one value per neighbour, in
+    /// link order). Consumes the neighbour estimates due at this step; on error nothing changes.
+    pub fn step(&mut self, y: &[f64]) -> Result<Vector6<f64>, FilterError> {
+        let (sensor, k) = (self.id, self.k);
+        if y.len() != self.H.nrows() {
+            return Err(FilterError::MeasurementShape { sensor, expected: self.H.nrows(), got: y.len() });
+        }
+        if y.iter().any(|v| !v.is_finite()) {
+            return Err(FilterError::NotFinite { sensor, step: k, what: "measurement" });
+        }
+        if let Some((from, stamp)) = self.missing() {
+            return Err(FilterError::Missing { sensor, step: k, from, stamp });
+        }
+        // eq. (12), with the erratum's index k-1-tau
+        let mut prior = (self.F * self.xhat) * self.w_ii;
+        for l in &mut self.links {
+            let due = k as i64 - 1 - l.tau as i64;
+            let xj = if due <= 0 {
+                self.xhat_0
+            } else {
+                l.buffer.pop_front().map(|(_, x)| x).unwrap_or(self.xhat_0)
+            };
+            prior += (l.Phi * xj) * l.w;
+        }
+        // eq. (13)
+        let mut innovation = DMatrix::<f64>::zeros(y.len(), 1);
+        for (r, &yr) in y.iter().enumerate() {
+            innovation[r] = yr - (self.H.row(r) * prior)[0];
+        }
+        let correction = &self.KHt * innovation;
+        let mut xhat = prior;
+        for a in 0..6 {
+            xhat[a] += correction[a];
+        }
+        self.xhat = xhat;
+        self.k += 1;
+        Ok(xhat)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::{MotionModel, Ncv};
+
+    fn two_sensor(tau01: usize, tau10: usize, K: Matrix6<f64>) -> [SensorFilter; 2] {
+        let F = Ncv { T: 1.0, sigma_q: 0.0 }.F();
+        let xhat_0 = Vector6::zeros();
+        let H0 = DMatrix::from_row_slice(1, 6, &[1.0, 0.0, 0.0, 0.0, 0.0, 0.0]);
+        let H1 = DMatrix::from_row_slice(1, 6, &[-1.0, 0.0, 0.0, 0.0, 0.0, 0.0]);
+        let mk = |id, from, tau, H| {
+            SensorFilter::new(SensorSpec {
+                id,
+                F,
+                w_ii: 0.5,
+                links: vec![(from, 0.5, tau)],
+                H,
+                K,
+                xhat_0,
+                compensation: DelayCompensation::Exact,
+            })
+        };
+        [mk(0, 1, tau01, H0), mk(1, 0, tau10, H1)]
+    }
+
+    /// Hand-computed two-sensor case: with K = 0, tau_01 = 2, F = [[1,1],[0,1]] per axis, the
+    /// prior of sensor 0 at step k uses xhat_1(k-3) pushed by F^3. Sensor 1 holds x0 = (0,..,
+    /// v=1) style states we set by delivering hand-made estimates.
+    #[test]
+    fn delay_index_is_k_minus_1_minus_tau() {
+        let [mut s0, _] = two_sensor(2, 0, Matrix6::zeros());
+        // step 1, 2, 3 use stamps -2, -1, 0 -> xhat_0 = 0: prior stays 0
+        for _ in 0..3 {
+            assert_eq!(s0.step(&[0.0]).unwrap(), Vector6::zeros());
+        }
+        // deliver stamps 1..=2 from sensor 1: position 10*stamp, velocity 1
+        for m in 1..=2 {
+            s0.deliver(1, m, Vector6::new(10.0 * m as f64, 0.0, 0.0, 1.0, 0.0, 0.0)).unwrap();
+        }
+        // step 4 needs stamp 4-1-2 = 1: prior = 0.5 F xhat_0(3) + 0.5 F^3 (10, v=1) = 0.5 (13, v=1)
+        let x4 = s0.step(&[0.0]).unwrap();
+        assert_eq!(x4[0], 6.5);
+        assert_eq!(x4[3], 0.5);
+        // step 5 needs stamp 2: 0.5 F x4 + 0.5 F^3 (20, v=1) = 0.5 (7.0) + 0.5 (23) ; v = 0.25+0.5
+        let x5 = s0.step(&[0.0]).unwrap();
+        assert_eq!(x5[0], 0.5 * (6.5 + 0.5) + 0.5 * 23.0);
+        assert_eq!(x5[3], 0.5 * 0.5 + 0.5);
+        // step 6 needs stamp 3, not delivered
+        assert_eq!(s0.step(&[0.0]), Err(FilterError::Missing { sensor: 0, step: 6, from: 1, stamp: 3 }));
+    }
+
+    #[test]
+    fn deliver_rejects_bad_samples() {
+        let [mut s0, _] = two_sensor(1, 0, Matrix6::zeros());
+        let x = Vector6::zeros();
+        assert!(matches!(s0.deliver(5, 1, x), Err(FilterError::UnknownNeighbor { .. })));
+        s0.deliver(1, 2, x).unwrap();
+        assert!(matches!(s0.deliver(1, 1, x), Err(FilterError::OutOfOrder { .. })));
+        let [mut s0, _] = two_sensor(0, 0, Matrix6::zeros());
+        s0.step(&[0.0]).unwrap();
+        assert!(matches!(s0.step(&[0.0]), Err(FilterError::Missing { stamp: 1, .. })));
+        for m in 1..=2 {
+            s0.deliver(1, m, x).unwrap();
+        }
+        assert!(matches!(s0.deliver(1, 4, x), Err(FilterError::Overflow { cap: 2, .. })));
+        assert!(matches!(s0.step(&[f64::NAN]), Err(FilterError::NotFinite { .. })));
+        assert!(matches!(s0.step(&[0.0, 1.0]), Err(FilterError::MeasurementShape { .. })));
+    }
+
+    /// The correction term is K_i H_i^T (y - H_i prior), computed by hand for one step.
+    #[test]
+    fn correction_matches_eq13() {
+        let mut K = Matrix6::zeros();
+        K[(0, 0)] = 0.25;
+        K[(3, 0)] = 0.125;
+        let [mut s0, _] = two_sensor(0, 0, K);
+        // step 1: prior = 0 (xhat_0 = 0); y = 2: innovation 2, H^T = e_0
+        let x1 = s0.step(&[2.0]).unwrap();
+        assert_eq!(x1[0], 0.5);
+        assert_eq!(x1[3], 0.25);
+    }
+}

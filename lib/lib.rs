@@ -1,0 +1,28 @@
+//! delaytrack: delay-tolerant distributed target tracking with linear TDOA measurements.
+//!
+//! The library follows the pipeline of `DESIGN.md`:
+//!
+//! - [`model`]: the target's motion model (NCV, eq. 1-2);
+//! - [`network`]: the sensor graph, consensus weights and per-link delays (section II-C);
+//! - [`measurement`]: the linear TDOA measurement (eq. 5-7) and its noise models;
+//! - [`filter`]: one sensor's delay-aware consensus filter (eq. 12-13, with the erratum);
+//! - [`gain`]: the feedback gains `K_i` (LMI, tuned, or read from a file);
+//! - [`analysis`]: observability, closed-loop spectral radii, Theorem 1;
+//! - [`scenario`]: the TOML scenario, its validation and resolution;
+//! - [`simulation`]: the in-process Monte Carlo simulator;
+//! - [`output`]: the CSV/JSON files every command writes and reads.
+//!
+//! The mathematics knows nothing of processes or shared memory; the deployment in [`ipc`] runs
+//! the same [`filter::SensorFilter::step`] in separate processes.
+
+pub mod analysis;
+pub mod commands;
+pub mod filter;
+pub mod gain;
+pub mod linalg;
+pub mod measurement;
+pub mod model;
+pub mod network;
+pub mod output;
+pub mod scenario;
+pub mod simulation;
