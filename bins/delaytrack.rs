@@ -89,6 +89,40 @@ enum Cmd {
         #[arg(long, default_value = "gains.json")]
         out: PathBuf,
     },
+    /// Draw the figures (PNG and SVG) of an output folder written by simulate, filter or launch.
+    Plot {
+        /// Output folder to read.
+        dir: PathBuf,
+        /// Where to write the figures (default: DIR/figures).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Sensor whose state errors are drawn.
+        #[arg(long, default_value_t = 0)]
+        sensor: usize,
+    },
+    /// Run the deployment: supervisor, link emulator and one sensor-node process per sensor over iceoryx2 shared memory (trial 0).
+    Launch {
+        #[command(flatten)]
+        sc: ScenarioArgs,
+        /// lockstep: as fast as the machine allows; realtime: one step every --period-ms.
+        #[arg(long, value_enum, default_value = "lockstep")]
+        mode: delaytrack::ipc::Mode,
+        /// Real-time mode: the step period in wall-clock milliseconds.
+        #[arg(long, default_value_t = 1.0)]
+        period_ms: f64,
+        /// Output folder (the files of simulate for trial 0, plus the deployment's summary.json).
+        #[arg(long, default_value = "out-launch")]
+        out: PathBuf,
+        /// Every wait of every process gives up after this many seconds.
+        #[arg(long, default_value_t = 10.0)]
+        timeout_s: f64,
+        /// Use this gains file (delaytrack design) instead of resolving the scenario's gains.
+        #[arg(long, value_name = "FILE")]
+        gains: Option<PathBuf>,
+        /// iceoryx2 settings (default: the built-in copy of ipc_config/iceoryx2.toml).
+        #[arg(long, value_name = "FILE")]
+        iox_config: Option<PathBuf>,
+    },
     /// Run the filter on recorded measurements (trial,step,sensor,neighbor,value) and write estimates.csv.
     Filter {
         #[command(flatten)]
@@ -133,7 +167,7 @@ fn run(cli: Cli) -> Result<(), CommandError> {
                 println!("{}", serde_json::to_string_pretty(&r).map_err(|e| CommandError::Failed(e.to_string()))?);
             } else {
                 println!("gains                      {}", g.record.method);
-                println!("observable (W(x)F, Dbar_H)  {} (PBH margin {:.3e})", r.observable, r.observability_margin);
+                println!("observable (W(x)F, Dbar_H)  {} (detectable {}, PBH margin {:.3e}, unobservable eigenvalues {:?})", r.observable, r.detectable, r.observability.margin, r.observability.unobservable_eigenvalues);
                 println!("rho(Fhat) delay-free       {:.6}", r.rho_delay_free);
                 println!("rho augmented (actual)     {:.6}  (max delay {})", r.rho_augmented, r.max_delay);
                 println!("rho augmented (all taubar) {:.6}  (taubar {})", r.rho_augmented_worst, r.taubar);
@@ -162,6 +196,44 @@ fn run(cli: Cli) -> Result<(), CommandError> {
                     println!("  {k:<16} {v}");
                 }
             }
+        }
+        Cmd::Plot { dir, out, sensor } => {
+            let out = out.unwrap_or_else(|| dir.join("figures"));
+            let files = delaytrack::plot::plot_output_dir(&dir, &out, sensor).map_err(|e| CommandError::Input(e.to_string()))?;
+            for f in files {
+                println!("wrote {}", f.display());
+            }
+        }
+        Cmd::Launch { sc, mode, period_ms, out, timeout_s, gains, iox_config } => {
+            use delaytrack::ipc::launch::{launch, LaunchOptions};
+            let opts = LaunchOptions {
+                scenario: sc.scenario.clone(),
+                overrides: sc.overrides(),
+                gains,
+                iox_config,
+                mode,
+                period_ms,
+                out: out.clone(),
+                timeout_s,
+                run_timeout_s: None,
+                bin_dir: None,
+                quiet: cli.quiet,
+            };
+            let r = launch(&opts).map_err(|e| match e.exit_code() {
+                2 => CommandError::Input(e.to_string()),
+                _ => CommandError::Failed(e.to_string()),
+            })?;
+            let s = &r.summary;
+            let f = |v: &serde_json::Value| v.as_f64().map(|x| format!("{x:.1}")).unwrap_or_else(|| "-".into());
+            println!("launch           {} ({} mode, {} sensors, {} steps)", r.prefix, s["mode"].as_str().unwrap_or("?"), s["n_sensors"], s["steps"]);
+            println!("wall time        {:.3} s ({:.0} steps/s)", s["wall_s"].as_f64().unwrap_or(f64::NAN), s["steps_per_second"].as_f64().unwrap_or(f64::NAN));
+            let all = &s["latency_us"]["all"];
+            println!("hop latency      p50 {} us, p99 {} us, max {} us", f(&all["p50_us"]), f(&all["p99_us"]), f(&all["max_us"]));
+            if let Some(l) = s.get("release_lateness_us").filter(|l| !l.is_null()) {
+                println!("release lateness p50 {} us, p99 {} us, max {} us", f(&l["p50_us"]), f(&l["p99_us"]), f(&l["max_us"]));
+            }
+            println!("lost / reordered {} / {}", s["lost"], s["out_of_order"]);
+            println!("steady-state MSE {:.6e}; files in {}", s["steady_state_mse"].as_f64().unwrap_or(f64::NAN), r.out.display());
         }
         Cmd::Filter { sc, measurements, out } => {
             let s = commands::load(sc.scenario.as_deref(), &sc.overrides())?;

@@ -124,9 +124,44 @@ impl ClosedLoop {
         A
     }
 
-    /// Spectral radius of the augmented closed loop for the given delays.
+    /// A minimal realisation of the augmented closed loop: sensor `j` keeps only the history its
+    /// slowest outgoing link needs, `x_j(k-1-s)` for `s = 0..=max_i tau_ij`. It has the same
+    /// non-zero eigenvalues as [`ClosedLoop::augmented`] (the blocks it drops are pure delays
+    /// that nobody reads) and is several times cheaper to solve.
+    pub fn augmented_minimal(&self, delays: &Delays) -> DMatrix<f64> {
+        let n = self.n();
+        let hist: Vec<usize> = (0..n).map(|j| (0..n).filter(|&i| i != j && self.W[(i, j)] != 0.0).map(|i| delays.tau(i, j)).max().unwrap_or(0)).collect();
+        let mut off = vec![0usize; n + 1];
+        for j in 0..n {
+            off[j + 1] = off[j] + hist[j] + 1;
+        }
+        let m = 6 * off[n];
+        let mut A = DMatrix::zeros(m, m);
+        let mut pows = vec![Matrix6::identity(); delays.max_delay() + 2];
+        for p in 1..pows.len() {
+            pows[p] = self.F * pows[p - 1];
+        }
+        for i in 0..n {
+            for j in 0..n {
+                let w = self.W[(i, j)];
+                if w == 0.0 {
+                    continue;
+                }
+                let tau = if i == j { 0 } else { delays.tau(i, j) };
+                let B = (self.IKD[i] * pows[tau + 1]) * w;
+                A.view_mut((6 * off[i], 6 * (off[j] + tau)), (6, 6)).copy_from(&B);
+            }
+            for s in 1..=hist[i] {
+                A.view_mut((6 * (off[i] + s), 6 * (off[i] + s - 1)), (6, 6)).fill_with_identity();
+            }
+        }
+        A
+    }
+
+    /// Spectral radius of the augmented closed loop for the given delays (computed on the
+    /// minimal realisation).
     pub fn rho_augmented(&self, delays: &Delays) -> Result<f64, AnalysisError> {
-        Ok(spectral_radius(&self.augmented(delays))?)
+        Ok(spectral_radius(&self.augmented_minimal(delays))?)
     }
 
     /// Number of eigenvalues `z` of the augmented closed loop with `|z| > radius`, counted by
@@ -219,11 +254,25 @@ fn arg_change<F: FnMut(f64) -> Complex<f64>>(
     Ok(arg_change(f, t0, f0, tm, fm, depth + 1)? + arg_change(f, tm, fm, t1, f1, depth + 1)?)
 }
 
+/// The PBH test of distributed observability.
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct Observability {
+    /// `rank [W (x) F - lambda I; Dbar_H] = 6N` for every eigenvalue `lambda`.
+    pub observable: bool,
+    /// The rank holds for every eigenvalue with `|lambda| >= 1` (enough for a stabilising gain).
+    pub detectable: bool,
+    /// Smallest relative singular value of the PBH matrix over the eigenvalues.
+    pub margin: f64,
+    /// Eigenvalues of `W (x) F` whose modes are unobservable.
+    pub unobservable_eigenvalues: Vec<f64>,
+}
+
 /// Distributed observability of `(W (x) F, Dbar_H)` by the PBH test: for every eigenvalue
 /// `lambda` of `W (x) F` (those of the symmetric `W`, as `F` has only the eigenvalue 1),
-/// `rank [W (x) F - lambda I; Dbar_H] = 6N`. Returns `(observable, margin)` where the margin is
-/// the smallest relative singular value over the eigenvalues.
-pub fn distributed_observability(W: &DMatrix<f64>, F: &Matrix6<f64>, Dbar: &[Matrix6<f64>]) -> (bool, f64) {
+/// `rank [W (x) F - lambda I; Dbar_H] = 6N`. A singular `W` (e.g. Metropolis weights on a 6-cycle
+/// have the eigenvalue 0 twice) leaves the velocity modes at `lambda = 0` unobservable: the pair
+/// is then only detectable, which is all the stability of the error needs.
+pub fn distributed_observability(W: &DMatrix<f64>, F: &Matrix6<f64>, Dbar: &[Matrix6<f64>]) -> Observability {
     let n = W.nrows();
     let m = 6 * n;
     let eig = W.clone().symmetric_eigen().eigenvalues;
@@ -231,6 +280,7 @@ pub fn distributed_observability(W: &DMatrix<f64>, F: &Matrix6<f64>, Dbar: &[Mat
     lambdas.sort_by(|a, b| a.total_cmp(b));
     lambdas.dedup_by(|a, b| (*a - *b).abs() < 1e-9);
     let mut margin = f64::INFINITY;
+    let mut unobservable = Vec::new();
     for lambda in lambdas {
         let mut S = DMatrix::zeros(2 * m, m);
         for i in 0..n {
@@ -246,8 +296,16 @@ pub fn distributed_observability(W: &DMatrix<f64>, F: &Matrix6<f64>, Dbar: &[Mat
         let s = singular_values(&S);
         let rel = s[m - 1] / s[0].max(f64::MIN_POSITIVE);
         margin = margin.min(rel);
+        if rel <= 1e-9 {
+            unobservable.push(lambda);
+        }
     }
-    (margin > 1e-9, margin)
+    Observability {
+        observable: unobservable.is_empty(),
+        detectable: unobservable.iter().all(|l| l.abs() < 1.0 - 1e-9),
+        margin,
+        unobservable_eigenvalues: unobservable,
+    }
 }
 
 /// One point of Theorem 1's test.
@@ -261,7 +319,8 @@ pub struct Theorem1Point {
 #[derive(Debug, Clone, Serialize)]
 pub struct AnalysisReport {
     pub observable: bool,
-    pub observability_margin: f64,
+    pub detectable: bool,
+    pub observability: Observability,
     pub rho_delay_free: f64,
     pub rho_augmented: f64,
     pub rho_augmented_worst: f64,
@@ -292,7 +351,7 @@ pub fn analyze(
     scan_limit: usize,
     mut progress: impl FnMut(&str),
 ) -> Result<AnalysisReport, AnalysisError> {
-    let (observable, observability_margin) = distributed_observability(&cl.W, &cl.F, &cl.Dbar);
+    let observability = distributed_observability(&cl.W, &cl.F, &cl.Dbar);
     let rho_delay_free = cl.rho_delay_free()?;
     progress("delay-free closed loop");
     let rho_augmented = cl.rho_augmented(delays)?;
@@ -307,7 +366,13 @@ pub fn analyze(
     let theorem1_holds = rho_delay_free < 1.0 && theorem1.last().is_some_and(|p| p.lhs < 1.0);
     let mut first_unstable = None;
     for d in 0..=scan_limit {
-        if cl.uniform_delay_unstable_roots(d)? > 0 {
+        // a root on (or numerically at) the unit circle is not asymptotic stability either
+        let unstable = match cl.uniform_delay_unstable_roots(d) {
+            Ok(count) => count > 0,
+            Err(AnalysisError::WindingUnresolved(_)) => true,
+            Err(e) => return Err(e),
+        };
+        if unstable {
             first_unstable = Some(d);
             break;
         }
@@ -343,12 +408,18 @@ pub fn analyze(
             theorem1.last().map(|p| p.lhs).unwrap_or(f64::NAN)
         ),
     };
-    if !observable {
-        verdict += " (W (x) F, Dbar_H) is NOT observable.";
+    if !observability.detectable {
+        verdict += " (W (x) F, Dbar_H) is NOT detectable: no gain can stabilise it.";
+    } else if !observability.observable {
+        verdict += &format!(
+            " (W (x) F, Dbar_H) is detectable but not observable (unobservable eigenvalues {:?} of W (x) F, all inside the unit circle).",
+            observability.unobservable_eigenvalues
+        );
     }
     Ok(AnalysisReport {
-        observable,
-        observability_margin,
+        observable: observability.observable,
+        detectable: observability.detectable,
+        observability,
         rho_delay_free,
         rho_augmented,
         rho_augmented_worst,
@@ -365,4 +436,126 @@ pub fn analyze(
         agree,
         verdict,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::gain::tuned;
+    use crate::scenario::{Overrides, Scenario};
+
+    fn paper(delays: &str) -> (Scenario, ClosedLoop) {
+        let sc = Scenario::load(None, &Overrides { delays: Some(delays.into()), ..Default::default() }).unwrap();
+        let K = tuned::family(&sc.Dbar, 0.5, 1.0);
+        let cl = ClosedLoop::new(sc.W.clone(), sc.F(), sc.Dbar.clone(), K).unwrap();
+        (sc, cl)
+    }
+
+    /// The minimal realisation has the spectral radius of the paper's augmented matrix (16).
+    #[test]
+    fn minimal_realisation_has_same_radius() {
+        for d in ["uniform:6:1", "uniform:9:2", "constant:4", "zero"] {
+            let (sc, cl) = paper(d);
+            let full = spectral_radius(&cl.augmented(&sc.delays)).unwrap();
+            let min = cl.rho_augmented(&sc.delays).unwrap();
+            assert!((full - min).abs() < 1e-9, "{d}: {full} vs {min}");
+        }
+    }
+
+    /// With no delay the augmented loop is the delay-free Fhat, and Theorem 1's lhs at tau = 0
+    /// is rho(Fhat).
+    #[test]
+    fn zero_delay_limits() {
+        let (sc, cl) = paper("zero");
+        let r0 = cl.rho_delay_free().unwrap();
+        assert!((cl.rho_augmented(&sc.delays).unwrap() - r0).abs() < 1e-12);
+        assert!((cl.theorem1_lhs(0).unwrap() - r0).abs() < 1e-12);
+    }
+
+    /// The argument-principle count equals the number of augmented eigenvalues outside a circle,
+    /// counted from a dense eigen-solve, for several radii and uniform delays.
+    #[test]
+    fn nyquist_count_matches_dense_eigenvalues() {
+        let (sc, cl) = paper("zero");
+        for d in [0usize, 1, 3, 8] {
+            let delays = Delays::constant(&sc.graph, d, d).unwrap();
+            let A = cl.augmented(&delays);
+            let n = A.nrows();
+            let ev = faer::Mat::<f64>::from_fn(n, n, |i, j| A[(i, j)]).eigenvalues().unwrap();
+            let mut mods: Vec<f64> = ev.iter().map(|z| z.re.hypot(z.im)).collect();
+            mods.sort_by(|a, b| b.total_cmp(a));
+            // radii between distinct moduli, well away from any eigenvalue
+            for q in [0usize, 3, 10] {
+                let r = 0.5 * (mods[q] + mods[q + 1]);
+                if (mods[q] - mods[q + 1]) < 1e-3 {
+                    continue;
+                }
+                let want = mods.iter().filter(|&&m| m > r).count();
+                let got = cl.count_roots_outside(&cl.uniform_blocks(d), r).unwrap();
+                assert_eq!(got, want, "d = {d}, r = {r}");
+            }
+            let stable = mods[0] < 1.0;
+            assert_eq!(cl.uniform_delay_unstable_roots(d).unwrap() == 0, stable, "d = {d}");
+        }
+    }
+
+    /// A gain that destabilises: the PBH test does not depend on K, the verdict reports
+    /// instability and no stable uniform delay.
+    #[test]
+    fn unstable_gain_is_reported() {
+        let sc = Scenario::load(None, &Overrides { delays: Some("constant:2".into()), ..Default::default() }).unwrap();
+        let K = tuned::family(&sc.Dbar, 2.5, 0.5);
+        let cl = ClosedLoop::new(sc.W.clone(), sc.F(), sc.Dbar.clone(), K).unwrap();
+        let rep = analyze(&cl, &sc.delays, &sc.worst_case_delays(), 3, |_| {}).unwrap();
+        assert!(rep.detectable);
+        assert!(!rep.stable && rep.rho_augmented > 1.0);
+        assert!(rep.verdict.starts_with("UNSTABLE"));
+        assert_eq!(rep.max_uniform_delay, None);
+    }
+}
+
+#[cfg(test)]
+mod observability_tests {
+    use super::*;
+    use crate::measurement::{Dbar_block, H_matrix};
+    use crate::model::{MotionModel, Ncv};
+    use crate::network::{metropolis_weights, Graph};
+
+    fn setup(g: &Graph, pos: &[[f64; 3]]) -> (DMatrix<f64>, Matrix6<f64>, Vec<Matrix6<f64>>) {
+        let D = (0..g.n()).map(|i| Dbar_block(&H_matrix(pos, g, i))).collect();
+        (metropolis_weights(g), Ncv { T: 0.1, sigma_q: 0.0 }.F(), D)
+    }
+
+    const POS: [[f64; 3]; 6] =
+        [[1.0, 2.0, 0.5], [7.0, 1.0, 3.0], [9.0, 6.0, 1.0], [5.0, 9.0, 8.0], [1.0, 7.0, 4.0], [3.0, 4.0, 9.5]];
+
+    /// Metropolis weights on the 6-cycle have eigenvalue 0 (twice): at lambda = 0 the velocity
+    /// modes of those eigenvectors are invisible, so the pair is detectable, not observable.
+    /// A 5-cycle's W = (I + A)/3 is non-singular and the pair is observable.
+    #[test]
+    fn cycle_observability_follows_the_spectrum_of_w() {
+        let (W, F, D) = setup(&Graph::cycle(6).unwrap(), &POS);
+        let o = distributed_observability(&W, &F, &D);
+        assert!(!o.observable && o.detectable);
+        assert_eq!(o.unobservable_eigenvalues.len(), 1);
+        assert!(o.unobservable_eigenvalues[0].abs() < 1e-9);
+        let (W, F, D) = setup(&Graph::cycle(5).unwrap(), &POS[..5]);
+        let o = distributed_observability(&W, &F, &D);
+        assert!(o.observable && o.detectable, "{o:?}");
+    }
+
+    /// With all measurement blocks zero but one sensor's, detectability still fails only if a
+    /// mode on or outside the unit circle is hidden: the consensus mode lambda = 1 is seen through
+    /// sensor 0 only if its H has full position rank. Here sensor 0 alone (rank 2) cannot see it.
+    #[test]
+    fn undetectable_when_position_rank_is_missing() {
+        let g = Graph::cycle(5).unwrap();
+        let (W, F, mut D) = setup(&g, &POS[..5]);
+        for d in D.iter_mut().skip(1) {
+            *d = Matrix6::zeros();
+        }
+        let o = distributed_observability(&W, &F, &D);
+        assert!(!o.detectable);
+        assert!(o.unobservable_eigenvalues.iter().any(|l| (l - 1.0).abs() < 1e-9));
+    }
 }

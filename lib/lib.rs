@@ -10,7 +10,8 @@
 //! - [`analysis`]: observability, closed-loop spectral radii, Theorem 1;
 //! - [`scenario`]: the TOML scenario, its validation and resolution;
 //! - [`simulation`]: the in-process Monte Carlo simulator;
-//! - [`output`]: the CSV/JSON files every command writes and reads.
+//! - [`output`]: the CSV/JSON files every command writes and reads;
+//! - [`plot`]: the figures (PNG and SVG) drawn from those files.
 //!
 //! The mathematics knows nothing of processes or shared memory; the deployment in [`ipc`] runs
 //! the same [`filter::SensorFilter::step`] in separate processes.
@@ -19,10 +20,12 @@ pub mod analysis;
 pub mod commands;
 pub mod filter;
 pub mod gain;
+pub mod ipc;
 pub mod linalg;
 pub mod measurement;
 pub mod model;
 pub mod network;
 pub mod output;
+pub mod plot;
 pub mod scenario;
 pub mod simulation;

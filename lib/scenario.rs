@@ -69,10 +69,10 @@ pub enum SensorsSpec {
 #[derive(Debug, Clone, Deserialize, Serialize)]
 #[serde(tag = "kind", rename_all = "kebab-case", deny_unknown_fields)]
 pub enum TopologySpec {
-    Cycle,
+    Cycle {},
     RingLattice { k: usize },
     RandomGeometric { radius: f64 },
-    Complete,
+    Complete {},
     Explicit { edges: Vec<[usize; 2]> },
 }
 
@@ -80,7 +80,7 @@ pub enum TopologySpec {
 #[derive(Debug, Clone, Deserialize, Serialize)]
 #[serde(tag = "kind", rename_all = "kebab-case", deny_unknown_fields)]
 pub enum WeightsSpec {
-    Metropolis,
+    Metropolis {},
     Explicit { matrix: Vec<Vec<f64>> },
 }
 
@@ -178,7 +178,7 @@ pub struct ScenarioSpec {
 }
 
 fn default_weights() -> WeightsSpec {
-    WeightsSpec::Metropolis
+    WeightsSpec::Metropolis {}
 }
 
 /// Where a scenario came from: a file (gains files are relative to it) or the built-in default.
@@ -324,7 +324,7 @@ impl Scenario {
         }
         let positions = resolve_sensors(&spec.sensors)?;
         let graph = match &spec.topology {
-            TopologySpec::Cycle => Graph::cycle(positions.len()),
+            TopologySpec::Cycle {} => Graph::cycle(positions.len()),
             TopologySpec::RingLattice { k } => {
                 if *k == 0 {
                     return Err(field("topology.k", "must be at least 1"));
@@ -337,11 +337,11 @@ impl Scenario {
                 }
                 Graph::random_geometric(&positions, *radius)
             }
-            TopologySpec::Complete => Graph::complete(positions.len()),
+            TopologySpec::Complete {} => Graph::complete(positions.len()),
             TopologySpec::Explicit { edges } => Graph::new(positions.len(), edges),
         }?;
         let W = match &spec.weights {
-            WeightsSpec::Metropolis => metropolis_weights(&graph),
+            WeightsSpec::Metropolis {} => metropolis_weights(&graph),
             WeightsSpec::Explicit { matrix } => {
                 let n = graph.n();
                 if matrix.len() != n || matrix.iter().any(|r| r.len() != n) {

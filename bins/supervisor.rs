@@ -1,0 +1,32 @@
+//! `supervisor`: owns the clock and the truth of a deployment (started by `delaytrack launch`).
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clap::Parser;
+use delaytrack::ipc::{supervisor::run_supervisor, RoleArgs};
+
+/// Publishes each step's beacon, collects every estimate, writes the results.
+#[derive(Parser)]
+#[command(name = "supervisor", version)]
+struct Cli {
+    /// Output folder (the files of `delaytrack simulate` for trial 0, plus summary.json).
+    #[arg(long)]
+    out: PathBuf,
+    #[command(flatten)]
+    role: RoleArgs,
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    match run_supervisor(&cli.role, &cli.out) {
+        Ok(s) => {
+            eprintln!("supervisor: {} steps in {:.3} s ({:.0} steps/s)", s.steps, s.wall_s, s.steps_per_second);
+            ExitCode::SUCCESS
+        }
+        Err(e) => {
+            eprintln!("error: {e}");
+            ExitCode::from(e.exit_code() as u8)
+        }
+    }
+}

@@ -1,0 +1,370 @@
+//! [`plot_output_dir`]: reads a simulation output folder and draws every figure it can.
+
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+
+use serde::Deserialize;
+
+use super::{line_chart, network_graph, path_3d, state_errors, PlotError, Series};
+
+/// The parts of `scenario.json` the figures use; every key is optional here, unknown keys are
+/// ignored.
+#[derive(Debug, Default, Deserialize)]
+#[serde(default)]
+struct Scenario {
+    #[serde(rename = "T")]
+    t: Option<f64>,
+    sigma_q: Option<f64>,
+    sigma_r: Option<f64>,
+    noise_model: Option<String>,
+    positions: Vec<[f64; 3]>,
+    edges: Vec<[usize; 2]>,
+    delays: Vec<Vec<usize>>,
+    taubar: Option<u64>,
+    trials: Option<u64>,
+}
+
+impl Scenario {
+    /// One line of parameters for the figure subtitles.
+    fn summary(&self) -> String {
+        let mut parts = Vec::new();
+        let n = self.positions.len().max(self.delays.len());
+        if n > 0 {
+            parts.push(format!("N = {n} sensors"));
+        }
+        if let Some(tb) = self.taubar {
+            parts.push(format!("max delay {tb} steps"));
+        }
+        if let Some(q) = self.sigma_q {
+            parts.push(format!("σq = {q}"));
+        }
+        if let Some(r) = self.sigma_r {
+            parts.push(format!("σr = {r}"));
+        }
+        if let Some(m) = &self.noise_model {
+            parts.push(format!("noise: {m}"));
+        }
+        if let Some(t) = self.t {
+            parts.push(format!("T = {t} s"));
+        }
+        if let Some(k) = self.trials {
+            parts.push(format!("{k} MC trials"));
+        }
+        parts.join(",  ")
+    }
+}
+
+fn read_scenario(path: &Path) -> Result<Scenario, PlotError> {
+    let text = std::fs::read_to_string(path).map_err(|e| PlotError::io(path, e))?;
+    serde_json::from_str(&text).map_err(|e| PlotError::Parse {
+        file: path.to_path_buf(),
+        line: e.line(),
+        msg: e.to_string(),
+    })
+}
+
+/// Streams the rows of a CSV file of numbers: calls `row(line, values)` with the values of
+/// `columns` (found by header name, in that order) for every non-empty data line.
+/// Returns the header's names.
+fn for_each_row(
+    path: &Path,
+    columns: &[&str],
+    mut row: impl FnMut(usize, &[f64]) -> Result<(), PlotError>,
+) -> Result<Vec<String>, PlotError> {
+    let parse_err = |line: usize, msg: String| PlotError::Parse {
+        file: path.to_path_buf(),
+        line,
+        msg,
+    };
+    let file = File::open(path).map_err(|e| PlotError::io(path, e))?;
+    let mut lines = BufReader::new(file).lines().enumerate();
+    let read = |r: std::io::Result<String>, n: usize| {
+        r.map_err(|e| match e.kind() {
+            std::io::ErrorKind::InvalidData => parse_err(n, "not valid UTF-8 text".into()),
+            _ => PlotError::io(path, e),
+        })
+    };
+    let header = loop {
+        match lines.next() {
+            None => return Err(parse_err(0, "empty file: expected a header line".into())),
+            Some((k, l)) => {
+                let l = read(l, k + 1)?;
+                if !l.trim().is_empty() {
+                    break l;
+                }
+            }
+        }
+    };
+    let names: Vec<String> = header
+        .trim_start_matches('\u{feff}')
+        .split(',')
+        .map(|s| s.trim().trim_matches('"').to_string())
+        .collect();
+    let idx: Vec<usize> = columns
+        .iter()
+        .map(|c| {
+            names.iter().position(|n| n == c).ok_or_else(|| {
+                parse_err(
+                    1,
+                    format!(
+                        "header has no column \"{c}\" (expected {}; found {})",
+                        columns.join(","),
+                        names.join(",")
+                    ),
+                )
+            })
+        })
+        .collect::<Result<_, _>>()?;
+    let mut values = vec![0.0; columns.len()];
+    for (k, l) in lines {
+        let line_no = k + 1;
+        let l = read(l, line_no)?;
+        if l.trim().is_empty() {
+            continue;
+        }
+        let fields: Vec<&str> = l.split(',').map(str::trim).collect();
+        if fields.len() != names.len() {
+            return Err(parse_err(
+                line_no,
+                format!(
+                    "{} fields, but the header has {}",
+                    fields.len(),
+                    names.len()
+                ),
+            ));
+        }
+        for (v, (&i, c)) in values.iter_mut().zip(idx.iter().zip(columns)) {
+            *v = fields[i].parse().map_err(|_| {
+                parse_err(
+                    line_no,
+                    format!("column \"{c}\": \"{}\" is not a number", fields[i]),
+                )
+            })?;
+        }
+        row(line_no, &values)?;
+    }
+    Ok(names)
+}
+
+fn whole(path: &Path, line: usize, what: &str, v: f64) -> Result<i64, PlotError> {
+    if v.fract() == 0.0 && v.abs() < 9e15 {
+        Ok(v as i64)
+    } else {
+        Err(PlotError::Parse {
+            file: path.to_path_buf(),
+            line,
+            msg: format!("{what} must be a whole number, found {v}"),
+        })
+    }
+}
+
+const STATE_COLS: [&str; 6] = ["px", "py", "pz", "vx", "vy", "vz"];
+
+/// The rows of the lowest-numbered trial (trial 0 in a normal run), keyed by step.
+fn read_states(
+    path: &Path,
+    sensor: Option<usize>,
+) -> Result<(i64, BTreeMap<i64, [f64; 6]>), PlotError> {
+    let mut cols = vec!["trial", "step"];
+    if sensor.is_some() {
+        cols.push("sensor");
+    }
+    cols.extend(STATE_COLS);
+    let off = cols.len() - 6;
+    let mut trial = None;
+    let mut rows = BTreeMap::new();
+    for_each_row(path, &cols, |line, v| {
+        let t = whole(path, line, "trial", v[0])?;
+        let step = whole(path, line, "step", v[1])?;
+        if let Some(s) = sensor {
+            if whole(path, line, "sensor", v[2])? != s as i64 {
+                return Ok(());
+            }
+        }
+        match trial {
+            Some(cur) if t > cur => return Ok(()),
+            Some(cur) if t == cur => {}
+            _ => {
+                trial = Some(t);
+                rows.clear();
+            }
+        }
+        let mut x = [0.0; 6];
+        x.copy_from_slice(&v[off..off + 6]);
+        rows.insert(step, x);
+        Ok(())
+    })?;
+    Ok((trial.unwrap_or(0), rows))
+}
+
+/// Reads the simulation output folder `dir` and draws into `out` every figure its files allow:
+///
+/// - `mse.csv` → `mse` (log-y MC mean squared error against step);
+/// - `compare_mse.csv` → `compare_mse` (every method's MSE on one log chart);
+/// - `truth.csv` (+ `scenario.json` for the sensors and links) → `path_3d`;
+/// - `truth.csv` + `estimates.csv` → `state_errors_sensor{sensor}` (`x - xhat` of that sensor);
+/// - `scenario.json` → `network` (positions, links and both directions' delays).
+///
+/// The path and state figures use trial 0 (the lowest trial number present). A missing file
+/// skips its figures; a malformed one is an error naming the file and line. When `dir` holds
+/// none of these files the result is an [`PlotError::Io`] with kind `NotFound`.
+/// Returns the files written.
+pub fn plot_output_dir(dir: &Path, out: &Path, sensor: usize) -> Result<Vec<PathBuf>, PlotError> {
+    if !dir.is_dir() {
+        return Err(PlotError::io(
+            dir,
+            std::io::Error::new(
+                std::io::ErrorKind::NotFound,
+                "simulation output folder not found",
+            ),
+        ));
+    }
+    let file = |n: &str| Some(dir.join(n)).filter(|p| p.is_file());
+    let scenario = file("scenario.json")
+        .map(|p| read_scenario(&p))
+        .transpose()?;
+    let summary = scenario.as_ref().map(Scenario::summary).unwrap_or_default();
+    let titled = |t: &str| {
+        if summary.is_empty() {
+            t.to_string()
+        } else {
+            format!("{t}\n{summary}")
+        }
+    };
+    let mut written = Vec::new();
+    let mut found = scenario.is_some();
+
+    if let Some(p) = file("mse.csv") {
+        found = true;
+        let (mut x, mut y) = (Vec::new(), Vec::new());
+        for_each_row(&p, &["step", "mse"], |_, v| {
+            x.push(v[0]);
+            y.push(v[1]);
+            Ok(())
+        })?;
+        written.extend(line_chart(
+            out,
+            "mse",
+            &titled("Monte-Carlo mean squared estimation error (all sensors and states)"),
+            "step k",
+            "mean squared error [m², (m/s)²]",
+            &[Series::new("MSE", x, y)],
+            true,
+            None,
+        )?);
+    }
+
+    if let Some(p) = file("compare_mse.csv") {
+        found = true;
+        // Read the header first to learn the method names.
+        let names = for_each_row(&p, &["step"], |_, _| Ok(()))?;
+        let methods: Vec<&str> = names
+            .iter()
+            .map(String::as_str)
+            .filter(|n| *n != "step")
+            .collect();
+        let mut cols = vec!["step"];
+        cols.extend(methods.iter().copied());
+        let mut x = Vec::new();
+        let mut ys = vec![Vec::new(); methods.len()];
+        for_each_row(&p, &cols, |_, v| {
+            x.push(v[0]);
+            for (y, val) in ys.iter_mut().zip(&v[1..]) {
+                y.push(*val);
+            }
+            Ok(())
+        })?;
+        let series: Vec<Series> = methods
+            .iter()
+            .zip(ys)
+            .map(|(m, y)| Series::new(*m, x.clone(), y))
+            .collect();
+        written.extend(line_chart(
+            out,
+            "compare_mse",
+            &titled("Mean squared estimation error by method"),
+            "step k",
+            "mean squared error [m², (m/s)²]",
+            &series,
+            true,
+            None,
+        )?);
+    }
+
+    let truth = file("truth.csv")
+        .map(|p| read_states(&p, None))
+        .transpose()?;
+    if let Some((trial, truth)) = &truth {
+        found = true;
+        let path: Vec<[f64; 3]> = truth.values().map(|x| [x[0], x[1], x[2]]).collect();
+        let (sensors, edges) = scenario
+            .as_ref()
+            .map(|s| (s.positions.as_slice(), s.edges.as_slice()))
+            .unwrap_or_default();
+        written.extend(path_3d(
+            out,
+            "path_3d",
+            &titled(&format!("Target path (trial {trial}), sensors and network")),
+            sensors,
+            edges,
+            &path,
+        )?);
+
+        if let Some(p) = file("estimates.csv") {
+            let (_, est) = read_states(&p, Some(sensor))?;
+            if est.is_empty() {
+                return Err(PlotError::Parse {
+                    file: p,
+                    line: 0,
+                    msg: format!("no rows for sensor {sensor}"),
+                });
+            }
+            let (mut steps, mut errors) = (Vec::new(), Vec::new());
+            for (k, xh) in &est {
+                if let Some(x) = truth.get(k) {
+                    steps.push(*k as f64);
+                    errors.push(std::array::from_fn(|s| x[s] - xh[s]));
+                }
+            }
+            written.extend(state_errors(
+                out,
+                &format!("state_errors_sensor{sensor}"),
+                &titled(&format!(
+                    "Estimation error (true − estimated state) at sensor {sensor}, trial {trial}"
+                )),
+                &steps,
+                &errors,
+            )?);
+        }
+    }
+
+    if let Some(s) = &scenario {
+        if !s.positions.is_empty() || !s.edges.is_empty() {
+            let title = match s.taubar {
+                Some(tb) => format!("Sensor network and link delays (max delay {tb} steps)"),
+                None => "Sensor network and link delays".to_string(),
+            };
+            written.extend(network_graph(
+                out,
+                "network",
+                &title,
+                &s.positions,
+                &s.edges,
+                &s.delays,
+            )?);
+        }
+    }
+
+    if !found {
+        return Err(PlotError::io(
+            dir,
+            std::io::Error::new(
+                std::io::ErrorKind::NotFound,
+                "no simulation output here (scenario.json, mse.csv, compare_mse.csv, truth.csv)",
+            ),
+        ));
+    }
+    Ok(written)
+}

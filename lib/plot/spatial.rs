@@ -1,0 +1,424 @@
+//! Figures in space: [`path_3d`] and [`network_graph`].
+
+use std::collections::BTreeSet;
+use std::path::{Path, PathBuf};
+
+use plotters::coord::Shift;
+use plotters::prelude::*;
+use plotters::style::text_anchor::{HPos, Pos, VPos};
+
+use super::style::{self, Mark};
+use super::{draw_err, write_figure, Figure, PlotError};
+
+/// Each undirected edge once, as `(i, j)` with `i < j`; self-loops and indices `>= n` dropped.
+fn undirected(edges: &[[usize; 2]], n: usize) -> Vec<(usize, usize)> {
+    edges
+        .iter()
+        .filter(|e| e[0] != e[1] && e[0] < n && e[1] < n)
+        .map(|e| (e[0].min(e[1]), e[0].max(e[1])))
+        .collect::<BTreeSet<_>>()
+        .into_iter()
+        .collect()
+}
+
+fn finite3(p: &[f64; 3]) -> bool {
+    p.iter().all(|v| v.is_finite())
+}
+
+/// Azimuth (yaw) of the 3-D view, in radians.
+const YAW: f64 = 0.75;
+/// Elevation (pitch) of the 3-D view, in radians.
+const PITCH: f64 = 0.32;
+
+struct Path3d<'a> {
+    title: &'a str,
+    sensors: &'a [[f64; 3]],
+    edges: &'a [[usize; 2]],
+    truth: &'a [[f64; 3]],
+}
+
+impl Figure for Path3d<'_> {
+    fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> Result<(), PlotError> {
+        let body = style::with_title(root, self.title)?;
+        let path: Vec<[f64; 3]> = self.truth.iter().copied().filter(finite3).collect();
+        let legend = vec![
+            ("target path".to_string(), Mark::Line(BLACK, 3)),
+            ("final position".to_string(), Mark::Dot(BLACK, 12)),
+            ("start".to_string(), Mark::Ring(BLACK, 8)),
+            ("sensors (index)".to_string(), Mark::Dot(style::SENSOR, 9)),
+            ("network links".to_string(), Mark::Line(style::LINK, 2)),
+            (
+                "shadow on the floor".to_string(),
+                Mark::Line(RGBColor(200, 200, 200), 2),
+            ),
+        ];
+        let plot = style::plot_and_legend(&body, &legend)?;
+
+        let all = || {
+            self.sensors
+                .iter()
+                .filter(|p| finite3(p))
+                .chain(path.iter())
+        };
+        let axis = |k: usize| {
+            let (lo, hi) = style::extent(all().map(|p| p[k])).unwrap_or((0.0, 1.0));
+            style::lin_axis(lo, hi, 0.06, 5)
+        };
+        // Plot axes: x = px, y (vertical) = pz, z = py.
+        let (ax, ay, az) = (axis(0), axis(2), axis(1));
+        let mut chart = ChartBuilder::on(&plot)
+            .margin(30)
+            .build_cartesian_3d(ax.range.clone(), ay.range.clone(), az.range.clone())
+            .map_err(draw_err)?;
+        chart.with_projection(|mut pb| {
+            pb.yaw = YAW;
+            pb.pitch = PITCH;
+            pb.scale = 0.86;
+            pb.into_matrix()
+        });
+        let (sx, sy, sz) = (ax.step, ay.step, az.step);
+        let fx = move |v: &f64| style::lin_label(*v, sx);
+        let fy = move |v: &f64| style::lin_label(*v, sy);
+        let fz = move |v: &f64| style::lin_label(*v, sz);
+        chart
+            .configure_axes()
+            .label_style(style::font(style::TICK_PX - 2.0))
+            .x_formatter(&fx)
+            .y_formatter(&fy)
+            .z_formatter(&fz)
+            .x_labels(ax.ticks.len().clamp(2, 7))
+            .y_labels(ay.ticks.len().clamp(2, 7))
+            .z_labels(az.ticks.len().clamp(2, 7))
+            .light_grid_style(style::GRID_LIGHT)
+            .bold_grid_style(style::GRID_BOLD)
+            .max_light_lines(1)
+            .axis_panel_style(RGBAColor(245, 245, 250, 1.0))
+            .draw()
+            .map_err(draw_err)?;
+
+        let (x0, x1) = (ax.range.start, ax.range.end);
+        let (y0, y1) = (ay.range.start, ay.range.end);
+        let (z0, z1) = (az.range.start, az.range.end);
+        let to3 = |p: &[f64; 3]| (p[0], p[2], p[1]);
+        // Axis names, placed just outside the box edges that carry the tick labels.
+        let desc = style::font(style::AXIS_DESC_PX - 2.0).pos(Pos::new(HPos::Center, VPos::Center));
+        let gx = 0.32 * (z1 - z0);
+        let gz = 0.32 * (x1 - x0);
+        let names = [
+            ("x [m]", ((x0 + x1) / 2.0, y0, z1 + gx)),
+            ("y [m]", (x1 + gz, y0, (z0 + z1) / 2.0)),
+            ("z [m]", (x0 - 0.22 * (x1 - x0), (y0 + y1) / 2.0, z1)),
+        ];
+        chart
+            .draw_series(
+                names
+                    .iter()
+                    .map(|(t, c)| Text::new(t.to_string(), *c, desc.clone())),
+            )
+            .map_err(draw_err)?;
+
+        // Shadow of the path on the floor, and drop lines from the sensors to it.
+        let shadow = RGBColor(200, 200, 200).stroke_width(2);
+        chart
+            .draw_series(LineSeries::new(
+                path.iter().map(|p| (p[0], y0, p[1])),
+                shadow,
+            ))
+            .map_err(draw_err)?;
+        for p in self.sensors.iter().filter(|p| finite3(p)) {
+            chart
+                .draw_series(DashedLineSeries::new(
+                    [(p[0], y0, p[1]), to3(p)],
+                    6,
+                    5,
+                    RGBColor(230, 190, 140).stroke_width(1),
+                ))
+                .map_err(draw_err)?;
+        }
+
+        // Links.
+        let n = self.sensors.len();
+        for (i, j) in undirected(self.edges, n) {
+            let (a, b) = (&self.sensors[i], &self.sensors[j]);
+            if finite3(a) && finite3(b) {
+                chart
+                    .draw_series(LineSeries::new(
+                        [to3(a), to3(b)],
+                        style::LINK.stroke_width(2),
+                    ))
+                    .map_err(draw_err)?;
+            }
+        }
+
+        // Target path, start and final position.
+        chart
+            .draw_series(LineSeries::new(path.iter().map(to3), BLACK.stroke_width(3)))
+            .map_err(draw_err)?;
+        if let (Some(first), Some(last)) = (path.first(), path.last()) {
+            chart
+                .draw_series([
+                    Circle::new(to3(first), 8, BLACK.stroke_width(3)),
+                    Circle::new(to3(last), 12, BLACK.filled()),
+                ])
+                .map_err(draw_err)?;
+        }
+
+        // Sensors with their index.
+        let label = style::bold(style::NOTE_PX + 1.0).pos(Pos::new(HPos::Left, VPos::Bottom));
+        for (i, p) in self.sensors.iter().enumerate().filter(|(_, p)| finite3(p)) {
+            chart
+                .draw_series(std::iter::once(
+                    EmptyElement::at(to3(p))
+                        + Circle::new((0, 0), 9, style::SENSOR.filled())
+                        + Circle::new((0, 0), 9, RGBColor(120, 60, 0).stroke_width(1))
+                        + Text::new(i.to_string(), (9, -7), label.clone()),
+                ))
+                .map_err(draw_err)?;
+        }
+        Ok(())
+    }
+}
+
+/// 3-D view (fixed azimuth and elevation; z up) of the target path (black line, hollow circle at
+/// the start, big black dot at the final position), the sensors (orange dots labelled by index)
+/// and the network links (grey lines) (paper Fig. 3, right). Non-finite points are skipped.
+pub fn path_3d(
+    dir: &Path,
+    name: &str,
+    title: &str,
+    sensors: &[[f64; 3]],
+    edges: &[[usize; 2]],
+    truth: &[[f64; 3]],
+) -> Result<Vec<PathBuf>, PlotError> {
+    write_figure(
+        dir,
+        name,
+        &Path3d {
+            title,
+            sensors,
+            edges,
+            truth,
+        },
+    )
+}
+
+/// Where [`network_graph_with_layout`] puts the sensors.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum GraphLayout {
+    /// At their (x, y) positions, with axes in metres; falls back to `Circular` when positions
+    /// are missing, not finite, or all at the same (x, y).
+    #[default]
+    Positions,
+    /// Evenly on a circle, sensor 0 at the top, indices increasing clockwise; no axes.
+    Circular,
+}
+
+struct Network<'a> {
+    title: &'a str,
+    positions: &'a [[f64; 3]],
+    edges: &'a [[usize; 2]],
+    delays: &'a [Vec<usize>],
+    layout: GraphLayout,
+}
+
+impl Network<'_> {
+    /// Sensors are the positions given; without positions, the rows of `delays`; without
+    /// either, the indices named by the edges (at most 1000).
+    fn node_count(&self) -> usize {
+        if !self.positions.is_empty() {
+            return self.positions.len();
+        }
+        if !self.delays.is_empty() {
+            return self.delays.len();
+        }
+        self.edges
+            .iter()
+            .map(|e| e[0].max(e[1]).saturating_add(1))
+            .max()
+            .unwrap_or(0)
+            .min(1000)
+    }
+
+    /// Node coordinates and whether they are real positions (metres).
+    fn layout(&self, n: usize) -> (Vec<(f64, f64)>, bool) {
+        let usable = n <= self.positions.len()
+            && self.positions[..n]
+                .iter()
+                .all(|p| p[0].is_finite() && p[1].is_finite())
+            && style::extent(self.positions[..n].iter().map(|p| p[0]))
+                .zip(style::extent(self.positions[..n].iter().map(|p| p[1])))
+                .is_some_and(|((a, b), (c, d))| b - a > 0.0 || d - c > 0.0);
+        if self.layout == GraphLayout::Positions && usable {
+            return (
+                self.positions[..n].iter().map(|p| (p[0], p[1])).collect(),
+                true,
+            );
+        }
+        let pts = (0..n)
+            .map(|k| {
+                let a = std::f64::consts::FRAC_PI_2
+                    - std::f64::consts::TAU * k as f64 / n.max(1) as f64;
+                (a.cos(), a.sin())
+            })
+            .collect();
+        (pts, false)
+    }
+
+    fn delay(&self, to: usize, from: usize) -> String {
+        self.delays
+            .get(to)
+            .and_then(|row| row.get(from))
+            .map_or_else(|| "?".to_string(), |d| d.to_string())
+    }
+}
+
+impl Figure for Network<'_> {
+    fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> Result<(), PlotError> {
+        let body = style::with_title(root, self.title)?;
+        let legend = vec![
+            ("sensor (index)".to_string(), Mark::Dot(style::SENSOR, 12)),
+            ("link i–j, i < j".to_string(), Mark::Line(style::LINK, 3)),
+            ("label on a link:".to_string(), Mark::Note),
+            ("   delay j→i / delay i→j".to_string(), Mark::Note),
+            ("   delays in steps".to_string(), Mark::Note),
+        ];
+        let plot = style::plot_and_legend(&body, &legend)?;
+        let n = self.node_count();
+        if n == 0 {
+            return style::no_data(&plot);
+        }
+        let (pts, metric) = self.layout(n);
+
+        // Equal scale on both axes, with room for the node discs and labels.
+        let (w, h) = plot.dim_in_pixel();
+        let margin = 20u32;
+        let (lx, ly) = if metric { (80u32, 60u32) } else { (0, 0) };
+        let pw = w.saturating_sub(lx + 2 * margin + 8).max(50) as f64;
+        let ph = h.saturating_sub(ly + 2 * margin + 8).max(50) as f64;
+        let (xa, xb) = style::extent(pts.iter().map(|p| p.0)).unwrap_or((0.0, 1.0));
+        let (ya, yb) = style::extent(pts.iter().map(|p| p.1)).unwrap_or((0.0, 1.0));
+        let room = 70.0;
+        let scale = ((pw - 2.0 * room) / (xb - xa).max(1e-12))
+            .min((ph - 2.0 * room) / (yb - ya).max(1e-12))
+            .max(1e-12);
+        let (cx, cy) = ((xa + xb) / 2.0, (ya + yb) / 2.0);
+        let (hx, hy) = (pw / 2.0 / scale, ph / 2.0 / scale);
+        let xr = style::lin_axis(cx - hx, cx + hx, 0.0, 8);
+        let yr = style::lin_axis(cy - hy, cy + hy, 0.0, 6);
+
+        let mut chart = ChartBuilder::on(&plot)
+            .margin(margin)
+            .x_label_area_size(ly)
+            .y_label_area_size(lx)
+            .build_cartesian_2d(style::lin_coord(&xr), style::lin_coord(&yr))
+            .map_err(draw_err)?;
+        if metric {
+            let (sx, sy) = (xr.step, yr.step);
+            let fx = move |v: &f64| style::lin_label(*v, sx);
+            let fy = move |v: &f64| style::lin_label(*v, sy);
+            chart
+                .configure_mesh()
+                .x_desc("x [m]")
+                .y_desc("y [m]")
+                .axis_desc_style(style::font(style::AXIS_DESC_PX))
+                .label_style(style::font(style::TICK_PX))
+                .x_label_formatter(&fx)
+                .y_label_formatter(&fy)
+                .bold_line_style(RGBColor(235, 235, 235))
+                .light_line_style(TRANSPARENT)
+                .draw()
+                .map_err(draw_err)?;
+        }
+
+        let edges = undirected(self.edges, n);
+        for &(i, j) in &edges {
+            chart
+                .draw_series(LineSeries::new(
+                    [pts[i], pts[j]],
+                    style::LINK.stroke_width(3),
+                ))
+                .map_err(draw_err)?;
+        }
+
+        // Delay labels: boxed, on the midpoint (the line passes behind the box), so each label
+        // sits on its own edge.
+        let note = style::font(style::NOTE_PX + 1.0).pos(Pos::new(HPos::Center, VPos::Center));
+        for &(i, j) in &edges {
+            let text = format!("{} / {}", self.delay(i, j), self.delay(j, i));
+            let mid = ((pts[i].0 + pts[j].0) / 2.0, (pts[i].1 + pts[j].1) / 2.0);
+            let (tw, th) = plot
+                .estimate_text_size(&text, &note)
+                .map(|(a, b)| (a as i32, b as i32))
+                .unwrap_or((60, 18));
+            let corners = [(-tw / 2 - 6, -th / 2 - 4), (tw / 2 + 6, th / 2 + 4)];
+            chart
+                .draw_series(std::iter::once(
+                    EmptyElement::at(mid)
+                        + Rectangle::new(corners, WHITE.filled())
+                        + Rectangle::new(corners, style::LINK.stroke_width(1))
+                        + Text::new(text, (0, 1), note.clone()),
+                ))
+                .map_err(draw_err)?;
+        }
+
+        let label = style::bold(style::NOTE_PX + 2.0).pos(Pos::new(HPos::Center, VPos::Center));
+        for (i, p) in pts.iter().enumerate() {
+            chart
+                .draw_series(std::iter::once(
+                    EmptyElement::at(*p)
+                        + Circle::new((0, 0), 17, style::SENSOR.filled())
+                        + Circle::new((0, 0), 17, RGBColor(120, 60, 0).stroke_width(2))
+                        + Text::new(i.to_string(), (1, 2), label.clone()),
+                ))
+                .map_err(draw_err)?;
+        }
+        Ok(())
+    }
+}
+
+/// The sensor network at the sensors' (x, y) positions (see [`network_graph_with_layout`]).
+pub fn network_graph(
+    dir: &Path,
+    name: &str,
+    title: &str,
+    positions: &[[f64; 3]],
+    edges: &[[usize; 2]],
+    delays: &[Vec<usize>],
+) -> Result<Vec<PathBuf>, PlotError> {
+    network_graph_with_layout(
+        dir,
+        name,
+        title,
+        positions,
+        edges,
+        delays,
+        GraphLayout::Positions,
+    )
+}
+
+/// The sensor network: sensors as labelled orange discs, each undirected edge drawn once, and
+/// near its midpoint both directions' delays as `"a / b"`, where for the edge `i–j` with `i < j`
+/// `a = delays[i][j]` (the delay of `j -> i`) and `b = delays[j][i]` (of `i -> j`), in steps
+/// (`?` where `delays` has no entry).
+#[allow(clippy::too_many_arguments)]
+pub fn network_graph_with_layout(
+    dir: &Path,
+    name: &str,
+    title: &str,
+    positions: &[[f64; 3]],
+    edges: &[[usize; 2]],
+    delays: &[Vec<usize>],
+    layout: GraphLayout,
+) -> Result<Vec<PathBuf>, PlotError> {
+    write_figure(
+        dir,
+        name,
+        &Network {
+            title,
+            positions,
+            edges,
+            delays,
+            layout,
+        },
+    )
+}
