@@ -89,6 +89,20 @@ enum Cmd {
         #[arg(long, default_value = "gains.json")]
         out: PathBuf,
     },
+    /// Reproduce the paper's simulation section (taubar = 0, 8, 20): figures and report.md.
+    Paper {
+        #[command(flatten)]
+        sc: ScenarioArgs,
+        /// Output folder.
+        #[arg(long, default_value = "out-paper")]
+        out: PathBuf,
+        /// Largest uniform delay in the stability figure.
+        #[arg(long, default_value_t = 40)]
+        scan_max: usize,
+        /// Sensor whose state errors are drawn.
+        #[arg(long, default_value_t = 0)]
+        sensor: usize,
+    },
     /// Draw the figures (PNG and SVG) of an output folder written by simulate, filter or launch.
     Plot {
         /// Output folder to read.
@@ -196,6 +210,24 @@ fn run(cli: Cli) -> Result<(), CommandError> {
                     println!("  {k:<16} {v}");
                 }
             }
+        }
+        Cmd::Paper { sc, out, scan_max, sensor } => {
+            let opts = delaytrack::report::PaperOptions { scenario: sc.scenario.clone(), overrides: sc.overrides(), scan_max, sensor, ..Default::default() };
+            let r = delaytrack::report::paper(&opts, &out, ui)?;
+            println!("{:>6} {:>16} {:>12} {:>12} {:>14}  verdict", "taubar", "steady MSE", "rho aug", "rho worst", "Thm 1 lhs");
+            for c in &r.cases {
+                let a = &c.analysis;
+                println!(
+                    "{:>6} {:>16.4e} {:>12.6} {:>12.6} {:>14.6}  {}",
+                    c.taubar,
+                    c.summary.steady_state_mse,
+                    a.rho_augmented,
+                    a.rho_augmented_worst,
+                    a.theorem1.last().map(|p| p.lhs).unwrap_or(f64::NAN),
+                    if a.stable { if a.agree { "stable" } else { "stable; Theorem 1 disagrees on the worst case" } } else { "UNSTABLE" }
+                );
+            }
+            println!("report: {}", out.join("report.md").display());
         }
         Cmd::Plot { dir, out, sensor } => {
             let out = out.unwrap_or_else(|| dir.join("figures"));

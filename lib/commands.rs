@@ -145,10 +145,24 @@ pub struct SimulationSummary {
     pub elapsed_s: f64,
 }
 
+/// A finished Monte Carlo run: its summary, the MSE series, and trial 0 in full.
+#[derive(Debug, Clone)]
+pub struct SimulationRun {
+    pub summary: SimulationSummary,
+    pub mse: Vec<f64>,
+    pub trial0: simulation::TrialResult,
+    pub gains: ResolvedGains,
+}
+
 /// `delaytrack simulate`: Monte Carlo over the trials, writing the output folder.
 pub fn simulate(sc: &Scenario, out: &Path, ui: Ui) -> Result<SimulationSummary, CommandError> {
-    let t0 = Instant::now();
     let gains = resolve_gains(sc, ui)?;
+    Ok(simulate_with(sc, gains, out, ui)?.summary)
+}
+
+/// [`simulate`] with gains already resolved, returning the series too.
+pub fn simulate_with(sc: &Scenario, gains: ResolvedGains, out: &Path, ui: Ui) -> Result<SimulationRun, CommandError> {
+    let t0 = Instant::now();
     let cl = ClosedLoop::new(sc.W.clone(), sc.F(), sc.Dbar.clone(), gains.K.clone())?;
     let rho_augmented = cl.rho_augmented(&sc.delays)?;
     let rho_delay_free = cl.rho_delay_free()?;
@@ -158,6 +172,7 @@ pub fn simulate(sc: &Scenario, out: &Path, ui: Ui) -> Result<SimulationSummary, 
     let mut mse = vec![0.0; sc.steps as usize + 1];
     let ss = steady_state_start(sc.steps);
     let mut per_trial_ss = Vec::with_capacity(sc.trials as usize);
+    let mut trial0 = None;
     for trial in 0..sc.trials {
         let r = run_trial(sc, &gains.K, trial, DelayCompensation::Exact)?;
         for (k, x) in r.inputs.truth.iter().enumerate() {
@@ -175,6 +190,9 @@ pub fn simulate(sc: &Scenario, out: &Path, ui: Ui) -> Result<SimulationSummary, 
             *m += v;
         }
         per_trial_ss.push(tail_mean(&r.mse, ss));
+        if trial == 0 {
+            trial0 = Some(r);
+        }
         pb.inc(1);
     }
     pb.finish_and_clear();
@@ -200,7 +218,8 @@ pub fn simulate(sc: &Scenario, out: &Path, ui: Ui) -> Result<SimulationSummary, 
         elapsed_s: t0.elapsed().as_secs_f64(),
     };
     output::write_json(&out.join("summary.json"), &summary)?;
-    Ok(summary)
+    let trial0 = trial0.ok_or_else(|| CommandError::Input("trials must be at least 1".into()))?;
+    Ok(SimulationRun { summary, mse, trial0, gains })
 }
 
 /// Half-width of a 95% normal confidence interval of the mean of `v`.

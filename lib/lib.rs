@@ -27,5 +27,6 @@ pub mod model;
 pub mod network;
 pub mod output;
 pub mod plot;
+pub mod report;
 pub mod scenario;
 pub mod simulation;

@@ -379,6 +379,23 @@ pub struct Percentiles {
 mod tests {
     use super::*;
 
+    /// The launcher hands the gains to the children as a JSON gains file: the bit-identity of
+    /// the deployment needs every f64 to survive the round trip exactly.
+    #[test]
+    fn gains_survive_the_json_round_trip_bit_for_bit() {
+        use rand::{RngExt, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        let K: Vec<Matrix6<f64>> = (0..2000).map(|_| Matrix6::from_fn(|_, _| rng.random_range(-1.0..1.0) * 10f64.powi(rng.random_range(-12..4)))).collect();
+        let f = GainsFile::new("tuned", Default::default(), &[], &K);
+        let text = serde_json::to_string_pretty(&f).unwrap();
+        let (_, back) = GainsFile::parse(&text, "mem", K.len()).unwrap();
+        for (a, b) in K.iter().zip(&back) {
+            for (x, y) in a.iter().zip(b.iter()) {
+                assert_eq!(x.to_bits(), y.to_bits(), "{x:?} read back as {y:?}");
+            }
+        }
+    }
+
     #[test]
     fn histogram_buckets_are_monotone_and_quantiles_close() {
         let mut last = 0;

@@ -210,16 +210,6 @@ pub fn run_supervisor(args: &RoleArgs, out: &Path) -> Result<DeploymentSummary, 
     let t_start = mono_ns();
     let tick_of = |k: u64| t_start + k * P;
     while done < steps {
-        // publish what the clock allows
-        let now = mono_ns();
-        while next_beacon <= steps && next_beacon <= done + window && (!realtime || now >= tick_of(next_beacon)) {
-            let tick = if realtime { tick_of(next_beacon) } else { 0 };
-            if realtime && now > tick + P {
-                ticks_late += 1;
-            }
-            send_beacon(&mut beacon_seq, BEACON_STEP, next_beacon, tick)?;
-            next_beacon += 1;
-        }
         drain(&role, &e_lis)?;
         while let Some(s) = e_sub.receive().ctx(&role, "receiving an estimate")? {
             let now = mono_ns();
@@ -250,6 +240,16 @@ pub fn run_supervisor(args: &RoleArgs, out: &Path) -> Result<DeploymentSummary, 
         }
         if done >= steps {
             break;
+        }
+        // publish what the clock and the window allow
+        let now = mono_ns();
+        while next_beacon <= steps && next_beacon <= done + window && (!realtime || now >= tick_of(next_beacon)) {
+            let tick = if realtime { tick_of(next_beacon) } else { 0 };
+            if realtime && now > tick + P {
+                ticks_late += 1;
+            }
+            send_beacon(&mut beacon_seq, BEACON_STEP, next_beacon, tick)?;
+            next_beacon += 1;
         }
         let wait = if realtime && next_beacon <= steps && next_beacon <= done + window {
             let until = tick_of(next_beacon).saturating_sub(mono_ns());
