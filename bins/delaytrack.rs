@@ -181,7 +181,10 @@ fn run(cli: Cli) -> Result<(), CommandError> {
                 println!("{}", serde_json::to_string_pretty(&r).map_err(|e| CommandError::Failed(e.to_string()))?);
             } else {
                 println!("gains                      {}", g.record.method);
-                println!("observable (W(x)F, Dbar_H)  {} (detectable {}, PBH margin {:.3e}, unobservable eigenvalues {:?})", r.observable, r.detectable, r.observability.margin, r.observability.unobservable_eigenvalues);
+                println!(
+                    "observable (W(x)F, Dbar_H)  {} (detectable {}, PBH margin {:.3e}, unobservable eigenvalues {:?})",
+                    r.observable, r.detectable, r.observability.margin, r.observability.unobservable_eigenvalues
+                );
                 println!("rho(Fhat) delay-free       {:.6}", r.rho_delay_free);
                 println!("rho augmented (actual)     {:.6}  (max delay {})", r.rho_augmented, r.max_delay);
                 println!("rho augmented (all taubar) {:.6}  (taubar {})", r.rho_augmented_worst, r.taubar);
@@ -212,9 +215,18 @@ fn run(cli: Cli) -> Result<(), CommandError> {
             }
         }
         Cmd::Paper { sc, out, scan_max, sensor } => {
-            let opts = delaytrack::report::PaperOptions { scenario: sc.scenario.clone(), overrides: sc.overrides(), scan_max, sensor, ..Default::default() };
+            let opts = delaytrack::report::PaperOptions {
+                scenario: sc.scenario.clone(),
+                overrides: sc.overrides(),
+                scan_max,
+                sensor,
+                ..Default::default()
+            };
             let r = delaytrack::report::paper(&opts, &out, ui)?;
-            println!("{:>6} {:>16} {:>12} {:>12} {:>14}  verdict", "taubar", "steady MSE", "rho aug", "rho worst", "Thm 1 lhs");
+            println!(
+                "{:>6} {:>16} {:>12} {:>12} {:>14}  verdict",
+                "taubar", "steady MSE", "rho aug", "rho worst", "Thm 1 lhs"
+            );
             for c in &r.cases {
                 let a = &c.analysis;
                 println!(
@@ -224,14 +236,23 @@ fn run(cli: Cli) -> Result<(), CommandError> {
                     a.rho_augmented,
                     a.rho_augmented_worst,
                     a.theorem1.last().map(|p| p.lhs).unwrap_or(f64::NAN),
-                    if a.stable { if a.agree { "stable" } else { "stable; Theorem 1 disagrees on the worst case" } } else { "UNSTABLE" }
+                    if a.stable {
+                        if a.agree {
+                            "stable"
+                        } else {
+                            "stable; Theorem 1 disagrees on the worst case"
+                        }
+                    } else {
+                        "UNSTABLE"
+                    }
                 );
             }
             println!("report: {}", out.join("report.md").display());
         }
         Cmd::Plot { dir, out, sensor } => {
             let out = out.unwrap_or_else(|| dir.join("figures"));
-            let files = delaytrack::plot::plot_output_dir(&dir, &out, sensor).map_err(|e| CommandError::Input(e.to_string()))?;
+            let files = delaytrack::plot::plot_output_dir(&dir, &out, sensor)
+                .map_err(|e| CommandError::Input(e.to_string()))?;
             for f in files {
                 println!("wrote {}", f.display());
             }
@@ -257,15 +278,39 @@ fn run(cli: Cli) -> Result<(), CommandError> {
             })?;
             let s = &r.summary;
             let f = |v: &serde_json::Value| v.as_f64().map(|x| format!("{x:.1}")).unwrap_or_else(|| "-".into());
-            println!("launch           {} ({} mode, {} sensors, {} steps)", r.prefix, s["mode"].as_str().unwrap_or("?"), s["n_sensors"], s["steps"]);
-            println!("wall time        {:.3} s ({:.0} steps/s)", s["wall_s"].as_f64().unwrap_or(f64::NAN), s["steps_per_second"].as_f64().unwrap_or(f64::NAN));
+            println!(
+                "launch           {} ({} mode, {} sensors, {} steps)",
+                r.prefix,
+                s["mode"].as_str().unwrap_or("?"),
+                s["n_sensors"],
+                s["steps"]
+            );
+            println!(
+                "wall time        {:.3} s ({:.0} steps/s)",
+                s["wall_s"].as_f64().unwrap_or(f64::NAN),
+                s["steps_per_second"].as_f64().unwrap_or(f64::NAN)
+            );
             let all = &s["latency_us"]["all"];
-            println!("hop latency      p50 {} us, p99 {} us, max {} us", f(&all["p50_us"]), f(&all["p99_us"]), f(&all["max_us"]));
+            println!(
+                "hop latency      p50 {} us, p99 {} us, max {} us",
+                f(&all["p50_us"]),
+                f(&all["p99_us"]),
+                f(&all["max_us"])
+            );
             if let Some(l) = s.get("release_lateness_us").filter(|l| !l.is_null()) {
-                println!("release lateness p50 {} us, p99 {} us, max {} us", f(&l["p50_us"]), f(&l["p99_us"]), f(&l["max_us"]));
+                println!(
+                    "release lateness p50 {} us, p99 {} us, max {} us",
+                    f(&l["p50_us"]),
+                    f(&l["p99_us"]),
+                    f(&l["max_us"])
+                );
             }
             println!("lost / reordered {} / {}", s["lost"], s["out_of_order"]);
-            println!("steady-state MSE {:.6e}; files in {}", s["steady_state_mse"].as_f64().unwrap_or(f64::NAN), r.out.display());
+            println!(
+                "steady-state MSE {:.6e}; files in {}",
+                s["steady_state_mse"].as_f64().unwrap_or(f64::NAN),
+                r.out.display()
+            );
         }
         Cmd::Filter { sc, measurements, out } => {
             let s = commands::load(sc.scenario.as_deref(), &sc.overrides())?;

@@ -86,7 +86,9 @@ pub fn resolve_gains(sc: &Scenario, ui: Ui) -> Result<ResolvedGains, CommandErro
         GainMethod::File => Ok(sc.read_gains_file()?),
         GainMethod::Tuned => {
             let pb = ui.spinner("tuning gains (augmented rho)");
-            let t = tuned::design(&sc.W, &sc.F(), &sc.Dbar, &[&sc.delays], |n| pb.set_message(format!("tuning gains: {n} evaluations")))?;
+            let t = tuned::design(&sc.W, &sc.F(), &sc.Dbar, &[&sc.delays], |n| {
+                pb.set_message(format!("tuning gains: {n} evaluations"))
+            })?;
             pb.finish_and_clear();
             let mut info = serde_json::Map::new();
             info.insert("a".into(), t.a.into());
@@ -234,7 +236,11 @@ pub fn ci95(v: &[f64]) -> f64 {
 }
 
 /// `delaytrack analyze`.
-pub fn analyze_scenario(sc: &Scenario, scan_limit: usize, ui: Ui) -> Result<(AnalysisReport, ResolvedGains), CommandError> {
+pub fn analyze_scenario(
+    sc: &Scenario,
+    scan_limit: usize,
+    ui: Ui,
+) -> Result<(AnalysisReport, ResolvedGains), CommandError> {
     let gains = resolve_gains(sc, ui)?;
     let cl = ClosedLoop::new(sc.W.clone(), sc.F(), sc.Dbar.clone(), gains.K.clone())?;
     let pb = ui.bar(scan_limit as u64 + 4, "analysis");

@@ -201,11 +201,7 @@ impl SensorFilter {
         let mut prior = (self.F * self.xhat) * self.w_ii;
         for l in &mut self.links {
             let due = k as i64 - 1 - l.tau as i64;
-            let xj = if due <= 0 {
-                self.xhat_0
-            } else {
-                l.buffer.pop_front().map(|(_, x)| x).unwrap_or(self.xhat_0)
-            };
+            let xj = if due <= 0 { self.xhat_0 } else { l.buffer.pop_front().map(|(_, x)| x).unwrap_or(self.xhat_0) };
             prior += (l.Phi * xj) * l.w;
         }
         // eq. (13)

@@ -16,6 +16,10 @@
 //! The mathematics knows nothing of processes or shared memory; the deployment in [`ipc`] runs
 //! the same [`filter::SensorFilter::step`] in separate processes.
 
+// links the system OpenBLAS/LAPACK that clarabel's SDP cones need
+#[cfg(feature = "lmi")]
+extern crate openblas_src;
+
 pub mod analysis;
 pub mod commands;
 pub mod filter;

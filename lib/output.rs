@@ -109,7 +109,8 @@ impl ResolvedScenarioJson {
 
 /// Writes any serialisable value as pretty JSON.
 pub fn write_json<T: Serialize>(path: &Path, value: &T) -> Result<(), OutputError> {
-    let text = serde_json::to_string_pretty(value).map_err(|e| OutputError::Io { path: path.display().to_string(), source: e.into() })?;
+    let text = serde_json::to_string_pretty(value)
+        .map_err(|e| OutputError::Io { path: path.display().to_string(), source: e.into() })?;
     std::fs::write(path, text + "\n").map_err(io(path))
 }
 
@@ -184,8 +185,11 @@ pub fn read_measurements(path: &Path, sc: &Scenario) -> Result<Recorded, OutputE
         if c.len() != 5 {
             return Err(perr(lnum, format!("expected 5 columns, got {}", c.len())));
         }
-        let int = |s: &str, what: &str| s.trim().parse::<u64>().map_err(|_| perr(lnum, format!("{what} `{s}` is not a whole number")));
-        let (t, k, i, j) = (int(c[0], "trial")?, int(c[1], "step")?, int(c[2], "sensor")? as usize, int(c[3], "neighbor")? as usize);
+        let int = |s: &str, what: &str| {
+            s.trim().parse::<u64>().map_err(|_| perr(lnum, format!("{what} `{s}` is not a whole number")))
+        };
+        let (t, k, i, j) =
+            (int(c[0], "trial")?, int(c[1], "step")?, int(c[2], "sensor")? as usize, int(c[3], "neighbor")? as usize);
         let v: f64 = c[4].trim().parse().map_err(|_| perr(lnum, format!("value `{}` is not a number", c[4])))?;
         if !v.is_finite() {
             return Err(perr(lnum, format!("value {v} is not finite")));
@@ -222,7 +226,14 @@ pub fn read_measurements(path: &Path, sc: &Scenario) -> Result<Recorded, OutputE
         for (k, sk) in st.iter().enumerate() {
             for (i, si) in sk.iter().enumerate() {
                 if let Some(r) = si.iter().position(|b| !b) {
-                    return Err(perr(0, format!("missing measurement: trial {t}, step {}, sensor {i}, neighbor {}", k + 1, sc.graph.neighbors(i)[r])));
+                    return Err(perr(
+                        0,
+                        format!(
+                            "missing measurement: trial {t}, step {}, sensor {i}, neighbor {}",
+                            k + 1,
+                            sc.graph.neighbors(i)[r]
+                        ),
+                    ));
                 }
             }
         }

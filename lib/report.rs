@@ -50,7 +50,13 @@ pub struct PaperOptions {
 
 impl Default for PaperOptions {
     fn default() -> Self {
-        PaperOptions { scenario: None, overrides: Overrides::default(), taubars: vec![0, 8, 20], scan_max: 40, sensor: 0 }
+        PaperOptions {
+            scenario: None,
+            overrides: Overrides::default(),
+            taubars: vec![0, 8, 20],
+            scan_max: 40,
+            sensor: 0,
+        }
     }
 }
 
@@ -74,27 +80,82 @@ pub fn paper(opts: &PaperOptions, out: &Path, ui: Ui) -> Result<PaperReport, Com
         let cl = ClosedLoop::new(sc.W.clone(), sc.F(), sc.Dbar.clone(), gains.K.clone())?;
         let analysis = analyze(&cl, &sc.delays, &sc.worst_case_delays(), opts.scan_max, |_| {})?;
         let steps: Vec<f64> = (0..run.mse.len()).map(|k| k as f64).collect();
-        mse_series.push(Series::new(format!("max delay {tb} (rho {:.4})", analysis.rho_augmented), steps, run.mse.clone()));
+        mse_series.push(Series::new(
+            format!("max delay {tb} (rho {:.4})", analysis.rho_augmented),
+            steps,
+            run.mse.clone(),
+        ));
         cases.push(PaperCase { taubar: tb, summary: run.summary.clone(), analysis });
         last = Some((sc, run));
     }
     let (sc, run) = last.ok_or_else(|| CommandError::Input("no taubar given".into()))?;
     let mut figures = Vec::new();
-    let sub = format!("N = {} sensors, cycle, T = {} s, sigma_q = {}, sigma_r = {}, {} MC trials", sc.n(), sc.T, sc.sigma_q, sc.sigma_r, sc.trials);
+    let sub = format!(
+        "N = {} sensors, cycle, T = {} s, sigma_q = {}, sigma_r = {}, {} MC trials",
+        sc.n(),
+        sc.T,
+        sc.sigma_q,
+        sc.sigma_r,
+        sc.trials
+    );
     figures.extend(
-        plot::line_chart(&fig, "mse_vs_step", &format!("MSE of the distributed filter for each max delay\n{sub}"), "step k", "MSE (all sensors and states) [m², (m/s)²]", &mse_series, true, None)
-            .map_err(plot_err)?,
+        plot::line_chart(
+            &fig,
+            "mse_vs_step",
+            &format!("MSE of the distributed filter for each max delay\n{sub}"),
+            "step k",
+            "MSE (all sensors and states) [m², (m/s)²]",
+            &mse_series,
+            true,
+            None,
+        )
+        .map_err(plot_err)?,
     );
     let s = opts.sensor.min(sc.n() - 1);
-    let errs: Vec<[f64; 6]> = run.trial0.inputs.truth.iter().zip(&run.trial0.xhat).map(|(x, xs)| std::array::from_fn(|a| x[a] - xs[s][a])).collect();
+    let errs: Vec<[f64; 6]> = run
+        .trial0
+        .inputs
+        .truth
+        .iter()
+        .zip(&run.trial0.xhat)
+        .map(|(x, xs)| std::array::from_fn(|a| x[a] - xs[s][a]))
+        .collect();
     let steps: Vec<f64> = (0..errs.len()).map(|k| k as f64).collect();
     let tbl = sc.delays.taubar();
-    figures.extend(plot::state_errors(&fig, "state_errors", &format!("State errors of sensor {s}, max delay {tbl} (trial 0)\n{sub}"), &steps, &errs).map_err(plot_err)?);
-    let truth: Vec<[f64; 3]> = run.trial0.inputs.truth.iter().map(|x| [x[0], x[1], x[2]]).collect();
-    figures.extend(plot::path_3d(&fig, "path_3d", &format!("Target path (trial 0), sensors and links\n{sub}"), &sc.positions, sc.graph.edges(), &truth).map_err(plot_err)?);
     figures.extend(
-        plot::network_graph(&fig, "network", &format!("Network with link delays (steps), max delay {tbl}\nlabel on edge i-j (i < j): delay j->i / delay i->j"), &sc.positions, sc.graph.edges(), sc.delays.matrix())
-            .map_err(plot_err)?,
+        plot::state_errors(
+            &fig,
+            "state_errors",
+            &format!("State errors of sensor {s}, max delay {tbl} (trial 0)\n{sub}"),
+            &steps,
+            &errs,
+        )
+        .map_err(plot_err)?,
+    );
+    let truth: Vec<[f64; 3]> = run.trial0.inputs.truth.iter().map(|x| [x[0], x[1], x[2]]).collect();
+    figures.extend(
+        plot::path_3d(
+            &fig,
+            "path_3d",
+            &format!("Target path (trial 0), sensors and links\n{sub}"),
+            &sc.positions,
+            sc.graph.edges(),
+            &truth,
+        )
+        .map_err(plot_err)?,
+    );
+    figures.extend(
+        plot::network_graph(
+            &fig,
+            "network",
+            &format!(
+                "Network with link delays (steps), max delay {tbl}\nlabel on edge i-j (i < j): delay j->i / delay i->j"
+            ),
+            &sc.positions,
+            sc.graph.edges(),
+            sc.delays.matrix(),
+        )
+        .map_err(plot_err)?,
     );
     // spectral radius against a uniform delay on every link
     let cl = ClosedLoop::new(sc.W.clone(), sc.F(), sc.Dbar.clone(), gains.K.clone())?;
@@ -110,15 +171,28 @@ pub fn paper(opts: &PaperOptions, out: &Path, ui: Ui) -> Result<PaperReport, Com
     let ra: Vec<f64> = uniform_scan.iter().map(|p| p.1).collect();
     let th: Vec<f64> = uniform_scan.iter().map(|p| p.2).collect();
     figures.extend(
-        plot::stability_vs_delay(&fig, "stability_vs_delay", &format!("Spectral radius against a uniform delay on every link ({} gains)", gains.record.method), &xs, &ra, &th)
-            .map_err(plot_err)?,
+        plot::stability_vs_delay(
+            &fig,
+            "stability_vs_delay",
+            &format!("Spectral radius against a uniform delay on every link ({} gains)", gains.record.method),
+            &xs,
+            &ra,
+            &th,
+        )
+        .map_err(plot_err)?,
     );
     if out.join("compare_mse.csv").exists() {
-        figures.extend(plot::plot_output_dir(out, &fig, s).map_err(plot_err)?.into_iter().filter(|p| p.to_string_lossy().contains("compare")));
+        figures.extend(
+            plot::plot_output_dir(out, &fig, s)
+                .map_err(plot_err)?
+                .into_iter()
+                .filter(|p| p.to_string_lossy().contains("compare")),
+        );
     }
     let rep = PaperReport { cases, uniform_scan, figures };
     output::write_json(&out.join("paper.json"), &rep)?;
-    std::fs::write(out.join("report.md"), report_markdown(&rep, &gains.record.method, out)).map_err(|e| CommandError::Failed(format!("report.md: {e}")))?;
+    std::fs::write(out.join("report.md"), report_markdown(&rep, &gains.record.method, out))
+        .map_err(|e| CommandError::Failed(format!("report.md: {e}")))?;
     Ok(rep)
 }
 
@@ -145,7 +219,15 @@ fn report_markdown(rep: &PaperReport, method: &str, out: &Path) -> String {
         let _ = writeln!(
             m,
             "| {} | {} | {:.4e} ± {:.1e} | {:.4e} | {:.6} | {:.6} | {:.6} | {:.6} | {v}{agree} |",
-            c.taubar, a.max_delay, c.summary.steady_state_mse, c.summary.steady_state_mse_ci95, c.summary.final_mse, a.rho_delay_free, a.rho_augmented, a.rho_augmented_worst, lhs
+            c.taubar,
+            a.max_delay,
+            c.summary.steady_state_mse,
+            c.summary.steady_state_mse_ci95,
+            c.summary.final_mse,
+            a.rho_delay_free,
+            a.rho_augmented,
+            a.rho_augmented_worst,
+            lhs
         );
     }
     let _ = writeln!(m, "\nVerdicts:\n");
@@ -165,7 +247,13 @@ fn report_markdown(rep: &PaperReport, method: &str, out: &Path) -> String {
     for f in rep.figures.iter().filter(|f| f.extension().is_some_and(|e| e == "png")) {
         let rel = f.strip_prefix(out).unwrap_or(f);
         let name = rel.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
-        let _ = writeln!(m, "### {name}\n\n![{name}]({})\n\n(vector: [{}]({}))\n", rel.display(), rel.with_extension("svg").display(), rel.with_extension("svg").display());
+        let _ = writeln!(
+            m,
+            "### {name}\n\n![{name}]({})\n\n(vector: [{}]({}))\n",
+            rel.display(),
+            rel.with_extension("svg").display(),
+            rel.with_extension("svg").display()
+        );
     }
     m
 }

@@ -77,7 +77,11 @@ pub fn make_filters(sc: &Scenario, K: &[Matrix6<f64>], compensation: DelayCompen
 /// Runs all sensor filters over the measurements `y` (indexed as in [`TrialInputs::y`]).
 /// Returns `xhat[k][i]` for `k = 0..=steps`. Each new estimate is delivered to the neighbours
 /// right away; the filter's buffer holds it until it is due (`tau_ij` steps later).
-pub fn run_filters(filters: &mut [SensorFilter], y: &[Vec<Vec<f64>>], xhat_0: Vector6<f64>) -> Result<Vec<Vec<Vector6<f64>>>, FilterError> {
+pub fn run_filters(
+    filters: &mut [SensorFilter],
+    y: &[Vec<Vec<f64>>],
+    xhat_0: Vector6<f64>,
+) -> Result<Vec<Vec<Vector6<f64>>>, FilterError> {
     let n = filters.len();
     let mut out = Vec::with_capacity(y.len() + 1);
     out.push(vec![xhat_0; n]);
@@ -116,7 +120,12 @@ pub struct TrialResult {
 }
 
 /// Runs one trial of the distributed filter.
-pub fn run_trial(sc: &Scenario, K: &[Matrix6<f64>], trial: u64, compensation: DelayCompensation) -> Result<TrialResult, FilterError> {
+pub fn run_trial(
+    sc: &Scenario,
+    K: &[Matrix6<f64>],
+    trial: u64,
+    compensation: DelayCompensation,
+) -> Result<TrialResult, FilterError> {
     let inputs = TrialInputs::generate(sc, trial);
     let mut filters = make_filters(sc, K, compensation);
     let xhat = run_filters(&mut filters, &inputs.y, sc.xhat_0)?;

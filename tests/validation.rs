@@ -139,7 +139,10 @@ fn bad_weights() {
 fn bad_delays() {
     refused(&replace("tau = 3 }", "tau = 4 }"), &["delays", "0 -> 1", "above taubar = 3"]);
     refused(&replace("tau = 3 }", "tau = -1 }"), &["delays", "negative"]);
-    refused(&replace("{ from = 1, to = 0, tau = 2 }", "{ from = 2, to = 0, tau = 2 }"), &["delays", "2 -> 0", "not a link"]);
+    refused(
+        &replace("{ from = 1, to = 0, tau = 2 }", "{ from = 2, to = 0, tau = 2 }"),
+        &["delays", "2 -> 0", "not a link"],
+    );
 }
 
 #[test]
@@ -174,7 +177,11 @@ fn gains_file_of_wrong_shape() {
     let text = replace("method = \"tuned\"", "method = \"file\"\npath = \"g.json\"");
     let p = dir.path().join("s.toml");
     std::fs::write(&p, text).unwrap();
-    let out = Command::new(env!("CARGO_BIN_EXE_delaytrack")).args(["analyze", "--quiet", "--scenario"]).arg(&p).output().unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_delaytrack"))
+        .args(["analyze", "--quiet", "--scenario"])
+        .arg(&p)
+        .output()
+        .unwrap();
     let err = String::from_utf8_lossy(&out.stderr);
     assert_eq!(out.status.code(), Some(2), "{err}");
     assert!(err.contains("g.json") && err.contains("N x 6 x 6") && err.contains("found 1 gains"), "{err}");
@@ -182,10 +189,16 @@ fn gains_file_of_wrong_shape() {
 
 #[test]
 fn bad_override_and_missing_file() {
-    let out = Command::new(env!("CARGO_BIN_EXE_delaytrack")).args(["analyze", "--quiet", "--delays", "constant:x"]).output().unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_delaytrack"))
+        .args(["analyze", "--quiet", "--delays", "constant:x"])
+        .output()
+        .unwrap();
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("--delays"));
-    let out = Command::new(env!("CARGO_BIN_EXE_delaytrack")).args(["analyze", "--scenario", "/nonexistent/s.toml"]).output().unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_delaytrack"))
+        .args(["analyze", "--scenario", "/nonexistent/s.toml"])
+        .output()
+        .unwrap();
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("/nonexistent/s.toml"));
 }

@@ -41,13 +41,24 @@ pub struct GainsFile {
 }
 
 impl GainsFile {
-    pub fn new(method: &str, info: serde_json::Map<String, serde_json::Value>, positions: &[[f64; 3]], K: &[Matrix6<f64>]) -> Self {
-        GainsFile { method: method.to_string(), info, positions: positions.to_vec(), gains: K.iter().map(to_rows).collect() }
+    pub fn new(
+        method: &str,
+        info: serde_json::Map<String, serde_json::Value>,
+        positions: &[[f64; 3]],
+        K: &[Matrix6<f64>],
+    ) -> Self {
+        GainsFile {
+            method: method.to_string(),
+            info,
+            positions: positions.to_vec(),
+            gains: K.iter().map(to_rows).collect(),
+        }
     }
 
     /// Parses and shape-checks a gains file for `n` sensors.
     pub fn parse(text: &str, path: &str, n: usize) -> Result<(GainsFile, Vec<Matrix6<f64>>), GainError> {
-        let f: GainsFile = serde_json::from_str(text).map_err(|e| GainError::File { path: path.into(), msg: e.to_string() })?;
+        let f: GainsFile =
+            serde_json::from_str(text).map_err(|e| GainError::File { path: path.into(), msg: e.to_string() })?;
         let shape = |msg: String| GainError::Shape { path: path.into(), n, msg };
         if f.gains.len() != n {
             return Err(shape(format!("found {} gains", f.gains.len())));
@@ -55,7 +66,11 @@ impl GainsFile {
         let mut K = Vec::with_capacity(n);
         for (i, g) in f.gains.iter().enumerate() {
             if g.len() != 6 || g.iter().any(|r| r.len() != 6) {
-                return Err(shape(format!("gain {i} is {} x {:?}", g.len(), g.iter().map(|r| r.len()).collect::<Vec<_>>())));
+                return Err(shape(format!(
+                    "gain {i} is {} x {:?}",
+                    g.len(),
+                    g.iter().map(|r| r.len()).collect::<Vec<_>>()
+                )));
             }
             if g.iter().flatten().any(|v| !v.is_finite()) {
                 return Err(shape(format!("gain {i} has a non-finite entry")));

@@ -61,7 +61,8 @@ pub fn design(
     };
     // coarse log grid: a in [0.02, 1.5], b in [0.005, 2]
     let grid_a: Vec<f64> = (0..6).map(|s| (0.02f64).ln() + s as f64 * ((1.5f64).ln() - (0.02f64).ln()) / 5.0).collect();
-    let grid_b: Vec<f64> = (0..6).map(|s| (0.005f64).ln() + s as f64 * ((2.0f64).ln() - (0.005f64).ln()) / 5.0).collect();
+    let grid_b: Vec<f64> =
+        (0..6).map(|s| (0.005f64).ln() + s as f64 * ((2.0f64).ln() - (0.005f64).ln()) / 5.0).collect();
     let mut best = (f64::INFINITY, 0.0, 0.0);
     for &la in &grid_a {
         for &lb in &grid_b {

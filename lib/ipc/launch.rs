@@ -84,10 +84,12 @@ fn io_err(p: &Path, e: impl std::fmt::Display) -> IpcError {
 pub fn base_config(path: Option<&Path>) -> Result<Config, IpcError> {
     match path {
         Some(p) => {
-            let fp = FilePath::new(p.display().to_string().as_bytes()).ctx("launch", &format!("naming {}", p.display()))?;
+            let fp =
+                FilePath::new(p.display().to_string().as_bytes()).ctx("launch", &format!("naming {}", p.display()))?;
             Config::from_file(&fp).ctx("launch", &format!("loading the iceoryx2 config {}", p.display()))
         }
-        None => toml::from_str::<Config>(ICEORYX2_TOML).map_err(|e| io_err(Path::new("built-in ipc_config/iceoryx2.toml"), e)),
+        None => toml::from_str::<Config>(ICEORYX2_TOML)
+            .map_err(|e| io_err(Path::new("built-in ipc_config/iceoryx2.toml"), e)),
     }
 }
 
@@ -96,7 +98,9 @@ pub fn launch_config(base: &Config, prefix: &str) -> Result<Config, IpcError> {
     let mut cfg = base.clone();
     cfg.global.prefix = FileName::new(prefix.as_bytes()).ctx("launch", &format!("using prefix {prefix}"))?;
     let root = format!("{}{prefix}/", base_root(base));
-    cfg.global.set_root_path(&iceoryx2::prelude::Path::new(root.as_bytes()).ctx("launch", &format!("using root path {root}"))?);
+    cfg.global.set_root_path(
+        &iceoryx2::prelude::Path::new(root.as_bytes()).ctx("launch", &format!("using root path {root}"))?,
+    );
     Ok(cfg)
 }
 
@@ -116,7 +120,10 @@ pub fn launch(o: &LaunchOptions) -> Result<LaunchReport, IpcError> {
     let sc = Scenario::load(o.scenario.as_deref(), &o.overrides)?;
     check_limits(&sc)?;
     if o.mode == Mode::Realtime && !(o.period_ms.is_finite() && o.period_ms > 0.0) {
-        return Err(IpcError::Protocol { role: "launch".into(), msg: format!("--period-ms must be > 0, got {}", o.period_ms) });
+        return Err(IpcError::Protocol {
+            role: "launch".into(),
+            msg: format!("--period-ms must be > 0, got {}", o.period_ms),
+        });
     }
     std::fs::create_dir_all(o.out.join("logs")).map_err(|e| io_err(&o.out, e))?;
     let out = o.out.canonicalize().map_err(|e| io_err(&o.out, e))?;
@@ -160,18 +167,29 @@ pub fn launch(o: &LaunchOptions) -> Result<LaunchReport, IpcError> {
             .unwrap_or_else(|| PathBuf::from(".")),
     };
     let mut plan: Vec<(String, String, Vec<String>)> = vec![
-        ("supervisor".into(), "supervisor".into(), [vec!["--out".into(), out.display().to_string()], role.to_args()].concat()),
+        (
+            "supervisor".into(),
+            "supervisor".into(),
+            [vec!["--out".into(), out.display().to_string()], role.to_args()].concat(),
+        ),
         ("link-emulator".into(), "link-emulator".into(), role.to_args()),
     ];
     for i in 0..sc.n() {
-        plan.push((format!("sensor-node {i}"), "sensor-node".into(), [vec!["--id".into(), i.to_string()], role.to_args()].concat()));
+        plan.push((
+            format!("sensor-node {i}"),
+            "sensor-node".into(),
+            [vec!["--id".into(), i.to_string()], role.to_args()].concat(),
+        ));
     }
 
     let result = run_children(o, &sc, &plan, &bin_dir, &out, &prefix, &cfg);
     let leftovers = cleanup_prefix(&cfg, &prefix);
     result?;
     if !leftovers.is_empty() {
-        return Err(IpcError::Child(format!("launch {prefix}: shared-memory files left after clean-up: {}", leftovers.join(", "))));
+        return Err(IpcError::Child(format!(
+            "launch {prefix}: shared-memory files left after clean-up: {}",
+            leftovers.join(", ")
+        )));
     }
     let sp = out.join("summary.json");
     let text = std::fs::read_to_string(&sp).map_err(|e| io_err(&sp, e))?;
@@ -311,7 +329,11 @@ fn run_children(
             Err(mpsc::RecvTimeoutError::Timeout) => {
                 if stop_sent.is_none() {
                     let names: Vec<&str> = running.iter().map(|&i| plan[i].0.as_str()).collect();
-                    failure = Some(format!("the run exceeded {:.0} s; still running: {}", run_limit.as_secs_f64(), names.join(", ")));
+                    failure = Some(format!(
+                        "the run exceeded {:.0} s; still running: {}",
+                        run_limit.as_secs_f64(),
+                        names.join(", ")
+                    ));
                     for &i in &running {
                         signal(pids[i], libc::SIGTERM);
                     }
@@ -332,7 +354,10 @@ fn run_children(
     }
     match failure {
         None => Ok(()),
-        Some(f) => Err(IpcError::Child(format!("launch {prefix} failed: {f}; the other processes were stopped (logs in {})", out.join("logs").display()))),
+        Some(f) => Err(IpcError::Child(format!(
+            "launch {prefix} failed: {f}; the other processes were stopped (logs in {})",
+            out.join("logs").display()
+        ))),
     }
 }
 

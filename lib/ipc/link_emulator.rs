@@ -9,14 +9,13 @@
 //! run.
 
 use std::collections::VecDeque;
-use std::time::Duration;
 
 use iceoryx2::prelude::*;
 
 use super::payload::*;
 use super::sensor_node::{lost, send_report};
 use super::services::{self, ServiceNames, BEACON_BUFFER, ESTIMATE_BUFFER};
-use super::{drain, mono_ns, wait_once, Ctx, Histogram, IpcError, Mode, RoleArgs, RoleContext, Woke};
+use super::{drain, mono_ns, wait_once, Ctx, Histogram, IpcError, Mode, RoleArgs, RoleContext, Timer, Woke};
 
 struct Line {
     from: usize,
@@ -36,8 +35,13 @@ pub fn run_link_emulator(args: &RoleArgs) -> Result<(), IpcError> {
     let (b_ps, b_ev) = services::beacon(&node, &role, &names, n)?;
     let (e_ps, e_ev) = services::estimate(&node, &role, &names, n)?;
     let (r_ps, r_ev) = services::report(&node, &role, &names, n)?;
-    let b_sub = b_ps.subscriber_builder().buffer_size(BEACON_BUFFER).create().ctx(&role, "creating the beacon subscriber")?;
-    let e_sub = e_ps.subscriber_builder().buffer_size(ESTIMATE_BUFFER).create().ctx(&role, "creating the estimate subscriber")?;
+    let b_sub =
+        b_ps.subscriber_builder().buffer_size(BEACON_BUFFER).create().ctx(&role, "creating the beacon subscriber")?;
+    let e_sub = e_ps
+        .subscriber_builder()
+        .buffer_size(ESTIMATE_BUFFER)
+        .create()
+        .ctx(&role, "creating the estimate subscriber")?;
     let b_lis = b_ev.listener_builder().create().ctx(&role, "creating the beacon listener")?;
     let e_lis = e_ev.listener_builder().create().ctx(&role, "creating the estimate listener")?;
     let mut l_pub = Vec::with_capacity(n);
@@ -54,6 +58,8 @@ pub fn run_link_emulator(args: &RoleArgs) -> Result<(), IpcError> {
     let ws = WaitSetBuilder::new().create::<ipc::Service>().ctx(&role, "creating the WaitSet")?;
     let _gb = ws.attach_notification(&b_lis).ctx(&role, "attaching the beacon listener")?;
     let _ge = ws.attach_notification(&e_lis).ctx(&role, "attaching the estimate listener")?;
+    let timer = Timer::new(&role)?;
+    let _gt = ws.attach_notification(&timer).ctx(&role, "attaching the release timer")?;
 
     let mut lines: Vec<Line> = Vec::new();
     let mut out_lines: Vec<Vec<usize>> = vec![Vec::new(); n];
@@ -70,8 +76,6 @@ pub fn run_link_emulator(args: &RoleArgs) -> Result<(), IpcError> {
     let mut reported = false;
     let (mut h_est, mut h_late) = (Histogram::default(), Histogram::default());
     let realtime = cx.mode == Mode::Realtime;
-    let mut last_activity = mono_ns();
-    let timeout_ns = cx.timeout.as_nanos() as u64;
     loop {
         drain(&role, &b_lis)?;
         drain(&role, &e_lis)?;
@@ -81,7 +85,6 @@ pub fn run_link_emulator(args: &RoleArgs) -> Result<(), IpcError> {
                 return Err(lost(&role, "beacon", b.seq, next_beacon_seq));
             }
             next_beacon_seq += 1;
-            last_activity = mono_ns();
             match b.kind {
                 BEACON_STOP => stop_at = Some(b.step),
                 BEACON_EXIT => {
@@ -95,7 +98,6 @@ pub fn run_link_emulator(args: &RoleArgs) -> Result<(), IpcError> {
         }
         while let Some(s) = e_sub.receive().ctx(&role, "receiving an estimate")? {
             let now = mono_ns();
-            last_activity = now;
             let e: Estimate = *s;
             h_est.record(now.saturating_sub(e.send_time_ns));
             let j = e.sender as usize;
@@ -137,7 +139,9 @@ pub fn run_link_emulator(args: &RoleArgs) -> Result<(), IpcError> {
                     tau: line.tau,
                     xhat: e.xhat,
                 };
-                l_pub[line.to].send_copy(msg).ctx(&role, &format!("releasing stamp {} on link {} -> {}", e.step, line.from, line.to))?;
+                l_pub[line.to]
+                    .send_copy(msg)
+                    .ctx(&role, &format!("releasing stamp {} on link {} -> {}", e.step, line.from, line.to))?;
                 if realtime {
                     h_late.record(t.saturating_sub(due_ns));
                 }
@@ -161,20 +165,12 @@ pub fn run_link_emulator(args: &RoleArgs) -> Result<(), IpcError> {
             }
         }
         // wait for events, or until the next release is due (real time)
-        let now = mono_ns();
-        let idle_left = (last_activity + timeout_ns).saturating_sub(now);
-        if next_due != u64::MAX && !reported {
-            let until_due = next_due.saturating_sub(now);
-            if until_due <= 1_500_000 {
-                // epoll waits in whole milliseconds: sleep the short rest precisely instead
-                std::thread::sleep(Duration::from_nanos(until_due));
-                continue;
-            }
-            // wake a little before the due time, then sleep the rest
-            wait_once(&role, &ws, Duration::from_nanos(until_due - 1_000_000))?;
-            continue;
+        if next_due != u64::MAX {
+            timer.arm_at(next_due);
+        } else {
+            timer.disarm();
         }
-        if idle_left == 0 || wait_once(&role, &ws, Duration::from_nanos(idle_left))? == Woke::Timeout {
+        if wait_once(&role, &ws, cx.timeout)? == Woke::Timeout {
             let what = if reported {
                 "the supervisor's exit beacon".to_string()
             } else {

@@ -195,14 +195,21 @@ impl RoleContext {
         let mut sc = Scenario::load(a.scenario.as_deref(), &a.overrides())?;
         sc.trials = 1;
         check_limits(&sc)?;
-        let text = std::fs::read_to_string(&a.gains).map_err(|e| IpcError::Io { path: a.gains.display().to_string(), msg: e.to_string() })?;
+        let text = std::fs::read_to_string(&a.gains)
+            .map_err(|e| IpcError::Io { path: a.gains.display().to_string(), msg: e.to_string() })?;
         let (gains, K) = GainsFile::parse(&text, &a.gains.display().to_string(), sc.n())?;
         let cfg = load_launch_config(role, &a.iox_config)?;
         if !(a.timeout_s.is_finite() && a.timeout_s > 0.0) {
-            return Err(IpcError::Protocol { role: role.into(), msg: format!("--timeout-s must be > 0, got {}", a.timeout_s) });
+            return Err(IpcError::Protocol {
+                role: role.into(),
+                msg: format!("--timeout-s must be > 0, got {}", a.timeout_s),
+            });
         }
         if a.mode == Mode::Realtime && !(a.period_ms.is_finite() && a.period_ms > 0.0) {
-            return Err(IpcError::Protocol { role: role.into(), msg: format!("--period-ms must be > 0, got {}", a.period_ms) });
+            return Err(IpcError::Protocol {
+                role: role.into(),
+                msg: format!("--period-ms must be > 0, got {}", a.period_ms),
+            });
         }
         Ok(RoleContext {
             role: role.to_string(),
@@ -238,7 +245,9 @@ pub fn check_limits(sc: &Scenario) -> Result<(), IpcError> {
     }
     let values: usize = (0..n).map(|i| sc.graph.degree(i)).sum();
     if values > MAX_VALUES {
-        return Err(IpcError::Limits(format!("{values} measurement values per step, the beacon holds at most {MAX_VALUES}")));
+        return Err(IpcError::Limits(format!(
+            "{values} measurement values per step, the beacon holds at most {MAX_VALUES}"
+        )));
     }
     Ok(())
 }
@@ -246,8 +255,10 @@ pub fn check_limits(sc: &Scenario) -> Result<(), IpcError> {
 /// Loads the launch's effective config file and makes it the process-wide iceoryx2 config too
 /// (internal fall-backs such as dead-node clean-up then use the same prefix).
 pub fn load_launch_config(role: &str, path: &Path) -> Result<Config, IpcError> {
-    let fp = FilePath::new(path.display().to_string().as_bytes()).ctx(role, &format!("naming the config file {}", path.display()))?;
-    let g = Config::setup_global_config_from_file(&fp).ctx(role, &format!("loading the iceoryx2 config {}", path.display()))?;
+    let fp = FilePath::new(path.display().to_string().as_bytes())
+        .ctx(role, &format!("naming the config file {}", path.display()))?;
+    let g = Config::setup_global_config_from_file(&fp)
+        .ctx(role, &format!("loading the iceoryx2 config {}", path.display()))?;
     Ok(g.clone())
 }
 
@@ -271,7 +282,9 @@ pub(crate) fn wait_once(role: &str, ws: &WaitSet<ipc::Service>, timeout: Duratio
         )
         .ctx(role, "waiting on the WaitSet")?;
     match r {
-        WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt => Err(IpcError::Terminated { role: role.to_string() }),
+        WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt => {
+            Err(IpcError::Terminated { role: role.to_string() })
+        }
         _ => Ok(if fired { Woke::Events } else { Woke::Timeout }),
     }
 }
@@ -280,6 +293,72 @@ pub(crate) fn wait_once(role: &str, ws: &WaitSet<ipc::Service>, timeout: Duratio
 pub(crate) fn drain(role: &str, l: &Listener<ipc::Service>) -> Result<(), IpcError> {
     l.try_wait(|_| {}).ctx(role, "draining a listener").map(|_| ())
 }
+
+/// A one-shot `CLOCK_MONOTONIC` timerfd that a WaitSet can wait on next to the listeners, with
+/// nanosecond precision (WaitSet timeouts are whole milliseconds: epoll).
+#[derive(Debug)]
+pub(crate) struct Timer {
+    fd: iceoryx2_bb_posix::file_descriptor::FileDescriptor,
+}
+
+impl Timer {
+    pub(crate) fn new(role: &str) -> Result<Self, IpcError> {
+        // SAFETY: plain syscall; the fd is owned by the FileDescriptor below.
+        let raw = unsafe { libc::timerfd_create(libc::CLOCK_MONOTONIC, libc::TFD_NONBLOCK | libc::TFD_CLOEXEC) };
+        let fd = iceoryx2_bb_posix::file_descriptor::FileDescriptor::new(raw).ok_or_else(|| IpcError::Iceoryx {
+            role: role.into(),
+            what: "creating a timerfd".into(),
+            msg: std::io::Error::last_os_error().to_string(),
+        })?;
+        Ok(Timer { fd })
+    }
+
+    fn raw(&self) -> i32 {
+        // SAFETY: the fd stays open as long as self.
+        unsafe { self.fd.native_handle() }
+    }
+
+    /// Fires once at `CLOCK_MONOTONIC` time `t_ns` (at once if it has passed).
+    pub(crate) fn arm_at(&self, t_ns: u64) {
+        self.clear();
+        let t = t_ns.max(1);
+        let spec = libc::itimerspec {
+            it_interval: libc::timespec { tv_sec: 0, tv_nsec: 0 },
+            it_value: libc::timespec {
+                tv_sec: (t / 1_000_000_000) as libc::time_t,
+                tv_nsec: (t % 1_000_000_000) as libc::c_long,
+            },
+        };
+        // SAFETY: valid fd and itimerspec.
+        unsafe { libc::timerfd_settime(self.raw(), libc::TFD_TIMER_ABSTIME, &spec, std::ptr::null_mut()) };
+    }
+
+    /// Disarms the timer and consumes an expiry.
+    pub(crate) fn disarm(&self) {
+        let spec = libc::itimerspec {
+            it_interval: libc::timespec { tv_sec: 0, tv_nsec: 0 },
+            it_value: libc::timespec { tv_sec: 0, tv_nsec: 0 },
+        };
+        // SAFETY: valid fd and itimerspec.
+        unsafe { libc::timerfd_settime(self.raw(), 0, &spec, std::ptr::null_mut()) };
+        self.clear();
+    }
+
+    /// Consumes a pending expiry (the fd is level-triggered).
+    pub(crate) fn clear(&self) {
+        let mut buf = [0u8; 8];
+        // SAFETY: non-blocking read of 8 bytes into a local buffer.
+        unsafe { libc::read(self.raw(), buf.as_mut_ptr().cast(), 8) };
+    }
+}
+
+impl iceoryx2_bb_posix::file_descriptor::FileDescriptorBased for Timer {
+    fn file_descriptor(&self) -> &iceoryx2_bb_posix::file_descriptor::FileDescriptor {
+        &self.fd
+    }
+}
+
+impl iceoryx2_bb_posix::file_descriptor_set::SynchronousMultiplexing for Timer {}
 
 /// Log-linear latency histogram in ns: exact below 64 ns, then 32 buckets per power of two
 /// (about 3 % resolution), up to 2^40 ns.
@@ -385,7 +464,9 @@ mod tests {
     fn gains_survive_the_json_round_trip_bit_for_bit() {
         use rand::{RngExt, SeedableRng};
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
-        let K: Vec<Matrix6<f64>> = (0..2000).map(|_| Matrix6::from_fn(|_, _| rng.random_range(-1.0..1.0) * 10f64.powi(rng.random_range(-12..4)))).collect();
+        let K: Vec<Matrix6<f64>> = (0..2000)
+            .map(|_| Matrix6::from_fn(|_, _| rng.random_range(-1.0..1.0) * 10f64.powi(rng.random_range(-12..4))))
+            .collect();
         let f = GainsFile::new("tuned", Default::default(), &[], &K);
         let text = serde_json::to_string_pretty(&f).unwrap();
         let (_, back) = GainsFile::parse(&text, "mem", K.len()).unwrap();

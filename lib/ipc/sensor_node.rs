@@ -10,9 +10,9 @@ use std::collections::VecDeque;
 use iceoryx2::prelude::*;
 use nalgebra::Vector6;
 
+use super::payload::*;
 use super::services::{self, ServiceNames, BEACON_BUFFER, LINK_BUFFER};
 use super::{drain, mono_ns, wait_once, Ctx, Histogram, IpcError, RoleArgs, RoleContext, Woke};
-use super::payload::*;
 use crate::filter::{DelayCompensation, SensorFilter};
 use crate::simulation::make_filters;
 
@@ -35,8 +35,10 @@ pub fn run_sensor_node(args: &RoleArgs, id: usize) -> Result<(), IpcError> {
     let (e_ps, e_ev) = services::estimate(&node, &role, &names, n)?;
     let (l_ps, l_ev) = services::link(&node, &role, &names, n, id)?;
     let (r_ps, r_ev) = services::report(&node, &role, &names, n)?;
-    let b_sub = b_ps.subscriber_builder().buffer_size(BEACON_BUFFER).create().ctx(&role, "creating the beacon subscriber")?;
-    let l_sub = l_ps.subscriber_builder().buffer_size(LINK_BUFFER).create().ctx(&role, "creating the link subscriber")?;
+    let b_sub =
+        b_ps.subscriber_builder().buffer_size(BEACON_BUFFER).create().ctx(&role, "creating the beacon subscriber")?;
+    let l_sub =
+        l_ps.subscriber_builder().buffer_size(LINK_BUFFER).create().ctx(&role, "creating the link subscriber")?;
     let b_lis = b_ev.listener_builder().create().ctx(&role, "creating the beacon listener")?;
     let l_lis = l_ev.listener_builder().create().ctx(&role, "creating the link listener")?;
     let e_pub = services::publisher(&e_ps, &role, "estimate", cx.timeout)?;
@@ -107,7 +109,12 @@ pub fn run_sensor_node(args: &RoleArgs, id: usize) -> Result<(), IpcError> {
                 return Err(cx.protocol(format!("link sample for sensor {} on my link service", m.receiver)));
             }
             if m.step != next_stamp[l] || m.seq != next_link_seq[l] {
-                return Err(lost(&role, &format!("estimate of sensor {} (stamp/seq)", m.sender), m.step, next_stamp[l]));
+                return Err(lost(
+                    &role,
+                    &format!("estimate of sensor {} (stamp/seq)", m.sender),
+                    m.step,
+                    next_stamp[l],
+                ));
             }
             next_stamp[l] += 1;
             next_link_seq[l] += 1;

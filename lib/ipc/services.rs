@@ -60,7 +60,14 @@ fn name(role: &str, s: &str) -> Result<ServiceName, IpcError> {
     ServiceName::new(s).ctx(role, &format!("naming service {s}"))
 }
 
-fn event(node: &Node<ipc::Service>, role: &str, s: &str, notifiers: usize, listeners: usize, nodes: usize) -> Result<Event, IpcError> {
+fn event(
+    node: &Node<ipc::Service>,
+    role: &str,
+    s: &str,
+    notifiers: usize,
+    listeners: usize,
+    nodes: usize,
+) -> Result<Event, IpcError> {
     node.service_builder(&name(role, s)?)
         .event()
         .max_notifiers(notifiers)
@@ -71,7 +78,12 @@ fn event(node: &Node<ipc::Service>, role: &str, s: &str, notifiers: usize, liste
 }
 
 /// Beacon service for `n` sensors.
-pub fn beacon(node: &Node<ipc::Service>, role: &str, names: &ServiceNames, n: usize) -> Result<(PubSub<Beacon>, Event), IpcError> {
+pub fn beacon(
+    node: &Node<ipc::Service>,
+    role: &str,
+    names: &ServiceNames,
+    n: usize,
+) -> Result<(PubSub<Beacon>, Event), IpcError> {
     let s = names.beacon();
     let ps = node
         .service_builder(&name(role, &s)?)
@@ -89,7 +101,12 @@ pub fn beacon(node: &Node<ipc::Service>, role: &str, names: &ServiceNames, n: us
 }
 
 /// Estimate service for `n` sensors.
-pub fn estimate(node: &Node<ipc::Service>, role: &str, names: &ServiceNames, n: usize) -> Result<(PubSub<Estimate>, Event), IpcError> {
+pub fn estimate(
+    node: &Node<ipc::Service>,
+    role: &str,
+    names: &ServiceNames,
+    n: usize,
+) -> Result<(PubSub<Estimate>, Event), IpcError> {
     let s = names.estimate();
     let ps = node
         .service_builder(&name(role, &s)?)
@@ -107,7 +124,13 @@ pub fn estimate(node: &Node<ipc::Service>, role: &str, names: &ServiceNames, n: 
 }
 
 /// Link service towards sensor `i`.
-pub fn link(node: &Node<ipc::Service>, role: &str, names: &ServiceNames, n: usize, i: usize) -> Result<(PubSub<LinkSample>, Event), IpcError> {
+pub fn link(
+    node: &Node<ipc::Service>,
+    role: &str,
+    names: &ServiceNames,
+    n: usize,
+    i: usize,
+) -> Result<(PubSub<LinkSample>, Event), IpcError> {
     let s = names.link(i);
     let ps = node
         .service_builder(&name(role, &s)?)
@@ -125,7 +148,12 @@ pub fn link(node: &Node<ipc::Service>, role: &str, names: &ServiceNames, n: usiz
 }
 
 /// Report service for `n` sensors and the emulator.
-pub fn report(node: &Node<ipc::Service>, role: &str, names: &ServiceNames, n: usize) -> Result<(PubSub<Report>, Event), IpcError> {
+pub fn report(
+    node: &Node<ipc::Service>,
+    role: &str,
+    names: &ServiceNames,
+    n: usize,
+) -> Result<(PubSub<Report>, Event), IpcError> {
     let s = names.report();
     let ps = node
         .service_builder(&name(role, &s)?)

@@ -17,7 +17,9 @@ use serde::Serialize;
 use super::payload::*;
 use super::sensor_node::lost;
 use super::services::{self, ServiceNames, BEACON_BUFFER, BEACON_WINDOW, ESTIMATE_BUFFER, REPORT_BUFFER};
-use super::{drain, mono_ns, wait_once, Ctx, Histogram, IpcError, Mode, Percentiles, RoleArgs, RoleContext, Woke};
+use super::{
+    drain, mono_ns, wait_once, Ctx, Histogram, IpcError, Mode, Percentiles, RoleArgs, RoleContext, Timer, Woke,
+};
 use crate::output::{self, ResolvedScenarioJson, SeriesWriters};
 use crate::simulation::{mse_per_step, steady_state_start, tail_mean, TrialInputs};
 
@@ -100,8 +102,13 @@ pub fn run_supervisor(args: &RoleArgs, out: &Path) -> Result<DeploymentSummary, 
     let (e_ps, e_ev) = services::estimate(&node, &role, &names, n)?;
     let (r_ps, r_ev) = services::report(&node, &role, &names, n)?;
     let links = (0..n).map(|i| services::link(&node, &role, &names, n, i)).collect::<Result<Vec<_>, _>>()?;
-    let e_sub = e_ps.subscriber_builder().buffer_size(ESTIMATE_BUFFER).create().ctx(&role, "creating the estimate subscriber")?;
-    let r_sub = r_ps.subscriber_builder().buffer_size(REPORT_BUFFER).create().ctx(&role, "creating the report subscriber")?;
+    let e_sub = e_ps
+        .subscriber_builder()
+        .buffer_size(ESTIMATE_BUFFER)
+        .create()
+        .ctx(&role, "creating the estimate subscriber")?;
+    let r_sub =
+        r_ps.subscriber_builder().buffer_size(REPORT_BUFFER).create().ctx(&role, "creating the report subscriber")?;
     let e_lis = e_ev.listener_builder().create().ctx(&role, "creating the estimate listener")?;
     let r_lis = r_ev.listener_builder().create().ctx(&role, "creating the report listener")?;
     let b_pub = services::publisher(&b_ps, &role, "beacon", cx.timeout)?;
@@ -109,6 +116,8 @@ pub fn run_supervisor(args: &RoleArgs, out: &Path) -> Result<DeploymentSummary, 
     let ws = WaitSetBuilder::new().create::<ipc::Service>().ctx(&role, "creating the WaitSet")?;
     let _ge = ws.attach_notification(&e_lis).ctx(&role, "attaching the estimate listener")?;
     let _gr = ws.attach_notification(&r_lis).ctx(&role, "attaching the report listener")?;
+    let timer = Timer::new(&role)?;
+    let _gt = ws.attach_notification(&timer).ctx(&role, "attaching the tick timer")?;
 
     // start-up: every port of every process must exist before the first beacon (a notification
     // sent before a listener exists wakes nobody)
@@ -120,11 +129,20 @@ pub fn run_supervisor(args: &RoleArgs, out: &Path) -> Result<DeploymentSummary, 
             let bp = b_ps.dynamic_config();
             let be = b_ev.dynamic_config();
             if bp.number_of_subscribers() < n + 1 || be.number_of_listeners() < n + 1 {
-                missing.push(format!("beacon subscribers/listeners {}/{} of {}", bp.number_of_subscribers(), be.number_of_listeners(), n + 1));
+                missing.push(format!(
+                    "beacon subscribers/listeners {}/{} of {}",
+                    bp.number_of_subscribers(),
+                    be.number_of_listeners(),
+                    n + 1
+                ));
             }
             let ep = e_ps.dynamic_config();
             let ee = e_ev.dynamic_config();
-            if ep.number_of_publishers() < n || ee.number_of_notifiers() < n || ep.number_of_subscribers() < 2 || ee.number_of_listeners() < 2 {
+            if ep.number_of_publishers() < n
+                || ee.number_of_notifiers() < n
+                || ep.number_of_subscribers() < 2
+                || ee.number_of_listeners() < 2
+            {
                 missing.push(format!(
                     "estimate publishers/notifiers {}/{} of {n}, subscribers/listeners {}/{} of 2",
                     ep.number_of_publishers(),
@@ -135,14 +153,23 @@ pub fn run_supervisor(args: &RoleArgs, out: &Path) -> Result<DeploymentSummary, 
             }
             for (i, (lp, le)) in links.iter().enumerate() {
                 let (a, b) = (lp.dynamic_config(), le.dynamic_config());
-                if a.number_of_publishers() < 1 || a.number_of_subscribers() < 1 || b.number_of_notifiers() < 1 || b.number_of_listeners() < 1 {
+                if a.number_of_publishers() < 1
+                    || a.number_of_subscribers() < 1
+                    || b.number_of_notifiers() < 1
+                    || b.number_of_listeners() < 1
+                {
                     missing.push(format!("link {i} (emulator publisher or sensor-node {i} subscriber)"));
                 }
             }
             let rp = r_ps.dynamic_config();
             let re = r_ev.dynamic_config();
             if rp.number_of_publishers() < n + 1 || re.number_of_notifiers() < n + 1 {
-                missing.push(format!("report publishers/notifiers {}/{} of {}", rp.number_of_publishers(), re.number_of_notifiers(), n + 1));
+                missing.push(format!(
+                    "report publishers/notifiers {}/{} of {}",
+                    rp.number_of_publishers(),
+                    re.number_of_notifiers(),
+                    n + 1
+                ));
             }
             if missing.is_empty() {
                 break;
@@ -160,7 +187,11 @@ pub fn run_supervisor(args: &RoleArgs, out: &Path) -> Result<DeploymentSummary, 
                     Duration::from_millis(50),
                 )
                 .ctx(&role, "waiting for the processes to connect")?;
-            if matches!(r, iceoryx2::waitset::WaitSetRunResult::TerminationRequest | iceoryx2::waitset::WaitSetRunResult::Interrupt) {
+            if matches!(
+                r,
+                iceoryx2::waitset::WaitSetRunResult::TerminationRequest
+                    | iceoryx2::waitset::WaitSetRunResult::Interrupt
+            ) {
                 return Err(IpcError::Terminated { role });
             }
         }
@@ -251,25 +282,25 @@ pub fn run_supervisor(args: &RoleArgs, out: &Path) -> Result<DeploymentSummary, 
             send_beacon(&mut beacon_seq, BEACON_STEP, next_beacon, tick)?;
             next_beacon += 1;
         }
-        let wait = if realtime && next_beacon <= steps && next_beacon <= done + window {
-            let until = tick_of(next_beacon).saturating_sub(mono_ns());
-            if until <= 1_500_000 {
-                std::thread::sleep(Duration::from_nanos(until));
-                continue;
-            }
-            Duration::from_nanos(until - 1_000_000)
+        if realtime && next_beacon <= steps && next_beacon <= done + window {
+            timer.arm_at(tick_of(next_beacon));
         } else {
-            cx.timeout
-        };
-        if wait_once(&role, &ws, wait)? == Woke::Timeout && wait == cx.timeout {
+            timer.disarm();
+        }
+        if wait_once(&role, &ws, cx.timeout)? == Woke::Timeout {
             let missing: Vec<String> = match pending.first() {
                 Some(p) => p.iter().enumerate().filter(|(_, x)| x.is_none()).map(|(i, _)| i.to_string()).collect(),
                 None => (0..n).map(|i| i.to_string()).collect(),
             };
-            return Err(cx.timeout_err(format!("the estimates of step {} from sensor-node(s) {}", done + 1, missing.join(", "))));
+            return Err(cx.timeout_err(format!(
+                "the estimates of step {} from sensor-node(s) {}",
+                done + 1,
+                missing.join(", ")
+            )));
         }
     }
     let wall_s = (mono_ns() - t_start) as f64 / 1e9;
+    timer.disarm();
     send_beacon(&mut beacon_seq, BEACON_STOP, steps, 0)?;
 
     // end-of-run reports: two from every sensor-node and two from the emulator
@@ -343,7 +374,12 @@ pub fn run_supervisor(args: &RoleArgs, out: &Path) -> Result<DeploymentSummary, 
     };
     output::write_json(&out.join("summary.json"), &summary)?;
     if lost_n + ooo_n > 0 {
-        return Err(IpcError::Lost { role, lost: lost_n, out_of_order: ooo_n, detail: "reported by the processes at the end of the run".into() });
+        return Err(IpcError::Lost {
+            role,
+            lost: lost_n,
+            out_of_order: ooo_n,
+            detail: "reported by the processes at the end of the run".into(),
+        });
     }
     Ok(summary)
 }

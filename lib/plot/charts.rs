@@ -71,19 +71,12 @@ impl Panel {
     }
 
     fn legend(&self) -> Vec<(String, Mark)> {
-        self.curves
-            .iter()
-            .filter(|c| !c.label.is_empty())
-            .map(|c| (c.label.clone(), c.mark()))
-            .collect()
+        self.curves.iter().filter(|c| !c.label.is_empty()).map(|c| (c.label.clone(), c.mark())).collect()
     }
 }
 
 /// Draws `panel` on `area` (axes, grid, curves; no legend).
-pub(crate) fn draw_panel<DB: DrawingBackend>(
-    area: &DrawingArea<DB, Shift>,
-    panel: &Panel,
-) -> Result<(), PlotError> {
+pub(crate) fn draw_panel<DB: DrawingBackend>(area: &DrawingArea<DB, Shift>, panel: &Panel) -> Result<(), PlotError> {
     let Some((x0, x1)) = style::extent(panel.points().map(|p| p.0)) else {
         draw_empty_axes(area, panel)?;
         return style::no_data(area);
@@ -97,28 +90,18 @@ pub(crate) fn draw_panel<DB: DrawingBackend>(
     let (y0, y1) = style::extent(panel.points().map(|p| p.1)).unwrap_or((0.0, 1.0));
     if panel.log_y {
         let y = style::log_axis(y0, y1);
-        let coord: style::Ticked<LogCoord<f64>> = style::Ticked::new(
-            y.range.clone().log_scale(),
-            y.ticks.clone(),
-            y.light.clone(),
-        );
-        draw_panel_on(area, panel, &x, coord, &y.ticks, &|v: &f64| {
-            style::log_label(*v)
-        })
+        let coord: style::Ticked<LogCoord<f64>> =
+            style::Ticked::new(y.range.clone().log_scale(), y.ticks.clone(), y.light.clone());
+        draw_panel_on(area, panel, &x, coord, &y.ticks, &|v: &f64| style::log_label(*v))
     } else {
         let y = style::lin_axis(y0, y1, 0.05, panel.y_ticks);
         let step = y.step;
         let coord = style::lin_coord(&y);
-        draw_panel_on(area, panel, &x, coord, &y.ticks, &move |v: &f64| {
-            style::lin_label(*v, step)
-        })
+        draw_panel_on(area, panel, &x, coord, &y.ticks, &move |v: &f64| style::lin_label(*v, step))
     }
 }
 
-fn draw_empty_axes<DB: DrawingBackend>(
-    area: &DrawingArea<DB, Shift>,
-    panel: &Panel,
-) -> Result<(), PlotError> {
+fn draw_empty_axes<DB: DrawingBackend>(area: &DrawingArea<DB, Shift>, panel: &Panel) -> Result<(), PlotError> {
     let x = style::lin_axis(0.0, 1.0, 0.0, 5);
     let coord = style::lin_coord(&x);
     let empty = Panel {
@@ -128,9 +111,7 @@ fn draw_empty_axes<DB: DrawingBackend>(
         y_label: panel.y_label.clone(),
         ..Panel::new("", "", Vec::new(), false)
     };
-    draw_panel_on(area, &empty, &x, coord, &[0.0, 1.0], &|v: &f64| {
-        style::lin_label(*v, 0.5)
-    })
+    draw_panel_on(area, &empty, &x, coord, &[0.0, 1.0], &|v: &f64| style::lin_label(*v, 0.5))
 }
 
 fn draw_panel_on<DB, Y>(
@@ -149,11 +130,7 @@ where
     let tick_style = style::font(style::TICK_PX);
     let widest = y_ticks
         .iter()
-        .map(|v| {
-            area.estimate_text_size(&y_fmt(v), &tick_style)
-                .map(|s| s.0)
-                .unwrap_or(60)
-        })
+        .map(|v| area.estimate_text_size(&y_fmt(v), &tick_style).map(|s| s.0).unwrap_or(60))
         .max()
         .unwrap_or(60);
     let mut builder = ChartBuilder::on(area);
@@ -168,19 +145,14 @@ where
         builder.caption(c, style::bold(style::AXIS_DESC_PX - 2.0));
     }
     let x_coord = style::lin_coord(x);
-    let mut chart = builder
-        .build_cartesian_2d(x_coord, y_coord)
-        .map_err(draw_err)?;
+    let mut chart = builder.build_cartesian_2d(x_coord, y_coord).map_err(draw_err)?;
 
     let (xa, xb) = (x.range.start, x.range.end);
     if let Some((level, c)) = panel.shade_below {
         if level > y_range.start {
             let top = level.min(y_range.end);
             chart
-                .draw_series(std::iter::once(Rectangle::new(
-                    [(xa, y_range.start), (xb, top)],
-                    c.filled(),
-                )))
+                .draw_series(std::iter::once(Rectangle::new([(xa, y_range.start), (xb, top)], c.filled())))
                 .map_err(draw_err)?;
         }
     }
@@ -211,10 +183,7 @@ where
 
     if panel.zero_line && !panel.log_y && y_range.start < 0.0 && y_range.end > 0.0 {
         chart
-            .draw_series(LineSeries::new(
-                [(xa, 0.0), (xb, 0.0)],
-                RGBColor(90, 90, 90).stroke_width(1),
-            ))
+            .draw_series(LineSeries::new([(xa, 0.0), (xb, 0.0)], RGBColor(90, 90, 90).stroke_width(1)))
             .map_err(draw_err)?;
     }
 
@@ -222,18 +191,12 @@ where
         let line = c.color.stroke_width(c.width);
         for seg in &c.segs {
             if c.dashed {
-                chart
-                    .draw_series(DashedLineSeries::new(seg.iter().copied(), 12, 7, line))
-                    .map_err(draw_err)?;
+                chart.draw_series(DashedLineSeries::new(seg.iter().copied(), 12, 7, line)).map_err(draw_err)?;
             } else {
-                chart
-                    .draw_series(LineSeries::new(seg.iter().copied(), line))
-                    .map_err(draw_err)?;
+                chart.draw_series(LineSeries::new(seg.iter().copied(), line)).map_err(draw_err)?;
             }
             if c.markers || seg.len() == 1 {
-                chart
-                    .draw_series(seg.iter().map(|&p| Circle::new(p, 5, c.color.filled())))
-                    .map_err(draw_err)?;
+                chart.draw_series(seg.iter().map(|&p| Circle::new(p, 5, c.color.filled()))).map_err(draw_err)?;
             }
         }
     }
@@ -305,11 +268,7 @@ pub fn line_chart(
     if let Some((v, l)) = reference {
         curves.extend(reference_curve(v, l, series, log_y));
     }
-    let fig = LineChart {
-        title,
-        panel: Panel::new(x_label, y_label, curves, log_y),
-        extra_legend: Vec::new(),
-    };
+    let fig = LineChart { title, panel: Panel::new(x_label, y_label, curves, log_y), extra_legend: Vec::new() };
     write_figure(dir, name, &fig)
 }
 
@@ -338,8 +297,7 @@ impl Figure for StateErrors<'_> {
             let y: Vec<f64> = self.errors.iter().map(|e| e[s]).collect();
             let segs = style::segments(self.steps, &y, false);
             let n = segs.iter().map(Vec::len).sum::<usize>();
-            let rms = (n > 0)
-                .then(|| (segs.iter().flatten().map(|p| p.1 * p.1).sum::<f64>() / n as f64).sqrt());
+            let rms = (n > 0).then(|| (segs.iter().flatten().map(|p| p.1 * p.1).sum::<f64>() / n as f64).sqrt());
             let mut panel = Panel::new(
                 "step",
                 &format!("{name} error [{unit}]"),
@@ -375,15 +333,7 @@ pub fn state_errors(
     steps: &[f64],
     errors: &[[f64; 6]],
 ) -> Result<Vec<PathBuf>, PlotError> {
-    write_figure(
-        dir,
-        name,
-        &StateErrors {
-            title,
-            steps,
-            errors,
-        },
-    )
+    write_figure(dir, name, &StateErrors { title, steps, errors })
 }
 
 /// Spectral radius against a uniform delay on every link: the augmented closed loop's radius
@@ -398,12 +348,7 @@ pub fn stability_vs_delay(
     rho_augmented: &[f64],
     theorem1_lhs: &[f64],
 ) -> Result<Vec<PathBuf>, PlotError> {
-    let all: Vec<f64> = rho_augmented
-        .iter()
-        .chain(theorem1_lhs)
-        .copied()
-        .filter(|v| v.is_finite())
-        .collect();
+    let all: Vec<f64> = rho_augmented.iter().chain(theorem1_lhs).copied().filter(|v| v.is_finite()).collect();
     // Log only when the radii span more than two decades (and are all positive).
     let log_y = match style::extent(all.iter().copied()) {
         Some((lo, hi)) => lo > 0.0 && hi / lo > 100.0,
@@ -428,49 +373,26 @@ pub fn stability_vs_delay(
             markers,
         },
     ];
-    if let Some(c) = reference_curve(
-        1.0,
-        "ρ = 1",
-        &[Series::new("", delays.to_vec(), vec![1.0; delays.len()])],
-        log_y,
-    ) {
+    if let Some(c) = reference_curve(1.0, "ρ = 1", &[Series::new("", delays.to_vec(), vec![1.0; delays.len()])], log_y)
+    {
         curves.push(c);
     }
-    let mut panel = Panel::new(
-        "uniform delay τ on every link [steps]",
-        "spectral radius ρ [-]",
-        curves,
-        log_y,
-    );
+    let mut panel = Panel::new("uniform delay τ on every link [steps]", "spectral radius ρ [-]", curves, log_y);
     panel.shade_below = Some((1.0, RGBAColor(44, 160, 44, 0.10)));
     // Disagreement bands, half the smallest spacing to each side.
     let mut xs: Vec<f64> = delays.iter().copied().filter(|d| d.is_finite()).collect();
     xs.sort_by(f64::total_cmp);
-    let half = xs
-        .windows(2)
-        .map(|w| w[1] - w[0])
-        .filter(|d| *d > 0.0)
-        .fold(f64::INFINITY, f64::min);
+    let half = xs.windows(2).map(|w| w[1] - w[0]).filter(|d| *d > 0.0).fold(f64::INFINITY, f64::min);
     let half = if half.is_finite() { half / 2.0 } else { 0.5 };
     for ((&d, &a), &t) in delays.iter().zip(rho_augmented).zip(theorem1_lhs) {
         if d.is_finite() && a.is_finite() && t.is_finite() && (a < 1.0) != (t < 1.0) {
             panel.bands.push((d - half, d + half));
         }
     }
-    let mut extra = vec![(
-        "ρ < 1 (stable)".to_string(),
-        Mark::Patch(RGBAColor(44, 160, 44, 0.25)),
-    )];
+    let mut extra = vec![("ρ < 1 (stable)".to_string(), Mark::Patch(RGBAColor(44, 160, 44, 0.25)))];
     if !panel.bands.is_empty() {
-        extra.push((
-            "verdicts disagree".to_string(),
-            Mark::Patch(panel.band_color),
-        ));
+        extra.push(("verdicts disagree".to_string(), Mark::Patch(panel.band_color)));
     }
-    let fig = LineChart {
-        title,
-        panel,
-        extra_legend: extra,
-    };
+    let fig = LineChart { title, panel, extra_legend: extra };
     write_figure(dir, name, &fig)
 }

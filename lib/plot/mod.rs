@@ -51,11 +51,7 @@ pub struct Series {
 
 impl Series {
     pub fn new(label: impl Into<String>, x: Vec<f64>, y: Vec<f64>) -> Self {
-        Self {
-            label: label.into(),
-            x,
-            y,
-        }
+        Self { label: label.into(), x, y }
     }
 }
 
@@ -71,11 +67,7 @@ pub enum PlotError {
     },
     /// `file` is malformed at `line` (1-based; 0 when the whole file is at fault).
     #[error("{}:{line}: {msg}", file.display())]
-    Parse {
-        file: PathBuf,
-        line: usize,
-        msg: String,
-    },
+    Parse { file: PathBuf, line: usize, msg: String },
     /// The drawing library failed, or the figure's inputs cannot be drawn.
     #[error("drawing failed: {0}")]
     Draw(String),
@@ -83,17 +75,12 @@ pub enum PlotError {
 
 impl PlotError {
     pub(crate) fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
-        PlotError::Io {
-            path: path.into(),
-            source,
-        }
+        PlotError::Io { path: path.into(), source }
     }
 }
 
 /// Converts a plotters error into [`PlotError::Draw`].
-pub(crate) fn draw_err<E: std::error::Error + Send + Sync>(
-    e: DrawingAreaErrorKind<E>,
-) -> PlotError {
+pub(crate) fn draw_err<E: std::error::Error + Send + Sync>(e: DrawingAreaErrorKind<E>) -> PlotError {
     PlotError::Draw(e.to_string())
 }
 
@@ -124,11 +111,7 @@ pub(crate) trait Figure {
 ///
 /// Both backends render into memory first, so a failed draw leaves no half-written file and
 /// plotters never gets the chance to panic while saving.
-pub(crate) fn write_figure(
-    dir: &Path,
-    name: &str,
-    fig: &impl Figure,
-) -> Result<Vec<PathBuf>, PlotError> {
+pub(crate) fn write_figure(dir: &Path, name: &str, fig: &impl Figure) -> Result<Vec<PathBuf>, PlotError> {
     ensure_font()?;
     if name.is_empty() || name.contains(['/', '\\']) || name == "." || name == ".." {
         return Err(PlotError::io(

@@ -73,11 +73,7 @@ fn for_each_row(
     columns: &[&str],
     mut row: impl FnMut(usize, &[f64]) -> Result<(), PlotError>,
 ) -> Result<Vec<String>, PlotError> {
-    let parse_err = |line: usize, msg: String| PlotError::Parse {
-        file: path.to_path_buf(),
-        line,
-        msg,
-    };
+    let parse_err = |line: usize, msg: String| PlotError::Parse { file: path.to_path_buf(), line, msg };
     let file = File::open(path).map_err(|e| PlotError::io(path, e))?;
     let mut lines = BufReader::new(file).lines().enumerate();
     let read = |r: std::io::Result<String>, n: usize| {
@@ -97,22 +93,15 @@ fn for_each_row(
             }
         }
     };
-    let names: Vec<String> = header
-        .trim_start_matches('\u{feff}')
-        .split(',')
-        .map(|s| s.trim().trim_matches('"').to_string())
-        .collect();
+    let names: Vec<String> =
+        header.trim_start_matches('\u{feff}').split(',').map(|s| s.trim().trim_matches('"').to_string()).collect();
     let idx: Vec<usize> = columns
         .iter()
         .map(|c| {
             names.iter().position(|n| n == c).ok_or_else(|| {
                 parse_err(
                     1,
-                    format!(
-                        "header has no column \"{c}\" (expected {}; found {})",
-                        columns.join(","),
-                        names.join(",")
-                    ),
+                    format!("header has no column \"{c}\" (expected {}; found {})", columns.join(","), names.join(",")),
                 )
             })
         })
@@ -126,22 +115,12 @@ fn for_each_row(
         }
         let fields: Vec<&str> = l.split(',').map(str::trim).collect();
         if fields.len() != names.len() {
-            return Err(parse_err(
-                line_no,
-                format!(
-                    "{} fields, but the header has {}",
-                    fields.len(),
-                    names.len()
-                ),
-            ));
+            return Err(parse_err(line_no, format!("{} fields, but the header has {}", fields.len(), names.len())));
         }
         for (v, (&i, c)) in values.iter_mut().zip(idx.iter().zip(columns)) {
-            *v = fields[i].parse().map_err(|_| {
-                parse_err(
-                    line_no,
-                    format!("column \"{c}\": \"{}\" is not a number", fields[i]),
-                )
-            })?;
+            *v = fields[i]
+                .parse()
+                .map_err(|_| parse_err(line_no, format!("column \"{c}\": \"{}\" is not a number", fields[i])))?;
         }
         row(line_no, &values)?;
     }
@@ -163,10 +142,7 @@ fn whole(path: &Path, line: usize, what: &str, v: f64) -> Result<i64, PlotError>
 const STATE_COLS: [&str; 6] = ["px", "py", "pz", "vx", "vy", "vz"];
 
 /// The rows of the lowest-numbered trial (trial 0 in a normal run), keyed by step.
-fn read_states(
-    path: &Path,
-    sensor: Option<usize>,
-) -> Result<(i64, BTreeMap<i64, [f64; 6]>), PlotError> {
+fn read_states(path: &Path, sensor: Option<usize>) -> Result<(i64, BTreeMap<i64, [f64; 6]>), PlotError> {
     let mut cols = vec!["trial", "step"];
     if sensor.is_some() {
         cols.push("sensor");
@@ -215,16 +191,11 @@ pub fn plot_output_dir(dir: &Path, out: &Path, sensor: usize) -> Result<Vec<Path
     if !dir.is_dir() {
         return Err(PlotError::io(
             dir,
-            std::io::Error::new(
-                std::io::ErrorKind::NotFound,
-                "simulation output folder not found",
-            ),
+            std::io::Error::new(std::io::ErrorKind::NotFound, "simulation output folder not found"),
         ));
     }
     let file = |n: &str| Some(dir.join(n)).filter(|p| p.is_file());
-    let scenario = file("scenario.json")
-        .map(|p| read_scenario(&p))
-        .transpose()?;
+    let scenario = file("scenario.json").map(|p| read_scenario(&p)).transpose()?;
     let summary = scenario.as_ref().map(Scenario::summary).unwrap_or_default();
     let titled = |t: &str| {
         if summary.is_empty() {
@@ -260,11 +231,7 @@ pub fn plot_output_dir(dir: &Path, out: &Path, sensor: usize) -> Result<Vec<Path
         found = true;
         // Read the header first to learn the method names.
         let names = for_each_row(&p, &["step"], |_, _| Ok(()))?;
-        let methods: Vec<&str> = names
-            .iter()
-            .map(String::as_str)
-            .filter(|n| *n != "step")
-            .collect();
+        let methods: Vec<&str> = names.iter().map(String::as_str).filter(|n| *n != "step").collect();
         let mut cols = vec!["step"];
         cols.extend(methods.iter().copied());
         let mut x = Vec::new();
@@ -276,11 +243,7 @@ pub fn plot_output_dir(dir: &Path, out: &Path, sensor: usize) -> Result<Vec<Path
             }
             Ok(())
         })?;
-        let series: Vec<Series> = methods
-            .iter()
-            .zip(ys)
-            .map(|(m, y)| Series::new(*m, x.clone(), y))
-            .collect();
+        let series: Vec<Series> = methods.iter().zip(ys).map(|(m, y)| Series::new(*m, x.clone(), y)).collect();
         written.extend(line_chart(
             out,
             "compare_mse",
@@ -293,16 +256,12 @@ pub fn plot_output_dir(dir: &Path, out: &Path, sensor: usize) -> Result<Vec<Path
         )?);
     }
 
-    let truth = file("truth.csv")
-        .map(|p| read_states(&p, None))
-        .transpose()?;
+    let truth = file("truth.csv").map(|p| read_states(&p, None)).transpose()?;
     if let Some((trial, truth)) = &truth {
         found = true;
         let path: Vec<[f64; 3]> = truth.values().map(|x| [x[0], x[1], x[2]]).collect();
-        let (sensors, edges) = scenario
-            .as_ref()
-            .map(|s| (s.positions.as_slice(), s.edges.as_slice()))
-            .unwrap_or_default();
+        let (sensors, edges) =
+            scenario.as_ref().map(|s| (s.positions.as_slice(), s.edges.as_slice())).unwrap_or_default();
         written.extend(path_3d(
             out,
             "path_3d",
@@ -315,11 +274,7 @@ pub fn plot_output_dir(dir: &Path, out: &Path, sensor: usize) -> Result<Vec<Path
         if let Some(p) = file("estimates.csv") {
             let (_, est) = read_states(&p, Some(sensor))?;
             if est.is_empty() {
-                return Err(PlotError::Parse {
-                    file: p,
-                    line: 0,
-                    msg: format!("no rows for sensor {sensor}"),
-                });
+                return Err(PlotError::Parse { file: p, line: 0, msg: format!("no rows for sensor {sensor}") });
             }
             let (mut steps, mut errors) = (Vec::new(), Vec::new());
             for (k, xh) in &est {
@@ -331,9 +286,7 @@ pub fn plot_output_dir(dir: &Path, out: &Path, sensor: usize) -> Result<Vec<Path
             written.extend(state_errors(
                 out,
                 &format!("state_errors_sensor{sensor}"),
-                &titled(&format!(
-                    "Estimation error (true − estimated state) at sensor {sensor}, trial {trial}"
-                )),
+                &titled(&format!("Estimation error (true − estimated state) at sensor {sensor}, trial {trial}")),
                 &steps,
                 &errors,
             )?);
@@ -346,14 +299,7 @@ pub fn plot_output_dir(dir: &Path, out: &Path, sensor: usize) -> Result<Vec<Path
                 Some(tb) => format!("Sensor network and link delays (max delay {tb} steps)"),
                 None => "Sensor network and link delays".to_string(),
             };
-            written.extend(network_graph(
-                out,
-                "network",
-                &title,
-                &s.positions,
-                &s.edges,
-                &s.delays,
-            )?);
+            written.extend(network_graph(out, "network", &title, &s.positions, &s.edges, &s.delays)?);
         }
     }
 

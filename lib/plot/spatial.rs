@@ -47,19 +47,11 @@ impl Figure for Path3d<'_> {
             ("start".to_string(), Mark::Ring(BLACK, 8)),
             ("sensors (index)".to_string(), Mark::Dot(style::SENSOR, 9)),
             ("network links".to_string(), Mark::Line(style::LINK, 2)),
-            (
-                "shadow on the floor".to_string(),
-                Mark::Line(RGBColor(200, 200, 200), 2),
-            ),
+            ("shadow on the floor".to_string(), Mark::Line(RGBColor(200, 200, 200), 2)),
         ];
         let plot = style::plot_and_legend(&body, &legend)?;
 
-        let all = || {
-            self.sensors
-                .iter()
-                .filter(|p| finite3(p))
-                .chain(path.iter())
-        };
+        let all = || self.sensors.iter().filter(|p| finite3(p)).chain(path.iter());
         let axis = |k: usize| {
             let (lo, hi) = style::extent(all().map(|p| p[k])).unwrap_or((0.0, 1.0));
             style::lin_axis(lo, hi, 0.06, 5)
@@ -109,22 +101,11 @@ impl Figure for Path3d<'_> {
             ("y [m]", (x1 + gz, y0, (z0 + z1) / 2.0)),
             ("z [m]", (x0 - 0.22 * (x1 - x0), (y0 + y1) / 2.0, z1)),
         ];
-        chart
-            .draw_series(
-                names
-                    .iter()
-                    .map(|(t, c)| Text::new(t.to_string(), *c, desc.clone())),
-            )
-            .map_err(draw_err)?;
+        chart.draw_series(names.iter().map(|(t, c)| Text::new(t.to_string(), *c, desc.clone()))).map_err(draw_err)?;
 
         // Shadow of the path on the floor, and drop lines from the sensors to it.
         let shadow = RGBColor(200, 200, 200).stroke_width(2);
-        chart
-            .draw_series(LineSeries::new(
-                path.iter().map(|p| (p[0], y0, p[1])),
-                shadow,
-            ))
-            .map_err(draw_err)?;
+        chart.draw_series(LineSeries::new(path.iter().map(|p| (p[0], y0, p[1])), shadow)).map_err(draw_err)?;
         for p in self.sensors.iter().filter(|p| finite3(p)) {
             chart
                 .draw_series(DashedLineSeries::new(
@@ -141,19 +122,12 @@ impl Figure for Path3d<'_> {
         for (i, j) in undirected(self.edges, n) {
             let (a, b) = (&self.sensors[i], &self.sensors[j]);
             if finite3(a) && finite3(b) {
-                chart
-                    .draw_series(LineSeries::new(
-                        [to3(a), to3(b)],
-                        style::LINK.stroke_width(2),
-                    ))
-                    .map_err(draw_err)?;
+                chart.draw_series(LineSeries::new([to3(a), to3(b)], style::LINK.stroke_width(2))).map_err(draw_err)?;
             }
         }
 
         // Target path, start and final position.
-        chart
-            .draw_series(LineSeries::new(path.iter().map(to3), BLACK.stroke_width(3)))
-            .map_err(draw_err)?;
+        chart.draw_series(LineSeries::new(path.iter().map(to3), BLACK.stroke_width(3))).map_err(draw_err)?;
         if let (Some(first), Some(last)) = (path.first(), path.last()) {
             chart
                 .draw_series([
@@ -190,16 +164,7 @@ pub fn path_3d(
     edges: &[[usize; 2]],
     truth: &[[f64; 3]],
 ) -> Result<Vec<PathBuf>, PlotError> {
-    write_figure(
-        dir,
-        name,
-        &Path3d {
-            title,
-            sensors,
-            edges,
-            truth,
-        },
-    )
+    write_figure(dir, name, &Path3d { title, sensors, edges, truth })
 }
 
 /// Where [`network_graph_with_layout`] puts the sensors.
@@ -231,33 +196,22 @@ impl Network<'_> {
         if !self.delays.is_empty() {
             return self.delays.len();
         }
-        self.edges
-            .iter()
-            .map(|e| e[0].max(e[1]).saturating_add(1))
-            .max()
-            .unwrap_or(0)
-            .min(1000)
+        self.edges.iter().map(|e| e[0].max(e[1]).saturating_add(1)).max().unwrap_or(0).min(1000)
     }
 
     /// Node coordinates and whether they are real positions (metres).
     fn layout(&self, n: usize) -> (Vec<(f64, f64)>, bool) {
         let usable = n <= self.positions.len()
-            && self.positions[..n]
-                .iter()
-                .all(|p| p[0].is_finite() && p[1].is_finite())
+            && self.positions[..n].iter().all(|p| p[0].is_finite() && p[1].is_finite())
             && style::extent(self.positions[..n].iter().map(|p| p[0]))
                 .zip(style::extent(self.positions[..n].iter().map(|p| p[1])))
                 .is_some_and(|((a, b), (c, d))| b - a > 0.0 || d - c > 0.0);
         if self.layout == GraphLayout::Positions && usable {
-            return (
-                self.positions[..n].iter().map(|p| (p[0], p[1])).collect(),
-                true,
-            );
+            return (self.positions[..n].iter().map(|p| (p[0], p[1])).collect(), true);
         }
         let pts = (0..n)
             .map(|k| {
-                let a = std::f64::consts::FRAC_PI_2
-                    - std::f64::consts::TAU * k as f64 / n.max(1) as f64;
+                let a = std::f64::consts::FRAC_PI_2 - std::f64::consts::TAU * k as f64 / n.max(1) as f64;
                 (a.cos(), a.sin())
             })
             .collect();
@@ -265,10 +219,7 @@ impl Network<'_> {
     }
 
     fn delay(&self, to: usize, from: usize) -> String {
-        self.delays
-            .get(to)
-            .and_then(|row| row.get(from))
-            .map_or_else(|| "?".to_string(), |d| d.to_string())
+        self.delays.get(to).and_then(|row| row.get(from)).map_or_else(|| "?".to_string(), |d| d.to_string())
     }
 }
 
@@ -298,9 +249,7 @@ impl Figure for Network<'_> {
         let (xa, xb) = style::extent(pts.iter().map(|p| p.0)).unwrap_or((0.0, 1.0));
         let (ya, yb) = style::extent(pts.iter().map(|p| p.1)).unwrap_or((0.0, 1.0));
         let room = 70.0;
-        let scale = ((pw - 2.0 * room) / (xb - xa).max(1e-12))
-            .min((ph - 2.0 * room) / (yb - ya).max(1e-12))
-            .max(1e-12);
+        let scale = ((pw - 2.0 * room) / (xb - xa).max(1e-12)).min((ph - 2.0 * room) / (yb - ya).max(1e-12)).max(1e-12);
         let (cx, cy) = ((xa + xb) / 2.0, (ya + yb) / 2.0);
         let (hx, hy) = (pw / 2.0 / scale, ph / 2.0 / scale);
         let xr = style::lin_axis(cx - hx, cx + hx, 0.0, 8);
@@ -332,12 +281,7 @@ impl Figure for Network<'_> {
 
         let edges = undirected(self.edges, n);
         for &(i, j) in &edges {
-            chart
-                .draw_series(LineSeries::new(
-                    [pts[i], pts[j]],
-                    style::LINK.stroke_width(3),
-                ))
-                .map_err(draw_err)?;
+            chart.draw_series(LineSeries::new([pts[i], pts[j]], style::LINK.stroke_width(3))).map_err(draw_err)?;
         }
 
         // Delay labels: boxed, on the midpoint (the line passes behind the box), so each label
@@ -346,10 +290,7 @@ impl Figure for Network<'_> {
         for &(i, j) in &edges {
             let text = format!("{} / {}", self.delay(i, j), self.delay(j, i));
             let mid = ((pts[i].0 + pts[j].0) / 2.0, (pts[i].1 + pts[j].1) / 2.0);
-            let (tw, th) = plot
-                .estimate_text_size(&text, &note)
-                .map(|(a, b)| (a as i32, b as i32))
-                .unwrap_or((60, 18));
+            let (tw, th) = plot.estimate_text_size(&text, &note).map(|(a, b)| (a as i32, b as i32)).unwrap_or((60, 18));
             let corners = [(-tw / 2 - 6, -th / 2 - 4), (tw / 2 + 6, th / 2 + 4)];
             chart
                 .draw_series(std::iter::once(
@@ -385,15 +326,7 @@ pub fn network_graph(
     edges: &[[usize; 2]],
     delays: &[Vec<usize>],
 ) -> Result<Vec<PathBuf>, PlotError> {
-    network_graph_with_layout(
-        dir,
-        name,
-        title,
-        positions,
-        edges,
-        delays,
-        GraphLayout::Positions,
-    )
+    network_graph_with_layout(dir, name, title, positions, edges, delays, GraphLayout::Positions)
 }
 
 /// The sensor network: sensors as labelled orange discs, each undirected edge drawn once, and
@@ -410,15 +343,5 @@ pub fn network_graph_with_layout(
     delays: &[Vec<usize>],
     layout: GraphLayout,
 ) -> Result<Vec<PathBuf>, PlotError> {
-    write_figure(
-        dir,
-        name,
-        &Network {
-            title,
-            positions,
-            edges,
-            delays,
-            layout,
-        },
-    )
+    write_figure(dir, name, &Network { title, positions, edges, delays, layout })
 }

@@ -75,13 +75,10 @@ pub(crate) fn segments(x: &[f64], y: &[f64], log_y: bool) -> Vec<Vec<(f64, f64)>
 
 /// Smallest and largest of the finite values, if any.
 pub(crate) fn extent(values: impl IntoIterator<Item = f64>) -> Option<(f64, f64)> {
-    values
-        .into_iter()
-        .filter(|v| v.is_finite())
-        .fold(None, |acc, v| match acc {
-            None => Some((v, v)),
-            Some((lo, hi)) => Some((lo.min(v), hi.max(v))),
-        })
+    values.into_iter().filter(|v| v.is_finite()).fold(None, |acc, v| match acc {
+        None => Some((v, v)),
+        Some((lo, hi)) => Some((lo.min(v), hi.max(v))),
+    })
 }
 
 /// A linear axis: padded range, tick positions, tick step.
@@ -94,11 +91,7 @@ pub(crate) struct LinAxis {
 /// Linear axis over `[lo, hi]`, widened by `pad` (fraction of the span) on each side, with about
 /// `target` ticks at multiples of 1, 2 or 5 times a power of ten.
 pub(crate) fn lin_axis(lo: f64, hi: f64, pad: f64, target: usize) -> LinAxis {
-    let (mut lo, mut hi) = if lo.is_finite() && hi.is_finite() && lo <= hi {
-        (lo, hi)
-    } else {
-        (0.0, 1.0)
-    };
+    let (mut lo, mut hi) = if lo.is_finite() && hi.is_finite() && lo <= hi { (lo, hi) } else { (0.0, 1.0) };
     if hi - lo <= f64::EPSILON * lo.abs().max(hi.abs()).max(1e-300) {
         let d = if lo == 0.0 { 1.0 } else { 0.1 * lo.abs() };
         lo -= d;
@@ -111,11 +104,7 @@ pub(crate) fn lin_axis(lo: f64, hi: f64, pad: f64, target: usize) -> LinAxis {
     let first = (lo / step).ceil() as i64;
     let last = (hi / step).floor() as i64;
     let ticks = (first..=last).map(|k| k as f64 * step).collect();
-    LinAxis {
-        range: lo..hi,
-        ticks,
-        step,
-    }
+    LinAxis { range: lo..hi, ticks, step }
 }
 
 fn nice_step(raw: f64) -> f64 {
@@ -155,11 +144,7 @@ pub(crate) struct LogAxis {
 /// Log axis covering the positive `[lo, hi]`: whole decades; labels every decade (every second or
 /// third one over many decades), plus 2 and 5 when the axis spans at most two decades.
 pub(crate) fn log_axis(lo: f64, hi: f64) -> LogAxis {
-    let (lo, hi) = if lo > 0.0 && hi >= lo && hi.is_finite() {
-        (lo, hi)
-    } else {
-        (0.1, 1.0)
-    };
+    let (lo, hi) = if lo > 0.0 && hi >= lo && hi.is_finite() { (lo, hi) } else { (0.1, 1.0) };
     let a = lo.log10().floor() as i32;
     let mut b = hi.log10().ceil() as i32;
     if b <= a {
@@ -192,11 +177,7 @@ pub(crate) fn log_axis(lo: f64, hi: f64) -> LogAxis {
         }
     }
     ticks.sort_by(f64::total_cmp);
-    LogAxis {
-        range: 10f64.powi(a)..10f64.powi(b),
-        ticks,
-        light,
-    }
+    LogAxis { range: 10f64.powi(a)..10f64.powi(b), ticks, light }
 }
 
 /// Label for a tick of a log axis: `10⁻³` for decades, a plain number or `2×10⁻⁵` otherwise.
@@ -265,17 +246,9 @@ pub(crate) enum Mark {
 
 /// Width of a legend panel that fits the longest label (at least `min`, at most a third of the
 /// area).
-pub(crate) fn legend_width<DB: DrawingBackend>(
-    area: &DrawingArea<DB, Shift>,
-    labels: &[&str],
-    min: u32,
-) -> u32 {
+pub(crate) fn legend_width<DB: DrawingBackend>(area: &DrawingArea<DB, Shift>, labels: &[&str], min: u32) -> u32 {
     let style = font(LEGEND_PX);
-    let text = labels
-        .iter()
-        .map(|l| area.estimate_text_size(l, &style).map(|s| s.0).unwrap_or(0))
-        .max()
-        .unwrap_or(0);
+    let text = labels.iter().map(|l| area.estimate_text_size(l, &style).map(|s| s.0).unwrap_or(0)).max().unwrap_or(0);
     (text + 110).clamp(min, area.dim_in_pixel().0 / 3)
 }
 
@@ -294,51 +267,29 @@ pub(crate) fn draw_legend<DB: DrawingBackend>(
     let h = row * entries.len() as i32 + 16;
     let x0 = 8;
     let x1 = w as i32 - 8;
-    area.draw(&Rectangle::new([(x0, top), (x1, top + h)], WHITE.filled()))
+    area.draw(&Rectangle::new([(x0, top), (x1, top + h)], WHITE.filled())).map_err(draw_err)?;
+    area.draw(&Rectangle::new([(x0, top), (x1, top + h)], RGBColor(120, 120, 120).stroke_width(1)))
         .map_err(draw_err)?;
-    area.draw(&Rectangle::new(
-        [(x0, top), (x1, top + h)],
-        RGBColor(120, 120, 120).stroke_width(1),
-    ))
-    .map_err(draw_err)?;
     let text_style = font(LEGEND_PX).pos(Pos::new(HPos::Left, VPos::Center));
     for (k, (label, mark)) in entries.iter().enumerate() {
         let cy = top + 8 + row * k as i32 + row / 2;
         let (sx0, sx1) = (x0 + 12, x0 + 52);
         let sample: Result<(), PlotError> = match *mark {
-            Mark::Line(c, wdt) => area
-                .draw(&PathElement::new(
-                    vec![(sx0, cy), (sx1, cy)],
-                    c.stroke_width(wdt),
-                ))
-                .map_err(draw_err),
+            Mark::Line(c, wdt) => {
+                area.draw(&PathElement::new(vec![(sx0, cy), (sx1, cy)], c.stroke_width(wdt))).map_err(draw_err)
+            }
             Mark::Dashed(c, wdt) => area
-                .draw(&DashedPathElement::new(
-                    vec![(sx0, cy), (sx1, cy)],
-                    8,
-                    5,
-                    c.stroke_width(wdt),
-                ))
+                .draw(&DashedPathElement::new(vec![(sx0, cy), (sx1, cy)], 8, 5, c.stroke_width(wdt)))
                 .map_err(draw_err),
-            Mark::Dot(c, r) => area
-                .draw(&Circle::new(((sx0 + sx1) / 2, cy), r, c.filled()))
-                .map_err(draw_err),
-            Mark::Ring(c, r) => area
-                .draw(&Circle::new(((sx0 + sx1) / 2, cy), r, c.stroke_width(3)))
-                .map_err(draw_err),
+            Mark::Dot(c, r) => area.draw(&Circle::new(((sx0 + sx1) / 2, cy), r, c.filled())).map_err(draw_err),
+            Mark::Ring(c, r) => area.draw(&Circle::new(((sx0 + sx1) / 2, cy), r, c.stroke_width(3))).map_err(draw_err),
             Mark::Note => Ok(()),
-            Mark::Patch(c) => area
-                .draw(&Rectangle::new([(sx0, cy - 9), (sx1, cy + 9)], c.filled()))
-                .map_err(draw_err),
+            Mark::Patch(c) => area.draw(&Rectangle::new([(sx0, cy - 9), (sx1, cy + 9)], c.filled())).map_err(draw_err),
         };
         sample?;
         let room = (x1 - sx1 - 24).max(10) as u32;
-        area.draw(&Text::new(
-            fit_text(area, label, &text_style, room),
-            (sx1 + 12, cy),
-            text_style.clone(),
-        ))
-        .map_err(draw_err)?;
+        area.draw(&Text::new(fit_text(area, label, &text_style, room), (sx1 + 12, cy), text_style.clone()))
+            .map_err(draw_err)?;
     }
     Ok(h)
 }
@@ -349,9 +300,7 @@ pub(crate) fn no_data<DB: DrawingBackend>(area: &DrawingArea<DB, Shift>) -> Resu
     area.draw(&Text::new(
         "no data",
         (w as i32 / 2, h as i32 / 2),
-        font(AXIS_DESC_PX)
-            .color(&RGBColor(150, 0, 0))
-            .pos(Pos::new(HPos::Center, VPos::Center)),
+        font(AXIS_DESC_PX).color(&RGBColor(150, 0, 0)).pos(Pos::new(HPos::Center, VPos::Center)),
     ))
     .map_err(draw_err)
 }
@@ -367,20 +316,14 @@ pub(crate) fn with_title<DB: DrawingBackend>(
     let main = lines.next().unwrap_or("");
     let sub: Vec<&str> = lines.collect();
     let mut y = 12;
-    root.draw(&Text::new(
-        main.to_string(),
-        (w as i32 / 2, y),
-        bold(TITLE_PX).pos(Pos::new(HPos::Center, VPos::Top)),
-    ))
-    .map_err(draw_err)?;
+    root.draw(&Text::new(main.to_string(), (w as i32 / 2, y), bold(TITLE_PX).pos(Pos::new(HPos::Center, VPos::Top))))
+        .map_err(draw_err)?;
     y += TITLE_PX as i32 + 8;
     for line in sub {
         root.draw(&Text::new(
             line.to_string(),
             (w as i32 / 2, y),
-            font(LEGEND_PX)
-                .color(&RGBColor(70, 70, 70))
-                .pos(Pos::new(HPos::Center, VPos::Top)),
+            font(LEGEND_PX).color(&RGBColor(70, 70, 70)).pos(Pos::new(HPos::Center, VPos::Top)),
         ))
         .map_err(draw_err)?;
         y += LEGEND_PX as i32 + 6;
@@ -430,11 +373,7 @@ pub(crate) struct Ticked<R> {
 
 impl<R: Ranged<ValueType = f64>> Ticked<R> {
     pub(crate) fn new(inner: impl Into<R>, bold: Vec<f64>, light: Vec<f64>) -> Self {
-        Ticked {
-            inner: inner.into(),
-            bold,
-            light,
-        }
+        Ticked { inner: inner.into(), bold, light }
     }
 }
 
@@ -475,11 +414,7 @@ pub(crate) fn fit_text<DB: DrawingBackend>(
     style: &TextStyle,
     width: u32,
 ) -> String {
-    let fits = |t: &str| {
-        area.estimate_text_size(t, style)
-            .map(|s| s.0 <= width)
-            .unwrap_or(true)
-    };
+    let fits = |t: &str| area.estimate_text_size(t, style).map(|s| s.0 <= width).unwrap_or(true);
     if fits(text) {
         return text.to_string();
     }

@@ -9,9 +9,7 @@ use super::*;
 
 /// A fresh, empty output folder for one test.
 fn out_dir(test: &str) -> PathBuf {
-    let d = std::env::temp_dir()
-        .join("delaytrack-plot-tests")
-        .join(test);
+    let d = std::env::temp_dir().join("delaytrack-plot-tests").join(test);
     let _ = std::fs::remove_dir_all(&d);
     std::fs::create_dir_all(&d).unwrap();
     d
@@ -23,24 +21,12 @@ fn check_png(path: &Path) {
     let mut reader = decoder.read_info().unwrap();
     let mut buf = vec![0; reader.output_buffer_size()];
     let info = reader.next_frame(&mut buf).unwrap();
-    assert_eq!(
-        (info.width, info.height),
-        (WIDTH, HEIGHT),
-        "{}",
-        path.display()
-    );
+    assert_eq!((info.width, info.height), (WIDTH, HEIGHT), "{}", path.display());
     let px = info.color_type.samples();
     let pixels = &buf[..info.buffer_size()];
     let total = pixels.len() / px;
-    let inked = pixels
-        .chunks(px)
-        .filter(|p| p[..3].iter().any(|&c| c < 250))
-        .count();
-    assert!(
-        inked > total / 100,
-        "{}: only {inked} of {total} pixels are not white",
-        path.display()
-    );
+    let inked = pixels.chunks(px).filter(|p| p[..3].iter().any(|&c| c < 250)).count();
+    assert!(inked > total / 100, "{}: only {inked} of {total} pixels are not white", path.display());
     // The background is white: the corners are.
     assert!(pixels[..3].iter().all(|&c| c == 255), "{}", path.display());
 }
@@ -90,9 +76,7 @@ impl Synthetic {
         let mut rng = Rng(seed);
         let n = 6;
         let (trials, steps, t) = (3, 200, 0.1);
-        let positions: Vec<[f64; 3]> = (0..n)
-            .map(|_| std::array::from_fn(|_| 10.0 * rng.uniform()))
-            .collect();
+        let positions: Vec<[f64; 3]> = (0..n).map(|_| std::array::from_fn(|_| 10.0 * rng.uniform())).collect();
         let edges: Vec<[usize; 2]> = (0..n)
             .map(|i| {
                 let j = (i + 1) % n;
@@ -127,15 +111,7 @@ impl Synthetic {
             truth.push(tr);
             estimates.push(est);
         }
-        Synthetic {
-            positions,
-            edges,
-            delays,
-            trials,
-            steps,
-            truth,
-            estimates,
-        }
+        Synthetic { positions, edges, delays, trials, steps, truth, estimates }
     }
 
     fn mse(&self) -> Vec<f64> {
@@ -166,11 +142,7 @@ impl Synthetic {
             "xhat_0": vec![0.0; 6], "gains": vec![vec![vec![0.0; 6]; 6]; n],
             "steps": self.steps, "trials": self.trials, "seed": 7,
         });
-        std::fs::write(
-            dir.join("scenario.json"),
-            serde_json::to_string_pretty(&json).unwrap(),
-        )
-        .unwrap();
+        std::fs::write(dir.join("scenario.json"), serde_json::to_string_pretty(&json).unwrap()).unwrap();
         let mut truth = std::fs::File::create(dir.join("truth.csv")).unwrap();
         let mut est = std::fs::File::create(dir.join("estimates.csv")).unwrap();
         writeln!(truth, "trial,step,px,py,pz,vx,vy,vz").unwrap();
@@ -205,17 +177,9 @@ fn line_chart_log_and_reference() {
     let x: Vec<f64> = (0..=syn.steps).map(|k| k as f64).collect();
     let mse = syn.mse();
     let series = vec![
-        Series::new(
-            "max delay 0 steps",
-            x.clone(),
-            mse.iter().map(|m| m * 0.5).collect(),
-        ),
+        Series::new("max delay 0 steps", x.clone(), mse.iter().map(|m| m * 0.5).collect()),
         Series::new("max delay 8 steps", x.clone(), mse.clone()),
-        Series::new(
-            "max delay 20 steps",
-            x.clone(),
-            mse.iter().map(|m| m * 2.0).collect(),
-        ),
+        Series::new("max delay 20 steps", x.clone(), mse.iter().map(|m| m * 2.0).collect()),
     ];
     let files = line_chart(
         &dir,
@@ -230,11 +194,7 @@ fn line_chart_log_and_reference() {
     .unwrap();
     check_files(&files, &dir, "mse_log");
 
-    let lin = vec![Series::new(
-        "sin",
-        x.clone(),
-        x.iter().map(|v| (v / 20.0).sin()).collect(),
-    )];
+    let lin = vec![Series::new("sin", x.clone(), x.iter().map(|v| (v / 20.0).sin()).collect())];
     let files = line_chart(&dir, "lin", "Linear", "t [s]", "y [m]", &lin, false, None).unwrap();
     check_files(&files, &dir, "lin");
 }
@@ -244,19 +204,9 @@ fn state_errors_six_panels() {
     let dir = out_dir("state_errors");
     let syn = Synthetic::new(2);
     let steps: Vec<f64> = (0..=syn.steps).map(|k| k as f64).collect();
-    let errors: Vec<[f64; 6]> = syn.truth[0]
-        .iter()
-        .zip(&syn.estimates[0][1])
-        .map(|(x, e)| std::array::from_fn(|s| x[s] - e[s]))
-        .collect();
-    let files = state_errors(
-        &dir,
-        "state_errors",
-        "Estimation error at sensor 1",
-        &steps,
-        &errors,
-    )
-    .unwrap();
+    let errors: Vec<[f64; 6]> =
+        syn.truth[0].iter().zip(&syn.estimates[0][1]).map(|(x, e)| std::array::from_fn(|s| x[s] - e[s])).collect();
+    let files = state_errors(&dir, "state_errors", "Estimation error at sensor 1", &steps, &errors).unwrap();
     check_files(&files, &dir, "state_errors");
 }
 
@@ -265,15 +215,7 @@ fn path_3d_with_sensors_and_links() {
     let dir = out_dir("path_3d");
     let syn = Synthetic::new(3);
     let path: Vec<[f64; 3]> = syn.truth[0].iter().map(|x| [x[0], x[1], x[2]]).collect();
-    let files = path_3d(
-        &dir,
-        "path_3d",
-        "Target path, sensors and links",
-        &syn.positions,
-        &syn.edges,
-        &path,
-    )
-    .unwrap();
+    let files = path_3d(&dir, "path_3d", "Target path, sensors and links", &syn.positions, &syn.edges, &path).unwrap();
     check_files(&files, &dir, "path_3d");
 }
 
@@ -281,15 +223,9 @@ fn path_3d_with_sensors_and_links() {
 fn network_graph_positions_and_circle() {
     let dir = out_dir("network");
     let syn = Synthetic::new(4);
-    let files = network_graph(
-        &dir,
-        "network",
-        "Sensor network and link delays",
-        &syn.positions,
-        &syn.edges,
-        &syn.delays,
-    )
-    .unwrap();
+    let files =
+        network_graph(&dir, "network", "Sensor network and link delays", &syn.positions, &syn.edges, &syn.delays)
+            .unwrap();
     check_files(&files, &dir, "network");
     // Each undirected edge is labelled once, "delay j->i / delay i->j".
     let svg = std::fs::read_to_string(dir.join("network.svg")).unwrap();
@@ -302,17 +238,7 @@ fn network_graph_positions_and_circle() {
         "network_circle",
         "Sensor network (circular layout)",
         &syn.positions,
-        &[
-            [0, 1],
-            [1, 0],
-            [1, 2],
-            [2, 3],
-            [3, 4],
-            [4, 5],
-            [5, 0],
-            [0, 3],
-            [2, 2],
-        ],
+        &[[0, 1], [1, 0], [1, 2], [2, 3], [3, 4], [4, 5], [5, 0], [0, 3], [2, 2]],
         &syn.delays,
         GraphLayout::Circular,
     )
@@ -326,15 +252,8 @@ fn stability_vs_delay_curves() {
     let delays: Vec<f64> = (0..=30).map(f64::from).collect();
     let rho: Vec<f64> = delays.iter().map(|d| 0.95 + 0.0015 * d).collect();
     let thm: Vec<f64> = delays.iter().map(|d| 0.9 + 0.006 * d).collect();
-    let files = stability_vs_delay(
-        &dir,
-        "stability",
-        "Spectral radius against a uniform delay",
-        &delays,
-        &rho,
-        &thm,
-    )
-    .unwrap();
+    let files =
+        stability_vs_delay(&dir, "stability", "Spectral radius against a uniform delay", &delays, &rho, &thm).unwrap();
     check_files(&files, &dir, "stability");
 }
 
@@ -344,13 +263,7 @@ fn output_dir_draws_every_figure() {
     Synthetic::new(5).write(&sim);
     let out = sim.join("figures");
     let files = plot_output_dir(&sim, &out, 1).unwrap();
-    for name in [
-        "mse",
-        "compare_mse",
-        "path_3d",
-        "state_errors_sensor1",
-        "network",
-    ] {
+    for name in ["mse", "compare_mse", "path_3d", "state_errors_sensor1", "network"] {
         check_files(&files, &out, name);
     }
     assert_eq!(files.len(), 10);
@@ -391,21 +304,12 @@ fn bad_inputs_are_errors_not_panics() {
     }
     // Wrong field count, missing column, bad JSON.
     std::fs::write(sim.join("mse.csv"), "step,mse\n0,1,2\n").unwrap();
-    assert!(matches!(
-        plot_output_dir(&sim, &sim, 0),
-        Err(PlotError::Parse { line: 2, .. })
-    ));
+    assert!(matches!(plot_output_dir(&sim, &sim, 0), Err(PlotError::Parse { line: 2, .. })));
     std::fs::write(sim.join("mse.csv"), "step,error\n0,1\n").unwrap();
-    assert!(matches!(
-        plot_output_dir(&sim, &sim, 0),
-        Err(PlotError::Parse { line: 1, .. })
-    ));
+    assert!(matches!(plot_output_dir(&sim, &sim, 0), Err(PlotError::Parse { line: 1, .. })));
     std::fs::remove_file(sim.join("mse.csv")).unwrap();
     std::fs::write(sim.join("scenario.json"), "{\n \"positions\": [[1, 2]]\n}").unwrap();
-    assert!(matches!(
-        plot_output_dir(&sim, &sim, 0),
-        Err(PlotError::Parse { line: 2, .. })
-    ));
+    assert!(matches!(plot_output_dir(&sim, &sim, 0), Err(PlotError::Parse { line: 2, .. })));
     // Asking for a sensor that is not there.
     let sim2 = out_dir("bad_sensor");
     Synthetic::new(6).write(&sim2);
@@ -417,31 +321,13 @@ fn bad_inputs_are_errors_not_panics() {
     let dir = out_dir("degenerate");
     let nan = vec![Series::new("nan", vec![f64::NAN, 1.0], vec![1.0, f64::NAN])];
     line_chart(&dir, "empty", "Empty", "x", "y", &nan, true, None).unwrap();
-    line_chart(
-        &dir,
-        "none",
-        "None",
-        "x",
-        "y",
-        &[],
-        false,
-        Some((1.0, "one")),
-    )
-    .unwrap();
+    line_chart(&dir, "none", "None", "x", "y", &[], false, Some((1.0, "one"))).unwrap();
     let flat = vec![Series::new("flat", vec![3.0; 4], vec![-2.0, 0.0, 0.0, 5.0])];
     line_chart(&dir, "flat", "Flat", "x", "y", &flat, true, None).unwrap();
     state_errors(&dir, "no_errors", "None", &[], &[]).unwrap();
     path_3d(&dir, "no_path", "None", &[], &[[0, 9]], &[]).unwrap();
     network_graph(&dir, "no_net", "None", &[], &[], &[]).unwrap();
-    network_graph(
-        &dir,
-        "bad_net",
-        "Bad",
-        &[[1.0; 3]; 3],
-        &[[0, 7], [1, 2]],
-        &[],
-    )
-    .unwrap();
+    network_graph(&dir, "bad_net", "Bad", &[[1.0; 3]; 3], &[[0, 7], [1, 2]], &[]).unwrap();
     stability_vs_delay(&dir, "no_stab", "None", &[0.0], &[f64::NAN], &[]).unwrap();
     assert!(line_chart(&dir, "a/b", "x", "x", "y", &[], false, None).is_err());
 }

@@ -1,0 +1,160 @@
+//! End-to-end checks of the in-process commands on the default (paper) scenario.
+
+use std::path::Path;
+use std::process::Command;
+
+fn delaytrack(args: &[&str], dir: &Path) -> (i32, String, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_delaytrack")).args(args).current_dir(dir).output().unwrap();
+    (
+        out.status.code().unwrap_or(-1),
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+fn json(p: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(p).unwrap()).unwrap()
+}
+
+/// `simulate` on the default scenario writes every documented file with the documented
+/// headers and keys; the MSE is bounded and the run is stable; `filter` on the recorded
+/// measurements reproduces the estimates byte for byte.
+#[test]
+fn simulate_writes_documented_files_and_replay_reproduces_them() {
+    let dir = tempfile::tempdir().unwrap();
+    let (code, stdout, err) = delaytrack(&["simulate", "--steps", "400", "--trials", "2", "--out", "sim"], dir.path());
+    assert_eq!(code, 0, "{err}");
+    assert!(stdout.contains("steady-state MSE"), "{stdout}");
+    let sim = dir.path().join("sim");
+    let sc = json(&sim.join("scenario.json"));
+    let mut keys: Vec<&str> = sc.as_object().unwrap().keys().map(|s| s.as_str()).collect();
+    keys.sort();
+    let mut want = vec![
+        "T",
+        "sigma_q",
+        "sigma_r",
+        "noise_model",
+        "positions",
+        "edges",
+        "weights",
+        "delays",
+        "taubar",
+        "xhat_0",
+        "gains",
+        "steps",
+        "trials",
+        "seed",
+    ];
+    want.sort();
+    assert_eq!(keys, want);
+    assert_eq!(sc["gains"].as_array().unwrap().len(), 6);
+    assert_eq!(sc["gains"][0].as_array().unwrap().len(), 6);
+    assert_eq!(sc["delays"][0].as_array().unwrap().len(), 6);
+    for (f, header, rows) in [
+        ("truth.csv", "trial,step,px,py,pz,vx,vy,vz", 2 * 401),
+        ("estimates.csv", "trial,step,sensor,px,py,pz,vx,vy,vz", 2 * 401 * 6),
+        ("measurements.csv", "trial,step,sensor,neighbor,value", 2 * 400 * 12),
+        ("mse.csv", "step,mse", 401),
+    ] {
+        let text = std::fs::read_to_string(sim.join(f)).unwrap();
+        let mut lines = text.lines();
+        assert_eq!(lines.next(), Some(header), "{f}");
+        assert_eq!(lines.count(), rows, "{f}");
+    }
+    let s = json(&sim.join("summary.json"));
+    let mse = s["steady_state_mse"].as_f64().unwrap();
+    assert!(mse.is_finite() && mse > 0.0 && mse < 1.0, "steady-state MSE {mse}");
+    assert_eq!(s["stable"], true);
+    assert!(s["rho_augmented"].as_f64().unwrap() < 1.0);
+    for k in ["final_mse", "elapsed_s"] {
+        assert!(s[k].as_f64().is_some(), "{k}");
+    }
+    // mse.csv is the mean over trials, sensors and states of estimates vs truth
+    let truth = std::fs::read_to_string(sim.join("truth.csv")).unwrap();
+    let est = std::fs::read_to_string(sim.join("estimates.csv")).unwrap();
+    let parse = |l: &str| l.split(',').map(|v| v.parse::<f64>().unwrap()).collect::<Vec<f64>>();
+    let truth: Vec<Vec<f64>> = truth.lines().skip(1).map(parse).collect();
+    let est: Vec<Vec<f64>> = est.lines().skip(1).map(parse).collect();
+    let k = 300usize;
+    let mut acc = 0.0;
+    for t in 0..2 {
+        let x = &truth[t * 401 + k][2..];
+        for i in 0..6 {
+            let e = &est[(t * 401 + k) * 6 + i][3..];
+            acc += x.iter().zip(e).map(|(a, b)| (a - b).powi(2)).sum::<f64>();
+        }
+    }
+    let mse_csv = std::fs::read_to_string(sim.join("mse.csv")).unwrap();
+    let row: Vec<f64> = parse(mse_csv.lines().nth(k + 1).unwrap());
+    assert!((row[1] - acc / (2.0 * 6.0 * 6.0)).abs() <= 1e-12 * row[1], "{} vs {}", row[1], acc / 72.0);
+
+    let (code, _, err) = delaytrack(
+        &["filter", "--steps", "400", "--trials", "2", "--measurements", "sim/measurements.csv", "--out", "replay"],
+        dir.path(),
+    );
+    assert_eq!(code, 0, "{err}");
+    let replayed = std::fs::read(dir.path().join("replay/estimates.csv")).unwrap();
+    assert!(replayed == std::fs::read(sim.join("estimates.csv")).unwrap(), "replay differs from simulate");
+}
+
+/// A corrupted measurements file is refused with exit code 2 and the line named.
+#[test]
+fn replay_refuses_bad_measurements() {
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::write(dir.path().join("m.csv"), "trial,step,sensor,neighbor,value\n0,1,0,1,0.5\n0,1,0,3,0.5\n").unwrap();
+    let (code, _, err) = delaytrack(&["filter", "--measurements", "m.csv", "--out", "r"], dir.path());
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("m.csv:3") && err.contains("not a neighbour"), "{err}");
+    std::fs::write(dir.path().join("m.csv"), "trial,step,sensor,neighbor,value\n0,1,0,1,0.5\n").unwrap();
+    let (code, _, err) = delaytrack(&["filter", "--measurements", "m.csv", "--out", "r"], dir.path());
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("missing measurement"), "{err}");
+}
+
+/// `analyze --json` has the documented keys; with the paper's LMI gains the default delays are
+/// stable and the all-links-at-taubar case is reported with the radius found (here above 1),
+/// with the disagreement with Theorem 1 said plainly.
+#[test]
+fn analyze_json_reports_both_verdicts() {
+    let dir = tempfile::tempdir().unwrap();
+    let (code, stdout, err) = delaytrack(&["analyze", "--json", "--quiet", "--scan-max", "30"], dir.path());
+    assert_eq!(code, 0, "{err}");
+    let r: serde_json::Value = serde_json::from_str(&stdout).unwrap();
+    for k in [
+        "observable",
+        "rho_delay_free",
+        "rho_augmented",
+        "rho_augmented_worst",
+        "theorem1",
+        "max_uniform_delay",
+        "verdict",
+    ] {
+        assert!(r.get(k).is_some(), "missing key {k}");
+    }
+    assert_eq!(r["theorem1"].as_array().unwrap().len(), 21);
+    assert!(r["theorem1"][20]["tau"] == 20 && r["theorem1"][20]["lhs"].as_f64().is_some());
+    let rho = r["rho_augmented"].as_f64().unwrap();
+    let worst = r["rho_augmented_worst"].as_f64().unwrap();
+    assert!(rho < 1.0, "actual delays: {rho}");
+    let verdict = r["verdict"].as_str().unwrap();
+    assert!(verdict.starts_with("STABLE"), "{verdict}");
+    assert!(verdict.contains(&format!("{worst:.6}")), "{verdict}");
+    if worst >= 1.0 {
+        assert!(verdict.contains("NOT stable with every link at taubar"), "{verdict}");
+        assert!(r["theorem1_holds"] == true && verdict.contains("DISAGREEMENT"), "{verdict}");
+    }
+}
+
+/// `--version` and every subcommand's `--help` work.
+#[test]
+fn help_and_version() {
+    let dir = tempfile::tempdir().unwrap();
+    let (code, out, _) = delaytrack(&["--version"], dir.path());
+    assert_eq!(code, 0);
+    assert!(out.starts_with("delaytrack "));
+    for sub in ["simulate", "analyze", "design", "filter", "plot", "paper"] {
+        let (code, out, err) = delaytrack(&[sub, "--help"], dir.path());
+        assert_eq!(code, 0, "{sub}: {err}");
+        assert!(out.contains("Usage"), "{sub}");
+    }
+}
