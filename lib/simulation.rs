@@ -162,6 +162,31 @@ mod tests {
         sc
     }
 
+    /// The empirical decay rate of the noise-free error over a window where the slowest mode
+    /// dominates and the error is still far above the rounding floor.
+    fn decay_rate(mse: &[f64]) -> f64 {
+        let e: Vec<f64> = mse.iter().map(|m| m.sqrt()).collect();
+        let a = e.iter().position(|&v| v < 1e-3 * e[1]).unwrap();
+        let b = e.iter().position(|&v| v < 1e-9 * e[1]).unwrap();
+        assert!(b > a + 20, "window {a}..{b}");
+        (e[b] / e[a]).powf(1.0 / (b - a) as f64)
+    }
+
+    /// The paper's LMI gains (the shipped file) on the default heterogeneous delays: the
+    /// noise-free error decays to zero at the augmented spectral radius.
+    #[test]
+    fn noise_free_error_decays_with_paper_gains() {
+        let mut sc = noise_free("uniform:20:3");
+        sc.steps = 6000;
+        let g = sc.read_gains_file().unwrap();
+        let cl = ClosedLoop::new(sc.W.clone(), sc.F(), sc.Dbar.clone(), g.K.clone()).unwrap();
+        let rho = cl.rho_augmented(&sc.delays).unwrap();
+        let r = run_trial(&sc, &g.K, 0, DelayCompensation::Exact).unwrap();
+        assert!(r.mse[6000] < 1e-20 * r.mse[1], "{} -> {}", r.mse[1], r.mse[6000]);
+        let rate = decay_rate(&r.mse);
+        assert!((rate - rho).abs() < 2e-3, "rate {rate} vs rho {rho}");
+    }
+
     /// With zero noise and a stabilising gain the error decays to zero, and the decay rate seen
     /// equals the augmented spectral radius.
     #[test]

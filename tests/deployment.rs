@@ -34,8 +34,10 @@ struct Reference {
 }
 
 /// One reference per delay setting, shared by every test of this file (tuning takes a while).
+type Cache = Mutex<HashMap<String, Arc<OnceLock<Arc<Reference>>>>>;
+
 fn reference(delays: Option<&str>) -> Arc<Reference> {
-    static CACHE: OnceLock<Mutex<HashMap<String, Arc<OnceLock<Arc<Reference>>>>>> = OnceLock::new();
+    static CACHE: OnceLock<Cache> = OnceLock::new();
     let key = delays.unwrap_or("default").to_string();
     let cell = CACHE.get_or_init(Default::default).lock().unwrap().entry(key).or_default().clone();
     cell.get_or_init(|| {

@@ -50,6 +50,8 @@ pub enum IpcError {
     Protocol { role: String, msg: String },
     #[error("{role}: {lost} samples lost and {out_of_order} out of order ({detail})")]
     Lost { role: String, lost: u64, out_of_order: u64, detail: String },
+    #[error("{0}")]
+    Input(String),
     #[error("scenario does not fit the deployment's fixed payloads: {0}")]
     Limits(String),
     #[error("{path}: {msg}")]
@@ -72,7 +74,7 @@ impl IpcError {
     /// 2 for bad input, 3 for a termination request, 1 otherwise.
     pub fn exit_code(&self) -> i32 {
         match self {
-            IpcError::Scenario(_) | IpcError::Gain(_) | IpcError::Limits(_) => 2,
+            IpcError::Scenario(_) | IpcError::Gain(_) | IpcError::Limits(_) | IpcError::Input(_) => 2,
             IpcError::Command(c) => c.exit_code(),
             IpcError::Terminated { .. } => 3,
             _ => 1,
