@@ -89,6 +89,17 @@ enum Cmd {
         #[arg(long, default_value = "gains.json")]
         out: PathBuf,
     },
+    /// Measure throughput and cost figures (median of repetitions, one run, so ratios are comparable).
+    Bench {
+        #[command(flatten)]
+        sc: ScenarioArgs,
+        /// Repetitions per figure.
+        #[arg(long, default_value_t = 5)]
+        reps: usize,
+        /// Print JSON.
+        #[arg(long)]
+        json: bool,
+    },
     /// Reproduce the paper's simulation section (taubar = 0, 8, 20): figures and report.md.
     Paper {
         #[command(flatten)]
@@ -211,6 +222,24 @@ fn run(cli: Cli) -> Result<(), CommandError> {
             for (k, v) in &g.info {
                 if k != "delays" {
                     println!("  {k:<16} {v}");
+                }
+            }
+        }
+        Cmd::Bench { sc, reps, json } => {
+            let s = commands::load(sc.scenario.as_deref(), &sc.overrides())?;
+            let figs = delaytrack::bench::bench_in_process(&s, reps, ui)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&figs).map_err(|e| CommandError::Failed(e.to_string()))?);
+            } else {
+                println!(
+                    "scenario {} ({} sensors, {} steps, max delay {}), median of {reps}",
+                    s.name,
+                    s.n(),
+                    s.steps,
+                    s.delays.max_delay()
+                );
+                for f in figs {
+                    println!("  {:<62} {:>14.3} {}", f.name, f.value, f.unit);
                 }
             }
         }

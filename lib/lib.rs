@@ -21,6 +21,7 @@
 extern crate openblas_src;
 
 pub mod analysis;
+pub mod bench;
 pub mod commands;
 pub mod filter;
 pub mod gain;

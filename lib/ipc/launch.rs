@@ -120,10 +120,10 @@ pub fn launch(o: &LaunchOptions) -> Result<LaunchReport, IpcError> {
     let sc = Scenario::load(o.scenario.as_deref(), &o.overrides)?;
     check_limits(&sc)?;
     if o.mode == Mode::Realtime && !(o.period_ms.is_finite() && o.period_ms > 0.0) {
-        return Err(IpcError::Protocol {
-            role: "launch".into(),
-            msg: format!("--period-ms must be > 0, got {}", o.period_ms),
-        });
+        return Err(IpcError::Input(format!("--period-ms must be a number > 0, got {}", o.period_ms)));
+    }
+    if !(o.timeout_s.is_finite() && o.timeout_s > 0.0) {
+        return Err(IpcError::Input(format!("--timeout-s must be a number > 0, got {}", o.timeout_s)));
     }
     std::fs::create_dir_all(o.out.join("logs")).map_err(|e| io_err(&o.out, e))?;
     let out = o.out.canonicalize().map_err(|e| io_err(&o.out, e))?;

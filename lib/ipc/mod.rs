@@ -202,16 +202,10 @@ impl RoleContext {
         let (gains, K) = GainsFile::parse(&text, &a.gains.display().to_string(), sc.n())?;
         let cfg = load_launch_config(role, &a.iox_config)?;
         if !(a.timeout_s.is_finite() && a.timeout_s > 0.0) {
-            return Err(IpcError::Protocol {
-                role: role.into(),
-                msg: format!("--timeout-s must be > 0, got {}", a.timeout_s),
-            });
+            return Err(IpcError::Input(format!("{role}: --timeout-s must be a number > 0, got {}", a.timeout_s)));
         }
         if a.mode == Mode::Realtime && !(a.period_ms.is_finite() && a.period_ms > 0.0) {
-            return Err(IpcError::Protocol {
-                role: role.into(),
-                msg: format!("--period-ms must be > 0, got {}", a.period_ms),
-            });
+            return Err(IpcError::Input(format!("{role}: --period-ms must be a number > 0, got {}", a.period_ms)));
         }
         Ok(RoleContext {
             role: role.to_string(),

@@ -22,7 +22,7 @@ pub fn run_sensor_node(args: &RoleArgs, id: usize) -> Result<(), IpcError> {
     let cx = RoleContext::load(&role, args)?;
     let n = cx.sc.n();
     if id >= n {
-        return Err(cx.protocol(format!("--id {id}, but the scenario has {n} sensors (0..{n})")));
+        return Err(IpcError::Input(format!("{role}: --id {id}, but the scenario has {n} sensors (ids 0..{n})")));
     }
     let mut f: SensorFilter = make_filters(&cx.sc, &cx.K, DelayCompensation::Exact).swap_remove(id);
     let nbrs: Vec<usize> = cx.sc.graph.neighbors(id).to_vec();
