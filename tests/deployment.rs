@@ -45,8 +45,14 @@ fn reference(delays: Option<&str>) -> Arc<Reference> {
         let out = dir.path().join("sim");
         let mut c = delaytrack();
         c.args(["-q", "simulate", "--trials", "1", "--steps", STEPS, "--out"]).arg(&out);
-        if let Some(d) = delays {
-            c.args(["--delays", d]);
+        match delays {
+            Some("TUNED") => {
+                c.args(["--gain", "tuned"]);
+            }
+            Some(d) => {
+                c.args(["--delays", d]);
+            }
+            None => {}
         }
         let o = c.output().unwrap();
         assert!(o.status.success(), "simulate failed: {}", String::from_utf8_lossy(&o.stderr));
@@ -330,5 +336,18 @@ fn killed_sensor_node_fails_the_launch_cleanly() {
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(err.contains(&format!("sensor-node 2 (pid {victim})")) && err.contains("SIGKILL"), "{err}");
     assert!(!l.out.join("summary.json").exists());
+    l.assert_clean();
+}
+
+/// Tuned gains: the launcher designs them once and hands them to every child through its gains
+/// file; the estimates still equal `simulate --gain tuned` (the slowest test: two designs).
+#[test]
+fn tuned_gains_resolved_once_by_the_launcher_match_simulate() {
+    let mut l = Launch::start(&["--steps", STEPS, "--gain", "tuned"]);
+    let r = reference(Some("TUNED"));
+    let o = l.finish(Duration::from_secs(240));
+    assert_ok(&o);
+    assert_eq!(json(&l.out.join("gains.json"))["method"], "tuned");
+    assert_matches(&l, &r);
     l.assert_clean();
 }

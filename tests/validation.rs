@@ -202,3 +202,15 @@ fn bad_override_and_missing_file() {
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("/nonexistent/s.toml"));
 }
+
+/// Every scenario shipped in ipc_config/ validates.
+#[test]
+fn shipped_scenarios_are_valid() {
+    for entry in std::fs::read_dir(concat!(env!("CARGO_MANIFEST_DIR"), "/ipc_config")).unwrap() {
+        let p = entry.unwrap().path();
+        if p.extension().is_some_and(|e| e == "toml") && p.file_name().is_some_and(|n| n != "iceoryx2.toml") {
+            let sc = delaytrack::scenario::Scenario::load(Some(&p), &Default::default());
+            assert!(sc.is_ok(), "{}: {:?}", p.display(), sc.err());
+        }
+    }
+}
