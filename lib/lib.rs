@@ -16,6 +16,9 @@
 //! The mathematics knows nothing of processes or shared memory; the deployment in [`ipc`] runs
 //! the same [`filter::SensorFilter::step`] in separate processes.
 
+// index loops over sensors and states read like the paper's sums
+#![allow(clippy::needless_range_loop)]
+
 // links the system OpenBLAS/LAPACK that clarabel's SDP cones need
 #[cfg(feature = "lmi")]
 extern crate openblas_src;
