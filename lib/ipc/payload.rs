@@ -138,3 +138,30 @@ pub struct Report {
     pub max_ns: u64,
     pub hist: [u64; HIST_BUCKETS],
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::mem::{align_of, offset_of, size_of};
+
+    /// The layouts documented in README.md, section "Deployment".
+    #[test]
+    fn layouts_match_the_readme() {
+        assert_eq!((size_of::<Beacon>(), align_of::<Beacon>()), (8376, 8));
+        assert_eq!(offset_of!(Beacon, n_sensors), 40);
+        assert_eq!(offset_of!(Beacon, offsets), 48);
+        assert_eq!(offset_of!(Beacon, values), 184);
+        assert_eq!(size_of::<Estimate>(), 80);
+        assert_eq!(offset_of!(Estimate, xhat), 32);
+        assert_eq!(size_of::<LinkSample>(), 104);
+        assert_eq!(offset_of!(LinkSample, tau), 48);
+        assert_eq!(offset_of!(LinkSample, xhat), 56);
+        assert_eq!(size_of::<Report>(), 9280);
+        assert_eq!(offset_of!(Report, hist), 64);
+        for off in
+            [offset_of!(Beacon, seq), offset_of!(Estimate, seq), offset_of!(LinkSample, seq), offset_of!(Report, seq)]
+        {
+            assert_eq!(off, 16);
+        }
+    }
+}
