@@ -26,6 +26,7 @@ pub mod measurement;
 pub mod model;
 pub mod network;
 pub mod output;
+pub mod prediction;
 pub mod plot;
 pub mod scenario;
 pub mod simulation;

@@ -1,0 +1,457 @@
+//! Exact predicted steady-state MSE of the delay-aware consensus filter (eq. 12-13) for a given
+//! gain and delay assignment, from the error recursion of the augmented error system.
+//!
+//! With `e_i(k) = x_k - xhat_i(k)` and exact compensation `F^(tau_ij+1)` (eq. 12), since
+//! `sum_j w_ij = 1` and `x_k - F^(tau+1) x_{k-1-tau} = sum_{s=0}^{tau} F^s G q_{k-1-s}` (eq. 1),
+//!
+//! ```text
+//! e_i(k) = (I - K_i H_i^T H_i) [ w_ii F e_i(k-1) + sum_j w_ij F^(tau_ij+1) e_j(k-1-tau_ij)
+//!                                + sum_{s=0}^{taumax} M_i(s) q_{k-1-s} ]  -  K_i H_i^T nu_i(k)
+//! M_i(s) = w_ii G [s = 0] + sum_{j : tau_ij >= s} w_ij F^s G
+//! ```
+//!
+//! so the process noise enters over `tau+1` steps on a delayed link. The augmented state
+//! `z(k) = (e_j(k-s), s = 0..=hist_j; q_{k-1-s}, s = 0..taumax-1)` obeys
+//! `z(k) = A z(k-1) + B w(k)` with the white input `w(k) = (q_{k-1}, nu(k))`, and the steady-state
+//! covariance is `Sigma = sum_t A^t B Cov(w) B^T (A^t)^T`, the limit of the fixed-point iteration
+//! `Sigma <- A Sigma A^T + B Cov(w) B^T`. We evaluate it in square-root form: the impulse response
+//! `Psi(t) = [A^t B Cov(w)^(1/2)]` restricted to the current-error rows, propagated by the sparse
+//! block recursion above (each step costs `O(nnz(A) * dim w)`, not a dense `O(n^3)` product), and
+//! `MSE = sum_t ||Psi(t)||_F^2 / (6N)`: the average of the diagonal of the current-error block of
+//! `Sigma` over the sensors and the 6 states, what the simulator's `mse_per_step` measures.
+//! [`MsePredictor::augmented_system`] builds the dense `(A, B)` for cross-checks.
+//!
+//! The prediction holds for the `tdoa` noise model (`nu_i ~ N(0, sigma_r^2 I)`, independent of the
+//! state). For the `range` model the measurement noise depends on the target's position; it is
+//! refused with [`PredictionError::StateDependentNoise`]. The naive compensation (`F` instead of
+//! `F^(tau+1)`) leaves the velocity-driven term `(F^(tau+1) - F) x_{k-1-tau}` in the error, which is
+//! not a stationary zero-mean input: no steady-state prediction exists for it.
+#![allow(non_snake_case)]
+
+use nalgebra::{DMatrix, Matrix6, Matrix6x3, Matrix6xX, SymmetricEigen};
+use thiserror::Error;
+
+use crate::measurement::NoiseModel;
+use crate::model::MotionModel;
+use crate::network::Delays;
+use crate::scenario::Scenario;
+
+#[derive(Debug, Error, PartialEq)]
+pub enum PredictionError {
+    #[error("the predicted MSE needs the `tdoa` noise model (state-independent noise); the scenario's noise.model = \"range\" makes the noise depend on the target's position")]
+    StateDependentNoise,
+    #[error("the error covariance diverges (impulse response growing after {steps} steps): the closed loop is not stable for these delays")]
+    Diverged { steps: usize },
+    #[error("the error covariance did not converge within {steps} steps (closed loop at or extremely near the stability limit)")]
+    NotConverged { steps: usize },
+    #[error("expected {expected} gains, got {got}")]
+    Shape { expected: usize, got: usize },
+}
+
+/// A steady-state prediction.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Prediction {
+    /// Steady-state MSE averaged over sensors and the 6 states.
+    pub mse: f64,
+    /// Number of impulse-response steps summed.
+    pub horizon: usize,
+}
+
+/// One incoming link (self first, with `tau = 0`).
+#[derive(Debug, Clone)]
+struct InLink {
+    j: usize,
+    w: f64,
+    tau: usize,
+}
+
+/// The gain-independent part of the error system of a scenario.
+#[derive(Debug, Clone)]
+pub struct MsePredictor {
+    n: usize,
+    /// Input columns: 3 process-noise components, then every sensor's measurement noise.
+    m: usize,
+    links: Vec<Vec<InLink>>,
+    /// `F^p`, `p = 0..=taumax+1`.
+    pows: Vec<Matrix6<f64>>,
+    /// `M_i(s)`, `s = 0..=max_j tau_ij`.
+    Mq: Vec<Vec<Matrix6x3<f64>>>,
+    D: Vec<Matrix6<f64>>,
+    H: Vec<DMatrix<f64>>,
+    nu_off: Vec<usize>,
+    sigma_q: f64,
+    sigma_r: f64,
+    tau_max: usize,
+    /// Relative tolerance of the truncated sum.
+    pub tol: f64,
+    /// Give up after this many steps.
+    pub max_steps: usize,
+}
+
+/// Per-gain coefficient matrices of the recursion.
+struct Compiled {
+    /// `w_ij (I - K_i D_i) F^(tau_ij+1)` per incoming link.
+    A: Vec<Vec<Matrix6<f64>>>,
+    /// `sigma_q (I - K_i D_i) M_i(s)`.
+    Bq: Vec<Vec<Matrix6x3<f64>>>,
+    /// `-sigma_r K_i H_i^T`.
+    Bnu: Vec<Matrix6xX<f64>>,
+}
+
+impl MsePredictor {
+    /// The predictor of a scenario (its weights, delays, `H_i`, noise levels).
+    pub fn from_scenario(sc: &Scenario) -> Result<Self, PredictionError> {
+        Self::with_delays(sc, &sc.delays)
+    }
+
+    /// The predictor of a scenario with other delays.
+    pub fn with_delays(sc: &Scenario, delays: &Delays) -> Result<Self, PredictionError> {
+        if sc.noise_model != NoiseModel::Tdoa {
+            return Err(PredictionError::StateDependentNoise);
+        }
+        let model = sc.model();
+        let n = sc.n();
+        let tau_max = delays.max_delay();
+        let mut pows = vec![Matrix6::identity(); tau_max + 2];
+        for p in 1..pows.len() {
+            pows[p] = model.F() * pows[p - 1];
+        }
+        let G = model.G();
+        let mut links = Vec::with_capacity(n);
+        let mut Mq = Vec::with_capacity(n);
+        let mut nu_off = Vec::with_capacity(n);
+        let mut m = 3;
+        for i in 0..n {
+            let mut l = vec![InLink { j: i, w: sc.W[(i, i)], tau: 0 }];
+            for &j in sc.graph.neighbors(i) {
+                l.push(InLink { j, w: sc.W[(i, j)], tau: delays.tau(i, j) });
+            }
+            let smax = l.iter().map(|x| x.tau).max().unwrap_or(0);
+            let M: Vec<Matrix6x3<f64>> = (0..=smax)
+                .map(|s| {
+                    let mut acc = Matrix6x3::zeros();
+                    for (idx, x) in l.iter().enumerate() {
+                        let own = idx == 0;
+                        if (own && s == 0) || (!own && x.tau >= s) {
+                            acc += pows[s] * G * x.w;
+                        }
+                    }
+                    acc
+                })
+                .collect();
+            links.push(l);
+            Mq.push(M);
+            nu_off.push(m);
+            m += sc.H[i].nrows();
+        }
+        Ok(MsePredictor {
+            n,
+            m,
+            links,
+            pows,
+            Mq,
+            D: sc.Dbar.clone(),
+            H: sc.H.clone(),
+            nu_off,
+            sigma_q: sc.sigma_q,
+            sigma_r: sc.sigma_r,
+            tau_max,
+            tol: 1e-11,
+            max_steps: 400_000,
+        })
+    }
+
+    /// Number of sensors.
+    pub fn n(&self) -> usize {
+        self.n
+    }
+
+    fn compile(&self, K: &[Matrix6<f64>]) -> Result<Compiled, PredictionError> {
+        if K.len() != self.n {
+            return Err(PredictionError::Shape { expected: self.n, got: K.len() });
+        }
+        let mut A = Vec::with_capacity(self.n);
+        let mut Bq = Vec::with_capacity(self.n);
+        let mut Bnu = Vec::with_capacity(self.n);
+        for i in 0..self.n {
+            let IKD = Matrix6::identity() - K[i] * self.D[i];
+            A.push(self.links[i].iter().map(|l| IKD * self.pows[l.tau + 1] * l.w).collect());
+            Bq.push(self.Mq[i].iter().map(|M| IKD * M * self.sigma_q).collect());
+            let H = &self.H[i];
+            Bnu.push(Matrix6xX::from_fn(H.nrows(), |r, c| {
+                -self.sigma_r * (0..6).map(|a| K[i][(r, a)] * H[(c, a)]).sum::<f64>()
+            }));
+        }
+        Ok(Compiled { A, Bq, Bnu })
+    }
+
+    /// `Psi_i(t)` from the history (`hist(s, j)` = `Psi_j(t - s)` for `s >= 1`).
+    fn step_into<'a>(
+        &self,
+        c: &Compiled,
+        t: usize,
+        i: usize,
+        out: &mut Matrix6xX<f64>,
+        hist: impl Fn(usize, usize) -> Option<&'a Matrix6xX<f64>>,
+    ) {
+        out.fill(0.0);
+        for (l, A) in self.links[i].iter().zip(&c.A[i]) {
+            if let Some(prev) = hist(l.tau + 1, l.j) {
+                out.gemm(1.0, A, prev, 1.0);
+            }
+        }
+        if t < c.Bq[i].len() {
+            let mut v = out.fixed_columns_mut::<3>(0);
+            v += c.Bq[i][t];
+        }
+        if t == 0 {
+            let off = self.nu_off[i];
+            let mut v = out.columns_mut(off, c.Bnu[i].ncols());
+            v += &c.Bnu[i];
+        }
+    }
+
+    /// The steady-state prediction for the gains `K` (sum truncated when the estimated tail is
+    /// below `tol` of the total).
+    pub fn predict(&self, K: &[Matrix6<f64>]) -> Result<Prediction, PredictionError> {
+        let c = self.compile(K)?;
+        let (mse, horizon) = self.forward(&c, None)?;
+        Ok(Prediction { mse, horizon })
+    }
+
+    /// The MSE summed over exactly `horizon` impulse-response steps (a smooth function of `K`).
+    pub fn mse_with_horizon(&self, K: &[Matrix6<f64>], horizon: usize) -> Result<f64, PredictionError> {
+        let c = self.compile(K)?;
+        Ok(self.forward(&c, Some(horizon))?.0)
+    }
+
+    fn forward(&self, c: &Compiled, fixed: Option<usize>) -> Result<(f64, usize), PredictionError> {
+        let n = self.n;
+        let L = self.tau_max + 2;
+        let mut ring: Vec<Vec<Matrix6xX<f64>>> =
+            (0..L).map(|_| (0..n).map(|_| Matrix6xX::zeros(self.m)).collect()).collect();
+        let block = (self.tau_max + 1).max(20);
+        let (mut total, mut cur, mut prev_block) = (0.0f64, 0.0f64, f64::NAN);
+        let mut growing = 0usize;
+        let norm = 1.0 / (6.0 * n as f64);
+        let limit = fixed.unwrap_or(self.max_steps);
+        for t in 0..limit {
+            let slot = t % L;
+            let mut now = std::mem::take(&mut ring[slot]);
+            let mut term = 0.0;
+            for (i, out) in now.iter_mut().enumerate() {
+                self.step_into(c, t, i, out, |s, j| (s <= t).then(|| &ring[(t - s) % L][j]));
+                term += out.norm_squared();
+            }
+            ring[slot] = now;
+            total += term * norm;
+            cur += term * norm;
+            if !total.is_finite() || total > 1e300 {
+                return Err(PredictionError::Diverged { steps: t + 1 });
+            }
+            if fixed.is_none() && (t + 1) % block == 0 {
+                if prev_block.is_finite() && prev_block > 0.0 {
+                    let r = cur / prev_block;
+                    if r < 1.0 && cur * r / (1.0 - r) <= self.tol * total {
+                        return Ok((total, t + 1));
+                    }
+                    growing = if r > 1.0 { growing + 1 } else { 0 };
+                    if growing >= 25 && t > 50 * block {
+                        return Err(PredictionError::Diverged { steps: t + 1 });
+                    }
+                } else if cur == 0.0 && t + 1 >= 2 * block {
+                    return Ok((total, t + 1));
+                }
+                prev_block = cur;
+                cur = 0.0;
+            }
+        }
+        match fixed {
+            Some(h) => Ok((total, h)),
+            None => Err(PredictionError::NotConverged { steps: limit }),
+        }
+    }
+
+    /// The MSE over `horizon` steps and its gradient with respect to every `K_i` (reverse mode
+    /// through the recursion).
+    pub fn mse_and_gradient(
+        &self,
+        K: &[Matrix6<f64>],
+        horizon: usize,
+    ) -> Result<(f64, Vec<Matrix6<f64>>), PredictionError> {
+        let c = self.compile(K)?;
+        let n = self.n;
+        let T = horizon;
+        let mut psi: Vec<Vec<Matrix6xX<f64>>> = Vec::with_capacity(T);
+        let mut total = 0.0;
+        for t in 0..T {
+            let mut now: Vec<Matrix6xX<f64>> = (0..n).map(|_| Matrix6xX::zeros(self.m)).collect();
+            for (i, out) in now.iter_mut().enumerate() {
+                self.step_into(&c, t, i, out, |s, j| (s <= t).then(|| &psi[t - s][j]));
+                total += out.norm_squared();
+            }
+            if !total.is_finite() {
+                return Err(PredictionError::Diverged { steps: t + 1 });
+            }
+            psi.push(now);
+        }
+        let norm = 1.0 / (6.0 * n as f64);
+        // adjoints lam[t][i] = dJ/dPsi_i(t), accumulated from later steps
+        let mut lam: Vec<Vec<Matrix6xX<f64>>> =
+            (0..T).map(|_| (0..n).map(|_| Matrix6xX::zeros(self.m)).collect()).collect();
+        let mut gA: Vec<Vec<Matrix6<f64>>> = self.links.iter().map(|l| vec![Matrix6::zeros(); l.len()]).collect();
+        let mut gK = vec![Matrix6::<f64>::zeros(); n];
+        for t in (0..T).rev() {
+            for i in 0..n {
+                let mut Li = std::mem::replace(&mut lam[t][i], Matrix6xX::zeros(0));
+                Li += &psi[t][i] * (2.0 * norm);
+                for (li, (l, A)) in self.links[i].iter().zip(&c.A[i]).enumerate() {
+                    let s = l.tau + 1;
+                    if s <= t {
+                        gA[i][li] += &Li * psi[t - s][l.j].transpose();
+                        lam[t - s][l.j].gemm_tr(1.0, A, &Li, 1.0);
+                    }
+                }
+                if t < self.Mq[i].len() {
+                    let gB = Li.fixed_columns::<3>(0).into_owned();
+                    gK[i] -= (gB * self.Mq[i][t].transpose()) * self.D[i] * self.sigma_q;
+                }
+                if t == 0 {
+                    let gB = Li.columns(self.nu_off[i], self.H[i].nrows()).into_owned();
+                    let g = gB * &self.H[i];
+                    gK[i] -= Matrix6::from_fn(|r, cc| g[(r, cc)]) * self.sigma_r;
+                }
+                lam[t][i] = Li;
+            }
+        }
+        for i in 0..n {
+            for (l, g) in self.links[i].iter().zip(&gA[i]) {
+                gK[i] -= (g * self.pows[l.tau + 1].transpose()) * self.D[i] * l.w;
+            }
+        }
+        Ok((total * norm, gK))
+    }
+
+    /// The dense augmented noise system `z(k) = A z(k-1) + B w(k)` of the module docs, with
+    /// `w ~ N(0, I)` (the noise levels are folded into `B`), and the row offsets of the current
+    /// errors `e_i(k)` in `z`. For cross-checks on small cases.
+    pub fn augmented_system(
+        &self,
+        K: &[Matrix6<f64>],
+    ) -> Result<(DMatrix<f64>, DMatrix<f64>, Vec<usize>), PredictionError> {
+        let c = self.compile(K)?;
+        let n = self.n;
+        let hist: Vec<usize> = (0..n)
+            .map(|j| self.links.iter().flat_map(|l| l.iter().filter(|x| x.j == j).map(|x| x.tau)).max().unwrap_or(0))
+            .collect();
+        let mut off = vec![0usize; n + 1];
+        for j in 0..n {
+            off[j + 1] = off[j] + hist[j] + 1;
+        }
+        let ne = 6 * off[n];
+        let nq = 3 * self.tau_max;
+        let dim = ne + nq;
+        let mut A = DMatrix::zeros(dim, dim);
+        let mut B = DMatrix::zeros(dim, self.m);
+        for i in 0..n {
+            let r0 = 6 * off[i];
+            for (l, Al) in self.links[i].iter().zip(&c.A[i]) {
+                let col = 6 * (off[l.j] + l.tau);
+                let mut v = A.view_mut((r0, col), (6, 6));
+                v += Al;
+            }
+            for (s, Bq) in c.Bq[i].iter().enumerate() {
+                if s == 0 {
+                    B.view_mut((r0, 0), (6, 3)).copy_from(Bq);
+                } else {
+                    A.view_mut((r0, ne + 3 * (s - 1)), (6, 3)).copy_from(Bq);
+                }
+            }
+            B.view_mut((r0, self.nu_off[i]), (6, c.Bnu[i].ncols())).copy_from(&c.Bnu[i]);
+            for s in 1..=hist[i] {
+                A.view_mut((6 * (off[i] + s), 6 * (off[i] + s - 1)), (6, 6)).fill_with_identity();
+            }
+        }
+        if self.tau_max > 0 {
+            B.view_mut((ne, 0), (3, 3)).fill_with_identity();
+            for s in 1..self.tau_max {
+                A.view_mut((ne + 3 * s, ne + 3 * (s - 1)), (3, 3)).fill_with_identity();
+            }
+        }
+        Ok((A, B, (0..n).map(|i| 6 * off[i]).collect()))
+    }
+}
+
+/// `lambda_max` of the position block of `H_i^T H_i`: the scale of sensor `i`'s geometry (the
+/// normalisation of the tuned family and of the optimiser's parameters).
+pub fn geometry_scale(D: &Matrix6<f64>) -> f64 {
+    let M = D.fixed_view::<3, 3>(0, 0).into_owned();
+    SymmetricEigen::new(M).eigenvalues.max().max(f64::MIN_POSITIVE)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::gain::tuned;
+    use crate::scenario::Overrides;
+
+    fn paper(delays: &str) -> Scenario {
+        Scenario::load(None, &Overrides { delays: Some(delays.into()), ..Default::default() }).unwrap()
+    }
+
+    /// The impulse-response sum equals the fixed point of Sigma <- A Sigma A^T + B B^T on the
+    /// dense augmented system (q history carried in the state), for heterogeneous delays.
+    #[test]
+    fn impulse_sum_equals_dense_lyapunov_fixed_point() {
+        let sc = paper("uniform:3:5");
+        let K = tuned::family(&sc.Dbar, 0.3, 0.3);
+        let p = MsePredictor::from_scenario(&sc).unwrap();
+        let pred = p.predict(&K).unwrap();
+        let (A, B, rows) = p.augmented_system(&K).unwrap();
+        let Q = &B * B.transpose();
+        // doubling: S <- S + Ak S Ak^T, Ak <- Ak^2
+        let (mut S, mut Ak) = (Q.clone(), A.clone());
+        for _ in 0..40 {
+            S = &S + &Ak * &S * Ak.transpose();
+            Ak = &Ak * &Ak;
+        }
+        let dense: f64 =
+            rows.iter().map(|&r| (0..6).map(|a| S[(r + a, r + a)]).sum::<f64>()).sum::<f64>() / (6.0 * sc.n() as f64);
+        assert!((dense / pred.mse - 1.0).abs() < 1e-8, "dense {dense} vs impulse {}", pred.mse);
+    }
+
+    /// The reverse-mode gradient matches central finite differences.
+    #[test]
+    fn gradient_matches_finite_differences() {
+        let sc = paper("uniform:2:9");
+        let K = tuned::family(&sc.Dbar, 0.3, 0.2);
+        let p = MsePredictor::from_scenario(&sc).unwrap();
+        let h = p.predict(&K).unwrap().horizon;
+        let (j0, g) = p.mse_and_gradient(&K, h).unwrap();
+        assert!((j0 - p.mse_with_horizon(&K, h).unwrap()).abs() < 1e-12 * j0);
+        for (i, r, c) in [(0, 0, 0), (2, 4, 1), (5, 1, 2), (3, 5, 0)] {
+            let eps = 1e-6 / geometry_scale(&sc.Dbar[i]);
+            let mut Kp = K.clone();
+            Kp[i][(r, c)] += eps;
+            let mut Km = K.clone();
+            Km[i][(r, c)] -= eps;
+            let fd = (p.mse_with_horizon(&Kp, h).unwrap() - p.mse_with_horizon(&Km, h).unwrap()) / (2.0 * eps);
+            assert!(
+                (fd - g[i][(r, c)]).abs() <= 1e-5 * fd.abs().max(1e-3 * j0 / eps * 1e-6),
+                "K{i}[{r},{c}]: fd {fd} vs {}",
+                g[i][(r, c)]
+            );
+        }
+    }
+
+    /// An unstable gain is reported as diverging, and the range noise model is refused.
+    #[test]
+    fn unstable_gain_and_range_noise_are_refused() {
+        let sc = paper("constant:2");
+        let p = MsePredictor::from_scenario(&sc).unwrap();
+        assert!(matches!(p.predict(&tuned::family(&sc.Dbar, 2.5, 0.5)), Err(PredictionError::Diverged { .. })));
+        let mut sc = sc;
+        sc.noise_model = NoiseModel::Range;
+        assert_eq!(MsePredictor::from_scenario(&sc).unwrap_err(), PredictionError::StateDependentNoise);
+    }
+}
