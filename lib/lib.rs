@@ -17,6 +17,7 @@
 //! the same [`filter::SensorFilter::step`] in separate processes.
 
 pub mod analysis;
+pub mod baselines;
 pub mod commands;
 pub mod filter;
 pub mod gain;
