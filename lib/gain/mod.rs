@@ -7,6 +7,7 @@
 
 #[cfg(feature = "lmi")]
 pub mod lmi;
+pub mod optimal;
 pub mod tuned;
 
 use nalgebra::Matrix6;

@@ -1,0 +1,340 @@
+//! Delay-aware gain design: block-diagonal `K = blockdiag(K_i)` minimising the exact predicted
+//! steady-state MSE of the consensus filter ([`crate::prediction`]) for the scenario's delays
+//! (`optimal`), or the worst predicted MSE over a set of delay assignments (`robust-optimal`).
+//!
+//! - Parameters: the first 3 columns of each `K_i` (`H_i^T` has zero velocity rows, so the
+//!   last 3 never act), scaled by `lambda_max(H_i^T H_i)` so that they are O(1).
+//! - Start: the given gain (e.g. an LMI gain) if it is certified stable on every assignment,
+//!   else the member of the tuned family `K_i(a, b)` with the lowest predicted MSE on a log grid
+//!   that is certified stable.
+//! - Method: BFGS with the exact reverse-mode gradient of the truncated sum and Armijo
+//!   backtracking. An iterate is accepted only if it lowers the objective and the augmented
+//!   closed loop (eq. 16-17) is certified stable on every assignment: the spectral radius of the
+//!   minimal realisation for small orders, the argument-principle count of roots outside the unit
+//!   circle (zero means `rho < 1`) for large ones. Never Theorem 1.
+#![allow(non_snake_case)]
+
+use std::time::Instant;
+
+use nalgebra::{DMatrix, DVector, Matrix6};
+
+use crate::analysis::{AnalysisError, ClosedLoop};
+use crate::gain::tuned;
+use crate::network::Delays;
+use crate::prediction::{geometry_scale, MsePredictor, PredictionError};
+use crate::scenario::Scenario;
+
+use super::GainError;
+
+/// Dense eigen-solves up to this order; the argument-principle count above.
+pub const DENSE_ORDER_LIMIT: usize = 800;
+
+/// Options of the optimiser.
+#[derive(Debug, Clone, Copy)]
+pub struct OptimalOptions {
+    pub max_iterations: usize,
+    /// Stop when the relative decrease of an iteration is below this.
+    pub rel_tol: f64,
+}
+
+impl Default for OptimalOptions {
+    fn default() -> Self {
+        OptimalOptions { max_iterations: 60, rel_tol: 1e-6 }
+    }
+}
+
+/// The designed gains with the facts of the design.
+#[derive(Debug, Clone)]
+pub struct OptimalDesign {
+    pub K: Vec<Matrix6<f64>>,
+    /// Worst predicted MSE over the assignments, at the optimum and at the start.
+    pub predicted_mse: f64,
+    pub start_mse: f64,
+    /// Predicted MSE per assignment at the optimum.
+    pub predicted_per_set: Vec<f64>,
+    /// `given` or `tuned-family(a, b)`.
+    pub start: String,
+    pub start_ab: Option<(f64, f64)>,
+    /// Augmented spectral radius per assignment (None where only the count certified it).
+    pub rho: Vec<Option<f64>>,
+    pub iterations: usize,
+    pub evaluations: usize,
+    pub seconds: f64,
+}
+
+fn pred_err(e: PredictionError) -> GainError {
+    GainError::Design(e.to_string())
+}
+
+fn an_err(e: AnalysisError) -> GainError {
+    GainError::Design(e.to_string())
+}
+
+/// Order of the minimal augmented realisation.
+fn order(sc: &Scenario, d: &Delays) -> usize {
+    let n = sc.n();
+    6 * (0..n).map(|j| 1 + sc.graph.neighbors(j).iter().map(|&i| d.tau(i, j)).max().unwrap_or(0)).sum::<usize>()
+}
+
+/// Certifies the augmented closed loop of `K` stable for `d`; returns the radius when computed.
+pub fn certify(sc: &Scenario, K: &[Matrix6<f64>], d: &Delays) -> Result<(bool, Option<f64>), GainError> {
+    let cl = ClosedLoop::new(sc.W.clone(), sc.F(), sc.Dbar.clone(), K.to_vec()).map_err(an_err)?;
+    if order(sc, d) <= DENSE_ORDER_LIMIT {
+        let rho = cl.rho_augmented(d).map_err(an_err)?;
+        return Ok((rho < 1.0, Some(rho)));
+    }
+    match cl.count_roots_outside(&cl.delay_blocks(d), 1.0) {
+        Ok(c) => Ok((c == 0, None)),
+        Err(AnalysisError::WindingUnresolved(_)) => Ok((false, None)),
+        Err(e) => Err(an_err(e)),
+    }
+}
+
+/// The spectral radius of the augmented closed loop (dense, any order: slow above ~1500).
+pub fn rho_augmented(sc: &Scenario, K: &[Matrix6<f64>], d: &Delays) -> Result<f64, GainError> {
+    let cl = ClosedLoop::new(sc.W.clone(), sc.F(), sc.Dbar.clone(), K.to_vec()).map_err(an_err)?;
+    cl.rho_augmented(d).map_err(an_err)
+}
+
+struct Problem<'a> {
+    sc: &'a Scenario,
+    sets: &'a [Delays],
+    preds: Vec<MsePredictor>,
+    scale: Vec<f64>,
+    evaluations: usize,
+}
+
+impl Problem<'_> {
+    fn to_K(&self, th: &DVector<f64>) -> Vec<Matrix6<f64>> {
+        (0..self.sc.n())
+            .map(|i| {
+                let mut K = Matrix6::zeros();
+                for r in 0..6 {
+                    for c in 0..3 {
+                        K[(r, c)] = th[18 * i + 3 * r + c] / self.scale[i];
+                    }
+                }
+                K
+            })
+            .collect()
+    }
+
+    fn to_theta(&self, K: &[Matrix6<f64>]) -> DVector<f64> {
+        let n = self.sc.n();
+        DVector::from_fn(18 * n, |idx, _| {
+            let (i, r, c) = (idx / 18, (idx % 18) / 3, idx % 3);
+            K[i][(r, c)] * self.scale[i]
+        })
+    }
+
+    /// Worst predicted MSE, per-set values and per-set horizons; Err if any diverges.
+    fn eval(&mut self, K: &[Matrix6<f64>]) -> Result<(f64, Vec<f64>, Vec<usize>), PredictionError> {
+        self.evaluations += 1;
+        let mut v = Vec::with_capacity(self.preds.len());
+        let mut h = Vec::with_capacity(self.preds.len());
+        for p in &self.preds {
+            let r = p.predict(K)?;
+            v.push(r.mse);
+            h.push(r.horizon);
+        }
+        Ok((v.iter().copied().fold(f64::NEG_INFINITY, f64::max), v, h))
+    }
+
+    fn gradient(&self, K: &[Matrix6<f64>], vals: &[f64], horizons: &[usize]) -> Result<DVector<f64>, PredictionError> {
+        let worst = (0..vals.len()).max_by(|&a, &b| vals[a].total_cmp(&vals[b])).unwrap_or(0);
+        let (_, gK) = self.preds[worst].mse_and_gradient(K, horizons[worst])?;
+        let n = self.sc.n();
+        Ok(DVector::from_fn(18 * n, |idx, _| {
+            let (i, r, c) = (idx / 18, (idx % 18) / 3, idx % 3);
+            gK[i][(r, c)] / self.scale[i]
+        }))
+    }
+
+    fn certified(&self, K: &[Matrix6<f64>]) -> Result<bool, GainError> {
+        for d in self.sets {
+            if !certify(self.sc, K, d)?.0 {
+                return Ok(false);
+            }
+        }
+        Ok(true)
+    }
+}
+
+/// Designs the gains minimising the worst predicted MSE over `sets` (one set: `optimal`).
+/// `given` is tried first as the start (e.g. the LMI gain).
+pub fn design(
+    sc: &Scenario,
+    sets: &[Delays],
+    given: Option<&[Matrix6<f64>]>,
+    opts: OptimalOptions,
+    mut progress: impl FnMut(usize, f64),
+) -> Result<OptimalDesign, GainError> {
+    let t0 = Instant::now();
+    if sets.is_empty() {
+        return Err(GainError::Design("no delay assignment to design for".into()));
+    }
+    let preds =
+        sets.iter().map(|d| MsePredictor::with_delays(sc, d)).collect::<Result<Vec<_>, _>>().map_err(pred_err)?;
+    let scale = sc.Dbar.iter().map(geometry_scale).collect();
+    let mut pb = Problem { sc, sets, preds, scale, evaluations: 0 };
+    // start
+    let mut start = None;
+    if let Some(K) = given {
+        if pb.certified(K)? {
+            if let Ok(v) = pb.eval(K) {
+                start = Some((K.to_vec(), v, "given".to_string(), None));
+            }
+        }
+    }
+    if start.is_none() {
+        let mut grid = Vec::new();
+        for sa in 0..6 {
+            for sb in 0..6 {
+                let a = (0.02f64.ln() + sa as f64 * (1.5f64.ln() - 0.02f64.ln()) / 5.0).exp();
+                let b = (0.005f64.ln() + sb as f64 * (2.0f64.ln() - 0.005f64.ln()) / 5.0).exp();
+                let K = tuned::family(&sc.Dbar, a, b);
+                if let Ok(v) = pb.eval(&K) {
+                    grid.push((v.0, a, b, K, v));
+                }
+            }
+        }
+        grid.sort_by(|x, y| x.0.total_cmp(&y.0));
+        for (_, a, b, K, v) in grid {
+            if pb.certified(&K)? {
+                start = Some((K, v, format!("tuned-family(a = {a:.4}, b = {b:.4})"), Some((a, b))));
+                break;
+            }
+        }
+    }
+    let Some((K0, v0, start_name, start_ab)) = start else {
+        return Err(GainError::Design(
+            "no certified stable starting gain found in the tuned family for these delays".into(),
+        ));
+    };
+    let start_mse = v0.0;
+    let mut K = K0;
+    let (mut J, mut vals, mut hz) = v0;
+    let mut th = pb.to_theta(&K);
+    let mut g = pb.gradient(&K, &vals, &hz).map_err(pred_err)?;
+    let dim = th.len();
+    let mut Hinv = DMatrix::<f64>::identity(dim, dim);
+    let mut first = true;
+    let mut iterations = 0;
+    let mut small = 0;
+    while iterations < opts.max_iterations {
+        let mut d = -(&Hinv * &g);
+        if d.dot(&g) >= 0.0 {
+            Hinv = DMatrix::identity(dim, dim);
+            d = -g.clone();
+        }
+        let mut alpha = if first { 0.05 * th.norm().max(1e-3) / d.norm().max(1e-300) } else { 1.0 };
+        let slope = d.dot(&g);
+        let mut accepted = None;
+        for _ in 0..40 {
+            let thn = &th + &d * alpha;
+            let Kn = pb.to_K(&thn);
+            if let Ok(v) = pb.eval(&Kn) {
+                if v.0 <= J + 1e-4 * alpha * slope && pb.certified(&Kn)? {
+                    accepted = Some((thn, Kn, v));
+                    break;
+                }
+            }
+            alpha *= 0.5;
+        }
+        let Some((thn, Kn, v)) = accepted else { break };
+        iterations += 1;
+        first = false;
+        let gn = pb.gradient(&Kn, &v.1, &v.2).map_err(pred_err)?;
+        let s = &thn - &th;
+        let y = &gn - &g;
+        let sy = s.dot(&y);
+        if sy > 1e-300 {
+            let rho = 1.0 / sy;
+            let I = DMatrix::<f64>::identity(dim, dim);
+            let A = &I - &s * y.transpose() * rho;
+            Hinv = &A * &Hinv * A.transpose() + &s * s.transpose() * rho;
+        }
+        let rel = (J - v.0) / J;
+        (th, K, g) = (thn, Kn, gn);
+        (J, vals, hz) = v;
+        progress(iterations, J);
+        small = if rel < opts.rel_tol { small + 1 } else { 0 };
+        if small >= 3 {
+            break;
+        }
+    }
+    let _ = &hz;
+    let mut rho = Vec::with_capacity(sets.len());
+    for d in sets {
+        let (ok, r) = certify(sc, &K, d)?;
+        if !ok {
+            return Err(GainError::Design("the final gain failed its stability certificate".into()));
+        }
+        rho.push(r);
+    }
+    Ok(OptimalDesign {
+        K,
+        predicted_mse: J,
+        start_mse,
+        predicted_per_set: vals,
+        start: start_name,
+        start_ab,
+        rho,
+        iterations,
+        evaluations: pb.evaluations,
+        seconds: t0.elapsed().as_secs_f64(),
+    })
+}
+
+/// The delay sets of `robust-optimal`: the actual delays, every link at `taubar`, no delay.
+pub fn robust_sets(sc: &Scenario) -> Vec<Delays> {
+    let mut v = vec![sc.delays.clone(), sc.worst_case_delays()];
+    if let Ok(z) = Delays::constant(&sc.graph, 0, sc.delays.taubar()) {
+        v.push(z);
+    }
+    v.dedup();
+    v
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::scenario::Overrides;
+
+    fn paper(delays: &str) -> Scenario {
+        Scenario::load(None, &Overrides { delays: Some(delays.into()), ..Default::default() }).unwrap()
+    }
+
+    /// The optimiser never ends above its start, from the tuned-family start and from a given
+    /// stable gain.
+    #[test]
+    fn optimal_never_worse_than_its_start() {
+        let sc = paper("uniform:4:3");
+        let opts = OptimalOptions { max_iterations: 15, ..Default::default() };
+        let d = design(&sc, std::slice::from_ref(&sc.delays), None, opts, |_, _| {}).unwrap();
+        assert!(d.predicted_mse <= d.start_mse, "{} > {}", d.predicted_mse, d.start_mse);
+        assert!(d.rho[0].unwrap() < 1.0);
+        let given = tuned::family(&sc.Dbar, 0.5, 1.0);
+        let d2 = design(&sc, std::slice::from_ref(&sc.delays), Some(&given), opts, |_, _| {}).unwrap();
+        assert_eq!(d2.start, "given");
+        assert!(d2.predicted_mse <= d2.start_mse);
+    }
+
+    /// A robust gain is certified stable on every assignment of its set, and its worst predicted
+    /// MSE is the max of the per-set values.
+    #[test]
+    fn robust_gain_is_stable_on_every_assignment() {
+        let sc = paper("uniform:6:2");
+        let sets = robust_sets(&sc);
+        assert_eq!(sets.len(), 3);
+        let d =
+            design(&sc, &sets, None, OptimalOptions { max_iterations: 10, ..Default::default() }, |_, _| {}).unwrap();
+        for (s, r) in sets.iter().zip(&d.rho) {
+            assert!(r.unwrap() < 1.0);
+            assert!(rho_augmented(&sc, &d.K, s).unwrap() < 1.0);
+        }
+        let worst = d.predicted_per_set.iter().copied().fold(0.0, f64::max);
+        assert_eq!(worst, d.predicted_mse);
+        assert!(d.predicted_mse <= d.start_mse);
+    }
+}
