@@ -37,7 +37,7 @@ struct ScenarioArgs {
     /// Override every link's delay: constant:D, zero, uniform:TAUBAR[:SEED].
     #[arg(long, value_name = "SPEC")]
     delays: Option<String>,
-    /// Override the gain method: lmi, tuned, file.
+    /// Override the gain method: lmi, tuned, file, optimal, robust-optimal.
     #[arg(long, value_name = "METHOD")]
     gain: Option<String>,
 }
@@ -122,6 +122,14 @@ enum Cmd {
         /// iceoryx2 settings (default: the built-in copy of ipc_config/iceoryx2.toml).
         #[arg(long, value_name = "FILE")]
         iox_config: Option<PathBuf>,
+    },
+    /// Every method (centralized KF, consensus with the scenario's gains, naive delays, delay-aware optimal gains, local KF, nonlinear TDOA EKF and consensus) on the same trials; writes compare.json and compare_mse.csv.
+    Compare {
+        #[command(flatten)]
+        sc: ScenarioArgs,
+        /// Output folder.
+        #[arg(long, default_value = "out-compare")]
+        out: PathBuf,
     },
     /// Run the filter on recorded measurements (trial,step,sensor,neighbor,value) and write estimates.csv.
     Filter {
@@ -234,6 +242,34 @@ fn run(cli: Cli) -> Result<(), CommandError> {
             }
             println!("lost / reordered {} / {}", s["lost"], s["out_of_order"]);
             println!("steady-state MSE {:.6e}; files in {}", s["steady_state_mse"].as_f64().unwrap_or(f64::NAN), r.out.display());
+        }
+        Cmd::Compare { sc, out } => {
+            let s = commands::load(sc.scenario.as_deref(), &sc.overrides())?;
+            let r = commands::compare(&s, &out, ui)?;
+            println!("scenario {} ({} sensors, taubar {}, max delay {}, gains {}, {} trials x {} steps)", r.scenario, s.n(), r.taubar, r.max_delay, r.gains_method, r.trials, r.steps);
+            let opt = |v: Option<f64>, p: usize| v.map(|x| format!("{x:.p$e}")).unwrap_or_else(|| "-".into());
+            println!("{:<26} {:>12} {:>10} {:>9} {:>12} {:>10} {:>7}", "method", "ss MSE", "+/- 95%", "x KF", "predicted", "rho aug", "stable");
+            for m in &r.methods {
+                let st = match m.stable {
+                    Some(true) => "yes",
+                    Some(false) => "NO",
+                    None => "-",
+                };
+                println!(
+                    "{:<26} {:>12.4e} {:>10.2e} {:>9.3} {:>12} {:>10} {:>7}",
+                    m.method,
+                    m.steady_state_mse,
+                    m.steady_state_mse_ci95,
+                    m.ratio_to_centralized_kf,
+                    opt(m.predicted_mse, 4),
+                    m.rho_augmented.map(|x| format!("{x:.6}")).unwrap_or_else(|| "-".into()),
+                    st
+                );
+            }
+            if let Some(t) = r.optimal_design_seconds {
+                println!("optimal gain design time {t:.2} s");
+            }
+            println!("elapsed {:.2} s; files in {}", r.elapsed_s, out.display());
         }
         Cmd::Filter { sc, measurements, out } => {
             let s = commands::load(sc.scenario.as_deref(), &sc.overrides())?;

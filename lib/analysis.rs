@@ -129,6 +129,21 @@ impl ClosedLoop {
     /// non-zero eigenvalues as [`ClosedLoop::augmented`] (the blocks it drops are pure delays
     /// that nobody reads) and is several times cheaper to solve.
     pub fn augmented_minimal(&self, delays: &Delays) -> DMatrix<f64> {
+        self.augmented_minimal_with(delays, false)
+    }
+
+    /// The minimal augmented closed loop of the naive delay handling (`F` instead of
+    /// `F^(tau+1)` on every link): the homogeneous part of its error recursion.
+    pub fn augmented_minimal_naive(&self, delays: &Delays) -> DMatrix<f64> {
+        self.augmented_minimal_with(delays, true)
+    }
+
+    /// Spectral radius of [`ClosedLoop::augmented_minimal_naive`].
+    pub fn rho_augmented_naive(&self, delays: &Delays) -> Result<f64, AnalysisError> {
+        Ok(spectral_radius(&self.augmented_minimal_naive(delays))?)
+    }
+
+    fn augmented_minimal_with(&self, delays: &Delays, naive: bool) -> DMatrix<f64> {
         let n = self.n();
         let hist: Vec<usize> = (0..n).map(|j| (0..n).filter(|&i| i != j && self.W[(i, j)] != 0.0).map(|i| delays.tau(i, j)).max().unwrap_or(0)).collect();
         let mut off = vec![0usize; n + 1];
@@ -148,7 +163,7 @@ impl ClosedLoop {
                     continue;
                 }
                 let tau = if i == j { 0 } else { delays.tau(i, j) };
-                let B = (self.IKD[i] * pows[tau + 1]) * w;
+                let B = (self.IKD[i] * pows[if naive { 1 } else { tau + 1 }]) * w;
                 A.view_mut((6 * off[i], 6 * (off[j] + tau)), (6, 6)).copy_from(&B);
             }
             for s in 1..=hist[i] {

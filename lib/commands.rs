@@ -12,7 +12,7 @@ use thiserror::Error;
 
 use crate::analysis::{analyze, AnalysisError, AnalysisReport, ClosedLoop};
 use crate::filter::{DelayCompensation, FilterError};
-use crate::gain::{tuned, GainError, GainsFile};
+use crate::gain::{optimal, tuned, GainError, GainsFile};
 use crate::output::{self, OutputError, ResolvedScenarioJson, SeriesWriters};
 use crate::scenario::{GainMethod, Overrides, ResolvedGains, Scenario, ScenarioError};
 use crate::simulation::{self, run_trial, steady_state_start, tail_mean};
@@ -97,7 +97,45 @@ pub fn resolve_gains(sc: &Scenario, ui: Ui) -> Result<ResolvedGains, CommandErro
             Ok(ResolvedGains { record: GainsFile::new("tuned", info, &sc.positions, &t.K), K: t.K })
         }
         GainMethod::Lmi => lmi_gains(sc, ui),
+        GainMethod::Optimal => optimal_gains(sc, ui, std::slice::from_ref(&sc.delays), "optimal"),
+        GainMethod::RobustOptimal => optimal_gains(sc, ui, &optimal::robust_sets(sc), "robust-optimal"),
     }
+}
+
+/// The LMI gain as the optimiser's start, when one is at hand: designed (feature `lmi`), else
+/// the scenario's gains file if it reads.
+fn lmi_start(sc: &Scenario, ui: Ui) -> Option<Vec<nalgebra::Matrix6<f64>>> {
+    if cfg!(feature = "lmi") {
+        if let Ok(g) = lmi_gains(sc, ui) {
+            return Some(g.K);
+        }
+    }
+    sc.read_gains_file().ok().map(|g| g.K)
+}
+
+/// `optimal` / `robust-optimal`: minimises the (worst) predicted steady-state MSE over `sets`.
+fn optimal_gains(sc: &Scenario, ui: Ui, sets: &[crate::network::Delays], method: &str) -> Result<ResolvedGains, CommandError> {
+    let start = lmi_start(sc, ui);
+    let pb = ui.spinner("optimising gains (predicted MSE)");
+    let d = optimal::design(sc, sets, start.as_deref(), optimal::OptimalOptions::default(), |it, j| {
+        pb.set_message(format!("optimising gains: iteration {it}, predicted MSE {j:.4e}"))
+    })?;
+    pb.finish_and_clear();
+    let mut info = serde_json::Map::new();
+    info.insert("predicted_mse".into(), d.predicted_mse.into());
+    info.insert("predicted_mse_per_set".into(), serde_json::to_value(&d.predicted_per_set).unwrap_or_default());
+    info.insert("start".into(), d.start.clone().into());
+    info.insert("start_predicted_mse".into(), d.start_mse.into());
+    info.insert("rho_augmented".into(), serde_json::to_value(&d.rho).unwrap_or_default());
+    info.insert("certified_stable".into(), true.into());
+    info.insert("iterations".into(), d.iterations.into());
+    info.insert("evaluations".into(), d.evaluations.into());
+    info.insert("design_seconds".into(), d.seconds.into());
+    info.insert("delays".into(), serde_json::to_value(sc.delays.matrix()).unwrap_or_default());
+    if sets.len() > 1 {
+        info.insert("delay_sets".into(), serde_json::to_value(sets.iter().map(|s| s.matrix().to_vec()).collect::<Vec<_>>()).unwrap_or_default());
+    }
+    Ok(ResolvedGains { record: GainsFile::new(method, info, &sc.positions, &d.K), K: d.K })
 }
 
 #[cfg(feature = "lmi")]
@@ -254,4 +292,197 @@ pub fn replay(sc: &Scenario, measurements: &Path, out: &Path, ui: Ui) -> Result<
 /// Loads a scenario with overrides; a thin wrapper for the CLI.
 pub fn load(path: Option<&Path>, ov: &Overrides) -> Result<Scenario, CommandError> {
     Ok(Scenario::load(path, ov)?)
+}
+
+/// One method of `delaytrack compare`.
+#[derive(Debug, Clone, Serialize)]
+pub struct CompareMethod {
+    pub method: String,
+    /// Mean over the trials of the per-step MSE, averaged over the last half of the steps.
+    pub steady_state_mse: f64,
+    pub steady_state_mse_ci95: f64,
+    pub ratio_to_centralized_kf: f64,
+    /// Exact predicted steady-state MSE where a prediction exists (Riccati for the KF, the
+    /// augmented error recursion for the exact-compensation consensus filters).
+    pub predicted_mse: Option<f64>,
+    /// Augmented spectral radius for the scenario's delays (consensus filters with a fixed gain).
+    pub rho_augmented: Option<f64>,
+    /// Certified stable (augmented radius < 1, or detectability for the Kalman baselines);
+    /// `null` where no certificate applies (time-varying linearisation).
+    pub stable: Option<bool>,
+    pub note: String,
+}
+
+/// `compare.json`.
+#[derive(Debug, Clone, Serialize)]
+pub struct CompareReport {
+    pub scenario: String,
+    pub steps: u64,
+    pub trials: u64,
+    pub taubar: usize,
+    pub max_delay: usize,
+    pub gains_method: String,
+    /// Range-difference noise of the nonlinear TDOA baselines (`sigma_r / dbar`).
+    pub nonlinear_sigma_d: f64,
+    /// Design time of the delay-aware optimal gain [s].
+    pub optimal_design_seconds: Option<f64>,
+    pub methods: Vec<CompareMethod>,
+    pub elapsed_s: f64,
+}
+
+struct Acc {
+    name: String,
+    sum: Vec<f64>,
+    per_trial: Vec<f64>,
+}
+
+impl Acc {
+    fn new(name: &str, steps: u64) -> Self {
+        Acc { name: name.to_string(), sum: vec![0.0; steps as usize + 1], per_trial: Vec::new() }
+    }
+    fn add(&mut self, mse: &[f64], ss: usize) {
+        for (a, v) in self.sum.iter_mut().zip(mse) {
+            *a += v;
+        }
+        self.per_trial.push(tail_mean(mse, ss));
+    }
+}
+
+/// `delaytrack compare`: every method on the same trials (same truth and measurements; the
+/// nonlinear TDOA baselines measure the same truth with their own noise stream). Writes
+/// `compare.json` and `compare_mse.csv` (`step,METHOD1,...`) into `out`.
+pub fn compare(sc: &Scenario, out: &Path, ui: Ui) -> Result<CompareReport, CommandError> {
+    use crate::baselines::{centralized_kf::CentralizedKf, local, mse_single, nonlinear_tdoa};
+    use crate::prediction::MsePredictor;
+    let t0 = Instant::now();
+    std::fs::create_dir_all(out).map_err(|e| OutputError::Io { path: out.display().to_string(), source: e })?;
+    let gains = resolve_gains(sc, ui)?;
+    let is_optimal = matches!(sc.spec.gains.method, GainMethod::Optimal);
+    let (opt_K, opt_info) = if is_optimal {
+        (gains.K.clone(), gains.record.info.clone())
+    } else {
+        let g = optimal_gains(sc, ui, std::slice::from_ref(&sc.delays), "optimal")?;
+        (g.K, g.record.info)
+    };
+    let ab = match (gains.record.info.get("a").and_then(|v| v.as_f64()), gains.record.info.get("b").and_then(|v| v.as_f64())) {
+        (Some(a), Some(b)) => (a, b),
+        _ => optimal::design(sc, std::slice::from_ref(&sc.delays), None, optimal::OptimalOptions { max_iterations: 0, ..Default::default() }, |_, _| {})
+            .ok()
+            .and_then(|d| d.start_ab)
+            .unwrap_or((0.3, 0.3)),
+    };
+    let sigma_d = nonlinear_tdoa::comparable_sigma(sc);
+    let kf = CentralizedKf::new(sc);
+    let ss = steady_state_start(sc.steps);
+    let own = format!("consensus_{}", gains.record.method.replace('-', "_"));
+    let mut names = vec!["centralized_kf".to_string(), own.clone(), format!("{own}_naive")];
+    if !is_optimal {
+        names.push("consensus_optimal".into());
+    }
+    names.extend(["local_kf", "nonlinear_ekf", "nonlinear_consensus"].map(String::from));
+    let mut acc: Vec<Acc> = names.iter().map(|n| Acc::new(n, sc.steps)).collect();
+    let pb = ui.bar(sc.trials, "compare: trials");
+    for trial in 0..sc.trials {
+        let inputs = simulation::TrialInputs::generate(sc, trial);
+        let mut m = 0;
+        let xk = kf.run(&inputs.y).map_err(|e| CommandError::Failed(e.to_string()))?;
+        acc[m].add(&mse_single(&inputs.truth, &xk), ss);
+        m += 1;
+        let mut runs = vec![(&gains.K, DelayCompensation::Exact), (&gains.K, DelayCompensation::Naive)];
+        if !is_optimal {
+            runs.push((&opt_K, DelayCompensation::Exact));
+        }
+        for (K, comp) in runs {
+            let mut f = simulation::make_filters(sc, K, comp);
+            let xh = simulation::run_filters(&mut f, &inputs.y, sc.xhat_0)?;
+            acc[m].add(&simulation::mse_per_step(&inputs.truth, &xh), ss);
+            m += 1;
+        }
+        let xl = local::run_local(sc, &inputs.y).map_err(|e| CommandError::Failed(e.to_string()))?;
+        acc[m].add(&simulation::mse_per_step(&inputs.truth, &xl), ss);
+        m += 1;
+        let yn = nonlinear_tdoa::measure(sc, &inputs, trial, sigma_d);
+        let xe = nonlinear_tdoa::ekf(sc, &yn, sigma_d).map_err(|e| CommandError::Failed(e.to_string()))?;
+        acc[m].add(&mse_single(&inputs.truth, &xe), ss);
+        m += 1;
+        match nonlinear_tdoa::run_consensus(sc, &yn, ab.0, ab.1) {
+            Ok(xn) => acc[m].add(&simulation::mse_per_step(&inputs.truth, &xn), ss),
+            Err(_) => acc[m].add(&vec![f64::INFINITY; sc.steps as usize + 1], ss),
+        }
+        pb.inc(1);
+    }
+    pb.finish_and_clear();
+    for a in &mut acc {
+        for v in &mut a.sum {
+            *v /= sc.trials as f64;
+        }
+    }
+    // certificates and predictions
+    let pred = MsePredictor::from_scenario(sc).ok();
+    let predict = |K: &[nalgebra::Matrix6<f64>]| pred.as_ref().and_then(|p| p.predict(K).ok()).map(|p| p.mse);
+    let cert = |K: &[nalgebra::Matrix6<f64>]| optimal::certify(sc, K, &sc.delays);
+    let (own_stable, own_rho) = cert(&gains.K)?;
+    let naive_rho = if sc.delays.max_delay() <= 30 {
+        Some(ClosedLoop::new(sc.W.clone(), sc.F(), sc.Dbar.clone(), gains.K.clone())?.rho_augmented_naive(&sc.delays)?)
+    } else {
+        None
+    };
+    let (opt_stable, opt_rho) = cert(&opt_K)?;
+    let local_ok = sc.H.iter().all(|H| local::locally_detectable(&sc.F(), H));
+    let riccati = kf.riccati().and_then(|r| r.ok()).map(|r| r.mse);
+    let mut methods = Vec::new();
+    for a in &acc {
+        let n = a.name.as_str();
+        let (predicted_mse, rho_augmented, stable, note) = if n == "centralized_kf" {
+            (riccati, None, Some(true), "all measurements, no delay: the lower bound; predicted = trace(P_posterior)/6 of the DARE".to_string())
+        } else if n == own {
+            (predict(&gains.K), own_rho, Some(own_stable), format!("scenario gains ({}), exact compensation F^(tau+1)", gains.record.method))
+        } else if n == format!("{own}_naive") {
+            (None, naive_rho, naive_rho.map(|r| r < 1.0), "same gains, naive F instead of F^(tau+1); rho of its homogeneous recursion (the velocity-driven error term is not stationary: no prediction)".to_string())
+        } else if n == "consensus_optimal" {
+            (predict(&opt_K), opt_rho, Some(opt_stable), "delay-aware gains minimising the predicted MSE (gains.method = optimal)".to_string())
+        } else if n == "local_kf" {
+            (None, None, Some(local_ok), "each sensor alone with its own H_i (position rank 2): not detectable".to_string())
+        } else if n == "nonlinear_ekf" {
+            (None, None, None, format!("range-difference TDOA eq. (3)-(4), centralised EKF, sigma_d = {sigma_d:.4}"))
+        } else {
+            (None, None, None, format!("range-difference TDOA, consensus with per-step tuned-family gain (a = {:.4}, b = {:.4}) from H_i(xhat)", ab.0, ab.1))
+        };
+        methods.push(CompareMethod {
+            method: a.name.clone(),
+            steady_state_mse: tail_mean(&a.sum, ss),
+            steady_state_mse_ci95: ci95(&a.per_trial),
+            ratio_to_centralized_kf: f64::NAN,
+            predicted_mse,
+            rho_augmented,
+            stable,
+            note,
+        });
+    }
+    let base = methods[0].steady_state_mse;
+    for m in &mut methods {
+        m.ratio_to_centralized_kf = m.steady_state_mse / base;
+    }
+    // compare_mse.csv
+    let header = format!("step,{}", names.join(","));
+    let mut w = output::CsvWriter::create(&out.join("compare_mse.csv"), &header)?;
+    for k in 0..=sc.steps as usize {
+        let row: Vec<f64> = acc.iter().map(|a| a.sum[k]).collect();
+        w.row(&[k as u64], &row)?;
+    }
+    w.finish()?;
+    let report = CompareReport {
+        scenario: sc.name.clone(),
+        steps: sc.steps,
+        trials: sc.trials,
+        taubar: sc.delays.taubar(),
+        max_delay: sc.delays.max_delay(),
+        gains_method: gains.record.method.clone(),
+        nonlinear_sigma_d: sigma_d,
+        optimal_design_seconds: opt_info.get("design_seconds").and_then(|v| v.as_f64()),
+        methods,
+        elapsed_s: t0.elapsed().as_secs_f64(),
+    };
+    output::write_json(&out.join("compare.json"), &report)?;
+    Ok(report)
 }

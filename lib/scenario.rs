@@ -140,6 +140,25 @@ pub enum GainMethod {
     Lmi,
     Tuned,
     File,
+    /// Minimises the exact predicted steady-state MSE for the scenario's delays
+    /// ([`crate::gain::optimal`]).
+    Optimal,
+    /// Minimises the worst predicted MSE over the actual delays, every link at `taubar`, and no
+    /// delay; certified stable on each.
+    RobustOptimal,
+}
+
+impl GainMethod {
+    /// The name used in scenario files and on the command line.
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            GainMethod::Lmi => "lmi",
+            GainMethod::Tuned => "tuned",
+            GainMethod::File => "file",
+            GainMethod::Optimal => "optimal",
+            GainMethod::RobustOptimal => "robust-optimal",
+        }
+    }
 }
 
 /// `[gains]`.
@@ -300,7 +319,9 @@ impl Scenario {
                 "lmi" => GainMethod::Lmi,
                 "tuned" => GainMethod::Tuned,
                 "file" => GainMethod::File,
-                other => return Err(field("--gain", format!("unknown gain method `{other}` (lmi, tuned, file)"))),
+                "optimal" => GainMethod::Optimal,
+                "robust-optimal" => GainMethod::RobustOptimal,
+                other => return Err(field("--gain", format!("unknown gain method `{other}` (lmi, tuned, file, optimal, robust-optimal)"))),
             };
         }
         Scenario::resolve(spec, source)
