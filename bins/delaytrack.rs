@@ -175,7 +175,10 @@ fn run(cli: Cli) -> Result<(), CommandError> {
                 println!("{}", serde_json::to_string_pretty(&r).map_err(|e| CommandError::Failed(e.to_string()))?);
             } else {
                 println!("gains                      {}", g.record.method);
-                println!("observable (W(x)F, Dbar_H)  {} (detectable {}, PBH margin {:.3e}, unobservable eigenvalues {:?})", r.observable, r.detectable, r.observability.margin, r.observability.unobservable_eigenvalues);
+                println!(
+                    "observable (W(x)F, Dbar_H)  {} (detectable {}, PBH margin {:.3e}, unobservable eigenvalues {:?})",
+                    r.observable, r.detectable, r.observability.margin, r.observability.unobservable_eigenvalues
+                );
                 println!("rho(Fhat) delay-free       {:.6}", r.rho_delay_free);
                 println!("rho augmented (actual)     {:.6}  (max delay {})", r.rho_augmented, r.max_delay);
                 println!("rho augmented (all taubar) {:.6}  (taubar {})", r.rho_augmented_worst, r.taubar);
@@ -207,7 +210,8 @@ fn run(cli: Cli) -> Result<(), CommandError> {
         }
         Cmd::Plot { dir, out, sensor } => {
             let out = out.unwrap_or_else(|| dir.join("figures"));
-            let files = delaytrack::plot::plot_output_dir(&dir, &out, sensor).map_err(|e| CommandError::Input(e.to_string()))?;
+            let files = delaytrack::plot::plot_output_dir(&dir, &out, sensor)
+                .map_err(|e| CommandError::Input(e.to_string()))?;
             for f in files {
                 println!("wrote {}", f.display());
             }
@@ -233,22 +237,58 @@ fn run(cli: Cli) -> Result<(), CommandError> {
             })?;
             let s = &r.summary;
             let f = |v: &serde_json::Value| v.as_f64().map(|x| format!("{x:.1}")).unwrap_or_else(|| "-".into());
-            println!("launch           {} ({} mode, {} sensors, {} steps)", r.prefix, s["mode"].as_str().unwrap_or("?"), s["n_sensors"], s["steps"]);
-            println!("wall time        {:.3} s ({:.0} steps/s)", s["wall_s"].as_f64().unwrap_or(f64::NAN), s["steps_per_second"].as_f64().unwrap_or(f64::NAN));
+            println!(
+                "launch           {} ({} mode, {} sensors, {} steps)",
+                r.prefix,
+                s["mode"].as_str().unwrap_or("?"),
+                s["n_sensors"],
+                s["steps"]
+            );
+            println!(
+                "wall time        {:.3} s ({:.0} steps/s)",
+                s["wall_s"].as_f64().unwrap_or(f64::NAN),
+                s["steps_per_second"].as_f64().unwrap_or(f64::NAN)
+            );
             let all = &s["latency_us"]["all"];
-            println!("hop latency      p50 {} us, p99 {} us, max {} us", f(&all["p50_us"]), f(&all["p99_us"]), f(&all["max_us"]));
+            println!(
+                "hop latency      p50 {} us, p99 {} us, max {} us",
+                f(&all["p50_us"]),
+                f(&all["p99_us"]),
+                f(&all["max_us"])
+            );
             if let Some(l) = s.get("release_lateness_us").filter(|l| !l.is_null()) {
-                println!("release lateness p50 {} us, p99 {} us, max {} us", f(&l["p50_us"]), f(&l["p99_us"]), f(&l["max_us"]));
+                println!(
+                    "release lateness p50 {} us, p99 {} us, max {} us",
+                    f(&l["p50_us"]),
+                    f(&l["p99_us"]),
+                    f(&l["max_us"])
+                );
             }
             println!("lost / reordered {} / {}", s["lost"], s["out_of_order"]);
-            println!("steady-state MSE {:.6e}; files in {}", s["steady_state_mse"].as_f64().unwrap_or(f64::NAN), r.out.display());
+            println!(
+                "steady-state MSE {:.6e}; files in {}",
+                s["steady_state_mse"].as_f64().unwrap_or(f64::NAN),
+                r.out.display()
+            );
         }
         Cmd::Compare { sc, out } => {
             let s = commands::load(sc.scenario.as_deref(), &sc.overrides())?;
             let r = commands::compare(&s, &out, ui)?;
-            println!("scenario {} ({} sensors, taubar {}, max delay {}, gains {}, {} trials x {} steps)", r.scenario, s.n(), r.taubar, r.max_delay, r.gains_method, r.trials, r.steps);
+            println!(
+                "scenario {} ({} sensors, taubar {}, max delay {}, gains {}, {} trials x {} steps)",
+                r.scenario,
+                s.n(),
+                r.taubar,
+                r.max_delay,
+                r.gains_method,
+                r.trials,
+                r.steps
+            );
             let opt = |v: Option<f64>, p: usize| v.map(|x| format!("{x:.p$e}")).unwrap_or_else(|| "-".into());
-            println!("{:<26} {:>12} {:>10} {:>9} {:>12} {:>10} {:>7}", "method", "ss MSE", "+/- 95%", "x KF", "predicted", "rho aug", "stable");
+            println!(
+                "{:<26} {:>12} {:>10} {:>9} {:>12} {:>10} {:>7}",
+                "method", "ss MSE", "+/- 95%", "x KF", "predicted", "rho aug", "stable"
+            );
             for m in &r.methods {
                 let st = match m.stable {
                     Some(true) => "yes",

@@ -48,7 +48,12 @@ fn mat_pow(F: &Matrix6<f64>, p: usize) -> Matrix6<f64> {
 }
 
 impl ClosedLoop {
-    pub fn new(W: DMatrix<f64>, F: Matrix6<f64>, Dbar: Vec<Matrix6<f64>>, K: Vec<Matrix6<f64>>) -> Result<Self, AnalysisError> {
+    pub fn new(
+        W: DMatrix<f64>,
+        F: Matrix6<f64>,
+        Dbar: Vec<Matrix6<f64>>,
+        K: Vec<Matrix6<f64>>,
+    ) -> Result<Self, AnalysisError> {
         let n = W.nrows();
         if W.ncols() != n || Dbar.len() != n || K.len() != n {
             return Err(AnalysisError::Shape(format!(
@@ -145,7 +150,9 @@ impl ClosedLoop {
 
     fn augmented_minimal_with(&self, delays: &Delays, naive: bool) -> DMatrix<f64> {
         let n = self.n();
-        let hist: Vec<usize> = (0..n).map(|j| (0..n).filter(|&i| i != j && self.W[(i, j)] != 0.0).map(|i| delays.tau(i, j)).max().unwrap_or(0)).collect();
+        let hist: Vec<usize> = (0..n)
+            .map(|j| (0..n).filter(|&i| i != j && self.W[(i, j)] != 0.0).map(|i| delays.tau(i, j)).max().unwrap_or(0))
+            .collect();
         let mut off = vec![0usize; n + 1];
         for j in 0..n {
             off[j + 1] = off[j] + hist[j] + 1;

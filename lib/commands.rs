@@ -86,7 +86,9 @@ pub fn resolve_gains(sc: &Scenario, ui: Ui) -> Result<ResolvedGains, CommandErro
         GainMethod::File => Ok(sc.read_gains_file()?),
         GainMethod::Tuned => {
             let pb = ui.spinner("tuning gains (augmented rho)");
-            let t = tuned::design(&sc.W, &sc.F(), &sc.Dbar, &[&sc.delays], |n| pb.set_message(format!("tuning gains: {n} evaluations")))?;
+            let t = tuned::design(&sc.W, &sc.F(), &sc.Dbar, &[&sc.delays], |n| {
+                pb.set_message(format!("tuning gains: {n} evaluations"))
+            })?;
             pb.finish_and_clear();
             let mut info = serde_json::Map::new();
             info.insert("a".into(), t.a.into());
@@ -114,7 +116,12 @@ fn lmi_start(sc: &Scenario, ui: Ui) -> Option<Vec<nalgebra::Matrix6<f64>>> {
 }
 
 /// `optimal` / `robust-optimal`: minimises the (worst) predicted steady-state MSE over `sets`.
-fn optimal_gains(sc: &Scenario, ui: Ui, sets: &[crate::network::Delays], method: &str) -> Result<ResolvedGains, CommandError> {
+fn optimal_gains(
+    sc: &Scenario,
+    ui: Ui,
+    sets: &[crate::network::Delays],
+    method: &str,
+) -> Result<ResolvedGains, CommandError> {
     let start = lmi_start(sc, ui);
     let pb = ui.spinner("optimising gains (predicted MSE)");
     let d = optimal::design(sc, sets, start.as_deref(), optimal::OptimalOptions::default(), |it, j| {
@@ -133,7 +140,10 @@ fn optimal_gains(sc: &Scenario, ui: Ui, sets: &[crate::network::Delays], method:
     info.insert("design_seconds".into(), d.seconds.into());
     info.insert("delays".into(), serde_json::to_value(sc.delays.matrix()).unwrap_or_default());
     if sets.len() > 1 {
-        info.insert("delay_sets".into(), serde_json::to_value(sets.iter().map(|s| s.matrix().to_vec()).collect::<Vec<_>>()).unwrap_or_default());
+        info.insert(
+            "delay_sets".into(),
+            serde_json::to_value(sets.iter().map(|s| s.matrix().to_vec()).collect::<Vec<_>>()).unwrap_or_default(),
+        );
     }
     Ok(ResolvedGains { record: GainsFile::new(method, info, &sc.positions, &d.K), K: d.K })
 }
@@ -253,7 +263,11 @@ pub fn ci95(v: &[f64]) -> f64 {
 }
 
 /// `delaytrack analyze`.
-pub fn analyze_scenario(sc: &Scenario, scan_limit: usize, ui: Ui) -> Result<(AnalysisReport, ResolvedGains), CommandError> {
+pub fn analyze_scenario(
+    sc: &Scenario,
+    scan_limit: usize,
+    ui: Ui,
+) -> Result<(AnalysisReport, ResolvedGains), CommandError> {
     let gains = resolve_gains(sc, ui)?;
     let cl = ClosedLoop::new(sc.W.clone(), sc.F(), sc.Dbar.clone(), gains.K.clone())?;
     let pb = ui.bar(scan_limit as u64 + 4, "analysis");
@@ -364,12 +378,21 @@ pub fn compare(sc: &Scenario, out: &Path, ui: Ui) -> Result<CompareReport, Comma
         let g = optimal_gains(sc, ui, std::slice::from_ref(&sc.delays), "optimal")?;
         (g.K, g.record.info)
     };
-    let ab = match (gains.record.info.get("a").and_then(|v| v.as_f64()), gains.record.info.get("b").and_then(|v| v.as_f64())) {
+    let ab = match (
+        gains.record.info.get("a").and_then(|v| v.as_f64()),
+        gains.record.info.get("b").and_then(|v| v.as_f64()),
+    ) {
         (Some(a), Some(b)) => (a, b),
-        _ => optimal::design(sc, std::slice::from_ref(&sc.delays), None, optimal::OptimalOptions { max_iterations: 0, ..Default::default() }, |_, _| {})
-            .ok()
-            .and_then(|d| d.start_ab)
-            .unwrap_or((0.3, 0.3)),
+        _ => optimal::design(
+            sc,
+            std::slice::from_ref(&sc.delays),
+            None,
+            optimal::OptimalOptions { max_iterations: 0, ..Default::default() },
+            |_, _| {},
+        )
+        .ok()
+        .and_then(|d| d.start_ab)
+        .unwrap_or((0.3, 0.3)),
     };
     let sigma_d = nonlinear_tdoa::comparable_sigma(sc);
     let kf = CentralizedKf::new(sc);
@@ -434,15 +457,35 @@ pub fn compare(sc: &Scenario, out: &Path, ui: Ui) -> Result<CompareReport, Comma
     for a in &acc {
         let n = a.name.as_str();
         let (predicted_mse, rho_augmented, stable, note) = if n == "centralized_kf" {
-            (riccati, None, Some(true), "all measurements, no delay: the lower bound; predicted = trace(P_posterior)/6 of the DARE".to_string())
+            (
+                riccati,
+                None,
+                Some(true),
+                "all measurements, no delay: the lower bound; predicted = trace(P_posterior)/6 of the DARE".to_string(),
+            )
         } else if n == own {
-            (predict(&gains.K), own_rho, Some(own_stable), format!("scenario gains ({}), exact compensation F^(tau+1)", gains.record.method))
+            (
+                predict(&gains.K),
+                own_rho,
+                Some(own_stable),
+                format!("scenario gains ({}), exact compensation F^(tau+1)", gains.record.method),
+            )
         } else if n == format!("{own}_naive") {
             (None, naive_rho, naive_rho.map(|r| r < 1.0), "same gains, naive F instead of F^(tau+1); rho of its homogeneous recursion (the velocity-driven error term is not stationary: no prediction)".to_string())
         } else if n == "consensus_optimal" {
-            (predict(&opt_K), opt_rho, Some(opt_stable), "delay-aware gains minimising the predicted MSE (gains.method = optimal)".to_string())
+            (
+                predict(&opt_K),
+                opt_rho,
+                Some(opt_stable),
+                "delay-aware gains minimising the predicted MSE (gains.method = optimal)".to_string(),
+            )
         } else if n == "local_kf" {
-            (None, None, Some(local_ok), "each sensor alone with its own H_i (position rank 2): not detectable".to_string())
+            (
+                None,
+                None,
+                Some(local_ok),
+                "each sensor alone with its own H_i (position rank 2): not detectable".to_string(),
+            )
         } else if n == "nonlinear_ekf" {
             (None, None, None, format!("range-difference TDOA eq. (3)-(4), centralised EKF, sigma_d = {sigma_d:.4}"))
         } else {

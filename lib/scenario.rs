@@ -269,7 +269,8 @@ pub fn derive_seed(seed: u64, purpose: u64, index: u64) -> u64 {
 impl ScenarioSpec {
     /// Parses a scenario TOML. Unknown fields and wrong types are errors naming the field.
     pub fn parse(text: &str, path: &str) -> Result<Self, ScenarioError> {
-        toml::from_str(text).map_err(|e| ScenarioError::Parse { path: path.to_string(), msg: e.to_string().trim_end().to_string() })
+        toml::from_str(text)
+            .map_err(|e| ScenarioError::Parse { path: path.to_string(), msg: e.to_string().trim_end().to_string() })
     }
 }
 
@@ -278,7 +279,8 @@ pub fn load_spec(path: Option<&Path>) -> Result<(ScenarioSpec, Source), Scenario
     match path {
         None => Ok((ScenarioSpec::parse(PAPER_TOML, "built-in paper.toml")?, Source::BuiltIn)),
         Some(p) => {
-            let text = std::fs::read_to_string(p).map_err(|e| ScenarioError::Read { path: p.display().to_string(), msg: e.to_string() })?;
+            let text = std::fs::read_to_string(p)
+                .map_err(|e| ScenarioError::Read { path: p.display().to_string(), msg: e.to_string() })?;
             Ok((ScenarioSpec::parse(&text, &p.display().to_string())?, Source::File(p.to_path_buf())))
         }
     }
@@ -287,12 +289,15 @@ pub fn load_spec(path: Option<&Path>) -> Result<(ScenarioSpec, Source), Scenario
 /// Parses a `--delays` override: `constant:D`, `zero`, or `uniform:TAUBAR[:SEED]`.
 pub fn parse_delay_override(s: &str) -> Result<DelaySpec, ScenarioError> {
     let parts: Vec<&str> = s.split(':').collect();
-    let num = |p: &str| p.parse::<i64>().map_err(|_| field("--delays", format!("`{p}` is not a whole number in `{s}`")));
+    let num =
+        |p: &str| p.parse::<i64>().map_err(|_| field("--delays", format!("`{p}` is not a whole number in `{s}`")));
     match parts.as_slice() {
         ["zero"] => Ok(DelaySpec::Constant { value: 0, taubar: None }),
         ["constant", d] => Ok(DelaySpec::Constant { value: num(d)?, taubar: None }),
         ["uniform", t] => Ok(DelaySpec::UniformRandom { taubar: num(t)?.max(0) as usize, seed: 0 }),
-        ["uniform", t, seed] => Ok(DelaySpec::UniformRandom { taubar: num(t)?.max(0) as usize, seed: num(seed)? as u64 }),
+        ["uniform", t, seed] => {
+            Ok(DelaySpec::UniformRandom { taubar: num(t)?.max(0) as usize, seed: num(seed)? as u64 })
+        }
         _ => Err(field("--delays", format!("`{s}` is not one of constant:D, zero, uniform:TAUBAR[:SEED]"))),
     }
 }
@@ -321,7 +326,12 @@ impl Scenario {
                 "file" => GainMethod::File,
                 "optimal" => GainMethod::Optimal,
                 "robust-optimal" => GainMethod::RobustOptimal,
-                other => return Err(field("--gain", format!("unknown gain method `{other}` (lmi, tuned, file, optimal, robust-optimal)"))),
+                other => {
+                    return Err(field(
+                        "--gain",
+                        format!("unknown gain method `{other}` (lmi, tuned, file, optimal, robust-optimal)"),
+                    ))
+                }
             };
         }
         Scenario::resolve(spec, source)
@@ -431,22 +441,32 @@ impl Scenario {
 
     /// The same delays with every link at `taubar` (the worst case of DESIGN section 4).
     pub fn worst_case_delays(&self) -> Delays {
-        Delays::constant(&self.graph, self.delays.taubar(), self.delays.taubar()).expect("taubar is within its own bound")
+        Delays::constant(&self.graph, self.delays.taubar(), self.delays.taubar())
+            .expect("taubar is within its own bound")
     }
 
     /// Reads the gains file named by `gains.path` (relative to the scenario's folder; the
     /// built-in scenario carries its own).
     pub fn read_gains_file(&self) -> Result<ResolvedGains, ScenarioError> {
-        let name = self.spec.gains.path.clone().ok_or_else(|| field("gains.path", "required when gains.method = \"file\""))?;
+        let name =
+            self.spec.gains.path.clone().ok_or_else(|| field("gains.path", "required when gains.method = \"file\""))?;
         let (text, shown) = match &self.source {
-            Source::BuiltIn if name == "paper-gains.json" => (PAPER_GAINS_JSON.to_string(), "built-in paper-gains.json".to_string()),
+            Source::BuiltIn if name == "paper-gains.json" => {
+                (PAPER_GAINS_JSON.to_string(), "built-in paper-gains.json".to_string())
+            }
             Source::BuiltIn => {
                 let p = PathBuf::from(&name);
-                (std::fs::read_to_string(&p).map_err(|e| field("gains.path", format!("{}: {e}", p.display())))?, p.display().to_string())
+                (
+                    std::fs::read_to_string(&p).map_err(|e| field("gains.path", format!("{}: {e}", p.display())))?,
+                    p.display().to_string(),
+                )
             }
             Source::File(f) => {
                 let p = f.parent().unwrap_or(Path::new(".")).join(&name);
-                (std::fs::read_to_string(&p).map_err(|e| field("gains.path", format!("{}: {e}", p.display())))?, p.display().to_string())
+                (
+                    std::fs::read_to_string(&p).map_err(|e| field("gains.path", format!("{}: {e}", p.display())))?,
+                    p.display().to_string(),
+                )
             }
         };
         let (record, K) = GainsFile::parse(&text, &shown, self.n())?;
@@ -482,7 +502,10 @@ fn resolve_sensors(s: &SensorsSpec) -> Result<Vec<[f64; 3]>, ScenarioError> {
     for i in 0..positions.len() {
         for j in i + 1..positions.len() {
             if crate::network::distance(&positions[i], &positions[j]) <= 1e-9 * scale {
-                return Err(field("sensors", format!("sensors {i} and {j} are at the same position {:?}", positions[i])));
+                return Err(field(
+                    "sensors",
+                    format!("sensors {i} and {j} are at the same position {:?}", positions[i]),
+                ));
             }
         }
     }
@@ -513,7 +536,10 @@ fn resolve_delays(d: &DelaySpec, g: &Graph, positions: &[[f64; 3]]) -> Result<De
                 (None, Some(ls)) => {
                     for l in ls {
                         if l.from >= n || l.to >= n {
-                            return Err(field("delays.links", format!("link {} -> {} names a missing sensor", l.from, l.to)));
+                            return Err(field(
+                                "delays.links",
+                                format!("link {} -> {} names a missing sensor", l.from, l.to),
+                            ));
                         }
                         m[l.to][l.from] = l.tau;
                     }
@@ -562,7 +588,12 @@ fn resolve_target(t: &TargetSpec) -> Result<Vector6<f64>, ScenarioError> {
             Ok(Vector6::from_row_slice(state))
         }
         TargetSpec::RandomBox { low, high, velocity_low, velocity_high, seed } => {
-            for (f, v) in [("target.low", low), ("target.high", high), ("target.velocity_low", velocity_low), ("target.velocity_high", velocity_high)] {
+            for (f, v) in [
+                ("target.low", low),
+                ("target.high", high),
+                ("target.velocity_low", velocity_low),
+                ("target.velocity_high", velocity_high),
+            ] {
                 check_finite(f, v)?;
             }
             if (0..3).any(|a| high[a] <= low[a] || velocity_high[a] < velocity_low[a]) {
@@ -570,7 +601,13 @@ fn resolve_target(t: &TargetSpec) -> Result<Vector6<f64>, ScenarioError> {
             }
             let mut rng = ChaCha8Rng::seed_from_u64(derive_seed(*seed, 3, 0));
             let p: [f64; 3] = std::array::from_fn(|a| rng.random_range(low[a]..high[a]));
-            let v: [f64; 3] = std::array::from_fn(|a| if velocity_high[a] > velocity_low[a] { rng.random_range(velocity_low[a]..velocity_high[a]) } else { velocity_low[a] });
+            let v: [f64; 3] = std::array::from_fn(|a| {
+                if velocity_high[a] > velocity_low[a] {
+                    rng.random_range(velocity_low[a]..velocity_high[a])
+                } else {
+                    velocity_low[a]
+                }
+            });
             Ok(Vector6::new(p[0], p[1], p[2], v[0], v[1], v[2]))
         }
     }

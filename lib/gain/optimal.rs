@@ -26,8 +26,10 @@ use crate::scenario::Scenario;
 
 use super::GainError;
 
-/// Dense eigen-solves up to this order; the argument-principle count above.
-pub const DENSE_ORDER_LIMIT: usize = 800;
+/// Certificates by dense eigen-solve up to this order; the argument-principle count above.
+pub const DENSE_ORDER_LIMIT: usize = 300;
+/// The final radius is reported (dense eigen-solve) up to this order.
+pub const REPORT_ORDER_LIMIT: usize = 800;
 
 /// Options of the optimiser.
 #[derive(Debug, Clone, Copy)]
@@ -269,6 +271,13 @@ pub fn design(
         let (ok, r) = certify(sc, &K, d)?;
         if !ok {
             return Err(GainError::Design("the final gain failed its stability certificate".into()));
+        }
+        let r = match r {
+            None if order(sc, d) <= REPORT_ORDER_LIMIT => Some(rho_augmented(sc, &K, d)?),
+            r => r,
+        };
+        if r.is_some_and(|r| r >= 1.0) {
+            return Err(GainError::Design("the final gain's augmented spectral radius is not below 1".into()));
         }
         rho.push(r);
     }
