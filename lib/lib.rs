@@ -16,6 +16,8 @@
 //! The mathematics knows nothing of processes or shared memory; the deployment in [`ipc`] runs
 //! the same [`filter::SensorFilter::step`] in separate processes.
 
+#![allow(clippy::needless_range_loop)]
+
 pub mod analysis;
 pub mod baselines;
 pub mod commands;

@@ -48,6 +48,9 @@ pub enum PredictionError {
     Shape { expected: usize, got: usize },
 }
 
+/// `(A, B, row offsets of the current errors e_i(k))` of [`MsePredictor::augmented_system`].
+pub type AugmentedNoiseSystem = (DMatrix<f64>, DMatrix<f64>, Vec<usize>);
+
 /// A steady-state prediction.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Prediction {
@@ -338,7 +341,7 @@ impl MsePredictor {
     pub fn augmented_system(
         &self,
         K: &[Matrix6<f64>],
-    ) -> Result<(DMatrix<f64>, DMatrix<f64>, Vec<usize>), PredictionError> {
+    ) -> Result<AugmentedNoiseSystem, PredictionError> {
         let c = self.compile(K)?;
         let n = self.n;
         let hist: Vec<usize> = (0..n)
