@@ -443,7 +443,7 @@ pub fn compare(sc: &Scenario, out: &Path, ui: Ui) -> Result<CompareReport, Comma
     // certificates and predictions
     let pred = MsePredictor::from_scenario(sc).ok();
     let predict = |K: &[nalgebra::Matrix6<f64>]| pred.as_ref().and_then(|p| p.predict(K).ok()).map(|p| p.mse);
-    let cert = |K: &[nalgebra::Matrix6<f64>]| optimal::certify(sc, K, &sc.delays);
+    let cert = |K: &[nalgebra::Matrix6<f64>]| optimal::certify_with_radius(sc, K, &sc.delays);
     let (own_stable, own_rho) = cert(&gains.K)?;
     let naive_rho = if sc.delays.max_delay() <= 30 {
         Some(ClosedLoop::new(sc.W.clone(), sc.F(), sc.Dbar.clone(), gains.K.clone())?.rho_augmented_naive(&sc.delays)?)

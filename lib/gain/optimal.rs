@@ -92,6 +92,19 @@ pub fn certify(sc: &Scenario, K: &[Matrix6<f64>], d: &Delays) -> Result<(bool, O
     }
 }
 
+/// [`certify`], plus the dense radius up to [`REPORT_ORDER_LIMIT`] when the certificate was the
+/// root count.
+pub fn certify_with_radius(sc: &Scenario, K: &[Matrix6<f64>], d: &Delays) -> Result<(bool, Option<f64>), GainError> {
+    let (ok, r) = certify(sc, K, d)?;
+    match r {
+        None if order(sc, d) <= REPORT_ORDER_LIMIT => {
+            let rho = rho_augmented(sc, K, d)?;
+            Ok((ok && rho < 1.0, Some(rho)))
+        }
+        r => Ok((ok, r)),
+    }
+}
+
 /// The spectral radius of the augmented closed loop (dense, any order: slow above ~1500).
 pub fn rho_augmented(sc: &Scenario, K: &[Matrix6<f64>], d: &Delays) -> Result<f64, GainError> {
     let cl = ClosedLoop::new(sc.W.clone(), sc.F(), sc.Dbar.clone(), K.to_vec()).map_err(an_err)?;
