@@ -24,6 +24,7 @@
 extern crate openblas_src;
 
 pub mod analysis;
+pub mod baselines;
 pub mod bench;
 pub mod commands;
 pub mod filter;
@@ -35,6 +36,7 @@ pub mod model;
 pub mod network;
 pub mod output;
 pub mod plot;
+pub mod prediction;
 pub mod report;
 pub mod scenario;
 pub mod simulation;
