@@ -113,6 +113,9 @@ enum Cmd {
         /// Sensor whose state errors are drawn.
         #[arg(long, default_value_t = 0)]
         sensor: usize,
+        /// Skip the baselines comparison.
+        #[arg(long)]
+        no_compare: bool,
     },
     /// Draw the figures (PNG and SVG) of an output folder written by simulate, filter or launch.
     Plot {
@@ -251,12 +254,13 @@ fn run(cli: Cli) -> Result<(), CommandError> {
                 }
             }
         }
-        Cmd::Paper { sc, out, scan_max, sensor } => {
+        Cmd::Paper { sc, out, scan_max, sensor, no_compare } => {
             let opts = delaytrack::report::PaperOptions {
                 scenario: sc.scenario.clone(),
                 overrides: sc.overrides(),
                 scan_max,
                 sensor,
+                compare: !no_compare,
                 ..Default::default()
             };
             let r = delaytrack::report::paper(&opts, &out, ui)?;

@@ -29,6 +29,8 @@ pub struct PaperReport {
     pub cases: Vec<PaperCase>,
     /// Uniform delay, augmented radius, Theorem 1's lhs (the stability figure).
     pub uniform_scan: Vec<(usize, f64, f64)>,
+    /// Every method on the same runs at the largest taubar.
+    pub compare: Option<crate::commands::CompareReport>,
     pub figures: Vec<PathBuf>,
 }
 
@@ -46,6 +48,8 @@ pub struct PaperOptions {
     pub scan_max: usize,
     /// Sensor whose state errors are drawn (the paper shows its "sensor 1", our 0).
     pub sensor: usize,
+    /// Also run every baseline (`compare`) at the largest taubar.
+    pub compare: bool,
 }
 
 impl Default for PaperOptions {
@@ -56,6 +60,7 @@ impl Default for PaperOptions {
             taubars: vec![0, 8, 20],
             scan_max: 40,
             sensor: 0,
+            compare: true,
         }
     }
 }
@@ -181,15 +186,33 @@ pub fn paper(opts: &PaperOptions, out: &Path, ui: Ui) -> Result<PaperReport, Com
         )
         .map_err(plot_err)?,
     );
-    if out.join("compare_mse.csv").exists() {
+    let compare = if opts.compare {
+        // every method on the same runs at the largest taubar (the compare_mse.csv chart)
+        let cmp_dir = out.join(format!("compare_taubar_{tbl:02}"));
+        let r = crate::commands::compare(&sc, &cmp_dir, ui)?;
+        let csv = cmp_dir.join("compare_mse.csv");
+        let text =
+            std::fs::read_to_string(&csv).map_err(|e| CommandError::Failed(format!("{}: {e}", csv.display())))?;
+        let mut lines = text.lines();
+        let header: Vec<&str> = lines.next().unwrap_or("").split(',').collect();
+        let rows: Vec<Vec<f64>> =
+            lines.map(|l| l.split(',').map(|v| v.parse().unwrap_or(f64::NAN)).collect()).collect();
+        let series: Vec<Series> = (1..header.len())
+            .map(|c| {
+                let y = rows.iter().map(|r| r.get(c).copied().unwrap_or(f64::NAN)).collect();
+                Series::new(header[c], rows.iter().map(|r| r[0]).collect(), y)
+            })
+            .collect();
+        let title = format!("Every method on the same runs, max delay {tbl}\n{sub}");
+        let ylab = "MSE (all sensors and states) [m², (m/s)²]";
         figures.extend(
-            plot::plot_output_dir(out, &fig, s)
-                .map_err(plot_err)?
-                .into_iter()
-                .filter(|p| p.to_string_lossy().contains("compare")),
+            plot::line_chart(&fig, "compare_mse", &title, "step k", ylab, &series, true, None).map_err(plot_err)?,
         );
-    }
-    let rep = PaperReport { cases, uniform_scan, figures };
+        Some(r)
+    } else {
+        None
+    };
+    let rep = PaperReport { cases, uniform_scan, compare, figures };
     output::write_json(&out.join("paper.json"), &rep)?;
     std::fs::write(out.join("report.md"), report_markdown(&rep, &gains.record.method, out))
         .map_err(|e| CommandError::Failed(format!("report.md: {e}")))?;
@@ -242,6 +265,31 @@ fn report_markdown(rep: &PaperReport, method: &str, out: &Path) -> String {
         );
     } else if let Some(l) = rep.uniform_scan.last() {
         let _ = writeln!(m, "\nWith the same delay on every link the augmented closed loop stays stable up to the largest delay scanned, {} (radius {:.6}).", l.0, l.1);
+    }
+    if let Some(c) = &rep.compare {
+        let _ = writeln!(m, "\n## Every method on the same runs (max delay {})\n", c.taubar);
+        let _ = writeln!(
+            m,
+            "| method | steady-state MSE | ratio to centralized KF | predicted MSE | rho augmented | stable |"
+        );
+        let _ = writeln!(m, "|---|---|---|---|---|---|");
+        for x in &c.methods {
+            let o = |v: Option<f64>| v.map(|v| format!("{v:.4e}")).unwrap_or_else(|| "-".into());
+            let st = match x.stable {
+                Some(true) => "yes",
+                Some(false) => "no",
+                None => "-",
+            };
+            let _ = writeln!(
+                m,
+                "| {} | {:.4e} | {:.3} | {} | {} | {st} |",
+                x.method,
+                x.steady_state_mse,
+                x.ratio_to_centralized_kf,
+                o(x.predicted_mse),
+                o(x.rho_augmented)
+            );
+        }
     }
     let _ = writeln!(m, "\n## Figures\n");
     for f in rep.figures.iter().filter(|f| f.extension().is_some_and(|e| e == "png")) {

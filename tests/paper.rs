@@ -26,7 +26,7 @@ fn paper_draws_every_figure_and_links_it() {
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let p = dir.path().join("p");
     let report = std::fs::read_to_string(p.join("report.md")).unwrap();
-    for name in ["mse_vs_step", "state_errors", "path_3d", "network", "stability_vs_delay"] {
+    for name in ["mse_vs_step", "state_errors", "path_3d", "network", "stability_vs_delay", "compare_mse"] {
         let png = p.join("figures").join(format!("{name}.png"));
         let (w, h, differing) = png_info(&png);
         assert_eq!((w, h), (delaytrack::plot::WIDTH, delaytrack::plot::HEIGHT), "{name}");
