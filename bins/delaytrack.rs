@@ -16,7 +16,8 @@ struct Cli {
     #[arg(long, short, global = true)]
     quiet: bool,
     #[command(subcommand)]
-    cmd: Cmd,
+    /// Without a subcommand: `simulate` on the built-in paper scenario into `out/`.
+    cmd: Option<Cmd>,
 }
 
 /// Options shared by every command that runs a scenario.
@@ -174,7 +175,11 @@ enum Cmd {
 
 fn run(cli: Cli) -> Result<(), CommandError> {
     let ui = Ui { quiet: cli.quiet };
-    match cli.cmd {
+    let cmd = cli.cmd.unwrap_or_else(|| Cmd::Simulate {
+        sc: ScenarioArgs { scenario: None, steps: None, trials: None, seed: None, delays: None, gain: None },
+        out: PathBuf::from("out"),
+    });
+    match cmd {
         Cmd::Simulate { sc, out } => {
             let s = commands::load(sc.scenario.as_deref(), &sc.overrides())?;
             let r = commands::simulate(&s, &out, ui)?;

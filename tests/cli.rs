@@ -158,3 +158,14 @@ fn help_and_version() {
         assert!(out.contains("Usage"), "{sub}");
     }
 }
+
+/// With no subcommand (what `cargo run --release` does) delaytrack simulates the built-in paper
+/// scenario into `out/` and prints the summary.
+#[test]
+fn no_subcommand_runs_the_default_scenario() {
+    let dir = tempfile::tempdir().unwrap();
+    let (code, out, err) = delaytrack(&[], dir.path());
+    assert_eq!(code, 0, "{err}");
+    assert!(out.contains("scenario         paper") && out.contains("rho augmented"), "{out}");
+    assert!(dir.path().join("out/summary.json").exists());
+}
