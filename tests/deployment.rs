@@ -161,10 +161,28 @@ impl Drop for Launch {
     }
 }
 
-fn assert_ok(o: &Output) {
-    assert!(
-        o.status.success(),
-        "launch failed ({}):\nstdout: {}\nstderr: {}",
+/// Asserts the launch succeeded; on failure the message carries the last lines of every
+/// process log of the launch (the temporary folder is gone after the test).
+fn assert_ok(o: &Output, out: &Path) {
+    if o.status.success() {
+        return;
+    }
+    let mut logs = String::new();
+    if let Ok(rd) = std::fs::read_dir(out.join("logs")) {
+        let mut files: Vec<PathBuf> = rd.filter_map(|e| e.ok().map(|e| e.path())).collect();
+        files.sort();
+        for f in files {
+            let text = std::fs::read_to_string(&f).unwrap_or_default();
+            let tail: Vec<&str> = text.lines().rev().take(12).collect();
+            logs += &format!("--- {}\n", f.display());
+            for l in tail.iter().rev() {
+                logs += l;
+                logs.push('\n');
+            }
+        }
+    }
+    panic!(
+        "launch failed ({}):\nstdout: {}\nstderr: {}\nlogs:\n{logs}",
         o.status,
         String::from_utf8_lossy(&o.stdout),
         String::from_utf8_lossy(&o.stderr)
@@ -208,7 +226,7 @@ fn default_scenario_matches_simulate_byte_for_byte() {
     let mut l = Launch::start(&["--steps", STEPS]);
     let r = reference(None);
     let o = l.finish(Duration::from_secs(240));
-    assert_ok(&o);
+    assert_ok(&o, &l.out);
     assert_matches(&l, &r);
     assert_eq!(json(&l.out.join("summary.json"))["mode"], "lockstep");
     l.assert_clean();
@@ -232,7 +250,7 @@ fn zero_delays_match_simulate_and_stale_files_are_swept() {
     let gains = r.gains.display().to_string();
     let mut l = Launch::start(&["--steps", STEPS, "--delays", "zero", "--gains", &gains]);
     let o = l.finish(Duration::from_secs(120));
-    assert_ok(&o);
+    assert_ok(&o, &l.out);
     assert_matches(&l, &r);
     l.assert_clean();
     assert!(!stale_file.exists(), "stale {} not removed", stale_file.display());
@@ -246,7 +264,7 @@ fn mixed_delays_match_simulate() {
     let gains = r.gains.display().to_string();
     let mut l = Launch::start(&["--steps", STEPS, "--delays", "uniform:20:7", "--gains", &gains]);
     let o = l.finish(Duration::from_secs(120));
-    assert_ok(&o);
+    assert_ok(&o, &l.out);
     assert_matches(&l, &r);
     l.assert_clean();
 }
@@ -259,8 +277,8 @@ fn two_concurrent_launches_both_match() {
     let mut a = Launch::start(&["--steps", STEPS, "--delays", "zero", "--gains", &ga]);
     let mut b = Launch::start(&["--steps", STEPS, "--delays", "uniform:20:7", "--gains", &gb]);
     let (oa, ob) = (a.finish(Duration::from_secs(120)), b.finish(Duration::from_secs(120)));
-    assert_ok(&oa);
-    assert_ok(&ob);
+    assert_ok(&oa, &a.out);
+    assert_ok(&ob, &b.out);
     assert_ne!(a.info()["prefix"], b.info()["prefix"]);
     assert_matches(&a, &ra);
     assert_matches(&b, &rb);
@@ -286,7 +304,7 @@ fn realtime_mode_matches_and_reports_lateness() {
         "1",
     ]);
     let o = l.finish(Duration::from_secs(120));
-    assert_ok(&o);
+    assert_ok(&o, &l.out);
     assert_matches(&l, &r);
     let s = json(&l.out.join("summary.json"));
     assert_eq!(s["mode"], "realtime");
@@ -346,7 +364,7 @@ fn tuned_gains_resolved_once_by_the_launcher_match_simulate() {
     let mut l = Launch::start(&["--steps", STEPS, "--gain", "tuned"]);
     let r = reference(Some("TUNED"));
     let o = l.finish(Duration::from_secs(240));
-    assert_ok(&o);
+    assert_ok(&o, &l.out);
     assert_eq!(json(&l.out.join("gains.json"))["method"], "tuned");
     assert_matches(&l, &r);
     l.assert_clean();

@@ -15,7 +15,7 @@ use iceoryx2::prelude::*;
 use super::payload::*;
 use super::sensor_node::{lost, send_report};
 use super::services::{self, ServiceNames, BEACON_BUFFER, ESTIMATE_BUFFER};
-use super::{drain, mono_ns, wait_once, Ctx, Histogram, IpcError, Mode, RoleArgs, RoleContext, Timer, Woke};
+use super::{drain, mono_ns, Ctx, Histogram, IpcError, Mode, RoleArgs, RoleContext, Timer, Waiter};
 
 struct Line {
     from: usize,
@@ -76,10 +76,12 @@ pub fn run_link_emulator(args: &RoleArgs) -> Result<(), IpcError> {
     let mut reported = false;
     let (mut h_est, mut h_late) = (Histogram::default(), Histogram::default());
     let realtime = cx.mode == Mode::Realtime;
+    let mut waiter = Waiter::new(cx.timeout);
     loop {
         drain(&role, &b_lis)?;
         drain(&role, &e_lis)?;
         while let Some(s) = b_sub.receive().ctx(&role, "receiving a beacon")? {
+            waiter.progressed(&role);
             let b: &Beacon = &s;
             if b.seq != next_beacon_seq {
                 return Err(lost(&role, "beacon", b.seq, next_beacon_seq));
@@ -97,6 +99,7 @@ pub fn run_link_emulator(args: &RoleArgs) -> Result<(), IpcError> {
             }
         }
         while let Some(s) = e_sub.receive().ctx(&role, "receiving an estimate")? {
+            waiter.progressed(&role);
             let now = mono_ns();
             let e: Estimate = *s;
             h_est.record(now.saturating_sub(e.send_time_ns));
@@ -170,7 +173,7 @@ pub fn run_link_emulator(args: &RoleArgs) -> Result<(), IpcError> {
         } else {
             timer.disarm();
         }
-        if wait_once(&role, &ws, cx.timeout)? == Woke::Timeout {
+        if !waiter.wait(&role, &ws)? {
             let what = if reported {
                 "the supervisor's exit beacon".to_string()
             } else {

@@ -285,6 +285,59 @@ pub(crate) fn wait_once(role: &str, ws: &WaitSet<ipc::Service>, timeout: Duratio
     }
 }
 
+/// Longest single sleep of a [`Waiter`]: after it the role re-checks its subscribers even without
+/// a notification, so that a wake-up lost under load costs at most this much instead of a
+/// timeout. Such recoveries are counted and logged.
+pub(crate) const POLL_SLICE: Duration = Duration::from_millis(50);
+
+/// Event-driven waiting with an overall timeout, in slices of [`POLL_SLICE`].
+#[derive(Debug)]
+pub(crate) struct Waiter {
+    timeout: Duration,
+    idle_since: std::time::Instant,
+    after_slice: bool,
+    /// Data found after a slice ran out without a notification.
+    pub recovered: u64,
+}
+
+impl Waiter {
+    pub(crate) fn new(timeout: Duration) -> Self {
+        Waiter { timeout, idle_since: std::time::Instant::now(), after_slice: false, recovered: 0 }
+    }
+
+    /// Waits for the WaitSet at most one slice. `Ok(true)`: look at the subscribers again;
+    /// `Ok(false)`: nothing arrived for the whole timeout.
+    pub(crate) fn wait(&mut self, role: &str, ws: &WaitSet<ipc::Service>) -> Result<bool, IpcError> {
+        let left = self.timeout.saturating_sub(self.idle_since.elapsed());
+        if left.is_zero() {
+            return Ok(false);
+        }
+        match wait_once(role, ws, left.min(POLL_SLICE))? {
+            Woke::Events => {
+                self.after_slice = false;
+                Ok(true)
+            }
+            Woke::Timeout => {
+                self.after_slice = true;
+                Ok(self.idle_since.elapsed() < self.timeout)
+            }
+        }
+    }
+
+    /// The role received something: the timeout starts again.
+    pub(crate) fn progressed(&mut self, role: &str) {
+        if self.after_slice {
+            self.recovered += 1;
+            eprintln!(
+                "warning: {role}: data found without a notification after {POLL_SLICE:?} (recovered wake-up #{})",
+                self.recovered
+            );
+            self.after_slice = false;
+        }
+        self.idle_since = std::time::Instant::now();
+    }
+}
+
 /// Consumes every pending event of a listener (its fd is level-triggered).
 pub(crate) fn drain(role: &str, l: &Listener<ipc::Service>) -> Result<(), IpcError> {
     l.try_wait(|_| {}).ctx(role, "draining a listener").map(|_| ())

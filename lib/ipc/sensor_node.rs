@@ -12,7 +12,7 @@ use nalgebra::Vector6;
 
 use super::payload::*;
 use super::services::{self, ServiceNames, BEACON_BUFFER, LINK_BUFFER};
-use super::{drain, mono_ns, wait_once, Ctx, Histogram, IpcError, RoleArgs, RoleContext, Woke};
+use super::{drain, mono_ns, Ctx, Histogram, IpcError, RoleArgs, RoleContext, Waiter};
 use crate::filter::{DelayCompensation, SensorFilter};
 use crate::simulation::make_filters;
 
@@ -59,11 +59,13 @@ pub fn run_sensor_node(args: &RoleArgs, id: usize) -> Result<(), IpcError> {
     let mut reported = false;
     let (mut h_beacon, mut h_link) = (Histogram::default(), Histogram::default());
     let mut seq = 0u64;
+    let mut waiter = Waiter::new(cx.timeout);
     loop {
         // drain first: data may have arrived before the WaitSet existed
         drain(&role, &b_lis)?;
         drain(&role, &l_lis)?;
         while let Some(s) = b_sub.receive().ctx(&role, "receiving a beacon")? {
+            waiter.progressed(&role);
             let now = mono_ns();
             let b: &Beacon = &s;
             h_beacon.record(now.saturating_sub(b.send_time_ns));
@@ -99,6 +101,7 @@ pub fn run_sensor_node(args: &RoleArgs, id: usize) -> Result<(), IpcError> {
             }
         }
         while let Some(s) = l_sub.receive().ctx(&role, "receiving a link sample")? {
+            waiter.progressed(&role);
             let now = mono_ns();
             let m: &LinkSample = &s;
             h_link.record(now.saturating_sub(m.send_time_ns));
@@ -159,7 +162,7 @@ pub fn run_sensor_node(args: &RoleArgs, id: usize) -> Result<(), IpcError> {
                 reported = true;
             }
         }
-        if wait_once(&role, &ws, cx.timeout)? == Woke::Timeout {
+        if !waiter.wait(&role, &ws)? {
             let k = f.next_step();
             let what = if reported {
                 "the supervisor's exit beacon".to_string()

@@ -17,9 +17,7 @@ use serde::Serialize;
 use super::payload::*;
 use super::sensor_node::lost;
 use super::services::{self, ServiceNames, BEACON_BUFFER, BEACON_WINDOW, ESTIMATE_BUFFER, REPORT_BUFFER};
-use super::{
-    drain, mono_ns, wait_once, Ctx, Histogram, IpcError, Mode, Percentiles, RoleArgs, RoleContext, Timer, Woke,
-};
+use super::{drain, mono_ns, Ctx, Histogram, IpcError, Mode, Percentiles, RoleArgs, RoleContext, Timer, Waiter};
 use crate::output::{self, ResolvedScenarioJson, SeriesWriters};
 use crate::simulation::{mse_per_step, steady_state_start, tail_mean, TrialInputs};
 
@@ -240,9 +238,11 @@ pub fn run_supervisor(args: &RoleArgs, out: &Path) -> Result<DeploymentSummary, 
     let mut ticks_late = 0u64;
     let t_start = mono_ns();
     let tick_of = |k: u64| t_start + k * P;
+    let mut waiter = Waiter::new(cx.timeout);
     while done < steps {
         drain(&role, &e_lis)?;
         while let Some(s) = e_sub.receive().ctx(&role, "receiving an estimate")? {
+            waiter.progressed(&role);
             let now = mono_ns();
             let e: Estimate = *s;
             h_sup.record(now.saturating_sub(e.send_time_ns));
@@ -287,7 +287,7 @@ pub fn run_supervisor(args: &RoleArgs, out: &Path) -> Result<DeploymentSummary, 
         } else {
             timer.disarm();
         }
-        if wait_once(&role, &ws, cx.timeout)? == Woke::Timeout {
+        if !waiter.wait(&role, &ws)? {
             let missing: Vec<String> = match pending.first() {
                 Some(p) => p.iter().enumerate().filter(|(_, x)| x.is_none()).map(|(i, _)| i.to_string()).collect(),
                 None => (0..n).map(|i| i.to_string()).collect(),
@@ -316,6 +316,7 @@ pub fn run_supervisor(args: &RoleArgs, out: &Path) -> Result<DeploymentSummary, 
         drain(&role, &r_lis)?;
         drain(&role, &e_lis)?;
         while let Some(s) = r_sub.receive().ctx(&role, "receiving a report")? {
+            waiter.progressed(&role);
             let r: &Report = &s;
             let who = if r.sender == EMULATOR_ID { n } else { r.sender as usize };
             if who > n || r.kind > 3 || got[who][r.kind as usize] {
@@ -333,7 +334,7 @@ pub fn run_supervisor(args: &RoleArgs, out: &Path) -> Result<DeploymentSummary, 
                 _ => h_late.merge(&h),
             }
         }
-        if have < expected && wait_once(&role, &ws, cx.timeout)? == Woke::Timeout {
+        if have < expected && !waiter.wait(&role, &ws)? {
             let missing: Vec<String> = (0..=n)
                 .filter(|&p| got[p].iter().filter(|b| **b).count() < 2)
                 .map(|p| if p == n { "link-emulator".to_string() } else { format!("sensor-node {p}") })
