@@ -100,6 +100,9 @@ enum Cmd {
         /// Print JSON.
         #[arg(long)]
         json: bool,
+        /// Also run the lock-step deployment (one process per sensor) and report its throughput.
+        #[arg(long)]
+        deployment: bool,
     },
     /// Reproduce the paper's simulation section (taubar = 0, 8, 20): figures and report.md.
     Paper {
@@ -241,9 +244,19 @@ fn run(cli: Cli) -> Result<(), CommandError> {
                 }
             }
         }
-        Cmd::Bench { sc, reps, json } => {
+        Cmd::Bench { sc, reps, json, deployment } => {
             let s = commands::load(sc.scenario.as_deref(), &sc.overrides())?;
-            let figs = delaytrack::bench::bench_in_process(&s, reps, ui)?;
+            let mut figs = delaytrack::bench::bench_in_process(&s, reps, ui)?;
+            if deployment {
+                figs.extend(delaytrack::bench::bench_deployment(sc.scenario.as_deref(), &sc.overrides(), reps.min(3))?);
+                let ratio = figs[0].value / figs[figs.len() - 3].value;
+                figs.push(delaytrack::bench::Figure {
+                    name: "in-process / deployment throughput".into(),
+                    value: ratio,
+                    unit: "x".into(),
+                    repetitions: reps.min(3),
+                });
+            }
             if json {
                 println!("{}", serde_json::to_string_pretty(&figs).map_err(|e| CommandError::Failed(e.to_string()))?);
             } else {

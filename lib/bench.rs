@@ -90,3 +90,57 @@ pub fn bench_in_process(sc: &Scenario, reps: usize, ui: Ui) -> Result<Vec<Figure
     figs.push(fig("stability at uniform delay 100 by the argument principle", t_nyq100 * 1e3, "ms"));
     Ok(figs)
 }
+
+/// Runs the lock-step deployment `reps` times (one process per sensor, emulator, supervisor)
+/// and reports the median throughput and hop latencies.
+pub fn bench_deployment(
+    scenario: Option<&std::path::Path>,
+    overrides: &crate::scenario::Overrides,
+    reps: usize,
+) -> Result<Vec<Figure>, CommandError> {
+    use crate::ipc::launch::{launch, LaunchOptions};
+    use crate::ipc::Mode;
+    let reps = reps.max(1);
+    let base = std::env::temp_dir().join(format!("delaytrack-bench-{}", std::process::id()));
+    let (mut sps, mut p50, mut p99) = (Vec::new(), Vec::new(), Vec::new());
+    for r in 0..reps {
+        let out = base.join(format!("run{r}"));
+        let opts = LaunchOptions {
+            scenario: scenario.map(|p| p.to_path_buf()),
+            overrides: overrides.clone(),
+            gains: None,
+            iox_config: None,
+            mode: Mode::Lockstep,
+            period_ms: 1.0,
+            out: out.clone(),
+            timeout_s: 10.0,
+            run_timeout_s: None,
+            bin_dir: None,
+            quiet: true,
+        };
+        let res = launch(&opts);
+        let rep = match res {
+            Ok(rep) => rep,
+            Err(e) => {
+                let _ = std::fs::remove_dir_all(&base);
+                return Err(CommandError::Failed(format!("deployment benchmark: {e}")));
+            }
+        };
+        let s = &rep.summary;
+        sps.push(s["steps_per_second"].as_f64().unwrap_or(f64::NAN));
+        p50.push(s["latency_us"]["all"]["p50_us"].as_f64().unwrap_or(f64::NAN));
+        p99.push(s["latency_us"]["all"]["p99_us"].as_f64().unwrap_or(f64::NAN));
+    }
+    let _ = std::fs::remove_dir_all(&base);
+    let fig = |name: &str, v: Vec<f64>, unit: &str| Figure {
+        name: name.into(),
+        value: median(v),
+        unit: unit.into(),
+        repetitions: reps,
+    };
+    Ok(vec![
+        fig("deployment steps per second (lockstep, N+2 processes)", sps, "steps/s"),
+        fig("deployment hop latency p50 (send to receive)", p50, "us"),
+        fig("deployment hop latency p99 (send to receive)", p99, "us"),
+    ])
+}
