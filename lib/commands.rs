@@ -122,11 +122,23 @@ fn optimal_gains(
     sets: &[crate::network::Delays],
     method: &str,
 ) -> Result<ResolvedGains, CommandError> {
+    // The predicted MSE is not convex in K: start from the LMI gain (when it is at hand and
+    // stable) and from the best tuned-family gain, and keep the better optimum.
     let start = lmi_start(sc, ui);
     let pb = ui.spinner("optimising gains (predicted MSE)");
-    let d = optimal::design(sc, sets, start.as_deref(), optimal::OptimalOptions::default(), |it, j| {
-        pb.set_message(format!("optimising gains: iteration {it}, predicted MSE {j:.4e}"))
-    })?;
+    let mut progress =
+        |it: usize, j: f64| pb.set_message(format!("optimising gains: iteration {it}, predicted MSE {j:.4e}"));
+    let from_tuned = optimal::design(sc, sets, None, optimal::OptimalOptions::default(), &mut progress);
+    let d = match start
+        .as_deref()
+        .map(|k| optimal::design(sc, sets, Some(k), optimal::OptimalOptions::default(), &mut progress))
+    {
+        Some(Ok(from_lmi)) => match from_tuned {
+            Ok(t) if t.predicted_mse < from_lmi.predicted_mse => t,
+            _ => from_lmi,
+        },
+        _ => from_tuned?,
+    };
     pb.finish_and_clear();
     let mut info = serde_json::Map::new();
     info.insert("predicted_mse".into(), d.predicted_mse.into());
