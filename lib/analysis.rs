@@ -16,6 +16,7 @@ use serde::Serialize;
 use thiserror::Error;
 
 use crate::linalg::{complex_det, singular_values, spectral_radius, LinalgError};
+use crate::model::{mat_pow, transition_powers};
 use crate::network::Delays;
 
 #[derive(Debug, Error, PartialEq)]
@@ -37,14 +38,6 @@ pub struct ClosedLoop {
     pub K: Vec<Matrix6<f64>>,
     /// `I - K_i H_i^T H_i` per sensor.
     IKD: Vec<Matrix6<f64>>,
-}
-
-fn mat_pow(F: &Matrix6<f64>, p: usize) -> Matrix6<f64> {
-    let mut M = Matrix6::identity();
-    for _ in 0..p {
-        M = F * M;
-    }
-    M
 }
 
 impl ClosedLoop {
@@ -159,10 +152,7 @@ impl ClosedLoop {
         }
         let m = 6 * off[n];
         let mut A = DMatrix::zeros(m, m);
-        let mut pows = vec![Matrix6::identity(); delays.max_delay() + 2];
-        for p in 1..pows.len() {
-            pows[p] = self.F * pows[p - 1];
-        }
+        let pows = transition_powers(&self.F, delays.max_delay() + 1);
         for i in 0..n {
             for j in 0..n {
                 let w = self.W[(i, j)];

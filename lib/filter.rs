@@ -20,6 +20,8 @@ use std::collections::VecDeque;
 use nalgebra::{DMatrix, Matrix6, Vector6};
 use thiserror::Error;
 
+use crate::model::mat_pow;
+
 /// A filter step could not run, or a delivered estimate was refused.
 #[derive(Debug, Error, PartialEq)]
 pub enum FilterError {
@@ -104,10 +106,7 @@ impl SensorFilter {
                     DelayCompensation::Exact => tau + 1,
                     DelayCompensation::Naive => 1,
                 };
-                let mut Phi = Matrix6::identity();
-                for _ in 0..p {
-                    Phi = spec.F * Phi;
-                }
+                let Phi = mat_pow(&spec.F, p);
                 Link { from, w, tau, Phi, buffer: VecDeque::new(), last_stamp: 0 }
             })
             .collect();

@@ -10,6 +10,25 @@ use nalgebra::{Matrix3, Matrix6, Matrix6x3, Vector3, Vector6};
 /// State dimension `n` of the target model.
 pub const STATE_DIM: usize = 6;
 
+/// `F^p` by repeated multiplication (`F^0 = I`), the one place the delay compensation
+/// `F^(tau+1)` of eq. (12) is formed.
+pub fn mat_pow(F: &Matrix6<f64>, p: usize) -> Matrix6<f64> {
+    let mut M = Matrix6::identity();
+    for _ in 0..p {
+        M = F * M;
+    }
+    M
+}
+
+/// `[F^0, F^1, ..., F^max]`, each entry equal to [`mat_pow`] bit for bit.
+pub fn transition_powers(F: &Matrix6<f64>, max: usize) -> Vec<Matrix6<f64>> {
+    let mut pows = vec![Matrix6::identity(); max + 1];
+    for p in 1..=max {
+        pows[p] = F * pows[p - 1];
+    }
+    pows
+}
+
 /// A linear Gaussian motion model `x_{k+1} = F x_k + G q_k`, `q_k ~ N(0, Q)` (eq. 1).
 pub trait MotionModel {
     /// Transition matrix `F` (eq. 2).
@@ -22,12 +41,7 @@ pub trait MotionModel {
     /// `F^r` by repeated multiplication (`F^0 = I`); used for the delay compensation `F^(tau+1)`
     /// of eq. (12).
     fn F_pow(&self, r: usize) -> Matrix6<f64> {
-        let F = self.F();
-        let mut M = Matrix6::identity();
-        for _ in 0..r {
-            M = F * M;
-        }
-        M
+        mat_pow(&self.F(), r)
     }
 
     /// One step of eq. (1): `F x + G q`.

@@ -115,10 +115,7 @@ impl MsePredictor {
         let model = sc.model();
         let n = sc.n();
         let tau_max = delays.max_delay();
-        let mut pows = vec![Matrix6::identity(); tau_max + 2];
-        for p in 1..pows.len() {
-            pows[p] = model.F() * pows[p - 1];
-        }
+        let pows = crate::model::transition_powers(&model.F(), tau_max + 1);
         let G = model.G();
         let mut links = Vec::with_capacity(n);
         let mut Mq = Vec::with_capacity(n);

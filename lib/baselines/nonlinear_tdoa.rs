@@ -129,10 +129,7 @@ pub fn run_consensus(
     let n = sc.n();
     let F = sc.F();
     let tmax = sc.delays.max_delay();
-    let mut pows = vec![Matrix6::identity(); tmax + 2];
-    for p in 1..pows.len() {
-        pows[p] = F * pows[p - 1];
-    }
+    let pows = crate::model::transition_powers(&F, tmax + 1);
     let mut out: Vec<Vec<Vector6<f64>>> = Vec::with_capacity(y.len() + 1);
     out.push(vec![sc.xhat_0; n]);
     for (k0, yk) in y.iter().enumerate() {
