@@ -1,6 +1,7 @@
 //! `delaytrack`: delay-tolerant distributed target tracking. A thin front end: it parses the
 //! arguments, calls the library's command functions, prints a short summary, and maps errors to
-//! exit codes (2 for bad input, 1 for failures).
+//! exit codes (2 for bad input, 1 for failures; the deployment adds 128 + signal when stopped
+//! by SIGINT/SIGTERM/SIGHUP and 124 for a timed-out role).
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -16,7 +17,8 @@ struct Cli {
     #[arg(long, short, global = true)]
     quiet: bool,
     #[command(subcommand)]
-    /// Without a subcommand: `simulate` on the built-in paper scenario into `out/`.
+    /// Without a subcommand: `launch` the built-in paper scenario as separate processes
+    /// (lock-step) into `out/`, and compare with the in-process run.
     cmd: Option<Cmd>,
 }
 
@@ -154,7 +156,25 @@ enum Cmd {
         /// iceoryx2 settings (default: the built-in copy of ipc_config/iceoryx2.toml).
         #[arg(long, value_name = "FILE")]
         iox_config: Option<PathBuf>,
+        /// Start the roles from the supervisor, sensor-node and link-emulator programs in this
+        /// folder (default: this program, `delaytrack role ...`).
+        #[arg(long, value_name = "DIR")]
+        bin_dir: Option<PathBuf>,
+        /// Skip the byte-for-byte comparison with the in-process simulator.
+        #[arg(long)]
+        no_verify: bool,
     },
+    /// Remove the shared memory of earlier launches that are no longer alive (their launcher and
+    /// every node gone); live launches and other users' files are left alone.
+    Clean {
+        /// iceoryx2 settings (default: the built-in copy of ipc_config/iceoryx2.toml).
+        #[arg(long, value_name = "FILE")]
+        iox_config: Option<PathBuf>,
+    },
+    /// One process of a deployment (started by `launch`; also available as the programs
+    /// supervisor, sensor-node and link-emulator).
+    #[command(subcommand)]
+    Role(RoleCmd),
     /// Every method (centralized KF, consensus with the scenario's gains, naive delays, delay-aware optimal gains, local KF, nonlinear TDOA EKF and consensus) on the same trials; writes compare.json and compare_mse.csv.
     Compare {
         #[command(flatten)]
@@ -176,11 +196,49 @@ enum Cmd {
     },
 }
 
+/// The roles of a deployment.
+#[derive(Subcommand)]
+enum RoleCmd {
+    /// Clock, truth, beacons, collection, output files.
+    Supervisor {
+        /// Output folder.
+        #[arg(long)]
+        out: PathBuf,
+        #[command(flatten)]
+        role: delaytrack::ipc::RoleArgs,
+    },
+    /// One sensor's filter.
+    SensorNode {
+        /// Sensor id (0-based).
+        #[arg(long)]
+        id: usize,
+        #[command(flatten)]
+        role: delaytrack::ipc::RoleArgs,
+    },
+    /// One delay line per directed link.
+    LinkEmulator {
+        #[command(flatten)]
+        role: delaytrack::ipc::RoleArgs,
+    },
+}
+
+/// An error of the deployment as a command error with its exit code.
+fn deployment_error(e: delaytrack::ipc::IpcError) -> CommandError {
+    CommandError::Exit { code: e.exit_code(), msg: e.to_string() }
+}
+
 fn run(cli: Cli) -> Result<(), CommandError> {
     let ui = Ui { quiet: cli.quiet };
-    let cmd = cli.cmd.unwrap_or_else(|| Cmd::Simulate {
+    let cmd = cli.cmd.unwrap_or_else(|| Cmd::Launch {
         sc: ScenarioArgs { scenario: None, steps: None, trials: None, seed: None, delays: None, gain: None },
+        mode: delaytrack::ipc::Mode::Lockstep,
+        period_ms: 1.0,
         out: PathBuf::from("out"),
+        timeout_s: 10.0,
+        gains: None,
+        iox_config: None,
+        bin_dir: None,
+        no_verify: false,
     });
     match cmd {
         Cmd::Simulate { sc, out } => {
@@ -316,7 +374,7 @@ fn run(cli: Cli) -> Result<(), CommandError> {
                 println!("wrote {}", f.display());
             }
         }
-        Cmd::Launch { sc, mode, period_ms, out, timeout_s, gains, iox_config } => {
+        Cmd::Launch { sc, mode, period_ms, out, timeout_s, gains, iox_config, bin_dir, no_verify } => {
             use delaytrack::ipc::launch::{launch, LaunchOptions};
             let opts = LaunchOptions {
                 scenario: sc.scenario.clone(),
@@ -328,48 +386,37 @@ fn run(cli: Cli) -> Result<(), CommandError> {
                 out: out.clone(),
                 timeout_s,
                 run_timeout_s: None,
-                bin_dir: None,
+                bin_dir,
+                verify: !no_verify,
                 quiet: cli.quiet,
             };
-            let r = launch(&opts).map_err(|e| match e.exit_code() {
-                2 => CommandError::Input(e.to_string()),
-                _ => CommandError::Failed(e.to_string()),
-            })?;
-            let s = &r.summary;
-            let f = |v: &serde_json::Value| v.as_f64().map(|x| format!("{x:.1}")).unwrap_or_else(|| "-".into());
-            println!(
-                "launch           {} ({} mode, {} sensors, {} steps)",
-                r.prefix,
-                s["mode"].as_str().unwrap_or("?"),
-                s["n_sensors"],
-                s["steps"]
-            );
-            println!(
-                "wall time        {:.3} s ({:.0} steps/s)",
-                s["wall_s"].as_f64().unwrap_or(f64::NAN),
-                s["steps_per_second"].as_f64().unwrap_or(f64::NAN)
-            );
-            let all = &s["latency_us"]["all"];
-            println!(
-                "hop latency      p50 {} us, p99 {} us, max {} us",
-                f(&all["p50_us"]),
-                f(&all["p99_us"]),
-                f(&all["max_us"])
-            );
-            if let Some(l) = s.get("release_lateness_us").filter(|l| !l.is_null()) {
-                println!(
-                    "release lateness p50 {} us, p99 {} us, max {} us",
-                    f(&l["p50_us"]),
-                    f(&l["p99_us"]),
-                    f(&l["max_us"])
-                );
+            let r = launch(&opts).map_err(deployment_error)?;
+            print_launch(&r);
+        }
+        Cmd::Clean { iox_config } => {
+            use delaytrack::ipc::{cleanup, launch::base_config};
+            let base = base_config(iox_config.as_deref()).map_err(deployment_error)?;
+            cleanup::check_root_safety(&cleanup::base_root(&base)).map_err(deployment_error)?;
+            let s = cleanup::sweep_stale(&base, None);
+            println!("removed {} stale launch(es){}", s.cleaned.len(), list(&s.cleaned));
+            println!("left {} live launch(es) alone{}", s.alive.len(), list(&s.alive));
+            for f in &s.foreign {
+                println!("not ours, left alone: {f}");
             }
-            println!("lost / reordered {} / {}", s["lost"], s["out_of_order"]);
-            println!(
-                "steady-state MSE {:.6e}; files in {}",
-                s["steady_state_mse"].as_f64().unwrap_or(f64::NAN),
-                r.out.display()
-            );
+            if !s.left.is_empty() {
+                return Err(CommandError::Failed(format!("could not remove: {}", s.left.join(", "))));
+            }
+        }
+        Cmd::Role(r) => {
+            use delaytrack::ipc::{link_emulator, sensor_node, supervisor};
+            match r {
+                RoleCmd::Supervisor { out, role } => {
+                    let s = supervisor::run_supervisor(&role, &out).map_err(deployment_error)?;
+                    eprintln!("supervisor: {} steps in {:.3} s ({:.0} steps/s)", s.steps, s.wall_s, s.steps_per_second);
+                }
+                RoleCmd::SensorNode { id, role } => sensor_node::run_sensor_node(&role, id).map_err(deployment_error)?,
+                RoleCmd::LinkEmulator { role } => link_emulator::run_link_emulator(&role).map_err(deployment_error)?,
+            }
         }
         Cmd::Compare { sc, out } => {
             let s = commands::load(sc.scenario.as_deref(), &sc.overrides())?;
@@ -420,17 +467,65 @@ fn run(cli: Cli) -> Result<(), CommandError> {
     Ok(())
 }
 
+fn list(v: &[String]) -> String {
+    if v.is_empty() {
+        String::new()
+    } else {
+        format!(": {}", v.join(", "))
+    }
+}
+
+/// The deployment summary a newcomer sees after `cargo run --release`.
+fn print_launch(r: &delaytrack::ipc::launch::LaunchReport) {
+    let s = &r.summary;
+    let f = |v: f64| if v.is_finite() { format!("{v:.1}") } else { "-".into() };
+    println!(
+        "deployment       {} sensors, {} mode, {} steps, gains {} (launch {})",
+        s.n_sensors,
+        s.mode.as_str(),
+        s.steps,
+        s.gains_method,
+        r.prefix
+    );
+    let names: Vec<String> = r.children.iter().map(|c| format!("{} [{}]", c.name, c.pid)).collect();
+    println!("processes        {}: {}", r.children.len(), names.join(", "));
+    println!("wall time        {:.3} s ({:.0} steps/s)", s.wall_s, s.steps_per_second);
+    let all = &s.latency_us.all;
+    println!("hop latency      p50 {} us, p99 {} us, max {} us ({} hops)", f(all.p50_us), f(all.p99_us), f(all.max_us), all.count);
+    if let Some(l) = &s.release_lateness_us {
+        println!("release lateness p50 {} us, p99 {} us, max {} us; {} ticks late", f(l.p50_us), f(l.p99_us), f(l.max_us), s.ticks_late);
+    }
+    println!(
+        "lost / reordered {} / {}; recovered wake-ups {}; interrupted waits {}",
+        s.lost, s.out_of_order, s.recovered_wakeups, s.interrupted_waits
+    );
+    println!("steady-state MSE {:.6e} (final {:.6e})", s.steady_state_mse, s.final_mse);
+    match &r.verification {
+        Some(v) if v.identical => println!(
+            "in-process run   identical, byte for byte ({})",
+            v.files.iter().map(|f| f.file.as_str()).collect::<Vec<_>>().join(", ")
+        ),
+        Some(v) => println!(
+            "in-process run   DIFFERENT: {}",
+            v.files.iter().filter(|f| !f.identical).map(|f| f.file.as_str()).collect::<Vec<_>>().join(", ")
+        ),
+        None => println!("in-process run   not compared (--no-verify)"),
+    }
+    println!("files in         {}", r.out.display());
+}
+
 fn main() -> ExitCode {
     tracing_subscriber::fmt()
         .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()))
         .with_writer(std::io::stderr)
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()) && std::env::var_os("NO_COLOR").is_none())
         .init();
     let cli = Cli::parse();
     match run(cli) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("error: {e}");
-            ExitCode::from(e.exit_code() as u8)
+            ExitCode::from(e.exit_code().clamp(1, 255) as u8)
         }
     }
 }

@@ -116,6 +116,7 @@ pub fn bench_deployment(
             timeout_s: 10.0,
             run_timeout_s: None,
             bin_dir: None,
+            verify: false,
             quiet: true,
         };
         let res = launch(&opts);
@@ -127,9 +128,9 @@ pub fn bench_deployment(
             }
         };
         let s = &rep.summary;
-        sps.push(s["steps_per_second"].as_f64().unwrap_or(f64::NAN));
-        p50.push(s["latency_us"]["all"]["p50_us"].as_f64().unwrap_or(f64::NAN));
-        p99.push(s["latency_us"]["all"]["p99_us"].as_f64().unwrap_or(f64::NAN));
+        sps.push(s.steps_per_second);
+        p50.push(s.latency_us.all.p50_us);
+        p99.push(s.latency_us.all.p99_us);
     }
     let _ = std::fs::remove_dir_all(&base);
     let fig = |name: &str, v: Vec<f64>, unit: &str| Figure {

@@ -34,6 +34,9 @@ pub enum CommandError {
     Input(String),
     #[error("{0}")]
     Failed(String),
+    /// A failure that carries its own exit code (the deployment: 128 + signal, timeouts).
+    #[error("{msg}")]
+    Exit { code: i32, msg: String },
 }
 
 impl CommandError {
@@ -43,6 +46,7 @@ impl CommandError {
             CommandError::Scenario(_) | CommandError::Input(_) => 2,
             CommandError::Gain(GainError::File { .. } | GainError::Shape { .. } | GainError::LmiUnavailable) => 2,
             CommandError::Output(OutputError::Parse { .. }) => 2,
+            CommandError::Exit { code, .. } => *code,
             _ => 1,
         }
     }

@@ -1,36 +1,68 @@
 //! `delaytrack launch`: starts the supervisor, the link emulator and one sensor-node per sensor
-//! for a scenario, waits, reaps every child, and on any failure stops the others and names the
-//! process that failed and why. Before and after, it removes the shared-memory files of its own
-//! launch and of crashed earlier launches.
+//! for a scenario, waits, reaps every child, and on a failure or a stop request stops the others
+//! and names the process that failed (or stopped making progress) and why. Before and after, it
+//! removes the shared memory of its own launch and of earlier launches that are no longer alive
+//! ([`super::cleanup`]).
 //!
-//! Isolation: every launch gets its own iceoryx2 prefix `dtl<launcher pid>x<nonce>_` (all its
-//! files in /dev/shm start with it) and its own root directory `<root-path>/<prefix>/`. The
-//! launcher writes into the output folder:
+//! Lifecycle:
+//! - SIGINT, SIGTERM and SIGHUP make the launcher stop its children (SIGTERM and SIGCONT, then
+//!   SIGKILL after [`GRACE`]), reap them, clean up, print one line and exit 128 + signal.
+//! - Children die with the launcher even when it is SIGKILLed: each is started with
+//!   `PR_SET_PDEATHSIG` = SIGTERM (checked against the launcher pid right after the fork) and
+//!   watches its launcher in every wait.
+//! - Ctrl-Z stops the whole process group and `fg` resumes it; the run then completes (waits
+//!   interrupted by the stop are retried, and stopped time does not count as idle time).
+//!
+//! Isolation: every launch gets its own iceoryx2 prefix `dtl<launcher pid>x<nonce>_` and root
+//! directory `<root-path>/<prefix>/`. The launcher writes into the output folder (after removing
+//! the files of an earlier run there, so runs never mix):
 //! - `gains.json`: the gains, resolved once (children read them, so `tuned` runs once);
 //! - `iceoryx2.toml`: the effective iceoryx2 config of this launch (children load it);
-//! - `launch.json`: prefix, launcher pid and every child's name and pid;
+//! - `launch.json`: prefix, root path, launcher pid, every child's name and pid, the outcome and
+//!   the byte-for-byte comparison with the in-process simulator;
 //! - `logs/<child>.log`: each child's stderr.
 
 use std::collections::BTreeSet;
-use std::os::unix::process::ExitStatusExt;
+use std::os::unix::process::{CommandExt, ExitStatusExt};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Stdio};
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
 use iceoryx2::prelude::*;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
-use super::{check_limits, mono_ns, Ctx, IpcError, Mode, RoleArgs};
-use crate::commands::{resolve_gains, Ui};
+use super::cleanup::{self, base_root, check_root_safety, check_shm_space, cleanup_prefix, sweep_stale, PREFIX_TAG};
+use super::lifecycle::{self, install_stop_handler, mono_ns, signal_name, stop_signal};
+use super::services::ServiceSpec;
+use super::summary::DeploymentSummary;
+use super::{check_limits, Ctx, IpcError, Mode, RoleArgs, EXIT_LAUNCHER_GONE, EXIT_TIMEOUT};
+use crate::commands::{resolve_gains, simulate_with, Ui};
 use crate::gain::GainsFile;
 use crate::output;
-use crate::scenario::{Overrides, Scenario};
+use crate::scenario::{Overrides, ResolvedGains, Scenario};
 
 /// The built-in copy of `ipc_config/iceoryx2.toml`.
 pub const ICEORYX2_TOML: &str = include_str!("../../ipc_config/iceoryx2.toml");
-/// Every launch prefix starts with this.
-pub const PREFIX_TAG: &str = "dtl";
+
+/// How long stopped children get between SIGTERM and SIGKILL.
+pub const GRACE: Duration = Duration::from_secs(3);
+
+/// The files a launch writes into its output folder (removed first, so that runs never mix).
+pub const OUTPUT_FILES: [&str; 9] = [
+    "summary.json",
+    "launch.json",
+    "gains.json",
+    "iceoryx2.toml",
+    "scenario.json",
+    "truth.csv",
+    "estimates.csv",
+    "measurements.csv",
+    "mse.csv",
+];
+
+/// The files a launch shares with `simulate --trials 1`, compared byte for byte.
+pub const SHARED_FILES: [&str; 5] = ["estimates.csv", "truth.csv", "measurements.csv", "mse.csv", "scenario.json"];
 
 /// What `delaytrack launch` was asked to do.
 #[derive(Debug, Clone)]
@@ -48,48 +80,75 @@ pub struct LaunchOptions {
     pub timeout_s: f64,
     /// The whole run gives up after this long (default: derived from steps and mode).
     pub run_timeout_s: Option<f64>,
-    /// Folder of the `supervisor`, `sensor-node`, `link-emulator` binaries (default: next to
-    /// the running executable).
+    /// Run the roles from the `supervisor`, `sensor-node` and `link-emulator` programs in this
+    /// folder (default: this program itself, `delaytrack role ...`, so a plain `cargo run` works
+    /// and the roles always come from the same build as the launcher).
     pub bin_dir: Option<PathBuf>,
+    /// Compare the result with the in-process simulator, byte for byte.
+    pub verify: bool,
     pub quiet: bool,
+}
+
+/// One file compared with the in-process run.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct FileCheck {
+    pub file: String,
+    pub identical: bool,
+    pub bytes: u64,
+}
+
+/// The deployment's files against `simulate --trials 1` with the same gains.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Verification {
+    pub identical: bool,
+    pub files: Vec<FileCheck>,
 }
 
 /// What a successful launch reports.
 #[derive(Debug, Clone)]
 pub struct LaunchReport {
     pub prefix: String,
-    pub summary: serde_json::Value,
+    pub summary: DeploymentSummary,
     pub out: PathBuf,
+    pub children: Vec<ChildInfo>,
+    pub verification: Option<Verification>,
 }
 
-#[derive(Debug, Serialize)]
-struct ChildInfo {
-    name: String,
-    pid: u32,
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct ChildInfo {
+    pub name: String,
+    pub pid: u32,
 }
 
-#[derive(Debug, Serialize)]
-struct LaunchJson {
-    prefix: String,
-    launcher_pid: u32,
-    root_path: String,
-    children: Vec<ChildInfo>,
+/// `launch.json`.
+#[derive(Debug, Serialize, Deserialize)]
+pub struct LaunchJson {
+    pub prefix: String,
+    pub launcher_pid: u32,
+    pub root_path: String,
+    pub children: Vec<ChildInfo>,
+    /// `running`, `ok`, `failed: ...` or `stopped: ...`.
+    pub status: String,
+    pub verification: Option<Verification>,
 }
 
-fn io_err(p: &Path, e: impl std::fmt::Display) -> IpcError {
-    IpcError::Io { path: p.display().to_string(), msg: e.to_string() }
+fn io_err(p: &Path, e: std::io::Error) -> IpcError {
+    IpcError::io(p, e)
 }
 
 /// The base iceoryx2 config: the file given, else the built-in copy of ipc_config/iceoryx2.toml.
 pub fn base_config(path: Option<&Path>) -> Result<Config, IpcError> {
     match path {
         Some(p) => {
+            if !p.is_file() {
+                return Err(IpcError::Input(format!("--iox-config {}: no such file", p.display())));
+            }
             let fp =
                 FilePath::new(p.display().to_string().as_bytes()).ctx("launch", &format!("naming {}", p.display()))?;
-            Config::from_file(&fp).ctx("launch", &format!("loading the iceoryx2 config {}", p.display()))
+            Config::from_file(&fp).map_err(|e| IpcError::Input(format!("--iox-config {}: {e:?}", p.display())))
         }
         None => toml::from_str::<Config>(ICEORYX2_TOML)
-            .map_err(|e| io_err(Path::new("built-in ipc_config/iceoryx2.toml"), e)),
+            .map_err(|e| IpcError::Input(format!("built-in ipc_config/iceoryx2.toml: {e}"))),
     }
 }
 
@@ -97,27 +156,51 @@ pub fn base_config(path: Option<&Path>) -> Result<Config, IpcError> {
 pub fn launch_config(base: &Config, prefix: &str) -> Result<Config, IpcError> {
     let mut cfg = base.clone();
     cfg.global.prefix = FileName::new(prefix.as_bytes()).ctx("launch", &format!("using prefix {prefix}"))?;
-    let root = format!("{}{prefix}/", base_root(base));
+    let root = format!("{}/{prefix}/", base_root(base).display());
     cfg.global.set_root_path(
         &iceoryx2::prelude::Path::new(root.as_bytes()).ctx("launch", &format!("using root path {root}"))?,
     );
     Ok(cfg)
 }
 
-fn base_root(base: &Config) -> String {
-    let r = base.global.root_path().to_string();
-    if r.ends_with('/') {
-        r
-    } else {
-        format!("{r}/")
+/// Removes the files of an earlier run from the output folder (never following links) and
+/// creates it with its `logs/` folder.
+fn prepare_out(out: &Path) -> Result<PathBuf, IpcError> {
+    std::fs::create_dir_all(out).map_err(|e| io_err(out, e))?;
+    let out = out.canonicalize().map_err(|e| io_err(out, e))?;
+    for f in OUTPUT_FILES {
+        let p = out.join(f);
+        if std::fs::symlink_metadata(&p).is_ok() {
+            std::fs::remove_file(&p).map_err(|e| io_err(&p, e))?;
+        }
     }
+    let logs = out.join("logs");
+    match std::fs::symlink_metadata(&logs) {
+        Ok(m) if m.is_dir() => std::fs::remove_dir_all(&logs).map_err(|e| io_err(&logs, e))?,
+        Ok(_) => std::fs::remove_file(&logs).map_err(|e| io_err(&logs, e))?,
+        Err(_) => {}
+    }
+    std::fs::create_dir(&logs).map_err(|e| io_err(&logs, e))?;
+    Ok(out)
 }
 
 /// Runs a whole deployment. On failure, names the process that failed first and why.
 pub fn launch(o: &LaunchOptions) -> Result<LaunchReport, IpcError> {
+    install_stop_handler();
     let base = base_config(o.iox_config.as_deref())?;
-    sweep_stale(&base);
-    let sc = Scenario::load(o.scenario.as_deref(), &o.overrides)?;
+    check_root_safety(&base_root(&base))?;
+    let sweep = sweep_stale(&base, None);
+    for p in &sweep.cleaned {
+        tracing::info!("removed the stale resources of launch {p}");
+    }
+    for f in &sweep.foreign {
+        eprintln!("warning: left alone (not ours to remove): {f}");
+    }
+    for f in &sweep.left {
+        eprintln!("warning: could not remove a stale file: {f}");
+    }
+    let mut sc = Scenario::load(o.scenario.as_deref(), &o.overrides)?;
+    sc.trials = 1;
     check_limits(&sc)?;
     if o.mode == Mode::Realtime && !(o.period_ms.is_finite() && o.period_ms > 0.0) {
         return Err(IpcError::Input(format!("--period-ms must be a number > 0, got {}", o.period_ms)));
@@ -125,24 +208,25 @@ pub fn launch(o: &LaunchOptions) -> Result<LaunchReport, IpcError> {
     if !(o.timeout_s.is_finite() && o.timeout_s > 0.0) {
         return Err(IpcError::Input(format!("--timeout-s must be a number > 0, got {}", o.timeout_s)));
     }
-    std::fs::create_dir_all(o.out.join("logs")).map_err(|e| io_err(&o.out, e))?;
-    let out = o.out.canonicalize().map_err(|e| io_err(&o.out, e))?;
-    // gains, resolved once
-    let gains_path = out.join("gains.json");
-    let record: GainsFile = match &o.gains {
+    let gains: ResolvedGains = match &o.gains {
         Some(p) => {
             let text = std::fs::read_to_string(p).map_err(|e| io_err(p, e))?;
-            GainsFile::parse(&text, &p.display().to_string(), sc.n())?.0
+            let (record, K) = GainsFile::parse(&text, &p.display().to_string(), sc.n())?;
+            ResolvedGains { record, K }
         }
-        None => resolve_gains(&sc, Ui { quiet: o.quiet })?.record,
+        None => resolve_gains(&sc, Ui { quiet: o.quiet })?,
     };
-    output::write_json(&gains_path, &record)?;
+    let out = prepare_out(&o.out)?;
+    let gains_path = out.join("gains.json");
+    output::write_json(&gains_path, &gains.record)?;
 
     let prefix = format!("{PREFIX_TAG}{}x{:06x}_", std::process::id(), (mono_ns() / 1000) & 0xff_ffff);
     let cfg = launch_config(&base, &prefix)?;
     let cfg_path = out.join("iceoryx2.toml");
-    let text = toml::to_string(&cfg).map_err(|e| io_err(&cfg_path, e))?;
+    let text = toml::to_string(&cfg).map_err(|e| IpcError::Input(format!("iceoryx2 config: {e}")))?;
     std::fs::write(&cfg_path, text).map_err(|e| io_err(&cfg_path, e))?;
+    let needed: u64 = ServiceSpec::all(sc.n()).iter().map(ServiceSpec::shm_bytes).sum::<u64>() * 2 + (4 << 20);
+    check_shm_space(needed)?;
 
     let role = RoleArgs {
         scenario: match &o.scenario {
@@ -157,106 +241,181 @@ pub fn launch(o: &LaunchOptions) -> Result<LaunchReport, IpcError> {
         mode: o.mode,
         period_ms: o.period_ms,
         timeout_s: o.timeout_s,
+        launcher_pid: Some(std::process::id()),
     };
-    let bin_dir = match &o.bin_dir {
-        Some(d) => d.clone(),
-        None => std::env::current_exe()
-            .map_err(|e| io_err(Path::new("current executable"), e))?
-            .parent()
-            .map(Path::to_path_buf)
-            .unwrap_or_else(|| PathBuf::from(".")),
-    };
-    let mut plan: Vec<(String, String, Vec<String>)> = vec![
-        (
-            "supervisor".into(),
-            "supervisor".into(),
-            [vec!["--out".into(), out.display().to_string()], role.to_args()].concat(),
-        ),
-        ("link-emulator".into(), "link-emulator".into(), role.to_args()),
-    ];
-    for i in 0..sc.n() {
-        plan.push((
-            format!("sensor-node {i}"),
-            "sensor-node".into(),
-            [vec!["--id".into(), i.to_string()], role.to_args()].concat(),
-        ));
-    }
+    let plan = plan(o, &sc, &role, &out)?;
 
-    let result = run_children(o, &sc, &plan, &bin_dir, &out, &prefix, &cfg);
-    let leftovers = cleanup_prefix(&cfg, &prefix);
-    result?;
-    if !leftovers.is_empty() {
-        return Err(IpcError::Child(format!(
-            "launch {prefix}: shared-memory files left after clean-up: {}",
-            leftovers.join(", ")
-        )));
+    let result = (|| {
+        // the launcher's own node creates the global management segment, which iceoryx2 makes
+        // 0666: make it owner-only before any child exists
+        let name = NodeName::new("launcher").ctx("launch", "naming the launcher node")?;
+        let node = NodeBuilder::new().name(&name).config(&cfg).create::<ipc::Service>().ctx("launch", "creating the launcher node")?;
+        cleanup::restrict_global_mgmt(&prefix)?;
+        let r = run_children(o, &sc, &plan, &out, &prefix, &cfg);
+        drop(node);
+        r
+    })();
+    let left = cleanup_prefix(&cfg, &prefix);
+    for f in &left.foreign {
+        eprintln!("warning: left alone (not ours to remove): {f}");
+    }
+    let shm = if left.left.is_empty() {
+        "shared memory removed".to_string()
+    } else {
+        format!("shared-memory files left: {}", left.left.join(", "))
+    };
+    let children = result.map_err(|e| match e {
+        IpcError::Stopped(m, c) => IpcError::Stopped(format!("{m}, {shm}; partial output in {}", out.display()), c),
+        IpcError::Child(m) => IpcError::Child(format!("{m}; {shm}")),
+        e => e,
+    })?;
+    let status = |s: String, v: Option<Verification>| LaunchJson {
+        prefix: prefix.clone(),
+        launcher_pid: std::process::id(),
+        root_path: cfg.global.root_path().to_string(),
+        children: children.clone(),
+        status: s,
+        verification: v,
+    };
+    if !left.left.is_empty() {
+        let msg = format!("launch {prefix}: shared-memory files left after clean-up: {}", left.left.join(", "));
+        output::write_json(&out.join("launch.json"), &status(format!("failed: {msg}"), None))?;
+        return Err(IpcError::Child(msg));
     }
     let sp = out.join("summary.json");
     let text = std::fs::read_to_string(&sp).map_err(|e| io_err(&sp, e))?;
-    let summary: serde_json::Value = serde_json::from_str(&text).map_err(|e| io_err(&sp, e))?;
-    Ok(LaunchReport { prefix, summary, out })
+    let summary: DeploymentSummary = serde_json::from_str(&text)
+        .map_err(|e| IpcError::Child(format!("{}: not a deployment summary: {e}", sp.display())))?;
+    let verification = if o.verify { Some(verify(&sc, gains, &out)?) } else { None };
+    output::write_json(&out.join("launch.json"), &status("ok".into(), verification.clone()))?;
+    Ok(LaunchReport { prefix, summary, out, children, verification })
+}
+
+/// Runs trial 0 in process with the same gains and compares the shared files byte for byte.
+fn verify(sc: &Scenario, gains: ResolvedGains, out: &Path) -> Result<Verification, IpcError> {
+    let parent = out.parent().unwrap_or(out);
+    let tmp = tempfile::Builder::new().prefix(".delaytrack-verify-").tempdir_in(parent).map_err(|e| io_err(parent, e))?;
+    simulate_with(sc, gains, tmp.path(), Ui { quiet: true })?;
+    let mut files = Vec::new();
+    for f in SHARED_FILES {
+        let a = std::fs::read(out.join(f)).map_err(|e| io_err(&out.join(f), e))?;
+        let b = std::fs::read(tmp.path().join(f)).map_err(|e| io_err(&tmp.path().join(f), e))?;
+        files.push(FileCheck { file: f.to_string(), identical: a == b, bytes: a.len() as u64 });
+    }
+    Ok(Verification { identical: files.iter().all(|f| f.identical), files })
+}
+
+/// One child process of a launch.
+struct Planned {
+    name: String,
+    exe: PathBuf,
+    args: Vec<String>,
+}
+
+fn plan(o: &LaunchOptions, sc: &Scenario, role: &RoleArgs, out: &Path) -> Result<Vec<Planned>, IpcError> {
+    let me = std::env::current_exe().map_err(|e| io_err(Path::new("the current executable"), e))?;
+    // (name, separate program, role subcommand, extra arguments)
+    let mut roles: Vec<(String, &str, Vec<String>)> = vec![
+        ("supervisor".into(), "supervisor", vec!["--out".into(), out.display().to_string()]),
+        ("link-emulator".into(), "link-emulator", vec![]),
+    ];
+    for i in 0..sc.n() {
+        roles.push((format!("sensor-node {i}"), "sensor-node", vec!["--id".into(), i.to_string()]));
+    }
+    let mut v = Vec::new();
+    for (name, prog, extra) in roles {
+        let (exe, mut args) = match &o.bin_dir {
+            Some(d) => (d.join(prog), vec![]),
+            None => (me.clone(), vec!["role".to_string(), prog.to_string()]),
+        };
+        if !exe.is_file() {
+            return Err(IpcError::Input(format!("cannot start {name}: {} does not exist", exe.display())));
+        }
+        args.extend(extra);
+        args.extend(role.to_args());
+        v.push(Planned { name, exe, args });
+    }
+    Ok(v)
 }
 
 fn describe(status: &ExitStatus) -> String {
     if let Some(c) = status.code() {
-        return format!("exited with code {c}");
+        return match c {
+            EXIT_TIMEOUT => "timed out".into(),
+            EXIT_LAUNCHER_GONE => "lost its launcher".into(),
+            c if c > 128 && c < 160 => format!("stopped on {} (exit code {c})", signal_name(c - 128)),
+            c => format!("exited with code {c}"),
+        };
     }
     match status.signal() {
+        Some(libc::SIGBUS) => format!(
+            "was killed by signal {} (SIGBUS: shared memory could not be backed; is {} full?)",
+            libc::SIGBUS,
+            cleanup::SHM_DIR
+        ),
         Some(s) => format!("was killed by signal {s} ({})", signal_name(s)),
         None => "ended in an unknown way".into(),
     }
 }
 
-fn signal_name(s: i32) -> &'static str {
-    match s {
-        libc::SIGKILL => "SIGKILL",
-        libc::SIGTERM => "SIGTERM",
-        libc::SIGINT => "SIGINT",
-        libc::SIGSEGV => "SIGSEGV",
-        libc::SIGABRT => "SIGABRT",
-        libc::SIGBUS => "SIGBUS",
-        libc::SIGPIPE => "SIGPIPE",
-        _ => "signal",
-    }
-}
-
+/// The last line of a child's log, without terminal colour codes.
 fn last_log_line(p: &Path) -> Option<String> {
     let text = std::fs::read_to_string(p).ok()?;
     text.lines().rev().find(|l| !l.trim().is_empty()).map(|l| l.trim().to_string())
 }
 
 fn signal(pid: u32, sig: i32) {
-    // SAFETY: kill(2) with a pid of a child we spawned and have not reaped yet.
+    // SAFETY: kill(2) with the pid of a child we spawned and have not reaped yet.
     unsafe {
         libc::kill(pid as libc::pid_t, sig);
     }
 }
 
+/// The scheduler state of a process from /proc (`R`, `S`, `T` stopped, `t` traced, `Z`, ...).
+fn proc_state(pid: u32) -> Option<char> {
+    let s = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
+    s[s.rfind(')')? + 1..].trim_start().chars().next()
+}
+
+/// Why the run ended early.
+enum Ending {
+    Failed(String),
+    Stopped(i32),
+}
+
 fn run_children(
     o: &LaunchOptions,
     sc: &Scenario,
-    plan: &[(String, String, Vec<String>)],
-    bin_dir: &Path,
+    plan: &[Planned],
     out: &Path,
     prefix: &str,
     cfg: &Config,
-) -> Result<(), IpcError> {
+) -> Result<Vec<ChildInfo>, IpcError> {
     let (tx, rx) = mpsc::channel::<(usize, std::io::Result<ExitStatus>)>();
+    let launcher = std::process::id();
     let mut pids: Vec<u32> = Vec::new();
     let mut logs: Vec<PathBuf> = Vec::new();
     let mut running: BTreeSet<usize> = BTreeSet::new();
-    let mut failure: Option<String> = None;
-    for (idx, (name, bin, args)) in plan.iter().enumerate() {
-        let exe = bin_dir.join(bin);
-        let log = out.join("logs").join(format!("{}.log", name.replace(' ', "-")));
+    let mut ending: Option<Ending> = None;
+    for (idx, p) in plan.iter().enumerate() {
+        let log = out.join("logs").join(format!("{}.log", p.name.replace(' ', "-")));
         let spawned = std::fs::File::create(&log).map_err(|e| io_err(&log, e)).and_then(|f| {
-            Command::new(&exe)
-                .args(args)
-                .stdin(Stdio::null())
-                .stdout(Stdio::null())
-                .stderr(Stdio::from(f))
-                .spawn()
-                .map_err(|e| io_err(&exe, e))
+            let mut c = Command::new(&p.exe);
+            c.args(&p.args).stdin(Stdio::null()).stdout(Stdio::null()).stderr(Stdio::from(f)).env("NO_COLOR", "1");
+            // SAFETY: only async-signal-safe calls between fork and exec.
+            unsafe {
+                c.pre_exec(move || {
+                    if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM) != 0 {
+                        return Err(std::io::Error::last_os_error());
+                    }
+                    // the launcher may have died before the prctl took effect
+                    if libc::getppid() as u32 != launcher {
+                        libc::_exit(EXIT_LAUNCHER_GONE);
+                    }
+                    Ok(())
+                });
+            }
+            c.spawn().map_err(|e| io_err(&p.exe, e))
         });
         match spawned {
             Ok(child) => {
@@ -271,19 +430,23 @@ fn run_children(
                 });
             }
             Err(e) => {
-                failure = Some(format!("could not start {name}: {e}"));
+                ending = Some(Ending::Failed(format!("could not start {}: {e}", p.name)));
                 break;
             }
         }
     }
     drop(tx);
-    let info = LaunchJson {
+    let children: Vec<ChildInfo> =
+        plan.iter().zip(&pids).map(|(p, &pid)| ChildInfo { name: p.name.clone(), pid }).collect();
+    let info = |status: String| LaunchJson {
         prefix: prefix.to_string(),
-        launcher_pid: std::process::id(),
+        launcher_pid: launcher,
         root_path: cfg.global.root_path().to_string(),
-        children: plan.iter().zip(&pids).map(|((n, _, _), &pid)| ChildInfo { name: n.clone(), pid }).collect(),
+        children: children.clone(),
+        status,
+        verification: None,
     };
-    output::write_json(&out.join("launch.json"), &info)?;
+    output::write_json(&out.join("launch.json"), &info("running".into()))?;
 
     let run_limit = Duration::from_secs_f64(o.run_timeout_s.unwrap_or_else(|| {
         let per_step = match o.mode {
@@ -293,170 +456,120 @@ fn run_children(
         30.0 + 3.0 * o.timeout_s + sc.steps as f64 * per_step
     }));
     let started = Instant::now();
+    // time the launcher itself ran (a Ctrl-Z stop does not count against the run limit)
+    let mut active = Duration::ZERO;
+    let mut last = Instant::now();
     let mut stop_sent: Option<Instant> = None;
     let mut killed = false;
-    if failure.is_some() {
-        for &i in &running {
+    let stop_all = |running: &BTreeSet<usize>| {
+        for &i in running {
             signal(pids[i], libc::SIGTERM);
+            // a stopped child acts on SIGTERM only once it runs again
+            signal(pids[i], libc::SIGCONT);
         }
+    };
+    if ending.is_some() {
+        stop_all(&running);
         stop_sent = Some(Instant::now());
     }
     while !running.is_empty() {
-        let wait = match stop_sent {
-            Some(t) => Duration::from_secs(3).saturating_sub(t.elapsed()),
-            None => run_limit.saturating_sub(started.elapsed()),
-        };
-        match rx.recv_timeout(wait.max(Duration::from_millis(1))) {
-            Ok((idx, r)) => {
-                running.remove(&idx);
-                let name = &plan[idx].0;
-                let ok = matches!(&r, Ok(s) if s.success());
-                if !ok && failure.is_none() {
-                    let why = match &r {
-                        Ok(s) => describe(s),
-                        Err(e) => format!("could not be waited for: {e}"),
-                    };
-                    let detail = last_log_line(&logs[idx]).map(|l| format!(": {l}")).unwrap_or_default();
-                    failure = Some(format!("{name} (pid {}) {why}{detail}", pids[idx]));
-                }
-                if !ok && stop_sent.is_none() {
-                    for &i in &running {
-                        signal(pids[i], libc::SIGTERM);
-                    }
-                    stop_sent = Some(Instant::now());
-                }
+        let gap = last.elapsed();
+        last = Instant::now();
+        active += gap.min(lifecycle::STALL);
+        if stop_sent.is_none() {
+            if let Some(s) = stop_signal() {
+                ending = Some(Ending::Stopped(s));
+                stop_all(&running);
+                stop_sent = Some(Instant::now());
+            } else if active > run_limit {
+                let names: Vec<&str> = running.iter().map(|&i| plan[i].name.as_str()).collect();
+                ending = Some(Ending::Failed(format!(
+                    "the run exceeded {:.0} s; still running: {}",
+                    run_limit.as_secs_f64(),
+                    names.join(", ")
+                )));
+                stop_all(&running);
+                stop_sent = Some(Instant::now());
             }
-            Err(mpsc::RecvTimeoutError::Timeout) => {
-                if stop_sent.is_none() {
-                    let names: Vec<&str> = running.iter().map(|&i| plan[i].0.as_str()).collect();
-                    failure = Some(format!(
-                        "the run exceeded {:.0} s; still running: {}",
-                        run_limit.as_secs_f64(),
-                        names.join(", ")
-                    ));
-                    for &i in &running {
-                        signal(pids[i], libc::SIGTERM);
-                    }
-                    stop_sent = Some(Instant::now());
-                } else if !killed {
-                    for &i in &running {
-                        signal(pids[i], libc::SIGKILL);
-                    }
-                    killed = true;
-                    stop_sent = Some(Instant::now());
-                } else {
-                    let names: Vec<&str> = running.iter().map(|&i| plan[i].0.as_str()).collect();
-                    return Err(IpcError::Child(format!("could not reap {} after SIGKILL", names.join(", "))));
+        } else if stop_sent.is_some_and(|t| t.elapsed() > GRACE) {
+            if !killed {
+                for &i in &running {
+                    signal(pids[i], libc::SIGKILL);
                 }
-            }
-            Err(mpsc::RecvTimeoutError::Disconnected) => break,
-        }
-    }
-    match failure {
-        None => Ok(()),
-        Some(f) => Err(IpcError::Child(format!(
-            "launch {prefix} failed: {f}; the other processes were stopped (logs in {})",
-            out.join("logs").display()
-        ))),
-    }
-}
-
-/// Removes everything of one launch prefix: stale nodes, the global management segment, any
-/// remaining file of the prefix in /dev/shm, and the launch's root directory. Returns the names
-/// of files that could not be removed. Only call when no process of the prefix runs.
-pub fn cleanup_prefix(cfg: &Config, prefix: &str) -> Vec<String> {
-    let _ = Node::<ipc::Service>::list(cfg, |state| {
-        if let NodeState::Dead(v) = state {
-            let _ = v.try_remove_stale_resources();
-        }
-        CallbackProgression::Continue
-    });
-    // SAFETY: no process of this prefix runs any more (all children are reaped).
-    let _ = unsafe { iceoryx2::testing::remove_global_mgmt_segment::<ipc::Service>(cfg) };
-    let mut left = Vec::new();
-    if let Ok(rd) = std::fs::read_dir("/dev/shm") {
-        for e in rd.flatten() {
-            let name = e.file_name().to_string_lossy().to_string();
-            if name.starts_with(prefix) && std::fs::remove_file(e.path()).is_err() && e.path().exists() {
-                left.push(name);
-            }
-        }
-    }
-    let root = cfg.global.root_path().to_string();
-    if root.contains(prefix) {
-        let _ = std::fs::remove_dir_all(&root);
-    }
-    left
-}
-
-/// The launcher pid encoded in a prefix `dtl<pid>x<nonce>_...`.
-pub fn prefix_of(name: &str) -> Option<(String, u32)> {
-    let rest = name.strip_prefix(PREFIX_TAG)?;
-    let x = rest.find('x')?;
-    let pid: u32 = rest[..x].parse().ok()?;
-    let us = rest.find('_')?;
-    if us <= x || !rest[x + 1..us].chars().all(|c| c.is_ascii_hexdigit()) {
-        return None;
-    }
-    Some((format!("{PREFIX_TAG}{}", &rest[..=us]), pid))
-}
-
-fn alive(pid: u32) -> bool {
-    // SAFETY: signal 0 only checks whether the process exists.
-    let r = unsafe { libc::kill(pid as libc::pid_t, 0) };
-    r == 0 || std::io::Error::last_os_error().raw_os_error() != Some(libc::ESRCH)
-}
-
-/// Cleans the resources of earlier launches whose launcher no longer runs.
-pub fn sweep_stale(base: &Config) {
-    let mut stale = BTreeSet::new();
-    if let Ok(rd) = std::fs::read_dir("/dev/shm") {
-        for e in rd.flatten() {
-            if let Some((p, pid)) = prefix_of(&e.file_name().to_string_lossy()) {
-                if !alive(pid) {
-                    stale.insert(p);
-                }
-            }
-        }
-    }
-    if let Ok(rd) = std::fs::read_dir(base_root(base)) {
-        for e in rd.flatten() {
-            let name = e.file_name().to_string_lossy().to_string();
-            if let Some((p, pid)) = prefix_of(&name) {
-                if !alive(pid) && p == name {
-                    stale.insert(p);
-                }
-            }
-        }
-    }
-    for p in stale {
-        if let Ok(cfg) = launch_config(base, &p) {
-            let left = cleanup_prefix(&cfg, &p);
-            if left.is_empty() {
-                tracing::info!("removed the stale resources of launch {p}");
+                killed = true;
+                stop_sent = Some(Instant::now());
             } else {
-                tracing::warn!("stale files of launch {p} could not be removed: {}", left.join(", "));
+                let names: Vec<&str> = running.iter().map(|&i| plan[i].name.as_str()).collect();
+                return Err(IpcError::Child(format!("could not reap {} after SIGKILL", names.join(", "))));
             }
         }
+        let (idx, r) = match rx.recv_timeout(lifecycle::POLL_SLICE) {
+            Ok(m) => m,
+            Err(mpsc::RecvTimeoutError::Timeout) => continue,
+            Err(mpsc::RecvTimeoutError::Disconnected) => break,
+        };
+        running.remove(&idx);
+        let ok = matches!(&r, Ok(s) if s.success());
+        if ok || ending.is_some() {
+            continue;
+        }
+        // a child that ended on SIGINT/SIGTERM/SIGHUP while the launcher got the same (Ctrl-C
+        // reaches the whole process group) is part of the stop, not a failure
+        let stop_exit = matches!(&r, Ok(s) if s.code().is_some_and(|c| [129, 130, 143].contains(&c)));
+        if stop_exit {
+            std::thread::sleep(Duration::from_millis(100));
+            if let Some(s) = stop_signal() {
+                ending = Some(Ending::Stopped(s));
+                stop_all(&running);
+                stop_sent = Some(Instant::now());
+                continue;
+            }
+        }
+        let why = match &r {
+            Ok(s) => describe(s),
+            Err(e) => format!("could not be waited for: {e}"),
+        };
+        let detail = last_log_line(&logs[idx]).map(|l| format!(": {l}")).unwrap_or_default();
+        let mut headline = format!("{} (pid {}) {why}{detail}", plan[idx].name, pids[idx]);
+        // the process that stopped making progress, if one is stopped or traced
+        let frozen: Vec<String> = running
+            .iter()
+            .filter_map(|&i| match proc_state(pids[i]) {
+                Some(st @ ('T' | 't')) => Some(format!(
+                    "{} (pid {}) is {} and made no progress",
+                    plan[i].name,
+                    pids[i],
+                    if st == 'T' { "stopped (SIGSTOP or Ctrl-Z)" } else { "stopped by a debugger or tracer" }
+                )),
+                _ => None,
+            })
+            .collect();
+        if !frozen.is_empty() {
+            headline = format!("{}; then {headline}", frozen.join("; "));
+        }
+        ending = Some(Ending::Failed(headline));
+        stop_all(&running);
+        stop_sent = Some(Instant::now());
     }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn prefix_parsing() {
-        assert_eq!(prefix_of("dtl123x00ab12_deadbeef.data"), Some(("dtl123x00ab12_".into(), 123)));
-        assert_eq!(prefix_of("dtl123_x"), None);
-        assert_eq!(prefix_of("iox2_abc"), None);
-    }
-
-    #[test]
-    fn built_in_config_parses() {
-        let c = base_config(None).unwrap();
-        let l = launch_config(&c, "dtl1x000001_").unwrap();
-        assert_eq!(l.global.prefix.to_string(), "dtl1x000001_");
-        assert!(l.global.root_path().to_string().ends_with("/dtl1x000001_/"));
+    let elapsed = started.elapsed().as_secs_f64();
+    match ending {
+        None => Ok(children),
+        Some(Ending::Failed(f)) => {
+            let msg = format!(
+                "launch {prefix} failed: {f}; the other processes were stopped (logs in {})",
+                out.join("logs").display()
+            );
+            output::write_json(&out.join("launch.json"), &info(format!("failed: {f}")))?;
+            Err(IpcError::Child(msg))
+        }
+        Some(Ending::Stopped(s)) => {
+            let msg = format!(
+                "launch {prefix} stopped by {} after {elapsed:.2} s: {} processes stopped and reaped",
+                signal_name(s),
+                children.len(),
+            );
+            output::write_json(&out.join("launch.json"), &info(format!("stopped: {}", signal_name(s))))?;
+            Err(IpcError::Stopped(msg, 128 + s))
+        }
     }
 }

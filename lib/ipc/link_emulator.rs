@@ -6,17 +6,19 @@
 //! - real-time mode: `tau_ij * P` of wall-clock time after the sender's send time.
 //!
 //! Releases on a link keep the order of the stamps. Gaps and reordering are counted and stop the
-//! run.
+//! run. [`LinkEmulator`] is the role as a state machine; [`run_link_emulator`] wires it to
+//! iceoryx2.
 
 use std::collections::VecDeque;
 
-use iceoryx2::prelude::*;
-
+use super::histogram::Histogram;
+use super::lifecycle::{mono_ns, waitset, Timer};
 use super::payload::*;
-use super::sensor_node::{lost, send_report};
-use super::services::{self, ServiceNames, BEACON_BUFFER, ESTIMATE_BUFFER};
-use super::{drain, mono_ns, Ctx, Histogram, IpcError, Mode, RoleArgs, RoleContext, Timer, Waiter};
+use super::services::{Inbox, Outbox, ServiceKind, ServiceSpec};
+use super::{lost, report, Ctx, Flow, IpcError, Mode, RoleArgs, RoleContext};
+use crate::scenario::Scenario;
 
+/// One directed link `from -> to` and the estimates in flight on it.
 struct Line {
     from: usize,
     to: usize,
@@ -25,162 +27,215 @@ struct Line {
     seq: u64,
 }
 
+/// Every link of the network as a delay line.
+pub struct LinkEmulator {
+    role: String,
+    n: usize,
+    lines: Vec<Line>,
+    /// Lines leaving each sensor.
+    out_lines: Vec<Vec<usize>>,
+    /// Newest stamp published by each sensor.
+    clock: Vec<u64>,
+    next_seq: Vec<u64>,
+    next_beacon_seq: u64,
+    stop_at: Option<u64>,
+    reported: bool,
+    /// Real time: the step period in ns; lock-step: `None`.
+    period_ns: Option<u64>,
+    h_est: Histogram,
+    h_late: Histogram,
+}
+
+impl LinkEmulator {
+    pub fn new(role: &str, sc: &Scenario, mode: Mode, period_ns: u64) -> Self {
+        let n = sc.n();
+        let mut lines = Vec::new();
+        let mut out_lines = vec![Vec::new(); n];
+        for i in 0..n {
+            for &j in sc.graph.neighbors(i) {
+                out_lines[j].push(lines.len());
+                lines.push(Line { from: j, to: i, tau: sc.delays.tau(i, j) as u64, queue: VecDeque::new(), seq: 0 });
+            }
+        }
+        LinkEmulator {
+            role: role.to_string(),
+            n,
+            lines,
+            out_lines,
+            clock: vec![0; n],
+            next_seq: vec![0; n],
+            next_beacon_seq: 0,
+            stop_at: None,
+            reported: false,
+            period_ns: (mode == Mode::Realtime).then_some(period_ns),
+            h_est: Histogram::default(),
+            h_late: Histogram::default(),
+        }
+    }
+
+    /// A beacon: only stop and exit concern the emulator.
+    pub fn on_beacon(&mut self, b: &Beacon) -> Result<Flow, IpcError> {
+        if b.seq != self.next_beacon_seq {
+            return Err(lost(&self.role, "beacon", b.seq, self.next_beacon_seq));
+        }
+        self.next_beacon_seq += 1;
+        match Command::try_from(b).map_err(|source| IpcError::Decode { role: self.role.clone(), source })? {
+            Command::Step { .. } => {}
+            Command::Stop { last_step } => self.stop_at = Some(last_step),
+            Command::Exit => {
+                if !self.reported {
+                    return Err(IpcError::Protocol {
+                        role: self.role.clone(),
+                        msg: "the supervisor sent exit before the emulator finished".into(),
+                    });
+                }
+                return Ok(Flow::Exit);
+            }
+        }
+        Ok(Flow::Continue)
+    }
+
+    /// A sensor's estimate: onto every line leaving the sensor.
+    pub fn on_estimate(&mut self, e: &Estimate, now_ns: u64) -> Result<(), IpcError> {
+        self.h_est.record(now_ns.saturating_sub(e.send_time_ns));
+        let j = e.sender as usize;
+        if j >= self.n {
+            let msg = format!("estimate from sensor {j}, the scenario has {}", self.n);
+            return Err(IpcError::Protocol { role: self.role.clone(), msg });
+        }
+        if e.seq != self.next_seq[j] || e.step != self.clock[j] + 1 {
+            return Err(lost(&self.role, &format!("estimate of sensor {j} (stamp)"), e.step, self.clock[j] + 1));
+        }
+        self.next_seq[j] += 1;
+        self.clock[j] = e.step;
+        for &l in &self.out_lines[j] {
+            self.lines[l].queue.push_back(*e);
+        }
+        Ok(())
+    }
+
+    /// Releases every sample that is due at `now_ns` through `release(receiver, sample)`.
+    /// Returns which receivers got something and, in real time, when the next release is due.
+    pub fn release_due(
+        &mut self,
+        now_ns: u64,
+        mut release: impl FnMut(usize, LinkSample) -> Result<(), IpcError>,
+    ) -> Result<(Vec<bool>, Option<u64>), IpcError> {
+        let mut touched = vec![false; self.n];
+        let mut next_due: Option<u64> = None;
+        for line in &mut self.lines {
+            while let Some(e) = line.queue.front() {
+                let due_ns = self.period_ns.map(|p| e.send_time_ns + line.tau * p);
+                let ready = match due_ns {
+                    Some(d) => now_ns >= d,
+                    None => self.clock[line.to] >= e.step + line.tau,
+                };
+                if !ready {
+                    next_due = match (next_due, due_ns) {
+                        (Some(a), Some(b)) => Some(a.min(b)),
+                        (a, b) => a.or(b),
+                    };
+                    break;
+                }
+                let t = mono_ns();
+                release(
+                    line.to,
+                    LinkSample {
+                        step: e.step,
+                        sender: line.from as u32,
+                        receiver: line.to as u32,
+                        seq: line.seq,
+                        send_time_ns: t,
+                        origin_send_time_ns: e.send_time_ns,
+                        due_time_ns: due_ns.unwrap_or(0),
+                        tau: line.tau,
+                        xhat: e.xhat,
+                    },
+                )?;
+                if let Some(d) = due_ns {
+                    self.h_late.record(t.saturating_sub(d));
+                }
+                line.seq += 1;
+                touched[line.to] = true;
+                line.queue.pop_front();
+            }
+        }
+        Ok((touched, next_due))
+    }
+
+    /// The end-of-run reports, once, when every sensor has published the last step.
+    pub fn take_reports(&mut self, waiter: (u64, u64)) -> Option<[Report; 2]> {
+        let s = self.stop_at?;
+        if self.reported || self.clock.iter().any(|&c| c < s) {
+            return None;
+        }
+        self.reported = true;
+        let done = self.clock.iter().copied().min().unwrap_or(0);
+        Some([
+            report(done, EMULATOR_ID, ReportKind::EstimateHop, &self.h_est, waiter),
+            report(done, EMULATOR_ID, ReportKind::Lateness, &self.h_late, waiter),
+        ])
+    }
+
+    /// What the emulator is waiting for, for a timeout message.
+    pub fn waiting_for(&self) -> String {
+        if self.reported {
+            return "the supervisor's exit beacon".to_string();
+        }
+        let (j, c) = self.clock.iter().enumerate().min_by_key(|(_, c)| **c).map(|(j, c)| (j, *c)).unwrap_or((0, 0));
+        format!("the estimate of sensor {j} stamped {}", c + 1)
+    }
+}
+
 /// Runs the link emulator until the supervisor's exit beacon.
 pub fn run_link_emulator(args: &RoleArgs) -> Result<(), IpcError> {
     let role = "link-emulator".to_string();
     let cx = RoleContext::load(&role, args)?;
     let n = cx.sc.n();
-    let names = ServiceNames::default();
+    let mut me = LinkEmulator::new(&role, &cx.sc, cx.mode, cx.period_ns);
+
     let node = cx.node("link-emulator")?;
-    let (b_ps, b_ev) = services::beacon(&node, &role, &names, n)?;
-    let (e_ps, e_ev) = services::estimate(&node, &role, &names, n)?;
-    let (r_ps, r_ev) = services::report(&node, &role, &names, n)?;
-    let b_sub =
-        b_ps.subscriber_builder().buffer_size(BEACON_BUFFER).create().ctx(&role, "creating the beacon subscriber")?;
-    let e_sub = e_ps
-        .subscriber_builder()
-        .buffer_size(ESTIMATE_BUFFER)
-        .create()
-        .ctx(&role, "creating the estimate subscriber")?;
-    let b_lis = b_ev.listener_builder().create().ctx(&role, "creating the beacon listener")?;
-    let e_lis = e_ev.listener_builder().create().ctx(&role, "creating the estimate listener")?;
-    let mut l_pub = Vec::with_capacity(n);
-    let mut l_not = Vec::with_capacity(n);
-    let mut l_fac = Vec::with_capacity(n);
-    for i in 0..n {
-        let (ps, ev) = services::link(&node, &role, &names, n, i)?;
-        l_pub.push(services::publisher(&ps, &role, &format!("link {i}"), cx.timeout)?);
-        l_not.push(ev.notifier_builder().create().ctx(&role, &format!("creating the notifier of link {i}"))?);
-        l_fac.push((ps, ev));
-    }
-    let r_pub = services::publisher(&r_ps, &role, "report", cx.timeout)?;
-    let r_not = r_ev.notifier_builder().create().ctx(&role, "creating the report notifier")?;
-    let ws = WaitSetBuilder::new().create::<ipc::Service>().ctx(&role, "creating the WaitSet")?;
-    let _gb = ws.attach_notification(&b_lis).ctx(&role, "attaching the beacon listener")?;
-    let _ge = ws.attach_notification(&e_lis).ctx(&role, "attaching the estimate listener")?;
+    let beacons = Inbox::<Beacon>::open(&node, &role, &ServiceSpec::of(ServiceKind::Beacon, n))?;
+    let estimates = Inbox::<Estimate>::open(&node, &role, &ServiceSpec::of(ServiceKind::Estimate, n))?;
+    let links = (0..n)
+        .map(|i| Outbox::<LinkSample>::open(&node, &role, &ServiceSpec::of(ServiceKind::Link(i), n), cx.timeout))
+        .collect::<Result<Vec<_>, _>>()?;
+    let reports = Outbox::<Report>::open(&node, &role, &ServiceSpec::of(ServiceKind::Report, n), cx.timeout)?;
+    let ws = waitset(&role)?;
+    let _gb = ws.attach_notification(&beacons).ctx(&role, "attaching the beacon inbox")?;
+    let _ge = ws.attach_notification(&estimates).ctx(&role, "attaching the estimate inbox")?;
     let timer = Timer::new(&role)?;
     let _gt = ws.attach_notification(&timer).ctx(&role, "attaching the release timer")?;
 
-    let mut lines: Vec<Line> = Vec::new();
-    let mut out_lines: Vec<Vec<usize>> = vec![Vec::new(); n];
-    for i in 0..n {
-        for &j in cx.sc.graph.neighbors(i) {
-            out_lines[j].push(lines.len());
-            lines.push(Line { from: j, to: i, tau: cx.sc.delays.tau(i, j) as u64, queue: VecDeque::new(), seq: 0 });
-        }
-    }
-    let mut clock = vec![0u64; n];
-    let mut next_seq = vec![0u64; n];
-    let mut next_beacon_seq = 0u64;
-    let mut stop_at: Option<u64> = None;
-    let mut reported = false;
-    let (mut h_est, mut h_late) = (Histogram::default(), Histogram::default());
-    let realtime = cx.mode == Mode::Realtime;
-    let mut waiter = Waiter::new(cx.timeout);
+    let mut waiter = cx.waiter();
     loop {
-        drain(&role, &b_lis)?;
-        drain(&role, &e_lis)?;
-        while let Some(s) = b_sub.receive().ctx(&role, "receiving a beacon")? {
-            waiter.progressed(&role);
-            let b: &Beacon = &s;
-            if b.seq != next_beacon_seq {
-                return Err(lost(&role, "beacon", b.seq, next_beacon_seq));
-            }
-            next_beacon_seq += 1;
-            match b.kind {
-                BEACON_STOP => stop_at = Some(b.step),
-                BEACON_EXIT => {
-                    if !reported {
-                        return Err(cx.protocol("the supervisor sent exit before the emulator finished".into()));
-                    }
-                    return Ok(());
-                }
-                _ => {}
+        let (nb, ne) = (beacons.drain()? > 0, estimates.drain()? > 0);
+        timer.clear();
+        while let Some(b) = beacons.receive()? {
+            waiter.progressed(nb);
+            if me.on_beacon(&b)? == Flow::Exit {
+                return Ok(());
             }
         }
-        while let Some(s) = e_sub.receive().ctx(&role, "receiving an estimate")? {
-            waiter.progressed(&role);
-            let now = mono_ns();
-            let e: Estimate = *s;
-            h_est.record(now.saturating_sub(e.send_time_ns));
-            let j = e.sender as usize;
-            if j >= n {
-                return Err(cx.protocol(format!("estimate from sensor {j}, the scenario has {n}")));
-            }
-            if e.seq != next_seq[j] || e.step != clock[j] + 1 {
-                return Err(lost(&role, &format!("estimate of sensor {j} (stamp)"), e.step, clock[j] + 1));
-            }
-            next_seq[j] += 1;
-            clock[j] = e.step;
-            for &l in &out_lines[j] {
-                lines[l].queue.push_back(e);
-            }
+        while let Some(e) = estimates.receive()? {
+            waiter.progressed(ne);
+            me.on_estimate(&e, mono_ns())?;
         }
-        // release what is due
-        let now = mono_ns();
-        let mut notify = vec![false; n];
-        let mut next_due = u64::MAX;
-        for line in &mut lines {
-            while let Some(e) = line.queue.front() {
-                let due_ns = e.send_time_ns + line.tau * cx.period_ns;
-                let ready = if realtime { now >= due_ns } else { clock[line.to] >= e.step + line.tau };
-                if !ready {
-                    if realtime {
-                        next_due = next_due.min(due_ns);
-                    }
-                    break;
-                }
-                let t = mono_ns();
-                let msg = LinkSample {
-                    step: e.step,
-                    sender: line.from as u32,
-                    receiver: line.to as u32,
-                    seq: line.seq,
-                    send_time_ns: t,
-                    origin_send_time_ns: e.send_time_ns,
-                    due_time_ns: if realtime { due_ns } else { 0 },
-                    tau: line.tau,
-                    xhat: e.xhat,
-                };
-                l_pub[line.to]
-                    .send_copy(msg)
-                    .ctx(&role, &format!("releasing stamp {} on link {} -> {}", e.step, line.from, line.to))?;
-                if realtime {
-                    h_late.record(t.saturating_sub(due_ns));
-                }
-                line.seq += 1;
-                notify[line.to] = true;
-                line.queue.pop_front();
-            }
+        let (touched, next_due) = me.release_due(mono_ns(), |i, s| links[i].send(s))?;
+        for (i, _) in touched.iter().enumerate().filter(|(_, t)| **t) {
+            links[i].notify()?;
         }
-        for (i, &b) in notify.iter().enumerate() {
-            if b {
-                l_not[i].notify().ctx(&role, &format!("notifying link {i}"))?;
+        if let Some(rs) = me.take_reports((waiter.recovered, waiter.interrupted)) {
+            for r in rs {
+                reports.send_with(r)?;
             }
-        }
-        if let Some(s) = stop_at {
-            if !reported && clock.iter().all(|&c| c >= s) {
-                let done = *clock.iter().min().unwrap_or(&0);
-                send_report(&r_pub, &role, done, EMULATOR_ID, REPORT_ESTIMATE_HOP, 0, &h_est, 0, 0)?;
-                send_report(&r_pub, &role, done, EMULATOR_ID, REPORT_LATENESS, 1, &h_late, 0, 0)?;
-                r_not.notify().ctx(&role, "notifying the report")?;
-                reported = true;
-            }
+            reports.notify()?;
         }
         // wait for events, or until the next release is due (real time)
-        if next_due != u64::MAX {
-            timer.arm_at(next_due);
-        } else {
-            timer.disarm();
+        match next_due {
+            Some(t) => timer.arm_at(t),
+            None => timer.disarm(),
         }
-        if !waiter.wait(&role, &ws)? {
-            let what = if reported {
-                "the supervisor's exit beacon".to_string()
-            } else {
-                let (j, c) = clock.iter().enumerate().min_by_key(|(_, c)| **c).map(|(j, c)| (j, *c)).unwrap_or((0, 0));
-                format!("the estimate of sensor {j} stamped {}", c + 1)
-            };
-            return Err(cx.timeout_err(what));
-        }
+        waiter.wait(&ws, || me.waiting_for())?;
     }
 }

@@ -20,12 +20,100 @@ pub const EMULATOR_ID: u32 = 0xFFFF_FFFD;
 /// Receiver id meaning "every subscriber".
 pub const ALL: u32 = 0xFFFF_FFFF;
 
-/// [`Beacon::kind`]: the step's measurements.
-pub const BEACON_STEP: u32 = 0;
-/// [`Beacon::kind`]: no more steps; `step` is the last step of the run.
-pub const BEACON_STOP: u32 = 1;
-/// [`Beacon::kind`]: the supervisor has every report; every process may exit.
-pub const BEACON_EXIT: u32 = 2;
+/// What a [`Beacon`] asks for ([`Beacon::kind`] on the wire).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[repr(u32)]
+pub enum BeaconKind {
+    /// The measurements of step `step`.
+    Step = 0,
+    /// No more steps; `step` is the last step of the run. Every process answers with its report.
+    Stop = 1,
+    /// The supervisor has every report; every process may exit.
+    Exit = 2,
+}
+
+/// What a [`Report`] measures ([`Report::kind`] on the wire).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[repr(u32)]
+pub enum ReportKind {
+    /// Supervisor -> sensor beacon hop, measured by a sensor-node.
+    BeaconHop = 0,
+    /// Emulator -> sensor link hop, measured by a sensor-node.
+    LinkHop = 1,
+    /// Sensor -> emulator estimate hop, measured by the emulator.
+    EstimateHop = 2,
+    /// Release lateness against the due time, measured by the emulator.
+    Lateness = 3,
+}
+
+impl ReportKind {
+    pub const ALL: [ReportKind; 4] =
+        [ReportKind::BeaconHop, ReportKind::LinkHop, ReportKind::EstimateHop, ReportKind::Lateness];
+}
+
+/// A payload field that no valid sender writes.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum DecodeError {
+    #[error("beacon of unknown kind {0}")]
+    BeaconKind(u32),
+    #[error("report of unknown kind {0}")]
+    ReportKind(u32),
+    #[error("beacon of step {step} has {sensors} sensors and offsets {a}..{z} for sensor {id}; expected {n} sensors and {deg} values")]
+    BeaconShape { step: u64, sensors: u32, a: usize, z: usize, id: usize, n: usize, deg: usize },
+}
+
+impl TryFrom<u32> for BeaconKind {
+    type Error = DecodeError;
+    fn try_from(v: u32) -> Result<Self, DecodeError> {
+        match v {
+            0 => Ok(BeaconKind::Step),
+            1 => Ok(BeaconKind::Stop),
+            2 => Ok(BeaconKind::Exit),
+            k => Err(DecodeError::BeaconKind(k)),
+        }
+    }
+}
+
+impl TryFrom<u32> for ReportKind {
+    type Error = DecodeError;
+    fn try_from(v: u32) -> Result<Self, DecodeError> {
+        ReportKind::ALL.get(v as usize).copied().ok_or(DecodeError::ReportKind(v))
+    }
+}
+
+/// A [`Beacon`] decoded once at the boundary: the role logic never reads `kind` or `offsets`.
+#[derive(Debug, Clone, Copy)]
+pub enum Command<'a> {
+    /// Step `step` with its beacon (read the measurements with [`Beacon::measurement`]).
+    Step { step: u64, beacon: &'a Beacon },
+    /// No more steps after `last_step`.
+    Stop { last_step: u64 },
+    /// Every process may exit.
+    Exit,
+}
+
+impl<'a> TryFrom<&'a Beacon> for Command<'a> {
+    type Error = DecodeError;
+    fn try_from(b: &'a Beacon) -> Result<Self, DecodeError> {
+        Ok(match BeaconKind::try_from(b.kind)? {
+            BeaconKind::Step => Command::Step { step: b.step, beacon: b },
+            BeaconKind::Stop => Command::Stop { last_step: b.step },
+            BeaconKind::Exit => Command::Exit,
+        })
+    }
+}
+
+impl Beacon {
+    /// Sensor `id`'s measurement vector `y_id(k)`, checked against the scenario (`n` sensors,
+    /// `deg` neighbours of `id`).
+    pub fn measurement(&self, id: usize, n: usize, deg: usize) -> Result<&[f64], DecodeError> {
+        let (a, z) = (self.offsets[id] as usize, self.offsets[id + 1] as usize);
+        if self.n_sensors as usize != n || z < a || z - a != deg || z > MAX_VALUES {
+            return Err(DecodeError::BeaconShape { step: self.step, sensors: self.n_sensors, a, z, id, n, deg });
+        }
+        Ok(&self.values[a..z])
+    }
+}
 
 /// Supervisor -> every sensor-node and the link emulator, once per step (service `<root>/beacon`):
 /// every sensor's measurement vector `y_i(k)` of step `k`, exact `f64`s.
@@ -38,7 +126,7 @@ pub struct Beacon {
     pub step: u64,
     /// [`SUPERVISOR_ID`].
     pub sender: u32,
-    /// [`BEACON_STEP`], [`BEACON_STOP`] or [`BEACON_EXIT`].
+    /// [`BeaconKind`] as `u32`.
     pub kind: u32,
     /// Sequence number of this publisher, 0, 1, 2, ...
     pub seq: u64,
@@ -104,15 +192,6 @@ pub struct LinkSample {
 /// Number of histogram buckets of a [`Report`].
 pub const HIST_BUCKETS: usize = 1152;
 
-/// [`Report::kind`]: supervisor -> sensor beacon hop, measured by a sensor-node.
-pub const REPORT_BEACON_HOP: u32 = 0;
-/// [`Report::kind`]: emulator -> sensor link hop, measured by a sensor-node.
-pub const REPORT_LINK_HOP: u32 = 1;
-/// [`Report::kind`]: sensor -> emulator estimate hop, measured by the emulator.
-pub const REPORT_ESTIMATE_HOP: u32 = 2;
-/// [`Report::kind`]: release lateness against the due time, measured by the emulator.
-pub const REPORT_LATENESS: u32 = 3;
-
 /// End-of-run report of a sensor-node or the emulator to the supervisor (service
 /// `<root>/report`): one latency histogram (ns, log-linear buckets, see
 /// [`crate::ipc::Histogram`]) plus the sender's counts of lost and out-of-order samples.
@@ -124,7 +203,7 @@ pub struct Report {
     pub step: u64,
     /// Sensor id or [`EMULATOR_ID`].
     pub sender: u32,
-    /// `REPORT_*`.
+    /// [`ReportKind`] as `u32`.
     pub kind: u32,
     pub seq: u64,
     pub send_time_ns: u64,
@@ -132,6 +211,11 @@ pub struct Report {
     pub lost: u64,
     /// Samples the sender received out of order.
     pub out_of_order: u64,
+    /// Data the sender found after a wait slice ran out without a notification (lost wake-ups
+    /// caught by the safety net).
+    pub recovered: u64,
+    /// Waits of the sender interrupted by a signal other than a stop request (and retried).
+    pub interrupted: u64,
     /// Number of values in the histogram.
     pub count: u64,
     /// Largest value, ns.
@@ -156,8 +240,9 @@ mod tests {
         assert_eq!(size_of::<LinkSample>(), 104);
         assert_eq!(offset_of!(LinkSample, tau), 48);
         assert_eq!(offset_of!(LinkSample, xhat), 56);
-        assert_eq!(size_of::<Report>(), 9280);
-        assert_eq!(offset_of!(Report, hist), 64);
+        assert_eq!(size_of::<Report>(), 9296);
+        assert_eq!(offset_of!(Report, recovered), 48);
+        assert_eq!(offset_of!(Report, hist), 80);
         for off in
             [offset_of!(Beacon, seq), offset_of!(Estimate, seq), offset_of!(LinkSample, seq), offset_of!(Report, seq)]
         {

@@ -1,193 +1,263 @@
-//! Service names (a root plus the role of the service) and the one place every service is built,
-//! so that every process opens each service with identical settings.
+//! The deployment's services, defined once in one table ([`ServiceSpec::of`]), and the two kinds
+//! of port a role holds: an [`Outbox`] (publisher + notifier) and an [`Inbox`] (subscriber +
+//! listener, attachable to a WaitSet as one unit).
 //!
-//! Each name carries a publish-subscribe service and an event service of the same name (the
-//! event wakes the receivers' WaitSets). Isolation between launches comes from the iceoryx2
-//! config prefix, not from the names.
+//! Each service name carries a publish-subscribe service and an event service of the same name
+//! (the event wakes the receivers' WaitSets). Every process opens a service with the settings of
+//! the table, so `open` never fails on a mismatch. Isolation between launches comes from the
+//! iceoryx2 config prefix, not from the names.
 
+use std::fmt::Debug;
+use std::time::Duration;
+
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
+use iceoryx2::sample::Sample;
 use iceoryx2::service::port_factory::{event, publish_subscribe};
+use iceoryx2_bb_posix::file_descriptor::{FileDescriptor, FileDescriptorBased};
+use iceoryx2_bb_posix::file_descriptor_set::SynchronousMultiplexing;
 
 use super::payload::{Beacon, Estimate, LinkSample, Report};
 use super::{Ctx, IpcError};
 
+/// Every service name starts with this.
+pub const ROOT: &str = "delaytrack";
+
+/// Node slots of every service beyond the deployment's own processes, so that observers (the
+/// `iox2` CLI, a Python client) can open a service while a launch runs.
+pub const SPARE_NODES: usize = 4;
+
 /// How many beacons the supervisor publishes ahead of the slowest collected step (lock-step).
 pub const BEACON_WINDOW: u64 = 4;
-/// Subscriber queue of the beacon service.
-pub const BEACON_BUFFER: usize = 16;
-/// Subscriber queue of the estimate service, per publisher.
-pub const ESTIMATE_BUFFER: usize = 32;
-/// Subscriber queue of a link service.
-pub const LINK_BUFFER: usize = 64;
-/// Subscriber queue of the report service, per publisher.
-pub const REPORT_BUFFER: usize = 8;
 
-/// The names of a deployment's services.
-#[derive(Debug, Clone)]
-pub struct ServiceNames {
-    pub root: String,
+/// One service of the deployment: its name, the payload it carries and its port counts.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ServiceSpec {
+    pub kind: ServiceKind,
+    pub name: String,
+    /// The payload's `type_name`.
+    pub payload: &'static str,
+    pub payload_size: usize,
+    pub publishers: usize,
+    pub subscribers: usize,
+    /// Subscriber queue length.
+    pub buffer: usize,
+    /// Node slots: every deployment process plus [`SPARE_NODES`].
+    pub nodes: usize,
 }
 
-impl Default for ServiceNames {
-    fn default() -> Self {
-        ServiceNames { root: "delaytrack".into() }
+/// The services of a deployment of `n` sensors.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ServiceKind {
+    /// Supervisor -> every sensor-node and the link emulator, [`Beacon`].
+    Beacon,
+    /// Sensor-nodes -> supervisor and link emulator, [`Estimate`].
+    Estimate,
+    /// Link emulator -> sensor-node `i`, [`LinkSample`].
+    Link(usize),
+    /// Sensor-nodes and link emulator -> supervisor at the end, [`Report`].
+    Report,
+}
+
+impl ServiceSpec {
+    /// The table: every service of a deployment of `n` sensors (`n + 2` processes).
+    pub fn of(kind: ServiceKind, n: usize) -> ServiceSpec {
+        use std::mem::size_of;
+        let nodes = n + 2 + SPARE_NODES;
+        let (name, payload, payload_size, publishers, subscribers, buffer) = match kind {
+            ServiceKind::Beacon => ("beacon".to_string(), "delaytrack::Beacon", size_of::<Beacon>(), 1, n + 1, 16),
+            ServiceKind::Estimate => {
+                ("estimate".to_string(), "delaytrack::Estimate", size_of::<Estimate>(), n, 2, 32)
+            }
+            ServiceKind::Link(i) => (format!("link/{i}"), "delaytrack::LinkSample", size_of::<LinkSample>(), 1, 1, 64),
+            ServiceKind::Report => ("report".to_string(), "delaytrack::Report", size_of::<Report>(), n + 1, 1, 8),
+        };
+        ServiceSpec { kind, name: format!("{ROOT}/{name}"), payload, payload_size, publishers, subscribers, buffer, nodes }
+    }
+
+    /// Every service of a deployment of `n` sensors.
+    pub fn all(n: usize) -> Vec<ServiceSpec> {
+        let mut v = vec![Self::of(ServiceKind::Beacon, n), Self::of(ServiceKind::Estimate, n)];
+        v.extend((0..n).map(|i| Self::of(ServiceKind::Link(i), n)));
+        v.push(Self::of(ServiceKind::Report, n));
+        v
+    }
+
+    /// Upper estimate of the shared memory the service's data segments take: every publisher
+    /// holds samples for each subscriber's queue, its borrowed samples and one loan.
+    pub fn shm_bytes(&self) -> u64 {
+        let samples = self.subscribers * (self.buffer + BORROWED) + 2;
+        (self.publishers * samples * (self.payload_size + 64)) as u64 + 64 * 1024
     }
 }
 
-impl ServiceNames {
-    /// `<root>/beacon`: supervisor -> sensor-nodes and link emulator, [`Beacon`].
-    pub fn beacon(&self) -> String {
-        format!("{}/beacon", self.root)
-    }
-    /// `<root>/estimate`: sensor-nodes -> supervisor and link emulator, [`Estimate`].
-    pub fn estimate(&self) -> String {
-        format!("{}/estimate", self.root)
-    }
-    /// `<root>/link/<i>`: link emulator -> sensor-node `i`, [`LinkSample`].
-    pub fn link(&self, i: usize) -> String {
-        format!("{}/link/{i}", self.root)
-    }
-    /// `<root>/report`: sensor-nodes and link emulator -> supervisor at the end, [`Report`].
-    pub fn report(&self) -> String {
-        format!("{}/report", self.root)
-    }
-}
+/// Samples a subscriber may hold at once.
+const BORROWED: usize = 2;
 
 pub type PubSub<T> = publish_subscribe::PortFactory<ipc::Service, T, ()>;
 pub type Event = event::PortFactory<ipc::Service>;
 
-fn name(role: &str, s: &str) -> Result<ServiceName, IpcError> {
-    ServiceName::new(s).ctx(role, &format!("naming service {s}"))
-}
-
-fn event(
+/// Opens (or creates) the publish-subscribe and event services of `spec`.
+pub fn open<T: Debug + ZeroCopySend + 'static>(
     node: &Node<ipc::Service>,
     role: &str,
-    s: &str,
-    notifiers: usize,
-    listeners: usize,
-    nodes: usize,
-) -> Result<Event, IpcError> {
-    node.service_builder(&name(role, s)?)
+    spec: &ServiceSpec,
+) -> Result<(PubSub<T>, Event), IpcError> {
+    let s = &spec.name;
+    let name = ServiceName::new(s).ctx(role, &format!("naming service {s}"))?;
+    let ps = node
+        .service_builder(&name)
+        .publish_subscribe::<T>()
+        .max_publishers(spec.publishers)
+        .max_subscribers(spec.subscribers)
+        .max_nodes(spec.nodes)
+        .history_size(0)
+        .subscriber_max_buffer_size(spec.buffer)
+        .subscriber_max_borrowed_samples(BORROWED)
+        .enable_safe_overflow(false)
+        .open_or_create()
+        .ctx(role, &format!("opening publish-subscribe service {s}"))?;
+    let ev = node
+        .service_builder(&name)
         .event()
-        .max_notifiers(notifiers)
-        .max_listeners(listeners)
-        .max_nodes(nodes)
+        .max_notifiers(spec.publishers)
+        .max_listeners(spec.subscribers)
+        .max_nodes(spec.nodes)
         .open_or_create()
-        .ctx(role, &format!("opening event service {s}"))
+        .ctx(role, &format!("opening event service {s}"))?;
+    Ok((ps, ev))
 }
 
-/// Beacon service for `n` sensors.
-pub fn beacon(
-    node: &Node<ipc::Service>,
-    role: &str,
-    names: &ServiceNames,
-    n: usize,
-) -> Result<(PubSub<Beacon>, Event), IpcError> {
-    let s = names.beacon();
-    let ps = node
-        .service_builder(&name(role, &s)?)
-        .publish_subscribe::<Beacon>()
-        .max_publishers(1)
-        .max_subscribers(n + 1)
-        .max_nodes(n + 3)
-        .history_size(0)
-        .subscriber_max_buffer_size(BEACON_BUFFER)
-        .subscriber_max_borrowed_samples(2)
-        .enable_safe_overflow(false)
-        .open_or_create()
-        .ctx(role, &format!("opening publish-subscribe service {s}"))?;
-    Ok((ps, event(node, role, &s, 1, n + 1, n + 3)?))
+/// Publisher + notifier of one service. [`Outbox::send`] never overwrites and never blocks for
+/// long: when a receiver's queue stays full for the role's timeout, the send fails (and the
+/// process stops with an error) instead of dropping a sample.
+pub struct Outbox<T: Debug + ZeroCopySend + 'static> {
+    publisher: Publisher<ipc::Service, T, ()>,
+    notifier: Notifier<ipc::Service>,
+    service: String,
+    role: String,
+    _factory: (PubSub<T>, Event),
 }
 
-/// Estimate service for `n` sensors.
-pub fn estimate(
-    node: &Node<ipc::Service>,
-    role: &str,
-    names: &ServiceNames,
-    n: usize,
-) -> Result<(PubSub<Estimate>, Event), IpcError> {
-    let s = names.estimate();
-    let ps = node
-        .service_builder(&name(role, &s)?)
-        .publish_subscribe::<Estimate>()
-        .max_publishers(n)
-        .max_subscribers(2)
-        .max_nodes(n + 3)
-        .history_size(0)
-        .subscriber_max_buffer_size(ESTIMATE_BUFFER)
-        .subscriber_max_borrowed_samples(2)
-        .enable_safe_overflow(false)
-        .open_or_create()
-        .ctx(role, &format!("opening publish-subscribe service {s}"))?;
-    Ok((ps, event(node, role, &s, n, 2, n + 3)?))
+impl<T: Debug + ZeroCopySend + 'static> Outbox<T> {
+    pub fn open(node: &Node<ipc::Service>, role: &str, spec: &ServiceSpec, timeout: Duration) -> Result<Self, IpcError> {
+        use iceoryx2::port::{BackpressureAction, BackpressureInfo};
+        let (ps, ev) = open::<T>(node, role, spec)?;
+        let publisher = ps
+            .publisher_builder()
+            .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
+            .set_backpressure_handler(move |info: &BackpressureInfo| {
+                if info.elapsed_time > timeout {
+                    BackpressureAction::DiscardDataAndFail
+                } else {
+                    BackpressureAction::Retry
+                }
+            })
+            .create()
+            .ctx(role, &format!("creating the publisher of {}", spec.name))?;
+        let notifier = ev.notifier_builder().create().ctx(role, &format!("creating the notifier of {}", spec.name))?;
+        Ok(Outbox { publisher, notifier, service: spec.name.clone(), role: role.to_string(), _factory: (ps, ev) })
+    }
+
+    /// Publishes a copy of `msg` (no notification yet: see [`Outbox::notify`]).
+    pub fn send(&self, msg: T) -> Result<(), IpcError> {
+        self.publisher.send_copy(msg).ctx(&self.role, &format!("publishing on {}", self.service)).map(|_| ())
+    }
+
+    /// Publishes `msg` written in place (for large payloads).
+    pub fn send_with(&self, msg: T) -> Result<(), IpcError> {
+        let s = self.publisher.loan_uninit().ctx(&self.role, &format!("loaning a sample of {}", self.service))?;
+        s.write_payload(msg).send().ctx(&self.role, &format!("publishing on {}", self.service)).map(|_| ())
+    }
+
+    /// Wakes every listener of the service (once per batch of sends).
+    pub fn notify(&self) -> Result<(), IpcError> {
+        self.notifier.notify().ctx(&self.role, &format!("notifying {}", self.service)).map(|_| ())
+    }
+
+    /// Sends and notifies.
+    pub fn publish(&self, msg: T) -> Result<(), IpcError> {
+        self.send(msg)?;
+        self.notify()
+    }
 }
 
-/// Link service towards sensor `i`.
-pub fn link(
-    node: &Node<ipc::Service>,
-    role: &str,
-    names: &ServiceNames,
-    n: usize,
-    i: usize,
-) -> Result<(PubSub<LinkSample>, Event), IpcError> {
-    let s = names.link(i);
-    let ps = node
-        .service_builder(&name(role, &s)?)
-        .publish_subscribe::<LinkSample>()
-        .max_publishers(1)
-        .max_subscribers(1)
-        .max_nodes(n + 3)
-        .history_size(0)
-        .subscriber_max_buffer_size(LINK_BUFFER)
-        .subscriber_max_borrowed_samples(2)
-        .enable_safe_overflow(false)
-        .open_or_create()
-        .ctx(role, &format!("opening publish-subscribe service {s}"))?;
-    Ok((ps, event(node, role, &s, 1, 1, n + 3)?))
+/// Subscriber + listener of one service. It implements [`FileDescriptorBased`], so a WaitSet
+/// attaches the inbox itself (`waitset.attach_notification(&inbox)`).
+pub struct Inbox<T: Debug + ZeroCopySend + 'static> {
+    subscriber: Subscriber<ipc::Service, T, ()>,
+    listener: Listener<ipc::Service>,
+    service: String,
+    role: String,
+    _factory: (PubSub<T>, Event),
 }
 
-/// Report service for `n` sensors and the emulator.
-pub fn report(
-    node: &Node<ipc::Service>,
-    role: &str,
-    names: &ServiceNames,
-    n: usize,
-) -> Result<(PubSub<Report>, Event), IpcError> {
-    let s = names.report();
-    let ps = node
-        .service_builder(&name(role, &s)?)
-        .publish_subscribe::<Report>()
-        .max_publishers(n + 1)
-        .max_subscribers(1)
-        .max_nodes(n + 3)
-        .history_size(0)
-        .subscriber_max_buffer_size(REPORT_BUFFER)
-        .subscriber_max_borrowed_samples(2)
-        .enable_safe_overflow(false)
-        .open_or_create()
-        .ctx(role, &format!("opening publish-subscribe service {s}"))?;
-    Ok((ps, event(node, role, &s, n + 1, 1, n + 3)?))
+impl<T: Debug + ZeroCopySend + 'static> Debug for Inbox<T> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "Inbox({})", self.service)
+    }
 }
 
-/// A publisher that never overwrites and never blocks for long: when a receiver's queue stays
-/// full for `timeout`, the send fails (and the process stops with an error) instead of dropping.
-pub fn publisher<T: std::fmt::Debug + ZeroCopySend>(
-    ps: &PubSub<T>,
-    role: &str,
-    what: &str,
-    timeout: std::time::Duration,
-) -> Result<iceoryx2::port::publisher::Publisher<ipc::Service, T, ()>, IpcError> {
-    use iceoryx2::port::{BackpressureAction, BackpressureInfo};
-    ps.publisher_builder()
-        .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
-        .set_backpressure_handler(move |info: &BackpressureInfo| {
-            if info.elapsed_time > timeout {
-                BackpressureAction::DiscardDataAndFail
-            } else {
-                BackpressureAction::Retry
-            }
-        })
-        .create()
-        .ctx(role, &format!("creating the {what} publisher"))
+impl<T: Debug + ZeroCopySend + 'static> Inbox<T> {
+    pub fn open(node: &Node<ipc::Service>, role: &str, spec: &ServiceSpec) -> Result<Self, IpcError> {
+        let (ps, ev) = open::<T>(node, role, spec)?;
+        let subscriber = ps
+            .subscriber_builder()
+            .buffer_size(spec.buffer)
+            .create()
+            .ctx(role, &format!("creating the subscriber of {}", spec.name))?;
+        let listener = ev.listener_builder().create().ctx(role, &format!("creating the listener of {}", spec.name))?;
+        Ok(Inbox { subscriber, listener, service: spec.name.clone(), role: role.to_string(), _factory: (ps, ev) })
+    }
+
+    /// Consumes every pending notification (the listener's fd is level-triggered); returns how
+    /// many there were.
+    pub fn drain(&self) -> Result<usize, IpcError> {
+        let mut n = 0;
+        self.listener.try_wait(|_| n += 1).ctx(&self.role, &format!("draining the listener of {}", self.service))?;
+        Ok(n)
+    }
+
+    /// The next sample, if any.
+    pub fn receive(&self) -> Result<Option<Sample<ipc::Service, T, ()>>, IpcError> {
+        self.subscriber.receive().ctx(&self.role, &format!("receiving from {}", self.service))
+    }
+}
+
+impl<T: Debug + ZeroCopySend + 'static> FileDescriptorBased for Inbox<T> {
+    fn file_descriptor(&self) -> &FileDescriptor {
+        self.listener.file_descriptor()
+    }
+}
+
+impl<T: Debug + ZeroCopySend + 'static> SynchronousMultiplexing for Inbox<T> {}
+
+/// Port counts a service must show before the first beacon (a notification sent before a
+/// listener exists wakes nobody).
+pub fn connected(spec: &ServiceSpec, ps_pubs: usize, ps_subs: usize, notifiers: usize, listeners: usize) -> bool {
+    ps_pubs >= spec.publishers && notifiers >= spec.publishers && ps_subs >= spec.subscribers && listeners >= spec.subscribers
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The README's service table: counts and buffers per service.
+    #[test]
+    fn service_table_matches_the_readme() {
+        let n = 6;
+        let b = ServiceSpec::of(ServiceKind::Beacon, n);
+        assert_eq!((b.name.as_str(), b.publishers, b.subscribers, b.buffer), ("delaytrack/beacon", 1, 7, 16));
+        let e = ServiceSpec::of(ServiceKind::Estimate, n);
+        assert_eq!((e.name.as_str(), e.publishers, e.subscribers, e.buffer), ("delaytrack/estimate", 6, 2, 32));
+        let l = ServiceSpec::of(ServiceKind::Link(3), n);
+        assert_eq!((l.name.as_str(), l.publishers, l.subscribers, l.buffer), ("delaytrack/link/3", 1, 1, 64));
+        let r = ServiceSpec::of(ServiceKind::Report, n);
+        assert_eq!((r.name.as_str(), r.publishers, r.subscribers, r.buffer), ("delaytrack/report", 7, 1, 8));
+        assert_eq!(ServiceSpec::all(n).len(), n + 3);
+        assert!(ServiceSpec::all(n).iter().all(|s| s.nodes == n + 2 + SPARE_NODES));
+    }
 }

@@ -4,383 +4,434 @@
 //! `simulate` ([`TrialInputs::generate`], trial 0), publishes each step's beacon, collects every
 //! sensor's estimate, computes the errors, and writes the same files as `simulate` for trial 0
 //! (`truth.csv`, `estimates.csv`, `measurements.csv`, `mse.csv`, `scenario.json`) plus the
-//! deployment's own figures in `summary.json`.
+//! deployment's own figures in `summary.json` ([`DeploymentSummary`]).
+//!
+//! [`Supervisor`] is the role as a state machine (estimates in, beacons out, reports in);
+//! [`run_supervisor`] wires it to iceoryx2, waits until every process is connected, and drives it.
 #![allow(non_snake_case)]
 
+use std::collections::VecDeque;
 use std::path::Path;
 use std::time::Duration;
 
 use iceoryx2::prelude::*;
-use nalgebra::Vector6;
-use serde::Serialize;
+use nalgebra::{Matrix6, Vector6};
 
+use super::histogram::Histogram;
+use super::lifecycle::{mono_ns, waitset, Timer};
 use super::payload::*;
-use super::sensor_node::lost;
-use super::services::{self, ServiceNames, BEACON_BUFFER, BEACON_WINDOW, ESTIMATE_BUFFER, REPORT_BUFFER};
-use super::{drain, mono_ns, Ctx, Histogram, IpcError, Mode, Percentiles, RoleArgs, RoleContext, Timer, Waiter};
+use super::services::{connected, Inbox, Outbox, ServiceKind, ServiceSpec, BEACON_WINDOW};
+use super::summary::{DeploymentSummary, HopLatencies};
+use super::{lost, Ctx, IpcError, Mode, RoleArgs, RoleContext};
 use crate::output::{self, ResolvedScenarioJson, SeriesWriters};
+use crate::scenario::Scenario;
 use crate::simulation::{mse_per_step, steady_state_start, tail_mean, TrialInputs};
 
-/// Latency of each hop, send to receive.
-#[derive(Debug, Clone, Serialize)]
-pub struct HopLatencies {
-    /// supervisor -> sensor-node (beacon).
-    pub beacon: Percentiles,
-    /// sensor-node -> link emulator (estimate).
-    pub estimate_to_emulator: Percentiles,
-    /// sensor-node -> supervisor (estimate).
-    pub estimate_to_supervisor: Percentiles,
-    /// link emulator -> sensor-node (released estimate).
-    pub link: Percentiles,
-    /// All hops together.
-    pub all: Percentiles,
+/// The supervisor's state: the truth, the clock, the estimates collected so far.
+pub struct Supervisor {
+    role: String,
+    n: usize,
+    steps: u64,
+    inputs: TrialInputs,
+    offsets: [u32; MAX_SENSORS + 1],
+    /// Real time: the tick period in ns; lock-step: `None`.
+    period_ns: Option<u64>,
+    window: u64,
+    writers: Option<SeriesWriters>,
+    mse: Vec<f64>,
+    next_stamp: Vec<u64>,
+    next_seq: Vec<u64>,
+    /// Estimates of steps `done+1 ..`, per step and sensor.
+    pending: VecDeque<Vec<Option<Vector6<f64>>>>,
+    done: u64,
+    next_beacon: u64,
+    beacon_seq: u64,
+    t_start: u64,
+    t_end: u64,
+    ticks_late: u64,
+    h_sup: Histogram,
+    /// Reports received: `[process][kind]`, process `n` is the emulator.
+    got: Vec<[bool; 4]>,
+    hops: [Histogram; 4],
+    lost: u64,
+    out_of_order: u64,
+    recovered: u64,
+    interrupted: u64,
 }
 
-/// `summary.json` of a deployment run.
-#[derive(Debug, Clone, Serialize)]
-pub struct DeploymentSummary {
-    pub scenario: String,
-    pub gains_method: String,
-    pub mode: Mode,
-    pub n_sensors: usize,
-    pub steps: u64,
-    /// Real-time mode: the tick period.
-    pub period_ms: Option<f64>,
-    /// Wall-clock time from the first beacon to the last estimate.
-    pub wall_s: f64,
-    pub steps_per_second: f64,
-    pub latency_us: HopLatencies,
-    /// Real-time mode: release time minus due time of every link release.
-    pub release_lateness_us: Option<Percentiles>,
-    /// Real-time mode: ticks published more than one period late (the sensors were behind).
-    pub ticks_late: u64,
-    /// Samples lost (gaps in stamps or sequence numbers), over every process. Must be 0.
-    pub lost: u64,
-    /// Samples out of order, over every process. Must be 0.
-    pub out_of_order: u64,
-    pub steady_state_mse: f64,
-    pub final_mse: f64,
+impl Supervisor {
+    /// Generates trial 0 and writes the files known before the run (truth, measurements, the
+    /// scenario, step 0 of the estimates).
+    pub fn new(role: &str, sc: &Scenario, K: &[Matrix6<f64>], mode: Mode, period_ns: u64, out: &Path) -> Result<Self, IpcError> {
+        let n = sc.n();
+        let inputs = TrialInputs::generate(sc, 0);
+        let mut w = SeriesWriters::create(out)?;
+        output::write_json(&out.join("scenario.json"), &ResolvedScenarioJson::new(sc, K))?;
+        for (k, x) in inputs.truth.iter().enumerate() {
+            w.truth.row(&[0, k as u64], x.as_slice())?;
+        }
+        for (k0, yk) in inputs.y.iter().enumerate() {
+            for (i, yi) in yk.iter().enumerate() {
+                for (r, &v) in yi.iter().enumerate() {
+                    w.measurements.row(&[0, k0 as u64 + 1, i as u64, sc.graph.neighbors(i)[r] as u64], &[v])?;
+                }
+            }
+        }
+        let x0 = vec![sc.xhat_0; n];
+        output::write_estimates(&mut w.estimates, 0, std::slice::from_ref(&x0))?;
+        let mut mse = Vec::with_capacity(sc.steps as usize + 1);
+        mse.push(mse_per_step(&inputs.truth[0..1], std::slice::from_ref(&x0))[0]);
+        let mut offsets = [0u32; MAX_SENSORS + 1];
+        for i in 0..n {
+            offsets[i + 1] = offsets[i] + sc.graph.degree(i) as u32;
+        }
+        let realtime = mode == Mode::Realtime;
+        Ok(Supervisor {
+            role: role.to_string(),
+            n,
+            steps: sc.steps,
+            inputs,
+            offsets,
+            period_ns: realtime.then_some(period_ns),
+            // real time: as far ahead as the beacon queue allows; lock-step: a short pipeline
+            window: if realtime { ServiceSpec::of(ServiceKind::Beacon, n).buffer as u64 - 2 } else { BEACON_WINDOW },
+            writers: Some(w),
+            mse,
+            next_stamp: vec![1; n],
+            next_seq: vec![0; n],
+            pending: VecDeque::new(),
+            done: 0,
+            next_beacon: 1,
+            beacon_seq: 0,
+            t_start: 0,
+            t_end: 0,
+            ticks_late: 0,
+            h_sup: Histogram::default(),
+            got: vec![[false; 4]; n + 1],
+            hops: Default::default(),
+            lost: 0,
+            out_of_order: 0,
+            recovered: 0,
+            interrupted: 0,
+        })
+    }
+
+    /// Every step collected from every sensor.
+    pub fn finished(&self) -> bool {
+        self.done >= self.steps
+    }
+
+    /// The clock starts (the first tick of real time is one period later).
+    pub fn start(&mut self, now_ns: u64) {
+        self.t_start = now_ns;
+    }
+
+    fn tick_of(&self, k: u64) -> Option<u64> {
+        self.period_ns.map(|p| self.t_start + k * p)
+    }
+
+    fn beacon(&mut self, kind: BeaconKind, step: u64, tick: Option<u64>) -> Beacon {
+        let mut values = [0.0f64; MAX_VALUES];
+        if kind == BeaconKind::Step {
+            for (i, yi) in self.inputs.y[step as usize - 1].iter().enumerate() {
+                values[self.offsets[i] as usize..self.offsets[i + 1] as usize].copy_from_slice(yi);
+            }
+        }
+        let now = mono_ns();
+        let b = Beacon {
+            step,
+            sender: SUPERVISOR_ID,
+            kind: kind as u32,
+            seq: self.beacon_seq,
+            send_time_ns: now,
+            tick_time_ns: tick.unwrap_or(now),
+            n_sensors: self.n as u32,
+            n_values: self.offsets[self.n],
+            offsets: self.offsets,
+            _pad: 0,
+            values,
+        };
+        self.beacon_seq += 1;
+        b
+    }
+
+    /// The beacons the clock and the pipeline window allow at `now_ns`, through `publish`;
+    /// returns how many were sent and, in real time, the next tick to wake up for.
+    pub fn beacons_due(
+        &mut self,
+        now_ns: u64,
+        mut publish: impl FnMut(Beacon) -> Result<(), IpcError>,
+    ) -> Result<(usize, Option<u64>), IpcError> {
+        let mut sent = 0;
+        while self.next_beacon <= self.steps && self.next_beacon <= self.done + self.window {
+            let tick = self.tick_of(self.next_beacon);
+            if let (Some(t), Some(p)) = (tick, self.period_ns) {
+                if now_ns < t {
+                    return Ok((sent, Some(t)));
+                }
+                if now_ns > t + p {
+                    self.ticks_late += 1;
+                }
+            }
+            let b = self.beacon(BeaconKind::Step, self.next_beacon, tick);
+            publish(b)?;
+            self.next_beacon += 1;
+            sent += 1;
+        }
+        Ok((sent, None))
+    }
+
+    /// A sensor's estimate; a step whose estimates are all in is written out.
+    pub fn on_estimate(&mut self, e: &Estimate, now_ns: u64) -> Result<(), IpcError> {
+        self.h_sup.record(now_ns.saturating_sub(e.send_time_ns));
+        let i = e.sender as usize;
+        if i >= self.n {
+            let msg = format!("estimate from sensor {i}, the scenario has {}", self.n);
+            return Err(IpcError::Protocol { role: self.role.clone(), msg });
+        }
+        if e.step != self.next_stamp[i] || e.seq != self.next_seq[i] {
+            return Err(lost(&self.role, &format!("estimate of sensor {i} (stamp)"), e.step, self.next_stamp[i]));
+        }
+        self.next_stamp[i] += 1;
+        self.next_seq[i] += 1;
+        let slot = (e.step - self.done - 1) as usize;
+        while self.pending.len() <= slot {
+            self.pending.push_back(vec![None; self.n]);
+        }
+        self.pending[slot][i] = Some(Vector6::from_column_slice(&e.xhat));
+        while self.pending.front().is_some_and(|p| p.iter().all(Option::is_some)) {
+            let xs: Vec<Vector6<f64>> =
+                self.pending.pop_front().expect("front exists").into_iter().map(|x| x.expect("checked")).collect();
+            self.done += 1;
+            let k = self.done as usize;
+            if let Some(w) = self.writers.as_mut() {
+                for (i, x) in xs.iter().enumerate() {
+                    w.estimates.row(&[0, self.done, i as u64], x.as_slice())?;
+                }
+            }
+            self.mse.push(mse_per_step(&self.inputs.truth[k..k + 1], std::slice::from_ref(&xs))[0]);
+        }
+        if self.finished() && self.t_end == 0 {
+            self.t_end = mono_ns();
+        }
+        Ok(())
+    }
+
+    /// The stop beacon (after the last step).
+    pub fn stop_beacon(&mut self) -> Beacon {
+        self.beacon(BeaconKind::Stop, self.steps, None)
+    }
+
+    /// The exit beacon (after every report).
+    pub fn exit_beacon(&mut self) -> Beacon {
+        self.beacon(BeaconKind::Exit, self.steps, None)
+    }
+
+    /// An end-of-run report of a sensor-node or the emulator.
+    pub fn on_report(&mut self, r: &Report) -> Result<(), IpcError> {
+        let who = if r.sender == EMULATOR_ID { self.n } else { r.sender as usize };
+        let kind = ReportKind::try_from(r.kind).map_err(|source| IpcError::Decode { role: self.role.clone(), source })?;
+        if who > self.n || self.got[who][kind as usize] {
+            let msg = format!("unexpected report from {} of kind {kind:?}", r.sender);
+            return Err(IpcError::Protocol { role: self.role.clone(), msg });
+        }
+        self.got[who][kind as usize] = true;
+        self.lost += r.lost;
+        self.out_of_order += r.out_of_order;
+        if matches!(kind, ReportKind::BeaconHop | ReportKind::EstimateHop) {
+            // once per process
+            self.recovered += r.recovered;
+            self.interrupted += r.interrupted;
+        }
+        self.hops[kind as usize].merge(&Histogram::from_report(r));
+        Ok(())
+    }
+
+    /// Every process sent both of its reports.
+    pub fn all_reported(&self) -> bool {
+        self.got.iter().all(|g| g.iter().filter(|b| **b).count() == 2)
+    }
+
+    /// What the supervisor is waiting for, for a timeout message.
+    pub fn waiting_for(&self) -> String {
+        if self.finished() {
+            let missing: Vec<String> = (0..=self.n)
+                .filter(|&p| self.got[p].iter().filter(|b| **b).count() < 2)
+                .map(|p| if p == self.n { "link-emulator".to_string() } else { format!("sensor-node {p}") })
+                .collect();
+            return format!("the end-of-run reports of {}", missing.join(", "));
+        }
+        let missing: Vec<String> = match self.pending.front() {
+            Some(p) => p.iter().enumerate().filter(|(_, x)| x.is_none()).map(|(i, _)| i.to_string()).collect(),
+            None => (0..self.n).map(|i| i.to_string()).collect(),
+        };
+        format!("the estimates of step {} from sensor-node(s) {}", self.done + 1, missing.join(", "))
+    }
+
+    /// Closes the files, writes `mse.csv` and `summary.json`.
+    pub fn finish(mut self, out: &Path, sc: &Scenario, gains_method: &str, own: (u64, u64)) -> Result<DeploymentSummary, IpcError> {
+        if let Some(w) = self.writers.take() {
+            w.finish()?;
+        }
+        output::write_mse(&out.join("mse.csv"), &self.mse)?;
+        let [h_beacon, h_link, h_emu, h_late] = &self.hops;
+        let mut all = Histogram::default();
+        for h in [h_beacon, h_link, h_emu, &self.h_sup] {
+            all.merge(h);
+        }
+        let wall_s = (self.t_end.max(self.t_start) - self.t_start) as f64 / 1e9;
+        let steps = self.steps;
+        let summary = DeploymentSummary {
+            scenario: sc.name.clone(),
+            gains_method: gains_method.to_string(),
+            mode: if self.period_ns.is_some() { Mode::Realtime } else { Mode::Lockstep },
+            n_sensors: self.n,
+            processes: self.n + 2,
+            steps,
+            period_ms: self.period_ns.map(|p| p as f64 / 1e6),
+            wall_s,
+            steps_per_second: steps as f64 / wall_s,
+            latency_us: HopLatencies {
+                beacon: h_beacon.summary_us(),
+                estimate_to_emulator: h_emu.summary_us(),
+                estimate_to_supervisor: self.h_sup.summary_us(),
+                link: h_link.summary_us(),
+                all: all.summary_us(),
+            },
+            release_lateness_us: self.period_ns.map(|_| h_late.summary_us()),
+            ticks_late: self.ticks_late,
+            lost: self.lost,
+            out_of_order: self.out_of_order,
+            recovered_wakeups: self.recovered + own.0,
+            interrupted_waits: self.interrupted + own.1,
+            steady_state_mse: tail_mean(&self.mse, steady_state_start(steps)),
+            final_mse: self.mse[steps as usize],
+        };
+        output::write_json(&out.join("summary.json"), &summary)?;
+        if self.lost + self.out_of_order > 0 {
+            return Err(IpcError::Lost {
+                role: self.role,
+                lost: self.lost,
+                out_of_order: self.out_of_order,
+                detail: "reported by the processes at the end of the run".into(),
+            });
+        }
+        Ok(summary)
+    }
 }
 
 /// Runs the supervisor and writes the output folder `out`.
 pub fn run_supervisor(args: &RoleArgs, out: &Path) -> Result<DeploymentSummary, IpcError> {
     let role = "supervisor".to_string();
     let cx = RoleContext::load(&role, args)?;
-    let sc = &cx.sc;
-    let n = sc.n();
-    let steps = sc.steps;
-    let inputs = TrialInputs::generate(sc, 0);
+    let n = cx.sc.n();
+    let mut me = Supervisor::new(&role, &cx.sc, &cx.K, cx.mode, cx.period_ns, out)?;
 
-    // the files of `simulate` for trial 0
-    let mut w = SeriesWriters::create(out)?;
-    output::write_json(&out.join("scenario.json"), &ResolvedScenarioJson::new(sc, &cx.K))?;
-    for (k, x) in inputs.truth.iter().enumerate() {
-        w.truth.row(&[0, k as u64], x.as_slice())?;
-    }
-    for (k0, yk) in inputs.y.iter().enumerate() {
-        for (i, yi) in yk.iter().enumerate() {
-            for (r, &v) in yi.iter().enumerate() {
-                w.measurements.row(&[0, k0 as u64 + 1, i as u64, sc.graph.neighbors(i)[r] as u64], &[v])?;
-            }
-        }
-    }
-    let mut mse = Vec::with_capacity(steps as usize + 1);
-    let x0 = vec![sc.xhat_0; n];
-    output::write_estimates(&mut w.estimates, 0, std::slice::from_ref(&x0))?;
-    mse.push(mse_per_step(&inputs.truth[0..1], std::slice::from_ref(&x0))[0]);
-
-    let mut offsets = [0u32; MAX_SENSORS + 1];
-    for i in 0..n {
-        offsets[i + 1] = offsets[i] + sc.graph.degree(i) as u32;
-    }
-
-    let names = ServiceNames::default();
     let node = cx.node("supervisor")?;
-    let (b_ps, b_ev) = services::beacon(&node, &role, &names, n)?;
-    let (e_ps, e_ev) = services::estimate(&node, &role, &names, n)?;
-    let (r_ps, r_ev) = services::report(&node, &role, &names, n)?;
-    let links = (0..n).map(|i| services::link(&node, &role, &names, n, i)).collect::<Result<Vec<_>, _>>()?;
-    let e_sub = e_ps
-        .subscriber_builder()
-        .buffer_size(ESTIMATE_BUFFER)
-        .create()
-        .ctx(&role, "creating the estimate subscriber")?;
-    let r_sub =
-        r_ps.subscriber_builder().buffer_size(REPORT_BUFFER).create().ctx(&role, "creating the report subscriber")?;
-    let e_lis = e_ev.listener_builder().create().ctx(&role, "creating the estimate listener")?;
-    let r_lis = r_ev.listener_builder().create().ctx(&role, "creating the report listener")?;
-    let b_pub = services::publisher(&b_ps, &role, "beacon", cx.timeout)?;
-    let b_not = b_ev.notifier_builder().create().ctx(&role, "creating the beacon notifier")?;
-    let ws = WaitSetBuilder::new().create::<ipc::Service>().ctx(&role, "creating the WaitSet")?;
-    let _ge = ws.attach_notification(&e_lis).ctx(&role, "attaching the estimate listener")?;
-    let _gr = ws.attach_notification(&r_lis).ctx(&role, "attaching the report listener")?;
+    let specs = ServiceSpec::all(n);
+    let beacons = Outbox::<Beacon>::open(&node, &role, &ServiceSpec::of(ServiceKind::Beacon, n), cx.timeout)?;
+    let estimates = Inbox::<Estimate>::open(&node, &role, &ServiceSpec::of(ServiceKind::Estimate, n))?;
+    let reports = Inbox::<Report>::open(&node, &role, &ServiceSpec::of(ServiceKind::Report, n))?;
+    let ws = waitset(&role)?;
+    let _ge = ws.attach_notification(&estimates).ctx(&role, "attaching the estimate inbox")?;
+    let _gr = ws.attach_notification(&reports).ctx(&role, "attaching the report inbox")?;
     let timer = Timer::new(&role)?;
     let _gt = ws.attach_notification(&timer).ctx(&role, "attaching the tick timer")?;
+    let mut waiter = cx.waiter();
 
     // start-up: every port of every process must exist before the first beacon (a notification
     // sent before a listener exists wakes nobody)
-    {
-        let tick = ws.attach_interval(Duration::from_millis(2)).ctx(&role, "attaching the start-up tick")?;
-        let t0 = mono_ns();
-        loop {
-            let mut missing = Vec::new();
-            let bp = b_ps.dynamic_config();
-            let be = b_ev.dynamic_config();
-            if bp.number_of_subscribers() < n + 1 || be.number_of_listeners() < n + 1 {
-                missing.push(format!(
-                    "beacon subscribers/listeners {}/{} of {}",
-                    bp.number_of_subscribers(),
-                    be.number_of_listeners(),
-                    n + 1
-                ));
-            }
-            let ep = e_ps.dynamic_config();
-            let ee = e_ev.dynamic_config();
-            if ep.number_of_publishers() < n
-                || ee.number_of_notifiers() < n
-                || ep.number_of_subscribers() < 2
-                || ee.number_of_listeners() < 2
-            {
-                missing.push(format!(
-                    "estimate publishers/notifiers {}/{} of {n}, subscribers/listeners {}/{} of 2",
-                    ep.number_of_publishers(),
-                    ee.number_of_notifiers(),
-                    ep.number_of_subscribers(),
-                    ee.number_of_listeners()
-                ));
-            }
-            for (i, (lp, le)) in links.iter().enumerate() {
-                let (a, b) = (lp.dynamic_config(), le.dynamic_config());
-                if a.number_of_publishers() < 1
-                    || a.number_of_subscribers() < 1
-                    || b.number_of_notifiers() < 1
-                    || b.number_of_listeners() < 1
-                {
-                    missing.push(format!("link {i} (emulator publisher or sensor-node {i} subscriber)"));
-                }
-            }
-            let rp = r_ps.dynamic_config();
-            let re = r_ev.dynamic_config();
-            if rp.number_of_publishers() < n + 1 || re.number_of_notifiers() < n + 1 {
-                missing.push(format!(
-                    "report publishers/notifiers {}/{} of {}",
-                    rp.number_of_publishers(),
-                    re.number_of_notifiers(),
-                    n + 1
-                ));
-            }
-            if missing.is_empty() {
-                break;
-            }
-            if mono_ns() - t0 > cx.timeout.as_nanos() as u64 {
-                return Err(cx.timeout_err(format!("every process to connect; missing: {}", missing.join("; "))));
-            }
-            let mut ticked = false;
-            let r = ws
-                .wait_and_process_once_with_timeout(
-                    |a| {
-                        ticked |= a.has_event_from(&tick);
-                        CallbackProgression::Continue
-                    },
-                    Duration::from_millis(50),
-                )
-                .ctx(&role, "waiting for the processes to connect")?;
-            if matches!(
-                r,
-                iceoryx2::waitset::WaitSetRunResult::TerminationRequest
-                    | iceoryx2::waitset::WaitSetRunResult::Interrupt
-            ) {
-                return Err(IpcError::Terminated { role });
-            }
-        }
-    }
+    wait_for_connections(&cx, &node, &specs, &ws)?;
 
-    let mut beacon_seq = 0u64;
-    let send_beacon = |seq: &mut u64, kind: u32, step: u64, tick: u64| -> Result<(), IpcError> {
-        let s = b_pub.loan_uninit().ctx(&role, "loaning a beacon")?;
-        let mut values = [0.0f64; MAX_VALUES];
-        if kind == BEACON_STEP {
-            let yk = &inputs.y[step as usize - 1];
-            for (i, yi) in yk.iter().enumerate() {
-                values[offsets[i] as usize..offsets[i + 1] as usize].copy_from_slice(yi);
-            }
+    me.start(mono_ns());
+    while !me.finished() {
+        let ne = estimates.drain()? > 0;
+        timer.clear();
+        while let Some(e) = estimates.receive()? {
+            waiter.progressed(ne);
+            me.on_estimate(&e, mono_ns())?;
         }
-        let now = mono_ns();
-        let s = s.write_payload(Beacon {
-            step,
-            sender: SUPERVISOR_ID,
-            kind,
-            seq: *seq,
-            send_time_ns: now,
-            tick_time_ns: if tick == 0 { now } else { tick },
-            n_sensors: n as u32,
-            n_values: offsets[n],
-            offsets,
-            _pad: 0,
-            values,
-        });
-        s.send().ctx(&role, &format!("publishing the beacon of step {step}"))?;
-        b_not.notify().ctx(&role, "notifying the beacon")?;
-        *seq += 1;
-        Ok(())
-    };
-
-    let realtime = cx.mode == Mode::Realtime;
-    let P = cx.period_ns;
-    let window = if realtime { BEACON_BUFFER as u64 - 2 } else { BEACON_WINDOW };
-    let mut next_stamp = vec![1u64; n];
-    let mut next_seq = vec![0u64; n];
-    // estimates of steps done+1 .. done+window+1
-    let mut pending: Vec<Vec<Option<Vector6<f64>>>> = Vec::new();
-    let mut done = 0u64;
-    let mut next_beacon = 1u64;
-    let mut h_sup = Histogram::default();
-    let mut ticks_late = 0u64;
-    let t_start = mono_ns();
-    let tick_of = |k: u64| t_start + k * P;
-    let mut waiter = Waiter::new(cx.timeout);
-    while done < steps {
-        drain(&role, &e_lis)?;
-        while let Some(s) = e_sub.receive().ctx(&role, "receiving an estimate")? {
-            waiter.progressed(&role);
-            let now = mono_ns();
-            let e: Estimate = *s;
-            h_sup.record(now.saturating_sub(e.send_time_ns));
-            let i = e.sender as usize;
-            if i >= n {
-                return Err(cx.protocol(format!("estimate from sensor {i}, the scenario has {n}")));
-            }
-            if e.step != next_stamp[i] || e.seq != next_seq[i] {
-                return Err(lost(&role, &format!("estimate of sensor {i} (stamp)"), e.step, next_stamp[i]));
-            }
-            next_stamp[i] += 1;
-            next_seq[i] += 1;
-            let slot = (e.step - done - 1) as usize;
-            while pending.len() <= slot {
-                pending.push(vec![None; n]);
-            }
-            pending[slot][i] = Some(Vector6::from_column_slice(&e.xhat));
-        }
-        while pending.first().is_some_and(|p| p.iter().all(|x| x.is_some())) {
-            let xs: Vec<Vector6<f64>> = pending.remove(0).into_iter().map(|x| x.expect("checked")).collect();
-            done += 1;
-            for (i, x) in xs.iter().enumerate() {
-                w.estimates.row(&[0, done, i as u64], x.as_slice())?;
-            }
-            mse.push(mse_per_step(&inputs.truth[done as usize..done as usize + 1], std::slice::from_ref(&xs))[0]);
-        }
-        if done >= steps {
+        if me.finished() {
             break;
         }
-        // publish what the clock and the window allow
-        let now = mono_ns();
-        while next_beacon <= steps && next_beacon <= done + window && (!realtime || now >= tick_of(next_beacon)) {
-            let tick = if realtime { tick_of(next_beacon) } else { 0 };
-            if realtime && now > tick + P {
-                ticks_late += 1;
-            }
-            send_beacon(&mut beacon_seq, BEACON_STEP, next_beacon, tick)?;
-            next_beacon += 1;
+        let (sent, next_tick) = me.beacons_due(mono_ns(), |b| beacons.send_with(b))?;
+        if sent > 0 {
+            beacons.notify()?;
         }
-        if realtime && next_beacon <= steps && next_beacon <= done + window {
-            timer.arm_at(tick_of(next_beacon));
-        } else {
-            timer.disarm();
+        match next_tick {
+            Some(t) => timer.arm_at(t),
+            None => timer.disarm(),
         }
-        if !waiter.wait(&role, &ws)? {
-            let missing: Vec<String> = match pending.first() {
-                Some(p) => p.iter().enumerate().filter(|(_, x)| x.is_none()).map(|(i, _)| i.to_string()).collect(),
-                None => (0..n).map(|i| i.to_string()).collect(),
-            };
-            return Err(cx.timeout_err(format!(
-                "the estimates of step {} from sensor-node(s) {}",
-                done + 1,
-                missing.join(", ")
-            )));
-        }
+        waiter.wait(&ws, || me.waiting_for())?;
     }
-    let wall_s = (mono_ns() - t_start) as f64 / 1e9;
     timer.disarm();
-    send_beacon(&mut beacon_seq, BEACON_STOP, steps, 0)?;
+    beacons.send_with(me.stop_beacon())?;
+    beacons.notify()?;
 
     // end-of-run reports: two from every sensor-node and two from the emulator
-    let mut h_beacon = Histogram::default();
-    let mut h_link = Histogram::default();
-    let mut h_emu = Histogram::default();
-    let mut h_late = Histogram::default();
-    let (mut lost_n, mut ooo_n) = (0u64, 0u64);
-    let mut got = vec![[false; 4]; n + 1];
-    let expected = 2 * n + 2;
-    let mut have = 0;
-    while have < expected {
-        drain(&role, &r_lis)?;
-        drain(&role, &e_lis)?;
-        while let Some(s) = r_sub.receive().ctx(&role, "receiving a report")? {
-            waiter.progressed(&role);
-            let r: &Report = &s;
-            let who = if r.sender == EMULATOR_ID { n } else { r.sender as usize };
-            if who > n || r.kind > 3 || got[who][r.kind as usize] {
-                return Err(cx.protocol(format!("unexpected report from {} of kind {}", r.sender, r.kind)));
-            }
-            got[who][r.kind as usize] = true;
-            have += 1;
-            lost_n += r.lost;
-            ooo_n += r.out_of_order;
-            let h = Histogram::from_report(r);
-            match r.kind {
-                REPORT_BEACON_HOP => h_beacon.merge(&h),
-                REPORT_LINK_HOP => h_link.merge(&h),
-                REPORT_ESTIMATE_HOP => h_emu.merge(&h),
-                _ => h_late.merge(&h),
-            }
+    while !me.all_reported() {
+        let nr = reports.drain()? > 0;
+        estimates.drain()?;
+        while let Some(r) = reports.receive()? {
+            waiter.progressed(nr);
+            me.on_report(&r)?;
         }
-        if have < expected && !waiter.wait(&role, &ws)? {
-            let missing: Vec<String> = (0..=n)
-                .filter(|&p| got[p].iter().filter(|b| **b).count() < 2)
-                .map(|p| if p == n { "link-emulator".to_string() } else { format!("sensor-node {p}") })
-                .collect();
-            return Err(cx.timeout_err(format!("the end-of-run reports of {}", missing.join(", "))));
+        if !me.all_reported() {
+            waiter.wait(&ws, || me.waiting_for())?;
         }
     }
-    send_beacon(&mut beacon_seq, BEACON_EXIT, steps, 0)?;
+    beacons.send_with(me.exit_beacon())?;
+    beacons.notify()?;
+    me.finish(out, &cx.sc, &cx.gains.method, (waiter.recovered, waiter.interrupted))
+}
 
-    w.finish()?;
-    output::write_mse(&out.join("mse.csv"), &mse)?;
-    let mut all = Histogram::default();
-    for h in [&h_beacon, &h_link, &h_emu, &h_sup] {
-        all.merge(h);
+/// Waits until every service shows every port of every process (the counts of the table).
+fn wait_for_connections(
+    cx: &RoleContext,
+    node: &Node<ipc::Service>,
+    specs: &[ServiceSpec],
+    ws: &WaitSet<ipc::Service>,
+) -> Result<(), IpcError> {
+    let counters = specs.iter().map(|s| port_counter(node, &cx.role, s)).collect::<Result<Vec<_>, _>>()?;
+    let _tick = ws.attach_interval(Duration::from_millis(2)).ctx(&cx.role, "attaching the start-up tick")?;
+    let mut waiter = cx.waiter();
+    loop {
+        let mut missing = Vec::new();
+        for (s, count) in specs.iter().zip(&counters) {
+            let [pubs, subs, nots, lis] = count();
+            if !connected(s, pubs, subs, nots, lis) {
+                missing.push(format!(
+                    "{}: publishers/notifiers {pubs}/{nots} of {}, subscribers/listeners {subs}/{lis} of {}",
+                    s.name, s.publishers, s.subscribers
+                ));
+            }
+        }
+        if missing.is_empty() {
+            return Ok(());
+        }
+        waiter.wait(ws, || format!("every process to connect; missing: {}", missing.join("; ")))?;
     }
-    let summary = DeploymentSummary {
-        scenario: sc.name.clone(),
-        gains_method: cx.gains.method.clone(),
-        mode: cx.mode,
-        n_sensors: n,
-        steps,
-        period_ms: realtime.then_some(P as f64 / 1e6),
-        wall_s,
-        steps_per_second: steps as f64 / wall_s,
-        latency_us: HopLatencies {
-            beacon: h_beacon.summary_us(),
-            estimate_to_emulator: h_emu.summary_us(),
-            estimate_to_supervisor: h_sup.summary_us(),
-            link: h_link.summary_us(),
-            all: all.summary_us(),
-        },
-        release_lateness_us: realtime.then(|| h_late.summary_us()),
-        ticks_late,
-        lost: lost_n,
-        out_of_order: ooo_n,
-        steady_state_mse: tail_mean(&mse, steady_state_start(steps)),
-        final_mse: mse[steps as usize],
-    };
-    output::write_json(&out.join("summary.json"), &summary)?;
-    if lost_n + ooo_n > 0 {
-        return Err(IpcError::Lost {
-            role,
-            lost: lost_n,
-            out_of_order: ooo_n,
-            detail: "reported by the processes at the end of the run".into(),
-        });
+}
+
+/// Reads the publishers, subscribers, notifiers and listeners a service shows right now.
+type PortCounter = Box<dyn Fn() -> [usize; 4]>;
+
+fn port_counter(node: &Node<ipc::Service>, role: &str, s: &ServiceSpec) -> Result<PortCounter, IpcError> {
+    fn counter<T: std::fmt::Debug + ZeroCopySend + 'static>(
+        node: &Node<ipc::Service>,
+        role: &str,
+        s: &ServiceSpec,
+    ) -> Result<PortCounter, IpcError> {
+        let (ps, ev) = super::services::open::<T>(node, role, s)?;
+        Ok(Box::new(move || {
+            let (p, e) = (ps.dynamic_config(), ev.dynamic_config());
+            [p.number_of_publishers(), p.number_of_subscribers(), e.number_of_notifiers(), e.number_of_listeners()]
+        }))
     }
-    Ok(summary)
+    match s.kind {
+        ServiceKind::Beacon => counter::<Beacon>(node, role, s),
+        ServiceKind::Estimate => counter::<Estimate>(node, role, s),
+        ServiceKind::Link(_) => counter::<LinkSample>(node, role, s),
+        ServiceKind::Report => counter::<Report>(node, role, s),
+    }
 }
