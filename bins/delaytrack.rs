@@ -414,7 +414,9 @@ fn run(cli: Cli) -> Result<(), CommandError> {
                     let s = supervisor::run_supervisor(&role, &out).map_err(deployment_error)?;
                     eprintln!("supervisor: {} steps in {:.3} s ({:.0} steps/s)", s.steps, s.wall_s, s.steps_per_second);
                 }
-                RoleCmd::SensorNode { id, role } => sensor_node::run_sensor_node(&role, id).map_err(deployment_error)?,
+                RoleCmd::SensorNode { id, role } => {
+                    sensor_node::run_sensor_node(&role, id).map_err(deployment_error)?
+                }
                 RoleCmd::LinkEmulator { role } => link_emulator::run_link_emulator(&role).map_err(deployment_error)?,
             }
         }
@@ -491,9 +493,21 @@ fn print_launch(r: &delaytrack::ipc::launch::LaunchReport) {
     println!("processes        {}: {}", r.children.len(), names.join(", "));
     println!("wall time        {:.3} s ({:.0} steps/s)", s.wall_s, s.steps_per_second);
     let all = &s.latency_us.all;
-    println!("hop latency      p50 {} us, p99 {} us, max {} us ({} hops)", f(all.p50_us), f(all.p99_us), f(all.max_us), all.count);
+    println!(
+        "hop latency      p50 {} us, p99 {} us, max {} us ({} hops)",
+        f(all.p50_us),
+        f(all.p99_us),
+        f(all.max_us),
+        all.count
+    );
     if let Some(l) = &s.release_lateness_us {
-        println!("release lateness p50 {} us, p99 {} us, max {} us; {} ticks late", f(l.p50_us), f(l.p99_us), f(l.max_us), s.ticks_late);
+        println!(
+            "release lateness p50 {} us, p99 {} us, max {} us; {} ticks late",
+            f(l.p50_us),
+            f(l.p99_us),
+            f(l.max_us),
+            s.ticks_late
+        );
     }
     println!(
         "lost / reordered {} / {}; recovered wake-ups {}; interrupted waits {}",

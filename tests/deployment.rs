@@ -1,9 +1,11 @@
 //! The deployment (`delaytrack launch`: supervisor, link emulator and one sensor-node process per
 //! sensor over iceoryx2 shared memory) against the in-process simulator: the same estimates, byte
 //! for byte; isolation of concurrent launches; clean-up of shared memory and child processes;
-//! a killed sensor-node fails the launch cleanly.
+//! a killed sensor-node fails the launch cleanly; signals (SIGSTOP/SIGCONT, SIGUSR1, SIGTERM and
+//! SIGKILL of the launcher), a frozen process, unsafe root paths and symlinks.
 
 use std::collections::HashMap;
+use std::os::unix::process::ExitStatusExt;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Output, Stdio};
 use std::sync::{Arc, Mutex, OnceLock};
@@ -20,9 +22,17 @@ fn json(p: &Path) -> serde_json::Value {
     serde_json::from_str(&text).unwrap()
 }
 
+/// Whether `pid` runs (a zombie, dead but not yet reaped by whoever inherited it, does not).
 fn alive(pid: u32) -> bool {
-    // SAFETY: signal 0 only checks for existence.
-    unsafe { libc::kill(pid as libc::pid_t, 0) == 0 }
+    let state = std::fs::read_to_string(format!("/proc/{pid}/stat"))
+        .ok()
+        .and_then(|s| s.rfind(')').and_then(|i| s[i + 1..].trim_start().chars().next()));
+    !matches!(state, None | Some('Z' | 'X'))
+}
+
+fn signal(pid: u32, sig: i32) {
+    // SAFETY: kill(2) on a pid this test started (directly or through its launcher).
+    unsafe { libc::kill(pid as libc::pid_t, sig) };
 }
 
 /// The in-process reference run of one delay setting (`simulate --trials 1`), and a gains file
@@ -77,6 +87,11 @@ impl Launch {
     fn start(args: &[&str]) -> Launch {
         let dir = tempfile::tempdir().unwrap();
         let out = dir.path().join("launch");
+        Self::start_at(dir, out, args)
+    }
+
+    /// A launch into `out` (the folder of `dir`, kept until the launch is dropped).
+    fn start_at(dir: tempfile::TempDir, out: PathBuf, args: &[&str]) -> Launch {
         let child = delaytrack()
             .args(["-q", "launch", "--out"])
             .arg(&out)
@@ -86,6 +101,25 @@ impl Launch {
             .spawn()
             .unwrap();
         Launch { child: Some(child), out, _dir: dir }
+    }
+
+    fn pid(&self) -> u32 {
+        self.child.as_ref().map(|c| c.id()).unwrap_or(0)
+    }
+
+    /// Waits until launch.json names `name` and the run has written estimates, returns its pid.
+    fn wait_running(&self, name: &str) -> u32 {
+        let t0 = Instant::now();
+        loop {
+            let est = std::fs::metadata(self.out.join("estimates.csv")).map(|m| m.len()).unwrap_or(0);
+            if let Some((_, pid)) = self.child_pids().into_iter().find(|(n, _)| n == name) {
+                if est > 4096 {
+                    return pid;
+                }
+            }
+            assert!(t0.elapsed() < Duration::from_secs(120), "the launch did not get going");
+            std::thread::sleep(Duration::from_millis(10));
+        }
     }
 
     /// Waits for the launcher to finish (at most `limit`).
@@ -134,11 +168,16 @@ impl Launch {
         for (name, pid) in self.child_pids() {
             assert!(!alive(pid), "{name} (pid {pid}) is still running");
         }
+        self.assert_no_files(&prefix);
+    }
+
+    fn assert_no_files(&self, prefix: &str) {
+        let info = self.info();
         let left: Vec<String> = std::fs::read_dir("/dev/shm")
             .unwrap()
             .flatten()
             .map(|e| e.file_name().to_string_lossy().into_owned())
-            .filter(|n| n.starts_with(&prefix))
+            .filter(|n| n.starts_with(prefix))
             .collect();
         assert!(left.is_empty(), "files of launch {prefix} left in /dev/shm: {left:?}");
         let root = info["root_path"].as_str().unwrap();
@@ -153,8 +192,8 @@ impl Drop for Launch {
             let _ = c.wait();
             for (_, pid) in self.child_pids() {
                 if pid > 0 && alive(pid) {
-                    // SAFETY: a pid our (now dead) launcher started; nothing else reaps it.
-                    unsafe { libc::kill(pid as libc::pid_t, libc::SIGKILL) };
+                    // a pid our (now dead) launcher started
+                    signal(pid, libc::SIGKILL);
                 }
             }
         }
@@ -210,6 +249,8 @@ fn assert_matches(launch: &Launch, r: &Reference) {
         assert_same_file(&launch.out.join(f), &r.out.join(f));
     }
     let s = json(&launch.out.join("summary.json"));
+    let v = &launch.info()["verification"];
+    assert_eq!(v["identical"], true, "the launcher's own comparison: {v}");
     assert_eq!(s["lost"], 0);
     assert_eq!(s["out_of_order"], 0);
     assert_eq!(s["steps"].as_u64(), Some(STEPS.parse().unwrap()));
@@ -368,4 +409,219 @@ fn tuned_gains_resolved_once_by_the_launcher_match_simulate() {
     assert_eq!(json(&l.out.join("gains.json"))["method"], "tuned");
     assert_matches(&l, &r);
     l.assert_clean();
+}
+
+/// Lock-step: one sensor-node frozen for 1 s (SIGSTOP, then SIGCONT) and SIGUSR1 to another
+/// interrupt their waits but stop nothing: the run completes, byte-identical to `simulate`.
+#[test]
+fn sigstop_and_sigusr1_of_sensor_nodes_leave_a_lockstep_run_byte_identical() {
+    const LONG: &str = "60000";
+    let r = reference(Some("uniform:20:7"));
+    let gains = r.gains.display().to_string();
+    let dir = tempfile::tempdir().unwrap();
+    let sim = dir.path().join("sim");
+    let o = delaytrack()
+        .args(["-q", "simulate", "--trials", "1", "--steps", LONG, "--delays", "uniform:20:7", "--out"])
+        .arg(&sim)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let mut l = Launch::start(&["--steps", LONG, "--delays", "uniform:20:7", "--gains", &gains, "--timeout-s", "20"]);
+    let frozen = l.wait_running("sensor-node 2");
+    let other = l.child_pids().into_iter().find(|(n, _)| n == "sensor-node 4").unwrap().1;
+    signal(frozen, libc::SIGSTOP);
+    std::thread::sleep(Duration::from_secs(1));
+    assert!(alive(frozen), "sensor-node 2 ended while stopped");
+    signal(frozen, libc::SIGCONT);
+    signal(other, libc::SIGUSR1);
+    let o = l.finish(Duration::from_secs(300));
+    assert_ok(&o, &l.out);
+    for f in ["estimates.csv", "truth.csv", "measurements.csv", "mse.csv"] {
+        assert_same_file(&l.out.join(f), &sim.join(f));
+    }
+    let s = json(&l.out.join("summary.json"));
+    assert!(s["interrupted_waits"].as_u64().unwrap() >= 1, "no wait was interrupted, the signals came too late: {s}");
+    l.assert_clean();
+}
+
+/// SIGTERM to the launcher pid only: within 3 s it has stopped and reaped every child, removed
+/// the shared memory, said so in one line, and exited 143; the folder has no summary.json.
+#[test]
+fn sigterm_to_the_launcher_stops_everything_within_3_s() {
+    let r = reference(Some("zero"));
+    let gains = r.gains.display().to_string();
+    let mut l = Launch::start(&[
+        "--steps",
+        "60000",
+        "--delays",
+        "zero",
+        "--gains",
+        &gains,
+        "--mode",
+        "realtime",
+        "--period-ms",
+        "1",
+    ]);
+    l.wait_running("supervisor");
+    let t0 = Instant::now();
+    signal(l.pid(), libc::SIGTERM);
+    let o = l.finish(Duration::from_secs(3));
+    assert!(t0.elapsed() < Duration::from_secs(3));
+    assert_eq!(o.status.code(), Some(143), "{o:?}");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(err.trim().lines().count(), 1, "{err}");
+    assert!(err.contains("stopped by SIGTERM") && err.contains("shared memory removed"), "{err}");
+    assert_eq!(l.info()["status"], "stopped: SIGTERM");
+    assert!(!l.out.join("summary.json").exists());
+    l.assert_clean();
+}
+
+/// SIGKILL of the launcher: its children die with it (PR_SET_PDEATHSIG) within 3 s, and
+/// `delaytrack clean` then removes what the launcher could not.
+#[test]
+fn sigkill_of_the_launcher_takes_its_children_with_it() {
+    let r = reference(Some("zero"));
+    let gains = r.gains.display().to_string();
+    let mut l = Launch::start(&[
+        "--steps",
+        "60000",
+        "--delays",
+        "zero",
+        "--gains",
+        &gains,
+        "--mode",
+        "realtime",
+        "--period-ms",
+        "1",
+    ]);
+    l.wait_running("supervisor");
+    let children = l.child_pids();
+    assert_eq!(children.len(), 8);
+    signal(l.pid(), libc::SIGKILL);
+    let o = l.finish(Duration::from_secs(3));
+    assert_eq!(o.status.signal(), Some(libc::SIGKILL));
+    let t0 = Instant::now();
+    while children.iter().any(|&(_, p)| alive(p)) {
+        let left: Vec<_> = children.iter().filter(|&&(_, p)| alive(p)).collect();
+        assert!(t0.elapsed() < Duration::from_secs(3), "still running 3 s after the launcher died: {left:?}");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let o = delaytrack().arg("clean").output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let prefix = l.info()["prefix"].as_str().unwrap().to_string();
+    l.assert_no_files(&prefix);
+}
+
+/// A sensor-node frozen past the timeout: the headline names it (not the first process that
+/// gave up waiting), and everything is stopped and cleaned.
+#[test]
+fn a_frozen_sensor_node_is_named_in_the_headline() {
+    let r = reference(Some("zero"));
+    let gains = r.gains.display().to_string();
+    let mut l = Launch::start(&[
+        "--steps",
+        "60000",
+        "--delays",
+        "zero",
+        "--gains",
+        &gains,
+        "--mode",
+        "realtime",
+        "--period-ms",
+        "1",
+        "--timeout-s",
+        "2",
+    ]);
+    let victim = l.wait_running("sensor-node 4");
+    signal(victim, libc::SIGSTOP);
+    let o = l.finish(Duration::from_secs(30));
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    let head = format!("sensor-node 4 (pid {victim}) is stopped");
+    assert!(err.contains(&head), "headline does not name the frozen process: {err}");
+    assert!(err.find(&head) < err.find("timed out"), "{err}");
+    l.assert_clean();
+}
+
+/// A root path in a directory anyone may write is refused (exit 2) before anything is deleted,
+/// so a symlink planted there never makes the launcher delete what it points to; in a private
+/// root the same symlink is reported and left alone, never followed.
+#[test]
+fn a_planted_symlink_is_never_followed() {
+    use std::os::unix::fs::PermissionsExt;
+    let dir = tempfile::tempdir().unwrap();
+    let victim = dir.path().join("victim");
+    std::fs::create_dir(&victim).unwrap();
+    std::fs::write(victim.join("precious"), b"keep me").unwrap();
+    let open = dir.path().join("open");
+    let root = open.join("iox");
+    std::fs::create_dir_all(&root).unwrap();
+    std::fs::set_permissions(&open, std::fs::Permissions::from_mode(0o777)).unwrap();
+    std::fs::set_permissions(&root, std::fs::Permissions::from_mode(0o777)).unwrap();
+    std::os::unix::fs::symlink(&victim, root.join("dtl999999x5_")).unwrap();
+    let cfg = dir.path().join("iceoryx2.toml");
+    let text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/ipc_config/iceoryx2.toml")).unwrap();
+    let text = text.replace("root-path = \"/tmp/iceoryx2/\"", &format!("root-path = \"{}/\"", root.display()));
+    assert!(text.contains(&root.display().to_string()));
+    std::fs::write(&cfg, text).unwrap();
+    let cfg_s = cfg.display().to_string();
+
+    let mut l = Launch::start(&["--steps", "50", "--iox-config", &cfg_s]);
+    let o = l.finish(Duration::from_secs(60));
+    assert_eq!(o.status.code(), Some(2), "{o:?}");
+    assert!(String::from_utf8_lossy(&o.stderr).contains("unsafe iceoryx2 root path"), "{o:?}");
+    assert!(victim.join("precious").exists(), "the launcher deleted through a symlink");
+
+    std::fs::set_permissions(&open, std::fs::Permissions::from_mode(0o755)).unwrap();
+    std::fs::set_permissions(&root, std::fs::Permissions::from_mode(0o700)).unwrap();
+    let mut l = Launch::start(&["--steps", "50", "--iox-config", &cfg_s]);
+    let o = l.finish(Duration::from_secs(60));
+    assert_ok(&o, &l.out);
+    assert!(victim.join("precious").exists(), "the launcher deleted through a symlink");
+    assert!(String::from_utf8_lossy(&o.stderr).contains("symbolic link, not followed"), "{o:?}");
+    l.assert_clean();
+}
+
+/// `delaytrack` without arguments (what `cargo run --release` runs on a fresh clone) launches
+/// the built-in scenario as separate processes and reports the byte-for-byte comparison.
+#[test]
+fn no_subcommand_launches_the_deployment_and_compares_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let o = delaytrack().current_dir(dir.path()).output().unwrap();
+    assert_ok(&o, &dir.path().join("out"));
+    let text = String::from_utf8_lossy(&o.stdout);
+    assert!(text.contains("processes        8: supervisor"), "{text}");
+    assert!(text.contains("identical, byte for byte"), "{text}");
+    let s = json(&dir.path().join("out/summary.json"));
+    assert_eq!(s["mode"], "lockstep");
+    assert_eq!(s["processes"], 8);
+    assert_eq!(json(&dir.path().join("out/launch.json"))["verification"]["identical"], true);
+}
+
+/// A failed launch into the folder of an earlier good run leaves no file of the earlier run.
+#[test]
+fn a_failed_launch_does_not_leave_an_earlier_summary_behind() {
+    let r = reference(Some("zero"));
+    let gains = r.gains.display().to_string();
+    let mut l = Launch::start(&["--steps", "200", "--delays", "zero", "--gains", &gains]);
+    let o = l.finish(Duration::from_secs(60));
+    assert_ok(&o, &l.out);
+    assert!(l.out.join("summary.json").exists());
+    let mut again = Launch::start_at(
+        tempfile::tempdir().unwrap(),
+        l.out.clone(),
+        &["--steps", "60000", "--delays", "zero", "--gains", &gains, "--mode", "realtime", "--period-ms", "1"],
+    );
+    let t0 = Instant::now();
+    while std::fs::read_to_string(l.out.join("launch.json")).map(|t| !t.contains("running")).unwrap_or(true) {
+        assert!(t0.elapsed() < Duration::from_secs(60));
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    assert!(!l.out.join("summary.json").exists(), "the earlier run's summary.json is still there");
+    signal(again.pid(), libc::SIGINT);
+    let o = again.finish(Duration::from_secs(10));
+    assert_eq!(o.status.code(), Some(130), "{o:?}");
+    assert!(!l.out.join("summary.json").exists());
+    assert_eq!(again.info()["status"], "stopped: SIGINT");
+    again.assert_clean();
 }

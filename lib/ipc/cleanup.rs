@@ -123,9 +123,11 @@ pub struct Cleanup {
 /// The global management segment of a launch in /dev/shm
 /// (`<prefix><hash>_node.<iceoryx2 version>.global_mgmt`), if it exists.
 pub fn global_mgmt_path(prefix: &str) -> Option<PathBuf> {
-    std::fs::read_dir(SHM_DIR).ok()?.flatten().map(|e| e.file_name().to_string_lossy().to_string()).find_map(|n| {
-        (n.starts_with(prefix) && n.ends_with(".global_mgmt")).then(|| Path::new(SHM_DIR).join(n))
-    })
+    std::fs::read_dir(SHM_DIR)
+        .ok()?
+        .flatten()
+        .map(|e| e.file_name().to_string_lossy().to_string())
+        .find_map(|n| (n.starts_with(prefix) && n.ends_with(".global_mgmt")).then(|| Path::new(SHM_DIR).join(n)))
 }
 
 /// Makes the launch's global management segment owner-only: iceoryx2 creates it 0666 (global

@@ -249,7 +249,11 @@ pub fn launch(o: &LaunchOptions) -> Result<LaunchReport, IpcError> {
         // the launcher's own node creates the global management segment, which iceoryx2 makes
         // 0666: make it owner-only before any child exists
         let name = NodeName::new("launcher").ctx("launch", "naming the launcher node")?;
-        let node = NodeBuilder::new().name(&name).config(&cfg).create::<ipc::Service>().ctx("launch", "creating the launcher node")?;
+        let node = NodeBuilder::new()
+            .name(&name)
+            .config(&cfg)
+            .create::<ipc::Service>()
+            .ctx("launch", "creating the launcher node")?;
         cleanup::restrict_global_mgmt(&prefix)?;
         let r = run_children(o, &sc, &plan, &out, &prefix, &cfg);
         drop(node);
@@ -294,7 +298,8 @@ pub fn launch(o: &LaunchOptions) -> Result<LaunchReport, IpcError> {
 /// Runs trial 0 in process with the same gains and compares the shared files byte for byte.
 fn verify(sc: &Scenario, gains: ResolvedGains, out: &Path) -> Result<Verification, IpcError> {
     let parent = out.parent().unwrap_or(out);
-    let tmp = tempfile::Builder::new().prefix(".delaytrack-verify-").tempdir_in(parent).map_err(|e| io_err(parent, e))?;
+    let tmp =
+        tempfile::Builder::new().prefix(".delaytrack-verify-").tempdir_in(parent).map_err(|e| io_err(parent, e))?;
     simulate_with(sc, gains, tmp.path(), Ui { quiet: true })?;
     let mut files = Vec::new();
     for f in SHARED_FILES {

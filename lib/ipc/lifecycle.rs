@@ -8,8 +8,9 @@
 //! - A role process also stops when its launcher is gone ([`Waiter::with_parent`]; the launcher
 //!   sets `PR_SET_PDEATHSIG` too, this is the second line).
 //! - [`Waiter`] cuts every wait into slices of [`POLL_SLICE`]: a safety net that re-checks the
-//!   inboxes even without a notification. A slice that ends with data in an inbox whose listener
-//!   had no notification pending is counted ([`Waiter::recovered`]) and logged.
+//!   inboxes even without a notification. A wake-up that the net caught (a sample whose
+//!   notification never made the fd readable) is counted ([`Waiter::recovered`]) and logged;
+//!   [`super::services::settle`] is what keeps that count at zero.
 
 use std::sync::atomic::{AtomicI32, Ordering};
 use std::time::{Duration, Instant};
@@ -110,7 +111,8 @@ pub struct Waiter {
     idle_since: Instant,
     last_return: Instant,
     parent: Option<u32>,
-    after_slice: bool,
+    /// The last wait ended on a slice, at this `CLOCK_MONOTONIC` time.
+    slice_end_ns: Option<u64>,
     /// Data found after a slice ran out while its listener had no notification pending.
     pub recovered: u64,
     /// Waits interrupted by a signal other than a stop request (retried).
@@ -126,7 +128,7 @@ impl Waiter {
             idle_since: now,
             last_return: now,
             parent: None,
-            after_slice: false,
+            slice_end_ns: None,
             recovered: 0,
             interrupted: 0,
         }
@@ -164,7 +166,11 @@ impl Waiter {
             self.check_stop()?;
             let left = self.timeout.saturating_sub(self.idle_since.elapsed());
             if left.is_zero() {
-                return Err(IpcError::Timeout { role: self.role.clone(), secs: self.timeout.as_secs_f64(), what: what() });
+                return Err(IpcError::Timeout {
+                    role: self.role.clone(),
+                    secs: self.timeout.as_secs_f64(),
+                    what: what(),
+                });
             }
             let mut fired = false;
             let r = ws
@@ -187,24 +193,29 @@ impl Waiter {
                 _ => {}
             }
             self.last_return = Instant::now();
-            self.after_slice = !fired;
+            self.slice_end_ns = (!fired).then(mono_ns);
             return Ok(if fired { Woke::Events } else { Woke::Slice });
         }
     }
 
-    /// The role received something. `notified`: its listener had a notification pending when
-    /// it was drained. Data found after an empty slice without a pending notification counts as
-    /// a recovered wake-up.
-    pub fn progressed(&mut self, notified: bool) {
-        if self.after_slice && !notified {
-            self.recovered += 1;
-            tracing::warn!(
-                "{}: data found without a notification after a {POLL_SLICE:?} slice (recovered wake-up #{})",
-                self.role,
-                self.recovered
-            );
+    /// The role received a sample sent at `send_time_ns`; `noticed`: its inbox had a
+    /// notification pending when drained. Counted as a recovered (lost) wake-up: the wait ran
+    /// out a whole slice, the fd never became readable, yet the drain after it found a
+    /// notification for a sample sent more than 1 ms before the slice ended. (No notification
+    /// at all means the sender had not yet notified; a notification sent after the slice ended
+    /// is merely late. Neither is a loss.)
+    pub fn progressed(&mut self, noticed: bool, send_time_ns: u64) {
+        if let Some(end) = self.slice_end_ns.take() {
+            if noticed && send_time_ns + 1_000_000 < end {
+                self.recovered += 1;
+                tracing::warn!(
+                    "{}: a sample sent {:.1} ms before a {POLL_SLICE:?} wait ran out woke nothing (lost wake-up #{}, caught by the slice)",
+                    self.role,
+                    (end - send_time_ns) as f64 / 1e6,
+                    self.recovered
+                );
+            }
         }
-        self.after_slice = false;
         self.idle_since = Instant::now();
     }
 }

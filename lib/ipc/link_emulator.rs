@@ -14,7 +14,7 @@ use std::collections::VecDeque;
 use super::histogram::Histogram;
 use super::lifecycle::{mono_ns, waitset, Timer};
 use super::payload::*;
-use super::services::{Inbox, Outbox, ServiceKind, ServiceSpec};
+use super::services::{settle, Inbox, Outbox, ServiceKind, ServiceSpec};
 use super::{lost, report, Ctx, Flow, IpcError, Mode, RoleArgs, RoleContext};
 use crate::scenario::Scenario;
 
@@ -209,16 +209,17 @@ pub fn run_link_emulator(args: &RoleArgs) -> Result<(), IpcError> {
 
     let mut waiter = cx.waiter();
     loop {
-        let (nb, ne) = (beacons.drain()? > 0, estimates.drain()? > 0);
+        beacons.drain()?;
+        estimates.drain()?;
         timer.clear();
         while let Some(b) = beacons.receive()? {
-            waiter.progressed(nb);
+            waiter.progressed(beacons.noticed(), b.send_time_ns);
             if me.on_beacon(&b)? == Flow::Exit {
                 return Ok(());
             }
         }
         while let Some(e) = estimates.receive()? {
-            waiter.progressed(ne);
+            waiter.progressed(estimates.noticed(), e.send_time_ns);
             me.on_estimate(&e, mono_ns())?;
         }
         let (touched, next_due) = me.release_due(mono_ns(), |i, s| links[i].send(s))?;
@@ -236,6 +237,8 @@ pub fn run_link_emulator(args: &RoleArgs) -> Result<(), IpcError> {
             Some(t) => timer.arm_at(t),
             None => timer.disarm(),
         }
-        waiter.wait(&ws, || me.waiting_for())?;
+        if !settle(&[&beacons, &estimates])? {
+            waiter.wait(&ws, || me.waiting_for())?;
+        }
     }
 }

@@ -16,7 +16,7 @@ use nalgebra::{Matrix6, Vector6};
 use super::histogram::Histogram;
 use super::lifecycle::{mono_ns, waitset};
 use super::payload::*;
-use super::services::{Inbox, Outbox, ServiceKind, ServiceSpec};
+use super::services::{settle, Inbox, Outbox, ServiceKind, ServiceSpec};
 use super::{lost, report, Ctx, Flow, IpcError, RoleArgs, RoleContext};
 use crate::filter::{DelayCompensation, SensorFilter};
 use crate::scenario::Scenario;
@@ -155,7 +155,14 @@ impl SensorNode {
             let x = self.filter.step(&y)?;
             let mut xhat = [0.0; 6];
             xhat.copy_from_slice(x.as_slice());
-            publish(Estimate { step: k, sender: self.id as u32, receiver: ALL, seq: self.seq, send_time_ns: mono_ns(), xhat })?;
+            publish(Estimate {
+                step: k,
+                sender: self.id as u32,
+                receiver: ALL,
+                seq: self.seq,
+                send_time_ns: mono_ns(),
+                xhat,
+            })?;
             self.seq += 1;
             ran += 1;
         }
@@ -210,15 +217,16 @@ pub fn run_sensor_node(args: &RoleArgs, id: usize) -> Result<(), IpcError> {
     let mut waiter = cx.waiter();
     loop {
         // drain first: data may have arrived before the WaitSet existed
-        let (nb, nl) = (beacons.drain()? > 0, links.drain()? > 0);
+        beacons.drain()?;
+        links.drain()?;
         while let Some(b) = beacons.receive()? {
-            waiter.progressed(nb);
+            waiter.progressed(beacons.noticed(), b.send_time_ns);
             if me.on_beacon(&b, mono_ns())? == Flow::Exit {
                 return Ok(());
             }
         }
         while let Some(s) = links.receive()? {
-            waiter.progressed(nl);
+            waiter.progressed(links.noticed(), s.send_time_ns);
             me.on_link_sample(&s, mono_ns())?;
         }
         if me.step_ready(|e| estimates.send(e))? > 0 {
@@ -230,6 +238,8 @@ pub fn run_sensor_node(args: &RoleArgs, id: usize) -> Result<(), IpcError> {
             }
             reports.notify()?;
         }
-        waiter.wait(&ws, || me.waiting_for())?;
+        if !settle(&[&beacons, &links])? {
+            waiter.wait(&ws, || me.waiting_for())?;
+        }
     }
 }

@@ -69,13 +69,20 @@ impl ServiceSpec {
         let nodes = n + 2 + SPARE_NODES;
         let (name, payload, payload_size, publishers, subscribers, buffer) = match kind {
             ServiceKind::Beacon => ("beacon".to_string(), "delaytrack::Beacon", size_of::<Beacon>(), 1, n + 1, 16),
-            ServiceKind::Estimate => {
-                ("estimate".to_string(), "delaytrack::Estimate", size_of::<Estimate>(), n, 2, 32)
-            }
+            ServiceKind::Estimate => ("estimate".to_string(), "delaytrack::Estimate", size_of::<Estimate>(), n, 2, 32),
             ServiceKind::Link(i) => (format!("link/{i}"), "delaytrack::LinkSample", size_of::<LinkSample>(), 1, 1, 64),
             ServiceKind::Report => ("report".to_string(), "delaytrack::Report", size_of::<Report>(), n + 1, 1, 8),
         };
-        ServiceSpec { kind, name: format!("{ROOT}/{name}"), payload, payload_size, publishers, subscribers, buffer, nodes }
+        ServiceSpec {
+            kind,
+            name: format!("{ROOT}/{name}"),
+            payload,
+            payload_size,
+            publishers,
+            subscribers,
+            buffer,
+            nodes,
+        }
     }
 
     /// Every service of a deployment of `n` sensors.
@@ -143,7 +150,12 @@ pub struct Outbox<T: Debug + ZeroCopySend + 'static> {
 }
 
 impl<T: Debug + ZeroCopySend + 'static> Outbox<T> {
-    pub fn open(node: &Node<ipc::Service>, role: &str, spec: &ServiceSpec, timeout: Duration) -> Result<Self, IpcError> {
+    pub fn open(
+        node: &Node<ipc::Service>,
+        role: &str,
+        spec: &ServiceSpec,
+        timeout: Duration,
+    ) -> Result<Self, IpcError> {
         use iceoryx2::port::{BackpressureAction, BackpressureInfo};
         let (ps, ev) = open::<T>(node, role, spec)?;
         let publisher = ps
@@ -190,6 +202,8 @@ impl<T: Debug + ZeroCopySend + 'static> Outbox<T> {
 pub struct Inbox<T: Debug + ZeroCopySend + 'static> {
     subscriber: Subscriber<ipc::Service, T, ()>,
     listener: Listener<ipc::Service>,
+    /// A drain consumed a notification since the inbox was last found empty.
+    noticed: std::cell::Cell<bool>,
     service: String,
     role: String,
     _factory: (PubSub<T>, Event),
@@ -210,7 +224,14 @@ impl<T: Debug + ZeroCopySend + 'static> Inbox<T> {
             .create()
             .ctx(role, &format!("creating the subscriber of {}", spec.name))?;
         let listener = ev.listener_builder().create().ctx(role, &format!("creating the listener of {}", spec.name))?;
-        Ok(Inbox { subscriber, listener, service: spec.name.clone(), role: role.to_string(), _factory: (ps, ev) })
+        Ok(Inbox {
+            subscriber,
+            listener,
+            noticed: std::cell::Cell::new(false),
+            service: spec.name.clone(),
+            role: role.to_string(),
+            _factory: (ps, ev),
+        })
     }
 
     /// Consumes every pending notification (the listener's fd is level-triggered); returns how
@@ -218,12 +239,25 @@ impl<T: Debug + ZeroCopySend + 'static> Inbox<T> {
     pub fn drain(&self) -> Result<usize, IpcError> {
         let mut n = 0;
         self.listener.try_wait(|_| n += 1).ctx(&self.role, &format!("draining the listener of {}", self.service))?;
+        if n > 0 {
+            self.noticed.set(true);
+        }
         Ok(n)
+    }
+
+    /// Whether the samples now in the inbox came with a notification (a drain consumed one since
+    /// the inbox was last found empty).
+    pub fn noticed(&self) -> bool {
+        self.noticed.get()
     }
 
     /// The next sample, if any.
     pub fn receive(&self) -> Result<Option<Sample<ipc::Service, T, ()>>, IpcError> {
-        self.subscriber.receive().ctx(&self.role, &format!("receiving from {}", self.service))
+        let s = self.subscriber.receive().ctx(&self.role, &format!("receiving from {}", self.service))?;
+        if s.is_none() {
+            self.noticed.set(false);
+        }
+        Ok(s)
     }
 }
 
@@ -235,10 +269,42 @@ impl<T: Debug + ZeroCopySend + 'static> FileDescriptorBased for Inbox<T> {
 
 impl<T: Debug + ZeroCopySend + 'static> SynchronousMultiplexing for Inbox<T> {}
 
+/// Drains every inbox; `true` when any drain consumed a notification. Call it right before
+/// waiting, and do not wait when it returns `true` (process the inboxes again instead).
+///
+/// Why: iceoryx2 0.10's event has a race when several notifiers feed one listener (the
+/// estimate and report services here). If a notifier sends its wake-up datagram between the
+/// listener storing IDLE and emptying its socket in `try_wait`, the state ends NOTIFIED with an
+/// empty socket: the sample is there, but every later `notify` sends nothing and the fd never
+/// becomes readable until the next `try_wait`. A `try_wait` that suffered the race always counts
+/// the intruder's event, so waiting only after a drain that consumed nothing avoids the lost
+/// wake-up (measured: README, "Lost wake-ups").
+pub fn settle(inboxes: &[&dyn Drain]) -> Result<bool, IpcError> {
+    let mut any = false;
+    for i in inboxes {
+        any |= i.drain_events()? > 0;
+    }
+    Ok(any)
+}
+
+/// An inbox whose notifications can be drained, whatever its payload.
+pub trait Drain {
+    fn drain_events(&self) -> Result<usize, IpcError>;
+}
+
+impl<T: Debug + ZeroCopySend + 'static> Drain for Inbox<T> {
+    fn drain_events(&self) -> Result<usize, IpcError> {
+        self.drain()
+    }
+}
+
 /// Port counts a service must show before the first beacon (a notification sent before a
 /// listener exists wakes nobody).
 pub fn connected(spec: &ServiceSpec, ps_pubs: usize, ps_subs: usize, notifiers: usize, listeners: usize) -> bool {
-    ps_pubs >= spec.publishers && notifiers >= spec.publishers && ps_subs >= spec.subscribers && listeners >= spec.subscribers
+    ps_pubs >= spec.publishers
+        && notifiers >= spec.publishers
+        && ps_subs >= spec.subscribers
+        && listeners >= spec.subscribers
 }
 
 #[cfg(test)]

@@ -20,7 +20,7 @@ use nalgebra::{Matrix6, Vector6};
 use super::histogram::Histogram;
 use super::lifecycle::{mono_ns, waitset, Timer};
 use super::payload::*;
-use super::services::{connected, Inbox, Outbox, ServiceKind, ServiceSpec, BEACON_WINDOW};
+use super::services::{connected, settle, Inbox, Outbox, ServiceKind, ServiceSpec, BEACON_WINDOW};
 use super::summary::{DeploymentSummary, HopLatencies};
 use super::{lost, Ctx, IpcError, Mode, RoleArgs, RoleContext};
 use crate::output::{self, ResolvedScenarioJson, SeriesWriters};
@@ -38,6 +38,8 @@ pub struct Supervisor {
     period_ns: Option<u64>,
     window: u64,
     writers: Option<SeriesWriters>,
+    /// Neighbours of each sensor, in the order of its measurement rows.
+    nbrs: Vec<Vec<usize>>,
     mse: Vec<f64>,
     next_stamp: Vec<u64>,
     next_seq: Vec<u64>,
@@ -62,21 +64,19 @@ pub struct Supervisor {
 impl Supervisor {
     /// Generates trial 0 and writes the files known before the run (truth, measurements, the
     /// scenario, step 0 of the estimates).
-    pub fn new(role: &str, sc: &Scenario, K: &[Matrix6<f64>], mode: Mode, period_ns: u64, out: &Path) -> Result<Self, IpcError> {
+    pub fn new(
+        role: &str,
+        sc: &Scenario,
+        K: &[Matrix6<f64>],
+        mode: Mode,
+        period_ns: u64,
+        out: &Path,
+    ) -> Result<Self, IpcError> {
         let n = sc.n();
         let inputs = TrialInputs::generate(sc, 0);
         let mut w = SeriesWriters::create(out)?;
         output::write_json(&out.join("scenario.json"), &ResolvedScenarioJson::new(sc, K))?;
-        for (k, x) in inputs.truth.iter().enumerate() {
-            w.truth.row(&[0, k as u64], x.as_slice())?;
-        }
-        for (k0, yk) in inputs.y.iter().enumerate() {
-            for (i, yi) in yk.iter().enumerate() {
-                for (r, &v) in yi.iter().enumerate() {
-                    w.measurements.row(&[0, k0 as u64 + 1, i as u64, sc.graph.neighbors(i)[r] as u64], &[v])?;
-                }
-            }
-        }
+        w.truth.row(&[0, 0], inputs.truth[0].as_slice())?;
         let x0 = vec![sc.xhat_0; n];
         output::write_estimates(&mut w.estimates, 0, std::slice::from_ref(&x0))?;
         let mut mse = Vec::with_capacity(sc.steps as usize + 1);
@@ -96,6 +96,7 @@ impl Supervisor {
             // real time: as far ahead as the beacon queue allows; lock-step: a short pipeline
             window: if realtime { ServiceSpec::of(ServiceKind::Beacon, n).buffer as u64 - 2 } else { BEACON_WINDOW },
             writers: Some(w),
+            nbrs: (0..n).map(|i| sc.graph.neighbors(i).to_vec()).collect(),
             mse,
             next_stamp: vec![1; n],
             next_seq: vec![0; n],
@@ -175,10 +176,24 @@ impl Supervisor {
             }
             let b = self.beacon(BeaconKind::Step, self.next_beacon, tick);
             publish(b)?;
+            self.write_inputs(self.next_beacon)?;
             self.next_beacon += 1;
             sent += 1;
         }
         Ok((sent, None))
+    }
+
+    /// Truth and measurement rows of step `k`, written as the run goes (in the order of
+    /// `simulate`'s files, so the bytes are the same), not all before the first beacon.
+    fn write_inputs(&mut self, k: u64) -> Result<(), IpcError> {
+        let Some(w) = self.writers.as_mut() else { return Ok(()) };
+        w.truth.row(&[0, k], self.inputs.truth[k as usize].as_slice())?;
+        for (i, yi) in self.inputs.y[k as usize - 1].iter().enumerate() {
+            for (r, &v) in yi.iter().enumerate() {
+                w.measurements.row(&[0, k, i as u64, self.nbrs[i][r] as u64], &[v])?;
+            }
+        }
+        Ok(())
     }
 
     /// A sensor's estimate; a step whose estimates are all in is written out.
@@ -230,7 +245,8 @@ impl Supervisor {
     /// An end-of-run report of a sensor-node or the emulator.
     pub fn on_report(&mut self, r: &Report) -> Result<(), IpcError> {
         let who = if r.sender == EMULATOR_ID { self.n } else { r.sender as usize };
-        let kind = ReportKind::try_from(r.kind).map_err(|source| IpcError::Decode { role: self.role.clone(), source })?;
+        let kind =
+            ReportKind::try_from(r.kind).map_err(|source| IpcError::Decode { role: self.role.clone(), source })?;
         if who > self.n || self.got[who][kind as usize] {
             let msg = format!("unexpected report from {} of kind {kind:?}", r.sender);
             return Err(IpcError::Protocol { role: self.role.clone(), msg });
@@ -269,7 +285,13 @@ impl Supervisor {
     }
 
     /// Closes the files, writes `mse.csv` and `summary.json`.
-    pub fn finish(mut self, out: &Path, sc: &Scenario, gains_method: &str, own: (u64, u64)) -> Result<DeploymentSummary, IpcError> {
+    pub fn finish(
+        mut self,
+        out: &Path,
+        sc: &Scenario,
+        gains_method: &str,
+        own: (u64, u64),
+    ) -> Result<DeploymentSummary, IpcError> {
         if let Some(w) = self.writers.take() {
             w.finish()?;
         }
@@ -345,10 +367,10 @@ pub fn run_supervisor(args: &RoleArgs, out: &Path) -> Result<DeploymentSummary, 
 
     me.start(mono_ns());
     while !me.finished() {
-        let ne = estimates.drain()? > 0;
+        estimates.drain()?;
         timer.clear();
         while let Some(e) = estimates.receive()? {
-            waiter.progressed(ne);
+            waiter.progressed(estimates.noticed(), e.send_time_ns);
             me.on_estimate(&e, mono_ns())?;
         }
         if me.finished() {
@@ -362,7 +384,9 @@ pub fn run_supervisor(args: &RoleArgs, out: &Path) -> Result<DeploymentSummary, 
             Some(t) => timer.arm_at(t),
             None => timer.disarm(),
         }
-        waiter.wait(&ws, || me.waiting_for())?;
+        if !settle(&[&estimates])? {
+            waiter.wait(&ws, || me.waiting_for())?;
+        }
     }
     timer.disarm();
     beacons.send_with(me.stop_beacon())?;
@@ -370,13 +394,13 @@ pub fn run_supervisor(args: &RoleArgs, out: &Path) -> Result<DeploymentSummary, 
 
     // end-of-run reports: two from every sensor-node and two from the emulator
     while !me.all_reported() {
-        let nr = reports.drain()? > 0;
+        reports.drain()?;
         estimates.drain()?;
         while let Some(r) = reports.receive()? {
-            waiter.progressed(nr);
+            waiter.progressed(reports.noticed(), r.send_time_ns);
             me.on_report(&r)?;
         }
-        if !me.all_reported() {
+        if !me.all_reported() && !settle(&[&reports, &estimates])? {
             waiter.wait(&ws, || me.waiting_for())?;
         }
     }
