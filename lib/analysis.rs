@@ -141,11 +141,22 @@ impl ClosedLoop {
         Ok(spectral_radius(&self.augmented_minimal_naive(delays))?)
     }
 
+    /// Order of [`ClosedLoop::augmented_minimal`]: `6 sum_j (max_i tau_ij + 1)`.
+    pub fn augmented_minimal_order(&self, delays: &Delays) -> usize {
+        6 * self.history(delays).iter().map(|h| h + 1).sum::<usize>()
+    }
+
+    /// Per sensor `j`, the history its slowest outgoing link needs: `max_i tau_ij`.
+    fn history(&self, delays: &Delays) -> Vec<usize> {
+        let n = self.n();
+        (0..n)
+            .map(|j| (0..n).filter(|&i| i != j && self.W[(i, j)] != 0.0).map(|i| delays.tau(i, j)).max().unwrap_or(0))
+            .collect()
+    }
+
     fn augmented_minimal_with(&self, delays: &Delays, naive: bool) -> DMatrix<f64> {
         let n = self.n();
-        let hist: Vec<usize> = (0..n)
-            .map(|j| (0..n).filter(|&i| i != j && self.W[(i, j)] != 0.0).map(|i| delays.tau(i, j)).max().unwrap_or(0))
-            .collect();
+        let hist = self.history(delays);
         let mut off = vec![0usize; n + 1];
         for j in 0..n {
             off[j + 1] = off[j] + hist[j] + 1;

@@ -220,11 +220,25 @@ pub fn simulate(sc: &Scenario, out: &Path, ui: Ui) -> Result<SimulationSummary, 
     Ok(simulate_with(sc, gains, out, ui)?.summary)
 }
 
+/// Largest order of the augmented closed loop (`6 sum_j (max_i tau_ij + 1)`) whose spectral
+/// radius `simulate` computes by a dense eigenvalue solve (about 0.5 GB); above it the summary's
+/// `rho_augmented` is NaN (`null` in JSON) and `stable` is false, so a scenario with thousands of
+/// sensors or long delays still runs instead of asking for terabytes.
+pub const SIMULATE_DENSE_ORDER_LIMIT: usize = 8192;
+
 /// [`simulate`] with gains already resolved, returning the series too.
 pub fn simulate_with(sc: &Scenario, gains: ResolvedGains, out: &Path, ui: Ui) -> Result<SimulationRun, CommandError> {
     let t0 = Instant::now();
     let cl = ClosedLoop::new(sc.W.clone(), sc.F(), sc.Dbar.clone(), gains.K.clone())?;
-    let rho_augmented = cl.rho_augmented(&sc.delays)?;
+    let order = cl.augmented_minimal_order(&sc.delays);
+    let rho_augmented = if order <= SIMULATE_DENSE_ORDER_LIMIT {
+        cl.rho_augmented(&sc.delays)?
+    } else {
+        tracing::warn!(
+            "augmented closed loop of order {order} is above {SIMULATE_DENSE_ORDER_LIMIT}: its spectral radius is not computed (rho_augmented = null in summary.json); `delaytrack analyze` tests stability by the argument principle"
+        );
+        f64::NAN
+    };
     let rho_delay_free = cl.rho_delay_free()?;
     let mut w = SeriesWriters::create(out)?;
     output::write_json(&out.join("scenario.json"), &ResolvedScenarioJson::new(sc, &gains.K))?;

@@ -57,6 +57,9 @@ impl Graph {
         }
         let mut neighbors = vec![Vec::new(); n];
         let mut canon: Vec<[usize; 2]> = Vec::with_capacity(edges.len());
+        // A set, not a scan of `canon`: a complete graph of thousands of sensors has millions of
+        // edges, and the quadratic scan took hours.
+        let mut seen = std::collections::HashSet::with_capacity(edges.len());
         for &[a, b] in edges {
             if a >= n || b >= n {
                 return Err(NetworkError::MissingSensor(a, b, n));
@@ -65,7 +68,7 @@ impl Graph {
                 return Err(NetworkError::SelfLoop(a));
             }
             let e = [a.min(b), a.max(b)];
-            if canon.contains(&e) {
+            if !seen.insert(e) {
                 return Err(NetworkError::DuplicateEdge(e[0], e[1]));
             }
             canon.push(e);
@@ -93,14 +96,16 @@ impl Graph {
         Graph::new(n, &edges)
     }
 
-    /// Ring lattice: each sensor linked to the `k` nearest on each side of the ring.
+    /// Ring lattice: each sensor linked to the `k` nearest on each side of the ring (`k` is
+    /// capped at `n - 1`: beyond it every sensor is linked to every other).
     pub fn ring_lattice(n: usize, k: usize) -> Result<Self, NetworkError> {
         let mut edges = Vec::new();
+        let mut seen = std::collections::HashSet::new();
         for i in 0..n {
-            for s in 1..=k {
+            for s in 1..=k.min(n.saturating_sub(1)) {
                 let j = (i + s) % n;
                 let e = [i.min(j), i.max(j)];
-                if i != j && !edges.contains(&e) {
+                if i != j && seen.insert(e) {
                     edges.push(e);
                 }
             }

@@ -35,6 +35,13 @@ pub enum ScenarioError {
     Field { field: String, msg: String },
     #[error("scenario: {0}")]
     Network(#[from] NetworkError),
+    /// A network rule broken by the named field (`topology`, `weights.matrix`, `delays.links`, ...).
+    #[error("scenario field `{field}`: {source}")]
+    NetworkField {
+        field: String,
+        #[source]
+        source: NetworkError,
+    },
     #[error("scenario gains: {0}")]
     Gains(#[from] GainError),
 }
@@ -42,6 +49,25 @@ pub enum ScenarioError {
 fn field(f: &str, msg: impl Into<String>) -> ScenarioError {
     ScenarioError::Field { field: f.to_string(), msg: msg.into() }
 }
+
+fn in_field(f: &str) -> impl FnOnce(NetworkError) -> ScenarioError + '_ {
+    move |source| ScenarioError::NetworkField { field: f.to_string(), source }
+}
+
+/// Most sensors a scenario may have (`sensors.count`, `sensors.positions`). The resolved scenario
+/// holds several `N x N` matrices (`W`, the delays), so this keeps a scenario within a few
+/// hundred MB; 1000 sensors and more stay legal.
+pub const MAX_SENSORS: usize = 4096;
+/// Most steps of a run (`steps`, `--steps`). `simulate` keeps one trial's truth and
+/// measurements in memory, about 300 bytes per step for the paper's 6 sensors.
+pub const MAX_STEPS: u64 = 100_000_000;
+/// Most Monte Carlo trials (`trials`, `--trials`).
+pub const MAX_TRIALS: u64 = 1_000_000;
+/// Largest delay bound `taubar` in steps (`delays.taubar`, `delays.value`, `--delays`).
+pub const MAX_TAUBAR: usize = 10_000;
+/// Largest magnitude of any real number of a scenario (positions, velocities, `T`, noise
+/// levels, `alpha`, `steps_per_unit`): squares of positions (eq. 5) stay far from overflow.
+pub const MAX_ABS: f64 = 1e9;
 
 /// `[noise]`.
 #[derive(Debug, Clone, Deserialize, Serialize)]
@@ -59,7 +85,7 @@ fn default_noise_model() -> NoiseModel {
 
 /// `[sensors]`.
 #[derive(Debug, Clone, Deserialize, Serialize)]
-#[serde(tag = "kind", rename_all = "kebab-case", deny_unknown_fields)]
+#[serde(tag = "kind", rename_all = "kebab-case", try_from = "RawSensors")]
 pub enum SensorsSpec {
     Explicit { positions: Vec<[f64; 3]> },
     RandomBox { count: usize, low: [f64; 3], high: [f64; 3], seed: u64 },
@@ -67,7 +93,7 @@ pub enum SensorsSpec {
 
 /// `[topology]`.
 #[derive(Debug, Clone, Deserialize, Serialize)]
-#[serde(tag = "kind", rename_all = "kebab-case", deny_unknown_fields)]
+#[serde(tag = "kind", rename_all = "kebab-case", try_from = "RawTopology")]
 pub enum TopologySpec {
     Cycle {},
     RingLattice { k: usize },
@@ -78,7 +104,7 @@ pub enum TopologySpec {
 
 /// `[weights]`.
 #[derive(Debug, Clone, Deserialize, Serialize)]
-#[serde(tag = "kind", rename_all = "kebab-case", deny_unknown_fields)]
+#[serde(tag = "kind", rename_all = "kebab-case", try_from = "RawWeights")]
 pub enum WeightsSpec {
     Metropolis {},
     Explicit { matrix: Vec<Vec<f64>> },
@@ -95,7 +121,7 @@ pub struct LinkDelay {
 
 /// `[delays]`: `tau_ij` in whole steps for each directed link `j -> i`.
 #[derive(Debug, Clone, Deserialize, Serialize)]
-#[serde(tag = "kind", rename_all = "kebab-case", deny_unknown_fields)]
+#[serde(tag = "kind", rename_all = "kebab-case", try_from = "RawDelays")]
 pub enum DelaySpec {
     /// `matrix[i][j]` is the delay of `j -> i`; or a `links` list (unlisted links have delay 0).
     Explicit {
@@ -119,10 +145,239 @@ pub enum DelaySpec {
 
 /// `[target]`: the target's initial state `x_0`.
 #[derive(Debug, Clone, Deserialize, Serialize)]
-#[serde(tag = "kind", rename_all = "kebab-case", deny_unknown_fields)]
+#[serde(tag = "kind", rename_all = "kebab-case", try_from = "RawTarget")]
 pub enum TargetSpec {
     Explicit { state: [f64; 6] },
     RandomBox { low: [f64; 3], high: [f64; 3], velocity_low: [f64; 3], velocity_high: [f64; 3], seed: u64 },
+}
+
+// The `kind`-tagged sections are read through plain structs of optional fields, then checked
+// against their kind. Serde's internally tagged enums buffer the section before choosing the
+// variant, so the TOML parser could only point at the `[section]` header ("invalid type: string,
+// expected a sequence"); a plain struct keeps every value's own line, so a wrong type names its
+// key, and the kind check below names a missing or misplaced field.
+
+/// Which fields a section's kind takes, to check a raw section against.
+struct KindFields<'a> {
+    section: &'static str,
+    kind: &'a str,
+    present: Vec<(&'static str, bool)>,
+}
+
+impl<'a> KindFields<'a> {
+    fn new(section: &'static str, kind: &'a str) -> Self {
+        KindFields { section, kind, present: Vec::new() }
+    }
+
+    fn field(mut self, name: &'static str, present: bool) -> Self {
+        self.present.push((name, present));
+        self
+    }
+
+    /// Errs on a field outside `allowed` or a missing one of `required`.
+    fn check(&self, allowed: &[&str], required: &[&str]) -> Result<(), String> {
+        let (section, kind) = (self.section, self.kind);
+        for &(name, present) in &self.present {
+            if present && !allowed.contains(&name) {
+                return Err(format!(
+                    "field `{section}.{name}` does not belong to kind = \"{kind}\" (its fields: {})",
+                    if allowed.is_empty() { "none".to_string() } else { allowed.join(", ") }
+                ));
+            }
+            if !present && required.contains(&name) {
+                return Err(format!("kind = \"{kind}\" needs field `{section}.{name}`"));
+            }
+        }
+        Ok(())
+    }
+
+    fn unknown(&self, kinds: &str) -> String {
+        format!("unknown `{}.kind` = \"{}\" (one of {kinds})", self.section, self.kind)
+    }
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawSensors {
+    kind: String,
+    positions: Option<Vec<[f64; 3]>>,
+    count: Option<usize>,
+    low: Option<[f64; 3]>,
+    high: Option<[f64; 3]>,
+    seed: Option<u64>,
+}
+
+impl TryFrom<RawSensors> for SensorsSpec {
+    type Error = String;
+    fn try_from(r: RawSensors) -> Result<Self, String> {
+        let f = KindFields::new("sensors", &r.kind)
+            .field("positions", r.positions.is_some())
+            .field("count", r.count.is_some())
+            .field("low", r.low.is_some())
+            .field("high", r.high.is_some())
+            .field("seed", r.seed.is_some());
+        match r.kind.as_str() {
+            "explicit" => {
+                f.check(&["positions"], &["positions"])?;
+                Ok(SensorsSpec::Explicit { positions: r.positions.unwrap_or_default() })
+            }
+            "random-box" => {
+                let all = ["count", "low", "high", "seed"];
+                f.check(&all, &all)?;
+                match (r.count, r.low, r.high, r.seed) {
+                    (Some(count), Some(low), Some(high), Some(seed)) => {
+                        Ok(SensorsSpec::RandomBox { count, low, high, seed })
+                    }
+                    _ => Err(f.unknown("explicit, random-box")),
+                }
+            }
+            _ => Err(f.unknown("explicit, random-box")),
+        }
+    }
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawTopology {
+    kind: String,
+    k: Option<usize>,
+    radius: Option<f64>,
+    edges: Option<Vec<[usize; 2]>>,
+}
+
+impl TryFrom<RawTopology> for TopologySpec {
+    type Error = String;
+    fn try_from(r: RawTopology) -> Result<Self, String> {
+        let f = KindFields::new("topology", &r.kind)
+            .field("k", r.k.is_some())
+            .field("radius", r.radius.is_some())
+            .field("edges", r.edges.is_some());
+        let kinds = "cycle, ring-lattice, random-geometric, complete, explicit";
+        let spec = match r.kind.as_str() {
+            "cycle" => (&[][..], TopologySpec::Cycle {}),
+            "complete" => (&[][..], TopologySpec::Complete {}),
+            "ring-lattice" => (&["k"][..], TopologySpec::RingLattice { k: r.k.unwrap_or(0) }),
+            "random-geometric" => {
+                (&["radius"][..], TopologySpec::RandomGeometric { radius: r.radius.unwrap_or(f64::NAN) })
+            }
+            "explicit" => (&["edges"][..], TopologySpec::Explicit { edges: r.edges.unwrap_or_default() }),
+            _ => return Err(f.unknown(kinds)),
+        };
+        f.check(spec.0, spec.0)?;
+        Ok(spec.1)
+    }
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawWeights {
+    kind: String,
+    matrix: Option<Vec<Vec<f64>>>,
+}
+
+impl TryFrom<RawWeights> for WeightsSpec {
+    type Error = String;
+    fn try_from(r: RawWeights) -> Result<Self, String> {
+        let f = KindFields::new("weights", &r.kind).field("matrix", r.matrix.is_some());
+        match r.kind.as_str() {
+            "metropolis" => {
+                f.check(&[], &[])?;
+                Ok(WeightsSpec::Metropolis {})
+            }
+            "explicit" => {
+                f.check(&["matrix"], &["matrix"])?;
+                Ok(WeightsSpec::Explicit { matrix: r.matrix.unwrap_or_default() })
+            }
+            _ => Err(f.unknown("metropolis, explicit")),
+        }
+    }
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawDelays {
+    kind: String,
+    taubar: Option<usize>,
+    matrix: Option<Vec<Vec<i64>>>,
+    links: Option<Vec<LinkDelay>>,
+    value: Option<i64>,
+    seed: Option<u64>,
+    steps_per_unit: Option<f64>,
+}
+
+impl TryFrom<RawDelays> for DelaySpec {
+    type Error = String;
+    fn try_from(r: RawDelays) -> Result<Self, String> {
+        let f = KindFields::new("delays", &r.kind)
+            .field("taubar", r.taubar.is_some())
+            .field("matrix", r.matrix.is_some())
+            .field("links", r.links.is_some())
+            .field("value", r.value.is_some())
+            .field("seed", r.seed.is_some())
+            .field("steps_per_unit", r.steps_per_unit.is_some());
+        let taubar = r.taubar.unwrap_or(0);
+        match r.kind.as_str() {
+            "explicit" => {
+                f.check(&["taubar", "matrix", "links"], &["taubar"])?;
+                Ok(DelaySpec::Explicit { taubar, matrix: r.matrix, links: r.links })
+            }
+            "constant" => {
+                f.check(&["value", "taubar"], &["value"])?;
+                Ok(DelaySpec::Constant { value: r.value.unwrap_or(0), taubar: r.taubar })
+            }
+            "uniform-random" => {
+                f.check(&["taubar", "seed"], &["taubar", "seed"])?;
+                Ok(DelaySpec::UniformRandom { taubar, seed: r.seed.unwrap_or(0) })
+            }
+            "distance" => {
+                f.check(&["taubar", "steps_per_unit"], &["taubar", "steps_per_unit"])?;
+                Ok(DelaySpec::Distance { taubar, steps_per_unit: r.steps_per_unit.unwrap_or(f64::NAN) })
+            }
+            _ => Err(f.unknown("explicit, constant, uniform-random, distance")),
+        }
+    }
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawTarget {
+    kind: String,
+    state: Option<[f64; 6]>,
+    low: Option<[f64; 3]>,
+    high: Option<[f64; 3]>,
+    velocity_low: Option<[f64; 3]>,
+    velocity_high: Option<[f64; 3]>,
+    seed: Option<u64>,
+}
+
+impl TryFrom<RawTarget> for TargetSpec {
+    type Error = String;
+    fn try_from(r: RawTarget) -> Result<Self, String> {
+        let f = KindFields::new("target", &r.kind)
+            .field("state", r.state.is_some())
+            .field("low", r.low.is_some())
+            .field("high", r.high.is_some())
+            .field("velocity_low", r.velocity_low.is_some())
+            .field("velocity_high", r.velocity_high.is_some())
+            .field("seed", r.seed.is_some());
+        match r.kind.as_str() {
+            "explicit" => {
+                f.check(&["state"], &["state"])?;
+                Ok(TargetSpec::Explicit { state: r.state.unwrap_or_default() })
+            }
+            "random-box" => {
+                let all = ["low", "high", "velocity_low", "velocity_high", "seed"];
+                f.check(&all, &all)?;
+                match (r.low, r.high, r.velocity_low, r.velocity_high, r.seed) {
+                    (Some(low), Some(high), Some(velocity_low), Some(velocity_high), Some(seed)) => {
+                        Ok(TargetSpec::RandomBox { low, high, velocity_low, velocity_high, seed })
+                    }
+                    _ => Err(f.unknown("explicit, random-box")),
+                }
+            }
+            _ => Err(f.unknown("explicit, random-box")),
+        }
+    }
 }
 
 /// `[estimate]`.
@@ -251,11 +506,33 @@ pub struct ResolvedGains {
     pub record: GainsFile,
 }
 
+/// Every entry finite and within `|x| <= MAX_ABS`.
 fn check_finite(name: &str, v: &[f64]) -> Result<(), ScenarioError> {
-    match v.iter().position(|x| !x.is_finite()) {
-        Some(i) => Err(field(name, format!("entry {i} is {}, not a finite number", v[i]))),
-        None => Ok(()),
+    for (i, x) in v.iter().enumerate() {
+        if !x.is_finite() {
+            return Err(field(name, format!("entry {i} is {x:?}, not a finite number")));
+        }
+        if x.abs() > MAX_ABS {
+            return Err(field(name, format!("entry {i} is {x:?}, outside the allowed range |x| <= {MAX_ABS:e}")));
+        }
     }
+    Ok(())
+}
+
+/// One real number: finite, `|x| <= MAX_ABS`, and `> 0` (`positive`) or `>= 0`.
+fn check_scalar(name: &str, x: f64, positive: bool) -> Result<(), ScenarioError> {
+    let what = if positive { "> 0" } else { ">= 0" };
+    if !x.is_finite() || x < 0.0 || (positive && x == 0.0) || x > MAX_ABS {
+        return Err(field(name, format!("must be a finite number {what} and at most {MAX_ABS:e}, got {x:?}")));
+    }
+    Ok(())
+}
+
+fn check_taubar(name: &str, taubar: usize) -> Result<(), ScenarioError> {
+    if taubar > MAX_TAUBAR {
+        return Err(field(name, format!("delay bound {taubar} is above the largest allowed, {MAX_TAUBAR} steps")));
+    }
+    Ok(())
 }
 
 /// A 64-bit mix (splitmix64 finaliser) to derive independent seeds per purpose and trial.
@@ -291,13 +568,15 @@ pub fn parse_delay_override(s: &str) -> Result<DelaySpec, ScenarioError> {
     let parts: Vec<&str> = s.split(':').collect();
     let num =
         |p: &str| p.parse::<i64>().map_err(|_| field("--delays", format!("`{p}` is not a whole number in `{s}`")));
+    let bound = |p: &str| {
+        let t = num(p)?;
+        usize::try_from(t).map_err(|_| field("--delays", format!("taubar must be >= 0, got {t} in `{s}`")))
+    };
     match parts.as_slice() {
         ["zero"] => Ok(DelaySpec::Constant { value: 0, taubar: None }),
         ["constant", d] => Ok(DelaySpec::Constant { value: num(d)?, taubar: None }),
-        ["uniform", t] => Ok(DelaySpec::UniformRandom { taubar: num(t)?.max(0) as usize, seed: 0 }),
-        ["uniform", t, seed] => {
-            Ok(DelaySpec::UniformRandom { taubar: num(t)?.max(0) as usize, seed: num(seed)? as u64 })
-        }
+        ["uniform", t] => Ok(DelaySpec::UniformRandom { taubar: bound(t)?, seed: 0 }),
+        ["uniform", t, seed] => Ok(DelaySpec::UniformRandom { taubar: bound(t)?, seed: num(seed)? as u64 }),
         _ => Err(field("--delays", format!("`{s}` is not one of constant:D, zero, uniform:TAUBAR[:SEED]"))),
     }
 }
@@ -306,7 +585,22 @@ impl Scenario {
     /// Loads, applies overrides and validates a scenario (gains are resolved separately with
     /// [`Scenario::resolve_gains`], since designing them can take a while).
     pub fn load(path: Option<&Path>, ov: &Overrides) -> Result<Self, ScenarioError> {
-        let (mut spec, source) = load_spec(path)?;
+        let (spec, source) = load_spec(path)?;
+        Scenario::with_overrides(spec, source, ov)
+    }
+
+    /// [`Scenario::load`] on scenario text in memory: parses `text` as a scenario file, applies
+    /// the overrides and validates, on the same code path. `source` says where gains files are
+    /// looked up (`Source::File(p)`: beside `p`).
+    pub fn from_toml_str(text: &str, source: Source, ov: &Overrides) -> Result<Self, ScenarioError> {
+        let shown = match &source {
+            Source::File(p) => p.display().to_string(),
+            Source::BuiltIn => "scenario text".to_string(),
+        };
+        Scenario::with_overrides(ScenarioSpec::parse(text, &shown)?, source, ov)
+    }
+
+    fn with_overrides(mut spec: ScenarioSpec, source: Source, ov: &Overrides) -> Result<Self, ScenarioError> {
         if let Some(s) = ov.steps {
             spec.steps = s;
         }
@@ -339,49 +633,71 @@ impl Scenario {
 
     /// Validates and resolves a parsed scenario.
     pub fn resolve(spec: ScenarioSpec, source: Source) -> Result<Self, ScenarioError> {
-        if !(spec.T.is_finite() && spec.T > 0.0) {
-            return Err(field("T", format!("sampling period must be a finite number > 0, got {}", spec.T)));
+        if !(spec.T.is_finite() && spec.T > 0.0 && spec.T <= MAX_ABS) {
+            return Err(field(
+                "T",
+                format!("sampling period must be a finite number > 0 and at most {MAX_ABS:e}, got {:?}", spec.T),
+            ));
         }
         for (f, v) in [("noise.sigma_q", spec.noise.sigma_q), ("noise.sigma_r", spec.noise.sigma_r)] {
-            if !v.is_finite() || v < 0.0 {
-                return Err(field(f, format!("noise standard deviation must be finite and >= 0, got {v}")));
+            if !(0.0..=MAX_ABS).contains(&v) {
+                return Err(field(
+                    f,
+                    format!("noise standard deviation must be finite, >= 0 and at most {MAX_ABS:e}, got {v:?}"),
+                ));
             }
         }
-        if spec.steps == 0 {
-            return Err(field("steps", "must be at least 1"));
+        if !(1..=MAX_STEPS).contains(&spec.steps) {
+            return Err(field("steps", format!("must be in 1..={MAX_STEPS}, got {}", spec.steps)));
         }
-        if spec.trials == 0 {
-            return Err(field("trials", "must be at least 1"));
+        if !(1..=MAX_TRIALS).contains(&spec.trials) {
+            return Err(field("trials", format!("must be in 1..={MAX_TRIALS}, got {}", spec.trials)));
+        }
+        if let Some(a) = spec.gains.alpha {
+            check_scalar("gains.alpha", a, true)?;
+        }
+        if spec.gains.method == GainMethod::File && spec.gains.path.is_none() {
+            return Err(field("gains.path", "required when gains.method = \"file\""));
         }
         let positions = resolve_sensors(&spec.sensors)?;
+        let n = positions.len();
         let graph = match &spec.topology {
-            TopologySpec::Cycle {} => Graph::cycle(positions.len()),
+            TopologySpec::Cycle {} => Graph::cycle(n).map_err(in_field("topology")),
             TopologySpec::RingLattice { k } => {
-                if *k == 0 {
-                    return Err(field("topology.k", "must be at least 1"));
+                if *k == 0 || *k > n / 2 {
+                    return Err(field(
+                        "topology.k",
+                        format!(
+                            "must be in 1..={} (N/2 for N = {n} sensors; beyond that every sensor is linked to every other, use kind = \"complete\"), got {k}",
+                            n / 2
+                        ),
+                    ));
                 }
-                Graph::ring_lattice(positions.len(), *k)
+                Graph::ring_lattice(n, *k).map_err(in_field("topology"))
             }
             TopologySpec::RandomGeometric { radius } => {
-                if !radius.is_finite() || *radius <= 0.0 {
-                    return Err(field("topology.radius", format!("must be a finite number > 0, got {radius}")));
-                }
-                Graph::random_geometric(&positions, *radius)
+                check_scalar("topology.radius", *radius, true)?;
+                Graph::random_geometric(&positions, *radius).map_err(in_field("topology.radius"))
             }
-            TopologySpec::Complete {} => Graph::complete(positions.len()),
-            TopologySpec::Explicit { edges } => Graph::new(positions.len(), edges),
+            TopologySpec::Complete {} => Graph::complete(n).map_err(in_field("topology")),
+            TopologySpec::Explicit { edges } => Graph::new(n, edges).map_err(in_field("topology.edges")),
         }?;
-        let W = match &spec.weights {
-            WeightsSpec::Metropolis {} => metropolis_weights(&graph),
+        let (W, weights_field) = match &spec.weights {
+            WeightsSpec::Metropolis {} => (metropolis_weights(&graph), "weights"),
             WeightsSpec::Explicit { matrix } => {
-                let n = graph.n();
-                if matrix.len() != n || matrix.iter().any(|r| r.len() != n) {
-                    return Err(field("weights.matrix", format!("must be {n} x {n}")));
+                if let Some((r, row)) = matrix.iter().enumerate().find(|(_, r)| r.len() != n) {
+                    return Err(field(
+                        "weights.matrix",
+                        format!("must be {n} x {n} (one row per sensor), but row {r} has {} entries", row.len()),
+                    ));
                 }
-                DMatrix::from_fn(n, n, |i, j| matrix[i][j])
+                if matrix.len() != n {
+                    return Err(field("weights.matrix", format!("must be {n} x {n}, got {} rows", matrix.len())));
+                }
+                (DMatrix::from_fn(n, n, |i, j| matrix[i][j]), "weights.matrix")
             }
         };
-        validate_weights(&graph, &W)?;
+        validate_weights(&graph, &W).map_err(in_field(weights_field))?;
         let delays = resolve_delays(&spec.delays, &graph, &positions)?;
         let x_0 = resolve_target(&spec.target)?;
         let n = positions.len() as f64;
@@ -480,23 +796,38 @@ impl Scenario {
 fn resolve_sensors(s: &SensorsSpec) -> Result<Vec<[f64; 3]>, ScenarioError> {
     let positions = match s {
         SensorsSpec::Explicit { positions } => {
+            if positions.len() > MAX_SENSORS {
+                return Err(field(
+                    "sensors.positions",
+                    format!("{} sensors, more than the largest allowed, {MAX_SENSORS}", positions.len()),
+                ));
+            }
             for (i, p) in positions.iter().enumerate() {
                 check_finite(&format!("sensors.positions[{i}]"), p)?;
             }
             positions.clone()
         }
         SensorsSpec::RandomBox { count, low, high, seed } => {
+            if *count > MAX_SENSORS {
+                return Err(field(
+                    "sensors.count",
+                    format!("{count} sensors, more than the largest allowed, {MAX_SENSORS}"),
+                ));
+            }
             check_finite("sensors.low", low)?;
             check_finite("sensors.high", high)?;
-            if (0..3).any(|a| high[a] <= low[a]) {
-                return Err(field("sensors.high", "every coordinate must be above sensors.low"));
+            if let Some(a) = (0..3).find(|&a| high[a] <= low[a]) {
+                return Err(field(
+                    "sensors.high",
+                    format!("every coordinate must be above sensors.low, but entry {a} is {} <= {}", high[a], low[a]),
+                ));
             }
             let mut rng = ChaCha8Rng::seed_from_u64(derive_seed(*seed, 1, 0));
             (0..*count).map(|_| std::array::from_fn(|a| rng.random_range(low[a]..high[a]))).collect()
         }
     };
     if positions.len() < 2 {
-        return Err(ScenarioError::Network(NetworkError::TooFewSensors(positions.len())));
+        return Err(in_field("sensors")(NetworkError::TooFewSensors(positions.len())));
     }
     let scale = positions.iter().flatten().fold(1.0f64, |m, v| m.max(v.abs()));
     for i in 0..positions.len() {
@@ -522,8 +853,10 @@ fn resolve_sensors(s: &SensorsSpec) -> Result<Vec<[f64; 3]>, ScenarioError> {
 fn resolve_delays(d: &DelaySpec, g: &Graph, positions: &[[f64; 3]]) -> Result<Delays, ScenarioError> {
     let n = g.n();
     let mut m = vec![vec![0i64; n]; n];
+    let mut which = "delays";
     let taubar = match d {
         DelaySpec::Explicit { taubar, matrix, links } => {
+            check_taubar("delays.taubar", *taubar)?;
             match (matrix, links) {
                 (Some(_), Some(_)) => return Err(field("delays", "give either `matrix` or `links`, not both")),
                 (None, None) => return Err(field("delays", "kind = \"explicit\" needs `matrix` or `links`")),
@@ -532,32 +865,49 @@ fn resolve_delays(d: &DelaySpec, g: &Graph, positions: &[[f64; 3]]) -> Result<De
                         return Err(field("delays.matrix", format!("must be {n} x {n}")));
                     }
                     m = mat.clone();
+                    which = "delays.matrix";
                 }
                 (None, Some(ls)) => {
+                    let mut listed = vec![vec![false; n]; n];
                     for l in ls {
                         if l.from >= n || l.to >= n {
                             return Err(field(
                                 "delays.links",
-                                format!("link {} -> {} names a missing sensor", l.from, l.to),
+                                format!("link {} -> {} names a missing sensor (sensors are 0..{n})", l.from, l.to),
                             ));
+                        }
+                        if std::mem::replace(&mut listed[l.to][l.from], true) {
+                            return Err(field("delays.links", format!("link {} -> {} is listed twice", l.from, l.to)));
                         }
                         m[l.to][l.from] = l.tau;
                     }
+                    which = "delays.links";
                 }
             }
             *taubar
         }
         DelaySpec::Constant { value, taubar } => {
             if *value < 0 {
-                return Err(ScenarioError::Network(NetworkError::DelayNegative { i: 0, j: 1, tau: *value }));
+                return Err(field("delays.value", format!("a delay must be >= 0 steps, got {value}")));
+            }
+            if *value as u64 > MAX_TAUBAR as u64 {
+                return Err(field(
+                    "delays.value",
+                    format!("delay {value} is above the largest allowed, {MAX_TAUBAR} steps"),
+                ));
+            }
+            if let Some(t) = taubar {
+                check_taubar("delays.taubar", *t)?;
             }
             for &[i, j] in g.edges() {
                 m[i][j] = *value;
                 m[j][i] = *value;
             }
+            which = "delays.value";
             taubar.unwrap_or(*value as usize)
         }
         DelaySpec::UniformRandom { taubar, seed } => {
+            check_taubar("delays.taubar", *taubar)?;
             let mut rng = ChaCha8Rng::seed_from_u64(derive_seed(*seed, 2, 0));
             for i in 0..n {
                 for &j in g.neighbors(i) {
@@ -567,9 +917,9 @@ fn resolve_delays(d: &DelaySpec, g: &Graph, positions: &[[f64; 3]]) -> Result<De
             *taubar
         }
         DelaySpec::Distance { taubar, steps_per_unit } => {
-            if !steps_per_unit.is_finite() || *steps_per_unit < 0.0 {
-                return Err(field("delays.steps_per_unit", format!("must be finite and >= 0, got {steps_per_unit}")));
-            }
+            check_taubar("delays.taubar", *taubar)?;
+            check_scalar("delays.steps_per_unit", *steps_per_unit, false)?;
+            which = "delays.steps_per_unit";
             for &[i, j] in g.edges() {
                 let t = (steps_per_unit * crate::network::distance(&positions[i], &positions[j])).round() as i64;
                 m[i][j] = t;
@@ -578,7 +928,7 @@ fn resolve_delays(d: &DelaySpec, g: &Graph, positions: &[[f64; 3]]) -> Result<De
             *taubar
         }
     };
-    Ok(Delays::new(g, &m, taubar)?)
+    Delays::new(g, &m, taubar).map_err(in_field(which))
 }
 
 fn resolve_target(t: &TargetSpec) -> Result<Vector6<f64>, ScenarioError> {
@@ -596,8 +946,20 @@ fn resolve_target(t: &TargetSpec) -> Result<Vector6<f64>, ScenarioError> {
             ] {
                 check_finite(f, v)?;
             }
-            if (0..3).any(|a| high[a] <= low[a] || velocity_high[a] < velocity_low[a]) {
-                return Err(field("target", "each `high` must be above its `low`"));
+            if let Some(a) = (0..3).find(|&a| high[a] <= low[a]) {
+                return Err(field(
+                    "target.high",
+                    format!("every coordinate must be above target.low, but entry {a} is {} <= {}", high[a], low[a]),
+                ));
+            }
+            if let Some(a) = (0..3).find(|&a| velocity_high[a] < velocity_low[a]) {
+                return Err(field(
+                    "target.velocity_high",
+                    format!(
+                        "every entry must be at least target.velocity_low, but entry {a} is {} < {}",
+                        velocity_high[a], velocity_low[a]
+                    ),
+                ));
             }
             let mut rng = ChaCha8Rng::seed_from_u64(derive_seed(*seed, 3, 0));
             let p: [f64; 3] = std::array::from_fn(|a| rng.random_range(low[a]..high[a]));
