@@ -412,17 +412,22 @@ fn run(cli: Cli) -> Result<(), CommandError> {
             }
         }
         Cmd::Role(r) => {
-            use delaytrack::ipc::{link_emulator, sensor_node, supervisor};
-            match r {
-                RoleCmd::Supervisor { out, role } => {
-                    let s = supervisor::run_supervisor(&role, &out).map_err(deployment_error)?;
-                    eprintln!("supervisor: {} steps in {:.3} s ({:.0} steps/s)", s.steps, s.wall_s, s.steps_per_second);
-                }
-                RoleCmd::SensorNode { id, role } => {
-                    sensor_node::run_sensor_node(&role, id).map_err(deployment_error)?
-                }
-                RoleCmd::LinkEmulator { role } => link_emulator::run_link_emulator(&role).map_err(deployment_error)?,
-            }
+            use delaytrack::ipc::{link_emulator, sensor_node, supervisor, RoleArgs};
+            let (role, result): (&RoleArgs, _) = match &r {
+                RoleCmd::Supervisor { out, role } => (
+                    role,
+                    supervisor::run_supervisor(role, out).map(|s| {
+                        eprintln!(
+                            "supervisor: {} steps in {:.3} s ({:.0} steps/s)",
+                            s.steps, s.wall_s, s.steps_per_second
+                        )
+                    }),
+                ),
+                RoleCmd::SensorNode { id, role } => (role, sensor_node::run_sensor_node(role, *id)),
+                RoleCmd::LinkEmulator { role } => (role, link_emulator::run_link_emulator(role)),
+            };
+            role.after_exit(result.is_err());
+            result.map_err(deployment_error)?;
         }
         Cmd::Compare { sc, out } => {
             let s = commands::load(sc.scenario.as_deref(), &sc.overrides())?;

@@ -18,8 +18,15 @@ struct Cli {
 }
 
 fn main() -> ExitCode {
+    tracing_subscriber::fmt()
+        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()))
+        .with_writer(std::io::stderr)
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()) && std::env::var_os("NO_COLOR").is_none())
+        .init();
     let cli = Cli::parse();
-    match run_supervisor(&cli.role, &cli.out) {
+    let result = run_supervisor(&cli.role, &cli.out);
+    cli.role.after_exit(result.is_err());
+    match result {
         Ok(s) => {
             eprintln!("supervisor: {} steps in {:.3} s ({:.0} steps/s)", s.steps, s.wall_s, s.steps_per_second);
             ExitCode::SUCCESS

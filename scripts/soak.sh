@@ -10,8 +10,9 @@ set -euo pipefail
 steps=${1:-1000000}
 out=${2:-$(mktemp -d /tmp/delaytrack-soak.XXXXXX)}
 cd "$(dirname "$0")/.."
-cargo build --release --quiet
-bin=target/release/delaytrack
+# DELAYTRACK_BIN: a delaytrack binary to use instead of building this checkout
+bin=${DELAYTRACK_BIN:-}
+[ -n "$bin" ] || { cargo build --release --quiet; bin=$PWD/target/release/delaytrack; }
 samples="$out.rss"
 : > "$samples"
 "$bin" -q launch --steps "$steps" --no-verify --out "$out" > "$out.stdout" 2> "$out.stderr" &

@@ -7,8 +7,9 @@
 set -euo pipefail
 n=${1:-200}; par=${2:-4}; steps=${3:-1000}
 cd "$(dirname "$0")/.."
-cargo build --release --quiet
-bin=$PWD/target/release/delaytrack
+# DELAYTRACK_BIN: a delaytrack binary to use instead of building this checkout
+bin=${DELAYTRACK_BIN:-}
+[ -n "$bin" ] || { cargo build --release --quiet; bin=$PWD/target/release/delaytrack; }
 work=$(mktemp -d /tmp/delaytrack-wakeups.XXXXXX)
 pids=()
 trap 'for p in "${pids[@]}"; do kill -TERM "$p" 2>/dev/null || true; done; wait' EXIT

@@ -90,15 +90,21 @@ pub fn launch_is_alive(base: &Config, prefix: &str, launcher_pid: u32) -> bool {
     if alive(launcher_pid) {
         return true;
     }
-    let Ok(cfg) = launch_config(base, prefix) else { return true };
-    let root = base_root(&cfg);
-    match std::fs::symlink_metadata(&root) {
+    match launch_config(base, prefix) {
+        Ok(cfg) => nodes_alive(&cfg),
+        Err(_) => true,
+    }
+}
+
+/// Whether any node of the launch with config `cfg` is alive (or cannot be inspected).
+fn nodes_alive(cfg: &Config) -> bool {
+    match std::fs::symlink_metadata(base_root(cfg)) {
         Ok(m) if m.is_dir() => {}
         // no node directory of the launch: no node can be alive
         _ => return false,
     }
     let mut live = false;
-    let listed = Node::<ipc::Service>::list(&cfg, |state| {
+    let listed = Node::<ipc::Service>::list(cfg, |state| {
         if matches!(state, NodeState::Alive(_) | NodeState::Inaccessible(_)) {
             live = true;
             return CallbackProgression::Stop;
@@ -253,6 +259,23 @@ pub fn sweep_stale(base: &Config, except: Option<&str>) -> Sweep {
         }
     }
     s
+}
+
+/// After a role of launch `prefix` ended with its launcher gone (SIGKILLed, say): if nothing of
+/// the launch is alive any more, remove what the launcher would have removed. The last role to
+/// end does it; when two end at the same moment both may leave it to `delaytrack clean` or the
+/// next launch's sweep.
+pub fn after_orphaned_role(iox_config: &Path, launcher_pid: u32) {
+    let Ok(fp) = FilePath::new(iox_config.display().to_string().as_bytes()) else { return };
+    let Ok(cfg) = Config::from_file(&fp) else { return };
+    let prefix = cfg.global.prefix.to_string();
+    if !prefix.starts_with(PREFIX_TAG) || alive(launcher_pid) || nodes_alive(&cfg) {
+        return;
+    }
+    let c = cleanup_prefix(&cfg, &prefix);
+    if c.removed > 0 {
+        eprintln!("launch {prefix}: the launcher (pid {launcher_pid}) is gone; removed the launch's shared memory");
+    }
 }
 
 /// Fails unless /dev/shm has `needed` bytes free, naming both figures.

@@ -33,7 +33,7 @@ use iceoryx2::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::cleanup::{self, base_root, check_root_safety, check_shm_space, cleanup_prefix, sweep_stale, PREFIX_TAG};
-use super::lifecycle::{self, install_stop_handler, mono_ns, signal_name, stop_signal};
+use super::lifecycle::{self, install_stop_handler, mono_ns, proc_state, signal_name, stop_signal};
 use super::services::ServiceSpec;
 use super::summary::DeploymentSummary;
 use super::{check_limits, Ctx, IpcError, Mode, RoleArgs, EXIT_LAUNCHER_GONE, EXIT_TIMEOUT};
@@ -374,12 +374,6 @@ fn signal(pid: u32, sig: i32) {
     unsafe {
         libc::kill(pid as libc::pid_t, sig);
     }
-}
-
-/// The scheduler state of a process from /proc (`R`, `S`, `T` stopped, `t` traced, `Z`, ...).
-fn proc_state(pid: u32) -> Option<char> {
-    let s = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
-    s[s.rfind(')')? + 1..].trim_start().chars().next()
 }
 
 /// Why the run ended early.

@@ -79,11 +79,18 @@ pub fn signal_name(s: i32) -> String {
     n.to_string()
 }
 
-/// Whether process `pid` exists.
+/// Whether process `pid` runs (a zombie, dead but not yet reaped, does not).
 pub fn alive(pid: u32) -> bool {
     // SAFETY: signal 0 only checks whether the process exists.
     let r = unsafe { libc::kill(pid as libc::pid_t, 0) };
-    r == 0 || std::io::Error::last_os_error().raw_os_error() != Some(libc::ESRCH)
+    let exists = r == 0 || std::io::Error::last_os_error().raw_os_error() != Some(libc::ESRCH);
+    exists && proc_state(pid).is_none_or(|s| s != 'Z' && s != 'X')
+}
+
+/// The scheduler state of a process from /proc (`R`, `S`, `T` stopped, `t` traced, `Z`, ...).
+pub fn proc_state(pid: u32) -> Option<char> {
+    let s = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
+    s[s.rfind(')')? + 1..].trim_start().chars().next()
 }
 
 /// Longest single sleep of a [`Waiter`]: after it the role re-checks its inboxes, its launcher

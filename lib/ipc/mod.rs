@@ -227,6 +227,17 @@ impl RoleArgs {
         a
     }
 
+    /// Called when the role's process is about to exit: if its launcher is gone (SIGKILLed),
+    /// the last role removes the launch's shared memory ([`cleanup::after_orphaned_role`]).
+    pub fn after_exit(&self, failed: bool) {
+        if let Some(p) = self.launcher_pid {
+            // SAFETY: getppid cannot fail.
+            if failed && unsafe { libc::getppid() } as u32 != p {
+                cleanup::after_orphaned_role(&self.iox_config, p);
+            }
+        }
+    }
+
     pub fn overrides(&self) -> Overrides {
         Overrides { steps: self.steps, trials: None, seed: self.seed, delays: self.delays.clone(), gain: None }
     }
