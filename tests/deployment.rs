@@ -411,8 +411,9 @@ fn tuned_gains_resolved_once_by_the_launcher_match_simulate() {
     l.assert_clean();
 }
 
-/// Lock-step: one sensor-node frozen for 1 s (SIGSTOP, then SIGCONT) and SIGUSR1 to another
-/// interrupt their waits but stop nothing: the run completes, byte-identical to `simulate`.
+/// Lock-step: one sensor-node frozen for 1 s (SIGSTOP, then SIGCONT), SIGUSR1 to another, and
+/// the whole group stopped for 1 s and resumed (Ctrl-Z, fg) interrupt waits but stop nothing:
+/// the run completes, byte-identical to `simulate`.
 #[test]
 fn sigstop_and_sigusr1_of_sensor_nodes_leave_a_lockstep_run_byte_identical() {
     const LONG: &str = "60000";
@@ -434,6 +435,15 @@ fn sigstop_and_sigusr1_of_sensor_nodes_leave_a_lockstep_run_byte_identical() {
     assert!(alive(frozen), "sensor-node 2 ended while stopped");
     signal(frozen, libc::SIGCONT);
     signal(other, libc::SIGUSR1);
+    // Ctrl-Z and fg: the whole group (launcher and every child) stopped for 1 s, then resumed
+    let group: Vec<u32> = std::iter::once(l.pid()).chain(l.child_pids().into_iter().map(|(_, p)| p)).collect();
+    for &p in &group {
+        signal(p, libc::SIGSTOP);
+    }
+    std::thread::sleep(Duration::from_secs(1));
+    for &p in &group {
+        signal(p, libc::SIGCONT);
+    }
     let o = l.finish(Duration::from_secs(300));
     assert_ok(&o, &l.out);
     for f in ["estimates.csv", "truth.csv", "measurements.csv", "mse.csv"] {
