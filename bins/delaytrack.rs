@@ -41,6 +41,13 @@ struct ScenarioArgs {
     /// Override the gain method: lmi, tuned, file, optimal, robust-optimal.
     #[arg(long, value_name = "METHOD")]
     gain: Option<String>,
+    /// Inject a fault: KIND:SENSOR:START[:END]:MAGNITUDE, KIND = bias (offset, m^2), stuck (value
+    /// frozen) or noise (variance factor); e.g. bias:2:400:2.5. Repeatable.
+    #[arg(long = "fault", value_name = "SPEC")]
+    faults: Vec<String>,
+    /// Local fault detection and isolation: on or off (overrides the scenario's [fdi] enabled).
+    #[arg(long, value_name = "on|off")]
+    fdi: Option<String>,
 }
 
 impl ScenarioArgs {
@@ -51,6 +58,8 @@ impl ScenarioArgs {
             seed: self.seed,
             delays: self.delays.clone(),
             gain: self.gain.clone(),
+            faults: self.faults.clone(),
+            fdi: self.fdi.clone(),
         }
     }
 }
@@ -179,7 +188,16 @@ enum Cmd {
 fn run(cli: Cli) -> Result<(), CommandError> {
     let ui = Ui { quiet: cli.quiet };
     let cmd = cli.cmd.unwrap_or_else(|| Cmd::Simulate {
-        sc: ScenarioArgs { scenario: None, steps: None, trials: None, seed: None, delays: None, gain: None },
+        sc: ScenarioArgs {
+            scenario: None,
+            steps: None,
+            trials: None,
+            seed: None,
+            delays: None,
+            gain: None,
+            faults: Vec::new(),
+            fdi: None,
+        },
         out: PathBuf::from("out"),
     });
     match cmd {

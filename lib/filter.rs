@@ -10,6 +10,10 @@
 //! with the erratum of DESIGN section 3 (`k-1-tau`, not `k-tau`). Estimates stamped `m <= 0`
 //! are the common initial estimate `xhat_0` (DESIGN section 2).
 //!
+//! With fault detection and isolation ([`crate::fdi`], optional) the filter tests its innovation
+//! `y_i(k) - H_i prior_i(k)` before the correction and, while the test is flagged, skips it:
+//! `xhat_i(k) = prior_i(k)`.
+//!
 //! [`SensorFilter`] is free of global state and I/O: the in-process simulator and the
 //! `sensor-node` process both feed it with [`SensorFilter::deliver`] and advance it with
 //! [`SensorFilter::step`].
@@ -20,6 +24,7 @@ use std::collections::VecDeque;
 use nalgebra::{DMatrix, Matrix6, Vector6};
 use thiserror::Error;
 
+use crate::fdi::{Detector, FdiStatus};
 use crate::model::mat_pow;
 
 /// A filter step could not run, or a delivered estimate was refused.
@@ -94,6 +99,12 @@ pub struct SensorFilter {
     xhat: Vector6<f64>,
     /// The step the next call to `step` computes.
     k: u64,
+    /// Local fault detection and isolation, when enabled.
+    fdi: Option<Detector>,
+    /// The test of the last step.
+    status: Option<FdiStatus>,
+    /// The innovation of the last step.
+    innovation: DMatrix<f64>,
 }
 
 impl SensorFilter {
@@ -121,7 +132,31 @@ impl SensorFilter {
             xhat_0: spec.xhat_0,
             xhat: spec.xhat_0,
             k: 1,
+            fdi: None,
+            status: None,
+            innovation: DMatrix::zeros(0, 1),
         }
+    }
+
+    /// The same filter with fault detection and isolation ([`crate::fdi`]).
+    pub fn with_detector(mut self, d: Detector) -> Self {
+        self.fdi = Some(d);
+        self
+    }
+
+    /// The FDI test of the last step (`None` without FDI or before the first step).
+    pub fn fdi_status(&self) -> Option<FdiStatus> {
+        self.status
+    }
+
+    /// Whether the estimate this sensor shares is degraded: its own measurement is isolated.
+    pub fn degraded(&self) -> bool {
+        self.fdi.as_ref().is_some_and(|d| d.flagged())
+    }
+
+    /// The innovation `y_i(k) - H_i prior_i(k)` of the last step (eq. 13).
+    pub fn innovation(&self) -> &DMatrix<f64> {
+        &self.innovation
     }
 
     pub fn id(&self) -> usize {
@@ -208,11 +243,23 @@ impl SensorFilter {
         for (r, &yr) in y.iter().enumerate() {
             innovation[r] = yr - (self.H.row(r) * prior)[0];
         }
-        let correction = &self.KHt * innovation;
+        // FDI: test the innovation; while flagged, the measurement is dropped (no correction)
+        let isolate = match &mut self.fdi {
+            Some(d) => {
+                let st = d.update(k, &innovation);
+                self.status = Some(st);
+                st.flagged
+            }
+            None => false,
+        };
         let mut xhat = prior;
-        for a in 0..6 {
-            xhat[a] += correction[a];
+        if !isolate {
+            let correction = &self.KHt * &innovation;
+            for a in 0..6 {
+                xhat[a] += correction[a];
+            }
         }
+        self.innovation = innovation;
         self.xhat = xhat;
         self.k += 1;
         Ok(xhat)

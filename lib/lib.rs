@@ -8,6 +8,8 @@
 //! - [`filter`]: one sensor's delay-aware consensus filter (eq. 12-13, with the erratum);
 //! - [`gain`]: the feedback gains `K_i` (LMI, tuned, or read from a file);
 //! - [`analysis`]: observability, closed-loop spectral radii, Theorem 1;
+//! - [`fault`], [`fdi`]: injected measurement faults, and each sensor's local fault detection
+//!   and isolation on its own innovations;
 //! - [`scenario`]: the TOML scenario, its validation and resolution;
 //! - [`simulation`]: the in-process Monte Carlo simulator;
 //! - [`output`]: the CSV/JSON files every command writes and reads;
@@ -27,6 +29,8 @@ pub mod analysis;
 pub mod baselines;
 pub mod bench;
 pub mod commands;
+pub mod fault;
+pub mod fdi;
 pub mod filter;
 pub mod gain;
 pub mod ipc;

@@ -332,6 +332,78 @@ impl MsePredictor {
         Ok((total * norm, gK))
     }
 
+    /// The innovation covariances of every sensor in steady state, for the lags `d = 0..=max_lag`:
+    /// `C_i(d) = E[iota_i(k) iota_i(k-d)^T]` with the innovation of eq. (13)
+    ///
+    /// ```text
+    /// iota_i(k) = y_i(k) - H_i prior_i(k) = H_i eps_i(k) + nu_i(k)
+    /// eps_i(k)  = x_k - prior_i(k) = sum_j w_ij F^(tau_ij+1) e_j(k-1-tau_ij) + sum_s M_i(s) q_{k-1-s}
+    /// ```
+    ///
+    /// from its impulse response `Phi_i(t) = H_i [sum_j w_ij F^(tau_ij+1) Psi_j(t-1-tau_ij) +
+    /// sigma_q M_i(t)] + sigma_r [t = 0] E_i` (the prior's error before the correction, driven by
+    /// the same white inputs as the posterior errors `Psi_j`), summed over the horizon that
+    /// [`MsePredictor::predict`] finds: `C_i(d) = sum_t Phi_i(t+d) Phi_i(t)^T`. `C_i(0)` is the
+    /// innovation covariance `S_i`; the lags measure how far the innovations of this
+    /// (non-Kalman) gain are from white.
+    pub fn innovation_covariances(
+        &self,
+        K: &[Matrix6<f64>],
+        max_lag: usize,
+    ) -> Result<Vec<Vec<DMatrix<f64>>>, PredictionError> {
+        let c = self.compile(K)?;
+        let (_, horizon) = self.forward(&c, None)?;
+        let n = self.n;
+        let L = self.tau_max + 2;
+        let T = horizon + max_lag;
+        let mut ring: Vec<Vec<Matrix6xX<f64>>> =
+            (0..L).map(|_| (0..n).map(|_| Matrix6xX::zeros(self.m)).collect()).collect();
+        let mut phi: Vec<Vec<DMatrix<f64>>> = vec![Vec::with_capacity(T); n];
+        let mut pre = Matrix6xX::<f64>::zeros(self.m);
+        for t in 0..T {
+            let slot = t % L;
+            for i in 0..n {
+                pre.fill(0.0);
+                for l in &self.links[i] {
+                    if l.tau < t {
+                        pre.gemm(l.w, &self.pows[l.tau + 1], &ring[(t - l.tau - 1) % L][l.j], 1.0);
+                    }
+                }
+                if t < self.Mq[i].len() {
+                    let mut v = pre.fixed_columns_mut::<3>(0);
+                    v += self.Mq[i][t] * self.sigma_q;
+                }
+                let mut p = &self.H[i] * &pre;
+                if t == 0 {
+                    for r in 0..self.H[i].nrows() {
+                        p[(r, self.nu_off[i] + r)] += self.sigma_r;
+                    }
+                }
+                phi[i].push(p);
+            }
+            let mut now = std::mem::take(&mut ring[slot]);
+            for (i, out) in now.iter_mut().enumerate() {
+                self.step_into(&c, t, i, out, |s, j| (s <= t).then(|| &ring[(t - s) % L][j]));
+            }
+            ring[slot] = now;
+        }
+        Ok(phi
+            .iter()
+            .map(|ph| {
+                (0..=max_lag)
+                    .map(|d| {
+                        let mi = ph[0].nrows();
+                        let mut C = DMatrix::zeros(mi, mi);
+                        for t in 0..horizon {
+                            C.gemm(1.0, &ph[t + d], &ph[t].transpose(), 1.0);
+                        }
+                        C
+                    })
+                    .collect()
+            })
+            .collect())
+    }
+
     /// The dense augmented noise system `z(k) = A z(k-1) + B w(k)` of the module docs, with
     /// `w ~ N(0, I)` (the noise levels are folded into `B`), and the row offsets of the current
     /// errors `e_i(k)` in `z`. For cross-checks on small cases.

@@ -13,6 +13,8 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
+use crate::fault::{parse_fault_override, FaultSpec};
+use crate::fdi::FdiSpec;
 use crate::gain::{GainError, GainsFile};
 use crate::linalg::numerical_rank;
 use crate::measurement::{Dbar_block, H_matrix, NoiseModel, TdoaMeasurement};
@@ -194,6 +196,12 @@ pub struct ScenarioSpec {
     #[serde(default)]
     pub estimate: EstimateSpec,
     pub gains: GainSpec,
+    /// `[[faults]]`: injected measurement faults ([`crate::fault`]).
+    #[serde(default)]
+    pub faults: Vec<FaultSpec>,
+    /// `[fdi]`: local fault detection and isolation ([`crate::fdi`]).
+    #[serde(default)]
+    pub fdi: FdiSpec,
 }
 
 fn default_weights() -> WeightsSpec {
@@ -217,6 +225,10 @@ pub struct Overrides {
     pub delays: Option<String>,
     /// Gain method name.
     pub gain: Option<String>,
+    /// `--fault KIND:SENSOR:START[:END]:MAGNITUDE`, added to the scenario's `[[faults]]`.
+    pub faults: Vec<String>,
+    /// `--fdi on|off`.
+    pub fdi: Option<String>,
 }
 
 /// A fully resolved scenario: everything the filter, the simulator and the deployment need.
@@ -242,6 +254,10 @@ pub struct Scenario {
     pub H: Vec<DMatrix<f64>>,
     /// `H_i^T H_i` per sensor.
     pub Dbar: Vec<Matrix6<f64>>,
+    /// Injected faults, validated.
+    pub faults: Vec<FaultSpec>,
+    /// Fault detection and isolation settings, validated.
+    pub fdi: FdiSpec,
 }
 
 /// The resolved gains with the record of their design.
@@ -334,6 +350,15 @@ impl Scenario {
                 }
             };
         }
+        for f in &ov.faults {
+            spec.faults.push(parse_fault_override(f)?);
+        }
+        match ov.fdi.as_deref() {
+            None => {}
+            Some("on") => spec.fdi.enabled = true,
+            Some("off") => spec.fdi.enabled = false,
+            Some(other) => return Err(field("--fdi", format!("`{other}` is not on or off"))),
+        }
         Scenario::resolve(spec, source)
     }
 
@@ -397,7 +422,25 @@ impl Scenario {
         };
         let H: Vec<DMatrix<f64>> = (0..graph.n()).map(|i| H_matrix(&positions, &graph, i)).collect();
         let Dbar = H.iter().map(Dbar_block).collect();
+        for (n, f) in spec.faults.iter().enumerate() {
+            f.validate(&graph, &format!("faults[{n}]"))?;
+        }
+        let fdi = spec.fdi.clone();
+        if fdi.window == 0 {
+            return Err(field("fdi.window", "must be at least 1"));
+        }
+        if !(fdi.p_fa > 0.0 && fdi.p_fa < 1.0) {
+            return Err(field("fdi.p_fa", format!("a probability in (0, 1), got {}", fdi.p_fa)));
+        }
+        if fdi.enabled && spec.noise.model != NoiseModel::Tdoa {
+            return Err(field("fdi.enabled", "the test's innovation covariance needs noise.model = \"tdoa\""));
+        }
+        if fdi.enabled && spec.noise.sigma_r <= 0.0 {
+            return Err(field("fdi.enabled", "the test needs measurement noise: noise.sigma_r > 0"));
+        }
         Ok(Scenario {
+            faults: spec.faults.clone(),
+            fdi,
             name: spec.name.clone().unwrap_or_else(|| "scenario".to_string()),
             T: spec.T,
             sigma_q: spec.noise.sigma_q,

@@ -4,7 +4,9 @@
 //! Random streams (DESIGN section 6): trial `t` draws its process noise from a generator seeded
 //! by `derive_seed(seed, TRUTH, t)` and its measurement noise from `derive_seed(seed, NOISE, t)`.
 //! The deployment's supervisor uses the same [`TrialInputs::generate`], so both faces of
-//! delaytrack see the same truth and measurements.
+//! delaytrack see the same truth and measurements, faults ([`crate::fault`]) included; and the
+//! sensor-nodes build their filters with the same [`make_filters`], so they run the same fault
+//! detection and isolation ([`crate::fdi`]).
 #![allow(non_snake_case)]
 
 use nalgebra::{Matrix6, Vector3, Vector6};
@@ -12,6 +14,8 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
 
+use crate::fault::{self, FaultSpec};
+use crate::fdi::{Detector, FdiSetup, FdiStatus};
 use crate::filter::{DelayCompensation, FilterError, SensorFilter, SensorSpec};
 use crate::model::MotionModel;
 use crate::scenario::{derive_seed, Scenario};
@@ -31,8 +35,14 @@ pub struct TrialInputs {
 }
 
 impl TrialInputs {
-    /// Generates the target path (eq. 1) and the measurements (eq. 5-7) of trial `trial`.
+    /// Generates the target path (eq. 1) and the measurements (eq. 5-7) of trial `trial`, with
+    /// the scenario's faults.
     pub fn generate(sc: &Scenario, trial: u64) -> Self {
+        Self::generate_with_faults(sc, trial, &sc.faults)
+    }
+
+    /// [`TrialInputs::generate`] with other faults (none: the fault-free run of the same trial).
+    pub fn generate_with_faults(sc: &Scenario, trial: u64, faults: &[FaultSpec]) -> Self {
         let model = sc.model();
         let mut truth_rng = ChaCha8Rng::seed_from_u64(derive_seed(sc.seed, PURPOSE_TRUTH, trial));
         let mut noise_rng = ChaCha8Rng::seed_from_u64(derive_seed(sc.seed, PURPOSE_NOISE, trial));
@@ -41,26 +51,47 @@ impl TrialInputs {
         truth.push(sc.x_0);
         let mut y = Vec::with_capacity(sc.steps as usize);
         let mut x = sc.x_0;
-        for _ in 1..=sc.steps {
+        let mut frozen = vec![None; faults.len()];
+        for k in 1..=sc.steps {
             let q = Vector3::from_fn(|_, _| {
                 let e: f64 = StandardNormal.sample(&mut truth_rng);
                 sc.sigma_q * e
             });
             x = model.propagate(&x, &q);
             truth.push(x);
-            y.push(meas.measure(&x, &mut noise_rng));
+            let mut yk = meas.measure(&x, &mut noise_rng);
+            fault::apply(faults, &sc.graph, &sc.H, k, &x, &mut yk, &mut frozen);
+            y.push(yk);
         }
         TrialInputs { truth, y }
     }
 }
 
-/// The filter of every sensor for the scenario and gains.
+/// The filter of every sensor for the scenario and gains, with fault detection and isolation
+/// when the scenario enables it (`[fdi] enabled`, `--fdi on`). Should its set-up fail (gains not
+/// stable, so no steady state), the error is logged and the filters run without it;
+/// [`FdiSetup::new`] reports the error itself.
 pub fn make_filters(sc: &Scenario, K: &[Matrix6<f64>], compensation: DelayCompensation) -> Vec<SensorFilter> {
+    let setup = if sc.fdi.enabled {
+        FdiSetup::new(sc, K).map_err(|e| tracing::error!("{e}; running without FDI")).ok()
+    } else {
+        None
+    };
+    make_filters_with(sc, K, compensation, setup.as_ref())
+}
+
+/// The filter of every sensor, with the FDI tests of `fdi` when given.
+pub fn make_filters_with(
+    sc: &Scenario,
+    K: &[Matrix6<f64>],
+    compensation: DelayCompensation,
+    fdi: Option<&FdiSetup>,
+) -> Vec<SensorFilter> {
     let F = sc.F();
     (0..sc.n())
         .map(|i| {
             let links = sc.graph.neighbors(i).iter().map(|&j| (j, sc.W[(i, j)], sc.delays.tau(i, j))).collect();
-            SensorFilter::new(SensorSpec {
+            let f = SensorFilter::new(SensorSpec {
                 id: i,
                 F,
                 w_ii: sc.W[(i, i)],
@@ -69,7 +100,11 @@ pub fn make_filters(sc: &Scenario, K: &[Matrix6<f64>], compensation: DelayCompen
                 K: K[i],
                 xhat_0: sc.xhat_0,
                 compensation,
-            })
+            });
+            match fdi {
+                Some(s) => f.with_detector(Detector::new(s.tests[i].clone())),
+                None => f,
+            }
         })
         .collect()
 }
@@ -82,15 +117,28 @@ pub fn run_filters(
     y: &[Vec<Vec<f64>>],
     xhat_0: Vector6<f64>,
 ) -> Result<Vec<Vec<Vector6<f64>>>, FilterError> {
+    Ok(run_filters_fdi(filters, y, xhat_0)?.0)
+}
+
+/// [`run_filters`], also returning every sensor's FDI test per step (`status[k-1][i]`, `None`
+/// for a filter without FDI).
+pub fn run_filters_fdi(
+    filters: &mut [SensorFilter],
+    y: &[Vec<Vec<f64>>],
+    xhat_0: Vector6<f64>,
+) -> Result<(Vec<Vec<Vector6<f64>>>, Vec<Vec<Option<FdiStatus>>>), FilterError> {
     let n = filters.len();
     let mut out = Vec::with_capacity(y.len() + 1);
+    let mut status = Vec::with_capacity(y.len());
     out.push(vec![xhat_0; n]);
     let neighbors: Vec<Vec<usize>> = filters.iter().map(|f| f.neighbors().collect()).collect();
     for (k0, yk) in y.iter().enumerate() {
         let k = k0 as i64 + 1;
         let mut xk = Vec::with_capacity(n);
+        let mut sk = Vec::with_capacity(n);
         for (f, yi) in filters.iter_mut().zip(yk) {
             xk.push(f.step(yi)?);
+            sk.push(f.fdi_status());
         }
         for (j, nb) in neighbors.iter().enumerate() {
             for &i in nb {
@@ -98,8 +146,9 @@ pub fn run_filters(
             }
         }
         out.push(xk);
+        status.push(sk);
     }
-    Ok(out)
+    Ok((out, status))
 }
 
 /// Squared error averaged over sensors and the 6 states, per step.

@@ -152,6 +152,8 @@ pub fn launch(o: &LaunchOptions) -> Result<LaunchReport, IpcError> {
         steps: o.overrides.steps,
         seed: o.overrides.seed,
         delays: o.overrides.delays.clone(),
+        faults: o.overrides.faults.clone(),
+        fdi: o.overrides.fdi.clone(),
         gains: gains_path,
         iox_config: cfg_path,
         mode: o.mode,

@@ -135,6 +135,12 @@ pub struct RoleArgs {
     /// Override every link's delay: constant:D, zero, uniform:TAUBAR[:SEED].
     #[arg(long, value_name = "SPEC")]
     pub delays: Option<String>,
+    /// Inject a fault: KIND:SENSOR:START[:END]:MAGNITUDE (bias, stuck, noise); repeatable.
+    #[arg(long = "fault", value_name = "SPEC")]
+    pub faults: Vec<String>,
+    /// Local fault detection and isolation: on or off (overrides the scenario).
+    #[arg(long, value_name = "on|off")]
+    pub fdi: Option<String>,
     /// Gains file (delaytrack::gain::GainsFile JSON) resolved once by the launcher.
     #[arg(long, value_name = "FILE")]
     pub gains: PathBuf,
@@ -167,6 +173,12 @@ impl RoleArgs {
         if let Some(d) = &self.delays {
             a.extend(["--delays".into(), d.clone()]);
         }
+        for f in &self.faults {
+            a.extend(["--fault".into(), f.clone()]);
+        }
+        if let Some(f) = &self.fdi {
+            a.extend(["--fdi".into(), f.clone()]);
+        }
         a.extend(["--gains".into(), self.gains.display().to_string()]);
         a.extend(["--iox-config".into(), self.iox_config.display().to_string()]);
         a.extend(["--mode".into(), self.mode.as_str().into()]);
@@ -176,7 +188,15 @@ impl RoleArgs {
     }
 
     pub fn overrides(&self) -> Overrides {
-        Overrides { steps: self.steps, trials: None, seed: self.seed, delays: self.delays.clone(), gain: None }
+        Overrides {
+            steps: self.steps,
+            trials: None,
+            seed: self.seed,
+            delays: self.delays.clone(),
+            gain: None,
+            faults: self.faults.clone(),
+            fdi: self.fdi.clone(),
+        }
     }
 }
 
