@@ -220,6 +220,40 @@ fn run(cli: Cli) -> Result<(), CommandError> {
             println!("final MSE        {:.6e}", r.final_mse);
             println!("rho delay-free   {:.6}", r.rho_delay_free);
             println!("rho augmented    {:.6} ({})", r.rho_augmented, if r.stable { "stable" } else { "UNSTABLE" });
+            if let Some(f) = &r.fdi {
+                println!(
+                    "FDI              {} (window {}, p_fa {:e}, warm-up {} steps)",
+                    if f.enabled { "on" } else { "off (compared)" },
+                    f.window,
+                    f.p_fa,
+                    f.warmup
+                );
+                for x in &f.faults {
+                    println!(
+                        "fault            {} on sensor {} from step {} ({}): detected in {}/{} trials, delay mean {:.2}, max {}",
+                        x.kind,
+                        x.sensor,
+                        x.start,
+                        x.magnitude,
+                        x.detected_trials,
+                        x.trials,
+                        x.detection_delay_mean,
+                        x.detection_delay_max.map(|d| d.to_string()).unwrap_or_else(|| "-".into())
+                    );
+                }
+                println!(
+                    "false alarms     {:.3} per 1000 sensor-steps without faults ({} sensor-steps), {:.3} with the faults",
+                    f.false_alarms_per_1000, f.sensor_steps_fault_free, f.false_alarms_per_1000_with_faults
+                );
+                println!(
+                    "steady MSE       with FDI {:.4e}, without {:.4e}, fault-free {:.4e} (ratios {:.3}, {:.3})",
+                    f.mse_with_fdi,
+                    f.mse_without_fdi,
+                    f.mse_fault_free,
+                    f.ratio_with_fdi_to_fault_free,
+                    f.ratio_without_fdi_to_fault_free
+                );
+            }
             println!("elapsed          {:.2} s; files in {}", r.elapsed_s, out.display());
         }
         Cmd::Analyze { sc, json, scan_max } => {

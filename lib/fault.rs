@@ -111,7 +111,8 @@ pub fn parse_fault_override(s: &str) -> Result<FaultSpec, ScenarioError> {
         "noise" => FaultKind::Noise,
         other => return Err(bad(format!("unknown fault kind `{other}` in `{s}` (bias, stuck, noise)"))),
     };
-    let int = |v: &str, what: &str| v.parse::<u64>().map_err(|_| bad(format!("{what} `{v}` is not a whole number in `{s}`")));
+    let int =
+        |v: &str, what: &str| v.parse::<u64>().map_err(|_| bad(format!("{what} `{v}` is not a whole number in `{s}`")));
     let sensor = int(p[1], "SENSOR")? as usize;
     let start = int(p[2], "START")?;
     let end = if p.len() == 5 { Some(int(p[3], "END")?) } else { None };
@@ -165,7 +166,10 @@ mod tests {
     #[test]
     fn parses_the_command_line_form() {
         let f = parse_fault_override("bias:2:400:2.5").unwrap();
-        assert_eq!(f, FaultSpec { sensor: 2, kind: FaultKind::Bias, start: 400, end: None, magnitude: 2.5, neighbor: None });
+        assert_eq!(
+            f,
+            FaultSpec { sensor: 2, kind: FaultKind::Bias, start: 400, end: None, magnitude: 2.5, neighbor: None }
+        );
         let f = parse_fault_override("noise:0:100:300:9").unwrap();
         assert_eq!((f.kind, f.end, f.magnitude), (FaultKind::Noise, Some(300), 9.0));
         for bad in ["bias:2:400", "drift:1:2:3", "bias:x:1:2", "bias:1:2:3:4:5", "bias:1:2:abc"] {

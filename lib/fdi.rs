@@ -48,7 +48,9 @@ use crate::scenario::Scenario;
 pub enum FdiError {
     #[error("fdi: the innovation covariance needs the predicted steady state: {0}")]
     Prediction(#[from] PredictionError),
-    #[error("fdi: sensor {sensor}: the innovation covariance S_i is singular (sigma_r = 0?); the test needs sigma_r > 0")]
+    #[error(
+        "fdi: sensor {sensor}: the innovation covariance S_i is singular (sigma_r = 0?); the test needs sigma_r > 0"
+    )]
     Singular { sensor: usize },
     #[error("fdi: chi-square quantile for {dof} dof failed: {msg}")]
     Quantile { dof: f64, msg: String },
@@ -137,7 +139,11 @@ impl FdiSetup {
             .enumerate()
             .map(|(i, Ci)| {
                 let S = Ci[0].clone();
-                let S_inv = S.clone().try_inverse().filter(|m| m.iter().all(|v| v.is_finite())).ok_or(FdiError::Singular { sensor: i })?;
+                let S_inv = S
+                    .clone()
+                    .try_inverse()
+                    .filter(|m| m.iter().all(|v| v.is_finite()))
+                    .ok_or(FdiError::Singular { sensor: i })?;
                 let m = S.nrows() as f64;
                 let mean = L as f64 * m;
                 let mut var = 0.0;
@@ -221,6 +227,7 @@ impl Detector {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use nalgebra::Vector6;
 
     /// With 2 dof the chi-square quantile has the closed form -2 ln p.
     #[test]
@@ -252,5 +259,204 @@ mod tests {
         assert_eq!((s4.statistic, s4.flagged), (1.0, true));
         let s5 = d.update(5, &v(0.0)); // below twice: cleared
         assert!(!s5.flagged);
+    }
+
+    use crate::analysis::ClosedLoop;
+    use crate::fault::{parse_fault_override, FaultKind, FaultSpec};
+    use crate::filter::DelayCompensation;
+    use crate::scenario::{Overrides, Scenario};
+    use crate::simulation::{make_filters_with, mse_per_step, run_filters_fdi, TrialInputs};
+
+    fn paper(steps: u64, faults: &[&str]) -> (Scenario, Vec<Matrix6<f64>>) {
+        let ov = Overrides {
+            steps: Some(steps),
+            faults: faults.iter().map(|f| f.to_string()).collect(),
+            fdi: Some("on".into()),
+            ..Default::default()
+        };
+        let sc = Scenario::load(None, &ov).unwrap();
+        let K = sc.read_gains_file().unwrap().K;
+        (sc, K)
+    }
+
+    /// The predicted innovation covariances (lags 0, 1, 4) against the sample covariances of
+    /// one long fault-free run: the prior's error is modelled right, and so are the innovations'
+    /// time correlations that set the threshold.
+    #[test]
+    fn innovation_covariances_match_monte_carlo() {
+        let (sc, K) = paper(100_000, &[]);
+        let C = MsePredictor::from_scenario(&sc).unwrap().innovation_covariances(&K, 4).unwrap();
+        let inputs = TrialInputs::generate(&sc, 0);
+        let mut f = make_filters_with(&sc, &K, DelayCompensation::Exact, None);
+        let neighbors: Vec<Vec<usize>> = f.iter().map(|x| x.neighbors().collect()).collect();
+        let mut iota: Vec<Vec<DMatrix<f64>>> = vec![Vec::new(); sc.n()];
+        for (k0, yk) in inputs.y.iter().enumerate() {
+            let xk: Vec<_> = f.iter_mut().zip(yk).map(|(s, y)| s.step(y).unwrap()).collect();
+            for (j, nb) in neighbors.iter().enumerate() {
+                for &i in nb {
+                    f[i].deliver(j, k0 as i64 + 1, xk[j]).unwrap();
+                }
+            }
+            if k0 >= 1000 {
+                for (i, s) in f.iter().enumerate() {
+                    iota[i].push(s.innovation().clone());
+                }
+            }
+        }
+        for i in 0..sc.n() {
+            let scale = C[i][0].norm();
+            for d in [0usize, 1, 4] {
+                let v = &iota[i];
+                let mut S = DMatrix::zeros(v[0].nrows(), v[0].nrows());
+                for t in d..v.len() {
+                    S += &v[t] * v[t - d].transpose();
+                }
+                S /= (v.len() - d) as f64;
+                let err = (&S - &C[i][d]).norm() / scale;
+                assert!(err < 0.06, "sensor {i}, lag {d}: sample {S} vs predicted {} (rel. {err:.3})", C[i][d]);
+            }
+            // the lag-1 correlation is real: not white
+            assert!(C[i][1].norm() > 0.05 * scale, "sensor {i}: {}", C[i][1]);
+        }
+    }
+
+    /// Faults change only the faulty sensor's values, only in their window, exactly as defined.
+    #[test]
+    fn fault_injection_changes_only_the_faulty_sensor() {
+        let (sc, _) = paper(300, &[]);
+        let clean = TrialInputs::generate_with_faults(&sc, 3, &[]);
+        let nb = sc.graph.neighbors(4)[1];
+        let faults = vec![
+            parse_fault_override("bias:2:100:200:2.5").unwrap(),
+            FaultSpec { neighbor: Some(nb), ..parse_fault_override("stuck:4:50:1").unwrap() },
+            parse_fault_override("noise:0:250:9").unwrap(),
+        ];
+        let bad = TrialInputs::generate_with_faults(&sc, 3, &faults);
+        assert_eq!(clean.truth, bad.truth);
+        for k in 1..=300u64 {
+            let (c, b) = (&clean.y[k as usize - 1], &bad.y[k as usize - 1]);
+            for i in 0..sc.n() {
+                for r in 0..c[i].len() {
+                    let (cv, bv) = (c[i][r], b[i][r]);
+                    let hx = (sc.H[i].row(r) * clean.truth[k as usize])[0];
+                    match (i, r) {
+                        (2, _) if (100..=200).contains(&k) => assert_eq!(bv, cv + 2.5),
+                        (4, 1) if k >= 50 => assert_eq!(bv, clean.y[49][4][1]),
+                        (0, _) if k >= 250 => assert!((bv - hx - 3.0 * (cv - hx)).abs() < 1e-9),
+                        _ => assert_eq!(bv.to_bits(), cv.to_bits(), "step {k}, sensor {i}, row {r}"),
+                    }
+                }
+            }
+        }
+        assert_eq!(faults[1].kind, FaultKind::Stuck);
+    }
+
+    /// Fault-free, 20 trials of 1000 steps: fewer than 1 flag onset per 1000 armed sensor-steps
+    /// (the target) and the statistic above its threshold at about the nominal rate.
+    #[test]
+    fn false_alarms_without_faults_over_20_trials() {
+        let (sc, K) = paper(1000, &[]);
+        let setup = FdiSetup::new(&sc, &K).unwrap();
+        let (mut onsets, mut over, mut steps) = (0u64, 0u64, 0u64);
+        for trial in 0..20 {
+            let inputs = TrialInputs::generate(&sc, trial);
+            let mut f = make_filters_with(&sc, &K, DelayCompensation::Exact, Some(&setup));
+            let (_, st) = run_filters_fdi(&mut f, &inputs.y, sc.xhat_0).unwrap();
+            for k in sc.fdi.warmup as usize..st.len() {
+                for i in 0..sc.n() {
+                    let s = st[k][i].unwrap();
+                    steps += 1;
+                    over += (s.statistic > s.threshold) as u64;
+                    onsets += (s.flagged && !st[k - 1][i].unwrap().flagged) as u64;
+                }
+            }
+        }
+        let rate = 1000.0 * onsets as f64 / steps as f64;
+        let frac = over as f64 / steps as f64;
+        eprintln!(
+            "false alarms: {onsets} onsets in {steps} sensor-steps ({rate:.3} per 1000); over threshold {frac:.2e}"
+        );
+        assert!(rate < 1.0, "{rate} per 1000");
+        // onsets per test against the nominal p_fa of one test (the Satterthwaite tail is light:
+        // 3.1e-4 measured for 1e-4 nominal); the fraction over the threshold is larger, since an
+        // isolated sensor's prior error grows while it is flagged
+        assert!((onsets as f64) < 5.0 * sc.fdi.p_fa * steps as f64, "{onsets} onsets in {steps}");
+        assert!(frac < 0.01, "over threshold {frac:.2e}");
+    }
+
+    /// A bias of 5 sigma_r on every TDOA value of sensor 2 from step 400, 20 trials: detected in
+    /// every trial, within 10 steps in at least 18 of them, and isolation keeps the steady-state
+    /// MSE within 1.5x of the fault-free run, where without it the MSE of every sensor rises.
+    #[test]
+    fn bias_is_detected_and_isolated_over_20_trials() {
+        let (sc, K) = paper(1000, &["bias:2:400:2.5"]);
+        assert_eq!(sc.faults[0].magnitude, 5.0 * sc.sigma_r);
+        let setup = FdiSetup::new(&sc, &K).unwrap();
+        let ss = crate::simulation::steady_state_start(sc.steps);
+        let mut delays = Vec::new();
+        let (mut with, mut without, mut free) = (0.0, 0.0, 0.0);
+        let mut spread = vec![(0.0, 0.0); sc.n()];
+        for trial in 0..20 {
+            let inputs = TrialInputs::generate(&sc, trial);
+            let clean = TrialInputs::generate_with_faults(&sc, trial, &[]);
+            let run = |y: &[Vec<Vec<f64>>], fdi: bool| {
+                let mut f = make_filters_with(&sc, &K, DelayCompensation::Exact, fdi.then_some(&setup));
+                run_filters_fdi(&mut f, y, sc.xhat_0).unwrap()
+            };
+            let (xw, st) = run(&inputs.y, true);
+            let k = (400..=1000).find(|&k| st[k - 1][2].unwrap().flagged);
+            delays.push(k.map(|k| k - 400));
+            let (xo, _) = run(&inputs.y, false);
+            let (xf, _) = run(&clean.y, false);
+            let tail = |x: &[Vec<Vector6<f64>>]| crate::simulation::tail_mean(&mse_per_step(&inputs.truth, x), ss);
+            with += tail(&xw);
+            without += tail(&xo);
+            free += tail(&xf);
+            for i in 0..sc.n() {
+                let e = |x: &[Vec<Vector6<f64>>]| {
+                    (ss..x.len()).map(|k| (inputs.truth[k] - x[k][i]).norm_squared()).sum::<f64>()
+                };
+                spread[i].0 += e(&xo);
+                spread[i].1 += e(&xf);
+            }
+        }
+        eprintln!("detection delays {delays:?}; MSE with {with:.4} without {without:.4} fault-free {free:.4} (sums)");
+        assert!(delays.iter().all(Option::is_some), "{delays:?}");
+        assert!(delays.iter().flatten().filter(|&&d| d <= 10).count() >= 18, "{delays:?}");
+        assert!(with < 1.5 * free, "with FDI {with} vs fault-free {free}");
+        assert!(without > 1.5 * free, "without FDI {without} vs fault-free {free}");
+        assert!(spread.iter().all(|&(o, f)| o > f), "the fault reaches every sensor without FDI: {spread:?}");
+    }
+
+    /// Noise-free (sigma_q = sigma_r = 0), a bias on sensor 2: the FDI isolates it for good and the
+    /// error still decays to zero, at the augmented spectral radius of the loop with K_2 = 0;
+    /// without FDI the bias leaves a lasting error.
+    #[test]
+    fn noise_free_run_with_isolated_fault_converges() {
+        let (mut sc, K) = paper(6000, &["bias:2:1000:10"]);
+        let setup = FdiSetup::new(&sc, &K).unwrap();
+        sc.sigma_q = 0.0;
+        sc.sigma_r = 0.0;
+        let inputs = TrialInputs::generate(&sc, 0);
+        let mut f = make_filters_with(&sc, &K, DelayCompensation::Exact, Some(&setup));
+        let (x, st) = run_filters_fdi(&mut f, &inputs.y, sc.xhat_0).unwrap();
+        assert!((1000..=6000).all(|k| st[k - 1][2].unwrap().flagged), "not isolated for good");
+        let mse = mse_per_step(&inputs.truth, &x);
+        let mut K0 = K.clone();
+        K0[2] = Matrix6::zeros();
+        let rho =
+            ClosedLoop::new(sc.W.clone(), sc.F(), sc.Dbar.clone(), K0).unwrap().rho_augmented(&sc.delays).unwrap();
+        assert!(rho < 1.0, "rho with K_2 = 0: {rho}");
+        let peak = mse[1000..1300].iter().cloned().fold(0.0, f64::max);
+        assert!(mse[6000] < 1e-12 * peak, "{peak} -> {}", mse[6000]);
+        let e: Vec<f64> = mse.iter().map(|m| m.sqrt()).collect();
+        let a = 1300 + e[1300..].iter().position(|&v| v < 1e-3 * peak.sqrt()).unwrap();
+        let b = 1300 + e[1300..].iter().position(|&v| v < 1e-6 * peak.sqrt()).unwrap();
+        assert!(b > a + 100, "window {a}..{b}");
+        let rate = (e[b] / e[a]).powf(1.0 / (b - a) as f64);
+        assert!((rate - rho).abs() < 2e-3, "rate {rate} vs rho {rho}");
+        let mut f = make_filters_with(&sc, &K, DelayCompensation::Exact, None);
+        let x = crate::simulation::run_filters(&mut f, &inputs.y, sc.xhat_0).unwrap();
+        assert!(mse_per_step(&inputs.truth, &x)[6000] > 1e-3, "the bias must leave an error without FDI");
     }
 }

@@ -10,6 +10,8 @@ use std::sync::{Arc, Mutex, OnceLock};
 use std::time::{Duration, Instant};
 
 const STEPS: &str = "2000";
+/// A bias of 5 sigma_r on sensor 2 from step 400, with fault detection and isolation.
+const FDI_ARGS: &[&str] = &["--fault", "bias:2:400:2.5", "--fdi", "on"];
 
 fn delaytrack() -> Command {
     Command::new(env!("CARGO_BIN_EXE_delaytrack"))
@@ -48,6 +50,12 @@ fn reference(delays: Option<&str>) -> Arc<Reference> {
         match delays {
             Some("TUNED") => {
                 c.args(["--gain", "tuned"]);
+            }
+            Some("FDI") => {
+                c.args(FDI_ARGS);
+            }
+            Some("FAULT") => {
+                c.args(&FDI_ARGS[..2]);
             }
             Some(d) => {
                 c.args(["--delays", d]);
@@ -368,4 +376,26 @@ fn tuned_gains_resolved_once_by_the_launcher_match_simulate() {
     assert_eq!(json(&l.out.join("gains.json"))["method"], "tuned");
     assert_matches(&l, &r);
     l.assert_clean();
+}
+
+/// A biased sensor with fault detection and isolation: every sensor-node runs the same FDI as
+/// `simulate`, so the files are identical byte for byte; and they differ from the run without
+/// FDI (the isolation did act in the nodes).
+#[test]
+fn fault_with_fdi_matches_simulate() {
+    let r = reference(Some("FDI"));
+    let gains = r.gains.display().to_string();
+    let mut args = vec!["--steps", STEPS, "--gains", &gains];
+    args.extend(FDI_ARGS);
+    let mut l = Launch::start(&args);
+    let o = l.finish(Duration::from_secs(120));
+    assert_ok(&o, &l.out);
+    assert_matches(&l, &r);
+    l.assert_clean();
+    let off = reference(Some("FAULT"));
+    let (a, b) =
+        (std::fs::read(l.out.join("estimates.csv")).unwrap(), std::fs::read(off.out.join("estimates.csv")).unwrap());
+    assert_ne!(a, b, "the estimates with FDI equal those without: the nodes did not isolate the fault");
+    let s = json(&r.out.join("summary.json"));
+    assert!(s["fdi"]["faults"][0]["detection_step"][0].as_u64().is_some(), "{s}");
 }

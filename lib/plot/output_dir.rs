@@ -181,7 +181,10 @@ fn read_states(path: &Path, sensor: Option<usize>) -> Result<(i64, BTreeMap<i64,
 /// - `compare_mse.csv` → `compare_mse` (every method's MSE on one log chart);
 /// - `truth.csv` (+ `scenario.json` for the sensors and links) → `path_3d`;
 /// - `truth.csv` + `estimates.csv` → `state_errors_sensor{sensor}` (`x - xhat` of that sensor);
-/// - `scenario.json` → `network` (positions, links and both directions' delays).
+/// - `scenario.json` → `network` (positions, links and both directions' delays);
+/// - `fdi.csv` → `fdi_statistic` (each sensor's windowed NIS over its threshold, trial 0, log-y,
+///   the threshold at 1) and `fdi_flags` (each sensor's flag, drawn at the height of its id);
+/// - `fdi_mse.csv` → `fdi_mse` (MSE with and without FDI, with the fault-free runs).
 ///
 /// The path and state figures use trial 0 (the lowest trial number present). A missing file
 /// skips its figures; a malformed one is an error naming the file and line. When `dir` holds
@@ -291,6 +294,75 @@ pub fn plot_output_dir(dir: &Path, out: &Path, sensor: usize) -> Result<Vec<Path
                 &errors,
             )?);
         }
+    }
+
+    if let Some(p) = file("fdi.csv") {
+        found = true;
+        let mut per: BTreeMap<usize, (Vec<f64>, Vec<f64>, Vec<f64>)> = BTreeMap::new();
+        for_each_row(&p, &["trial", "step", "sensor", "statistic", "threshold", "flagged"], |line, v| {
+            if whole(&p, line, "trial", v[0])? != 0 {
+                return Ok(());
+            }
+            let e = per.entry(whole(&p, line, "sensor", v[2])? as usize).or_default();
+            e.0.push(v[1]);
+            e.1.push(v[3] / v[4]);
+            e.2.push(v[5]);
+            Ok(())
+        })?;
+        let stat: Vec<Series> =
+            per.iter().map(|(i, (x, r, _))| Series::new(format!("sensor {i}"), x.clone(), r.clone())).collect();
+        written.extend(line_chart(
+            out,
+            "fdi_statistic",
+            &titled("FDI: windowed NIS over the chi-square threshold per sensor (trial 0)"),
+            "step k",
+            "statistic / threshold",
+            &stat,
+            true,
+            Some((1.0, "threshold")),
+        )?);
+        let flags: Vec<Series> = per
+            .iter()
+            .map(|(i, (x, _, f))| {
+                Series::new(format!("sensor {i}"), x.clone(), f.iter().map(|v| *i as f64 + 0.8 * v).collect())
+            })
+            .collect();
+        written.extend(line_chart(
+            out,
+            "fdi_flags",
+            &titled("FDI flags (trial 0): sensor i at height i, raised to i + 0.8 while flagged and isolated"),
+            "step k",
+            "sensor (+0.8 flagged)",
+            &flags,
+            false,
+            None,
+        )?);
+    }
+
+    if let Some(p) = file("fdi_mse.csv") {
+        found = true;
+        let cols = ["step", "with_fdi", "without_fdi", "fault_free", "fault_free_fdi"];
+        let mut x = Vec::new();
+        let mut ys = vec![Vec::new(); 4];
+        for_each_row(&p, &cols, |_, v| {
+            x.push(v[0]);
+            for (y, val) in ys.iter_mut().zip(&v[1..]) {
+                y.push(*val);
+            }
+            Ok(())
+        })?;
+        let labels = ["faults, FDI on", "faults, FDI off", "fault-free", "fault-free, FDI on"];
+        let series: Vec<Series> = labels.iter().zip(ys).map(|(l, y)| Series::new(*l, x.clone(), y)).collect();
+        written.extend(line_chart(
+            out,
+            "fdi_mse",
+            &titled("MSE with and without fault isolation (same trials)"),
+            "step k",
+            "mean squared error [m², (m/s)²]",
+            &series,
+            true,
+            None,
+        )?);
     }
 
     if let Some(s) = &scenario {
