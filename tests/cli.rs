@@ -169,3 +169,39 @@ fn no_subcommand_runs_the_default_scenario() {
     assert!(out.contains("scenario         paper") && out.contains("rho augmented"), "{out}");
     assert!(dir.path().join("out/summary.json").exists());
 }
+
+/// `--fault` and `--fdi`: bad values exit with 2 naming the field; a run with a fault and FDI
+/// writes `fdi.csv`, `fdi_mse.csv` and the documented `fdi` keys of `summary.json`.
+#[test]
+fn fault_and_fdi_options() {
+    let dir = tempfile::tempdir().unwrap();
+    for (args, field) in [
+        (vec!["--fault", "bias:9:400:2.5"], "faults[0].sensor"),
+        (vec!["--fault", "drift:2:400:2.5"], "--fault"),
+        (vec!["--fdi", "maybe"], "--fdi"),
+        (vec!["--fault", "bias:2:400:300:1"], "faults[0].end"),
+    ] {
+        let mut a = vec!["simulate", "--steps", "50", "--trials", "1", "--out", "bad"];
+        a.extend(args);
+        let (code, _, err) = delaytrack(&a, dir.path());
+        assert_eq!(code, 2, "{a:?}: {err}");
+        assert!(err.contains(field), "{a:?}: {err}");
+    }
+    let a = ["simulate", "--steps", "600", "--trials", "2", "--fault", "bias:2:400:2.5", "--fdi", "on", "--out", "f"];
+    let (code, stdout, err) = delaytrack(&a, dir.path());
+    assert_eq!(code, 0, "{err}");
+    assert!(stdout.contains("detected in"), "{stdout}");
+    let f = dir.path().join("f");
+    let csv = std::fs::read_to_string(f.join("fdi.csv")).unwrap();
+    assert_eq!(csv.lines().next(), Some("trial,step,sensor,statistic,threshold,flagged"));
+    assert_eq!(csv.lines().count(), 1 + 2 * 600 * 6);
+    let mse = std::fs::read_to_string(f.join("fdi_mse.csv")).unwrap();
+    assert_eq!(mse.lines().next(), Some("step,with_fdi,without_fdi,fault_free,fault_free_fdi"));
+    let s = json(&f.join("summary.json"))["fdi"].clone();
+    for k in ["threshold", "false_alarms_per_1000", "mse_with_fdi", "mse_without_fdi", "mse_fault_free"] {
+        assert!(!s[k].is_null(), "{k}: {s}");
+    }
+    let fault = &s["faults"][0];
+    assert_eq!(fault["sensor"], 2);
+    assert_eq!(fault["detection_step"].as_array().unwrap().len(), 2);
+}
