@@ -345,7 +345,7 @@ impl FdiAcc {
         K: &[nalgebra::Matrix6<f64>],
         trial: u64,
         inputs: &simulation::TrialInputs,
-        main: (&[Vec<nalgebra::Vector6<f64>>], &[Vec<Option<FdiStatus>>]),
+        main: (&simulation::Estimates, &simulation::FdiTrace),
     ) -> Result<(), CommandError> {
         let run = |y: &[Vec<Vec<f64>>], fdi: bool| {
             let mut f = simulation::make_filters_with(sc, K, DelayCompensation::Exact, fdi.then_some(&self.setup));
@@ -356,7 +356,7 @@ impl FdiAcc {
         } else {
             Some(simulation::TrialInputs::generate_with_faults(sc, trial, &[]))
         };
-        let main_owned = (main.0.to_vec(), main.1.to_vec());
+        let main_owned = (main.0.clone(), main.1.clone());
         let with = if sc.fdi.enabled { main_owned.clone() } else { run(&inputs.y, true)? };
         let without = if sc.fdi.enabled { run(&inputs.y, false)? } else { main_owned };
         let (free, free_fdi) = match &clean {

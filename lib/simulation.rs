@@ -120,13 +120,18 @@ pub fn run_filters(
     Ok(run_filters_fdi(filters, y, xhat_0)?.0)
 }
 
+/// `xhat[k][i]` for `k = 0..=steps`.
+pub type Estimates = Vec<Vec<Vector6<f64>>>;
+/// Every sensor's FDI test per step, `status[k-1][i]`.
+pub type FdiTrace = Vec<Vec<Option<FdiStatus>>>;
+
 /// [`run_filters`], also returning every sensor's FDI test per step (`status[k-1][i]`, `None`
 /// for a filter without FDI).
 pub fn run_filters_fdi(
     filters: &mut [SensorFilter],
     y: &[Vec<Vec<f64>>],
     xhat_0: Vector6<f64>,
-) -> Result<(Vec<Vec<Vector6<f64>>>, Vec<Vec<Option<FdiStatus>>>), FilterError> {
+) -> Result<(Estimates, FdiTrace), FilterError> {
     let n = filters.len();
     let mut out = Vec::with_capacity(y.len() + 1);
     let mut status = Vec::with_capacity(y.len());

@@ -298,7 +298,9 @@ pub fn plot_output_dir(dir: &Path, out: &Path, sensor: usize) -> Result<Vec<Path
 
     if let Some(p) = file("fdi.csv") {
         found = true;
-        let mut per: BTreeMap<usize, (Vec<f64>, Vec<f64>, Vec<f64>)> = BTreeMap::new();
+        // per sensor: steps, statistic / threshold, flag
+        type Trace = (Vec<f64>, Vec<f64>, Vec<f64>);
+        let mut per: BTreeMap<usize, Trace> = BTreeMap::new();
         for_each_row(&p, &["trial", "step", "sensor", "statistic", "threshold", "flagged"], |line, v| {
             if whole(&p, line, "trial", v[0])? != 0 {
                 return Ok(());
