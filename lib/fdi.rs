@@ -428,6 +428,27 @@ mod tests {
         assert!(spread.iter().all(|&(o, f)| o > f), "the fault reaches every sensor without FDI: {spread:?}");
     }
 
+    /// A bias on sensor 2 for steps 400..=600, 20 trials: flagged for most of the fault, and the flag
+    /// clears within `window + hold + 10` steps of its end in every trial (recovery).
+    #[test]
+    fn flag_clears_after_the_fault_ends() {
+        let (sc, K) = paper(800, &["bias:2:400:600:2.5"]);
+        let setup = FdiSetup::new(&sc, &K).unwrap();
+        let limit = 600 + sc.fdi.window as u64 + sc.fdi.hold + 10;
+        for trial in 0..20 {
+            let inputs = TrialInputs::generate(&sc, trial);
+            let mut f = make_filters_with(&sc, &K, DelayCompensation::Exact, Some(&setup));
+            let (_, st) = run_filters_fdi(&mut f, &inputs.y, sc.xhat_0).unwrap();
+            let flagged = |k: u64| st[k as usize - 1][2].unwrap().flagged;
+            let on = (400..=600).filter(|&k| flagged(k)).count();
+            // not every step: the statistic of an isolated sensor dips below the threshold at
+            // times (worst of these trials: 149 of 201)
+            assert!(on > 120, "trial {trial}: flagged {on} of 201 faulty steps");
+            let cleared = (601..=800).find(|&k| !flagged(k)).unwrap();
+            assert!(cleared <= limit, "trial {trial}: cleared at {cleared}");
+        }
+    }
+
     /// Noise-free (sigma_q = sigma_r = 0), a bias on sensor 2: the FDI isolates it for good and the
     /// error still decays to zero, at the augmented spectral radius of the loop with K_2 = 0;
     /// without FDI the bias leaves a lasting error.
