@@ -43,6 +43,13 @@ struct ScenarioArgs {
     /// Override the gain method: lmi, tuned, file, optimal, robust-optimal.
     #[arg(long, value_name = "METHOD")]
     gain: Option<String>,
+    /// Inject a fault: KIND:SENSOR:START[:END]:MAGNITUDE, KIND = bias (offset, m^2), stuck (value
+    /// frozen) or noise (variance factor); e.g. bias:2:400:2.5. Repeatable.
+    #[arg(long = "fault", value_name = "SPEC")]
+    faults: Vec<String>,
+    /// Local fault detection and isolation: on or off (overrides the scenario's [fdi] enabled).
+    #[arg(long, value_name = "on|off")]
+    fdi: Option<String>,
 }
 
 impl ScenarioArgs {
@@ -53,6 +60,8 @@ impl ScenarioArgs {
             seed: self.seed,
             delays: self.delays.clone(),
             gain: self.gain.clone(),
+            faults: self.faults.clone(),
+            fdi: self.fdi.clone(),
         }
     }
 }
@@ -230,7 +239,16 @@ fn deployment_error(e: delaytrack::ipc::IpcError) -> CommandError {
 fn run(cli: Cli) -> Result<(), CommandError> {
     let ui = Ui { quiet: cli.quiet };
     let cmd = cli.cmd.unwrap_or_else(|| Cmd::Launch {
-        sc: ScenarioArgs { scenario: None, steps: None, trials: None, seed: None, delays: None, gain: None },
+        sc: ScenarioArgs {
+            scenario: None,
+            steps: None,
+            trials: None,
+            seed: None,
+            delays: None,
+            gain: None,
+            faults: Vec::new(),
+            fdi: None,
+        },
         mode: delaytrack::ipc::Mode::Lockstep,
         period_ms: 1.0,
         out: PathBuf::from("out"),
@@ -263,6 +281,40 @@ fn run(cli: Cli) -> Result<(), CommandError> {
                 println!("rho augmented    not computed (closed loop above the dense order limit; see `analyze`)");
             } else {
                 println!("rho augmented    {:.6} ({})", r.rho_augmented, if r.stable { "stable" } else { "UNSTABLE" });
+            }
+            if let Some(f) = &r.fdi {
+                println!(
+                    "FDI              {} (window {}, p_fa {:e}, warm-up {} steps)",
+                    if f.enabled { "on" } else { "off (compared)" },
+                    f.window,
+                    f.p_fa,
+                    f.warmup
+                );
+                for x in &f.faults {
+                    println!(
+                        "fault            {} on sensor {} from step {} ({}): detected in {}/{} trials, delay mean {:.2}, max {}",
+                        x.kind,
+                        x.sensor,
+                        x.start,
+                        x.magnitude,
+                        x.detected_trials,
+                        x.trials,
+                        x.detection_delay_mean,
+                        x.detection_delay_max.map(|d| d.to_string()).unwrap_or_else(|| "-".into())
+                    );
+                }
+                println!(
+                    "false alarms     {:.3} per 1000 sensor-steps without faults ({} sensor-steps), {:.3} with the faults",
+                    f.false_alarms_per_1000, f.sensor_steps_fault_free, f.false_alarms_per_1000_with_faults
+                );
+                println!(
+                    "steady MSE       with FDI {:.4e}, without {:.4e}, fault-free {:.4e} (ratios {:.3}, {:.3})",
+                    f.mse_with_fdi,
+                    f.mse_without_fdi,
+                    f.mse_fault_free,
+                    f.ratio_with_fdi_to_fault_free,
+                    f.ratio_without_fdi_to_fault_free
+                );
             }
             println!("elapsed          {:.2} s; files in {}", r.elapsed_s, out.display());
         }

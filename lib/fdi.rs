@@ -1,0 +1,483 @@
+//! Local fault detection and isolation (FDI): each sensor tests its own innovations and drops
+//! its measurement while the test fails, so that a biased TDOA value does not spread through
+//! the consensus (paper, end of section III).
+//!
+//! Sensor `i` forms the innovation of eq. (13), `iota_i(k) = y_i(k) - H_i prior_i(k)`, and its
+//! normalised innovation squared over a sliding window of `L` steps,
+//!
+//! ```text
+//! nis_i(k)  = iota_i(k)^T S_i^-1 iota_i(k)                  (chi-square with m_i = |N_i| dof)
+//! t_i(k)    = sum_{a=0}^{L-1} nis_i(k-a)
+//! flag_i(k) = t_i(k) > gamma_i       (raised at once; cleared after `hold` steps below gamma_i)
+//! ```
+//!
+//! `S_i = C_i(0)` and the lagged covariances `C_i(d)` come from the predicted steady state of the
+//! error recursion ([`crate::prediction::MsePredictor::innovation_covariances`]): exact for the
+//! `tdoa` noise model, known before the run, and not pulled towards a fault as a running
+//! estimate would be. The consensus gain is not the Kalman gain, so the innovations are not
+//! white and `t_i` is not chi-square with `L m_i` dof. Its mean is `L m_i` and, for Gaussian
+//! innovations,
+//!
+//! ```text
+//! var t_i = 2 sum_{a,b=0}^{L-1} tr(S_i^-1 C_i(|a-b|) S_i^-1 C_i(|a-b|)^T)
+//! ```
+//!
+//! The threshold is that of the scaled chi-square with the same mean and variance
+//! (Satterthwaite): `t_i ~ g chi2(h)`, `g = var / (2 mean)`, `h = 2 mean^2 / var`,
+//! `gamma_i = g chi2_inv(1 - p_fa, h)`; with white innovations `g = 1`, `h = L m_i`.
+//!
+//! Isolation: while flagged, sensor `i` skips the correction (`xhat_i(k) = prior_i(k)`, its
+//! whole measurement dropped) and marks the estimate it shares as degraded; it keeps testing the
+//! innovations of the prior, and recovers when the test clears. The test is armed after
+//! `warmup` steps: before that the error of the common initial estimate `xhat_0` dominates and
+//! the steady-state `S_i` does not describe it.
+#![allow(non_snake_case)]
+
+use std::collections::VecDeque;
+
+use nalgebra::{DMatrix, Matrix6};
+use serde::{Deserialize, Serialize};
+use statrs::distribution::{ChiSquared, ContinuousCDF};
+use thiserror::Error;
+
+use crate::prediction::{MsePredictor, PredictionError};
+use crate::scenario::Scenario;
+
+/// The FDI could not be set up.
+#[derive(Debug, Error)]
+pub enum FdiError {
+    #[error("fdi: the innovation covariance needs the predicted steady state: {0}")]
+    Prediction(#[from] PredictionError),
+    #[error(
+        "fdi: sensor {sensor}: the innovation covariance S_i is singular (sigma_r = 0?); the test needs sigma_r > 0"
+    )]
+    Singular { sensor: usize },
+    #[error("fdi: chi-square quantile for {dof} dof failed: {msg}")]
+    Quantile { dof: f64, msg: String },
+}
+
+/// `[fdi]` of a scenario (`--fdi on|off` sets `enabled`).
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct FdiSpec {
+    #[serde(default)]
+    pub enabled: bool,
+    /// Window `L` of the windowed NIS, in steps.
+    #[serde(default = "default_window")]
+    pub window: usize,
+    /// False-alarm probability of one test (one sensor, one step) in steady state.
+    #[serde(default = "default_p_fa")]
+    pub p_fa: f64,
+    /// Steps before the test is armed (the transient of `xhat_0`).
+    #[serde(default = "default_warmup")]
+    pub warmup: u64,
+    /// Steps the statistic must stay below the threshold before a flag clears.
+    #[serde(default = "default_hold")]
+    pub hold: u64,
+}
+
+fn default_window() -> usize {
+    5
+}
+fn default_p_fa() -> f64 {
+    1e-4
+}
+fn default_warmup() -> u64 {
+    300
+}
+fn default_hold() -> u64 {
+    5
+}
+
+impl Default for FdiSpec {
+    fn default() -> Self {
+        FdiSpec {
+            enabled: false,
+            window: default_window(),
+            p_fa: default_p_fa(),
+            warmup: default_warmup(),
+            hold: default_hold(),
+        }
+    }
+}
+
+/// One sensor's test: `S_i^-1` and the threshold `gamma_i`.
+#[derive(Debug, Clone)]
+pub struct SensorTest {
+    pub S_inv: DMatrix<f64>,
+    /// `gamma_i`.
+    pub threshold: f64,
+    /// Satterthwaite scale `g` and dof `h` of the windowed statistic.
+    pub scale: f64,
+    pub dof: f64,
+    pub window: usize,
+    pub warmup: u64,
+    pub hold: u64,
+}
+
+/// The tests of every sensor of a scenario for its gains.
+#[derive(Debug, Clone)]
+pub struct FdiSetup {
+    pub spec: FdiSpec,
+    pub tests: Vec<SensorTest>,
+}
+
+/// `g chi2_inv(1 - p, h)`.
+pub fn scaled_chi2_threshold(scale: f64, dof: f64, p_fa: f64) -> Result<f64, FdiError> {
+    let d = ChiSquared::new(dof).map_err(|e| FdiError::Quantile { dof, msg: e.to_string() })?;
+    Ok(scale * d.inverse_cdf(1.0 - p_fa))
+}
+
+impl FdiSetup {
+    /// Computes `S_i`, the lagged covariances and the thresholds for the gains `K`.
+    pub fn new(sc: &Scenario, K: &[Matrix6<f64>]) -> Result<Self, FdiError> {
+        let spec = sc.fdi.clone();
+        let L = spec.window.max(1);
+        let C = MsePredictor::from_scenario(sc)?.innovation_covariances(K, L - 1)?;
+        let tests = C
+            .iter()
+            .enumerate()
+            .map(|(i, Ci)| {
+                let S = Ci[0].clone();
+                let S_inv = S
+                    .clone()
+                    .try_inverse()
+                    .filter(|m| m.iter().all(|v| v.is_finite()))
+                    .ok_or(FdiError::Singular { sensor: i })?;
+                let m = S.nrows() as f64;
+                let mean = L as f64 * m;
+                let mut var = 0.0;
+                for a in 0..L {
+                    for b in 0..L {
+                        let Cd = &Ci[a.abs_diff(b)];
+                        var += 2.0 * (&S_inv * Cd * &S_inv * Cd.transpose()).trace();
+                    }
+                }
+                let (scale, dof) = (var / (2.0 * mean), 2.0 * mean * mean / var);
+                Ok(SensorTest {
+                    S_inv,
+                    threshold: scaled_chi2_threshold(scale, dof, spec.p_fa)?,
+                    scale,
+                    dof,
+                    window: L,
+                    warmup: spec.warmup,
+                    hold: spec.hold,
+                })
+            })
+            .collect::<Result<Vec<_>, FdiError>>()?;
+        Ok(FdiSetup { spec, tests })
+    }
+}
+
+/// The result of one step's test.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FdiStatus {
+    /// `t_i(k)`.
+    pub statistic: f64,
+    /// `gamma_i`.
+    pub threshold: f64,
+    /// Flagged (and so isolated) at this step.
+    pub flagged: bool,
+}
+
+/// One sensor's running test (state carried from step to step).
+#[derive(Debug, Clone)]
+pub struct Detector {
+    test: SensorTest,
+    window: VecDeque<f64>,
+    sum: f64,
+    flagged: bool,
+    below: u64,
+}
+
+impl Detector {
+    pub fn new(test: SensorTest) -> Self {
+        Detector { window: VecDeque::with_capacity(test.window), test, sum: 0.0, flagged: false, below: 0 }
+    }
+
+    pub fn flagged(&self) -> bool {
+        self.flagged
+    }
+
+    /// Tests the innovation `iota_i(k)` of step `k`.
+    pub fn update(&mut self, k: u64, iota: &DMatrix<f64>) -> FdiStatus {
+        let nis = (iota.transpose() * &self.test.S_inv * iota)[0];
+        self.window.push_back(nis);
+        if self.window.len() > self.test.window {
+            self.window.pop_front();
+        }
+        // summed afresh: no drift of a running sum, and the same bits in every process
+        self.sum = self.window.iter().sum();
+        let armed = k > self.test.warmup && self.window.len() == self.test.window;
+        let over = armed && self.sum > self.test.threshold;
+        if over {
+            self.flagged = true;
+            self.below = 0;
+        } else if self.flagged {
+            self.below += 1;
+            if self.below >= self.test.hold.max(1) {
+                self.flagged = false;
+                self.below = 0;
+            }
+        }
+        FdiStatus { statistic: self.sum, threshold: self.test.threshold, flagged: self.flagged }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::Vector6;
+
+    /// With 2 dof the chi-square quantile has the closed form -2 ln p.
+    #[test]
+    fn threshold_matches_closed_form_for_two_dof() {
+        for p in [1e-2, 1e-4, 1e-6] {
+            let t = scaled_chi2_threshold(1.0, 2.0, p).unwrap();
+            assert!((t / (-2.0 * f64::ln(p)) - 1.0).abs() < 1e-8, "{p}: {t}");
+        }
+        assert!((scaled_chi2_threshold(3.0, 2.0, 1e-3).unwrap() / (-6.0 * f64::ln(1e-3)) - 1.0).abs() < 1e-8);
+    }
+
+    fn test_of(threshold: f64, window: usize, warmup: u64, hold: u64) -> SensorTest {
+        SensorTest { S_inv: DMatrix::identity(1, 1), threshold, scale: 1.0, dof: window as f64, window, warmup, hold }
+    }
+
+    /// The statistic is the windowed sum of nis; the flag waits for the warm-up and the full
+    /// window, rises at once, and clears after `hold` steps below the threshold.
+    #[test]
+    fn detector_window_warmup_and_hold() {
+        let mut d = Detector::new(test_of(10.0, 3, 2, 2));
+        let v = |x: f64| DMatrix::from_element(1, 1, x);
+        let s1 = d.update(1, &v(4.0)); // nis 16, not armed
+        assert_eq!((s1.statistic, s1.flagged), (16.0, false));
+        let s2 = d.update(2, &v(0.0)); // warm-up: k = 2 not > 2
+        assert!(!s2.flagged);
+        let s3 = d.update(3, &v(1.0)); // window 16 + 0 + 1 = 17 > 10
+        assert_eq!((s3.statistic, s3.flagged), (17.0, true));
+        let s4 = d.update(4, &v(0.0)); // 0 + 1 + 0 = 1: below once, still flagged
+        assert_eq!((s4.statistic, s4.flagged), (1.0, true));
+        let s5 = d.update(5, &v(0.0)); // below twice: cleared
+        assert!(!s5.flagged);
+    }
+
+    use crate::analysis::ClosedLoop;
+    use crate::fault::{parse_fault_override, FaultKind, FaultSpec};
+    use crate::filter::DelayCompensation;
+    use crate::scenario::{Overrides, Scenario};
+    use crate::simulation::{make_filters_with, mse_per_step, run_filters_fdi, TrialInputs};
+
+    fn paper(steps: u64, faults: &[&str]) -> (Scenario, Vec<Matrix6<f64>>) {
+        let ov = Overrides {
+            steps: Some(steps),
+            faults: faults.iter().map(|f| f.to_string()).collect(),
+            fdi: Some("on".into()),
+            ..Default::default()
+        };
+        let sc = Scenario::load(None, &ov).unwrap();
+        let K = sc.read_gains_file().unwrap().K;
+        (sc, K)
+    }
+
+    /// The predicted innovation covariances (lags 0, 1, 4) against the sample covariances of
+    /// one long fault-free run: the prior's error is modelled right, and so are the innovations'
+    /// time correlations that set the threshold.
+    #[test]
+    fn innovation_covariances_match_monte_carlo() {
+        let (sc, K) = paper(100_000, &[]);
+        let C = MsePredictor::from_scenario(&sc).unwrap().innovation_covariances(&K, 4).unwrap();
+        let inputs = TrialInputs::generate(&sc, 0);
+        let mut f = make_filters_with(&sc, &K, DelayCompensation::Exact, None);
+        let neighbors: Vec<Vec<usize>> = f.iter().map(|x| x.neighbors().collect()).collect();
+        let mut iota: Vec<Vec<DMatrix<f64>>> = vec![Vec::new(); sc.n()];
+        for (k0, yk) in inputs.y.iter().enumerate() {
+            let xk: Vec<_> = f.iter_mut().zip(yk).map(|(s, y)| s.step(y).unwrap()).collect();
+            for (j, nb) in neighbors.iter().enumerate() {
+                for &i in nb {
+                    f[i].deliver(j, k0 as i64 + 1, xk[j]).unwrap();
+                }
+            }
+            if k0 >= 1000 {
+                for (i, s) in f.iter().enumerate() {
+                    iota[i].push(s.innovation().clone());
+                }
+            }
+        }
+        for i in 0..sc.n() {
+            let scale = C[i][0].norm();
+            for d in [0usize, 1, 4] {
+                let v = &iota[i];
+                let mut S = DMatrix::zeros(v[0].nrows(), v[0].nrows());
+                for t in d..v.len() {
+                    S += &v[t] * v[t - d].transpose();
+                }
+                S /= (v.len() - d) as f64;
+                let err = (&S - &C[i][d]).norm() / scale;
+                assert!(err < 0.06, "sensor {i}, lag {d}: sample {S} vs predicted {} (rel. {err:.3})", C[i][d]);
+            }
+            // the lag-1 correlation is real: not white
+            assert!(C[i][1].norm() > 0.05 * scale, "sensor {i}: {}", C[i][1]);
+        }
+    }
+
+    /// Faults change only the faulty sensor's values, only in their window, exactly as defined.
+    #[test]
+    fn fault_injection_changes_only_the_faulty_sensor() {
+        let (sc, _) = paper(300, &[]);
+        let clean = TrialInputs::generate_with_faults(&sc, 3, &[]);
+        let nb = sc.graph.neighbors(4)[1];
+        let faults = vec![
+            parse_fault_override("bias:2:100:200:2.5").unwrap(),
+            FaultSpec { neighbor: Some(nb), ..parse_fault_override("stuck:4:50:1").unwrap() },
+            parse_fault_override("noise:0:250:9").unwrap(),
+        ];
+        let bad = TrialInputs::generate_with_faults(&sc, 3, &faults);
+        assert_eq!(clean.truth, bad.truth);
+        for k in 1..=300u64 {
+            let (c, b) = (&clean.y[k as usize - 1], &bad.y[k as usize - 1]);
+            for i in 0..sc.n() {
+                for r in 0..c[i].len() {
+                    let (cv, bv) = (c[i][r], b[i][r]);
+                    let hx = (sc.H[i].row(r) * clean.truth[k as usize])[0];
+                    match (i, r) {
+                        (2, _) if (100..=200).contains(&k) => assert_eq!(bv, cv + 2.5),
+                        (4, 1) if k >= 50 => assert_eq!(bv, clean.y[49][4][1]),
+                        (0, _) if k >= 250 => assert!((bv - hx - 3.0 * (cv - hx)).abs() < 1e-9),
+                        _ => assert_eq!(bv.to_bits(), cv.to_bits(), "step {k}, sensor {i}, row {r}"),
+                    }
+                }
+            }
+        }
+        assert_eq!(faults[1].kind, FaultKind::Stuck);
+    }
+
+    /// Fault-free, 20 trials of 1000 steps: fewer than 1 flag onset per 1000 armed sensor-steps
+    /// (the issue's target) and the statistic above its threshold at about the nominal rate.
+    #[test]
+    fn false_alarms_without_faults_over_20_trials() {
+        let (sc, K) = paper(1000, &[]);
+        let setup = FdiSetup::new(&sc, &K).unwrap();
+        let (mut onsets, mut over, mut steps) = (0u64, 0u64, 0u64);
+        for trial in 0..20 {
+            let inputs = TrialInputs::generate(&sc, trial);
+            let mut f = make_filters_with(&sc, &K, DelayCompensation::Exact, Some(&setup));
+            let (_, st) = run_filters_fdi(&mut f, &inputs.y, sc.xhat_0).unwrap();
+            for k in sc.fdi.warmup as usize..st.len() {
+                for i in 0..sc.n() {
+                    let s = st[k][i].unwrap();
+                    steps += 1;
+                    over += (s.statistic > s.threshold) as u64;
+                    onsets += (s.flagged && !st[k - 1][i].unwrap().flagged) as u64;
+                }
+            }
+        }
+        let rate = 1000.0 * onsets as f64 / steps as f64;
+        let frac = over as f64 / steps as f64;
+        eprintln!(
+            "false alarms: {onsets} onsets in {steps} sensor-steps ({rate:.3} per 1000); over threshold {frac:.2e}"
+        );
+        assert!(rate < 1.0, "{rate} per 1000");
+        // onsets per test against the nominal p_fa of one test (the Satterthwaite tail is light:
+        // 3.1e-4 measured for 1e-4 nominal); the fraction over the threshold is larger, since an
+        // isolated sensor's prior error grows while it is flagged
+        assert!((onsets as f64) < 5.0 * sc.fdi.p_fa * steps as f64, "{onsets} onsets in {steps}");
+        assert!(frac < 0.01, "over threshold {frac:.2e}");
+    }
+
+    /// A bias of 5 sigma_r on every TDOA value of sensor 2 from step 400, 20 trials: detected in
+    /// every trial, within 10 steps in at least 18 of them, and isolation keeps the steady-state
+    /// MSE within 1.5x of the fault-free run, where without it the MSE of every sensor rises.
+    #[test]
+    fn bias_is_detected_and_isolated_over_20_trials() {
+        let (sc, K) = paper(1000, &["bias:2:400:2.5"]);
+        assert_eq!(sc.faults[0].magnitude, 5.0 * sc.sigma_r);
+        let setup = FdiSetup::new(&sc, &K).unwrap();
+        let ss = crate::simulation::steady_state_start(sc.steps);
+        let mut delays = Vec::new();
+        let (mut with, mut without, mut free) = (0.0, 0.0, 0.0);
+        let mut spread = vec![(0.0, 0.0); sc.n()];
+        for trial in 0..20 {
+            let inputs = TrialInputs::generate(&sc, trial);
+            let clean = TrialInputs::generate_with_faults(&sc, trial, &[]);
+            let run = |y: &[Vec<Vec<f64>>], fdi: bool| {
+                let mut f = make_filters_with(&sc, &K, DelayCompensation::Exact, fdi.then_some(&setup));
+                run_filters_fdi(&mut f, y, sc.xhat_0).unwrap()
+            };
+            let (xw, st) = run(&inputs.y, true);
+            let k = (400..=1000).find(|&k| st[k - 1][2].unwrap().flagged);
+            delays.push(k.map(|k| k - 400));
+            let (xo, _) = run(&inputs.y, false);
+            let (xf, _) = run(&clean.y, false);
+            let tail = |x: &[Vec<Vector6<f64>>]| crate::simulation::tail_mean(&mse_per_step(&inputs.truth, x), ss);
+            with += tail(&xw);
+            without += tail(&xo);
+            free += tail(&xf);
+            for i in 0..sc.n() {
+                let e = |x: &[Vec<Vector6<f64>>]| {
+                    (ss..x.len()).map(|k| (inputs.truth[k] - x[k][i]).norm_squared()).sum::<f64>()
+                };
+                spread[i].0 += e(&xo);
+                spread[i].1 += e(&xf);
+            }
+        }
+        eprintln!("detection delays {delays:?}; MSE with {with:.4} without {without:.4} fault-free {free:.4} (sums)");
+        assert!(delays.iter().all(Option::is_some), "{delays:?}");
+        assert!(delays.iter().flatten().filter(|&&d| d <= 10).count() >= 18, "{delays:?}");
+        assert!(with < 1.5 * free, "with FDI {with} vs fault-free {free}");
+        assert!(without > 1.5 * free, "without FDI {without} vs fault-free {free}");
+        assert!(spread.iter().all(|&(o, f)| o > f), "the fault reaches every sensor without FDI: {spread:?}");
+    }
+
+    /// A bias on sensor 2 for steps 400..=600, 20 trials: flagged for most of the fault, and the flag
+    /// clears within `window + hold + 10` steps of its end in every trial (recovery).
+    #[test]
+    fn flag_clears_after_the_fault_ends() {
+        let (sc, K) = paper(800, &["bias:2:400:600:2.5"]);
+        let setup = FdiSetup::new(&sc, &K).unwrap();
+        let limit = 600 + sc.fdi.window as u64 + sc.fdi.hold + 10;
+        for trial in 0..20 {
+            let inputs = TrialInputs::generate(&sc, trial);
+            let mut f = make_filters_with(&sc, &K, DelayCompensation::Exact, Some(&setup));
+            let (_, st) = run_filters_fdi(&mut f, &inputs.y, sc.xhat_0).unwrap();
+            let flagged = |k: u64| st[k as usize - 1][2].unwrap().flagged;
+            let on = (400..=600).filter(|&k| flagged(k)).count();
+            // not every step: the statistic of an isolated sensor dips below the threshold at
+            // times (worst of these trials: 149 of 201)
+            assert!(on > 120, "trial {trial}: flagged {on} of 201 faulty steps");
+            let cleared = (601..=800).find(|&k| !flagged(k)).unwrap();
+            assert!(cleared <= limit, "trial {trial}: cleared at {cleared}");
+        }
+    }
+
+    /// Noise-free (sigma_q = sigma_r = 0), a bias on sensor 2: the FDI isolates it for good and the
+    /// error still decays to zero, at the augmented spectral radius of the loop with K_2 = 0;
+    /// without FDI the bias leaves a lasting error.
+    #[test]
+    fn noise_free_run_with_isolated_fault_converges() {
+        let (mut sc, K) = paper(6000, &["bias:2:1000:10"]);
+        let setup = FdiSetup::new(&sc, &K).unwrap();
+        sc.sigma_q = 0.0;
+        sc.sigma_r = 0.0;
+        let inputs = TrialInputs::generate(&sc, 0);
+        let mut f = make_filters_with(&sc, &K, DelayCompensation::Exact, Some(&setup));
+        let (x, st) = run_filters_fdi(&mut f, &inputs.y, sc.xhat_0).unwrap();
+        assert!((1000..=6000).all(|k| st[k - 1][2].unwrap().flagged), "not isolated for good");
+        let mse = mse_per_step(&inputs.truth, &x);
+        let mut K0 = K.clone();
+        K0[2] = Matrix6::zeros();
+        let rho =
+            ClosedLoop::new(sc.W.clone(), sc.F(), sc.Dbar.clone(), K0).unwrap().rho_augmented(&sc.delays).unwrap();
+        assert!(rho < 1.0, "rho with K_2 = 0: {rho}");
+        let peak = mse[1000..1300].iter().cloned().fold(0.0, f64::max);
+        assert!(mse[6000] < 1e-12 * peak, "{peak} -> {}", mse[6000]);
+        let e: Vec<f64> = mse.iter().map(|m| m.sqrt()).collect();
+        let a = 1300 + e[1300..].iter().position(|&v| v < 1e-3 * peak.sqrt()).unwrap();
+        let b = 1300 + e[1300..].iter().position(|&v| v < 1e-6 * peak.sqrt()).unwrap();
+        assert!(b > a + 100, "window {a}..{b}");
+        let rate = (e[b] / e[a]).powf(1.0 / (b - a) as f64);
+        assert!((rate - rho).abs() < 2e-3, "rate {rate} vs rho {rho}");
+        let mut f = make_filters_with(&sc, &K, DelayCompensation::Exact, None);
+        let x = crate::simulation::run_filters(&mut f, &inputs.y, sc.xhat_0).unwrap();
+        assert!(mse_per_step(&inputs.truth, &x)[6000] > 1e-3, "the bias must leave an error without FDI");
+    }
+}
