@@ -642,6 +642,7 @@ fn a_failed_launch_does_not_leave_an_earlier_summary_behind() {
     assert!(!l.out.join("summary.json").exists());
     assert_eq!(again.info()["status"], "stopped: SIGINT");
     again.assert_clean();
+}
 
 /// A biased sensor with fault detection and isolation: every sensor-node runs the same FDI as
 /// `simulate`, so the files are identical byte for byte; and they differ from the run without
