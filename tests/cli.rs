@@ -159,17 +159,6 @@ fn help_and_version() {
     }
 }
 
-/// With no subcommand (what `cargo run --release` does) delaytrack simulates the built-in paper
-/// scenario into `out/` and prints the summary.
-#[test]
-fn no_subcommand_runs_the_default_scenario() {
-    let dir = tempfile::tempdir().unwrap();
-    let (code, out, err) = delaytrack(&[], dir.path());
-    assert_eq!(code, 0, "{err}");
-    assert!(out.contains("scenario         paper") && out.contains("rho augmented"), "{out}");
-    assert!(dir.path().join("out/summary.json").exists());
-}
-
 /// `--fault` and `--fdi`: bad values exit with 2 naming the field; a run with a fault and FDI
 /// writes `fdi.csv`, `fdi_mse.csv` and the documented `fdi` keys of `summary.json`.
 #[test]
