@@ -370,21 +370,8 @@ fn realtime_mode_matches_and_reports_lateness() {
 /// stopped and reaped, and shared memory is clean.
 #[test]
 fn killed_sensor_node_fails_the_launch_cleanly() {
-    let r = reference(Some("zero"));
-    let gains = r.gains.display().to_string();
     // real time, 60 s of ticks: certainly still running when we strike
-    let mut l = Launch::start(&[
-        "--steps",
-        "60000",
-        "--delays",
-        "zero",
-        "--gains",
-        &gains,
-        "--mode",
-        "realtime",
-        "--period-ms",
-        "1",
-    ]);
+    let mut l = long_realtime_launch(&[]);
     let t0 = Instant::now();
     let victim = loop {
         if let Some((_, pid)) = l.child_pids().into_iter().find(|(n, _)| n == "sensor-node 2") {
@@ -417,6 +404,17 @@ fn tuned_gains_resolved_once_by_the_launcher_match_simulate() {
     assert_eq!(json(&l.out.join("gains.json"))["method"], "tuned");
     assert_matches(&l, &r);
     l.assert_clean();
+}
+
+/// A real-time launch (1 ms) of 60 s of ticks, zero delays, that is still running when a test
+/// strikes it.
+fn long_realtime_launch(extra: &[&str]) -> Launch {
+    let r = reference(Some("zero"));
+    let gains = r.gains.display().to_string();
+    let mut args =
+        vec!["--steps", "60000", "--delays", "zero", "--gains", &gains, "--mode", "realtime", "--period-ms", "1"];
+    args.extend_from_slice(extra);
+    Launch::start(&args)
 }
 
 /// Lock-step: one sensor-node frozen for 1 s (SIGSTOP, then SIGCONT), SIGUSR1 to another, and
@@ -466,20 +464,7 @@ fn sigstop_and_sigusr1_of_sensor_nodes_leave_a_lockstep_run_byte_identical() {
 /// the shared memory, said so in one line, and exited 143; the folder has no summary.json.
 #[test]
 fn sigterm_to_the_launcher_stops_everything_within_3_s() {
-    let r = reference(Some("zero"));
-    let gains = r.gains.display().to_string();
-    let mut l = Launch::start(&[
-        "--steps",
-        "60000",
-        "--delays",
-        "zero",
-        "--gains",
-        &gains,
-        "--mode",
-        "realtime",
-        "--period-ms",
-        "1",
-    ]);
+    let mut l = long_realtime_launch(&[]);
     l.wait_running("supervisor");
     let t0 = Instant::now();
     signal(l.pid(), libc::SIGTERM);
@@ -498,20 +483,7 @@ fn sigterm_to_the_launcher_stops_everything_within_3_s() {
 /// `delaytrack clean` then removes what the launcher could not.
 #[test]
 fn sigkill_of_the_launcher_takes_its_children_with_it() {
-    let r = reference(Some("zero"));
-    let gains = r.gains.display().to_string();
-    let mut l = Launch::start(&[
-        "--steps",
-        "60000",
-        "--delays",
-        "zero",
-        "--gains",
-        &gains,
-        "--mode",
-        "realtime",
-        "--period-ms",
-        "1",
-    ]);
+    let mut l = long_realtime_launch(&[]);
     l.wait_running("supervisor");
     let children = l.child_pids();
     assert_eq!(children.len(), 8);
@@ -534,22 +506,7 @@ fn sigkill_of_the_launcher_takes_its_children_with_it() {
 /// gave up waiting), and everything is stopped and cleaned.
 #[test]
 fn a_frozen_sensor_node_is_named_in_the_headline() {
-    let r = reference(Some("zero"));
-    let gains = r.gains.display().to_string();
-    let mut l = Launch::start(&[
-        "--steps",
-        "60000",
-        "--delays",
-        "zero",
-        "--gains",
-        &gains,
-        "--mode",
-        "realtime",
-        "--period-ms",
-        "1",
-        "--timeout-s",
-        "2",
-    ]);
+    let mut l = long_realtime_launch(&["--timeout-s", "2"]);
     let victim = l.wait_running("sensor-node 4");
     signal(victim, libc::SIGSTOP);
     let o = l.finish(Duration::from_secs(30));
