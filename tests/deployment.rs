@@ -622,3 +622,66 @@ fn fault_with_fdi_matches_simulate() {
     let s = json(&r.out.join("summary.json"));
     assert!(s["fdi"]["faults"][0]["detection_step"][0].as_u64().is_some(), "{s}");
 }
+
+/// The start-up sweep never removes a live deployment: a role whose launcher pid is dead but
+/// whose iceoryx2 node is alive (an orphan, still running) keeps its files through another
+/// launch; once it has ended, `delaytrack clean` removes them.
+#[test]
+fn the_sweep_spares_a_launch_whose_nodes_are_alive() {
+    let dead = {
+        let mut c = Command::new("true").spawn().unwrap();
+        let pid = c.id();
+        c.wait().unwrap();
+        pid
+    };
+    let prefix = format!("dtl{dead}x00cafe_");
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = dir.path().join("iceoryx2.toml");
+    let text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/ipc_config/iceoryx2.toml")).unwrap();
+    let text = text
+        .replace("prefix = \"dt_\"", &format!("prefix = \"{prefix}\""))
+        .replace("root-path = \"/tmp/iceoryx2/\"", &format!("root-path = \"/tmp/iceoryx2/{prefix}/\""));
+    assert!(text.contains(&prefix));
+    std::fs::write(&cfg, text).unwrap();
+    let r = reference(Some("zero"));
+    let mut orphan = Launch {
+        child: Some(
+            delaytrack()
+                .args(["role", "link-emulator", "--delays", "zero", "--timeout-s", "60", "--gains"])
+                .arg(&r.gains)
+                .arg("--iox-config")
+                .arg(&cfg)
+                .stderr(Stdio::null())
+                .spawn()
+                .unwrap(),
+        ),
+        out: dir.path().join("none"),
+        _dir: tempfile::tempdir().unwrap(),
+    };
+    let files = || -> usize {
+        std::fs::read_dir("/dev/shm")
+            .unwrap()
+            .flatten()
+            .filter(|e| e.file_name().to_string_lossy().starts_with(&prefix))
+            .count()
+    };
+    let t0 = Instant::now();
+    while files() < 3 {
+        assert!(t0.elapsed() < Duration::from_secs(60), "the orphan role created no shared memory");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let before = files();
+    let gains = r.gains.display().to_string();
+    let mut l = Launch::start(&["--steps", "200", "--delays", "zero", "--gains", &gains]);
+    let o = l.finish(Duration::from_secs(120));
+    assert_ok(&o, &l.out);
+    assert!(alive(orphan.pid()), "the orphan role ended early");
+    assert!(files() >= before, "the sweep removed files of a live node ({} of {before} left)", files());
+    signal(orphan.pid(), libc::SIGTERM);
+    let st = orphan.finish(Duration::from_secs(10));
+    assert_eq!(st.status.code(), Some(143), "{st:?}");
+    let o = delaytrack().arg("clean").output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(files(), 0, "clean left files of the ended launch");
+    assert!(!Path::new(&format!("/tmp/iceoryx2/{prefix}")).exists());
+}
