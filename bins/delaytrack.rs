@@ -38,7 +38,7 @@ struct ScenarioArgs {
     /// Override every link's delay: constant:D, zero, uniform:TAUBAR[:SEED].
     #[arg(long, value_name = "SPEC")]
     delays: Option<String>,
-    /// Override the gain method: lmi, tuned, file, optimal, robust-optimal.
+    /// Override the gain method: lmi, tuned, file, optimal, robust-optimal, local.
     #[arg(long, value_name = "METHOD")]
     gain: Option<String>,
 }
@@ -80,7 +80,7 @@ enum Cmd {
     Design {
         #[command(flatten)]
         sc: ScenarioArgs,
-        /// Design method: lmi (needs the `lmi` feature) or tuned.
+        /// Design method: lmi (needs the `lmi` feature), tuned, optimal, robust-optimal or local.
         #[arg(long)]
         method: String,
         /// LMI decay bound alpha (default: best found by bisection).
@@ -103,6 +103,13 @@ enum Cmd {
         /// Also run the lock-step deployment (one process per sensor) and report its throughput.
         #[arg(long)]
         deployment: bool,
+        /// Instead: how design (local gains), certificate (sparse and dense radius) and simulation
+        /// cost grow with N = 6, 20, 100, 1000 (geo scenarios of ipc_config/, same density).
+        #[arg(long)]
+        scaling: bool,
+        /// Sizes for --scaling.
+        #[arg(long, value_delimiter = ',', default_value = "6,20,100,1000")]
+        sizes: Vec<usize>,
     },
     /// Reproduce the paper's simulation section (taubar = 0, 8, 20): figures and report.md.
     Paper {
@@ -228,6 +235,9 @@ fn run(cli: Cli) -> Result<(), CommandError> {
                     _ => println!("max uniform delay          none (unstable even without delay)"),
                 }
                 println!("verdict: {}", r.verdict);
+                for note in &r.notes {
+                    println!("note: {note}");
+                }
             }
         }
         Cmd::Design { mut sc, method, alpha, out } => {
@@ -244,7 +254,51 @@ fn run(cli: Cli) -> Result<(), CommandError> {
                 }
             }
         }
-        Cmd::Bench { sc, reps, json, deployment } => {
+        Cmd::Bench { scaling: true, sizes, sc, json, .. } => {
+            let dir = sc
+                .scenario
+                .as_deref()
+                .and_then(|p| p.parent())
+                .map(PathBuf::from)
+                .unwrap_or_else(|| PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/ipc_config")));
+            let rows = delaytrack::bench::bench_scaling(&dir, &sizes, sc.steps.unwrap_or(200))?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&rows).map_err(|e| CommandError::Failed(e.to_string()))?);
+            } else {
+                println!(
+                    "{:>6} {:>7} {:>8} {:>10} {:>10} {:>8} {:>10} {:>9} {:>10} {:>12} {:>12}",
+                    "N",
+                    "links",
+                    "order",
+                    "design s",
+                    "cert s",
+                    "matvecs",
+                    "dense s",
+                    "|diff|",
+                    "rho",
+                    "sim ms/step",
+                    "gen ms/step"
+                );
+                let o = |v: Option<f64>, p: usize| v.map(|x| format!("{x:.p$e}")).unwrap_or_else(|| "-".into());
+                for r in rows {
+                    println!(
+                        "{:>6} {:>7} {:>8} {:>10.3} {:>10.3} {:>8} {:>10} {:>9} {:>10.6} {:>12.3} {:>12.3}",
+                        r.n_sensors,
+                        r.links,
+                        r.order,
+                        r.design_local_s,
+                        r.certificate_sparse_s,
+                        r.certificate_matvecs,
+                        r.certificate_dense_s.map(|x| format!("{x:.3}")).unwrap_or_else(|| "-".into()),
+                        o(r.certificate_difference, 1),
+                        r.rho_augmented,
+                        r.simulate_step_ms,
+                        r.generate_step_ms
+                    );
+                }
+            }
+        }
+        Cmd::Bench { sc, reps, json, deployment, .. } => {
             let s = commands::load(sc.scenario.as_deref(), &sc.overrides())?;
             let mut figs = delaytrack::bench::bench_in_process(&s, reps, ui)?;
             if deployment {

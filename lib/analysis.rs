@@ -18,6 +18,7 @@ use thiserror::Error;
 use crate::linalg::{complex_det, singular_values, spectral_radius, LinalgError};
 use crate::model::{mat_pow, transition_powers};
 use crate::network::Delays;
+use crate::scalable::{self, pbh_by_eigenspaces, StepOperator};
 
 #[derive(Debug, Error, PartialEq)]
 pub enum AnalysisError {
@@ -27,6 +28,8 @@ pub enum AnalysisError {
     WindingUnresolved(f64),
     #[error("shape mismatch: {0}")]
     Shape(String),
+    #[error(transparent)]
+    Krylov(#[from] crate::krylov::KrylovError),
 }
 
 /// The closed loop of one design: `W`, `F`, `Dbar_H = blockdiag(H_i^T H_i)`, `K = blockdiag(K_i)`.
@@ -66,6 +69,29 @@ impl ClosedLoop {
         self.W.nrows()
     }
 
+    /// `I - K_i H_i^T H_i` per sensor.
+    pub fn ikd(&self) -> &[Matrix6<f64>] {
+        &self.IKD
+    }
+
+    /// Order of the minimal realisation of the delayed closed loop (see
+    /// [`ClosedLoop::augmented_minimal`]).
+    pub fn minimal_order(&self, delays: &Delays) -> usize {
+        let n = self.n();
+        (0..n)
+            .map(|j| {
+                6 * (1
+                    + (0..n).filter(|&i| i != j && self.W[(i, j)] != 0.0).map(|i| delays.tau(i, j)).max().unwrap_or(0))
+            })
+            .sum()
+    }
+
+    /// Whether the radii of this loop are computed densely (order up to
+    /// [`scalable::DENSE_MAX_ORDER`]) or by the sparse step operator.
+    pub fn dense_for(&self, delays: &Delays) -> bool {
+        self.minimal_order(delays) <= scalable::DENSE_MAX_ORDER
+    }
+
     /// `(I - K Dbar_H)(Wr (x) Phi)` as a dense `6N x 6N` matrix.
     fn block(&self, Wr: &DMatrix<f64>, Phi: &Matrix6<f64>) -> DMatrix<f64> {
         let n = self.n();
@@ -87,13 +113,23 @@ impl ClosedLoop {
         self.block(&self.W, &self.F)
     }
 
-    /// `rho(Fhat)`.
+    /// `rho(Fhat)` (dense up to order [`scalable::DENSE_MAX_ORDER`], else by the sparse operator).
     pub fn rho_delay_free(&self) -> Result<f64, AnalysisError> {
-        Ok(spectral_radius(&self.fhat())?)
+        self.theorem1_lhs(0)
     }
 
-    /// Theorem 1's left-hand side (eq. 18): `rho(W (x) F^(tau+1) - K Dbar_H (W (x) F^(tau+1)))`.
+    /// Theorem 1's left-hand side (eq. 18): `rho(W (x) F^(tau+1) - K Dbar_H (W (x) F^(tau+1)))`
+    /// (dense up to order [`scalable::DENSE_MAX_ORDER`], else by the sparse operator).
     pub fn theorem1_lhs(&self, tau: usize) -> Result<f64, AnalysisError> {
+        if 6 * self.n() <= scalable::DENSE_MAX_ORDER {
+            self.theorem1_lhs_dense(tau)
+        } else {
+            Ok(StepOperator::theorem1(self, tau).spectral_radius()?.rho)
+        }
+    }
+
+    /// [`ClosedLoop::theorem1_lhs`] by a dense eigen-solve.
+    pub fn theorem1_lhs_dense(&self, tau: usize) -> Result<f64, AnalysisError> {
         Ok(spectral_radius(&self.block(&self.W, &mat_pow(&self.F, tau + 1)))?)
     }
 
@@ -136,9 +172,14 @@ impl ClosedLoop {
         self.augmented_minimal_with(delays, true)
     }
 
-    /// Spectral radius of [`ClosedLoop::augmented_minimal_naive`].
+    /// Spectral radius of [`ClosedLoop::augmented_minimal_naive`] (sparse above
+    /// [`scalable::DENSE_MAX_ORDER`]).
     pub fn rho_augmented_naive(&self, delays: &Delays) -> Result<f64, AnalysisError> {
-        Ok(spectral_radius(&self.augmented_minimal_naive(delays))?)
+        if self.dense_for(delays) {
+            Ok(spectral_radius(&self.augmented_minimal_naive(delays))?)
+        } else {
+            Ok(StepOperator::delayed(self, delays, true).spectral_radius()?.rho)
+        }
     }
 
     fn augmented_minimal_with(&self, delays: &Delays, naive: bool) -> DMatrix<f64> {
@@ -171,8 +212,18 @@ impl ClosedLoop {
     }
 
     /// Spectral radius of the augmented closed loop for the given delays (computed on the
-    /// minimal realisation).
+    /// minimal realisation: a dense eigen-solve up to order [`scalable::DENSE_MAX_ORDER`], above
+    /// it Krylov-Schur on the block-sparse [`StepOperator`]).
     pub fn rho_augmented(&self, delays: &Delays) -> Result<f64, AnalysisError> {
+        if self.dense_for(delays) {
+            self.rho_augmented_dense(delays)
+        } else {
+            Ok(StepOperator::delayed(self, delays, false).spectral_radius()?.rho)
+        }
+    }
+
+    /// [`ClosedLoop::rho_augmented`] by a dense eigen-solve of the minimal realisation.
+    pub fn rho_augmented_dense(&self, delays: &Delays) -> Result<f64, AnalysisError> {
         Ok(spectral_radius(&self.augmented_minimal(delays))?)
     }
 
@@ -352,6 +403,8 @@ pub struct AnalysisReport {
     pub stable_worst_case: bool,
     pub agree: bool,
     pub verdict: String,
+    /// Which computations were replaced by scalable ones (or limited) for this network's size.
+    pub notes: Vec<String>,
 }
 
 /// Runs the full analysis of a closed loop for its delays (and the worst case with every link at
@@ -363,7 +416,34 @@ pub fn analyze(
     scan_limit: usize,
     mut progress: impl FnMut(&str),
 ) -> Result<AnalysisReport, AnalysisError> {
-    let observability = distributed_observability(&cl.W, &cl.F, &cl.Dbar);
+    let n = cl.n();
+    let mut notes = Vec::new();
+    let large = n > scalable::DENSE_ANALYSIS_MAX_SENSORS;
+    let observability = if large {
+        notes.push(format!(
+            "N = {n} > {}: PBH test by eigenspaces of W (one 3m x 3m Gram matrix per eigenvalue) instead of the dense 12N x 6N SVDs",
+            scalable::DENSE_ANALYSIS_MAX_SENSORS
+        ));
+        pbh_by_eigenspaces(&cl.W, &cl.Dbar)
+    } else {
+        distributed_observability(&cl.W, &cl.F, &cl.Dbar)
+    };
+    if 6 * n > scalable::DENSE_MAX_ORDER {
+        notes.push(format!(
+            "order 6N = {} > {}: rho(Fhat) and Theorem 1 by Krylov-Schur on the sparse operator",
+            6 * n,
+            scalable::DENSE_MAX_ORDER
+        ));
+    }
+    for (what, d) in [("actual delays", delays), ("all links at taubar", worst)] {
+        if !cl.dense_for(d) {
+            notes.push(format!(
+                "augmented loop ({what}) of order {} > {}: radius by Krylov-Schur on the block-sparse step operator",
+                cl.minimal_order(d),
+                scalable::DENSE_MAX_ORDER
+            ));
+        }
+    }
     let rho_delay_free = cl.rho_delay_free()?;
     progress("delay-free closed loop");
     let rho_augmented = cl.rho_augmented(delays)?;
@@ -376,13 +456,28 @@ pub fn analyze(
         .collect::<Result<Vec<_>, AnalysisError>>()?;
     let theorem1_tau_star = theorem1.iter().filter(|p| p.lhs < 1.0).map(|p| p.tau).max();
     let theorem1_holds = rho_delay_free < 1.0 && theorem1.last().is_some_and(|p| p.lhs < 1.0);
+    let scan_limit = if large && scan_limit > taubar {
+        notes.push(format!(
+            "N = {n}: uniform-delay scan by the sparse radius of each uniform loop, up to taubar = {taubar} (not {scan_limit})"
+        ));
+        taubar
+    } else {
+        if large {
+            notes.push(format!("N = {n}: uniform-delay scan by the sparse radius of each uniform loop"));
+        }
+        scan_limit
+    };
     let mut first_unstable = None;
     for d in 0..=scan_limit {
         // a root on (or numerically at) the unit circle is not asymptotic stability either
-        let unstable = match cl.uniform_delay_unstable_roots(d) {
-            Ok(count) => count > 0,
-            Err(AnalysisError::WindingUnresolved(_)) => true,
-            Err(e) => return Err(e),
+        let unstable = if large {
+            StepOperator::uniform(cl, d).spectral_radius()?.rho >= 1.0
+        } else {
+            match cl.uniform_delay_unstable_roots(d) {
+                Ok(count) => count > 0,
+                Err(AnalysisError::WindingUnresolved(_)) => true,
+                Err(e) => return Err(e),
+            }
         };
         if unstable {
             first_unstable = Some(d);
@@ -447,6 +542,7 @@ pub fn analyze(
         stable_worst_case,
         agree,
         verdict,
+        notes,
     })
 }
 

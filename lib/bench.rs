@@ -144,3 +144,103 @@ pub fn bench_deployment(
         fig("deployment hop latency p99 (send to receive)", p99, "us"),
     ])
 }
+
+/// One row of `delaytrack bench --scaling`: the cost of each stage at one network size.
+#[derive(Debug, Clone, Serialize)]
+pub struct ScalingRow {
+    pub scenario: String,
+    pub n_sensors: usize,
+    pub links: usize,
+    /// Order of the minimal realisation of the delayed closed loop.
+    pub order: usize,
+    /// `local` gain design (all sensors) [s].
+    pub design_local_s: f64,
+    /// Augmented spectral radius by Krylov-Schur on the sparse step operator [s].
+    pub certificate_sparse_s: f64,
+    pub certificate_matvecs: usize,
+    /// The same radius by a dense eigen-solve [s], where the order allows (<= 2500).
+    pub certificate_dense_s: Option<f64>,
+    /// `|rho_sparse - rho_dense|` where both ran.
+    pub certificate_difference: Option<f64>,
+    pub rho_augmented: f64,
+    /// One filter step of every sensor [ms].
+    pub simulate_step_ms: f64,
+    /// Truth and measurements of one step [ms].
+    pub generate_step_ms: f64,
+}
+
+/// The scenario family of `bench --scaling`: `ipc_config/geo100.toml` with its density kept
+/// (cube side `10 (N/100)^(1/3)`, link radius 3, delays uniform up to taubar 20), the first
+/// sensor seed from the file's that gives a connected graph; N = 100 and 1000 are the shipped
+/// files themselves.
+pub fn scaling_scenario(dir: &std::path::Path, n: usize, steps: u64) -> Result<Scenario, CommandError> {
+    use crate::scenario::{load_spec, SensorsSpec, Source};
+    let shipped = dir.join(format!("geo{n}.toml"));
+    if shipped.exists() {
+        let mut sc = Scenario::load(Some(&shipped), &Default::default())?;
+        sc.steps = steps;
+        return Ok(sc);
+    }
+    let (mut spec, _) = load_spec(Some(&dir.join("geo100.toml")))?;
+    let side = 10.0 * (n as f64 / 100.0).cbrt();
+    spec.steps = steps;
+    spec.name = Some(format!("geo{n} (bench)"));
+    let mut last = None;
+    for s in 0..100u64 {
+        spec.sensors = SensorsSpec::RandomBox { count: n, low: [0.0; 3], high: [side; 3], seed: n as u64 + 1 + s };
+        spec.target =
+            crate::scenario::TargetSpec::Explicit { state: [0.5 * side, 0.5 * side, 0.5 * side, 0.1, -0.1, 0.05] };
+        match Scenario::resolve(spec.clone(), Source::File(dir.join("geo100.toml"))) {
+            Ok(sc) => return Ok(sc),
+            Err(e) => last = Some(e),
+        }
+    }
+    Err(last.map(CommandError::from).unwrap_or_else(|| CommandError::Failed("no scaling scenario".into())))
+}
+
+/// `delaytrack bench --scaling`: design, certificate and simulation cost for each `n`.
+pub fn bench_scaling(dir: &std::path::Path, sizes: &[usize], steps: u64) -> Result<Vec<ScalingRow>, CommandError> {
+    use crate::scalable::StepOperator;
+    let mut rows = Vec::new();
+    for &n in sizes {
+        let sc = scaling_scenario(dir, n, steps)?;
+        let t = Instant::now();
+        let d = crate::gain::local::design(&sc.W, &sc.graph, &sc.delays, &sc.Dbar, sc.T);
+        let design_local_s = t.elapsed().as_secs_f64();
+        let cl = ClosedLoop::new(sc.W.clone(), sc.F(), sc.Dbar.clone(), d.K.clone())?;
+        let t = Instant::now();
+        let op = StepOperator::delayed(&cl, &sc.delays, false);
+        let kr = op.spectral_radius()?;
+        let certificate_sparse_s = t.elapsed().as_secs_f64();
+        let order = op.order();
+        let (certificate_dense_s, certificate_difference) = if order <= 2500 {
+            let t = Instant::now();
+            let r = cl.rho_augmented_dense(&sc.delays)?;
+            (Some(t.elapsed().as_secs_f64()), Some((r - kr.rho).abs()))
+        } else {
+            (None, None)
+        };
+        let t = Instant::now();
+        let inputs = TrialInputs::generate(&sc, 0);
+        let generate_step_ms = t.elapsed().as_secs_f64() * 1e3 / steps as f64;
+        let t = Instant::now();
+        let mut f = make_filters(&sc, &d.K, DelayCompensation::Exact);
+        std::hint::black_box(run_filters(&mut f, &inputs.y, sc.xhat_0)?);
+        let simulate_step_ms = t.elapsed().as_secs_f64() * 1e3 / steps as f64;
+        rows.push(ScalingRow {
+            scenario: sc.name.clone(),
+            n_sensors: sc.n(),
+            links: 2 * sc.graph.edges().len(),
+            order,
+            design_local_s,
+            certificate_sparse_s,
+            certificate_matvecs: kr.matvecs,
+            certificate_dense_s,
+            certificate_difference,
+            rho_augmented: kr.rho,
+            simulate_step_ms,
+            generate_step_ms,
+        });
+    }
+    Ok(rows)
+}

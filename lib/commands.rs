@@ -101,6 +101,12 @@ pub fn resolve_gains(sc: &Scenario, ui: Ui) -> Result<ResolvedGains, CommandErro
         GainMethod::Lmi => lmi_gains(sc, ui),
         GainMethod::Optimal => optimal_gains(sc, ui, std::slice::from_ref(&sc.delays), "optimal"),
         GainMethod::RobustOptimal => optimal_gains(sc, ui, &optimal::robust_sets(sc), "robust-optimal"),
+        GainMethod::Local => {
+            let pb = ui.spinner("local gains (per sensor) and their certificate");
+            let g = crate::gain::local::resolve(sc)?;
+            pb.finish_and_clear();
+            Ok(g)
+        }
     }
 }
 
@@ -224,7 +230,10 @@ pub fn simulate(sc: &Scenario, out: &Path, ui: Ui) -> Result<SimulationSummary, 
 pub fn simulate_with(sc: &Scenario, gains: ResolvedGains, out: &Path, ui: Ui) -> Result<SimulationRun, CommandError> {
     let t0 = Instant::now();
     let cl = ClosedLoop::new(sc.W.clone(), sc.F(), sc.Dbar.clone(), gains.K.clone())?;
-    let rho_augmented = cl.rho_augmented(&sc.delays)?;
+    let rho_augmented = match crate::gain::local::cached_rho(sc, &gains) {
+        Some(r) => r,
+        None => cl.rho_augmented(&sc.delays)?,
+    };
     let rho_delay_free = cl.rho_delay_free()?;
     let mut w = SeriesWriters::create(out)?;
     output::write_json(&out.join("scenario.json"), &ResolvedScenarioJson::new(sc, &gains.K))?;

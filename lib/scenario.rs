@@ -146,6 +146,9 @@ pub enum GainMethod {
     /// Minimises the worst predicted MSE over the actual delays, every link at `taubar`, and no
     /// delay; certified stable on each.
     RobustOptimal,
+    /// Each sensor's gain from its own geometry and its links' delays ([`crate::gain::local`]),
+    /// O(N); certified afterwards by the (sparse) augmented radius.
+    Local,
 }
 
 impl GainMethod {
@@ -157,6 +160,7 @@ impl GainMethod {
             GainMethod::File => "file",
             GainMethod::Optimal => "optimal",
             GainMethod::RobustOptimal => "robust-optimal",
+            GainMethod::Local => "local",
         }
     }
 }
@@ -326,10 +330,11 @@ impl Scenario {
                 "file" => GainMethod::File,
                 "optimal" => GainMethod::Optimal,
                 "robust-optimal" => GainMethod::RobustOptimal,
+                "local" => GainMethod::Local,
                 other => {
                     return Err(field(
                         "--gain",
-                        format!("unknown gain method `{other}` (lmi, tuned, file, optimal, robust-optimal)"),
+                        format!("unknown gain method `{other}` (lmi, tuned, file, optimal, robust-optimal, local)"),
                     ))
                 }
             };

@@ -1,12 +1,14 @@
 //! Feedback gains `K = blockdiag(K_i)` (DESIGN section 4).
 //!
 //! - [`tuned`]: a pure-Rust two-parameter family certified by the exact augmented spectral radius;
+//! - [`local`]: each sensor's own member of that family from its geometry and link delays, O(N);
 //! - `lmi` (cargo feature `lmi`): the paper's LMI design through the clarabel SDP solver;
 //! - a gains file (JSON) written by `delaytrack design` and read by a scenario's `file` method.
 #![allow(non_snake_case)]
 
 #[cfg(feature = "lmi")]
 pub mod lmi;
+pub mod local;
 pub mod optimal;
 pub mod tuned;
 
