@@ -208,7 +208,12 @@ fn run(cli: Cli) -> Result<(), CommandError> {
             );
             println!("final MSE        {:.6e}", r.final_mse);
             println!("rho delay-free   {:.6}", r.rho_delay_free);
-            println!("rho augmented    {:.6} ({})", r.rho_augmented, if r.stable { "stable" } else { "UNSTABLE" });
+            println!(
+                "rho augmented    {:.6} ({}; {})",
+                r.rho_augmented,
+                if r.stable { "stable" } else { "UNSTABLE" },
+                r.rho_method
+            );
             println!("elapsed          {:.2} s; files in {}", r.elapsed_s, out.display());
         }
         Cmd::Analyze { sc, json, scan_max } => {

@@ -206,6 +206,8 @@ pub struct SimulationSummary {
     pub rho_delay_free: f64,
     pub rho_augmented: f64,
     pub stable: bool,
+    /// How `rho_augmented` was computed (dense, or Krylov-Schur on the sparse operator for large N).
+    pub rho_method: String,
     pub taubar: usize,
     pub max_delay: usize,
     pub elapsed_s: f64,
@@ -282,6 +284,11 @@ pub fn simulate_with(sc: &Scenario, gains: ResolvedGains, out: &Path, ui: Ui) ->
         rho_delay_free,
         rho_augmented,
         stable: rho_augmented < 1.0,
+        rho_method: if cl.dense_for(&sc.delays) {
+            format!("dense eigen-solve, order {}", cl.minimal_order(&sc.delays))
+        } else {
+            format!("Krylov-Schur on the block-sparse step operator, order {}", cl.minimal_order(&sc.delays))
+        },
         taubar: sc.delays.taubar(),
         max_delay: sc.delays.max_delay(),
         elapsed_s: t0.elapsed().as_secs_f64(),
