@@ -108,6 +108,12 @@ pub fn resolve_gains(sc: &Scenario, ui: Ui) -> Result<ResolvedGains, CommandErro
         GainMethod::Lmi => lmi_gains(sc, ui),
         GainMethod::Optimal => optimal_gains(sc, ui, std::slice::from_ref(&sc.delays), "optimal"),
         GainMethod::RobustOptimal => optimal_gains(sc, ui, &optimal::robust_sets(sc), "robust-optimal"),
+        GainMethod::Local => {
+            let pb = ui.spinner("local gains (per sensor) and their certificate");
+            let g = crate::gain::local::resolve(sc)?;
+            pb.finish_and_clear();
+            Ok(g)
+        }
     }
 }
 
@@ -207,6 +213,8 @@ pub struct SimulationSummary {
     pub rho_delay_free: f64,
     pub rho_augmented: f64,
     pub stable: bool,
+    /// How `rho_augmented` was computed (dense, or Krylov-Schur on the sparse operator for large N).
+    pub rho_method: String,
     pub taubar: usize,
     pub max_delay: usize,
     /// Fault detection and isolation, when the scenario enables it or injects faults.
@@ -471,24 +479,13 @@ pub fn simulate(sc: &Scenario, out: &Path, ui: Ui) -> Result<SimulationSummary, 
     Ok(simulate_with(sc, gains, out, ui)?.summary)
 }
 
-/// Largest order of the augmented closed loop (`6 sum_j (max_i tau_ij + 1)`) whose spectral
-/// radius `simulate` computes by a dense eigenvalue solve (about 0.5 GB); above it the summary's
-/// `rho_augmented` is NaN (`null` in JSON) and `stable` is false, so a scenario with thousands of
-/// sensors or long delays still runs instead of asking for terabytes.
-pub const SIMULATE_DENSE_ORDER_LIMIT: usize = 8192;
-
 /// [`simulate`] with gains already resolved, returning the series too.
 pub fn simulate_with(sc: &Scenario, gains: ResolvedGains, out: &Path, ui: Ui) -> Result<SimulationRun, CommandError> {
     let t0 = Instant::now();
     let cl = ClosedLoop::new(sc.W.clone(), sc.F(), sc.Dbar.clone(), gains.K.clone())?;
-    let order = cl.augmented_minimal_order(&sc.delays);
-    let rho_augmented = if order <= SIMULATE_DENSE_ORDER_LIMIT {
-        cl.rho_augmented(&sc.delays)?
-    } else {
-        tracing::warn!(
-            "augmented closed loop of order {order} is above {SIMULATE_DENSE_ORDER_LIMIT}: its spectral radius is not computed (rho_augmented = null in summary.json); `delaytrack analyze` tests stability by the argument principle"
-        );
-        f64::NAN
+    let rho_augmented = match crate::gain::local::cached_rho(sc, &gains) {
+        Some(r) => r,
+        None => cl.rho_augmented(&sc.delays)?,
     };
     let rho_delay_free = cl.rho_delay_free()?;
     let mut w = SeriesWriters::create(out)?;
@@ -582,6 +579,11 @@ pub fn simulate_with(sc: &Scenario, gains: ResolvedGains, out: &Path, ui: Ui) ->
         rho_delay_free,
         rho_augmented,
         stable: rho_augmented < 1.0,
+        rho_method: if cl.dense_for(&sc.delays) {
+            format!("dense eigen-solve, order {}", cl.minimal_order(&sc.delays))
+        } else {
+            format!("Krylov-Schur on the block-sparse step operator, order {}", cl.minimal_order(&sc.delays))
+        },
         taubar: sc.delays.taubar(),
         max_delay: sc.delays.max_delay(),
         fdi,

@@ -10,6 +10,7 @@
 //! - [`analysis`]: observability, closed-loop spectral radii, Theorem 1;
 //! - [`fault`], [`fdi`]: injected measurement faults, and each sensor's local fault detection
 //!   and isolation on its own innovations;
+//! - [`scalable`], [`krylov`]: the same certificates for large networks, without dense matrices;
 //! - [`scenario`]: the TOML scenario, its validation and resolution;
 //! - [`simulation`]: the in-process Monte Carlo simulator;
 //! - [`output`]: the CSV/JSON files every command writes and reads;
@@ -34,6 +35,7 @@ pub mod fdi;
 pub mod filter;
 pub mod gain;
 pub mod ipc;
+pub mod krylov;
 pub mod linalg;
 pub mod measurement;
 pub mod model;
@@ -42,5 +44,6 @@ pub mod output;
 pub mod plot;
 pub mod prediction;
 pub mod report;
+pub mod scalable;
 pub mod scenario;
 pub mod simulation;
