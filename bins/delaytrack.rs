@@ -207,8 +207,13 @@ fn run(cli: Cli) -> Result<(), CommandError> {
         Cmd::Analyze { sc, json, scan_max } => {
             let s = commands::load(sc.scenario.as_deref(), &sc.overrides())?;
             let (r, g) = commands::analyze_scenario(&s, scan_max, ui)?;
+            let limit = commands::info_limit_mse(&s);
             if json {
-                println!("{}", serde_json::to_string_pretty(&r).map_err(|e| CommandError::Failed(e.to_string()))?);
+                let mut v = serde_json::to_value(&r).map_err(|e| CommandError::Failed(e.to_string()))?;
+                if let Some(o) = v.as_object_mut() {
+                    o.insert("info_limit_mse".into(), limit.into());
+                }
+                println!("{}", serde_json::to_string_pretty(&v).map_err(|e| CommandError::Failed(e.to_string()))?);
             } else {
                 println!("gains                      {}", g.record.method);
                 println!(
@@ -226,6 +231,10 @@ fn run(cli: Cli) -> Result<(), CommandError> {
                     }
                     (Some(d), Some(u)) => println!("max uniform delay          {d} (unstable at {u})"),
                     _ => println!("max uniform delay          none (unstable even without delay)"),
+                }
+                match limit {
+                    Some(l) => println!("information limit MSE      {l:.6e} (best estimator on the delayed network)"),
+                    None => println!("information limit MSE      - (needs the tdoa noise model)"),
                 }
                 println!("verdict: {}", r.verdict);
             }
@@ -385,9 +394,10 @@ fn run(cli: Cli) -> Result<(), CommandError> {
                 r.steps
             );
             let opt = |v: Option<f64>, p: usize| v.map(|x| format!("{x:.p$e}")).unwrap_or_else(|| "-".into());
+            println!("information limit {} (best estimator on the delayed network)", opt(r.info_limit, 4));
             println!(
-                "{:<26} {:>12} {:>10} {:>9} {:>12} {:>10} {:>7}",
-                "method", "ss MSE", "+/- 95%", "x KF", "predicted", "rho aug", "stable"
+                "{:<26} {:>12} {:>10} {:>9} {:>9} {:>12} {:>10} {:>7} {:>9}",
+                "method", "ss MSE", "+/- 95%", "x KF", "x limit", "predicted", "rho aug", "stable", "msg/step"
             );
             for m in &r.methods {
                 let st = match m.stable {
@@ -396,14 +406,16 @@ fn run(cli: Cli) -> Result<(), CommandError> {
                     None => "-",
                 };
                 println!(
-                    "{:<26} {:>12.4e} {:>10.2e} {:>9.3} {:>12} {:>10} {:>7}",
+                    "{:<26} {:>12.4e} {:>10.2e} {:>9.3} {:>9} {:>12} {:>10} {:>7} {:>9}",
                     m.method,
                     m.steady_state_mse,
                     m.steady_state_mse_ci95,
                     m.ratio_to_centralized_kf,
+                    m.ratio_to_info_limit.map(|x| format!("{x:.3}")).unwrap_or_else(|| "-".into()),
                     opt(m.predicted_mse, 4),
                     m.rho_augmented.map(|x| format!("{x:.6}")).unwrap_or_else(|| "-".into()),
-                    st
+                    st,
+                    m.messages_per_step.map(|x| x.to_string()).unwrap_or_else(|| "-".into())
                 );
             }
             if let Some(t) = r.optimal_design_seconds {

@@ -310,6 +310,12 @@ pub fn analyze_scenario(
     Ok((rep, gains))
 }
 
+/// The information limit of the scenario's delays ([`crate::info_limit`]); `None` for the
+/// `range` noise model (`analyze --json` reports it as `info_limit_mse`).
+pub fn info_limit_mse(sc: &Scenario) -> Option<f64> {
+    crate::info_limit::info_limit(sc, &sc.delays).ok().map(|l| l.mse)
+}
+
 /// `delaytrack design`: designs gains and writes a gains file.
 pub fn design(sc: &Scenario, out: &Path, ui: Ui) -> Result<GainsFile, CommandError> {
     let g = resolve_gains(sc, ui)?;
@@ -347,6 +353,12 @@ pub struct CompareMethod {
     pub steady_state_mse: f64,
     pub steady_state_mse_ci95: f64,
     pub ratio_to_centralized_kf: f64,
+    /// `steady_state_mse / info_limit` (the information limit of the network's delays).
+    pub ratio_to_info_limit: Option<f64>,
+    /// Messages (one estimate, or one origin's measurement packet, over one link) and scalars
+    /// sent per step, for the methods that run on the network.
+    pub messages_per_step: Option<usize>,
+    pub scalars_per_step: Option<usize>,
     /// Exact predicted steady-state MSE where a prediction exists (Riccati for the KF, the
     /// augmented error recursion for the exact-compensation consensus filters).
     pub predicted_mse: Option<f64>,
@@ -369,6 +381,11 @@ pub struct CompareReport {
     pub gains_method: String,
     /// Range-difference noise of the nonlinear TDOA baselines (`sigma_r / dbar`).
     pub nonlinear_sigma_d: f64,
+    /// The information limit: the steady-state MSE of the best estimator at each sensor from the
+    /// data the delayed network can have delivered ([`crate::info_limit`]), averaged over sensors
+    /// and states; `null` for the `range` noise model.
+    pub info_limit: Option<f64>,
+    pub info_limit_per_sensor: Option<Vec<f64>>,
     /// Design time of the delay-aware optimal gain [s].
     pub optimal_design_seconds: Option<f64>,
     pub methods: Vec<CompareMethod>,
@@ -397,7 +414,7 @@ impl Acc {
 /// nonlinear TDOA baselines measure the same truth with their own noise stream). Writes
 /// `compare.json` and `compare_mse.csv` (`step,METHOD1,...`) into `out`.
 pub fn compare(sc: &Scenario, out: &Path, ui: Ui) -> Result<CompareReport, CommandError> {
-    use crate::baselines::{centralized_kf::CentralizedKf, local, mse_single, nonlinear_tdoa};
+    use crate::baselines::{centralized_kf::CentralizedKf, flooding, local, mse_single, nonlinear_tdoa};
     use crate::prediction::MsePredictor;
     let t0 = Instant::now();
     std::fs::create_dir_all(out).map_err(|e| OutputError::Io { path: out.display().to_string(), source: e })?;
@@ -429,7 +446,12 @@ pub fn compare(sc: &Scenario, out: &Path, ui: Ui) -> Result<CompareReport, Comma
     let kf = CentralizedKf::new(sc);
     let ss = steady_state_start(sc.steps);
     let own = format!("consensus_{}", gains.record.method.replace('-', "_"));
-    let mut names = vec!["centralized_kf".to_string(), own.clone(), format!("{own}_naive")];
+    let limit = crate::info_limit::info_limit(sc, &sc.delays).ok();
+    let mut names = vec!["centralized_kf".to_string()];
+    if limit.is_some() {
+        names.push("flooding".into());
+    }
+    names.extend([own.clone(), format!("{own}_naive")]);
     if !is_optimal {
         names.push("consensus_optimal".into());
     }
@@ -442,6 +464,11 @@ pub fn compare(sc: &Scenario, out: &Path, ui: Ui) -> Result<CompareReport, Comma
         let xk = kf.run(&inputs.y).map_err(|e| CommandError::Failed(e.to_string()))?;
         acc[m].add(&mse_single(&inputs.truth, &xk), ss);
         m += 1;
+        if limit.is_some() {
+            let xf = flooding::run_flooding(sc, &inputs.y).map_err(|e| CommandError::Failed(e.to_string()))?;
+            acc[m].add(&simulation::mse_per_step(&inputs.truth, &xf), ss);
+            m += 1;
+        }
         let mut runs = vec![(&gains.K, DelayCompensation::Exact), (&gains.K, DelayCompensation::Naive)];
         if !is_optimal {
             runs.push((&opt_K, DelayCompensation::Exact));
@@ -484,10 +511,22 @@ pub fn compare(sc: &Scenario, out: &Path, ui: Ui) -> Result<CompareReport, Comma
     let (opt_stable, opt_rho) = cert(&opt_K)?;
     let local_ok = sc.H.iter().all(|H| local::locally_detectable(&sc.F(), H));
     let riccati = kf.riccati().and_then(|r| r.ok()).map(|r| r.mse);
+    let relay = flooding::relay(&sc.graph, &sc.delays);
+    let (cons_msg, cons_scalars) = flooding::consensus_messages(&sc.graph);
     let mut methods = Vec::new();
     for a in &acc {
         let n = a.name.as_str();
-        let (predicted_mse, rho_augmented, stable, note) = if n == "centralized_kf" {
+        let (predicted_mse, rho_augmented, stable, note) = if n == "flooding" {
+            (
+                limit.as_ref().map(|l| l.mse),
+                None,
+                Some(true),
+                format!(
+                    "raw time-stamped measurements relayed hop by hop (1 + tau per hop), delayed-measurement KF at every sensor: reaches the information limit; up to {} KF steps per sensor and step",
+                    relay.lags.iter().map(|l| l.iter().max().copied().unwrap_or(0) + 1).max().unwrap_or(1)
+                ),
+            )
+        } else if n == "centralized_kf" {
             (
                 riccati,
                 None,
@@ -527,6 +566,17 @@ pub fn compare(sc: &Scenario, out: &Path, ui: Ui) -> Result<CompareReport, Comma
             steady_state_mse: tail_mean(&a.sum, ss),
             steady_state_mse_ci95: ci95(&a.per_trial),
             ratio_to_centralized_kf: f64::NAN,
+            ratio_to_info_limit: limit.as_ref().map(|l| tail_mean(&a.sum, ss) / l.mse),
+            messages_per_step: match n {
+                "flooding" => Some(relay.packets_per_step),
+                "centralized_kf" | "local_kf" | "nonlinear_ekf" => None,
+                _ => Some(cons_msg),
+            },
+            scalars_per_step: match n {
+                "flooding" => Some(relay.scalars_per_step),
+                "centralized_kf" | "local_kf" | "nonlinear_ekf" => None,
+                _ => Some(cons_scalars),
+            },
             predicted_mse,
             rho_augmented,
             stable,
@@ -553,6 +603,8 @@ pub fn compare(sc: &Scenario, out: &Path, ui: Ui) -> Result<CompareReport, Comma
         max_delay: sc.delays.max_delay(),
         gains_method: gains.record.method.clone(),
         nonlinear_sigma_d: sigma_d,
+        info_limit: limit.as_ref().map(|l| l.mse),
+        info_limit_per_sensor: limit.as_ref().map(|l| l.per_sensor.clone()),
         optimal_design_seconds: opt_info.get("design_seconds").and_then(|v| v.as_f64()),
         methods,
         elapsed_s: t0.elapsed().as_secs_f64(),

@@ -29,6 +29,7 @@ pub mod bench;
 pub mod commands;
 pub mod filter;
 pub mod gain;
+pub mod info_limit;
 pub mod ipc;
 pub mod linalg;
 pub mod measurement;

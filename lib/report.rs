@@ -21,6 +21,10 @@ pub struct PaperCase {
     pub taubar: usize,
     pub summary: SimulationSummary,
     pub analysis: AnalysisReport,
+    /// The information limit of this taubar's delays ([`crate::info_limit`]).
+    pub info_limit_mse: Option<f64>,
+    /// The centralised KF's steady-state MSE (DARE), the delay-free floor.
+    pub centralized_kf_mse: Option<f64>,
 }
 
 /// The whole reproduction.
@@ -76,6 +80,7 @@ pub fn paper(opts: &PaperOptions, out: &Path, ui: Ui) -> Result<PaperReport, Com
     };
     let mut cases = Vec::new();
     let mut mse_series = Vec::new();
+    let mut limit_series = Vec::new();
     let mut last = None;
     let gains = resolve_gains(&base, ui)?;
     for &tb in &opts.taubars {
@@ -90,10 +95,28 @@ pub fn paper(opts: &PaperOptions, out: &Path, ui: Ui) -> Result<PaperReport, Com
             steps,
             run.mse.clone(),
         ));
-        cases.push(PaperCase { taubar: tb, summary: run.summary.clone(), analysis });
+        let info_limit_mse = crate::commands::info_limit_mse(&sc);
+        let centralized_kf_mse =
+            crate::baselines::centralized_kf::CentralizedKf::new(&sc).riccati().and_then(|r| r.ok()).map(|r| r.mse);
+        if let Some(l) = info_limit_mse {
+            let n = run.mse.len();
+            limit_series.push(Series::new(
+                format!("information limit, max delay {tb}"),
+                vec![0.0, (n - 1) as f64],
+                vec![l, l],
+            ));
+        }
+        cases.push(PaperCase {
+            taubar: tb,
+            summary: run.summary.clone(),
+            analysis,
+            info_limit_mse,
+            centralized_kf_mse,
+        });
         last = Some((sc, run));
     }
     let (sc, run) = last.ok_or_else(|| CommandError::Input("no taubar given".into()))?;
+    mse_series.extend(limit_series);
     let mut figures = Vec::new();
     let sub = format!(
         "N = {} sensors, cycle, T = {} s, sigma_q = {}, sigma_r = {}, {} MC trials",
@@ -226,8 +249,10 @@ fn report_markdown(rep: &PaperReport, method: &str, out: &Path) -> String {
         m,
         "6 sensors on a cycle, linear TDOA, heterogeneous random link delays with max delay taubar, {method} gains, Monte Carlo MSE averaged over sensors, states and trials (steady state: mean over the last half of the steps).\n"
     );
-    let _ = writeln!(m, "| taubar | max delay | steady-state MSE | final MSE | rho(Fhat) | rho augmented | rho all links at taubar | Theorem 1 lhs at taubar | verdict |");
-    let _ = writeln!(m, "|---|---|---|---|---|---|---|---|---|");
+    let _ = writeln!(m, "| taubar | max delay | steady-state MSE | information limit | ratio to limit | centralized KF | ratio to KF | final MSE | rho(Fhat) | rho augmented | rho all links at taubar | Theorem 1 lhs at taubar | verdict |");
+    let _ = writeln!(m, "|---|---|---|---|---|---|---|---|---|---|---|---|---|");
+    let o4 = |v: Option<f64>| v.map(|v| format!("{v:.4e}")).unwrap_or_else(|| "-".into());
+    let o3 = |v: Option<f64>| v.map(|v| format!("{v:.3}")).unwrap_or_else(|| "-".into());
     for c in &rep.cases {
         let a = &c.analysis;
         let lhs = a.theorem1.last().map(|p| p.lhs).unwrap_or(f64::NAN);
@@ -241,11 +266,15 @@ fn report_markdown(rep: &PaperReport, method: &str, out: &Path) -> String {
         let agree = if a.agree { "" } else { "; Theorem 1 disagrees" };
         let _ = writeln!(
             m,
-            "| {} | {} | {:.4e} ± {:.1e} | {:.4e} | {:.6} | {:.6} | {:.6} | {:.6} | {v}{agree} |",
+            "| {} | {} | {:.4e} ± {:.1e} | {} | {} | {} | {} | {:.4e} | {:.6} | {:.6} | {:.6} | {:.6} | {v}{agree} |",
             c.taubar,
             a.max_delay,
             c.summary.steady_state_mse,
             c.summary.steady_state_mse_ci95,
+            o4(c.info_limit_mse),
+            o3(c.info_limit_mse.map(|l| c.summary.steady_state_mse / l)),
+            o4(c.centralized_kf_mse),
+            o3(c.centralized_kf_mse.map(|l| c.summary.steady_state_mse / l)),
             c.summary.final_mse,
             a.rho_delay_free,
             a.rho_augmented,
@@ -270,9 +299,14 @@ fn report_markdown(rep: &PaperReport, method: &str, out: &Path) -> String {
         let _ = writeln!(m, "\n## Every method on the same runs (max delay {})\n", c.taubar);
         let _ = writeln!(
             m,
-            "| method | steady-state MSE | ratio to centralized KF | predicted MSE | rho augmented | stable |"
+            "Information limit (the best estimator at each sensor from the data the delayed network can deliver): {}.\n",
+            o4(c.info_limit)
         );
-        let _ = writeln!(m, "|---|---|---|---|---|---|");
+        let _ = writeln!(
+            m,
+            "| method | steady-state MSE | ratio to centralized KF | ratio to information limit | predicted MSE | rho augmented | stable | messages / step |"
+        );
+        let _ = writeln!(m, "|---|---|---|---|---|---|---|---|");
         for x in &c.methods {
             let o = |v: Option<f64>| v.map(|v| format!("{v:.4e}")).unwrap_or_else(|| "-".into());
             let st = match x.stable {
@@ -282,12 +316,14 @@ fn report_markdown(rep: &PaperReport, method: &str, out: &Path) -> String {
             };
             let _ = writeln!(
                 m,
-                "| {} | {:.4e} | {:.3} | {} | {} | {st} |",
+                "| {} | {:.4e} | {:.3} | {} | {} | {} | {st} | {} |",
                 x.method,
                 x.steady_state_mse,
                 x.ratio_to_centralized_kf,
+                o3(x.ratio_to_info_limit),
                 o(x.predicted_mse),
-                o(x.rho_augmented)
+                o(x.rho_augmented),
+                x.messages_per_step.map(|v| v.to_string()).unwrap_or_else(|| "-".into())
             );
         }
     }

@@ -132,6 +132,10 @@ fn analyze_json_reports_both_verdicts() {
         assert!(r.get(k).is_some(), "missing key {k}");
     }
     assert_eq!(r["theorem1"].as_array().unwrap().len(), 21);
+    // the information limit of the default delays: above the delay-free centralised KF floor
+    // (9.33e-4 by its Riccati equation) and below the consensus filter's own MSE
+    let limit = r["info_limit_mse"].as_f64().expect("info_limit_mse");
+    assert!(limit > 9.4e-4 && limit < 5e-2, "info_limit_mse {limit}");
     assert!(r["theorem1"][20]["tau"] == 20 && r["theorem1"][20]["lhs"].as_f64().is_some());
     let rho = r["rho_augmented"].as_f64().unwrap();
     let worst = r["rho_augmented_worst"].as_f64().unwrap();

@@ -35,6 +35,7 @@ fn paper_draws_every_figure_and_links_it() {
         assert!(svg.contains("<svg"), "{name}.svg");
         assert!(report.contains(&format!("(figures/{name}.png)")), "report.md does not link {name}");
     }
+    assert!(report.contains("information limit"), "report.md names the information limit");
     for tb in [0, 8, 20] {
         assert!(p.join(format!("taubar_{tb:02}/mse.csv")).exists());
         assert!(report.contains(&format!("\n| {tb} |")), "report row for taubar {tb}");

@@ -3,6 +3,8 @@
 //!
 //! - [`centralized_kf`]: one fusion centre with every sensor's measurements and no delay, the
 //!   MSE lower bound, with its steady-state Riccati prediction;
+//! - [`flooding`]: raw time-stamped measurements relayed hop by hop and a delayed-measurement
+//!   KF at every sensor, which reaches the information limit ([`crate::info_limit`]);
 //! - [`local`]: every sensor alone with its own `H_i` (a local Kalman filter, no consensus): with
 //!   two neighbours `H_i` has position rank 2, so one position direction is unobservable and the
 //!   local error grows without bound;
@@ -15,6 +17,7 @@
 #![allow(non_snake_case)]
 
 pub mod centralized_kf;
+pub mod flooding;
 pub mod local;
 pub mod nonlinear_tdoa;
 
