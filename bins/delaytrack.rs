@@ -419,7 +419,13 @@ fn run(cli: Cli) -> Result<(), CommandError> {
                 );
             }
             if let Some(t) = r.optimal_design_seconds {
-                println!("optimal gain design time {t:.2} s");
+                println!(
+                    "optimal gain design time {t:.2} s (stopped by the {} rule)",
+                    r.optimal_stopped_by.as_deref().unwrap_or("?")
+                );
+            }
+            if let Some(stop) = &r.optimal_weights_stop {
+                println!("optimal weights: stopped by the {stop} rule (see compare.json: optimal_weights)");
             }
             println!("elapsed {:.2} s; files in {}", r.elapsed_s, out.display());
         }

@@ -148,6 +148,8 @@ fn optimal_gains(
     info.insert("rho_augmented".into(), serde_json::to_value(&d.rho).unwrap_or_default());
     info.insert("certified_stable".into(), true.into());
     info.insert("iterations".into(), d.iterations.into());
+    info.insert("stopped_by".into(), d.stop.as_str().into());
+    info.insert("relative_gradient".into(), d.relative_gradient.into());
     info.insert("evaluations".into(), d.evaluations.into());
     info.insert("design_seconds".into(), d.seconds.into());
     info.insert("delays".into(), serde_json::to_value(sc.delays.matrix()).unwrap_or_default());
@@ -386,8 +388,15 @@ pub struct CompareReport {
     /// and states; `null` for the `range` noise model.
     pub info_limit: Option<f64>,
     pub info_limit_per_sensor: Option<Vec<f64>>,
+    /// The delay-aware weights of `consensus_optimal_weights` (`w[i][j]`, rows sum to 1) and the
+    /// rule that stopped their optimiser.
+    pub optimal_weights: Option<Vec<Vec<f64>>>,
+    pub optimal_weights_stop: Option<String>,
     /// Design time of the delay-aware optimal gain [s].
     pub optimal_design_seconds: Option<f64>,
+    /// The rule that stopped the optimal gain's optimiser (`gradient`, `relative-decrease`,
+    /// `line-search`, `iteration-cap`).
+    pub optimal_stopped_by: Option<String>,
     pub methods: Vec<CompareMethod>,
     pub elapsed_s: f64,
 }
@@ -426,6 +435,25 @@ pub fn compare(sc: &Scenario, out: &Path, ui: Ui) -> Result<CompareReport, Comma
         let g = optimal_gains(sc, ui, std::slice::from_ref(&sc.delays), "optimal")?;
         (g.K, g.record.info)
     };
+    // delay-aware weights jointly with the gains, from the optimal gain and Metropolis weights
+    let joint = {
+        let pb = ui.spinner("optimising weights and gains (predicted MSE)");
+        let r = crate::gain::weights::design_joint(
+            sc,
+            &sc.delays,
+            &opt_K,
+            &sc.W,
+            crate::gain::weights::JointOptions::default(),
+            |it, j| pb.set_message(format!("weights and gains: iteration {it}, predicted MSE {j:.4e}")),
+        );
+        pb.finish_and_clear();
+        r.ok()
+    };
+    let sc_w = joint.as_ref().map(|j| {
+        let mut s = sc.clone();
+        s.W = j.W.clone();
+        s
+    });
     let ab = match (
         gains.record.info.get("a").and_then(|v| v.as_f64()),
         gains.record.info.get("b").and_then(|v| v.as_f64()),
@@ -455,6 +483,9 @@ pub fn compare(sc: &Scenario, out: &Path, ui: Ui) -> Result<CompareReport, Comma
     if !is_optimal {
         names.push("consensus_optimal".into());
     }
+    if joint.is_some() {
+        names.push("consensus_optimal_weights".into());
+    }
     names.extend(["local_kf", "nonlinear_ekf", "nonlinear_consensus"].map(String::from));
     let mut acc: Vec<Acc> = names.iter().map(|n| Acc::new(n, sc.steps)).collect();
     let pb = ui.bar(sc.trials, "compare: trials");
@@ -475,6 +506,12 @@ pub fn compare(sc: &Scenario, out: &Path, ui: Ui) -> Result<CompareReport, Comma
         }
         for (K, comp) in runs {
             let mut f = simulation::make_filters(sc, K, comp);
+            let xh = simulation::run_filters(&mut f, &inputs.y, sc.xhat_0)?;
+            acc[m].add(&simulation::mse_per_step(&inputs.truth, &xh), ss);
+            m += 1;
+        }
+        if let (Some(j), Some(scw)) = (&joint, &sc_w) {
+            let mut f = simulation::make_filters(scw, &j.K, DelayCompensation::Exact);
             let xh = simulation::run_filters(&mut f, &inputs.y, sc.xhat_0)?;
             acc[m].add(&simulation::mse_per_step(&inputs.truth, &xh), ss);
             m += 1;
@@ -549,6 +586,19 @@ pub fn compare(sc: &Scenario, out: &Path, ui: Ui) -> Result<CompareReport, Comma
                 Some(opt_stable),
                 "delay-aware gains minimising the predicted MSE (gains.method = optimal)".to_string(),
             )
+        } else if let (Some(j), "consensus_optimal_weights") = (&joint, n) {
+            (
+                Some(j.predicted_mse),
+                j.rho,
+                Some(true),
+                format!(
+                    "delay-aware weights (row-stochastic on the edges) and gains jointly minimising the predicted MSE, every iterate certified; {} iterations, stopped by the {} rule (relative gradient {:.1e}), {:.1} s",
+                    j.iterations,
+                    j.stop.as_str(),
+                    j.relative_gradient,
+                    j.seconds
+                ),
+            )
         } else if n == "local_kf" {
             (
                 None,
@@ -605,7 +655,12 @@ pub fn compare(sc: &Scenario, out: &Path, ui: Ui) -> Result<CompareReport, Comma
         nonlinear_sigma_d: sigma_d,
         info_limit: limit.as_ref().map(|l| l.mse),
         info_limit_per_sensor: limit.as_ref().map(|l| l.per_sensor.clone()),
+        optimal_weights: joint
+            .as_ref()
+            .map(|j| (0..sc.n()).map(|i| (0..sc.n()).map(|c| j.W[(i, c)]).collect::<Vec<f64>>()).collect::<Vec<_>>()),
+        optimal_weights_stop: joint.as_ref().map(|j| j.stop.as_str().to_string()),
         optimal_design_seconds: opt_info.get("design_seconds").and_then(|v| v.as_f64()),
+        optimal_stopped_by: opt_info.get("stopped_by").and_then(|v| v.as_str()).map(String::from),
         methods,
         elapsed_s: t0.elapsed().as_secs_f64(),
     };

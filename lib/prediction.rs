@@ -51,6 +51,9 @@ pub enum PredictionError {
 /// `(A, B, row offsets of the current errors e_i(k))` of [`MsePredictor::augmented_system`].
 pub type AugmentedNoiseSystem = (DMatrix<f64>, DMatrix<f64>, Vec<usize>);
 
+/// `(J, dJ/dK_i, dJ/dW)` of [`MsePredictor::mse_and_gradients`].
+pub type MseGradients = (f64, Vec<Matrix6<f64>>, DMatrix<f64>);
+
 /// A steady-state prediction.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Prediction {
@@ -72,6 +75,7 @@ struct InLink {
 #[derive(Debug, Clone)]
 pub struct MsePredictor {
     n: usize,
+    G: Matrix6x3<f64>,
     /// Input columns: 3 process-noise components, then every sensor's measurement noise.
     m: usize,
     links: Vec<Vec<InLink>>,
@@ -109,6 +113,13 @@ impl MsePredictor {
 
     /// The predictor of a scenario with other delays.
     pub fn with_delays(sc: &Scenario, delays: &Delays) -> Result<Self, PredictionError> {
+        Self::with_weights(sc, delays, &sc.W)
+    }
+
+    /// The predictor with other delays and other consensus weights `W` (rows summing to 1 on
+    /// the graph's edges and the diagonal: the error recursion of the module docs needs
+    /// `sum_j w_ij = 1`; symmetry is not needed).
+    pub fn with_weights(sc: &Scenario, delays: &Delays, W: &DMatrix<f64>) -> Result<Self, PredictionError> {
         if sc.noise_model != NoiseModel::Tdoa {
             return Err(PredictionError::StateDependentNoise);
         }
@@ -122,9 +133,9 @@ impl MsePredictor {
         let mut nu_off = Vec::with_capacity(n);
         let mut m = 3;
         for i in 0..n {
-            let mut l = vec![InLink { j: i, w: sc.W[(i, i)], tau: 0 }];
+            let mut l = vec![InLink { j: i, w: W[(i, i)], tau: 0 }];
             for &j in sc.graph.neighbors(i) {
-                l.push(InLink { j, w: sc.W[(i, j)], tau: delays.tau(i, j) });
+                l.push(InLink { j, w: W[(i, j)], tau: delays.tau(i, j) });
             }
             let smax = l.iter().map(|x| x.tau).max().unwrap_or(0);
             let M: Vec<Matrix6x3<f64>> = (0..=smax)
@@ -147,6 +158,7 @@ impl MsePredictor {
         Ok(MsePredictor {
             n,
             m,
+            G,
             links,
             pows,
             Mq,
@@ -279,6 +291,14 @@ impl MsePredictor {
         K: &[Matrix6<f64>],
         horizon: usize,
     ) -> Result<(f64, Vec<Matrix6<f64>>), PredictionError> {
+        self.mse_and_gradients(K, horizon).map(|(j, gK, _)| (j, gK))
+    }
+
+    /// The MSE over `horizon` steps with its gradients with respect to every `K_i` and every
+    /// consensus weight `w_ij` (the `n x n` matrix `dJ/dW`, zero off the edges and the diagonal):
+    /// `w_ij` enters `A_ij = w_ij (I - K_i D_i) F^(tau_ij+1)` and `M_i(s)` for `s <= tau_ij`
+    /// (module docs), each weight taken as a free variable (a row-sum constraint is the caller's).
+    pub fn mse_and_gradients(&self, K: &[Matrix6<f64>], horizon: usize) -> Result<MseGradients, PredictionError> {
         let c = self.compile(K)?;
         let n = self.n;
         let T = horizon;
@@ -301,6 +321,8 @@ impl MsePredictor {
             (0..T).map(|_| (0..n).map(|_| Matrix6xX::zeros(self.m)).collect()).collect();
         let mut gA: Vec<Vec<Matrix6<f64>>> = self.links.iter().map(|l| vec![Matrix6::zeros(); l.len()]).collect();
         let mut gK = vec![Matrix6::<f64>::zeros(); n];
+        let mut gW = DMatrix::<f64>::zeros(n, n);
+        let IKD: Vec<Matrix6<f64>> = (0..n).map(|i| Matrix6::identity() - K[i] * self.D[i]).collect();
         for t in (0..T).rev() {
             for i in 0..n {
                 let mut Li = std::mem::replace(&mut lam[t][i], Matrix6xX::zeros(0));
@@ -315,6 +337,14 @@ impl MsePredictor {
                 if t < self.Mq[i].len() {
                     let gB = Li.fixed_columns::<3>(0).into_owned();
                     gK[i] -= (gB * self.Mq[i][t].transpose()) * self.D[i] * self.sigma_q;
+                    // dJ/dM_i(t) = sigma_q IKD_i^T gB; M_i(t) holds w_x F^t G for the links it sums
+                    let gM = IKD[i].transpose() * gB * self.sigma_q;
+                    let v = (gM.component_mul(&(self.pows[t] * self.G))).sum();
+                    for (idx, x) in self.links[i].iter().enumerate() {
+                        if (idx == 0 && t == 0) || (idx > 0 && x.tau >= t) {
+                            gW[(i, x.j)] += v;
+                        }
+                    }
                 }
                 if t == 0 {
                     let gB = Li.columns(self.nu_off[i], self.H[i].nrows()).into_owned();
@@ -327,9 +357,10 @@ impl MsePredictor {
         for i in 0..n {
             for (l, g) in self.links[i].iter().zip(&gA[i]) {
                 gK[i] -= (g * self.pows[l.tau + 1].transpose()) * self.D[i] * l.w;
+                gW[(i, l.j)] += g.component_mul(&(IKD[i] * self.pows[l.tau + 1])).sum();
             }
         }
-        Ok((total * norm, gK))
+        Ok((total * norm, gK, gW))
     }
 
     /// The dense augmented noise system `z(k) = A z(k-1) + B w(k)` of the module docs, with
@@ -439,6 +470,28 @@ mod tests {
                 g[i][(r, c)]
             );
         }
+    }
+
+    /// The weight gradient matches central finite differences of the predictor rebuilt with the
+    /// perturbed weights (each weight a free variable; rows need not sum to 1 for this check).
+    #[test]
+    fn weight_gradient_matches_finite_differences() {
+        let sc = paper("uniform:3:9");
+        let K = tuned::family(&sc.Dbar, 0.3, 0.2);
+        let p = MsePredictor::from_scenario(&sc).unwrap();
+        let h = p.predict(&K).unwrap().horizon;
+        let (j0, _, gW) = p.mse_and_gradients(&K, h).unwrap();
+        for (i, j) in [(0, 0), (0, 1), (2, 3), (4, 3), (5, 0)] {
+            let eps = 1e-6;
+            let f = |d: f64| {
+                let mut W = sc.W.clone();
+                W[(i, j)] += d;
+                MsePredictor::with_weights(&sc, &sc.delays, &W).unwrap().mse_with_horizon(&K, h).unwrap()
+            };
+            let fd = (f(eps) - f(-eps)) / (2.0 * eps);
+            assert!((fd - gW[(i, j)]).abs() <= 1e-5 * fd.abs().max(j0), "w{i}{j}: fd {fd} vs {}", gW[(i, j)]);
+        }
+        assert_eq!(gW[(0, 3)], 0.0, "no weight off the edges");
     }
 
     /// An unstable gain is reported as diverging, and the range noise model is refused.

@@ -9,6 +9,7 @@
 pub mod lmi;
 pub mod optimal;
 pub mod tuned;
+pub mod weights;
 
 use nalgebra::Matrix6;
 use serde::{Deserialize, Serialize};

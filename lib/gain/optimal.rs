@@ -24,6 +24,7 @@ use crate::network::Delays;
 use crate::prediction::{geometry_scale, MsePredictor, PredictionError};
 use crate::scenario::Scenario;
 
+use super::weights::StopRule;
 use super::GainError;
 
 /// Certificates by dense eigen-solve up to this order; the argument-principle count above.
@@ -35,13 +36,15 @@ pub const REPORT_ORDER_LIMIT: usize = 800;
 #[derive(Debug, Clone, Copy)]
 pub struct OptimalOptions {
     pub max_iterations: usize,
-    /// Stop when the relative decrease of an iteration is below this.
+    /// Stop when the relative decrease of an iteration is below this (3 in a row).
     pub rel_tol: f64,
+    /// Stop when `||grad||_inf / J` is below this (the parameters are O(1)).
+    pub grad_tol: f64,
 }
 
 impl Default for OptimalOptions {
     fn default() -> Self {
-        OptimalOptions { max_iterations: 60, rel_tol: 1e-6 }
+        OptimalOptions { max_iterations: 60, rel_tol: 1e-6, grad_tol: 1e-3 }
     }
 }
 
@@ -61,6 +64,9 @@ pub struct OptimalDesign {
     pub rho: Vec<Option<f64>>,
     pub iterations: usize,
     pub evaluations: usize,
+    /// The rule that stopped the optimiser, and `||grad||_inf / J` at the end.
+    pub stop: StopRule,
+    pub relative_gradient: f64,
     pub seconds: f64,
 }
 
@@ -73,14 +79,24 @@ fn an_err(e: AnalysisError) -> GainError {
 }
 
 /// Order of the minimal augmented realisation.
-fn order(sc: &Scenario, d: &Delays) -> usize {
+pub(crate) fn order(sc: &Scenario, d: &Delays) -> usize {
     let n = sc.n();
     6 * (0..n).map(|j| 1 + sc.graph.neighbors(j).iter().map(|&i| d.tau(i, j)).max().unwrap_or(0)).sum::<usize>()
 }
 
 /// Certifies the augmented closed loop of `K` stable for `d`; returns the radius when computed.
 pub fn certify(sc: &Scenario, K: &[Matrix6<f64>], d: &Delays) -> Result<(bool, Option<f64>), GainError> {
-    let cl = ClosedLoop::new(sc.W.clone(), sc.F(), sc.Dbar.clone(), K.to_vec()).map_err(an_err)?;
+    certify_weights(sc, &sc.W, K, d)
+}
+
+/// [`certify`] with other consensus weights `W` (e.g. designed ones).
+pub fn certify_weights(
+    sc: &Scenario,
+    W: &DMatrix<f64>,
+    K: &[Matrix6<f64>],
+    d: &Delays,
+) -> Result<(bool, Option<f64>), GainError> {
+    let cl = ClosedLoop::new(W.clone(), sc.F(), sc.Dbar.clone(), K.to_vec()).map_err(an_err)?;
     if order(sc, d) <= DENSE_ORDER_LIMIT {
         let rho = cl.rho_augmented(d).map_err(an_err)?;
         return Ok((rho < 1.0, Some(rho)));
@@ -236,7 +252,13 @@ pub fn design(
     let mut first = true;
     let mut iterations = 0;
     let mut small = 0;
-    while iterations < opts.max_iterations {
+    let stop = loop {
+        if g.amax() / J <= opts.grad_tol {
+            break StopRule::Gradient;
+        }
+        if iterations >= opts.max_iterations {
+            break StopRule::IterationCap;
+        }
         let mut d = -(&Hinv * &g);
         if d.dot(&g) >= 0.0 {
             Hinv = DMatrix::identity(dim, dim);
@@ -256,7 +278,7 @@ pub fn design(
             }
             alpha *= 0.5;
         }
-        let Some((thn, Kn, v)) = accepted else { break };
+        let Some((thn, Kn, v)) = accepted else { break StopRule::LineSearch };
         iterations += 1;
         first = false;
         let gn = pb.gradient(&Kn, &v.1, &v.2).map_err(pred_err)?;
@@ -275,9 +297,9 @@ pub fn design(
         progress(iterations, J);
         small = if rel < opts.rel_tol { small + 1 } else { 0 };
         if small >= 3 {
-            break;
+            break StopRule::RelativeDecrease;
         }
-    }
+    };
     let _ = &hz;
     let mut rho = Vec::with_capacity(sets.len());
     for d in sets {
@@ -304,6 +326,8 @@ pub fn design(
         rho,
         iterations,
         evaluations: pb.evaluations,
+        relative_gradient: g.amax() / J,
+        stop,
         seconds: t0.elapsed().as_secs_f64(),
     })
 }
