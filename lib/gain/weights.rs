@@ -67,7 +67,7 @@ pub struct JointOptions {
 
 impl Default for JointOptions {
     fn default() -> Self {
-        JointOptions { max_iterations: 400, grad_tol: 1e-3, rel_tol: 1e-7, small_steps: 5 }
+        JointOptions { max_iterations: 600, grad_tol: 1e-3, rel_tol: 1e-7, small_steps: 5 }
     }
 }
 
