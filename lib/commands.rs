@@ -161,6 +161,8 @@ fn optimal_gains(
     info.insert("rho_augmented".into(), serde_json::to_value(&d.rho).unwrap_or_default());
     info.insert("certified_stable".into(), true.into());
     info.insert("iterations".into(), d.iterations.into());
+    info.insert("stopped_by".into(), d.stop.as_str().into());
+    info.insert("relative_gradient".into(), d.relative_gradient.into());
     info.insert("evaluations".into(), d.evaluations.into());
     info.insert("design_seconds".into(), d.seconds.into());
     info.insert("delays".into(), serde_json::to_value(sc.delays.matrix()).unwrap_or_default());
@@ -622,6 +624,12 @@ pub fn analyze_scenario(
     Ok((rep, gains))
 }
 
+/// The information limit of the scenario's delays ([`crate::info_limit`]); `None` for the
+/// `range` noise model (`analyze --json` reports it as `info_limit_mse`).
+pub fn info_limit_mse(sc: &Scenario) -> Option<f64> {
+    crate::info_limit::info_limit(sc, &sc.delays).ok().map(|l| l.mse)
+}
+
 /// `delaytrack design`: designs gains and writes a gains file.
 pub fn design(sc: &Scenario, out: &Path, ui: Ui) -> Result<GainsFile, CommandError> {
     let g = resolve_gains(sc, ui)?;
@@ -659,6 +667,12 @@ pub struct CompareMethod {
     pub steady_state_mse: f64,
     pub steady_state_mse_ci95: f64,
     pub ratio_to_centralized_kf: f64,
+    /// `steady_state_mse / info_limit` (the information limit of the network's delays).
+    pub ratio_to_info_limit: Option<f64>,
+    /// Messages (one estimate, or one origin's measurement packet, over one link) and scalars
+    /// sent per step, for the methods that run on the network.
+    pub messages_per_step: Option<usize>,
+    pub scalars_per_step: Option<usize>,
     /// Exact predicted steady-state MSE where a prediction exists (Riccati for the KF, the
     /// augmented error recursion for the exact-compensation consensus filters).
     pub predicted_mse: Option<f64>,
@@ -681,8 +695,20 @@ pub struct CompareReport {
     pub gains_method: String,
     /// Range-difference noise of the nonlinear TDOA baselines (`sigma_r / dbar`).
     pub nonlinear_sigma_d: f64,
+    /// The information limit: the steady-state MSE of the best estimator at each sensor from the
+    /// data the delayed network can have delivered ([`crate::info_limit`]), averaged over sensors
+    /// and states; `null` for the `range` noise model.
+    pub info_limit: Option<f64>,
+    pub info_limit_per_sensor: Option<Vec<f64>>,
+    /// The delay-aware weights of `consensus_optimal_weights` (`w[i][j]`, rows sum to 1) and the
+    /// rule that stopped their optimiser.
+    pub optimal_weights: Option<Vec<Vec<f64>>>,
+    pub optimal_weights_stop: Option<String>,
     /// Design time of the delay-aware optimal gain [s].
     pub optimal_design_seconds: Option<f64>,
+    /// The rule that stopped the optimal gain's optimiser (`gradient`, `relative-decrease`,
+    /// `line-search`, `iteration-cap`).
+    pub optimal_stopped_by: Option<String>,
     pub methods: Vec<CompareMethod>,
     pub elapsed_s: f64,
 }
@@ -709,7 +735,7 @@ impl Acc {
 /// nonlinear TDOA baselines measure the same truth with their own noise stream). Writes
 /// `compare.json` and `compare_mse.csv` (`step,METHOD1,...`) into `out`.
 pub fn compare(sc: &Scenario, out: &Path, ui: Ui) -> Result<CompareReport, CommandError> {
-    use crate::baselines::{centralized_kf::CentralizedKf, local, mse_single, nonlinear_tdoa};
+    use crate::baselines::{centralized_kf::CentralizedKf, flooding, local, mse_single, nonlinear_tdoa};
     use crate::prediction::MsePredictor;
     let t0 = Instant::now();
     std::fs::create_dir_all(out).map_err(|e| OutputError::Io { path: out.display().to_string(), source: e })?;
@@ -721,6 +747,25 @@ pub fn compare(sc: &Scenario, out: &Path, ui: Ui) -> Result<CompareReport, Comma
         let g = optimal_gains(sc, ui, std::slice::from_ref(&sc.delays), "optimal")?;
         (g.K, g.record.info)
     };
+    // delay-aware weights jointly with the gains, from the optimal gain and Metropolis weights
+    let joint = {
+        let pb = ui.spinner("optimising weights and gains (predicted MSE)");
+        let r = crate::gain::weights::design_joint(
+            sc,
+            &sc.delays,
+            &opt_K,
+            &sc.W,
+            crate::gain::weights::JointOptions::default(),
+            |it, j| pb.set_message(format!("weights and gains: iteration {it}, predicted MSE {j:.4e}")),
+        );
+        pb.finish_and_clear();
+        r.ok()
+    };
+    let sc_w = joint.as_ref().map(|j| {
+        let mut s = sc.clone();
+        s.W = j.W.clone();
+        s
+    });
     let ab = match (
         gains.record.info.get("a").and_then(|v| v.as_f64()),
         gains.record.info.get("b").and_then(|v| v.as_f64()),
@@ -741,9 +786,17 @@ pub fn compare(sc: &Scenario, out: &Path, ui: Ui) -> Result<CompareReport, Comma
     let kf = CentralizedKf::new(sc);
     let ss = steady_state_start(sc.steps);
     let own = format!("consensus_{}", gains.record.method.replace('-', "_"));
-    let mut names = vec!["centralized_kf".to_string(), own.clone(), format!("{own}_naive")];
+    let limit = crate::info_limit::info_limit(sc, &sc.delays).ok();
+    let mut names = vec!["centralized_kf".to_string()];
+    if limit.is_some() {
+        names.push("flooding".into());
+    }
+    names.extend([own.clone(), format!("{own}_naive")]);
     if !is_optimal {
         names.push("consensus_optimal".into());
+    }
+    if joint.is_some() {
+        names.push("consensus_optimal_weights".into());
     }
     names.extend(["local_kf", "nonlinear_ekf", "nonlinear_consensus"].map(String::from));
     let mut acc: Vec<Acc> = names.iter().map(|n| Acc::new(n, sc.steps)).collect();
@@ -754,12 +807,23 @@ pub fn compare(sc: &Scenario, out: &Path, ui: Ui) -> Result<CompareReport, Comma
         let xk = kf.run(&inputs.y).map_err(|e| CommandError::Failed(e.to_string()))?;
         acc[m].add(&mse_single(&inputs.truth, &xk), ss);
         m += 1;
+        if limit.is_some() {
+            let xf = flooding::run_flooding(sc, &inputs.y).map_err(|e| CommandError::Failed(e.to_string()))?;
+            acc[m].add(&simulation::mse_per_step(&inputs.truth, &xf), ss);
+            m += 1;
+        }
         let mut runs = vec![(&gains.K, DelayCompensation::Exact), (&gains.K, DelayCompensation::Naive)];
         if !is_optimal {
             runs.push((&opt_K, DelayCompensation::Exact));
         }
         for (K, comp) in runs {
             let mut f = simulation::make_filters(sc, K, comp);
+            let xh = simulation::run_filters(&mut f, &inputs.y, sc.xhat_0)?;
+            acc[m].add(&simulation::mse_per_step(&inputs.truth, &xh), ss);
+            m += 1;
+        }
+        if let (Some(j), Some(scw)) = (&joint, &sc_w) {
+            let mut f = simulation::make_filters(scw, &j.K, DelayCompensation::Exact);
             let xh = simulation::run_filters(&mut f, &inputs.y, sc.xhat_0)?;
             acc[m].add(&simulation::mse_per_step(&inputs.truth, &xh), ss);
             m += 1;
@@ -796,10 +860,22 @@ pub fn compare(sc: &Scenario, out: &Path, ui: Ui) -> Result<CompareReport, Comma
     let (opt_stable, opt_rho) = cert(&opt_K)?;
     let local_ok = sc.H.iter().all(|H| local::locally_detectable(&sc.F(), H));
     let riccati = kf.riccati().and_then(|r| r.ok()).map(|r| r.mse);
+    let relay = flooding::relay(&sc.graph, &sc.delays);
+    let (cons_msg, cons_scalars) = flooding::consensus_messages(&sc.graph);
     let mut methods = Vec::new();
     for a in &acc {
         let n = a.name.as_str();
-        let (predicted_mse, rho_augmented, stable, note) = if n == "centralized_kf" {
+        let (predicted_mse, rho_augmented, stable, note) = if n == "flooding" {
+            (
+                limit.as_ref().map(|l| l.mse),
+                None,
+                Some(true),
+                format!(
+                    "raw time-stamped measurements relayed hop by hop (1 + tau per hop), delayed-measurement KF at every sensor: reaches the information limit; up to {} KF steps per sensor and step",
+                    relay.lags.iter().map(|l| l.iter().max().copied().unwrap_or(0) + 1).max().unwrap_or(1)
+                ),
+            )
+        } else if n == "centralized_kf" {
             (
                 riccati,
                 None,
@@ -822,6 +898,19 @@ pub fn compare(sc: &Scenario, out: &Path, ui: Ui) -> Result<CompareReport, Comma
                 Some(opt_stable),
                 "delay-aware gains minimising the predicted MSE (gains.method = optimal)".to_string(),
             )
+        } else if let (Some(j), "consensus_optimal_weights") = (&joint, n) {
+            (
+                Some(j.predicted_mse),
+                j.rho,
+                Some(true),
+                format!(
+                    "delay-aware weights (row-stochastic on the edges) and gains jointly minimising the predicted MSE, every iterate certified; {} iterations, stopped by the {} rule (relative gradient {:.1e}), {:.1} s",
+                    j.iterations,
+                    j.stop.as_str(),
+                    j.relative_gradient,
+                    j.seconds
+                ),
+            )
         } else if n == "local_kf" {
             (
                 None,
@@ -839,6 +928,17 @@ pub fn compare(sc: &Scenario, out: &Path, ui: Ui) -> Result<CompareReport, Comma
             steady_state_mse: tail_mean(&a.sum, ss),
             steady_state_mse_ci95: ci95(&a.per_trial),
             ratio_to_centralized_kf: f64::NAN,
+            ratio_to_info_limit: limit.as_ref().map(|l| tail_mean(&a.sum, ss) / l.mse),
+            messages_per_step: match n {
+                "flooding" => Some(relay.packets_per_step),
+                "centralized_kf" | "local_kf" | "nonlinear_ekf" => None,
+                _ => Some(cons_msg),
+            },
+            scalars_per_step: match n {
+                "flooding" => Some(relay.scalars_per_step),
+                "centralized_kf" | "local_kf" | "nonlinear_ekf" => None,
+                _ => Some(cons_scalars),
+            },
             predicted_mse,
             rho_augmented,
             stable,
@@ -865,7 +965,14 @@ pub fn compare(sc: &Scenario, out: &Path, ui: Ui) -> Result<CompareReport, Comma
         max_delay: sc.delays.max_delay(),
         gains_method: gains.record.method.clone(),
         nonlinear_sigma_d: sigma_d,
+        info_limit: limit.as_ref().map(|l| l.mse),
+        info_limit_per_sensor: limit.as_ref().map(|l| l.per_sensor.clone()),
+        optimal_weights: joint
+            .as_ref()
+            .map(|j| (0..sc.n()).map(|i| (0..sc.n()).map(|c| j.W[(i, c)]).collect::<Vec<f64>>()).collect::<Vec<_>>()),
+        optimal_weights_stop: joint.as_ref().map(|j| j.stop.as_str().to_string()),
         optimal_design_seconds: opt_info.get("design_seconds").and_then(|v| v.as_f64()),
+        optimal_stopped_by: opt_info.get("stopped_by").and_then(|v| v.as_str()).map(String::from),
         methods,
         elapsed_s: t0.elapsed().as_secs_f64(),
     };

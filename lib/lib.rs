@@ -34,6 +34,7 @@ pub mod fault;
 pub mod fdi;
 pub mod filter;
 pub mod gain;
+pub mod info_limit;
 pub mod ipc;
 pub mod krylov;
 pub mod linalg;

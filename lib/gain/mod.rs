@@ -11,6 +11,7 @@ pub mod lmi;
 pub mod local;
 pub mod optimal;
 pub mod tuned;
+pub mod weights;
 
 use nalgebra::Matrix6;
 use serde::{Deserialize, Serialize};
