@@ -1,4 +1,4 @@
-//! Stability and observability analysis (DESIGN section 4, paper section III).
+//! Stability and observability analysis (docs/design.md §4, paper section III).
 //!
 //! - distributed observability of `(W (x) F, Dbar_H)` by the PBH rank test;
 //! - the delay-free closed loop `Fhat = (I - K Dbar_H)(W (x) F)`;

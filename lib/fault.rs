@@ -122,7 +122,7 @@ pub fn parse_fault_override(s: &str) -> Result<FaultSpec, ScenarioError> {
 }
 
 /// Applies the faults active at step `k` to the measurements `y[i][r]` of the truth `x`, in
-/// the order given (DESIGN: one row of `H_i` per neighbour). `frozen` carries the stuck values
+/// the order given (docs/design.md §1: one row of `H_i` per neighbour). `frozen` carries the stuck values
 /// between steps (one slot per fault).
 pub fn apply(
     faults: &[FaultSpec],

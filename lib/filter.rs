@@ -1,4 +1,4 @@
-//! One sensor's delay-aware consensus filter (paper eq. 12-13, DESIGN section 3).
+//! One sensor's delay-aware consensus filter (paper eq. 12-13, docs/design.md §3).
 //!
 //! At step `k = 1, 2, ...` sensor `i` computes
 //!
@@ -7,8 +7,8 @@
 //! xhat_i(k)  = prior_i(k) + K_i H_i^T (y_i(k) - H_i prior_i(k))
 //! ```
 //!
-//! with the erratum of DESIGN section 3 (`k-1-tau`, not `k-tau`). Estimates stamped `m <= 0`
-//! are the common initial estimate `xhat_0` (DESIGN section 2).
+//! with the erratum of docs/design.md §3 (`k-1-tau`, not `k-tau`). Estimates stamped `m <= 0`
+//! are the common initial estimate `xhat_0` (docs/design.md §2).
 //!
 //! With fault detection and isolation ([`crate::fdi`], optional) the filter tests its innovation
 //! `y_i(k) - H_i prior_i(k)` before the correction and, while the test is flagged, skips it:
@@ -178,7 +178,7 @@ impl SensorFilter {
         self.links.iter().map(|l| l.from)
     }
 
-    /// The stamp of `from`'s estimate that step `k` uses: `k - 1 - tau_ij` (DESIGN section 3).
+    /// The stamp of `from`'s estimate that step `k` uses: `k - 1 - tau_ij` (docs/design.md §3).
     pub fn due_stamp(&self, k: u64, tau: usize) -> i64 {
         k as i64 - 1 - tau as i64
     }

@@ -1,6 +1,6 @@
 //! delaytrack: delay-tolerant distributed target tracking with linear TDOA measurements.
 //!
-//! The library follows the pipeline of `DESIGN.md`:
+//! The library follows the pipeline of `docs/design.md`:
 //!
 //! - [`model`]: the target's motion model (NCV, eq. 1-2);
 //! - [`network`]: the sensor graph, consensus weights and per-link delays (section II-C);

@@ -1,4 +1,4 @@
-//! Linear TDOA measurements (paper eq. 5-7) and their noise models (DESIGN section 1).
+//! Linear TDOA measurements (paper eq. 5-7) and their noise models (docs/design.md §1).
 //!
 //! For each neighbour `j` of sensor `i`,
 //! `h_ij = 1/2(||p - p_i||^2 - ||p - p_j||^2) = (p_j - p_i)^T p + 1/2(||p_i||^2 - ||p_j||^2)`.

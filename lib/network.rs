@@ -1,5 +1,5 @@
 //! The sensor network: an undirected graph, symmetric doubly-stochastic consensus weights `W`,
-//! and fixed per-directed-link delays `tau_ij` (paper section II-C, DESIGN section 2).
+//! and fixed per-directed-link delays `tau_ij` (paper section II-C, docs/design.md §2).
 
 #![allow(non_snake_case)]
 use nalgebra::DMatrix;
@@ -185,7 +185,7 @@ pub fn distance(a: &[f64; 3], b: &[f64; 3]) -> f64 {
 }
 
 /// Metropolis-Hastings weights: `w_ij = 1/(1+max(d_i,d_j))` on edges, `w_ii = 1 - sum_j w_ij`
-/// (DESIGN section 1). Symmetric and doubly stochastic by construction.
+/// (docs/design.md §1). Symmetric and doubly stochastic by construction.
 pub fn metropolis_weights(g: &Graph) -> DMatrix<f64> {
     let n = g.n();
     let mut W = DMatrix::zeros(n, n);

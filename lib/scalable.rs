@@ -1,4 +1,4 @@
-//! Certificates for large networks, without forming a dense augmented matrix (DESIGN section 4).
+//! Certificates for large networks, without forming a dense augmented matrix (docs/design.md §4).
 //!
 //! The delayed closed loop of eq. (16)-(17) is the step operator
 //!

@@ -803,7 +803,7 @@ impl Scenario {
         TdoaMeasurement::new(self.positions.clone(), self.graph.clone(), self.sigma_r, self.noise_model)
     }
 
-    /// The same delays with every link at `taubar` (the worst case of DESIGN section 4).
+    /// The same delays with every link at `taubar` (the worst case of docs/design.md §4).
     pub fn worst_case_delays(&self) -> Delays {
         Delays::constant(&self.graph, self.delays.taubar(), self.delays.taubar())
             .expect("taubar is within its own bound")

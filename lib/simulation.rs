@@ -1,7 +1,7 @@
 //! The in-process Monte Carlo simulator: truth, measurements, and N sensor filters stepping in
 //! lock-step with the delays applied by time stamp.
 //!
-//! Random streams (DESIGN section 6): trial `t` draws its process noise from a generator seeded
+//! Random streams (docs/design.md §6): trial `t` draws its process noise from a generator seeded
 //! by `derive_seed(seed, TRUTH, t)` and its measurement noise from `derive_seed(seed, NOISE, t)`.
 //! The deployment's supervisor uses the same [`TrialInputs::generate`], so both faces of
 //! delaytrack see the same truth and measurements, faults ([`crate::fault`]) included; and the

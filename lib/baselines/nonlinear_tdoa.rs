@@ -1,5 +1,5 @@
 //! The nonlinear range-difference TDOA of the paper's eq. (3)-(4) (Ennasr & Tan), kept as a
-//! baseline (DESIGN section 1): for each neighbour `j` of sensor `i`,
+//! baseline (docs/design.md §1): for each neighbour `j` of sensor `i`,
 //! `h_ij(p) = ||p - p_i|| - ||p - p_j|| + n_ij`, linearised at the estimate each step:
 //! `H_ij(xhat) = ((p - p_i)/||p - p_i|| - (p - p_j)/||p - p_j||, 0, 0, 0)`.
 //!

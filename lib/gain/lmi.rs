@@ -1,10 +1,10 @@
 //! Convex (LMI) design of the block-diagonal consensus gains `K_i`
-//! (DESIGN section 4).
+//! (docs/design.md §4).
 //!
 //! The delay-free closed loop of the distributed filter is
 //! `Fhat = (I - K Dbar)(W ⊗ F)` with `K = blockdiag(K_i)` and
 //! `Dbar = blockdiag(D_i)`, `D_i = H_i^T H_i`.  With a block-diagonal
-//! `P = diag(P_i) > 0` and `Y = diag(Y_i)` the condition (DESIGN section 4)
+//! `P = diag(P_i) > 0` and `Y = diag(Y_i)` the condition (docs/design.md §4)
 //!
 //! ```text
 //! [ P                 ((P - Y Dbar) A)^T ]
@@ -38,14 +38,14 @@ use nalgebra::{DMatrix, Matrix6, SymmetricEigen, Vector6};
 const NX: usize = 6;
 /// Length of the scaled upper-triangular vectorisation of a 6 × 6 matrix.
 const TRI_NX: usize = NX * (NX + 1) / 2;
-/// Smallest margin `t*` accepted as strict feasibility (DESIGN section 4).
+/// Smallest margin `t*` accepted as strict feasibility (docs/design.md §4).
 pub const MARGIN_TOL: f64 = 1e-7;
 /// Relative threshold below which an eigenvalue of `D_i` counts as zero.
 const RANK_TOL: f64 = 1e-9;
 /// Relative tolerance for the symmetry / PSD checks on `D_i`.
 const INPUT_TOL: f64 = 1e-8;
 
-/// Result of the LMI gain design (DESIGN section 4).
+/// Result of the LMI gain design (docs/design.md §4).
 #[derive(Debug, Clone)]
 pub struct LmiDesign {
     /// Per-sensor gains `K_i = P_i^{-1} Y_i`.
@@ -62,7 +62,7 @@ pub struct LmiDesign {
     pub solve_seconds: f64,
 }
 
-/// Failure of the LMI gain design (DESIGN section 4).
+/// Failure of the LMI gain design (docs/design.md §4).
 #[derive(Debug, thiserror::Error)]
 pub enum LmiError {
     /// No strictly feasible `(P, Y)` was found for this `alpha`.
@@ -218,7 +218,7 @@ impl Triplets {
     }
 }
 
-/// One SDP solve at a fixed decay bound `alpha` (DESIGN section 4).
+/// One SDP solve at a fixed decay bound `alpha` (docs/design.md §4).
 ///
 /// `w` is the `N × N` consensus weight matrix, `f` the NCV transition
 /// matrix and `dbar` the `N` blocks `D_i = H_i^T H_i` (symmetric PSD).
@@ -386,7 +386,7 @@ pub fn design_lmi(
     Ok(LmiDesign { gains, alpha, margin, status, iterations: sol.iterations, solve_seconds })
 }
 
-/// Smallest eigenvalue of the LMI matrix of DESIGN section 4 evaluated at
+/// Smallest eigenvalue of the LMI matrix of docs/design.md §4 evaluated at
 /// `P_i` and `Y_i = P_i K_i`.
 fn certificate_min_eig(
     w: &DMatrix<f64>,
@@ -418,7 +418,7 @@ fn certificate_min_eig(
 }
 
 /// Bisection on the decay bound `alpha` in `[lo, hi]` to tolerance `tol`
-/// (DESIGN section 4).  Returns the design at the smallest feasible `alpha`
+/// (docs/design.md §4).  Returns the design at the smallest feasible `alpha`
 /// found; `Err(Infeasible)` if even `hi` is infeasible.
 pub fn design_lmi_best_alpha(
     w: &DMatrix<f64>,

@@ -3,7 +3,7 @@
 //! tuned and optimal designs (each evaluation a global closed loop) do not scale.
 //!
 //! Sensor `i` uses the tuned family's shape `K_i = [[a_i I3, 0], [b_i I3, 0]] / lambda_max(M_i)`
-//! (`M_i` the position block of `H_i^T H_i`, DESIGN section 4) and chooses `(a_i, b_i)` on its
+//! (`M_i` the position block of `H_i^T H_i`, docs/design.md §4) and chooses `(a_i, b_i)` on its
 //! *consensus proxy*: the closed loop of eq. (12)-(13) as sensor `i` sees it when every neighbour
 //! carries its own error, `e_j = e_i`,
 //!

@@ -1,4 +1,4 @@
-//! Feedback gains `K = blockdiag(K_i)` (DESIGN section 4).
+//! Feedback gains `K = blockdiag(K_i)` (docs/design.md §4).
 //!
 //! - [`tuned`]: a pure-Rust two-parameter family certified by the exact augmented spectral radius;
 //! - [`local`]: each sensor's own member of that family from its geometry and link delays, O(N);

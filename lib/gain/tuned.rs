@@ -1,5 +1,5 @@
 //! The `tuned` gain: a two-parameter block-diagonal family certified by the exact augmented
-//! spectral radius (DESIGN section 4: a certificate must come from the augmented closed loop).
+//! spectral radius (docs/design.md §4: a certificate must come from the augmented closed loop).
 //!
 //! `K_i(a, b) = [[a I3, 0], [b I3, 0]] / lambda_max(H_i^T H_i)`: a position gain `a` and a velocity
 //! gain `b` per sensor, normalised by the strongest direction of the sensor's own geometry. The
