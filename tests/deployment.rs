@@ -24,12 +24,16 @@ fn json(p: &Path) -> serde_json::Value {
     serde_json::from_str(&text).unwrap()
 }
 
+/// The scheduler state of `pid` from /proc (`R`, `S`, `T` stopped, `Z` zombie, ...).
+fn proc_state(pid: u32) -> Option<char> {
+    std::fs::read_to_string(format!("/proc/{pid}/stat"))
+        .ok()
+        .and_then(|s| s.rfind(')').and_then(|i| s[i + 1..].trim_start().chars().next()))
+}
+
 /// Whether `pid` runs (a zombie, dead but not yet reaped by whoever inherited it, does not).
 fn alive(pid: u32) -> bool {
-    let state = std::fs::read_to_string(format!("/proc/{pid}/stat"))
-        .ok()
-        .and_then(|s| s.rfind(')').and_then(|i| s[i + 1..].trim_start().chars().next()));
-    !matches!(state, None | Some('Z' | 'X'))
+    !matches!(proc_state(pid), None | Some('Z' | 'X'))
 }
 
 fn signal(pid: u32, sig: i32) {
@@ -418,8 +422,8 @@ fn long_realtime_launch(extra: &[&str]) -> Launch {
 }
 
 /// Lock-step: one sensor-node frozen for 1 s (SIGSTOP, then SIGCONT), SIGUSR1 to another, and
-/// the whole group stopped for 1 s and resumed (Ctrl-Z, fg) interrupt waits but stop nothing:
-/// the run completes, byte-identical to `simulate`.
+/// the whole group suspended by SIGTSTP for 1 s and resumed (Ctrl-Z, fg) interrupt waits but
+/// stop nothing: the run completes, byte-identical to `simulate`.
 #[test]
 fn sigstop_and_sigusr1_of_sensor_nodes_leave_a_lockstep_run_byte_identical() {
     const LONG: &str = "60000";
@@ -441,15 +445,19 @@ fn sigstop_and_sigusr1_of_sensor_nodes_leave_a_lockstep_run_byte_identical() {
     assert!(alive(frozen), "sensor-node 2 ended while stopped");
     signal(frozen, libc::SIGCONT);
     signal(other, libc::SIGUSR1);
-    // Ctrl-Z and fg: the whole group (launcher and every child) stopped for 1 s, then resumed
+    // Ctrl-Z and fg: SIGTSTP to the whole group (launcher and every child) suspends it; 1 s
+    // later SIGCONT resumes it
     let group: Vec<u32> = std::iter::once(l.pid()).chain(l.child_pids().into_iter().map(|(_, p)| p)).collect();
     for &p in &group {
-        signal(p, libc::SIGSTOP);
+        signal(p, libc::SIGTSTP);
     }
-    std::thread::sleep(Duration::from_secs(1));
+    std::thread::sleep(Duration::from_millis(300));
+    let states: Vec<Option<char>> = group.iter().map(|&p| proc_state(p)).collect();
+    std::thread::sleep(Duration::from_millis(700));
     for &p in &group {
         signal(p, libc::SIGCONT);
     }
+    assert!(states.iter().all(|s| *s == Some('T')), "Ctrl-Z (SIGTSTP) did not suspend every process: {states:?}");
     let o = l.finish(Duration::from_secs(300));
     assert_ok(&o, &l.out);
     for f in ["estimates.csv", "truth.csv", "measurements.csv", "mse.csv"] {

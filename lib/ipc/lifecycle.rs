@@ -32,7 +32,8 @@ fn on_stop_signal(s: FetchableSignal) {
 
 /// Registers SIGINT, SIGTERM and SIGHUP as stop requests for the whole process (idempotent).
 /// It goes through iceoryx2's signal handler, which also catches the other non-fatal signals
-/// (so SIGUSR1 and the like interrupt a wait but do not end the process).
+/// (so SIGUSR1 and the like interrupt a wait but do not end the process); SIGTSTP keeps its
+/// default action, so Ctrl-Z suspends a run and `fg` resumes it.
 pub fn install_stop_handler() {
     static ONCE: std::sync::Once = std::sync::Once::new();
     ONCE.call_once(|| {
@@ -42,6 +43,11 @@ pub fn install_stop_handler() {
             Ok(guard) => std::mem::forget(guard),
             Err(e) => tracing::warn!("could not register the SIGINT/SIGTERM/SIGHUP handler: {e:?}"),
         }
+        // iceoryx2's handler also catches SIGTSTP, which would make Ctrl-Z do nothing: give it
+        // back its default action (suspend the process; `fg` continues it). SIGTTIN/SIGTTOU stay
+        // caught: no role reads or writes a terminal, so they can only be stray.
+        // SAFETY: restoring the default disposition of a signal.
+        unsafe { libc::signal(libc::SIGTSTP, libc::SIG_DFL) };
     });
 }
 
