@@ -104,7 +104,12 @@ impl Launch {
 
     /// A launch into `out` (the folder of `dir`, kept until the launch is dropped).
     fn start_at(dir: tempfile::TempDir, out: PathBuf, args: &[&str]) -> Launch {
+        use std::os::unix::process::CommandExt;
+        // its own process group, as a shell gives each job: the group is then not orphaned (its
+        // leader's parent, this test, is in another group of the same session), so the kernel
+        // delivers job-control stops such as Ctrl-Z's SIGTSTP instead of discarding them
         let child = delaytrack()
+            .process_group(0)
             .args(["-q", "launch", "--out"])
             .arg(&out)
             .args(args)
@@ -448,9 +453,9 @@ fn sigstop_and_sigusr1_of_sensor_nodes_leave_a_lockstep_run_byte_identical() {
     // Ctrl-Z and fg: SIGTSTP to the whole group (launcher and every child) suspends it; 1 s
     // later SIGCONT resumes it
     let group: Vec<u32> = std::iter::once(l.pid()).chain(l.child_pids().into_iter().map(|(_, p)| p)).collect();
-    for &p in &group {
-        signal(p, libc::SIGTSTP);
-    }
+    // SAFETY: kill(2) on the process group of the launcher this test started (what the
+    // terminal does on Ctrl-Z)
+    unsafe { libc::kill(-(l.pid() as libc::pid_t), libc::SIGTSTP) };
     std::thread::sleep(Duration::from_millis(300));
     let states: Vec<Option<char>> = group.iter().map(|&p| proc_state(p)).collect();
     std::thread::sleep(Duration::from_millis(700));
