@@ -5,6 +5,10 @@
 # what was left: live children, /dev/shm files and the root directory of the launch.
 #
 #   scripts/signals.sh [STEPS]      default 4000 steps (4 s of ticks)
+#
+# Ctrl-Z (SIGTSTP to the job's process group) is tested by tests/deployment.rs, which gives each
+# launch its own process group; a script without job control may run in an orphaned group, where
+# the kernel discards SIGTSTP.
 set -uo pipefail
 steps=${1:-4000}
 cd "$(dirname "$0")/.."
@@ -16,7 +20,7 @@ all_pids() { python3 -c "import json; print(' '.join(str(c['pid']) for c in json
 alive() { local s; s=$(cut -d' ' -f3 "/proc/$1/stat" 2>/dev/null) || return 1; [ "$s" != Z ]; }
 printf '%-34s %5s %9s %10s %s\n' case exit "exit(s)" identical leftovers
 for case in launcher:INT launcher:TERM launcher:HUP launcher:KILL node:STOP1 node:USR1 node:USR2 node:QUIT \
-            node:URG node:PROF node:VTALRM node:TTIN node:CONT node:WINCH node:strace group:STOP1 group:TSTP1; do
+            node:URG node:PROF node:VTALRM node:TTIN node:CONT node:WINCH node:strace group:STOP1; do
   out=$work/${case/:/-}
   "$bin" -q launch --mode realtime --period-ms 1 --steps "$steps" --out "$out" > "$out.stdout" 2> "$out.stderr" &
   launcher=$!
@@ -32,11 +36,9 @@ for case in launcher:INT launcher:TERM launcher:HUP launcher:KILL node:STOP1 nod
     node:strace) timeout 1 strace -p "$node" -o /dev/null 2>/dev/null || true ;;
     node:*) kill -"$sig" "$node" ;;
     group:STOP1) kill -STOP "$launcher" $pids; sleep 1; kill -CONT "$launcher" $pids ;;
-    group:TSTP1) kill -TSTP "$launcher" $pids; sleep 0.3
-                 grep -q '^State:.*T' "/proc/$launcher/status" || echo "warning: SIGTSTP did not suspend the launcher"
-                 sleep 0.7; kill -CONT "$launcher" $pids ;;
   esac
-  wait "$launcher"; rc=$?
+  # with job control, wait also returns when the job is stopped: wait until it has ended
+  while :; do wait "$launcher"; rc=$?; alive "$launcher" || break; sleep 0.05; done
   t1=$(date +%s.%N)
   sleep 0.5
   prefix=$(python3 -c "import json; print(json.load(open('$out/launch.json'))['prefix'])")
