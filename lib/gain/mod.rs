@@ -6,6 +6,7 @@
 //! - a gains file (JSON) written by `delaytrack design` and read by a scenario's `file` method.
 #![allow(non_snake_case)]
 
+pub(crate) mod bfgs;
 #[cfg(feature = "lmi")]
 pub mod lmi;
 pub mod local;

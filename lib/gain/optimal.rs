@@ -24,6 +24,7 @@ use crate::network::Delays;
 use crate::prediction::{geometry_scale, MsePredictor, PredictionError};
 use crate::scenario::Scenario;
 
+use super::bfgs::{minimise, BfgsOptions, CertifiedObjective};
 use super::weights::StopRule;
 use super::GainError;
 
@@ -191,6 +192,24 @@ impl Problem<'_> {
     }
 }
 
+/// The gains as the parameter vector; a point is `(K, per-set MSE, per-set horizons)`.
+impl CertifiedObjective for Problem<'_> {
+    type Point = (Vec<Matrix6<f64>>, Vec<f64>, Vec<usize>);
+
+    fn value(&mut self, th: &DVector<f64>) -> Result<Option<(f64, Self::Point)>, GainError> {
+        let K = self.to_K(th);
+        Ok(self.eval(&K).ok().map(|(J, v, h)| (J, (K, v, h))))
+    }
+
+    fn certified(&mut self, p: &Self::Point) -> Result<bool, GainError> {
+        Problem::certified(self, &p.0)
+    }
+
+    fn gradient(&mut self, p: &Self::Point) -> Result<DVector<f64>, GainError> {
+        Problem::gradient(self, &p.0, &p.1, &p.2).map_err(pred_err)
+    }
+}
+
 /// Designs the gains minimising the worst predicted MSE over `sets` (one set: `optimal`).
 /// `given` is tried first as the start (e.g. the LMI gain).
 pub fn design(
@@ -243,64 +262,18 @@ pub fn design(
         ));
     };
     let start_mse = v0.0;
-    let mut K = K0;
-    let (mut J, mut vals, mut hz) = v0;
-    let mut th = pb.to_theta(&K);
-    let mut g = pb.gradient(&K, &vals, &hz).map_err(pred_err)?;
-    let dim = th.len();
-    let mut Hinv = DMatrix::<f64>::identity(dim, dim);
-    let mut first = true;
-    let mut iterations = 0;
-    let mut small = 0;
-    let stop = loop {
-        if g.amax() / J <= opts.grad_tol {
-            break StopRule::Gradient;
-        }
-        if iterations >= opts.max_iterations {
-            break StopRule::IterationCap;
-        }
-        let mut d = -(&Hinv * &g);
-        if d.dot(&g) >= 0.0 {
-            Hinv = DMatrix::identity(dim, dim);
-            d = -g.clone();
-        }
-        let mut alpha = if first { 0.05 * th.norm().max(1e-3) / d.norm().max(1e-300) } else { 1.0 };
-        let slope = d.dot(&g);
-        let mut accepted = None;
-        for _ in 0..40 {
-            let thn = &th + &d * alpha;
-            let Kn = pb.to_K(&thn);
-            if let Ok(v) = pb.eval(&Kn) {
-                if v.0 <= J + 1e-4 * alpha * slope && pb.certified(&Kn)? {
-                    accepted = Some((thn, Kn, v));
-                    break;
-                }
-            }
-            alpha *= 0.5;
-        }
-        let Some((thn, Kn, v)) = accepted else { break StopRule::LineSearch };
-        iterations += 1;
-        first = false;
-        let gn = pb.gradient(&Kn, &v.1, &v.2).map_err(pred_err)?;
-        let s = &thn - &th;
-        let y = &gn - &g;
-        let sy = s.dot(&y);
-        if sy > 1e-300 {
-            let rho = 1.0 / sy;
-            let I = DMatrix::<f64>::identity(dim, dim);
-            let A = &I - &s * y.transpose() * rho;
-            Hinv = &A * &Hinv * A.transpose() + &s * s.transpose() * rho;
-        }
-        let rel = (J - v.0) / J;
-        (th, K, g) = (thn, Kn, gn);
-        (J, vals, hz) = v;
-        progress(iterations, J);
-        small = if rel < opts.rel_tol { small + 1 } else { 0 };
-        if small >= 3 {
-            break StopRule::RelativeDecrease;
-        }
+    let th = pb.to_theta(&K0);
+    let (J0, vals0, hz0) = v0;
+    let bfgs = BfgsOptions {
+        max_iterations: opts.max_iterations,
+        grad_tol: opts.grad_tol,
+        rel_tol: opts.rel_tol,
+        small_steps: 3,
+        restart_on_failure: false,
     };
-    let _ = &hz;
+    let r = minimise(&mut pb, th, J0, (K0, vals0, hz0), bfgs, &mut progress)?;
+    let (iterations, stop, J, g) = (r.iterations, r.stop, r.J, r.g);
+    let (K, vals, _) = r.point;
     let mut rho = Vec::with_capacity(sets.len());
     for d in sets {
         let (ok, r) = certify(sc, &K, d)?;

@@ -25,6 +25,7 @@ use std::time::Instant;
 use nalgebra::{DMatrix, DVector, Matrix6};
 use serde::Serialize;
 
+use super::bfgs::{minimise, BfgsOptions, CertifiedObjective};
 use super::optimal::certify_weights;
 use super::GainError;
 use crate::network::Delays;
@@ -181,6 +182,24 @@ impl Problem<'_> {
     }
 }
 
+/// Gains and weights as one parameter vector; a point is `(K, W, horizon)`.
+impl CertifiedObjective for Problem<'_> {
+    type Point = (Vec<Matrix6<f64>>, DMatrix<f64>, usize);
+
+    fn value(&mut self, th: &DVector<f64>) -> Result<Option<(f64, Self::Point)>, GainError> {
+        let (K, W) = self.unpack(th);
+        Ok(self.eval(&K, &W)?.map(|(J, h)| (J, (K, W, h))))
+    }
+
+    fn certified(&mut self, p: &Self::Point) -> Result<bool, GainError> {
+        Ok(certify_weights(self.sc, &p.1, &p.0, self.d)?.0)
+    }
+
+    fn gradient(&mut self, p: &Self::Point) -> Result<DVector<f64>, GainError> {
+        Problem::gradient(self, &p.0, &p.1, p.2)
+    }
+}
+
 /// Designs the weights and gains minimising the predicted MSE for the delays `d`, from the
 /// certified start `(K0, W0)` (e.g. the `optimal` gain with Metropolis weights).
 pub fn design_joint(
@@ -196,75 +215,25 @@ pub fn design_joint(
         (0..sc.n()).map(|i| std::iter::once(i).chain(sc.graph.neighbors(i).iter().copied()).collect()).collect();
     let scale = sc.Dbar.iter().map(geometry_scale).collect();
     let mut pb = Problem { sc, d, scale, rows, evaluations: 0 };
-    let mut th = pb.pack(K0, W0);
-    let (mut K, mut W) = pb.unpack(&th);
+    let th = pb.pack(K0, W0);
+    let (K, W) = pb.unpack(&th);
     if !certify_weights(sc, &W, &K, d)?.0 {
         return Err(GainError::Design("the joint design's start is not certified stable".into()));
     }
-    let Some((mut J, mut hz)) = pb.eval(&K, &W)? else {
+    let Some((J, hz)) = pb.eval(&K, &W)? else {
         return Err(GainError::Design("the joint design's start has no finite predicted MSE".into()));
     };
     let start_mse = J;
-    let mut g = pb.gradient(&K, &W, hz)?;
-    let dim = th.len();
-    let mut Hinv = DMatrix::<f64>::identity(dim, dim);
-    let (mut iterations, mut small, mut first) = (0, 0, true);
-    let stop = loop {
-        if g.amax() / J <= opts.grad_tol {
-            break StopRule::Gradient;
-        }
-        if iterations >= opts.max_iterations {
-            break StopRule::IterationCap;
-        }
-        let mut dir = -(&Hinv * &g);
-        if dir.dot(&g) >= 0.0 {
-            Hinv = DMatrix::identity(dim, dim);
-            dir = -g.clone();
-        }
-        let mut alpha = if first { 0.05 * th.norm().max(1e-3) / dir.norm().max(1e-300) } else { 1.0 };
-        let slope = dir.dot(&g);
-        let mut accepted = None;
-        for _ in 0..40 {
-            let thn = &th + &dir * alpha;
-            let (Kn, Wn) = pb.unpack(&thn);
-            if let Some((Jn, hn)) = pb.eval(&Kn, &Wn)? {
-                if Jn <= J + 1e-4 * alpha * slope && certify_weights(sc, &Wn, &Kn, d)?.0 {
-                    accepted = Some((thn, Kn, Wn, Jn, hn));
-                    break;
-                }
-            }
-            alpha *= 0.5;
-        }
-        let Some((thn, Kn, Wn, Jn, hn)) = accepted else {
-            // a stale quasi-Newton direction: retry once along the gradient before giving up
-            if Hinv != DMatrix::identity(dim, dim) {
-                Hinv = DMatrix::identity(dim, dim);
-                first = true;
-                continue;
-            }
-            break StopRule::LineSearch;
-        };
-        iterations += 1;
-        first = false;
-        let gn = pb.gradient(&Kn, &Wn, hn)?;
-        let s = &thn - &th;
-        let y = &gn - &g;
-        let sy = s.dot(&y);
-        if sy > 1e-300 {
-            let rho = 1.0 / sy;
-            let I = DMatrix::<f64>::identity(dim, dim);
-            let A = &I - &s * y.transpose() * rho;
-            Hinv = &A * &Hinv * A.transpose() + &s * s.transpose() * rho;
-        }
-        let rel = (J - Jn) / J;
-        (th, K, W, g, J, hz) = (thn, Kn, Wn, gn, Jn, hn);
-        progress(iterations, J);
-        small = if rel < opts.rel_tol { small + 1 } else { 0 };
-        if small >= opts.small_steps {
-            break StopRule::RelativeDecrease;
-        }
+    let bfgs = BfgsOptions {
+        max_iterations: opts.max_iterations,
+        grad_tol: opts.grad_tol,
+        rel_tol: opts.rel_tol,
+        small_steps: opts.small_steps,
+        restart_on_failure: true,
     };
-    let _ = hz;
+    let r = minimise(&mut pb, th, J, (K, W, hz), bfgs, &mut progress)?;
+    let (iterations, stop, J, g) = (r.iterations, r.stop, r.J, r.g);
+    let (K, W, _) = r.point;
     let (ok, rho) = certify_weights(sc, &W, &K, d)?;
     if !ok {
         return Err(GainError::Design("the final weights and gains failed their stability certificate".into()));

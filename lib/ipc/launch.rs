@@ -132,10 +132,6 @@ pub struct LaunchJson {
     pub verification: Option<Verification>,
 }
 
-fn io_err(p: &Path, e: std::io::Error) -> IpcError {
-    IpcError::io(p, e)
-}
-
 /// The base iceoryx2 config: the file given, else the built-in copy of ipc_config/iceoryx2.toml.
 pub fn base_config(path: Option<&Path>) -> Result<Config, IpcError> {
     match path {
@@ -166,21 +162,21 @@ pub fn launch_config(base: &Config, prefix: &str) -> Result<Config, IpcError> {
 /// Removes the files of an earlier run from the output folder (never following links) and
 /// creates it with its `logs/` folder.
 fn prepare_out(out: &Path) -> Result<PathBuf, IpcError> {
-    std::fs::create_dir_all(out).map_err(|e| io_err(out, e))?;
-    let out = out.canonicalize().map_err(|e| io_err(out, e))?;
+    std::fs::create_dir_all(out).map_err(|e| IpcError::io(out, e))?;
+    let out = out.canonicalize().map_err(|e| IpcError::io(out, e))?;
     for f in OUTPUT_FILES {
         let p = out.join(f);
         if std::fs::symlink_metadata(&p).is_ok() {
-            std::fs::remove_file(&p).map_err(|e| io_err(&p, e))?;
+            std::fs::remove_file(&p).map_err(|e| IpcError::io(&p, e))?;
         }
     }
     let logs = out.join("logs");
     match std::fs::symlink_metadata(&logs) {
-        Ok(m) if m.is_dir() => std::fs::remove_dir_all(&logs).map_err(|e| io_err(&logs, e))?,
-        Ok(_) => std::fs::remove_file(&logs).map_err(|e| io_err(&logs, e))?,
+        Ok(m) if m.is_dir() => std::fs::remove_dir_all(&logs).map_err(|e| IpcError::io(&logs, e))?,
+        Ok(_) => std::fs::remove_file(&logs).map_err(|e| IpcError::io(&logs, e))?,
         Err(_) => {}
     }
-    std::fs::create_dir(&logs).map_err(|e| io_err(&logs, e))?;
+    std::fs::create_dir(&logs).map_err(|e| IpcError::io(&logs, e))?;
     Ok(out)
 }
 
@@ -210,7 +206,7 @@ pub fn launch(o: &LaunchOptions) -> Result<LaunchReport, IpcError> {
     }
     let gains: ResolvedGains = match &o.gains {
         Some(p) => {
-            let text = std::fs::read_to_string(p).map_err(|e| io_err(p, e))?;
+            let text = std::fs::read_to_string(p).map_err(|e| IpcError::io(p, e))?;
             let (record, K) = GainsFile::parse(&text, &p.display().to_string(), sc.n())?;
             ResolvedGains { record, K }
         }
@@ -224,13 +220,13 @@ pub fn launch(o: &LaunchOptions) -> Result<LaunchReport, IpcError> {
     let cfg = launch_config(&base, &prefix)?;
     let cfg_path = out.join("iceoryx2.toml");
     let text = toml::to_string(&cfg).map_err(|e| IpcError::Input(format!("iceoryx2 config: {e}")))?;
-    std::fs::write(&cfg_path, text).map_err(|e| io_err(&cfg_path, e))?;
+    std::fs::write(&cfg_path, text).map_err(|e| IpcError::io(&cfg_path, e))?;
     let needed: u64 = ServiceSpec::all(sc.n()).iter().map(ServiceSpec::shm_bytes).sum::<u64>() * 2 + (4 << 20);
     check_shm_space(needed)?;
 
     let role = RoleArgs {
         scenario: match &o.scenario {
-            Some(p) => Some(p.canonicalize().map_err(|e| io_err(p, e))?),
+            Some(p) => Some(p.canonicalize().map_err(|e| IpcError::io(p, e))?),
             None => None,
         },
         steps: o.overrides.steps,
@@ -289,7 +285,7 @@ pub fn launch(o: &LaunchOptions) -> Result<LaunchReport, IpcError> {
         return Err(IpcError::Child(msg));
     }
     let sp = out.join("summary.json");
-    let text = std::fs::read_to_string(&sp).map_err(|e| io_err(&sp, e))?;
+    let text = std::fs::read_to_string(&sp).map_err(|e| IpcError::io(&sp, e))?;
     let summary: DeploymentSummary = serde_json::from_str(&text)
         .map_err(|e| IpcError::Child(format!("{}: not a deployment summary: {e}", sp.display())))?;
     let verification = if o.verify { Some(verify(&sc, gains, &out)?) } else { None };
@@ -300,13 +296,15 @@ pub fn launch(o: &LaunchOptions) -> Result<LaunchReport, IpcError> {
 /// Runs trial 0 in process with the same gains and compares the shared files byte for byte.
 fn verify(sc: &Scenario, gains: ResolvedGains, out: &Path) -> Result<Verification, IpcError> {
     let parent = out.parent().unwrap_or(out);
-    let tmp =
-        tempfile::Builder::new().prefix(".delaytrack-verify-").tempdir_in(parent).map_err(|e| io_err(parent, e))?;
+    let tmp = tempfile::Builder::new()
+        .prefix(".delaytrack-verify-")
+        .tempdir_in(parent)
+        .map_err(|e| IpcError::io(parent, e))?;
     simulate_with(sc, gains, tmp.path(), Ui { quiet: true })?;
     let mut files = Vec::new();
     for f in SHARED_FILES {
-        let a = std::fs::read(out.join(f)).map_err(|e| io_err(&out.join(f), e))?;
-        let b = std::fs::read(tmp.path().join(f)).map_err(|e| io_err(&tmp.path().join(f), e))?;
+        let a = std::fs::read(out.join(f)).map_err(|e| IpcError::io(&out.join(f), e))?;
+        let b = std::fs::read(tmp.path().join(f)).map_err(|e| IpcError::io(&tmp.path().join(f), e))?;
         files.push(FileCheck { file: f.to_string(), identical: a == b, bytes: a.len() as u64 });
     }
     Ok(Verification { identical: files.iter().all(|f| f.identical), files })
@@ -320,7 +318,7 @@ struct Planned {
 }
 
 fn plan(o: &LaunchOptions, sc: &Scenario, role: &RoleArgs, out: &Path) -> Result<Vec<Planned>, IpcError> {
-    let me = std::env::current_exe().map_err(|e| io_err(Path::new("the current executable"), e))?;
+    let me = std::env::current_exe().map_err(|e| IpcError::io(Path::new("the current executable"), e))?;
     // (name, separate program, role subcommand, extra arguments)
     let mut roles: Vec<(String, &str, Vec<String>)> = vec![
         ("supervisor".into(), "supervisor", vec!["--out".into(), out.display().to_string()]),
@@ -400,7 +398,7 @@ fn run_children(
     let mut ending: Option<Ending> = None;
     for (idx, p) in plan.iter().enumerate() {
         let log = out.join("logs").join(format!("{}.log", p.name.replace(' ', "-")));
-        let spawned = std::fs::File::create(&log).map_err(|e| io_err(&log, e)).and_then(|f| {
+        let spawned = std::fs::File::create(&log).map_err(|e| IpcError::io(&log, e)).and_then(|f| {
             let mut c = Command::new(&p.exe);
             c.args(&p.args).stdin(Stdio::null()).stdout(Stdio::null()).stderr(Stdio::from(f)).env("NO_COLOR", "1");
             // SAFETY: only async-signal-safe calls between fork and exec.
@@ -416,7 +414,7 @@ fn run_children(
                     Ok(())
                 });
             }
-            c.spawn().map_err(|e| io_err(&p.exe, e))
+            c.spawn().map_err(|e| IpcError::io(&p.exe, e))
         });
         match spawned {
             Ok(child) => {

@@ -1,0 +1,114 @@
+//! The quasi-Newton minimiser shared by the `optimal` gain and the joint weight design: BFGS on
+//! the inverse Hessian with an Armijo backtracking line search (40 halvings) in which a step is
+//! accepted only when its point is certified (stable), so every iterate of the design is.
+
+use nalgebra::{DMatrix, DVector};
+
+use super::weights::StopRule;
+use super::GainError;
+
+/// A smooth objective `J(theta)` whose accepted points must pass a certificate.
+pub(crate) trait CertifiedObjective {
+    /// What an evaluation yields besides `J` (the decoded parameters, horizons, ...).
+    type Point;
+    /// `J(theta)` with its point, or `None` where `J` is not finite.
+    fn value(&mut self, th: &DVector<f64>) -> Result<Option<(f64, Self::Point)>, GainError>;
+    /// Whether the point is certified stable.
+    fn certified(&mut self, p: &Self::Point) -> Result<bool, GainError>;
+    /// `dJ/dtheta` at the point.
+    fn gradient(&mut self, p: &Self::Point) -> Result<DVector<f64>, GainError>;
+}
+
+/// When to stop.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct BfgsOptions {
+    pub max_iterations: usize,
+    /// Stop when `||grad||_inf / J` is at most this.
+    pub grad_tol: f64,
+    /// Stop after `small_steps` relative decreases in a row below this.
+    pub rel_tol: f64,
+    pub small_steps: usize,
+    /// When the line search fails along a quasi-Newton direction, retry once along the gradient.
+    pub restart_on_failure: bool,
+}
+
+/// The last accepted iterate.
+pub(crate) struct BfgsResult<P> {
+    pub point: P,
+    pub J: f64,
+    pub g: DVector<f64>,
+    pub iterations: usize,
+    pub stop: StopRule,
+}
+
+/// Minimises `obj` from the certified start `(th, J, point)`; `progress(iteration, J)` after
+/// every accepted step.
+#[allow(non_snake_case)]
+pub(crate) fn minimise<O: CertifiedObjective>(
+    obj: &mut O,
+    mut th: DVector<f64>,
+    mut J: f64,
+    mut point: O::Point,
+    opts: BfgsOptions,
+    mut progress: impl FnMut(usize, f64),
+) -> Result<BfgsResult<O::Point>, GainError> {
+    let mut g = obj.gradient(&point)?;
+    let dim = th.len();
+    let mut Hinv = DMatrix::<f64>::identity(dim, dim);
+    let (mut iterations, mut small, mut first) = (0, 0, true);
+    let stop = loop {
+        if g.amax() / J <= opts.grad_tol {
+            break StopRule::Gradient;
+        }
+        if iterations >= opts.max_iterations {
+            break StopRule::IterationCap;
+        }
+        let mut dir = -(&Hinv * &g);
+        if dir.dot(&g) >= 0.0 {
+            Hinv = DMatrix::identity(dim, dim);
+            dir = -g.clone();
+        }
+        let mut alpha = if first { 0.05 * th.norm().max(1e-3) / dir.norm().max(1e-300) } else { 1.0 };
+        let slope = dir.dot(&g);
+        let mut accepted = None;
+        for _ in 0..40 {
+            let thn = &th + &dir * alpha;
+            if let Some((Jn, pn)) = obj.value(&thn)? {
+                if Jn <= J + 1e-4 * alpha * slope && obj.certified(&pn)? {
+                    accepted = Some((thn, Jn, pn));
+                    break;
+                }
+            }
+            alpha *= 0.5;
+        }
+        let Some((thn, Jn, pn)) = accepted else {
+            // a stale quasi-Newton direction: retry once along the gradient before giving up
+            if opts.restart_on_failure && Hinv != DMatrix::identity(dim, dim) {
+                Hinv = DMatrix::identity(dim, dim);
+                first = true;
+                continue;
+            }
+            break StopRule::LineSearch;
+        };
+        iterations += 1;
+        first = false;
+        let gn = obj.gradient(&pn)?;
+        let s = &thn - &th;
+        let y = &gn - &g;
+        let sy = s.dot(&y);
+        if sy > 1e-300 {
+            let rho = 1.0 / sy;
+            let I = DMatrix::<f64>::identity(dim, dim);
+            let A = &I - &s * y.transpose() * rho;
+            Hinv = &A * &Hinv * A.transpose() + &s * s.transpose() * rho;
+        }
+        let rel = (J - Jn) / J;
+        (th, J, point, g) = (thn, Jn, pn, gn);
+        progress(iterations, J);
+        small = if rel < opts.rel_tol { small + 1 } else { 0 };
+        if small >= opts.small_steps {
+            break StopRule::RelativeDecrease;
+        }
+    };
+    Ok(BfgsResult { point, J, g, iterations, stop })
+}
