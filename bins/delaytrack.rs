@@ -5,6 +5,7 @@
 
 use std::path::PathBuf;
 use std::process::ExitCode;
+use std::time::Duration;
 
 use clap::{Args, Parser, Subcommand};
 use delaytrack::commands::{self, CommandError, Ui};
@@ -179,6 +180,42 @@ enum Cmd {
         /// Skip the byte-for-byte comparison with the in-process simulator.
         #[arg(long)]
         no_verify: bool,
+        /// Watch the run live in a terminal view (`delaytrack watch`); without a terminal, print
+        /// a text frame of it every second. In the view, q closes it (the run goes on) and Ctrl-C
+        /// stops the run.
+        #[arg(long)]
+        watch: bool,
+    },
+    /// Watch a running launch live: a terminal view of its monitor service (progress, MSE,
+    /// every sensor's error, hop latency, late ticks, lost samples). It never slows the run.
+    Watch {
+        /// The launch's output folder (it reads launch.json and config/iceoryx2.toml there; a
+        /// launch about to start is waited for up to 10 s).
+        #[arg(long, default_value = "out", conflicts_with = "prefix")]
+        out: PathBuf,
+        /// The launch's iceoryx2 prefix instead (dtl<pid>x<nonce>_, printed by launch and in
+        /// launch.json), with the built-in iceoryx2 settings or --iox-config.
+        #[arg(long)]
+        prefix: Option<String>,
+        /// With --prefix: the base iceoryx2 settings the launch was started with.
+        #[arg(long, value_name = "FILE", requires = "prefix")]
+        iox_config: Option<PathBuf>,
+        /// Print every monitor sample as a JSON line instead of the view.
+        #[arg(long, conflicts_with = "plain")]
+        json: bool,
+        /// Print a text frame of the view every --interval-ms instead of taking the terminal
+        /// (the default when stdout is not a terminal).
+        #[arg(long)]
+        plain: bool,
+        /// Redraw interval (the view) or frame interval (--plain), ms.
+        #[arg(long, default_value_t = 1000)]
+        interval_ms: u64,
+        /// Stop after this many frames (--plain) or samples (--json); 0: until the run ends.
+        #[arg(long, default_value_t = 0)]
+        limit: u64,
+        /// Give up after this many seconds without a sample.
+        #[arg(long, default_value_t = 30.0)]
+        timeout_s: f64,
     },
     /// Remove the shared memory of earlier launches that are no longer alive (their launcher and
     /// every node gone); live launches and other users' files are left alone.
@@ -264,6 +301,7 @@ fn run(cli: Cli) -> Result<(), CommandError> {
         iox_config: None,
         bin_dir: None,
         no_verify: false,
+        watch: false,
     });
     match cmd {
         Cmd::Simulate { sc, out } => {
@@ -494,7 +532,7 @@ fn run(cli: Cli) -> Result<(), CommandError> {
                 println!("wrote {}", f.display());
             }
         }
-        Cmd::Launch { sc, mode, period_ms, out, timeout_s, gains, iox_config, bin_dir, no_verify } => {
+        Cmd::Launch { sc, mode, period_ms, out, timeout_s, gains, iox_config, bin_dir, no_verify, watch } => {
             use delaytrack::ipc::launch::{launch, LaunchOptions};
             let opts = LaunchOptions {
                 scenario: sc.scenario.clone(),
@@ -509,9 +547,57 @@ fn run(cli: Cli) -> Result<(), CommandError> {
                 bin_dir,
                 verify: !no_verify,
                 quiet: cli.quiet,
+                observer: watch.then(watch_hook),
             };
             let r = launch(&opts).map_err(deployment_error)?;
             print_launch(&r);
+        }
+        Cmd::Watch { out, prefix, iox_config, json, plain, interval_ms, limit, timeout_s } => {
+            use delaytrack::ipc::observer::{Target, FIND_TIMEOUT};
+            use delaytrack::ui::watch::{stdout_is_terminal, watch, WatchEnd, WatchMode, WatchOptions};
+            if !(timeout_s.is_finite() && timeout_s > 0.0) {
+                return Err(CommandError::Input(format!("--timeout-s must be a number > 0, got {timeout_s}")));
+            }
+            delaytrack::ipc::lifecycle::install_stop_handler();
+            let target = match &prefix {
+                Some(p) => Target::from_prefix(p, iox_config.as_deref()),
+                None => Target::from_out(&out, FIND_TIMEOUT),
+            }
+            .map_err(deployment_error)?;
+            let mode = if json {
+                WatchMode::Json
+            } else if plain || !stdout_is_terminal() {
+                WatchMode::Plain
+            } else {
+                WatchMode::Tui
+            };
+            let o = WatchOptions {
+                mode,
+                interval: Duration::from_millis(interval_ms.max(10)),
+                limit,
+                idle_timeout: Duration::from_secs_f64(timeout_s),
+                ..WatchOptions::default()
+            };
+            let stop = std::sync::atomic::AtomicBool::new(false);
+            let (st, end) = watch(target, &o, &stop).map_err(deployment_error)?;
+            if mode == WatchMode::Tui {
+                // the final frame stays in the scrollback
+                print!("{}", delaytrack::ui::watch::frame_text(&st, 100, 24));
+            }
+            match end {
+                WatchEnd::LaunchGone => {
+                    return Err(CommandError::Failed(format!(
+                        "launch {} ended without finishing its run (failed or stopped)",
+                        st.prefix
+                    )))
+                }
+                WatchEnd::Stopped => {
+                    if let Some(s) = delaytrack::ipc::lifecycle::stop_signal() {
+                        return Err(CommandError::Exit { code: 128 + s, msg: format!("watch stopped by signal {s}") });
+                    }
+                }
+                _ => {}
+            }
         }
         Cmd::Clean { iox_config } => {
             use delaytrack::ipc::{cleanup, launch::base_config};
@@ -611,11 +697,40 @@ fn list(v: &[String]) -> String {
     }
 }
 
+/// `launch --watch`: the terminal view (or, without a terminal, a text frame every second) in a
+/// thread of the launcher. Ctrl-C in the view stops the run as SIGINT would (raw mode turns it
+/// into a key).
+fn watch_hook() -> delaytrack::ipc::launch::ObserverHook {
+    use delaytrack::ipc::observer::{Target, FIND_TIMEOUT};
+    use delaytrack::ui::watch::{stdout_is_terminal, watch, WatchEnd, WatchMode, WatchOptions};
+    delaytrack::ipc::launch::ObserverHook(std::sync::Arc::new(|out, done| {
+        let tui = stdout_is_terminal();
+        let o = WatchOptions {
+            mode: if tui { WatchMode::Tui } else { WatchMode::Plain },
+            interval: Duration::from_millis(if tui { 100 } else { 1000 }),
+            ..WatchOptions::default()
+        };
+        let r = Target::from_out(&out, FIND_TIMEOUT).and_then(|t| watch(t, &o, &done));
+        match r {
+            Ok((_, WatchEnd::Interrupt)) => {
+                // SAFETY: signalling this process.
+                unsafe { libc::kill(libc::getpid(), libc::SIGINT) };
+            }
+            Ok(_) => {}
+            Err(e) => eprintln!("warning: the live view ended: {e}"),
+        }
+    }))
+}
+
 /// The deployment summary a newcomer sees after `cargo run --release`.
 fn print_launch(r: &delaytrack::ipc::launch::LaunchReport) {
+    // a closed stdout (`| head`) loses the summary, never the run: the files are written
+    use std::io::Write;
+    let mut o = std::io::stdout().lock();
     let s = &r.summary;
     let f = |v: f64| if v.is_finite() { format!("{v:.1}") } else { "-".into() };
-    println!(
+    let _ = writeln!(
+        o,
         "deployment       {} sensors, {} mode, {} steps, gains {} (launch {})",
         s.n_sensors,
         s.mode.as_str(),
@@ -624,10 +739,11 @@ fn print_launch(r: &delaytrack::ipc::launch::LaunchReport) {
         r.prefix
     );
     let names: Vec<String> = r.children.iter().map(|c| format!("{} [{}]", c.name, c.pid)).collect();
-    println!("processes        {}: {}", r.children.len(), names.join(", "));
-    println!("wall time        {:.3} s ({:.0} steps/s)", s.wall_s, s.steps_per_second);
+    let _ = writeln!(o, "processes        {}: {}", r.children.len(), names.join(", "));
+    let _ = writeln!(o, "wall time        {:.3} s ({:.0} steps/s)", s.wall_s, s.steps_per_second);
     let all = &s.latency_us.all;
-    println!(
+    let _ = writeln!(
+        o,
         "hop latency      p50 {} us, p99 {} us, max {} us ({} hops)",
         f(all.p50_us),
         f(all.p99_us),
@@ -635,7 +751,8 @@ fn print_launch(r: &delaytrack::ipc::launch::LaunchReport) {
         all.count
     );
     if let Some(l) = &s.release_lateness_us {
-        println!(
+        let _ = writeln!(
+            o,
             "release lateness p50 {} us, p99 {} us, max {} us; {} ticks late",
             f(l.p50_us),
             f(l.p99_us),
@@ -643,23 +760,26 @@ fn print_launch(r: &delaytrack::ipc::launch::LaunchReport) {
             s.ticks_late
         );
     }
-    println!(
+    let _ = writeln!(
+        o,
         "lost / reordered {} / {}; recovered wake-ups {}; interrupted waits {}",
         s.lost, s.out_of_order, s.recovered_wakeups, s.interrupted_waits
     );
-    println!("steady-state MSE {:.6e} (final {:.6e})", s.steady_state_mse, s.final_mse);
-    match &r.verification {
-        Some(v) if v.identical => println!(
+    let _ = writeln!(o, "steady-state MSE {:.6e} (final {:.6e})", s.steady_state_mse, s.final_mse);
+    let _ = match &r.verification {
+        Some(v) if v.identical => writeln!(
+            o,
             "in-process run   identical, byte for byte ({})",
             v.files.iter().map(|f| f.file.as_str()).collect::<Vec<_>>().join(", ")
         ),
-        Some(v) => println!(
+        Some(v) => writeln!(
+            o,
             "in-process run   DIFFERENT: {}",
             v.files.iter().filter(|f| !f.identical).map(|f| f.file.as_str()).collect::<Vec<_>>().join(", ")
         ),
-        None => println!("in-process run   not compared (--no-verify)"),
-    }
-    println!("files in         {}", r.out.display());
+        None => writeln!(o, "in-process run   not compared (--no-verify)"),
+    };
+    let _ = writeln!(o, "files in         {}", r.out.display());
 }
 
 fn main() -> ExitCode {
@@ -669,6 +789,12 @@ fn main() -> ExitCode {
         .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()) && std::env::var_os("NO_COLOR").is_none())
         .init();
     let cli = Cli::parse();
+    if !matches!(cli.cmd, None | Some(Cmd::Launch { .. } | Cmd::Watch { .. } | Cmd::Role(_))) {
+        // `delaytrack simulate ... | head` ends quietly, as a C tool does; the deployment keeps
+        // SIGPIPE ignored, so a closed stdout never kills a launcher before its clean-up
+        // SAFETY: restoring the default disposition of a signal before any thread starts.
+        unsafe { libc::signal(libc::SIGPIPE, libc::SIG_DFL) };
+    }
     match run(cli) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {

@@ -106,6 +106,7 @@ pub fn bench_deployment(
     for r in 0..reps {
         let out = base.join(format!("run{r}"));
         let opts = LaunchOptions {
+            observer: None,
             scenario: scenario.map(|p| p.to_path_buf()),
             overrides: overrides.clone(),
             gains: None,

@@ -698,3 +698,161 @@ fn the_sweep_spares_a_launch_whose_nodes_are_alive() {
     assert_eq!(files(), 0, "clean left files of the ended launch");
     assert!(!Path::new(&format!("/tmp/iceoryx2/{prefix}")).exists());
 }
+
+/// An observer process of a launch (`delaytrack watch` or `scripts/watch.py`), killed by pid and
+/// reaped when dropped, also when the test fails.
+struct Observer(Option<Child>);
+
+impl Observer {
+    fn start(mut c: Command) -> (Observer, std::sync::mpsc::Receiver<String>) {
+        let mut child = c.stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
+        let stdout = child.stdout.take().unwrap();
+        let (tx, rx) = std::sync::mpsc::channel();
+        std::thread::spawn(move || {
+            use std::io::BufRead;
+            for line in std::io::BufReader::new(stdout).lines().map_while(Result::ok) {
+                if tx.send(line).is_err() {
+                    break;
+                }
+            }
+        });
+        (Observer(Some(child)), rx)
+    }
+
+    fn pid(&self) -> u32 {
+        self.0.as_ref().map(|c| c.id()).unwrap_or(0)
+    }
+
+    /// Waits for the observer to end (at most `limit`) and returns its status and stderr.
+    fn finish(&mut self, limit: Duration) -> (std::process::ExitStatus, String) {
+        let mut c = self.0.take().unwrap();
+        let t0 = Instant::now();
+        loop {
+            if let Some(st) = c.try_wait().unwrap() {
+                let mut err = String::new();
+                use std::io::Read;
+                c.stderr.take().unwrap().read_to_string(&mut err).unwrap();
+                return (st, err);
+            }
+            if t0.elapsed() > limit {
+                self.0 = Some(c);
+                panic!("observer did not end within {limit:?}");
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+}
+
+impl Drop for Observer {
+    fn drop(&mut self) {
+        if let Some(mut c) = self.0.take() {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+}
+
+/// The rows of `file` (a CSV of `simulate`) keyed by their leading integer columns.
+fn csv_rows(file: &Path, keys: usize) -> HashMap<Vec<u64>, Vec<f64>> {
+    std::fs::read_to_string(file)
+        .unwrap()
+        .lines()
+        .skip(1)
+        .map(|l| {
+            let f: Vec<&str> = l.split(',').collect();
+            (
+                f[..keys].iter().map(|v| v.parse().unwrap()).collect(),
+                f[keys..].iter().map(|v| v.parse().unwrap()).collect(),
+            )
+        })
+        .collect()
+}
+
+/// Four observers on one launch (the monitor service's safe overflow and its observer slots):
+/// `delaytrack watch --json` reading every sample, a second one frozen by SIGSTOP for the whole
+/// run, the Python client `scripts/watch.py` (official iceoryx2 bindings) and the terminal view
+/// rendered in this test (ratatui's test backend). The run stays byte-identical to `simulate`;
+/// the samples carry exactly the truth and estimates of the output files.
+#[test]
+fn observers_reading_or_frozen_leave_the_run_byte_identical() {
+    let mut l = Launch::start(&["--steps", STEPS, "--mode", "realtime", "--period-ms", "1"]);
+    let r = reference(None);
+    let watch = |extra: &[&str]| {
+        let mut c = delaytrack();
+        c.args(["watch", "--json", "--timeout-s", "60", "--out"]).arg(&l.out).args(extra);
+        Observer::start(c)
+    };
+    let (mut reader, lines) = watch(&[]);
+    let (frozen, frozen_lines) = watch(&[]);
+    let mut py = Command::new("python3");
+    py.arg(concat!(env!("CARGO_MANIFEST_DIR"), "/scripts/watch.py")).arg("--out").arg(&l.out);
+    py.args(["--max-samples", "300", "--timeout", "60"]);
+    let (mut python, py_lines) = Observer::start(py);
+
+    // freeze the second observer once it receives samples
+    let first = frozen_lines.recv_timeout(Duration::from_secs(60)).expect("the observer to be frozen got no sample");
+    assert!(first.contains("\"kind\":\"step\""), "{first}");
+    signal(frozen.pid(), libc::SIGSTOP);
+    let t0 = Instant::now();
+    while proc_state(frozen.pid()) != Some('T') {
+        assert!(t0.elapsed() < Duration::from_secs(5), "SIGSTOP did not stop the observer");
+        std::thread::sleep(Duration::from_millis(5));
+    }
+
+    // the terminal view, attached through the library
+    use delaytrack::ipc::observer::{Observer as Attached, Target, WatchState};
+    let target = Target::from_out(&l.out, Duration::from_secs(60)).unwrap();
+    let view = Attached::attach(target, "test-view").unwrap();
+    let mut st = WatchState::new(&view.target.prefix);
+    let t0 = Instant::now();
+    while st.received < 50 {
+        assert!(t0.elapsed() < Duration::from_secs(60), "the view got {} samples", st.received);
+        for m in view.next(Duration::from_millis(100)).unwrap() {
+            st.on_sample(&m);
+        }
+    }
+    let last = st.last.unwrap();
+    let frame = delaytrack::ui::watch::frame_text(&st, 100, 24);
+    assert!(frame.contains(&format!("launch {}", view.target.prefix)), "{frame}");
+    assert!(frame.contains(&format!("step {}/{STEPS}", last.step)), "{frame}");
+    assert!(frame.contains("sensor 5") && frame.contains("hop latency"), "{frame}");
+    assert!(frame.contains(&format!("{:.3e}", last.sq_err[3])), "sensor 3's error in {frame}");
+    drop(view);
+
+    let o = l.finish(Duration::from_secs(240));
+    assert_ok(&o, &l.out);
+    assert_matches(&l, &r);
+
+    // what the observers received is exactly what the files hold
+    let truth = csv_rows(&l.out.join("truth.csv"), 2);
+    let est = csv_rows(&l.out.join("estimates.csv"), 3);
+    let check = |v: &serde_json::Value| {
+        let k = v["step"].as_u64().unwrap();
+        let x: Vec<f64> = v["truth"].as_array().unwrap().iter().map(|e| e.as_f64().unwrap()).collect();
+        assert_eq!(x, truth[&vec![0, k]], "truth of step {k}");
+        for (i, xi) in v["xhat"].as_array().unwrap().iter().enumerate() {
+            let xi: Vec<f64> = xi.as_array().unwrap().iter().map(|e| e.as_f64().unwrap()).collect();
+            assert_eq!(xi, est[&vec![0, k, i as u64]], "estimate of sensor {i} at step {k}");
+        }
+    };
+    let (st, err) = reader.finish(Duration::from_secs(60));
+    assert!(st.success(), "watch --json: {st} {err}");
+    let got: Vec<serde_json::Value> = lines.try_iter().map(|l| serde_json::from_str(&l).unwrap()).collect();
+    assert!(got.len() > 1000, "the reading observer got {} samples", got.len());
+    assert_eq!(got.last().unwrap()["kind"], "end");
+    assert_eq!(got.last().unwrap()["lost"], 0);
+    for v in got.iter().filter(|v| v["kind"] == "step") {
+        check(v);
+    }
+    let (st, err) = python.finish(Duration::from_secs(60));
+    assert!(st.success(), "scripts/watch.py ({st}); needs `pip install iceoryx2==0.10.0`: {err}");
+    let got: Vec<serde_json::Value> = py_lines.try_iter().map(|l| serde_json::from_str(&l).unwrap()).collect();
+    assert!(got[0]["attached"].as_str().is_some_and(|p| p.starts_with("dtl")), "{:?}", got[0]);
+    assert_eq!(got.len(), 301, "attached line + 300 samples");
+    for v in &got[1..] {
+        check(v);
+    }
+    assert_eq!(proc_state(frozen.pid()), Some('T'), "the frozen observer stayed frozen");
+    drop(frozen);
+    l.assert_clean();
+}

@@ -17,7 +17,8 @@
 //! directory `<root-path>/<prefix>/`. The launcher writes into the output folder (after removing
 //! the files of an earlier run there, so runs never mix):
 //! - `gains.json`: the gains, resolved once (children read them, so `tuned` runs once);
-//! - `iceoryx2.toml`: the effective iceoryx2 config of this launch (children load it);
+//! - `config/iceoryx2.toml`: the effective iceoryx2 config of this launch (children and
+//!   observers load it; `iox2` run in the output folder finds it there);
 //! - `launch.json`: prefix, root path, launcher pid, every child's name and pid, the outcome and
 //!   the byte-for-byte comparison with the in-process simulator;
 //! - `logs/<child>.log`: each child's stderr.
@@ -26,7 +27,8 @@ use std::collections::BTreeSet;
 use std::os::unix::process::{CommandExt, ExitStatusExt};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Stdio};
-use std::sync::mpsc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{mpsc, Arc};
 use std::time::{Duration, Instant};
 
 use iceoryx2::prelude::*;
@@ -45,6 +47,11 @@ use crate::scenario::{Overrides, ResolvedGains, Scenario};
 /// The built-in copy of `ipc_config/iceoryx2.toml`.
 pub const ICEORYX2_TOML: &str = include_str!("../../ipc_config/iceoryx2.toml");
 
+/// The effective iceoryx2 config of a launch, relative to its output folder: where iceoryx2's
+/// own search path looks first (`./config/iceoryx2.toml`), so `cd <out> && iox2 service list`
+/// sees the launch.
+pub const CONFIG_FILE: &str = "config/iceoryx2.toml";
+
 /// How long stopped children get between SIGTERM and SIGKILL.
 pub const GRACE: Duration = Duration::from_secs(3);
 
@@ -53,7 +60,7 @@ pub const OUTPUT_FILES: [&str; 9] = [
     "summary.json",
     "launch.json",
     "gains.json",
-    "iceoryx2.toml",
+    "config/iceoryx2.toml",
     "scenario.json",
     "truth.csv",
     "estimates.csv",
@@ -87,6 +94,21 @@ pub struct LaunchOptions {
     /// Compare the result with the in-process simulator, byte for byte.
     pub verify: bool,
     pub quiet: bool,
+    /// Runs in a thread of the launcher while the children run (`launch --watch`): it gets the
+    /// output folder and a flag that turns true once every child has ended.
+    pub observer: Option<ObserverHook>,
+}
+
+/// An observer the launcher runs beside its children (for instance the terminal view); it
+/// must return soon after its flag turns true. Its iceoryx2 node is gone before the launcher
+/// removes the launch's shared memory (the launcher joins the thread first).
+#[derive(Clone)]
+pub struct ObserverHook(pub std::sync::Arc<dyn Fn(PathBuf, std::sync::Arc<AtomicBool>) + Send + Sync>);
+
+impl std::fmt::Debug for ObserverHook {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("ObserverHook")
+    }
 }
 
 /// One file compared with the in-process run.
@@ -177,6 +199,8 @@ fn prepare_out(out: &Path) -> Result<PathBuf, IpcError> {
         Err(_) => {}
     }
     std::fs::create_dir(&logs).map_err(|e| IpcError::io(&logs, e))?;
+    let config = out.join("config");
+    std::fs::create_dir_all(&config).map_err(|e| IpcError::io(&config, e))?;
     Ok(out)
 }
 
@@ -218,7 +242,8 @@ pub fn launch(o: &LaunchOptions) -> Result<LaunchReport, IpcError> {
 
     let prefix = format!("{PREFIX_TAG}{}x{:06x}_", std::process::id(), (mono_ns() / 1000) & 0xff_ffff);
     let cfg = launch_config(&base, &prefix)?;
-    let cfg_path = out.join("iceoryx2.toml");
+    // where iceoryx2 clients started in `out` look for it (`iox2` reads ./config/iceoryx2.toml)
+    let cfg_path = out.join(CONFIG_FILE);
     let text = toml::to_string(&cfg).map_err(|e| IpcError::Input(format!("iceoryx2 config: {e}")))?;
     std::fs::write(&cfg_path, text).map_err(|e| IpcError::io(&cfg_path, e))?;
     let needed: u64 = ServiceSpec::all(sc.n()).iter().map(ServiceSpec::shm_bytes).sum::<u64>() * 2 + (4 << 20);
@@ -446,7 +471,35 @@ fn run_children(
         verification: None,
     };
     output::write_json(&out.join("launch.json"), &info("running".into()))?;
+    let observer_done = Arc::new(AtomicBool::new(false));
+    let observer = o.observer.as_ref().filter(|_| ending.is_none()).map(|hook| {
+        let (hook, out, done) = (hook.0.clone(), out.to_path_buf(), observer_done.clone());
+        std::thread::spawn(move || hook(out, done))
+    });
+    let r = wait_children(o, sc, plan, out, prefix, (&children, &info), (pids, logs), running, ending, rx);
+    observer_done.store(true, Ordering::SeqCst);
+    if let Some(t) = observer {
+        if t.join().is_err() {
+            eprintln!("warning: the observer thread panicked");
+        }
+    }
+    r
+}
 
+/// Waits for every child, stops the others when one fails or a stop signal comes.
+#[allow(clippy::too_many_arguments)]
+fn wait_children(
+    o: &LaunchOptions,
+    sc: &Scenario,
+    plan: &[Planned],
+    out: &Path,
+    prefix: &str,
+    (children, info): (&[ChildInfo], &dyn Fn(String) -> LaunchJson),
+    (pids, logs): (Vec<u32>, Vec<PathBuf>),
+    mut running: BTreeSet<usize>,
+    mut ending: Option<Ending>,
+    rx: mpsc::Receiver<(usize, std::io::Result<ExitStatus>)>,
+) -> Result<Vec<ChildInfo>, IpcError> {
     let run_limit = Duration::from_secs_f64(o.run_timeout_s.unwrap_or_else(|| {
         let per_step = match o.mode {
             Mode::Lockstep => 0.005,
@@ -552,7 +605,7 @@ fn run_children(
     }
     let elapsed = started.elapsed().as_secs_f64();
     match ending {
-        None => Ok(children),
+        None => Ok(children.to_vec()),
         Some(Ending::Failed(f)) => {
             let msg = format!(
                 "launch {prefix} failed: {f}; the other processes were stopped (logs in {})",

@@ -22,6 +22,7 @@ pub mod histogram;
 pub mod launch;
 pub mod lifecycle;
 pub mod link_emulator;
+pub mod observer;
 pub mod payload;
 pub mod sensor_node;
 pub mod services;

@@ -58,6 +58,8 @@ pub enum DecodeError {
     BeaconKind(u32),
     #[error("report of unknown kind {0}")]
     ReportKind(u32),
+    #[error("monitor sample of unknown kind {0}")]
+    MonitorKind(u32),
     #[error("beacon of step {step} has {sensors} sensors and offsets {a}..{z} for sensor {id}; expected {n} sensors and {deg} values")]
     BeaconShape { step: u64, sensors: u32, a: usize, z: usize, id: usize, n: usize, deg: usize },
 }
@@ -189,6 +191,87 @@ pub struct LinkSample {
     pub xhat: [f64; 6],
 }
 
+/// What a [`Monitor`] sample is ([`Monitor::kind`] on the wire).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[repr(u32)]
+pub enum MonitorKind {
+    /// Step `step` is complete: every sensor's estimate is in.
+    Step = 0,
+    /// The run is over (every report is in); the counters and latencies are final.
+    End = 1,
+}
+
+/// Mode of the run on the wire ([`Monitor::mode`]).
+pub const MONITOR_LOCKSTEP: u32 = 0;
+/// Mode of the run on the wire ([`Monitor::mode`]).
+pub const MONITOR_REALTIME: u32 = 1;
+
+/// The supervisor's live view of a run for observers (service `<root>/monitor`, safe overflow:
+/// a slow or frozen reader loses its oldest samples and never slows the run). One sample per
+/// completed step, and one [`MonitorKind::End`] sample after the last report.
+#[derive(Debug, Clone, Copy, ZeroCopySend)]
+#[type_name("delaytrack::Monitor")]
+#[repr(C)]
+pub struct Monitor {
+    /// The completed step `k` (for `End`, the last step).
+    pub step: u64,
+    /// [`SUPERVISOR_ID`].
+    pub sender: u32,
+    /// [`MonitorKind`] as `u32`.
+    pub kind: u32,
+    /// Sequence number, 0, 1, 2, ... (a gap: the reader lost samples to the overflow).
+    pub seq: u64,
+    pub send_time_ns: u64,
+    /// Number of sensors `N`; entries `N..` of the arrays are zero.
+    pub n_sensors: u32,
+    /// [`MONITOR_LOCKSTEP`] or [`MONITOR_REALTIME`].
+    pub mode: u32,
+    /// Steps of the run.
+    pub steps: u64,
+    /// Real time: the tick period in ns; lock-step: 0.
+    pub period_ns: u64,
+    /// Wall-clock time since the first beacon, s.
+    pub elapsed_s: f64,
+    /// `mse(k)` of `mse.csv`: the squared error averaged over sensors and the 6 states.
+    pub mse: f64,
+    /// Real time: ticks published more than one period late, so far.
+    pub ticks_late: u64,
+    /// Samples lost or out of order (live: the supervisor's own, which end the run; `End`: every
+    /// process's).
+    pub lost: u64,
+    pub out_of_order: u64,
+    /// Lost wake-ups caught by the safety net, and waits interrupted by a non-stop signal
+    /// (live: the supervisor's; `End`: every process's).
+    pub recovered: u64,
+    pub interrupted: u64,
+    /// Hop latency, send to receive, us: live the sensor-node -> supervisor hop; `End` every hop.
+    pub hop_count: u64,
+    pub hop_p50_us: f64,
+    pub hop_p99_us: f64,
+    pub hop_max_us: f64,
+    /// Real time, `End` only: release lateness of the link emulator, us (else 0).
+    pub lateness_p99_us: f64,
+    pub lateness_max_us: f64,
+    /// The true state `x(k)`, `(px, py, pz, vx, vy, vz)`.
+    pub truth: [f64; 6],
+    /// Every sensor's estimate `xhat_i(k)`.
+    pub xhat: [[f64; 6]; MAX_SENSORS],
+    /// Every sensor's squared error averaged over the 6 states, `|xhat_i(k) - x(k)|^2 / 6`
+    /// (their mean over the sensors is `mse`).
+    pub sq_err: [f64; MAX_SENSORS],
+}
+
+impl TryFrom<u32> for MonitorKind {
+    type Error = DecodeError;
+    fn try_from(v: u32) -> Result<Self, DecodeError> {
+        match v {
+            0 => Ok(MonitorKind::Step),
+            1 => Ok(MonitorKind::End),
+            k => Err(DecodeError::MonitorKind(k)),
+        }
+    }
+}
+
 /// Number of histogram buckets of a [`Report`].
 pub const HIST_BUCKETS: usize = 1152;
 
@@ -243,9 +326,20 @@ mod tests {
         assert_eq!(size_of::<Report>(), 9296);
         assert_eq!(offset_of!(Report, recovered), 48);
         assert_eq!(offset_of!(Report, hist), 80);
-        for off in
-            [offset_of!(Beacon, seq), offset_of!(Estimate, seq), offset_of!(LinkSample, seq), offset_of!(Report, seq)]
-        {
+        assert_eq!((size_of::<Monitor>(), align_of::<Monitor>()), (2000, 8));
+        assert_eq!(offset_of!(Monitor, n_sensors), 32);
+        assert_eq!(offset_of!(Monitor, mse), 64);
+        assert_eq!(offset_of!(Monitor, hop_count), 112);
+        assert_eq!(offset_of!(Monitor, truth), 160);
+        assert_eq!(offset_of!(Monitor, xhat), 208);
+        assert_eq!(offset_of!(Monitor, sq_err), 1744);
+        for off in [
+            offset_of!(Beacon, seq),
+            offset_of!(Estimate, seq),
+            offset_of!(LinkSample, seq),
+            offset_of!(Report, seq),
+            offset_of!(Monitor, seq),
+        ] {
             assert_eq!(off, 16);
         }
     }

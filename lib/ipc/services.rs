@@ -20,15 +20,18 @@ use iceoryx2::service::port_factory::{event, publish_subscribe};
 use iceoryx2_bb_posix::file_descriptor::{FileDescriptor, FileDescriptorBased};
 use iceoryx2_bb_posix::file_descriptor_set::SynchronousMultiplexing;
 
-use super::payload::{Beacon, Estimate, LinkSample, Report};
+use super::payload::{Beacon, Estimate, LinkSample, Monitor, Report};
 use super::{Ctx, IpcError};
 
 /// Every service name starts with this.
 pub const ROOT: &str = "delaytrack";
 
 /// Node slots of every service beyond the deployment's own processes, so that observers (the
-/// `iox2` CLI, a Python client) can open a service while a launch runs.
-pub const SPARE_NODES: usize = 4;
+/// `iox2` CLI, a Python client, `delaytrack watch`) can open a service while a launch runs.
+pub const SPARE_NODES: usize = 8;
+
+/// Subscribers (and listeners) the monitor service admits: every one is an external observer.
+pub const MONITOR_SUBSCRIBERS: usize = 8;
 
 /// How many beacons the supervisor publishes ahead of the slowest collected step (lock-step).
 pub const BEACON_WINDOW: u64 = 4;
@@ -45,6 +48,11 @@ pub struct ServiceSpec {
     pub subscribers: usize,
     /// Subscriber queue length.
     pub buffer: usize,
+    /// Subscribers of the deployment's own processes, which must exist before the first beacon
+    /// (the rest of `subscribers` are slots for observers).
+    pub own_subscribers: usize,
+    /// A full subscriber queue loses its oldest sample instead of holding the publisher back.
+    pub safe_overflow: bool,
     /// Node slots: every deployment process plus [`SPARE_NODES`].
     pub nodes: usize,
 }
@@ -60,6 +68,8 @@ pub enum ServiceKind {
     Link(usize),
     /// Sensor-nodes and link emulator -> supervisor at the end, [`Report`].
     Report,
+    /// Supervisor -> observers, [`Monitor`] (safe overflow: observers never slow the run).
+    Monitor,
 }
 
 impl ServiceSpec {
@@ -72,6 +82,13 @@ impl ServiceSpec {
             ServiceKind::Estimate => ("estimate".to_string(), "delaytrack::Estimate", size_of::<Estimate>(), n, 2, 32),
             ServiceKind::Link(i) => (format!("link/{i}"), "delaytrack::LinkSample", size_of::<LinkSample>(), 1, 1, 64),
             ServiceKind::Report => ("report".to_string(), "delaytrack::Report", size_of::<Report>(), n + 1, 1, 8),
+            ServiceKind::Monitor => {
+                ("monitor".to_string(), "delaytrack::Monitor", size_of::<Monitor>(), 1, MONITOR_SUBSCRIBERS, 128)
+            }
+        };
+        let (own_subscribers, safe_overflow) = match kind {
+            ServiceKind::Monitor => (0, true),
+            _ => (subscribers, false),
         };
         ServiceSpec {
             kind,
@@ -81,8 +98,17 @@ impl ServiceSpec {
             publishers,
             subscribers,
             buffer,
+            own_subscribers,
+            safe_overflow,
             nodes,
         }
+    }
+
+    /// What an observer asks of the monitor service: one node, subscriber and listener slot of
+    /// its own, whatever the size of the launch (`open` checks only that the service offers at
+    /// least this).
+    pub fn monitor_for_observer() -> ServiceSpec {
+        ServiceSpec { nodes: 1, publishers: 1, subscribers: 1, ..Self::of(ServiceKind::Monitor, 0) }
     }
 
     /// Every service of a deployment of `n` sensors.
@@ -90,6 +116,7 @@ impl ServiceSpec {
         let mut v = vec![Self::of(ServiceKind::Beacon, n), Self::of(ServiceKind::Estimate, n)];
         v.extend((0..n).map(|i| Self::of(ServiceKind::Link(i), n)));
         v.push(Self::of(ServiceKind::Report, n));
+        v.push(Self::of(ServiceKind::Monitor, n));
         v
     }
 
@@ -113,6 +140,24 @@ pub fn open<T: Debug + ZeroCopySend + 'static>(
     role: &str,
     spec: &ServiceSpec,
 ) -> Result<(PubSub<T>, Event), IpcError> {
+    open_as(node, role, spec, true)
+}
+
+/// Opens the services of `spec` only if they exist (an observer never creates a service).
+pub fn open_existing<T: Debug + ZeroCopySend + 'static>(
+    node: &Node<ipc::Service>,
+    role: &str,
+    spec: &ServiceSpec,
+) -> Result<(PubSub<T>, Event), IpcError> {
+    open_as(node, role, spec, false)
+}
+
+fn open_as<T: Debug + ZeroCopySend + 'static>(
+    node: &Node<ipc::Service>,
+    role: &str,
+    spec: &ServiceSpec,
+    create: bool,
+) -> Result<(PubSub<T>, Event), IpcError> {
     let s = &spec.name;
     let name = ServiceName::new(s).ctx(role, &format!("naming service {s}"))?;
     let ps = node
@@ -124,17 +169,17 @@ pub fn open<T: Debug + ZeroCopySend + 'static>(
         .history_size(0)
         .subscriber_max_buffer_size(spec.buffer)
         .subscriber_max_borrowed_samples(BORROWED)
-        .enable_safe_overflow(false)
-        .open_or_create()
-        .ctx(role, &format!("opening publish-subscribe service {s}"))?;
+        .enable_safe_overflow(spec.safe_overflow);
+    let what = format!("opening publish-subscribe service {s}");
+    let ps = if create { ps.open_or_create().ctx(role, &what)? } else { ps.open().ctx(role, &what)? };
     let ev = node
         .service_builder(&name)
         .event()
         .max_notifiers(spec.publishers)
         .max_listeners(spec.subscribers)
-        .max_nodes(spec.nodes)
-        .open_or_create()
-        .ctx(role, &format!("opening event service {s}"))?;
+        .max_nodes(spec.nodes);
+    let what = format!("opening event service {s}");
+    let ev = if create { ev.open_or_create().ctx(role, &what)? } else { ev.open().ctx(role, &what)? };
     Ok((ps, ev))
 }
 
@@ -168,6 +213,20 @@ impl<T: Debug + ZeroCopySend + 'static> Outbox<T> {
                     BackpressureAction::Retry
                 }
             })
+            .create()
+            .ctx(role, &format!("creating the publisher of {}", spec.name))?;
+        let notifier = ev.notifier_builder().create().ctx(role, &format!("creating the notifier of {}", spec.name))?;
+        Ok(Outbox { publisher, notifier, service: spec.name.clone(), role: role.to_string(), _factory: (ps, ev) })
+    }
+
+    /// The outbox of a safe-overflow service ([`ServiceSpec::safe_overflow`]): a send never
+    /// waits for a receiver; a full queue loses its oldest sample.
+    pub fn open_lossy(node: &Node<ipc::Service>, role: &str, spec: &ServiceSpec) -> Result<Self, IpcError> {
+        debug_assert!(spec.safe_overflow, "{} has no safe overflow", spec.name);
+        let (ps, ev) = open::<T>(node, role, spec)?;
+        let publisher = ps
+            .publisher_builder()
+            .backpressure_strategy(BackpressureStrategy::DiscardData)
             .create()
             .ctx(role, &format!("creating the publisher of {}", spec.name))?;
         let notifier = ev.notifier_builder().create().ctx(role, &format!("creating the notifier of {}", spec.name))?;
@@ -217,7 +276,15 @@ impl<T: Debug + ZeroCopySend + 'static> Debug for Inbox<T> {
 
 impl<T: Debug + ZeroCopySend + 'static> Inbox<T> {
     pub fn open(node: &Node<ipc::Service>, role: &str, spec: &ServiceSpec) -> Result<Self, IpcError> {
-        let (ps, ev) = open::<T>(node, role, spec)?;
+        Self::from_services(open::<T>(node, role, spec)?, role, spec)
+    }
+
+    /// The inbox of an existing service (an observer's: it never creates the service).
+    pub fn open_existing(node: &Node<ipc::Service>, role: &str, spec: &ServiceSpec) -> Result<Self, IpcError> {
+        Self::from_services(open_existing::<T>(node, role, spec)?, role, spec)
+    }
+
+    fn from_services((ps, ev): (PubSub<T>, Event), role: &str, spec: &ServiceSpec) -> Result<Self, IpcError> {
         let subscriber = ps
             .subscriber_builder()
             .buffer_size(spec.buffer)
@@ -303,8 +370,8 @@ impl<T: Debug + ZeroCopySend + 'static> Drain for Inbox<T> {
 pub fn connected(spec: &ServiceSpec, ps_pubs: usize, ps_subs: usize, notifiers: usize, listeners: usize) -> bool {
     ps_pubs >= spec.publishers
         && notifiers >= spec.publishers
-        && ps_subs >= spec.subscribers
-        && listeners >= spec.subscribers
+        && ps_subs >= spec.own_subscribers
+        && listeners >= spec.own_subscribers
 }
 
 #[cfg(test)]
@@ -323,7 +390,11 @@ mod tests {
         assert_eq!((l.name.as_str(), l.publishers, l.subscribers, l.buffer), ("delaytrack/link/3", 1, 1, 64));
         let r = ServiceSpec::of(ServiceKind::Report, n);
         assert_eq!((r.name.as_str(), r.publishers, r.subscribers, r.buffer), ("delaytrack/report", 7, 1, 8));
-        assert_eq!(ServiceSpec::all(n).len(), n + 3);
+        let m = ServiceSpec::of(ServiceKind::Monitor, n);
+        assert_eq!((m.name.as_str(), m.publishers, m.subscribers, m.buffer), ("delaytrack/monitor", 1, 8, 128));
+        assert!(m.safe_overflow && m.own_subscribers == 0);
+        assert!(ServiceSpec::all(n).iter().filter(|s| s.kind != ServiceKind::Monitor).all(|s| !s.safe_overflow));
+        assert_eq!(ServiceSpec::all(n).len(), n + 4);
         assert!(ServiceSpec::all(n).iter().all(|s| s.nodes == n + 2 + SPARE_NODES));
     }
 }

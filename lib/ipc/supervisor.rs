@@ -59,7 +59,18 @@ pub struct Supervisor {
     out_of_order: u64,
     recovered: u64,
     interrupted: u64,
+    /// Monitor samples of the steps completed since the run loop last took them.
+    monitor: Vec<Monitor>,
+    monitor_seq: u64,
+    /// The last step's sample (the `End` sample repeats its truth and estimates).
+    last_monitor: Option<Monitor>,
+    /// The live hop percentiles of the monitor (p50, p99, max in us), refreshed every
+    /// [`HOP_REFRESH`] steps rather than per sample.
+    hop_live: (f64, f64, f64),
 }
+
+/// Steps between two refreshes of the monitor's live hop percentiles.
+const HOP_REFRESH: u64 = 64;
 
 impl Supervisor {
     /// Generates trial 0 and writes the files known before the run (truth, measurements, the
@@ -114,6 +125,10 @@ impl Supervisor {
             out_of_order: 0,
             recovered: 0,
             interrupted: 0,
+            monitor: Vec::new(),
+            monitor_seq: 0,
+            last_monitor: None,
+            hop_live: (0.0, 0.0, 0.0),
         })
     }
 
@@ -225,11 +240,96 @@ impl Supervisor {
                 }
             }
             self.mse.push(mse_per_step(&self.inputs.truth[k..k + 1], std::slice::from_ref(&xs))[0]);
+            let m = self.monitor_step(&xs, now_ns);
+            self.last_monitor = Some(m);
+            self.monitor.push(m);
         }
         if self.finished() && self.t_end == 0 {
             self.t_end = mono_ns();
         }
         Ok(())
+    }
+
+    /// The monitor sample of the step just completed (`self.done`), estimates `xs`.
+    fn monitor_step(&mut self, xs: &[Vector6<f64>], now_ns: u64) -> Monitor {
+        let k = self.done;
+        if k % HOP_REFRESH == 1 || k == self.steps {
+            let p = self.h_sup.summary_us();
+            self.hop_live = (p.p50_us, p.p99_us, p.max_us);
+        }
+        let x = self.inputs.truth[k as usize];
+        let mut m = self.monitor_base(MonitorKind::Step, k, now_ns);
+        m.mse = self.mse[k as usize];
+        m.truth.copy_from_slice(x.as_slice());
+        for (i, xi) in xs.iter().enumerate() {
+            m.xhat[i].copy_from_slice(xi.as_slice());
+            m.sq_err[i] = (x - xi).norm_squared() / 6.0;
+        }
+        m.ticks_late = self.ticks_late;
+        m.recovered = self.recovered;
+        m.interrupted = self.interrupted;
+        m.hop_count = self.h_sup.count;
+        (m.hop_p50_us, m.hop_p99_us, m.hop_max_us) = self.hop_live;
+        m
+    }
+
+    fn monitor_base(&mut self, kind: MonitorKind, step: u64, now_ns: u64) -> Monitor {
+        let m = Monitor {
+            step,
+            sender: SUPERVISOR_ID,
+            kind: kind as u32,
+            seq: self.monitor_seq,
+            send_time_ns: mono_ns(),
+            n_sensors: self.n as u32,
+            mode: if self.period_ns.is_some() { MONITOR_REALTIME } else { MONITOR_LOCKSTEP },
+            steps: self.steps,
+            period_ns: self.period_ns.unwrap_or(0),
+            elapsed_s: now_ns.saturating_sub(self.t_start) as f64 / 1e9,
+            mse: 0.0,
+            ticks_late: 0,
+            lost: 0,
+            out_of_order: 0,
+            recovered: 0,
+            interrupted: 0,
+            hop_count: 0,
+            hop_p50_us: 0.0,
+            hop_p99_us: 0.0,
+            hop_max_us: 0.0,
+            lateness_p99_us: 0.0,
+            lateness_max_us: 0.0,
+            truth: [0.0; 6],
+            xhat: [[0.0; 6]; MAX_SENSORS],
+            sq_err: [0.0; MAX_SENSORS],
+        };
+        self.monitor_seq += 1;
+        m
+    }
+
+    /// The monitor samples of the steps completed since the last call.
+    pub fn take_monitor(&mut self) -> Vec<Monitor> {
+        std::mem::take(&mut self.monitor)
+    }
+
+    /// The final monitor sample: the run's counters and every hop's latency, from `summary`.
+    pub fn monitor_end(&mut self, s: &DeploymentSummary) -> Monitor {
+        let base = self.monitor_base(MonitorKind::End, self.steps, self.t_end.max(self.t_start));
+        let mut m = match self.last_monitor {
+            Some(last) => Monitor { kind: base.kind, seq: base.seq, send_time_ns: base.send_time_ns, ..last },
+            None => base,
+        };
+        m.elapsed_s = s.wall_s;
+        m.mse = s.final_mse;
+        m.ticks_late = s.ticks_late;
+        m.lost = s.lost;
+        m.out_of_order = s.out_of_order;
+        m.recovered = s.recovered_wakeups;
+        m.interrupted = s.interrupted_waits;
+        let all = &s.latency_us.all;
+        (m.hop_count, m.hop_p50_us, m.hop_p99_us, m.hop_max_us) = (all.count, all.p50_us, all.p99_us, all.max_us);
+        if let Some(l) = &s.release_lateness_us {
+            (m.lateness_p99_us, m.lateness_max_us) = (l.p99_us, l.max_us);
+        }
+        m
     }
 
     /// The stop beacon (after the last step).
@@ -286,7 +386,7 @@ impl Supervisor {
 
     /// Closes the files, writes `mse.csv` and `summary.json`.
     pub fn finish(
-        mut self,
+        &mut self,
         out: &Path,
         sc: &Scenario,
         gains_method: &str,
@@ -332,7 +432,7 @@ impl Supervisor {
         output::write_json(&out.join("summary.json"), &summary)?;
         if self.lost + self.out_of_order > 0 {
             return Err(IpcError::Lost {
-                role: self.role,
+                role: self.role.clone(),
                 lost: self.lost,
                 out_of_order: self.out_of_order,
                 detail: "reported by the processes at the end of the run".into(),
@@ -354,6 +454,8 @@ pub fn run_supervisor(args: &RoleArgs, out: &Path) -> Result<DeploymentSummary, 
     let beacons = Outbox::<Beacon>::open(&node, &role, &ServiceSpec::of(ServiceKind::Beacon, n), cx.timeout)?;
     let estimates = Inbox::<Estimate>::open(&node, &role, &ServiceSpec::of(ServiceKind::Estimate, n))?;
     let reports = Inbox::<Report>::open(&node, &role, &ServiceSpec::of(ServiceKind::Report, n))?;
+    let monitor = Outbox::<Monitor>::open_lossy(&node, &role, &ServiceSpec::of(ServiceKind::Monitor, n))?;
+    let mut observers = Observers::default();
     let ws = waitset(&role)?;
     let _ge = ws.attach_notification(&estimates).ctx(&role, "attaching the estimate inbox")?;
     let _gr = ws.attach_notification(&reports).ctx(&role, "attaching the report inbox")?;
@@ -373,6 +475,7 @@ pub fn run_supervisor(args: &RoleArgs, out: &Path) -> Result<DeploymentSummary, 
             waiter.progressed(estimates.noticed(), e.send_time_ns);
             me.on_estimate(&e, mono_ns())?;
         }
+        observers.publish(&monitor, me.take_monitor());
         if me.finished() {
             break;
         }
@@ -406,7 +509,34 @@ pub fn run_supervisor(args: &RoleArgs, out: &Path) -> Result<DeploymentSummary, 
     }
     beacons.send_with(me.exit_beacon())?;
     beacons.notify()?;
-    me.finish(out, &cx.sc, &cx.gains.method, (waiter.recovered, waiter.interrupted))
+    let summary = me.finish(out, &cx.sc, &cx.gains.method, (waiter.recovered, waiter.interrupted));
+    if let Ok(s) = &summary {
+        let end = me.monitor_end(s);
+        observers.publish(&monitor, vec![end]);
+    }
+    summary
+}
+
+/// The monitor's publisher side: observers never fail or slow the run, so a failed send or
+/// notification is logged once and counted, never returned.
+#[derive(Default)]
+struct Observers {
+    failures: u64,
+}
+
+impl Observers {
+    fn publish(&mut self, monitor: &Outbox<Monitor>, samples: Vec<Monitor>) {
+        if samples.is_empty() {
+            return;
+        }
+        let r = samples.into_iter().try_for_each(|m| monitor.send(m)).and_then(|_| monitor.notify());
+        if let Err(e) = r {
+            if self.failures == 0 {
+                tracing::warn!("monitor: {e} (observers only; the run goes on)");
+            }
+            self.failures += 1;
+        }
+    }
 }
 
 /// Waits until every service shows every port of every process (the counts of the table).
@@ -457,5 +587,6 @@ fn port_counter(node: &Node<ipc::Service>, role: &str, s: &ServiceSpec) -> Resul
         ServiceKind::Estimate => counter::<Estimate>(node, role, s),
         ServiceKind::Link(_) => counter::<LinkSample>(node, role, s),
         ServiceKind::Report => counter::<Report>(node, role, s),
+        ServiceKind::Monitor => counter::<Monitor>(node, role, s),
     }
 }

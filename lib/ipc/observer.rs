@@ -1,0 +1,240 @@
+//! Observers: attaching to a running launch from outside and reading its monitor service.
+//!
+//! A launch publishes `delaytrack/monitor` ([`Monitor`], one sample per completed step and an
+//! `End` sample) with safe overflow and [`MONITOR_SUBSCRIBERS`] subscriber slots, so any number
+//! of observers up to that can attach, read slowly or be frozen without slowing the run or
+//! changing a byte of its output. [`Target`] finds a launch (its output folder's `launch.json`
+//! and `config/iceoryx2.toml`, or its prefix), [`Observer`] attaches a node, a subscriber and a
+//! listener, and [`WatchState`] folds the samples into what a view shows (the terminal view in
+//! [`crate::ui::watch`], or JSON lines).
+//!
+//! An observer never creates the shared memory of a launch that is not running: it attaches
+//! only while the launcher is alive and `launch.json` says `running`, and it stops when the
+//! launcher is gone (the launcher removes the launch's shared memory, observers' nodes
+//! included).
+//!
+//! [`MONITOR_SUBSCRIBERS`]: super::services::MONITOR_SUBSCRIBERS
+
+use std::collections::VecDeque;
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use iceoryx2::prelude::*;
+
+use super::cleanup::prefix_of;
+use super::launch::{base_config, launch_config, LaunchJson, CONFIG_FILE};
+use super::lifecycle::{alive, waitset};
+use super::payload::{Monitor, MonitorKind, MONITOR_REALTIME};
+use super::services::{Inbox, ServiceSpec};
+use super::{Ctx, IpcError};
+
+/// A running launch to attach to.
+#[derive(Debug, Clone)]
+pub struct Target {
+    pub prefix: String,
+    pub launcher_pid: u32,
+    /// The launch's effective iceoryx2 config.
+    pub config: Config,
+    /// The output folder, when known.
+    pub out: Option<PathBuf>,
+}
+
+/// How long [`Target::from_out`] waits for a launch to show up as running.
+pub const FIND_TIMEOUT: Duration = Duration::from_secs(10);
+
+impl Target {
+    /// The launch writing into `out`: waits up to `timeout` until its `launch.json` says
+    /// `running` (the launcher writes it once every process is started).
+    pub fn from_out(out: &Path, timeout: Duration) -> Result<Target, IpcError> {
+        let lj = out.join("launch.json");
+        let cfg = out.join(CONFIG_FILE);
+        let start = Instant::now();
+        loop {
+            let status = match std::fs::read_to_string(&lj) {
+                Ok(text) => match serde_json::from_str::<LaunchJson>(&text) {
+                    Ok(l) if l.status == "running" && alive(l.launcher_pid) => {
+                        let config = base_config(Some(&cfg))?;
+                        return Ok(Target {
+                            prefix: l.prefix,
+                            launcher_pid: l.launcher_pid,
+                            config,
+                            out: Some(out.to_path_buf()),
+                        });
+                    }
+                    Ok(l) if l.status == "running" => format!("its launcher (pid {}) is gone", l.launcher_pid),
+                    Ok(l) => format!("status {}", l.status),
+                    Err(_) => "launch.json is being written".to_string(),
+                },
+                Err(_) => "no launch.json yet".to_string(),
+            };
+            if start.elapsed() > timeout {
+                return Err(IpcError::Input(format!(
+                    "no running launch in {} after {:.0} s ({status})",
+                    out.display(),
+                    timeout.as_secs_f64()
+                )));
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+
+    /// The launch of prefix `prefix` (`dtl<pid>x<nonce>_`, printed by `launch` and in
+    /// `launch.json`) with the built-in iceoryx2 settings (or `iox_config`, the base config the
+    /// launch was started with).
+    pub fn from_prefix(prefix: &str, iox_config: Option<&Path>) -> Result<Target, IpcError> {
+        let (p, launcher_pid) = prefix_of(prefix)
+            .ok_or_else(|| IpcError::Input(format!("--prefix {prefix}: not a launch prefix (dtl<pid>x<nonce>_)")))?;
+        if p != prefix {
+            return Err(IpcError::Input(format!("--prefix {prefix}: not a launch prefix (dtl<pid>x<nonce>_)")));
+        }
+        if !alive(launcher_pid) {
+            return Err(IpcError::Input(format!(
+                "--prefix {prefix}: its launcher (pid {launcher_pid}) is not running"
+            )));
+        }
+        let config = launch_config(&base_config(iox_config)?, prefix)?;
+        Ok(Target { prefix: prefix.to_string(), launcher_pid, config, out: None })
+    }
+
+    /// Whether the launch may still publish (its launcher runs).
+    pub fn alive(&self) -> bool {
+        alive(self.launcher_pid)
+    }
+}
+
+/// An attached observer: a node of its own in the launch, and the monitor inbox.
+pub struct Observer {
+    pub target: Target,
+    inbox: Inbox<Monitor>,
+    ws: WaitSet<ipc::Service>,
+    _node: Node<ipc::Service>,
+}
+
+impl Observer {
+    /// Attaches to `target` as node `name` (an observer slot of the monitor service).
+    pub fn attach(target: Target, name: &str) -> Result<Observer, IpcError> {
+        let role = format!("observer {name}");
+        let node_name = NodeName::new(name).ctx(&role, "naming the observer node")?;
+        let node = NodeBuilder::new()
+            .name(&node_name)
+            .config(&target.config)
+            .signal_handling_mode(SignalHandlingMode::Disabled)
+            .create::<ipc::Service>()
+            .ctx(&role, "creating the observer node")?;
+        // the launcher writes `running` once the processes are started, before the supervisor
+        // has created its services: retry while the launcher runs
+        let start = Instant::now();
+        let inbox = loop {
+            match Inbox::<Monitor>::open_existing(&node, &role, &ServiceSpec::monitor_for_observer()) {
+                Ok(i) => break i,
+                Err(e) if start.elapsed() < FIND_TIMEOUT && target.alive() => {
+                    tracing::debug!("{e}; retrying");
+                    std::thread::sleep(Duration::from_millis(20));
+                }
+                Err(e) => return Err(e),
+            }
+        };
+        let ws = waitset(&role)?;
+        Ok(Observer { target, inbox, ws, _node: node })
+    }
+
+    /// Every sample that is there, after waiting up to `timeout` for a notification.
+    pub fn next(&self, timeout: Duration) -> Result<Vec<Monitor>, IpcError> {
+        let mut out = self.take()?;
+        if out.is_empty() {
+            let _g = self.ws.attach_notification(&self.inbox).ctx("observer", "attaching the monitor inbox")?;
+            self.ws
+                .wait_and_process_once_with_timeout(|_| CallbackProgression::Stop, timeout)
+                .ctx("observer", "waiting for monitor samples")?;
+            out = self.take()?;
+        }
+        Ok(out)
+    }
+
+    fn take(&self) -> Result<Vec<Monitor>, IpcError> {
+        self.inbox.drain()?;
+        let mut out = Vec::new();
+        while let Some(s) = self.inbox.receive()? {
+            out.push(*s);
+        }
+        Ok(out)
+    }
+}
+
+/// How many steps of the MSE the view keeps.
+pub const HISTORY: usize = 600;
+
+/// What a view of a run shows, folded from its monitor samples.
+#[derive(Debug, Clone, Default)]
+pub struct WatchState {
+    pub prefix: String,
+    /// The latest sample.
+    pub last: Option<Monitor>,
+    /// `(step, mse)` of the latest [`HISTORY`] samples received.
+    pub mse: VecDeque<(u64, f64)>,
+    /// Samples received, and samples lost to the overflow (gaps in `seq`): a reader that is slower
+    /// than the run sees every step only in part.
+    pub received: u64,
+    pub lost_to_overflow: u64,
+    /// The run's `End` sample came.
+    pub ended: bool,
+    /// The launcher is gone without an `End` sample (the run failed or was stopped).
+    pub gone: bool,
+}
+
+impl WatchState {
+    pub fn new(prefix: &str) -> Self {
+        WatchState { prefix: prefix.to_string(), ..Default::default() }
+    }
+
+    pub fn on_sample(&mut self, m: &Monitor) {
+        if let Some(last) = &self.last {
+            self.lost_to_overflow += m.seq.saturating_sub(last.seq + 1);
+        } else {
+            self.lost_to_overflow += m.seq;
+        }
+        self.received += 1;
+        if MonitorKind::try_from(m.kind) == Ok(MonitorKind::End) {
+            self.ended = true;
+        } else {
+            self.mse.push_back((m.step, m.mse));
+            while self.mse.len() > HISTORY {
+                self.mse.pop_front();
+            }
+        }
+        self.last = Some(*m);
+    }
+
+    /// The latest sample's real-time period in ms (lock-step: `None`).
+    pub fn period_ms(&self) -> Option<f64> {
+        self.last.filter(|m| m.mode == MONITOR_REALTIME).map(|m| m.period_ns as f64 / 1e6)
+    }
+
+    /// Steps per second so far.
+    pub fn steps_per_second(&self) -> f64 {
+        self.last.map_or(0.0, |m| if m.elapsed_s > 0.0 { m.step as f64 / m.elapsed_s } else { 0.0 })
+    }
+}
+
+/// One monitor sample as a JSON object (what `delaytrack watch --json` prints per line).
+pub fn sample_json(m: &Monitor) -> serde_json::Value {
+    let n = (m.n_sensors as usize).min(m.xhat.len());
+    serde_json::json!({
+        "kind": if m.kind == MonitorKind::End as u32 { "end" } else { "step" },
+        "step": m.step,
+        "seq": m.seq,
+        "steps": m.steps,
+        "mode": if m.mode == MONITOR_REALTIME { "realtime" } else { "lockstep" },
+        "elapsed_s": m.elapsed_s,
+        "mse": m.mse,
+        "truth": m.truth,
+        "xhat": m.xhat[..n],
+        "sq_err": m.sq_err[..n],
+        "ticks_late": m.ticks_late,
+        "lost": m.lost,
+        "out_of_order": m.out_of_order,
+        "recovered_wakeups": m.recovered,
+        "interrupted_waits": m.interrupted,
+        "hop_us": { "count": m.hop_count, "p50": m.hop_p50_us, "p99": m.hop_p99_us, "max": m.hop_max_us },
+    })
+}

@@ -1,0 +1,3 @@
+//! Terminal front ends that the rest of the library does not depend on.
+
+pub mod watch;

@@ -1,0 +1,177 @@
+#!/usr/bin/env python3
+"""Prints the live monitor samples of a running delaytrack launch as JSON lines.
+
+    python3 scripts/watch.py --out out              # the launch writing into out/
+    python3 scripts/watch.py --out out --max-samples 100 --timeout 30
+
+Needs the official iceoryx2 Python bindings (`pip install iceoryx2==0.10.0`). It reads the
+launch's effective iceoryx2 config from `<out>/config/iceoryx2.toml` (it carries the launch's
+prefix, which changes with every launch) and subscribes to `delaytrack/monitor`, a service with
+safe overflow: a slow or stopped reader loses its oldest samples and never slows the run.
+
+One JSON object per sample: `kind` ("step" or "end"), `step`, `seq`, `steps`, `mode`,
+`elapsed_s`, `mse`, `truth`, `xhat` (one 6-vector per sensor), `sq_err`, the counters and the hop
+latency percentiles (the layout is `delaytrack::Monitor`, see the README). The script ends after
+the `end` sample, after `--max-samples`, when the launch is gone, or after `--timeout` seconds
+(exit 1 if it received nothing by then).
+"""
+
+import argparse
+import ctypes
+import json
+import os
+import sys
+import time
+
+MAX_SENSORS = 32
+
+
+class Monitor(ctypes.Structure):
+    """`delaytrack::Monitor` (2000 bytes, 8-byte aligned; README, section "Services")."""
+
+    _fields_ = [
+        ("step", ctypes.c_uint64),
+        ("sender", ctypes.c_uint32),
+        ("kind", ctypes.c_uint32),
+        ("seq", ctypes.c_uint64),
+        ("send_time_ns", ctypes.c_uint64),
+        ("n_sensors", ctypes.c_uint32),
+        ("mode", ctypes.c_uint32),
+        ("steps", ctypes.c_uint64),
+        ("period_ns", ctypes.c_uint64),
+        ("elapsed_s", ctypes.c_double),
+        ("mse", ctypes.c_double),
+        ("ticks_late", ctypes.c_uint64),
+        ("lost", ctypes.c_uint64),
+        ("out_of_order", ctypes.c_uint64),
+        ("recovered", ctypes.c_uint64),
+        ("interrupted", ctypes.c_uint64),
+        ("hop_count", ctypes.c_uint64),
+        ("hop_p50_us", ctypes.c_double),
+        ("hop_p99_us", ctypes.c_double),
+        ("hop_max_us", ctypes.c_double),
+        ("lateness_p99_us", ctypes.c_double),
+        ("lateness_max_us", ctypes.c_double),
+        ("truth", ctypes.c_double * 6),
+        ("xhat", (ctypes.c_double * 6) * MAX_SENSORS),
+        ("sq_err", ctypes.c_double * MAX_SENSORS),
+    ]
+
+    @staticmethod
+    def type_name() -> str:
+        return "delaytrack::Monitor"
+
+
+assert ctypes.sizeof(Monitor) == 2000, ctypes.sizeof(Monitor)
+
+
+def as_dict(m: Monitor) -> dict:
+    n = m.n_sensors
+    return {
+        "kind": "step" if m.kind == 0 else "end",
+        "step": m.step,
+        "seq": m.seq,
+        "steps": m.steps,
+        "mode": "lockstep" if m.mode == 0 else "realtime",
+        "period_ms": m.period_ns / 1e6,
+        "elapsed_s": m.elapsed_s,
+        "mse": m.mse,
+        "truth": list(m.truth),
+        "xhat": [list(m.xhat[i]) for i in range(n)],
+        "sq_err": [m.sq_err[i] for i in range(n)],
+        "ticks_late": m.ticks_late,
+        "lost": m.lost,
+        "out_of_order": m.out_of_order,
+        "recovered_wakeups": m.recovered,
+        "interrupted_waits": m.interrupted,
+        "hop_us": {"count": m.hop_count, "p50": m.hop_p50_us, "p99": m.hop_p99_us, "max": m.hop_max_us},
+        "release_lateness_us": {"p99": m.lateness_p99_us, "max": m.lateness_max_us},
+    }
+
+
+def alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+        return True
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", required=True, help="the launch's output folder")
+    ap.add_argument("--max-samples", type=int, default=0, help="stop after this many samples (0: no limit)")
+    ap.add_argument("--timeout", type=float, default=60.0, help="give up after this many seconds")
+    args = ap.parse_args()
+
+    try:
+        import iceoryx2 as iox2
+    except ImportError:
+        print("watch.py: the iceoryx2 Python bindings are missing: pip install iceoryx2==0.10.0", file=sys.stderr)
+        return 2
+
+    deadline = time.monotonic() + args.timeout
+    launch_json = os.path.join(args.out, "launch.json")
+    cfg_path = os.path.join(os.path.abspath(args.out), "config", "iceoryx2.toml")
+    # the launcher writes launch.json once every process is started
+    while True:
+        try:
+            with open(launch_json) as f:
+                launch = json.load(f)
+            if launch["status"] == "running" and os.path.exists(cfg_path):
+                break
+            if launch["status"] != "running" and time.monotonic() > deadline - args.timeout + 2:
+                print(f"watch.py: the launch in {args.out} is not running (status {launch['status']})", file=sys.stderr)
+                return 1
+        except (FileNotFoundError, json.JSONDecodeError, KeyError):
+            pass
+        if time.monotonic() > deadline:
+            print(f"watch.py: no running launch in {args.out} after {args.timeout} s", file=sys.stderr)
+            return 1
+        time.sleep(0.05)
+
+    iox2.set_log_level_from_env_or(iox2.LogLevel.Warn)
+    config = iox2.config.from_file(iox2.FilePath.new(cfg_path))
+    node = iox2.NodeBuilder.new().name(iox2.NodeName.new("watch.py")).config(config).create(iox2.ServiceType.Ipc)
+    name = iox2.ServiceName.new("delaytrack/monitor")
+    service = node.service_builder(name).publish_subscribe(Monitor).open()
+    subscriber = service.subscriber_builder().create()
+    listener = node.service_builder(name).event().open().listener_builder().create()
+    print(json.dumps({"attached": launch["prefix"], "pid": os.getpid()}), flush=True)
+
+    got = 0
+    last_seq = None
+    lost_to_overflow = 0
+    try:
+        while time.monotonic() < deadline:
+            listener.timed_wait(iox2.Duration.from_millis(100))
+            while True:
+                sample = subscriber.receive()
+                if sample is None:
+                    break
+                m = sample.payload().contents
+                d = as_dict(m)
+                if last_seq is not None and m.seq > last_seq + 1:
+                    lost_to_overflow += m.seq - last_seq - 1
+                last_seq = m.seq
+                d["lost_to_overflow"] = lost_to_overflow
+                print(json.dumps(d), flush=True)
+                got += 1
+                end = m.kind == 1
+                sample.delete()
+                if end or (args.max_samples and got >= args.max_samples):
+                    return 0
+            if not alive(launch["launcher_pid"]):
+                print("watch.py: the launch has ended", file=sys.stderr)
+                return 0 if got else 1
+    finally:
+        subscriber.delete()
+        listener.delete()
+    print(f"watch.py: {got} samples in {args.timeout} s", file=sys.stderr)
+    return 0 if got else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
