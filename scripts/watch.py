@@ -120,7 +120,10 @@ def main() -> int:
         try:
             with open(launch_json) as f:
                 launch = json.load(f)
-            if launch["status"] == "running" and os.path.exists(cfg_path):
+            # attach only to a launch whose launcher runs and whose shared memory exists: an
+            # observer must never be the one to create it
+            mgmt = [f for f in os.listdir("/dev/shm") if f.startswith(launch["prefix"]) and f.endswith(".global_mgmt")]
+            if launch["status"] == "running" and os.path.exists(cfg_path) and alive(launch["launcher_pid"]) and mgmt:
                 break
             if launch["status"] != "running" and time.monotonic() > deadline - args.timeout + 2:
                 print(f"watch.py: the launch in {args.out} is not running (status {launch['status']})", file=sys.stderr)
@@ -136,7 +139,17 @@ def main() -> int:
     config = iox2.config.from_file(iox2.FilePath.new(cfg_path))
     node = iox2.NodeBuilder.new().name(iox2.NodeName.new("watch.py")).config(config).create(iox2.ServiceType.Ipc)
     name = iox2.ServiceName.new("delaytrack/monitor")
-    service = node.service_builder(name).publish_subscribe(Monitor).open()
+    # the launcher says "running" once its processes are started, a moment before the supervisor
+    # has created the monitor service
+    while True:
+        try:
+            service = node.service_builder(name).publish_subscribe(Monitor).open()
+            break
+        except Exception as e:  # the bindings raise PublishSubscribeOpenError
+            if time.monotonic() > deadline or not alive(launch["launcher_pid"]):
+                print(f"watch.py: cannot open delaytrack/monitor: {e!r}", file=sys.stderr)
+                return 1
+            time.sleep(0.02)
     subscriber = service.subscriber_builder().create()
     listener = node.service_builder(name).event().open().listener_builder().create()
     print(json.dumps({"attached": launch["prefix"], "pid": os.getpid()}), flush=True)

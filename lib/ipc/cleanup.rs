@@ -97,7 +97,7 @@ pub fn launch_is_alive(base: &Config, prefix: &str, launcher_pid: u32) -> bool {
 }
 
 /// Whether any node of the launch with config `cfg` is alive (or cannot be inspected).
-fn nodes_alive(cfg: &Config) -> bool {
+pub(crate) fn nodes_alive(cfg: &Config) -> bool {
     match std::fs::symlink_metadata(base_root(cfg)) {
         Ok(m) if m.is_dir() => {}
         // no node directory of the launch: no node can be alive

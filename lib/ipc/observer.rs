@@ -21,7 +21,7 @@ use std::time::{Duration, Instant};
 
 use iceoryx2::prelude::*;
 
-use super::cleanup::prefix_of;
+use super::cleanup::{base_root, cleanup_prefix, global_mgmt_path, nodes_alive, prefix_of};
 use super::launch::{base_config, launch_config, LaunchJson, CONFIG_FILE};
 use super::lifecycle::{alive, waitset};
 use super::payload::{Monitor, MonitorKind, MONITOR_REALTIME};
@@ -54,15 +54,23 @@ impl Target {
                 Ok(text) => match serde_json::from_str::<LaunchJson>(&text) {
                     Ok(l) if l.status == "running" && alive(l.launcher_pid) => {
                         let config = base_config(Some(&cfg))?;
-                        return Ok(Target {
+                        let t = Target {
                             prefix: l.prefix,
                             launcher_pid: l.launcher_pid,
                             config,
                             out: Some(out.to_path_buf()),
-                        });
+                        };
+                        t.check_exists()?;
+                        return Ok(t);
                     }
                     Ok(l) if l.status == "running" => format!("its launcher (pid {}) is gone", l.launcher_pid),
-                    Ok(l) => format!("status {}", l.status),
+                    Ok(l) => {
+                        return Err(IpcError::Input(format!(
+                            "the launch in {} has ended (launch.json: status {})",
+                            out.display(),
+                            l.status
+                        )))
+                    }
                     Err(_) => "launch.json is being written".to_string(),
                 },
                 Err(_) => "no launch.json yet".to_string(),
@@ -93,7 +101,24 @@ impl Target {
             )));
         }
         let config = launch_config(&base_config(iox_config)?, prefix)?;
-        Ok(Target { prefix: prefix.to_string(), launcher_pid, config, out: None })
+        let t = Target { prefix: prefix.to_string(), launcher_pid, config, out: None };
+        t.check_exists()?;
+        Ok(t)
+    }
+
+    /// The launch's shared memory exists (its global management segment and root directory,
+    /// which the launcher creates before any child): an observer must not be the one to create
+    /// them.
+    fn check_exists(&self) -> Result<(), IpcError> {
+        let root = base_root(&self.config);
+        if global_mgmt_path(&self.prefix).is_none() || !root.is_dir() {
+            return Err(IpcError::Input(format!(
+                "launch {}: no shared memory of it (no global management segment in /dev/shm or no {}); is it running?",
+                self.prefix,
+                root.display()
+            )));
+        }
+        Ok(())
     }
 
     /// Whether the launch may still publish (its launcher runs).
@@ -105,9 +130,24 @@ impl Target {
 /// An attached observer: a node of its own in the launch, and the monitor inbox.
 pub struct Observer {
     pub target: Target,
-    inbox: Inbox<Monitor>,
+    inbox: Option<Inbox<Monitor>>,
     ws: WaitSet<ipc::Service>,
-    _node: Node<ipc::Service>,
+    node: Option<Node<ipc::Service>>,
+}
+
+impl Drop for Observer {
+    /// Ports and node first; then, if the launch ended meanwhile (its launcher and every node
+    /// gone), whatever the observer's node may have left of it.
+    fn drop(&mut self) {
+        self.inbox.take();
+        self.node.take();
+        if !self.target.alive() && !nodes_alive(&self.target.config) {
+            let c = cleanup_prefix(&self.target.config, &self.target.prefix);
+            if c.removed > 0 {
+                tracing::debug!("observer: removed {} leftovers of launch {}", c.removed, self.target.prefix);
+            }
+        }
+    }
 }
 
 impl Observer {
@@ -135,14 +175,15 @@ impl Observer {
             }
         };
         let ws = waitset(&role)?;
-        Ok(Observer { target, inbox, ws, _node: node })
+        Ok(Observer { target, inbox: Some(inbox), ws, node: Some(node) })
     }
 
     /// Every sample that is there, after waiting up to `timeout` for a notification.
     pub fn next(&self, timeout: Duration) -> Result<Vec<Monitor>, IpcError> {
         let mut out = self.take()?;
         if out.is_empty() {
-            let _g = self.ws.attach_notification(&self.inbox).ctx("observer", "attaching the monitor inbox")?;
+            let inbox = self.inbox.as_ref().expect("present until drop");
+            let _g = self.ws.attach_notification(inbox).ctx("observer", "attaching the monitor inbox")?;
             self.ws
                 .wait_and_process_once_with_timeout(|_| CallbackProgression::Stop, timeout)
                 .ctx("observer", "waiting for monitor samples")?;
@@ -152,9 +193,10 @@ impl Observer {
     }
 
     fn take(&self) -> Result<Vec<Monitor>, IpcError> {
-        self.inbox.drain()?;
+        let inbox = self.inbox.as_ref().expect("present until drop");
+        inbox.drain()?;
         let mut out = Vec::new();
-        while let Some(s) = self.inbox.receive()? {
+        while let Some(s) = inbox.receive()? {
             out.push(*s);
         }
         Ok(out)
