@@ -50,6 +50,17 @@ struct ScenarioArgs {
     /// Local fault detection and isolation: on or off (overrides the scenario's [fdi] enabled).
     #[arg(long, value_name = "on|off")]
     fdi: Option<String>,
+    /// Per-sample delay of every link: fixed (at its delay), uniform (on [links.tau_min, its
+    /// delay]) or bursty (a good/bad Markov chain); overrides the scenario's [links].
+    #[arg(long, value_name = "fixed|uniform|bursty")]
+    variation: Option<String>,
+    /// What a receiver uses at step k: hold (the sample of stamp k-1-tau, the paper's rule) or
+    /// on-arrival (the freshest that has arrived, compensated by F^(k-s)).
+    #[arg(long, value_name = "hold|on-arrival")]
+    processing: Option<String>,
+    /// Probability that a sample is lost on its link, in [0, 1).
+    #[arg(long, value_name = "P")]
+    drop: Option<f64>,
 }
 
 impl ScenarioArgs {
@@ -62,6 +73,9 @@ impl ScenarioArgs {
             gain: self.gain.clone(),
             faults: self.faults.clone(),
             fdi: self.fdi.clone(),
+            variation: self.variation.clone(),
+            processing: self.processing.clone(),
+            drop: self.drop,
         }
     }
 }
@@ -255,6 +269,9 @@ fn run(cli: Cli) -> Result<(), CommandError> {
             gain: None,
             faults: Vec::new(),
             fdi: None,
+            variation: None,
+            processing: None,
+            drop: None,
         },
         mode: delaytrack::ipc::Mode::Lockstep,
         period_ms: 1.0,

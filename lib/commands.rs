@@ -523,7 +523,7 @@ pub fn simulate_with(sc: &Scenario, gains: ResolvedGains, out: &Path, ui: Ui) ->
             DelayCompensation::Exact,
             setup.as_ref().filter(|_| sc.fdi.enabled),
         );
-        let (xhat, status) = simulation::run_filters_fdi(&mut filters, &inputs.y, sc.xhat_0)?;
+        let (xhat, status) = simulation::run_trial_filters(sc, trial, &mut filters, &inputs.y)?;
         let mse_k = simulation::mse_per_step(&inputs.truth, &xhat);
         if let Some(w) = &mut fdi_csv {
             for (k0, sk) in status.iter().enumerate() {

@@ -14,18 +14,26 @@
 //! `y_i(k) - H_i prior_i(k)` before the correction and, while the test is flagged, skips it:
 //! `xhat_i(k) = prior_i(k)`.
 //!
+//! Under a link model ([`crate::link_model`], [`SensorFilter::with_processing`]) the samples
+//! are handed over as they arrive ([`SensorFilter::receive`], any order, some never) and the
+//! neighbour term of eq. (12) becomes `w_ij F^(k - s*) xhat_j(s*)`, `s*` the stamp the
+//! processing rule picks (`hold`: the newest received `<= k - 1 - tau_ij`; `on-arrival`: the
+//! newest received; none: `min(0, k - 1 - tau_ij)`, i.e. `xhat_0`). With `s* = k - 1 - tau_ij` the
+//! term is the fixed-delay one bit for bit (the same `F^(tau_ij + 1)`).
+//!
 //! [`SensorFilter`] is free of global state and I/O: the in-process simulator and the
 //! `sensor-node` process both feed it with [`SensorFilter::deliver`] and advance it with
 //! [`SensorFilter::step`].
 #![allow(non_snake_case)]
 
-use std::collections::VecDeque;
+use std::collections::{BTreeMap, VecDeque};
 
 use nalgebra::{DMatrix, Matrix6, Vector6};
 use thiserror::Error;
 
 use crate::fdi::{Detector, FdiStatus};
-use crate::model::mat_pow;
+use crate::link_model::Processing;
+use crate::model::{mat_pow, transition_powers};
 
 /// A filter step could not run, or a delivered estimate was refused.
 #[derive(Debug, Error, PartialEq)]
@@ -64,6 +72,10 @@ struct Link {
     /// Pending estimates, stamps strictly increasing.
     buffer: VecDeque<(i64, Vector6<f64>)>,
     last_stamp: i64,
+    /// Link model: samples received and not yet used, by stamp.
+    arrived: BTreeMap<i64, Vector6<f64>>,
+    /// Link model: the sample the last step used (stamp >= 1).
+    held: Option<(i64, Vector6<f64>)>,
 }
 
 /// Everything that defines one sensor's filter.
@@ -105,6 +117,11 @@ pub struct SensorFilter {
     status: Option<FdiStatus>,
     /// The innovation of the last step.
     innovation: DMatrix<f64>,
+    /// Link model: the receiver's processing rule (`None`: the fixed-delay protocol).
+    processing: Option<Processing>,
+    /// Link model: `F^0 ..= F^(max tau + 1)`, equal to [`mat_pow`] bit for bit.
+    powers: Vec<Matrix6<f64>>,
+    compensation: DelayCompensation,
 }
 
 impl SensorFilter {
@@ -118,7 +135,7 @@ impl SensorFilter {
                     DelayCompensation::Naive => 1,
                 };
                 let Phi = mat_pow(&spec.F, p);
-                Link { from, w, tau, Phi, buffer: VecDeque::new(), last_stamp: 0 }
+                Link { from, w, tau, Phi, buffer: VecDeque::new(), last_stamp: 0, arrived: BTreeMap::new(), held: None }
             })
             .collect();
         let KHt = DMatrix::from_fn(6, spec.H.nrows(), |r, c| (0..6).map(|a| spec.K[(r, a)] * spec.H[(c, a)]).sum());
@@ -135,6 +152,74 @@ impl SensorFilter {
             fdi: None,
             status: None,
             innovation: DMatrix::zeros(0, 1),
+            processing: None,
+            powers: Vec::new(),
+            compensation: spec.compensation,
+        }
+    }
+
+    /// The same filter under a link model: samples come through [`SensorFilter::receive`] as
+    /// they arrive and `processing` picks the one each step uses (module docs).
+    pub fn with_processing(mut self, processing: Processing) -> Self {
+        let max = self.links.iter().map(|l| l.tau).max().unwrap_or(0) + 1;
+        self.powers = transition_powers(&self.F, max);
+        self.processing = Some(processing);
+        self
+    }
+
+    /// The processing rule of a link model, if any.
+    pub fn processing(&self) -> Option<Processing> {
+        self.processing
+    }
+
+    /// Link model: hands over a neighbour sample stamped `stamp` that has arrived for the next
+    /// step. Samples may come in any order and some never; one older than the sample already in
+    /// use is of no use and is ignored, as are stamps `<= 0` (they are `xhat_0`).
+    pub fn receive(&mut self, from: usize, stamp: i64, xhat: Vector6<f64>) -> Result<(), FilterError> {
+        let (sensor, k) = (self.id, self.k);
+        let Some(link) = self.links.iter_mut().find(|l| l.from == from) else {
+            return Err(FilterError::UnknownNeighbor { sensor, from });
+        };
+        if xhat.iter().any(|v| !v.is_finite()) {
+            return Err(FilterError::NotFinite { sensor, step: k, what: "neighbour estimate" });
+        }
+        if stamp <= 0 || link.held.is_some_and(|(s, _)| stamp <= s) {
+            return Ok(());
+        }
+        if stamp >= k as i64 {
+            // computed at the end of step `stamp`: it cannot have arrived for step k <= stamp
+            return Err(FilterError::OutOfOrder { sensor, from, stamp, last: k as i64 - 1 });
+        }
+        link.arrived.insert(stamp, xhat);
+        Ok(())
+    }
+
+    /// `F^p` (from the table when it holds it, else [`mat_pow`]; the same bits either way).
+    fn power(&self, p: usize) -> Matrix6<f64> {
+        self.powers.get(p).copied().unwrap_or_else(|| mat_pow(&self.F, p))
+    }
+
+    /// Link model: the neighbour terms of eq. (12), `sum_j w_ij F^(k - s*) xhat_j(s*)`, added to
+    /// `prior`; each link keeps the sample it used and forgets older ones.
+    fn link_model_terms(&mut self, k: u64, processing: Processing, prior: &mut Vector6<f64>) {
+        for l in 0..self.links.len() {
+            let due = k as i64 - 1 - self.links[l].tau as i64;
+            let link = &mut self.links[l];
+            let limit = match processing {
+                Processing::Hold => due,
+                Processing::OnArrival => i64::MAX,
+            };
+            if let Some((&s, &x)) = link.arrived.range(..=limit).next_back() {
+                link.held = Some((s, x));
+                link.arrived = link.arrived.split_off(&(s + 1));
+            }
+            let (s, xj) = link.held.unwrap_or((due.min(0), self.xhat_0));
+            let w = link.w;
+            let Phi = match self.compensation {
+                DelayCompensation::Exact => self.power((k as i64 - s) as usize),
+                DelayCompensation::Naive => self.F,
+            };
+            *prior += (Phi * xj) * w;
         }
     }
 
@@ -228,15 +313,22 @@ impl SensorFilter {
         if y.iter().any(|v| !v.is_finite()) {
             return Err(FilterError::NotFinite { sensor, step: k, what: "measurement" });
         }
-        if let Some((from, stamp)) = self.missing() {
-            return Err(FilterError::Missing { sensor, step: k, from, stamp });
+        if self.processing.is_none() {
+            if let Some((from, stamp)) = self.missing() {
+                return Err(FilterError::Missing { sensor, step: k, from, stamp });
+            }
         }
         // eq. (12), with the erratum's index k-1-tau
         let mut prior = (self.F * self.xhat) * self.w_ii;
-        for l in &mut self.links {
-            let due = k as i64 - 1 - l.tau as i64;
-            let xj = if due <= 0 { self.xhat_0 } else { l.buffer.pop_front().map(|(_, x)| x).unwrap_or(self.xhat_0) };
-            prior += (l.Phi * xj) * l.w;
+        if let Some(p) = self.processing {
+            self.link_model_terms(k, p, &mut prior);
+        } else {
+            for l in &mut self.links {
+                let due = k as i64 - 1 - l.tau as i64;
+                let xj =
+                    if due <= 0 { self.xhat_0 } else { l.buffer.pop_front().map(|(_, x)| x).unwrap_or(self.xhat_0) };
+                prior += (l.Phi * xj) * l.w;
+            }
         }
         // eq. (13)
         let mut innovation = DMatrix::<f64>::zeros(y.len(), 1);

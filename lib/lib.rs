@@ -12,6 +12,7 @@
 //!   and isolation on its own innovations;
 //! - [`scalable`], [`krylov`]: the same certificates for large networks, without dense matrices;
 //! - [`scenario`]: the TOML scenario, its validation and resolution;
+//! - [`link_model`]: per-sample delay variation, packet loss, hold or on-arrival processing;
 //! - [`simulation`]: the in-process Monte Carlo simulator;
 //! - [`output`]: the CSV/JSON files every command writes and reads;
 //! - [`plot`]: the figures (PNG and SVG) drawn from those files.
@@ -38,6 +39,7 @@ pub mod info_limit;
 pub mod ipc;
 pub mod krylov;
 pub mod linalg;
+pub mod link_model;
 pub mod measurement;
 pub mod model;
 pub mod network;

@@ -83,6 +83,9 @@ pub struct ResolvedScenarioJson {
     pub steps: u64,
     pub trials: u64,
     pub seed: u64,
+    /// The link model, when it is not the fixed-delay protocol (`fixed`, no drops).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub links: Option<crate::link_model::LinkModel>,
 }
 
 impl ResolvedScenarioJson {
@@ -103,6 +106,7 @@ impl ResolvedScenarioJson {
             steps: sc.steps,
             trials: sc.trials,
             seed: sc.seed,
+            links: (!sc.links.is_fixed()).then_some(sc.links),
         }
     }
 }

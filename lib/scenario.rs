@@ -17,6 +17,7 @@ use crate::fault::{parse_fault_override, FaultSpec};
 use crate::fdi::FdiSpec;
 use crate::gain::{GainError, GainsFile};
 use crate::linalg::numerical_rank;
+use crate::link_model::{apply_overrides as apply_link_overrides, LinkModel, LinkSpec};
 use crate::measurement::{Dbar_block, H_matrix, NoiseModel, TdoaMeasurement};
 use crate::model::{MotionModel, Ncv};
 use crate::network::{metropolis_weights, validate_weights, Delays, Graph, NetworkError};
@@ -461,6 +462,9 @@ pub struct ScenarioSpec {
     /// `[fdi]`: local fault detection and isolation ([`crate::fdi`]).
     #[serde(default)]
     pub fdi: FdiSpec,
+    /// `[links]`: per-sample delay variation, packet loss, processing ([`crate::link_model`]).
+    #[serde(default, skip_serializing_if = "LinkSpec::is_empty")]
+    pub links: LinkSpec,
 }
 
 fn default_weights() -> WeightsSpec {
@@ -488,6 +492,12 @@ pub struct Overrides {
     pub faults: Vec<String>,
     /// `--fdi on|off`.
     pub fdi: Option<String>,
+    /// `--variation fixed|uniform|bursty` (`links.variation`).
+    pub variation: Option<String>,
+    /// `--processing hold|on-arrival` (`links.processing`).
+    pub processing: Option<String>,
+    /// `--drop P` (`links.drop`).
+    pub drop: Option<f64>,
 }
 
 /// A fully resolved scenario: everything the filter, the simulator and the deployment need.
@@ -517,6 +527,8 @@ pub struct Scenario {
     pub faults: Vec<FaultSpec>,
     /// Fault detection and isolation settings, validated.
     pub fdi: FdiSpec,
+    /// The link model (`[links]`), validated; the default is the fixed-delay protocol.
+    pub links: LinkModel,
 }
 
 /// The resolved gains with the record of their design.
@@ -658,6 +670,7 @@ impl Scenario {
             Some("off") => spec.fdi.enabled = false,
             Some(other) => return Err(field("--fdi", format!("`{other}` is not on or off"))),
         }
+        apply_link_overrides(&mut spec.links, ov.variation.as_deref(), ov.processing.as_deref(), ov.drop)?;
         Scenario::resolve(spec, source)
     }
 
@@ -759,7 +772,9 @@ impl Scenario {
         if fdi.enabled && spec.noise.sigma_r <= 0.0 {
             return Err(field("fdi.enabled", "the test needs measurement noise: noise.sigma_r > 0"));
         }
+        let links = spec.links.resolve()?;
         Ok(Scenario {
+            links,
             faults: spec.faults.clone(),
             fdi,
             name: spec.name.clone().unwrap_or_else(|| "scenario".to_string()),

@@ -7,6 +7,11 @@
 //! delaytrack see the same truth and measurements, faults ([`crate::fault`]) included; and the
 //! sensor-nodes build their filters with the same [`make_filters`], so they run the same fault
 //! detection and isolation ([`crate::fdi`]).
+//!
+//! Under a link model ([`crate::link_model`], not `fixed` or with drops) [`run_filters_links`]
+//! draws each sample's delay and drop from the link's streams (purposes
+//! [`crate::link_model::PURPOSE_LINK_DELAY`], [`crate::link_model::PURPOSE_LINK_DROP`]) and
+//! hands it to the receiver for step `s + 1 + d_s`; [`run_trial_filters`] picks the path.
 #![allow(non_snake_case)]
 
 use nalgebra::{Matrix6, Vector3, Vector6};
@@ -17,6 +22,7 @@ use rand_distr::{Distribution, StandardNormal};
 use crate::fault::{self, FaultSpec};
 use crate::fdi::{Detector, FdiSetup, FdiStatus};
 use crate::filter::{DelayCompensation, FilterError, SensorFilter, SensorSpec};
+use crate::link_model::LinkModel;
 use crate::model::MotionModel;
 use crate::scenario::{derive_seed, Scenario};
 
@@ -156,6 +162,79 @@ pub fn run_filters_fdi(
     Ok((out, status))
 }
 
+/// Runs the filters of trial `trial` over `y` with the scenario's link model: the fixed-delay
+/// protocol ([`run_filters_fdi`]) when it is `fixed` without drops, else [`run_filters_links`].
+pub fn run_trial_filters(
+    sc: &Scenario,
+    trial: u64,
+    filters: &mut [SensorFilter],
+    y: &[Vec<Vec<f64>>],
+) -> Result<(Estimates, FdiTrace), FilterError> {
+    if sc.links.is_fixed() {
+        run_filters_fdi(filters, y, sc.xhat_0)
+    } else {
+        run_filters_links(sc, &sc.links, trial, filters, y)
+    }
+}
+
+/// A sample in flight: (receiver, sender, stamp, estimate).
+type InFlight = (usize, usize, i64, Vector6<f64>);
+
+/// [`run_filters_fdi`] under the link model `model`: after step `k` sensor `j`'s estimate is
+/// given, on each link `j -> i`, the next delay `d` and drop of that link's streams (trial
+/// `trial`); unless dropped, it is handed to `i` ([`SensorFilter::receive`]) just before step
+/// `k + 1 + d`, and each filter applies `model.processing`.
+pub fn run_filters_links(
+    sc: &Scenario,
+    model: &LinkModel,
+    trial: u64,
+    filters: &mut [SensorFilter],
+    y: &[Vec<Vec<f64>>],
+) -> Result<(Estimates, FdiTrace), FilterError> {
+    let n = filters.len();
+    for f in filters.iter_mut() {
+        *f = f.clone().with_processing(model.processing);
+    }
+    let neighbors: Vec<Vec<usize>> = filters.iter().map(|f| f.neighbors().collect()).collect();
+    // draws[j]: the links leaving j, as (receiver, its streams)
+    let mut draws: Vec<Vec<(usize, crate::link_model::LinkDraws)>> = vec![Vec::new(); n];
+    for (i, nb) in neighbors.iter().enumerate() {
+        for &j in nb {
+            draws[j].push((i, model.draws(sc.seed, trial, &sc.delays, i, j)));
+        }
+    }
+    // in flight, by arrival step: (receiver, sender, stamp, estimate)
+    let mut inflight: std::collections::BTreeMap<u64, Vec<InFlight>> = Default::default();
+    let mut out = Vec::with_capacity(y.len() + 1);
+    let mut status = Vec::with_capacity(y.len());
+    out.push(vec![sc.xhat_0; n]);
+    for (k0, yk) in y.iter().enumerate() {
+        let k = k0 as u64 + 1;
+        if let Some(arrivals) = inflight.remove(&k) {
+            for (i, j, s, x) in arrivals {
+                filters[i].receive(j, s, x)?;
+            }
+        }
+        let mut xk = Vec::with_capacity(n);
+        let mut sk = Vec::with_capacity(n);
+        for (f, yi) in filters.iter_mut().zip(yk) {
+            xk.push(f.step(yi)?);
+            sk.push(f.fdi_status());
+        }
+        for (j, links) in draws.iter_mut().enumerate() {
+            for (i, d) in links.iter_mut() {
+                let fate = d.next_sample();
+                if !fate.dropped {
+                    inflight.entry(k + 1 + fate.delay as u64).or_default().push((*i, j, k as i64, xk[j]));
+                }
+            }
+        }
+        out.push(xk);
+        status.push(sk);
+    }
+    Ok((out, status))
+}
+
 /// Squared error averaged over sensors and the 6 states, per step.
 pub fn mse_per_step(truth: &[Vector6<f64>], xhat: &[Vec<Vector6<f64>>]) -> Vec<f64> {
     truth
@@ -182,7 +261,7 @@ pub fn run_trial(
 ) -> Result<TrialResult, FilterError> {
     let inputs = TrialInputs::generate(sc, trial);
     let mut filters = make_filters(sc, K, compensation);
-    let xhat = run_filters(&mut filters, &inputs.y, sc.xhat_0)?;
+    let xhat = run_trial_filters(sc, trial, &mut filters, &inputs.y)?.0;
     let mse = mse_per_step(&inputs.truth, &xhat);
     Ok(TrialResult { inputs, xhat, mse })
 }

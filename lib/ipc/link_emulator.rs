@@ -6,17 +6,33 @@
 //! - real-time mode: `tau_ij * P` of wall-clock time after the sender's send time.
 //!
 //! Releases on a link keep the order of the stamps. Gaps and reordering are counted and stop the
-//! run. [`LinkEmulator`] is the role as a state machine; [`run_link_emulator`] wires it to
+//! run.
+//!
+//! Under a link model ([`crate::link_model`]: not `fixed`, or with drops) each estimate gets, on
+//! each link, the next delay `d` and drop of that link's streams (the same draws as the in-process
+//! simulator, in stamp order) and is released for step `m + 1 + d`, or never. The receiver cannot
+//! tell a lost sample from a late one, so the emulator closes every step of every link with an
+//! end-of-step mark (a `LinkSample` with `tau = `[`END_OF_STEP`], `step = k`): every sample that
+//! arrives for step `k` on that link was released before it. Mark `k` goes out once the sender has
+//! published `k - 1` (every stamp that can arrive by `k` exists), the receiver has published
+//! `k - 1` (lock-step) and the supervisor's beacon `k` was seen; in real time a sample is also
+//! held until `send_time + d P`. Stamps on a link may then be released out of order (a later
+//! stamp with a shorter delay); the per-link `seq` stays gap-free. [`LinkEmulator`] is the role as a state machine; [`run_link_emulator`] wires it to
 //! iceoryx2.
 
-use std::collections::VecDeque;
+use std::collections::{BTreeMap, VecDeque};
 
 use super::histogram::Histogram;
 use super::lifecycle::{mono_ns, waitset, Timer};
 use super::payload::*;
 use super::services::{settle, Inbox, Outbox, ServiceKind, ServiceSpec};
 use super::{lost, report, Ctx, Flow, IpcError, Mode, RoleArgs, RoleContext};
+use crate::link_model::LinkDraws;
 use crate::scenario::Scenario;
+
+/// `LinkSample::tau` of an end-of-step mark (link model only): link `sender -> receiver` has
+/// released everything that arrives for step `step`; `xhat` is unused (zero).
+pub const END_OF_STEP: u64 = u64::MAX;
 
 /// One directed link `from -> to` and the estimates in flight on it.
 struct Line {
@@ -25,6 +41,12 @@ struct Line {
     tau: u64,
     queue: VecDeque<Estimate>,
     seq: u64,
+    /// Link model: the link's delay and drop streams (trial 0).
+    draws: Option<LinkDraws>,
+    /// Link model: samples in flight by (arrival step, stamp), with their drawn delay.
+    inflight: BTreeMap<(u64, u64), (Estimate, u64)>,
+    /// Link model: the last step closed by an end-of-step mark.
+    marked: u64,
 }
 
 /// Every link of the network as a delay line.
@@ -44,6 +66,10 @@ pub struct LinkEmulator {
     period_ns: Option<u64>,
     h_est: Histogram,
     h_late: Histogram,
+    /// Link model: the newest beacon step seen.
+    max_beacon: u64,
+    /// Link model: samples dropped.
+    dropped: u64,
 }
 
 impl LinkEmulator {
@@ -54,7 +80,17 @@ impl LinkEmulator {
         for i in 0..n {
             for &j in sc.graph.neighbors(i) {
                 out_lines[j].push(lines.len());
-                lines.push(Line { from: j, to: i, tau: sc.delays.tau(i, j) as u64, queue: VecDeque::new(), seq: 0 });
+                let draws = (!sc.links.is_fixed()).then(|| sc.links.draws(sc.seed, 0, &sc.delays, i, j));
+                lines.push(Line {
+                    from: j,
+                    to: i,
+                    tau: sc.delays.tau(i, j) as u64,
+                    queue: VecDeque::new(),
+                    seq: 0,
+                    draws,
+                    inflight: BTreeMap::new(),
+                    marked: 0,
+                });
             }
         }
         LinkEmulator {
@@ -70,7 +106,14 @@ impl LinkEmulator {
             period_ns: (mode == Mode::Realtime).then_some(period_ns),
             h_est: Histogram::default(),
             h_late: Histogram::default(),
+            max_beacon: 0,
+            dropped: 0,
         }
+    }
+
+    /// Samples dropped so far by the link model.
+    pub fn dropped(&self) -> u64 {
+        self.dropped
     }
 
     /// A beacon: only stop and exit concern the emulator.
@@ -80,7 +123,7 @@ impl LinkEmulator {
         }
         self.next_beacon_seq += 1;
         match Command::try_from(b).map_err(|source| IpcError::Decode { role: self.role.clone(), source })? {
-            Command::Step { .. } => {}
+            Command::Step { step, .. } => self.max_beacon = self.max_beacon.max(step),
             Command::Stop { last_step } => self.stop_at = Some(last_step),
             Command::Exit => {
                 if !self.reported {
@@ -109,9 +152,87 @@ impl LinkEmulator {
         self.next_seq[j] += 1;
         self.clock[j] = e.step;
         for &l in &self.out_lines[j] {
-            self.lines[l].queue.push_back(*e);
+            let line = &mut self.lines[l];
+            match &mut line.draws {
+                None => line.queue.push_back(*e),
+                Some(d) => {
+                    let fate = d.next_sample();
+                    if fate.dropped {
+                        self.dropped += 1;
+                    } else {
+                        line.inflight.insert((e.step + 1 + fate.delay as u64, e.step), (*e, fate.delay as u64));
+                    }
+                }
+            }
         }
         Ok(())
+    }
+
+    /// [`LinkEmulator::release_due`] under a link model: per link, every sample arriving for the
+    /// next step to close, then that step's end-of-step mark (module docs).
+    fn release_links(
+        &mut self,
+        now_ns: u64,
+        mut release: impl FnMut(usize, LinkSample) -> Result<(), IpcError>,
+    ) -> Result<(Vec<bool>, Option<u64>), IpcError> {
+        let mut touched = vec![false; self.n];
+        let mut next_due: Option<u64> = None;
+        for line in &mut self.lines {
+            'steps: loop {
+                let k = line.marked + 1;
+                if self.clock[line.from] + 1 < k || self.clock[line.to] + 1 < k || self.max_beacon < k {
+                    break;
+                }
+                while let Some((&(arrival, stamp), &(e, d))) = line.inflight.first_key_value() {
+                    if arrival > k {
+                        break;
+                    }
+                    let due_ns = self.period_ns.map(|p| e.send_time_ns + d * p);
+                    if let Some(due) = due_ns.filter(|&due| now_ns < due) {
+                        next_due = Some(next_due.map_or(due, |a: u64| a.min(due)));
+                        break 'steps;
+                    }
+                    let t = mono_ns();
+                    release(
+                        line.to,
+                        LinkSample {
+                            step: stamp,
+                            sender: line.from as u32,
+                            receiver: line.to as u32,
+                            seq: line.seq,
+                            send_time_ns: t,
+                            origin_send_time_ns: e.send_time_ns,
+                            due_time_ns: due_ns.unwrap_or(0),
+                            tau: d,
+                            xhat: e.xhat,
+                        },
+                    )?;
+                    if let Some(due) = due_ns {
+                        self.h_late.record(t.saturating_sub(due));
+                    }
+                    line.seq += 1;
+                    line.inflight.pop_first();
+                }
+                release(
+                    line.to,
+                    LinkSample {
+                        step: k,
+                        sender: line.from as u32,
+                        receiver: line.to as u32,
+                        seq: line.seq,
+                        send_time_ns: mono_ns(),
+                        origin_send_time_ns: 0,
+                        due_time_ns: 0,
+                        tau: END_OF_STEP,
+                        xhat: [0.0; 6],
+                    },
+                )?;
+                line.seq += 1;
+                line.marked = k;
+                touched[line.to] = true;
+            }
+        }
+        Ok((touched, next_due))
     }
 
     /// Releases every sample that is due at `now_ns` through `release(receiver, sample)`.
@@ -121,6 +242,9 @@ impl LinkEmulator {
         now_ns: u64,
         mut release: impl FnMut(usize, LinkSample) -> Result<(), IpcError>,
     ) -> Result<(Vec<bool>, Option<u64>), IpcError> {
+        if self.lines.iter().any(|l| l.draws.is_some()) {
+            return self.release_links(now_ns, release);
+        }
         let mut touched = vec![false; self.n];
         let mut next_due: Option<u64> = None;
         for line in &mut self.lines {

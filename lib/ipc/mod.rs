@@ -187,6 +187,15 @@ pub struct RoleArgs {
     /// Local fault detection and isolation: on or off (overrides the scenario).
     #[arg(long, value_name = "on|off")]
     pub fdi: Option<String>,
+    /// Link delay variation: fixed, uniform, bursty (overrides the scenario's [links]).
+    #[arg(long, value_name = "MODEL")]
+    pub variation: Option<String>,
+    /// Receiver processing: hold, on-arrival (overrides the scenario's [links]).
+    #[arg(long, value_name = "RULE")]
+    pub processing: Option<String>,
+    /// Drop probability of every sample, in [0, 1) (overrides the scenario's [links]).
+    #[arg(long, value_name = "P")]
+    pub drop: Option<f64>,
     /// Gains file (delaytrack::gain::GainsFile JSON) resolved once by the launcher.
     #[arg(long, value_name = "FILE")]
     pub gains: PathBuf,
@@ -228,6 +237,16 @@ impl RoleArgs {
         if let Some(f) = &self.fdi {
             a.extend(["--fdi".into(), f.clone()]);
         }
+        if let Some(v) = &self.variation {
+            a.extend(["--variation".into(), v.clone()]);
+        }
+        if let Some(p) = &self.processing {
+            a.extend(["--processing".into(), p.clone()]);
+        }
+        if let Some(d) = self.drop {
+            // `{:?}` is the shortest form that parses back to the same f64
+            a.extend(["--drop".into(), format!("{d:?}")]);
+        }
         a.extend(["--gains".into(), self.gains.display().to_string()]);
         a.extend(["--iox-config".into(), self.iox_config.display().to_string()]);
         a.extend(["--mode".into(), self.mode.as_str().into()]);
@@ -259,6 +278,9 @@ impl RoleArgs {
             gain: None,
             faults: self.faults.clone(),
             fdi: self.fdi.clone(),
+            variation: self.variation.clone(),
+            processing: self.processing.clone(),
+            drop: self.drop,
         }
     }
 }

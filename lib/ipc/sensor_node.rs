@@ -5,6 +5,11 @@
 //! them to [`SensorFilter::deliver`], runs [`SensorFilter::step`] (eq. 12-13) and publishes
 //! `xhat_i(k)`.
 //!
+//! Under a link model ([`crate::link_model`]) the samples come as they arrive, in any stamp
+//! order and some never, each closed per step by the emulator's end-of-step mark
+//! ([`super::link_emulator::END_OF_STEP`]); step `k` runs once every link is closed for `k`, with
+//! the samples that arrived for steps `<= k` handed over by [`SensorFilter::receive`].
+//!
 //! [`SensorNode`] is the role as a state machine, one method per event; [`run_sensor_node`] wires
 //! it to iceoryx2.
 #![allow(non_snake_case)]
@@ -15,6 +20,7 @@ use nalgebra::{Matrix6, Vector6};
 
 use super::histogram::Histogram;
 use super::lifecycle::{mono_ns, waitset};
+use super::link_emulator::END_OF_STEP;
 use super::payload::*;
 use super::services::{settle, Inbox, Outbox, ServiceKind, ServiceSpec};
 use super::{lost, report, Ctx, Flow, IpcError, RoleArgs, RoleContext};
@@ -43,6 +49,11 @@ pub struct SensorNode {
     seq: u64,
     h_beacon: Histogram,
     h_link: Histogram,
+    /// Link model: the last step each link was closed for (end-of-step marks).
+    closed: Option<Vec<u64>>,
+    /// Link model: samples received and not yet handed over, per neighbour: (arrival step,
+    /// stamp, estimate).
+    arrived: Vec<VecDeque<(u64, i64, Vector6<f64>)>>,
 }
 
 impl SensorNode {
@@ -51,7 +62,10 @@ impl SensorNode {
         if id >= n {
             return Err(IpcError::Input(format!("{role}: --id {id}, but the scenario has {n} sensors (ids 0..{n})")));
         }
-        let filter = make_filters(sc, K, DelayCompensation::Exact).swap_remove(id);
+        let mut filter = make_filters(sc, K, DelayCompensation::Exact).swap_remove(id);
+        if !sc.links.is_fixed() {
+            filter = filter.with_processing(sc.links.processing);
+        }
         let nbrs: Vec<usize> = sc.graph.neighbors(id).to_vec();
         let taus = nbrs.iter().map(|&j| sc.delays.tau(id, j)).collect();
         let deg = nbrs.len();
@@ -73,6 +87,8 @@ impl SensorNode {
             seq: 0,
             h_beacon: Histogram::default(),
             h_link: Histogram::default(),
+            closed: (!sc.links.is_fixed()).then(|| vec![0; deg]),
+            arrived: vec![VecDeque::new(); deg],
         })
     }
 
@@ -118,6 +134,31 @@ impl SensorNode {
         if m.receiver as usize != self.id {
             return Err(self.protocol(format!("link sample for sensor {} on my link service", m.receiver)));
         }
+        if let Some(closed) = &mut self.closed {
+            if m.seq != self.next_link_seq[l] {
+                let what = format!("sample of sensor {} (seq)", m.sender);
+                return Err(lost(&self.role, &what, m.seq, self.next_link_seq[l]));
+            }
+            self.next_link_seq[l] += 1;
+            if m.tau == END_OF_STEP {
+                if m.step != closed[l] + 1 {
+                    let what = format!("end-of-step mark of sensor {}", m.sender);
+                    return Err(lost(&self.role, &what, m.step, closed[l] + 1));
+                }
+                closed[l] = m.step;
+            } else {
+                let arrival = m.step.saturating_add(1).saturating_add(m.tau);
+                if arrival <= closed[l] {
+                    let msg = format!(
+                        "sample of sensor {} stamped {} arrives for step {arrival}, already closed",
+                        m.sender, m.step
+                    );
+                    return Err(self.protocol(msg));
+                }
+                self.arrived[l].push_back((arrival, m.step as i64, Vector6::from_column_slice(&m.xhat)));
+            }
+            return Ok(());
+        }
         if m.step != self.next_stamp[l] || m.seq != self.next_link_seq[l] {
             let what = format!("estimate of sensor {} (stamp/seq)", m.sender);
             return Err(lost(&self.role, &what, m.step, self.next_stamp[l]));
@@ -141,14 +182,28 @@ impl SensorNode {
             if *bk != k {
                 return Err(self.protocol(format!("beacon of step {bk} while the filter is at step {k}")));
             }
+            if let Some(closed) = &self.closed {
+                if closed.iter().any(|&c| c < k) {
+                    return Ok(ran);
+                }
+                for l in 0..self.nbrs.len() {
+                    while self.arrived[l].front().is_some_and(|&(a, _, _)| a <= k) {
+                        let (_, s, x) = self.arrived[l].pop_front().expect("front exists");
+                        self.filter.receive(self.nbrs[l], s, x)?;
+                    }
+                }
+            }
             for l in 0..self.nbrs.len() {
+                if self.closed.is_some() {
+                    break;
+                }
                 let due = k as i64 - 1 - self.taus[l] as i64;
                 while self.pending[l].front().is_some_and(|&(s, _)| s <= due) {
                     let (s, x) = self.pending[l].pop_front().expect("front exists");
                     self.filter.deliver(self.nbrs[l], s, x)?;
                 }
             }
-            if self.filter.missing().is_some() {
+            if self.closed.is_none() && self.filter.missing().is_some() {
                 return Ok(ran);
             }
             let (_, y) = self.beacons.pop_front().expect("front exists");
@@ -189,6 +244,8 @@ impl SensorNode {
             "the supervisor's exit beacon".to_string()
         } else if self.beacons.is_empty() {
             format!("the beacon of step {k} from the supervisor")
+        } else if let Some(l) = self.closed.as_ref().and_then(|c| c.iter().position(|&c| c < k)) {
+            format!("the end-of-step mark of step {k} on the link from sensor {} (link emulator)", self.nbrs[l])
         } else if let Some((j, stamp)) = self.filter.missing() {
             let tau = self.nbrs.iter().position(|&x| x == j).map(|l| self.taus[l]).unwrap_or(0);
             format!("the estimate of sensor {j} stamped {stamp} (link delay {tau}) from the link emulator, needed at step {k}")
