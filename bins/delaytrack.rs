@@ -213,6 +213,18 @@ enum Cmd {
         #[arg(long, default_value = "out-compare")]
         out: PathBuf,
     },
+    /// Link models: steady-state MSE against the drop probability and against the delay
+    /// variation, for hold and on-arrival processing (links.json, links.csv, figures).
+    Links {
+        #[command(flatten)]
+        sc: ScenarioArgs,
+        /// Drop probabilities of the sweep.
+        #[arg(long, value_delimiter = ',', default_value = "0,0.1,0.2,0.3,0.4,0.5")]
+        drops: Vec<f64>,
+        /// Output folder.
+        #[arg(long, default_value = "out-links")]
+        out: PathBuf,
+    },
     /// Run the filter on recorded measurements (trial,step,sensor,neighbor,value) and write estimates.csv.
     Filter {
         #[command(flatten)]
@@ -561,6 +573,43 @@ fn run(cli: Cli) -> Result<(), CommandError> {
             };
             role.after_exit(result.is_err());
             result.map_err(deployment_error)?;
+        }
+        Cmd::Links { sc, drops, out } => {
+            let s = commands::load(sc.scenario.as_deref(), &sc.overrides())?;
+            let r = delaytrack::link_report::links(&s, &drops, &out, ui)?;
+            println!(
+                "scenario {} ({} sensors, taubar {}, gains {}, {} trials x {} steps, tau_min {})",
+                r.scenario,
+                s.n(),
+                s.delays.taubar(),
+                r.gains_method,
+                r.trials,
+                r.steps,
+                r.tau_min
+            );
+            println!("fixed delays, no loss: steady-state MSE {:.4e}", r.fixed_mse);
+            println!("hold certificate      rho_augmented with taubar_ij {:.6}", r.rho_hold);
+            println!(
+                "on-arrival (frozen)   rho at tau_min {:.6}, at taubar {:.6}, max of {} random patterns {:.6} (necessary only, not a certificate)",
+                r.on_arrival.at_tau_min, r.on_arrival.at_taubar, r.on_arrival.random_patterns, r.on_arrival.random_max
+            );
+            println!(
+                "{:>10} {:>11} {:>9} {:>6} {:>14} {:>11} {:>9}",
+                "sweep", "processing", "variation", "drop", "steady MSE", "ci95", "x fixed"
+            );
+            for x in &r.rows {
+                println!(
+                    "{:>10} {:>11} {:>9} {:>6.2} {:>14.4e} {:>11.2e} {:>9.3}",
+                    x.sweep,
+                    x.processing,
+                    x.variation,
+                    x.drop,
+                    x.steady_state_mse,
+                    x.steady_state_mse_ci95,
+                    x.ratio_to_fixed
+                );
+            }
+            println!("files in         {}", out.display());
         }
         Cmd::Compare { sc, out } => {
             let s = commands::load(sc.scenario.as_deref(), &sc.overrides())?;

@@ -40,6 +40,7 @@ pub mod ipc;
 pub mod krylov;
 pub mod linalg;
 pub mod link_model;
+pub mod link_report;
 pub mod measurement;
 pub mod model;
 pub mod network;

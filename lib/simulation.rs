@@ -305,6 +305,136 @@ mod tests {
         (e[b] / e[a]).powf(1.0 / (b - a) as f64)
     }
 
+    fn with_links(variation: &str, processing: &str, drop: f64, steps: u64) -> Scenario {
+        let ov = Overrides {
+            steps: Some(steps),
+            variation: Some(variation.into()),
+            processing: Some(processing.into()),
+            drop: Some(drop),
+            ..Default::default()
+        };
+        Scenario::load(None, &ov).unwrap()
+    }
+
+    /// The link model's filter straight from its definition (`crate::link_model` docs), as an
+    /// independent check of [`run_filters_links`]: every fate drawn first, `s*(k)` found by a
+    /// scan over every stamp, `F^(k - s*)` by repeated products, the correction
+    /// `K_i H_i^T (y - H_i prior)` by plain matrix algebra.
+    fn by_definition(sc: &Scenario, K: &[Matrix6<f64>], trial: u64, y: &[Vec<Vec<f64>>]) -> Estimates {
+        use crate::link_model::Processing;
+        use crate::model::mat_pow;
+        let (n, steps, F) = (sc.n(), y.len(), sc.F());
+        let fates: Vec<Vec<Vec<_>>> = (0..n)
+            .map(|i| {
+                sc.graph
+                    .neighbors(i)
+                    .iter()
+                    .map(|&j| {
+                        let mut d = sc.links.draws(sc.seed, trial, &sc.delays, i, j);
+                        std::iter::once(None).chain((1..=steps).map(|_| Some(d.next_sample()))).collect()
+                    })
+                    .collect()
+            })
+            .collect();
+        let mut x = vec![vec![sc.xhat_0; n]];
+        for k in 1..=steps {
+            let mut xk = Vec::new();
+            for i in 0..n {
+                let mut prior = F * x[k - 1][i] * sc.W[(i, i)];
+                for (l, &j) in sc.graph.neighbors(i).iter().enumerate() {
+                    let due = k as i64 - 1 - sc.delays.tau(i, j) as i64;
+                    let ok = |s: usize| {
+                        let f: crate::link_model::SampleFate = fates[i][l][s].unwrap();
+                        !f.dropped
+                            && match sc.links.processing {
+                                Processing::Hold => s as i64 <= due,
+                                Processing::OnArrival => s + 1 + f.delay <= k,
+                            }
+                    };
+                    let s = (1..k).rev().find(|&s| ok(s)).map(|s| s as i64).unwrap_or(due.min(0));
+                    let xj = if s <= 0 { sc.xhat_0 } else { x[s as usize][j] };
+                    prior += mat_pow(&F, (k as i64 - s) as usize) * xj * sc.W[(i, j)];
+                }
+                let H = nalgebra::DMatrix::from_fn(sc.H[i].nrows(), 6, |r, c| sc.H[i][(r, c)]);
+                let innov = nalgebra::DVector::from_column_slice(&y[k - 1][i])
+                    - &H * nalgebra::DVector::from_column_slice(prior.as_slice());
+                let Kd = nalgebra::DMatrix::from_fn(6, 6, |r, c| K[i][(r, c)]);
+                let corr = Kd * H.transpose() * innov;
+                xk.push(prior + Vector6::from_column_slice(corr.as_slice()));
+            }
+            x.push(xk);
+        }
+        x
+    }
+
+    /// The paper's rule: with hold and no loss, any delay variation gives exactly the
+    /// fixed-delay filter with the delays taubar_ij, bit for bit (every sample has arrived when
+    /// it is due). Also with a lower bound tau_min > 0.
+    #[test]
+    fn hold_without_loss_is_the_fixed_delay_filter_bit_for_bit() {
+        for (variation, tau_min) in [("uniform", 0), ("uniform", 7), ("bursty", 0)] {
+            let mut sc = with_links(variation, "hold", 0.0, 400);
+            sc.links.tau_min = tau_min;
+            assert!(!sc.links.is_fixed());
+            let K = sc.read_gains_file().unwrap().K;
+            let inputs = TrialInputs::generate(&sc, 3);
+            let fixed = run_filters_fdi(&mut make_filters(&sc, &K, DelayCompensation::Exact), &inputs.y, sc.xhat_0);
+            let linked = run_trial_filters(&sc, 3, &mut make_filters(&sc, &K, DelayCompensation::Exact), &inputs.y);
+            assert_eq!(linked.unwrap().0, fixed.unwrap().0, "{variation}, tau_min {tau_min}");
+        }
+    }
+
+    /// On-arrival with fixed delays (forced through the link-model path) is the fixed-delay
+    /// filter too: the freshest sample to have arrived is always the one of stamp k-1-tau.
+    #[test]
+    fn on_arrival_with_fixed_delays_is_the_fixed_delay_filter() {
+        let sc = with_links("fixed", "on-arrival", 0.0, 300);
+        let K = sc.read_gains_file().unwrap().K;
+        let inputs = TrialInputs::generate(&sc, 0);
+        let fixed = run_filters_fdi(&mut make_filters(&sc, &K, DelayCompensation::Exact), &inputs.y, sc.xhat_0);
+        let mut f = make_filters(&sc, &K, DelayCompensation::Exact);
+        let linked = run_filters_links(&sc, &sc.links, 0, &mut f, &inputs.y);
+        assert_eq!(linked.unwrap().0, fixed.unwrap().0);
+    }
+
+    /// Both rules with delay variation and drops (independent and bursty) against the filter
+    /// computed from the definition; they differ from the fixed-delay run and from each other.
+    #[test]
+    fn link_model_filter_matches_its_definition() {
+        let mut runs = Vec::new();
+        for (variation, processing, drop_model) in [
+            ("uniform", "hold", "independent"),
+            ("uniform", "on-arrival", "independent"),
+            ("bursty", "on-arrival", "bursty"),
+            ("bursty", "hold", "bursty"),
+        ] {
+            let mut sc = with_links(variation, processing, 0.3, 300);
+            sc.links.tau_min = 2;
+            sc.links.drop_model = crate::link_model::DropModel::Independent;
+            if drop_model == "bursty" {
+                sc.links.drop_model = crate::link_model::DropModel::Bursty;
+            }
+            let K = sc.read_gains_file().unwrap().K;
+            let inputs = TrialInputs::generate(&sc, 1);
+            let got =
+                run_trial_filters(&sc, 1, &mut make_filters(&sc, &K, DelayCompensation::Exact), &inputs.y).unwrap().0;
+            let want = by_definition(&sc, &K, 1, &inputs.y);
+            for (k, (a, b)) in got.iter().zip(&want).enumerate() {
+                for (xa, xb) in a.iter().zip(b) {
+                    let err = (xa - xb).amax();
+                    assert!(err <= 1e-9 * (1.0 + xb.amax()), "{variation}/{processing}/{drop_model} step {k}: {err}");
+                }
+            }
+            runs.push(got);
+        }
+        assert_ne!(runs[0], runs[1], "hold and on-arrival gave the same estimates");
+        let sc = with_links("fixed", "hold", 0.0, 300);
+        let K = sc.read_gains_file().unwrap().K;
+        let inputs = TrialInputs::generate(&sc, 1);
+        let fixed = run_filters(&mut make_filters(&sc, &K, DelayCompensation::Exact), &inputs.y, sc.xhat_0).unwrap();
+        assert_ne!(runs[0], fixed, "drops under hold changed nothing");
+    }
+
     /// The paper's LMI gains (the shipped file) on the default heterogeneous delays: the
     /// noise-free error decays to zero at the augmented spectral radius.
     #[test]

@@ -71,6 +71,9 @@ fn reference(delays: Option<&str>) -> Arc<Reference> {
             Some("FAULT") => {
                 c.args(&FDI_ARGS[..2]);
             }
+            Some(d) if d.starts_with("LINKS ") => {
+                c.args(d["LINKS ".len()..].split_whitespace());
+            }
             Some(d) => {
                 c.args(["--delays", d]);
             }
@@ -697,4 +700,50 @@ fn the_sweep_spares_a_launch_whose_nodes_are_alive() {
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     assert_eq!(files(), 0, "clean left files of the ended launch");
     assert!(!Path::new(&format!("/tmp/iceoryx2/{prefix}")).exists());
+}
+
+/// Link models (issue 12) in lock-step: per-sample delays and drops drawn by the emulator from
+/// the same per-link streams as the simulator, the receivers' hold or on-arrival rule, and the
+/// emulator's end-of-step marks give the same files as `simulate --trials 1`, byte for byte
+/// (scenario.json records the link model); and the estimates differ from the fixed-delay run
+/// (the link model did act in the deployment).
+#[test]
+fn link_models_match_simulate_byte_for_byte() {
+    let fixed = reference(None);
+    for links in
+        ["--variation uniform --processing on-arrival --drop 0.2", "--variation bursty --processing hold --drop 0.3"]
+    {
+        let r = reference(Some(&format!("LINKS {links}")));
+        let gains = r.gains.display().to_string();
+        let mut args = vec!["--steps", STEPS, "--gains", &gains];
+        args.extend(links.split_whitespace());
+        let mut l = Launch::start(&args);
+        let o = l.finish(Duration::from_secs(120));
+        assert_ok(&o, &l.out);
+        assert_matches(&l, &r);
+        l.assert_clean();
+        let (a, b) = (
+            std::fs::read(l.out.join("estimates.csv")).unwrap(),
+            std::fs::read(fixed.out.join("estimates.csv")).unwrap(),
+        );
+        assert_ne!(a, b, "{links}: the same estimates as with fixed delays");
+        assert!(json(&l.out.join("scenario.json"))["links"]["drop"].as_f64().is_some_and(|d| d > 0.0));
+    }
+}
+
+/// A link model in real-time mode (1 ms period): samples also wait for `send_time + d P`, and
+/// the files are still those of `simulate`.
+#[test]
+fn link_model_in_realtime_matches_simulate() {
+    let links = "--variation uniform --processing on-arrival --drop 0.2";
+    let r = reference(Some(&format!("LINKS {links}")));
+    let gains = r.gains.display().to_string();
+    let mut args = vec!["--steps", STEPS, "--gains", &gains, "--mode", "realtime", "--period-ms", "1"];
+    args.extend(links.split_whitespace());
+    let mut l = Launch::start(&args);
+    let o = l.finish(Duration::from_secs(120));
+    assert_ok(&o, &l.out);
+    assert_matches(&l, &r);
+    assert_eq!(json(&l.out.join("summary.json"))["mode"], "realtime");
+    l.assert_clean();
 }

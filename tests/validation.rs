@@ -504,6 +504,48 @@ fn cases() -> Vec<Case> {
         case("gains file that does not exist", gains("method = \"file\"\npath = \"no-such-gains.json\""), "gains.path"),
         case("gains.alpha < 0", gains("method = \"tuned\"\nalpha = -0.5"), "gains.alpha"),
         case("gains.alpha = nan", gains("method = \"tuned\"\nalpha = nan"), "gains.alpha"),
+        // Link models (issue 12).
+        case("links.variation unknown", format!("{BASE}\n[links]\nvariation = \"wobbly\"\n"), "links.variation"),
+        case("links.processing unknown", format!("{BASE}\n[links]\nprocessing = \"later\"\n"), "links.processing"),
+        case("links.drop = 1", format!("{BASE}\n[links]\ndrop = 1.0\n"), "links.drop"),
+        case("links.drop < 0", format!("{BASE}\n[links]\ndrop = -0.25\n"), "links.drop"),
+        case("links.drop = nan", format!("{BASE}\n[links]\ndrop = nan\n"), "links.drop"),
+        case("links.drop_model unknown", format!("{BASE}\n[links]\ndrop_model = \"gilbert\"\n"), "links.drop_model"),
+        case("links.tau_min < 0", format!("{BASE}\n[links]\ntau_min = -1\n"), "links.tau_min"),
+        case("links.p_to_bad = 0", format!("{BASE}\n[links]\np_to_bad = 0.0\n"), "links.p_to_bad"),
+        case("links.p_to_good > 1", format!("{BASE}\n[links]\np_to_good = 1.5\n"), "links.p_to_good"),
+        case("links.burst < 1", format!("{BASE}\n[links]\nburst = 0.5\n"), "links.burst"),
+        case(
+            "links: bursts too short for the drop rate",
+            format!("{BASE}\n[links]\ndrop = 0.9\ndrop_model = \"bursty\"\nburst = 2.0\n"),
+            "links.burst",
+        ),
+        case("links: unknown field", format!("{BASE}\n[links]\njitter = 2\n"), "jitter"),
+        case("links.drop a string", format!("{BASE}\n[links]\ndrop = \"high\"\n"), "drop"),
+        Case {
+            name: "--variation unknown",
+            text: BASE.to_string(),
+            args: &["simulate", "--quiet", "--steps", "10", "--variation", "wobbly", "--out", "out"],
+            needle: "--variation",
+        },
+        Case {
+            name: "--processing unknown",
+            text: BASE.to_string(),
+            args: &["simulate", "--quiet", "--steps", "10", "--processing", "later", "--out", "out"],
+            needle: "--processing",
+        },
+        Case {
+            name: "--drop 0.5x",
+            text: BASE.to_string(),
+            args: &["simulate", "--quiet", "--steps", "10", "--drop", "0.5x", "--out", "out"],
+            needle: "--drop",
+        },
+        Case {
+            name: "--drop 1.5",
+            text: BASE.to_string(),
+            args: &["simulate", "--quiet", "--steps", "10", "--drop", "1.5", "--out", "out"],
+            needle: "--drop",
+        },
     ]
 }
 
