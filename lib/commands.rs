@@ -363,7 +363,7 @@ impl FdiAcc {
     ) -> Result<(), CommandError> {
         let run = |y: &[Vec<Vec<f64>>], fdi: bool| {
             let mut f = simulation::make_filters_with(sc, K, DelayCompensation::Exact, fdi.then_some(&self.setup));
-            simulation::run_filters_fdi(&mut f, y, sc.xhat_0)
+            simulation::run_trial_filters(sc, trial, &mut f, y)
         };
         let clean = if sc.faults.is_empty() {
             None
@@ -818,13 +818,13 @@ pub fn compare(sc: &Scenario, out: &Path, ui: Ui) -> Result<CompareReport, Comma
         }
         for (K, comp) in runs {
             let mut f = simulation::make_filters(sc, K, comp);
-            let xh = simulation::run_filters(&mut f, &inputs.y, sc.xhat_0)?;
+            let xh = simulation::run_trial_filters(sc, trial, &mut f, &inputs.y)?.0;
             acc[m].add(&simulation::mse_per_step(&inputs.truth, &xh), ss);
             m += 1;
         }
         if let (Some(j), Some(scw)) = (&joint, &sc_w) {
             let mut f = simulation::make_filters(scw, &j.K, DelayCompensation::Exact);
-            let xh = simulation::run_filters(&mut f, &inputs.y, sc.xhat_0)?;
+            let xh = simulation::run_trial_filters(scw, trial, &mut f, &inputs.y)?.0;
             acc[m].add(&simulation::mse_per_step(&inputs.truth, &xh), ss);
             m += 1;
         }
