@@ -319,6 +319,16 @@ fn run(cli: Cli) -> Result<(), CommandError> {
                 if r.stable { "stable" } else { "UNSTABLE" },
                 r.rho_method
             );
+            if let Some(l) = &r.links {
+                println!(
+                    "links            {} delays, drop {} ({}), {}: {}",
+                    l.model.variation.as_str(),
+                    l.model.drop,
+                    l.model.drop_model.as_str(),
+                    l.model.processing.as_str(),
+                    l.note
+                );
+            }
             if let Some(f) = &r.fdi {
                 println!(
                     "FDI              {} (window {}, p_fa {:e}, warm-up {} steps)",

@@ -222,7 +222,45 @@ pub struct SimulationSummary {
     /// Fault detection and isolation, when the scenario enables it or injects faults.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub fdi: Option<FdiSummary>,
+    /// Under a link model: the model and what `rho_augmented` means for it.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub links: Option<LinksSummary>,
     pub elapsed_s: f64,
+}
+
+/// `summary.json`'s `links` object (only under a link model, [`crate::link_model`]).
+#[derive(Debug, Clone, Serialize)]
+pub struct LinksSummary {
+    pub model: crate::link_model::LinkModel,
+    /// Whether `rho_augmented` (with the delays `taubar_ij`) certifies this run's filter.
+    pub certified_by_rho_augmented: bool,
+    pub note: String,
+}
+
+impl LinksSummary {
+    fn of(sc: &Scenario) -> Option<Self> {
+        use crate::link_model::Processing;
+        let m = sc.links;
+        if m.is_fixed() {
+            return None;
+        }
+        let (certified, note) = match (m.processing, m.drop > 0.0) {
+            (Processing::Hold, false) => {
+                (true, "hold without loss is the fixed-delay filter with taubar_ij: rho_augmented certifies it".into())
+            }
+            (Processing::Hold, true) => {
+                (false, "hold with losses: the lag grows over a loss run; no certificate, Monte Carlo only".into())
+            }
+            (Processing::OnArrival, false) => (
+                false,
+                "on-arrival: a switched loop with lags in [tau_min_ij, taubar_ij]; rho_augmented is one frozen pattern (every link at taubar_ij), not a certificate; see `delaytrack links`".into(),
+            ),
+            (Processing::OnArrival, true) => {
+                (false, "on-arrival with losses: unbounded lags; no certificate, Monte Carlo only".into())
+            }
+        };
+        Some(LinksSummary { model: m, certified_by_rho_augmented: certified, note })
+    }
 }
 
 /// One injected fault in `summary.json`'s `fdi.faults`.
@@ -589,6 +627,7 @@ pub fn simulate_with(sc: &Scenario, gains: ResolvedGains, out: &Path, ui: Ui) ->
         taubar: sc.delays.taubar(),
         max_delay: sc.delays.max_delay(),
         fdi,
+        links: LinksSummary::of(sc),
         elapsed_s: t0.elapsed().as_secs_f64(),
     };
     output::write_json(&out.join("summary.json"), &summary)?;

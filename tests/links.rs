@@ -60,9 +60,12 @@ fn hold_without_loss_gives_the_fixed_delay_estimates() {
         let sc = json(&d.path().join(v).join("scenario.json"));
         assert_eq!(sc["links"]["variation"], v);
         assert_eq!(sc["links"]["processing"], "hold");
+        assert_eq!(json(&d.path().join(v).join("summary.json"))["links"]["certified_by_rho_augmented"], true);
     }
     simulate(d.path(), "lossy", &["--variation", "uniform", "--drop", "0.2"]);
     assert!(!same(d.path(), "plain", "lossy", "estimates.csv"));
+    assert_eq!(json(&d.path().join("lossy/summary.json"))["links"]["certified_by_rho_augmented"], false);
+    assert!(json(&d.path().join("plain/summary.json")).get("links").is_none());
 }
 
 /// `delaytrack links` writes its table, JSON and figures; hold without loss is the fixed-delay
