@@ -300,3 +300,115 @@ pub fn run_sensor_node(args: &RoleArgs, id: usize) -> Result<(), IpcError> {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::super::link_emulator::LinkEmulator;
+    use super::super::Mode;
+    use super::*;
+    use crate::scenario::Overrides;
+    use crate::simulation::{run_trial_filters, TrialInputs};
+    use rand::{RngExt, SeedableRng};
+    use std::collections::VecDeque;
+
+    fn beacon(sc: &Scenario, y: &[Vec<f64>], step: u64, seq: u64) -> Beacon {
+        let mut offsets = [0u32; MAX_SENSORS + 1];
+        let mut values = [0.0f64; MAX_VALUES];
+        for i in 0..sc.n() {
+            offsets[i + 1] = offsets[i] + y[i].len() as u32;
+            values[offsets[i] as usize..offsets[i + 1] as usize].copy_from_slice(&y[i]);
+        }
+        Beacon {
+            step,
+            sender: SUPERVISOR_ID,
+            kind: 0,
+            seq,
+            send_time_ns: 0,
+            tick_time_ns: 0,
+            n_sensors: sc.n() as u32,
+            n_values: offsets[sc.n()],
+            offsets,
+            _pad: 0,
+            values,
+        }
+    }
+
+    /// The link emulator and every sensor-node as state machines, without iceoryx2, under a
+    /// seeded random schedule (which role acts next, how many of its messages it takes): under
+    /// a link model with delay variation and drops the nodes compute exactly the simulator's
+    /// estimates, whatever the interleaving (the end-of-step marks make each step's inputs
+    /// independent of timing); and so do the fixed-delay protocol's releases.
+    #[test]
+    fn nodes_and_emulator_match_the_simulator_under_any_schedule() {
+        for (links, schedule) in [
+            (("uniform", "on-arrival", 0.2), 1u64),
+            (("bursty", "hold", 0.3), 2),
+            (("uniform", "hold", 0.0), 3),
+            (("fixed", "hold", 0.0), 4),
+        ] {
+            let ov = Overrides {
+                steps: Some(150),
+                variation: Some(links.0.into()),
+                processing: Some(links.1.into()),
+                drop: Some(links.2),
+                ..Default::default()
+            };
+            let sc = Scenario::load(None, &ov).unwrap();
+            let K = sc.read_gains_file().unwrap().K;
+            let n = sc.n();
+            let inputs = TrialInputs::generate(&sc, 0);
+            let want =
+                run_trial_filters(&sc, 0, &mut make_filters(&sc, &K, DelayCompensation::Exact), &inputs.y).unwrap().0;
+            let mut em = LinkEmulator::new("emulator", &sc, Mode::Lockstep, 0);
+            let mut nodes: Vec<SensorNode> = (0..n).map(|i| SensorNode::new("node", &sc, &K, i).unwrap()).collect();
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(schedule);
+            let mut to_node: Vec<VecDeque<LinkSample>> = vec![VecDeque::new(); n];
+            let mut to_em: VecDeque<Estimate> = VecDeque::new();
+            let mut got: Vec<Vec<Vector6<f64>>> = vec![Vec::new(); n];
+            let steps = sc.steps;
+            let mut sent = 0u64;
+            let mut rounds = 0;
+            while got.iter().any(|g| (g.len() as u64) < steps) {
+                rounds += 1;
+                assert!(rounds < 200_000, "no progress");
+                // the supervisor: beacons at most 4 steps ahead of the slowest node
+                let done = got.iter().map(|g| g.len() as u64).min().unwrap();
+                while sent < steps && sent < done + 4 {
+                    sent += 1;
+                    let b = beacon(&sc, &inputs.y[sent as usize - 1], sent, sent - 1);
+                    em.on_beacon(&b).unwrap();
+                    for nd in &mut nodes {
+                        nd.on_beacon(&b, 0).unwrap();
+                    }
+                }
+                if rng.random_range(0..=n) == n {
+                    for _ in 0..rng.random_range(0..=to_em.len()) {
+                        em.on_estimate(&to_em.pop_front().unwrap(), 0).unwrap();
+                    }
+                    em.release_due(0, |i, s| {
+                        to_node[i].push_back(s);
+                        Ok(())
+                    })
+                    .unwrap();
+                } else {
+                    let i = rng.random_range(0..n);
+                    for _ in 0..rng.random_range(0..=to_node[i].len()) {
+                        nodes[i].on_link_sample(&to_node[i].pop_front().unwrap(), 0).unwrap();
+                    }
+                    nodes[i]
+                        .step_ready(|e| {
+                            got[i].push(Vector6::from_column_slice(&e.xhat));
+                            to_em.push_back(e);
+                            Ok(())
+                        })
+                        .unwrap();
+                }
+            }
+            for k in 1..=steps as usize {
+                for i in 0..n {
+                    assert_eq!(got[i][k - 1], want[k][i], "{links:?}: sensor {i} step {k}");
+                }
+            }
+        }
+    }
+}
