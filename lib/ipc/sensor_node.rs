@@ -5,6 +5,11 @@
 //! them to [`SensorFilter::deliver`], runs [`SensorFilter::step`] (eq. 12-13) and publishes
 //! `xhat_i(k)`.
 //!
+//! Under a link model ([`crate::link_model`]) the samples come as they arrive, in any stamp
+//! order and some never, each closed per step by the emulator's end-of-step mark
+//! ([`super::link_emulator::END_OF_STEP`]); step `k` runs once every link is closed for `k`, with
+//! the samples that arrived for steps `<= k` handed over by [`SensorFilter::receive`].
+//!
 //! [`SensorNode`] is the role as a state machine, one method per event; [`run_sensor_node`] wires
 //! it to iceoryx2.
 #![allow(non_snake_case)]
@@ -15,6 +20,7 @@ use nalgebra::{Matrix6, Vector6};
 
 use super::histogram::Histogram;
 use super::lifecycle::{mono_ns, waitset};
+use super::link_emulator::END_OF_STEP;
 use super::payload::*;
 use super::services::{settle, Inbox, Outbox, ServiceKind, ServiceSpec};
 use super::{lost, report, Ctx, Flow, IpcError, RoleArgs, RoleContext};
@@ -43,6 +49,11 @@ pub struct SensorNode {
     seq: u64,
     h_beacon: Histogram,
     h_link: Histogram,
+    /// Link model: the last step each link was closed for (end-of-step marks).
+    closed: Option<Vec<u64>>,
+    /// Link model: samples received and not yet handed over, per neighbour: (arrival step,
+    /// stamp, estimate).
+    arrived: Vec<VecDeque<(u64, i64, Vector6<f64>)>>,
 }
 
 impl SensorNode {
@@ -51,7 +62,10 @@ impl SensorNode {
         if id >= n {
             return Err(IpcError::Input(format!("{role}: --id {id}, but the scenario has {n} sensors (ids 0..{n})")));
         }
-        let filter = make_filters(sc, K, DelayCompensation::Exact).swap_remove(id);
+        let mut filter = make_filters(sc, K, DelayCompensation::Exact).swap_remove(id);
+        if !sc.links.is_fixed() {
+            filter = filter.with_processing(sc.links.processing);
+        }
         let nbrs: Vec<usize> = sc.graph.neighbors(id).to_vec();
         let taus = nbrs.iter().map(|&j| sc.delays.tau(id, j)).collect();
         let deg = nbrs.len();
@@ -73,6 +87,8 @@ impl SensorNode {
             seq: 0,
             h_beacon: Histogram::default(),
             h_link: Histogram::default(),
+            closed: (!sc.links.is_fixed()).then(|| vec![0; deg]),
+            arrived: vec![VecDeque::new(); deg],
         })
     }
 
@@ -118,6 +134,31 @@ impl SensorNode {
         if m.receiver as usize != self.id {
             return Err(self.protocol(format!("link sample for sensor {} on my link service", m.receiver)));
         }
+        if let Some(closed) = &mut self.closed {
+            if m.seq != self.next_link_seq[l] {
+                let what = format!("sample of sensor {} (seq)", m.sender);
+                return Err(lost(&self.role, &what, m.seq, self.next_link_seq[l]));
+            }
+            self.next_link_seq[l] += 1;
+            if m.tau == END_OF_STEP {
+                if m.step != closed[l] + 1 {
+                    let what = format!("end-of-step mark of sensor {}", m.sender);
+                    return Err(lost(&self.role, &what, m.step, closed[l] + 1));
+                }
+                closed[l] = m.step;
+            } else {
+                let arrival = m.step.saturating_add(1).saturating_add(m.tau);
+                if arrival <= closed[l] {
+                    let msg = format!(
+                        "sample of sensor {} stamped {} arrives for step {arrival}, already closed",
+                        m.sender, m.step
+                    );
+                    return Err(self.protocol(msg));
+                }
+                self.arrived[l].push_back((arrival, m.step as i64, Vector6::from_column_slice(&m.xhat)));
+            }
+            return Ok(());
+        }
         if m.step != self.next_stamp[l] || m.seq != self.next_link_seq[l] {
             let what = format!("estimate of sensor {} (stamp/seq)", m.sender);
             return Err(lost(&self.role, &what, m.step, self.next_stamp[l]));
@@ -141,14 +182,28 @@ impl SensorNode {
             if *bk != k {
                 return Err(self.protocol(format!("beacon of step {bk} while the filter is at step {k}")));
             }
+            if let Some(closed) = &self.closed {
+                if closed.iter().any(|&c| c < k) {
+                    return Ok(ran);
+                }
+                for l in 0..self.nbrs.len() {
+                    while self.arrived[l].front().is_some_and(|&(a, _, _)| a <= k) {
+                        let (_, s, x) = self.arrived[l].pop_front().expect("front exists");
+                        self.filter.receive(self.nbrs[l], s, x)?;
+                    }
+                }
+            }
             for l in 0..self.nbrs.len() {
+                if self.closed.is_some() {
+                    break;
+                }
                 let due = k as i64 - 1 - self.taus[l] as i64;
                 while self.pending[l].front().is_some_and(|&(s, _)| s <= due) {
                     let (s, x) = self.pending[l].pop_front().expect("front exists");
                     self.filter.deliver(self.nbrs[l], s, x)?;
                 }
             }
-            if self.filter.missing().is_some() {
+            if self.closed.is_none() && self.filter.missing().is_some() {
                 return Ok(ran);
             }
             let (_, y) = self.beacons.pop_front().expect("front exists");
@@ -189,6 +244,8 @@ impl SensorNode {
             "the supervisor's exit beacon".to_string()
         } else if self.beacons.is_empty() {
             format!("the beacon of step {k} from the supervisor")
+        } else if let Some(l) = self.closed.as_ref().and_then(|c| c.iter().position(|&c| c < k)) {
+            format!("the end-of-step mark of step {k} on the link from sensor {} (link emulator)", self.nbrs[l])
         } else if let Some((j, stamp)) = self.filter.missing() {
             let tau = self.nbrs.iter().position(|&x| x == j).map(|l| self.taus[l]).unwrap_or(0);
             format!("the estimate of sensor {j} stamped {stamp} (link delay {tau}) from the link emulator, needed at step {k}")
@@ -240,6 +297,118 @@ pub fn run_sensor_node(args: &RoleArgs, id: usize) -> Result<(), IpcError> {
         }
         if !settle(&[&beacons, &links])? {
             waiter.wait(&ws, || me.waiting_for())?;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::link_emulator::LinkEmulator;
+    use super::super::Mode;
+    use super::*;
+    use crate::scenario::Overrides;
+    use crate::simulation::{run_trial_filters, TrialInputs};
+    use rand::{RngExt, SeedableRng};
+    use std::collections::VecDeque;
+
+    fn beacon(sc: &Scenario, y: &[Vec<f64>], step: u64, seq: u64) -> Beacon {
+        let mut offsets = [0u32; MAX_SENSORS + 1];
+        let mut values = [0.0f64; MAX_VALUES];
+        for i in 0..sc.n() {
+            offsets[i + 1] = offsets[i] + y[i].len() as u32;
+            values[offsets[i] as usize..offsets[i + 1] as usize].copy_from_slice(&y[i]);
+        }
+        Beacon {
+            step,
+            sender: SUPERVISOR_ID,
+            kind: 0,
+            seq,
+            send_time_ns: 0,
+            tick_time_ns: 0,
+            n_sensors: sc.n() as u32,
+            n_values: offsets[sc.n()],
+            offsets,
+            _pad: 0,
+            values,
+        }
+    }
+
+    /// The link emulator and every sensor-node as state machines, without iceoryx2, under a
+    /// seeded random schedule (which role acts next, how many of its messages it takes): under
+    /// a link model with delay variation and drops the nodes compute exactly the simulator's
+    /// estimates, whatever the interleaving (the end-of-step marks make each step's inputs
+    /// independent of timing); and so do the fixed-delay protocol's releases.
+    #[test]
+    fn nodes_and_emulator_match_the_simulator_under_any_schedule() {
+        for (links, schedule) in [
+            (("uniform", "on-arrival", 0.2), 1u64),
+            (("bursty", "hold", 0.3), 2),
+            (("uniform", "hold", 0.0), 3),
+            (("fixed", "hold", 0.0), 4),
+        ] {
+            let ov = Overrides {
+                steps: Some(150),
+                variation: Some(links.0.into()),
+                processing: Some(links.1.into()),
+                drop: Some(links.2),
+                ..Default::default()
+            };
+            let sc = Scenario::load(None, &ov).unwrap();
+            let K = sc.read_gains_file().unwrap().K;
+            let n = sc.n();
+            let inputs = TrialInputs::generate(&sc, 0);
+            let want =
+                run_trial_filters(&sc, 0, &mut make_filters(&sc, &K, DelayCompensation::Exact), &inputs.y).unwrap().0;
+            let mut em = LinkEmulator::new("emulator", &sc, Mode::Lockstep, 0);
+            let mut nodes: Vec<SensorNode> = (0..n).map(|i| SensorNode::new("node", &sc, &K, i).unwrap()).collect();
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(schedule);
+            let mut to_node: Vec<VecDeque<LinkSample>> = vec![VecDeque::new(); n];
+            let mut to_em: VecDeque<Estimate> = VecDeque::new();
+            let mut got: Vec<Vec<Vector6<f64>>> = vec![Vec::new(); n];
+            let steps = sc.steps;
+            let mut sent = 0u64;
+            let mut rounds = 0;
+            while got.iter().any(|g| (g.len() as u64) < steps) {
+                rounds += 1;
+                assert!(rounds < 200_000, "no progress");
+                // the supervisor: beacons at most 4 steps ahead of the slowest node
+                let done = got.iter().map(|g| g.len() as u64).min().unwrap();
+                while sent < steps && sent < done + 4 {
+                    sent += 1;
+                    let b = beacon(&sc, &inputs.y[sent as usize - 1], sent, sent - 1);
+                    em.on_beacon(&b).unwrap();
+                    for nd in &mut nodes {
+                        nd.on_beacon(&b, 0).unwrap();
+                    }
+                }
+                if rng.random_range(0..=n) == n {
+                    for _ in 0..rng.random_range(0..=to_em.len()) {
+                        em.on_estimate(&to_em.pop_front().unwrap(), 0).unwrap();
+                    }
+                    em.release_due(0, |i, s| {
+                        to_node[i].push_back(s);
+                        Ok(())
+                    })
+                    .unwrap();
+                } else {
+                    let i = rng.random_range(0..n);
+                    for _ in 0..rng.random_range(0..=to_node[i].len()) {
+                        nodes[i].on_link_sample(&to_node[i].pop_front().unwrap(), 0).unwrap();
+                    }
+                    nodes[i]
+                        .step_ready(|e| {
+                            got[i].push(Vector6::from_column_slice(&e.xhat));
+                            to_em.push_back(e);
+                            Ok(())
+                        })
+                        .unwrap();
+                }
+            }
+            for k in 1..=steps as usize {
+                for i in 0..n {
+                    assert_eq!(got[i][k - 1], want[k][i], "{links:?}: sensor {i} step {k}");
+                }
+            }
         }
     }
 }
