@@ -252,6 +252,14 @@ pub struct FdiSummary {
     pub p_fa: f64,
     pub warmup: u64,
     pub hold: u64,
+    /// Fraction of a degraded neighbour's weight moved to `w_ii` ([`crate::fdi::FdiSpec::downweight`]).
+    pub downweight: f64,
+    /// Augmented spectral radius while sensor `s` alone is isolated (`K_s = 0`) and its
+    /// neighbours down-weight it by `downweight`, per `s` ([`crate::fdi::isolated_radii`]); and
+    /// the same without down-weighting. Each certifies one configuration held fixed, not
+    /// arbitrary switching between them.
+    pub rho_isolated: Vec<f64>,
+    pub rho_isolated_no_downweight: Vec<f64>,
     /// Where `S_i` comes from.
     pub covariance: String,
     /// `gamma_i` per sensor.
@@ -402,7 +410,7 @@ impl FdiAcc {
         Ok(())
     }
 
-    fn finish(mut self, sc: &Scenario, out: &Path) -> Result<FdiSummary, CommandError> {
+    fn finish(mut self, sc: &Scenario, K: &[nalgebra::Matrix6<f64>], out: &Path) -> Result<FdiSummary, CommandError> {
         let t = sc.trials as f64;
         for m in self.mse.iter_mut().chain(self.sensor.iter_mut()) {
             m.iter_mut().for_each(|v| *v /= t);
@@ -443,6 +451,9 @@ impl FdiAcc {
             p_fa: self.setup.spec.p_fa,
             warmup: self.setup.spec.warmup,
             hold: self.setup.spec.hold,
+            downweight: self.setup.spec.downweight,
+            rho_isolated: crate::fdi::isolated_radii(sc, K, self.setup.spec.downweight)?,
+            rho_isolated_no_downweight: crate::fdi::isolated_radii(sc, K, 0.0)?,
             covariance: "predicted steady state of the error recursion (prediction::innovation_covariances)".into(),
             threshold: tests.iter().map(|t| t.threshold).collect(),
             scale: tests.iter().map(|t| t.scale).collect(),
@@ -511,7 +522,7 @@ pub fn simulate_with(sc: &Scenario, gains: ResolvedGains, out: &Path, ui: Ui) ->
         None
     };
     let mut fdi_csv = match sc.fdi.enabled {
-        true => Some(output::CsvWriter::create(&out.join("fdi.csv"), "trial,step,sensor,statistic,threshold,flagged")?),
+        true => Some(output::CsvWriter::create(&out.join("fdi.csv"), output::FDI_CSV_HEADER)?),
         false => None,
     };
     let mut fdi_acc = setup.clone().map(|s| FdiAcc::new(sc, s));
@@ -564,7 +575,7 @@ pub fn simulate_with(sc: &Scenario, gains: ResolvedGains, out: &Path, ui: Ui) ->
     if let Some(w) = fdi_csv {
         w.finish()?;
     }
-    let fdi = fdi_acc.map(|a| a.finish(sc, out)).transpose()?;
+    let fdi = fdi_acc.map(|a| a.finish(sc, &gains.K, out)).transpose()?;
     for m in &mut mse {
         *m /= sc.trials as f64;
     }

@@ -31,6 +31,18 @@
 //! innovations of the prior, and recovers when the test clears. The test is armed after
 //! `warmup` steps: before that the error of the common initial estimate `xhat_0` dominates and
 //! the steady-state `S_i` does not describe it.
+//!
+//! Down-weighting ([`FdiSpec::downweight`] `= d`): a neighbour `i` of a flagged sensor `s` moves
+//! the fraction `d` of `w_is` to `w_ii` while `s`'s estimate carries the mark. The loop is then
+//! switched. While one sensor `s` stays isolated, it is the linear loop with
+//!
+//! ```text
+//! K_s = 0,   w_is -> (1-d) w_is,   w_ii -> w_ii + d w_is   (every i with s in N_i)
+//! ```
+//!
+//! whose augmented spectral radius ([`isolated_radii`]) certifies that configuration. A radius
+//! below 1 for every single-sensor-isolated configuration does not cover arbitrary switching
+//! between them (that needs a joint spectral radius or a common Lyapunov function).
 #![allow(non_snake_case)]
 
 use std::collections::VecDeque;
@@ -40,6 +52,7 @@ use serde::{Deserialize, Serialize};
 use statrs::distribution::{ChiSquared, ContinuousCDF};
 use thiserror::Error;
 
+use crate::analysis::{AnalysisError, ClosedLoop};
 use crate::prediction::{MsePredictor, PredictionError};
 use crate::scenario::Scenario;
 
@@ -52,6 +65,8 @@ pub enum FdiError {
         "fdi: sensor {sensor}: the innovation covariance S_i is singular (sigma_r = 0?); the test needs sigma_r > 0"
     )]
     Singular { sensor: usize },
+    #[error("fdi: the isolated configuration's spectral radius: {0}")]
+    Analysis(#[from] AnalysisError),
     #[error("fdi: chi-square quantile for {dof} dof failed: {msg}")]
     Quantile { dof: f64, msg: String },
 }
@@ -74,6 +89,11 @@ pub struct FdiSpec {
     /// Steps the statistic must stay below the threshold before a flag clears.
     #[serde(default = "default_hold")]
     pub hold: u64,
+    /// Fraction `d` of the weight `w_ij` of a neighbour estimate marked degraded that sensor `i`
+    /// moves to its own weight while the mark is set (`w_ij -> (1-d) w_ij`, `w_ii -> w_ii +
+    /// d w_ij`; rows stay stochastic); 0: the mark is carried but ignored.
+    #[serde(default)]
+    pub downweight: f64,
 }
 
 fn default_window() -> usize {
@@ -97,6 +117,7 @@ impl Default for FdiSpec {
             p_fa: default_p_fa(),
             warmup: default_warmup(),
             hold: default_hold(),
+            downweight: 0.0,
         }
     }
 }
@@ -167,6 +188,29 @@ impl FdiSetup {
             .collect::<Result<Vec<_>, FdiError>>()?;
         Ok(FdiSetup { spec, tests })
     }
+}
+
+/// The closed loop while sensor `s` is isolated (`K_s = 0`) and its neighbours move the fraction
+/// `d` of `w_is` to `w_ii` (module docs).
+pub fn isolated_loop(sc: &Scenario, K: &[Matrix6<f64>], s: usize, d: f64) -> Result<ClosedLoop, FdiError> {
+    let mut W = sc.W.clone();
+    for i in 0..sc.n() {
+        if i != s && sc.graph.neighbors(i).contains(&s) {
+            let w = W[(i, s)];
+            W[(i, s)] = (1.0 - d) * w;
+            W[(i, i)] += d * w;
+        }
+    }
+    let mut K = K.to_vec();
+    K[s] = Matrix6::zeros();
+    Ok(ClosedLoop::new(W, sc.F(), sc.Dbar.clone(), K)?)
+}
+
+/// The augmented spectral radius of every single-sensor-isolated configuration
+/// ([`isolated_loop`]), for the scenario's delays: entry `s` is the radius while sensor `s` is
+/// isolated and down-weighted by `d`.
+pub fn isolated_radii(sc: &Scenario, K: &[Matrix6<f64>], d: f64) -> Result<Vec<f64>, FdiError> {
+    (0..sc.n()).map(|s| Ok(isolated_loop(sc, K, s, d)?.rho_augmented(&sc.delays)?)).collect()
 }
 
 /// The result of one step's test.

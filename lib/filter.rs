@@ -12,7 +12,15 @@
 //!
 //! With fault detection and isolation ([`crate::fdi`], optional) the filter tests its innovation
 //! `y_i(k) - H_i prior_i(k)` before the correction and, while the test is flagged, skips it:
-//! `xhat_i(k) = prior_i(k)`.
+//! `xhat_i(k) = prior_i(k)`. Each estimate travels with its sender's degraded mark of the same
+//! stamp, `d_j(k-1-tau_ij)` ([`SensorFilter::deliver_marked`]); with a down-weight fraction `d`
+//! ([`SensorFilter::with_downweight`]) eq. (12) becomes
+//!
+//! ```text
+//! prior_i(k) = (w_ii + sum_{j marked} d w_ij) F xhat_i(k-1) + sum_j (1 - d [j marked]) w_ij F^(tau_ij+1) xhat_j(k-1-tau_ij)
+//! ```
+//!
+//! (the row of `W` stays stochastic; unmarked estimates, and `d = 0`, give eq. (12) bit for bit).
 //!
 //! [`SensorFilter`] is free of global state and I/O: the in-process simulator and the
 //! `sensor-node` process both feed it with [`SensorFilter::deliver`] and advance it with
@@ -63,6 +71,8 @@ struct Link {
     Phi: Matrix6<f64>,
     /// Pending estimates, stamps strictly increasing.
     buffer: VecDeque<(i64, Vector6<f64>)>,
+    /// The sender's degraded mark of each pending estimate (same order as `buffer`).
+    marks: VecDeque<bool>,
     last_stamp: i64,
 }
 
@@ -105,6 +115,8 @@ pub struct SensorFilter {
     status: Option<FdiStatus>,
     /// The innovation of the last step.
     innovation: DMatrix<f64>,
+    /// Fraction of a degraded neighbour's weight moved to `w_ii` (0: marks ignored).
+    downweight: f64,
 }
 
 impl SensorFilter {
@@ -118,7 +130,7 @@ impl SensorFilter {
                     DelayCompensation::Naive => 1,
                 };
                 let Phi = mat_pow(&spec.F, p);
-                Link { from, w, tau, Phi, buffer: VecDeque::new(), last_stamp: 0 }
+                Link { from, w, tau, Phi, buffer: VecDeque::new(), marks: VecDeque::new(), last_stamp: 0 }
             })
             .collect();
         let KHt = DMatrix::from_fn(6, spec.H.nrows(), |r, c| (0..6).map(|a| spec.K[(r, a)] * spec.H[(c, a)]).sum());
@@ -135,12 +147,19 @@ impl SensorFilter {
             fdi: None,
             status: None,
             innovation: DMatrix::zeros(0, 1),
+            downweight: 0.0,
         }
     }
 
     /// The same filter with fault detection and isolation ([`crate::fdi`]).
     pub fn with_detector(mut self, d: Detector) -> Self {
         self.fdi = Some(d);
+        self
+    }
+
+    /// The same filter moving the fraction `d` of a degraded neighbour's weight to its own.
+    pub fn with_downweight(mut self, d: f64) -> Self {
+        self.downweight = d;
         self
     }
 
@@ -186,6 +205,17 @@ impl SensorFilter {
     /// Hands the filter a neighbour's estimate stamped `stamp` (the step it was computed at).
     /// Estimates stamped `<= 0` are ignored: by convention they are `xhat_0`.
     pub fn deliver(&mut self, from: usize, stamp: i64, xhat: Vector6<f64>) -> Result<(), FilterError> {
+        self.deliver_marked(from, stamp, xhat, false)
+    }
+
+    /// [`SensorFilter::deliver`] with the sender's degraded mark of the same stamp.
+    pub fn deliver_marked(
+        &mut self,
+        from: usize,
+        stamp: i64,
+        xhat: Vector6<f64>,
+        degraded: bool,
+    ) -> Result<(), FilterError> {
         let sensor = self.id;
         let k = self.k;
         let Some(link) = self.links.iter_mut().find(|l| l.from == from) else {
@@ -206,6 +236,7 @@ impl SensorFilter {
         }
         link.last_stamp = stamp;
         link.buffer.push_back((stamp, xhat));
+        link.marks.push_back(degraded);
         Ok(())
     }
 
@@ -231,12 +262,23 @@ impl SensorFilter {
         if let Some((from, stamp)) = self.missing() {
             return Err(FilterError::Missing { sensor, step: k, from, stamp });
         }
-        // eq. (12), with the erratum's index k-1-tau
-        let mut prior = (self.F * self.xhat) * self.w_ii;
+        // eq. (12), with the erratum's index k-1-tau; a degraded estimate's weight moves to w_ii
+        let mut due_x = Vec::with_capacity(self.links.len());
+        let mut w_self = self.w_ii;
         for l in &mut self.links {
             let due = k as i64 - 1 - l.tau as i64;
-            let xj = if due <= 0 { self.xhat_0 } else { l.buffer.pop_front().map(|(_, x)| x).unwrap_or(self.xhat_0) };
-            prior += (l.Phi * xj) * l.w;
+            let popped = if due <= 0 { None } else { l.buffer.pop_front() };
+            let (xj, marked) = match popped {
+                Some((_, x)) => (x, l.marks.pop_front().unwrap_or(false)),
+                None => (self.xhat_0, false),
+            };
+            let moved = if marked { self.downweight * l.w } else { 0.0 };
+            w_self += moved;
+            due_x.push((xj, l.w - moved));
+        }
+        let mut prior = (self.F * self.xhat) * w_self;
+        for (l, (xj, w)) in self.links.iter().zip(due_x) {
+            prior += (l.Phi * xj) * w;
         }
         // eq. (13)
         let mut innovation = DMatrix::<f64>::zeros(y.len(), 1);

@@ -24,6 +24,9 @@ fn io(path: &Path) -> impl Fn(std::io::Error) -> OutputError + '_ {
     move |source| OutputError::Io { path: path.display().to_string(), source }
 }
 
+/// The header of `fdi.csv` (written by `simulate` and by the deployment's supervisor).
+pub const FDI_CSV_HEADER: &str = "trial,step,sensor,statistic,threshold,flagged";
+
 /// A CSV writer with round-trip float formatting.
 pub struct CsvWriter {
     w: BufWriter<File>,

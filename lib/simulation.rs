@@ -102,7 +102,7 @@ pub fn make_filters_with(
                 compensation,
             });
             match fdi {
-                Some(s) => f.with_detector(Detector::new(s.tests[i].clone())),
+                Some(s) => f.with_detector(Detector::new(s.tests[i].clone())).with_downweight(s.spec.downweight),
                 None => f,
             }
         })
@@ -111,7 +111,8 @@ pub fn make_filters_with(
 
 /// Runs all sensor filters over the measurements `y` (indexed as in [`TrialInputs::y`]).
 /// Returns `xhat[k][i]` for `k = 0..=steps`. Each new estimate is delivered to the neighbours
-/// right away; the filter's buffer holds it until it is due (`tau_ij` steps later).
+/// right away, with the sender's degraded mark of the same step; the filter's buffer holds both
+/// until they are due (`tau_ij` steps later).
 pub fn run_filters(
     filters: &mut [SensorFilter],
     y: &[Vec<Vec<f64>>],
@@ -141,13 +142,16 @@ pub fn run_filters_fdi(
         let k = k0 as i64 + 1;
         let mut xk = Vec::with_capacity(n);
         let mut sk = Vec::with_capacity(n);
+        let mut marks = Vec::with_capacity(n);
         for (f, yi) in filters.iter_mut().zip(yk) {
             xk.push(f.step(yi)?);
             sk.push(f.fdi_status());
+            marks.push(f.degraded());
         }
+        // xhat_j(k) travels with j's degraded mark of step k
         for (j, nb) in neighbors.iter().enumerate() {
             for &i in nb {
-                filters[i].deliver(j, k, xk[j])?;
+                filters[i].deliver_marked(j, k, xk[j], marks[j])?;
             }
         }
         out.push(xk);

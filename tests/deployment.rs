@@ -15,6 +15,9 @@ const STEPS: &str = "2000";
 /// A bias of 5 sigma_r on sensor 2 from step 400, with fault detection and isolation.
 const FDI_ARGS: &[&str] = &["--fault", "bias:2:400:2.5", "--fdi", "on"];
 
+/// The scenario file of the `FDI_DW` reference: paper.toml with `[fdi] downweight = 0.5`.
+const DOWNWEIGHT_TOML: &str = "downweight.toml";
+
 fn delaytrack() -> Command {
     Command::new(env!("CARGO_BIN_EXE_delaytrack"))
 }
@@ -70,6 +73,13 @@ fn reference(delays: Option<&str>) -> Arc<Reference> {
             }
             Some("FAULT") => {
                 c.args(&FDI_ARGS[..2]);
+            }
+            Some("FDI_DW") => {
+                let toml = format!("{}\n[fdi]\ndownweight = 0.5\n", include_str!("../ipc_config/paper.toml"));
+                std::fs::write(dir.path().join(DOWNWEIGHT_TOML), toml).unwrap();
+                let gains = include_str!("../ipc_config/paper-gains.json");
+                std::fs::write(dir.path().join("paper-gains.json"), gains).unwrap();
+                c.arg("--scenario").arg(dir.path().join(DOWNWEIGHT_TOML)).args(FDI_ARGS);
             }
             Some(d) => {
                 c.args(["--delays", d]);
@@ -627,6 +637,11 @@ fn fault_with_fdi_matches_simulate() {
     let o = l.finish(Duration::from_secs(120));
     assert_ok(&o, &l.out);
     assert_matches(&l, &r);
+    // fdi.csv: written by the supervisor from the tests the estimates carry, and in the
+    // launcher's own comparison
+    assert_same_file(&l.out.join("fdi.csv"), &r.out.join("fdi.csv"));
+    let checked = l.info()["verification"]["files"].as_array().unwrap().iter().any(|f| f["file"] == "fdi.csv");
+    assert!(checked, "fdi.csv not in the launcher's verification: {}", l.info());
     l.assert_clean();
     let off = reference(Some("FAULT"));
     let (a, b) =
@@ -697,4 +712,26 @@ fn the_sweep_spares_a_launch_whose_nodes_are_alive() {
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     assert_eq!(files(), 0, "clean left files of the ended launch");
     assert!(!Path::new(&format!("/tmp/iceoryx2/{prefix}")).exists());
+}
+
+/// With `[fdi] downweight = 0.5` the neighbours of a flagged sensor use its degraded mark, so the
+/// estimates differ from those with the mark ignored; the deployment still matches `simulate`
+/// byte for byte (estimates and fdi.csv) only if every mark travels in the `Estimate` and
+/// `LinkSample` payloads with the estimate of its own stamp.
+#[test]
+fn downweighted_marks_travel_with_their_estimates() {
+    let r = reference(Some("FDI_DW"));
+    let (gains, sc) = (r.gains.display().to_string(), r._dir.path().join(DOWNWEIGHT_TOML).display().to_string());
+    let mut args = vec!["--steps", STEPS, "--gains", &gains, "--scenario", &sc];
+    args.extend(FDI_ARGS);
+    let mut l = Launch::start(&args);
+    let o = l.finish(Duration::from_secs(120));
+    assert_ok(&o, &l.out);
+    assert_matches(&l, &r);
+    assert_same_file(&l.out.join("fdi.csv"), &r.out.join("fdi.csv"));
+    l.assert_clean();
+    let plain = reference(Some("FDI"));
+    let (a, b) =
+        (std::fs::read(l.out.join("estimates.csv")).unwrap(), std::fs::read(plain.out.join("estimates.csv")).unwrap());
+    assert_ne!(a, b, "down-weighting changed nothing: the marks did not reach the neighbours");
 }

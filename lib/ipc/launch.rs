@@ -49,7 +49,7 @@ pub const ICEORYX2_TOML: &str = include_str!("../../ipc_config/iceoryx2.toml");
 pub const GRACE: Duration = Duration::from_secs(3);
 
 /// The files a launch writes into its output folder (removed first, so that runs never mix).
-pub const OUTPUT_FILES: [&str; 9] = [
+pub const OUTPUT_FILES: [&str; 10] = [
     "summary.json",
     "launch.json",
     "gains.json",
@@ -59,6 +59,7 @@ pub const OUTPUT_FILES: [&str; 9] = [
     "estimates.csv",
     "measurements.csv",
     "mse.csv",
+    "fdi.csv",
 ];
 
 /// The files a launch shares with `simulate --trials 1`, compared byte for byte.
@@ -302,7 +303,9 @@ fn verify(sc: &Scenario, gains: ResolvedGains, out: &Path) -> Result<Verificatio
         .map_err(|e| IpcError::io(parent, e))?;
     simulate_with(sc, gains, tmp.path(), Ui { quiet: true })?;
     let mut files = Vec::new();
-    for f in SHARED_FILES {
+    // with FDI the supervisor also writes fdi.csv from the tests the estimates carry
+    let fdi = sc.fdi.enabled.then_some("fdi.csv");
+    for f in SHARED_FILES.into_iter().chain(fdi) {
         let a = std::fs::read(out.join(f)).map_err(|e| IpcError::io(&out.join(f), e))?;
         let b = std::fs::read(tmp.path().join(f)).map_err(|e| IpcError::io(&tmp.path().join(f), e))?;
         files.push(FileCheck { file: f.to_string(), identical: a == b, bytes: a.len() as u64 });

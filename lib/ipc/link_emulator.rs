@@ -150,6 +150,8 @@ impl LinkEmulator {
                         due_time_ns: due_ns.unwrap_or(0),
                         tau: line.tau,
                         xhat: e.xhat,
+                        degraded: e.degraded,
+                        _pad: 0,
                     },
                 )?;
                 if let Some(d) = due_ns {

@@ -161,6 +161,14 @@ pub struct Estimate {
     pub send_time_ns: u64,
     /// `(px, py, pz, vx, vy, vz)`, exact `f64`s.
     pub xhat: [f64; 6],
+    /// The sensor's FDI statistic `t_i(k)` of this step (0 without FDI, see `fdi`).
+    pub fdi_statistic: f64,
+    /// Its threshold `gamma_i` (0 without FDI).
+    pub fdi_threshold: f64,
+    /// 1: the estimate is degraded (the sensor's own measurement is isolated at step `k`); else 0.
+    pub degraded: u32,
+    /// 1: the sensor runs FDI (the two fields above are its test of step `k`); 0: it does not.
+    pub fdi: u32,
 }
 
 /// The link emulator releasing a neighbour estimate to its receiver after the link delay
@@ -187,6 +195,9 @@ pub struct LinkSample {
     /// Link delay `tau_ij` in steps.
     pub tau: u64,
     pub xhat: [f64; 6],
+    /// Sensor `j`'s degraded mark of stamp `m` ([`Estimate::degraded`]).
+    pub degraded: u32,
+    pub _pad: u32,
 }
 
 /// Number of histogram buckets of a [`Report`].
@@ -235,11 +246,16 @@ mod tests {
         assert_eq!(offset_of!(Beacon, n_sensors), 40);
         assert_eq!(offset_of!(Beacon, offsets), 48);
         assert_eq!(offset_of!(Beacon, values), 184);
-        assert_eq!(size_of::<Estimate>(), 80);
+        assert_eq!(size_of::<Estimate>(), 104);
         assert_eq!(offset_of!(Estimate, xhat), 32);
-        assert_eq!(size_of::<LinkSample>(), 104);
+        assert_eq!(offset_of!(Estimate, fdi_statistic), 80);
+        assert_eq!(offset_of!(Estimate, fdi_threshold), 88);
+        assert_eq!(offset_of!(Estimate, degraded), 96);
+        assert_eq!(offset_of!(Estimate, fdi), 100);
+        assert_eq!(size_of::<LinkSample>(), 112);
         assert_eq!(offset_of!(LinkSample, tau), 48);
         assert_eq!(offset_of!(LinkSample, xhat), 56);
+        assert_eq!(offset_of!(LinkSample, degraded), 104);
         assert_eq!(size_of::<Report>(), 9296);
         assert_eq!(offset_of!(Report, recovered), 48);
         assert_eq!(offset_of!(Report, hist), 80);

@@ -2,8 +2,8 @@
 //!
 //! Per step `k` it waits for its beacon (the measurement `y_i(k)`) and for every neighbour
 //! estimate due at `k` (stamp `k-1-tau_ij`; stamps `<= 0` are `xhat_0` and never travel), hands
-//! them to [`SensorFilter::deliver`], runs [`SensorFilter::step`] (eq. 12-13) and publishes
-//! `xhat_i(k)`.
+//! them to [`SensorFilter::deliver_marked`] with their sender's degraded mark, runs
+//! [`SensorFilter::step`] (eq. 12-13) and publishes `xhat_i(k)` with its own mark and FDI test.
 //!
 //! [`SensorNode`] is the role as a state machine, one method per event; [`run_sensor_node`] wires
 //! it to iceoryx2.
@@ -32,8 +32,9 @@ pub struct SensorNode {
     taus: Vec<usize>,
     /// Measurements of steps not yet run, oldest first.
     beacons: VecDeque<(u64, Vec<f64>)>,
-    /// Neighbour estimates received and not yet delivered, per neighbour, oldest first.
-    pending: Vec<VecDeque<(i64, Vector6<f64>)>>,
+    /// Neighbour estimates received and not yet delivered, per neighbour, oldest first, with
+    /// their sender's degraded mark.
+    pending: Vec<VecDeque<(i64, Vector6<f64>, bool)>>,
     next_stamp: Vec<u64>,
     next_link_seq: Vec<u64>,
     next_beacon: u64,
@@ -124,7 +125,7 @@ impl SensorNode {
         }
         self.next_stamp[l] += 1;
         self.next_link_seq[l] += 1;
-        self.pending[l].push_back((m.step as i64, Vector6::from_column_slice(&m.xhat)));
+        self.pending[l].push_back((m.step as i64, Vector6::from_column_slice(&m.xhat), m.degraded != 0));
         Ok(())
     }
 
@@ -143,9 +144,9 @@ impl SensorNode {
             }
             for l in 0..self.nbrs.len() {
                 let due = k as i64 - 1 - self.taus[l] as i64;
-                while self.pending[l].front().is_some_and(|&(s, _)| s <= due) {
-                    let (s, x) = self.pending[l].pop_front().expect("front exists");
-                    self.filter.deliver(self.nbrs[l], s, x)?;
+                while self.pending[l].front().is_some_and(|&(s, _, _)| s <= due) {
+                    let (s, x, d) = self.pending[l].pop_front().expect("front exists");
+                    self.filter.deliver_marked(self.nbrs[l], s, x, d)?;
                 }
             }
             if self.filter.missing().is_some() {
@@ -155,6 +156,7 @@ impl SensorNode {
             let x = self.filter.step(&y)?;
             let mut xhat = [0.0; 6];
             xhat.copy_from_slice(x.as_slice());
+            let st = self.filter.fdi_status();
             publish(Estimate {
                 step: k,
                 sender: self.id as u32,
@@ -162,6 +164,10 @@ impl SensorNode {
                 seq: self.seq,
                 send_time_ns: mono_ns(),
                 xhat,
+                fdi_statistic: st.map_or(0.0, |s| s.statistic),
+                fdi_threshold: st.map_or(0.0, |s| s.threshold),
+                degraded: self.filter.degraded() as u32,
+                fdi: st.is_some() as u32,
             })?;
             self.seq += 1;
             ran += 1;

@@ -3,7 +3,8 @@
 //! It generates the target path and the measurements with the same library code and seeds as
 //! `simulate` ([`TrialInputs::generate`], trial 0), publishes each step's beacon, collects every
 //! sensor's estimate, computes the errors, and writes the same files as `simulate` for trial 0
-//! (`truth.csv`, `estimates.csv`, `measurements.csv`, `mse.csv`, `scenario.json`) plus the
+//! (`truth.csv`, `estimates.csv`, `measurements.csv`, `mse.csv`, `scenario.json`, with FDI
+//! `fdi.csv` from the tests the estimates carry) plus the
 //! deployment's own figures in `summary.json` ([`DeploymentSummary`]).
 //!
 //! [`Supervisor`] is the role as a state machine (estimates in, beacons out, reports in);
@@ -23,6 +24,7 @@ use super::payload::*;
 use super::services::{connected, settle, Inbox, Outbox, ServiceKind, ServiceSpec, BEACON_WINDOW};
 use super::summary::{DeploymentSummary, HopLatencies};
 use super::{lost, Ctx, IpcError, Mode, RoleArgs, RoleContext};
+use crate::fdi::FdiStatus;
 use crate::output::{self, ResolvedScenarioJson, SeriesWriters};
 use crate::scenario::Scenario;
 use crate::simulation::{mse_per_step, steady_state_start, tail_mean, TrialInputs};
@@ -41,6 +43,9 @@ pub struct Supervisor {
     /// Neighbours of each sensor, in the order of its measurement rows.
     nbrs: Vec<Vec<usize>>,
     mse: Vec<f64>,
+    /// `fdi.csv` with FDI, and the FDI tests of the pending steps (as `pending`).
+    fdi_csv: Option<output::CsvWriter>,
+    pending_fdi: VecDeque<Vec<Option<FdiStatus>>>,
     next_stamp: Vec<u64>,
     next_seq: Vec<u64>,
     /// Estimates of steps `done+1 ..`, per step and sensor.
@@ -86,6 +91,10 @@ impl Supervisor {
             offsets[i + 1] = offsets[i] + sc.graph.degree(i) as u32;
         }
         let realtime = mode == Mode::Realtime;
+        let fdi_csv = match sc.fdi.enabled {
+            true => Some(output::CsvWriter::create(&out.join("fdi.csv"), output::FDI_CSV_HEADER)?),
+            false => None,
+        };
         Ok(Supervisor {
             role: role.to_string(),
             n,
@@ -98,6 +107,8 @@ impl Supervisor {
             writers: Some(w),
             nbrs: (0..n).map(|i| sc.graph.neighbors(i).to_vec()).collect(),
             mse,
+            fdi_csv,
+            pending_fdi: VecDeque::new(),
             next_stamp: vec![1; n],
             next_seq: vec![0; n],
             pending: VecDeque::new(),
@@ -214,10 +225,12 @@ impl Supervisor {
             self.pending.push_back(vec![None; self.n]);
         }
         self.pending[slot][i] = Some(Vector6::from_column_slice(&e.xhat));
+        self.record_fdi(slot, e);
         while self.pending.front().is_some_and(|p| p.iter().all(Option::is_some)) {
             let xs: Vec<Vector6<f64>> =
                 self.pending.pop_front().expect("front exists").into_iter().map(|x| x.expect("checked")).collect();
             self.done += 1;
+            self.write_fdi()?;
             let k = self.done as usize;
             if let Some(w) = self.writers.as_mut() {
                 for (i, x) in xs.iter().enumerate() {
@@ -228,6 +241,27 @@ impl Supervisor {
         }
         if self.finished() && self.t_end == 0 {
             self.t_end = mono_ns();
+        }
+        Ok(())
+    }
+
+    /// Keeps the FDI test an estimate carries until its step is complete.
+    fn record_fdi(&mut self, slot: usize, e: &Estimate) {
+        while self.pending_fdi.len() <= slot {
+            self.pending_fdi.push_back(vec![None; self.n]);
+        }
+        let st = FdiStatus { statistic: e.fdi_statistic, threshold: e.fdi_threshold, flagged: e.degraded != 0 };
+        self.pending_fdi[slot][e.sender as usize] = (e.fdi != 0).then_some(st);
+    }
+
+    /// The `fdi.csv` rows of step `done` (just completed), as `simulate` writes them for trial 0.
+    fn write_fdi(&mut self) -> Result<(), IpcError> {
+        let row = self.pending_fdi.pop_front().unwrap_or_default();
+        let Some(w) = self.fdi_csv.as_mut() else { return Ok(()) };
+        for (i, s) in row.iter().enumerate() {
+            if let Some(s) = s {
+                w.row(&[0, self.done, i as u64], &[s.statistic, s.threshold, s.flagged as u64 as f64])?;
+            }
         }
         Ok(())
     }
@@ -293,6 +327,9 @@ impl Supervisor {
         own: (u64, u64),
     ) -> Result<DeploymentSummary, IpcError> {
         if let Some(w) = self.writers.take() {
+            w.finish()?;
+        }
+        if let Some(w) = self.fdi_csv.take() {
             w.finish()?;
         }
         output::write_mse(&out.join("mse.csv"), &self.mse)?;
