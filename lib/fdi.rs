@@ -524,4 +524,32 @@ mod tests {
         let x = crate::simulation::run_filters(&mut f, &inputs.y, sc.xhat_0).unwrap();
         assert!(mse_per_step(&inputs.truth, &x)[6000] > 1e-3, "the bias must leave an error without FDI");
     }
+
+    /// Noise-free, sensor 2 isolated for good and down-weighted by its neighbours (d = 1: they drop its estimate): the
+    /// error decays at [`isolated_radii`]'s radius for that configuration (the filter's switched
+    /// weights against the closed loop built from W); it differs from the radius without
+    /// down-weighting, so the marks are used.
+    #[test]
+    fn downweighted_isolation_decays_at_its_certified_radius() {
+        let (mut sc, K) = paper(6000, &["bias:2:1000:10"]);
+        sc.fdi.downweight = 1.0;
+        let setup = FdiSetup::new(&sc, &K).unwrap();
+        sc.sigma_q = 0.0;
+        sc.sigma_r = 0.0;
+        let inputs = TrialInputs::generate(&sc, 0);
+        let mut f = make_filters_with(&sc, &K, DelayCompensation::Exact, Some(&setup));
+        let (x, st) = run_filters_fdi(&mut f, &inputs.y, sc.xhat_0).unwrap();
+        assert!((1000..=6000).all(|k| st[k - 1][2].unwrap().flagged), "not isolated for good");
+        assert!((1..=6000).all(|k| (0..sc.n()).all(|i| i == 2 || !st[k - 1][i].unwrap().flagged)));
+        let rho = isolated_radii(&sc, &K, 1.0).unwrap()[2];
+        let rho0 = isolated_radii(&sc, &K, 0.0).unwrap()[2];
+        assert!(rho < 1.0 && (rho - rho0).abs() > 3e-3, "rho {rho} vs without down-weighting {rho0}");
+        let e: Vec<f64> = mse_per_step(&inputs.truth, &x).iter().map(|m| m.sqrt()).collect();
+        let peak = e[1000..1300].iter().cloned().fold(0.0, f64::max);
+        let a = 1300 + e[1300..].iter().position(|&v| v < 1e-3 * peak).unwrap();
+        let b = 1300 + e[1300..].iter().position(|&v| v < 1e-6 * peak).unwrap();
+        assert!(b > a + 100, "window {a}..{b}");
+        let rate = (e[b] / e[a]).powf(1.0 / (b - a) as f64);
+        assert!((rate - rho).abs() < (rho - rho0).abs() / 2.0, "rate {rate} vs rho {rho} (d = 0: {rho0})");
+    }
 }

@@ -377,6 +377,28 @@ mod tests {
         assert!(matches!(s0.step(&[0.0, 1.0]), Err(FilterError::MeasurementShape { .. })));
     }
 
+    /// A marked estimate is down-weighted at the step it is due and only then: with d = 0.5 and
+    /// w_ii = w_01 = 0.5, step 3 (tau 1, stamp 1, marked) uses 0.75 F xhat_0(2) + 0.25 F^2 xhat_1(1);
+    /// step 4 (stamp 2, unmarked) uses 0.5 / 0.5 again; with d = 0 the mark changes nothing.
+    #[test]
+    fn degraded_mark_moves_weight_to_self_when_due() {
+        let [s0, _] = two_sensor(1, 0, Matrix6::zeros());
+        let mut s0 = s0.with_downweight(0.5);
+        let v = |p: f64| Vector6::new(p, 0.0, 0.0, 0.0, 0.0, 0.0);
+        s0.deliver_marked(1, 1, v(8.0), true).unwrap();
+        s0.deliver_marked(1, 2, v(16.0), false).unwrap();
+        // steps 1, 2 use stamps -1, 0: xhat_0 = 0 (and the marked estimate waits)
+        assert_eq!(s0.step(&[0.0]).unwrap(), Vector6::zeros());
+        assert_eq!(s0.step(&[0.0]).unwrap(), Vector6::zeros());
+        assert_eq!(s0.step(&[0.0]).unwrap(), v(0.25 * 8.0)); // 0.75 * 0 + 0.25 * 8
+        assert_eq!(s0.step(&[0.0]).unwrap(), v(0.5 * 2.0 + 0.5 * 16.0));
+        let [mut plain, _] = two_sensor(1, 0, Matrix6::zeros());
+        plain.deliver_marked(1, 1, v(8.0), true).unwrap();
+        plain.step(&[0.0]).unwrap();
+        plain.step(&[0.0]).unwrap();
+        assert_eq!(plain.step(&[0.0]).unwrap(), v(0.5 * 8.0));
+    }
+
     /// The correction term is K_i H_i^T (y - H_i prior), computed by hand for one step.
     #[test]
     fn correction_matches_eq13() {

@@ -753,6 +753,9 @@ impl Scenario {
         if !(fdi.p_fa > 0.0 && fdi.p_fa < 1.0) {
             return Err(field("fdi.p_fa", format!("a probability in (0, 1), got {}", fdi.p_fa)));
         }
+        if !(0.0..=1.0).contains(&fdi.downweight) {
+            return Err(field("fdi.downweight", format!("a fraction in [0, 1], got {}", fdi.downweight)));
+        }
         if fdi.enabled && spec.noise.model != NoiseModel::Tdoa {
             return Err(field("fdi.enabled", "the test's innovation covariance needs noise.model = \"tdoa\""));
         }
