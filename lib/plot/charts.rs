@@ -192,6 +192,12 @@ where
         for seg in &c.segs {
             if c.dashed {
                 chart.draw_series(DashedLineSeries::new(seg.iter().copied(), 12, 7, line)).map_err(draw_err)?;
+            } else if c.width > 1 {
+                // plotters fills a wide polyline as one polygon, which a jagged (noisy) path makes
+                // self-intersecting: the fill rule then leaves holes and the line reads as dots and
+                // dashes. Each step drawn as its own two-point line is a simple quadrilateral.
+                let pairs = seg.windows(2).map(|w| PathElement::new(vec![w[0], w[1]], line));
+                chart.draw_series(pairs).map_err(draw_err)?;
             } else {
                 chart.draw_series(LineSeries::new(seg.iter().copied(), line)).map_err(draw_err)?;
             }

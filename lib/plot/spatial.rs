@@ -284,20 +284,39 @@ impl Figure for Network<'_> {
             chart.draw_series(LineSeries::new([pts[i], pts[j]], style::LINK.stroke_width(3))).map_err(draw_err)?;
         }
 
-        // Delay labels: boxed, on the midpoint (the line passes behind the box), so each label
-        // sits on its own edge.
+        // Delay labels: boxed, on their own edge (the line passes behind the box), each placed
+        // where it covers no other label, no sensor and as few other links as it can
+        // (`place_labels`), so labels of links that run close do not overlap.
         let note = style::font(style::NOTE_PX + 1.0).pos(Pos::new(HPos::Center, VPos::Center));
-        for &(i, j) in &edges {
-            let text = format!("{} / {}", self.delay(i, j), self.delay(j, i));
-            let mid = ((pts[i].0 + pts[j].0) / 2.0, (pts[i].1 + pts[j].1) / 2.0);
-            let (tw, th) = plot.estimate_text_size(&text, &note).map(|(a, b)| (a as i32, b as i32)).unwrap_or((60, 18));
-            let corners = [(-tw / 2 - 6, -th / 2 - 4), (tw / 2 + 6, th / 2 + 4)];
+        let px = |p: (f64, f64)| {
+            let (a, b) = chart.backend_coord(&p);
+            (a as f64, b as f64)
+        };
+        let texts: Vec<String> =
+            edges.iter().map(|&(i, j)| format!("{} / {}", self.delay(i, j), self.delay(j, i))).collect();
+        let sizes: Vec<(f64, f64)> = texts
+            .iter()
+            .map(|t| {
+                plot.estimate_text_size(t, &note)
+                    .map(|(a, b)| (a as f64 + 12.0, b as f64 + 8.0))
+                    .unwrap_or((72.0, 26.0))
+            })
+            .collect();
+        let segs: Vec<PixelSegment> = edges.iter().map(|&(i, j)| (px(pts[i]), px(pts[j]))).collect();
+        let discs: Vec<(f64, f64)> = pts.iter().map(|&p| px(p)).collect();
+        let placed = place_labels(&segs, &sizes, &discs, 20.0);
+        for (e, &(i, j)) in edges.iter().enumerate() {
+            let (t, (ox, oy)) = placed[e];
+            let at = (pts[i].0 + t * (pts[j].0 - pts[i].0), pts[i].1 + t * (pts[j].1 - pts[i].1));
+            let (hw, hh) = ((sizes[e].0 / 2.0) as i32, (sizes[e].1 / 2.0) as i32);
+            let (ox, oy) = (ox as i32, oy as i32);
+            let corners = [(ox - hw, oy - hh), (ox + hw, oy + hh)];
             chart
                 .draw_series(std::iter::once(
-                    EmptyElement::at(mid)
+                    EmptyElement::at(at)
                         + Rectangle::new(corners, WHITE.filled())
                         + Rectangle::new(corners, style::LINK.stroke_width(1))
-                        + Text::new(text, (0, 1), note.clone()),
+                        + Text::new(texts[e].clone(), (ox, oy + 1), note.clone()),
                 ))
                 .map_err(draw_err)?;
         }
@@ -344,4 +363,117 @@ pub fn network_graph_with_layout(
     layout: GraphLayout,
 ) -> Result<Vec<PathBuf>, PlotError> {
     write_figure(dir, name, &Network { title, positions, edges, delays, layout })
+}
+
+/// A line between two pixel positions.
+pub(crate) type PixelSegment = ((f64, f64), (f64, f64));
+
+/// Where each link's label goes, in pixels: `segs[e]` is link `e` (end points), `sizes[e]` its
+/// label box (width, height), `discs` the sensor centres (radius `r`). Returns per link the
+/// fraction `t` along it and a pixel offset from that point. Shortest links first (they have the
+/// least room); each takes the first candidate (`t` from the midpoint outwards, then shifted off
+/// the line) that overlaps no label already placed and no sensor, else the least overlapping
+/// one; covering another link costs less than covering a label.
+pub(crate) fn place_labels(
+    segs: &[PixelSegment],
+    sizes: &[(f64, f64)],
+    discs: &[(f64, f64)],
+    r: f64,
+) -> Vec<(f64, (f64, f64))> {
+    type Rect = (f64, f64, f64, f64);
+    let overlap = |a: Rect, b: Rect| {
+        let w = (a.2.min(b.2) - a.0.max(b.0)).max(0.0);
+        let h = (a.3.min(b.3) - a.1.max(b.1)).max(0.0);
+        w * h
+    };
+    // whether the segment p-q crosses the rectangle (Liang-Barsky clipping)
+    let crosses = |p: (f64, f64), q: (f64, f64), b: Rect| {
+        let (dx, dy) = (q.0 - p.0, q.1 - p.1);
+        let (mut lo, mut hi) = (0.0f64, 1.0f64);
+        for (den, num) in [(-dx, p.0 - b.0), (dx, b.2 - p.0), (-dy, p.1 - b.1), (dy, b.3 - p.1)] {
+            if den == 0.0 {
+                if num < 0.0 {
+                    return false;
+                }
+            } else {
+                let t = num / den;
+                if den < 0.0 {
+                    lo = lo.max(t);
+                } else {
+                    hi = hi.min(t);
+                }
+            }
+        }
+        lo <= hi
+    };
+    let len = |e: usize| {
+        let (p, q) = segs[e];
+        (q.0 - p.0).hypot(q.1 - p.1)
+    };
+    let mut order: Vec<usize> = (0..segs.len()).collect();
+    order.sort_by(|&a, &b| len(a).total_cmp(&len(b)));
+    let mut out = vec![(0.5, (0.0, 0.0)); segs.len()];
+    let mut boxes: Vec<Rect> = Vec::new();
+    for e in order {
+        let ((x0, y0), (x1, y1)) = segs[e];
+        let (w, h) = sizes[e];
+        let l = len(e).max(1e-9);
+        let normal = (-(y1 - y0) / l, (x1 - x0) / l);
+        let mut best = (f64::INFINITY, (0.5, (0.0, 0.0)));
+        'search: for shift in [0.0, 1.0, -1.0, 2.0, -2.0] {
+            // far enough off the line for the box to clear it
+            let d = shift * (w * 0.5 * normal.0.abs() + h * 0.5 * normal.1.abs() + 4.0);
+            let off = (normal.0 * d, normal.1 * d);
+            for t in [0.5, 0.42, 0.58, 0.34, 0.66, 0.27, 0.73, 0.2, 0.8] {
+                let c = (x0 + t * (x1 - x0) + off.0, y0 + t * (y1 - y0) + off.1);
+                let b = (c.0 - w / 2.0, c.1 - h / 2.0, c.0 + w / 2.0, c.1 + h / 2.0);
+                let mut cost: f64 = boxes.iter().map(|&o| overlap(b, o)).sum();
+                cost += discs.iter().map(|&(dx, dy)| overlap(b, (dx - r, dy - r, dx + r, dy + r))).sum::<f64>();
+                let others = segs.iter().enumerate().filter(|&(f, &(p, q))| f != e && crosses(p, q, b)).count();
+                cost = cost * 10.0 + others as f64 * 200.0 + shift.abs() * 50.0;
+                if cost < best.0 {
+                    best = (cost, (t, off));
+                }
+                if cost == 0.0 {
+                    break 'search;
+                }
+            }
+        }
+        let (t, off) = best.1;
+        let c = (x0 + t * (x1 - x0) + off.0, y0 + t * (y1 - y0) + off.1);
+        boxes.push((c.0 - w / 2.0, c.1 - h / 2.0, c.0 + w / 2.0, c.1 + h / 2.0));
+        out[e] = (t, off);
+    }
+    out
+}
+
+#[cfg(test)]
+mod label_tests {
+    use super::place_labels;
+
+    /// Two links that run 12 px apart and side by side: their midpoint labels (60 x 24 px) would
+    /// overlap; the placed boxes overlap neither each other nor a sensor disc, and a lone link
+    /// keeps its label at the midpoint, on the line.
+    #[test]
+    fn labels_of_close_links_do_not_overlap() {
+        let segs = [((0.0, 0.0), (300.0, 0.0)), ((0.0, 12.0), (300.0, 12.0)), ((500.0, 0.0), (500.0, 300.0))];
+        let sizes = [(60.0, 24.0); 3];
+        let discs = [(0.0, 0.0), (300.0, 0.0), (0.0, 12.0), (300.0, 12.0), (500.0, 0.0), (500.0, 300.0)];
+        let placed = place_labels(&segs, &sizes, &discs, 20.0);
+        let rect = |e: usize| {
+            let ((x0, y0), (x1, y1)) = segs[e];
+            let (t, (ox, oy)) = placed[e];
+            let c = (x0 + t * (x1 - x0) + ox, y0 + t * (y1 - y0) + oy);
+            (c.0 - 30.0, c.1 - 12.0, c.0 + 30.0, c.1 + 12.0)
+        };
+        let apart =
+            |a: (f64, f64, f64, f64), b: (f64, f64, f64, f64)| a.2 <= b.0 || b.2 <= a.0 || a.3 <= b.1 || b.3 <= a.1;
+        assert!(apart(rect(0), rect(1)), "{placed:?}");
+        for e in 0..3 {
+            for &(x, y) in &discs {
+                assert!(apart(rect(e), (x - 20.0, y - 20.0, x + 20.0, y + 20.0)), "label {e} on a sensor: {placed:?}");
+            }
+        }
+        assert_eq!(placed[2], (0.5, (0.0, 0.0)));
+    }
 }
