@@ -94,6 +94,13 @@ pub struct FdiSpec {
     /// d w_ij`; rows stay stochastic); 0: the mark is carried but ignored.
     #[serde(default)]
     pub downweight: f64,
+    /// Window `M` of the bias test on the summed innovation (0: off).
+    #[serde(default)]
+    pub mean_window: usize,
+    /// Window `J` of the jump test: the last `J` innovations summed minus the `J` before (0: off).
+    /// The tests that are on share the false-alarm budget `p_fa` equally.
+    #[serde(default)]
+    pub jump_window: usize,
 }
 
 fn default_window() -> usize {
@@ -118,6 +125,8 @@ impl Default for FdiSpec {
             warmup: default_warmup(),
             hold: default_hold(),
             downweight: 0.0,
+            mean_window: 0,
+            jump_window: 0,
         }
     }
 }
@@ -134,6 +143,20 @@ pub struct SensorTest {
     pub window: usize,
     pub warmup: u64,
     pub hold: u64,
+    /// The linear tests (bias, jump) that are on.
+    pub linear: Vec<LinearTest>,
+}
+
+/// A test on a linear combination of the recent innovations: `s_i(k) = sum_a c_a iota_i(k-a)`,
+/// `z_i(k) = s^T V_i^-1 s` with `V_i = sum_{a,b} c_a c_b C_i(b-a)` (`C_i(-d) = C_i(d)^T`),
+/// exactly chi-square with `m_i` dof for Gaussian innovations, against `chi2_inv(1 - p, m_i)`.
+/// Bias test: `c = (1, .., 1)` (`M` ones); jump test: `J` ones then `J` minus ones (a change of
+/// the innovation's mean, blind to a slowly varying prior error).
+#[derive(Debug, Clone)]
+pub struct LinearTest {
+    pub coeffs: Vec<f64>,
+    pub V_inv: DMatrix<f64>,
+    pub threshold: f64,
 }
 
 /// The tests of every sensor of a scenario for its gains.
@@ -154,7 +177,17 @@ impl FdiSetup {
     pub fn new(sc: &Scenario, K: &[Matrix6<f64>]) -> Result<Self, FdiError> {
         let spec = sc.fdi.clone();
         let L = spec.window.max(1);
-        let C = MsePredictor::from_scenario(sc)?.innovation_covariances(K, L - 1)?;
+        let mut combos: Vec<Vec<f64>> = Vec::new();
+        if spec.mean_window > 0 {
+            combos.push(vec![1.0; spec.mean_window]);
+        }
+        if spec.jump_window > 0 {
+            combos.push([vec![1.0; spec.jump_window], vec![-1.0; spec.jump_window]].concat());
+        }
+        let lags = combos.iter().map(Vec::len).max().unwrap_or(0).max(L);
+        let C = MsePredictor::from_scenario(sc)?.innovation_covariances(K, lags - 1)?;
+        // the tests share the false-alarm budget (Bonferroni)
+        let p = spec.p_fa / (1 + combos.len()) as f64;
         let tests = C
             .iter()
             .enumerate()
@@ -175,14 +208,32 @@ impl FdiSetup {
                     }
                 }
                 let (scale, dof) = (var / (2.0 * mean), 2.0 * mean * mean / var);
+                let linear = combos
+                    .iter()
+                    .map(|c| {
+                        let mut V = DMatrix::zeros(S.nrows(), S.nrows());
+                        for (a, ca) in c.iter().enumerate() {
+                            for (b, cb) in c.iter().enumerate() {
+                                let Cab = if a <= b { Ci[b - a].clone() } else { Ci[a - b].transpose() };
+                                V += Cab * (ca * cb);
+                            }
+                        }
+                        let V_inv = V
+                            .try_inverse()
+                            .filter(|m| m.iter().all(|v| v.is_finite()))
+                            .ok_or(FdiError::Singular { sensor: i })?;
+                        Ok(LinearTest { coeffs: c.clone(), V_inv, threshold: scaled_chi2_threshold(1.0, m, p)? })
+                    })
+                    .collect::<Result<Vec<_>, FdiError>>()?;
                 Ok(SensorTest {
                     S_inv,
-                    threshold: scaled_chi2_threshold(scale, dof, spec.p_fa)?,
+                    threshold: scaled_chi2_threshold(scale, dof, p)?,
                     scale,
                     dof,
                     window: L,
                     warmup: spec.warmup,
                     hold: spec.hold,
+                    linear,
                 })
             })
             .collect::<Result<Vec<_>, FdiError>>()?;
@@ -229,6 +280,8 @@ pub struct FdiStatus {
 pub struct Detector {
     test: SensorTest,
     window: VecDeque<f64>,
+    /// The recent innovations, newest first, for the linear tests.
+    recent: VecDeque<DMatrix<f64>>,
     sum: f64,
     flagged: bool,
     below: u64,
@@ -236,7 +289,8 @@ pub struct Detector {
 
 impl Detector {
     pub fn new(test: SensorTest) -> Self {
-        Detector { window: VecDeque::with_capacity(test.window), test, sum: 0.0, flagged: false, below: 0 }
+        let recent = VecDeque::with_capacity(test.linear.iter().map(|t| t.coeffs.len()).max().unwrap_or(0) + 1);
+        Detector { window: VecDeque::with_capacity(test.window), recent, test, sum: 0.0, flagged: false, below: 0 }
     }
 
     pub fn flagged(&self) -> bool {
@@ -253,7 +307,28 @@ impl Detector {
         // summed afresh: no drift of a running sum, and the same bits in every process
         self.sum = self.window.iter().sum();
         let armed = k > self.test.warmup && self.window.len() == self.test.window;
-        let over = armed && self.sum > self.test.threshold;
+        let mut over = armed && self.sum > self.test.threshold;
+        // the status shows the test nearer to (or further over) its threshold
+        let (mut statistic, mut threshold) = (self.sum, self.test.threshold);
+        let keep = self.test.linear.iter().map(|t| t.coeffs.len()).max().unwrap_or(0);
+        if keep > 0 {
+            self.recent.push_front(iota.clone());
+            self.recent.truncate(keep);
+        }
+        for t in &self.test.linear {
+            if self.recent.len() < t.coeffs.len() {
+                continue;
+            }
+            let mut s = DMatrix::zeros(iota.nrows(), 1);
+            for (c, v) in t.coeffs.iter().zip(&self.recent) {
+                s += v * *c;
+            }
+            let z = (s.transpose() * &t.V_inv * &s)[0];
+            over |= k > self.test.warmup && z > t.threshold;
+            if z / t.threshold > statistic / threshold {
+                (statistic, threshold) = (z, t.threshold);
+            }
+        }
         if over {
             self.flagged = true;
             self.below = 0;
@@ -264,7 +339,7 @@ impl Detector {
                 self.below = 0;
             }
         }
-        FdiStatus { statistic: self.sum, threshold: self.test.threshold, flagged: self.flagged }
+        FdiStatus { statistic, threshold, flagged: self.flagged }
     }
 }
 
@@ -284,7 +359,16 @@ mod tests {
     }
 
     fn test_of(threshold: f64, window: usize, warmup: u64, hold: u64) -> SensorTest {
-        SensorTest { S_inv: DMatrix::identity(1, 1), threshold, scale: 1.0, dof: window as f64, window, warmup, hold }
+        SensorTest {
+            S_inv: DMatrix::identity(1, 1),
+            threshold,
+            scale: 1.0,
+            dof: window as f64,
+            window,
+            warmup,
+            hold,
+            linear: Vec::new(),
+        }
     }
 
     /// The statistic is the windowed sum of nis; the flag waits for the warm-up and the full
@@ -361,6 +445,63 @@ mod tests {
             }
             // the lag-1 correlation is real: not white
             assert!(C[i][1].norm() > 0.05 * scale, "sensor {i}: {}", C[i][1]);
+        }
+    }
+
+    /// The linear tests' `V_i` against one long fault-free run: `z = s^T V^-1 s` has mean `m_i`
+    /// (the dof of its chi-square) and exceeds the 1 % quantile about 1 % of the time, for the
+    /// bias test over 10 steps and the jump test over 2 x 5; with `V = M S` (innovations taken
+    /// as white) the bias test's mean would be far off.
+    #[test]
+    fn linear_tests_are_chi_square_under_no_fault() {
+        let (mut sc, K) = paper(60_000, &[]);
+        (sc.fdi.mean_window, sc.fdi.jump_window) = (10, 5);
+        let setup = FdiSetup::new(&sc, &K).unwrap();
+        let inputs = TrialInputs::generate(&sc, 1);
+        let mut f = make_filters_with(&sc, &K, DelayCompensation::Exact, None);
+        let neighbors: Vec<Vec<usize>> = f.iter().map(|x| x.neighbors().collect()).collect();
+        let mut iota: Vec<Vec<DMatrix<f64>>> = vec![Vec::new(); sc.n()];
+        for (k0, yk) in inputs.y.iter().enumerate() {
+            let xk: Vec<_> = f.iter_mut().zip(yk).map(|(s, y)| s.step(y).unwrap()).collect();
+            for (j, nb) in neighbors.iter().enumerate() {
+                for &i in nb {
+                    f[i].deliver(j, k0 as i64 + 1, xk[j]).unwrap();
+                }
+            }
+            if k0 >= 1000 {
+                for (i, s) in f.iter().enumerate() {
+                    iota[i].push(s.innovation().clone());
+                }
+            }
+        }
+        for (i, t) in setup.tests.iter().enumerate() {
+            assert_eq!(t.linear.len(), 2);
+            let m = t.S_inv.nrows() as f64;
+            for lt in &t.linear {
+                let q = scaled_chi2_threshold(1.0, m, 0.01).unwrap();
+                let n = lt.coeffs.len();
+                let z: Vec<f64> = (n..iota[i].len())
+                    .map(|k| {
+                        let s: DMatrix<f64> = lt.coeffs.iter().enumerate().map(|(a, c)| &iota[i][k - a] * *c).sum();
+                        (s.transpose() * &lt.V_inv * &s)[0]
+                    })
+                    .collect();
+                let mean = z.iter().sum::<f64>() / z.len() as f64;
+                let over = z.iter().filter(|&&v| v > q).count() as f64 / z.len() as f64;
+                assert!((mean / m - 1.0).abs() < 0.05, "sensor {i}, {n} coefficients: mean {mean} vs {m}");
+                assert!((0.005..0.02).contains(&over), "sensor {i}, {n} coefficients: {over} over the 1 % quantile");
+                if lt.coeffs.iter().all(|&c| c == 1.0) {
+                    let white = (t.S_inv.clone() / 10.0).clone();
+                    let zw = (n..iota[i].len())
+                        .map(|k| {
+                            let s: DMatrix<f64> = (0..n).map(|a| iota[i][k - a].clone()).sum();
+                            (s.transpose() * &white * &s)[0]
+                        })
+                        .sum::<f64>()
+                        / z.len() as f64;
+                    assert!(zw / m > 1.1, "sensor {i}: the white model would fit too ({zw})");
+                }
+            }
         }
     }
 
