@@ -448,6 +448,39 @@ mod tests {
         }
     }
 
+    /// In process with `downweight = 0.5`: the estimates are those of `downweight = 0` bit for bit
+    /// until a neighbour uses a marked estimate, that is until the first flag of a neighbour
+    /// `j` of `i` plus `tau_ij` + 1, and differ after it.
+    #[test]
+    fn marks_change_the_estimates_only_once_a_marked_estimate_is_due() {
+        let (sc, K) = paper(1000, &["bias:2:400:2.5"]);
+        let mut sd = sc.clone();
+        sd.fdi.downweight = 0.5;
+        let inputs = TrialInputs::generate(&sc, 0);
+        let run = |s: &Scenario| {
+            let setup = FdiSetup::new(s, &K).unwrap();
+            let mut f = make_filters_with(s, &K, DelayCompensation::Exact, Some(&setup));
+            run_filters_fdi(&mut f, &inputs.y, s.xhat_0).unwrap()
+        };
+        let ((x0, st0), (xd, _)) = (run(&sc), run(&sd));
+        // the first step at which some sensor i uses a marked estimate of a neighbour j
+        let first_use = (0..sc.n())
+            .flat_map(|i| sc.graph.neighbors(i).iter().map(move |&j| (i, j)))
+            .filter_map(|(i, j)| {
+                let m = (1..=1000).find(|&m| st0[m - 1][j].unwrap().flagged)?;
+                Some(m + sc.delays.tau(i, j) + 1)
+            })
+            .min()
+            .unwrap();
+        assert!((400..1000).contains(&first_use), "{first_use}");
+        for k in 0..first_use {
+            for i in 0..sc.n() {
+                assert_eq!(x0[k][i], xd[k][i], "step {k}, sensor {i}");
+            }
+        }
+        assert!((0..sc.n()).any(|i| x0[first_use][i] != xd[first_use][i]), "no change at step {first_use}");
+    }
+
     /// The linear tests' `V_i` against one long fault-free run: `z = s^T V^-1 s` has mean `m_i`
     /// (the dof of its chi-square) and exceeds the 1 % quantile about 1 % of the time, for the
     /// bias test over 10 steps and the jump test over 2 x 5; with `V = M S` (innovations taken
