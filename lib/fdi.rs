@@ -31,6 +31,18 @@
 //! innovations of the prior, and recovers when the test clears. The test is armed after
 //! `warmup` steps: before that the error of the common initial estimate `xhat_0` dominates and
 //! the steady-state `S_i` does not describe it.
+//!
+//! Down-weighting ([`FdiSpec::downweight`] `= d`): a neighbour `i` of a flagged sensor `s` moves
+//! the fraction `d` of `w_is` to `w_ii` while `s`'s estimate carries the mark. The loop is then
+//! switched. While one sensor `s` stays isolated, it is the linear loop with
+//!
+//! ```text
+//! K_s = 0,   w_is -> (1-d) w_is,   w_ii -> w_ii + d w_is   (every i with s in N_i)
+//! ```
+//!
+//! whose augmented spectral radius ([`isolated_radii`]) certifies that configuration. A radius
+//! below 1 for every single-sensor-isolated configuration does not cover arbitrary switching
+//! between them (that needs a joint spectral radius or a common Lyapunov function).
 #![allow(non_snake_case)]
 
 use std::collections::VecDeque;
@@ -40,6 +52,7 @@ use serde::{Deserialize, Serialize};
 use statrs::distribution::{ChiSquared, ContinuousCDF};
 use thiserror::Error;
 
+use crate::analysis::{AnalysisError, ClosedLoop};
 use crate::prediction::{MsePredictor, PredictionError};
 use crate::scenario::Scenario;
 
@@ -52,6 +65,8 @@ pub enum FdiError {
         "fdi: sensor {sensor}: the innovation covariance S_i is singular (sigma_r = 0?); the test needs sigma_r > 0"
     )]
     Singular { sensor: usize },
+    #[error("fdi: the isolated configuration's spectral radius: {0}")]
+    Analysis(#[from] AnalysisError),
     #[error("fdi: chi-square quantile for {dof} dof failed: {msg}")]
     Quantile { dof: f64, msg: String },
 }
@@ -74,6 +89,18 @@ pub struct FdiSpec {
     /// Steps the statistic must stay below the threshold before a flag clears.
     #[serde(default = "default_hold")]
     pub hold: u64,
+    /// Fraction `d` of the weight `w_ij` of a neighbour estimate marked degraded that sensor `i`
+    /// moves to its own weight while the mark is set (`w_ij -> (1-d) w_ij`, `w_ii -> w_ii +
+    /// d w_ij`; rows stay stochastic); 0: the mark is carried but ignored.
+    #[serde(default)]
+    pub downweight: f64,
+    /// Window `M` of the bias test on the summed innovation (0: off).
+    #[serde(default)]
+    pub mean_window: usize,
+    /// Window `J` of the jump test: the last `J` innovations summed minus the `J` before (0: off).
+    /// The tests that are on share the false-alarm budget `p_fa` equally.
+    #[serde(default)]
+    pub jump_window: usize,
 }
 
 fn default_window() -> usize {
@@ -97,6 +124,9 @@ impl Default for FdiSpec {
             p_fa: default_p_fa(),
             warmup: default_warmup(),
             hold: default_hold(),
+            downweight: 0.0,
+            mean_window: 0,
+            jump_window: 0,
         }
     }
 }
@@ -113,6 +143,20 @@ pub struct SensorTest {
     pub window: usize,
     pub warmup: u64,
     pub hold: u64,
+    /// The linear tests (bias, jump) that are on.
+    pub linear: Vec<LinearTest>,
+}
+
+/// A test on a linear combination of the recent innovations: `s_i(k) = sum_a c_a iota_i(k-a)`,
+/// `z_i(k) = s^T V_i^-1 s` with `V_i = sum_{a,b} c_a c_b C_i(b-a)` (`C_i(-d) = C_i(d)^T`),
+/// exactly chi-square with `m_i` dof for Gaussian innovations, against `chi2_inv(1 - p, m_i)`.
+/// Bias test: `c = (1, .., 1)` (`M` ones); jump test: `J` ones then `J` minus ones (a change of
+/// the innovation's mean, blind to a slowly varying prior error).
+#[derive(Debug, Clone)]
+pub struct LinearTest {
+    pub coeffs: Vec<f64>,
+    pub V_inv: DMatrix<f64>,
+    pub threshold: f64,
 }
 
 /// The tests of every sensor of a scenario for its gains.
@@ -133,7 +177,17 @@ impl FdiSetup {
     pub fn new(sc: &Scenario, K: &[Matrix6<f64>]) -> Result<Self, FdiError> {
         let spec = sc.fdi.clone();
         let L = spec.window.max(1);
-        let C = MsePredictor::from_scenario(sc)?.innovation_covariances(K, L - 1)?;
+        let mut combos: Vec<Vec<f64>> = Vec::new();
+        if spec.mean_window > 0 {
+            combos.push(vec![1.0; spec.mean_window]);
+        }
+        if spec.jump_window > 0 {
+            combos.push([vec![1.0; spec.jump_window], vec![-1.0; spec.jump_window]].concat());
+        }
+        let lags = combos.iter().map(Vec::len).max().unwrap_or(0).max(L);
+        let C = MsePredictor::from_scenario(sc)?.innovation_covariances(K, lags - 1)?;
+        // the tests share the false-alarm budget (Bonferroni)
+        let p = spec.p_fa / (1 + combos.len()) as f64;
         let tests = C
             .iter()
             .enumerate()
@@ -154,19 +208,60 @@ impl FdiSetup {
                     }
                 }
                 let (scale, dof) = (var / (2.0 * mean), 2.0 * mean * mean / var);
+                let linear = combos
+                    .iter()
+                    .map(|c| {
+                        let mut V = DMatrix::zeros(S.nrows(), S.nrows());
+                        for (a, ca) in c.iter().enumerate() {
+                            for (b, cb) in c.iter().enumerate() {
+                                let Cab = if a <= b { Ci[b - a].clone() } else { Ci[a - b].transpose() };
+                                V += Cab * (ca * cb);
+                            }
+                        }
+                        let V_inv = V
+                            .try_inverse()
+                            .filter(|m| m.iter().all(|v| v.is_finite()))
+                            .ok_or(FdiError::Singular { sensor: i })?;
+                        Ok(LinearTest { coeffs: c.clone(), V_inv, threshold: scaled_chi2_threshold(1.0, m, p)? })
+                    })
+                    .collect::<Result<Vec<_>, FdiError>>()?;
                 Ok(SensorTest {
                     S_inv,
-                    threshold: scaled_chi2_threshold(scale, dof, spec.p_fa)?,
+                    threshold: scaled_chi2_threshold(scale, dof, p)?,
                     scale,
                     dof,
                     window: L,
                     warmup: spec.warmup,
                     hold: spec.hold,
+                    linear,
                 })
             })
             .collect::<Result<Vec<_>, FdiError>>()?;
         Ok(FdiSetup { spec, tests })
     }
+}
+
+/// The closed loop while sensor `s` is isolated (`K_s = 0`) and its neighbours move the fraction
+/// `d` of `w_is` to `w_ii` (module docs).
+pub fn isolated_loop(sc: &Scenario, K: &[Matrix6<f64>], s: usize, d: f64) -> Result<ClosedLoop, FdiError> {
+    let mut W = sc.W.clone();
+    for i in 0..sc.n() {
+        if i != s && sc.graph.neighbors(i).contains(&s) {
+            let w = W[(i, s)];
+            W[(i, s)] = (1.0 - d) * w;
+            W[(i, i)] += d * w;
+        }
+    }
+    let mut K = K.to_vec();
+    K[s] = Matrix6::zeros();
+    Ok(ClosedLoop::new(W, sc.F(), sc.Dbar.clone(), K)?)
+}
+
+/// The augmented spectral radius of every single-sensor-isolated configuration
+/// ([`isolated_loop`]), for the scenario's delays: entry `s` is the radius while sensor `s` is
+/// isolated and down-weighted by `d`.
+pub fn isolated_radii(sc: &Scenario, K: &[Matrix6<f64>], d: f64) -> Result<Vec<f64>, FdiError> {
+    (0..sc.n()).map(|s| Ok(isolated_loop(sc, K, s, d)?.rho_augmented(&sc.delays)?)).collect()
 }
 
 /// The result of one step's test.
@@ -185,6 +280,8 @@ pub struct FdiStatus {
 pub struct Detector {
     test: SensorTest,
     window: VecDeque<f64>,
+    /// The recent innovations, newest first, for the linear tests.
+    recent: VecDeque<DMatrix<f64>>,
     sum: f64,
     flagged: bool,
     below: u64,
@@ -192,7 +289,8 @@ pub struct Detector {
 
 impl Detector {
     pub fn new(test: SensorTest) -> Self {
-        Detector { window: VecDeque::with_capacity(test.window), test, sum: 0.0, flagged: false, below: 0 }
+        let recent = VecDeque::with_capacity(test.linear.iter().map(|t| t.coeffs.len()).max().unwrap_or(0) + 1);
+        Detector { window: VecDeque::with_capacity(test.window), recent, test, sum: 0.0, flagged: false, below: 0 }
     }
 
     pub fn flagged(&self) -> bool {
@@ -209,7 +307,28 @@ impl Detector {
         // summed afresh: no drift of a running sum, and the same bits in every process
         self.sum = self.window.iter().sum();
         let armed = k > self.test.warmup && self.window.len() == self.test.window;
-        let over = armed && self.sum > self.test.threshold;
+        let mut over = armed && self.sum > self.test.threshold;
+        // the status shows the test nearer to (or further over) its threshold
+        let (mut statistic, mut threshold) = (self.sum, self.test.threshold);
+        let keep = self.test.linear.iter().map(|t| t.coeffs.len()).max().unwrap_or(0);
+        if keep > 0 {
+            self.recent.push_front(iota.clone());
+            self.recent.truncate(keep);
+        }
+        for t in &self.test.linear {
+            if self.recent.len() < t.coeffs.len() {
+                continue;
+            }
+            let mut s = DMatrix::zeros(iota.nrows(), 1);
+            for (c, v) in t.coeffs.iter().zip(&self.recent) {
+                s += v * *c;
+            }
+            let z = (s.transpose() * &t.V_inv * &s)[0];
+            over |= k > self.test.warmup && z > t.threshold;
+            if z / t.threshold > statistic / threshold {
+                (statistic, threshold) = (z, t.threshold);
+            }
+        }
         if over {
             self.flagged = true;
             self.below = 0;
@@ -220,7 +339,7 @@ impl Detector {
                 self.below = 0;
             }
         }
-        FdiStatus { statistic: self.sum, threshold: self.test.threshold, flagged: self.flagged }
+        FdiStatus { statistic, threshold, flagged: self.flagged }
     }
 }
 
@@ -240,7 +359,16 @@ mod tests {
     }
 
     fn test_of(threshold: f64, window: usize, warmup: u64, hold: u64) -> SensorTest {
-        SensorTest { S_inv: DMatrix::identity(1, 1), threshold, scale: 1.0, dof: window as f64, window, warmup, hold }
+        SensorTest {
+            S_inv: DMatrix::identity(1, 1),
+            threshold,
+            scale: 1.0,
+            dof: window as f64,
+            window,
+            warmup,
+            hold,
+            linear: Vec::new(),
+        }
     }
 
     /// The statistic is the windowed sum of nis; the flag waits for the warm-up and the full
@@ -317,6 +445,96 @@ mod tests {
             }
             // the lag-1 correlation is real: not white
             assert!(C[i][1].norm() > 0.05 * scale, "sensor {i}: {}", C[i][1]);
+        }
+    }
+
+    /// In process with `downweight = 0.5`: the estimates are those of `downweight = 0` bit for bit
+    /// until a neighbour uses a marked estimate, that is until the first flag of a neighbour
+    /// `j` of `i` plus `tau_ij` + 1, and differ after it.
+    #[test]
+    fn marks_change_the_estimates_only_once_a_marked_estimate_is_due() {
+        let (sc, K) = paper(1000, &["bias:2:400:2.5"]);
+        let mut sd = sc.clone();
+        sd.fdi.downweight = 0.5;
+        let inputs = TrialInputs::generate(&sc, 0);
+        let run = |s: &Scenario| {
+            let setup = FdiSetup::new(s, &K).unwrap();
+            let mut f = make_filters_with(s, &K, DelayCompensation::Exact, Some(&setup));
+            run_filters_fdi(&mut f, &inputs.y, s.xhat_0).unwrap()
+        };
+        let ((x0, st0), (xd, _)) = (run(&sc), run(&sd));
+        // the first step at which some sensor i uses a marked estimate of a neighbour j
+        let first_use = (0..sc.n())
+            .flat_map(|i| sc.graph.neighbors(i).iter().map(move |&j| (i, j)))
+            .filter_map(|(i, j)| {
+                let m = (1..=1000).find(|&m| st0[m - 1][j].unwrap().flagged)?;
+                Some(m + sc.delays.tau(i, j) + 1)
+            })
+            .min()
+            .unwrap();
+        assert!((400..1000).contains(&first_use), "{first_use}");
+        for k in 0..first_use {
+            for i in 0..sc.n() {
+                assert_eq!(x0[k][i], xd[k][i], "step {k}, sensor {i}");
+            }
+        }
+        assert!((0..sc.n()).any(|i| x0[first_use][i] != xd[first_use][i]), "no change at step {first_use}");
+    }
+
+    /// The linear tests' `V_i` against one long fault-free run: `z = s^T V^-1 s` has mean `m_i`
+    /// (the dof of its chi-square) and exceeds the 1 % quantile about 1 % of the time, for the
+    /// bias test over 10 steps and the jump test over 2 x 5; with `V = M S` (innovations taken
+    /// as white) the bias test's mean would be far off.
+    #[test]
+    fn linear_tests_are_chi_square_under_no_fault() {
+        let (mut sc, K) = paper(60_000, &[]);
+        (sc.fdi.mean_window, sc.fdi.jump_window) = (10, 5);
+        let setup = FdiSetup::new(&sc, &K).unwrap();
+        let inputs = TrialInputs::generate(&sc, 1);
+        let mut f = make_filters_with(&sc, &K, DelayCompensation::Exact, None);
+        let neighbors: Vec<Vec<usize>> = f.iter().map(|x| x.neighbors().collect()).collect();
+        let mut iota: Vec<Vec<DMatrix<f64>>> = vec![Vec::new(); sc.n()];
+        for (k0, yk) in inputs.y.iter().enumerate() {
+            let xk: Vec<_> = f.iter_mut().zip(yk).map(|(s, y)| s.step(y).unwrap()).collect();
+            for (j, nb) in neighbors.iter().enumerate() {
+                for &i in nb {
+                    f[i].deliver(j, k0 as i64 + 1, xk[j]).unwrap();
+                }
+            }
+            if k0 >= 1000 {
+                for (i, s) in f.iter().enumerate() {
+                    iota[i].push(s.innovation().clone());
+                }
+            }
+        }
+        for (i, t) in setup.tests.iter().enumerate() {
+            assert_eq!(t.linear.len(), 2);
+            let m = t.S_inv.nrows() as f64;
+            for lt in &t.linear {
+                let q = scaled_chi2_threshold(1.0, m, 0.01).unwrap();
+                let n = lt.coeffs.len();
+                let z: Vec<f64> = (n..iota[i].len())
+                    .map(|k| {
+                        let s: DMatrix<f64> = lt.coeffs.iter().enumerate().map(|(a, c)| &iota[i][k - a] * *c).sum();
+                        (s.transpose() * &lt.V_inv * &s)[0]
+                    })
+                    .collect();
+                let mean = z.iter().sum::<f64>() / z.len() as f64;
+                let over = z.iter().filter(|&&v| v > q).count() as f64 / z.len() as f64;
+                assert!((mean / m - 1.0).abs() < 0.05, "sensor {i}, {n} coefficients: mean {mean} vs {m}");
+                assert!((0.005..0.02).contains(&over), "sensor {i}, {n} coefficients: {over} over the 1 % quantile");
+                if lt.coeffs.iter().all(|&c| c == 1.0) {
+                    let white = (t.S_inv.clone() / 10.0).clone();
+                    let zw = (n..iota[i].len())
+                        .map(|k| {
+                            let s: DMatrix<f64> = (0..n).map(|a| iota[i][k - a].clone()).sum();
+                            (s.transpose() * &white * &s)[0]
+                        })
+                        .sum::<f64>()
+                        / z.len() as f64;
+                    assert!(zw / m > 1.1, "sensor {i}: the white model would fit too ({zw})");
+                }
+            }
         }
     }
 
@@ -479,5 +697,33 @@ mod tests {
         let mut f = make_filters_with(&sc, &K, DelayCompensation::Exact, None);
         let x = crate::simulation::run_filters(&mut f, &inputs.y, sc.xhat_0).unwrap();
         assert!(mse_per_step(&inputs.truth, &x)[6000] > 1e-3, "the bias must leave an error without FDI");
+    }
+
+    /// Noise-free, sensor 2 isolated for good and down-weighted by its neighbours (d = 1: they drop its estimate): the
+    /// error decays at [`isolated_radii`]'s radius for that configuration (the filter's switched
+    /// weights against the closed loop built from W); it differs from the radius without
+    /// down-weighting, so the marks are used.
+    #[test]
+    fn downweighted_isolation_decays_at_its_certified_radius() {
+        let (mut sc, K) = paper(6000, &["bias:2:1000:10"]);
+        sc.fdi.downweight = 1.0;
+        let setup = FdiSetup::new(&sc, &K).unwrap();
+        sc.sigma_q = 0.0;
+        sc.sigma_r = 0.0;
+        let inputs = TrialInputs::generate(&sc, 0);
+        let mut f = make_filters_with(&sc, &K, DelayCompensation::Exact, Some(&setup));
+        let (x, st) = run_filters_fdi(&mut f, &inputs.y, sc.xhat_0).unwrap();
+        assert!((1000..=6000).all(|k| st[k - 1][2].unwrap().flagged), "not isolated for good");
+        assert!((1..=6000).all(|k| (0..sc.n()).all(|i| i == 2 || !st[k - 1][i].unwrap().flagged)));
+        let rho = isolated_radii(&sc, &K, 1.0).unwrap()[2];
+        let rho0 = isolated_radii(&sc, &K, 0.0).unwrap()[2];
+        assert!(rho < 1.0 && (rho - rho0).abs() > 3e-3, "rho {rho} vs without down-weighting {rho0}");
+        let e: Vec<f64> = mse_per_step(&inputs.truth, &x).iter().map(|m| m.sqrt()).collect();
+        let peak = e[1000..1300].iter().cloned().fold(0.0, f64::max);
+        let a = 1300 + e[1300..].iter().position(|&v| v < 1e-3 * peak).unwrap();
+        let b = 1300 + e[1300..].iter().position(|&v| v < 1e-6 * peak).unwrap();
+        assert!(b > a + 100, "window {a}..{b}");
+        let rate = (e[b] / e[a]).powf(1.0 / (b - a) as f64);
+        assert!((rate - rho).abs() < (rho - rho0).abs() / 2.0, "rate {rate} vs rho {rho} (d = 0: {rho0})");
     }
 }

@@ -12,7 +12,15 @@
 //!
 //! With fault detection and isolation ([`crate::fdi`], optional) the filter tests its innovation
 //! `y_i(k) - H_i prior_i(k)` before the correction and, while the test is flagged, skips it:
-//! `xhat_i(k) = prior_i(k)`.
+//! `xhat_i(k) = prior_i(k)`. Each estimate travels with its sender's degraded mark of the same
+//! stamp, `d_j(k-1-tau_ij)` ([`SensorFilter::deliver_marked`]); with a down-weight fraction `d`
+//! ([`SensorFilter::with_downweight`]) eq. (12) becomes
+//!
+//! ```text
+//! prior_i(k) = (w_ii + sum_{j marked} d w_ij) F xhat_i(k-1) + sum_j (1 - d [j marked]) w_ij F^(tau_ij+1) xhat_j(k-1-tau_ij)
+//! ```
+//!
+//! (the row of `W` stays stochastic; unmarked estimates, and `d = 0`, give eq. (12) bit for bit).
 //!
 //! Under a link model ([`crate::link_model`], [`SensorFilter::with_processing`]) the samples
 //! are handed over as they arrive ([`SensorFilter::receive`], any order, some never) and the
@@ -71,6 +79,8 @@ struct Link {
     Phi: Matrix6<f64>,
     /// Pending estimates, stamps strictly increasing.
     buffer: VecDeque<(i64, Vector6<f64>)>,
+    /// The sender's degraded mark of each pending estimate (same order as `buffer`).
+    marks: VecDeque<bool>,
     last_stamp: i64,
     /// Link model: samples received and not yet used, by stamp.
     arrived: BTreeMap<i64, Vector6<f64>>,
@@ -122,6 +132,8 @@ pub struct SensorFilter {
     /// Link model: `F^0 ..= F^(max tau + 1)`, equal to [`mat_pow`] bit for bit.
     powers: Vec<Matrix6<f64>>,
     compensation: DelayCompensation,
+    /// Fraction of a degraded neighbour's weight moved to `w_ii` (0: marks ignored).
+    downweight: f64,
 }
 
 impl SensorFilter {
@@ -135,7 +147,17 @@ impl SensorFilter {
                     DelayCompensation::Naive => 1,
                 };
                 let Phi = mat_pow(&spec.F, p);
-                Link { from, w, tau, Phi, buffer: VecDeque::new(), last_stamp: 0, arrived: BTreeMap::new(), held: None }
+                Link {
+                    from,
+                    w,
+                    tau,
+                    Phi,
+                    buffer: VecDeque::new(),
+                    marks: VecDeque::new(),
+                    last_stamp: 0,
+                    arrived: BTreeMap::new(),
+                    held: None,
+                }
             })
             .collect();
         let KHt = DMatrix::from_fn(6, spec.H.nrows(), |r, c| (0..6).map(|a| spec.K[(r, a)] * spec.H[(c, a)]).sum());
@@ -153,6 +175,7 @@ impl SensorFilter {
             status: None,
             innovation: DMatrix::zeros(0, 1),
             processing: None,
+            downweight: 0.0,
             powers: Vec::new(),
             compensation: spec.compensation,
         }
@@ -229,6 +252,12 @@ impl SensorFilter {
         self
     }
 
+    /// The same filter moving the fraction `d` of a degraded neighbour's weight to its own.
+    pub fn with_downweight(mut self, d: f64) -> Self {
+        self.downweight = d;
+        self
+    }
+
     /// The FDI test of the last step (`None` without FDI or before the first step).
     pub fn fdi_status(&self) -> Option<FdiStatus> {
         self.status
@@ -271,6 +300,17 @@ impl SensorFilter {
     /// Hands the filter a neighbour's estimate stamped `stamp` (the step it was computed at).
     /// Estimates stamped `<= 0` are ignored: by convention they are `xhat_0`.
     pub fn deliver(&mut self, from: usize, stamp: i64, xhat: Vector6<f64>) -> Result<(), FilterError> {
+        self.deliver_marked(from, stamp, xhat, false)
+    }
+
+    /// [`SensorFilter::deliver`] with the sender's degraded mark of the same stamp.
+    pub fn deliver_marked(
+        &mut self,
+        from: usize,
+        stamp: i64,
+        xhat: Vector6<f64>,
+        degraded: bool,
+    ) -> Result<(), FilterError> {
         let sensor = self.id;
         let k = self.k;
         let Some(link) = self.links.iter_mut().find(|l| l.from == from) else {
@@ -291,6 +331,7 @@ impl SensorFilter {
         }
         link.last_stamp = stamp;
         link.buffer.push_back((stamp, xhat));
+        link.marks.push_back(degraded);
         Ok(())
     }
 
@@ -319,15 +360,28 @@ impl SensorFilter {
             }
         }
         // eq. (12), with the erratum's index k-1-tau
-        let mut prior = (self.F * self.xhat) * self.w_ii;
+        let mut prior;
         if let Some(p) = self.processing {
+            prior = (self.F * self.xhat) * self.w_ii;
             self.link_model_terms(k, p, &mut prior);
         } else {
+            // a degraded estimate's weight moves to w_ii
+            let mut due_x = Vec::with_capacity(self.links.len());
+            let mut w_self = self.w_ii;
             for l in &mut self.links {
                 let due = k as i64 - 1 - l.tau as i64;
-                let xj =
-                    if due <= 0 { self.xhat_0 } else { l.buffer.pop_front().map(|(_, x)| x).unwrap_or(self.xhat_0) };
-                prior += (l.Phi * xj) * l.w;
+                let popped = if due <= 0 { None } else { l.buffer.pop_front() };
+                let (xj, marked) = match popped {
+                    Some((_, x)) => (x, l.marks.pop_front().unwrap_or(false)),
+                    None => (self.xhat_0, false),
+                };
+                let moved = if marked { self.downweight * l.w } else { 0.0 };
+                w_self += moved;
+                due_x.push((xj, l.w - moved));
+            }
+            prior = (self.F * self.xhat) * w_self;
+            for (l, (xj, w)) in self.links.iter().zip(due_x) {
+                prior += (l.Phi * xj) * w;
             }
         }
         // eq. (13)
@@ -425,6 +479,28 @@ mod tests {
         assert!(matches!(s0.deliver(1, 4, x), Err(FilterError::Overflow { cap: 2, .. })));
         assert!(matches!(s0.step(&[f64::NAN]), Err(FilterError::NotFinite { .. })));
         assert!(matches!(s0.step(&[0.0, 1.0]), Err(FilterError::MeasurementShape { .. })));
+    }
+
+    /// A marked estimate is down-weighted at the step it is due and only then: with d = 0.5 and
+    /// w_ii = w_01 = 0.5, step 3 (tau 1, stamp 1, marked) uses 0.75 F xhat_0(2) + 0.25 F^2 xhat_1(1);
+    /// step 4 (stamp 2, unmarked) uses 0.5 / 0.5 again; with d = 0 the mark changes nothing.
+    #[test]
+    fn degraded_mark_moves_weight_to_self_when_due() {
+        let [s0, _] = two_sensor(1, 0, Matrix6::zeros());
+        let mut s0 = s0.with_downweight(0.5);
+        let v = |p: f64| Vector6::new(p, 0.0, 0.0, 0.0, 0.0, 0.0);
+        s0.deliver_marked(1, 1, v(8.0), true).unwrap();
+        s0.deliver_marked(1, 2, v(16.0), false).unwrap();
+        // steps 1, 2 use stamps -1, 0: xhat_0 = 0 (and the marked estimate waits)
+        assert_eq!(s0.step(&[0.0]).unwrap(), Vector6::zeros());
+        assert_eq!(s0.step(&[0.0]).unwrap(), Vector6::zeros());
+        assert_eq!(s0.step(&[0.0]).unwrap(), v(0.25 * 8.0)); // 0.75 * 0 + 0.25 * 8
+        assert_eq!(s0.step(&[0.0]).unwrap(), v(0.5 * 2.0 + 0.5 * 16.0));
+        let [mut plain, _] = two_sensor(1, 0, Matrix6::zeros());
+        plain.deliver_marked(1, 1, v(8.0), true).unwrap();
+        plain.step(&[0.0]).unwrap();
+        plain.step(&[0.0]).unwrap();
+        assert_eq!(plain.step(&[0.0]).unwrap(), v(0.5 * 8.0));
     }
 
     /// The correction term is K_i H_i^T (y - H_i prior), computed by hand for one step.

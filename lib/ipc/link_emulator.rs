@@ -205,6 +205,8 @@ impl LinkEmulator {
                             due_time_ns: due_ns.unwrap_or(0),
                             tau: d,
                             xhat: e.xhat,
+                            degraded: e.degraded,
+                            _pad: 0,
                         },
                     )?;
                     if let Some(due) = due_ns {
@@ -225,6 +227,8 @@ impl LinkEmulator {
                         due_time_ns: 0,
                         tau: END_OF_STEP,
                         xhat: [0.0; 6],
+                        degraded: 0,
+                        _pad: 0,
                     },
                 )?;
                 line.seq += 1;
@@ -274,6 +278,8 @@ impl LinkEmulator {
                         due_time_ns: due_ns.unwrap_or(0),
                         tau: line.tau,
                         xhat: e.xhat,
+                        degraded: e.degraded,
+                        _pad: 0,
                     },
                 )?;
                 if let Some(d) = due_ns {

@@ -2,8 +2,8 @@
 //!
 //! Per step `k` it waits for its beacon (the measurement `y_i(k)`) and for every neighbour
 //! estimate due at `k` (stamp `k-1-tau_ij`; stamps `<= 0` are `xhat_0` and never travel), hands
-//! them to [`SensorFilter::deliver`], runs [`SensorFilter::step`] (eq. 12-13) and publishes
-//! `xhat_i(k)`.
+//! them to [`SensorFilter::deliver_marked`] with their sender's degraded mark, runs
+//! [`SensorFilter::step`] (eq. 12-13) and publishes `xhat_i(k)` with its own mark and FDI test.
 //!
 //! Under a link model ([`crate::link_model`]) the samples come as they arrive, in any stamp
 //! order and some never, each closed per step by the emulator's end-of-step mark
@@ -38,8 +38,9 @@ pub struct SensorNode {
     taus: Vec<usize>,
     /// Measurements of steps not yet run, oldest first.
     beacons: VecDeque<(u64, Vec<f64>)>,
-    /// Neighbour estimates received and not yet delivered, per neighbour, oldest first.
-    pending: Vec<VecDeque<(i64, Vector6<f64>)>>,
+    /// Neighbour estimates received and not yet delivered, per neighbour, oldest first, with
+    /// their sender's degraded mark.
+    pending: Vec<VecDeque<(i64, Vector6<f64>, bool)>>,
     next_stamp: Vec<u64>,
     next_link_seq: Vec<u64>,
     next_beacon: u64,
@@ -165,7 +166,7 @@ impl SensorNode {
         }
         self.next_stamp[l] += 1;
         self.next_link_seq[l] += 1;
-        self.pending[l].push_back((m.step as i64, Vector6::from_column_slice(&m.xhat)));
+        self.pending[l].push_back((m.step as i64, Vector6::from_column_slice(&m.xhat), m.degraded != 0));
         Ok(())
     }
 
@@ -198,9 +199,9 @@ impl SensorNode {
                     break;
                 }
                 let due = k as i64 - 1 - self.taus[l] as i64;
-                while self.pending[l].front().is_some_and(|&(s, _)| s <= due) {
-                    let (s, x) = self.pending[l].pop_front().expect("front exists");
-                    self.filter.deliver(self.nbrs[l], s, x)?;
+                while self.pending[l].front().is_some_and(|&(s, _, _)| s <= due) {
+                    let (s, x, d) = self.pending[l].pop_front().expect("front exists");
+                    self.filter.deliver_marked(self.nbrs[l], s, x, d)?;
                 }
             }
             if self.closed.is_none() && self.filter.missing().is_some() {
@@ -210,6 +211,7 @@ impl SensorNode {
             let x = self.filter.step(&y)?;
             let mut xhat = [0.0; 6];
             xhat.copy_from_slice(x.as_slice());
+            let st = self.filter.fdi_status();
             publish(Estimate {
                 step: k,
                 sender: self.id as u32,
@@ -217,6 +219,10 @@ impl SensorNode {
                 seq: self.seq,
                 send_time_ns: mono_ns(),
                 xhat,
+                fdi_statistic: st.map_or(0.0, |s| s.statistic),
+                fdi_threshold: st.map_or(0.0, |s| s.threshold),
+                degraded: self.filter.degraded() as u32,
+                fdi: st.is_some() as u32,
             })?;
             self.seq += 1;
             ran += 1;
