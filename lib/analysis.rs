@@ -32,6 +32,12 @@ pub enum AnalysisError {
     Krylov(#[from] crate::krylov::KrylovError),
 }
 
+/// Largest `6N` for which [`ClosedLoop::rho_augmented`] brackets the radius by the root count
+/// above the dense order limit.
+pub const COUNT_MAX_DIM: usize = 60;
+/// Relative width of that bracket.
+pub const COUNT_RTOL: f64 = 1e-11;
+
 /// The closed loop of one design: `W`, `F`, `Dbar_H = blockdiag(H_i^T H_i)`, `K = blockdiag(K_i)`.
 #[derive(Debug, Clone)]
 pub struct ClosedLoop {
@@ -225,12 +231,68 @@ impl ClosedLoop {
     /// Spectral radius of the augmented closed loop for the given delays (computed on the
     /// minimal realisation: a dense eigen-solve up to order [`scalable::DENSE_MAX_ORDER`], above
     /// it Krylov-Schur on the block-sparse [`StepOperator`]).
+    ///
+    /// Few sensors with long delays (order above the dense limit, `6N <= COUNT_MAX_DIM`): the
+    /// eigenvalues cluster near the radius and Krylov-Schur converges slowly or not at all, so
+    /// the radius is bracketed by the argument-principle count instead
+    /// ([`ClosedLoop::rho_augmented_by_count`]), Krylov-Schur being the fallback.
     pub fn rho_augmented(&self, delays: &Delays) -> Result<f64, AnalysisError> {
         if self.dense_for(delays) {
             self.rho_augmented_dense(delays)
         } else {
+            if 6 * self.n() <= COUNT_MAX_DIM {
+                if let Ok(r) = self.rho_augmented_by_count(delays, COUNT_RTOL) {
+                    return Ok(r);
+                }
+            }
             Ok(StepOperator::delayed(self, delays, false).spectral_radius()?.rho)
         }
+    }
+
+    /// The augmented spectral radius by bisection on the argument-principle count
+    /// ([`ClosedLoop::count_roots_outside`]): `count(hi) = 0` and `count(lo) >= 1` bracket it,
+    /// halved until `hi - lo <= rtol hi`; the midpoint is returned (within `rtol / 2` relative).
+    /// A circle through a root (winding unresolved) is moved outwards by 1e-9 relative.
+    /// Each count costs `4 N_s (6N)^3 / 3` with `N_s = 6N (max delay + 1)` samples per turn: for
+    /// few sensors, not for large networks.
+    pub fn rho_augmented_by_count(&self, delays: &Delays, rtol: f64) -> Result<f64, AnalysisError> {
+        let blocks = self.delay_blocks(delays);
+        let degree = (6 * self.n() * (delays.max_delay() + 1)) as f64;
+        let count = |r: f64| -> Result<usize, AnalysisError> {
+            let mut r = r;
+            for _ in 0..3 {
+                match self.count_roots_outside(&blocks, r) {
+                    Err(AnalysisError::WindingUnresolved(_)) => r *= 1.0 + 1e-9,
+                    x => return x,
+                }
+            }
+            self.count_roots_outside(&blocks, r)
+        };
+        let mut hi = 1.0f64;
+        while count(hi)? > 0 {
+            hi *= 1.1;
+            if degree * hi.ln() > 600.0 {
+                return Err(AnalysisError::WindingUnresolved(f64::NAN));
+            }
+        }
+        let mut lo = 0.95 * hi;
+        while count(lo)? == 0 {
+            hi = lo;
+            lo *= 0.95;
+            // |w|^degree = lo^-degree must stay representable in the determinant
+            if -degree * lo.ln() > 600.0 {
+                return Err(AnalysisError::WindingUnresolved(f64::NAN));
+            }
+        }
+        while hi - lo > rtol * hi {
+            let mid = 0.5 * (lo + hi);
+            if count(mid)? == 0 {
+                hi = mid;
+            } else {
+                lo = mid;
+            }
+        }
+        Ok(0.5 * (lo + hi))
     }
 
     /// [`ClosedLoop::rho_augmented`] by a dense eigen-solve of the minimal realisation.
@@ -246,37 +308,46 @@ impl ClosedLoop {
         let rmax = blocks.iter().map(|(r, _)| *r).max().unwrap_or(0);
         let degree = m * (rmax + 1);
         let R = 1.0 / radius;
+        // the non-zero entries of every block, row-major index: the blocks are sparse (one
+        // 6 x 6 block per link of that delay), so each sample assembles only these
+        let nz: Vec<(u32, Vec<(usize, f64)>)> = blocks
+            .iter()
+            .map(|(r, A)| {
+                let e = (0..m * m).map(|idx| (idx, A[(idx / m, idx % m)])).filter(|&(_, a)| a != 0.0).collect();
+                (*r as u32 + 1, e)
+            })
+            .collect();
         let mut buf = vec![Complex::new(0.0, 0.0); m * m];
         let mut f = |theta: f64| -> Complex<f64> {
             let w = Complex::from_polar(R, theta);
-            for (idx, v) in buf.iter_mut().enumerate() {
-                *v = if idx / m == idx % m { Complex::new(1.0, 0.0) } else { Complex::new(0.0, 0.0) };
+            buf.fill(Complex::new(0.0, 0.0));
+            for i in 0..m {
+                buf[i * m + i] = Complex::new(1.0, 0.0);
             }
-            for (r, A) in blocks {
-                let c = w.powu(*r as u32 + 1);
-                for i in 0..m {
-                    for j in 0..m {
-                        let a = A[(i, j)];
-                        if a != 0.0 {
-                            buf[i * m + j] -= c * a;
-                        }
-                    }
+            for (p, e) in &nz {
+                let c = w.powu(*p);
+                for &(idx, a) in e {
+                    buf[idx] -= c * a;
                 }
             }
             complex_det(&mut buf, m)
         };
-        let samples = (4 * degree).max(256);
-        let h = std::f64::consts::TAU / samples as f64;
+        // The coefficients are real, so f(conj w) = conj f(w): the change of arg f over the lower
+        // half circle equals the change over the upper half, and only [0, pi] is sampled (at the
+        // same spacing as the whole circle would be: (4 degree).max(256) samples per turn).
+        let half = (4 * degree).max(256).div_ceil(2);
+        let h = std::f64::consts::PI / half as f64;
         let mut total = 0.0;
         let mut prev = f(0.0);
         let mut prev_t = 0.0;
-        for s in 1..=samples {
-            let t = if s == samples { std::f64::consts::TAU } else { s as f64 * h };
+        for s in 1..=half {
+            let t = if s == half { std::f64::consts::PI } else { s as f64 * h };
             let cur = f(t);
             total += arg_change(&mut f, prev_t, prev, t, cur, 0)?;
             prev = cur;
             prev_t = t;
         }
+        total *= 2.0;
         let winding = total / std::f64::consts::TAU;
         let rounded = winding.round();
         if (winding - rounded).abs() > 0.05 || rounded < 0.0 {
@@ -459,7 +530,7 @@ pub fn analyze(
     progress("delay-free closed loop");
     let rho_augmented = cl.rho_augmented(delays)?;
     progress("augmented closed loop (actual delays)");
-    let rho_augmented_worst = cl.rho_augmented(worst)?;
+    let rho_augmented_worst = if worst == delays { rho_augmented } else { cl.rho_augmented(worst)? };
     progress("augmented closed loop (all links at taubar)");
     let taubar = delays.taubar();
     let theorem1 = (0..=taubar)
@@ -579,6 +650,24 @@ mod tests {
             let min = cl.rho_augmented(&sc.delays).unwrap();
             assert!((full - min).abs() < 1e-9, "{d}: {full} vs {min}");
         }
+    }
+
+    /// The radius bracketed by the argument-principle count equals the dense eigen-solve of the
+    /// minimal realisation (1e-9 relative) for heterogeneous and uniform delays, stable or not.
+    #[test]
+    fn radius_by_count_equals_dense() {
+        for d in ["uniform:9:2", "constant:12", "uniform:20:3"] {
+            let (sc, cl) = paper(d);
+            let dense = cl.rho_augmented_dense(&sc.delays).unwrap();
+            let count = cl.rho_augmented_by_count(&sc.delays, COUNT_RTOL).unwrap();
+            assert!((count / dense - 1.0).abs() < 1e-9, "{d}: count {count} vs dense {dense}");
+        }
+        let sc = Scenario::load(None, &Overrides { delays: Some("constant:3".into()), ..Default::default() }).unwrap();
+        let cl = ClosedLoop::new(sc.W.clone(), sc.F(), sc.Dbar.clone(), tuned::family(&sc.Dbar, 2.5, 0.5)).unwrap();
+        let dense = cl.rho_augmented_dense(&sc.delays).unwrap();
+        assert!(dense > 1.0);
+        let count = cl.rho_augmented_by_count(&sc.delays, COUNT_RTOL).unwrap();
+        assert!((count / dense - 1.0).abs() < 1e-9, "unstable: count {count} vs dense {dense}");
     }
 
     /// With no delay the augmented loop is the delay-free Fhat, and Theorem 1's lhs at tau = 0

@@ -28,7 +28,7 @@
 //! not a stationary zero-mean input: no steady-state prediction exists for it.
 #![allow(non_snake_case)]
 
-use nalgebra::{DMatrix, Matrix6, Matrix6x3, Matrix6xX, SymmetricEigen};
+use nalgebra::{DMatrix, Matrix6, Matrix6x3, Matrix6xX, SymmetricEigen, Vector6};
 use thiserror::Error;
 
 use crate::measurement::NoiseModel;
@@ -197,29 +197,32 @@ impl MsePredictor {
         Ok(Compiled { A, Bq, Bnu })
     }
 
-    /// `Psi_i(t)` from the history (`hist(s, j)` = `Psi_j(t - s)` for `s >= 1`).
+    /// `Psi_i(t)` from the history (`hist(s, j)` = `Psi_j(t - s)` for `s >= 1`), each `6 x m`
+    /// block stored column-major in a slice.
     fn step_into<'a>(
         &self,
         c: &Compiled,
         t: usize,
         i: usize,
-        out: &mut Matrix6xX<f64>,
-        hist: impl Fn(usize, usize) -> Option<&'a Matrix6xX<f64>>,
+        out: &mut [f64],
+        hist: impl Fn(usize, usize) -> Option<&'a [f64]>,
     ) {
         out.fill(0.0);
         for (l, A) in self.links[i].iter().zip(&c.A[i]) {
             if let Some(prev) = hist(l.tau + 1, l.j) {
-                out.gemm(1.0, A, prev, 1.0);
+                acc_mul(out, A, prev);
             }
         }
         if t < c.Bq[i].len() {
-            let mut v = out.fixed_columns_mut::<3>(0);
-            v += c.Bq[i][t];
+            for (o, b) in out[..18].iter_mut().zip(c.Bq[i][t].as_slice()) {
+                *o += b;
+            }
         }
         if t == 0 {
-            let off = self.nu_off[i];
-            let mut v = out.columns_mut(off, c.Bnu[i].ncols());
-            v += &c.Bnu[i];
+            let off = 6 * self.nu_off[i];
+            for (o, b) in out[off..].iter_mut().zip(c.Bnu[i].as_slice()) {
+                *o += b;
+            }
         }
     }
 
@@ -237,11 +240,13 @@ impl MsePredictor {
         Ok(self.forward(&c, Some(horizon))?.0)
     }
 
+    /// The impulse response over a ring of the last `taumax + 2` steps (each step: `n` blocks of
+    /// `6 x m`, contiguous), summing `||Psi(t)||_F^2`.
     fn forward(&self, c: &Compiled, fixed: Option<usize>) -> Result<(f64, usize), PredictionError> {
         let n = self.n;
+        let bs = 6 * self.m;
         let L = self.tau_max + 2;
-        let mut ring: Vec<Vec<Matrix6xX<f64>>> =
-            (0..L).map(|_| (0..n).map(|_| Matrix6xX::zeros(self.m)).collect()).collect();
+        let mut ring: Vec<Vec<f64>> = (0..L).map(|_| vec![0.0; n * bs]).collect();
         let block = (self.tau_max + 1).max(20);
         let (mut total, mut cur, mut prev_block) = (0.0f64, 0.0f64, f64::NAN);
         let mut growing = 0usize;
@@ -251,9 +256,9 @@ impl MsePredictor {
             let slot = t % L;
             let mut now = std::mem::take(&mut ring[slot]);
             let mut term = 0.0;
-            for (i, out) in now.iter_mut().enumerate() {
-                self.step_into(c, t, i, out, |s, j| (s <= t).then(|| &ring[(t - s) % L][j]));
-                term += out.norm_squared();
+            for (i, out) in now.chunks_exact_mut(bs).enumerate() {
+                self.step_into(c, t, i, out, |s, j| (s <= t).then(|| &ring[(t - s) % L][j * bs..(j + 1) * bs]));
+                term += out.iter().map(|v| v * v).sum::<f64>();
             }
             ring[slot] = now;
             total += term * norm;
@@ -302,40 +307,50 @@ impl MsePredictor {
         let c = self.compile(K)?;
         let n = self.n;
         let T = horizon;
-        let mut psi: Vec<Vec<Matrix6xX<f64>>> = Vec::with_capacity(T);
+        let bs = 6 * self.m;
+        let sb = n * bs;
+        // psi[(t n + i) bs ..] = Psi_i(t), column-major 6 x m
+        let mut psi = vec![0.0f64; T * sb];
         let mut total = 0.0;
         for t in 0..T {
-            let mut now: Vec<Matrix6xX<f64>> = (0..n).map(|_| Matrix6xX::zeros(self.m)).collect();
-            for (i, out) in now.iter_mut().enumerate() {
-                self.step_into(&c, t, i, out, |s, j| (s <= t).then(|| &psi[t - s][j]));
-                total += out.norm_squared();
+            let (past, now) = psi.split_at_mut(t * sb);
+            for (i, out) in now[..sb].chunks_exact_mut(bs).enumerate() {
+                let past = &*past;
+                self.step_into(&c, t, i, out, |s, j| {
+                    (s <= t).then(|| &past[(t - s) * sb + j * bs..(t - s) * sb + (j + 1) * bs])
+                });
+                total += out.iter().map(|v| v * v).sum::<f64>();
             }
             if !total.is_finite() {
                 return Err(PredictionError::Diverged { steps: t + 1 });
             }
-            psi.push(now);
         }
         let norm = 1.0 / (6.0 * n as f64);
-        // adjoints lam[t][i] = dJ/dPsi_i(t), accumulated from later steps
-        let mut lam: Vec<Vec<Matrix6xX<f64>>> =
-            (0..T).map(|_| (0..n).map(|_| Matrix6xX::zeros(self.m)).collect()).collect();
+        // adjoints lam = dJ/dPsi_i(t), same layout, accumulated from later steps
+        let mut lam = vec![0.0f64; T * sb];
+        let At: Vec<Vec<Matrix6<f64>>> = c.A.iter().map(|r| r.iter().map(|A| A.transpose()).collect()).collect();
         let mut gA: Vec<Vec<Matrix6<f64>>> = self.links.iter().map(|l| vec![Matrix6::zeros(); l.len()]).collect();
         let mut gK = vec![Matrix6::<f64>::zeros(); n];
         let mut gW = DMatrix::<f64>::zeros(n, n);
         let IKD: Vec<Matrix6<f64>> = (0..n).map(|i| Matrix6::identity() - K[i] * self.D[i]).collect();
+        let mut Li = vec![0.0f64; bs];
         for t in (0..T).rev() {
+            let (lam_past, lam_now) = lam.split_at_mut(t * sb);
             for i in 0..n {
-                let mut Li = std::mem::replace(&mut lam[t][i], Matrix6xX::zeros(0));
-                Li += &psi[t][i] * (2.0 * norm);
-                for (li, (l, A)) in self.links[i].iter().zip(&c.A[i]).enumerate() {
+                let at = i * bs;
+                for ((l, lv), p) in Li.iter_mut().zip(&lam_now[at..at + bs]).zip(&psi[t * sb + at..t * sb + at + bs]) {
+                    *l = lv + p * (2.0 * norm);
+                }
+                for (li, l) in self.links[i].iter().enumerate() {
                     let s = l.tau + 1;
                     if s <= t {
-                        gA[i][li] += &Li * psi[t - s][l.j].transpose();
-                        lam[t - s][l.j].gemm_tr(1.0, A, &Li, 1.0);
+                        let o = (t - s) * sb + l.j * bs;
+                        acc_outer(&mut gA[i][li], &Li, &psi[o..o + bs]);
+                        acc_mul(&mut lam_past[o..o + bs], &At[i][li], &Li);
                     }
                 }
                 if t < self.Mq[i].len() {
-                    let gB = Li.fixed_columns::<3>(0).into_owned();
+                    let gB = nalgebra::Matrix6x3::from_column_slice(&Li[..18]);
                     gK[i] -= (gB * self.Mq[i][t].transpose()) * self.D[i] * self.sigma_q;
                     // dJ/dM_i(t) = sigma_q IKD_i^T gB; M_i(t) holds w_x F^t G for the links it sums
                     let gM = IKD[i].transpose() * gB * self.sigma_q;
@@ -347,11 +362,12 @@ impl MsePredictor {
                     }
                 }
                 if t == 0 {
-                    let gB = Li.columns(self.nu_off[i], self.H[i].nrows()).into_owned();
+                    let mi = self.H[i].nrows();
+                    let o = 6 * self.nu_off[i];
+                    let gB = Matrix6xX::from_column_slice(&Li[o..o + 6 * mi]);
                     let g = gB * &self.H[i];
                     gK[i] -= Matrix6::from_fn(|r, cc| g[(r, cc)]) * self.sigma_r;
                 }
-                lam[t][i] = Li;
             }
         }
         for i in 0..n {
@@ -387,8 +403,8 @@ impl MsePredictor {
         let n = self.n;
         let L = self.tau_max + 2;
         let T = horizon + max_lag;
-        let mut ring: Vec<Vec<Matrix6xX<f64>>> =
-            (0..L).map(|_| (0..n).map(|_| Matrix6xX::zeros(self.m)).collect()).collect();
+        let bs = 6 * self.m;
+        let mut ring: Vec<Vec<f64>> = (0..L).map(|_| vec![0.0; n * bs]).collect();
         let mut phi: Vec<Vec<DMatrix<f64>>> = vec![Vec::with_capacity(T); n];
         let mut pre = Matrix6xX::<f64>::zeros(self.m);
         for t in 0..T {
@@ -397,7 +413,9 @@ impl MsePredictor {
                 pre.fill(0.0);
                 for l in &self.links[i] {
                     if l.tau < t {
-                        pre.gemm(l.w, &self.pows[l.tau + 1], &ring[(t - l.tau - 1) % L][l.j], 1.0);
+                        let o = l.j * bs;
+                        let prev = &ring[(t - l.tau - 1) % L][o..o + bs];
+                        acc_mul(pre.as_mut_slice(), &(self.pows[l.tau + 1] * l.w), prev);
                     }
                 }
                 if t < self.Mq[i].len() {
@@ -413,8 +431,8 @@ impl MsePredictor {
                 phi[i].push(p);
             }
             let mut now = std::mem::take(&mut ring[slot]);
-            for (i, out) in now.iter_mut().enumerate() {
-                self.step_into(&c, t, i, out, |s, j| (s <= t).then(|| &ring[(t - s) % L][j]));
+            for (i, out) in now.chunks_exact_mut(bs).enumerate() {
+                self.step_into(&c, t, i, out, |s, j| (s <= t).then(|| &ring[(t - s) % L][j * bs..(j + 1) * bs]));
             }
             ring[slot] = now;
         }
@@ -482,6 +500,26 @@ impl MsePredictor {
     }
 }
 
+/// `out += A x` for every 6-row column of the column-major slices `out` and `x` (a `6 x m`
+/// block product by fixed-size kernels: the blocks are too small for a general gemm).
+#[inline]
+fn acc_mul(out: &mut [f64], A: &Matrix6<f64>, x: &[f64]) {
+    for (o, xc) in out.chunks_exact_mut(6).zip(x.chunks_exact(6)) {
+        let v = A * Vector6::from_column_slice(xc);
+        for (a, b) in o.iter_mut().zip(v.iter()) {
+            *a += b;
+        }
+    }
+}
+
+/// `G += L P^T` for `6 x m` column-major slices `L`, `P`.
+#[inline]
+fn acc_outer(G: &mut Matrix6<f64>, L: &[f64], P: &[f64]) {
+    for (lc, pc) in L.chunks_exact(6).zip(P.chunks_exact(6)) {
+        *G += Vector6::from_column_slice(lc) * Vector6::from_column_slice(pc).transpose();
+    }
+}
+
 /// `lambda_max` of the position block of `H_i^T H_i`: the scale of sensor `i`'s geometry (the
 /// normalisation of the tuned family and of the optimiser's parameters).
 pub fn geometry_scale(D: &Matrix6<f64>) -> f64 {
@@ -503,21 +541,23 @@ mod tests {
     /// dense augmented system (q history carried in the state), for heterogeneous delays.
     #[test]
     fn impulse_sum_equals_dense_lyapunov_fixed_point() {
-        let sc = paper("uniform:3:5");
-        let K = tuned::family(&sc.Dbar, 0.3, 0.3);
-        let p = MsePredictor::from_scenario(&sc).unwrap();
-        let pred = p.predict(&K).unwrap();
-        let (A, B, rows) = p.augmented_system(&K).unwrap();
-        let Q = &B * B.transpose();
-        // doubling: S <- S + Ak S Ak^T, Ak <- Ak^2
-        let (mut S, mut Ak) = (Q.clone(), A.clone());
-        for _ in 0..40 {
-            S = &S + &Ak * &S * Ak.transpose();
-            Ak = &Ak * &Ak;
+        for (d, a, b) in [("uniform:3:5", 0.3, 0.3), ("constant:6", 0.5, 0.2)] {
+            let sc = paper(d);
+            let K = tuned::family(&sc.Dbar, a, b);
+            let p = MsePredictor::from_scenario(&sc).unwrap();
+            let pred = p.predict(&K).unwrap();
+            let (A, B, rows) = p.augmented_system(&K).unwrap();
+            let Q = &B * B.transpose();
+            // doubling: S <- S + Ak S Ak^T, Ak <- Ak^2
+            let (mut S, mut Ak) = (Q.clone(), A.clone());
+            for _ in 0..40 {
+                S = &S + &Ak * &S * Ak.transpose();
+                Ak = &Ak * &Ak;
+            }
+            let dense: f64 = rows.iter().map(|&r| (0..6).map(|a| S[(r + a, r + a)]).sum::<f64>()).sum::<f64>()
+                / (6.0 * sc.n() as f64);
+            assert!((dense / pred.mse - 1.0).abs() < 1e-9, "{d}: dense {dense} vs impulse {}", pred.mse);
         }
-        let dense: f64 =
-            rows.iter().map(|&r| (0..6).map(|a| S[(r + a, r + a)]).sum::<f64>()).sum::<f64>() / (6.0 * sc.n() as f64);
-        assert!((dense / pred.mse - 1.0).abs() < 1e-8, "dense {dense} vs impulse {}", pred.mse);
     }
 
     /// The reverse-mode gradient matches central finite differences.
