@@ -54,6 +54,13 @@ pub type AugmentedNoiseSystem = (DMatrix<f64>, DMatrix<f64>, Vec<usize>);
 /// `(J, dJ/dK_i, dJ/dW)` of [`MsePredictor::mse_and_gradients`].
 pub type MseGradients = (f64, Vec<Matrix6<f64>>, DMatrix<f64>);
 
+/// The impulse response `Psi(t)`, `t < horizon`, kept by [`MsePredictor::predict_keep`].
+#[derive(Debug, Clone)]
+pub struct Trajectory {
+    psi: Vec<f64>,
+    horizon: usize,
+}
+
 /// A steady-state prediction.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Prediction {
@@ -243,6 +250,18 @@ impl MsePredictor {
     /// The impulse response over a ring of the last `taumax + 2` steps (each step: `n` blocks of
     /// `6 x m`, contiguous), summing `||Psi(t)||_F^2`.
     fn forward(&self, c: &Compiled, fixed: Option<usize>) -> Result<(f64, usize), PredictionError> {
+        self.forward_store(c, fixed, None)
+    }
+
+    /// [`MsePredictor::forward`], appending every step's blocks to `store` when given (the same
+    /// arithmetic: the stored `Psi` are those the adjoint pass of
+    /// [`MsePredictor::gradients_from`] needs).
+    fn forward_store(
+        &self,
+        c: &Compiled,
+        fixed: Option<usize>,
+        mut store: Option<&mut Vec<f64>>,
+    ) -> Result<(f64, usize), PredictionError> {
         let n = self.n;
         let bs = 6 * self.m;
         let L = self.tau_max + 2;
@@ -259,6 +278,9 @@ impl MsePredictor {
             for (i, out) in now.chunks_exact_mut(bs).enumerate() {
                 self.step_into(c, t, i, out, |s, j| (s <= t).then(|| &ring[(t - s) % L][j * bs..(j + 1) * bs]));
                 term += out.iter().map(|v| v * v).sum::<f64>();
+            }
+            if let Some(st) = store.as_deref_mut() {
+                st.extend_from_slice(&now);
             }
             ring[slot] = now;
             total += term * norm;
@@ -325,6 +347,39 @@ impl MsePredictor {
                 return Err(PredictionError::Diverged { steps: t + 1 });
             }
         }
+        let (gK, gW) = self.backward(&c, K, &psi, T);
+        Ok((total * (1.0 / (6.0 * n as f64)), gK, gW))
+    }
+
+    /// The steady-state prediction (as [`MsePredictor::predict`], the same value and horizon)
+    /// with the impulse response it summed, for [`MsePredictor::gradients_from`].
+    pub fn predict_keep(&self, K: &[Matrix6<f64>]) -> Result<(Prediction, Trajectory), PredictionError> {
+        let c = self.compile(K)?;
+        let mut psi = Vec::new();
+        let (mse, horizon) = self.forward_store(&c, None, Some(&mut psi))?;
+        Ok((Prediction { mse, horizon }, Trajectory { psi, horizon }))
+    }
+
+    /// The gradients of [`MsePredictor::mse_and_gradients`] over the trajectory's horizon, from
+    /// the impulse response kept by [`MsePredictor::predict_keep`] for the same `K` (the forward
+    /// pass is not repeated; the gradients are identical).
+    pub fn gradients_from(
+        &self,
+        K: &[Matrix6<f64>],
+        tr: &Trajectory,
+    ) -> Result<(Vec<Matrix6<f64>>, DMatrix<f64>), PredictionError> {
+        let c = self.compile(K)?;
+        if tr.psi.len() != tr.horizon * self.n * 6 * self.m {
+            return Err(PredictionError::Shape { expected: tr.horizon * self.n * 6 * self.m, got: tr.psi.len() });
+        }
+        Ok(self.backward(&c, K, &tr.psi, tr.horizon))
+    }
+
+    /// The adjoint pass: `dJ/dK_i` and `dJ/dW` from the stored impulse response `psi` of `T` steps.
+    fn backward(&self, c: &Compiled, K: &[Matrix6<f64>], psi: &[f64], T: usize) -> (Vec<Matrix6<f64>>, DMatrix<f64>) {
+        let n = self.n;
+        let bs = 6 * self.m;
+        let sb = n * bs;
         let norm = 1.0 / (6.0 * n as f64);
         // adjoints lam = dJ/dPsi_i(t), same layout, accumulated from later steps
         let mut lam = vec![0.0f64; T * sb];
@@ -376,7 +431,7 @@ impl MsePredictor {
                 gW[(i, l.j)] += g.component_mul(&(IKD[i] * self.pows[l.tau + 1])).sum();
             }
         }
-        Ok((total * norm, gK, gW))
+        (gK, gW)
     }
 
     /// The innovation covariances of every sensor in steady state, for the lags `d = 0..=max_lag`:

@@ -21,7 +21,7 @@ use nalgebra::{DMatrix, DVector, Matrix6};
 use crate::analysis::{AnalysisError, ClosedLoop};
 use crate::gain::tuned;
 use crate::network::Delays;
-use crate::prediction::{geometry_scale, MsePredictor, PredictionError};
+use crate::prediction::{geometry_scale, MsePredictor, PredictionError, Trajectory};
 use crate::scenario::Scenario;
 
 use super::bfgs::{minimise, BfgsOptions, CertifiedObjective};
@@ -192,13 +192,31 @@ impl Problem<'_> {
     }
 }
 
-/// The gains as the parameter vector; a point is `(K, per-set MSE, per-set horizons)`.
+/// The gains as the parameter vector; a point is `(K, per-set MSE, per-set horizons, the worst
+/// set's impulse response)`: the gradient's adjoint pass reuses the impulse response of the
+/// evaluation instead of repeating it.
 impl CertifiedObjective for Problem<'_> {
-    type Point = (Vec<Matrix6<f64>>, Vec<f64>, Vec<usize>);
+    type Point = (Vec<Matrix6<f64>>, Vec<f64>, Vec<usize>, Option<(usize, Trajectory)>);
 
     fn value(&mut self, th: &DVector<f64>) -> Result<Option<(f64, Self::Point)>, GainError> {
         let K = self.to_K(th);
-        Ok(self.eval(&K).ok().map(|(J, v, h)| (J, (K, v, h))))
+        self.evaluations += 1;
+        let mut v = Vec::with_capacity(self.preds.len());
+        let mut h = Vec::with_capacity(self.preds.len());
+        let mut worst: Option<(usize, Trajectory)> = None;
+        for (s, p) in self.preds.iter().enumerate() {
+            let Ok((r, tr)) = p.predict_keep(&K) else {
+                return Ok(None);
+            };
+            // the worst set as Problem::gradient picks it (the last of equal maxima)
+            if v.iter().all(|&x: &f64| r.mse >= x) {
+                worst = Some((s, tr));
+            }
+            v.push(r.mse);
+            h.push(r.horizon);
+        }
+        let J = v.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+        Ok(Some((J, (K, v, h, worst))))
     }
 
     fn certified(&mut self, p: &Self::Point) -> Result<bool, GainError> {
@@ -206,7 +224,15 @@ impl CertifiedObjective for Problem<'_> {
     }
 
     fn gradient(&mut self, p: &Self::Point) -> Result<DVector<f64>, GainError> {
-        Problem::gradient(self, &p.0, &p.1, &p.2).map_err(pred_err)
+        let Some((w, tr)) = &p.3 else {
+            return Problem::gradient(self, &p.0, &p.1, &p.2).map_err(pred_err);
+        };
+        let (gK, _) = self.preds[*w].gradients_from(&p.0, tr).map_err(pred_err)?;
+        let n = self.sc.n();
+        Ok(DVector::from_fn(18 * n, |idx, _| {
+            let (i, r, c) = (idx / 18, (idx % 18) / 3, idx % 3);
+            gK[i][(r, c)] / self.scale[i]
+        }))
     }
 }
 
@@ -271,9 +297,9 @@ pub fn design(
         small_steps: 3,
         restart_on_failure: false,
     };
-    let r = minimise(&mut pb, th, J0, (K0, vals0, hz0), bfgs, &mut progress)?;
+    let r = minimise(&mut pb, th, J0, (K0, vals0, hz0, None), bfgs, &mut progress)?;
     let (iterations, stop, J, g) = (r.iterations, r.stop, r.J, r.g);
-    let (K, vals, _) = r.point;
+    let (K, vals, _, _) = r.point;
     let mut rho = Vec::with_capacity(sets.len());
     for d in sets {
         let (ok, r) = certify(sc, &K, d)?;

@@ -29,7 +29,7 @@ use super::bfgs::{minimise, BfgsOptions, CertifiedObjective};
 use super::optimal::certify_weights;
 use super::GainError;
 use crate::network::Delays;
-use crate::prediction::{geometry_scale, MsePredictor};
+use crate::prediction::{geometry_scale, MsePredictor, Trajectory};
 use crate::scenario::Scenario;
 
 /// Which stopping rule ended an optimisation.
@@ -158,9 +158,19 @@ impl Problem<'_> {
         Ok(p.predict(K).ok().map(|r| (r.mse, r.horizon)))
     }
 
-    fn gradient(&self, K: &[Matrix6<f64>], W: &DMatrix<f64>, horizon: usize) -> Result<DVector<f64>, GainError> {
+    fn gradient(
+        &self,
+        K: &[Matrix6<f64>],
+        W: &DMatrix<f64>,
+        horizon: usize,
+        kept: Option<&Trajectory>,
+    ) -> Result<DVector<f64>, GainError> {
         let p = MsePredictor::with_weights(self.sc, self.d, W).map_err(|e| GainError::Design(e.to_string()))?;
-        let (_, gK, gW) = p.mse_and_gradients(K, horizon).map_err(|e| GainError::Design(e.to_string()))?;
+        let (gK, gW) = match kept {
+            Some(tr) => p.gradients_from(K, tr),
+            None => p.mse_and_gradients(K, horizon).map(|(_, gK, gW)| (gK, gW)),
+        }
+        .map_err(|e| GainError::Design(e.to_string()))?;
         let nw: usize = self.rows.iter().map(|r| r.len()).sum();
         let mut g = DVector::zeros(self.nk() + nw);
         for i in 0..self.sc.n() {
@@ -182,13 +192,16 @@ impl Problem<'_> {
     }
 }
 
-/// Gains and weights as one parameter vector; a point is `(K, W, horizon)`.
+/// Gains and weights as one parameter vector; a point is `(K, W, horizon, impulse response)`
+/// (the gradient's adjoint pass reuses the evaluation's impulse response).
 impl CertifiedObjective for Problem<'_> {
-    type Point = (Vec<Matrix6<f64>>, DMatrix<f64>, usize);
+    type Point = (Vec<Matrix6<f64>>, DMatrix<f64>, usize, Option<Trajectory>);
 
     fn value(&mut self, th: &DVector<f64>) -> Result<Option<(f64, Self::Point)>, GainError> {
         let (K, W) = self.unpack(th);
-        Ok(self.eval(&K, &W)?.map(|(J, h)| (J, (K, W, h))))
+        self.evaluations += 1;
+        let p = MsePredictor::with_weights(self.sc, self.d, &W).map_err(|e| GainError::Design(e.to_string()))?;
+        Ok(p.predict_keep(&K).ok().map(|(r, tr)| (r.mse, (K, W, r.horizon, Some(tr)))))
     }
 
     fn certified(&mut self, p: &Self::Point) -> Result<bool, GainError> {
@@ -196,7 +209,7 @@ impl CertifiedObjective for Problem<'_> {
     }
 
     fn gradient(&mut self, p: &Self::Point) -> Result<DVector<f64>, GainError> {
-        Problem::gradient(self, &p.0, &p.1, p.2)
+        Problem::gradient(self, &p.0, &p.1, p.2, p.3.as_ref())
     }
 }
 
@@ -231,9 +244,9 @@ pub fn design_joint(
         small_steps: opts.small_steps,
         restart_on_failure: true,
     };
-    let r = minimise(&mut pb, th, J, (K, W, hz), bfgs, &mut progress)?;
+    let r = minimise(&mut pb, th, J, (K, W, hz, None), bfgs, &mut progress)?;
     let (iterations, stop, J, g) = (r.iterations, r.stop, r.J, r.g);
-    let (K, W, _) = r.point;
+    let (K, W, _, _) = r.point;
     let (ok, rho) = certify_weights(sc, &W, &K, d)?;
     if !ok {
         return Err(GainError::Design("the final weights and gains failed their stability certificate".into()));
