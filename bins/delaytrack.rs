@@ -121,6 +121,31 @@ enum Cmd {
         /// Sizes for --scaling.
         #[arg(long, value_delimiter = ',', default_value = "6,20,100,1000")]
         sizes: Vec<usize>,
+        /// Cases to run (comma-separated; default all but figures): ipc-floor, timer-floor,
+        /// deploy, realtime, simulate, figures (the older in-process table).
+        #[arg(long = "case", value_enum, value_delimiter = ',')]
+        cases: Vec<delaytrack::bench::Case>,
+        /// Round trips of each ipc-floor ping-pong.
+        #[arg(long, default_value_t = 5000)]
+        ipc_rounds: u64,
+        /// Steps of the deploy case (lock-step).
+        #[arg(long, default_value_t = 20000)]
+        deploy_steps: u64,
+        /// Length of each real-time run and each timer-floor measurement, seconds.
+        #[arg(long, default_value_t = 3.0)]
+        rt_seconds: f64,
+        /// Periods of the realtime and timer-floor cases, ms.
+        #[arg(long, value_delimiter = ',', default_value = "10,1,0.5")]
+        periods_ms: Vec<f64>,
+        /// SCHED_FIFO priority of the timer floor and of every role of the deployment cases.
+        #[arg(long, value_name = "N", value_parser = clap::value_parser!(i32).range(1..=99))]
+        rt_priority: Option<i32>,
+        /// CPU affinity of the deployment cases' roles (as launch --cpus).
+        #[arg(long = "cpus", value_name = "[ROLE=]LIST")]
+        cpus: Vec<String>,
+        /// Spin window of the emulator's real-time release, us (as launch --spin-us).
+        #[arg(long, default_value_t = delaytrack::ipc::DEFAULT_SPIN_US)]
+        spin_us: u64,
     },
     /// Reproduce the paper's simulation section (taubar = 0, 8, 20): figures and report.md.
     Paper {
@@ -179,6 +204,17 @@ enum Cmd {
         /// Skip the byte-for-byte comparison with the in-process simulator.
         #[arg(long)]
         no_verify: bool,
+        /// Run every role in SCHED_FIFO at this priority (1-99) where permitted; a warning and
+        /// SCHED_OTHER where not.
+        #[arg(long, value_name = "N", value_parser = clap::value_parser!(i32).range(1..=99))]
+        rt_priority: Option<i32>,
+        /// CPU affinity: LIST (every role, e.g. 0-1) or ROLE=LIST with ROLE supervisor,
+        /// link-emulator, sensor-node (every node) or sensor-node-I; repeatable, later wins.
+        #[arg(long = "cpus", value_name = "[ROLE=]LIST")]
+        cpus: Vec<String>,
+        /// Real time: the emulator sleeps until this many us before a release is due, then spins (0: off).
+        #[arg(long, default_value_t = delaytrack::ipc::DEFAULT_SPIN_US)]
+        spin_us: u64,
     },
     /// Remove the shared memory of earlier launches that are no longer alive (their launcher and
     /// every node gone); live launches and other users' files are left alone.
@@ -236,6 +272,19 @@ enum RoleCmd {
         #[command(flatten)]
         role: delaytrack::ipc::RoleArgs,
     },
+    /// The second process of `bench`'s ipc-floor ping-pong (started by bench).
+    #[command(hide = true)]
+    FloorPeer {
+        #[arg(long, value_name = "FILE")]
+        iox_config: PathBuf,
+        #[arg(long, default_value = "estimate")]
+        payload: String,
+        #[arg(long)]
+        cpu: Option<usize>,
+        /// The measuring process (the peer stops when it is gone).
+        #[arg(long)]
+        parent: u32,
+    },
 }
 
 /// An error of the deployment as a command error with its exit code.
@@ -264,6 +313,9 @@ fn run(cli: Cli) -> Result<(), CommandError> {
         iox_config: None,
         bin_dir: None,
         no_verify: false,
+        rt_priority: None,
+        cpus: Vec::new(),
+        spin_us: delaytrack::ipc::DEFAULT_SPIN_US,
     });
     match cmd {
         Cmd::Simulate { sc, out } => {
@@ -422,6 +474,56 @@ fn run(cli: Cli) -> Result<(), CommandError> {
                 }
             }
         }
+        Cmd::Bench {
+            sc,
+            reps,
+            json,
+            deployment: false,
+            cases,
+            ipc_rounds,
+            deploy_steps,
+            rt_seconds,
+            periods_ms,
+            rt_priority,
+            cpus,
+            spin_us,
+            ..
+        } if !cases.contains(&delaytrack::bench::Case::Figures) => {
+            use delaytrack::bench::{case_row, run_cases, Case, CaseOptions};
+            let cases = if cases.is_empty() {
+                vec![Case::IpcFloor, Case::TimerFloor, Case::Deploy, Case::Realtime, Case::Simulate]
+            } else {
+                cases
+            };
+            if !(rt_seconds.is_finite() && rt_seconds > 0.0) {
+                return Err(CommandError::Input(format!("--rt-seconds must be a number > 0, got {rt_seconds}")));
+            }
+            if let Some(p) = periods_ms.iter().find(|p| !(p.is_finite() && **p > 0.0)) {
+                return Err(CommandError::Input(format!("--periods-ms: every period must be > 0, got {p}")));
+            }
+            if ipc_rounds == 0 || deploy_steps == 0 {
+                return Err(CommandError::Input("--ipc-rounds and --deploy-steps must be > 0".into()));
+            }
+            let o = CaseOptions {
+                scenario: sc.scenario.clone(),
+                overrides: sc.overrides(),
+                reps,
+                ipc_rounds,
+                deploy_steps,
+                rt_seconds,
+                periods_ms,
+                rt_priority,
+                cpus,
+                spin_us,
+            };
+            run_cases(&cases, &o, ui, |v| {
+                if json {
+                    println!("{v}");
+                } else {
+                    println!("{}", case_row(&v));
+                }
+            })?;
+        }
         Cmd::Bench { sc, reps, json, deployment, .. } => {
             let s = commands::load(sc.scenario.as_deref(), &sc.overrides())?;
             let mut figs = delaytrack::bench::bench_in_process(&s, reps, ui)?;
@@ -494,7 +596,20 @@ fn run(cli: Cli) -> Result<(), CommandError> {
                 println!("wrote {}", f.display());
             }
         }
-        Cmd::Launch { sc, mode, period_ms, out, timeout_s, gains, iox_config, bin_dir, no_verify } => {
+        Cmd::Launch {
+            sc,
+            mode,
+            period_ms,
+            out,
+            timeout_s,
+            gains,
+            iox_config,
+            bin_dir,
+            no_verify,
+            rt_priority,
+            cpus,
+            spin_us,
+        } => {
             use delaytrack::ipc::launch::{launch, LaunchOptions};
             let opts = LaunchOptions {
                 scenario: sc.scenario.clone(),
@@ -509,6 +624,9 @@ fn run(cli: Cli) -> Result<(), CommandError> {
                 bin_dir,
                 verify: !no_verify,
                 quiet: cli.quiet,
+                rt_priority,
+                cpus,
+                spin_us,
             };
             let r = launch(&opts).map_err(deployment_error)?;
             print_launch(&r);
@@ -527,6 +645,9 @@ fn run(cli: Cli) -> Result<(), CommandError> {
                 return Err(CommandError::Failed(format!("could not remove: {}", s.left.join(", "))));
             }
         }
+        Cmd::Role(RoleCmd::FloorPeer { iox_config, payload, cpu, parent }) => {
+            delaytrack::timing::run_floor_peer(&iox_config, &payload, cpu, parent).map_err(deployment_error)?;
+        }
         Cmd::Role(r) => {
             use delaytrack::ipc::{link_emulator, sensor_node, supervisor, RoleArgs};
             let (role, result): (&RoleArgs, _) = match &r {
@@ -541,6 +662,7 @@ fn run(cli: Cli) -> Result<(), CommandError> {
                 ),
                 RoleCmd::SensorNode { id, role } => (role, sensor_node::run_sensor_node(role, *id)),
                 RoleCmd::LinkEmulator { role } => (role, link_emulator::run_link_emulator(role)),
+                RoleCmd::FloorPeer { .. } => unreachable!("handled above"),
             };
             role.after_exit(result.is_err());
             result.map_err(deployment_error)?;

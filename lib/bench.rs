@@ -118,6 +118,9 @@ pub fn bench_deployment(
             bin_dir: None,
             verify: false,
             quiet: true,
+            rt_priority: None,
+            cpus: Vec::new(),
+            spin_us: crate::ipc::DEFAULT_SPIN_US,
         };
         let res = launch(&opts);
         let rep = match res {
@@ -244,4 +247,260 @@ pub fn bench_scaling(dir: &std::path::Path, sizes: &[usize], steps: u64) -> Resu
         });
     }
     Ok(rows)
+}
+
+/// The cases of `delaytrack bench` (one JSON line each with `--json`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Case {
+    /// iceoryx2 ping-pong one-way latency, deployment payloads, two cores and one core.
+    IpcFloor,
+    /// timerfd wake-up lateness at each period, in the real-time run's scheduling class.
+    TimerFloor,
+    /// The lock-step deployment: steps/s, hop latency, CPU per step per role, ratio to ipc-floor.
+    Deploy,
+    /// The real-time deployment at each period: release lateness, ratio to timer-floor.
+    Realtime,
+    /// The in-process filter: sensor-steps/s.
+    Simulate,
+    /// The older in-process figures (rho, stability checks) as a table.
+    Figures,
+}
+
+/// Settings of [`run_cases`].
+#[derive(Debug, Clone)]
+pub struct CaseOptions {
+    pub scenario: Option<std::path::PathBuf>,
+    pub overrides: crate::scenario::Overrides,
+    /// Repetitions of `deploy` and `simulate` (medians); `realtime` runs once per period.
+    pub reps: usize,
+    pub ipc_rounds: u64,
+    pub deploy_steps: u64,
+    /// Length of each real-time run and of each timer-floor measurement, s.
+    pub rt_seconds: f64,
+    pub periods_ms: Vec<f64>,
+    pub rt_priority: Option<i32>,
+    pub cpus: Vec<String>,
+    pub spin_us: u64,
+}
+
+fn median_of(v: &[f64]) -> f64 {
+    median(v.to_vec())
+}
+
+/// Runs `cases` in the order ipc-floor, timer-floor, deploy, realtime, simulate, handing each
+/// result line to `emit` as soon as it is measured. The floors a ratio needs are measured in
+/// the same run even when their case was not asked for (then emitted too).
+pub fn run_cases(
+    cases: &[Case],
+    o: &CaseOptions,
+    ui: Ui,
+    mut emit: impl FnMut(serde_json::Value),
+) -> Result<(), CommandError> {
+    use serde_json::json;
+    let has = |c: Case| cases.contains(&c);
+    let fail = |e: crate::ipc::IpcError| CommandError::Failed(e.to_string());
+    let cpus = crate::timing::allowed_cpus();
+    let mut floor_p50_us: Option<f64> = None;
+    if has(Case::IpcFloor) || has(Case::Deploy) {
+        let cross = (cpus.len() >= 2).then(|| [cpus[0], cpus[1]]);
+        let payloads: &[&str] = if has(Case::IpcFloor) { &crate::timing::FLOOR_PAYLOADS } else { &["estimate"] };
+        for &p in payloads {
+            for place in [cross, Some([cpus[0], cpus[0]])].into_iter().flatten() {
+                let f = crate::timing::ipc_floor(p, place, o.ipc_rounds).map_err(fail)?;
+                if p == "estimate" && f.placement == "cross-core" {
+                    floor_p50_us = Some(f.one_way.p50_us);
+                }
+                emit(json!({
+                    "case": "ipc-floor", "payload": f.payload, "payload_bytes": f.payload_bytes,
+                    "placement": f.placement, "cpus": f.cpus, "rounds": f.rounds,
+                    "p50_us": f.one_way.p50_us, "p99_us": f.one_way.p99_us, "max_us": f.one_way.max_us,
+                    "round_trip_p50_us": f.round_trip.p50_us, "ratio_to_floor": 1.0,
+                }));
+            }
+        }
+        if floor_p50_us.is_none() {
+            eprintln!("warning: one CPU only: no cross-core ipc floor; deploy's ratio uses the same-core floor");
+        }
+    }
+    let mut timer_p99: Vec<(f64, f64)> = Vec::new();
+    if has(Case::TimerFloor) || has(Case::Realtime) {
+        for &p in &o.periods_ms {
+            let period_ns = (p * 1e6).round() as u64;
+            let d = std::time::Duration::from_secs_f64(o.rt_seconds);
+            let t = crate::timing::timer_floor(period_ns, d, o.rt_priority, None).map_err(CommandError::Failed)?;
+            timer_p99.push((p, t.lateness.p99_us));
+            emit(json!({
+                "case": "timer-floor", "period_ms": p, "class": t.class.label(), "ticks": t.ticks,
+                "p50_us": t.lateness.p50_us, "p99_us": t.lateness.p99_us, "max_us": t.lateness.max_us,
+                "ticks_late": t.ticks_late, "ratio_to_floor": 1.0,
+            }));
+        }
+    }
+    if has(Case::Deploy) {
+        let mut ov = o.overrides.clone();
+        ov.steps = Some(o.deploy_steps);
+        let (mut sps, mut p50, mut p99, mut cpu_sup, mut cpu_emu, mut cpu_node) =
+            (vec![], vec![], vec![], vec![], vec![], vec![]);
+        for _ in 0..o.reps.max(1) {
+            let rep = launch_once(o, &ov, crate::ipc::Mode::Lockstep, 1.0)?;
+            let s = &rep.summary;
+            sps.push(s.steps_per_second);
+            p50.push(s.latency_us.all.p50_us);
+            p99.push(s.latency_us.all.p99_us);
+            let per_step = |pred: &dyn Fn(&str) -> bool| {
+                let v: Vec<f64> = rep.children.iter().filter(|c| pred(&c.name)).filter_map(|c| c.cpu_s).collect();
+                v.iter().sum::<f64>() / v.len().max(1) as f64 / s.steps as f64 * 1e6
+            };
+            cpu_sup.push(per_step(&|n| n == "supervisor"));
+            cpu_emu.push(per_step(&|n| n == "link-emulator"));
+            cpu_node.push(per_step(&|n| n.starts_with("sensor-node")));
+        }
+        let sps_m = median_of(&sps);
+        let step_us = 1e6 / sps_m;
+        emit(json!({
+            "case": "deploy", "mode": "lockstep", "steps": o.deploy_steps, "runs": sps.len(),
+            "steps_per_second": sps_m, "step_time_us": step_us,
+            "steps_per_second_runs": sps,
+            "hop_p50_us": median_of(&p50), "hop_p99_us": median_of(&p99),
+            "cpu_us_per_step": {
+                "supervisor": median_of(&cpu_sup), "link_emulator": median_of(&cpu_emu),
+                "sensor_node_mean": median_of(&cpu_node),
+            },
+            "ipc_floor_p50_us": floor_p50_us,
+            "ratio_to_floor": floor_p50_us.map(|f| step_us / f),
+        }));
+    }
+    if has(Case::Realtime) {
+        for &p in &o.periods_ms {
+            let mut ov = o.overrides.clone();
+            let steps = ((o.rt_seconds * 1e3 / p).round() as u64).max(10);
+            ov.steps = Some(steps);
+            let rep = launch_once(o, &ov, crate::ipc::Mode::Realtime, p)?;
+            let s = &rep.summary;
+            let late = s.release_lateness_us.clone().unwrap_or(crate::ipc::Percentiles {
+                count: 0,
+                p50_us: f64::NAN,
+                p99_us: f64::NAN,
+                max_us: f64::NAN,
+            });
+            let floor = timer_p99.iter().find(|(q, _)| *q == p).map(|(_, v)| *v);
+            let class = match o.rt_priority {
+                Some(_) => rep.children.first().and_then(|c| c.sched.clone()).unwrap_or_default(),
+                None => "SCHED_OTHER".into(),
+            };
+            emit(json!({
+                "case": "realtime", "period_ms": p, "steps": steps, "rt_priority": o.rt_priority,
+                "class_requested": o.rt_priority.map(|q| format!("SCHED_FIFO {q}")).unwrap_or("SCHED_OTHER".into()),
+                "class": class, "spin_us": o.spin_us,
+                "p50_us": late.p50_us, "p99_us": late.p99_us, "max_us": late.max_us,
+                "ticks_late": s.ticks_late, "timer_floor_p99_us": floor,
+                "ratio_to_floor": floor.map(|f| late.p99_us / f),
+            }));
+        }
+    }
+    if has(Case::Simulate) {
+        let sc = crate::commands::load(o.scenario.as_deref(), &o.overrides)?;
+        let gains = resolve_gains(&sc, ui)?;
+        let inputs = TrialInputs::generate(&sc, 0);
+        let (n, steps) = (sc.n(), inputs.y.len());
+        let t_filter = time(o.reps.max(1), || {
+            let mut f = make_filters(&sc, &gains.K, DelayCompensation::Exact);
+            Ok(run_filters(&mut f, &inputs.y, sc.xhat_0)?)
+        })?;
+        let t_gen = time(o.reps.max(1), || Ok(TrialInputs::generate(&sc, 0)))?;
+        emit(json!({
+            "case": "simulate", "n_sensors": n, "steps": steps, "runs": o.reps.max(1),
+            "sensor_steps_per_second": (steps * n) as f64 / t_filter,
+            "ns_per_sensor_step": t_filter / (steps * n) as f64 * 1e9,
+            "generate_ns_per_step": t_gen / steps as f64 * 1e9,
+            "ratio_to_floor": null,
+        }));
+    }
+    Ok(())
+}
+
+fn launch_once(
+    o: &CaseOptions,
+    ov: &crate::scenario::Overrides,
+    mode: crate::ipc::Mode,
+    period_ms: f64,
+) -> Result<crate::ipc::launch::LaunchReport, CommandError> {
+    use crate::ipc::launch::{launch, LaunchOptions};
+    let out = tempfile::Builder::new()
+        .prefix("delaytrack-bench-")
+        .tempdir()
+        .map_err(|e| CommandError::Failed(format!("temporary folder: {e}")))?;
+    let opts = LaunchOptions {
+        scenario: o.scenario.clone(),
+        overrides: ov.clone(),
+        gains: None,
+        iox_config: None,
+        mode,
+        period_ms,
+        out: out.path().join("run"),
+        timeout_s: 10.0,
+        run_timeout_s: None,
+        bin_dir: None,
+        verify: false,
+        quiet: true,
+        rt_priority: o.rt_priority,
+        cpus: o.cpus.clone(),
+        spin_us: o.spin_us,
+    };
+    launch(&opts).map_err(|e| CommandError::Failed(format!("bench {} deployment: {e}", mode.as_str())))
+}
+
+/// One table row of a case's JSON line.
+pub fn case_row(v: &serde_json::Value) -> String {
+    let f = |k: &str| v.get(k).and_then(|x| x.as_f64()).map(|x| format!("{x:.1}")).unwrap_or_else(|| "-".into());
+    let r = v.get("ratio_to_floor").and_then(|x| x.as_f64()).map(|x| format!("{x:.2}")).unwrap_or_else(|| "-".into());
+    match v["case"].as_str().unwrap_or("") {
+        "ipc-floor" => format!(
+            "ipc-floor   {:<8} {:>5} B {:<10}  one-way p50 {:>7} us  p99 {:>7} us  max {:>8} us",
+            v["payload"].as_str().unwrap_or(""),
+            v["payload_bytes"],
+            v["placement"].as_str().unwrap_or(""),
+            f("p50_us"),
+            f("p99_us"),
+            f("max_us")
+        ),
+        "timer-floor" => format!(
+            "timer-floor P {:>4} ms {:<13}  lateness p50 {:>6} us  p99 {:>6} us  max {:>8} us  late {}/{}",
+            v["period_ms"],
+            v["class"].as_str().unwrap_or(""),
+            f("p50_us"),
+            f("p99_us"),
+            f("max_us"),
+            v["ticks_late"],
+            v["ticks"]
+        ),
+        "deploy" => format!(
+            "deploy      {} steps  {:>8} steps/s  step {:>6} us  hop p50 {} / p99 {} us  cpu us/step sup {:.1} emu {:.1} node {:.1}  ratio_to_floor {r}",
+            v["steps"],
+            f("steps_per_second"),
+            f("step_time_us"),
+            f("hop_p50_us"),
+            f("hop_p99_us"),
+            v["cpu_us_per_step"]["supervisor"].as_f64().unwrap_or(f64::NAN),
+            v["cpu_us_per_step"]["link_emulator"].as_f64().unwrap_or(f64::NAN),
+            v["cpu_us_per_step"]["sensor_node_mean"].as_f64().unwrap_or(f64::NAN),
+        ),
+        "realtime" => format!(
+            "realtime  P {:>4} ms {:<13}  lateness p50 {:>6} us  p99 {:>6} us  max {:>8} us  late {}/{}  ratio_to_floor {r}",
+            v["period_ms"],
+            v["class"].as_str().unwrap_or(""),
+            f("p50_us"),
+            f("p99_us"),
+            f("max_us"),
+            v["ticks_late"],
+            v["steps"]
+        ),
+        "simulate" => format!(
+            "simulate    {:>12} sensor-steps/s  {:>6} ns per sensor-step  generation {:>6} ns per step",
+            f("sensor_steps_per_second"),
+            f("ns_per_sensor_step"),
+            f("generate_ns_per_step")
+        ),
+        _ => v.to_string(),
+    }
 }

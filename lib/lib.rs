@@ -48,3 +48,4 @@ pub mod report;
 pub mod scalable;
 pub mod scenario;
 pub mod simulation;
+pub mod timing;

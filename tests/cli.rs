@@ -198,3 +198,55 @@ fn fault_and_fdi_options() {
     assert_eq!(fault["sensor"], 2);
     assert_eq!(fault["detection_step"].as_array().unwrap().len(), 2);
 }
+
+/// `bench --json` prints one JSON line per case with `case`, `ratio_to_floor` and the figures
+/// with units in their names; the ipc-floor peer (a second process of the same program) is
+/// reaped and the floor's shared memory removed; the timer floor counts the ticks it asked for.
+/// No timing is asserted (figures go in BENCHMARKS.md).
+#[test]
+fn bench_cases_print_one_json_line_each_and_leave_no_shared_memory() {
+    let dir = tempfile::tempdir().unwrap();
+    let args = [
+        "bench",
+        "--json",
+        "--case",
+        "ipc-floor,timer-floor,simulate",
+        "--ipc-rounds",
+        "200",
+        "--rt-seconds",
+        "0.2",
+        "--periods-ms",
+        "1",
+        "--reps",
+        "1",
+        "--steps",
+        "200",
+    ];
+    let (code, stdout, err) = delaytrack(&args, dir.path());
+    assert_eq!(code, 0, "{err}");
+    let lines: Vec<serde_json::Value> = stdout.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    let cases: Vec<&str> = lines.iter().map(|v| v["case"].as_str().unwrap()).collect();
+    let cpus = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1).min(2);
+    assert_eq!(cases.iter().filter(|c| **c == "ipc-floor").count(), 3 * cpus, "{stdout}");
+    assert_eq!(cases.iter().filter(|c| **c == "timer-floor").count(), 1, "{stdout}");
+    assert_eq!(cases.iter().filter(|c| **c == "simulate").count(), 1, "{stdout}");
+    for v in &lines {
+        assert!(v.get("ratio_to_floor").is_some(), "{v}");
+    }
+    for v in lines.iter().filter(|v| v["case"] == "ipc-floor") {
+        assert_eq!(v["rounds"], 200);
+        let (p50, p99) = (v["p50_us"].as_f64().unwrap(), v["p99_us"].as_f64().unwrap());
+        assert!(p50 > 0.0 && p50 <= p99, "{v}");
+    }
+    let t = lines.iter().find(|v| v["case"] == "timer-floor").unwrap();
+    assert!(t["ticks"].as_u64().unwrap() >= 150, "{t}");
+    let s = lines.iter().find(|v| v["case"] == "simulate").unwrap();
+    assert!(s["sensor_steps_per_second"].as_f64().unwrap() > 0.0);
+    let left: Vec<String> = std::fs::read_dir("/dev/shm")
+        .unwrap()
+        .flatten()
+        .map(|e| e.file_name().to_string_lossy().to_string())
+        .filter(|n| n.starts_with("dtb"))
+        .collect();
+    assert!(left.is_empty(), "ipc-floor left {left:?} in /dev/shm");
+}

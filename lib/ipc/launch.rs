@@ -87,6 +87,42 @@ pub struct LaunchOptions {
     /// Compare the result with the in-process simulator, byte for byte.
     pub verify: bool,
     pub quiet: bool,
+    /// `SCHED_FIFO` at this priority for every role where permitted (a warning and
+    /// `SCHED_OTHER` where not).
+    pub rt_priority: Option<i32>,
+    /// CPU affinity per role: `LIST` (every role) or `ROLE=LIST`, ROLE one of `supervisor`,
+    /// `link-emulator`, `sensor-node` (every node) or `sensor-node-I`; later rules win.
+    pub cpus: Vec<String>,
+    /// Real time: the emulator sleeps on its timerfd until this long before a release is due,
+    /// then spins (0: no spin).
+    pub spin_us: u64,
+}
+
+/// The CPUs of role `name` (`supervisor`, `link-emulator`, `sensor-node I`) under `rules`.
+pub fn cpus_of(rules: &[String], name: &str) -> Result<Option<Vec<usize>>, IpcError> {
+    let mut got = None;
+    for r in rules {
+        let (who, list) = match r.split_once('=') {
+            Some((w, l)) => (Some(w.trim()), l),
+            None => (None, r.as_str()),
+        };
+        let list = crate::timing::parse_cpu_list(list).map_err(|e| IpcError::Input(format!("--cpus {r}: {e}")))?;
+        let applies = match who {
+            None => true,
+            Some("supervisor") | Some("link-emulator") => who == Some(name),
+            Some("sensor-node") => name.starts_with("sensor-node "),
+            Some(w) if w.starts_with("sensor-node-") => name == w.replacen("sensor-node-", "sensor-node ", 1),
+            Some(w) => {
+                return Err(IpcError::Input(format!(
+                    "--cpus {r}: unknown role {w:?} (supervisor, link-emulator, sensor-node, sensor-node-I)"
+                )))
+            }
+        };
+        if applies {
+            got = Some(list);
+        }
+    }
+    Ok(got)
 }
 
 /// One file compared with the in-process run.
@@ -118,6 +154,13 @@ pub struct LaunchReport {
 pub struct ChildInfo {
     pub name: String,
     pub pid: u32,
+    /// User + system CPU time of the process, from wait4(2) when it was reaped.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub cpu_s: Option<f64>,
+    /// The scheduling class the kernel reported right after the start (`SCHED_FIFO 50`), when
+    /// `--rt-priority` was given.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sched: Option<String>,
 }
 
 /// `launch.json`.
@@ -240,6 +283,7 @@ pub fn launch(o: &LaunchOptions) -> Result<LaunchReport, IpcError> {
         period_ms: o.period_ms,
         timeout_s: o.timeout_s,
         launcher_pid: Some(std::process::id()),
+        spin_us: o.spin_us,
     };
     let plan = plan(o, &sc, &role, &out)?;
 
@@ -315,6 +359,7 @@ struct Planned {
     name: String,
     exe: PathBuf,
     args: Vec<String>,
+    cpus: Option<Vec<usize>>,
 }
 
 fn plan(o: &LaunchOptions, sc: &Scenario, role: &RoleArgs, out: &Path) -> Result<Vec<Planned>, IpcError> {
@@ -338,7 +383,8 @@ fn plan(o: &LaunchOptions, sc: &Scenario, role: &RoleArgs, out: &Path) -> Result
         }
         args.extend(extra);
         args.extend(role.to_args());
-        v.push(Planned { name, exe, args });
+        let cpus = cpus_of(&o.cpus, &name)?;
+        v.push(Planned { name, exe, args, cpus });
     }
     Ok(v)
 }
@@ -390,7 +436,10 @@ fn run_children(
     prefix: &str,
     cfg: &Config,
 ) -> Result<Vec<ChildInfo>, IpcError> {
-    let (tx, rx) = mpsc::channel::<(usize, std::io::Result<ExitStatus>)>();
+    let (tx, rx) = mpsc::channel::<(usize, std::io::Result<ExitStatus>, Option<f64>)>();
+    let mut cpu_s: Vec<Option<f64>> = vec![None; plan.len()];
+    let mut rt_warned = false;
+    let mut sched: Vec<Option<String>> = Vec::new();
     let launcher = std::process::id();
     let mut pids: Vec<u32> = Vec::new();
     let mut logs: Vec<PathBuf> = Vec::new();
@@ -401,11 +450,20 @@ fn run_children(
         let spawned = std::fs::File::create(&log).map_err(|e| IpcError::io(&log, e)).and_then(|f| {
             let mut c = Command::new(&p.exe);
             c.args(&p.args).stdin(Stdio::null()).stdout(Stdio::null()).stderr(Stdio::from(f)).env("NO_COLOR", "1");
+            let cpus = p.cpus.clone();
+            let prio = o.rt_priority;
             // SAFETY: only async-signal-safe calls between fork and exec.
             unsafe {
                 c.pre_exec(move || {
                     if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM) != 0 {
                         return Err(std::io::Error::last_os_error());
+                    }
+                    if let Some(cpus) = &cpus {
+                        crate::timing::set_affinity(0, cpus)?;
+                    }
+                    if let Some(p) = prio {
+                        // not permitted: the launcher sees SCHED_OTHER and warns
+                        let _ = crate::timing::set_rt_priority(0, p);
                     }
                     // the launcher may have died before the prctl took effect
                     if libc::getppid() as u32 != launcher {
@@ -421,11 +479,21 @@ fn run_children(
                 pids.push(child.id());
                 logs.push(log);
                 running.insert(idx);
+                let class = o.rt_priority.map(|_| crate::timing::current_class(child.id() as i32));
+                sched.push(class.map(|c| c.label()));
+                if let Some(p) = o.rt_priority {
+                    if !rt_warned && class == Some(crate::timing::SchedClass::Other) {
+                        rt_warned = true;
+                        eprintln!(
+                            "warning: --rt-priority {p}: SCHED_FIFO is not permitted here (needs CAP_SYS_NICE or RLIMIT_RTPRIO); the roles run in SCHED_OTHER"
+                        );
+                    }
+                }
                 let tx = tx.clone();
                 std::thread::spawn(move || {
-                    let mut child: Child = child;
-                    let r = child.wait();
-                    let _ = tx.send((idx, r));
+                    let child: Child = child;
+                    let (r, cpu) = reap(child);
+                    let _ = tx.send((idx, r, cpu));
                 });
             }
             Err(e) => {
@@ -435,8 +503,14 @@ fn run_children(
         }
     }
     drop(tx);
-    let children: Vec<ChildInfo> =
-        plan.iter().zip(&pids).map(|(p, &pid)| ChildInfo { name: p.name.clone(), pid }).collect();
+    let mut children: Vec<ChildInfo> = plan
+        .iter()
+        .zip(&pids)
+        .map(|(p, &pid)| ChildInfo { name: p.name.clone(), pid, cpu_s: None, sched: None })
+        .collect();
+    for (c, s) in children.iter_mut().zip(sched) {
+        c.sched = s;
+    }
     let info = |status: String| LaunchJson {
         prefix: prefix.to_string(),
         launcher_pid: launcher,
@@ -503,7 +577,10 @@ fn run_children(
             }
         }
         let (idx, r) = match rx.recv_timeout(lifecycle::POLL_SLICE) {
-            Ok(m) => m,
+            Ok((i, r, cpu)) => {
+                cpu_s[i] = cpu;
+                (i, r)
+            }
             Err(mpsc::RecvTimeoutError::Timeout) => continue,
             Err(mpsc::RecvTimeoutError::Disconnected) => break,
         };
@@ -552,7 +629,12 @@ fn run_children(
     }
     let elapsed = started.elapsed().as_secs_f64();
     match ending {
-        None => Ok(children),
+        None => {
+            for (c, t) in children.iter_mut().zip(cpu_s) {
+                c.cpu_s = t;
+            }
+            Ok(children)
+        }
         Some(Ending::Failed(f)) => {
             let msg = format!(
                 "launch {prefix} failed: {f}; the other processes were stopped (logs in {})",
@@ -570,5 +652,46 @@ fn run_children(
             output::write_json(&out.join("launch.json"), &info(format!("stopped: {}", signal_name(s))))?;
             Err(IpcError::Stopped(msg, 128 + s))
         }
+    }
+}
+
+/// Waits for `child` with wait4(2): its exit status and the CPU time (user + system) it used.
+fn reap(mut child: Child) -> (std::io::Result<ExitStatus>, Option<f64>) {
+    let pid = child.id() as libc::pid_t;
+    let mut status = 0;
+    // SAFETY: a zeroed rusage is valid; wait4 writes status and rusage of our own child.
+    let mut ru: libc::rusage = unsafe { std::mem::zeroed() };
+    loop {
+        // SAFETY: see above.
+        let r = unsafe { libc::wait4(pid, &mut status, 0, &mut ru) };
+        if r == pid {
+            let t = |tv: libc::timeval| tv.tv_sec as f64 + tv.tv_usec as f64 * 1e-6;
+            return (Ok(ExitStatus::from_raw(status)), Some(t(ru.ru_utime) + t(ru.ru_stime)));
+        }
+        let e = std::io::Error::last_os_error();
+        if e.raw_os_error() != Some(libc::EINTR) {
+            return (child.wait(), None);
+        }
+    }
+}
+
+#[cfg(test)]
+mod cpu_rule_tests {
+    use super::cpus_of;
+
+    /// `--cpus` rules: a bare list applies to every role, ROLE=LIST to that role, sensor-node to
+    /// every node and sensor-node-I to one; later rules win; an unknown role is an input error.
+    #[test]
+    fn cpu_rules_select_roles() {
+        let r = |v: &[&str]| v.iter().map(|s| s.to_string()).collect::<Vec<_>>();
+        let rules = r(&["0-1", "link-emulator=1", "sensor-node=0", "sensor-node-3=1"]);
+        assert_eq!(cpus_of(&rules, "supervisor").unwrap(), Some(vec![0, 1]));
+        assert_eq!(cpus_of(&rules, "link-emulator").unwrap(), Some(vec![1]));
+        assert_eq!(cpus_of(&rules, "sensor-node 2").unwrap(), Some(vec![0]));
+        assert_eq!(cpus_of(&rules, "sensor-node 3").unwrap(), Some(vec![1]));
+        assert_eq!(cpus_of(&[], "supervisor").unwrap(), None);
+        let e = cpus_of(&r(&["emu=1"]), "supervisor").unwrap_err();
+        assert_eq!(e.exit_code(), 2);
+        assert!(e.to_string().contains("emu"));
     }
 }

@@ -232,13 +232,57 @@ pub fn run_link_emulator(args: &RoleArgs) -> Result<(), IpcError> {
             }
             reports.notify()?;
         }
-        // wait for events, or until the next release is due (real time)
-        match next_due {
-            Some(t) => timer.arm_at(t),
-            None => timer.disarm(),
+        // wait for events, or until shortly before the next release is due (real time)
+        match release_wake(next_due, mono_ns(), cx.spin_ns) {
+            Wake::Spin(t) => {
+                while mono_ns() < t {
+                    std::hint::spin_loop();
+                }
+                continue;
+            }
+            Wake::At(t) => timer.arm_at(t),
+            Wake::Idle => timer.disarm(),
         }
         if !settle(&[&beacons, &estimates])? {
             waiter.wait(&ws, || me.waiting_for())?;
         }
+    }
+}
+
+/// How the emulator waits for its next real-time release.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Wake {
+    /// The release is due within the spin window: spin until this time, then release.
+    Spin(u64),
+    /// Sleep on the timerfd until this time (the spin window before the due time).
+    At(u64),
+    /// Nothing due: wait for events only.
+    Idle,
+}
+
+/// The release rule of real time: sleep on the timerfd until `spin_ns` before `due`, then spin
+/// to the due time, so that a release is late by the spin's granularity rather than by the
+/// timer's wake-up latency (`spin_ns` 0: sleep until the due time itself).
+pub fn release_wake(due: Option<u64>, now_ns: u64, spin_ns: u64) -> Wake {
+    match due {
+        None => Wake::Idle,
+        Some(t) if spin_ns > 0 && t <= now_ns + spin_ns => Wake::Spin(t),
+        Some(t) => Wake::At(t - spin_ns),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The spin window: sleep until `spin` before the due time, spin inside the window, and a
+    /// window of 0 sleeps until the due time itself.
+    #[test]
+    fn release_sleeps_then_spins_inside_the_window() {
+        assert_eq!(release_wake(None, 10, 5), Wake::Idle);
+        assert_eq!(release_wake(Some(100), 10, 20), Wake::At(80));
+        assert_eq!(release_wake(Some(100), 80, 20), Wake::Spin(100));
+        assert_eq!(release_wake(Some(100), 200, 20), Wake::Spin(100));
+        assert_eq!(release_wake(Some(100), 99, 0), Wake::At(100));
     }
 }

@@ -204,7 +204,14 @@ pub struct RoleArgs {
     /// Stop when this process (the launcher) is gone.
     #[arg(long, value_name = "PID")]
     pub launcher_pid: Option<u32>,
+    /// Real time: the emulator sleeps until this many microseconds before a release is due,
+    /// then spins (0: no spin).
+    #[arg(long, default_value_t = DEFAULT_SPIN_US)]
+    pub spin_us: u64,
 }
+
+/// Default spin window of the emulator's real-time release, us.
+pub const DEFAULT_SPIN_US: u64 = 100;
 
 impl RoleArgs {
     /// The command-line form of these arguments.
@@ -236,6 +243,7 @@ impl RoleArgs {
         if let Some(p) = self.launcher_pid {
             a.extend(["--launcher-pid".into(), p.to_string()]);
         }
+        a.extend(["--spin-us".into(), self.spin_us.to_string()]);
         a
     }
 
@@ -274,6 +282,7 @@ pub struct RoleContext {
     pub period_ns: u64,
     pub timeout: Duration,
     pub launcher_pid: Option<u32>,
+    pub spin_ns: u64,
 }
 
 impl RoleContext {
@@ -301,6 +310,7 @@ impl RoleContext {
             period_ns: (a.period_ms * 1e6).round() as u64,
             timeout: Duration::from_secs_f64(a.timeout_s),
             launcher_pid: a.launcher_pid,
+            spin_ns: a.spin_us.saturating_mul(1000),
         })
     }
 

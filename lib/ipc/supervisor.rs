@@ -380,9 +380,16 @@ pub fn run_supervisor(args: &RoleArgs, out: &Path) -> Result<DeploymentSummary, 
         if sent > 0 {
             beacons.notify()?;
         }
-        match next_tick {
-            Some(t) => timer.arm_at(t),
-            None => timer.disarm(),
+        // real time: sleep until shortly before the next tick, then spin to it (as the emulator)
+        match super::link_emulator::release_wake(next_tick, mono_ns(), cx.spin_ns) {
+            super::link_emulator::Wake::Spin(t) => {
+                while mono_ns() < t {
+                    std::hint::spin_loop();
+                }
+                continue;
+            }
+            super::link_emulator::Wake::At(t) => timer.arm_at(t),
+            super::link_emulator::Wake::Idle => timer.disarm(),
         }
         if !settle(&[&estimates])? {
             waiter.wait(&ws, || me.waiting_for())?;
