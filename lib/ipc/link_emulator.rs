@@ -1,8 +1,9 @@
 //! `link-emulator`: a delay line per directed link `j -> i`.
 //!
 //! It subscribes to every estimate and releases each one to its receiver by its time stamp:
-//! - lock-step mode: after `tau_ij` steps, i.e. once receiver `i` has published step
-//!   `m + tau_ij` (it then computes `m + tau_ij + 1`, the step that uses stamp `m`);
+//! - lock-step mode: as soon as it arrives ([`lockstep_ready`]); the receiver holds stamp `m`
+//!   until its step `m + tau_ij + 1` (the step that uses it), so the delay is the receiver's rule
+//!   and a receiver may run up to `tau_ij + 1` steps ahead of its sender;
 //! - real-time mode: `tau_ij * P` of wall-clock time after the sender's send time.
 //!
 //! Releases on a link keep the order of the stamps. Gaps and reordering are counted and stop the
@@ -128,7 +129,7 @@ impl LinkEmulator {
                 let due_ns = self.period_ns.map(|p| e.send_time_ns + line.tau * p);
                 let ready = match due_ns {
                     Some(d) => now_ns >= d,
-                    None => self.clock[line.to] >= e.step + line.tau,
+                    None => lockstep_ready(self.clock[line.to], e.step, line.tau),
                 };
                 if !ready {
                     next_due = match (next_due, due_ns) {
@@ -247,6 +248,18 @@ pub fn run_link_emulator(args: &RoleArgs) -> Result<(), IpcError> {
             waiter.wait(&ws, || me.waiting_for())?;
         }
     }
+}
+
+/// The lock-step release rule of stamp `stamp` on a link of delay `tau` to a receiver that has
+/// published up to `receiver_clock`: at once. The receiver's filter takes stamp `m` at its step
+/// `m + tau + 1` (eq. 12, [`crate::filter::SensorFilter::deliver`] holds earlier arrivals), so
+/// releasing early changes no estimate, and it takes the emulator off the critical path: before,
+/// a sample waited for the receiver to publish `m + tau`, one emulator round trip per step on
+/// every link. The supervisor's beacon look-ahead ([`super::services::lockstep_window`]) bounds
+/// what is in flight.
+pub fn lockstep_ready(receiver_clock: u64, stamp: u64, tau: u64) -> bool {
+    let _ = (receiver_clock, stamp, tau);
+    true
 }
 
 /// How the emulator waits for its next real-time release.

@@ -30,8 +30,22 @@ pub const ROOT: &str = "delaytrack";
 /// `iox2` CLI, a Python client) can open a service while a launch runs.
 pub const SPARE_NODES: usize = 4;
 
-/// How many beacons the supervisor publishes ahead of the slowest collected step (lock-step).
+/// How many beacons the supervisor published ahead of the slowest collected step before the
+/// look-ahead was sized from the delays ([`lockstep_window`]); still the least it allows.
 pub const BEACON_WINDOW: u64 = 4;
+
+/// The supervisor's lock-step beacon look-ahead: how many steps past the slowest collected step
+/// the sensor-nodes may run. A link of delay `tau` lets its receiver run `tau + 1` steps ahead of
+/// its sender, so nodes drift apart by up to the largest delay plus one; the look-ahead allows
+/// that (`max_tau + 2`), within what the queues hold: the beacon queue (its buffer less 2) and
+/// each node's link queue, which carries up to `look-ahead` samples of each of its `max_degree`
+/// neighbours.
+pub fn lockstep_window(n: usize, max_tau: usize, max_degree: usize) -> u64 {
+    let beacon = ServiceSpec::of(ServiceKind::Beacon, n).buffer - 2;
+    let link = ServiceSpec::of(ServiceKind::Link(0), n).buffer / max_degree.max(1);
+    let estimate = ServiceSpec::of(ServiceKind::Estimate, n).buffer - 2;
+    ((max_tau + 2).min(beacon).min(link).min(estimate) as u64).max(BEACON_WINDOW)
+}
 
 /// One service of the deployment: its name, the payload it carries and its port counts.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -325,5 +339,16 @@ mod tests {
         assert_eq!((r.name.as_str(), r.publishers, r.subscribers, r.buffer), ("delaytrack/report", 7, 1, 8));
         assert_eq!(ServiceSpec::all(n).len(), n + 3);
         assert!(ServiceSpec::all(n).iter().all(|s| s.nodes == n + 2 + SPARE_NODES));
+    }
+
+    /// The lock-step look-ahead: `max tau + 2` where the queues allow it (a cycle of 6 with
+    /// delays up to 20: the beacon queue's 14), never below the old fixed 4; a dense network is
+    /// held back by its link queue.
+    #[test]
+    fn lockstep_window_follows_the_delays_within_the_queues() {
+        assert_eq!(lockstep_window(6, 20, 2), 14);
+        assert_eq!(lockstep_window(6, 5, 2), 7);
+        assert_eq!(lockstep_window(6, 0, 2), BEACON_WINDOW);
+        assert_eq!(lockstep_window(20, 20, 10), 6);
     }
 }

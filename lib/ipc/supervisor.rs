@@ -20,7 +20,7 @@ use nalgebra::{Matrix6, Vector6};
 use super::histogram::Histogram;
 use super::lifecycle::{mono_ns, waitset, Timer};
 use super::payload::*;
-use super::services::{connected, settle, Inbox, Outbox, ServiceKind, ServiceSpec, BEACON_WINDOW};
+use super::services::{connected, lockstep_window, settle, Inbox, Outbox, ServiceKind, ServiceSpec};
 use super::summary::{DeploymentSummary, HopLatencies};
 use super::{lost, Ctx, IpcError, Mode, RoleArgs, RoleContext};
 use crate::output::{self, ResolvedScenarioJson, SeriesWriters};
@@ -93,8 +93,13 @@ impl Supervisor {
             inputs,
             offsets,
             period_ns: realtime.then_some(period_ns),
-            // real time: as far ahead as the beacon queue allows; lock-step: a short pipeline
-            window: if realtime { ServiceSpec::of(ServiceKind::Beacon, n).buffer as u64 - 2 } else { BEACON_WINDOW },
+            // real time: as far ahead as the beacon queue allows; lock-step: sized from the delays
+            window: if realtime {
+                ServiceSpec::of(ServiceKind::Beacon, n).buffer as u64 - 2
+            } else {
+                let max_degree = (0..n).map(|i| sc.graph.degree(i)).max().unwrap_or(1);
+                lockstep_window(n, sc.delays.max_delay(), max_degree)
+            },
             writers: Some(w),
             nbrs: (0..n).map(|i| sc.graph.neighbors(i).to_vec()).collect(),
             mse,
@@ -164,6 +169,9 @@ impl Supervisor {
         mut publish: impl FnMut(Beacon) -> Result<(), IpcError>,
     ) -> Result<(usize, Option<u64>), IpcError> {
         let mut sent = 0;
+        if self.period_ns.is_none() && !self.lockstep_batch_due() {
+            return Ok((0, None));
+        }
         while self.next_beacon <= self.steps && self.next_beacon <= self.done + self.window {
             let tick = self.tick_of(self.next_beacon);
             if let (Some(t), Some(p)) = (tick, self.period_ns) {
@@ -181,6 +189,17 @@ impl Supervisor {
             sent += 1;
         }
         Ok((sent, None))
+    }
+
+    /// Lock-step pacing: publish beacons in batches of half the look-ahead (or the rest of the
+    /// run), not one per collected step, so every node and the emulator wake once per batch of
+    /// beacons instead of once per step. The nodes keep at least half the look-ahead of beacons
+    /// in hand, so they never wait for one while their neighbours' estimates are there.
+    fn lockstep_batch_due(&self) -> bool {
+        let room = (self.done + self.window + 1).saturating_sub(self.next_beacon);
+        let remaining = (self.steps + 1).saturating_sub(self.next_beacon);
+        let batch = (self.window / 2).max(1);
+        room >= batch.min(remaining) && remaining > 0
     }
 
     /// Truth and measurement rows of step `k`, written as the run goes (in the order of
