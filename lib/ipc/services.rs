@@ -115,6 +115,13 @@ impl ServiceSpec {
     }
 }
 
+/// The error of a hot-path call; the message is only formatted when the call failed (every
+/// send, receive, notify and drain ran `format!` before, even on success: a heap allocation per
+/// sample, visible in the deployment's profile).
+fn fail<E: std::fmt::Debug>(role: &str, e: E, what: impl FnOnce() -> String) -> IpcError {
+    IpcError::Iceoryx { role: role.to_string(), what: what(), msg: format!("{e:?}") }
+}
+
 /// Samples a subscriber may hold at once.
 const BORROWED: usize = 2;
 
@@ -190,18 +197,27 @@ impl<T: Debug + ZeroCopySend + 'static> Outbox<T> {
 
     /// Publishes a copy of `msg` (no notification yet: see [`Outbox::notify`]).
     pub fn send(&self, msg: T) -> Result<(), IpcError> {
-        self.publisher.send_copy(msg).ctx(&self.role, &format!("publishing on {}", self.service)).map(|_| ())
+        self.publisher
+            .send_copy(msg)
+            .map_err(|e| fail(&self.role, e, || format!("publishing on {}", self.service)))
+            .map(|_| ())
     }
 
     /// Publishes `msg` written in place (for large payloads).
     pub fn send_with(&self, msg: T) -> Result<(), IpcError> {
-        let s = self.publisher.loan_uninit().ctx(&self.role, &format!("loaning a sample of {}", self.service))?;
-        s.write_payload(msg).send().ctx(&self.role, &format!("publishing on {}", self.service)).map(|_| ())
+        let s = self
+            .publisher
+            .loan_uninit()
+            .map_err(|e| fail(&self.role, e, || format!("loaning a sample of {}", self.service)))?;
+        s.write_payload(msg)
+            .send()
+            .map_err(|e| fail(&self.role, e, || format!("publishing on {}", self.service)))
+            .map(|_| ())
     }
 
     /// Wakes every listener of the service (once per batch of sends).
     pub fn notify(&self) -> Result<(), IpcError> {
-        self.notifier.notify().ctx(&self.role, &format!("notifying {}", self.service)).map(|_| ())
+        self.notifier.notify().map_err(|e| fail(&self.role, e, || format!("notifying {}", self.service))).map(|_| ())
     }
 
     /// Sends and notifies.
@@ -252,7 +268,9 @@ impl<T: Debug + ZeroCopySend + 'static> Inbox<T> {
     /// many there were.
     pub fn drain(&self) -> Result<usize, IpcError> {
         let mut n = 0;
-        self.listener.try_wait(|_| n += 1).ctx(&self.role, &format!("draining the listener of {}", self.service))?;
+        self.listener
+            .try_wait(|_| n += 1)
+            .map_err(|e| fail(&self.role, e, || format!("draining the listener of {}", self.service)))?;
         if n > 0 {
             self.noticed.set(true);
         }
@@ -267,7 +285,10 @@ impl<T: Debug + ZeroCopySend + 'static> Inbox<T> {
 
     /// The next sample, if any.
     pub fn receive(&self) -> Result<Option<Sample<ipc::Service, T, ()>>, IpcError> {
-        let s = self.subscriber.receive().ctx(&self.role, &format!("receiving from {}", self.service))?;
+        let s = self
+            .subscriber
+            .receive()
+            .map_err(|e| fail(&self.role, e, || format!("receiving from {}", self.service)))?;
         if s.is_none() {
             self.noticed.set(false);
         }
