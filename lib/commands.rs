@@ -515,7 +515,10 @@ pub fn simulate_with(sc: &Scenario, gains: ResolvedGains, out: &Path, ui: Ui) ->
         false => None,
     };
     let mut fdi_acc = setup.clone().map(|s| FdiAcc::new(sc, s));
-    for trial in 0..sc.trials {
+    // trials run in parallel (rayon), a chunk at a time so memory stays bounded; each trial's
+    // seeds depend on its number only, and everything below (files, sums) goes in trial order,
+    // so the output is the same bytes as a sequential run
+    let run_one = |trial: u64| -> Result<_, CommandError> {
         let inputs = simulation::TrialInputs::generate(sc, trial);
         let mut filters = simulation::make_filters_with(
             sc,
@@ -524,40 +527,51 @@ pub fn simulate_with(sc: &Scenario, gains: ResolvedGains, out: &Path, ui: Ui) ->
             setup.as_ref().filter(|_| sc.fdi.enabled),
         );
         let (xhat, status) = simulation::run_filters_fdi(&mut filters, &inputs.y, sc.xhat_0)?;
-        let mse_k = simulation::mse_per_step(&inputs.truth, &xhat);
-        if let Some(w) = &mut fdi_csv {
-            for (k0, sk) in status.iter().enumerate() {
-                for (i, s) in sk.iter().enumerate() {
-                    if let Some(s) = s {
-                        let key = [trial, k0 as u64 + 1, i as u64];
-                        w.row(&key, &[s.statistic, s.threshold, s.flagged as u64 as f64])?;
+        Ok((trial, inputs, xhat, status))
+    };
+    let chunk = 2 * rayon::current_num_threads() as u64;
+    let chunks = (0..sc.trials).step_by(chunk.max(1) as usize).map(|c0| {
+        use rayon::prelude::*;
+        (c0..(c0 + chunk).min(sc.trials)).into_par_iter().map(run_one).collect::<Result<Vec<_>, _>>()
+    });
+    for done in chunks {
+        for (trial, inputs, xhat, status) in done? {
+            let mse_k = simulation::mse_per_step(&inputs.truth, &xhat);
+            if let Some(w) = &mut fdi_csv {
+                for (k0, sk) in status.iter().enumerate() {
+                    for (i, s) in sk.iter().enumerate() {
+                        if let Some(s) = s {
+                            let key = [trial, k0 as u64 + 1, i as u64];
+                            w.row(&key, &[s.statistic, s.threshold, s.flagged as u64 as f64])?;
+                        }
                     }
                 }
             }
-        }
-        if let Some(a) = &mut fdi_acc {
-            a.add_trial(sc, &gains.K, trial, &inputs, (&xhat, &status))?;
-        }
-        let r = simulation::TrialResult { inputs, xhat, mse: mse_k };
-        for (k, x) in r.inputs.truth.iter().enumerate() {
-            w.truth.row(&[trial, k as u64], x.as_slice())?;
-        }
-        for (k0, yk) in r.inputs.y.iter().enumerate() {
-            for (i, yi) in yk.iter().enumerate() {
-                for (r_, &v) in yi.iter().enumerate() {
-                    w.measurements.row(&[trial, k0 as u64 + 1, i as u64, sc.graph.neighbors(i)[r_] as u64], &[v])?;
+            if let Some(a) = &mut fdi_acc {
+                a.add_trial(sc, &gains.K, trial, &inputs, (&xhat, &status))?;
+            }
+            let r = simulation::TrialResult { inputs, xhat, mse: mse_k };
+            for (k, x) in r.inputs.truth.iter().enumerate() {
+                w.truth.row(&[trial, k as u64], x.as_slice())?;
+            }
+            for (k0, yk) in r.inputs.y.iter().enumerate() {
+                for (i, yi) in yk.iter().enumerate() {
+                    for (r_, &v) in yi.iter().enumerate() {
+                        w.measurements
+                            .row(&[trial, k0 as u64 + 1, i as u64, sc.graph.neighbors(i)[r_] as u64], &[v])?;
+                    }
                 }
             }
+            output::write_estimates(&mut w.estimates, trial, &r.xhat)?;
+            for (m, v) in mse.iter_mut().zip(&r.mse) {
+                *m += v;
+            }
+            per_trial_ss.push(tail_mean(&r.mse, ss));
+            if trial == 0 {
+                trial0 = Some(r);
+            }
+            pb.inc(1);
         }
-        output::write_estimates(&mut w.estimates, trial, &r.xhat)?;
-        for (m, v) in mse.iter_mut().zip(&r.mse) {
-            *m += v;
-        }
-        per_trial_ss.push(tail_mean(&r.mse, ss));
-        if trial == 0 {
-            trial0 = Some(r);
-        }
-        pb.inc(1);
     }
     pb.finish_and_clear();
     w.finish()?;

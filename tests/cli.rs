@@ -250,3 +250,40 @@ fn bench_cases_print_one_json_line_each_and_leave_no_shared_memory() {
         .collect();
     assert!(left.is_empty(), "ipc-floor left {left:?} in /dev/shm");
 }
+
+/// Monte Carlo trials run in parallel (rayon) and still write the bytes of a sequential run:
+/// `simulate` with one worker thread (trials one after the other) and with four (trials of a
+/// chunk at once, finishing in any order) writes identical files, FDI included.
+#[test]
+fn parallel_trials_write_the_same_bytes_as_sequential() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = |threads: &str, out: &str| {
+        let o = Command::new(env!("CARGO_BIN_EXE_delaytrack"))
+            .args([
+                "simulate",
+                "--trials",
+                "7",
+                "--steps",
+                "300",
+                "--fdi",
+                "on",
+                "--fault",
+                "bias:2:100:2.5",
+                "--out",
+                out,
+            ])
+            .env("RAYON_NUM_THREADS", threads)
+            .current_dir(dir.path())
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    };
+    run("1", "seq");
+    run("4", "par");
+    for f in ["truth.csv", "estimates.csv", "measurements.csv", "mse.csv", "fdi.csv", "scenario.json"] {
+        let a = std::fs::read(dir.path().join("seq").join(f)).unwrap();
+        let b = std::fs::read(dir.path().join("par").join(f)).unwrap();
+        assert!(!a.is_empty(), "{f} is empty");
+        assert!(a == b, "{f} differs between one and four threads");
+    }
+}
