@@ -51,4 +51,5 @@ pub mod report;
 pub mod scalable;
 pub mod scenario;
 pub mod simulation;
+pub mod timing;
 pub mod ui;

@@ -198,3 +198,92 @@ fn fault_and_fdi_options() {
     assert_eq!(fault["sensor"], 2);
     assert_eq!(fault["detection_step"].as_array().unwrap().len(), 2);
 }
+
+/// `bench --json` prints one JSON line per case with `case`, `ratio_to_floor` and the figures
+/// with units in their names; the ipc-floor peer (a second process of the same program) is
+/// reaped and the floor's shared memory removed; the timer floor counts the ticks it asked for.
+/// No timing is asserted (figures go in BENCHMARKS.md).
+#[test]
+fn bench_cases_print_one_json_line_each_and_leave_no_shared_memory() {
+    let dir = tempfile::tempdir().unwrap();
+    let args = [
+        "bench",
+        "--json",
+        "--case",
+        "ipc-floor,timer-floor,simulate",
+        "--ipc-rounds",
+        "200",
+        "--rt-seconds",
+        "0.2",
+        "--periods-ms",
+        "1",
+        "--reps",
+        "1",
+        "--steps",
+        "200",
+    ];
+    let (code, stdout, err) = delaytrack(&args, dir.path());
+    assert_eq!(code, 0, "{err}");
+    let lines: Vec<serde_json::Value> = stdout.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    let cases: Vec<&str> = lines.iter().map(|v| v["case"].as_str().unwrap()).collect();
+    let cpus = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1).min(2);
+    assert_eq!(cases.iter().filter(|c| **c == "ipc-floor").count(), 3 * cpus, "{stdout}");
+    assert_eq!(cases.iter().filter(|c| **c == "timer-floor").count(), 1, "{stdout}");
+    assert_eq!(cases.iter().filter(|c| **c == "simulate").count(), 1, "{stdout}");
+    for v in &lines {
+        assert!(v.get("ratio_to_floor").is_some(), "{v}");
+    }
+    for v in lines.iter().filter(|v| v["case"] == "ipc-floor") {
+        assert_eq!(v["rounds"], 200);
+        let (p50, p99) = (v["p50_us"].as_f64().unwrap(), v["p99_us"].as_f64().unwrap());
+        assert!(p50 > 0.0 && p50 <= p99, "{v}");
+    }
+    let t = lines.iter().find(|v| v["case"] == "timer-floor").unwrap();
+    assert!(t["ticks"].as_u64().unwrap() >= 150, "{t}");
+    let s = lines.iter().find(|v| v["case"] == "simulate").unwrap();
+    assert!(s["sensor_steps_per_second"].as_f64().unwrap() > 0.0);
+    let left: Vec<String> = std::fs::read_dir("/dev/shm")
+        .unwrap()
+        .flatten()
+        .map(|e| e.file_name().to_string_lossy().to_string())
+        .filter(|n| n.starts_with("dtb"))
+        .collect();
+    assert!(left.is_empty(), "ipc-floor left {left:?} in /dev/shm");
+}
+
+/// Monte Carlo trials run in parallel (rayon) and still write the bytes of a sequential run:
+/// `simulate` with one worker thread (trials one after the other) and with four (trials of a
+/// chunk at once, finishing in any order) writes identical files, FDI included.
+#[test]
+fn parallel_trials_write_the_same_bytes_as_sequential() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = |threads: &str, out: &str| {
+        let o = Command::new(env!("CARGO_BIN_EXE_delaytrack"))
+            .args([
+                "simulate",
+                "--trials",
+                "7",
+                "--steps",
+                "300",
+                "--fdi",
+                "on",
+                "--fault",
+                "bias:2:100:2.5",
+                "--out",
+                out,
+            ])
+            .env("RAYON_NUM_THREADS", threads)
+            .current_dir(dir.path())
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    };
+    run("1", "seq");
+    run("4", "par");
+    for f in ["truth.csv", "estimates.csv", "measurements.csv", "mse.csv", "fdi.csv", "scenario.json"] {
+        let a = std::fs::read(dir.path().join("seq").join(f)).unwrap();
+        let b = std::fs::read(dir.path().join("par").join(f)).unwrap();
+        assert!(!a.is_empty(), "{f} is empty");
+        assert!(a == b, "{f} differs between one and four threads");
+    }
+}

@@ -1,8 +1,9 @@
 //! `link-emulator`: a delay line per directed link `j -> i`.
 //!
 //! It subscribes to every estimate and releases each one to its receiver by its time stamp:
-//! - lock-step mode: after `tau_ij` steps, i.e. once receiver `i` has published step
-//!   `m + tau_ij` (it then computes `m + tau_ij + 1`, the step that uses stamp `m`);
+//! - lock-step mode: as soon as it arrives ([`lockstep_ready`]); the receiver holds stamp `m`
+//!   until its step `m + tau_ij + 1` (the step that uses it), so the delay is the receiver's rule
+//!   and a receiver may run up to `tau_ij + 1` steps ahead of its sender;
 //! - real-time mode: `tau_ij * P` of wall-clock time after the sender's send time.
 //!
 //! Releases on a link keep the order of the stamps. Gaps and reordering are counted and stop the
@@ -256,7 +257,7 @@ impl LinkEmulator {
                 let due_ns = self.period_ns.map(|p| e.send_time_ns + line.tau * p);
                 let ready = match due_ns {
                     Some(d) => now_ns >= d,
-                    None => self.clock[line.to] >= e.step + line.tau,
+                    None => lockstep_ready(self.clock[line.to], e.step, line.tau),
                 };
                 if !ready {
                     next_due = match (next_due, due_ns) {
@@ -362,13 +363,69 @@ pub fn run_link_emulator(args: &RoleArgs) -> Result<(), IpcError> {
             }
             reports.notify()?;
         }
-        // wait for events, or until the next release is due (real time)
-        match next_due {
-            Some(t) => timer.arm_at(t),
-            None => timer.disarm(),
+        // wait for events, or until shortly before the next release is due (real time)
+        match release_wake(next_due, mono_ns(), cx.spin_ns) {
+            Wake::Spin(t) => {
+                while mono_ns() < t {
+                    std::hint::spin_loop();
+                }
+                continue;
+            }
+            Wake::At(t) => timer.arm_at(t),
+            Wake::Idle => timer.disarm(),
         }
         if !settle(&[&beacons, &estimates])? {
             waiter.wait(&ws, || me.waiting_for())?;
         }
+    }
+}
+
+/// The lock-step release rule of stamp `stamp` on a link of delay `tau` to a receiver that has
+/// published up to `receiver_clock`: at once. The receiver's filter takes stamp `m` at its step
+/// `m + tau + 1` (eq. 12, [`crate::filter::SensorFilter::deliver`] holds earlier arrivals), so
+/// releasing early changes no estimate, and it takes the emulator off the critical path: before,
+/// a sample waited for the receiver to publish `m + tau`, one emulator round trip per step on
+/// every link. The supervisor's beacon look-ahead ([`super::services::lockstep_window`]) bounds
+/// what is in flight.
+pub fn lockstep_ready(receiver_clock: u64, stamp: u64, tau: u64) -> bool {
+    let _ = (receiver_clock, stamp, tau);
+    true
+}
+
+/// How the emulator waits for its next real-time release.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Wake {
+    /// The release is due within the spin window: spin until this time, then release.
+    Spin(u64),
+    /// Sleep on the timerfd until this time (the spin window before the due time).
+    At(u64),
+    /// Nothing due: wait for events only.
+    Idle,
+}
+
+/// The release rule of real time: sleep on the timerfd until `spin_ns` before `due`, then spin
+/// to the due time, so that a release is late by the spin's granularity rather than by the
+/// timer's wake-up latency (`spin_ns` 0: sleep until the due time itself).
+pub fn release_wake(due: Option<u64>, now_ns: u64, spin_ns: u64) -> Wake {
+    match due {
+        None => Wake::Idle,
+        Some(t) if spin_ns > 0 && t <= now_ns + spin_ns => Wake::Spin(t),
+        Some(t) => Wake::At(t - spin_ns),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The spin window: sleep until `spin` before the due time, spin inside the window, and a
+    /// window of 0 sleeps until the due time itself.
+    #[test]
+    fn release_sleeps_then_spins_inside_the_window() {
+        assert_eq!(release_wake(None, 10, 5), Wake::Idle);
+        assert_eq!(release_wake(Some(100), 10, 20), Wake::At(80));
+        assert_eq!(release_wake(Some(100), 80, 20), Wake::Spin(100));
+        assert_eq!(release_wake(Some(100), 200, 20), Wake::Spin(100));
+        assert_eq!(release_wake(Some(100), 99, 0), Wake::At(100));
     }
 }

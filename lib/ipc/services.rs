@@ -33,8 +33,22 @@ pub const SPARE_NODES: usize = 8;
 /// Subscribers (and listeners) the monitor service admits: every one is an external observer.
 pub const MONITOR_SUBSCRIBERS: usize = 8;
 
-/// How many beacons the supervisor publishes ahead of the slowest collected step (lock-step).
+/// How many beacons the supervisor published ahead of the slowest collected step before the
+/// look-ahead was sized from the delays ([`lockstep_window`]); still the least it allows.
 pub const BEACON_WINDOW: u64 = 4;
+
+/// The supervisor's lock-step beacon look-ahead: how many steps past the slowest collected step
+/// the sensor-nodes may run. A link of delay `tau` lets its receiver run `tau + 1` steps ahead of
+/// its sender, so nodes drift apart by up to the largest delay plus one; the look-ahead allows
+/// that (`max_tau + 2`), within what the queues hold: the beacon queue (its buffer less 2) and
+/// each node's link queue, which carries up to `look-ahead` samples of each of its `max_degree`
+/// neighbours.
+pub fn lockstep_window(n: usize, max_tau: usize, max_degree: usize) -> u64 {
+    let beacon = ServiceSpec::of(ServiceKind::Beacon, n).buffer - 2;
+    let link = ServiceSpec::of(ServiceKind::Link(0), n).buffer / max_degree.max(1);
+    let estimate = ServiceSpec::of(ServiceKind::Estimate, n).buffer - 2;
+    ((max_tau + 2).min(beacon).min(link).min(estimate) as u64).max(BEACON_WINDOW)
+}
 
 /// One service of the deployment: its name, the payload it carries and its port counts.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -126,6 +140,13 @@ impl ServiceSpec {
         let samples = self.subscribers * (self.buffer + BORROWED) + 2;
         (self.publishers * samples * (self.payload_size + 64)) as u64 + 64 * 1024
     }
+}
+
+/// The error of a hot-path call; the message is only formatted when the call failed (every
+/// send, receive, notify and drain ran `format!` before, even on success: a heap allocation per
+/// sample, visible in the deployment's profile).
+fn fail<E: std::fmt::Debug>(role: &str, e: E, what: impl FnOnce() -> String) -> IpcError {
+    IpcError::Iceoryx { role: role.to_string(), what: what(), msg: format!("{e:?}") }
 }
 
 /// Samples a subscriber may hold at once.
@@ -235,18 +256,27 @@ impl<T: Debug + ZeroCopySend + 'static> Outbox<T> {
 
     /// Publishes a copy of `msg` (no notification yet: see [`Outbox::notify`]).
     pub fn send(&self, msg: T) -> Result<(), IpcError> {
-        self.publisher.send_copy(msg).ctx(&self.role, &format!("publishing on {}", self.service)).map(|_| ())
+        self.publisher
+            .send_copy(msg)
+            .map_err(|e| fail(&self.role, e, || format!("publishing on {}", self.service)))
+            .map(|_| ())
     }
 
     /// Publishes `msg` written in place (for large payloads).
     pub fn send_with(&self, msg: T) -> Result<(), IpcError> {
-        let s = self.publisher.loan_uninit().ctx(&self.role, &format!("loaning a sample of {}", self.service))?;
-        s.write_payload(msg).send().ctx(&self.role, &format!("publishing on {}", self.service)).map(|_| ())
+        let s = self
+            .publisher
+            .loan_uninit()
+            .map_err(|e| fail(&self.role, e, || format!("loaning a sample of {}", self.service)))?;
+        s.write_payload(msg)
+            .send()
+            .map_err(|e| fail(&self.role, e, || format!("publishing on {}", self.service)))
+            .map(|_| ())
     }
 
     /// Wakes every listener of the service (once per batch of sends).
     pub fn notify(&self) -> Result<(), IpcError> {
-        self.notifier.notify().ctx(&self.role, &format!("notifying {}", self.service)).map(|_| ())
+        self.notifier.notify().map_err(|e| fail(&self.role, e, || format!("notifying {}", self.service))).map(|_| ())
     }
 
     /// Sends and notifies.
@@ -305,7 +335,9 @@ impl<T: Debug + ZeroCopySend + 'static> Inbox<T> {
     /// many there were.
     pub fn drain(&self) -> Result<usize, IpcError> {
         let mut n = 0;
-        self.listener.try_wait(|_| n += 1).ctx(&self.role, &format!("draining the listener of {}", self.service))?;
+        self.listener
+            .try_wait(|_| n += 1)
+            .map_err(|e| fail(&self.role, e, || format!("draining the listener of {}", self.service)))?;
         if n > 0 {
             self.noticed.set(true);
         }
@@ -320,7 +352,10 @@ impl<T: Debug + ZeroCopySend + 'static> Inbox<T> {
 
     /// The next sample, if any.
     pub fn receive(&self) -> Result<Option<Sample<ipc::Service, T, ()>>, IpcError> {
-        let s = self.subscriber.receive().ctx(&self.role, &format!("receiving from {}", self.service))?;
+        let s = self
+            .subscriber
+            .receive()
+            .map_err(|e| fail(&self.role, e, || format!("receiving from {}", self.service)))?;
         if s.is_none() {
             self.noticed.set(false);
         }
@@ -396,5 +431,16 @@ mod tests {
         assert!(ServiceSpec::all(n).iter().filter(|s| s.kind != ServiceKind::Monitor).all(|s| !s.safe_overflow));
         assert_eq!(ServiceSpec::all(n).len(), n + 4);
         assert!(ServiceSpec::all(n).iter().all(|s| s.nodes == n + 2 + SPARE_NODES));
+    }
+
+    /// The lock-step look-ahead: `max tau + 2` where the queues allow it (a cycle of 6 with
+    /// delays up to 20: the beacon queue's 14), never below the old fixed 4; a dense network is
+    /// held back by its link queue.
+    #[test]
+    fn lockstep_window_follows_the_delays_within_the_queues() {
+        assert_eq!(lockstep_window(6, 20, 2), 14);
+        assert_eq!(lockstep_window(6, 5, 2), 7);
+        assert_eq!(lockstep_window(6, 0, 2), BEACON_WINDOW);
+        assert_eq!(lockstep_window(20, 20, 10), 6);
     }
 }
