@@ -751,6 +751,8 @@ pub struct CompareMethod {
 /// `compare.json`.
 #[derive(Debug, Clone, Serialize)]
 pub struct CompareReport {
+    /// The link-model sweep of the same scenario ([`crate::link_report::links`]).
+    pub links: Option<crate::link_report::LinksReport>,
     pub scenario: String,
     pub steps: u64,
     pub trials: u64,
@@ -1038,6 +1040,9 @@ pub fn compare(sc: &Scenario, out: &Path, ui: Ui) -> Result<CompareReport, Comma
         optimal_design_seconds: opt_info.get("design_seconds").and_then(|v| v.as_f64()),
         optimal_stopped_by: opt_info.get("stopped_by").and_then(|v| v.as_str()).map(String::from),
         methods,
+        // link models on the same trials: MSE against the drop probability and the delay
+        // variation, for hold and on-arrival (links.json, links.csv and two figures in `out`)
+        links: Some(crate::link_report::links(sc, &crate::link_report::DROPS, out, ui)?),
         elapsed_s: t0.elapsed().as_secs_f64(),
     };
     output::write_json(&out.join("compare.json"), &report)?;

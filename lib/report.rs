@@ -231,6 +231,15 @@ pub fn paper(opts: &PaperOptions, out: &Path, ui: Ui) -> Result<PaperReport, Com
         figures.extend(
             plot::line_chart(&fig, "compare_mse", &title, "step k", ylab, &series, true, None).map_err(plot_err)?,
         );
+        // the link-model figures compare drew into its folder
+        for name in ["links_mse_vs_drop", "links_mse_vs_variation"] {
+            for ext in ["png", "svg"] {
+                let (from, to) = (cmp_dir.join(format!("{name}.{ext}")), fig.join(format!("{name}.{ext}")));
+                std::fs::copy(&from, &to)
+                    .map_err(|e| CommandError::Failed(format!("{} -> {}: {e}", from.display(), to.display())))?;
+                figures.push(to);
+            }
+        }
         Some(r)
     } else {
         None
@@ -324,6 +333,30 @@ fn report_markdown(rep: &PaperReport, method: &str, out: &Path) -> String {
                 o(x.predicted_mse),
                 o(x.rho_augmented),
                 x.messages_per_step.map(|v| v.to_string()).unwrap_or_else(|| "-".into())
+            );
+        }
+    }
+    if let Some(l) = rep.compare.as_ref().and_then(|c| c.links.as_ref()) {
+        let _ = writeln!(m, "\n## Links as they are: varying delays, lost packets, hold or on-arrival\n");
+        let _ = writeln!(
+            m,
+            "Same trials; fixed delays taubar_ij without loss: {:.4e}. Hold is certified without loss by the augmented radius with taubar_ij ({:.6}); for on-arrival only frozen delay patterns are checked ({:.6} at tau_min, {:.6} at taubar, at most {:.6} over {} random patterns: {}).\n",
+            l.fixed_mse, l.rho_hold, l.on_arrival.at_tau_min, l.on_arrival.at_taubar, l.on_arrival.random_max,
+            l.on_arrival.random_patterns, l.on_arrival.kind
+        );
+        let _ = writeln!(m, "| sweep | processing | variation | drop | steady-state MSE | ratio to fixed |");
+        let _ = writeln!(m, "|---|---|---|---|---|---|");
+        for r in &l.rows {
+            let _ = writeln!(
+                m,
+                "| {} | {} | {} | {} | {:.4e} ± {:.1e} | {:.3} |",
+                r.sweep,
+                r.processing,
+                r.variation,
+                r.drop,
+                r.steady_state_mse,
+                r.steady_state_mse_ci95,
+                r.ratio_to_fixed
             );
         }
     }

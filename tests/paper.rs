@@ -26,7 +26,17 @@ fn paper_draws_every_figure_and_links_it() {
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let p = dir.path().join("p");
     let report = std::fs::read_to_string(p.join("report.md")).unwrap();
-    for name in ["mse_vs_step", "state_errors", "path_3d", "network", "stability_vs_delay", "compare_mse"] {
+    let figures = [
+        "mse_vs_step",
+        "state_errors",
+        "path_3d",
+        "network",
+        "stability_vs_delay",
+        "compare_mse",
+        "links_mse_vs_drop",
+        "links_mse_vs_variation",
+    ];
+    for name in figures {
         let png = p.join("figures").join(format!("{name}.png"));
         let (w, h, differing) = png_info(&png);
         assert_eq!((w, h), (delaytrack::plot::WIDTH, delaytrack::plot::HEIGHT), "{name}");
@@ -36,6 +46,16 @@ fn paper_draws_every_figure_and_links_it() {
         assert!(report.contains(&format!("(figures/{name}.png)")), "report.md does not link {name}");
     }
     assert!(report.contains("information limit"), "report.md names the information limit");
+    // the link models: a row per drop probability 0..0.5 for hold and on-arrival, and per variation
+    assert!(report.contains("## Links as they are"), "report.md has the link-model section");
+    for p in ["hold", "on-arrival"] {
+        for d in ["0", "0.1", "0.2", "0.3", "0.4", "0.5"] {
+            assert!(report.contains(&format!("| drop | {p} | uniform | {d} |")), "report row drop {d} {p}");
+        }
+        for v in ["fixed", "uniform", "bursty"] {
+            assert!(report.contains(&format!("| variation | {p} | {v} | 0 |")), "report row variation {v} {p}");
+        }
+    }
     for tb in [0, 8, 20] {
         assert!(p.join(format!("taubar_{tb:02}/mse.csv")).exists());
         assert!(report.contains(&format!("\n| {tb} |")), "report row for taubar {tb}");
