@@ -27,7 +27,7 @@ MAX_SENSORS = 32
 
 
 class Monitor(ctypes.Structure):
-    """`delaytrack::Monitor` (2000 bytes, 8-byte aligned; README, section "Services")."""
+    """`delaytrack::Monitor` (2128 bytes, 8-byte aligned; README, section "Services")."""
 
     _fields_ = [
         ("step", ctypes.c_uint64),
@@ -55,6 +55,7 @@ class Monitor(ctypes.Structure):
         ("truth", ctypes.c_double * 6),
         ("xhat", (ctypes.c_double * 6) * MAX_SENSORS),
         ("sq_err", ctypes.c_double * MAX_SENSORS),
+        ("fdi", ctypes.c_uint32 * MAX_SENSORS),
     ]
 
     @staticmethod
@@ -62,7 +63,7 @@ class Monitor(ctypes.Structure):
         return "delaytrack::Monitor"
 
 
-assert ctypes.sizeof(Monitor) == 2000, ctypes.sizeof(Monitor)
+assert ctypes.sizeof(Monitor) == 2128, ctypes.sizeof(Monitor)
 
 
 def as_dict(m: Monitor) -> dict:
@@ -79,6 +80,7 @@ def as_dict(m: Monitor) -> dict:
         "truth": list(m.truth),
         "xhat": [list(m.xhat[i]) for i in range(n)],
         "sq_err": [m.sq_err[i] for i in range(n)],
+        "fdi": [{0: "off", 1: "clear", 2: "isolated"}.get(m.fdi[i], "off") for i in range(n)],
         "ticks_late": m.ticks_late,
         "lost": m.lost,
         "out_of_order": m.out_of_order,

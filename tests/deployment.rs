@@ -793,8 +793,10 @@ fn csv_rows(file: &Path, keys: usize) -> HashMap<Vec<u64>, Vec<f64>> {
 /// the samples carry exactly the truth and estimates of the output files.
 #[test]
 fn observers_reading_or_frozen_leave_the_run_byte_identical() {
-    let mut l = Launch::start(&["--steps", STEPS, "--mode", "realtime", "--period-ms", "1"]);
-    let r = reference(None);
+    // with a fault and FDI, so the monitor's isolation marks are checked against fdi.csv too
+    let mut args = vec!["--steps", STEPS, "--mode", "realtime", "--period-ms", "1"];
+    args.extend(FDI_ARGS);
+    let mut l = Launch::start(&args);
     let watch = |extra: &[&str]| {
         let mut c = delaytrack();
         c.args(["watch", "--json", "--timeout-s", "60", "--out"]).arg(&l.out).args(extra);
@@ -837,6 +839,8 @@ fn observers_reading_or_frozen_leave_the_run_byte_identical() {
     assert!(frame.contains(&format!("{:.3e}", last.sq_err[3])), "sensor 3's error in {frame}");
     drop(view);
 
+    // the in-process reference only now: the run must not end before the observers attach
+    let r = reference(Some("FDI"));
     let o = l.finish(Duration::from_secs(240));
     assert_ok(&o, &l.out);
     assert_matches(&l, &r);
@@ -844,8 +848,16 @@ fn observers_reading_or_frozen_leave_the_run_byte_identical() {
     // what the observers received is exactly what the files hold
     let truth = csv_rows(&l.out.join("truth.csv"), 2);
     let est = csv_rows(&l.out.join("estimates.csv"), 3);
+    let fdi = csv_rows(&l.out.join("fdi.csv"), 3);
+    let isolated = std::cell::Cell::new(0);
     let check = |v: &serde_json::Value| {
         let k = v["step"].as_u64().unwrap();
+        for (i, f) in v["fdi"].as_array().unwrap().iter().enumerate() {
+            // fdi.csv: statistic, threshold, flagged
+            let flagged = fdi[&vec![0, k, i as u64]][2] == 1.0;
+            assert_eq!(f.as_str(), Some(if flagged { "isolated" } else { "clear" }), "sensor {i} at step {k}");
+            isolated.set(isolated.get() + flagged as usize);
+        }
         let x: Vec<f64> = v["truth"].as_array().unwrap().iter().map(|e| e.as_f64().unwrap()).collect();
         assert_eq!(x, truth[&vec![0, k]], "truth of step {k}");
         for (i, xi) in v["xhat"].as_array().unwrap().iter().enumerate() {
@@ -862,6 +874,7 @@ fn observers_reading_or_frozen_leave_the_run_byte_identical() {
     for v in got.iter().filter(|v| v["kind"] == "step") {
         check(v);
     }
+    assert!(isolated.get() > 100, "the faulty sensor was seen isolated {} times", isolated.get());
     let (st, err) = python.finish(Duration::from_secs(60));
     assert!(st.success(), "scripts/watch.py ({st}); needs `pip install iceoryx2==0.10.0`: {err}");
     let got: Vec<serde_json::Value> = py_lines.try_iter().map(|l| serde_json::from_str(&l).unwrap()).collect();

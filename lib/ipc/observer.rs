@@ -24,7 +24,7 @@ use iceoryx2::prelude::*;
 use super::cleanup::{base_root, cleanup_prefix, global_mgmt_path, nodes_alive, prefix_of};
 use super::launch::{base_config, launch_config, LaunchJson, CONFIG_FILE};
 use super::lifecycle::{alive, waitset};
-use super::payload::{Monitor, MonitorKind, MONITOR_REALTIME};
+use super::payload::{Monitor, MonitorKind, FDI_CLEAR, FDI_ISOLATED, MONITOR_REALTIME};
 use super::services::{Inbox, ServiceSpec};
 use super::{Ctx, IpcError};
 
@@ -272,6 +272,7 @@ pub fn sample_json(m: &Monitor) -> serde_json::Value {
         "truth": m.truth,
         "xhat": m.xhat[..n],
         "sq_err": m.sq_err[..n],
+        "fdi": m.fdi[..n].iter().map(|&f| match f { FDI_ISOLATED => "isolated", FDI_CLEAR => "clear", _ => "off" }).collect::<Vec<_>>(),
         "ticks_late": m.ticks_late,
         "lost": m.lost,
         "out_of_order": m.out_of_order,

@@ -270,7 +270,16 @@ pub struct Monitor {
     /// Every sensor's squared error averaged over the 6 states, `|xhat_i(k) - x(k)|^2 / 6`
     /// (their mean over the sensors is `mse`).
     pub sq_err: [f64; MAX_SENSORS],
+    /// Every sensor's FDI state at step `k`: [`FDI_OFF`], [`FDI_CLEAR`] or [`FDI_ISOLATED`].
+    pub fdi: [u32; MAX_SENSORS],
 }
+
+/// [`Monitor::fdi`]: the sensor runs no fault detection.
+pub const FDI_OFF: u32 = 0;
+/// [`Monitor::fdi`]: the sensor's test is below its threshold.
+pub const FDI_CLEAR: u32 = 1;
+/// [`Monitor::fdi`]: the sensor is flagged; its measurement is isolated (its estimate degraded).
+pub const FDI_ISOLATED: u32 = 2;
 
 impl TryFrom<u32> for MonitorKind {
     type Error = DecodeError;
@@ -342,7 +351,8 @@ mod tests {
         assert_eq!(size_of::<Report>(), 9296);
         assert_eq!(offset_of!(Report, recovered), 48);
         assert_eq!(offset_of!(Report, hist), 80);
-        assert_eq!((size_of::<Monitor>(), align_of::<Monitor>()), (2000, 8));
+        assert_eq!((size_of::<Monitor>(), align_of::<Monitor>()), (2128, 8));
+        assert_eq!(offset_of!(Monitor, fdi), 2000);
         assert_eq!(offset_of!(Monitor, n_sensors), 32);
         assert_eq!(offset_of!(Monitor, mse), 64);
         assert_eq!(offset_of!(Monitor, hop_count), 112);

@@ -264,7 +264,7 @@ impl Supervisor {
             let xs: Vec<Vector6<f64>> =
                 self.pending.pop_front().expect("front exists").into_iter().map(|x| x.expect("checked")).collect();
             self.done += 1;
-            self.write_fdi()?;
+            let fdi = self.write_fdi()?;
             let k = self.done as usize;
             if let Some(w) = self.writers.as_mut() {
                 for (i, x) in xs.iter().enumerate() {
@@ -272,7 +272,7 @@ impl Supervisor {
                 }
             }
             self.mse.push(mse_per_step(&self.inputs.truth[k..k + 1], std::slice::from_ref(&xs))[0]);
-            let m = self.monitor_step(&xs, now_ns);
+            let m = self.monitor_step(&xs, &fdi, now_ns);
             self.last_monitor = Some(m);
             self.monitor.push(m);
         }
@@ -283,7 +283,7 @@ impl Supervisor {
     }
 
     /// The monitor sample of the step just completed (`self.done`), estimates `xs`.
-    fn monitor_step(&mut self, xs: &[Vector6<f64>], now_ns: u64) -> Monitor {
+    fn monitor_step(&mut self, xs: &[Vector6<f64>], fdi: &[Option<FdiStatus>], now_ns: u64) -> Monitor {
         let k = self.done;
         if k % HOP_REFRESH == 1 || k == self.steps {
             let p = self.h_sup.summary_us();
@@ -296,6 +296,13 @@ impl Supervisor {
         for (i, xi) in xs.iter().enumerate() {
             m.xhat[i].copy_from_slice(xi.as_slice());
             m.sq_err[i] = (x - xi).norm_squared() / 6.0;
+        }
+        for (i, st) in fdi.iter().enumerate() {
+            m.fdi[i] = match st {
+                None => FDI_OFF,
+                Some(s) if s.flagged => FDI_ISOLATED,
+                Some(_) => FDI_CLEAR,
+            };
         }
         m.ticks_late = self.ticks_late;
         m.recovered = self.recovered;
@@ -332,6 +339,7 @@ impl Supervisor {
             truth: [0.0; 6],
             xhat: [[0.0; 6]; MAX_SENSORS],
             sq_err: [0.0; MAX_SENSORS],
+            fdi: [FDI_OFF; MAX_SENSORS],
         };
         self.monitor_seq += 1;
         m
@@ -373,16 +381,17 @@ impl Supervisor {
         self.pending_fdi[slot][e.sender as usize] = (e.fdi != 0).then_some(st);
     }
 
-    /// The `fdi.csv` rows of step `done` (just completed), as `simulate` writes them for trial 0.
-    fn write_fdi(&mut self) -> Result<(), IpcError> {
+    /// The `fdi.csv` rows of step `done` (just completed), as `simulate` writes them for trial 0;
+    /// returns every sensor's test of that step (for the monitor).
+    fn write_fdi(&mut self) -> Result<Vec<Option<FdiStatus>>, IpcError> {
         let row = self.pending_fdi.pop_front().unwrap_or_default();
-        let Some(w) = self.fdi_csv.as_mut() else { return Ok(()) };
+        let Some(w) = self.fdi_csv.as_mut() else { return Ok(row) };
         for (i, s) in row.iter().enumerate() {
             if let Some(s) = s {
                 w.row(&[0, self.done, i as u64], &[s.statistic, s.threshold, s.flagged as u64 as f64])?;
             }
         }
-        Ok(())
+        Ok(row)
     }
 
     /// The stop beacon (after the last step).

@@ -24,7 +24,7 @@ use ratatui::widgets::{Block, Borders, Gauge, Paragraph, Row, Sparkline, Table};
 use ratatui::{Frame, Terminal};
 
 use crate::ipc::observer::{sample_json, Observer, Target, WatchState};
-use crate::ipc::payload::MonitorKind;
+use crate::ipc::payload::{MonitorKind, FDI_ISOLATED};
 use crate::ipc::IpcError;
 
 /// How the samples are shown.
@@ -316,7 +316,14 @@ pub fn draw(f: &mut Frame, st: &WatchState) {
         .map(|i| {
             let e = m.sq_err[i];
             let len = if max_err > 0.0 { ((e / max_err) * bar_w as f64).round() as usize } else { 0 };
-            Row::new(vec![format!("sensor {i}"), si(e), format!("{:.3}", (6.0 * e).sqrt()), "#".repeat(len.min(bar_w))])
+            let (err, norm) = (si(e), format!("{:.3}", (6.0 * e).sqrt()));
+            if m.fdi[i] == FDI_ISOLATED {
+                // its own measurement is isolated by fault detection
+                Row::new(vec![format!("sensor {i}"), err, norm, "ISOLATED (FDI)".into()])
+                    .style(Style::default().fg(Color::Red))
+            } else {
+                Row::new(vec![format!("sensor {i}"), err, norm, "#".repeat(len.min(bar_w))])
+            }
         })
         .collect();
     if n > visible && visible > 0 {
