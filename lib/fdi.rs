@@ -410,12 +410,9 @@ mod tests {
     /// The predicted innovation covariances (lags 0, 1, 4) against the sample covariances of
     /// one long fault-free run: the prior's error is modelled right, and so are the innovations'
     /// time correlations that set the threshold.
-    #[test]
-    fn innovation_covariances_match_monte_carlo() {
-        let (sc, K) = paper(100_000, &[]);
-        let C = MsePredictor::from_scenario(&sc).unwrap().innovation_covariances(&K, 4).unwrap();
-        let inputs = TrialInputs::generate(&sc, 0);
-        let mut f = make_filters_with(&sc, &K, DelayCompensation::Exact, None);
+    /// Every sensor's innovation per step of a run without FDI, after the first 1000 steps.
+    fn innovations_after_warmup(sc: &Scenario, K: &[Matrix6<f64>], inputs: &TrialInputs) -> Vec<Vec<DMatrix<f64>>> {
+        let mut f = make_filters_with(sc, K, DelayCompensation::Exact, None);
         let neighbors: Vec<Vec<usize>> = f.iter().map(|x| x.neighbors().collect()).collect();
         let mut iota: Vec<Vec<DMatrix<f64>>> = vec![Vec::new(); sc.n()];
         for (k0, yk) in inputs.y.iter().enumerate() {
@@ -431,6 +428,15 @@ mod tests {
                 }
             }
         }
+        iota
+    }
+
+    #[test]
+    fn innovation_covariances_match_monte_carlo() {
+        let (sc, K) = paper(100_000, &[]);
+        let C = MsePredictor::from_scenario(&sc).unwrap().innovation_covariances(&K, 4).unwrap();
+        let inputs = TrialInputs::generate(&sc, 0);
+        let iota = innovations_after_warmup(&sc, &K, &inputs);
         for i in 0..sc.n() {
             let scale = C[i][0].norm();
             for d in [0usize, 1, 4] {
@@ -491,22 +497,7 @@ mod tests {
         (sc.fdi.mean_window, sc.fdi.jump_window) = (10, 5);
         let setup = FdiSetup::new(&sc, &K).unwrap();
         let inputs = TrialInputs::generate(&sc, 1);
-        let mut f = make_filters_with(&sc, &K, DelayCompensation::Exact, None);
-        let neighbors: Vec<Vec<usize>> = f.iter().map(|x| x.neighbors().collect()).collect();
-        let mut iota: Vec<Vec<DMatrix<f64>>> = vec![Vec::new(); sc.n()];
-        for (k0, yk) in inputs.y.iter().enumerate() {
-            let xk: Vec<_> = f.iter_mut().zip(yk).map(|(s, y)| s.step(y).unwrap()).collect();
-            for (j, nb) in neighbors.iter().enumerate() {
-                for &i in nb {
-                    f[i].deliver(j, k0 as i64 + 1, xk[j]).unwrap();
-                }
-            }
-            if k0 >= 1000 {
-                for (i, s) in f.iter().enumerate() {
-                    iota[i].push(s.innovation().clone());
-                }
-            }
-        }
+        let iota = innovations_after_warmup(&sc, &K, &inputs);
         for (i, t) in setup.tests.iter().enumerate() {
             assert_eq!(t.linear.len(), 2);
             let m = t.S_inv.nrows() as f64;

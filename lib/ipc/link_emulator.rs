@@ -196,19 +196,7 @@ impl LinkEmulator {
                     let t = mono_ns();
                     release(
                         line.to,
-                        LinkSample {
-                            step: stamp,
-                            sender: line.from as u32,
-                            receiver: line.to as u32,
-                            seq: line.seq,
-                            send_time_ns: t,
-                            origin_send_time_ns: e.send_time_ns,
-                            due_time_ns: due_ns.unwrap_or(0),
-                            tau: d,
-                            xhat: e.xhat,
-                            degraded: e.degraded,
-                            _pad: 0,
-                        },
+                        link_sample(line.from, line.to, line.seq, stamp, t, Some((&e, due_ns.unwrap_or(0))), d),
                     )?;
                     if let Some(due) = due_ns {
                         self.h_late.record(t.saturating_sub(due));
@@ -216,22 +204,7 @@ impl LinkEmulator {
                     line.seq += 1;
                     line.inflight.pop_first();
                 }
-                release(
-                    line.to,
-                    LinkSample {
-                        step: k,
-                        sender: line.from as u32,
-                        receiver: line.to as u32,
-                        seq: line.seq,
-                        send_time_ns: mono_ns(),
-                        origin_send_time_ns: 0,
-                        due_time_ns: 0,
-                        tau: END_OF_STEP,
-                        xhat: [0.0; 6],
-                        degraded: 0,
-                        _pad: 0,
-                    },
-                )?;
+                release(line.to, link_sample(line.from, line.to, line.seq, k, mono_ns(), None, END_OF_STEP))?;
                 line.seq += 1;
                 line.marked = k;
                 touched[line.to] = true;
@@ -269,19 +242,7 @@ impl LinkEmulator {
                 let t = mono_ns();
                 release(
                     line.to,
-                    LinkSample {
-                        step: e.step,
-                        sender: line.from as u32,
-                        receiver: line.to as u32,
-                        seq: line.seq,
-                        send_time_ns: t,
-                        origin_send_time_ns: e.send_time_ns,
-                        due_time_ns: due_ns.unwrap_or(0),
-                        tau: line.tau,
-                        xhat: e.xhat,
-                        degraded: e.degraded,
-                        _pad: 0,
-                    },
+                    link_sample(line.from, line.to, line.seq, e.step, t, Some((e, due_ns.unwrap_or(0))), line.tau),
                 )?;
                 if let Some(d) = due_ns {
                     self.h_late.record(t.saturating_sub(d));
@@ -411,6 +372,37 @@ pub fn release_wake(due: Option<u64>, now_ns: u64, spin_ns: u64) -> Wake {
         None => Wake::Idle,
         Some(t) if spin_ns > 0 && t <= now_ns + spin_ns => Wake::Spin(t),
         Some(t) => Wake::At(t - spin_ns),
+    }
+}
+
+/// The sample of link `from -> to` with sequence number `seq` and stamp `step`, sent at
+/// `send_time_ns`: the estimate `e` due at `due_ns` (0 in lock-step), or with `None` an
+/// end-of-step mark (`tau` = [`END_OF_STEP`], no payload).
+fn link_sample(
+    from: usize,
+    to: usize,
+    seq: u64,
+    step: u64,
+    send_time_ns: u64,
+    e: Option<(&Estimate, u64)>,
+    tau: u64,
+) -> LinkSample {
+    let (origin_send_time_ns, due_time_ns, xhat, degraded) = match e {
+        Some((e, due)) => (e.send_time_ns, due, e.xhat, e.degraded),
+        None => (0, 0, [0.0; 6], 0),
+    };
+    LinkSample {
+        step,
+        sender: from as u32,
+        receiver: to as u32,
+        seq,
+        send_time_ns,
+        origin_send_time_ns,
+        due_time_ns,
+        tau,
+        xhat,
+        degraded,
+        _pad: 0,
     }
 }
 
