@@ -26,6 +26,23 @@
 //! (Satterthwaite): `t_i ~ g chi2(h)`, `g = var / (2 mean)`, `h = 2 mean^2 / var`,
 //! `gamma_i = g chi2_inv(1 - p_fa, h)`; with white innovations `g = 1`, `h = L m_i`.
 //!
+//! Whitening ([`FdiSpec::whiten`] `= p`, default 40). The slowly varying prior error can mask a
+//! bias's onset in `t_i`, so by default the windowed NIS runs on the prediction error of the best
+//! linear predictor of order `p` (multivariate Yule-Walker on the same `C_i(d)`,
+//! [`whitening_predictor`]),
+//!
+//! ```text
+//! e_i(k)  = iota_i(k) - sum_{l=1}^p A_l iota_i(k-l),     sum_l A_l C_i(j-l) = C_i(j)  (j = 1..p)
+//! C_e(d)  = sum_{a,b=0}^p B_a C_i(d+b-a) B_b^T,          B_0 = I, B_a = -A_a
+//! ```
+//!
+//! ([`whitened_covariances`]), with `S_i = C_e(0)` and the threshold from `C_e(d)` as above.
+//! The predictor learns a persistent offset away after about `p` steps, so the windowed NIS of
+//! the raw innovations runs beside it ([`LevelTest`]; the tests share `p_fa`): the whitened test
+//! finds the onset, the level test holds the flag. While flagged the whitened test rests and its
+//! predictor takes no innovation; after the flag clears it starts afresh and re-arms once it has
+//! had its `p` past innovations for a whole window.
+//!
 //! Isolation: while flagged, sensor `i` skips the correction (`xhat_i(k) = prior_i(k)`, its
 //! whole measurement dropped) and marks the estimate it shares as degraded; it keeps testing the
 //! innovations of the prior, and recovers when the test clears. The test is armed after
@@ -101,13 +118,20 @@ pub struct FdiSpec {
     /// The tests that are on share the false-alarm budget `p_fa` equally.
     #[serde(default)]
     pub jump_window: usize,
+    /// Order `p` of the whitening predictor the tests run behind (0: the tests see the raw
+    /// innovations). See the module docs.
+    #[serde(default = "default_whiten")]
+    pub whiten: usize,
 }
 
 fn default_window() -> usize {
     5
 }
 fn default_p_fa() -> f64 {
-    1e-4
+    2e-4
+}
+fn default_whiten() -> usize {
+    40
 }
 fn default_warmup() -> u64 {
     300
@@ -127,6 +151,7 @@ impl Default for FdiSpec {
             downweight: 0.0,
             mean_window: 0,
             jump_window: 0,
+            whiten: default_whiten(),
         }
     }
 }
@@ -134,6 +159,11 @@ impl Default for FdiSpec {
 /// One sensor's test: `S_i^-1` and the threshold `gamma_i`.
 #[derive(Debug, Clone)]
 pub struct SensorTest {
+    /// The whitening predictor `A_1 .. A_p` (empty: no whitening); `S_inv` and the thresholds
+    /// are then those of `e_i`.
+    pub predictor: Vec<DMatrix<f64>>,
+    /// With whitening, the windowed NIS of the raw innovations beside it (see the module docs).
+    pub level: Option<LevelTest>,
     pub S_inv: DMatrix<f64>,
     /// `gamma_i`.
     pub threshold: f64,
@@ -145,6 +175,15 @@ pub struct SensorTest {
     pub hold: u64,
     /// The linear tests (bias, jump) that are on.
     pub linear: Vec<LinearTest>,
+}
+
+/// The windowed NIS of the raw innovations, `sum_{a<L} iota^T S^-1 iota`, against its
+/// Satterthwaite threshold: run beside the whitened test, it holds the flag under a persistent
+/// bias, which the whitening predictor learns away after about `p` steps.
+#[derive(Debug, Clone)]
+pub struct LevelTest {
+    pub S_inv: DMatrix<f64>,
+    pub threshold: f64,
 }
 
 /// A test on a linear combination of the recent innovations: `s_i(k) = sum_a c_a iota_i(k-a)`,
@@ -166,6 +205,73 @@ pub struct FdiSetup {
     pub tests: Vec<SensorTest>,
 }
 
+/// `S^-1` and the Satterthwaite scale `g` and dof `h` of the windowed NIS over `L` steps of a
+/// sequence with lagged covariances `C(0..L)` (module docs).
+fn windowed_nis(C: &[DMatrix<f64>], L: usize, sensor: usize) -> Result<(DMatrix<f64>, f64, f64), FdiError> {
+    let S_inv =
+        C[0].clone().try_inverse().filter(|m| m.iter().all(|v| v.is_finite())).ok_or(FdiError::Singular { sensor })?;
+    let mean = L as f64 * C[0].nrows() as f64;
+    let mut var = 0.0;
+    for a in 0..L {
+        for b in 0..L {
+            let Cd = &C[a.abs_diff(b)];
+            var += 2.0 * (&S_inv * Cd * &S_inv * Cd.transpose()).trace();
+        }
+    }
+    Ok((S_inv, var / (2.0 * mean), 2.0 * mean * mean / var))
+}
+
+/// `C_i(d)` for any integer lag: `C_i(-d) = C_i(d)^T`.
+fn lagged(C: &[DMatrix<f64>], d: isize) -> DMatrix<f64> {
+    if d >= 0 {
+        C[d as usize].clone()
+    } else {
+        C[(-d) as usize].transpose()
+    }
+}
+
+/// The best linear predictor of order `p` of a stationary vector sequence from its lagged
+/// covariances `C(0..=p)` (multivariate Yule-Walker): `A_1 .. A_p` with
+/// `sum_l A_l C(j-l) = C(j)` for `j = 1..=p`, solved as one block-Toeplitz system by Cholesky.
+/// `None` when the block-Toeplitz matrix is not positive definite.
+pub fn whitening_predictor(C: &[DMatrix<f64>], p: usize) -> Option<Vec<DMatrix<f64>>> {
+    if p == 0 {
+        return Some(Vec::new());
+    }
+    let m = C[0].nrows();
+    let mut R = DMatrix::zeros(p * m, p * m);
+    let mut rhs = DMatrix::zeros(p * m, m);
+    for l in 0..p {
+        for j in 0..p {
+            R.view_mut((l * m, j * m), (m, m)).copy_from(&lagged(C, j as isize - l as isize));
+        }
+        // row block l of R A^T = [C(1) .. C(p)]^T
+        rhs.view_mut((l * m, 0), (m, m)).copy_from(&C[l + 1].transpose());
+    }
+    let At = R.cholesky()?.solve(&rhs);
+    let A: Vec<DMatrix<f64>> = (0..p).map(|l| At.view((l * m, 0), (m, m)).transpose()).collect();
+    A.iter().all(|a| a.iter().all(|v| v.is_finite())).then_some(A)
+}
+
+/// The lagged covariances `C_e(0..=max_lag)` of the prediction error
+/// `e(k) = iota(k) - sum_l A_l iota(k-l) = sum_{a=0}^p B_a iota(k-a)` (`B_0 = I`, `B_a = -A_a`):
+/// `C_e(d) = sum_{a,b} B_a C(d + b - a) B_b^T`. `C` must hold lags up to `max_lag + p`.
+pub fn whitened_covariances(C: &[DMatrix<f64>], A: &[DMatrix<f64>], max_lag: usize) -> Vec<DMatrix<f64>> {
+    let m = C[0].nrows();
+    let B: Vec<DMatrix<f64>> = std::iter::once(DMatrix::identity(m, m)).chain(A.iter().map(|a| -a)).collect();
+    (0..=max_lag)
+        .map(|d| {
+            let mut Ce = DMatrix::zeros(m, m);
+            for (a, Ba) in B.iter().enumerate() {
+                for (b, Bb) in B.iter().enumerate() {
+                    Ce += Ba * lagged(C, d as isize + b as isize - a as isize) * Bb.transpose();
+                }
+            }
+            Ce
+        })
+        .collect()
+}
+
 /// `g chi2_inv(1 - p, h)`.
 pub fn scaled_chi2_threshold(scale: f64, dof: f64, p_fa: f64) -> Result<f64, FdiError> {
     let d = ChiSquared::new(dof).map_err(|e| FdiError::Quantile { dof, msg: e.to_string() })?;
@@ -185,29 +291,32 @@ impl FdiSetup {
             combos.push([vec![1.0; spec.jump_window], vec![-1.0; spec.jump_window]].concat());
         }
         let lags = combos.iter().map(Vec::len).max().unwrap_or(0).max(L);
-        let C = MsePredictor::from_scenario(sc)?.innovation_covariances(K, lags - 1)?;
+        let order = spec.whiten;
+        let raw = MsePredictor::from_scenario(sc)?.innovation_covariances(K, lags - 1 + order)?;
+        // with whitening, the tests see e_i(k) and the covariances below are those of e_i
+        let mut predictors = Vec::with_capacity(raw.len());
+        let mut C = Vec::with_capacity(raw.len());
+        for (i, Ci) in raw.iter().enumerate() {
+            let A = whitening_predictor(Ci, order).ok_or(FdiError::Singular { sensor: i })?;
+            C.push(whitened_covariances(Ci, &A, lags - 1));
+            predictors.push(A);
+        }
         // the tests share the false-alarm budget (Bonferroni)
-        let p = spec.p_fa / (1 + combos.len()) as f64;
+        let level = usize::from(order > 0);
+        let p = spec.p_fa / (1 + combos.len() + level) as f64;
         let tests = C
             .iter()
             .enumerate()
             .map(|(i, Ci)| {
                 let S = Ci[0].clone();
-                let S_inv = S
-                    .clone()
-                    .try_inverse()
-                    .filter(|m| m.iter().all(|v| v.is_finite()))
-                    .ok_or(FdiError::Singular { sensor: i })?;
                 let m = S.nrows() as f64;
-                let mean = L as f64 * m;
-                let mut var = 0.0;
-                for a in 0..L {
-                    for b in 0..L {
-                        let Cd = &Ci[a.abs_diff(b)];
-                        var += 2.0 * (&S_inv * Cd * &S_inv * Cd.transpose()).trace();
-                    }
-                }
-                let (scale, dof) = (var / (2.0 * mean), 2.0 * mean * mean / var);
+                let (S_inv, scale, dof) = windowed_nis(Ci, L, i)?;
+                let level = if order > 0 {
+                    let (S_inv, g, h) = windowed_nis(&raw[i], L, i)?;
+                    Some(LevelTest { S_inv, threshold: scaled_chi2_threshold(g, h, p)? })
+                } else {
+                    None
+                };
                 let linear = combos
                     .iter()
                     .map(|c| {
@@ -226,6 +335,8 @@ impl FdiSetup {
                     })
                     .collect::<Result<Vec<_>, FdiError>>()?;
                 Ok(SensorTest {
+                    predictor: predictors[i].clone(),
+                    level,
                     S_inv,
                     threshold: scaled_chi2_threshold(scale, dof, p)?,
                     scale,
@@ -279,6 +390,13 @@ pub struct FdiStatus {
 #[derive(Debug, Clone)]
 pub struct Detector {
     test: SensorTest,
+    /// The last `p` raw innovations, newest first, for the whitening predictor.
+    history: VecDeque<DMatrix<f64>>,
+    /// The level test's window of raw nis.
+    level_window: VecDeque<f64>,
+    /// `e_i(k)`, and the steps in a row the predictor has had its `p` past innovations.
+    white: DMatrix<f64>,
+    fresh: usize,
     window: VecDeque<f64>,
     /// The recent innovations, newest first, for the linear tests.
     recent: VecDeque<DMatrix<f64>>,
@@ -290,7 +408,18 @@ pub struct Detector {
 impl Detector {
     pub fn new(test: SensorTest) -> Self {
         let recent = VecDeque::with_capacity(test.linear.iter().map(|t| t.coeffs.len()).max().unwrap_or(0) + 1);
-        Detector { window: VecDeque::with_capacity(test.window), recent, test, sum: 0.0, flagged: false, below: 0 }
+        Detector {
+            history: VecDeque::with_capacity(test.predictor.len() + 1),
+            level_window: VecDeque::with_capacity(test.window + 1),
+            white: DMatrix::zeros(test.S_inv.nrows(), 1),
+            fresh: 0,
+            window: VecDeque::with_capacity(test.window),
+            recent,
+            test,
+            sum: 0.0,
+            flagged: false,
+            below: 0,
+        }
     }
 
     pub fn flagged(&self) -> bool {
@@ -298,7 +427,27 @@ impl Detector {
     }
 
     /// Tests the innovation `iota_i(k)` of step `k`.
-    pub fn update(&mut self, k: u64, iota: &DMatrix<f64>) -> FdiStatus {
+    pub fn update(&mut self, k: u64, iota_raw: &DMatrix<f64>) -> FdiStatus {
+        let p = self.test.predictor.len();
+        // e_i(k) = iota_i(k) - sum_l A_l iota_i(k-l); the whitened test is armed once the
+        // predictor has held its p past innovations for a whole window
+        if p > 0 {
+            self.white.copy_from(iota_raw);
+            for (A, past) in self.test.predictor.iter().zip(&self.history) {
+                self.white.gemm(-1.0, A, past, 1.0);
+            }
+            self.fresh = if self.history.len() == p { self.fresh + 1 } else { 0 };
+            if !self.flagged {
+                let mut slot = if self.history.len() == p {
+                    self.history.pop_back().unwrap_or_else(|| iota_raw.clone())
+                } else {
+                    iota_raw.clone()
+                };
+                slot.copy_from(iota_raw);
+                self.history.push_front(slot);
+            }
+        }
+        let iota = if p == 0 { iota_raw } else { &self.white };
         let nis = (iota.transpose() * &self.test.S_inv * iota)[0];
         self.window.push_back(nis);
         if self.window.len() > self.test.window {
@@ -307,9 +456,23 @@ impl Detector {
         // summed afresh: no drift of a running sum, and the same bits in every process
         self.sum = self.window.iter().sum();
         let armed = k > self.test.warmup && self.window.len() == self.test.window;
-        let mut over = armed && self.sum > self.test.threshold;
+        // while flagged, the whitened test rests (its predictor holds no faulty innovation) and the
+        // level test holds the flag
+        let armed_main = armed && (p == 0 || (!self.flagged && self.fresh >= self.test.window));
+        let mut over = armed_main && self.sum > self.test.threshold;
         // the status shows the test nearer to (or further over) its threshold
         let (mut statistic, mut threshold) = (self.sum, self.test.threshold);
+        if let Some(t) = &self.test.level {
+            self.level_window.push_back((iota_raw.transpose() * &t.S_inv * iota_raw)[0]);
+            if self.level_window.len() > self.test.window {
+                self.level_window.pop_front();
+            }
+            let z: f64 = self.level_window.iter().sum();
+            over |= armed && z > t.threshold;
+            if !armed_main || z / t.threshold > statistic / threshold {
+                (statistic, threshold) = (z, t.threshold);
+            }
+        }
         let keep = self.test.linear.iter().map(|t| t.coeffs.len()).max().unwrap_or(0);
         if keep > 0 {
             self.recent.push_front(iota.clone());
@@ -330,6 +493,10 @@ impl Detector {
             }
         }
         if over {
+            if !self.flagged {
+                // the predictor starts afresh once the flag clears
+                self.history.clear();
+            }
             self.flagged = true;
             self.below = 0;
         } else if self.flagged {
@@ -360,6 +527,8 @@ mod tests {
 
     fn test_of(threshold: f64, window: usize, warmup: u64, hold: u64) -> SensorTest {
         SensorTest {
+            predictor: Vec::new(),
+            level: None,
             S_inv: DMatrix::identity(1, 1),
             threshold,
             scale: 1.0,
@@ -387,6 +556,99 @@ mod tests {
         assert_eq!((s4.statistic, s4.flagged), (1.0, true));
         let s5 = d.update(5, &v(0.0)); // below twice: cleared
         assert!(!s5.flagged);
+    }
+
+    /// A 2-dimensional VAR(1) `x(k) = Phi x(k-1) + w(k)` has the closed-form lagged covariances
+    /// `C(d) = Phi^d G` (`G = Phi G Phi^T + Q`): its order-3 predictor is `A_1 = Phi`,
+    /// `A_2 = A_3 = 0`, and the prediction error is `w`, white with covariance `Q`.
+    #[test]
+    fn whitening_predictor_recovers_a_known_var1() {
+        let Phi = DMatrix::from_row_slice(2, 2, &[0.9, 0.2, -0.1, 0.7]);
+        let Q = DMatrix::from_row_slice(2, 2, &[1.0, 0.3, 0.3, 0.5]);
+        let mut G = Q.clone();
+        for _ in 0..2000 {
+            G = &Phi * &G * Phi.transpose() + &Q;
+        }
+        let mut C = vec![G.clone()];
+        for d in 1..=8 {
+            C.push(&Phi * &C[d - 1]);
+        }
+        let A = whitening_predictor(&C, 3).unwrap();
+        assert!((&A[0] - &Phi).norm() < 1e-10, "A_1 = {}", A[0]);
+        assert!(A[1].norm() < 1e-10 && A[2].norm() < 1e-10, "A_2 = {}, A_3 = {}", A[1], A[2]);
+        let Ce = whitened_covariances(&C, &A, 5);
+        assert!((&Ce[0] - &Q).norm() < 1e-9, "C_e(0) = {}", Ce[0]);
+        for (d, c) in Ce.iter().enumerate().skip(1) {
+            assert!(c.norm() < 1e-9, "C_e({d}) = {c}");
+        }
+        // order 0 leaves the sequence as it is
+        assert!(whitening_predictor(&C, 0).unwrap().is_empty());
+        assert_eq!(whitened_covariances(&C, &[], 2), C[..3].to_vec());
+    }
+
+    /// The whitened innovations `e_i` of one long fault-free run: their sample covariance at lag 0
+    /// is the predicted `C_e(0)` (the `S_inv` of the test), and at lags 1 and 5 it is near zero
+    /// where the raw innovations' is not: the predictor from the predicted `C_i(d)` whitens.
+    #[test]
+    fn whitened_innovations_are_white_in_monte_carlo() {
+        let (sc, K) = paper(60_000, &[]);
+        let setup = FdiSetup::new(&sc, &K).unwrap();
+        let raw = MsePredictor::from_scenario(&sc).unwrap().innovation_covariances(&K, 1).unwrap();
+        let inputs = TrialInputs::generate(&sc, 2);
+        let iota = innovations_after_warmup(&sc, &K, &inputs);
+        for (i, t) in setup.tests.iter().enumerate() {
+            let p = t.predictor.len();
+            assert_eq!(p, sc.fdi.whiten);
+            let v = &iota[i];
+            let e: Vec<DMatrix<f64>> = (p..v.len())
+                .map(|k| {
+                    let mut e = v[k].clone();
+                    for (l, A) in t.predictor.iter().enumerate() {
+                        e -= A * &v[k - 1 - l];
+                    }
+                    e
+                })
+                .collect();
+            let cov = |x: &[DMatrix<f64>], d: usize| {
+                let mut S = DMatrix::zeros(x[0].nrows(), x[0].nrows());
+                for k in d..x.len() {
+                    S += &x[k] * x[k - d].transpose();
+                }
+                S / (x.len() - d) as f64
+            };
+            let Se = t.S_inv.clone().try_inverse().unwrap();
+            let scale = Se.norm();
+            assert!((cov(&e, 0) - &Se).norm() / scale < 0.05, "sensor {i}: {} vs {Se}", cov(&e, 0));
+            for d in [1, 5] {
+                assert!(cov(&e, d).norm() / scale < 0.03, "sensor {i}, lag {d}: {}", cov(&e, d));
+            }
+            assert!(raw[i][1].norm() / raw[i][0].norm() > 0.05, "sensor {i}: the raw innovations are white already");
+        }
+    }
+
+    /// The same 20 biased trials with and without the whitening predictor, at the same false-alarm
+    /// budget: the whitened test detects sooner on average (the raw NIS lets the slowly varying
+    /// prior error mask the onset).
+    #[test]
+    fn whitening_shortens_the_detection_delay() {
+        let (sc, K) = paper(700, &["bias:2:400:2.5"]);
+        let mut raw_sc = sc.clone();
+        raw_sc.fdi.whiten = 0;
+        let mean_delay = |sc: &Scenario| {
+            let setup = FdiSetup::new(sc, &K).unwrap();
+            let mut sum = 0.0;
+            for trial in 0..20 {
+                let inputs = TrialInputs::generate(sc, trial);
+                let mut f = make_filters_with(sc, &K, DelayCompensation::Exact, Some(&setup));
+                let (_, st) = run_filters_fdi(&mut f, &inputs.y, sc.xhat_0).unwrap();
+                let k = (400..=700).find(|&k| st[k - 1][2].unwrap().flagged).unwrap_or(700);
+                sum += (k - 400) as f64;
+            }
+            sum / 20.0
+        };
+        let (white, plain) = (mean_delay(&sc), mean_delay(&raw_sc));
+        eprintln!("mean detection delay: whitened {white}, raw {plain}");
+        assert!(white < 0.8 * plain, "whitened {white} vs raw {plain}");
     }
 
     use crate::analysis::ClosedLoop;
@@ -494,7 +756,9 @@ mod tests {
     #[test]
     fn linear_tests_are_chi_square_under_no_fault() {
         let (mut sc, K) = paper(60_000, &[]);
-        (sc.fdi.mean_window, sc.fdi.jump_window) = (10, 5);
+        // on the raw innovations (with whitening they run on e_i, whose covariances are checked in
+        // whitened_innovations_are_white_in_monte_carlo)
+        (sc.fdi.mean_window, sc.fdi.jump_window, sc.fdi.whiten) = (10, 5, 0);
         let setup = FdiSetup::new(&sc, &K).unwrap();
         let inputs = TrialInputs::generate(&sc, 1);
         let iota = innovations_after_warmup(&sc, &K, &inputs);

@@ -1,7 +1,7 @@
 #!/bin/sh
 # FDI variants (issue 13): on paper.toml with `--fault bias:2:400:2.5 --fdi on`, TRIALS (default
-# 100) trials per variant of `[fdi]` (down-weighting, the optional bias and jump tests, the NIS
-# window), one line each: detection within 10 steps, mean and max delay, false alarms per 1000
+# 100) trials per variant of `[fdi]` (the whitening order, down-weighting, the optional bias and
+# jump tests, the NIS window), one line each: detection within 10 steps, mean and max delay, false alarms per 1000
 # sensor-steps without faults, steady-state MSE over the fault-free run, and the isolated radii.
 # Run from the repository root after `cargo build --release` (python3 reads summary.json).
 set -eu
@@ -9,9 +9,10 @@ BIN=${BIN:-target/release/delaytrack}
 OUT=${OUT:-$(mktemp -d)}
 TRIALS=${TRIALS:-100}
 cp ipc_config/paper-gains.json "$OUT/"
-for v in default "downweight=0.1" "downweight=0.25" "downweight=0.5" "downweight=1.0" "window=3" \
-    "mean_window=1" "mean_window=3" "mean_window=5" "mean_window=10" "jump_window=1" "jump_window=2" \
-    "jump_window=3" "jump_window=5" "jump_window=1,mean_window=10"; do
+for v in default "whiten=0,p_fa=1e-4" "whiten=0" "whiten=20" "whiten=60" "whiten=40,window=3" \
+    "whiten=40,p_fa=1e-4" "downweight=0.1" "downweight=0.25" "downweight=0.5" "downweight=1.0" \
+    "mean_window=1" "mean_window=10" "jump_window=1" "whiten=0,p_fa=1e-4,mean_window=1" \
+    "whiten=0,p_fa=1e-4,jump_window=1"; do
     name=$(echo "$v" | tr '=,.' '___')
     { cat ipc_config/paper.toml; echo; echo "[fdi]"; [ "$v" = default ] || echo "$v" | tr ',' '\n' | sed 's/=/ = /'; } > "$OUT/$name.toml"
     "$BIN" --quiet simulate --scenario "$OUT/$name.toml" --trials "$TRIALS" --fault bias:2:400:2.5 --fdi on --out "$OUT/$name" > /dev/null
