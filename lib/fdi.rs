@@ -487,7 +487,12 @@ impl Detector {
                 s += v * *c;
             }
             let z = (s.transpose() * &t.V_inv * &s)[0];
-            over |= k > self.test.warmup && z > t.threshold;
+            // on e_i they rest like the whitened test
+            let fresh = p == 0 || (!self.flagged && self.fresh >= t.coeffs.len());
+            if !(k > self.test.warmup && fresh) {
+                continue;
+            }
+            over |= z > t.threshold;
             if z / t.threshold > statistic / threshold {
                 (statistic, threshold) = (z, t.threshold);
             }

@@ -316,7 +316,7 @@ pub fn plot_output_dir(dir: &Path, out: &Path, sensor: usize) -> Result<Vec<Path
         written.extend(line_chart(
             out,
             "fdi_statistic",
-            &titled("FDI: windowed NIS over the chi-square threshold per sensor (trial 0)"),
+            &titled("FDI: test statistic over its threshold per sensor (trial 0; the nearest test)"),
             "step k",
             "statistic / threshold",
             &stat,
