@@ -453,10 +453,16 @@ impl FdiAcc {
         for m in self.mse.iter_mut().chain(self.sensor.iter_mut()) {
             m.iter_mut().for_each(|v| *v /= t);
         }
-        let mut w =
-            output::CsvWriter::create(&out.join("fdi_mse.csv"), "step,with_fdi,without_fdi,fault_free,fault_free_fdi")?;
+        let mut w = output::CsvWriter::for_rows::<output::FdiMseRow>(&out.join("fdi_mse.csv"))?;
         for k in 0..=sc.steps as usize {
-            w.row(&[k as u64], &[self.mse[0][k], self.mse[1][k], self.mse[2][k], self.mse[3][k]])?;
+            let m = |r: usize| output::Real(self.mse[r][k]);
+            w.write(&output::FdiMseRow {
+                step: k as u64,
+                with_fdi: m(0),
+                without_fdi: m(1),
+                fault_free: m(2),
+                fault_free_fdi: m(3),
+            })?;
         }
         w.finish()?;
         let ss = self.ss;
@@ -560,7 +566,7 @@ pub fn simulate_with(sc: &Scenario, gains: ResolvedGains, out: &Path, ui: Ui) ->
         None
     };
     let mut fdi_csv = match sc.fdi.enabled {
-        true => Some(output::CsvWriter::create(&out.join("fdi.csv"), output::FDI_CSV_HEADER)?),
+        true => Some(output::CsvWriter::for_rows::<output::FdiRow>(&out.join("fdi.csv"))?),
         false => None,
     };
     let mut fdi_acc = setup.clone().map(|s| FdiAcc::new(sc, s));
@@ -588,30 +594,14 @@ pub fn simulate_with(sc: &Scenario, gains: ResolvedGains, out: &Path, ui: Ui) ->
             let mse_k = simulation::mse_per_step(&inputs.truth, &xhat);
             if let Some(w) = &mut fdi_csv {
                 for (k0, sk) in status.iter().enumerate() {
-                    for (i, s) in sk.iter().enumerate() {
-                        if let Some(s) = s {
-                            let key = [trial, k0 as u64 + 1, i as u64];
-                            w.row(&key, &[s.statistic, s.threshold, s.flagged as u64 as f64])?;
-                        }
-                    }
+                    output::write_fdi_step(w, trial, k0 as u64 + 1, sk)?;
                 }
             }
             if let Some(a) = &mut fdi_acc {
                 a.add_trial(sc, &gains.K, trial, &inputs, (&xhat, &status))?;
             }
             let r = simulation::TrialResult { inputs, xhat, mse: mse_k };
-            for (k, x) in r.inputs.truth.iter().enumerate() {
-                w.truth.row(&[trial, k as u64], x.as_slice())?;
-            }
-            for (k0, yk) in r.inputs.y.iter().enumerate() {
-                for (i, yi) in yk.iter().enumerate() {
-                    for (r_, &v) in yi.iter().enumerate() {
-                        w.measurements
-                            .row(&[trial, k0 as u64 + 1, i as u64, sc.graph.neighbors(i)[r_] as u64], &[v])?;
-                    }
-                }
-            }
-            output::write_estimates(&mut w.estimates, trial, &r.xhat)?;
+            w.write_trial(trial, &r.inputs.truth, &r.inputs.y, &sc.graph, &r.xhat)?;
             for (m, v) in mse.iter_mut().zip(&r.mse) {
                 *m += v;
             }
@@ -703,11 +693,11 @@ pub fn design(sc: &Scenario, out: &Path, ui: Ui) -> Result<GainsFile, CommandErr
 
 /// `delaytrack filter`: runs the filter on recorded measurements and writes `estimates.csv`.
 pub fn replay(sc: &Scenario, measurements: &Path, out: &Path, ui: Ui) -> Result<PathBuf, CommandError> {
-    let rec = output::read_measurements(measurements, sc)?;
+    let rec = output::read_measurements(measurements, &sc.graph)?;
     let gains = resolve_gains(sc, ui)?;
     std::fs::create_dir_all(out).map_err(|e| OutputError::Io { path: out.display().to_string(), source: e })?;
     let path = out.join("estimates.csv");
-    let mut w = output::CsvWriter::create(&path, "trial,step,sensor,px,py,pz,vx,vy,vz")?;
+    let mut w = output::CsvWriter::for_rows::<output::EstimateRow>(&path)?;
     for (t, y) in rec.iter().enumerate() {
         let mut filters = simulation::make_filters(sc, &gains.K, DelayCompensation::Exact);
         let xhat = simulation::run_filters(&mut filters, y, sc.xhat_0)?;

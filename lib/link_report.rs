@@ -50,6 +50,23 @@ pub struct LinksRow {
     pub ratio_to_fixed: f64,
 }
 
+/// `links.csv`: one [`LinksRow`], the reals in round-trip form.
+#[derive(Debug, Clone, Serialize)]
+pub struct LinksCsvRow<'a> {
+    pub sweep: &'a str,
+    pub processing: &'a str,
+    pub variation: &'a str,
+    pub drop: output::Real,
+    pub steady_state_mse: output::Real,
+    pub steady_state_mse_ci95: output::Real,
+    pub ratio_to_fixed: output::Real,
+}
+
+impl output::CsvRow for LinksCsvRow<'_> {
+    const HEADER: &'static str =
+        "sweep,processing,variation,drop,steady_state_mse,steady_state_mse_ci95,ratio_to_fixed";
+}
+
 /// The on-arrival analysis: augmented radii of frozen delay patterns (necessary only).
 #[derive(Debug, Clone, Serialize)]
 pub struct FrozenRadii {
@@ -178,22 +195,20 @@ pub fn links(sc: &Scenario, drops: &[f64], out: &Path, ui: Ui) -> Result<LinksRe
         })
         .collect();
 
-    let mut csv =
-        String::from("sweep,processing,variation,drop,steady_state_mse,steady_state_mse_ci95,ratio_to_fixed\n");
-    for r in &rows {
-        csv += &format!(
-            "{},{},{},{},{},{},{}\n",
-            r.sweep,
-            r.processing,
-            r.variation,
-            output::fmt_f64(r.drop),
-            output::fmt_f64(r.steady_state_mse),
-            output::fmt_f64(r.steady_state_mse_ci95),
-            output::fmt_f64(r.ratio_to_fixed)
-        );
-    }
     let path = out.join("links.csv");
-    std::fs::write(&path, csv).map_err(|e| CommandError::Failed(format!("{}: {e}", path.display())))?;
+    let mut csv = output::CsvWriter::for_rows::<LinksCsvRow>(&path)?;
+    for r in &rows {
+        csv.write(&LinksCsvRow {
+            sweep: &r.sweep,
+            processing: &r.processing,
+            variation: &r.variation,
+            drop: output::Real(r.drop),
+            steady_state_mse: output::Real(r.steady_state_mse),
+            steady_state_mse_ci95: output::Real(r.steady_state_mse_ci95),
+            ratio_to_fixed: output::Real(r.ratio_to_fixed),
+        })?;
+    }
+    csv.finish()?;
     let series = |sweep: &str, x: &dyn Fn(&LinksRow) -> f64| -> Vec<Series> {
         ["hold", "on-arrival"]
             .iter()

@@ -214,16 +214,11 @@ pub fn paper(opts: &PaperOptions, out: &Path, ui: Ui) -> Result<PaperReport, Com
         let cmp_dir = out.join(format!("compare_taubar_{tbl:02}"));
         let r = crate::commands::compare(&sc, &cmp_dir, ui)?;
         let csv = cmp_dir.join("compare_mse.csv");
-        let text =
-            std::fs::read_to_string(&csv).map_err(|e| CommandError::Failed(format!("{}: {e}", csv.display())))?;
-        let mut lines = text.lines();
-        let header: Vec<&str> = lines.next().unwrap_or("").split(',').collect();
-        let rows: Vec<Vec<f64>> =
-            lines.map(|l| l.split(',').map(|v| v.parse().unwrap_or(f64::NAN)).collect()).collect();
+        let (header, rows) = crate::output::read_table(&csv)?;
         let series: Vec<Series> = (1..header.len())
             .map(|c| {
                 let y = rows.iter().map(|r| r.get(c).copied().unwrap_or(f64::NAN)).collect();
-                Series::new(header[c], rows.iter().map(|r| r[0]).collect(), y)
+                Series::new(&header[c], rows.iter().map(|r| r[0]).collect(), y)
             })
             .collect();
         let title = format!("Every method on the same runs, max delay {tbl}\n{sub}");

@@ -2,7 +2,6 @@
 
 use std::collections::BTreeMap;
 use std::fs::File;
-use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
 
 use serde::Deserialize;
@@ -65,9 +64,9 @@ fn read_scenario(path: &Path) -> Result<Scenario, PlotError> {
     })
 }
 
-/// Streams the rows of a CSV file of numbers: calls `row(line, values)` with the values of
-/// `columns` (found by header name, in that order) for every non-empty data line.
-/// Returns the header's names.
+/// Streams the rows of a CSV file of numbers (read through the `csv` crate): calls
+/// `row(line, values)` with the values of `columns` (found by header name, in that order) for
+/// every non-empty data line. Returns the header's names.
 fn for_each_row(
     path: &Path,
     columns: &[&str],
@@ -75,26 +74,25 @@ fn for_each_row(
 ) -> Result<Vec<String>, PlotError> {
     let parse_err = |line: usize, msg: String| PlotError::Parse { file: path.to_path_buf(), line, msg };
     let file = File::open(path).map_err(|e| PlotError::io(path, e))?;
-    let mut lines = BufReader::new(file).lines().enumerate();
-    let read = |r: std::io::Result<String>, n: usize| {
-        r.map_err(|e| match e.kind() {
-            std::io::ErrorKind::InvalidData => parse_err(n, "not valid UTF-8 text".into()),
-            _ => PlotError::io(path, e),
-        })
-    };
-    let header = loop {
-        match lines.next() {
-            None => return Err(parse_err(0, "empty file: expected a header line".into())),
-            Some((k, l)) => {
-                let l = read(l, k + 1)?;
-                if !l.trim().is_empty() {
-                    break l;
-                }
+    let csv_err = |e: csv::Error| {
+        let line = e.position().map_or(0, |p| p.line() as usize);
+        match e.into_kind() {
+            csv::ErrorKind::Io(e) => PlotError::io(path, e),
+            csv::ErrorKind::UnequalLengths { expected_len, len, .. } => {
+                parse_err(line, format!("{len} fields, but the header has {expected_len}"))
             }
+            other => parse_err(line, format!("{other:?}")),
         }
     };
-    let names: Vec<String> =
-        header.trim_start_matches('\u{feff}').split(',').map(|s| s.trim().trim_matches('"').to_string()).collect();
+    let mut rdr = csv::ReaderBuilder::new().trim(csv::Trim::All).from_reader(file);
+    let text = |line: usize, b: &[u8]| {
+        std::str::from_utf8(b).map(str::to_string).map_err(|_| parse_err(line, "not valid UTF-8 text".into()))
+    };
+    let header = rdr.byte_headers().map_err(csv_err)?.clone();
+    let names: Vec<String> = header.iter().map(|f| text(1, f)).collect::<Result<_, _>>()?;
+    if names.iter().all(String::is_empty) {
+        return Err(parse_err(0, "empty file: expected a header line".into()));
+    }
     let idx: Vec<usize> = columns
         .iter()
         .map(|c| {
@@ -107,20 +105,12 @@ fn for_each_row(
         })
         .collect::<Result<_, _>>()?;
     let mut values = vec![0.0; columns.len()];
-    for (k, l) in lines {
-        let line_no = k + 1;
-        let l = read(l, line_no)?;
-        if l.trim().is_empty() {
-            continue;
-        }
-        let fields: Vec<&str> = l.split(',').map(str::trim).collect();
-        if fields.len() != names.len() {
-            return Err(parse_err(line_no, format!("{} fields, but the header has {}", fields.len(), names.len())));
-        }
+    let mut rec = csv::ByteRecord::new();
+    while rdr.read_byte_record(&mut rec).map_err(csv_err)? {
+        let line_no = rec.position().map_or(0, |p| p.line() as usize);
         for (v, (&i, c)) in values.iter_mut().zip(idx.iter().zip(columns)) {
-            *v = fields[i]
-                .parse()
-                .map_err(|_| parse_err(line_no, format!("column \"{c}\": \"{}\" is not a number", fields[i])))?;
+            let f = std::str::from_utf8(&rec[i]).map_err(|_| parse_err(line_no, "not valid UTF-8 text".into()))?;
+            *v = f.parse().map_err(|_| parse_err(line_no, format!("column \"{c}\": \"{f}\" is not a number")))?;
         }
         row(line_no, &values)?;
     }
