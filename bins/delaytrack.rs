@@ -605,8 +605,10 @@ fn run(cli: Cli) -> Result<(), CommandError> {
             let s = commands::load(sc.scenario.as_deref(), &sc.overrides())?;
             let mut figs = delaytrack::bench::bench_in_process(&s, reps, ui)?;
             if deployment {
-                figs.extend(delaytrack::bench::bench_deployment(sc.scenario.as_deref(), &sc.overrides(), reps.min(3))?);
-                let ratio = figs[0].value / figs[figs.len() - 3].value;
+                // the first figure of each list is its steps per second
+                let dep = delaytrack::bench::bench_deployment(sc.scenario.as_deref(), &sc.overrides(), reps.min(3))?;
+                let ratio = figs[0].value / dep[0].value;
+                figs.extend(dep);
                 figs.push(delaytrack::bench::Figure {
                     name: "in-process / deployment throughput".into(),
                     value: ratio,

@@ -9,7 +9,6 @@
 //! - the largest uniform delay kept stable, by an argument-principle (Nyquist) count of the
 //!   roots of `det(I - sum_r w^(r+1) A_r)` inside the unit disk, which scales to delays of
 //!   hundreds of steps where a dense eigen-solve of the augmented matrix would not.
-#![allow(non_snake_case)]
 
 use nalgebra::{Complex, DMatrix, Matrix6};
 use serde::Serialize;

@@ -1,13 +1,11 @@
 //! `delaytrack bench`: throughput and cost figures of the in-process method, measured in one run
 //! so that ratios are meaningful on a shared, noisy machine. Each figure is the median of
 //! several repetitions.
-#![allow(non_snake_case)]
 
 use std::time::Instant;
 
 use serde::Serialize;
 
-use crate::analysis::ClosedLoop;
 use crate::commands::{resolve_gains, CommandError, Ui};
 use crate::filter::DelayCompensation;
 use crate::linalg::spectral_radius;
@@ -57,7 +55,7 @@ pub fn bench_in_process(sc: &Scenario, reps: usize, ui: Ui) -> Result<Vec<Figure
     figs.push(fig("time per sensor filter step", t_filter / (steps * n) as f64 * 1e9, "ns"));
     let t_gen = time(reps, || Ok(TrialInputs::generate(sc, 0)))?;
     figs.push(fig("truth and measurement generation per step", t_gen / steps as f64 * 1e9, "ns"));
-    let cl = ClosedLoop::new(sc.W.clone(), sc.F(), sc.Dbar.clone(), gains.K.clone())?;
+    let cl = sc.closed_loop(gains.K.clone())?;
     let t_min = time(reps, || Ok(cl.rho_augmented(&sc.delays)?))?;
     let t_full =
         time(reps, || Ok(spectral_radius(&cl.augmented(&sc.delays)).map_err(crate::analysis::AnalysisError::from)?))?;
@@ -212,7 +210,7 @@ pub fn bench_scaling(dir: &std::path::Path, sizes: &[usize], steps: u64) -> Resu
         let t = Instant::now();
         let d = crate::gain::local::design(&sc.W, &sc.graph, &sc.delays, &sc.Dbar, sc.T);
         let design_local_s = t.elapsed().as_secs_f64();
-        let cl = ClosedLoop::new(sc.W.clone(), sc.F(), sc.Dbar.clone(), d.K.clone())?;
+        let cl = sc.closed_loop(d.K.clone())?;
         let t = Instant::now();
         let op = StepOperator::delayed(&cl, &sc.delays, false);
         let kr = op.spectral_radius()?;

@@ -14,7 +14,6 @@
 //! no random draw of their own: the other sensors' measurements, and the faulty sensor's outside
 //! the fault window, are bit for bit those of the fault-free run. The deployment's supervisor
 //! uses the same function, so it sees the same faults.
-#![allow(non_snake_case)]
 
 use nalgebra::{DMatrix, Vector6};
 use serde::{Deserialize, Serialize};

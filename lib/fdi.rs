@@ -43,7 +43,6 @@
 //! whose augmented spectral radius ([`isolated_radii`]) certifies that configuration. A radius
 //! below 1 for every single-sensor-isolated configuration does not cover arbitrary switching
 //! between them (that needs a joint spectral radius or a common Lyapunov function).
-#![allow(non_snake_case)]
 
 use std::collections::VecDeque;
 

@@ -32,7 +32,6 @@
 //! [`SensorFilter`] is free of global state and I/O: the in-process simulator and the
 //! `sensor-node` process both feed it with [`SensorFilter::deliver`] and advance it with
 //! [`SensorFilter::step`].
-#![allow(non_snake_case)]
 
 use std::collections::{BTreeMap, VecDeque};
 

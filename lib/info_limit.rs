@@ -31,7 +31,6 @@
 //! With every lag 0 it is the centralised KF's `trace(P_c)/6`.
 //!
 //! The limit needs the `tdoa` noise model (`R_l = sigma_r^2 I`, state independent).
-#![allow(non_snake_case)]
 
 use nalgebra::{Matrix6, SymmetricEigen};
 use thiserror::Error;

@@ -10,7 +10,6 @@
 //! which is extended by further Arnoldi steps. The iteration stops when the `nev` largest Ritz
 //! values have relative residual below `tol`; their largest modulus is the spectral radius.
 //! A breakdown (`A` maps the Krylov space into itself) makes the Ritz values exact.
-#![allow(non_snake_case)]
 
 use faer::Mat;
 use rand::SeedableRng;

@@ -22,6 +22,8 @@
 
 // index loops over sensors and states read like the paper's sums
 #![allow(clippy::needless_range_loop)]
+// the paper's letters: F, H, K, W, Dbar, P, Q, R
+#![allow(non_snake_case)]
 
 // links the system OpenBLAS/LAPACK that clarabel's SDP cones need
 #[cfg(feature = "lmi")]

@@ -1,7 +1,6 @@
 //! Dense linear-algebra helpers: spectral radius (faer's eigen solver, faster than nalgebra at
 //! the augmented orders of several hundred), numerical rank, and complex determinants.
 
-#![allow(non_snake_case)]
 use faer::Mat;
 use nalgebra::{Complex, DMatrix};
 use thiserror::Error;

@@ -38,7 +38,6 @@
 //! stamp order ([`LinkDraws`]). The in-process simulator and the deployment's link emulator both
 //! draw from them, so they see the same delays and drops. `fixed` draws no delays and `drop = 0`
 //! no drops: such a link model changes nothing ([`LinkModel::is_fixed`]).
-#![allow(non_snake_case)]
 
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;

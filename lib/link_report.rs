@@ -13,7 +13,6 @@
 //! pattern being stable is *necessary* for the switched system, not sufficient: this is not a
 //! certificate, and the Monte Carlo MSE is the evidence. With drops neither rule has a bounded lag
 //! (a run of losses grows it), so neither is certified; the MSE is Monte Carlo only.
-#![allow(non_snake_case)]
 
 use std::path::Path;
 
@@ -140,7 +139,7 @@ pub fn links(sc: &Scenario, drops: &[f64], out: &Path, ui: Ui) -> Result<LinksRe
     std::fs::create_dir_all(out).map_err(|e| CommandError::Failed(format!("{}: {e}", out.display())))?;
     let gains = resolve_gains(sc, ui)?;
     let K = &gains.K;
-    let cl = ClosedLoop::new(sc.W.clone(), sc.F(), sc.Dbar.clone(), K.clone())?;
+    let cl = sc.closed_loop(K.clone())?;
     let rho_hold = cl.rho_augmented(&sc.delays)?;
     let on_arrival = frozen_radii(sc, &cl, FROZEN_PATTERNS)?;
 

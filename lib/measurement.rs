@@ -4,7 +4,6 @@
 //! `h_ij = 1/2(||p - p_i||^2 - ||p - p_j||^2) = (p_j - p_i)^T p + 1/2(||p_i||^2 - ||p_j||^2)`.
 //! The known bias is removed, so the measurement row is `H_ij = (p_j - p_i, 0, 0, 0)`: `H_i` is
 //! time-invariant and independent of the target.
-#![allow(non_snake_case)]
 
 use nalgebra::{DMatrix, Matrix6, Vector6};
 use rand::Rng;

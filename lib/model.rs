@@ -3,7 +3,6 @@
 //! `x_{k+1} = F x_k + G q_k` with `q_k ~ N(0, Q)`. The state is
 //! `x = (px, py, pz, vx, vy, vz)`. Models sit behind [`MotionModel`] so that NCA or Singer
 //! models (paper footnote 1) can be added without touching the filter.
-#![allow(non_snake_case)]
 
 use nalgebra::{Matrix3, Matrix6, Matrix6x3, Vector3, Vector6};
 

@@ -1,7 +1,6 @@
 //! The sensor network: an undirected graph, symmetric doubly-stochastic consensus weights `W`,
 //! and fixed per-directed-link delays `tau_ij` (paper section II-C, docs/design.md §2).
 
-#![allow(non_snake_case)]
 use nalgebra::DMatrix;
 use thiserror::Error;
 

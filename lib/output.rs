@@ -1,7 +1,6 @@
 //! The files every command writes and reads: CSV series and JSON summaries. Floats are written
 //! with Rust's shortest round-trip formatting, so they read back exactly.
 
-#![allow(non_snake_case)]
 use std::fs::File;
 use std::io::BufWriter;
 use std::path::{Path, PathBuf};
@@ -260,7 +259,6 @@ fn csv_error(path: &Path, e: csv::Error) -> OutputError {
 
 /// `scenario.json`: the scenario fully resolved (exactly the documented keys).
 #[derive(Debug, Serialize)]
-#[allow(non_snake_case)]
 pub struct ResolvedScenarioJson {
     pub T: f64,
     pub sigma_q: f64,

@@ -26,7 +26,6 @@
 //! refused with [`PredictionError::StateDependentNoise`]. The naive compensation (`F` instead of
 //! `F^(tau+1)`) leaves the velocity-driven term `(F^(tau+1) - F) x_{k-1-tau}` in the error, which is
 //! not a stationary zero-mean input: no steady-state prediction exists for it.
-#![allow(non_snake_case)]
 
 use nalgebra::{DMatrix, Matrix6, Matrix6x3, Matrix6xX, SymmetricEigen, Vector6};
 use thiserror::Error;

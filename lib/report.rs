@@ -1,14 +1,13 @@
 //! `delaytrack paper`: the paper's simulation section (section IV, Fig. 3) in one command. Runs
 //! the 6-sensor cycle at taubar = 0, 8, 20 with the same seeds, draws the figures and writes a
 //! `report.md` that embeds them with the numbers.
-#![allow(non_snake_case)]
 
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
 use serde::Serialize;
 
-use crate::analysis::{analyze, AnalysisReport, ClosedLoop};
+use crate::analysis::{analyze, AnalysisReport};
 use crate::commands::{resolve_gains, simulate_with, CommandError, SimulationSummary, Ui};
 use crate::network::Delays;
 use crate::output;
@@ -87,7 +86,7 @@ pub fn paper(opts: &PaperOptions, out: &Path, ui: Ui) -> Result<PaperReport, Com
         let ov = Overrides { delays: Some(format!("uniform:{tb}:{delay_seed}")), ..opts.overrides.clone() };
         let sc = Scenario::load(opts.scenario.as_deref(), &ov)?;
         let run = simulate_with(&sc, gains.clone(), &out.join(format!("taubar_{tb:02}")), ui)?;
-        let cl = ClosedLoop::new(sc.W.clone(), sc.F(), sc.Dbar.clone(), gains.K.clone())?;
+        let cl = sc.closed_loop(gains.K.clone())?;
         let analysis = analyze(&cl, &sc.delays, &sc.worst_case_delays(), opts.scan_max, |_| {})?;
         let steps: Vec<f64> = (0..run.mse.len()).map(|k| k as f64).collect();
         mse_series.push(Series::new(
@@ -186,7 +185,7 @@ pub fn paper(opts: &PaperOptions, out: &Path, ui: Ui) -> Result<PaperReport, Com
         .map_err(plot_err)?,
     );
     // spectral radius against a uniform delay on every link
-    let cl = ClosedLoop::new(sc.W.clone(), sc.F(), sc.Dbar.clone(), gains.K.clone())?;
+    let cl = sc.closed_loop(gains.K.clone())?;
     let pb = ui.bar(opts.scan_max as u64 + 1, "uniform-delay radius");
     let mut uniform_scan = Vec::new();
     for d in 0..=opts.scan_max {

@@ -19,7 +19,6 @@
 //! exactly when `P = [p_k]` solves `sum_i (U_i^T U_i) (x) M_i` `vec P = 0`, with `M_i` the position
 //! block of `H_i^T H_i` and `U_i` row `i` of the eigenvector basis `U`; for `lambda = 0`,
 //! `W (x) F - 0 I = W (x) F` is zero on `u (x) R^6`, whose velocity part `Dbar_H` never sees.
-#![allow(non_snake_case)]
 
 use nalgebra::{DMatrix, Matrix3, Matrix6, SymmetricEigen, Vector6};
 

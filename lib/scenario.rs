@@ -3,7 +3,6 @@
 //!
 //! Every random draw of a scenario comes from a generator seeded for that purpose (sensor
 //! positions, delays, target state), so a scenario file and its seeds fix the whole problem.
-#![allow(non_snake_case)]
 
 use std::path::{Path, PathBuf};
 
@@ -567,7 +566,18 @@ fn check_taubar(name: &str, taubar: usize) -> Result<(), ScenarioError> {
     Ok(())
 }
 
-/// A 64-bit mix (splitmix64 finaliser) to derive independent seeds per purpose and trial.
+/// Seed purpose of random sensor positions (`sensors.kind = "random-box"`, index 0).
+pub const PURPOSE_SENSOR_POSITIONS: u64 = 1;
+/// Seed purpose of random link delays (`delays.kind = "uniform-random"`, index 0).
+pub const PURPOSE_DELAYS: u64 = 2;
+/// Seed purpose of a random target start (`target.kind = "random-box"`, index 0).
+pub const PURPOSE_TARGET_START: u64 = 3;
+
+/// A 64-bit mix (splitmix64 finaliser) to derive independent seeds per purpose and trial. The
+/// purposes: [`PURPOSE_SENSOR_POSITIONS`], [`PURPOSE_DELAYS`], [`PURPOSE_TARGET_START`] (the
+/// scenario's own seeds), [`crate::simulation::PURPOSE_TRUTH`], [`crate::simulation::PURPOSE_NOISE`],
+/// [`crate::baselines::nonlinear_tdoa::PURPOSE_NONLINEAR_NOISE`] (the run's seed, per trial) and
+/// [`crate::link_model::PURPOSE_LINK_DELAY`], [`crate::link_model::PURPOSE_LINK_DROP`].
 pub fn derive_seed(seed: u64, purpose: u64, index: u64) -> u64 {
     let mut z = seed ^ purpose.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ index.wrapping_mul(0xD1B5_4A32_D192_ED03);
     z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
@@ -816,6 +826,15 @@ impl Scenario {
         self.model().F()
     }
 
+    /// The closed loop of this network (`W`, `F`, `Dbar`) with the gains `K` ([`ClosedLoop`]):
+    /// the one place the scenario's plain types are handed to the analysis.
+    pub fn closed_loop(
+        &self,
+        K: Vec<Matrix6<f64>>,
+    ) -> Result<crate::analysis::ClosedLoop, crate::analysis::AnalysisError> {
+        crate::analysis::ClosedLoop::new(self.W.clone(), self.F(), self.Dbar.clone(), K)
+    }
+
     /// The measurement model.
     pub fn measurement(&self) -> TdoaMeasurement {
         TdoaMeasurement::new(self.positions.clone(), self.graph.clone(), self.sigma_r, self.noise_model)
@@ -888,7 +907,7 @@ fn resolve_sensors(s: &SensorsSpec) -> Result<Vec<[f64; 3]>, ScenarioError> {
                     format!("every coordinate must be above sensors.low, but entry {a} is {} <= {}", high[a], low[a]),
                 ));
             }
-            let mut rng = ChaCha8Rng::seed_from_u64(derive_seed(*seed, 1, 0));
+            let mut rng = ChaCha8Rng::seed_from_u64(derive_seed(*seed, PURPOSE_SENSOR_POSITIONS, 0));
             (0..*count).map(|_| std::array::from_fn(|a| rng.random_range(low[a]..high[a]))).collect()
         }
     };
@@ -974,7 +993,7 @@ fn resolve_delays(d: &DelaySpec, g: &Graph, positions: &[[f64; 3]]) -> Result<De
         }
         DelaySpec::UniformRandom { taubar, seed } => {
             check_taubar("delays.taubar", *taubar)?;
-            let mut rng = ChaCha8Rng::seed_from_u64(derive_seed(*seed, 2, 0));
+            let mut rng = ChaCha8Rng::seed_from_u64(derive_seed(*seed, PURPOSE_DELAYS, 0));
             for i in 0..n {
                 for &j in g.neighbors(i) {
                     m[i][j] = rng.random_range(0..=*taubar as i64);
@@ -1027,7 +1046,7 @@ fn resolve_target(t: &TargetSpec) -> Result<Vector6<f64>, ScenarioError> {
                     ),
                 ));
             }
-            let mut rng = ChaCha8Rng::seed_from_u64(derive_seed(*seed, 3, 0));
+            let mut rng = ChaCha8Rng::seed_from_u64(derive_seed(*seed, PURPOSE_TARGET_START, 0));
             let p: [f64; 3] = std::array::from_fn(|a| rng.random_range(low[a]..high[a]));
             let v: [f64; 3] = std::array::from_fn(|a| {
                 if velocity_high[a] > velocity_low[a] {

@@ -12,7 +12,6 @@
 //! draws each sample's delay and drop from the link's streams (purposes
 //! [`crate::link_model::PURPOSE_LINK_DELAY`], [`crate::link_model::PURPOSE_LINK_DROP`]) and
 //! hands it to the receiver for step `s + 1 + d_s`; [`run_trial_filters`] picks the path.
-#![allow(non_snake_case)]
 
 use nalgebra::{Matrix6, Vector3, Vector6};
 use rand::SeedableRng;

@@ -9,7 +9,6 @@
 //! correlated and state dependent; the filter uses its first-order covariance
 //! `R(p) = sigma_r^2 J J^T` (`J_{ij,i} = d_i`, `J_{ij,j} = -d_j`, ranges at the prior estimate)
 //! plus a small ridge, and no Riccati prediction is offered.
-#![allow(non_snake_case)]
 
 use nalgebra::{DMatrix, DVector, Matrix6, Vector6};
 

@@ -17,7 +17,6 @@
 //! `P <- (P^-1 + sum_l H_l^T R^-1 H_l)^-1`, `x <- x + P sum_l H_l^T R^-1 (y_l - H_l x)`.
 //! This is the exact conditional mean given the sensor's information, so its steady-state MSE is
 //! the information limit. Cost: `L_i + 1` Kalman steps per sensor and step.
-#![allow(non_snake_case)]
 
 use std::cmp::Reverse;
 use std::collections::BinaryHeap;

@@ -5,7 +5,6 @@
 //! `(p_{j1} - p_i) x (p_{j2} - p_i)` is never measured, `(F, H_i)` is not detectable (PBH at
 //! `lambda = 1`), and that direction's error grows without bound with the random-walk velocity.
 //! That is the point of the baseline: consensus is what makes the target observable.
-#![allow(non_snake_case)]
 
 use nalgebra::{DMatrix, DVector, Matrix6, Vector6};
 

@@ -14,7 +14,6 @@
 //!
 //! The naive delay handling is the consensus filter itself with
 //! [`crate::filter::DelayCompensation::Naive`].
-#![allow(non_snake_case)]
 
 pub mod centralized_kf;
 pub mod flooding;

@@ -15,7 +15,6 @@
 //!   redesigned every step as the paper describes: the tuned family's
 //!   `K_i(k) = [[a I3, 0], [b I3, 0]] / lambda_max(H_i(k)^T H_i(k))` recomputed from the current
 //!   Jacobian `H_i(k)` at the sensor's own prior, and the innovation `y_i - h_i(prior)`.
-#![allow(non_snake_case)]
 
 use nalgebra::{DMatrix, DVector, Matrix6, Vector6};
 use rand::SeedableRng;

@@ -19,7 +19,6 @@
 //! Directions a sensor cannot see are left to its neighbours through the consensus. The proxy is
 //! not a certificate: the design is certified afterwards by the spectral radius of the whole
 //! delayed closed loop ([`crate::analysis::ClosedLoop::rho_augmented`], sparse for large N).
-#![allow(non_snake_case)]
 
 use faer::Mat;
 use nalgebra::{Complex, DMatrix, Matrix2, Matrix6, SymmetricEigen};

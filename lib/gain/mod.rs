@@ -4,7 +4,6 @@
 //! - [`local`]: each sensor's own member of that family from its geometry and link delays, O(N);
 //! - `lmi` (cargo feature `lmi`): the paper's LMI design through the clarabel SDP solver;
 //! - a gains file (JSON) written by `delaytrack design` and read by a scenario's `file` method.
-#![allow(non_snake_case)]
 
 pub(crate) mod bfgs;
 #[cfg(feature = "lmi")]

@@ -12,7 +12,6 @@
 //!   closed loop (eq. 16-17) is certified stable on every assignment: the spectral radius of the
 //!   minimal realisation for small orders, the argument-principle count of roots outside the unit
 //!   circle (zero means `rho < 1`) for large ones. Never Theorem 1.
-#![allow(non_snake_case)]
 
 use std::time::Instant;
 

@@ -5,7 +5,6 @@
 //! gain `b` per sensor, normalised by the strongest direction of the sensor's own geometry. The
 //! pair minimising `rho` of the augmented closed loop for the scenario's delays is found by a
 //! log-grid scan followed by a compass search.
-#![allow(non_snake_case)]
 
 use nalgebra::{DMatrix, Matrix6, SymmetricEigen};
 

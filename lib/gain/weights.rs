@@ -18,7 +18,6 @@
 //!   `||grad||_inf / J` below `grad_tol` (the parameters are O(1)), `small_steps` successive
 //!   relative decreases below `rel_tol`, no certified decrease along the search direction, the
 //!   iteration cap; [`StopRule`] says which.
-#![allow(non_snake_case)]
 
 use std::time::Instant;
 

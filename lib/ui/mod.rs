@@ -1,3 +1,5 @@
-//! Terminal front ends that the rest of the library does not depend on.
+//! Terminal front ends: the progress bars the commands draw ([`progress::Ui`]) and the live view
+//! of a launch ([`watch`]).
 
+pub mod progress;
 pub mod watch;

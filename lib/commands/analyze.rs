@@ -1,0 +1,59 @@
+//! `delaytrack analyze` (observability, spectral radii, Theorem 1, the information limit),
+//! `design` (a gains file) and `filter` (the filter on recorded measurements).
+
+use std::path::{Path, PathBuf};
+
+use super::{resolve_gains, CommandError, Ui};
+use crate::analysis::{analyze, AnalysisReport};
+use crate::filter::DelayCompensation;
+use crate::gain::GainsFile;
+use crate::output::{self, OutputError, ResolvedScenarioJson};
+use crate::scenario::{ResolvedGains, Scenario};
+use crate::simulation;
+
+/// `delaytrack analyze`.
+pub fn analyze_scenario(
+    sc: &Scenario,
+    scan_limit: usize,
+    ui: Ui,
+) -> Result<(AnalysisReport, ResolvedGains), CommandError> {
+    let gains = resolve_gains(sc, ui)?;
+    let cl = sc.closed_loop(gains.K.clone())?;
+    let pb = ui.bar(scan_limit as u64 + 4, "analysis");
+    let rep = analyze(&cl, &sc.delays, &sc.worst_case_delays(), scan_limit, |m| {
+        pb.set_message(m.to_string());
+        pb.inc(1)
+    })?;
+    pb.finish_and_clear();
+    Ok((rep, gains))
+}
+
+/// The information limit of the scenario's delays ([`crate::info_limit`]); `None` for the
+/// `range` noise model (`analyze --json` reports it as `info_limit_mse`).
+pub fn info_limit_mse(sc: &Scenario) -> Option<f64> {
+    crate::info_limit::info_limit(sc, &sc.delays).ok().map(|l| l.mse)
+}
+
+/// `delaytrack design`: designs gains and writes a gains file.
+pub fn design(sc: &Scenario, out: &Path, ui: Ui) -> Result<GainsFile, CommandError> {
+    let g = resolve_gains(sc, ui)?;
+    output::write_json(out, &g.record)?;
+    Ok(g.record)
+}
+
+/// `delaytrack filter`: runs the filter on recorded measurements and writes `estimates.csv`.
+pub fn replay(sc: &Scenario, measurements: &Path, out: &Path, ui: Ui) -> Result<PathBuf, CommandError> {
+    let rec = output::read_measurements(measurements, &sc.graph)?;
+    let gains = resolve_gains(sc, ui)?;
+    std::fs::create_dir_all(out).map_err(|e| OutputError::Io { path: out.display().to_string(), source: e })?;
+    let path = out.join("estimates.csv");
+    let mut w = output::CsvWriter::for_rows::<output::EstimateRow>(&path)?;
+    for (t, y) in rec.iter().enumerate() {
+        let mut filters = simulation::make_filters(sc, &gains.K, DelayCompensation::Exact);
+        let xhat = simulation::run_filters(&mut filters, y, sc.xhat_0)?;
+        output::write_estimates(&mut w, t as u64, &xhat)?;
+    }
+    w.finish()?;
+    output::write_json(&out.join("scenario.json"), &ResolvedScenarioJson::new(sc, &gains.K))?;
+    Ok(path)
+}

@@ -1,0 +1,377 @@
+//! `delaytrack compare`: every method on the same trials (same truth and measurements) with
+//! its certificate, prediction and message cost, against the centralized Kalman filter and the
+//! information limit of the delays.
+
+use std::path::Path;
+use std::time::Instant;
+
+use serde::Serialize;
+
+use super::gains::optimal_gains;
+use super::{ci95, resolve_gains, CommandError, Ui};
+use crate::filter::DelayCompensation;
+use crate::gain::optimal;
+use crate::output::{self, OutputError};
+use crate::scenario::{GainMethod, Scenario};
+use crate::simulation::{self, steady_state_start, tail_mean};
+
+/// One method of `delaytrack compare`.
+#[derive(Debug, Clone, Serialize)]
+pub struct CompareMethod {
+    pub method: String,
+    /// Mean over the trials of the per-step MSE, averaged over the last half of the steps.
+    pub steady_state_mse: f64,
+    pub steady_state_mse_ci95: f64,
+    pub ratio_to_centralized_kf: f64,
+    /// `steady_state_mse / info_limit` (the information limit of the network's delays).
+    pub ratio_to_info_limit: Option<f64>,
+    /// Messages (one estimate, or one origin's measurement packet, over one link) and scalars
+    /// sent per step, for the methods that run on the network.
+    pub messages_per_step: Option<usize>,
+    pub scalars_per_step: Option<usize>,
+    /// Exact predicted steady-state MSE where a prediction exists (Riccati for the KF, the
+    /// augmented error recursion for the exact-compensation consensus filters).
+    pub predicted_mse: Option<f64>,
+    /// Augmented spectral radius for the scenario's delays (consensus filters with a fixed gain).
+    pub rho_augmented: Option<f64>,
+    /// Certified stable (augmented radius < 1, or detectability for the Kalman baselines);
+    /// `null` where no certificate applies (time-varying linearisation).
+    pub stable: Option<bool>,
+    pub note: String,
+}
+
+/// `compare.json`.
+#[derive(Debug, Clone, Serialize)]
+pub struct CompareReport {
+    /// The link-model sweep of the same scenario ([`crate::link_report::links`]).
+    pub links: Option<crate::link_report::LinksReport>,
+    pub scenario: String,
+    pub steps: u64,
+    pub trials: u64,
+    pub taubar: usize,
+    pub max_delay: usize,
+    pub gains_method: String,
+    /// Range-difference noise of the nonlinear TDOA baselines (`sigma_r / dbar`).
+    pub nonlinear_sigma_d: f64,
+    /// The information limit: the steady-state MSE of the best estimator at each sensor from the
+    /// data the delayed network can have delivered ([`crate::info_limit`]), averaged over sensors
+    /// and states; `null` for the `range` noise model.
+    pub info_limit: Option<f64>,
+    pub info_limit_per_sensor: Option<Vec<f64>>,
+    /// The delay-aware weights of `consensus_optimal_weights` (`w[i][j]`, rows sum to 1) and the
+    /// rule that stopped their optimiser.
+    pub optimal_weights: Option<Vec<Vec<f64>>>,
+    pub optimal_weights_stop: Option<String>,
+    /// Design time of the delay-aware optimal gain [s].
+    pub optimal_design_seconds: Option<f64>,
+    /// The rule that stopped the optimal gain's optimiser (`gradient`, `relative-decrease`,
+    /// `line-search`, `iteration-cap`).
+    pub optimal_stopped_by: Option<String>,
+    pub methods: Vec<CompareMethod>,
+    pub elapsed_s: f64,
+}
+
+/// A method of `compare`, in the order of `compare.json` and the columns of `compare_mse.csv`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Method {
+    /// All measurements, no delay (the floor).
+    CentralizedKf,
+    /// Raw measurements relayed hop by hop (only with the information limit, `tdoa` noise).
+    Flooding,
+    /// The scenario's gains, exact compensation `F^(tau+1)`.
+    ScenarioGains,
+    /// The same gains with naive `F`.
+    ScenarioGainsNaive,
+    /// The delay-aware optimal gain (absent when the scenario's gains are `optimal`).
+    Optimal,
+    /// Delay-aware weights and gains designed jointly (when their optimiser succeeded).
+    OptimalWeights,
+    LocalKf,
+    NonlinearEkf,
+    NonlinearConsensus,
+}
+
+impl Method {
+    /// The method's name in `compare.json` and `compare_mse.csv`; `own` is the scenario's gain
+    /// method (`consensus_{own}`, `-` written `_`).
+    pub fn name(self, own: &str) -> String {
+        let own = own.replace('-', "_");
+        match self {
+            Method::CentralizedKf => "centralized_kf".into(),
+            Method::Flooding => "flooding".into(),
+            Method::ScenarioGains => format!("consensus_{own}"),
+            Method::ScenarioGainsNaive => format!("consensus_{own}_naive"),
+            Method::Optimal => "consensus_optimal".into(),
+            Method::OptimalWeights => "consensus_optimal_weights".into(),
+            Method::LocalKf => "local_kf".into(),
+            Method::NonlinearEkf => "nonlinear_ekf".into(),
+            Method::NonlinearConsensus => "nonlinear_consensus".into(),
+        }
+    }
+
+    /// Whether the method sends estimates (or packets) over the network's links.
+    fn on_network(self) -> bool {
+        !matches!(self, Method::CentralizedKf | Method::LocalKf | Method::NonlinearEkf)
+    }
+}
+
+struct Acc {
+    method: Method,
+    name: String,
+    sum: Vec<f64>,
+    per_trial: Vec<f64>,
+}
+
+impl Acc {
+    fn new(method: Method, name: String, steps: u64) -> Self {
+        Acc { method, name, sum: vec![0.0; steps as usize + 1], per_trial: Vec::new() }
+    }
+    fn add(&mut self, mse: &[f64], ss: usize) {
+        for (a, v) in self.sum.iter_mut().zip(mse) {
+            *a += v;
+        }
+        self.per_trial.push(tail_mean(mse, ss));
+    }
+}
+
+/// `delaytrack compare`: every method on the same trials (same truth and measurements; the
+/// nonlinear TDOA baselines measure the same truth with their own noise stream). Writes
+/// `compare.json` and `compare_mse.csv` (`step,METHOD1,...`) into `out`.
+pub fn compare(sc: &Scenario, out: &Path, ui: Ui) -> Result<CompareReport, CommandError> {
+    use crate::baselines::{centralized_kf::CentralizedKf, flooding, local, mse_single, nonlinear_tdoa};
+    use crate::prediction::MsePredictor;
+    let t0 = Instant::now();
+    std::fs::create_dir_all(out).map_err(|e| OutputError::Io { path: out.display().to_string(), source: e })?;
+    let gains = resolve_gains(sc, ui)?;
+    let is_optimal = matches!(sc.spec.gains.method, GainMethod::Optimal);
+    let (opt_K, opt_info) = if is_optimal {
+        (gains.K.clone(), gains.record.info.clone())
+    } else {
+        let g = optimal_gains(sc, ui, std::slice::from_ref(&sc.delays), "optimal")?;
+        (g.K, g.record.info)
+    };
+    // delay-aware weights jointly with the gains, from the optimal gain and Metropolis weights
+    let joint = {
+        let pb = ui.spinner("optimising weights and gains (predicted MSE)");
+        let r = crate::gain::weights::design_joint(
+            sc,
+            &sc.delays,
+            &opt_K,
+            &sc.W,
+            crate::gain::weights::JointOptions::default(),
+            |it, j| pb.set_message(format!("weights and gains: iteration {it}, predicted MSE {j:.4e}")),
+        );
+        pb.finish_and_clear();
+        r.ok()
+    };
+    let sc_w = joint.as_ref().map(|j| {
+        let mut s = sc.clone();
+        s.W = j.W.clone();
+        s
+    });
+    let ab = match (
+        gains.record.info.get("a").and_then(|v| v.as_f64()),
+        gains.record.info.get("b").and_then(|v| v.as_f64()),
+    ) {
+        (Some(a), Some(b)) => (a, b),
+        _ => optimal::design(
+            sc,
+            std::slice::from_ref(&sc.delays),
+            None,
+            optimal::OptimalOptions { max_iterations: 0, ..Default::default() },
+            |_, _| {},
+        )
+        .ok()
+        .and_then(|d| d.start_ab)
+        .unwrap_or((0.3, 0.3)),
+    };
+    let sigma_d = nonlinear_tdoa::comparable_sigma(sc);
+    let kf = CentralizedKf::new(sc);
+    let ss = steady_state_start(sc.steps);
+    let limit = crate::info_limit::info_limit(sc, &sc.delays).ok();
+    let mut list = vec![Method::CentralizedKf];
+    if limit.is_some() {
+        list.push(Method::Flooding);
+    }
+    list.extend([Method::ScenarioGains, Method::ScenarioGainsNaive]);
+    if !is_optimal {
+        list.push(Method::Optimal);
+    }
+    if joint.is_some() {
+        list.push(Method::OptimalWeights);
+    }
+    list.extend([Method::LocalKf, Method::NonlinearEkf, Method::NonlinearConsensus]);
+    let mut acc: Vec<Acc> = list.iter().map(|&m| Acc::new(m, m.name(&gains.record.method), sc.steps)).collect();
+    let failed = |e: &dyn std::fmt::Display| CommandError::Failed(e.to_string());
+    let pb = ui.bar(sc.trials, "compare: trials");
+    for trial in 0..sc.trials {
+        let inputs = simulation::TrialInputs::generate(sc, trial);
+        let yn = nonlinear_tdoa::measure(sc, &inputs, trial, sigma_d);
+        let consensus = |sc: &Scenario, K: &[nalgebra::Matrix6<f64>], comp| -> Result<Vec<f64>, CommandError> {
+            let mut f = simulation::make_filters(sc, K, comp);
+            let xh = simulation::run_trial_filters(sc, trial, &mut f, &inputs.y)?.0;
+            Ok(simulation::mse_per_step(&inputs.truth, &xh))
+        };
+        for a in &mut acc {
+            let mse = match a.method {
+                Method::CentralizedKf => mse_single(&inputs.truth, &kf.run(&inputs.y).map_err(|e| failed(&e))?),
+                Method::Flooding => simulation::mse_per_step(
+                    &inputs.truth,
+                    &flooding::run_flooding(sc, &inputs.y).map_err(|e| failed(&e))?,
+                ),
+                Method::ScenarioGains => consensus(sc, &gains.K, DelayCompensation::Exact)?,
+                Method::ScenarioGainsNaive => consensus(sc, &gains.K, DelayCompensation::Naive)?,
+                Method::Optimal => consensus(sc, &opt_K, DelayCompensation::Exact)?,
+                Method::OptimalWeights => match (&joint, &sc_w) {
+                    (Some(j), Some(scw)) => consensus(scw, &j.K, DelayCompensation::Exact)?,
+                    _ => unreachable!("listed only with the joint design"),
+                },
+                Method::LocalKf => {
+                    simulation::mse_per_step(&inputs.truth, &local::run_local(sc, &inputs.y).map_err(|e| failed(&e))?)
+                }
+                Method::NonlinearEkf => {
+                    mse_single(&inputs.truth, &nonlinear_tdoa::ekf(sc, &yn, sigma_d).map_err(|e| failed(&e))?)
+                }
+                Method::NonlinearConsensus => match nonlinear_tdoa::run_consensus(sc, &yn, ab.0, ab.1) {
+                    Ok(xn) => simulation::mse_per_step(&inputs.truth, &xn),
+                    Err(_) => vec![f64::INFINITY; sc.steps as usize + 1],
+                },
+            };
+            a.add(&mse, ss);
+        }
+        pb.inc(1);
+    }
+    pb.finish_and_clear();
+    for a in &mut acc {
+        for v in &mut a.sum {
+            *v /= sc.trials as f64;
+        }
+    }
+    // certificates and predictions
+    let pred = MsePredictor::from_scenario(sc).ok();
+    let predict = |K: &[nalgebra::Matrix6<f64>]| pred.as_ref().and_then(|p| p.predict(K).ok()).map(|p| p.mse);
+    let cert = |K: &[nalgebra::Matrix6<f64>]| optimal::certify_with_radius(sc, K, &sc.delays);
+    let (own_stable, own_rho) = cert(&gains.K)?;
+    let naive_rho = if sc.delays.max_delay() <= 30 {
+        Some(sc.closed_loop(gains.K.clone())?.rho_augmented_naive(&sc.delays)?)
+    } else {
+        None
+    };
+    let (opt_stable, opt_rho) = cert(&opt_K)?;
+    let local_ok = sc.H.iter().all(|H| local::locally_detectable(&sc.F(), H));
+    let riccati = kf.riccati().and_then(|r| r.ok()).map(|r| r.mse);
+    let relay = flooding::relay(&sc.graph, &sc.delays);
+    let (cons_msg, cons_scalars) = flooding::consensus_messages(&sc.graph);
+    let mut methods = Vec::new();
+    for a in &acc {
+        let (predicted_mse, rho_augmented, stable, note) = match a.method {
+            Method::Flooding => (
+                limit.as_ref().map(|l| l.mse),
+                None,
+                Some(true),
+                format!(
+                    "raw time-stamped measurements relayed hop by hop (1 + tau per hop), delayed-measurement KF at every sensor: reaches the information limit; up to {} KF steps per sensor and step",
+                    relay.lags.iter().map(|l| l.iter().max().copied().unwrap_or(0) + 1).max().unwrap_or(1)
+                ),
+            ),
+            Method::CentralizedKf => (
+                riccati,
+                None,
+                Some(true),
+                "all measurements, no delay: the lower bound; predicted = trace(P_posterior)/6 of the DARE".to_string(),
+            ),
+            Method::ScenarioGains => (
+                predict(&gains.K),
+                own_rho,
+                Some(own_stable),
+                format!("scenario gains ({}), exact compensation F^(tau+1)", gains.record.method),
+            ),
+            Method::ScenarioGainsNaive => (None, naive_rho, naive_rho.map(|r| r < 1.0), "same gains, naive F instead of F^(tau+1); rho of its homogeneous recursion (the velocity-driven error term is not stationary: no prediction)".to_string()),
+            Method::Optimal => (
+                predict(&opt_K),
+                opt_rho,
+                Some(opt_stable),
+                "delay-aware gains minimising the predicted MSE (gains.method = optimal)".to_string(),
+            ),
+            Method::OptimalWeights => {
+                let j = joint.as_ref().expect("listed only with the joint design");
+                (
+                    Some(j.predicted_mse),
+                    j.rho,
+                    Some(true),
+                    format!(
+                        "delay-aware weights (row-stochastic on the edges) and gains jointly minimising the predicted MSE, every iterate certified; {} iterations, stopped by the {} rule (relative gradient {:.1e}), {:.1} s",
+                        j.iterations,
+                        j.stop.as_str(),
+                        j.relative_gradient,
+                        j.seconds
+                    ),
+                )
+            }
+            Method::LocalKf => (
+                None,
+                None,
+                Some(local_ok),
+                "each sensor alone with its own H_i (position rank 2): not detectable".to_string(),
+            ),
+            Method::NonlinearEkf => {
+                (None, None, None, format!("range-difference TDOA eq. (3)-(4), centralised EKF, sigma_d = {sigma_d:.4}"))
+            }
+            Method::NonlinearConsensus => (None, None, None, format!("range-difference TDOA, consensus with per-step tuned-family gain (a = {:.4}, b = {:.4}) from H_i(xhat)", ab.0, ab.1)),
+        };
+        let (messages_per_step, scalars_per_step) = match a.method {
+            Method::Flooding => (Some(relay.packets_per_step), Some(relay.scalars_per_step)),
+            m if m.on_network() => (Some(cons_msg), Some(cons_scalars)),
+            _ => (None, None),
+        };
+        methods.push(CompareMethod {
+            method: a.name.clone(),
+            steady_state_mse: tail_mean(&a.sum, ss),
+            steady_state_mse_ci95: ci95(&a.per_trial),
+            ratio_to_centralized_kf: f64::NAN,
+            ratio_to_info_limit: limit.as_ref().map(|l| tail_mean(&a.sum, ss) / l.mse),
+            messages_per_step,
+            scalars_per_step,
+            predicted_mse,
+            rho_augmented,
+            stable,
+            note,
+        });
+    }
+    let base = methods[0].steady_state_mse;
+    for m in &mut methods {
+        m.ratio_to_centralized_kf = m.steady_state_mse / base;
+    }
+    // compare_mse.csv
+    let header = format!("step,{}", acc.iter().map(|a| a.name.as_str()).collect::<Vec<_>>().join(","));
+    let mut w = output::CsvWriter::create(&out.join("compare_mse.csv"), &header)?;
+    for k in 0..=sc.steps as usize {
+        let row: Vec<f64> = acc.iter().map(|a| a.sum[k]).collect();
+        w.row(&[k as u64], &row)?;
+    }
+    w.finish()?;
+    let report = CompareReport {
+        scenario: sc.name.clone(),
+        steps: sc.steps,
+        trials: sc.trials,
+        taubar: sc.delays.taubar(),
+        max_delay: sc.delays.max_delay(),
+        gains_method: gains.record.method.clone(),
+        nonlinear_sigma_d: sigma_d,
+        info_limit: limit.as_ref().map(|l| l.mse),
+        info_limit_per_sensor: limit.as_ref().map(|l| l.per_sensor.clone()),
+        optimal_weights: joint
+            .as_ref()
+            .map(|j| (0..sc.n()).map(|i| (0..sc.n()).map(|c| j.W[(i, c)]).collect::<Vec<f64>>()).collect::<Vec<_>>()),
+        optimal_weights_stop: joint.as_ref().map(|j| j.stop.as_str().to_string()),
+        optimal_design_seconds: opt_info.get("design_seconds").and_then(|v| v.as_f64()),
+        optimal_stopped_by: opt_info.get("stopped_by").and_then(|v| v.as_str()).map(String::from),
+        methods,
+        // link models on the same trials: MSE against the drop probability and the delay
+        // variation, for hold and on-arrival (links.json, links.csv and two figures in `out`)
+        links: Some(crate::link_report::links(sc, &crate::link_report::DROPS, out, ui)?),
+        elapsed_s: t0.elapsed().as_secs_f64(),
+    };
+    output::write_json(&out.join("compare.json"), &report)?;
+    Ok(report)
+}

@@ -1,0 +1,82 @@
+//! The work behind each `delaytrack` subcommand, as library functions that tests call, one
+//! module a command: [`simulate`](mod@simulate) (with its FDI summary in [`fdi_summary`]),
+//! [`analyze`](mod@analyze) (also `design` and `filter`), [`compare`](mod@compare), and the gain
+//! resolution they share in [`gains`]. `bins/delaytrack.rs` parses arguments, calls these and
+//! prints; [`CommandError::exit_code`] is the one place errors become exit codes.
+
+use std::path::Path;
+
+use thiserror::Error;
+
+use crate::analysis::AnalysisError;
+use crate::fdi::FdiError;
+use crate::filter::FilterError;
+use crate::gain::GainError;
+use crate::output::OutputError;
+use crate::scenario::{Overrides, Scenario, ScenarioError};
+
+pub mod analyze;
+pub mod compare;
+pub mod fdi_summary;
+pub mod gains;
+pub mod simulate;
+
+pub use crate::ui::progress::Ui;
+pub use analyze::{analyze_scenario, design, info_limit_mse, replay};
+pub use compare::{compare, CompareMethod, CompareReport};
+pub use fdi_summary::{FaultSummary, FdiSummary};
+pub use gains::resolve_gains;
+pub use simulate::{simulate, simulate_with, LinksSummary, SimulationRun, SimulationSummary};
+
+/// A command failed. [`CommandError::exit_code`] is 2 for bad input, 1 otherwise.
+#[derive(Debug, Error)]
+pub enum CommandError {
+    #[error(transparent)]
+    Scenario(#[from] ScenarioError),
+    #[error(transparent)]
+    Gain(#[from] GainError),
+    #[error(transparent)]
+    Filter(#[from] FilterError),
+    #[error(transparent)]
+    Analysis(#[from] AnalysisError),
+    #[error(transparent)]
+    Output(#[from] OutputError),
+    #[error(transparent)]
+    Fdi(#[from] FdiError),
+    #[error("{0}")]
+    Input(String),
+    #[error("{0}")]
+    Failed(String),
+    /// A failure that carries its own exit code (the deployment: 128 + signal, timeouts).
+    #[error("{msg}")]
+    Exit { code: i32, msg: String },
+}
+
+impl CommandError {
+    /// 2 for bad input (scenario, gains file, recorded data), 1 for failures at run time.
+    pub fn exit_code(&self) -> i32 {
+        match self {
+            CommandError::Scenario(_) | CommandError::Input(_) => 2,
+            CommandError::Gain(GainError::File { .. } | GainError::Shape { .. } | GainError::LmiUnavailable) => 2,
+            CommandError::Output(OutputError::Parse { .. }) => 2,
+            CommandError::Exit { code, .. } => *code,
+            _ => 1,
+        }
+    }
+}
+
+/// Half-width of a 95% normal confidence interval of the mean of `v`.
+pub fn ci95(v: &[f64]) -> f64 {
+    let n = v.len() as f64;
+    if v.len() < 2 {
+        return f64::NAN;
+    }
+    let m = v.iter().sum::<f64>() / n;
+    let var = v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (n - 1.0);
+    1.96 * (var / n).sqrt()
+}
+
+/// Loads a scenario with overrides; a thin wrapper for the CLI.
+pub fn load(path: Option<&Path>, ov: &Overrides) -> Result<Scenario, CommandError> {
+    Ok(Scenario::load(path, ov)?)
+}
