@@ -350,11 +350,6 @@ enum RoleCmd {
     },
 }
 
-/// An error of the deployment as a command error with its exit code.
-fn deployment_error(e: delaytrack::ipc::IpcError) -> CommandError {
-    CommandError::Exit { code: e.exit_code(), msg: e.to_string() }
-}
-
 fn run(cli: Cli) -> Result<(), CommandError> {
     let ui = Ui { quiet: cli.quiet };
     let cmd = cli.cmd.unwrap_or_else(|| Cmd::Launch {
@@ -709,7 +704,7 @@ fn run(cli: Cli) -> Result<(), CommandError> {
                 cpus,
                 spin_us,
             };
-            let r = launch(&opts).map_err(deployment_error)?;
+            let r = launch(&opts)?;
             print_launch(&r);
         }
         Cmd::Watch { out, prefix, iox_config, json, plain, interval_ms, limit, timeout_s } => {
@@ -722,8 +717,7 @@ fn run(cli: Cli) -> Result<(), CommandError> {
             let target = match &prefix {
                 Some(p) => Target::from_prefix(p, iox_config.as_deref()),
                 None => Target::from_out(&out, FIND_TIMEOUT),
-            }
-            .map_err(deployment_error)?;
+            }?;
             let mode = if json {
                 WatchMode::Json
             } else if plain || !stdout_is_terminal() {
@@ -739,7 +733,7 @@ fn run(cli: Cli) -> Result<(), CommandError> {
                 ..WatchOptions::default()
             };
             let stop = std::sync::atomic::AtomicBool::new(false);
-            let (st, end) = watch(target, &o, &stop).map_err(deployment_error)?;
+            let (st, end) = watch(target, &o, &stop)?;
             if mode == WatchMode::Tui {
                 // the final frame stays in the scrollback
                 print!("{}", delaytrack::ui::watch::frame_text(&st, 100, 24));
@@ -761,8 +755,8 @@ fn run(cli: Cli) -> Result<(), CommandError> {
         }
         Cmd::Clean { iox_config } => {
             use delaytrack::ipc::{cleanup, launch::base_config};
-            let base = base_config(iox_config.as_deref()).map_err(deployment_error)?;
-            cleanup::check_root_safety(&cleanup::base_root(&base)).map_err(deployment_error)?;
+            let base = base_config(iox_config.as_deref())?;
+            cleanup::check_root_safety(&cleanup::base_root(&base))?;
             let s = cleanup::sweep_stale(&base, None);
             println!("removed {} stale launch(es){}", s.cleaned.len(), list(&s.cleaned));
             println!("left {} live launch(es) alone{}", s.alive.len(), list(&s.alive));
@@ -774,7 +768,7 @@ fn run(cli: Cli) -> Result<(), CommandError> {
             }
         }
         Cmd::Role(RoleCmd::FloorPeer { iox_config, payload, cpu, parent }) => {
-            delaytrack::timing::run_floor_peer(&iox_config, &payload, cpu, parent).map_err(deployment_error)?;
+            delaytrack::timing::run_floor_peer(&iox_config, &payload, cpu, parent)?;
         }
         Cmd::Role(r) => {
             use delaytrack::ipc::{link_emulator, sensor_node, supervisor, RoleArgs};
@@ -793,7 +787,7 @@ fn run(cli: Cli) -> Result<(), CommandError> {
                 RoleCmd::FloorPeer { .. } => unreachable!("handled above"),
             };
             role.after_exit(result.is_err());
-            result.map_err(deployment_error)?;
+            result?;
         }
         Cmd::Links { sc, drops, out } => {
             let s = commands::load(sc.scenario.as_deref(), &sc.overrides())?;

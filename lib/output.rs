@@ -337,16 +337,8 @@ impl SeriesWriters {
         xhat: &[Vec<Vector6<f64>>],
     ) -> Result<(), OutputError> {
         for (k, x) in truth.iter().enumerate() {
-            self.truth.write(&TruthRow {
-                trial,
-                step: k as u64,
-                px: Real(x[0]),
-                py: Real(x[1]),
-                pz: Real(x[2]),
-                vx: Real(x[3]),
-                vy: Real(x[4]),
-                vz: Real(x[5]),
-            })?;
+            let [px, py, pz, vx, vy, vz] = state_cols(x);
+            self.truth.write(&TruthRow { trial, step: k as u64, px, py, pz, vx, vy, vz })?;
         }
         for (k0, yk) in y.iter().enumerate() {
             for (i, yi) in yk.iter().enumerate() {
@@ -366,21 +358,17 @@ impl SeriesWriters {
     }
 }
 
+/// The six state columns `px, py, pz, vx, vy, vz` of `x`.
+fn state_cols(x: &Vector6<f64>) -> [Real; 6] {
+    std::array::from_fn(|r| Real(x[r]))
+}
+
 /// Writes one trial's estimates `xhat[k][i]`, `k = 0..`.
 pub fn write_estimates(w: &mut CsvWriter, trial: u64, xhat: &[Vec<Vector6<f64>>]) -> Result<(), OutputError> {
     for (k, xs) in xhat.iter().enumerate() {
         for (i, x) in xs.iter().enumerate() {
-            w.write(&EstimateRow {
-                trial,
-                step: k as u64,
-                sensor: i as u64,
-                px: Real(x[0]),
-                py: Real(x[1]),
-                pz: Real(x[2]),
-                vx: Real(x[3]),
-                vy: Real(x[4]),
-                vz: Real(x[5]),
-            })?;
+            let [px, py, pz, vx, vy, vz] = state_cols(x);
+            w.write(&EstimateRow { trial, step: k as u64, sensor: i as u64, px, py, pz, vx, vy, vz })?;
         }
     }
     Ok(())

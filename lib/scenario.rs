@@ -409,6 +409,16 @@ pub enum GainMethod {
 }
 
 impl GainMethod {
+    /// Every method, in the order the messages list them.
+    pub const ALL: [GainMethod; 6] = [
+        GainMethod::Lmi,
+        GainMethod::Tuned,
+        GainMethod::File,
+        GainMethod::Optimal,
+        GainMethod::RobustOptimal,
+        GainMethod::Local,
+    ];
+
     /// The name used in scenario files and on the command line.
     pub fn as_str(&self) -> &'static str {
         match self {
@@ -419,6 +429,18 @@ impl GainMethod {
             GainMethod::RobustOptimal => "robust-optimal",
             GainMethod::Local => "local",
         }
+    }
+}
+
+impl std::str::FromStr for GainMethod {
+    type Err = String;
+
+    /// A method by its name ([`GainMethod::as_str`]); the error lists the names.
+    fn from_str(s: &str) -> Result<Self, String> {
+        GainMethod::ALL.into_iter().find(|m| m.as_str() == s).ok_or_else(|| {
+            let names: Vec<&str> = GainMethod::ALL.iter().map(|m| m.as_str()).collect();
+            format!("unknown gain method `{s}` ({})", names.join(", "))
+        })
     }
 }
 
@@ -656,20 +678,7 @@ impl Scenario {
             spec.delays = parse_delay_override(d)?;
         }
         if let Some(g) = &ov.gain {
-            spec.gains.method = match g.as_str() {
-                "lmi" => GainMethod::Lmi,
-                "tuned" => GainMethod::Tuned,
-                "file" => GainMethod::File,
-                "optimal" => GainMethod::Optimal,
-                "robust-optimal" => GainMethod::RobustOptimal,
-                "local" => GainMethod::Local,
-                other => {
-                    return Err(field(
-                        "--gain",
-                        format!("unknown gain method `{other}` (lmi, tuned, file, optimal, robust-optimal, local)"),
-                    ))
-                }
-            };
+            spec.gains.method = g.parse().map_err(|msg| field("--gain", msg))?;
         }
         for f in &ov.faults {
             spec.faults.push(parse_fault_override(f)?);

@@ -7,7 +7,7 @@ use std::time::Instant;
 
 use serde::Serialize;
 
-use super::gains::optimal_gains;
+use super::gains::{optimal_gains, FamilyAb};
 use super::{ci95, resolve_gains, CommandError, Ui};
 use crate::filter::DelayCompensation;
 use crate::gain::optimal;
@@ -142,13 +142,16 @@ pub fn compare(sc: &Scenario, out: &Path, ui: Ui) -> Result<CompareReport, Comma
     use crate::prediction::MsePredictor;
     let t0 = Instant::now();
     std::fs::create_dir_all(out).map_err(|e| OutputError::Io { path: out.display().to_string(), source: e })?;
-    let gains = resolve_gains(sc, ui)?;
     let is_optimal = matches!(sc.spec.gains.method, GainMethod::Optimal);
-    let (opt_K, opt_info) = if is_optimal {
-        (gains.K.clone(), gains.record.info.clone())
+    // the delay-aware optimal gain: the scenario's own when its method is `optimal`
+    let design_optimal = |ui| optimal_gains(sc, ui, std::slice::from_ref(&sc.delays), GainMethod::Optimal);
+    let (gains, (opt_K, opt_info)) = if is_optimal {
+        let (g, info) = design_optimal(ui)?;
+        (g.clone(), (g.K, info))
     } else {
-        let g = optimal_gains(sc, ui, std::slice::from_ref(&sc.delays), "optimal")?;
-        (g.K, g.record.info)
+        let gains = resolve_gains(sc, ui)?;
+        let (g, info) = design_optimal(ui)?;
+        (gains, (g.K, info))
     };
     // delay-aware weights jointly with the gains, from the optimal gain and Metropolis weights
     let joint = {
@@ -169,12 +172,9 @@ pub fn compare(sc: &Scenario, out: &Path, ui: Ui) -> Result<CompareReport, Comma
         s.W = j.W.clone();
         s
     });
-    let ab = match (
-        gains.record.info.get("a").and_then(|v| v.as_f64()),
-        gains.record.info.get("b").and_then(|v| v.as_f64()),
-    ) {
-        (Some(a), Some(b)) => (a, b),
-        _ => optimal::design(
+    let ab = match FamilyAb::of(&gains.record) {
+        Some(ab) => ab,
+        None => optimal::design(
             sc,
             std::slice::from_ref(&sc.delays),
             None,
@@ -202,7 +202,6 @@ pub fn compare(sc: &Scenario, out: &Path, ui: Ui) -> Result<CompareReport, Comma
     }
     list.extend([Method::LocalKf, Method::NonlinearEkf, Method::NonlinearConsensus]);
     let mut acc: Vec<Acc> = list.iter().map(|&m| Acc::new(m, m.name(&gains.record.method), sc.steps)).collect();
-    let failed = |e: &dyn std::fmt::Display| CommandError::Failed(e.to_string());
     let pb = ui.bar(sc.trials, "compare: trials");
     for trial in 0..sc.trials {
         let inputs = simulation::TrialInputs::generate(sc, trial);
@@ -214,11 +213,8 @@ pub fn compare(sc: &Scenario, out: &Path, ui: Ui) -> Result<CompareReport, Comma
         };
         for a in &mut acc {
             let mse = match a.method {
-                Method::CentralizedKf => mse_single(&inputs.truth, &kf.run(&inputs.y).map_err(|e| failed(&e))?),
-                Method::Flooding => simulation::mse_per_step(
-                    &inputs.truth,
-                    &flooding::run_flooding(sc, &inputs.y).map_err(|e| failed(&e))?,
-                ),
+                Method::CentralizedKf => mse_single(&inputs.truth, &kf.run(&inputs.y)?),
+                Method::Flooding => simulation::mse_per_step(&inputs.truth, &flooding::run_flooding(sc, &inputs.y)?),
                 Method::ScenarioGains => consensus(sc, &gains.K, DelayCompensation::Exact)?,
                 Method::ScenarioGainsNaive => consensus(sc, &gains.K, DelayCompensation::Naive)?,
                 Method::Optimal => consensus(sc, &opt_K, DelayCompensation::Exact)?,
@@ -226,12 +222,8 @@ pub fn compare(sc: &Scenario, out: &Path, ui: Ui) -> Result<CompareReport, Comma
                     (Some(j), Some(scw)) => consensus(scw, &j.K, DelayCompensation::Exact)?,
                     _ => unreachable!("listed only with the joint design"),
                 },
-                Method::LocalKf => {
-                    simulation::mse_per_step(&inputs.truth, &local::run_local(sc, &inputs.y).map_err(|e| failed(&e))?)
-                }
-                Method::NonlinearEkf => {
-                    mse_single(&inputs.truth, &nonlinear_tdoa::ekf(sc, &yn, sigma_d).map_err(|e| failed(&e))?)
-                }
+                Method::LocalKf => simulation::mse_per_step(&inputs.truth, &local::run_local(sc, &inputs.y)?),
+                Method::NonlinearEkf => mse_single(&inputs.truth, &nonlinear_tdoa::ekf(sc, &yn, sigma_d)?),
                 Method::NonlinearConsensus => match nonlinear_tdoa::run_consensus(sc, &yn, ab.0, ab.1) {
                     Ok(xn) => simulation::mse_per_step(&inputs.truth, &xn),
                     Err(_) => vec![f64::INFINITY; sc.steps as usize + 1],
@@ -364,8 +356,8 @@ pub fn compare(sc: &Scenario, out: &Path, ui: Ui) -> Result<CompareReport, Comma
             .as_ref()
             .map(|j| (0..sc.n()).map(|i| (0..sc.n()).map(|c| j.W[(i, c)]).collect::<Vec<f64>>()).collect::<Vec<_>>()),
         optimal_weights_stop: joint.as_ref().map(|j| j.stop.as_str().to_string()),
-        optimal_design_seconds: opt_info.get("design_seconds").and_then(|v| v.as_f64()),
-        optimal_stopped_by: opt_info.get("stopped_by").and_then(|v| v.as_str()).map(String::from),
+        optimal_design_seconds: Some(opt_info.design_seconds),
+        optimal_stopped_by: Some(opt_info.stopped_by.clone()),
         methods,
         // link models on the same trials: MSE against the drop probability and the delay
         // variation, for hold and on-arrival (links.json, links.csv and two figures in `out`)

@@ -1,9 +1,73 @@
 //! Gain resolution shared by every command: read the scenario's gains file, tune, solve the LMI,
 //! or optimise the predicted MSE ([`crate::gain`]).
 
+use serde::{Deserialize, Serialize};
+
 use super::{CommandError, Ui};
 use crate::gain::{optimal, tuned, GainError, GainsFile};
 use crate::scenario::{GainMethod, ResolvedGains, Scenario};
+
+/// `info` of a `tuned` gains file: the tuned family's `(a, b)` and its certificate.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct TunedInfo {
+    pub a: f64,
+    pub b: f64,
+    pub rho_augmented: f64,
+    pub evaluations: usize,
+    pub delays: Vec<Vec<usize>>,
+}
+
+/// The tuned family's `(a, b)` of any gains record that has them ([`TunedInfo`]).
+#[derive(Debug, Clone, Copy, Deserialize)]
+pub struct FamilyAb {
+    pub a: f64,
+    pub b: f64,
+}
+
+/// `info` of an `optimal` / `robust-optimal` gains file ([`optimal::OptimalDesign`]).
+#[derive(Debug, Clone, Serialize)]
+pub struct OptimalInfo {
+    pub predicted_mse: f64,
+    pub predicted_mse_per_set: Vec<f64>,
+    pub start: String,
+    pub start_predicted_mse: f64,
+    pub rho_augmented: Vec<Option<f64>>,
+    pub certified_stable: bool,
+    pub iterations: usize,
+    pub stopped_by: String,
+    pub relative_gradient: f64,
+    pub evaluations: usize,
+    pub design_seconds: f64,
+    pub delays: Vec<Vec<usize>>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub delay_sets: Option<Vec<Vec<Vec<usize>>>>,
+}
+
+/// `info` of an `lmi` gains file.
+#[derive(Debug, Clone, Serialize)]
+pub struct LmiInfo {
+    pub alpha: f64,
+    pub margin: f64,
+    pub status: String,
+    pub iterations: usize,
+    pub solve_seconds: f64,
+    pub rho_delay_free: f64,
+}
+
+/// A typed `info` as the gains file's JSON object.
+fn info_map<T: Serialize>(info: &T) -> serde_json::Map<String, serde_json::Value> {
+    match serde_json::to_value(info) {
+        Ok(serde_json::Value::Object(m)) => m,
+        _ => serde_json::Map::new(),
+    }
+}
+
+impl FamilyAb {
+    /// `(a, b)` from a gains record's `info`, when it has both as numbers.
+    pub fn of(g: &GainsFile) -> Option<(f64, f64)> {
+        serde_json::from_value::<FamilyAb>(serde_json::Value::Object(g.info.clone())).ok().map(|f| (f.a, f.b))
+    }
+}
 
 /// Resolves the scenario's gains: read the file, tune, or solve the LMI.
 pub fn resolve_gains(sc: &Scenario, ui: Ui) -> Result<ResolvedGains, CommandError> {
@@ -15,17 +79,18 @@ pub fn resolve_gains(sc: &Scenario, ui: Ui) -> Result<ResolvedGains, CommandErro
                 pb.set_message(format!("tuning gains: {n} evaluations"))
             })?;
             pb.finish_and_clear();
-            let mut info = serde_json::Map::new();
-            info.insert("a".into(), t.a.into());
-            info.insert("b".into(), t.b.into());
-            info.insert("rho_augmented".into(), t.rho.into());
-            info.insert("evaluations".into(), t.evaluations.into());
-            info.insert("delays".into(), serde_json::to_value(sc.delays.matrix()).unwrap_or_default());
-            Ok(ResolvedGains { record: GainsFile::new("tuned", info, &sc.positions, &t.K), K: t.K })
+            let info = info_map(&TunedInfo {
+                a: t.a,
+                b: t.b,
+                rho_augmented: t.rho,
+                evaluations: t.evaluations,
+                delays: sc.delays.matrix().to_vec(),
+            });
+            Ok(ResolvedGains { record: GainsFile::new(GainMethod::Tuned.as_str(), info, &sc.positions, &t.K), K: t.K })
         }
         GainMethod::Lmi => lmi_gains(sc, ui),
-        GainMethod::Optimal => optimal_gains(sc, ui, std::slice::from_ref(&sc.delays), "optimal"),
-        GainMethod::RobustOptimal => optimal_gains(sc, ui, &optimal::robust_sets(sc), "robust-optimal"),
+        GainMethod::Optimal => Ok(optimal_gains(sc, ui, std::slice::from_ref(&sc.delays), GainMethod::Optimal)?.0),
+        GainMethod::RobustOptimal => Ok(optimal_gains(sc, ui, &optimal::robust_sets(sc), GainMethod::RobustOptimal)?.0),
         GainMethod::Local => {
             let pb = ui.spinner("local gains (per sensor) and their certificate");
             let g = crate::gain::local::resolve(sc)?;
@@ -51,8 +116,8 @@ pub(super) fn optimal_gains(
     sc: &Scenario,
     ui: Ui,
     sets: &[crate::network::Delays],
-    method: &str,
-) -> Result<ResolvedGains, CommandError> {
+    method: GainMethod,
+) -> Result<(ResolvedGains, OptimalInfo), CommandError> {
     // The predicted MSE is not convex in K: start from the LMI gain (when it is at hand and
     // stable) and from the best tuned-family gain, and keep the better optimum.
     let start = lmi_start(sc, ui);
@@ -71,26 +136,23 @@ pub(super) fn optimal_gains(
         _ => from_tuned?,
     };
     pb.finish_and_clear();
-    let mut info = serde_json::Map::new();
-    info.insert("predicted_mse".into(), d.predicted_mse.into());
-    info.insert("predicted_mse_per_set".into(), serde_json::to_value(&d.predicted_per_set).unwrap_or_default());
-    info.insert("start".into(), d.start.clone().into());
-    info.insert("start_predicted_mse".into(), d.start_mse.into());
-    info.insert("rho_augmented".into(), serde_json::to_value(&d.rho).unwrap_or_default());
-    info.insert("certified_stable".into(), true.into());
-    info.insert("iterations".into(), d.iterations.into());
-    info.insert("stopped_by".into(), d.stop.as_str().into());
-    info.insert("relative_gradient".into(), d.relative_gradient.into());
-    info.insert("evaluations".into(), d.evaluations.into());
-    info.insert("design_seconds".into(), d.seconds.into());
-    info.insert("delays".into(), serde_json::to_value(sc.delays.matrix()).unwrap_or_default());
-    if sets.len() > 1 {
-        info.insert(
-            "delay_sets".into(),
-            serde_json::to_value(sets.iter().map(|s| s.matrix().to_vec()).collect::<Vec<_>>()).unwrap_or_default(),
-        );
-    }
-    Ok(ResolvedGains { record: GainsFile::new(method, info, &sc.positions, &d.K), K: d.K })
+    let info = OptimalInfo {
+        predicted_mse: d.predicted_mse,
+        predicted_mse_per_set: d.predicted_per_set.clone(),
+        start: d.start.clone(),
+        start_predicted_mse: d.start_mse,
+        rho_augmented: d.rho.clone(),
+        certified_stable: true,
+        iterations: d.iterations,
+        stopped_by: d.stop.as_str().to_string(),
+        relative_gradient: d.relative_gradient,
+        evaluations: d.evaluations,
+        design_seconds: d.seconds,
+        delays: sc.delays.matrix().to_vec(),
+        delay_sets: (sets.len() > 1).then(|| sets.iter().map(|s| s.matrix().to_vec()).collect()),
+    };
+    let record = GainsFile::new(method.as_str(), info_map(&info), &sc.positions, &d.K);
+    Ok((ResolvedGains { record, K: d.K }, info))
 }
 
 #[cfg(feature = "lmi")]
@@ -104,14 +166,15 @@ fn lmi_gains(sc: &Scenario, ui: Ui) -> Result<ResolvedGains, CommandError> {
     .map_err(|e| GainError::Design(e.to_string()))?;
     pb.finish_and_clear();
     let cl = sc.closed_loop(d.gains.clone())?;
-    let mut info = serde_json::Map::new();
-    info.insert("alpha".into(), d.alpha.into());
-    info.insert("margin".into(), d.margin.into());
-    info.insert("status".into(), d.status.clone().into());
-    info.insert("iterations".into(), d.iterations.into());
-    info.insert("solve_seconds".into(), d.solve_seconds.into());
-    info.insert("rho_delay_free".into(), cl.rho_delay_free()?.into());
-    Ok(ResolvedGains { record: GainsFile::new("lmi", info, &sc.positions, &d.gains), K: d.gains })
+    let info = info_map(&LmiInfo {
+        alpha: d.alpha,
+        margin: d.margin,
+        status: d.status.clone(),
+        iterations: d.iterations,
+        solve_seconds: d.solve_seconds,
+        rho_delay_free: cl.rho_delay_free()?,
+    });
+    Ok(ResolvedGains { record: GainsFile::new(GainMethod::Lmi.as_str(), info, &sc.positions, &d.gains), K: d.gains })
 }
 
 #[cfg(not(feature = "lmi"))]

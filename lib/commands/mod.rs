@@ -9,9 +9,11 @@ use std::path::Path;
 use thiserror::Error;
 
 use crate::analysis::AnalysisError;
+use crate::baselines::BaselineError;
 use crate::fdi::FdiError;
 use crate::filter::FilterError;
 use crate::gain::GainError;
+use crate::ipc::IpcError;
 use crate::output::OutputError;
 use crate::scenario::{Overrides, Scenario, ScenarioError};
 
@@ -25,7 +27,7 @@ pub use crate::ui::progress::Ui;
 pub use analyze::{analyze_scenario, design, info_limit_mse, replay};
 pub use compare::{compare, CompareMethod, CompareReport};
 pub use fdi_summary::{FaultSummary, FdiSummary};
-pub use gains::resolve_gains;
+pub use gains::{resolve_gains, LmiInfo, OptimalInfo, TunedInfo};
 pub use simulate::{simulate, simulate_with, LinksSummary, SimulationRun, SimulationSummary};
 
 /// A command failed. [`CommandError::exit_code`] is 2 for bad input, 1 otherwise.
@@ -43,22 +45,37 @@ pub enum CommandError {
     Output(#[from] OutputError),
     #[error(transparent)]
     Fdi(#[from] FdiError),
+    #[error(transparent)]
+    Baseline(#[from] BaselineError),
     #[error("{0}")]
     Input(String),
     #[error("{0}")]
     Failed(String),
-    /// A failure that carries its own exit code (the deployment: 128 + signal, timeouts).
+    /// The deployment failed; its exit code is the deployment's ([`IpcError::exit_code`]: 2 for
+    /// bad input, 128 + signal, timeouts).
+    #[error(transparent)]
+    Deployment(Box<IpcError>),
+    /// A failure that carries its own exit code (`watch` stopped by a signal: 128 + signal).
     #[error("{msg}")]
     Exit { code: i32, msg: String },
 }
 
+impl From<IpcError> for CommandError {
+    fn from(e: IpcError) -> Self {
+        CommandError::Deployment(Box::new(e))
+    }
+}
+
 impl CommandError {
-    /// 2 for bad input (scenario, gains file, recorded data), 1 for failures at run time.
+    /// The exit code of every command (the one place errors become exit codes): 2 for bad input
+    /// (scenario, gains file, recorded data), 1 for failures at run time, the deployment's own
+    /// codes for the deployment.
     pub fn exit_code(&self) -> i32 {
         match self {
             CommandError::Scenario(_) | CommandError::Input(_) => 2,
             CommandError::Gain(GainError::File { .. } | GainError::Shape { .. } | GainError::LmiUnavailable) => 2,
             CommandError::Output(OutputError::Parse { .. }) => 2,
+            CommandError::Deployment(e) => e.exit_code(),
             CommandError::Exit { code, .. } => *code,
             _ => 1,
         }
