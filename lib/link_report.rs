@@ -13,7 +13,6 @@
 //! pattern being stable is *necessary* for the switched system, not sufficient: this is not a
 //! certificate, and the Monte Carlo MSE is the evidence. With drops neither rule has a bounded lag
 //! (a run of losses grows it), so neither is certified; the MSE is Monte Carlo only.
-#![allow(non_snake_case)]
 
 use std::path::Path;
 
@@ -48,6 +47,23 @@ pub struct LinksRow {
     pub steady_state_mse_ci95: f64,
     /// Ratio to the fixed-delay filter (variation `fixed`, no drops) on the same trials.
     pub ratio_to_fixed: f64,
+}
+
+/// `links.csv`: one [`LinksRow`], the reals in round-trip form.
+#[derive(Debug, Clone, Serialize)]
+pub struct LinksCsvRow<'a> {
+    pub sweep: &'a str,
+    pub processing: &'a str,
+    pub variation: &'a str,
+    pub drop: output::Real,
+    pub steady_state_mse: output::Real,
+    pub steady_state_mse_ci95: output::Real,
+    pub ratio_to_fixed: output::Real,
+}
+
+impl output::CsvRow for LinksCsvRow<'_> {
+    const HEADER: &'static str =
+        "sweep,processing,variation,drop,steady_state_mse,steady_state_mse_ci95,ratio_to_fixed";
 }
 
 /// The on-arrival analysis: augmented radii of frozen delay patterns (necessary only).
@@ -123,7 +139,7 @@ pub fn links(sc: &Scenario, drops: &[f64], out: &Path, ui: Ui) -> Result<LinksRe
     std::fs::create_dir_all(out).map_err(|e| CommandError::Failed(format!("{}: {e}", out.display())))?;
     let gains = resolve_gains(sc, ui)?;
     let K = &gains.K;
-    let cl = ClosedLoop::new(sc.W.clone(), sc.F(), sc.Dbar.clone(), K.clone())?;
+    let cl = sc.closed_loop(K.clone())?;
     let rho_hold = cl.rho_augmented(&sc.delays)?;
     let on_arrival = frozen_radii(sc, &cl, FROZEN_PATTERNS)?;
 
@@ -178,22 +194,20 @@ pub fn links(sc: &Scenario, drops: &[f64], out: &Path, ui: Ui) -> Result<LinksRe
         })
         .collect();
 
-    let mut csv =
-        String::from("sweep,processing,variation,drop,steady_state_mse,steady_state_mse_ci95,ratio_to_fixed\n");
-    for r in &rows {
-        csv += &format!(
-            "{},{},{},{},{},{},{}\n",
-            r.sweep,
-            r.processing,
-            r.variation,
-            output::fmt_f64(r.drop),
-            output::fmt_f64(r.steady_state_mse),
-            output::fmt_f64(r.steady_state_mse_ci95),
-            output::fmt_f64(r.ratio_to_fixed)
-        );
-    }
     let path = out.join("links.csv");
-    std::fs::write(&path, csv).map_err(|e| CommandError::Failed(format!("{}: {e}", path.display())))?;
+    let mut csv = output::CsvWriter::for_rows::<LinksCsvRow>(&path)?;
+    for r in &rows {
+        csv.write(&LinksCsvRow {
+            sweep: &r.sweep,
+            processing: &r.processing,
+            variation: &r.variation,
+            drop: output::Real(r.drop),
+            steady_state_mse: output::Real(r.steady_state_mse),
+            steady_state_mse_ci95: output::Real(r.steady_state_mse_ci95),
+            ratio_to_fixed: output::Real(r.ratio_to_fixed),
+        })?;
+    }
+    csv.finish()?;
     let series = |sweep: &str, x: &dyn Fn(&LinksRow) -> f64| -> Vec<Series> {
         ["hold", "on-arrival"]
             .iter()
