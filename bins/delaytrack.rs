@@ -235,6 +235,23 @@ enum Cmd {
         /// stops the run.
         #[arg(long)]
         watch: bool,
+        /// Run K domains on this machine, connected only through Zenoh over 127.0.0.1 (each its
+        /// own iceoryx2 prefix; needs the `zenoh` feature). Results in OUT, each domain in OUT/hD.
+        #[arg(long, value_name = "K", conflicts_with_all = ["deployment", "watch"])]
+        hosts: Option<usize>,
+        /// With --hosts: the domain of each sensor, e.g. 0,0,0,1,1,1 (default round-robin).
+        #[arg(long, value_name = "LIST", requires = "hosts")]
+        placement: Option<String>,
+        /// With --hosts: domain d listens on 127.0.0.1:PORT+d (default: free ports).
+        #[arg(long, value_name = "PORT", requires = "hosts")]
+        zenoh_port: Option<u16>,
+        /// One domain of a multi-machine run: the deployment file (TOML, see
+        /// ipc_config/deployment.toml); with --host.
+        #[arg(long, value_name = "FILE", requires = "host", conflicts_with = "watch")]
+        deployment: Option<PathBuf>,
+        /// With --deployment: this machine's host name in the file.
+        #[arg(long, value_name = "NAME", requires = "deployment")]
+        host: Option<String>,
     },
     /// Watch a running launch live: a terminal view of its monitor service (progress, MSE,
     /// every sensor's error, hop latency, late ticks, lost samples). It never slows the run.
@@ -335,6 +352,14 @@ enum RoleCmd {
         #[command(flatten)]
         role: delaytrack::ipc::RoleArgs,
     },
+    /// A domain's bridge to the other domains over Zenoh (multi-host runs, `zenoh` feature).
+    Bridge {
+        /// Where it writes bridge.json (its counts and the cross-domain hop).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        #[command(flatten)]
+        role: delaytrack::ipc::RoleArgs,
+    },
     /// The second process of `bench`'s ipc-floor ping-pong (started by bench).
     #[command(hide = true)]
     FloorPeer {
@@ -383,6 +408,11 @@ fn run(cli: Cli) -> Result<(), CommandError> {
         rt_priority: None,
         cpus: Vec::new(),
         spin_us: delaytrack::ipc::DEFAULT_SPIN_US,
+        hosts: None,
+        placement: None,
+        zenoh_port: None,
+        deployment: None,
+        host: None,
     });
     match cmd {
         Cmd::Simulate { sc, out } => {
@@ -687,6 +717,11 @@ fn run(cli: Cli) -> Result<(), CommandError> {
             rt_priority,
             cpus,
             spin_us,
+            hosts,
+            placement,
+            zenoh_port,
+            deployment,
+            host,
         } => {
             use delaytrack::ipc::launch::{launch, LaunchOptions};
             let opts = LaunchOptions {
@@ -707,6 +742,19 @@ fn run(cli: Cli) -> Result<(), CommandError> {
                 cpus,
                 spin_us,
             };
+            if let Some(k) = hosts {
+                use delaytrack::ipc::multihost::{launch_hosts, HostsOptions};
+                let h = HostsOptions { hosts: k, placement, port_base: zenoh_port };
+                let r = launch_hosts(&opts, &h).map_err(deployment_error)?;
+                print_hosts(&r);
+                return Ok(());
+            }
+            if let (Some(deployment), Some(host)) = (deployment, host) {
+                use delaytrack::ipc::launch::{launch_domain, DomainTarget};
+                let r = launch_domain(&opts, &DomainTarget { deployment, host }).map_err(deployment_error)?;
+                print_domain(&r);
+                return Ok(());
+            }
             let r = launch(&opts).map_err(deployment_error)?;
             print_launch(&r);
         }
@@ -788,6 +836,15 @@ fn run(cli: Cli) -> Result<(), CommandError> {
                 ),
                 RoleCmd::SensorNode { id, role } => (role, sensor_node::run_sensor_node(role, *id)),
                 RoleCmd::LinkEmulator { role } => (role, link_emulator::run_link_emulator(role)),
+                #[cfg(feature = "zenoh")]
+                RoleCmd::Bridge { out, role } => (role, delaytrack::ipc::bridge::run_bridge(role, out.as_deref())),
+                #[cfg(not(feature = "zenoh"))]
+                RoleCmd::Bridge { role, .. } => (
+                    role,
+                    Err(delaytrack::ipc::IpcError::Input(
+                        "bridge: this build has no Zenoh transport (build with --features zenoh)".into(),
+                    )),
+                ),
                 RoleCmd::FloorPeer { .. } => unreachable!("handled above"),
             };
             role.after_exit(result.is_err());
@@ -922,6 +979,77 @@ fn watch_hook() -> delaytrack::ipc::launch::ObserverHook {
 }
 
 /// The deployment summary a newcomer sees after `cargo run --release`.
+/// `launch --hosts K`: the domains, the comparison and the cross-domain hop.
+fn print_hosts(r: &delaytrack::ipc::multihost::HostsReport) {
+    use std::io::Write;
+    let mut o = std::io::stdout().lock();
+    let j = &r.json;
+    let s = &r.summary;
+    let _ = writeln!(
+        o,
+        "deployment       {} sensors over {} domains (run {}), {} mode, {} steps, gains {}",
+        s.n_sensors,
+        j.domains.len(),
+        j.run,
+        s.mode.as_str(),
+        s.steps,
+        s.gains_method
+    );
+    for d in &j.domains {
+        let _ = writeln!(
+            o,
+            "domain {:<9} sensors {:?}, zenoh {}, prefix {}, {}",
+            d.host,
+            d.sensors,
+            d.endpoint,
+            d.prefix.as_deref().unwrap_or("-"),
+            d.status
+        );
+    }
+    let _ = writeln!(o, "wall time        {:.3} s ({:.0} steps/s)", s.wall_s, s.steps_per_second);
+    let e = &s.latency_us.estimate_to_emulator;
+    let _ = writeln!(o, "in-host hop      sensor-node -> link emulator p50 {:.1} us, p99 {:.1} us", e.p50_us, e.p99_us);
+    for b in &j.bridges {
+        let c = &b["cross_domain_estimate_us"];
+        let _ = writeln!(
+            o,
+            "cross-domain hop into {}: p50 {:.1} us, p99 {:.1} us ({} estimates)",
+            b["host"].as_str().unwrap_or("?"),
+            c["p50_us"].as_f64().unwrap_or(f64::NAN),
+            c["p99_us"].as_f64().unwrap_or(f64::NAN),
+            c["count"]
+        );
+    }
+    let _ = match &j.verification {
+        Some(v) if v.identical => writeln!(o, "in-process run   identical, byte for byte"),
+        Some(v) => writeln!(
+            o,
+            "in-process run   DIFFERENT: {}",
+            v.files.iter().filter(|f| !f.identical).map(|f| f.file.as_str()).collect::<Vec<_>>().join(", ")
+        ),
+        None => writeln!(o, "in-process run   not compared (--no-verify)"),
+    };
+    let _ = writeln!(o, "files in         {} (each domain in {}/<host>)", r.out.display(), r.out.display());
+}
+
+/// `launch --deployment FILE --host NAME`: one domain; the full summary where the supervisor is.
+fn print_domain(r: &delaytrack::ipc::launch::DomainReport) {
+    match &r.summary {
+        Some(s) => print_launch(&delaytrack::ipc::launch::LaunchReport {
+            prefix: r.prefix.clone(),
+            summary: s.clone(),
+            out: r.out.clone(),
+            children: r.children.clone(),
+            verification: r.verification.clone(),
+        }),
+        None => {
+            let names: Vec<String> = r.children.iter().map(|c| format!("{} [{}]", c.name, c.pid)).collect();
+            println!("domain {} done (launch {}): {}", r.host, r.prefix, names.join(", "));
+            println!("files in         {}", r.out.display());
+        }
+    }
+}
+
 fn print_launch(r: &delaytrack::ipc::launch::LaunchReport) {
     // a closed stdout (`| head`) loses the summary, never the run: the files are written
     use std::io::Write;

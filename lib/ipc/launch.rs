@@ -56,7 +56,8 @@ pub const CONFIG_FILE: &str = "config/iceoryx2.toml";
 pub const GRACE: Duration = Duration::from_secs(3);
 
 /// The files a launch writes into its output folder (removed first, so that runs never mix).
-pub const OUTPUT_FILES: [&str; 10] = [
+pub const OUTPUT_FILES: [&str; 11] = [
+    "bridge.json",
     "summary.json",
     "launch.json",
     "gains.json",
@@ -250,6 +251,57 @@ fn prepare_out(out: &Path) -> Result<PathBuf, IpcError> {
 
 /// Runs a whole deployment. On failure, names the process that failed first and why.
 pub fn launch(o: &LaunchOptions) -> Result<LaunchReport, IpcError> {
+    let r = launch_any(o, None)?;
+    let summary = r.summary.ok_or_else(|| IpcError::Child("a one-host launch wrote no summary.json".into()))?;
+    Ok(LaunchReport { prefix: r.prefix, summary, out: r.out, children: r.children, verification: r.verification })
+}
+
+/// One domain of a multi-host run: `launch --deployment FILE --host NAME`.
+#[derive(Debug, Clone)]
+pub struct DomainTarget {
+    pub deployment: PathBuf,
+    pub host: String,
+}
+
+/// What a domain's launch reports (the summary and the comparison only where the supervisor is).
+#[derive(Debug, Clone)]
+pub struct DomainReport {
+    pub prefix: String,
+    pub host: String,
+    pub summary: Option<DeploymentSummary>,
+    pub out: PathBuf,
+    pub children: Vec<ChildInfo>,
+    pub verification: Option<Verification>,
+}
+
+/// Runs one domain of a multi-host run (module [`super::domain`]): its sensor-nodes, its link
+/// emulator, its bridge and, on the supervisor's host, the supervisor; with its own prefix and
+/// root path. The byte-for-byte comparison runs where the supervisor is.
+pub fn launch_domain(o: &LaunchOptions, t: &DomainTarget) -> Result<DomainReport, IpcError> {
+    if !cfg!(feature = "zenoh") {
+        return Err(IpcError::Input(
+            "--deployment: this build has no Zenoh transport (build with --features zenoh)".into(),
+        ));
+    }
+    launch_any(o, Some(t))
+}
+
+/// Every listen endpoint of this domain is free right now (a clear error before any process
+/// starts; the bridge reports it too if it is taken in between).
+fn check_listen_free(dom: &super::domain::Domain) -> Result<(), IpcError> {
+    for e in &dom.listen {
+        let addr = e.trim_start_matches("tcp/").split('#').next().unwrap_or_default();
+        if let Err(err) = std::net::TcpListener::bind(addr) {
+            return Err(IpcError::Input(format!(
+                "--deployment: the Zenoh endpoint {e} of host {} cannot be listened on: {err}",
+                dom.name()
+            )));
+        }
+    }
+    Ok(())
+}
+
+fn launch_any(o: &LaunchOptions, target: Option<&DomainTarget>) -> Result<DomainReport, IpcError> {
     install_stop_handler();
     let base = base_config(o.iox_config.as_deref())?;
     check_root_safety(&base_root(&base))?;
@@ -266,6 +318,14 @@ pub fn launch(o: &LaunchOptions) -> Result<LaunchReport, IpcError> {
     let mut sc = Scenario::load(o.scenario.as_deref(), &o.overrides)?;
     sc.trials = 1;
     check_limits(&sc)?;
+    let domain = match target {
+        Some(t) => {
+            let d = super::domain::DeploymentFile::load(&t.deployment, sc.n())?.domain(&t.host)?;
+            check_listen_free(&d)?;
+            Some(d)
+        }
+        None => None,
+    };
     if o.mode == Mode::Realtime && !(o.period_ms.is_finite() && o.period_ms > 0.0) {
         return Err(IpcError::Input(format!("--period-ms must be a number > 0, got {}", o.period_ms)));
     }
@@ -290,7 +350,11 @@ pub fn launch(o: &LaunchOptions) -> Result<LaunchReport, IpcError> {
     let cfg_path = out.join(CONFIG_FILE);
     let text = toml::to_string(&cfg).map_err(|e| IpcError::Input(format!("iceoryx2 config: {e}")))?;
     std::fs::write(&cfg_path, text).map_err(|e| IpcError::io(&cfg_path, e))?;
-    let needed: u64 = ServiceSpec::all(sc.n()).iter().map(ServiceSpec::shm_bytes).sum::<u64>() * 2 + (4 << 20);
+    let specs = match &domain {
+        Some(d) => super::domain::domain_specs(sc.n(), d),
+        None => ServiceSpec::all(sc.n()),
+    };
+    let needed: u64 = specs.iter().map(ServiceSpec::shm_bytes).sum::<u64>() * 2 + (4 << 20);
     check_shm_space(needed)?;
 
     let role = RoleArgs {
@@ -313,8 +377,13 @@ pub fn launch(o: &LaunchOptions) -> Result<LaunchReport, IpcError> {
         timeout_s: o.timeout_s,
         launcher_pid: Some(std::process::id()),
         spin_us: o.spin_us,
+        deployment: match target {
+            Some(t) => Some(t.deployment.canonicalize().map_err(|e| IpcError::io(&t.deployment, e))?),
+            None => None,
+        },
+        host: target.map(|t| t.host.clone()),
     };
-    let plan = plan(o, &sc, &role, &out)?;
+    let plan = plan(o, &sc, &role, &out, domain.as_ref())?;
 
     let result = (|| {
         // the launcher's own node creates the global management segment, which iceoryx2 makes
@@ -357,13 +426,21 @@ pub fn launch(o: &LaunchOptions) -> Result<LaunchReport, IpcError> {
         output::write_json(&out.join("launch.json"), &status(format!("failed: {msg}"), None))?;
         return Err(IpcError::Child(msg));
     }
-    let sp = out.join("summary.json");
-    let text = std::fs::read_to_string(&sp).map_err(|e| IpcError::io(&sp, e))?;
-    let summary: DeploymentSummary = serde_json::from_str(&text)
-        .map_err(|e| IpcError::Child(format!("{}: not a deployment summary: {e}", sp.display())))?;
-    let verification = if o.verify { Some(verify(&sc, gains, &out)?) } else { None };
+    let has_supervisor = domain.as_ref().is_none_or(|d| d.has_supervisor());
+    let summary = if has_supervisor {
+        let sp = out.join("summary.json");
+        let text = std::fs::read_to_string(&sp).map_err(|e| IpcError::io(&sp, e))?;
+        Some(
+            serde_json::from_str::<DeploymentSummary>(&text)
+                .map_err(|e| IpcError::Child(format!("{}: not a deployment summary: {e}", sp.display())))?,
+        )
+    } else {
+        None
+    };
+    let verification = if o.verify && has_supervisor { Some(verify(&sc, gains, &out)?) } else { None };
     output::write_json(&out.join("launch.json"), &status("ok".into(), verification.clone()))?;
-    Ok(LaunchReport { prefix, summary, out, children, verification })
+    let host = domain.map(|d| d.name().to_string()).unwrap_or_default();
+    Ok(DomainReport { prefix, host, summary, out, children, verification })
 }
 
 /// Runs trial 0 in process with the same gains and compares the shared files byte for byte.
@@ -393,21 +470,32 @@ struct Planned {
     cpus: Option<Vec<usize>>,
 }
 
-fn plan(o: &LaunchOptions, sc: &Scenario, role: &RoleArgs, out: &Path) -> Result<Vec<Planned>, IpcError> {
+fn plan(
+    o: &LaunchOptions,
+    sc: &Scenario,
+    role: &RoleArgs,
+    out: &Path,
+    domain: Option<&super::domain::Domain>,
+) -> Result<Vec<Planned>, IpcError> {
     let me = std::env::current_exe().map_err(|e| IpcError::io(Path::new("the current executable"), e))?;
     // (name, separate program, role subcommand, extra arguments)
-    let mut roles: Vec<(String, &str, Vec<String>)> = vec![
-        ("supervisor".into(), "supervisor", vec!["--out".into(), out.display().to_string()]),
-        ("link-emulator".into(), "link-emulator", vec![]),
-    ];
-    for i in 0..sc.n() {
+    let mut roles: Vec<(String, &str, Vec<String>)> = Vec::new();
+    if domain.is_none_or(|d| d.has_supervisor()) {
+        roles.push(("supervisor".into(), "supervisor", vec!["--out".into(), out.display().to_string()]));
+    }
+    roles.push(("link-emulator".into(), "link-emulator", vec![]));
+    if domain.is_some() {
+        // the bridge has no program of its own: always `delaytrack role bridge`
+        roles.push(("bridge".into(), "bridge", vec!["--out".into(), out.display().to_string()]));
+    }
+    for i in (0..sc.n()).filter(|&i| domain.is_none_or(|d| d.local(i))) {
         roles.push((format!("sensor-node {i}"), "sensor-node", vec!["--id".into(), i.to_string()]));
     }
     let mut v = Vec::new();
     for (name, prog, extra) in roles {
         let (exe, mut args) = match &o.bin_dir {
-            Some(d) => (d.join(prog), vec![]),
-            None => (me.clone(), vec!["role".to_string(), prog.to_string()]),
+            Some(d) if prog != "bridge" => (d.join(prog), vec![]),
+            _ => (me.clone(), vec!["role".to_string(), prog.to_string()]),
         };
         if !exe.is_file() {
             return Err(IpcError::Input(format!("cannot start {name}: {} does not exist", exe.display())));

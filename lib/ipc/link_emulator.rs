@@ -26,7 +26,7 @@ use std::collections::{BTreeMap, VecDeque};
 use super::histogram::Histogram;
 use super::lifecycle::{mono_ns, waitset, Timer};
 use super::payload::*;
-use super::services::{settle, Inbox, Outbox, ServiceKind, ServiceSpec};
+use super::services::{settle, Inbox, Outbox, ServiceKind};
 use super::{lost, report, Ctx, Flow, IpcError, Mode, RoleArgs, RoleContext};
 use crate::link_model::LinkDraws;
 use crate::scenario::Scenario;
@@ -71,14 +71,38 @@ pub struct LinkEmulator {
     max_beacon: u64,
     /// Link model: samples dropped.
     dropped: u64,
+    /// Senders whose estimates this emulator must see (multi-host: its domain's sensors and
+    /// their neighbours; one host: every sensor).
+    expected: Vec<bool>,
+    /// Sender id of its reports ([`super::domain::emulator_id`]).
+    id: u32,
+    /// Senders on this emulator's own host: only their hop is recorded (the iceoryx2 hop; a
+    /// remote estimate's hop is the bridge's `cross_domain_estimate_us`).
+    local: Vec<bool>,
 }
 
 impl LinkEmulator {
     pub fn new(role: &str, sc: &Scenario, mode: Mode, period_ns: u64) -> Self {
+        Self::for_domain(role, sc, mode, period_ns, None)
+    }
+
+    /// The emulator of domain `dom`: the links `j -> i` that end on it (receiver `i` local).
+    pub fn for_domain(
+        role: &str,
+        sc: &Scenario,
+        mode: Mode,
+        period_ns: u64,
+        dom: Option<&super::domain::Domain>,
+    ) -> Self {
         let n = sc.n();
         let mut lines = Vec::new();
         let mut out_lines = vec![Vec::new(); n];
-        for i in 0..n {
+        let mut expected = vec![dom.is_none(); n];
+        for i in (0..n).filter(|&i| dom.is_none_or(|d| d.local(i))) {
+            expected[i] = true;
+            for &j in sc.graph.neighbors(i) {
+                expected[j] = true;
+            }
             for &j in sc.graph.neighbors(i) {
                 out_lines[j].push(lines.len());
                 let draws = (!sc.links.is_fixed()).then(|| sc.links.draws(sc.seed, 0, &sc.delays, i, j));
@@ -109,6 +133,9 @@ impl LinkEmulator {
             h_late: Histogram::default(),
             max_beacon: 0,
             dropped: 0,
+            expected,
+            id: super::domain::emulator_id(dom.map_or(0, |d| d.index)),
+            local: (0..n).map(|j| dom.is_none_or(|d| d.local(j))).collect(),
         }
     }
 
@@ -141,11 +168,13 @@ impl LinkEmulator {
 
     /// A sensor's estimate: onto every line leaving the sensor.
     pub fn on_estimate(&mut self, e: &Estimate, now_ns: u64) -> Result<(), IpcError> {
-        self.h_est.record(now_ns.saturating_sub(e.send_time_ns));
         let j = e.sender as usize;
         if j >= self.n {
             let msg = format!("estimate from sensor {j}, the scenario has {}", self.n);
             return Err(IpcError::Protocol { role: self.role.clone(), msg });
+        }
+        if self.local[j] {
+            self.h_est.record(now_ns.saturating_sub(e.send_time_ns));
         }
         if e.seq != self.next_seq[j] || e.step != self.clock[j] + 1 {
             return Err(lost(&self.role, &format!("estimate of sensor {j} (stamp)"), e.step, self.clock[j] + 1));
@@ -258,14 +287,15 @@ impl LinkEmulator {
     /// The end-of-run reports, once, when every sensor has published the last step.
     pub fn take_reports(&mut self, waiter: (u64, u64)) -> Option<[Report; 2]> {
         let s = self.stop_at?;
-        if self.reported || self.clock.iter().any(|&c| c < s) {
+        let watched = || self.clock.iter().zip(&self.expected).filter(|(_, e)| **e).map(|(c, _)| *c);
+        if self.reported || watched().any(|c| c < s) {
             return None;
         }
         self.reported = true;
-        let done = self.clock.iter().copied().min().unwrap_or(0);
+        let done = watched().min().unwrap_or(0);
         Some([
-            report(done, EMULATOR_ID, ReportKind::EstimateHop, &self.h_est, waiter),
-            report(done, EMULATOR_ID, ReportKind::Lateness, &self.h_late, waiter),
+            report(done, self.id, ReportKind::EstimateHop, &self.h_est, waiter),
+            report(done, self.id, ReportKind::Lateness, &self.h_late, waiter),
         ])
     }
 
@@ -274,7 +304,14 @@ impl LinkEmulator {
         if self.reported {
             return "the supervisor's exit beacon".to_string();
         }
-        let (j, c) = self.clock.iter().enumerate().min_by_key(|(_, c)| **c).map(|(j, c)| (j, *c)).unwrap_or((0, 0));
+        let (j, c) = self
+            .clock
+            .iter()
+            .enumerate()
+            .filter(|(j, _)| self.expected[*j])
+            .min_by_key(|(_, c)| **c)
+            .map(|(j, c)| (j, *c))
+            .unwrap_or((0, 0));
         format!("the estimate of sensor {j} stamped {}", c + 1)
     }
 }
@@ -284,15 +321,20 @@ pub fn run_link_emulator(args: &RoleArgs) -> Result<(), IpcError> {
     let role = "link-emulator".to_string();
     let cx = RoleContext::load(&role, args)?;
     let n = cx.sc.n();
-    let mut me = LinkEmulator::new(&role, &cx.sc, cx.mode, cx.period_ns);
+    let mut me = LinkEmulator::for_domain(&role, &cx.sc, cx.mode, cx.period_ns, cx.domain.as_ref());
 
     let node = cx.node("link-emulator")?;
-    let beacons = Inbox::<Beacon>::open(&node, &role, &ServiceSpec::of(ServiceKind::Beacon, n))?;
-    let estimates = Inbox::<Estimate>::open(&node, &role, &ServiceSpec::of(ServiceKind::Estimate, n))?;
+    let beacons = Inbox::<Beacon>::open(&node, &role, &cx.spec(ServiceKind::Beacon))?;
+    let estimates = Inbox::<Estimate>::open(&node, &role, &cx.spec(ServiceKind::Estimate))?;
+    // one outbox per receiver on this domain (every sensor on one host)
     let links = (0..n)
-        .map(|i| Outbox::<LinkSample>::open(&node, &role, &ServiceSpec::of(ServiceKind::Link(i), n), cx.timeout))
+        .map(|i| match &cx.domain {
+            Some(d) if !d.local(i) => Ok(None),
+            _ => Outbox::<LinkSample>::open(&node, &role, &cx.spec(ServiceKind::Link(i)), cx.timeout).map(Some),
+        })
         .collect::<Result<Vec<_>, _>>()?;
-    let reports = Outbox::<Report>::open(&node, &role, &ServiceSpec::of(ServiceKind::Report, n), cx.timeout)?;
+    let link = |i: usize| links[i].as_ref().expect("a line ends only on a local receiver");
+    let reports = Outbox::<Report>::open(&node, &role, &cx.spec(ServiceKind::Report), cx.timeout)?;
     let ws = waitset(&role)?;
     let _gb = ws.attach_notification(&beacons).ctx(&role, "attaching the beacon inbox")?;
     let _ge = ws.attach_notification(&estimates).ctx(&role, "attaching the estimate inbox")?;
@@ -314,9 +356,9 @@ pub fn run_link_emulator(args: &RoleArgs) -> Result<(), IpcError> {
             waiter.progressed(estimates.noticed(), e.send_time_ns);
             me.on_estimate(&e, mono_ns())?;
         }
-        let (touched, next_due) = me.release_due(mono_ns(), |i, s| links[i].send(s))?;
+        let (touched, next_due) = me.release_due(mono_ns(), |i, s| link(i).send(s))?;
         for (i, _) in touched.iter().enumerate().filter(|(_, t)| **t) {
-            links[i].notify()?;
+            link(i).notify()?;
         }
         if let Some(rs) = me.take_reports((waiter.recovered, waiter.interrupted)) {
             for r in rs {

@@ -17,11 +17,15 @@
 //! a timeout.
 #![allow(non_snake_case)]
 
+#[cfg(feature = "zenoh")]
+pub mod bridge;
 pub mod cleanup;
+pub mod domain;
 pub mod histogram;
 pub mod launch;
 pub mod lifecycle;
 pub mod link_emulator;
+pub mod multihost;
 pub mod observer;
 pub mod payload;
 pub mod sensor_node;
@@ -218,6 +222,12 @@ pub struct RoleArgs {
     /// then spins (0: no spin).
     #[arg(long, default_value_t = DEFAULT_SPIN_US)]
     pub spin_us: u64,
+    /// Multi-host: the deployment file (with --host, this process's domain).
+    #[arg(long, value_name = "FILE", requires = "host")]
+    pub deployment: Option<PathBuf>,
+    /// Multi-host: the host (domain) of this process in the deployment file.
+    #[arg(long, value_name = "NAME", requires = "deployment")]
+    pub host: Option<String>,
 }
 
 /// Default spin window of the emulator's real-time release, us.
@@ -264,6 +274,9 @@ impl RoleArgs {
             a.extend(["--launcher-pid".into(), p.to_string()]);
         }
         a.extend(["--spin-us".into(), self.spin_us.to_string()]);
+        if let (Some(d), Some(h)) = (&self.deployment, &self.host) {
+            a.extend(["--deployment".into(), d.display().to_string(), "--host".into(), h.clone()]);
+        }
         a
     }
 
@@ -306,6 +319,8 @@ pub struct RoleContext {
     pub timeout: Duration,
     pub launcher_pid: Option<u32>,
     pub spin_ns: u64,
+    /// Multi-host: this process's domain (`None`: a one-host launch).
+    pub domain: Option<domain::Domain>,
 }
 
 impl RoleContext {
@@ -323,7 +338,12 @@ impl RoleContext {
         if a.mode == Mode::Realtime && !(a.period_ms.is_finite() && a.period_ms > 0.0) {
             return Err(IpcError::Input(format!("{role}: --period-ms must be a number > 0, got {}", a.period_ms)));
         }
+        let domain = match (&a.deployment, &a.host) {
+            (Some(f), Some(h)) => Some(domain::DeploymentFile::load(f, sc.n())?.domain(h)?),
+            _ => None,
+        };
         Ok(RoleContext {
+            domain,
             role: role.to_string(),
             sc,
             K,
@@ -335,6 +355,22 @@ impl RoleContext {
             launcher_pid: a.launcher_pid,
             spin_ns: a.spin_us.saturating_mul(1000),
         })
+    }
+
+    /// The service `kind` as this process's domain has it ([`ServiceSpec::of`] on one host).
+    pub fn spec(&self, kind: services::ServiceKind) -> services::ServiceSpec {
+        match &self.domain {
+            Some(d) => domain::domain_spec(kind, self.sc.n(), d),
+            None => services::ServiceSpec::of(kind, self.sc.n()),
+        }
+    }
+
+    /// Every service of this process's domain.
+    pub fn specs(&self) -> Vec<services::ServiceSpec> {
+        match &self.domain {
+            Some(d) => domain::domain_specs(self.sc.n(), d),
+            None => services::ServiceSpec::all(self.sc.n()),
+        }
     }
 
     pub fn node(&self, name: &str) -> Result<Node<ipc::Service>, IpcError> {

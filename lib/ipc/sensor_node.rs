@@ -22,7 +22,7 @@ use super::histogram::Histogram;
 use super::lifecycle::{mono_ns, waitset};
 use super::link_emulator::END_OF_STEP;
 use super::payload::*;
-use super::services::{settle, Inbox, Outbox, ServiceKind, ServiceSpec};
+use super::services::{settle, Inbox, Outbox, ServiceKind};
 use super::{lost, report, Ctx, Flow, IpcError, RoleArgs, RoleContext};
 use crate::filter::{DelayCompensation, SensorFilter};
 use crate::scenario::Scenario;
@@ -265,14 +265,13 @@ impl SensorNode {
 pub fn run_sensor_node(args: &RoleArgs, id: usize) -> Result<(), IpcError> {
     let role = format!("sensor-node {id}");
     let cx = RoleContext::load(&role, args)?;
-    let n = cx.sc.n();
     let mut me = SensorNode::new(&role, &cx.sc, &cx.K, id)?;
 
     let node = cx.node(&format!("sensor-node-{id}"))?;
-    let beacons = Inbox::<Beacon>::open(&node, &role, &ServiceSpec::of(ServiceKind::Beacon, n))?;
-    let links = Inbox::<LinkSample>::open(&node, &role, &ServiceSpec::of(ServiceKind::Link(id), n))?;
-    let estimates = Outbox::<Estimate>::open(&node, &role, &ServiceSpec::of(ServiceKind::Estimate, n), cx.timeout)?;
-    let reports = Outbox::<Report>::open(&node, &role, &ServiceSpec::of(ServiceKind::Report, n), cx.timeout)?;
+    let beacons = Inbox::<Beacon>::open(&node, &role, &cx.spec(ServiceKind::Beacon))?;
+    let links = Inbox::<LinkSample>::open(&node, &role, &cx.spec(ServiceKind::Link(id)))?;
+    let estimates = Outbox::<Estimate>::open(&node, &role, &cx.spec(ServiceKind::Estimate), cx.timeout)?;
+    let reports = Outbox::<Report>::open(&node, &role, &cx.spec(ServiceKind::Report), cx.timeout)?;
     let ws = waitset(&role)?;
     let _gb = ws.attach_notification(&beacons).ctx(&role, "attaching the beacon inbox")?;
     let _gl = ws.attach_notification(&links).ctx(&role, "attaching the link inbox")?;

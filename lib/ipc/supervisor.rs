@@ -57,8 +57,10 @@ pub struct Supervisor {
     t_end: u64,
     ticks_late: u64,
     h_sup: Histogram,
-    /// Reports received: `[process][kind]`, process `n` is the emulator.
+    /// Reports received: `[process][kind]`, processes `n..` are the emulators (one per domain).
     got: Vec<[bool; 4]>,
+    /// Link emulators (one per domain; 1 on one host).
+    emulators: usize,
     hops: [Histogram; 4],
     lost: u64,
     out_of_order: u64,
@@ -136,6 +138,7 @@ impl Supervisor {
             ticks_late: 0,
             h_sup: Histogram::default(),
             got: vec![[false; 4]; n + 1],
+            emulators: 1,
             hops: Default::default(),
             lost: 0,
             out_of_order: 0,
@@ -146,6 +149,14 @@ impl Supervisor {
             last_monitor: None,
             hop_live: (0.0, 0.0, 0.0),
         })
+    }
+
+    /// A multi-host run: one link emulator per domain, each reporting as
+    /// [`super::domain::emulator_id`] of its domain.
+    pub fn with_emulators(mut self, k: usize) -> Self {
+        self.emulators = k.max(1);
+        self.got = vec![[false; 4]; self.n + self.emulators];
+        self
     }
 
     /// Every step collected from every sensor.
@@ -406,10 +417,11 @@ impl Supervisor {
 
     /// An end-of-run report of a sensor-node or the emulator.
     pub fn on_report(&mut self, r: &Report) -> Result<(), IpcError> {
-        let who = if r.sender == EMULATOR_ID { self.n } else { r.sender as usize };
+        let emu = EMULATOR_ID.wrapping_sub(r.sender) as usize;
+        let who = if emu < self.emulators { self.n + emu } else { r.sender as usize };
         let kind =
             ReportKind::try_from(r.kind).map_err(|source| IpcError::Decode { role: self.role.clone(), source })?;
-        if who > self.n || self.got[who][kind as usize] {
+        if who >= self.got.len() || self.got[who][kind as usize] {
             let msg = format!("unexpected report from {} of kind {kind:?}", r.sender);
             return Err(IpcError::Protocol { role: self.role.clone(), msg });
         }
@@ -433,9 +445,13 @@ impl Supervisor {
     /// What the supervisor is waiting for, for a timeout message.
     pub fn waiting_for(&self) -> String {
         if self.finished() {
-            let missing: Vec<String> = (0..=self.n)
+            let missing: Vec<String> = (0..self.got.len())
                 .filter(|&p| self.got[p].iter().filter(|b| **b).count() < 2)
-                .map(|p| if p == self.n { "link-emulator".to_string() } else { format!("sensor-node {p}") })
+                .map(|p| match p.checked_sub(self.n) {
+                    Some(0) if self.emulators == 1 => "link-emulator".to_string(),
+                    Some(d) => format!("link-emulator of domain {d}"),
+                    None => format!("sensor-node {p}"),
+                })
                 .collect();
             return format!("the end-of-run reports of {}", missing.join(", "));
         }
@@ -473,7 +489,8 @@ impl Supervisor {
             gains_method: gains_method.to_string(),
             mode: if self.period_ns.is_some() { Mode::Realtime } else { Mode::Lockstep },
             n_sensors: self.n,
-            processes: self.n + 2,
+            // one host: nodes, emulator, supervisor; K domains: also K - 1 emulators, K bridges
+            processes: if self.emulators > 1 { self.n + 1 + 2 * self.emulators } else { self.n + 2 },
             steps,
             period_ms: self.period_ns.map(|p| p as f64 / 1e6),
             wall_s,
@@ -511,15 +528,15 @@ impl Supervisor {
 pub fn run_supervisor(args: &RoleArgs, out: &Path) -> Result<DeploymentSummary, IpcError> {
     let role = "supervisor".to_string();
     let cx = RoleContext::load(&role, args)?;
-    let n = cx.sc.n();
-    let mut me = Supervisor::new(&role, &cx.sc, &cx.K, cx.mode, cx.period_ns, out)?;
+    let k = cx.domain.as_ref().map_or(1, |d| d.k());
+    let mut me = Supervisor::new(&role, &cx.sc, &cx.K, cx.mode, cx.period_ns, out)?.with_emulators(k);
 
     let node = cx.node("supervisor")?;
-    let specs = ServiceSpec::all(n);
-    let beacons = Outbox::<Beacon>::open(&node, &role, &ServiceSpec::of(ServiceKind::Beacon, n), cx.timeout)?;
-    let estimates = Inbox::<Estimate>::open(&node, &role, &ServiceSpec::of(ServiceKind::Estimate, n))?;
-    let reports = Inbox::<Report>::open(&node, &role, &ServiceSpec::of(ServiceKind::Report, n))?;
-    let monitor = Outbox::<Monitor>::open_lossy(&node, &role, &ServiceSpec::of(ServiceKind::Monitor, n))?;
+    let specs = cx.specs();
+    let beacons = Outbox::<Beacon>::open(&node, &role, &cx.spec(ServiceKind::Beacon), cx.timeout)?;
+    let estimates = Inbox::<Estimate>::open(&node, &role, &cx.spec(ServiceKind::Estimate))?;
+    let reports = Inbox::<Report>::open(&node, &role, &cx.spec(ServiceKind::Report))?;
+    let monitor = Outbox::<Monitor>::open_lossy(&node, &role, &cx.spec(ServiceKind::Monitor))?;
     let mut observers = Observers::default();
     let ws = waitset(&role)?;
     let _ge = ws.attach_notification(&estimates).ctx(&role, "attaching the estimate inbox")?;
@@ -612,7 +629,7 @@ impl Observers {
 }
 
 /// Waits until every service shows every port of every process (the counts of the table).
-fn wait_for_connections(
+pub(crate) fn wait_for_connections(
     cx: &RoleContext,
     node: &Node<ipc::Service>,
     specs: &[ServiceSpec],

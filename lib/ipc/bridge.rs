@@ -1,0 +1,636 @@
+//! `bridge`: one per domain of a multi-host run (cargo feature `zenoh`); the only path between
+//! domains. It carries over Zenoh every sample whose receiver is on another domain, and
+//! republishes what arrives into its own domain's iceoryx2 services:
+//!
+//! | key expression | from | to |
+//! |---|---|---|
+//! | `delaytrack/<run>/beacon` | the supervisor's domain (local beacons) | every other domain's beacon service |
+//! | `delaytrack/<run>/estimate/<i>` | sensor `i`'s domain (local estimates) | the supervisor's domain and every domain with a neighbour of `i` |
+//! | `delaytrack/<run>/report/<d>` | domain `d` (local reports) | the supervisor's domain |
+//!
+//! Liveliness tokens `delaytrack/<run>/alive/<d>` (declared at start), `ready/<d>` (every local
+//! port of domain `d` is connected) and `bye/<d>` (domain `d` ends normally) tell the domains
+//! about each other: the supervisor's bridge subscribes to the beacons (which lets the
+//! supervisor start) only once every other domain is ready, and an `alive` token that goes
+//! away without a `bye` (the session closed, or its 1 s lease ran out) ends the run with a
+//! message naming the domain and its host.
+//!
+//! The payloads travel as their `#[repr(C)]` bytes (little-endian hosts), unchanged: the
+//! receiving domain's link emulator still releases each estimate by its time stamp (stamp `m`
+//! of `j` at the receiver's step `m + tau_ij + 1`, eq. 12), so what the network adds never
+//! changes an estimate. Samples go out with `CongestionControl::Block` (never dropped) and
+//! `express` (not batched); Zenoh keeps the order of one publisher's samples on a link.
+//!
+//! Why a role of its own and not a thread of the link emulator: Zenoh brings its own tokio
+//! runtime and threads, which stay out of the emulator's single-threaded release loop; a
+//! bridge that fails (a lost peer, an endpoint in use) is named by the launcher as itself;
+//! and killing a domain's bridge cuts exactly that domain off.
+//!
+//! Waiting: the Zenoh callbacks put what arrives on a channel and write an eventfd, which the
+//! bridge's WaitSet watches beside its iceoryx2 inboxes, so one thread holds every iceoryx2
+//! port and every wait is bounded (the role's timeout, in slices).
+
+use std::collections::BTreeSet;
+use std::path::Path;
+use std::sync::mpsc;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use iceoryx2_bb_posix::file_descriptor::{FileDescriptor, FileDescriptorBased};
+use iceoryx2_bb_posix::file_descriptor_set::SynchronousMultiplexing;
+use serde::Serialize;
+use zenoh::qos::CongestionControl;
+use zenoh::sample::SampleKind;
+use zenoh::Wait;
+
+use super::domain::Domain;
+use super::histogram::{Histogram, Percentiles};
+use super::lifecycle::{mono_ns, waitset};
+use super::payload::*;
+use super::services::{settle, Inbox, Outbox, ServiceKind};
+use super::{Ctx, IpcError, RoleArgs, RoleContext};
+
+/// Lease of a Zenoh link, ms: a peer that stops answering is declared gone after this long.
+pub const LEASE_MS: u64 = 1000;
+
+/// How long a bridge that ends normally keeps its session open after its `bye` token, so that
+/// the token reaches every peer before the link closes.
+const LINGER: Duration = Duration::from_millis(100);
+
+/// A payload that crosses hosts as its bytes.
+pub trait Wire: Copy {}
+impl Wire for Beacon {}
+impl Wire for Estimate {}
+impl Wire for Report {}
+
+/// The bytes of `x`.
+pub fn to_bytes<T: Wire>(x: &T) -> &[u8] {
+    // SAFETY: every Wire type is #[repr(C)] with its padding written out as fields, so all of
+    // its size_of::<T>() bytes are initialised.
+    unsafe { std::slice::from_raw_parts((x as *const T).cast::<u8>(), std::mem::size_of::<T>()) }
+}
+
+/// The payload in `b`, if it has the payload's size.
+pub fn from_bytes<T: Wire>(b: &[u8]) -> Option<T> {
+    if b.len() != std::mem::size_of::<T>() {
+        return None;
+    }
+    // SAFETY: the length is checked; every bit pattern is a valid Wire type (integers and f64
+    // only); read_unaligned copes with any alignment of the buffer.
+    Some(unsafe { std::ptr::read_unaligned(b.as_ptr().cast::<T>()) })
+}
+
+/// An eventfd that the Zenoh callbacks write and the bridge's WaitSet watches.
+#[derive(Debug)]
+pub struct Wake {
+    fd: FileDescriptor,
+}
+
+impl Wake {
+    pub fn new(role: &str) -> Result<Self, IpcError> {
+        // SAFETY: plain syscall; the fd is owned by the FileDescriptor below.
+        let raw = unsafe { libc::eventfd(0, libc::EFD_NONBLOCK | libc::EFD_CLOEXEC) };
+        let fd = FileDescriptor::new(raw).ok_or_else(|| IpcError::Iceoryx {
+            role: role.into(),
+            what: "creating an eventfd".into(),
+            msg: std::io::Error::last_os_error().to_string(),
+        })?;
+        Ok(Wake { fd })
+    }
+
+    fn raw(&self) -> i32 {
+        // SAFETY: the fd stays open as long as self.
+        unsafe { self.fd.native_handle() }
+    }
+
+    /// Makes the fd readable (from any thread).
+    pub fn notify(&self) {
+        let one = 1u64;
+        // SAFETY: an 8-byte write to our own eventfd.
+        unsafe { libc::write(self.raw(), (&one as *const u64).cast(), 8) };
+    }
+
+    /// Consumes the pending notifications.
+    pub fn clear(&self) {
+        let mut buf = [0u8; 8];
+        // SAFETY: non-blocking 8-byte read into a local buffer.
+        unsafe { libc::read(self.raw(), buf.as_mut_ptr().cast(), 8) };
+    }
+}
+
+impl FileDescriptorBased for Wake {
+    fn file_descriptor(&self) -> &FileDescriptor {
+        &self.fd
+    }
+}
+
+impl SynchronousMultiplexing for Wake {}
+
+/// What the Zenoh callbacks hand to the bridge's thread.
+#[derive(Debug)]
+enum Incoming {
+    Beacon(Vec<u8>),
+    Estimate(Vec<u8>),
+    Report(Vec<u8>),
+    /// A liveliness token of domain `d` appeared (`true`) or went away (`false`).
+    Token {
+        what: Token,
+        d: usize,
+        put: bool,
+    },
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Token {
+    Alive,
+    Ready,
+    Bye,
+}
+
+/// `bridge.json` in the domain's output folder: what crossed and how long the hop took.
+#[derive(Debug, Clone, Serialize)]
+pub struct BridgeStats {
+    pub host: String,
+    pub domain: usize,
+    /// Estimates of other domains republished here.
+    pub estimates_in: u64,
+    /// Local estimates sent to other domains.
+    pub estimates_out: u64,
+    pub beacons: u64,
+    pub reports: u64,
+    /// Cross-domain hop: the sender's send time to the republication here, us (one clock:
+    /// meaningful when the domains share a machine, as under `launch --hosts K`).
+    pub cross_domain_estimate_us: Percentiles,
+}
+
+/// The Zenoh configuration of domain `dom`: a peer, no multicast or gossip scouting, listening
+/// and connecting only on the endpoints of the deployment file; the connection to every peer
+/// it connects to is retried for `timeout`, then the start fails; a link lease of [`LEASE_MS`].
+pub fn zenoh_config(dom: &Domain, timeout: Duration) -> Result<zenoh::Config, String> {
+    let list = |v: &[String]| serde_json::to_string(v).expect("strings serialise");
+    let mut c = zenoh::Config::default();
+    let ms = timeout.as_millis().max(1).to_string();
+    for (k, v) in [
+        ("mode", "\"peer\"".to_string()),
+        ("scouting/multicast/enabled", "false".into()),
+        ("scouting/gossip/enabled", "false".into()),
+        ("listen/endpoints", list(&dom.listen)),
+        ("listen/exit_on_failure", "true".into()),
+        ("connect/endpoints", list(&dom.connect)),
+        ("connect/timeout_ms", ms),
+        ("connect/exit_on_failure", "true".into()),
+        ("transport/link/tx/lease", LEASE_MS.to_string()),
+        ("transport/link/tx/keep_alive", "4".into()),
+    ] {
+        c.insert_json5(k, &v).map_err(|e| format!("zenoh config {k} = {v}: {e}"))?;
+    }
+    Ok(c)
+}
+
+/// Opens the domain's Zenoh session: a listen endpoint in use, or a peer that cannot be reached
+/// within `timeout`, is an input error (exit 2) naming the endpoints.
+pub fn open_session(role: &str, dom: &Domain, timeout: Duration) -> Result<zenoh::Session, IpcError> {
+    let cfg = zenoh_config(dom, timeout).map_err(|e| IpcError::Input(format!("{role}: {e}")))?;
+    zenoh::open(cfg).wait().map_err(|e| {
+        IpcError::Input(format!(
+            "{role}: could not open the Zenoh session (listen {}, connect {} within {:.0} s): {e}",
+            dom.listen.join(" "),
+            if dom.connect.is_empty() { "-".to_string() } else { dom.connect.join(" ") },
+            timeout.as_secs_f64()
+        ))
+    })
+}
+
+fn zerr(role: &str, what: &str) -> impl FnOnce(zenoh::Error) -> IpcError {
+    let (role, what) = (role.to_string(), what.to_string());
+    move |e| IpcError::Protocol { role, msg: format!("Zenoh failed while {what}: {e}") }
+}
+
+/// Runs domain `--host`'s bridge until the run ends (the exit beacon) or a domain is lost.
+pub fn run_bridge(args: &RoleArgs, out: Option<&Path>) -> Result<(), IpcError> {
+    let host = args.host.clone().unwrap_or_default();
+    let role = format!("bridge {host}");
+    let cx = RoleContext::load(&role, args)?;
+    let dom = cx.domain.clone().ok_or_else(|| IpcError::Input(format!("{role}: needs --deployment and --host")))?;
+    let n = cx.sc.n();
+    let base = format!("delaytrack/{}", dom.run);
+    let sup = dom.has_supervisor();
+    // the remote senders whose estimates this domain needs: all of them where the supervisor
+    // is, else the neighbours of the local sensors
+    let mut need = vec![sup; n];
+    for i in dom.sensors() {
+        for &j in cx.sc.graph.neighbors(i) {
+            need[j] = true;
+        }
+    }
+    for (i, x) in need.iter_mut().enumerate() {
+        *x &= !dom.local(i);
+    }
+
+    let session = open_session(&role, &dom, cx.timeout)?;
+    let wake = Arc::new(Wake::new(&role)?);
+    let (tx, rx) = mpsc::channel::<Incoming>();
+    let deliver = {
+        let (tx, wake) = (tx.clone(), wake.clone());
+        move |m: Incoming| {
+            if tx.send(m).is_ok() {
+                wake.notify();
+            }
+        }
+    };
+    let tail = |s: &zenoh::sample::Sample| -> Option<usize> { s.key_expr().as_str().rsplit('/').next()?.parse().ok() };
+
+    // Zenoh subscribers (kept until the end: dropping one undeclares it)
+    let mut subscribers = Vec::new();
+    let mut subscribe = |key: String, make: fn(Vec<u8>) -> Incoming, filter: Option<Vec<bool>>| {
+        let deliver = deliver.clone();
+        let s = session
+            .declare_subscriber(key.clone())
+            .callback(move |s| {
+                if let Some(f) = &filter {
+                    if !tail(&s).is_some_and(|i| f.get(i).copied().unwrap_or(false)) {
+                        return;
+                    }
+                }
+                deliver(make(s.payload().to_bytes().into_owned()));
+            })
+            .wait()
+            .map_err(zerr(&role, &format!("subscribing to {key}")))?;
+        subscribers.push(s);
+        Ok::<(), IpcError>(())
+    };
+    if !sup {
+        subscribe(format!("{base}/beacon"), Incoming::Beacon, None)?;
+    }
+    subscribe(format!("{base}/estimate/*"), Incoming::Estimate, Some(need.clone()))?;
+    if sup {
+        subscribe(format!("{base}/report/*"), Incoming::Report, None)?;
+    }
+    let mut tokens_subs = Vec::new();
+    for (what, name) in [(Token::Alive, "alive"), (Token::Ready, "ready"), (Token::Bye, "bye")] {
+        let deliver = deliver.clone();
+        let key = format!("{base}/{name}/*");
+        let s = session
+            .liveliness()
+            .declare_subscriber(key.clone())
+            .history(true)
+            .callback(move |s| {
+                if let Some(d) = tail(&s) {
+                    deliver(Incoming::Token { what, d, put: s.kind() == SampleKind::Put });
+                }
+            })
+            .wait()
+            .map_err(zerr(&role, &format!("subscribing to the liveliness of {key}")))?;
+        tokens_subs.push(s);
+    }
+    let me = dom.index;
+    let _alive = session
+        .liveliness()
+        .declare_token(format!("{base}/alive/{me}"))
+        .wait()
+        .map_err(zerr(&role, "declaring its liveliness token"))?;
+    let publisher = |key: String| {
+        session
+            .declare_publisher(key.clone())
+            .congestion_control(CongestionControl::Block)
+            .express(true)
+            .wait()
+            .map_err(zerr(&role, &format!("declaring the publisher of {key}")))
+    };
+    let est_pubs = (0..n)
+        .map(|i| if dom.local(i) { publisher(format!("{base}/estimate/{i}")).map(Some) } else { Ok(None) })
+        .collect::<Result<Vec<_>, _>>()?;
+    let beacon_pub = if sup { Some(publisher(format!("{base}/beacon"))?) } else { None };
+    let report_pub = if sup { None } else { Some(publisher(format!("{base}/report/{me}"))?) };
+
+    // iceoryx2 ports of this domain
+    let node = cx.node(&format!("bridge-{me}"))?;
+    let est_out = Outbox::<Estimate>::open(&node, &role, &cx.spec(ServiceKind::Estimate), cx.timeout)?;
+    let est_in = Inbox::<Estimate>::open(&node, &role, &cx.spec(ServiceKind::Estimate))?;
+    let (beacon_out, report_in, report_out) = if sup {
+        (None, None, Some(Outbox::<Report>::open(&node, &role, &cx.spec(ServiceKind::Report), cx.timeout)?))
+    } else {
+        (
+            Some(Outbox::<Beacon>::open(&node, &role, &cx.spec(ServiceKind::Beacon), cx.timeout)?),
+            Some(Inbox::<Report>::open(&node, &role, &cx.spec(ServiceKind::Report))?),
+            None,
+        )
+    };
+    let mut peers = Peers::new(&dom);
+    let mut stats = BridgeStats {
+        host: dom.name().to_string(),
+        domain: me,
+        estimates_in: 0,
+        estimates_out: 0,
+        beacons: 0,
+        reports: 0,
+        cross_domain_estimate_us: Histogram::default().summary_us(),
+    };
+    let mut h_cross = Histogram::default();
+    let mut waiter = cx.waiter();
+
+    // start-up. Elsewhere: every local port connected, then `ready`. On the supervisor's domain:
+    // every other domain ready, then the beacon inbox (the supervisor waits for it).
+    let mut pending = std::collections::VecDeque::new();
+    let mut _ready = None;
+    if sup {
+        let ws0 = waitset(&role)?;
+        let _gw = ws0.attach_notification(&*wake).ctx(&role, "attaching the Zenoh wake-up")?;
+        while !peers.all_ready() {
+            wake.clear();
+            while let Ok(m) = rx.try_recv() {
+                match m {
+                    Incoming::Token { what, d, put } => peers.on_token(what, d, put, false)?,
+                    m => pending.push_back(m),
+                }
+            }
+            if !peers.all_ready() {
+                waiter.wait(&ws0, || peers.waiting_for(true, false))?;
+            }
+        }
+    } else {
+        let ws0 = waitset(&role)?;
+        super::supervisor::wait_for_connections(&cx, &node, &cx.specs(), &ws0)?;
+        _ready = Some(
+            session
+                .liveliness()
+                .declare_token(format!("{base}/ready/{me}"))
+                .wait()
+                .map_err(zerr(&role, "declaring its ready token"))?,
+        );
+    }
+    let beacon_in = if sup { Some(Inbox::<Beacon>::open(&node, &role, &cx.spec(ServiceKind::Beacon))?) } else { None };
+    let ws = waitset(&role)?;
+    let _gw = ws.attach_notification(&*wake).ctx(&role, "attaching the Zenoh wake-up")?;
+    let _ge = ws.attach_notification(&est_in).ctx(&role, "attaching the estimate inbox")?;
+    let _gr = match &report_in {
+        Some(r) => Some(ws.attach_notification(r).ctx(&role, "attaching the report inbox")?),
+        None => None,
+    };
+    let _gb = match &beacon_in {
+        Some(b) => Some(ws.attach_notification(b).ctx(&role, "attaching the beacon inbox")?),
+        None => None,
+    };
+    let mut exit_seen = false;
+    loop {
+        wake.clear();
+        est_in.drain()?;
+        if let Some(r) = &report_in {
+            r.drain()?;
+        }
+        if let Some(b) = &beacon_in {
+            b.drain()?;
+        }
+        // from the other domains
+        while let Some(m) = pending.pop_front().or_else(|| rx.try_recv().ok()) {
+            waiter.progressed(false, mono_ns());
+            match m {
+                Incoming::Token { what, d, put } => peers.on_token(what, d, put, exit_seen)?,
+                Incoming::Beacon(b) => {
+                    let b: Beacon = decode(&role, &b, "beacon")?;
+                    let exit = b.kind == BeaconKind::Exit as u32;
+                    let out = beacon_out.as_ref().expect("beacons come in only where the supervisor is not");
+                    out.send_with(b)?;
+                    out.notify()?;
+                    stats.beacons += 1;
+                    exit_seen |= exit;
+                }
+                Incoming::Estimate(e) => {
+                    let e: Estimate = decode(&role, &e, "estimate")?;
+                    h_cross.record(mono_ns().saturating_sub(e.send_time_ns));
+                    // the bridge reads its own republished estimates too: empty its inbox
+                    // first, so that its own queue never holds the send back
+                    forward_local(&role, &est_in, &est_pubs, &mut stats, &mut waiter)?;
+                    est_out.send(e)?;
+                    stats.estimates_in += 1;
+                }
+                Incoming::Report(r) => {
+                    let r: Report = decode(&role, &r, "report")?;
+                    let out = report_out.as_ref().expect("reports come in only where the supervisor is");
+                    out.send_with(r)?;
+                    out.notify()?;
+                    stats.reports += 1;
+                }
+            }
+        }
+        if stats.estimates_in > 0 {
+            est_out.notify()?;
+        }
+        // to the other domains
+        forward_local(&role, &est_in, &est_pubs, &mut stats, &mut waiter)?;
+        if let Some(r) = &report_in {
+            while let Some(s) = r.receive()? {
+                waiter.progressed(r.noticed(), s.send_time_ns);
+                let p = report_pub.as_ref().expect("a report publisher where the supervisor is not");
+                p.put(to_bytes(&*s)).wait().map_err(zerr(&role, "publishing a report"))?;
+                stats.reports += 1;
+            }
+        }
+        if let Some(b) = &beacon_in {
+            while let Some(s) = b.receive()? {
+                waiter.progressed(b.noticed(), s.send_time_ns);
+                let p = beacon_pub.as_ref().expect("a beacon publisher where the supervisor is");
+                p.put(to_bytes(&*s)).wait().map_err(zerr(&role, "publishing a beacon"))?;
+                stats.beacons += 1;
+                exit_seen |= s.kind == BeaconKind::Exit as u32;
+            }
+        }
+        if exit_seen {
+            break;
+        }
+        let inboxes: Vec<&dyn super::services::Drain> = match (&report_in, &beacon_in) {
+            (Some(r), _) => vec![&est_in, r],
+            (None, Some(b)) => vec![&est_in, b],
+            (None, None) => vec![&est_in],
+        };
+        if !settle(&inboxes)? {
+            waiter.wait(&ws, || peers.waiting_for(sup, beacon_in.is_some()))?;
+        }
+    }
+
+    // the end: say bye; where the supervisor is, wait (bounded) until every other domain has
+    // taken the exit beacon and left, so that it is never cut off before it arrives
+    let _bye =
+        session.liveliness().declare_token(format!("{base}/bye/{me}")).wait().map_err(zerr(&role, "saying bye"))?;
+    if sup {
+        let until = Instant::now() + cx.timeout.min(Duration::from_secs(5));
+        while !peers.all_gone() && Instant::now() < until {
+            if let Ok(Incoming::Token { what, d, put }) = rx.recv_timeout(Duration::from_millis(20)) {
+                peers.on_token(what, d, put, true)?;
+            }
+        }
+    }
+    std::thread::sleep(LINGER);
+    stats.cross_domain_estimate_us = h_cross.summary_us();
+    if let Some(out) = out {
+        crate::output::write_json(&out.join("bridge.json"), &stats)?;
+    }
+    drop(subscribers);
+    drop(tokens_subs);
+    let _ = session.close().wait();
+    Ok(())
+}
+
+/// Sends every local estimate in `est_in` to the other domains (and skips the remote ones this
+/// bridge republished itself).
+fn forward_local(
+    role: &str,
+    est_in: &Inbox<Estimate>,
+    est_pubs: &[Option<zenoh::pubsub::Publisher<'static>>],
+    stats: &mut BridgeStats,
+    waiter: &mut super::lifecycle::Waiter,
+) -> Result<(), IpcError> {
+    while let Some(e) = est_in.receive()? {
+        let i = e.sender as usize;
+        if let Some(Some(p)) = est_pubs.get(i) {
+            waiter.progressed(est_in.noticed(), e.send_time_ns);
+            p.put(to_bytes(&*e)).wait().map_err(zerr(role, &format!("publishing the estimate of sensor {i}")))?;
+            stats.estimates_out += 1;
+        }
+    }
+    Ok(())
+}
+
+fn decode<T: Wire>(role: &str, b: &[u8], what: &str) -> Result<T, IpcError> {
+    from_bytes(b).ok_or_else(|| IpcError::Protocol {
+        role: role.to_string(),
+        msg: format!("a {what} of {} bytes from Zenoh, expected {}", b.len(), std::mem::size_of::<T>()),
+    })
+}
+
+/// What the bridge knows of the other domains.
+struct Peers {
+    me: usize,
+    hosts: Vec<String>,
+    alive: BTreeSet<usize>,
+    ready: BTreeSet<usize>,
+    bye: BTreeSet<usize>,
+    gone: BTreeSet<usize>,
+}
+
+impl Peers {
+    fn new(dom: &Domain) -> Self {
+        Peers {
+            me: dom.index,
+            hosts: dom.hosts.clone(),
+            alive: BTreeSet::new(),
+            ready: BTreeSet::new(),
+            bye: BTreeSet::new(),
+            gone: BTreeSet::new(),
+        }
+    }
+
+    fn others(&self) -> impl Iterator<Item = usize> + '_ {
+        (0..self.hosts.len()).filter(move |&d| d != self.me)
+    }
+
+    /// A liveliness token came or went. An `alive` token gone without a `bye` is a lost domain
+    /// (unless this bridge already passed the exit beacon on).
+    fn on_token(&mut self, what: Token, d: usize, put: bool, ending: bool) -> Result<(), IpcError> {
+        if d == self.me || d >= self.hosts.len() {
+            return Ok(());
+        }
+        match (what, put) {
+            (Token::Alive, true) => {
+                self.alive.insert(d);
+            }
+            (Token::Ready, true) => {
+                self.ready.insert(d);
+            }
+            (Token::Bye, true) => {
+                self.bye.insert(d);
+            }
+            (Token::Alive, false) => {
+                self.gone.insert(d);
+                if !ending && !self.bye.contains(&d) {
+                    return Err(IpcError::Protocol {
+                        role: format!("bridge {}", self.hosts[self.me]),
+                        msg: format!(
+                            "{} is gone: its Zenoh session closed or stopped answering (lease {LEASE_MS} ms) before the end of the run",
+                            Domain::describe(d, &self.hosts)
+                        ),
+                    });
+                }
+            }
+            _ => {}
+        }
+        Ok(())
+    }
+
+    fn all_ready(&self) -> bool {
+        self.others().all(|d| self.ready.contains(&d))
+    }
+
+    fn all_gone(&self) -> bool {
+        self.others().all(|d| self.gone.contains(&d))
+    }
+
+    fn waiting_for(&self, sup: bool, started: bool) -> String {
+        let list = |f: &dyn Fn(usize) -> bool| {
+            self.others().filter(|&d| f(d)).map(|d| Domain::describe(d, &self.hosts)).collect::<Vec<_>>().join(", ")
+        };
+        if sup && !started {
+            format!("every other domain to be ready; not yet: {}", list(&|d| !self.ready.contains(&d)))
+        } else {
+            format!(
+                "samples from the other domains (not seen alive: {})",
+                Some(list(&|d| !self.alive.contains(&d))).filter(|s| !s.is_empty()).unwrap_or_else(|| "none".into())
+            )
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The bytes of a payload read back bit for bit (the estimates of a multi-host run cross
+    /// as these bytes), and a buffer of the wrong size is refused.
+    #[test]
+    fn payload_bytes_round_trip() {
+        let e = Estimate {
+            step: 7,
+            sender: 3,
+            receiver: ALL,
+            seq: 6,
+            send_time_ns: 123,
+            xhat: [1.0 / 3.0, -0.0, f64::MIN_POSITIVE, 1e300, -2.5, 0.1],
+            fdi_statistic: 0.25,
+            fdi_threshold: 9.0,
+            degraded: 1,
+            fdi: 1,
+        };
+        let b = to_bytes(&e).to_vec();
+        assert_eq!(b.len(), 104);
+        let back: Estimate = from_bytes(&b[..]).unwrap();
+        assert_eq!(to_bytes(&back), &b[..]);
+        for (x, y) in e.xhat.iter().zip(back.xhat) {
+            assert_eq!(x.to_bits(), y.to_bits());
+        }
+        // an odd offset: read_unaligned
+        let mut shifted = vec![0u8];
+        shifted.extend_from_slice(&b);
+        let back: Estimate = from_bytes(&shifted[1..]).unwrap();
+        assert_eq!(back.step, 7);
+        assert!(from_bytes::<Estimate>(&b[1..]).is_none());
+    }
+
+    /// A peer that leaves without `bye` is a lost domain, named with its host; after `bye`, or
+    /// once the run is ending, leaving is normal.
+    #[test]
+    fn a_peer_gone_without_bye_is_lost() {
+        let f = super::super::domain::DeploymentFile::local("r", &[0, 1, 2], &[1, 2, 3]);
+        let mut p = Peers::new(&f.domain("h0").unwrap());
+        for d in 1..3 {
+            p.on_token(Token::Alive, d, true, false).unwrap();
+            p.on_token(Token::Ready, d, true, false).unwrap();
+        }
+        assert!(p.all_ready());
+        p.on_token(Token::Bye, 2, true, false).unwrap();
+        p.on_token(Token::Alive, 2, false, false).unwrap();
+        let e = p.on_token(Token::Alive, 1, false, false).unwrap_err().to_string();
+        assert!(e.contains("domain 1 (host h1) is gone"), "{e}");
+        assert!(p.on_token(Token::Alive, 1, false, true).is_ok());
+        assert!(p.all_gone());
+    }
+}
