@@ -1019,6 +1019,15 @@ fn print_hosts(r: &delaytrack::ipc::multihost::HostsReport) {
             c["p99_us"].as_f64().unwrap_or(f64::NAN),
             c["count"]
         );
+        if let (Some(off), Some(rtt)) = (b["clock_offset_ns"].as_i64(), b["clock_rtt_ns"].as_u64()) {
+            let _ = writeln!(
+                o,
+                "clock offset     of {} to the supervisor's domain {:.1} us (round trip {:.1} us)",
+                b["host"].as_str().unwrap_or("?"),
+                off as f64 / 1e3,
+                rtt as f64 / 1e3
+            );
+        }
     }
     let _ = match &j.verification {
         Some(v) if v.identical => writeln!(o, "in-process run   identical, byte for byte"),

@@ -155,6 +155,14 @@ fn same_as_simulate(k: usize, placement: Option<&str>) {
     let bridges = hj["bridges"].as_array().unwrap();
     assert_eq!(bridges.len(), k);
     assert!(bridges.iter().all(|b| b["estimates_in"].as_u64().unwrap() > 0), "{bridges:?}");
+    // the start-up clock exchange: one machine, one clock, so the measured offset of the
+    // supervisor's domain lies within half the round trip (the reply is stamped between the
+    // query and the answer)
+    for b in bridges.iter().filter(|b| b["host"] != "h0") {
+        let (off, rtt) = (b["clock_offset_ns"].as_i64().unwrap(), b["clock_rtt_ns"].as_i64().unwrap());
+        assert!(off.abs() <= rtt / 2 + 1, "offset {off} ns with a round trip of {rtt} ns: {b}");
+    }
+    assert!(bridges.iter().any(|b| b["host"] == "h0" && b["clock_offset_ns"].is_null()));
     let summary = json(&h.out.join("summary.json"));
     assert_eq!(summary["processes"], 6 + 1 + 2 * k);
     for d in 0..k {

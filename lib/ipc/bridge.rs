@@ -26,6 +26,10 @@
 //! bridge that fails (a lost peer, an endpoint in use) is named by the launcher as itself;
 //! and killing a domain's bridge cuts exactly that domain off.
 //!
+//! Clocks: at start-up every bridge but the supervisor's measures the offset of the
+//! supervisor's domain's `CLOCK_MONOTONIC` from its own with a query/reply exchange on
+//! `delaytrack/<run>/clock/<d>` ([`clock_offset`]) and writes it to `bridge.json`.
+//!
 //! Waiting: the Zenoh callbacks put what arrives on a channel and write an eventfd, which the
 //! bridge's WaitSet watches beside its iceoryx2 inboxes, so one thread holds every iceoryx2
 //! port and every wait is bounded (the role's timeout, in slices).
@@ -161,6 +165,44 @@ pub struct BridgeStats {
     /// Cross-domain hop: the sender's send time to the republication here, us (one clock:
     /// meaningful when the domains share a machine, as under `launch --hosts K`).
     pub cross_domain_estimate_us: Percentiles,
+    /// The supervisor's domain's `CLOCK_MONOTONIC` minus this domain's, ns, measured at start-up
+    /// ([`clock_offset`]; `None` on the supervisor's domain). On one machine the true offset is
+    /// 0, so it stays within half the round trip.
+    pub clock_offset_ns: Option<i64>,
+    /// The round trip of that measurement, ns.
+    pub clock_rtt_ns: Option<u64>,
+}
+
+/// Round trips of the start-up clock exchange; the one with the shortest round trip is kept.
+pub const CLOCK_PINGS: usize = 8;
+
+/// The offset of the supervisor's domain's clock from this one's, NTP-style: a query sent at
+/// `t0` (local clock), answered with the peer's clock `t1`, back at `t2`; offset `t1 - (t0 +
+/// t2) / 2`, error at most half the round trip `t2 - t0`. Of [`CLOCK_PINGS`] exchanges the one
+/// with the shortest round trip is kept. Returns `(offset_ns, rtt_ns)`; retries until `deadline`
+/// while the peer's queryable is not there yet.
+fn clock_offset(session: &zenoh::Session, key: &str, deadline: Instant) -> Option<(i64, u64)> {
+    let mut best: Option<(i64, u64)> = None;
+    let mut got = 0;
+    while got < CLOCK_PINGS && Instant::now() < deadline {
+        let t0 = mono_ns();
+        let Ok(replies) = session.get(key).timeout(Duration::from_millis(500)).wait() else { return best };
+        let answer = replies.recv().ok().and_then(|r| r.into_result().ok());
+        let t2 = mono_ns();
+        match answer.and_then(|s| <[u8; 8]>::try_from(&*s.payload().to_bytes()).ok()) {
+            Some(b) => {
+                let t1 = u64::from_le_bytes(b) as i128;
+                let offset = (t1 - (t0 as i128 + t2 as i128) / 2) as i64;
+                let rtt = t2 - t0;
+                if best.is_none_or(|(_, r)| rtt < r) {
+                    best = Some((offset, rtt));
+                }
+                got += 1;
+            }
+            None => std::thread::sleep(Duration::from_millis(20)),
+        }
+    }
+    best
 }
 
 /// The Zenoh configuration of domain `dom`: a peer, no multicast or gossip scouting, listening
@@ -325,7 +367,17 @@ pub fn run_bridge(args: &RoleArgs, out: Option<&Path>) -> Result<(), IpcError> {
         beacons: 0,
         reports: 0,
         cross_domain_estimate_us: Histogram::default().summary_us(),
+        clock_offset_ns: None,
+        clock_rtt_ns: None,
     };
+    // every bridge answers clock queries with its CLOCK_MONOTONIC (8 bytes, little-endian)
+    let _clock = session
+        .declare_queryable(format!("{base}/clock/{me}"))
+        .callback(|q| {
+            let _ = q.reply(q.key_expr().clone(), mono_ns().to_le_bytes().to_vec()).wait();
+        })
+        .wait()
+        .map_err(zerr(&role, "declaring its clock queryable"))?;
     let mut h_cross = Histogram::default();
     let mut waiter = cx.waiter();
 
@@ -351,6 +403,10 @@ pub fn run_bridge(args: &RoleArgs, out: Option<&Path>) -> Result<(), IpcError> {
     } else {
         let ws0 = waitset(&role)?;
         super::supervisor::wait_for_connections(&cx, &node, &cx.specs(), &ws0)?;
+        let deadline = Instant::now() + cx.timeout;
+        if let Some((offset, rtt)) = clock_offset(&session, &format!("{base}/clock/{}", dom.supervisor), deadline) {
+            (stats.clock_offset_ns, stats.clock_rtt_ns) = (Some(offset), Some(rtt));
+        }
         _ready = Some(
             session
                 .liveliness()

@@ -452,6 +452,48 @@ fn link_sample(
 mod tests {
     use super::*;
 
+    /// Over the domains of a multi-host run, the emulators' links partition the network's: every
+    /// directed link `j -> i` is released by exactly one emulator, the one of receiver `i`'s
+    /// domain, and each reports under its own sender id.
+    #[test]
+    fn domain_emulators_partition_the_links() {
+        use crate::scenario::Overrides;
+        use std::collections::BTreeSet;
+        let sc = Scenario::load(None, &Overrides::default()).unwrap();
+        let n = sc.n();
+        let f = super::super::domain::DeploymentFile::local("t", &[0, 1, 2, 0, 1, 2][..n], &[1, 2, 3]);
+        let mut seen = BTreeSet::new();
+        for d in 0..3 {
+            let dom = f.domain(&format!("h{d}")).unwrap();
+            let mut em = LinkEmulator::for_domain("e", &sc, Mode::Lockstep, 0, Some(&dom));
+            assert_eq!(em.id, super::super::domain::emulator_id(d));
+            for j in 0..n {
+                let e = Estimate {
+                    step: 1,
+                    sender: j as u32,
+                    receiver: ALL,
+                    seq: 0,
+                    send_time_ns: 0,
+                    xhat: [j as f64; 6],
+                    fdi_statistic: 0.0,
+                    fdi_threshold: 0.0,
+                    degraded: 0,
+                    fdi: 0,
+                };
+                em.on_estimate(&e, 0).unwrap();
+            }
+            em.release_due(0, |to, s| {
+                assert!(dom.local(to), "domain {d} released to remote sensor {to}");
+                assert!(seen.insert((s.sender as usize, to)), "link {} -> {to} released twice", s.sender);
+                Ok(())
+            })
+            .unwrap();
+        }
+        let all: BTreeSet<(usize, usize)> =
+            (0..n).flat_map(|i| sc.graph.neighbors(i).iter().map(move |&j| (j, i))).collect();
+        assert_eq!(seen, all);
+    }
+
     /// The spin window: sleep until `spin` before the due time, spin inside the window, and a
     /// window of 0 sleeps until the due time itself.
     #[test]
