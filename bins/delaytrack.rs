@@ -459,10 +459,19 @@ fn run(cli: Cli) -> Result<(), CommandError> {
             let s = commands::load(sc.scenario.as_deref(), &sc.overrides())?;
             let (r, g) = commands::analyze_scenario(&s, scan_max, ui)?;
             let limit = commands::info_limit_mse(&s);
+            let pred = if r.stable { commands::predicted_mse_scalable(&s, &g.K) } else { None };
             if json {
                 let mut v = serde_json::to_value(&r).map_err(|e| CommandError::Failed(e.to_string()))?;
                 if let Some(o) = v.as_object_mut() {
                     o.insert("info_limit_mse".into(), limit.into());
+                    o.insert("predicted_mse".into(), pred.map(|(p, _)| p.mse).into());
+                    o.insert(
+                        "predicted_mse_ratio_to_info_limit".into(),
+                        pred.zip(limit).map(|((p, _), l)| p.mse / l).into(),
+                    );
+                    o.insert("predicted_mse_horizon".into(), pred.map(|(p, _)| p.horizon).into());
+                    o.insert("predicted_mse_tail_estimate".into(), pred.map(|(p, _)| p.tail_estimate).into());
+                    o.insert("predicted_mse_seconds".into(), pred.map(|(_, t)| t).into());
                 }
                 println!("{}", serde_json::to_string_pretty(&v).map_err(|e| CommandError::Failed(e.to_string()))?);
             } else {
@@ -486,6 +495,18 @@ fn run(cli: Cli) -> Result<(), CommandError> {
                 match limit {
                     Some(l) => println!("information limit MSE      {l:.6e} (best estimator on the delayed network)"),
                     None => println!("information limit MSE      - (needs the tdoa noise model)"),
+                }
+                match (pred, limit) {
+                    (Some((p, t)), l) => println!(
+                        "predicted MSE              {:.6e}{} (factored impulse response, {} steps, {} input columns instead of {}, tail estimate {:.1e} relative, {t:.1} s)",
+                        p.mse,
+                        l.map(|l| format!(", {:.3}x the information limit", p.mse / l)).unwrap_or_default(),
+                        p.horizon,
+                        p.columns,
+                        p.columns_unfactored,
+                        p.tail_estimate
+                    ),
+                    (None, _) => println!("predicted MSE              - (needs the tdoa noise model and a stable loop)"),
                 }
                 println!("verdict: {}", r.verdict);
                 for note in &r.notes {
@@ -519,7 +540,7 @@ fn run(cli: Cli) -> Result<(), CommandError> {
                 println!("{}", serde_json::to_string_pretty(&rows).map_err(|e| CommandError::Failed(e.to_string()))?);
             } else {
                 println!(
-                    "{:>6} {:>7} {:>8} {:>10} {:>10} {:>8} {:>10} {:>9} {:>10} {:>12} {:>12}",
+                    "{:>6} {:>7} {:>8} {:>10} {:>10} {:>8} {:>10} {:>9} {:>10} {:>12} {:>10} {:>12} {:>12}",
                     "N",
                     "links",
                     "order",
@@ -529,13 +550,15 @@ fn run(cli: Cli) -> Result<(), CommandError> {
                     "dense s",
                     "|diff|",
                     "rho",
+                    "pred. MSE",
+                    "predict s",
                     "sim ms/step",
                     "gen ms/step"
                 );
                 let o = |v: Option<f64>, p: usize| v.map(|x| format!("{x:.p$e}")).unwrap_or_else(|| "-".into());
                 for r in rows {
                     println!(
-                        "{:>6} {:>7} {:>8} {:>10.3} {:>10.3} {:>8} {:>10} {:>9} {:>10.6} {:>12.3} {:>12.3}",
+                        "{:>6} {:>7} {:>8} {:>10.3} {:>10.3} {:>8} {:>10} {:>9} {:>10.6} {:>12} {:>10} {:>12.3} {:>12.3}",
                         r.n_sensors,
                         r.links,
                         r.order,
@@ -545,6 +568,8 @@ fn run(cli: Cli) -> Result<(), CommandError> {
                         r.certificate_dense_s.map(|x| format!("{x:.3}")).unwrap_or_else(|| "-".into()),
                         o(r.certificate_difference, 1),
                         r.rho_augmented,
+                        o(r.predicted_mse, 4),
+                        r.predict_s.map(|x| format!("{x:.2}")).unwrap_or_else(|| "-".into()),
                         r.simulate_step_ms,
                         r.generate_step_ms
                     );

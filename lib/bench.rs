@@ -168,6 +168,12 @@ pub struct ScalingRow {
     /// `|rho_sparse - rho_dense|` where both ran.
     pub certificate_difference: Option<f64>,
     pub rho_augmented: f64,
+    /// Predicted steady-state MSE of the local gain by the scalable factored impulse response
+    /// ([`crate::prediction::MsePredictor::predict_factored`]) and its cost [s].
+    pub predicted_mse: Option<f64>,
+    pub predict_s: Option<f64>,
+    /// Impulse-response steps the prediction summed.
+    pub predict_horizon: Option<usize>,
     /// One filter step of every sensor [ms].
     pub simulate_step_ms: f64,
     /// Truth and measurements of one step [ms].
@@ -225,6 +231,7 @@ pub fn bench_scaling(dir: &std::path::Path, sizes: &[usize], steps: u64) -> Resu
         } else {
             (None, None)
         };
+        let pred = crate::commands::predicted_mse_scalable(&sc, &d.K);
         let t = Instant::now();
         let inputs = TrialInputs::generate(&sc, 0);
         let generate_step_ms = t.elapsed().as_secs_f64() * 1e3 / steps as f64;
@@ -243,6 +250,9 @@ pub fn bench_scaling(dir: &std::path::Path, sizes: &[usize], steps: u64) -> Resu
             certificate_dense_s,
             certificate_difference,
             rho_augmented: kr.rho,
+            predicted_mse: pred.map(|(p, _)| p.mse),
+            predict_s: pred.map(|(_, t)| t),
+            predict_horizon: pred.map(|(p, _)| p.horizon),
             simulate_step_ms,
             generate_step_ms,
         });

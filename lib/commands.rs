@@ -138,14 +138,24 @@ fn optimal_gains(
     // The predicted MSE is not convex in K: start from the LMI gain (when it is at hand and
     // stable) and from the best tuned-family gain, and keep the better optimum.
     let start = lmi_start(sc, ui);
+    // The two starts are independent: run them on two threads (rayon::join; the same results
+    // as one after the other, half the wall time on two idle cores).
     let pb = ui.spinner("optimising gains (predicted MSE)");
-    let mut progress =
-        |it: usize, j: f64| pb.set_message(format!("optimising gains: iteration {it}, predicted MSE {j:.4e}"));
-    let from_tuned = optimal::design(sc, sets, None, optimal::OptimalOptions::default(), &mut progress);
-    let d = match start
-        .as_deref()
-        .map(|k| optimal::design(sc, sets, Some(k), optimal::OptimalOptions::default(), &mut progress))
-    {
+    let progress = |from: &'static str| {
+        let pb = &pb;
+        move |it: usize, j: f64| {
+            pb.set_message(format!("optimising gains from the {from} start: iteration {it}, predicted MSE {j:.4e}"))
+        }
+    };
+    let (from_tuned, from_lmi) = rayon::join(
+        || optimal::design(sc, sets, None, optimal::OptimalOptions::default(), progress("tuned")),
+        || {
+            start
+                .as_deref()
+                .map(|k| optimal::design(sc, sets, Some(k), optimal::OptimalOptions::default(), progress("LMI")))
+        },
+    );
+    let d = match from_lmi {
         Some(Ok(from_lmi)) => match from_tuned {
             Ok(t) if t.predicted_mse < from_lmi.predicted_mse => t,
             _ => from_lmi,
@@ -692,6 +702,20 @@ pub fn analyze_scenario(
 /// `range` noise model (`analyze --json` reports it as `info_limit_mse`).
 pub fn info_limit_mse(sc: &Scenario) -> Option<f64> {
     crate::info_limit::info_limit(sc, &sc.delays).ok().map(|l| l.mse)
+}
+
+/// The predicted steady-state MSE of the gains `K` on the scenario's delays by the scalable
+/// factored impulse response ([`crate::prediction::MsePredictor::predict_factored`], relative
+/// truncation about 1e-11), with the seconds it took; `None` for the `range` noise model or a
+/// loop that does not converge (`analyze` reports it as `predicted_mse`).
+pub fn predicted_mse_scalable(
+    sc: &Scenario,
+    K: &[nalgebra::Matrix6<f64>],
+) -> Option<(crate::prediction::FactoredPrediction, f64)> {
+    let t = std::time::Instant::now();
+    let p = crate::prediction::MsePredictor::from_scenario(sc).ok()?;
+    let r = p.predict_factored(K, crate::prediction::FactoredOptions::default()).ok()?;
+    Some((r, t.elapsed().as_secs_f64()))
 }
 
 /// `delaytrack design`: designs gains and writes a gains file.

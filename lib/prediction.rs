@@ -20,6 +20,8 @@
 //! `MSE = sum_t ||Psi(t)||_F^2 / (6N)`: the average of the diagonal of the current-error block of
 //! `Sigma` over the sensors and the 6 states, what the simulator's `mse_per_step` measures.
 //! [`MsePredictor::augmented_system`] builds the dense `(A, B)` for cross-checks.
+//! [`MsePredictor::predict_factored`] computes the same MSE for large networks (one factor
+//! column per rank of `K_i D_i K_i^T` instead of one per TDOA pair, column batches in cache).
 //!
 //! The prediction holds for the `tdoa` noise model (`nu_i ~ N(0, sigma_r^2 I)`, independent of the
 //! state). For the `range` model the measurement noise depends on the target's position; it is
@@ -35,6 +37,9 @@ use crate::measurement::NoiseModel;
 use crate::model::MotionModel;
 use crate::network::Delays;
 use crate::scenario::Scenario;
+
+mod factored;
+pub use factored::{FactoredOptions, FactoredPrediction};
 
 #[derive(Debug, Error, PartialEq)]
 pub enum PredictionError {
@@ -354,8 +359,18 @@ impl MsePredictor {
     /// The steady-state prediction (as [`MsePredictor::predict`], the same value and horizon)
     /// with the impulse response it summed, for [`MsePredictor::gradients_from`].
     pub fn predict_keep(&self, K: &[Matrix6<f64>]) -> Result<(Prediction, Trajectory), PredictionError> {
+        self.predict_keep_hint(K, 0)
+    }
+
+    /// [`MsePredictor::predict_keep`] with room reserved for `steps` impulse-response steps
+    /// (e.g. the previous evaluation's horizon: no reallocation and copy as the store grows).
+    pub fn predict_keep_hint(
+        &self,
+        K: &[Matrix6<f64>],
+        steps: usize,
+    ) -> Result<(Prediction, Trajectory), PredictionError> {
         let c = self.compile(K)?;
-        let mut psi = Vec::new();
+        let mut psi = Vec::with_capacity(steps.min(self.max_steps) * self.n * 6 * self.m);
         let (mse, horizon) = self.forward_store(&c, None, Some(&mut psi))?;
         Ok((Prediction { mse, horizon }, Trajectory { psi, horizon }))
     }

@@ -134,6 +134,8 @@ struct Problem<'a> {
     preds: Vec<MsePredictor>,
     scale: Vec<f64>,
     evaluations: usize,
+    /// Horizons of the last evaluation per set (the store size of the next).
+    horizons: Vec<usize>,
 }
 
 impl Problem<'_> {
@@ -205,7 +207,9 @@ impl CertifiedObjective for Problem<'_> {
         let mut h = Vec::with_capacity(self.preds.len());
         let mut worst: Option<(usize, Trajectory)> = None;
         for (s, p) in self.preds.iter().enumerate() {
-            let Ok((r, tr)) = p.predict_keep(&K) else {
+            // room for 10% more steps than the last evaluation of this set
+            let hint = self.horizons.get(s).map_or(0, |&h| h + h / 10);
+            let Ok((r, tr)) = p.predict_keep_hint(&K, hint) else {
                 return Ok(None);
             };
             // the worst set as Problem::gradient picks it (the last of equal maxima)
@@ -215,6 +219,7 @@ impl CertifiedObjective for Problem<'_> {
             v.push(r.mse);
             h.push(r.horizon);
         }
+        self.horizons.clone_from(&h);
         let J = v.iter().copied().fold(f64::NEG_INFINITY, f64::max);
         Ok(Some((J, (K, v, h, worst))))
     }
@@ -252,7 +257,7 @@ pub fn design(
     let preds =
         sets.iter().map(|d| MsePredictor::with_delays(sc, d)).collect::<Result<Vec<_>, _>>().map_err(pred_err)?;
     let scale = sc.Dbar.iter().map(geometry_scale).collect();
-    let mut pb = Problem { sc, sets, preds, scale, evaluations: 0 };
+    let mut pb = Problem { sc, sets, preds, scale, evaluations: 0, horizons: Vec::new() };
     // start
     let mut start = None;
     if let Some(K) = given {
