@@ -459,7 +459,14 @@ fn run(cli: Cli) -> Result<(), CommandError> {
             let s = commands::load(sc.scenario.as_deref(), &sc.overrides())?;
             let (r, g) = commands::analyze_scenario(&s, scan_max, ui)?;
             let limit = commands::info_limit_mse(&s);
-            let pred = if r.stable { commands::predicted_mse_scalable(&s, &g.K) } else { None };
+            // the factored prediction costs about N^2 x horizon: seconds at N = 100, many
+            // minutes at N = 1000 (tests/design_limits.rs geo1000_factored_prediction)
+            const PREDICT_MAX_SENSORS: usize = 300;
+            let pred = if r.stable && s.n() <= PREDICT_MAX_SENSORS {
+                commands::predicted_mse_scalable(&s, &g.K)
+            } else {
+                None
+            };
             if json {
                 let mut v = serde_json::to_value(&r).map_err(|e| CommandError::Failed(e.to_string()))?;
                 if let Some(o) = v.as_object_mut() {
@@ -506,7 +513,9 @@ fn run(cli: Cli) -> Result<(), CommandError> {
                         p.columns_unfactored,
                         p.tail_estimate
                     ),
-                    (None, _) => println!("predicted MSE              - (needs the tdoa noise model and a stable loop)"),
+                    (None, _) => println!(
+                        "predicted MSE              - (needs the tdoa noise model, a stable loop and N <= {PREDICT_MAX_SENSORS})"
+                    ),
                 }
                 println!("verdict: {}", r.verdict);
                 for note in &r.notes {

@@ -39,7 +39,9 @@ use crate::network::Delays;
 use crate::scenario::Scenario;
 
 mod factored;
+mod matrix_weights;
 pub use factored::{FactoredOptions, FactoredPrediction};
+pub use matrix_weights::{MatrixGradients, MatrixWeights};
 
 #[derive(Debug, Error, PartialEq)]
 pub enum PredictionError {

@@ -101,7 +101,9 @@ fn geo100_local_prediction() {
 /// Issue 15: the Krylov-Schur radius of geo100's delayed closed loop (local gain), for the
 /// actual delays (order 11382) and every link at taubar (order 12600), against a dense
 /// eigen-solve (faer) of the same minimal augmented matrix: an independent method that cannot
-/// miss an eigenvalue the way a restarted Krylov iteration can. Tens of minutes on 2 cores.
+/// miss an eigenvalue the way a restarted Krylov iteration can. Hours of CPU (faer, order
+/// 11382 and 12600): it did not finish within 40 minutes on the shared 2-core machine; see
+/// `geo100_krylov_radius_vs_subspace_iteration` for the affordable independent check.
 #[test]
 #[ignore]
 fn geo100_krylov_radius_vs_dense() {
@@ -184,4 +186,165 @@ fn geo1000_factored_prediction() {
         t.elapsed().as_secs_f64()
     );
     assert!(f.mse > 0.0 && f.mse.is_finite());
+}
+
+/// Issue 14 item 3: matrix consensus weights (a `6 x 6` block per link, rows summing to the
+/// identity) designed jointly with the gains, from the joint scalar design's optimum, on
+/// paper.toml at taubar 20. Prints where each parametrisation lands against the information
+/// limit; checks that the matrix design never ends above its scalar start, stays above the
+/// limit and is certified stable (dense radius of its error recursion).
+#[test]
+#[ignore]
+fn matrix_weights_taubar20() {
+    use delaytrack::gain::matrix_weights::design_matrix_weights;
+    let sc = Scenario::load(None, &Overrides { delays: Some("uniform:20:3".into()), ..Default::default() }).unwrap();
+    let lim = delaytrack::info_limit::info_limit(&sc, &sc.delays).unwrap().mse;
+    let t = Instant::now();
+    let o = optimal::design(&sc, std::slice::from_ref(&sc.delays), None, OptimalOptions::default(), |_, _| {}).unwrap();
+    let j = design_joint(&sc, &sc.delays, &o.K, &sc.W, JointOptions::default(), |_, _| {}).unwrap();
+    println!(
+        "information limit {lim:.6e}; optimal gain {:.6e} ({:.3}x); joint scalar weights {:.6e} ({:.3}x, stopped by {}), {:.1} s",
+        o.predicted_mse,
+        o.predicted_mse / lim,
+        j.predicted_mse,
+        j.predicted_mse / lim,
+        j.stop.as_str(),
+        t.elapsed().as_secs_f64()
+    );
+    let opts = JointOptions { max_iterations: 400, ..Default::default() };
+    let m = design_matrix_weights(&sc, &sc.delays, &j.K, &j.W, opts, |it, v| {
+        if it % 25 == 0 {
+            println!("  matrix weights: iteration {it}, predicted {v:.6e} ({:.3}x)", v / lim);
+        }
+    })
+    .unwrap();
+    println!(
+        "matrix weights: predicted {:.6e} ({:.3}x the limit), start {:.6e}, {} iterations, stopped by {}, relative gradient {:.1e}, radius {:.6}, {:.1} s",
+        m.predicted_mse,
+        m.predicted_mse / lim,
+        m.start_mse,
+        m.iterations,
+        m.stop.as_str(),
+        m.relative_gradient,
+        m.rho,
+        m.seconds
+    );
+    assert!(m.predicted_mse <= j.predicted_mse * (1.0 + 1e-12));
+    assert!(m.predicted_mse > lim);
+    assert!(m.rho < 1.0);
+}
+
+fn dot(a: &[f64], b: &[f64]) -> f64 {
+    a.iter().zip(b).map(|(x, y)| x * y).sum()
+}
+
+/// Modified Gram-Schmidt, twice.
+fn orthonormalise(Q: &mut [Vec<f64>]) {
+    for _ in 0..2 {
+        for k in 0..Q.len() {
+            let (done, rest) = Q.split_at_mut(k);
+            let q = &mut rest[0];
+            for d in done.iter() {
+                let c = dot(d, q);
+                q.iter_mut().zip(d).for_each(|(x, y)| *x -= c * y);
+            }
+            let nrm = dot(q, q).sqrt();
+            q.iter_mut().for_each(|x| *x /= nrm);
+        }
+    }
+}
+
+/// Subspace (orthogonal) iteration with `p` vectors and Rayleigh-Ritz every 50 steps: the
+/// largest Ritz modulus, the iterations, and its change over the last 50 steps. A method
+/// independent of Krylov-Schur (no Krylov basis, no restart: every eigenvalue outside the
+/// subspace's reach is damped relative to the dominant `p`, whatever their arrangement).
+fn subspace_radius(op: &delaytrack::scalable::StepOperator, p: usize, max_iter: usize) -> (f64, usize, f64) {
+    let n = op.order();
+    let mut Q: Vec<Vec<f64>> = (0..p)
+        .map(|k| (0..n).map(|i| (((i * 7919 + k * 104_729 + 13) % 1009) as f64) / 1009.0 - 0.5).collect())
+        .collect();
+    orthonormalise(&mut Q);
+    let (mut last, mut change) = (f64::NAN, f64::NAN);
+    let mut calm = 0;
+    for it in 1..=max_iter {
+        let Z: Vec<Vec<f64>> = Q
+            .iter()
+            .map(|q| {
+                let mut y = vec![0.0; n];
+                op.apply(q, &mut y);
+                y
+            })
+            .collect();
+        if it % 50 == 0 {
+            let H = DMatrix::from_fn(p, p, |a, b| dot(&Q[a], &Z[b]));
+            let rho = H.complex_eigenvalues().iter().map(|z| z.norm()).fold(0.0, f64::max);
+            change = (rho - last).abs() / rho;
+            last = rho;
+            calm = if change < 1e-11 { calm + 1 } else { 0 };
+            if calm >= 3 {
+                return (rho, it, change);
+            }
+        }
+        Q = Z;
+        orthonormalise(&mut Q);
+    }
+    (last, max_iter, change)
+}
+
+/// Issue 15: the Krylov-Schur radius of geo100's delayed closed loop (local gain), for the
+/// actual delays and every link at taubar, against subspace iteration with Rayleigh-Ritz on the
+/// same block-sparse operator (an independent method that reaches the dominant eigenvalues from
+/// a different start by a different route), to 1e-8.
+#[test]
+#[ignore]
+fn geo100_krylov_radius_vs_subspace_iteration() {
+    use delaytrack::analysis::ClosedLoop;
+    use delaytrack::scalable::StepOperator;
+    let sc = Scenario::load(Some(Path::new("ipc_config/geo100.toml")), &Overrides::default()).unwrap();
+    let K = delaytrack::gain::local::resolve(&sc).unwrap().K;
+    let cl = ClosedLoop::new(sc.W.clone(), sc.F(), sc.Dbar.clone(), K).unwrap();
+    for (what, d) in [("actual delays", sc.delays.clone()), ("all links at taubar", sc.worst_case_delays())] {
+        let op = StepOperator::delayed(&cl, &d, false);
+        let t = Instant::now();
+        let kr = op.spectral_radius().unwrap();
+        let tk = t.elapsed().as_secs_f64();
+        let t = Instant::now();
+        let (rs, it, change) = subspace_radius(&op, 12, 40_000);
+        println!(
+            "geo100 {what}: order {}, Krylov-Schur {:.12} ({} applications, {tk:.1} s), subspace iteration {rs:.12} ({it} iterations of 12 vectors, last change {change:.1e}, {:.1} s), relative difference {:.2e}",
+            op.order(),
+            kr.rho,
+            kr.matvecs,
+            t.elapsed().as_secs_f64(),
+            kr.rho / rs - 1.0
+        );
+        assert!((kr.rho / rs - 1.0).abs() < 1e-8, "{what}: Krylov {} vs subspace {rs}", kr.rho);
+    }
+}
+
+/// Issue 15: the same check on geo1000 for the actual delays (order about 117 000; Krylov-Schur
+/// runs on `A^8` there): Krylov-Schur against subspace iteration with Rayleigh-Ritz, to 1e-8.
+#[test]
+#[ignore]
+fn geo1000_krylov_radius_vs_subspace_iteration() {
+    use delaytrack::analysis::ClosedLoop;
+    use delaytrack::scalable::StepOperator;
+    let sc = Scenario::load(Some(Path::new("ipc_config/geo1000.toml")), &Overrides::default()).unwrap();
+    let K = delaytrack::gain::local::resolve(&sc).unwrap().K;
+    let cl = ClosedLoop::new(sc.W.clone(), sc.F(), sc.Dbar.clone(), K).unwrap();
+    let op = StepOperator::delayed(&cl, &sc.delays, false);
+    let t = Instant::now();
+    let kr = op.spectral_radius().unwrap();
+    let tk = t.elapsed().as_secs_f64();
+    let t = Instant::now();
+    let (rs, it, change) = subspace_radius(&op, 12, 40_000);
+    println!(
+        "geo1000 actual delays: order {}, Krylov-Schur {:.12} ({} applications, {tk:.1} s), subspace iteration {rs:.12} ({it} iterations of 12 vectors, last change {change:.1e}, {:.1} s), relative difference {:.2e}",
+        op.order(),
+        kr.rho,
+        kr.matvecs,
+        t.elapsed().as_secs_f64(),
+        kr.rho / rs - 1.0
+    );
+    assert!((kr.rho / rs - 1.0).abs() < 1e-8, "Krylov {} vs subspace {rs}", kr.rho);
 }

@@ -10,6 +10,7 @@ pub(crate) mod bfgs;
 #[cfg(feature = "lmi")]
 pub mod lmi;
 pub mod local;
+pub mod matrix_weights;
 pub mod optimal;
 pub mod tuned;
 pub mod weights;
