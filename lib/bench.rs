@@ -169,7 +169,7 @@ pub struct ScalingRow {
     pub certificate_difference: Option<f64>,
     pub rho_augmented: f64,
     /// Predicted steady-state MSE of the local gain by the scalable factored impulse response
-    /// ([`crate::prediction::MsePredictor::predict_factored`]) and its cost [s].
+    /// ([`crate::prediction::MsePredictor::predict_factored`]) and its cost [s], up to 300 sensors.
     pub predicted_mse: Option<f64>,
     pub predict_s: Option<f64>,
     /// Impulse-response steps the prediction summed.
@@ -231,7 +231,8 @@ pub fn bench_scaling(dir: &std::path::Path, sizes: &[usize], steps: u64) -> Resu
         } else {
             (None, None)
         };
-        let pred = crate::commands::predicted_mse_scalable(&sc, &d.K);
+        // the factored prediction costs about N^2 x horizon: many minutes at N = 1000
+        let pred = if sc.n() <= 300 { crate::commands::predicted_mse_scalable(&sc, &d.K) } else { None };
         let t = Instant::now();
         let inputs = TrialInputs::generate(&sc, 0);
         let generate_step_ms = t.elapsed().as_secs_f64() * 1e3 / steps as f64;
