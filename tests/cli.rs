@@ -136,6 +136,10 @@ fn analyze_json_reports_both_verdicts() {
     // (9.33e-4 by its Riccati equation) and below the consensus filter's own MSE
     let limit = r["info_limit_mse"].as_f64().expect("info_limit_mse");
     assert!(limit > 9.4e-4 && limit < 5e-2, "info_limit_mse {limit}");
+    // the gains' predicted MSE (factored impulse response) lies above that bound
+    let pred = r["predicted_mse"].as_f64().expect("predicted_mse");
+    assert!(pred > limit && pred < 1.0, "predicted_mse {pred} vs limit {limit}");
+    assert!((r["predicted_mse_ratio_to_info_limit"].as_f64().unwrap() - pred / limit).abs() < 1e-9 * pred / limit);
     assert!(r["theorem1"][20]["tau"] == 20 && r["theorem1"][20]["lhs"].as_f64().is_some());
     let rho = r["rho_augmented"].as_f64().unwrap();
     let worst = r["rho_augmented_worst"].as_f64().unwrap();

@@ -9,6 +9,12 @@
 //! - `geo100_local_prediction`: the exact predicted MSE of the local gain on geo100 (impulse
 //!   response on contiguous blocks, [`MsePredictor`]) lies above the information limit of the
 //!   same delays, as every distributed filter's must; prints the time it takes.
+//! - `geo100_factored_vs_unfactored`, `geo1000_factored_prediction`: the scalable factored
+//!   prediction against the unfactored one on geo100 (1e-9), and its value and cost on geo1000.
+//! - `geo100_krylov_radius_vs_subspace_iteration`, `geo1000_krylov_radius_vs_subspace_iteration`:
+//!   the Krylov-Schur radius against subspace iteration with Rayleigh-Ritz (1e-8);
+//!   `geo100_krylov_radius_vs_dense` against a dense eigen-solve (hours of CPU).
+//! - `matrix_weights_taubar20`: matrix consensus weights designed with the gains at taubar 20.
 #![allow(non_snake_case)]
 use std::path::Path;
 use std::time::Instant;
