@@ -13,7 +13,7 @@ use crate::filter::DelayCompensation;
 use crate::linalg::spectral_radius;
 use crate::network::Delays;
 use crate::scenario::Scenario;
-use crate::simulation::{make_filters, run_filters, TrialInputs};
+use crate::simulation::{make_filters, run_filters, run_filters_reference, TrialInputs};
 
 /// One measured figure.
 #[derive(Debug, Clone, Serialize)]
@@ -408,12 +408,20 @@ pub fn run_cases(
             let mut f = make_filters(&sc, &gains.K, DelayCompensation::Exact);
             Ok(run_filters(&mut f, &inputs.y, sc.xhat_0)?)
         })?;
+        // the unstructured step, timed in the same run as the reference
+        let t_ref = time(o.reps.max(1), || {
+            let mut f = make_filters(&sc, &gains.K, DelayCompensation::Exact);
+            Ok(run_filters_reference(&mut f, &inputs.y, sc.xhat_0)?)
+        })?;
         let t_gen = time(o.reps.max(1), || Ok(TrialInputs::generate(&sc, 0)))?;
         emit(json!({
             "case": "simulate", "n_sensors": n, "steps": steps, "runs": o.reps.max(1),
             "sensor_steps_per_second": (steps * n) as f64 / t_filter,
             "ns_per_sensor_step": t_filter / (steps * n) as f64 * 1e9,
+            "reference_ns_per_sensor_step": t_ref / (steps * n) as f64 * 1e9,
+            "speedup_over_reference": t_ref / t_filter,
             "generate_ns_per_step": t_gen / steps as f64 * 1e9,
+            "filter_ns_per_step": t_filter / steps as f64 * 1e9,
             "ratio_to_floor": null,
         }));
     }
@@ -498,10 +506,12 @@ pub fn case_row(v: &serde_json::Value) -> String {
             v["steps"]
         ),
         "simulate" => format!(
-            "simulate    {:>12} sensor-steps/s  {:>6} ns per sensor-step  generation {:>6} ns per step",
+            "simulate    {:>12} sensor-steps/s  {:>6} ns per sensor-step (reference {} ns)  generation {:>6} ns per step (filter {})",
             f("sensor_steps_per_second"),
             f("ns_per_sensor_step"),
-            f("generate_ns_per_step")
+            f("reference_ns_per_sensor_step"),
+            f("generate_ns_per_step"),
+            f("filter_ns_per_step")
         ),
         _ => v.to_string(),
     }

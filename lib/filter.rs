@@ -77,10 +77,12 @@ struct Link {
     tau: usize,
     /// `F^(tau+1)` (or `F` for the naive baseline).
     Phi: Matrix6<f64>,
-    /// Pending estimates, stamps strictly increasing.
-    buffer: VecDeque<(i64, Vector6<f64>)>,
-    /// The sender's degraded mark of each pending estimate (same order as `buffer`).
-    marks: VecDeque<bool>,
+    /// Its offsets when it has the constant-velocity structure ([`ncv_offsets`]).
+    Phi_ncv: Option<[f64; 3]>,
+    /// The estimate and weight this step uses (scratch of [`SensorFilter::step`]).
+    due: (Vector6<f64>, f64),
+    /// Pending estimates with their sender's degraded mark, stamps strictly increasing.
+    buffer: VecDeque<(i64, Vector6<f64>, bool)>,
     last_stamp: i64,
     /// Link model: samples received and not yet used, by stamp.
     arrived: BTreeMap<i64, Vector6<f64>>,
@@ -117,6 +119,12 @@ pub struct SensorFilter {
     H: DMatrix<f64>,
     /// `K_i H_i^T` (6 x |N_i|), fixed.
     KHt: DMatrix<f64>,
+    /// The columns of `K_i H_i^T`.
+    KHt_cols: Vec<[f64; 6]>,
+    /// The rows of `H_i`.
+    H_rows: Vec<[f64; 6]>,
+    /// The offsets of `F` ([`ncv_offsets`]).
+    F_ncv: Option<[f64; 3]>,
     xhat_0: Vector6<f64>,
     xhat: Vector6<f64>,
     /// The step the next call to `step` computes.
@@ -152,8 +160,9 @@ impl SensorFilter {
                     w,
                     tau,
                     Phi,
+                    Phi_ncv: ncv_offsets(&Phi),
+                    due: (Vector6::zeros(), 0.0),
                     buffer: VecDeque::new(),
-                    marks: VecDeque::new(),
                     last_stamp: 0,
                     arrived: BTreeMap::new(),
                     held: None,
@@ -161,8 +170,14 @@ impl SensorFilter {
             })
             .collect();
         let KHt = DMatrix::from_fn(6, spec.H.nrows(), |r, c| (0..6).map(|a| spec.K[(r, a)] * spec.H[(c, a)]).sum());
+        let KHt_cols = (0..KHt.ncols()).map(|c| std::array::from_fn(|a| KHt[(a, c)])).collect();
+        let H_rows = (0..spec.H.nrows()).map(|r| std::array::from_fn(|c| spec.H[(r, c)])).collect();
+        let m = spec.H.nrows();
         SensorFilter {
             id: spec.id,
+            F_ncv: ncv_offsets(&spec.F),
+            KHt_cols,
+            H_rows,
             F: spec.F,
             w_ii: spec.w_ii,
             links,
@@ -173,7 +188,7 @@ impl SensorFilter {
             k: 1,
             fdi: None,
             status: None,
-            innovation: DMatrix::zeros(0, 1),
+            innovation: DMatrix::zeros(m, 1),
             processing: None,
             downweight: 0.0,
             powers: Vec::new(),
@@ -268,7 +283,7 @@ impl SensorFilter {
         self.fdi.as_ref().is_some_and(|d| d.flagged())
     }
 
-    /// The innovation `y_i(k) - H_i prior_i(k)` of the last step (eq. 13).
+    /// The innovation `y_i(k) - H_i prior_i(k)` of the last step (eq. 13; zeros before the first).
     pub fn innovation(&self) -> &DMatrix<f64> {
         &self.innovation
     }
@@ -330,8 +345,7 @@ impl SensorFilter {
             return Err(FilterError::Overflow { sensor, from, cap });
         }
         link.last_stamp = stamp;
-        link.buffer.push_back((stamp, xhat));
-        link.marks.push_back(degraded);
+        link.buffer.push_back((stamp, xhat, degraded));
         Ok(())
     }
 
@@ -339,14 +353,98 @@ impl SensorFilter {
     pub fn missing(&self) -> Option<(usize, i64)> {
         self.links.iter().find_map(|l| {
             let due = self.due_stamp(self.k, l.tau);
-            let ok = due <= 0 || l.buffer.front().is_some_and(|&(s, _)| s == due);
+            let ok = due <= 0 || l.buffer.front().is_some_and(|&(s, _, _)| s == due);
             (!ok).then_some((l.from, due))
         })
     }
 
     /// One step of eq. (12)-(13) with the measurement `y_i(k)` (one value per neighbour, in
     /// link order). Consumes the neighbour estimates due at this step; on error nothing changes.
+    ///
+    /// `F x` and `F^(tau+1) x` use the block structure of the constant-velocity model
+    /// ([`ncv_apply`]) and the step allocates nothing; the estimates are bit for bit those of
+    /// [`SensorFilter::step_reference`] (the same sums in the same order, module docs).
     pub fn step(&mut self, y: &[f64]) -> Result<Vector6<f64>, FilterError> {
+        self.check_step(y)?;
+        let k = self.k;
+        // eq. (12), with the erratum's index k-1-tau
+        let mut prior;
+        if let Some(p) = self.processing {
+            prior = (self.F * self.xhat) * self.w_ii;
+            self.link_model_terms(k, p, &mut prior);
+        } else {
+            // a degraded estimate's weight moves to w_ii
+            let mut w_self = self.w_ii;
+            for l in &mut self.links {
+                let due = k as i64 - 1 - l.tau as i64;
+                let popped = if due <= 0 { None } else { l.buffer.pop_front() };
+                let (xj, marked) = match popped {
+                    Some((_, x, d)) => (x, d),
+                    None => (self.xhat_0, false),
+                };
+                let moved = if marked { self.downweight * l.w } else { 0.0 };
+                w_self += moved;
+                l.due = (xj, l.w - moved);
+            }
+            prior = ncv_apply(&self.F, self.F_ncv, &self.xhat) * w_self;
+            for l in &self.links {
+                let (xj, w) = l.due;
+                prior += ncv_apply(&l.Phi, l.Phi_ncv, &xj) * w;
+            }
+        }
+        // eq. (13): the innovation in place; each row of H_i times the prior is summed over the
+        // columns in order, as nalgebra's product does (the rows side by side)
+        let m = y.len();
+        let innovation = self.innovation.as_mut_slice();
+        for (s, h) in innovation.iter_mut().zip(&self.H_rows) {
+            *s = h[0] * prior[0];
+        }
+        for j in 1..6 {
+            for (s, h) in innovation.iter_mut().zip(&self.H_rows) {
+                *s += h[j] * prior[j];
+            }
+        }
+        for (s, &yr) in innovation.iter_mut().zip(y) {
+            *s = yr - *s;
+        }
+        // FDI: test the innovation; while flagged, the measurement is dropped (no correction)
+        let isolate = match &mut self.fdi {
+            Some(d) => {
+                let st = d.update(k, &self.innovation);
+                self.status = Some(st);
+                st.flagged
+            }
+            None => false,
+        };
+        let mut xhat = prior;
+        if !isolate {
+            // K_i H_i^T (y - H_i prior), summed over the columns in order as nalgebra's product does
+            // (the 6 sums side by side; no neighbour: a zero correction, added as the product's
+            // zeros were)
+            let mut c = [0.0; 6];
+            let innovation = self.innovation.as_slice();
+            if m > 0 {
+                let col = &self.KHt_cols[0];
+                for a in 0..6 {
+                    c[a] = col[a] * innovation[0];
+                }
+                for (col, &e) in self.KHt_cols[1..].iter().zip(&innovation[1..]) {
+                    for a in 0..6 {
+                        c[a] += col[a] * e;
+                    }
+                }
+            }
+            for a in 0..6 {
+                xhat[a] += c[a];
+            }
+        }
+        self.xhat = xhat;
+        self.k += 1;
+        Ok(xhat)
+    }
+
+    /// The checks of a step (nothing changes when one fails).
+    fn check_step(&self, y: &[f64]) -> Result<(), FilterError> {
         let (sensor, k) = (self.id, self.k);
         if y.len() != self.H.nrows() {
             return Err(FilterError::MeasurementShape { sensor, expected: self.H.nrows(), got: y.len() });
@@ -359,20 +457,28 @@ impl SensorFilter {
                 return Err(FilterError::Missing { sensor, step: k, from, stamp });
             }
         }
-        // eq. (12), with the erratum's index k-1-tau
+        Ok(())
+    }
+
+    /// [`SensorFilter::step`] as first written: general 6x6 products `F x`, `F^(tau+1) x` and
+    /// fresh matrices for the innovation and the correction at every step. Kept as the
+    /// reference the structured step is tested against bit for bit and benchmarked beside
+    /// (`delaytrack bench --case simulate`).
+    pub fn step_reference(&mut self, y: &[f64]) -> Result<Vector6<f64>, FilterError> {
+        self.check_step(y)?;
+        let k = self.k;
         let mut prior;
         if let Some(p) = self.processing {
             prior = (self.F * self.xhat) * self.w_ii;
             self.link_model_terms(k, p, &mut prior);
         } else {
-            // a degraded estimate's weight moves to w_ii
             let mut due_x = Vec::with_capacity(self.links.len());
             let mut w_self = self.w_ii;
             for l in &mut self.links {
                 let due = k as i64 - 1 - l.tau as i64;
                 let popped = if due <= 0 { None } else { l.buffer.pop_front() };
                 let (xj, marked) = match popped {
-                    Some((_, x)) => (x, l.marks.pop_front().unwrap_or(false)),
+                    Some((_, x, d)) => (x, d),
                     None => (self.xhat_0, false),
                 };
                 let moved = if marked { self.downweight * l.w } else { 0.0 };
@@ -384,12 +490,10 @@ impl SensorFilter {
                 prior += (l.Phi * xj) * w;
             }
         }
-        // eq. (13)
         let mut innovation = DMatrix::<f64>::zeros(y.len(), 1);
         for (r, &yr) in y.iter().enumerate() {
             innovation[r] = yr - (self.H.row(r) * prior)[0];
         }
-        // FDI: test the innovation; while flagged, the measurement is dropped (no correction)
         let isolate = match &mut self.fdi {
             Some(d) => {
                 let st = d.update(k, &innovation);
@@ -410,6 +514,39 @@ impl SensorFilter {
         self.k += 1;
         Ok(xhat)
     }
+}
+
+/// The offsets `c` when `Phi = [I, diag(c); 0, I]` entry for entry, the form of every power
+/// `F^n = [I, nT I; 0, I]` of the constant-velocity model (eq. 2); `None` for any other matrix.
+pub fn ncv_offsets(Phi: &Matrix6<f64>) -> Option<[f64; 3]> {
+    for r in 0..6 {
+        for c in 0..6 {
+            let want = if r == c { 1.0 } else { 0.0 };
+            if !(r < 3 && c == r + 3) && Phi[(r, c)] != want {
+                return None;
+            }
+        }
+    }
+    let c = [Phi[(0, 3)], Phi[(1, 4)], Phi[(2, 5)]];
+    c.iter().all(|v| v.is_finite()).then_some(c)
+}
+
+/// `Phi x` for `Phi = [I, diag(c); 0, I]` ([`ncv_offsets`]) as the scaled add
+/// `(p + c v, v)`: 3 products instead of 36.
+///
+/// The same bits as nalgebra's `Phi * x`, which sums `Phi[(r, j)] x_j` over `j` in order: the
+/// other terms are `0 x_j = +-0`, and adding a signed zero to a non-zero partial sum changes
+/// nothing, so every non-zero entry is `x_r + c x_(r+3)` (or `x_r`) rounded once, as here. Only
+/// the sign of an exact zero could differ; if an entry is zero, the product is taken in full.
+#[inline(always)]
+pub fn ncv_apply(Phi: &Matrix6<f64>, offsets: Option<[f64; 3]>, x: &Vector6<f64>) -> Vector6<f64> {
+    if let Some(c) = offsets {
+        let y = Vector6::new(x[0] + c[0] * x[3], x[1] + c[1] * x[4], x[2] + c[2] * x[5], x[3], x[4], x[5]);
+        if y.iter().all(|&v| v != 0.0) {
+            return y;
+        }
+    }
+    Phi * x
 }
 
 #[cfg(test)]
@@ -501,6 +638,35 @@ mod tests {
         plain.step(&[0.0]).unwrap();
         plain.step(&[0.0]).unwrap();
         assert_eq!(plain.step(&[0.0]).unwrap(), v(0.5 * 8.0));
+    }
+
+    /// `ncv_apply` is nalgebra's `Phi * x` bit for bit for the powers `F^n` of the NCV model
+    /// (T = 0.1, whose offsets are sums of 0.1 and not exactly n/10), over random states with
+    /// exact and negative zeros mixed in; and a matrix without the structure is not taken for one.
+    #[test]
+    fn ncv_apply_is_the_full_product_bit_for_bit() {
+        use rand::{RngExt, SeedableRng};
+        let F = Ncv { T: 0.1, sigma_q: 0.0 }.F();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(4);
+        for n in 0..25 {
+            let Phi = mat_pow(&F, n);
+            let c = ncv_offsets(&Phi).expect("F^n has the NCV structure");
+            for _ in 0..400 {
+                let x = Vector6::from_fn(|_, _| match rng.random_range(0..4) {
+                    0 => 0.0,
+                    1 => -0.0,
+                    _ => rng.random_range(-1e3..1e3),
+                });
+                let (a, b) = (ncv_apply(&Phi, Some(c), &x), Phi * x);
+                assert!(a.iter().zip(b.iter()).all(|(p, q)| p.to_bits() == q.to_bits()), "n {n}: {a} vs {b}");
+            }
+        }
+        let mut G = F;
+        G[(3, 0)] = 1e-300;
+        assert_eq!(ncv_offsets(&G), None);
+        G = F;
+        G[(1, 4)] = 0.0;
+        assert_eq!(ncv_offsets(&G), Some([0.1, 0.0, 0.1]));
     }
 
     /// The correction term is K_i H_i^T (y - H_i prior), computed by hand for one step.

@@ -139,18 +139,39 @@ pub fn run_filters_fdi(
     y: &[Vec<Vec<f64>>],
     xhat_0: Vector6<f64>,
 ) -> Result<(Estimates, FdiTrace), FilterError> {
+    run_fixed(filters, y, xhat_0, SensorFilter::step)
+}
+
+/// [`run_filters_fdi`] with [`SensorFilter::step_reference`], the unstructured step: the
+/// reference of the bit-identity test and of `delaytrack bench --case simulate`.
+pub fn run_filters_reference(
+    filters: &mut [SensorFilter],
+    y: &[Vec<Vec<f64>>],
+    xhat_0: Vector6<f64>,
+) -> Result<(Estimates, FdiTrace), FilterError> {
+    run_fixed(filters, y, xhat_0, SensorFilter::step_reference)
+}
+
+/// The fixed-delay lock-step loop with the filter step `step`.
+fn run_fixed(
+    filters: &mut [SensorFilter],
+    y: &[Vec<Vec<f64>>],
+    xhat_0: Vector6<f64>,
+    step: fn(&mut SensorFilter, &[f64]) -> Result<Vector6<f64>, FilterError>,
+) -> Result<(Estimates, FdiTrace), FilterError> {
     let n = filters.len();
     let mut out = Vec::with_capacity(y.len() + 1);
     let mut status = Vec::with_capacity(y.len());
     out.push(vec![xhat_0; n]);
     let neighbors: Vec<Vec<usize>> = filters.iter().map(|f| f.neighbors().collect()).collect();
+    let mut marks = Vec::with_capacity(n);
     for (k0, yk) in y.iter().enumerate() {
         let k = k0 as i64 + 1;
         let mut xk = Vec::with_capacity(n);
         let mut sk = Vec::with_capacity(n);
-        let mut marks = Vec::with_capacity(n);
+        marks.clear();
         for (f, yi) in filters.iter_mut().zip(yk) {
-            xk.push(f.step(yi)?);
+            xk.push(step(f, yi)?);
             sk.push(f.fdi_status());
             marks.push(f.degraded());
         }
@@ -437,6 +458,50 @@ mod tests {
         let inputs = TrialInputs::generate(&sc, 1);
         let fixed = run_filters(&mut make_filters(&sc, &K, DelayCompensation::Exact), &inputs.y, sc.xhat_0).unwrap();
         assert_ne!(runs[0], fixed, "drops under hold changed nothing");
+    }
+
+    /// Bit-for-bit equality of two runs' estimates (signed zeros included).
+    fn same_bits(a: &Estimates, b: &Estimates) -> bool {
+        a.len() == b.len()
+            && a.iter().zip(b).all(|(xa, xb)| {
+                xa.iter().zip(xb).all(|(u, v)| u.iter().zip(v.iter()).all(|(p, q)| p.to_bits() == q.to_bits()))
+            })
+    }
+
+    /// The structured, allocation-free step gives the estimates, FDI tests and innovations of the
+    /// unstructured reference step bit for bit: the paper scenario with a bias fault, FDI and a
+    /// down-weight (marked estimates), the naive compensation, and a noise-free run from
+    /// `xhat_0 = 0` whose exact zeros take the full-product fallback.
+    #[test]
+    fn structured_step_is_the_reference_step_bit_for_bit() {
+        let ov = Overrides {
+            steps: Some(600),
+            faults: vec!["bias:2:200:400:3".into()],
+            fdi: Some("on".into()),
+            ..Default::default()
+        };
+        let mut sc = Scenario::load(None, &ov).unwrap();
+        sc.fdi.downweight = 0.5;
+        let K = sc.read_gains_file().unwrap().K;
+        let inputs = TrialInputs::generate(&sc, 3);
+        for comp in [DelayCompensation::Exact, DelayCompensation::Naive] {
+            let (a, sa) = run_filters_fdi(&mut make_filters(&sc, &K, comp), &inputs.y, sc.xhat_0).unwrap();
+            let (b, sb) = run_filters_reference(&mut make_filters(&sc, &K, comp), &inputs.y, sc.xhat_0).unwrap();
+            assert!(same_bits(&a, &b), "{comp:?}: estimates differ");
+            assert_eq!(sa, sb, "{comp:?}: FDI tests differ");
+            assert!(sa.iter().flatten().any(|s| s.is_some_and(|s| s.flagged)), "the fault was never flagged");
+        }
+        let mut zero = noise_free("constant:2");
+        zero.steps = 50;
+        zero.x_0 = Vector6::new(0.0, -0.0, 0.0, 0.0, 0.0, 0.0);
+        zero.xhat_0 = Vector6::new(-0.0, 0.0, 0.0, 0.0, -0.0, 0.0);
+        let inputs = TrialInputs::generate(&zero, 0);
+        let a = run_filters(&mut make_filters(&zero, &K, DelayCompensation::Exact), &inputs.y, zero.xhat_0).unwrap();
+        let b = run_filters_reference(&mut make_filters(&zero, &K, DelayCompensation::Exact), &inputs.y, zero.xhat_0)
+            .unwrap()
+            .0;
+        assert!(a.iter().flatten().flatten().any(|v| *v == 0.0), "no exact zero exercised");
+        assert!(same_bits(&a, &b), "noise-free zeros differ");
     }
 
     /// The paper's LMI gains (the shipped file) on the default heterogeneous delays: the
