@@ -867,16 +867,17 @@ pub fn compare(sc: &Scenario, out: &Path, ui: Ui) -> Result<CompareReport, Comma
     names.extend(["local_kf", "nonlinear_ekf", "nonlinear_consensus"].map(String::from));
     let mut acc: Vec<Acc> = names.iter().map(|n| Acc::new(n, sc.steps)).collect();
     let pb = ui.bar(sc.trials, "compare: trials");
-    for trial in 0..sc.trials {
+    // trials run in parallel (rayon), a chunk at a time so memory stays bounded; each trial's
+    // seeds depend on its number only and the sums below go in trial order, so the files are
+    // the same bytes as a sequential run. One trial gives the MSE series of every method.
+    let run_one = |trial: u64| -> Result<Vec<Vec<f64>>, CommandError> {
         let inputs = simulation::TrialInputs::generate(sc, trial);
-        let mut m = 0;
+        let mut mse = Vec::with_capacity(names.len());
         let xk = kf.run(&inputs.y).map_err(|e| CommandError::Failed(e.to_string()))?;
-        acc[m].add(&mse_single(&inputs.truth, &xk), ss);
-        m += 1;
+        mse.push(mse_single(&inputs.truth, &xk));
         if limit.is_some() {
             let xf = flooding::run_flooding(sc, &inputs.y).map_err(|e| CommandError::Failed(e.to_string()))?;
-            acc[m].add(&simulation::mse_per_step(&inputs.truth, &xf), ss);
-            m += 1;
+            mse.push(simulation::mse_per_step(&inputs.truth, &xf));
         }
         let mut runs = vec![(&gains.K, DelayCompensation::Exact), (&gains.K, DelayCompensation::Naive)];
         if !is_optimal {
@@ -885,27 +886,34 @@ pub fn compare(sc: &Scenario, out: &Path, ui: Ui) -> Result<CompareReport, Comma
         for (K, comp) in runs {
             let mut f = simulation::make_filters(sc, K, comp);
             let xh = simulation::run_trial_filters(sc, trial, &mut f, &inputs.y)?.0;
-            acc[m].add(&simulation::mse_per_step(&inputs.truth, &xh), ss);
-            m += 1;
+            mse.push(simulation::mse_per_step(&inputs.truth, &xh));
         }
         if let (Some(j), Some(scw)) = (&joint, &sc_w) {
             let mut f = simulation::make_filters(scw, &j.K, DelayCompensation::Exact);
             let xh = simulation::run_trial_filters(scw, trial, &mut f, &inputs.y)?.0;
-            acc[m].add(&simulation::mse_per_step(&inputs.truth, &xh), ss);
-            m += 1;
+            mse.push(simulation::mse_per_step(&inputs.truth, &xh));
         }
         let xl = local::run_local(sc, &inputs.y).map_err(|e| CommandError::Failed(e.to_string()))?;
-        acc[m].add(&simulation::mse_per_step(&inputs.truth, &xl), ss);
-        m += 1;
+        mse.push(simulation::mse_per_step(&inputs.truth, &xl));
         let yn = nonlinear_tdoa::measure(sc, &inputs, trial, sigma_d);
         let xe = nonlinear_tdoa::ekf(sc, &yn, sigma_d).map_err(|e| CommandError::Failed(e.to_string()))?;
-        acc[m].add(&mse_single(&inputs.truth, &xe), ss);
-        m += 1;
+        mse.push(mse_single(&inputs.truth, &xe));
         match nonlinear_tdoa::run_consensus(sc, &yn, ab.0, ab.1) {
-            Ok(xn) => acc[m].add(&simulation::mse_per_step(&inputs.truth, &xn), ss),
-            Err(_) => acc[m].add(&vec![f64::INFINITY; sc.steps as usize + 1], ss),
+            Ok(xn) => mse.push(simulation::mse_per_step(&inputs.truth, &xn)),
+            Err(_) => mse.push(vec![f64::INFINITY; sc.steps as usize + 1]),
         }
-        pb.inc(1);
+        Ok(mse)
+    };
+    let chunk = (2 * rayon::current_num_threads()).max(1) as u64;
+    for c0 in (0..sc.trials).step_by(chunk as usize) {
+        use rayon::prelude::*;
+        let done = (c0..(c0 + chunk).min(sc.trials)).into_par_iter().map(run_one).collect::<Result<Vec<_>, _>>()?;
+        for mse in done {
+            for (a, m) in acc.iter_mut().zip(&mse) {
+                a.add(m, ss);
+            }
+            pb.inc(1);
+        }
     }
     pb.finish_and_clear();
     for a in &mut acc {

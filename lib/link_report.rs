@@ -151,12 +151,25 @@ pub fn links(sc: &Scenario, drops: &[f64], out: &Path, ui: Ui) -> Result<LinksRe
     let ss = steady_state_start(sc.steps);
     let mut per_trial = vec![Vec::with_capacity(sc.trials as usize); configs.len()];
     let pb = ui.bar(sc.trials, "link models: trials");
-    for trial in 0..sc.trials {
+    // trials in parallel (rayon), results kept in trial order: the same bytes as a sequential run
+    let run_one = |trial: u64| -> Result<Vec<f64>, CommandError> {
         let inputs = TrialInputs::generate(sc, trial);
-        for (c, s) in scenarios.iter().enumerate() {
-            let mut f = make_filters(s, K, DelayCompensation::Exact);
-            let (xhat, _) = run_trial_filters(s, trial, &mut f, &inputs.y)?;
-            per_trial[c].push(tail_mean(&mse_per_step(&inputs.truth, &xhat), ss));
+        scenarios
+            .iter()
+            .map(|s| {
+                let mut f = make_filters(s, K, DelayCompensation::Exact);
+                let (xhat, _) = run_trial_filters(s, trial, &mut f, &inputs.y)?;
+                Ok(tail_mean(&mse_per_step(&inputs.truth, &xhat), ss))
+            })
+            .collect()
+    };
+    let done: Vec<Vec<f64>> = {
+        use rayon::prelude::*;
+        (0..sc.trials).into_par_iter().map(run_one).collect::<Result<_, CommandError>>()?
+    };
+    for row in done {
+        for (c, v) in row.into_iter().enumerate() {
+            per_trial[c].push(v);
         }
         pb.inc(1);
     }

@@ -287,3 +287,46 @@ fn parallel_trials_write_the_same_bytes_as_sequential() {
         assert!(a == b, "{f} differs between one and four threads");
     }
 }
+
+/// `compare` (and so `paper`, which runs it) runs its trials in parallel and still gives the
+/// figures of a sequential run: one worker thread against four, every method's MSE series
+/// (`compare_mse.csv`), the link-model sweep (`links.csv`) and every trial-derived figure of
+/// compare.json. (The spectral radii in compare.json and links.json come from faer, whose own
+/// kernels split work over rayon's threads: they may differ in the last bits with the thread
+/// count, trials or not, so they are left out.)
+#[test]
+fn compare_parallel_trials_write_the_same_bytes_as_sequential() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = |threads: &str, out: &str| {
+        let o = Command::new(env!("CARGO_BIN_EXE_delaytrack"))
+            .args(["compare", "--quiet", "--trials", "5", "--steps", "150", "--out", out])
+            .env("RAYON_NUM_THREADS", threads)
+            .current_dir(dir.path())
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    };
+    run("1", "seq");
+    run("4", "par");
+    for f in ["compare_mse.csv", "links.csv"] {
+        let a = std::fs::read(dir.path().join("seq").join(f)).unwrap();
+        let b = std::fs::read(dir.path().join("par").join(f)).unwrap();
+        assert!(!a.is_empty(), "{f} is empty");
+        assert!(a == b, "{f} differs between one and four threads");
+    }
+    let mse = |d: &str| -> Vec<serde_json::Value> {
+        let v = json(&dir.path().join(d).join("compare.json"));
+        v["methods"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|m| {
+                let keys = ["method", "steady_state_mse", "steady_state_mse_ci95", "ratio_to_centralized_kf"];
+                keys.iter().map(|k| m[*k].clone()).collect()
+            })
+            .collect()
+    };
+    let (a, b) = (mse("seq"), mse("par"));
+    assert!(a.len() >= 5, "compare.json lists the methods");
+    assert_eq!(a, b, "compare.json's trial figures differ between one and four threads");
+}
