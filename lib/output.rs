@@ -31,6 +31,8 @@ pub const FDI_CSV_HEADER: &str = "trial,step,sensor,statistic,threshold,flagged"
 pub struct CsvWriter {
     w: BufWriter<File>,
     path: PathBuf,
+    /// The row being formatted, reused (no allocation per row or value).
+    line: String,
 }
 
 impl CsvWriter {
@@ -38,21 +40,25 @@ impl CsvWriter {
         let f = File::create(path).map_err(io(path))?;
         let mut w = BufWriter::new(f);
         writeln!(w, "{header}").map_err(io(path))?;
-        Ok(CsvWriter { w, path: path.to_path_buf() })
+        Ok(CsvWriter { w, path: path.to_path_buf(), line: String::with_capacity(256) })
     }
 
     /// Writes one row: integer keys then floats.
+    /// The floats are formatted as [`fmt_f64`] does, into one reused buffer.
     pub fn row(&mut self, keys: &[u64], values: &[f64]) -> Result<(), OutputError> {
-        let mut line = String::with_capacity(16 * (keys.len() + values.len()));
+        use std::fmt::Write as _;
+        let line = &mut self.line;
+        line.clear();
         for (n, k) in keys.iter().enumerate() {
             if n > 0 {
                 line.push(',');
             }
-            line.push_str(&k.to_string());
+            // writing into a String cannot fail
+            let _ = write!(line, "{k}");
         }
         for v in values {
             line.push(',');
-            line.push_str(&fmt_f64(*v));
+            let _ = write!(line, "{v:?}");
         }
         line.push('\n');
         self.w.write_all(line.as_bytes()).map_err(io(&self.path))
