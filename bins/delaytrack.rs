@@ -776,6 +776,8 @@ fn run(cli: Cli) -> Result<(), CommandError> {
         }
         Cmd::Role(r) => {
             use delaytrack::ipc::{link_emulator, sensor_node, supervisor, RoleArgs};
+            // a role started in SCHED_FIFO (launch --rt-priority) takes no page fault in the run
+            delaytrack::timing::lock_memory_if_realtime("role");
             let (role, result): (&RoleArgs, _) = match &r {
                 RoleCmd::Supervisor { out, role } => (
                     role,

@@ -23,6 +23,8 @@ fn main() -> ExitCode {
         .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()) && std::env::var_os("NO_COLOR").is_none())
         .init();
     let cli = Cli::parse();
+    // started in SCHED_FIFO (launch --rt-priority): no page fault in the run
+    delaytrack::timing::lock_memory_if_realtime(env!("CARGO_BIN_NAME"));
     let result = run_sensor_node(&cli.role, cli.id);
     cli.role.after_exit(result.is_err());
     match result {

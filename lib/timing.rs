@@ -9,7 +9,7 @@
 //!   `cyclictest` measures), in the scheduling class the real-time deployment runs in;
 //! - [`set_affinity`], [`set_rt_priority`]: `sched_setaffinity(2)` and `SCHED_FIFO` for a
 //!   process or thread, with a clear warning and `SCHED_OTHER` where the priority is not
-//!   permitted.
+//!   permitted; [`lock_memory_if_realtime`]: `mlockall(2)` for a process in `SCHED_FIFO`.
 //!
 //! Every wait has a timeout; the peer is reaped by pid and the private iceoryx2 prefix of the
 //! measurement is removed from /dev/shm afterwards (checked).
@@ -130,6 +130,22 @@ pub fn request_rt_priority(who: &str, prio: Option<i32>) -> SchedClass {
     }
 }
 
+/// Locks every page of the process, present and future (`mlockall(MCL_CURRENT | MCL_FUTURE)`),
+/// when the caller runs in `SCHED_FIFO`: a real-time role or timer then takes no page fault
+/// (and no swap-in) while it runs. Warns once and returns `false` where not permitted.
+pub fn lock_memory_if_realtime(who: &str) -> bool {
+    if current_class(0) == SchedClass::Other {
+        return false;
+    }
+    // SAFETY: plain syscall.
+    if unsafe { libc::mlockall(libc::MCL_CURRENT | libc::MCL_FUTURE) } != 0 {
+        let e = std::io::Error::last_os_error();
+        eprintln!("warning: {who}: mlockall not permitted ({e}); pages may fault during the run");
+        return false;
+    }
+    true
+}
+
 /// The class and priority the kernel reports for process `pid` (0: the caller).
 pub fn current_class(pid: i32) -> SchedClass {
     // SAFETY: plain syscalls.
@@ -200,7 +216,13 @@ pub fn timer_floor(
                 set_affinity(0, &[c]).map_err(|e| format!("pinning the timer thread to CPU {c}: {e}"))?;
             }
             let class = request_rt_priority("timer-floor", prio);
+            // as the real-time roles do (bins/delaytrack.rs)
+            let locked = lock_memory_if_realtime("timer-floor");
             let r = timer_loop(period_ns, duration);
+            if locked {
+                // SAFETY: plain syscall.
+                unsafe { libc::munlockall() };
+            }
             if class != SchedClass::Other {
                 set_normal_priority();
             }
