@@ -444,7 +444,8 @@ fn long_realtime_launch(extra: &[&str]) -> Launch {
 /// stop nothing: the run completes, byte-identical to `simulate`.
 #[test]
 fn sigstop_and_sigusr1_of_sensor_nodes_leave_a_lockstep_run_byte_identical() {
-    const LONG: &str = "60000";
+    // long enough to be running through 2 s of stops at 60000 steps/s (lock-step, 2 cores)
+    const LONG: &str = "200000";
     let r = reference(Some("uniform:20:7"));
     let gains = r.gains.display().to_string();
     let dir = tempfile::tempdir().unwrap();

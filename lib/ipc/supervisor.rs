@@ -40,6 +40,11 @@ pub struct Supervisor {
     period_ns: Option<u64>,
     window: u64,
     writers: Option<SeriesWriters>,
+    /// Lock-step: the estimates of the steps completed and not yet written, and the last step
+    /// whose truth and measurements are written; the rows are formatted in batches of
+    /// [`DEFERRED_STEPS`] steps and after the last step, off the per-step path.
+    deferred: Vec<Vec<Vector6<f64>>>,
+    inputs_written: u64,
     /// Neighbours of each sensor, in the order of its measurement rows.
     nbrs: Vec<Vec<usize>>,
     mse: Vec<f64>,
@@ -73,6 +78,9 @@ pub struct Supervisor {
     /// [`HOP_REFRESH`] steps rather than per sample.
     hop_live: (f64, f64, f64),
 }
+
+/// Lock-step: steps whose CSV rows are kept before they are formatted and written.
+const DEFERRED_STEPS: usize = 1 << 16;
 
 /// Steps between two refreshes of the monitor's live hop percentiles.
 const HOP_REFRESH: u64 = 64;
@@ -121,6 +129,8 @@ impl Supervisor {
                 lockstep_window(n, sc.delays.max_delay(), max_degree)
             },
             writers: Some(w),
+            deferred: Vec::new(),
+            inputs_written: 0,
             nbrs: (0..n).map(|i| sc.graph.neighbors(i).to_vec()).collect(),
             mse,
             fdi_csv,
@@ -210,7 +220,9 @@ impl Supervisor {
             }
             let b = self.beacon(BeaconKind::Step, self.next_beacon, tick);
             publish(b)?;
-            self.write_inputs(self.next_beacon)?;
+            if self.period_ns.is_some() {
+                self.write_inputs(self.next_beacon)?;
+            }
             self.next_beacon += 1;
             sent += 1;
         }
@@ -226,6 +238,25 @@ impl Supervisor {
         let remaining = (self.steps + 1).saturating_sub(self.next_beacon);
         let batch = (self.window / 2).max(1);
         room >= batch.min(remaining) && remaining > 0
+    }
+
+    /// Lock-step: the rows of the steps completed so far (truth, measurements, estimates), in
+    /// the files' order, so the bytes are those of rows written step by step.
+    fn write_deferred(&mut self) -> Result<(), IpcError> {
+        for k in self.inputs_written + 1..=self.done {
+            self.write_inputs(k)?;
+        }
+        self.inputs_written = self.done;
+        let first = self.done + 1 - self.deferred.len() as u64;
+        if let Some(w) = self.writers.as_mut() {
+            for (k, xs) in (first..).zip(&self.deferred) {
+                for (i, x) in xs.iter().enumerate() {
+                    w.estimates.row(&[0, k, i as u64], x.as_slice())?;
+                }
+            }
+        }
+        self.deferred.clear();
+        Ok(())
     }
 
     /// Truth and measurement rows of step `k`, written as the run goes (in the order of
@@ -266,12 +297,19 @@ impl Supervisor {
             self.done += 1;
             let fdi = self.write_fdi()?;
             let k = self.done as usize;
-            if let Some(w) = self.writers.as_mut() {
-                for (i, x) in xs.iter().enumerate() {
-                    w.estimates.row(&[0, self.done, i as u64], x.as_slice())?;
+            self.mse.push(mse_per_step(&self.inputs.truth[k..k + 1], std::slice::from_ref(&xs))[0]);
+            if self.period_ns.is_some() {
+                if let Some(w) = self.writers.as_mut() {
+                    for (i, x) in xs.iter().enumerate() {
+                        w.estimates.row(&[0, self.done, i as u64], x.as_slice())?;
+                    }
+                }
+            } else {
+                self.deferred.push(xs.clone());
+                if self.deferred.len() >= DEFERRED_STEPS {
+                    self.write_deferred()?;
                 }
             }
-            self.mse.push(mse_per_step(&self.inputs.truth[k..k + 1], std::slice::from_ref(&xs))[0]);
             let m = self.monitor_step(&xs, &fdi, now_ns);
             self.last_monitor = Some(m);
             self.monitor.push(m);
@@ -454,6 +492,9 @@ impl Supervisor {
         gains_method: &str,
         own: (u64, u64),
     ) -> Result<DeploymentSummary, IpcError> {
+        if self.period_ns.is_none() {
+            self.write_deferred()?;
+        }
         if let Some(w) = self.writers.take() {
             w.finish()?;
         }
