@@ -34,6 +34,20 @@ pub fn info_limit_mse(sc: &Scenario) -> Option<f64> {
     crate::info_limit::info_limit(sc, &sc.delays).ok().map(|l| l.mse)
 }
 
+/// The predicted steady-state MSE of the gains `K` on the scenario's delays by the scalable
+/// factored impulse response ([`crate::prediction::MsePredictor::predict_factored`], relative
+/// truncation about 1e-11), with the seconds it took; `None` for the `range` noise model or a
+/// loop that does not converge (`analyze` reports it as `predicted_mse`).
+pub fn predicted_mse_scalable(
+    sc: &Scenario,
+    K: &[nalgebra::Matrix6<f64>],
+) -> Option<(crate::prediction::FactoredPrediction, f64)> {
+    let t = std::time::Instant::now();
+    let p = crate::prediction::MsePredictor::from_scenario(sc).ok()?;
+    let r = p.predict_factored(K, crate::prediction::FactoredOptions::default()).ok()?;
+    Some((r, t.elapsed().as_secs_f64()))
+}
+
 /// `delaytrack design`: designs gains and writes a gains file.
 pub fn design(sc: &Scenario, out: &Path, ui: Ui) -> Result<GainsFile, CommandError> {
     let g = resolve_gains(sc, ui)?;

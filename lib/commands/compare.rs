@@ -203,7 +203,11 @@ pub fn compare(sc: &Scenario, out: &Path, ui: Ui) -> Result<CompareReport, Comma
     list.extend([Method::LocalKf, Method::NonlinearEkf, Method::NonlinearConsensus]);
     let mut acc: Vec<Acc> = list.iter().map(|&m| Acc::new(m, m.name(&gains.record.method), sc.steps)).collect();
     let pb = ui.bar(sc.trials, "compare: trials");
-    for trial in 0..sc.trials {
+    // trials run in parallel (rayon), a chunk at a time so memory stays bounded; each trial's
+    // seeds depend on its number only and the sums below go in trial order, so the files are
+    // the same bytes as a sequential run. One trial gives the MSE series of every method.
+    let order: Vec<Method> = acc.iter().map(|a| a.method).collect();
+    let run_one = |trial: u64| -> Result<Vec<Vec<f64>>, CommandError> {
         let inputs = simulation::TrialInputs::generate(sc, trial);
         let yn = nonlinear_tdoa::measure(sc, &inputs, trial, sigma_d);
         let consensus = |sc: &Scenario, K: &[nalgebra::Matrix6<f64>], comp| -> Result<Vec<f64>, CommandError> {
@@ -211,27 +215,41 @@ pub fn compare(sc: &Scenario, out: &Path, ui: Ui) -> Result<CompareReport, Comma
             let xh = simulation::run_trial_filters(sc, trial, &mut f, &inputs.y)?.0;
             Ok(simulation::mse_per_step(&inputs.truth, &xh))
         };
-        for a in &mut acc {
-            let mse = match a.method {
-                Method::CentralizedKf => mse_single(&inputs.truth, &kf.run(&inputs.y)?),
-                Method::Flooding => simulation::mse_per_step(&inputs.truth, &flooding::run_flooding(sc, &inputs.y)?),
-                Method::ScenarioGains => consensus(sc, &gains.K, DelayCompensation::Exact)?,
-                Method::ScenarioGainsNaive => consensus(sc, &gains.K, DelayCompensation::Naive)?,
-                Method::Optimal => consensus(sc, &opt_K, DelayCompensation::Exact)?,
-                Method::OptimalWeights => match (&joint, &sc_w) {
-                    (Some(j), Some(scw)) => consensus(scw, &j.K, DelayCompensation::Exact)?,
-                    _ => unreachable!("listed only with the joint design"),
-                },
-                Method::LocalKf => simulation::mse_per_step(&inputs.truth, &local::run_local(sc, &inputs.y)?),
-                Method::NonlinearEkf => mse_single(&inputs.truth, &nonlinear_tdoa::ekf(sc, &yn, sigma_d)?),
-                Method::NonlinearConsensus => match nonlinear_tdoa::run_consensus(sc, &yn, ab.0, ab.1) {
-                    Ok(xn) => simulation::mse_per_step(&inputs.truth, &xn),
-                    Err(_) => vec![f64::INFINITY; sc.steps as usize + 1],
-                },
-            };
-            a.add(&mse, ss);
+        order
+            .iter()
+            .map(|method| {
+                Ok(match method {
+                    Method::CentralizedKf => mse_single(&inputs.truth, &kf.run(&inputs.y)?),
+                    Method::Flooding => {
+                        simulation::mse_per_step(&inputs.truth, &flooding::run_flooding(sc, &inputs.y)?)
+                    }
+                    Method::ScenarioGains => consensus(sc, &gains.K, DelayCompensation::Exact)?,
+                    Method::ScenarioGainsNaive => consensus(sc, &gains.K, DelayCompensation::Naive)?,
+                    Method::Optimal => consensus(sc, &opt_K, DelayCompensation::Exact)?,
+                    Method::OptimalWeights => match (&joint, &sc_w) {
+                        (Some(j), Some(scw)) => consensus(scw, &j.K, DelayCompensation::Exact)?,
+                        _ => unreachable!("listed only with the joint design"),
+                    },
+                    Method::LocalKf => simulation::mse_per_step(&inputs.truth, &local::run_local(sc, &inputs.y)?),
+                    Method::NonlinearEkf => mse_single(&inputs.truth, &nonlinear_tdoa::ekf(sc, &yn, sigma_d)?),
+                    Method::NonlinearConsensus => match nonlinear_tdoa::run_consensus(sc, &yn, ab.0, ab.1) {
+                        Ok(xn) => simulation::mse_per_step(&inputs.truth, &xn),
+                        Err(_) => vec![f64::INFINITY; sc.steps as usize + 1],
+                    },
+                })
+            })
+            .collect()
+    };
+    let chunk = (2 * rayon::current_num_threads()).max(1) as u64;
+    for c0 in (0..sc.trials).step_by(chunk as usize) {
+        use rayon::prelude::*;
+        let done = (c0..(c0 + chunk).min(sc.trials)).into_par_iter().map(run_one).collect::<Result<Vec<_>, _>>()?;
+        for mse in done {
+            for (a, m) in acc.iter_mut().zip(&mse) {
+                a.add(m, ss);
+            }
+            pb.inc(1);
         }
-        pb.inc(1);
     }
     pb.finish_and_clear();
     for a in &mut acc {

@@ -121,14 +121,24 @@ pub(super) fn optimal_gains(
     // The predicted MSE is not convex in K: start from the LMI gain (when it is at hand and
     // stable) and from the best tuned-family gain, and keep the better optimum.
     let start = lmi_start(sc, ui);
+    // The two starts are independent: run them on two threads (rayon::join; the same results
+    // as one after the other, half the wall time on two idle cores).
     let pb = ui.spinner("optimising gains (predicted MSE)");
-    let mut progress =
-        |it: usize, j: f64| pb.set_message(format!("optimising gains: iteration {it}, predicted MSE {j:.4e}"));
-    let from_tuned = optimal::design(sc, sets, None, optimal::OptimalOptions::default(), &mut progress);
-    let d = match start
-        .as_deref()
-        .map(|k| optimal::design(sc, sets, Some(k), optimal::OptimalOptions::default(), &mut progress))
-    {
+    let progress = |from: &'static str| {
+        let pb = &pb;
+        move |it: usize, j: f64| {
+            pb.set_message(format!("optimising gains from the {from} start: iteration {it}, predicted MSE {j:.4e}"))
+        }
+    };
+    let (from_tuned, from_lmi) = rayon::join(
+        || optimal::design(sc, sets, None, optimal::OptimalOptions::default(), progress("tuned")),
+        || {
+            start
+                .as_deref()
+                .map(|k| optimal::design(sc, sets, Some(k), optimal::OptimalOptions::default(), progress("LMI")))
+        },
+    );
+    let d = match from_lmi {
         Some(Ok(from_lmi)) => match from_tuned {
             Ok(t) if t.predicted_mse < from_lmi.predicted_mse => t,
             _ => from_lmi,
