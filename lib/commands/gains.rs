@@ -49,7 +49,7 @@ pub struct LmiInfo {
     pub alpha: f64,
     pub margin: f64,
     pub status: String,
-    pub iterations: usize,
+    pub iterations: u32,
     pub solve_seconds: f64,
     pub rho_delay_free: f64,
 }
