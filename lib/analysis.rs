@@ -11,6 +11,7 @@
 //!   hundreds of steps where a dense eigen-solve of the augmented matrix would not.
 
 use nalgebra::{Complex, DMatrix, Matrix6};
+use rayon::prelude::*;
 use serde::Serialize;
 use thiserror::Error;
 
@@ -316,8 +317,7 @@ impl ClosedLoop {
                 (*r as u32 + 1, e)
             })
             .collect();
-        let mut buf = vec![Complex::new(0.0, 0.0); m * m];
-        let mut f = |theta: f64| -> Complex<f64> {
+        let f = |theta: f64, buf: &mut Vec<Complex<f64>>| -> Complex<f64> {
             let w = Complex::from_polar(R, theta);
             buf.fill(Complex::new(0.0, 0.0));
             for i in 0..m {
@@ -329,22 +329,23 @@ impl ClosedLoop {
                     buf[idx] -= c * a;
                 }
             }
-            complex_det(&mut buf, m)
+            complex_det(buf, m)
         };
         // The coefficients are real, so f(conj w) = conj f(w): the change of arg f over the lower
         // half circle equals the change over the upper half, and only [0, pi] is sampled (at the
         // same spacing as the whole circle would be: (4 degree).max(256) samples per turn).
         let half = (4 * degree).max(256).div_ceil(2);
         let h = std::f64::consts::PI / half as f64;
+        let t: Vec<f64> = (0..=half).map(|s| if s == half { std::f64::consts::PI } else { s as f64 * h }).collect();
+        // the samples are independent (a determinant each): in parallel, each value the same
+        // bits as one after the other; the arg changes are summed in order below
+        let samples: Vec<Complex<f64>> =
+            t.par_iter().map_init(|| vec![Complex::new(0.0, 0.0); m * m], |buf, &theta| f(theta, buf)).collect();
+        let mut buf = vec![Complex::new(0.0, 0.0); m * m];
+        let mut refine = |theta: f64| f(theta, &mut buf);
         let mut total = 0.0;
-        let mut prev = f(0.0);
-        let mut prev_t = 0.0;
         for s in 1..=half {
-            let t = if s == half { std::f64::consts::PI } else { s as f64 * h };
-            let cur = f(t);
-            total += arg_change(&mut f, prev_t, prev, t, cur, 0)?;
-            prev = cur;
-            prev_t = t;
+            total += arg_change(&mut refine, t[s - 1], samples[s - 1], t[s], samples[s], 0)?;
         }
         total *= 2.0;
         let winding = total / std::f64::consts::TAU;

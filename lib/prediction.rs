@@ -67,6 +67,13 @@ pub struct Trajectory {
     horizon: usize,
 }
 
+impl Trajectory {
+    /// The impulse-response store, to be refilled by [`MsePredictor::predict_keep_in`].
+    pub fn into_store(self) -> Vec<f64> {
+        self.psi
+    }
+}
+
 /// A steady-state prediction.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Prediction {
@@ -353,7 +360,7 @@ impl MsePredictor {
                 return Err(PredictionError::Diverged { steps: t + 1 });
             }
         }
-        let (gK, gW) = self.backward(&c, K, &psi, T);
+        let (gK, gW) = self.backward(&c, K, &psi, T, &mut Vec::new());
         Ok((total * (1.0 / (6.0 * n as f64)), gK, gW))
     }
 
@@ -370,8 +377,26 @@ impl MsePredictor {
         K: &[Matrix6<f64>],
         steps: usize,
     ) -> Result<(Prediction, Trajectory), PredictionError> {
+        self.predict_keep_in(K, Vec::with_capacity(self.store_len(steps)))
+    }
+
+    /// The length of an impulse-response store of `steps` steps (at most the step limit).
+    pub fn store_len(&self, steps: usize) -> usize {
+        steps.min(self.max_steps) * self.n * 6 * self.m
+    }
+
+    /// [`MsePredictor::predict_keep`] into the store of an earlier evaluation
+    /// ([`Trajectory::into_store`]): cleared and refilled, its capacity reused. A store of a long
+    /// horizon is tens of megabytes (every link at delay 100 on the 6-cycle: about 40 MB), and a
+    /// fresh one per evaluation costs its page faults and zeroing (about 15 % of a design's time,
+    /// as system time).
+    pub fn predict_keep_in(
+        &self,
+        K: &[Matrix6<f64>],
+        mut psi: Vec<f64>,
+    ) -> Result<(Prediction, Trajectory), PredictionError> {
         let c = self.compile(K)?;
-        let mut psi = Vec::with_capacity(steps.min(self.max_steps) * self.n * 6 * self.m);
+        psi.clear();
         let (mse, horizon) = self.forward_store(&c, None, Some(&mut psi))?;
         Ok((Prediction { mse, horizon }, Trajectory { psi, horizon }))
     }
@@ -384,21 +409,41 @@ impl MsePredictor {
         K: &[Matrix6<f64>],
         tr: &Trajectory,
     ) -> Result<(Vec<Matrix6<f64>>, DMatrix<f64>), PredictionError> {
+        self.gradients_from_in(K, tr, &mut Vec::new())
+    }
+
+    /// [`MsePredictor::gradients_from`] with the adjoint pass's buffer `lam` kept by the caller
+    /// across calls (as large as the trajectory's store; the same gradients).
+    pub fn gradients_from_in(
+        &self,
+        K: &[Matrix6<f64>],
+        tr: &Trajectory,
+        lam: &mut Vec<f64>,
+    ) -> Result<(Vec<Matrix6<f64>>, DMatrix<f64>), PredictionError> {
         let c = self.compile(K)?;
         if tr.psi.len() != tr.horizon * self.n * 6 * self.m {
             return Err(PredictionError::Shape { expected: tr.horizon * self.n * 6 * self.m, got: tr.psi.len() });
         }
-        Ok(self.backward(&c, K, &tr.psi, tr.horizon))
+        Ok(self.backward(&c, K, &tr.psi, tr.horizon, lam))
     }
 
-    /// The adjoint pass: `dJ/dK_i` and `dJ/dW` from the stored impulse response `psi` of `T` steps.
-    fn backward(&self, c: &Compiled, K: &[Matrix6<f64>], psi: &[f64], T: usize) -> (Vec<Matrix6<f64>>, DMatrix<f64>) {
+    /// The adjoint pass: `dJ/dK_i` and `dJ/dW` from the stored impulse response `psi` of `T` steps
+    /// (`lam` is the adjoints' buffer, overwritten).
+    fn backward(
+        &self,
+        c: &Compiled,
+        K: &[Matrix6<f64>],
+        psi: &[f64],
+        T: usize,
+        lam: &mut Vec<f64>,
+    ) -> (Vec<Matrix6<f64>>, DMatrix<f64>) {
         let n = self.n;
         let bs = 6 * self.m;
         let sb = n * bs;
         let norm = 1.0 / (6.0 * n as f64);
         // adjoints lam = dJ/dPsi_i(t), same layout, accumulated from later steps
-        let mut lam = vec![0.0f64; T * sb];
+        lam.clear();
+        lam.resize(T * sb, 0.0);
         let At: Vec<Vec<Matrix6<f64>>> = c.A.iter().map(|r| r.iter().map(|A| A.transpose()).collect()).collect();
         let mut gA: Vec<Vec<Matrix6<f64>>> = self.links.iter().map(|l| vec![Matrix6::zeros(); l.len()]).collect();
         let mut gK = vec![Matrix6::<f64>::zeros(); n];
@@ -629,6 +674,25 @@ mod tests {
                 / (6.0 * sc.n() as f64);
             assert!((dense / pred.mse - 1.0).abs() < 1e-9, "{d}: dense {dense} vs impulse {}", pred.mse);
         }
+    }
+
+    /// A reused impulse-response store and adjoint buffer (left over from another gain, with
+    /// another horizon) give the same prediction and gradients, bit for bit, as fresh ones.
+    #[test]
+    fn reused_buffers_give_the_same_bits() {
+        let sc = paper("uniform:3:5");
+        let p = MsePredictor::from_scenario(&sc).unwrap();
+        let (Ka, Kb) = (tuned::family(&sc.Dbar, 0.5, 0.2), tuned::family(&sc.Dbar, 0.3, 0.3));
+        let (pa, ta) = p.predict_keep(&Ka).unwrap();
+        let mut lam = Vec::new();
+        let ga = p.gradients_from_in(&Ka, &ta, &mut lam).unwrap();
+        let (pb, tb) = p.predict_keep_in(&Kb, ta.into_store()).unwrap();
+        let gb = p.gradients_from_in(&Kb, &tb, &mut lam).unwrap();
+        let (pf, tf) = p.predict_keep(&Kb).unwrap();
+        assert_ne!(pa.horizon, pb.horizon, "the two gains should need different horizons");
+        assert_eq!(pb, pf);
+        assert_eq!(gb, p.gradients_from(&Kb, &tf).unwrap());
+        assert_ne!(ga.0, gb.0);
     }
 
     /// The reverse-mode gradient matches central finite differences.

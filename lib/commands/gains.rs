@@ -122,7 +122,9 @@ pub(super) fn optimal_gains(
     // stable) and from the best tuned-family gain, and keep the better optimum.
     let start = lmi_start(sc, ui);
     // The two starts are independent: run them on two threads (rayon::join; the same results
-    // as one after the other, half the wall time on two idle cores).
+    // as one after the other, half the wall time on two idle cores). An LMI gain that is not
+    // stable for these delays is no start: that thread stops after its certificate instead of
+    // repeating the tuned-family design.
     let pb = ui.spinner("optimising gains (predicted MSE)");
     let progress = |from: &'static str| {
         let pb = &pb;
@@ -135,11 +137,11 @@ pub(super) fn optimal_gains(
         || {
             start
                 .as_deref()
-                .map(|k| optimal::design(sc, sets, Some(k), optimal::OptimalOptions::default(), progress("LMI")))
+                .map(|k| optimal::design_from_given(sc, sets, k, optimal::OptimalOptions::default(), progress("LMI")))
         },
     );
     let d = match from_lmi {
-        Some(Ok(from_lmi)) => match from_tuned {
+        Some(Ok(Some(from_lmi))) => match from_tuned {
             Ok(t) if t.predicted_mse < from_lmi.predicted_mse => t,
             _ => from_lmi,
         },

@@ -17,6 +17,9 @@ pub(crate) trait CertifiedObjective {
     fn certified(&mut self, p: &Self::Point) -> Result<bool, GainError>;
     /// `dJ/dtheta` at the point.
     fn gradient(&mut self, p: &Self::Point) -> Result<DVector<f64>, GainError>;
+    /// Takes back a point the minimiser is done with (a rejected trial, a replaced iterate), so
+    /// that its buffers can serve the next evaluation.
+    fn recycle(&mut self, _p: Self::Point) {}
 }
 
 /// When to stop.
@@ -78,6 +81,7 @@ pub(crate) fn minimise<O: CertifiedObjective>(
                     accepted = Some((thn, Jn, pn));
                     break;
                 }
+                obj.recycle(pn);
             }
             alpha *= 0.5;
         }
@@ -103,7 +107,8 @@ pub(crate) fn minimise<O: CertifiedObjective>(
             Hinv = &A * &Hinv * A.transpose() + &s * s.transpose() * rho;
         }
         let rel = (J - Jn) / J;
-        (th, J, point, g) = (thn, Jn, pn, gn);
+        obj.recycle(std::mem::replace(&mut point, pn));
+        (th, J, g) = (thn, Jn, gn);
         progress(iterations, J);
         small = if rel < opts.rel_tol { small + 1 } else { 0 };
         if small >= opts.small_steps {

@@ -135,7 +135,14 @@ struct Problem<'a> {
     evaluations: usize,
     /// Horizons of the last evaluation per set (the store size of the next).
     horizons: Vec<usize>,
+    /// Impulse-response stores of points the optimiser is done with, refilled by the next
+    /// evaluations ([`MsePredictor::predict_keep_in`]), and the adjoint pass's buffer.
+    spare: Vec<Vec<f64>>,
+    lam: Vec<f64>,
 }
+
+/// Stores kept for reuse (a trial point and the iterate are alive at once).
+const SPARE_STORES: usize = 2;
 
 impl Problem<'_> {
     fn to_K(&self, th: &DVector<f64>) -> Vec<Matrix6<f64>> {
@@ -208,12 +215,15 @@ impl CertifiedObjective for Problem<'_> {
         for (s, p) in self.preds.iter().enumerate() {
             // room for 10% more steps than the last evaluation of this set
             let hint = self.horizons.get(s).map_or(0, |&h| h + h / 10);
-            let Ok((r, tr)) = p.predict_keep_hint(&K, hint) else {
+            let store = self.spare.pop().unwrap_or_else(|| Vec::with_capacity(p.store_len(hint)));
+            let Ok((r, tr)) = p.predict_keep_in(&K, store) else {
                 return Ok(None);
             };
             // the worst set as Problem::gradient picks it (the last of equal maxima)
-            if v.iter().all(|&x: &f64| r.mse >= x) {
-                worst = Some((s, tr));
+            let dropped =
+                if v.iter().all(|&x: &f64| r.mse >= x) { worst.replace((s, tr)).map(|w| w.1) } else { Some(tr) };
+            if let Some(tr) = dropped {
+                keep_spare(&mut self.spare, tr);
             }
             v.push(r.mse);
             h.push(r.horizon);
@@ -231,66 +241,125 @@ impl CertifiedObjective for Problem<'_> {
         let Some((w, tr)) = &p.3 else {
             return Problem::gradient(self, &p.0, &p.1, &p.2).map_err(pred_err);
         };
-        let (gK, _) = self.preds[*w].gradients_from(&p.0, tr).map_err(pred_err)?;
+        let (gK, _) = self.preds[*w].gradients_from_in(&p.0, tr, &mut self.lam).map_err(pred_err)?;
         let n = self.sc.n();
         Ok(DVector::from_fn(18 * n, |idx, _| {
             let (i, r, c) = (idx / 18, (idx % 18) / 3, idx % 3);
             gK[i][(r, c)] / self.scale[i]
         }))
     }
-}
 
-/// Designs the gains minimising the worst predicted MSE over `sets` (one set: `optimal`).
-/// `given` is tried first as the start (e.g. the LMI gain).
-pub fn design(
-    sc: &Scenario,
-    sets: &[Delays],
-    given: Option<&[Matrix6<f64>]>,
-    opts: OptimalOptions,
-    mut progress: impl FnMut(usize, f64),
-) -> Result<OptimalDesign, GainError> {
-    let t0 = Instant::now();
-    if sets.is_empty() {
-        return Err(GainError::Design("no delay assignment to design for".into()));
-    }
-    let preds =
-        sets.iter().map(|d| MsePredictor::with_delays(sc, d)).collect::<Result<Vec<_>, _>>().map_err(pred_err)?;
-    let scale = sc.Dbar.iter().map(geometry_scale).collect();
-    let mut pb = Problem { sc, sets, preds, scale, evaluations: 0, horizons: Vec::new() };
-    // start
-    let mut start = None;
-    if let Some(K) = given {
-        if pb.certified(K)? {
-            if let Ok(v) = pb.eval(K) {
-                start = Some((K.to_vec(), v, "given".to_string(), None));
-            }
+    fn recycle(&mut self, p: Self::Point) {
+        if let Some((_, tr)) = p.3 {
+            keep_spare(&mut self.spare, tr);
         }
     }
-    if start.is_none() {
+}
+
+fn keep_spare(spare: &mut Vec<Vec<f64>>, tr: Trajectory) {
+    if spare.len() < SPARE_STORES {
+        spare.push(tr.into_store());
+    }
+}
+
+/// A certified start: the gain, its evaluation, its name and its tuned-family `(a, b)`.
+type Start = (Vec<Matrix6<f64>>, (f64, Vec<f64>, Vec<usize>), String, Option<(f64, f64)>);
+
+impl<'a> Problem<'a> {
+    fn new(sc: &'a Scenario, sets: &'a [Delays]) -> Result<Self, GainError> {
+        if sets.is_empty() {
+            return Err(GainError::Design("no delay assignment to design for".into()));
+        }
+        let preds =
+            sets.iter().map(|d| MsePredictor::with_delays(sc, d)).collect::<Result<Vec<_>, _>>().map_err(pred_err)?;
+        let scale = sc.Dbar.iter().map(geometry_scale).collect();
+        Ok(Problem { sc, sets, preds, scale, evaluations: 0, horizons: Vec::new(), spare: Vec::new(), lam: Vec::new() })
+    }
+
+    /// `K` as the start, if it is certified stable on every assignment with a finite MSE.
+    fn given_start(&mut self, K: &[Matrix6<f64>]) -> Result<Option<Start>, GainError> {
+        if Problem::certified(self, K)? {
+            if let Ok(v) = self.eval(K) {
+                return Ok(Some((K.to_vec(), v, "given".to_string(), None)));
+            }
+        }
+        Ok(None)
+    }
+
+    /// The member of the tuned family with the lowest predicted MSE on a log grid that is
+    /// certified stable.
+    fn tuned_start(&mut self) -> Result<Start, GainError> {
         let mut grid = Vec::new();
         for sa in 0..6 {
             for sb in 0..6 {
                 let a = (0.02f64.ln() + sa as f64 * (1.5f64.ln() - 0.02f64.ln()) / 5.0).exp();
                 let b = (0.005f64.ln() + sb as f64 * (2.0f64.ln() - 0.005f64.ln()) / 5.0).exp();
-                let K = tuned::family(&sc.Dbar, a, b);
-                if let Ok(v) = pb.eval(&K) {
+                let K = tuned::family(&self.sc.Dbar, a, b);
+                if let Ok(v) = self.eval(&K) {
                     grid.push((v.0, a, b, K, v));
                 }
             }
         }
         grid.sort_by(|x, y| x.0.total_cmp(&y.0));
         for (_, a, b, K, v) in grid {
-            if pb.certified(&K)? {
-                start = Some((K, v, format!("tuned-family(a = {a:.4}, b = {b:.4})"), Some((a, b))));
-                break;
+            if Problem::certified(self, &K)? {
+                return Ok((K, v, format!("tuned-family(a = {a:.4}, b = {b:.4})"), Some((a, b))));
             }
         }
+        Err(GainError::Design("no certified stable starting gain found in the tuned family for these delays".into()))
     }
-    let Some((K0, v0, start_name, start_ab)) = start else {
-        return Err(GainError::Design(
-            "no certified stable starting gain found in the tuned family for these delays".into(),
-        ));
+}
+
+/// Designs the gains minimising the worst predicted MSE over `sets` (one set: `optimal`).
+/// `given` is tried first as the start (e.g. the LMI gain); the tuned family where it is not
+/// certified stable.
+pub fn design(
+    sc: &Scenario,
+    sets: &[Delays],
+    given: Option<&[Matrix6<f64>]>,
+    opts: OptimalOptions,
+    progress: impl FnMut(usize, f64),
+) -> Result<OptimalDesign, GainError> {
+    let t0 = Instant::now();
+    let mut pb = Problem::new(sc, sets)?;
+    let start = match given {
+        Some(K) => pb.given_start(K)?,
+        None => None,
     };
+    let start = match start {
+        Some(s) => s,
+        None => pb.tuned_start()?,
+    };
+    optimise(pb, start, opts, progress, t0)
+}
+
+/// [`design`] from `given` only: `None` when `given` is not certified stable on every
+/// assignment (where [`design`] would fall back to the tuned family, the work of its other start).
+pub fn design_from_given(
+    sc: &Scenario,
+    sets: &[Delays],
+    given: &[Matrix6<f64>],
+    opts: OptimalOptions,
+    progress: impl FnMut(usize, f64),
+) -> Result<Option<OptimalDesign>, GainError> {
+    let t0 = Instant::now();
+    let mut pb = Problem::new(sc, sets)?;
+    match pb.given_start(given)? {
+        Some(start) => optimise(pb, start, opts, progress, t0).map(Some),
+        None => Ok(None),
+    }
+}
+
+/// BFGS from a certified start, then the final certificates and radii.
+fn optimise(
+    mut pb: Problem<'_>,
+    start: Start,
+    opts: OptimalOptions,
+    mut progress: impl FnMut(usize, f64),
+    t0: Instant,
+) -> Result<OptimalDesign, GainError> {
+    let (sc, sets) = (pb.sc, pb.sets);
+    let (K0, v0, start_name, start_ab) = start;
     let start_mse = v0.0;
     let th = pb.to_theta(&K0);
     let (J0, vals0, hz0) = v0;
@@ -355,6 +424,24 @@ mod tests {
     }
 
     /// The optimiser never ends above its start, from the tuned-family start and from a given
+    /// `design_from_given` designs nothing from a gain that is not stable for the delays (the
+    /// other thread's tuned-family start covers that case) and, from a stable one, gives what
+    /// `design` gives from it.
+    #[test]
+    fn design_from_given_skips_an_unstable_start() {
+        let sc = paper("constant:2");
+        let sets = std::slice::from_ref(&sc.delays);
+        let opts = OptimalOptions { max_iterations: 3, ..Default::default() };
+        let unstable = tuned::family(&sc.Dbar, 40.0, 40.0);
+        assert!(!certify(&sc, &unstable, &sc.delays).unwrap().0);
+        assert!(design_from_given(&sc, sets, &unstable, opts, |_, _| {}).unwrap().is_none());
+        let stable = tuned::family(&sc.Dbar, 0.3, 0.2);
+        let a = design_from_given(&sc, sets, &stable, opts, |_, _| {}).unwrap().unwrap();
+        let b = design(&sc, sets, Some(&stable), opts, |_, _| {}).unwrap();
+        assert_eq!(a.start, "given");
+        assert_eq!((a.K, a.predicted_mse), (b.K, b.predicted_mse));
+    }
+
     /// stable gain.
     #[test]
     fn optimal_never_worse_than_its_start() {
