@@ -210,16 +210,31 @@ fn bad_override_and_missing_file() {
     assert!(String::from_utf8_lossy(&out.stderr).contains("/nonexistent/s.toml"));
 }
 
-/// Every scenario shipped in ipc_config/ validates.
+/// Every scenario shipped in ipc_config/ validates, and so does the shipped deployment file
+/// (`deployment.toml`, the two-host run of paper.toml's 6 sensors: every host's domain resolves).
 #[test]
 fn shipped_scenarios_are_valid() {
+    let mut scenarios = 0;
     for entry in std::fs::read_dir(concat!(env!("CARGO_MANIFEST_DIR"), "/ipc_config")).unwrap() {
         let p = entry.unwrap().path();
-        if p.extension().is_some_and(|e| e == "toml") && p.file_name().is_some_and(|n| n != "iceoryx2.toml") {
-            let sc = delaytrack::scenario::Scenario::load(Some(&p), &Default::default());
-            assert!(sc.is_ok(), "{}: {:?}", p.display(), sc.err());
+        let name = p.file_name().and_then(|n| n.to_str()).unwrap_or_default().to_string();
+        if !name.ends_with(".toml") || name == "iceoryx2.toml" {
+            continue;
         }
+        if name == "deployment.toml" {
+            let f = delaytrack::ipc::domain::DeploymentFile::load(&p, 6);
+            let f = f.unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+            assert_eq!(f.hosts.len(), 2, "{}", p.display());
+            for h in &f.hosts {
+                assert!(f.domain(&h.name).is_ok(), "{}: host {}", p.display(), h.name);
+            }
+            continue;
+        }
+        let sc = delaytrack::scenario::Scenario::load(Some(&p), &Default::default());
+        assert!(sc.is_ok(), "{}: {:?}", p.display(), sc.err());
+        scenarios += 1;
     }
+    assert!(scenarios >= 4, "only {scenarios} scenarios found in ipc_config/");
 }
 
 /// `BASE` with the body of section `[sec]` (up to the next blank line) replaced by `body`.
