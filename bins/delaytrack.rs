@@ -112,6 +112,14 @@ enum Cmd {
         /// LMI decay bound alpha (default: best found by bisection).
         #[arg(long)]
         alpha: Option<f64>,
+        /// Consensus weights: `scalar` (the scenario's, not written) or `matrix` (6 x 6 per link,
+        /// designed jointly with the gains from the joint scalar optimum and written into the
+        /// gains file; needs `--method optimal`).
+        #[arg(long, default_value = "scalar")]
+        weights: String,
+        /// Iteration cap of the matrix-weight design (`--weights matrix`).
+        #[arg(long, default_value_t = commands::gains::MATRIX_ITERATIONS)]
+        matrix_iterations: usize,
         /// Gains file to write.
         #[arg(long, default_value = "gains.json")]
         out: PathBuf,
@@ -299,6 +307,10 @@ enum Cmd {
     Compare {
         #[command(flatten)]
         sc: ScenarioArgs,
+        /// Iteration cap of the matrix-weight design of `consensus_matrix_weights` (0: leave
+        /// the method out).
+        #[arg(long, default_value_t = commands::gains::MATRIX_ITERATIONS)]
+        matrix_iterations: usize,
         /// Output folder.
         #[arg(long, default_value = "out-compare")]
         out: PathBuf,
@@ -548,13 +560,26 @@ fn run(cli: Cli) -> Result<(), CommandError> {
                 }
             }
         }
-        Cmd::Design { mut sc, method, alpha, out } => {
+        Cmd::Design { mut sc, method, alpha, weights, matrix_iterations, out } => {
+            let matrix = match weights.as_str() {
+                "scalar" => false,
+                "matrix" if method == "optimal" => true,
+                "matrix" => {
+                    return Err(CommandError::Input(format!(
+                        "--weights matrix designs the weights jointly with the optimal gain: use --method optimal, not {method}"
+                    )))
+                }
+                w => return Err(CommandError::Input(format!("--weights: expected scalar or matrix, got {w}"))),
+            };
             sc.gain = Some(method);
             let mut s = commands::load(sc.scenario.as_deref(), &sc.overrides())?;
             if alpha.is_some() {
                 s.spec.gains.alpha = alpha;
             }
-            let g = commands::design(&s, &out, ui)?;
+            let g = match matrix {
+                true => commands::design_matrix_weights(&s, &out, ui, matrix_iterations)?,
+                false => commands::design(&s, &out, ui)?,
+            };
             println!("wrote {} gains for {} sensors to {}", g.method, g.gains.len(), out.display());
             for (k, v) in &g.info {
                 if k != "delays" {
@@ -919,9 +944,9 @@ fn run(cli: Cli) -> Result<(), CommandError> {
             }
             println!("files in         {}", out.display());
         }
-        Cmd::Compare { sc, out } => {
+        Cmd::Compare { sc, matrix_iterations, out } => {
             let s = commands::load(sc.scenario.as_deref(), &sc.overrides())?;
-            let r = commands::compare(&s, &out, ui)?;
+            let r = commands::compare::compare_with(&s, &out, ui, matrix_iterations)?;
             println!(
                 "scenario {} ({} sensors, taubar {}, max delay {}, gains {}, {} trials x {} steps)",
                 r.scenario,

@@ -29,6 +29,17 @@
 //! newest received; none: `min(0, k - 1 - tau_ij)`, i.e. `xhat_0`). With `s* = k - 1 - tau_ij` the
 //! term is the fixed-delay one bit for bit (the same `F^(tau_ij + 1)`).
 //!
+//! With matrix consensus weights ([`SensorSpec::W`], issue 14 item 3) each link carries a `6 x 6`
+//! block and eq. (12) becomes
+//!
+//! ```text
+//! prior_i(k) = W_ii F xhat_i(k-1) + sum_{j in N_i} W_ij F^(tau_ij+1) xhat_j(k-1-tau_ij),   sum_j W_ij = I
+//! ```
+//!
+//! (a degraded mark moves `d W_ij` to `W_ii`; under a link model the neighbour term is
+//! `W_ij F^(k - s*) xhat_j(s*)`). The scalar weights keep their own arithmetic: a filter without
+//! matrix weights computes what it computed before, bit for bit.
+//!
 //! [`SensorFilter`] is free of global state and I/O: the in-process simulator and the
 //! `sensor-node` process both feed it with [`SensorFilter::deliver`] and advance it with
 //! [`SensorFilter::step`].
@@ -106,6 +117,18 @@ pub struct SensorSpec {
     /// Common initial estimate `xhat_0`.
     pub xhat_0: Vector6<f64>,
     pub compensation: DelayCompensation,
+    /// Matrix consensus weights `[W_ii, W_ij for the links in order]` used instead of `w_ii` and
+    /// the links' `w_ij` (module docs); `None`: the scalar weights.
+    pub W: Option<Vec<Matrix6<f64>>>,
+}
+
+/// A sensor's matrix consensus weights (module docs).
+#[derive(Debug, Clone)]
+struct MatrixRow {
+    /// `W_ii`.
+    W_self: Matrix6<f64>,
+    /// `W_ij`, in link order.
+    W: Vec<Matrix6<f64>>,
 }
 
 /// The delay-aware consensus filter of one sensor (eq. 12-13).
@@ -141,6 +164,8 @@ pub struct SensorFilter {
     compensation: DelayCompensation,
     /// Fraction of a degraded neighbour's weight moved to `w_ii` (0: marks ignored).
     downweight: f64,
+    /// Matrix consensus weights, when the spec has them.
+    matrix: Option<MatrixRow>,
 }
 
 impl SensorFilter {
@@ -172,7 +197,12 @@ impl SensorFilter {
         let KHt_cols = (0..KHt.ncols()).map(|c| std::array::from_fn(|a| KHt[(a, c)])).collect();
         let H_rows = (0..spec.H.nrows()).map(|r| std::array::from_fn(|c| spec.H[(r, c)])).collect();
         let m = spec.H.nrows();
+        let matrix = spec.W.as_ref().map(|W| MatrixRow {
+            W_self: W.first().copied().unwrap_or_else(Matrix6::zeros),
+            W: (0..spec.links.len()).map(|l| W.get(l + 1).copied().unwrap_or_else(Matrix6::zeros)).collect(),
+        });
         SensorFilter {
+            matrix,
             id: spec.id,
             F_ncv: ncv_offsets(&spec.F),
             KHt_cols,
@@ -236,7 +266,8 @@ impl SensorFilter {
         self.powers.get(p).copied().unwrap_or_else(|| mat_pow(&self.F, p))
     }
 
-    /// Link model: the neighbour terms of eq. (12), `sum_j w_ij F^(k - s*) xhat_j(s*)`, added to
+    /// Link model: the neighbour terms of eq. (12), `sum_j w_ij F^(k - s*) xhat_j(s*)` (with
+    /// matrix weights `W_ij F^(k - s*) xhat_j(s*)`), added to
     /// `prior`; each link keeps the sample it used and forgets older ones.
     fn link_model_terms(&mut self, k: u64, processing: Processing, prior: &mut Vector6<f64>) {
         for l in 0..self.links.len() {
@@ -256,7 +287,10 @@ impl SensorFilter {
                 DelayCompensation::Exact => self.power((k as i64 - s) as usize),
                 DelayCompensation::Naive => self.F,
             };
-            *prior += (Phi * xj) * w;
+            match &self.matrix {
+                None => *prior += (Phi * xj) * w,
+                Some(m) => *prior += m.W[l] * (Phi * xj),
+            }
         }
     }
 
@@ -369,8 +403,10 @@ impl SensorFilter {
         // eq. (12), with the erratum's index k-1-tau
         let mut prior;
         if let Some(p) = self.processing {
-            prior = (self.F * self.xhat) * self.w_ii;
+            prior = self.self_term(self.F * self.xhat);
             self.link_model_terms(k, p, &mut prior);
+        } else if self.matrix.is_some() {
+            prior = self.matrix_prior(k, true);
         } else {
             // a degraded estimate's weight moves to w_ii
             let mut w_self = self.w_ii;
@@ -442,6 +478,49 @@ impl SensorFilter {
         Ok(xhat)
     }
 
+    /// `w_ii Fx` (or `W_ii Fx` with matrix weights) for `Fx = F xhat_i(k-1)`.
+    fn self_term(&self, Fx: Vector6<f64>) -> Vector6<f64> {
+        match &self.matrix {
+            None => Fx * self.w_ii,
+            Some(m) => m.W_self * Fx,
+        }
+    }
+
+    /// Eq. (12) with matrix weights under the fixed-delay protocol, consuming the estimates due
+    /// at step `k`: `W_ii F xhat_i(k-1) + sum_j W_ij F^(tau_ij+1) xhat_j(k-1-tau_ij)`, a degraded
+    /// estimate's `d W_ij` moved to `W_ii` (module docs). `structured`: `F x`, `F^(tau+1) x` by
+    /// [`ncv_apply`] (the same bits as the full products).
+    fn matrix_prior(&mut self, k: u64, structured: bool) -> Vector6<f64> {
+        let Some(m) = &self.matrix else { return Vector6::zeros() };
+        let apply = |Phi: &Matrix6<f64>, c: Option<[f64; 3]>, x: &Vector6<f64>| match structured {
+            true => ncv_apply(Phi, c, x),
+            false => Phi * x,
+        };
+        let mut W_self = m.W_self;
+        for (l, Wl) in self.links.iter_mut().zip(&m.W) {
+            let due = k as i64 - 1 - l.tau as i64;
+            let popped = if due <= 0 { None } else { l.buffer.pop_front() };
+            let (xj, marked) = match popped {
+                Some((_, x, d)) => (x, d),
+                None => (self.xhat_0, false),
+            };
+            // l.due.1: the factor of W_ij (1 - d for a marked estimate, else exactly 1)
+            if marked && self.downweight != 0.0 {
+                W_self += Wl * self.downweight;
+                l.due = (xj, 1.0 - self.downweight);
+            } else {
+                l.due = (xj, 1.0);
+            }
+        }
+        let mut prior = W_self * apply(&self.F, self.F_ncv, &self.xhat);
+        for (l, Wl) in self.links.iter().zip(&m.W) {
+            let (xj, f) = l.due;
+            let t = Wl * apply(&l.Phi, l.Phi_ncv, &xj);
+            prior += if f == 1.0 { t } else { t * f };
+        }
+        prior
+    }
+
     /// The checks of a step (nothing changes when one fails).
     fn check_step(&self, y: &[f64]) -> Result<(), FilterError> {
         let (sensor, k) = (self.id, self.k);
@@ -468,8 +547,10 @@ impl SensorFilter {
         let k = self.k;
         let mut prior;
         if let Some(p) = self.processing {
-            prior = (self.F * self.xhat) * self.w_ii;
+            prior = self.self_term(self.F * self.xhat);
             self.link_model_terms(k, p, &mut prior);
+        } else if self.matrix.is_some() {
+            prior = self.matrix_prior(k, false);
         } else {
             let mut due_x = Vec::with_capacity(self.links.len());
             let mut w_self = self.w_ii;
@@ -568,6 +649,7 @@ mod tests {
                 K,
                 xhat_0,
                 compensation: DelayCompensation::Exact,
+                W: None,
             })
         };
         [mk(0, 1, tau01, H0), mk(1, 0, tau10, H1)]

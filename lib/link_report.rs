@@ -138,6 +138,11 @@ pub fn links(sc: &Scenario, drops: &[f64], out: &Path, ui: Ui) -> Result<LinksRe
     }
     std::fs::create_dir_all(out).map_err(|e| CommandError::Failed(format!("{}: {e}", out.display())))?;
     let gains = resolve_gains(sc, ui)?;
+    if gains.W.is_some() {
+        tracing::warn!(
+            "the gains file carries matrix consensus weights; this analysis uses the scenario's scalar weights"
+        );
+    }
     let K = &gains.K;
     let cl = sc.closed_loop(K.clone())?;
     let rho_hold = cl.rho_augmented(&sc.delays)?;

@@ -277,6 +277,10 @@ pub struct ResolvedScenarioJson {
     /// The link model, when it is not the fixed-delay protocol (`fixed`, no drops).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub links: Option<crate::link_model::LinkModel>,
+    /// The matrix consensus weights the filters ran instead of `weights`, when the gains file
+    /// carries them (`to`, `from`, `matrix` as in the gains file).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub matrix_weights: Option<Vec<crate::gain::LinkWeight>>,
 }
 
 impl ResolvedScenarioJson {
@@ -298,6 +302,7 @@ impl ResolvedScenarioJson {
             trials: sc.trials,
             seed: sc.seed,
             links: (!sc.links.is_fixed()).then_some(sc.links),
+            matrix_weights: sc.matrix_weights.as_ref().map(|W| crate::gain::link_weights(&sc.graph, W)),
         }
     }
 }

@@ -20,6 +20,7 @@ use crate::link_model::{apply_overrides as apply_link_overrides, LinkModel, Link
 use crate::measurement::{Dbar_block, H_matrix, NoiseModel, TdoaMeasurement};
 use crate::model::{MotionModel, Ncv};
 use crate::network::{metropolis_weights, validate_weights, Delays, Graph, NetworkError};
+use crate::prediction::MatrixWeights;
 
 /// The built-in default scenario (the paper's simulation section).
 pub const PAPER_TOML: &str = include_str!("../ipc_config/paper.toml");
@@ -534,6 +535,10 @@ pub struct Scenario {
     pub positions: Vec<[f64; 3]>,
     pub graph: Graph,
     pub W: DMatrix<f64>,
+    /// Matrix consensus weights `W_ij` the filters run instead of `W` (per sensor: `W_ii`, then
+    /// the neighbours in graph order), from a gains file that carries them
+    /// ([`ResolvedGains::scenario`]); `None`: the scalar weights `W`.
+    pub matrix_weights: Option<MatrixWeights>,
     pub delays: Delays,
     pub x_0: Vector6<f64>,
     pub xhat_0: Vector6<f64>,
@@ -557,6 +562,37 @@ pub struct Scenario {
 pub struct ResolvedGains {
     pub K: Vec<Matrix6<f64>>,
     pub record: GainsFile,
+    /// The record's matrix consensus weights, validated against the scenario's graph
+    /// ([`GainsFile::matrix_weights`]); `None`: the scenario's scalar weights.
+    pub W: Option<MatrixWeights>,
+}
+
+impl ResolvedGains {
+    /// Gains without matrix weights (the filters use the scenario's scalar weights).
+    pub fn scalar(record: GainsFile, K: Vec<Matrix6<f64>>) -> Self {
+        ResolvedGains { K, record, W: None }
+    }
+
+    /// Parses a gains file for `sc`: its gains ([`GainsFile::parse`]) and, when it has them,
+    /// its matrix weights checked against `sc`'s graph ([`GainsFile::matrix_weights`]).
+    pub fn parse(text: &str, path: &str, sc: &Scenario) -> Result<Self, GainError> {
+        let (record, K) = GainsFile::parse(text, path, sc.n())?;
+        let W = record.matrix_weights(path, &sc.graph)?;
+        Ok(ResolvedGains { K, record, W })
+    }
+
+    /// The scenario the filters run with these gains: `sc` itself, or with matrix weights a
+    /// copy carrying them ([`Scenario::matrix_weights`]).
+    pub fn scenario<'a>(&self, sc: &'a Scenario) -> std::borrow::Cow<'a, Scenario> {
+        match &self.W {
+            None => std::borrow::Cow::Borrowed(sc),
+            Some(W) => {
+                let mut s = sc.clone();
+                s.matrix_weights = Some(W.clone());
+                std::borrow::Cow::Owned(s)
+            }
+        }
+    }
 }
 
 /// Every entry finite and within `|x| <= MAX_ABS`.
@@ -807,6 +843,7 @@ impl Scenario {
             positions,
             graph,
             W,
+            matrix_weights: None,
             delays,
             x_0,
             xhat_0,
@@ -879,11 +916,11 @@ impl Scenario {
                 )
             }
         };
-        let (record, K) = GainsFile::parse(&text, &shown, self.n())?;
-        if !record.positions.is_empty() && record.positions != self.positions {
+        let g = ResolvedGains::parse(&text, &shown, self)?;
+        if !g.record.positions.is_empty() && g.record.positions != self.positions {
             tracing::warn!("gains file {shown} was designed for other sensor positions than this scenario's");
         }
-        Ok(ResolvedGains { K, record })
+        Ok(g)
     }
 }
 

@@ -105,6 +105,7 @@ pub fn make_filters_with(
                 K: K[i],
                 xhat_0: sc.xhat_0,
                 compensation,
+                W: sc.matrix_weights.as_ref().map(|W| W[i].clone()),
             });
             match fdi {
                 Some(s) => f.with_detector(Detector::new(s.tests[i].clone())).with_downweight(s.spec.downweight),

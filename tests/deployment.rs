@@ -11,6 +11,9 @@ use std::process::{Child, Command, Output, Stdio};
 use std::sync::{Arc, Mutex, OnceLock};
 use std::time::{Duration, Instant};
 
+#[path = "common/matrix_weights.rs"]
+mod common;
+
 const STEPS: &str = "2000";
 /// A bias of 5 sigma_r on sensor 2 from step 400, with fault detection and isolation.
 const FDI_ARGS: &[&str] = &["--fault", "bias:2:400:2.5", "--fdi", "on"];
@@ -955,4 +958,50 @@ fn downweighted_marks_travel_with_their_estimates() {
     let (a, b) =
         (std::fs::read(l.out.join("estimates.csv")).unwrap(), std::fs::read(plain.out.join("estimates.csv")).unwrap());
     assert_ne!(a, b, "down-weighting changed nothing: the marks did not reach the neighbours");
+}
+
+/// A gains file with matrix consensus weights (paper.toml's LMI gains, a non-scalar 6 x 6 block
+/// `W_ij` on every link, rows summing to `I`), named by the scenario's `[gains]` for
+/// `simulate` and handed to the launcher with `--gains`: the deployment's sensor-nodes run the
+/// matrix weights and give the same files as `simulate`, byte for byte (also by the launcher's
+/// own comparison); and the weights matter (the estimates differ from the scalar run's).
+#[test]
+#[allow(non_snake_case)]
+fn matrix_weight_gains_file_matches_simulate_byte_for_byte() {
+    use delaytrack::prediction::MsePredictor;
+    use delaytrack::scenario::{Overrides, Scenario};
+    let sc = Scenario::load(None, &Overrides::default()).unwrap();
+    let K = sc.read_gains_file().unwrap().K;
+    let W = common::perturbed(&MsePredictor::from_scenario(&sc).unwrap(), 1.0 / 3.0);
+    let record = delaytrack::gain::GainsFile::new("matrix-weights", Default::default(), &sc.positions, &K)
+        .with_matrix_weights(&sc.graph, &W);
+    let dir = tempfile::tempdir().unwrap();
+    let gains = dir.path().join("mw-gains.json");
+    std::fs::write(&gains, serde_json::to_string_pretty(&record).unwrap()).unwrap();
+    let toml = include_str!("../ipc_config/paper.toml").replace("\"paper-gains.json\"", "\"mw-gains.json\"");
+    assert!(toml.contains("mw-gains.json"));
+    let scenario = dir.path().join("mw.toml");
+    std::fs::write(&scenario, toml).unwrap();
+    let out = dir.path().join("sim");
+    let o = delaytrack()
+        .args(["-q", "simulate", "--trials", "1", "--steps", STEPS, "--scenario"])
+        .arg(&scenario)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "simulate failed: {}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(json(&out.join("summary.json"))["stable"], true, "the matrix-weight loop is certified stable");
+    let r = Reference { _dir: dir, out, gains };
+    let g = r.gains.display().to_string();
+    let mut l = Launch::start(&["--steps", STEPS, "--gains", &g]);
+    let o = l.finish(Duration::from_secs(240));
+    assert_ok(&o, &l.out);
+    assert_matches(&l, &r);
+    assert!(json(&l.out.join("gains.json"))["weights"].as_array().is_some_and(|w| !w.is_empty()));
+    l.assert_clean();
+    let plain = reference(None);
+    let (a, b) =
+        (std::fs::read(l.out.join("estimates.csv")).unwrap(), std::fs::read(plain.out.join("estimates.csv")).unwrap());
+    assert_ne!(a, b, "the matrix weights changed nothing");
 }

@@ -16,6 +16,9 @@ use delaytrack::prediction::MsePredictor;
 use delaytrack::scenario::{Overrides, Scenario};
 use nalgebra::{DVector, Matrix6, Vector3, Vector6};
 
+#[path = "common/matrix_weights.rs"]
+mod common;
+
 /// xorshift64* with Box-Muller normals (a fixed, dependency-free stream).
 struct Rng(u64, Option<f64>);
 
@@ -46,17 +49,7 @@ fn matrix_weight_prediction_matches_monte_carlo() {
     let n = sc.n();
     let K = tuned::family(&sc.Dbar, 0.3, 0.2);
     let p = MsePredictor::from_scenario(&sc).unwrap();
-    let mut W = p.scalar_weights_as_matrices();
-    for (i, row) in W.iter_mut().enumerate() {
-        let mut sum = Matrix6::zeros();
-        for (l, Wl) in row.iter_mut().enumerate().skip(1) {
-            Wl[(0, 3)] += 0.03 * (1 + (i + l) % 3) as f64;
-            Wl[(1, 0)] -= 0.02 * l as f64;
-            Wl[(4, 4)] += 0.05;
-            sum += *Wl;
-        }
-        row[0] = Matrix6::identity() - sum;
-    }
+    let W = common::perturbed(&p, 1.0);
     let pred = p.predict_matrix(&K, &W).unwrap().mse;
     let links: Vec<Vec<(usize, usize)>> = (0..n).map(|i| p.links_of(i)).collect();
     let model = sc.model();

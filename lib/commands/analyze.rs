@@ -18,6 +18,11 @@ pub fn analyze_scenario(
     ui: Ui,
 ) -> Result<(AnalysisReport, ResolvedGains), CommandError> {
     let gains = resolve_gains(sc, ui)?;
+    if gains.W.is_some() {
+        tracing::warn!(
+            "the gains file carries matrix consensus weights; this analysis uses the scenario's scalar weights"
+        );
+    }
     let cl = sc.closed_loop(gains.K.clone())?;
     let pb = ui.bar(scan_limit as u64 + 4, "analysis");
     let rep = analyze(&cl, &sc.delays, &sc.worst_case_delays(), scan_limit, |m| {
@@ -55,10 +60,20 @@ pub fn design(sc: &Scenario, out: &Path, ui: Ui) -> Result<GainsFile, CommandErr
     Ok(g.record)
 }
 
+/// `delaytrack design --weights matrix`: designs matrix consensus weights with the gains
+/// ([`super::gains::design_matrix_weight_gains`], at most `iterations` iterations) and writes
+/// them into the gains file.
+pub fn design_matrix_weights(sc: &Scenario, out: &Path, ui: Ui, iterations: usize) -> Result<GainsFile, CommandError> {
+    let g = super::gains::design_matrix_weight_gains(sc, ui, iterations)?;
+    output::write_json(out, &g.record)?;
+    Ok(g.record)
+}
+
 /// `delaytrack filter`: runs the filter on recorded measurements and writes `estimates.csv`.
 pub fn replay(sc: &Scenario, measurements: &Path, out: &Path, ui: Ui) -> Result<PathBuf, CommandError> {
     let rec = output::read_measurements(measurements, &sc.graph)?;
     let gains = resolve_gains(sc, ui)?;
+    let sc = &*gains.scenario(sc);
     std::fs::create_dir_all(out).map_err(|e| OutputError::Io { path: out.display().to_string(), source: e })?;
     let path = out.join("estimates.csv");
     let mut w = output::CsvWriter::for_rows::<output::EstimateRow>(&path)?;

@@ -7,7 +7,7 @@ use std::time::Instant;
 
 use serde::Serialize;
 
-use super::gains::{optimal_gains, FamilyAb};
+use super::gains::{joint_weights, matrix_weight_gains, optimal_gains, FamilyAb, MATRIX_ITERATIONS};
 use super::{ci95, resolve_gains, CommandError, Ui};
 use crate::filter::DelayCompensation;
 use crate::gain::optimal;
@@ -86,6 +86,9 @@ pub enum Method {
     Optimal,
     /// Delay-aware weights and gains designed jointly (when their optimiser succeeded).
     OptimalWeights,
+    /// Matrix weights `W_ij` (6 x 6 per link) and gains designed jointly from `OptimalWeights`
+    /// (when that design and theirs succeeded, and the iteration cap is not 0).
+    MatrixWeights,
     LocalKf,
     NonlinearEkf,
     NonlinearConsensus,
@@ -103,6 +106,7 @@ impl Method {
             Method::ScenarioGainsNaive => format!("consensus_{own}_naive"),
             Method::Optimal => "consensus_optimal".into(),
             Method::OptimalWeights => "consensus_optimal_weights".into(),
+            Method::MatrixWeights => "consensus_matrix_weights".into(),
             Method::LocalKf => "local_kf".into(),
             Method::NonlinearEkf => "nonlinear_ekf".into(),
             Method::NonlinearConsensus => "nonlinear_consensus".into(),
@@ -136,8 +140,20 @@ impl Acc {
 
 /// `delaytrack compare`: every method on the same trials (same truth and measurements; the
 /// nonlinear TDOA baselines measure the same truth with their own noise stream). Writes
-/// `compare.json` and `compare_mse.csv` (`step,METHOD1,...`) into `out`.
+/// `compare.json` and `compare_mse.csv` (`step,METHOD1,...`) into `out`. The matrix weights
+/// get [`MATRIX_ITERATIONS`] iterations ([`compare_with`]).
 pub fn compare(sc: &Scenario, out: &Path, ui: Ui) -> Result<CompareReport, CommandError> {
+    compare_with(sc, out, ui, MATRIX_ITERATIONS)
+}
+
+/// [`compare`] with at most `matrix_iterations` iterations of the matrix-weight design (0: no
+/// `consensus_matrix_weights`).
+pub fn compare_with(
+    sc: &Scenario,
+    out: &Path,
+    ui: Ui,
+    matrix_iterations: usize,
+) -> Result<CompareReport, CommandError> {
     use crate::baselines::{centralized_kf::CentralizedKf, flooding, local, mse_single, nonlinear_tdoa};
     use crate::prediction::MsePredictor;
     let t0 = Instant::now();
@@ -154,24 +170,24 @@ pub fn compare(sc: &Scenario, out: &Path, ui: Ui) -> Result<CompareReport, Comma
         (gains, (g.K, info))
     };
     // delay-aware weights jointly with the gains, from the optimal gain and Metropolis weights
-    let joint = {
-        let pb = ui.spinner("optimising weights and gains (predicted MSE)");
-        let r = crate::gain::weights::design_joint(
-            sc,
-            &sc.delays,
-            &opt_K,
-            &sc.W,
-            crate::gain::weights::JointOptions::default(),
-            |it, j| pb.set_message(format!("weights and gains: iteration {it}, predicted MSE {j:.4e}")),
-        );
-        pb.finish_and_clear();
-        r.ok()
-    };
+    let joint = joint_weights(sc, ui, &opt_K);
     let sc_w = joint.as_ref().map(|j| {
         let mut s = sc.clone();
         s.W = j.W.clone();
         s
     });
+    // matrix weights jointly with the gains, from the joint scalar optimum; the filters run
+    // them from the scenario with the joint scalar weights (the predictor's link order)
+    let matrix = match (&joint, &sc_w) {
+        (Some(j), Some(scw)) if matrix_iterations > 0 => match matrix_weight_gains(scw, ui, j, matrix_iterations) {
+            Ok((g, info)) => Some((g.scenario(scw).into_owned(), g.K, info)),
+            Err(e) => {
+                tracing::warn!("{e}: no consensus_matrix_weights");
+                None
+            }
+        },
+        _ => None,
+    };
     let ab = match FamilyAb::of(&gains.record) {
         Some(ab) => ab,
         None => optimal::design(
@@ -199,6 +215,9 @@ pub fn compare(sc: &Scenario, out: &Path, ui: Ui) -> Result<CompareReport, Comma
     }
     if joint.is_some() {
         list.push(Method::OptimalWeights);
+    }
+    if matrix.is_some() {
+        list.push(Method::MatrixWeights);
     }
     list.extend([Method::LocalKf, Method::NonlinearEkf, Method::NonlinearConsensus]);
     let mut acc: Vec<Acc> = list.iter().map(|&m| Acc::new(m, m.name(&gains.record.method), sc.steps)).collect();
@@ -229,6 +248,10 @@ pub fn compare(sc: &Scenario, out: &Path, ui: Ui) -> Result<CompareReport, Comma
                     Method::OptimalWeights => match (&joint, &sc_w) {
                         (Some(j), Some(scw)) => consensus(scw, &j.K, DelayCompensation::Exact)?,
                         _ => unreachable!("listed only with the joint design"),
+                    },
+                    Method::MatrixWeights => match &matrix {
+                        Some((scm, K, _)) => consensus(scm, K, DelayCompensation::Exact)?,
+                        None => unreachable!("listed only with the matrix design"),
                     },
                     Method::LocalKf => simulation::mse_per_step(&inputs.truth, &local::run_local(sc, &inputs.y)?),
                     Method::NonlinearEkf => mse_single(&inputs.truth, &nonlinear_tdoa::ekf(sc, &yn, sigma_d)?),
@@ -315,6 +338,22 @@ pub fn compare(sc: &Scenario, out: &Path, ui: Ui) -> Result<CompareReport, Comma
                         j.stop.as_str(),
                         j.relative_gradient,
                         j.seconds
+                    ),
+                )
+            }
+            Method::MatrixWeights => {
+                let (_, _, m) = matrix.as_ref().expect("listed only with the matrix design");
+                (
+                    Some(m.predicted_mse),
+                    Some(m.rho_augmented),
+                    Some(m.certified_stable),
+                    format!(
+                        "matrix weights W_ij (6 x 6 per link, rows summing to I) and gains jointly minimising the predicted MSE from consensus_optimal_weights, every iterate certified (dense radius); {} of at most {} iterations, stopped by the {} rule (relative gradient {:.1e}), {:.1} s",
+                        m.iterations,
+                        m.max_iterations,
+                        m.stopped_by,
+                        m.relative_gradient,
+                        m.design_seconds
                     ),
                 )
             }

@@ -54,6 +54,29 @@ pub struct LmiInfo {
     pub rho_delay_free: f64,
 }
 
+/// `info` of a `matrix-weights` gains file ([`matrix_weight_gains`]): the matrix consensus
+/// weights designed jointly with the gains from the joint scalar optimum.
+#[derive(Debug, Clone, Serialize)]
+pub struct MatrixWeightInfo {
+    pub predicted_mse: f64,
+    /// The start: the joint scalar weights and gains (`consensus_optimal_weights`).
+    pub start_predicted_mse: f64,
+    /// Dense spectral radius of the homogeneous matrix-weight error recursion.
+    pub rho_augmented: f64,
+    pub certified_stable: bool,
+    pub iterations: usize,
+    pub max_iterations: usize,
+    pub stopped_by: String,
+    pub relative_gradient: f64,
+    pub evaluations: usize,
+    /// The matrix-weight design alone (after the optimal gain and the joint scalar design).
+    pub design_seconds: f64,
+    pub delays: Vec<Vec<usize>>,
+}
+
+/// Default iteration cap of the matrix-weight design (`design --weights matrix`, `compare`).
+pub const MATRIX_ITERATIONS: usize = 100;
+
 /// A typed `info` as the gains file's JSON object.
 fn info_map<T: Serialize>(info: &T) -> serde_json::Map<String, serde_json::Value> {
     match serde_json::to_value(info) {
@@ -86,7 +109,7 @@ pub fn resolve_gains(sc: &Scenario, ui: Ui) -> Result<ResolvedGains, CommandErro
                 evaluations: t.evaluations,
                 delays: sc.delays.matrix().to_vec(),
             });
-            Ok(ResolvedGains { record: GainsFile::new(GainMethod::Tuned.as_str(), info, &sc.positions, &t.K), K: t.K })
+            Ok(ResolvedGains::scalar(GainsFile::new(GainMethod::Tuned.as_str(), info, &sc.positions, &t.K), t.K))
         }
         GainMethod::Lmi => lmi_gains(sc, ui),
         GainMethod::Optimal => Ok(optimal_gains(sc, ui, std::slice::from_ref(&sc.delays), GainMethod::Optimal)?.0),
@@ -162,7 +185,7 @@ pub(super) fn optimal_gains(
         delay_sets: (sets.len() > 1).then(|| sets.iter().map(|s| s.matrix().to_vec()).collect()),
     };
     let record = GainsFile::new(method.as_str(), info_map(&info), &sc.positions, &d.K);
-    Ok((ResolvedGains { record, K: d.K }, info))
+    Ok((ResolvedGains::scalar(record, d.K), info))
 }
 
 #[cfg(feature = "lmi")]
@@ -184,10 +207,75 @@ fn lmi_gains(sc: &Scenario, ui: Ui) -> Result<ResolvedGains, CommandError> {
         solve_seconds: d.solve_seconds,
         rho_delay_free: cl.rho_delay_free()?,
     });
-    Ok(ResolvedGains { record: GainsFile::new(GainMethod::Lmi.as_str(), info, &sc.positions, &d.gains), K: d.gains })
+    Ok(ResolvedGains::scalar(GainsFile::new(GainMethod::Lmi.as_str(), info, &sc.positions, &d.gains), d.gains))
 }
 
 #[cfg(not(feature = "lmi"))]
 fn lmi_gains(_sc: &Scenario, _ui: Ui) -> Result<ResolvedGains, CommandError> {
     Err(GainError::LmiUnavailable.into())
+}
+
+/// Delay-aware scalar weights jointly with the gains ([`crate::gain::weights::design_joint`])
+/// from the gains `K` and the scenario's weights; `None` when the optimiser fails.
+pub(super) fn joint_weights(
+    sc: &Scenario,
+    ui: Ui,
+    K: &[nalgebra::Matrix6<f64>],
+) -> Option<crate::gain::weights::JointDesign> {
+    let pb = ui.spinner("optimising weights and gains (predicted MSE)");
+    let r = crate::gain::weights::design_joint(
+        sc,
+        &sc.delays,
+        K,
+        &sc.W,
+        crate::gain::weights::JointOptions::default(),
+        |it, j| pb.set_message(format!("weights and gains: iteration {it}, predicted MSE {j:.4e}")),
+    );
+    pb.finish_and_clear();
+    r.ok()
+}
+
+/// Matrix consensus weights `W_ij` and gains `K_i` minimising the predicted MSE
+/// ([`crate::gain::matrix_weights::design_matrix_weights`], at most `iterations` BFGS
+/// iterations) from the joint scalar design `joint`, as gains carrying their weights.
+pub fn matrix_weight_gains(
+    sc: &Scenario,
+    ui: Ui,
+    joint: &crate::gain::weights::JointDesign,
+    iterations: usize,
+) -> Result<(ResolvedGains, MatrixWeightInfo), CommandError> {
+    let pb = ui.spinner("optimising matrix weights and gains (predicted MSE)");
+    let opts = crate::gain::weights::JointOptions { max_iterations: iterations, ..Default::default() };
+    let m = crate::gain::matrix_weights::design_matrix_weights(sc, &sc.delays, &joint.K, &joint.W, opts, |it, j| {
+        pb.set_message(format!("matrix weights and gains: iteration {it}, predicted MSE {j:.4e}"))
+    })?;
+    pb.finish_and_clear();
+    let info = MatrixWeightInfo {
+        predicted_mse: m.predicted_mse,
+        start_predicted_mse: m.start_mse,
+        rho_augmented: m.rho,
+        certified_stable: m.rho < 1.0,
+        iterations: m.iterations,
+        max_iterations: iterations,
+        stopped_by: m.stop.as_str().to_string(),
+        relative_gradient: m.relative_gradient,
+        evaluations: m.evaluations,
+        design_seconds: m.seconds,
+        delays: sc.delays.matrix().to_vec(),
+    };
+    let record = GainsFile::new(MATRIX_WEIGHTS_METHOD, info_map(&info), &sc.positions, &m.K)
+        .with_matrix_weights(&sc.graph, &m.W);
+    Ok((ResolvedGains { K: m.K, record, W: Some(m.W) }, info))
+}
+
+/// The `method` of a gains file with matrix weights.
+pub const MATRIX_WEIGHTS_METHOD: &str = "matrix-weights";
+
+/// `delaytrack design --weights matrix`: the optimal gain, the joint scalar weights from it and
+/// the matrix weights from those ([`matrix_weight_gains`]).
+pub fn design_matrix_weight_gains(sc: &Scenario, ui: Ui, iterations: usize) -> Result<ResolvedGains, CommandError> {
+    let (opt, _) = optimal_gains(sc, ui, std::slice::from_ref(&sc.delays), GainMethod::Optimal)?;
+    let joint = joint_weights(sc, ui, &opt.K)
+        .ok_or_else(|| GainError::Design("the joint scalar weight design (the matrix design's start) failed".into()))?;
+    Ok(matrix_weight_gains(sc, ui, &joint, iterations)?.0)
 }

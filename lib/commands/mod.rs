@@ -24,7 +24,7 @@ pub mod gains;
 pub mod simulate;
 
 pub use crate::ui::progress::Ui;
-pub use analyze::{analyze_scenario, design, info_limit_mse, predicted_mse_scalable, replay};
+pub use analyze::{analyze_scenario, design, design_matrix_weights, info_limit_mse, predicted_mse_scalable, replay};
 pub use compare::{compare, CompareMethod, CompareReport};
 pub use fdi_summary::{FaultSummary, FdiSummary};
 pub use gains::{resolve_gains, LmiInfo, OptimalInfo, TunedInfo};

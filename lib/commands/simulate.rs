@@ -96,12 +96,24 @@ pub fn simulate(sc: &Scenario, out: &Path, ui: Ui) -> Result<SimulationSummary, 
 /// [`simulate`] with gains already resolved, returning the series too.
 pub fn simulate_with(sc: &Scenario, gains: ResolvedGains, out: &Path, ui: Ui) -> Result<SimulationRun, CommandError> {
     let t0 = Instant::now();
+    // with matrix weights in the gains file the filters run them (and the radii are theirs)
+    let sc = &*gains.scenario(sc);
     let cl = sc.closed_loop(gains.K.clone())?;
-    let rho_augmented = match crate::gain::local::cached_rho(sc, &gains) {
-        Some(r) => r,
-        None => cl.rho_augmented(&sc.delays)?,
+    let (rho_augmented, rho_delay_free) = match &sc.matrix_weights {
+        Some(W) => matrix_weight_radii(sc, &gains.K, W)?,
+        None => (
+            match crate::gain::local::cached_rho(sc, &gains) {
+                Some(r) => r,
+                None => cl.rho_augmented(&sc.delays)?,
+            },
+            cl.rho_delay_free()?,
+        ),
     };
-    let rho_delay_free = cl.rho_delay_free()?;
+    if sc.matrix_weights.is_some() && sc.fdi.enabled {
+        return Err(CommandError::Input(
+            "fdi.enabled: fault detection is set up from the scalar-weight steady state; the gains file carries matrix weights".into(),
+        ));
+    }
     let mut w = SeriesWriters::create(out)?;
     output::write_json(&out.join("scenario.json"), &ResolvedScenarioJson::new(sc, &gains.K))?;
     let pb = ui.bar(sc.trials, "Monte Carlo trials");
@@ -110,7 +122,7 @@ pub fn simulate_with(sc: &Scenario, gains: ResolvedGains, out: &Path, ui: Ui) ->
     let mut per_trial_ss = Vec::with_capacity(sc.trials as usize);
     let mut trial0 = None;
     // FDI: set up once (S_i from the predicted steady state); an error is fatal only when enabled
-    let setup = if sc.fdi.enabled || !sc.faults.is_empty() {
+    let setup = if sc.fdi.enabled || (!sc.faults.is_empty() && sc.matrix_weights.is_none()) {
         match FdiSetup::new(sc, &gains.K) {
             Ok(s) => Some(s),
             Err(e) if sc.fdi.enabled => return Err(e.into()),
@@ -191,7 +203,9 @@ pub fn simulate_with(sc: &Scenario, gains: ResolvedGains, out: &Path, ui: Ui) ->
         rho_delay_free,
         rho_augmented,
         stable: rho_augmented < 1.0,
-        rho_method: if cl.dense_for(&sc.delays) {
+        rho_method: if sc.matrix_weights.is_some() {
+            format!("dense eigen-solve of the matrix-weight error recursion, order {}", cl.minimal_order(&sc.delays))
+        } else if cl.dense_for(&sc.delays) {
             format!("dense eigen-solve, order {}", cl.minimal_order(&sc.delays))
         } else {
             format!("Krylov-Schur on the block-sparse step operator, order {}", cl.minimal_order(&sc.delays))
@@ -205,4 +219,24 @@ pub fn simulate_with(sc: &Scenario, gains: ResolvedGains, out: &Path, ui: Ui) ->
     output::write_json(&out.join("summary.json"), &summary)?;
     let trial0 = trial0.ok_or_else(|| CommandError::Input("trials must be at least 1".into()))?;
     Ok(SimulationRun { summary, mse, trial0, gains })
+}
+
+/// `(rho_augmented, rho_delay_free)` with matrix weights `W`: the dense spectral radius of the
+/// homogeneous error recursion with `A_ij = (I - K_i D_i) W_ij F^(tau_ij+1)`
+/// ([`crate::prediction::MsePredictor::augmented_matrix_weights`]) for the scenario's delays
+/// and for none.
+pub fn matrix_weight_radii(
+    sc: &Scenario,
+    K: &[nalgebra::Matrix6<f64>],
+    W: &crate::prediction::MatrixWeights,
+) -> Result<(f64, f64), CommandError> {
+    use crate::prediction::MsePredictor;
+    let zero = crate::network::Delays::constant(&sc.graph, 0, 0).map_err(|e| CommandError::Input(e.to_string()))?;
+    let radius = |d: &crate::network::Delays| -> Result<f64, CommandError> {
+        let fail = |e: String| CommandError::Input(format!("matrix consensus weights: {e}"));
+        let p = MsePredictor::with_weights(sc, d, &sc.W).map_err(|e| fail(e.to_string()))?;
+        let A = p.augmented_matrix_weights(K, W).map_err(|e| fail(e.to_string()))?;
+        crate::linalg::spectral_radius(&A).map_err(|e| fail(e.to_string()))
+    };
+    Ok((radius(&sc.delays)?, radius(&zero)?))
 }

@@ -305,7 +305,7 @@ pub fn resolve(sc: &Scenario) -> Result<ResolvedGains, GainError> {
     info.insert("b_range".into(), vec![fold(|s| s.b, f64::INFINITY, f64::min), fold(|s| s.b, 0.0, f64::max)].into());
     info.insert("design_seconds".into(), design_seconds.into());
     info.insert("certificate_seconds".into(), certificate_seconds.into());
-    Ok(ResolvedGains { record: GainsFile::new("local", info, &sc.positions, &K), K })
+    Ok(ResolvedGains::scalar(GainsFile::new("local", info, &sc.positions, &K), K))
 }
 
 #[cfg(test)]

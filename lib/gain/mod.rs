@@ -14,6 +14,7 @@ pub mod optimal;
 pub mod tuned;
 pub mod weights;
 
+use crate::prediction::MatrixWeights;
 use nalgebra::Matrix6;
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
@@ -24,6 +25,9 @@ pub enum GainError {
     File { path: String, msg: String },
     #[error("gains file {path}: expected {n} gains of 6 x 6 (N x 6 x 6), {msg}")]
     Shape { path: String, n: usize, msg: String },
+    /// A matrix consensus weight of the file breaks a rule; `field` names it (`weights[3].matrix`).
+    #[error("gains file {path}: {field}: {msg}")]
+    Weights { path: String, field: String, msg: String },
     #[error("gain design failed: {0}")]
     Design(String),
     #[error("gains.method = \"lmi\" needs the `lmi` cargo feature (build with `--features lmi`); use \"tuned\" or \"file\" otherwise")]
@@ -43,7 +47,26 @@ pub struct GainsFile {
     pub positions: Vec<[f64; 3]>,
     /// `K_i`, row-major, N x 6 x 6.
     pub gains: Vec<Vec<Vec<f64>>>,
+    /// Matrix consensus weights `W_ij` (6 x 6 per link, self blocks `W_ii` included, rows
+    /// summing to `I`), designed jointly with the gains; absent: the scenario's scalar weights.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub weights: Option<Vec<LinkWeight>>,
 }
+
+/// One block `W_ij` of the matrix consensus weights of a gains file: what sensor `to` = `i`
+/// applies to the estimate of `from` = `j` (`to == from`: the self block `W_ii`).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct LinkWeight {
+    pub to: usize,
+    pub from: usize,
+    /// `W_ij`, row-major, 6 x 6.
+    pub matrix: Vec<Vec<f64>>,
+}
+
+/// Largest entry of `sum_j W_ij - I` a gains file's weights may have (the designer writes
+/// `W_ii = I - sum_{j != i} W_ij`, whose sum is `I` to rounding).
+pub const WEIGHT_ROW_SUM_TOL: f64 = 1e-9;
 
 impl GainsFile {
     pub fn new(
@@ -57,7 +80,69 @@ impl GainsFile {
             info,
             positions: positions.to_vec(),
             gains: K.iter().map(to_rows).collect(),
+            weights: None,
         }
+    }
+
+    /// The same record carrying the matrix weights `W` (per sensor, self first, then the
+    /// neighbours in `graph` order, as [`crate::prediction::MsePredictor::links_of`]).
+    pub fn with_matrix_weights(mut self, graph: &crate::network::Graph, W: &MatrixWeights) -> Self {
+        self.weights = Some(link_weights(graph, W));
+        self
+    }
+
+    /// The file's matrix weights in filter order (per sensor `i`: `W_ii`, then `W_ij` for the
+    /// neighbours of `graph` in order; a link the file leaves out weighs 0), or `None` when the
+    /// file has none. Each block must be 6 x 6 and finite, sit on an edge of `graph` (or be a
+    /// self block), appear once, and every row must sum to `I` within [`WEIGHT_ROW_SUM_TOL`].
+    pub fn matrix_weights(
+        &self,
+        path: &str,
+        graph: &crate::network::Graph,
+    ) -> Result<Option<MatrixWeights>, GainError> {
+        let Some(list) = &self.weights else { return Ok(None) };
+        let n = graph.n();
+        let err = |field: String, msg: String| GainError::Weights { path: path.into(), field, msg };
+        let mut W: MatrixWeights = (0..n).map(|i| vec![Matrix6::zeros(); 1 + graph.neighbors(i).len()]).collect();
+        let mut seen: Vec<Vec<bool>> = W.iter().map(|r| vec![false; r.len()]).collect();
+        for (e, lw) in list.iter().enumerate() {
+            let at = format!("weights[{e}] (to {}, from {})", lw.to, lw.from);
+            if lw.to >= n || lw.from >= n {
+                return Err(err(at, format!("the network has sensors 0..{n}")));
+            }
+            let slot = if lw.to == lw.from {
+                0
+            } else {
+                match graph.neighbors(lw.to).iter().position(|&j| j == lw.from) {
+                    Some(p) => p + 1,
+                    None => {
+                        return Err(err(at, format!("{} -> {} is not an edge of the graph", lw.from, lw.to)));
+                    }
+                }
+            };
+            let m = &lw.matrix;
+            if m.len() != 6 || m.iter().any(|r| r.len() != 6) {
+                let shape = m.iter().map(|r| r.len()).collect::<Vec<_>>();
+                return Err(err(format!("{at}.matrix"), format!("must be 6 x 6, got {} rows of {shape:?}", m.len())));
+            }
+            if m.iter().flatten().any(|v| !v.is_finite()) {
+                return Err(err(format!("{at}.matrix"), "has a non-finite entry".into()));
+            }
+            if std::mem::replace(&mut seen[lw.to][slot], true) {
+                return Err(err(at, "appears twice".into()));
+            }
+            W[lw.to][slot] = Matrix6::from_fn(|r, c| m[r][c]);
+        }
+        for (i, row) in W.iter().enumerate() {
+            let dev = (row.iter().sum::<Matrix6<f64>>() - Matrix6::identity()).amax();
+            if dev > WEIGHT_ROW_SUM_TOL {
+                return Err(err(
+                    format!("weights (to {i})"),
+                    format!("the blocks W_{i}j sum to I only within {dev:.3e} (allowed {WEIGHT_ROW_SUM_TOL:e})"),
+                ));
+            }
+        }
+        Ok(Some(W))
     }
 
     /// Parses and shape-checks a gains file for `n` sensors.
@@ -84,6 +169,18 @@ impl GainsFile {
         }
         Ok((f, K))
     }
+}
+
+/// Matrix weights in filter order (per sensor `i`: `W_ii`, then the neighbours of `graph`) as
+/// the blocks of a gains file.
+pub fn link_weights(graph: &crate::network::Graph, W: &MatrixWeights) -> Vec<LinkWeight> {
+    let mut list = Vec::new();
+    for (i, row) in W.iter().enumerate() {
+        for (&j, Wl) in std::iter::once(&i).chain(graph.neighbors(i)).zip(row) {
+            list.push(LinkWeight { to: i, from: j, matrix: to_rows(Wl) });
+        }
+    }
+    list
 }
 
 /// `K_i` as nested rows.

@@ -40,7 +40,6 @@ use super::services::ServiceSpec;
 use super::summary::DeploymentSummary;
 use super::{check_limits, Ctx, IpcError, Mode, RoleArgs, EXIT_LAUNCHER_GONE, EXIT_TIMEOUT};
 use crate::commands::{resolve_gains, simulate_with, Ui};
-use crate::gain::GainsFile;
 use crate::output;
 use crate::scenario::{Overrides, ResolvedGains, Scenario};
 
@@ -335,8 +334,7 @@ fn launch_any(o: &LaunchOptions, target: Option<&DomainTarget>) -> Result<Domain
     let gains: ResolvedGains = match &o.gains {
         Some(p) => {
             let text = std::fs::read_to_string(p).map_err(|e| IpcError::io(p, e))?;
-            let (record, K) = GainsFile::parse(&text, &p.display().to_string(), sc.n())?;
-            ResolvedGains { record, K }
+            ResolvedGains::parse(&text, &p.display().to_string(), &sc)?
         }
         None => resolve_gains(&sc, Ui { quiet: o.quiet })?,
     };

@@ -330,7 +330,10 @@ impl RoleContext {
         check_limits(&sc)?;
         lifecycle::install_stop_handler();
         let text = std::fs::read_to_string(&a.gains).map_err(|e| IpcError::io(&a.gains, e))?;
-        let (gains, K) = GainsFile::parse(&text, &a.gains.display().to_string(), sc.n())?;
+        // matrix consensus weights, when the gains file carries them, are what the filters run
+        let resolved = crate::scenario::ResolvedGains::parse(&text, &a.gains.display().to_string(), &sc)?;
+        sc.matrix_weights = resolved.W;
+        let (gains, K) = (resolved.record, resolved.K);
         let cfg = load_launch_config(role, &a.iox_config)?;
         if !(a.timeout_s.is_finite() && a.timeout_s > 0.0) {
             return Err(IpcError::Input(format!("{role}: --timeout-s must be a number > 0, got {}", a.timeout_s)));

@@ -23,7 +23,6 @@ use super::lifecycle::{self, install_stop_handler, mono_ns, signal_name, stop_si
 use super::summary::DeploymentSummary;
 use super::{check_limits, IpcError, Mode};
 use crate::commands::{resolve_gains, Ui};
-use crate::gain::GainsFile;
 use crate::output;
 use crate::scenario::{ResolvedGains, Scenario};
 
@@ -136,8 +135,7 @@ pub fn launch_hosts(o: &LaunchOptions, h: &HostsOptions) -> Result<HostsReport, 
     let gains: ResolvedGains = match &o.gains {
         Some(p) => {
             let text = std::fs::read_to_string(p).map_err(|e| IpcError::io(p, e))?;
-            let (record, K) = GainsFile::parse(&text, &p.display().to_string(), n)?;
-            ResolvedGains { record, K }
+            ResolvedGains::parse(&text, &p.display().to_string(), &sc)?
         }
         None => resolve_gains(&sc, Ui { quiet: o.quiet })?,
     };
