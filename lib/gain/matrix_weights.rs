@@ -1,5 +1,7 @@
-//! Matrix consensus weights designed jointly with the gains (issue 14 item 3, an analysis: the
-//! filter and the deployment still carry scalar weights).
+//! Matrix consensus weights designed jointly with the gains (issue 14 item 3; the filter runs
+//! them from a gains file that carries them, [`crate::filter`] and
+//! [`crate::gain::GainsFile::matrix_weights`]; `design --weights matrix`, `compare`'s
+//! `consensus_matrix_weights`).
 //!
 //! Each link carries a `6 x 6` block `W_ij` (rows summing to the identity:
 //! `W_ii = I - sum_{j != i} W_ij`), the predicted MSE is that of
