@@ -207,3 +207,52 @@ fn malformed_matrix_weights_are_refused_naming_the_field() {
     let msg = e.to_string();
     assert!(msg.contains("weights[0] (to 0, from 0).matrix") && msg.contains("non-finite"), "NaN: {msg}");
 }
+
+fn delaytrack(args: &[&str], dir: &std::path::Path) -> std::process::Output {
+    std::process::Command::new(env!("CARGO_BIN_EXE_delaytrack")).arg("-q").args(args).current_dir(dir).output().unwrap()
+}
+
+/// `design --method optimal --weights matrix` writes a gains file with weights (a design that
+/// lowered the predicted MSE from its joint scalar start) that `simulate` runs from a scenario's
+/// `[gains]`: its summary names the method and reports the matrix-weight radius the design
+/// certified. `--weights matrix` with another method, and an unknown `--weights`, are refused
+/// (exit code 2).
+#[test]
+fn designed_matrix_weights_file_runs_in_simulate() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path();
+    let d = ["--delays", "constant:1"];
+    let o = delaytrack(
+        &[
+            &["design", "--method", "optimal", "--weights", "matrix", "--matrix-iterations", "5"][..],
+            &d,
+            &["--out", "mw.json"],
+        ]
+        .concat(),
+        dir,
+    );
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let g: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("mw.json")).unwrap()).unwrap();
+    assert_eq!(g["method"], "matrix-weights");
+    let sc = paper(with_delays("constant:1"));
+    assert_eq!(g["weights"].as_array().unwrap().len(), sc.n() + 2 * sc.graph.edges().len());
+    assert!(g["info"]["predicted_mse"].as_f64().unwrap() < g["info"]["start_predicted_mse"].as_f64().unwrap());
+    let toml = include_str!("../ipc_config/paper.toml").replace("\"paper-gains.json\"", "\"mw.json\"");
+    std::fs::write(dir.join("mw.toml"), toml).unwrap();
+    let o = delaytrack(
+        &[&["simulate", "--scenario", "mw.toml", "--trials", "2", "--steps", "200"][..], &d, &["--out", "sim"]]
+            .concat(),
+        dir,
+    );
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let s: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("sim/summary.json")).unwrap()).unwrap();
+    assert_eq!(s["gains_method"], "matrix-weights");
+    let (a, b) = (s["rho_augmented"].as_f64().unwrap(), g["info"]["rho_augmented"].as_f64().unwrap());
+    assert!((a - b).abs() <= 1e-12, "simulate's radius {a} vs the design's {b}");
+    for bad in [&["--method", "tuned", "--weights", "matrix"][..], &["--method", "optimal", "--weights", "diagonal"]] {
+        let o = delaytrack(&[&["design"][..], bad, &["--out", "x.json"]].concat(), dir);
+        assert_eq!(o.status.code(), Some(2), "{bad:?}: {}", String::from_utf8_lossy(&o.stderr));
+        assert!(String::from_utf8_lossy(&o.stderr).contains("--weights"), "{bad:?}");
+    }
+}
