@@ -122,6 +122,11 @@ pub fn simulate_with(sc: &Scenario, gains: ResolvedGains, out: &Path, ui: Ui) ->
     let mut per_trial_ss = Vec::with_capacity(sc.trials as usize);
     let mut trial0 = None;
     // FDI: set up once (S_i from the predicted steady state); an error is fatal only when enabled
+    if sc.matrix_weights.is_some() && !sc.faults.is_empty() {
+        tracing::warn!(
+            "matrix consensus weights: no FDI comparison of the faults (set up from the scalar-weight steady state)"
+        );
+    }
     let setup = if sc.fdi.enabled || (!sc.faults.is_empty() && sc.matrix_weights.is_none()) {
         match FdiSetup::new(sc, &gains.K) {
             Ok(s) => Some(s),
