@@ -30,7 +30,7 @@ fn main() -> ExitCode {
     cli.role.after_exit(result.is_err());
     match result {
         Ok(s) => {
-            eprintln!("supervisor: {} steps in {:.3} s ({:.0} steps/s)", s.steps, s.wall_s, s.steps_per_second);
+            eprint!("{}", delaytrack::ui::launch::supervisor(&s));
             ExitCode::SUCCESS
         }
         Err(e) => {

@@ -525,3 +525,57 @@ pub fn case_row(v: &serde_json::Value) -> String {
         _ => v.to_string(),
     }
 }
+
+/// The cases `bench` runs when none is named: all but [`Case::Figures`].
+pub const DEFAULT_CASES: [Case; 5] = [Case::IpcFloor, Case::TimerFloor, Case::Deploy, Case::Realtime, Case::Simulate];
+
+impl CaseOptions {
+    /// Refuses settings no case can run with (exit code 2).
+    pub fn check(&self) -> Result<(), CommandError> {
+        if !(self.rt_seconds.is_finite() && self.rt_seconds > 0.0) {
+            return Err(CommandError::Input(format!("--rt-seconds must be a number > 0, got {}", self.rt_seconds)));
+        }
+        if let Some(p) = self.periods_ms.iter().find(|p| !(p.is_finite() && **p > 0.0)) {
+            return Err(CommandError::Input(format!("--periods-ms: every period must be > 0, got {p}")));
+        }
+        if self.ipc_rounds == 0 || self.deploy_steps == 0 {
+            return Err(CommandError::Input("--ipc-rounds and --deploy-steps must be > 0".into()));
+        }
+        Ok(())
+    }
+}
+
+/// The folder of the scenarios of `bench --scaling`: that of `scenario`, else the shipped
+/// `ipc_config/`.
+pub fn scaling_dir(scenario: Option<&std::path::Path>) -> std::path::PathBuf {
+    scenario
+        .and_then(|p| p.parent())
+        .map(std::path::PathBuf::from)
+        .unwrap_or_else(|| std::path::PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/ipc_config")))
+}
+
+/// `bench --case figures`: [`bench_in_process`] on `sc`; with `deployment`, also
+/// [`bench_deployment`] (at most 3 repetitions) and the ratio of the two throughputs.
+pub fn bench_figures(
+    sc: &Scenario,
+    scenario: Option<&std::path::Path>,
+    overrides: &crate::scenario::Overrides,
+    reps: usize,
+    deployment: bool,
+    ui: Ui,
+) -> Result<Vec<Figure>, CommandError> {
+    let mut figs = bench_in_process(sc, reps, ui)?;
+    if deployment {
+        // the first figure of each list is its steps per second
+        let dep = bench_deployment(scenario, overrides, reps.min(3))?;
+        let ratio = figs[0].value / dep[0].value;
+        figs.extend(dep);
+        figs.push(Figure {
+            name: "in-process / deployment throughput".into(),
+            value: ratio,
+            unit: "x".into(),
+            repetitions: reps.min(3),
+        });
+    }
+    Ok(figs)
+}

@@ -15,7 +15,10 @@
 //! - [`link_model`]: per-sample delay variation, packet loss, hold or on-arrival processing;
 //! - [`simulation`]: the in-process Monte Carlo simulator;
 //! - [`output`]: the CSV/JSON files every command writes and reads;
-//! - [`plot`]: the figures (PNG and SVG) drawn from those files.
+//! - [`plot`]: the figures (PNG and SVG) drawn from those files;
+//! - [`commands`]: the work of each `delaytrack` subcommand, and [`ui`]: its command line and
+//!   the text it prints (`bins/delaytrack.rs` only parses, dispatches and maps errors);
+//! - [`error`]: the one shape of a failed I/O at a path, shared by the error enums.
 //!
 //! The mathematics knows nothing of processes or shared memory; the deployment in [`ipc`] runs
 //! the same [`filter::SensorFilter::step`] in separate processes.
@@ -33,6 +36,7 @@ pub mod analysis;
 pub mod baselines;
 pub mod bench;
 pub mod commands;
+pub mod error;
 pub mod fault;
 pub mod fdi;
 pub mod filter;

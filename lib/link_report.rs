@@ -136,7 +136,7 @@ pub fn links(sc: &Scenario, drops: &[f64], out: &Path, ui: Ui) -> Result<LinksRe
             return Err(CommandError::Input(format!("--drops: a probability in [0, 1), got {d:?}")));
         }
     }
-    std::fs::create_dir_all(out).map_err(|e| CommandError::Failed(format!("{}: {e}", out.display())))?;
+    std::fs::create_dir_all(out).map_err(|e| crate::output::OutputError::io(out, e))?;
     let gains = resolve_gains(sc, ui)?;
     let K = &gains.K;
     let cl = sc.closed_loop(K.clone())?;

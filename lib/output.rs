@@ -9,30 +9,34 @@ use nalgebra::{Matrix6, Vector6};
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
+use crate::error::IoError;
 use crate::network::Graph;
 use crate::scenario::Scenario;
 
 #[derive(Debug, Error)]
 pub enum OutputError {
-    /// Reading or writing `path` failed.
-    #[error("{path}: {source}")]
-    Io {
-        path: String,
-        #[source]
-        source: std::io::Error,
-    },
+    /// Reading or writing a file failed.
+    #[error(transparent)]
+    Io(#[from] IoError),
     /// `path` is malformed at `line` (1-based; 0 when the whole file is at fault).
     #[error("{path}:{line}: {msg}")]
     Parse { path: String, line: usize, msg: String },
 }
 
+impl OutputError {
+    /// I/O on `path` failed.
+    pub fn io(path: &Path, source: std::io::Error) -> Self {
+        OutputError::Io(IoError::new(path, source))
+    }
+}
+
 fn io(path: &Path) -> impl Fn(std::io::Error) -> OutputError + '_ {
-    move |source| OutputError::Io { path: path.display().to_string(), source }
+    move |source| OutputError::io(path, source)
 }
 
 /// A `csv` crate error while writing `path` (only I/O can fail there: every row is flat).
 fn csv_io(path: &Path) -> impl Fn(csv::Error) -> OutputError + '_ {
-    move |e| OutputError::Io { path: path.display().to_string(), source: e.into() }
+    move |e| OutputError::io(path, e.into())
 }
 
 /// The header of `fdi.csv` (written by `simulate` and by the deployment's supervisor).
@@ -240,7 +244,7 @@ pub fn read_table(path: &Path) -> Result<(Vec<String>, Vec<Vec<f64>>), OutputErr
 fn csv_error(path: &Path, e: csv::Error) -> OutputError {
     let line = e.position().map_or(0, |p| p.line() as usize);
     match e.into_kind() {
-        csv::ErrorKind::Io(source) => OutputError::Io { path: path.display().to_string(), source },
+        csv::ErrorKind::Io(source) => OutputError::io(path, source),
         csv::ErrorKind::UnequalLengths { expected_len, len, .. } => OutputError::Parse {
             path: path.display().to_string(),
             line,
@@ -304,8 +308,7 @@ impl ResolvedScenarioJson {
 
 /// Writes any serialisable value as pretty JSON.
 pub fn write_json<T: Serialize>(path: &Path, value: &T) -> Result<(), OutputError> {
-    let text = serde_json::to_string_pretty(value)
-        .map_err(|e| OutputError::Io { path: path.display().to_string(), source: e.into() })?;
+    let text = serde_json::to_string_pretty(value).map_err(|e| OutputError::io(path, e.into()))?;
     std::fs::write(path, text + "\n").map_err(io(path))
 }
 

@@ -71,7 +71,7 @@ impl Default for PaperOptions {
 /// Runs the reproduction into `out`.
 pub fn paper(opts: &PaperOptions, out: &Path, ui: Ui) -> Result<PaperReport, CommandError> {
     let fig = out.join("figures");
-    std::fs::create_dir_all(&fig).map_err(|e| CommandError::Failed(format!("{}: {e}", fig.display())))?;
+    std::fs::create_dir_all(&fig).map_err(|e| output::OutputError::io(&fig, e))?;
     let base = Scenario::load(opts.scenario.as_deref(), &opts.overrides)?;
     let delay_seed = match &base.spec.delays {
         crate::scenario::DelaySpec::UniformRandom { seed, .. } => *seed,
@@ -240,8 +240,9 @@ pub fn paper(opts: &PaperOptions, out: &Path, ui: Ui) -> Result<PaperReport, Com
     };
     let rep = PaperReport { cases, uniform_scan, compare, figures };
     output::write_json(&out.join("paper.json"), &rep)?;
-    std::fs::write(out.join("report.md"), report_markdown(&rep, &gains.record.method, out))
-        .map_err(|e| CommandError::Failed(format!("report.md: {e}")))?;
+    let md = out.join("report.md");
+    std::fs::write(&md, report_markdown(&rep, &gains.record.method, out))
+        .map_err(|e| output::OutputError::io(&md, e))?;
     Ok(rep)
 }
 

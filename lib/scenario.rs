@@ -29,8 +29,8 @@ pub const PAPER_GAINS_JSON: &str = include_str!("../ipc_config/paper-gains.json"
 /// Anything wrong with a scenario. Every message names the field.
 #[derive(Debug, Error)]
 pub enum ScenarioError {
-    #[error("cannot read scenario {path}: {msg}")]
-    Read { path: String, msg: String },
+    #[error("cannot read scenario {0}")]
+    Read(#[source] crate::error::IoError),
     #[error("scenario {path}: {msg}")]
     Parse { path: String, msg: String },
     #[error("scenario field `{field}`: {msg}")]
@@ -620,8 +620,7 @@ pub fn load_spec(path: Option<&Path>) -> Result<(ScenarioSpec, Source), Scenario
     match path {
         None => Ok((ScenarioSpec::parse(PAPER_TOML, "built-in paper.toml")?, Source::BuiltIn)),
         Some(p) => {
-            let text = std::fs::read_to_string(p)
-                .map_err(|e| ScenarioError::Read { path: p.display().to_string(), msg: e.to_string() })?;
+            let text = std::fs::read_to_string(p).map_err(|e| ScenarioError::Read(crate::error::IoError::new(p, e)))?;
             Ok((ScenarioSpec::parse(&text, &p.display().to_string())?, Source::File(p.to_path_buf())))
         }
     }

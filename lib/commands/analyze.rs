@@ -59,7 +59,7 @@ pub fn design(sc: &Scenario, out: &Path, ui: Ui) -> Result<GainsFile, CommandErr
 pub fn replay(sc: &Scenario, measurements: &Path, out: &Path, ui: Ui) -> Result<PathBuf, CommandError> {
     let rec = output::read_measurements(measurements, &sc.graph)?;
     let gains = resolve_gains(sc, ui)?;
-    std::fs::create_dir_all(out).map_err(|e| OutputError::Io { path: out.display().to_string(), source: e })?;
+    std::fs::create_dir_all(out).map_err(|e| OutputError::io(out, e))?;
     let path = out.join("estimates.csv");
     let mut w = output::CsvWriter::for_rows::<output::EstimateRow>(&path)?;
     for (t, y) in rec.iter().enumerate() {
@@ -70,4 +70,31 @@ pub fn replay(sc: &Scenario, measurements: &Path, out: &Path, ui: Ui) -> Result<
     w.finish()?;
     output::write_json(&out.join("scenario.json"), &ResolvedScenarioJson::new(sc, &gains.K))?;
     Ok(path)
+}
+
+/// Most sensors for which `analyze` predicts the MSE: the factored prediction costs about
+/// N^2 x horizon, seconds at N = 100, many minutes at N = 1000 (tests/design_limits.rs
+/// geo1000_factored_prediction).
+pub const PREDICT_MAX_SENSORS: usize = 300;
+
+/// Everything `delaytrack analyze` reports ([`analyze`], printed by [`crate::ui::analyze`]).
+#[derive(Debug, Clone)]
+pub struct AnalyzeOutcome {
+    pub report: AnalysisReport,
+    /// The method of the gains analysed (`lmi`, `file`, ...).
+    pub gains_method: String,
+    /// [`info_limit_mse`] of the scenario.
+    pub info_limit_mse: Option<f64>,
+    /// [`predicted_mse_scalable`] for a stable loop of at most [`PREDICT_MAX_SENSORS`] sensors.
+    pub predicted: Option<(crate::prediction::FactoredPrediction, f64)>,
+}
+
+/// `delaytrack analyze`: [`analyze_scenario`], the information limit and, where affordable, the
+/// predicted MSE of the gains.
+pub fn analyze_all(sc: &Scenario, scan_limit: usize, ui: Ui) -> Result<AnalyzeOutcome, CommandError> {
+    let (report, g) = analyze_scenario(sc, scan_limit, ui)?;
+    let info_limit_mse = info_limit_mse(sc);
+    let predicted =
+        if report.stable && sc.n() <= PREDICT_MAX_SENSORS { predicted_mse_scalable(sc, &g.K) } else { None };
+    Ok(AnalyzeOutcome { report, gains_method: g.record.method, info_limit_mse, predicted })
 }

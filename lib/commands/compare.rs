@@ -141,7 +141,7 @@ pub fn compare(sc: &Scenario, out: &Path, ui: Ui) -> Result<CompareReport, Comma
     use crate::baselines::{centralized_kf::CentralizedKf, flooding, local, mse_single, nonlinear_tdoa};
     use crate::prediction::MsePredictor;
     let t0 = Instant::now();
-    std::fs::create_dir_all(out).map_err(|e| OutputError::Io { path: out.display().to_string(), source: e })?;
+    std::fs::create_dir_all(out).map_err(|e| OutputError::io(out, e))?;
     let is_optimal = matches!(sc.spec.gains.method, GainMethod::Optimal);
     // the delay-aware optimal gain: the scenario's own when its method is `optimal`
     let design_optimal = |ui| optimal_gains(sc, ui, std::slice::from_ref(&sc.delays), GainMethod::Optimal);

@@ -2,7 +2,8 @@
 //! module a command: [`simulate`](mod@simulate) (with its FDI summary in [`fdi_summary`]),
 //! [`analyze`](mod@analyze) (also `design` and `filter`), [`compare`](mod@compare), and the gain
 //! resolution they share in [`gains`]. `bins/delaytrack.rs` parses arguments, calls these and
-//! prints; [`CommandError::exit_code`] is the one place errors become exit codes.
+//! prints the text [`crate::ui`] renders of their reports; [`CommandError::exit_code`] is the one
+//! place errors become exit codes (reached through [`exit_code_of`]).
 
 use std::path::Path;
 
@@ -15,6 +16,7 @@ use crate::filter::FilterError;
 use crate::gain::GainError;
 use crate::ipc::IpcError;
 use crate::output::OutputError;
+use crate::plot::PlotError;
 use crate::scenario::{Overrides, Scenario, ScenarioError};
 
 pub mod analyze;
@@ -47,6 +49,9 @@ pub enum CommandError {
     Fdi(#[from] FdiError),
     #[error(transparent)]
     Baseline(#[from] BaselineError),
+    /// `plot` could not read its folder or draw a figure (bad input: exit code 2).
+    #[error(transparent)]
+    Plot(#[from] PlotError),
     #[error("{0}")]
     Input(String),
     #[error("{0}")]
@@ -72,7 +77,7 @@ impl CommandError {
     /// codes for the deployment.
     pub fn exit_code(&self) -> i32 {
         match self {
-            CommandError::Scenario(_) | CommandError::Input(_) => 2,
+            CommandError::Scenario(_) | CommandError::Input(_) | CommandError::Plot(_) => 2,
             CommandError::Gain(GainError::File { .. } | GainError::Shape { .. } | GainError::LmiUnavailable) => 2,
             CommandError::Output(OutputError::Parse { .. }) => 2,
             CommandError::Deployment(e) => e.exit_code(),
@@ -80,6 +85,23 @@ impl CommandError {
             _ => 1,
         }
     }
+}
+
+/// The exit code of an error however it was wrapped (`anyhow` context in `bins/delaytrack.rs`):
+/// the first [`CommandError`] or [`IpcError`] of its source chain decides
+/// ([`CommandError::exit_code`], [`IpcError::exit_code`]); 1 for any other error.
+pub fn exit_code_of(e: &(dyn std::error::Error + 'static)) -> i32 {
+    let mut cur = Some(e);
+    while let Some(c) = cur {
+        if let Some(c) = c.downcast_ref::<CommandError>() {
+            return c.exit_code();
+        }
+        if let Some(i) = c.downcast_ref::<IpcError>() {
+            return i.exit_code();
+        }
+        cur = c.source();
+    }
+    1
 }
 
 /// Half-width of a 95% normal confidence interval of the mean of `v`.

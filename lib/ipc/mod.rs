@@ -42,6 +42,7 @@ use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
 use crate::commands::CommandError;
+use crate::error::IoError;
 use crate::filter::FilterError;
 use crate::gain::{GainError, GainsFile};
 use crate::output::OutputError;
@@ -79,12 +80,8 @@ pub enum IpcError {
     Input(String),
     #[error("scenario does not fit the deployment's fixed payloads: {0}")]
     Limits(String),
-    #[error("{path}: {source}")]
-    Io {
-        path: String,
-        #[source]
-        source: std::io::Error,
-    },
+    #[error(transparent)]
+    Io(#[from] IoError),
     #[error("{0}")]
     Child(String),
     #[error(transparent)]
@@ -121,7 +118,7 @@ impl IpcError {
     }
 
     pub(crate) fn io(path: &Path, source: std::io::Error) -> IpcError {
-        IpcError::Io { path: path.display().to_string(), source }
+        IpcError::Io(IoError::new(path, source))
     }
 }
 

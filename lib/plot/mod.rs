@@ -58,13 +58,9 @@ impl Series {
 /// Everything that can go wrong while reading data or drawing a figure.
 #[derive(Debug, thiserror::Error)]
 pub enum PlotError {
-    /// Reading or writing `path` failed.
-    #[error("{}: {source}", path.display())]
-    Io {
-        path: PathBuf,
-        #[source]
-        source: std::io::Error,
-    },
+    /// Reading or writing a file failed.
+    #[error(transparent)]
+    Io(#[from] crate::error::IoError),
     /// `file` is malformed at `line` (1-based; 0 when the whole file is at fault).
     #[error("{}:{line}: {msg}", file.display())]
     Parse { file: PathBuf, line: usize, msg: String },
@@ -75,7 +71,7 @@ pub enum PlotError {
 
 impl PlotError {
     pub(crate) fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
-        PlotError::Io { path: path.into(), source }
+        PlotError::Io(crate::error::IoError::new(path, source))
     }
 }
 

@@ -283,13 +283,13 @@ fn bad_inputs_are_errors_not_panics() {
     let sim = out_dir("bad_inputs");
     // Nothing there.
     match plot_output_dir(&sim, &sim, 0) {
-        Err(PlotError::Io { source, .. }) => {
+        Err(PlotError::Io(crate::error::IoError { source, .. })) => {
             assert_eq!(source.kind(), std::io::ErrorKind::NotFound)
         }
         other => panic!("{other:?}"),
     }
     match plot_output_dir(&sim.join("missing"), &sim, 0) {
-        Err(PlotError::Io { .. }) => {}
+        Err(PlotError::Io(_)) => {}
         other => panic!("{other:?}"),
     }
     // A bad number on line 3.

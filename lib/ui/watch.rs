@@ -126,7 +126,7 @@ fn run_lines(obs: &Observer, st: &mut WatchState, o: &WatchOptions, stop: &Atomi
     let mut idle = Instant::now();
     let mut shown = 0u64;
     let mut next_frame = Instant::now() + o.interval;
-    let io = |e: std::io::Error| IpcError::Io { path: "stdout".into(), source: e };
+    let io = |e: std::io::Error| IpcError::io(std::path::Path::new("stdout"), e);
     loop {
         if stop.load(Ordering::SeqCst) || crate::ipc::lifecycle::stop_signal().is_some() {
             return Ok(WatchEnd::Stopped);
@@ -161,7 +161,7 @@ fn run_lines(obs: &Observer, st: &mut WatchState, o: &WatchOptions, stop: &Atomi
 }
 
 fn run_tui(obs: &Observer, st: &mut WatchState, o: &WatchOptions, stop: &AtomicBool) -> Result<WatchEnd, IpcError> {
-    let mut term = ratatui::try_init().map_err(|e| IpcError::Io { path: "the terminal".into(), source: e })?;
+    let mut term = ratatui::try_init().map_err(|e| IpcError::io(std::path::Path::new("the terminal"), e))?;
     let r = (|| {
         let mut idle = Instant::now();
         let mut drawn = Instant::now() - o.interval;
@@ -171,7 +171,7 @@ fn run_tui(obs: &Observer, st: &mut WatchState, o: &WatchOptions, stop: &AtomicB
             }
             pump(obs, st, Duration::from_millis(20), &mut idle, o)?;
             if drawn.elapsed() >= o.interval || st.ended || st.gone {
-                term.draw(|f| draw(f, st)).map_err(|e| IpcError::Io { path: "the terminal".into(), source: e })?;
+                term.draw(|f| draw(f, st)).map_err(|e| IpcError::io(std::path::Path::new("the terminal"), e))?;
                 drawn = Instant::now();
             }
             if st.ended {
@@ -390,4 +390,90 @@ pub fn draw(f: &mut Frame, st: &WatchState) {
 pub fn stdout_is_terminal() -> bool {
     use std::io::IsTerminal;
     std::io::stdout().is_terminal()
+}
+
+/// The options of `delaytrack watch` (the command line's, [`super::cli::Cmd::Watch`]).
+#[derive(Debug, Clone)]
+pub struct WatchCommand {
+    /// The launch's output folder (unless `prefix`).
+    pub out: std::path::PathBuf,
+    /// The launch's iceoryx2 prefix instead, with the base settings `iox_config`.
+    pub prefix: Option<String>,
+    pub iox_config: Option<std::path::PathBuf>,
+    pub json: bool,
+    pub plain: bool,
+    pub interval_ms: u64,
+    pub limit: u64,
+    pub timeout_s: f64,
+}
+
+/// `delaytrack watch`: finds the launch, shows it until the run ends (or `limit`), leaves the
+/// final frame of the view in the scrollback. A launch that ends without finishing its run is a
+/// failure; a stop by a signal exits with 128 + the signal.
+pub fn watch_command(c: &WatchCommand) -> Result<(), crate::commands::CommandError> {
+    use crate::commands::CommandError;
+    use crate::ipc::observer::FIND_TIMEOUT;
+    if !(c.timeout_s.is_finite() && c.timeout_s > 0.0) {
+        return Err(CommandError::Input(format!("--timeout-s must be a number > 0, got {}", c.timeout_s)));
+    }
+    crate::ipc::lifecycle::install_stop_handler();
+    let target = match &c.prefix {
+        Some(p) => Target::from_prefix(p, c.iox_config.as_deref()),
+        None => Target::from_out(&c.out, FIND_TIMEOUT),
+    }?;
+    let mode = if c.json {
+        WatchMode::Json
+    } else if c.plain || !stdout_is_terminal() {
+        WatchMode::Plain
+    } else {
+        WatchMode::Tui
+    };
+    let o = WatchOptions {
+        mode,
+        interval: Duration::from_millis(c.interval_ms.max(10)),
+        limit: c.limit,
+        idle_timeout: Duration::from_secs_f64(c.timeout_s),
+        ..WatchOptions::default()
+    };
+    let stop = AtomicBool::new(false);
+    let (st, end) = watch(target, &o, &stop)?;
+    if mode == WatchMode::Tui {
+        // the final frame stays in the scrollback
+        print!("{}", frame_text(&st, 100, 24));
+    }
+    match end {
+        WatchEnd::LaunchGone => Err(CommandError::Failed(format!(
+            "launch {} ended without finishing its run (failed or stopped)",
+            st.prefix
+        ))),
+        WatchEnd::Stopped => match crate::ipc::lifecycle::stop_signal() {
+            Some(s) => Err(CommandError::Exit { code: 128 + s, msg: format!("watch stopped by signal {s}") }),
+            None => Ok(()),
+        },
+        _ => Ok(()),
+    }
+}
+
+/// `launch --watch`: the terminal view (or, without a terminal, a text frame every second) in a
+/// thread of the launcher. Ctrl-C in the view stops the run as SIGINT would (raw mode turns it
+/// into a key).
+pub fn launch_hook() -> crate::ipc::launch::ObserverHook {
+    use crate::ipc::observer::FIND_TIMEOUT;
+    crate::ipc::launch::ObserverHook(std::sync::Arc::new(|out, done| {
+        let tui = stdout_is_terminal();
+        let o = WatchOptions {
+            mode: if tui { WatchMode::Tui } else { WatchMode::Plain },
+            interval: Duration::from_millis(if tui { 100 } else { 1000 }),
+            ..WatchOptions::default()
+        };
+        let r = Target::from_out(&out, FIND_TIMEOUT).and_then(|t| watch(t, &o, &done));
+        match r {
+            Ok((_, WatchEnd::Interrupt)) => {
+                // SAFETY: signalling this process.
+                unsafe { libc::kill(libc::getpid(), libc::SIGINT) };
+            }
+            Ok(_) => {}
+            Err(e) => eprintln!("warning: the live view ended: {e}"),
+        }
+    }))
 }

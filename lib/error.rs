@@ -1,0 +1,29 @@
+//! The one shape of "I/O at a path failed" that every error enum of the library carries
+//! ([`crate::output::OutputError::Io`], [`crate::ipc::IpcError::Io`],
+//! [`crate::plot::PlotError::Io`], [`crate::scenario::ScenarioError::Read`]).
+
+use std::path::{Path, PathBuf};
+
+use thiserror::Error;
+
+/// Reading, writing or creating `path` failed. The message is `PATH: CAUSE`, as every message
+/// of the library names its cause; [`source`](std::error::Error::source) is the `io::Error`.
+/// `path` may also name a non-file (`stdout`, `the terminal`, `the current executable`).
+#[derive(Debug, Error)]
+#[error("{}: {source}", path.display())]
+pub struct IoError {
+    pub path: PathBuf,
+    #[source]
+    pub source: std::io::Error,
+}
+
+impl IoError {
+    pub fn new(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
+        IoError { path: path.into(), source }
+    }
+
+    /// The `map_err` of an I/O call on `path`: `.map_err(IoError::at(path))`.
+    pub fn at(path: &Path) -> impl Fn(std::io::Error) -> IoError + '_ {
+        move |source| IoError::new(path, source)
+    }
+}

@@ -1,0 +1,406 @@
+//! The command line of `delaytrack` (clap): every subcommand and option. `bins/delaytrack.rs`
+//! parses it and dispatches each [`Cmd`] to the library's command functions; tests can parse
+//! argument lists with [`Cli::try_parse_from`](clap::Parser::try_parse_from).
+
+use std::path::PathBuf;
+
+use clap::{Args, Parser, Subcommand};
+
+use crate::scenario::Overrides;
+
+#[derive(Parser)]
+#[command(name = "delaytrack", version, about = "Delay-tolerant distributed target tracking with linear TDOA over sensor networks", long_about = None)]
+pub struct Cli {
+    /// No progress bars.
+    #[arg(long, short, global = true)]
+    pub quiet: bool,
+    #[command(subcommand)]
+    /// Without a subcommand: `launch` the built-in paper scenario as separate processes
+    /// (lock-step) into `out/`, and compare with the in-process run.
+    pub cmd: Option<Cmd>,
+}
+
+/// Options shared by every command that runs a scenario.
+#[derive(Args, Clone, Default)]
+pub struct ScenarioArgs {
+    /// Scenario TOML file (default: the built-in paper scenario, ipc_config/paper.toml).
+    #[arg(long, value_name = "FILE")]
+    pub scenario: Option<PathBuf>,
+    /// Number of time steps (overrides the scenario).
+    #[arg(long)]
+    pub steps: Option<u64>,
+    /// Number of Monte Carlo trials (overrides the scenario).
+    #[arg(long)]
+    pub trials: Option<u64>,
+    /// Seed of the truth and measurement noise (overrides the scenario).
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Override every link's delay: constant:D, zero, uniform:TAUBAR[:SEED].
+    #[arg(long, value_name = "SPEC")]
+    pub delays: Option<String>,
+    /// Override the gain method: lmi, tuned, file, optimal, robust-optimal, local.
+    #[arg(long, value_name = "METHOD")]
+    pub gain: Option<String>,
+    /// Inject a fault: KIND:SENSOR:START[:END]:MAGNITUDE, KIND = bias (offset, m^2), stuck (value
+    /// frozen) or noise (variance factor); e.g. bias:2:400:2.5. Repeatable.
+    #[arg(long = "fault", value_name = "SPEC")]
+    pub faults: Vec<String>,
+    /// Local fault detection and isolation: on or off (overrides the scenario's [fdi] enabled).
+    #[arg(long, value_name = "on|off")]
+    pub fdi: Option<String>,
+    /// Per-sample delay of every link: fixed (at its delay), uniform (on [links.tau_min, its
+    /// delay]) or bursty (a good/bad Markov chain); overrides the scenario's [links].
+    #[arg(long, value_name = "fixed|uniform|bursty")]
+    pub variation: Option<String>,
+    /// What a receiver uses at step k: hold (the sample of stamp k-1-tau, the paper's rule) or
+    /// on-arrival (the freshest that has arrived, compensated by F^(k-s)).
+    #[arg(long, value_name = "hold|on-arrival")]
+    pub processing: Option<String>,
+    /// Probability that a sample is lost on its link, in [0, 1).
+    #[arg(long, value_name = "P")]
+    pub drop: Option<f64>,
+}
+
+impl ScenarioArgs {
+    pub fn overrides(&self) -> Overrides {
+        Overrides {
+            steps: self.steps,
+            trials: self.trials,
+            seed: self.seed,
+            delays: self.delays.clone(),
+            gain: self.gain.clone(),
+            faults: self.faults.clone(),
+            fdi: self.fdi.clone(),
+            variation: self.variation.clone(),
+            processing: self.processing.clone(),
+            drop: self.drop,
+        }
+    }
+}
+
+#[derive(Subcommand)]
+pub enum Cmd {
+    /// Monte Carlo simulation of the distributed filter; writes truth, estimates, measurements, MSE and a summary.
+    Simulate {
+        #[command(flatten)]
+        sc: ScenarioArgs,
+        /// Output folder.
+        #[arg(long, default_value = "out")]
+        out: PathBuf,
+    },
+    /// Observability, spectral radii (delay-free, augmented, worst case), Theorem 1, largest stable uniform delay.
+    Analyze {
+        #[command(flatten)]
+        sc: ScenarioArgs,
+        /// Print one JSON object instead of text.
+        #[arg(long)]
+        json: bool,
+        /// Scan uniform delays up to this bound.
+        #[arg(long, default_value_t = 100)]
+        scan_max: usize,
+    },
+    /// Design gains and write them to a gains file (read by a scenario's `file` gain method).
+    Design {
+        #[command(flatten)]
+        sc: ScenarioArgs,
+        /// Design method: lmi (needs the `lmi` feature), tuned, optimal, robust-optimal or local.
+        #[arg(long)]
+        method: String,
+        /// LMI decay bound alpha (default: best found by bisection).
+        #[arg(long)]
+        alpha: Option<f64>,
+        /// Gains file to write.
+        #[arg(long, default_value = "gains.json")]
+        out: PathBuf,
+    },
+    /// Measure throughput and cost figures (median of repetitions, one run, so ratios are comparable).
+    Bench {
+        #[command(flatten)]
+        sc: ScenarioArgs,
+        /// Repetitions per figure.
+        #[arg(long, default_value_t = 5)]
+        reps: usize,
+        /// Print JSON.
+        #[arg(long)]
+        json: bool,
+        /// Also run the lock-step deployment (one process per sensor) and report its throughput.
+        #[arg(long)]
+        deployment: bool,
+        /// Instead: how design (local gains), certificate (sparse and dense radius) and simulation
+        /// cost grow with N = 6, 20, 100, 1000 (geo scenarios of ipc_config/, same density).
+        #[arg(long)]
+        scaling: bool,
+        /// Sizes for --scaling.
+        #[arg(long, value_delimiter = ',', default_value = "6,20,100,1000")]
+        sizes: Vec<usize>,
+        /// Cases to run (comma-separated; default all but figures): ipc-floor, timer-floor,
+        /// deploy, realtime, simulate, figures (the older in-process table).
+        #[arg(long = "case", value_enum, value_delimiter = ',')]
+        cases: Vec<crate::bench::Case>,
+        /// Round trips of each ipc-floor ping-pong.
+        #[arg(long, default_value_t = 5000)]
+        ipc_rounds: u64,
+        /// Steps of the deploy case (lock-step).
+        #[arg(long, default_value_t = 20000)]
+        deploy_steps: u64,
+        /// Length of each real-time run and each timer-floor measurement, seconds.
+        #[arg(long, default_value_t = 3.0)]
+        rt_seconds: f64,
+        /// Periods of the realtime and timer-floor cases, ms.
+        #[arg(long, value_delimiter = ',', default_value = "10,1,0.5")]
+        periods_ms: Vec<f64>,
+        /// SCHED_FIFO priority of the timer floor and of every role of the deployment cases.
+        #[arg(long, value_name = "N", value_parser = clap::value_parser!(i32).range(1..=99))]
+        rt_priority: Option<i32>,
+        /// CPU affinity of the deployment cases' roles (as launch --cpus).
+        #[arg(long = "cpus", value_name = "[ROLE=]LIST")]
+        cpus: Vec<String>,
+        /// Spin window of the emulator's real-time release, us (as launch --spin-us).
+        #[arg(long, default_value_t = crate::ipc::DEFAULT_SPIN_US)]
+        spin_us: u64,
+    },
+    /// Reproduce the paper's simulation section (taubar = 0, 8, 20): figures and report.md.
+    Paper {
+        #[command(flatten)]
+        sc: ScenarioArgs,
+        /// Output folder.
+        #[arg(long, default_value = "out-paper")]
+        out: PathBuf,
+        /// Largest uniform delay in the stability figure.
+        #[arg(long, default_value_t = 40)]
+        scan_max: usize,
+        /// Sensor whose state errors are drawn.
+        #[arg(long, default_value_t = 0)]
+        sensor: usize,
+        /// Skip the baselines comparison.
+        #[arg(long)]
+        no_compare: bool,
+    },
+    /// Draw the figures (PNG and SVG) of an output folder written by simulate, filter or launch.
+    Plot {
+        /// Output folder to read.
+        dir: PathBuf,
+        /// Where to write the figures (default: DIR/figures).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Sensor whose state errors are drawn.
+        #[arg(long, default_value_t = 0)]
+        sensor: usize,
+    },
+    /// Run the deployment: supervisor, link emulator and one sensor-node process per sensor over iceoryx2 shared memory (trial 0).
+    Launch {
+        #[command(flatten)]
+        sc: ScenarioArgs,
+        /// lockstep: as fast as the machine allows; realtime: one step every --period-ms.
+        #[arg(long, value_enum, default_value = "lockstep")]
+        mode: crate::ipc::Mode,
+        /// Real-time mode: the step period in wall-clock milliseconds.
+        #[arg(long, default_value_t = 1.0)]
+        period_ms: f64,
+        /// Output folder (the files of simulate for trial 0, plus the deployment's summary.json).
+        #[arg(long, default_value = "out-launch")]
+        out: PathBuf,
+        /// Every wait of every process gives up after this many seconds.
+        #[arg(long, default_value_t = 10.0)]
+        timeout_s: f64,
+        /// Use this gains file (delaytrack design) instead of resolving the scenario's gains.
+        #[arg(long, value_name = "FILE")]
+        gains: Option<PathBuf>,
+        /// iceoryx2 settings (default: the built-in copy of ipc_config/iceoryx2.toml).
+        #[arg(long, value_name = "FILE")]
+        iox_config: Option<PathBuf>,
+        /// Start the roles from the supervisor, sensor-node and link-emulator programs in this
+        /// folder (default: this program, `delaytrack role ...`).
+        #[arg(long, value_name = "DIR")]
+        bin_dir: Option<PathBuf>,
+        /// Skip the byte-for-byte comparison with the in-process simulator.
+        #[arg(long)]
+        no_verify: bool,
+        /// Run every role in SCHED_FIFO at this priority (1-99) where permitted; a warning and
+        /// SCHED_OTHER where not.
+        #[arg(long, value_name = "N", value_parser = clap::value_parser!(i32).range(1..=99))]
+        rt_priority: Option<i32>,
+        /// CPU affinity: LIST (every role, e.g. 0-1) or ROLE=LIST with ROLE supervisor,
+        /// link-emulator, sensor-node (every node) or sensor-node-I; repeatable, later wins.
+        #[arg(long = "cpus", value_name = "[ROLE=]LIST")]
+        cpus: Vec<String>,
+        /// Real time: the emulator sleeps until this many us before a release is due, then spins (0: off).
+        #[arg(long, default_value_t = crate::ipc::DEFAULT_SPIN_US)]
+        spin_us: u64,
+        /// Watch the run live in a terminal view (`delaytrack watch`); without a terminal, print
+        /// a text frame of it every second. In the view, q closes it (the run goes on) and Ctrl-C
+        /// stops the run.
+        #[arg(long)]
+        watch: bool,
+        /// Run K domains on this machine, connected only through Zenoh over 127.0.0.1 (each its
+        /// own iceoryx2 prefix; needs the `zenoh` feature). Results in OUT, each domain in OUT/hD.
+        #[arg(long, value_name = "K", conflicts_with_all = ["deployment", "watch"])]
+        hosts: Option<usize>,
+        /// With --hosts: the domain of each sensor, e.g. 0,0,0,1,1,1 (default round-robin).
+        #[arg(long, value_name = "LIST", requires = "hosts")]
+        placement: Option<String>,
+        /// With --hosts: domain d listens on 127.0.0.1:PORT+d (default: free ports).
+        #[arg(long, value_name = "PORT", requires = "hosts")]
+        zenoh_port: Option<u16>,
+        /// One domain of a multi-machine run: the deployment file (TOML, see
+        /// ipc_config/deployment.toml); with --host.
+        #[arg(long, value_name = "FILE", requires = "host", conflicts_with = "watch")]
+        deployment: Option<PathBuf>,
+        /// With --deployment: this machine's host name in the file.
+        #[arg(long, value_name = "NAME", requires = "deployment")]
+        host: Option<String>,
+    },
+    /// Watch a running launch live: a terminal view of its monitor service (progress, MSE,
+    /// every sensor's error, hop latency, late ticks, lost samples). It never slows the run.
+    Watch {
+        /// The launch's output folder (it reads launch.json and config/iceoryx2.toml there; a
+        /// launch about to start is waited for up to 10 s).
+        #[arg(long, default_value = "out", conflicts_with = "prefix")]
+        out: PathBuf,
+        /// The launch's iceoryx2 prefix instead (dtl<pid>x<nonce>_, printed by launch and in
+        /// launch.json), with the built-in iceoryx2 settings or --iox-config.
+        #[arg(long)]
+        prefix: Option<String>,
+        /// With --prefix: the base iceoryx2 settings the launch was started with.
+        #[arg(long, value_name = "FILE", requires = "prefix")]
+        iox_config: Option<PathBuf>,
+        /// Print every monitor sample as a JSON line instead of the view.
+        #[arg(long, conflicts_with = "plain")]
+        json: bool,
+        /// Print a text frame of the view every --interval-ms instead of taking the terminal
+        /// (the default when stdout is not a terminal).
+        #[arg(long)]
+        plain: bool,
+        /// Redraw interval (the view) or frame interval (--plain), ms.
+        #[arg(long, default_value_t = 1000)]
+        interval_ms: u64,
+        /// Stop after this many frames (--plain) or samples (--json); 0: until the run ends.
+        #[arg(long, default_value_t = 0)]
+        limit: u64,
+        /// Give up after this many seconds without a sample.
+        #[arg(long, default_value_t = 30.0)]
+        timeout_s: f64,
+    },
+    /// Remove the shared memory of earlier launches that are no longer alive (their launcher and
+    /// every node gone); live launches and other users' files are left alone.
+    Clean {
+        /// iceoryx2 settings (default: the built-in copy of ipc_config/iceoryx2.toml).
+        #[arg(long, value_name = "FILE")]
+        iox_config: Option<PathBuf>,
+    },
+    /// One process of a deployment (started by `launch`; also available as the programs
+    /// supervisor, sensor-node and link-emulator).
+    #[command(subcommand)]
+    Role(RoleCmd),
+    /// Every method (centralized KF, consensus with the scenario's gains, naive delays, delay-aware optimal gains, local KF, nonlinear TDOA EKF and consensus) on the same trials; writes compare.json and compare_mse.csv.
+    Compare {
+        #[command(flatten)]
+        sc: ScenarioArgs,
+        /// Output folder.
+        #[arg(long, default_value = "out-compare")]
+        out: PathBuf,
+    },
+    /// Link models: steady-state MSE against the drop probability and against the delay
+    /// variation, for hold and on-arrival processing (links.json, links.csv, figures).
+    Links {
+        #[command(flatten)]
+        sc: ScenarioArgs,
+        /// Drop probabilities of the sweep.
+        #[arg(long, value_delimiter = ',', default_value = "0,0.1,0.2,0.3,0.4,0.5")]
+        drops: Vec<f64>,
+        /// Output folder.
+        #[arg(long, default_value = "out-links")]
+        out: PathBuf,
+    },
+    /// Run the filter on recorded measurements (trial,step,sensor,neighbor,value) and write estimates.csv.
+    Filter {
+        #[command(flatten)]
+        sc: ScenarioArgs,
+        /// Recorded measurements CSV.
+        #[arg(long, value_name = "FILE")]
+        measurements: PathBuf,
+        /// Output folder.
+        #[arg(long, default_value = "out-filter")]
+        out: PathBuf,
+    },
+}
+
+/// The roles of a deployment.
+#[derive(Subcommand)]
+pub enum RoleCmd {
+    /// Clock, truth, beacons, collection, output files.
+    Supervisor {
+        /// Output folder.
+        #[arg(long)]
+        out: PathBuf,
+        #[command(flatten)]
+        role: crate::ipc::RoleArgs,
+    },
+    /// One sensor's filter.
+    SensorNode {
+        /// Sensor id (0-based).
+        #[arg(long)]
+        id: usize,
+        #[command(flatten)]
+        role: crate::ipc::RoleArgs,
+    },
+    /// One delay line per directed link.
+    LinkEmulator {
+        #[command(flatten)]
+        role: crate::ipc::RoleArgs,
+    },
+    /// A domain's bridge to the other domains over Zenoh (multi-host runs, `zenoh` feature).
+    Bridge {
+        /// Where it writes bridge.json (its counts and the cross-domain hop).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        #[command(flatten)]
+        role: crate::ipc::RoleArgs,
+    },
+    /// The second process of `bench`'s ipc-floor ping-pong (started by bench).
+    #[command(hide = true)]
+    FloorPeer {
+        #[arg(long, value_name = "FILE")]
+        iox_config: PathBuf,
+        #[arg(long, default_value = "estimate")]
+        payload: String,
+        #[arg(long)]
+        cpu: Option<usize>,
+        /// The measuring process (the peer stops when it is gone).
+        #[arg(long)]
+        parent: u32,
+    },
+}
+
+impl Cmd {
+    /// What `delaytrack` without a subcommand runs: `launch` of the built-in scenario into `out/`
+    /// (lock-step, compared with the in-process run).
+    pub fn default_launch() -> Cmd {
+        Cmd::Launch {
+            sc: ScenarioArgs::default(),
+            mode: crate::ipc::Mode::Lockstep,
+            period_ms: 1.0,
+            out: PathBuf::from("out"),
+            timeout_s: 10.0,
+            gains: None,
+            iox_config: None,
+            bin_dir: None,
+            no_verify: false,
+            watch: false,
+            rt_priority: None,
+            cpus: Vec::new(),
+            spin_us: crate::ipc::DEFAULT_SPIN_US,
+            hosts: None,
+            placement: None,
+            zenoh_port: None,
+            deployment: None,
+            host: None,
+        }
+    }
+
+    /// Whether the command runs or is part of a deployment (launch, watch, a role): those keep
+    /// SIGPIPE ignored, so that a closed stdout never kills a launcher before its clean-up.
+    pub fn is_deployment(cmd: Option<&Cmd>) -> bool {
+        matches!(cmd, None | Some(Cmd::Launch { .. } | Cmd::Watch { .. } | Cmd::Role(_)))
+    }
+}
