@@ -25,7 +25,7 @@
 
 // index loops over sensors and states read like the paper's sums
 #![allow(clippy::needless_range_loop)]
-// the paper's letters: F, H, K, W, Dbar, P, Q, R
+// the paper's letters: F, H, K, W, Dbar, P, Q, R (for the whole crate: modules do not repeat it)
 #![allow(non_snake_case)]
 
 // links the system OpenBLAS/LAPACK that clarabel's SDP cones need

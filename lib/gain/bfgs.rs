@@ -43,7 +43,6 @@ pub(crate) struct BfgsResult<P> {
 
 /// Minimises `obj` from the certified start `(th, J, point)`; `progress(iteration, J)` after
 /// every accepted step.
-#[allow(non_snake_case)]
 pub(crate) fn minimise<O: CertifiedObjective>(
     obj: &mut O,
     mut th: DVector<f64>,

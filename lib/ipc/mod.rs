@@ -15,7 +15,6 @@
 //! Payloads are in [`payload`], the service table and the ports in [`services`], waiting and
 //! signals in [`lifecycle`]. Waiting is event-driven (a WaitSet over the inboxes); every wait has
 //! a timeout.
-#![allow(non_snake_case)]
 
 #[cfg(feature = "zenoh")]
 pub mod bridge;

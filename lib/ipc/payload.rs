@@ -5,7 +5,6 @@
 //! process (in any language) that uses the same layout and name can open the services. Every
 //! payload starts with the same four header fields: step stamp, sender, sequence number and the
 //! sender's `CLOCK_MONOTONIC` send time in nanoseconds. Padding is explicit.
-#![allow(non_snake_case)]
 
 use iceoryx2::prelude::*;
 

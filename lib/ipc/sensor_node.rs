@@ -12,7 +12,6 @@
 //!
 //! [`SensorNode`] is the role as a state machine, one method per event; [`run_sensor_node`] wires
 //! it to iceoryx2.
-#![allow(non_snake_case)]
 
 use std::collections::VecDeque;
 

@@ -9,7 +9,6 @@
 //!
 //! [`Supervisor`] is the role as a state machine (estimates in, beacons out, reports in);
 //! [`run_supervisor`] wires it to iceoryx2, waits until every process is connected, and drives it.
-#![allow(non_snake_case)]
 
 use std::collections::VecDeque;
 use std::path::Path;

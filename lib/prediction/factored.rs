@@ -33,7 +33,6 @@
 //! infinite sum by about `tol` relative (the summed estimates are reported as
 //! [`FactoredPrediction::tail_estimate`]). Tested against the dense Lyapunov fixed point and
 //! against [`MsePredictor::predict`] at 1e-9.
-#![allow(non_snake_case)]
 
 use nalgebra::{Matrix6, SymmetricEigen, Vector6};
 use rayon::prelude::*;
