@@ -308,7 +308,7 @@ impl SensorFilter {
 
     /// The stamp of `from`'s estimate that step `k` uses: `k - 1 - tau_ij` (docs/design.md §3).
     pub fn due_stamp(&self, k: u64, tau: usize) -> i64 {
-        k as i64 - 1 - tau as i64
+        crate::network::due_stamp(k, tau)
     }
 
     /// Hands the filter a neighbour's estimate stamped `stamp` (the step it was computed at).

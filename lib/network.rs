@@ -232,6 +232,12 @@ pub fn validate_weights(g: &Graph, W: &DMatrix<f64>) -> Result<(), NetworkError>
     Ok(())
 }
 
+/// The stamp of the neighbour's estimate that step `k` uses over a link of delay `tau`:
+/// `k - 1 - tau` (docs/design.md §3); a stamp `<= 0` stands for `xhat_0`.
+pub fn due_stamp(k: u64, tau: usize) -> i64 {
+    k as i64 - 1 - tau as i64
+}
+
 /// Fixed per-link delays: `tau[i][j]` is the delay in steps of the directed link `j -> i`
 /// (what `i` receives from `j`), 0 off the links and on the diagonal.
 #[derive(Debug, Clone, PartialEq)]

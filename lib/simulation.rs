@@ -366,7 +366,7 @@ mod tests {
             for i in 0..n {
                 let mut prior = F * x[k - 1][i] * sc.W[(i, i)];
                 for (l, &j) in sc.graph.neighbors(i).iter().enumerate() {
-                    let due = k as i64 - 1 - sc.delays.tau(i, j) as i64;
+                    let due = crate::network::due_stamp(k as u64, sc.delays.tau(i, j));
                     let ok = |s: usize| {
                         let f: crate::link_model::SampleFate = fates[i][l][s].unwrap();
                         !f.dropped
