@@ -210,12 +210,14 @@ fn bad_override_and_missing_file() {
     assert!(String::from_utf8_lossy(&out.stderr).contains("/nonexistent/s.toml"));
 }
 
-/// Every scenario shipped in ipc_config/ validates.
+/// Every scenario shipped in ipc_config/ validates (the iceoryx2 settings and the deployment
+/// file there are not scenarios).
 #[test]
 fn shipped_scenarios_are_valid() {
     for entry in std::fs::read_dir(concat!(env!("CARGO_MANIFEST_DIR"), "/ipc_config")).unwrap() {
         let p = entry.unwrap().path();
-        if p.extension().is_some_and(|e| e == "toml") && p.file_name().is_some_and(|n| n != "iceoryx2.toml") {
+        let not_scenario = p.file_name().is_some_and(|n| n == "iceoryx2.toml" || n == "deployment.toml");
+        if p.extension().is_some_and(|e| e == "toml") && !not_scenario {
             let sc = delaytrack::scenario::Scenario::load(Some(&p), &Default::default());
             assert!(sc.is_ok(), "{}: {:?}", p.display(), sc.err());
         }
