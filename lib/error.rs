@@ -2,7 +2,7 @@
 //! ([`crate::output::OutputError::Io`], [`crate::ipc::IpcError::Io`],
 //! [`crate::plot::PlotError::Io`], [`crate::scenario::ScenarioError::Read`]).
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use thiserror::Error;
 
@@ -18,12 +18,8 @@ pub struct IoError {
 }
 
 impl IoError {
+    /// `source` happened on `path`.
     pub fn new(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
         IoError { path: path.into(), source }
-    }
-
-    /// The `map_err` of an I/O call on `path`: `.map_err(IoError::at(path))`.
-    pub fn at(path: &Path) -> impl Fn(std::io::Error) -> IoError + '_ {
-        move |source| IoError::new(path, source)
     }
 }
