@@ -52,6 +52,7 @@ use thiserror::Error;
 use crate::fdi::{Detector, FdiStatus};
 use crate::link_model::Processing;
 use crate::model::{mat_pow, transition_powers};
+use crate::network::due_stamp;
 
 /// A filter step could not run, or a delivered estimate was refused.
 #[derive(Debug, Error, PartialEq)]
@@ -271,7 +272,7 @@ impl SensorFilter {
     /// `prior`; each link keeps the sample it used and forgets older ones.
     fn link_model_terms(&mut self, k: u64, processing: Processing, prior: &mut Vector6<f64>) {
         for l in 0..self.links.len() {
-            let due = k as i64 - 1 - self.links[l].tau as i64;
+            let due = due_stamp(k, self.links[l].tau);
             let link = &mut self.links[l];
             let limit = match processing {
                 Processing::Hold => due,
@@ -411,7 +412,7 @@ impl SensorFilter {
             // a degraded estimate's weight moves to w_ii
             let mut w_self = self.w_ii;
             for l in &mut self.links {
-                let due = k as i64 - 1 - l.tau as i64;
+                let due = due_stamp(k, l.tau);
                 let popped = if due <= 0 { None } else { l.buffer.pop_front() };
                 let (xj, marked) = match popped {
                     Some((_, x, d)) => (x, d),
@@ -498,7 +499,7 @@ impl SensorFilter {
         };
         let mut W_self = m.W_self;
         for (l, Wl) in self.links.iter_mut().zip(&m.W) {
-            let due = k as i64 - 1 - l.tau as i64;
+            let due = due_stamp(k, l.tau);
             let popped = if due <= 0 { None } else { l.buffer.pop_front() };
             let (xj, marked) = match popped {
                 Some((_, x, d)) => (x, d),
@@ -555,7 +556,7 @@ impl SensorFilter {
             let mut due_x = Vec::with_capacity(self.links.len());
             let mut w_self = self.w_ii;
             for l in &mut self.links {
-                let due = k as i64 - 1 - l.tau as i64;
+                let due = due_stamp(k, l.tau);
                 let popped = if due <= 0 { None } else { l.buffer.pop_front() };
                 let (xj, marked) = match popped {
                     Some((_, x, d)) => (x, d),

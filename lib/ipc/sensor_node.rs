@@ -197,7 +197,7 @@ impl SensorNode {
                 if self.closed.is_some() {
                     break;
                 }
-                let due = k as i64 - 1 - self.taus[l] as i64;
+                let due = crate::network::due_stamp(k, self.taus[l]);
                 while self.pending[l].front().is_some_and(|&(s, _, _)| s <= due) {
                     let (s, x, d) = self.pending[l].pop_front().expect("front exists");
                     self.filter.deliver_marked(self.nbrs[l], s, x, d)?;
