@@ -11,6 +11,7 @@ use anyhow::{bail, Context};
 use clap::Parser;
 use delaytrack::commands::{self, Ui};
 use delaytrack::ipc::launch::LaunchOptions;
+use delaytrack::scenario::{GainMethod, Overrides};
 use delaytrack::ui::{self, cli::Cli, cli::Cmd, cli::RoleCmd, cli::WeightsKind};
 
 fn run(cli: Cli) -> anyhow::Result<()> {
@@ -33,17 +34,15 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             }
         }
         Cmd::Design { mut sc, method, alpha, weights, matrix_iterations, out } => {
-            if weights == WeightsKind::Matrix && method != "optimal" {
+            if weights == WeightsKind::Matrix && method != GainMethod::Optimal {
                 return Err(commands::CommandError::Input(format!(
-                    "--weights matrix designs the weights jointly with the optimal gain: use --method optimal, not {method}"
+                    "--weights matrix designs the weights jointly with the optimal gain: use --method optimal, not {}",
+                    method.as_str()
                 ))
                 .into());
             }
             sc.gain = Some(method);
-            let mut s = commands::load(sc.scenario.as_deref(), &sc.overrides())?;
-            if alpha.is_some() {
-                s.spec.gains.alpha = alpha;
-            }
+            let s = commands::load(sc.scenario.as_deref(), &Overrides { alpha, ..sc.overrides() })?;
             let g = match weights {
                 WeightsKind::Matrix => commands::design_matrix_weights(&s, &out, bars, matrix_iterations)?,
                 WeightsKind::Scalar => commands::design(&s, &out, bars)?,
@@ -212,7 +211,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Cmd::Links { sc, drops, out } => {
             let s = commands::load(sc.scenario.as_deref(), &sc.overrides())?;
             let r = delaytrack::link_report::links(&s, &drops, &out, bars)?;
-            print!("{}", ui::compare::links(&r, s.n(), s.delays.taubar(), &out));
+            print!("{}", ui::compare::links(&r, s.n(), s.system.delays.taubar(), &out));
         }
         Cmd::Compare { sc, matrix_iterations, out } => {
             let s = commands::load(sc.scenario.as_deref(), &sc.overrides())?;

@@ -635,9 +635,10 @@ mod tests {
     use crate::scenario::{Overrides, Scenario};
 
     fn paper(delays: &str) -> (Scenario, ClosedLoop) {
-        let sc = Scenario::load(None, &Overrides { delays: Some(delays.into()), ..Default::default() }).unwrap();
-        let K = tuned::family(&sc.Dbar, 0.5, 1.0);
-        let cl = ClosedLoop::new(sc.W.clone(), sc.F(), sc.Dbar.clone(), K).unwrap();
+        let sc =
+            Scenario::load(None, &Overrides { delays: Some(delays.parse().unwrap()), ..Default::default() }).unwrap();
+        let K = tuned::family(&sc.system.Dbar, 0.5, 1.0);
+        let cl = ClosedLoop::new(sc.system.W.clone(), sc.system.F(), sc.system.Dbar.clone(), K).unwrap();
         (sc, cl)
     }
 
@@ -646,8 +647,8 @@ mod tests {
     fn minimal_realisation_has_same_radius() {
         for d in ["uniform:6:1", "uniform:9:2", "constant:4", "zero"] {
             let (sc, cl) = paper(d);
-            let full = spectral_radius(&cl.augmented(&sc.delays)).unwrap();
-            let min = cl.rho_augmented(&sc.delays).unwrap();
+            let full = spectral_radius(&cl.augmented(&sc.system.delays)).unwrap();
+            let min = cl.rho_augmented(&sc.system.delays).unwrap();
             assert!((full - min).abs() < 1e-9, "{d}: {full} vs {min}");
         }
     }
@@ -658,15 +659,22 @@ mod tests {
     fn radius_by_count_equals_dense() {
         for d in ["uniform:9:2", "constant:12", "uniform:20:3"] {
             let (sc, cl) = paper(d);
-            let dense = cl.rho_augmented_dense(&sc.delays).unwrap();
-            let count = cl.rho_augmented_by_count(&sc.delays, COUNT_RTOL).unwrap();
+            let dense = cl.rho_augmented_dense(&sc.system.delays).unwrap();
+            let count = cl.rho_augmented_by_count(&sc.system.delays, COUNT_RTOL).unwrap();
             assert!((count / dense - 1.0).abs() < 1e-9, "{d}: count {count} vs dense {dense}");
         }
-        let sc = Scenario::load(None, &Overrides { delays: Some("constant:3".into()), ..Default::default() }).unwrap();
-        let cl = ClosedLoop::new(sc.W.clone(), sc.F(), sc.Dbar.clone(), tuned::family(&sc.Dbar, 2.5, 0.5)).unwrap();
-        let dense = cl.rho_augmented_dense(&sc.delays).unwrap();
+        let sc = Scenario::load(None, &Overrides { delays: Some("constant:3".parse().unwrap()), ..Default::default() })
+            .unwrap();
+        let cl = ClosedLoop::new(
+            sc.system.W.clone(),
+            sc.system.F(),
+            sc.system.Dbar.clone(),
+            tuned::family(&sc.system.Dbar, 2.5, 0.5),
+        )
+        .unwrap();
+        let dense = cl.rho_augmented_dense(&sc.system.delays).unwrap();
         assert!(dense > 1.0);
-        let count = cl.rho_augmented_by_count(&sc.delays, COUNT_RTOL).unwrap();
+        let count = cl.rho_augmented_by_count(&sc.system.delays, COUNT_RTOL).unwrap();
         assert!((count / dense - 1.0).abs() < 1e-9, "unstable: count {count} vs dense {dense}");
     }
 
@@ -676,7 +684,7 @@ mod tests {
     fn zero_delay_limits() {
         let (sc, cl) = paper("zero");
         let r0 = cl.rho_delay_free().unwrap();
-        assert!((cl.rho_augmented(&sc.delays).unwrap() - r0).abs() < 1e-12);
+        assert!((cl.rho_augmented(&sc.system.delays).unwrap() - r0).abs() < 1e-12);
         assert!((cl.theorem1_lhs(0).unwrap() - r0).abs() < 1e-12);
     }
 
@@ -686,7 +694,7 @@ mod tests {
     fn nyquist_count_matches_dense_eigenvalues() {
         let (sc, cl) = paper("zero");
         for d in [0usize, 1, 3, 8] {
-            let delays = Delays::constant(&sc.graph, d, d).unwrap();
+            let delays = Delays::constant(&sc.system.graph, d, d).unwrap();
             let A = cl.augmented(&delays);
             let n = A.nrows();
             let ev = faer::Mat::<f64>::from_fn(n, n, |i, j| A[(i, j)]).eigenvalues().unwrap();
@@ -711,10 +719,11 @@ mod tests {
     /// instability and no stable uniform delay.
     #[test]
     fn unstable_gain_is_reported() {
-        let sc = Scenario::load(None, &Overrides { delays: Some("constant:2".into()), ..Default::default() }).unwrap();
-        let K = tuned::family(&sc.Dbar, 2.5, 0.5);
-        let cl = ClosedLoop::new(sc.W.clone(), sc.F(), sc.Dbar.clone(), K).unwrap();
-        let rep = analyze(&cl, &sc.delays, &sc.worst_case_delays(), 3, |_| {}).unwrap();
+        let sc = Scenario::load(None, &Overrides { delays: Some("constant:2".parse().unwrap()), ..Default::default() })
+            .unwrap();
+        let K = tuned::family(&sc.system.Dbar, 2.5, 0.5);
+        let cl = ClosedLoop::new(sc.system.W.clone(), sc.system.F(), sc.system.Dbar.clone(), K).unwrap();
+        let rep = analyze(&cl, &sc.system.delays, &sc.system.worst_case_delays(), 3, |_| {}).unwrap();
         assert!(rep.detectable);
         assert!(!rep.stable && rep.rho_augmented > 1.0);
         assert!(rep.verdict.starts_with("UNSTABLE"));

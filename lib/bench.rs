@@ -49,38 +49,39 @@ pub fn bench_in_process(sc: &Scenario, reps: usize, ui: Ui) -> Result<Vec<Figure
         |name: &str, value: f64, unit: &str| Figure { name: name.into(), value, unit: unit.into(), repetitions: reps };
     let t_filter = time(reps, || {
         let mut f = make_filters(sc, &gains.K, DelayCompensation::Exact);
-        Ok(run_filters(&mut f, &inputs.y, sc.xhat_0)?)
+        Ok(run_filters(&mut f, &inputs.y, sc.system.xhat_0)?)
     })?;
     figs.push(fig("filter steps per second (all sensors, in process)", steps as f64 / t_filter, "steps/s"));
     figs.push(fig("time per sensor filter step", t_filter / (steps * n) as f64 * 1e9, "ns"));
     let t_gen = time(reps, || Ok(TrialInputs::generate(sc, 0)))?;
     figs.push(fig("truth and measurement generation per step", t_gen / steps as f64 * 1e9, "ns"));
-    let cl = sc.closed_loop(gains.K.clone())?;
-    let t_min = time(reps, || Ok(cl.rho_augmented(&sc.delays)?))?;
-    let t_full =
-        time(reps, || Ok(spectral_radius(&cl.augmented(&sc.delays)).map_err(crate::analysis::AnalysisError::from)?))?;
+    let cl = sc.system.closed_loop(gains.K.clone())?;
+    let t_min = time(reps, || Ok(cl.rho_augmented(&sc.system.delays)?))?;
+    let t_full = time(reps, || {
+        Ok(spectral_radius(&cl.augmented(&sc.system.delays)).map_err(crate::analysis::AnalysisError::from)?)
+    })?;
     figs.push(fig(
-        &format!("rho augmented, minimal realisation (order {})", cl.augmented_minimal(&sc.delays).nrows()),
+        &format!("rho augmented, minimal realisation (order {})", cl.augmented_minimal(&sc.system.delays).nrows()),
         t_min * 1e3,
         "ms",
     ));
     figs.push(fig(
-        &format!("rho augmented, paper's eq. 16 form (order {})", cl.augmented(&sc.delays).nrows()),
+        &format!("rho augmented, paper's eq. 16 form (order {})", cl.augmented(&sc.system.delays).nrows()),
         t_full * 1e3,
         "ms",
     ));
     figs.push(fig("speed-up of the minimal realisation", t_full / t_min, "x"));
-    let worst = Delays::constant(&sc.graph, sc.delays.taubar(), sc.delays.taubar())
+    let worst = Delays::constant(&sc.system.graph, sc.system.delays.taubar(), sc.system.delays.taubar())
         .map_err(crate::scenario::ScenarioError::from)?;
     let t_dense = time(reps, || Ok(cl.rho_augmented(&worst)?))?;
-    let t_nyq = time(reps, || Ok(cl.uniform_delay_unstable_roots(sc.delays.taubar())?))?;
+    let t_nyq = time(reps, || Ok(cl.uniform_delay_unstable_roots(sc.system.delays.taubar())?))?;
     figs.push(fig(
-        &format!("stability at uniform delay {} by dense eigenvalues", sc.delays.taubar()),
+        &format!("stability at uniform delay {} by dense eigenvalues", sc.system.delays.taubar()),
         t_dense * 1e3,
         "ms",
     ));
     figs.push(fig(
-        &format!("stability at uniform delay {} by the argument principle", sc.delays.taubar()),
+        &format!("stability at uniform delay {} by the argument principle", sc.system.delays.taubar()),
         t_nyq * 1e3,
         "ms",
     ));
@@ -214,17 +215,23 @@ pub fn bench_scaling(dir: &std::path::Path, sizes: &[usize], steps: u64) -> Resu
     for &n in sizes {
         let sc = scaling_scenario(dir, n, steps)?;
         let t = Instant::now();
-        let d = crate::gain::local::design(&sc.W, &sc.graph, &sc.delays, &sc.Dbar, sc.T);
+        let d = crate::gain::local::design(
+            &sc.system.W,
+            &sc.system.graph,
+            &sc.system.delays,
+            &sc.system.Dbar,
+            sc.system.model.T,
+        );
         let design_local_s = t.elapsed().as_secs_f64();
-        let cl = sc.closed_loop(d.K.clone())?;
+        let cl = sc.system.closed_loop(d.K.clone())?;
         let t = Instant::now();
-        let op = StepOperator::delayed(&cl, &sc.delays, false);
+        let op = StepOperator::delayed(&cl, &sc.system.delays, false);
         let kr = op.spectral_radius()?;
         let certificate_sparse_s = t.elapsed().as_secs_f64();
         let order = op.order();
         let (certificate_dense_s, certificate_difference) = if order <= 2500 {
             let t = Instant::now();
-            let r = cl.rho_augmented_dense(&sc.delays)?;
+            let r = cl.rho_augmented_dense(&sc.system.delays)?;
             (Some(t.elapsed().as_secs_f64()), Some((r - kr.rho).abs()))
         } else {
             (None, None)
@@ -236,12 +243,12 @@ pub fn bench_scaling(dir: &std::path::Path, sizes: &[usize], steps: u64) -> Resu
         let generate_step_ms = t.elapsed().as_secs_f64() * 1e3 / steps as f64;
         let t = Instant::now();
         let mut f = make_filters(&sc, &d.K, DelayCompensation::Exact);
-        std::hint::black_box(run_filters(&mut f, &inputs.y, sc.xhat_0)?);
+        std::hint::black_box(run_filters(&mut f, &inputs.y, sc.system.xhat_0)?);
         let simulate_step_ms = t.elapsed().as_secs_f64() * 1e3 / steps as f64;
         rows.push(ScalingRow {
             scenario: sc.name.clone(),
             n_sensors: sc.n(),
-            links: 2 * sc.graph.edges().len(),
+            links: 2 * sc.system.graph.edges().len(),
             order,
             design_local_s,
             certificate_sparse_s,
@@ -415,12 +422,12 @@ pub fn run_cases(
         let (n, steps) = (sc.n(), inputs.y.len());
         let t_filter = time(o.reps.max(1), || {
             let mut f = make_filters(&sc, &gains.K, DelayCompensation::Exact);
-            Ok(run_filters(&mut f, &inputs.y, sc.xhat_0)?)
+            Ok(run_filters(&mut f, &inputs.y, sc.system.xhat_0)?)
         })?;
         // the unstructured step, timed in the same run as the reference
         let t_ref = time(o.reps.max(1), || {
             let mut f = make_filters(&sc, &gains.K, DelayCompensation::Exact);
-            Ok(run_filters_reference(&mut f, &inputs.y, sc.xhat_0)?)
+            Ok(run_filters_reference(&mut f, &inputs.y, sc.system.xhat_0)?)
         })?;
         let t_gen = time(o.reps.max(1), || Ok(TrialInputs::generate(&sc, 0)))?;
         emit(json!({

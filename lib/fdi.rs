@@ -70,7 +70,7 @@ use thiserror::Error;
 
 use crate::analysis::{AnalysisError, ClosedLoop};
 use crate::prediction::{MsePredictor, PredictionError};
-use crate::scenario::Scenario;
+use crate::system::System;
 
 /// The FDI could not be set up.
 #[derive(Debug, Error)]
@@ -278,9 +278,10 @@ pub fn scaled_chi2_threshold(scale: f64, dof: f64, p_fa: f64) -> Result<f64, Fdi
 }
 
 impl FdiSetup {
-    /// Computes `S_i`, the lagged covariances and the thresholds for the gains `K`.
-    pub fn new(sc: &Scenario, K: &[Matrix6<f64>]) -> Result<Self, FdiError> {
-        let spec = sc.fdi.clone();
+    /// Computes `S_i`, the lagged covariances and the thresholds of the tests `spec` for the
+    /// gains `K` of the system `sys`.
+    pub fn new(sys: &System, spec: &FdiSpec, K: &[Matrix6<f64>]) -> Result<Self, FdiError> {
+        let spec = spec.clone();
         let L = spec.window.max(1);
         let mut combos: Vec<Vec<f64>> = Vec::new();
         if spec.mean_window > 0 {
@@ -291,7 +292,7 @@ impl FdiSetup {
         }
         let lags = combos.iter().map(Vec::len).max().unwrap_or(0).max(L);
         let order = spec.whiten;
-        let raw = MsePredictor::from_scenario(sc)?.innovation_covariances(K, lags - 1 + order)?;
+        let raw = MsePredictor::new(sys)?.innovation_covariances(K, lags - 1 + order)?;
         // with whitening, the tests see e_i(k) and the covariances below are those of e_i
         let mut predictors = Vec::with_capacity(raw.len());
         let mut C = Vec::with_capacity(raw.len());
@@ -353,10 +354,10 @@ impl FdiSetup {
 
 /// The closed loop while sensor `s` is isolated (`K_s = 0`) and its neighbours move the fraction
 /// `d` of `w_is` to `w_ii` (module docs).
-pub fn isolated_loop(sc: &Scenario, K: &[Matrix6<f64>], s: usize, d: f64) -> Result<ClosedLoop, FdiError> {
-    let mut W = sc.W.clone();
-    for i in 0..sc.n() {
-        if i != s && sc.graph.neighbors(i).contains(&s) {
+pub fn isolated_loop(sys: &System, K: &[Matrix6<f64>], s: usize, d: f64) -> Result<ClosedLoop, FdiError> {
+    let mut W = sys.W.clone();
+    for i in 0..sys.n() {
+        if i != s && sys.graph.neighbors(i).contains(&s) {
             let w = W[(i, s)];
             W[(i, s)] = (1.0 - d) * w;
             W[(i, i)] += d * w;
@@ -364,14 +365,14 @@ pub fn isolated_loop(sc: &Scenario, K: &[Matrix6<f64>], s: usize, d: f64) -> Res
     }
     let mut K = K.to_vec();
     K[s] = Matrix6::zeros();
-    Ok(ClosedLoop::new(W, sc.F(), sc.Dbar.clone(), K)?)
+    Ok(ClosedLoop::new(W, sys.F(), sys.Dbar.clone(), K)?)
 }
 
 /// The augmented spectral radius of every single-sensor-isolated configuration
 /// ([`isolated_loop`]), for the scenario's delays: entry `s` is the radius while sensor `s` is
 /// isolated and down-weighted by `d`.
-pub fn isolated_radii(sc: &Scenario, K: &[Matrix6<f64>], d: f64) -> Result<Vec<f64>, FdiError> {
-    (0..sc.n()).map(|s| Ok(isolated_loop(sc, K, s, d)?.rho_augmented(&sc.delays)?)).collect()
+pub fn isolated_radii(sys: &System, K: &[Matrix6<f64>], d: f64) -> Result<Vec<f64>, FdiError> {
+    (0..sys.n()).map(|s| Ok(isolated_loop(sys, K, s, d)?.rho_augmented(&sys.delays)?)).collect()
 }
 
 /// The result of one step's test.
@@ -596,8 +597,8 @@ mod tests {
     #[test]
     fn whitened_innovations_are_white_in_monte_carlo() {
         let (sc, K) = paper(60_000, &[]);
-        let setup = FdiSetup::new(&sc, &K).unwrap();
-        let raw = MsePredictor::from_scenario(&sc).unwrap().innovation_covariances(&K, 1).unwrap();
+        let setup = FdiSetup::new(&sc.system, &sc.fdi, &K).unwrap();
+        let raw = MsePredictor::new(&sc.system).unwrap().innovation_covariances(&K, 1).unwrap();
         let inputs = TrialInputs::generate(&sc, 2);
         let iota = innovations_after_warmup(&sc, &K, &inputs);
         for (i, t) in setup.tests.iter().enumerate() {
@@ -639,12 +640,12 @@ mod tests {
         let mut raw_sc = sc.clone();
         raw_sc.fdi.whiten = 0;
         let mean_delay = |sc: &Scenario| {
-            let setup = FdiSetup::new(sc, &K).unwrap();
+            let setup = FdiSetup::new(&sc.system, &sc.fdi, &K).unwrap();
             let mut sum = 0.0;
             for trial in 0..20 {
                 let inputs = TrialInputs::generate(sc, trial);
                 let mut f = make_filters_with(sc, &K, DelayCompensation::Exact, Some(&setup));
-                let (_, st) = run_filters_fdi(&mut f, &inputs.y, sc.xhat_0).unwrap();
+                let (_, st) = run_filters_fdi(&mut f, &inputs.y, sc.system.xhat_0).unwrap();
                 let k = (400..=700).find(|&k| st[k - 1][2].unwrap().flagged).unwrap_or(700);
                 sum += (k - 400) as f64;
             }
@@ -665,7 +666,7 @@ mod tests {
         let ov = Overrides {
             steps: Some(steps),
             faults: faults.iter().map(|f| f.to_string()).collect(),
-            fdi: Some("on".into()),
+            fdi: Some(true),
             ..Default::default()
         };
         let sc = Scenario::load(None, &ov).unwrap();
@@ -700,7 +701,7 @@ mod tests {
     #[test]
     fn innovation_covariances_match_monte_carlo() {
         let (sc, K) = paper(100_000, &[]);
-        let C = MsePredictor::from_scenario(&sc).unwrap().innovation_covariances(&K, 4).unwrap();
+        let C = MsePredictor::new(&sc.system).unwrap().innovation_covariances(&K, 4).unwrap();
         let inputs = TrialInputs::generate(&sc, 0);
         let iota = innovations_after_warmup(&sc, &K, &inputs);
         for i in 0..sc.n() {
@@ -730,17 +731,17 @@ mod tests {
         sd.fdi.downweight = 0.5;
         let inputs = TrialInputs::generate(&sc, 0);
         let run = |s: &Scenario| {
-            let setup = FdiSetup::new(s, &K).unwrap();
+            let setup = FdiSetup::new(&s.system, &s.fdi, &K).unwrap();
             let mut f = make_filters_with(s, &K, DelayCompensation::Exact, Some(&setup));
-            run_filters_fdi(&mut f, &inputs.y, s.xhat_0).unwrap()
+            run_filters_fdi(&mut f, &inputs.y, s.system.xhat_0).unwrap()
         };
         let ((x0, st0), (xd, _)) = (run(&sc), run(&sd));
         // the first step at which some sensor i uses a marked estimate of a neighbour j
         let first_use = (0..sc.n())
-            .flat_map(|i| sc.graph.neighbors(i).iter().map(move |&j| (i, j)))
+            .flat_map(|i| sc.system.graph.neighbors(i).iter().map(move |&j| (i, j)))
             .filter_map(|(i, j)| {
                 let m = (1..=1000).find(|&m| st0[m - 1][j].unwrap().flagged)?;
-                Some(m + sc.delays.tau(i, j) + 1)
+                Some(m + sc.system.delays.tau(i, j) + 1)
             })
             .min()
             .unwrap();
@@ -763,7 +764,7 @@ mod tests {
         // on the raw innovations (with whitening they run on e_i, whose covariances are checked in
         // whitened_innovations_are_white_in_monte_carlo)
         (sc.fdi.mean_window, sc.fdi.jump_window, sc.fdi.whiten) = (10, 5, 0);
-        let setup = FdiSetup::new(&sc, &K).unwrap();
+        let setup = FdiSetup::new(&sc.system, &sc.fdi, &K).unwrap();
         let inputs = TrialInputs::generate(&sc, 1);
         let iota = innovations_after_warmup(&sc, &K, &inputs);
         for (i, t) in setup.tests.iter().enumerate() {
@@ -802,7 +803,7 @@ mod tests {
     fn fault_injection_changes_only_the_faulty_sensor() {
         let (sc, _) = paper(300, &[]);
         let clean = TrialInputs::generate_with_faults(&sc, 3, &[]);
-        let nb = sc.graph.neighbors(4)[1];
+        let nb = sc.system.graph.neighbors(4)[1];
         let faults = vec![
             parse_fault_override("bias:2:100:200:2.5").unwrap(),
             FaultSpec { neighbor: Some(nb), ..parse_fault_override("stuck:4:50:1").unwrap() },
@@ -815,7 +816,7 @@ mod tests {
             for i in 0..sc.n() {
                 for r in 0..c[i].len() {
                     let (cv, bv) = (c[i][r], b[i][r]);
-                    let hx = (sc.H[i].row(r) * clean.truth[k as usize])[0];
+                    let hx = (sc.system.H[i].row(r) * clean.truth[k as usize])[0];
                     match (i, r) {
                         (2, _) if (100..=200).contains(&k) => assert_eq!(bv, cv + 2.5),
                         (4, 1) if k >= 50 => assert_eq!(bv, clean.y[49][4][1]),
@@ -833,12 +834,12 @@ mod tests {
     #[test]
     fn false_alarms_without_faults_over_20_trials() {
         let (sc, K) = paper(1000, &[]);
-        let setup = FdiSetup::new(&sc, &K).unwrap();
+        let setup = FdiSetup::new(&sc.system, &sc.fdi, &K).unwrap();
         let (mut onsets, mut over, mut steps) = (0u64, 0u64, 0u64);
         for trial in 0..20 {
             let inputs = TrialInputs::generate(&sc, trial);
             let mut f = make_filters_with(&sc, &K, DelayCompensation::Exact, Some(&setup));
-            let (_, st) = run_filters_fdi(&mut f, &inputs.y, sc.xhat_0).unwrap();
+            let (_, st) = run_filters_fdi(&mut f, &inputs.y, sc.system.xhat_0).unwrap();
             for k in sc.fdi.warmup as usize..st.len() {
                 for i in 0..sc.n() {
                     let s = st[k][i].unwrap();
@@ -867,8 +868,8 @@ mod tests {
     #[test]
     fn bias_is_detected_and_isolated_over_20_trials() {
         let (sc, K) = paper(1000, &["bias:2:400:2.5"]);
-        assert_eq!(sc.faults[0].magnitude, 5.0 * sc.sigma_r);
-        let setup = FdiSetup::new(&sc, &K).unwrap();
+        assert_eq!(sc.faults[0].magnitude, 5.0 * sc.system.sigma_r);
+        let setup = FdiSetup::new(&sc.system, &sc.fdi, &K).unwrap();
         let ss = crate::simulation::steady_state_start(sc.steps);
         let mut delays = Vec::new();
         let (mut with, mut without, mut free) = (0.0, 0.0, 0.0);
@@ -878,7 +879,7 @@ mod tests {
             let clean = TrialInputs::generate_with_faults(&sc, trial, &[]);
             let run = |y: &[Vec<Vec<f64>>], fdi: bool| {
                 let mut f = make_filters_with(&sc, &K, DelayCompensation::Exact, fdi.then_some(&setup));
-                run_filters_fdi(&mut f, y, sc.xhat_0).unwrap()
+                run_filters_fdi(&mut f, y, sc.system.xhat_0).unwrap()
             };
             let (xw, st) = run(&inputs.y, true);
             let k = (400..=1000).find(|&k| st[k - 1][2].unwrap().flagged);
@@ -910,12 +911,12 @@ mod tests {
     #[test]
     fn flag_clears_after_the_fault_ends() {
         let (sc, K) = paper(800, &["bias:2:400:600:2.5"]);
-        let setup = FdiSetup::new(&sc, &K).unwrap();
+        let setup = FdiSetup::new(&sc.system, &sc.fdi, &K).unwrap();
         let limit = 600 + sc.fdi.window as u64 + sc.fdi.hold + 10;
         for trial in 0..20 {
             let inputs = TrialInputs::generate(&sc, trial);
             let mut f = make_filters_with(&sc, &K, DelayCompensation::Exact, Some(&setup));
-            let (_, st) = run_filters_fdi(&mut f, &inputs.y, sc.xhat_0).unwrap();
+            let (_, st) = run_filters_fdi(&mut f, &inputs.y, sc.system.xhat_0).unwrap();
             let flagged = |k: u64| st[k as usize - 1][2].unwrap().flagged;
             let on = (400..=600).filter(|&k| flagged(k)).count();
             // not every step: the statistic of an isolated sensor dips below the threshold at
@@ -932,18 +933,20 @@ mod tests {
     #[test]
     fn noise_free_run_with_isolated_fault_converges() {
         let (mut sc, K) = paper(6000, &["bias:2:1000:10"]);
-        let setup = FdiSetup::new(&sc, &K).unwrap();
-        sc.sigma_q = 0.0;
-        sc.sigma_r = 0.0;
+        let setup = FdiSetup::new(&sc.system, &sc.fdi, &K).unwrap();
+        sc.system.model.sigma_q = 0.0;
+        sc.system.sigma_r = 0.0;
         let inputs = TrialInputs::generate(&sc, 0);
         let mut f = make_filters_with(&sc, &K, DelayCompensation::Exact, Some(&setup));
-        let (x, st) = run_filters_fdi(&mut f, &inputs.y, sc.xhat_0).unwrap();
+        let (x, st) = run_filters_fdi(&mut f, &inputs.y, sc.system.xhat_0).unwrap();
         assert!((1000..=6000).all(|k| st[k - 1][2].unwrap().flagged), "not isolated for good");
         let mse = mse_per_step(&inputs.truth, &x);
         let mut K0 = K.clone();
         K0[2] = Matrix6::zeros();
-        let rho =
-            ClosedLoop::new(sc.W.clone(), sc.F(), sc.Dbar.clone(), K0).unwrap().rho_augmented(&sc.delays).unwrap();
+        let rho = ClosedLoop::new(sc.system.W.clone(), sc.system.F(), sc.system.Dbar.clone(), K0)
+            .unwrap()
+            .rho_augmented(&sc.system.delays)
+            .unwrap();
         assert!(rho < 1.0, "rho with K_2 = 0: {rho}");
         let peak = mse[1000..1300].iter().cloned().fold(0.0, f64::max);
         assert!(mse[6000] < 1e-12 * peak, "{peak} -> {}", mse[6000]);
@@ -954,7 +957,7 @@ mod tests {
         let rate = (e[b] / e[a]).powf(1.0 / (b - a) as f64);
         assert!((rate - rho).abs() < 2e-3, "rate {rate} vs rho {rho}");
         let mut f = make_filters_with(&sc, &K, DelayCompensation::Exact, None);
-        let x = crate::simulation::run_filters(&mut f, &inputs.y, sc.xhat_0).unwrap();
+        let x = crate::simulation::run_filters(&mut f, &inputs.y, sc.system.xhat_0).unwrap();
         assert!(mse_per_step(&inputs.truth, &x)[6000] > 1e-3, "the bias must leave an error without FDI");
     }
 
@@ -966,16 +969,16 @@ mod tests {
     fn downweighted_isolation_decays_at_its_certified_radius() {
         let (mut sc, K) = paper(6000, &["bias:2:1000:10"]);
         sc.fdi.downweight = 1.0;
-        let setup = FdiSetup::new(&sc, &K).unwrap();
-        sc.sigma_q = 0.0;
-        sc.sigma_r = 0.0;
+        let setup = FdiSetup::new(&sc.system, &sc.fdi, &K).unwrap();
+        sc.system.model.sigma_q = 0.0;
+        sc.system.sigma_r = 0.0;
         let inputs = TrialInputs::generate(&sc, 0);
         let mut f = make_filters_with(&sc, &K, DelayCompensation::Exact, Some(&setup));
-        let (x, st) = run_filters_fdi(&mut f, &inputs.y, sc.xhat_0).unwrap();
+        let (x, st) = run_filters_fdi(&mut f, &inputs.y, sc.system.xhat_0).unwrap();
         assert!((1000..=6000).all(|k| st[k - 1][2].unwrap().flagged), "not isolated for good");
         assert!((1..=6000).all(|k| (0..sc.n()).all(|i| i == 2 || !st[k - 1][i].unwrap().flagged)));
-        let rho = isolated_radii(&sc, &K, 1.0).unwrap()[2];
-        let rho0 = isolated_radii(&sc, &K, 0.0).unwrap()[2];
+        let rho = isolated_radii(&sc.system, &K, 1.0).unwrap()[2];
+        let rho0 = isolated_radii(&sc.system, &K, 0.0).unwrap()[2];
         assert!(rho < 1.0 && (rho - rho0).abs() > 3e-3, "rho {rho} vs without down-weighting {rho0}");
         let e: Vec<f64> = mse_per_step(&inputs.truth, &x).iter().map(|m| m.sqrt()).collect();
         let peak = e[1000..1300].iter().cloned().fold(0.0, f64::max);

@@ -38,7 +38,7 @@ use thiserror::Error;
 use crate::baselines::GQG;
 use crate::measurement::NoiseModel;
 use crate::network::{Delays, Graph};
-use crate::scenario::Scenario;
+use crate::system::System;
 
 #[derive(Debug, Error, PartialEq)]
 pub enum InfoLimitError {
@@ -156,26 +156,26 @@ pub fn limit_covariance(
 }
 
 /// The per-sensor information `H_l^T R^-1 H_l = Dbar_l / sigma_r^2` (eq. 7, `tdoa` noise).
-pub fn sensor_information(sc: &Scenario) -> Vec<Matrix6<f64>> {
-    let s2 = sc.sigma_r * sc.sigma_r;
-    sc.Dbar.iter().map(|D| D / s2).collect()
+pub fn sensor_information(sys: &System) -> Vec<Matrix6<f64>> {
+    let s2 = sys.sigma_r * sys.sigma_r;
+    sys.Dbar.iter().map(|D| D / s2).collect()
 }
 
 /// The information limit of a scenario for the delays `delays`.
-pub fn info_limit(sc: &Scenario, delays: &Delays) -> Result<InfoLimit, InfoLimitError> {
-    info_limit_with_lags(sc, lags(&sc.graph, delays))
+pub fn info_limit(sys: &System, delays: &Delays) -> Result<InfoLimit, InfoLimitError> {
+    info_limit_with_lags(sys, lags(&sys.graph, delays))
 }
 
 /// The information limit for given lags `lags[i][l]` (e.g. all 0: the centralised KF).
-pub fn info_limit_with_lags(sc: &Scenario, lags: Vec<Vec<usize>>) -> Result<InfoLimit, InfoLimitError> {
-    if sc.noise_model != NoiseModel::Tdoa {
+pub fn info_limit_with_lags(sys: &System, lags: Vec<Vec<usize>>) -> Result<InfoLimit, InfoLimitError> {
+    if sys.noise_model != NoiseModel::Tdoa {
         return Err(InfoLimitError::StateDependentNoise);
     }
-    let F = sc.F();
-    let gqg = GQG(sc);
-    let J = sensor_information(sc);
+    let F = sys.F();
+    let gqg = GQG(sys);
+    let J = sensor_information(sys);
     let Jall: Matrix6<f64> = J.iter().sum();
-    let P_all = steady_posterior(&F, &gqg, &Jall, &crate::baselines::initial_covariance(sc))?;
+    let P_all = steady_posterior(&F, &gqg, &Jall, &crate::baselines::initial_covariance(sys))?;
     let P = lags.iter().map(|lag| limit_covariance(&F, &gqg, &J, &P_all, lag)).collect::<Result<Vec<_>, _>>()?;
     let per_sensor: Vec<f64> = P.iter().map(|P| P.trace() / 6.0).collect();
     let mse = per_sensor.iter().sum::<f64>() / per_sensor.len() as f64;
@@ -192,11 +192,12 @@ mod tests {
     use super::*;
     use crate::baselines::centralized_kf::CentralizedKf;
     use crate::model::{MotionModel, Ncv};
+    use crate::scenario::Scenario;
     use crate::scenario::{Overrides, Source};
     use nalgebra::{DMatrix, Matrix3x6};
 
     fn paper(delays: &str) -> Scenario {
-        Scenario::load(None, &Overrides { delays: Some(delays.into()), ..Default::default() }).unwrap()
+        Scenario::load(None, &Overrides { delays: Some(delays.parse().unwrap()), ..Default::default() }).unwrap()
     }
 
     /// The dense Riccati equation of the lag-augmented state `(x_k, ..., x_{k-L})` with
@@ -237,9 +238,9 @@ mod tests {
     #[test]
     fn carry_forward_equals_lag_augmented_riccati() {
         let sc = paper("uniform:2:3");
-        let lim = info_limit(&sc, &sc.delays).unwrap();
-        let J = sensor_information(&sc);
-        let (F, gqg) = (sc.F(), GQG(&sc));
+        let lim = info_limit(&sc.system, &sc.system.delays).unwrap();
+        let J = sensor_information(&sc.system);
+        let (F, gqg) = (sc.system.F(), GQG(&sc.system));
         for i in [0, 3] {
             let dense = augmented_riccati(&F, &gqg, &J, &lim.lags[i]);
             let rel = (dense - lim.P[i]).norm() / lim.P[i].norm();
@@ -308,7 +309,7 @@ mod tests {
     #[test]
     fn lags_are_shortest_delayed_paths() {
         let sc = paper("constant:2");
-        let d = lags(&sc.graph, &sc.delays);
+        let d = lags(&sc.system.graph, &sc.system.delays);
         for i in 0..6 {
             for l in 0..6 {
                 let hops = ((i as i64 - l as i64).rem_euclid(6)).min((l as i64 - i as i64).rem_euclid(6)) as usize;
@@ -355,25 +356,25 @@ method = "tuned"
     #[test]
     fn limit_between_centralized_and_local_and_zero_lags_give_centralized() {
         let sc = complete4();
-        let lim = info_limit(&sc, &sc.delays).unwrap();
-        let kf = CentralizedKf::new(&sc).riccati().unwrap().unwrap();
-        let J = sensor_information(&sc);
-        let (F, gqg) = (sc.F(), GQG(&sc));
+        let lim = info_limit(&sc.system, &sc.system.delays).unwrap();
+        let kf = CentralizedKf::new(&sc.system).riccati().unwrap().unwrap();
+        let J = sensor_information(&sc.system);
+        let (F, gqg) = (sc.system.F(), GQG(&sc.system));
         for i in 0..4 {
-            let local = steady_posterior(&F, &gqg, &J[i], &crate::baselines::initial_covariance(&sc)).unwrap();
+            let local = steady_posterior(&F, &gqg, &J[i], &crate::baselines::initial_covariance(&sc.system)).unwrap();
             let lo = min_eigenvalue(&(lim.P[i] - kf.P_posterior));
             let hi = min_eigenvalue(&(local - lim.P[i]));
             assert!(lo > -1e-10 && hi > -1e-10, "sensor {i}: eig(P_i - P_c) >= {lo}, eig(P_local - P_i) >= {hi}");
             assert!(lim.per_sensor[i] > kf.mse * 1.001 && lim.per_sensor[i] < local.trace() / 6.0 * 0.999);
         }
-        let zero = info_limit_with_lags(&sc, vec![vec![0; 4]; 4]).unwrap();
+        let zero = info_limit_with_lags(&sc.system, vec![vec![0; 4]; 4]).unwrap();
         assert!((zero.mse / kf.mse - 1.0).abs() < 1e-9, "{} vs {}", zero.mse, kf.mse);
         // also on the paper's network, where no sensor can track alone
         let sc = paper("uniform:20:3");
-        let kf = CentralizedKf::new(&sc).riccati().unwrap().unwrap();
-        let zero = info_limit_with_lags(&sc, vec![vec![0; 6]; 6]).unwrap();
+        let kf = CentralizedKf::new(&sc.system).riccati().unwrap().unwrap();
+        let zero = info_limit_with_lags(&sc.system, vec![vec![0; 6]; 6]).unwrap();
         assert!((zero.mse / kf.mse - 1.0).abs() < 1e-9);
-        let lim = info_limit(&sc, &sc.delays).unwrap();
+        let lim = info_limit(&sc.system, &sc.system.delays).unwrap();
         assert!(lim.mse > kf.mse);
     }
 }

@@ -56,6 +56,8 @@ pub mod prediction;
 pub mod report;
 pub mod scalable;
 pub mod scenario;
+pub mod seeds;
 pub mod simulation;
+pub mod system;
 pub mod timing;
 pub mod ui;

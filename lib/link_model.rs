@@ -44,12 +44,8 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::network::Delays;
-use crate::scenario::{derive_seed, ScenarioError};
-
-/// Seed purpose of the per-sample link delays.
-pub const PURPOSE_LINK_DELAY: u64 = 20;
-/// Seed purpose of the per-sample packet drops.
-pub const PURPOSE_LINK_DROP: u64 = 21;
+use crate::scenario::ScenarioError;
+use crate::seeds::{derive_seed, PURPOSE_LINK_DELAY, PURPOSE_LINK_DROP};
 
 /// How each sample's delay is drawn.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
@@ -102,6 +98,24 @@ impl Variation {
             "bursty" => Ok(Variation::Bursty),
             _ => Err(field(what, format!("`{s}` is not one of fixed, uniform, bursty"))),
         }
+    }
+}
+
+impl std::str::FromStr for Variation {
+    type Err = ScenarioError;
+
+    /// `--variation`: [`Variation::parse`] naming the option.
+    fn from_str(s: &str) -> Result<Self, ScenarioError> {
+        Variation::parse(s, "--variation")
+    }
+}
+
+impl std::str::FromStr for Processing {
+    type Err = ScenarioError;
+
+    /// `--processing`: [`Processing::parse`] naming the option.
+    fn from_str(s: &str) -> Result<Self, ScenarioError> {
+        Processing::parse(s, "--processing")
     }
 }
 
@@ -346,20 +360,18 @@ impl LinkDraws {
     }
 }
 
-/// Parses the command-line overrides onto a `[links]` section.
+/// Applies the command-line overrides to a `[links]` section.
 pub fn apply_overrides(
     spec: &mut LinkSpec,
-    variation: Option<&str>,
-    processing: Option<&str>,
+    variation: Option<Variation>,
+    processing: Option<Processing>,
     drop: Option<f64>,
 ) -> Result<(), ScenarioError> {
     if let Some(v) = variation {
-        Variation::parse(v, "--variation")?;
-        spec.variation = Some(v.to_string());
+        spec.variation = Some(v.as_str().to_string());
     }
     if let Some(p) = processing {
-        Processing::parse(p, "--processing")?;
-        spec.processing = Some(p.to_string());
+        spec.processing = Some(p.as_str().to_string());
     }
     if let Some(d) = drop {
         if !(0.0..1.0).contains(&d) {

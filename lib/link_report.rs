@@ -23,11 +23,12 @@ use serde::Serialize;
 use crate::analysis::ClosedLoop;
 use crate::commands::{ci95, resolve_gains, CommandError, Ui};
 use crate::filter::DelayCompensation;
-use crate::link_model::{Processing, Variation, PURPOSE_LINK_DELAY};
+use crate::link_model::{Processing, Variation};
 use crate::network::Delays;
 use crate::output;
 use crate::plot::{line_chart, Series};
-use crate::scenario::{derive_seed, Scenario};
+use crate::scenario::Scenario;
+use crate::seeds::{derive_seed, PURPOSE_LINK_DELAY};
 use crate::simulation::{make_filters, mse_per_step, run_trial_filters, steady_state_start, tail_mean, TrialInputs};
 
 /// The default drop probabilities of the sweep.
@@ -102,19 +103,22 @@ pub fn frozen_radii(sc: &Scenario, cl: &ClosedLoop, patterns: usize) -> Result<F
     let pattern = |pick: &mut dyn FnMut(usize, usize) -> usize| -> Result<f64, CommandError> {
         let mut m = vec![vec![0i64; n]; n];
         for i in 0..n {
-            for &j in sc.graph.neighbors(i) {
+            for &j in sc.system.graph.neighbors(i) {
                 m[i][j] = pick(i, j) as i64;
             }
         }
-        let d = Delays::new(&sc.graph, &m, sc.delays.taubar()).map_err(|e| CommandError::Failed(e.to_string()))?;
+        let d = Delays::new(&sc.system.graph, &m, sc.system.delays.taubar())
+            .map_err(|e| CommandError::Failed(e.to_string()))?;
         Ok(cl.rho_augmented(&d)?)
     };
-    let at_tau_min = pattern(&mut |i, j| sc.links.tau_min(&sc.delays, i, j))?;
-    let at_taubar = pattern(&mut |i, j| sc.delays.tau(i, j))?;
+    let at_tau_min = pattern(&mut |i, j| sc.links.tau_min(&sc.system.delays, i, j))?;
+    let at_taubar = pattern(&mut |i, j| sc.system.delays.tau(i, j))?;
     let mut rng = ChaCha8Rng::seed_from_u64(derive_seed(sc.seed, PURPOSE_LINK_DELAY, u64::MAX));
     let mut random_max = f64::NAN;
     for _ in 0..patterns {
-        let r = pattern(&mut |i, j| rng.random_range(sc.links.tau_min(&sc.delays, i, j)..=sc.delays.tau(i, j)))?;
+        let r = pattern(&mut |i, j| {
+            rng.random_range(sc.links.tau_min(&sc.system.delays, i, j)..=sc.system.delays.tau(i, j))
+        })?;
         random_max = if random_max.is_nan() { r } else { random_max.max(r) };
     }
     Ok(FrozenRadii {
@@ -144,8 +148,8 @@ pub fn links(sc: &Scenario, drops: &[f64], out: &Path, ui: Ui) -> Result<LinksRe
         );
     }
     let K = &gains.K;
-    let cl = sc.closed_loop(K.clone())?;
-    let rho_hold = cl.rho_augmented(&sc.delays)?;
+    let cl = sc.system.closed_loop(K.clone())?;
+    let rho_hold = cl.rho_augmented(&sc.system.delays)?;
     let on_arrival = frozen_radii(sc, &cl, FROZEN_PATTERNS)?;
 
     let sweep_var = if sc.links.variation == Variation::Fixed { Variation::Uniform } else { sc.links.variation };

@@ -291,22 +291,22 @@ impl ResolvedScenarioJson {
     pub fn new(sc: &Scenario, K: &[Matrix6<f64>]) -> Self {
         let n = sc.n();
         ResolvedScenarioJson {
-            T: sc.T,
-            sigma_q: sc.sigma_q,
-            sigma_r: sc.sigma_r,
-            noise_model: sc.noise_model.as_str().to_string(),
-            positions: sc.positions.clone(),
-            edges: sc.graph.edges().to_vec(),
-            weights: (0..n).map(|i| (0..n).map(|j| sc.W[(i, j)]).collect()).collect(),
-            delays: sc.delays.matrix().to_vec(),
-            taubar: sc.delays.taubar(),
-            xhat_0: sc.xhat_0.iter().copied().collect(),
+            T: sc.system.model.T,
+            sigma_q: sc.system.model.sigma_q,
+            sigma_r: sc.system.sigma_r,
+            noise_model: sc.system.noise_model.as_str().to_string(),
+            positions: sc.system.positions.clone(),
+            edges: sc.system.graph.edges().to_vec(),
+            weights: (0..n).map(|i| (0..n).map(|j| sc.system.W[(i, j)]).collect()).collect(),
+            delays: sc.system.delays.matrix().to_vec(),
+            taubar: sc.system.delays.taubar(),
+            xhat_0: sc.system.xhat_0.iter().copied().collect(),
             gains: K.iter().map(crate::gain::to_rows).collect(),
             steps: sc.steps,
             trials: sc.trials,
             seed: sc.seed,
             links: (!sc.links.is_fixed()).then_some(sc.links),
-            matrix_weights: sc.matrix_weights.as_ref().map(|W| crate::gain::link_weights(&sc.graph, W)),
+            matrix_weights: sc.system.matrix_weights.as_ref().map(|W| crate::gain::link_weights(&sc.system.graph, W)),
         }
     }
 }

@@ -35,7 +35,7 @@ use thiserror::Error;
 use crate::measurement::NoiseModel;
 use crate::model::MotionModel;
 use crate::network::Delays;
-use crate::scenario::Scenario;
+use crate::system::System;
 
 mod factored;
 mod matrix_weights;
@@ -127,24 +127,24 @@ struct Compiled {
 
 impl MsePredictor {
     /// The predictor of a scenario (its weights, delays, `H_i`, noise levels).
-    pub fn from_scenario(sc: &Scenario) -> Result<Self, PredictionError> {
-        Self::with_delays(sc, &sc.delays)
+    pub fn new(sys: &System) -> Result<Self, PredictionError> {
+        Self::with_delays(sys, &sys.delays)
     }
 
     /// The predictor of a scenario with other delays.
-    pub fn with_delays(sc: &Scenario, delays: &Delays) -> Result<Self, PredictionError> {
-        Self::with_weights(sc, delays, &sc.W)
+    pub fn with_delays(sys: &System, delays: &Delays) -> Result<Self, PredictionError> {
+        Self::with_weights(sys, delays, &sys.W)
     }
 
     /// The predictor with other delays and other consensus weights `W` (rows summing to 1 on
     /// the graph's edges and the diagonal: the error recursion of the module docs needs
     /// `sum_j w_ij = 1`; symmetry is not needed).
-    pub fn with_weights(sc: &Scenario, delays: &Delays, W: &DMatrix<f64>) -> Result<Self, PredictionError> {
-        if sc.noise_model != NoiseModel::Tdoa {
+    pub fn with_weights(sys: &System, delays: &Delays, W: &DMatrix<f64>) -> Result<Self, PredictionError> {
+        if sys.noise_model != NoiseModel::Tdoa {
             return Err(PredictionError::StateDependentNoise);
         }
-        let model = sc.model();
-        let n = sc.n();
+        let model = sys.model;
+        let n = sys.n();
         let tau_max = delays.max_delay();
         let pows = crate::model::transition_powers(&model.F(), tau_max + 1);
         let G = model.G();
@@ -154,7 +154,7 @@ impl MsePredictor {
         let mut m = 3;
         for i in 0..n {
             let mut l = vec![InLink { j: i, w: W[(i, i)], tau: 0 }];
-            for &j in sc.graph.neighbors(i) {
+            for &j in sys.graph.neighbors(i) {
                 l.push(InLink { j, w: W[(i, j)], tau: delays.tau(i, j) });
             }
             let smax = l.iter().map(|x| x.tau).max().unwrap_or(0);
@@ -173,7 +173,7 @@ impl MsePredictor {
             links.push(l);
             Mq.push(M);
             nu_off.push(m);
-            m += sc.H[i].nrows();
+            m += sys.H[i].nrows();
         }
         Ok(MsePredictor {
             n,
@@ -182,11 +182,11 @@ impl MsePredictor {
             links,
             pows,
             Mq,
-            D: sc.Dbar.clone(),
-            H: sc.H.clone(),
+            D: sys.Dbar.clone(),
+            H: sys.H.clone(),
             nu_off,
-            sigma_q: sc.sigma_q,
-            sigma_r: sc.sigma_r,
+            sigma_q: sys.model.sigma_q,
+            sigma_r: sys.sigma_r,
             tau_max,
             tol: 1e-11,
             max_steps: 400_000,
@@ -648,9 +648,10 @@ mod tests {
     use super::*;
     use crate::gain::tuned;
     use crate::scenario::Overrides;
+    use crate::scenario::Scenario;
 
     fn paper(delays: &str) -> Scenario {
-        Scenario::load(None, &Overrides { delays: Some(delays.into()), ..Default::default() }).unwrap()
+        Scenario::load(None, &Overrides { delays: Some(delays.parse().unwrap()), ..Default::default() }).unwrap()
     }
 
     /// The impulse-response sum equals the fixed point of Sigma <- A Sigma A^T + B B^T on the
@@ -659,8 +660,8 @@ mod tests {
     fn impulse_sum_equals_dense_lyapunov_fixed_point() {
         for (d, a, b) in [("uniform:3:5", 0.3, 0.3), ("constant:6", 0.5, 0.2)] {
             let sc = paper(d);
-            let K = tuned::family(&sc.Dbar, a, b);
-            let p = MsePredictor::from_scenario(&sc).unwrap();
+            let K = tuned::family(&sc.system.Dbar, a, b);
+            let p = MsePredictor::new(&sc.system).unwrap();
             let pred = p.predict(&K).unwrap();
             let (A, B, rows) = p.augmented_system(&K).unwrap();
             let Q = &B * B.transpose();
@@ -681,8 +682,8 @@ mod tests {
     #[test]
     fn reused_buffers_give_the_same_bits() {
         let sc = paper("uniform:3:5");
-        let p = MsePredictor::from_scenario(&sc).unwrap();
-        let (Ka, Kb) = (tuned::family(&sc.Dbar, 0.5, 0.2), tuned::family(&sc.Dbar, 0.3, 0.3));
+        let p = MsePredictor::new(&sc.system).unwrap();
+        let (Ka, Kb) = (tuned::family(&sc.system.Dbar, 0.5, 0.2), tuned::family(&sc.system.Dbar, 0.3, 0.3));
         let (pa, ta) = p.predict_keep(&Ka).unwrap();
         let mut lam = Vec::new();
         let ga = p.gradients_from_in(&Ka, &ta, &mut lam).unwrap();
@@ -699,13 +700,13 @@ mod tests {
     #[test]
     fn gradient_matches_finite_differences() {
         let sc = paper("uniform:2:9");
-        let K = tuned::family(&sc.Dbar, 0.3, 0.2);
-        let p = MsePredictor::from_scenario(&sc).unwrap();
+        let K = tuned::family(&sc.system.Dbar, 0.3, 0.2);
+        let p = MsePredictor::new(&sc.system).unwrap();
         let h = p.predict(&K).unwrap().horizon;
         let (j0, g) = p.mse_and_gradient(&K, h).unwrap();
         assert!((j0 - p.mse_with_horizon(&K, h).unwrap()).abs() < 1e-12 * j0);
         for (i, r, c) in [(0, 0, 0), (2, 4, 1), (5, 1, 2), (3, 5, 0)] {
-            let eps = 1e-6 / geometry_scale(&sc.Dbar[i]);
+            let eps = 1e-6 / geometry_scale(&sc.system.Dbar[i]);
             let mut Kp = K.clone();
             Kp[i][(r, c)] += eps;
             let mut Km = K.clone();
@@ -724,16 +725,16 @@ mod tests {
     #[test]
     fn weight_gradient_matches_finite_differences() {
         let sc = paper("uniform:3:9");
-        let K = tuned::family(&sc.Dbar, 0.3, 0.2);
-        let p = MsePredictor::from_scenario(&sc).unwrap();
+        let K = tuned::family(&sc.system.Dbar, 0.3, 0.2);
+        let p = MsePredictor::new(&sc.system).unwrap();
         let h = p.predict(&K).unwrap().horizon;
         let (j0, _, gW) = p.mse_and_gradients(&K, h).unwrap();
         for (i, j) in [(0, 0), (0, 1), (2, 3), (4, 3), (5, 0)] {
             let eps = 1e-6;
             let f = |d: f64| {
-                let mut W = sc.W.clone();
+                let mut W = sc.system.W.clone();
                 W[(i, j)] += d;
-                MsePredictor::with_weights(&sc, &sc.delays, &W).unwrap().mse_with_horizon(&K, h).unwrap()
+                MsePredictor::with_weights(&sc.system, &sc.system.delays, &W).unwrap().mse_with_horizon(&K, h).unwrap()
             };
             let fd = (f(eps) - f(-eps)) / (2.0 * eps);
             assert!((fd - gW[(i, j)]).abs() <= 1e-5 * fd.abs().max(j0), "w{i}{j}: fd {fd} vs {}", gW[(i, j)]);
@@ -745,10 +746,10 @@ mod tests {
     #[test]
     fn unstable_gain_and_range_noise_are_refused() {
         let sc = paper("constant:2");
-        let p = MsePredictor::from_scenario(&sc).unwrap();
-        assert!(matches!(p.predict(&tuned::family(&sc.Dbar, 2.5, 0.5)), Err(PredictionError::Diverged { .. })));
+        let p = MsePredictor::new(&sc.system).unwrap();
+        assert!(matches!(p.predict(&tuned::family(&sc.system.Dbar, 2.5, 0.5)), Err(PredictionError::Diverged { .. })));
         let mut sc = sc;
-        sc.noise_model = NoiseModel::Range;
-        assert_eq!(MsePredictor::from_scenario(&sc).unwrap_err(), PredictionError::StateDependentNoise);
+        sc.system.noise_model = NoiseModel::Range;
+        assert_eq!(MsePredictor::new(&sc.system).unwrap_err(), PredictionError::StateDependentNoise);
     }
 }

@@ -73,7 +73,7 @@ pub fn paper(opts: &PaperOptions, out: &Path, ui: Ui) -> Result<PaperReport, Com
     let fig = out.join("figures");
     std::fs::create_dir_all(&fig).map_err(|e| output::OutputError::io(&fig, e))?;
     let base = Scenario::load(opts.scenario.as_deref(), &opts.overrides)?;
-    let delay_seed = match &base.spec.delays {
+    let delay_seed = match &base.delay_spec {
         crate::scenario::DelaySpec::UniformRandom { seed, .. } => *seed,
         _ => 3,
     };
@@ -83,11 +83,14 @@ pub fn paper(opts: &PaperOptions, out: &Path, ui: Ui) -> Result<PaperReport, Com
     let mut last = None;
     let gains = resolve_gains(&base, ui)?;
     for &tb in &opts.taubars {
-        let ov = Overrides { delays: Some(format!("uniform:{tb}:{delay_seed}")), ..opts.overrides.clone() };
+        let ov = Overrides {
+            delays: Some(crate::scenario::DelaySpec::UniformRandom { taubar: tb, seed: delay_seed }),
+            ..opts.overrides.clone()
+        };
         let sc = Scenario::load(opts.scenario.as_deref(), &ov)?;
         let run = simulate_with(&sc, gains.clone(), &out.join(format!("taubar_{tb:02}")), ui)?;
-        let cl = sc.closed_loop(gains.K.clone())?;
-        let analysis = analyze(&cl, &sc.delays, &sc.worst_case_delays(), opts.scan_max, |_| {})?;
+        let cl = sc.system.closed_loop(gains.K.clone())?;
+        let analysis = analyze(&cl, &sc.system.delays, &sc.system.worst_case_delays(), opts.scan_max, |_| {})?;
         let steps: Vec<f64> = (0..run.mse.len()).map(|k| k as f64).collect();
         mse_series.push(Series::new(
             format!("max delay {tb} (rho {:.4})", analysis.rho_augmented),
@@ -95,8 +98,10 @@ pub fn paper(opts: &PaperOptions, out: &Path, ui: Ui) -> Result<PaperReport, Com
             run.mse.clone(),
         ));
         let info_limit_mse = crate::commands::info_limit_mse(&sc);
-        let centralized_kf_mse =
-            crate::baselines::centralized_kf::CentralizedKf::new(&sc).riccati().and_then(|r| r.ok()).map(|r| r.mse);
+        let centralized_kf_mse = crate::baselines::centralized_kf::CentralizedKf::new(&sc.system)
+            .riccati()
+            .and_then(|r| r.ok())
+            .map(|r| r.mse);
         if let Some(l) = info_limit_mse {
             let n = run.mse.len();
             limit_series.push(Series::new(
@@ -120,9 +125,9 @@ pub fn paper(opts: &PaperOptions, out: &Path, ui: Ui) -> Result<PaperReport, Com
     let sub = format!(
         "N = {} sensors, cycle, T = {} s, sigma_q = {}, sigma_r = {}, {} MC trials",
         sc.n(),
-        sc.T,
-        sc.sigma_q,
-        sc.sigma_r,
+        sc.system.model.T,
+        sc.system.model.sigma_q,
+        sc.system.sigma_r,
         sc.trials
     );
     figures.extend(
@@ -148,7 +153,7 @@ pub fn paper(opts: &PaperOptions, out: &Path, ui: Ui) -> Result<PaperReport, Com
         .map(|(x, xs)| std::array::from_fn(|a| x[a] - xs[s][a]))
         .collect();
     let steps: Vec<f64> = (0..errs.len()).map(|k| k as f64).collect();
-    let tbl = sc.delays.taubar();
+    let tbl = sc.system.delays.taubar();
     figures.extend(
         plot::state_errors(
             &fig,
@@ -165,8 +170,8 @@ pub fn paper(opts: &PaperOptions, out: &Path, ui: Ui) -> Result<PaperReport, Com
             &fig,
             "path_3d",
             &format!("Target path (trial 0), sensors and links\n{sub}"),
-            &sc.positions,
-            sc.graph.edges(),
+            &sc.system.positions,
+            sc.system.graph.edges(),
             &truth,
         )
         .map_err(plot_err)?,
@@ -178,18 +183,18 @@ pub fn paper(opts: &PaperOptions, out: &Path, ui: Ui) -> Result<PaperReport, Com
             &format!(
                 "Network with link delays (steps), max delay {tbl}\nlabel on edge i-j (i < j): delay j->i / delay i->j"
             ),
-            &sc.positions,
-            sc.graph.edges(),
-            sc.delays.matrix(),
+            &sc.system.positions,
+            sc.system.graph.edges(),
+            sc.system.delays.matrix(),
         )
         .map_err(plot_err)?,
     );
     // spectral radius against a uniform delay on every link
-    let cl = sc.closed_loop(gains.K.clone())?;
+    let cl = sc.system.closed_loop(gains.K.clone())?;
     let pb = ui.bar(opts.scan_max as u64 + 1, "uniform-delay radius");
     let mut uniform_scan = Vec::new();
     for d in 0..=opts.scan_max {
-        let delays = Delays::constant(&sc.graph, d, d).map_err(crate::scenario::ScenarioError::from)?;
+        let delays = Delays::constant(&sc.system.graph, d, d).map_err(crate::scenario::ScenarioError::from)?;
         uniform_scan.push((d, cl.rho_augmented(&delays)?, cl.theorem1_lhs(d)?));
         pb.inc(1);
     }

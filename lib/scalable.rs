@@ -201,12 +201,18 @@ mod tests {
     use crate::scenario::{Overrides, Scenario};
 
     fn load(path: Option<&str>, delays: Option<&str>) -> Scenario {
-        let ov = Overrides { delays: delays.map(String::from), ..Default::default() };
+        let ov = Overrides { delays: delays.map(|d| d.parse().unwrap()), ..Default::default() };
         Scenario::load(path.map(std::path::Path::new), &ov).unwrap()
     }
 
     fn loop_of(sc: &Scenario, a: f64, b: f64) -> ClosedLoop {
-        ClosedLoop::new(sc.W.clone(), sc.F(), sc.Dbar.clone(), tuned::family(&sc.Dbar, a, b)).unwrap()
+        ClosedLoop::new(
+            sc.system.W.clone(),
+            sc.system.F(),
+            sc.system.Dbar.clone(),
+            tuned::family(&sc.system.Dbar, a, b),
+        )
+        .unwrap()
     }
 
     /// The sparse operator applied to a vector equals the dense minimal realisation times it, and
@@ -226,8 +232,8 @@ mod tests {
         for (path, d, a, b) in cases {
             let sc = load(path, Some(d));
             let cl = loop_of(&sc, a, b);
-            let op = StepOperator::delayed(&cl, &sc.delays, false);
-            let dense = cl.augmented_minimal(&sc.delays);
+            let op = StepOperator::delayed(&cl, &sc.system.delays, false);
+            let dense = cl.augmented_minimal(&sc.system.delays);
             assert_eq!(op.order(), dense.nrows());
             let x: Vec<f64> = (0..op.order()).map(|k| ((k * 7919) % 101) as f64 / 50.0 - 1.0).collect();
             let mut y = vec![0.0; x.len()];
@@ -257,7 +263,7 @@ mod tests {
             assert!((got - want).abs() < 1e-9 * want.max(1.0), "tau {tau}: {got} vs {want}");
         }
         for d in [0usize, 3, 12] {
-            let delays = Delays::constant(&sc.graph, d, d).unwrap();
+            let delays = Delays::constant(&sc.system.graph, d, d).unwrap();
             let want = spectral_radius(&cl.augmented(&delays)).unwrap();
             let got = StepOperator::uniform(&cl, d).spectral_radius().unwrap().rho;
             assert!((got - want).abs() < 1e-9 * want.max(1.0), "d {d}: {got} vs {want}");
@@ -270,19 +276,19 @@ mod tests {
     fn pbh_by_eigenspaces_agrees_with_dense_pbh() {
         for path in [None, Some("ipc_config/ring20.toml")] {
             let sc = load(path, None);
-            let dense = distributed_observability(&sc.W, &sc.F(), &sc.Dbar);
-            let fast = pbh_by_eigenspaces(&sc.W, &sc.Dbar);
+            let dense = distributed_observability(&sc.system.W, &sc.system.F(), &sc.system.Dbar);
+            let fast = pbh_by_eigenspaces(&sc.system.W, &sc.system.Dbar);
             assert_eq!((dense.observable, dense.detectable), (fast.observable, fast.detectable), "{path:?}");
             assert_eq!(dense.unobservable_eigenvalues.len(), fast.unobservable_eigenvalues.len(), "{path:?}");
         }
         // one sensor's geometry alone cannot see the consensus mode: undetectable in both
         let sc = load(None, None);
-        let mut D = sc.Dbar.clone();
+        let mut D = sc.system.Dbar.clone();
         for d in D.iter_mut().skip(1) {
             *d = Matrix6::zeros();
         }
-        let dense = distributed_observability(&sc.W, &sc.F(), &D);
-        let fast = pbh_by_eigenspaces(&sc.W, &D);
+        let dense = distributed_observability(&sc.system.W, &sc.system.F(), &D);
+        let fast = pbh_by_eigenspaces(&sc.system.W, &D);
         assert!(!dense.detectable && !fast.detectable);
     }
 }

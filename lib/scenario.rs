@@ -6,7 +6,7 @@
 
 use std::path::{Path, PathBuf};
 
-use nalgebra::{DMatrix, Matrix6, Vector6};
+use nalgebra::{DMatrix, Vector6};
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -14,13 +14,14 @@ use thiserror::Error;
 
 use crate::fault::{parse_fault_override, FaultSpec};
 use crate::fdi::FdiSpec;
-use crate::gain::{GainError, GainsFile};
+use crate::gain::{GainError, ResolvedGains};
 use crate::linalg::numerical_rank;
-use crate::link_model::{apply_overrides as apply_link_overrides, LinkModel, LinkSpec};
-use crate::measurement::{Dbar_block, H_matrix, NoiseModel, TdoaMeasurement};
-use crate::model::{MotionModel, Ncv};
+use crate::link_model::{apply_overrides as apply_link_overrides, LinkModel, LinkSpec, Processing, Variation};
+use crate::measurement::{Dbar_block, H_matrix, NoiseModel};
+use crate::model::Ncv;
 use crate::network::{metropolis_weights, validate_weights, Delays, Graph, NetworkError};
-use crate::prediction::MatrixWeights;
+use crate::seeds::{derive_seed, PURPOSE_DELAYS, PURPOSE_SENSOR_POSITIONS, PURPOSE_TARGET_START};
+use crate::system::System;
 
 /// The built-in default scenario (the paper's simulation section).
 pub const PAPER_TOML: &str = include_str!("../ipc_config/paper.toml");
@@ -506,93 +507,47 @@ pub struct Overrides {
     pub steps: Option<u64>,
     pub trials: Option<u64>,
     pub seed: Option<u64>,
-    /// `constant:D`, `uniform:TAUBAR:SEED` or `zero`.
-    pub delays: Option<String>,
-    /// Gain method name.
-    pub gain: Option<String>,
+    /// `--delays`: `constant:D`, `uniform:TAUBAR:SEED` or `zero` ([`DelaySpec::from_str`]).
+    pub delays: Option<DelaySpec>,
+    /// `--gain`.
+    pub gain: Option<GainMethod>,
+    /// `--alpha`: the LMI decay bound (`gains.alpha`).
+    pub alpha: Option<f64>,
     /// `--fault KIND:SENSOR:START[:END]:MAGNITUDE`, added to the scenario's `[[faults]]`.
     pub faults: Vec<String>,
-    /// `--fdi on|off`.
-    pub fdi: Option<String>,
+    /// `--fdi on|off` ([`parse_on_off`]).
+    pub fdi: Option<bool>,
     /// `--variation fixed|uniform|bursty` (`links.variation`).
-    pub variation: Option<String>,
+    pub variation: Option<Variation>,
     /// `--processing hold|on-arrival` (`links.processing`).
-    pub processing: Option<String>,
+    pub processing: Option<Processing>,
     /// `--drop P` (`links.drop`).
     pub drop: Option<f64>,
 }
 
-/// A fully resolved scenario: everything the filter, the simulator and the deployment need.
+/// A fully resolved scenario: the tracking [`System`] the mathematics takes, and the run around
+/// it (steps, trials, seeds, faults, detection, link model, how the gains are obtained). Each
+/// value is held once: the scenario file's text is not kept beside its resolution.
 #[derive(Debug, Clone)]
 pub struct Scenario {
     pub name: String,
-    pub spec: ScenarioSpec,
     pub source: Source,
-    pub T: f64,
-    pub sigma_q: f64,
-    pub sigma_r: f64,
-    pub noise_model: NoiseModel,
-    pub positions: Vec<[f64; 3]>,
-    pub graph: Graph,
-    pub W: DMatrix<f64>,
-    /// Matrix consensus weights `W_ij` the filters run instead of `W` (per sensor: `W_ii`, then
-    /// the neighbours in graph order), from a gains file that carries them
-    /// ([`ResolvedGains::scenario`]); `None`: the scalar weights `W`.
-    pub matrix_weights: Option<MatrixWeights>,
-    pub delays: Delays,
-    pub x_0: Vector6<f64>,
-    pub xhat_0: Vector6<f64>,
+    /// The target, the sensors and the network.
+    pub system: System,
+    /// The rule the delays of `system.delays` were drawn by (`paper` draws them again at other
+    /// bounds with the same seed).
+    pub delay_spec: DelaySpec,
+    /// How the gains are obtained (`[gains]`, with `--gain` and `--alpha` applied).
+    pub gains: GainSpec,
     pub steps: u64,
     pub trials: u64,
     pub seed: u64,
-    /// `H_i` per sensor (eq. 7).
-    pub H: Vec<DMatrix<f64>>,
-    /// `H_i^T H_i` per sensor.
-    pub Dbar: Vec<Matrix6<f64>>,
     /// Injected faults, validated.
     pub faults: Vec<FaultSpec>,
     /// Fault detection and isolation settings, validated.
     pub fdi: FdiSpec,
     /// The link model (`[links]`), validated; the default is the fixed-delay protocol.
     pub links: LinkModel,
-}
-
-/// The resolved gains with the record of their design.
-#[derive(Debug, Clone)]
-pub struct ResolvedGains {
-    pub K: Vec<Matrix6<f64>>,
-    pub record: GainsFile,
-    /// The record's matrix consensus weights, validated against the scenario's graph
-    /// ([`GainsFile::matrix_weights`]); `None`: the scenario's scalar weights.
-    pub W: Option<MatrixWeights>,
-}
-
-impl ResolvedGains {
-    /// Gains without matrix weights (the filters use the scenario's scalar weights).
-    pub fn scalar(record: GainsFile, K: Vec<Matrix6<f64>>) -> Self {
-        ResolvedGains { K, record, W: None }
-    }
-
-    /// Parses a gains file for `sc`: its gains ([`GainsFile::parse`]) and, when it has them,
-    /// its matrix weights checked against `sc`'s graph ([`GainsFile::matrix_weights`]).
-    pub fn parse(text: &str, path: &str, sc: &Scenario) -> Result<Self, GainError> {
-        let (record, K) = GainsFile::parse(text, path, sc.n())?;
-        let W = record.matrix_weights(path, &sc.graph)?;
-        Ok(ResolvedGains { K, record, W })
-    }
-
-    /// The scenario the filters run with these gains: `sc` itself, or with matrix weights a
-    /// copy carrying them ([`Scenario::matrix_weights`]).
-    pub fn scenario<'a>(&self, sc: &'a Scenario) -> std::borrow::Cow<'a, Scenario> {
-        match &self.W {
-            None => std::borrow::Cow::Borrowed(sc),
-            Some(W) => {
-                let mut s = sc.clone();
-                s.matrix_weights = Some(W.clone());
-                std::borrow::Cow::Owned(s)
-            }
-        }
-    }
 }
 
 /// Every entry finite and within `|x| <= MAX_ABS`.
@@ -624,25 +579,6 @@ fn check_taubar(name: &str, taubar: usize) -> Result<(), ScenarioError> {
     Ok(())
 }
 
-/// Seed purpose of random sensor positions (`sensors.kind = "random-box"`, index 0).
-pub const PURPOSE_SENSOR_POSITIONS: u64 = 1;
-/// Seed purpose of random link delays (`delays.kind = "uniform-random"`, index 0).
-pub const PURPOSE_DELAYS: u64 = 2;
-/// Seed purpose of a random target start (`target.kind = "random-box"`, index 0).
-pub const PURPOSE_TARGET_START: u64 = 3;
-
-/// A 64-bit mix (splitmix64 finaliser) to derive independent seeds per purpose and trial. The
-/// purposes: [`PURPOSE_SENSOR_POSITIONS`], [`PURPOSE_DELAYS`], [`PURPOSE_TARGET_START`] (the
-/// scenario's own seeds), [`crate::simulation::PURPOSE_TRUTH`], [`crate::simulation::PURPOSE_NOISE`],
-/// [`crate::baselines::nonlinear_tdoa::PURPOSE_NONLINEAR_NOISE`] (the run's seed, per trial) and
-/// [`crate::link_model::PURPOSE_LINK_DELAY`], [`crate::link_model::PURPOSE_LINK_DROP`].
-pub fn derive_seed(seed: u64, purpose: u64, index: u64) -> u64 {
-    let mut z = seed ^ purpose.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ index.wrapping_mul(0xD1B5_4A32_D192_ED03);
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    z ^ (z >> 31)
-}
-
 impl ScenarioSpec {
     /// Parses a scenario TOML. Unknown fields and wrong types are errors naming the field.
     pub fn parse(text: &str, path: &str) -> Result<Self, ScenarioError> {
@@ -662,21 +598,52 @@ pub fn load_spec(path: Option<&Path>) -> Result<(ScenarioSpec, Source), Scenario
     }
 }
 
-/// Parses a `--delays` override: `constant:D`, `zero`, or `uniform:TAUBAR[:SEED]`.
-pub fn parse_delay_override(s: &str) -> Result<DelaySpec, ScenarioError> {
-    let parts: Vec<&str> = s.split(':').collect();
-    let num =
-        |p: &str| p.parse::<i64>().map_err(|_| field("--delays", format!("`{p}` is not a whole number in `{s}`")));
-    let bound = |p: &str| {
-        let t = num(p)?;
-        usize::try_from(t).map_err(|_| field("--delays", format!("taubar must be >= 0, got {t} in `{s}`")))
-    };
-    match parts.as_slice() {
-        ["zero"] => Ok(DelaySpec::Constant { value: 0, taubar: None }),
-        ["constant", d] => Ok(DelaySpec::Constant { value: num(d)?, taubar: None }),
-        ["uniform", t] => Ok(DelaySpec::UniformRandom { taubar: bound(t)?, seed: 0 }),
-        ["uniform", t, seed] => Ok(DelaySpec::UniformRandom { taubar: bound(t)?, seed: num(seed)? as u64 }),
-        _ => Err(field("--delays", format!("`{s}` is not one of constant:D, zero, uniform:TAUBAR[:SEED]"))),
+/// Parses `--fdi`: `on` or `off`.
+pub fn parse_on_off(s: &str) -> Result<bool, ScenarioError> {
+    match s {
+        "on" => Ok(true),
+        "off" => Ok(false),
+        other => Err(field("--fdi", format!("`{other}` is not on or off"))),
+    }
+}
+
+impl std::str::FromStr for DelaySpec {
+    type Err = ScenarioError;
+
+    /// Parses a `--delays` override: `constant:D`, `zero`, or `uniform:TAUBAR[:SEED]`.
+    fn from_str(s: &str) -> Result<Self, ScenarioError> {
+        let parts: Vec<&str> = s.split(':').collect();
+        let num =
+            |p: &str| p.parse::<i64>().map_err(|_| field("--delays", format!("`{p}` is not a whole number in `{s}`")));
+        let bound = |p: &str| {
+            let t = num(p)?;
+            usize::try_from(t).map_err(|_| field("--delays", format!("taubar must be >= 0, got {t} in `{s}`")))
+        };
+        match parts.as_slice() {
+            ["zero"] => Ok(DelaySpec::Constant { value: 0, taubar: None }),
+            ["constant", d] => Ok(DelaySpec::Constant { value: num(d)?, taubar: None }),
+            ["uniform", t] => Ok(DelaySpec::UniformRandom { taubar: bound(t)?, seed: 0 }),
+            ["uniform", t, seed] => {
+                let seed = seed
+                    .parse::<u64>()
+                    .map_err(|_| field("--delays", format!("seed `{seed}` is not a whole number >= 0 in `{s}`")))?;
+                Ok(DelaySpec::UniformRandom { taubar: bound(t)?, seed })
+            }
+            _ => Err(field("--delays", format!("`{s}` is not one of constant:D, zero, uniform:TAUBAR[:SEED]"))),
+        }
+    }
+}
+
+impl DelaySpec {
+    /// The `--delays` text that parses back to this spec ([`DelaySpec::from_str`]), for the
+    /// spec forms an override can take; `None` for an explicit list or a constant with its own
+    /// bound (only a scenario file can say those).
+    pub fn to_override(&self) -> Option<String> {
+        match self {
+            DelaySpec::Constant { value, taubar: None } => Some(format!("constant:{value}")),
+            DelaySpec::UniformRandom { taubar, seed } => Some(format!("uniform:{taubar}:{seed}")),
+            _ => None,
+        }
     }
 }
 
@@ -710,21 +677,22 @@ impl Scenario {
             spec.seed = s;
         }
         if let Some(d) = &ov.delays {
-            spec.delays = parse_delay_override(d)?;
+            spec.delays = d.clone();
         }
-        if let Some(g) = &ov.gain {
-            spec.gains.method = g.parse().map_err(|msg| field("--gain", msg))?;
+        if let Some(g) = ov.gain {
+            spec.gains.method = g;
+        }
+        if let Some(a) = ov.alpha {
+            check_scalar("--alpha", a, true)?;
+            spec.gains.alpha = Some(a);
         }
         for f in &ov.faults {
             spec.faults.push(parse_fault_override(f)?);
         }
-        match ov.fdi.as_deref() {
-            None => {}
-            Some("on") => spec.fdi.enabled = true,
-            Some("off") => spec.fdi.enabled = false,
-            Some(other) => return Err(field("--fdi", format!("`{other}` is not on or off"))),
+        if let Some(on) = ov.fdi {
+            spec.fdi.enabled = on;
         }
-        apply_link_overrides(&mut spec.links, ov.variation.as_deref(), ov.processing.as_deref(), ov.drop)?;
+        apply_link_overrides(&mut spec.links, ov.variation, ov.processing, ov.drop)?;
         Scenario::resolve(spec, source)
     }
 
@@ -832,70 +800,55 @@ impl Scenario {
         let links = spec.links.resolve()?;
         Ok(Scenario {
             links,
-            faults: spec.faults.clone(),
+            faults: spec.faults,
             fdi,
-            name: spec.name.clone().unwrap_or_else(|| "scenario".to_string()),
-            T: spec.T,
-            sigma_q: spec.noise.sigma_q,
-            sigma_r: spec.noise.sigma_r,
-            noise_model: spec.noise.model,
-            positions,
-            graph,
-            W,
-            matrix_weights: None,
-            delays,
-            x_0,
-            xhat_0,
+            name: spec.name.unwrap_or_else(|| "scenario".to_string()),
+            system: System {
+                model: Ncv { T: spec.T, sigma_q: spec.noise.sigma_q },
+                sigma_r: spec.noise.sigma_r,
+                noise_model: spec.noise.model,
+                positions,
+                graph,
+                W,
+                matrix_weights: None,
+                delays,
+                x_0,
+                xhat_0,
+                H,
+                Dbar,
+            },
+            delay_spec: spec.delays,
+            gains: spec.gains,
             steps: spec.steps,
             trials: spec.trials,
             seed: spec.seed,
-            H,
-            Dbar,
-            spec,
             source,
         })
     }
 
     /// Number of sensors `N`.
     pub fn n(&self) -> usize {
-        self.graph.n()
+        self.system.n()
     }
 
-    /// The target model.
-    pub fn model(&self) -> Ncv {
-        Ncv { T: self.T, sigma_q: self.sigma_q }
-    }
-
-    /// `F` of the target model.
-    pub fn F(&self) -> Matrix6<f64> {
-        self.model().F()
-    }
-
-    /// The closed loop of this network (`W`, `F`, `Dbar`) with the gains `K` ([`ClosedLoop`]):
-    /// the one place the scenario's plain types are handed to the analysis.
-    pub fn closed_loop(
-        &self,
-        K: Vec<Matrix6<f64>>,
-    ) -> Result<crate::analysis::ClosedLoop, crate::analysis::AnalysisError> {
-        crate::analysis::ClosedLoop::new(self.W.clone(), self.F(), self.Dbar.clone(), K)
-    }
-
-    /// The measurement model.
-    pub fn measurement(&self) -> TdoaMeasurement {
-        TdoaMeasurement::new(self.positions.clone(), self.graph.clone(), self.sigma_r, self.noise_model)
-    }
-
-    /// The same delays with every link at `taubar` (the worst case of docs/design.md §4).
-    pub fn worst_case_delays(&self) -> Delays {
-        Delays::constant(&self.graph, self.delays.taubar(), self.delays.taubar())
-            .expect("taubar is within its own bound")
+    /// The scenario the filters run with the gains `g`: `self`, or with matrix weights a copy
+    /// carrying them ([`System::matrix_weights`]).
+    pub fn with_weights_of<'a>(&'a self, g: &ResolvedGains) -> std::borrow::Cow<'a, Scenario> {
+        match &g.W {
+            None => std::borrow::Cow::Borrowed(self),
+            Some(W) => {
+                let mut s = self.clone();
+                s.system.matrix_weights = Some(W.clone());
+                std::borrow::Cow::Owned(s)
+            }
+        }
     }
 
     /// Reads the gains file named by `gains.path` (relative to the scenario's folder; the
     /// built-in scenario carries its own).
     pub fn read_gains_file(&self) -> Result<ResolvedGains, ScenarioError> {
         let name =
-            self.spec.gains.path.clone().ok_or_else(|| field("gains.path", "required when gains.method = \"file\""))?;
+            self.gains.path.clone().ok_or_else(|| field("gains.path", "required when gains.method = \"file\""))?;
         let (text, shown) = match &self.source {
             Source::BuiltIn if name == "paper-gains.json" => {
                 (PAPER_GAINS_JSON.to_string(), "built-in paper-gains.json".to_string())
@@ -915,8 +868,8 @@ impl Scenario {
                 )
             }
         };
-        let g = ResolvedGains::parse(&text, &shown, self)?;
-        if !g.record.positions.is_empty() && g.record.positions != self.positions {
+        let g = ResolvedGains::parse(&text, &shown, &self.system.graph)?;
+        if !g.record.positions.is_empty() && g.record.positions != self.system.positions {
             tracing::warn!("gains file {shown} was designed for other sensor positions than this scenario's");
         }
         Ok(g)

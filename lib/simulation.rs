@@ -10,7 +10,7 @@
 //!
 //! Under a link model ([`crate::link_model`], not `fixed` or with drops) [`run_filters_links`]
 //! draws each sample's delay and drop from the link's streams (purposes
-//! [`crate::link_model::PURPOSE_LINK_DELAY`], [`crate::link_model::PURPOSE_LINK_DROP`]) and
+//! [`crate::seeds::PURPOSE_LINK_DELAY`], [`crate::seeds::PURPOSE_LINK_DROP`]) and
 //! hands it to the receiver for step `s + 1 + d_s`; [`run_trial_filters`] picks the path.
 
 use nalgebra::{Matrix6, Vector3, Vector6};
@@ -23,12 +23,8 @@ use crate::fdi::{Detector, FdiSetup, FdiStatus};
 use crate::filter::{DelayCompensation, FilterError, SensorFilter, SensorSpec};
 use crate::link_model::LinkModel;
 use crate::model::MotionModel;
-use crate::scenario::{derive_seed, Scenario};
-
-/// Seed purpose of the target path.
-pub const PURPOSE_TRUTH: u64 = 10;
-/// Seed purpose of the measurement noise.
-pub const PURPOSE_NOISE: u64 = 11;
+use crate::scenario::Scenario;
+use crate::seeds::{derive_seed, PURPOSE_NOISE, PURPOSE_TRUTH};
 
 /// One trial's truth and measurements.
 #[derive(Debug, Clone)]
@@ -48,24 +44,24 @@ impl TrialInputs {
 
     /// [`TrialInputs::generate`] with other faults (none: the fault-free run of the same trial).
     pub fn generate_with_faults(sc: &Scenario, trial: u64, faults: &[FaultSpec]) -> Self {
-        let model = sc.model();
+        let model = sc.system.model;
         let mut truth_rng = ChaCha8Rng::seed_from_u64(derive_seed(sc.seed, PURPOSE_TRUTH, trial));
         let mut noise_rng = ChaCha8Rng::seed_from_u64(derive_seed(sc.seed, PURPOSE_NOISE, trial));
-        let meas = sc.measurement();
+        let meas = sc.system.measurement();
         let mut truth = Vec::with_capacity(sc.steps as usize + 1);
-        truth.push(sc.x_0);
+        truth.push(sc.system.x_0);
         let mut y = Vec::with_capacity(sc.steps as usize);
-        let mut x = sc.x_0;
+        let mut x = sc.system.x_0;
         let mut frozen = vec![None; faults.len()];
         for k in 1..=sc.steps {
             let q = Vector3::from_fn(|_, _| {
                 let e: f64 = StandardNormal.sample(&mut truth_rng);
-                sc.sigma_q * e
+                sc.system.model.sigma_q * e
             });
             x = model.propagate(&x, &q);
             truth.push(x);
             let mut yk = meas.measure(&x, &mut noise_rng);
-            fault::apply(faults, &sc.graph, &sc.H, k, &x, &mut yk, &mut frozen);
+            fault::apply(faults, &sc.system.graph, &sc.system.H, k, &x, &mut yk, &mut frozen);
             y.push(yk);
         }
         TrialInputs { truth, y }
@@ -78,7 +74,7 @@ impl TrialInputs {
 /// [`FdiSetup::new`] reports the error itself.
 pub fn make_filters(sc: &Scenario, K: &[Matrix6<f64>], compensation: DelayCompensation) -> Vec<SensorFilter> {
     let setup = if sc.fdi.enabled {
-        FdiSetup::new(sc, K).map_err(|e| tracing::error!("{e}; running without FDI")).ok()
+        FdiSetup::new(&sc.system, &sc.fdi, K).map_err(|e| tracing::error!("{e}; running without FDI")).ok()
     } else {
         None
     };
@@ -92,20 +88,26 @@ pub fn make_filters_with(
     compensation: DelayCompensation,
     fdi: Option<&FdiSetup>,
 ) -> Vec<SensorFilter> {
-    let F = sc.F();
+    let F = sc.system.F();
     (0..sc.n())
         .map(|i| {
-            let links = sc.graph.neighbors(i).iter().map(|&j| (j, sc.W[(i, j)], sc.delays.tau(i, j))).collect();
+            let links = sc
+                .system
+                .graph
+                .neighbors(i)
+                .iter()
+                .map(|&j| (j, sc.system.W[(i, j)], sc.system.delays.tau(i, j)))
+                .collect();
             let f = SensorFilter::new(SensorSpec {
                 id: i,
                 F,
-                w_ii: sc.W[(i, i)],
+                w_ii: sc.system.W[(i, i)],
                 links,
-                H: sc.H[i].clone(),
+                H: sc.system.H[i].clone(),
                 K: K[i],
-                xhat_0: sc.xhat_0,
+                xhat_0: sc.system.xhat_0,
                 compensation,
-                W: sc.matrix_weights.as_ref().map(|W| W[i].clone()),
+                W: sc.system.matrix_weights.as_ref().map(|W| W[i].clone()),
             });
             match fdi {
                 Some(s) => f.with_detector(Detector::new(s.tests[i].clone())).with_downweight(s.spec.downweight),
@@ -196,7 +198,7 @@ pub fn run_trial_filters(
     y: &[Vec<Vec<f64>>],
 ) -> Result<(Estimates, FdiTrace), FilterError> {
     if sc.links.is_fixed() {
-        run_filters_fdi(filters, y, sc.xhat_0)
+        run_filters_fdi(filters, y, sc.system.xhat_0)
     } else {
         run_filters_links(sc, &sc.links, trial, filters, y)
     }
@@ -225,14 +227,14 @@ pub fn run_filters_links(
     let mut draws: Vec<Vec<(usize, crate::link_model::LinkDraws)>> = vec![Vec::new(); n];
     for (i, nb) in neighbors.iter().enumerate() {
         for &j in nb {
-            draws[j].push((i, model.draws(sc.seed, trial, &sc.delays, i, j)));
+            draws[j].push((i, model.draws(sc.seed, trial, &sc.system.delays, i, j)));
         }
     }
     // in flight, by arrival step: (receiver, sender, stamp, estimate)
     let mut inflight: std::collections::BTreeMap<u64, Vec<InFlight>> = Default::default();
     let mut out = Vec::with_capacity(y.len() + 1);
     let mut status = Vec::with_capacity(y.len());
-    out.push(vec![sc.xhat_0; n]);
+    out.push(vec![sc.system.xhat_0; n]);
     for (k0, yk) in y.iter().enumerate() {
         let k = k0 as u64 + 1;
         if let Some(arrivals) = inflight.remove(&k) {
@@ -314,9 +316,10 @@ mod tests {
     use crate::scenario::{Overrides, Scenario};
 
     fn noise_free(delays: &str) -> Scenario {
-        let mut sc = Scenario::load(None, &Overrides { delays: Some(delays.into()), ..Default::default() }).unwrap();
-        sc.sigma_q = 0.0;
-        sc.sigma_r = 0.0;
+        let mut sc =
+            Scenario::load(None, &Overrides { delays: Some(delays.parse().unwrap()), ..Default::default() }).unwrap();
+        sc.system.model.sigma_q = 0.0;
+        sc.system.sigma_r = 0.0;
         sc
     }
 
@@ -333,8 +336,8 @@ mod tests {
     fn with_links(variation: &str, processing: &str, drop: f64, steps: u64) -> Scenario {
         let ov = Overrides {
             steps: Some(steps),
-            variation: Some(variation.into()),
-            processing: Some(processing.into()),
+            variation: Some(variation.parse().unwrap()),
+            processing: Some(processing.parse().unwrap()),
             drop: Some(drop),
             ..Default::default()
         };
@@ -348,26 +351,27 @@ mod tests {
     fn by_definition(sc: &Scenario, K: &[Matrix6<f64>], trial: u64, y: &[Vec<Vec<f64>>]) -> Estimates {
         use crate::link_model::Processing;
         use crate::model::mat_pow;
-        let (n, steps, F) = (sc.n(), y.len(), sc.F());
+        let (n, steps, F) = (sc.n(), y.len(), sc.system.F());
         let fates: Vec<Vec<Vec<_>>> = (0..n)
             .map(|i| {
-                sc.graph
+                sc.system
+                    .graph
                     .neighbors(i)
                     .iter()
                     .map(|&j| {
-                        let mut d = sc.links.draws(sc.seed, trial, &sc.delays, i, j);
+                        let mut d = sc.links.draws(sc.seed, trial, &sc.system.delays, i, j);
                         std::iter::once(None).chain((1..=steps).map(|_| Some(d.next_sample()))).collect()
                     })
                     .collect()
             })
             .collect();
-        let mut x = vec![vec![sc.xhat_0; n]];
+        let mut x = vec![vec![sc.system.xhat_0; n]];
         for k in 1..=steps {
             let mut xk = Vec::new();
             for i in 0..n {
-                let mut prior = F * x[k - 1][i] * sc.W[(i, i)];
-                for (l, &j) in sc.graph.neighbors(i).iter().enumerate() {
-                    let due = crate::network::due_stamp(k as u64, sc.delays.tau(i, j));
+                let mut prior = F * x[k - 1][i] * sc.system.W[(i, i)];
+                for (l, &j) in sc.system.graph.neighbors(i).iter().enumerate() {
+                    let due = crate::network::due_stamp(k as u64, sc.system.delays.tau(i, j));
                     let ok = |s: usize| {
                         let f: crate::link_model::SampleFate = fates[i][l][s].unwrap();
                         !f.dropped
@@ -377,10 +381,10 @@ mod tests {
                             }
                     };
                     let s = (1..k).rev().find(|&s| ok(s)).map(|s| s as i64).unwrap_or(due.min(0));
-                    let xj = if s <= 0 { sc.xhat_0 } else { x[s as usize][j] };
-                    prior += mat_pow(&F, (k as i64 - s) as usize) * xj * sc.W[(i, j)];
+                    let xj = if s <= 0 { sc.system.xhat_0 } else { x[s as usize][j] };
+                    prior += mat_pow(&F, (k as i64 - s) as usize) * xj * sc.system.W[(i, j)];
                 }
-                let H = nalgebra::DMatrix::from_fn(sc.H[i].nrows(), 6, |r, c| sc.H[i][(r, c)]);
+                let H = nalgebra::DMatrix::from_fn(sc.system.H[i].nrows(), 6, |r, c| sc.system.H[i][(r, c)]);
                 let innov = nalgebra::DVector::from_column_slice(&y[k - 1][i])
                     - &H * nalgebra::DVector::from_column_slice(prior.as_slice());
                 let Kd = nalgebra::DMatrix::from_fn(6, 6, |r, c| K[i][(r, c)]);
@@ -403,7 +407,8 @@ mod tests {
             assert!(!sc.links.is_fixed());
             let K = sc.read_gains_file().unwrap().K;
             let inputs = TrialInputs::generate(&sc, 3);
-            let fixed = run_filters_fdi(&mut make_filters(&sc, &K, DelayCompensation::Exact), &inputs.y, sc.xhat_0);
+            let fixed =
+                run_filters_fdi(&mut make_filters(&sc, &K, DelayCompensation::Exact), &inputs.y, sc.system.xhat_0);
             let linked = run_trial_filters(&sc, 3, &mut make_filters(&sc, &K, DelayCompensation::Exact), &inputs.y);
             assert_eq!(linked.unwrap().0, fixed.unwrap().0, "{variation}, tau_min {tau_min}");
         }
@@ -416,7 +421,7 @@ mod tests {
         let sc = with_links("fixed", "on-arrival", 0.0, 300);
         let K = sc.read_gains_file().unwrap().K;
         let inputs = TrialInputs::generate(&sc, 0);
-        let fixed = run_filters_fdi(&mut make_filters(&sc, &K, DelayCompensation::Exact), &inputs.y, sc.xhat_0);
+        let fixed = run_filters_fdi(&mut make_filters(&sc, &K, DelayCompensation::Exact), &inputs.y, sc.system.xhat_0);
         let mut f = make_filters(&sc, &K, DelayCompensation::Exact);
         let linked = run_filters_links(&sc, &sc.links, 0, &mut f, &inputs.y);
         assert_eq!(linked.unwrap().0, fixed.unwrap().0);
@@ -456,7 +461,8 @@ mod tests {
         let sc = with_links("fixed", "hold", 0.0, 300);
         let K = sc.read_gains_file().unwrap().K;
         let inputs = TrialInputs::generate(&sc, 1);
-        let fixed = run_filters(&mut make_filters(&sc, &K, DelayCompensation::Exact), &inputs.y, sc.xhat_0).unwrap();
+        let fixed =
+            run_filters(&mut make_filters(&sc, &K, DelayCompensation::Exact), &inputs.y, sc.system.xhat_0).unwrap();
         assert_ne!(runs[0], fixed, "drops under hold changed nothing");
     }
 
@@ -477,7 +483,7 @@ mod tests {
         let ov = Overrides {
             steps: Some(600),
             faults: vec!["bias:2:200:400:3".into()],
-            fdi: Some("on".into()),
+            fdi: Some(true),
             ..Default::default()
         };
         let mut sc = Scenario::load(None, &ov).unwrap();
@@ -485,21 +491,26 @@ mod tests {
         let K = sc.read_gains_file().unwrap().K;
         let inputs = TrialInputs::generate(&sc, 3);
         for comp in [DelayCompensation::Exact, DelayCompensation::Naive] {
-            let (a, sa) = run_filters_fdi(&mut make_filters(&sc, &K, comp), &inputs.y, sc.xhat_0).unwrap();
-            let (b, sb) = run_filters_reference(&mut make_filters(&sc, &K, comp), &inputs.y, sc.xhat_0).unwrap();
+            let (a, sa) = run_filters_fdi(&mut make_filters(&sc, &K, comp), &inputs.y, sc.system.xhat_0).unwrap();
+            let (b, sb) = run_filters_reference(&mut make_filters(&sc, &K, comp), &inputs.y, sc.system.xhat_0).unwrap();
             assert!(same_bits(&a, &b), "{comp:?}: estimates differ");
             assert_eq!(sa, sb, "{comp:?}: FDI tests differ");
             assert!(sa.iter().flatten().any(|s| s.is_some_and(|s| s.flagged)), "the fault was never flagged");
         }
         let mut zero = noise_free("constant:2");
         zero.steps = 50;
-        zero.x_0 = Vector6::new(0.0, -0.0, 0.0, 0.0, 0.0, 0.0);
-        zero.xhat_0 = Vector6::new(-0.0, 0.0, 0.0, 0.0, -0.0, 0.0);
+        zero.system.x_0 = Vector6::new(0.0, -0.0, 0.0, 0.0, 0.0, 0.0);
+        zero.system.xhat_0 = Vector6::new(-0.0, 0.0, 0.0, 0.0, -0.0, 0.0);
         let inputs = TrialInputs::generate(&zero, 0);
-        let a = run_filters(&mut make_filters(&zero, &K, DelayCompensation::Exact), &inputs.y, zero.xhat_0).unwrap();
-        let b = run_filters_reference(&mut make_filters(&zero, &K, DelayCompensation::Exact), &inputs.y, zero.xhat_0)
-            .unwrap()
-            .0;
+        let a =
+            run_filters(&mut make_filters(&zero, &K, DelayCompensation::Exact), &inputs.y, zero.system.xhat_0).unwrap();
+        let b = run_filters_reference(
+            &mut make_filters(&zero, &K, DelayCompensation::Exact),
+            &inputs.y,
+            zero.system.xhat_0,
+        )
+        .unwrap()
+        .0;
         assert!(a.iter().flatten().flatten().any(|v| *v == 0.0), "no exact zero exercised");
         assert!(same_bits(&a, &b), "noise-free zeros differ");
     }
@@ -511,8 +522,8 @@ mod tests {
         let mut sc = noise_free("uniform:20:3");
         sc.steps = 6000;
         let g = sc.read_gains_file().unwrap();
-        let cl = ClosedLoop::new(sc.W.clone(), sc.F(), sc.Dbar.clone(), g.K.clone()).unwrap();
-        let rho = cl.rho_augmented(&sc.delays).unwrap();
+        let cl = ClosedLoop::new(sc.system.W.clone(), sc.system.F(), sc.system.Dbar.clone(), g.K.clone()).unwrap();
+        let rho = cl.rho_augmented(&sc.system.delays).unwrap();
         let r = run_trial(&sc, &g.K, 0, DelayCompensation::Exact).unwrap();
         assert!(r.mse[6000] < 1e-20 * r.mse[1], "{} -> {}", r.mse[1], r.mse[6000]);
         let rate = decay_rate(&r.mse);
@@ -526,10 +537,10 @@ mod tests {
         for delays in ["zero", "constant:3", "uniform:5:9"] {
             let mut sc = noise_free(delays);
             sc.steps = 6000;
-            let ws = [&sc.delays];
-            let t = tuned::design(&sc.W, &sc.F(), &sc.Dbar, &ws, |_| {}).unwrap();
-            let cl = ClosedLoop::new(sc.W.clone(), sc.F(), sc.Dbar.clone(), t.K.clone()).unwrap();
-            let rho = cl.rho_augmented(&sc.delays).unwrap();
+            let ws = [&sc.system.delays];
+            let t = tuned::design(&sc.system.W, &sc.system.F(), &sc.system.Dbar, &ws, |_| {}).unwrap();
+            let cl = ClosedLoop::new(sc.system.W.clone(), sc.system.F(), sc.system.Dbar.clone(), t.K.clone()).unwrap();
+            let rho = cl.rho_augmented(&sc.system.delays).unwrap();
             assert!((rho - t.rho).abs() < 1e-12);
             assert!(rho < 1.0, "{delays}: rho {rho}");
             let r = run_trial(&sc, &t.K, 0, DelayCompensation::Exact).unwrap();

@@ -15,7 +15,12 @@ use nalgebra::Matrix6;
 fn paper(delays: &str, steps: u64, trials: u64) -> Scenario {
     Scenario::load(
         None,
-        &Overrides { delays: Some(delays.into()), steps: Some(steps), trials: Some(trials), ..Default::default() },
+        &Overrides {
+            delays: Some(delays.parse().unwrap()),
+            steps: Some(steps),
+            trials: Some(trials),
+            ..Default::default()
+        },
     )
     .unwrap()
 }
@@ -33,7 +38,7 @@ fn monte_carlo(sc: &Scenario, K: &[Matrix6<f64>]) -> (f64, f64) {
 #[test]
 fn centralized_kf_matches_its_riccati_prediction() {
     let sc = paper("zero", 1000, 40);
-    let kf = CentralizedKf::new(&sc);
+    let kf = CentralizedKf::new(&sc.system);
     let pred = kf.riccati().unwrap().unwrap();
     let ss = steady_state_start(sc.steps);
     let v: Vec<f64> = (0..sc.trials)
@@ -55,10 +60,10 @@ fn centralized_kf_matches_its_riccati_prediction() {
 fn predicted_distributed_mse_matches_monte_carlo() {
     for delays in ["zero", "constant:3", "uniform:6:5"] {
         let sc = paper(delays, 3000, 40);
-        let K = tuned::family(&sc.Dbar, 0.3, 0.3);
-        let (stable, _) = optimal::certify(&sc, &K, &sc.delays).unwrap();
+        let K = tuned::family(&sc.system.Dbar, 0.3, 0.3);
+        let (stable, _) = optimal::certify(&sc.system, &K, &sc.system.delays).unwrap();
         assert!(stable, "{delays}");
-        let pred = MsePredictor::from_scenario(&sc).unwrap().predict(&K).unwrap();
+        let pred = MsePredictor::new(&sc.system).unwrap().predict(&K).unwrap();
         let (m, ci) = monte_carlo(&sc, &K);
         assert!((m - pred.mse).abs() <= ci, "{delays}: MC {m} +/- {ci} vs predicted {}", pred.mse);
         assert!(ci < 0.15 * m, "{delays}: interval too wide: {ci} vs {m}");
@@ -73,9 +78,9 @@ fn optimal_gain_is_stable_at_uniform_delays_20_and_50() {
     for d in [20usize, 50] {
         let sc = paper(&format!("constant:{d}"), 1500, 6);
         let opts = optimal::OptimalOptions { max_iterations: 6, ..Default::default() };
-        let g = optimal::design(&sc, std::slice::from_ref(&sc.delays), None, opts, |_, _| {}).unwrap();
+        let g = optimal::design(&sc.system, std::slice::from_ref(&sc.system.delays), None, opts, |_, _| {}).unwrap();
         assert!(g.predicted_mse <= g.start_mse);
-        let (stable, rho) = optimal::certify(&sc, &g.K, &sc.delays).unwrap();
+        let (stable, rho) = optimal::certify(&sc.system, &g.K, &sc.system.delays).unwrap();
         assert!(stable, "delay {d}");
         if let Some(r) = g.rho[0] {
             assert!(r < 1.0);

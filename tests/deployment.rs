@@ -972,9 +972,9 @@ fn matrix_weight_gains_file_matches_simulate_byte_for_byte() {
     use delaytrack::scenario::{Overrides, Scenario};
     let sc = Scenario::load(None, &Overrides::default()).unwrap();
     let K = sc.read_gains_file().unwrap().K;
-    let W = common::perturbed(&MsePredictor::from_scenario(&sc).unwrap(), 1.0 / 3.0);
-    let record = delaytrack::gain::GainsFile::new("matrix-weights", Default::default(), &sc.positions, &K)
-        .with_matrix_weights(&sc.graph, &W);
+    let W = common::perturbed(&MsePredictor::new(&sc.system).unwrap(), 1.0 / 3.0);
+    let record = delaytrack::gain::GainsFile::new("matrix-weights", Default::default(), &sc.system.positions, &K)
+        .with_matrix_weights(&sc.system.graph, &W);
     let dir = tempfile::tempdir().unwrap();
     let gains = dir.path().join("mw-gains.json");
     std::fs::write(&gains, serde_json::to_string_pretty(&record).unwrap()).unwrap();

@@ -25,6 +25,20 @@ use delaytrack::prediction::MsePredictor;
 use delaytrack::scenario::{Overrides, Scenario};
 use nalgebra::DMatrix;
 
+/// The paper's scenario with uniform delays up to 20 (seed 3) and its information limit.
+fn paper_taubar20() -> (Scenario, f64) {
+    let sc = Scenario::load(None, &Overrides { delays: Some("uniform:20:3".parse().unwrap()), ..Default::default() })
+        .unwrap();
+    let lim = delaytrack::info_limit::info_limit(&sc.system, &sc.system.delays).unwrap().mse;
+    (sc, lim)
+}
+
+/// The optimal gains of `sc` for its own delays, from the default start.
+fn optimal_gains(sc: &Scenario) -> optimal::OptimalDesign {
+    optimal::design(&sc.system, std::slice::from_ref(&sc.system.delays), None, OptimalOptions::default(), |_, _| {})
+        .unwrap()
+}
+
 fn row_normalised(mut W: DMatrix<f64>) -> DMatrix<f64> {
     for i in 0..W.nrows() {
         let s: f64 = W.row(i).sum();
@@ -38,9 +52,8 @@ fn row_normalised(mut W: DMatrix<f64>) -> DMatrix<f64> {
 #[test]
 #[ignore]
 fn joint_weights_multistart() {
-    let sc = Scenario::load(None, &Overrides { delays: Some("uniform:20:3".into()), ..Default::default() }).unwrap();
-    let lim = delaytrack::info_limit::info_limit(&sc, &sc.delays).unwrap().mse;
-    let o = optimal::design(&sc, std::slice::from_ref(&sc.delays), None, OptimalOptions::default(), |_, _| {}).unwrap();
+    let (sc, lim) = paper_taubar20();
+    let o = optimal_gains(&sc);
     println!(
         "information limit {lim:.6e}; optimal gain, Metropolis weights: {:.6e} ({:.3}x)",
         o.predicted_mse,
@@ -50,25 +63,27 @@ fn joint_weights_multistart() {
     let edge = |i: usize, j: usize, d: f64, o: f64| {
         if i == j {
             d
-        } else if sc.graph.has_edge(i, j) {
+        } else if sc.system.graph.has_edge(i, j) {
             o
         } else {
             0.0
         }
     };
     let starts: Vec<(&str, DMatrix<f64>)> = vec![
-        ("metropolis", sc.W.clone()),
+        ("metropolis", sc.system.W.clone()),
         ("self-heavy", row_normalised(DMatrix::from_fn(n, n, |i, j| edge(i, j, 0.8, 0.1)))),
         ("self-light", row_normalised(DMatrix::from_fn(n, n, |i, j| edge(i, j, 0.2, 0.4)))),
         (
             "delay-aware",
-            row_normalised(DMatrix::from_fn(n, n, |i, j| edge(i, j, 1.0, (-(sc.delays.tau(i, j) as f64) / 4.0).exp()))),
+            row_normalised(DMatrix::from_fn(n, n, |i, j| {
+                edge(i, j, 1.0, (-(sc.system.delays.tau(i, j) as f64) / 4.0).exp())
+            })),
         ),
     ];
     let mut found = Vec::new();
     for (name, W) in starts {
         let t = Instant::now();
-        let j = design_joint(&sc, &sc.delays, &o.K, &W, JointOptions::default(), |_, _| {}).unwrap();
+        let j = design_joint(&sc.system, &sc.system.delays, &o.K, &W, JointOptions::default(), |_, _| {}).unwrap();
         println!(
             "{name:12} start: predicted {:.6e} ({:.3}x the limit), {} iterations, stopped by {}, relative gradient {:.1e}, {:.1} s",
             j.predicted_mse,
@@ -90,11 +105,11 @@ fn joint_weights_multistart() {
 #[ignore]
 fn geo100_local_prediction() {
     let sc = Scenario::load(Some(Path::new("ipc_config/geo100.toml")), &Overrides::default()).unwrap();
-    let K = delaytrack::gain::local::resolve(&sc).unwrap().K;
+    let K = delaytrack::gain::local::resolve(&sc.system).unwrap().K;
     let t = Instant::now();
-    let r = MsePredictor::from_scenario(&sc).unwrap().predict(&K).unwrap();
+    let r = MsePredictor::new(&sc.system).unwrap().predict(&K).unwrap();
     let secs = t.elapsed().as_secs_f64();
-    let lim = delaytrack::info_limit::info_limit(&sc, &sc.delays).unwrap().mse;
+    let lim = delaytrack::info_limit::info_limit(&sc.system, &sc.system.delays).unwrap().mse;
     println!(
         "geo100, local gain: predicted MSE {:.6e} over {} steps in {secs:.1} s; information limit {lim:.6e} ({:.2}x)",
         r.mse,
@@ -116,9 +131,11 @@ fn geo100_krylov_radius_vs_dense() {
     use delaytrack::analysis::ClosedLoop;
     use delaytrack::scalable::StepOperator;
     let sc = Scenario::load(Some(Path::new("ipc_config/geo100.toml")), &Overrides::default()).unwrap();
-    let K = delaytrack::gain::local::resolve(&sc).unwrap().K;
-    let cl = ClosedLoop::new(sc.W.clone(), sc.F(), sc.Dbar.clone(), K).unwrap();
-    for (what, d) in [("actual delays", sc.delays.clone()), ("all links at taubar", sc.worst_case_delays())] {
+    let K = delaytrack::gain::local::resolve(&sc.system).unwrap().K;
+    let cl = ClosedLoop::new(sc.system.W.clone(), sc.system.F(), sc.system.Dbar.clone(), K).unwrap();
+    for (what, d) in
+        [("actual delays", sc.system.delays.clone()), ("all links at taubar", sc.system.worst_case_delays())]
+    {
         let t = Instant::now();
         let kr = StepOperator::delayed(&cl, &d, false).spectral_radius().unwrap();
         let tk = t.elapsed().as_secs_f64();
@@ -146,15 +163,15 @@ fn geo100_krylov_radius_vs_dense() {
 fn geo100_factored_vs_unfactored() {
     use delaytrack::prediction::FactoredOptions;
     let sc = Scenario::load(Some(Path::new("ipc_config/geo100.toml")), &Overrides::default()).unwrap();
-    let K = delaytrack::gain::local::resolve(&sc).unwrap().K;
-    let p = MsePredictor::from_scenario(&sc).unwrap();
+    let K = delaytrack::gain::local::resolve(&sc.system).unwrap().K;
+    let p = MsePredictor::new(&sc.system).unwrap();
     let t = Instant::now();
     let f = p.predict_factored(&K, FactoredOptions::default()).unwrap();
     let tf = t.elapsed().as_secs_f64();
     let t = Instant::now();
     let r = p.predict(&K).unwrap();
     let tu = t.elapsed().as_secs_f64();
-    let lim = delaytrack::info_limit::info_limit(&sc, &sc.delays).unwrap().mse;
+    let lim = delaytrack::info_limit::info_limit(&sc.system, &sc.system.delays).unwrap().mse;
     println!(
         "geo100, local gain: factored {:.12e} ({} columns, {} steps, tail {:.1e}, {tf:.1} s); unfactored {:.12e} ({} columns, {} steps, {tu:.1} s); relative difference {:.2e}; {:.3}x the information limit {lim:.6e}",
         f.mse,
@@ -178,8 +195,8 @@ fn geo100_factored_vs_unfactored() {
 fn geo1000_factored_prediction() {
     use delaytrack::prediction::FactoredOptions;
     let sc = Scenario::load(Some(Path::new("ipc_config/geo1000.toml")), &Overrides::default()).unwrap();
-    let K = delaytrack::gain::local::resolve(&sc).unwrap().K;
-    let p = MsePredictor::from_scenario(&sc).unwrap();
+    let K = delaytrack::gain::local::resolve(&sc.system).unwrap().K;
+    let p = MsePredictor::new(&sc.system).unwrap();
     let t = Instant::now();
     let f = p.predict_factored(&K, FactoredOptions::default()).unwrap();
     println!(
@@ -203,11 +220,11 @@ fn geo1000_factored_prediction() {
 #[ignore]
 fn matrix_weights_taubar20() {
     use delaytrack::gain::matrix_weights::design_matrix_weights;
-    let sc = Scenario::load(None, &Overrides { delays: Some("uniform:20:3".into()), ..Default::default() }).unwrap();
-    let lim = delaytrack::info_limit::info_limit(&sc, &sc.delays).unwrap().mse;
+    let (sc, lim) = paper_taubar20();
     let t = Instant::now();
-    let o = optimal::design(&sc, std::slice::from_ref(&sc.delays), None, OptimalOptions::default(), |_, _| {}).unwrap();
-    let j = design_joint(&sc, &sc.delays, &o.K, &sc.W, JointOptions::default(), |_, _| {}).unwrap();
+    let o = optimal_gains(&sc);
+    let j =
+        design_joint(&sc.system, &sc.system.delays, &o.K, &sc.system.W, JointOptions::default(), |_, _| {}).unwrap();
     println!(
         "information limit {lim:.6e}; optimal gain {:.6e} ({:.3}x); joint scalar weights {:.6e} ({:.3}x, stopped by {}), {:.1} s",
         o.predicted_mse,
@@ -218,7 +235,7 @@ fn matrix_weights_taubar20() {
         t.elapsed().as_secs_f64()
     );
     let opts = JointOptions { max_iterations: 400, ..Default::default() };
-    let m = design_matrix_weights(&sc, &sc.delays, &j.K, &j.W, opts, |it, v| {
+    let m = design_matrix_weights(&sc.system, &sc.system.delays, &j.K, &j.W, opts, |it, v| {
         if it % 25 == 0 {
             println!("  matrix weights: iteration {it}, predicted {v:.6e} ({:.3}x)", v / lim);
         }
@@ -307,9 +324,11 @@ fn geo100_krylov_radius_vs_subspace_iteration() {
     use delaytrack::analysis::ClosedLoop;
     use delaytrack::scalable::StepOperator;
     let sc = Scenario::load(Some(Path::new("ipc_config/geo100.toml")), &Overrides::default()).unwrap();
-    let K = delaytrack::gain::local::resolve(&sc).unwrap().K;
-    let cl = ClosedLoop::new(sc.W.clone(), sc.F(), sc.Dbar.clone(), K).unwrap();
-    for (what, d) in [("actual delays", sc.delays.clone()), ("all links at taubar", sc.worst_case_delays())] {
+    let K = delaytrack::gain::local::resolve(&sc.system).unwrap().K;
+    let cl = ClosedLoop::new(sc.system.W.clone(), sc.system.F(), sc.system.Dbar.clone(), K).unwrap();
+    for (what, d) in
+        [("actual delays", sc.system.delays.clone()), ("all links at taubar", sc.system.worst_case_delays())]
+    {
         let op = StepOperator::delayed(&cl, &d, false);
         let t = Instant::now();
         let kr = op.spectral_radius().unwrap();
@@ -336,9 +355,9 @@ fn geo1000_krylov_radius_vs_subspace_iteration() {
     use delaytrack::analysis::ClosedLoop;
     use delaytrack::scalable::StepOperator;
     let sc = Scenario::load(Some(Path::new("ipc_config/geo1000.toml")), &Overrides::default()).unwrap();
-    let K = delaytrack::gain::local::resolve(&sc).unwrap().K;
-    let cl = ClosedLoop::new(sc.W.clone(), sc.F(), sc.Dbar.clone(), K).unwrap();
-    let op = StepOperator::delayed(&cl, &sc.delays, false);
+    let K = delaytrack::gain::local::resolve(&sc.system).unwrap().K;
+    let cl = ClosedLoop::new(sc.system.W.clone(), sc.system.F(), sc.system.Dbar.clone(), K).unwrap();
+    let op = StepOperator::delayed(&cl, &sc.system.delays, false);
     let t = Instant::now();
     let kr = op.spectral_radius().unwrap();
     let tk = t.elapsed().as_secs_f64();

@@ -27,11 +27,11 @@ fn local_gain_is_certified_stable_on_geo100() {
     assert_eq!(info["certified_stable"], true, "{info:?}");
     let rho = info["rho_augmented"].as_f64().unwrap();
     assert!(rho < 1.0, "rho {rho}");
-    let cl = ClosedLoop::new(sc.W.clone(), sc.F(), sc.Dbar.clone(), g.K.clone()).unwrap();
-    assert!(!cl.dense_for(&sc.delays), "geo100 should be above the dense limit");
+    let cl = ClosedLoop::new(sc.system.W.clone(), sc.system.F(), sc.system.Dbar.clone(), g.K.clone()).unwrap();
+    assert!(!cl.dense_for(&sc.system.delays), "geo100 should be above the dense limit");
     // noise-free error decay at the certified rate
-    sc.sigma_q = 0.0;
-    sc.sigma_r = 0.0;
+    sc.system.model.sigma_q = 0.0;
+    sc.system.sigma_r = 0.0;
     sc.steps = 5000;
     let r = run_trial(&sc, &g.K, 0, DelayCompensation::Exact).unwrap();
     let e: Vec<f64> = r.mse.iter().map(|m| m.sqrt()).collect();
@@ -45,10 +45,10 @@ fn local_gain_is_certified_stable_on_geo100() {
 /// `--gain local` selects the method on any scenario, and the unknown-method error lists it.
 #[test]
 fn local_is_a_gain_method_override() {
-    let sc = Scenario::load(None, &Overrides { gain: Some("local".into()), ..Default::default() }).unwrap();
+    let sc = Scenario::load(None, &Overrides { gain: Some("local".parse().unwrap()), ..Default::default() }).unwrap();
     let g = resolve_gains(&sc, Ui { quiet: true }).unwrap();
     assert_eq!(g.record.method, "local");
     assert_eq!(g.K.len(), 6);
-    let err = Scenario::load(None, &Overrides { gain: Some("nope".into()), ..Default::default() }).unwrap_err();
-    assert!(err.to_string().contains("local"), "{err}");
+    let err = "nope".parse::<delaytrack::scenario::GainMethod>().unwrap_err();
+    assert!(err.contains("local"), "{err}");
 }

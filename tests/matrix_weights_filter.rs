@@ -12,9 +12,10 @@
 #![allow(non_snake_case)]
 
 use delaytrack::filter::DelayCompensation;
+use delaytrack::gain::ResolvedGains;
 use delaytrack::gain::{tuned, GainError, GainsFile};
 use delaytrack::prediction::{MatrixWeights, MsePredictor};
-use delaytrack::scenario::{Overrides, ResolvedGains, Scenario};
+use delaytrack::scenario::{Overrides, Scenario};
 use delaytrack::simulation::{make_filters, run_trial_filters, TrialInputs};
 use nalgebra::Matrix6;
 
@@ -27,7 +28,7 @@ fn paper(ov: Overrides) -> Scenario {
 }
 
 fn with_delays(delays: &str) -> Overrides {
-    Overrides { delays: Some(delays.into()), ..Default::default() }
+    Overrides { delays: Some(delays.parse().unwrap()), ..Default::default() }
 }
 
 /// The estimates of trial `trial` with the scenario's weights (scalar or matrix).
@@ -58,8 +59,8 @@ fn scalar_matrix_weights_give_the_scalar_estimates_bit_for_bit() {
             "link model",
             Overrides {
                 steps: Some(400),
-                variation: Some("uniform".into()),
-                processing: Some("hold".into()),
+                variation: Some("uniform".parse().unwrap()),
+                processing: Some("hold".parse().unwrap()),
                 drop: Some(0.1),
                 ..with_delays("uniform:4:5")
             },
@@ -68,7 +69,7 @@ fn scalar_matrix_weights_give_the_scalar_estimates_bit_for_bit() {
         let sc = paper(ov);
         let K = sc.read_gains_file().unwrap().K;
         let mut scm = sc.clone();
-        scm.matrix_weights = Some(MsePredictor::from_scenario(&sc).unwrap().scalar_weights_as_matrices());
+        scm.system.matrix_weights = Some(MsePredictor::new(&sc.system).unwrap().scalar_weights_as_matrices());
         for trial in 0..2 {
             assert_bits(&estimates(&sc, &K, trial), &estimates(&scm, &K, trial), what);
         }
@@ -80,16 +81,19 @@ fn scalar_matrix_weights_give_the_scalar_estimates_bit_for_bit() {
 #[test]
 fn matrix_weight_step_matches_the_reference_step_bit_for_bit() {
     let mut sc = paper(Overrides { steps: Some(300), ..with_delays("uniform:3:9") });
-    let K = tuned::family(&sc.Dbar, 0.3, 0.2);
-    sc.matrix_weights = Some(perturbed(&MsePredictor::from_scenario(&sc).unwrap(), 1.0));
+    let K = tuned::family(&sc.system.Dbar, 0.3, 0.2);
+    sc.system.matrix_weights = Some(perturbed(&MsePredictor::new(&sc.system).unwrap(), 1.0));
     let inputs = TrialInputs::generate(&sc, 0);
-    let a =
-        delaytrack::simulation::run_filters(&mut make_filters(&sc, &K, DelayCompensation::Exact), &inputs.y, sc.xhat_0)
-            .unwrap();
+    let a = delaytrack::simulation::run_filters(
+        &mut make_filters(&sc, &K, DelayCompensation::Exact),
+        &inputs.y,
+        sc.system.xhat_0,
+    )
+    .unwrap();
     let b = delaytrack::simulation::run_filters_reference(
         &mut make_filters(&sc, &K, DelayCompensation::Exact),
         &inputs.y,
-        sc.xhat_0,
+        sc.system.xhat_0,
     )
     .unwrap()
     .0;
@@ -108,11 +112,11 @@ fn real_filter_monte_carlo_matches_the_matrix_weight_prediction() {
     use rayon::prelude::*;
     let (steps, burn, trials) = (6000usize, 1000usize, 160u64);
     let mut sc = paper(Overrides { steps: Some(steps as u64), ..with_delays("uniform:3:9") });
-    let K = tuned::family(&sc.Dbar, 0.3, 0.2);
-    let p = MsePredictor::from_scenario(&sc).unwrap();
+    let K = tuned::family(&sc.system.Dbar, 0.3, 0.2);
+    let p = MsePredictor::new(&sc.system).unwrap();
     let W = perturbed(&p, 1.0);
     let pred = p.predict_matrix(&K, &W).unwrap().mse;
-    sc.matrix_weights = Some(W);
+    sc.system.matrix_weights = Some(W);
     let n = sc.n() as f64;
     let means: Vec<f64> = (0..trials)
         .into_par_iter()
@@ -134,9 +138,13 @@ fn real_filter_monte_carlo_matches_the_matrix_weight_prediction() {
 
 /// A gains file with the perturbed matrix weights of paper.toml.
 fn weights_file(sc: &Scenario) -> (GainsFile, MatrixWeights) {
-    let K = tuned::family(&sc.Dbar, 0.3, 0.2);
-    let W = perturbed(&MsePredictor::from_scenario(sc).unwrap(), 1.0);
-    (GainsFile::new("matrix-weights", Default::default(), &sc.positions, &K).with_matrix_weights(&sc.graph, &W), W)
+    let K = tuned::family(&sc.system.Dbar, 0.3, 0.2);
+    let W = perturbed(&MsePredictor::new(&sc.system).unwrap(), 1.0);
+    (
+        GainsFile::new("matrix-weights", Default::default(), &sc.system.positions, &K)
+            .with_matrix_weights(&sc.system.graph, &W),
+        W,
+    )
 }
 
 /// Matrix weights written into a gains file read back bit for bit, in filter order.
@@ -145,15 +153,18 @@ fn matrix_weights_survive_the_gains_file_round_trip_bit_for_bit() {
     let sc = paper(Overrides::default());
     let (g, W) = weights_file(&sc);
     let text = serde_json::to_string_pretty(&g).unwrap();
-    let back = ResolvedGains::parse(&text, "mem", &sc).unwrap();
+    let back = ResolvedGains::parse(&text, "mem", &sc.system.graph).unwrap();
     let Wb = back.W.expect("the file carries weights");
     for (a, b) in W.iter().flatten().zip(Wb.iter().flatten()) {
         assert!(a.iter().zip(b.iter()).all(|(x, y)| x.to_bits() == y.to_bits()));
     }
     // a file without weights reads as scalar weights
-    let plain = GainsFile::new("tuned", Default::default(), &sc.positions, &back.K);
+    let plain = GainsFile::new("tuned", Default::default(), &sc.system.positions, &back.K);
     assert!(!serde_json::to_string(&plain).unwrap().contains("weights"));
-    assert!(ResolvedGains::parse(&serde_json::to_string(&plain).unwrap(), "mem", &sc).unwrap().W.is_none());
+    assert!(ResolvedGains::parse(&serde_json::to_string(&plain).unwrap(), "mem", &sc.system.graph)
+        .unwrap()
+        .W
+        .is_none());
 }
 
 /// Each malformed matrix weight is refused with an error naming its field: a 6 x 5 block, a
@@ -163,7 +174,7 @@ fn matrix_weights_survive_the_gains_file_round_trip_bit_for_bit() {
 fn malformed_matrix_weights_are_refused_naming_the_field() {
     let sc = paper(Overrides::default());
     let (g, _) = weights_file(&sc);
-    let non_edge = (1..sc.n()).find(|&j| !sc.graph.has_edge(0, j)).unwrap();
+    let non_edge = (1..sc.n()).find(|&j| !sc.system.graph.has_edge(0, j)).unwrap();
     let last = g.weights.as_ref().unwrap().len() - 1;
     type Edit = Box<dyn Fn(&mut serde_json::Value)>;
     let cases: Vec<(&str, Edit, &str)> = vec![
@@ -190,7 +201,7 @@ fn malformed_matrix_weights_are_refused_naming_the_field() {
         let mut v = serde_json::to_value(&g).unwrap();
         edit(&mut v);
         let text = serde_json::to_string(&v).unwrap();
-        match ResolvedGains::parse(&text, "bad.json", &sc) {
+        match ResolvedGains::parse(&text, "bad.json", &sc.system.graph) {
             Err(e @ (GainError::Weights { .. } | GainError::File { .. })) => {
                 let msg = e.to_string();
                 assert!(msg.contains("bad.json") && msg.contains(want), "{what}: {msg}");
@@ -202,7 +213,7 @@ fn malformed_matrix_weights_are_refused_naming_the_field() {
     // JSON has no NaN; a record built in code can carry one
     let mut bad = g.clone();
     bad.weights.as_mut().unwrap()[0].matrix[0][0] = f64::NAN;
-    let e = bad.matrix_weights("bad.json", &sc.graph).unwrap_err();
+    let e = bad.matrix_weights("bad.json", &sc.system.graph).unwrap_err();
     assert!(matches!(e, GainError::Weights { .. }));
     let msg = e.to_string();
     assert!(msg.contains("weights[0] (to 0, from 0).matrix") && msg.contains("non-finite"), "NaN: {msg}");
@@ -235,7 +246,7 @@ fn designed_matrix_weights_file_runs_in_simulate() {
     let g: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("mw.json")).unwrap()).unwrap();
     assert_eq!(g["method"], "matrix-weights");
     let sc = paper(with_delays("constant:1"));
-    assert_eq!(g["weights"].as_array().unwrap().len(), sc.n() + 2 * sc.graph.edges().len());
+    assert_eq!(g["weights"].as_array().unwrap().len(), sc.n() + 2 * sc.system.graph.edges().len());
     assert!(g["info"]["predicted_mse"].as_f64().unwrap() < g["info"]["start_predicted_mse"].as_f64().unwrap());
     let toml = include_str!("../ipc_config/paper.toml").replace("\"paper-gains.json\"", "\"mw.json\"");
     std::fs::write(dir.join("mw.toml"), toml).unwrap();

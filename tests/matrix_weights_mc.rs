@@ -45,16 +45,17 @@ impl Rng {
 /// standard errors of the prediction (and within 5% of it).
 #[test]
 fn matrix_weight_prediction_matches_monte_carlo() {
-    let sc = Scenario::load(None, &Overrides { delays: Some("uniform:3:9".into()), ..Default::default() }).unwrap();
+    let sc = Scenario::load(None, &Overrides { delays: Some("uniform:3:9".parse().unwrap()), ..Default::default() })
+        .unwrap();
     let n = sc.n();
-    let K = tuned::family(&sc.Dbar, 0.3, 0.2);
-    let p = MsePredictor::from_scenario(&sc).unwrap();
+    let K = tuned::family(&sc.system.Dbar, 0.3, 0.2);
+    let p = MsePredictor::new(&sc.system).unwrap();
     let W = common::perturbed(&p, 1.0);
     let pred = p.predict_matrix(&K, &W).unwrap().mse;
     let links: Vec<Vec<(usize, usize)>> = (0..n).map(|i| p.links_of(i)).collect();
-    let model = sc.model();
+    let model = sc.system.model;
     let (F, G) = (model.F(), model.G());
-    let taumax = sc.delays.max_delay();
+    let taumax = sc.system.delays.max_delay();
     let L = taumax + 2;
     let pows: Vec<Matrix6<f64>> =
         std::iter::successors(Some(Matrix6::identity()), |P| Some(F * P)).take(taumax + 2).collect();
@@ -65,7 +66,7 @@ fn matrix_weight_prediction_matches_monte_carlo() {
     let mut means = Vec::with_capacity(batches);
     let mut acc = 0.0;
     for k in 1..=burn + batches * per {
-        let q = Vector3::new(rng.normal(), rng.normal(), rng.normal()) * sc.sigma_q;
+        let q = Vector3::new(rng.normal(), rng.normal(), rng.normal()) * sc.system.model.sigma_q;
         x = F * x + G * q;
         let mut now = vec![Vector6::zeros(); n];
         for (i, out) in now.iter_mut().enumerate() {
@@ -74,8 +75,8 @@ fn matrix_weight_prediction_matches_monte_carlo() {
                 let past = if k > tau + 1 { hist[(k - 1 - tau) % L][*j] } else { Vector6::zeros() };
                 prior += Wl * pows[tau + 1] * past;
             }
-            let H = &sc.H[i];
-            let nu = DVector::from_fn(H.nrows(), |_, _| rng.normal() * sc.sigma_r);
+            let H = &sc.system.H[i];
+            let nu = DVector::from_fn(H.nrows(), |_, _| rng.normal() * sc.system.sigma_r);
             let y = H * DVector::from_column_slice(x.as_slice()) + nu;
             let innov = y - H * DVector::from_column_slice(prior.as_slice());
             let corr = H.transpose() * innov;

@@ -884,19 +884,25 @@ mod loader_property {
     fn check_invariants(sc: &Scenario) -> Result<(), String> {
         let n = sc.n();
         let ensure = |ok: bool, what: &str| if ok { Ok(()) } else { Err(what.to_string()) };
-        ensure((2..=MAX_SENSORS).contains(&n) && sc.positions.len() == n, "sensor count")?;
-        ensure(sc.positions.iter().flatten().all(|v| v.is_finite() && v.abs() <= MAX_ABS), "positions bounded")?;
-        ensure(sc.T.is_finite() && sc.T > 0.0 && sc.T <= MAX_ABS, "T")?;
-        ensure([sc.sigma_q, sc.sigma_r].iter().all(|v| v.is_finite() && *v >= 0.0 && *v <= MAX_ABS), "sigmas")?;
+        ensure((2..=MAX_SENSORS).contains(&n) && sc.system.positions.len() == n, "sensor count")?;
+        ensure(sc.system.positions.iter().flatten().all(|v| v.is_finite() && v.abs() <= MAX_ABS), "positions bounded")?;
+        ensure(sc.system.model.T.is_finite() && sc.system.model.T > 0.0 && sc.system.model.T <= MAX_ABS, "T")?;
+        ensure(
+            [sc.system.model.sigma_q, sc.system.sigma_r].iter().all(|v| v.is_finite() && *v >= 0.0 && *v <= MAX_ABS),
+            "sigmas",
+        )?;
         ensure((1..=MAX_STEPS).contains(&sc.steps) && (1..=MAX_TRIALS).contains(&sc.trials), "steps/trials")?;
-        ensure(sc.x_0.iter().chain(sc.xhat_0.iter()).all(|v| v.is_finite() && v.abs() <= MAX_ABS), "x_0, xhat_0")?;
+        ensure(
+            sc.system.x_0.iter().chain(sc.system.xhat_0.iter()).all(|v| v.is_finite() && v.abs() <= MAX_ABS),
+            "x_0, xhat_0",
+        )?;
         // Connected, symmetric, loop-free neighbour sets (a BFS of our own).
         let mut seen = vec![false; n];
         let mut stack = vec![0];
         seen[0] = true;
         while let Some(v) = stack.pop() {
-            for &u in sc.graph.neighbors(v) {
-                ensure(u != v && u < n && sc.graph.neighbors(u).contains(&v), "neighbour sets")?;
+            for &u in sc.system.graph.neighbors(v) {
+                ensure(u != v && u < n && sc.system.graph.neighbors(u).contains(&v), "neighbour sets")?;
                 if !seen[u] {
                     seen[u] = true;
                     stack.push(u);
@@ -905,27 +911,30 @@ mod loader_property {
         }
         ensure(seen.iter().all(|&s| s), "connected")?;
         // W: doubly stochastic, symmetric, on the links (recomputed here, then the library's check).
-        ensure(sc.W.nrows() == n && sc.W.ncols() == n, "W shape")?;
+        ensure(sc.system.W.nrows() == n && sc.system.W.ncols() == n, "W shape")?;
         for i in 0..n {
-            let row: f64 = sc.W.row(i).iter().sum();
-            let col: f64 = sc.W.column(i).iter().sum();
+            let row: f64 = sc.system.W.row(i).iter().sum();
+            let col: f64 = sc.system.W.column(i).iter().sum();
             ensure((row - 1.0).abs() < 1e-8 && (col - 1.0).abs() < 1e-8, "W doubly stochastic")?;
             for j in 0..n {
-                let w = sc.W[(i, j)];
-                ensure(w.is_finite() && w >= 0.0 && (w - sc.W[(j, i)]).abs() < 1e-9, "W entries")?;
-                ensure(i == j || w == 0.0 || sc.graph.has_edge(i, j), "W off the links")?;
-                let tau = sc.delays.tau(i, j);
-                ensure(tau <= sc.delays.taubar() && (tau == 0 || sc.graph.has_edge(i, j)), "delays")?;
+                let w = sc.system.W[(i, j)];
+                ensure(w.is_finite() && w >= 0.0 && (w - sc.system.W[(j, i)]).abs() < 1e-9, "W entries")?;
+                ensure(i == j || w == 0.0 || sc.system.graph.has_edge(i, j), "W off the links")?;
+                let tau = sc.system.delays.tau(i, j);
+                ensure(tau <= sc.system.delays.taubar() && (tau == 0 || sc.system.graph.has_edge(i, j)), "delays")?;
             }
         }
-        validate_weights(&sc.graph, &sc.W).map_err(|e| e.to_string())?;
-        ensure(sc.delays.taubar() <= MAX_TAUBAR, "taubar bounded")?;
+        validate_weights(&sc.system.graph, &sc.system.W).map_err(|e| e.to_string())?;
+        ensure(sc.system.delays.taubar() <= MAX_TAUBAR, "taubar bounded")?;
         // The sensors span 3-D (TDOA observability precondition): smallest singular value of the
         // position differences well above zero.
-        let d = nalgebra::DMatrix::from_fn(n - 1, 3, |r, a| sc.positions[r + 1][a] - sc.positions[0][a]);
+        let d = nalgebra::DMatrix::from_fn(n - 1, 3, |r, a| sc.system.positions[r + 1][a] - sc.system.positions[0][a]);
         let sv = d.svd(false, false).singular_values;
         ensure(sv.len() == 3 && sv.min() > 0.0, "sensors not coplanar")?;
-        ensure(sc.H.len() == n && (0..n).all(|i| sc.H[i].nrows() == sc.graph.degree(i)), "H shapes")?;
+        ensure(
+            sc.system.H.len() == n && (0..n).all(|i| sc.system.H[i].nrows() == sc.system.graph.degree(i)),
+            "H shapes",
+        )?;
         Ok(())
     }
 
@@ -948,8 +957,8 @@ mod loader_property {
         if let Err(what) = check_invariants(&sc) {
             return Err(TestCaseError::fail(format!("accepted scenario breaks `{what}`:\n{text}")));
         }
-        let method = sc.spec.gains.method;
-        let cheap = sc.n() <= 8 && sc.delays.max_delay() <= 30;
+        let method = sc.gains.method;
+        let cheap = sc.n() <= 8 && sc.system.delays.max_delay() <= 30;
         let tuned_ok = method == GainMethod::Tuned && tuned_budget.get() > 0;
         if cheap && sim_budget.get() > 0 && (method == GainMethod::File || tuned_ok) {
             if method == GainMethod::Tuned {

@@ -14,7 +14,7 @@ use nalgebra::{DMatrix, DVector, Matrix6, Vector6};
 
 use super::{initial_covariance, BaselineError, Kalman, GQG};
 use crate::measurement::NoiseModel;
-use crate::scenario::Scenario;
+use crate::system::System;
 
 /// The steady-state solution of the Riccati recursion.
 #[derive(Debug, Clone)]
@@ -42,27 +42,27 @@ pub struct CentralizedKf {
 }
 
 impl CentralizedKf {
-    pub fn new(sc: &Scenario) -> Self {
+    pub fn new(sys: &System) -> Self {
         let rows: Vec<(usize, usize)> =
-            (0..sc.n()).flat_map(|i| sc.graph.neighbors(i).iter().map(move |&j| (i, j))).collect();
+            (0..sys.n()).flat_map(|i| sys.graph.neighbors(i).iter().map(move |&j| (i, j))).collect();
         let mut H = DMatrix::zeros(rows.len(), 6);
         let mut r = 0;
-        for Hi in &sc.H {
+        for Hi in &sys.H {
             for a in 0..Hi.nrows() {
                 H.row_mut(r).copy_from(&Hi.row(a));
                 r += 1;
             }
         }
         CentralizedKf {
-            F: sc.F(),
-            GQG: GQG(sc),
+            F: sys.F(),
+            GQG: GQG(sys),
             H,
             rows,
-            positions: sc.positions.clone(),
-            sigma_r: sc.sigma_r,
-            noise: sc.noise_model,
-            P0: initial_covariance(sc),
-            xhat_0: sc.xhat_0,
+            positions: sys.positions.clone(),
+            sigma_r: sys.sigma_r,
+            noise: sys.noise_model,
+            P0: initial_covariance(sys),
+            xhat_0: sys.xhat_0,
         }
     }
 

@@ -25,7 +25,7 @@ use nalgebra::{Matrix6, Vector6};
 
 use super::{initial_covariance, BaselineError, GQG};
 use crate::network::{Delays, Graph};
-use crate::scenario::Scenario;
+use crate::system::System;
 
 /// What the relay protocol does, per origin and in total.
 #[derive(Debug, Clone, PartialEq)]
@@ -103,31 +103,31 @@ fn kf_step(
 
 /// Every sensor's flooding filter over one trial's measurements `y[k-1][i]` (`tdoa` noise,
 /// `R = sigma_r^2 I`); returns `xhat[k][i]`, `k = 0..=steps`.
-pub fn run_flooding(sc: &Scenario, y: &[Vec<Vec<f64>>]) -> Result<Vec<Vec<Vector6<f64>>>, BaselineError> {
-    let n = sc.n();
-    let rel = relay(&sc.graph, &sc.delays);
-    let F = sc.F();
-    let gqg = GQG(sc);
-    let s2 = sc.sigma_r * sc.sigma_r;
-    let J: Vec<Matrix6<f64>> = sc.Dbar.iter().map(|D| D / s2).collect();
+pub fn run_flooding(sys: &System, y: &[Vec<Vec<f64>>]) -> Result<Vec<Vec<Vector6<f64>>>, BaselineError> {
+    let n = sys.n();
+    let rel = relay(&sys.graph, &sys.delays);
+    let F = sys.F();
+    let gqg = GQG(sys);
+    let s2 = sys.sigma_r * sys.sigma_r;
+    let J: Vec<Matrix6<f64>> = sys.Dbar.iter().map(|D| D / s2).collect();
     // b[t-1][l] = H_l^T y_l(t) / sigma_r^2
     let b: Vec<Vec<Vector6<f64>>> = y
         .iter()
         .map(|yk| {
             (0..n)
                 .map(|l| {
-                    let v = sc.H[l].transpose() * nalgebra::DVector::from_column_slice(&yk[l]) / s2;
+                    let v = sys.H[l].transpose() * nalgebra::DVector::from_column_slice(&yk[l]) / s2;
                     Vector6::from_fn(|r, _| v[r])
                 })
                 .collect()
         })
         .collect();
-    let P0 = initial_covariance(sc);
+    let P0 = initial_covariance(sys);
     let steps = y.len();
     // the centralised filter L_i behind, per sensor: (time, x, P)
-    let mut behind: Vec<(usize, Vector6<f64>, Matrix6<f64>)> = vec![(0, sc.xhat_0, P0); n];
+    let mut behind: Vec<(usize, Vector6<f64>, Matrix6<f64>)> = vec![(0, sys.xhat_0, P0); n];
     let mut out = Vec::with_capacity(steps + 1);
-    out.push(vec![sc.xhat_0; n]);
+    out.push(vec![sys.xhat_0; n]);
     let err = |k: usize| BaselineError::Singular { what: "flooding KF", step: k };
     for k in 1..=steps {
         let mut xs = Vec::with_capacity(n);
@@ -163,10 +163,11 @@ mod tests {
     use super::*;
     use crate::info_limit::{info_limit, lags};
     use crate::scenario::Overrides;
+    use crate::scenario::Scenario;
     use crate::simulation::{mse_per_step, steady_state_start, tail_mean, TrialInputs};
 
     fn paper(delays: &str) -> Scenario {
-        Scenario::load(None, &Overrides { delays: Some(delays.into()), ..Default::default() }).unwrap()
+        Scenario::load(None, &Overrides { delays: Some(delays.parse().unwrap()), ..Default::default() }).unwrap()
     }
 
     /// The packet-level flood delivers every measurement along the shortest delayed path (the
@@ -176,12 +177,12 @@ mod tests {
     fn relay_arrival_is_the_shortest_delayed_path() {
         for d in ["uniform:20:3", "uniform:8:3", "constant:5"] {
             let sc = paper(d);
-            let r = relay(&sc.graph, &sc.delays);
-            assert_eq!(r.lags, lags(&sc.graph, &sc.delays), "{d}");
+            let r = relay(&sc.system.graph, &sc.system.delays);
+            assert_eq!(r.lags, lags(&sc.system.graph, &sc.system.delays), "{d}");
             assert_eq!(r.packets_per_step, 6 * 7);
             assert_eq!(r.scalars_per_step, 6 * 7 * 2);
         }
-        assert_eq!(consensus_messages(&paper("zero").graph), (12, 72));
+        assert_eq!(consensus_messages(&paper("zero").system.graph), (12, 72));
     }
 
     /// The flooding filters' Monte Carlo steady-state MSE on paper.toml (taubar 20, the paper's
@@ -191,12 +192,12 @@ mod tests {
     #[test]
     fn flooding_monte_carlo_matches_the_information_limit() {
         let sc = paper("uniform:20:3");
-        let lim = info_limit(&sc, &sc.delays).unwrap();
+        let lim = info_limit(&sc.system, &sc.system.delays).unwrap();
         let ss = steady_state_start(sc.steps);
         let per: Vec<f64> = (0..sc.trials)
             .map(|t| {
                 let inp = TrialInputs::generate(&sc, t);
-                let xh = run_flooding(&sc, &inp.y).unwrap();
+                let xh = run_flooding(&sc.system, &inp.y).unwrap();
                 tail_mean(&mse_per_step(&inp.truth, &xh), ss)
             })
             .collect();

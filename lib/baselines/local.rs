@@ -10,7 +10,7 @@ use nalgebra::{DMatrix, DVector, Matrix6, Vector6};
 
 use super::{initial_covariance, BaselineError, Kalman, GQG};
 use crate::linalg::numerical_rank;
-use crate::scenario::Scenario;
+use crate::system::System;
 
 /// Whether `(F, H_i)` is detectable: PBH rank of `[F - I; H_i]` (`F`'s only eigenvalue is 1).
 pub fn locally_detectable(F: &Matrix6<f64>, H: &DMatrix<f64>) -> bool {
@@ -25,23 +25,23 @@ pub fn locally_detectable(F: &Matrix6<f64>, H: &DMatrix<f64>) -> bool {
 }
 
 /// Every sensor's local KF over one trial; returns `xhat[k][i]`, `k = 0..=steps`.
-pub fn run_local(sc: &Scenario, y: &[Vec<Vec<f64>>]) -> Result<Vec<Vec<Vector6<f64>>>, BaselineError> {
-    let F = sc.F();
-    let gqg = GQG(sc);
-    let n = sc.n();
-    let P0 = initial_covariance(sc);
+pub fn run_local(sys: &System, y: &[Vec<Vec<f64>>]) -> Result<Vec<Vec<Vector6<f64>>>, BaselineError> {
+    let F = sys.F();
+    let gqg = GQG(sys);
+    let n = sys.n();
+    let P0 = initial_covariance(sys);
     let R: Vec<DMatrix<f64>> =
-        sc.H.iter().map(|H| DMatrix::identity(H.nrows(), H.nrows()) * (sc.sigma_r * sc.sigma_r)).collect();
-    let mut kf: Vec<Kalman> = (0..n).map(|_| Kalman { x: sc.xhat_0, P: P0 }).collect();
+        sys.H.iter().map(|H| DMatrix::identity(H.nrows(), H.nrows()) * (sys.sigma_r * sys.sigma_r)).collect();
+    let mut kf: Vec<Kalman> = (0..n).map(|_| Kalman { x: sys.xhat_0, P: P0 }).collect();
     let mut out = Vec::with_capacity(y.len() + 1);
-    out.push(vec![sc.xhat_0; n]);
+    out.push(vec![sys.xhat_0; n]);
     for (k0, yk) in y.iter().enumerate() {
         let mut xs = Vec::with_capacity(n);
         for i in 0..n {
             let f = &mut kf[i];
             f.predict(&F, &gqg);
-            let nu = DVector::from_column_slice(&yk[i]) - &sc.H[i] * DVector::from_column_slice(f.x.as_slice());
-            f.update(&sc.H[i], &R[i], &nu).ok_or(BaselineError::Singular { what: "local KF", step: k0 + 1 })?;
+            let nu = DVector::from_column_slice(&yk[i]) - &sys.H[i] * DVector::from_column_slice(f.x.as_slice());
+            f.update(&sys.H[i], &R[i], &nu).ok_or(BaselineError::Singular { what: "local KF", step: k0 + 1 })?;
             if f.x.iter().any(|v| !v.is_finite()) {
                 return Err(BaselineError::NotFinite { what: "local KF", step: k0 + 1 });
             }
@@ -56,17 +56,18 @@ pub fn run_local(sc: &Scenario, y: &[Vec<Vec<f64>>]) -> Result<Vec<Vec<Vector6<f
 mod tests {
     use super::*;
     use crate::scenario::Overrides;
+    use crate::scenario::Scenario;
 
     /// On the paper's 6-cycle every sensor has two neighbours: H_i has position rank 2 and no
     /// sensor can track the target alone.
     #[test]
     fn two_neighbour_sensor_is_not_detectable_alone() {
         let sc = Scenario::load(None, &Overrides::default()).unwrap();
-        for H in &sc.H {
+        for H in &sc.system.H {
             assert_eq!(numerical_rank(H, 1e-9), 2);
-            assert!(!locally_detectable(&sc.F(), H));
+            assert!(!locally_detectable(&sc.system.F(), H));
         }
-        let all = crate::baselines::centralized_kf::CentralizedKf::new(&sc);
-        assert!(locally_detectable(&sc.F(), all.H()));
+        let all = crate::baselines::centralized_kf::CentralizedKf::new(&sc.system);
+        assert!(locally_detectable(&sc.system.F(), all.H()));
     }
 }

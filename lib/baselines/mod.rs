@@ -23,7 +23,7 @@ pub mod nonlinear_tdoa;
 use nalgebra::{DMatrix, DVector, Matrix6, Vector6};
 use thiserror::Error;
 
-use crate::scenario::Scenario;
+use crate::system::System;
 
 #[derive(Debug, Error, PartialEq)]
 pub enum BaselineError {
@@ -39,11 +39,11 @@ pub enum BaselineError {
 /// half the largest extent of the sensors' bounding box (the target is somewhere among the
 /// sensors; the scenario's `xhat_0` is their centroid), velocity standard deviation 1 m/s. It uses
 /// only what a sensor network knows, never the truth.
-pub fn initial_covariance(sc: &Scenario) -> Matrix6<f64> {
+pub fn initial_covariance(sys: &System) -> Matrix6<f64> {
     let ext = (0..3)
         .map(|a| {
-            let lo = sc.positions.iter().map(|p| p[a]).fold(f64::INFINITY, f64::min);
-            let hi = sc.positions.iter().map(|p| p[a]).fold(f64::NEG_INFINITY, f64::max);
+            let lo = sys.positions.iter().map(|p| p[a]).fold(f64::INFINITY, f64::min);
+            let hi = sys.positions.iter().map(|p| p[a]).fold(f64::NEG_INFINITY, f64::max);
             hi - lo
         })
         .fold(0.0, f64::max);
@@ -82,9 +82,9 @@ impl Kalman {
 }
 
 /// `G Q G^T` of the scenario's motion model.
-pub fn GQG(sc: &Scenario) -> Matrix6<f64> {
+pub fn GQG(sys: &System) -> Matrix6<f64> {
     use crate::model::MotionModel;
-    let m = sc.model();
+    let m = sys.model;
     m.G() * m.Q() * m.G().transpose()
 }
 

@@ -23,23 +23,21 @@ use rand_distr::{Distribution, StandardNormal};
 
 use super::{initial_covariance, BaselineError, Kalman, GQG};
 use crate::gain::tuned;
-use crate::scenario::{derive_seed, Scenario};
+use crate::seeds::{derive_seed, PURPOSE_NONLINEAR_NOISE};
 use crate::simulation::TrialInputs;
-
-/// Seed purpose of the nonlinear TDOA measurement noise.
-pub const PURPOSE_NONLINEAR_NOISE: u64 = 12;
+use crate::system::System;
 
 fn dist(x: &Vector6<f64>, p: &[f64; 3]) -> f64 {
     ((x[0] - p[0]).powi(2) + (x[1] - p[1]).powi(2) + (x[2] - p[2]).powi(2)).sqrt()
 }
 
 /// `sigma_d = sigma_r / dbar` (module docs).
-pub fn comparable_sigma(sc: &Scenario) -> f64 {
-    let n = sc.n() as f64;
-    let c: [f64; 3] = std::array::from_fn(|a| sc.positions.iter().map(|p| p[a]).sum::<f64>() / n);
+pub fn comparable_sigma(sys: &System) -> f64 {
+    let n = sys.n() as f64;
+    let c: [f64; 3] = std::array::from_fn(|a| sys.positions.iter().map(|p| p[a]).sum::<f64>() / n);
     let cx = Vector6::new(c[0], c[1], c[2], 0.0, 0.0, 0.0);
-    let dbar = sc.positions.iter().map(|p| dist(&cx, p)).sum::<f64>() / n;
-    sc.sigma_r / dbar.max(1e-9)
+    let dbar = sys.positions.iter().map(|p| dist(&cx, p)).sum::<f64>() / n;
+    sys.sigma_r / dbar.max(1e-9)
 }
 
 /// Eq. (3): `h_ij(x) = ||p - p_i|| - ||p - p_j||`.
@@ -58,20 +56,21 @@ pub fn H_row(x: &Vector6<f64>, p_i: &[f64; 3], p_j: &[f64; 3]) -> [f64; 6] {
 }
 
 /// The nonlinear TDOA measurements of one trial, `y[k-1][i]` in neighbour order, from the
-/// trial's truth and the stream `derive_seed(seed, PURPOSE_NONLINEAR_NOISE, trial)`.
-pub fn measure(sc: &Scenario, inputs: &TrialInputs, trial: u64, sigma_d: f64) -> Vec<Vec<Vec<f64>>> {
-    let mut rng = ChaCha8Rng::seed_from_u64(derive_seed(sc.seed, PURPOSE_NONLINEAR_NOISE, trial));
+/// trial's truth and the stream `derive_seed(seed, PURPOSE_NONLINEAR_NOISE, trial)` (`seed`: the
+/// run's seed).
+pub fn measure(sys: &System, seed: u64, inputs: &TrialInputs, trial: u64, sigma_d: f64) -> Vec<Vec<Vec<f64>>> {
+    let mut rng = ChaCha8Rng::seed_from_u64(derive_seed(seed, PURPOSE_NONLINEAR_NOISE, trial));
     inputs.truth[1..]
         .iter()
         .map(|x| {
-            (0..sc.n())
+            (0..sys.n())
                 .map(|i| {
-                    sc.graph
+                    sys.graph
                         .neighbors(i)
                         .iter()
                         .map(|&j| {
                             let e: f64 = StandardNormal.sample(&mut rng);
-                            h(x, &sc.positions[i], &sc.positions[j]) + sigma_d * e
+                            h(x, &sys.positions[i], &sys.positions[j]) + sigma_d * e
                         })
                         .collect()
                 })
@@ -81,29 +80,29 @@ pub fn measure(sc: &Scenario, inputs: &TrialInputs, trial: u64, sigma_d: f64) ->
 }
 
 /// Sensor `i`'s Jacobian `H_i(x)` (one row per neighbour).
-fn H_i(sc: &Scenario, i: usize, x: &Vector6<f64>) -> DMatrix<f64> {
-    let nb = sc.graph.neighbors(i);
-    DMatrix::from_fn(nb.len(), 6, |r, c| H_row(x, &sc.positions[i], &sc.positions[nb[r]])[c])
+fn H_i(sys: &System, i: usize, x: &Vector6<f64>) -> DMatrix<f64> {
+    let nb = sys.graph.neighbors(i);
+    DMatrix::from_fn(nb.len(), 6, |r, c| H_row(x, &sys.positions[i], &sys.positions[nb[r]])[c])
 }
 
 /// The centralised EKF on every sensor's range differences; `xhat_k`, `k = 0..=steps`.
-pub fn ekf(sc: &Scenario, y: &[Vec<Vec<f64>>], sigma_d: f64) -> Result<Vec<Vector6<f64>>, BaselineError> {
-    let F = sc.F();
-    let gqg = GQG(sc);
-    let mut kf = Kalman { x: sc.xhat_0, P: initial_covariance(sc) };
+pub fn ekf(sys: &System, y: &[Vec<Vec<f64>>], sigma_d: f64) -> Result<Vec<Vector6<f64>>, BaselineError> {
+    let F = sys.F();
+    let gqg = GQG(sys);
+    let mut kf = Kalman { x: sys.xhat_0, P: initial_covariance(sys) };
     let mut out = Vec::with_capacity(y.len() + 1);
     out.push(kf.x);
-    let m: usize = sc.H.iter().map(|H| H.nrows()).sum();
+    let m: usize = sys.H.iter().map(|H| H.nrows()).sum();
     let R = DMatrix::identity(m, m) * (sigma_d * sigma_d);
     for (k0, yk) in y.iter().enumerate() {
         kf.predict(&F, &gqg);
         let mut H = DMatrix::zeros(m, 6);
         let mut nu = DVector::zeros(m);
         let mut r = 0;
-        for i in 0..sc.n() {
-            for (a, &j) in sc.graph.neighbors(i).iter().enumerate() {
-                H.row_mut(r).copy_from_slice(&H_row(&kf.x, &sc.positions[i], &sc.positions[j]));
-                nu[r] = yk[i][a] - h(&kf.x, &sc.positions[i], &sc.positions[j]);
+        for i in 0..sys.n() {
+            for (a, &j) in sys.graph.neighbors(i).iter().enumerate() {
+                H.row_mut(r).copy_from_slice(&H_row(&kf.x, &sys.positions[i], &sys.positions[j]));
+                nu[r] = yk[i][a] - h(&kf.x, &sys.positions[i], &sys.positions[j]);
                 r += 1;
             }
         }
@@ -120,32 +119,32 @@ pub fn ekf(sc: &Scenario, y: &[Vec<Vec<f64>>], sigma_d: f64) -> Result<Vec<Vecto
 /// stamped `<= 0` are `xhat_0`) on the nonlinear measurements, with the per-step gain of the
 /// module docs. Returns `xhat[k][i]`, `k = 0..=steps`.
 pub fn run_consensus(
-    sc: &Scenario,
+    sys: &System,
     y: &[Vec<Vec<f64>>],
     a: f64,
     b: f64,
 ) -> Result<Vec<Vec<Vector6<f64>>>, BaselineError> {
-    let n = sc.n();
-    let F = sc.F();
-    let tmax = sc.delays.max_delay();
+    let n = sys.n();
+    let F = sys.F();
+    let tmax = sys.delays.max_delay();
     let pows = crate::model::transition_powers(&F, tmax + 1);
     let mut out: Vec<Vec<Vector6<f64>>> = Vec::with_capacity(y.len() + 1);
-    out.push(vec![sc.xhat_0; n]);
+    out.push(vec![sys.xhat_0; n]);
     for (k0, yk) in y.iter().enumerate() {
         let k = k0 + 1;
         let mut xs = Vec::with_capacity(n);
         for i in 0..n {
-            let mut prior = F * out[k - 1][i] * sc.W[(i, i)];
-            for &j in sc.graph.neighbors(i) {
-                let tau = sc.delays.tau(i, j);
-                let xj = if k > tau + 1 { out[k - 1 - tau][j] } else { sc.xhat_0 };
-                prior += pows[tau + 1] * xj * sc.W[(i, j)];
+            let mut prior = F * out[k - 1][i] * sys.W[(i, i)];
+            for &j in sys.graph.neighbors(i) {
+                let tau = sys.delays.tau(i, j);
+                let xj = if k > tau + 1 { out[k - 1 - tau][j] } else { sys.xhat_0 };
+                prior += pows[tau + 1] * xj * sys.W[(i, j)];
             }
-            let H = H_i(sc, i, &prior);
+            let H = H_i(sys, i, &prior);
             let D = H.transpose() * &H;
             let K = tuned::family(&[Matrix6::from_fn(|r, c| D[(r, c)])], a, b)[0];
-            let nb = sc.graph.neighbors(i);
-            let nu = DVector::from_fn(nb.len(), |r, _| yk[i][r] - h(&prior, &sc.positions[i], &sc.positions[nb[r]]));
+            let nb = sys.graph.neighbors(i);
+            let nu = DVector::from_fn(nb.len(), |r, _| yk[i][r] - h(&prior, &sys.positions[i], &sys.positions[nb[r]]));
             let Htnu = H.transpose() * nu;
             let x = prior + K * Vector6::from_fn(|r, _| Htnu[r]);
             if x.iter().any(|v| !v.is_finite()) {
@@ -162,6 +161,7 @@ pub fn run_consensus(
 mod tests {
     use super::*;
     use crate::scenario::Overrides;
+    use crate::scenario::Scenario;
 
     /// The Jacobian row of eq. (4) matches central differences of eq. (3).
     #[test]
@@ -184,9 +184,9 @@ mod tests {
     fn noise_free_measurements_are_range_differences() {
         let sc = Scenario::load(None, &Overrides { steps: Some(5), ..Default::default() }).unwrap();
         let inp = TrialInputs::generate(&sc, 0);
-        let y = measure(&sc, &inp, 0, 0.0);
+        let y = measure(&sc.system, sc.seed, &inp, 0, 0.0);
         let x = inp.truth[3];
-        let j = sc.graph.neighbors(1)[0];
-        assert!((y[2][1][0] - h(&x, &sc.positions[1], &sc.positions[j])).abs() < 1e-12);
+        let j = sc.system.graph.neighbors(1)[0];
+        assert!((y[2][1][0] - h(&x, &sc.system.positions[1], &sc.system.positions[j])).abs() < 1e-12);
     }
 }

@@ -7,8 +7,9 @@ use super::{resolve_gains, CommandError, Ui};
 use crate::analysis::{analyze, AnalysisReport};
 use crate::filter::DelayCompensation;
 use crate::gain::GainsFile;
+use crate::gain::ResolvedGains;
 use crate::output::{self, OutputError, ResolvedScenarioJson};
-use crate::scenario::{ResolvedGains, Scenario};
+use crate::scenario::Scenario;
 use crate::simulation;
 
 /// `delaytrack analyze`.
@@ -23,9 +24,9 @@ pub fn analyze_scenario(
             "the gains file carries matrix consensus weights; this analysis uses the scenario's scalar weights"
         );
     }
-    let cl = sc.closed_loop(gains.K.clone())?;
+    let cl = sc.system.closed_loop(gains.K.clone())?;
     let pb = ui.bar(scan_limit as u64 + 4, "analysis");
-    let rep = analyze(&cl, &sc.delays, &sc.worst_case_delays(), scan_limit, |m| {
+    let rep = analyze(&cl, &sc.system.delays, &sc.system.worst_case_delays(), scan_limit, |m| {
         pb.set_message(m.to_string());
         pb.inc(1)
     })?;
@@ -36,7 +37,7 @@ pub fn analyze_scenario(
 /// The information limit of the scenario's delays ([`crate::info_limit`]); `None` for the
 /// `range` noise model (`analyze --json` reports it as `info_limit_mse`).
 pub fn info_limit_mse(sc: &Scenario) -> Option<f64> {
-    crate::info_limit::info_limit(sc, &sc.delays).ok().map(|l| l.mse)
+    crate::info_limit::info_limit(&sc.system, &sc.system.delays).ok().map(|l| l.mse)
 }
 
 /// The predicted steady-state MSE of the gains `K` on the scenario's delays by the scalable
@@ -48,7 +49,7 @@ pub fn predicted_mse_scalable(
     K: &[nalgebra::Matrix6<f64>],
 ) -> Option<(crate::prediction::FactoredPrediction, f64)> {
     let t = std::time::Instant::now();
-    let p = crate::prediction::MsePredictor::from_scenario(sc).ok()?;
+    let p = crate::prediction::MsePredictor::new(&sc.system).ok()?;
     let r = p.predict_factored(K, crate::prediction::FactoredOptions::default()).ok()?;
     Some((r, t.elapsed().as_secs_f64()))
 }
@@ -71,15 +72,15 @@ pub fn design_matrix_weights(sc: &Scenario, out: &Path, ui: Ui, iterations: usiz
 
 /// `delaytrack filter`: runs the filter on recorded measurements and writes `estimates.csv`.
 pub fn replay(sc: &Scenario, measurements: &Path, out: &Path, ui: Ui) -> Result<PathBuf, CommandError> {
-    let rec = output::read_measurements(measurements, &sc.graph)?;
+    let rec = output::read_measurements(measurements, &sc.system.graph)?;
     let gains = resolve_gains(sc, ui)?;
-    let sc = &*gains.scenario(sc);
+    let sc = &*sc.with_weights_of(&gains);
     std::fs::create_dir_all(out).map_err(|e| OutputError::io(out, e))?;
     let path = out.join("estimates.csv");
     let mut w = output::CsvWriter::for_rows::<output::EstimateRow>(&path)?;
     for (t, y) in rec.iter().enumerate() {
         let mut filters = simulation::make_filters(sc, &gains.K, DelayCompensation::Exact);
-        let xhat = simulation::run_filters(&mut filters, y, sc.xhat_0)?;
+        let xhat = simulation::run_filters(&mut filters, y, sc.system.xhat_0)?;
         output::write_estimates(&mut w, t as u64, &xhat)?;
     }
     w.finish()?;

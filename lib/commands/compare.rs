@@ -158,9 +158,9 @@ pub fn compare_with(
     use crate::prediction::MsePredictor;
     let t0 = Instant::now();
     std::fs::create_dir_all(out).map_err(|e| OutputError::io(out, e))?;
-    let is_optimal = matches!(sc.spec.gains.method, GainMethod::Optimal);
+    let is_optimal = matches!(sc.gains.method, GainMethod::Optimal);
     // the delay-aware optimal gain: the scenario's own when its method is `optimal`
-    let design_optimal = |ui| optimal_gains(sc, ui, std::slice::from_ref(&sc.delays), GainMethod::Optimal);
+    let design_optimal = |ui| optimal_gains(sc, ui, std::slice::from_ref(&sc.system.delays), GainMethod::Optimal);
     let (gains, (opt_K, opt_info)) = if is_optimal {
         let (g, info) = design_optimal(ui)?;
         (g.clone(), (g.K, info))
@@ -173,14 +173,14 @@ pub fn compare_with(
     let joint = joint_weights(sc, ui, &opt_K);
     let sc_w = joint.as_ref().map(|j| {
         let mut s = sc.clone();
-        s.W = j.W.clone();
+        s.system.W = j.W.clone();
         s
     });
     // matrix weights jointly with the gains, from the joint scalar optimum; the filters run
     // them from the scenario with the joint scalar weights (the predictor's link order)
     let matrix = match (&joint, &sc_w) {
         (Some(j), Some(scw)) if matrix_iterations > 0 => match matrix_weight_gains(scw, ui, j, matrix_iterations) {
-            Ok((g, info)) => Some((g.scenario(scw).into_owned(), g.K, info)),
+            Ok((g, info)) => Some((scw.with_weights_of(&g).into_owned(), g.K, info)),
             Err(e) => {
                 tracing::warn!("{e}: no consensus_matrix_weights");
                 None
@@ -191,8 +191,8 @@ pub fn compare_with(
     let ab = match FamilyAb::of(&gains.record) {
         Some(ab) => ab,
         None => optimal::design(
-            sc,
-            std::slice::from_ref(&sc.delays),
+            &sc.system,
+            std::slice::from_ref(&sc.system.delays),
             None,
             optimal::OptimalOptions { max_iterations: 0, ..Default::default() },
             |_, _| {},
@@ -201,10 +201,10 @@ pub fn compare_with(
         .and_then(|d| d.start_ab)
         .unwrap_or((0.3, 0.3)),
     };
-    let sigma_d = nonlinear_tdoa::comparable_sigma(sc);
-    let kf = CentralizedKf::new(sc);
+    let sigma_d = nonlinear_tdoa::comparable_sigma(&sc.system);
+    let kf = CentralizedKf::new(&sc.system);
     let ss = steady_state_start(sc.steps);
-    let limit = crate::info_limit::info_limit(sc, &sc.delays).ok();
+    let limit = crate::info_limit::info_limit(&sc.system, &sc.system.delays).ok();
     let mut list = vec![Method::CentralizedKf];
     if limit.is_some() {
         list.push(Method::Flooding);
@@ -228,7 +228,7 @@ pub fn compare_with(
     let order: Vec<Method> = acc.iter().map(|a| a.method).collect();
     let run_one = |trial: u64| -> Result<Vec<Vec<f64>>, CommandError> {
         let inputs = simulation::TrialInputs::generate(sc, trial);
-        let yn = nonlinear_tdoa::measure(sc, &inputs, trial, sigma_d);
+        let yn = nonlinear_tdoa::measure(&sc.system, sc.seed, &inputs, trial, sigma_d);
         let consensus = |sc: &Scenario, K: &[nalgebra::Matrix6<f64>], comp| -> Result<Vec<f64>, CommandError> {
             let mut f = simulation::make_filters(sc, K, comp);
             let xh = simulation::run_trial_filters(sc, trial, &mut f, &inputs.y)?.0;
@@ -240,7 +240,7 @@ pub fn compare_with(
                 Ok(match method {
                     Method::CentralizedKf => mse_single(&inputs.truth, &kf.run(&inputs.y)?),
                     Method::Flooding => {
-                        simulation::mse_per_step(&inputs.truth, &flooding::run_flooding(sc, &inputs.y)?)
+                        simulation::mse_per_step(&inputs.truth, &flooding::run_flooding(&sc.system, &inputs.y)?)
                     }
                     Method::ScenarioGains => consensus(sc, &gains.K, DelayCompensation::Exact)?,
                     Method::ScenarioGainsNaive => consensus(sc, &gains.K, DelayCompensation::Naive)?,
@@ -253,9 +253,11 @@ pub fn compare_with(
                         Some((scm, K, _)) => consensus(scm, K, DelayCompensation::Exact)?,
                         None => unreachable!("listed only with the matrix design"),
                     },
-                    Method::LocalKf => simulation::mse_per_step(&inputs.truth, &local::run_local(sc, &inputs.y)?),
-                    Method::NonlinearEkf => mse_single(&inputs.truth, &nonlinear_tdoa::ekf(sc, &yn, sigma_d)?),
-                    Method::NonlinearConsensus => match nonlinear_tdoa::run_consensus(sc, &yn, ab.0, ab.1) {
+                    Method::LocalKf => {
+                        simulation::mse_per_step(&inputs.truth, &local::run_local(&sc.system, &inputs.y)?)
+                    }
+                    Method::NonlinearEkf => mse_single(&inputs.truth, &nonlinear_tdoa::ekf(&sc.system, &yn, sigma_d)?),
+                    Method::NonlinearConsensus => match nonlinear_tdoa::run_consensus(&sc.system, &yn, ab.0, ab.1) {
                         Ok(xn) => simulation::mse_per_step(&inputs.truth, &xn),
                         Err(_) => vec![f64::INFINITY; sc.steps as usize + 1],
                     },
@@ -281,20 +283,20 @@ pub fn compare_with(
         }
     }
     // certificates and predictions
-    let pred = MsePredictor::from_scenario(sc).ok();
+    let pred = MsePredictor::new(&sc.system).ok();
     let predict = |K: &[nalgebra::Matrix6<f64>]| pred.as_ref().and_then(|p| p.predict(K).ok()).map(|p| p.mse);
-    let cert = |K: &[nalgebra::Matrix6<f64>]| optimal::certify_with_radius(sc, K, &sc.delays);
+    let cert = |K: &[nalgebra::Matrix6<f64>]| optimal::certify_with_radius(&sc.system, K, &sc.system.delays);
     let (own_stable, own_rho) = cert(&gains.K)?;
-    let naive_rho = if sc.delays.max_delay() <= 30 {
-        Some(sc.closed_loop(gains.K.clone())?.rho_augmented_naive(&sc.delays)?)
+    let naive_rho = if sc.system.delays.max_delay() <= 30 {
+        Some(sc.system.closed_loop(gains.K.clone())?.rho_augmented_naive(&sc.system.delays)?)
     } else {
         None
     };
     let (opt_stable, opt_rho) = cert(&opt_K)?;
-    let local_ok = sc.H.iter().all(|H| local::locally_detectable(&sc.F(), H));
+    let local_ok = sc.system.H.iter().all(|H| local::locally_detectable(&sc.system.F(), H));
     let riccati = kf.riccati().and_then(|r| r.ok()).map(|r| r.mse);
-    let relay = flooding::relay(&sc.graph, &sc.delays);
-    let (cons_msg, cons_scalars) = flooding::consensus_messages(&sc.graph);
+    let relay = flooding::relay(&sc.system.graph, &sc.system.delays);
+    let (cons_msg, cons_scalars) = flooding::consensus_messages(&sc.system.graph);
     let mut methods = Vec::new();
     for a in &acc {
         let (predicted_mse, rho_augmented, stable, note) = match a.method {
@@ -403,8 +405,8 @@ pub fn compare_with(
         scenario: sc.name.clone(),
         steps: sc.steps,
         trials: sc.trials,
-        taubar: sc.delays.taubar(),
-        max_delay: sc.delays.max_delay(),
+        taubar: sc.system.delays.taubar(),
+        max_delay: sc.system.delays.max_delay(),
         gains_method: gains.record.method.clone(),
         nonlinear_sigma_d: sigma_d,
         info_limit: limit.as_ref().map(|l| l.mse),

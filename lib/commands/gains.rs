@@ -4,8 +4,9 @@
 use serde::{Deserialize, Serialize};
 
 use super::{CommandError, Ui};
+use crate::gain::ResolvedGains;
 use crate::gain::{optimal, tuned, GainError, GainsFile};
-use crate::scenario::{GainMethod, ResolvedGains, Scenario};
+use crate::scenario::{GainMethod, Scenario};
 
 /// `info` of a `tuned` gains file: the tuned family's `(a, b)` and its certificate.
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -94,11 +95,11 @@ impl FamilyAb {
 
 /// Resolves the scenario's gains: read the file, tune, or solve the LMI.
 pub fn resolve_gains(sc: &Scenario, ui: Ui) -> Result<ResolvedGains, CommandError> {
-    match sc.spec.gains.method {
+    match sc.gains.method {
         GainMethod::File => Ok(sc.read_gains_file()?),
         GainMethod::Tuned => {
             let pb = ui.spinner("tuning gains (augmented rho)");
-            let t = tuned::design(&sc.W, &sc.F(), &sc.Dbar, &[&sc.delays], |n| {
+            let t = tuned::design(&sc.system.W, &sc.system.F(), &sc.system.Dbar, &[&sc.system.delays], |n| {
                 pb.set_message(format!("tuning gains: {n} evaluations"))
             })?;
             pb.finish_and_clear();
@@ -107,16 +108,20 @@ pub fn resolve_gains(sc: &Scenario, ui: Ui) -> Result<ResolvedGains, CommandErro
                 b: t.b,
                 rho_augmented: t.rho,
                 evaluations: t.evaluations,
-                delays: sc.delays.matrix().to_vec(),
+                delays: sc.system.delays.matrix().to_vec(),
             });
-            Ok(ResolvedGains::scalar(GainsFile::new(GainMethod::Tuned.as_str(), info, &sc.positions, &t.K), t.K))
+            Ok(ResolvedGains::scalar(GainsFile::new(GainMethod::Tuned.as_str(), info, &sc.system.positions, &t.K), t.K))
         }
         GainMethod::Lmi => lmi_gains(sc, ui),
-        GainMethod::Optimal => Ok(optimal_gains(sc, ui, std::slice::from_ref(&sc.delays), GainMethod::Optimal)?.0),
-        GainMethod::RobustOptimal => Ok(optimal_gains(sc, ui, &optimal::robust_sets(sc), GainMethod::RobustOptimal)?.0),
+        GainMethod::Optimal => {
+            Ok(optimal_gains(sc, ui, std::slice::from_ref(&sc.system.delays), GainMethod::Optimal)?.0)
+        }
+        GainMethod::RobustOptimal => {
+            Ok(optimal_gains(sc, ui, &optimal::robust_sets(&sc.system), GainMethod::RobustOptimal)?.0)
+        }
         GainMethod::Local => {
             let pb = ui.spinner("local gains (per sensor) and their certificate");
-            let g = crate::gain::local::resolve(sc)?;
+            let g = crate::gain::local::resolve(&sc.system)?;
             pb.finish_and_clear();
             Ok(g)
         }
@@ -156,11 +161,11 @@ pub(super) fn optimal_gains(
         }
     };
     let (from_tuned, from_lmi) = rayon::join(
-        || optimal::design(sc, sets, None, optimal::OptimalOptions::default(), progress("tuned")),
+        || optimal::design(&sc.system, sets, None, optimal::OptimalOptions::default(), progress("tuned")),
         || {
-            start
-                .as_deref()
-                .map(|k| optimal::design_from_given(sc, sets, k, optimal::OptimalOptions::default(), progress("LMI")))
+            start.as_deref().map(|k| {
+                optimal::design_from_given(&sc.system, sets, k, optimal::OptimalOptions::default(), progress("LMI"))
+            })
         },
     );
     let d = match from_lmi {
@@ -183,10 +188,10 @@ pub(super) fn optimal_gains(
         relative_gradient: d.relative_gradient,
         evaluations: d.evaluations,
         design_seconds: d.seconds,
-        delays: sc.delays.matrix().to_vec(),
+        delays: sc.system.delays.matrix().to_vec(),
         delay_sets: (sets.len() > 1).then(|| sets.iter().map(|s| s.matrix().to_vec()).collect()),
     };
-    let record = GainsFile::new(method.as_str(), info_map(&info), &sc.positions, &d.K);
+    let record = GainsFile::new(method.as_str(), info_map(&info), &sc.system.positions, &d.K);
     Ok((ResolvedGains::scalar(record, d.K), info))
 }
 
@@ -194,13 +199,13 @@ pub(super) fn optimal_gains(
 fn lmi_gains(sc: &Scenario, ui: Ui) -> Result<ResolvedGains, CommandError> {
     use crate::gain::lmi;
     let pb = ui.spinner("solving the LMI (clarabel)");
-    let d = match sc.spec.gains.alpha {
-        Some(a) => lmi::design_lmi(&sc.W, &sc.F(), &sc.Dbar, a),
-        None => lmi::design_lmi_best_alpha(&sc.W, &sc.F(), &sc.Dbar, 0.5, 1.0, 1e-4),
+    let d = match sc.gains.alpha {
+        Some(a) => lmi::design_lmi(&sc.system.W, &sc.system.F(), &sc.system.Dbar, a),
+        None => lmi::design_lmi_best_alpha(&sc.system.W, &sc.system.F(), &sc.system.Dbar, 0.5, 1.0, 1e-4),
     }
     .map_err(|e| GainError::Design(e.to_string()))?;
     pb.finish_and_clear();
-    let cl = sc.closed_loop(d.gains.clone())?;
+    let cl = sc.system.closed_loop(d.gains.clone())?;
     let info = info_map(&LmiInfo {
         alpha: d.alpha,
         margin: d.margin,
@@ -209,7 +214,7 @@ fn lmi_gains(sc: &Scenario, ui: Ui) -> Result<ResolvedGains, CommandError> {
         solve_seconds: d.solve_seconds,
         rho_delay_free: cl.rho_delay_free()?,
     });
-    Ok(ResolvedGains::scalar(GainsFile::new(GainMethod::Lmi.as_str(), info, &sc.positions, &d.gains), d.gains))
+    Ok(ResolvedGains::scalar(GainsFile::new(GainMethod::Lmi.as_str(), info, &sc.system.positions, &d.gains), d.gains))
 }
 
 #[cfg(not(feature = "lmi"))]
@@ -226,10 +231,10 @@ pub(super) fn joint_weights(
 ) -> Option<crate::gain::weights::JointDesign> {
     let pb = ui.spinner("optimising weights and gains (predicted MSE)");
     let r = crate::gain::weights::design_joint(
-        sc,
-        &sc.delays,
+        &sc.system,
+        &sc.system.delays,
         K,
-        &sc.W,
+        &sc.system.W,
         crate::gain::weights::JointOptions::default(),
         |it, j| pb.set_message(format!("weights and gains: iteration {it}, predicted MSE {j:.4e}")),
     );
@@ -248,9 +253,14 @@ pub fn matrix_weight_gains(
 ) -> Result<(ResolvedGains, MatrixWeightInfo), CommandError> {
     let pb = ui.spinner("optimising matrix weights and gains (predicted MSE)");
     let opts = crate::gain::weights::JointOptions { max_iterations: iterations, ..Default::default() };
-    let m = crate::gain::matrix_weights::design_matrix_weights(sc, &sc.delays, &joint.K, &joint.W, opts, |it, j| {
-        pb.set_message(format!("matrix weights and gains: iteration {it}, predicted MSE {j:.4e}"))
-    })?;
+    let m = crate::gain::matrix_weights::design_matrix_weights(
+        &sc.system,
+        &sc.system.delays,
+        &joint.K,
+        &joint.W,
+        opts,
+        |it, j| pb.set_message(format!("matrix weights and gains: iteration {it}, predicted MSE {j:.4e}")),
+    )?;
     pb.finish_and_clear();
     let info = MatrixWeightInfo {
         predicted_mse: m.predicted_mse,
@@ -263,10 +273,10 @@ pub fn matrix_weight_gains(
         relative_gradient: m.relative_gradient,
         evaluations: m.evaluations,
         design_seconds: m.seconds,
-        delays: sc.delays.matrix().to_vec(),
+        delays: sc.system.delays.matrix().to_vec(),
     };
-    let record = GainsFile::new(MATRIX_WEIGHTS_METHOD, info_map(&info), &sc.positions, &m.K)
-        .with_matrix_weights(&sc.graph, &m.W);
+    let record = GainsFile::new(MATRIX_WEIGHTS_METHOD, info_map(&info), &sc.system.positions, &m.K)
+        .with_matrix_weights(&sc.system.graph, &m.W);
     Ok((ResolvedGains { K: m.K, record, W: Some(m.W) }, info))
 }
 
@@ -276,7 +286,7 @@ pub const MATRIX_WEIGHTS_METHOD: &str = "matrix-weights";
 /// `delaytrack design --weights matrix`: the optimal gain, the joint scalar weights from it and
 /// the matrix weights from those ([`matrix_weight_gains`]).
 pub fn design_matrix_weight_gains(sc: &Scenario, ui: Ui, iterations: usize) -> Result<ResolvedGains, CommandError> {
-    let (opt, _) = optimal_gains(sc, ui, std::slice::from_ref(&sc.delays), GainMethod::Optimal)?;
+    let (opt, _) = optimal_gains(sc, ui, std::slice::from_ref(&sc.system.delays), GainMethod::Optimal)?;
     let joint = joint_weights(sc, ui, &opt.K)
         .ok_or_else(|| GainError::Design("the joint scalar weight design (the matrix design's start) failed".into()))?;
     Ok(matrix_weight_gains(sc, ui, &joint, iterations)?.0)

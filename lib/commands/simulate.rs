@@ -12,8 +12,9 @@ use super::fdi_summary::{FdiAcc, FdiSummary};
 use super::{ci95, resolve_gains, CommandError, Ui};
 use crate::fdi::FdiSetup;
 use crate::filter::DelayCompensation;
+use crate::gain::ResolvedGains;
 use crate::output::{self, ResolvedScenarioJson, SeriesWriters};
-use crate::scenario::{ResolvedGains, Scenario};
+use crate::scenario::Scenario;
 use crate::simulation::{self, steady_state_start, tail_mean};
 
 /// `summary.json` of `simulate`.
@@ -97,19 +98,19 @@ pub fn simulate(sc: &Scenario, out: &Path, ui: Ui) -> Result<SimulationSummary, 
 pub fn simulate_with(sc: &Scenario, gains: ResolvedGains, out: &Path, ui: Ui) -> Result<SimulationRun, CommandError> {
     let t0 = Instant::now();
     // with matrix weights in the gains file the filters run them (and the radii are theirs)
-    let sc = &*gains.scenario(sc);
-    let cl = sc.closed_loop(gains.K.clone())?;
-    let (rho_augmented, rho_delay_free) = match &sc.matrix_weights {
+    let sc = &*sc.with_weights_of(&gains);
+    let cl = sc.system.closed_loop(gains.K.clone())?;
+    let (rho_augmented, rho_delay_free) = match &sc.system.matrix_weights {
         Some(W) => matrix_weight_radii(sc, &gains.K, W)?,
         None => (
-            match crate::gain::local::cached_rho(sc, &gains) {
+            match crate::gain::local::cached_rho(&sc.system, &gains) {
                 Some(r) => r,
-                None => cl.rho_augmented(&sc.delays)?,
+                None => cl.rho_augmented(&sc.system.delays)?,
             },
             cl.rho_delay_free()?,
         ),
     };
-    if sc.matrix_weights.is_some() && sc.fdi.enabled {
+    if sc.system.matrix_weights.is_some() && sc.fdi.enabled {
         return Err(CommandError::Input(
             "fdi.enabled: fault detection is set up from the scalar-weight steady state; the gains file carries matrix weights".into(),
         ));
@@ -122,13 +123,13 @@ pub fn simulate_with(sc: &Scenario, gains: ResolvedGains, out: &Path, ui: Ui) ->
     let mut per_trial_ss = Vec::with_capacity(sc.trials as usize);
     let mut trial0 = None;
     // FDI: set up once (S_i from the predicted steady state); an error is fatal only when enabled
-    if sc.matrix_weights.is_some() && !sc.faults.is_empty() {
+    if sc.system.matrix_weights.is_some() && !sc.faults.is_empty() {
         tracing::warn!(
             "matrix consensus weights: no FDI comparison of the faults (set up from the scalar-weight steady state)"
         );
     }
-    let setup = if sc.fdi.enabled || (!sc.faults.is_empty() && sc.matrix_weights.is_none()) {
-        match FdiSetup::new(sc, &gains.K) {
+    let setup = if sc.fdi.enabled || (!sc.faults.is_empty() && sc.system.matrix_weights.is_none()) {
+        match FdiSetup::new(&sc.system, &sc.fdi, &gains.K) {
             Ok(s) => Some(s),
             Err(e) if sc.fdi.enabled => return Err(e.into()),
             Err(e) => {
@@ -175,7 +176,7 @@ pub fn simulate_with(sc: &Scenario, gains: ResolvedGains, out: &Path, ui: Ui) ->
                 a.add_trial(sc, &gains.K, trial, &inputs, (&xhat, &status))?;
             }
             let r = simulation::TrialResult { inputs, xhat, mse: mse_k };
-            w.write_trial(trial, &r.inputs.truth, &r.inputs.y, &sc.graph, &r.xhat)?;
+            w.write_trial(trial, &r.inputs.truth, &r.inputs.y, &sc.system.graph, &r.xhat)?;
             for (m, v) in mse.iter_mut().zip(&r.mse) {
                 *m += v;
             }
@@ -208,15 +209,18 @@ pub fn simulate_with(sc: &Scenario, gains: ResolvedGains, out: &Path, ui: Ui) ->
         rho_delay_free,
         rho_augmented,
         stable: rho_augmented < 1.0,
-        rho_method: if sc.matrix_weights.is_some() {
-            format!("dense eigen-solve of the matrix-weight error recursion, order {}", cl.minimal_order(&sc.delays))
-        } else if cl.dense_for(&sc.delays) {
-            format!("dense eigen-solve, order {}", cl.minimal_order(&sc.delays))
+        rho_method: if sc.system.matrix_weights.is_some() {
+            format!(
+                "dense eigen-solve of the matrix-weight error recursion, order {}",
+                cl.minimal_order(&sc.system.delays)
+            )
+        } else if cl.dense_for(&sc.system.delays) {
+            format!("dense eigen-solve, order {}", cl.minimal_order(&sc.system.delays))
         } else {
-            format!("Krylov-Schur on the block-sparse step operator, order {}", cl.minimal_order(&sc.delays))
+            format!("Krylov-Schur on the block-sparse step operator, order {}", cl.minimal_order(&sc.system.delays))
         },
-        taubar: sc.delays.taubar(),
-        max_delay: sc.delays.max_delay(),
+        taubar: sc.system.delays.taubar(),
+        max_delay: sc.system.delays.max_delay(),
         fdi,
         links: LinksSummary::of(sc),
         elapsed_s: t0.elapsed().as_secs_f64(),
@@ -236,12 +240,13 @@ pub fn matrix_weight_radii(
     W: &crate::prediction::MatrixWeights,
 ) -> Result<(f64, f64), CommandError> {
     use crate::prediction::MsePredictor;
-    let zero = crate::network::Delays::constant(&sc.graph, 0, 0).map_err(|e| CommandError::Input(e.to_string()))?;
+    let zero =
+        crate::network::Delays::constant(&sc.system.graph, 0, 0).map_err(|e| CommandError::Input(e.to_string()))?;
     let radius = |d: &crate::network::Delays| -> Result<f64, CommandError> {
         let fail = |e: String| CommandError::Input(format!("matrix consensus weights: {e}"));
-        let p = MsePredictor::with_weights(sc, d, &sc.W).map_err(|e| fail(e.to_string()))?;
+        let p = MsePredictor::with_weights(&sc.system, d, &sc.system.W).map_err(|e| fail(e.to_string()))?;
         let A = p.augmented_matrix_weights(K, W).map_err(|e| fail(e.to_string()))?;
         crate::linalg::spectral_radius(&A).map_err(|e| fail(e.to_string()))
     };
-    Ok((radius(&sc.delays)?, radius(&zero)?))
+    Ok((radius(&sc.system.delays)?, radius(&zero)?))
 }

@@ -24,9 +24,9 @@ use faer::Mat;
 use nalgebra::{Complex, DMatrix, Matrix2, Matrix6, SymmetricEigen};
 
 use crate::analysis::ClosedLoop;
-use crate::gain::{GainError, GainsFile};
+use crate::gain::{GainError, GainsFile, ResolvedGains};
 use crate::network::{Delays, Graph};
-use crate::scenario::{ResolvedGains, Scenario};
+use crate::system::System;
 
 /// Directions with a relative geometry gain below this are not designed for.
 pub const G_MIN: f64 = 1e-3;
@@ -232,26 +232,27 @@ pub fn design(W: &DMatrix<f64>, g: &Graph, delays: &Delays, Dbar: &[Matrix6<f64>
 }
 
 /// A fingerprint of what a certificate certifies: `W`, `F`, `Dbar`, the delays and the gains.
-pub fn certificate_key(sc: &Scenario, K: &[Matrix6<f64>]) -> String {
+pub fn certificate_key(sys: &System, K: &[Matrix6<f64>]) -> String {
     use std::hash::{Hash, Hasher};
     let mut h = std::collections::hash_map::DefaultHasher::new();
-    for v in
-        sc.W.iter()
-            .chain(sc.F().iter())
-            .chain(sc.Dbar.iter().flat_map(|d| d.iter()))
-            .chain(K.iter().flat_map(|k| k.iter()))
+    for v in sys
+        .W
+        .iter()
+        .chain(sys.F().iter())
+        .chain(sys.Dbar.iter().flat_map(|d| d.iter()))
+        .chain(K.iter().flat_map(|k| k.iter()))
     {
         v.to_bits().hash(&mut h);
     }
-    sc.delays.matrix().hash(&mut h);
+    sys.delays.matrix().hash(&mut h);
     format!("{:016x}", h.finish())
 }
 
 /// The augmented radius recorded by [`resolve`] when it certifies exactly this scenario and these
 /// gains (so `simulate` does not solve it twice).
-pub fn cached_rho(sc: &Scenario, g: &ResolvedGains) -> Option<f64> {
+pub fn cached_rho(sys: &System, g: &ResolvedGains) -> Option<f64> {
     let info = &g.record.info;
-    (g.record.method == "local" && info.get("certificate_key")?.as_str()? == certificate_key(sc, &g.K))
+    (g.record.method == "local" && info.get("certificate_key")?.as_str()? == certificate_key(sys, &g.K))
         .then(|| info.get("rho_augmented")?.as_f64())
         .flatten()
 }
@@ -261,15 +262,15 @@ pub fn cached_rho(sc: &Scenario, g: &ResolvedGains) -> Option<f64> {
 /// large N). If the proxy design is not certified, every `(a_i, b_i)` is halved, up to three times
 /// (`info.shrink` records the factor kept); a design still uncertified is returned with
 /// `certified_stable = false` and a warning.
-pub fn resolve(sc: &Scenario) -> Result<ResolvedGains, GainError> {
+pub fn resolve(sys: &System) -> Result<ResolvedGains, GainError> {
     let t0 = std::time::Instant::now();
-    let d = design(&sc.W, &sc.graph, &sc.delays, &sc.Dbar, sc.T);
+    let d = design(&sys.W, &sys.graph, &sys.delays, &sys.Dbar, sys.model.T);
     let design_seconds = t0.elapsed().as_secs_f64();
     let t1 = std::time::Instant::now();
     let an = |e: crate::analysis::AnalysisError| GainError::Design(e.to_string());
     let certify = |K: &[Matrix6<f64>]| -> Result<(f64, bool, usize), GainError> {
-        let cl = ClosedLoop::new(sc.W.clone(), sc.F(), sc.Dbar.clone(), K.to_vec()).map_err(an)?;
-        Ok((cl.rho_augmented(&sc.delays).map_err(an)?, cl.dense_for(&sc.delays), cl.minimal_order(&sc.delays)))
+        let cl = ClosedLoop::new(sys.W.clone(), sys.F(), sys.Dbar.clone(), K.to_vec()).map_err(an)?;
+        Ok((cl.rho_augmented(&sys.delays).map_err(an)?, cl.dense_for(&sys.delays), cl.minimal_order(&sys.delays)))
     };
     let mut shrink = 1.0;
     let mut K = d.K.clone();
@@ -277,7 +278,7 @@ pub fn resolve(sc: &Scenario) -> Result<ResolvedGains, GainError> {
     let mut tries = 0;
     while rho >= 1.0 && tries < 3 {
         shrink *= 0.5;
-        K = d.sensors.iter().zip(&sc.Dbar).map(|(s, D)| gain_of(D, shrink * s.a, shrink * s.b)).collect();
+        K = d.sensors.iter().zip(&sys.Dbar).map(|(s, D)| gain_of(D, shrink * s.a, shrink * s.b)).collect();
         rho = certify(&K)?.0;
         tries += 1;
     }
@@ -299,20 +300,20 @@ pub fn resolve(sc: &Scenario) -> Result<ResolvedGains, GainError> {
         .into(),
     );
     info.insert("shrink".into(), shrink.into());
-    info.insert("certificate_key".into(), certificate_key(sc, &K).into());
+    info.insert("certificate_key".into(), certificate_key(sys, &K).into());
     info.insert("proxy_rho_max".into(), fold(|s| s.proxy_rho, 0.0, f64::max).into());
     info.insert("a_range".into(), vec![fold(|s| s.a, f64::INFINITY, f64::min), fold(|s| s.a, 0.0, f64::max)].into());
     info.insert("b_range".into(), vec![fold(|s| s.b, f64::INFINITY, f64::min), fold(|s| s.b, 0.0, f64::max)].into());
     info.insert("design_seconds".into(), design_seconds.into());
     info.insert("certificate_seconds".into(), certificate_seconds.into());
-    Ok(ResolvedGains::scalar(GainsFile::new("local", info, &sc.positions, &K), K))
+    Ok(ResolvedGains::scalar(GainsFile::new("local", info, &sys.positions, &K), K))
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::linalg::spectral_radius;
-    use crate::scenario::Overrides;
+    use crate::scenario::{Overrides, Scenario};
 
     /// The proxy radius of a sensor (by the companion eigen-solve and by the Aberth roots of its
     /// scalar characteristic polynomial) whose neighbours all share its error equals the dense spectral
@@ -322,11 +323,11 @@ mod tests {
     #[test]
     fn proxy_radius_equals_the_six_state_delay_system() {
         let sc = Scenario::load(None, &Overrides::default()).unwrap();
-        let F = sc.F();
+        let F = sc.system.F();
         for c in [vec![1.0], vec![0.5, 0.0, 0.25, 0.25], vec![0.3, 0.2, 0.0, 0.0, 0.0, 0.5]] {
             for (a, b) in [(0.3, 0.2), (0.8, 1.0), (1.4, 0.01)] {
-                let K = gain_of(&sc.Dbar[0], a, b);
-                let IKD = Matrix6::identity() - K * sc.Dbar[0];
+                let K = gain_of(&sc.system.Dbar[0], a, b);
+                let IKD = Matrix6::identity() - K * sc.system.Dbar[0];
                 let L = c.len();
                 let mut A = DMatrix::zeros(6 * L, 6 * L);
                 for (r, cr) in c.iter().enumerate() {
@@ -337,16 +338,23 @@ mod tests {
                     A.view_mut((6 * s, 6 * (s - 1)), (6, 6)).fill_with_identity();
                 }
                 let want = spectral_radius(&A).unwrap();
-                for m in SymmetricEigen::new(sc.Dbar[0].fixed_view::<3, 3>(0, 0).into_owned()).eigenvalues.iter() {
-                    let g = m / SymmetricEigen::new(sc.Dbar[0].fixed_view::<3, 3>(0, 0).into_owned()).eigenvalues.max();
-                    let (slow, fast) =
-                        (proxy_radius(&c, sc.T, g * a, g * b), proxy_radius_fast(&c, sc.T, g * a, g * b));
+                for m in SymmetricEigen::new(sc.system.Dbar[0].fixed_view::<3, 3>(0, 0).into_owned()).eigenvalues.iter()
+                {
+                    let g = m / SymmetricEigen::new(sc.system.Dbar[0].fixed_view::<3, 3>(0, 0).into_owned())
+                        .eigenvalues
+                        .max();
+                    let (slow, fast) = (
+                        proxy_radius(&c, sc.system.model.T, g * a, g * b),
+                        proxy_radius_fast(&c, sc.system.model.T, g * a, g * b),
+                    );
                     assert!((slow - fast).abs() < 1e-7, "{c:?} g {g}: companion {slow} vs Aberth {fast}");
                 }
-                let M = sc.Dbar[0].fixed_view::<3, 3>(0, 0).into_owned();
+                let M = sc.system.Dbar[0].fixed_view::<3, 3>(0, 0).into_owned();
                 let mu = SymmetricEigen::new(M).eigenvalues;
-                let got =
-                    mu.iter().map(|m| proxy_radius(&c, sc.T, m / mu.max() * a, m / mu.max() * b)).fold(0.0, f64::max);
+                let got = mu
+                    .iter()
+                    .map(|m| proxy_radius(&c, sc.system.model.T, m / mu.max() * a, m / mu.max() * b))
+                    .fold(0.0, f64::max);
                 // 1e-7: a direction the sensor cannot see keeps F's defective eigenvalue 1, which
                 // an eigen-solve resolves only to about sqrt(machine epsilon)
                 assert!((got - want).abs() < 1e-7, "{c:?} ({a}, {b}): {got} vs {want}");
@@ -360,9 +368,9 @@ mod tests {
     #[test]
     fn local_gain_is_stable_on_the_paper_network() {
         let sc = Scenario::load(None, &Overrides::default()).unwrap();
-        let d = design(&sc.W, &sc.graph, &sc.delays, &sc.Dbar, sc.T);
-        let cl = ClosedLoop::new(sc.W.clone(), sc.F(), sc.Dbar.clone(), d.K.clone()).unwrap();
-        let rho = cl.rho_augmented_dense(&sc.delays).unwrap();
+        let d = design(&sc.system.W, &sc.system.graph, &sc.system.delays, &sc.system.Dbar, sc.system.model.T);
+        let cl = ClosedLoop::new(sc.system.W.clone(), sc.system.F(), sc.system.Dbar.clone(), d.K.clone()).unwrap();
+        let rho = cl.rho_augmented_dense(&sc.system.delays).unwrap();
         assert!(rho < 1.0, "rho {rho}");
         assert!(d.sensors.iter().all(|s| s.proxy_rho < 1.0), "{:?}", d.sensors);
     }

@@ -20,7 +20,7 @@ use nalgebra::{DMatrix, DVector, Matrix6};
 
 use crate::network::Delays;
 use crate::prediction::{geometry_scale, MatrixWeights, MsePredictor, PredictionError};
-use crate::scenario::Scenario;
+use crate::system::System;
 
 use super::bfgs::{minimise, BfgsOptions, CertifiedObjective};
 use super::weights::{JointOptions, StopRule};
@@ -141,7 +141,7 @@ impl CertifiedObjective for Problem {
 /// Designs matrix weights and gains for the delays `d` from the scalar weights `W0` (`w_ij I`)
 /// and the gains `K0` (e.g. the joint scalar design's optimum).
 pub fn design_matrix_weights(
-    sc: &Scenario,
+    sys: &System,
     d: &Delays,
     K0: &[Matrix6<f64>],
     W0: &DMatrix<f64>,
@@ -149,10 +149,10 @@ pub fn design_matrix_weights(
     mut progress: impl FnMut(usize, f64),
 ) -> Result<MatrixWeightDesign, GainError> {
     let t0 = Instant::now();
-    let p = MsePredictor::with_weights(sc, d, W0).map_err(pred_err)?;
-    let links = (0..sc.n()).map(|i| p.links_of(i).len()).collect();
+    let p = MsePredictor::with_weights(sys, d, W0).map_err(pred_err)?;
+    let links = (0..sys.n()).map(|i| p.links_of(i).len()).collect();
     let Wm = p.scalar_weights_as_matrices();
-    let scale = sc.Dbar.iter().map(geometry_scale).collect();
+    let scale = sys.Dbar.iter().map(geometry_scale).collect();
     let mut pb = Problem { p, scale, links, evaluations: 0 };
     let th = pb.pack(K0, &Wm);
     let Some((J, pt)) = pb.value(&th)? else {

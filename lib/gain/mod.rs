@@ -19,6 +19,31 @@ use nalgebra::Matrix6;
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
+/// The resolved gains with the record of their design.
+#[derive(Debug, Clone)]
+pub struct ResolvedGains {
+    pub K: Vec<Matrix6<f64>>,
+    pub record: GainsFile,
+    /// The record's matrix consensus weights, validated against the scenario's graph
+    /// ([`GainsFile::matrix_weights`]); `None`: the scenario's scalar weights.
+    pub W: Option<MatrixWeights>,
+}
+
+impl ResolvedGains {
+    /// Gains without matrix weights (the filters use the scenario's scalar weights).
+    pub fn scalar(record: GainsFile, K: Vec<Matrix6<f64>>) -> Self {
+        ResolvedGains { K, record, W: None }
+    }
+
+    /// Parses a gains file for the sensors of `graph`: its gains ([`GainsFile::parse`]) and,
+    /// when it has them, its matrix weights checked against `graph` ([`GainsFile::matrix_weights`]).
+    pub fn parse(text: &str, path: &str, graph: &crate::network::Graph) -> Result<Self, GainError> {
+        let (record, K) = GainsFile::parse(text, path, graph.n())?;
+        let W = record.matrix_weights(path, graph)?;
+        Ok(ResolvedGains { K, record, W })
+    }
+}
+
 #[derive(Debug, Error)]
 pub enum GainError {
     #[error("gains file {path}: {msg}")]

@@ -21,7 +21,7 @@ use crate::analysis::{AnalysisError, ClosedLoop};
 use crate::gain::tuned;
 use crate::network::Delays;
 use crate::prediction::{geometry_scale, MsePredictor, PredictionError, Trajectory};
-use crate::scenario::Scenario;
+use crate::system::System;
 
 use super::bfgs::{minimise, BfgsOptions, CertifiedObjective};
 use super::weights::StopRule;
@@ -79,25 +79,25 @@ fn an_err(e: AnalysisError) -> GainError {
 }
 
 /// Order of the minimal augmented realisation.
-pub(crate) fn order(sc: &Scenario, d: &Delays) -> usize {
-    let n = sc.n();
-    6 * (0..n).map(|j| 1 + sc.graph.neighbors(j).iter().map(|&i| d.tau(i, j)).max().unwrap_or(0)).sum::<usize>()
+pub(crate) fn order(sys: &System, d: &Delays) -> usize {
+    let n = sys.n();
+    6 * (0..n).map(|j| 1 + sys.graph.neighbors(j).iter().map(|&i| d.tau(i, j)).max().unwrap_or(0)).sum::<usize>()
 }
 
 /// Certifies the augmented closed loop of `K` stable for `d`; returns the radius when computed.
-pub fn certify(sc: &Scenario, K: &[Matrix6<f64>], d: &Delays) -> Result<(bool, Option<f64>), GainError> {
-    certify_weights(sc, &sc.W, K, d)
+pub fn certify(sys: &System, K: &[Matrix6<f64>], d: &Delays) -> Result<(bool, Option<f64>), GainError> {
+    certify_weights(sys, &sys.W, K, d)
 }
 
 /// [`certify`] with other consensus weights `W` (e.g. designed ones).
 pub fn certify_weights(
-    sc: &Scenario,
+    sys: &System,
     W: &DMatrix<f64>,
     K: &[Matrix6<f64>],
     d: &Delays,
 ) -> Result<(bool, Option<f64>), GainError> {
-    let cl = ClosedLoop::new(W.clone(), sc.F(), sc.Dbar.clone(), K.to_vec()).map_err(an_err)?;
-    if order(sc, d) <= DENSE_ORDER_LIMIT {
+    let cl = ClosedLoop::new(W.clone(), sys.F(), sys.Dbar.clone(), K.to_vec()).map_err(an_err)?;
+    if order(sys, d) <= DENSE_ORDER_LIMIT {
         let rho = cl.rho_augmented(d).map_err(an_err)?;
         return Ok((rho < 1.0, Some(rho)));
     }
@@ -110,11 +110,11 @@ pub fn certify_weights(
 
 /// [`certify`], plus the dense radius up to [`REPORT_ORDER_LIMIT`] when the certificate was the
 /// root count.
-pub fn certify_with_radius(sc: &Scenario, K: &[Matrix6<f64>], d: &Delays) -> Result<(bool, Option<f64>), GainError> {
-    let (ok, r) = certify(sc, K, d)?;
+pub fn certify_with_radius(sys: &System, K: &[Matrix6<f64>], d: &Delays) -> Result<(bool, Option<f64>), GainError> {
+    let (ok, r) = certify(sys, K, d)?;
     match r {
-        None if order(sc, d) <= REPORT_ORDER_LIMIT => {
-            let rho = rho_augmented(sc, K, d)?;
+        None if order(sys, d) <= REPORT_ORDER_LIMIT => {
+            let rho = rho_augmented(sys, K, d)?;
             Ok((ok && rho < 1.0, Some(rho)))
         }
         r => Ok((ok, r)),
@@ -122,13 +122,13 @@ pub fn certify_with_radius(sc: &Scenario, K: &[Matrix6<f64>], d: &Delays) -> Res
 }
 
 /// The spectral radius of the augmented closed loop (dense, any order: slow above ~1500).
-pub fn rho_augmented(sc: &Scenario, K: &[Matrix6<f64>], d: &Delays) -> Result<f64, GainError> {
-    let cl = ClosedLoop::new(sc.W.clone(), sc.F(), sc.Dbar.clone(), K.to_vec()).map_err(an_err)?;
+pub fn rho_augmented(sys: &System, K: &[Matrix6<f64>], d: &Delays) -> Result<f64, GainError> {
+    let cl = ClosedLoop::new(sys.W.clone(), sys.F(), sys.Dbar.clone(), K.to_vec()).map_err(an_err)?;
     cl.rho_augmented(d).map_err(an_err)
 }
 
 struct Problem<'a> {
-    sc: &'a Scenario,
+    sys: &'a System,
     sets: &'a [Delays],
     preds: Vec<MsePredictor>,
     scale: Vec<f64>,
@@ -146,7 +146,7 @@ const SPARE_STORES: usize = 2;
 
 impl Problem<'_> {
     fn to_K(&self, th: &DVector<f64>) -> Vec<Matrix6<f64>> {
-        (0..self.sc.n())
+        (0..self.sys.n())
             .map(|i| {
                 let mut K = Matrix6::zeros();
                 for r in 0..6 {
@@ -160,7 +160,7 @@ impl Problem<'_> {
     }
 
     fn to_theta(&self, K: &[Matrix6<f64>]) -> DVector<f64> {
-        let n = self.sc.n();
+        let n = self.sys.n();
         DVector::from_fn(18 * n, |idx, _| {
             let (i, r, c) = (idx / 18, (idx % 18) / 3, idx % 3);
             K[i][(r, c)] * self.scale[i]
@@ -183,7 +183,7 @@ impl Problem<'_> {
     fn gradient(&self, K: &[Matrix6<f64>], vals: &[f64], horizons: &[usize]) -> Result<DVector<f64>, PredictionError> {
         let worst = (0..vals.len()).max_by(|&a, &b| vals[a].total_cmp(&vals[b])).unwrap_or(0);
         let (_, gK) = self.preds[worst].mse_and_gradient(K, horizons[worst])?;
-        let n = self.sc.n();
+        let n = self.sys.n();
         Ok(DVector::from_fn(18 * n, |idx, _| {
             let (i, r, c) = (idx / 18, (idx % 18) / 3, idx % 3);
             gK[i][(r, c)] / self.scale[i]
@@ -192,7 +192,7 @@ impl Problem<'_> {
 
     fn certified(&self, K: &[Matrix6<f64>]) -> Result<bool, GainError> {
         for d in self.sets {
-            if !certify(self.sc, K, d)?.0 {
+            if !certify(self.sys, K, d)?.0 {
                 return Ok(false);
             }
         }
@@ -242,7 +242,7 @@ impl CertifiedObjective for Problem<'_> {
             return Problem::gradient(self, &p.0, &p.1, &p.2).map_err(pred_err);
         };
         let (gK, _) = self.preds[*w].gradients_from_in(&p.0, tr, &mut self.lam).map_err(pred_err)?;
-        let n = self.sc.n();
+        let n = self.sys.n();
         Ok(DVector::from_fn(18 * n, |idx, _| {
             let (i, r, c) = (idx / 18, (idx % 18) / 3, idx % 3);
             gK[i][(r, c)] / self.scale[i]
@@ -266,14 +266,23 @@ fn keep_spare(spare: &mut Vec<Vec<f64>>, tr: Trajectory) {
 type Start = (Vec<Matrix6<f64>>, (f64, Vec<f64>, Vec<usize>), String, Option<(f64, f64)>);
 
 impl<'a> Problem<'a> {
-    fn new(sc: &'a Scenario, sets: &'a [Delays]) -> Result<Self, GainError> {
+    fn new(sys: &'a System, sets: &'a [Delays]) -> Result<Self, GainError> {
         if sets.is_empty() {
             return Err(GainError::Design("no delay assignment to design for".into()));
         }
         let preds =
-            sets.iter().map(|d| MsePredictor::with_delays(sc, d)).collect::<Result<Vec<_>, _>>().map_err(pred_err)?;
-        let scale = sc.Dbar.iter().map(geometry_scale).collect();
-        Ok(Problem { sc, sets, preds, scale, evaluations: 0, horizons: Vec::new(), spare: Vec::new(), lam: Vec::new() })
+            sets.iter().map(|d| MsePredictor::with_delays(sys, d)).collect::<Result<Vec<_>, _>>().map_err(pred_err)?;
+        let scale = sys.Dbar.iter().map(geometry_scale).collect();
+        Ok(Problem {
+            sys,
+            sets,
+            preds,
+            scale,
+            evaluations: 0,
+            horizons: Vec::new(),
+            spare: Vec::new(),
+            lam: Vec::new(),
+        })
     }
 
     /// `K` as the start, if it is certified stable on every assignment with a finite MSE.
@@ -294,7 +303,7 @@ impl<'a> Problem<'a> {
             for sb in 0..6 {
                 let a = (0.02f64.ln() + sa as f64 * (1.5f64.ln() - 0.02f64.ln()) / 5.0).exp();
                 let b = (0.005f64.ln() + sb as f64 * (2.0f64.ln() - 0.005f64.ln()) / 5.0).exp();
-                let K = tuned::family(&self.sc.Dbar, a, b);
+                let K = tuned::family(&self.sys.Dbar, a, b);
                 if let Ok(v) = self.eval(&K) {
                     grid.push((v.0, a, b, K, v));
                 }
@@ -314,14 +323,14 @@ impl<'a> Problem<'a> {
 /// `given` is tried first as the start (e.g. the LMI gain); the tuned family where it is not
 /// certified stable.
 pub fn design(
-    sc: &Scenario,
+    sys: &System,
     sets: &[Delays],
     given: Option<&[Matrix6<f64>]>,
     opts: OptimalOptions,
     progress: impl FnMut(usize, f64),
 ) -> Result<OptimalDesign, GainError> {
     let t0 = Instant::now();
-    let mut pb = Problem::new(sc, sets)?;
+    let mut pb = Problem::new(sys, sets)?;
     let start = match given {
         Some(K) => pb.given_start(K)?,
         None => None,
@@ -336,14 +345,14 @@ pub fn design(
 /// [`design`] from `given` only: `None` when `given` is not certified stable on every
 /// assignment (where [`design`] would fall back to the tuned family, the work of its other start).
 pub fn design_from_given(
-    sc: &Scenario,
+    sys: &System,
     sets: &[Delays],
     given: &[Matrix6<f64>],
     opts: OptimalOptions,
     progress: impl FnMut(usize, f64),
 ) -> Result<Option<OptimalDesign>, GainError> {
     let t0 = Instant::now();
-    let mut pb = Problem::new(sc, sets)?;
+    let mut pb = Problem::new(sys, sets)?;
     match pb.given_start(given)? {
         Some(start) => optimise(pb, start, opts, progress, t0).map(Some),
         None => Ok(None),
@@ -358,7 +367,7 @@ fn optimise(
     mut progress: impl FnMut(usize, f64),
     t0: Instant,
 ) -> Result<OptimalDesign, GainError> {
-    let (sc, sets) = (pb.sc, pb.sets);
+    let (sys, sets) = (pb.sys, pb.sets);
     let (K0, v0, start_name, start_ab) = start;
     let start_mse = v0.0;
     let th = pb.to_theta(&K0);
@@ -375,12 +384,12 @@ fn optimise(
     let (K, vals, _, _) = r.point;
     let mut rho = Vec::with_capacity(sets.len());
     for d in sets {
-        let (ok, r) = certify(sc, &K, d)?;
+        let (ok, r) = certify(sys, &K, d)?;
         if !ok {
             return Err(GainError::Design("the final gain failed its stability certificate".into()));
         }
         let r = match r {
-            None if order(sc, d) <= REPORT_ORDER_LIMIT => Some(rho_augmented(sc, &K, d)?),
+            None if order(sys, d) <= REPORT_ORDER_LIMIT => Some(rho_augmented(sys, &K, d)?),
             r => r,
         };
         if r.is_some_and(|r| r >= 1.0) {
@@ -405,9 +414,9 @@ fn optimise(
 }
 
 /// The delay sets of `robust-optimal`: the actual delays, every link at `taubar`, no delay.
-pub fn robust_sets(sc: &Scenario) -> Vec<Delays> {
-    let mut v = vec![sc.delays.clone(), sc.worst_case_delays()];
-    if let Ok(z) = Delays::constant(&sc.graph, 0, sc.delays.taubar()) {
+pub fn robust_sets(sys: &System) -> Vec<Delays> {
+    let mut v = vec![sys.delays.clone(), sys.worst_case_delays()];
+    if let Ok(z) = Delays::constant(&sys.graph, 0, sys.delays.taubar()) {
         v.push(z);
     }
     v.dedup();
@@ -418,9 +427,10 @@ pub fn robust_sets(sc: &Scenario) -> Vec<Delays> {
 mod tests {
     use super::*;
     use crate::scenario::Overrides;
+    use crate::scenario::Scenario;
 
     fn paper(delays: &str) -> Scenario {
-        Scenario::load(None, &Overrides { delays: Some(delays.into()), ..Default::default() }).unwrap()
+        Scenario::load(None, &Overrides { delays: Some(delays.parse().unwrap()), ..Default::default() }).unwrap()
     }
 
     /// The optimiser never ends above its start, from the tuned-family start and from a given
@@ -430,14 +440,14 @@ mod tests {
     #[test]
     fn design_from_given_skips_an_unstable_start() {
         let sc = paper("constant:2");
-        let sets = std::slice::from_ref(&sc.delays);
+        let sets = std::slice::from_ref(&sc.system.delays);
         let opts = OptimalOptions { max_iterations: 3, ..Default::default() };
-        let unstable = tuned::family(&sc.Dbar, 40.0, 40.0);
-        assert!(!certify(&sc, &unstable, &sc.delays).unwrap().0);
-        assert!(design_from_given(&sc, sets, &unstable, opts, |_, _| {}).unwrap().is_none());
-        let stable = tuned::family(&sc.Dbar, 0.3, 0.2);
-        let a = design_from_given(&sc, sets, &stable, opts, |_, _| {}).unwrap().unwrap();
-        let b = design(&sc, sets, Some(&stable), opts, |_, _| {}).unwrap();
+        let unstable = tuned::family(&sc.system.Dbar, 40.0, 40.0);
+        assert!(!certify(&sc.system, &unstable, &sc.system.delays).unwrap().0);
+        assert!(design_from_given(&sc.system, sets, &unstable, opts, |_, _| {}).unwrap().is_none());
+        let stable = tuned::family(&sc.system.Dbar, 0.3, 0.2);
+        let a = design_from_given(&sc.system, sets, &stable, opts, |_, _| {}).unwrap().unwrap();
+        let b = design(&sc.system, sets, Some(&stable), opts, |_, _| {}).unwrap();
         assert_eq!(a.start, "given");
         assert_eq!((a.K, a.predicted_mse), (b.K, b.predicted_mse));
     }
@@ -447,11 +457,11 @@ mod tests {
     fn optimal_never_worse_than_its_start() {
         let sc = paper("uniform:4:3");
         let opts = OptimalOptions { max_iterations: 15, ..Default::default() };
-        let d = design(&sc, std::slice::from_ref(&sc.delays), None, opts, |_, _| {}).unwrap();
+        let d = design(&sc.system, std::slice::from_ref(&sc.system.delays), None, opts, |_, _| {}).unwrap();
         assert!(d.predicted_mse <= d.start_mse, "{} > {}", d.predicted_mse, d.start_mse);
         assert!(d.rho[0].unwrap() < 1.0);
-        let given = tuned::family(&sc.Dbar, 0.5, 1.0);
-        let d2 = design(&sc, std::slice::from_ref(&sc.delays), Some(&given), opts, |_, _| {}).unwrap();
+        let given = tuned::family(&sc.system.Dbar, 0.5, 1.0);
+        let d2 = design(&sc.system, std::slice::from_ref(&sc.system.delays), Some(&given), opts, |_, _| {}).unwrap();
         assert_eq!(d2.start, "given");
         assert!(d2.predicted_mse <= d2.start_mse);
     }
@@ -461,13 +471,13 @@ mod tests {
     #[test]
     fn robust_gain_is_stable_on_every_assignment() {
         let sc = paper("uniform:6:2");
-        let sets = robust_sets(&sc);
+        let sets = robust_sets(&sc.system);
         assert_eq!(sets.len(), 3);
-        let d =
-            design(&sc, &sets, None, OptimalOptions { max_iterations: 10, ..Default::default() }, |_, _| {}).unwrap();
+        let d = design(&sc.system, &sets, None, OptimalOptions { max_iterations: 10, ..Default::default() }, |_, _| {})
+            .unwrap();
         for (s, r) in sets.iter().zip(&d.rho) {
             assert!(r.unwrap() < 1.0);
-            assert!(rho_augmented(&sc, &d.K, s).unwrap() < 1.0);
+            assert!(rho_augmented(&sc.system, &d.K, s).unwrap() < 1.0);
         }
         let worst = d.predicted_per_set.iter().copied().fold(0.0, f64::max);
         assert_eq!(worst, d.predicted_mse);

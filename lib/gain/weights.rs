@@ -29,7 +29,7 @@ use super::optimal::certify_weights;
 use super::GainError;
 use crate::network::Delays;
 use crate::prediction::{geometry_scale, MsePredictor, Trajectory};
-use crate::scenario::Scenario;
+use crate::system::System;
 
 /// Which stopping rule ended an optimisation.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
@@ -89,7 +89,7 @@ pub struct JointDesign {
 }
 
 struct Problem<'a> {
-    sc: &'a Scenario,
+    sys: &'a System,
     d: &'a Delays,
     scale: Vec<f64>,
     /// `{i} u N_i` per row, self first.
@@ -99,11 +99,11 @@ struct Problem<'a> {
 
 impl Problem<'_> {
     fn nk(&self) -> usize {
-        18 * self.sc.n()
+        18 * self.sys.n()
     }
 
     fn unpack(&self, th: &DVector<f64>) -> (Vec<Matrix6<f64>>, DMatrix<f64>) {
-        let n = self.sc.n();
+        let n = self.sys.n();
         let K = (0..n)
             .map(|i| {
                 let mut K = Matrix6::zeros();
@@ -133,7 +133,7 @@ impl Problem<'_> {
     fn pack(&self, K: &[Matrix6<f64>], W: &DMatrix<f64>) -> DVector<f64> {
         let nw: usize = self.rows.iter().map(|r| r.len()).sum();
         let mut th = DVector::zeros(self.nk() + nw);
-        for i in 0..self.sc.n() {
+        for i in 0..self.sys.n() {
             for r in 0..6 {
                 for c in 0..3 {
                     th[18 * i + 3 * r + c] = K[i][(r, c)] * self.scale[i];
@@ -153,7 +153,7 @@ impl Problem<'_> {
     /// Predicted MSE and horizon; None if it diverges.
     fn eval(&mut self, K: &[Matrix6<f64>], W: &DMatrix<f64>) -> Result<Option<(f64, usize)>, GainError> {
         self.evaluations += 1;
-        let p = MsePredictor::with_weights(self.sc, self.d, W).map_err(|e| GainError::Design(e.to_string()))?;
+        let p = MsePredictor::with_weights(self.sys, self.d, W).map_err(|e| GainError::Design(e.to_string()))?;
         Ok(p.predict(K).ok().map(|r| (r.mse, r.horizon)))
     }
 
@@ -164,7 +164,7 @@ impl Problem<'_> {
         horizon: usize,
         kept: Option<&Trajectory>,
     ) -> Result<DVector<f64>, GainError> {
-        let p = MsePredictor::with_weights(self.sc, self.d, W).map_err(|e| GainError::Design(e.to_string()))?;
+        let p = MsePredictor::with_weights(self.sys, self.d, W).map_err(|e| GainError::Design(e.to_string()))?;
         let (gK, gW) = match kept {
             Some(tr) => p.gradients_from(K, tr),
             None => p.mse_and_gradients(K, horizon).map(|(_, gK, gW)| (gK, gW)),
@@ -172,7 +172,7 @@ impl Problem<'_> {
         .map_err(|e| GainError::Design(e.to_string()))?;
         let nw: usize = self.rows.iter().map(|r| r.len()).sum();
         let mut g = DVector::zeros(self.nk() + nw);
-        for i in 0..self.sc.n() {
+        for i in 0..self.sys.n() {
             for r in 0..6 {
                 for c in 0..3 {
                     g[18 * i + 3 * r + c] = gK[i][(r, c)] / self.scale[i];
@@ -199,12 +199,12 @@ impl CertifiedObjective for Problem<'_> {
     fn value(&mut self, th: &DVector<f64>) -> Result<Option<(f64, Self::Point)>, GainError> {
         let (K, W) = self.unpack(th);
         self.evaluations += 1;
-        let p = MsePredictor::with_weights(self.sc, self.d, &W).map_err(|e| GainError::Design(e.to_string()))?;
+        let p = MsePredictor::with_weights(self.sys, self.d, &W).map_err(|e| GainError::Design(e.to_string()))?;
         Ok(p.predict_keep(&K).ok().map(|(r, tr)| (r.mse, (K, W, r.horizon, Some(tr)))))
     }
 
     fn certified(&mut self, p: &Self::Point) -> Result<bool, GainError> {
-        Ok(certify_weights(self.sc, &p.1, &p.0, self.d)?.0)
+        Ok(certify_weights(self.sys, &p.1, &p.0, self.d)?.0)
     }
 
     fn gradient(&mut self, p: &Self::Point) -> Result<DVector<f64>, GainError> {
@@ -215,7 +215,7 @@ impl CertifiedObjective for Problem<'_> {
 /// Designs the weights and gains minimising the predicted MSE for the delays `d`, from the
 /// certified start `(K0, W0)` (e.g. the `optimal` gain with Metropolis weights).
 pub fn design_joint(
-    sc: &Scenario,
+    sys: &System,
     d: &Delays,
     K0: &[Matrix6<f64>],
     W0: &DMatrix<f64>,
@@ -224,12 +224,12 @@ pub fn design_joint(
 ) -> Result<JointDesign, GainError> {
     let t0 = Instant::now();
     let rows: Vec<Vec<usize>> =
-        (0..sc.n()).map(|i| std::iter::once(i).chain(sc.graph.neighbors(i).iter().copied()).collect()).collect();
-    let scale = sc.Dbar.iter().map(geometry_scale).collect();
-    let mut pb = Problem { sc, d, scale, rows, evaluations: 0 };
+        (0..sys.n()).map(|i| std::iter::once(i).chain(sys.graph.neighbors(i).iter().copied()).collect()).collect();
+    let scale = sys.Dbar.iter().map(geometry_scale).collect();
+    let mut pb = Problem { sys, d, scale, rows, evaluations: 0 };
     let th = pb.pack(K0, W0);
     let (K, W) = pb.unpack(&th);
-    if !certify_weights(sc, &W, &K, d)?.0 {
+    if !certify_weights(sys, &W, &K, d)?.0 {
         return Err(GainError::Design("the joint design's start is not certified stable".into()));
     }
     let Some((J, hz)) = pb.eval(&K, &W)? else {
@@ -246,13 +246,13 @@ pub fn design_joint(
     let r = minimise(&mut pb, th, J, (K, W, hz, None), bfgs, &mut progress)?;
     let (iterations, stop, J, g) = (r.iterations, r.stop, r.J, r.g);
     let (K, W, _, _) = r.point;
-    let (ok, rho) = certify_weights(sc, &W, &K, d)?;
+    let (ok, rho) = certify_weights(sys, &W, &K, d)?;
     if !ok {
         return Err(GainError::Design("the final weights and gains failed their stability certificate".into()));
     }
     let rho = match rho {
-        None if super::optimal::order(sc, d) <= super::optimal::REPORT_ORDER_LIMIT => {
-            let cl = crate::analysis::ClosedLoop::new(W.clone(), sc.F(), sc.Dbar.clone(), K.clone())
+        None if super::optimal::order(sys, d) <= super::optimal::REPORT_ORDER_LIMIT => {
+            let cl = crate::analysis::ClosedLoop::new(W.clone(), sys.F(), sys.Dbar.clone(), K.clone())
                 .map_err(|e| GainError::Design(e.to_string()))?;
             Some(cl.rho_augmented(d).map_err(|e| GainError::Design(e.to_string()))?)
         }
@@ -277,6 +277,7 @@ mod tests {
     use super::*;
     use crate::gain::optimal::{self, OptimalOptions};
     use crate::scenario::Overrides;
+    use crate::scenario::Scenario;
 
     /// From the optimal gain with Metropolis weights at heterogeneous delays (taubar 6), the
     /// joint design ends row-stochastic on the edges (non-negative, zero off the graph, rows sum
@@ -284,33 +285,36 @@ mod tests {
     /// MSE of the designed pair is reproduced by a fresh predictor.
     #[test]
     fn joint_weights_are_row_stochastic_on_edges_and_certified() {
-        let sc = Scenario::load(None, &Overrides { delays: Some("uniform:6:3".into()), ..Default::default() }).unwrap();
+        let sc =
+            Scenario::load(None, &Overrides { delays: Some("uniform:6:3".parse().unwrap()), ..Default::default() })
+                .unwrap();
         let o = optimal::design(
-            &sc,
-            std::slice::from_ref(&sc.delays),
+            &sc.system,
+            std::slice::from_ref(&sc.system.delays),
             None,
             OptimalOptions { max_iterations: 20, ..Default::default() },
             |_, _| {},
         )
         .unwrap();
         let opts = JointOptions { max_iterations: 25, ..Default::default() };
-        let j = design_joint(&sc, &sc.delays, &o.K, &sc.W, opts, |_, _| {}).unwrap();
+        let j = design_joint(&sc.system, &sc.system.delays, &o.K, &sc.system.W, opts, |_, _| {}).unwrap();
         for i in 0..sc.n() {
             let sum: f64 = (0..sc.n()).map(|c| j.W[(i, c)]).sum();
             assert!((sum - 1.0).abs() < 1e-12, "row {i} sums to {sum}");
             for c in 0..sc.n() {
                 assert!(j.W[(i, c)] >= 0.0);
-                if c != i && !sc.graph.has_edge(i, c) {
+                if c != i && !sc.system.graph.has_edge(i, c) {
                     assert_eq!(j.W[(i, c)], 0.0, "w[{i}][{c}] off the edges");
                 }
             }
         }
         let rho = j.rho.expect("radius computed at this order");
         assert!(rho < 1.0, "rho {rho}");
-        let cl = crate::analysis::ClosedLoop::new(j.W.clone(), sc.F(), sc.Dbar.clone(), j.K.clone()).unwrap();
-        assert_eq!(cl.rho_augmented(&sc.delays).unwrap(), rho);
+        let cl =
+            crate::analysis::ClosedLoop::new(j.W.clone(), sc.system.F(), sc.system.Dbar.clone(), j.K.clone()).unwrap();
+        assert_eq!(cl.rho_augmented(&sc.system.delays).unwrap(), rho);
         assert!(j.predicted_mse < j.start_mse, "{} vs {}", j.predicted_mse, j.start_mse);
-        let again = MsePredictor::with_weights(&sc, &sc.delays, &j.W).unwrap().predict(&j.K).unwrap().mse;
+        let again = MsePredictor::with_weights(&sc.system, &sc.system.delays, &j.W).unwrap().predict(&j.K).unwrap().mse;
         assert!((again / j.predicted_mse - 1.0).abs() < 1e-12);
         assert!(j.iterations <= 25 && (j.stop != StopRule::IterationCap || j.iterations == 25));
     }

@@ -261,7 +261,7 @@ pub fn run_bridge(args: &RoleArgs, out: Option<&Path>) -> Result<(), IpcError> {
     // is, else the neighbours of the local sensors
     let mut need = vec![sup; n];
     for i in dom.sensors() {
-        for &j in cx.sc.graph.neighbors(i) {
+        for &j in cx.sc.system.graph.neighbors(i) {
             need[j] = true;
         }
     }

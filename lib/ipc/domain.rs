@@ -7,7 +7,7 @@
 //! between domains.
 //!
 //! The filter maths does not change: sensor `i` still takes stamp `m` of neighbour `j` at its
-//! step `m + tau_ij + 1` (eq. 12 with the DESIGN erratum), released by the receiving domain's
+//! step `m + tau_ij + 1` (eq. 12 with the erratum of docs/design.md §3), released by the receiving domain's
 //! emulator by time stamp, so the network between hosts adds no delay to the estimates and a
 //! lock-step run is byte-identical to `simulate --trials 1` for any placement.
 //!

@@ -40,8 +40,9 @@ use super::services::ServiceSpec;
 use super::summary::DeploymentSummary;
 use super::{check_limits, Ctx, IpcError, Mode, RoleArgs, EXIT_LAUNCHER_GONE, EXIT_TIMEOUT};
 use crate::commands::{resolve_gains, simulate_with, Ui};
+use crate::gain::ResolvedGains;
 use crate::output;
-use crate::scenario::{Overrides, ResolvedGains, Scenario};
+use crate::scenario::{Overrides, Scenario};
 
 /// The built-in copy of `ipc_config/iceoryx2.toml`.
 pub const ICEORYX2_TOML: &str = include_str!("../../ipc_config/iceoryx2.toml");
@@ -334,7 +335,7 @@ fn launch_any(o: &LaunchOptions, target: Option<&DomainTarget>) -> Result<Domain
     let gains: ResolvedGains = match &o.gains {
         Some(p) => {
             let text = std::fs::read_to_string(p).map_err(|e| IpcError::io(p, e))?;
-            ResolvedGains::parse(&text, &p.display().to_string(), &sc)?
+            ResolvedGains::parse(&text, &p.display().to_string(), &sc.system.graph)?
         }
         None => resolve_gains(&sc, Ui { quiet: o.quiet })?,
     };
@@ -364,9 +365,9 @@ fn launch_any(o: &LaunchOptions, target: Option<&DomainTarget>) -> Result<Domain
         seed: o.overrides.seed,
         delays: o.overrides.delays.clone(),
         faults: o.overrides.faults.clone(),
-        fdi: o.overrides.fdi.clone(),
-        variation: o.overrides.variation.clone(),
-        processing: o.overrides.processing.clone(),
+        fdi: o.overrides.fdi,
+        variation: o.overrides.variation,
+        processing: o.overrides.processing,
         drop: o.overrides.drop,
         gains: gains_path,
         iox_config: cfg_path,

@@ -100,16 +100,16 @@ impl LinkEmulator {
         let mut expected = vec![dom.is_none(); n];
         for i in (0..n).filter(|&i| dom.is_none_or(|d| d.local(i))) {
             expected[i] = true;
-            for &j in sc.graph.neighbors(i) {
+            for &j in sc.system.graph.neighbors(i) {
                 expected[j] = true;
             }
-            for &j in sc.graph.neighbors(i) {
+            for &j in sc.system.graph.neighbors(i) {
                 out_lines[j].push(lines.len());
-                let draws = (!sc.links.is_fixed()).then(|| sc.links.draws(sc.seed, 0, &sc.delays, i, j));
+                let draws = (!sc.links.is_fixed()).then(|| sc.links.draws(sc.seed, 0, &sc.system.delays, i, j));
                 lines.push(Line {
                     from: j,
                     to: i,
-                    tau: sc.delays.tau(i, j) as u64,
+                    tau: sc.system.delays.tau(i, j) as u64,
                     queue: VecDeque::new(),
                     seq: 0,
                     draws,
@@ -490,7 +490,7 @@ mod tests {
             .unwrap();
         }
         let all: BTreeSet<(usize, usize)> =
-            (0..n).flat_map(|i| sc.graph.neighbors(i).iter().map(move |&j| (j, i))).collect();
+            (0..n).flat_map(|i| sc.system.graph.neighbors(i).iter().map(move |&j| (j, i))).collect();
         assert_eq!(seen, all);
     }
 

@@ -45,7 +45,7 @@ use crate::error::IoError;
 use crate::filter::FilterError;
 use crate::gain::{GainError, GainsFile};
 use crate::output::OutputError;
-use crate::scenario::{Overrides, Scenario, ScenarioError};
+use crate::scenario::{DelaySpec, Overrides, Scenario, ScenarioError};
 
 pub use histogram::{Histogram, Percentiles};
 pub use lifecycle::mono_ns;
@@ -181,19 +181,19 @@ pub struct RoleArgs {
     pub seed: Option<u64>,
     /// Override every link's delay: constant:D, zero, uniform:TAUBAR[:SEED].
     #[arg(long, value_name = "SPEC")]
-    pub delays: Option<String>,
+    pub delays: Option<DelaySpec>,
     /// Inject a fault: KIND:SENSOR:START[:END]:MAGNITUDE (bias, stuck, noise); repeatable.
     #[arg(long = "fault", value_name = "SPEC")]
     pub faults: Vec<String>,
     /// Local fault detection and isolation: on or off (overrides the scenario).
-    #[arg(long, value_name = "on|off")]
-    pub fdi: Option<String>,
+    #[arg(long, value_name = "on|off", value_parser = crate::scenario::parse_on_off)]
+    pub fdi: Option<bool>,
     /// Link delay variation: fixed, uniform, bursty (overrides the scenario's [links]).
     #[arg(long, value_name = "MODEL")]
-    pub variation: Option<String>,
+    pub variation: Option<crate::link_model::Variation>,
     /// Receiver processing: hold, on-arrival (overrides the scenario's [links]).
     #[arg(long, value_name = "RULE")]
-    pub processing: Option<String>,
+    pub processing: Option<crate::link_model::Processing>,
     /// Drop probability of every sample, in [0, 1) (overrides the scenario's [links]).
     #[arg(long, value_name = "P")]
     pub drop: Option<f64>,
@@ -242,20 +242,20 @@ impl RoleArgs {
         if let Some(s) = self.seed {
             a.extend(["--seed".into(), s.to_string()]);
         }
-        if let Some(d) = &self.delays {
-            a.extend(["--delays".into(), d.clone()]);
+        if let Some(d) = self.delays.as_ref().and_then(DelaySpec::to_override) {
+            a.extend(["--delays".into(), d]);
         }
         for f in &self.faults {
             a.extend(["--fault".into(), f.clone()]);
         }
-        if let Some(f) = &self.fdi {
-            a.extend(["--fdi".into(), f.clone()]);
+        if let Some(on) = self.fdi {
+            a.extend(["--fdi".into(), if on { "on" } else { "off" }.into()]);
         }
-        if let Some(v) = &self.variation {
-            a.extend(["--variation".into(), v.clone()]);
+        if let Some(v) = self.variation {
+            a.extend(["--variation".into(), v.as_str().into()]);
         }
-        if let Some(p) = &self.processing {
-            a.extend(["--processing".into(), p.clone()]);
+        if let Some(p) = self.processing {
+            a.extend(["--processing".into(), p.as_str().into()]);
         }
         if let Some(d) = self.drop {
             // `{:?}` is the shortest form that parses back to the same f64
@@ -294,10 +294,11 @@ impl RoleArgs {
             seed: self.seed,
             delays: self.delays.clone(),
             gain: None,
+            alpha: None,
             faults: self.faults.clone(),
-            fdi: self.fdi.clone(),
-            variation: self.variation.clone(),
-            processing: self.processing.clone(),
+            fdi: self.fdi,
+            variation: self.variation,
+            processing: self.processing,
             drop: self.drop,
         }
     }
@@ -327,8 +328,8 @@ impl RoleContext {
         lifecycle::install_stop_handler();
         let text = std::fs::read_to_string(&a.gains).map_err(|e| IpcError::io(&a.gains, e))?;
         // matrix consensus weights, when the gains file carries them, are what the filters run
-        let resolved = crate::scenario::ResolvedGains::parse(&text, &a.gains.display().to_string(), &sc)?;
-        sc.matrix_weights = resolved.W;
+        let resolved = crate::gain::ResolvedGains::parse(&text, &a.gains.display().to_string(), &sc.system.graph)?;
+        sc.system.matrix_weights = resolved.W;
         let (gains, K) = (resolved.record, resolved.K);
         let cfg = load_launch_config(role, &a.iox_config)?;
         if !(a.timeout_s.is_finite() && a.timeout_s > 0.0) {
@@ -393,7 +394,7 @@ pub fn check_limits(sc: &Scenario) -> Result<(), IpcError> {
     if n > MAX_SENSORS {
         return Err(IpcError::Limits(format!("{n} sensors, the deployment supports at most {MAX_SENSORS}")));
     }
-    let values: usize = (0..n).map(|i| sc.graph.degree(i)).sum();
+    let values: usize = (0..n).map(|i| sc.system.graph.degree(i)).sum();
     if values > MAX_VALUES {
         return Err(IpcError::Limits(format!(
             "{values} measurement values per step, the beacon holds at most {MAX_VALUES}"

@@ -23,8 +23,9 @@ use super::lifecycle::{self, install_stop_handler, mono_ns, signal_name, stop_si
 use super::summary::DeploymentSummary;
 use super::{check_limits, IpcError, Mode};
 use crate::commands::{resolve_gains, Ui};
+use crate::gain::ResolvedGains;
 use crate::output;
-use crate::scenario::{ResolvedGains, Scenario};
+use crate::scenario::Scenario;
 
 /// What `--hosts` adds to a launch.
 #[derive(Debug, Clone)]
@@ -94,10 +95,10 @@ fn scenario_args(o: &LaunchOptions) -> Result<Vec<String>, IpcError> {
     };
     opt("--steps", ov.steps.map(|v| v.to_string()));
     opt("--seed", ov.seed.map(|v| v.to_string()));
-    opt("--delays", ov.delays.clone());
-    opt("--fdi", ov.fdi.clone());
-    opt("--variation", ov.variation.clone());
-    opt("--processing", ov.processing.clone());
+    opt("--delays", ov.delays.as_ref().and_then(crate::scenario::DelaySpec::to_override));
+    opt("--fdi", ov.fdi.map(|on| if on { "on" } else { "off" }.to_string()));
+    opt("--variation", ov.variation.map(|v| v.as_str().to_string()));
+    opt("--processing", ov.processing.map(|p| p.as_str().to_string()));
     opt("--drop", ov.drop.map(|d| format!("{d:?}")));
     for f in &ov.faults {
         a.extend(["--fault".into(), f.clone()]);
@@ -135,7 +136,7 @@ pub fn launch_hosts(o: &LaunchOptions, h: &HostsOptions) -> Result<HostsReport, 
     let gains: ResolvedGains = match &o.gains {
         Some(p) => {
             let text = std::fs::read_to_string(p).map_err(|e| IpcError::io(p, e))?;
-            ResolvedGains::parse(&text, &p.display().to_string(), &sc)?
+            ResolvedGains::parse(&text, &p.display().to_string(), &sc.system.graph)?
         }
         None => resolve_gains(&sc, Ui { quiet: o.quiet })?,
     };

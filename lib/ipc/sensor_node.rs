@@ -66,8 +66,8 @@ impl SensorNode {
         if !sc.links.is_fixed() {
             filter = filter.with_processing(sc.links.processing);
         }
-        let nbrs: Vec<usize> = sc.graph.neighbors(id).to_vec();
-        let taus = nbrs.iter().map(|&j| sc.delays.tau(id, j)).collect();
+        let nbrs: Vec<usize> = sc.system.graph.neighbors(id).to_vec();
+        let taus = nbrs.iter().map(|&j| sc.system.delays.tau(id, j)).collect();
         let deg = nbrs.len();
         Ok(SensorNode {
             role: role.to_string(),
@@ -352,8 +352,8 @@ mod tests {
         ] {
             let ov = Overrides {
                 steps: Some(150),
-                variation: Some(links.0.into()),
-                processing: Some(links.1.into()),
+                variation: Some(links.0.parse().unwrap()),
+                processing: Some(links.1.parse().unwrap()),
                 drop: Some(links.2),
                 ..Default::default()
             };

@@ -102,13 +102,13 @@ impl Supervisor {
         let mut w = SeriesWriters::create(out)?;
         output::write_json(&out.join("scenario.json"), &ResolvedScenarioJson::new(sc, K))?;
         w.truth.row(&[0, 0], inputs.truth[0].as_slice())?;
-        let x0 = vec![sc.xhat_0; n];
+        let x0 = vec![sc.system.xhat_0; n];
         output::write_estimates(&mut w.estimates, 0, std::slice::from_ref(&x0))?;
         let mut mse = Vec::with_capacity(sc.steps as usize + 1);
         mse.push(mse_per_step(&inputs.truth[0..1], std::slice::from_ref(&x0))[0]);
         let mut offsets = [0u32; MAX_SENSORS + 1];
         for i in 0..n {
-            offsets[i + 1] = offsets[i] + sc.graph.degree(i) as u32;
+            offsets[i + 1] = offsets[i] + sc.system.graph.degree(i) as u32;
         }
         let realtime = mode == Mode::Realtime;
         let fdi_csv = match sc.fdi.enabled {
@@ -126,13 +126,13 @@ impl Supervisor {
             window: if realtime {
                 ServiceSpec::of(ServiceKind::Beacon, n).buffer as u64 - 2
             } else {
-                let max_degree = (0..n).map(|i| sc.graph.degree(i)).max().unwrap_or(1);
-                lockstep_window(n, sc.delays.max_delay(), max_degree)
+                let max_degree = (0..n).map(|i| sc.system.graph.degree(i)).max().unwrap_or(1);
+                lockstep_window(n, sc.system.delays.max_delay(), max_degree)
             },
             writers: Some(w),
             deferred: Vec::new(),
             inputs_written: 0,
-            nbrs: (0..n).map(|i| sc.graph.neighbors(i).to_vec()).collect(),
+            nbrs: (0..n).map(|i| sc.system.graph.neighbors(i).to_vec()).collect(),
             mse,
             fdi_csv,
             pending_fdi: VecDeque::new(),

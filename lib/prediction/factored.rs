@@ -279,10 +279,10 @@ mod tests {
         let d = match modulo {
             Some(m) => {
                 let tau: Vec<Vec<i64>> =
-                    (0..n).map(|i| (0..n).map(|j| (sc.delays.tau(i, j) % m) as i64).collect()).collect();
-                Delays::new(&sc.graph, &tau, sc.delays.taubar()).unwrap()
+                    (0..n).map(|i| (0..n).map(|j| (sc.system.delays.tau(i, j) % m) as i64).collect()).collect();
+                Delays::new(&sc.system.graph, &tau, sc.system.delays.taubar()).unwrap()
             }
-            None => sc.delays.clone(),
+            None => sc.system.delays.clone(),
         };
         (sc, d)
     }
@@ -304,8 +304,8 @@ mod tests {
     #[test]
     fn factored_equals_dense_lyapunov_on_random_geometric() {
         let (sc, d) = geo(12, Some(4));
-        let K = tuned::family(&sc.Dbar, 0.3, 0.3);
-        let p = MsePredictor::with_delays(&sc, &d).unwrap();
+        let K = tuned::family(&sc.system.Dbar, 0.3, 0.3);
+        let p = MsePredictor::with_delays(&sc.system, &d).unwrap();
         let dense = dense_mse(&p, &K);
         for batch in [5, 1000] {
             let f = p.predict_factored(&K, FactoredOptions { batch, ..Default::default() }).unwrap();
@@ -320,11 +320,12 @@ mod tests {
     #[test]
     fn factored_equals_unfactored_impulse_response() {
         let paper =
-            Scenario::load(None, &Overrides { delays: Some("uniform:20:3".into()), ..Default::default() }).unwrap();
+            Scenario::load(None, &Overrides { delays: Some("uniform:20:3".parse().unwrap()), ..Default::default() })
+                .unwrap();
         let (g20, d20) = geo(20, None);
-        for (name, sc, d) in [("paper", &paper, paper.delays.clone()), ("geo20", &g20, d20)] {
-            let K = tuned::family(&sc.Dbar, 0.3, 0.2);
-            let p = MsePredictor::with_delays(sc, &d).unwrap();
+        for (name, sc, d) in [("paper", &paper, paper.system.delays.clone()), ("geo20", &g20, d20)] {
+            let K = tuned::family(&sc.system.Dbar, 0.3, 0.2);
+            let p = MsePredictor::with_delays(&sc.system, &d).unwrap();
             let a = p.predict(&K).unwrap().mse;
             let f = p.predict_factored(&K, FactoredOptions::default()).unwrap();
             assert!((f.mse / a - 1.0).abs() < 1e-9, "{name}: factored {} vs impulse {a}", f.mse);
@@ -335,9 +336,10 @@ mod tests {
     /// An unstable gain is reported as diverging by the factored prediction too.
     #[test]
     fn factored_refuses_unstable_gain() {
-        let sc = Scenario::load(None, &Overrides { delays: Some("constant:2".into()), ..Default::default() }).unwrap();
-        let p = MsePredictor::from_scenario(&sc).unwrap();
-        let r = p.predict_factored(&tuned::family(&sc.Dbar, 2.5, 0.5), FactoredOptions::default());
+        let sc = Scenario::load(None, &Overrides { delays: Some("constant:2".parse().unwrap()), ..Default::default() })
+            .unwrap();
+        let p = MsePredictor::new(&sc.system).unwrap();
+        let r = p.predict_factored(&tuned::family(&sc.system.Dbar, 2.5, 0.5), FactoredOptions::default());
         assert!(matches!(r, Err(PredictionError::Diverged { .. })), "{r:?}");
     }
 }

@@ -198,7 +198,7 @@ mod tests {
     use crate::scenario::{Overrides, Scenario};
 
     fn paper(delays: &str) -> Scenario {
-        Scenario::load(None, &Overrides { delays: Some(delays.into()), ..Default::default() }).unwrap()
+        Scenario::load(None, &Overrides { delays: Some(delays.parse().unwrap()), ..Default::default() }).unwrap()
     }
 
     /// Matrix weights `w_ij I` give the scalar prediction, and their dense homogeneous loop has
@@ -206,16 +206,18 @@ mod tests {
     #[test]
     fn scalar_matrix_weights_reproduce_the_scalar_prediction() {
         let sc = paper("uniform:4:5");
-        let K = tuned::family(&sc.Dbar, 0.3, 0.2);
-        let p = MsePredictor::from_scenario(&sc).unwrap();
+        let K = tuned::family(&sc.system.Dbar, 0.3, 0.2);
+        let p = MsePredictor::new(&sc.system).unwrap();
         let W = p.scalar_weights_as_matrices();
         let a = p.predict(&K).unwrap();
         let b = p.predict_matrix(&K, &W).unwrap();
         assert_eq!(a.horizon, b.horizon);
         assert!((a.mse / b.mse - 1.0).abs() < 1e-12, "{} vs {}", a.mse, b.mse);
-        let cl = crate::analysis::ClosedLoop::new(sc.W.clone(), sc.F(), sc.Dbar.clone(), K.clone()).unwrap();
+        let cl =
+            crate::analysis::ClosedLoop::new(sc.system.W.clone(), sc.system.F(), sc.system.Dbar.clone(), K.clone())
+                .unwrap();
         let dense = crate::linalg::spectral_radius(&p.augmented_matrix_weights(&K, &W).unwrap()).unwrap();
-        let r = cl.rho_augmented(&sc.delays).unwrap();
+        let r = cl.rho_augmented(&sc.system.delays).unwrap();
         assert!((dense - r).abs() < 1e-10, "{dense} vs {r}");
         // and the scalar gradients are the matrix ones contracted with I
         let h = a.horizon;
@@ -238,8 +240,8 @@ mod tests {
     #[test]
     fn matrix_weight_gradient_matches_finite_differences() {
         let sc = paper("uniform:3:9");
-        let K = tuned::family(&sc.Dbar, 0.3, 0.2);
-        let p = MsePredictor::from_scenario(&sc).unwrap();
+        let K = tuned::family(&sc.system.Dbar, 0.3, 0.2);
+        let p = MsePredictor::new(&sc.system).unwrap();
         let mut W = p.scalar_weights_as_matrices();
         for (i, row) in W.iter_mut().enumerate() {
             for (l, Wl) in row.iter_mut().enumerate() {
@@ -262,7 +264,7 @@ mod tests {
             assert!((fd - g).abs() <= 1e-5 * fd.abs().max(j0), "W{i},{l}[{r},{c}]: fd {fd} vs {g}");
         }
         for (i, r, c) in [(1, 0, 0), (4, 5, 2)] {
-            let eps = 1e-6 / crate::prediction::geometry_scale(&sc.Dbar[i]);
+            let eps = 1e-6 / crate::prediction::geometry_scale(&sc.system.Dbar[i]);
             let f = |d: f64| {
                 let mut Kp = K.clone();
                 Kp[i][(r, c)] += d;

@@ -58,7 +58,7 @@ pub fn figures(s: &Scenario, figs: &[Figure], reps: usize) -> String {
             s.name,
             s.n(),
             s.steps,
-            s.delays.max_delay()
+            s.system.delays.max_delay()
         )?;
         for f in figs {
             writeln!(o, "  {:<62} {:>14.3} {}", f.name, f.value, f.unit)?;

@@ -6,7 +6,8 @@ use std::path::PathBuf;
 
 use clap::{Args, Parser, Subcommand};
 
-use crate::scenario::Overrides;
+use crate::link_model::{Processing, Variation};
+use crate::scenario::{parse_on_off, DelaySpec, GainMethod, Overrides};
 
 #[derive(Parser)]
 #[command(name = "delaytrack", version, about = "Delay-tolerant distributed target tracking with linear TDOA over sensor networks", long_about = None)]
@@ -37,25 +38,25 @@ pub struct ScenarioArgs {
     pub seed: Option<u64>,
     /// Override every link's delay: constant:D, zero, uniform:TAUBAR[:SEED].
     #[arg(long, value_name = "SPEC")]
-    pub delays: Option<String>,
+    pub delays: Option<DelaySpec>,
     /// Override the gain method: lmi, tuned, file, optimal, robust-optimal, local.
     #[arg(long, value_name = "METHOD")]
-    pub gain: Option<String>,
+    pub gain: Option<GainMethod>,
     /// Inject a fault: KIND:SENSOR:START[:END]:MAGNITUDE, KIND = bias (offset, m^2), stuck (value
     /// frozen) or noise (variance factor); e.g. bias:2:400:2.5. Repeatable.
     #[arg(long = "fault", value_name = "SPEC")]
     pub faults: Vec<String>,
     /// Local fault detection and isolation: on or off (overrides the scenario's [fdi] enabled).
-    #[arg(long, value_name = "on|off")]
-    pub fdi: Option<String>,
+    #[arg(long, value_name = "on|off", value_parser = parse_on_off)]
+    pub fdi: Option<bool>,
     /// Per-sample delay of every link: fixed (at its delay), uniform (on [links.tau_min, its
     /// delay]) or bursty (a good/bad Markov chain); overrides the scenario's [links].
     #[arg(long, value_name = "fixed|uniform|bursty")]
-    pub variation: Option<String>,
+    pub variation: Option<Variation>,
     /// What a receiver uses at step k: hold (the sample of stamp k-1-tau, the paper's rule) or
     /// on-arrival (the freshest that has arrived, compensated by F^(k-s)).
     #[arg(long, value_name = "hold|on-arrival")]
-    pub processing: Option<String>,
+    pub processing: Option<Processing>,
     /// Probability that a sample is lost on its link, in [0, 1).
     #[arg(long, value_name = "P")]
     pub drop: Option<f64>,
@@ -68,11 +69,12 @@ impl ScenarioArgs {
             trials: self.trials,
             seed: self.seed,
             delays: self.delays.clone(),
-            gain: self.gain.clone(),
+            gain: self.gain,
+            alpha: None,
             faults: self.faults.clone(),
-            fdi: self.fdi.clone(),
-            variation: self.variation.clone(),
-            processing: self.processing.clone(),
+            fdi: self.fdi,
+            variation: self.variation,
+            processing: self.processing,
             drop: self.drop,
         }
     }
@@ -105,7 +107,7 @@ pub enum Cmd {
         sc: ScenarioArgs,
         /// Design method: lmi (needs the `lmi` feature), tuned, optimal, robust-optimal or local.
         #[arg(long)]
-        method: String,
+        method: GainMethod,
         /// LMI decay bound alpha (default: best found by bisection).
         #[arg(long)]
         alpha: Option<f64>,
