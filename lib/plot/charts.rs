@@ -187,19 +187,23 @@ where
             .map_err(draw_err)?;
     }
 
+    // Curves are stroked by `style::stroke` in pixels of the plotting area (see there for why
+    // plotters' own wide lines are not used).
+    let area = chart.plotting_area().strip_coord_spec();
+    let base = area.get_base_pixel();
     for c in &panel.curves {
-        let line = c.color.stroke_width(c.width);
         for seg in &c.segs {
+            let px: Vec<(f64, f64)> = seg
+                .iter()
+                .map(|p| {
+                    let (a, b) = chart.backend_coord(p);
+                    (f64::from(a - base.0), f64::from(b - base.1))
+                })
+                .collect();
             if c.dashed {
-                chart.draw_series(DashedLineSeries::new(seg.iter().copied(), 12, 7, line)).map_err(draw_err)?;
-            } else if c.width > 1 {
-                // plotters fills a wide polyline as one polygon, which a jagged (noisy) path makes
-                // self-intersecting: the fill rule then leaves holes and the line reads as dots and
-                // dashes. Each step drawn as its own two-point line is a simple quadrilateral.
-                let pairs = seg.windows(2).map(|w| PathElement::new(vec![w[0], w[1]], line));
-                chart.draw_series(pairs).map_err(draw_err)?;
+                style::stroke_dashed(&area, &px, c.color, c.width)?;
             } else {
-                chart.draw_series(LineSeries::new(seg.iter().copied(), line)).map_err(draw_err)?;
+                style::stroke(&area, &px, c.color, c.width)?;
             }
             if c.markers || seg.len() == 1 {
                 chart.draw_series(seg.iter().map(|&p| Circle::new(p, 5, c.color.filled()))).map_err(draw_err)?;

@@ -17,6 +17,11 @@
 //! glyph placement ignores them, so the accent lands after the letter in the PNG): write
 //! "max delay" rather than `τ̄` in titles and labels. Nothing here prints or panics on bad
 //! input: every failure is a [`PlotError`].
+//!
+//! Chart curves are stroked by `style::stroke` (in the PNG, an anti-aliased line of even width
+//! from each pixel's distance to the polyline; in the SVG, one native path per curve), not by
+//! plotters' wide lines, which a noisy, dense curve breaks into dots and dashes; dashed curves
+//! use one dash pattern (`style::DASH`) in the plot and in the legend.
 
 mod charts;
 mod output_dir;

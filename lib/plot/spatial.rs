@@ -221,21 +221,39 @@ impl Network<'_> {
     fn delay(&self, to: usize, from: usize) -> String {
         self.delays.get(to).and_then(|row| row.get(from)).map_or_else(|| "?".to_string(), |d| d.to_string())
     }
+
+    /// The label of link `i`–`j` (`i < j`): `"delay j->i / delay i->j"`, or one number when the
+    /// two are equal.
+    fn label(&self, i: usize, j: usize) -> String {
+        let (a, b) = (self.delay(i, j), self.delay(j, i));
+        if a == b {
+            a
+        } else {
+            format!("{a} / {b}")
+        }
+    }
 }
 
 impl Figure for Network<'_> {
     fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> Result<(), PlotError> {
         let body = style::with_title(root, self.title)?;
-        let legend = vec![
+        let mut legend = vec![
             ("sensor (index)".to_string(), Mark::Dot(style::SENSOR, 12)),
             ("link i–j, i < j".to_string(), Mark::Line(style::LINK, 3)),
-            ("label on a link:".to_string(), Mark::Note),
-            ("   delay j→i / delay i→j".to_string(), Mark::Note),
-            ("   delays in steps".to_string(), Mark::Note),
+            ("label on a link, in steps:".to_string(), Mark::Note),
+            ("   delay j→i / delay i→j,".to_string(), Mark::Note),
+            ("   one number if equal".to_string(), Mark::Note),
         ];
-        let plot = style::plot_and_legend(&body, &legend)?;
+        // Room for the note on unlabelled links, drawn only when a label was left out.
+        let unlabelled_note = ["links without a label:".to_string(), "   delays in scenario.json".to_string()];
+        let labels: Vec<&str> =
+            legend.iter().map(|(l, _)| l.as_str()).chain(unlabelled_note.iter().map(|l| l.as_str())).collect();
+        let lw = style::legend_width(&body, &labels, 170);
+        let (bw, _) = body.dim_in_pixel();
+        let (plot, side) = body.split_horizontally(bw - lw);
         let n = self.node_count();
         if n == 0 {
+            style::draw_legend(&side.margin(0, 0, 0, 12), &legend, 20)?;
             return style::no_data(&plot);
         }
         let (pts, metric) = self.layout(n);
@@ -284,16 +302,17 @@ impl Figure for Network<'_> {
             chart.draw_series(LineSeries::new([pts[i], pts[j]], style::LINK.stroke_width(3))).map_err(draw_err)?;
         }
 
-        // Delay labels: boxed, on their own edge (the line passes behind the box), each placed
-        // where it covers no other label, no sensor and as few other links as it can
-        // (`place_labels`), so labels of links that run close do not overlap.
+        // Delay labels: boxed, on their own link (the line passes behind the box) or just beside
+        // it, never over another label or a sensor (`place_labels`); a link left without room
+        // gets no label, and the legend says where its delays are.
         let note = style::font(style::NOTE_PX + 1.0).pos(Pos::new(HPos::Center, VPos::Center));
+        let area = chart.plotting_area().strip_coord_spec();
+        let base = area.get_base_pixel();
         let px = |p: (f64, f64)| {
             let (a, b) = chart.backend_coord(&p);
-            (a as f64, b as f64)
+            (f64::from(a - base.0), f64::from(b - base.1))
         };
-        let texts: Vec<String> =
-            edges.iter().map(|&(i, j)| format!("{} / {}", self.delay(i, j), self.delay(j, i))).collect();
+        let texts: Vec<String> = edges.iter().map(|&(i, j)| self.label(i, j)).collect();
         let sizes: Vec<(f64, f64)> = texts
             .iter()
             .map(|t| {
@@ -305,21 +324,19 @@ impl Figure for Network<'_> {
         let segs: Vec<PixelSegment> = edges.iter().map(|&(i, j)| (px(pts[i]), px(pts[j]))).collect();
         let discs: Vec<(f64, f64)> = pts.iter().map(|&p| px(p)).collect();
         let placed = place_labels(&segs, &sizes, &discs, 20.0);
-        for (e, &(i, j)) in edges.iter().enumerate() {
-            let (t, (ox, oy)) = placed[e];
-            let at = (pts[i].0 + t * (pts[j].0 - pts[i].0), pts[i].1 + t * (pts[j].1 - pts[i].1));
-            let (hw, hh) = ((sizes[e].0 / 2.0) as i32, (sizes[e].1 / 2.0) as i32);
-            let (ox, oy) = (ox as i32, oy as i32);
-            let corners = [(ox - hw, oy - hh), (ox + hw, oy + hh)];
-            chart
-                .draw_series(std::iter::once(
-                    EmptyElement::at(at)
-                        + Rectangle::new(corners, WHITE.filled())
-                        + Rectangle::new(corners, style::LINK.stroke_width(1))
-                        + Text::new(texts[e].clone(), (ox, oy + 1), note.clone()),
-                ))
-                .map_err(draw_err)?;
+        for (e, c) in placed.iter().enumerate() {
+            let Some(c) = *c else { continue };
+            let b = centred_box(c, sizes[e]);
+            let corners = [(b.0.round() as i32, b.1.round() as i32), (b.2.round() as i32, b.3.round() as i32)];
+            area.draw(&Rectangle::new(corners, WHITE.filled())).map_err(draw_err)?;
+            area.draw(&Rectangle::new(corners, style::LINK.stroke_width(1))).map_err(draw_err)?;
+            let at = (c.0.round() as i32, c.1.round() as i32 + 1);
+            area.draw(&Text::new(texts[e].clone(), at, note.clone())).map_err(draw_err)?;
         }
+        if placed.iter().any(Option::is_none) {
+            legend.extend(unlabelled_note.iter().map(|l| (l.clone(), Mark::Note)));
+        }
+        style::draw_legend(&side.margin(0, 0, 0, 12), &legend, 20)?;
 
         let label = style::bold(style::NOTE_PX + 2.0).pos(Pos::new(HPos::Center, VPos::Center));
         for (i, p) in pts.iter().enumerate() {
@@ -349,9 +366,12 @@ pub fn network_graph(
 }
 
 /// The sensor network: sensors as labelled orange discs, each undirected edge drawn once, and
-/// near its midpoint both directions' delays as `"a / b"`, where for the edge `i–j` with `i < j`
-/// `a = delays[i][j]` (the delay of `j -> i`) and `b = delays[j][i]` (of `i -> j`), in steps
-/// (`?` where `delays` has no entry).
+/// on it (near its midpoint where there is room) both directions' delays as `"a / b"`, where for
+/// the edge `i–j` with `i < j` `a = delays[i][j]` (the delay of `j -> i`) and `b = delays[j][i]`
+/// (of `i -> j`), in steps (`?` where `delays` has no entry), or just `"a"` when `a == b`. Where
+/// links crowd so that a label fits neither on nor beside its own link without covering another
+/// label or a sensor, the link is left unlabelled and the legend points to `scenario.json`,
+/// which holds every delay.
 #[allow(clippy::too_many_arguments)]
 pub fn network_graph_with_layout(
     dir: &Path,
@@ -368,88 +388,115 @@ pub fn network_graph_with_layout(
 /// A line between two pixel positions.
 pub(crate) type PixelSegment = ((f64, f64), (f64, f64));
 
+/// A label box in pixels: `(x0, y0, x1, y1)`.
+pub(crate) type PixelBox = (f64, f64, f64, f64);
+
+/// The box of size `(w, h)` centred on `c`.
+pub(crate) fn centred_box(c: (f64, f64), (w, h): (f64, f64)) -> PixelBox {
+    (c.0 - w / 2.0, c.1 - h / 2.0, c.0 + w / 2.0, c.1 + h / 2.0)
+}
+
+/// Whether two boxes share some area (touching edges do not count).
+pub(crate) fn boxes_overlap(a: PixelBox, b: PixelBox) -> bool {
+    a.0 < b.2 && b.0 < a.2 && a.1 < b.3 && b.1 < a.3
+}
+
+/// Whether the segment `p`-`q` passes through the box `b` (Liang-Barsky clipping).
+pub(crate) fn segment_crosses(p: (f64, f64), q: (f64, f64), b: PixelBox) -> bool {
+    let (dx, dy) = (q.0 - p.0, q.1 - p.1);
+    let (mut lo, mut hi) = (0.0f64, 1.0f64);
+    for (den, num) in [(-dx, p.0 - b.0), (dx, b.2 - p.0), (-dy, p.1 - b.1), (dy, b.3 - p.1)] {
+        if den == 0.0 {
+            if num < 0.0 {
+                return false;
+            }
+        } else {
+            let t = num / den;
+            if den < 0.0 {
+                lo = lo.max(t);
+            } else {
+                hi = hi.min(t);
+            }
+        }
+    }
+    lo <= hi
+}
+
+/// Gap between a label set beside its link and the link, in pixels.
+const BESIDE_GAP: f64 = 2.0;
+/// A label beside its link keeps every other link at least this far from its box, in pixels,
+/// so that its own link is the one it reads with.
+const BESIDE_CLEAR: f64 = 10.0;
+
 /// Where each link's label goes, in pixels: `segs[e]` is link `e` (end points), `sizes[e]` its
 /// label box (width, height), `discs` the sensor centres (radius `r`). Returns per link the
-/// fraction `t` along it and a pixel offset from that point. Shortest links first (they have the
-/// least room); each takes the first candidate (`t` from the midpoint outwards, then shifted off
-/// the line) that overlaps no label already placed and no sensor, else the least overlapping
-/// one; covering another link costs less than covering a label.
+/// centre of its box, or `None` when the label is left out.
+///
+/// A label sits on its own link (the line passes behind the box) at one of several fractions
+/// along it, from the midpoint outwards, or, failing that, just beside it (`BESIDE_GAP` pixels
+/// off the line) where no other link comes within `BESIDE_CLEAR` pixels, so every label reads
+/// as its own link's. It never
+/// overlaps a label already placed or a sensor disc; among the places left, the one crossing
+/// the fewest other links and nearest the midpoint wins. Shortest links are placed first (they
+/// have the least room). A link with no such place gets no label: in a dense network a label
+/// floating between links would name the wrong one.
 pub(crate) fn place_labels(
     segs: &[PixelSegment],
     sizes: &[(f64, f64)],
     discs: &[(f64, f64)],
     r: f64,
-) -> Vec<(f64, (f64, f64))> {
-    type Rect = (f64, f64, f64, f64);
-    let overlap = |a: Rect, b: Rect| {
-        let w = (a.2.min(b.2) - a.0.max(b.0)).max(0.0);
-        let h = (a.3.min(b.3) - a.1.max(b.1)).max(0.0);
-        w * h
-    };
-    // whether the segment p-q crosses the rectangle (Liang-Barsky clipping)
-    let crosses = |p: (f64, f64), q: (f64, f64), b: Rect| {
-        let (dx, dy) = (q.0 - p.0, q.1 - p.1);
-        let (mut lo, mut hi) = (0.0f64, 1.0f64);
-        for (den, num) in [(-dx, p.0 - b.0), (dx, b.2 - p.0), (-dy, p.1 - b.1), (dy, b.3 - p.1)] {
-            if den == 0.0 {
-                if num < 0.0 {
-                    return false;
-                }
-            } else {
-                let t = num / den;
-                if den < 0.0 {
-                    lo = lo.max(t);
-                } else {
-                    hi = hi.min(t);
-                }
-            }
-        }
-        lo <= hi
-    };
+) -> Vec<Option<(f64, f64)>> {
     let len = |e: usize| {
         let (p, q) = segs[e];
         (q.0 - p.0).hypot(q.1 - p.1)
     };
     let mut order: Vec<usize> = (0..segs.len()).collect();
     order.sort_by(|&a, &b| len(a).total_cmp(&len(b)));
-    let mut out = vec![(0.5, (0.0, 0.0)); segs.len()];
-    let mut boxes: Vec<Rect> = Vec::new();
+    let mut out = vec![None; segs.len()];
+    let mut boxes: Vec<PixelBox> = Vec::new();
     for e in order {
         let ((x0, y0), (x1, y1)) = segs[e];
         let (w, h) = sizes[e];
         let l = len(e).max(1e-9);
         let normal = (-(y1 - y0) / l, (x1 - x0) / l);
-        let mut best = (f64::INFINITY, (0.5, (0.0, 0.0)));
-        'search: for shift in [0.0, 1.0, -1.0, 2.0, -2.0] {
-            // far enough off the line for the box to clear it
-            let d = shift * (w * 0.5 * normal.0.abs() + h * 0.5 * normal.1.abs() + 4.0);
-            let off = (normal.0 * d, normal.1 * d);
-            for t in [0.5, 0.42, 0.58, 0.34, 0.66, 0.27, 0.73, 0.2, 0.8] {
+        // centre distance at which the box just clears the line
+        let clear = w * 0.5 * normal.0.abs() + h * 0.5 * normal.1.abs() + BESIDE_GAP;
+        let mut best: Option<(f64, (f64, f64))> = None;
+        for shift in [0.0, 1.0, -1.0] {
+            let off = (normal.0 * shift * clear, normal.1 * shift * clear);
+            for (rank, t) in [0.5, 0.42, 0.58, 0.34, 0.66, 0.27, 0.73, 0.2, 0.8].into_iter().enumerate() {
                 let c = (x0 + t * (x1 - x0) + off.0, y0 + t * (y1 - y0) + off.1);
-                let b = (c.0 - w / 2.0, c.1 - h / 2.0, c.0 + w / 2.0, c.1 + h / 2.0);
-                let mut cost: f64 = boxes.iter().map(|&o| overlap(b, o)).sum();
-                cost += discs.iter().map(|&(dx, dy)| overlap(b, (dx - r, dy - r, dx + r, dy + r))).sum::<f64>();
-                let others = segs.iter().enumerate().filter(|&(f, &(p, q))| f != e && crosses(p, q, b)).count();
-                cost = cost * 10.0 + others as f64 * 200.0 + shift.abs() * 50.0;
-                if cost < best.0 {
-                    best = (cost, (t, off));
+                let b = centred_box(c, (w, h));
+                if boxes.iter().any(|&o| boxes_overlap(b, o))
+                    || discs.iter().any(|&(dx, dy)| boxes_overlap(b, (dx - r, dy - r, dx + r, dy + r)))
+                {
+                    continue;
                 }
-                if cost == 0.0 {
-                    break 'search;
+                // beside its link, no other link may come within BESIDE_CLEAR of the box
+                let reach = if shift == 0.0 { 0.0 } else { BESIDE_CLEAR };
+                let near = (b.0 - reach, b.1 - reach, b.2 + reach, b.3 + reach);
+                let others =
+                    segs.iter().enumerate().filter(|&(f, &(p, q))| f != e && segment_crosses(p, q, near)).count();
+                if shift != 0.0 && others > 0 {
+                    continue;
+                }
+                let cost = others as f64 * 100.0 + shift.abs() * 20.0 + rank as f64;
+                if best.is_none_or(|(bc, _)| cost < bc) {
+                    best = Some((cost, c));
                 }
             }
         }
-        let (t, off) = best.1;
-        let c = (x0 + t * (x1 - x0) + off.0, y0 + t * (y1 - y0) + off.1);
-        boxes.push((c.0 - w / 2.0, c.1 - h / 2.0, c.0 + w / 2.0, c.1 + h / 2.0));
-        out[e] = (t, off);
+        if let Some((_, c)) = best {
+            boxes.push(centred_box(c, (w, h)));
+            out[e] = Some(c);
+        }
     }
     out
 }
 
 #[cfg(test)]
 mod label_tests {
-    use super::place_labels;
+    use super::{boxes_overlap, centred_box, place_labels};
 
     /// Two links that run 12 px apart and side by side: their midpoint labels (60 x 24 px) would
     /// overlap; the placed boxes overlap neither each other nor a sensor disc, and a lone link
@@ -460,20 +507,16 @@ mod label_tests {
         let sizes = [(60.0, 24.0); 3];
         let discs = [(0.0, 0.0), (300.0, 0.0), (0.0, 12.0), (300.0, 12.0), (500.0, 0.0), (500.0, 300.0)];
         let placed = place_labels(&segs, &sizes, &discs, 20.0);
-        let rect = |e: usize| {
-            let ((x0, y0), (x1, y1)) = segs[e];
-            let (t, (ox, oy)) = placed[e];
-            let c = (x0 + t * (x1 - x0) + ox, y0 + t * (y1 - y0) + oy);
-            (c.0 - 30.0, c.1 - 12.0, c.0 + 30.0, c.1 + 12.0)
-        };
-        let apart =
-            |a: (f64, f64, f64, f64), b: (f64, f64, f64, f64)| a.2 <= b.0 || b.2 <= a.0 || a.3 <= b.1 || b.3 <= a.1;
-        assert!(apart(rect(0), rect(1)), "{placed:?}");
+        let rect = |e: usize| centred_box(placed[e].expect("placed"), sizes[e]);
+        assert!(!boxes_overlap(rect(0), rect(1)), "{placed:?}");
         for e in 0..3 {
             for &(x, y) in &discs {
-                assert!(apart(rect(e), (x - 20.0, y - 20.0, x + 20.0, y + 20.0)), "label {e} on a sensor: {placed:?}");
+                assert!(
+                    !boxes_overlap(rect(e), (x - 20.0, y - 20.0, x + 20.0, y + 20.0)),
+                    "label {e} on a sensor: {placed:?}"
+                );
             }
         }
-        assert_eq!(placed[2], (0.5, (0.0, 0.0)));
+        assert_eq!(placed[2], Some((500.0, 150.0)));
     }
 }

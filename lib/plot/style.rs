@@ -5,7 +5,6 @@ use std::ops::Range;
 use plotters::coord::ranged1d::Ranged;
 use plotters::coord::types::RangedCoordf64;
 use plotters::coord::Shift;
-use plotters::element::DashedPathElement;
 use plotters::prelude::*;
 use plotters::style::text_anchor::{HPos, Pos, VPos};
 
@@ -278,9 +277,9 @@ pub(crate) fn draw_legend<DB: DrawingBackend>(
             Mark::Line(c, wdt) => {
                 area.draw(&PathElement::new(vec![(sx0, cy), (sx1, cy)], c.stroke_width(wdt))).map_err(draw_err)
             }
-            Mark::Dashed(c, wdt) => area
-                .draw(&DashedPathElement::new(vec![(sx0, cy), (sx1, cy)], 8, 5, c.stroke_width(wdt)))
-                .map_err(draw_err),
+            Mark::Dashed(c, wdt) => {
+                stroke_dashed(area, &[(f64::from(sx0), f64::from(cy)), (f64::from(sx1), f64::from(cy))], c, wdt)
+            }
             Mark::Dot(c, r) => area.draw(&Circle::new(((sx0 + sx1) / 2, cy), r, c.filled())).map_err(draw_err),
             Mark::Ring(c, r) => area.draw(&Circle::new(((sx0 + sx1) / 2, cy), r, c.stroke_width(3))).map_err(draw_err),
             Mark::Note => Ok(()),
@@ -426,4 +425,126 @@ pub(crate) fn fit_text<DB: DrawingBackend>(
         }
     }
     "…".to_string()
+}
+
+/// Dash pattern of dashed curves, in pixels: `(dash, gap)`, the same in the plot and in the
+/// legend sample.
+pub(crate) const DASH: (f64, f64) = (14.0, 8.0);
+
+/// Whether `DB` is the PNG (bitmap) backend: it strokes wide lines with [`stroke`]'s own
+/// rasteriser; vector backends (SVG) get a native path.
+fn raster<DB: DrawingBackend>() -> bool {
+    std::any::type_name::<DB>().contains("BitMapBackend")
+}
+
+/// Strokes the polyline `pts` (pixel coordinates inside `area`) `width` pixels wide.
+///
+/// On a bitmap, plotters fills a line wider than 1 px as one polygon with integer corners: a
+/// noisy polyline makes that polygon self-intersect (holes), and steps shorter than a pixel
+/// (1000 steps across a 260 px panel) become slivers the scan converter drops, so a curve read
+/// as dots and dashes. Here every pixel takes the coverage of its distance to the nearest
+/// segment (`width / 2 + 0.5 - d`, clamped to `[0, 1]`, the largest over all segments, so joins
+/// are round and never blended twice): a solid, anti-aliased line of even width.
+pub(crate) fn stroke<DB: DrawingBackend>(
+    area: &DrawingArea<DB, Shift>,
+    pts: &[(f64, f64)],
+    color: RGBColor,
+    width: u32,
+) -> Result<(), PlotError> {
+    if pts.len() < 2 {
+        return Ok(());
+    }
+    if !raster::<DB>() {
+        let ip: Vec<(i32, i32)> = pts.iter().map(|p| (p.0.round() as i32, p.1.round() as i32)).collect();
+        return area.draw(&PathElement::new(ip, color.stroke_width(width))).map_err(draw_err);
+    }
+    let (w, h) = area.dim_in_pixel();
+    let r = f64::from(width.max(1)) / 2.0;
+    let reach = r + 1.0;
+    let Some((xa, xb)) = extent(pts.iter().map(|p| p.0)) else { return Ok(()) };
+    let Some((ya, yb)) = extent(pts.iter().map(|p| p.1)) else { return Ok(()) };
+    let x0 = ((xa - reach).floor() as i64).max(0);
+    let x1 = ((xb + reach).ceil() as i64).min(i64::from(w) - 1);
+    let y0 = ((ya - reach).floor() as i64).max(0);
+    let y1 = ((yb + reach).ceil() as i64).min(i64::from(h) - 1);
+    if x1 < x0 || y1 < y0 {
+        return Ok(());
+    }
+    let bw = (x1 - x0 + 1) as usize;
+    let mut cover = vec![0f32; bw * (y1 - y0 + 1) as usize];
+    for s in pts.windows(2) {
+        let (a, b) = (s[0], s[1]);
+        if !(a.0.is_finite() && a.1.is_finite() && b.0.is_finite() && b.1.is_finite()) {
+            continue;
+        }
+        let (dx, dy) = (b.0 - a.0, b.1 - a.1);
+        let l2 = dx * dx + dy * dy;
+        let sx0 = ((a.0.min(b.0) - reach).floor() as i64).max(x0);
+        let sx1 = ((a.0.max(b.0) + reach).ceil() as i64).min(x1);
+        let sy0 = ((a.1.min(b.1) - reach).floor() as i64).max(y0);
+        let sy1 = ((a.1.max(b.1) + reach).ceil() as i64).min(y1);
+        for y in sy0..=sy1 {
+            for x in sx0..=sx1 {
+                let (px, py) = (x as f64 - a.0, y as f64 - a.1);
+                let t = if l2 > 0.0 { ((px * dx + py * dy) / l2).clamp(0.0, 1.0) } else { 0.0 };
+                let d = (px - t * dx).hypot(py - t * dy);
+                let c = (r + 0.5 - d).clamp(0.0, 1.0) as f32;
+                let k = (y - y0) as usize * bw + (x - x0) as usize;
+                if c > cover[k] {
+                    cover[k] = c;
+                }
+            }
+        }
+    }
+    for (k, &c) in cover.iter().enumerate() {
+        if c > 0.0 {
+            let (x, y) = (x0 + (k % bw) as i64, y0 + (k / bw) as i64);
+            area.draw_pixel((x as i32, y as i32), &color.mix(f64::from(c))).map_err(draw_err)?;
+        }
+    }
+    Ok(())
+}
+
+/// Strokes the polyline `pts` dashed with [`DASH`]: the pattern runs on along the whole
+/// polyline (not restarting at each point), so dense data still reads as dashes.
+pub(crate) fn stroke_dashed<DB: DrawingBackend>(
+    area: &DrawingArea<DB, Shift>,
+    pts: &[(f64, f64)],
+    color: RGBColor,
+    width: u32,
+) -> Result<(), PlotError> {
+    let (on, off) = DASH;
+    let mut dash: Vec<(f64, f64)> = Vec::new();
+    let mut solid = true;
+    let mut left = on;
+    for s in pts.windows(2) {
+        let (mut a, b) = (s[0], s[1]);
+        if solid && dash.is_empty() {
+            dash.push(a);
+        }
+        let mut d = (b.0 - a.0).hypot(b.1 - a.1);
+        while d >= left {
+            let t = left / d;
+            a = (a.0 + t * (b.0 - a.0), a.1 + t * (b.1 - a.1));
+            d -= left;
+            if solid {
+                dash.push(a);
+                stroke(area, &dash, color, width)?;
+                dash.clear();
+                left = off;
+            } else {
+                dash.push(a);
+                left = on;
+            }
+            solid = !solid;
+        }
+        left -= d;
+        if solid {
+            dash.push(b);
+        }
+    }
+    if solid && dash.len() > 1 {
+        stroke(area, &dash, color, width)?;
+    }
+    Ok(())
 }

@@ -227,10 +227,11 @@ fn network_graph_positions_and_circle() {
         network_graph(&dir, "network", "Sensor network and link delays", &syn.positions, &syn.edges, &syn.delays)
             .unwrap();
     check_files(&files, &dir, "network");
-    // Each undirected edge is labelled once, "delay j->i / delay i->j".
+    // Each undirected edge is labelled once, "delay j->i / delay i->j" (one number if equal).
     let svg = std::fs::read_to_string(dir.join("network.svg")).unwrap();
     for e in &syn.edges {
-        let label = format!("{} / {}", syn.delays[e[0]][e[1]], syn.delays[e[1]][e[0]]);
+        let (a, b) = (syn.delays[e[0]][e[1]], syn.delays[e[1]][e[0]]);
+        let label = if a == b { format!("\n{a}\n</text>") } else { format!("{a} / {b}") };
         assert!(svg.contains(&label), "missing delay label {label}");
     }
     let files = network_graph_with_layout(
@@ -244,6 +245,65 @@ fn network_graph_positions_and_circle() {
     )
     .unwrap();
     check_files(&files, &dir, "network_circle");
+}
+
+/// Delay labels of a network whose links run close (a fan of nearly parallel links from one
+/// sensor, a bundle of parallel links a few pixels apart, links crossing them, one lone link):
+/// no two placed label boxes overlap, none covers a sensor, each sits on or right beside its
+/// own link, the lone link keeps its label at its midpoint, and most links keep a label.
+#[test]
+fn label_placement_of_close_links_has_no_overlaps() {
+    use super::spatial::{boxes_overlap, centred_box, place_labels, segment_crosses, PixelSegment};
+    let mut nodes: Vec<(f64, f64)> = vec![(100.0, 400.0)];
+    let mut segs: Vec<PixelSegment> = Vec::new();
+    // fan: 8 links from node 0, 3 degrees apart
+    for k in 0..8 {
+        let a = (k as f64 * 3.0 - 10.0).to_radians();
+        let q = (100.0 + 500.0 * a.cos(), 400.0 - 500.0 * a.sin());
+        nodes.push(q);
+        segs.push((nodes[0], q));
+    }
+    // bundle: 6 parallel links 9 px apart
+    for k in 0..6 {
+        let (p, q) = ((150.0, 600.0 + 9.0 * k as f64), (650.0, 640.0 + 9.0 * k as f64));
+        nodes.extend([p, q]);
+        segs.push((p, q));
+    }
+    // crossing links
+    for k in 0..4 {
+        let (p, q) = ((250.0 + 80.0 * k as f64, 250.0), (330.0 + 60.0 * k as f64, 720.0));
+        nodes.extend([p, q]);
+        segs.push((p, q));
+    }
+    // a lone link far away
+    let lone = segs.len();
+    nodes.extend([(900.0, 100.0), (900.0, 500.0)]);
+    segs.push(((900.0, 100.0), (900.0, 500.0)));
+    let sizes: Vec<(f64, f64)> = (0..segs.len()).map(|e| (if e % 3 == 0 { 62.0 } else { 30.0 }, 26.0)).collect();
+    let placed = place_labels(&segs, &sizes, &nodes, 20.0);
+    assert_eq!(placed.len(), segs.len());
+    let boxes: Vec<Option<(f64, f64, f64, f64)>> =
+        placed.iter().zip(&sizes).map(|(c, &s)| c.map(|c| centred_box(c, s))).collect();
+    for (e, b) in boxes.iter().enumerate() {
+        let Some(b) = *b else { continue };
+        for (f, o) in boxes.iter().enumerate().skip(e + 1) {
+            if let Some(o) = *o {
+                assert!(!boxes_overlap(b, o), "labels {e} and {f} overlap: {b:?} {o:?}");
+            }
+        }
+        for &(x, y) in &nodes {
+            assert!(!boxes_overlap(b, (x - 20.0, y - 20.0, x + 20.0, y + 20.0)), "label {e} covers sensor at {x},{y}");
+        }
+        // on its own link, or within a few pixels of it
+        let (p, q) = segs[e];
+        assert!(
+            segment_crosses(p, q, (b.0 - 3.0, b.1 - 3.0, b.2 + 3.0, b.3 + 3.0)),
+            "label {e} is off its link: {b:?}"
+        );
+    }
+    assert_eq!(placed[lone], Some((900.0, 300.0)));
+    let kept = placed.iter().filter(|c| c.is_some()).count();
+    assert!(kept * 4 >= segs.len() * 3, "only {kept} of {} links labelled", segs.len());
 }
 
 #[test]
