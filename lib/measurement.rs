@@ -113,7 +113,7 @@ impl TdoaMeasurement {
                 let ranges: Vec<f64> = (0..n)
                     .map(|i| {
                         let e: f64 = StandardNormal.sample(rng);
-                        sq(&sub(&p, &self.positions[i])).sqrt() + self.sigma_r * e
+                        crate::network::distance(&p, &self.positions[i]) + self.sigma_r * e
                     })
                     .collect();
                 (0..n)

@@ -12,8 +12,7 @@
 #![allow(non_snake_case)]
 
 use delaytrack::filter::DelayCompensation;
-use delaytrack::gain::ResolvedGains;
-use delaytrack::gain::{tuned, GainError, GainsFile};
+use delaytrack::gain::{tuned, GainError, GainsFile, ResolvedGains};
 use delaytrack::prediction::{MatrixWeights, MsePredictor};
 use delaytrack::scenario::{Overrides, Scenario};
 use delaytrack::simulation::{make_filters, run_trial_filters, TrialInputs};

@@ -78,11 +78,8 @@ impl CentralizedKf {
             NoiseModel::Tdoa => DMatrix::identity(m, m) * s2,
             NoiseModel::Range => {
                 let n = self.positions.len();
-                let d: Vec<f64> = self
-                    .positions
-                    .iter()
-                    .map(|p| ((x[0] - p[0]).powi(2) + (x[1] - p[1]).powi(2) + (x[2] - p[2]).powi(2)).sqrt())
-                    .collect();
+                let d: Vec<f64> =
+                    self.positions.iter().map(|p| crate::network::distance(&[x[0], x[1], x[2]], p)).collect();
                 let mut J = DMatrix::zeros(m, n);
                 for (r, &(i, j)) in self.rows.iter().enumerate() {
                     J[(r, i)] = d[i];

@@ -27,8 +27,9 @@ use crate::seeds::{derive_seed, PURPOSE_NONLINEAR_NOISE};
 use crate::simulation::TrialInputs;
 use crate::system::System;
 
-fn dist(x: &Vector6<f64>, p: &[f64; 3]) -> f64 {
-    ((x[0] - p[0]).powi(2) + (x[1] - p[1]).powi(2) + (x[2] - p[2]).powi(2)).sqrt()
+/// `||p - p_i||` for the position `p` of the state `x`.
+fn dist(x: &Vector6<f64>, p_i: &[f64; 3]) -> f64 {
+    crate::network::distance(&[x[0], x[1], x[2]], p_i)
 }
 
 /// `sigma_d = sigma_r / dbar` (module docs).

@@ -4,8 +4,7 @@
 use serde::{Deserialize, Serialize};
 
 use super::{CommandError, Ui};
-use crate::gain::ResolvedGains;
-use crate::gain::{optimal, tuned, GainError, GainsFile};
+use crate::gain::{optimal, tuned, GainError, GainsFile, ResolvedGains};
 use crate::scenario::{GainMethod, Scenario};
 
 /// `info` of a `tuned` gains file: the tuned family's `(a, b)` and its certificate.
@@ -203,7 +202,7 @@ fn lmi_gains(sc: &Scenario, ui: Ui) -> Result<ResolvedGains, CommandError> {
         Some(a) => lmi::design_lmi(&sc.system.W, &sc.system.F(), &sc.system.Dbar, a),
         None => lmi::design_lmi_best_alpha(&sc.system.W, &sc.system.F(), &sc.system.Dbar, 0.5, 1.0, 1e-4),
     }
-    .map_err(|e| GainError::Design(e.to_string()))?;
+    .map_err(GainError::from)?;
     pb.finish_and_clear();
     let cl = sc.system.closed_loop(d.gains.clone())?;
     let info = info_map(&LmiInfo {

@@ -267,10 +267,9 @@ pub fn resolve(sys: &System) -> Result<ResolvedGains, GainError> {
     let d = design(&sys.W, &sys.graph, &sys.delays, &sys.Dbar, sys.model.T);
     let design_seconds = t0.elapsed().as_secs_f64();
     let t1 = std::time::Instant::now();
-    let an = |e: crate::analysis::AnalysisError| GainError::Design(e.to_string());
     let certify = |K: &[Matrix6<f64>]| -> Result<(f64, bool, usize), GainError> {
-        let cl = ClosedLoop::new(sys.W.clone(), sys.F(), sys.Dbar.clone(), K.to_vec()).map_err(an)?;
-        Ok((cl.rho_augmented(&sys.delays).map_err(an)?, cl.dense_for(&sys.delays), cl.minimal_order(&sys.delays)))
+        let cl = ClosedLoop::new(sys.W.clone(), sys.F(), sys.Dbar.clone(), K.to_vec())?;
+        Ok((cl.rho_augmented(&sys.delays)?, cl.dense_for(&sys.delays), cl.minimal_order(&sys.delays)))
     };
     let mut shrink = 1.0;
     let mut K = d.K.clone();

@@ -19,7 +19,7 @@ use std::time::Instant;
 use nalgebra::{DMatrix, DVector, Matrix6};
 
 use crate::network::Delays;
-use crate::prediction::{geometry_scale, MatrixWeights, MsePredictor, PredictionError};
+use crate::prediction::{geometry_scale, MatrixWeights, MsePredictor};
 use crate::system::System;
 
 use super::bfgs::{minimise, BfgsOptions, CertifiedObjective};
@@ -41,10 +41,6 @@ pub struct MatrixWeightDesign {
     pub stop: StopRule,
     pub relative_gradient: f64,
     pub seconds: f64,
-}
-
-fn pred_err(e: PredictionError) -> GainError {
-    GainError::Design(e.to_string())
 }
 
 struct Problem {
@@ -115,12 +111,12 @@ impl CertifiedObjective for Problem {
     }
 
     fn certified(&mut self, pt: &Self::Point) -> Result<bool, GainError> {
-        let A = self.p.augmented_matrix_weights(&pt.0, &pt.1).map_err(pred_err)?;
-        Ok(crate::linalg::spectral_radius(&A).map_err(|e| GainError::Design(e.to_string()))? < 1.0)
+        let A = self.p.augmented_matrix_weights(&pt.0, &pt.1)?;
+        Ok(crate::linalg::spectral_radius(&A)? < 1.0)
     }
 
     fn gradient(&mut self, pt: &Self::Point) -> Result<DVector<f64>, GainError> {
-        let (_, gK, gW) = self.p.mse_and_gradients_matrix(&pt.0, &pt.1, pt.2).map_err(pred_err)?;
+        let (_, gK, gW) = self.p.mse_and_gradients_matrix(&pt.0, &pt.1, pt.2)?;
         let mut g = Vec::with_capacity(self.nk());
         for (i, G) in gK.iter().enumerate() {
             for r in 0..6 {
@@ -149,7 +145,7 @@ pub fn design_matrix_weights(
     mut progress: impl FnMut(usize, f64),
 ) -> Result<MatrixWeightDesign, GainError> {
     let t0 = Instant::now();
-    let p = MsePredictor::with_weights(sys, d, W0).map_err(pred_err)?;
+    let p = MsePredictor::with_weights(sys, d, W0)?;
     let links = (0..sys.n()).map(|i| p.links_of(i).len()).collect();
     let Wm = p.scalar_weights_as_matrices();
     let scale = sys.Dbar.iter().map(geometry_scale).collect();
@@ -170,8 +166,8 @@ pub fn design_matrix_weights(
     };
     let r = minimise(&mut pb, th, J, pt, bfgs, &mut progress)?;
     let (K, W, _) = r.point;
-    let A = pb.p.augmented_matrix_weights(&K, &W).map_err(pred_err)?;
-    let rho = crate::linalg::spectral_radius(&A).map_err(|e| GainError::Design(e.to_string()))?;
+    let A = pb.p.augmented_matrix_weights(&K, &W)?;
+    let rho = crate::linalg::spectral_radius(&A)?;
     Ok(MatrixWeightDesign {
         K,
         W,

@@ -55,6 +55,19 @@ pub enum GainError {
     Weights { path: String, field: String, msg: String },
     #[error("gain design failed: {0}")]
     Design(String),
+    /// The predicted MSE the design minimises could not be evaluated.
+    #[error("gain design failed: {0}")]
+    Prediction(#[from] crate::prediction::PredictionError),
+    /// A closed loop of the design could not be built or its radius solved.
+    #[error("gain design failed: {0}")]
+    Analysis(#[from] crate::analysis::AnalysisError),
+    /// An eigenvalue solve of the design failed.
+    #[error("gain design failed: {0}")]
+    Linalg(#[from] crate::linalg::LinalgError),
+    /// The LMI could not be set up or solved.
+    #[cfg(feature = "lmi")]
+    #[error("gain design failed: {0}")]
+    Lmi(#[from] lmi::LmiError),
     #[error("gains.method = \"lmi\" needs the `lmi` cargo feature (build with `--features lmi`); use \"tuned\" or \"file\" otherwise")]
     LmiUnavailable,
 }

@@ -70,14 +70,6 @@ pub struct OptimalDesign {
     pub seconds: f64,
 }
 
-fn pred_err(e: PredictionError) -> GainError {
-    GainError::Design(e.to_string())
-}
-
-fn an_err(e: AnalysisError) -> GainError {
-    GainError::Design(e.to_string())
-}
-
 /// Order of the minimal augmented realisation.
 pub(crate) fn order(sys: &System, d: &Delays) -> usize {
     let n = sys.n();
@@ -96,15 +88,15 @@ pub fn certify_weights(
     K: &[Matrix6<f64>],
     d: &Delays,
 ) -> Result<(bool, Option<f64>), GainError> {
-    let cl = ClosedLoop::new(W.clone(), sys.F(), sys.Dbar.clone(), K.to_vec()).map_err(an_err)?;
+    let cl = ClosedLoop::new(W.clone(), sys.F(), sys.Dbar.clone(), K.to_vec())?;
     if order(sys, d) <= DENSE_ORDER_LIMIT {
-        let rho = cl.rho_augmented(d).map_err(an_err)?;
+        let rho = cl.rho_augmented(d)?;
         return Ok((rho < 1.0, Some(rho)));
     }
     match cl.count_roots_outside(&cl.delay_blocks(d), 1.0) {
         Ok(c) => Ok((c == 0, None)),
         Err(AnalysisError::WindingUnresolved(_)) => Ok((false, None)),
-        Err(e) => Err(an_err(e)),
+        Err(e) => Err(e.into()),
     }
 }
 
@@ -123,8 +115,8 @@ pub fn certify_with_radius(sys: &System, K: &[Matrix6<f64>], d: &Delays) -> Resu
 
 /// The spectral radius of the augmented closed loop (dense, any order: slow above ~1500).
 pub fn rho_augmented(sys: &System, K: &[Matrix6<f64>], d: &Delays) -> Result<f64, GainError> {
-    let cl = ClosedLoop::new(sys.W.clone(), sys.F(), sys.Dbar.clone(), K.to_vec()).map_err(an_err)?;
-    cl.rho_augmented(d).map_err(an_err)
+    let cl = ClosedLoop::new(sys.W.clone(), sys.F(), sys.Dbar.clone(), K.to_vec())?;
+    Ok(cl.rho_augmented(d)?)
 }
 
 struct Problem<'a> {
@@ -239,9 +231,9 @@ impl CertifiedObjective for Problem<'_> {
 
     fn gradient(&mut self, p: &Self::Point) -> Result<DVector<f64>, GainError> {
         let Some((w, tr)) = &p.3 else {
-            return Problem::gradient(self, &p.0, &p.1, &p.2).map_err(pred_err);
+            return Ok(Problem::gradient(self, &p.0, &p.1, &p.2)?);
         };
-        let (gK, _) = self.preds[*w].gradients_from_in(&p.0, tr, &mut self.lam).map_err(pred_err)?;
+        let (gK, _) = self.preds[*w].gradients_from_in(&p.0, tr, &mut self.lam)?;
         let n = self.sys.n();
         Ok(DVector::from_fn(18 * n, |idx, _| {
             let (i, r, c) = (idx / 18, (idx % 18) / 3, idx % 3);
@@ -270,8 +262,7 @@ impl<'a> Problem<'a> {
         if sets.is_empty() {
             return Err(GainError::Design("no delay assignment to design for".into()));
         }
-        let preds =
-            sets.iter().map(|d| MsePredictor::with_delays(sys, d)).collect::<Result<Vec<_>, _>>().map_err(pred_err)?;
+        let preds = sets.iter().map(|d| MsePredictor::with_delays(sys, d)).collect::<Result<Vec<_>, _>>()?;
         let scale = sys.Dbar.iter().map(geometry_scale).collect();
         Ok(Problem {
             sys,

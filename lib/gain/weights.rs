@@ -153,7 +153,7 @@ impl Problem<'_> {
     /// Predicted MSE and horizon; None if it diverges.
     fn eval(&mut self, K: &[Matrix6<f64>], W: &DMatrix<f64>) -> Result<Option<(f64, usize)>, GainError> {
         self.evaluations += 1;
-        let p = MsePredictor::with_weights(self.sys, self.d, W).map_err(|e| GainError::Design(e.to_string()))?;
+        let p = MsePredictor::with_weights(self.sys, self.d, W)?;
         Ok(p.predict(K).ok().map(|r| (r.mse, r.horizon)))
     }
 
@@ -164,12 +164,11 @@ impl Problem<'_> {
         horizon: usize,
         kept: Option<&Trajectory>,
     ) -> Result<DVector<f64>, GainError> {
-        let p = MsePredictor::with_weights(self.sys, self.d, W).map_err(|e| GainError::Design(e.to_string()))?;
+        let p = MsePredictor::with_weights(self.sys, self.d, W)?;
         let (gK, gW) = match kept {
             Some(tr) => p.gradients_from(K, tr),
             None => p.mse_and_gradients(K, horizon).map(|(_, gK, gW)| (gK, gW)),
-        }
-        .map_err(|e| GainError::Design(e.to_string()))?;
+        }?;
         let nw: usize = self.rows.iter().map(|r| r.len()).sum();
         let mut g = DVector::zeros(self.nk() + nw);
         for i in 0..self.sys.n() {
@@ -199,7 +198,7 @@ impl CertifiedObjective for Problem<'_> {
     fn value(&mut self, th: &DVector<f64>) -> Result<Option<(f64, Self::Point)>, GainError> {
         let (K, W) = self.unpack(th);
         self.evaluations += 1;
-        let p = MsePredictor::with_weights(self.sys, self.d, &W).map_err(|e| GainError::Design(e.to_string()))?;
+        let p = MsePredictor::with_weights(self.sys, self.d, &W)?;
         Ok(p.predict_keep(&K).ok().map(|(r, tr)| (r.mse, (K, W, r.horizon, Some(tr)))))
     }
 
@@ -252,9 +251,8 @@ pub fn design_joint(
     }
     let rho = match rho {
         None if super::optimal::order(sys, d) <= super::optimal::REPORT_ORDER_LIMIT => {
-            let cl = crate::analysis::ClosedLoop::new(W.clone(), sys.F(), sys.Dbar.clone(), K.clone())
-                .map_err(|e| GainError::Design(e.to_string()))?;
-            Some(cl.rho_augmented(d).map_err(|e| GainError::Design(e.to_string()))?)
+            let cl = crate::analysis::ClosedLoop::new(W.clone(), sys.F(), sys.Dbar.clone(), K.clone())?;
+            Some(cl.rho_augmented(d)?)
         }
         r => r,
     };
