@@ -63,7 +63,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             sc,
             reps,
             json,
-            deployment: false,
+            deployment,
+            hosts,
             cases,
             ipc_rounds,
             deploy_steps,
@@ -73,9 +74,14 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             cpus,
             spin_us,
             ..
-        } if !cases.contains(&delaytrack::bench::Case::Figures) => {
-            use delaytrack::bench::{run_cases, CaseOptions, DEFAULT_CASES};
-            let cases = if cases.is_empty() { DEFAULT_CASES.to_vec() } else { cases };
+        } if (!deployment || hosts.is_some()) && !cases.contains(&delaytrack::bench::Case::Figures) => {
+            use delaytrack::bench::{run_cases, Case, CaseOptions, DEFAULT_CASES};
+            // --deployment --hosts K: the hosts case (and any case named with --case)
+            let cases = match (hosts, cases.is_empty()) {
+                (Some(_), _) => cases.into_iter().chain([Case::Hosts]).collect(),
+                (None, true) => DEFAULT_CASES.to_vec(),
+                (None, false) => cases,
+            };
             let o = CaseOptions {
                 scenario: sc.scenario.clone(),
                 overrides: sc.overrides(),
@@ -87,6 +93,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 rt_priority,
                 cpus,
                 spin_us,
+                hosts: hosts.unwrap_or(0) as usize,
             };
             o.check()?;
             run_cases(&cases, &o, bars, |v| print!("{}", ui::bench::case(&v, json)))?;
@@ -185,6 +192,15 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Cmd::Role(RoleCmd::FloorPeer { iox_config, payload, cpu, parent }) => {
             delaytrack::timing::run_floor_peer(&iox_config, &payload, cpu, parent)?;
         }
+        #[cfg(feature = "zenoh")]
+        Cmd::Role(RoleCmd::ZenohFloorPeer { run, ports, bytes, parent }) => {
+            let ports: [u16; 2] = ports.try_into().map_err(|p: Vec<u16>| {
+                delaytrack::ipc::IpcError::Input(format!("--ports: two ports, got {}", p.len()))
+            })?;
+            delaytrack::ipc::zenoh_floor::run_zenoh_floor_peer(&run, ports, bytes, parent)?;
+        }
+        #[cfg(not(feature = "zenoh"))]
+        Cmd::Role(RoleCmd::ZenohFloorPeer { .. }) => return Err(delaytrack::bench::no_zenoh().into()),
         Cmd::Role(r) => {
             use delaytrack::ipc::{link_emulator, sensor_node, supervisor, RoleArgs};
             // a role started in SCHED_FIFO (launch --rt-priority) takes no page fault in the run
@@ -204,7 +220,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                         "bridge: this build has no Zenoh transport (build with --features zenoh)".into(),
                     )),
                 ),
-                RoleCmd::FloorPeer { .. } => unreachable!("handled above"),
+                RoleCmd::FloorPeer { .. } | RoleCmd::ZenohFloorPeer { .. } => unreachable!("handled above"),
             };
             role.after_exit(result.is_err());
             result?;

@@ -274,6 +274,10 @@ pub enum Case {
     Simulate,
     /// The older in-process figures (rho, stability checks) as a table.
     Figures,
+    /// The lock-step deployment over `--hosts K` domains (Zenoh over 127.0.0.1): the
+    /// cross-domain hop beside the in-host iceoryx2 hop, ratio to a Zenoh ping-pong floor
+    /// (`zenoh` feature; `bench --deployment --hosts K`).
+    Hosts,
 }
 
 /// Settings of [`run_cases`].
@@ -291,6 +295,8 @@ pub struct CaseOptions {
     pub rt_priority: Option<i32>,
     pub cpus: Vec<String>,
     pub spin_us: u64,
+    /// Domains of the `hosts` case.
+    pub hosts: usize,
 }
 
 fn median_of(v: &[f64]) -> f64 {
@@ -408,6 +414,9 @@ pub fn run_cases(
             }));
         }
     }
+    if has(Case::Hosts) {
+        hosts_case(o, &mut emit)?;
+    }
     if has(Case::Simulate) {
         let sc = crate::commands::load(o.scenario.as_deref(), &o.overrides)?;
         let gains = resolve_gains(&sc, ui)?;
@@ -437,18 +446,106 @@ pub fn run_cases(
     Ok(())
 }
 
+/// The `hosts` case: first the floor, a Zenoh ping-pong of an estimate's size between two
+/// processes over 127.0.0.1 TCP ([`crate::ipc::zenoh_floor`], emitted as case `zenoh-floor`);
+/// then one lock-step `launch --hosts K` of `deploy_steps` steps, which measures in the same run
+/// the in-host hop (sensor-node -> link emulator, iceoryx2) and the cross-domain hop (a remote
+/// estimate's send time to its republication by the receiving bridge, per receiving domain; the
+/// headline figures are the slowest domain's). `ratio_to_floor` = cross-domain p50 / floor
+/// one-way p50.
+#[cfg(feature = "zenoh")]
+fn hosts_case(o: &CaseOptions, emit: &mut impl FnMut(serde_json::Value)) -> Result<(), CommandError> {
+    use crate::ipc::multihost::{launch_hosts, HostsOptions};
+    use serde_json::json;
+    if o.hosts < 2 {
+        return Err(CommandError::Input("case hosts: run it as bench --deployment --hosts K (K >= 2)".into()));
+    }
+    let bytes = std::mem::size_of::<crate::ipc::payload::Estimate>();
+    let fl =
+        crate::ipc::zenoh_floor::zenoh_floor(bytes, o.ipc_rounds).map_err(|e| CommandError::Failed(e.to_string()))?;
+    emit(json!({
+        "case": "zenoh-floor", "payload_bytes": fl.payload_bytes, "endpoint": fl.endpoint, "rounds": fl.rounds,
+        "p50_us": fl.one_way.p50_us, "p99_us": fl.one_way.p99_us, "max_us": fl.one_way.max_us,
+        "round_trip_p50_us": fl.round_trip.p50_us, "ratio_to_floor": 1.0,
+    }));
+    let out = bench_dir("delaytrack-bench-hosts-")?;
+    let mut ov = o.overrides.clone();
+    ov.steps = Some(o.deploy_steps);
+    let opts = launch_options(o, &ov, crate::ipc::Mode::Lockstep, 1.0, out.path().join("run"));
+    let h = HostsOptions { hosts: o.hosts, placement: None, port_base: None };
+    let rep = launch_hosts(&opts, &h).map_err(|e| CommandError::Failed(format!("bench --hosts {}: {e}", o.hosts)))?;
+    let s = &rep.summary;
+    let in_host = &s.latency_us.estimate_to_emulator;
+    let cross: Vec<serde_json::Value> = rep
+        .json
+        .bridges
+        .iter()
+        .map(|b| {
+            let c = &b["cross_domain_estimate_us"];
+            json!({ "into": b["host"], "count": c["count"], "p50_us": c["p50_us"], "p99_us": c["p99_us"] })
+        })
+        .collect();
+    let worst = |k: &str| cross.iter().filter_map(|c| c[k].as_f64()).fold(f64::NAN, f64::max);
+    let offsets: Vec<serde_json::Value> = rep
+        .json
+        .bridges
+        .iter()
+        .filter(|b| !b["clock_offset_ns"].is_null())
+        .map(|b| json!({ "host": b["host"], "offset_us": b["clock_offset_ns"].as_f64().map(|v| v / 1e3), "round_trip_us": b["clock_rtt_ns"].as_f64().map(|v| v / 1e3) }))
+        .collect();
+    let cross_p50 = worst("p50_us");
+    emit(json!({
+        "case": "hosts", "mode": "lockstep", "hosts": o.hosts, "steps": s.steps, "n_sensors": s.n_sensors,
+        "steps_per_second": s.steps_per_second, "wall_s": s.wall_s,
+        "cross_domain_p50_us": cross_p50, "cross_domain_p99_us": worst("p99_us"), "cross_domain": cross,
+        "in_host_p50_us": in_host.p50_us, "in_host_p99_us": in_host.p99_us,
+        "all_hops_p50_us": s.latency_us.all.p50_us, "all_hops_p99_us": s.latency_us.all.p99_us,
+        "clock_offsets": offsets,
+        "zenoh_floor_p50_us": fl.one_way.p50_us, "zenoh_floor_p99_us": fl.one_way.p99_us,
+        "ratio_to_floor": cross_p50 / fl.one_way.p50_us,
+    }));
+    Ok(())
+}
+
+#[cfg(not(feature = "zenoh"))]
+fn hosts_case(_: &CaseOptions, _: &mut impl FnMut(serde_json::Value)) -> Result<(), CommandError> {
+    Err(no_zenoh())
+}
+
+/// What `bench --hosts` says in a build without the `zenoh` feature.
+pub fn no_zenoh() -> CommandError {
+    CommandError::Input("--hosts: this build has no Zenoh transport (build with --features zenoh)".into())
+}
+
 fn launch_once(
     o: &CaseOptions,
     ov: &crate::scenario::Overrides,
     mode: crate::ipc::Mode,
     period_ms: f64,
 ) -> Result<crate::ipc::launch::LaunchReport, CommandError> {
-    use crate::ipc::launch::{launch, LaunchOptions};
-    let out = tempfile::Builder::new()
-        .prefix("delaytrack-bench-")
+    let out = bench_dir("delaytrack-bench-")?;
+    let opts = launch_options(o, ov, mode, period_ms, out.path().join("run"));
+    crate::ipc::launch::launch(&opts)
+        .map_err(|e| CommandError::Failed(format!("bench {} deployment: {e}", mode.as_str())))
+}
+
+/// A temporary folder for a bench run (removed when dropped).
+fn bench_dir(prefix: &str) -> Result<tempfile::TempDir, CommandError> {
+    tempfile::Builder::new()
+        .prefix(prefix)
         .tempdir()
-        .map_err(|e| CommandError::Failed(format!("temporary folder: {e}")))?;
-    let opts = LaunchOptions {
+        .map_err(|e| CommandError::Failed(format!("temporary folder: {e}")))
+}
+
+/// The launch of a deployment case: quiet, not compared, into `out`.
+fn launch_options(
+    o: &CaseOptions,
+    ov: &crate::scenario::Overrides,
+    mode: crate::ipc::Mode,
+    period_ms: f64,
+    out: std::path::PathBuf,
+) -> crate::ipc::launch::LaunchOptions {
+    crate::ipc::launch::LaunchOptions {
         observer: None,
         scenario: o.scenario.clone(),
         overrides: ov.clone(),
@@ -456,7 +553,7 @@ fn launch_once(
         iox_config: None,
         mode,
         period_ms,
-        out: out.path().join("run"),
+        out,
         timeout_s: 10.0,
         run_timeout_s: None,
         bin_dir: None,
@@ -465,8 +562,7 @@ fn launch_once(
         rt_priority: o.rt_priority,
         cpus: o.cpus.clone(),
         spin_us: o.spin_us,
-    };
-    launch(&opts).map_err(|e| CommandError::Failed(format!("bench {} deployment: {e}", mode.as_str())))
+    }
 }
 
 /// One table row of a case's JSON line.
@@ -514,6 +610,26 @@ pub fn case_row(v: &serde_json::Value) -> String {
             v["ticks_late"],
             v["steps"]
         ),
+        "zenoh-floor" => format!(
+            "zenoh-floor {:>5} B {:<20}  one-way p50 {:>7} us  p99 {:>7} us  max {:>8} us",
+            v["payload_bytes"],
+            v["endpoint"].as_str().unwrap_or(""),
+            f("p50_us"),
+            f("p99_us"),
+            f("max_us")
+        ),
+        "hosts" => format!(
+            "hosts       {} domains, {} sensors, {} steps  {:>8} steps/s  cross-domain hop p50 {} / p99 {} us  in-host hop p50 {} / p99 {} us  zenoh floor p50 {} us  ratio_to_floor {r}",
+            v["hosts"],
+            v["n_sensors"],
+            v["steps"],
+            f("steps_per_second"),
+            f("cross_domain_p50_us"),
+            f("cross_domain_p99_us"),
+            f("in_host_p50_us"),
+            f("in_host_p99_us"),
+            f("zenoh_floor_p50_us")
+        ),
         "simulate" => format!(
             "simulate    {:>12} sensor-steps/s  {:>6} ns per sensor-step (reference {} ns)  generation {:>6} ns per step (filter {})",
             f("sensor_steps_per_second"),
@@ -540,6 +656,9 @@ impl CaseOptions {
         }
         if self.ipc_rounds == 0 || self.deploy_steps == 0 {
             return Err(CommandError::Input("--ipc-rounds and --deploy-steps must be > 0".into()));
+        }
+        if self.hosts > 0 && !cfg!(feature = "zenoh") {
+            return Err(no_zenoh());
         }
         Ok(())
     }

@@ -22,7 +22,7 @@ use iceoryx2::prelude::*;
 use serde::Serialize;
 
 use crate::ipc::lifecycle::{mono_ns, waitset, Waiter};
-use crate::ipc::payload::{Beacon, Estimate, LinkSample};
+use crate::ipc::payload::{Estimate, LinkSample};
 use crate::ipc::services::{settle, Inbox, Outbox, ServiceKind, ServiceSpec};
 use crate::ipc::{Ctx, IpcError};
 
@@ -338,7 +338,22 @@ macro_rules! floor_msg {
 }
 floor_msg!(Estimate, "estimate");
 floor_msg!(LinkSample, "link");
-floor_msg!(Beacon, "beacon");
+floor_msg!(FloorBeacon, "beacon");
+
+/// The floor's large message: the size of the beacon of a 32-sensor network with up to 1024
+/// measurement values (the fixed beacon before the beacon became a slice sized from the
+/// scenario), with the payload header fields of every deployment payload.
+#[derive(Debug, Clone, Copy, ZeroCopySend)]
+#[type_name("delaytrack::FloorBeacon")]
+#[repr(C)]
+pub struct FloorBeacon {
+    pub step: u64,
+    pub sender: u32,
+    pub kind: u32,
+    pub seq: u64,
+    pub send_time_ns: u64,
+    pub rest: [u64; 1043],
+}
 
 /// The deployment's payloads by size: `estimate` 80 B, `link` 104 B, `beacon` 8376 B.
 pub const FLOOR_PAYLOADS: [&str; 3] = ["estimate", "link", "beacon"];
@@ -346,7 +361,7 @@ pub const FLOOR_PAYLOADS: [&str; 3] = ["estimate", "link", "beacon"];
 pub fn payload_bytes(name: &str) -> usize {
     match name {
         "link" => std::mem::size_of::<LinkSample>(),
-        "beacon" => std::mem::size_of::<Beacon>(),
+        "beacon" => std::mem::size_of::<FloorBeacon>(),
         _ => std::mem::size_of::<Estimate>(),
     }
 }
@@ -357,6 +372,7 @@ fn floor_spec<T: FloorMsg>(dir: &str) -> ServiceSpec {
         name: format!("delaytrack/floor/{}/{dir}", T::NAME),
         payload: T::NAME,
         payload_size: std::mem::size_of::<T>(),
+        slice_len: 0,
         publishers: 1,
         subscribers: 1,
         buffer: 16,
@@ -420,7 +436,7 @@ pub fn run_floor_peer(iox_config: &Path, payload: &str, cpu: Option<usize>, pare
     match payload {
         "estimate" => peer::<Estimate>(&cfg, parent),
         "link" => peer::<LinkSample>(&cfg, parent),
-        "beacon" => peer::<Beacon>(&cfg, parent),
+        "beacon" => peer::<FloorBeacon>(&cfg, parent),
         p => Err(IpcError::Input(format!("{role}: --payload {p}: expected estimate, link or beacon"))),
     }
 }
@@ -473,7 +489,7 @@ pub fn ipc_floor(payload: &str, cpus: [usize; 2], rounds: u64) -> Result<IpcFloo
     let r = match payload {
         "estimate" => ping::<Estimate>(&cfg, &cfg_path, payload, cpus, rounds),
         "link" => ping::<LinkSample>(&cfg, &cfg_path, payload, cpus, rounds),
-        "beacon" => ping::<Beacon>(&cfg, &cfg_path, payload, cpus, rounds),
+        "beacon" => ping::<FloorBeacon>(&cfg, &cfg_path, payload, cpus, rounds),
         p => Err(IpcError::Input(format!("ipc-floor: payload {p}: expected estimate, link or beacon"))),
     };
     let c = cleanup_prefix(&cfg, &prefix);
@@ -509,22 +525,14 @@ fn ping<T: FloorMsg>(
     let pings = Outbox::<T>::open(&node, role, &floor_spec::<T>("ping"), FLOOR_TIMEOUT)?;
     let ws = waitset(role)?;
     let _g = ws.attach_notification(&pongs).ctx(role, "attaching the pong inbox")?;
-    let exe = std::env::current_exe().map_err(|e| IpcError::io(Path::new("the current executable"), e))?;
-    let me = std::process::id();
-    let mut child = Command::new(&exe)
-        .args(["role", "floor-peer", "--iox-config"])
-        .arg(cfg_path)
-        .args(["--payload", payload, "--cpu", &cpus[1].to_string(), "--parent", &me.to_string()])
-        .stdin(Stdio::null())
-        .stdout(Stdio::null())
-        .env("NO_COLOR", "1")
-        .spawn()
-        .map_err(|e| IpcError::io(&exe, e))?;
+    let cpu = cpus[1].to_string();
+    let cfg_arg = cfg_path.display().to_string();
+    let mut child = spawn_peer(&["floor-peer", "--iox-config", &cfg_arg, "--payload", payload, "--cpu", &cpu])?;
     let pid = child.id();
     let result = (|| {
         // the peer's ports exist before the first ping (a notification before a listener wakes nobody)
-        let (ps, ev) = crate::ipc::services::open::<T>(&node, role, &floor_spec::<T>("ping"))?;
-        let (ps2, ev2) = crate::ipc::services::open::<T>(&node, role, &floor_spec::<T>("pong"))?;
+        let (ps, ev) = crate::ipc::services::open::<T, ()>(&node, role, &floor_spec::<T>("ping"))?;
+        let (ps2, ev2) = crate::ipc::services::open::<T, ()>(&node, role, &floor_spec::<T>("pong"))?;
         let t = Instant::now();
         while !(ps.dynamic_config().number_of_subscribers() >= 1
             && ev.dynamic_config().number_of_listeners() >= 1
@@ -574,25 +582,46 @@ fn ping<T: FloorMsg>(
         })
     })();
     // reap the peer by pid: it exits on the stop ping; if not, within a few seconds, kill it
-    let t = Instant::now();
-    let status = loop {
-        match child.try_wait() {
-            Ok(Some(s)) => break Some(s),
-            Ok(None) if t.elapsed() < Duration::from_secs(3) => std::thread::sleep(Duration::from_millis(2)),
-            _ => {
-                // SAFETY: kill(2) on our own unreaped child.
-                unsafe { libc::kill(pid as i32, libc::SIGKILL) };
-                let _ = child.wait();
-                break None;
-            }
-        }
-    };
+    let status = reap_within(&mut child, Duration::from_secs(3));
     let _ = set_affinity(0, &before);
     drop(node);
     let r = result?;
     match status {
         Some(s) if s.success() => Ok(r),
         s => Err(IpcError::Child(format!("{role}: the floor peer (pid {pid}) ended with {s:?}"))),
+    }
+}
+
+/// Starts `delaytrack role <args> --parent <this pid>` (a floor's second process), its standard
+/// input and output closed.
+pub fn spawn_peer(args: &[&str]) -> Result<std::process::Child, IpcError> {
+    let exe = std::env::current_exe().map_err(|e| IpcError::io(Path::new("the current executable"), e))?;
+    Command::new(&exe)
+        .arg("role")
+        .args(args)
+        .args(["--parent", &std::process::id().to_string()])
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .env("NO_COLOR", "1")
+        .spawn()
+        .map_err(|e| IpcError::io(&exe, e))
+}
+
+/// Waits up to `limit` for `child` to exit; then kills it (SIGKILL, by its pid) and reaps it.
+/// Returns its status if it exited by itself.
+pub fn reap_within(child: &mut std::process::Child, limit: Duration) -> Option<std::process::ExitStatus> {
+    let t = Instant::now();
+    loop {
+        match child.try_wait() {
+            Ok(Some(s)) => return Some(s),
+            Ok(None) if t.elapsed() < limit => std::thread::sleep(Duration::from_millis(2)),
+            _ => {
+                // SAFETY: kill(2) on our own unreaped child.
+                unsafe { libc::kill(child.id() as i32, libc::SIGKILL) };
+                let _ = child.wait();
+                return None;
+            }
+        }
     }
 }
 

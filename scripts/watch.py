@@ -11,7 +11,8 @@ safe overflow: a slow or stopped reader loses its oldest samples and never slows
 
 One JSON object per sample: `kind` ("step" or "end"), `step`, `seq`, `steps`, `mode`,
 `elapsed_s`, `mse`, `truth`, `xhat` (one 6-vector per sensor), `sq_err`, the counters and the hop
-latency percentiles (the layout is `delaytrack::Monitor`, see the README). The script ends after
+latency percentiles (the layout: user header `delaytrack::Monitor`, payload a slice of
+`delaytrack::MonitorSensor`, one per sensor, whatever the number of sensors; see the README). The script ends after
 the `end` sample, after `--max-samples`, when the launch is gone, or after `--timeout` seconds
 (exit 1 if it received nothing by then).
 """
@@ -23,11 +24,9 @@ import os
 import sys
 import time
 
-MAX_SENSORS = 32
-
 
 class Monitor(ctypes.Structure):
-    """`delaytrack::Monitor` (2128 bytes, 8-byte aligned; README, section "Services")."""
+    """`delaytrack::Monitor`, the user header (208 bytes, 8-byte aligned; README, "Payloads")."""
 
     _fields_ = [
         ("step", ctypes.c_uint64),
@@ -53,9 +52,6 @@ class Monitor(ctypes.Structure):
         ("lateness_p99_us", ctypes.c_double),
         ("lateness_max_us", ctypes.c_double),
         ("truth", ctypes.c_double * 6),
-        ("xhat", (ctypes.c_double * 6) * MAX_SENSORS),
-        ("sq_err", ctypes.c_double * MAX_SENSORS),
-        ("fdi", ctypes.c_uint32 * MAX_SENSORS),
     ]
 
     @staticmethod
@@ -63,11 +59,27 @@ class Monitor(ctypes.Structure):
         return "delaytrack::Monitor"
 
 
-assert ctypes.sizeof(Monitor) == 2128, ctypes.sizeof(Monitor)
+class MonitorSensor(ctypes.Structure):
+    """`delaytrack::MonitorSensor`, one sensor's entry of the slice payload (64 bytes)."""
+
+    _fields_ = [
+        ("xhat", ctypes.c_double * 6),
+        ("sq_err", ctypes.c_double),
+        ("fdi", ctypes.c_uint32),
+        ("_pad", ctypes.c_uint32),
+    ]
+
+    @staticmethod
+    def type_name() -> str:
+        return "delaytrack::MonitorSensor"
 
 
-def as_dict(m: Monitor) -> dict:
-    n = m.n_sensors
+assert ctypes.sizeof(Monitor) == 208, ctypes.sizeof(Monitor)
+assert ctypes.sizeof(MonitorSensor) == 64, ctypes.sizeof(MonitorSensor)
+
+
+def as_dict(m: Monitor, sensors) -> dict:
+    n = min(m.n_sensors, sensors.len())
     return {
         "kind": "step" if m.kind == 0 else "end",
         "step": m.step,
@@ -78,9 +90,9 @@ def as_dict(m: Monitor) -> dict:
         "elapsed_s": m.elapsed_s,
         "mse": m.mse,
         "truth": list(m.truth),
-        "xhat": [list(m.xhat[i]) for i in range(n)],
-        "sq_err": [m.sq_err[i] for i in range(n)],
-        "fdi": [{0: "off", 1: "clear", 2: "isolated"}.get(m.fdi[i], "off") for i in range(n)],
+        "xhat": [list(sensors[i].xhat) for i in range(n)],
+        "sq_err": [sensors[i].sq_err for i in range(n)],
+        "fdi": [{0: "off", 1: "clear", 2: "isolated"}.get(sensors[i].fdi, "off") for i in range(n)],
         "ticks_late": m.ticks_late,
         "lost": m.lost,
         "out_of_order": m.out_of_order,
@@ -145,7 +157,8 @@ def main() -> int:
     # has created the monitor service
     while True:
         try:
-            service = node.service_builder(name).publish_subscribe(Monitor).open()
+            builder = node.service_builder(name).publish_subscribe(iox2.Slice[MonitorSensor]).user_header(Monitor)
+            service = builder.open()
             break
         except Exception as e:  # the bindings raise PublishSubscribeOpenError
             if time.monotonic() > deadline or not alive(launch["launcher_pid"]):
@@ -166,8 +179,8 @@ def main() -> int:
                 sample = subscriber.receive()
                 if sample is None:
                     break
-                m = sample.payload().contents
-                d = as_dict(m)
+                m = sample.user_header().contents
+                d = as_dict(m, sample.payload())
                 if last_seq is not None and m.seq > last_seq + 1:
                     lost_to_overflow += m.seq - last_seq - 1
                 last_seq = m.seq

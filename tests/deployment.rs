@@ -13,6 +13,8 @@ use std::time::{Duration, Instant};
 
 #[path = "common/matrix_weights.rs"]
 mod common;
+#[path = "common/geo64.rs"]
+mod geo64;
 
 const STEPS: &str = "2000";
 /// A bias of 5 sigma_r on sensor 2 from step 400, with fault detection and isolation.
@@ -291,6 +293,24 @@ fn assert_matches(launch: &Launch, r: &Reference) {
         assert!(s["latency_us"][hop]["p50_us"].as_f64().is_some_and(|v| v > 0.0), "{hop}: {s}");
     }
     assert!(s["steps_per_second"].as_f64().is_some_and(|v| v > 0.0));
+}
+
+/// Past the old 32-sensor limit of the fixed payloads (the beacon and the monitor are now sized
+/// from the scenario): 64 sensors (ipc_config/geo64.toml, local gains) on one host give the files
+/// of `simulate --trials 1` byte for byte.
+#[test]
+fn sixty_four_sensors_match_simulate_byte_for_byte() {
+    let dir = tempfile::tempdir().unwrap();
+    let sim = geo64::simulate(dir.path());
+    let mut l = Launch::start(&["--scenario", geo64::GEO64, "--steps", geo64::STEPS]);
+    let o = l.finish(Duration::from_secs(180));
+    assert_ok(&o, &l.out);
+    for f in ["estimates.csv", "truth.csv", "measurements.csv", "mse.csv", "scenario.json"] {
+        assert_same_file(&l.out.join(f), &sim.join(f));
+    }
+    assert_eq!(l.info()["verification"]["identical"], true);
+    assert_eq!(json(&l.out.join("summary.json"))["lost"], 0);
+    l.assert_clean();
 }
 
 /// The default scenario (built-in paper.toml, random delays 0..=20, tuned gains resolved by the
@@ -835,12 +855,12 @@ fn observers_reading_or_frozen_leave_the_run_byte_identical() {
             st.on_sample(&m);
         }
     }
-    let last = st.last.unwrap();
+    let last = st.last.clone().unwrap();
     let frame = delaytrack::ui::watch::frame_text(&st, 100, 24);
     assert!(frame.contains(&format!("launch {}", view.target.prefix)), "{frame}");
-    assert!(frame.contains(&format!("step {}/{STEPS}", last.step)), "{frame}");
+    assert!(frame.contains(&format!("step {}/{STEPS}", last.head.step)), "{frame}");
     assert!(frame.contains("sensor 5") && frame.contains("hop latency"), "{frame}");
-    assert!(frame.contains(&format!("{:.3e}", last.sq_err[3])), "sensor 3's error in {frame}");
+    assert!(frame.contains(&format!("{:.3e}", last.sensors[3].sq_err)), "sensor 3's error in {frame}");
     drop(view);
 
     // the in-process reference only now: the run must not end before the observers attach

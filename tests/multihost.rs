@@ -11,6 +11,9 @@ use std::process::{Child, Command, Output, Stdio};
 use std::sync::OnceLock;
 use std::time::{Duration, Instant};
 
+#[path = "common/geo64.rs"]
+mod geo64;
+
 const STEPS: &str = "400";
 
 fn delaytrack() -> Command {
@@ -69,14 +72,19 @@ struct Hosts {
 
 impl Hosts {
     fn start(args: &[&str]) -> Hosts {
+        let mut a = vec!["--gains", reference().gains.to_str().unwrap()];
+        a.extend(args);
+        Self::start_own_gains(&a)
+    }
+
+    /// A run that resolves its gains itself (or takes them from `args`).
+    fn start_own_gains(args: &[&str]) -> Hosts {
         let dir = tempfile::tempdir().unwrap();
         let out = dir.path().join("hosts");
         let child = delaytrack()
             .process_group(0)
             .args(["-q", "launch", "--out"])
             .arg(&out)
-            .arg("--gains")
-            .arg(&reference().gains)
             .args(args)
             .stdout(Stdio::piped())
             .stderr(Stdio::piped())
@@ -189,6 +197,32 @@ fn three_domains_match_simulate_byte_for_byte() {
     same_as_simulate(3, Some("0,1,1,2,2,2"));
 }
 
+/// Past the old 32-sensor limit of the fixed payloads (the beacon and the monitor are sized from
+/// the scenario): 64 sensors (ipc_config/geo64.toml, local gains) over two domains, lock-step,
+/// give the files of `simulate --trials 1` byte for byte, and leave nothing in /dev/shm.
+#[test]
+fn sixty_four_sensors_over_two_domains_match_simulate() {
+    let dir = tempfile::tempdir().unwrap();
+    let sim = geo64::simulate(dir.path());
+    let (o, h) = Hosts::start_own_gains(&["--hosts", "2", "--scenario", geo64::GEO64, "--steps", geo64::STEPS]).wait();
+    assert!(o.status.success(), "launch --hosts 2 of 64 sensors failed: {}", String::from_utf8_lossy(&o.stderr));
+    for f in ["estimates.csv", "truth.csv", "measurements.csv", "mse.csv", "scenario.json"] {
+        let a = std::fs::read(h.out.join("h0").join(f)).unwrap();
+        let b = std::fs::read(sim.join(f)).unwrap();
+        assert!(a == b, "{f} of the 64-sensor 2-domain launch differs from simulate --trials 1");
+    }
+    let hj = json(&h.out.join("hosts.json"));
+    assert_eq!(hj["verification"]["identical"], true);
+    assert_eq!(json(&h.out.join("summary.json"))["processes"], 64 + 1 + 2 * 2);
+    for host in ["h0", "h1"] {
+        for p in h.pids(host) {
+            assert!(!alive(p), "process {p} of {host} still runs");
+        }
+        let prefix = h.prefix(host).unwrap();
+        assert!(shm_files(&prefix).is_empty(), "{host} left {:?}", shm_files(&prefix));
+    }
+}
+
 /// Killing every process of domain h1 (its launcher and children, SIGKILL, by pid) ends the run:
 /// the bridge of h0 sees h1's Zenoh session go (not a timeout), the launch exits non-zero naming
 /// domain 1 and host h1, and h0 and the launcher remove all shared memory (h1's too).
@@ -196,15 +230,21 @@ fn three_domains_match_simulate_byte_for_byte() {
 fn a_killed_domain_ends_the_run_naming_it() {
     let h = Hosts::start(&["--hosts", "2", "--steps", "200000", "--no-verify"]);
     let t0 = Instant::now();
+    // every process of both domains started; then the run itself (the estimates reach the files
+    // only every 65536 steps, a minute on a loaded machine, so it is given a few seconds instead)
+    let running = |host: &str| {
+        let text = std::fs::read_to_string(h.out.join(host).join("launch.json")).unwrap_or_default();
+        serde_json::from_str::<serde_json::Value>(&text).is_ok_and(|j| j["status"] == "running")
+    };
     let (pids, prefixes) = loop {
         let p1 = h.pids("h1");
-        let ready = p1.len() >= 4 && h.out.join("h0").join("estimates.csv").metadata().is_ok_and(|m| m.len() > 10_000);
-        if ready {
+        if p1.len() >= 4 && running("h0") && running("h1") {
             break (p1, [h.prefix("h0").unwrap(), h.prefix("h1").unwrap()]);
         }
         assert!(t0.elapsed() < Duration::from_secs(60), "the run did not start");
         std::thread::sleep(Duration::from_millis(50));
     };
+    std::thread::sleep(Duration::from_secs(3));
     let killed = Instant::now();
     for p in &pids {
         kill(*p, libc::SIGKILL);

@@ -84,6 +84,28 @@ pub fn from_bytes<T: Wire>(b: &[u8]) -> Option<T> {
     Some(unsafe { std::ptr::read_unaligned(b.as_ptr().cast::<T>()) })
 }
 
+/// A beacon as it crosses hosts: its header's bytes, then its values' (native f64s).
+pub fn beacon_to_bytes(head: &Beacon, values: &[f64]) -> Vec<u8> {
+    let mut b = Vec::with_capacity(std::mem::size_of::<Beacon>() + 8 * values.len());
+    b.extend_from_slice(to_bytes(head));
+    for v in values {
+        b.extend_from_slice(&v.to_ne_bytes());
+    }
+    b
+}
+
+/// The beacon in `b`, if its size is the header's plus its `n_values` values.
+pub fn beacon_from_bytes(b: &[u8]) -> Option<(Beacon, Vec<f64>)> {
+    let h = std::mem::size_of::<Beacon>();
+    let head: Beacon = from_bytes(b.get(..h)?)?;
+    let rest = &b[h..];
+    if rest.len() != 8 * head.n_values as usize {
+        return None;
+    }
+    let values = rest.chunks_exact(8).map(|c| f64::from_ne_bytes(c.try_into().expect("8 bytes"))).collect();
+    Some((head, values))
+}
+
 /// An eventfd that the Zenoh callbacks write and the bridge's WaitSet watches.
 #[derive(Debug)]
 pub struct Wake {
@@ -353,7 +375,7 @@ pub fn run_bridge(args: &RoleArgs, out: Option<&Path>) -> Result<(), IpcError> {
         (None, None, Some(Outbox::<Report>::open(&node, &role, &cx.spec(ServiceKind::Report), cx.timeout)?))
     } else {
         (
-            Some(Outbox::<Beacon>::open(&node, &role, &cx.spec(ServiceKind::Beacon), cx.timeout)?),
+            Some(Outbox::<[f64], Beacon>::open(&node, &role, &cx.spec(ServiceKind::Beacon), cx.timeout)?),
             Some(Inbox::<Report>::open(&node, &role, &cx.spec(ServiceKind::Report))?),
             None,
         )
@@ -415,7 +437,8 @@ pub fn run_bridge(args: &RoleArgs, out: Option<&Path>) -> Result<(), IpcError> {
                 .map_err(zerr(&role, "declaring its ready token"))?,
         );
     }
-    let beacon_in = if sup { Some(Inbox::<Beacon>::open(&node, &role, &cx.spec(ServiceKind::Beacon))?) } else { None };
+    let beacon_in =
+        if sup { Some(Inbox::<[f64], Beacon>::open(&node, &role, &cx.spec(ServiceKind::Beacon))?) } else { None };
     let ws = waitset(&role)?;
     let _gw = ws.attach_notification(&*wake).ctx(&role, "attaching the Zenoh wake-up")?;
     let _ge = ws.attach_notification(&est_in).ctx(&role, "attaching the estimate inbox")?;
@@ -443,10 +466,13 @@ pub fn run_bridge(args: &RoleArgs, out: Option<&Path>) -> Result<(), IpcError> {
             match m {
                 Incoming::Token { what, d, put } => peers.on_token(what, d, put, exit_seen)?,
                 Incoming::Beacon(b) => {
-                    let b: Beacon = decode(&role, &b, "beacon")?;
+                    let (b, values) = beacon_from_bytes(&b).ok_or_else(|| IpcError::Protocol {
+                        role: role.clone(),
+                        msg: format!("a beacon of {} bytes from Zenoh, not a header and its values", b.len()),
+                    })?;
                     let exit = b.kind == BeaconKind::Exit as u32;
                     let out = beacon_out.as_ref().expect("beacons come in only where the supervisor is not");
-                    out.send_with(b)?;
+                    out.send_slice(b, &values)?;
                     out.notify()?;
                     stats.beacons += 1;
                     exit_seen |= exit;
@@ -484,11 +510,12 @@ pub fn run_bridge(args: &RoleArgs, out: Option<&Path>) -> Result<(), IpcError> {
         }
         if let Some(b) = &beacon_in {
             while let Some(s) = b.receive()? {
-                waiter.progressed(b.noticed(), s.send_time_ns);
+                let head = s.user_header();
+                waiter.progressed(b.noticed(), head.send_time_ns);
                 let p = beacon_pub.as_ref().expect("a beacon publisher where the supervisor is");
-                p.put(to_bytes(&*s)).wait().map_err(zerr(&role, "publishing a beacon"))?;
+                p.put(beacon_to_bytes(head, s.payload())).wait().map_err(zerr(&role, "publishing a beacon"))?;
                 stats.beacons += 1;
-                exit_seen |= s.kind == BeaconKind::Exit as u32;
+                exit_seen |= head.kind == BeaconKind::Exit as u32;
             }
         }
         if exit_seen {
@@ -669,6 +696,21 @@ mod tests {
         let back: Estimate = from_bytes(&shifted[1..]).unwrap();
         assert_eq!(back.step, 7);
         assert!(from_bytes::<Estimate>(&b[1..]).is_none());
+    }
+
+    /// A beacon crosses as its header and its values, read back bit for bit; a buffer whose
+    /// length does not match the header's `n_values` is refused.
+    #[test]
+    fn beacon_bytes_round_trip() {
+        let values = [0.1, -0.0, 1e-300, f64::MAX, 7.0];
+        let head = Beacon { step: 3, sender: SUPERVISOR_ID, seq: 2, n_sensors: 64, n_values: 5, ..Default::default() };
+        let b = beacon_to_bytes(&head, &values);
+        assert_eq!(b.len(), 48 + 5 * 8);
+        let (h, v) = beacon_from_bytes(&b).unwrap();
+        assert_eq!((h.step, h.seq, h.n_sensors, h.n_values), (3, 2, 64, 5));
+        assert_eq!(v.iter().map(|x| x.to_bits()).collect::<Vec<_>>(), values.map(f64::to_bits).to_vec());
+        assert!(beacon_from_bytes(&b[..b.len() - 8]).is_none());
+        assert!(beacon_from_bytes(&b[..40]).is_none());
     }
 
     /// A peer that leaves without `bye` is a lost domain, named with its host; after `bye`, or

@@ -276,9 +276,11 @@ pub fn domain_spec(kind: ServiceKind, n: usize, dom: &Domain) -> ServiceSpec {
     ServiceSpec { publishers, subscribers, own_subscribers, nodes, ..base }
 }
 
-/// The services of domain `dom` (the monitor only where the supervisor is).
-pub fn domain_specs(n: usize, dom: &Domain) -> Vec<ServiceSpec> {
-    let mut v = vec![domain_spec(ServiceKind::Beacon, n, dom), domain_spec(ServiceKind::Estimate, n, dom)];
+/// The services of domain `dom` (the monitor only where the supervisor is), the beacon sized
+/// for `values` measurement values per step.
+pub fn domain_specs(n: usize, values: usize, dom: &Domain) -> Vec<ServiceSpec> {
+    let beacon = domain_spec(ServiceKind::Beacon, n, dom).with_values(values);
+    let mut v = vec![beacon, domain_spec(ServiceKind::Estimate, n, dom)];
     v.extend(dom.sensors().into_iter().map(|i| domain_spec(ServiceKind::Link(i), n, dom)));
     v.push(domain_spec(ServiceKind::Report, n, dom));
     if dom.has_supervisor() {
@@ -359,8 +361,8 @@ mod tests {
         let beacon_subs: usize = doms.iter().map(|d| domain_spec(ServiceKind::Beacon, 6, d).subscribers).sum();
         // every node, every emulator, and the supervisor domain's bridge
         assert_eq!(beacon_subs, 6 + 3 + 1);
-        assert_eq!(domain_specs(6, &doms[0]).len(), 2 + 2 + 2);
-        assert_eq!(domain_specs(6, &doms[1]).len(), 2 + 2 + 1);
+        assert_eq!(domain_specs(6, 12, &doms[0]).len(), 2 + 2 + 2);
+        assert_eq!(domain_specs(6, 12, &doms[1]).len(), 2 + 2 + 1);
         assert_eq!(emulator_id(0), EMULATOR_ID);
     }
 }

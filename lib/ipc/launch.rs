@@ -349,8 +349,8 @@ fn launch_any(o: &LaunchOptions, target: Option<&DomainTarget>) -> Result<Domain
     let text = toml::to_string(&cfg).map_err(|e| IpcError::Input(format!("iceoryx2 config: {e}")))?;
     std::fs::write(&cfg_path, text).map_err(|e| IpcError::io(&cfg_path, e))?;
     let specs = match &domain {
-        Some(d) => super::domain::domain_specs(sc.n(), d),
-        None => ServiceSpec::all(sc.n()),
+        Some(d) => super::domain::domain_specs(sc.n(), super::beacon_values(&sc), d),
+        None => ServiceSpec::all(sc.n(), super::beacon_values(&sc)),
     };
     let needed: u64 = specs.iter().map(ServiceSpec::shm_bytes).sum::<u64>() * 2 + (4 << 20);
     check_shm_space(needed)?;

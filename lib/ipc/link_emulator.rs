@@ -324,7 +324,7 @@ pub fn run_link_emulator(args: &RoleArgs) -> Result<(), IpcError> {
     let mut me = LinkEmulator::for_domain(&role, &cx.sc, cx.mode, cx.period_ns, cx.domain.as_ref());
 
     let node = cx.node("link-emulator")?;
-    let beacons = Inbox::<Beacon>::open(&node, &role, &cx.spec(ServiceKind::Beacon))?;
+    let beacons = Inbox::<[f64], Beacon>::open(&node, &role, &cx.spec(ServiceKind::Beacon))?;
     let estimates = Inbox::<Estimate>::open(&node, &role, &cx.spec(ServiceKind::Estimate))?;
     // one outbox per receiver on this domain (every sensor on one host)
     let links = (0..n)
@@ -347,8 +347,9 @@ pub fn run_link_emulator(args: &RoleArgs) -> Result<(), IpcError> {
         estimates.drain()?;
         timer.clear();
         while let Some(b) = beacons.receive()? {
+            let b = b.user_header();
             waiter.progressed(beacons.noticed(), b.send_time_ns);
-            if me.on_beacon(&b)? == Flow::Exit {
+            if me.on_beacon(b)? == Flow::Exit {
                 return Ok(());
             }
         }

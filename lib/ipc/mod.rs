@@ -31,6 +31,8 @@ pub mod sensor_node;
 pub mod services;
 pub mod summary;
 pub mod supervisor;
+#[cfg(feature = "zenoh")]
+pub mod zenoh_floor;
 
 use std::path::{Path, PathBuf};
 use std::time::Duration;
@@ -362,13 +364,14 @@ impl RoleContext {
             Some(d) => domain::domain_spec(kind, self.sc.n(), d),
             None => services::ServiceSpec::of(kind, self.sc.n()),
         }
+        .with_values(beacon_values(&self.sc))
     }
 
     /// Every service of this process's domain.
     pub fn specs(&self) -> Vec<services::ServiceSpec> {
         match &self.domain {
-            Some(d) => domain::domain_specs(self.sc.n(), d),
-            None => services::ServiceSpec::all(self.sc.n()),
+            Some(d) => domain::domain_specs(self.sc.n(), beacon_values(&self.sc), d),
+            None => services::ServiceSpec::all(self.sc.n(), beacon_values(&self.sc)),
         }
     }
 
@@ -387,17 +390,17 @@ impl RoleContext {
     }
 }
 
-/// Checks that the scenario fits the fixed payloads.
+/// Measurement values of one step over all sensors, `sum_i |N_i|`: the beacon's slice length.
+pub fn beacon_values(sc: &Scenario) -> usize {
+    (0..sc.n()).map(|i| sc.graph.degree(i)).sum()
+}
+
+/// Checks that the scenario fits the wire format: the beacon and the monitor are sized from the
+/// scenario, but their headers count sensors and values in `u32`.
 pub fn check_limits(sc: &Scenario) -> Result<(), IpcError> {
-    let n = sc.n();
-    if n > MAX_SENSORS {
-        return Err(IpcError::Limits(format!("{n} sensors, the deployment supports at most {MAX_SENSORS}")));
-    }
-    let values: usize = (0..n).map(|i| sc.graph.degree(i)).sum();
-    if values > MAX_VALUES {
-        return Err(IpcError::Limits(format!(
-            "{values} measurement values per step, the beacon holds at most {MAX_VALUES}"
-        )));
+    let values = beacon_values(sc);
+    if u32::try_from(values).is_err() {
+        return Err(IpcError::Limits(format!("{values} measurement values per step, more than a beacon counts (u32)")));
     }
     Ok(())
 }

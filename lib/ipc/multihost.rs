@@ -72,7 +72,7 @@ pub struct HostsReport {
 }
 
 /// Free TCP ports on 127.0.0.1, one per domain (bound together, so they differ, then released).
-fn free_ports(k: usize) -> Result<Vec<u16>, IpcError> {
+pub(crate) fn free_ports(k: usize) -> Result<Vec<u16>, IpcError> {
     let ls = (0..k)
         .map(|_| std::net::TcpListener::bind("127.0.0.1:0"))
         .collect::<Result<Vec<_>, _>>()

@@ -24,7 +24,7 @@ use iceoryx2::prelude::*;
 use super::cleanup::{base_root, cleanup_prefix, global_mgmt_path, nodes_alive, prefix_of};
 use super::launch::{base_config, launch_config, LaunchJson, CONFIG_FILE};
 use super::lifecycle::{alive, waitset};
-use super::payload::{Monitor, MonitorKind, FDI_CLEAR, FDI_ISOLATED, MONITOR_REALTIME};
+use super::payload::{Monitor, MonitorKind, MonitorSample, MonitorSensor, FDI_CLEAR, FDI_ISOLATED, MONITOR_REALTIME};
 use super::services::{Inbox, ServiceSpec};
 use super::{Ctx, IpcError};
 
@@ -130,7 +130,7 @@ impl Target {
 /// An attached observer: a node of its own in the launch, and the monitor inbox.
 pub struct Observer {
     pub target: Target,
-    inbox: Option<Inbox<Monitor>>,
+    inbox: Option<Inbox<[MonitorSensor], Monitor>>,
     ws: WaitSet<ipc::Service>,
     node: Option<Node<ipc::Service>>,
 }
@@ -165,7 +165,7 @@ impl Observer {
         // has created its services: retry while the launcher runs
         let start = Instant::now();
         let inbox = loop {
-            match Inbox::<Monitor>::open_existing(&node, &role, &ServiceSpec::monitor_for_observer()) {
+            match Inbox::<[MonitorSensor], Monitor>::open_existing(&node, &role, &ServiceSpec::monitor_for_observer()) {
                 Ok(i) => break i,
                 Err(e) if start.elapsed() < FIND_TIMEOUT && target.alive() => {
                     tracing::debug!("{e}; retrying");
@@ -179,7 +179,7 @@ impl Observer {
     }
 
     /// Every sample that is there, after waiting up to `timeout` for a notification.
-    pub fn next(&self, timeout: Duration) -> Result<Vec<Monitor>, IpcError> {
+    pub fn next(&self, timeout: Duration) -> Result<Vec<MonitorSample>, IpcError> {
         let mut out = self.take()?;
         if out.is_empty() {
             let inbox = self.inbox.as_ref().expect("present until drop");
@@ -192,12 +192,12 @@ impl Observer {
         Ok(out)
     }
 
-    fn take(&self) -> Result<Vec<Monitor>, IpcError> {
+    fn take(&self) -> Result<Vec<MonitorSample>, IpcError> {
         let inbox = self.inbox.as_ref().expect("present until drop");
         inbox.drain()?;
         let mut out = Vec::new();
         while let Some(s) = inbox.receive()? {
-            out.push(*s);
+            out.push(MonitorSample { head: *s.user_header(), sensors: s.payload().to_vec() });
         }
         Ok(out)
     }
@@ -211,7 +211,7 @@ pub const HISTORY: usize = 600;
 pub struct WatchState {
     pub prefix: String,
     /// The latest sample.
-    pub last: Option<Monitor>,
+    pub last: Option<MonitorSample>,
     /// `(step, mse)` of the latest [`HISTORY`] samples received.
     pub mse: VecDeque<(u64, f64)>,
     /// Samples received, and samples lost to the overflow (gaps in `seq`): a reader that is slower
@@ -229,9 +229,10 @@ impl WatchState {
         WatchState { prefix: prefix.to_string(), ..Default::default() }
     }
 
-    pub fn on_sample(&mut self, m: &Monitor) {
+    pub fn on_sample(&mut self, sample: &MonitorSample) {
+        let m = &sample.head;
         if let Some(last) = &self.last {
-            self.lost_to_overflow += m.seq.saturating_sub(last.seq + 1);
+            self.lost_to_overflow += m.seq.saturating_sub(last.head.seq + 1);
         } else {
             self.lost_to_overflow += m.seq;
         }
@@ -244,23 +245,35 @@ impl WatchState {
                 self.mse.pop_front();
             }
         }
-        self.last = Some(*m);
+        self.last = Some(sample.clone());
     }
 
     /// The latest sample's real-time period in ms (lock-step: `None`).
     pub fn period_ms(&self) -> Option<f64> {
-        self.last.filter(|m| m.mode == MONITOR_REALTIME).map(|m| m.period_ns as f64 / 1e6)
+        let m = &self.last.as_ref()?.head;
+        (m.mode == MONITOR_REALTIME).then(|| m.period_ns as f64 / 1e6)
     }
 
     /// Steps per second so far.
     pub fn steps_per_second(&self) -> f64 {
-        self.last.map_or(0.0, |m| if m.elapsed_s > 0.0 { m.step as f64 / m.elapsed_s } else { 0.0 })
+        let Some(m) = self.last.as_ref().map(|s| &s.head) else { return 0.0 };
+        if m.elapsed_s > 0.0 {
+            m.step as f64 / m.elapsed_s
+        } else {
+            0.0
+        }
     }
 }
 
 /// One monitor sample as a JSON object (what `delaytrack watch --json` prints per line).
-pub fn sample_json(m: &Monitor) -> serde_json::Value {
-    let n = (m.n_sensors as usize).min(m.xhat.len());
+pub fn sample_json(sample: &MonitorSample) -> serde_json::Value {
+    let (m, sensors) = (&sample.head, &sample.sensors);
+    let n = (m.n_sensors as usize).min(sensors.len());
+    let fdi = |f: u32| match f {
+        FDI_ISOLATED => "isolated",
+        FDI_CLEAR => "clear",
+        _ => "off",
+    };
     serde_json::json!({
         "kind": if m.kind == MonitorKind::End as u32 { "end" } else { "step" },
         "step": m.step,
@@ -270,9 +283,9 @@ pub fn sample_json(m: &Monitor) -> serde_json::Value {
         "elapsed_s": m.elapsed_s,
         "mse": m.mse,
         "truth": m.truth,
-        "xhat": m.xhat[..n],
-        "sq_err": m.sq_err[..n],
-        "fdi": m.fdi[..n].iter().map(|&f| match f { FDI_ISOLATED => "isolated", FDI_CLEAR => "clear", _ => "off" }).collect::<Vec<_>>(),
+        "xhat": sensors[..n].iter().map(|e| e.xhat).collect::<Vec<_>>(),
+        "sq_err": sensors[..n].iter().map(|e| e.sq_err).collect::<Vec<_>>(),
+        "fdi": sensors[..n].iter().map(|e| fdi(e.fdi)).collect::<Vec<_>>(),
         "ticks_late": m.ticks_late,
         "lost": m.lost,
         "out_of_order": m.out_of_order,

@@ -1,17 +1,20 @@
 //! The payloads of the deployment, defined once for every process (and documented for other
 //! iceoryx2 clients in README.md, section "Deployment").
 //!
-//! All are `#[repr(C)]`, fixed-size, [`ZeroCopySend`] and carry an explicit `type_name`, so any
-//! process (in any language) that uses the same layout and name can open the services. Every
-//! payload starts with the same four header fields: step stamp, sender, sequence number and the
-//! sender's `CLOCK_MONOTONIC` send time in nanoseconds. Padding is explicit.
+//! All are `#[repr(C)]`, [`ZeroCopySend`] and carry an explicit `type_name`, so any process (in
+//! any language) that uses the same layout and name can open the services. Every payload (or,
+//! for the two services whose size grows with the scenario, its iceoryx2 user header) starts
+//! with the same four header fields: step stamp, sender, sequence number and the sender's
+//! `CLOCK_MONOTONIC` send time in nanoseconds. Padding is explicit.
+//!
+//! Fixed-size: [`Estimate`], [`LinkSample`], [`Report`] (none depends on the sensor count).
+//! Sized from the scenario, with an iceoryx2 slice payload whose publisher reserves
+//! `initial_max_slice_len` elements: the beacon (user header [`Beacon`], payload `[f64]`, every
+//! measurement value of the step) and the monitor (user header [`Monitor`], payload
+//! `[MonitorSensor]`, one entry per sensor).
 
 use iceoryx2::prelude::*;
 
-/// Most sensors a deployment supports (fixed payload sizes).
-pub const MAX_SENSORS: usize = 32;
-/// Most measurement values of one step over all sensors (`sum_i |N_i|`).
-pub const MAX_VALUES: usize = 1024;
 /// Sender id of the supervisor.
 pub const SUPERVISOR_ID: u32 = 0xFFFF_FFFE;
 /// Sender id of the link emulator.
@@ -59,8 +62,8 @@ pub enum DecodeError {
     ReportKind(u32),
     #[error("monitor sample of unknown kind {0}")]
     MonitorKind(u32),
-    #[error("beacon of step {step} has {sensors} sensors and offsets {a}..{z} for sensor {id}; expected {n} sensors and {deg} values")]
-    BeaconShape { step: u64, sensors: u32, a: usize, z: usize, id: usize, n: usize, deg: usize },
+    #[error("beacon of step {step} has {sensors} sensors and {values} of {n_values} values, sensor {id} reads {a}..{z}; expected {n} sensors")]
+    BeaconShape { step: u64, sensors: u32, values: usize, n_values: u32, a: usize, z: usize, id: usize, n: usize },
 }
 
 impl TryFrom<u32> for BeaconKind {
@@ -82,7 +85,7 @@ impl TryFrom<u32> for ReportKind {
     }
 }
 
-/// A [`Beacon`] decoded once at the boundary: the role logic never reads `kind` or `offsets`.
+/// A [`Beacon`] decoded once at the boundary: the role logic never reads `kind`.
 #[derive(Debug, Clone, Copy)]
 pub enum Command<'a> {
     /// Step `step` with its beacon (read the measurements with [`Beacon::measurement`]).
@@ -105,21 +108,40 @@ impl<'a> TryFrom<&'a Beacon> for Command<'a> {
 }
 
 impl Beacon {
-    /// Sensor `id`'s measurement vector `y_id(k)`, checked against the scenario (`n` sensors,
-    /// `deg` neighbours of `id`).
-    pub fn measurement(&self, id: usize, n: usize, deg: usize) -> Result<&[f64], DecodeError> {
-        let (a, z) = (self.offsets[id] as usize, self.offsets[id + 1] as usize);
-        if self.n_sensors as usize != n || z < a || z - a != deg || z > MAX_VALUES {
-            return Err(DecodeError::BeaconShape { step: self.step, sensors: self.n_sensors, a, z, id, n, deg });
+    /// Sensor `id`'s measurement vector `y_id(k)` in the beacon's `values`: the range `at` (see
+    /// [`beacon_offsets`]), checked against the scenario's `n` sensors.
+    pub fn measurement<'v>(
+        &self,
+        values: &'v [f64],
+        id: usize,
+        at: std::ops::Range<usize>,
+        n: usize,
+    ) -> Result<&'v [f64], DecodeError> {
+        let fits = self.n_sensors as usize == n && values.len() == self.n_values as usize && at.end <= values.len();
+        if !fits {
+            let (sensors, n_values, a, z, step) = (self.n_sensors, self.n_values, at.start, at.end, self.step);
+            return Err(DecodeError::BeaconShape { step, sensors, values: values.len(), n_values, a, z, id, n });
         }
-        Ok(&self.values[a..z])
+        Ok(&values[at])
     }
 }
 
-/// Supervisor -> every sensor-node and the link emulator, once per step (service `<root>/beacon`):
-/// every sensor's measurement vector `y_i(k)` of step `k`, exact `f64`s.
-/// `y_i(k) = values[offsets[i] .. offsets[i+1]]`, in the order of sensor `i`'s neighbours.
-#[derive(Debug, Clone, Copy, ZeroCopySend)]
+/// Where each sensor's measurements start in a beacon's values: `offsets[i]..offsets[i+1]` for
+/// sensors of `degrees[i]` neighbours (`offsets[N]` is the slice length, `sum_i |N_i|`).
+pub fn beacon_offsets(degrees: impl IntoIterator<Item = usize>) -> Vec<usize> {
+    let mut offsets = vec![0];
+    for d in degrees {
+        offsets.push(offsets[offsets.len() - 1] + d);
+    }
+    offsets
+}
+
+/// The iceoryx2 user header of the beacon service (supervisor -> every sensor-node and the link
+/// emulator, once per step, service `<root>/beacon`); its payload is a slice of `n_values` f64s:
+/// every sensor's measurement vector `y_i(k)` of step `k`, exact `f64`s, sensor after sensor,
+/// each in the order of its neighbours (sensor `i`'s start is the sum of the degrees of the
+/// sensors before it, [`beacon_offsets`]). Stop and exit beacons carry no values.
+#[derive(Debug, Clone, Copy, Default, ZeroCopySend)]
 #[type_name("delaytrack::Beacon")]
 #[repr(C)]
 pub struct Beacon {
@@ -137,12 +159,8 @@ pub struct Beacon {
     pub tick_time_ns: u64,
     /// Number of sensors `N`.
     pub n_sensors: u32,
-    /// Number of values used in `values` (`offsets[N]`).
+    /// Number of values in the slice payload (`sum_i |N_i|` for a step beacon, else 0).
     pub n_values: u32,
-    /// Start of each sensor's measurements in `values`; `offsets[N]` = `n_values`.
-    pub offsets: [u32; MAX_SENSORS + 1],
-    pub _pad: u32,
-    pub values: [f64; MAX_VALUES],
 }
 
 /// A sensor-node's estimate `xhat_i(k)` (service `<root>/estimate`, N publishers, read by the
@@ -218,8 +236,9 @@ pub const MONITOR_REALTIME: u32 = 1;
 
 /// The supervisor's live view of a run for observers (service `<root>/monitor`, safe overflow:
 /// a slow or frozen reader loses its oldest samples and never slows the run). One sample per
-/// completed step, and one [`MonitorKind::End`] sample after the last report.
-#[derive(Debug, Clone, Copy, ZeroCopySend)]
+/// completed step, and one [`MonitorKind::End`] sample after the last report. This is the
+/// iceoryx2 user header; the payload is a slice of `n_sensors` [`MonitorSensor`]s.
+#[derive(Debug, Clone, Copy, Default, ZeroCopySend)]
 #[type_name("delaytrack::Monitor")]
 #[repr(C)]
 pub struct Monitor {
@@ -232,7 +251,7 @@ pub struct Monitor {
     /// Sequence number, 0, 1, 2, ... (a gap: the reader lost samples to the overflow).
     pub seq: u64,
     pub send_time_ns: u64,
-    /// Number of sensors `N`; entries `N..` of the arrays are zero.
+    /// Number of sensors `N`: the length of the slice payload.
     pub n_sensors: u32,
     /// [`MONITOR_LOCKSTEP`] or [`MONITOR_REALTIME`].
     pub mode: u32,
@@ -264,13 +283,29 @@ pub struct Monitor {
     pub lateness_max_us: f64,
     /// The true state `x(k)`, `(px, py, pz, vx, vy, vz)`.
     pub truth: [f64; 6],
-    /// Every sensor's estimate `xhat_i(k)`.
-    pub xhat: [[f64; 6]; MAX_SENSORS],
-    /// Every sensor's squared error averaged over the 6 states, `|xhat_i(k) - x(k)|^2 / 6`
-    /// (their mean over the sensors is `mse`).
-    pub sq_err: [f64; MAX_SENSORS],
-    /// Every sensor's FDI state at step `k`: [`FDI_OFF`], [`FDI_CLEAR`] or [`FDI_ISOLATED`].
-    pub fdi: [u32; MAX_SENSORS],
+}
+
+/// One sensor's entry of a monitor sample (the slice payload of `<root>/monitor`, entry `i` is
+/// sensor `i`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("delaytrack::MonitorSensor")]
+#[repr(C)]
+pub struct MonitorSensor {
+    /// The sensor's estimate `xhat_i(k)`.
+    pub xhat: [f64; 6],
+    /// Its squared error averaged over the 6 states, `|xhat_i(k) - x(k)|^2 / 6` (the mean over
+    /// the sensors is [`Monitor::mse`]).
+    pub sq_err: f64,
+    /// Its FDI state at step `k`: [`FDI_OFF`], [`FDI_CLEAR`] or [`FDI_ISOLATED`].
+    pub fdi: u32,
+    pub _pad: u32,
+}
+
+/// A monitor sample as a process holds it: the header and one entry per sensor.
+#[derive(Debug, Clone, Default)]
+pub struct MonitorSample {
+    pub head: Monitor,
+    pub sensors: Vec<MonitorSensor>,
 }
 
 /// [`Monitor::fdi`]: the sensor runs no fault detection.
@@ -333,10 +368,9 @@ mod tests {
     /// The layouts documented in README.md, section "Deployment".
     #[test]
     fn layouts_match_the_readme() {
-        assert_eq!((size_of::<Beacon>(), align_of::<Beacon>()), (8376, 8));
+        assert_eq!((size_of::<Beacon>(), align_of::<Beacon>()), (48, 8));
         assert_eq!(offset_of!(Beacon, n_sensors), 40);
-        assert_eq!(offset_of!(Beacon, offsets), 48);
-        assert_eq!(offset_of!(Beacon, values), 184);
+        assert_eq!(offset_of!(Beacon, n_values), 44);
         assert_eq!(size_of::<Estimate>(), 104);
         assert_eq!(offset_of!(Estimate, xhat), 32);
         assert_eq!(offset_of!(Estimate, fdi_statistic), 80);
@@ -350,14 +384,14 @@ mod tests {
         assert_eq!(size_of::<Report>(), 9296);
         assert_eq!(offset_of!(Report, recovered), 48);
         assert_eq!(offset_of!(Report, hist), 80);
-        assert_eq!((size_of::<Monitor>(), align_of::<Monitor>()), (2128, 8));
-        assert_eq!(offset_of!(Monitor, fdi), 2000);
+        assert_eq!((size_of::<Monitor>(), align_of::<Monitor>()), (208, 8));
+        assert_eq!((size_of::<MonitorSensor>(), align_of::<MonitorSensor>()), (64, 8));
+        assert_eq!(offset_of!(MonitorSensor, sq_err), 48);
+        assert_eq!(offset_of!(MonitorSensor, fdi), 56);
         assert_eq!(offset_of!(Monitor, n_sensors), 32);
         assert_eq!(offset_of!(Monitor, mse), 64);
         assert_eq!(offset_of!(Monitor, hop_count), 112);
         assert_eq!(offset_of!(Monitor, truth), 160);
-        assert_eq!(offset_of!(Monitor, xhat), 208);
-        assert_eq!(offset_of!(Monitor, sq_err), 1744);
         for off in [
             offset_of!(Beacon, seq),
             offset_of!(Estimate, seq),

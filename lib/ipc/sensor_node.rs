@@ -35,6 +35,8 @@ pub struct SensorNode {
     filter: SensorFilter,
     nbrs: Vec<usize>,
     taus: Vec<usize>,
+    /// Where this sensor's measurements are in a beacon's values.
+    at: std::ops::Range<usize>,
     /// Measurements of steps not yet run, oldest first.
     beacons: VecDeque<(u64, Vec<f64>)>,
     /// Neighbour estimates received and not yet delivered, per neighbour, oldest first, with
@@ -69,7 +71,9 @@ impl SensorNode {
         let nbrs: Vec<usize> = sc.graph.neighbors(id).to_vec();
         let taus = nbrs.iter().map(|&j| sc.delays.tau(id, j)).collect();
         let deg = nbrs.len();
+        let offsets = beacon_offsets((0..n).map(|i| sc.graph.degree(i)));
         Ok(SensorNode {
+            at: offsets[id]..offsets[id + 1],
             role: role.to_string(),
             id,
             n,
@@ -96,8 +100,9 @@ impl SensorNode {
         IpcError::Protocol { role: self.role.clone(), msg }
     }
 
-    /// A beacon from the supervisor: the next step's measurement, the stop or the exit.
-    pub fn on_beacon(&mut self, b: &Beacon, now_ns: u64) -> Result<Flow, IpcError> {
+    /// A beacon from the supervisor (header `b`, its `values`): the next step's measurement, the
+    /// stop or the exit.
+    pub fn on_beacon(&mut self, b: &Beacon, values: &[f64], now_ns: u64) -> Result<Flow, IpcError> {
         self.h_beacon.record(now_ns.saturating_sub(b.send_time_ns));
         if b.seq != self.next_beacon_seq {
             return Err(lost(&self.role, "beacon", b.seq, self.next_beacon_seq));
@@ -110,7 +115,7 @@ impl SensorNode {
                 }
                 self.next_beacon += 1;
                 let y = beacon
-                    .measurement(self.id, self.n, self.nbrs.len())
+                    .measurement(values, self.id, self.at.clone(), self.n)
                     .map_err(|source| IpcError::Decode { role: self.role.clone(), source })?;
                 self.beacons.push_back((step, y.to_vec()));
             }
@@ -267,7 +272,7 @@ pub fn run_sensor_node(args: &RoleArgs, id: usize) -> Result<(), IpcError> {
     let mut me = SensorNode::new(&role, &cx.sc, &cx.K, id)?;
 
     let node = cx.node(&format!("sensor-node-{id}"))?;
-    let beacons = Inbox::<Beacon>::open(&node, &role, &cx.spec(ServiceKind::Beacon))?;
+    let beacons = Inbox::<[f64], Beacon>::open(&node, &role, &cx.spec(ServiceKind::Beacon))?;
     let links = Inbox::<LinkSample>::open(&node, &role, &cx.spec(ServiceKind::Link(id)))?;
     let estimates = Outbox::<Estimate>::open(&node, &role, &cx.spec(ServiceKind::Estimate), cx.timeout)?;
     let reports = Outbox::<Report>::open(&node, &role, &cx.spec(ServiceKind::Report), cx.timeout)?;
@@ -281,8 +286,9 @@ pub fn run_sensor_node(args: &RoleArgs, id: usize) -> Result<(), IpcError> {
         beacons.drain()?;
         links.drain()?;
         while let Some(b) = beacons.receive()? {
-            waiter.progressed(beacons.noticed(), b.send_time_ns);
-            if me.on_beacon(&b, mono_ns())? == Flow::Exit {
+            let head = b.user_header();
+            waiter.progressed(beacons.noticed(), head.send_time_ns);
+            if me.on_beacon(head, b.payload(), mono_ns())? == Flow::Exit {
                 return Ok(());
             }
         }
@@ -315,14 +321,9 @@ mod tests {
     use rand::{RngExt, SeedableRng};
     use std::collections::VecDeque;
 
-    fn beacon(sc: &Scenario, y: &[Vec<f64>], step: u64, seq: u64) -> Beacon {
-        let mut offsets = [0u32; MAX_SENSORS + 1];
-        let mut values = [0.0f64; MAX_VALUES];
-        for i in 0..sc.n() {
-            offsets[i + 1] = offsets[i] + y[i].len() as u32;
-            values[offsets[i] as usize..offsets[i + 1] as usize].copy_from_slice(&y[i]);
-        }
-        Beacon {
+    fn beacon(sc: &Scenario, y: &[Vec<f64>], step: u64, seq: u64) -> (Beacon, Vec<f64>) {
+        let values = y.concat();
+        let head = Beacon {
             step,
             sender: SUPERVISOR_ID,
             kind: 0,
@@ -330,11 +331,9 @@ mod tests {
             send_time_ns: 0,
             tick_time_ns: 0,
             n_sensors: sc.n() as u32,
-            n_values: offsets[sc.n()],
-            offsets,
-            _pad: 0,
-            values,
-        }
+            n_values: values.len() as u32,
+        };
+        (head, values)
     }
 
     /// The link emulator and every sensor-node as state machines, without iceoryx2, under a
@@ -379,10 +378,10 @@ mod tests {
                 let done = got.iter().map(|g| g.len() as u64).min().unwrap();
                 while sent < steps && sent < done + 4 {
                     sent += 1;
-                    let b = beacon(&sc, &inputs.y[sent as usize - 1], sent, sent - 1);
+                    let (b, values) = beacon(&sc, &inputs.y[sent as usize - 1], sent, sent - 1);
                     em.on_beacon(&b).unwrap();
                     for nd in &mut nodes {
-                        nd.on_beacon(&b, 0).unwrap();
+                        nd.on_beacon(&b, &values, 0).unwrap();
                     }
                 }
                 if rng.random_range(0..=n) == n {

@@ -16,11 +16,12 @@ use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use iceoryx2::sample::Sample;
+use iceoryx2::service::port_factory::publisher::PortFactoryPublisher;
 use iceoryx2::service::port_factory::{event, publish_subscribe};
 use iceoryx2_bb_posix::file_descriptor::{FileDescriptor, FileDescriptorBased};
 use iceoryx2_bb_posix::file_descriptor_set::SynchronousMultiplexing;
 
-use super::payload::{Beacon, Estimate, LinkSample, Monitor, Report};
+use super::payload::{Beacon, Estimate, LinkSample, Monitor, MonitorSensor, Report};
 use super::{Ctx, IpcError};
 
 /// Every service name starts with this.
@@ -55,9 +56,14 @@ pub fn lockstep_window(n: usize, max_tau: usize, max_degree: usize) -> u64 {
 pub struct ServiceSpec {
     pub kind: ServiceKind,
     pub name: String,
-    /// The payload's `type_name`.
+    /// The payload's `type_name` (of the slice element for a slice payload).
     pub payload: &'static str,
+    /// Bytes of a sample of `slice_len` elements (with its user header, for a slice payload).
     pub payload_size: usize,
+    /// A slice payload's most elements, which its publisher reserves (`initial_max_slice_len`):
+    /// beacon `sum_i |N_i|` measurement values ([`ServiceSpec::with_values`]), monitor `N`
+    /// sensors; 0 for a fixed-size payload.
+    pub slice_len: usize,
     pub publishers: usize,
     pub subscribers: usize,
     /// Subscriber queue length.
@@ -74,7 +80,7 @@ pub struct ServiceSpec {
 /// The services of a deployment of `n` sensors.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum ServiceKind {
-    /// Supervisor -> every sensor-node and the link emulator, [`Beacon`].
+    /// Supervisor -> every sensor-node and the link emulator, [`Beacon`] header, `[f64]`.
     Beacon,
     /// Sensor-nodes -> supervisor and link emulator, [`Estimate`].
     Estimate,
@@ -82,24 +88,28 @@ pub enum ServiceKind {
     Link(usize),
     /// Sensor-nodes and link emulator -> supervisor at the end, [`Report`].
     Report,
-    /// Supervisor -> observers, [`Monitor`] (safe overflow: observers never slow the run).
+    /// Supervisor -> observers, [`Monitor`] header, `[MonitorSensor]` (safe overflow: observers
+    /// never slow the run).
     Monitor,
 }
 
 impl ServiceSpec {
-    /// The table: every service of a deployment of `n` sensors (`n + 2` processes).
+    /// The table: every service of a deployment of `n` sensors (`n + 2` processes). The beacon's
+    /// slice is sized by [`ServiceSpec::with_values`].
     pub fn of(kind: ServiceKind, n: usize) -> ServiceSpec {
         use std::mem::size_of;
         let nodes = n + 2 + SPARE_NODES;
         let (name, payload, payload_size, publishers, subscribers, buffer) = match kind {
-            ServiceKind::Beacon => ("beacon".to_string(), "delaytrack::Beacon", size_of::<Beacon>(), 1, n + 1, 16),
+            ServiceKind::Beacon => ("beacon".to_string(), "f64", size_of::<Beacon>(), 1, n + 1, 16),
             ServiceKind::Estimate => ("estimate".to_string(), "delaytrack::Estimate", size_of::<Estimate>(), n, 2, 32),
             ServiceKind::Link(i) => (format!("link/{i}"), "delaytrack::LinkSample", size_of::<LinkSample>(), 1, 1, 64),
             ServiceKind::Report => ("report".to_string(), "delaytrack::Report", size_of::<Report>(), n + 1, 1, 8),
             ServiceKind::Monitor => {
-                ("monitor".to_string(), "delaytrack::Monitor", size_of::<Monitor>(), 1, MONITOR_SUBSCRIBERS, 128)
+                let size = size_of::<Monitor>() + n * size_of::<MonitorSensor>();
+                ("monitor".to_string(), "delaytrack::MonitorSensor", size, 1, MONITOR_SUBSCRIBERS, 128)
             }
         };
+        let slice_len = if kind == ServiceKind::Monitor { n } else { 0 };
         let (own_subscribers, safe_overflow) = match kind {
             ServiceKind::Monitor => (0, true),
             _ => (subscribers, false),
@@ -109,12 +119,26 @@ impl ServiceSpec {
             name: format!("{ROOT}/{name}"),
             payload,
             payload_size,
+            slice_len,
             publishers,
             subscribers,
             buffer,
             own_subscribers,
             safe_overflow,
             nodes,
+        }
+    }
+
+    /// The beacon sized for `values` measurement values per step (`sum_i |N_i|`); any other
+    /// service unchanged.
+    pub fn with_values(self, values: usize) -> ServiceSpec {
+        match self.kind {
+            ServiceKind::Beacon => ServiceSpec {
+                slice_len: values,
+                payload_size: std::mem::size_of::<Beacon>() + values * std::mem::size_of::<f64>(),
+                ..self
+            },
+            _ => self,
         }
     }
 
@@ -125,9 +149,9 @@ impl ServiceSpec {
         ServiceSpec { nodes: 1, publishers: 1, subscribers: 1, ..Self::of(ServiceKind::Monitor, 0) }
     }
 
-    /// Every service of a deployment of `n` sensors.
-    pub fn all(n: usize) -> Vec<ServiceSpec> {
-        let mut v = vec![Self::of(ServiceKind::Beacon, n), Self::of(ServiceKind::Estimate, n)];
+    /// Every service of a deployment of `n` sensors and `values` measurement values per step.
+    pub fn all(n: usize, values: usize) -> Vec<ServiceSpec> {
+        let mut v = vec![Self::of(ServiceKind::Beacon, n).with_values(values), Self::of(ServiceKind::Estimate, n)];
         v.extend((0..n).map(|i| Self::of(ServiceKind::Link(i), n)));
         v.push(Self::of(ServiceKind::Report, n));
         v.push(Self::of(ServiceKind::Monitor, n));
@@ -152,38 +176,85 @@ fn fail<E: std::fmt::Debug>(role: &str, e: E, what: impl FnOnce() -> String) -> 
 /// Samples a subscriber may hold at once.
 const BORROWED: usize = 2;
 
-pub type PubSub<T> = publish_subscribe::PortFactory<ipc::Service, T, ()>;
+type PubSubBuilder<T, H> = iceoryx2::service::builder::publish_subscribe::Builder<T, H, ipc::Service>;
+
+type PublisherBuilder<'a, T, H> = PortFactoryPublisher<'a, ipc::Service, T, H>;
+
+/// A payload type of a service: a fixed-size `#[repr(C)]` struct, or a slice `[E]` of them
+/// (iceoryx2 opens the two kinds through different methods).
+pub trait Payload: Debug + IceoryxSend + 'static {
+    /// Opens, or with `create` opens or creates, the service `b` describes.
+    fn open_service<H: Header>(b: PubSubBuilder<Self, H>, create: bool) -> Result<PubSub<Self, H>, String>;
+    /// A publisher that reserves samples of `slice_len` elements (a slice payload; a fixed-size
+    /// payload has its size).
+    fn reserve<H: Header>(b: PublisherBuilder<'_, Self, H>, slice_len: usize) -> PublisherBuilder<'_, Self, H>;
+}
+
+impl<T: Debug + ZeroCopySend + 'static> Payload for T {
+    fn reserve<H: Header>(b: PublisherBuilder<'_, T, H>, _: usize) -> PublisherBuilder<'_, T, H> {
+        b
+    }
+
+    fn open_service<H: Header>(b: PubSubBuilder<T, H>, create: bool) -> Result<PubSub<T, H>, String> {
+        if create {
+            b.open_or_create().map_err(|e| format!("{e:?}"))
+        } else {
+            b.open().map_err(|e| format!("{e:?}"))
+        }
+    }
+}
+
+impl<E: Debug + ZeroCopySend + 'static> Payload for [E] {
+    fn reserve<H: Header>(b: PublisherBuilder<'_, [E], H>, slice_len: usize) -> PublisherBuilder<'_, [E], H> {
+        b.initial_max_slice_len(slice_len)
+    }
+
+    fn open_service<H: Header>(b: PubSubBuilder<[E], H>, create: bool) -> Result<PubSub<[E], H>, String> {
+        if create {
+            b.open_or_create().map_err(|e| format!("{e:?}"))
+        } else {
+            b.open().map_err(|e| format!("{e:?}"))
+        }
+    }
+}
+/// A user header type of a service (`()` for none).
+pub trait Header: Debug + ZeroCopySend + 'static {}
+impl<H: Debug + ZeroCopySend + 'static> Header for H {}
+
+pub type PubSub<T, H = ()> = publish_subscribe::PortFactory<ipc::Service, T, H>;
 pub type Event = event::PortFactory<ipc::Service>;
 
-/// Opens (or creates) the publish-subscribe and event services of `spec`.
-pub fn open<T: Debug + ZeroCopySend + 'static>(
+/// Opens (or creates) the publish-subscribe and event services of `spec`, payload `T`, user
+/// header `H`.
+pub fn open<T: Payload + ?Sized, H: Header>(
     node: &Node<ipc::Service>,
     role: &str,
     spec: &ServiceSpec,
-) -> Result<(PubSub<T>, Event), IpcError> {
+) -> Result<(PubSub<T, H>, Event), IpcError> {
     open_as(node, role, spec, true)
 }
 
 /// Opens the services of `spec` only if they exist (an observer never creates a service).
-pub fn open_existing<T: Debug + ZeroCopySend + 'static>(
+pub fn open_existing<T: Payload + ?Sized, H: Header>(
     node: &Node<ipc::Service>,
     role: &str,
     spec: &ServiceSpec,
-) -> Result<(PubSub<T>, Event), IpcError> {
+) -> Result<(PubSub<T, H>, Event), IpcError> {
     open_as(node, role, spec, false)
 }
 
-fn open_as<T: Debug + ZeroCopySend + 'static>(
+fn open_as<T: Payload + ?Sized, H: Header>(
     node: &Node<ipc::Service>,
     role: &str,
     spec: &ServiceSpec,
     create: bool,
-) -> Result<(PubSub<T>, Event), IpcError> {
+) -> Result<(PubSub<T, H>, Event), IpcError> {
     let s = &spec.name;
     let name = ServiceName::new(s).ctx(role, &format!("naming service {s}"))?;
     let ps = node
         .service_builder(&name)
         .publish_subscribe::<T>()
+        .user_header::<H>()
         .max_publishers(spec.publishers)
         .max_subscribers(spec.subscribers)
         .max_nodes(spec.nodes)
@@ -192,7 +263,7 @@ fn open_as<T: Debug + ZeroCopySend + 'static>(
         .subscriber_max_borrowed_samples(BORROWED)
         .enable_safe_overflow(spec.safe_overflow);
     let what = format!("opening publish-subscribe service {s}");
-    let ps = if create { ps.open_or_create().ctx(role, &what)? } else { ps.open().ctx(role, &what)? };
+    let ps = T::open_service(ps, create).ctx(role, &what)?;
     let ev = node
         .service_builder(&name)
         .event()
@@ -207,76 +278,88 @@ fn open_as<T: Debug + ZeroCopySend + 'static>(
 /// Publisher + notifier of one service. [`Outbox::send`] never overwrites and never blocks for
 /// long: when a receiver's queue stays full for the role's timeout, the send fails (and the
 /// process stops with an error) instead of dropping a sample.
-pub struct Outbox<T: Debug + ZeroCopySend + 'static> {
-    publisher: Publisher<ipc::Service, T, ()>,
+pub struct Outbox<T: Payload + ?Sized, H: Header = ()> {
+    publisher: Publisher<ipc::Service, T, H>,
     notifier: Notifier<ipc::Service>,
     service: String,
     role: String,
-    _factory: (PubSub<T>, Event),
+    _factory: (PubSub<T, H>, Event),
 }
 
-impl<T: Debug + ZeroCopySend + 'static> Outbox<T> {
+/// How a publisher meets a full receiver queue.
+#[derive(Clone, Copy)]
+enum Backpressure {
+    /// Retry for up to the timeout, then fail the send.
+    Reliable(Duration),
+    /// Drop the oldest sample (safe-overflow services only).
+    Lossy,
+}
+
+impl<T: Payload + ?Sized, H: Header> Outbox<T, H> {
+    fn build(node: &Node<ipc::Service>, role: &str, spec: &ServiceSpec, bp: Backpressure) -> Result<Self, IpcError> {
+        use iceoryx2::port::{BackpressureAction, BackpressureInfo};
+        debug_assert!(
+            matches!(bp, Backpressure::Reliable(_)) || spec.safe_overflow,
+            "{} has no safe overflow",
+            spec.name
+        );
+        let (ps, ev) = open::<T, H>(node, role, spec)?;
+        let b = match bp {
+            Backpressure::Reliable(timeout) => ps
+                .publisher_builder()
+                .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
+                .set_backpressure_handler(move |info: &BackpressureInfo| {
+                    if info.elapsed_time > timeout {
+                        BackpressureAction::DiscardDataAndFail
+                    } else {
+                        BackpressureAction::Retry
+                    }
+                }),
+            Backpressure::Lossy => ps.publisher_builder().backpressure_strategy(BackpressureStrategy::DiscardData),
+        };
+        let publisher =
+            T::reserve(b, spec.slice_len).create().ctx(role, &format!("creating the publisher of {}", spec.name))?;
+        let notifier = ev.notifier_builder().create().ctx(role, &format!("creating the notifier of {}", spec.name))?;
+        Ok(Outbox { publisher, notifier, service: spec.name.clone(), role: role.to_string(), _factory: (ps, ev) })
+    }
+
+    /// The outbox of a reliable service (a slice payload's publisher reserves
+    /// [`ServiceSpec::slice_len`] elements a sample).
     pub fn open(
         node: &Node<ipc::Service>,
         role: &str,
         spec: &ServiceSpec,
         timeout: Duration,
     ) -> Result<Self, IpcError> {
-        use iceoryx2::port::{BackpressureAction, BackpressureInfo};
-        let (ps, ev) = open::<T>(node, role, spec)?;
-        let publisher = ps
-            .publisher_builder()
-            .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
-            .set_backpressure_handler(move |info: &BackpressureInfo| {
-                if info.elapsed_time > timeout {
-                    BackpressureAction::DiscardDataAndFail
-                } else {
-                    BackpressureAction::Retry
-                }
-            })
-            .create()
-            .ctx(role, &format!("creating the publisher of {}", spec.name))?;
-        let notifier = ev.notifier_builder().create().ctx(role, &format!("creating the notifier of {}", spec.name))?;
-        Ok(Outbox { publisher, notifier, service: spec.name.clone(), role: role.to_string(), _factory: (ps, ev) })
+        Self::build(node, role, spec, Backpressure::Reliable(timeout))
     }
 
     /// The outbox of a safe-overflow service ([`ServiceSpec::safe_overflow`]): a send never
     /// waits for a receiver; a full queue loses its oldest sample.
     pub fn open_lossy(node: &Node<ipc::Service>, role: &str, spec: &ServiceSpec) -> Result<Self, IpcError> {
-        debug_assert!(spec.safe_overflow, "{} has no safe overflow", spec.name);
-        let (ps, ev) = open::<T>(node, role, spec)?;
-        let publisher = ps
-            .publisher_builder()
-            .backpressure_strategy(BackpressureStrategy::DiscardData)
-            .create()
-            .ctx(role, &format!("creating the publisher of {}", spec.name))?;
-        let notifier = ev.notifier_builder().create().ctx(role, &format!("creating the notifier of {}", spec.name))?;
-        Ok(Outbox { publisher, notifier, service: spec.name.clone(), role: role.to_string(), _factory: (ps, ev) })
+        Self::build(node, role, spec, Backpressure::Lossy)
     }
 
-    /// Publishes a copy of `msg` (no notification yet: see [`Outbox::notify`]).
-    pub fn send(&self, msg: T) -> Result<(), IpcError> {
-        self.publisher
-            .send_copy(msg)
-            .map_err(|e| fail(&self.role, e, || format!("publishing on {}", self.service)))
-            .map(|_| ())
-    }
-
-    /// Publishes `msg` written in place (for large payloads).
-    pub fn send_with(&self, msg: T) -> Result<(), IpcError> {
-        let s = self
-            .publisher
-            .loan_uninit()
-            .map_err(|e| fail(&self.role, e, || format!("loaning a sample of {}", self.service)))?;
-        s.write_payload(msg)
-            .send()
-            .map_err(|e| fail(&self.role, e, || format!("publishing on {}", self.service)))
-            .map(|_| ())
+    fn failed<E: Debug>(&self, what: &'static str) -> impl FnOnce(E) -> IpcError + '_ {
+        move |e| fail(&self.role, e, || format!("{what} {}", self.service))
     }
 
     /// Wakes every listener of the service (once per batch of sends).
     pub fn notify(&self) -> Result<(), IpcError> {
-        self.notifier.notify().map_err(|e| fail(&self.role, e, || format!("notifying {}", self.service))).map(|_| ())
+        self.notifier.notify().map_err(self.failed("notifying")).map(|_| ())
+    }
+}
+
+impl<T: Debug + ZeroCopySend + 'static> Outbox<T> {
+    /// Publishes a copy of `msg` (no notification yet: see [`Outbox::notify`]).
+    pub fn send(&self, msg: T) -> Result<(), IpcError> {
+        self.publisher.send_copy(msg).map_err(self.failed("publishing on")).map(|_| ())
+    }
+
+    /// Publishes `msg` written in place (for large payloads).
+    pub fn send_with(&self, msg: T) -> Result<(), IpcError> {
+        let s = self.publisher.loan_uninit().map_err(self.failed("loaning a sample of"))?;
+        s.write_payload(msg).send().map_err(self.failed("publishing on")).map(|_| ())
     }
 
     /// Sends and notifies.
@@ -286,35 +369,45 @@ impl<T: Debug + ZeroCopySend + 'static> Outbox<T> {
     }
 }
 
+/// The outbox of a slice payload with a user header.
+impl<E: Debug + Copy + ZeroCopySend + 'static, H: Header + Default> Outbox<[E], H> {
+    /// Publishes `head` and a copy of `values`, written in place (no notification yet).
+    pub fn send_slice(&self, head: H, values: &[E]) -> Result<(), IpcError> {
+        let mut s = self.publisher.loan_slice_uninit(values.len()).map_err(self.failed("loaning a sample of"))?;
+        *s.user_header_mut() = head;
+        s.write_from_slice(values).send().map_err(self.failed("publishing on")).map(|_| ())
+    }
+}
+
 /// Subscriber + listener of one service. It implements [`FileDescriptorBased`], so a WaitSet
 /// attaches the inbox itself (`waitset.attach_notification(&inbox)`).
-pub struct Inbox<T: Debug + ZeroCopySend + 'static> {
-    subscriber: Subscriber<ipc::Service, T, ()>,
+pub struct Inbox<T: Payload + ?Sized, H: Header = ()> {
+    subscriber: Subscriber<ipc::Service, T, H>,
     listener: Listener<ipc::Service>,
     /// A drain consumed a notification since the inbox was last found empty.
     noticed: std::cell::Cell<bool>,
     service: String,
     role: String,
-    _factory: (PubSub<T>, Event),
+    _factory: (PubSub<T, H>, Event),
 }
 
-impl<T: Debug + ZeroCopySend + 'static> Debug for Inbox<T> {
+impl<T: Payload + ?Sized, H: Header> Debug for Inbox<T, H> {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         write!(f, "Inbox({})", self.service)
     }
 }
 
-impl<T: Debug + ZeroCopySend + 'static> Inbox<T> {
+impl<T: Payload + ?Sized, H: Header> Inbox<T, H> {
     pub fn open(node: &Node<ipc::Service>, role: &str, spec: &ServiceSpec) -> Result<Self, IpcError> {
-        Self::from_services(open::<T>(node, role, spec)?, role, spec)
+        Self::from_services(open::<T, H>(node, role, spec)?, role, spec)
     }
 
     /// The inbox of an existing service (an observer's: it never creates the service).
     pub fn open_existing(node: &Node<ipc::Service>, role: &str, spec: &ServiceSpec) -> Result<Self, IpcError> {
-        Self::from_services(open_existing::<T>(node, role, spec)?, role, spec)
+        Self::from_services(open_existing::<T, H>(node, role, spec)?, role, spec)
     }
 
-    fn from_services((ps, ev): (PubSub<T>, Event), role: &str, spec: &ServiceSpec) -> Result<Self, IpcError> {
+    fn from_services((ps, ev): (PubSub<T, H>, Event), role: &str, spec: &ServiceSpec) -> Result<Self, IpcError> {
         let subscriber = ps
             .subscriber_builder()
             .buffer_size(spec.buffer)
@@ -350,12 +443,9 @@ impl<T: Debug + ZeroCopySend + 'static> Inbox<T> {
         self.noticed.get()
     }
 
-    /// The next sample, if any.
-    pub fn receive(&self) -> Result<Option<Sample<ipc::Service, T, ()>>, IpcError> {
-        let s = self
-            .subscriber
-            .receive()
-            .map_err(|e| fail(&self.role, e, || format!("receiving from {}", self.service)))?;
+    /// What a receive returned: an empty inbox clears [`Inbox::noticed`].
+    fn received<S, E: Debug>(&self, r: Result<Option<S>, E>) -> Result<Option<S>, IpcError> {
+        let s = r.map_err(|e| fail(&self.role, e, || format!("receiving from {}", self.service)))?;
         if s.is_none() {
             self.noticed.set(false);
         }
@@ -363,13 +453,27 @@ impl<T: Debug + ZeroCopySend + 'static> Inbox<T> {
     }
 }
 
-impl<T: Debug + ZeroCopySend + 'static> FileDescriptorBased for Inbox<T> {
+impl<T: Debug + ZeroCopySend + 'static> Inbox<T> {
+    /// The next sample, if any.
+    pub fn receive(&self) -> Result<Option<Sample<ipc::Service, T, ()>>, IpcError> {
+        self.received(self.subscriber.receive())
+    }
+}
+
+impl<E: Debug + ZeroCopySend + 'static, H: Header> Inbox<[E], H> {
+    /// The next sample, if any (its `user_header()` and its `payload()` slice).
+    pub fn receive(&self) -> Result<Option<Sample<ipc::Service, [E], H>>, IpcError> {
+        self.received(self.subscriber.receive())
+    }
+}
+
+impl<T: Payload + ?Sized, H: Header> FileDescriptorBased for Inbox<T, H> {
     fn file_descriptor(&self) -> &FileDescriptor {
         self.listener.file_descriptor()
     }
 }
 
-impl<T: Debug + ZeroCopySend + 'static> SynchronousMultiplexing for Inbox<T> {}
+impl<T: Payload + ?Sized, H: Header> SynchronousMultiplexing for Inbox<T, H> {}
 
 /// Drains every inbox; `true` when any drain consumed a notification. Call it right before
 /// waiting, and do not wait when it returns `true` (process the inboxes again instead).
@@ -394,7 +498,7 @@ pub trait Drain {
     fn drain_events(&self) -> Result<usize, IpcError>;
 }
 
-impl<T: Debug + ZeroCopySend + 'static> Drain for Inbox<T> {
+impl<T: Payload + ?Sized, H: Header> Drain for Inbox<T, H> {
     fn drain_events(&self) -> Result<usize, IpcError> {
         self.drain()
     }
@@ -428,9 +532,10 @@ mod tests {
         let m = ServiceSpec::of(ServiceKind::Monitor, n);
         assert_eq!((m.name.as_str(), m.publishers, m.subscribers, m.buffer), ("delaytrack/monitor", 1, 8, 128));
         assert!(m.safe_overflow && m.own_subscribers == 0);
-        assert!(ServiceSpec::all(n).iter().filter(|s| s.kind != ServiceKind::Monitor).all(|s| !s.safe_overflow));
-        assert_eq!(ServiceSpec::all(n).len(), n + 4);
-        assert!(ServiceSpec::all(n).iter().all(|s| s.nodes == n + 2 + SPARE_NODES));
+        assert_eq!((ServiceSpec::all(n, 12)[0].slice_len, m.slice_len), (12, n));
+        assert!(ServiceSpec::all(n, 12).iter().filter(|s| s.kind != ServiceKind::Monitor).all(|s| !s.safe_overflow));
+        assert_eq!(ServiceSpec::all(n, 12).len(), n + 4);
+        assert!(ServiceSpec::all(n, 12).iter().all(|s| s.nodes == n + 2 + SPARE_NODES));
     }
 
     /// The lock-step look-ahead: `max tau + 2` where the queues allow it (a cycle of 6 with

@@ -34,7 +34,8 @@ pub struct Supervisor {
     n: usize,
     steps: u64,
     inputs: TrialInputs,
-    offsets: [u32; MAX_SENSORS + 1],
+    /// The values of the beacon being built (every sensor's measurements, sensor after sensor).
+    values: Vec<f64>,
     /// Real time: the tick period in ns; lock-step: `None`.
     period_ns: Option<u64>,
     window: u64,
@@ -71,10 +72,10 @@ pub struct Supervisor {
     recovered: u64,
     interrupted: u64,
     /// Monitor samples of the steps completed since the run loop last took them.
-    monitor: Vec<Monitor>,
+    monitor: Vec<MonitorSample>,
     monitor_seq: u64,
     /// The last step's sample (the `End` sample repeats its truth and estimates).
-    last_monitor: Option<Monitor>,
+    last_monitor: Option<MonitorSample>,
     /// The live hop percentiles of the monitor (p50, p99, max in us), refreshed every
     /// [`HOP_REFRESH`] steps rather than per sample.
     hop_live: (f64, f64, f64),
@@ -106,10 +107,6 @@ impl Supervisor {
         output::write_estimates(&mut w.estimates, 0, std::slice::from_ref(&x0))?;
         let mut mse = Vec::with_capacity(sc.steps as usize + 1);
         mse.push(mse_per_step(&inputs.truth[0..1], std::slice::from_ref(&x0))[0]);
-        let mut offsets = [0u32; MAX_SENSORS + 1];
-        for i in 0..n {
-            offsets[i + 1] = offsets[i] + sc.graph.degree(i) as u32;
-        }
         let realtime = mode == Mode::Realtime;
         let fdi_csv = match sc.fdi.enabled {
             true => Some(output::CsvWriter::create(&out.join("fdi.csv"), output::FDI_CSV_HEADER)?),
@@ -120,7 +117,7 @@ impl Supervisor {
             n,
             steps: sc.steps,
             inputs,
-            offsets,
+            values: Vec::with_capacity(super::beacon_values(sc)),
             period_ns: realtime.then_some(period_ns),
             // real time: as far ahead as the beacon queue allows; lock-step: sized from the delays
             window: if realtime {
@@ -182,11 +179,13 @@ impl Supervisor {
         self.period_ns.map(|p| self.t_start + k * p)
     }
 
+    /// The header of a beacon; its values (a step's measurements, none for stop and exit) are
+    /// left in `self.values`.
     fn beacon(&mut self, kind: BeaconKind, step: u64, tick: Option<u64>) -> Beacon {
-        let mut values = [0.0f64; MAX_VALUES];
+        self.values.clear();
         if kind == BeaconKind::Step {
-            for (i, yi) in self.inputs.y[step as usize - 1].iter().enumerate() {
-                values[self.offsets[i] as usize..self.offsets[i + 1] as usize].copy_from_slice(yi);
+            for yi in &self.inputs.y[step as usize - 1] {
+                self.values.extend_from_slice(yi);
             }
         }
         let now = mono_ns();
@@ -198,10 +197,7 @@ impl Supervisor {
             send_time_ns: now,
             tick_time_ns: tick.unwrap_or(now),
             n_sensors: self.n as u32,
-            n_values: self.offsets[self.n],
-            offsets: self.offsets,
-            _pad: 0,
-            values,
+            n_values: self.values.len() as u32,
         };
         self.beacon_seq += 1;
         b
@@ -212,7 +208,7 @@ impl Supervisor {
     pub fn beacons_due(
         &mut self,
         now_ns: u64,
-        mut publish: impl FnMut(Beacon) -> Result<(), IpcError>,
+        mut publish: impl FnMut(Beacon, &[f64]) -> Result<(), IpcError>,
     ) -> Result<(usize, Option<u64>), IpcError> {
         let mut sent = 0;
         if self.period_ns.is_none() && !self.lockstep_batch_due() {
@@ -229,7 +225,7 @@ impl Supervisor {
                 }
             }
             let b = self.beacon(BeaconKind::Step, self.next_beacon, tick);
-            publish(b)?;
+            publish(b, &self.values)?;
             if self.period_ns.is_some() {
                 self.write_inputs(self.next_beacon)?;
             }
@@ -321,7 +317,6 @@ impl Supervisor {
                 }
             }
             let m = self.monitor_step(&xs, &fdi, now_ns);
-            self.last_monitor = Some(m);
             self.monitor.push(m);
         }
         if self.finished() && self.t_end == 0 {
@@ -331,7 +326,7 @@ impl Supervisor {
     }
 
     /// The monitor sample of the step just completed (`self.done`), estimates `xs`.
-    fn monitor_step(&mut self, xs: &[Vector6<f64>], fdi: &[Option<FdiStatus>], now_ns: u64) -> Monitor {
+    fn monitor_step(&mut self, xs: &[Vector6<f64>], fdi: &[Option<FdiStatus>], now_ns: u64) -> MonitorSample {
         let k = self.done;
         if k % HOP_REFRESH == 1 || k == self.steps {
             let p = self.h_sup.summary_us();
@@ -341,12 +336,13 @@ impl Supervisor {
         let mut m = self.monitor_base(MonitorKind::Step, k, now_ns);
         m.mse = self.mse[k as usize];
         m.truth.copy_from_slice(x.as_slice());
-        for (i, xi) in xs.iter().enumerate() {
-            m.xhat[i].copy_from_slice(xi.as_slice());
-            m.sq_err[i] = (x - xi).norm_squared() / 6.0;
+        let mut sensors = vec![MonitorSensor::default(); self.n];
+        for (e, xi) in sensors.iter_mut().zip(xs) {
+            e.xhat.copy_from_slice(xi.as_slice());
+            e.sq_err = (x - xi).norm_squared() / 6.0;
         }
-        for (i, st) in fdi.iter().enumerate() {
-            m.fdi[i] = match st {
+        for (e, st) in sensors.iter_mut().zip(fdi) {
+            e.fdi = match st {
                 None => FDI_OFF,
                 Some(s) if s.flagged => FDI_ISOLATED,
                 Some(_) => FDI_CLEAR,
@@ -357,7 +353,7 @@ impl Supervisor {
         m.interrupted = self.interrupted;
         m.hop_count = self.h_sup.count;
         (m.hop_p50_us, m.hop_p99_us, m.hop_max_us) = self.hop_live;
-        m
+        MonitorSample { head: m, sensors }
     }
 
     fn monitor_base(&mut self, kind: MonitorKind, step: u64, now_ns: u64) -> Monitor {
@@ -385,25 +381,27 @@ impl Supervisor {
             lateness_p99_us: 0.0,
             lateness_max_us: 0.0,
             truth: [0.0; 6],
-            xhat: [[0.0; 6]; MAX_SENSORS],
-            sq_err: [0.0; MAX_SENSORS],
-            fdi: [FDI_OFF; MAX_SENSORS],
         };
         self.monitor_seq += 1;
         m
     }
 
     /// The monitor samples of the steps completed since the last call.
-    pub fn take_monitor(&mut self) -> Vec<Monitor> {
+    pub fn take_monitor(&mut self) -> Vec<MonitorSample> {
+        if let Some(m) = self.monitor.last() {
+            self.last_monitor = Some(m.clone());
+        }
         std::mem::take(&mut self.monitor)
     }
 
     /// The final monitor sample: the run's counters and every hop's latency, from `summary`.
-    pub fn monitor_end(&mut self, s: &DeploymentSummary) -> Monitor {
+    pub fn monitor_end(&mut self, s: &DeploymentSummary) -> MonitorSample {
         let base = self.monitor_base(MonitorKind::End, self.steps, self.t_end.max(self.t_start));
-        let mut m = match self.last_monitor {
-            Some(last) => Monitor { kind: base.kind, seq: base.seq, send_time_ns: base.send_time_ns, ..last },
-            None => base,
+        let (mut m, sensors) = match self.last_monitor.take() {
+            Some(last) => {
+                (Monitor { kind: base.kind, seq: base.seq, send_time_ns: base.send_time_ns, ..last.head }, last.sensors)
+            }
+            None => (base, vec![MonitorSensor::default(); self.n]),
         };
         m.elapsed_s = s.wall_s;
         m.mse = s.final_mse;
@@ -417,7 +415,7 @@ impl Supervisor {
         if let Some(l) = &s.release_lateness_us {
             (m.lateness_p99_us, m.lateness_max_us) = (l.p99_us, l.max_us);
         }
-        m
+        MonitorSample { head: m, sensors }
     }
 
     /// Keeps the FDI test an estimate carries until its step is complete.
@@ -573,10 +571,10 @@ pub fn run_supervisor(args: &RoleArgs, out: &Path) -> Result<DeploymentSummary, 
 
     let node = cx.node("supervisor")?;
     let specs = cx.specs();
-    let beacons = Outbox::<Beacon>::open(&node, &role, &cx.spec(ServiceKind::Beacon), cx.timeout)?;
+    let beacons = Outbox::<[f64], Beacon>::open(&node, &role, &cx.spec(ServiceKind::Beacon), cx.timeout)?;
     let estimates = Inbox::<Estimate>::open(&node, &role, &cx.spec(ServiceKind::Estimate))?;
     let reports = Inbox::<Report>::open(&node, &role, &cx.spec(ServiceKind::Report))?;
-    let monitor = Outbox::<Monitor>::open_lossy(&node, &role, &cx.spec(ServiceKind::Monitor))?;
+    let monitor = Outbox::<[MonitorSensor], Monitor>::open_lossy(&node, &role, &cx.spec(ServiceKind::Monitor))?;
     let mut observers = Observers::default();
     let ws = waitset(&role)?;
     let _ge = ws.attach_notification(&estimates).ctx(&role, "attaching the estimate inbox")?;
@@ -601,7 +599,7 @@ pub fn run_supervisor(args: &RoleArgs, out: &Path) -> Result<DeploymentSummary, 
         if me.finished() {
             break;
         }
-        let (sent, next_tick) = me.beacons_due(mono_ns(), |b| beacons.send_with(b))?;
+        let (sent, next_tick) = me.beacons_due(mono_ns(), |b, v| beacons.send_slice(b, v))?;
         if sent > 0 {
             beacons.notify()?;
         }
@@ -621,7 +619,7 @@ pub fn run_supervisor(args: &RoleArgs, out: &Path) -> Result<DeploymentSummary, 
         }
     }
     timer.disarm();
-    beacons.send_with(me.stop_beacon())?;
+    beacons.send_slice(me.stop_beacon(), &[])?;
     beacons.notify()?;
 
     // end-of-run reports: two from every sensor-node and two from the emulator
@@ -636,7 +634,7 @@ pub fn run_supervisor(args: &RoleArgs, out: &Path) -> Result<DeploymentSummary, 
             waiter.wait(&ws, || me.waiting_for())?;
         }
     }
-    beacons.send_with(me.exit_beacon())?;
+    beacons.send_slice(me.exit_beacon(), &[])?;
     beacons.notify()?;
     let summary = me.finish(out, &cx.sc, &cx.gains.method, (waiter.recovered, waiter.interrupted));
     if let Ok(s) = &summary {
@@ -654,11 +652,11 @@ struct Observers {
 }
 
 impl Observers {
-    fn publish(&mut self, monitor: &Outbox<Monitor>, samples: Vec<Monitor>) {
+    fn publish(&mut self, monitor: &Outbox<[MonitorSensor], Monitor>, samples: Vec<MonitorSample>) {
         if samples.is_empty() {
             return;
         }
-        let r = samples.into_iter().try_for_each(|m| monitor.send(m)).and_then(|_| monitor.notify());
+        let r = samples.iter().try_for_each(|m| monitor.send_slice(m.head, &m.sensors)).and_then(|_| monitor.notify());
         if let Err(e) = r {
             if self.failures == 0 {
                 tracing::warn!("monitor: {e} (observers only; the run goes on)");
@@ -700,22 +698,22 @@ pub(crate) fn wait_for_connections(
 type PortCounter = Box<dyn Fn() -> [usize; 4]>;
 
 fn port_counter(node: &Node<ipc::Service>, role: &str, s: &ServiceSpec) -> Result<PortCounter, IpcError> {
-    fn counter<T: std::fmt::Debug + ZeroCopySend + 'static>(
+    fn counter<T: super::services::Payload + ?Sized, H: super::services::Header>(
         node: &Node<ipc::Service>,
         role: &str,
         s: &ServiceSpec,
     ) -> Result<PortCounter, IpcError> {
-        let (ps, ev) = super::services::open::<T>(node, role, s)?;
+        let (ps, ev) = super::services::open::<T, H>(node, role, s)?;
         Ok(Box::new(move || {
             let (p, e) = (ps.dynamic_config(), ev.dynamic_config());
             [p.number_of_publishers(), p.number_of_subscribers(), e.number_of_notifiers(), e.number_of_listeners()]
         }))
     }
     match s.kind {
-        ServiceKind::Beacon => counter::<Beacon>(node, role, s),
-        ServiceKind::Estimate => counter::<Estimate>(node, role, s),
-        ServiceKind::Link(_) => counter::<LinkSample>(node, role, s),
-        ServiceKind::Report => counter::<Report>(node, role, s),
-        ServiceKind::Monitor => counter::<Monitor>(node, role, s),
+        ServiceKind::Beacon => counter::<[f64], Beacon>(node, role, s),
+        ServiceKind::Estimate => counter::<Estimate, ()>(node, role, s),
+        ServiceKind::Link(_) => counter::<LinkSample, ()>(node, role, s),
+        ServiceKind::Report => counter::<Report, ()>(node, role, s),
+        ServiceKind::Monitor => counter::<[MonitorSensor], Monitor>(node, role, s),
     }
 }

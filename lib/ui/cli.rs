@@ -134,6 +134,11 @@ pub enum Cmd {
         /// Also run the lock-step deployment (one process per sensor) and report its throughput.
         #[arg(long)]
         deployment: bool,
+        /// With --deployment: the lock-step deployment over K domains on this machine (Zenoh over
+        /// 127.0.0.1, `zenoh` feature): the cross-domain hop (p50, p99) beside the in-host
+        /// iceoryx2 hop, and a Zenoh ping-pong floor of the same payload (case `hosts`).
+        #[arg(long, value_name = "K", requires = "deployment", value_parser = clap::value_parser!(u64).range(2..=64))]
+        hosts: Option<u64>,
         /// Instead: how design (local gains), certificate (sparse and dense radius) and simulation
         /// cost grow with N = 6, 20, 100, 1000 (geo scenarios of ipc_config/, same density).
         #[arg(long)]
@@ -368,6 +373,22 @@ pub enum RoleCmd {
         out: Option<PathBuf>,
         #[command(flatten)]
         role: crate::ipc::RoleArgs,
+    },
+    /// The second process of `bench --hosts`'s Zenoh ping-pong (started by bench; `zenoh` feature).
+    #[command(hide = true)]
+    ZenohFloorPeer {
+        /// The floor's run name (its key expressions).
+        #[arg(long)]
+        run: String,
+        /// The two floor ports on 127.0.0.1: the measuring process's, then this one's.
+        #[arg(long, value_name = "P0,P1", value_delimiter = ',')]
+        ports: Vec<u16>,
+        /// Message size.
+        #[arg(long)]
+        bytes: usize,
+        /// The measuring process (the peer stops when it is gone).
+        #[arg(long)]
+        parent: u32,
     },
     /// The second process of `bench`'s ipc-floor ping-pong (started by bench).
     #[command(hide = true)]

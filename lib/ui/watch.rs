@@ -100,7 +100,7 @@ fn pump(
     wait: Duration,
     idle: &mut Instant,
     o: &WatchOptions,
-) -> Result<Vec<crate::ipc::payload::Monitor>, IpcError> {
+) -> Result<Vec<crate::ipc::payload::MonitorSample>, IpcError> {
     let batch = obs.next(wait)?;
     if batch.is_empty() {
         if !obs.target.alive() {
@@ -237,13 +237,14 @@ fn us(v: f64) -> String {
 /// Draws the view of `st` (the whole frame).
 pub fn draw(f: &mut Frame, st: &WatchState) {
     let area = f.area();
-    let Some(m) = st.last else {
+    let Some(last) = &st.last else {
         let p = Paragraph::new(format!("launch {}: waiting for the first step ...", st.prefix))
             .block(Block::default().borders(Borders::ALL).title(" delaytrack watch "));
         f.render_widget(p, area);
         return;
     };
-    let n = (m.n_sensors as usize).min(m.sq_err.len());
+    let (m, sensors) = (&last.head, &last.sensors);
+    let n = (m.n_sensors as usize).min(sensors.len());
     let ended = MonitorKind::try_from(m.kind) == Ok(MonitorKind::End);
     let rows = Layout::default()
         .direction(Direction::Vertical)
@@ -309,15 +310,15 @@ pub fn draw(f: &mut Frame, st: &WatchState) {
         .direction(Direction::Horizontal)
         .constraints([Constraint::Percentage(60), Constraint::Percentage(40)])
         .split(rows[2]);
-    let max_err = m.sq_err[..n].iter().cloned().fold(0.0f64, f64::max);
+    let max_err = sensors[..n].iter().map(|e| e.sq_err).fold(0.0f64, f64::max);
     let bar_w = cols[0].width.saturating_sub(34) as usize;
     let visible = cols[0].height.saturating_sub(3) as usize;
     let mut table_rows: Vec<Row> = (0..n.min(visible))
         .map(|i| {
-            let e = m.sq_err[i];
+            let e = sensors[i].sq_err;
             let len = if max_err > 0.0 { ((e / max_err) * bar_w as f64).round() as usize } else { 0 };
             let (err, norm) = (si(e), format!("{:.3}", (6.0 * e).sqrt()));
-            if m.fdi[i] == FDI_ISOLATED {
+            if sensors[i].fdi == FDI_ISOLATED {
                 // its own measurement is isolated by fault detection
                 Row::new(vec![format!("sensor {i}"), err, norm, "ISOLATED (FDI)".into()])
                     .style(Style::default().fg(Color::Red))
