@@ -338,3 +338,21 @@ fn compare_parallel_trials_write_the_same_bytes_as_sequential() {
     assert!(a.len() >= 5, "compare.json lists the methods");
     assert_eq!(a, b, "compare.json's trial figures differ between one and four threads");
 }
+
+/// Without the `zenoh` feature, `bench --deployment --hosts 2` is a clear input error (exit 2,
+/// naming the feature) before any case runs, never a panic; `--hosts` needs `--deployment`, and
+/// fewer than 2 hosts is refused by the parser.
+#[cfg(not(feature = "zenoh"))]
+#[test]
+fn bench_hosts_without_zenoh_is_a_clear_error() {
+    let dir = tempfile::tempdir().unwrap();
+    let (code, _, err) = delaytrack(&["bench", "--deployment", "--hosts", "2"], dir.path());
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("--hosts: this build has no Zenoh transport (build with --features zenoh)"), "{err}");
+    let (code, _, err) = delaytrack(&["bench", "--hosts", "2"], dir.path());
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("--deployment"), "{err}");
+    let (code, _, err) = delaytrack(&["bench", "--deployment", "--hosts", "1"], dir.path());
+    assert_eq!(code, 2, "{err}");
+    assert!(!err.contains("panicked"), "{err}");
+}
