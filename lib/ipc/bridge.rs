@@ -5,7 +5,7 @@
 //! | key expression | from | to |
 //! |---|---|---|
 //! | `delaytrack/<run>/beacon` | the supervisor's domain (local beacons) | every other domain's beacon service |
-//! | `delaytrack/<run>/estimate/<i>` | sensor `i`'s domain (local estimates) | the supervisor's domain and every domain with a neighbour of `i` |
+//! | `delaytrack/<run>/estimate/<d>` | domain `d` (its local estimates, batched) | every other domain (each keeps the senders it needs) |
 //! | `delaytrack/<run>/report/<d>` | domain `d` (local reports) | the supervisor's domain |
 //!
 //! Liveliness tokens `delaytrack/<run>/alive/<d>` (declared at start), `ready/<d>` (every local
@@ -19,7 +19,12 @@
 //! receiving domain's link emulator still releases each estimate by its time stamp (stamp `m`
 //! of `j` at the receiver's step `m + tau_ij + 1`, eq. 12), so what the network adds never
 //! changes an estimate. Samples go out with `CongestionControl::Block` (never dropped) and
-//! `express` (not batched); Zenoh keeps the order of one publisher's samples on a link.
+//! `express` (not held back by Zenoh); Zenoh keeps the order of one publisher's samples on a
+//! link. The estimates are batched by the bridge: every local estimate it finds in its inbox in
+//! one pass goes out in one Zenoh message (their 104-byte records back to back, in the order
+//! received), so a step's estimates cost one put per domain rather than one per sensor (with
+//! express puts, each one takes a whole batch of Zenoh's transmission queue, whose
+//! [`TX_QUEUE_DATA`] batches then run out and block the bridge until Zenoh's I/O thread runs).
 //!
 //! Why a role of its own and not a thread of the link emulator: Zenoh brings its own tokio
 //! runtime and threads, which stay out of the emulator's single-threaded release loop; a
@@ -53,6 +58,10 @@ use super::lifecycle::{mono_ns, waitset};
 use super::payload::*;
 use super::services::{settle, Inbox, Outbox, ServiceKind};
 use super::{Ctx, IpcError, RoleArgs, RoleContext};
+
+/// Batches in the transmission queue of the data priority of a Zenoh link (Zenoh's default 2,
+/// its most 16): room for the express puts of several passes before a put waits for the link.
+pub const TX_QUEUE_DATA: usize = 16;
 
 /// Lease of a Zenoh link, ms: a peer that stops answering is declared gone after this long.
 pub const LEASE_MS: u64 = 1000;
@@ -156,7 +165,8 @@ impl SynchronousMultiplexing for Wake {}
 #[derive(Debug)]
 enum Incoming {
     Beacon(Vec<u8>),
-    Estimate(Vec<u8>),
+    /// Estimates of another domain, [`ESTIMATE_BYTES`] each, back to back.
+    Estimates(Vec<u8>),
     Report(Vec<u8>),
     /// A liveliness token of domain `d` appeared (`true`) or went away (`false`).
     Token {
@@ -245,6 +255,7 @@ pub fn zenoh_config(dom: &Domain, timeout: Duration) -> Result<zenoh::Config, St
         ("connect/exit_on_failure", "true".into()),
         ("transport/link/tx/lease", LEASE_MS.to_string()),
         ("transport/link/tx/keep_alive", "4".into()),
+        ("transport/link/tx/queue/size/data", TX_QUEUE_DATA.to_string()),
     ] {
         c.insert_json5(k, &v).map_err(|e| format!("zenoh config {k} = {v}: {e}"))?;
     }
@@ -326,7 +337,8 @@ pub fn run_bridge(args: &RoleArgs, out: Option<&Path>) -> Result<(), IpcError> {
     if !sup {
         subscribe(format!("{base}/beacon"), Incoming::Beacon, None)?;
     }
-    subscribe(format!("{base}/estimate/*"), Incoming::Estimate, Some(need.clone()))?;
+    let others: Vec<bool> = (0..dom.hosts.len()).map(|d| d != dom.index).collect();
+    subscribe(format!("{base}/estimate/*"), Incoming::Estimates, Some(others))?;
     if sup {
         subscribe(format!("{base}/report/*"), Incoming::Report, None)?;
     }
@@ -361,9 +373,12 @@ pub fn run_bridge(args: &RoleArgs, out: Option<&Path>) -> Result<(), IpcError> {
             .wait()
             .map_err(zerr(&role, &format!("declaring the publisher of {key}")))
     };
-    let est_pubs = (0..n)
-        .map(|i| if dom.local(i) { publisher(format!("{base}/estimate/{i}")).map(Some) } else { Ok(None) })
-        .collect::<Result<Vec<_>, _>>()?;
+    let est_pub = EstimatePub {
+        publisher: publisher(format!("{base}/estimate/{}", dom.index))?,
+        local: (0..n).map(|i| dom.local(i)).collect(),
+        buf: Vec::new(),
+    };
+    let mut est_pub = est_pub;
     let beacon_pub = if sup { Some(publisher(format!("{base}/beacon"))?) } else { None };
     let report_pub = if sup { None } else { Some(publisher(format!("{base}/report/{me}"))?) };
 
@@ -451,6 +466,10 @@ pub fn run_bridge(args: &RoleArgs, out: Option<&Path>) -> Result<(), IpcError> {
         None => None,
     };
     let mut exit_seen = false;
+    // estimates republished up to the last notification: the bridge notifies only for what it
+    // republished (its own listener hears the notification too, so one on every pass would wake
+    // it again at once and it would never sleep)
+    let mut notified = 0u64;
     loop {
         wake.clear();
         est_in.drain()?;
@@ -477,14 +496,40 @@ pub fn run_bridge(args: &RoleArgs, out: Option<&Path>) -> Result<(), IpcError> {
                     stats.beacons += 1;
                     exit_seen |= exit;
                 }
-                Incoming::Estimate(e) => {
-                    let e: Estimate = decode(&role, &e, "estimate")?;
-                    h_cross.record(mono_ns().saturating_sub(e.send_time_ns));
-                    // the bridge reads its own republished estimates too: empty its inbox
-                    // first, so that its own queue never holds the send back
-                    forward_local(&role, &est_in, &est_pubs, &mut stats, &mut waiter)?;
-                    est_out.send(e)?;
-                    stats.estimates_in += 1;
+                Incoming::Estimates(b) => {
+                    if b.len() % ESTIMATE_BYTES != 0 {
+                        return Err(IpcError::Protocol {
+                            role: role.clone(),
+                            msg: format!(
+                                "estimates of {} bytes from Zenoh, not a whole number of {ESTIMATE_BYTES}-byte estimates",
+                                b.len()
+                            ),
+                        });
+                    }
+                    for chunk in b.chunks_exact(ESTIMATE_BYTES) {
+                        let e: Estimate = decode(&role, chunk, "estimate")?;
+                        if !need.get(e.sender as usize).copied().unwrap_or(false) {
+                            continue;
+                        }
+                        h_cross.record(mono_ns().saturating_sub(e.send_time_ns));
+                        // the bridge reads its own republished estimates too: empty its inbox
+                        // first, so that its own queue never holds the send back (the local
+                        // estimates found go out with this pass's batch)
+                        est_pub.collect(&est_in, &mut stats, &mut waiter)?;
+                        est_out.send(e)?;
+                        stats.estimates_in += 1;
+                        if stats.estimates_in - notified >= NOTIFY_EVERY {
+                            est_out.notify()?;
+                            notified = stats.estimates_in;
+                        }
+                    }
+                    // the receivers hear of a batch as soon as it is republished: a send to
+                    // a full queue blocks until its receiver reads, and a receiver that was
+                    // never notified sleeps on
+                    if stats.estimates_in > notified {
+                        est_out.notify()?;
+                        notified = stats.estimates_in;
+                    }
                 }
                 Incoming::Report(r) => {
                     let r: Report = decode(&role, &r, "report")?;
@@ -495,11 +540,9 @@ pub fn run_bridge(args: &RoleArgs, out: Option<&Path>) -> Result<(), IpcError> {
                 }
             }
         }
-        if stats.estimates_in > 0 {
-            est_out.notify()?;
-        }
         // to the other domains
-        forward_local(&role, &est_in, &est_pubs, &mut stats, &mut waiter)?;
+        est_pub.collect(&est_in, &mut stats, &mut waiter)?;
+        est_pub.flush(&role)?;
         if let Some(r) = &report_in {
             while let Some(s) = r.receive()? {
                 waiter.progressed(r.noticed(), s.send_time_ns);
@@ -554,24 +597,49 @@ pub fn run_bridge(args: &RoleArgs, out: Option<&Path>) -> Result<(), IpcError> {
     Ok(())
 }
 
-/// Sends every local estimate in `est_in` to the other domains (and skips the remote ones this
-/// bridge republished itself).
-fn forward_local(
-    role: &str,
-    est_in: &Inbox<Estimate>,
-    est_pubs: &[Option<zenoh::pubsub::Publisher<'static>>],
-    stats: &mut BridgeStats,
-    waiter: &mut super::lifecycle::Waiter,
-) -> Result<(), IpcError> {
-    while let Some(e) = est_in.receive()? {
-        let i = e.sender as usize;
-        if let Some(Some(p)) = est_pubs.get(i) {
-            waiter.progressed(est_in.noticed(), e.send_time_ns);
-            p.put(to_bytes(&*e)).wait().map_err(zerr(role, &format!("publishing the estimate of sensor {i}")))?;
-            stats.estimates_out += 1;
+/// Most remote estimates republished before the bridge notifies their receivers (an iceoryx2
+/// queue holds 32, [`super::services::ServiceSpec::of`]).
+const NOTIFY_EVERY: u64 = 8;
+
+/// Bytes of an estimate on the wire.
+pub const ESTIMATE_BYTES: usize = std::mem::size_of::<Estimate>();
+
+/// The domain's estimate publisher and the batch of local estimates it is collecting.
+struct EstimatePub {
+    publisher: zenoh::pubsub::Publisher<'static>,
+    /// Whether sensor `i` is on this domain.
+    local: Vec<bool>,
+    buf: Vec<u8>,
+}
+
+impl EstimatePub {
+    /// Adds every local estimate in `est_in` to the batch (and skips the remote ones this bridge
+    /// republished itself).
+    fn collect(
+        &mut self,
+        est_in: &Inbox<Estimate>,
+        stats: &mut BridgeStats,
+        waiter: &mut super::lifecycle::Waiter,
+    ) -> Result<(), IpcError> {
+        while let Some(e) = est_in.receive()? {
+            if self.local.get(e.sender as usize).copied().unwrap_or(false) {
+                waiter.progressed(est_in.noticed(), e.send_time_ns);
+                self.buf.extend_from_slice(to_bytes(&*e));
+                stats.estimates_out += 1;
+            }
         }
+        Ok(())
     }
-    Ok(())
+
+    /// Sends the batch, if any, as one Zenoh message.
+    fn flush(&mut self, role: &str) -> Result<(), IpcError> {
+        if self.buf.is_empty() {
+            return Ok(());
+        }
+        let n = self.buf.len() / ESTIMATE_BYTES;
+        let b = std::mem::take(&mut self.buf);
+        self.publisher.put(b).wait().map_err(zerr(role, &format!("publishing a batch of {n} estimates")))
+    }
 }
 
 fn decode<T: Wire>(role: &str, b: &[u8], what: &str) -> Result<T, IpcError> {
