@@ -497,17 +497,14 @@ pub fn run_bridge(args: &RoleArgs, out: Option<&Path>) -> Result<(), IpcError> {
                     exit_seen |= exit;
                 }
                 Incoming::Estimates(b) => {
-                    if b.len() % ESTIMATE_BYTES != 0 {
-                        return Err(IpcError::Protocol {
-                            role: role.clone(),
-                            msg: format!(
-                                "estimates of {} bytes from Zenoh, not a whole number of {ESTIMATE_BYTES}-byte estimates",
-                                b.len()
-                            ),
-                        });
-                    }
-                    for chunk in b.chunks_exact(ESTIMATE_BYTES) {
-                        let e: Estimate = decode(&role, chunk, "estimate")?;
+                    let batch = estimates_from_bytes(&b).ok_or_else(|| IpcError::Protocol {
+                        role: role.clone(),
+                        msg: format!(
+                            "estimates of {} bytes from Zenoh, not a whole number of {ESTIMATE_BYTES}-byte estimates",
+                            b.len()
+                        ),
+                    })?;
+                    for e in batch {
                         if !need.get(e.sender as usize).copied().unwrap_or(false) {
                             continue;
                         }
@@ -603,6 +600,15 @@ const NOTIFY_EVERY: u64 = 8;
 
 /// Bytes of an estimate on the wire.
 pub const ESTIMATE_BYTES: usize = std::mem::size_of::<Estimate>();
+
+/// The estimates of a batch as it crosses hosts (their bytes back to back), if its length is a
+/// whole number of estimates.
+pub fn estimates_from_bytes(b: &[u8]) -> Option<Vec<Estimate>> {
+    if !b.len().is_multiple_of(ESTIMATE_BYTES) {
+        return None;
+    }
+    b.chunks_exact(ESTIMATE_BYTES).map(from_bytes).collect()
+}
 
 /// The domain's estimate publisher and the batch of local estimates it is collecting.
 struct EstimatePub {
@@ -764,6 +770,13 @@ mod tests {
         let back: Estimate = from_bytes(&shifted[1..]).unwrap();
         assert_eq!(back.step, 7);
         assert!(from_bytes::<Estimate>(&b[1..]).is_none());
+        // a batch: estimates back to back, read back in order; a partial estimate is refused
+        let batch: Vec<u8> = (0..3u32).flat_map(|i| to_bytes(&Estimate { sender: i, ..e }).to_vec()).collect();
+        let back = estimates_from_bytes(&batch).unwrap();
+        assert_eq!(back.iter().map(|e| e.sender).collect::<Vec<_>>(), vec![0, 1, 2]);
+        assert_eq!(to_bytes(&back[2]), to_bytes(&Estimate { sender: 2, ..e }));
+        assert!(estimates_from_bytes(&batch[..2 * ESTIMATE_BYTES + 1]).is_none());
+        assert_eq!(estimates_from_bytes(&[]).map(|v| v.len()), Some(0));
     }
 
     /// A beacon crosses as its header and its values, read back bit for bit; a buffer whose
