@@ -5,7 +5,7 @@
 //! | key expression | from | to |
 //! |---|---|---|
 //! | `delaytrack/<run>/beacon` | the supervisor's domain (local beacons) | every other domain's beacon service |
-//! | `delaytrack/<run>/estimate/<i>` | sensor `i`'s domain (local estimates) | the supervisor's domain and every domain with a neighbour of `i` |
+//! | `delaytrack/<run>/estimate/<d>` | domain `d` (its local estimates, batched) | every other domain (each keeps the senders it needs) |
 //! | `delaytrack/<run>/report/<d>` | domain `d` (local reports) | the supervisor's domain |
 //!
 //! Liveliness tokens `delaytrack/<run>/alive/<d>` (declared at start), `ready/<d>` (every local
@@ -19,7 +19,12 @@
 //! receiving domain's link emulator still releases each estimate by its time stamp (stamp `m`
 //! of `j` at the receiver's step `m + tau_ij + 1`, eq. 12), so what the network adds never
 //! changes an estimate. Samples go out with `CongestionControl::Block` (never dropped) and
-//! `express` (not batched); Zenoh keeps the order of one publisher's samples on a link.
+//! `express` (not held back by Zenoh); Zenoh keeps the order of one publisher's samples on a
+//! link. The estimates are batched by the bridge: every local estimate it finds in its inbox in
+//! one pass goes out in one Zenoh message (their 104-byte records back to back, in the order
+//! received), so a step's estimates cost one put per domain rather than one per sensor (with
+//! express puts, each one takes a whole batch of Zenoh's transmission queue, whose
+//! [`TX_QUEUE_DATA`] batches then run out and block the bridge until Zenoh's I/O thread runs).
 //!
 //! Why a role of its own and not a thread of the link emulator: Zenoh brings its own tokio
 //! runtime and threads, which stay out of the emulator's single-threaded release loop; a
@@ -54,6 +59,10 @@ use super::payload::*;
 use super::services::{settle, Inbox, Outbox, ServiceKind};
 use super::{Ctx, IpcError, RoleArgs, RoleContext};
 
+/// Batches in the transmission queue of the data priority of a Zenoh link (Zenoh's default 2,
+/// its most 16): room for the express puts of several passes before a put waits for the link.
+pub const TX_QUEUE_DATA: usize = 16;
+
 /// Lease of a Zenoh link, ms: a peer that stops answering is declared gone after this long.
 pub const LEASE_MS: u64 = 1000;
 
@@ -82,6 +91,28 @@ pub fn from_bytes<T: Wire>(b: &[u8]) -> Option<T> {
     // SAFETY: the length is checked; every bit pattern is a valid Wire type (integers and f64
     // only); read_unaligned copes with any alignment of the buffer.
     Some(unsafe { std::ptr::read_unaligned(b.as_ptr().cast::<T>()) })
+}
+
+/// A beacon as it crosses hosts: its header's bytes, then its values' (native f64s).
+pub fn beacon_to_bytes(head: &Beacon, values: &[f64]) -> Vec<u8> {
+    let mut b = Vec::with_capacity(std::mem::size_of::<Beacon>() + 8 * values.len());
+    b.extend_from_slice(to_bytes(head));
+    for v in values {
+        b.extend_from_slice(&v.to_ne_bytes());
+    }
+    b
+}
+
+/// The beacon in `b`, if its size is the header's plus its `n_values` values.
+pub fn beacon_from_bytes(b: &[u8]) -> Option<(Beacon, Vec<f64>)> {
+    let h = std::mem::size_of::<Beacon>();
+    let head: Beacon = from_bytes(b.get(..h)?)?;
+    let rest = &b[h..];
+    if rest.len() != 8 * head.n_values as usize {
+        return None;
+    }
+    let values = rest.chunks_exact(8).map(|c| f64::from_ne_bytes(c.try_into().expect("8 bytes"))).collect();
+    Some((head, values))
 }
 
 /// An eventfd that the Zenoh callbacks write and the bridge's WaitSet watches.
@@ -134,7 +165,8 @@ impl SynchronousMultiplexing for Wake {}
 #[derive(Debug)]
 enum Incoming {
     Beacon(Vec<u8>),
-    Estimate(Vec<u8>),
+    /// Estimates of another domain, [`ESTIMATE_BYTES`] each, back to back.
+    Estimates(Vec<u8>),
     Report(Vec<u8>),
     /// A liveliness token of domain `d` appeared (`true`) or went away (`false`).
     Token {
@@ -223,6 +255,7 @@ pub fn zenoh_config(dom: &Domain, timeout: Duration) -> Result<zenoh::Config, St
         ("connect/exit_on_failure", "true".into()),
         ("transport/link/tx/lease", LEASE_MS.to_string()),
         ("transport/link/tx/keep_alive", "4".into()),
+        ("transport/link/tx/queue/size/data", TX_QUEUE_DATA.to_string()),
     ] {
         c.insert_json5(k, &v).map_err(|e| format!("zenoh config {k} = {v}: {e}"))?;
     }
@@ -304,7 +337,8 @@ pub fn run_bridge(args: &RoleArgs, out: Option<&Path>) -> Result<(), IpcError> {
     if !sup {
         subscribe(format!("{base}/beacon"), Incoming::Beacon, None)?;
     }
-    subscribe(format!("{base}/estimate/*"), Incoming::Estimate, Some(need.clone()))?;
+    let others: Vec<bool> = (0..dom.hosts.len()).map(|d| d != dom.index).collect();
+    subscribe(format!("{base}/estimate/*"), Incoming::Estimates, Some(others))?;
     if sup {
         subscribe(format!("{base}/report/*"), Incoming::Report, None)?;
     }
@@ -339,9 +373,12 @@ pub fn run_bridge(args: &RoleArgs, out: Option<&Path>) -> Result<(), IpcError> {
             .wait()
             .map_err(zerr(&role, &format!("declaring the publisher of {key}")))
     };
-    let est_pubs = (0..n)
-        .map(|i| if dom.local(i) { publisher(format!("{base}/estimate/{i}")).map(Some) } else { Ok(None) })
-        .collect::<Result<Vec<_>, _>>()?;
+    let est_pub = EstimatePub {
+        publisher: publisher(format!("{base}/estimate/{}", dom.index))?,
+        local: (0..n).map(|i| dom.local(i)).collect(),
+        buf: Vec::new(),
+    };
+    let mut est_pub = est_pub;
     let beacon_pub = if sup { Some(publisher(format!("{base}/beacon"))?) } else { None };
     let report_pub = if sup { None } else { Some(publisher(format!("{base}/report/{me}"))?) };
 
@@ -353,7 +390,7 @@ pub fn run_bridge(args: &RoleArgs, out: Option<&Path>) -> Result<(), IpcError> {
         (None, None, Some(Outbox::<Report>::open(&node, &role, &cx.spec(ServiceKind::Report), cx.timeout)?))
     } else {
         (
-            Some(Outbox::<Beacon>::open(&node, &role, &cx.spec(ServiceKind::Beacon), cx.timeout)?),
+            Some(Outbox::<[f64], Beacon>::open(&node, &role, &cx.spec(ServiceKind::Beacon), cx.timeout)?),
             Some(Inbox::<Report>::open(&node, &role, &cx.spec(ServiceKind::Report))?),
             None,
         )
@@ -415,7 +452,8 @@ pub fn run_bridge(args: &RoleArgs, out: Option<&Path>) -> Result<(), IpcError> {
                 .map_err(zerr(&role, "declaring its ready token"))?,
         );
     }
-    let beacon_in = if sup { Some(Inbox::<Beacon>::open(&node, &role, &cx.spec(ServiceKind::Beacon))?) } else { None };
+    let beacon_in =
+        if sup { Some(Inbox::<[f64], Beacon>::open(&node, &role, &cx.spec(ServiceKind::Beacon))?) } else { None };
     let ws = waitset(&role)?;
     let _gw = ws.attach_notification(&*wake).ctx(&role, "attaching the Zenoh wake-up")?;
     let _ge = ws.attach_notification(&est_in).ctx(&role, "attaching the estimate inbox")?;
@@ -428,6 +466,10 @@ pub fn run_bridge(args: &RoleArgs, out: Option<&Path>) -> Result<(), IpcError> {
         None => None,
     };
     let mut exit_seen = false;
+    // estimates republished up to the last notification: the bridge notifies only for what it
+    // republished (its own listener hears the notification too, so one on every pass would wake
+    // it again at once and it would never sleep)
+    let mut notified = 0u64;
     loop {
         wake.clear();
         est_in.drain()?;
@@ -443,22 +485,48 @@ pub fn run_bridge(args: &RoleArgs, out: Option<&Path>) -> Result<(), IpcError> {
             match m {
                 Incoming::Token { what, d, put } => peers.on_token(what, d, put, exit_seen)?,
                 Incoming::Beacon(b) => {
-                    let b: Beacon = decode(&role, &b, "beacon")?;
+                    let (b, values) = beacon_from_bytes(&b).ok_or_else(|| IpcError::Protocol {
+                        role: role.clone(),
+                        msg: format!("a beacon of {} bytes from Zenoh, not a header and its values", b.len()),
+                    })?;
                     let exit = b.kind == BeaconKind::Exit as u32;
                     let out = beacon_out.as_ref().expect("beacons come in only where the supervisor is not");
-                    out.send_with(b)?;
+                    out.send_slice(b, &values)?;
                     out.notify()?;
                     stats.beacons += 1;
                     exit_seen |= exit;
                 }
-                Incoming::Estimate(e) => {
-                    let e: Estimate = decode(&role, &e, "estimate")?;
-                    h_cross.record(mono_ns().saturating_sub(e.send_time_ns));
-                    // the bridge reads its own republished estimates too: empty its inbox
-                    // first, so that its own queue never holds the send back
-                    forward_local(&role, &est_in, &est_pubs, &mut stats, &mut waiter)?;
-                    est_out.send(e)?;
-                    stats.estimates_in += 1;
+                Incoming::Estimates(b) => {
+                    let batch = estimates_from_bytes(&b).ok_or_else(|| IpcError::Protocol {
+                        role: role.clone(),
+                        msg: format!(
+                            "estimates of {} bytes from Zenoh, not a whole number of {ESTIMATE_BYTES}-byte estimates",
+                            b.len()
+                        ),
+                    })?;
+                    for e in batch {
+                        if !need.get(e.sender as usize).copied().unwrap_or(false) {
+                            continue;
+                        }
+                        h_cross.record(mono_ns().saturating_sub(e.send_time_ns));
+                        // the bridge reads its own republished estimates too: empty its inbox
+                        // first, so that its own queue never holds the send back (the local
+                        // estimates found go out with this pass's batch)
+                        est_pub.collect(&est_in, &mut stats, &mut waiter)?;
+                        est_out.send(e)?;
+                        stats.estimates_in += 1;
+                        if stats.estimates_in - notified >= NOTIFY_EVERY {
+                            est_out.notify()?;
+                            notified = stats.estimates_in;
+                        }
+                    }
+                    // the receivers hear of a batch as soon as it is republished: a send to
+                    // a full queue blocks until its receiver reads, and a receiver that was
+                    // never notified sleeps on
+                    if stats.estimates_in > notified {
+                        est_out.notify()?;
+                        notified = stats.estimates_in;
+                    }
                 }
                 Incoming::Report(r) => {
                     let r: Report = decode(&role, &r, "report")?;
@@ -469,11 +537,9 @@ pub fn run_bridge(args: &RoleArgs, out: Option<&Path>) -> Result<(), IpcError> {
                 }
             }
         }
-        if stats.estimates_in > 0 {
-            est_out.notify()?;
-        }
         // to the other domains
-        forward_local(&role, &est_in, &est_pubs, &mut stats, &mut waiter)?;
+        est_pub.collect(&est_in, &mut stats, &mut waiter)?;
+        est_pub.flush(&role)?;
         if let Some(r) = &report_in {
             while let Some(s) = r.receive()? {
                 waiter.progressed(r.noticed(), s.send_time_ns);
@@ -484,11 +550,12 @@ pub fn run_bridge(args: &RoleArgs, out: Option<&Path>) -> Result<(), IpcError> {
         }
         if let Some(b) = &beacon_in {
             while let Some(s) = b.receive()? {
-                waiter.progressed(b.noticed(), s.send_time_ns);
+                let head = s.user_header();
+                waiter.progressed(b.noticed(), head.send_time_ns);
                 let p = beacon_pub.as_ref().expect("a beacon publisher where the supervisor is");
-                p.put(to_bytes(&*s)).wait().map_err(zerr(&role, "publishing a beacon"))?;
+                p.put(beacon_to_bytes(head, s.payload())).wait().map_err(zerr(&role, "publishing a beacon"))?;
                 stats.beacons += 1;
-                exit_seen |= s.kind == BeaconKind::Exit as u32;
+                exit_seen |= head.kind == BeaconKind::Exit as u32;
             }
         }
         if exit_seen {
@@ -527,24 +594,58 @@ pub fn run_bridge(args: &RoleArgs, out: Option<&Path>) -> Result<(), IpcError> {
     Ok(())
 }
 
-/// Sends every local estimate in `est_in` to the other domains (and skips the remote ones this
-/// bridge republished itself).
-fn forward_local(
-    role: &str,
-    est_in: &Inbox<Estimate>,
-    est_pubs: &[Option<zenoh::pubsub::Publisher<'static>>],
-    stats: &mut BridgeStats,
-    waiter: &mut super::lifecycle::Waiter,
-) -> Result<(), IpcError> {
-    while let Some(e) = est_in.receive()? {
-        let i = e.sender as usize;
-        if let Some(Some(p)) = est_pubs.get(i) {
-            waiter.progressed(est_in.noticed(), e.send_time_ns);
-            p.put(to_bytes(&*e)).wait().map_err(zerr(role, &format!("publishing the estimate of sensor {i}")))?;
-            stats.estimates_out += 1;
-        }
+/// Most remote estimates republished before the bridge notifies their receivers (an iceoryx2
+/// queue holds 32, [`super::services::ServiceSpec::of`]).
+const NOTIFY_EVERY: u64 = 8;
+
+/// Bytes of an estimate on the wire.
+pub const ESTIMATE_BYTES: usize = std::mem::size_of::<Estimate>();
+
+/// The estimates of a batch as it crosses hosts (their bytes back to back), if its length is a
+/// whole number of estimates.
+pub fn estimates_from_bytes(b: &[u8]) -> Option<Vec<Estimate>> {
+    if !b.len().is_multiple_of(ESTIMATE_BYTES) {
+        return None;
     }
-    Ok(())
+    b.chunks_exact(ESTIMATE_BYTES).map(from_bytes).collect()
+}
+
+/// The domain's estimate publisher and the batch of local estimates it is collecting.
+struct EstimatePub {
+    publisher: zenoh::pubsub::Publisher<'static>,
+    /// Whether sensor `i` is on this domain.
+    local: Vec<bool>,
+    buf: Vec<u8>,
+}
+
+impl EstimatePub {
+    /// Adds every local estimate in `est_in` to the batch (and skips the remote ones this bridge
+    /// republished itself).
+    fn collect(
+        &mut self,
+        est_in: &Inbox<Estimate>,
+        stats: &mut BridgeStats,
+        waiter: &mut super::lifecycle::Waiter,
+    ) -> Result<(), IpcError> {
+        while let Some(e) = est_in.receive()? {
+            if self.local.get(e.sender as usize).copied().unwrap_or(false) {
+                waiter.progressed(est_in.noticed(), e.send_time_ns);
+                self.buf.extend_from_slice(to_bytes(&*e));
+                stats.estimates_out += 1;
+            }
+        }
+        Ok(())
+    }
+
+    /// Sends the batch, if any, as one Zenoh message.
+    fn flush(&mut self, role: &str) -> Result<(), IpcError> {
+        if self.buf.is_empty() {
+            return Ok(());
+        }
+        let n = self.buf.len() / ESTIMATE_BYTES;
+        let b = std::mem::take(&mut self.buf);
+        self.publisher.put(b).wait().map_err(zerr(role, &format!("publishing a batch of {n} estimates")))
+    }
 }
 
 fn decode<T: Wire>(role: &str, b: &[u8], what: &str) -> Result<T, IpcError> {
@@ -669,6 +770,28 @@ mod tests {
         let back: Estimate = from_bytes(&shifted[1..]).unwrap();
         assert_eq!(back.step, 7);
         assert!(from_bytes::<Estimate>(&b[1..]).is_none());
+        // a batch: estimates back to back, read back in order; a partial estimate is refused
+        let batch: Vec<u8> = (0..3u32).flat_map(|i| to_bytes(&Estimate { sender: i, ..e }).to_vec()).collect();
+        let back = estimates_from_bytes(&batch).unwrap();
+        assert_eq!(back.iter().map(|e| e.sender).collect::<Vec<_>>(), vec![0, 1, 2]);
+        assert_eq!(to_bytes(&back[2]), to_bytes(&Estimate { sender: 2, ..e }));
+        assert!(estimates_from_bytes(&batch[..2 * ESTIMATE_BYTES + 1]).is_none());
+        assert_eq!(estimates_from_bytes(&[]).map(|v| v.len()), Some(0));
+    }
+
+    /// A beacon crosses as its header and its values, read back bit for bit; a buffer whose
+    /// length does not match the header's `n_values` is refused.
+    #[test]
+    fn beacon_bytes_round_trip() {
+        let values = [0.1, -0.0, 1e-300, f64::MAX, 7.0];
+        let head = Beacon { step: 3, sender: SUPERVISOR_ID, seq: 2, n_sensors: 64, n_values: 5, ..Default::default() };
+        let b = beacon_to_bytes(&head, &values);
+        assert_eq!(b.len(), 48 + 5 * 8);
+        let (h, v) = beacon_from_bytes(&b).unwrap();
+        assert_eq!((h.step, h.seq, h.n_sensors, h.n_values), (3, 2, 64, 5));
+        assert_eq!(v.iter().map(|x| x.to_bits()).collect::<Vec<_>>(), values.map(f64::to_bits).to_vec());
+        assert!(beacon_from_bytes(&b[..b.len() - 8]).is_none());
+        assert!(beacon_from_bytes(&b[..40]).is_none());
     }
 
     /// A peer that leaves without `bye` is a lost domain, named with its host; after `bye`, or
