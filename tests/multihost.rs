@@ -276,6 +276,20 @@ fn two_host_file(dir: &Path, ports: [u16; 2], extra: &str) -> PathBuf {
     p
 }
 
+/// Two loopback ports that can be bound now and that the kernel never hands out for port 0
+/// (below `net.ipv4.ip_local_port_range`), picked from the test's pid.
+fn unallocated_ports() -> [u16; 2] {
+    let range = std::fs::read_to_string("/proc/sys/net/ipv4/ip_local_port_range").unwrap_or_default();
+    let low: u16 = range.split_whitespace().next().and_then(|v| v.parse().ok()).unwrap_or(32768);
+    let base = low.saturating_sub(8000).max(1024);
+    let free = |p: u16| std::net::TcpListener::bind(("127.0.0.1", p)).is_ok();
+    let mut ports = (0..4000u16)
+        .map(|k| base + ((std::process::id() as u16).wrapping_mul(7).wrapping_add(k * 2) % 7000))
+        .filter(|&p| free(p) && free(p + 1));
+    let p = ports.next().expect("a free pair of ports below the ephemeral range");
+    [p, p + 1]
+}
+
 fn free_port() -> (std::net::TcpListener, u16) {
     let l = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
     let p = l.local_addr().unwrap().port();
@@ -311,11 +325,10 @@ fn endpoint_in_use_unreachable_peer_and_bad_file_are_clear_errors() {
     assert!(err.contains(&format!("tcp/127.0.0.1:{p_busy}")) && err.contains("cannot be listened on"), "{err}");
     drop(busy);
 
-    // host b connects to a, which is not running
-    let (_la, p_a) = free_port();
-    drop(_la);
-    let (_lb, p_b) = free_port();
-    drop(_lb);
+    // host b connects to a, which is not running. The ports come from below the kernel's
+    // ephemeral range: a port freed by `free_port` could be handed to a parallel test's domain
+    // (launch --hosts binds port 0), and b would then open a session with it.
+    let [p_a, p_b] = unallocated_ports();
     let f = two_host_file(dir.path(), [p_a, p_b], "");
     let o = domain(&f, "b", &dir.path().join("b"), &[]);
     let err = String::from_utf8_lossy(&o.stderr);
