@@ -310,6 +310,11 @@ fn median_of(v: &[f64]) -> f64 {
     median(v.to_vec())
 }
 
+/// The hypervisor's steal time since `before` ([`crate::timing::steal_ms`]), in ms.
+fn steal_since(before: Option<f64>) -> Option<f64> {
+    Some(crate::timing::steal_ms()? - before?)
+}
+
 /// Runs `cases` in the order ipc-floor, timer-floor, deploy, realtime, simulate, handing each
 /// result line to `emit` as soon as it is measured. The floors a ratio needs are measured in
 /// the same run even when their case was not asked for (then emitted too).
@@ -350,12 +355,14 @@ pub fn run_cases(
         for &p in &o.periods_ms {
             let period_ns = (p * 1e6).round() as u64;
             let d = std::time::Duration::from_secs_f64(o.rt_seconds);
+            let s0 = crate::timing::steal_ms();
             let t = crate::timing::timer_floor(period_ns, d, o.rt_priority, None).map_err(CommandError::Failed)?;
+            let steal = steal_since(s0);
             timer_p99.push((p, t.lateness.p99_us));
             emit(json!({
                 "case": "timer-floor", "period_ms": p, "class": t.class.label(), "ticks": t.ticks,
                 "p50_us": t.lateness.p50_us, "p99_us": t.lateness.p99_us, "max_us": t.lateness.max_us,
-                "ticks_late": t.ticks_late, "ratio_to_floor": 1.0,
+                "ticks_late": t.ticks_late, "steal_ms": steal, "ratio_to_floor": 1.0,
             }));
         }
     }
@@ -398,7 +405,9 @@ pub fn run_cases(
             let mut ov = o.overrides.clone();
             let steps = ((o.rt_seconds * 1e3 / p).round() as u64).max(10);
             ov.steps = Some(steps);
+            let s0 = crate::timing::steal_ms();
             let rep = launch_once(o, &ov, crate::ipc::Mode::Realtime, p)?;
+            let steal = steal_since(s0);
             let s = &rep.summary;
             let late = s.release_lateness_us.clone().unwrap_or(crate::ipc::Percentiles {
                 count: 0,
@@ -416,7 +425,7 @@ pub fn run_cases(
                 "class_requested": o.rt_priority.map(|q| format!("SCHED_FIFO {q}")).unwrap_or("SCHED_OTHER".into()),
                 "class": class, "spin_us": o.spin_us,
                 "p50_us": late.p50_us, "p99_us": late.p99_us, "max_us": late.max_us,
-                "ticks_late": s.ticks_late, "timer_floor_p99_us": floor,
+                "ticks_late": s.ticks_late, "steal_ms": steal, "timer_floor_p99_us": floor,
                 "ratio_to_floor": floor.map(|f| late.p99_us / f),
             }));
         }
@@ -587,14 +596,15 @@ pub fn case_row(v: &serde_json::Value) -> String {
             f("max_us")
         ),
         "timer-floor" => format!(
-            "timer-floor P {:>4} ms {:<13}  lateness p50 {:>6} us  p99 {:>6} us  max {:>8} us  late {}/{}",
+            "timer-floor P {:>4} ms {:<13}  lateness p50 {:>6} us  p99 {:>6} us  max {:>8} us  late {}/{}  steal {} ms",
             v["period_ms"],
             v["class"].as_str().unwrap_or(""),
             f("p50_us"),
             f("p99_us"),
             f("max_us"),
             v["ticks_late"],
-            v["ticks"]
+            v["ticks"],
+            f("steal_ms")
         ),
         "deploy" => format!(
             "deploy      {} steps  {:>8} steps/s  step {:>6} us  hop p50 {} / p99 {} us  cpu us/step sup {:.1} emu {:.1} node {:.1}  ratio_to_floor {r}",
@@ -608,14 +618,15 @@ pub fn case_row(v: &serde_json::Value) -> String {
             v["cpu_us_per_step"]["sensor_node_mean"].as_f64().unwrap_or(f64::NAN),
         ),
         "realtime" => format!(
-            "realtime  P {:>4} ms {:<13}  lateness p50 {:>6} us  p99 {:>6} us  max {:>8} us  late {}/{}  ratio_to_floor {r}",
+            "realtime  P {:>4} ms {:<13}  lateness p50 {:>6} us  p99 {:>6} us  max {:>8} us  late {}/{}  steal {} ms  ratio_to_floor {r}",
             v["period_ms"],
             v["class"].as_str().unwrap_or(""),
             f("p50_us"),
             f("p99_us"),
             f("max_us"),
             v["ticks_late"],
-            v["steps"]
+            v["steps"],
+            f("steal_ms")
         ),
         "zenoh-floor" => format!(
             "zenoh-floor {:>5} B {:<20}  one-way p50 {:>7} us  p99 {:>7} us  max {:>8} us",

@@ -65,6 +65,21 @@ pub fn allowed_cpus() -> Vec<usize> {
     }
 }
 
+/// CPU time the hypervisor ran something else while this guest's CPUs wanted to run (the
+/// `steal` column of the `cpu` line of /proc/stat, summed over the CPUs), in ms since boot, at
+/// the kernel's `USER_HZ` resolution (10 ms here); `None` where /proc/stat has no such column.
+/// The difference over a timing run tells whether late ticks coincide with the host taking the
+/// vCPUs away.
+pub fn steal_ms() -> Option<f64> {
+    let stat = std::fs::read_to_string("/proc/stat").ok()?;
+    let cpu = stat.lines().find(|l| l.starts_with("cpu "))?;
+    // cpu user nice system idle iowait irq softirq steal ...
+    let ticks: u64 = cpu.split_whitespace().nth(8)?.parse().ok()?;
+    // SAFETY: plain libc call.
+    let hz = unsafe { libc::sysconf(libc::_SC_CLK_TCK) };
+    (hz > 0).then(|| ticks as f64 * 1e3 / hz as f64)
+}
+
 /// Pins the calling thread (`pid` 0) or process `pid` to `cpus`. Async-signal-safe (usable
 /// between fork and exec).
 pub fn set_affinity(pid: i32, cpus: &[usize]) -> std::io::Result<()> {
@@ -355,7 +370,7 @@ pub struct FloorBeacon {
     pub rest: [u64; 1043],
 }
 
-/// The deployment's payloads by size: `estimate` 80 B, `link` 104 B, `beacon` 8376 B.
+/// The deployment's payloads by size: `estimate` 104 B, `link` 112 B, `beacon` 8376 B.
 pub const FLOOR_PAYLOADS: [&str; 3] = ["estimate", "link", "beacon"];
 
 pub fn payload_bytes(name: &str) -> usize {
@@ -628,6 +643,18 @@ pub fn reap_within(child: &mut std::process::Child, limit: Duration) -> Option<s
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The steal column is read from /proc/stat (Linux has it since 2.6.11) as a whole number of
+    /// `USER_HZ` ticks, and the counter does not run backwards.
+    #[test]
+    fn steal_time_is_read_and_does_not_decrease() {
+        let a = steal_ms().expect("/proc/stat has a steal column");
+        // SAFETY: plain libc call.
+        let tick_ms = 1e3 / unsafe { libc::sysconf(libc::_SC_CLK_TCK) } as f64;
+        assert!(a >= 0.0 && ((a / tick_ms).round() * tick_ms - a).abs() < 1e-6, "{a}");
+        let b = steal_ms().unwrap();
+        assert!(b >= a, "{a} then {b}");
+    }
 
     /// CPU lists: single CPUs, ranges, mixtures, duplicates; errors name the bad part.
     #[test]
