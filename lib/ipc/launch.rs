@@ -356,6 +356,7 @@ fn launch_any(o: &LaunchOptions, target: Option<&DomainTarget>) -> Result<Domain
     let needed: u64 = specs.iter().map(ServiceSpec::shm_bytes).sum::<u64>() * 2 + (4 << 20);
     check_shm_space(needed)?;
 
+    super::delays_arg(o.overrides.delays.as_ref())?;
     let role = RoleArgs {
         scenario: match &o.scenario {
             Some(p) => Some(p.canonicalize().map_err(|e| IpcError::io(p, e))?),

@@ -306,6 +306,21 @@ impl RoleArgs {
     }
 }
 
+/// The `--delays` argument that hands the launcher's delay override to the roles (`None`: no
+/// override). An override with no `--delays` form ([`DelaySpec::to_override`]: an explicit list,
+/// a constant with its own bound) is refused rather than left out, which would run the roles on
+/// the scenario file's delays.
+pub fn delays_arg(d: Option<&DelaySpec>) -> Result<Option<String>, IpcError> {
+    match d {
+        None => Ok(None),
+        Some(d) => d.to_override().map(Some).ok_or_else(|| {
+            IpcError::Input(format!(
+                "the delay override {d:?} has no --delays form to hand to the roles; put it in the scenario file"
+            ))
+        }),
+    }
+}
+
 /// What every role process loads at start.
 pub struct RoleContext {
     pub role: String,
@@ -450,6 +465,23 @@ pub(crate) fn report(step: u64, sender: u32, kind: ReportKind, h: &Histogram, wa
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Every `--delays` form reaches the roles as text that parses back to the same spec, and
+    /// an override with no such form is an error naming it, never a silently dropped argument.
+    #[test]
+    fn delay_overrides_round_trip_to_the_roles_or_are_refused() {
+        for text in ["zero", "constant:3", "constant:-1", "uniform:4", "uniform:20:7", "uniform:2:18446744073709551615"]
+        {
+            let d: DelaySpec = text.parse().unwrap();
+            let arg = delays_arg(Some(&d)).unwrap().unwrap();
+            let back: DelaySpec = arg.parse().unwrap();
+            assert_eq!(format!("{back:?}"), format!("{d:?}"), "{text} -> {arg}");
+        }
+        assert!(delays_arg(None).unwrap().is_none());
+        let own_bound = DelaySpec::Constant { value: 2, taubar: Some(5) };
+        let e = delays_arg(Some(&own_bound)).unwrap_err().to_string();
+        assert!(e.contains("no --delays form") && e.contains("taubar: Some(5)"), "{e}");
+    }
 
     /// The launcher hands the gains to the children as a JSON gains file: the bit-identity of
     /// the deployment needs every f64 to survive the round trip exactly.

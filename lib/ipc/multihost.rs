@@ -95,7 +95,7 @@ fn scenario_args(o: &LaunchOptions) -> Result<Vec<String>, IpcError> {
     };
     opt("--steps", ov.steps.map(|v| v.to_string()));
     opt("--seed", ov.seed.map(|v| v.to_string()));
-    opt("--delays", ov.delays.as_ref().and_then(crate::scenario::DelaySpec::to_override));
+    opt("--delays", super::delays_arg(ov.delays.as_ref())?);
     opt("--fdi", ov.fdi.map(|on| if on { "on" } else { "off" }.to_string()));
     opt("--variation", ov.variation.map(|v| v.as_str().to_string()));
     opt("--processing", ov.processing.map(|p| p.as_str().to_string()));
