@@ -20,6 +20,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
     let bars = Ui { quiet };
     match cli.cmd.unwrap_or_else(Cmd::default_launch) {
         Cmd::Simulate { sc, out } => {
+            let _held = hold(&out)?;
             let s = commands::load(sc.scenario.as_deref(), &sc.overrides())?;
             let r = commands::simulate(&s, &out, bars)?;
             print!("{}", ui::simulate::simulate(&r, s.n(), &out));
@@ -108,6 +109,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             }
         }
         Cmd::Paper { sc, out, scan_max, sensor, no_compare } => {
+            let _held = hold(&out)?;
             let opts = delaytrack::report::PaperOptions {
                 scenario: sc.scenario.clone(),
                 overrides: sc.overrides(),
@@ -121,6 +123,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         }
         Cmd::Plot { dir, out, sensor } => {
             let out = out.unwrap_or_else(|| dir.join("figures"));
+            let _held = hold(&out)?;
             let files = delaytrack::plot::plot_output_dir(&dir, &out, sensor).map_err(commands::CommandError::Plot)?;
             print!("{}", ui::paper::wrote(&files));
         }
@@ -130,6 +133,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             period_ms,
             out,
             timeout_s,
+            max_late_ticks,
+            json,
             gains,
             iox_config,
             bin_dir,
@@ -144,6 +149,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             deployment,
             host,
         } => {
+            let _held = hold(&out)?;
             let opts = LaunchOptions {
                 scenario: sc.scenario.clone(),
                 overrides: sc.overrides(),
@@ -161,22 +167,59 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 rt_priority,
                 cpus,
                 spin_us,
+                max_late: max_late_ticks,
             };
-            // a closed stdout (`| head`) loses the summary, never the run: the files are written
-            let text = if let Some(k) = hosts {
+            let launched = if let Some(k) = hosts {
                 use delaytrack::ipc::multihost::{launch_hosts, HostsOptions};
-                ui::launch::hosts(&launch_hosts(&opts, &HostsOptions { hosts: k, placement, port_base: zenoh_port })?)
+                launch_hosts(&opts, &HostsOptions { hosts: k, placement, port_base: zenoh_port }).map(|r| {
+                    (ui::launch::hosts(&r), Some(ui::launch::hosts_json(&r)), r.verdict.clone(), r.json.run.clone())
+                })
             } else if let (Some(deployment), Some(host)) = (deployment, host) {
                 use delaytrack::ipc::launch::{launch_domain, DomainTarget};
-                ui::launch::domain(&launch_domain(&opts, &DomainTarget { deployment, host })?)
+                launch_domain(&opts, &DomainTarget { deployment, host })
+                    .map(|r| (ui::launch::domain(&r), None, r.verdict.clone(), r.prefix.clone()))
             } else {
-                ui::launch::launch(&delaytrack::ipc::launch::launch(&opts)?)
+                delaytrack::ipc::launch::launch(&opts).map(|r| {
+                    (ui::launch::launch(&r), Some(ui::launch::launch_json(&r)), r.verdict.clone(), r.prefix.clone())
+                })
+            };
+            // a closed stdout (`| head`) loses the summary, never the run: the files are written
+            let (text, summary, verdict, prefix) = match launched {
+                Ok(r) => r,
+                Err(e) => {
+                    if json {
+                        let v = ui::launch::launch_failed_json(&e.to_string(), e.exit_code());
+                        let _ = writeln!(std::io::stdout().lock(), "{v}");
+                    }
+                    return Err(e.into());
+                }
+            };
+            let text = match (json, summary) {
+                (true, Some(v)) => format!("{v}\n"),
+                _ => text,
             };
             let _ = std::io::stdout().lock().write_all(text.as_bytes());
+            verdict.into_result(&prefix)?;
         }
         Cmd::Watch { out, prefix, iox_config, json, plain, interval_ms, limit, timeout_s } => {
             let c = ui::watch::WatchCommand { out, prefix, iox_config, json, plain, interval_ms, limit, timeout_s };
             ui::watch::watch_command(&c)?;
+        }
+        Cmd::Smoke { out, bin_dir, require_python, json } => {
+            let _held = hold(&out)?;
+            let require_python =
+                require_python || std::env::var_os("DELAYTRACK_REQUIRE_PYTHON").is_some_and(|v| v == "1");
+            let o = commands::smoke::SmokeOptions { out, bin_dir, require_python, exe: None };
+            let r = commands::smoke::smoke(&o)?;
+            if json {
+                println!("{}", serde_json::to_string(&r).context("writing the smoke verdict as JSON")?);
+            } else {
+                print!("{}", ui::launch::smoke(&r));
+            }
+            if !r.ok {
+                let failed: Vec<&str> = r.checks.iter().filter(|c| c.result == "fail").map(|c| c.name).collect();
+                bail!("smoke test failed: {}", failed.join(", "));
+            }
         }
         Cmd::Clean { iox_config } => {
             use delaytrack::ipc::{cleanup, launch::base_config};
@@ -225,22 +268,31 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             result?;
         }
         Cmd::Links { sc, drops, out } => {
+            let _held = hold(&out)?;
             let s = commands::load(sc.scenario.as_deref(), &sc.overrides())?;
             let r = delaytrack::link_report::links(&s, &drops, &out, bars)?;
             print!("{}", ui::compare::links(&r, s.n(), s.system.delays.taubar(), &out));
         }
         Cmd::Compare { sc, matrix_iterations, out } => {
+            let _held = hold(&out)?;
             let s = commands::load(sc.scenario.as_deref(), &sc.overrides())?;
             let r = commands::compare::compare_with(&s, &out, bars, matrix_iterations)?;
             print!("{}", ui::compare::compare(&r, s.n(), &out));
         }
         Cmd::Filter { sc, measurements, out } => {
+            let _held = hold(&out)?;
             let s = commands::load(sc.scenario.as_deref(), &sc.overrides())?;
             let p = commands::replay(&s, &measurements, &out, bars)?;
             print!("{}", ui::simulate::filter(&p));
         }
     }
     Ok(())
+}
+
+/// Takes the output folder `out` for the life of the command: a second command into a folder a
+/// live run holds is refused (exit 2) naming the run's pid.
+fn hold(out: &std::path::Path) -> Result<delaytrack::output::OutLock, commands::CommandError> {
+    Ok(delaytrack::output::OutLock::acquire(out)?)
 }
 
 fn main() -> ExitCode {

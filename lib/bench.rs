@@ -121,6 +121,8 @@ pub fn bench_deployment(
             rt_priority: None,
             cpus: Vec::new(),
             spin_us: crate::ipc::DEFAULT_SPIN_US,
+            // a benchmark records the late ticks; it does not fail on them
+            max_late: crate::ipc::launch::LateBudget::Fraction(1.0),
         };
         let res = launch(&opts);
         let rep = match res {
@@ -578,6 +580,8 @@ fn launch_options(
         rt_priority: o.rt_priority,
         cpus: o.cpus.clone(),
         spin_us: o.spin_us,
+        // a benchmark records the late ticks; it does not fail on them
+        max_late: crate::ipc::launch::LateBudget::Fraction(1.0),
     }
 }
 

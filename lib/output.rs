@@ -21,6 +21,60 @@ pub enum OutputError {
     /// `path` is malformed at `line` (1-based; 0 when the whole file is at fault).
     #[error("{path}:{line}: {msg}")]
     Parse { path: String, line: usize, msg: String },
+    /// The output folder is held by another live run.
+    #[error("--out {}: held by a live run ({holder}); wait for it to end or choose another --out", path.display())]
+    Held { path: PathBuf, holder: String },
+    /// The output path exists and is not a folder.
+    #[error("--out {}: exists and is not a directory", path.display())]
+    NotADirectory { path: PathBuf },
+}
+
+/// The file in an output folder whose lock the run that writes there holds.
+pub const LOCK_FILE: &str = ".delaytrack.lock";
+
+/// An output folder owned by this process: an exclusive `flock(2)` on its [`LOCK_FILE`], held
+/// until the value is dropped or the process dies (the kernel releases it then, also on
+/// SIGKILL). The file holds the owner's pid and command, for the message of a refused run.
+#[derive(Debug)]
+pub struct OutLock {
+    _file: File,
+    pub dir: PathBuf,
+}
+
+impl OutLock {
+    /// Creates `dir` if needed and takes its lock, or names the live run that holds it.
+    pub fn acquire(dir: &Path) -> Result<OutLock, OutputError> {
+        use std::io::{Read, Seek, Write};
+        if std::fs::metadata(dir).is_ok_and(|m| !m.is_dir()) {
+            return Err(OutputError::NotADirectory { path: dir.to_path_buf() });
+        }
+        std::fs::create_dir_all(dir).map_err(io(dir))?;
+        let path = dir.join(LOCK_FILE);
+        let mut f = std::fs::OpenOptions::new()
+            .read(true)
+            .write(true)
+            .create(true)
+            .truncate(false)
+            .open(&path)
+            .map_err(io(&path))?;
+        match f.try_lock() {
+            Ok(()) => {}
+            Err(std::fs::TryLockError::WouldBlock) => {
+                let mut holder = String::new();
+                let _ = f.read_to_string(&mut holder);
+                let holder = holder.trim();
+                let holder = if holder.is_empty() { "a process that has not written its pid yet" } else { holder };
+                return Err(OutputError::Held { path: dir.to_path_buf(), holder: holder.to_string() });
+            }
+            Err(std::fs::TryLockError::Error(e)) => return Err(OutputError::io(&path, e)),
+        }
+        let me: Vec<String> = std::env::args().take(3).collect();
+        let text = format!("pid {}: {}\n", std::process::id(), me.join(" "));
+        f.set_len(0).map_err(io(&path))?;
+        f.seek(std::io::SeekFrom::Start(0)).map_err(io(&path))?;
+        f.write_all(text.as_bytes()).map_err(io(&path))?;
+        Ok(OutLock { _file: f, dir: dir.to_path_buf() })
+    }
 }
 
 impl OutputError {

@@ -1,8 +1,8 @@
 #!/usr/bin/env python3
 """Prints the live monitor samples of a running delaytrack launch as JSON lines.
 
-    python3 scripts/watch.py --out out              # the launch writing into out/
-    python3 scripts/watch.py --out out --max-samples 100 --timeout 30
+    python3 scripts/watch.py --out out-launch       # the launch writing into out-launch/
+    python3 scripts/watch.py --out out-launch --max-samples 100 --timeout 30
 
 Needs the official iceoryx2 Python bindings (`pip install iceoryx2==0.10.0`). It reads the
 launch's effective iceoryx2 config from `<out>/config/iceoryx2.toml` (it carries the launch's

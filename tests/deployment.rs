@@ -126,11 +126,15 @@ impl Launch {
         // its own process group, as a shell gives each job: the group is then not orphaned (its
         // leader's parent, this test, is in another group of the same session), so the kernel
         // delivers job-control stops such as Ctrl-Z's SIGTSTP instead of discarding them
+        // a real-time test judges its own lateness: on a loaded CI machine the default budget
+        // (10% of the ticks late) would fail runs whose point is elsewhere
+        let lenient = args.contains(&"realtime") && !args.contains(&"--max-late-ticks");
         let child = delaytrack()
             .process_group(0)
             .args(["-q", "launch", "--out"])
             .arg(&out)
             .args(args)
+            .args(if lenient { &["--max-late-ticks", "100%"][..] } else { &[] })
             .stdout(Stdio::piped())
             .stderr(Stdio::piped())
             .spawn()
@@ -546,10 +550,121 @@ fn sigkill_of_the_launcher_takes_its_children_with_it() {
         assert!(t0.elapsed() < Duration::from_secs(3), "still running 3 s after the launcher died: {left:?}");
         std::thread::sleep(Duration::from_millis(20));
     }
+    // launch.json still says running, but a reader can tell the run is dead
+    let lj: delaytrack::ipc::launch::LaunchJson =
+        serde_json::from_str(&std::fs::read_to_string(l.out.join("launch.json")).unwrap()).unwrap();
+    assert_eq!(lj.status, "running");
+    assert!(lj.launcher_start.is_some() && lj.boot_id.is_some(), "launch.json records the launcher's start");
+    assert_eq!(lj.state(), delaytrack::ipc::launch::RunState::Dead);
+    let w = delaytrack().args(["watch", "--json", "--out"]).arg(&l.out).output().unwrap();
+    let err = String::from_utf8_lossy(&w.stderr);
+    assert_eq!(w.status.code(), Some(2), "{err}");
+    assert!(err.contains(&format!("its launcher (pid {}) is gone", lj.launcher_pid)), "{err}");
     let o = delaytrack().arg("clean").output().unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let prefix = l.info()["prefix"].as_str().unwrap().to_string();
     l.assert_no_files(&prefix);
+}
+
+/// A folder of role programs for `launch --bin-dir`: the real sensor-node and link-emulator,
+/// and a supervisor that is the real one run with another seed than the launcher's (as a
+/// stale or foreign supervisor program would): the run completes, with other truth,
+/// measurements and estimates than the in-process run of the launcher's scenario.
+fn foreign_supervisor_bin_dir(dir: &Path) -> PathBuf {
+    use std::os::unix::fs::PermissionsExt;
+    let bin = dir.join("bin");
+    std::fs::create_dir_all(&bin).unwrap();
+    std::os::unix::fs::symlink(env!("CARGO_BIN_EXE_sensor-node"), bin.join("sensor-node")).unwrap();
+    std::os::unix::fs::symlink(env!("CARGO_BIN_EXE_link-emulator"), bin.join("link-emulator")).unwrap();
+    // exec: the supervisor stays the launcher's child (it checks its parent)
+    let script = format!("#!/bin/sh\nexec \"{}\" \"$@\" --seed 7\n", env!("CARGO_BIN_EXE_supervisor"));
+    let sup = bin.join("supervisor");
+    std::fs::write(&sup, script).unwrap();
+    std::fs::set_permissions(&sup, std::fs::Permissions::from_mode(0o755)).unwrap();
+    bin
+}
+
+/// A launch whose files differ from the in-process run (its supervisor ran another seed)
+/// exits 3, says which files differ, and launch.json's status and `--json` say so.
+#[test]
+fn a_launch_whose_files_differ_exits_3() {
+    let r = reference(Some("zero"));
+    let gains = r.gains.display().to_string();
+    let dir = tempfile::tempdir().unwrap();
+    let bin = foreign_supervisor_bin_dir(dir.path());
+    let bin = bin.display().to_string();
+    let mut l = Launch::start(&["--steps", STEPS, "--delays", "zero", "--gains", &gains, "--bin-dir", &bin, "--json"]);
+    let o = l.finish(Duration::from_secs(120));
+    let (out, err) = (String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
+    assert_eq!(o.status.code(), Some(3), "stdout {out}\nstderr {err}");
+    assert!(err.contains("differ from the in-process run: estimates.csv, truth.csv"), "{err}");
+    let v: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
+    let status = v["status"].as_str().unwrap();
+    assert!(status.starts_with("different: estimates.csv, truth.csv"), "{status}");
+    assert_eq!(v["exit_code"], 3);
+    assert_eq!(v["verification"]["identical"], false);
+    assert_eq!(l.info()["status"], status);
+    l.assert_clean();
+}
+
+/// A real-time run with more late ticks than --max-late-ticks fails with exit 4 (ticks of
+/// 10 us, far below what 8 processes on this machine can keep), and the same run with the
+/// budget at 100% passes: the budget decides, and the summary prints it.
+#[test]
+fn a_realtime_launch_over_its_late_budget_exits_4() {
+    let r = reference(Some("zero"));
+    let gains = r.gains.display().to_string();
+    let args = ["--steps", "3000", "--delays", "zero", "--gains", &gains, "--mode", "realtime", "--period-ms", "0.01"];
+    let mut over = args.to_vec();
+    over.extend(["--max-late-ticks", "0"]);
+    let mut l = Launch::start(&over);
+    let o = l.finish(Duration::from_secs(120));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(4), "{err}");
+    assert!(err.contains("ticks late, more than the 0 allowed (--max-late-ticks 0)"), "{err}");
+    let status = l.info()["status"].as_str().unwrap().to_string();
+    assert!(status.starts_with("late: "), "{status}");
+    let mut all = args.to_vec();
+    all.extend(["--max-late-ticks", "100%", "--no-verify"]);
+    let mut l = Launch::start(&all);
+    let o = l.finish(Duration::from_secs(120));
+    assert_ok(&o, &l.out);
+    let text = String::from_utf8_lossy(&o.stdout);
+    assert!(text.contains("(allowed 3000: --max-late-ticks 100%)"), "{text}");
+}
+
+/// A second launch (or simulate) into a folder a live launch holds is refused with exit 2
+/// naming the holder's pid, and the first launch completes byte-identical.
+#[test]
+fn a_second_run_into_a_held_folder_is_refused() {
+    let r = reference(Some("zero"));
+    let gains = r.gains.display().to_string();
+    let mut l = Launch::start(&[
+        "--steps",
+        STEPS,
+        "--delays",
+        "zero",
+        "--gains",
+        &gains,
+        "--mode",
+        "realtime",
+        "--period-ms",
+        "1",
+    ]);
+    l.wait_running("supervisor");
+    let o = delaytrack().args(["-q", "launch", "--steps", "10", "--out"]).arg(&l.out).output().unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(err.contains(&format!("held by a live run (pid {}", l.pid())), "{err}");
+    let o = delaytrack().args(["-q", "simulate", "--steps", "10", "--out"]).arg(&l.out).output().unwrap();
+    assert_eq!(o.status.code(), Some(2), "{}", String::from_utf8_lossy(&o.stderr));
+    let o = l.finish(Duration::from_secs(120));
+    assert_ok(&o, &l.out);
+    assert_matches(&l, &r);
+    // released at the end: the folder can be written again
+    let o =
+        delaytrack().args(["-q", "simulate", "--steps", "10", "--trials", "1", "--out"]).arg(&l.out).output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
 }
 
 /// A sensor-node frozen past the timeout: the headline names it (not the first process that
@@ -794,6 +909,24 @@ impl Drop for Observer {
     }
 }
 
+/// A Python interpreter with the official iceoryx2 bindings: python3 if it has them, else a
+/// virtual environment under `target/py-venv`, created on first use (pip needs the network).
+/// None, with the reason printed, when neither can be had; `DELAYTRACK_REQUIRE_PYTHON=1` (set by
+/// `.ci/run`) makes that a failure instead.
+fn python_client() -> Option<PathBuf> {
+    let venv = Path::new(env!("CARGO_TARGET_TMPDIR")).parent().unwrap().join("py-venv");
+    match delaytrack::commands::smoke::python_with_iceoryx2(&venv, true) {
+        Ok(p) => Some(p),
+        Err(why) if std::env::var("DELAYTRACK_REQUIRE_PYTHON").as_deref() == Ok("1") => {
+            panic!("DELAYTRACK_REQUIRE_PYTHON=1 but no Python client: {why}")
+        }
+        Err(why) => {
+            eprintln!("skipped: the Python observer (scripts/watch.py): {why}");
+            None
+        }
+    }
+}
+
 /// The rows of `file` (a CSV of `simulate`) keyed by their leading integer columns.
 fn csv_rows(file: &Path, keys: usize) -> HashMap<Vec<u64>, Vec<f64>> {
     std::fs::read_to_string(file)
@@ -818,6 +951,8 @@ fn csv_rows(file: &Path, keys: usize) -> HashMap<Vec<u64>, Vec<f64>> {
 #[test]
 fn observers_reading_or_frozen_leave_the_run_byte_identical() {
     // with a fault and FDI, so the monitor's isolation marks are checked against fdi.csv too
+    // the Python client first: a virtual environment may have to be made for it
+    let python_exe = python_client();
     let mut args = vec!["--steps", STEPS, "--mode", "realtime", "--period-ms", "1"];
     args.extend(FDI_ARGS);
     let mut l = Launch::start(&args);
@@ -828,10 +963,12 @@ fn observers_reading_or_frozen_leave_the_run_byte_identical() {
     };
     let (mut reader, lines) = watch(&[]);
     let (frozen, frozen_lines) = watch(&[]);
-    let mut py = Command::new("python3");
-    py.arg(concat!(env!("CARGO_MANIFEST_DIR"), "/scripts/watch.py")).arg("--out").arg(&l.out);
-    py.args(["--max-samples", "300", "--timeout", "60"]);
-    let (mut python, py_lines) = Observer::start(py);
+    let mut python = python_exe.map(|py| {
+        let mut c = Command::new(py);
+        c.arg(concat!(env!("CARGO_MANIFEST_DIR"), "/scripts/watch.py")).arg("--out").arg(&l.out);
+        c.args(["--max-samples", "300", "--timeout", "60"]);
+        Observer::start(c)
+    });
 
     // freeze the second observer once it receives samples
     let first = frozen_lines.recv_timeout(Duration::from_secs(60)).expect("the observer to be frozen got no sample");
@@ -899,13 +1036,15 @@ fn observers_reading_or_frozen_leave_the_run_byte_identical() {
         check(v);
     }
     assert!(isolated.get() > 100, "the faulty sensor was seen isolated {} times", isolated.get());
-    let (st, err) = python.finish(Duration::from_secs(60));
-    assert!(st.success(), "scripts/watch.py ({st}); needs `pip install iceoryx2==0.10.0`: {err}");
-    let got: Vec<serde_json::Value> = py_lines.try_iter().map(|l| serde_json::from_str(&l).unwrap()).collect();
-    assert!(got[0]["attached"].as_str().is_some_and(|p| p.starts_with("dtl")), "{:?}", got[0]);
-    assert_eq!(got.len(), 301, "attached line + 300 samples");
-    for v in &got[1..] {
-        check(v);
+    if let Some((python, py_lines)) = python.as_mut() {
+        let (st, err) = python.finish(Duration::from_secs(60));
+        assert!(st.success(), "scripts/watch.py ({st}): {err}");
+        let got: Vec<serde_json::Value> = py_lines.try_iter().map(|l| serde_json::from_str(&l).unwrap()).collect();
+        assert!(got[0]["attached"].as_str().is_some_and(|p| p.starts_with("dtl")), "{:?}", got[0]);
+        assert_eq!(got.len(), 301, "attached line + 300 samples");
+        for v in &got[1..] {
+            check(v);
+        }
     }
     assert_eq!(proc_state(frozen.pid()), Some('T'), "the frozen observer stayed frozen");
     drop(frozen);

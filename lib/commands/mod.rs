@@ -24,6 +24,7 @@ pub mod compare;
 pub mod fdi_summary;
 pub mod gains;
 pub mod simulate;
+pub mod smoke;
 
 pub use crate::ui::progress::Ui;
 pub use analyze::{analyze_scenario, design, design_matrix_weights, info_limit_mse, predicted_mse_scalable, replay};
@@ -79,7 +80,9 @@ impl CommandError {
         match self {
             CommandError::Scenario(_) | CommandError::Input(_) | CommandError::Plot(_) => 2,
             CommandError::Gain(GainError::File { .. } | GainError::Shape { .. } | GainError::LmiUnavailable) => 2,
-            CommandError::Output(OutputError::Parse { .. }) => 2,
+            CommandError::Output(
+                OutputError::Parse { .. } | OutputError::Held { .. } | OutputError::NotADirectory { .. },
+            ) => 2,
             CommandError::Deployment(e) => e.exit_code(),
             CommandError::Exit { code, .. } => *code,
             _ => 1,

@@ -108,6 +108,136 @@ pub struct LaunchOptions {
     /// Real time: the emulator sleeps on its timerfd until this long before a release is due,
     /// then spins (0: no spin).
     pub spin_us: u64,
+    /// Real time: the most ticks that may be published late before the run counts as failed.
+    pub max_late: LateBudget,
+}
+
+/// How many real-time ticks may be late (published more than one period after they were due)
+/// before the run fails (`--max-late-ticks N`, `P%` or a fraction `0.F`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum LateBudget {
+    /// At most this many ticks.
+    Count(u64),
+    /// At most this fraction of the run's ticks (0..=1).
+    Fraction(f64),
+}
+
+impl Default for LateBudget {
+    /// 10% of the ticks: far above an idle machine's few late ticks, well below a run whose
+    /// nodes cannot keep the period.
+    fn default() -> Self {
+        LateBudget::Fraction(0.10)
+    }
+}
+
+impl LateBudget {
+    /// The number of late ticks allowed in a run of `ticks` ticks.
+    pub fn allowed(&self, ticks: u64) -> u64 {
+        match *self {
+            LateBudget::Count(n) => n,
+            LateBudget::Fraction(f) => (f * ticks as f64).floor() as u64,
+        }
+    }
+}
+
+impl std::fmt::Display for LateBudget {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            LateBudget::Count(n) => write!(f, "{n}"),
+            LateBudget::Fraction(x) => write!(f, "{}%", x * 100.0),
+        }
+    }
+}
+
+impl std::str::FromStr for LateBudget {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        let bad = || format!("{s:?}: a tick count (200), a percentage (10%) or a fraction (0.1)");
+        let t = s.trim();
+        if let Some(p) = t.strip_suffix('%') {
+            let v: f64 = p.trim().parse().map_err(|_| bad())?;
+            if !(0.0..=100.0).contains(&v) {
+                return Err(format!("{s:?}: a percentage in 0..=100"));
+            }
+            return Ok(LateBudget::Fraction(v / 100.0));
+        }
+        if t.contains('.') {
+            let v: f64 = t.parse().map_err(|_| bad())?;
+            if !(0.0..=1.0).contains(&v) {
+                return Err(format!("{s:?}: a fraction in 0..=1"));
+            }
+            return Ok(LateBudget::Fraction(v));
+        }
+        t.parse().map(LateBudget::Count).map_err(|_| bad())
+    }
+}
+
+/// Whether a finished launch holds: its files equal the in-process run's, and in real time no
+/// more ticks were late than its budget allows.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "verdict", rename_all = "snake_case")]
+pub enum Verdict {
+    Ok,
+    /// The files that differ from the in-process run.
+    Different {
+        files: Vec<String>,
+    },
+    /// More late ticks than allowed.
+    Late {
+        late: u64,
+        ticks: u64,
+        allowed: u64,
+        budget: String,
+    },
+}
+
+impl Verdict {
+    /// The verdict of a run: `verification` (if compared) first, then the late ticks of a
+    /// real-time `summary` against `budget`.
+    pub fn of(verification: Option<&Verification>, summary: Option<&DeploymentSummary>, budget: LateBudget) -> Self {
+        if let Some(v) = verification.filter(|v| !v.identical) {
+            let files = v.files.iter().filter(|f| !f.identical).map(|f| f.file.clone()).collect();
+            return Verdict::Different { files };
+        }
+        if let Some(s) = summary.filter(|s| s.mode == Mode::Realtime) {
+            let allowed = budget.allowed(s.steps);
+            if s.ticks_late > allowed {
+                return Verdict::Late { late: s.ticks_late, ticks: s.steps, allowed, budget: budget.to_string() };
+            }
+        }
+        Verdict::Ok
+    }
+
+    /// `launch.json`'s status of a run that ended with this verdict.
+    pub fn status(&self) -> String {
+        match self {
+            Verdict::Ok => "ok".into(),
+            Verdict::Different { files } => format!("different: {}", files.join(", ")),
+            Verdict::Late { late, ticks, allowed, budget } => {
+                format!(
+                    "late: {late} of {ticks} ticks late, more than the {allowed} allowed (--max-late-ticks {budget})"
+                )
+            }
+        }
+    }
+
+    /// The exit code of a run with this verdict (0, [`super::EXIT_DIFFERENT`], [`super::EXIT_LATE`]).
+    pub fn exit_code(&self) -> i32 {
+        match self {
+            Verdict::Ok => 0,
+            Verdict::Different { .. } => super::EXIT_DIFFERENT,
+            Verdict::Late { .. } => super::EXIT_LATE,
+        }
+    }
+
+    /// The error a run with this verdict ends with (exit codes [`super::EXIT_DIFFERENT`], [`super::EXIT_LATE`]).
+    pub fn into_result(self, prefix: &str) -> Result<(), IpcError> {
+        match self {
+            Verdict::Ok => Ok(()),
+            Verdict::Different { files } => Err(IpcError::Different { prefix: prefix.into(), files: files.join(", ") }),
+            v @ Verdict::Late { .. } => Err(IpcError::Late { prefix: prefix.into(), status: v.status() }),
+        }
+    }
 }
 
 /// An observer the launcher runs beside its children (for instance the terminal view); it
@@ -172,6 +302,9 @@ pub struct LaunchReport {
     pub out: PathBuf,
     pub children: Vec<ChildInfo>,
     pub verification: Option<Verification>,
+    pub verdict: Verdict,
+    /// The real-time late-tick budget the verdict was judged by.
+    pub max_late: LateBudget,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -192,11 +325,43 @@ pub struct ChildInfo {
 pub struct LaunchJson {
     pub prefix: String,
     pub launcher_pid: u32,
+    /// The launcher's start time in clock ticks since boot ([`lifecycle::start_time`]): with
+    /// `launcher_pid` and `boot_id` it tells the launcher from a later process with its pid.
+    #[serde(default)]
+    pub launcher_start: Option<u64>,
+    #[serde(default)]
+    pub boot_id: Option<String>,
     pub root_path: String,
     pub children: Vec<ChildInfo>,
-    /// `running`, `ok`, `failed: ...` or `stopped: ...`.
+    /// `running`, `ok`, `different: FILES`, `late: ...`, `failed: ...` or `stopped: ...`.
     pub status: String,
     pub verification: Option<Verification>,
+}
+
+/// What a reader of `launch.json` can tell about the launch.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum RunState {
+    /// `running`, and its launcher runs.
+    Live,
+    /// `running`, but the launcher is gone (SIGKILL, a crash, a reboot): the run is dead.
+    Dead,
+    /// The run ended; its status.
+    Ended(String),
+}
+
+impl LaunchJson {
+    /// The launch's state: a `running` status is checked against the launcher's pid, start
+    /// time and boot.
+    pub fn state(&self) -> RunState {
+        if self.status != "running" {
+            return RunState::Ended(self.status.clone());
+        }
+        if lifecycle::recorded_alive(self.launcher_pid, self.launcher_start, self.boot_id.as_deref()) {
+            RunState::Live
+        } else {
+            RunState::Dead
+        }
+    }
 }
 
 /// The base iceoryx2 config: the file given, else the built-in copy of ipc_config/iceoryx2.toml.
@@ -253,7 +418,15 @@ fn prepare_out(out: &Path) -> Result<PathBuf, IpcError> {
 pub fn launch(o: &LaunchOptions) -> Result<LaunchReport, IpcError> {
     let r = launch_any(o, None)?;
     let summary = r.summary.ok_or_else(|| IpcError::Child("a one-host launch wrote no summary.json".into()))?;
-    Ok(LaunchReport { prefix: r.prefix, summary, out: r.out, children: r.children, verification: r.verification })
+    Ok(LaunchReport {
+        prefix: r.prefix,
+        summary,
+        out: r.out,
+        children: r.children,
+        verification: r.verification,
+        verdict: r.verdict,
+        max_late: r.max_late,
+    })
 }
 
 /// One domain of a multi-host run: `launch --deployment FILE --host NAME`.
@@ -272,6 +445,8 @@ pub struct DomainReport {
     pub out: PathBuf,
     pub children: Vec<ChildInfo>,
     pub verification: Option<Verification>,
+    pub verdict: Verdict,
+    pub max_late: LateBudget,
 }
 
 /// Runs one domain of a multi-host run (module [`super::domain`]): its sensor-nodes, its link
@@ -416,6 +591,8 @@ fn launch_any(o: &LaunchOptions, target: Option<&DomainTarget>) -> Result<Domain
     let status = |s: String, v: Option<Verification>| LaunchJson {
         prefix: prefix.clone(),
         launcher_pid: std::process::id(),
+        launcher_start: lifecycle::start_time(std::process::id()),
+        boot_id: lifecycle::boot_id(),
         root_path: cfg.global.root_path().to_string(),
         children: children.clone(),
         status: s,
@@ -438,9 +615,10 @@ fn launch_any(o: &LaunchOptions, target: Option<&DomainTarget>) -> Result<Domain
         None
     };
     let verification = if o.verify && has_supervisor { Some(verify(&sc, gains, &out)?) } else { None };
-    output::write_json(&out.join("launch.json"), &status("ok".into(), verification.clone()))?;
+    let verdict = Verdict::of(verification.as_ref(), summary.as_ref(), o.max_late);
+    output::write_json(&out.join("launch.json"), &status(verdict.status(), verification.clone()))?;
     let host = domain.map(|d| d.name().to_string()).unwrap_or_default();
-    Ok(DomainReport { prefix, host, summary, out, children, verification })
+    Ok(DomainReport { prefix, host, summary, out, children, verification, verdict, max_late: o.max_late })
 }
 
 /// Runs trial 0 in process with the same gains and compares the shared files byte for byte.
@@ -629,9 +807,12 @@ fn run_children(
     for (c, s) in children.iter_mut().zip(sched) {
         c.sched = s;
     }
+    let (launcher_start, boot_id) = (lifecycle::start_time(launcher), lifecycle::boot_id());
     let info = |status: String| LaunchJson {
         prefix: prefix.to_string(),
         launcher_pid: launcher,
+        launcher_start,
+        boot_id: boot_id.clone(),
         root_path: cfg.global.root_path().to_string(),
         children: children.clone(),
         status,
@@ -842,5 +1023,55 @@ mod cpu_rule_tests {
         let e = cpus_of(&r(&["emu=1"]), "supervisor").unwrap_err();
         assert_eq!(e.exit_code(), 2);
         assert!(e.to_string().contains("emu"));
+    }
+}
+
+#[cfg(test)]
+mod verdict_tests {
+    use super::{LateBudget, Verdict};
+
+    /// `--max-late-ticks`: a count, a percentage or a fraction; out-of-range and malformed
+    /// values are refused with a message; the allowed count of a fraction rounds down.
+    #[test]
+    fn late_budgets_parse_and_count() {
+        assert_eq!("200".parse::<LateBudget>(), Ok(LateBudget::Count(200)));
+        assert_eq!("10%".parse::<LateBudget>(), Ok(LateBudget::Fraction(0.1)));
+        assert_eq!("0.25".parse::<LateBudget>(), Ok(LateBudget::Fraction(0.25)));
+        for bad in ["-1", "150%", "1.5", "ten", ""] {
+            assert!(bad.parse::<LateBudget>().is_err(), "{bad:?} accepted");
+        }
+        assert_eq!(LateBudget::Fraction(0.1).allowed(2000), 200);
+        assert_eq!(LateBudget::Fraction(0.1).allowed(19), 1);
+        assert_eq!(LateBudget::Count(5).allowed(2), 5);
+        assert_eq!(LateBudget::default().to_string(), "10%");
+    }
+
+    /// The verdict: a differing file wins over late ticks; lateness counts only in real time
+    /// and only above the budget; the exit codes are 0, 3 and 4.
+    #[test]
+    fn verdicts_follow_the_comparison_then_the_late_ticks() {
+        use super::{FileCheck, Verification};
+        let v = |same: bool| Verification {
+            identical: same,
+            files: vec![
+                FileCheck { file: "estimates.csv".into(), identical: same, bytes: 1 },
+                FileCheck { file: "truth.csv".into(), identical: true, bytes: 1 },
+            ],
+        };
+        let mut s: crate::ipc::summary::DeploymentSummary =
+            serde_json::from_str(include_str!("../../tests/fixtures/summary-realtime.json")).unwrap();
+        s.steps = 1000;
+        s.ticks_late = 100;
+        let b = LateBudget::default();
+        assert_eq!(Verdict::of(Some(&v(true)), Some(&s), b), Verdict::Ok);
+        s.ticks_late = 101;
+        let late = Verdict::of(Some(&v(true)), Some(&s), b);
+        assert_eq!(late.exit_code(), 4);
+        assert!(late.status().starts_with("late: 101 of 1000 ticks late"), "{}", late.status());
+        let diff = Verdict::of(Some(&v(false)), Some(&s), b);
+        assert_eq!(diff, Verdict::Different { files: vec!["estimates.csv".into()] });
+        assert_eq!(diff.exit_code(), 3);
+        s.mode = crate::ipc::Mode::Lockstep;
+        assert_eq!(Verdict::of(None, Some(&s), b), Verdict::Ok);
     }
 }

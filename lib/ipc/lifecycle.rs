@@ -99,6 +99,32 @@ pub fn proc_state(pid: u32) -> Option<char> {
     s[s.rfind(')')? + 1..].trim_start().chars().next()
 }
 
+/// The start time of process `pid`, in clock ticks since boot (field 22 of `/proc/<pid>/stat`).
+/// With the pid and the boot id it names one process for the life of the system: a pid that
+/// the kernel hands out again later belongs to a process with another start time.
+pub fn start_time(pid: u32) -> Option<u64> {
+    let s = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
+    // the fields after the command name (which may hold spaces and parentheses): state is field 3
+    s[s.rfind(')')? + 1..].split_whitespace().nth(19)?.parse().ok()
+}
+
+/// This boot of the machine (`/proc/sys/kernel/random/boot_id`), so that a process recorded
+/// before a reboot is never taken for one that runs now.
+pub fn boot_id() -> Option<String> {
+    std::fs::read_to_string("/proc/sys/kernel/random/boot_id").ok().map(|s| s.trim().to_string())
+}
+
+/// Whether the process recorded as (`pid`, `start`, `boot`) still runs: the same pid, started at
+/// the same tick of the same boot, and not a zombie.
+pub fn recorded_alive(pid: u32, start: Option<u64>, boot: Option<&str>) -> bool {
+    if !alive(pid) {
+        return false;
+    }
+    let same_boot = boot.is_none_or(|b| boot_id().is_none_or(|now| now == b));
+    let same_start = start.is_none_or(|t| start_time(pid) == Some(t));
+    same_boot && same_start
+}
+
 /// Longest single sleep of a [`Waiter`]: after it the role re-checks its inboxes, its launcher
 /// and the stop flag even without a notification.
 pub const POLL_SLICE: Duration = Duration::from_millis(50);
@@ -311,4 +337,28 @@ pub fn mono_ns() -> u64 {
     // SAFETY: clock_gettime only writes the timespec we pass.
     unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
     ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{boot_id, recorded_alive, start_time};
+
+    /// A process is recognised by pid, start time and boot: this one is alive as recorded, not
+    /// with another start time or boot; a child that has been reaped is not alive.
+    #[test]
+    fn recorded_processes_are_told_apart_by_start_time() {
+        let me = std::process::id();
+        let t = start_time(me).expect("a start time of this process");
+        let boot = boot_id();
+        assert!(boot.is_some());
+        assert!(recorded_alive(me, Some(t), boot.as_deref()));
+        assert!(!recorded_alive(me, Some(t + 1), boot.as_deref()));
+        assert!(!recorded_alive(me, Some(t), Some("another-boot")));
+        let mut c = std::process::Command::new("true").spawn().unwrap();
+        let pid = c.id();
+        let tc = start_time(pid);
+        c.wait().unwrap();
+        assert!(tc.is_some_and(|tc| tc >= t), "a child starts after its parent");
+        assert!(!recorded_alive(pid, tc, boot.as_deref()));
+    }
 }

@@ -85,6 +85,12 @@ pub enum IpcError {
     Io(#[from] IoError),
     #[error("{0}")]
     Child(String),
+    /// The run completed but its files differ from the in-process run's.
+    #[error("launch {prefix}: the deployment's files differ from the in-process run: {files}")]
+    Different { prefix: String, files: String },
+    /// A real-time run completed with more late ticks than its budget.
+    #[error("launch {prefix}: {status}")]
+    Late { prefix: String, status: String },
     #[error(transparent)]
     Scenario(#[from] ScenarioError),
     #[error(transparent)]
@@ -102,6 +108,10 @@ pub enum IpcError {
 pub const EXIT_TIMEOUT: i32 = 124;
 /// Exit code of a role whose launcher is gone.
 pub const EXIT_LAUNCHER_GONE: i32 = 125;
+/// Exit code of a launch whose files differ from the in-process run's.
+pub const EXIT_DIFFERENT: i32 = 3;
+/// Exit code of a real-time launch with more late ticks than `--max-late-ticks` allows.
+pub const EXIT_LATE: i32 = 4;
 
 impl IpcError {
     /// 2 for bad input, 128 + signal for a stop request, [`EXIT_TIMEOUT`], [`EXIT_LAUNCHER_GONE`],
@@ -114,6 +124,8 @@ impl IpcError {
             IpcError::Stopped(_, code) => *code,
             IpcError::Timeout { .. } => EXIT_TIMEOUT,
             IpcError::LauncherGone { .. } => EXIT_LAUNCHER_GONE,
+            IpcError::Different { .. } => EXIT_DIFFERENT,
+            IpcError::Late { .. } => EXIT_LATE,
             _ => 1,
         }
     }

@@ -70,6 +70,7 @@ pub struct HostsReport {
     pub json: HostsJson,
     pub summary: DeploymentSummary,
     pub out: PathBuf,
+    pub verdict: super::launch::Verdict,
 }
 
 /// Free TCP ports on 127.0.0.1, one per domain (bound together, so they differ, then released).
@@ -372,5 +373,6 @@ pub fn launch_hosts(o: &LaunchOptions, h: &HostsOptions) -> Result<HostsReport, 
         &std::fs::read_to_string(h0.join("summary.json")).map_err(|e| IpcError::io(&h0.join("summary.json"), e))?,
     )
     .map_err(|e| IpcError::Child(format!("{}: {e}", h0.join("summary.json").display())))?;
-    Ok(HostsReport { json, summary, out })
+    let verdict = super::launch::Verdict::of(json.verification.as_ref(), Some(&summary), o.max_late);
+    Ok(HostsReport { json, summary, out, verdict })
 }

@@ -22,7 +22,7 @@ use std::time::{Duration, Instant};
 use iceoryx2::prelude::*;
 
 use super::cleanup::{base_root, cleanup_prefix, global_mgmt_path, nodes_alive, prefix_of};
-use super::launch::{base_config, launch_config, LaunchJson, CONFIG_FILE};
+use super::launch::{base_config, launch_config, LaunchJson, RunState, CONFIG_FILE};
 use super::lifecycle::{alive, waitset};
 use super::payload::{Monitor, MonitorKind, MonitorSample, MonitorSensor, FDI_CLEAR, FDI_ISOLATED, MONITOR_REALTIME};
 use super::services::{Inbox, ServiceSpec};
@@ -52,7 +52,7 @@ impl Target {
         loop {
             let status = match std::fs::read_to_string(&lj) {
                 Ok(text) => match serde_json::from_str::<LaunchJson>(&text) {
-                    Ok(l) if l.status == "running" && alive(l.launcher_pid) => {
+                    Ok(l) if l.state() == RunState::Live => {
                         let config = base_config(Some(&cfg))?;
                         let t = Target {
                             prefix: l.prefix,
@@ -63,7 +63,10 @@ impl Target {
                         t.check_exists()?;
                         return Ok(t);
                     }
-                    Ok(l) if l.status == "running" => format!("its launcher (pid {}) is gone", l.launcher_pid),
+                    Ok(l) if l.state() == RunState::Dead => format!(
+                        "launch.json says running, but its launcher (pid {}) is gone: the run died (SIGKILL or a crash)",
+                        l.launcher_pid
+                    ),
                     Ok(l) => {
                         return Err(IpcError::Input(format!(
                             "the launch in {} has ended (launch.json: status {})",

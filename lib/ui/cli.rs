@@ -9,6 +9,9 @@ use clap::{Args, Parser, Subcommand};
 use crate::link_model::{Processing, Variation};
 use crate::scenario::{parse_on_off, DelaySpec, GainMethod, Overrides};
 
+/// Where `launch` (and `delaytrack` without a subcommand) writes, and where `watch` looks.
+pub const DEFAULT_LAUNCH_OUT: &str = "out-launch";
+
 #[derive(Parser)]
 #[command(name = "delaytrack", version, about = "Delay-tolerant distributed target tracking with linear TDOA over sensor networks", long_about = None)]
 pub struct Cli {
@@ -17,7 +20,7 @@ pub struct Cli {
     pub quiet: bool,
     #[command(subcommand)]
     /// Without a subcommand: `launch` the built-in paper scenario as separate processes
-    /// (lock-step) into `out/`, and compare with the in-process run.
+    /// (lock-step) into `out-launch/`, and compare with the in-process run.
     pub cmd: Option<Cmd>,
 }
 
@@ -213,11 +216,19 @@ pub enum Cmd {
         #[arg(long, default_value_t = 1.0)]
         period_ms: f64,
         /// Output folder (the files of simulate for trial 0, plus the deployment's summary.json).
-        #[arg(long, default_value = "out-launch")]
+        #[arg(long, default_value = DEFAULT_LAUNCH_OUT)]
         out: PathBuf,
         /// Every wait of every process gives up after this many seconds.
         #[arg(long, default_value_t = 10.0)]
         timeout_s: f64,
+        /// Real time: the run fails (exit 4) when more ticks than this are late (published more
+        /// than one period after they were due): a count (200), a percentage (10%) or a fraction (0.1).
+        #[arg(long, value_name = "N|P%", default_value = "10%")]
+        max_late_ticks: crate::ipc::launch::LateBudget,
+        /// Print one JSON summary on stdout (verdict, verification, steps/s, hop latency, late
+        /// ticks, MSE, why it ended) instead of the text summary, also when the launch fails.
+        #[arg(long)]
+        json: bool,
         /// Use this gains file (delaytrack design) instead of resolving the scenario's gains.
         #[arg(long, value_name = "FILE")]
         gains: Option<PathBuf>,
@@ -270,7 +281,7 @@ pub enum Cmd {
     Watch {
         /// The launch's output folder (it reads launch.json and config/iceoryx2.toml there; a
         /// launch about to start is waited for up to 10 s).
-        #[arg(long, default_value = "out", conflicts_with = "prefix")]
+        #[arg(long, default_value = DEFAULT_LAUNCH_OUT, conflicts_with = "prefix")]
         out: PathBuf,
         /// The launch's iceoryx2 prefix instead (dtl<pid>x<nonce>_, printed by launch and in
         /// launch.json), with the built-in iceoryx2 settings or --iox-config.
@@ -302,6 +313,23 @@ pub enum Cmd {
         /// iceoryx2 settings (default: the built-in copy of ipc_config/iceoryx2.toml).
         #[arg(long, value_name = "FILE")]
         iox_config: Option<PathBuf>,
+    },
+    /// The deployment's smoke test for CI: lock-step and real-time launches compared with the
+    /// in-process run, the Python observer, a killed sensor-node; exit 0 only when all hold.
+    Smoke {
+        /// Where the launches write (one folder per check).
+        #[arg(long, default_value = "out-smoke")]
+        out: PathBuf,
+        /// Start the roles from this folder's programs (as `launch --bin-dir`).
+        #[arg(long, value_name = "DIR")]
+        bin_dir: Option<PathBuf>,
+        /// A missing Python client (iceoryx2 bindings) fails the smoke test instead of skipping
+        /// its check (also with DELAYTRACK_REQUIRE_PYTHON=1).
+        #[arg(long)]
+        require_python: bool,
+        /// Print the verdict as one JSON object on stdout.
+        #[arg(long)]
+        json: bool,
     },
     /// One process of a deployment (started by `launch`; also available as the programs
     /// supervisor, sensor-node and link-emulator).
@@ -408,15 +436,18 @@ pub enum RoleCmd {
 }
 
 impl Cmd {
-    /// What `delaytrack` without a subcommand runs: `launch` of the built-in scenario into `out/`
+    /// What `delaytrack` without a subcommand runs: `launch` of the built-in scenario into
+    /// [`DEFAULT_LAUNCH_OUT`]
     /// (lock-step, compared with the in-process run).
     pub fn default_launch() -> Cmd {
         Cmd::Launch {
             sc: ScenarioArgs::default(),
             mode: crate::ipc::Mode::Lockstep,
             period_ms: 1.0,
-            out: PathBuf::from("out"),
+            out: PathBuf::from(DEFAULT_LAUNCH_OUT),
             timeout_s: 10.0,
+            max_late_ticks: crate::ipc::launch::LateBudget::default(),
+            json: false,
             gains: None,
             iox_config: None,
             bin_dir: None,
@@ -436,7 +467,7 @@ impl Cmd {
     /// Whether the command runs or is part of a deployment (launch, watch, a role): those keep
     /// SIGPIPE ignored, so that a closed stdout never kills a launcher before its clean-up.
     pub fn is_deployment(cmd: Option<&Cmd>) -> bool {
-        matches!(cmd, None | Some(Cmd::Launch { .. } | Cmd::Watch { .. } | Cmd::Role(_)))
+        matches!(cmd, None | Some(Cmd::Launch { .. } | Cmd::Watch { .. } | Cmd::Role(_) | Cmd::Smoke { .. }))
     }
 }
 

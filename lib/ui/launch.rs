@@ -5,7 +5,7 @@ use std::fmt::Write;
 
 use super::text;
 use crate::ipc::cleanup::Sweep;
-use crate::ipc::launch::{DomainReport, LaunchReport};
+use crate::ipc::launch::{DomainReport, LaunchReport, Verdict};
 use crate::ipc::multihost::HostsReport;
 use crate::ipc::summary::DeploymentSummary;
 
@@ -81,6 +81,8 @@ pub fn domain(r: &DomainReport) -> String {
             out: r.out.clone(),
             children: r.children.clone(),
             verification: r.verification.clone(),
+            verdict: r.verdict.clone(),
+            max_late: r.max_late,
         }),
         None => text(|o| {
             let names: Vec<String> = r.children.iter().map(|c| format!("{} [{}]", c.name, c.pid)).collect();
@@ -119,13 +121,15 @@ pub fn launch(r: &LaunchReport) -> String {
             all.count
         )?;
         if let Some(l) = &s.release_lateness_us {
+            writeln!(o, "release lateness p50 {} us, p99 {} us, max {} us", f(l.p50_us), f(l.p99_us), f(l.max_us),)?;
             writeln!(
                 o,
-                "release lateness p50 {} us, p99 {} us, max {} us; {} ticks late",
-                f(l.p50_us),
-                f(l.p99_us),
-                f(l.max_us),
-                s.ticks_late
+                "late ticks       {} of {} (allowed {}: --max-late-ticks {}){}",
+                s.ticks_late,
+                s.steps,
+                r.max_late.allowed(s.steps),
+                r.max_late,
+                if matches!(r.verdict, Verdict::Late { .. }) { ": TOO MANY" } else { "" }
             )?;
         }
         writeln!(
@@ -148,6 +152,64 @@ pub fn launch(r: &LaunchReport) -> String {
             None => writeln!(o, "in-process run   not compared (--no-verify)")?,
         }
         writeln!(o, "files in         {}", r.out.display())?;
+        Ok(())
+    })
+}
+
+/// `launch --json`: one machine-readable summary of a finished launch (on stdout).
+pub fn launch_json(r: &LaunchReport) -> serde_json::Value {
+    let s = &r.summary;
+    let all = &s.latency_us.all;
+    let code = r.verdict.exit_code();
+    let num = |v: f64| if v.is_finite() { serde_json::json!(v) } else { serde_json::Value::Null };
+    serde_json::json!({
+        "status": r.verdict.status(),
+        "exit_code": code,
+        "ended": "completed",
+        "prefix": r.prefix,
+        "out": r.out,
+        "mode": s.mode.as_str(),
+        "sensors": s.n_sensors,
+        "processes": r.children.len(),
+        "steps": s.steps,
+        "wall_s": s.wall_s,
+        "steps_per_second": s.steps_per_second,
+        "hop_latency_us": { "p50": num(all.p50_us), "p99": num(all.p99_us), "max": num(all.max_us), "count": all.count },
+        "release_lateness_us": s.release_lateness_us.as_ref().map(|l| serde_json::json!({
+            "p50": num(l.p50_us), "p99": num(l.p99_us), "max": num(l.max_us)
+        })),
+        "ticks_late": s.ticks_late,
+        "max_late_ticks": { "rule": r.max_late.to_string(), "allowed": r.max_late.allowed(s.steps) },
+        "lost": s.lost,
+        "out_of_order": s.out_of_order,
+        "steady_state_mse": num(s.steady_state_mse),
+        "final_mse": num(s.final_mse),
+        "verification": r.verification,
+    })
+}
+
+/// `launch --hosts K --json`: the verdict, every domain and the summary of the run.
+pub fn hosts_json(r: &HostsReport) -> serde_json::Value {
+    let code = r.verdict.exit_code();
+    serde_json::json!({
+        "status": r.verdict.status(), "exit_code": code, "ended": "completed", "out": r.out,
+        "hosts": r.json, "summary": r.summary,
+    })
+}
+
+/// `launch --json` of a launch that did not complete: why it ended and its exit code.
+pub fn launch_failed_json(message: &str, exit_code: i32) -> serde_json::Value {
+    let ended = if (129..=159).contains(&exit_code) { "stopped" } else { "failed" };
+    serde_json::json!({ "status": format!("{ended}: {message}"), "exit_code": exit_code, "ended": ended })
+}
+
+/// `smoke`'s table: one line per check, then the verdict.
+pub fn smoke(r: &crate::commands::smoke::SmokeReport) -> String {
+    text(|o| {
+        for c in &r.checks {
+            writeln!(o, "{:<16} {:<4} {:>6.2} s  {}", c.name, c.result, c.seconds, c.detail)?;
+        }
+        writeln!(o, "smoke test       {} in {:.1} s", if r.ok { "passed" } else { "FAILED" }, r.seconds)?;
         Ok(())
     })
 }
