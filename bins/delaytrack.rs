@@ -10,8 +10,8 @@ use std::process::ExitCode;
 use anyhow::{bail, Context};
 use clap::Parser;
 use delaytrack::commands::{self, Ui};
-use delaytrack::ipc::launch::LaunchOptions;
-use delaytrack::scenario::{GainMethod, Overrides};
+use delaytrack::deploy::launch::LaunchOptions;
+use delaytrack::run::scenario::{GainMethod, Overrides};
 use delaytrack::ui::{self, cli::Cli, cli::Cmd, cli::RoleCmd, cli::WeightsKind};
 
 fn run(cli: Cli) -> anyhow::Result<()> {
@@ -51,8 +51,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             print!("{}", ui::analyze::design(&g, &out));
         }
         Cmd::Bench { scaling: true, sizes, sc, json, .. } => {
-            let dir = delaytrack::bench::scaling_dir(sc.scenario.as_deref());
-            let rows = delaytrack::bench::bench_scaling(&dir, &sizes, sc.steps.unwrap_or(200))?;
+            let dir = delaytrack::commands::bench::scaling_dir(sc.scenario.as_deref());
+            let rows = delaytrack::commands::bench::bench_scaling(&dir, &sizes, sc.steps.unwrap_or(200))?;
             if json {
                 print!("{}", ui::pretty_json(&rows).context("writing the scaling rows as JSON")?);
             } else {
@@ -74,8 +74,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             cpus,
             spin_us,
             ..
-        } if (!deployment || hosts.is_some()) && !cases.contains(&delaytrack::bench::Case::Figures) => {
-            use delaytrack::bench::{run_cases, Case, CaseOptions, DEFAULT_CASES};
+        } if (!deployment || hosts.is_some()) && !cases.contains(&delaytrack::commands::bench::Case::Figures) => {
+            use delaytrack::commands::bench::{run_cases, Case, CaseOptions, DEFAULT_CASES};
             // --deployment --hosts K: the hosts case (and any case named with --case)
             let cases = match (hosts, cases.is_empty()) {
                 (Some(_), _) => cases.into_iter().chain([Case::Hosts]).collect(),
@@ -100,8 +100,14 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         }
         Cmd::Bench { sc, reps, json, deployment, .. } => {
             let s = commands::load(sc.scenario.as_deref(), &sc.overrides())?;
-            let figs =
-                delaytrack::bench::bench_figures(&s, sc.scenario.as_deref(), &sc.overrides(), reps, deployment, bars)?;
+            let figs = delaytrack::commands::bench::bench_figures(
+                &s,
+                sc.scenario.as_deref(),
+                &sc.overrides(),
+                reps,
+                deployment,
+                bars,
+            )?;
             if json {
                 print!("{}", ui::pretty_json(&figs).context("writing the figures as JSON")?);
             } else {
@@ -110,7 +116,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         }
         Cmd::Paper { sc, out, scan_max, sensor, no_compare } => {
             let _held = hold(&out)?;
-            let opts = delaytrack::report::PaperOptions {
+            let opts = delaytrack::commands::paper::PaperOptions {
                 scenario: sc.scenario.clone(),
                 overrides: sc.overrides(),
                 scan_max,
@@ -118,13 +124,14 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 compare: !no_compare,
                 ..Default::default()
             };
-            let r = delaytrack::report::paper(&opts, &out, bars)?;
+            let r = delaytrack::commands::paper::paper(&opts, &out, bars)?;
             print!("{}", ui::paper::paper(&r, &out));
         }
         Cmd::Plot { dir, out, sensor } => {
             let out = out.unwrap_or_else(|| dir.join("figures"));
             let _held = hold(&out)?;
-            let files = delaytrack::plot::plot_output_dir(&dir, &out, sensor).map_err(commands::CommandError::Plot)?;
+            let files =
+                delaytrack::io::plot::plot_output_dir(&dir, &out, sensor).map_err(commands::CommandError::Plot)?;
             print!("{}", ui::paper::wrote(&files));
         }
         Cmd::Launch {
@@ -170,16 +177,16 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 max_late: max_late_ticks,
             };
             let launched = if let Some(k) = hosts {
-                use delaytrack::ipc::multihost::{launch_hosts, HostsOptions};
+                use delaytrack::deploy::multihost::{launch_hosts, HostsOptions};
                 launch_hosts(&opts, &HostsOptions { hosts: k, placement, port_base: zenoh_port }).map(|r| {
                     (ui::launch::hosts(&r), Some(ui::launch::hosts_json(&r)), r.verdict.clone(), r.json.run.clone())
                 })
             } else if let (Some(deployment), Some(host)) = (deployment, host) {
-                use delaytrack::ipc::launch::{launch_domain, DomainTarget};
+                use delaytrack::deploy::launch::{launch_domain, DomainTarget};
                 launch_domain(&opts, &DomainTarget { deployment, host })
                     .map(|r| (ui::launch::domain(&r), None, r.verdict.clone(), r.prefix.clone()))
             } else {
-                delaytrack::ipc::launch::launch(&opts).map(|r| {
+                delaytrack::deploy::launch::launch(&opts).map(|r| {
                     (ui::launch::launch(&r), Some(ui::launch::launch_json(&r)), r.verdict.clone(), r.prefix.clone())
                 })
             };
@@ -222,7 +229,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             }
         }
         Cmd::Clean { iox_config } => {
-            use delaytrack::ipc::{cleanup, launch::base_config};
+            use delaytrack::deploy::{cleanup, launch::base_config};
             let base = base_config(iox_config.as_deref())?;
             cleanup::check_root_safety(&cleanup::base_root(&base))?;
             let s = cleanup::sweep_stale(&base, None);
@@ -232,21 +239,21 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             }
         }
         Cmd::Role(RoleCmd::FloorPeer { iox_config, payload, cpu, parent }) => {
-            delaytrack::timing::run_floor_peer(&iox_config, &payload, cpu, parent)?;
+            delaytrack::deploy::timing::run_floor_peer(&iox_config, &payload, cpu, parent)?;
         }
         #[cfg(feature = "zenoh")]
         Cmd::Role(RoleCmd::ZenohFloorPeer { run, ports, bytes, parent }) => {
             let ports: [u16; 2] = ports.try_into().map_err(|p: Vec<u16>| {
-                delaytrack::ipc::IpcError::Input(format!("--ports: two ports, got {}", p.len()))
+                delaytrack::deploy::IpcError::Input(format!("--ports: two ports, got {}", p.len()))
             })?;
-            delaytrack::ipc::zenoh_floor::run_zenoh_floor_peer(&run, ports, bytes, parent)?;
+            delaytrack::deploy::zenoh_floor::run_zenoh_floor_peer(&run, ports, bytes, parent)?;
         }
         #[cfg(not(feature = "zenoh"))]
-        Cmd::Role(RoleCmd::ZenohFloorPeer { .. }) => return Err(delaytrack::bench::no_zenoh().into()),
+        Cmd::Role(RoleCmd::ZenohFloorPeer { .. }) => return Err(delaytrack::commands::bench::no_zenoh().into()),
         Cmd::Role(r) => {
-            use delaytrack::ipc::{link_emulator, sensor_node, supervisor, RoleArgs};
+            use delaytrack::deploy::{link_emulator, sensor_node, supervisor, RoleArgs};
             // a role started in SCHED_FIFO (launch --rt-priority) takes no page fault in the run
-            delaytrack::timing::lock_memory_if_realtime("role");
+            delaytrack::deploy::timing::lock_memory_if_realtime("role");
             let (role, result): (&RoleArgs, _) = match &r {
                 RoleCmd::Supervisor { out, role } => {
                     (role, supervisor::run_supervisor(role, out).map(|s| eprint!("{}", ui::launch::supervisor(&s))))
@@ -254,11 +261,11 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 RoleCmd::SensorNode { id, role } => (role, sensor_node::run_sensor_node(role, *id)),
                 RoleCmd::LinkEmulator { role } => (role, link_emulator::run_link_emulator(role)),
                 #[cfg(feature = "zenoh")]
-                RoleCmd::Bridge { out, role } => (role, delaytrack::ipc::bridge::run_bridge(role, out.as_deref())),
+                RoleCmd::Bridge { out, role } => (role, delaytrack::deploy::bridge::run_bridge(role, out.as_deref())),
                 #[cfg(not(feature = "zenoh"))]
                 RoleCmd::Bridge { role, .. } => (
                     role,
-                    Err(delaytrack::ipc::IpcError::Input(
+                    Err(delaytrack::deploy::IpcError::Input(
                         "bridge: this build has no Zenoh transport (build with --features zenoh)".into(),
                     )),
                 ),
@@ -270,7 +277,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Cmd::Links { sc, drops, out } => {
             let _held = hold(&out)?;
             let s = commands::load(sc.scenario.as_deref(), &sc.overrides())?;
-            let r = delaytrack::link_report::links(&s, &drops, &out, bars)?;
+            let r = delaytrack::commands::links::links(&s, &drops, &out, bars)?;
             print!("{}", ui::compare::links(&r, s.n(), s.system.delays.taubar(), &out));
         }
         Cmd::Compare { sc, matrix_iterations, out } => {
@@ -291,8 +298,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
 
 /// Takes the output folder `out` for the life of the command: a second command into a folder a
 /// live run holds is refused (exit 2) naming the run's pid.
-fn hold(out: &std::path::Path) -> Result<delaytrack::output::OutLock, commands::CommandError> {
-    Ok(delaytrack::output::OutLock::acquire(out)?)
+fn hold(out: &std::path::Path) -> Result<delaytrack::io::output::OutLock, commands::CommandError> {
+    Ok(delaytrack::io::output::OutLock::acquire(out)?)
 }
 
 fn main() -> ExitCode {

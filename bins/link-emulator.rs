@@ -3,7 +3,7 @@
 use std::process::ExitCode;
 
 use clap::Parser;
-use delaytrack::ipc::{link_emulator::run_link_emulator, RoleArgs};
+use delaytrack::deploy::{link_emulator::run_link_emulator, RoleArgs};
 
 /// Holds every estimate for its link delay, then releases it to the receiving sensor-node.
 #[derive(Parser)]
@@ -21,7 +21,7 @@ fn main() -> ExitCode {
         .init();
     let cli = Cli::parse();
     // started in SCHED_FIFO (launch --rt-priority): no page fault in the run
-    delaytrack::timing::lock_memory_if_realtime(env!("CARGO_BIN_NAME"));
+    delaytrack::deploy::timing::lock_memory_if_realtime(env!("CARGO_BIN_NAME"));
     let result = run_link_emulator(&cli.role);
     cli.role.after_exit(result.is_err());
     match result {

@@ -3,7 +3,7 @@
 use std::process::ExitCode;
 
 use clap::Parser;
-use delaytrack::ipc::{sensor_node::run_sensor_node, RoleArgs};
+use delaytrack::deploy::{sensor_node::run_sensor_node, RoleArgs};
 
 /// Waits for its beacon and the neighbour estimates due, steps the filter, publishes its estimate.
 #[derive(Parser)]
@@ -24,7 +24,7 @@ fn main() -> ExitCode {
         .init();
     let cli = Cli::parse();
     // started in SCHED_FIFO (launch --rt-priority): no page fault in the run
-    delaytrack::timing::lock_memory_if_realtime(env!("CARGO_BIN_NAME"));
+    delaytrack::deploy::timing::lock_memory_if_realtime(env!("CARGO_BIN_NAME"));
     let result = run_sensor_node(&cli.role, cli.id);
     cli.role.after_exit(result.is_err());
     match result {

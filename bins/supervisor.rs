@@ -4,7 +4,7 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 use clap::Parser;
-use delaytrack::ipc::{supervisor::run_supervisor, RoleArgs};
+use delaytrack::deploy::{supervisor::run_supervisor, RoleArgs};
 
 /// Publishes each step's beacon, collects every estimate, writes the results.
 #[derive(Parser)]
@@ -25,7 +25,7 @@ fn main() -> ExitCode {
         .init();
     let cli = Cli::parse();
     // started in SCHED_FIFO (launch --rt-priority): no page fault in the run
-    delaytrack::timing::lock_memory_if_realtime(env!("CARGO_BIN_NAME"));
+    delaytrack::deploy::timing::lock_memory_if_realtime(env!("CARGO_BIN_NAME"));
     let result = run_supervisor(&cli.role, &cli.out);
     cli.role.after_exit(result.is_err());
     match result {

@@ -1,6 +1,6 @@
 //! The one shape of "I/O at a path failed" that every error enum of the library carries
-//! ([`crate::output::OutputError::Io`], [`crate::ipc::IpcError::Io`],
-//! [`crate::plot::PlotError::Io`], [`crate::scenario::ScenarioError::Read`]).
+//! ([`crate::io::output::OutputError::Io`], [`crate::deploy::IpcError::Io`],
+//! [`crate::io::plot::PlotError::Io`], [`crate::run::scenario::ScenarioError::Read`]).
 
 use std::path::PathBuf;
 

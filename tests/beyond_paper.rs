@@ -2,14 +2,14 @@
 //! Monte Carlo on the paper's scenario.
 #![allow(non_snake_case)]
 
-use delaytrack::baselines::centralized_kf::CentralizedKf;
-use delaytrack::baselines::mse_single;
 use delaytrack::commands::ci95;
-use delaytrack::filter::DelayCompensation;
-use delaytrack::gain::{optimal, tuned};
-use delaytrack::prediction::MsePredictor;
-use delaytrack::scenario::{Overrides, Scenario};
-use delaytrack::simulation::{run_trial, steady_state_start, tail_mean, TrialInputs};
+use delaytrack::math::baselines::centralized_kf::CentralizedKf;
+use delaytrack::math::baselines::mse_single;
+use delaytrack::math::filter::DelayCompensation;
+use delaytrack::math::gain::{optimal, tuned};
+use delaytrack::math::prediction::MsePredictor;
+use delaytrack::run::scenario::{Overrides, Scenario};
+use delaytrack::run::simulation::{run_trial, steady_state_start, tail_mean, TrialInputs};
 use nalgebra::Matrix6;
 
 fn paper(delays: &str, steps: u64, trials: u64) -> Scenario {

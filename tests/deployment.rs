@@ -551,11 +551,11 @@ fn sigkill_of_the_launcher_takes_its_children_with_it() {
         std::thread::sleep(Duration::from_millis(20));
     }
     // launch.json still says running, but a reader can tell the run is dead
-    let lj: delaytrack::ipc::launch::LaunchJson =
+    let lj: delaytrack::deploy::launch::LaunchJson =
         serde_json::from_str(&std::fs::read_to_string(l.out.join("launch.json")).unwrap()).unwrap();
     assert_eq!(lj.status, "running");
     assert!(lj.launcher_start.is_some() && lj.boot_id.is_some(), "launch.json records the launcher's start");
-    assert_eq!(lj.state(), delaytrack::ipc::launch::RunState::Dead);
+    assert_eq!(lj.state(), delaytrack::deploy::launch::RunState::Dead);
     let w = delaytrack().args(["watch", "--json", "--out"]).arg(&l.out).output().unwrap();
     let err = String::from_utf8_lossy(&w.stderr);
     assert_eq!(w.status.code(), Some(2), "{err}");
@@ -981,7 +981,7 @@ fn observers_reading_or_frozen_leave_the_run_byte_identical() {
     }
 
     // the terminal view, attached through the library
-    use delaytrack::ipc::observer::{Observer as Attached, Target, WatchState};
+    use delaytrack::deploy::observer::{Observer as Attached, Target, WatchState};
     let target = Target::from_out(&l.out, Duration::from_secs(60)).unwrap();
     let view = Attached::attach(target, "test-view").unwrap();
     let mut st = WatchState::new(&view.target.prefix);
@@ -1127,12 +1127,12 @@ fn downweighted_marks_travel_with_their_estimates() {
 #[test]
 #[allow(non_snake_case)]
 fn matrix_weight_gains_file_matches_simulate_byte_for_byte() {
-    use delaytrack::prediction::MsePredictor;
-    use delaytrack::scenario::{Overrides, Scenario};
+    use delaytrack::math::prediction::MsePredictor;
+    use delaytrack::run::scenario::{Overrides, Scenario};
     let sc = Scenario::load(None, &Overrides::default()).unwrap();
     let K = sc.read_gains_file().unwrap().K;
     let W = common::perturbed(&MsePredictor::new(&sc.system).unwrap(), 1.0 / 3.0);
-    let record = delaytrack::gain::GainsFile::new("matrix-weights", Default::default(), &sc.system.positions, &K)
+    let record = delaytrack::math::gain::GainsFile::new("matrix-weights", Default::default(), &sc.system.positions, &K)
         .with_matrix_weights(&sc.system.graph, &W);
     let dir = tempfile::tempdir().unwrap();
     let gains = dir.path().join("mw-gains.json");

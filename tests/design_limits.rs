@@ -19,17 +19,17 @@
 use std::path::Path;
 use std::time::Instant;
 
-use delaytrack::gain::optimal::{self, OptimalOptions};
-use delaytrack::gain::weights::{design_joint, JointOptions, StopRule};
-use delaytrack::prediction::MsePredictor;
-use delaytrack::scenario::{Overrides, Scenario};
+use delaytrack::math::gain::optimal::{self, OptimalOptions};
+use delaytrack::math::gain::weights::{design_joint, JointOptions, StopRule};
+use delaytrack::math::prediction::MsePredictor;
+use delaytrack::run::scenario::{Overrides, Scenario};
 use nalgebra::DMatrix;
 
 /// The paper's scenario with uniform delays up to 20 (seed 3) and its information limit.
 fn paper_taubar20() -> (Scenario, f64) {
     let sc = Scenario::load(None, &Overrides { delays: Some("uniform:20:3".parse().unwrap()), ..Default::default() })
         .unwrap();
-    let lim = delaytrack::info_limit::info_limit(&sc.system, &sc.system.delays).unwrap().mse;
+    let lim = delaytrack::math::info_limit::info_limit(&sc.system, &sc.system.delays).unwrap().mse;
     (sc, lim)
 }
 
@@ -105,11 +105,11 @@ fn joint_weights_multistart() {
 #[ignore]
 fn geo100_local_prediction() {
     let sc = Scenario::load(Some(Path::new("ipc_config/geo100.toml")), &Overrides::default()).unwrap();
-    let K = delaytrack::gain::local::resolve(&sc.system).unwrap().K;
+    let K = delaytrack::math::gain::local::resolve(&sc.system).unwrap().K;
     let t = Instant::now();
     let r = MsePredictor::new(&sc.system).unwrap().predict(&K).unwrap();
     let secs = t.elapsed().as_secs_f64();
-    let lim = delaytrack::info_limit::info_limit(&sc.system, &sc.system.delays).unwrap().mse;
+    let lim = delaytrack::math::info_limit::info_limit(&sc.system, &sc.system.delays).unwrap().mse;
     println!(
         "geo100, local gain: predicted MSE {:.6e} over {} steps in {secs:.1} s; information limit {lim:.6e} ({:.2}x)",
         r.mse,
@@ -128,10 +128,10 @@ fn geo100_local_prediction() {
 #[test]
 #[ignore]
 fn geo100_krylov_radius_vs_dense() {
-    use delaytrack::analysis::ClosedLoop;
-    use delaytrack::scalable::StepOperator;
+    use delaytrack::math::analysis::scalable::StepOperator;
+    use delaytrack::math::analysis::ClosedLoop;
     let sc = Scenario::load(Some(Path::new("ipc_config/geo100.toml")), &Overrides::default()).unwrap();
-    let K = delaytrack::gain::local::resolve(&sc.system).unwrap().K;
+    let K = delaytrack::math::gain::local::resolve(&sc.system).unwrap().K;
     let cl = ClosedLoop::new(sc.system.W.clone(), sc.system.F(), sc.system.Dbar.clone(), K).unwrap();
     for (what, d) in
         [("actual delays", sc.system.delays.clone()), ("all links at taubar", sc.system.worst_case_delays())]
@@ -141,7 +141,7 @@ fn geo100_krylov_radius_vs_dense() {
         let tk = t.elapsed().as_secs_f64();
         let A = cl.augmented_minimal(&d);
         let t = Instant::now();
-        let dense = delaytrack::linalg::spectral_radius(&A).unwrap();
+        let dense = delaytrack::math::linalg::spectral_radius(&A).unwrap();
         let td = t.elapsed().as_secs_f64();
         println!(
             "geo100 {what}: order {}, Krylov-Schur {:.12} ({} applications, {:.1} s), dense {dense:.12} ({td:.0} s), relative difference {:.2e}",
@@ -161,9 +161,9 @@ fn geo100_krylov_radius_vs_dense() {
 #[test]
 #[ignore]
 fn geo100_factored_vs_unfactored() {
-    use delaytrack::prediction::FactoredOptions;
+    use delaytrack::math::prediction::FactoredOptions;
     let sc = Scenario::load(Some(Path::new("ipc_config/geo100.toml")), &Overrides::default()).unwrap();
-    let K = delaytrack::gain::local::resolve(&sc.system).unwrap().K;
+    let K = delaytrack::math::gain::local::resolve(&sc.system).unwrap().K;
     let p = MsePredictor::new(&sc.system).unwrap();
     let t = Instant::now();
     let f = p.predict_factored(&K, FactoredOptions::default()).unwrap();
@@ -171,7 +171,7 @@ fn geo100_factored_vs_unfactored() {
     let t = Instant::now();
     let r = p.predict(&K).unwrap();
     let tu = t.elapsed().as_secs_f64();
-    let lim = delaytrack::info_limit::info_limit(&sc.system, &sc.system.delays).unwrap().mse;
+    let lim = delaytrack::math::info_limit::info_limit(&sc.system, &sc.system.delays).unwrap().mse;
     println!(
         "geo100, local gain: factored {:.12e} ({} columns, {} steps, tail {:.1e}, {tf:.1} s); unfactored {:.12e} ({} columns, {} steps, {tu:.1} s); relative difference {:.2e}; {:.3}x the information limit {lim:.6e}",
         f.mse,
@@ -193,9 +193,9 @@ fn geo100_factored_vs_unfactored() {
 #[test]
 #[ignore]
 fn geo1000_factored_prediction() {
-    use delaytrack::prediction::FactoredOptions;
+    use delaytrack::math::prediction::FactoredOptions;
     let sc = Scenario::load(Some(Path::new("ipc_config/geo1000.toml")), &Overrides::default()).unwrap();
-    let K = delaytrack::gain::local::resolve(&sc.system).unwrap().K;
+    let K = delaytrack::math::gain::local::resolve(&sc.system).unwrap().K;
     let p = MsePredictor::new(&sc.system).unwrap();
     let t = Instant::now();
     let f = p.predict_factored(&K, FactoredOptions::default()).unwrap();
@@ -219,7 +219,7 @@ fn geo1000_factored_prediction() {
 #[test]
 #[ignore]
 fn matrix_weights_taubar20() {
-    use delaytrack::gain::matrix_weights::design_matrix_weights;
+    use delaytrack::math::gain::matrix_weights::design_matrix_weights;
     let (sc, lim) = paper_taubar20();
     let t = Instant::now();
     let o = optimal_gains(&sc);
@@ -281,7 +281,11 @@ fn orthonormalise(Q: &mut [Vec<f64>]) {
 /// largest Ritz modulus, the iterations, and its change over the last 50 steps. A method
 /// independent of Krylov-Schur (no Krylov basis, no restart: every eigenvalue outside the
 /// subspace's reach is damped relative to the dominant `p`, whatever their arrangement).
-fn subspace_radius(op: &delaytrack::scalable::StepOperator, p: usize, max_iter: usize) -> (f64, usize, f64) {
+fn subspace_radius(
+    op: &delaytrack::math::analysis::scalable::StepOperator,
+    p: usize,
+    max_iter: usize,
+) -> (f64, usize, f64) {
     let n = op.order();
     let mut Q: Vec<Vec<f64>> = (0..p)
         .map(|k| (0..n).map(|i| (((i * 7919 + k * 104_729 + 13) % 1009) as f64) / 1009.0 - 0.5).collect())
@@ -321,10 +325,10 @@ fn subspace_radius(op: &delaytrack::scalable::StepOperator, p: usize, max_iter: 
 #[test]
 #[ignore]
 fn geo100_krylov_radius_vs_subspace_iteration() {
-    use delaytrack::analysis::ClosedLoop;
-    use delaytrack::scalable::StepOperator;
+    use delaytrack::math::analysis::scalable::StepOperator;
+    use delaytrack::math::analysis::ClosedLoop;
     let sc = Scenario::load(Some(Path::new("ipc_config/geo100.toml")), &Overrides::default()).unwrap();
-    let K = delaytrack::gain::local::resolve(&sc.system).unwrap().K;
+    let K = delaytrack::math::gain::local::resolve(&sc.system).unwrap().K;
     let cl = ClosedLoop::new(sc.system.W.clone(), sc.system.F(), sc.system.Dbar.clone(), K).unwrap();
     for (what, d) in
         [("actual delays", sc.system.delays.clone()), ("all links at taubar", sc.system.worst_case_delays())]
@@ -352,10 +356,10 @@ fn geo100_krylov_radius_vs_subspace_iteration() {
 #[test]
 #[ignore]
 fn geo1000_krylov_radius_vs_subspace_iteration() {
-    use delaytrack::analysis::ClosedLoop;
-    use delaytrack::scalable::StepOperator;
+    use delaytrack::math::analysis::scalable::StepOperator;
+    use delaytrack::math::analysis::ClosedLoop;
     let sc = Scenario::load(Some(Path::new("ipc_config/geo1000.toml")), &Overrides::default()).unwrap();
-    let K = delaytrack::gain::local::resolve(&sc.system).unwrap().K;
+    let K = delaytrack::math::gain::local::resolve(&sc.system).unwrap().K;
     let cl = ClosedLoop::new(sc.system.W.clone(), sc.system.F(), sc.system.Dbar.clone(), K).unwrap();
     let op = StepOperator::delayed(&cl, &sc.system.delays, false);
     let t = Instant::now();

@@ -1,8 +1,8 @@
 //! Gain designs are certified by independent computations.
 #![allow(non_snake_case)]
 
-use delaytrack::analysis::ClosedLoop;
-use delaytrack::scenario::{Overrides, Scenario};
+use delaytrack::math::analysis::ClosedLoop;
+use delaytrack::run::scenario::{Overrides, Scenario};
 
 /// The shipped `paper-gains.json` has the paper scenario's shape and, for the delays of
 /// `paper.toml`, a stable augmented closed loop; its delay-free radius is within the decay bound

@@ -3,11 +3,11 @@
 //! `scripts/certify_geo1000.sh` instead.
 #![allow(non_snake_case)]
 
-use delaytrack::analysis::ClosedLoop;
 use delaytrack::commands::{resolve_gains, Ui};
-use delaytrack::filter::DelayCompensation;
-use delaytrack::scenario::{Overrides, Scenario};
-use delaytrack::simulation::run_trial;
+use delaytrack::math::analysis::ClosedLoop;
+use delaytrack::math::filter::DelayCompensation;
+use delaytrack::run::scenario::{Overrides, Scenario};
+use delaytrack::run::simulation::run_trial;
 
 fn geo100() -> Scenario {
     let p = std::path::Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/ipc_config/geo100.toml"));
@@ -49,6 +49,6 @@ fn local_is_a_gain_method_override() {
     let g = resolve_gains(&sc, Ui { quiet: true }).unwrap();
     assert_eq!(g.record.method, "local");
     assert_eq!(g.K.len(), 6);
-    let err = "nope".parse::<delaytrack::scenario::GainMethod>().unwrap_err();
+    let err = "nope".parse::<delaytrack::run::scenario::GainMethod>().unwrap_err();
     assert!(err.contains("local"), "{err}");
 }

@@ -11,11 +11,11 @@
 //!   an error naming the field.
 #![allow(non_snake_case)]
 
-use delaytrack::filter::DelayCompensation;
-use delaytrack::gain::{tuned, GainError, GainsFile, ResolvedGains};
-use delaytrack::prediction::{MatrixWeights, MsePredictor};
-use delaytrack::scenario::{Overrides, Scenario};
-use delaytrack::simulation::{make_filters, run_trial_filters, TrialInputs};
+use delaytrack::math::filter::DelayCompensation;
+use delaytrack::math::gain::{tuned, GainError, GainsFile, ResolvedGains};
+use delaytrack::math::prediction::{MatrixWeights, MsePredictor};
+use delaytrack::run::scenario::{Overrides, Scenario};
+use delaytrack::run::simulation::{make_filters, run_trial_filters, TrialInputs};
 use nalgebra::Matrix6;
 
 #[path = "common/matrix_weights.rs"]
@@ -83,13 +83,13 @@ fn matrix_weight_step_matches_the_reference_step_bit_for_bit() {
     let K = tuned::family(&sc.system.Dbar, 0.3, 0.2);
     sc.system.matrix_weights = Some(perturbed(&MsePredictor::new(&sc.system).unwrap(), 1.0));
     let inputs = TrialInputs::generate(&sc, 0);
-    let a = delaytrack::simulation::run_filters(
+    let a = delaytrack::run::simulation::run_filters(
         &mut make_filters(&sc, &K, DelayCompensation::Exact),
         &inputs.y,
         sc.system.xhat_0,
     )
     .unwrap();
-    let b = delaytrack::simulation::run_filters_reference(
+    let b = delaytrack::run::simulation::run_filters_reference(
         &mut make_filters(&sc, &K, DelayCompensation::Exact),
         &inputs.y,
         sc.system.xhat_0,

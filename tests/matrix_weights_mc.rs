@@ -10,10 +10,10 @@
 //! on the truth `x_{k+1} = F x_k + G q_k`, `q ~ N(0, sigma_q^2 I)`.
 #![allow(non_snake_case)]
 
-use delaytrack::gain::tuned;
-use delaytrack::model::MotionModel;
-use delaytrack::prediction::MsePredictor;
-use delaytrack::scenario::{Overrides, Scenario};
+use delaytrack::math::gain::tuned;
+use delaytrack::math::model::MotionModel;
+use delaytrack::math::prediction::MsePredictor;
+use delaytrack::run::scenario::{Overrides, Scenario};
 use nalgebra::{DVector, Matrix6, Vector3, Vector6};
 
 #[path = "common/matrix_weights.rs"]

@@ -39,7 +39,7 @@ fn paper_draws_every_figure_and_links_it() {
     for name in figures {
         let png = p.join("figures").join(format!("{name}.png"));
         let (w, h, differing) = png_info(&png);
-        assert_eq!((w, h), (delaytrack::plot::WIDTH, delaytrack::plot::HEIGHT), "{name}");
+        assert_eq!((w, h), (delaytrack::io::plot::WIDTH, delaytrack::io::plot::HEIGHT), "{name}");
         assert!(differing > (w * h / 100) as usize, "{name} looks blank ({differing} pixels differ)");
         let svg = std::fs::read_to_string(p.join("figures").join(format!("{name}.svg"))).unwrap();
         assert!(svg.contains("<svg"), "{name}.svg");

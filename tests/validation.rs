@@ -222,7 +222,7 @@ fn shipped_scenarios_are_valid() {
             continue;
         }
         if name == "deployment.toml" {
-            let f = delaytrack::ipc::domain::DeploymentFile::load(&p, 6);
+            let f = delaytrack::deploy::domain::DeploymentFile::load(&p, 6);
             let f = f.unwrap_or_else(|e| panic!("{}: {e}", p.display()));
             assert_eq!(f.hosts.len(), 2, "{}", p.display());
             for h in &f.hosts {
@@ -230,7 +230,7 @@ fn shipped_scenarios_are_valid() {
             }
             continue;
         }
-        let sc = delaytrack::scenario::Scenario::load(Some(&p), &Default::default());
+        let sc = delaytrack::run::scenario::Scenario::load(Some(&p), &Default::default());
         assert!(sc.is_ok(), "{}: {:?}", p.display(), sc.err());
         scenarios += 1;
     }
@@ -609,8 +609,8 @@ mod loader_property {
     use std::cell::Cell;
 
     use delaytrack::commands::{simulate, Ui};
-    use delaytrack::network::validate_weights;
-    use delaytrack::scenario::{
+    use delaytrack::math::network::validate_weights;
+    use delaytrack::run::scenario::{
         GainMethod, Overrides, Scenario, Source, MAX_ABS, MAX_SENSORS, MAX_STEPS, MAX_TAUBAR, MAX_TRIALS, PAPER_TOML,
     };
     use proptest::prelude::*;

@@ -4,12 +4,12 @@
 use std::path::{Path, PathBuf};
 
 use super::{resolve_gains, CommandError, Ui};
-use crate::analysis::{analyze, AnalysisReport};
-use crate::filter::DelayCompensation;
-use crate::gain::{GainsFile, ResolvedGains};
-use crate::output::{self, OutputError, ResolvedScenarioJson};
-use crate::scenario::Scenario;
-use crate::simulation;
+use crate::io::output::{self, OutputError, ResolvedScenarioJson};
+use crate::math::analysis::{analyze, AnalysisReport};
+use crate::math::filter::DelayCompensation;
+use crate::math::gain::{GainsFile, ResolvedGains};
+use crate::run::scenario::Scenario;
+use crate::run::simulation;
 
 /// `delaytrack analyze`.
 pub fn analyze_scenario(
@@ -33,23 +33,23 @@ pub fn analyze_scenario(
     Ok((rep, gains))
 }
 
-/// The information limit of the scenario's delays ([`crate::info_limit`]); `None` for the
+/// The information limit of the scenario's delays ([`crate::math::info_limit`]); `None` for the
 /// `range` noise model (`analyze --json` reports it as `info_limit_mse`).
 pub fn info_limit_mse(sc: &Scenario) -> Option<f64> {
-    crate::info_limit::info_limit(&sc.system, &sc.system.delays).ok().map(|l| l.mse)
+    crate::math::info_limit::info_limit(&sc.system, &sc.system.delays).ok().map(|l| l.mse)
 }
 
 /// The predicted steady-state MSE of the gains `K` on the scenario's delays by the scalable
-/// factored impulse response ([`crate::prediction::MsePredictor::predict_factored`], relative
+/// factored impulse response ([`crate::math::prediction::MsePredictor::predict_factored`], relative
 /// truncation about 1e-11), with the seconds it took; `None` for the `range` noise model or a
 /// loop that does not converge (`analyze` reports it as `predicted_mse`).
 pub fn predicted_mse_scalable(
     sc: &Scenario,
     K: &[nalgebra::Matrix6<f64>],
-) -> Option<(crate::prediction::FactoredPrediction, f64)> {
+) -> Option<(crate::math::prediction::FactoredPrediction, f64)> {
     let t = std::time::Instant::now();
-    let p = crate::prediction::MsePredictor::new(&sc.system).ok()?;
-    let r = p.predict_factored(K, crate::prediction::FactoredOptions::default()).ok()?;
+    let p = crate::math::prediction::MsePredictor::new(&sc.system).ok()?;
+    let r = p.predict_factored(K, crate::math::prediction::FactoredOptions::default()).ok()?;
     Some((r, t.elapsed().as_secs_f64()))
 }
 
@@ -101,7 +101,7 @@ pub struct AnalyzeOutcome {
     /// [`info_limit_mse`] of the scenario.
     pub info_limit_mse: Option<f64>,
     /// [`predicted_mse_scalable`] for a stable loop of at most [`PREDICT_MAX_SENSORS`] sensors.
-    pub predicted: Option<(crate::prediction::FactoredPrediction, f64)>,
+    pub predicted: Option<(crate::math::prediction::FactoredPrediction, f64)>,
 }
 
 /// `delaytrack analyze`: [`analyze_scenario`], the information limit and, where affordable, the

@@ -9,11 +9,11 @@ use serde::Serialize;
 
 use super::gains::{joint_weights, matrix_weight_gains, optimal_gains, FamilyAb, MATRIX_ITERATIONS};
 use super::{ci95, resolve_gains, CommandError, Ui};
-use crate::filter::DelayCompensation;
-use crate::gain::optimal;
-use crate::output::{self, OutputError};
-use crate::scenario::{GainMethod, Scenario};
-use crate::simulation::{self, steady_state_start, tail_mean};
+use crate::io::output::{self, OutputError};
+use crate::math::filter::DelayCompensation;
+use crate::math::gain::optimal;
+use crate::run::scenario::{GainMethod, Scenario};
+use crate::run::simulation::{self, steady_state_start, tail_mean};
 
 /// One method of `delaytrack compare`.
 #[derive(Debug, Clone, Serialize)]
@@ -43,8 +43,8 @@ pub struct CompareMethod {
 /// `compare.json`.
 #[derive(Debug, Clone, Serialize)]
 pub struct CompareReport {
-    /// The link-model sweep of the same scenario ([`crate::link_report::links`]).
-    pub links: Option<crate::link_report::LinksReport>,
+    /// The link-model sweep of the same scenario ([`crate::commands::links::links`]).
+    pub links: Option<crate::commands::links::LinksReport>,
     pub scenario: String,
     pub steps: u64,
     pub trials: u64,
@@ -54,7 +54,7 @@ pub struct CompareReport {
     /// Range-difference noise of the nonlinear TDOA baselines (`sigma_r / dbar`).
     pub nonlinear_sigma_d: f64,
     /// The information limit: the steady-state MSE of the best estimator at each sensor from the
-    /// data the delayed network can have delivered ([`crate::info_limit`]), averaged over sensors
+    /// data the delayed network can have delivered ([`crate::math::info_limit`]), averaged over sensors
     /// and states; `null` for the `range` noise model.
     pub info_limit: Option<f64>,
     pub info_limit_per_sensor: Option<Vec<f64>>,
@@ -154,8 +154,8 @@ pub fn compare_with(
     ui: Ui,
     matrix_iterations: usize,
 ) -> Result<CompareReport, CommandError> {
-    use crate::baselines::{centralized_kf::CentralizedKf, flooding, local, mse_single, nonlinear_tdoa};
-    use crate::prediction::MsePredictor;
+    use crate::math::baselines::{centralized_kf::CentralizedKf, flooding, local, mse_single, nonlinear_tdoa};
+    use crate::math::prediction::MsePredictor;
     let t0 = Instant::now();
     std::fs::create_dir_all(out).map_err(|e| OutputError::io(out, e))?;
     let is_optimal = matches!(sc.gains.method, GainMethod::Optimal);
@@ -204,7 +204,7 @@ pub fn compare_with(
     let sigma_d = nonlinear_tdoa::comparable_sigma(&sc.system);
     let kf = CentralizedKf::new(&sc.system);
     let ss = steady_state_start(sc.steps);
-    let limit = crate::info_limit::info_limit(&sc.system, &sc.system.delays).ok();
+    let limit = crate::math::info_limit::info_limit(&sc.system, &sc.system.delays).ok();
     let mut list = vec![Method::CentralizedKf];
     if limit.is_some() {
         list.push(Method::Flooding);
@@ -420,7 +420,7 @@ pub fn compare_with(
         methods,
         // link models on the same trials: MSE against the drop probability and the delay
         // variation, for hold and on-arrival (links.json, links.csv and two figures in `out`)
-        links: Some(crate::link_report::links(sc, &crate::link_report::DROPS, out, ui)?),
+        links: Some(crate::commands::links::links(sc, &crate::commands::links::DROPS, out, ui)?),
         elapsed_s: t0.elapsed().as_secs_f64(),
     };
     output::write_json(&out.join("compare.json"), &report)?;

@@ -6,11 +6,11 @@ use std::path::Path;
 use serde::Serialize;
 
 use super::CommandError;
-use crate::fdi::{FdiSetup, FdiStatus};
-use crate::filter::DelayCompensation;
-use crate::output;
-use crate::scenario::Scenario;
-use crate::simulation::{self, steady_state_start, tail_mean};
+use crate::io::output;
+use crate::math::fdi::{FdiSetup, FdiStatus};
+use crate::math::filter::DelayCompensation;
+use crate::run::scenario::Scenario;
+use crate::run::simulation::{self, steady_state_start, tail_mean};
 
 /// One injected fault in `summary.json`'s `fdi.faults`.
 #[derive(Debug, Clone, Serialize)]
@@ -39,10 +39,10 @@ pub struct FdiSummary {
     pub p_fa: f64,
     pub warmup: u64,
     pub hold: u64,
-    /// Fraction of a degraded neighbour's weight moved to `w_ii` ([`crate::fdi::FdiSpec::downweight`]).
+    /// Fraction of a degraded neighbour's weight moved to `w_ii` ([`crate::math::fdi::FdiSpec::downweight`]).
     pub downweight: f64,
     /// Augmented spectral radius while sensor `s` alone is isolated (`K_s = 0`) and its
-    /// neighbours down-weight it by `downweight`, per `s` ([`crate::fdi::isolated_radii`]); and
+    /// neighbours down-weight it by `downweight`, per `s` ([`crate::math::fdi::isolated_radii`]); and
     /// the same without down-weighting. Each certifies one configuration held fixed, not
     /// arbitrary switching between them.
     pub rho_isolated: Vec<f64>,
@@ -250,8 +250,8 @@ impl FdiAcc {
             warmup: self.setup.spec.warmup,
             hold: self.setup.spec.hold,
             downweight: self.setup.spec.downweight,
-            rho_isolated: crate::fdi::isolated_radii(&sc.system, K, self.setup.spec.downweight)?,
-            rho_isolated_no_downweight: crate::fdi::isolated_radii(&sc.system, K, 0.0)?,
+            rho_isolated: crate::math::fdi::isolated_radii(&sc.system, K, self.setup.spec.downweight)?,
+            rho_isolated_no_downweight: crate::math::fdi::isolated_radii(&sc.system, K, 0.0)?,
             covariance: "predicted steady state of the error recursion (prediction::innovation_covariances)".into(),
             threshold: tests.iter().map(|t| t.threshold).collect(),
             scale: tests.iter().map(|t| t.scale).collect(),

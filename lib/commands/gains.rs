@@ -1,11 +1,11 @@
 //! Gain resolution shared by every command: read the scenario's gains file, tune, solve the LMI,
-//! or optimise the predicted MSE ([`crate::gain`]).
+//! or optimise the predicted MSE ([`crate::math::gain`]).
 
 use serde::{Deserialize, Serialize};
 
 use super::{CommandError, Ui};
-use crate::gain::{optimal, tuned, GainError, GainsFile, ResolvedGains};
-use crate::scenario::{GainMethod, Scenario};
+use crate::math::gain::{optimal, tuned, GainError, GainsFile, ResolvedGains};
+use crate::run::scenario::{GainMethod, Scenario};
 
 /// `info` of a `tuned` gains file: the tuned family's `(a, b)` and its certificate.
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -120,7 +120,7 @@ pub fn resolve_gains(sc: &Scenario, ui: Ui) -> Result<ResolvedGains, CommandErro
         }
         GainMethod::Local => {
             let pb = ui.spinner("local gains (per sensor) and their certificate");
-            let g = crate::gain::local::resolve(&sc.system)?;
+            let g = crate::math::gain::local::resolve(&sc.system)?;
             pb.finish_and_clear();
             Ok(g)
         }
@@ -142,7 +142,7 @@ fn lmi_start(sc: &Scenario, ui: Ui) -> Option<Vec<nalgebra::Matrix6<f64>>> {
 pub(super) fn optimal_gains(
     sc: &Scenario,
     ui: Ui,
-    sets: &[crate::network::Delays],
+    sets: &[crate::math::network::Delays],
     method: GainMethod,
 ) -> Result<(ResolvedGains, OptimalInfo), CommandError> {
     // The predicted MSE is not convex in K: start from the LMI gain (when it is at hand and
@@ -196,7 +196,7 @@ pub(super) fn optimal_gains(
 
 #[cfg(feature = "lmi")]
 fn lmi_gains(sc: &Scenario, ui: Ui) -> Result<ResolvedGains, CommandError> {
-    use crate::gain::lmi;
+    use crate::math::gain::lmi;
     let pb = ui.spinner("solving the LMI (clarabel)");
     let d = match sc.gains.alpha {
         Some(a) => lmi::design_lmi(&sc.system.W, &sc.system.F(), &sc.system.Dbar, a),
@@ -221,20 +221,20 @@ fn lmi_gains(_sc: &Scenario, _ui: Ui) -> Result<ResolvedGains, CommandError> {
     Err(GainError::LmiUnavailable.into())
 }
 
-/// Delay-aware scalar weights jointly with the gains ([`crate::gain::weights::design_joint`])
+/// Delay-aware scalar weights jointly with the gains ([`crate::math::gain::weights::design_joint`])
 /// from the gains `K` and the scenario's weights; `None` when the optimiser fails.
 pub(super) fn joint_weights(
     sc: &Scenario,
     ui: Ui,
     K: &[nalgebra::Matrix6<f64>],
-) -> Option<crate::gain::weights::JointDesign> {
+) -> Option<crate::math::gain::weights::JointDesign> {
     let pb = ui.spinner("optimising weights and gains (predicted MSE)");
-    let r = crate::gain::weights::design_joint(
+    let r = crate::math::gain::weights::design_joint(
         &sc.system,
         &sc.system.delays,
         K,
         &sc.system.W,
-        crate::gain::weights::JointOptions::default(),
+        crate::math::gain::weights::JointOptions::default(),
         |it, j| pb.set_message(format!("weights and gains: iteration {it}, predicted MSE {j:.4e}")),
     );
     pb.finish_and_clear();
@@ -242,17 +242,17 @@ pub(super) fn joint_weights(
 }
 
 /// Matrix consensus weights `W_ij` and gains `K_i` minimising the predicted MSE
-/// ([`crate::gain::matrix_weights::design_matrix_weights`], at most `iterations` BFGS
+/// ([`crate::math::gain::matrix_weights::design_matrix_weights`], at most `iterations` BFGS
 /// iterations) from the joint scalar design `joint`, as gains carrying their weights.
 pub fn matrix_weight_gains(
     sc: &Scenario,
     ui: Ui,
-    joint: &crate::gain::weights::JointDesign,
+    joint: &crate::math::gain::weights::JointDesign,
     iterations: usize,
 ) -> Result<(ResolvedGains, MatrixWeightInfo), CommandError> {
     let pb = ui.spinner("optimising matrix weights and gains (predicted MSE)");
-    let opts = crate::gain::weights::JointOptions { max_iterations: iterations, ..Default::default() };
-    let m = crate::gain::matrix_weights::design_matrix_weights(
+    let opts = crate::math::gain::weights::JointOptions { max_iterations: iterations, ..Default::default() };
+    let m = crate::math::gain::matrix_weights::design_matrix_weights(
         &sc.system,
         &sc.system.delays,
         &joint.K,

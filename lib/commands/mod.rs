@@ -9,24 +9,27 @@ use std::path::Path;
 
 use thiserror::Error;
 
-use crate::analysis::AnalysisError;
-use crate::baselines::BaselineError;
-use crate::fdi::FdiError;
-use crate::filter::FilterError;
-use crate::gain::GainError;
-use crate::ipc::IpcError;
-use crate::output::OutputError;
-use crate::plot::PlotError;
-use crate::scenario::{Overrides, Scenario, ScenarioError};
+use crate::deploy::IpcError;
+use crate::io::output::OutputError;
+use crate::io::plot::PlotError;
+use crate::math::analysis::AnalysisError;
+use crate::math::baselines::BaselineError;
+use crate::math::fdi::FdiError;
+use crate::math::filter::FilterError;
+use crate::math::gain::GainError;
+use crate::run::scenario::{Overrides, Scenario, ScenarioError};
 
 pub mod analyze;
+pub mod bench;
 pub mod compare;
 pub mod fdi_summary;
 pub mod gains;
+pub mod links;
+pub mod paper;
 pub mod simulate;
 pub mod smoke;
 
-pub use crate::ui::progress::Ui;
+pub use crate::run::progress::Ui;
 pub use analyze::{analyze_scenario, design, design_matrix_weights, info_limit_mse, predicted_mse_scalable, replay};
 pub use compare::{compare, CompareMethod, CompareReport};
 pub use fdi_summary::{FaultSummary, FdiSummary};

@@ -10,12 +10,12 @@ use serde::Serialize;
 
 use super::fdi_summary::{FdiAcc, FdiSummary};
 use super::{ci95, resolve_gains, CommandError, Ui};
-use crate::fdi::FdiSetup;
-use crate::filter::DelayCompensation;
-use crate::gain::ResolvedGains;
-use crate::output::{self, ResolvedScenarioJson, SeriesWriters};
-use crate::scenario::Scenario;
-use crate::simulation::{self, steady_state_start, tail_mean};
+use crate::io::output::{self, ResolvedScenarioJson, SeriesWriters};
+use crate::math::fdi::FdiSetup;
+use crate::math::filter::DelayCompensation;
+use crate::math::gain::ResolvedGains;
+use crate::run::scenario::Scenario;
+use crate::run::simulation::{self, steady_state_start, tail_mean};
 
 /// `summary.json` of `simulate`.
 #[derive(Debug, Clone, Serialize)]
@@ -44,10 +44,10 @@ pub struct SimulationSummary {
     pub elapsed_s: f64,
 }
 
-/// `summary.json`'s `links` object (only under a link model, [`crate::link_model`]).
+/// `summary.json`'s `links` object (only under a link model, [`crate::run::link_model`]).
 #[derive(Debug, Clone, Serialize)]
 pub struct LinksSummary {
-    pub model: crate::link_model::LinkModel,
+    pub model: crate::run::link_model::LinkModel,
     /// Whether `rho_augmented` (with the delays `taubar_ij`) certifies this run's filter.
     pub certified_by_rho_augmented: bool,
     pub note: String,
@@ -55,7 +55,7 @@ pub struct LinksSummary {
 
 impl LinksSummary {
     pub fn of(sc: &Scenario) -> Option<Self> {
-        use crate::link_model::Processing;
+        use crate::run::link_model::Processing;
         let m = sc.links;
         if m.is_fixed() {
             return None;
@@ -103,7 +103,7 @@ pub fn simulate_with(sc: &Scenario, gains: ResolvedGains, out: &Path, ui: Ui) ->
     let (rho_augmented, rho_delay_free) = match &sc.system.matrix_weights {
         Some(W) => matrix_weight_radii(sc, &gains.K, W)?,
         None => (
-            match crate::gain::local::cached_rho(&sc.system, &gains) {
+            match crate::math::gain::local::cached_rho(&sc.system, &gains) {
                 Some(r) => r,
                 None => cl.rho_augmented(&sc.system.delays)?,
             },
@@ -232,21 +232,21 @@ pub fn simulate_with(sc: &Scenario, gains: ResolvedGains, out: &Path, ui: Ui) ->
 
 /// `(rho_augmented, rho_delay_free)` with matrix weights `W`: the dense spectral radius of the
 /// homogeneous error recursion with `A_ij = (I - K_i D_i) W_ij F^(tau_ij+1)`
-/// ([`crate::prediction::MsePredictor::augmented_matrix_weights`]) for the scenario's delays
+/// ([`crate::math::prediction::MsePredictor::augmented_matrix_weights`]) for the scenario's delays
 /// and for none.
 pub fn matrix_weight_radii(
     sc: &Scenario,
     K: &[nalgebra::Matrix6<f64>],
-    W: &crate::prediction::MatrixWeights,
+    W: &crate::math::prediction::MatrixWeights,
 ) -> Result<(f64, f64), CommandError> {
-    use crate::prediction::MsePredictor;
-    let zero =
-        crate::network::Delays::constant(&sc.system.graph, 0, 0).map_err(|e| CommandError::Input(e.to_string()))?;
-    let radius = |d: &crate::network::Delays| -> Result<f64, CommandError> {
+    use crate::math::prediction::MsePredictor;
+    let zero = crate::math::network::Delays::constant(&sc.system.graph, 0, 0)
+        .map_err(|e| CommandError::Input(e.to_string()))?;
+    let radius = |d: &crate::math::network::Delays| -> Result<f64, CommandError> {
         let fail = |e: String| CommandError::Input(format!("matrix consensus weights: {e}"));
         let p = MsePredictor::with_weights(&sc.system, d, &sc.system.W).map_err(|e| fail(e.to_string()))?;
         let A = p.augmented_matrix_weights(K, W).map_err(|e| fail(e.to_string()))?;
-        crate::linalg::spectral_radius(&A).map_err(|e| fail(e.to_string()))
+        crate::math::linalg::spectral_radius(&A).map_err(|e| fail(e.to_string()))
     };
     Ok((radius(&sc.system.delays)?, radius(&zero)?))
 }

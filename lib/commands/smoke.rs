@@ -19,7 +19,7 @@ use std::time::{Duration, Instant};
 use serde::Serialize;
 
 use super::CommandError;
-use crate::ipc::launch::{LaunchJson, RunState};
+use crate::deploy::launch::{LaunchJson, RunState};
 
 /// What the smoke test was asked to do.
 #[derive(Debug, Clone)]
@@ -222,7 +222,7 @@ fn read_launch_json(out: &Path) -> Option<LaunchJson> {
 
 /// The /dev/shm files of the launch `prefix`.
 fn shm_files(prefix: &str) -> Vec<String> {
-    std::fs::read_dir(crate::ipc::cleanup::SHM_DIR)
+    std::fs::read_dir(crate::deploy::cleanup::SHM_DIR)
         .map(|rd| {
             rd.filter_map(|e| e.ok())
                 .map(|e| e.file_name().to_string_lossy().into_owned())
@@ -267,7 +267,7 @@ pub fn smoke(o: &SmokeOptions) -> Result<SmokeReport, CommandError> {
     let exe = match &o.exe {
         Some(e) => e.clone(),
         None => std::env::current_exe().map_err(|e| {
-            CommandError::Output(crate::output::OutputError::io(Path::new("the current executable"), e))
+            CommandError::Output(crate::io::output::OutputError::io(Path::new("the current executable"), e))
         })?,
     };
     let mut checks =

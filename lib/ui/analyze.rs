@@ -6,9 +6,9 @@ use std::path::Path;
 
 use super::text;
 use crate::commands::analyze::{AnalyzeOutcome, PREDICT_MAX_SENSORS};
-use crate::gain::GainsFile;
+use crate::math::gain::GainsFile;
 
-/// `analyze --json`: the [`crate::analysis::AnalysisReport`] with the information limit and the
+/// `analyze --json`: the [`crate::math::analysis::AnalysisReport`] with the information limit and the
 /// predicted MSE added (`info_limit_mse`, `predicted_mse*`), pretty-printed, with a newline.
 pub fn analyze_json(a: &AnalyzeOutcome) -> Result<String, serde_json::Error> {
     let (limit, pred) = (a.info_limit_mse, a.predicted);

@@ -3,8 +3,8 @@
 use std::fmt::Write;
 
 use super::{fixed, sci, text};
-use crate::bench::{Figure, ScalingRow};
-use crate::scenario::Scenario;
+use crate::commands::bench::{Figure, ScalingRow};
+use crate::run::scenario::Scenario;
 
 /// `bench --scaling`: one row per network size.
 pub fn scaling(rows: &[ScalingRow]) -> String {
@@ -72,6 +72,6 @@ pub fn case(v: &serde_json::Value, json: bool) -> String {
     if json {
         format!("{v}\n")
     } else {
-        format!("{}\n", crate::bench::case_row(v))
+        format!("{}\n", crate::commands::bench::case_row(v))
     }
 }

@@ -6,8 +6,8 @@ use std::path::PathBuf;
 
 use clap::{Args, Parser, Subcommand};
 
-use crate::link_model::{Processing, Variation};
-use crate::scenario::{parse_on_off, DelaySpec, GainMethod, Overrides};
+use crate::run::link_model::{Processing, Variation};
+use crate::run::scenario::{parse_on_off, DelaySpec, GainMethod, Overrides};
 
 /// Where `launch` (and `delaytrack` without a subcommand) writes, and where `watch` looks.
 pub const DEFAULT_LAUNCH_OUT: &str = "out-launch";
@@ -154,7 +154,7 @@ pub enum Cmd {
         /// Cases to run (comma-separated; default all but figures): ipc-floor, timer-floor,
         /// deploy, realtime, simulate, figures (the older in-process table).
         #[arg(long = "case", value_enum, value_delimiter = ',')]
-        cases: Vec<crate::bench::Case>,
+        cases: Vec<crate::commands::bench::Case>,
         /// Round trips of each ipc-floor ping-pong.
         #[arg(long, default_value_t = 5000)]
         ipc_rounds: u64,
@@ -174,7 +174,7 @@ pub enum Cmd {
         #[arg(long = "cpus", value_name = "[ROLE=]LIST")]
         cpus: Vec<String>,
         /// Spin window of the emulator's real-time release, us (as launch --spin-us).
-        #[arg(long, default_value_t = crate::ipc::DEFAULT_SPIN_US)]
+        #[arg(long, default_value_t = crate::deploy::DEFAULT_SPIN_US)]
         spin_us: u64,
     },
     /// Reproduce the paper's simulation section (taubar = 0, 8, 20): figures and report.md.
@@ -211,7 +211,7 @@ pub enum Cmd {
         sc: ScenarioArgs,
         /// lockstep: as fast as the machine allows; realtime: one step every --period-ms.
         #[arg(long, value_enum, default_value = "lockstep")]
-        mode: crate::ipc::Mode,
+        mode: crate::deploy::Mode,
         /// Real-time mode: the step period in wall-clock milliseconds.
         #[arg(long, default_value_t = 1.0)]
         period_ms: f64,
@@ -224,7 +224,7 @@ pub enum Cmd {
         /// Real time: the run fails (exit 4) when more ticks than this are late (published more
         /// than one period after they were due): a count (200), a percentage (10%) or a fraction (0.1).
         #[arg(long, value_name = "N|P%", default_value = "10%")]
-        max_late_ticks: crate::ipc::launch::LateBudget,
+        max_late_ticks: crate::deploy::launch::LateBudget,
         /// Print one JSON summary on stdout (verdict, verification, steps/s, hop latency, late
         /// ticks, MSE, why it ended) instead of the text summary, also when the launch fails.
         #[arg(long)]
@@ -251,7 +251,7 @@ pub enum Cmd {
         #[arg(long = "cpus", value_name = "[ROLE=]LIST")]
         cpus: Vec<String>,
         /// Real time: the emulator sleeps until this many us before a release is due, then spins (0: off).
-        #[arg(long, default_value_t = crate::ipc::DEFAULT_SPIN_US)]
+        #[arg(long, default_value_t = crate::deploy::DEFAULT_SPIN_US)]
         spin_us: u64,
         /// Watch the run live in a terminal view (`delaytrack watch`); without a terminal, print
         /// a text frame of it every second. In the view, q closes it (the run goes on) and Ctrl-C
@@ -381,7 +381,7 @@ pub enum RoleCmd {
         #[arg(long)]
         out: PathBuf,
         #[command(flatten)]
-        role: crate::ipc::RoleArgs,
+        role: crate::deploy::RoleArgs,
     },
     /// One sensor's filter.
     SensorNode {
@@ -389,12 +389,12 @@ pub enum RoleCmd {
         #[arg(long)]
         id: usize,
         #[command(flatten)]
-        role: crate::ipc::RoleArgs,
+        role: crate::deploy::RoleArgs,
     },
     /// One delay line per directed link.
     LinkEmulator {
         #[command(flatten)]
-        role: crate::ipc::RoleArgs,
+        role: crate::deploy::RoleArgs,
     },
     /// A domain's bridge to the other domains over Zenoh (multi-host runs, `zenoh` feature).
     Bridge {
@@ -402,7 +402,7 @@ pub enum RoleCmd {
         #[arg(long)]
         out: Option<PathBuf>,
         #[command(flatten)]
-        role: crate::ipc::RoleArgs,
+        role: crate::deploy::RoleArgs,
     },
     /// The second process of `bench --hosts`'s Zenoh ping-pong (started by bench; `zenoh` feature).
     #[command(hide = true)]
@@ -442,11 +442,11 @@ impl Cmd {
     pub fn default_launch() -> Cmd {
         Cmd::Launch {
             sc: ScenarioArgs::default(),
-            mode: crate::ipc::Mode::Lockstep,
+            mode: crate::deploy::Mode::Lockstep,
             period_ms: 1.0,
             out: PathBuf::from(DEFAULT_LAUNCH_OUT),
             timeout_s: 10.0,
-            max_late_ticks: crate::ipc::launch::LateBudget::default(),
+            max_late_ticks: crate::deploy::launch::LateBudget::default(),
             json: false,
             gains: None,
             iox_config: None,
@@ -455,7 +455,7 @@ impl Cmd {
             watch: false,
             rt_priority: None,
             cpus: Vec::new(),
-            spin_us: crate::ipc::DEFAULT_SPIN_US,
+            spin_us: crate::deploy::DEFAULT_SPIN_US,
             hosts: None,
             placement: None,
             zenoh_port: None,

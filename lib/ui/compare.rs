@@ -5,8 +5,8 @@ use std::fmt::Write;
 use std::path::Path;
 
 use super::{fixed, or_dash, sci, text};
+use crate::commands::links::LinksReport;
 use crate::commands::CompareReport;
-use crate::link_report::LinksReport;
 
 /// `compare`'s table (a scenario of `n_sensors` sensors, files in `out`).
 pub fn compare(r: &CompareReport, n_sensors: usize, out: &Path) -> String {

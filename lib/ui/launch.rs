@@ -4,10 +4,10 @@
 use std::fmt::Write;
 
 use super::text;
-use crate::ipc::cleanup::Sweep;
-use crate::ipc::launch::{DomainReport, LaunchReport, Verdict};
-use crate::ipc::multihost::HostsReport;
-use crate::ipc::summary::DeploymentSummary;
+use crate::deploy::cleanup::Sweep;
+use crate::deploy::launch::{DomainReport, LaunchReport, Verdict};
+use crate::deploy::multihost::HostsReport;
+use crate::deploy::summary::DeploymentSummary;
 
 /// `launch --hosts K`: the domains, the comparison and the cross-domain hop.
 pub fn hosts(r: &HostsReport) -> String {

@@ -10,7 +10,6 @@ pub mod cli;
 pub mod compare;
 pub mod launch;
 pub mod paper;
-pub mod progress;
 pub mod simulate;
 pub mod watch;
 
@@ -47,10 +46,10 @@ pub fn pretty_json<T: serde::Serialize + ?Sized>(v: &T) -> Result<String, serde_
 /// [`IpcError`] (the library's errors name their causes themselves).
 ///
 /// [`CommandError`]: crate::commands::CommandError
-/// [`IpcError`]: crate::ipc::IpcError
+/// [`IpcError`]: crate::deploy::IpcError
 pub fn error_message(e: &(dyn std::error::Error + 'static)) -> String {
     use crate::commands::CommandError;
-    use crate::ipc::IpcError;
+    use crate::deploy::IpcError;
     let mut msg = e.to_string();
     let mut cur = e;
     while !(cur.is::<CommandError>() || cur.is::<IpcError>()) {
@@ -72,10 +71,10 @@ mod tests {
 
     use super::error_message;
     use crate::commands::{exit_code_of, CommandError};
+    use crate::deploy::cleanup::Sweep;
     use crate::error::IoError;
-    use crate::ipc::cleanup::Sweep;
-    use crate::output::OutputError;
-    use crate::scenario::ScenarioError;
+    use crate::io::output::OutputError;
+    use crate::run::scenario::ScenarioError;
 
     fn missing() -> Error {
         Error::new(ErrorKind::NotFound, "No such file or directory (os error 2)")

@@ -4,7 +4,7 @@ use std::fmt::Write;
 use std::path::{Path, PathBuf};
 
 use super::text;
-use crate::report::PaperReport;
+use crate::commands::paper::PaperReport;
 
 /// `paper`'s table: one row per taubar, then where the report is.
 pub fn paper(r: &PaperReport, out: &Path) -> String {

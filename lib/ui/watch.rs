@@ -23,9 +23,9 @@ use ratatui::text::{Line, Span};
 use ratatui::widgets::{Block, Borders, Gauge, Paragraph, Row, Sparkline, Table};
 use ratatui::{Frame, Terminal};
 
-use crate::ipc::observer::{sample_json, Observer, Target, WatchState};
-use crate::ipc::payload::{MonitorKind, FDI_ISOLATED};
-use crate::ipc::IpcError;
+use crate::deploy::observer::{sample_json, Observer, Target, WatchState};
+use crate::deploy::payload::{MonitorKind, FDI_ISOLATED};
+use crate::deploy::IpcError;
 
 /// How the samples are shown.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -100,7 +100,7 @@ fn pump(
     wait: Duration,
     idle: &mut Instant,
     o: &WatchOptions,
-) -> Result<Vec<crate::ipc::payload::MonitorSample>, IpcError> {
+) -> Result<Vec<crate::deploy::payload::MonitorSample>, IpcError> {
     let batch = obs.next(wait)?;
     if batch.is_empty() {
         if !obs.target.alive() {
@@ -128,7 +128,7 @@ fn run_lines(obs: &Observer, st: &mut WatchState, o: &WatchOptions, stop: &Atomi
     let mut next_frame = Instant::now() + o.interval;
     let io = |e: std::io::Error| IpcError::io(std::path::Path::new("stdout"), e);
     loop {
-        if stop.load(Ordering::SeqCst) || crate::ipc::lifecycle::stop_signal().is_some() {
+        if stop.load(Ordering::SeqCst) || crate::deploy::lifecycle::stop_signal().is_some() {
             return Ok(WatchEnd::Stopped);
         }
         let batch = pump(obs, st, Duration::from_millis(50), &mut idle, o)?;
@@ -413,11 +413,11 @@ pub struct WatchCommand {
 /// failure; a stop by a signal exits with 128 + the signal.
 pub fn watch_command(c: &WatchCommand) -> Result<(), crate::commands::CommandError> {
     use crate::commands::CommandError;
-    use crate::ipc::observer::FIND_TIMEOUT;
+    use crate::deploy::observer::FIND_TIMEOUT;
     if !(c.timeout_s.is_finite() && c.timeout_s > 0.0) {
         return Err(CommandError::Input(format!("--timeout-s must be a number > 0, got {}", c.timeout_s)));
     }
-    crate::ipc::lifecycle::install_stop_handler();
+    crate::deploy::lifecycle::install_stop_handler();
     let target = match &c.prefix {
         Some(p) => Target::from_prefix(p, c.iox_config.as_deref()),
         None => Target::from_out(&c.out, FIND_TIMEOUT),
@@ -447,7 +447,7 @@ pub fn watch_command(c: &WatchCommand) -> Result<(), crate::commands::CommandErr
             "launch {} ended without finishing its run (failed or stopped)",
             st.prefix
         ))),
-        WatchEnd::Stopped => match crate::ipc::lifecycle::stop_signal() {
+        WatchEnd::Stopped => match crate::deploy::lifecycle::stop_signal() {
             Some(s) => Err(CommandError::Exit { code: 128 + s, msg: format!("watch stopped by signal {s}") }),
             None => Ok(()),
         },
@@ -458,9 +458,9 @@ pub fn watch_command(c: &WatchCommand) -> Result<(), crate::commands::CommandErr
 /// `launch --watch`: the terminal view (or, without a terminal, a text frame every second) in a
 /// thread of the launcher. Ctrl-C in the view stops the run as SIGINT would (raw mode turns it
 /// into a key).
-pub fn launch_hook() -> crate::ipc::launch::ObserverHook {
-    use crate::ipc::observer::FIND_TIMEOUT;
-    crate::ipc::launch::ObserverHook(std::sync::Arc::new(|out, done| {
+pub fn launch_hook() -> crate::deploy::launch::ObserverHook {
+    use crate::deploy::observer::FIND_TIMEOUT;
+    crate::deploy::launch::ObserverHook(std::sync::Arc::new(|out, done| {
         let tui = stdout_is_terminal();
         let o = WatchOptions {
             mode: if tui { WatchMode::Tui } else { WatchMode::Plain },

@@ -1,7 +1,7 @@
 //! Non-scalar matrix consensus weights shared by the matrix-weight tests.
 #![allow(non_snake_case, dead_code)]
 
-use delaytrack::prediction::{MatrixWeights, MsePredictor};
+use delaytrack::math::prediction::{MatrixWeights, MsePredictor};
 use nalgebra::Matrix6;
 
 /// The predictor's scalar weights `w_ij I` with `s` times a velocity-to-position entry

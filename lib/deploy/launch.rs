@@ -1,0 +1,1078 @@
+//! `delaytrack launch`: starts the supervisor, the link emulator and one sensor-node per sensor
+//! for a scenario, waits, reaps every child, and on a failure or a stop request stops the others
+//! and names the process that failed (or stopped making progress) and why. Before and after, it
+//! removes the shared memory of its own launch and of earlier launches that are no longer alive
+//! ([`super::cleanup`]).
+//!
+//! Lifecycle:
+//! - SIGINT, SIGTERM and SIGHUP make the launcher stop its children (SIGTERM and SIGCONT, then
+//!   SIGKILL after [`GRACE`]), reap them, clean up, print one line and exit 128 + signal.
+//! - Children die with the launcher even when it is SIGKILLed: each is started with
+//!   `PR_SET_PDEATHSIG` = SIGTERM (checked against the launcher pid right after the fork) and
+//!   watches its launcher in every wait.
+//! - Ctrl-Z stops the whole process group and `fg` resumes it; the run then completes (waits
+//!   interrupted by the stop are retried, and stopped time does not count as idle time).
+//!
+//! Isolation: every launch gets its own iceoryx2 prefix `dtl<launcher pid>x<nonce>_` and root
+//! directory `<root-path>/<prefix>/`. The launcher writes into the output folder (after removing
+//! the files of an earlier run there, so runs never mix):
+//! - `gains.json`: the gains, resolved once (children read them, so `tuned` runs once);
+//! - `config/iceoryx2.toml`: the effective iceoryx2 config of this launch (children and
+//!   observers load it; `iox2` run in the output folder finds it there);
+//! - `launch.json`: prefix, root path, launcher pid, every child's name and pid, the outcome and
+//!   the byte-for-byte comparison with the in-process simulator;
+//! - `logs/<child>.log`: each child's stderr.
+
+use std::collections::BTreeSet;
+use std::os::unix::process::{CommandExt, ExitStatusExt};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, ExitStatus, Stdio};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{mpsc, Arc};
+use std::time::{Duration, Instant};
+
+use iceoryx2::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use super::cleanup::{self, base_root, check_root_safety, check_shm_space, cleanup_prefix, sweep_stale, PREFIX_TAG};
+use super::lifecycle::{self, install_stop_handler, mono_ns, proc_state, signal_name, stop_signal};
+use super::services::ServiceSpec;
+use super::summary::DeploymentSummary;
+use super::{check_limits, Ctx, IpcError, Mode, RoleArgs, EXIT_LAUNCHER_GONE, EXIT_TIMEOUT};
+use crate::commands::{resolve_gains, simulate_with, Ui};
+use crate::io::output;
+use crate::math::gain::ResolvedGains;
+use crate::run::scenario::{Overrides, Scenario};
+
+/// The built-in copy of `ipc_config/iceoryx2.toml`.
+pub const ICEORYX2_TOML: &str = include_str!("../../ipc_config/iceoryx2.toml");
+
+/// The effective iceoryx2 config of a launch, relative to its output folder: where iceoryx2's
+/// own search path looks first (`./config/iceoryx2.toml`), so `cd <out> && iox2 service list`
+/// sees the launch.
+pub const CONFIG_FILE: &str = "config/iceoryx2.toml";
+
+/// How long stopped children get between SIGTERM and SIGKILL.
+pub const GRACE: Duration = Duration::from_secs(3);
+
+/// The files a launch writes into its output folder (removed first, so that runs never mix).
+pub const OUTPUT_FILES: [&str; 11] = [
+    "bridge.json",
+    "summary.json",
+    "launch.json",
+    "gains.json",
+    "config/iceoryx2.toml",
+    "scenario.json",
+    "truth.csv",
+    "estimates.csv",
+    "measurements.csv",
+    "mse.csv",
+    "fdi.csv",
+];
+
+/// The files a launch shares with `simulate --trials 1`, compared byte for byte.
+pub const SHARED_FILES: [&str; 5] = ["estimates.csv", "truth.csv", "measurements.csv", "mse.csv", "scenario.json"];
+
+/// What `delaytrack launch` was asked to do.
+#[derive(Debug, Clone)]
+pub struct LaunchOptions {
+    pub scenario: Option<PathBuf>,
+    pub overrides: Overrides,
+    /// Use these gains instead of resolving the scenario's.
+    pub gains: Option<PathBuf>,
+    /// iceoryx2 settings (default: the built-in copy of ipc_config/iceoryx2.toml).
+    pub iox_config: Option<PathBuf>,
+    pub mode: Mode,
+    pub period_ms: f64,
+    pub out: PathBuf,
+    /// Every wait of every child gives up after this long.
+    pub timeout_s: f64,
+    /// The whole run gives up after this long (default: derived from steps and mode).
+    pub run_timeout_s: Option<f64>,
+    /// Run the roles from the `supervisor`, `sensor-node` and `link-emulator` programs in this
+    /// folder (default: this program itself, `delaytrack role ...`, so a plain `cargo run` works
+    /// and the roles always come from the same build as the launcher).
+    pub bin_dir: Option<PathBuf>,
+    /// Compare the result with the in-process simulator, byte for byte.
+    pub verify: bool,
+    pub quiet: bool,
+    /// Runs in a thread of the launcher while the children run (`launch --watch`): it gets the
+    /// output folder and a flag that turns true once every child has ended.
+    pub observer: Option<ObserverHook>,
+    /// `SCHED_FIFO` at this priority for every role where permitted (a warning and
+    /// `SCHED_OTHER` where not).
+    pub rt_priority: Option<i32>,
+    /// CPU affinity per role: `LIST` (every role) or `ROLE=LIST`, ROLE one of `supervisor`,
+    /// `link-emulator`, `sensor-node` (every node) or `sensor-node-I`; later rules win.
+    pub cpus: Vec<String>,
+    /// Real time: the emulator sleeps on its timerfd until this long before a release is due,
+    /// then spins (0: no spin).
+    pub spin_us: u64,
+    /// Real time: the most ticks that may be published late before the run counts as failed.
+    pub max_late: LateBudget,
+}
+
+/// How many real-time ticks may be late (published more than one period after they were due)
+/// before the run fails (`--max-late-ticks N`, `P%` or a fraction `0.F`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum LateBudget {
+    /// At most this many ticks.
+    Count(u64),
+    /// At most this fraction of the run's ticks (0..=1).
+    Fraction(f64),
+}
+
+impl Default for LateBudget {
+    /// 10% of the ticks: far above an idle machine's few late ticks, well below a run whose
+    /// nodes cannot keep the period.
+    fn default() -> Self {
+        LateBudget::Fraction(0.10)
+    }
+}
+
+impl LateBudget {
+    /// The number of late ticks allowed in a run of `ticks` ticks.
+    pub fn allowed(&self, ticks: u64) -> u64 {
+        match *self {
+            LateBudget::Count(n) => n,
+            LateBudget::Fraction(f) => (f * ticks as f64).floor() as u64,
+        }
+    }
+}
+
+impl std::fmt::Display for LateBudget {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            LateBudget::Count(n) => write!(f, "{n}"),
+            LateBudget::Fraction(x) => write!(f, "{}%", x * 100.0),
+        }
+    }
+}
+
+impl std::str::FromStr for LateBudget {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        let bad = || format!("{s:?}: a tick count (200), a percentage (10%) or a fraction (0.1)");
+        let t = s.trim();
+        if let Some(p) = t.strip_suffix('%') {
+            let v: f64 = p.trim().parse().map_err(|_| bad())?;
+            if !(0.0..=100.0).contains(&v) {
+                return Err(format!("{s:?}: a percentage in 0..=100"));
+            }
+            return Ok(LateBudget::Fraction(v / 100.0));
+        }
+        if t.contains('.') {
+            let v: f64 = t.parse().map_err(|_| bad())?;
+            if !(0.0..=1.0).contains(&v) {
+                return Err(format!("{s:?}: a fraction in 0..=1"));
+            }
+            return Ok(LateBudget::Fraction(v));
+        }
+        t.parse().map(LateBudget::Count).map_err(|_| bad())
+    }
+}
+
+/// Whether a finished launch holds: its files equal the in-process run's, and in real time no
+/// more ticks were late than its budget allows.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "verdict", rename_all = "snake_case")]
+pub enum Verdict {
+    Ok,
+    /// The files that differ from the in-process run.
+    Different {
+        files: Vec<String>,
+    },
+    /// More late ticks than allowed.
+    Late {
+        late: u64,
+        ticks: u64,
+        allowed: u64,
+        budget: String,
+    },
+}
+
+impl Verdict {
+    /// The verdict of a run: `verification` (if compared) first, then the late ticks of a
+    /// real-time `summary` against `budget`.
+    pub fn of(verification: Option<&Verification>, summary: Option<&DeploymentSummary>, budget: LateBudget) -> Self {
+        if let Some(v) = verification.filter(|v| !v.identical) {
+            let files = v.files.iter().filter(|f| !f.identical).map(|f| f.file.clone()).collect();
+            return Verdict::Different { files };
+        }
+        if let Some(s) = summary.filter(|s| s.mode == Mode::Realtime) {
+            let allowed = budget.allowed(s.steps);
+            if s.ticks_late > allowed {
+                return Verdict::Late { late: s.ticks_late, ticks: s.steps, allowed, budget: budget.to_string() };
+            }
+        }
+        Verdict::Ok
+    }
+
+    /// `launch.json`'s status of a run that ended with this verdict.
+    pub fn status(&self) -> String {
+        match self {
+            Verdict::Ok => "ok".into(),
+            Verdict::Different { files } => format!("different: {}", files.join(", ")),
+            Verdict::Late { late, ticks, allowed, budget } => {
+                format!(
+                    "late: {late} of {ticks} ticks late, more than the {allowed} allowed (--max-late-ticks {budget})"
+                )
+            }
+        }
+    }
+
+    /// The exit code of a run with this verdict (0, [`super::EXIT_DIFFERENT`], [`super::EXIT_LATE`]).
+    pub fn exit_code(&self) -> i32 {
+        match self {
+            Verdict::Ok => 0,
+            Verdict::Different { .. } => super::EXIT_DIFFERENT,
+            Verdict::Late { .. } => super::EXIT_LATE,
+        }
+    }
+
+    /// The error a run with this verdict ends with (exit codes [`super::EXIT_DIFFERENT`], [`super::EXIT_LATE`]).
+    pub fn into_result(self, prefix: &str) -> Result<(), IpcError> {
+        match self {
+            Verdict::Ok => Ok(()),
+            Verdict::Different { files } => Err(IpcError::Different { prefix: prefix.into(), files: files.join(", ") }),
+            v @ Verdict::Late { .. } => Err(IpcError::Late { prefix: prefix.into(), status: v.status() }),
+        }
+    }
+}
+
+/// An observer the launcher runs beside its children (for instance the terminal view); it
+/// must return soon after its flag turns true. Its iceoryx2 node is gone before the launcher
+/// removes the launch's shared memory (the launcher joins the thread first).
+#[derive(Clone)]
+pub struct ObserverHook(pub std::sync::Arc<dyn Fn(PathBuf, std::sync::Arc<AtomicBool>) + Send + Sync>);
+
+impl std::fmt::Debug for ObserverHook {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("ObserverHook")
+    }
+}
+
+/// The CPUs of role `name` (`supervisor`, `link-emulator`, `sensor-node I`) under `rules`.
+pub fn cpus_of(rules: &[String], name: &str) -> Result<Option<Vec<usize>>, IpcError> {
+    let mut got = None;
+    for r in rules {
+        let (who, list) = match r.split_once('=') {
+            Some((w, l)) => (Some(w.trim()), l),
+            None => (None, r.as_str()),
+        };
+        let list =
+            crate::deploy::timing::parse_cpu_list(list).map_err(|e| IpcError::Input(format!("--cpus {r}: {e}")))?;
+        let applies = match who {
+            None => true,
+            Some("supervisor") | Some("link-emulator") => who == Some(name),
+            Some("sensor-node") => name.starts_with("sensor-node "),
+            Some(w) if w.starts_with("sensor-node-") => name == w.replacen("sensor-node-", "sensor-node ", 1),
+            Some(w) => {
+                return Err(IpcError::Input(format!(
+                    "--cpus {r}: unknown role {w:?} (supervisor, link-emulator, sensor-node, sensor-node-I)"
+                )))
+            }
+        };
+        if applies {
+            got = Some(list);
+        }
+    }
+    Ok(got)
+}
+
+/// One file compared with the in-process run.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct FileCheck {
+    pub file: String,
+    pub identical: bool,
+    pub bytes: u64,
+}
+
+/// The deployment's files against `simulate --trials 1` with the same gains.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Verification {
+    pub identical: bool,
+    pub files: Vec<FileCheck>,
+}
+
+/// What a successful launch reports.
+#[derive(Debug, Clone)]
+pub struct LaunchReport {
+    pub prefix: String,
+    pub summary: DeploymentSummary,
+    pub out: PathBuf,
+    pub children: Vec<ChildInfo>,
+    pub verification: Option<Verification>,
+    pub verdict: Verdict,
+    /// The real-time late-tick budget the verdict was judged by.
+    pub max_late: LateBudget,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct ChildInfo {
+    pub name: String,
+    pub pid: u32,
+    /// User + system CPU time of the process, from wait4(2) when it was reaped.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub cpu_s: Option<f64>,
+    /// The scheduling class the kernel reported right after the start (`SCHED_FIFO 50`), when
+    /// `--rt-priority` was given.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sched: Option<String>,
+}
+
+/// `launch.json`.
+#[derive(Debug, Serialize, Deserialize)]
+pub struct LaunchJson {
+    pub prefix: String,
+    pub launcher_pid: u32,
+    /// The launcher's start time in clock ticks since boot ([`lifecycle::start_time`]): with
+    /// `launcher_pid` and `boot_id` it tells the launcher from a later process with its pid.
+    #[serde(default)]
+    pub launcher_start: Option<u64>,
+    #[serde(default)]
+    pub boot_id: Option<String>,
+    pub root_path: String,
+    pub children: Vec<ChildInfo>,
+    /// `running`, `ok`, `different: FILES`, `late: ...`, `failed: ...` or `stopped: ...`.
+    pub status: String,
+    pub verification: Option<Verification>,
+}
+
+/// What a reader of `launch.json` can tell about the launch.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum RunState {
+    /// `running`, and its launcher runs.
+    Live,
+    /// `running`, but the launcher is gone (SIGKILL, a crash, a reboot): the run is dead.
+    Dead,
+    /// The run ended; its status.
+    Ended(String),
+}
+
+impl LaunchJson {
+    /// The launch's state: a `running` status is checked against the launcher's pid, start
+    /// time and boot.
+    pub fn state(&self) -> RunState {
+        if self.status != "running" {
+            return RunState::Ended(self.status.clone());
+        }
+        if lifecycle::recorded_alive(self.launcher_pid, self.launcher_start, self.boot_id.as_deref()) {
+            RunState::Live
+        } else {
+            RunState::Dead
+        }
+    }
+}
+
+/// The base iceoryx2 config: the file given, else the built-in copy of ipc_config/iceoryx2.toml.
+pub fn base_config(path: Option<&Path>) -> Result<Config, IpcError> {
+    match path {
+        Some(p) => {
+            if !p.is_file() {
+                return Err(IpcError::Input(format!("--iox-config {}: no such file", p.display())));
+            }
+            let fp =
+                FilePath::new(p.display().to_string().as_bytes()).ctx("launch", &format!("naming {}", p.display()))?;
+            Config::from_file(&fp).map_err(|e| IpcError::Input(format!("--iox-config {}: {e:?}", p.display())))
+        }
+        None => toml::from_str::<Config>(ICEORYX2_TOML)
+            .map_err(|e| IpcError::Input(format!("built-in ipc_config/iceoryx2.toml: {e}"))),
+    }
+}
+
+/// `base` with the launch's prefix and root directory.
+pub fn launch_config(base: &Config, prefix: &str) -> Result<Config, IpcError> {
+    let mut cfg = base.clone();
+    cfg.global.prefix = FileName::new(prefix.as_bytes()).ctx("launch", &format!("using prefix {prefix}"))?;
+    let root = format!("{}/{prefix}/", base_root(base).display());
+    cfg.global.set_root_path(
+        &iceoryx2::prelude::Path::new(root.as_bytes()).ctx("launch", &format!("using root path {root}"))?,
+    );
+    Ok(cfg)
+}
+
+/// Removes the files of an earlier run from the output folder (never following links) and
+/// creates it with its `logs/` folder.
+fn prepare_out(out: &Path) -> Result<PathBuf, IpcError> {
+    std::fs::create_dir_all(out).map_err(|e| IpcError::io(out, e))?;
+    let out = out.canonicalize().map_err(|e| IpcError::io(out, e))?;
+    for f in OUTPUT_FILES {
+        let p = out.join(f);
+        if std::fs::symlink_metadata(&p).is_ok() {
+            std::fs::remove_file(&p).map_err(|e| IpcError::io(&p, e))?;
+        }
+    }
+    let logs = out.join("logs");
+    match std::fs::symlink_metadata(&logs) {
+        Ok(m) if m.is_dir() => std::fs::remove_dir_all(&logs).map_err(|e| IpcError::io(&logs, e))?,
+        Ok(_) => std::fs::remove_file(&logs).map_err(|e| IpcError::io(&logs, e))?,
+        Err(_) => {}
+    }
+    std::fs::create_dir(&logs).map_err(|e| IpcError::io(&logs, e))?;
+    let config = out.join("config");
+    std::fs::create_dir_all(&config).map_err(|e| IpcError::io(&config, e))?;
+    Ok(out)
+}
+
+/// Runs a whole deployment. On failure, names the process that failed first and why.
+pub fn launch(o: &LaunchOptions) -> Result<LaunchReport, IpcError> {
+    let r = launch_any(o, None)?;
+    let summary = r.summary.ok_or_else(|| IpcError::Child("a one-host launch wrote no summary.json".into()))?;
+    Ok(LaunchReport {
+        prefix: r.prefix,
+        summary,
+        out: r.out,
+        children: r.children,
+        verification: r.verification,
+        verdict: r.verdict,
+        max_late: r.max_late,
+    })
+}
+
+/// One domain of a multi-host run: `launch --deployment FILE --host NAME`.
+#[derive(Debug, Clone)]
+pub struct DomainTarget {
+    pub deployment: PathBuf,
+    pub host: String,
+}
+
+/// What a domain's launch reports (the summary and the comparison only where the supervisor is).
+#[derive(Debug, Clone)]
+pub struct DomainReport {
+    pub prefix: String,
+    pub host: String,
+    pub summary: Option<DeploymentSummary>,
+    pub out: PathBuf,
+    pub children: Vec<ChildInfo>,
+    pub verification: Option<Verification>,
+    pub verdict: Verdict,
+    pub max_late: LateBudget,
+}
+
+/// Runs one domain of a multi-host run (module [`super::domain`]): its sensor-nodes, its link
+/// emulator, its bridge and, on the supervisor's host, the supervisor; with its own prefix and
+/// root path. The byte-for-byte comparison runs where the supervisor is.
+pub fn launch_domain(o: &LaunchOptions, t: &DomainTarget) -> Result<DomainReport, IpcError> {
+    if !cfg!(feature = "zenoh") {
+        return Err(IpcError::Input(
+            "--deployment: this build has no Zenoh transport (build with --features zenoh)".into(),
+        ));
+    }
+    launch_any(o, Some(t))
+}
+
+/// Every listen endpoint of this domain is free right now (a clear error before any process
+/// starts; the bridge reports it too if it is taken in between).
+fn check_listen_free(dom: &super::domain::Domain) -> Result<(), IpcError> {
+    for e in &dom.listen {
+        let addr = e.trim_start_matches("tcp/").split('#').next().unwrap_or_default();
+        if let Err(err) = std::net::TcpListener::bind(addr) {
+            return Err(IpcError::Input(format!(
+                "--deployment: the Zenoh endpoint {e} of host {} cannot be listened on: {err}",
+                dom.name()
+            )));
+        }
+    }
+    Ok(())
+}
+
+fn launch_any(o: &LaunchOptions, target: Option<&DomainTarget>) -> Result<DomainReport, IpcError> {
+    install_stop_handler();
+    let base = base_config(o.iox_config.as_deref())?;
+    check_root_safety(&base_root(&base))?;
+    let sweep = sweep_stale(&base, None);
+    for p in &sweep.cleaned {
+        tracing::info!("removed the stale resources of launch {p}");
+    }
+    for f in &sweep.foreign {
+        eprintln!("warning: left alone (not ours to remove): {f}");
+    }
+    for f in &sweep.left {
+        eprintln!("warning: could not remove a stale file: {f}");
+    }
+    let mut sc = Scenario::load(o.scenario.as_deref(), &o.overrides)?;
+    sc.trials = 1;
+    check_limits(&sc)?;
+    let domain = match target {
+        Some(t) => {
+            let d = super::domain::DeploymentFile::load(&t.deployment, sc.n())?.domain(&t.host)?;
+            check_listen_free(&d)?;
+            Some(d)
+        }
+        None => None,
+    };
+    if o.mode == Mode::Realtime && !(o.period_ms.is_finite() && o.period_ms > 0.0) {
+        return Err(IpcError::Input(format!("--period-ms must be a number > 0, got {}", o.period_ms)));
+    }
+    if !(o.timeout_s.is_finite() && o.timeout_s > 0.0) {
+        return Err(IpcError::Input(format!("--timeout-s must be a number > 0, got {}", o.timeout_s)));
+    }
+    let gains: ResolvedGains = match &o.gains {
+        Some(p) => {
+            let text = std::fs::read_to_string(p).map_err(|e| IpcError::io(p, e))?;
+            ResolvedGains::parse(&text, &p.display().to_string(), &sc.system.graph)?
+        }
+        None => resolve_gains(&sc, Ui { quiet: o.quiet })?,
+    };
+    let out = prepare_out(&o.out)?;
+    let gains_path = out.join("gains.json");
+    output::write_json(&gains_path, &gains.record)?;
+
+    let prefix = format!("{PREFIX_TAG}{}x{:06x}_", std::process::id(), (mono_ns() / 1000) & 0xff_ffff);
+    let cfg = launch_config(&base, &prefix)?;
+    // where iceoryx2 clients started in `out` look for it (`iox2` reads ./config/iceoryx2.toml)
+    let cfg_path = out.join(CONFIG_FILE);
+    let text = toml::to_string(&cfg).map_err(|e| IpcError::Input(format!("iceoryx2 config: {e}")))?;
+    std::fs::write(&cfg_path, text).map_err(|e| IpcError::io(&cfg_path, e))?;
+    let specs = match &domain {
+        Some(d) => super::domain::domain_specs(sc.n(), super::beacon_values(&sc), d),
+        None => ServiceSpec::all(sc.n(), super::beacon_values(&sc)),
+    };
+    let needed: u64 = specs.iter().map(ServiceSpec::shm_bytes).sum::<u64>() * 2 + (4 << 20);
+    check_shm_space(needed)?;
+
+    super::delays_arg(o.overrides.delays.as_ref())?;
+    let role = RoleArgs {
+        scenario: match &o.scenario {
+            Some(p) => Some(p.canonicalize().map_err(|e| IpcError::io(p, e))?),
+            None => None,
+        },
+        steps: o.overrides.steps,
+        seed: o.overrides.seed,
+        delays: o.overrides.delays.clone(),
+        faults: o.overrides.faults.clone(),
+        fdi: o.overrides.fdi,
+        variation: o.overrides.variation,
+        processing: o.overrides.processing,
+        drop: o.overrides.drop,
+        gains: gains_path,
+        iox_config: cfg_path,
+        mode: o.mode,
+        period_ms: o.period_ms,
+        timeout_s: o.timeout_s,
+        launcher_pid: Some(std::process::id()),
+        spin_us: o.spin_us,
+        deployment: match target {
+            Some(t) => Some(t.deployment.canonicalize().map_err(|e| IpcError::io(&t.deployment, e))?),
+            None => None,
+        },
+        host: target.map(|t| t.host.clone()),
+    };
+    let plan = plan(o, &sc, &role, &out, domain.as_ref())?;
+
+    let result = (|| {
+        // the launcher's own node creates the global management segment, which iceoryx2 makes
+        // 0666: make it owner-only before any child exists
+        let name = NodeName::new("launcher").ctx("launch", "naming the launcher node")?;
+        let node = NodeBuilder::new()
+            .name(&name)
+            .config(&cfg)
+            .create::<ipc::Service>()
+            .ctx("launch", "creating the launcher node")?;
+        cleanup::restrict_global_mgmt(&prefix)?;
+        let r = run_children(o, &sc, &plan, &out, &prefix, &cfg);
+        drop(node);
+        r
+    })();
+    let left = cleanup_prefix(&cfg, &prefix);
+    for f in &left.foreign {
+        eprintln!("warning: left alone (not ours to remove): {f}");
+    }
+    let shm = if left.left.is_empty() {
+        "shared memory removed".to_string()
+    } else {
+        format!("shared-memory files left: {}", left.left.join(", "))
+    };
+    let children = result.map_err(|e| match e {
+        IpcError::Stopped(m, c) => IpcError::Stopped(format!("{m}, {shm}; partial output in {}", out.display()), c),
+        IpcError::Child(m) => IpcError::Child(format!("{m}; {shm}")),
+        e => e,
+    })?;
+    let status = |s: String, v: Option<Verification>| LaunchJson {
+        prefix: prefix.clone(),
+        launcher_pid: std::process::id(),
+        launcher_start: lifecycle::start_time(std::process::id()),
+        boot_id: lifecycle::boot_id(),
+        root_path: cfg.global.root_path().to_string(),
+        children: children.clone(),
+        status: s,
+        verification: v,
+    };
+    if !left.left.is_empty() {
+        let msg = format!("launch {prefix}: shared-memory files left after clean-up: {}", left.left.join(", "));
+        output::write_json(&out.join("launch.json"), &status(format!("failed: {msg}"), None))?;
+        return Err(IpcError::Child(msg));
+    }
+    let has_supervisor = domain.as_ref().is_none_or(|d| d.has_supervisor());
+    let summary = if has_supervisor {
+        let sp = out.join("summary.json");
+        let text = std::fs::read_to_string(&sp).map_err(|e| IpcError::io(&sp, e))?;
+        Some(
+            serde_json::from_str::<DeploymentSummary>(&text)
+                .map_err(|e| IpcError::Child(format!("{}: not a deployment summary: {e}", sp.display())))?,
+        )
+    } else {
+        None
+    };
+    let verification = if o.verify && has_supervisor { Some(verify(&sc, gains, &out)?) } else { None };
+    let verdict = Verdict::of(verification.as_ref(), summary.as_ref(), o.max_late);
+    output::write_json(&out.join("launch.json"), &status(verdict.status(), verification.clone()))?;
+    let host = domain.map(|d| d.name().to_string()).unwrap_or_default();
+    Ok(DomainReport { prefix, host, summary, out, children, verification, verdict, max_late: o.max_late })
+}
+
+/// Runs trial 0 in process with the same gains and compares the shared files byte for byte.
+fn verify(sc: &Scenario, gains: ResolvedGains, out: &Path) -> Result<Verification, IpcError> {
+    let parent = out.parent().unwrap_or(out);
+    let tmp = tempfile::Builder::new()
+        .prefix(".delaytrack-verify-")
+        .tempdir_in(parent)
+        .map_err(|e| IpcError::io(parent, e))?;
+    simulate_with(sc, gains, tmp.path(), Ui { quiet: true })?;
+    let mut files = Vec::new();
+    // with FDI the supervisor also writes fdi.csv from the tests the estimates carry
+    let fdi = sc.fdi.enabled.then_some("fdi.csv");
+    for f in SHARED_FILES.into_iter().chain(fdi) {
+        let a = std::fs::read(out.join(f)).map_err(|e| IpcError::io(&out.join(f), e))?;
+        let b = std::fs::read(tmp.path().join(f)).map_err(|e| IpcError::io(&tmp.path().join(f), e))?;
+        files.push(FileCheck { file: f.to_string(), identical: a == b, bytes: a.len() as u64 });
+    }
+    Ok(Verification { identical: files.iter().all(|f| f.identical), files })
+}
+
+/// One child process of a launch.
+struct Planned {
+    name: String,
+    exe: PathBuf,
+    args: Vec<String>,
+    cpus: Option<Vec<usize>>,
+}
+
+fn plan(
+    o: &LaunchOptions,
+    sc: &Scenario,
+    role: &RoleArgs,
+    out: &Path,
+    domain: Option<&super::domain::Domain>,
+) -> Result<Vec<Planned>, IpcError> {
+    let me = std::env::current_exe().map_err(|e| IpcError::io(Path::new("the current executable"), e))?;
+    // (name, separate program, role subcommand, extra arguments)
+    let mut roles: Vec<(String, &str, Vec<String>)> = Vec::new();
+    if domain.is_none_or(|d| d.has_supervisor()) {
+        roles.push(("supervisor".into(), "supervisor", vec!["--out".into(), out.display().to_string()]));
+    }
+    roles.push(("link-emulator".into(), "link-emulator", vec![]));
+    if domain.is_some() {
+        // the bridge has no program of its own: always `delaytrack role bridge`
+        roles.push(("bridge".into(), "bridge", vec!["--out".into(), out.display().to_string()]));
+    }
+    for i in (0..sc.n()).filter(|&i| domain.is_none_or(|d| d.local(i))) {
+        roles.push((format!("sensor-node {i}"), "sensor-node", vec!["--id".into(), i.to_string()]));
+    }
+    let mut v = Vec::new();
+    for (name, prog, extra) in roles {
+        let (exe, mut args) = match &o.bin_dir {
+            Some(d) if prog != "bridge" => (d.join(prog), vec![]),
+            _ => (me.clone(), vec!["role".to_string(), prog.to_string()]),
+        };
+        if !exe.is_file() {
+            return Err(IpcError::Input(format!("cannot start {name}: {} does not exist", exe.display())));
+        }
+        args.extend(extra);
+        args.extend(role.to_args());
+        let cpus = cpus_of(&o.cpus, &name)?;
+        v.push(Planned { name, exe, args, cpus });
+    }
+    Ok(v)
+}
+
+fn describe(status: &ExitStatus) -> String {
+    if let Some(c) = status.code() {
+        return match c {
+            EXIT_TIMEOUT => "timed out".into(),
+            EXIT_LAUNCHER_GONE => "lost its launcher".into(),
+            c if c > 128 && c < 160 => format!("stopped on {} (exit code {c})", signal_name(c - 128)),
+            c => format!("exited with code {c}"),
+        };
+    }
+    match status.signal() {
+        Some(libc::SIGBUS) => format!(
+            "was killed by signal {} (SIGBUS: shared memory could not be backed; is {} full?)",
+            libc::SIGBUS,
+            cleanup::SHM_DIR
+        ),
+        Some(s) => format!("was killed by signal {s} ({})", signal_name(s)),
+        None => "ended in an unknown way".into(),
+    }
+}
+
+/// The last line of a child's log, without terminal colour codes.
+fn last_log_line(p: &Path) -> Option<String> {
+    let text = std::fs::read_to_string(p).ok()?;
+    text.lines().rev().find(|l| !l.trim().is_empty()).map(|l| l.trim().to_string())
+}
+
+fn signal(pid: u32, sig: i32) {
+    // SAFETY: kill(2) with the pid of a child we spawned and have not reaped yet.
+    unsafe {
+        libc::kill(pid as libc::pid_t, sig);
+    }
+}
+
+/// Why the run ended early.
+enum Ending {
+    Failed(String),
+    Stopped(i32),
+}
+
+fn run_children(
+    o: &LaunchOptions,
+    sc: &Scenario,
+    plan: &[Planned],
+    out: &Path,
+    prefix: &str,
+    cfg: &Config,
+) -> Result<Vec<ChildInfo>, IpcError> {
+    let (tx, rx) = mpsc::channel::<(usize, std::io::Result<ExitStatus>, Option<f64>)>();
+    let mut rt_warned = false;
+    let mut sched: Vec<Option<String>> = Vec::new();
+    let launcher = std::process::id();
+    let mut pids: Vec<u32> = Vec::new();
+    let mut logs: Vec<PathBuf> = Vec::new();
+    let mut running: BTreeSet<usize> = BTreeSet::new();
+    let mut ending: Option<Ending> = None;
+    for (idx, p) in plan.iter().enumerate() {
+        let log = out.join("logs").join(format!("{}.log", p.name.replace(' ', "-")));
+        let spawned = std::fs::File::create(&log).map_err(|e| IpcError::io(&log, e)).and_then(|f| {
+            let mut c = Command::new(&p.exe);
+            c.args(&p.args).stdin(Stdio::null()).stdout(Stdio::null()).stderr(Stdio::from(f)).env("NO_COLOR", "1");
+            let cpus = p.cpus.clone();
+            let prio = o.rt_priority;
+            // SAFETY: only async-signal-safe calls between fork and exec.
+            unsafe {
+                c.pre_exec(move || {
+                    if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM) != 0 {
+                        return Err(std::io::Error::last_os_error());
+                    }
+                    if let Some(cpus) = &cpus {
+                        crate::deploy::timing::set_affinity(0, cpus)?;
+                    }
+                    if let Some(p) = prio {
+                        // not permitted: the launcher sees SCHED_OTHER and warns
+                        let _ = crate::deploy::timing::set_rt_priority(0, p);
+                    }
+                    // the launcher may have died before the prctl took effect
+                    if libc::getppid() as u32 != launcher {
+                        libc::_exit(EXIT_LAUNCHER_GONE);
+                    }
+                    Ok(())
+                });
+            }
+            c.spawn().map_err(|e| IpcError::io(&p.exe, e))
+        });
+        match spawned {
+            Ok(child) => {
+                pids.push(child.id());
+                logs.push(log);
+                running.insert(idx);
+                let class = o.rt_priority.map(|_| crate::deploy::timing::current_class(child.id() as i32));
+                sched.push(class.map(|c| c.label()));
+                if let Some(p) = o.rt_priority {
+                    if !rt_warned && class == Some(crate::deploy::timing::SchedClass::Other) {
+                        rt_warned = true;
+                        eprintln!(
+                            "warning: --rt-priority {p}: SCHED_FIFO is not permitted here (needs CAP_SYS_NICE or RLIMIT_RTPRIO); the roles run in SCHED_OTHER"
+                        );
+                    }
+                }
+                let tx = tx.clone();
+                std::thread::spawn(move || {
+                    let child: Child = child;
+                    let (r, cpu) = reap(child);
+                    let _ = tx.send((idx, r, cpu));
+                });
+            }
+            Err(e) => {
+                ending = Some(Ending::Failed(format!("could not start {}: {e}", p.name)));
+                break;
+            }
+        }
+    }
+    drop(tx);
+    let mut children: Vec<ChildInfo> = plan
+        .iter()
+        .zip(&pids)
+        .map(|(p, &pid)| ChildInfo { name: p.name.clone(), pid, cpu_s: None, sched: None })
+        .collect();
+    for (c, s) in children.iter_mut().zip(sched) {
+        c.sched = s;
+    }
+    let (launcher_start, boot_id) = (lifecycle::start_time(launcher), lifecycle::boot_id());
+    let info = |status: String| LaunchJson {
+        prefix: prefix.to_string(),
+        launcher_pid: launcher,
+        launcher_start,
+        boot_id: boot_id.clone(),
+        root_path: cfg.global.root_path().to_string(),
+        children: children.clone(),
+        status,
+        verification: None,
+    };
+    output::write_json(&out.join("launch.json"), &info("running".into()))?;
+    let observer_done = Arc::new(AtomicBool::new(false));
+    let observer = o.observer.as_ref().filter(|_| ending.is_none()).map(|hook| {
+        let (hook, out, done) = (hook.0.clone(), out.to_path_buf(), observer_done.clone());
+        std::thread::spawn(move || hook(out, done))
+    });
+    let r = wait_children(o, sc, plan, out, prefix, (&children, &info), (pids, logs), running, ending, rx);
+    observer_done.store(true, Ordering::SeqCst);
+    if let Some(t) = observer {
+        if t.join().is_err() {
+            eprintln!("warning: the observer thread panicked");
+        }
+    }
+    r
+}
+
+/// Waits for every child, stops the others when one fails or a stop signal comes.
+#[allow(clippy::too_many_arguments)]
+fn wait_children(
+    o: &LaunchOptions,
+    sc: &Scenario,
+    plan: &[Planned],
+    out: &Path,
+    prefix: &str,
+    (children, info): (&[ChildInfo], &dyn Fn(String) -> LaunchJson),
+    (pids, logs): (Vec<u32>, Vec<PathBuf>),
+    mut running: BTreeSet<usize>,
+    mut ending: Option<Ending>,
+    rx: mpsc::Receiver<(usize, std::io::Result<ExitStatus>, Option<f64>)>,
+) -> Result<Vec<ChildInfo>, IpcError> {
+    // CPU time of each child, from wait4
+    let mut cpu_s: Vec<Option<f64>> = vec![None; plan.len()];
+    let run_limit = Duration::from_secs_f64(o.run_timeout_s.unwrap_or_else(|| {
+        let per_step = match o.mode {
+            Mode::Lockstep => 0.005,
+            Mode::Realtime => o.period_ms / 1e3 + 0.005,
+        };
+        30.0 + 3.0 * o.timeout_s + sc.steps as f64 * per_step
+    }));
+    let started = Instant::now();
+    // time the launcher itself ran (a Ctrl-Z stop does not count against the run limit)
+    let mut active = Duration::ZERO;
+    let mut last = Instant::now();
+    let mut stop_sent: Option<Instant> = None;
+    let mut killed = false;
+    let stop_all = |running: &BTreeSet<usize>| {
+        for &i in running {
+            signal(pids[i], libc::SIGTERM);
+            // a stopped child acts on SIGTERM only once it runs again
+            signal(pids[i], libc::SIGCONT);
+        }
+    };
+    if ending.is_some() {
+        stop_all(&running);
+        stop_sent = Some(Instant::now());
+    }
+    while !running.is_empty() {
+        let gap = last.elapsed();
+        last = Instant::now();
+        active += gap.min(lifecycle::STALL);
+        if stop_sent.is_none() {
+            if let Some(s) = stop_signal() {
+                ending = Some(Ending::Stopped(s));
+                stop_all(&running);
+                stop_sent = Some(Instant::now());
+            } else if active > run_limit {
+                let names: Vec<&str> = running.iter().map(|&i| plan[i].name.as_str()).collect();
+                ending = Some(Ending::Failed(format!(
+                    "the run exceeded {:.0} s; still running: {}",
+                    run_limit.as_secs_f64(),
+                    names.join(", ")
+                )));
+                stop_all(&running);
+                stop_sent = Some(Instant::now());
+            }
+        } else if stop_sent.is_some_and(|t| t.elapsed() > GRACE) {
+            if !killed {
+                for &i in &running {
+                    signal(pids[i], libc::SIGKILL);
+                }
+                killed = true;
+                stop_sent = Some(Instant::now());
+            } else {
+                let names: Vec<&str> = running.iter().map(|&i| plan[i].name.as_str()).collect();
+                return Err(IpcError::Child(format!("could not reap {} after SIGKILL", names.join(", "))));
+            }
+        }
+        let (idx, r) = match rx.recv_timeout(lifecycle::POLL_SLICE) {
+            Ok((i, r, cpu)) => {
+                cpu_s[i] = cpu;
+                (i, r)
+            }
+            Err(mpsc::RecvTimeoutError::Timeout) => continue,
+            Err(mpsc::RecvTimeoutError::Disconnected) => break,
+        };
+        running.remove(&idx);
+        let ok = matches!(&r, Ok(s) if s.success());
+        if ok || ending.is_some() {
+            continue;
+        }
+        // a child that ended on SIGINT/SIGTERM/SIGHUP while the launcher got the same (Ctrl-C
+        // reaches the whole process group) is part of the stop, not a failure
+        let stop_exit = matches!(&r, Ok(s) if s.code().is_some_and(|c| [129, 130, 143].contains(&c)));
+        if stop_exit {
+            std::thread::sleep(Duration::from_millis(100));
+            if let Some(s) = stop_signal() {
+                ending = Some(Ending::Stopped(s));
+                stop_all(&running);
+                stop_sent = Some(Instant::now());
+                continue;
+            }
+        }
+        let why = match &r {
+            Ok(s) => describe(s),
+            Err(e) => format!("could not be waited for: {e}"),
+        };
+        let detail = last_log_line(&logs[idx]).map(|l| format!(": {l}")).unwrap_or_default();
+        let mut headline = format!("{} (pid {}) {why}{detail}", plan[idx].name, pids[idx]);
+        // the process that stopped making progress, if one is stopped or traced
+        let frozen: Vec<String> = running
+            .iter()
+            .filter_map(|&i| match proc_state(pids[i]) {
+                Some(st @ ('T' | 't')) => Some(format!(
+                    "{} (pid {}) is {} and made no progress",
+                    plan[i].name,
+                    pids[i],
+                    if st == 'T' { "stopped (SIGSTOP or Ctrl-Z)" } else { "stopped by a debugger or tracer" }
+                )),
+                _ => None,
+            })
+            .collect();
+        if !frozen.is_empty() {
+            headline = format!("{}; then {headline}", frozen.join("; "));
+        }
+        ending = Some(Ending::Failed(headline));
+        stop_all(&running);
+        stop_sent = Some(Instant::now());
+    }
+    let elapsed = started.elapsed().as_secs_f64();
+    match ending {
+        None => {
+            let mut children = children.to_vec();
+            for (c, t) in children.iter_mut().zip(cpu_s) {
+                c.cpu_s = t;
+            }
+            Ok(children)
+        }
+        Some(Ending::Failed(f)) => {
+            let msg = format!(
+                "launch {prefix} failed: {f}; the other processes were stopped (logs in {})",
+                out.join("logs").display()
+            );
+            output::write_json(&out.join("launch.json"), &info(format!("failed: {f}")))?;
+            Err(IpcError::Child(msg))
+        }
+        Some(Ending::Stopped(s)) => {
+            let msg = format!(
+                "launch {prefix} stopped by {} after {elapsed:.2} s: {} processes stopped and reaped",
+                signal_name(s),
+                children.len(),
+            );
+            output::write_json(&out.join("launch.json"), &info(format!("stopped: {}", signal_name(s))))?;
+            Err(IpcError::Stopped(msg, 128 + s))
+        }
+    }
+}
+
+/// Waits for `child` with wait4(2): its exit status and the CPU time (user + system) it used.
+fn reap(mut child: Child) -> (std::io::Result<ExitStatus>, Option<f64>) {
+    let pid = child.id() as libc::pid_t;
+    let mut status = 0;
+    // SAFETY: a zeroed rusage is valid; wait4 writes status and rusage of our own child.
+    let mut ru: libc::rusage = unsafe { std::mem::zeroed() };
+    loop {
+        // SAFETY: see above.
+        let r = unsafe { libc::wait4(pid, &mut status, 0, &mut ru) };
+        if r == pid {
+            let t = |tv: libc::timeval| tv.tv_sec as f64 + tv.tv_usec as f64 * 1e-6;
+            return (Ok(ExitStatus::from_raw(status)), Some(t(ru.ru_utime) + t(ru.ru_stime)));
+        }
+        let e = std::io::Error::last_os_error();
+        if e.raw_os_error() != Some(libc::EINTR) {
+            return (child.wait(), None);
+        }
+    }
+}
+
+#[cfg(test)]
+mod cpu_rule_tests {
+    use super::cpus_of;
+
+    /// `--cpus` rules: a bare list applies to every role, ROLE=LIST to that role, sensor-node to
+    /// every node and sensor-node-I to one; later rules win; an unknown role is an input error.
+    #[test]
+    fn cpu_rules_select_roles() {
+        let r = |v: &[&str]| v.iter().map(|s| s.to_string()).collect::<Vec<_>>();
+        let rules = r(&["0-1", "link-emulator=1", "sensor-node=0", "sensor-node-3=1"]);
+        assert_eq!(cpus_of(&rules, "supervisor").unwrap(), Some(vec![0, 1]));
+        assert_eq!(cpus_of(&rules, "link-emulator").unwrap(), Some(vec![1]));
+        assert_eq!(cpus_of(&rules, "sensor-node 2").unwrap(), Some(vec![0]));
+        assert_eq!(cpus_of(&rules, "sensor-node 3").unwrap(), Some(vec![1]));
+        assert_eq!(cpus_of(&[], "supervisor").unwrap(), None);
+        let e = cpus_of(&r(&["emu=1"]), "supervisor").unwrap_err();
+        assert_eq!(e.exit_code(), 2);
+        assert!(e.to_string().contains("emu"));
+    }
+}
+
+#[cfg(test)]
+mod verdict_tests {
+    use super::{LateBudget, Verdict};
+
+    /// `--max-late-ticks`: a count, a percentage or a fraction; out-of-range and malformed
+    /// values are refused with a message; the allowed count of a fraction rounds down.
+    #[test]
+    fn late_budgets_parse_and_count() {
+        assert_eq!("200".parse::<LateBudget>(), Ok(LateBudget::Count(200)));
+        assert_eq!("10%".parse::<LateBudget>(), Ok(LateBudget::Fraction(0.1)));
+        assert_eq!("0.25".parse::<LateBudget>(), Ok(LateBudget::Fraction(0.25)));
+        for bad in ["-1", "150%", "1.5", "ten", ""] {
+            assert!(bad.parse::<LateBudget>().is_err(), "{bad:?} accepted");
+        }
+        assert_eq!(LateBudget::Fraction(0.1).allowed(2000), 200);
+        assert_eq!(LateBudget::Fraction(0.1).allowed(19), 1);
+        assert_eq!(LateBudget::Count(5).allowed(2), 5);
+        assert_eq!(LateBudget::default().to_string(), "10%");
+    }
+
+    /// The verdict: a differing file wins over late ticks; lateness counts only in real time
+    /// and only above the budget; the exit codes are 0, 3 and 4.
+    #[test]
+    fn verdicts_follow_the_comparison_then_the_late_ticks() {
+        use super::{FileCheck, Verification};
+        let v = |same: bool| Verification {
+            identical: same,
+            files: vec![
+                FileCheck { file: "estimates.csv".into(), identical: same, bytes: 1 },
+                FileCheck { file: "truth.csv".into(), identical: true, bytes: 1 },
+            ],
+        };
+        let mut s: crate::deploy::summary::DeploymentSummary =
+            serde_json::from_str(include_str!("../../tests/fixtures/summary-realtime.json")).unwrap();
+        s.steps = 1000;
+        s.ticks_late = 100;
+        let b = LateBudget::default();
+        assert_eq!(Verdict::of(Some(&v(true)), Some(&s), b), Verdict::Ok);
+        s.ticks_late = 101;
+        let late = Verdict::of(Some(&v(true)), Some(&s), b);
+        assert_eq!(late.exit_code(), 4);
+        assert!(late.status().starts_with("late: 101 of 1000 ticks late"), "{}", late.status());
+        let diff = Verdict::of(Some(&v(false)), Some(&s), b);
+        assert_eq!(diff, Verdict::Different { files: vec!["estimates.csv".into()] });
+        assert_eq!(diff.exit_code(), 3);
+        s.mode = crate::deploy::Mode::Lockstep;
+        assert_eq!(Verdict::of(None, Some(&s), b), Verdict::Ok);
+    }
+}

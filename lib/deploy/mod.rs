@@ -1,0 +1,518 @@
+//! The deployment: the same [`crate::math::filter::SensorFilter::step`] as the in-process simulator,
+//! run in one process per role and connected through iceoryx2 0.10 zero-copy shared memory.
+//!
+//! Each role is a plain state machine with one method per event (a beacon, an estimate, a link
+//! sample, a report, a tick), independent of iceoryx2, plus a short `run_*` loop that wires it to
+//! its iceoryx2 ports and waits:
+//! - [`supervisor`]: owns the clock and the truth, publishes each step's beacon, collects every
+//!   estimate and writes the same files as `simulate` (trial 0);
+//! - [`sensor_node`]: one per sensor; waits for its beacon and the neighbour estimates due, steps
+//!   its filter, publishes its estimate;
+//! - [`link_emulator`]: a delay line per directed link, released by time stamp;
+//! - [`launch`]: starts them all for a scenario, waits, reaps, stops them on a signal or a
+//!   failure, cleans up ([`cleanup`]).
+//!
+//! Payloads are in [`payload`], the service table and the ports in [`services`], waiting and
+//! signals in [`lifecycle`]. Waiting is event-driven (a WaitSet over the inboxes); every wait has
+//! a timeout.
+
+#[cfg(feature = "zenoh")]
+pub mod bridge;
+pub mod cleanup;
+pub mod domain;
+pub mod histogram;
+pub mod launch;
+pub mod lifecycle;
+pub mod link_emulator;
+pub mod multihost;
+pub mod observer;
+pub mod payload;
+pub mod sensor_node;
+pub mod services;
+pub mod summary;
+pub mod supervisor;
+pub mod timing;
+#[cfg(feature = "zenoh")]
+pub mod zenoh_floor;
+
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+use iceoryx2::prelude::*;
+use nalgebra::Matrix6;
+use serde::{Deserialize, Serialize};
+use thiserror::Error;
+
+use crate::commands::CommandError;
+use crate::error::IoError;
+use crate::io::output::OutputError;
+use crate::math::filter::FilterError;
+use crate::math::gain::{GainError, GainsFile};
+use crate::run::scenario::{DelaySpec, Overrides, Scenario, ScenarioError};
+
+pub use histogram::{Histogram, Percentiles};
+pub use lifecycle::mono_ns;
+pub use payload::*;
+
+/// Anything that stops a deployment process. Messages name the process and what it waited for.
+#[derive(Debug, Error)]
+pub enum IpcError {
+    #[error("{role}: iceoryx2 failed while {what}: {msg}")]
+    Iceoryx { role: String, what: String, msg: String },
+    #[error("{role}: timed out after {secs} s waiting for {what}")]
+    Timeout { role: String, secs: f64, what: String },
+    #[error("{role}: stopped by {signal}")]
+    Terminated { role: String, signal: String },
+    #[error("{role}: the launcher (pid {pid}) is gone; stopping")]
+    LauncherGone { role: String, pid: u32 },
+    /// The launcher itself was asked to stop (SIGINT, SIGTERM or SIGHUP).
+    #[error("{0}")]
+    Stopped(String, i32),
+    #[error("{role}: {msg}")]
+    Protocol { role: String, msg: String },
+    #[error("{role}: {source}")]
+    Decode {
+        role: String,
+        #[source]
+        source: DecodeError,
+    },
+    #[error("{role}: {lost} samples lost and {out_of_order} out of order ({detail})")]
+    Lost { role: String, lost: u64, out_of_order: u64, detail: String },
+    #[error("{0}")]
+    Input(String),
+    #[error("scenario does not fit the deployment's fixed payloads: {0}")]
+    Limits(String),
+    #[error(transparent)]
+    Io(#[from] IoError),
+    #[error("{0}")]
+    Child(String),
+    /// The run completed but its files differ from the in-process run's.
+    #[error("launch {prefix}: the deployment's files differ from the in-process run: {files}")]
+    Different { prefix: String, files: String },
+    /// A real-time run completed with more late ticks than its budget.
+    #[error("launch {prefix}: {status}")]
+    Late { prefix: String, status: String },
+    #[error(transparent)]
+    Scenario(#[from] ScenarioError),
+    #[error(transparent)]
+    Gain(#[from] GainError),
+    #[error(transparent)]
+    Filter(#[from] FilterError),
+    #[error(transparent)]
+    Output(#[from] OutputError),
+    #[error(transparent)]
+    Command(#[from] CommandError),
+}
+
+/// Exit code of a role that timed out (as `timeout(1)`): the launcher then looks for the
+/// process that stopped making progress.
+pub const EXIT_TIMEOUT: i32 = 124;
+/// Exit code of a role whose launcher is gone.
+pub const EXIT_LAUNCHER_GONE: i32 = 125;
+/// Exit code of a launch whose files differ from the in-process run's.
+pub const EXIT_DIFFERENT: i32 = 3;
+/// Exit code of a real-time launch with more late ticks than `--max-late-ticks` allows.
+pub const EXIT_LATE: i32 = 4;
+
+impl IpcError {
+    /// 2 for bad input, 128 + signal for a stop request, [`EXIT_TIMEOUT`], [`EXIT_LAUNCHER_GONE`],
+    /// 1 otherwise.
+    pub fn exit_code(&self) -> i32 {
+        match self {
+            IpcError::Scenario(_) | IpcError::Gain(_) | IpcError::Limits(_) | IpcError::Input(_) => 2,
+            IpcError::Command(c) => c.exit_code(),
+            IpcError::Terminated { signal, .. } => 128 + signal_number(signal),
+            IpcError::Stopped(_, code) => *code,
+            IpcError::Timeout { .. } => EXIT_TIMEOUT,
+            IpcError::LauncherGone { .. } => EXIT_LAUNCHER_GONE,
+            IpcError::Different { .. } => EXIT_DIFFERENT,
+            IpcError::Late { .. } => EXIT_LATE,
+            _ => 1,
+        }
+    }
+
+    pub(crate) fn io(path: &Path, source: std::io::Error) -> IpcError {
+        IpcError::Io(IoError::new(path, source))
+    }
+}
+
+fn signal_number(name: &str) -> i32 {
+    match name {
+        "SIGHUP" => libc::SIGHUP,
+        "SIGINT" => libc::SIGINT,
+        _ => libc::SIGTERM,
+    }
+}
+
+/// Attaches the role and an action to an iceoryx2 result.
+pub(crate) trait Ctx<T> {
+    fn ctx(self, role: &str, what: &str) -> Result<T, IpcError>;
+}
+
+impl<T, E: std::fmt::Debug> Ctx<T> for Result<T, E> {
+    fn ctx(self, role: &str, what: &str) -> Result<T, IpcError> {
+        self.map_err(|e| IpcError::Iceoryx { role: role.to_string(), what: what.to_string(), msg: format!("{e:?}") })
+    }
+}
+
+/// What a role does after an event.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Flow {
+    Continue,
+    /// The supervisor's exit beacon arrived after this role finished: leave the loop.
+    Exit,
+}
+
+/// Deployment mode.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Mode {
+    /// As fast as the machine allows; each step starts when its inputs are there.
+    Lockstep,
+    /// The supervisor ticks every `--period-ms` of wall-clock time; links release by wall clock.
+    Realtime,
+}
+
+impl Mode {
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            Mode::Lockstep => "lockstep",
+            Mode::Realtime => "realtime",
+        }
+    }
+}
+
+/// The command line every role process shares (written by [`launch`]).
+#[derive(Debug, Clone, clap::Args)]
+pub struct RoleArgs {
+    /// Scenario TOML file (default: the built-in paper scenario).
+    #[arg(long, value_name = "FILE")]
+    pub scenario: Option<PathBuf>,
+    /// Number of time steps (overrides the scenario).
+    #[arg(long)]
+    pub steps: Option<u64>,
+    /// Seed of the truth and measurement noise (overrides the scenario).
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Override every link's delay: constant:D, zero, uniform:TAUBAR[:SEED].
+    #[arg(long, value_name = "SPEC")]
+    pub delays: Option<DelaySpec>,
+    /// Inject a fault: KIND:SENSOR:START[:END]:MAGNITUDE (bias, stuck, noise); repeatable.
+    #[arg(long = "fault", value_name = "SPEC")]
+    pub faults: Vec<String>,
+    /// Local fault detection and isolation: on or off (overrides the scenario).
+    #[arg(long, value_name = "on|off", value_parser = crate::run::scenario::parse_on_off)]
+    pub fdi: Option<bool>,
+    /// Link delay variation: fixed, uniform, bursty (overrides the scenario's [links]).
+    #[arg(long, value_name = "MODEL")]
+    pub variation: Option<crate::run::link_model::Variation>,
+    /// Receiver processing: hold, on-arrival (overrides the scenario's [links]).
+    #[arg(long, value_name = "RULE")]
+    pub processing: Option<crate::run::link_model::Processing>,
+    /// Drop probability of every sample, in [0, 1) (overrides the scenario's [links]).
+    #[arg(long, value_name = "P")]
+    pub drop: Option<f64>,
+    /// Gains file (delaytrack::math::gain::GainsFile JSON) resolved once by the launcher.
+    #[arg(long, value_name = "FILE")]
+    pub gains: PathBuf,
+    /// The launch's effective iceoryx2 config (prefix set), written by the launcher.
+    #[arg(long, value_name = "FILE")]
+    pub iox_config: PathBuf,
+    #[arg(long, value_enum, default_value = "lockstep")]
+    pub mode: Mode,
+    /// Real-time mode: the step period in wall-clock milliseconds.
+    #[arg(long, default_value_t = 1.0)]
+    pub period_ms: f64,
+    /// Every wait gives up after this many seconds.
+    #[arg(long, default_value_t = 10.0)]
+    pub timeout_s: f64,
+    /// Stop when this process (the launcher) is gone.
+    #[arg(long, value_name = "PID")]
+    pub launcher_pid: Option<u32>,
+    /// Real time: the emulator sleeps until this many microseconds before a release is due,
+    /// then spins (0: no spin).
+    #[arg(long, default_value_t = DEFAULT_SPIN_US)]
+    pub spin_us: u64,
+    /// Multi-host: the deployment file (with --host, this process's domain).
+    #[arg(long, value_name = "FILE", requires = "host")]
+    pub deployment: Option<PathBuf>,
+    /// Multi-host: the host (domain) of this process in the deployment file.
+    #[arg(long, value_name = "NAME", requires = "deployment")]
+    pub host: Option<String>,
+}
+
+/// Default spin window of the emulator's real-time release, us.
+pub const DEFAULT_SPIN_US: u64 = 100;
+
+impl RoleArgs {
+    /// The command-line form of these arguments.
+    pub fn to_args(&self) -> Vec<String> {
+        let mut a = Vec::new();
+        if let Some(s) = &self.scenario {
+            a.extend(["--scenario".into(), s.display().to_string()]);
+        }
+        if let Some(s) = self.steps {
+            a.extend(["--steps".into(), s.to_string()]);
+        }
+        if let Some(s) = self.seed {
+            a.extend(["--seed".into(), s.to_string()]);
+        }
+        if let Some(d) = self.delays.as_ref().and_then(DelaySpec::to_override) {
+            a.extend(["--delays".into(), d]);
+        }
+        for f in &self.faults {
+            a.extend(["--fault".into(), f.clone()]);
+        }
+        if let Some(on) = self.fdi {
+            a.extend(["--fdi".into(), if on { "on" } else { "off" }.into()]);
+        }
+        if let Some(v) = self.variation {
+            a.extend(["--variation".into(), v.as_str().into()]);
+        }
+        if let Some(p) = self.processing {
+            a.extend(["--processing".into(), p.as_str().into()]);
+        }
+        if let Some(d) = self.drop {
+            // `{:?}` is the shortest form that parses back to the same f64
+            a.extend(["--drop".into(), format!("{d:?}")]);
+        }
+        a.extend(["--gains".into(), self.gains.display().to_string()]);
+        a.extend(["--iox-config".into(), self.iox_config.display().to_string()]);
+        a.extend(["--mode".into(), self.mode.as_str().into()]);
+        a.extend(["--period-ms".into(), self.period_ms.to_string()]);
+        a.extend(["--timeout-s".into(), self.timeout_s.to_string()]);
+        if let Some(p) = self.launcher_pid {
+            a.extend(["--launcher-pid".into(), p.to_string()]);
+        }
+        a.extend(["--spin-us".into(), self.spin_us.to_string()]);
+        if let (Some(d), Some(h)) = (&self.deployment, &self.host) {
+            a.extend(["--deployment".into(), d.display().to_string(), "--host".into(), h.clone()]);
+        }
+        a
+    }
+
+    /// Called when the role's process is about to exit: if its launcher is gone (SIGKILLed),
+    /// the last role removes the launch's shared memory ([`cleanup::after_orphaned_role`]).
+    pub fn after_exit(&self, failed: bool) {
+        if let Some(p) = self.launcher_pid {
+            // SAFETY: getppid cannot fail.
+            if failed && unsafe { libc::getppid() } as u32 != p {
+                cleanup::after_orphaned_role(&self.iox_config, p);
+            }
+        }
+    }
+
+    pub fn overrides(&self) -> Overrides {
+        Overrides {
+            steps: self.steps,
+            trials: None,
+            seed: self.seed,
+            delays: self.delays.clone(),
+            gain: None,
+            alpha: None,
+            faults: self.faults.clone(),
+            fdi: self.fdi,
+            variation: self.variation,
+            processing: self.processing,
+            drop: self.drop,
+        }
+    }
+}
+
+/// The `--delays` argument that hands the launcher's delay override to the roles (`None`: no
+/// override). An override with no `--delays` form ([`DelaySpec::to_override`]: an explicit list,
+/// a constant with its own bound) is refused rather than left out, which would run the roles on
+/// the scenario file's delays.
+pub fn delays_arg(d: Option<&DelaySpec>) -> Result<Option<String>, IpcError> {
+    match d {
+        None => Ok(None),
+        Some(d) => d.to_override().map(Some).ok_or_else(|| {
+            IpcError::Input(format!(
+                "the delay override {d:?} has no --delays form to hand to the roles; put it in the scenario file"
+            ))
+        }),
+    }
+}
+
+/// What every role process loads at start.
+pub struct RoleContext {
+    pub role: String,
+    pub sc: Scenario,
+    pub K: Vec<Matrix6<f64>>,
+    pub gains: GainsFile,
+    pub cfg: Config,
+    pub mode: Mode,
+    pub period_ns: u64,
+    pub timeout: Duration,
+    pub launcher_pid: Option<u32>,
+    pub spin_ns: u64,
+    /// Multi-host: this process's domain (`None`: a one-host launch).
+    pub domain: Option<domain::Domain>,
+}
+
+impl RoleContext {
+    pub fn load(role: &str, a: &RoleArgs) -> Result<Self, IpcError> {
+        let mut sc = Scenario::load(a.scenario.as_deref(), &a.overrides())?;
+        sc.trials = 1;
+        check_limits(&sc)?;
+        lifecycle::install_stop_handler();
+        let text = std::fs::read_to_string(&a.gains).map_err(|e| IpcError::io(&a.gains, e))?;
+        // matrix consensus weights, when the gains file carries them, are what the filters run
+        let resolved =
+            crate::math::gain::ResolvedGains::parse(&text, &a.gains.display().to_string(), &sc.system.graph)?;
+        sc.system.matrix_weights = resolved.W;
+        let (gains, K) = (resolved.record, resolved.K);
+        let cfg = load_launch_config(role, &a.iox_config)?;
+        if !(a.timeout_s.is_finite() && a.timeout_s > 0.0) {
+            return Err(IpcError::Input(format!("{role}: --timeout-s must be a number > 0, got {}", a.timeout_s)));
+        }
+        if a.mode == Mode::Realtime && !(a.period_ms.is_finite() && a.period_ms > 0.0) {
+            return Err(IpcError::Input(format!("{role}: --period-ms must be a number > 0, got {}", a.period_ms)));
+        }
+        let domain = match (&a.deployment, &a.host) {
+            (Some(f), Some(h)) => Some(domain::DeploymentFile::load(f, sc.n())?.domain(h)?),
+            _ => None,
+        };
+        Ok(RoleContext {
+            domain,
+            role: role.to_string(),
+            sc,
+            K,
+            gains,
+            cfg,
+            mode: a.mode,
+            period_ns: (a.period_ms * 1e6).round() as u64,
+            timeout: Duration::from_secs_f64(a.timeout_s),
+            launcher_pid: a.launcher_pid,
+            spin_ns: a.spin_us.saturating_mul(1000),
+        })
+    }
+
+    /// The service `kind` as this process's domain has it ([`ServiceSpec::of`] on one host).
+    pub fn spec(&self, kind: services::ServiceKind) -> services::ServiceSpec {
+        match &self.domain {
+            Some(d) => domain::domain_spec(kind, self.sc.n(), d),
+            None => services::ServiceSpec::of(kind, self.sc.n()),
+        }
+        .with_values(beacon_values(&self.sc))
+    }
+
+    /// Every service of this process's domain.
+    pub fn specs(&self) -> Vec<services::ServiceSpec> {
+        match &self.domain {
+            Some(d) => domain::domain_specs(self.sc.n(), beacon_values(&self.sc), d),
+            None => services::ServiceSpec::all(self.sc.n(), beacon_values(&self.sc)),
+        }
+    }
+
+    pub fn node(&self, name: &str) -> Result<Node<ipc::Service>, IpcError> {
+        let nn = NodeName::new(name).ctx(&self.role, "naming the node")?;
+        NodeBuilder::new().name(&nn).config(&self.cfg).create::<ipc::Service>().ctx(&self.role, "creating the node")
+    }
+
+    /// A [`lifecycle::Waiter`] with this role's timeout that also watches the launcher.
+    pub fn waiter(&self) -> lifecycle::Waiter {
+        lifecycle::Waiter::new(&self.role, self.timeout).with_parent(self.launcher_pid)
+    }
+
+    pub fn protocol(&self, msg: String) -> IpcError {
+        IpcError::Protocol { role: self.role.clone(), msg }
+    }
+}
+
+/// Measurement values of one step over all sensors, `sum_i |N_i|`: the beacon's slice length.
+pub fn beacon_values(sc: &Scenario) -> usize {
+    (0..sc.n()).map(|i| sc.system.graph.degree(i)).sum()
+}
+
+/// Checks that the scenario fits the wire format: the beacon and the monitor are sized from the
+/// scenario, but their headers count sensors and values in `u32`.
+pub fn check_limits(sc: &Scenario) -> Result<(), IpcError> {
+    let values = beacon_values(sc);
+    if u32::try_from(values).is_err() {
+        return Err(IpcError::Limits(format!("{values} measurement values per step, more than a beacon counts (u32)")));
+    }
+    Ok(())
+}
+
+/// Loads the launch's effective config file and makes it the process-wide iceoryx2 config too
+/// (internal fall-backs such as dead-node clean-up then use the same prefix).
+pub fn load_launch_config(role: &str, path: &Path) -> Result<Config, IpcError> {
+    let fp = FilePath::new(path.display().to_string().as_bytes())
+        .ctx(role, &format!("naming the config file {}", path.display()))?;
+    let g = Config::setup_global_config_from_file(&fp)
+        .ctx(role, &format!("loading the iceoryx2 config {}", path.display()))?;
+    Ok(g.clone())
+}
+
+/// A gap or a reordering in a sequence of stamps or sequence numbers.
+pub(crate) fn lost(role: &str, what: &str, got: u64, expected: u64) -> IpcError {
+    let (lost, ooo) = if got > expected { (got - expected, 0) } else { (0, 1) };
+    IpcError::Lost {
+        role: role.to_string(),
+        lost,
+        out_of_order: ooo,
+        detail: format!("{what}: got {got}, expected {expected}"),
+    }
+}
+
+/// An end-of-run report of one histogram.
+pub(crate) fn report(step: u64, sender: u32, kind: ReportKind, h: &Histogram, waiter: (u64, u64)) -> Report {
+    let mut hist = [0u64; HIST_BUCKETS];
+    h.fill(&mut hist);
+    Report {
+        step,
+        sender,
+        kind: kind as u32,
+        seq: kind as u64,
+        send_time_ns: mono_ns(),
+        lost: 0,
+        out_of_order: 0,
+        recovered: waiter.0,
+        interrupted: waiter.1,
+        count: h.count,
+        max_ns: h.max_ns,
+        hist,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Every `--delays` form reaches the roles as text that parses back to the same spec, and
+    /// an override with no such form is an error naming it, never a silently dropped argument.
+    #[test]
+    fn delay_overrides_round_trip_to_the_roles_or_are_refused() {
+        for text in ["zero", "constant:3", "constant:-1", "uniform:4", "uniform:20:7", "uniform:2:18446744073709551615"]
+        {
+            let d: DelaySpec = text.parse().unwrap();
+            let arg = delays_arg(Some(&d)).unwrap().unwrap();
+            let back: DelaySpec = arg.parse().unwrap();
+            assert_eq!(format!("{back:?}"), format!("{d:?}"), "{text} -> {arg}");
+        }
+        assert!(delays_arg(None).unwrap().is_none());
+        let own_bound = DelaySpec::Constant { value: 2, taubar: Some(5) };
+        let e = delays_arg(Some(&own_bound)).unwrap_err().to_string();
+        assert!(e.contains("no --delays form") && e.contains("taubar: Some(5)"), "{e}");
+    }
+
+    /// The launcher hands the gains to the children as a JSON gains file: the bit-identity of
+    /// the deployment needs every f64 to survive the round trip exactly.
+    #[test]
+    fn gains_survive_the_json_round_trip_bit_for_bit() {
+        use rand::{RngExt, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        let K: Vec<Matrix6<f64>> = (0..2000)
+            .map(|_| Matrix6::from_fn(|_, _| rng.random_range(-1.0..1.0) * 10f64.powi(rng.random_range(-12..4))))
+            .collect();
+        let f = GainsFile::new("tuned", Default::default(), &[], &K);
+        let text = serde_json::to_string_pretty(&f).unwrap();
+        let (_, back) = GainsFile::parse(&text, "mem", K.len()).unwrap();
+        for (a, b) in K.iter().zip(&back) {
+            for (x, y) in a.iter().zip(b.iter()) {
+                assert_eq!(x.to_bits(), y.to_bits(), "{x:?} read back as {y:?}");
+            }
+        }
+    }
+}

@@ -1,0 +1,378 @@
+//! `delaytrack launch --hosts K`: K domains on this machine, connected only through Zenoh over
+//! 127.0.0.1 (module [`super::domain`]). The demo and the test of a multi-host run: the
+//! launcher writes a deployment file (`<out>/deployment.toml`, hosts `h0 .. h<K-1>`, the
+//! supervisor on `h0`), resolves the gains once, and starts one domain launcher per host
+//! (`delaytrack launch --deployment <out>/deployment.toml --host hD --out <out>/hD`), exactly as
+//! each machine of a real run would; each has its own iceoryx2 prefix and root path. It reaps
+//! every one by pid; when one fails it waits up to [`super::launch::GRACE`] for the others to
+//! notice (their bridges see the lost domain), then stops them. After the run it removes the
+//! shared memory of any domain that could not clean its own (one that was killed).
+
+use std::os::unix::process::{CommandExt, ExitStatusExt};
+use std::path::{Path, PathBuf};
+use std::process::{Command, ExitStatus, Stdio};
+use std::sync::mpsc;
+use std::time::{Duration, Instant};
+
+use serde::{Deserialize, Serialize};
+
+use super::cleanup::{base_root, check_root_safety, sweep_stale};
+use super::domain::{placement, DeploymentFile};
+use super::launch::{base_config, LaunchJson, LaunchOptions, Verification, GRACE, SHARED_FILES};
+use super::lifecycle::{self, install_stop_handler, mono_ns, signal_name, stop_signal};
+use super::summary::DeploymentSummary;
+use super::{check_limits, IpcError, Mode};
+use crate::commands::{resolve_gains, Ui};
+use crate::io::output;
+use crate::math::gain::ResolvedGains;
+use crate::run::scenario::Scenario;
+
+/// What `--hosts` adds to a launch.
+#[derive(Debug, Clone)]
+pub struct HostsOptions {
+    pub hosts: usize,
+    /// `0,0,1,1,...`: the domain of each sensor (default round-robin).
+    pub placement: Option<String>,
+    /// Host `d` listens on `127.0.0.1:<port_base + d>` (default: free ports chosen by the
+    /// system).
+    pub port_base: Option<u16>,
+}
+
+/// One domain of a `--hosts` run, in `<out>/hosts.json`.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct DomainInfo {
+    pub host: String,
+    pub sensors: Vec<usize>,
+    pub endpoint: String,
+    /// The domain launcher's pid.
+    pub pid: u32,
+    pub prefix: Option<String>,
+    pub root_path: Option<String>,
+    pub out: PathBuf,
+    /// `ok` or why it failed.
+    pub status: String,
+}
+
+/// `<out>/hosts.json`.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct HostsJson {
+    pub run: String,
+    pub placement: Vec<usize>,
+    pub domains: Vec<DomainInfo>,
+    pub verification: Option<Verification>,
+    /// Each bridge's `bridge.json`.
+    pub bridges: Vec<serde_json::Value>,
+}
+
+/// What a successful `--hosts` launch reports.
+#[derive(Debug, Clone)]
+pub struct HostsReport {
+    pub json: HostsJson,
+    pub summary: DeploymentSummary,
+    pub out: PathBuf,
+    pub verdict: super::launch::Verdict,
+}
+
+/// Free TCP ports on 127.0.0.1, one per domain (bound together, so they differ, then released).
+pub(crate) fn free_ports(k: usize) -> Result<Vec<u16>, IpcError> {
+    let ls = (0..k)
+        .map(|_| std::net::TcpListener::bind("127.0.0.1:0"))
+        .collect::<Result<Vec<_>, _>>()
+        .map_err(|e| IpcError::io(Path::new("127.0.0.1:0"), e))?;
+    ls.iter().map(|l| l.local_addr().map(|a| a.port()).map_err(|e| IpcError::io(Path::new("127.0.0.1"), e))).collect()
+}
+
+/// The scenario flags of `o` for a domain launcher.
+fn scenario_args(o: &LaunchOptions) -> Result<Vec<String>, IpcError> {
+    let ov = &o.overrides;
+    let mut a = Vec::new();
+    if let Some(s) = &o.scenario {
+        a.extend(["--scenario".into(), s.canonicalize().map_err(|e| IpcError::io(s, e))?.display().to_string()]);
+    }
+    let mut opt = |k: &str, v: Option<String>| {
+        if let Some(v) = v {
+            a.extend([k.to_string(), v]);
+        }
+    };
+    opt("--steps", ov.steps.map(|v| v.to_string()));
+    opt("--seed", ov.seed.map(|v| v.to_string()));
+    opt("--delays", super::delays_arg(ov.delays.as_ref())?);
+    opt("--fdi", ov.fdi.map(|on| if on { "on" } else { "off" }.to_string()));
+    opt("--variation", ov.variation.map(|v| v.as_str().to_string()));
+    opt("--processing", ov.processing.map(|p| p.as_str().to_string()));
+    opt("--drop", ov.drop.map(|d| format!("{d:?}")));
+    for f in &ov.faults {
+        a.extend(["--fault".into(), f.clone()]);
+    }
+    Ok(a)
+}
+
+fn describe(status: &ExitStatus) -> String {
+    match (status.code(), status.signal()) {
+        (Some(c), _) => format!("exited with code {c}"),
+        (_, Some(s)) => format!("was killed by signal {s} ({})", signal_name(s)),
+        _ => "ended in an unknown way".into(),
+    }
+}
+
+fn last_error_line(p: &Path) -> Option<String> {
+    let text = std::fs::read_to_string(p).ok()?;
+    let lines: Vec<&str> = text.lines().map(str::trim).filter(|l| !l.is_empty()).collect();
+    lines.iter().rev().find(|l| l.starts_with("error")).or(lines.last()).map(|l| l.to_string())
+}
+
+/// Runs K domains on this machine (module docs).
+pub fn launch_hosts(o: &LaunchOptions, h: &HostsOptions) -> Result<HostsReport, IpcError> {
+    if !cfg!(feature = "zenoh") {
+        return Err(IpcError::Input("--hosts: this build has no Zenoh transport (build with --features zenoh)".into()));
+    }
+    install_stop_handler();
+    let base = base_config(o.iox_config.as_deref())?;
+    check_root_safety(&base_root(&base))?;
+    let mut sc = Scenario::load(o.scenario.as_deref(), &o.overrides)?;
+    sc.trials = 1;
+    check_limits(&sc)?;
+    let n = sc.n();
+    let place = placement(h.placement.as_deref(), n, h.hosts)?;
+    let gains: ResolvedGains = match &o.gains {
+        Some(p) => {
+            let text = std::fs::read_to_string(p).map_err(|e| IpcError::io(p, e))?;
+            ResolvedGains::parse(&text, &p.display().to_string(), &sc.system.graph)?
+        }
+        None => resolve_gains(&sc, Ui { quiet: o.quiet })?,
+    };
+    std::fs::create_dir_all(&o.out).map_err(|e| IpcError::io(&o.out, e))?;
+    let out = o.out.canonicalize().map_err(|e| IpcError::io(&o.out, e))?;
+    for f in SHARED_FILES.iter().chain(&["fdi.csv", "summary.json", "hosts.json", "deployment.toml"]) {
+        let p = out.join(f);
+        if std::fs::symlink_metadata(&p).is_ok() {
+            std::fs::remove_file(&p).map_err(|e| IpcError::io(&p, e))?;
+        }
+    }
+    let gains_path = out.join("gains.json");
+    output::write_json(&gains_path, &gains.record)?;
+    let ports = match h.port_base {
+        Some(b) => (0..h.hosts)
+            .map(|d| b.checked_add(d as u16))
+            .collect::<Option<Vec<_>>>()
+            .ok_or_else(|| IpcError::Input(format!("--zenoh-port {b}: the ports of {} hosts pass 65535", h.hosts)))?,
+        None => free_ports(h.hosts)?,
+    };
+    let run = format!("l{}x{:06x}", std::process::id(), (mono_ns() / 1000) & 0xff_ffff);
+    let file = DeploymentFile::local(&run, &place, &ports);
+    let dep_path = out.join("deployment.toml");
+    let text = toml::to_string(&file).map_err(|e| IpcError::Input(format!("deployment file: {e}")))?;
+    std::fs::write(&dep_path, text).map_err(|e| IpcError::io(&dep_path, e))?;
+
+    let me = std::env::current_exe().map_err(|e| IpcError::io(Path::new("the current executable"), e))?;
+    let sc_args = scenario_args(o)?;
+    let logs = out.join("logs");
+    std::fs::create_dir_all(&logs).map_err(|e| IpcError::io(&logs, e))?;
+    let (tx, rx) = mpsc::channel::<(usize, std::io::Result<ExitStatus>)>();
+    let launcher = std::process::id();
+    let mut pids = Vec::new();
+    let mut log_paths = Vec::new();
+    let mut start_error = None;
+    for (d, host) in file.hosts.iter().enumerate() {
+        let dom_out = out.join(&host.name);
+        let log = logs.join(format!("{}.log", host.name));
+        let mut args: Vec<String> = vec!["launch".into()];
+        args.extend(sc_args.iter().cloned());
+        for (k, v) in [
+            ("--deployment", dep_path.display().to_string()),
+            ("--host", host.name.clone()),
+            ("--out", dom_out.display().to_string()),
+            ("--gains", gains_path.display().to_string()),
+            ("--mode", o.mode.as_str().to_string()),
+            ("--period-ms", o.period_ms.to_string()),
+            ("--timeout-s", o.timeout_s.to_string()),
+            ("--spin-us", o.spin_us.to_string()),
+        ] {
+            args.extend([k.to_string(), v]);
+        }
+        if let Some(c) = &o.iox_config {
+            args.extend(["--iox-config".into(), c.display().to_string()]);
+        }
+        if let Some(b) = &o.bin_dir {
+            args.extend(["--bin-dir".into(), b.display().to_string()]);
+        }
+        if !o.verify || d != 0 {
+            args.push("--no-verify".into());
+        }
+        let spawned = std::fs::File::create(&log).map_err(|e| IpcError::io(&log, e)).and_then(|f| {
+            let f2 = f.try_clone().map_err(|e| IpcError::io(&log, e))?;
+            let mut c = Command::new(&me);
+            c.arg("--quiet").args(&args).stdin(Stdio::null()).stdout(Stdio::from(f)).stderr(Stdio::from(f2));
+            c.env("NO_COLOR", "1");
+            // SAFETY: only async-signal-safe calls between fork and exec.
+            unsafe {
+                c.pre_exec(move || {
+                    if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM) != 0 {
+                        return Err(std::io::Error::last_os_error());
+                    }
+                    if libc::getppid() as u32 != launcher {
+                        libc::_exit(super::EXIT_LAUNCHER_GONE);
+                    }
+                    Ok(())
+                });
+            }
+            c.spawn().map_err(|e| IpcError::io(&me, e))
+        });
+        match spawned {
+            Ok(mut child) => {
+                pids.push(child.id());
+                log_paths.push(log);
+                let tx = tx.clone();
+                std::thread::spawn(move || {
+                    let _ = tx.send((d, child.wait()));
+                });
+            }
+            Err(e) => {
+                start_error = Some(format!("could not start the launcher of host {}: {e}", host.name));
+                break;
+            }
+        }
+    }
+    drop(tx);
+    let names: Vec<String> = file.hosts.iter().map(|h| h.name.clone()).collect();
+    let who = |d: usize| format!("domain {d} (host {}, launcher pid {})", names[d], pids[d]);
+
+    // wait for every domain launcher; on the first failure give the others GRACE to end on
+    // their own (their bridges see the lost domain), then SIGTERM, then SIGKILL
+    let run_limit = Duration::from_secs_f64({
+        let per_step = match o.mode {
+            Mode::Lockstep => 0.005,
+            Mode::Realtime => o.period_ms / 1e3 + 0.005,
+        };
+        60.0 + 3.0 * o.timeout_s + sc.steps as f64 * per_step
+    });
+    let started = Instant::now();
+    let mut running: Vec<bool> = vec![true; pids.len()];
+    let mut failures: Vec<String> = Vec::new();
+    let mut status: Vec<String> = vec!["not started".into(); names.len()];
+    let mut first_failure: Option<Instant> = start_error.as_ref().map(|_| Instant::now());
+    let mut termed: Option<Instant> = None;
+    let mut stopped_by = None;
+    let signal_all = |running: &[bool], sig: i32| {
+        for (d, r) in running.iter().enumerate() {
+            if *r {
+                // SAFETY: kill(2) on a child we spawned and have not reaped.
+                unsafe { libc::kill(pids[d] as libc::pid_t, sig) };
+            }
+        }
+    };
+    while running.iter().any(|r| *r) {
+        if stopped_by.is_none() {
+            if let Some(s) = stop_signal() {
+                stopped_by = Some(s);
+                signal_all(&running, libc::SIGTERM);
+                termed = Some(Instant::now());
+            }
+        }
+        if termed.is_none() && (first_failure.is_some_and(|t| t.elapsed() > GRACE) || started.elapsed() > run_limit) {
+            if started.elapsed() > run_limit && first_failure.is_none() {
+                failures.push(format!("the run exceeded {:.0} s", run_limit.as_secs_f64()));
+            }
+            signal_all(&running, libc::SIGTERM);
+            termed = Some(Instant::now());
+        } else if termed.is_some_and(|t| t.elapsed() > GRACE) {
+            signal_all(&running, libc::SIGKILL);
+        }
+        match rx.recv_timeout(lifecycle::POLL_SLICE) {
+            Ok((d, r)) => {
+                running[d] = false;
+                match r {
+                    Ok(s) if s.success() => status[d] = "ok".into(),
+                    Ok(s) => {
+                        let detail = last_error_line(&log_paths[d]).map(|l| format!(": {l}")).unwrap_or_default();
+                        let f = format!("{} {}{detail}", who(d), describe(&s));
+                        status[d] = format!("failed: {f}");
+                        failures.push(f);
+                        first_failure.get_or_insert_with(Instant::now);
+                    }
+                    Err(e) => {
+                        failures.push(format!("{} could not be waited for: {e}", who(d)));
+                        first_failure.get_or_insert_with(Instant::now);
+                    }
+                }
+            }
+            Err(mpsc::RecvTimeoutError::Timeout) => {}
+            Err(mpsc::RecvTimeoutError::Disconnected) => break,
+        }
+    }
+    // a killed domain could not remove its shared memory: every launch that is no longer alive
+    let sweep = sweep_stale(&base, None);
+    for p in &sweep.cleaned {
+        tracing::info!("removed the resources of launch {p}, which could not clean up itself");
+    }
+    let domains: Vec<DomainInfo> = file
+        .hosts
+        .iter()
+        .enumerate()
+        .map(|(d, hst)| {
+            let lj: Option<LaunchJson> = std::fs::read_to_string(out.join(&hst.name).join("launch.json"))
+                .ok()
+                .and_then(|t| serde_json::from_str(&t).ok());
+            DomainInfo {
+                host: hst.name.clone(),
+                sensors: hst.sensors.clone(),
+                endpoint: hst.listen[0].clone(),
+                pid: pids.get(d).copied().unwrap_or(0),
+                prefix: lj.as_ref().map(|l| l.prefix.clone()),
+                root_path: lj.as_ref().map(|l| l.root_path.clone()),
+                out: out.join(&hst.name),
+                status: status[d].clone(),
+            }
+        })
+        .collect();
+    let bridges: Vec<serde_json::Value> = file
+        .hosts
+        .iter()
+        .filter_map(|hst| std::fs::read_to_string(out.join(&hst.name).join("bridge.json")).ok())
+        .filter_map(|t| serde_json::from_str(&t).ok())
+        .collect();
+    let mut json = HostsJson { run, placement: place, domains, verification: None, bridges };
+    if let Some(s) = stopped_by {
+        output::write_json(&out.join("hosts.json"), &json)?;
+        return Err(IpcError::Stopped(
+            format!("launch --hosts {} stopped by {}: every domain stopped and reaped", h.hosts, signal_name(s)),
+            128 + s,
+        ));
+    }
+    if let Some(e) = start_error {
+        failures.insert(0, e);
+    }
+    if !failures.is_empty() {
+        output::write_json(&out.join("hosts.json"), &json)?;
+        let left = if sweep.left.is_empty() {
+            "shared memory removed".to_string()
+        } else {
+            format!("shared-memory files left: {}", sweep.left.join(", "))
+        };
+        return Err(IpcError::Child(format!(
+            "launch --hosts {} failed: {}; {left} (logs in {})",
+            h.hosts,
+            failures.join("; then "),
+            logs.display()
+        )));
+    }
+    // the supervisor's domain wrote the results; a copy at the top of the output folder
+    let h0 = out.join(&names[0]);
+    for f in SHARED_FILES.iter().chain(&["summary.json", "fdi.csv"]) {
+        if h0.join(f).is_file() {
+            std::fs::copy(h0.join(f), out.join(f)).map_err(|e| IpcError::io(&out.join(f), e))?;
+        }
+    }
+    let lj: LaunchJson = serde_json::from_str(
+        &std::fs::read_to_string(h0.join("launch.json")).map_err(|e| IpcError::io(&h0.join("launch.json"), e))?,
+    )
+    .map_err(|e| IpcError::Child(format!("{}: {e}", h0.join("launch.json").display())))?;
+    json.verification = lj.verification;
+    output::write_json(&out.join("hosts.json"), &json)?;
+    let summary: DeploymentSummary = serde_json::from_str(
+        &std::fs::read_to_string(h0.join("summary.json")).map_err(|e| IpcError::io(&h0.join("summary.json"), e))?,
+    )
+    .map_err(|e| IpcError::Child(format!("{}: {e}", h0.join("summary.json").display())))?;
+    let verdict = super::launch::Verdict::of(json.verification.as_ref(), Some(&summary), o.max_late);
+    Ok(HostsReport { json, summary, out, verdict })
+}

@@ -1,0 +1,5 @@
+//! Files and figures: the CSV and JSON files every command writes and reads, the ownership of an
+//! output folder, and the figures (PNG and SVG) drawn from those files.
+
+pub mod output;
+pub mod plot;

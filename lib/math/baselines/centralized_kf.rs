@@ -1,0 +1,145 @@
+//! The centralised Kalman filter: one fusion centre receives every sensor's measurement
+//! without delay, `y = [y_0; ...; y_{N-1}] = H x + nu` with `H = [H_0; ...; H_{N-1}]` (eq. 7) and,
+//! for the `tdoa` noise model, `R = sigma_r^2 I`. It is the MSE lower bound of the distributed
+//! filters. Its steady state solves the DARE, found by iterating the Riccati recursion to
+//! convergence; the predicted MSE is `trace(P_posterior) / 6`, comparable with the per-state
+//! averaged MSE of the simulator.
+//!
+//! For the `range` noise model (`y_ij = 1/2(r_i^2 - r_j^2)`, `r_i = d_i + n_i`) the noise is
+//! correlated and state dependent; the filter uses its first-order covariance
+//! `R(p) = sigma_r^2 J J^T` (`J_{ij,i} = d_i`, `J_{ij,j} = -d_j`, ranges at the prior estimate)
+//! plus a small ridge, and no Riccati prediction is offered.
+
+use nalgebra::{DMatrix, DVector, Matrix6, Vector6};
+
+use super::{initial_covariance, BaselineError, Kalman, GQG};
+use crate::math::measurement::NoiseModel;
+use crate::math::system::System;
+
+/// The steady-state solution of the Riccati recursion.
+#[derive(Debug, Clone)]
+pub struct RiccatiSolution {
+    pub P_prior: Matrix6<f64>,
+    pub P_posterior: Matrix6<f64>,
+    /// `trace(P_posterior) / 6`.
+    pub mse: f64,
+    pub iterations: usize,
+}
+
+/// The centralised KF of a scenario.
+#[derive(Debug, Clone)]
+pub struct CentralizedKf {
+    F: Matrix6<f64>,
+    GQG: Matrix6<f64>,
+    H: DMatrix<f64>,
+    /// `(sensor, neighbour)` of each row of `H`.
+    rows: Vec<(usize, usize)>,
+    positions: Vec<[f64; 3]>,
+    sigma_r: f64,
+    noise: NoiseModel,
+    P0: Matrix6<f64>,
+    xhat_0: Vector6<f64>,
+}
+
+impl CentralizedKf {
+    pub fn new(sys: &System) -> Self {
+        let rows: Vec<(usize, usize)> =
+            (0..sys.n()).flat_map(|i| sys.graph.neighbors(i).iter().map(move |&j| (i, j))).collect();
+        let mut H = DMatrix::zeros(rows.len(), 6);
+        let mut r = 0;
+        for Hi in &sys.H {
+            for a in 0..Hi.nrows() {
+                H.row_mut(r).copy_from(&Hi.row(a));
+                r += 1;
+            }
+        }
+        CentralizedKf {
+            F: sys.F(),
+            GQG: GQG(sys),
+            H,
+            rows,
+            positions: sys.positions.clone(),
+            sigma_r: sys.sigma_r,
+            noise: sys.noise_model,
+            P0: initial_covariance(sys),
+            xhat_0: sys.xhat_0,
+        }
+    }
+
+    /// The stacked `H`.
+    pub fn H(&self) -> &DMatrix<f64> {
+        &self.H
+    }
+
+    fn R(&self, x: &Vector6<f64>) -> DMatrix<f64> {
+        let m = self.rows.len();
+        let s2 = self.sigma_r * self.sigma_r;
+        match self.noise {
+            NoiseModel::Tdoa => DMatrix::identity(m, m) * s2,
+            NoiseModel::Range => {
+                let n = self.positions.len();
+                let d: Vec<f64> =
+                    self.positions.iter().map(|p| crate::math::network::distance(&[x[0], x[1], x[2]], p)).collect();
+                let mut J = DMatrix::zeros(m, n);
+                for (r, &(i, j)) in self.rows.iter().enumerate() {
+                    J[(r, i)] = d[i];
+                    J[(r, j)] = -d[j];
+                }
+                let mut R = &J * J.transpose() * s2;
+                let ridge = 1e-6 * s2 * (1.0 + R.diagonal().max());
+                for a in 0..m {
+                    R[(a, a)] += ridge;
+                }
+                R
+            }
+        }
+    }
+
+    /// Runs the filter over one trial's measurements `y[k-1][i]`; returns `xhat_k`, `k = 0..=steps`.
+    pub fn run(&self, y: &[Vec<Vec<f64>>]) -> Result<Vec<Vector6<f64>>, BaselineError> {
+        let mut kf = Kalman { x: self.xhat_0, P: self.P0 };
+        let mut out = Vec::with_capacity(y.len() + 1);
+        out.push(kf.x);
+        for (k0, yk) in y.iter().enumerate() {
+            kf.predict(&self.F, &self.GQG);
+            let flat: Vec<f64> = yk.iter().flatten().copied().collect();
+            let nu = DVector::from_vec(flat) - &self.H * DVector::from_column_slice(kf.x.as_slice());
+            let R = self.R(&kf.x);
+            kf.update(&self.H, &R, &nu).ok_or(BaselineError::Singular { what: "centralized KF", step: k0 + 1 })?;
+            if kf.x.iter().any(|v| !v.is_finite()) {
+                return Err(BaselineError::NotFinite { what: "centralized KF", step: k0 + 1 });
+            }
+            out.push(kf.x);
+        }
+        Ok(out)
+    }
+
+    /// The DARE's solution by iterating the Riccati recursion from `P_0` until the relative
+    /// change is below `1e-13` (`tdoa` noise: `R = sigma_r^2 I`). `None` for the `range` model.
+    pub fn riccati(&self) -> Option<Result<RiccatiSolution, BaselineError>> {
+        if self.noise != NoiseModel::Tdoa {
+            return None;
+        }
+        let R = self.R(&self.xhat_0);
+        let mut kf = Kalman { x: Vector6::zeros(), P: self.P0 };
+        let nu = DVector::zeros(self.rows.len());
+        let max = 1_000_000;
+        for it in 1..=max {
+            let before = kf.P;
+            kf.predict(&self.F, &self.GQG);
+            let prior = kf.P;
+            if kf.update(&self.H, &R, &nu).is_none() {
+                return Some(Err(BaselineError::Singular { what: "Riccati recursion", step: it }));
+            }
+            if (kf.P - before).norm() <= 1e-13 * kf.P.norm() {
+                return Some(Ok(RiccatiSolution {
+                    P_prior: prior,
+                    P_posterior: kf.P,
+                    mse: kf.P.trace() / 6.0,
+                    iterations: it,
+                }));
+            }
+        }
+        Some(Err(BaselineError::RiccatiNotConverged(max)))
+    }
+}
