@@ -728,14 +728,18 @@ fn a_planted_symlink_is_never_followed() {
 fn no_subcommand_launches_the_deployment_and_compares_it() {
     let dir = tempfile::tempdir().unwrap();
     let o = delaytrack().current_dir(dir.path()).output().unwrap();
-    assert_ok(&o, &dir.path().join("out"));
+    assert_ok(&o, &dir.path().join("out-launch"));
     let text = String::from_utf8_lossy(&o.stdout);
     assert!(text.contains("processes        8: supervisor"), "{text}");
     assert!(text.contains("identical, byte for byte"), "{text}");
-    let s = json(&dir.path().join("out/summary.json"));
+    let s = json(&dir.path().join("out-launch/summary.json"));
     assert_eq!(s["mode"], "lockstep");
     assert_eq!(s["processes"], 8);
-    assert_eq!(json(&dir.path().join("out/launch.json"))["verification"]["identical"], true);
+    assert_eq!(json(&dir.path().join("out-launch/launch.json"))["verification"]["identical"], true);
+    // `watch` without flags looks where the bare command wrote: it finds the ended launch
+    let w = delaytrack().current_dir(dir.path()).args(["watch", "--json"]).output().unwrap();
+    let err = String::from_utf8_lossy(&w.stderr);
+    assert!(err.contains("out-launch has ended (launch.json: status ok)"), "{err}");
 }
 
 /// A failed launch into the folder of an earlier good run leaves no file of the earlier run.

@@ -48,11 +48,15 @@ fn is_figure(p: &Path) -> bool {
     matches!(p.extension().and_then(|e| e.to_str()), Some("png" | "svg"))
 }
 
-/// Every file under `root`, as paths relative to it, sorted.
+/// Every file under `root`, as paths relative to it, sorted; not the lock a command holds on
+/// its output folder while it runs (`.delaytrack.lock`, not an output).
 fn files(root: &Path) -> Vec<PathBuf> {
     fn walk(root: &Path, d: &Path, out: &mut Vec<PathBuf>) {
         for e in std::fs::read_dir(d).unwrap() {
             let p = e.unwrap().path();
+            if p.file_name().is_some_and(|n| n == delaytrack::output::LOCK_FILE) {
+                continue;
+            }
             if p.is_dir() {
                 walk(root, &p, out);
             } else {
