@@ -54,7 +54,7 @@ fn files(root: &Path) -> Vec<PathBuf> {
     fn walk(root: &Path, d: &Path, out: &mut Vec<PathBuf>) {
         for e in std::fs::read_dir(d).unwrap() {
             let p = e.unwrap().path();
-            if p.file_name().is_some_and(|n| n == delaytrack::output::LOCK_FILE) {
+            if p.file_name().is_some_and(|n| n == delaytrack::io::output::LOCK_FILE) {
                 continue;
             }
             if p.is_dir() {
