@@ -5,300 +5,294 @@
 //! signal when stopped by SIGINT/SIGTERM/SIGHUP and 124 for a timed-out role).
 
 use std::io::Write;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 use anyhow::{bail, Context};
 use clap::Parser;
 use delaytrack::commands::{self, Ui};
-use delaytrack::deploy::launch::LaunchOptions;
+use delaytrack::run::overrides::ScenarioArgs;
 use delaytrack::run::scenario::{GainMethod, Overrides};
-use delaytrack::ui::{self, cli::Cli, cli::Cmd, cli::RoleCmd, cli::WeightsKind};
+use delaytrack::ui;
+use delaytrack::ui::cli::{BenchArgs, Cli, Cmd, LaunchArgs, RoleCmd, WeightsKind};
 
-fn run(cli: Cli) -> anyhow::Result<()> {
-    let quiet = cli.quiet;
+/// Runs one command: each arm calls the command's function.
+fn run(cmd: Cmd, quiet: bool) -> anyhow::Result<()> {
     // the progress bars (none with --quiet or without a terminal)
     let bars = Ui { quiet };
-    match cli.cmd.unwrap_or_else(Cmd::default_launch) {
-        Cmd::Simulate { sc, out } => {
-            let _held = hold(&out)?;
-            let s = commands::load(sc.scenario.as_deref(), &sc.overrides())?;
-            let r = commands::simulate(&s, &out, bars)?;
-            print!("{}", ui::simulate::simulate(&r, s.n(), &out));
+    match cmd {
+        Cmd::Simulate { sc, out } => simulate(&sc, &out, bars),
+        Cmd::Analyze { sc, json, scan_max } => analyze(&sc, json, scan_max, bars),
+        Cmd::Design { sc, method, alpha, weights, matrix_iterations, out } => {
+            design(sc, method, alpha, weights, matrix_iterations, &out, bars)
         }
-        Cmd::Analyze { sc, json, scan_max } => {
-            let s = commands::load(sc.scenario.as_deref(), &sc.overrides())?;
-            let a = commands::analyze::analyze_all(&s, scan_max, bars)?;
-            if json {
-                print!("{}", ui::analyze::analyze_json(&a).context("writing the analysis as JSON")?);
-            } else {
-                print!("{}", ui::analyze::analyze(&a));
-            }
-        }
-        Cmd::Design { mut sc, method, alpha, weights, matrix_iterations, out } => {
-            if weights == WeightsKind::Matrix && method != GainMethod::Optimal {
-                return Err(commands::CommandError::Input(format!(
-                    "--weights matrix designs the weights jointly with the optimal gain: use --method optimal, not {}",
-                    method.as_str()
-                ))
-                .into());
-            }
-            sc.gain = Some(method);
-            let s = commands::load(sc.scenario.as_deref(), &Overrides { alpha, ..sc.overrides() })?;
-            let g = match weights {
-                WeightsKind::Matrix => commands::design_matrix_weights(&s, &out, bars, matrix_iterations)?,
-                WeightsKind::Scalar => commands::design(&s, &out, bars)?,
-            };
-            print!("{}", ui::analyze::design(&g, &out));
-        }
-        Cmd::Bench { scaling: true, sizes, sc, json, .. } => {
-            let dir = delaytrack::commands::bench::scaling_dir(sc.scenario.as_deref());
-            let rows = delaytrack::commands::bench::bench_scaling(&dir, &sizes, sc.steps.unwrap_or(200))?;
-            if json {
-                print!("{}", ui::pretty_json(&rows).context("writing the scaling rows as JSON")?);
-            } else {
-                print!("{}", ui::bench::scaling(&rows));
-            }
-        }
-        Cmd::Bench {
-            sc,
-            reps,
-            json,
-            deployment,
-            hosts,
-            cases,
-            ipc_rounds,
-            deploy_steps,
-            rt_seconds,
-            periods_ms,
-            rt_priority,
-            cpus,
-            spin_us,
-            ..
-        } if (!deployment || hosts.is_some()) && !cases.contains(&delaytrack::commands::bench::Case::Figures) => {
-            use delaytrack::commands::bench::{run_cases, Case, CaseOptions, DEFAULT_CASES};
-            // --deployment --hosts K: the hosts case (and any case named with --case)
-            let cases = match (hosts, cases.is_empty()) {
-                (Some(_), _) => cases.into_iter().chain([Case::Hosts]).collect(),
-                (None, true) => DEFAULT_CASES.to_vec(),
-                (None, false) => cases,
-            };
-            let o = CaseOptions {
-                scenario: sc.scenario.clone(),
-                overrides: sc.overrides(),
-                reps,
-                ipc_rounds,
-                deploy_steps,
-                rt_seconds,
-                periods_ms,
-                rt_priority,
-                cpus,
-                spin_us,
-                hosts: hosts.unwrap_or(0) as usize,
-            };
-            o.check()?;
-            run_cases(&cases, &o, bars, |v| print!("{}", ui::bench::case(&v, json)))?;
-        }
-        Cmd::Bench { sc, reps, json, deployment, .. } => {
-            let s = commands::load(sc.scenario.as_deref(), &sc.overrides())?;
-            let figs = delaytrack::commands::bench::bench_figures(
-                &s,
-                sc.scenario.as_deref(),
-                &sc.overrides(),
-                reps,
-                deployment,
-                bars,
-            )?;
-            if json {
-                print!("{}", ui::pretty_json(&figs).context("writing the figures as JSON")?);
-            } else {
-                print!("{}", ui::bench::figures(&s, &figs, reps));
-            }
-        }
-        Cmd::Paper { sc, out, scan_max, sensor, no_compare } => {
-            let _held = hold(&out)?;
-            let opts = delaytrack::commands::paper::PaperOptions {
-                scenario: sc.scenario.clone(),
-                overrides: sc.overrides(),
-                scan_max,
-                sensor,
-                compare: !no_compare,
-                ..Default::default()
-            };
-            let r = delaytrack::commands::paper::paper(&opts, &out, bars)?;
-            print!("{}", ui::paper::paper(&r, &out));
-        }
-        Cmd::Plot { dir, out, sensor } => {
-            let out = out.unwrap_or_else(|| dir.join("figures"));
-            let _held = hold(&out)?;
-            let files =
-                delaytrack::io::plot::plot_output_dir(&dir, &out, sensor).map_err(commands::CommandError::Plot)?;
-            print!("{}", ui::paper::wrote(&files));
-        }
-        Cmd::Launch {
-            sc,
-            mode,
-            period_ms,
-            out,
-            timeout_s,
-            max_late_ticks,
-            json,
-            gains,
-            iox_config,
-            bin_dir,
-            no_verify,
-            watch,
-            rt_priority,
-            cpus,
-            spin_us,
-            hosts,
-            placement,
-            zenoh_port,
-            deployment,
-            host,
-        } => {
-            let _held = hold(&out)?;
-            let opts = LaunchOptions {
-                scenario: sc.scenario.clone(),
-                overrides: sc.overrides(),
-                gains,
-                iox_config,
-                mode,
-                period_ms,
-                out,
-                timeout_s,
-                run_timeout_s: None,
-                bin_dir,
-                verify: !no_verify,
-                quiet,
-                observer: watch.then(ui::watch::launch_hook),
-                rt_priority,
-                cpus,
-                spin_us,
-                max_late: max_late_ticks,
-            };
-            let launched = if let Some(k) = hosts {
-                use delaytrack::deploy::multihost::{launch_hosts, HostsOptions};
-                launch_hosts(&opts, &HostsOptions { hosts: k, placement, port_base: zenoh_port }).map(|r| {
-                    (ui::launch::hosts(&r), Some(ui::launch::hosts_json(&r)), r.verdict.clone(), r.json.run.clone())
-                })
-            } else if let (Some(deployment), Some(host)) = (deployment, host) {
-                use delaytrack::deploy::launch::{launch_domain, DomainTarget};
-                launch_domain(&opts, &DomainTarget { deployment, host })
-                    .map(|r| (ui::launch::domain(&r), None, r.verdict.clone(), r.prefix.clone()))
-            } else {
-                delaytrack::deploy::launch::launch(&opts).map(|r| {
-                    (ui::launch::launch(&r), Some(ui::launch::launch_json(&r)), r.verdict.clone(), r.prefix.clone())
-                })
-            };
-            // a closed stdout (`| head`) loses the summary, never the run: the files are written
-            let (text, summary, verdict, prefix) = match launched {
-                Ok(r) => r,
-                Err(e) => {
-                    if json {
-                        let v = ui::launch::launch_failed_json(&e.to_string(), e.exit_code());
-                        let _ = writeln!(std::io::stdout().lock(), "{v}");
-                    }
-                    return Err(e.into());
-                }
-            };
-            let text = match (json, summary) {
-                (true, Some(v)) => format!("{v}\n"),
-                _ => text,
-            };
-            let _ = std::io::stdout().lock().write_all(text.as_bytes());
-            verdict.into_result(&prefix)?;
-        }
+        Cmd::Bench { args } => bench(args, bars),
+        Cmd::Paper { sc, out, scan_max, sensor, no_compare } => paper(&sc, &out, scan_max, sensor, no_compare, bars),
+        Cmd::Plot { dir, out, sensor } => plot(&dir, out, sensor),
+        Cmd::Launch { args } => launch(args, quiet),
         Cmd::Watch { out, prefix, iox_config, json, plain, interval_ms, limit, timeout_s } => {
             let c = ui::watch::WatchCommand { out, prefix, iox_config, json, plain, interval_ms, limit, timeout_s };
-            ui::watch::watch_command(&c)?;
+            Ok(ui::watch::watch_command(&c)?)
         }
-        Cmd::Smoke { out, bin_dir, require_python, json } => {
-            let _held = hold(&out)?;
-            let require_python =
-                require_python || std::env::var_os("DELAYTRACK_REQUIRE_PYTHON").is_some_and(|v| v == "1");
-            let o = commands::smoke::SmokeOptions { out, bin_dir, require_python, exe: None };
-            let r = commands::smoke::smoke(&o)?;
-            if json {
-                println!("{}", serde_json::to_string(&r).context("writing the smoke verdict as JSON")?);
-            } else {
-                print!("{}", ui::launch::smoke(&r));
-            }
-            if !r.ok {
-                let failed: Vec<&str> = r.checks.iter().filter(|c| c.result == "fail").map(|c| c.name).collect();
-                bail!("smoke test failed: {}", failed.join(", "));
-            }
+        Cmd::Smoke { out, bin_dir, require_python, json } => smoke(out, bin_dir, require_python, json),
+        Cmd::Clean { iox_config } => clean(iox_config.as_deref()),
+        Cmd::Role(r) => role(r),
+        Cmd::Links { sc, drops, out } => links(&sc, &drops, &out, bars),
+        Cmd::Compare { sc, matrix_iterations, out } => compare(&sc, matrix_iterations, &out, bars),
+        Cmd::Filter { sc, measurements, out } => filter(&sc, &measurements, &out, bars),
+    }
+}
+
+fn simulate(sc: &ScenarioArgs, out: &Path, bars: Ui) -> anyhow::Result<()> {
+    let _held = hold(out)?;
+    let s = commands::load(sc.scenario.as_deref(), &sc.overrides())?;
+    let r = commands::simulate(&s, out, bars)?;
+    print!("{}", ui::simulate::simulate(&r, s.n(), out));
+    Ok(())
+}
+
+fn analyze(sc: &ScenarioArgs, json: bool, scan_max: usize, bars: Ui) -> anyhow::Result<()> {
+    let s = commands::load(sc.scenario.as_deref(), &sc.overrides())?;
+    let a = commands::analyze::analyze_all(&s, scan_max, bars)?;
+    if json {
+        print!("{}", ui::analyze::analyze_json(&a).context("writing the analysis as JSON")?);
+    } else {
+        print!("{}", ui::analyze::analyze(&a));
+    }
+    Ok(())
+}
+
+fn design(
+    mut sc: ScenarioArgs,
+    method: GainMethod,
+    alpha: Option<f64>,
+    weights: WeightsKind,
+    matrix_iterations: usize,
+    out: &Path,
+    bars: Ui,
+) -> anyhow::Result<()> {
+    if weights == WeightsKind::Matrix && method != GainMethod::Optimal {
+        return Err(commands::CommandError::Input(format!(
+            "--weights matrix designs the weights jointly with the optimal gain: use --method optimal, not {}",
+            method.as_str()
+        ))
+        .into());
+    }
+    sc.gain = Some(method);
+    let s = commands::load(sc.scenario.as_deref(), &Overrides { alpha, ..sc.overrides() })?;
+    let g = match weights {
+        WeightsKind::Matrix => commands::design_matrix_weights(&s, out, bars, matrix_iterations)?,
+        WeightsKind::Scalar => commands::design(&s, out, bars)?,
+    };
+    print!("{}", ui::analyze::design(&g, out));
+    Ok(())
+}
+
+/// `bench`: `--scaling`; the cases (the default, `--case`, `--deployment --hosts K`); or the
+/// figures (`--case figures`, `--deployment` alone).
+fn bench(b: BenchArgs, bars: Ui) -> anyhow::Result<()> {
+    use delaytrack::commands::bench::{self, run_cases, Case, CaseOptions, DEFAULT_CASES};
+    if b.scaling {
+        let dir = bench::scaling_dir(b.sc.scenario.as_deref());
+        let rows = bench::bench_scaling(&dir, &b.sizes, b.sc.steps.unwrap_or(200))?;
+        if b.json {
+            print!("{}", ui::pretty_json(&rows).context("writing the scaling rows as JSON")?);
+        } else {
+            print!("{}", ui::bench::scaling(&rows));
         }
-        Cmd::Clean { iox_config } => {
-            use delaytrack::deploy::{cleanup, launch::base_config};
-            let base = base_config(iox_config.as_deref())?;
-            cleanup::check_root_safety(&cleanup::base_root(&base))?;
-            let s = cleanup::sweep_stale(&base, None);
-            print!("{}", ui::launch::clean(&s));
-            if !s.left.is_empty() {
-                bail!("could not remove: {}", s.left.join(", "));
-            }
-        }
-        Cmd::Role(RoleCmd::FloorPeer { iox_config, payload, cpu, parent }) => {
-            delaytrack::deploy::timing::run_floor_peer(&iox_config, &payload, cpu, parent)?;
-        }
-        #[cfg(feature = "zenoh")]
-        Cmd::Role(RoleCmd::ZenohFloorPeer { run, ports, bytes, parent }) => {
-            let ports: [u16; 2] = ports.try_into().map_err(|p: Vec<u16>| {
-                delaytrack::deploy::IpcError::Input(format!("--ports: two ports, got {}", p.len()))
-            })?;
-            delaytrack::deploy::zenoh_floor::run_zenoh_floor_peer(&run, ports, bytes, parent)?;
-        }
-        #[cfg(not(feature = "zenoh"))]
-        Cmd::Role(RoleCmd::ZenohFloorPeer { .. }) => return Err(delaytrack::commands::bench::no_zenoh().into()),
-        Cmd::Role(r) => {
-            use delaytrack::deploy::{link_emulator, sensor_node, supervisor, RoleArgs};
-            // a role started in SCHED_FIFO (launch --rt-priority) takes no page fault in the run
-            delaytrack::deploy::timing::lock_memory_if_realtime("role");
-            let (role, result): (&RoleArgs, _) = match &r {
-                RoleCmd::Supervisor { out, role } => {
-                    (role, supervisor::run_supervisor(role, out).map(|s| eprint!("{}", ui::launch::supervisor(&s))))
-                }
-                RoleCmd::SensorNode { id, role } => (role, sensor_node::run_sensor_node(role, *id)),
-                RoleCmd::LinkEmulator { role } => (role, link_emulator::run_link_emulator(role)),
-                #[cfg(feature = "zenoh")]
-                RoleCmd::Bridge { out, role } => (role, delaytrack::deploy::bridge::run_bridge(role, out.as_deref())),
-                #[cfg(not(feature = "zenoh"))]
-                RoleCmd::Bridge { role, .. } => (
-                    role,
-                    Err(delaytrack::deploy::IpcError::Input(
-                        "bridge: this build has no Zenoh transport (build with --features zenoh)".into(),
-                    )),
-                ),
-                RoleCmd::FloorPeer { .. } | RoleCmd::ZenohFloorPeer { .. } => unreachable!("handled above"),
-            };
-            role.after_exit(result.is_err());
-            result?;
-        }
-        Cmd::Links { sc, drops, out } => {
-            let _held = hold(&out)?;
-            let s = commands::load(sc.scenario.as_deref(), &sc.overrides())?;
-            let r = delaytrack::commands::links::links(&s, &drops, &out, bars)?;
-            print!("{}", ui::compare::links(&r, s.n(), s.system.delays.taubar(), &out));
-        }
-        Cmd::Compare { sc, matrix_iterations, out } => {
-            let _held = hold(&out)?;
-            let s = commands::load(sc.scenario.as_deref(), &sc.overrides())?;
-            let r = commands::compare::compare_with(&s, &out, bars, matrix_iterations)?;
-            print!("{}", ui::compare::compare(&r, s.n(), &out));
-        }
-        Cmd::Filter { sc, measurements, out } => {
-            let _held = hold(&out)?;
-            let s = commands::load(sc.scenario.as_deref(), &sc.overrides())?;
-            let p = commands::replay(&s, &measurements, &out, bars)?;
-            print!("{}", ui::simulate::filter(&p));
+    } else if (!b.deployment || b.hosts.is_some()) && !b.cases.contains(&Case::Figures) {
+        // --deployment --hosts K: the hosts case (and any case named with --case)
+        let cases = match (b.hosts, b.cases.is_empty()) {
+            (Some(_), _) => b.cases.into_iter().chain([Case::Hosts]).collect(),
+            (None, true) => DEFAULT_CASES.to_vec(),
+            (None, false) => b.cases,
+        };
+        let o = CaseOptions {
+            sc: b.sc,
+            reps: b.reps,
+            ipc_rounds: b.ipc_rounds,
+            deploy_steps: b.deploy_steps,
+            rt_seconds: b.rt_seconds,
+            periods_ms: b.periods_ms,
+            rt_priority: b.rt_priority,
+            cpus: b.cpus,
+            spin_us: b.spin_us,
+            hosts: b.hosts.unwrap_or(0) as usize,
+        };
+        o.check()?;
+        let json = b.json;
+        run_cases(&cases, &o, bars, |v| print!("{}", ui::bench::case(&v, json)))?;
+    } else {
+        let s = commands::load(b.sc.scenario.as_deref(), &b.sc.overrides())?;
+        let figs = bench::bench_figures(&s, &b.sc, b.reps, b.deployment, bars)?;
+        if b.json {
+            print!("{}", ui::pretty_json(&figs).context("writing the figures as JSON")?);
+        } else {
+            print!("{}", ui::bench::figures(&s, &figs, b.reps));
         }
     }
     Ok(())
 }
 
+fn paper(
+    sc: &ScenarioArgs,
+    out: &Path,
+    scan_max: usize,
+    sensor: usize,
+    no_compare: bool,
+    bars: Ui,
+) -> anyhow::Result<()> {
+    let _held = hold(out)?;
+    let opts = delaytrack::commands::paper::PaperOptions {
+        scenario: sc.scenario.clone(),
+        overrides: sc.overrides(),
+        scan_max,
+        sensor,
+        compare: !no_compare,
+        ..Default::default()
+    };
+    let r = delaytrack::commands::paper::paper(&opts, out, bars)?;
+    print!("{}", ui::paper::paper(&r, out));
+    Ok(())
+}
+
+fn plot(dir: &Path, out: Option<PathBuf>, sensor: usize) -> anyhow::Result<()> {
+    let out = out.unwrap_or_else(|| dir.join("figures"));
+    let _held = hold(&out)?;
+    let files = delaytrack::io::plot::plot_output_dir(dir, &out, sensor).map_err(commands::CommandError::Plot)?;
+    print!("{}", ui::paper::wrote(&files));
+    Ok(())
+}
+
+/// `launch` (also the bare `delaytrack`): one host, `--hosts K` domains on this machine, or one
+/// domain of a multi-machine run (`--deployment`, `--host`).
+fn launch(args: LaunchArgs, quiet: bool) -> anyhow::Result<()> {
+    use delaytrack::deploy::launch::{launch, launch_domain, DomainTarget};
+    use delaytrack::deploy::multihost::{launch_hosts, HostsOptions};
+    let _held = hold(&args.out)?;
+    let json = args.json;
+    let observer = args.watch.then(ui::watch::launch_hook);
+    let opts = commands::launch::options(args, quiet, observer);
+    let a = &opts.args;
+    let launched = if let Some(k) = a.hosts {
+        launch_hosts(&opts, &HostsOptions { hosts: k, placement: a.placement.clone(), port_base: a.zenoh_port })
+            .map(|r| (ui::launch::hosts(&r), Some(ui::launch::hosts_json(&r)), r.verdict.clone(), r.json.run.clone()))
+    } else if let (Some(deployment), Some(host)) = (a.deployment.clone(), a.host.clone()) {
+        launch_domain(&opts, &DomainTarget { deployment, host })
+            .map(|r| (ui::launch::domain(&r), None, r.verdict.clone(), r.prefix.clone()))
+    } else {
+        launch(&opts)
+            .map(|r| (ui::launch::launch(&r), Some(ui::launch::launch_json(&r)), r.verdict.clone(), r.prefix.clone()))
+    };
+    // a closed stdout (`| head`) loses the summary, never the run: the files are written
+    let (text, summary, verdict, prefix) = match launched {
+        Ok(r) => r,
+        Err(e) => {
+            if json {
+                let v = ui::launch::launch_failed_json(&e.to_string(), e.exit_code());
+                let _ = writeln!(std::io::stdout().lock(), "{v}");
+            }
+            return Err(e.into());
+        }
+    };
+    let text = match (json, summary) {
+        (true, Some(v)) => format!("{v}\n"),
+        _ => text,
+    };
+    let _ = std::io::stdout().lock().write_all(text.as_bytes());
+    Ok(verdict.into_result(&prefix)?)
+}
+
+fn smoke(out: PathBuf, bin_dir: Option<PathBuf>, require_python: bool, json: bool) -> anyhow::Result<()> {
+    let _held = hold(&out)?;
+    let require_python = require_python || std::env::var_os("DELAYTRACK_REQUIRE_PYTHON").is_some_and(|v| v == "1");
+    let o = commands::smoke::SmokeOptions { out, bin_dir, require_python, exe: None };
+    let r = commands::smoke::smoke(&o)?;
+    if json {
+        println!("{}", serde_json::to_string(&r).context("writing the smoke verdict as JSON")?);
+    } else {
+        print!("{}", ui::launch::smoke(&r));
+    }
+    if !r.ok {
+        let failed: Vec<&str> = r.checks.iter().filter(|c| c.result == "fail").map(|c| c.name).collect();
+        bail!("smoke test failed: {}", failed.join(", "));
+    }
+    Ok(())
+}
+
+fn clean(iox_config: Option<&Path>) -> anyhow::Result<()> {
+    let s = commands::clean::clean(iox_config)?;
+    print!("{}", ui::launch::clean(&s));
+    if !s.left.is_empty() {
+        bail!("could not remove: {}", s.left.join(", "));
+    }
+    Ok(())
+}
+
+/// `delaytrack role ...`: one process of a deployment (and bench's ping-pong peers).
+fn role(r: RoleCmd) -> anyhow::Result<()> {
+    use delaytrack::deploy::{link_emulator, sensor_node, supervisor, IpcError, RoleArgs};
+    match &r {
+        RoleCmd::FloorPeer { iox_config, payload, cpu, parent } => {
+            return Ok(delaytrack::deploy::timing::run_floor_peer(iox_config, payload, *cpu, *parent)?);
+        }
+        #[cfg(feature = "zenoh")]
+        RoleCmd::ZenohFloorPeer { run, ports, bytes, parent } => {
+            let ports: [u16; 2] = ports
+                .clone()
+                .try_into()
+                .map_err(|p: Vec<u16>| IpcError::Input(format!("--ports: two ports, got {}", p.len())))?;
+            return Ok(delaytrack::deploy::zenoh_floor::run_zenoh_floor_peer(run, ports, *bytes, *parent)?);
+        }
+        #[cfg(not(feature = "zenoh"))]
+        RoleCmd::ZenohFloorPeer { .. } => return Err(commands::bench::no_zenoh().into()),
+        _ => {}
+    }
+    // a role started in SCHED_FIFO (launch --rt-priority) takes no page fault in the run
+    delaytrack::deploy::timing::lock_memory_if_realtime("role");
+    let (role, result): (&RoleArgs, _) = match &r {
+        RoleCmd::Supervisor { out, role } => {
+            (role, supervisor::run_supervisor(role, out).map(|s| eprint!("{}", ui::launch::supervisor(&s))))
+        }
+        RoleCmd::SensorNode { id, role } => (role, sensor_node::run_sensor_node(role, *id)),
+        RoleCmd::LinkEmulator { role } => (role, link_emulator::run_link_emulator(role)),
+        #[cfg(feature = "zenoh")]
+        RoleCmd::Bridge { out, role } => (role, delaytrack::deploy::bridge::run_bridge(role, out.as_deref())),
+        #[cfg(not(feature = "zenoh"))]
+        RoleCmd::Bridge { role, .. } => (role, Err(IpcError::no_zenoh("bridge"))),
+        RoleCmd::FloorPeer { .. } | RoleCmd::ZenohFloorPeer { .. } => unreachable!("handled above"),
+    };
+    role.after_exit(result.is_err());
+    Ok(result?)
+}
+
+fn links(sc: &ScenarioArgs, drops: &[f64], out: &Path, bars: Ui) -> anyhow::Result<()> {
+    let _held = hold(out)?;
+    let s = commands::load(sc.scenario.as_deref(), &sc.overrides())?;
+    let r = delaytrack::commands::links::links(&s, drops, out, bars)?;
+    print!("{}", ui::compare::links(&r, s.n(), s.system.delays.taubar(), out));
+    Ok(())
+}
+
+fn compare(sc: &ScenarioArgs, matrix_iterations: usize, out: &Path, bars: Ui) -> anyhow::Result<()> {
+    let _held = hold(out)?;
+    let s = commands::load(sc.scenario.as_deref(), &sc.overrides())?;
+    let r = commands::compare::compare_with(&s, out, bars, matrix_iterations)?;
+    print!("{}", ui::compare::compare(&r, s.n(), out));
+    Ok(())
+}
+
+fn filter(sc: &ScenarioArgs, measurements: &Path, out: &Path, bars: Ui) -> anyhow::Result<()> {
+    let _held = hold(out)?;
+    let s = commands::load(sc.scenario.as_deref(), &sc.overrides())?;
+    let p = commands::replay(&s, measurements, out, bars)?;
+    print!("{}", ui::simulate::filter(&p));
+    Ok(())
+}
+
 /// Takes the output folder `out` for the life of the command: a second command into a folder a
 /// live run holds is refused (exit 2) naming the run's pid.
-fn hold(out: &std::path::Path) -> Result<delaytrack::io::output::OutLock, commands::CommandError> {
+fn hold(out: &Path) -> Result<delaytrack::io::output::OutLock, commands::CommandError> {
     Ok(delaytrack::io::output::OutLock::acquire(out)?)
 }
 
@@ -315,7 +309,8 @@ fn main() -> ExitCode {
         // SAFETY: restoring the default disposition of a signal before any thread starts.
         unsafe { libc::signal(libc::SIGPIPE, libc::SIG_DFL) };
     }
-    match run(cli) {
+    let cmd = cli.cmd.unwrap_or_else(Cmd::default_launch);
+    match run(cmd, cli.quiet) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("error: {}", ui::error_message(e.as_ref()));

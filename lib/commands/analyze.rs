@@ -61,10 +61,10 @@ pub fn design(sc: &Scenario, out: &Path, ui: Ui) -> Result<GainsFile, CommandErr
 }
 
 /// `delaytrack design --weights matrix`: designs matrix consensus weights with the gains
-/// ([`super::gains::design_matrix_weight_gains`], at most `iterations` iterations) and writes
+/// ([`crate::run::gains::design_matrix_weight_gains`], at most `iterations` iterations) and writes
 /// them into the gains file.
 pub fn design_matrix_weights(sc: &Scenario, out: &Path, ui: Ui, iterations: usize) -> Result<GainsFile, CommandError> {
-    let g = super::gains::design_matrix_weight_gains(sc, ui, iterations)?;
+    let g = crate::run::gains::design_matrix_weight_gains(sc, ui, iterations)?;
     output::write_json(out, &g.record)?;
     Ok(g.record)
 }

@@ -10,6 +10,7 @@ use crate::commands::{resolve_gains, CommandError, Ui};
 use crate::math::filter::DelayCompensation;
 use crate::math::linalg::spectral_radius;
 use crate::math::network::Delays;
+use crate::run::overrides::ScenarioArgs;
 use crate::run::scenario::Scenario;
 use crate::run::simulation::{make_filters, run_filters, run_filters_reference, TrialInputs};
 
@@ -92,38 +93,21 @@ pub fn bench_in_process(sc: &Scenario, reps: usize, ui: Ui) -> Result<Vec<Figure
 
 /// Runs the lock-step deployment `reps` times (one process per sensor, emulator, supervisor)
 /// and reports the median throughput and hop latencies.
-pub fn bench_deployment(
-    scenario: Option<&std::path::Path>,
-    overrides: &crate::run::scenario::Overrides,
-    reps: usize,
-) -> Result<Vec<Figure>, CommandError> {
-    use crate::deploy::launch::{launch, LaunchOptions};
-    use crate::deploy::Mode;
+pub fn bench_deployment(sc: &ScenarioArgs, reps: usize) -> Result<Vec<Figure>, CommandError> {
+    use crate::deploy::launch::{launch, LaunchArgs, LaunchOptions};
     let reps = reps.max(1);
     let base = std::env::temp_dir().join(format!("delaytrack-bench-{}", std::process::id()));
     let (mut sps, mut p50, mut p99) = (Vec::new(), Vec::new(), Vec::new());
     for r in 0..reps {
         let out = base.join(format!("run{r}"));
-        let opts = LaunchOptions {
-            observer: None,
-            scenario: scenario.map(|p| p.to_path_buf()),
-            overrides: overrides.clone(),
-            gains: None,
-            iox_config: None,
-            mode: Mode::Lockstep,
-            period_ms: 1.0,
+        let args = LaunchArgs {
+            sc: sc.clone(),
             out: out.clone(),
-            timeout_s: 10.0,
-            run_timeout_s: None,
-            bin_dir: None,
-            verify: false,
-            quiet: true,
-            rt_priority: None,
-            cpus: Vec::new(),
-            spin_us: crate::deploy::DEFAULT_SPIN_US,
             // a benchmark records the late ticks; it does not fail on them
-            max_late: crate::deploy::launch::LateBudget::Fraction(1.0),
+            max_late_ticks: crate::deploy::launch::LateBudget::Fraction(1.0),
+            ..LaunchArgs::default()
         };
+        let opts = LaunchOptions::new(args, true);
         let res = launch(&opts);
         let rep = match res {
             Ok(rep) => rep,
@@ -292,8 +276,8 @@ pub enum Case {
 /// Settings of [`run_cases`].
 #[derive(Debug, Clone)]
 pub struct CaseOptions {
-    pub scenario: Option<std::path::PathBuf>,
-    pub overrides: crate::run::scenario::Overrides,
+    /// The scenario and its overrides.
+    pub sc: ScenarioArgs,
     /// Repetitions of `deploy` and `simulate` (medians); `realtime` runs once per period.
     pub reps: usize,
     pub ipc_rounds: u64,
@@ -371,8 +355,7 @@ pub fn run_cases(
         }
     }
     if has(Case::Deploy) {
-        let mut ov = o.overrides.clone();
-        ov.steps = Some(o.deploy_steps);
+        let ov = ScenarioArgs { steps: Some(o.deploy_steps), ..o.sc.clone() };
         let (mut sps, mut p50, mut p99, mut cpu_sup, mut cpu_emu, mut cpu_node) =
             (vec![], vec![], vec![], vec![], vec![], vec![]);
         for _ in 0..o.reps.max(1) {
@@ -406,9 +389,8 @@ pub fn run_cases(
     }
     if has(Case::Realtime) {
         for &p in &o.periods_ms {
-            let mut ov = o.overrides.clone();
             let steps = ((o.rt_seconds * 1e3 / p).round() as u64).max(10);
-            ov.steps = Some(steps);
+            let ov = ScenarioArgs { steps: Some(steps), ..o.sc.clone() };
             let s0 = crate::deploy::timing::steal_ms();
             let rep = launch_once(o, &ov, crate::deploy::Mode::Realtime, p)?;
             let steal = steal_since(s0);
@@ -438,7 +420,7 @@ pub fn run_cases(
         hosts_case(o, &mut emit)?;
     }
     if has(Case::Simulate) {
-        let sc = crate::commands::load(o.scenario.as_deref(), &o.overrides)?;
+        let sc = crate::commands::load(o.sc.scenario.as_deref(), &o.sc.overrides())?;
         let gains = resolve_gains(&sc, ui)?;
         let inputs = TrialInputs::generate(&sc, 0);
         let (n, steps) = (sc.n(), inputs.y.len());
@@ -489,8 +471,7 @@ fn hosts_case(o: &CaseOptions, emit: &mut impl FnMut(serde_json::Value)) -> Resu
         "round_trip_p50_us": fl.round_trip.p50_us, "ratio_to_floor": 1.0,
     }));
     let out = bench_dir("delaytrack-bench-hosts-")?;
-    let mut ov = o.overrides.clone();
-    ov.steps = Some(o.deploy_steps);
+    let ov = ScenarioArgs { steps: Some(o.deploy_steps), ..o.sc.clone() };
     let opts = launch_options(o, &ov, crate::deploy::Mode::Lockstep, 1.0, out.path().join("run"));
     let h = HostsOptions { hosts: o.hosts, placement: None, port_base: None };
     let rep = launch_hosts(&opts, &h).map_err(|e| CommandError::Failed(format!("bench --hosts {}: {e}", o.hosts)))?;
@@ -534,12 +515,12 @@ fn hosts_case(_: &CaseOptions, _: &mut impl FnMut(serde_json::Value)) -> Result<
 
 /// What `bench --hosts` says in a build without the `zenoh` feature.
 pub fn no_zenoh() -> CommandError {
-    CommandError::Input("--hosts: this build has no Zenoh transport (build with --features zenoh)".into())
+    crate::deploy::IpcError::no_zenoh("--hosts").into()
 }
 
 fn launch_once(
     o: &CaseOptions,
-    ov: &crate::run::scenario::Overrides,
+    ov: &ScenarioArgs,
     mode: crate::deploy::Mode,
     period_ms: f64,
 ) -> Result<crate::deploy::launch::LaunchReport, CommandError> {
@@ -560,31 +541,24 @@ fn bench_dir(prefix: &str) -> Result<tempfile::TempDir, CommandError> {
 /// The launch of a deployment case: quiet, not compared, into `out`.
 fn launch_options(
     o: &CaseOptions,
-    ov: &crate::run::scenario::Overrides,
+    ov: &ScenarioArgs,
     mode: crate::deploy::Mode,
     period_ms: f64,
     out: std::path::PathBuf,
 ) -> crate::deploy::launch::LaunchOptions {
-    crate::deploy::launch::LaunchOptions {
-        observer: None,
-        scenario: o.scenario.clone(),
-        overrides: ov.clone(),
-        gains: None,
-        iox_config: None,
+    let args = crate::deploy::launch::LaunchArgs {
+        sc: ov.clone(),
         mode,
         period_ms,
         out,
-        timeout_s: 10.0,
-        run_timeout_s: None,
-        bin_dir: None,
-        verify: false,
-        quiet: true,
         rt_priority: o.rt_priority,
         cpus: o.cpus.clone(),
         spin_us: o.spin_us,
         // a benchmark records the late ticks; it does not fail on them
-        max_late: crate::deploy::launch::LateBudget::Fraction(1.0),
-    }
+        max_late_ticks: crate::deploy::launch::LateBudget::Fraction(1.0),
+        ..Default::default()
+    };
+    crate::deploy::launch::LaunchOptions::new(args, true)
 }
 
 /// One table row of a case's JSON line.
@@ -701,8 +675,7 @@ pub fn scaling_dir(scenario: Option<&std::path::Path>) -> std::path::PathBuf {
 /// [`bench_deployment`] (at most 3 repetitions) and the ratio of the two throughputs.
 pub fn bench_figures(
     sc: &Scenario,
-    scenario: Option<&std::path::Path>,
-    overrides: &crate::run::scenario::Overrides,
+    args: &ScenarioArgs,
     reps: usize,
     deployment: bool,
     ui: Ui,
@@ -710,7 +683,7 @@ pub fn bench_figures(
     let mut figs = bench_in_process(sc, reps, ui)?;
     if deployment {
         // the first figure of each list is its steps per second
-        let dep = bench_deployment(scenario, overrides, reps.min(3))?;
+        let dep = bench_deployment(args, reps.min(3))?;
         let ratio = figs[0].value / dep[0].value;
         figs.extend(dep);
         figs.push(Figure {

@@ -7,11 +7,11 @@ use std::time::Instant;
 
 use serde::Serialize;
 
-use super::gains::{joint_weights, matrix_weight_gains, optimal_gains, FamilyAb, MATRIX_ITERATIONS};
 use super::{ci95, resolve_gains, CommandError, Ui};
 use crate::io::output::{self, OutputError};
 use crate::math::filter::DelayCompensation;
 use crate::math::gain::optimal;
+use crate::run::gains::{joint_weights, matrix_weight_gains, optimal_gains, FamilyAb, MATRIX_ITERATIONS};
 use crate::run::scenario::{GainMethod, Scenario};
 use crate::run::simulation::{self, steady_state_start, tail_mean};
 

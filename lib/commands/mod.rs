@@ -21,19 +21,20 @@ use crate::run::scenario::{Overrides, Scenario, ScenarioError};
 
 pub mod analyze;
 pub mod bench;
+pub mod clean;
 pub mod compare;
 pub mod fdi_summary;
-pub mod gains;
+pub mod launch;
 pub mod links;
 pub mod paper;
 pub mod simulate;
 pub mod smoke;
 
+pub use crate::run::gains::{resolve_gains, LmiInfo, OptimalInfo, ResolveError, TunedInfo};
 pub use crate::run::progress::Ui;
 pub use analyze::{analyze_scenario, design, design_matrix_weights, info_limit_mse, predicted_mse_scalable, replay};
 pub use compare::{compare, CompareMethod, CompareReport};
 pub use fdi_summary::{FaultSummary, FdiSummary};
-pub use gains::{resolve_gains, LmiInfo, OptimalInfo, TunedInfo};
 pub use simulate::{simulate, simulate_with, LinksSummary, SimulationRun, SimulationSummary};
 
 /// A command failed. [`CommandError::exit_code`] is 2 for bad input, 1 otherwise.
@@ -69,6 +70,16 @@ pub enum CommandError {
     Exit { code: i32, msg: String },
 }
 
+impl From<ResolveError> for CommandError {
+    fn from(e: ResolveError) -> Self {
+        match e {
+            ResolveError::Scenario(e) => CommandError::Scenario(e),
+            ResolveError::Gain(e) => CommandError::Gain(e),
+            ResolveError::Analysis(e) => CommandError::Analysis(e),
+        }
+    }
+}
+
 impl From<IpcError> for CommandError {
     fn from(e: IpcError) -> Self {
         CommandError::Deployment(Box::new(e))
@@ -82,10 +93,8 @@ impl CommandError {
     pub fn exit_code(&self) -> i32 {
         match self {
             CommandError::Scenario(_) | CommandError::Input(_) | CommandError::Plot(_) => 2,
-            CommandError::Gain(GainError::File { .. } | GainError::Shape { .. } | GainError::LmiUnavailable) => 2,
-            CommandError::Output(
-                OutputError::Parse { .. } | OutputError::Held { .. } | OutputError::NotADirectory { .. },
-            ) => 2,
+            CommandError::Gain(g) => g.exit_code(),
+            CommandError::Output(o) => o.exit_code(),
             CommandError::Deployment(e) => e.exit_code(),
             CommandError::Exit { code, .. } => *code,
             _ => 1,

@@ -125,10 +125,14 @@ impl Wake {
     pub fn new(role: &str) -> Result<Self, IpcError> {
         // SAFETY: plain syscall; the fd is owned by the FileDescriptor below.
         let raw = unsafe { libc::eventfd(0, libc::EFD_NONBLOCK | libc::EFD_CLOEXEC) };
-        let fd = FileDescriptor::new(raw).ok_or_else(|| IpcError::Iceoryx {
-            role: role.into(),
-            what: "creating an eventfd".into(),
-            msg: std::io::Error::last_os_error().to_string(),
+        let fd = FileDescriptor::new(raw).ok_or_else(|| {
+            let e = std::io::Error::last_os_error();
+            IpcError::Iceoryx {
+                role: role.into(),
+                what: "creating an eventfd".into(),
+                msg: e.to_string(),
+                source: Box::new(e),
+            }
         })?;
         Ok(Wake { fd })
     }

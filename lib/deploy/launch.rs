@@ -39,10 +39,12 @@ use super::lifecycle::{self, install_stop_handler, mono_ns, proc_state, signal_n
 use super::services::ServiceSpec;
 use super::summary::DeploymentSummary;
 use super::{check_limits, Ctx, IpcError, Mode, RoleArgs, EXIT_LAUNCHER_GONE, EXIT_TIMEOUT};
-use crate::commands::{resolve_gains, simulate_with, Ui};
 use crate::io::output;
 use crate::math::gain::ResolvedGains;
-use crate::run::scenario::{Overrides, Scenario};
+use crate::run::gains::resolve_gains;
+use crate::run::overrides::ScenarioArgs;
+use crate::run::progress::Ui;
+use crate::run::scenario::Scenario;
 
 /// The built-in copy of `ipc_config/iceoryx2.toml`.
 pub const ICEORYX2_TOML: &str = include_str!("../../ipc_config/iceoryx2.toml");
@@ -73,43 +75,130 @@ pub const OUTPUT_FILES: [&str; 11] = [
 /// The files a launch shares with `simulate --trials 1`, compared byte for byte.
 pub const SHARED_FILES: [&str; 5] = ["estimates.csv", "truth.csv", "measurements.csv", "mse.csv", "scenario.json"];
 
-/// What `delaytrack launch` was asked to do.
-#[derive(Debug, Clone)]
-pub struct LaunchOptions {
-    pub scenario: Option<PathBuf>,
-    pub overrides: Overrides,
-    /// Use these gains instead of resolving the scenario's.
+/// Where `launch` (and `delaytrack` without a subcommand) writes, and where `watch` looks.
+pub const DEFAULT_LAUNCH_OUT: &str = "out-launch";
+
+/// The command line of `delaytrack launch` (clap; `#[command(flatten)]`ed into the CLI's
+/// `launch`). [`Default`] is the command line with no flags: the bare `delaytrack`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct LaunchArgs {
+    #[command(flatten)]
+    pub sc: ScenarioArgs,
+    /// lockstep: as fast as the machine allows; realtime: one step every --period-ms.
+    #[arg(long, value_enum, default_value = "lockstep")]
+    pub mode: Mode,
+    /// Real-time mode: the step period in wall-clock milliseconds.
+    #[arg(long, default_value_t = 1.0)]
+    pub period_ms: f64,
+    /// Output folder (the files of simulate for trial 0, plus the deployment's summary.json).
+    #[arg(long, default_value = DEFAULT_LAUNCH_OUT)]
+    pub out: PathBuf,
+    /// Every wait of every process gives up after this many seconds.
+    #[arg(long, default_value_t = 10.0)]
+    pub timeout_s: f64,
+    /// Real time: the run fails (exit 4) when more ticks than this are late (published more
+    /// than one period after they were due): a count (200), a percentage (10%) or a fraction (0.1).
+    #[arg(long, value_name = "N|P%", default_value = "10%")]
+    pub max_late_ticks: LateBudget,
+    /// Print one JSON summary on stdout (verdict, verification, steps/s, hop latency, late
+    /// ticks, MSE, why it ended) instead of the text summary, also when the launch fails.
+    #[arg(long)]
+    pub json: bool,
+    /// Use this gains file (delaytrack design) instead of resolving the scenario's gains.
+    #[arg(long, value_name = "FILE")]
     pub gains: Option<PathBuf>,
     /// iceoryx2 settings (default: the built-in copy of ipc_config/iceoryx2.toml).
+    #[arg(long, value_name = "FILE")]
     pub iox_config: Option<PathBuf>,
-    pub mode: Mode,
-    pub period_ms: f64,
-    pub out: PathBuf,
-    /// Every wait of every child gives up after this long.
-    pub timeout_s: f64,
+    /// Start the roles from the supervisor, sensor-node and link-emulator programs in this
+    /// folder (default: this program, `delaytrack role ...`).
+    #[arg(long, value_name = "DIR")]
+    pub bin_dir: Option<PathBuf>,
+    /// Skip the byte-for-byte comparison with the in-process simulator.
+    #[arg(long)]
+    pub no_verify: bool,
+    /// Run every role in SCHED_FIFO at this priority (1-99) where permitted; a warning and
+    /// SCHED_OTHER where not.
+    #[arg(long, value_name = "N", value_parser = clap::value_parser!(i32).range(1..=99))]
+    pub rt_priority: Option<i32>,
+    /// CPU affinity: LIST (every role, e.g. 0-1) or ROLE=LIST with ROLE supervisor,
+    /// link-emulator, sensor-node (every node) or sensor-node-I; repeatable, later wins.
+    #[arg(long = "cpus", value_name = "[ROLE=]LIST")]
+    pub cpus: Vec<String>,
+    /// Real time: the emulator sleeps until this many us before a release is due, then spins (0: off).
+    #[arg(long, default_value_t = super::DEFAULT_SPIN_US)]
+    pub spin_us: u64,
+    /// Watch the run live in a terminal view (`delaytrack watch`); without a terminal, print
+    /// a text frame of it every second. In the view, q closes it (the run goes on) and Ctrl-C
+    /// stops the run.
+    #[arg(long)]
+    pub watch: bool,
+    /// Run K domains on this machine, connected only through Zenoh over 127.0.0.1 (each its
+    /// own iceoryx2 prefix; needs the `zenoh` feature). Results in OUT, each domain in OUT/hD.
+    #[arg(long, value_name = "K", conflicts_with_all = ["deployment", "watch"])]
+    pub hosts: Option<usize>,
+    /// With --hosts: the domain of each sensor, e.g. 0,0,0,1,1,1 (default round-robin).
+    #[arg(long, value_name = "LIST", requires = "hosts")]
+    pub placement: Option<String>,
+    /// With --hosts: domain d listens on 127.0.0.1:PORT+d (default: free ports).
+    #[arg(long, value_name = "PORT", requires = "hosts")]
+    pub zenoh_port: Option<u16>,
+    /// One domain of a multi-machine run: the deployment file (TOML, see
+    /// ipc_config/deployment.toml); with --host.
+    #[arg(long, value_name = "FILE", requires = "host", conflicts_with = "watch")]
+    pub deployment: Option<PathBuf>,
+    /// With --deployment: this machine's host name in the file.
+    #[arg(long, value_name = "NAME", requires = "deployment")]
+    pub host: Option<String>,
+}
+
+impl LaunchArgs {
+    /// The scenario flags the launcher hands to its roles and domain launchers: the scenario
+    /// path made absolute (they may start elsewhere), without `--trials` and `--gain` (they run
+    /// trial 0 on the launcher's gains file); a `--delays` override with no text form is refused.
+    pub fn children_sc(&self) -> Result<ScenarioArgs, IpcError> {
+        super::delays_arg(self.sc.delays.as_ref())?;
+        let scenario = match &self.sc.scenario {
+            Some(p) => Some(p.canonicalize().map_err(|e| IpcError::io(p, e))?),
+            None => None,
+        };
+        Ok(ScenarioArgs { scenario, trials: None, gain: None, ..self.sc.clone() })
+    }
+}
+
+impl Default for LaunchArgs {
+    /// The flags' defaults, as clap gives them to `delaytrack launch` with no flags.
+    fn default() -> Self {
+        #[derive(clap::Parser)]
+        struct Bare {
+            #[command(flatten)]
+            args: LaunchArgs,
+        }
+        <Bare as clap::Parser>::parse_from(["launch"]).args
+    }
+}
+
+/// What a launch is asked to do: its command line ([`LaunchArgs`]) and what the caller adds.
+#[derive(Debug, Clone)]
+pub struct LaunchOptions {
+    pub args: LaunchArgs,
     /// The whole run gives up after this long (default: derived from steps and mode).
     pub run_timeout_s: Option<f64>,
-    /// Run the roles from the `supervisor`, `sensor-node` and `link-emulator` programs in this
-    /// folder (default: this program itself, `delaytrack role ...`, so a plain `cargo run` works
-    /// and the roles always come from the same build as the launcher).
-    pub bin_dir: Option<PathBuf>,
-    /// Compare the result with the in-process simulator, byte for byte.
-    pub verify: bool,
+    /// No progress bars (the launcher's gain design).
     pub quiet: bool,
     /// Runs in a thread of the launcher while the children run (`launch --watch`): it gets the
     /// output folder and a flag that turns true once every child has ended.
     pub observer: Option<ObserverHook>,
-    /// `SCHED_FIFO` at this priority for every role where permitted (a warning and
-    /// `SCHED_OTHER` where not).
-    pub rt_priority: Option<i32>,
-    /// CPU affinity per role: `LIST` (every role) or `ROLE=LIST`, ROLE one of `supervisor`,
-    /// `link-emulator`, `sensor-node` (every node) or `sensor-node-I`; later rules win.
-    pub cpus: Vec<String>,
-    /// Real time: the emulator sleeps on its timerfd until this long before a release is due,
-    /// then spins (0: no spin).
-    pub spin_us: u64,
-    /// Real time: the most ticks that may be published late before the run counts as failed.
-    pub max_late: LateBudget,
+    /// Runs the in-process simulation the deployment's files are compared with, byte for
+    /// byte (`None`: no comparison; `args.no_verify` is the caller's to honour).
+    pub verify: Option<Verifier>,
+}
+
+impl LaunchOptions {
+    /// A launch of `args` with nothing added: no run timeout, no observer, no comparison.
+    pub fn new(args: LaunchArgs, quiet: bool) -> Self {
+        LaunchOptions { args, run_timeout_s: None, quiet, observer: None, verify: None }
+    }
 }
 
 /// How many real-time ticks may be late (published more than one period after they were due)
@@ -249,6 +338,19 @@ pub struct ObserverHook(pub std::sync::Arc<dyn Fn(PathBuf, std::sync::Arc<Atomic
 impl std::fmt::Debug for ObserverHook {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.write_str("ObserverHook")
+    }
+}
+
+/// The in-process run a launch is compared with: it writes trial 0 of the scenario, with the
+/// launch's gains, into the folder it is given (the launcher then compares the files byte for
+/// byte). Built above the deployment (`crate::commands::launch::verifier`), which keeps the
+/// simulator's command out of it.
+#[derive(Clone)]
+pub struct Verifier(pub Arc<dyn Fn(&Scenario, ResolvedGains, &Path) -> Result<(), IpcError> + Send + Sync>);
+
+impl std::fmt::Debug for Verifier {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("Verifier")
     }
 }
 
@@ -455,9 +557,7 @@ pub struct DomainReport {
 /// root path. The byte-for-byte comparison runs where the supervisor is.
 pub fn launch_domain(o: &LaunchOptions, t: &DomainTarget) -> Result<DomainReport, IpcError> {
     if !cfg!(feature = "zenoh") {
-        return Err(IpcError::Input(
-            "--deployment: this build has no Zenoh transport (build with --features zenoh)".into(),
-        ));
+        return Err(IpcError::no_zenoh("--deployment"));
     }
     launch_any(o, Some(t))
 }
@@ -479,7 +579,7 @@ fn check_listen_free(dom: &super::domain::Domain) -> Result<(), IpcError> {
 
 fn launch_any(o: &LaunchOptions, target: Option<&DomainTarget>) -> Result<DomainReport, IpcError> {
     install_stop_handler();
-    let base = base_config(o.iox_config.as_deref())?;
+    let base = base_config(o.args.iox_config.as_deref())?;
     check_root_safety(&base_root(&base))?;
     let sweep = sweep_stale(&base, None);
     for p in &sweep.cleaned {
@@ -491,7 +591,7 @@ fn launch_any(o: &LaunchOptions, target: Option<&DomainTarget>) -> Result<Domain
     for f in &sweep.left {
         eprintln!("warning: could not remove a stale file: {f}");
     }
-    let mut sc = Scenario::load(o.scenario.as_deref(), &o.overrides)?;
+    let mut sc = Scenario::load(o.args.sc.scenario.as_deref(), &o.args.sc.overrides())?;
     sc.trials = 1;
     check_limits(&sc)?;
     let domain = match target {
@@ -502,20 +602,20 @@ fn launch_any(o: &LaunchOptions, target: Option<&DomainTarget>) -> Result<Domain
         }
         None => None,
     };
-    if o.mode == Mode::Realtime && !(o.period_ms.is_finite() && o.period_ms > 0.0) {
-        return Err(IpcError::Input(format!("--period-ms must be a number > 0, got {}", o.period_ms)));
+    if o.args.mode == Mode::Realtime && !(o.args.period_ms.is_finite() && o.args.period_ms > 0.0) {
+        return Err(IpcError::Input(format!("--period-ms must be a number > 0, got {}", o.args.period_ms)));
     }
-    if !(o.timeout_s.is_finite() && o.timeout_s > 0.0) {
-        return Err(IpcError::Input(format!("--timeout-s must be a number > 0, got {}", o.timeout_s)));
+    if !(o.args.timeout_s.is_finite() && o.args.timeout_s > 0.0) {
+        return Err(IpcError::Input(format!("--timeout-s must be a number > 0, got {}", o.args.timeout_s)));
     }
-    let gains: ResolvedGains = match &o.gains {
+    let gains: ResolvedGains = match &o.args.gains {
         Some(p) => {
             let text = std::fs::read_to_string(p).map_err(|e| IpcError::io(p, e))?;
             ResolvedGains::parse(&text, &p.display().to_string(), &sc.system.graph)?
         }
         None => resolve_gains(&sc, Ui { quiet: o.quiet })?,
     };
-    let out = prepare_out(&o.out)?;
+    let out = prepare_out(&o.args.out)?;
     let gains_path = out.join("gains.json");
     output::write_json(&gains_path, &gains.record)?;
 
@@ -532,27 +632,15 @@ fn launch_any(o: &LaunchOptions, target: Option<&DomainTarget>) -> Result<Domain
     let needed: u64 = specs.iter().map(ServiceSpec::shm_bytes).sum::<u64>() * 2 + (4 << 20);
     check_shm_space(needed)?;
 
-    super::delays_arg(o.overrides.delays.as_ref())?;
     let role = RoleArgs {
-        scenario: match &o.scenario {
-            Some(p) => Some(p.canonicalize().map_err(|e| IpcError::io(p, e))?),
-            None => None,
-        },
-        steps: o.overrides.steps,
-        seed: o.overrides.seed,
-        delays: o.overrides.delays.clone(),
-        faults: o.overrides.faults.clone(),
-        fdi: o.overrides.fdi,
-        variation: o.overrides.variation,
-        processing: o.overrides.processing,
-        drop: o.overrides.drop,
+        sc: o.args.children_sc()?,
         gains: gains_path,
         iox_config: cfg_path,
-        mode: o.mode,
-        period_ms: o.period_ms,
-        timeout_s: o.timeout_s,
+        mode: o.args.mode,
+        period_ms: o.args.period_ms,
+        timeout_s: o.args.timeout_s,
         launcher_pid: Some(std::process::id()),
-        spin_us: o.spin_us,
+        spin_us: o.args.spin_us,
         deployment: match target {
             Some(t) => Some(t.deployment.canonicalize().map_err(|e| IpcError::io(&t.deployment, e))?),
             None => None,
@@ -615,21 +703,24 @@ fn launch_any(o: &LaunchOptions, target: Option<&DomainTarget>) -> Result<Domain
     } else {
         None
     };
-    let verification = if o.verify && has_supervisor { Some(verify(&sc, gains, &out)?) } else { None };
-    let verdict = Verdict::of(verification.as_ref(), summary.as_ref(), o.max_late);
+    let verification = match (&o.verify, has_supervisor) {
+        (Some(v), true) => Some(verify(v, &sc, gains, &out)?),
+        _ => None,
+    };
+    let verdict = Verdict::of(verification.as_ref(), summary.as_ref(), o.args.max_late_ticks);
     output::write_json(&out.join("launch.json"), &status(verdict.status(), verification.clone()))?;
     let host = domain.map(|d| d.name().to_string()).unwrap_or_default();
-    Ok(DomainReport { prefix, host, summary, out, children, verification, verdict, max_late: o.max_late })
+    Ok(DomainReport { prefix, host, summary, out, children, verification, verdict, max_late: o.args.max_late_ticks })
 }
 
 /// Runs trial 0 in process with the same gains and compares the shared files byte for byte.
-fn verify(sc: &Scenario, gains: ResolvedGains, out: &Path) -> Result<Verification, IpcError> {
+fn verify(v: &Verifier, sc: &Scenario, gains: ResolvedGains, out: &Path) -> Result<Verification, IpcError> {
     let parent = out.parent().unwrap_or(out);
     let tmp = tempfile::Builder::new()
         .prefix(".delaytrack-verify-")
         .tempdir_in(parent)
         .map_err(|e| IpcError::io(parent, e))?;
-    simulate_with(sc, gains, tmp.path(), Ui { quiet: true })?;
+    (v.0)(sc, gains, tmp.path())?;
     let mut files = Vec::new();
     // with FDI the supervisor also writes fdi.csv from the tests the estimates carry
     let fdi = sc.fdi.enabled.then_some("fdi.csv");
@@ -672,7 +763,7 @@ fn plan(
     }
     let mut v = Vec::new();
     for (name, prog, extra) in roles {
-        let (exe, mut args) = match &o.bin_dir {
+        let (exe, mut args) = match &o.args.bin_dir {
             Some(d) if prog != "bridge" => (d.join(prog), vec![]),
             _ => (me.clone(), vec!["role".to_string(), prog.to_string()]),
         };
@@ -681,7 +772,7 @@ fn plan(
         }
         args.extend(extra);
         args.extend(role.to_args());
-        let cpus = cpus_of(&o.cpus, &name)?;
+        let cpus = cpus_of(&o.args.cpus, &name)?;
         v.push(Planned { name, exe, args, cpus });
     }
     Ok(v)
@@ -748,7 +839,7 @@ fn run_children(
             let mut c = Command::new(&p.exe);
             c.args(&p.args).stdin(Stdio::null()).stdout(Stdio::null()).stderr(Stdio::from(f)).env("NO_COLOR", "1");
             let cpus = p.cpus.clone();
-            let prio = o.rt_priority;
+            let prio = o.args.rt_priority;
             // SAFETY: only async-signal-safe calls between fork and exec.
             unsafe {
                 c.pre_exec(move || {
@@ -776,9 +867,9 @@ fn run_children(
                 pids.push(child.id());
                 logs.push(log);
                 running.insert(idx);
-                let class = o.rt_priority.map(|_| crate::deploy::timing::current_class(child.id() as i32));
+                let class = o.args.rt_priority.map(|_| crate::deploy::timing::current_class(child.id() as i32));
                 sched.push(class.map(|c| c.label()));
-                if let Some(p) = o.rt_priority {
+                if let Some(p) = o.args.rt_priority {
                     if !rt_warned && class == Some(crate::deploy::timing::SchedClass::Other) {
                         rt_warned = true;
                         eprintln!(
@@ -852,11 +943,11 @@ fn wait_children(
     // CPU time of each child, from wait4
     let mut cpu_s: Vec<Option<f64>> = vec![None; plan.len()];
     let run_limit = Duration::from_secs_f64(o.run_timeout_s.unwrap_or_else(|| {
-        let per_step = match o.mode {
+        let per_step = match o.args.mode {
             Mode::Lockstep => 0.005,
-            Mode::Realtime => o.period_ms / 1e3 + 0.005,
+            Mode::Realtime => o.args.period_ms / 1e3 + 0.005,
         };
-        30.0 + 3.0 * o.timeout_s + sc.steps as f64 * per_step
+        30.0 + 3.0 * o.args.timeout_s + sc.steps as f64 * per_step
     }));
     let started = Instant::now();
     // time the launcher itself ran (a Ctrl-Z stop does not count against the run limit)

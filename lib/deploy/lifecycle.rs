@@ -278,10 +278,14 @@ impl Timer {
     pub fn new(role: &str) -> Result<Self, IpcError> {
         // SAFETY: plain syscall; the fd is owned by the FileDescriptor below.
         let raw = unsafe { libc::timerfd_create(libc::CLOCK_MONOTONIC, libc::TFD_NONBLOCK | libc::TFD_CLOEXEC) };
-        let fd = FileDescriptor::new(raw).ok_or_else(|| IpcError::Iceoryx {
-            role: role.into(),
-            what: "creating a timerfd".into(),
-            msg: std::io::Error::last_os_error().to_string(),
+        let fd = FileDescriptor::new(raw).ok_or_else(|| {
+            let e = std::io::Error::last_os_error();
+            IpcError::Iceoryx {
+                role: role.into(),
+                what: "creating a timerfd".into(),
+                msg: e.to_string(),
+                source: Box::new(e),
+            }
         })?;
         Ok(Timer { fd })
     }

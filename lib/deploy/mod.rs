@@ -43,12 +43,13 @@ use nalgebra::Matrix6;
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
-use crate::commands::CommandError;
 use crate::error::IoError;
 use crate::io::output::OutputError;
 use crate::math::filter::FilterError;
 use crate::math::gain::{GainError, GainsFile};
-use crate::run::scenario::{DelaySpec, Overrides, Scenario, ScenarioError};
+use crate::run::gains::ResolveError;
+use crate::run::overrides::ScenarioArgs;
+use crate::run::scenario::{DelaySpec, Scenario, ScenarioError};
 
 pub use histogram::{Histogram, Percentiles};
 pub use lifecycle::mono_ns;
@@ -57,8 +58,16 @@ pub use payload::*;
 /// Anything that stops a deployment process. Messages name the process and what it waited for.
 #[derive(Debug, Error)]
 pub enum IpcError {
+    /// An iceoryx2 call failed: `msg` is its error's debug form (the variant iceoryx2 names),
+    /// `source` the error itself.
     #[error("{role}: iceoryx2 failed while {what}: {msg}")]
-    Iceoryx { role: String, what: String, msg: String },
+    Iceoryx {
+        role: String,
+        what: String,
+        msg: String,
+        #[source]
+        source: Box<dyn std::error::Error + Send + Sync>,
+    },
     #[error("{role}: timed out after {secs} s waiting for {what}")]
     Timeout { role: String, secs: f64, what: String },
     #[error("{role}: stopped by {signal}")]
@@ -100,8 +109,17 @@ pub enum IpcError {
     Filter(#[from] FilterError),
     #[error(transparent)]
     Output(#[from] OutputError),
+    /// The in-process run of a launch's comparison failed ([`launch::Verifier`]); `code` is
+    /// its own exit code.
+    #[error("{source}")]
+    Verify {
+        code: i32,
+        #[source]
+        source: Box<dyn std::error::Error + Send + Sync>,
+    },
+    /// The launcher could not resolve the scenario's gains.
     #[error(transparent)]
-    Command(#[from] CommandError),
+    Resolve(#[from] ResolveError),
 }
 
 /// Exit code of a role that timed out (as `timeout(1)`): the launcher then looks for the
@@ -119,8 +137,11 @@ impl IpcError {
     /// 1 otherwise.
     pub fn exit_code(&self) -> i32 {
         match self {
-            IpcError::Scenario(_) | IpcError::Gain(_) | IpcError::Limits(_) | IpcError::Input(_) => 2,
-            IpcError::Command(c) => c.exit_code(),
+            IpcError::Scenario(_) | IpcError::Limits(_) | IpcError::Input(_) => 2,
+            IpcError::Gain(g) => g.exit_code(),
+            IpcError::Output(o) => o.exit_code(),
+            IpcError::Resolve(r) => r.exit_code(),
+            IpcError::Verify { code, .. } => *code,
             IpcError::Terminated { signal, .. } => 128 + signal_number(signal),
             IpcError::Stopped(_, code) => *code,
             IpcError::Timeout { .. } => EXIT_TIMEOUT,
@@ -129,6 +150,18 @@ impl IpcError {
             IpcError::Late { .. } => EXIT_LATE,
             _ => 1,
         }
+    }
+
+    /// An iceoryx2 call of `role` failed while `what`: the message is `e`'s debug form, `e`
+    /// the source.
+    pub(crate) fn iceoryx<E: std::fmt::Debug + Send + Sync + 'static>(role: &str, what: String, e: E) -> IpcError {
+        IpcError::Iceoryx { role: role.to_string(), what, msg: format!("{e:?}"), source: Box::new(IceoryxFailure(e)) }
+    }
+
+    /// What `what` (`--hosts`, `--deployment`, `bridge`) answers in a build without the
+    /// `zenoh` feature (exit code 2).
+    pub fn no_zenoh(what: &str) -> IpcError {
+        IpcError::Input(format!("{what}: this build has no Zenoh transport (build with --features zenoh)"))
     }
 
     pub(crate) fn io(path: &Path, source: std::io::Error) -> IpcError {
@@ -149,11 +182,30 @@ pub(crate) trait Ctx<T> {
     fn ctx(self, role: &str, what: &str) -> Result<T, IpcError>;
 }
 
-impl<T, E: std::fmt::Debug> Ctx<T> for Result<T, E> {
+impl<T, E: std::fmt::Debug + Send + Sync + 'static> Ctx<T> for Result<T, E> {
     fn ctx(self, role: &str, what: &str) -> Result<T, IpcError> {
-        self.map_err(|e| IpcError::Iceoryx { role: role.to_string(), what: what.to_string(), msg: format!("{e:?}") })
+        self.map_err(|e| IpcError::iceoryx(role, what.to_string(), e))
     }
 }
+
+/// An iceoryx2 error as the `source` of [`IpcError::Iceoryx`]: iceoryx2's error enums (and the
+/// few `String` errors of its builders) are `Debug` but not all `std::error::Error`; this keeps
+/// the value itself (downcast to `IceoryxFailure<E>`), shown as its debug form.
+pub struct IceoryxFailure<E>(pub E);
+
+impl<E: std::fmt::Debug> std::fmt::Debug for IceoryxFailure<E> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        self.0.fmt(f)
+    }
+}
+
+impl<E: std::fmt::Debug> std::fmt::Display for IceoryxFailure<E> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{:?}", self.0)
+    }
+}
+
+impl<E: std::fmt::Debug> std::error::Error for IceoryxFailure<E> {}
 
 /// What a role does after an event.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -185,33 +237,10 @@ impl Mode {
 /// The command line every role process shares (written by [`launch`]).
 #[derive(Debug, Clone, clap::Args)]
 pub struct RoleArgs {
-    /// Scenario TOML file (default: the built-in paper scenario).
-    #[arg(long, value_name = "FILE")]
-    pub scenario: Option<PathBuf>,
-    /// Number of time steps (overrides the scenario).
-    #[arg(long)]
-    pub steps: Option<u64>,
-    /// Seed of the truth and measurement noise (overrides the scenario).
-    #[arg(long)]
-    pub seed: Option<u64>,
-    /// Override every link's delay: constant:D, zero, uniform:TAUBAR[:SEED].
-    #[arg(long, value_name = "SPEC")]
-    pub delays: Option<DelaySpec>,
-    /// Inject a fault: KIND:SENSOR:START[:END]:MAGNITUDE (bias, stuck, noise); repeatable.
-    #[arg(long = "fault", value_name = "SPEC")]
-    pub faults: Vec<String>,
-    /// Local fault detection and isolation: on or off (overrides the scenario).
-    #[arg(long, value_name = "on|off", value_parser = crate::run::scenario::parse_on_off)]
-    pub fdi: Option<bool>,
-    /// Link delay variation: fixed, uniform, bursty (overrides the scenario's [links]).
-    #[arg(long, value_name = "MODEL")]
-    pub variation: Option<crate::run::link_model::Variation>,
-    /// Receiver processing: hold, on-arrival (overrides the scenario's [links]).
-    #[arg(long, value_name = "RULE")]
-    pub processing: Option<crate::run::link_model::Processing>,
-    /// Drop probability of every sample, in [0, 1) (overrides the scenario's [links]).
-    #[arg(long, value_name = "P")]
-    pub drop: Option<f64>,
+    // the scenario and its overrides, as the launcher was given them (no `--trials` or
+    // `--gain`: a role runs trial 0 on the launcher's gains)
+    #[command(flatten)]
+    pub sc: ScenarioArgs,
     /// Gains file (delaytrack::math::gain::GainsFile JSON) resolved once by the launcher.
     #[arg(long, value_name = "FILE")]
     pub gains: PathBuf,
@@ -247,35 +276,7 @@ pub const DEFAULT_SPIN_US: u64 = 100;
 impl RoleArgs {
     /// The command-line form of these arguments.
     pub fn to_args(&self) -> Vec<String> {
-        let mut a = Vec::new();
-        if let Some(s) = &self.scenario {
-            a.extend(["--scenario".into(), s.display().to_string()]);
-        }
-        if let Some(s) = self.steps {
-            a.extend(["--steps".into(), s.to_string()]);
-        }
-        if let Some(s) = self.seed {
-            a.extend(["--seed".into(), s.to_string()]);
-        }
-        if let Some(d) = self.delays.as_ref().and_then(DelaySpec::to_override) {
-            a.extend(["--delays".into(), d]);
-        }
-        for f in &self.faults {
-            a.extend(["--fault".into(), f.clone()]);
-        }
-        if let Some(on) = self.fdi {
-            a.extend(["--fdi".into(), if on { "on" } else { "off" }.into()]);
-        }
-        if let Some(v) = self.variation {
-            a.extend(["--variation".into(), v.as_str().into()]);
-        }
-        if let Some(p) = self.processing {
-            a.extend(["--processing".into(), p.as_str().into()]);
-        }
-        if let Some(d) = self.drop {
-            // `{:?}` is the shortest form that parses back to the same f64
-            a.extend(["--drop".into(), format!("{d:?}")]);
-        }
+        let mut a = self.sc.to_args();
         a.extend(["--gains".into(), self.gains.display().to_string()]);
         a.extend(["--iox-config".into(), self.iox_config.display().to_string()]);
         a.extend(["--mode".into(), self.mode.as_str().into()]);
@@ -299,22 +300,6 @@ impl RoleArgs {
             if failed && unsafe { libc::getppid() } as u32 != p {
                 cleanup::after_orphaned_role(&self.iox_config, p);
             }
-        }
-    }
-
-    pub fn overrides(&self) -> Overrides {
-        Overrides {
-            steps: self.steps,
-            trials: None,
-            seed: self.seed,
-            delays: self.delays.clone(),
-            gain: None,
-            alpha: None,
-            faults: self.faults.clone(),
-            fdi: self.fdi,
-            variation: self.variation,
-            processing: self.processing,
-            drop: self.drop,
         }
     }
 }
@@ -352,7 +337,7 @@ pub struct RoleContext {
 
 impl RoleContext {
     pub fn load(role: &str, a: &RoleArgs) -> Result<Self, IpcError> {
-        let mut sc = Scenario::load(a.scenario.as_deref(), &a.overrides())?;
+        let mut sc = Scenario::load(a.sc.scenario.as_deref(), &a.sc.overrides())?;
         sc.trials = 1;
         check_limits(&sc)?;
         lifecycle::install_stop_handler();

@@ -22,9 +22,10 @@ use super::launch::{base_config, LaunchJson, LaunchOptions, Verification, GRACE,
 use super::lifecycle::{self, install_stop_handler, mono_ns, signal_name, stop_signal};
 use super::summary::DeploymentSummary;
 use super::{check_limits, IpcError, Mode};
-use crate::commands::{resolve_gains, Ui};
 use crate::io::output;
 use crate::math::gain::ResolvedGains;
+use crate::run::gains::resolve_gains;
+use crate::run::progress::Ui;
 use crate::run::scenario::Scenario;
 
 /// What `--hosts` adds to a launch.
@@ -82,31 +83,6 @@ pub(crate) fn free_ports(k: usize) -> Result<Vec<u16>, IpcError> {
     ls.iter().map(|l| l.local_addr().map(|a| a.port()).map_err(|e| IpcError::io(Path::new("127.0.0.1"), e))).collect()
 }
 
-/// The scenario flags of `o` for a domain launcher.
-fn scenario_args(o: &LaunchOptions) -> Result<Vec<String>, IpcError> {
-    let ov = &o.overrides;
-    let mut a = Vec::new();
-    if let Some(s) = &o.scenario {
-        a.extend(["--scenario".into(), s.canonicalize().map_err(|e| IpcError::io(s, e))?.display().to_string()]);
-    }
-    let mut opt = |k: &str, v: Option<String>| {
-        if let Some(v) = v {
-            a.extend([k.to_string(), v]);
-        }
-    };
-    opt("--steps", ov.steps.map(|v| v.to_string()));
-    opt("--seed", ov.seed.map(|v| v.to_string()));
-    opt("--delays", super::delays_arg(ov.delays.as_ref())?);
-    opt("--fdi", ov.fdi.map(|on| if on { "on" } else { "off" }.to_string()));
-    opt("--variation", ov.variation.map(|v| v.as_str().to_string()));
-    opt("--processing", ov.processing.map(|p| p.as_str().to_string()));
-    opt("--drop", ov.drop.map(|d| format!("{d:?}")));
-    for f in &ov.faults {
-        a.extend(["--fault".into(), f.clone()]);
-    }
-    Ok(a)
-}
-
 fn describe(status: &ExitStatus) -> String {
     match (status.code(), status.signal()) {
         (Some(c), _) => format!("exited with code {c}"),
@@ -124,25 +100,25 @@ fn last_error_line(p: &Path) -> Option<String> {
 /// Runs K domains on this machine (module docs).
 pub fn launch_hosts(o: &LaunchOptions, h: &HostsOptions) -> Result<HostsReport, IpcError> {
     if !cfg!(feature = "zenoh") {
-        return Err(IpcError::Input("--hosts: this build has no Zenoh transport (build with --features zenoh)".into()));
+        return Err(IpcError::no_zenoh("--hosts"));
     }
     install_stop_handler();
-    let base = base_config(o.iox_config.as_deref())?;
+    let base = base_config(o.args.iox_config.as_deref())?;
     check_root_safety(&base_root(&base))?;
-    let mut sc = Scenario::load(o.scenario.as_deref(), &o.overrides)?;
+    let mut sc = Scenario::load(o.args.sc.scenario.as_deref(), &o.args.sc.overrides())?;
     sc.trials = 1;
     check_limits(&sc)?;
     let n = sc.n();
     let place = placement(h.placement.as_deref(), n, h.hosts)?;
-    let gains: ResolvedGains = match &o.gains {
+    let gains: ResolvedGains = match &o.args.gains {
         Some(p) => {
             let text = std::fs::read_to_string(p).map_err(|e| IpcError::io(p, e))?;
             ResolvedGains::parse(&text, &p.display().to_string(), &sc.system.graph)?
         }
         None => resolve_gains(&sc, Ui { quiet: o.quiet })?,
     };
-    std::fs::create_dir_all(&o.out).map_err(|e| IpcError::io(&o.out, e))?;
-    let out = o.out.canonicalize().map_err(|e| IpcError::io(&o.out, e))?;
+    std::fs::create_dir_all(&o.args.out).map_err(|e| IpcError::io(&o.args.out, e))?;
+    let out = o.args.out.canonicalize().map_err(|e| IpcError::io(&o.args.out, e))?;
     for f in SHARED_FILES.iter().chain(&["fdi.csv", "summary.json", "hosts.json", "deployment.toml"]) {
         let p = out.join(f);
         if std::fs::symlink_metadata(&p).is_ok() {
@@ -165,7 +141,7 @@ pub fn launch_hosts(o: &LaunchOptions, h: &HostsOptions) -> Result<HostsReport, 
     std::fs::write(&dep_path, text).map_err(|e| IpcError::io(&dep_path, e))?;
 
     let me = std::env::current_exe().map_err(|e| IpcError::io(Path::new("the current executable"), e))?;
-    let sc_args = scenario_args(o)?;
+    let sc_args = o.args.children_sc()?.to_args();
     let logs = out.join("logs");
     std::fs::create_dir_all(&logs).map_err(|e| IpcError::io(&logs, e))?;
     let (tx, rx) = mpsc::channel::<(usize, std::io::Result<ExitStatus>)>();
@@ -183,20 +159,20 @@ pub fn launch_hosts(o: &LaunchOptions, h: &HostsOptions) -> Result<HostsReport, 
             ("--host", host.name.clone()),
             ("--out", dom_out.display().to_string()),
             ("--gains", gains_path.display().to_string()),
-            ("--mode", o.mode.as_str().to_string()),
-            ("--period-ms", o.period_ms.to_string()),
-            ("--timeout-s", o.timeout_s.to_string()),
-            ("--spin-us", o.spin_us.to_string()),
+            ("--mode", o.args.mode.as_str().to_string()),
+            ("--period-ms", o.args.period_ms.to_string()),
+            ("--timeout-s", o.args.timeout_s.to_string()),
+            ("--spin-us", o.args.spin_us.to_string()),
         ] {
             args.extend([k.to_string(), v]);
         }
-        if let Some(c) = &o.iox_config {
+        if let Some(c) = &o.args.iox_config {
             args.extend(["--iox-config".into(), c.display().to_string()]);
         }
-        if let Some(b) = &o.bin_dir {
+        if let Some(b) = &o.args.bin_dir {
             args.extend(["--bin-dir".into(), b.display().to_string()]);
         }
-        if !o.verify || d != 0 {
+        if o.verify.is_none() || d != 0 {
             args.push("--no-verify".into());
         }
         let spawned = std::fs::File::create(&log).map_err(|e| IpcError::io(&log, e)).and_then(|f| {
@@ -240,11 +216,11 @@ pub fn launch_hosts(o: &LaunchOptions, h: &HostsOptions) -> Result<HostsReport, 
     // wait for every domain launcher; on the first failure give the others GRACE to end on
     // their own (their bridges see the lost domain), then SIGTERM, then SIGKILL
     let run_limit = Duration::from_secs_f64({
-        let per_step = match o.mode {
+        let per_step = match o.args.mode {
             Mode::Lockstep => 0.005,
-            Mode::Realtime => o.period_ms / 1e3 + 0.005,
+            Mode::Realtime => o.args.period_ms / 1e3 + 0.005,
         };
-        60.0 + 3.0 * o.timeout_s + sc.steps as f64 * per_step
+        60.0 + 3.0 * o.args.timeout_s + sc.steps as f64 * per_step
     });
     let started = Instant::now();
     let mut running: Vec<bool> = vec![true; pids.len()];
@@ -373,6 +349,6 @@ pub fn launch_hosts(o: &LaunchOptions, h: &HostsOptions) -> Result<HostsReport, 
         &std::fs::read_to_string(h0.join("summary.json")).map_err(|e| IpcError::io(&h0.join("summary.json"), e))?,
     )
     .map_err(|e| IpcError::Child(format!("{}: {e}", h0.join("summary.json").display())))?;
-    let verdict = super::launch::Verdict::of(json.verification.as_ref(), Some(&summary), o.max_late);
+    let verdict = super::launch::Verdict::of(json.verification.as_ref(), Some(&summary), o.args.max_late_ticks);
     Ok(HostsReport { json, summary, out, verdict })
 }

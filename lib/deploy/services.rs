@@ -169,8 +169,8 @@ impl ServiceSpec {
 /// The error of a hot-path call; the message is only formatted when the call failed (every
 /// send, receive, notify and drain ran `format!` before, even on success: a heap allocation per
 /// sample, visible in the deployment's profile).
-fn fail<E: std::fmt::Debug>(role: &str, e: E, what: impl FnOnce() -> String) -> IpcError {
-    IpcError::Iceoryx { role: role.to_string(), what: what(), msg: format!("{e:?}") }
+fn fail<E: std::fmt::Debug + Send + Sync + 'static>(role: &str, e: E, what: impl FnOnce() -> String) -> IpcError {
+    IpcError::iceoryx(role, what(), e)
 }
 
 /// Samples a subscriber may hold at once.
@@ -340,7 +340,7 @@ impl<T: Payload + ?Sized, H: Header> Outbox<T, H> {
         Self::build(node, role, spec, Backpressure::Lossy)
     }
 
-    fn failed<E: Debug>(&self, what: &'static str) -> impl FnOnce(E) -> IpcError + '_ {
+    fn failed<E: Debug + Send + Sync + 'static>(&self, what: &'static str) -> impl FnOnce(E) -> IpcError + '_ {
         move |e| fail(&self.role, e, || format!("{what} {}", self.service))
     }
 
@@ -444,7 +444,7 @@ impl<T: Payload + ?Sized, H: Header> Inbox<T, H> {
     }
 
     /// What a receive returned: an empty inbox clears [`Inbox::noticed`].
-    fn received<S, E: Debug>(&self, r: Result<Option<S>, E>) -> Result<Option<S>, IpcError> {
+    fn received<S, E: Debug + Send + Sync + 'static>(&self, r: Result<Option<S>, E>) -> Result<Option<S>, IpcError> {
         let s = r.map_err(|e| fail(&self.role, e, || format!("receiving from {}", self.service)))?;
         if s.is_none() {
             self.noticed.set(false);

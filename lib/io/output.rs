@@ -78,6 +78,15 @@ impl OutLock {
 }
 
 impl OutputError {
+    /// 2 for bad input (a recorded file that does not parse, a folder another run holds or
+    /// that is not a folder), 1 for a failed read or write.
+    pub fn exit_code(&self) -> i32 {
+        match self {
+            OutputError::Parse { .. } | OutputError::Held { .. } | OutputError::NotADirectory { .. } => 2,
+            _ => 1,
+        }
+    }
+
     /// I/O on `path` failed.
     pub fn io(path: &Path, source: std::io::Error) -> Self {
         OutputError::Io(IoError::new(path, source))

@@ -3,7 +3,9 @@
 //! and the in-process Monte Carlo simulator with its progress display.
 
 pub mod fault;
+pub mod gains;
 pub mod link_model;
+pub mod overrides;
 pub mod progress;
 pub mod scenario;
 pub mod simulation;

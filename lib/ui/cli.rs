@@ -6,11 +6,9 @@ use std::path::PathBuf;
 
 use clap::{Args, Parser, Subcommand};
 
-use crate::run::link_model::{Processing, Variation};
-use crate::run::scenario::{parse_on_off, DelaySpec, GainMethod, Overrides};
+use crate::run::scenario::GainMethod;
 
-/// Where `launch` (and `delaytrack` without a subcommand) writes, and where `watch` looks.
-pub const DEFAULT_LAUNCH_OUT: &str = "out-launch";
+pub use crate::deploy::launch::{LaunchArgs, DEFAULT_LAUNCH_OUT};
 
 #[derive(Parser)]
 #[command(name = "delaytrack", version, about = "Delay-tolerant distributed target tracking with linear TDOA over sensor networks", long_about = None)]
@@ -24,64 +22,7 @@ pub struct Cli {
     pub cmd: Option<Cmd>,
 }
 
-/// Options shared by every command that runs a scenario.
-#[derive(Args, Clone, Default)]
-pub struct ScenarioArgs {
-    /// Scenario TOML file (default: the built-in paper scenario, ipc_config/paper.toml).
-    #[arg(long, value_name = "FILE")]
-    pub scenario: Option<PathBuf>,
-    /// Number of time steps (overrides the scenario).
-    #[arg(long)]
-    pub steps: Option<u64>,
-    /// Number of Monte Carlo trials (overrides the scenario).
-    #[arg(long)]
-    pub trials: Option<u64>,
-    /// Seed of the truth and measurement noise (overrides the scenario).
-    #[arg(long)]
-    pub seed: Option<u64>,
-    /// Override every link's delay: constant:D, zero, uniform:TAUBAR[:SEED].
-    #[arg(long, value_name = "SPEC")]
-    pub delays: Option<DelaySpec>,
-    /// Override the gain method: lmi, tuned, file, optimal, robust-optimal, local.
-    #[arg(long, value_name = "METHOD")]
-    pub gain: Option<GainMethod>,
-    /// Inject a fault: KIND:SENSOR:START[:END]:MAGNITUDE, KIND = bias (offset, m^2), stuck (value
-    /// frozen) or noise (variance factor); e.g. bias:2:400:2.5. Repeatable.
-    #[arg(long = "fault", value_name = "SPEC")]
-    pub faults: Vec<String>,
-    /// Local fault detection and isolation: on or off (overrides the scenario's [fdi] enabled).
-    #[arg(long, value_name = "on|off", value_parser = parse_on_off)]
-    pub fdi: Option<bool>,
-    /// Per-sample delay of every link: fixed (at its delay), uniform (on [links.tau_min, its
-    /// delay]) or bursty (a good/bad Markov chain); overrides the scenario's [links].
-    #[arg(long, value_name = "fixed|uniform|bursty")]
-    pub variation: Option<Variation>,
-    /// What a receiver uses at step k: hold (the sample of stamp k-1-tau, the paper's rule) or
-    /// on-arrival (the freshest that has arrived, compensated by F^(k-s)).
-    #[arg(long, value_name = "hold|on-arrival")]
-    pub processing: Option<Processing>,
-    /// Probability that a sample is lost on its link, in [0, 1).
-    #[arg(long, value_name = "P")]
-    pub drop: Option<f64>,
-}
-
-impl ScenarioArgs {
-    pub fn overrides(&self) -> Overrides {
-        Overrides {
-            steps: self.steps,
-            trials: self.trials,
-            seed: self.seed,
-            delays: self.delays.clone(),
-            gain: self.gain,
-            alpha: None,
-            faults: self.faults.clone(),
-            fdi: self.fdi,
-            variation: self.variation,
-            processing: self.processing,
-            drop: self.drop,
-        }
-    }
-}
+pub use crate::run::overrides::ScenarioArgs;
 
 #[derive(Subcommand)]
 pub enum Cmd {
@@ -120,7 +61,7 @@ pub enum Cmd {
         #[arg(long, value_enum, default_value_t = WeightsKind::Scalar)]
         weights: WeightsKind,
         /// Iteration cap of the matrix-weight design (`--weights matrix`).
-        #[arg(long, default_value_t = crate::commands::gains::MATRIX_ITERATIONS)]
+        #[arg(long, default_value_t = crate::run::gains::MATRIX_ITERATIONS)]
         matrix_iterations: usize,
         /// Gains file to write.
         #[arg(long, default_value = "gains.json")]
@@ -129,53 +70,7 @@ pub enum Cmd {
     /// Measure throughput and cost figures (median of repetitions, one run, so ratios are comparable).
     Bench {
         #[command(flatten)]
-        sc: ScenarioArgs,
-        /// Repetitions per figure.
-        #[arg(long, default_value_t = 5)]
-        reps: usize,
-        /// Print JSON.
-        #[arg(long)]
-        json: bool,
-        /// Also run the lock-step deployment (one process per sensor) and report its throughput.
-        #[arg(long)]
-        deployment: bool,
-        /// With --deployment: the lock-step deployment over K domains on this machine (Zenoh over
-        /// 127.0.0.1, `zenoh` feature): the cross-domain hop (p50, p99) beside the in-host
-        /// iceoryx2 hop, and a Zenoh ping-pong floor of the same payload (case `hosts`).
-        #[arg(long, value_name = "K", requires = "deployment", value_parser = clap::value_parser!(u64).range(2..=64))]
-        hosts: Option<u64>,
-        /// Instead: how design (local gains), certificate (sparse and dense radius) and simulation
-        /// cost grow with N = 6, 20, 100, 1000 (geo scenarios of ipc_config/, same density).
-        #[arg(long)]
-        scaling: bool,
-        /// Sizes for --scaling.
-        #[arg(long, value_delimiter = ',', default_value = "6,20,100,1000")]
-        sizes: Vec<usize>,
-        /// Cases to run (comma-separated; default all but figures): ipc-floor, timer-floor,
-        /// deploy, realtime, simulate, figures (the older in-process table).
-        #[arg(long = "case", value_enum, value_delimiter = ',')]
-        cases: Vec<crate::commands::bench::Case>,
-        /// Round trips of each ipc-floor ping-pong.
-        #[arg(long, default_value_t = 5000)]
-        ipc_rounds: u64,
-        /// Steps of the deploy case (lock-step).
-        #[arg(long, default_value_t = 20000)]
-        deploy_steps: u64,
-        /// Length of each real-time run and each timer-floor measurement, seconds.
-        #[arg(long, default_value_t = 3.0)]
-        rt_seconds: f64,
-        /// Periods of the realtime and timer-floor cases, ms.
-        #[arg(long, value_delimiter = ',', default_value = "10,1,0.5")]
-        periods_ms: Vec<f64>,
-        /// SCHED_FIFO priority of the timer floor and of every role of the deployment cases.
-        #[arg(long, value_name = "N", value_parser = clap::value_parser!(i32).range(1..=99))]
-        rt_priority: Option<i32>,
-        /// CPU affinity of the deployment cases' roles (as launch --cpus).
-        #[arg(long = "cpus", value_name = "[ROLE=]LIST")]
-        cpus: Vec<String>,
-        /// Spin window of the emulator's real-time release, us (as launch --spin-us).
-        #[arg(long, default_value_t = crate::deploy::DEFAULT_SPIN_US)]
-        spin_us: u64,
+        args: BenchArgs,
     },
     /// Reproduce the paper's simulation section (taubar = 0, 8, 20): figures and report.md.
     Paper {
@@ -208,73 +103,7 @@ pub enum Cmd {
     /// Run the deployment: supervisor, link emulator and one sensor-node process per sensor over iceoryx2 shared memory (trial 0).
     Launch {
         #[command(flatten)]
-        sc: ScenarioArgs,
-        /// lockstep: as fast as the machine allows; realtime: one step every --period-ms.
-        #[arg(long, value_enum, default_value = "lockstep")]
-        mode: crate::deploy::Mode,
-        /// Real-time mode: the step period in wall-clock milliseconds.
-        #[arg(long, default_value_t = 1.0)]
-        period_ms: f64,
-        /// Output folder (the files of simulate for trial 0, plus the deployment's summary.json).
-        #[arg(long, default_value = DEFAULT_LAUNCH_OUT)]
-        out: PathBuf,
-        /// Every wait of every process gives up after this many seconds.
-        #[arg(long, default_value_t = 10.0)]
-        timeout_s: f64,
-        /// Real time: the run fails (exit 4) when more ticks than this are late (published more
-        /// than one period after they were due): a count (200), a percentage (10%) or a fraction (0.1).
-        #[arg(long, value_name = "N|P%", default_value = "10%")]
-        max_late_ticks: crate::deploy::launch::LateBudget,
-        /// Print one JSON summary on stdout (verdict, verification, steps/s, hop latency, late
-        /// ticks, MSE, why it ended) instead of the text summary, also when the launch fails.
-        #[arg(long)]
-        json: bool,
-        /// Use this gains file (delaytrack design) instead of resolving the scenario's gains.
-        #[arg(long, value_name = "FILE")]
-        gains: Option<PathBuf>,
-        /// iceoryx2 settings (default: the built-in copy of ipc_config/iceoryx2.toml).
-        #[arg(long, value_name = "FILE")]
-        iox_config: Option<PathBuf>,
-        /// Start the roles from the supervisor, sensor-node and link-emulator programs in this
-        /// folder (default: this program, `delaytrack role ...`).
-        #[arg(long, value_name = "DIR")]
-        bin_dir: Option<PathBuf>,
-        /// Skip the byte-for-byte comparison with the in-process simulator.
-        #[arg(long)]
-        no_verify: bool,
-        /// Run every role in SCHED_FIFO at this priority (1-99) where permitted; a warning and
-        /// SCHED_OTHER where not.
-        #[arg(long, value_name = "N", value_parser = clap::value_parser!(i32).range(1..=99))]
-        rt_priority: Option<i32>,
-        /// CPU affinity: LIST (every role, e.g. 0-1) or ROLE=LIST with ROLE supervisor,
-        /// link-emulator, sensor-node (every node) or sensor-node-I; repeatable, later wins.
-        #[arg(long = "cpus", value_name = "[ROLE=]LIST")]
-        cpus: Vec<String>,
-        /// Real time: the emulator sleeps until this many us before a release is due, then spins (0: off).
-        #[arg(long, default_value_t = crate::deploy::DEFAULT_SPIN_US)]
-        spin_us: u64,
-        /// Watch the run live in a terminal view (`delaytrack watch`); without a terminal, print
-        /// a text frame of it every second. In the view, q closes it (the run goes on) and Ctrl-C
-        /// stops the run.
-        #[arg(long)]
-        watch: bool,
-        /// Run K domains on this machine, connected only through Zenoh over 127.0.0.1 (each its
-        /// own iceoryx2 prefix; needs the `zenoh` feature). Results in OUT, each domain in OUT/hD.
-        #[arg(long, value_name = "K", conflicts_with_all = ["deployment", "watch"])]
-        hosts: Option<usize>,
-        /// With --hosts: the domain of each sensor, e.g. 0,0,0,1,1,1 (default round-robin).
-        #[arg(long, value_name = "LIST", requires = "hosts")]
-        placement: Option<String>,
-        /// With --hosts: domain d listens on 127.0.0.1:PORT+d (default: free ports).
-        #[arg(long, value_name = "PORT", requires = "hosts")]
-        zenoh_port: Option<u16>,
-        /// One domain of a multi-machine run: the deployment file (TOML, see
-        /// ipc_config/deployment.toml); with --host.
-        #[arg(long, value_name = "FILE", requires = "host", conflicts_with = "watch")]
-        deployment: Option<PathBuf>,
-        /// With --deployment: this machine's host name in the file.
-        #[arg(long, value_name = "NAME", requires = "deployment")]
-        host: Option<String>,
+        args: LaunchArgs,
     },
     /// Watch a running launch live: a terminal view of its monitor service (progress, MSE,
     /// every sensor's error, hop latency, late ticks, lost samples). It never slows the run.
@@ -341,7 +170,7 @@ pub enum Cmd {
         sc: ScenarioArgs,
         /// Iteration cap of the matrix-weight design of `consensus_matrix_weights` (0: leave
         /// the method out).
-        #[arg(long, default_value_t = crate::commands::gains::MATRIX_ITERATIONS)]
+        #[arg(long, default_value_t = crate::run::gains::MATRIX_ITERATIONS)]
         matrix_iterations: usize,
         /// Output folder.
         #[arg(long, default_value = "out-compare")]
@@ -370,6 +199,59 @@ pub enum Cmd {
         #[arg(long, default_value = "out-filter")]
         out: PathBuf,
     },
+}
+
+/// The options of `delaytrack bench`.
+#[derive(Args, Clone, Debug)]
+pub struct BenchArgs {
+    #[command(flatten)]
+    pub sc: ScenarioArgs,
+    /// Repetitions per figure.
+    #[arg(long, default_value_t = 5)]
+    pub reps: usize,
+    /// Print JSON.
+    #[arg(long)]
+    pub json: bool,
+    /// Also run the lock-step deployment (one process per sensor) and report its throughput.
+    #[arg(long)]
+    pub deployment: bool,
+    /// With --deployment: the lock-step deployment over K domains on this machine (Zenoh over
+    /// 127.0.0.1, `zenoh` feature): the cross-domain hop (p50, p99) beside the in-host
+    /// iceoryx2 hop, and a Zenoh ping-pong floor of the same payload (case `hosts`).
+    #[arg(long, value_name = "K", requires = "deployment", value_parser = clap::value_parser!(u64).range(2..=64))]
+    pub hosts: Option<u64>,
+    /// Instead: how design (local gains), certificate (sparse and dense radius) and simulation
+    /// cost grow with N = 6, 20, 100, 1000 (geo scenarios of ipc_config/, same density).
+    #[arg(long)]
+    pub scaling: bool,
+    /// Sizes for --scaling.
+    #[arg(long, value_delimiter = ',', default_value = "6,20,100,1000")]
+    pub sizes: Vec<usize>,
+    /// Cases to run (comma-separated; default all but figures): ipc-floor, timer-floor,
+    /// deploy, realtime, simulate, figures (the older in-process table).
+    #[arg(long = "case", value_enum, value_delimiter = ',')]
+    pub cases: Vec<crate::commands::bench::Case>,
+    /// Round trips of each ipc-floor ping-pong.
+    #[arg(long, default_value_t = 5000)]
+    pub ipc_rounds: u64,
+    /// Steps of the deploy case (lock-step).
+    #[arg(long, default_value_t = 20000)]
+    pub deploy_steps: u64,
+    /// Length of each real-time run and each timer-floor measurement, seconds.
+    #[arg(long, default_value_t = 3.0)]
+    pub rt_seconds: f64,
+    /// Periods of the realtime and timer-floor cases, ms.
+    #[arg(long, value_delimiter = ',', default_value = "10,1,0.5")]
+    pub periods_ms: Vec<f64>,
+    /// SCHED_FIFO priority of the timer floor and of every role of the deployment cases.
+    #[arg(long, value_name = "N", value_parser = clap::value_parser!(i32).range(1..=99))]
+    pub rt_priority: Option<i32>,
+    /// CPU affinity of the deployment cases' roles (as launch --cpus).
+    #[arg(long = "cpus", value_name = "[ROLE=]LIST")]
+    pub cpus: Vec<String>,
+    /// Spin window of the emulator's real-time release, us (as launch --spin-us).
+    #[arg(long, default_value_t = crate::deploy::DEFAULT_SPIN_US)]
+    pub spin_us: u64,
 }
 
 /// The roles of a deployment.
@@ -440,28 +322,7 @@ impl Cmd {
     /// [`DEFAULT_LAUNCH_OUT`]
     /// (lock-step, compared with the in-process run).
     pub fn default_launch() -> Cmd {
-        Cmd::Launch {
-            sc: ScenarioArgs::default(),
-            mode: crate::deploy::Mode::Lockstep,
-            period_ms: 1.0,
-            out: PathBuf::from(DEFAULT_LAUNCH_OUT),
-            timeout_s: 10.0,
-            max_late_ticks: crate::deploy::launch::LateBudget::default(),
-            json: false,
-            gains: None,
-            iox_config: None,
-            bin_dir: None,
-            no_verify: false,
-            watch: false,
-            rt_priority: None,
-            cpus: Vec::new(),
-            spin_us: crate::deploy::DEFAULT_SPIN_US,
-            hosts: None,
-            placement: None,
-            zenoh_port: None,
-            deployment: None,
-            host: None,
-        }
+        Cmd::Launch { args: LaunchArgs::default() }
     }
 
     /// Whether the command runs or is part of a deployment (launch, watch, a role): those keep

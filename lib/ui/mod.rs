@@ -125,17 +125,17 @@ mod tests {
     /// `delaytrack` without a subcommand is `launch` into `out/`; `simulate` is not a deployment.
     #[test]
     fn the_default_command_is_a_launch_into_out_launch() {
-        use super::cli::{Cli, Cmd};
+        use super::cli::{Cli, Cmd, LaunchArgs};
         use clap::Parser;
         let cli = Cli::try_parse_from(["delaytrack"]).expect("parses");
         assert!(cli.cmd.is_none() && Cmd::is_deployment(cli.cmd.as_ref()));
         // the bare command, `launch` and `watch` all use the same folder
         let out_of = |args: &[&str]| match Cli::try_parse_from(args).expect("parses").cmd {
-            Some(Cmd::Launch { out, .. } | Cmd::Watch { out, .. }) => out,
+            Some(Cmd::Launch { args: LaunchArgs { out, .. } } | Cmd::Watch { out, .. }) => out,
             _ => panic!("not a launch or watch"),
         };
         match Cmd::default_launch() {
-            Cmd::Launch { out, no_verify, hosts, .. } => {
+            Cmd::Launch { args: LaunchArgs { out, no_verify, hosts, .. } } => {
                 assert_eq!(out, Path::new("out-launch"));
                 assert_eq!(out, out_of(&["delaytrack", "launch"]));
                 assert_eq!(out, out_of(&["delaytrack", "watch"]));

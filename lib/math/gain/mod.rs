@@ -72,6 +72,17 @@ pub enum GainError {
     LmiUnavailable,
 }
 
+impl GainError {
+    /// The exit code of a gain error wherever it surfaces (a command, a launch, a role): 2 for
+    /// bad input (an unreadable or misshapen gains file, a build without the LMI), 1 otherwise.
+    pub fn exit_code(&self) -> i32 {
+        match self {
+            GainError::File { .. } | GainError::Shape { .. } | GainError::LmiUnavailable => 2,
+            _ => 1,
+        }
+    }
+}
+
 /// A designed gain set with how it was obtained.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 pub struct GainsFile {

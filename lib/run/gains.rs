@@ -1,11 +1,38 @@
-//! Gain resolution shared by every command: read the scenario's gains file, tune, solve the LMI,
+//! Gain resolution shared by every command and the deployment's launcher: read the scenario's gains file, tune, solve the LMI,
 //! or optimise the predicted MSE ([`crate::math::gain`]).
 
 use serde::{Deserialize, Serialize};
 
-use super::{CommandError, Ui};
+use thiserror::Error;
+
+use super::progress::Ui;
+use crate::math::analysis::AnalysisError;
 use crate::math::gain::{optimal, tuned, GainError, GainsFile, ResolvedGains};
-use crate::run::scenario::{GainMethod, Scenario};
+use crate::run::scenario::{GainMethod, Scenario, ScenarioError};
+
+/// Gain resolution failed: the scenario's gains file, a design, or the analysis of a designed
+/// loop. The messages are the wrapped errors' own.
+#[derive(Debug, Error)]
+pub enum ResolveError {
+    #[error(transparent)]
+    Scenario(#[from] ScenarioError),
+    #[error(transparent)]
+    Gain(#[from] GainError),
+    #[error(transparent)]
+    Analysis(#[from] AnalysisError),
+}
+
+impl ResolveError {
+    /// 2 for bad input (the scenario, a gains file, a build without the LMI), 1 for a failed
+    /// design ([`GainError::exit_code`]).
+    pub fn exit_code(&self) -> i32 {
+        match self {
+            ResolveError::Scenario(_) => 2,
+            ResolveError::Gain(g) => g.exit_code(),
+            ResolveError::Analysis(_) => 1,
+        }
+    }
+}
 
 /// `info` of a `tuned` gains file: the tuned family's `(a, b)` and its certificate.
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -93,7 +120,7 @@ impl FamilyAb {
 }
 
 /// Resolves the scenario's gains: read the file, tune, or solve the LMI.
-pub fn resolve_gains(sc: &Scenario, ui: Ui) -> Result<ResolvedGains, CommandError> {
+pub fn resolve_gains(sc: &Scenario, ui: Ui) -> Result<ResolvedGains, ResolveError> {
     match sc.gains.method {
         GainMethod::File => Ok(sc.read_gains_file()?),
         GainMethod::Tuned => {
@@ -139,12 +166,12 @@ fn lmi_start(sc: &Scenario, ui: Ui) -> Option<Vec<nalgebra::Matrix6<f64>>> {
 }
 
 /// `optimal` / `robust-optimal`: minimises the (worst) predicted steady-state MSE over `sets`.
-pub(super) fn optimal_gains(
+pub(crate) fn optimal_gains(
     sc: &Scenario,
     ui: Ui,
     sets: &[crate::math::network::Delays],
     method: GainMethod,
-) -> Result<(ResolvedGains, OptimalInfo), CommandError> {
+) -> Result<(ResolvedGains, OptimalInfo), ResolveError> {
     // The predicted MSE is not convex in K: start from the LMI gain (when it is at hand and
     // stable) and from the best tuned-family gain, and keep the better optimum.
     let start = lmi_start(sc, ui);
@@ -195,7 +222,7 @@ pub(super) fn optimal_gains(
 }
 
 #[cfg(feature = "lmi")]
-fn lmi_gains(sc: &Scenario, ui: Ui) -> Result<ResolvedGains, CommandError> {
+fn lmi_gains(sc: &Scenario, ui: Ui) -> Result<ResolvedGains, ResolveError> {
     use crate::math::gain::lmi;
     let pb = ui.spinner("solving the LMI (clarabel)");
     let d = match sc.gains.alpha {
@@ -217,13 +244,13 @@ fn lmi_gains(sc: &Scenario, ui: Ui) -> Result<ResolvedGains, CommandError> {
 }
 
 #[cfg(not(feature = "lmi"))]
-fn lmi_gains(_sc: &Scenario, _ui: Ui) -> Result<ResolvedGains, CommandError> {
+fn lmi_gains(_sc: &Scenario, _ui: Ui) -> Result<ResolvedGains, ResolveError> {
     Err(GainError::LmiUnavailable.into())
 }
 
 /// Delay-aware scalar weights jointly with the gains ([`crate::math::gain::weights::design_joint`])
 /// from the gains `K` and the scenario's weights; `None` when the optimiser fails.
-pub(super) fn joint_weights(
+pub(crate) fn joint_weights(
     sc: &Scenario,
     ui: Ui,
     K: &[nalgebra::Matrix6<f64>],
@@ -249,7 +276,7 @@ pub fn matrix_weight_gains(
     ui: Ui,
     joint: &crate::math::gain::weights::JointDesign,
     iterations: usize,
-) -> Result<(ResolvedGains, MatrixWeightInfo), CommandError> {
+) -> Result<(ResolvedGains, MatrixWeightInfo), ResolveError> {
     let pb = ui.spinner("optimising matrix weights and gains (predicted MSE)");
     let opts = crate::math::gain::weights::JointOptions { max_iterations: iterations, ..Default::default() };
     let m = crate::math::gain::matrix_weights::design_matrix_weights(
@@ -284,7 +311,7 @@ pub const MATRIX_WEIGHTS_METHOD: &str = "matrix-weights";
 
 /// `delaytrack design --weights matrix`: the optimal gain, the joint scalar weights from it and
 /// the matrix weights from those ([`matrix_weight_gains`]).
-pub fn design_matrix_weight_gains(sc: &Scenario, ui: Ui, iterations: usize) -> Result<ResolvedGains, CommandError> {
+pub fn design_matrix_weight_gains(sc: &Scenario, ui: Ui, iterations: usize) -> Result<ResolvedGains, ResolveError> {
     let (opt, _) = optimal_gains(sc, ui, std::slice::from_ref(&sc.system.delays), GainMethod::Optimal)?;
     let joint = joint_weights(sc, ui, &opt.K)
         .ok_or_else(|| GainError::Design("the joint scalar weight design (the matrix design's start) failed".into()))?;
