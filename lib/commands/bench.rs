@@ -355,37 +355,7 @@ pub fn run_cases(
         }
     }
     if has(Case::Deploy) {
-        let ov = ScenarioArgs { steps: Some(o.deploy_steps), ..o.sc.clone() };
-        let (mut sps, mut p50, mut p99, mut cpu_sup, mut cpu_emu, mut cpu_node) =
-            (vec![], vec![], vec![], vec![], vec![], vec![]);
-        for _ in 0..o.reps.max(1) {
-            let rep = launch_once(o, &ov, crate::deploy::Mode::Lockstep, 1.0)?;
-            let s = &rep.summary;
-            sps.push(s.steps_per_second);
-            p50.push(s.latency_us.all.p50_us);
-            p99.push(s.latency_us.all.p99_us);
-            let per_step = |pred: &dyn Fn(&str) -> bool| {
-                let v: Vec<f64> = rep.children.iter().filter(|c| pred(&c.name)).filter_map(|c| c.cpu_s).collect();
-                v.iter().sum::<f64>() / v.len().max(1) as f64 / s.steps as f64 * 1e6
-            };
-            cpu_sup.push(per_step(&|n| n == "supervisor"));
-            cpu_emu.push(per_step(&|n| n == "link-emulator"));
-            cpu_node.push(per_step(&|n| n.starts_with("sensor-node")));
-        }
-        let sps_m = median_of(&sps);
-        let step_us = 1e6 / sps_m;
-        emit(json!({
-            "case": "deploy", "mode": "lockstep", "steps": o.deploy_steps, "runs": sps.len(),
-            "steps_per_second": sps_m, "step_time_us": step_us,
-            "steps_per_second_runs": sps,
-            "hop_p50_us": median_of(&p50), "hop_p99_us": median_of(&p99),
-            "cpu_us_per_step": {
-                "supervisor": median_of(&cpu_sup), "link_emulator": median_of(&cpu_emu),
-                "sensor_node_mean": median_of(&cpu_node),
-            },
-            "ipc_floor_p50_us": floor_p50_us,
-            "ratio_to_floor": floor_p50_us.map(|f| step_us / f),
-        }));
+        deploy_case(o, floor_p50_us, &mut emit)?;
     }
     if has(Case::Realtime) {
         for &p in &o.periods_ms {
@@ -504,6 +474,48 @@ fn hosts_case(o: &CaseOptions, emit: &mut impl FnMut(serde_json::Value)) -> Resu
         "clock_offsets": offsets,
         "zenoh_floor_p50_us": fl.one_way.p50_us, "zenoh_floor_p99_us": fl.one_way.p99_us,
         "ratio_to_floor": cross_p50 / fl.one_way.p50_us,
+    }));
+    Ok(())
+}
+
+/// The `deploy` case: lock-step throughput, hop latency and CPU per step of each role, over
+/// `o.reps` launches of `o.deploy_steps` steps; its ratio to the ipc floor.
+fn deploy_case(
+    o: &CaseOptions,
+    floor_p50_us: Option<f64>,
+    emit: &mut impl FnMut(serde_json::Value),
+) -> Result<(), CommandError> {
+    use serde_json::json;
+    let ov = ScenarioArgs { steps: Some(o.deploy_steps), ..o.sc.clone() };
+    let (mut sps, mut p50, mut p99, mut cpu_sup, mut cpu_emu, mut cpu_node) =
+        (vec![], vec![], vec![], vec![], vec![], vec![]);
+    for _ in 0..o.reps.max(1) {
+        let rep = launch_once(o, &ov, crate::deploy::Mode::Lockstep, 1.0)?;
+        let s = &rep.summary;
+        sps.push(s.steps_per_second);
+        p50.push(s.latency_us.all.p50_us);
+        p99.push(s.latency_us.all.p99_us);
+        let per_step = |pred: &dyn Fn(&str) -> bool| {
+            let v: Vec<f64> = rep.children.iter().filter(|c| pred(&c.name)).filter_map(|c| c.cpu_s).collect();
+            v.iter().sum::<f64>() / v.len().max(1) as f64 / s.steps as f64 * 1e6
+        };
+        cpu_sup.push(per_step(&|n| n == "supervisor"));
+        cpu_emu.push(per_step(&|n| n == "link-emulator"));
+        cpu_node.push(per_step(&|n| n.starts_with("sensor-node")));
+    }
+    let sps_m = median_of(&sps);
+    let step_us = 1e6 / sps_m;
+    emit(json!({
+        "case": "deploy", "mode": "lockstep", "steps": o.deploy_steps, "runs": sps.len(),
+        "steps_per_second": sps_m, "step_time_us": step_us,
+        "steps_per_second_runs": sps,
+        "hop_p50_us": median_of(&p50), "hop_p99_us": median_of(&p99),
+        "cpu_us_per_step": {
+            "supervisor": median_of(&cpu_sup), "link_emulator": median_of(&cpu_emu),
+            "sensor_node_mean": median_of(&cpu_node),
+        },
+        "ipc_floor_p50_us": floor_p50_us,
+        "ratio_to_floor": floor_p50_us.map(|f| step_us / f),
     }));
     Ok(())
 }

@@ -134,3 +134,75 @@ pub fn ci95(v: &[f64]) -> f64 {
 pub fn load(path: Option<&Path>, ov: &Overrides) -> Result<Scenario, CommandError> {
     Ok(Scenario::load(path, ov)?)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::error::IoError;
+
+    fn io_err() -> IoError {
+        IoError::new("x", std::io::Error::new(std::io::ErrorKind::NotFound, "gone"))
+    }
+
+    /// Every variant of [`CommandError`] and [`ResolveError`] and its exit code; a deployment
+    /// error keeps the deployment's code, through `anyhow` context too ([`exit_code_of`]).
+    #[test]
+    fn every_command_error_has_its_exit_code() {
+        let design = || GainError::Design("diverged".into());
+        let file = || GainError::File { path: "g.json".into(), msg: "bad".into() };
+        let cases: Vec<(CommandError, i32)> = vec![
+            (CommandError::Scenario(ScenarioError::Read(io_err())), 2),
+            (CommandError::Gain(file()), 2),
+            (CommandError::Gain(GainError::Shape { path: "g".into(), n: 2, msg: "m".into() }), 2),
+            (CommandError::Gain(GainError::LmiUnavailable), 2),
+            (CommandError::Gain(GainError::Weights { path: "g".into(), field: "f".into(), msg: "m".into() }), 1),
+            (CommandError::Gain(design()), 1),
+            (CommandError::Filter(FilterError::UnknownNeighbor { sensor: 0, from: 3 }), 1),
+            (CommandError::Analysis(AnalysisError::Shape("s".into())), 1),
+            (CommandError::Output(OutputError::Parse { path: "m.csv".into(), line: 2, msg: "m".into() }), 2),
+            (CommandError::Output(OutputError::Held { path: "out".into(), holder: "pid 1".into() }), 2),
+            (CommandError::Output(OutputError::NotADirectory { path: "out".into() }), 2),
+            (CommandError::Output(OutputError::Io(io_err())), 1),
+            (CommandError::Fdi(FdiError::Singular { sensor: 1 }), 1),
+            (CommandError::Baseline(BaselineError::RiccatiNotConverged(10)), 1),
+            (CommandError::Plot(PlotError::Draw("d".into())), 2),
+            (CommandError::Input("bad".into()), 2),
+            (CommandError::Failed("failed".into()), 1),
+            (CommandError::Exit { code: 130, msg: "stopped".into() }, 130),
+            (
+                CommandError::from(IpcError::Different { prefix: "p".into(), files: "f".into() }),
+                crate::deploy::EXIT_DIFFERENT,
+            ),
+            (CommandError::from(IpcError::Late { prefix: "p".into(), status: "s".into() }), crate::deploy::EXIT_LATE),
+            (CommandError::from(IpcError::Timeout { role: "r".into(), secs: 1.0, what: "w".into() }), 124),
+            (CommandError::from(IpcError::LauncherGone { role: "r".into(), pid: 1 }), 125),
+            (CommandError::from(IpcError::Terminated { role: "r".into(), signal: "SIGINT".into() }), 130),
+            (CommandError::from(IpcError::Gain(design())), 1),
+            (CommandError::from(IpcError::Gain(file())), 2),
+            (CommandError::from(ResolveError::Scenario(ScenarioError::Read(io_err()))), 2),
+            (CommandError::from(ResolveError::Gain(file())), 2),
+            (CommandError::from(ResolveError::Gain(design())), 1),
+            (CommandError::from(ResolveError::Analysis(AnalysisError::Shape("s".into()))), 1),
+        ];
+        for (e, code) in cases {
+            assert_eq!(e.exit_code(), code, "{e:?}");
+            let msg = e.to_string();
+            let wrapped = anyhow::Error::new(e).context("context");
+            assert_eq!(exit_code_of(wrapped.as_ref()), code, "{msg}");
+        }
+        // a resolution error has the same code however it surfaces
+        for r in [
+            ResolveError::Gain(file()),
+            ResolveError::Gain(design()),
+            ResolveError::Scenario(ScenarioError::Read(io_err())),
+        ] {
+            let code = r.exit_code();
+            assert_eq!(IpcError::Resolve(r).exit_code(), code);
+        }
+        // the in-process run of a launch's comparison fails with its own code and message
+        let v = CommandError::Input("bad scenario".into());
+        let e = CommandError::from(IpcError::Verify { code: v.exit_code(), source: Box::new(v) });
+        assert_eq!((e.exit_code(), e.to_string().as_str()), (2, "bad scenario"));
+        assert_eq!(exit_code_of(&std::io::Error::other("not ours")), 1);
+    }
+}

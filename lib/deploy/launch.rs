@@ -581,16 +581,7 @@ fn launch_any(o: &LaunchOptions, target: Option<&DomainTarget>) -> Result<Domain
     install_stop_handler();
     let base = base_config(o.args.iox_config.as_deref())?;
     check_root_safety(&base_root(&base))?;
-    let sweep = sweep_stale(&base, None);
-    for p in &sweep.cleaned {
-        tracing::info!("removed the stale resources of launch {p}");
-    }
-    for f in &sweep.foreign {
-        eprintln!("warning: left alone (not ours to remove): {f}");
-    }
-    for f in &sweep.left {
-        eprintln!("warning: could not remove a stale file: {f}");
-    }
+    sweep_before(&base);
     let mut sc = Scenario::load(o.args.sc.scenario.as_deref(), &o.args.sc.overrides())?;
     sc.trials = 1;
     check_limits(&sc)?;
@@ -602,19 +593,8 @@ fn launch_any(o: &LaunchOptions, target: Option<&DomainTarget>) -> Result<Domain
         }
         None => None,
     };
-    if o.args.mode == Mode::Realtime && !(o.args.period_ms.is_finite() && o.args.period_ms > 0.0) {
-        return Err(IpcError::Input(format!("--period-ms must be a number > 0, got {}", o.args.period_ms)));
-    }
-    if !(o.args.timeout_s.is_finite() && o.args.timeout_s > 0.0) {
-        return Err(IpcError::Input(format!("--timeout-s must be a number > 0, got {}", o.args.timeout_s)));
-    }
-    let gains: ResolvedGains = match &o.args.gains {
-        Some(p) => {
-            let text = std::fs::read_to_string(p).map_err(|e| IpcError::io(p, e))?;
-            ResolvedGains::parse(&text, &p.display().to_string(), &sc.system.graph)?
-        }
-        None => resolve_gains(&sc, Ui { quiet: o.quiet })?,
-    };
+    check_times(&o.args)?;
+    let gains = launch_gains(o, &sc)?;
     let out = prepare_out(&o.args.out)?;
     let gains_path = out.join("gains.json");
     output::write_json(&gains_path, &gains.record)?;
@@ -693,16 +673,7 @@ fn launch_any(o: &LaunchOptions, target: Option<&DomainTarget>) -> Result<Domain
         return Err(IpcError::Child(msg));
     }
     let has_supervisor = domain.as_ref().is_none_or(|d| d.has_supervisor());
-    let summary = if has_supervisor {
-        let sp = out.join("summary.json");
-        let text = std::fs::read_to_string(&sp).map_err(|e| IpcError::io(&sp, e))?;
-        Some(
-            serde_json::from_str::<DeploymentSummary>(&text)
-                .map_err(|e| IpcError::Child(format!("{}: not a deployment summary: {e}", sp.display())))?,
-        )
-    } else {
-        None
-    };
+    let summary = if has_supervisor { Some(read_summary(&out)?) } else { None };
     let verification = match (&o.verify, has_supervisor) {
         (Some(v), true) => Some(verify(v, &sc, gains, &out)?),
         _ => None,
@@ -711,6 +682,50 @@ fn launch_any(o: &LaunchOptions, target: Option<&DomainTarget>) -> Result<Domain
     output::write_json(&out.join("launch.json"), &status(verdict.status(), verification.clone()))?;
     let host = domain.map(|d| d.name().to_string()).unwrap_or_default();
     Ok(DomainReport { prefix, host, summary, out, children, verification, verdict, max_late: o.args.max_late_ticks })
+}
+
+/// Removes the shared memory of earlier launches that are gone, before a launch.
+fn sweep_before(base: &Config) {
+    let sweep = sweep_stale(base, None);
+    for p in &sweep.cleaned {
+        tracing::info!("removed the stale resources of launch {p}");
+    }
+    for f in &sweep.foreign {
+        eprintln!("warning: left alone (not ours to remove): {f}");
+    }
+    for f in &sweep.left {
+        eprintln!("warning: could not remove a stale file: {f}");
+    }
+}
+
+/// `--period-ms` (real time) and `--timeout-s` are numbers > 0.
+fn check_times(a: &LaunchArgs) -> Result<(), IpcError> {
+    if a.mode == Mode::Realtime && !(a.period_ms.is_finite() && a.period_ms > 0.0) {
+        return Err(IpcError::Input(format!("--period-ms must be a number > 0, got {}", a.period_ms)));
+    }
+    if !(a.timeout_s.is_finite() && a.timeout_s > 0.0) {
+        return Err(IpcError::Input(format!("--timeout-s must be a number > 0, got {}", a.timeout_s)));
+    }
+    Ok(())
+}
+
+/// The gains of a launch: `--gains FILE`, else the scenario's, resolved once by the launcher.
+pub(crate) fn launch_gains(o: &LaunchOptions, sc: &Scenario) -> Result<ResolvedGains, IpcError> {
+    match &o.args.gains {
+        Some(p) => {
+            let text = std::fs::read_to_string(p).map_err(|e| IpcError::io(p, e))?;
+            Ok(ResolvedGains::parse(&text, &p.display().to_string(), &sc.system.graph)?)
+        }
+        None => Ok(resolve_gains(sc, Ui { quiet: o.quiet })?),
+    }
+}
+
+/// The supervisor's `summary.json` in `out`.
+fn read_summary(out: &Path) -> Result<DeploymentSummary, IpcError> {
+    let sp = out.join("summary.json");
+    let text = std::fs::read_to_string(&sp).map_err(|e| IpcError::io(&sp, e))?;
+    serde_json::from_str::<DeploymentSummary>(&text)
+        .map_err(|e| IpcError::Child(format!("{}: not a deployment summary: {e}", sp.display())))
 }
 
 /// Runs trial 0 in process with the same gains and compares the shared files byte for byte.

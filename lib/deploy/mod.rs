@@ -482,6 +482,91 @@ mod tests {
         assert!(e.contains("no --delays form") && e.contains("taubar: Some(5)"), "{e}");
     }
 
+    fn io_err() -> IoError {
+        IoError::new("x", std::io::Error::new(std::io::ErrorKind::NotFound, "gone"))
+    }
+
+    /// Every variant of [`IpcError`] and its exit code (the gain, output and resolution errors
+    /// by their own `exit_code`, shared with the commands).
+    #[test]
+    fn every_ipc_error_has_its_exit_code() {
+        let r = || "launch".to_string();
+        let gain_file = || GainError::File { path: "g.json".into(), msg: "bad".into() };
+        let held = OutputError::Held { path: "out".into(), holder: "pid 1".into() };
+        let iceoryx = IpcError::iceoryx("launch", "opening".into(), "NoSuchService".to_string());
+        assert_eq!(iceoryx.to_string(), "launch: iceoryx2 failed while opening: \"NoSuchService\"");
+        let src = std::error::Error::source(&iceoryx).expect("the iceoryx2 error is the source");
+        assert_eq!(src.downcast_ref::<IceoryxFailure<String>>().map(|f| f.0.as_str()), Some("NoSuchService"));
+        let cases: Vec<(IpcError, i32)> = vec![
+            (iceoryx, 1),
+            (IpcError::Timeout { role: r(), secs: 1.0, what: "a beacon".into() }, EXIT_TIMEOUT),
+            (IpcError::Terminated { role: r(), signal: "SIGINT".into() }, 128 + libc::SIGINT),
+            (IpcError::Terminated { role: r(), signal: "SIGHUP".into() }, 128 + libc::SIGHUP),
+            (IpcError::Terminated { role: r(), signal: "SIGTERM".into() }, 128 + libc::SIGTERM),
+            (IpcError::LauncherGone { role: r(), pid: 1 }, EXIT_LAUNCHER_GONE),
+            (IpcError::Stopped("stopped by SIGTERM".into(), 128 + libc::SIGTERM), 128 + libc::SIGTERM),
+            (IpcError::Protocol { role: r(), msg: "m".into() }, 1),
+            (IpcError::Decode { role: r(), source: DecodeError::BeaconKind(9) }, 1),
+            (IpcError::Lost { role: r(), lost: 1, out_of_order: 0, detail: "d".into() }, 1),
+            (IpcError::Input("bad".into()), 2),
+            (IpcError::no_zenoh("--hosts"), 2),
+            (IpcError::Limits("too big".into()), 2),
+            (IpcError::Io(io_err()), 1),
+            (IpcError::Child("died".into()), 1),
+            (IpcError::Different { prefix: "p".into(), files: "mse.csv".into() }, EXIT_DIFFERENT),
+            (IpcError::Late { prefix: "p".into(), status: "late".into() }, EXIT_LATE),
+            (IpcError::Scenario(ScenarioError::Read(io_err())), 2),
+            (IpcError::Gain(gain_file()), 2),
+            (IpcError::Gain(GainError::Shape { path: "g".into(), n: 3, msg: "m".into() }), 2),
+            (IpcError::Gain(GainError::LmiUnavailable), 2),
+            (IpcError::Gain(GainError::Design("diverged".into())), 1),
+            (IpcError::Filter(FilterError::UnknownNeighbor { sensor: 0, from: 3 }), 1),
+            (IpcError::Output(held), 2),
+            (IpcError::Output(OutputError::io(Path::new("a.csv"), std::io::Error::other("full"))), 1),
+            (IpcError::Resolve(ResolveError::Scenario(ScenarioError::Read(io_err()))), 2),
+            (IpcError::Resolve(ResolveError::Gain(gain_file())), 2),
+            (IpcError::Resolve(ResolveError::Gain(GainError::Design("d".into()))), 1),
+            (IpcError::Resolve(ResolveError::Analysis(crate::math::analysis::AnalysisError::Shape("s".into()))), 1),
+            (IpcError::Verify { code: 2, source: Box::new(IpcError::Input("bad".into())) }, 2),
+            (IpcError::Verify { code: 1, source: Box::new(IpcError::Child("c".into())) }, 1),
+        ];
+        for (e, code) in cases {
+            assert_eq!(e.exit_code(), code, "{e:?}");
+        }
+        assert_eq!(
+            IpcError::no_zenoh("bridge").to_string(),
+            "bridge: this build has no Zenoh transport (build with --features zenoh)"
+        );
+    }
+
+    /// A role's command line survives `to_args` and parsing again, with every scenario flag
+    /// (written by [`ScenarioArgs::to_args`]) set and unset.
+    #[test]
+    fn role_args_round_trip_through_to_args() {
+        use clap::Parser;
+        #[derive(Parser)]
+        struct P {
+            #[command(flatten)]
+            role: RoleArgs,
+        }
+        let parse =
+            |a: &[String]| P::try_parse_from(std::iter::once("r".to_string()).chain(a.iter().cloned())).unwrap().role;
+        let base = ["--gains", "g.json", "--iox-config", "c.toml"];
+        let extra: [&[&str]; 6] = [
+            &[],
+            &["--steps", "5", "--seed", "3", "--delays", "constant:2", "--fault", "noise:1:2:3"],
+            &["--fdi", "on", "--variation", "uniform", "--processing", "hold", "--drop", "0.25"],
+            &["--scenario", "/abs/s.toml", "--mode", "realtime", "--period-ms", "0.5", "--timeout-s", "3"],
+            &["--launcher-pid", "42", "--spin-us", "0"],
+            &["--deployment", "d.toml", "--host", "h1"],
+        ];
+        for x in extra {
+            let args: Vec<String> = base.iter().chain(x).map(|s| s.to_string()).collect();
+            let a = parse(&args);
+            assert_eq!(format!("{:?}", parse(&a.to_args())), format!("{a:?}"), "{args:?}");
+        }
+    }
+
     /// The launcher hands the gains to the children as a JSON gains file: the bit-identity of
     /// the deployment needs every f64 to survive the round trip exactly.
     #[test]

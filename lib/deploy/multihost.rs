@@ -23,9 +23,6 @@ use super::lifecycle::{self, install_stop_handler, mono_ns, signal_name, stop_si
 use super::summary::DeploymentSummary;
 use super::{check_limits, IpcError, Mode};
 use crate::io::output;
-use crate::math::gain::ResolvedGains;
-use crate::run::gains::resolve_gains;
-use crate::run::progress::Ui;
 use crate::run::scenario::Scenario;
 
 /// What `--hosts` adds to a launch.
@@ -110,13 +107,7 @@ pub fn launch_hosts(o: &LaunchOptions, h: &HostsOptions) -> Result<HostsReport, 
     check_limits(&sc)?;
     let n = sc.n();
     let place = placement(h.placement.as_deref(), n, h.hosts)?;
-    let gains: ResolvedGains = match &o.args.gains {
-        Some(p) => {
-            let text = std::fs::read_to_string(p).map_err(|e| IpcError::io(p, e))?;
-            ResolvedGains::parse(&text, &p.display().to_string(), &sc.system.graph)?
-        }
-        None => resolve_gains(&sc, Ui { quiet: o.quiet })?,
-    };
+    let gains = super::launch::launch_gains(o, &sc)?;
     std::fs::create_dir_all(&o.args.out).map_err(|e| IpcError::io(&o.args.out, e))?;
     let out = o.args.out.canonicalize().map_err(|e| IpcError::io(&o.args.out, e))?;
     for f in SHARED_FILES.iter().chain(&["fdi.csv", "summary.json", "hosts.json", "deployment.toml"]) {
