@@ -346,7 +346,10 @@ impl std::fmt::Debug for ObserverHook {
 /// byte). Built above the deployment (`crate::commands::launch::verifier`), which keeps the
 /// simulator's command out of it.
 #[derive(Clone)]
-pub struct Verifier(pub Arc<dyn Fn(&Scenario, ResolvedGains, &Path) -> Result<(), IpcError> + Send + Sync>);
+pub struct Verifier(pub Arc<VerifyFn>);
+
+/// The function of a [`Verifier`]: the scenario, the launch's gains, the folder to write into.
+pub type VerifyFn = dyn Fn(&Scenario, ResolvedGains, &Path) -> Result<(), IpcError> + Send + Sync;
 
 impl std::fmt::Debug for Verifier {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
