@@ -8,11 +8,12 @@ use std::time::Instant;
 use serde::Serialize;
 
 use super::gains::{joint_weights, matrix_weight_gains, optimal_gains, FamilyAb, MATRIX_ITERATIONS};
-use super::{ci95, resolve_gains, CommandError, Ui};
+use super::{resolve_gains, CommandError, Ui};
 use crate::io::output::{self, OutputError};
 use crate::math::filter::DelayCompensation;
 use crate::math::gain::optimal;
 use crate::run::scenario::{GainMethod, Scenario};
+use crate::run::simulation::ci95;
 use crate::run::simulation::{self, steady_state_start, tail_mean};
 
 /// One method of `delaytrack compare`.
@@ -228,7 +229,7 @@ pub fn compare_with(
     let order: Vec<Method> = acc.iter().map(|a| a.method).collect();
     let run_one = |trial: u64| -> Result<Vec<Vec<f64>>, CommandError> {
         let inputs = simulation::TrialInputs::generate(sc, trial);
-        let yn = nonlinear_tdoa::measure(&sc.system, sc.seed, &inputs, trial, sigma_d);
+        let yn = nonlinear_tdoa::measure(&sc.system, sc.seed, &inputs.truth, trial, sigma_d);
         let consensus = |sc: &Scenario, K: &[nalgebra::Matrix6<f64>], comp| -> Result<Vec<f64>, CommandError> {
             let mut f = simulation::make_filters(sc, K, comp);
             let xh = simulation::run_trial_filters(sc, trial, &mut f, &inputs.y)?.0;

@@ -20,7 +20,7 @@ use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
-use crate::commands::{ci95, resolve_gains, CommandError, Ui};
+use crate::commands::{resolve_gains, CommandError, Ui};
 use crate::io::output;
 use crate::io::plot::{line_chart, Series};
 use crate::math::analysis::ClosedLoop;
@@ -29,6 +29,7 @@ use crate::math::network::Delays;
 use crate::math::seeds::{derive_seed, PURPOSE_LINK_DELAY};
 use crate::run::link_model::{Processing, Variation};
 use crate::run::scenario::Scenario;
+use crate::run::simulation::ci95;
 use crate::run::simulation::{
     make_filters, mse_per_step, run_trial_filters, steady_state_start, tail_mean, TrialInputs,
 };

@@ -30,6 +30,7 @@ pub mod simulate;
 pub mod smoke;
 
 pub use crate::run::progress::Ui;
+pub use crate::run::simulation::ci95;
 pub use analyze::{analyze_scenario, design, design_matrix_weights, info_limit_mse, predicted_mse_scalable, replay};
 pub use compare::{compare, CompareMethod, CompareReport};
 pub use fdi_summary::{FaultSummary, FdiSummary};
@@ -108,17 +109,6 @@ pub fn exit_code_of(e: &(dyn std::error::Error + 'static)) -> i32 {
         cur = c.source();
     }
     1
-}
-
-/// Half-width of a 95% normal confidence interval of the mean of `v`.
-pub fn ci95(v: &[f64]) -> f64 {
-    let n = v.len() as f64;
-    if v.len() < 2 {
-        return f64::NAN;
-    }
-    let m = v.iter().sum::<f64>() / n;
-    let var = v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (n - 1.0);
-    1.96 * (var / n).sqrt()
 }
 
 /// Loads a scenario with overrides; a thin wrapper for the CLI.

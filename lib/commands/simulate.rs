@@ -9,12 +9,13 @@ use std::time::Instant;
 use serde::Serialize;
 
 use super::fdi_summary::{FdiAcc, FdiSummary};
-use super::{ci95, resolve_gains, CommandError, Ui};
+use super::{resolve_gains, CommandError, Ui};
 use crate::io::output::{self, ResolvedScenarioJson, SeriesWriters};
 use crate::math::fdi::FdiSetup;
 use crate::math::filter::DelayCompensation;
 use crate::math::gain::ResolvedGains;
 use crate::run::scenario::Scenario;
+use crate::run::simulation::ci95;
 use crate::run::simulation::{self, steady_state_start, tail_mean};
 
 /// `summary.json` of `simulate`.
@@ -237,7 +238,7 @@ pub fn simulate_with(sc: &Scenario, gains: ResolvedGains, out: &Path, ui: Ui) ->
 pub fn matrix_weight_radii(
     sc: &Scenario,
     K: &[nalgebra::Matrix6<f64>],
-    W: &crate::math::prediction::MatrixWeights,
+    W: &crate::math::system::MatrixWeights,
 ) -> Result<(f64, f64), CommandError> {
     use crate::math::prediction::MsePredictor;
     let zero = crate::math::network::Delays::constant(&sc.system.graph, 0, 0)

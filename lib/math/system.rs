@@ -13,7 +13,10 @@ use crate::math::analysis::{AnalysisError, ClosedLoop};
 use crate::math::measurement::{NoiseModel, TdoaMeasurement};
 use crate::math::model::{MotionModel, Ncv};
 use crate::math::network::{Delays, Graph};
-use crate::math::prediction::MatrixWeights;
+
+/// Matrix weights per sensor, in the order of
+/// [`crate::math::prediction::MsePredictor::links_of`] (self first).
+pub type MatrixWeights = Vec<Vec<Matrix6<f64>>>;
 
 /// The target, the sensors and the network of one tracking problem.
 #[derive(Debug, Clone)]

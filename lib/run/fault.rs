@@ -19,7 +19,7 @@ use nalgebra::{DMatrix, Vector6};
 use serde::{Deserialize, Serialize};
 
 use crate::math::network::Graph;
-use crate::run::scenario::ScenarioError;
+use crate::run::limits::ScenarioError;
 
 /// What a fault does to the measurement.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Serialize)]

@@ -43,9 +43,10 @@ use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
+pub use crate::math::filter::Processing;
 use crate::math::network::Delays;
 use crate::math::seeds::{derive_seed, PURPOSE_LINK_DELAY, PURPOSE_LINK_DROP};
-use crate::run::scenario::ScenarioError;
+use crate::run::limits::{field, ScenarioError, MAX_TAUBAR};
 
 /// How each sample's delay is drawn.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
@@ -58,17 +59,6 @@ pub enum Variation {
     Uniform,
     /// A good/bad Markov chain per link.
     Bursty,
-}
-
-/// What the receiver does with the samples that have arrived.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
-#[serde(rename_all = "kebab-case")]
-pub enum Processing {
-    /// The paper's: the sample of stamp `k - 1 - taubar_ij`.
-    #[default]
-    Hold,
-    /// The freshest sample that has arrived.
-    OnArrival,
 }
 
 /// How drops are drawn.
@@ -119,14 +109,8 @@ impl std::str::FromStr for Processing {
     }
 }
 
+/// The parser lives here, next to the other link options, so the filter knows no scenario error.
 impl Processing {
-    pub fn as_str(&self) -> &'static str {
-        match self {
-            Processing::Hold => "hold",
-            Processing::OnArrival => "on-arrival",
-        }
-    }
-
     /// Parses `hold` or `on-arrival`; `what` names the field in the error.
     pub fn parse(s: &str, what: &str) -> Result<Self, ScenarioError> {
         match s {
@@ -152,10 +136,6 @@ impl DropModel {
             _ => Err(field(what, format!("`{s}` is not one of independent, bursty"))),
         }
     }
-}
-
-fn field(f: &str, msg: impl Into<String>) -> ScenarioError {
-    ScenarioError::Field { field: f.to_string(), msg: msg.into() }
 }
 
 /// `[links]` of a scenario file, as written (strings are checked in [`LinkSpec::resolve`], so a
@@ -210,11 +190,8 @@ impl LinkSpec {
             None => DropModel::Independent,
         };
         let tau_min = self.tau_min.unwrap_or(0);
-        if !(0..=crate::run::scenario::MAX_TAUBAR as i64).contains(&tau_min) {
-            return Err(field(
-                "links.tau_min",
-                format!("must be in 0..={} steps, got {tau_min}", crate::run::scenario::MAX_TAUBAR),
-            ));
+        if !(0..=MAX_TAUBAR as i64).contains(&tau_min) {
+            return Err(field("links.tau_min", format!("must be in 0..={} steps, got {tau_min}", MAX_TAUBAR)));
         }
         let drop = self.drop.unwrap_or(0.0);
         if !(0.0..1.0).contains(&drop) {

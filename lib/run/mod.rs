@@ -3,6 +3,7 @@
 //! and the in-process Monte Carlo simulator with its progress display.
 
 pub mod fault;
+pub mod limits;
 pub mod link_model;
 pub mod progress;
 pub mod scenario;

@@ -293,6 +293,17 @@ pub fn run_trial(
     Ok(TrialResult { inputs, xhat, mse })
 }
 
+/// Half-width of a 95% normal confidence interval of the mean of `v`.
+pub fn ci95(v: &[f64]) -> f64 {
+    let n = v.len() as f64;
+    if v.len() < 2 {
+        return f64::NAN;
+    }
+    let m = v.iter().sum::<f64>() / n;
+    let var = v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (n - 1.0);
+    1.96 * (var / n).sqrt()
+}
+
 /// Mean of `v[from..]`.
 pub fn tail_mean(v: &[f64], from: usize) -> f64 {
     let t = &v[from.min(v.len())..];

@@ -22,7 +22,7 @@
 
 use nalgebra::{DMatrix, Matrix3, Matrix6, SymmetricEigen, Vector6};
 
-use crate::math::analysis::{AnalysisError, ClosedLoop, Observability};
+use super::{AnalysisError, ClosedLoop, Observability};
 use crate::math::krylov::{spectral_radius_op, KrylovOptions, KrylovRadius};
 use crate::math::model::transition_powers;
 use crate::math::network::Delays;

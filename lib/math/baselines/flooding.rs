@@ -202,7 +202,7 @@ mod tests {
             })
             .collect();
         let m = per.iter().sum::<f64>() / per.len() as f64;
-        let ci = crate::commands::ci95(&per);
+        let ci = crate::run::simulation::ci95(&per);
         assert!((m - lim.mse).abs() <= ci, "flooding {m} +- {ci} vs limit {}", lim.mse);
         assert!(lim.mse > lim.centralized_mse * 1.05, "the delays cost something here");
     }

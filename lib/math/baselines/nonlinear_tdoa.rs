@@ -4,7 +4,7 @@
 //! `H_ij(xhat) = ((p - p_i)/||p - p_i|| - (p - p_j)/||p - p_j||, 0, 0, 0)`.
 //!
 //! The measurements are generated from the same truth as the linear TDOA (the same
-//! [`TrialInputs::truth`]) with their own seeded noise stream (purpose
+//! [`crate::run::simulation::TrialInputs::truth`]) with their own seeded noise stream (purpose
 //! [`PURPOSE_NONLINEAR_NOISE`]). The noise level is chosen comparable to the linear model's:
 //! `1/2(d_i^2 - d_j^2) = (d_i - d_j)(d_i + d_j)/2`, so a squared-range noise `sigma_r` corresponds
 //! to a range-difference noise `sigma_d = sigma_r / dbar` with `dbar` the mean distance from the
@@ -25,7 +25,6 @@ use super::{initial_covariance, BaselineError, Kalman, GQG};
 use crate::math::gain::tuned;
 use crate::math::seeds::{derive_seed, PURPOSE_NONLINEAR_NOISE};
 use crate::math::system::System;
-use crate::run::simulation::TrialInputs;
 
 /// `||p - p_i||` for the position `p` of the state `x`.
 fn dist(x: &Vector6<f64>, p_i: &[f64; 3]) -> f64 {
@@ -57,11 +56,11 @@ pub fn H_row(x: &Vector6<f64>, p_i: &[f64; 3], p_j: &[f64; 3]) -> [f64; 6] {
 }
 
 /// The nonlinear TDOA measurements of one trial, `y[k-1][i]` in neighbour order, from the
-/// trial's truth and the stream `derive_seed(seed, PURPOSE_NONLINEAR_NOISE, trial)` (`seed`: the
+/// trial's truth (`truth[k]`, `k = 0..=steps`) and the stream `derive_seed(seed, PURPOSE_NONLINEAR_NOISE, trial)` (`seed`: the
 /// run's seed).
-pub fn measure(sys: &System, seed: u64, inputs: &TrialInputs, trial: u64, sigma_d: f64) -> Vec<Vec<Vec<f64>>> {
+pub fn measure(sys: &System, seed: u64, truth: &[Vector6<f64>], trial: u64, sigma_d: f64) -> Vec<Vec<Vec<f64>>> {
     let mut rng = ChaCha8Rng::seed_from_u64(derive_seed(seed, PURPOSE_NONLINEAR_NOISE, trial));
-    inputs.truth[1..]
+    truth[1..]
         .iter()
         .map(|x| {
             (0..sys.n())
@@ -163,6 +162,7 @@ mod tests {
     use super::*;
     use crate::run::scenario::Overrides;
     use crate::run::scenario::Scenario;
+    use crate::run::simulation::TrialInputs;
 
     /// The Jacobian row of eq. (4) matches central differences of eq. (3).
     #[test]
@@ -185,7 +185,7 @@ mod tests {
     fn noise_free_measurements_are_range_differences() {
         let sc = Scenario::load(None, &Overrides { steps: Some(5), ..Default::default() }).unwrap();
         let inp = TrialInputs::generate(&sc, 0);
-        let y = measure(&sc.system, sc.seed, &inp, 0, 0.0);
+        let y = measure(&sc.system, sc.seed, &inp.truth, 0, 0.0);
         let x = inp.truth[3];
         let j = sc.system.graph.neighbors(1)[0];
         assert!((y[2][1][0] - h(&x, &sc.system.positions[1], &sc.system.positions[j])).abs() < 1e-12);

@@ -3,9 +3,34 @@
 //! accepted only when its point is certified (stable), so every iterate of the design is.
 
 use nalgebra::{DMatrix, DVector};
+use serde::Serialize;
 
-use super::weights::StopRule;
 use super::GainError;
+
+/// Which stopping rule ended an optimisation.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum StopRule {
+    /// `||grad||_inf / J <= grad_tol`.
+    Gradient,
+    /// Successive relative decreases below `rel_tol`.
+    RelativeDecrease,
+    /// No certified decrease along the search direction (40 halvings).
+    LineSearch,
+    /// `max_iterations` reached.
+    IterationCap,
+}
+
+impl StopRule {
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            StopRule::Gradient => "gradient",
+            StopRule::RelativeDecrease => "relative-decrease",
+            StopRule::LineSearch => "line-search",
+            StopRule::IterationCap => "iteration-cap",
+        }
+    }
+}
 
 /// A smooth objective `J(theta)` whose accepted points must pass a certificate.
 pub(crate) trait CertifiedObjective {

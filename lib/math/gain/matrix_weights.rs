@@ -19,11 +19,11 @@ use std::time::Instant;
 use nalgebra::{DMatrix, DVector, Matrix6};
 
 use crate::math::network::Delays;
-use crate::math::prediction::{geometry_scale, MatrixWeights, MsePredictor};
-use crate::math::system::System;
+use crate::math::prediction::{geometry_scale, MsePredictor};
+use crate::math::system::{MatrixWeights, System};
 
-use super::bfgs::{minimise, BfgsOptions, CertifiedObjective};
-use super::weights::{JointOptions, StopRule};
+use super::bfgs::{minimise, BfgsOptions, CertifiedObjective, StopRule};
+use super::weights::JointOptions;
 use super::GainError;
 
 /// The designed matrix weights and gains with the facts of the design.

@@ -14,7 +14,7 @@ pub mod optimal;
 pub mod tuned;
 pub mod weights;
 
-use crate::math::prediction::MatrixWeights;
+use crate::math::system::MatrixWeights;
 use nalgebra::Matrix6;
 use serde::{Deserialize, Serialize};
 use thiserror::Error;

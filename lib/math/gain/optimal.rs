@@ -23,8 +23,8 @@ use crate::math::network::Delays;
 use crate::math::prediction::{geometry_scale, MsePredictor, PredictionError, Trajectory};
 use crate::math::system::System;
 
+use super::bfgs::StopRule;
 use super::bfgs::{minimise, BfgsOptions, CertifiedObjective};
-use super::weights::StopRule;
 use super::GainError;
 
 /// Certificates by dense eigen-solve up to this order; the argument-principle count above.

@@ -22,39 +22,14 @@
 use std::time::Instant;
 
 use nalgebra::{DMatrix, DVector, Matrix6};
-use serde::Serialize;
 
+pub use super::bfgs::StopRule;
 use super::bfgs::{minimise, BfgsOptions, CertifiedObjective};
 use super::optimal::certify_weights;
 use super::GainError;
 use crate::math::network::Delays;
 use crate::math::prediction::{geometry_scale, MsePredictor, Trajectory};
 use crate::math::system::System;
-
-/// Which stopping rule ended an optimisation.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum StopRule {
-    /// `||grad||_inf / J <= grad_tol`.
-    Gradient,
-    /// Successive relative decreases below `rel_tol`.
-    RelativeDecrease,
-    /// No certified decrease along the search direction (40 halvings).
-    LineSearch,
-    /// `max_iterations` reached.
-    IterationCap,
-}
-
-impl StopRule {
-    pub fn as_str(&self) -> &'static str {
-        match self {
-            StopRule::Gradient => "gradient",
-            StopRule::RelativeDecrease => "relative-decrease",
-            StopRule::LineSearch => "line-search",
-            StopRule::IterationCap => "iteration-cap",
-        }
-    }
-}
 
 /// Options of the joint design.
 #[derive(Debug, Clone, Copy)]

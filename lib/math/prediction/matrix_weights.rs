@@ -24,8 +24,7 @@ use nalgebra::{Matrix6, Matrix6x3, Matrix6xX};
 
 use super::{acc_mul, acc_outer, Compiled, MsePredictor, Prediction, PredictionError};
 
-/// Matrix weights per sensor, in the order of [`MsePredictor::links_of`] (self first).
-pub type MatrixWeights = Vec<Vec<Matrix6<f64>>>;
+use crate::math::system::MatrixWeights;
 
 /// `(J, dJ/dK_i, dJ/dW_ij)` of [`MsePredictor::mse_and_gradients_matrix`].
 pub type MatrixGradients = (f64, Vec<Matrix6<f64>>, MatrixWeights);

@@ -39,8 +39,9 @@ use crate::math::system::System;
 
 mod factored;
 mod matrix_weights;
+pub use crate::math::system::MatrixWeights;
 pub use factored::{FactoredOptions, FactoredPrediction};
-pub use matrix_weights::{MatrixGradients, MatrixWeights};
+pub use matrix_weights::MatrixGradients;
 
 #[derive(Debug, Error, PartialEq)]
 pub enum PredictionError {

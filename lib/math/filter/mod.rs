@@ -44,15 +44,37 @@
 //! `sensor-node` process both feed it with [`SensorFilter::deliver`] and advance it with
 //! [`SensorFilter::step`].
 
+pub mod detector;
+
 use std::collections::{BTreeMap, VecDeque};
 
 use nalgebra::{DMatrix, Matrix6, Vector6};
+use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
-use crate::math::fdi::{Detector, FdiStatus};
+use crate::math::filter::detector::{Detector, FdiStatus};
 use crate::math::model::{mat_pow, transition_powers};
 use crate::math::network::due_stamp;
-use crate::run::link_model::Processing;
+
+/// What the receiver does with the samples that have arrived.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum Processing {
+    /// The paper's: the sample of stamp `k - 1 - taubar_ij`.
+    #[default]
+    Hold,
+    /// The freshest sample that has arrived.
+    OnArrival,
+}
+
+impl Processing {
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            Processing::Hold => "hold",
+            Processing::OnArrival => "on-arrival",
+        }
+    }
+}
 
 /// A filter step could not run, or a delivered estimate was refused.
 #[derive(Debug, Error, PartialEq)]
