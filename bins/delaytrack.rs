@@ -239,7 +239,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             }
         }
         Cmd::Role(RoleCmd::FloorPeer { iox_config, payload, cpu, parent }) => {
-            delaytrack::deploy::timing::run_floor_peer(&iox_config, &payload, cpu, parent)?;
+            delaytrack::deploy::floor::run_floor_peer(&iox_config, &payload, cpu, parent)?;
         }
         #[cfg(feature = "zenoh")]
         Cmd::Role(RoleCmd::ZenohFloorPeer { run, ports, bytes, parent }) => {
@@ -253,7 +253,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Cmd::Role(r) => {
             use delaytrack::deploy::{link_emulator, sensor_node, supervisor, RoleArgs};
             // a role started in SCHED_FIFO (launch --rt-priority) takes no page fault in the run
-            delaytrack::deploy::timing::lock_memory_if_realtime("role");
+            delaytrack::deploy::sched::lock_memory_if_realtime("role");
             let (role, result): (&RoleArgs, _) = match &r {
                 RoleCmd::Supervisor { out, role } => {
                     (role, supervisor::run_supervisor(role, out).map(|s| eprint!("{}", ui::launch::supervisor(&s))))

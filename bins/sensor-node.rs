@@ -24,7 +24,7 @@ fn main() -> ExitCode {
         .init();
     let cli = Cli::parse();
     // started in SCHED_FIFO (launch --rt-priority): no page fault in the run
-    delaytrack::deploy::timing::lock_memory_if_realtime(env!("CARGO_BIN_NAME"));
+    delaytrack::deploy::sched::lock_memory_if_realtime(env!("CARGO_BIN_NAME"));
     let result = run_sensor_node(&cli.role, cli.id);
     cli.role.after_exit(result.is_err());
     match result {

@@ -312,9 +312,9 @@ fn median_of(v: &[f64]) -> f64 {
     median(v.to_vec())
 }
 
-/// The hypervisor's steal time since `before` ([`crate::deploy::timing::steal_ms`]), in ms.
+/// The hypervisor's steal time since `before` ([`crate::deploy::sched::steal_ms`]), in ms.
 fn steal_since(before: Option<f64>) -> Option<f64> {
-    Some(crate::deploy::timing::steal_ms()? - before?)
+    Some(crate::deploy::sched::steal_ms()? - before?)
 }
 
 /// Runs `cases` in the order ipc-floor, timer-floor, deploy, realtime, simulate, handing each
@@ -329,15 +329,14 @@ pub fn run_cases(
     use serde_json::json;
     let has = |c: Case| cases.contains(&c);
     let fail = |e: crate::deploy::IpcError| CommandError::Failed(e.to_string());
-    let cpus = crate::deploy::timing::allowed_cpus();
+    let cpus = crate::deploy::sched::allowed_cpus();
     let mut floor_p50_us: Option<f64> = None;
     if has(Case::IpcFloor) || has(Case::Deploy) {
         let cross = (cpus.len() >= 2).then(|| [cpus[0], cpus[1]]);
-        let payloads: &[&str] =
-            if has(Case::IpcFloor) { &crate::deploy::timing::FLOOR_PAYLOADS } else { &["estimate"] };
+        let payloads: &[&str] = if has(Case::IpcFloor) { &crate::deploy::floor::FLOOR_PAYLOADS } else { &["estimate"] };
         for &p in payloads {
             for place in [cross, Some([cpus[0], cpus[0]])].into_iter().flatten() {
-                let f = crate::deploy::timing::ipc_floor(p, place, o.ipc_rounds).map_err(fail)?;
+                let f = crate::deploy::floor::ipc_floor(p, place, o.ipc_rounds).map_err(fail)?;
                 if p == "estimate" && f.placement == "cross-core" {
                     floor_p50_us = Some(f.one_way.p50_us);
                 }
@@ -358,9 +357,9 @@ pub fn run_cases(
         for &p in &o.periods_ms {
             let period_ns = (p * 1e6).round() as u64;
             let d = std::time::Duration::from_secs_f64(o.rt_seconds);
-            let s0 = crate::deploy::timing::steal_ms();
+            let s0 = crate::deploy::sched::steal_ms();
             let t =
-                crate::deploy::timing::timer_floor(period_ns, d, o.rt_priority, None).map_err(CommandError::Failed)?;
+                crate::deploy::floor::timer_floor(period_ns, d, o.rt_priority, None).map_err(CommandError::Failed)?;
             let steal = steal_since(s0);
             timer_p99.push((p, t.lateness.p99_us));
             emit(json!({
@@ -409,7 +408,7 @@ pub fn run_cases(
             let mut ov = o.overrides.clone();
             let steps = ((o.rt_seconds * 1e3 / p).round() as u64).max(10);
             ov.steps = Some(steps);
-            let s0 = crate::deploy::timing::steal_ms();
+            let s0 = crate::deploy::sched::steal_ms();
             let rep = launch_once(o, &ov, crate::deploy::Mode::Realtime, p)?;
             let steal = steal_since(s0);
             let s = &rep.summary;

@@ -14,7 +14,8 @@ use std::path::{Path, PathBuf};
 
 use iceoryx2::prelude::*;
 
-use super::launch::launch_config;
+pub use super::config::base_root;
+use super::config::launch_config;
 use super::lifecycle::alive;
 use super::{Ctx, IpcError};
 
@@ -39,12 +40,6 @@ pub fn prefix_of(name: &str) -> Option<(String, u32)> {
 fn euid() -> u32 {
     // SAFETY: geteuid cannot fail.
     unsafe { libc::geteuid() }
-}
-
-/// The configured root path without its trailing slash.
-pub fn base_root(base: &Config) -> PathBuf {
-    let r = base.global.root_path().to_string();
-    PathBuf::from(r.trim_end_matches('/'))
 }
 
 /// Refuses a root path that others could plant files or links in: the root path must be a real

@@ -34,7 +34,10 @@ use std::time::{Duration, Instant};
 use iceoryx2::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use super::cleanup::{self, base_root, check_root_safety, check_shm_space, cleanup_prefix, sweep_stale, PREFIX_TAG};
+use super::cleanup::{self, check_root_safety, check_shm_space, cleanup_prefix, sweep_stale, PREFIX_TAG};
+// the config items were defined here; they stay reachable under their old path
+use super::config::base_root;
+pub use super::config::{base_config, launch_config, CONFIG_FILE, ICEORYX2_TOML};
 use super::lifecycle::{self, install_stop_handler, mono_ns, proc_state, signal_name, stop_signal};
 use super::services::ServiceSpec;
 use super::summary::DeploymentSummary;
@@ -43,14 +46,6 @@ use crate::commands::{resolve_gains, simulate_with, Ui};
 use crate::io::output;
 use crate::math::gain::ResolvedGains;
 use crate::run::scenario::{Overrides, Scenario};
-
-/// The built-in copy of `ipc_config/iceoryx2.toml`.
-pub const ICEORYX2_TOML: &str = include_str!("../../ipc_config/iceoryx2.toml");
-
-/// The effective iceoryx2 config of a launch, relative to its output folder: where iceoryx2's
-/// own search path looks first (`./config/iceoryx2.toml`), so `cd <out> && iox2 service list`
-/// sees the launch.
-pub const CONFIG_FILE: &str = "config/iceoryx2.toml";
 
 /// How long stopped children get between SIGTERM and SIGKILL.
 pub const GRACE: Duration = Duration::from_secs(3);
@@ -260,8 +255,7 @@ pub fn cpus_of(rules: &[String], name: &str) -> Result<Option<Vec<usize>>, IpcEr
             Some((w, l)) => (Some(w.trim()), l),
             None => (None, r.as_str()),
         };
-        let list =
-            crate::deploy::timing::parse_cpu_list(list).map_err(|e| IpcError::Input(format!("--cpus {r}: {e}")))?;
+        let list = super::sched::parse_cpu_list(list).map_err(|e| IpcError::Input(format!("--cpus {r}: {e}")))?;
         let applies = match who {
             None => true,
             Some("supervisor") | Some("link-emulator") => who == Some(name),
@@ -363,33 +357,6 @@ impl LaunchJson {
             RunState::Dead
         }
     }
-}
-
-/// The base iceoryx2 config: the file given, else the built-in copy of ipc_config/iceoryx2.toml.
-pub fn base_config(path: Option<&Path>) -> Result<Config, IpcError> {
-    match path {
-        Some(p) => {
-            if !p.is_file() {
-                return Err(IpcError::Input(format!("--iox-config {}: no such file", p.display())));
-            }
-            let fp =
-                FilePath::new(p.display().to_string().as_bytes()).ctx("launch", &format!("naming {}", p.display()))?;
-            Config::from_file(&fp).map_err(|e| IpcError::Input(format!("--iox-config {}: {e:?}", p.display())))
-        }
-        None => toml::from_str::<Config>(ICEORYX2_TOML)
-            .map_err(|e| IpcError::Input(format!("built-in ipc_config/iceoryx2.toml: {e}"))),
-    }
-}
-
-/// `base` with the launch's prefix and root directory.
-pub fn launch_config(base: &Config, prefix: &str) -> Result<Config, IpcError> {
-    let mut cfg = base.clone();
-    cfg.global.prefix = FileName::new(prefix.as_bytes()).ctx("launch", &format!("using prefix {prefix}"))?;
-    let root = format!("{}/{prefix}/", base_root(base).display());
-    cfg.global.set_root_path(
-        &iceoryx2::prelude::Path::new(root.as_bytes()).ctx("launch", &format!("using root path {root}"))?,
-    );
-    Ok(cfg)
 }
 
 /// Removes the files of an earlier run from the output folder (never following links) and
@@ -756,11 +723,11 @@ fn run_children(
                         return Err(std::io::Error::last_os_error());
                     }
                     if let Some(cpus) = &cpus {
-                        crate::deploy::timing::set_affinity(0, cpus)?;
+                        super::sched::set_affinity(0, cpus)?;
                     }
                     if let Some(p) = prio {
                         // not permitted: the launcher sees SCHED_OTHER and warns
-                        let _ = crate::deploy::timing::set_rt_priority(0, p);
+                        let _ = super::sched::set_rt_priority(0, p);
                     }
                     // the launcher may have died before the prctl took effect
                     if libc::getppid() as u32 != launcher {
@@ -776,10 +743,10 @@ fn run_children(
                 pids.push(child.id());
                 logs.push(log);
                 running.insert(idx);
-                let class = o.rt_priority.map(|_| crate::deploy::timing::current_class(child.id() as i32));
+                let class = o.rt_priority.map(|_| super::sched::current_class(child.id() as i32));
                 sched.push(class.map(|c| c.label()));
                 if let Some(p) = o.rt_priority {
-                    if !rt_warned && class == Some(crate::deploy::timing::SchedClass::Other) {
+                    if !rt_warned && class == Some(super::sched::SchedClass::Other) {
                         rt_warned = true;
                         eprintln!(
                             "warning: --rt-priority {p}: SCHED_FIFO is not permitted here (needs CAP_SYS_NICE or RLIMIT_RTPRIO); the roles run in SCHED_OTHER"

@@ -19,7 +19,9 @@
 #[cfg(feature = "zenoh")]
 pub mod bridge;
 pub mod cleanup;
+pub mod config;
 pub mod domain;
+pub mod floor;
 pub mod histogram;
 pub mod launch;
 pub mod lifecycle;
@@ -27,11 +29,11 @@ pub mod link_emulator;
 pub mod multihost;
 pub mod observer;
 pub mod payload;
+pub mod sched;
 pub mod sensor_node;
 pub mod services;
 pub mod summary;
 pub mod supervisor;
-pub mod timing;
 #[cfg(feature = "zenoh")]
 pub mod zenoh_floor;
 
@@ -50,6 +52,7 @@ use crate::math::filter::FilterError;
 use crate::math::gain::{GainError, GainsFile};
 use crate::run::scenario::{DelaySpec, Overrides, Scenario, ScenarioError};
 
+pub use config::load_launch_config;
 pub use histogram::{Histogram, Percentiles};
 pub use lifecycle::mono_ns;
 pub use payload::*;
@@ -433,16 +436,6 @@ pub fn check_limits(sc: &Scenario) -> Result<(), IpcError> {
         return Err(IpcError::Limits(format!("{values} measurement values per step, more than a beacon counts (u32)")));
     }
     Ok(())
-}
-
-/// Loads the launch's effective config file and makes it the process-wide iceoryx2 config too
-/// (internal fall-backs such as dead-node clean-up then use the same prefix).
-pub fn load_launch_config(role: &str, path: &Path) -> Result<Config, IpcError> {
-    let fp = FilePath::new(path.display().to_string().as_bytes())
-        .ctx(role, &format!("naming the config file {}", path.display()))?;
-    let g = Config::setup_global_config_from_file(&fp)
-        .ctx(role, &format!("loading the iceoryx2 config {}", path.display()))?;
-    Ok(g.clone())
 }
 
 /// A gap or a reordering in a sequence of stamps or sequence numbers.

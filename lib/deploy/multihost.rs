@@ -16,9 +16,10 @@ use std::time::{Duration, Instant};
 
 use serde::{Deserialize, Serialize};
 
-use super::cleanup::{base_root, check_root_safety, sweep_stale};
+use super::cleanup::{check_root_safety, sweep_stale};
+use super::config::{base_config, base_root};
 use super::domain::{placement, DeploymentFile};
-use super::launch::{base_config, LaunchJson, LaunchOptions, Verification, GRACE, SHARED_FILES};
+use super::launch::{LaunchJson, LaunchOptions, Verification, GRACE, SHARED_FILES};
 use super::lifecycle::{self, install_stop_handler, mono_ns, signal_name, stop_signal};
 use super::summary::DeploymentSummary;
 use super::{check_limits, IpcError, Mode};

@@ -21,8 +21,9 @@ use std::time::{Duration, Instant};
 
 use iceoryx2::prelude::*;
 
-use super::cleanup::{base_root, cleanup_prefix, global_mgmt_path, nodes_alive, prefix_of};
-use super::launch::{base_config, launch_config, LaunchJson, RunState, CONFIG_FILE};
+use super::cleanup::{cleanup_prefix, global_mgmt_path, nodes_alive, prefix_of};
+use super::config::{base_config, base_root, launch_config, CONFIG_FILE};
+use super::launch::{LaunchJson, RunState};
 use super::lifecycle::{alive, waitset};
 use super::payload::{Monitor, MonitorKind, MonitorSample, MonitorSensor, FDI_CLEAR, FDI_ISOLATED, MONITOR_REALTIME};
 use super::services::{Inbox, ServiceSpec};

@@ -15,9 +15,9 @@ use zenoh::qos::CongestionControl;
 use zenoh::Wait;
 
 use super::domain::DeploymentFile;
+use super::floor::LatencyUs;
 use super::lifecycle::mono_ns;
 use super::IpcError;
-use crate::deploy::timing::LatencyUs;
 
 /// How long the floor waits for the peer and for each pong.
 const FLOOR_TIMEOUT: Duration = Duration::from_secs(10);
@@ -127,15 +127,8 @@ pub fn zenoh_floor(bytes: usize, rounds: u64) -> Result<ZenohFloor, IpcError> {
     let (session, _sub, pings, pongs) =
         ends(role, &floor_file(&run, ports), "h0", format!("{base}/pong"), format!("{base}/ping"))?;
     let (port_list, size) = (format!("{},{}", ports[0], ports[1]), bytes.to_string());
-    let mut child = crate::deploy::timing::spawn_peer(&[
-        "zenoh-floor-peer",
-        "--run",
-        &run,
-        "--ports",
-        &port_list,
-        "--bytes",
-        &size,
-    ])?;
+    let mut child =
+        super::floor::spawn_peer(&["zenoh-floor-peer", "--run", &run, "--ports", &port_list, "--bytes", &size])?;
     let pid = child.id();
     let timeout =
         |what: &str| IpcError::Timeout { role: role.into(), secs: FLOOR_TIMEOUT.as_secs_f64(), what: what.into() };
@@ -192,7 +185,7 @@ pub fn zenoh_floor(bytes: usize, rounds: u64) -> Result<ZenohFloor, IpcError> {
         })
     })();
     // reap the peer by pid: it ends on the stop message or when this process is gone
-    let status = crate::deploy::timing::reap_within(&mut child, Duration::from_secs(3));
+    let status = super::floor::reap_within(&mut child, Duration::from_secs(3));
     let _ = session.close().wait();
     let r = result?;
     match status {
