@@ -114,6 +114,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 print!("{}", ui::bench::figures(&s, &figs, reps));
             }
         }
+        #[cfg(feature = "plot")]
         Cmd::Paper { sc, out, scan_max, sensor, no_compare } => {
             let _held = hold(&out)?;
             let opts = delaytrack::commands::paper::PaperOptions {
@@ -127,6 +128,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let r = delaytrack::commands::paper::paper(&opts, &out, bars)?;
             print!("{}", ui::paper::paper(&r, &out));
         }
+        #[cfg(feature = "plot")]
         Cmd::Plot { dir, out, sensor } => {
             let out = out.unwrap_or_else(|| dir.join("figures"));
             let _held = hold(&out)?;
@@ -134,6 +136,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 delaytrack::io::plot::plot_output_dir(&dir, &out, sensor).map_err(commands::CommandError::Plot)?;
             print!("{}", ui::paper::wrote(&files));
         }
+        #[cfg(not(feature = "plot"))]
+        Cmd::Paper { .. } | Cmd::Plot { .. } => return Err(commands::no_plot().into()),
         Cmd::Launch {
             sc,
             mode,

@@ -862,8 +862,10 @@ fn the_sweep_spares_a_launch_whose_nodes_are_alive() {
 
 /// An observer process of a launch (`delaytrack watch` or `scripts/watch.py`), killed by pid and
 /// reaped when dropped, also when the test fails.
+#[cfg(feature = "tui")]
 struct Observer(Option<Child>);
 
+#[cfg(feature = "tui")]
 impl Observer {
     fn start(mut c: Command) -> (Observer, std::sync::mpsc::Receiver<String>) {
         let mut child = c.stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
@@ -904,6 +906,7 @@ impl Observer {
     }
 }
 
+#[cfg(feature = "tui")]
 impl Drop for Observer {
     fn drop(&mut self) {
         if let Some(mut c) = self.0.take() {
@@ -917,6 +920,7 @@ impl Drop for Observer {
 /// virtual environment under `target/py-venv`, created on first use (pip needs the network).
 /// None, with the reason printed, when neither can be had; `DELAYTRACK_REQUIRE_PYTHON=1` (set by
 /// `.ci/run`) makes that a failure instead.
+#[cfg(feature = "tui")]
 fn python_client() -> Option<PathBuf> {
     let venv = Path::new(env!("CARGO_TARGET_TMPDIR")).parent().unwrap().join("py-venv");
     match delaytrack::commands::smoke::python_with_iceoryx2(&venv, true) {
@@ -932,6 +936,7 @@ fn python_client() -> Option<PathBuf> {
 }
 
 /// The rows of `file` (a CSV of `simulate`) keyed by their leading integer columns.
+#[cfg(feature = "tui")]
 fn csv_rows(file: &Path, keys: usize) -> HashMap<Vec<u64>, Vec<f64>> {
     std::fs::read_to_string(file)
         .unwrap()
@@ -952,6 +957,7 @@ fn csv_rows(file: &Path, keys: usize) -> HashMap<Vec<u64>, Vec<f64>> {
 /// run, the Python client `scripts/watch.py` (official iceoryx2 bindings) and the terminal view
 /// rendered in this test (ratatui's test backend). The run stays byte-identical to `simulate`;
 /// the samples carry exactly the truth and estimates of the output files.
+#[cfg(feature = "tui")]
 #[test]
 fn observers_reading_or_frozen_leave_the_run_byte_identical() {
     // with a fault and FDI, so the monitor's isolation marks are checked against fdi.csv too

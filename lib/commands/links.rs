@@ -22,7 +22,6 @@ use serde::Serialize;
 
 use crate::commands::{resolve_gains, CommandError, Ui};
 use crate::io::output;
-use crate::io::plot::{line_chart, Series};
 use crate::math::analysis::ClosedLoop;
 use crate::math::filter::DelayCompensation;
 use crate::math::network::Delays;
@@ -233,6 +232,36 @@ pub fn links(sc: &Scenario, drops: &[f64], out: &Path, ui: Ui) -> Result<LinksRe
         })?;
     }
     csv.finish()?;
+    #[cfg(feature = "plot")]
+    draw_figures(out, sc, sweep_var, fixed_mse, &rows)?;
+    let report = LinksReport {
+        scenario: sc.name.clone(),
+        gains_method: gains.record.method.clone(),
+        trials: sc.trials,
+        steps: sc.steps,
+        tau_min: sc.links.tau_min,
+        drop_sweep_variation: sweep_var.as_str().into(),
+        variation_sweep_drop: sc.links.drop,
+        fixed_mse,
+        rho_hold,
+        on_arrival,
+        rows,
+    };
+    output::write_json(&out.join("links.json"), &report)?;
+    Ok(report)
+}
+
+/// The two figures of `compare --links` (`links_mse_vs_drop`, `links_mse_vs_variation`), drawn
+/// from the rows of `links.csv`.
+#[cfg(feature = "plot")]
+fn draw_figures(
+    out: &Path,
+    sc: &Scenario,
+    sweep_var: Variation,
+    fixed_mse: f64,
+    rows: &[LinksRow],
+) -> Result<(), CommandError> {
+    use crate::io::plot::{line_chart, Series};
     let series = |sweep: &str, x: &dyn Fn(&LinksRow) -> f64| -> Vec<Series> {
         ["hold", "on-arrival"]
             .iter()
@@ -278,19 +307,5 @@ pub fn links(sc: &Scenario, drops: &[f64], out: &Path, ui: Ui) -> Result<LinksRe
         None,
     )
     .map_err(plot)?;
-    let report = LinksReport {
-        scenario: sc.name.clone(),
-        gains_method: gains.record.method.clone(),
-        trials: sc.trials,
-        steps: sc.steps,
-        tau_min: sc.links.tau_min,
-        drop_sweep_variation: sweep_var.as_str().into(),
-        variation_sweep_drop: sc.links.drop,
-        fixed_mse,
-        rho_hold,
-        on_arrival,
-        rows,
-    };
-    output::write_json(&out.join("links.json"), &report)?;
-    Ok(report)
+    Ok(())
 }

@@ -11,6 +11,7 @@ use thiserror::Error;
 
 use crate::deploy::IpcError;
 use crate::io::output::OutputError;
+#[cfg(feature = "plot")]
 use crate::io::plot::PlotError;
 use crate::math::analysis::AnalysisError;
 use crate::math::baselines::BaselineError;
@@ -25,6 +26,7 @@ pub mod compare;
 pub mod fdi_summary;
 pub mod gains;
 pub mod links;
+#[cfg(feature = "plot")]
 pub mod paper;
 pub mod simulate;
 pub mod smoke;
@@ -55,6 +57,7 @@ pub enum CommandError {
     #[error(transparent)]
     Baseline(#[from] BaselineError),
     /// `plot` could not read its folder or draw a figure (bad input: exit code 2).
+    #[cfg(feature = "plot")]
     #[error(transparent)]
     Plot(#[from] PlotError),
     #[error("{0}")]
@@ -82,7 +85,9 @@ impl CommandError {
     /// codes for the deployment.
     pub fn exit_code(&self) -> i32 {
         match self {
-            CommandError::Scenario(_) | CommandError::Input(_) | CommandError::Plot(_) => 2,
+            CommandError::Scenario(_) | CommandError::Input(_) => 2,
+            #[cfg(feature = "plot")]
+            CommandError::Plot(_) => 2,
             CommandError::Gain(GainError::File { .. } | GainError::Shape { .. } | GainError::LmiUnavailable) => 2,
             CommandError::Output(
                 OutputError::Parse { .. } | OutputError::Held { .. } | OutputError::NotADirectory { .. },
@@ -109,6 +114,11 @@ pub fn exit_code_of(e: &(dyn std::error::Error + 'static)) -> i32 {
         cur = c.source();
     }
     1
+}
+
+/// What `paper` and `plot` say in a build without the `plot` feature.
+pub fn no_plot() -> CommandError {
+    CommandError::Input("this build has no figures (build with --features plot)".into())
 }
 
 /// Loads a scenario with overrides; a thin wrapper for the CLI.

@@ -2,4 +2,5 @@
 //! output folder, and the figures (PNG and SVG) drawn from those files.
 
 pub mod output;
+#[cfg(feature = "plot")]
 pub mod plot;

@@ -9,6 +9,7 @@ pub mod bench;
 pub mod cli;
 pub mod compare;
 pub mod launch;
+#[cfg(feature = "plot")]
 pub mod paper;
 pub mod simulate;
 pub mod watch;

@@ -15,15 +15,23 @@ use std::io::Write;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
+#[cfg(feature = "tui")]
 use ratatui::backend::TestBackend;
+#[cfg(feature = "tui")]
 use ratatui::crossterm::event::{self, Event, KeyCode, KeyEventKind, KeyModifiers};
+#[cfg(feature = "tui")]
 use ratatui::layout::{Constraint, Direction, Layout};
+#[cfg(feature = "tui")]
 use ratatui::style::{Color, Modifier, Style};
+#[cfg(feature = "tui")]
 use ratatui::text::{Line, Span};
+#[cfg(feature = "tui")]
 use ratatui::widgets::{Block, Borders, Gauge, Paragraph, Row, Sparkline, Table};
+#[cfg(feature = "tui")]
 use ratatui::{Frame, Terminal};
 
 use crate::deploy::observer::{sample_json, Observer, Target, WatchState};
+#[cfg(feature = "tui")]
 use crate::deploy::payload::{MonitorKind, FDI_ISOLATED};
 use crate::deploy::IpcError;
 
@@ -84,11 +92,17 @@ pub enum WatchEnd {
 /// Runs the view on `target` until the run ends, the user quits, `limit` is reached or `stop`
 /// returns true. Returns the final state and why it ended.
 pub fn watch(target: Target, o: &WatchOptions, stop: &AtomicBool) -> Result<(WatchState, WatchEnd), IpcError> {
+    if !cfg!(feature = "tui") && o.mode != WatchMode::Json {
+        return Err(no_tui());
+    }
     let name = format!("watch{}", std::process::id());
     let obs = Observer::attach(target, &name)?;
     let mut st = WatchState::new(&obs.target.prefix);
     match o.mode {
+        #[cfg(feature = "tui")]
         WatchMode::Tui => run_tui(&obs, &mut st, o, stop).map(|e| (st, e)),
+        #[cfg(not(feature = "tui"))]
+        WatchMode::Tui => Err(no_tui()),
         WatchMode::Plain | WatchMode::Json => run_lines(&obs, &mut st, o, stop).map(|e| (st, e)),
     }
 }
@@ -141,6 +155,7 @@ fn run_lines(obs: &Observer, st: &mut WatchState, o: &WatchOptions, stop: &Atomi
                 }
             }
         } else if Instant::now() >= next_frame || st.ended || st.gone {
+            #[cfg(feature = "tui")]
             if st.last.is_some() {
                 writeln!(out, "{}", frame_text(st, o.size.0, o.size.1)).map_err(io)?;
                 shown += 1;
@@ -160,6 +175,7 @@ fn run_lines(obs: &Observer, st: &mut WatchState, o: &WatchOptions, stop: &Atomi
     }
 }
 
+#[cfg(feature = "tui")]
 fn run_tui(obs: &Observer, st: &mut WatchState, o: &WatchOptions, stop: &AtomicBool) -> Result<WatchEnd, IpcError> {
     let mut term = ratatui::try_init().map_err(|e| IpcError::io(std::path::Path::new("the terminal"), e))?;
     let r = (|| {
@@ -202,6 +218,7 @@ fn run_tui(obs: &Observer, st: &mut WatchState, o: &WatchOptions, stop: &AtomicB
     r
 }
 
+#[cfg(feature = "tui")]
 /// The frame of `st`, rendered into a `width` x `height` text (what `--plain` prints).
 pub fn frame_text(st: &WatchState, width: u16, height: u16) -> String {
     let mut t = Terminal::new(TestBackend::new(width, height)).expect("the test backend cannot fail");
@@ -216,6 +233,7 @@ pub fn frame_text(st: &WatchState, width: u16, height: u16) -> String {
     s
 }
 
+#[cfg(feature = "tui")]
 fn si(v: f64) -> String {
     if !v.is_finite() {
         "-".into()
@@ -224,6 +242,7 @@ fn si(v: f64) -> String {
     }
 }
 
+#[cfg(feature = "tui")]
 fn us(v: f64) -> String {
     if !v.is_finite() {
         "-".into()
@@ -234,6 +253,7 @@ fn us(v: f64) -> String {
     }
 }
 
+#[cfg(feature = "tui")]
 /// Draws the view of `st` (the whole frame).
 pub fn draw(f: &mut Frame, st: &WatchState) {
     let area = f.area();
@@ -387,6 +407,11 @@ pub fn draw(f: &mut Frame, st: &WatchState) {
     f.render_widget(p, rows[3]);
 }
 
+/// What `watch` says in a build without the `tui` feature, except with `--json`.
+pub fn no_tui() -> IpcError {
+    IpcError::Input("this build has no terminal view (build with --features tui; --json works)".into())
+}
+
 /// Whether stdout is a terminal the view can take.
 pub fn stdout_is_terminal() -> bool {
     use std::io::IsTerminal;
@@ -438,6 +463,7 @@ pub fn watch_command(c: &WatchCommand) -> Result<(), crate::commands::CommandErr
     };
     let stop = AtomicBool::new(false);
     let (st, end) = watch(target, &o, &stop)?;
+    #[cfg(feature = "tui")]
     if mode == WatchMode::Tui {
         // the final frame stays in the scrollback
         print!("{}", frame_text(&st, 100, 24));
