@@ -455,6 +455,9 @@ struct Graph {
     stray: Vec<String>,
 }
 
+/// Resolves a path named in a module to an absolute one (`None`: an external crate).
+type Absolute<'a> = dyn Fn(&[String], &[String]) -> Option<Vec<String>> + 'a;
+
 fn build(files: &[(String, String)]) -> Graph {
     let parsed: BTreeMap<Vec<String>, (String, Parsed)> =
         files.iter().map(|(rel, src)| (module_of(rel), (format!("lib/{rel}"), parse(&module_of(rel), src)))).collect();
@@ -506,7 +509,7 @@ fn build(files: &[(String, String)]) -> Graph {
         abs: &[String],
         modules: &BTreeSet<Vec<String>>,
         parsed: &BTreeMap<Vec<String>, (String, Parsed)>,
-        absolute: &dyn Fn(&[String], &[String]) -> Option<Vec<String>>,
+        absolute: &Absolute<'_>,
         fuel: usize,
     ) -> Vec<String> {
         let mut k = abs.len();
