@@ -27,8 +27,12 @@ fn run(cmd: Cmd, quiet: bool) -> anyhow::Result<()> {
             design(sc, method, alpha, weights, matrix_iterations, &out, bars)
         }
         Cmd::Bench { args } => bench(args, bars),
+        #[cfg(feature = "plot")]
         Cmd::Paper { sc, out, scan_max, sensor, no_compare } => paper(&sc, &out, scan_max, sensor, no_compare, bars),
+        #[cfg(feature = "plot")]
         Cmd::Plot { dir, out, sensor } => plot(&dir, out, sensor),
+        #[cfg(not(feature = "plot"))]
+        Cmd::Paper { .. } | Cmd::Plot { .. } => Err(commands::no_plot().into()),
         Cmd::Launch { args } => launch(args, quiet),
         Cmd::Watch { out, prefix, iox_config, json, plain, interval_ms, limit, timeout_s } => {
             let c = ui::watch::WatchCommand { out, prefix, iox_config, json, plain, interval_ms, limit, timeout_s };
@@ -134,6 +138,7 @@ fn bench(b: BenchArgs, bars: Ui) -> anyhow::Result<()> {
     Ok(())
 }
 
+#[cfg(feature = "plot")]
 fn paper(
     sc: &ScenarioArgs,
     out: &Path,
@@ -156,6 +161,7 @@ fn paper(
     Ok(())
 }
 
+#[cfg(feature = "plot")]
 fn plot(dir: &Path, out: Option<PathBuf>, sensor: usize) -> anyhow::Result<()> {
     let out = out.unwrap_or_else(|| dir.join("figures"));
     let _held = hold(&out)?;
@@ -234,7 +240,7 @@ fn role(r: RoleCmd) -> anyhow::Result<()> {
     use delaytrack::deploy::{link_emulator, sensor_node, supervisor, IpcError, RoleArgs};
     match &r {
         RoleCmd::FloorPeer { iox_config, payload, cpu, parent } => {
-            return Ok(delaytrack::deploy::timing::run_floor_peer(iox_config, payload, *cpu, *parent)?);
+            return Ok(delaytrack::deploy::floor::run_floor_peer(iox_config, payload, *cpu, *parent)?);
         }
         #[cfg(feature = "zenoh")]
         RoleCmd::ZenohFloorPeer { run, ports, bytes, parent } => {
@@ -249,7 +255,7 @@ fn role(r: RoleCmd) -> anyhow::Result<()> {
         _ => {}
     }
     // a role started in SCHED_FIFO (launch --rt-priority) takes no page fault in the run
-    delaytrack::deploy::timing::lock_memory_if_realtime("role");
+    delaytrack::deploy::sched::lock_memory_if_realtime("role");
     let (role, result): (&RoleArgs, _) = match &r {
         RoleCmd::Supervisor { out, role } => {
             (role, supervisor::run_supervisor(role, out).map(|s| eprint!("{}", ui::launch::supervisor(&s))))

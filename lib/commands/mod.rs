@@ -11,6 +11,7 @@ use thiserror::Error;
 
 use crate::deploy::IpcError;
 use crate::io::output::OutputError;
+#[cfg(feature = "plot")]
 use crate::io::plot::PlotError;
 use crate::math::analysis::AnalysisError;
 use crate::math::baselines::BaselineError;
@@ -26,12 +27,14 @@ pub mod compare;
 pub mod fdi_summary;
 pub mod launch;
 pub mod links;
+#[cfg(feature = "plot")]
 pub mod paper;
 pub mod simulate;
 pub mod smoke;
 
 pub use crate::run::gains::{resolve_gains, LmiInfo, OptimalInfo, ResolveError, TunedInfo};
 pub use crate::run::progress::Ui;
+pub use crate::run::simulation::ci95;
 pub use analyze::{analyze_scenario, design, design_matrix_weights, info_limit_mse, predicted_mse_scalable, replay};
 pub use compare::{compare, CompareMethod, CompareReport};
 pub use fdi_summary::{FaultSummary, FdiSummary};
@@ -55,6 +58,7 @@ pub enum CommandError {
     #[error(transparent)]
     Baseline(#[from] BaselineError),
     /// `plot` could not read its folder or draw a figure (bad input: exit code 2).
+    #[cfg(feature = "plot")]
     #[error(transparent)]
     Plot(#[from] PlotError),
     #[error("{0}")]
@@ -92,7 +96,9 @@ impl CommandError {
     /// codes for the deployment.
     pub fn exit_code(&self) -> i32 {
         match self {
-            CommandError::Scenario(_) | CommandError::Input(_) | CommandError::Plot(_) => 2,
+            CommandError::Scenario(_) | CommandError::Input(_) => 2,
+            #[cfg(feature = "plot")]
+            CommandError::Plot(_) => 2,
             CommandError::Gain(g) => g.exit_code(),
             CommandError::Output(o) => o.exit_code(),
             CommandError::Deployment(e) => e.exit_code(),
@@ -119,15 +125,9 @@ pub fn exit_code_of(e: &(dyn std::error::Error + 'static)) -> i32 {
     1
 }
 
-/// Half-width of a 95% normal confidence interval of the mean of `v`.
-pub fn ci95(v: &[f64]) -> f64 {
-    let n = v.len() as f64;
-    if v.len() < 2 {
-        return f64::NAN;
-    }
-    let m = v.iter().sum::<f64>() / n;
-    let var = v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (n - 1.0);
-    1.96 * (var / n).sqrt()
+/// What `paper` and `plot` say in a build without the `plot` feature.
+pub fn no_plot() -> CommandError {
+    CommandError::Input("this build has no figures (build with --features plot)".into())
 }
 
 /// Loads a scenario with overrides; a thin wrapper for the CLI.

@@ -4,6 +4,7 @@
 
 pub mod fault;
 pub mod gains;
+pub mod limits;
 pub mod link_model;
 pub mod overrides;
 pub mod progress;
