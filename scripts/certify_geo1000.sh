@@ -1,5 +1,5 @@
 #!/bin/sh
-# Certifies the local gain design on the shipped 1000-sensor scenario (issue 15): designs the
+# Certifies the local gain design on the shipped 1000-sensor scenario: designs the
 # gains, computes the spectral radius of the delayed closed loop by Krylov-Schur on the sparse
 # step operator (order ~117 000), and fails unless it is below 1. Takes ~20 s of CPU in release,
 # too long for a unit test. Usage: scripts/certify_geo1000.sh [path/to/delaytrack]

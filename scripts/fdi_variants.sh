@@ -1,5 +1,5 @@
 #!/bin/sh
-# FDI variants (issue 13): on paper.toml with `--fault bias:2:400:2.5 --fdi on`, TRIALS (default
+# FDI variants: on paper.toml with `--fault bias:2:400:2.5 --fdi on`, TRIALS (default
 # 100) trials per variant of `[fdi]` (the whitening order, down-weighting, the optional bias and
 # jump tests, the NIS window), one line each: detection within 10 steps, mean and max delay, false alarms per 1000
 # sensor-steps without faults, steady-state MSE over the fault-free run, and the isolated radii.

@@ -1,5 +1,5 @@
 #!/bin/sh
-# Long delays (issue 14, item 4): for every link at delay D (default 50 and 100) on paper.toml,
+# Long delays: for every link at delay D (default 50 and 100) on paper.toml,
 # times the optimal gain design with its certificate (`design --method optimal`) and prints the
 # predicted MSE beside the information limit of the same delays (`analyze --json`, with the
 # designed gains file, uniform-delay scan kept short). Run from the repository root after

@@ -1,4 +1,4 @@
-//! Issue 4: baselines, the exact predicted MSE and delay-aware certified gains, checked against
+//! Beyond the paper: baselines, the exact predicted MSE and delay-aware certified gains, checked against
 //! Monte Carlo on the paper's scenario.
 #![allow(non_snake_case)]
 

@@ -1055,7 +1055,7 @@ fn observers_reading_or_frozen_leave_the_run_byte_identical() {
     l.assert_clean();
 }
 
-/// Link models (issue 12) in lock-step: per-sample delays and drops drawn by the emulator from
+/// Link models in lock-step: per-sample delays and drops drawn by the emulator from
 /// the same per-link streams as the simulator, the receivers' hold or on-arrival rule, and the
 /// emulator's end-of-step marks give the same files as `simulate --trials 1`, byte for byte
 /// (scenario.json records the link model); and the estimates differ from the fixed-delay run

@@ -1,4 +1,4 @@
-//! Where the designs land (issue 14 item 3, issue 15), too slow for the default run:
+//! Where the designs land (matrix weights, large networks), too slow for the default run:
 //! `cargo test --release --test design_limits -- --ignored --nocapture`.
 //!
 //! - `joint_weights_multistart`: the joint weight + gain design (scalar `w_ij` on the edges,
@@ -119,7 +119,7 @@ fn geo100_local_prediction() {
     assert!(r.mse > lim);
 }
 
-/// Issue 15: the Krylov-Schur radius of geo100's delayed closed loop (local gain), for the
+/// Large networks: the Krylov-Schur radius of geo100's delayed closed loop (local gain), for the
 /// actual delays (order 11382) and every link at taubar (order 12600), against a dense
 /// eigen-solve (faer) of the same minimal augmented matrix: an independent method that cannot
 /// miss an eigenvalue the way a restarted Krylov iteration can. Hours of CPU (faer, order
@@ -155,7 +155,7 @@ fn geo100_krylov_radius_vs_dense() {
     }
 }
 
-/// Issue 15: the scalable factored prediction ([`MsePredictor::predict_factored`]) of the local
+/// Large networks: the scalable factored prediction ([`MsePredictor::predict_factored`]) of the local
 /// gain on geo100 equals the unfactored impulse response at 1e-9, and lies above the
 /// information limit; prints both times.
 #[test]
@@ -188,7 +188,7 @@ fn geo100_factored_vs_unfactored() {
     assert!(f.mse > lim);
 }
 
-/// Issue 15: the factored prediction of the local gain on geo1000 (prints value and time;
+/// Large networks: the factored prediction of the local gain on geo1000 (prints value and time;
 /// checks it lies above the information limit when that is affordable).
 #[test]
 #[ignore]
@@ -211,7 +211,7 @@ fn geo1000_factored_prediction() {
     assert!(f.mse > 0.0 && f.mse.is_finite());
 }
 
-/// Issue 14 item 3: matrix consensus weights (a `6 x 6` block per link, rows summing to the
+/// Matrix consensus weights (a `6 x 6` block per link, rows summing to the
 /// identity) designed jointly with the gains, from the joint scalar design's optimum, on
 /// paper.toml at taubar 20. Prints where each parametrisation lands against the information
 /// limit; checks that the matrix design never ends above its scalar start, stays above the
@@ -318,7 +318,7 @@ fn subspace_radius(
     (last, max_iter, change)
 }
 
-/// Issue 15: the Krylov-Schur radius of geo100's delayed closed loop (local gain), for the
+/// Large networks: the Krylov-Schur radius of geo100's delayed closed loop (local gain), for the
 /// actual delays and every link at taubar, against subspace iteration with Rayleigh-Ritz on the
 /// same block-sparse operator (an independent method that reaches the dominant eigenvalues from
 /// a different start by a different route), to 1e-8.
@@ -351,7 +351,7 @@ fn geo100_krylov_radius_vs_subspace_iteration() {
     }
 }
 
-/// Issue 15: the same check on geo1000 for the actual delays (order about 117 000; Krylov-Schur
+/// Large networks: the same check on geo1000 for the actual delays (order about 117 000; Krylov-Schur
 /// runs on `A^8` there): Krylov-Schur against subspace iteration with Rayleigh-Ritz, to 1e-8.
 #[test]
 #[ignore]

@@ -1,5 +1,5 @@
 //! The output files of the default scenario are the same bytes as those the code wrote before
-//! the library refactor of issue 16 (the fixture in `tests/fixtures/default/`, recorded on the
+//! the refactor of the library (the fixture in `tests/fixtures/default/`, recorded on the
 //! unchanged code): `simulate` (with and without a fault and FDI), `analyze --json`, `design
 //! --method tuned`, `filter` on recorded measurements, `compare` and `plot`.
 //!

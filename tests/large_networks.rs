@@ -1,4 +1,4 @@
-//! Large networks (issue 15): the shipped 100-sensor scenario with the `local` gain design.
+//! Large networks: the shipped 100-sensor scenario with the `local` gain design.
 //! The 1000-sensor certificate takes about 20 s of CPU in release and is checked by
 //! `scripts/certify_geo1000.sh` instead.
 #![allow(non_snake_case)]

@@ -1,4 +1,4 @@
-//! Link models (issue 12) end to end: `--variation`, `--processing`, `--drop` on `simulate`, and
+//! Link models end to end: `--variation`, `--processing`, `--drop` on `simulate`, and
 //! `delaytrack links`.
 
 use std::path::Path;

@@ -1,4 +1,4 @@
-//! Matrix consensus weights through the real filter (issue 14 item 3): [`SensorFilter`] with a
+//! Matrix consensus weights through the real filter: [`SensorFilter`] with a
 //! `6 x 6` block `W_ij` per link (eq. 12 with `W_ij` for `w_ij`, rows summing to `I`), built by
 //! [`make_filters`] from a scenario that carries them, against
 //!

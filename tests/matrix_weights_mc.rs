@@ -1,4 +1,4 @@
-//! The matrix-weight predicted MSE ([`MsePredictor::predict_matrix`], issue 14 item 3) against
+//! The matrix-weight predicted MSE ([`MsePredictor::predict_matrix`]) against
 //! a Monte Carlo run of the estimator it describes, written out here independently of the
 //! predictor: eq. (12)-(13) with a `6 x 6` weight per link (rows summing to `I`),
 //!

@@ -519,7 +519,7 @@ fn cases() -> Vec<Case> {
         case("gains file that does not exist", gains("method = \"file\"\npath = \"no-such-gains.json\""), "gains.path"),
         case("gains.alpha < 0", gains("method = \"tuned\"\nalpha = -0.5"), "gains.alpha"),
         case("gains.alpha = nan", gains("method = \"tuned\"\nalpha = nan"), "gains.alpha"),
-        // Link models (issue 12).
+        // Link models.
         case("links.variation unknown", format!("{BASE}\n[links]\nvariation = \"wobbly\"\n"), "links.variation"),
         case("links.processing unknown", format!("{BASE}\n[links]\nprocessing = \"later\"\n"), "links.processing"),
         case("links.drop = 1", format!("{BASE}\n[links]\ndrop = 1.0\n"), "links.drop"),

@@ -29,7 +29,7 @@
 //! newest received; none: `min(0, k - 1 - tau_ij)`, i.e. `xhat_0`). With `s* = k - 1 - tau_ij` the
 //! term is the fixed-delay one bit for bit (the same `F^(tau_ij + 1)`).
 //!
-//! With matrix consensus weights ([`SensorSpec::W`], issue 14 item 3) each link carries a `6 x 6`
+//! With matrix consensus weights ([`SensorSpec::W`]) each link carries a `6 x 6`
 //! block and eq. (12) becomes
 //!
 //! ```text

@@ -1,4 +1,4 @@
-//! Baselines for the delay-aware consensus filter (issue 4), each run on the same recorded truth
+//! Baselines for the delay-aware consensus filter, each run on the same recorded truth
 //! and measurements ([`crate::run::simulation::TrialInputs`]) as the distributed filter:
 //!
 //! - [`centralized_kf`]: one fusion centre with every sensor's measurements and no delay, the

@@ -1,4 +1,4 @@
-//! Matrix consensus weights designed jointly with the gains (issue 14 item 3; the filter runs
+//! Matrix consensus weights designed jointly with the gains (the filter runs
 //! them from a gains file that carries them, [`crate::math::filter`] and
 //! [`crate::math::gain::GainsFile::matrix_weights`]; `design --weights matrix`, `compare`'s
 //! `consensus_matrix_weights`).

@@ -1,4 +1,4 @@
-//! The predicted steady-state MSE for large networks (issue 15): the impulse response of
+//! The predicted steady-state MSE for large networks: the impulse response of
 //! [`MsePredictor`] on a factored noise input, in column batches that stay in cache.
 //!
 //! The MSE is `sum_t ||Psi(t)||_F^2 / (6N)` with `Psi(t) = C A^t B Cov(w)^(1/2)` (module docs of

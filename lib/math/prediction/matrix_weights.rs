@@ -1,4 +1,4 @@
-//! The predicted MSE with matrix consensus weights (issue 14 item 3): each link carries a
+//! The predicted MSE with matrix consensus weights: each link carries a
 //! `6 x 6` weight `W_ij` instead of `w_ij I`, rows summing to the identity, `sum_j W_ij = I`.
 //!
 //! With `prior_i(k) = W_ii F xhat_i(k-1) + sum_j W_ij F^(tau_ij+1) xhat_j(k-1-tau_ij)` the
