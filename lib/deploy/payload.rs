@@ -1,5 +1,5 @@
 //! The payloads of the deployment, defined once for every process (and documented for other
-//! iceoryx2 clients in README.md, section "Deployment").
+//! iceoryx2 clients in docs/deployment.md, section "Payloads").
 //!
 //! All are `#[repr(C)]`, [`ZeroCopySend`] and carry an explicit `type_name`, so any process (in
 //! any language) that uses the same layout and name can open the services. Every payload (or,
@@ -365,9 +365,9 @@ mod tests {
     use super::*;
     use std::mem::{align_of, offset_of, size_of};
 
-    /// The layouts documented in README.md, section "Deployment".
+    /// The layouts documented in docs/deployment.md, section "Payloads".
     #[test]
-    fn layouts_match_the_readme() {
+    fn layouts_match_the_documented_offsets() {
         assert_eq!((size_of::<Beacon>(), align_of::<Beacon>()), (48, 8));
         assert_eq!(offset_of!(Beacon, n_sensors), 40);
         assert_eq!(offset_of!(Beacon, n_values), 44);

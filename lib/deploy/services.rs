@@ -484,7 +484,7 @@ impl<T: Payload + ?Sized, H: Header> SynchronousMultiplexing for Inbox<T, H> {}
 /// empty socket: the sample is there, but every later `notify` sends nothing and the fd never
 /// becomes readable until the next `try_wait`. A `try_wait` that suffered the race always counts
 /// the intruder's event, so waiting only after a drain that consumed nothing avoids the lost
-/// wake-up (measured: README, "Lost wake-ups").
+/// wake-up (measured: docs/deployment.md, "Lost wake-ups").
 pub fn settle(inboxes: &[&dyn Drain]) -> Result<bool, IpcError> {
     let mut any = false;
     for i in inboxes {
@@ -517,7 +517,7 @@ pub fn connected(spec: &ServiceSpec, ps_pubs: usize, ps_subs: usize, notifiers: 
 mod tests {
     use super::*;
 
-    /// The README's service table: counts and buffers per service.
+    /// The service table of docs/deployment.md: counts and buffers per service.
     #[test]
     fn service_table_matches_the_readme() {
         let n = 6;
