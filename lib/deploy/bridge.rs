@@ -38,26 +38,38 @@
 //! Waiting: the Zenoh callbacks put what arrives on a channel and write an eventfd, which the
 //! bridge's WaitSet watches beside its iceoryx2 inboxes, so one thread holds every iceoryx2
 //! port and every wait is bounded (the role's timeout, in slices).
+//!
+//! Structure: [`Bridge`] (in `bridge/state.rs`) is the role as a state machine without any
+//! transport, one method per event; [`run_bridge`] is its loop over the transports, with the
+//! set-up ([`ZenohSide::open`], [`Ports::open`]), the start-up handshake ([`start_up`]) and the
+//! end ([`finish`]) beside it.
 
-use std::collections::BTreeSet;
 use std::path::Path;
 use std::sync::mpsc;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
+use iceoryx2::prelude::{ipc, Node, WaitSet, WaitSetGuard};
 use iceoryx2_bb_posix::file_descriptor::{FileDescriptor, FileDescriptorBased};
 use iceoryx2_bb_posix::file_descriptor_set::SynchronousMultiplexing;
-use serde::Serialize;
+use zenoh::liveliness::LivelinessToken;
+use zenoh::pubsub::{Publisher, Subscriber};
 use zenoh::qos::CongestionControl;
+use zenoh::query::Queryable;
 use zenoh::sample::SampleKind;
 use zenoh::Wait;
 
 use super::domain::Domain;
-use super::histogram::{Histogram, Percentiles};
-use super::lifecycle::{mono_ns, waitset};
+use super::lifecycle::{mono_ns, waitset, Waiter};
 use super::payload::*;
-use super::services::{settle, Inbox, Outbox, ServiceKind};
+use super::services::{settle, Drain, Inbox, Outbox, ServiceKind};
 use super::{Ctx, IpcError, RoleArgs, RoleContext};
+
+mod state;
+pub use state::{
+    beacon_from_bytes, beacon_to_bytes, estimates_from_bytes, from_bytes, needed, to_bytes, Bridge, BridgeStats,
+    ClockFit, Incoming, Out, Token, Wire, CLOCK_PINGS, ESTIMATE_BYTES, NOTIFY_EVERY,
+};
 
 /// Batches in the transmission queue of the data priority of a Zenoh link (Zenoh's default 2,
 /// its most 16): room for the express puts of several passes before a put waits for the link.
@@ -69,51 +81,6 @@ pub const LEASE_MS: u64 = 1000;
 /// How long a bridge that ends normally keeps its session open after its `bye` token, so that
 /// the token reaches every peer before the link closes.
 const LINGER: Duration = Duration::from_millis(100);
-
-/// A payload that crosses hosts as its bytes.
-pub trait Wire: Copy {}
-impl Wire for Beacon {}
-impl Wire for Estimate {}
-impl Wire for Report {}
-
-/// The bytes of `x`.
-pub fn to_bytes<T: Wire>(x: &T) -> &[u8] {
-    // SAFETY: every Wire type is #[repr(C)] with its padding written out as fields, so all of
-    // its size_of::<T>() bytes are initialised.
-    unsafe { std::slice::from_raw_parts((x as *const T).cast::<u8>(), std::mem::size_of::<T>()) }
-}
-
-/// The payload in `b`, if it has the payload's size.
-pub fn from_bytes<T: Wire>(b: &[u8]) -> Option<T> {
-    if b.len() != std::mem::size_of::<T>() {
-        return None;
-    }
-    // SAFETY: the length is checked; every bit pattern is a valid Wire type (integers and f64
-    // only); read_unaligned copes with any alignment of the buffer.
-    Some(unsafe { std::ptr::read_unaligned(b.as_ptr().cast::<T>()) })
-}
-
-/// A beacon as it crosses hosts: its header's bytes, then its values' (native f64s).
-pub fn beacon_to_bytes(head: &Beacon, values: &[f64]) -> Vec<u8> {
-    let mut b = Vec::with_capacity(std::mem::size_of::<Beacon>() + 8 * values.len());
-    b.extend_from_slice(to_bytes(head));
-    for v in values {
-        b.extend_from_slice(&v.to_ne_bytes());
-    }
-    b
-}
-
-/// The beacon in `b`, if its size is the header's plus its `n_values` values.
-pub fn beacon_from_bytes(b: &[u8]) -> Option<(Beacon, Vec<f64>)> {
-    let h = std::mem::size_of::<Beacon>();
-    let head: Beacon = from_bytes(b.get(..h)?)?;
-    let rest = &b[h..];
-    if rest.len() != 8 * head.n_values as usize {
-        return None;
-    }
-    let values = rest.chunks_exact(8).map(|c| f64::from_ne_bytes(c.try_into().expect("8 bytes"))).collect();
-    Some((head, values))
-}
 
 /// An eventfd that the Zenoh callbacks write and the bridge's WaitSet watches.
 #[derive(Debug)]
@@ -161,80 +128,22 @@ impl FileDescriptorBased for Wake {
 
 impl SynchronousMultiplexing for Wake {}
 
-/// What the Zenoh callbacks hand to the bridge's thread.
-#[derive(Debug)]
-enum Incoming {
-    Beacon(Vec<u8>),
-    /// Estimates of another domain, [`ESTIMATE_BYTES`] each, back to back.
-    Estimates(Vec<u8>),
-    Report(Vec<u8>),
-    /// A liveliness token of domain `d` appeared (`true`) or went away (`false`).
-    Token {
-        what: Token,
-        d: usize,
-        put: bool,
-    },
-}
-
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum Token {
-    Alive,
-    Ready,
-    Bye,
-}
-
-/// `bridge.json` in the domain's output folder: what crossed and how long the hop took.
-#[derive(Debug, Clone, Serialize)]
-pub struct BridgeStats {
-    pub host: String,
-    pub domain: usize,
-    /// Estimates of other domains republished here.
-    pub estimates_in: u64,
-    /// Local estimates sent to other domains.
-    pub estimates_out: u64,
-    pub beacons: u64,
-    pub reports: u64,
-    /// Cross-domain hop: the sender's send time to the republication here, us (one clock:
-    /// meaningful when the domains share a machine, as under `launch --hosts K`).
-    pub cross_domain_estimate_us: Percentiles,
-    /// The supervisor's domain's `CLOCK_MONOTONIC` minus this domain's, ns, measured at start-up
-    /// ([`clock_offset`]; `None` on the supervisor's domain). On one machine the true offset is
-    /// 0, so it stays within half the round trip.
-    pub clock_offset_ns: Option<i64>,
-    /// The round trip of that measurement, ns.
-    pub clock_rtt_ns: Option<u64>,
-}
-
-/// Round trips of the start-up clock exchange; the one with the shortest round trip is kept.
-pub const CLOCK_PINGS: usize = 8;
-
-/// The offset of the supervisor's domain's clock from this one's, NTP-style: a query sent at
-/// `t0` (local clock), answered with the peer's clock `t1`, back at `t2`; offset `t1 - (t0 +
-/// t2) / 2`, error at most half the round trip `t2 - t0`. Of [`CLOCK_PINGS`] exchanges the one
-/// with the shortest round trip is kept. Returns `(offset_ns, rtt_ns)`; retries until `deadline`
-/// while the peer's queryable is not there yet.
+/// The offset of the supervisor's domain's clock from this one's ([`ClockFit`]): queries `key`
+/// until [`CLOCK_PINGS`] replies came; retries until `deadline` while the peer's queryable is
+/// not there yet. Returns `(offset_ns, rtt_ns)`.
 fn clock_offset(session: &zenoh::Session, key: &str, deadline: Instant) -> Option<(i64, u64)> {
-    let mut best: Option<(i64, u64)> = None;
-    let mut got = 0;
-    while got < CLOCK_PINGS && Instant::now() < deadline {
+    let mut fit = ClockFit::default();
+    while !fit.done() && Instant::now() < deadline {
         let t0 = mono_ns();
-        let Ok(replies) = session.get(key).timeout(Duration::from_millis(500)).wait() else { return best };
+        let Ok(replies) = session.get(key).timeout(Duration::from_millis(500)).wait() else { return fit.best() };
         let answer = replies.recv().ok().and_then(|r| r.into_result().ok());
         let t2 = mono_ns();
         match answer.and_then(|s| <[u8; 8]>::try_from(&*s.payload().to_bytes()).ok()) {
-            Some(b) => {
-                let t1 = u64::from_le_bytes(b) as i128;
-                let offset = (t1 - (t0 as i128 + t2 as i128) / 2) as i64;
-                let rtt = t2 - t0;
-                if best.is_none_or(|(_, r)| rtt < r) {
-                    best = Some((offset, rtt));
-                }
-                got += 1;
-            }
+            Some(b) => fit.on_reply(t0, u64::from_le_bytes(b), t2),
             None => std::thread::sleep(Duration::from_millis(20)),
         }
     }
-    best
+    fit.best()
 }
 
 /// The Zenoh configuration of domain `dom`: a peer, no multicast or gossip scouting, listening
@@ -281,535 +190,355 @@ fn zerr(role: &str, what: &str) -> impl FnOnce(zenoh::Error) -> IpcError {
     move |e| IpcError::Protocol { role, msg: format!("Zenoh failed while {what}: {e}") }
 }
 
-/// Runs domain `--host`'s bridge until the run ends (the exit beacon) or a domain is lost.
-pub fn run_bridge(args: &RoleArgs, out: Option<&Path>) -> Result<(), IpcError> {
-    let host = args.host.clone().unwrap_or_default();
-    let role = format!("bridge {host}");
-    let cx = RoleContext::load(&role, args)?;
-    let dom = cx.domain.clone().ok_or_else(|| IpcError::Input(format!("{role}: needs --deployment and --host")))?;
-    let n = cx.sc.n();
-    let base = format!("delaytrack/{}", dom.run);
-    let sup = dom.has_supervisor();
-    // the remote senders whose estimates this domain needs: all of them where the supervisor
-    // is, else the neighbours of the local sensors
-    let mut need = vec![sup; n];
-    for i in dom.sensors() {
-        for &j in cx.sc.system.graph.neighbors(i) {
-            need[j] = true;
-        }
-    }
-    for (i, x) in need.iter_mut().enumerate() {
-        *x &= !dom.local(i);
-    }
+/// The Zenoh side of a bridge: the session, what its callbacks deliver (a channel and the
+/// eventfd that wakes the bridge), its declarations (kept until the end: dropping one undeclares
+/// it) and its publishers.
+struct ZenohSide {
+    role: String,
+    /// `delaytrack/<run>`.
+    base: String,
+    me: usize,
+    session: zenoh::Session,
+    wake: Arc<Wake>,
+    rx: mpsc::Receiver<Incoming>,
+    subscribers: Vec<Subscriber<()>>,
+    tokens: Vec<Subscriber<()>>,
+    _alive: LivelinessToken,
+    _clock: Queryable<()>,
+    estimates: Publisher<'static>,
+    beacon: Option<Publisher<'static>>,
+    report: Option<Publisher<'static>>,
+}
 
-    let session = open_session(&role, &dom, cx.timeout)?;
-    let wake = Arc::new(Wake::new(&role)?);
-    let (tx, rx) = mpsc::channel::<Incoming>();
-    let deliver = {
-        let (tx, wake) = (tx.clone(), wake.clone());
-        move |m: Incoming| {
-            if tx.send(m).is_ok() {
-                wake.notify();
+impl ZenohSide {
+    /// Opens the session; subscribes to the beacons (elsewhere than the supervisor's domain), the
+    /// other domains' estimates, the reports (on the supervisor's domain) and the liveliness
+    /// tokens; declares `alive`, the clock queryable and the publishers.
+    fn open(role: &str, dom: &Domain, timeout: Duration) -> Result<Self, IpcError> {
+        let (base, me, sup) = (format!("delaytrack/{}", dom.run), dom.index, dom.has_supervisor());
+        let session = open_session(role, dom, timeout)?;
+        let wake = Arc::new(Wake::new(role)?);
+        let (tx, rx) = mpsc::channel::<Incoming>();
+        let deliver = {
+            let wake = wake.clone();
+            move |m: Incoming| {
+                if tx.send(m).is_ok() {
+                    wake.notify();
+                }
             }
-        }
-    };
-    let tail = |s: &zenoh::sample::Sample| -> Option<usize> { s.key_expr().as_str().rsplit('/').next()?.parse().ok() };
-
-    // Zenoh subscribers (kept until the end: dropping one undeclares it)
-    let mut subscribers = Vec::new();
-    let mut subscribe = |key: String, make: fn(Vec<u8>) -> Incoming, filter: Option<Vec<bool>>| {
-        let deliver = deliver.clone();
-        let s = session
-            .declare_subscriber(key.clone())
-            .callback(move |s| {
-                if let Some(f) = &filter {
-                    if !tail(&s).is_some_and(|i| f.get(i).copied().unwrap_or(false)) {
+        };
+        let tail =
+            |s: &zenoh::sample::Sample| -> Option<usize> { s.key_expr().as_str().rsplit('/').next()?.parse().ok() };
+        let mut subscribers = Vec::new();
+        let k = dom.hosts.len();
+        let mut subscribe = |key: String, make: fn(Vec<u8>) -> Incoming, from_others: bool| {
+            let deliver = deliver.clone();
+            let s = session
+                .declare_subscriber(key.clone())
+                .callback(move |s| {
+                    if from_others && !tail(&s).is_some_and(|d| d != me && d < k) {
                         return;
                     }
-                }
-                deliver(make(s.payload().to_bytes().into_owned()));
-            })
-            .wait()
-            .map_err(zerr(&role, &format!("subscribing to {key}")))?;
-        subscribers.push(s);
-        Ok::<(), IpcError>(())
-    };
-    if !sup {
-        subscribe(format!("{base}/beacon"), Incoming::Beacon, None)?;
-    }
-    let others: Vec<bool> = (0..dom.hosts.len()).map(|d| d != dom.index).collect();
-    subscribe(format!("{base}/estimate/*"), Incoming::Estimates, Some(others))?;
-    if sup {
-        subscribe(format!("{base}/report/*"), Incoming::Report, None)?;
-    }
-    let mut tokens_subs = Vec::new();
-    for (what, name) in [(Token::Alive, "alive"), (Token::Ready, "ready"), (Token::Bye, "bye")] {
-        let deliver = deliver.clone();
-        let key = format!("{base}/{name}/*");
-        let s = session
-            .liveliness()
-            .declare_subscriber(key.clone())
-            .history(true)
-            .callback(move |s| {
-                if let Some(d) = tail(&s) {
-                    deliver(Incoming::Token { what, d, put: s.kind() == SampleKind::Put });
-                }
-            })
-            .wait()
-            .map_err(zerr(&role, &format!("subscribing to the liveliness of {key}")))?;
-        tokens_subs.push(s);
-    }
-    let me = dom.index;
-    let _alive = session
-        .liveliness()
-        .declare_token(format!("{base}/alive/{me}"))
-        .wait()
-        .map_err(zerr(&role, "declaring its liveliness token"))?;
-    let publisher = |key: String| {
-        session
-            .declare_publisher(key.clone())
-            .congestion_control(CongestionControl::Block)
-            .express(true)
-            .wait()
-            .map_err(zerr(&role, &format!("declaring the publisher of {key}")))
-    };
-    let est_pub = EstimatePub {
-        publisher: publisher(format!("{base}/estimate/{}", dom.index))?,
-        local: (0..n).map(|i| dom.local(i)).collect(),
-        buf: Vec::new(),
-    };
-    let mut est_pub = est_pub;
-    let beacon_pub = if sup { Some(publisher(format!("{base}/beacon"))?) } else { None };
-    let report_pub = if sup { None } else { Some(publisher(format!("{base}/report/{me}"))?) };
-
-    // iceoryx2 ports of this domain
-    let node = cx.node(&format!("bridge-{me}"))?;
-    let est_out = Outbox::<Estimate>::open(&node, &role, &cx.spec(ServiceKind::Estimate), cx.timeout)?;
-    let est_in = Inbox::<Estimate>::open(&node, &role, &cx.spec(ServiceKind::Estimate))?;
-    let (beacon_out, report_in, report_out) = if sup {
-        (None, None, Some(Outbox::<Report>::open(&node, &role, &cx.spec(ServiceKind::Report), cx.timeout)?))
-    } else {
-        (
-            Some(Outbox::<[f64], Beacon>::open(&node, &role, &cx.spec(ServiceKind::Beacon), cx.timeout)?),
-            Some(Inbox::<Report>::open(&node, &role, &cx.spec(ServiceKind::Report))?),
-            None,
-        )
-    };
-    let mut peers = Peers::new(&dom);
-    let mut stats = BridgeStats {
-        host: dom.name().to_string(),
-        domain: me,
-        estimates_in: 0,
-        estimates_out: 0,
-        beacons: 0,
-        reports: 0,
-        cross_domain_estimate_us: Histogram::default().summary_us(),
-        clock_offset_ns: None,
-        clock_rtt_ns: None,
-    };
-    // every bridge answers clock queries with its CLOCK_MONOTONIC (8 bytes, little-endian)
-    let _clock = session
-        .declare_queryable(format!("{base}/clock/{me}"))
-        .callback(|q| {
-            let _ = q.reply(q.key_expr().clone(), mono_ns().to_le_bytes().to_vec()).wait();
-        })
-        .wait()
-        .map_err(zerr(&role, "declaring its clock queryable"))?;
-    let mut h_cross = Histogram::default();
-    let mut waiter = cx.waiter();
-
-    // start-up. Elsewhere: every local port connected, then `ready`. On the supervisor's domain:
-    // every other domain ready, then the beacon inbox (the supervisor waits for it).
-    let mut pending = std::collections::VecDeque::new();
-    let mut _ready = None;
-    if sup {
-        let ws0 = waitset(&role)?;
-        let _gw = ws0.attach_notification(&*wake).ctx(&role, "attaching the Zenoh wake-up")?;
-        while !peers.all_ready() {
-            wake.clear();
-            while let Ok(m) = rx.try_recv() {
-                match m {
-                    Incoming::Token { what, d, put } => peers.on_token(what, d, put, false)?,
-                    m => pending.push_back(m),
-                }
-            }
-            if !peers.all_ready() {
-                waiter.wait(&ws0, || peers.waiting_for(true, false))?;
-            }
-        }
-    } else {
-        let ws0 = waitset(&role)?;
-        super::supervisor::wait_for_connections(&cx, &node, &cx.specs(), &ws0)?;
-        let deadline = Instant::now() + cx.timeout;
-        if let Some((offset, rtt)) = clock_offset(&session, &format!("{base}/clock/{}", dom.supervisor), deadline) {
-            (stats.clock_offset_ns, stats.clock_rtt_ns) = (Some(offset), Some(rtt));
-        }
-        _ready = Some(
-            session
-                .liveliness()
-                .declare_token(format!("{base}/ready/{me}"))
+                    deliver(make(s.payload().to_bytes().into_owned()));
+                })
                 .wait()
-                .map_err(zerr(&role, "declaring its ready token"))?,
-        );
-    }
-    let beacon_in =
-        if sup { Some(Inbox::<[f64], Beacon>::open(&node, &role, &cx.spec(ServiceKind::Beacon))?) } else { None };
-    let ws = waitset(&role)?;
-    let _gw = ws.attach_notification(&*wake).ctx(&role, "attaching the Zenoh wake-up")?;
-    let _ge = ws.attach_notification(&est_in).ctx(&role, "attaching the estimate inbox")?;
-    let _gr = match &report_in {
-        Some(r) => Some(ws.attach_notification(r).ctx(&role, "attaching the report inbox")?),
-        None => None,
-    };
-    let _gb = match &beacon_in {
-        Some(b) => Some(ws.attach_notification(b).ctx(&role, "attaching the beacon inbox")?),
-        None => None,
-    };
-    let mut exit_seen = false;
-    // estimates republished up to the last notification: the bridge notifies only for what it
-    // republished (its own listener hears the notification too, so one on every pass would wake
-    // it again at once and it would never sleep)
-    let mut notified = 0u64;
-    loop {
-        wake.clear();
-        est_in.drain()?;
-        if let Some(r) = &report_in {
-            r.drain()?;
-        }
-        if let Some(b) = &beacon_in {
-            b.drain()?;
-        }
-        // from the other domains
-        while let Some(m) = pending.pop_front().or_else(|| rx.try_recv().ok()) {
-            waiter.progressed(false, mono_ns());
-            match m {
-                Incoming::Token { what, d, put } => peers.on_token(what, d, put, exit_seen)?,
-                Incoming::Beacon(b) => {
-                    let (b, values) = beacon_from_bytes(&b).ok_or_else(|| IpcError::Protocol {
-                        role: role.clone(),
-                        msg: format!("a beacon of {} bytes from Zenoh, not a header and its values", b.len()),
-                    })?;
-                    let exit = b.kind == BeaconKind::Exit as u32;
-                    let out = beacon_out.as_ref().expect("beacons come in only where the supervisor is not");
-                    out.send_slice(b, &values)?;
-                    out.notify()?;
-                    stats.beacons += 1;
-                    exit_seen |= exit;
-                }
-                Incoming::Estimates(b) => {
-                    let batch = estimates_from_bytes(&b).ok_or_else(|| IpcError::Protocol {
-                        role: role.clone(),
-                        msg: format!(
-                            "estimates of {} bytes from Zenoh, not a whole number of {ESTIMATE_BYTES}-byte estimates",
-                            b.len()
-                        ),
-                    })?;
-                    for e in batch {
-                        if !need.get(e.sender as usize).copied().unwrap_or(false) {
-                            continue;
-                        }
-                        h_cross.record(mono_ns().saturating_sub(e.send_time_ns));
-                        // the bridge reads its own republished estimates too: empty its inbox
-                        // first, so that its own queue never holds the send back (the local
-                        // estimates found go out with this pass's batch)
-                        est_pub.collect(&est_in, &mut stats, &mut waiter)?;
-                        est_out.send(e)?;
-                        stats.estimates_in += 1;
-                        if stats.estimates_in - notified >= NOTIFY_EVERY {
-                            est_out.notify()?;
-                            notified = stats.estimates_in;
-                        }
-                    }
-                    // the receivers hear of a batch as soon as it is republished: a send to
-                    // a full queue blocks until its receiver reads, and a receiver that was
-                    // never notified sleeps on
-                    if stats.estimates_in > notified {
-                        est_out.notify()?;
-                        notified = stats.estimates_in;
-                    }
-                }
-                Incoming::Report(r) => {
-                    let r: Report = decode(&role, &r, "report")?;
-                    let out = report_out.as_ref().expect("reports come in only where the supervisor is");
-                    out.send_with(r)?;
-                    out.notify()?;
-                    stats.reports += 1;
-                }
-            }
-        }
-        // to the other domains
-        est_pub.collect(&est_in, &mut stats, &mut waiter)?;
-        est_pub.flush(&role)?;
-        if let Some(r) = &report_in {
-            while let Some(s) = r.receive()? {
-                waiter.progressed(r.noticed(), s.send_time_ns);
-                let p = report_pub.as_ref().expect("a report publisher where the supervisor is not");
-                p.put(to_bytes(&*s)).wait().map_err(zerr(&role, "publishing a report"))?;
-                stats.reports += 1;
-            }
-        }
-        if let Some(b) = &beacon_in {
-            while let Some(s) = b.receive()? {
-                let head = s.user_header();
-                waiter.progressed(b.noticed(), head.send_time_ns);
-                let p = beacon_pub.as_ref().expect("a beacon publisher where the supervisor is");
-                p.put(beacon_to_bytes(head, s.payload())).wait().map_err(zerr(&role, "publishing a beacon"))?;
-                stats.beacons += 1;
-                exit_seen |= head.kind == BeaconKind::Exit as u32;
-            }
-        }
-        if exit_seen {
-            break;
-        }
-        let inboxes: Vec<&dyn super::services::Drain> = match (&report_in, &beacon_in) {
-            (Some(r), _) => vec![&est_in, r],
-            (None, Some(b)) => vec![&est_in, b],
-            (None, None) => vec![&est_in],
+                .map_err(zerr(role, &format!("subscribing to {key}")))?;
+            subscribers.push(s);
+            Ok::<(), IpcError>(())
         };
-        if !settle(&inboxes)? {
-            waiter.wait(&ws, || peers.waiting_for(sup, beacon_in.is_some()))?;
+        if !sup {
+            subscribe(format!("{base}/beacon"), Incoming::Beacon, false)?;
         }
+        subscribe(format!("{base}/estimate/*"), Incoming::Estimates, true)?;
+        if sup {
+            subscribe(format!("{base}/report/*"), Incoming::Report, false)?;
+        }
+        let mut tokens = Vec::new();
+        for (what, name) in [(Token::Alive, "alive"), (Token::Ready, "ready"), (Token::Bye, "bye")] {
+            let deliver = deliver.clone();
+            let key = format!("{base}/{name}/*");
+            let s = session
+                .liveliness()
+                .declare_subscriber(key.clone())
+                .history(true)
+                .callback(move |s| {
+                    if let Some(d) = tail(&s) {
+                        deliver(Incoming::Token { what, d, put: s.kind() == SampleKind::Put });
+                    }
+                })
+                .wait()
+                .map_err(zerr(role, &format!("subscribing to the liveliness of {key}")))?;
+            tokens.push(s);
+        }
+        let _alive = token(&session, role, &format!("{base}/alive/{me}"), "declaring its liveliness token")?;
+        let publisher = |key: String| {
+            session
+                .declare_publisher(key.clone())
+                .congestion_control(CongestionControl::Block)
+                .express(true)
+                .wait()
+                .map_err(zerr(role, &format!("declaring the publisher of {key}")))
+        };
+        let estimates = publisher(format!("{base}/estimate/{me}"))?;
+        let beacon = if sup { Some(publisher(format!("{base}/beacon"))?) } else { None };
+        let report = if sup { None } else { Some(publisher(format!("{base}/report/{me}"))?) };
+        // every bridge answers clock queries with its CLOCK_MONOTONIC (8 bytes, little-endian)
+        let _clock = session
+            .declare_queryable(format!("{base}/clock/{me}"))
+            .callback(|q| {
+                let _ = q.reply(q.key_expr().clone(), mono_ns().to_le_bytes().to_vec()).wait();
+            })
+            .wait()
+            .map_err(zerr(role, "declaring its clock queryable"))?;
+        let role = role.to_string();
+        Ok(ZenohSide {
+            role,
+            base,
+            me,
+            session,
+            wake,
+            rx,
+            subscribers,
+            tokens,
+            _alive,
+            _clock,
+            estimates,
+            beacon,
+            report,
+        })
     }
 
-    // the end: say bye; where the supervisor is, wait (bounded) until every other domain has
-    // taken the exit beacon and left, so that it is never cut off before it arrives
-    let _bye =
-        session.liveliness().declare_token(format!("{base}/bye/{me}")).wait().map_err(zerr(&role, "saying bye"))?;
-    if sup {
-        let until = Instant::now() + cx.timeout.min(Duration::from_secs(5));
-        while !peers.all_gone() && Instant::now() < until {
-            if let Ok(Incoming::Token { what, d, put }) = rx.recv_timeout(Duration::from_millis(20)) {
-                peers.on_token(what, d, put, true)?;
+    /// Declares the liveliness token `<base>/<name>/<me>`.
+    fn declare(&self, name: &str, what: &str) -> Result<LivelinessToken, IpcError> {
+        token(&self.session, &self.role, &format!("{}/{name}/{}", self.base, self.me), what)
+    }
+
+    /// Publishes one of the bridge's puts.
+    fn put(&self, o: Out) -> Result<(), IpcError> {
+        let (p, b, what) = match o {
+            Out::PutEstimates(b) => {
+                let n = b.len() / ESTIMATE_BYTES;
+                (Some(&self.estimates), b, format!("publishing a batch of {n} estimates"))
+            }
+            Out::PutBeacon(b) => (self.beacon.as_ref(), b, "publishing a beacon".into()),
+            Out::PutReport(b) => (self.report.as_ref(), b, "publishing a report".into()),
+            o => unreachable!("not a Zenoh put: {o:?}"),
+        };
+        let p = p.expect("a publisher for each put the bridge makes on its domain");
+        p.put(b).wait().map_err(zerr(&self.role, &what))
+    }
+
+    /// Undeclares the subscribers and closes the session.
+    fn close(self) {
+        drop(self.subscribers);
+        drop(self.tokens);
+        let _ = self.session.close().wait();
+    }
+}
+
+fn token(session: &zenoh::Session, role: &str, key: &str, what: &str) -> Result<LivelinessToken, IpcError> {
+    session.liveliness().declare_token(key.to_string()).wait().map_err(zerr(role, what))
+}
+
+/// The domain's iceoryx2 ports. The estimate service is both ways (the bridge republishes remote
+/// estimates into it and reads the local ones from it); the beacon service is read on the
+/// supervisor's domain (opened once the handshake is over) and written elsewhere; the report
+/// service the other way round.
+struct Ports {
+    est_out: Outbox<Estimate>,
+    est_in: Inbox<Estimate>,
+    beacon_out: Option<Outbox<[f64], Beacon>>,
+    beacon_in: Option<Inbox<[f64], Beacon>>,
+    report_out: Option<Outbox<Report>>,
+    report_in: Option<Inbox<Report>>,
+}
+
+impl Ports {
+    fn open(cx: &RoleContext, node: &Node<ipc::Service>, role: &str, sup: bool) -> Result<Self, IpcError> {
+        let spec = |k| cx.spec(k);
+        Ok(Ports {
+            est_out: Outbox::open(node, role, &spec(ServiceKind::Estimate), cx.timeout)?,
+            est_in: Inbox::open(node, role, &spec(ServiceKind::Estimate))?,
+            beacon_out: if sup {
+                None
+            } else {
+                Some(Outbox::open(node, role, &spec(ServiceKind::Beacon), cx.timeout)?)
+            },
+            beacon_in: None,
+            report_out: if sup {
+                Some(Outbox::open(node, role, &spec(ServiceKind::Report), cx.timeout)?)
+            } else {
+                None
+            },
+            report_in: if sup { None } else { Some(Inbox::open(node, role, &spec(ServiceKind::Report))?) },
+        })
+    }
+
+    fn inboxes(&self) -> Vec<&dyn Drain> {
+        let mut v: Vec<&dyn Drain> = vec![&self.est_in];
+        v.extend(self.report_in.as_ref().map(|r| r as &dyn Drain).or(self.beacon_in.as_ref().map(|b| b as &dyn Drain)));
+        v
+    }
+
+    /// The WaitSet's attachments: the Zenoh wake-up and the inboxes.
+    fn attach<'a>(
+        &'a self,
+        ws: &'a WaitSet<ipc::Service>,
+        wake: &'a Wake,
+        role: &str,
+    ) -> Result<Vec<WaitSetGuard<'a, 'a, ipc::Service>>, IpcError> {
+        let mut g = vec![ws.attach_notification(wake).ctx(role, "attaching the Zenoh wake-up")?];
+        g.push(ws.attach_notification(&self.est_in).ctx(role, "attaching the estimate inbox")?);
+        if let Some(r) = &self.report_in {
+            g.push(ws.attach_notification(r).ctx(role, "attaching the report inbox")?);
+        }
+        if let Some(b) = &self.beacon_in {
+            g.push(ws.attach_notification(b).ctx(role, "attaching the beacon inbox")?);
+        }
+        Ok(g)
+    }
+
+    fn drain(&self) -> Result<(), IpcError> {
+        self.inboxes().iter().try_for_each(|i| i.drain_events().map(|_| ()))
+    }
+
+    /// Empties the estimate inbox into the bridge (local estimates join the batch).
+    fn collect(&self, me: &mut Bridge, waiter: &mut Waiter) -> Result<(), IpcError> {
+        while let Some(e) = self.est_in.receive()? {
+            if me.on_local_estimate(&e) {
+                waiter.progressed(self.est_in.noticed(), e.send_time_ns);
+            }
+        }
+        Ok(())
+    }
+
+    /// Carries out one of the bridge's actions.
+    fn apply(&self, o: Out, me: &mut Bridge, z: &ZenohSide, waiter: &mut Waiter) -> Result<(), IpcError> {
+        match o {
+            Out::Republish(e) => {
+                self.collect(me, waiter)?;
+                self.est_out.send(e)
+            }
+            Out::NotifyEstimates => self.est_out.notify(),
+            Out::Beacon(b, values) => {
+                let out = self.beacon_out.as_ref().expect("beacons come in only where the supervisor is not");
+                out.send_slice(b, &values)?;
+                out.notify()
+            }
+            Out::Report(r) => {
+                let out = self.report_out.as_ref().expect("reports come in only where the supervisor is");
+                out.send_with(r)?;
+                out.notify()
+            }
+            o => z.put(o),
+        }
+    }
+}
+
+/// Start-up. Elsewhere than the supervisor's domain: every local port connected, the clock
+/// measured, then `ready` (returned: it lives until the end). On the supervisor's domain: every
+/// other domain ready, then the beacon inbox (the supervisor waits for it).
+fn start_up(
+    cx: &RoleContext,
+    node: &Node<ipc::Service>,
+    z: &ZenohSide,
+    ports: &mut Ports,
+    me: &mut Bridge,
+    waiter: &mut Waiter,
+) -> Result<Option<LivelinessToken>, IpcError> {
+    let ws0 = waitset(&z.role)?;
+    if me.is_supervisor_domain() {
+        let _gw = ws0.attach_notification(&*z.wake).ctx(&z.role, "attaching the Zenoh wake-up")?;
+        while !me.all_ready() {
+            z.wake.clear();
+            while let Ok(m) = z.rx.try_recv() {
+                me.on_incoming(m, mono_ns())?;
+            }
+            if !me.all_ready() {
+                waiter.wait(&ws0, || me.waiting_for())?;
+            }
+        }
+        me.start();
+        ports.beacon_in = Some(Inbox::open(node, &z.role, &cx.spec(ServiceKind::Beacon))?);
+        return Ok(None);
+    }
+    super::supervisor::wait_for_connections(cx, node, &cx.specs(), &ws0)?;
+    let sup = cx.domain.as_ref().expect("a multi-host role has a domain").supervisor;
+    let deadline = Instant::now() + cx.timeout;
+    if let Some((offset, rtt)) = clock_offset(&z.session, &format!("{}/clock/{sup}", z.base), deadline) {
+        me.on_clock(offset, rtt);
+    }
+    Ok(Some(z.declare("ready", "declaring its ready token")?))
+}
+
+/// The end: say bye; where the supervisor is, wait (bounded) until every other domain has taken
+/// the exit beacon and left, so that it is never cut off before it arrives.
+fn finish(z: &ZenohSide, me: &mut Bridge, timeout: Duration) -> Result<LivelinessToken, IpcError> {
+    let bye = z.declare("bye", "saying bye")?;
+    if me.is_supervisor_domain() {
+        let until = Instant::now() + timeout.min(Duration::from_secs(5));
+        while !me.all_gone() && Instant::now() < until {
+            if let Ok(Incoming::Token { what, d, put }) = z.rx.recv_timeout(Duration::from_millis(20)) {
+                me.on_token(what, d, put)?;
             }
         }
     }
     std::thread::sleep(LINGER);
-    stats.cross_domain_estimate_us = h_cross.summary_us();
+    Ok(bye)
+}
+
+/// Runs domain `--host`'s bridge until the run ends (the exit beacon) or a domain is lost.
+pub fn run_bridge(args: &RoleArgs, out: Option<&Path>) -> Result<(), IpcError> {
+    let role = format!("bridge {}", args.host.clone().unwrap_or_default());
+    let cx = RoleContext::load(&role, args)?;
+    let dom = cx.domain.clone().ok_or_else(|| IpcError::Input(format!("{role}: needs --deployment and --host")))?;
+    let mut me = Bridge::new(&role, &dom, needed(&cx.sc, &dom));
+    let z = ZenohSide::open(&role, &dom, cx.timeout)?;
+    let node = cx.node(&format!("bridge-{}", dom.index))?;
+    let mut ports = Ports::open(&cx, &node, &role, dom.has_supervisor())?;
+    let mut waiter = cx.waiter();
+    let _ready = start_up(&cx, &node, &z, &mut ports, &mut me, &mut waiter)?;
+    let ws = waitset(&role)?;
+    let guards = ports.attach(&ws, &z.wake, &role)?;
+    loop {
+        z.wake.clear();
+        ports.drain()?;
+        // from the other domains (first what came during the handshake)
+        while let Some(m) = me.next_pending().or_else(|| z.rx.try_recv().ok()) {
+            waiter.progressed(false, mono_ns());
+            for o in me.on_incoming(m, mono_ns())? {
+                ports.apply(o, &mut me, &z, &mut waiter)?;
+            }
+        }
+        // to the other domains
+        ports.collect(&mut me, &mut waiter)?;
+        if let Some(o) = me.flush() {
+            z.put(o)?;
+        }
+        if let Some(r) = &ports.report_in {
+            while let Some(s) = r.receive()? {
+                waiter.progressed(r.noticed(), s.send_time_ns);
+                z.put(me.on_local_report(&s))?;
+            }
+        }
+        if let Some(b) = &ports.beacon_in {
+            while let Some(s) = b.receive()? {
+                waiter.progressed(b.noticed(), s.user_header().send_time_ns);
+                z.put(me.on_local_beacon(s.user_header(), s.payload()))?;
+            }
+        }
+        if me.stopping() {
+            break;
+        }
+        if !settle(&ports.inboxes())? {
+            waiter.wait(&ws, || me.waiting_for())?;
+        }
+    }
+    let _bye = finish(&z, &mut me, cx.timeout)?;
     if let Some(out) = out {
-        crate::io::output::write_json(&out.join("bridge.json"), &stats)?;
+        crate::io::output::write_json(&out.join("bridge.json"), &me.stats())?;
     }
-    drop(subscribers);
-    drop(tokens_subs);
-    let _ = session.close().wait();
+    drop(guards);
+    z.close();
     Ok(())
-}
-
-/// Most remote estimates republished before the bridge notifies their receivers (an iceoryx2
-/// queue holds 32, [`super::services::ServiceSpec::of`]).
-const NOTIFY_EVERY: u64 = 8;
-
-/// Bytes of an estimate on the wire.
-pub const ESTIMATE_BYTES: usize = std::mem::size_of::<Estimate>();
-
-/// The estimates of a batch as it crosses hosts (their bytes back to back), if its length is a
-/// whole number of estimates.
-pub fn estimates_from_bytes(b: &[u8]) -> Option<Vec<Estimate>> {
-    if !b.len().is_multiple_of(ESTIMATE_BYTES) {
-        return None;
-    }
-    b.chunks_exact(ESTIMATE_BYTES).map(from_bytes).collect()
-}
-
-/// The domain's estimate publisher and the batch of local estimates it is collecting.
-struct EstimatePub {
-    publisher: zenoh::pubsub::Publisher<'static>,
-    /// Whether sensor `i` is on this domain.
-    local: Vec<bool>,
-    buf: Vec<u8>,
-}
-
-impl EstimatePub {
-    /// Adds every local estimate in `est_in` to the batch (and skips the remote ones this bridge
-    /// republished itself).
-    fn collect(
-        &mut self,
-        est_in: &Inbox<Estimate>,
-        stats: &mut BridgeStats,
-        waiter: &mut super::lifecycle::Waiter,
-    ) -> Result<(), IpcError> {
-        while let Some(e) = est_in.receive()? {
-            if self.local.get(e.sender as usize).copied().unwrap_or(false) {
-                waiter.progressed(est_in.noticed(), e.send_time_ns);
-                self.buf.extend_from_slice(to_bytes(&*e));
-                stats.estimates_out += 1;
-            }
-        }
-        Ok(())
-    }
-
-    /// Sends the batch, if any, as one Zenoh message.
-    fn flush(&mut self, role: &str) -> Result<(), IpcError> {
-        if self.buf.is_empty() {
-            return Ok(());
-        }
-        let n = self.buf.len() / ESTIMATE_BYTES;
-        let b = std::mem::take(&mut self.buf);
-        self.publisher.put(b).wait().map_err(zerr(role, &format!("publishing a batch of {n} estimates")))
-    }
-}
-
-fn decode<T: Wire>(role: &str, b: &[u8], what: &str) -> Result<T, IpcError> {
-    from_bytes(b).ok_or_else(|| IpcError::Protocol {
-        role: role.to_string(),
-        msg: format!("a {what} of {} bytes from Zenoh, expected {}", b.len(), std::mem::size_of::<T>()),
-    })
-}
-
-/// What the bridge knows of the other domains.
-struct Peers {
-    me: usize,
-    hosts: Vec<String>,
-    alive: BTreeSet<usize>,
-    ready: BTreeSet<usize>,
-    bye: BTreeSet<usize>,
-    gone: BTreeSet<usize>,
-}
-
-impl Peers {
-    fn new(dom: &Domain) -> Self {
-        Peers {
-            me: dom.index,
-            hosts: dom.hosts.clone(),
-            alive: BTreeSet::new(),
-            ready: BTreeSet::new(),
-            bye: BTreeSet::new(),
-            gone: BTreeSet::new(),
-        }
-    }
-
-    fn others(&self) -> impl Iterator<Item = usize> + '_ {
-        (0..self.hosts.len()).filter(move |&d| d != self.me)
-    }
-
-    /// A liveliness token came or went. An `alive` token gone without a `bye` is a lost domain
-    /// (unless this bridge already passed the exit beacon on).
-    fn on_token(&mut self, what: Token, d: usize, put: bool, ending: bool) -> Result<(), IpcError> {
-        if d == self.me || d >= self.hosts.len() {
-            return Ok(());
-        }
-        match (what, put) {
-            (Token::Alive, true) => {
-                self.alive.insert(d);
-            }
-            (Token::Ready, true) => {
-                self.ready.insert(d);
-            }
-            (Token::Bye, true) => {
-                self.bye.insert(d);
-            }
-            (Token::Alive, false) => {
-                self.gone.insert(d);
-                if !ending && !self.bye.contains(&d) {
-                    return Err(IpcError::Protocol {
-                        role: format!("bridge {}", self.hosts[self.me]),
-                        msg: format!(
-                            "{} is gone: its Zenoh session closed or stopped answering (lease {LEASE_MS} ms) before the end of the run",
-                            Domain::describe(d, &self.hosts)
-                        ),
-                    });
-                }
-            }
-            _ => {}
-        }
-        Ok(())
-    }
-
-    fn all_ready(&self) -> bool {
-        self.others().all(|d| self.ready.contains(&d))
-    }
-
-    fn all_gone(&self) -> bool {
-        self.others().all(|d| self.gone.contains(&d))
-    }
-
-    fn waiting_for(&self, sup: bool, started: bool) -> String {
-        let list = |f: &dyn Fn(usize) -> bool| {
-            self.others().filter(|&d| f(d)).map(|d| Domain::describe(d, &self.hosts)).collect::<Vec<_>>().join(", ")
-        };
-        if sup && !started {
-            format!("every other domain to be ready; not yet: {}", list(&|d| !self.ready.contains(&d)))
-        } else {
-            format!(
-                "samples from the other domains (not seen alive: {})",
-                Some(list(&|d| !self.alive.contains(&d))).filter(|s| !s.is_empty()).unwrap_or_else(|| "none".into())
-            )
-        }
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    /// The bytes of a payload read back bit for bit (the estimates of a multi-host run cross
-    /// as these bytes), and a buffer of the wrong size is refused.
-    #[test]
-    fn payload_bytes_round_trip() {
-        let e = Estimate {
-            step: 7,
-            sender: 3,
-            receiver: ALL,
-            seq: 6,
-            send_time_ns: 123,
-            xhat: [1.0 / 3.0, -0.0, f64::MIN_POSITIVE, 1e300, -2.5, 0.1],
-            fdi_statistic: 0.25,
-            fdi_threshold: 9.0,
-            degraded: 1,
-            fdi: 1,
-        };
-        let b = to_bytes(&e).to_vec();
-        assert_eq!(b.len(), 104);
-        let back: Estimate = from_bytes(&b[..]).unwrap();
-        assert_eq!(to_bytes(&back), &b[..]);
-        for (x, y) in e.xhat.iter().zip(back.xhat) {
-            assert_eq!(x.to_bits(), y.to_bits());
-        }
-        // an odd offset: read_unaligned
-        let mut shifted = vec![0u8];
-        shifted.extend_from_slice(&b);
-        let back: Estimate = from_bytes(&shifted[1..]).unwrap();
-        assert_eq!(back.step, 7);
-        assert!(from_bytes::<Estimate>(&b[1..]).is_none());
-        // a batch: estimates back to back, read back in order; a partial estimate is refused
-        let batch: Vec<u8> = (0..3u32).flat_map(|i| to_bytes(&Estimate { sender: i, ..e }).to_vec()).collect();
-        let back = estimates_from_bytes(&batch).unwrap();
-        assert_eq!(back.iter().map(|e| e.sender).collect::<Vec<_>>(), vec![0, 1, 2]);
-        assert_eq!(to_bytes(&back[2]), to_bytes(&Estimate { sender: 2, ..e }));
-        assert!(estimates_from_bytes(&batch[..2 * ESTIMATE_BYTES + 1]).is_none());
-        assert_eq!(estimates_from_bytes(&[]).map(|v| v.len()), Some(0));
-    }
-
-    /// A beacon crosses as its header and its values, read back bit for bit; a buffer whose
-    /// length does not match the header's `n_values` is refused.
-    #[test]
-    fn beacon_bytes_round_trip() {
-        let values = [0.1, -0.0, 1e-300, f64::MAX, 7.0];
-        let head = Beacon { step: 3, sender: SUPERVISOR_ID, seq: 2, n_sensors: 64, n_values: 5, ..Default::default() };
-        let b = beacon_to_bytes(&head, &values);
-        assert_eq!(b.len(), 48 + 5 * 8);
-        let (h, v) = beacon_from_bytes(&b).unwrap();
-        assert_eq!((h.step, h.seq, h.n_sensors, h.n_values), (3, 2, 64, 5));
-        assert_eq!(v.iter().map(|x| x.to_bits()).collect::<Vec<_>>(), values.map(f64::to_bits).to_vec());
-        assert!(beacon_from_bytes(&b[..b.len() - 8]).is_none());
-        assert!(beacon_from_bytes(&b[..40]).is_none());
-    }
-
-    /// A peer that leaves without `bye` is a lost domain, named with its host; after `bye`, or
-    /// once the run is ending, leaving is normal.
-    #[test]
-    fn a_peer_gone_without_bye_is_lost() {
-        let f = super::super::domain::DeploymentFile::local("r", &[0, 1, 2], &[1, 2, 3]);
-        let mut p = Peers::new(&f.domain("h0").unwrap());
-        for d in 1..3 {
-            p.on_token(Token::Alive, d, true, false).unwrap();
-            p.on_token(Token::Ready, d, true, false).unwrap();
-        }
-        assert!(p.all_ready());
-        p.on_token(Token::Bye, 2, true, false).unwrap();
-        p.on_token(Token::Alive, 2, false, false).unwrap();
-        let e = p.on_token(Token::Alive, 1, false, false).unwrap_err().to_string();
-        assert!(e.contains("domain 1 (host h1) is gone"), "{e}");
-        assert!(p.on_token(Token::Alive, 1, false, true).is_ok());
-        assert!(p.all_gone());
-    }
 }
