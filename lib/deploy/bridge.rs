@@ -427,7 +427,7 @@ impl Ports {
             }
             Out::Report(r) => {
                 let out = self.report_out.as_ref().expect("reports come in only where the supervisor is");
-                out.send_with(r)?;
+                out.send_with(*r)?;
                 out.notify()
             }
             o => z.put(o),

@@ -113,7 +113,7 @@ pub enum Out {
     /// Send this beacon into the domain's beacon service and notify.
     Beacon(Beacon, Vec<f64>),
     /// Send this report into the domain's report service and notify.
-    Report(Report),
+    Report(Box<Report>),
     /// Publish on Zenoh: a pass's local estimates (whole records), a beacon, a report.
     PutEstimates(Vec<u8>),
     PutBeacon(Vec<u8>),
@@ -327,7 +327,7 @@ impl Bridge {
             ))
         })?;
         self.stats.reports += 1;
-        Ok(Out::Report(r))
+        Ok(Out::Report(Box::new(r)))
     }
 
     /// An estimate read from the domain's estimate service: a local one joins this pass's batch
@@ -609,6 +609,10 @@ mod tests {
         /// Every batch this domain put on Zenoh, decoded.
         batches: Vec<Vec<Estimate>>,
         done: bool,
+        /// Coverage: the most estimates republished for one message; messages held back during
+        /// the handshake.
+        most: usize,
+        held: usize,
     }
 
     /// What a run ends with, compared across schedules: per domain, each sender's republished
@@ -634,7 +638,7 @@ mod tests {
             xhat: [x, -x, x / 3.0, 1.0, 2.0, 3.0],
             fdi_statistic: 0.0,
             fdi_threshold: 0.0,
-            degraded: (seq % 5 == 0) as u32,
+            degraded: seq.is_multiple_of(5) as u32,
             fdi: 0,
         }
     }
@@ -688,7 +692,9 @@ mod tests {
             // the handshake of the supervisor's domain: tokens count, the rest waits
             for _ in 0..take {
                 let Some(m) = next(sim) else { break };
+                let token = matches!(m, Incoming::Token { .. });
                 assert!(sim.b.on_incoming(m, 0).unwrap().is_empty(), "nothing goes out before the start");
+                sim.held += !token as usize;
             }
             if sim.b.all_ready() {
                 sim.b.start();
@@ -707,7 +713,7 @@ mod tests {
         for _ in 0..take {
             let Some(m) = sim.b.next_pending().or_else(|| next(sim)) else { break };
             let outs = sim.b.on_incoming(m, 0).unwrap();
-            check_notifications(&outs);
+            sim.most = sim.most.max(check_notifications(&outs));
             for o in outs {
                 match o {
                     Out::Republish(e) => {
@@ -719,7 +725,7 @@ mod tests {
                     }
                     Out::NotifyEstimates => {}
                     Out::Beacon(b, v) => sim.beacons.push((b, v)),
-                    Out::Report(r) => sim.reports.push(r),
+                    Out::Report(r) => sim.reports.push(*r),
                     o => panic!("a put in answer to Zenoh: {o:?}"),
                 }
             }
@@ -753,7 +759,7 @@ mod tests {
     /// Runs `k` domains (sensor `i` on domain `placement[i]`, the supervisor on domain 0) under
     /// the schedule of `seed` and returns the outcome, having checked it against what each
     /// domain needs.
-    fn run(sc: &Scenario, placement: &[usize], k: usize, steps: u64, seed: u64) -> Outcome {
+    fn run(sc: &Scenario, placement: &[usize], k: usize, steps: u64, seed: u64) -> (Outcome, usize, usize) {
         let n = sc.n();
         let file = crate::deploy::domain::DeploymentFile::local("r", placement, &(0..k as u16).collect::<Vec<_>>());
         let mut sims: Vec<Sim> = (0..k)
@@ -773,6 +779,8 @@ mod tests {
                     zin: vec![VecDeque::new(); k * KINDS],
                     batches: Vec::new(),
                     done: false,
+                    most: 0,
+                    held: 0,
                 }
             })
             .collect();
@@ -792,10 +800,13 @@ mod tests {
             assert!(rounds < 1_000_000, "no progress (seed {seed})");
             match rng.random_range(0..4) {
                 0 => {
-                    let left: Vec<usize> = (0..n).filter(|&i| next_seq[i] < steps).collect();
-                    if let Some(&i) = left.get(rng.random_range(0..left.len().max(1))) {
-                        sims[placement[i]].est_inbox.push_back(estimate(i, next_seq[i]));
-                        next_seq[i] += 1;
+                    // a burst of the sensors' estimates
+                    for _ in 0..rng.random_range(1..=3 * n) {
+                        let left: Vec<usize> = (0..n).filter(|&i| next_seq[i] < steps).collect();
+                        if let Some(&i) = left.get(rng.random_range(0..left.len().max(1))) {
+                            sims[placement[i]].est_inbox.push_back(estimate(i, next_seq[i]));
+                            next_seq[i] += 1;
+                        }
                     }
                 }
                 1 if beacons_sent <= steps => {
@@ -858,7 +869,8 @@ mod tests {
             assert!(s.b.all_gone());
         }
         check(&sims, steps, k);
-        outcome(&sims)
+        let most = sims.iter().map(|s| s.most).max().unwrap_or(0);
+        (outcome(&sims), most, sims[0].held)
     }
 
     /// Every estimate is delivered exactly once, in order per sender, to the domains that need
@@ -974,7 +986,8 @@ mod tests {
     /// message, and never for nothing new; beacons and reports arrive once each, in order; no
     /// bridge stops before the exit beacon and every bridge stops after it; and the outcome
     /// (what each domain got from each sender, byte for byte, and the counters) is the same
-    /// under every schedule.
+    /// under every schedule. It also checks that the schedules reach the rules: some message
+    /// republishes more than 8 estimates, and the supervisor's domain holds messages back.
     #[test]
     fn relay_delivers_each_estimate_once_in_order_under_any_schedule() {
         let sc = Scenario::load(None, &Default::default()).unwrap();
@@ -982,10 +995,15 @@ mod tests {
         let steps = 40;
         for k in [2usize, 3] {
             let placement: Vec<usize> = (0..n).map(|i| i % k).collect();
-            let first = run(&sc, &placement, k, steps, 0);
+            let (first, mut most, mut held) = run(&sc, &placement, k, steps, 0);
             for seed in 1..25 {
-                assert_eq!(run(&sc, &placement, k, steps, seed), first, "{k} domains, seed {seed}");
+                let (o, m, h) = run(&sc, &placement, k, steps, seed);
+                assert_eq!(o, first, "{k} domains, seed {seed}");
+                (most, held) = (most.max(m), held + h);
             }
+            // the schedules reach the rules under test
+            assert!(most > NOTIFY_EVERY as usize, "{k} domains: at most {most} estimates in one message");
+            assert!(held > 0, "{k} domains: nothing held back during the handshake");
         }
     }
 
@@ -996,9 +1014,7 @@ mod tests {
         let f = crate::deploy::domain::DeploymentFile::local("r", &[0, 1, 0, 1], &[1, 2]);
         let dom = f.domain("h0").unwrap();
         let mut b = Bridge::new("bridge h0", &dom, vec![false, true, false, true]);
-        for d in [1] {
-            b.on_token(Token::Ready, d, true).unwrap();
-        }
+        b.on_token(Token::Ready, 1, true).unwrap();
         b.start();
         let e = b.on_incoming(Incoming::Estimates(vec![0; 2 * ESTIMATE_BYTES + 1]), 0).unwrap_err().to_string();
         assert!(e.contains("estimates of 209 bytes from Zenoh, not a whole number of 104-byte estimates"), "{e}");
