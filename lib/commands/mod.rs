@@ -150,7 +150,8 @@ mod tests {
     fn every_command_error_has_its_exit_code() {
         let design = || GainError::Design("diverged".into());
         let file = || GainError::File { path: "g.json".into(), msg: "bad".into() };
-        let cases: Vec<(CommandError, i32)> = vec![
+        #[allow(unused_mut)] // without the plot feature nothing is added below
+        let mut cases: Vec<(CommandError, i32)> = vec![
             (CommandError::Scenario(ScenarioError::Read(io_err())), 2),
             (CommandError::Gain(file()), 2),
             (CommandError::Gain(GainError::Shape { path: "g".into(), n: 2, msg: "m".into() }), 2),
@@ -165,7 +166,6 @@ mod tests {
             (CommandError::Output(OutputError::Io(io_err())), 1),
             (CommandError::Fdi(FdiError::Singular { sensor: 1 }), 1),
             (CommandError::Baseline(BaselineError::RiccatiNotConverged(10)), 1),
-            (CommandError::Plot(PlotError::Draw("d".into())), 2),
             (CommandError::Input("bad".into()), 2),
             (CommandError::Failed("failed".into()), 1),
             (CommandError::Exit { code: 130, msg: "stopped".into() }, 130),
@@ -184,6 +184,8 @@ mod tests {
             (CommandError::from(ResolveError::Gain(design())), 1),
             (CommandError::from(ResolveError::Analysis(AnalysisError::Shape("s".into()))), 1),
         ];
+        #[cfg(feature = "plot")]
+        cases.push((CommandError::Plot(PlotError::Draw("d".into())), 2));
         for (e, code) in cases {
             assert_eq!(e.exit_code(), code, "{e:?}");
             let msg = e.to_string();
