@@ -566,6 +566,32 @@ fn sigkill_of_the_launcher_takes_its_children_with_it() {
     l.assert_no_files(&prefix);
 }
 
+/// A lock-step run across three batches of the supervisor's rows (3 x DEFERRED_STEPS + 11
+/// steps) with every wait limited to 1 s completes, byte-identical to `simulate --trials 1`:
+/// formatting a batch never holds the step clock long enough for a node to give up.
+#[test]
+fn a_lockstep_run_across_row_batches_with_a_1_s_timeout_matches_simulate() {
+    let steps = (3 * delaytrack::deploy::supervisor::DEFERRED_STEPS + 11).to_string();
+    let dir = tempfile::tempdir().unwrap();
+    let sim = dir.path().join("sim");
+    let mut c = delaytrack();
+    c.args(["-q", "simulate", "--trials", "1", "--steps", &steps, "--delays", "zero", "--out"]);
+    let o = c.arg(&sim).output().unwrap();
+    assert!(o.status.success(), "simulate: {}", String::from_utf8_lossy(&o.stderr));
+    let sc = json(&sim.join("scenario.json"));
+    let gains = dir.path().join("gains.json");
+    std::fs::write(&gains, serde_json::json!({ "method": "tuned", "gains": sc["gains"] }).to_string()).unwrap();
+    let g = gains.display().to_string();
+    let mut l = Launch::start(&["--steps", &steps, "--delays", "zero", "--gains", &g, "--timeout-s", "1"]);
+    let o = l.finish(Duration::from_secs(180));
+    assert_ok(&o, &l.out);
+    for f in ["estimates.csv", "truth.csv", "measurements.csv", "mse.csv"] {
+        let (a, b) = (std::fs::read(l.out.join(f)).unwrap(), std::fs::read(sim.join(f)).unwrap());
+        assert!(a == b, "{f} differs from simulate's");
+    }
+    l.assert_clean();
+}
+
 /// A folder of role programs for `launch --bin-dir`: the real sensor-node and link-emulator,
 /// and a supervisor that is the real one run with another seed than the launcher's (as a
 /// stale or foreign supervisor program would): the run completes, with other truth,

@@ -81,8 +81,12 @@ pub struct Supervisor {
     hop_live: (f64, f64, f64),
 }
 
-/// Lock-step: steps whose CSV rows are kept before they are formatted and written.
-const DEFERRED_STEPS: usize = 1 << 16;
+/// Lock-step: steps whose CSV rows are kept before they are formatted and written. The step
+/// clock waits while a batch is formatted (about 15 us a step for 6 sensors on a 2-core
+/// machine, so some 15 ms per batch): small enough that no node's wait comes near its timeout
+/// and a stop signal is seen within a batch, large enough to keep the formatting off the
+/// per-step path. (65536 steps stalled the run for 1-4 s at every batch.)
+pub const DEFERRED_STEPS: usize = 1024;
 
 /// Steps between two refreshes of the monitor's live hop percentiles.
 const HOP_REFRESH: u64 = 64;
