@@ -303,11 +303,7 @@ fn hold(out: &Path) -> Result<delaytrack::io::output::OutLock, commands::Command
 }
 
 fn main() -> ExitCode {
-    tracing_subscriber::fmt()
-        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()))
-        .with_writer(std::io::stderr)
-        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()) && std::env::var_os("NO_COLOR").is_none())
-        .init();
+    ui::init_logging();
     let cli = Cli::parse();
     if !Cmd::is_deployment(cli.cmd.as_ref()) {
         // `delaytrack simulate ... | head` ends quietly, as a C tool does; the deployment keeps

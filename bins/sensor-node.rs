@@ -17,21 +17,7 @@ struct Cli {
 }
 
 fn main() -> ExitCode {
-    tracing_subscriber::fmt()
-        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()))
-        .with_writer(std::io::stderr)
-        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()) && std::env::var_os("NO_COLOR").is_none())
-        .init();
+    delaytrack::ui::init_logging();
     let cli = Cli::parse();
-    // started in SCHED_FIFO (launch --rt-priority): no page fault in the run
-    delaytrack::deploy::sched::lock_memory_if_realtime(env!("CARGO_BIN_NAME"));
-    let result = run_sensor_node(&cli.role, cli.id);
-    cli.role.after_exit(result.is_err());
-    match result {
-        Ok(()) => ExitCode::SUCCESS,
-        Err(e) => {
-            eprintln!("error: {e}");
-            ExitCode::from(e.exit_code().clamp(1, 255) as u8)
-        }
-    }
+    delaytrack::ui::role_main(env!("CARGO_BIN_NAME"), &cli.role, || run_sensor_node(&cli.role, cli.id))
 }

@@ -42,6 +42,37 @@ pub fn pretty_json<T: serde::Serialize + ?Sized>(v: &T) -> Result<String, serde_
     Ok(format!("{}\n", serde_json::to_string_pretty(v)?))
 }
 
+/// Logging for every program of the project: to stderr, filtered by `RUST_LOG` (default
+/// `warn`), in colour only on a terminal and without `NO_COLOR`.
+pub fn init_logging() {
+    tracing_subscriber::fmt()
+        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()))
+        .with_writer(std::io::stderr)
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()) && std::env::var_os("NO_COLOR").is_none())
+        .init();
+}
+
+/// The `main` of a role program (`supervisor`, `sensor-node`, `link-emulator`): logging, no page
+/// fault in a SCHED_FIFO run, the role itself, the launcher told of a failure, and the exit code
+/// of the role's error (its message on stderr).
+pub fn role_main(
+    name: &str,
+    role: &crate::deploy::RoleArgs,
+    run: impl FnOnce() -> Result<(), crate::deploy::IpcError>,
+) -> std::process::ExitCode {
+    // started in SCHED_FIFO (launch --rt-priority): no page fault in the run
+    crate::deploy::sched::lock_memory_if_realtime(name);
+    let result = run();
+    role.after_exit(result.is_err());
+    match result {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e}");
+            std::process::ExitCode::from(e.exit_code().clamp(1, 255) as u8)
+        }
+    }
+}
+
 /// The message of a command's error, as `delaytrack` prints it after `error: `: the error, then
 /// each cause its text does not already end with, up to the first [`CommandError`] or
 /// [`IpcError`] (the library's errors name their causes themselves).
