@@ -133,23 +133,15 @@ fn drain(mut r: impl Read + Send + 'static) -> std::thread::JoinHandle<String> {
     })
 }
 
-/// Waits for `child` at most `limit`; past it, SIGKILL by pid, reap, and a timed-out error.
+/// Waits for `child` at most `limit` ([`crate::deploy::floor::reap_within`]: past it, SIGKILL by
+/// pid and reap), and a timed-out error then.
 fn wait_limited(child: &mut Child, limit: Duration) -> std::io::Result<ExitStatus> {
-    let t0 = Instant::now();
-    loop {
-        if let Some(st) = child.try_wait()? {
-            return Ok(st);
-        }
-        if t0.elapsed() > limit {
-            let _ = child.kill();
-            let _ = child.wait();
-            return Err(std::io::Error::new(
-                std::io::ErrorKind::TimedOut,
-                format!("pid {} still running after {:.0} s (killed)", child.id(), limit.as_secs_f64()),
-            ));
-        }
-        std::thread::sleep(Duration::from_millis(20));
-    }
+    crate::deploy::floor::reap_within(child, limit).ok_or_else(|| {
+        std::io::Error::new(
+            std::io::ErrorKind::TimedOut,
+            format!("pid {} still running after {:.0} s (killed)", child.id(), limit.as_secs_f64()),
+        )
+    })
 }
 
 /// A child killed by pid and reaped when dropped (also when a check fails half-way).
