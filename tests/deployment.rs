@@ -566,12 +566,12 @@ fn sigkill_of_the_launcher_takes_its_children_with_it() {
     l.assert_no_files(&prefix);
 }
 
-/// A lock-step run across three batches of the supervisor's rows (3 x DEFERRED_STEPS + 11
-/// steps) with every wait limited to 1 s completes, byte-identical to `simulate --trials 1`:
-/// formatting a batch never holds the step clock long enough for a node to give up.
+/// A lock-step run three times as long as the supervisor's row queue (3 x QUEUE_STEPS + 11
+/// steps, the rows written by the writer thread as the run goes) with every wait limited to 1 s:
+/// it completes, byte-identical to `simulate`, so no write holds the step clock near a timeout.
 #[test]
-fn a_lockstep_run_across_row_batches_with_a_1_s_timeout_matches_simulate() {
-    let steps = (3 * delaytrack::deploy::supervisor::DEFERRED_STEPS + 11).to_string();
+fn a_lockstep_run_longer_than_the_row_queue_with_a_1_s_timeout_matches_simulate() {
+    let steps = (3 * delaytrack::deploy::row_writer::QUEUE_STEPS + 11).to_string();
     let dir = tempfile::tempdir().unwrap();
     let sim = dir.path().join("sim");
     let mut c = delaytrack();

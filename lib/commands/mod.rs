@@ -38,7 +38,7 @@ pub use crate::run::simulation::ci95;
 pub use analyze::{analyze_scenario, design, design_matrix_weights, info_limit_mse, predicted_mse_scalable, replay};
 pub use compare::{compare, CompareMethod, CompareReport};
 pub use fdi_summary::{FaultSummary, FdiSummary};
-pub use simulate::{simulate, simulate_with, LinksSummary, SimulationRun, SimulationSummary};
+pub use simulate::{simulate, simulate_with, simulate_with_trial0, LinksSummary, SimulationRun, SimulationSummary};
 
 /// A command failed. [`CommandError::exit_code`] is 2 for bad input, 1 otherwise.
 #[derive(Debug, Error)]

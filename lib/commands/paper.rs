@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 
 use serde::Serialize;
 
-use crate::commands::{resolve_gains, simulate_with, CommandError, SimulationSummary, Ui};
+use crate::commands::{resolve_gains, simulate_with_trial0, CommandError, SimulationSummary, Ui};
 use crate::io::output;
 use crate::io::plot::{self, PlotError, Series};
 use crate::math::analysis::{analyze, AnalysisReport};
@@ -88,7 +88,7 @@ pub fn paper(opts: &PaperOptions, out: &Path, ui: Ui) -> Result<PaperReport, Com
             ..opts.overrides.clone()
         };
         let sc = Scenario::load(opts.scenario.as_deref(), &ov)?;
-        let run = simulate_with(&sc, gains.clone(), &out.join(format!("taubar_{tb:02}")), ui)?;
+        let run = simulate_with_trial0(&sc, gains.clone(), &out.join(format!("taubar_{tb:02}")), ui)?;
         let cl = sc.system.closed_loop(gains.K.clone())?;
         let analysis = analyze(&cl, &sc.system.delays, &sc.system.worst_case_delays(), opts.scan_max, |_| {})?;
         let steps: Vec<f64> = (0..run.mse.len()).map(|k| k as f64).collect();
@@ -144,14 +144,9 @@ pub fn paper(opts: &PaperOptions, out: &Path, ui: Ui) -> Result<PaperReport, Com
         .map_err(plot_err)?,
     );
     let s = opts.sensor.min(sc.n() - 1);
-    let errs: Vec<[f64; 6]> = run
-        .trial0
-        .inputs
-        .truth
-        .iter()
-        .zip(&run.trial0.xhat)
-        .map(|(x, xs)| std::array::from_fn(|a| x[a] - xs[s][a]))
-        .collect();
+    let trial0 = run.trial0.as_ref().ok_or_else(|| CommandError::Input("the paper's run has no trial 0".into()))?;
+    let errs: Vec<[f64; 6]> =
+        trial0.inputs.truth.iter().zip(&trial0.xhat).map(|(x, xs)| std::array::from_fn(|a| x[a] - xs[s][a])).collect();
     let steps: Vec<f64> = (0..errs.len()).map(|k| k as f64).collect();
     let tbl = sc.system.delays.taubar();
     figures.extend(
@@ -164,7 +159,7 @@ pub fn paper(opts: &PaperOptions, out: &Path, ui: Ui) -> Result<PaperReport, Com
         )
         .map_err(plot_err)?,
     );
-    let truth: Vec<[f64; 3]> = run.trial0.inputs.truth.iter().map(|x| [x[0], x[1], x[2]]).collect();
+    let truth: Vec<[f64; 3]> = trial0.inputs.truth.iter().map(|x| [x[0], x[1], x[2]]).collect();
     figures.extend(
         plot::path_3d(
             &fig,

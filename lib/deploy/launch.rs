@@ -385,6 +385,9 @@ pub struct FileCheck {
     pub file: String,
     pub identical: bool,
     pub bytes: u64,
+    /// Where the deployment's file first differs from the in-process run's.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub first_difference: Option<output::FirstDifference>,
 }
 
 /// The deployment's files against `simulate --trials 1` with the same gains.
@@ -710,9 +713,8 @@ fn verify(v: &Verifier, sc: &Scenario, gains: ResolvedGains, out: &Path) -> Resu
     // with FDI the supervisor also writes fdi.csv from the tests the estimates carry
     let fdi = sc.fdi.enabled.then_some("fdi.csv");
     for f in SHARED_FILES.into_iter().chain(fdi) {
-        let a = std::fs::read(out.join(f)).map_err(|e| IpcError::io(&out.join(f), e))?;
-        let b = std::fs::read(tmp.path().join(f)).map_err(|e| IpcError::io(&tmp.path().join(f), e))?;
-        files.push(FileCheck { file: f.to_string(), identical: a == b, bytes: a.len() as u64 });
+        let (bytes, first_difference) = output::compare_files(&out.join(f), &tmp.path().join(f))?;
+        files.push(FileCheck { file: f.to_string(), identical: first_difference.is_none(), bytes, first_difference });
     }
     Ok(Verification { identical: files.iter().all(|f| f.identical), files })
 }
@@ -1131,8 +1133,8 @@ mod verdict_tests {
         let v = |same: bool| Verification {
             identical: same,
             files: vec![
-                FileCheck { file: "estimates.csv".into(), identical: same, bytes: 1 },
-                FileCheck { file: "truth.csv".into(), identical: true, bytes: 1 },
+                FileCheck { file: "estimates.csv".into(), identical: same, bytes: 1, first_difference: None },
+                FileCheck { file: "truth.csv".into(), identical: true, bytes: 1, first_difference: None },
             ],
         };
         let mut s: crate::deploy::summary::DeploymentSummary =

@@ -29,6 +29,7 @@ pub mod link_emulator;
 pub mod multihost;
 pub mod observer;
 pub mod payload;
+pub mod row_writer;
 pub mod sched;
 pub mod sensor_node;
 pub mod services;

@@ -1,11 +1,13 @@
 //! `supervisor`: owns the clock and the truth.
 //!
-//! It generates the target path and the measurements with the same library code and seeds as
-//! `simulate` ([`TrialInputs::generate`], trial 0), publishes each step's beacon, collects every
+//! It generates the target path and the measurements step by step with the same library code
+//! and seeds as `simulate` ([`TrialStream`], trial 0), publishes each step's beacon, collects every
 //! sensor's estimate, computes the errors, and writes the same files as `simulate` for trial 0
 //! (`truth.csv`, `estimates.csv`, `measurements.csv`, `mse.csv`, `scenario.json`, with FDI
 //! `fdi.csv` from the tests the estimates carry) plus the
-//! deployment's own figures in `summary.json` ([`DeploymentSummary`]).
+//! deployment's own figures in `summary.json` ([`DeploymentSummary`]). The rows go to a thread of
+//! their own ([`RowWriter`]) as they are produced; nothing of a step is kept once it is complete,
+//! so the memory does not grow with the run's length.
 //!
 //! [`Supervisor`] is the role as a state machine (estimates in, beacons out, reports in);
 //! [`run_supervisor`] wires it to iceoryx2, waits until every process is connected, and drives it.
@@ -20,36 +22,35 @@ use nalgebra::{Matrix6, Vector6};
 use super::histogram::Histogram;
 use super::lifecycle::{mono_ns, waitset, Timer};
 use super::payload::*;
+use super::row_writer::{RowWriter, Rows};
 use super::services::{connected, lockstep_window, settle, Inbox, Outbox, ServiceKind, ServiceSpec};
 use super::summary::{DeploymentSummary, HopLatencies};
 use super::{lost, Ctx, IpcError, Mode, RoleArgs, RoleContext};
-use crate::io::output::{self, ResolvedScenarioJson, SeriesWriters};
+use crate::io::output::{self, ResolvedScenarioJson};
 use crate::math::fdi::FdiStatus;
 use crate::run::scenario::Scenario;
-use crate::run::simulation::{mse_per_step, steady_state_start, tail_mean, TrialInputs};
+use crate::run::simulation::{mse_per_step, steady_state_start, TailMean, TrialStream};
 
 /// The supervisor's state: the truth, the clock, the estimates collected so far.
 pub struct Supervisor {
     role: String,
     n: usize,
     steps: u64,
-    inputs: TrialInputs,
+    /// Truth and measurements of the steps to come, generated as their beacons go out.
+    stream: TrialStream,
+    /// The truth of the steps whose beacon is out and whose estimates are not all in
+    /// (`done + 1 .. next_beacon`).
+    ahead: VecDeque<Vector6<f64>>,
     /// The values of the beacon being built (every sensor's measurements, sensor after sensor).
     values: Vec<f64>,
     /// Real time: the tick period in ns; lock-step: `None`.
     period_ns: Option<u64>,
     window: u64,
-    writers: Option<SeriesWriters>,
-    /// Lock-step: the estimates of the steps completed and not yet written, and the last step
-    /// whose truth and measurements are written; the rows are formatted in batches of
-    /// [`DEFERRED_STEPS`] steps and after the last step, off the per-step path.
-    deferred: Vec<Vec<Vector6<f64>>>,
-    inputs_written: u64,
-    /// Neighbours of each sensor, in the order of its measurement rows.
-    nbrs: Vec<Vec<usize>>,
-    mse: Vec<f64>,
-    /// `fdi.csv` with FDI, and the FDI tests of the pending steps (as `pending`).
-    fdi_csv: Option<output::CsvWriter>,
+    rows: RowWriter,
+    /// The squared error of the last step completed, and the steady-state mean so far.
+    mse_last: f64,
+    mse_tail: TailMean,
+    /// The FDI tests of the pending steps (as `pending`).
     pending_fdi: VecDeque<Vec<Option<FdiStatus>>>,
     next_stamp: Vec<u64>,
     next_seq: Vec<u64>,
@@ -81,19 +82,11 @@ pub struct Supervisor {
     hop_live: (f64, f64, f64),
 }
 
-/// Lock-step: steps whose CSV rows are kept before they are formatted and written. The step
-/// clock waits while a batch is formatted (about 15 us a step for 6 sensors on a 2-core
-/// machine, so some 15 ms per batch): small enough that no node's wait comes near its timeout
-/// and a stop signal is seen within a batch, large enough to keep the formatting off the
-/// per-step path. (65536 steps stalled the run for 1-4 s at every batch.)
-pub const DEFERRED_STEPS: usize = 1024;
-
 /// Steps between two refreshes of the monitor's live hop percentiles.
 const HOP_REFRESH: u64 = 64;
 
 impl Supervisor {
-    /// Generates trial 0 and writes the files known before the run (truth, measurements, the
-    /// scenario, step 0 of the estimates).
+    /// Starts trial 0 and the files (the scenario, step 0 of the truth and the estimates).
     pub fn new(
         role: &str,
         sc: &Scenario,
@@ -103,24 +96,24 @@ impl Supervisor {
         out: &Path,
     ) -> Result<Self, IpcError> {
         let n = sc.n();
-        let inputs = TrialInputs::generate(sc, 0);
-        let mut w = SeriesWriters::create(out)?;
+        let stream = TrialStream::new(sc, 0);
+        let nbrs = (0..n).map(|i| sc.system.graph.neighbors(i).to_vec()).collect();
+        let mut rows = RowWriter::create(out, nbrs, sc.fdi.enabled)?;
         output::write_json(&out.join("scenario.json"), &ResolvedScenarioJson::new(sc, K))?;
-        w.truth.row(&[0, 0], inputs.truth[0].as_slice())?;
-        let x0 = vec![sc.system.xhat_0; n];
-        output::write_estimates(&mut w.estimates, 0, std::slice::from_ref(&x0))?;
-        let mut mse = Vec::with_capacity(sc.steps as usize + 1);
-        mse.push(mse_per_step(&inputs.truth[0..1], std::slice::from_ref(&x0))[0]);
+        let x_0 = stream.x_0();
+        let xs = vec![sc.system.xhat_0; n];
+        let mse = mse_per_step(&[x_0], std::slice::from_ref(&xs))[0];
+        let mut mse_tail = TailMean::new(steady_state_start(sc.steps));
+        mse_tail.push(mse);
+        rows.send(Rows::Inputs { k: 0, x: x_0, y: Vec::new() })?;
+        rows.send(Rows::Estimates { k: 0, xs, fdi: Vec::new(), mse })?;
         let realtime = mode == Mode::Realtime;
-        let fdi_csv = match sc.fdi.enabled {
-            true => Some(output::CsvWriter::create(&out.join("fdi.csv"), output::FDI_CSV_HEADER)?),
-            false => None,
-        };
         Ok(Supervisor {
             role: role.to_string(),
             n,
             steps: sc.steps,
-            inputs,
+            stream,
+            ahead: VecDeque::new(),
             values: Vec::with_capacity(super::beacon_values(sc)),
             period_ns: realtime.then_some(period_ns),
             // real time: as far ahead as the beacon queue allows; lock-step: sized from the delays
@@ -130,12 +123,9 @@ impl Supervisor {
                 let max_degree = (0..n).map(|i| sc.system.graph.degree(i)).max().unwrap_or(1);
                 lockstep_window(n, sc.system.delays.max_delay(), max_degree)
             },
-            writers: Some(w),
-            deferred: Vec::new(),
-            inputs_written: 0,
-            nbrs: (0..n).map(|i| sc.system.graph.neighbors(i).to_vec()).collect(),
-            mse,
-            fdi_csv,
+            rows,
+            mse_last: mse,
+            mse_tail,
             pending_fdi: VecDeque::new(),
             next_stamp: vec![1; n],
             next_seq: vec![0; n],
@@ -183,14 +173,27 @@ impl Supervisor {
         self.period_ns.map(|p| self.t_start + k * p)
     }
 
-    /// The header of a beacon; its values (a step's measurements, none for stop and exit) are
-    /// left in `self.values`.
-    fn beacon(&mut self, kind: BeaconKind, step: u64, tick: Option<u64>) -> Beacon {
+    /// Generates step `step` (the next of the trial): its measurements are left in
+    /// `self.values` for its beacon, its truth is kept until its estimates are in, and both go
+    /// to the writer.
+    fn next_step(&mut self, step: u64) -> Result<(), IpcError> {
+        let s = self.stream.next_step().filter(|s| s.k == step).ok_or_else(|| IpcError::Protocol {
+            role: self.role.clone(),
+            msg: format!("step {step} is not the next of the trial's {} steps", self.steps),
+        })?;
         self.values.clear();
-        if kind == BeaconKind::Step {
-            for yi in &self.inputs.y[step as usize - 1] {
-                self.values.extend_from_slice(yi);
-            }
+        for yi in &s.y {
+            self.values.extend_from_slice(yi);
+        }
+        self.ahead.push_back(s.x);
+        self.rows.send(Rows::Inputs { k: s.k, x: s.x, y: s.y })
+    }
+
+    /// The header of a beacon; its values (a step's measurements from [`Self::next_step`], none
+    /// for stop and exit) are in `self.values`.
+    fn beacon(&mut self, kind: BeaconKind, step: u64, tick: Option<u64>) -> Beacon {
+        if kind != BeaconKind::Step {
+            self.values.clear();
         }
         let now = mono_ns();
         let b = Beacon {
@@ -228,11 +231,9 @@ impl Supervisor {
                     self.ticks_late += 1;
                 }
             }
+            self.next_step(self.next_beacon)?;
             let b = self.beacon(BeaconKind::Step, self.next_beacon, tick);
             publish(b, &self.values)?;
-            if self.period_ns.is_some() {
-                self.write_inputs(self.next_beacon)?;
-            }
             self.next_beacon += 1;
             sent += 1;
         }
@@ -248,38 +249,6 @@ impl Supervisor {
         let remaining = (self.steps + 1).saturating_sub(self.next_beacon);
         let batch = (self.window / 2).max(1);
         room >= batch.min(remaining) && remaining > 0
-    }
-
-    /// Lock-step: the rows of the steps completed so far (truth, measurements, estimates), in
-    /// the files' order, so the bytes are those of rows written step by step.
-    fn write_deferred(&mut self) -> Result<(), IpcError> {
-        for k in self.inputs_written + 1..=self.done {
-            self.write_inputs(k)?;
-        }
-        self.inputs_written = self.done;
-        let first = self.done + 1 - self.deferred.len() as u64;
-        if let Some(w) = self.writers.as_mut() {
-            for (k, xs) in (first..).zip(&self.deferred) {
-                for (i, x) in xs.iter().enumerate() {
-                    w.estimates.row(&[0, k, i as u64], x.as_slice())?;
-                }
-            }
-        }
-        self.deferred.clear();
-        Ok(())
-    }
-
-    /// Truth and measurement rows of step `k`, written as the run goes (in the order of
-    /// `simulate`'s files, so the bytes are the same), not all before the first beacon.
-    fn write_inputs(&mut self, k: u64) -> Result<(), IpcError> {
-        let Some(w) = self.writers.as_mut() else { return Ok(()) };
-        w.truth.row(&[0, k], self.inputs.truth[k as usize].as_slice())?;
-        for (i, yi) in self.inputs.y[k as usize - 1].iter().enumerate() {
-            for (r, &v) in yi.iter().enumerate() {
-                w.measurements.row(&[0, k, i as u64, self.nbrs[i][r] as u64], &[v])?;
-            }
-        }
-        Ok(())
     }
 
     /// A sensor's estimate; a step whose estimates are all in is written out.
@@ -305,23 +274,16 @@ impl Supervisor {
             let xs: Vec<Vector6<f64>> =
                 self.pending.pop_front().expect("front exists").into_iter().map(|x| x.expect("checked")).collect();
             self.done += 1;
-            let fdi = self.write_fdi()?;
-            let k = self.done as usize;
-            self.mse.push(mse_per_step(&self.inputs.truth[k..k + 1], std::slice::from_ref(&xs))[0]);
-            if self.period_ns.is_some() {
-                if let Some(w) = self.writers.as_mut() {
-                    for (i, x) in xs.iter().enumerate() {
-                        w.estimates.row(&[0, self.done, i as u64], x.as_slice())?;
-                    }
-                }
-            } else {
-                self.deferred.push(xs.clone());
-                if self.deferred.len() >= DEFERRED_STEPS {
-                    self.write_deferred()?;
-                }
-            }
-            let m = self.monitor_step(&xs, &fdi, now_ns);
+            let fdi = self.pending_fdi.pop_front().unwrap_or_default();
+            let x = self.ahead.pop_front().ok_or_else(|| IpcError::Protocol {
+                role: self.role.clone(),
+                msg: format!("estimates of step {} before its beacon", self.done),
+            })?;
+            self.mse_last = mse_per_step(&[x], std::slice::from_ref(&xs))[0];
+            self.mse_tail.push(self.mse_last);
+            let m = self.monitor_step(x, &xs, &fdi, now_ns);
             self.monitor.push(m);
+            self.rows.send(Rows::Estimates { k: self.done, xs, fdi, mse: self.mse_last })?;
         }
         if self.finished() && self.t_end == 0 {
             self.t_end = mono_ns();
@@ -330,15 +292,20 @@ impl Supervisor {
     }
 
     /// The monitor sample of the step just completed (`self.done`), estimates `xs`.
-    fn monitor_step(&mut self, xs: &[Vector6<f64>], fdi: &[Option<FdiStatus>], now_ns: u64) -> MonitorSample {
+    fn monitor_step(
+        &mut self,
+        x: Vector6<f64>,
+        xs: &[Vector6<f64>],
+        fdi: &[Option<FdiStatus>],
+        now_ns: u64,
+    ) -> MonitorSample {
         let k = self.done;
         if k % HOP_REFRESH == 1 || k == self.steps {
             let p = self.h_sup.summary_us();
             self.hop_live = (p.p50_us, p.p99_us, p.max_us);
         }
-        let x = self.inputs.truth[k as usize];
         let mut m = self.monitor_base(MonitorKind::Step, k, now_ns);
-        m.mse = self.mse[k as usize];
+        m.mse = self.mse_last;
         m.truth.copy_from_slice(x.as_slice());
         let mut sensors = vec![MonitorSensor::default(); self.n];
         for (e, xi) in sensors.iter_mut().zip(xs) {
@@ -431,19 +398,6 @@ impl Supervisor {
         self.pending_fdi[slot][e.sender as usize] = (e.fdi != 0).then_some(st);
     }
 
-    /// The `fdi.csv` rows of step `done` (just completed), as `simulate` writes them for trial 0;
-    /// returns every sensor's test of that step (for the monitor).
-    fn write_fdi(&mut self) -> Result<Vec<Option<FdiStatus>>, IpcError> {
-        let row = self.pending_fdi.pop_front().unwrap_or_default();
-        let Some(w) = self.fdi_csv.as_mut() else { return Ok(row) };
-        for (i, s) in row.iter().enumerate() {
-            if let Some(s) = s {
-                w.row(&[0, self.done, i as u64], &[s.statistic, s.threshold, s.flagged as u64 as f64])?;
-            }
-        }
-        Ok(row)
-    }
-
     /// The stop beacon (after the last step).
     pub fn stop_beacon(&mut self) -> Beacon {
         self.beacon(BeaconKind::Stop, self.steps, None)
@@ -509,16 +463,7 @@ impl Supervisor {
         gains_method: &str,
         own: (u64, u64),
     ) -> Result<DeploymentSummary, IpcError> {
-        if self.period_ns.is_none() {
-            self.write_deferred()?;
-        }
-        if let Some(w) = self.writers.take() {
-            w.finish()?;
-        }
-        if let Some(w) = self.fdi_csv.take() {
-            w.finish()?;
-        }
-        output::write_mse(&out.join("mse.csv"), &self.mse)?;
+        self.rows.finish()?;
         let [h_beacon, h_link, h_emu, h_late] = &self.hops;
         let mut all = Histogram::default();
         for h in [h_beacon, h_link, h_emu, &self.h_sup] {
@@ -550,8 +495,8 @@ impl Supervisor {
             out_of_order: self.out_of_order,
             recovered_wakeups: self.recovered + own.0,
             interrupted_waits: self.interrupted + own.1,
-            steady_state_mse: tail_mean(&self.mse, steady_state_start(steps)),
-            final_mse: self.mse[steps as usize],
+            steady_state_mse: self.mse_tail.mean(),
+            final_mse: self.mse_last,
         };
         output::write_json(&out.join("summary.json"), &summary)?;
         if self.lost + self.out_of_order > 0 {

@@ -231,6 +231,25 @@ impl CsvWriter {
         Ok(CsvWriter { w, path: path.to_path_buf(), record: csv::ByteRecord::new(), field: String::new() })
     }
 
+    /// Creates `path` without a header: a part of a file whose rows are appended to it later
+    /// ([`CsvWriter::append`]).
+    pub fn create_part(path: &Path) -> Result<Self, OutputError> {
+        let f = File::create(path).map_err(io(path))?;
+        let w = csv::WriterBuilder::new().has_headers(false).from_writer(BufWriter::new(f));
+        Ok(CsvWriter { w, path: path.to_path_buf(), record: csv::ByteRecord::new(), field: String::new() })
+    }
+
+    /// Appends the rows of the part `part` (written by [`CsvWriter::create_part`] and
+    /// finished), in constant memory, and removes the part.
+    pub fn append(&mut self, part: &Path) -> Result<(), OutputError> {
+        self.w.flush().map_err(io(&self.path))?;
+        let mut f = File::open(part).map_err(io(part))?;
+        // everything written so far is flushed, so the file's own offset is its end
+        let mut dst: &File = self.w.get_ref().get_ref();
+        std::io::copy(&mut f, &mut dst).map_err(io(&self.path))?;
+        std::fs::remove_file(part).map_err(io(part))
+    }
+
     /// Creates `path` for rows of type `R`, with `R`'s header.
     pub fn for_rows<R: CsvRow>(path: &Path) -> Result<Self, OutputError> {
         Self::create(path, R::HEADER)
@@ -260,6 +279,57 @@ impl CsvWriter {
 
     pub fn finish(mut self) -> Result<(), OutputError> {
         self.w.flush().map_err(io(&self.path))
+    }
+}
+
+/// Where two files first differ: the byte offset and its 1-based line in the first file.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct FirstDifference {
+    pub byte: u64,
+    pub line: u64,
+}
+
+/// Compares the files `a` and `b` byte for byte in blocks, in constant memory whatever their
+/// length: `a`'s length and, unless they are the same bytes, where they first differ (a file
+/// that is a prefix of the other differs at the shorter one's end).
+pub fn compare_files(a: &Path, b: &Path) -> Result<(u64, Option<FirstDifference>), OutputError> {
+    use std::io::Read;
+    const BLOCK: usize = 1 << 16;
+    let mut fa = File::open(a).map_err(io(a))?;
+    let mut fb = File::open(b).map_err(io(b))?;
+    let (mut ba, mut bb) = (vec![0u8; BLOCK], vec![0u8; BLOCK]);
+    let (mut offset, mut line, mut first) = (0u64, 1u64, None);
+    loop {
+        let na = read_full(&mut fa, &mut ba).map_err(io(a))?;
+        let nb = read_full(&mut fb, &mut bb).map_err(io(b))?;
+        if first.is_none() {
+            let same = ba[..na.min(nb)].iter().zip(&bb[..na.min(nb)]).position(|(x, y)| x != y);
+            let at = same.or((na != nb).then_some(na.min(nb)));
+            let upto = at.unwrap_or(na);
+            line += ba[..upto].iter().filter(|&&c| c == b'\n').count() as u64;
+            if let Some(at) = at {
+                first = Some(FirstDifference { byte: offset + at as u64, line });
+            }
+        }
+        offset += na as u64;
+        if na == 0 && nb == 0 {
+            return Ok((offset, first));
+        }
+        if first.is_some() && na == 0 {
+            return Ok((offset, first));
+        }
+    }
+
+    /// Reads until `buf` is full or the file ends.
+    fn read_full(f: &mut File, buf: &mut [u8]) -> std::io::Result<usize> {
+        let mut n = 0;
+        while n < buf.len() {
+            match f.read(&mut buf[n..])? {
+                0 => break,
+                k => n += k,
+            }
+        }
+        Ok(n)
     }
 }
 
@@ -401,6 +471,62 @@ impl SeriesWriters {
         })
     }
 
+    /// The parts of the three files for one trial, `<prefix>truth.csv` and so on (no headers;
+    /// appended with [`SeriesWriters::append`]).
+    pub fn create_parts(prefix: &Path) -> Result<Self, OutputError> {
+        let part = |f: &str| PathBuf::from(format!("{}{f}", prefix.display()));
+        Ok(SeriesWriters {
+            truth: CsvWriter::create_part(&part("truth.csv"))?,
+            estimates: CsvWriter::create_part(&part("estimates.csv"))?,
+            measurements: CsvWriter::create_part(&part("measurements.csv"))?,
+        })
+    }
+
+    /// Appends the finished parts `parts` ([`SeriesWriters::create_parts`]) and removes them.
+    pub fn append(&mut self, parts: SeriesWriters) -> Result<(), OutputError> {
+        let paths = [parts.truth.path.clone(), parts.estimates.path.clone(), parts.measurements.path.clone()];
+        parts.finish()?;
+        self.truth.append(&paths[0])?;
+        self.estimates.append(&paths[1])?;
+        self.measurements.append(&paths[2])
+    }
+
+    /// Step 0 of a trial: `x_0` and every sensor's `xhat_0`.
+    pub fn write_start(&mut self, trial: u64, x_0: &Vector6<f64>, xhat_0: &[Vector6<f64>]) -> Result<(), OutputError> {
+        self.write_truth(trial, 0, x_0)?;
+        write_estimates_of(&mut self.estimates, trial, 0, xhat_0)
+    }
+
+    /// Step `k >= 1` of a trial: the truth, the measurements `y[i][r]` against the `r`-th
+    /// neighbour of sensor `i`, and the estimates: the rows of [`SeriesWriters::write_trial`],
+    /// one step at a time.
+    pub fn write_step(
+        &mut self,
+        trial: u64,
+        k: u64,
+        (x, y): (&Vector6<f64>, &[Vec<f64>]),
+        graph: &Graph,
+        xs: &[Vector6<f64>],
+    ) -> Result<(), OutputError> {
+        self.write_truth(trial, k, x)?;
+        self.write_measurements(trial, k, y, graph)?;
+        write_estimates_of(&mut self.estimates, trial, k, xs)
+    }
+
+    fn write_truth(&mut self, trial: u64, k: u64, x: &Vector6<f64>) -> Result<(), OutputError> {
+        let [px, py, pz, vx, vy, vz] = state_cols(x);
+        self.truth.write(&TruthRow { trial, step: k, px, py, pz, vx, vy, vz })
+    }
+
+    fn write_measurements(&mut self, trial: u64, k: u64, y: &[Vec<f64>], graph: &Graph) -> Result<(), OutputError> {
+        for (i, yi) in y.iter().enumerate() {
+            for (&j, &v) in graph.neighbors(i).iter().zip(yi) {
+                self.measurements.write(&MeasurementRow { trial, step: k, sensor: i, neighbor: j, value: Real(v) })?;
+            }
+        }
+        Ok(())
+    }
+
     /// One trial's truth `x_k` (`k = 0..`), measurements `y[k-1][i][r]` against the `r`-th
     /// neighbour of sensor `i` (`k = 1..`) and estimates `xhat[k][i]` (`k = 0..`), in that order.
     pub fn write_trial(
@@ -412,16 +538,10 @@ impl SeriesWriters {
         xhat: &[Vec<Vector6<f64>>],
     ) -> Result<(), OutputError> {
         for (k, x) in truth.iter().enumerate() {
-            let [px, py, pz, vx, vy, vz] = state_cols(x);
-            self.truth.write(&TruthRow { trial, step: k as u64, px, py, pz, vx, vy, vz })?;
+            self.write_truth(trial, k as u64, x)?;
         }
         for (k0, yk) in y.iter().enumerate() {
-            for (i, yi) in yk.iter().enumerate() {
-                for (&j, &v) in graph.neighbors(i).iter().zip(yi) {
-                    let row = MeasurementRow { trial, step: k0 as u64 + 1, sensor: i, neighbor: j, value: Real(v) };
-                    self.measurements.write(&row)?;
-                }
-            }
+            self.write_measurements(trial, k0 as u64 + 1, yk, graph)?;
         }
         write_estimates(&mut self.estimates, trial, xhat)
     }
@@ -441,10 +561,16 @@ fn state_cols(x: &Vector6<f64>) -> [Real; 6] {
 /// Writes one trial's estimates `xhat[k][i]`, `k = 0..`.
 pub fn write_estimates(w: &mut CsvWriter, trial: u64, xhat: &[Vec<Vector6<f64>>]) -> Result<(), OutputError> {
     for (k, xs) in xhat.iter().enumerate() {
-        for (i, x) in xs.iter().enumerate() {
-            let [px, py, pz, vx, vy, vz] = state_cols(x);
-            w.write(&EstimateRow { trial, step: k as u64, sensor: i as u64, px, py, pz, vx, vy, vz })?;
-        }
+        write_estimates_of(w, trial, k as u64, xs)?;
+    }
+    Ok(())
+}
+
+/// The estimates rows of step `k`, every sensor's `xs[i]`.
+fn write_estimates_of(w: &mut CsvWriter, trial: u64, k: u64, xs: &[Vector6<f64>]) -> Result<(), OutputError> {
+    for (i, x) in xs.iter().enumerate() {
+        let [px, py, pz, vx, vy, vz] = state_cols(x);
+        w.write(&EstimateRow { trial, step: k, sensor: i as u64, px, py, pz, vx, vy, vz })?;
     }
     Ok(())
 }
@@ -537,6 +663,30 @@ pub fn read_measurements(path: &Path, graph: &Graph) -> Result<Recorded, OutputE
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The block comparison finds a single changed byte far past the first block, at its byte
+    /// and line (counted independently from the text), says nothing for equal files, and
+    /// reports a file that is a prefix of the other at the shorter one's end.
+    #[test]
+    fn compare_files_finds_one_changed_byte_in_a_late_block() {
+        let dir = tempfile::tempdir().unwrap();
+        let text: String = (0..60_000).map(|k| format!("{k},{}\n", k as f64 / 7.0)).collect();
+        assert!(text.len() > 10 * (1 << 16), "several blocks");
+        let (a, b) = (dir.path().join("a"), dir.path().join("b"));
+        std::fs::write(&a, &text).unwrap();
+        std::fs::write(&b, &text).unwrap();
+        assert_eq!(compare_files(&a, &b).unwrap(), (text.len() as u64, None));
+        let at = text.len() - 12_345;
+        let mut changed = text.clone().into_bytes();
+        changed[at] = if changed[at] == b'1' { b'2' } else { b'1' };
+        std::fs::write(&b, &changed).unwrap();
+        let line = 1 + text[..at].matches('\n').count() as u64;
+        let want = FirstDifference { byte: at as u64, line };
+        assert_eq!(compare_files(&a, &b).unwrap(), (text.len() as u64, Some(want)));
+        std::fs::write(&b, &text[..at]).unwrap();
+        assert_eq!(compare_files(&a, &b).unwrap(), (text.len() as u64, Some(want)));
+        assert_eq!(compare_files(&b, &a).unwrap().1, Some(want));
+    }
 
     /// Serialises `row` with the `csv` crate's own header line (the serde field names).
     fn with_serde_header<R: CsvRow>(row: &R) -> String {

@@ -13,6 +13,8 @@
 //! [`crate::math::seeds::PURPOSE_LINK_DELAY`], [`crate::math::seeds::PURPOSE_LINK_DROP`]) and
 //! hands it to the receiver for step `s + 1 + d_s`; [`run_trial_filters`] picks the path.
 
+use std::borrow::BorrowMut;
+
 use nalgebra::{Matrix6, Vector3, Vector6};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -44,27 +46,89 @@ impl TrialInputs {
 
     /// [`TrialInputs::generate`] with other faults (none: the fault-free run of the same trial).
     pub fn generate_with_faults(sc: &Scenario, trial: u64, faults: &[FaultSpec]) -> Self {
-        let model = sc.system.model;
-        let mut truth_rng = ChaCha8Rng::seed_from_u64(derive_seed(sc.seed, PURPOSE_TRUTH, trial));
-        let mut noise_rng = ChaCha8Rng::seed_from_u64(derive_seed(sc.seed, PURPOSE_NOISE, trial));
-        let meas = sc.system.measurement();
+        let mut stream = TrialStream::with_faults(sc, trial, faults);
         let mut truth = Vec::with_capacity(sc.steps as usize + 1);
-        truth.push(sc.system.x_0);
+        truth.push(stream.x_0());
         let mut y = Vec::with_capacity(sc.steps as usize);
-        let mut x = sc.system.x_0;
-        let mut frozen = vec![None; faults.len()];
-        for k in 1..=sc.steps {
-            let q = Vector3::from_fn(|_, _| {
-                let e: f64 = StandardNormal.sample(&mut truth_rng);
-                sc.system.model.sigma_q * e
-            });
-            x = model.propagate(&x, &q);
-            truth.push(x);
-            let mut yk = meas.measure(&x, &mut noise_rng);
-            fault::apply(faults, &sc.system.graph, &sc.system.H, k, &x, &mut yk, &mut frozen);
-            y.push(yk);
+        while let Some(s) = stream.next_step() {
+            truth.push(s.x);
+            y.push(s.y);
         }
         TrialInputs { truth, y }
+    }
+}
+
+/// One step of a trial: the truth `x_k` and every sensor's measurements `y_k` (neighbour order).
+#[derive(Debug, Clone)]
+pub struct TrialStep {
+    pub k: u64,
+    pub x: Vector6<f64>,
+    pub y: Vec<Vec<f64>>,
+}
+
+/// A trial's truth and measurements generated step by step, in constant memory: the same random
+/// streams in the same order as [`TrialInputs::generate`] (which collects this stream), so a run
+/// of any length sees the same numbers as a run that holds the whole trial.
+pub struct TrialStream {
+    model: crate::math::model::Ncv,
+    x_0: Vector6<f64>,
+    steps: u64,
+    graph: crate::math::network::Graph,
+    H: Vec<nalgebra::DMatrix<f64>>,
+    faults: Vec<FaultSpec>,
+    meas: crate::math::measurement::TdoaMeasurement,
+    truth_rng: ChaCha8Rng,
+    noise_rng: ChaCha8Rng,
+    x: Vector6<f64>,
+    k: u64,
+    /// The values a stuck fault holds, per fault ([`fault::apply`]).
+    frozen: Vec<Option<Vec<f64>>>,
+}
+
+impl TrialStream {
+    /// Trial `trial` of the scenario, with its faults.
+    pub fn new(sc: &Scenario, trial: u64) -> Self {
+        Self::with_faults(sc, trial, &sc.faults)
+    }
+
+    /// Trial `trial` with the faults `faults` (none: the fault-free run of the same trial).
+    pub fn with_faults(sc: &Scenario, trial: u64, faults: &[FaultSpec]) -> Self {
+        TrialStream {
+            model: sc.system.model,
+            x_0: sc.system.x_0,
+            steps: sc.steps,
+            graph: sc.system.graph.clone(),
+            H: sc.system.H.clone(),
+            faults: faults.to_vec(),
+            meas: sc.system.measurement(),
+            truth_rng: ChaCha8Rng::seed_from_u64(derive_seed(sc.seed, PURPOSE_TRUTH, trial)),
+            noise_rng: ChaCha8Rng::seed_from_u64(derive_seed(sc.seed, PURPOSE_NOISE, trial)),
+            x: sc.system.x_0,
+            k: 0,
+            frozen: vec![None; faults.len()],
+        }
+    }
+
+    /// `x_0`, the target's initial state.
+    pub fn x_0(&self) -> Vector6<f64> {
+        self.x_0
+    }
+
+    /// The next step (eq. 1, then eq. 5-7 with the faults), `None` after the last.
+    pub fn next_step(&mut self) -> Option<TrialStep> {
+        if self.k >= self.steps {
+            return None;
+        }
+        self.k += 1;
+        let (model, rng) = (self.model, &mut self.truth_rng);
+        let q = Vector3::from_fn(|_, _| {
+            let e: f64 = StandardNormal.sample(rng);
+            model.sigma_q * e
+        });
+        self.x = model.propagate(&self.x, &q);
+        let mut y = self.meas.measure(&self.x, &mut self.noise_rng);
+        fault::apply(&self.faults, &self.graph, &self.H, self.k, &self.x, &mut y, &mut self.frozen);
+        Some(TrialStep { k: self.k, x: self.x, y })
     }
 }
 
@@ -161,28 +225,20 @@ fn run_fixed(
     xhat_0: Vector6<f64>,
     step: fn(&mut SensorFilter, &[f64]) -> Result<Vector6<f64>, FilterError>,
 ) -> Result<(Estimates, FdiTrace), FilterError> {
-    let n = filters.len();
+    collect(TrialRunner::fixed(filters, step), y, xhat_0)
+}
+
+/// Every step of `runner` over `y`, collected (`xhat[0] = xhat_0`).
+fn collect(
+    mut runner: TrialRunner<&mut [SensorFilter]>,
+    y: &[Vec<Vec<f64>>],
+    xhat_0: Vector6<f64>,
+) -> Result<(Estimates, FdiTrace), FilterError> {
     let mut out = Vec::with_capacity(y.len() + 1);
     let mut status = Vec::with_capacity(y.len());
-    out.push(vec![xhat_0; n]);
-    let neighbors: Vec<Vec<usize>> = filters.iter().map(|f| f.neighbors().collect()).collect();
-    let mut marks = Vec::with_capacity(n);
-    for (k0, yk) in y.iter().enumerate() {
-        let k = k0 as i64 + 1;
-        let mut xk = Vec::with_capacity(n);
-        let mut sk = Vec::with_capacity(n);
-        marks.clear();
-        for (f, yi) in filters.iter_mut().zip(yk) {
-            xk.push(step(f, yi)?);
-            sk.push(f.fdi_status());
-            marks.push(f.degraded());
-        }
-        // xhat_j(k) travels with j's degraded mark of step k
-        for (j, nb) in neighbors.iter().enumerate() {
-            for &i in nb {
-                filters[i].deliver_marked(j, k, xk[j], marks[j])?;
-            }
-        }
+    out.push(vec![xhat_0; runner.n()]);
+    for yk in y {
+        let (xk, sk) = runner.step(yk)?;
         out.push(xk);
         status.push(sk);
     }
@@ -197,12 +253,11 @@ pub fn run_trial_filters(
     filters: &mut [SensorFilter],
     y: &[Vec<Vec<f64>>],
 ) -> Result<(Estimates, FdiTrace), FilterError> {
-    if sc.links.is_fixed() {
-        run_filters_fdi(filters, y, sc.system.xhat_0)
-    } else {
-        run_filters_links(sc, &sc.links, trial, filters, y)
-    }
+    collect(TrialRunner::for_trial(sc, trial, filters), y, sc.system.xhat_0)
 }
+
+/// One step of every sensor: its estimate and its FDI test.
+pub type StepEstimates = (Vec<Vector6<f64>>, Vec<Option<FdiStatus>>);
 
 /// A sample in flight: (receiver, sender, stamp, estimate).
 type InFlight = (usize, usize, i64, Vector6<f64>);
@@ -218,48 +273,120 @@ pub fn run_filters_links(
     filters: &mut [SensorFilter],
     y: &[Vec<Vec<f64>>],
 ) -> Result<(Estimates, FdiTrace), FilterError> {
-    let n = filters.len();
-    for f in filters.iter_mut() {
-        *f = f.clone().with_processing(model.processing);
+    collect(TrialRunner::links(sc, model, trial, filters), y, sc.system.xhat_0)
+}
+
+/// The filters of one trial, stepped one step at a time: the loop of every run in process, so a
+/// run that keeps each step ([`run_trial_filters`]) and one that streams it (`simulate`) are the
+/// same computation. Its memory is the filters' (their delay buffers) and, under a link model,
+/// the samples in flight: nothing grows with the run's length.
+pub struct TrialRunner<F: BorrowMut<[SensorFilter]>> {
+    filters: F,
+    neighbors: Vec<Vec<usize>>,
+    step: fn(&mut SensorFilter, &[f64]) -> Result<Vector6<f64>, FilterError>,
+    /// Fixed delays: the degraded marks of the step (sent with the estimates).
+    marks: Vec<bool>,
+    /// A link model: the links leaving each sensor with their streams, and the samples in
+    /// flight by the step they arrive before.
+    links: Option<Links>,
+    k: u64,
+}
+
+struct Links {
+    /// `draws[j]`: the links leaving `j`, as (receiver, its streams).
+    draws: Vec<Vec<(usize, crate::run::link_model::LinkDraws)>>,
+    inflight: std::collections::BTreeMap<u64, Vec<InFlight>>,
+}
+
+impl<F: BorrowMut<[SensorFilter]>> TrialRunner<F> {
+    /// The fixed-delay protocol with the filter step `step`: each new estimate is delivered to
+    /// the neighbours right away, with the sender's degraded mark of the same step; the filter's
+    /// buffer holds both until they are due (`tau_ij` steps later).
+    pub fn fixed(mut filters: F, step: fn(&mut SensorFilter, &[f64]) -> Result<Vector6<f64>, FilterError>) -> Self {
+        let f = filters.borrow_mut();
+        let neighbors = f.iter().map(|f| f.neighbors().collect()).collect();
+        let marks = Vec::with_capacity(f.len());
+        TrialRunner { marks, filters, neighbors, step, links: None, k: 0 }
     }
-    let neighbors: Vec<Vec<usize>> = filters.iter().map(|f| f.neighbors().collect()).collect();
-    // draws[j]: the links leaving j, as (receiver, its streams)
-    let mut draws: Vec<Vec<(usize, crate::run::link_model::LinkDraws)>> = vec![Vec::new(); n];
-    for (i, nb) in neighbors.iter().enumerate() {
-        for &j in nb {
-            draws[j].push((i, model.draws(sc.seed, trial, &sc.system.delays, i, j)));
+
+    /// Trial `trial` of the scenario: fixed delays when its link model is `fixed` without
+    /// drops, else the link model.
+    pub fn for_trial(sc: &Scenario, trial: u64, filters: F) -> Self {
+        if sc.links.is_fixed() {
+            Self::fixed(filters, SensorFilter::step)
+        } else {
+            Self::links(sc, &sc.links, trial, filters)
         }
     }
-    // in flight, by arrival step: (receiver, sender, stamp, estimate)
-    let mut inflight: std::collections::BTreeMap<u64, Vec<InFlight>> = Default::default();
-    let mut out = Vec::with_capacity(y.len() + 1);
-    let mut status = Vec::with_capacity(y.len());
-    out.push(vec![sc.system.xhat_0; n]);
-    for (k0, yk) in y.iter().enumerate() {
-        let k = k0 as u64 + 1;
-        if let Some(arrivals) = inflight.remove(&k) {
-            for (i, j, s, x) in arrivals {
-                filters[i].receive(j, s, x)?;
+
+    /// The link model `model` (see [`run_filters_links`]).
+    pub fn links(sc: &Scenario, model: &LinkModel, trial: u64, mut filters: F) -> Self {
+        let fs = filters.borrow_mut();
+        for f in fs.iter_mut() {
+            *f = f.clone().with_processing(model.processing);
+        }
+        let neighbors: Vec<Vec<usize>> = fs.iter().map(|f| f.neighbors().collect()).collect();
+        let mut draws: Vec<Vec<_>> = vec![Vec::new(); fs.len()];
+        for (i, nb) in neighbors.iter().enumerate() {
+            for &j in nb {
+                draws[j].push((i, model.draws(sc.seed, trial, &sc.system.delays, i, j)));
+            }
+        }
+        let links = Some(Links { draws, inflight: Default::default() });
+        TrialRunner { marks: Vec::new(), filters, neighbors, step: SensorFilter::step, links, k: 0 }
+    }
+
+    /// The number of sensors.
+    pub fn n(&self) -> usize {
+        self.neighbors.len()
+    }
+
+    /// The next step with the measurements `yk` of every sensor: every sensor's estimate and
+    /// FDI test.
+    pub fn step(&mut self, yk: &[Vec<f64>]) -> Result<StepEstimates, FilterError> {
+        self.k += 1;
+        let k = self.k;
+        let filters = self.filters.borrow_mut();
+        let n = filters.len();
+        if let Some(l) = self.links.as_mut() {
+            if let Some(arrivals) = l.inflight.remove(&k) {
+                for (i, j, s, x) in arrivals {
+                    filters[i].receive(j, s, x)?;
+                }
             }
         }
         let mut xk = Vec::with_capacity(n);
         let mut sk = Vec::with_capacity(n);
+        self.marks.clear();
         for (f, yi) in filters.iter_mut().zip(yk) {
-            xk.push(f.step(yi)?);
+            xk.push((self.step)(f, yi)?);
             sk.push(f.fdi_status());
+            if self.links.is_none() {
+                self.marks.push(f.degraded());
+            }
         }
-        for (j, links) in draws.iter_mut().enumerate() {
-            for (i, d) in links.iter_mut() {
-                let fate = d.next_sample();
-                if !fate.dropped {
-                    inflight.entry(k + 1 + fate.delay as u64).or_default().push((*i, j, k as i64, xk[j]));
+        match self.links.as_mut() {
+            // xhat_j(k) travels with j's degraded mark of step k
+            None => {
+                for (j, nb) in self.neighbors.iter().enumerate() {
+                    for &i in nb {
+                        filters[i].deliver_marked(j, k as i64, xk[j], self.marks[j])?;
+                    }
+                }
+            }
+            Some(l) => {
+                for (j, links) in l.draws.iter_mut().enumerate() {
+                    for (i, d) in links.iter_mut() {
+                        let fate = d.next_sample();
+                        if !fate.dropped {
+                            l.inflight.entry(k + 1 + fate.delay as u64).or_default().push((*i, j, k as i64, xk[j]));
+                        }
+                    }
                 }
             }
         }
-        out.push(xk);
-        status.push(sk);
+        Ok((xk, sk))
     }
-    Ok((out, status))
 }
 
 /// Squared error averaged over sensors and the 6 states, per step.
@@ -304,13 +431,44 @@ pub fn ci95(v: &[f64]) -> f64 {
     1.96 * (var / n).sqrt()
 }
 
-/// Mean of `v[from..]`.
+/// Mean of `v[from..]` (NaN when empty).
 pub fn tail_mean(v: &[f64], from: usize) -> f64 {
-    let t = &v[from.min(v.len())..];
-    if t.is_empty() {
-        f64::NAN
-    } else {
-        t.iter().sum::<f64>() / t.len() as f64
+    let mut m = TailMean::new(from);
+    v.iter().for_each(|&x| m.push(x));
+    m.mean()
+}
+
+/// [`tail_mean`] of a series given value by value (`v[0]`, `v[1]`, ...) without keeping it: the
+/// same sum in the same order, so the same bits.
+#[derive(Debug, Clone, Copy)]
+pub struct TailMean {
+    from: usize,
+    next: usize,
+    sum: f64,
+    count: usize,
+}
+
+impl TailMean {
+    /// The mean of the values from index `from` on.
+    pub fn new(from: usize) -> Self {
+        TailMean { from, next: 0, sum: 0.0, count: 0 }
+    }
+
+    /// The next value of the series.
+    pub fn push(&mut self, v: f64) {
+        if self.next >= self.from {
+            self.sum += v;
+            self.count += 1;
+        }
+        self.next += 1;
+    }
+
+    /// The mean so far (NaN before the window starts).
+    pub fn mean(&self) -> f64 {
+        match self.count {
+            0 => f64::NAN,
+            c => self.sum / c as f64,
+        }
     }
 }
 

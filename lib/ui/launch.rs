@@ -60,11 +60,7 @@ pub fn hosts(r: &HostsReport) -> String {
         }
         match &j.verification {
             Some(v) if v.identical => writeln!(o, "in-process run   identical, byte for byte")?,
-            Some(v) => writeln!(
-                o,
-                "in-process run   DIFFERENT: {}",
-                v.files.iter().filter(|f| !f.identical).map(|f| f.file.as_str()).collect::<Vec<_>>().join(", ")
-            )?,
+            Some(v) => writeln!(o, "in-process run   DIFFERENT: {}", differing(v))?,
             None => writeln!(o, "in-process run   not compared (--no-verify)")?,
         }
         writeln!(o, "files in         {} (each domain in {}/<host>)", r.out.display(), r.out.display())?;
@@ -144,11 +140,7 @@ pub fn launch(r: &LaunchReport) -> String {
                 "in-process run   identical, byte for byte ({})",
                 v.files.iter().map(|f| f.file.as_str()).collect::<Vec<_>>().join(", ")
             )?,
-            Some(v) => writeln!(
-                o,
-                "in-process run   DIFFERENT: {}",
-                v.files.iter().filter(|f| !f.identical).map(|f| f.file.as_str()).collect::<Vec<_>>().join(", ")
-            )?,
+            Some(v) => writeln!(o, "in-process run   DIFFERENT: {}", differing(v))?,
             None => writeln!(o, "in-process run   not compared (--no-verify)")?,
         }
         writeln!(o, "files in         {}", r.out.display())?;
@@ -237,4 +229,13 @@ fn list(v: &[String]) -> String {
     } else {
         format!(": {}", v.join(", "))
     }
+}
+
+/// The files of a comparison that differ, each with where it first differs.
+fn differing(v: &crate::deploy::launch::Verification) -> String {
+    let at = |f: &crate::deploy::launch::FileCheck| match f.first_difference {
+        Some(d) => format!("{} (from line {}, byte {})", f.file, d.line, d.byte),
+        None => f.file.clone(),
+    };
+    v.files.iter().filter(|f| !f.identical).map(at).collect::<Vec<_>>().join(", ")
 }
