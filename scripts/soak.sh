@@ -1,13 +1,23 @@
 #!/usr/bin/env bash
-# Soak test of the deployment (not in CI): one long lock-step launch of the built-in scenario,
-# reporting steps/s, lost samples and every process's resident memory at the start and the end
-# of the run (sampled every 2 s from /proc; flat means no leak).
+# Soak test of the deployment (not in CI): one long launch of the built-in scenario, compared
+# with the in-process run at the end, reporting steps/s, the largest hop, lost samples and the
+# resident memory of every process (the launcher too) sampled every 2 s from /proc, as a table
+# at 10^5, 10^6, 10^7 ... steps (flat means the memory does not grow with the run).
 #
-#   scripts/soak.sh [STEPS] [OUT]        default 1000000 steps into a temporary folder
+#   scripts/soak.sh [STEPS] [OUT]                       lock-step, default 10^7 steps
+#   scripts/soak.sh --realtime PERIOD_MS [STEPS] [OUT]  real time, e.g. --realtime 0.1 10000000
+#                                                      (a day at 1 kHz scaled 10x: 10^7 steps)
 #
-# Every process it starts is ended by its pid when the script exits, also on Ctrl-C.
+# The step of each sample is the supervisor's rows in estimates.csv so far (its size over the
+# size of one step's rows). Every process it starts is ended by its pid when the script exits,
+# also on Ctrl-C.
 set -euo pipefail
-steps=${1:-1000000}
+mode=(--mode lockstep)
+if [ "${1:-}" = "--realtime" ]; then
+  mode=(--mode realtime --period-ms "$2" --max-late-ticks 100%)
+  shift 2
+fi
+steps=${1:-10000000}
 out=${2:-$(mktemp -d /tmp/delaytrack-soak.XXXXXX)}
 cd "$(dirname "$0")/.."
 # DELAYTRACK_BIN: a delaytrack binary to use instead of building this checkout
@@ -15,22 +25,37 @@ bin=${DELAYTRACK_BIN:-}
 [ -n "$bin" ] || { cargo build --release --quiet; bin=$PWD/target/release/delaytrack; }
 samples="$out.rss"
 : > "$samples"
-"$bin" -q launch --steps "$steps" --no-verify --out "$out" > "$out.stdout" 2> "$out.stderr" &
+"$bin" -q launch "${mode[@]}" --steps "$steps" --out "$out" > "$out.stdout" 2> "$out.stderr" &
 launcher=$!
 trap 'kill -TERM $launcher 2>/dev/null || true; wait $launcher 2>/dev/null || true' EXIT
 t0=$(date +%s)
 while kill -0 "$launcher" 2>/dev/null; do
   if [ -f "$out/launch.json" ]; then
-    python3 - "$out/launch.json" "$samples" "$(( $(date +%s) - t0 ))" <<'PY'
-import json, sys
-info = json.load(open(sys.argv[1]))
-with open(sys.argv[2], "a") as f:
-    for c in info["children"]:
+    python3 - "$out" "$samples" "$(( $(date +%s) - t0 ))" "$launcher" <<'PY' || true
+import json, os, sys
+out, samples, t, launcher = sys.argv[1], sys.argv[2], sys.argv[3], int(sys.argv[4])
+info = json.load(open(os.path.join(out, "launch.json")))
+n = len([c for c in info["children"] if c["name"].startswith("sensor-node")])
+try:
+    est = os.path.getsize(os.path.join(out, "estimates.csv"))
+except OSError:
+    est = 0
+# one step of estimates.csv: n rows of about 9 fields; measured from the file's first rows
+try:
+    with open(os.path.join(out, "estimates.csv"), "rb") as f:
+        head = f.read(1 << 16).split(b"\n")[1:1 + 4 * n]
+    per_step = sum(len(l) + 1 for l in head) / 4 if len(head) >= 4 * n else 0
+except OSError:
+    per_step = 0
+step = int(est / per_step) if per_step else 0
+procs = [("launcher", launcher)] + [(c["name"], c["pid"]) for c in info["children"]]
+with open(samples, "a") as f:
+    for name, pid in procs:
         try:
-            rss = [l.split()[1] for l in open(f"/proc/{c['pid']}/status") if l.startswith("VmRSS:")][0]
+            rss = [l.split()[1] for l in open(f"/proc/{pid}/status") if l.startswith("VmRSS:")][0]
         except (OSError, IndexError):
             continue
-        f.write(f"{sys.argv[3]}\t{c['name']}\t{rss}\n")
+        f.write(f"{t}\t{step}\t{name}\t{rss}\n")
 PY
   fi
   sleep 2
@@ -45,15 +70,22 @@ cat "$out.stdout"
 python3 - "$out/summary.json" "$samples" <<'PY'
 import json, sys
 s = json.load(open(sys.argv[1]))
-print(f"steps {s['steps']}, {s['steps_per_second']:.0f} steps/s, lost {s['lost']}, out of order {s['out_of_order']}, "
-      f"recovered wake-ups {s['recovered_wakeups']}, interrupted waits {s['interrupted_waits']}")
-first, last = {}, {}
-for line in open(sys.argv[2]):
-    t, name, kb = line.rstrip("\n").split("\t")
-    first.setdefault(name, (int(t), int(kb)))
-    last[name] = (int(t), int(kb))
-print(f"{'process':<16} {'RSS start (KiB)':>16} {'RSS end (KiB)':>14} {'growth':>8}")
-for name in first:
-    (t0, a), (t1, b) = first[name], last[name]
-    print(f"{name:<16} {a:>16} {b:>14} {b - a:>+8}   (t = {t0} s .. {t1} s)")
+a = s["latency_us"]["all"]
+print(f"steps {s['steps']}, {s['steps_per_second']:.0f} steps/s, max hop {a['max_us'] / 1e3:.1f} ms "
+      f"(p99 {a['p99_us']:.0f} us), lost {s['lost']}, out of order {s['out_of_order']}, ticks late {s['ticks_late']}")
+rows = [l.rstrip("\n").split("\t") for l in open(sys.argv[2])]
+names = list(dict.fromkeys(r[2] for r in rows))
+marks = [10 ** e for e in range(5, 12) if 10 ** e <= s["steps"]]
+print("resident memory (MiB) at the sample nearest each step count; 'end' is the last sample")
+print(f"{'process':<16}" + "".join(f"{m:>10.0e}" for m in marks) + f"{'end':>10}{'growth':>9}")
+for name in names:
+    mine = [(int(t), int(k), int(kb)) for t, k, n, kb in rows if n == name]
+    cells = []
+    for m in marks:
+        near = min(mine, key=lambda r: abs(r[1] - m))
+        cells.append(f"{near[2] / 1024:>10.1f}" if abs(near[1] - m) <= 0.2 * m else f"{'-':>10}")
+    first = next((r for r in mine if r[1] >= marks[0]), mine[0]) if marks else mine[0]
+    end = mine[-1]
+    growth = (end[2] - first[2]) / first[2] * 100 if first[2] else 0.0
+    print(f"{name:<16}" + "".join(cells) + f"{end[2] / 1024:>10.1f}{growth:>+8.1f}%")
 PY
