@@ -8,8 +8,7 @@
 #   scripts/soak.sh --realtime PERIOD_MS [STEPS] [OUT]  real time, e.g. --realtime 0.1 10000000
 #                                                      (a day at 1 kHz scaled 10x: 10^7 steps)
 #
-# The step of each sample is the supervisor's rows in estimates.csv so far (its size over the
-# size of one step's rows). Every process it starts is ended by its pid when the script exits,
+# The step of each sample is that of the last row in the supervisor's estimates.csv. Every process it starts is ended by its pid when the script exits,
 # also on Ctrl-C.
 set -euo pipefail
 mode=(--mode lockstep)
@@ -35,19 +34,16 @@ while kill -0 "$launcher" 2>/dev/null; do
 import json, os, sys
 out, samples, t, launcher = sys.argv[1], sys.argv[2], sys.argv[3], int(sys.argv[4])
 info = json.load(open(os.path.join(out, "launch.json")))
-n = len([c for c in info["children"] if c["name"].startswith("sensor-node")])
-try:
-    est = os.path.getsize(os.path.join(out, "estimates.csv"))
-except OSError:
-    est = 0
-# one step of estimates.csv: n rows of about 9 fields; measured from the file's first rows
+# the step of the last complete row of estimates.csv (trial,step,sensor,...)
+step = 0
 try:
     with open(os.path.join(out, "estimates.csv"), "rb") as f:
-        head = f.read(1 << 16).split(b"\n")[1:1 + 4 * n]
-    per_step = sum(len(l) + 1 for l in head) / 4 if len(head) >= 4 * n else 0
-except OSError:
-    per_step = 0
-step = int(est / per_step) if per_step else 0
+        f.seek(max(0, os.path.getsize(f.name) - 4096))
+        lines = f.read().split(b"\n")[1:-1]
+        if lines:
+            step = int(lines[-1].split(b",")[1])
+except (OSError, ValueError, IndexError):
+    pass
 procs = [("launcher", launcher)] + [(c["name"], c["pid"]) for c in info["children"]]
 with open(samples, "a") as f:
     for name, pid in procs:

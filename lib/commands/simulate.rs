@@ -144,7 +144,6 @@ fn simulate_run(
     let mut w = SeriesWriters::create(out)?;
     output::write_json(&out.join("scenario.json"), &ResolvedScenarioJson::new(sc, &gains.K))?;
     let pb = ui.bar(sc.trials, "Monte Carlo trials");
-    let mut mse = vec![0.0; sc.steps as usize + 1];
     let ss = steady_state_start(sc.steps);
     let mut per_trial_ss = Vec::with_capacity(sc.trials as usize);
     // FDI: set up once (S_i from the predicted steady state); an error is fatal only when enabled
@@ -171,15 +170,23 @@ fn simulate_run(
     };
     let mut fdi_acc = setup.clone().map(|s| FdiAcc::new(sc, s));
     let fdi_filters = setup.as_ref().filter(|_| sc.fdi.enabled);
-    let mut sums = TrialSums { mse: &mut mse, per_trial_ss: &mut per_trial_ss, ss };
-    let trial0;
+    let (trial0, mse);
     if let Some(acc) = &mut fdi_acc {
+        let mut sum = vec![0.0; sc.steps as usize + 1];
+        let mut sums = TrialSums { mse: &mut sum, per_trial_ss: &mut per_trial_ss, ss };
         let files = (&mut w, &mut fdi_csv);
         trial0 = run_whole_trials(sc, &gains, fdi_filters, acc, files, &mut sums, &pb, keep_trial0)?;
+        for m in &mut sum {
+            *m /= sc.trials as f64;
+        }
+        output::write_mse(&out.join("mse.csv"), &sum)?;
+        mse = MeanMse { steady_state: tail_mean(&sum, ss), last: sum[sc.steps as usize], series: sum };
     } else {
         let files = TrialFiles { series: w, fdi: fdi_csv };
-        let (files, kept) = stream_trials(sc, &gains, fdi_filters, out, files, &mut sums, &pb, keep_trial0)?;
-        (w, fdi_csv, trial0) = (files.series, files.fdi, kept);
+        let mut sums = MseSums::new(sc, out, keep_trial0);
+        let trials = (&mut per_trial_ss, &mut sums);
+        let (files, kept) = stream_trials(sc, &gains, fdi_filters, out, files, trials, &pb, keep_trial0)?;
+        (w, fdi_csv, trial0, mse) = (files.series, files.fdi, kept, sums.finish());
     }
     pb.finish_and_clear();
     w.finish()?;
@@ -187,19 +194,14 @@ fn simulate_run(
         w.finish()?;
     }
     let fdi = fdi_acc.map(|a| a.finish(sc, &gains.K, out)).transpose()?;
-    for m in &mut mse {
-        *m /= sc.trials as f64;
-    }
-    output::write_mse(&out.join("mse.csv"), &mse)?;
-    let steady_state_mse = tail_mean(&mse, ss);
     let summary = SimulationSummary {
         scenario: sc.name.clone(),
         gains_method: gains.record.method.clone(),
         steps: sc.steps,
         trials: sc.trials,
-        steady_state_mse,
+        steady_state_mse: mse.steady_state,
         steady_state_mse_ci95: ci95(&per_trial_ss),
-        final_mse: mse[sc.steps as usize],
+        final_mse: mse.last,
         rho_delay_free,
         rho_augmented,
         stable: rho_augmented < 1.0,
@@ -220,7 +222,7 @@ fn simulate_run(
         elapsed_s: t0.elapsed().as_secs_f64(),
     };
     output::write_json(&out.join("summary.json"), &summary)?;
-    Ok(SimulationRun { summary, mse, trial0, gains })
+    Ok(SimulationRun { summary, mse: mse.series, trial0, gains })
 }
 
 /// What every trial adds to the run: its squared error per step to the sum `mse` (in trial
@@ -396,7 +398,7 @@ fn stream_trials(
     fdi: Option<&FdiSetup>,
     out: &Path,
     files: TrialFiles,
-    sums: &mut TrialSums,
+    (per_trial_ss, mse): (&mut Vec<f64>, &mut MseSums),
     pb: &ProgressBar,
     keep_trial0: bool,
 ) -> Result<(TrialFiles, Option<simulation::TrialResult>), CommandError> {
@@ -406,41 +408,151 @@ fn stream_trials(
     let group = group_size();
     for g0 in (0..sc.trials).step_by(group as usize) {
         let trials = g0..(g0 + group).min(sc.trials);
+        mse.begin_group(g0, trials.end == sc.trials)?;
         let mut cursors = Vec::with_capacity(group as usize);
+        let mut mse_0 = Vec::with_capacity(group as usize);
         for t in trials.clone() {
             let f = match main.take() {
                 Some(f) => f,
                 None => TrialFiles::parts(out, t, sc.fdi.enabled)?,
             };
-            let (c, mse_0) = TrialCursor::new(sc, gains, fdi, t, f, t == 0 && keep_trial0)?;
-            sums.mse[0] += mse_0;
+            let (c, e) = TrialCursor::new(sc, gains, fdi, t, f, t == 0 && keep_trial0)?;
+            mse_0.push(e);
             cursors.push(c);
         }
+        mse.add(0, mse_0.into_iter())?;
         let mut k = 1;
         while k <= sc.steps {
             let n = STREAM_BLOCK.min(sc.steps + 1 - k);
             let block: Vec<Vec<f64>> = cursors.par_iter_mut().map(|c| c.advance(n)).collect::<Result<_, _>>()?;
-            for m in &block {
-                for (j, v) in m.iter().enumerate() {
-                    sums.mse[k as usize + j] += v;
-                }
+            for j in 0..n {
+                mse.add(k + j, block.iter().map(|m| m[j as usize]))?;
             }
             k += n;
         }
+        mse.end_group()?;
         let mut cursors = cursors.into_iter();
         let Some(first) = cursors.next() else { continue };
         let mut files = first.files;
-        sums.per_trial_ss.push(first.tail.mean());
+        per_trial_ss.push(first.tail.mean());
         trial0 = trial0.or(first.kept);
         for c in cursors {
             files.append(c.files, out, c.trial)?;
-            sums.per_trial_ss.push(c.tail.mean());
+            per_trial_ss.push(c.tail.mean());
         }
         main = Some(files);
         pb.inc(trials.end - trials.start);
     }
     let files = main.ok_or_else(|| CommandError::Input("a group of trials without a trial".into()))?;
     Ok((files, trial0))
+}
+
+/// The run's mean squared error per step: `mse.csv`, its steady-state mean and its last value,
+/// and the series itself when it is kept (for figures, or with fault detection's comparison).
+struct MeanMse {
+    steady_state: f64,
+    last: f64,
+    series: Vec<f64>,
+}
+
+/// The sum over the trials of the squared error per step, built a group of trials at a time in
+/// constant memory: a group's running sums go to the next group through a file of raw `f64`
+/// (8 bytes a step, on disk), and the last group divides by the number of trials and writes
+/// `mse.csv`. Each step's sum is `((0 + e_0) + e_1) + ...` in trial order, the bits of a
+/// sequential run.
+struct MseSums {
+    out: std::path::PathBuf,
+    trials: u64,
+    keep: bool,
+    prev: Option<(std::io::BufReader<std::fs::File>, std::path::PathBuf)>,
+    sink: Option<MseSink>,
+    tail: simulation::TailMean,
+    last: f64,
+    series: Vec<f64>,
+}
+
+enum MseSink {
+    Part(std::io::BufWriter<std::fs::File>, std::path::PathBuf),
+    Csv(Box<output::CsvWriter>),
+}
+
+impl MseSums {
+    fn new(sc: &Scenario, out: &Path, keep: bool) -> Self {
+        MseSums {
+            out: out.to_path_buf(),
+            trials: sc.trials,
+            keep,
+            prev: None,
+            sink: None,
+            tail: simulation::TailMean::new(steady_state_start(sc.steps)),
+            last: f64::NAN,
+            series: Vec::new(),
+        }
+    }
+
+    /// The group of trials starting at `g0`; `last` when it ends the run.
+    fn begin_group(&mut self, g0: u64, last: bool) -> Result<(), CommandError> {
+        let io = |p: &Path, e| CommandError::from(output::OutputError::io(p, e));
+        self.sink = Some(if last {
+            MseSink::Csv(Box::new(output::CsvWriter::for_rows::<output::MseRow>(&self.out.join("mse.csv"))?))
+        } else {
+            let p = self.out.join(format!(".part-mse-{g0}"));
+            MseSink::Part(std::io::BufWriter::new(std::fs::File::create(&p).map_err(|e| io(&p, e))?), p)
+        });
+        Ok(())
+    }
+
+    /// Step `k`'s squared errors of the group's trials, in trial order.
+    fn add(&mut self, k: u64, errors: impl Iterator<Item = f64>) -> Result<(), CommandError> {
+        use std::io::{Read, Write};
+        let mut s = 0.0;
+        if let Some((r, p)) = self.prev.as_mut() {
+            let mut b = [0u8; 8];
+            r.read_exact(&mut b).map_err(|e| CommandError::from(output::OutputError::io(p, e)))?;
+            s = f64::from_le_bytes(b);
+        }
+        for e in errors {
+            s += e;
+        }
+        match self.sink.as_mut() {
+            Some(MseSink::Part(w, p)) => {
+                w.write_all(&s.to_le_bytes()).map_err(|e| CommandError::from(output::OutputError::io(p, e)))?
+            }
+            Some(MseSink::Csv(w)) => {
+                let mean = s / self.trials as f64;
+                w.write(&output::MseRow { step: k, mse: output::Real(mean) })?;
+                self.tail.push(mean);
+                self.last = mean;
+                if self.keep {
+                    self.series.push(mean);
+                }
+            }
+            None => return Err(CommandError::Input("squared errors outside a group of trials".into())),
+        }
+        Ok(())
+    }
+
+    /// The group is done: its sums become the next group's start.
+    fn end_group(&mut self) -> Result<(), CommandError> {
+        use std::io::Write;
+        if let Some((_, p)) = self.prev.take() {
+            std::fs::remove_file(&p).map_err(|e| CommandError::from(output::OutputError::io(&p, e)))?;
+        }
+        match self.sink.take() {
+            Some(MseSink::Part(mut w, p)) => {
+                w.flush().map_err(|e| CommandError::from(output::OutputError::io(&p, e)))?;
+                let f = std::fs::File::open(&p).map_err(|e| CommandError::from(output::OutputError::io(&p, e)))?;
+                self.prev = Some((std::io::BufReader::new(f), p));
+            }
+            Some(MseSink::Csv(w)) => w.finish()?,
+            None => {}
+        }
+        Ok(())
+    }
+
+    fn finish(self) -> MeanMse {
+        MeanMse { steady_state: self.tail.mean(), last: self.last, series: self.series }
+    }
 }
 
 /// `(rho_augmented, rho_delay_free)` with matrix weights `W`: the dense spectral radius of the
@@ -462,4 +574,57 @@ pub fn matrix_weight_radii(
         crate::math::linalg::spectral_radius(&A).map_err(|e| fail(e.to_string()))
     };
     Ok((radius(&sc.system.delays)?, radius(&zero)?))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::run::link_model::Variation;
+    use crate::run::scenario::Overrides;
+
+    /// `simulate` streams its trials a group at a time (one rayon thread: groups of 2, so 5
+    /// groups for 9 trials), the later trials of a group through part files and the MSE sums
+    /// from group to group through a file. Every file is the same bytes as the trials computed
+    /// whole one after another ([`simulation::run_trial`]) and written whole
+    /// ([`SeriesWriters::write_trial`], [`output::write_mse`] of the sequential sum), with fixed
+    /// delays and under a link model, and no part file is left behind.
+    #[test]
+    fn streamed_trials_write_the_bytes_of_whole_trials_in_order() {
+        for variation in [None, Some(Variation::Bursty)] {
+            let trials = 9;
+            let ov = Overrides { steps: Some(300), trials: Some(trials), variation, ..Default::default() };
+            let sc = Scenario::load(None, &ov).unwrap();
+            let gains = resolve_gains(&sc, Ui { quiet: true }).unwrap();
+            let sc = &*sc.with_weights_of(&gains);
+            let dir = tempfile::tempdir().unwrap();
+            let (got, want) = (dir.path().join("got"), dir.path().join("want"));
+            let one = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap();
+            let run = one.install(|| simulate_with(sc, gains.clone(), &got, Ui { quiet: true })).unwrap();
+            let mut w = SeriesWriters::create(&want).unwrap();
+            let mut sum = vec![0.0; sc.steps as usize + 1];
+            let mut ss = Vec::new();
+            for t in 0..trials {
+                let r = simulation::run_trial(sc, &gains.K, t, DelayCompensation::Exact).unwrap();
+                w.write_trial(t, &r.inputs.truth, &r.inputs.y, &sc.system.graph, &r.xhat).unwrap();
+                sum.iter_mut().zip(&r.mse).for_each(|(s, v)| *s += v);
+                ss.push(tail_mean(&r.mse, steady_state_start(sc.steps)));
+            }
+            w.finish().unwrap();
+            sum.iter_mut().for_each(|s| *s /= trials as f64);
+            output::write_mse(&want.join("mse.csv"), &sum).unwrap();
+            for f in ["truth.csv", "measurements.csv", "estimates.csv", "mse.csv"] {
+                let (a, b) = (std::fs::read(got.join(f)).unwrap(), std::fs::read(want.join(f)).unwrap());
+                assert!(a == b, "{f} ({variation:?}) differs from the whole trials' file");
+            }
+            assert_eq!(run.summary.steady_state_mse.to_bits(), tail_mean(&sum, steady_state_start(sc.steps)).to_bits());
+            assert_eq!(run.summary.final_mse.to_bits(), sum[sc.steps as usize].to_bits());
+            assert_eq!(run.summary.steady_state_mse_ci95.to_bits(), ci95(&ss).to_bits());
+            let left: Vec<_> = std::fs::read_dir(&got)
+                .unwrap()
+                .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+                .filter(|n| n.starts_with(".part-"))
+                .collect();
+            assert!(left.is_empty(), "parts left: {left:?}");
+        }
+    }
 }
