@@ -12,7 +12,12 @@
 //!   (a deeper module counts as the child that contains it) has no cycle. Edges to the folder's
 //!   own `mod.rs` or to an ancestor are not sibling edges and are ignored.
 //!
-//! A failure names each offending edge with the file and line that makes it.
+//! A failure names each offending edge with the file and line that makes it. A third rule keeps
+//! the functions short:
+//!
+//! - Rule C (short functions): no function of `lib/` outside tests spans more than
+//!   [`MAX_FN_LINES`] lines from its `fn` to its closing brace; a longer one is split into named
+//!   steps.
 
 use std::collections::{BTreeMap, BTreeSet, VecDeque};
 use std::path::Path;
@@ -24,6 +29,9 @@ const LAYERS: [&str; 7] = ["error", "math", "run", "io", "deploy", "commands", "
 /// Empty: every import in lib/ points down. When an entry no longer occurs the test prints it,
 /// so the list can only shrink; an edge not on the list fails.
 const ALLOWED: &[(&str, &str, &str)] = &[];
+
+/// Rule C's limit.
+const MAX_FN_LINES: usize = 120;
 
 // ------------------------------------------------------------------------------------------
 // tokens
@@ -656,6 +664,45 @@ fn lib_files() -> Vec<(String, String)> {
     out
 }
 
+/// The functions of one file, outside `#[cfg(test)]` items, that span more than
+/// [`MAX_FN_LINES`] lines: (name, line of `fn`, lines).
+fn long_functions(src: &str) -> Vec<(String, usize, usize)> {
+    let toks = tokenize(src);
+    let mut out = Vec::new();
+    let mut i = 0;
+    while i < toks.len() {
+        match &toks[i].0 {
+            Tok::Punct('#') if matches!(toks.get(i + 1), Some((Tok::Punct('['), _))) => {
+                let close = matching(&toks, i + 1);
+                if is_cfg_test(&toks[i + 2..close]) {
+                    let mut k = close + 1;
+                    while matches!(toks.get(k), Some((Tok::Punct('#'), _))) {
+                        k = matching(&toks, k + 1) + 1;
+                    }
+                    i = item_end(&toks, k);
+                } else {
+                    i = close + 1;
+                }
+                continue;
+            }
+            Tok::Ident(f) if f == "fn" => {
+                if let Some((Tok::Ident(name), line)) = toks.get(i + 1) {
+                    let body = (i + 2..toks.len()).find(|&k| matches!(toks[k].0, Tok::Punct('{' | ';')));
+                    if let Some(open) = body.filter(|&k| toks[k].0 == Tok::Punct('{')) {
+                        let len = toks[matching(&toks, open)].1 - line + 1;
+                        if len > MAX_FN_LINES {
+                            out.push((name.clone(), *line, len));
+                        }
+                    }
+                }
+            }
+            _ => {}
+        }
+        i += 1;
+    }
+    out
+}
+
 fn files(list: &[(&str, &str)]) -> Vec<(String, String)> {
     list.iter().map(|(p, s)| (p.to_string(), s.to_string())).collect()
 }
@@ -740,4 +787,34 @@ fn the_checker_finds_upward_edges_and_cycles() {
     let g = build(&quiet);
     assert!(upward(&g).is_empty(), "{:?}", upward(&g));
     assert_eq!(g.edges.len(), 1, "{:?}", g.edges);
+}
+
+/// Rule C on `lib/`: no function outside tests (the `#[cfg(test)]` items and the test module
+/// files they declare) spans more than [`MAX_FN_LINES`] lines; names each that does.
+#[test]
+fn no_function_is_longer_than_the_limit() {
+    let lib = lib_files();
+    let test_files: Vec<&String> = lib.iter().map(|(p, _)| p).filter(|p| p.ends_with("/tests.rs")).collect();
+    let long: Vec<String> = lib
+        .iter()
+        .filter(|(p, _)| !test_files.contains(&p))
+        .flat_map(|(p, src)| {
+            long_functions(src).into_iter().map(move |(f, l, n)| format!("lib/{p}:{l}: {f}, {n} lines"))
+        })
+        .collect();
+    assert!(long.is_empty(), "functions over {MAX_FN_LINES} lines (split them into named steps):\n{}", long.join("\n"));
+}
+
+/// Rule C's reader measures a function from `fn` to its closing brace, counts nested ones on
+/// their own, and leaves out `#[cfg(test)]` items and bodiless declarations.
+#[test]
+fn the_function_length_reader_measures_bodies_and_skips_tests() {
+    let body = |n: usize| (0..n).map(|k| format!("    let _x{k} = {k};\n")).collect::<String>();
+    let src = format!(
+        "fn short() {{\n{}}}\n\nfn long() {{\n{}}}\ntrait T {{ fn decl(&self); }}\n#[cfg(test)]\nmod tests {{\n    fn in_test() {{\n{}    }}\n}}\n",
+        body(3),
+        body(MAX_FN_LINES - 1),
+        body(MAX_FN_LINES + 10)
+    );
+    assert_eq!(long_functions(&src), vec![("long".to_string(), 7, MAX_FN_LINES + 1)]);
 }
