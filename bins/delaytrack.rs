@@ -18,8 +18,10 @@ use delaytrack::ui::cli::{BenchArgs, Cli, Cmd, LaunchArgs, RoleCmd, WeightsKind}
 
 /// Runs one command: each arm calls the command's function.
 fn run(cmd: Cmd, quiet: bool) -> anyhow::Result<()> {
-    // the progress bars (none with --quiet or without a terminal)
+    // the progress bars on a terminal; without one, a progress line every few seconds from
+    // the long commands; nothing with --quiet
     let bars = Ui { quiet };
+    let _heartbeat = cmd.long_name().map(|name| bars.heartbeat(name));
     match cmd {
         Cmd::Simulate { sc, out } => simulate(&sc, &out, bars),
         Cmd::Analyze { sc, json, scan_max } => analyze(&sc, json, scan_max, bars),
@@ -42,7 +44,10 @@ fn run(cmd: Cmd, quiet: bool) -> anyhow::Result<()> {
         Cmd::Clean { iox_config } => clean(iox_config.as_deref()),
         Cmd::Role(r) => role(r),
         Cmd::Links { sc, drops, out } => links(&sc, &drops, &out, bars),
-        Cmd::Compare { sc, matrix_iterations, out } => compare(&sc, matrix_iterations, &out, bars),
+        Cmd::Compare { sc, matrix_iterations, quick, out } => {
+            let iterations = if quick { commands::compare::QUICK_MATRIX_ITERATIONS } else { matrix_iterations };
+            compare(&sc, iterations, quick, &out, bars)
+        }
         Cmd::Filter { sc, measurements, out } => filter(&sc, &measurements, &out, bars),
     }
 }
@@ -280,10 +285,11 @@ fn links(sc: &ScenarioArgs, drops: &[f64], out: &Path, bars: Ui) -> anyhow::Resu
     Ok(())
 }
 
-fn compare(sc: &ScenarioArgs, matrix_iterations: usize, out: &Path, bars: Ui) -> anyhow::Result<()> {
+fn compare(sc: &ScenarioArgs, matrix_iterations: usize, quick: bool, out: &Path, bars: Ui) -> anyhow::Result<()> {
     let _held = hold(out)?;
     let s = commands::load(sc.scenario.as_deref(), &sc.overrides())?;
-    let r = commands::compare::compare_with(&s, out, bars, matrix_iterations)?;
+    let o = commands::compare::CompareOptions { matrix_iterations, quick };
+    let r = commands::compare::compare_opts(&s, out, bars, &o)?;
     print!("{}", ui::compare::compare(&r, s.n(), out));
     Ok(())
 }

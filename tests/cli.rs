@@ -356,3 +356,36 @@ fn bench_hosts_without_zenoh_is_a_clear_error() {
     assert_eq!(code, 2, "{err}");
     assert!(!err.contains("panicked"), "{err}");
 }
+
+/// Without a terminal (stderr captured), a long command writes a progress line at every
+/// interval (`DELAYTRACK_PROGRESS_INTERVAL_MS`): a run that lasts at least three intervals
+/// writes at least two, each naming the command, what it is doing and the time elapsed;
+/// with `--quiet` it writes none.
+#[test]
+fn without_a_terminal_a_long_command_writes_progress_lines_and_quiet_hides_them() {
+    let dir = tempfile::tempdir().unwrap();
+    let interval_ms = 40u64;
+    let run = |quiet: bool| {
+        let mut args = vec!["simulate", "--trials", "4", "--steps", "600", "--out", "o"];
+        if quiet {
+            args.push("--quiet");
+        }
+        let t = std::time::Instant::now();
+        let o = Command::new(env!("CARGO_BIN_EXE_delaytrack"))
+            .args(&args)
+            .env("DELAYTRACK_PROGRESS_INTERVAL_MS", interval_ms.to_string())
+            .current_dir(dir.path())
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let err = String::from_utf8_lossy(&o.stderr).into_owned();
+        (t.elapsed(), err)
+    };
+    let (took, err) = run(false);
+    assert!(took.as_millis() as u64 >= 3 * interval_ms, "the run took {took:?}, not long enough to show the interval");
+    let lines: Vec<&str> = err.lines().filter(|l| l.starts_with("delaytrack simulate: ")).collect();
+    assert!(lines.len() >= 2, "progress lines in {err}");
+    assert!(lines.iter().all(|l| l.ends_with(" s elapsed")), "{lines:?}");
+    let (_, quiet) = run(true);
+    assert!(!quiet.contains("delaytrack simulate: "), "--quiet: {quiet}");
+}

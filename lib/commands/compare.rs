@@ -69,6 +69,9 @@ pub struct CompareReport {
     /// `line-search`, `iteration-cap`).
     pub optimal_stopped_by: Option<String>,
     pub methods: Vec<CompareMethod>,
+    /// `--quick`: how the designs were bounded (absent without `--quick`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub quick: Option<String>,
     pub elapsed_s: f64,
 }
 
@@ -147,6 +150,21 @@ pub fn compare(sc: &Scenario, out: &Path, ui: Ui) -> Result<CompareReport, Comma
     compare_with(sc, out, ui, MATRIX_ITERATIONS)
 }
 
+/// The iteration cap of the joint weight design with `--quick` (600 without).
+pub const QUICK_JOINT_ITERATIONS: usize = 40;
+/// The matrix-weight design's iteration cap with `--quick`: left out.
+pub const QUICK_MATRIX_ITERATIONS: usize = 0;
+
+/// How `compare` designs its methods.
+#[derive(Debug, Clone, Copy)]
+pub struct CompareOptions {
+    /// Iteration cap of the matrix-weight design (0: no `consensus_matrix_weights`).
+    pub matrix_iterations: usize,
+    /// `--quick`: the joint weight design capped at [`QUICK_JOINT_ITERATIONS`] (the caller
+    /// also sets `matrix_iterations` to [`QUICK_MATRIX_ITERATIONS`]); the report says so.
+    pub quick: bool,
+}
+
 /// [`compare`] with at most `matrix_iterations` iterations of the matrix-weight design (0: no
 /// `consensus_matrix_weights`).
 pub fn compare_with(
@@ -155,23 +173,54 @@ pub fn compare_with(
     ui: Ui,
     matrix_iterations: usize,
 ) -> Result<CompareReport, CommandError> {
-    use crate::math::baselines::{centralized_kf::CentralizedKf, flooding, local, mse_single, nonlinear_tdoa};
-    use crate::math::prediction::MsePredictor;
-    let t0 = Instant::now();
-    std::fs::create_dir_all(out).map_err(|e| OutputError::io(out, e))?;
+    compare_opts(sc, out, ui, &CompareOptions { matrix_iterations, quick: false })
+}
+
+/// The designs of `compare`: the scenario's gains, the delay-aware optimal gain, the joint
+/// weights and the matrix weights (when they succeed).
+struct Designs {
+    gains: crate::math::gain::ResolvedGains,
+    opt_K: Vec<nalgebra::Matrix6<f64>>,
+    opt_info: crate::run::gains::OptimalInfo,
+    joint: Option<crate::math::gain::weights::JointDesign>,
+    /// The scenario with the joint scalar weights.
+    sc_w: Option<Scenario>,
+    /// The scenario the matrix-weight filters run from, their gains and the design's facts.
+    matrix: Option<(Scenario, Vec<nalgebra::Matrix6<f64>>, crate::run::gains::MatrixWeightInfo)>,
+    /// The tuned family's `(a, b)` of the nonlinear consensus.
+    ab: (f64, f64),
+}
+
+/// Runs `design` as design `k` of `of` named `name`: a line before and after without a
+/// terminal (its time), the spinners inside on one.
+fn timed<T>(ui: Ui, (k, of): (usize, usize), name: &str, design: impl FnOnce() -> T) -> T {
+    ui.note(&format!("compare: design {k}/{of}: {name} ..."));
+    let t = Instant::now();
+    let r = design();
+    ui.note(&format!("compare: design {k}/{of}: {name} done in {:.1} s", t.elapsed().as_secs_f64()));
+    r
+}
+
+/// The designs of `compare` ([`Designs`]), each announced by name ([`timed`]).
+fn design_all(sc: &Scenario, ui: Ui, o: &CompareOptions) -> Result<Designs, CommandError> {
     let is_optimal = matches!(sc.gains.method, GainMethod::Optimal);
+    // design k of `of`: the scenario's gains first unless they are the optimal gain
+    let first = usize::from(!is_optimal);
+    let of = 2 + first + usize::from(o.matrix_iterations > 0);
     // the delay-aware optimal gain: the scenario's own when its method is `optimal`
-    let design_optimal = |ui| optimal_gains(sc, ui, std::slice::from_ref(&sc.system.delays), GainMethod::Optimal);
-    let (gains, (opt_K, opt_info)) = if is_optimal {
-        let (g, info) = design_optimal(ui)?;
-        (g.clone(), (g.K, info))
-    } else {
-        let gains = resolve_gains(sc, ui)?;
-        let (g, info) = design_optimal(ui)?;
-        (gains, (g.K, info))
+    let design_optimal = || optimal_gains(sc, ui, std::slice::from_ref(&sc.system.delays), GainMethod::Optimal);
+    let gains = match is_optimal {
+        true => None,
+        false => Some(timed(ui, (first, of), &format!("the scenario's gains ({})", sc.gains.method.as_str()), || {
+            resolve_gains(sc, ui)
+        })?),
     };
+    let (g, opt_info) = timed(ui, (1 + first, of), "delay-aware optimal gain", design_optimal)?;
+    let opt_K = g.K.clone();
+    let gains = gains.unwrap_or(g);
     // delay-aware weights jointly with the gains, from the optimal gain and Metropolis weights
-    let joint = joint_weights(sc, ui, &opt_K);
+    let cap = o.quick.then_some(QUICK_JOINT_ITERATIONS);
+    let joint = timed(ui, (2 + first, of), "joint weights and gains", || joint_weights(sc, ui, &opt_K, cap));
     let sc_w = joint.as_ref().map(|j| {
         let mut s = sc.clone();
         s.system.W = j.W.clone();
@@ -180,13 +229,17 @@ pub fn compare_with(
     // matrix weights jointly with the gains, from the joint scalar optimum; the filters run
     // them from the scenario with the joint scalar weights (the predictor's link order)
     let matrix = match (&joint, &sc_w) {
-        (Some(j), Some(scw)) if matrix_iterations > 0 => match matrix_weight_gains(scw, ui, j, matrix_iterations) {
-            Ok((g, info)) => Some((scw.with_weights_of(&g).into_owned(), g.K, info)),
-            Err(e) => {
-                tracing::warn!("{e}: no consensus_matrix_weights");
-                None
+        (Some(j), Some(scw)) if o.matrix_iterations > 0 => {
+            match timed(ui, (3 + first, of), "matrix weights and gains", || {
+                matrix_weight_gains(scw, ui, j, o.matrix_iterations)
+            }) {
+                Ok((g, info)) => Some((scw.with_weights_of(&g).into_owned(), g.K, info)),
+                Err(e) => {
+                    tracing::warn!("{e}: no consensus_matrix_weights");
+                    None
+                }
             }
-        },
+        }
         _ => None,
     };
     let ab = match FamilyAb::of(&gains.record) {
@@ -202,9 +255,19 @@ pub fn compare_with(
         .and_then(|d| d.start_ab)
         .unwrap_or((0.3, 0.3)),
     };
+    Ok(Designs { gains, opt_K, opt_info, joint, sc_w, matrix, ab })
+}
+
+/// [`compare`] with the designs bounded by `o` ([`CompareOptions`]).
+pub fn compare_opts(sc: &Scenario, out: &Path, ui: Ui, o: &CompareOptions) -> Result<CompareReport, CommandError> {
+    use crate::math::baselines::{centralized_kf::CentralizedKf, nonlinear_tdoa};
+    let t0 = Instant::now();
+    std::fs::create_dir_all(out).map_err(|e| OutputError::io(out, e))?;
+    let is_optimal = matches!(sc.gains.method, GainMethod::Optimal);
+    let d = design_all(sc, ui, o)?;
+    let Designs { gains, opt_info, joint, matrix, .. } = &d;
     let sigma_d = nonlinear_tdoa::comparable_sigma(&sc.system);
     let kf = CentralizedKf::new(&sc.system);
-    let ss = steady_state_start(sc.steps);
     let limit = crate::math::info_limit::info_limit(&sc.system, &sc.system.delays).ok();
     let mut list = vec![Method::CentralizedKf];
     if limit.is_some() {
@@ -222,6 +285,66 @@ pub fn compare_with(
     }
     list.extend([Method::LocalKf, Method::NonlinearEkf, Method::NonlinearConsensus]);
     let mut acc: Vec<Acc> = list.iter().map(|&m| Acc::new(m, m.name(&gains.record.method), sc.steps)).collect();
+    run_trials(sc, ui, &d, &kf, sigma_d, &mut acc)?;
+    let mut methods = method_rows(sc, &d, &acc, limit.as_ref(), &kf, sigma_d)?;
+    let base = methods[0].steady_state_mse;
+    for m in &mut methods {
+        m.ratio_to_centralized_kf = m.steady_state_mse / base;
+    }
+    // compare_mse.csv
+    let header = format!("step,{}", acc.iter().map(|a| a.name.as_str()).collect::<Vec<_>>().join(","));
+    let mut w = output::CsvWriter::create(&out.join("compare_mse.csv"), &header)?;
+    for k in 0..=sc.steps as usize {
+        let row: Vec<f64> = acc.iter().map(|a| a.sum[k]).collect();
+        w.row(&[k as u64], &row)?;
+    }
+    w.finish()?;
+    let report = CompareReport {
+        scenario: sc.name.clone(),
+        steps: sc.steps,
+        trials: sc.trials,
+        taubar: sc.system.delays.taubar(),
+        max_delay: sc.system.delays.max_delay(),
+        gains_method: gains.record.method.clone(),
+        nonlinear_sigma_d: sigma_d,
+        info_limit: limit.as_ref().map(|l| l.mse),
+        info_limit_per_sensor: limit.as_ref().map(|l| l.per_sensor.clone()),
+        optimal_weights: joint
+            .as_ref()
+            .map(|j| (0..sc.n()).map(|i| (0..sc.n()).map(|c| j.W[(i, c)]).collect::<Vec<f64>>()).collect::<Vec<_>>()),
+        optimal_weights_stop: joint.as_ref().map(|j| j.stop.as_str().to_string()),
+        optimal_design_seconds: Some(opt_info.design_seconds),
+        optimal_stopped_by: Some(opt_info.stopped_by.clone()),
+        methods,
+        // link models on the same trials: MSE against the drop probability and the delay
+        // variation, for hold and on-arrival (links.json, links.csv and two figures in `out`)
+        links: Some({
+            ui.note("compare: the link models (links.json)");
+            crate::commands::links::links(sc, &crate::commands::links::DROPS, out, ui)?
+        }),
+        quick: o.quick.then(|| {
+            let full = crate::math::gain::weights::JointOptions::default().max_iterations;
+            format!("the joint weight design capped at {QUICK_JOINT_ITERATIONS} iterations ({full} without --quick), no matrix-weight design")
+        }),
+        elapsed_s: t0.elapsed().as_secs_f64(),
+    };
+    output::write_json(&out.join("compare.json"), &report)?;
+    Ok(report)
+}
+
+/// The trials of `compare`: every method of `acc` on each trial, the per-step MSE summed in
+/// `acc` and divided by the trials.
+fn run_trials(
+    sc: &Scenario,
+    ui: Ui,
+    d: &Designs,
+    kf: &crate::math::baselines::centralized_kf::CentralizedKf,
+    sigma_d: f64,
+    acc: &mut [Acc],
+) -> Result<(), CommandError> {
+    use crate::math::baselines::{flooding, local, mse_single, nonlinear_tdoa};
+    let Designs { gains, opt_K, joint, sc_w, matrix, ab, .. } = d;
+    let ss = steady_state_start(sc.steps);
     let pb = ui.bar(sc.trials, "compare: trials");
     // trials run in parallel (rayon), a chunk at a time so memory stays bounded; each trial's
     // seeds depend on its number only and the sums below go in trial order, so the files are
@@ -245,7 +368,7 @@ pub fn compare_with(
                     }
                     Method::ScenarioGains => consensus(sc, &gains.K, DelayCompensation::Exact)?,
                     Method::ScenarioGainsNaive => consensus(sc, &gains.K, DelayCompensation::Naive)?,
-                    Method::Optimal => consensus(sc, &opt_K, DelayCompensation::Exact)?,
+                    Method::Optimal => consensus(sc, opt_K, DelayCompensation::Exact)?,
                     Method::OptimalWeights => match (&joint, &sc_w) {
                         (Some(j), Some(scw)) => consensus(scw, &j.K, DelayCompensation::Exact)?,
                         _ => unreachable!("listed only with the joint design"),
@@ -278,11 +401,28 @@ pub fn compare_with(
         }
     }
     pb.finish_and_clear();
-    for a in &mut acc {
+    for a in acc.iter_mut() {
         for v in &mut a.sum {
             *v /= sc.trials as f64;
         }
     }
+    Ok(())
+}
+
+/// The rows of `compare.json` (`ratio_to_centralized_kf` left NaN): each method's MSE with its
+/// certificate, prediction, message cost and note.
+fn method_rows(
+    sc: &Scenario,
+    d: &Designs,
+    acc: &[Acc],
+    limit: Option<&crate::math::info_limit::InfoLimit>,
+    kf: &crate::math::baselines::centralized_kf::CentralizedKf,
+    sigma_d: f64,
+) -> Result<Vec<CompareMethod>, CommandError> {
+    use crate::math::baselines::{flooding, local};
+    use crate::math::prediction::MsePredictor;
+    let Designs { gains, opt_K, joint, matrix, ab, .. } = d;
+    let ss = steady_state_start(sc.steps);
     // certificates and predictions
     let pred = MsePredictor::new(&sc.system).ok();
     let predict = |K: &[nalgebra::Matrix6<f64>]| pred.as_ref().and_then(|p| p.predict(K).ok()).map(|p| p.mse);
@@ -293,13 +433,13 @@ pub fn compare_with(
     } else {
         None
     };
-    let (opt_stable, opt_rho) = cert(&opt_K)?;
+    let (opt_stable, opt_rho) = cert(opt_K)?;
     let local_ok = sc.system.H.iter().all(|H| local::locally_detectable(&sc.system.F(), H));
     let riccati = kf.riccati().and_then(|r| r.ok()).map(|r| r.mse);
     let relay = flooding::relay(&sc.system.graph, &sc.system.delays);
     let (cons_msg, cons_scalars) = flooding::consensus_messages(&sc.system.graph);
     let mut methods = Vec::new();
-    for a in &acc {
+    for a in acc {
         let (predicted_mse, rho_augmented, stable, note) = match a.method {
             Method::Flooding => (
                 limit.as_ref().map(|l| l.mse),
@@ -324,42 +464,13 @@ pub fn compare_with(
             ),
             Method::ScenarioGainsNaive => (None, naive_rho, naive_rho.map(|r| r < 1.0), "same gains, naive F instead of F^(tau+1); rho of its homogeneous recursion (the velocity-driven error term is not stationary: no prediction)".to_string()),
             Method::Optimal => (
-                predict(&opt_K),
+                predict(opt_K),
                 opt_rho,
                 Some(opt_stable),
                 "delay-aware gains minimising the predicted MSE (gains.method = optimal)".to_string(),
             ),
-            Method::OptimalWeights => {
-                let j = joint.as_ref().expect("listed only with the joint design");
-                (
-                    Some(j.predicted_mse),
-                    j.rho,
-                    Some(true),
-                    format!(
-                        "delay-aware weights (row-stochastic on the edges) and gains jointly minimising the predicted MSE, every iterate certified; {} iterations, stopped by the {} rule (relative gradient {:.1e}), {:.1} s",
-                        j.iterations,
-                        j.stop.as_str(),
-                        j.relative_gradient,
-                        j.seconds
-                    ),
-                )
-            }
-            Method::MatrixWeights => {
-                let (_, _, m) = matrix.as_ref().expect("listed only with the matrix design");
-                (
-                    Some(m.predicted_mse),
-                    Some(m.rho_augmented),
-                    Some(m.certified_stable),
-                    format!(
-                        "matrix weights W_ij (6 x 6 per link, rows summing to I) and gains jointly minimising the predicted MSE from consensus_optimal_weights, every iterate certified (dense radius); {} of at most {} iterations, stopped by the {} rule (relative gradient {:.1e}), {:.1} s",
-                        m.iterations,
-                        m.max_iterations,
-                        m.stopped_by,
-                        m.relative_gradient,
-                        m.design_seconds
-                    ),
-                )
-            }
+            Method::OptimalWeights => joint_facts(joint.as_ref().expect("listed only with the joint design")),
+            Method::MatrixWeights => matrix_facts(&matrix.as_ref().expect("listed only with the matrix design").2),
             Method::LocalKf => (
                 None,
                 None,
@@ -390,40 +501,41 @@ pub fn compare_with(
             note,
         });
     }
-    let base = methods[0].steady_state_mse;
-    for m in &mut methods {
-        m.ratio_to_centralized_kf = m.steady_state_mse / base;
-    }
-    // compare_mse.csv
-    let header = format!("step,{}", acc.iter().map(|a| a.name.as_str()).collect::<Vec<_>>().join(","));
-    let mut w = output::CsvWriter::create(&out.join("compare_mse.csv"), &header)?;
-    for k in 0..=sc.steps as usize {
-        let row: Vec<f64> = acc.iter().map(|a| a.sum[k]).collect();
-        w.row(&[k as u64], &row)?;
-    }
-    w.finish()?;
-    let report = CompareReport {
-        scenario: sc.name.clone(),
-        steps: sc.steps,
-        trials: sc.trials,
-        taubar: sc.system.delays.taubar(),
-        max_delay: sc.system.delays.max_delay(),
-        gains_method: gains.record.method.clone(),
-        nonlinear_sigma_d: sigma_d,
-        info_limit: limit.as_ref().map(|l| l.mse),
-        info_limit_per_sensor: limit.as_ref().map(|l| l.per_sensor.clone()),
-        optimal_weights: joint
-            .as_ref()
-            .map(|j| (0..sc.n()).map(|i| (0..sc.n()).map(|c| j.W[(i, c)]).collect::<Vec<f64>>()).collect::<Vec<_>>()),
-        optimal_weights_stop: joint.as_ref().map(|j| j.stop.as_str().to_string()),
-        optimal_design_seconds: Some(opt_info.design_seconds),
-        optimal_stopped_by: Some(opt_info.stopped_by.clone()),
-        methods,
-        // link models on the same trials: MSE against the drop probability and the delay
-        // variation, for hold and on-arrival (links.json, links.csv and two figures in `out`)
-        links: Some(crate::commands::links::links(sc, &crate::commands::links::DROPS, out, ui)?),
-        elapsed_s: t0.elapsed().as_secs_f64(),
-    };
-    output::write_json(&out.join("compare.json"), &report)?;
-    Ok(report)
+    Ok(methods)
+}
+
+/// A method's prediction, radius, certificate and note (a row of `compare.json`).
+type Facts = (Option<f64>, Option<f64>, Option<bool>, String);
+
+/// [`Facts`] of `consensus_optimal_weights`.
+fn joint_facts(j: &crate::math::gain::weights::JointDesign) -> Facts {
+    (
+        Some(j.predicted_mse),
+        j.rho,
+        Some(true),
+        format!(
+            "delay-aware weights (row-stochastic on the edges) and gains jointly minimising the predicted MSE, every iterate certified; {} iterations, stopped by the {} rule (relative gradient {:.1e}), {:.1} s",
+            j.iterations,
+            j.stop.as_str(),
+            j.relative_gradient,
+            j.seconds
+        ),
+    )
+}
+
+/// [`Facts`] of `consensus_matrix_weights`.
+fn matrix_facts(m: &crate::run::gains::MatrixWeightInfo) -> Facts {
+    (
+        Some(m.predicted_mse),
+        Some(m.rho_augmented),
+        Some(m.certified_stable),
+        format!(
+            "matrix weights W_ij (6 x 6 per link, rows summing to I) and gains jointly minimising the predicted MSE from consensus_optimal_weights, every iterate certified (dense radius); {} of at most {} iterations, stopped by the {} rule (relative gradient {:.1e}), {:.1} s",
+            m.iterations,
+            m.max_iterations,
+            m.stopped_by,
+            m.relative_gradient,
+            m.design_seconds
+        ),
+    )
 }

@@ -901,7 +901,10 @@ fn run_children(
         let (hook, out, done) = (hook.0.clone(), out.to_path_buf(), observer_done.clone());
         std::thread::spawn(move || hook(out, done))
     });
+    let phase =
+        Ui { quiet: o.quiet }.phase(&format!("running the deployment ({} processes, {} steps)", plan.len(), sc.steps));
     let r = wait_children(o, sc, plan, out, prefix, (&children, &info), (pids, logs), running, ending, rx);
+    phase.finish_and_clear();
     observer_done.store(true, Ordering::SeqCst);
     if let Some(t) = observer {
         if t.join().is_err() {

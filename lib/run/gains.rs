@@ -249,21 +249,20 @@ fn lmi_gains(_sc: &Scenario, _ui: Ui) -> Result<ResolvedGains, ResolveError> {
 }
 
 /// Delay-aware scalar weights jointly with the gains ([`crate::math::gain::weights::design_joint`])
-/// from the gains `K` and the scenario's weights; `None` when the optimiser fails.
+/// from the gains `K` and the scenario's weights, at most `cap` iterations (`None`: the
+/// default cap); `None` when the optimiser fails.
 pub(crate) fn joint_weights(
     sc: &Scenario,
     ui: Ui,
     K: &[nalgebra::Matrix6<f64>],
+    cap: Option<usize>,
 ) -> Option<crate::math::gain::weights::JointDesign> {
     let pb = ui.spinner("optimising weights and gains (predicted MSE)");
-    let r = crate::math::gain::weights::design_joint(
-        &sc.system,
-        &sc.system.delays,
-        K,
-        &sc.system.W,
-        crate::math::gain::weights::JointOptions::default(),
-        |it, j| pb.set_message(format!("weights and gains: iteration {it}, predicted MSE {j:.4e}")),
-    );
+    let mut opts = crate::math::gain::weights::JointOptions::default();
+    opts.max_iterations = cap.unwrap_or(opts.max_iterations);
+    let r = crate::math::gain::weights::design_joint(&sc.system, &sc.system.delays, K, &sc.system.W, opts, |it, j| {
+        pb.set_message(format!("weights and gains: iteration {it}, predicted MSE {j:.4e}"))
+    });
     pb.finish_and_clear();
     r.ok()
 }
@@ -313,7 +312,7 @@ pub const MATRIX_WEIGHTS_METHOD: &str = "matrix-weights";
 /// the matrix weights from those ([`matrix_weight_gains`]).
 pub fn design_matrix_weight_gains(sc: &Scenario, ui: Ui, iterations: usize) -> Result<ResolvedGains, ResolveError> {
     let (opt, _) = optimal_gains(sc, ui, std::slice::from_ref(&sc.system.delays), GainMethod::Optimal)?;
-    let joint = joint_weights(sc, ui, &opt.K)
+    let joint = joint_weights(sc, ui, &opt.K, None)
         .ok_or_else(|| GainError::Design("the joint scalar weight design (the matrix design's start) failed".into()))?;
     Ok(matrix_weight_gains(sc, ui, &joint, iterations)?.0)
 }

@@ -172,6 +172,10 @@ pub enum Cmd {
         /// the method out).
         #[arg(long, default_value_t = crate::run::gains::MATRIX_ITERATIONS)]
         matrix_iterations: usize,
+        /// Bound the design time: the delay-aware designs (optimal gain, joint weights) stop
+        /// after a few iterations and the matrix weights are left out; compare.json says so.
+        #[arg(long)]
+        quick: bool,
         /// Output folder.
         #[arg(long, default_value = "out-compare")]
         out: PathBuf,
@@ -329,6 +333,23 @@ impl Cmd {
     /// SIGPIPE ignored, so that a closed stdout never kills a launcher before its clean-up.
     pub fn is_deployment(cmd: Option<&Cmd>) -> bool {
         matches!(cmd, None | Some(Cmd::Launch { .. } | Cmd::Watch { .. } | Cmd::Role(_) | Cmd::Smoke { .. }))
+    }
+
+    /// The name of a long command, which writes a progress line every few seconds without a
+    /// terminal ([`crate::run::progress::Ui::heartbeat`]); `None` for the others.
+    pub fn long_name(&self) -> Option<&'static str> {
+        Some(match self {
+            Cmd::Simulate { .. } => "simulate",
+            Cmd::Compare { .. } => "compare",
+            Cmd::Paper { .. } => "paper",
+            Cmd::Analyze { .. } => "analyze",
+            Cmd::Design { .. } => "design",
+            Cmd::Launch { .. } => "launch",
+            Cmd::Links { .. } => "links",
+            Cmd::Bench { .. } => "bench",
+            Cmd::Filter { .. } => "filter",
+            _ => return None,
+        })
     }
 }
 

@@ -52,6 +52,9 @@ pub fn compare(r: &CompareReport, n_sensors: usize, out: &Path) -> String {
         if let Some(stop) = &r.optimal_weights_stop {
             writeln!(o, "optimal weights: stopped by the {stop} rule (see compare.json: optimal_weights)")?;
         }
+        if let Some(q) = &r.quick {
+            writeln!(o, "--quick: {q}")?;
+        }
         writeln!(o, "elapsed {:.2} s; files in {}", r.elapsed_s, out.display())?;
         Ok(())
     })
