@@ -14,7 +14,8 @@ One JSON object per sample: `kind` ("step" or "end"), `step`, `seq`, `steps`, `m
 latency percentiles (the layout: user header `delaytrack::Monitor`, payload a slice of
 `delaytrack::MonitorSensor`, one per sensor, whatever the number of sensors; see the README). The script ends after
 the `end` sample, after `--max-samples`, when the launch is gone, or after `--timeout` seconds
-(exit 1 if it received nothing by then).
+without a sample (exit 1 if it received nothing by then); past the monitor's observer slots it
+says "observer limit (8) reached" (exit 1).
 """
 
 import argparse
@@ -113,23 +114,26 @@ def alive(pid: int) -> bool:
         return True
 
 
-def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", required=True, help="the launch's output folder")
-    ap.add_argument("--max-samples", type=int, default=0, help="stop after this many samples (0: no limit)")
-    ap.add_argument("--timeout", type=float, default=60.0, help="give up after this many seconds")
-    args = ap.parse_args()
+# the monitor service's observer slots (MONITOR_SUBSCRIBERS in lib/deploy/services.rs), named
+# when the service itself cannot be opened for want of a node slot
+MONITOR_SLOTS = 8
 
-    try:
-        import iceoryx2 as iox2
-    except ImportError:
-        print("watch.py: the iceoryx2 Python bindings are missing: pip install iceoryx2==0.10.0", file=sys.stderr)
-        return 2
 
-    deadline = time.monotonic() + args.timeout
-    launch_json = os.path.join(args.out, "launch.json")
-    cfg_path = os.path.join(os.path.abspath(args.out), "config", "iceoryx2.toml")
-    # the launcher writes launch.json once every process is started
+def prop(obj, name):
+    """`obj.name`, called if the bindings make it a method."""
+    v = getattr(obj, name)
+    return v() if callable(v) else v
+
+
+def slots_taken(e: Exception) -> bool:
+    """Whether `e` says the monitor service has no observer slot left."""
+    return any(v in repr(e) for v in ("ExceedsMaxSupportedSubscribers", "ExceedsMaxSupportedListeners", "ExceedsMaxNumberOfNodes"))
+
+
+def find_launch(args, launch_json: str, cfg_path: str):
+    """The running launch of `launch.json` (its launcher alive, its shared memory there), or an
+    exit code when there is none within `--timeout` seconds."""
+    t0 = time.monotonic()
     while True:
         try:
             with open(launch_json) as f:
@@ -138,47 +142,98 @@ def main() -> int:
             # observer must never be the one to create it
             mgmt = [f for f in os.listdir("/dev/shm") if f.startswith(launch["prefix"]) and f.endswith(".global_mgmt")]
             if launch["status"] == "running" and os.path.exists(cfg_path) and alive(launch["launcher_pid"]) and mgmt:
-                break
-            if launch["status"] != "running" and time.monotonic() > deadline - args.timeout + 2:
+                return launch
+            if launch["status"] != "running" and time.monotonic() > t0 + 2:
                 print(f"watch.py: the launch in {args.out} is not running (status {launch['status']})", file=sys.stderr)
                 return 1
         except (FileNotFoundError, json.JSONDecodeError, KeyError):
             pass
-        if time.monotonic() > deadline:
+        if time.monotonic() > t0 + args.timeout:
             print(f"watch.py: no running launch in {args.out} after {args.timeout} s", file=sys.stderr)
             return 1
         time.sleep(0.05)
 
-    iox2.set_log_level_from_env_or(iox2.LogLevel.Warn)
-    config = iox2.config.from_file(iox2.FilePath.new(cfg_path))
-    node = iox2.NodeBuilder.new().name(iox2.NodeName.new("watch.py")).config(config).create(iox2.ServiceType.Ipc)
+
+def open_monitor(iox2, node, launch, timeout: float):
+    """The monitor's subscriber and listener. The launcher says "running" once its processes are
+    started, a moment before the supervisor has created the monitor's publish-subscribe and event
+    services: both are retried while the launcher runs, for at most `timeout` seconds. Returns
+    an exit code instead when they cannot be had."""
     name = iox2.ServiceName.new("delaytrack/monitor")
-    # the launcher says "running" once its processes are started, a moment before the supervisor
-    # has created the monitor service
+    t0 = time.monotonic()
+    service = subscriber = None
     while True:
         try:
-            builder = node.service_builder(name).publish_subscribe(iox2.Slice[MonitorSensor]).user_header(Monitor)
-            service = builder.open()
-            break
-        except Exception as e:  # the bindings raise PublishSubscribeOpenError
-            if time.monotonic() > deadline or not alive(launch["launcher_pid"]):
+            if service is None:
+                builder = node.service_builder(name).publish_subscribe(iox2.Slice[MonitorSensor]).user_header(Monitor)
+                service = builder.open()
+            if subscriber is None:
+                subscriber = service.subscriber_builder().create()
+            listener = node.service_builder(name).event().open().listener_builder().create()
+            return service, subscriber, listener
+        except Exception as e:  # the bindings raise PublishSubscribeOpenError, EventOpenError, ...
+            if slots_taken(e):
+                limit = prop(prop(service, "static_config"), "max_subscribers") if service is not None else MONITOR_SLOTS
+                print(
+                    f"watch.py: observer limit ({limit}) reached: {limit} observers are attached to this launch; "
+                    "try again when one ends",
+                    file=sys.stderr,
+                )
+                return 1
+            if time.monotonic() > t0 + timeout or not alive(launch["launcher_pid"]):
                 print(f"watch.py: cannot open delaytrack/monitor: {e!r}", file=sys.stderr)
                 return 1
             time.sleep(0.02)
-    subscriber = service.subscriber_builder().create()
-    listener = node.service_builder(name).event().open().listener_builder().create()
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", required=True, help="the launch's output folder")
+    ap.add_argument("--max-samples", type=int, default=0, help="stop after this many samples (0: no limit)")
+    ap.add_argument(
+        "--timeout",
+        type=float,
+        default=60.0,
+        help="give up after this many seconds without a sample (or without a running launch to attach to)",
+    )
+    args = ap.parse_args()
+
+    try:
+        import iceoryx2 as iox2
+    except ImportError:
+        print("watch.py: the iceoryx2 Python bindings are missing: pip install iceoryx2==0.10.0", file=sys.stderr)
+        return 2
+
+    launch_json = os.path.join(args.out, "launch.json")
+    cfg_path = os.path.join(os.path.abspath(args.out), "config", "iceoryx2.toml")
+    launch = find_launch(args, launch_json, cfg_path)
+    if isinstance(launch, int):
+        return launch
+
+    # iceoryx2's own log: errors only (its warnings after a launch ends are no news), unless
+    # IOX2_LOG_LEVEL says otherwise
+    iox2.set_log_level_from_env_or(iox2.LogLevel.Error)
+    config = iox2.config.from_file(iox2.FilePath.new(cfg_path))
+    node = iox2.NodeBuilder.new().name(iox2.NodeName.new("watch.py")).config(config).create(iox2.ServiceType.Ipc)
+    opened = open_monitor(iox2, node, launch, args.timeout)
+    if isinstance(opened, int):
+        return opened
+    _service, subscriber, listener = opened
     print(json.dumps({"attached": launch["prefix"], "pid": os.getpid()}), flush=True)
 
     got = 0
     last_seq = None
     lost_to_overflow = 0
+    last_sample = time.monotonic()
     try:
-        while time.monotonic() < deadline:
+        # until the end sample, --max-samples, the launcher's end, or --timeout s without a sample
+        while time.monotonic() - last_sample < args.timeout:
             listener.timed_wait(iox2.Duration.from_millis(100))
             while True:
                 sample = subscriber.receive()
                 if sample is None:
                     break
+                last_sample = time.monotonic()
                 m = sample.user_header().contents
                 d = as_dict(m, sample.payload())
                 if last_seq is not None and m.seq > last_seq + 1:
@@ -197,7 +252,7 @@ def main() -> int:
     finally:
         subscriber.delete()
         listener.delete()
-    print(f"watch.py: {got} samples in {args.timeout} s", file=sys.stderr)
+    print(f"watch.py: no sample for {args.timeout} s ({got} samples in all); giving up", file=sys.stderr)
     return 0 if got else 1
 
 

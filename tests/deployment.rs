@@ -1087,6 +1087,70 @@ fn observers_reading_or_frozen_leave_the_run_byte_identical() {
     l.assert_clean();
 }
 
+/// Past the monitor service's observer slots (eight, `MONITOR_SUBSCRIBERS`), every client says
+/// "observer limit (8) reached" and exits 1: `delaytrack watch` and `scripts/watch.py`, while
+/// eight observers (attached through the library) hold the slots; the run is not disturbed.
+#[cfg(feature = "tui")]
+#[test]
+fn a_ninth_observer_is_told_the_observer_limit() {
+    use delaytrack::deploy::observer::{Observer as Attached, Target};
+    use delaytrack::deploy::services::MONITOR_SUBSCRIBERS;
+    let python_exe = python_client();
+    let mut l = long_realtime_launch(&[]);
+    l.wait_running("supervisor");
+    let held: Vec<Attached> = (0..MONITOR_SUBSCRIBERS)
+        .map(|i| {
+            Attached::attach(Target::from_out(&l.out, Duration::from_secs(60)).unwrap(), &format!("held-{i}")).unwrap()
+        })
+        .collect();
+    let limit = format!("observer limit ({MONITOR_SUBSCRIBERS}) reached");
+    let mut c = delaytrack();
+    c.args(["watch", "--json", "--timeout-s", "20", "--out"]).arg(&l.out);
+    let (mut watch, _) = Observer::start(c);
+    let (st, err) = watch.finish(Duration::from_secs(30));
+    assert_eq!(st.code(), Some(1), "delaytrack watch: {err}");
+    assert!(err.contains(&limit), "delaytrack watch: {err}");
+    if let Some(py) = python_exe {
+        let mut c = Command::new(py);
+        c.arg(concat!(env!("CARGO_MANIFEST_DIR"), "/scripts/watch.py")).arg("--out").arg(&l.out);
+        c.args(["--timeout", "20"]);
+        let (mut python, _) = Observer::start(c);
+        let (st, err) = python.finish(Duration::from_secs(30));
+        assert_eq!(st.code(), Some(1), "scripts/watch.py: {err}");
+        assert!(err.contains(&limit) && !err.contains("Traceback"), "scripts/watch.py: {err}");
+    }
+    assert!(held.iter().all(|o| o.target.alive()), "the launch kept running");
+    drop(held);
+    signal(l.pid(), libc::SIGTERM);
+    let o = l.finish(Duration::from_secs(10));
+    assert_eq!(o.status.code(), Some(143), "{o:?}");
+    l.assert_clean();
+}
+
+/// The launcher's process line lists a few processes by name and pid, and a run of four or
+/// more of one kind as one entry with its count and first and last pid.
+#[test]
+fn the_process_line_summarises_a_large_launch() {
+    use delaytrack::deploy::launch::ChildInfo;
+    let child = |name: &str, pid: u32| ChildInfo { name: name.into(), pid, cpu_s: None, sched: None };
+    let mut big = vec![child("supervisor", 10), child("link-emulator", 11)];
+    big.extend((0..64).map(|i| child(&format!("sensor-node {i}"), 100 + 2 * i)));
+    assert_eq!(
+        delaytrack::ui::launch::process_list(&big),
+        "supervisor [10], link-emulator [11], 64 sensor-nodes [100..226]"
+    );
+    let small =
+        [child("supervisor", 1), child("link-emulator", 2), child("sensor-node 0", 3), child("sensor-node 1", 4)];
+    assert_eq!(
+        delaytrack::ui::launch::process_list(&small[..3]),
+        "supervisor [1], link-emulator [2], sensor-node 0 [3]"
+    );
+    assert_eq!(
+        delaytrack::ui::launch::process_list(&small),
+        "supervisor [1], link-emulator [2], sensor-node 0 [3], sensor-node 1 [4]"
+    );
+}
+
 /// Link models in lock-step: per-sample delays and drops drawn by the emulator from
 /// the same per-link streams as the simulator, the receivers' hold or on-arrival rule, and the
 /// emulator's end-of-step marks give the same files as `simulate --trials 1`, byte for byte

@@ -26,7 +26,7 @@ use super::config::{base_config, base_root, launch_config, CONFIG_FILE};
 use super::launch::{LaunchJson, RunState};
 use super::lifecycle::{alive, waitset};
 use super::payload::{Monitor, MonitorKind, MonitorSample, MonitorSensor, FDI_CLEAR, FDI_ISOLATED, MONITOR_REALTIME};
-use super::services::{Inbox, ServiceSpec};
+use super::services::{Inbox, ServiceSpec, MONITOR_SUBSCRIBERS};
 use super::{Ctx, IpcError};
 
 /// A running launch to attach to.
@@ -131,6 +131,25 @@ impl Target {
     }
 }
 
+/// Whether `e` says the monitor service has no observer slot left (its subscribers, listeners
+/// or nodes are all taken).
+fn slots_taken(e: &IpcError) -> bool {
+    matches!(e, IpcError::Iceoryx { msg, .. }
+        if ["ExceedsMaxSupportedSubscribers", "ExceedsMaxSupportedListeners", "ExceedsMaxNumberOfNodes"]
+            .iter()
+            .any(|v| msg.contains(v)))
+}
+
+/// The error of an observer past the monitor service's slots.
+fn observer_limit(role: &str) -> IpcError {
+    IpcError::Protocol {
+        role: role.to_string(),
+        msg: format!(
+            "observer limit ({MONITOR_SUBSCRIBERS}) reached: {MONITOR_SUBSCRIBERS} observers are attached to this launch; try again when one ends"
+        ),
+    }
+}
+
 /// An attached observer: a node of its own in the launch, and the monitor inbox.
 pub struct Observer {
     pub target: Target,
@@ -171,6 +190,7 @@ impl Observer {
         let inbox = loop {
             match Inbox::<[MonitorSensor], Monitor>::open_existing(&node, &role, &ServiceSpec::monitor_for_observer()) {
                 Ok(i) => break i,
+                Err(e) if slots_taken(&e) => return Err(observer_limit(&role)),
                 Err(e) if start.elapsed() < FIND_TIMEOUT && target.alive() => {
                     tracing::debug!("{e}; retrying");
                     std::thread::sleep(Duration::from_millis(20));

@@ -93,6 +93,28 @@ pub fn domain(r: &DomainReport) -> String {
     }
 }
 
+/// The processes of a launch, `name [pid]` each; a run of four or more of one kind (`sensor-node
+/// 0`, `sensor-node 1`, ...) as one entry, `64 sensor-nodes [pid..pid]` (first and last pid).
+pub fn process_list(children: &[crate::deploy::launch::ChildInfo]) -> String {
+    let kind = |name: &str| match name.rsplit_once(' ') {
+        Some((k, i)) if i.chars().all(|c| c.is_ascii_digit()) => k.to_string(),
+        _ => name.to_string(),
+    };
+    let mut parts = Vec::new();
+    let mut i = 0;
+    while i < children.len() {
+        let k = kind(&children[i].name);
+        let run = children[i..].iter().take_while(|c| kind(&c.name) == k).count();
+        if run >= 4 {
+            parts.push(format!("{run} {k}s [{}..{}]", children[i].pid, children[i + run - 1].pid));
+        } else {
+            parts.extend(children[i..i + run].iter().map(|c| format!("{} [{}]", c.name, c.pid)));
+        }
+        i += run;
+    }
+    parts.join(", ")
+}
+
 /// The deployment summary a newcomer sees after `cargo run --release`: the processes, the
 /// throughput, the hop latency, the losses, the MSE and the comparison with the in-process run.
 pub fn launch(r: &LaunchReport) -> String {
@@ -108,8 +130,7 @@ pub fn launch(r: &LaunchReport) -> String {
             s.gains_method,
             r.prefix
         )?;
-        let names: Vec<String> = r.children.iter().map(|c| format!("{} [{}]", c.name, c.pid)).collect();
-        writeln!(o, "processes        {}: {}", r.children.len(), names.join(", "))?;
+        writeln!(o, "processes        {}: {}", r.children.len(), process_list(&r.children))?;
         writeln!(o, "wall time        {:.3} s ({:.0} steps/s)", s.wall_s, s.steps_per_second)?;
         let all = &s.latency_us.all;
         writeln!(

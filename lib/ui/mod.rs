@@ -43,8 +43,12 @@ pub fn pretty_json<T: serde::Serialize + ?Sized>(v: &T) -> Result<String, serde_
 }
 
 /// Logging for every program of the project: to stderr, filtered by `RUST_LOG` (default
-/// `warn`), in colour only on a terminal and without `NO_COLOR`.
+/// `warn`), in colour only on a terminal and without `NO_COLOR`. iceoryx2's own log (its
+/// console logger) shows errors only, unless `IOX2_LOG_LEVEL` says otherwise: its warnings
+/// about shared memory an ended launch removed (`The static storage was already removed ...`)
+/// are no news to the user.
 pub fn init_logging() {
+    iceoryx2::prelude::set_log_level_from_env_or(iceoryx2::prelude::LogLevel::Error);
     tracing_subscriber::fmt()
         .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()))
         .with_writer(std::io::stderr)

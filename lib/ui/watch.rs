@@ -20,7 +20,7 @@ use ratatui::backend::TestBackend;
 #[cfg(feature = "tui")]
 use ratatui::crossterm::event::{self, Event, KeyCode, KeyEventKind, KeyModifiers};
 #[cfg(feature = "tui")]
-use ratatui::layout::{Constraint, Direction, Layout};
+use ratatui::layout::{Constraint, Direction, Layout, Rect};
 #[cfg(feature = "tui")]
 use ratatui::style::{Color, Modifier, Style};
 #[cfg(feature = "tui")]
@@ -32,7 +32,7 @@ use ratatui::{Frame, Terminal};
 
 use crate::deploy::observer::{sample_json, Observer, Target, WatchState};
 #[cfg(feature = "tui")]
-use crate::deploy::payload::{MonitorKind, FDI_ISOLATED};
+use crate::deploy::payload::{MonitorKind, MonitorSensor, FDI_ISOLATED};
 use crate::deploy::IpcError;
 
 /// How the samples are shown.
@@ -263,15 +263,21 @@ pub fn draw(f: &mut Frame, st: &WatchState) {
         f.render_widget(p, area);
         return;
     };
-    let (m, sensors) = (&last.head, &last.sensors);
-    let n = (m.n_sensors as usize).min(sensors.len());
+    let m = &last.head;
     let ended = MonitorKind::try_from(m.kind) == Ok(MonitorKind::End);
     let rows = Layout::default()
         .direction(Direction::Vertical)
         .constraints([Constraint::Length(3), Constraint::Length(3), Constraint::Min(6), Constraint::Length(5)])
         .split(area);
+    draw_progress(f, st, m, ended, rows[0]);
+    draw_mse(f, st, m, rows[1]);
+    draw_sensors(f, m, &last.sensors, rows[2]);
+    draw_counters(f, st, m, ended, rows[3]);
+}
 
-    // header: progress
+#[cfg(feature = "tui")]
+/// The header: the launch, its mode and state, and the run's progress as a gauge.
+fn draw_progress(f: &mut Frame, st: &WatchState, m: &crate::deploy::payload::Monitor, ended: bool, area: Rect) {
     let mode = match st.period_ms() {
         Some(p) => format!("real time, period {p} ms"),
         None => "lock-step".into(),
@@ -290,9 +296,13 @@ pub fn draw(f: &mut Frame, st: &WatchState) {
         .gauge_style(Style::default().fg(if ended { Color::Green } else { Color::Cyan }))
         .ratio(ratio)
         .label(format!("step {}/{}  {:.2} s  {:.0} steps/s", m.step, m.steps, m.elapsed_s, st.steps_per_second()));
-    f.render_widget(g, rows[0]);
+    f.render_widget(g, area);
+}
 
-    // MSE line and sparkline (log10, the last steps that fit)
+#[cfg(feature = "tui")]
+/// The MSE of the latest step and the mean of the last ones, and a sparkline of the last steps
+/// that fit (log10).
+fn draw_mse(f: &mut Frame, st: &WatchState, m: &crate::deploy::payload::Monitor, area: Rect) {
     let recent: Vec<f64> = st.mse.iter().rev().take(100).map(|&(_, v)| v).collect();
     let mean = recent.iter().sum::<f64>() / recent.len().max(1) as f64;
     let mse_title = format!(
@@ -302,7 +312,7 @@ pub fn draw(f: &mut Frame, st: &WatchState) {
         si(mean),
         st.mse.len()
     );
-    let w = rows[1].width.saturating_sub(2) as usize;
+    let w = area.width.saturating_sub(2) as usize;
     let tail: Vec<f64> = st.mse.iter().rev().take(w).rev().map(|&(_, v)| v).collect();
     let (lo, hi) = tail
         .iter()
@@ -323,13 +333,17 @@ pub fn draw(f: &mut Frame, st: &WatchState) {
         .data(&data)
         .max(100)
         .style(Style::default().fg(Color::Yellow));
-    f.render_widget(spark, rows[1]);
+    f.render_widget(spark, area);
+}
 
-    // per-sensor error
+#[cfg(feature = "tui")]
+/// Every sensor's error (the rows that fit, isolated ones marked) and the target's state.
+fn draw_sensors(f: &mut Frame, m: &crate::deploy::payload::Monitor, sensors: &[MonitorSensor], area: Rect) {
+    let n = (m.n_sensors as usize).min(sensors.len());
     let cols = Layout::default()
         .direction(Direction::Horizontal)
         .constraints([Constraint::Percentage(60), Constraint::Percentage(40)])
-        .split(rows[2]);
+        .split(area);
     let max_err = sensors[..n].iter().map(|e| e.sq_err).fold(0.0f64, f64::max);
     let bar_w = cols[0].width.saturating_sub(34) as usize;
     let visible = cols[0].height.saturating_sub(3) as usize;
@@ -370,8 +384,11 @@ pub fn draw(f: &mut Frame, st: &WatchState) {
     ])
     .block(Block::default().borders(Borders::ALL).title(" target x(k) "));
     f.render_widget(truth, cols[1]);
+}
 
-    // timing and counters
+#[cfg(feature = "tui")]
+/// The hop latency, late ticks, lost samples and the view's own counters.
+fn draw_counters(f: &mut Frame, st: &WatchState, m: &crate::deploy::payload::Monitor, ended: bool, area: Rect) {
     let hop = if ended { "every hop" } else { "sensor -> supervisor" };
     let late = if st.period_ms().is_some() { m.ticks_late.to_string() } else { "- (lock-step)".into() };
     let mut lines = vec![
@@ -404,7 +421,20 @@ pub fn draw(f: &mut Frame, st: &WatchState) {
         lines[2].spans.push(Span::styled("   q: quit", Style::default().fg(Color::DarkGray)));
     }
     let p = Paragraph::new(lines).block(Block::default().borders(Borders::ALL).title(" timing and counters "));
-    f.render_widget(p, rows[3]);
+    f.render_widget(p, area);
+}
+
+/// The size of a text frame (`--plain`, the final frame of the view): the terminal's on one
+/// (stdout), else `$COLUMNS` (default 80) by 24 rows; at least 40 x 16.
+pub fn frame_size() -> (u16, u16) {
+    #[cfg(feature = "tui")]
+    if stdout_is_terminal() {
+        if let Ok((w, h)) = ratatui::crossterm::terminal::size() {
+            return (w.max(40), h.clamp(16, 24));
+        }
+    }
+    let w = std::env::var("COLUMNS").ok().and_then(|c| c.trim().parse::<u16>().ok()).unwrap_or(80);
+    (w.max(40), 24)
 }
 
 /// What `watch` says in a build without the `tui` feature, except with `--json`.
@@ -459,14 +489,15 @@ pub fn watch_command(c: &WatchCommand) -> Result<(), crate::commands::CommandErr
         interval: Duration::from_millis(c.interval_ms.max(10)),
         limit: c.limit,
         idle_timeout: Duration::from_secs_f64(c.timeout_s),
-        ..WatchOptions::default()
+        size: frame_size(),
     };
     let stop = AtomicBool::new(false);
     let (st, end) = watch(target, &o, &stop)?;
     #[cfg(feature = "tui")]
     if mode == WatchMode::Tui {
-        // the final frame stays in the scrollback
-        print!("{}", frame_text(&st, 100, 24));
+        // the final frame stays in the scrollback, as wide as the terminal
+        let (w, h) = frame_size();
+        print!("{}", frame_text(&st, w, h));
     }
     match end {
         WatchEnd::LaunchGone => Err(CommandError::Failed(format!(
@@ -491,6 +522,7 @@ pub fn launch_hook() -> crate::deploy::launch::ObserverHook {
         let o = WatchOptions {
             mode: if tui { WatchMode::Tui } else { WatchMode::Plain },
             interval: Duration::from_millis(if tui { 100 } else { 1000 }),
+            size: frame_size(),
             ..WatchOptions::default()
         };
         let r = Target::from_out(&out, FIND_TIMEOUT).and_then(|t| watch(t, &o, &done));
