@@ -261,13 +261,16 @@ fn draw_figures(
     fixed_mse: f64,
     rows: &[LinksRow],
 ) -> Result<(), CommandError> {
-    use crate::io::plot::{line_chart, Series};
-    let series = |sweep: &str, x: &dyn Fn(&LinksRow) -> f64| -> Vec<Series> {
+    use crate::io::plot::{category_chart, line_chart, Series};
+    // each processing rule with its 95% intervals; `x` of a row given its rule's place (0, 1)
+    let series = |sweep: &str, x: &dyn Fn(&LinksRow, usize) -> f64| -> Vec<Series> {
         ["hold", "on-arrival"]
             .iter()
-            .map(|p| {
+            .enumerate()
+            .map(|(i, p)| {
                 let r: Vec<&LinksRow> = rows.iter().filter(|r| r.sweep == sweep && r.processing == *p).collect();
-                Series::new(*p, r.iter().map(|r| x(r)).collect(), r.iter().map(|r| r.steady_state_mse).collect())
+                Series::new(*p, r.iter().map(|r| x(r, i)).collect(), r.iter().map(|r| r.steady_state_mse).collect())
+                    .with_intervals(r.iter().map(|r| r.steady_state_mse_ci95).collect())
             })
             .collect()
     };
@@ -283,28 +286,32 @@ fn draw_figures(
             sc.steps
         ),
         "drop probability",
-        "steady-state MSE",
-        &series("drop", &|r| r.drop),
+        "steady-state MSE (whiskers: 95% intervals over the trials)",
+        &series("drop", &|r, _| r.drop),
         true,
         Some((fixed_mse, "fixed delays, no loss")),
     )
     .map_err(plot)?;
-    line_chart(
+    let names = ["fixed", "uniform", "bursty"];
+    let bars: Vec<Series> = series("variation", &|r, i| {
+        let at = names.iter().position(|n| *n == r.variation).unwrap_or(names.len() - 1);
+        at as f64 + if i == 0 { -0.2 } else { 0.2 }
+    })
+    .into_iter()
+    .map(Series::as_bars)
+    .collect();
+    category_chart(
         out,
         "links_mse_vs_variation",
         &format!(
-            "Steady-state MSE against the delay variation\n0 = fixed, 1 = uniform, 2 = bursty; drop {}, {} trials",
-            sc.links.drop, sc.trials
+            "Steady-state MSE against the delay variation, with 95% intervals\ndrop {}, {} trials x {} steps",
+            sc.links.drop, sc.trials, sc.steps
         ),
-        "delay variation (0 fixed, 1 uniform, 2 bursty)",
+        "delay variation of every link",
         "steady-state MSE",
-        &series("variation", &|r| match r.variation.as_str() {
-            "fixed" => 0.0,
-            "uniform" => 1.0,
-            _ => 2.0,
-        }),
+        &names,
+        &bars,
         false,
-        None,
     )
     .map_err(plot)?;
     Ok(())

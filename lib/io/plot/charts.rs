@@ -18,9 +18,18 @@ pub(crate) struct Curve {
     pub width: u32,
     pub dashed: bool,
     pub markers: bool,
+    /// 95% intervals, `[(x, lo), (x, hi)]` (`lo` NaN: to the axis' bottom).
+    pub whiskers: Vec<[(f64, f64); 2]>,
+    /// Half-width of the bars the points are drawn as (`None`: a line).
+    pub bar: Option<f64>,
 }
 
 impl Curve {
+    /// A solid or dashed line, no markers, intervals or bars.
+    fn line(label: String, segs: Vec<Vec<(f64, f64)>>, color: RGBColor, width: u32, dashed: bool) -> Self {
+        Curve { label, segs, color, width, dashed, markers: false, whiskers: Vec::new(), bar: None }
+    }
+
     fn mark(&self) -> Mark {
         if self.dashed {
             Mark::Dashed(self.color, self.width)
@@ -47,6 +56,8 @@ pub(crate) struct Panel {
     pub band_color: RGBAColor,
     /// Draw a thin line at y = 0 (linear axes only).
     pub zero_line: bool,
+    /// Category names of the x positions 0, 1, ... (empty: a numeric x axis).
+    pub x_names: Vec<String>,
 }
 
 impl Panel {
@@ -63,11 +74,12 @@ impl Panel {
             bands: Vec::new(),
             band_color: RGBAColor(255, 200, 0, 0.25),
             zero_line: false,
+            x_names: Vec::new(),
         }
     }
 
     fn points(&self) -> impl Iterator<Item = &(f64, f64)> {
-        self.curves.iter().flat_map(|c| c.segs.iter().flatten())
+        self.curves.iter().flat_map(|c| c.segs.iter().flatten().chain(c.whiskers.iter().flatten()))
     }
 
     fn legend(&self) -> Vec<(String, Mark)> {
@@ -87,7 +99,21 @@ pub(crate) fn draw_panel<DB: DrawingBackend>(area: &DrawingArea<DB, Shift>, pane
     if integer_x && x.step < 1.0 {
         x = style::lin_axis(x0, x1, 0.0, ((x1 - x0) as usize).max(1));
     }
-    let (y0, y1) = style::extent(panel.points().map(|p| p.1)).unwrap_or((0.0, 1.0));
+    if !panel.x_names.is_empty() {
+        // categories: one tick at each, half a step of room on either side
+        let n = panel.x_names.len() as f64;
+        x = style::LinAxis {
+            range: -0.5..n - 0.5,
+            ticks: (0..panel.x_names.len()).map(|i| i as f64).collect(),
+            step: 1.0,
+        };
+    }
+    let bars = panel.curves.iter().any(|c| c.bar.is_some());
+    let (mut y0, y1) = style::extent(panel.points().map(|p| p.1)).unwrap_or((0.0, 1.0));
+    if bars && !panel.log_y {
+        // bars on a linear axis rise from 0
+        y0 = y0.min(0.0);
+    }
     if panel.log_y {
         let y = style::log_axis(y0, y1);
         let coord: style::Ticked<LogCoord<f64>> =
@@ -166,7 +192,8 @@ where
     }
 
     let step = x.step;
-    let x_fmt = move |v: &f64| style::lin_label(*v, step);
+    let names = &panel.x_names;
+    let x_fmt = move |v: &f64| x_label(names, *v, step);
     chart
         .configure_mesh()
         .x_desc(panel.x_label.as_str())
@@ -192,6 +219,18 @@ where
     let area = chart.plotting_area().strip_coord_spec();
     let base = area.get_base_pixel();
     for c in &panel.curves {
+        if let Some(h) = c.bar {
+            // from 0 on a linear axis, from the bottom on a log one
+            let floor = if panel.log_y { y_range.start } else { y_range.start.max(0.0) };
+            let bars = c.segs.iter().flatten().filter(|p| p.1 > floor).map(|&(bx, by)| {
+                Rectangle::new([(bx - h, floor), (bx + h, by.min(y_range.end))], c.color.mix(0.75).filled())
+            });
+            chart.draw_series(bars).map_err(draw_err)?;
+        }
+        draw_whiskers(&mut chart, c, (xb - xa) * 0.012, y_range.start)?;
+        if c.bar.is_some() {
+            continue;
+        }
         for seg in &c.segs {
             let px: Vec<(f64, f64)> = seg
                 .iter()
@@ -209,6 +248,42 @@ where
                 chart.draw_series(seg.iter().map(|&p| Circle::new(p, 5, c.color.filled()))).map_err(draw_err)?;
             }
         }
+    }
+    Ok(())
+}
+
+/// The x tick label at `v`: the number (tick step `step`), or with category `names` a
+/// category's name at its position and nothing between.
+fn x_label(names: &[String], v: f64, step: f64) -> String {
+    let i = v.round();
+    match names.is_empty() {
+        true => style::lin_label(v, step),
+        false if (v - i).abs() < 1e-9 && i >= 0.0 => names.get(i as usize).cloned().unwrap_or_default(),
+        false => String::new(),
+    }
+}
+
+/// The 95% intervals of `c`: a vertical line with a cap of half-width `cap` at each end (a
+/// NaN bottom: from `bottom`, the axis' bottom, without a cap).
+fn draw_whiskers<DB, CT>(
+    chart: &mut ChartContext<'_, DB, CT>,
+    c: &Curve,
+    cap: f64,
+    bottom: f64,
+) -> Result<(), PlotError>
+where
+    DB: DrawingBackend,
+    CT: CoordTranslate<From = (f64, f64)>,
+{
+    let style = c.color.stroke_width(2);
+    for [(x, lo), (_, hi)] in &c.whiskers {
+        let lo_open = !lo.is_finite();
+        let lo = if lo_open { bottom } else { lo.max(bottom) };
+        let mut lines = vec![vec![(*x, lo), (*x, *hi)], vec![(x - cap, *hi), (x + cap, *hi)]];
+        if !lo_open {
+            lines.push(vec![(x - cap, lo), (x + cap, lo)]);
+        }
+        chart.draw_series(lines.into_iter().map(|l| PathElement::new(l, style))).map_err(draw_err)?;
     }
     Ok(())
 }
@@ -233,13 +308,29 @@ fn series_curves(series: &[Series], log_y: bool) -> Vec<Curve> {
     series
         .iter()
         .enumerate()
-        .map(|(i, s)| Curve {
-            label: s.label.clone(),
-            segs: style::segments(&s.x, &s.y, log_y),
-            color: style::color(i),
-            width: 2,
-            dashed: false,
-            markers: false,
+        .map(|(i, s)| {
+            let whiskers =
+                s.x.iter()
+                    .zip(&s.y)
+                    .zip(&s.ci95)
+                    .filter(|((x, y), c)| x.is_finite() && y.is_finite() && c.is_finite() && (!log_y || **y > 0.0))
+                    .map(|((&x, &y), &c)| {
+                        let lo = if log_y && y - c <= 0.0 { f64::NAN } else { y - c };
+                        [(x, lo), (x, y + c)]
+                    })
+                    .collect();
+            Curve {
+                markers: s.markers,
+                whiskers,
+                bar: s.bars.then_some(0.18),
+                ..Curve::line(
+                    s.label.clone(),
+                    style::segments(&s.x, &s.y, log_y),
+                    style::color(s.color.unwrap_or(i)),
+                    2,
+                    s.dashed,
+                )
+            }
         })
         .collect()
 }
@@ -247,14 +338,7 @@ fn series_curves(series: &[Series], log_y: bool) -> Vec<Curve> {
 fn reference_curve(value: f64, label: &str, series: &[Series], log_y: bool) -> Option<Curve> {
     let (x0, x1) = style::extent(series.iter().flat_map(|s| s.x.iter().copied()))?;
     let segs = style::segments(&[x0, x1], &[value, value], log_y);
-    (!segs.is_empty()).then(|| Curve {
-        label: label.to_string(),
-        segs,
-        color: BLACK,
-        width: 2,
-        dashed: true,
-        markers: false,
-    })
+    (!segs.is_empty()).then(|| Curve::line(label.to_string(), segs, BLACK, 2, true))
 }
 
 /// Line chart of several series against a common x axis, written as `dir/NAME.png` and
@@ -311,14 +395,7 @@ impl Figure for StateErrors<'_> {
             let mut panel = Panel::new(
                 "step",
                 &format!("{name} error [{unit}]"),
-                vec![Curve {
-                    label: String::new(),
-                    segs,
-                    color: style::color(s % 3),
-                    width: 2,
-                    dashed: false,
-                    markers: false,
-                }],
+                vec![Curve::line(String::new(), segs, style::color(s % 3), 2, false)],
                 false,
             );
             panel.caption = Some(match rms {
@@ -334,6 +411,26 @@ impl Figure for StateErrors<'_> {
     }
 }
 
+/// A chart over the categories `names` (x positions 0, 1, ...; a series' x may sit between
+/// them, as side-by-side bars do), written as `dir/NAME.png` and `dir/NAME.svg`: the series as
+/// [`line_chart`] draws them (bars, markers and intervals as each asks), the names under the
+/// x axis.
+#[allow(clippy::too_many_arguments)]
+pub fn category_chart(
+    dir: &Path,
+    name: &str,
+    title: &str,
+    x_label: &str,
+    y_label: &str,
+    names: &[&str],
+    series: &[Series],
+    log_y: bool,
+) -> Result<Vec<PathBuf>, PlotError> {
+    let mut panel = Panel::new(x_label, y_label, series_curves(series, log_y), log_y);
+    panel.x_names = names.iter().map(|n| n.to_string()).collect();
+    write_figure(dir, name, &LineChart { title, panel, extra_legend: Vec::new() })
+}
+
 /// Six panels (px, py, pz in m; vx, vy, vz in m/s) of one sensor's estimation error `x - xhat`
 /// against step (paper Fig. 3, middle). `errors[k]` belongs to `steps[k]`.
 pub fn state_errors(
@@ -347,8 +444,9 @@ pub fn state_errors(
 }
 
 /// Spectral radius against a uniform delay on every link: the augmented closed loop's radius
-/// (the stability verdict), Theorem 1's left-hand side (a bound, not a certificate) and the line
-/// at 1. The region below 1 is tinted; delays at which the two verdicts (`< 1`) disagree are
+/// (the stability verdict), Theorem 1's left-hand side (the theorem's condition, LHS < 1; the
+/// yellow bands show where its verdict and the radius' disagree) and the line at 1, with the
+/// first delay whose radius reaches 1 marked. The region below 1 is tinted; delays at which the two verdicts (`< 1`) disagree are
 /// marked with yellow bands. Values are paired by index with `delays`.
 pub fn stability_vs_delay(
     dir: &Path,
@@ -367,22 +465,34 @@ pub fn stability_vs_delay(
     let markers = delays.len() <= 60;
     let mut curves = vec![
         Curve {
-            label: "augmented closed loop ρ".into(),
-            segs: style::segments(delays, rho_augmented, log_y),
-            color: style::color(0),
-            width: 3,
-            dashed: false,
             markers,
+            ..Curve::line(
+                "augmented closed loop ρ".into(),
+                style::segments(delays, rho_augmented, log_y),
+                style::color(0),
+                3,
+                false,
+            )
         },
         Curve {
-            label: "Theorem 1 LHS (a bound)".into(),
-            segs: style::segments(delays, theorem1_lhs, log_y),
-            color: style::color(1),
-            width: 3,
-            dashed: true,
             markers,
+            ..Curve::line(
+                "Theorem 1 LHS (its condition: < 1)".into(),
+                style::segments(delays, theorem1_lhs, log_y),
+                style::color(1),
+                3,
+                true,
+            )
         },
     ];
+    // where the radius first reaches 1: the largest delay before it is the last one certified
+    if let Some((d, r)) = delays.iter().zip(rho_augmented).find(|(_, r)| **r >= 1.0) {
+        curves.push(Curve {
+            markers: true,
+            width: 5,
+            ..Curve::line(format!("ρ reaches 1 at τ = {d}"), vec![vec![(*d, *r)]], RGBColor(214, 39, 40), 5, false)
+        });
+    }
     if let Some(c) = reference_curve(1.0, "ρ = 1", &[Series::new("", delays.to_vec(), vec![1.0; delays.len()])], log_y)
     {
         curves.push(c);

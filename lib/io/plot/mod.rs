@@ -36,7 +36,7 @@ use std::sync::OnceLock;
 use plotters::coord::Shift;
 use plotters::prelude::*;
 
-pub use charts::{line_chart, stability_vs_delay, state_errors};
+pub use charts::{category_chart, line_chart, stability_vs_delay, state_errors};
 pub use output_dir::plot_output_dir;
 pub use spatial::{network_graph, network_graph_with_layout, path_3d, GraphLayout};
 
@@ -52,11 +52,42 @@ pub struct Series {
     pub label: String,
     pub x: Vec<f64>,
     pub y: Vec<f64>,
+    /// The palette colour of series `i` instead of its own place (a line drawn for another).
+    pub color: Option<usize>,
+    /// Dashed instead of solid.
+    pub dashed: bool,
+    /// A marker on every point.
+    pub markers: bool,
+    /// Half-widths of the 95% intervals, paired by index with `y` (empty: none), drawn as
+    /// whiskers (on a log axis an interval reaching 0 or below runs to the axis' bottom).
+    pub ci95: Vec<f64>,
+    /// Each point as a bar (from the axis' bottom) instead of a line.
+    pub bars: bool,
 }
 
 impl Series {
     pub fn new(label: impl Into<String>, x: Vec<f64>, y: Vec<f64>) -> Self {
-        Self { label: label.into(), x, y }
+        Self { label: label.into(), x, y, ..Default::default() }
+    }
+
+    /// Drawn in the palette colour of series `i`.
+    pub fn colored(self, i: usize) -> Self {
+        Self { color: Some(i), ..self }
+    }
+
+    /// Drawn dashed.
+    pub fn dashed(self) -> Self {
+        Self { dashed: true, ..self }
+    }
+
+    /// A marker on every point, with the 95% interval half-widths `ci95`.
+    pub fn with_intervals(self, ci95: Vec<f64>) -> Self {
+        Self { markers: true, ci95, ..self }
+    }
+
+    /// Each point as a bar.
+    pub fn as_bars(self) -> Self {
+        Self { bars: true, ..self }
     }
 }
 

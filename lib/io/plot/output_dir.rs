@@ -168,7 +168,8 @@ fn read_states(path: &Path, sensor: Option<usize>) -> Result<(i64, BTreeMap<i64,
 /// Reads the simulation output folder `dir` and draws into `out` every figure its files allow:
 ///
 /// - `mse.csv` → `mse` (log-y MC mean squared error against step);
-/// - `compare_mse.csv` → `compare_mse` (every method's MSE on one log chart);
+/// - `compare_mse.csv` → `compare_mse` (every method's MSE on one log chart; with
+///   `compare.json`, its information limit as a dashed line and the run's facts as a subtitle);
 /// - `truth.csv` (+ `scenario.json` for the sensors and links) → `path_3d`;
 /// - `truth.csv` + `estimates.csv` → `state_errors_sensor{sensor}` (`x - xhat` of that sensor);
 /// - `scenario.json` → `network` (positions, links and both directions' delays);
@@ -189,184 +190,39 @@ pub fn plot_output_dir(dir: &Path, out: &Path, sensor: usize) -> Result<Vec<Path
     }
     let file = |n: &str| Some(dir.join(n)).filter(|p| p.is_file());
     let scenario = file("scenario.json").map(|p| read_scenario(&p)).transpose()?;
-    let summary = scenario.as_ref().map(Scenario::summary).unwrap_or_default();
-    let titled = |t: &str| {
-        if summary.is_empty() {
-            t.to_string()
-        } else {
-            format!("{t}\n{summary}")
-        }
-    };
+    let t = Titles { summary: scenario.as_ref().map(Scenario::summary).unwrap_or_default() };
     let mut written = Vec::new();
     let mut found = scenario.is_some();
-
     if let Some(p) = file("mse.csv") {
         found = true;
-        let (mut x, mut y) = (Vec::new(), Vec::new());
-        for_each_row(&p, &["step", "mse"], |_, v| {
-            x.push(v[0]);
-            y.push(v[1]);
-            Ok(())
-        })?;
-        written.extend(line_chart(
-            out,
-            "mse",
-            &titled("Monte-Carlo mean squared estimation error (all sensors and states)"),
-            "step k",
-            "mean squared error [m², (m/s)²]",
-            &[Series::new("MSE", x, y)],
-            true,
-            None,
-        )?);
+        written.extend(plot_mse(&p, out, &t)?);
     }
-
     if let Some(p) = file("compare_mse.csv") {
         found = true;
-        // Read the header first to learn the method names.
-        let names = for_each_row(&p, &["step"], |_, _| Ok(()))?;
-        let methods: Vec<&str> = names.iter().map(String::as_str).filter(|n| *n != "step").collect();
-        let mut cols = vec!["step"];
-        cols.extend(methods.iter().copied());
-        let mut x = Vec::new();
-        let mut ys = vec![Vec::new(); methods.len()];
-        for_each_row(&p, &cols, |_, v| {
-            x.push(v[0]);
-            for (y, val) in ys.iter_mut().zip(&v[1..]) {
-                y.push(*val);
-            }
-            Ok(())
-        })?;
-        let series: Vec<Series> = methods.iter().zip(ys).map(|(m, y)| Series::new(*m, x.clone(), y)).collect();
-        written.extend(line_chart(
-            out,
-            "compare_mse",
-            &titled("Mean squared estimation error by method"),
-            "step k",
-            "mean squared error [m², (m/s)²]",
-            &series,
-            true,
-            None,
-        )?);
+        let report = file("compare.json").map(|p| read_compare(&p)).transpose()?;
+        written.extend(plot_compare_mse(&p, report.as_ref(), out, &t)?);
     }
-
-    let truth = file("truth.csv").map(|p| read_states(&p, None)).transpose()?;
-    if let Some((trial, truth)) = &truth {
+    if let Some(p) = file("truth.csv") {
         found = true;
-        let path: Vec<[f64; 3]> = truth.values().map(|x| [x[0], x[1], x[2]]).collect();
-        let (sensors, edges) =
-            scenario.as_ref().map(|s| (s.positions.as_slice(), s.edges.as_slice())).unwrap_or_default();
-        written.extend(path_3d(
-            out,
-            "path_3d",
-            &titled(&format!("Target path (trial {trial}), sensors and network")),
-            sensors,
-            edges,
-            &path,
-        )?);
-
-        if let Some(p) = file("estimates.csv") {
-            let (_, est) = read_states(&p, Some(sensor))?;
-            if est.is_empty() {
-                return Err(PlotError::Parse { file: p, line: 0, msg: format!("no rows for sensor {sensor}") });
-            }
-            let (mut steps, mut errors) = (Vec::new(), Vec::new());
-            for (k, xh) in &est {
-                if let Some(x) = truth.get(k) {
-                    steps.push(*k as f64);
-                    errors.push(std::array::from_fn(|s| x[s] - xh[s]));
-                }
-            }
-            written.extend(state_errors(
-                out,
-                &format!("state_errors_sensor{sensor}"),
-                &titled(&format!("Estimation error (true − estimated state) at sensor {sensor}, trial {trial}")),
-                &steps,
-                &errors,
-            )?);
-        }
+        written.extend(plot_truth(&p, file("estimates.csv").as_deref(), scenario.as_ref(), sensor, out, &t)?);
     }
-
     if let Some(p) = file("fdi.csv") {
         found = true;
-        // per sensor: steps, statistic / threshold, flag
-        type Trace = (Vec<f64>, Vec<f64>, Vec<f64>);
-        let mut per: BTreeMap<usize, Trace> = BTreeMap::new();
-        for_each_row(&p, &["trial", "step", "sensor", "statistic", "threshold", "flagged"], |line, v| {
-            if whole(&p, line, "trial", v[0])? != 0 {
-                return Ok(());
-            }
-            let e = per.entry(whole(&p, line, "sensor", v[2])? as usize).or_default();
-            e.0.push(v[1]);
-            e.1.push(v[3] / v[4]);
-            e.2.push(v[5]);
-            Ok(())
-        })?;
-        let stat: Vec<Series> =
-            per.iter().map(|(i, (x, r, _))| Series::new(format!("sensor {i}"), x.clone(), r.clone())).collect();
-        written.extend(line_chart(
-            out,
-            "fdi_statistic",
-            &titled("FDI: test statistic over its threshold per sensor (trial 0; the nearest test)"),
-            "step k",
-            "statistic / threshold",
-            &stat,
-            true,
-            Some((1.0, "threshold")),
-        )?);
-        let flags: Vec<Series> = per
-            .iter()
-            .map(|(i, (x, _, f))| {
-                Series::new(format!("sensor {i}"), x.clone(), f.iter().map(|v| *i as f64 + 0.8 * v).collect())
-            })
-            .collect();
-        written.extend(line_chart(
-            out,
-            "fdi_flags",
-            &titled("FDI flags (trial 0): sensor i at height i, raised to i + 0.8 while flagged and isolated"),
-            "step k",
-            "sensor (+0.8 flagged)",
-            &flags,
-            false,
-            None,
-        )?);
+        written.extend(plot_fdi(&p, out, &t)?);
     }
-
     if let Some(p) = file("fdi_mse.csv") {
         found = true;
-        let cols = ["step", "with_fdi", "without_fdi", "fault_free", "fault_free_fdi"];
-        let mut x = Vec::new();
-        let mut ys = vec![Vec::new(); 4];
-        for_each_row(&p, &cols, |_, v| {
-            x.push(v[0]);
-            for (y, val) in ys.iter_mut().zip(&v[1..]) {
-                y.push(*val);
-            }
-            Ok(())
-        })?;
-        let labels = ["faults, FDI on", "faults, FDI off", "fault-free", "fault-free, FDI on"];
-        let series: Vec<Series> = labels.iter().zip(ys).map(|(l, y)| Series::new(*l, x.clone(), y)).collect();
-        written.extend(line_chart(
-            out,
-            "fdi_mse",
-            &titled("MSE with and without fault isolation (same trials)"),
-            "step k",
-            "mean squared error [m², (m/s)²]",
-            &series,
-            true,
-            None,
-        )?);
+        written.extend(plot_fdi_mse(&p, out, &t)?);
     }
-
     if let Some(s) = &scenario {
         if !s.positions.is_empty() || !s.edges.is_empty() {
             let title = match s.taubar {
-                Some(tb) => format!("Sensor network and link delays (max delay {tb} steps)"),
-                None => "Sensor network and link delays".to_string(),
+                Some(tb) => format!("Sensor network and link delays (x-y projection, max delay {tb} steps)"),
+                None => "Sensor network and link delays (x-y projection)".to_string(),
             };
             written.extend(network_graph(out, "network", &title, &s.positions, &s.edges, &s.delays)?);
         }
     }
-
     if !found {
         return Err(PlotError::io(
             dir,
@@ -377,4 +233,221 @@ pub fn plot_output_dir(dir: &Path, out: &Path, sensor: usize) -> Result<Vec<Path
         ));
     }
     Ok(written)
+}
+
+/// The figure titles of one folder: each with the scenario's summary as its subtitle.
+struct Titles {
+    summary: String,
+}
+
+impl Titles {
+    /// `t`, with the summary (when there is one) on a second line.
+    fn titled(&self, t: &str) -> String {
+        self.with(t, &self.summary)
+    }
+
+    /// `t` with the subtitle `sub` (when there is one) on a second line.
+    fn with(&self, t: &str, sub: &str) -> String {
+        if sub.is_empty() {
+            t.to_string()
+        } else {
+            format!("{t}\n{sub}")
+        }
+    }
+}
+
+/// The parts of `compare.json` its figure uses.
+#[derive(Debug, Default, Deserialize)]
+#[serde(default)]
+struct CompareFacts {
+    scenario: String,
+    steps: u64,
+    trials: u64,
+    taubar: usize,
+    info_limit: Option<f64>,
+}
+
+fn read_compare(path: &Path) -> Result<CompareFacts, PlotError> {
+    let text = std::fs::read_to_string(path).map_err(|e| PlotError::io(path, e))?;
+    serde_json::from_str(&text).map_err(|e| PlotError::Parse {
+        file: path.to_path_buf(),
+        line: e.line(),
+        msg: format!("not a compare.json: {e}"),
+    })
+}
+
+/// The columns `cols` of the CSV `p`: the first as x, the others as one y each.
+fn read_columns(p: &Path, cols: &[&str]) -> Result<(Vec<f64>, Vec<Vec<f64>>), PlotError> {
+    let mut x = Vec::new();
+    let mut ys = vec![Vec::new(); cols.len().saturating_sub(1)];
+    for_each_row(p, cols, |_, v| {
+        x.push(v[0]);
+        for (y, val) in ys.iter_mut().zip(&v[1..]) {
+            y.push(*val);
+        }
+        Ok(())
+    })?;
+    Ok((x, ys))
+}
+
+/// `mse`: the Monte Carlo MSE of `mse.csv`.
+fn plot_mse(p: &Path, out: &Path, t: &Titles) -> Result<Vec<PathBuf>, PlotError> {
+    let (mut x, mut y) = (Vec::new(), Vec::new());
+    for_each_row(p, &["step", "mse"], |_, v| {
+        x.push(v[0]);
+        y.push(v[1]);
+        Ok(())
+    })?;
+    line_chart(
+        out,
+        "mse",
+        &t.titled("Monte-Carlo mean squared estimation error (all sensors and states)"),
+        "step k",
+        "mean squared error [m², (m/s)²]",
+        &[Series::new("MSE", x, y)],
+        true,
+        None,
+    )
+}
+
+/// `compare_mse`: every method's MSE of `compare_mse.csv`, with the information limit and the
+/// run's facts as the subtitle when `compare.json` is there.
+fn plot_compare_mse(
+    p: &Path,
+    report: Option<&CompareFacts>,
+    out: &Path,
+    t: &Titles,
+) -> Result<Vec<PathBuf>, PlotError> {
+    // the header first, for the method names
+    let names = for_each_row(p, &["step"], |_, _| Ok(()))?;
+    let methods: Vec<&str> = names.iter().map(String::as_str).filter(|n| *n != "step").collect();
+    let mut cols = vec!["step"];
+    cols.extend(methods.iter().copied());
+    let (x, ys) = read_columns(p, &cols)?;
+    let series: Vec<Series> = methods.iter().zip(ys).map(|(m, y)| Series::new(*m, x.clone(), y)).collect();
+    let title = "Mean squared estimation error by method";
+    let title = match (t.summary.is_empty(), report) {
+        (true, Some(r)) => t.with(
+            title,
+            &format!(
+                "scenario {}, {} MC trials x {} steps, max delay {} steps; dashed: the information limit of the delays",
+                r.scenario, r.trials, r.steps, r.taubar
+            ),
+        ),
+        _ => t.titled(title),
+    };
+    let limit = report.and_then(|r| r.info_limit).map(|l| (l, "information limit"));
+    line_chart(out, "compare_mse", &title, "step k", "mean squared error [m², (m/s)²]", &series, true, limit)
+}
+
+/// `path_3d` (the truth of `truth.csv` with the sensors and links) and, with `estimates.csv`,
+/// `state_errors_sensor{sensor}`.
+fn plot_truth(
+    p: &Path,
+    estimates: Option<&Path>,
+    scenario: Option<&Scenario>,
+    sensor: usize,
+    out: &Path,
+    t: &Titles,
+) -> Result<Vec<PathBuf>, PlotError> {
+    let (trial, truth) = read_states(p, None)?;
+    let path: Vec<[f64; 3]> = truth.values().map(|x| [x[0], x[1], x[2]]).collect();
+    let (sensors, edges) = scenario.map(|s| (s.positions.as_slice(), s.edges.as_slice())).unwrap_or_default();
+    let mut written = path_3d(
+        out,
+        "path_3d",
+        &t.titled(&format!("Target path (trial {trial}), sensors and network")),
+        sensors,
+        edges,
+        &path,
+    )?;
+    if let Some(p) = estimates {
+        let (_, est) = read_states(p, Some(sensor))?;
+        if est.is_empty() {
+            return Err(PlotError::Parse {
+                file: p.to_path_buf(),
+                line: 0,
+                msg: format!("no rows for sensor {sensor}"),
+            });
+        }
+        let (mut steps, mut errors) = (Vec::new(), Vec::new());
+        for (k, xh) in &est {
+            if let Some(x) = truth.get(k) {
+                steps.push(*k as f64);
+                errors.push(std::array::from_fn(|s| x[s] - xh[s]));
+            }
+        }
+        written.extend(state_errors(
+            out,
+            &format!("state_errors_sensor{sensor}"),
+            &t.titled(&format!("Estimation error (true − estimated state) at sensor {sensor}, trial {trial}")),
+            &steps,
+            &errors,
+        )?);
+    }
+    Ok(written)
+}
+
+/// `fdi_statistic` and `fdi_flags` of `fdi.csv` (trial 0).
+fn plot_fdi(p: &Path, out: &Path, t: &Titles) -> Result<Vec<PathBuf>, PlotError> {
+    // per sensor: steps, statistic / threshold, flag
+    type Trace = (Vec<f64>, Vec<f64>, Vec<f64>);
+    let mut per: BTreeMap<usize, Trace> = BTreeMap::new();
+    for_each_row(p, &["trial", "step", "sensor", "statistic", "threshold", "flagged"], |line, v| {
+        if whole(p, line, "trial", v[0])? != 0 {
+            return Ok(());
+        }
+        let e = per.entry(whole(p, line, "sensor", v[2])? as usize).or_default();
+        e.0.push(v[1]);
+        e.1.push(v[3] / v[4]);
+        e.2.push(v[5]);
+        Ok(())
+    })?;
+    let stat: Vec<Series> =
+        per.iter().map(|(i, (x, r, _))| Series::new(format!("sensor {i}"), x.clone(), r.clone())).collect();
+    let mut written = line_chart(
+        out,
+        "fdi_statistic",
+        &t.titled("FDI: test statistic over its threshold per sensor (trial 0; the nearest test)"),
+        "step k",
+        "statistic / threshold",
+        &stat,
+        true,
+        Some((1.0, "threshold")),
+    )?;
+    let flags: Vec<Series> = per
+        .iter()
+        .map(|(i, (x, _, f))| {
+            Series::new(format!("sensor {i}"), x.clone(), f.iter().map(|v| *i as f64 + 0.8 * v).collect())
+        })
+        .collect();
+    written.extend(line_chart(
+        out,
+        "fdi_flags",
+        &t.titled("FDI flags (trial 0): sensor i at height i, raised to i + 0.8 while flagged and isolated"),
+        "step k",
+        "sensor (+0.8 flagged)",
+        &flags,
+        false,
+        None,
+    )?);
+    Ok(written)
+}
+
+/// `fdi_mse`: the MSE with and without fault isolation of `fdi_mse.csv`.
+fn plot_fdi_mse(p: &Path, out: &Path, t: &Titles) -> Result<Vec<PathBuf>, PlotError> {
+    let cols = ["step", "with_fdi", "without_fdi", "fault_free", "fault_free_fdi"];
+    let (x, ys) = read_columns(p, &cols)?;
+    let labels = ["faults, FDI on", "faults, FDI off", "fault-free", "fault-free, FDI on"];
+    let series: Vec<Series> = labels.iter().zip(ys).map(|(l, y)| Series::new(*l, x.clone(), y)).collect();
+    line_chart(
+        out,
+        "fdi_mse",
+        &t.titled("MSE with and without fault isolation (same trials)"),
+        "step k",
+        "mean squared error [m², (m/s)²]",
+        &series,
+        true,
+        None,
+    )
 }

@@ -149,6 +149,69 @@ impl Figure for Path3d<'_> {
                 ))
                 .map_err(draw_err)?;
         }
+        self.sensor_inset(&plot)
+    }
+}
+
+impl Path3d<'_> {
+    /// An inset in the top-left corner of `plot`: the sensors and links seen from above (x-y),
+    /// at their own scale, which the path's scale may shrink to a cluster in the 3-D view.
+    fn sensor_inset<DB: DrawingBackend>(&self, plot: &DrawingArea<DB, Shift>) -> Result<(), PlotError> {
+        let pts: Vec<&[f64; 3]> = self.sensors.iter().filter(|p| finite3(p)).collect();
+        let (Some((x0, x1)), Some((y0, y1))) =
+            (style::extent(pts.iter().map(|p| p[0])), style::extent(pts.iter().map(|p| p[1])))
+        else {
+            return Ok(());
+        };
+        let (w, h) = plot.dim_in_pixel();
+        let side = (w.min(h) as f64 * 0.30) as u32;
+        let inset = plot.clone().shrink((6, 6), (side, side));
+        inset.fill(&WHITE).map_err(draw_err)?;
+        let ax = style::lin_axis(x0, x1, 0.12, 3);
+        let ay = style::lin_axis(y0, y1, 0.12, 3);
+        let mut chart = ChartBuilder::on(&inset)
+            .caption("sensors from above (x-y) [m]", style::font(style::TICK_PX - 2.0))
+            .margin(6)
+            .x_label_area_size(22)
+            .y_label_area_size(40)
+            .build_cartesian_2d(ax.range.clone(), ay.range.clone())
+            .map_err(draw_err)?;
+        let (sx, sy) = (ax.step, ay.step);
+        let fx = move |v: &f64| style::lin_label(*v, sx);
+        let fy = move |v: &f64| style::lin_label(*v, sy);
+        chart
+            .configure_mesh()
+            .x_labels(4)
+            .y_labels(4)
+            .x_label_formatter(&fx)
+            .y_label_formatter(&fy)
+            .label_style(style::font(style::TICK_PX - 5.0))
+            .light_line_style(WHITE)
+            .bold_line_style(style::GRID_LIGHT)
+            .draw()
+            .map_err(draw_err)?;
+        let n = self.sensors.len();
+        for (i, j) in undirected(self.edges, n) {
+            let (a, b) = (&self.sensors[i], &self.sensors[j]);
+            if finite3(a) && finite3(b) {
+                chart
+                    .draw_series(LineSeries::new([(a[0], a[1]), (b[0], b[1])], style::LINK.stroke_width(2)))
+                    .map_err(draw_err)?;
+            }
+        }
+        let label = style::bold(style::NOTE_PX - 1.0).pos(Pos::new(HPos::Left, VPos::Bottom));
+        for (i, p) in self.sensors.iter().enumerate().filter(|(_, p)| finite3(p)) {
+            chart
+                .draw_series(std::iter::once(
+                    EmptyElement::at((p[0], p[1]))
+                        + Circle::new((0, 0), 6, style::SENSOR.filled())
+                        + Text::new(i.to_string(), (6, -5), label.clone()),
+                ))
+                .map_err(draw_err)?;
+        }
+        inset
+            .draw(&Rectangle::new([(0, 0), (side as i32 - 1, side as i32 - 1)], BLACK.stroke_width(1)))
+            .map_err(draw_err)?;
         Ok(())
     }
 }
@@ -336,6 +399,13 @@ impl Figure for Network<'_> {
         if placed.iter().any(Option::is_none) {
             legend.extend(unlabelled_note.iter().map(|l| (l.clone(), Mark::Note)));
         }
+        // a link whose line runs under another sensor's disc is named, so it is not read as
+        // two links through that sensor
+        let behind = links_behind_sensors(&edges, &segs, &discs, 17.0);
+        if !behind.is_empty() {
+            legend.push(("links drawn behind a sensor:".to_string(), Mark::Note));
+            legend.extend(behind.iter().map(|(i, j, k)| (format!("   {i}–{j} behind sensor {k}"), Mark::Note)));
+        }
         style::draw_legend(&side.margin(0, 0, 0, 12), &legend, 20)?;
 
         let label = style::bold(style::NOTE_PX + 2.0).pos(Pos::new(HPos::Center, VPos::Center));
@@ -383,6 +453,31 @@ pub fn network_graph_with_layout(
     layout: GraphLayout,
 ) -> Result<Vec<PathBuf>, PlotError> {
     write_figure(dir, name, &Network { title, positions, edges, delays, layout })
+}
+
+/// The links `(i, j)` of `edges` (pixel lines `segs`) that pass within `radius` of the disc
+/// centre of a sensor `k` other than their ends (`discs`), as `(i, j, k)`.
+pub(crate) fn links_behind_sensors(
+    edges: &[(usize, usize)],
+    segs: &[PixelSegment],
+    discs: &[(f64, f64)],
+    radius: f64,
+) -> Vec<(usize, usize, usize)> {
+    let dist = |(p, q): PixelSegment, c: (f64, f64)| {
+        let (dx, dy) = (q.0 - p.0, q.1 - p.1);
+        let len2 = dx * dx + dy * dy;
+        let t = if len2 > 0.0 { (((c.0 - p.0) * dx + (c.1 - p.1) * dy) / len2).clamp(0.0, 1.0) } else { 0.0 };
+        ((p.0 + t * dx - c.0).powi(2) + (p.1 + t * dy - c.1).powi(2)).sqrt()
+    };
+    let mut out = Vec::new();
+    for (&(i, j), &s) in edges.iter().zip(segs) {
+        for (k, &c) in discs.iter().enumerate() {
+            if k != i && k != j && dist(s, c) < radius {
+                out.push((i, j, k));
+            }
+        }
+    }
+    out
 }
 
 /// A line between two pixel positions.

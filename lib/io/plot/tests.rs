@@ -408,3 +408,18 @@ fn tick_labels() {
     assert_eq!(lin_label(150.0, 50.0), "150");
     assert_eq!(lin_label(-0.5, 0.5), "−0.5");
 }
+
+/// A link is named as behind a sensor exactly when its line passes within the disc radius of
+/// a sensor that is not one of its ends (distances worked by hand: 5 px and 12 px).
+#[test]
+fn links_behind_a_sensor_are_found_by_their_distance_to_its_disc() {
+    use super::spatial::{links_behind_sensors, PixelSegment};
+    // sensors 0 and 1 at the ends of a horizontal link; sensor 2 5 px above its middle,
+    // sensor 3 12 px below it, sensor 4 past its end
+    let discs = [(0.0, 0.0), (100.0, 0.0), (50.0, -5.0), (50.0, 12.0), (130.0, 0.0)];
+    let edges = [(0, 1)];
+    let segs: [PixelSegment; 1] = [(discs[0], discs[1])];
+    assert_eq!(links_behind_sensors(&edges, &segs, &discs, 10.0), vec![(0, 1, 2)]);
+    assert_eq!(links_behind_sensors(&edges, &segs, &discs, 13.0), vec![(0, 1, 2), (0, 1, 3)]);
+    assert!(links_behind_sensors(&edges, &segs, &discs, 4.0).is_empty());
+}
