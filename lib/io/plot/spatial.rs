@@ -300,17 +300,10 @@ impl Network<'_> {
 impl Figure for Network<'_> {
     fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> Result<(), PlotError> {
         let body = style::with_title(root, self.title)?;
-        let mut legend = vec![
-            ("sensor (index)".to_string(), Mark::Dot(style::SENSOR, 12)),
-            ("link i–j, i < j".to_string(), Mark::Line(style::LINK, 3)),
-            ("label on a link, in steps:".to_string(), Mark::Note),
-            ("   delay j→i / delay i→j,".to_string(), Mark::Note),
-            ("   one number if equal".to_string(), Mark::Note),
-        ];
-        // Room for the note on unlabelled links, drawn only when a label was left out.
-        let unlabelled_note = ["links without a label:".to_string(), "   delays in scenario.json".to_string()];
-        let labels: Vec<&str> =
-            legend.iter().map(|(l, _)| l.as_str()).chain(unlabelled_note.iter().map(|l| l.as_str())).collect();
+        let mut legend = legend_entries();
+        // Room for the notes drawn only when a label was left out or a link runs behind a sensor.
+        let notes = link_notes(true, &[(10, 11, 12)]);
+        let labels: Vec<&str> = legend.iter().chain(&notes).map(|(l, _)| l.as_str()).collect();
         let lw = style::legend_width(&body, &labels, 170);
         let (bw, _) = body.dim_in_pixel();
         let (plot, side) = body.split_horizontally(bw - lw);
@@ -396,16 +389,8 @@ impl Figure for Network<'_> {
             let at = (c.0.round() as i32, c.1.round() as i32 + 1);
             area.draw(&Text::new(texts[e].clone(), at, note.clone())).map_err(draw_err)?;
         }
-        if placed.iter().any(Option::is_none) {
-            legend.extend(unlabelled_note.iter().map(|l| (l.clone(), Mark::Note)));
-        }
-        // a link whose line runs under another sensor's disc is named, so it is not read as
-        // two links through that sensor
         let behind = links_behind_sensors(&edges, &segs, &discs, 17.0);
-        if !behind.is_empty() {
-            legend.push(("links drawn behind a sensor:".to_string(), Mark::Note));
-            legend.extend(behind.iter().map(|(i, j, k)| (format!("   {i}–{j} behind sensor {k}"), Mark::Note)));
-        }
+        legend.extend(link_notes(placed.iter().any(Option::is_none), &behind));
         style::draw_legend(&side.margin(0, 0, 0, 12), &legend, 20)?;
 
         let label = style::bold(style::NOTE_PX + 2.0).pos(Pos::new(HPos::Center, VPos::Center));
@@ -421,6 +406,33 @@ impl Figure for Network<'_> {
         }
         Ok(())
     }
+}
+
+/// The network legend's fixed entries.
+fn legend_entries() -> Vec<(String, Mark)> {
+    vec![
+        ("sensor (index)".to_string(), Mark::Dot(style::SENSOR, 12)),
+        ("link i–j, i < j".to_string(), Mark::Line(style::LINK, 3)),
+        ("label on a link, in steps:".to_string(), Mark::Note),
+        ("   delay j→i / delay i→j,".to_string(), Mark::Note),
+        ("   one number if equal".to_string(), Mark::Note),
+    ]
+}
+
+/// The legend's notes on the links: where the delays of links left without a label are (when
+/// `unlabelled`), and each link whose line runs under another sensor's disc (`behind`, as
+/// `(i, j, k)`), so it is not read as two links through that sensor.
+fn link_notes(unlabelled: bool, behind: &[(usize, usize, usize)]) -> Vec<(String, Mark)> {
+    let mut notes = Vec::new();
+    if unlabelled {
+        notes.push(("links without a label:".to_string(), Mark::Note));
+        notes.push(("   delays in scenario.json".to_string(), Mark::Note));
+    }
+    if !behind.is_empty() {
+        notes.push(("links drawn behind a sensor:".to_string(), Mark::Note));
+        notes.extend(behind.iter().map(|(i, j, k)| (format!("   {i}–{j} behind sensor {k}"), Mark::Note)));
+    }
+    notes
 }
 
 /// The sensor network at the sensors' (x, y) positions (see [`network_graph_with_layout`]).
