@@ -60,7 +60,8 @@ pub struct LinksCsvRow<'a> {
     pub variation: &'a str,
     pub drop: output::Real,
     pub steady_state_mse: output::Real,
-    pub steady_state_mse_ci95: output::Real,
+    /// Empty where there is no interval (one trial).
+    pub steady_state_mse_ci95: Option<output::Real>,
     pub ratio_to_fixed: output::Real,
 }
 
@@ -227,7 +228,7 @@ pub fn links(sc: &Scenario, drops: &[f64], out: &Path, ui: Ui) -> Result<LinksRe
             variation: &r.variation,
             drop: output::Real(r.drop),
             steady_state_mse: output::Real(r.steady_state_mse),
-            steady_state_mse_ci95: output::Real(r.steady_state_mse_ci95),
+            steady_state_mse_ci95: r.steady_state_mse_ci95.is_finite().then_some(output::Real(r.steady_state_mse_ci95)),
             ratio_to_fixed: output::Real(r.ratio_to_fixed),
         })?;
     }

@@ -251,6 +251,15 @@ pub fn paper(opts: &PaperOptions, out: &Path, ui: Ui) -> Result<PaperReport, Com
     Ok(rep)
 }
 
+/// A Monte Carlo mean with its 95% half-width `ci`; one trial gives none (`ci` NaN).
+fn pm(mean: f64, ci: f64) -> String {
+    if ci.is_finite() {
+        format!("{mean:.4e} ± {ci:.1e}")
+    } else {
+        format!("{mean:.4e} (one trial, no interval)")
+    }
+}
+
 fn report_markdown(rep: &PaperReport, method: &str, out: &Path) -> String {
     let mut m = String::new();
     let _ = writeln!(m, "# delaytrack: the paper's simulation section, reproduced\n");
@@ -275,11 +284,10 @@ fn report_markdown(rep: &PaperReport, method: &str, out: &Path) -> String {
         let agree = if a.agree { "" } else { "; Theorem 1 disagrees" };
         let _ = writeln!(
             m,
-            "| {} | {} | {:.4e} ± {:.1e} | {} | {} | {} | {} | {:.4e} | {:.6} | {:.6} | {:.6} | {:.6} | {v}{agree} |",
+            "| {} | {} | {} | {} | {} | {} | {} | {:.4e} | {:.6} | {:.6} | {:.6} | {:.6} | {v}{agree} |",
             c.taubar,
             a.max_delay,
-            c.summary.steady_state_mse,
-            c.summary.steady_state_mse_ci95,
+            pm(c.summary.steady_state_mse, c.summary.steady_state_mse_ci95),
             o4(c.info_limit_mse),
             o3(c.info_limit_mse.map(|l| c.summary.steady_state_mse / l)),
             o4(c.centralized_kf_mse),
@@ -349,13 +357,12 @@ fn report_markdown(rep: &PaperReport, method: &str, out: &Path) -> String {
         for r in &l.rows {
             let _ = writeln!(
                 m,
-                "| {} | {} | {} | {} | {:.4e} ± {:.1e} | {:.3} |",
+                "| {} | {} | {} | {} | {} | {:.3} |",
                 r.sweep,
                 r.processing,
                 r.variation,
                 r.drop,
-                r.steady_state_mse,
-                r.steady_state_mse_ci95,
+                pm(r.steady_state_mse, r.steady_state_mse_ci95),
                 r.ratio_to_fixed
             );
         }

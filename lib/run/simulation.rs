@@ -293,7 +293,20 @@ pub fn run_trial(
     Ok(TrialResult { inputs, xhat, mse })
 }
 
-/// Half-width of a 95% normal confidence interval of the mean of `v`.
+/// The 0.975 quantile of Student's t distribution with `dof` degrees of freedom: the factor of
+/// a two-sided 95% interval of a mean estimated from `dof + 1` samples (statrs: the inverse of
+/// the regularized incomplete beta function). NaN for `dof = 0`.
+pub fn student_t975(dof: usize) -> f64 {
+    use statrs::distribution::{ContinuousCDF, StudentsT};
+    if dof == 0 {
+        return f64::NAN;
+    }
+    StudentsT::new(0.0, 1.0, dof as f64).map_or(f64::NAN, |t| t.inverse_cdf(0.975))
+}
+
+/// Half-width of a 95% confidence interval of the mean of `v` (one value per Monte Carlo
+/// trial): `t_{0.975, n-1} s / sqrt(n)` with the sample standard deviation `s` and Student's
+/// quantile ([`student_t975`]). NaN for fewer than 2 values: one trial gives no interval.
 pub fn ci95(v: &[f64]) -> f64 {
     let n = v.len() as f64;
     if v.len() < 2 {
@@ -301,7 +314,7 @@ pub fn ci95(v: &[f64]) -> f64 {
     }
     let m = v.iter().sum::<f64>() / n;
     let var = v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (n - 1.0);
-    1.96 * (var / n).sqrt()
+    student_t975(v.len() - 1) * (var / n).sqrt()
 }
 
 /// Mean of `v[from..]`.
@@ -325,6 +338,25 @@ mod tests {
     use crate::math::analysis::ClosedLoop;
     use crate::math::gain::tuned;
     use crate::run::scenario::{Overrides, Scenario};
+
+    /// Student's 0.975 quantile against the printed tables (3 decimals) and the normal limit.
+    #[test]
+    fn student_t975_matches_the_table_values() {
+        for (dof, table) in [(1, 12.706), (3, 3.182), (9, 2.262), (29, 2.045), (1_000_000, 1.960)] {
+            let t = student_t975(dof);
+            assert!((t - table).abs() < 5e-4, "t_0.975,{dof} = {t}, table {table}");
+        }
+        assert!(student_t975(0).is_nan());
+    }
+
+    /// The interval is `t_{0.975,n-1} s / sqrt(n)`: for the values 1, 2, 3, 4 (mean 2.5, sample
+    /// variance 5/3) that is 3.182 * sqrt(5/12); one value gives none.
+    #[test]
+    fn ci95_is_student_t_times_the_standard_error() {
+        let ci = ci95(&[1.0, 2.0, 3.0, 4.0]);
+        assert!((ci - 3.182446305284263 * (5.0f64 / 12.0).sqrt()).abs() < 1e-6, "{ci}");
+        assert!(ci95(&[1.0]).is_nan());
+    }
 
     fn noise_free(delays: &str) -> Scenario {
         let mut sc =

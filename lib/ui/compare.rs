@@ -30,10 +30,10 @@ pub fn compare(r: &CompareReport, n_sensors: usize, out: &Path) -> String {
             };
             writeln!(
                 o,
-                "{:<26} {:>12.4e} {:>10.2e} {:>9.3} {:>9} {:>12} {:>10} {:>7} {:>9}",
+                "{:<26} {:>12.4e} {:>10} {:>9.3} {:>9} {:>12} {:>10} {:>7} {:>9}",
                 m.method,
                 m.steady_state_mse,
-                m.steady_state_mse_ci95,
+                ci_cell(m.steady_state_mse_ci95),
                 m.ratio_to_centralized_kf,
                 fixed(m.ratio_to_info_limit, 3),
                 sci(m.predicted_mse, 4),
@@ -41,6 +41,9 @@ pub fn compare(r: &CompareReport, n_sensors: usize, out: &Path) -> String {
                 st,
                 or_dash(m.messages_per_step)
             )?;
+        }
+        if r.trials < 2 {
+            writeln!(o, "(one trial gives no 95% interval: `-` in the +/- column)")?;
         }
         if let Some(t) = r.optimal_design_seconds {
             writeln!(
@@ -79,17 +82,25 @@ pub fn links(r: &LinksReport, n_sensors: usize, taubar: usize, out: &Path) -> St
         for x in &r.rows {
             writeln!(
                 o,
-                "{:>10} {:>11} {:>9} {:>6.2} {:>14.4e} {:>11.2e} {:>9.3}",
+                "{:>10} {:>11} {:>9} {:>6.2} {:>14.4e} {:>11} {:>9.3}",
                 x.sweep,
                 x.processing,
                 x.variation,
                 x.drop,
                 x.steady_state_mse,
-                x.steady_state_mse_ci95,
+                ci_cell(x.steady_state_mse_ci95),
                 x.ratio_to_fixed
             )?;
+        }
+        if r.trials < 2 {
+            writeln!(o, "(one trial gives no 95% interval: `-` in the ci95 column)")?;
         }
         writeln!(o, "files in         {}", out.display())?;
         Ok(())
     })
+}
+
+/// A table cell of a 95% interval's half-width: `-` where there is none (one trial).
+fn ci_cell(ci: f64) -> String {
+    sci(ci.is_finite().then_some(ci), 2)
 }

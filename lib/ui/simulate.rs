@@ -15,11 +15,19 @@ pub fn simulate(r: &SimulationSummary, n_sensors: usize, out: &Path) -> String {
             r.scenario, n_sensors, r.taubar, r.max_delay, r.gains_method
         )?;
         writeln!(o, "trials x steps   {} x {}", r.trials, r.steps)?;
-        writeln!(
-            o,
-            "steady-state MSE {:.6e} (+/- {:.2e}, 95%, last half of the steps)",
-            r.steady_state_mse, r.steady_state_mse_ci95
-        )?;
+        if r.steady_state_mse_ci95.is_finite() {
+            writeln!(
+                o,
+                "steady-state MSE {:.6e} (+/- {:.2e}, 95%, last half of the steps)",
+                r.steady_state_mse, r.steady_state_mse_ci95
+            )?;
+        } else {
+            writeln!(
+                o,
+                "steady-state MSE {:.6e} (last half of the steps; one trial gives no 95% interval)",
+                r.steady_state_mse
+            )?;
+        }
         writeln!(o, "final MSE        {:.6e}", r.final_mse)?;
         writeln!(o, "rho delay-free   {:.6}", r.rho_delay_free)?;
         writeln!(
