@@ -53,12 +53,11 @@ pub fn analyze(a: &AnalyzeOutcome) -> String {
         }
         match (pred, limit) {
             (Some((p, t)), l) => writeln!(o,
-                "predicted MSE              {:.6e}{} (factored impulse response, {} steps, {} input columns instead of {}, tail estimate {:.1e} relative, {t:.1} s)",
+                "predicted MSE              {:.6e}{} (factored impulse response, {} steps, {}, tail estimate {:.1e} relative, {t:.1} s)",
                 p.mse,
                 l.map(|l| format!(", {:.3}x the information limit", p.mse / l)).unwrap_or_default(),
                 p.horizon,
-                p.columns,
-                p.columns_unfactored,
+                noise_columns(p.columns, p.columns_unfactored),
                 p.tail_estimate
             )?,
             (None, _) => writeln!(o,
@@ -84,4 +83,17 @@ pub fn design(g: &GainsFile, out: &Path) -> String {
         }
         Ok(())
     })
+}
+
+/// The size of the predictor's noise input matrix: `columns` after the measurement noise is
+/// factored (each sensor's TDOA noise through at most `rank(H_i^T H_i) <= 3` columns), against
+/// the `unfactored` columns of the model (3 process-noise columns and one per TDOA pair).
+fn noise_columns(columns: usize, unfactored: usize) -> String {
+    if columns < unfactored {
+        format!(
+            "{columns} noise input columns: 3 process noise and the TDOA noise factored to at most 3 per sensor, instead of {unfactored}: 3 and one per TDOA pair"
+        )
+    } else {
+        format!("{columns} noise input columns: 3 process noise and one per TDOA pair; factoring the TDOA noise saves none here")
+    }
 }
