@@ -19,10 +19,11 @@ use std::time::Instant;
 use nalgebra::{DMatrix, DVector, Matrix6};
 
 use crate::math::network::Delays;
-use crate::math::prediction::{geometry_scale, MsePredictor};
+use crate::math::prediction::MsePredictor;
 use crate::math::system::{MatrixWeights, System};
 
 use super::bfgs::{minimise, BfgsOptions, CertifiedObjective, StopRule};
+use super::params::GainParams;
 use super::weights::JointOptions;
 use super::GainError;
 
@@ -45,25 +46,21 @@ pub struct MatrixWeightDesign {
 
 struct Problem {
     p: MsePredictor,
-    scale: Vec<f64>,
+    /// The gains' part of the parameters, first.
+    params: GainParams,
     links: Vec<usize>,
     evaluations: usize,
 }
 
 impl Problem {
     fn nk(&self) -> usize {
-        18 * self.scale.len()
+        self.params.len()
     }
 
     fn pack(&self, K: &[Matrix6<f64>], W: &MatrixWeights) -> DVector<f64> {
-        let mut th = Vec::with_capacity(self.nk() + 36 * self.links.iter().map(|l| l - 1).sum::<usize>());
-        for (i, Ki) in K.iter().enumerate() {
-            for r in 0..6 {
-                for c in 0..3 {
-                    th.push(Ki[(r, c)] * self.scale[i]);
-                }
-            }
-        }
+        let mut th = vec![0.0; self.nk()];
+        th.reserve(36 * self.links.iter().map(|l| l - 1).sum::<usize>());
+        self.params.pack_into(K, &mut th);
         for row in W {
             for Wl in &row[1..] {
                 th.extend_from_slice(Wl.as_slice());
@@ -73,18 +70,8 @@ impl Problem {
     }
 
     fn unpack(&self, th: &DVector<f64>) -> (Vec<Matrix6<f64>>, MatrixWeights) {
-        let n = self.scale.len();
-        let K = (0..n)
-            .map(|i| {
-                let mut K = Matrix6::zeros();
-                for r in 0..6 {
-                    for c in 0..3 {
-                        K[(r, c)] = th[18 * i + 3 * r + c] / self.scale[i];
-                    }
-                }
-                K
-            })
-            .collect();
+        let n = self.params.n();
+        let K = self.params.unpack(th.as_slice());
         let mut at = self.nk();
         let mut W = Vec::with_capacity(n);
         for &len in &self.links {
@@ -117,14 +104,8 @@ impl CertifiedObjective for Problem {
 
     fn gradient(&mut self, pt: &Self::Point) -> Result<DVector<f64>, GainError> {
         let (_, gK, gW) = self.p.mse_and_gradients_matrix(&pt.0, &pt.1, pt.2)?;
-        let mut g = Vec::with_capacity(self.nk());
-        for (i, G) in gK.iter().enumerate() {
-            for r in 0..6 {
-                for c in 0..3 {
-                    g.push(G[(r, c)] / self.scale[i]);
-                }
-            }
-        }
+        let mut g = vec![0.0; self.nk()];
+        self.params.gradient_into(&gK, &mut g);
         for row in &gW {
             for Gl in &row[1..] {
                 g.extend_from_slice((Gl - row[0]).as_slice());
@@ -148,8 +129,7 @@ pub fn design_matrix_weights(
     let p = MsePredictor::with_weights(sys, d, W0)?;
     let links = (0..sys.n()).map(|i| p.links_of(i).len()).collect();
     let Wm = p.scalar_weights_as_matrices();
-    let scale = sys.Dbar.iter().map(geometry_scale).collect();
-    let mut pb = Problem { p, scale, links, evaluations: 0 };
+    let mut pb = Problem { p, params: GainParams::new(&sys.Dbar), links, evaluations: 0 };
     let th = pb.pack(K0, &Wm);
     let Some((J, pt)) = pb.value(&th)? else {
         return Err(GainError::Design("the matrix-weight design's start has no finite predicted MSE".into()));

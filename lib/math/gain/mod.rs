@@ -11,6 +11,7 @@ pub mod lmi;
 pub mod local;
 pub mod matrix_weights;
 pub mod optimal;
+pub mod params;
 pub mod tuned;
 pub mod weights;
 

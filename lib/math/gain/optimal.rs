@@ -20,11 +20,12 @@ use nalgebra::{DMatrix, DVector, Matrix6};
 use crate::math::analysis::{AnalysisError, ClosedLoop};
 use crate::math::gain::tuned;
 use crate::math::network::Delays;
-use crate::math::prediction::{geometry_scale, MsePredictor, PredictionError, Trajectory};
+use crate::math::prediction::{MsePredictor, PredictionError, Trajectory};
 use crate::math::system::System;
 
 use super::bfgs::StopRule;
 use super::bfgs::{minimise, BfgsOptions, CertifiedObjective};
+use super::params::GainParams;
 use super::GainError;
 
 /// Certificates by dense eigen-solve up to this order; the argument-principle count above.
@@ -123,7 +124,7 @@ struct Problem<'a> {
     sys: &'a System,
     sets: &'a [Delays],
     preds: Vec<MsePredictor>,
-    scale: Vec<f64>,
+    params: GainParams,
     evaluations: usize,
     /// Horizons of the last evaluation per set (the store size of the next).
     horizons: Vec<usize>,
@@ -138,25 +139,20 @@ const SPARE_STORES: usize = 2;
 
 impl Problem<'_> {
     fn to_K(&self, th: &DVector<f64>) -> Vec<Matrix6<f64>> {
-        (0..self.sys.n())
-            .map(|i| {
-                let mut K = Matrix6::zeros();
-                for r in 0..6 {
-                    for c in 0..3 {
-                        K[(r, c)] = th[18 * i + 3 * r + c] / self.scale[i];
-                    }
-                }
-                K
-            })
-            .collect()
+        self.params.unpack(th.as_slice())
     }
 
     fn to_theta(&self, K: &[Matrix6<f64>]) -> DVector<f64> {
-        let n = self.sys.n();
-        DVector::from_fn(18 * n, |idx, _| {
-            let (i, r, c) = (idx / 18, (idx % 18) / 3, idx % 3);
-            K[i][(r, c)] * self.scale[i]
-        })
+        let mut th = DVector::zeros(self.params.len());
+        self.params.pack_into(K, th.as_mut_slice());
+        th
+    }
+
+    /// The gradient with respect to the parameters from the one with respect to the gains.
+    fn to_gradient(&self, gK: &[Matrix6<f64>]) -> DVector<f64> {
+        let mut g = DVector::zeros(self.params.len());
+        self.params.gradient_into(gK, g.as_mut_slice());
+        g
     }
 
     /// Worst predicted MSE, per-set values and per-set horizons; Err if any diverges.
@@ -175,11 +171,7 @@ impl Problem<'_> {
     fn gradient(&self, K: &[Matrix6<f64>], vals: &[f64], horizons: &[usize]) -> Result<DVector<f64>, PredictionError> {
         let worst = (0..vals.len()).max_by(|&a, &b| vals[a].total_cmp(&vals[b])).unwrap_or(0);
         let (_, gK) = self.preds[worst].mse_and_gradient(K, horizons[worst])?;
-        let n = self.sys.n();
-        Ok(DVector::from_fn(18 * n, |idx, _| {
-            let (i, r, c) = (idx / 18, (idx % 18) / 3, idx % 3);
-            gK[i][(r, c)] / self.scale[i]
-        }))
+        Ok(self.to_gradient(&gK))
     }
 
     fn certified(&self, K: &[Matrix6<f64>]) -> Result<bool, GainError> {
@@ -234,11 +226,7 @@ impl CertifiedObjective for Problem<'_> {
             return Ok(Problem::gradient(self, &p.0, &p.1, &p.2)?);
         };
         let (gK, _) = self.preds[*w].gradients_from_in(&p.0, tr, &mut self.lam)?;
-        let n = self.sys.n();
-        Ok(DVector::from_fn(18 * n, |idx, _| {
-            let (i, r, c) = (idx / 18, (idx % 18) / 3, idx % 3);
-            gK[i][(r, c)] / self.scale[i]
-        }))
+        Ok(self.to_gradient(&gK))
     }
 
     fn recycle(&mut self, p: Self::Point) {
@@ -263,12 +251,11 @@ impl<'a> Problem<'a> {
             return Err(GainError::Design("no delay assignment to design for".into()));
         }
         let preds = sets.iter().map(|d| MsePredictor::with_delays(sys, d)).collect::<Result<Vec<_>, _>>()?;
-        let scale = sys.Dbar.iter().map(geometry_scale).collect();
         Ok(Problem {
             sys,
             sets,
             preds,
-            scale,
+            params: GainParams::new(&sys.Dbar),
             evaluations: 0,
             horizons: Vec::new(),
             spare: Vec::new(),

@@ -26,9 +26,10 @@ use nalgebra::{DMatrix, DVector, Matrix6};
 pub use super::bfgs::StopRule;
 use super::bfgs::{minimise, BfgsOptions, CertifiedObjective};
 use super::optimal::certify_weights;
+use super::params::GainParams;
 use super::GainError;
 use crate::math::network::Delays;
-use crate::math::prediction::{geometry_scale, MsePredictor, Trajectory};
+use crate::math::prediction::{MsePredictor, Trajectory};
 use crate::math::system::System;
 
 /// Options of the joint design.
@@ -66,7 +67,8 @@ pub struct JointDesign {
 struct Problem<'a> {
     sys: &'a System,
     d: &'a Delays,
-    scale: Vec<f64>,
+    /// The gains' part of the parameters, first.
+    params: GainParams,
     /// `{i} u N_i` per row, self first.
     rows: Vec<Vec<usize>>,
     evaluations: usize,
@@ -74,22 +76,12 @@ struct Problem<'a> {
 
 impl Problem<'_> {
     fn nk(&self) -> usize {
-        18 * self.sys.n()
+        self.params.len()
     }
 
     fn unpack(&self, th: &DVector<f64>) -> (Vec<Matrix6<f64>>, DMatrix<f64>) {
         let n = self.sys.n();
-        let K = (0..n)
-            .map(|i| {
-                let mut K = Matrix6::zeros();
-                for r in 0..6 {
-                    for c in 0..3 {
-                        K[(r, c)] = th[18 * i + 3 * r + c] / self.scale[i];
-                    }
-                }
-                K
-            })
-            .collect();
+        let K = self.params.unpack(th.as_slice());
         let mut W = DMatrix::zeros(n, n);
         let mut off = self.nk();
         for (i, row) in self.rows.iter().enumerate() {
@@ -108,13 +100,7 @@ impl Problem<'_> {
     fn pack(&self, K: &[Matrix6<f64>], W: &DMatrix<f64>) -> DVector<f64> {
         let nw: usize = self.rows.iter().map(|r| r.len()).sum();
         let mut th = DVector::zeros(self.nk() + nw);
-        for i in 0..self.sys.n() {
-            for r in 0..6 {
-                for c in 0..3 {
-                    th[18 * i + 3 * r + c] = K[i][(r, c)] * self.scale[i];
-                }
-            }
-        }
+        self.params.pack_into(K, th.as_mut_slice());
         let mut off = self.nk();
         for (i, row) in self.rows.iter().enumerate() {
             for &j in row {
@@ -146,13 +132,7 @@ impl Problem<'_> {
         }?;
         let nw: usize = self.rows.iter().map(|r| r.len()).sum();
         let mut g = DVector::zeros(self.nk() + nw);
-        for i in 0..self.sys.n() {
-            for r in 0..6 {
-                for c in 0..3 {
-                    g[18 * i + 3 * r + c] = gK[i][(r, c)] / self.scale[i];
-                }
-            }
-        }
+        self.params.gradient_into(&gK, g.as_mut_slice());
         let mut off = self.nk();
         for (i, row) in self.rows.iter().enumerate() {
             let mean: f64 = row.iter().map(|&j| W[(i, j)] * gW[(i, j)]).sum();
@@ -199,8 +179,7 @@ pub fn design_joint(
     let t0 = Instant::now();
     let rows: Vec<Vec<usize>> =
         (0..sys.n()).map(|i| std::iter::once(i).chain(sys.graph.neighbors(i).iter().copied()).collect()).collect();
-    let scale = sys.Dbar.iter().map(geometry_scale).collect();
-    let mut pb = Problem { sys, d, scale, rows, evaluations: 0 };
+    let mut pb = Problem { sys, d, params: GainParams::new(&sys.Dbar), rows, evaluations: 0 };
     let th = pb.pack(K0, W0);
     let (K, W) = pb.unpack(&th);
     if !certify_weights(sys, &W, &K, d)?.0 {
