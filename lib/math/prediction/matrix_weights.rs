@@ -20,9 +20,9 @@
 //! ```
 #![allow(non_snake_case)]
 
-use nalgebra::{Matrix6, Matrix6x3, Matrix6xX};
+use nalgebra::{Matrix6, Matrix6x3};
 
-use super::{acc_mul, acc_outer, Compiled, MsePredictor, Prediction, PredictionError};
+use super::{Compiled, MsePredictor, Prediction, PredictionError};
 
 use crate::math::system::MatrixWeights;
 
@@ -97,42 +97,10 @@ impl MsePredictor {
         let mut psi = Vec::new();
         let (J, T) = self.forward_store(&c, Some(horizon), Some(&mut psi))?;
         let n = self.n;
-        let bs = 6 * self.m;
-        let sb = n * bs;
-        let norm = 1.0 / (6.0 * n as f64);
-        // the reverse pass of MsePredictor::backward, keeping dJ/dA, dJ/dBq, dJ/dBnu
-        let mut lam = vec![0.0f64; T * sb];
-        let At: Vec<Vec<Matrix6<f64>>> = c.A.iter().map(|r| r.iter().map(|A| A.transpose()).collect()).collect();
-        let mut gA: Vec<Vec<Matrix6<f64>>> = self.links.iter().map(|l| vec![Matrix6::zeros(); l.len()]).collect();
+        // the reverse pass of MsePredictor::backward, keeping dJ/dA, dJ/dBq and the dJ/dBnu part
+        // of dJ/dK
         let mut gBq: Vec<Vec<Matrix6x3<f64>>> = self.Mq.iter().map(|m| vec![Matrix6x3::zeros(); m.len()]).collect();
-        let mut gK = vec![Matrix6::<f64>::zeros(); n];
-        let mut Li = vec![0.0f64; bs];
-        for t in (0..T).rev() {
-            let (lam_past, lam_now) = lam.split_at_mut(t * sb);
-            for i in 0..n {
-                let at = i * bs;
-                for ((l, lv), p) in Li.iter_mut().zip(&lam_now[at..at + bs]).zip(&psi[t * sb + at..t * sb + at + bs]) {
-                    *l = lv + p * (2.0 * norm);
-                }
-                for (li, l) in self.links[i].iter().enumerate() {
-                    let s = l.tau + 1;
-                    if s <= t {
-                        let o = (t - s) * sb + l.j * bs;
-                        acc_outer(&mut gA[i][li], &Li, &psi[o..o + bs]);
-                        acc_mul(&mut lam_past[o..o + bs], &At[i][li], &Li);
-                    }
-                }
-                if t < gBq[i].len() {
-                    gBq[i][t] += Matrix6x3::from_column_slice(&Li[..18]);
-                }
-                if t == 0 {
-                    let mi = self.H[i].nrows();
-                    let o = 6 * self.nu_off[i];
-                    let g = Matrix6xX::from_column_slice(&Li[o..o + 6 * mi]) * &self.H[i];
-                    gK[i] -= Matrix6::from_fn(|r, cc| g[(r, cc)]) * self.sigma_r;
-                }
-            }
-        }
+        let (gA, mut gK) = self.reverse_sweep(&c, &psi, T, &mut Vec::new(), |i, t, gB, _| gBq[i][t] += gB);
         let mut gW: MatrixWeights = Vec::with_capacity(n);
         for i in 0..n {
             let IKD = Matrix6::identity() - K[i] * self.D[i];

@@ -439,6 +439,43 @@ impl MsePredictor {
         lam: &mut Vec<f64>,
     ) -> (Vec<Matrix6<f64>>, DMatrix<f64>) {
         let n = self.n;
+        let mut gW = DMatrix::<f64>::zeros(n, n);
+        let IKD: Vec<Matrix6<f64>> = (0..n).map(|i| Matrix6::identity() - K[i] * self.D[i]).collect();
+        let (gA, mut gK) = self.reverse_sweep(c, psi, T, lam, |i, t, gB, gKi| {
+            *gKi -= (gB * self.Mq[i][t].transpose()) * self.D[i] * self.sigma_q;
+            // dJ/dM_i(t) = sigma_q IKD_i^T gB; M_i(t) holds w_x F^t G for the links it sums
+            let gM = IKD[i].transpose() * gB * self.sigma_q;
+            let v = (gM.component_mul(&(self.pows[t] * self.G))).sum();
+            for (idx, x) in self.links[i].iter().enumerate() {
+                if (idx == 0 && t == 0) || (idx > 0 && x.tau >= t) {
+                    gW[(i, x.j)] += v;
+                }
+            }
+        });
+        for i in 0..n {
+            for (l, g) in self.links[i].iter().zip(&gA[i]) {
+                gK[i] -= (g * self.pows[l.tau + 1].transpose()) * self.D[i] * l.w;
+                gW[(i, l.j)] += g.component_mul(&(IKD[i] * self.pows[l.tau + 1])).sum();
+            }
+        }
+        (gK, gW)
+    }
+
+    /// The reverse sweep through the recursion `Psi_i(t) = sum_j A_ij Psi_j(t-1-tau_ij) + ...`
+    /// of the compiled loop `c` (scalar or matrix weights alike), from the stored impulse
+    /// response `psi` of `T` steps; `lam` is the adjoints' buffer `dJ/dPsi_i(t)`, overwritten.
+    /// Returns `dJ/dA_ij` per link and the measurement-noise part of `dJ/dK_i`; the
+    /// process-noise input's adjoint `dJ/dBq_i(t)` (`6 x 3`) is handed to
+    /// `on_bq(i, t, dJ/dBq_i(t), dJ/dK_i)` as the sweep reaches it, for the caller's chain rule.
+    fn reverse_sweep(
+        &self,
+        c: &Compiled,
+        psi: &[f64],
+        T: usize,
+        lam: &mut Vec<f64>,
+        mut on_bq: impl FnMut(usize, usize, nalgebra::Matrix6x3<f64>, &mut Matrix6<f64>),
+    ) -> (Vec<Vec<Matrix6<f64>>>, Vec<Matrix6<f64>>) {
+        let n = self.n;
         let bs = 6 * self.m;
         let sb = n * bs;
         let norm = 1.0 / (6.0 * n as f64);
@@ -448,8 +485,6 @@ impl MsePredictor {
         let At: Vec<Vec<Matrix6<f64>>> = c.A.iter().map(|r| r.iter().map(|A| A.transpose()).collect()).collect();
         let mut gA: Vec<Vec<Matrix6<f64>>> = self.links.iter().map(|l| vec![Matrix6::zeros(); l.len()]).collect();
         let mut gK = vec![Matrix6::<f64>::zeros(); n];
-        let mut gW = DMatrix::<f64>::zeros(n, n);
-        let IKD: Vec<Matrix6<f64>> = (0..n).map(|i| Matrix6::identity() - K[i] * self.D[i]).collect();
         let mut Li = vec![0.0f64; bs];
         for t in (0..T).rev() {
             let (lam_past, lam_now) = lam.split_at_mut(t * sb);
@@ -467,16 +502,8 @@ impl MsePredictor {
                     }
                 }
                 if t < self.Mq[i].len() {
-                    let gB = nalgebra::Matrix6x3::from_column_slice(&Li[..18]);
-                    gK[i] -= (gB * self.Mq[i][t].transpose()) * self.D[i] * self.sigma_q;
-                    // dJ/dM_i(t) = sigma_q IKD_i^T gB; M_i(t) holds w_x F^t G for the links it sums
-                    let gM = IKD[i].transpose() * gB * self.sigma_q;
-                    let v = (gM.component_mul(&(self.pows[t] * self.G))).sum();
-                    for (idx, x) in self.links[i].iter().enumerate() {
-                        if (idx == 0 && t == 0) || (idx > 0 && x.tau >= t) {
-                            gW[(i, x.j)] += v;
-                        }
-                    }
+                    // the first 3 of the 6 x m block's columns are the process-noise inputs
+                    on_bq(i, t, nalgebra::Matrix6x3::from_column_slice(&Li[..6 * 3]), &mut gK[i]);
                 }
                 if t == 0 {
                     let mi = self.H[i].nrows();
@@ -487,13 +514,7 @@ impl MsePredictor {
                 }
             }
         }
-        for i in 0..n {
-            for (l, g) in self.links[i].iter().zip(&gA[i]) {
-                gK[i] -= (g * self.pows[l.tau + 1].transpose()) * self.D[i] * l.w;
-                gW[(i, l.j)] += g.component_mul(&(IKD[i] * self.pows[l.tau + 1])).sum();
-            }
-        }
-        (gK, gW)
+        (gA, gK)
     }
 
     /// The innovation covariances of every sensor in steady state, for the lags `d = 0..=max_lag`:
