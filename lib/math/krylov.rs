@@ -152,41 +152,15 @@ fn radius_inner(
     let m = opt.m.min(n).max(1);
     let keep = opt.keep.min(m.saturating_sub(2)).max(1);
     let nev = opt.nev.min(keep).max(1);
-    let mut rng = ChaCha8Rng::seed_from_u64(opt.seed);
-    let mut v0: Vec<f64> = (0..n).map(|_| StandardNormal.sample(&mut rng)).collect();
-    let s = norm(&v0);
-    v0.iter_mut().for_each(|x| *x /= s);
     // V holds v_0..v_j; G is (m+1) x m, column-major as G[row][col] via a dense matrix
-    let mut V: Vec<Vec<f64>> = vec![v0];
+    let mut V: Vec<Vec<f64>> = vec![start_vector(n, opt.seed)];
     let mut G = vec![vec![0.0; m]; m + 1];
     let mut p = 0usize;
     let mut matvecs = 0usize;
     let mut best_res = f64::INFINITY;
     let mut w = vec![0.0; n];
     for restart in 0..=opt.max_restarts {
-        // extend the decomposition from p to m columns
-        let mut size = m;
-        for j in p..m {
-            apply(&V[j], &mut w);
-            matvecs += 1;
-            if w.iter().any(|x| !x.is_finite()) {
-                return Err(KrylovError::NotFinite);
-            }
-            let wn0 = norm(&w);
-            let h = orthogonalise(&V, &mut w);
-            for (r, hr) in h.iter().enumerate() {
-                G[r][j] = *hr;
-            }
-            let beta = norm(&w);
-            if beta <= 1e-13 * wn0.max(f64::MIN_POSITIVE) || wn0 == 0.0 {
-                // invariant subspace: the Ritz values of the first j+1 columns are exact
-                size = j + 1;
-                G[j + 1][j] = 0.0;
-                break;
-            }
-            G[j + 1][j] = beta;
-            V.push(w.iter().map(|x| x / beta).collect());
-        }
+        let size = extend(&mut apply, &mut V, &mut G, p, m, &mut w, &mut matvecs)?;
         let Gm = Mat::<f64>::from_fn(size, size, |r, c| G[r][c]);
         let ritz = small_eigen(&Gm)?;
         let rho = ritz[0].0 .0.hypot(ritz[0].0 .1);
@@ -205,70 +179,136 @@ fn radius_inner(
         if worst <= opt.tol {
             return Ok(KrylovRadius { rho, matvecs, restarts: restart, residual: worst });
         }
-        // keep the leading Ritz vectors, never splitting a conjugate pair
-        let mut kp = keep;
-        if kp < ritz.len() {
-            let (a, b) = (ritz[kp - 1].0, ritz[kp].0);
-            if a.1 != 0.0 && (a.0 - b.0).abs() <= 1e-12 * scale && (a.1 + b.1).abs() <= 1e-12 * scale {
-                kp += 1;
-            }
-        }
-        let kp = kp.min(m - 1);
-        // real basis of their span: Re y and Im y, orthonormalised (modified Gram-Schmidt)
-        let mut Q: Vec<Vec<f64>> = Vec::with_capacity(kp + 1);
-        for (z, y) in ritz.iter().take(kp) {
-            let mut cands = vec![y.iter().map(|v| v.0).collect::<Vec<f64>>()];
-            if z.1 > 0.0 {
-                cands.push(y.iter().map(|v| v.1).collect());
-            } else if z.1 < 0.0 {
-                continue; // the partner with positive imaginary part brings both parts
-            }
-            for mut q in cands {
-                let n0 = norm(&q);
-                for _ in 0..2 {
-                    for u in &Q {
-                        let c = dot(u, &q);
-                        q.iter_mut().zip(u).for_each(|(x, y)| *x -= c * y);
-                    }
-                }
-                let nq = norm(&q);
-                if nq > 1e-8 * n0.max(f64::MIN_POSITIVE) {
-                    Q.push(q.into_iter().map(|x| x / nq).collect());
-                }
-            }
-        }
-        // a conjugate pair whose partner with positive imaginary part fell outside kp
-        let p_new = Q.len().min(m - 1);
-        Q.truncate(p_new);
-        // S = Q^T G_m Q, b = g^T Q
-        let GQ: Vec<Vec<f64>> =
-            Q.iter().map(|q| (0..m).map(|r| (0..m).map(|c| G[r][c] * q[c]).sum::<f64>()).collect()).collect();
-        let mut Gn = vec![vec![0.0; m]; m + 1];
-        for (cj, gq) in GQ.iter().enumerate() {
-            for (ri, q) in Q.iter().enumerate() {
-                Gn[ri][cj] = dot(q, gq);
-            }
-            Gn[p_new][cj] = dot(g, &Q[cj]);
-        }
-        // V_new = V_m Q, then the old v_m
-        let mut Vn: Vec<Vec<f64>> = Q
-            .iter()
-            .map(|q| {
-                let mut u = vec![0.0; n];
-                for (c, &qc) in q.iter().enumerate() {
-                    if qc != 0.0 {
-                        u.iter_mut().zip(&V[c]).for_each(|(x, y)| *x += qc * y);
-                    }
-                }
-                u
-            })
-            .collect();
-        Vn.push(V.pop().expect("v_m exists after m Arnoldi steps"));
+        let Q = kept_basis(&ritz, keep, m, scale);
+        let (Vn, Gn) = restarted(&mut V, &G, &Q, m, n);
         V = Vn;
         G = Gn;
-        p = p_new;
+        p = Q.len();
     }
     Err(KrylovError::NotConverged { n, restarts: opt.max_restarts, residual: best_res })
+}
+
+/// The unit start vector `v_0`: standard normal entries from `seed`, normalised.
+fn start_vector(n: usize, seed: u64) -> Vec<f64> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut v0: Vec<f64> = (0..n).map(|_| StandardNormal.sample(&mut rng)).collect();
+    let s = norm(&v0);
+    v0.iter_mut().for_each(|x| *x /= s);
+    v0
+}
+
+/// Extends the Krylov decomposition `A V_p = V_p G_p + ...` from `p` to `m` columns by Arnoldi
+/// steps (`w` is a work vector); returns the size reached: `m`, or fewer where `A` maps the
+/// Krylov space into itself (then its Ritz values are exact).
+fn extend(
+    apply: &mut impl FnMut(&[f64], &mut [f64]),
+    V: &mut Vec<Vec<f64>>,
+    G: &mut [Vec<f64>],
+    p: usize,
+    m: usize,
+    w: &mut [f64],
+    matvecs: &mut usize,
+) -> Result<usize, KrylovError> {
+    for j in p..m {
+        apply(&V[j], w);
+        *matvecs += 1;
+        if w.iter().any(|x| !x.is_finite()) {
+            return Err(KrylovError::NotFinite);
+        }
+        let wn0 = norm(w);
+        let h = orthogonalise(V, w);
+        for (r, hr) in h.iter().enumerate() {
+            G[r][j] = *hr;
+        }
+        let beta = norm(w);
+        if beta <= 1e-13 * wn0.max(f64::MIN_POSITIVE) || wn0 == 0.0 {
+            // invariant subspace: the Ritz values of the first j+1 columns are exact
+            G[j + 1][j] = 0.0;
+            return Ok(j + 1);
+        }
+        G[j + 1][j] = beta;
+        V.push(w.iter().map(|x| x / beta).collect());
+    }
+    Ok(m)
+}
+
+/// An orthonormal real basis `Q` (columns of the small problem) of the span of the leading
+/// `keep` Ritz vectors, never splitting a conjugate pair, at most `m - 1` vectors.
+#[allow(clippy::type_complexity)]
+fn kept_basis(ritz: &[((f64, f64), Vec<(f64, f64)>)], keep: usize, m: usize, scale: f64) -> Vec<Vec<f64>> {
+    // keep the leading Ritz vectors, never splitting a conjugate pair
+    let mut kp = keep;
+    if kp < ritz.len() {
+        let (a, b) = (ritz[kp - 1].0, ritz[kp].0);
+        if a.1 != 0.0 && (a.0 - b.0).abs() <= 1e-12 * scale && (a.1 + b.1).abs() <= 1e-12 * scale {
+            kp += 1;
+        }
+    }
+    let kp = kp.min(m - 1);
+    // real basis of their span: Re y and Im y, orthonormalised (modified Gram-Schmidt)
+    let mut Q: Vec<Vec<f64>> = Vec::with_capacity(kp + 1);
+    for (z, y) in ritz.iter().take(kp) {
+        let mut cands = vec![y.iter().map(|v| v.0).collect::<Vec<f64>>()];
+        if z.1 > 0.0 {
+            cands.push(y.iter().map(|v| v.1).collect());
+        } else if z.1 < 0.0 {
+            continue; // the partner with positive imaginary part brings both parts
+        }
+        for mut q in cands {
+            let n0 = norm(&q);
+            for _ in 0..2 {
+                for u in &Q {
+                    let c = dot(u, &q);
+                    q.iter_mut().zip(u).for_each(|(x, y)| *x -= c * y);
+                }
+            }
+            let nq = norm(&q);
+            if nq > 1e-8 * n0.max(f64::MIN_POSITIVE) {
+                Q.push(q.into_iter().map(|x| x / nq).collect());
+            }
+        }
+    }
+    // a conjugate pair whose partner with positive imaginary part fell outside kp
+    Q.truncate(Q.len().min(m - 1));
+    Q
+}
+
+/// The thick restart onto the basis `Q`: `V_new = [V_m Q, v_m]` and the new `G` with
+/// `Q^T G_m Q` on top and `g^T Q` in row `|Q|` (`V` loses its last vector `v_m` to `V_new`).
+fn restarted(
+    V: &mut Vec<Vec<f64>>,
+    G: &[Vec<f64>],
+    Q: &[Vec<f64>],
+    m: usize,
+    n: usize,
+) -> (Vec<Vec<f64>>, Vec<Vec<f64>>) {
+    let p_new = Q.len();
+    let g = &G[m];
+    // S = Q^T G_m Q, b = g^T Q
+    let GQ: Vec<Vec<f64>> =
+        Q.iter().map(|q| (0..m).map(|r| (0..m).map(|c| G[r][c] * q[c]).sum::<f64>()).collect()).collect();
+    let mut Gn = vec![vec![0.0; m]; m + 1];
+    for (cj, gq) in GQ.iter().enumerate() {
+        for (ri, q) in Q.iter().enumerate() {
+            Gn[ri][cj] = dot(q, gq);
+        }
+        Gn[p_new][cj] = dot(g, &Q[cj]);
+    }
+    // V_new = V_m Q, then the old v_m
+    let mut Vn: Vec<Vec<f64>> = Q
+        .iter()
+        .map(|q| {
+            let mut u = vec![0.0; n];
+            for (c, &qc) in q.iter().enumerate() {
+                if qc != 0.0 {
+                    u.iter_mut().zip(&V[c]).for_each(|(x, y)| *x += qc * y);
+                }
+            }
+            u
+        })
+        .collect();
+    Vn.push(V.pop().expect("v_m exists after m Arnoldi steps"));
+    (Vn, Gn)
 }
 
 #[cfg(test)]

@@ -503,31 +503,8 @@ pub fn analyze(
     let n = cl.n();
     let mut notes = Vec::new();
     let large = n > scalable::DENSE_ANALYSIS_MAX_SENSORS;
-    let observability = if large {
-        notes.push(format!(
-            "N = {n} > {}: PBH test by eigenspaces of W (one 3m x 3m Gram matrix per eigenvalue) instead of the dense 12N x 6N SVDs",
-            scalable::DENSE_ANALYSIS_MAX_SENSORS
-        ));
-        pbh_by_eigenspaces(&cl.W, &cl.Dbar)
-    } else {
-        distributed_observability(&cl.W, &cl.F, &cl.Dbar)
-    };
-    if 6 * n > scalable::DENSE_MAX_ORDER {
-        notes.push(format!(
-            "order 6N = {} > {}: rho(Fhat) and Theorem 1 by Krylov-Schur on the sparse operator",
-            6 * n,
-            scalable::DENSE_MAX_ORDER
-        ));
-    }
-    for (what, d) in [("actual delays", delays), ("all links at taubar", worst)] {
-        if !cl.dense_for(d) {
-            notes.push(format!(
-                "augmented loop ({what}) of order {} > {}: radius by Krylov-Schur on the block-sparse step operator",
-                cl.minimal_order(d),
-                scalable::DENSE_MAX_ORDER
-            ));
-        }
-    }
+    let observability = observability_of(cl, large, &mut notes);
+    size_notes(cl, delays, worst, &mut notes);
     let rho_delay_free = cl.rho_delay_free()?;
     progress("delay-free closed loop");
     let rho_augmented = cl.rho_augmented(delays)?;
@@ -551,24 +528,7 @@ pub fn analyze(
         }
         scan_limit
     };
-    let mut first_unstable = None;
-    for d in 0..=scan_limit {
-        // a root on (or numerically at) the unit circle is not asymptotic stability either
-        let unstable = if large {
-            StepOperator::uniform(cl, d).spectral_radius()?.rho >= 1.0
-        } else {
-            match cl.uniform_delay_unstable_roots(d) {
-                Ok(count) => count > 0,
-                Err(AnalysisError::WindingUnresolved(_)) => true,
-                Err(e) => return Err(e),
-            }
-        };
-        if unstable {
-            first_unstable = Some(d);
-            break;
-        }
-        progress("uniform delay scan");
-    }
+    let first_unstable = first_unstable_uniform_delay(cl, large, scan_limit, &mut progress)?;
     let max_uniform_delay = match first_unstable {
         Some(0) => None,
         Some(d) => Some(d - 1),
@@ -577,36 +537,14 @@ pub fn analyze(
     let stable = rho_augmented < 1.0;
     let stable_worst_case = rho_augmented_worst < 1.0;
     let agree = theorem1_holds == stable_worst_case;
-    let mut verdict = if stable {
-        format!("STABLE for the actual delays: augmented spectral radius {rho_augmented:.6} < 1")
-    } else {
-        format!("UNSTABLE for the actual delays: augmented spectral radius {rho_augmented:.6} >= 1")
-    };
-    verdict += &if stable_worst_case {
-        format!("; stable with every link at taubar = {taubar} (radius {rho_augmented_worst:.6})")
-    } else {
-        format!("; NOT stable with every link at taubar = {taubar} (radius {rho_augmented_worst:.6} >= 1)")
-    };
-    verdict += &match (theorem1_holds, stable_worst_case) {
-        (true, true) => ". Theorem 1's test agrees.".to_string(),
-        (false, false) => ". Theorem 1's test also fails.".to_string(),
-        (true, false) => format!(
-            ". DISAGREEMENT: Theorem 1's test holds at taubar = {taubar} (lhs {:.6} < 1) but the augmented closed loop is unstable there; Theorem 1 is not a certificate.",
-            theorem1.last().map(|p| p.lhs).unwrap_or(f64::NAN)
-        ),
-        (false, true) => format!(
-            ". DISAGREEMENT: Theorem 1's test fails at taubar = {taubar} (lhs {:.6} >= 1) although the augmented closed loop is stable; the test is only sufficient.",
-            theorem1.last().map(|p| p.lhs).unwrap_or(f64::NAN)
-        ),
-    };
-    if !observability.detectable {
-        verdict += " (W (x) F, Dbar_H) is NOT detectable: no gain can stabilise it.";
-    } else if !observability.observable {
-        verdict += &format!(
-            " (W (x) F, Dbar_H) is detectable but not observable (unobservable eigenvalues {:?} of W (x) F, all inside the unit circle).",
-            observability.unobservable_eigenvalues
-        );
-    }
+    let verdict = verdict(
+        rho_augmented,
+        rho_augmented_worst,
+        taubar,
+        theorem1_holds,
+        theorem1.last().map(|p| p.lhs).unwrap_or(f64::NAN),
+        &observability,
+    );
     Ok(AnalysisReport {
         observable: observability.observable,
         detectable: observability.detectable,
@@ -628,6 +566,112 @@ pub fn analyze(
         verdict,
         notes,
     })
+}
+
+/// The PBH test of `cl` (by eigenspaces of `W` for a `large` network, noted in `notes`).
+fn observability_of(cl: &ClosedLoop, large: bool, notes: &mut Vec<String>) -> Observability {
+    if large {
+        notes.push(format!(
+            "N = {} > {}: PBH test by eigenspaces of W (one 3m x 3m Gram matrix per eigenvalue) instead of the dense 12N x 6N SVDs",
+            cl.n(),
+            scalable::DENSE_ANALYSIS_MAX_SENSORS
+        ));
+        pbh_by_eigenspaces(&cl.W, &cl.Dbar)
+    } else {
+        distributed_observability(&cl.W, &cl.F, &cl.Dbar)
+    }
+}
+
+/// Notes of the radii computed by the sparse operator instead of densely, for this size.
+fn size_notes(cl: &ClosedLoop, delays: &Delays, worst: &Delays, notes: &mut Vec<String>) {
+    let n = cl.n();
+    if 6 * n > scalable::DENSE_MAX_ORDER {
+        notes.push(format!(
+            "order 6N = {} > {}: rho(Fhat) and Theorem 1 by Krylov-Schur on the sparse operator",
+            6 * n,
+            scalable::DENSE_MAX_ORDER
+        ));
+    }
+    for (what, d) in [("actual delays", delays), ("all links at taubar", worst)] {
+        if !cl.dense_for(d) {
+            notes.push(format!(
+                "augmented loop ({what}) of order {} > {}: radius by Krylov-Schur on the block-sparse step operator",
+                cl.minimal_order(d),
+                scalable::DENSE_MAX_ORDER
+            ));
+        }
+    }
+}
+
+/// The first uniform delay `0..=scan_limit` (every link at it) whose closed loop is not
+/// asymptotically stable: by the root count, or for a `large` network the sparse radius.
+fn first_unstable_uniform_delay(
+    cl: &ClosedLoop,
+    large: bool,
+    scan_limit: usize,
+    progress: &mut impl FnMut(&str),
+) -> Result<Option<usize>, AnalysisError> {
+    for d in 0..=scan_limit {
+        // a root on (or numerically at) the unit circle is not asymptotic stability either
+        let unstable = if large {
+            StepOperator::uniform(cl, d).spectral_radius()?.rho >= 1.0
+        } else {
+            match cl.uniform_delay_unstable_roots(d) {
+                Ok(count) => count > 0,
+                Err(AnalysisError::WindingUnresolved(_)) => true,
+                Err(e) => return Err(e),
+            }
+        };
+        if unstable {
+            return Ok(Some(d));
+        }
+        progress("uniform delay scan");
+    }
+    Ok(None)
+}
+
+/// The analysis' verdict: stability for the actual delays and with every link at `taubar`,
+/// whether Theorem 1's test (its left-hand side at `taubar`: `lhs_at_taubar`) agrees, and
+/// what observability allows.
+fn verdict(
+    rho_augmented: f64,
+    rho_augmented_worst: f64,
+    taubar: usize,
+    theorem1_holds: bool,
+    lhs_at_taubar: f64,
+    observability: &Observability,
+) -> String {
+    let stable = rho_augmented < 1.0;
+    let stable_worst_case = rho_augmented_worst < 1.0;
+    let mut verdict = if stable {
+        format!("STABLE for the actual delays: augmented spectral radius {rho_augmented:.6} < 1")
+    } else {
+        format!("UNSTABLE for the actual delays: augmented spectral radius {rho_augmented:.6} >= 1")
+    };
+    verdict += &if stable_worst_case {
+        format!("; stable with every link at taubar = {taubar} (radius {rho_augmented_worst:.6})")
+    } else {
+        format!("; NOT stable with every link at taubar = {taubar} (radius {rho_augmented_worst:.6} >= 1)")
+    };
+    verdict += &match (theorem1_holds, stable_worst_case) {
+        (true, true) => ". Theorem 1's test agrees.".to_string(),
+        (false, false) => ". Theorem 1's test also fails.".to_string(),
+        (true, false) => format!(
+            ". DISAGREEMENT: Theorem 1's test holds at taubar = {taubar} (lhs {lhs_at_taubar:.6} < 1) but the augmented closed loop is unstable there; Theorem 1 is not a certificate."
+        ),
+        (false, true) => format!(
+            ". DISAGREEMENT: Theorem 1's test fails at taubar = {taubar} (lhs {lhs_at_taubar:.6} >= 1) although the augmented closed loop is stable; the test is only sufficient."
+        ),
+    };
+    if !observability.detectable {
+        verdict += " (W (x) F, Dbar_H) is NOT detectable: no gain can stabilise it.";
+    } else if !observability.observable {
+        verdict += &format!(
+            " (W (x) F, Dbar_H) is detectable but not observable (unobservable eigenvalues {:?} of W (x) F, all inside the unit circle).",
+            observability.unobservable_eigenvalues
+        );
+    }
+    verdict
 }
 
 #[cfg(test)]
