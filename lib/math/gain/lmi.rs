@@ -233,18 +233,50 @@ pub fn design_lmi(
     alpha: f64,
 ) -> Result<LmiDesign, LmiError> {
     let bases = validate(w, f, dbar, alpha)?;
-    let ns = bases.len();
     let lay = Layout::new(&bases);
+    let (a, b, cones) = constraints(w, f, &bases, &lay, alpha);
+    let start = Instant::now();
+    let solver = solve(&a, &b, &cones, lay.n_var)?;
+    let solve_seconds = start.elapsed().as_secs_f64();
+
+    let sol = &solver.solution;
+    let status = format!("{:?}", sol.status);
+    let solved = matches!(sol.status, SolverStatus::Solved | SolverStatus::AlmostSolved);
+    let margin = sol.x.first().copied().unwrap_or(f64::NAN);
+    let infeasible = |margin: f64, status: String| LmiError::Infeasible { alpha, margin, status };
+    if !solved || sol.x.len() != lay.n_var || margin.is_nan() || margin <= MARGIN_TOL {
+        return Err(infeasible(margin, status));
+    }
+    let (p_blocks, gains) =
+        recover_gains(&bases, &lay, &sol.x, |i| infeasible(margin, format!("{status} (P_{i} not positive definite)")))?;
+
+    // Independent a-posteriori check of the certificate with the gains
+    // actually returned: [[P, (P(I-KD)A)^T], [P(I-KD)A, P]] > 0.
+    let min_eig = certificate_min_eig(w, f, dbar, alpha, &p_blocks, &gains);
+    if min_eig.is_nan() || min_eig <= 0.0 {
+        return Err(infeasible(margin, format!("{status} (certificate check failed: min eigenvalue {min_eig:e})")));
+    }
+
+    Ok(LmiDesign { gains, alpha, margin, status, iterations: sol.iterations, solve_seconds })
+}
+
+/// The conic program `A x + s = b`, `s` in the cones, of the LMI for decay bound `alpha`:
+/// rows `[trace equality | LMI - tI (big PSD cone) | P_i - tI (N cones)]`. For the PSD rows
+/// `s = svec(M(x) - t I)`, so `A` holds minus the svec coefficients.
+fn constraints(
+    w: &DMatrix<f64>,
+    f: &Matrix6<f64>,
+    bases: &[RangeBasis],
+    lay: &Layout,
+    alpha: f64,
+) -> (CscMatrix<f64>, Vec<f64>, Vec<SupportedConeT<f64>>) {
+    let ns = bases.len();
     let n = NX * ns; // size of P
     let big = 2 * n; // size of the LMI matrix
-
-    // Rows: [trace equality | LMI - tI (big PSD cone) | P_i - tI (N cones)].
     let row_big = 1;
     let row_small = row_big + big * (big + 1) / 2;
     let n_rows = row_small + TRI_NX * ns;
 
-    // Constraints are A x + s = b with s in the cone; for the PSD rows
-    // s = svec(M(x) - t I), so A holds minus the svec coefficients.
     let mut a = Triplets::default();
     let mut b = vec![0.0; n_rows];
 
@@ -256,7 +288,33 @@ pub fn design_lmi(
     }
     b[0] = n as f64;
 
-    // Diagonal blocks P of the LMI (top-left and bottom-right).
+    lmi_diagonal(&mut a, lay, ns, row_big);
+    lmi_off_diagonal(&mut a, w, f, bases, lay, alpha, row_big);
+
+    // P_i - t I >= 0.
+    for i in 0..ns {
+        for c in 0..NX {
+            for r in 0..=c {
+                let row = row_small + TRI_NX * i + tri(r, c);
+                let s = if r == c { 1.0 } else { SQRT_2 };
+                a.add(row, lay.p(i, r, c), -s);
+                if r == c {
+                    a.add(row, 0, 1.0);
+                }
+            }
+        }
+    }
+
+    let mut cones = Vec::with_capacity(2 + ns);
+    cones.push(SupportedConeT::ZeroConeT(1));
+    cones.push(SupportedConeT::PSDTriangleConeT(big));
+    cones.extend((0..ns).map(|_| SupportedConeT::PSDTriangleConeT(NX)));
+    (a.into_csc(n_rows, lay.n_var), b, cones)
+}
+
+/// The LMI's diagonal blocks `P` (top-left and bottom-right) and its `-t I`, from row `row_big`.
+fn lmi_diagonal(a: &mut Triplets, lay: &Layout, ns: usize, row_big: usize) {
+    let n = NX * ns;
     for i in 0..ns {
         for c in 0..NX {
             for r in 0..=c {
@@ -269,13 +327,24 @@ pub fn design_lmi(
         }
     }
     // -t I on the LMI diagonal.
-    for d in 0..big {
+    for d in 0..2 * n {
         a.add(row_big + tri(d, d), 0, 1.0);
     }
+}
 
-    // Off-diagonal block: LMI[r, n + c] = G[c, r] with G = (P - Y Dbar) A.
-    // G_ij[p, q] = (w_ij/alpha) (sum_k P_i[p,k] F[k,q] - sum_m Z_i[p,m] C_i[m,q]),
-    // C_i = U_i^T F.
+/// The LMI's off-diagonal block: `LMI[r, n + c] = G[c, r]` with `G = (P - Y Dbar) A`,
+/// `G_ij[p, q] = (w_ij/alpha) (sum_k P_i[p,k] F[k,q] - sum_m Z_i[p,m] C_i[m,q])`, `C_i = U_i^T F`.
+fn lmi_off_diagonal(
+    a: &mut Triplets,
+    w: &DMatrix<f64>,
+    f: &Matrix6<f64>,
+    bases: &[RangeBasis],
+    lay: &Layout,
+    alpha: f64,
+    row_big: usize,
+) {
+    let ns = bases.len();
+    let n = NX * ns;
     let c_rows: Vec<Vec<[f64; NX]>> = bases
         .iter()
         .map(|bs| {
@@ -308,57 +377,43 @@ pub fn design_lmi(
             }
         }
     }
+}
 
-    // P_i - t I >= 0.
-    for i in 0..ns {
-        for c in 0..NX {
-            for r in 0..=c {
-                let row = row_small + TRI_NX * i + tri(r, c);
-                let s = if r == c { 1.0 } else { SQRT_2 };
-                a.add(row, lay.p(i, r, c), -s);
-                if r == c {
-                    a.add(row, 0, 1.0);
-                }
-            }
-        }
-    }
-
-    let a = a.into_csc(n_rows, lay.n_var);
-    let p_obj = CscMatrix::<f64>::zeros((lay.n_var, lay.n_var));
-    let mut q = vec![0.0; lay.n_var];
+/// Maximises the margin `t` (variable 0) subject to the constraints, by clarabel.
+fn solve(
+    a: &CscMatrix<f64>,
+    b: &[f64],
+    cones: &[SupportedConeT<f64>],
+    n_var: usize,
+) -> Result<DefaultSolver<f64>, LmiError> {
+    let p_obj = CscMatrix::<f64>::zeros((n_var, n_var));
+    let mut q = vec![0.0; n_var];
     q[0] = -1.0; // maximise t
-
-    let mut cones = Vec::with_capacity(2 + ns);
-    cones.push(SupportedConeT::ZeroConeT(1));
-    cones.push(SupportedConeT::PSDTriangleConeT(big));
-    cones.extend((0..ns).map(|_| SupportedConeT::PSDTriangleConeT(NX)));
-
     let settings = DefaultSettings::<f64> {
         verbose: false,
         direct_solve_method: "faer".to_string(),
         chordal_decomposition_enable: true,
         ..DefaultSettings::default()
     };
-
-    let start = Instant::now();
     let mut solver =
-        DefaultSolver::new(&p_obj, &q, &a, &b, &cones, settings).map_err(|e| LmiError::Solver(e.to_string()))?;
+        DefaultSolver::new(&p_obj, &q, a, b, cones, settings).map_err(|e| LmiError::Solver(e.to_string()))?;
     solver.solve();
-    let solve_seconds = start.elapsed().as_secs_f64();
+    Ok(solver)
+}
 
-    let sol = &solver.solution;
-    let status = format!("{:?}", sol.status);
-    let solved = matches!(sol.status, SolverStatus::Solved | SolverStatus::AlmostSolved);
-    let margin = sol.x.first().copied().unwrap_or(f64::NAN);
-    let infeasible = |margin: f64, status: String| LmiError::Infeasible { alpha, margin, status };
-    if !solved || sol.x.len() != lay.n_var || margin.is_nan() || margin <= MARGIN_TOL {
-        return Err(infeasible(margin, status));
-    }
-    let x = &sol.x;
+/// One 6 x 6 block per sensor.
+type Blocks = Vec<Matrix6<f64>>;
 
-    // Recover P_i, Y_i = Z_i Λ_i^{-1} U_i^T and K_i = P_i^{-1} Y_i.
-    let mut p_blocks = Vec::with_capacity(ns);
-    let mut gains = Vec::with_capacity(ns);
+/// Recovers `P_i`, `Y_i = Z_i Λ_i^{-1} U_i^T` and `K_i = P_i^{-1} Y_i` from the solution `x`;
+/// `not_pd(i)` is the error of a `P_i` that is not positive definite.
+fn recover_gains(
+    bases: &[RangeBasis],
+    lay: &Layout,
+    x: &[f64],
+    not_pd: impl Fn(usize) -> LmiError,
+) -> Result<(Blocks, Blocks), LmiError> {
+    let mut p_blocks = Vec::with_capacity(bases.len());
+    let mut gains = Vec::with_capacity(bases.len());
     for (i, bs) in bases.iter().enumerate() {
         let pi = Matrix6::from_fn(|r, c| x[lay.p(i, r, c)]);
         let mut yi = Matrix6::<f64>::zeros();
@@ -366,8 +421,7 @@ pub fn design_lmi(
             let zcol = Vector6::from_fn(|p, _| x[lay.z(i, p, m)]);
             yi += zcol * u.transpose() / *lambda;
         }
-        let chol =
-            pi.cholesky().ok_or_else(|| infeasible(margin, format!("{status} (P_{i} not positive definite)")))?;
+        let chol = pi.cholesky().ok_or_else(|| not_pd(i))?;
         let ki = chol.solve(&yi);
         if ki.iter().any(|v| !v.is_finite()) {
             return Err(LmiError::Solver(format!("non-finite gain K_{i}")));
@@ -375,15 +429,7 @@ pub fn design_lmi(
         p_blocks.push(pi);
         gains.push(ki);
     }
-
-    // Independent a-posteriori check of the certificate with the gains
-    // actually returned: [[P, (P(I-KD)A)^T], [P(I-KD)A, P]] > 0.
-    let min_eig = certificate_min_eig(w, f, dbar, alpha, &p_blocks, &gains);
-    if min_eig.is_nan() || min_eig <= 0.0 {
-        return Err(infeasible(margin, format!("{status} (certificate check failed: min eigenvalue {min_eig:e})")));
-    }
-
-    Ok(LmiDesign { gains, alpha, margin, status, iterations: sol.iterations, solve_seconds })
+    Ok((p_blocks, gains))
 }
 
 /// Smallest eigenvalue of the LMI matrix of docs/design.md §4 evaluated at
