@@ -11,7 +11,7 @@ use std::process::ExitCode;
 use anyhow::{bail, Context};
 use clap::Parser;
 use delaytrack::commands::{self, Ui};
-use delaytrack::run::overrides::ScenarioArgs;
+use delaytrack::run::overrides::{GainArgs, ScenarioArgs};
 use delaytrack::run::scenario::{GainMethod, Overrides};
 use delaytrack::ui;
 use delaytrack::ui::cli::{BenchArgs, Cli, Cmd, LaunchArgs, RoleCmd, WeightsKind};
@@ -21,19 +21,21 @@ fn run(cmd: Cmd, quiet: bool) -> anyhow::Result<()> {
     // the progress bars (none with --quiet or without a terminal)
     let bars = Ui { quiet };
     match cmd {
-        Cmd::Simulate { sc, out } => simulate(&sc, &out, bars),
-        Cmd::Analyze { sc, json, scan_max } => analyze(&sc, json, scan_max, bars),
-        Cmd::Design { sc, method, alpha, weights, matrix_iterations, out } => {
+        Cmd::Simulate { sc, gain, mc, out, .. } => simulate(&sc.overrides_with(&gain, mc.trials), &sc, &out, bars),
+        Cmd::Analyze { sc, gain, json, scan_max, .. } => analyze(&sc, &gain, json, scan_max, bars),
+        Cmd::Design { sc, method, alpha, weights, matrix_iterations, out, .. } => {
             design(sc, method, alpha, weights, matrix_iterations, &out, bars)
         }
-        Cmd::Bench { args } => bench(args, bars),
+        Cmd::Bench { args, .. } => bench(args, bars),
         #[cfg(feature = "plot")]
-        Cmd::Paper { sc, out, scan_max, sensor, no_compare } => paper(&sc, &out, scan_max, sensor, no_compare, bars),
+        Cmd::Paper { sc, gain, mc, out, scan_max, sensor, no_compare, .. } => {
+            paper(&sc, sc.overrides_with(&gain, mc.trials), &out, scan_max, sensor, no_compare, bars)
+        }
         #[cfg(feature = "plot")]
         Cmd::Plot { dir, out, sensor } => plot(&dir, out, sensor),
         #[cfg(not(feature = "plot"))]
         Cmd::Paper { .. } | Cmd::Plot { .. } => Err(commands::no_plot().into()),
-        Cmd::Launch { args } => launch(args, quiet),
+        Cmd::Launch { args, .. } => launch(args, quiet),
         Cmd::Watch { out, prefix, iox_config, json, plain, interval_ms, limit, timeout_s } => {
             let c = ui::watch::WatchCommand { out, prefix, iox_config, json, plain, interval_ms, limit, timeout_s };
             Ok(ui::watch::watch_command(&c)?)
@@ -41,22 +43,26 @@ fn run(cmd: Cmd, quiet: bool) -> anyhow::Result<()> {
         Cmd::Smoke { out, bin_dir, require_python, json } => smoke(out, bin_dir, require_python, json),
         Cmd::Clean { iox_config } => clean(iox_config.as_deref()),
         Cmd::Role(r) => role(r),
-        Cmd::Links { sc, drops, out } => links(&sc, &drops, &out, bars),
-        Cmd::Compare { sc, matrix_iterations, out } => compare(&sc, matrix_iterations, &out, bars),
-        Cmd::Filter { sc, measurements, out } => filter(&sc, &measurements, &out, bars),
+        Cmd::Links { sc, gain, mc, drops, out, .. } => {
+            links(&sc, &sc.overrides_with(&gain, mc.trials), &drops, &out, bars)
+        }
+        Cmd::Compare { sc, gain, mc, matrix_iterations, out, .. } => {
+            compare(&sc, &sc.overrides_with(&gain, mc.trials), matrix_iterations, &out, bars)
+        }
+        Cmd::Filter { sc, gain, measurements, out, .. } => filter(&sc, &gain, &measurements, &out, bars),
     }
 }
 
-fn simulate(sc: &ScenarioArgs, out: &Path, bars: Ui) -> anyhow::Result<()> {
+fn simulate(ov: &Overrides, sc: &ScenarioArgs, out: &Path, bars: Ui) -> anyhow::Result<()> {
     let _held = hold(out)?;
-    let s = commands::load(sc.scenario.as_deref(), &sc.overrides())?;
+    let s = commands::load(sc.scenario.as_deref(), ov)?;
     let r = commands::simulate(&s, out, bars)?;
     print!("{}", ui::simulate::simulate(&r, s.n(), out));
     Ok(())
 }
 
-fn analyze(sc: &ScenarioArgs, json: bool, scan_max: usize, bars: Ui) -> anyhow::Result<()> {
-    let s = commands::load(sc.scenario.as_deref(), &sc.overrides())?;
+fn analyze(sc: &ScenarioArgs, gain: &GainArgs, json: bool, scan_max: usize, bars: Ui) -> anyhow::Result<()> {
+    let s = commands::load(sc.scenario.as_deref(), &sc.overrides_with(gain, None))?;
     let a = commands::analyze::analyze_all(&s, scan_max, bars)?;
     if json {
         print!("{}", ui::analyze::analyze_json(&a).context("writing the analysis as JSON")?);
@@ -67,7 +73,7 @@ fn analyze(sc: &ScenarioArgs, json: bool, scan_max: usize, bars: Ui) -> anyhow::
 }
 
 fn design(
-    mut sc: ScenarioArgs,
+    sc: ScenarioArgs,
     method: GainMethod,
     alpha: Option<f64>,
     weights: WeightsKind,
@@ -82,8 +88,7 @@ fn design(
         ))
         .into());
     }
-    sc.gain = Some(method);
-    let s = commands::load(sc.scenario.as_deref(), &Overrides { alpha, ..sc.overrides() })?;
+    let s = commands::load(sc.scenario.as_deref(), &Overrides { alpha, gain: Some(method), ..sc.overrides() })?;
     let g = match weights {
         WeightsKind::Matrix => commands::design_matrix_weights(&s, out, bars, matrix_iterations)?,
         WeightsKind::Scalar => commands::design(&s, out, bars)?,
@@ -113,6 +118,7 @@ fn bench(b: BenchArgs, bars: Ui) -> anyhow::Result<()> {
         };
         let o = CaseOptions {
             sc: b.sc,
+            gain: b.gain,
             reps: b.reps,
             ipc_rounds: b.ipc_rounds,
             deploy_steps: b.deploy_steps,
@@ -127,8 +133,8 @@ fn bench(b: BenchArgs, bars: Ui) -> anyhow::Result<()> {
         let json = b.json;
         run_cases(&cases, &o, bars, |v| print!("{}", ui::bench::case(&v, json)))?;
     } else {
-        let s = commands::load(b.sc.scenario.as_deref(), &b.sc.overrides())?;
-        let figs = bench::bench_figures(&s, &b.sc, b.reps, b.deployment, bars)?;
+        let s = commands::load(b.sc.scenario.as_deref(), &b.sc.overrides_with(&b.gain, None))?;
+        let figs = bench::bench_figures(&s, &b.sc, &b.gain, b.reps, b.deployment, bars)?;
         if b.json {
             print!("{}", ui::pretty_json(&figs).context("writing the figures as JSON")?);
         } else {
@@ -141,6 +147,7 @@ fn bench(b: BenchArgs, bars: Ui) -> anyhow::Result<()> {
 #[cfg(feature = "plot")]
 fn paper(
     sc: &ScenarioArgs,
+    overrides: Overrides,
     out: &Path,
     scan_max: usize,
     sensor: usize,
@@ -150,7 +157,7 @@ fn paper(
     let _held = hold(out)?;
     let opts = delaytrack::commands::paper::PaperOptions {
         scenario: sc.scenario.clone(),
-        overrides: sc.overrides(),
+        overrides,
         scan_max,
         sensor,
         compare: !no_compare,
@@ -258,7 +265,8 @@ fn role(r: RoleCmd) -> anyhow::Result<()> {
     delaytrack::deploy::sched::lock_memory_if_realtime("role");
     let (role, result): (&RoleArgs, _) = match &r {
         RoleCmd::Supervisor { out, role } => {
-            (role, supervisor::run_supervisor(role, out).map(|s| eprint!("{}", ui::launch::supervisor(&s))))
+            let r = supervisor::run_supervisor(role, out);
+            (role, r.map(|s| drop(write!(std::io::stderr(), "{}", ui::launch::supervisor(&s)))))
         }
         RoleCmd::SensorNode { id, role } => (role, sensor_node::run_sensor_node(role, *id)),
         RoleCmd::LinkEmulator { role } => (role, link_emulator::run_link_emulator(role)),
@@ -272,25 +280,25 @@ fn role(r: RoleCmd) -> anyhow::Result<()> {
     Ok(result?)
 }
 
-fn links(sc: &ScenarioArgs, drops: &[f64], out: &Path, bars: Ui) -> anyhow::Result<()> {
+fn links(sc: &ScenarioArgs, ov: &Overrides, drops: &[f64], out: &Path, bars: Ui) -> anyhow::Result<()> {
     let _held = hold(out)?;
-    let s = commands::load(sc.scenario.as_deref(), &sc.overrides())?;
+    let s = commands::load(sc.scenario.as_deref(), ov)?;
     let r = delaytrack::commands::links::links(&s, drops, out, bars)?;
     print!("{}", ui::compare::links(&r, s.n(), s.system.delays.taubar(), out));
     Ok(())
 }
 
-fn compare(sc: &ScenarioArgs, matrix_iterations: usize, out: &Path, bars: Ui) -> anyhow::Result<()> {
+fn compare(sc: &ScenarioArgs, ov: &Overrides, matrix_iterations: usize, out: &Path, bars: Ui) -> anyhow::Result<()> {
     let _held = hold(out)?;
-    let s = commands::load(sc.scenario.as_deref(), &sc.overrides())?;
+    let s = commands::load(sc.scenario.as_deref(), ov)?;
     let r = commands::compare::compare_with(&s, out, bars, matrix_iterations)?;
     print!("{}", ui::compare::compare(&r, s.n(), out));
     Ok(())
 }
 
-fn filter(sc: &ScenarioArgs, measurements: &Path, out: &Path, bars: Ui) -> anyhow::Result<()> {
+fn filter(sc: &ScenarioArgs, gain: &GainArgs, measurements: &Path, out: &Path, bars: Ui) -> anyhow::Result<()> {
     let _held = hold(out)?;
-    let s = commands::load(sc.scenario.as_deref(), &sc.overrides())?;
+    let s = commands::load(sc.scenario.as_deref(), &sc.overrides_with(gain, None))?;
     let p = commands::replay(&s, measurements, out, bars)?;
     print!("{}", ui::simulate::filter(&p));
     Ok(())
@@ -312,10 +320,18 @@ fn main() -> ExitCode {
         unsafe { libc::signal(libc::SIGPIPE, libc::SIG_DFL) };
     }
     let cmd = cli.cmd.unwrap_or_else(Cmd::default_launch);
-    match run(cmd, cli.quiet) {
+    let quiet = match cmd.progress() {
+        Some(p) => Ok(cli.quiet || p.quiet),
+        None if cli.quiet => Err(anyhow::Error::new(commands::CommandError::Input(
+            "--quiet: this command shows no progress bars (only the commands that run a scenario take --quiet)".into(),
+        ))),
+        None => Ok(false),
+    };
+    match quiet.and_then(|quiet| run(cmd, quiet)) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("error: {}", ui::error_message(e.as_ref()));
+            // stderr may be a full disk or a closed pipe: the exit code still says it
+            let _ = writeln!(std::io::stderr(), "error: {}", ui::error_message(e.as_ref()));
             ExitCode::from(commands::exit_code_of(e.as_ref()).clamp(1, 255) as u8)
         }
     }

@@ -21,6 +21,8 @@ fn main() -> ExitCode {
     delaytrack::ui::init_logging();
     let cli = Cli::parse();
     delaytrack::ui::role_main(env!("CARGO_BIN_NAME"), &cli.role, || {
-        run_supervisor(&cli.role, &cli.out).map(|s| eprint!("{}", delaytrack::ui::launch::supervisor(&s)))
+        run_supervisor(&cli.role, &cli.out).map(|s| {
+            drop(std::io::Write::write_all(&mut std::io::stderr(), delaytrack::ui::launch::supervisor(&s).as_bytes()))
+        })
     })
 }

@@ -89,7 +89,7 @@ fn simulate_writes_documented_files_and_replay_reproduces_them() {
     assert!((row[1] - acc / (2.0 * 6.0 * 6.0)).abs() <= 1e-12 * row[1], "{} vs {}", row[1], acc / 72.0);
 
     let (code, _, err) = delaytrack(
-        &["filter", "--steps", "400", "--trials", "2", "--measurements", "sim/measurements.csv", "--out", "replay"],
+        &["filter", "--steps", "400", "--measurements", "sim/measurements.csv", "--out", "replay"],
         dir.path(),
     );
     assert_eq!(code, 0, "{err}");
@@ -355,4 +355,283 @@ fn bench_hosts_without_zenoh_is_a_clear_error() {
     let (code, _, err) = delaytrack(&["bench", "--deployment", "--hosts", "1"], dir.path());
     assert_eq!(code, 2, "{err}");
     assert!(!err.contains("panicked"), "{err}");
+}
+
+/// The `--help` of a subcommand.
+fn help(cmd: &str) -> String {
+    let (code, out, err) = delaytrack(&[cmd, "--help"], Path::new("."));
+    assert_eq!(code, 0, "{cmd} --help: {err}");
+    out
+}
+
+/// Whether a `--help` text lists the option `flag` (an option line starting with it).
+fn lists(help: &str, flag: &str) -> bool {
+    help.lines().any(|l| {
+        let l = l.trim_start();
+        l.starts_with(&format!("{flag} ")) || l == flag || l.starts_with(&format!("-q, {flag}"))
+    })
+}
+
+/// The scenario flags are only on the commands that use them: `--trials` on the Monte Carlo
+/// commands, `--gains FILE` (one flag) on every command that runs gains and not on `design`,
+/// `--quiet` only where there are progress bars; a flag a command does not take is refused.
+#[test]
+fn scenario_flags_are_only_on_the_commands_that_use_them() {
+    let monte_carlo = ["simulate", "paper", "compare", "links"];
+    let runs_gains = ["simulate", "analyze", "paper", "compare", "links", "filter", "bench", "launch"];
+    let progress = ["simulate", "analyze", "design", "paper", "compare", "links", "filter", "bench", "launch"];
+    let all = [
+        "simulate", "analyze", "design", "paper", "compare", "links", "filter", "bench", "launch", "watch", "clean",
+        "plot", "smoke",
+    ];
+    for cmd in all {
+        let h = help(cmd);
+        assert_eq!(lists(&h, "--trials"), monte_carlo.contains(&cmd), "{cmd}: --trials\n{h}");
+        assert_eq!(lists(&h, "--gains"), runs_gains.contains(&cmd), "{cmd}: --gains\n{h}");
+        assert_eq!(lists(&h, "--gain"), runs_gains.contains(&cmd), "{cmd}: --gain\n{h}");
+        assert_eq!(lists(&h, "--allow-unstable"), runs_gains.contains(&cmd), "{cmd}: --allow-unstable\n{h}");
+        assert_eq!(lists(&h, "--quiet"), progress.contains(&cmd), "{cmd}: --quiet\n{h}");
+    }
+    let dir = tempfile::tempdir().unwrap();
+    for args in
+        [&["analyze", "--trials", "3"][..], &["design", "--method", "tuned", "--trials", "3"], &["watch", "--quiet"]]
+    {
+        let (code, _, err) = delaytrack(args, dir.path());
+        assert_eq!(code, 2, "{args:?}: {err}");
+        assert!(err.contains("unexpected argument"), "{args:?}: {err}");
+    }
+    // before the command name too: refused where there is no progress bar
+    for cmd in ["watch", "clean"] {
+        let (code, _, err) = delaytrack(&["--quiet", cmd], dir.path());
+        assert_eq!(code, 2, "{cmd}: {err}");
+        assert!(err.contains("--quiet: this command shows no progress bars"), "{cmd}: {err}");
+    }
+}
+
+/// `design` takes its method with `--method` only: `--gain` (the method other commands run) is
+/// refused with a message pointing at `--method`, before anything is designed.
+#[test]
+fn design_refuses_gain_and_points_at_method() {
+    let dir = tempfile::tempdir().unwrap();
+    let (code, _, err) = delaytrack(&["design", "--gain", "tuned", "--method", "tuned", "--out", "g.json"], dir.path());
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("--gain") && err.contains("design takes the method it designs with --method"), "{err}");
+    assert!(!dir.path().join("g.json").exists());
+}
+
+/// `launch --trials N` is refused (a launch runs trial 0) with the way to run another trial.
+#[test]
+fn launch_refuses_trials_and_says_how_to_pick_a_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let (code, _, err) = delaytrack(&["launch", "--trials", "3", "--out", "l"], dir.path());
+    assert_eq!(code, 2, "{err}");
+    for want in ["--trials", "a launch runs one trial", "--seed S", "simulate --trials N"] {
+        assert!(err.contains(want), "{want}: {err}");
+    }
+    assert!(!dir.path().join("l").exists(), "nothing was launched");
+}
+
+/// An error that comes from a flag names the flag with its value, and bad input exits 2.
+#[test]
+fn flag_errors_name_the_flag_and_exit_2() {
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::write(dir.path().join("afile"), "x").unwrap();
+    let cases: [(&[&str], &str); 7] = [
+        (&["simulate", "--steps", "5", "--out", "afile"], "--out afile: exists and is not a directory"),
+        (&["simulate", "--steps", "0", "--out", "o"], "--steps 0: must be at least 1"),
+        (&["simulate", "--steps", "5", "--trials", "0", "--out", "o"], "--trials 0: must be at least 1"),
+        (&["analyze", "--steps", "0"], "--steps 0: must be at least 1"),
+        (&["filter", "--measurements", "nosuch.csv", "--out", "o"], "--measurements nosuch.csv: No such file"),
+        (&["simulate", "--steps", "5", "--gains", "nosuch.json", "--out", "o"], "--gains nosuch.json: No such file"),
+        (&["launch", "--steps", "5", "--gains", "nosuch.json", "--out", "o"], "--gains nosuch.json: No such file"),
+    ];
+    for (args, want) in cases {
+        let (code, _, err) = delaytrack(args, dir.path());
+        assert_eq!(code, 2, "{args:?}: {err}");
+        assert!(err.contains(want), "{args:?}: want {want:?}, got {err}");
+    }
+}
+
+/// A relative gains path in a scenario file that cannot be read is reported with the path it
+/// resolved to and that it is relative to the scenario's folder.
+#[test]
+fn a_relative_path_in_a_scenario_is_reported_as_resolved_against_its_folder() {
+    let dir = tempfile::tempdir().unwrap();
+    let text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/ipc_config/paper.toml")).unwrap();
+    let text: String = text
+        .lines()
+        .map(|l| if l.starts_with("path = ") { "path = \"gone/g.json\"".to_string() } else { l.to_string() })
+        .collect::<Vec<_>>()
+        .join("\n");
+    std::fs::create_dir(dir.path().join("sc")).unwrap();
+    std::fs::write(dir.path().join("sc/p.toml"), text).unwrap();
+    let (code, _, err) = delaytrack(&["simulate", "--scenario", "sc/p.toml", "--steps", "5", "--out", "o"], dir.path());
+    assert_eq!(code, 2, "{err}");
+    for want in
+        ["gains.path", "sc/gone/g.json", "No such file", "\"gone/g.json\" is relative to the scenario's folder sc"]
+    {
+        assert!(err.contains(want), "{want}: {err}");
+    }
+}
+
+/// The steady part of `analyze --json`'s augmented spectral radius for `delays`.
+fn rho_augmented(delays: &str, dir: &Path) -> f64 {
+    let (code, out, err) = delaytrack(&["analyze", "--json", "--scan-max", "1", "--delays", delays], dir);
+    assert_eq!(code, 0, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    v["rho_augmented"].as_f64().unwrap_or_else(|| panic!("no rho_augmented in {out}"))
+}
+
+/// `--gains FILE` runs that file: the paper's gains file given with `--gains` gives the bytes
+/// of the built-in scenario (which runs the same file); the file is refused when its closed loop
+/// is unstable for the delays (as `analyze` computes the radius) unless `--allow-unstable`, and
+/// when it was designed for other sensor positions, naming the first that differs.
+#[test]
+fn gains_file_flag_runs_the_file_and_refuses_unstable_or_foreign_gains() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let gains = concat!(env!("CARGO_MANIFEST_DIR"), "/ipc_config/paper-gains.json");
+    let run = |extra: &[&str], out: &str| {
+        let args: Vec<&str> = [&["simulate", "--steps", "30", "--trials", "1"][..], extra, &["--out", out]].concat();
+        delaytrack(&args, d)
+    };
+    let (code, stdout, err) = run(&[], "builtin");
+    assert_eq!(code, 0, "{err}");
+    // stable at the scenario's delays (the radius simulate reports), unstable at a uniform 40
+    // (analyze's radius)
+    assert!(stdout.lines().any(|l| l.starts_with("rho augmented") && l.contains("(stable")), "{stdout}");
+    let (code, _, err) = run(&["--gains", gains], "flag");
+    assert_eq!(code, 0, "{err}");
+    for f in ["estimates.csv", "scenario.json"] {
+        assert_eq!(
+            std::fs::read(d.join("builtin").join(f)).unwrap(),
+            std::fs::read(d.join("flag").join(f)).unwrap(),
+            "{f}"
+        );
+    }
+    let unstable = "constant:40";
+    let rho = rho_augmented(unstable, d);
+    assert!(rho >= 1.0, "rho {rho}");
+    let (code, _, err) = run(&["--gains", gains, "--delays", unstable], "unstable");
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("unstable") && err.contains("--allow-unstable") && err.contains("--gains"), "{err}");
+    let (code, _, err) = run(&["--gains", gains, "--delays", unstable, "--allow-unstable"], "allowed");
+    assert_eq!(code, 0, "{err}");
+    // other sensor positions: sensor 3 moved by 1 m
+    let mut g = json(Path::new(gains));
+    g["positions"][3][1] = serde_json::json!(g["positions"][3][1].as_f64().unwrap() + 1.0);
+    std::fs::write(d.join("moved.json"), g.to_string()).unwrap();
+    let (code, _, err) = run(&["--gains", "moved.json"], "moved");
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("designed for other sensor positions: sensor 3"), "{err}");
+}
+
+/// A tmpfs mounted on a folder, unmounted when dropped (also when the test fails).
+struct Tmpfs(std::path::PathBuf);
+
+impl Drop for Tmpfs {
+    fn drop(&mut self) {
+        let _ = Command::new("umount").arg(&self.0).status();
+    }
+}
+
+/// A 200 KiB tmpfs on `dir`, or `None` (with the reason printed) where mounting is not permitted.
+fn small_tmpfs(dir: &Path) -> Option<Tmpfs> {
+    std::fs::create_dir_all(dir).unwrap();
+    match Command::new("mount").args(["-t", "tmpfs", "-o", "size=200k", "tmpfs"]).arg(dir).output() {
+        Ok(o) if o.status.success() => Some(Tmpfs(dir.to_path_buf())),
+        Ok(o) => {
+            println!("skipped: mount -t tmpfs is not permitted here: {}", String::from_utf8_lossy(&o.stderr).trim());
+            None
+        }
+        Err(e) => {
+            println!("skipped: cannot run mount: {e}");
+            None
+        }
+    }
+}
+
+/// A full output disk (a 200 KiB tmpfs as `--out`): `simulate` and `launch` fail with a
+/// non-zero exit naming the file and "No space left on device", without a panic; the launch
+/// names its supervisor and removes its shared memory.
+#[test]
+fn a_full_output_disk_is_named_with_the_file_and_no_panic() {
+    for cmd in [&["simulate", "--trials", "1"][..], &["launch"]] {
+        let dir = tempfile::tempdir().unwrap();
+        let Some(_mounted) = small_tmpfs(&dir.path().join("full")) else { return };
+        let args: Vec<&str> = [cmd, &["--steps", "2000", "--out", "full/o"]].concat();
+        let (code, _, err) = delaytrack(&args, dir.path());
+        assert!(code != 0 && code != 101, "{cmd:?}: exit {code}: {err}");
+        assert!(err.contains("No space left on device"), "{cmd:?}: {err}");
+        let named = err.split("No space left on device").next().unwrap_or_default();
+        assert!(named.contains("full/o/"), "{cmd:?}: the file is named: {err}");
+        assert!(!err.contains("panicked"), "{cmd:?}: {err}");
+        if cmd[0] == "launch" {
+            // the supervisor's last words reach the launcher although its log is on the full disk
+            assert!(err.contains("supervisor (pid") && err.contains("its log is incomplete"), "{err}");
+            assert!(err.contains("shared memory removed"), "{err}");
+        }
+    }
+}
+
+/// A second user (`nobody`, through setpriv) with the built-in settings launches under a root
+/// path of its own; given the root user's owner-only root path it is told what is wrong and what
+/// to do; `watch` of the root user's run says that the run belongs to another user.
+#[test]
+fn a_second_user_gets_its_own_iceoryx2_root_and_is_told_about_another_users() {
+    // SAFETY: geteuid cannot fail.
+    if unsafe { libc::geteuid() } != 0 || Command::new("setpriv").arg("--version").output().is_err() {
+        println!("skipped: needs root and setpriv to act as a second user");
+        return;
+    }
+    use std::os::unix::fs::PermissionsExt;
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::set_permissions(dir.path(), std::fs::Permissions::from_mode(0o777)).unwrap();
+    let as_nobody = |args: &[&str]| {
+        let o = Command::new("setpriv")
+            .args(["--reuid=65534", "--regid=65534", "--clear-groups", env!("CARGO_BIN_EXE_delaytrack")])
+            .args(args)
+            .current_dir(dir.path())
+            .output()
+            .unwrap();
+        (
+            o.status.code().unwrap_or(-1),
+            String::from_utf8_lossy(&o.stdout).into_owned(),
+            String::from_utf8_lossy(&o.stderr).into_owned(),
+        )
+    };
+    let (code, out, err) = as_nobody(&["launch", "--steps", "20", "--out", "n1"]);
+    assert_eq!(code, 0, "{err}");
+    assert!(out.contains("identical, byte for byte"), "{out}");
+    // the root user's root path, owner-only
+    let root = Path::new("/tmp/iceoryx2");
+    std::fs::create_dir_all(root).unwrap();
+    std::fs::set_permissions(root, std::fs::Permissions::from_mode(0o700)).unwrap();
+    let cfg = concat!(env!("CARGO_MANIFEST_DIR"), "/ipc_config/iceoryx2.toml");
+    let (code, _, err) = as_nobody(&["launch", "--steps", "20", "--iox-config", cfg, "--out", "n2"]);
+    assert_eq!(code, 2, "{err}");
+    for want in
+        ["/tmp/iceoryx2", "belongs to root", "cannot create files in it", "--iox-config", "/tmp/iceoryx2-65534/"]
+    {
+        assert!(err.contains(want), "{want}: {err}");
+    }
+    // a run of the root user, watched by the second user
+    let mut run = Command::new(env!("CARGO_BIN_EXE_delaytrack"))
+        .args(["launch", "--mode", "realtime", "--period-ms", "5", "--steps", "800", "--no-verify", "--out", "r1"])
+        .current_dir(dir.path())
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let lj = dir.path().join("r1/launch.json");
+    let t0 = std::time::Instant::now();
+    while !std::fs::read_to_string(&lj).is_ok_and(|t| t.contains("\"running\"")) && t0.elapsed().as_secs() < 20 {
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    let (code, _, err) = as_nobody(&["watch", "--out", "r1", "--plain", "--limit", "1"]);
+    let status = run.wait().unwrap();
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("belongs to another user (uid 0"), "{err}");
+    assert!(!err.contains("is it running"), "{err}");
+    assert!(status.success(), "the watched run");
 }

@@ -71,7 +71,11 @@ pub fn design_matrix_weights(sc: &Scenario, out: &Path, ui: Ui, iterations: usiz
 
 /// `delaytrack filter`: runs the filter on recorded measurements and writes `estimates.csv`.
 pub fn replay(sc: &Scenario, measurements: &Path, out: &Path, ui: Ui) -> Result<PathBuf, CommandError> {
-    let rec = output::read_measurements(measurements, &sc.system.graph)?;
+    let rec = output::read_measurements(measurements, &sc.system.graph).map_err(|e| match e {
+        // a file that cannot be opened is bad input named by its flag
+        OutputError::Io(io) => CommandError::Input(format!("--measurements {}: {}", measurements.display(), io.source)),
+        e => e.into(),
+    })?;
     let gains = resolve_gains(sc, ui)?;
     let sc = &*sc.with_weights_of(&gains);
     std::fs::create_dir_all(out).map_err(|e| OutputError::io(out, e))?;

@@ -10,7 +10,7 @@ use crate::commands::{resolve_gains, CommandError, Ui};
 use crate::math::filter::DelayCompensation;
 use crate::math::linalg::spectral_radius;
 use crate::math::network::Delays;
-use crate::run::overrides::ScenarioArgs;
+use crate::run::overrides::{GainArgs, ScenarioArgs};
 use crate::run::scenario::Scenario;
 use crate::run::simulation::{make_filters, run_filters, run_filters_reference, TrialInputs};
 
@@ -93,7 +93,7 @@ pub fn bench_in_process(sc: &Scenario, reps: usize, ui: Ui) -> Result<Vec<Figure
 
 /// Runs the lock-step deployment `reps` times (one process per sensor, emulator, supervisor)
 /// and reports the median throughput and hop latencies.
-pub fn bench_deployment(sc: &ScenarioArgs, reps: usize) -> Result<Vec<Figure>, CommandError> {
+pub fn bench_deployment(sc: &ScenarioArgs, gain: &GainArgs, reps: usize) -> Result<Vec<Figure>, CommandError> {
     use crate::deploy::launch::{launch, LaunchArgs, LaunchOptions};
     let reps = reps.max(1);
     let base = std::env::temp_dir().join(format!("delaytrack-bench-{}", std::process::id()));
@@ -102,6 +102,7 @@ pub fn bench_deployment(sc: &ScenarioArgs, reps: usize) -> Result<Vec<Figure>, C
         let out = base.join(format!("run{r}"));
         let args = LaunchArgs {
             sc: sc.clone(),
+            gain: gain.clone(),
             out: out.clone(),
             // a benchmark records the late ticks; it does not fail on them
             max_late_ticks: crate::deploy::launch::LateBudget::Fraction(1.0),
@@ -278,6 +279,8 @@ pub enum Case {
 pub struct CaseOptions {
     /// The scenario and its overrides.
     pub sc: ScenarioArgs,
+    /// The gain flags.
+    pub gain: GainArgs,
     /// Repetitions of `deploy` and `simulate` (medians); `realtime` runs once per period.
     pub reps: usize,
     pub ipc_rounds: u64,
@@ -389,7 +392,7 @@ pub fn run_cases(
         hosts_case(o, &mut emit)?;
     }
     if has(Case::Simulate) {
-        let sc = crate::commands::load(o.sc.scenario.as_deref(), &o.sc.overrides())?;
+        let sc = crate::commands::load(o.sc.scenario.as_deref(), &o.sc.overrides_with(&o.gain, None))?;
         let gains = resolve_gains(&sc, ui)?;
         let inputs = TrialInputs::generate(&sc, 0);
         let (n, steps) = (sc.n(), inputs.y.len());
@@ -559,6 +562,7 @@ fn launch_options(
 ) -> crate::deploy::launch::LaunchOptions {
     let args = crate::deploy::launch::LaunchArgs {
         sc: ov.clone(),
+        gain: o.gain.clone(),
         mode,
         period_ms,
         out,
@@ -687,6 +691,7 @@ pub fn scaling_dir(scenario: Option<&std::path::Path>) -> std::path::PathBuf {
 pub fn bench_figures(
     sc: &Scenario,
     args: &ScenarioArgs,
+    gain: &GainArgs,
     reps: usize,
     deployment: bool,
     ui: Ui,
@@ -694,7 +699,7 @@ pub fn bench_figures(
     let mut figs = bench_in_process(sc, reps, ui)?;
     if deployment {
         // the first figure of each list is its steps per second
-        let dep = bench_deployment(args, reps.min(3))?;
+        let dep = bench_deployment(args, gain, reps.min(3))?;
         let ratio = figs[0].value / dep[0].value;
         figs.extend(dep);
         figs.push(Figure {

@@ -9,6 +9,7 @@
 //! directory, a symlink, another user's file) is reported and left alone.
 
 use std::collections::BTreeSet;
+use std::io::Write as _;
 use std::os::unix::fs::{MetadataExt, PermissionsExt};
 use std::path::{Path, PathBuf};
 
@@ -42,6 +43,14 @@ fn euid() -> u32 {
     unsafe { libc::geteuid() }
 }
 
+/// Whether this user may create files in the directory `p` (access(2), W_OK | X_OK).
+fn writable(p: &Path) -> bool {
+    use std::os::unix::ffi::OsStrExt;
+    let Ok(c) = std::ffi::CString::new(p.as_os_str().as_bytes()) else { return false };
+    // SAFETY: a valid NUL-terminated path.
+    unsafe { libc::access(c.as_ptr(), libc::W_OK | libc::X_OK) == 0 }
+}
+
 /// Refuses a root path that others could plant files or links in: the root path must be a real
 /// directory (not a symlink) owned by this user (or root) and writable by nobody else; its parent
 /// must not be writable by others either, unless it has the sticky bit (as /tmp does), which keeps
@@ -70,6 +79,14 @@ pub fn check_root_safety(root: &Path) -> Result<(), IpcError> {
         Ok(m) if m.uid() != euid() && m.uid() != 0 => {
             Err(bad(format!("it belongs to uid {}, not to this user (uid {})", m.uid(), euid())))
         }
+        Ok(m) if !writable(root) => Err(bad(format!(
+            "it belongs to {} (uid {}, mode {:o}) and this user (uid {}) cannot create files in it; use a root-path of your own: global.root-path in a file given with --iox-config (the built-in settings use {} for this user)",
+            if m.uid() == 0 { "root" } else { "another user" },
+            m.uid(),
+            m.permissions().mode() & 0o7777,
+            euid(),
+            super::config::default_root()
+        ))),
         Ok(m) if m.permissions().mode() & 0o022 != 0 => Err(bad(format!(
             "it is writable by group or others (mode {:o}); run `chmod go-w {}` or choose another root-path",
             m.permissions().mode() & 0o7777,
@@ -269,7 +286,11 @@ pub fn after_orphaned_role(iox_config: &Path, launcher_pid: u32) {
     }
     let c = cleanup_prefix(&cfg, &prefix);
     if c.removed > 0 {
-        eprintln!("launch {prefix}: the launcher (pid {launcher_pid}) is gone; removed the launch's shared memory");
+        // a role's stderr may be gone with its launcher: never a panic for it
+        let _ = writeln!(
+            std::io::stderr(),
+            "launch {prefix}: the launcher (pid {launcher_pid}) is gone; removed the launch's shared memory"
+        );
     }
 }
 

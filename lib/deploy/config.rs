@@ -34,8 +34,26 @@ pub fn base_config(path: Option<&Path>) -> Result<Config, IpcError> {
                 FilePath::new(p.display().to_string().as_bytes()).ctx("launch", &format!("naming {}", p.display()))?;
             Config::from_file(&fp).map_err(|e| IpcError::Input(format!("--iox-config {}: {e:?}", p.display())))
         }
-        None => toml::from_str::<Config>(ICEORYX2_TOML)
-            .map_err(|e| IpcError::Input(format!("built-in ipc_config/iceoryx2.toml: {e}"))),
+        None => {
+            let mut cfg = toml::from_str::<Config>(ICEORYX2_TOML)
+                .map_err(|e| IpcError::Input(format!("built-in ipc_config/iceoryx2.toml: {e}")))?;
+            let root = default_root();
+            cfg.global.set_root_path(
+                &iceoryx2::prelude::Path::new(root.as_bytes()).ctx("launch", &format!("using root path {root}"))?,
+            );
+            Ok(cfg)
+        }
+    }
+}
+
+/// The root path of the built-in settings: `/tmp/iceoryx2/` (ipc_config/iceoryx2.toml) for root,
+/// `/tmp/iceoryx2-UID/` for any other user, so that a second user never meets the first's
+/// owner-only root folder.
+pub fn default_root() -> String {
+    // SAFETY: geteuid cannot fail.
+    match unsafe { libc::geteuid() } {
+        0 => "/tmp/iceoryx2/".to_string(),
+        uid => format!("/tmp/iceoryx2-{uid}/"),
     }
 }
 

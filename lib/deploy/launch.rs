@@ -45,7 +45,7 @@ use super::{check_limits, Ctx, IpcError, Mode, RoleArgs, EXIT_LAUNCHER_GONE, EXI
 use crate::io::output;
 use crate::math::gain::ResolvedGains;
 use crate::run::gains::resolve_gains;
-use crate::run::overrides::ScenarioArgs;
+use crate::run::overrides::{GainArgs, ScenarioArgs};
 use crate::run::progress::Ui;
 use crate::run::scenario::Scenario;
 
@@ -79,6 +79,11 @@ pub const DEFAULT_LAUNCH_OUT: &str = "out-launch";
 pub struct LaunchArgs {
     #[command(flatten)]
     pub sc: ScenarioArgs,
+    #[command(flatten)]
+    pub gain: GainArgs,
+    /// Refused: a launch runs one trial ([`refuse_trials`]); hidden, it is here for its message.
+    #[arg(long, value_name = "N", hide = true, value_parser = refuse_trials)]
+    pub trials: Option<u64>,
     /// lockstep: as fast as the machine allows; realtime: one step every --period-ms.
     #[arg(long, value_enum, default_value = "lockstep")]
     pub mode: Mode,
@@ -99,9 +104,6 @@ pub struct LaunchArgs {
     /// ticks, MSE, why it ended) instead of the text summary, also when the launch fails.
     #[arg(long)]
     pub json: bool,
-    /// Use this gains file (delaytrack design) instead of resolving the scenario's gains.
-    #[arg(long, value_name = "FILE")]
-    pub gains: Option<PathBuf>,
     /// iceoryx2 settings (default: the built-in copy of ipc_config/iceoryx2.toml).
     #[arg(long, value_name = "FILE")]
     pub iox_config: Option<PathBuf>,
@@ -147,17 +149,23 @@ pub struct LaunchArgs {
     pub host: Option<String>,
 }
 
+/// `launch --trials N`: a launch runs trial 0 of the run's seed only (what `simulate --trials 1`
+/// computes), so the flag is refused with the way to run another trial.
+fn refuse_trials(_: &str) -> Result<u64, String> {
+    Err("a launch runs one trial, trial 0 of the run's seed (the deployment's files are compared with `simulate --trials 1`); a launch cannot run trial k > 0 of a seed: for another run pick another seed with --seed S, for several trials use `delaytrack simulate --trials N`".to_string())
+}
+
 impl LaunchArgs {
     /// The scenario flags the launcher hands to its roles and domain launchers: the scenario
-    /// path made absolute (they may start elsewhere), without `--trials` and `--gain` (they run
-    /// trial 0 on the launcher's gains file); a `--delays` override with no text form is refused.
+    /// path made absolute (they may start elsewhere); the gain flags are not among them (they
+    /// run the launcher's gains file); a `--delays` override with no text form is refused.
     pub fn children_sc(&self) -> Result<ScenarioArgs, IpcError> {
         super::delays_arg(self.sc.delays.as_ref())?;
         let scenario = match &self.sc.scenario {
             Some(p) => Some(p.canonicalize().map_err(|e| IpcError::io(p, e))?),
             None => None,
         };
-        Ok(ScenarioArgs { scenario, trials: None, gain: None, ..self.sc.clone() })
+        Ok(ScenarioArgs { scenario, ..self.sc.clone() })
     }
 }
 
@@ -552,7 +560,7 @@ fn launch_any(o: &LaunchOptions, target: Option<&DomainTarget>) -> Result<Domain
     let base = base_config(o.args.iox_config.as_deref())?;
     check_root_safety(&base_root(&base))?;
     sweep_before(&base);
-    let mut sc = Scenario::load(o.args.sc.scenario.as_deref(), &o.args.sc.overrides())?;
+    let mut sc = Scenario::load(o.args.sc.scenario.as_deref(), &o.args.sc.overrides_with(&o.args.gain, None))?;
     sc.trials = 1;
     check_limits(&sc)?;
     let domain = match target {
@@ -679,15 +687,10 @@ fn check_times(a: &LaunchArgs) -> Result<(), IpcError> {
     Ok(())
 }
 
-/// The gains of a launch: `--gains FILE`, else the scenario's, resolved once by the launcher.
+/// The gains of a launch (`--gains FILE` is the scenario's `file` method), resolved once by the
+/// launcher.
 pub(crate) fn launch_gains(o: &LaunchOptions, sc: &Scenario) -> Result<ResolvedGains, IpcError> {
-    match &o.args.gains {
-        Some(p) => {
-            let text = std::fs::read_to_string(p).map_err(|e| IpcError::io(p, e))?;
-            Ok(ResolvedGains::parse(&text, &p.display().to_string(), &sc.system.graph)?)
-        }
-        None => Ok(resolve_gains(sc, Ui { quiet: o.quiet })?),
-    }
+    Ok(resolve_gains(sc, Ui { quiet: o.quiet })?)
 }
 
 /// The supervisor's `summary.json` in `out`.
@@ -783,10 +786,66 @@ fn describe(status: &ExitStatus) -> String {
     }
 }
 
-/// The last line of a child's log, without terminal colour codes.
-fn last_log_line(p: &Path) -> Option<String> {
-    let text = std::fs::read_to_string(p).ok()?;
-    text.lines().rev().find(|l| !l.trim().is_empty()).map(|l| l.trim().to_string())
+/// A child's stderr as the launcher copies it into the child's log ([`copy_stderr`]): its last
+/// non-empty line and the first error writing the log, so that a child's last words reach the
+/// launcher's message even when its log cannot be written (a full disk).
+#[derive(Default)]
+struct StderrTail(std::sync::Mutex<TailState>);
+
+#[derive(Default)]
+struct TailState {
+    last: Option<String>,
+    log_error: Option<String>,
+    closed: bool,
+}
+
+impl StderrTail {
+    fn state(&self) -> std::sync::MutexGuard<'_, TailState> {
+        self.0.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// The child's last line (and why its log is incomplete), once its stderr has closed or
+    /// after 1 s.
+    fn detail(&self) -> Option<String> {
+        let t0 = Instant::now();
+        while !self.state().closed && t0.elapsed() < Duration::from_secs(1) {
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        let st = self.state();
+        match (&st.last, &st.log_error) {
+            (Some(l), Some(e)) => Some(format!("{l} (its log is incomplete: {e})")),
+            (Some(l), None) => Some(l.clone()),
+            (None, Some(e)) => Some(format!("its log could not be written: {e}")),
+            (None, None) => None,
+        }
+    }
+}
+
+/// Copies a child's stderr into its log `log` (at `path`) line by line in a thread, keeping the
+/// last line in `tail`; a failed write stops the copy into the log, not the reading.
+fn copy_stderr(from: std::process::ChildStderr, mut log: std::fs::File, path: PathBuf, tail: Arc<StderrTail>) {
+    use std::io::{BufRead, Write};
+    std::thread::spawn(move || {
+        let mut r = std::io::BufReader::new(from);
+        let mut line = Vec::new();
+        loop {
+            line.clear();
+            if !matches!(r.read_until(b'\n', &mut line), Ok(n) if n > 0) {
+                break;
+            }
+            let mut st = tail.state();
+            if st.log_error.is_none() {
+                if let Err(e) = log.write_all(&line) {
+                    st.log_error = Some(format!("{}: {e}", path.display()));
+                }
+            }
+            let text = String::from_utf8_lossy(&line).trim().to_string();
+            if !text.is_empty() {
+                st.last = Some(text);
+            }
+        }
+        tail.state().closed = true;
+    });
 }
 
 fn signal(pid: u32, sig: i32) {
@@ -815,14 +874,14 @@ fn run_children(
     let mut sched: Vec<Option<String>> = Vec::new();
     let launcher = std::process::id();
     let mut pids: Vec<u32> = Vec::new();
-    let mut logs: Vec<PathBuf> = Vec::new();
+    let mut logs: Vec<Arc<StderrTail>> = Vec::new();
     let mut running: BTreeSet<usize> = BTreeSet::new();
     let mut ending: Option<Ending> = None;
     for (idx, p) in plan.iter().enumerate() {
         let log = out.join("logs").join(format!("{}.log", p.name.replace(' ', "-")));
         let spawned = std::fs::File::create(&log).map_err(|e| IpcError::io(&log, e)).and_then(|f| {
             let mut c = Command::new(&p.exe);
-            c.args(&p.args).stdin(Stdio::null()).stdout(Stdio::null()).stderr(Stdio::from(f)).env("NO_COLOR", "1");
+            c.args(&p.args).stdin(Stdio::null()).stdout(Stdio::null()).stderr(Stdio::piped()).env("NO_COLOR", "1");
             let cpus = p.cpus.clone();
             let prio = o.args.rt_priority;
             // SAFETY: only async-signal-safe calls between fork and exec.
@@ -845,12 +904,17 @@ fn run_children(
                     Ok(())
                 });
             }
-            c.spawn().map_err(|e| IpcError::io(&p.exe, e))
+            let mut child = c.spawn().map_err(|e| IpcError::io(&p.exe, e))?;
+            let tail = Arc::new(StderrTail::default());
+            if let Some(err) = child.stderr.take() {
+                copy_stderr(err, f, log.clone(), tail.clone());
+            }
+            Ok((child, tail))
         });
         match spawned {
-            Ok(child) => {
+            Ok((child, tail)) => {
                 pids.push(child.id());
-                logs.push(log);
+                logs.push(tail);
                 running.insert(idx);
                 let class = o.args.rt_priority.map(|_| super::sched::current_class(child.id() as i32));
                 sched.push(class.map(|c| c.label()));
@@ -920,7 +984,7 @@ fn wait_children(
     out: &Path,
     prefix: &str,
     (children, info): (&[ChildInfo], &dyn Fn(String) -> LaunchJson),
-    (pids, logs): (Vec<u32>, Vec<PathBuf>),
+    (pids, logs): (Vec<u32>, Vec<Arc<StderrTail>>),
     mut running: BTreeSet<usize>,
     mut ending: Option<Ending>,
     rx: mpsc::Receiver<(usize, std::io::Result<ExitStatus>, Option<f64>)>,
@@ -1007,33 +1071,59 @@ fn wait_children(
                 continue;
             }
         }
-        let why = match &r {
-            Ok(s) => describe(s),
-            Err(e) => format!("could not be waited for: {e}"),
-        };
-        let detail = last_log_line(&logs[idx]).map(|l| format!(": {l}")).unwrap_or_default();
-        let mut headline = format!("{} (pid {}) {why}{detail}", plan[idx].name, pids[idx]);
-        // the process that stopped making progress, if one is stopped or traced
-        let frozen: Vec<String> = running
-            .iter()
-            .filter_map(|&i| match proc_state(pids[i]) {
-                Some(st @ ('T' | 't')) => Some(format!(
-                    "{} (pid {}) is {} and made no progress",
-                    plan[i].name,
-                    pids[i],
-                    if st == 'T' { "stopped (SIGSTOP or Ctrl-Z)" } else { "stopped by a debugger or tracer" }
-                )),
-                _ => None,
-            })
-            .collect();
-        if !frozen.is_empty() {
-            headline = format!("{}; then {headline}", frozen.join("; "));
-        }
-        ending = Some(Ending::Failed(headline));
+        ending = Some(Ending::Failed(failure_headline(plan, &pids, &logs, &running, idx, &r)));
         stop_all(&running);
         stop_sent = Some(Instant::now());
     }
-    let elapsed = started.elapsed().as_secs_f64();
+    end_of_run(ending, children, cpu_s, info, out, prefix, started.elapsed().as_secs_f64())
+}
+
+/// The headline of the first failed child `idx` (ended with `r`): its name, pid, cause and last
+/// line of stderr, after the peers that are stopped or traced (the likely cause of a timeout).
+fn failure_headline(
+    plan: &[Planned],
+    pids: &[u32],
+    logs: &[Arc<StderrTail>],
+    running: &BTreeSet<usize>,
+    idx: usize,
+    r: &std::io::Result<ExitStatus>,
+) -> String {
+    let why = match r {
+        Ok(s) => describe(s),
+        Err(e) => format!("could not be waited for: {e}"),
+    };
+    let detail = logs[idx].detail().map(|l| format!(": {l}")).unwrap_or_default();
+    let headline = format!("{} (pid {}) {why}{detail}", plan[idx].name, pids[idx]);
+    // the process that stopped making progress, if one is stopped or traced
+    let frozen: Vec<String> = running
+        .iter()
+        .filter_map(|&i| match proc_state(pids[i]) {
+            Some(st @ ('T' | 't')) => Some(format!(
+                "{} (pid {}) is {} and made no progress",
+                plan[i].name,
+                pids[i],
+                if st == 'T' { "stopped (SIGSTOP or Ctrl-Z)" } else { "stopped by a debugger or tracer" }
+            )),
+            _ => None,
+        })
+        .collect();
+    match frozen.is_empty() {
+        true => headline,
+        false => format!("{}; then {headline}", frozen.join("; ")),
+    }
+}
+
+/// What a run that has reaped every child returns: the children with their CPU times, or the
+/// failure or stop (written into `launch.json`).
+fn end_of_run(
+    ending: Option<Ending>,
+    children: &[ChildInfo],
+    cpu_s: Vec<Option<f64>>,
+    info: &dyn Fn(String) -> LaunchJson,
+    out: &Path,
+    prefix: &str,
+    elapsed: f64,
+) -> Result<Vec<ChildInfo>, IpcError> {
     match ending {
         None => {
             let mut children = children.to_vec();
@@ -1043,11 +1133,15 @@ fn wait_children(
             Ok(children)
         }
         Some(Ending::Failed(f)) => {
-            let msg = format!(
+            let mut msg = format!(
                 "launch {prefix} failed: {f}; the other processes were stopped (logs in {})",
                 out.join("logs").display()
             );
-            output::write_json(&out.join("launch.json"), &info(format!("failed: {f}")))?;
+            // the failure is the message; a launch.json that cannot be written (a full disk) is
+            // said after it
+            if let Err(e) = output::write_json(&out.join("launch.json"), &info(format!("failed: {f}"))) {
+                msg.push_str(&format!("; launch.json not updated: {e}"));
+            }
             Err(IpcError::Child(msg))
         }
         Some(Ending::Stopped(s)) => {

@@ -103,7 +103,7 @@ pub fn launch_hosts(o: &LaunchOptions, h: &HostsOptions) -> Result<HostsReport, 
     install_stop_handler();
     let base = base_config(o.args.iox_config.as_deref())?;
     check_root_safety(&base_root(&base))?;
-    let mut sc = Scenario::load(o.args.sc.scenario.as_deref(), &o.args.sc.overrides())?;
+    let mut sc = Scenario::load(o.args.sc.scenario.as_deref(), &o.args.sc.overrides_with(&o.args.gain, None))?;
     sc.trials = 1;
     check_limits(&sc)?;
     let n = sc.n();

@@ -115,6 +115,19 @@ impl Target {
     /// them.
     fn check_exists(&self) -> Result<(), IpcError> {
         let root = base_root(&self.config);
+        // another user's launch: its files are there but not ours to open
+        let owner = global_mgmt_path(&self.prefix).and_then(|m| std::fs::metadata(m).ok()).map(|m| {
+            use std::os::unix::fs::MetadataExt;
+            m.uid()
+        });
+        // SAFETY: geteuid cannot fail.
+        let me = unsafe { libc::geteuid() };
+        if let Some(uid) = owner.filter(|&u| u != me && me != 0) {
+            return Err(IpcError::Input(format!(
+                "launch {}: it belongs to another user (uid {uid}; this user is uid {me}): only that user or root can watch it",
+                self.prefix
+            )));
+        }
         if global_mgmt_path(&self.prefix).is_none() || !root.is_dir() {
             return Err(IpcError::Input(format!(
                 "launch {}: no shared memory of it (no global management segment in /dev/shm or no {}); is it running?",

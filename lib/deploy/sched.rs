@@ -7,6 +7,8 @@
 //!   permitted; [`lock_memory_if_realtime`]: `mlockall(2)` for a process in `SCHED_FIFO`;
 //! - [`allowed_cpus`], [`parse_cpu_list`], [`steal_ms`], [`current_class`].
 
+use std::io::Write as _;
+
 use serde::Serialize;
 
 /// Parses a CPU list such as `0`, `0,1`, `0-3` or `0-1,3`.
@@ -122,7 +124,10 @@ pub fn request_rt_priority(who: &str, prio: Option<i32>) -> SchedClass {
     match set_rt_priority(0, p) {
         Ok(()) => SchedClass::Fifo(p),
         Err(e) => {
-            eprintln!("warning: {who}: SCHED_FIFO priority {p} not permitted ({e}); running in SCHED_OTHER");
+            let _ = writeln!(
+                std::io::stderr(),
+                "warning: {who}: SCHED_FIFO priority {p} not permitted ({e}); running in SCHED_OTHER"
+            );
             SchedClass::Other
         }
     }
@@ -138,7 +143,8 @@ pub fn lock_memory_if_realtime(who: &str) -> bool {
     // SAFETY: plain syscall.
     if unsafe { libc::mlockall(libc::MCL_CURRENT | libc::MCL_FUTURE) } != 0 {
         let e = std::io::Error::last_os_error();
-        eprintln!("warning: {who}: mlockall not permitted ({e}); pages may fault during the run");
+        let _ =
+            writeln!(std::io::stderr(), "warning: {who}: mlockall not permitted ({e}); pages may fault during the run");
         return false;
     }
     true

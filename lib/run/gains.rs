@@ -122,7 +122,11 @@ impl FamilyAb {
 /// Resolves the scenario's gains: read the file, tune, or solve the LMI.
 pub fn resolve_gains(sc: &Scenario, ui: Ui) -> Result<ResolvedGains, ResolveError> {
     match sc.gains.method {
-        GainMethod::File => Ok(sc.read_gains_file()?),
+        GainMethod::File => {
+            let g = sc.read_gains_file()?;
+            check_stable(sc, &g)?;
+            Ok(g)
+        }
         GainMethod::Tuned => {
             let pb = ui.spinner("tuning gains (augmented rho)");
             let t = tuned::design(&sc.system.W, &sc.system.F(), &sc.system.Dbar, &[&sc.system.delays], |n| {
@@ -152,6 +156,38 @@ pub fn resolve_gains(sc: &Scenario, ui: Ui) -> Result<ResolvedGains, ResolveErro
             Ok(g)
         }
     }
+}
+
+/// A gains file given by the user (`--gains FILE`, a scenario file's `gains.path`; not the
+/// built-in paper scenario's) is run only when the project's certificate
+/// ([`optimal::certify`]) finds its closed loop stable for the scenario's delays, or with
+/// `--allow-unstable`. Gains with matrix consensus weights are not checked here.
+fn check_stable(sc: &Scenario, g: &ResolvedGains) -> Result<(), GainError> {
+    let built_in = matches!(sc.source, crate::run::scenario::Source::BuiltIn) && !sc.gains.from_flag;
+    if sc.gains.allow_unstable || built_in || g.W.is_some() {
+        return Ok(());
+    }
+    let (stable, rho) = optimal::certify(&sc.system, &g.K, &sc.system.delays)?;
+    if stable {
+        return Ok(());
+    }
+    let path = match &sc.source {
+        _ if sc.gains.from_flag => format!("--gains {}", sc.gains.path.as_deref().unwrap_or_default()),
+        crate::run::scenario::Source::File(f) => format!(
+            "{} (gains.path of {})",
+            f.parent().unwrap_or(std::path::Path::new("")).join(sc.gains.path.as_deref().unwrap_or_default()).display(),
+            f.display()
+        ),
+        crate::run::scenario::Source::BuiltIn => sc.gains.path.clone().unwrap_or_default(),
+    };
+    let rho = rho.map_or(String::new(), |r| format!(", augmented spectral radius {r:.6} >= 1"));
+    Err(GainError::File {
+        path,
+        msg: format!(
+            "the closed loop of these gains is unstable for the scenario's delays (taubar {}{rho}); the estimates would diverge. Design stable gains (`delaytrack design`) or run them anyway with --allow-unstable",
+            sc.system.delays.taubar()
+        ),
+    })
 }
 
 /// The LMI gain as the optimiser's start, when one is at hand: designed (feature `lmi`), else

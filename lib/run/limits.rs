@@ -27,6 +27,9 @@ pub enum ScenarioError {
     },
     #[error("scenario gains: {0}")]
     Gains(#[from] GainError),
+    /// A command-line flag's value is refused; `flag` names it with its value (`--steps 0`).
+    #[error("{flag}: {msg}")]
+    Flag { flag: String, msg: String },
 }
 
 /// A [`ScenarioError::Field`] naming the field `f`.

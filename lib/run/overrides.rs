@@ -1,8 +1,11 @@
-//! The scenario flags every command and every deployment role takes (`--scenario`, `--steps`,
-//! `--seed`, `--delays`, `--fault`, ...), written once: [`ScenarioArgs`] is `#[command(flatten)]`ed
-//! into each of them, [`ScenarioArgs::overrides`] is the one conversion into
-//! [`Overrides`] and [`ScenarioArgs::to_args`] the one conversion back into arguments (the
-//! launcher hands them to its roles and domain launchers that way).
+//! The scenario flags, written once, in three parts flattened (`#[command(flatten)]`) into the
+//! commands that use them: [`ScenarioArgs`] (`--scenario`, `--steps`, `--seed`, `--delays`,
+//! `--fault`, ...) into every command that runs a scenario and every deployment role;
+//! [`GainArgs`] (`--gain`, `--gains FILE`, `--allow-unstable`) into every command that runs
+//! gains (not `design`, which makes them, nor a role, which runs the launcher's);
+//! [`TrialsArgs`] (`--trials`) into the Monte Carlo commands. [`ScenarioArgs::overrides_with`]
+//! is the one conversion into [`Overrides`] and [`ScenarioArgs::to_args`] the one conversion
+//! back into arguments (the launcher hands them to its roles and domain launchers that way).
 
 use std::path::PathBuf;
 
@@ -11,7 +14,7 @@ use clap::Args;
 use crate::run::link_model::{Processing, Variation};
 use crate::run::scenario::{parse_on_off, DelaySpec, GainMethod, Overrides};
 
-/// Options shared by every command that runs a scenario.
+/// Options shared by every command that runs a scenario (and every deployment role).
 #[derive(Args, Clone, Debug, Default)]
 pub struct ScenarioArgs {
     /// Scenario TOML file (default: the built-in paper scenario, ipc_config/paper.toml).
@@ -20,18 +23,12 @@ pub struct ScenarioArgs {
     /// Number of time steps (overrides the scenario).
     #[arg(long)]
     pub steps: Option<u64>,
-    /// Number of Monte Carlo trials (overrides the scenario).
-    #[arg(long)]
-    pub trials: Option<u64>,
     /// Seed of the truth and measurement noise (overrides the scenario).
     #[arg(long)]
     pub seed: Option<u64>,
     /// Override every link's delay: constant:D, zero, uniform:TAUBAR[:SEED].
     #[arg(long, value_name = "SPEC")]
     pub delays: Option<DelaySpec>,
-    /// Override the gain method: lmi, tuned, file, optimal, robust-optimal, local.
-    #[arg(long, value_name = "METHOD")]
-    pub gain: Option<GainMethod>,
     /// Inject a fault: KIND:SENSOR:START[:END]:MAGNITUDE, KIND = bias (offset, m^2), stuck (value
     /// frozen) or noise (variance factor); e.g. bias:2:400:2.5. Repeatable.
     #[arg(long = "fault", value_name = "SPEC")]
@@ -52,15 +49,47 @@ pub struct ScenarioArgs {
     pub drop: Option<f64>,
 }
 
+/// The gain options of every command that runs gains.
+#[derive(Args, Clone, Debug, Default)]
+pub struct GainArgs {
+    /// Override the gain method: lmi, tuned, file, optimal, robust-optimal, local.
+    #[arg(long, value_name = "METHOD")]
+    pub gain: Option<GainMethod>,
+    /// Run the gains of this gains file (written by `delaytrack design`) instead of the
+    /// scenario's (the `file` method with this path, relative to the current folder).
+    #[arg(long, value_name = "FILE", conflicts_with = "gain")]
+    pub gains: Option<PathBuf>,
+    /// Run a gains file whose closed loop is not stable (spectral radius >= 1 for the
+    /// scenario's delays); refused otherwise.
+    #[arg(long)]
+    pub allow_unstable: bool,
+}
+
+/// The Monte Carlo option of the commands that run several trials.
+#[derive(Args, Clone, Debug, Default)]
+pub struct TrialsArgs {
+    /// Number of Monte Carlo trials (overrides the scenario).
+    #[arg(long)]
+    pub trials: Option<u64>,
+}
+
 impl ScenarioArgs {
-    /// The overrides these flags make to the scenario file.
+    /// The overrides these flags make to the scenario file, with no gain flags and the
+    /// scenario's trials (a deployment role, `design`).
     pub fn overrides(&self) -> Overrides {
+        self.overrides_with(&GainArgs::default(), None)
+    }
+
+    /// The overrides these flags, the gain flags `g` and `--trials` make to the scenario file.
+    pub fn overrides_with(&self, g: &GainArgs, trials: Option<u64>) -> Overrides {
         Overrides {
             steps: self.steps,
-            trials: self.trials,
+            trials,
             seed: self.seed,
             delays: self.delays.clone(),
-            gain: self.gain,
+            gain: g.gain,
+            gains_file: g.gains.clone(),
+            allow_unstable: g.allow_unstable,
             alpha: None,
             faults: self.faults.clone(),
             fdi: self.fdi,
@@ -83,10 +112,8 @@ impl ScenarioArgs {
         };
         opt("--scenario", self.scenario.as_ref().map(|s| s.display().to_string()));
         opt("--steps", self.steps.map(|v| v.to_string()));
-        opt("--trials", self.trials.map(|v| v.to_string()));
         opt("--seed", self.seed.map(|v| v.to_string()));
         opt("--delays", self.delays.as_ref().and_then(DelaySpec::to_override));
-        opt("--gain", self.gain.map(|g| g.as_str().to_string()));
         for f in &self.faults {
             opt("--fault", Some(f.clone()));
         }
@@ -118,13 +145,11 @@ mod tests {
     /// Every flag, set and unset, survives parse -> `to_args` -> parse.
     #[test]
     fn every_flag_round_trips_through_to_args() {
-        let flags: [&[&str]; 12] = [
+        let flags: [&[&str]; 10] = [
             &["--scenario", "ipc_config/paper.toml"],
             &["--steps", "17"],
-            &["--trials", "3"],
             &["--seed", "99"],
             &["--delays", "uniform:4:7"],
-            &["--gain", "robust-optimal"],
             &["--fault", "bias:2:400:2.5", "--fault", "stuck:0:10:20:1"],
             &["--fdi", "off"],
             &["--variation", "bursty"],

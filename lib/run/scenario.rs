@@ -12,7 +12,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::math::fdi::FdiSpec;
-use crate::math::gain::ResolvedGains;
+use crate::math::gain::{GainError, ResolvedGains};
 use crate::math::linalg::numerical_rank;
 use crate::math::measurement::{Dbar_block, H_matrix, NoiseModel};
 use crate::math::model::Ncv;
@@ -418,6 +418,12 @@ pub struct GainSpec {
     /// LMI decay bound; default: the best found by bisection.
     #[serde(default)]
     pub alpha: Option<f64>,
+    /// `path` came from `--gains FILE` (relative to the current folder), not from the file.
+    #[serde(skip)]
+    pub from_flag: bool,
+    /// `--allow-unstable`: a gains file whose closed loop is unstable is run anyway.
+    #[serde(skip)]
+    pub allow_unstable: bool,
 }
 
 /// The whole scenario file.
@@ -472,6 +478,10 @@ pub struct Overrides {
     pub delays: Option<DelaySpec>,
     /// `--gain`.
     pub gain: Option<GainMethod>,
+    /// `--gains FILE`: the `file` method with this path (relative to the current folder).
+    pub gains_file: Option<PathBuf>,
+    /// `--allow-unstable`.
+    pub allow_unstable: bool,
     /// `--alpha`: the LMI decay bound (`gains.alpha`).
     pub alpha: Option<f64>,
     /// `--fault KIND:SENSOR:START[:END]:MAGNITUDE`, added to the scenario's `[[faults]]`.
@@ -629,9 +639,11 @@ impl Scenario {
 
     fn with_overrides(mut spec: ScenarioSpec, source: Source, ov: &Overrides) -> Result<Self, ScenarioError> {
         if let Some(s) = ov.steps {
+            check_count("--steps", s, MAX_STEPS)?;
             spec.steps = s;
         }
         if let Some(t) = ov.trials {
+            check_count("--trials", t, MAX_TRIALS)?;
             spec.trials = t;
         }
         if let Some(s) = ov.seed {
@@ -643,6 +655,12 @@ impl Scenario {
         if let Some(g) = ov.gain {
             spec.gains.method = g;
         }
+        if let Some(p) = &ov.gains_file {
+            spec.gains.method = GainMethod::File;
+            spec.gains.path = Some(p.display().to_string());
+            spec.gains.from_flag = true;
+        }
+        spec.gains.allow_unstable = ov.allow_unstable;
         if let Some(a) = ov.alpha {
             check_scalar("--alpha", a, true)?;
             spec.gains.alpha = Some(a);
@@ -659,32 +677,7 @@ impl Scenario {
 
     /// Validates and resolves a parsed scenario.
     pub fn resolve(spec: ScenarioSpec, source: Source) -> Result<Self, ScenarioError> {
-        if !(spec.T.is_finite() && spec.T > 0.0 && spec.T <= MAX_ABS) {
-            return Err(field(
-                "T",
-                format!("sampling period must be a finite number > 0 and at most {MAX_ABS:e}, got {:?}", spec.T),
-            ));
-        }
-        for (f, v) in [("noise.sigma_q", spec.noise.sigma_q), ("noise.sigma_r", spec.noise.sigma_r)] {
-            if !(0.0..=MAX_ABS).contains(&v) {
-                return Err(field(
-                    f,
-                    format!("noise standard deviation must be finite, >= 0 and at most {MAX_ABS:e}, got {v:?}"),
-                ));
-            }
-        }
-        if !(1..=MAX_STEPS).contains(&spec.steps) {
-            return Err(field("steps", format!("must be in 1..={MAX_STEPS}, got {}", spec.steps)));
-        }
-        if !(1..=MAX_TRIALS).contains(&spec.trials) {
-            return Err(field("trials", format!("must be in 1..={MAX_TRIALS}, got {}", spec.trials)));
-        }
-        if let Some(a) = spec.gains.alpha {
-            check_scalar("gains.alpha", a, true)?;
-        }
-        if spec.gains.method == GainMethod::File && spec.gains.path.is_none() {
-            return Err(field("gains.path", "required when gains.method = \"file\""));
-        }
+        check_run(&spec)?;
         let positions = resolve_sensors(&spec.sensors)?;
         let n = positions.len();
         let graph = match &spec.topology {
@@ -742,22 +735,7 @@ impl Scenario {
         for (n, f) in spec.faults.iter().enumerate() {
             f.validate(&graph, &format!("faults[{n}]"))?;
         }
-        let fdi = spec.fdi.clone();
-        if fdi.window == 0 {
-            return Err(field("fdi.window", "must be at least 1"));
-        }
-        if !(fdi.p_fa > 0.0 && fdi.p_fa < 1.0) {
-            return Err(field("fdi.p_fa", format!("a probability in (0, 1), got {}", fdi.p_fa)));
-        }
-        if !(0.0..=1.0).contains(&fdi.downweight) {
-            return Err(field("fdi.downweight", format!("a fraction in [0, 1], got {}", fdi.downweight)));
-        }
-        if fdi.enabled && spec.noise.model != NoiseModel::Tdoa {
-            return Err(field("fdi.enabled", "the test's innovation covariance needs noise.model = \"tdoa\""));
-        }
-        if fdi.enabled && spec.noise.sigma_r <= 0.0 {
-            return Err(field("fdi.enabled", "the test needs measurement noise: noise.sigma_r > 0"));
-        }
+        let fdi = check_fdi(&spec)?;
         let links = spec.links.resolve()?;
         Ok(Scenario {
             links,
@@ -806,35 +784,109 @@ impl Scenario {
     }
 
     /// Reads the gains file named by `gains.path` (relative to the scenario's folder; the
-    /// built-in scenario carries its own).
+    /// built-in scenario carries its own) or by `--gains FILE` (relative to the current folder).
+    /// A file designed for other sensor positions is refused naming the first that differs.
     pub fn read_gains_file(&self) -> Result<ResolvedGains, ScenarioError> {
         let name =
             self.gains.path.clone().ok_or_else(|| field("gains.path", "required when gains.method = \"file\""))?;
+        let read = |p: &Path| std::fs::read_to_string(p).map(|t| (t, p.display().to_string()));
         let (text, shown) = match &self.source {
+            _ if self.gains.from_flag => read(Path::new(&name))
+                .map_err(|e| ScenarioError::Flag { flag: format!("--gains {name}"), msg: e.to_string() })?,
             Source::BuiltIn if name == "paper-gains.json" => {
                 (PAPER_GAINS_JSON.to_string(), "built-in paper-gains.json".to_string())
             }
-            Source::BuiltIn => {
-                let p = PathBuf::from(&name);
-                (
-                    std::fs::read_to_string(&p).map_err(|e| field("gains.path", format!("{}: {e}", p.display())))?,
-                    p.display().to_string(),
-                )
-            }
+            Source::BuiltIn => read(Path::new(&name)).map_err(|e| field("gains.path", format!("{name}: {e}")))?,
             Source::File(f) => {
-                let p = f.parent().unwrap_or(Path::new(".")).join(&name);
-                (
-                    std::fs::read_to_string(&p).map_err(|e| field("gains.path", format!("{}: {e}", p.display())))?,
-                    p.display().to_string(),
-                )
+                let dir = f.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
+                let p = dir.join(&name);
+                read(&p).map_err(|e| {
+                    let whence = match Path::new(&name).is_relative() {
+                        true => format!(" (\"{name}\" is relative to the scenario's folder {})", dir.display()),
+                        false => String::new(),
+                    };
+                    field("gains.path", format!("{}: {e}{whence}", p.display()))
+                })?
             }
         };
         let g = ResolvedGains::parse(&text, &shown, &self.system.graph)?;
-        if !g.record.positions.is_empty() && g.record.positions != self.system.positions {
-            tracing::warn!("gains file {shown} was designed for other sensor positions than this scenario's");
+        let (theirs, ours) = (&g.record.positions, &self.system.positions);
+        if !theirs.is_empty() && theirs != ours {
+            let i = (0..theirs.len().max(ours.len())).find(|&i| theirs.get(i) != ours.get(i)).unwrap_or(0);
+            let at = |p: Option<&[f64; 3]>| p.map_or("absent".to_string(), |p| format!("at {p:?}"));
+            return Err(GainError::File {
+                path: shown,
+                msg: format!(
+                    "designed for other sensor positions: sensor {i} is {} in the file, {} in the scenario (design gains for this scenario with `delaytrack design`)",
+                    at(theirs.get(i)),
+                    at(ours.get(i))
+                ),
+            }
+            .into());
         }
         Ok(g)
     }
+}
+
+/// A count given on the command line (`--steps`, `--trials`) is in `1..=max`.
+fn check_count(flag: &str, v: u64, max: u64) -> Result<(), ScenarioError> {
+    match v {
+        0 => Err(ScenarioError::Flag { flag: format!("{flag} 0"), msg: "must be at least 1".into() }),
+        v if v > max => Err(ScenarioError::Flag { flag: format!("{flag} {v}"), msg: format!("must be at most {max}") }),
+        _ => Ok(()),
+    }
+}
+
+/// The run's own fields of a scenario: the sampling period, the noise, steps, trials, the gains.
+fn check_run(spec: &ScenarioSpec) -> Result<(), ScenarioError> {
+    if !(spec.T.is_finite() && spec.T > 0.0 && spec.T <= MAX_ABS) {
+        return Err(field(
+            "T",
+            format!("sampling period must be a finite number > 0 and at most {MAX_ABS:e}, got {:?}", spec.T),
+        ));
+    }
+    for (f, v) in [("noise.sigma_q", spec.noise.sigma_q), ("noise.sigma_r", spec.noise.sigma_r)] {
+        if !(0.0..=MAX_ABS).contains(&v) {
+            return Err(field(
+                f,
+                format!("noise standard deviation must be finite, >= 0 and at most {MAX_ABS:e}, got {v:?}"),
+            ));
+        }
+    }
+    if !(1..=MAX_STEPS).contains(&spec.steps) {
+        return Err(field("steps", format!("must be in 1..={MAX_STEPS}, got {}", spec.steps)));
+    }
+    if !(1..=MAX_TRIALS).contains(&spec.trials) {
+        return Err(field("trials", format!("must be in 1..={MAX_TRIALS}, got {}", spec.trials)));
+    }
+    if let Some(a) = spec.gains.alpha {
+        check_scalar("gains.alpha", a, true)?;
+    }
+    if spec.gains.method == GainMethod::File && spec.gains.path.is_none() {
+        return Err(field("gains.path", "required when gains.method = \"file\""));
+    }
+    Ok(())
+}
+
+/// The `[fdi]` table of a scenario, checked against its noise.
+fn check_fdi(spec: &ScenarioSpec) -> Result<FdiSpec, ScenarioError> {
+    let fdi = spec.fdi.clone();
+    if fdi.window == 0 {
+        return Err(field("fdi.window", "must be at least 1"));
+    }
+    if !(fdi.p_fa > 0.0 && fdi.p_fa < 1.0) {
+        return Err(field("fdi.p_fa", format!("a probability in (0, 1), got {}", fdi.p_fa)));
+    }
+    if !(0.0..=1.0).contains(&fdi.downweight) {
+        return Err(field("fdi.downweight", format!("a fraction in [0, 1], got {}", fdi.downweight)));
+    }
+    if fdi.enabled && spec.noise.model != NoiseModel::Tdoa {
+        return Err(field("fdi.enabled", "the test's innovation covariance needs noise.model = \"tdoa\""));
+    }
+    if fdi.enabled && spec.noise.sigma_r <= 0.0 {
+        return Err(field("fdi.enabled", "the test needs measurement noise: noise.sigma_r > 0"));
+    }
+    Ok(fdi)
 }
 
 fn resolve_sensors(s: &SensorsSpec) -> Result<Vec<[f64; 3]>, ScenarioError> {

@@ -13,8 +13,9 @@ pub use crate::deploy::launch::{LaunchArgs, DEFAULT_LAUNCH_OUT};
 #[derive(Parser)]
 #[command(name = "delaytrack", version, about = "Delay-tolerant distributed target tracking with linear TDOA over sensor networks", long_about = None)]
 pub struct Cli {
-    /// No progress bars.
-    #[arg(long, short, global = true)]
+    /// No progress bars (given before a command that shows them, or to the bare `delaytrack`;
+    /// those commands also take it after their name).
+    #[arg(long, short)]
     pub quiet: bool,
     #[command(subcommand)]
     /// Without a subcommand: `launch` the built-in paper scenario as separate processes
@@ -22,7 +23,16 @@ pub struct Cli {
     pub cmd: Option<Cmd>,
 }
 
-pub use crate::run::overrides::ScenarioArgs;
+pub use crate::run::overrides::{GainArgs, ScenarioArgs, TrialsArgs};
+
+/// The option of the commands that show progress bars (not `watch`, `clean`, `plot`, `smoke`,
+/// the roles).
+#[derive(Args, Clone, Copy, Debug, Default)]
+pub struct ProgressArgs {
+    /// No progress bars (they are hidden anyway when stderr is not a terminal).
+    #[arg(long, short)]
+    pub quiet: bool,
+}
 
 #[derive(Subcommand)]
 pub enum Cmd {
@@ -30,6 +40,12 @@ pub enum Cmd {
     Simulate {
         #[command(flatten)]
         sc: ScenarioArgs,
+        #[command(flatten)]
+        gain: GainArgs,
+        #[command(flatten)]
+        mc: TrialsArgs,
+        #[command(flatten)]
+        progress: ProgressArgs,
         /// Output folder.
         #[arg(long, default_value = "out")]
         out: PathBuf,
@@ -38,6 +54,10 @@ pub enum Cmd {
     Analyze {
         #[command(flatten)]
         sc: ScenarioArgs,
+        #[command(flatten)]
+        gain: GainArgs,
+        #[command(flatten)]
+        progress: ProgressArgs,
         /// Print one JSON object instead of text.
         #[arg(long)]
         json: bool,
@@ -49,6 +69,11 @@ pub enum Cmd {
     Design {
         #[command(flatten)]
         sc: ScenarioArgs,
+        #[command(flatten)]
+        progress: ProgressArgs,
+        /// Refused: `design` takes its method with `--method` (hidden, here for its message).
+        #[arg(long, value_name = "METHOD", hide = true, value_parser = refuse_design_gain)]
+        gain: Option<String>,
         /// Design method: lmi (needs the `lmi` feature), tuned, optimal, robust-optimal or local.
         #[arg(long)]
         method: GainMethod,
@@ -71,11 +96,19 @@ pub enum Cmd {
     Bench {
         #[command(flatten)]
         args: BenchArgs,
+        #[command(flatten)]
+        progress: ProgressArgs,
     },
     /// Reproduce the paper's simulation section (taubar = 0, 8, 20): figures and report.md.
     Paper {
         #[command(flatten)]
         sc: ScenarioArgs,
+        #[command(flatten)]
+        gain: GainArgs,
+        #[command(flatten)]
+        mc: TrialsArgs,
+        #[command(flatten)]
+        progress: ProgressArgs,
         /// Output folder.
         #[arg(long, default_value = "out-paper")]
         out: PathBuf,
@@ -104,6 +137,8 @@ pub enum Cmd {
     Launch {
         #[command(flatten)]
         args: LaunchArgs,
+        #[command(flatten)]
+        progress: ProgressArgs,
     },
     /// Watch a running launch live: a terminal view of its monitor service (progress, MSE,
     /// every sensor's error, hop latency, late ticks, lost samples). It never slows the run.
@@ -168,6 +203,12 @@ pub enum Cmd {
     Compare {
         #[command(flatten)]
         sc: ScenarioArgs,
+        #[command(flatten)]
+        gain: GainArgs,
+        #[command(flatten)]
+        mc: TrialsArgs,
+        #[command(flatten)]
+        progress: ProgressArgs,
         /// Iteration cap of the matrix-weight design of `consensus_matrix_weights` (0: leave
         /// the method out).
         #[arg(long, default_value_t = crate::run::gains::MATRIX_ITERATIONS)]
@@ -181,6 +222,12 @@ pub enum Cmd {
     Links {
         #[command(flatten)]
         sc: ScenarioArgs,
+        #[command(flatten)]
+        gain: GainArgs,
+        #[command(flatten)]
+        mc: TrialsArgs,
+        #[command(flatten)]
+        progress: ProgressArgs,
         /// Drop probabilities of the sweep.
         #[arg(long, value_delimiter = ',', default_value = "0,0.1,0.2,0.3,0.4,0.5")]
         drops: Vec<f64>,
@@ -192,6 +239,10 @@ pub enum Cmd {
     Filter {
         #[command(flatten)]
         sc: ScenarioArgs,
+        #[command(flatten)]
+        gain: GainArgs,
+        #[command(flatten)]
+        progress: ProgressArgs,
         /// Recorded measurements CSV.
         #[arg(long, value_name = "FILE")]
         measurements: PathBuf,
@@ -206,6 +257,8 @@ pub enum Cmd {
 pub struct BenchArgs {
     #[command(flatten)]
     pub sc: ScenarioArgs,
+    #[command(flatten)]
+    pub gain: GainArgs,
     /// Repetitions per figure.
     #[arg(long, default_value_t = 5)]
     pub reps: usize,
@@ -322,7 +375,23 @@ impl Cmd {
     /// [`DEFAULT_LAUNCH_OUT`]
     /// (lock-step, compared with the in-process run).
     pub fn default_launch() -> Cmd {
-        Cmd::Launch { args: LaunchArgs::default() }
+        Cmd::Launch { args: LaunchArgs::default(), progress: ProgressArgs::default() }
+    }
+
+    /// The progress option of a command that shows progress bars; `None` for the others.
+    pub fn progress(&self) -> Option<ProgressArgs> {
+        match self {
+            Cmd::Simulate { progress, .. }
+            | Cmd::Analyze { progress, .. }
+            | Cmd::Design { progress, .. }
+            | Cmd::Bench { progress, .. }
+            | Cmd::Paper { progress, .. }
+            | Cmd::Launch { progress, .. }
+            | Cmd::Compare { progress, .. }
+            | Cmd::Links { progress, .. }
+            | Cmd::Filter { progress, .. } => Some(*progress),
+            Cmd::Plot { .. } | Cmd::Watch { .. } | Cmd::Clean { .. } | Cmd::Smoke { .. } | Cmd::Role(_) => None,
+        }
     }
 
     /// Whether the command runs or is part of a deployment (launch, watch, a role): those keep
@@ -330,6 +399,14 @@ impl Cmd {
     pub fn is_deployment(cmd: Option<&Cmd>) -> bool {
         matches!(cmd, None | Some(Cmd::Launch { .. } | Cmd::Watch { .. } | Cmd::Role(_) | Cmd::Smoke { .. }))
     }
+}
+
+/// `design --gain`: the method of `design` is `--method`; `--gain` (the method a command runs)
+/// is refused with that.
+fn refuse_design_gain(v: &str) -> Result<String, String> {
+    Err(format!(
+        "design takes the method it designs with --method (--method {v}); --gain is the method other commands run"
+    ))
 }
 
 /// The consensus weights `design` writes (`--weights`).

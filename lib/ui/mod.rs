@@ -14,6 +14,8 @@ pub mod paper;
 pub mod simulate;
 pub mod watch;
 
+use std::io::Write as _;
+
 /// The text written by `f` (writing to a `String` cannot fail).
 pub(crate) fn text(f: impl FnOnce(&mut String) -> std::fmt::Result) -> String {
     let mut s = String::new();
@@ -48,6 +50,8 @@ pub fn init_logging() {
     tracing_subscriber::fmt()
         .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()))
         .with_writer(std::io::stderr)
+        // a log line that cannot be written (a full disk) is lost, never a panic
+        .log_internal_errors(false)
         .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()) && std::env::var_os("NO_COLOR").is_none())
         .init();
 }
@@ -67,7 +71,8 @@ pub fn role_main(
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("error: {e}");
+            // stderr may be a full disk or a closed pipe: the exit code still says it
+            let _ = writeln!(std::io::stderr(), "error: {e}");
             std::process::ExitCode::from(e.exit_code().clamp(1, 255) as u8)
         }
     }
@@ -163,11 +168,11 @@ mod tests {
         assert!(cli.cmd.is_none() && Cmd::is_deployment(cli.cmd.as_ref()));
         // the bare command, `launch` and `watch` all use the same folder
         let out_of = |args: &[&str]| match Cli::try_parse_from(args).expect("parses").cmd {
-            Some(Cmd::Launch { args: LaunchArgs { out, .. } } | Cmd::Watch { out, .. }) => out,
+            Some(Cmd::Launch { args: LaunchArgs { out, .. }, .. } | Cmd::Watch { out, .. }) => out,
             _ => panic!("not a launch or watch"),
         };
         match Cmd::default_launch() {
-            Cmd::Launch { args: LaunchArgs { out, no_verify, hosts, .. } } => {
+            Cmd::Launch { args: LaunchArgs { out, no_verify, hosts, .. }, .. } => {
                 assert_eq!(out, Path::new("out-launch"));
                 assert_eq!(out, out_of(&["delaytrack", "launch"]));
                 assert_eq!(out, out_of(&["delaytrack", "watch"]));
