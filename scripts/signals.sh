@@ -49,5 +49,5 @@ for case in launcher:INT launcher:TERM launcher:HUP launcher:KILL node:STOP1 nod
   printf '%-34s %5s %9.2f %10s %s\n' "$case" "$rc" "$(echo "$t1 - $t0" | bc)" "$same" "children $live, shm files $shm $root"
   for p in $pids; do alive "$p" && kill -KILL "$p"; done
 done
-"$bin" -q clean > /dev/null
+"$bin" clean > /dev/null
 rm -rf "$work"

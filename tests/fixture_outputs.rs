@@ -17,8 +17,8 @@ fn fixture_dir() -> PathBuf {
 }
 
 fn run(args: &[&str], dir: &Path) -> String {
-    let out =
-        Command::new(env!("CARGO_BIN_EXE_delaytrack")).arg("--quiet").args(args).current_dir(dir).output().unwrap();
+    // no progress bars: stderr is not a terminal
+    let out = Command::new(env!("CARGO_BIN_EXE_delaytrack")).args(args).current_dir(dir).output().unwrap();
     assert!(out.status.success(), "delaytrack {args:?}: {}", String::from_utf8_lossy(&out.stderr));
     String::from_utf8(out.stdout).unwrap()
 }
@@ -34,7 +34,8 @@ fn write_outputs(dir: &Path) {
     let a = run(&["analyze", "--json", "--steps", "40"], dir);
     std::fs::write(dir.join("analyze.json"), a).unwrap();
     run(&["design", "--method", "tuned", "--delays", "constant:1", "--out", "gains-tuned.json"], dir);
-    run(&[&["filter"][..], &small, &["--measurements", "simulate/measurements.csv", "--out", "filter"]].concat(), dir);
+    // filter takes its trials from the recorded file
+    run(&["filter", "--steps", "40", "--measurements", "simulate/measurements.csv", "--out", "filter"], dir);
     run(&["plot", "simulate", "--out", "plot"], dir);
     run(&[&["compare"][..], &small, &["--delays", "constant:1", "--out", "compare"]].concat(), dir);
 }

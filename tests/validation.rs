@@ -367,7 +367,7 @@ fn cases() -> Vec<Case> {
             name: "--steps 10^18",
             text: BASE.into(),
             args: &["simulate", "--quiet", "--steps", "1000000000000000000", "--out", "out"],
-            needle: "`steps`",
+            needle: "--steps 1000000000000000000: must be at most",
         },
         Case { name: "steps < 0", text: replace("steps = 20", "steps = -5"), args: SIM_FILE_COUNTS, needle: "steps" },
         Case {

@@ -76,6 +76,8 @@ pub fn replay(sc: &Scenario, measurements: &Path, out: &Path, ui: Ui) -> Result<
         OutputError::Io(io) => CommandError::Input(format!("--measurements {}: {}", measurements.display(), io.source)),
         e => e.into(),
     })?;
+    // the trials are the recorded file's (scenario.json says how many were filtered)
+    let sc = &Scenario { trials: rec.len() as u64, ..sc.clone() };
     let gains = resolve_gains(sc, ui)?;
     let sc = &*sc.with_weights_of(&gains);
     std::fs::create_dir_all(out).map_err(|e| OutputError::io(out, e))?;
