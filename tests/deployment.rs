@@ -11,6 +11,8 @@ use std::process::{Child, Command, Output, Stdio};
 use std::sync::{Arc, Mutex, OnceLock};
 use std::time::{Duration, Instant};
 
+use delaytrack::deploy::lifecycle::proc_state;
+
 #[path = "common/matrix_weights.rs"]
 mod common;
 #[path = "common/geo64.rs"]
@@ -30,13 +32,6 @@ fn delaytrack() -> Command {
 fn json(p: &Path) -> serde_json::Value {
     let text = std::fs::read_to_string(p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
     serde_json::from_str(&text).unwrap()
-}
-
-/// The scheduler state of `pid` from /proc (`R`, `S`, `T` stopped, `Z` zombie, ...).
-fn proc_state(pid: u32) -> Option<char> {
-    std::fs::read_to_string(format!("/proc/{pid}/stat"))
-        .ok()
-        .and_then(|s| s.rfind(')').and_then(|i| s[i + 1..].trim_start().chars().next()))
 }
 
 /// Whether `pid` runs (a zombie, dead but not yet reaped by whoever inherited it, does not).
