@@ -103,11 +103,81 @@ pub fn launch_hosts(o: &LaunchOptions, h: &HostsOptions) -> Result<HostsReport, 
     install_stop_handler();
     let base = base_config(o.args.iox_config.as_deref())?;
     check_root_safety(&base_root(&base))?;
+    let p = prepare(o, h)?;
+    let me = std::env::current_exe().map_err(|e| IpcError::io(Path::new("the current executable"), e))?;
+    let sc_args = o.args.children_sc()?.to_args();
+    let started = start_domains(o, &p, &me, &sc_args);
+    let names: Vec<String> = p.file.hosts.iter().map(|h| h.name.clone()).collect();
+    let ended = wait_domains(o, &p, &names, started);
+    // a killed domain could not remove its shared memory: every launch that is no longer alive
+    let sweep = sweep_stale(&base, None);
+    for l in &sweep.cleaned {
+        tracing::info!("removed the resources of launch {l}, which could not clean up itself");
+    }
+    let mut json = hosts_json(&p, &ended);
+    let out = &p.out;
+    if let Some(s) = ended.stopped_by {
+        output::write_json(&out.join("hosts.json"), &json)?;
+        return Err(IpcError::Stopped(
+            format!("launch --hosts {} stopped by {}: every domain stopped and reaped", h.hosts, signal_name(s)),
+            128 + s,
+        ));
+    }
+    if !ended.failures.is_empty() {
+        output::write_json(&out.join("hosts.json"), &json)?;
+        let left = if sweep.left.is_empty() {
+            "shared memory removed".to_string()
+        } else {
+            format!("shared-memory files left: {}", sweep.left.join(", "))
+        };
+        return Err(IpcError::Child(format!(
+            "launch --hosts {} failed: {}; {left} (logs in {})",
+            h.hosts,
+            ended.failures.join("; then "),
+            p.logs.display()
+        )));
+    }
+    // the supervisor's domain wrote the results; a copy at the top of the output folder
+    let h0 = out.join(&names[0]);
+    for f in SHARED_FILES.iter().chain(&["summary.json", "fdi.csv"]) {
+        if h0.join(f).is_file() {
+            std::fs::copy(h0.join(f), out.join(f)).map_err(|e| IpcError::io(&out.join(f), e))?;
+        }
+    }
+    let lj: LaunchJson = read_json(&h0.join("launch.json"))?;
+    json.verification = lj.verification;
+    output::write_json(&out.join("hosts.json"), &json)?;
+    let summary: DeploymentSummary = read_json(&h0.join("summary.json"))?;
+    let verdict = super::launch::Verdict::of(json.verification.as_ref(), Some(&summary), o.args.max_late_ticks);
+    Ok(HostsReport { json, summary, out: p.out, verdict })
+}
+
+/// A JSON file a domain wrote.
+fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T, IpcError> {
+    let text = std::fs::read_to_string(path).map_err(|e| IpcError::io(path, e))?;
+    serde_json::from_str(&text).map_err(|e| IpcError::Child(format!("{}: {e}", path.display())))
+}
+
+/// A `--hosts` launch prepared: the scenario, the placement, the output folder with the gains
+/// and the deployment file every domain launcher reads.
+struct Prepared {
+    sc: Scenario,
+    place: Vec<usize>,
+    out: PathBuf,
+    gains_path: PathBuf,
+    dep_path: PathBuf,
+    file: DeploymentFile,
+    run: String,
+    logs: PathBuf,
+}
+
+/// Loads the scenario, places the sensors, resolves the gains once, and writes `gains.json` and
+/// `deployment.toml` into a fresh output folder.
+fn prepare(o: &LaunchOptions, h: &HostsOptions) -> Result<Prepared, IpcError> {
     let mut sc = Scenario::load(o.args.sc.scenario.as_deref(), &o.args.sc.overrides_with(&o.args.gain, None))?;
     sc.trials = 1;
     check_limits(&sc)?;
-    let n = sc.n();
-    let place = placement(h.placement.as_deref(), n, h.hosts)?;
+    let place = placement(h.placement.as_deref(), sc.n(), h.hosts)?;
     let gains = super::launch::launch_gains(o, &sc)?;
     std::fs::create_dir_all(&o.args.out).map_err(|e| IpcError::io(&o.args.out, e))?;
     let out = o.args.out.canonicalize().map_err(|e| IpcError::io(&o.args.out, e))?;
@@ -131,45 +201,61 @@ pub fn launch_hosts(o: &LaunchOptions, h: &HostsOptions) -> Result<HostsReport, 
     let dep_path = out.join("deployment.toml");
     let text = toml::to_string(&file).map_err(|e| IpcError::Input(format!("deployment file: {e}")))?;
     std::fs::write(&dep_path, text).map_err(|e| IpcError::io(&dep_path, e))?;
-
-    let me = std::env::current_exe().map_err(|e| IpcError::io(Path::new("the current executable"), e))?;
-    let sc_args = o.args.children_sc()?.to_args();
     let logs = out.join("logs");
     std::fs::create_dir_all(&logs).map_err(|e| IpcError::io(&logs, e))?;
+    Ok(Prepared { sc, place, out, gains_path, dep_path, file, run, logs })
+}
+
+/// The domain launchers started: their pids and logs, the channel their exits arrive on, and
+/// why the next one could not be started, if one could not.
+struct Started {
+    pids: Vec<u32>,
+    log_paths: Vec<PathBuf>,
+    rx: mpsc::Receiver<(usize, std::io::Result<ExitStatus>)>,
+    start_error: Option<String>,
+}
+
+/// The arguments of domain `d`'s launcher (`delaytrack launch --deployment ... --host ...`).
+fn domain_args(o: &LaunchOptions, p: &Prepared, d: usize, sc_args: &[String]) -> Vec<String> {
+    let host = &p.file.hosts[d];
+    let mut args: Vec<String> = vec!["launch".into()];
+    args.extend(sc_args.iter().cloned());
+    for (k, v) in [
+        ("--deployment", p.dep_path.display().to_string()),
+        ("--host", host.name.clone()),
+        ("--out", p.out.join(&host.name).display().to_string()),
+        ("--gains", p.gains_path.display().to_string()),
+        ("--mode", o.args.mode.as_str().to_string()),
+        ("--period-ms", o.args.period_ms.to_string()),
+        ("--timeout-s", o.args.timeout_s.to_string()),
+        ("--spin-us", o.args.spin_us.to_string()),
+    ] {
+        args.extend([k.to_string(), v]);
+    }
+    if let Some(c) = &o.args.iox_config {
+        args.extend(["--iox-config".into(), c.display().to_string()]);
+    }
+    if let Some(b) = &o.args.bin_dir {
+        args.extend(["--bin-dir".into(), b.display().to_string()]);
+    }
+    if o.verify.is_none() || d != 0 {
+        args.push("--no-verify".into());
+    }
+    args
+}
+
+/// Starts one launcher per domain, each ended with the parent (PDEATHSIG) and logged into
+/// `logs/<host>.log`; a thread per child sends its exit.
+fn start_domains(o: &LaunchOptions, p: &Prepared, me: &Path, sc_args: &[String]) -> Started {
     let (tx, rx) = mpsc::channel::<(usize, std::io::Result<ExitStatus>)>();
+    let mut st = Started { pids: Vec::new(), log_paths: Vec::new(), rx, start_error: None };
     let launcher = std::process::id();
-    let mut pids = Vec::new();
-    let mut log_paths = Vec::new();
-    let mut start_error = None;
-    for (d, host) in file.hosts.iter().enumerate() {
-        let dom_out = out.join(&host.name);
-        let log = logs.join(format!("{}.log", host.name));
-        let mut args: Vec<String> = vec!["launch".into()];
-        args.extend(sc_args.iter().cloned());
-        for (k, v) in [
-            ("--deployment", dep_path.display().to_string()),
-            ("--host", host.name.clone()),
-            ("--out", dom_out.display().to_string()),
-            ("--gains", gains_path.display().to_string()),
-            ("--mode", o.args.mode.as_str().to_string()),
-            ("--period-ms", o.args.period_ms.to_string()),
-            ("--timeout-s", o.args.timeout_s.to_string()),
-            ("--spin-us", o.args.spin_us.to_string()),
-        ] {
-            args.extend([k.to_string(), v]);
-        }
-        if let Some(c) = &o.args.iox_config {
-            args.extend(["--iox-config".into(), c.display().to_string()]);
-        }
-        if let Some(b) = &o.args.bin_dir {
-            args.extend(["--bin-dir".into(), b.display().to_string()]);
-        }
-        if o.verify.is_none() || d != 0 {
-            args.push("--no-verify".into());
-        }
+    for (d, host) in p.file.hosts.iter().enumerate() {
+        let log = p.logs.join(format!("{}.log", host.name));
+        let args = domain_args(o, p, d, sc_args);
         let spawned = std::fs::File::create(&log).map_err(|e| IpcError::io(&log, e)).and_then(|f| {
             let f2 = f.try_clone().map_err(|e| IpcError::io(&log, e))?;
-            let mut c = Command::new(&me);
+            let mut c = Command::new(me);
             c.arg("--quiet").args(&args).stdin(Stdio::null()).stdout(Stdio::from(f)).stderr(Stdio::from(f2));
             c.env("NO_COLOR", "1");
             // SAFETY: only async-signal-safe calls between fork and exec.
@@ -184,35 +270,46 @@ pub fn launch_hosts(o: &LaunchOptions, h: &HostsOptions) -> Result<HostsReport, 
                     Ok(())
                 });
             }
-            c.spawn().map_err(|e| IpcError::io(&me, e))
+            c.spawn().map_err(|e| IpcError::io(me, e))
         });
         match spawned {
             Ok(mut child) => {
-                pids.push(child.id());
-                log_paths.push(log);
+                st.pids.push(child.id());
+                st.log_paths.push(log);
                 let tx = tx.clone();
                 std::thread::spawn(move || {
                     let _ = tx.send((d, child.wait()));
                 });
             }
             Err(e) => {
-                start_error = Some(format!("could not start the launcher of host {}: {e}", host.name));
+                st.start_error = Some(format!("could not start the launcher of host {}: {e}", host.name));
                 break;
             }
         }
     }
-    drop(tx);
-    let names: Vec<String> = file.hosts.iter().map(|h| h.name.clone()).collect();
-    let who = |d: usize| format!("domain {d} (host {}, launcher pid {})", names[d], pids[d]);
+    st
+}
 
-    // wait for every domain launcher; on the first failure give the others GRACE to end on
-    // their own (their bridges see the lost domain), then SIGTERM, then SIGKILL
+/// How the domain launchers ended: each domain's status, the failures in order, the stop signal.
+struct Ended {
+    pids: Vec<u32>,
+    status: Vec<String>,
+    failures: Vec<String>,
+    stopped_by: Option<i32>,
+}
+
+/// Waits for every domain launcher; on the first failure gives the others GRACE to end on
+/// their own (their bridges see the lost domain), then SIGTERM, then SIGKILL; a stop signal is
+/// passed on at once.
+fn wait_domains(o: &LaunchOptions, p: &Prepared, names: &[String], st: Started) -> Ended {
+    let Started { pids, log_paths, rx, start_error } = st;
+    let who = |d: usize| format!("domain {d} (host {}, launcher pid {})", names[d], pids[d]);
     let run_limit = Duration::from_secs_f64({
         let per_step = match o.args.mode {
             Mode::Lockstep => 0.005,
             Mode::Realtime => o.args.period_ms / 1e3 + 0.005,
         };
-        60.0 + 3.0 * o.args.timeout_s + sc.steps as f64 * per_step
+        60.0 + 3.0 * o.args.timeout_s + p.sc.steps as f64 * per_step
     });
     let started = Instant::now();
     let mut running: Vec<bool> = vec![true; pids.len()];
@@ -268,12 +365,18 @@ pub fn launch_hosts(o: &LaunchOptions, h: &HostsOptions) -> Result<HostsReport, 
             Err(mpsc::RecvTimeoutError::Disconnected) => break,
         }
     }
-    // a killed domain could not remove its shared memory: every launch that is no longer alive
-    let sweep = sweep_stale(&base, None);
-    for p in &sweep.cleaned {
-        tracing::info!("removed the resources of launch {p}, which could not clean up itself");
+    if let Some(e) = start_error {
+        failures.insert(0, e);
     }
-    let domains: Vec<DomainInfo> = file
+    Ended { pids, status, failures, stopped_by }
+}
+
+/// `hosts.json` (without the verification): every domain as its launcher left it, and each
+/// bridge's `bridge.json`.
+fn hosts_json(p: &Prepared, ended: &Ended) -> HostsJson {
+    let out = &p.out;
+    let domains: Vec<DomainInfo> = p
+        .file
         .hosts
         .iter()
         .enumerate()
@@ -285,62 +388,20 @@ pub fn launch_hosts(o: &LaunchOptions, h: &HostsOptions) -> Result<HostsReport, 
                 host: hst.name.clone(),
                 sensors: hst.sensors.clone(),
                 endpoint: hst.listen[0].clone(),
-                pid: pids.get(d).copied().unwrap_or(0),
+                pid: ended.pids.get(d).copied().unwrap_or(0),
                 prefix: lj.as_ref().map(|l| l.prefix.clone()),
                 root_path: lj.as_ref().map(|l| l.root_path.clone()),
                 out: out.join(&hst.name),
-                status: status[d].clone(),
+                status: ended.status[d].clone(),
             }
         })
         .collect();
-    let bridges: Vec<serde_json::Value> = file
+    let bridges: Vec<serde_json::Value> = p
+        .file
         .hosts
         .iter()
         .filter_map(|hst| std::fs::read_to_string(out.join(&hst.name).join("bridge.json")).ok())
         .filter_map(|t| serde_json::from_str(&t).ok())
         .collect();
-    let mut json = HostsJson { run, placement: place, domains, verification: None, bridges };
-    if let Some(s) = stopped_by {
-        output::write_json(&out.join("hosts.json"), &json)?;
-        return Err(IpcError::Stopped(
-            format!("launch --hosts {} stopped by {}: every domain stopped and reaped", h.hosts, signal_name(s)),
-            128 + s,
-        ));
-    }
-    if let Some(e) = start_error {
-        failures.insert(0, e);
-    }
-    if !failures.is_empty() {
-        output::write_json(&out.join("hosts.json"), &json)?;
-        let left = if sweep.left.is_empty() {
-            "shared memory removed".to_string()
-        } else {
-            format!("shared-memory files left: {}", sweep.left.join(", "))
-        };
-        return Err(IpcError::Child(format!(
-            "launch --hosts {} failed: {}; {left} (logs in {})",
-            h.hosts,
-            failures.join("; then "),
-            logs.display()
-        )));
-    }
-    // the supervisor's domain wrote the results; a copy at the top of the output folder
-    let h0 = out.join(&names[0]);
-    for f in SHARED_FILES.iter().chain(&["summary.json", "fdi.csv"]) {
-        if h0.join(f).is_file() {
-            std::fs::copy(h0.join(f), out.join(f)).map_err(|e| IpcError::io(&out.join(f), e))?;
-        }
-    }
-    let lj: LaunchJson = serde_json::from_str(
-        &std::fs::read_to_string(h0.join("launch.json")).map_err(|e| IpcError::io(&h0.join("launch.json"), e))?,
-    )
-    .map_err(|e| IpcError::Child(format!("{}: {e}", h0.join("launch.json").display())))?;
-    json.verification = lj.verification;
-    output::write_json(&out.join("hosts.json"), &json)?;
-    let summary: DeploymentSummary = serde_json::from_str(
-        &std::fs::read_to_string(h0.join("summary.json")).map_err(|e| IpcError::io(&h0.join("summary.json"), e))?,
-    )
-    .map_err(|e| IpcError::Child(format!("{}: {e}", h0.join("summary.json").display())))?;
-    let verdict = super::launch::Verdict::of(json.verification.as_ref(), Some(&summary), o.args.max_late_ticks);
-    Ok(HostsReport { json, summary, out, verdict })
+    HostsJson { run: p.run.clone(), placement: p.place.clone(), domains, verification: None, bridges }
 }
