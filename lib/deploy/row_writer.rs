@@ -16,8 +16,8 @@ use crate::io::output::{self, CsvRow, CsvWriter, MseRow, OutputError, SeriesWrit
 use crate::math::fdi::FdiStatus;
 
 /// Steps the queue holds before the step clock waits for the writer (a disk slower than the
-/// run): a few hundred kB for 64 sensors.
-pub const QUEUE_STEPS: usize = 4096;
+/// run), two messages a step (inputs, estimates): some 0.5 MB for 6 sensors, 4 MB for 64.
+pub const QUEUE_STEPS: usize = 1024;
 
 /// One step's rows.
 pub enum Rows {
@@ -56,7 +56,7 @@ impl RowWriter {
             mse: CsvWriter::create(&out.join("mse.csv"), MseRow::HEADER)?,
             nbrs,
         };
-        let (tx, rx) = sync_channel(QUEUE_STEPS);
+        let (tx, rx) = sync_channel(2 * QUEUE_STEPS);
         let thread = std::thread::Builder::new()
             .name("supervisor-rows".into())
             .spawn(move || files.run(rx))
