@@ -668,3 +668,32 @@ fn a_second_user_gets_its_own_iceoryx2_root_and_is_told_about_another_users() {
     assert!(!err.contains("is it running"), "{err}");
     assert!(status.success(), "the watched run");
 }
+
+/// Gains run past their certificate (`--allow-unstable`, the paper's gains at a uniform delay of
+/// 40 steps, augmented radius above 1 by `analyze`) drive the estimates to infinity: the run
+/// fails with exit 1 naming the sensor, the step, the gains and their radius, not a bare
+/// "non-finite estimate".
+#[test]
+fn a_diverging_filter_names_its_gain_and_radius() {
+    let dir = tempfile::tempdir().unwrap();
+    let gains = concat!(env!("CARGO_MANIFEST_DIR"), "/ipc_config/paper-gains.json");
+    let args = [
+        "simulate",
+        "--steps",
+        "100000",
+        "--trials",
+        "1",
+        "--gains",
+        gains,
+        "--delays",
+        "constant:40",
+        "--allow-unstable",
+        "--out",
+        "o",
+    ];
+    let (code, _, err) = delaytrack(&args, dir.path());
+    assert_eq!(code, 1, "{err}");
+    for want in ["non-finite estimate at step", "the filter diverged with the file gains, K_", "not stable"] {
+        assert!(err.contains(want), "{want}: {err}");
+    }
+}

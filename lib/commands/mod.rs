@@ -49,6 +49,9 @@ pub enum CommandError {
     Gain(#[from] GainError),
     #[error(transparent)]
     Filter(#[from] FilterError),
+    /// A filter's estimate became non-finite: `gains` names the gains that ran and their radius.
+    #[error("{source}: the filter diverged with {gains}")]
+    Diverged { source: FilterError, gains: String },
     #[error(transparent)]
     Analysis(#[from] AnalysisError),
     #[error(transparent)]
@@ -159,6 +162,13 @@ mod tests {
             (CommandError::Gain(GainError::Weights { path: "g".into(), field: "f".into(), msg: "m".into() }), 1),
             (CommandError::Gain(design()), 1),
             (CommandError::Filter(FilterError::UnknownNeighbor { sensor: 0, from: 3 }), 1),
+            (
+                CommandError::Diverged {
+                    source: FilterError::NotFinite { sensor: 1, step: 9, what: "estimate" },
+                    gains: "g".into(),
+                },
+                1,
+            ),
             (CommandError::Analysis(AnalysisError::Shape("s".into())), 1),
             (CommandError::Output(OutputError::Parse { path: "m.csv".into(), line: 2, msg: "m".into() }), 2),
             (CommandError::Output(OutputError::Held { path: "out".into(), holder: "pid 1".into() }), 2),

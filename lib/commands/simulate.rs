@@ -13,7 +13,7 @@ use super::fdi_summary::{FdiAcc, FdiSummary};
 use super::{resolve_gains, CommandError, Ui};
 use crate::io::output::{self, ResolvedScenarioJson, SeriesWriters};
 use crate::math::fdi::FdiSetup;
-use crate::math::filter::DelayCompensation;
+use crate::math::filter::{DelayCompensation, FilterError};
 use crate::math::gain::ResolvedGains;
 use crate::run::scenario::Scenario;
 use crate::run::simulation::ci95;
@@ -175,7 +175,8 @@ fn simulate_run(
         let mut sum = vec![0.0; sc.steps as usize + 1];
         let mut sums = TrialSums { mse: &mut sum, per_trial_ss: &mut per_trial_ss, ss };
         let files = (&mut w, &mut fdi_csv);
-        trial0 = run_whole_trials(sc, &gains, fdi_filters, acc, files, &mut sums, &pb, keep_trial0)?;
+        trial0 = run_whole_trials(sc, &gains, fdi_filters, acc, files, &mut sums, &pb, keep_trial0)
+            .map_err(|e| name_the_gain(e, &gains, rho_augmented))?;
         for m in &mut sum {
             *m /= sc.trials as f64;
         }
@@ -185,7 +186,8 @@ fn simulate_run(
         let files = TrialFiles { series: w, fdi: fdi_csv };
         let mut sums = MseSums::new(sc, out, keep_trial0);
         let trials = (&mut per_trial_ss, &mut sums);
-        let (files, kept) = stream_trials(sc, &gains, fdi_filters, out, files, trials, &pb, keep_trial0)?;
+        let (files, kept) = stream_trials(sc, &gains, fdi_filters, out, files, trials, &pb, keep_trial0)
+            .map_err(|e| name_the_gain(e, &gains, rho_augmented))?;
         (w, fdi_csv, trial0, mse) = (files.series, files.fdi, kept, sums.finish());
     }
     pb.finish_and_clear();
@@ -223,6 +225,21 @@ fn simulate_run(
     };
     output::write_json(&out.join("summary.json"), &summary)?;
     Ok(SimulationRun { summary, mse: mse.series, trial0, gains })
+}
+
+/// A non-finite estimate, with the gain of its sensor and the closed loop's radius.
+fn name_the_gain(e: CommandError, gains: &ResolvedGains, rho_augmented: f64) -> CommandError {
+    match e {
+        CommandError::Filter(source @ FilterError::NotFinite { sensor, .. }) => {
+            let stable = if rho_augmented < 1.0 { "stable" } else { "not stable" };
+            let gains = format!(
+                "the {} gains, K_{sensor} of sensor {sensor} (augmented spectral radius {rho_augmented:.6}, {stable})",
+                gains.record.method
+            );
+            CommandError::Diverged { source, gains }
+        }
+        e => e,
+    }
 }
 
 /// What every trial adds to the run: its squared error per step to the sum `mse` (in trial
