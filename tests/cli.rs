@@ -669,10 +669,10 @@ fn a_second_user_gets_its_own_iceoryx2_root_and_is_told_about_another_users() {
     assert!(status.success(), "the watched run");
 }
 
-/// Gains run past their certificate (`--allow-unstable`, the paper's gains at a uniform delay of
-/// 40 steps, augmented radius above 1 by `analyze`) drive the estimates to infinity: the run
-/// fails with exit 1 naming the sensor, the step, the gains and their radius, not a bare
-/// "non-finite estimate".
+/// Gains run past their certificate (`--allow-unstable`, the paper's LMI gains file at a uniform
+/// delay of 40 steps, augmented radius above 1 by `analyze`) drive the estimates to infinity:
+/// the run fails with exit 1 naming the sensor, the step, the gains (their method, from the
+/// file) and their radius, not a bare "non-finite estimate".
 #[test]
 fn a_diverging_filter_names_its_gain_and_radius() {
     let dir = tempfile::tempdir().unwrap();
@@ -693,7 +693,7 @@ fn a_diverging_filter_names_its_gain_and_radius() {
     ];
     let (code, _, err) = delaytrack(&args, dir.path());
     assert_eq!(code, 1, "{err}");
-    for want in ["non-finite estimate at step", "the filter diverged with the file gains, K_", "not stable"] {
+    for want in ["non-finite", "estimate at step", "the filter diverged with the lmi gains, K_", "not stable"] {
         assert!(err.contains(want), "{want}: {err}");
     }
 }

@@ -241,6 +241,10 @@ fn domain_args(o: &LaunchOptions, p: &Prepared, d: usize, sc_args: &[String]) ->
     if o.verify.is_none() || d != 0 {
         args.push("--no-verify".into());
     }
+    // the gains were resolved and checked once, by this launcher (`launch_gains`): a domain
+    // runs them without certifying them again (for 64 sensors that is a long eigen-solve in
+    // every domain at once)
+    args.push("--allow-unstable".into());
     args
 }
 
