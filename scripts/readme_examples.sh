@@ -51,6 +51,12 @@ for i in "${!examples[@]}"; do
     # the launch that the next example watches: in the background
     bash -c "$cmd" > "$log" 2>&1 &
     background=$!
+    # as a user in a second terminal: once this launch is running (its launch.json in the
+    # default folder out-launch/ says so; the one of an earlier run says it ended)
+    for _ in $(seq 300); do
+      grep -q '"status": "running"' out-launch/launch.json 2>/dev/null && break
+      sleep 0.1
+    done
     printf '%-70s started (watched by the next example)\n' "$cmd"
     continue
   fi
