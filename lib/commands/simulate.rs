@@ -314,12 +314,8 @@ struct TrialFiles {
 }
 
 impl TrialFiles {
-    fn part_prefix(out: &Path, trial: u64) -> std::path::PathBuf {
-        out.join(format!(".part-{trial}-"))
-    }
-
     fn parts(out: &Path, trial: u64, fdi: bool) -> Result<Self, CommandError> {
-        let prefix = Self::part_prefix(out, trial);
+        let prefix = out.join(format!(".part-{trial}-"));
         let fdi_part = std::path::PathBuf::from(format!("{}fdi.csv", prefix.display()));
         Ok(TrialFiles {
             series: SeriesWriters::create_parts(&prefix)?,
@@ -328,11 +324,10 @@ impl TrialFiles {
     }
 
     /// Appends the parts of a later trial and removes them.
-    fn append(&mut self, parts: TrialFiles, out: &Path, trial: u64) -> Result<(), CommandError> {
+    fn append(&mut self, parts: TrialFiles) -> Result<(), CommandError> {
         self.series.append(parts.series)?;
         if let (Some(w), Some(p)) = (self.fdi.as_mut(), parts.fdi) {
-            p.finish()?;
-            w.append(&std::path::PathBuf::from(format!("{}fdi.csv", Self::part_prefix(out, trial).display())))?;
+            w.append(p)?;
         }
         Ok(())
     }
@@ -454,7 +449,7 @@ fn stream_trials(
         per_trial_ss.push(first.tail.mean());
         trial0 = trial0.or(first.kept);
         for c in cursors {
-            files.append(c.files, out, c.trial)?;
+            files.append(c.files)?;
             per_trial_ss.push(c.tail.mean());
         }
         main = Some(files);

@@ -239,15 +239,17 @@ impl CsvWriter {
         Ok(CsvWriter { w, path: path.to_path_buf(), record: csv::ByteRecord::new(), field: String::new() })
     }
 
-    /// Appends the rows of the part `part` (written by [`CsvWriter::create_part`] and
-    /// finished), in constant memory, and removes the part.
-    pub fn append(&mut self, part: &Path) -> Result<(), OutputError> {
+    /// Finishes the part `part` (written by [`CsvWriter::create_part`]), appends its rows in
+    /// constant memory, and removes it.
+    pub fn append(&mut self, part: CsvWriter) -> Result<(), OutputError> {
+        let path = part.path.clone();
+        part.finish()?;
         self.w.flush().map_err(io(&self.path))?;
-        let mut f = File::open(part).map_err(io(part))?;
+        let mut f = File::open(&path).map_err(io(&path))?;
         // everything written so far is flushed, so the file's own offset is its end
         let mut dst: &File = self.w.get_ref().get_ref();
         std::io::copy(&mut f, &mut dst).map_err(io(&self.path))?;
-        std::fs::remove_file(part).map_err(io(part))
+        std::fs::remove_file(&path).map_err(io(&path))
     }
 
     /// Creates `path` for rows of type `R`, with `R`'s header.
@@ -484,11 +486,9 @@ impl SeriesWriters {
 
     /// Appends the finished parts `parts` ([`SeriesWriters::create_parts`]) and removes them.
     pub fn append(&mut self, parts: SeriesWriters) -> Result<(), OutputError> {
-        let paths = [parts.truth.path.clone(), parts.estimates.path.clone(), parts.measurements.path.clone()];
-        parts.finish()?;
-        self.truth.append(&paths[0])?;
-        self.estimates.append(&paths[1])?;
-        self.measurements.append(&paths[2])
+        self.truth.append(parts.truth)?;
+        self.estimates.append(parts.estimates)?;
+        self.measurements.append(parts.measurements)
     }
 
     /// Step 0 of a trial: `x_0` and every sensor's `xhat_0`.
