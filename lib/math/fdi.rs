@@ -69,6 +69,7 @@ use thiserror::Error;
 use crate::math::analysis::{AnalysisError, ClosedLoop};
 pub use crate::math::filter::detector::{Detector, FdiStatus, LevelTest, LinearTest, SensorTest};
 use crate::math::prediction::{MsePredictor, PredictionError};
+use crate::math::quadratic_forms::{window_upcrossing_threshold, Weighted};
 use crate::math::system::System;
 
 /// The FDI could not be set up.
@@ -177,6 +178,22 @@ fn windowed_nis(C: &[DMatrix<f64>], L: usize, sensor: usize) -> Result<(DMatrix<
     Ok((S_inv, var / (2.0 * mean), 2.0 * mean * mean / var))
 }
 
+/// The windowed NIS `sum_{a<L} iota(k-a)^T S^-1 iota(k-a)` as a Gaussian quadratic form: the
+/// stacked window has the block-Toeplitz covariance `[C(b - a)]_{a,b}` and the form
+/// `I_L (x) S^-1`; its weights give the exact tail ([`Weighted`]).
+fn windowed_form(C: &[DMatrix<f64>], L: usize, S_inv: &DMatrix<f64>, sensor: usize) -> Result<Weighted, FdiError> {
+    let m = C[0].nrows();
+    let mut Sigma = DMatrix::zeros(L * m, L * m);
+    let mut A = DMatrix::zeros(L * m, L * m);
+    for a in 0..L {
+        for b in 0..L {
+            Sigma.view_mut((a * m, b * m), (m, m)).copy_from(&lagged(C, b as isize - a as isize));
+        }
+        A.view_mut((a * m, a * m), (m, m)).copy_from(S_inv);
+    }
+    Weighted::of_form(&Sigma, &A).ok_or(FdiError::Singular { sensor })
+}
+
 /// `C_i(d)` for any integer lag: `C_i(-d) = C_i(d)^T`.
 fn lagged(C: &[DMatrix<f64>], d: isize) -> DMatrix<f64> {
     if d >= 0 {
@@ -258,55 +275,67 @@ impl FdiSetup {
             C.push(whitened_covariances(Ci, &A, lags - 1));
             predictors.push(A);
         }
-        // the tests share the false-alarm budget (Bonferroni)
-        let level = usize::from(order > 0);
-        let p = spec.p_fa / (1 + combos.len() + level) as f64;
-        let tests = C
-            .iter()
-            .enumerate()
-            .map(|(i, Ci)| {
-                let S = Ci[0].clone();
-                let m = S.nrows() as f64;
-                let (S_inv, scale, dof) = windowed_nis(Ci, L, i)?;
-                let level = if order > 0 {
-                    let (S_inv, g, h) = windowed_nis(&raw[i], L, i)?;
-                    Some(LevelTest { S_inv, threshold: scaled_chi2_threshold(g, h, p)? })
-                } else {
-                    None
-                };
-                let linear = combos
-                    .iter()
-                    .map(|c| {
-                        let mut V = DMatrix::zeros(S.nrows(), S.nrows());
-                        for (a, ca) in c.iter().enumerate() {
-                            for (b, cb) in c.iter().enumerate() {
-                                let Cab = if a <= b { Ci[b - a].clone() } else { Ci[a - b].transpose() };
-                                V += Cab * (ca * cb);
-                            }
-                        }
-                        let V_inv = V
-                            .try_inverse()
-                            .filter(|m| m.iter().all(|v| v.is_finite()))
-                            .ok_or(FdiError::Singular { sensor: i })?;
-                        Ok(LinearTest { coeffs: c.clone(), V_inv, threshold: scaled_chi2_threshold(1.0, m, p)? })
-                    })
-                    .collect::<Result<Vec<_>, FdiError>>()?;
-                Ok(SensorTest {
-                    predictor: predictors[i].clone(),
-                    level,
-                    S_inv,
-                    threshold: scaled_chi2_threshold(scale, dof, p)?,
-                    scale,
-                    dof,
-                    window: L,
-                    warmup: spec.warmup,
-                    hold: spec.hold,
-                    linear,
-                })
-            })
+        // the tests that can raise a flag share the false-alarm budget (Bonferroni); the level
+        // test only holds a flag, so it takes none of it
+        let p = spec.p_fa / (1 + combos.len()) as f64;
+        let tests = (0..C.len())
+            .map(|i| sensor_test(&spec, i, &C[i], &raw[i], predictors[i].clone(), &combos, p))
             .collect::<Result<Vec<_>, FdiError>>()?;
         Ok(FdiSetup { spec, tests })
     }
+}
+
+/// Sensor `i`'s tests. `C` are the lagged covariances of what the windowed test sees (`e_i`
+/// with whitening, else `iota_i`), `raw` those of `iota_i`, `p` each raising test's share of
+/// `p_fa`. Thresholds (module docs): the whitened test's from the upcrossing probability of a
+/// window of white terms (`p` is then the probability of a flag onset per step); without
+/// whitening, the exact exceedance quantile of the windowed quadratic form; the level test's,
+/// which only holds a flag, its exceedance quantile at `p_fa`.
+fn sensor_test(
+    spec: &FdiSpec,
+    i: usize,
+    C: &[DMatrix<f64>],
+    raw: &[DMatrix<f64>],
+    predictor: Vec<DMatrix<f64>>,
+    combos: &[Vec<f64>],
+    p: f64,
+) -> Result<SensorTest, FdiError> {
+    let L = spec.window.max(1);
+    let m = C[0].nrows();
+    let (S_inv, scale, dof) = windowed_nis(C, L, i)?;
+    let (threshold, level) = if predictor.is_empty() {
+        (windowed_form(C, L, &S_inv, i)?.quantile(p), None)
+    } else {
+        let (S_inv_raw, _, _) = windowed_nis(raw, L, i)?;
+        let threshold = windowed_form(raw, L, &S_inv_raw, i)?.quantile(spec.p_fa);
+        (window_upcrossing_threshold(p, L, m), Some(LevelTest { S_inv: S_inv_raw, threshold }))
+    };
+    let linear = combos
+        .iter()
+        .map(|c| {
+            let mut V = DMatrix::zeros(m, m);
+            for (a, ca) in c.iter().enumerate() {
+                for (b, cb) in c.iter().enumerate() {
+                    V += lagged(C, b as isize - a as isize) * (ca * cb);
+                }
+            }
+            let V_inv =
+                V.try_inverse().filter(|m| m.iter().all(|v| v.is_finite())).ok_or(FdiError::Singular { sensor: i })?;
+            Ok(LinearTest { coeffs: c.clone(), V_inv, threshold: scaled_chi2_threshold(1.0, m as f64, p)? })
+        })
+        .collect::<Result<Vec<_>, FdiError>>()?;
+    Ok(SensorTest {
+        predictor,
+        level,
+        S_inv,
+        threshold,
+        scale,
+        dof,
+        window: L,
+        warmup: spec.warmup,
+        hold: spec.hold,
+        linear,
+    })
 }
 
 /// The closed loop while sensor `s` is isolated (`K_s = 0`) and its neighbours move the fraction
@@ -368,15 +397,15 @@ mod tests {
     fn detector_window_warmup_and_hold() {
         let mut d = Detector::new(test_of(10.0, 3, 2, 2));
         let v = |x: f64| DMatrix::from_element(1, 1, x);
-        let s1 = d.update(1, &v(4.0)); // nis 16, not armed
+        let s1 = d.update(1, &v(4.0), false); // nis 16, not armed
         assert_eq!((s1.statistic, s1.flagged), (16.0, false));
-        let s2 = d.update(2, &v(0.0)); // warm-up: k = 2 not > 2
+        let s2 = d.update(2, &v(0.0), false); // warm-up: k = 2 not > 2
         assert!(!s2.flagged);
-        let s3 = d.update(3, &v(1.0)); // window 16 + 0 + 1 = 17 > 10
+        let s3 = d.update(3, &v(1.0), false); // window 16 + 0 + 1 = 17 > 10
         assert_eq!((s3.statistic, s3.flagged), (17.0, true));
-        let s4 = d.update(4, &v(0.0)); // 0 + 1 + 0 = 1: below once, still flagged
+        let s4 = d.update(4, &v(0.0), false); // 0 + 1 + 0 = 1: below once, still flagged
         assert_eq!((s4.statistic, s4.flagged), (1.0, true));
-        let s5 = d.update(5, &v(0.0)); // below twice: cleared
+        let s5 = d.update(5, &v(0.0), false); // below twice: cleared
         assert!(!s5.flagged);
     }
 
@@ -804,5 +833,80 @@ mod tests {
         assert!(b > a + 100, "window {a}..{b}");
         let rate = (e[b] / e[a]).powf(1.0 / (b - a) as f64);
         assert!((rate - rho).abs() < (rho - rho0).abs() / 2.0, "rate {rate} vs rho {rho} (d = 0: {rho0})");
+    }
+
+    /// Flag onsets (per armed step, by sensor) of fault-free runs with isolation on, over
+    /// `trials` trials of `steps` steps.
+    fn onsets_by_sensor(sc: &Scenario, K: &[Matrix6<f64>], trials: u64) -> (Vec<u64>, u64) {
+        let setup = FdiSetup::new(&sc.system, &sc.fdi, K).unwrap();
+        let mut onsets = vec![0u64; sc.n()];
+        let mut armed = 0u64;
+        for trial in 0..trials {
+            let inputs = TrialInputs::generate(sc, trial);
+            let mut f = make_filters_with(sc, K, DelayCompensation::Exact, Some(&setup));
+            let (_, st) = run_filters_fdi(&mut f, &inputs.y, sc.system.xhat_0).unwrap();
+            for k in sc.fdi.warmup as usize..st.len() {
+                armed += 1;
+                for (i, o) in onsets.iter_mut().enumerate() {
+                    *o += (st[k][i].unwrap().flagged && !st[k - 1][i].unwrap().flagged) as u64;
+                }
+            }
+        }
+        (onsets, armed)
+    }
+
+    /// The false-alarm budget holds sensor by sensor: fault-free, with isolation on (so a false
+    /// alarm's isolation acts on the neighbours as it would), each sensor's flag onsets per armed
+    /// step are within 0.67x-1.5x of `p_fa`. Run at `p_fa = 5e-4` (the thresholds are computed
+    /// for any `p_fa`) so that 40 trials of 3000 steps hold about 54 onsets per sensor; the
+    /// two-moment thresholds (the raw level test raising on its own) gave 0.47x-2.2x at the
+    /// default 2e-4.
+    #[test]
+    fn every_sensor_meets_its_false_alarm_budget() {
+        let (mut sc, K) = paper(3000, &[]);
+        sc.fdi.p_fa = 5e-4;
+        let (onsets, armed) = onsets_by_sensor(&sc, &K, 40);
+        let ratios: Vec<f64> = onsets.iter().map(|&o| o as f64 / armed as f64 / sc.fdi.p_fa).collect();
+        eprintln!("onsets {onsets:?} in {armed} armed steps: {ratios:.2?} x p_fa");
+        for (i, r) in ratios.iter().enumerate() {
+            assert!((0.67..=1.5).contains(r), "sensor {i}: {r:.2} x p_fa ({onsets:?})");
+        }
+    }
+
+    /// Two biases of 5 sigma_r at once on sensors 2 and 4 (not neighbours), 20 trials: both are
+    /// flagged in every trial, sensor 2 within 10 steps in at least 18 (sensor 4's bias shows
+    /// less in its innovations: alone it is flagged within 10 steps in 30 of 100 trials, docs/fdi.md),
+    /// and isolating both keeps the steady-state MSE within 1.5x of the fault-free run, where
+    /// without FDI it is 1.5x above.
+    #[test]
+    fn two_simultaneous_faults_are_detected_and_isolated() {
+        let (sc, K) = paper(1000, &["bias:2:400:2.5", "bias:4:400:2.5"]);
+        let setup = FdiSetup::new(&sc.system, &sc.fdi, &K).unwrap();
+        let ss = crate::run::simulation::steady_state_start(sc.steps);
+        let (mut quick, mut found, mut with, mut without, mut free) = ([0usize; 2], [0usize; 2], 0.0, 0.0, 0.0);
+        for trial in 0..20 {
+            let inputs = TrialInputs::generate(&sc, trial);
+            let clean = TrialInputs::generate_with_faults(&sc, trial, &[]);
+            let run = |y: &[Vec<Vec<f64>>], fdi: bool| {
+                let mut f = make_filters_with(&sc, &K, DelayCompensation::Exact, fdi.then_some(&setup));
+                run_filters_fdi(&mut f, y, sc.system.xhat_0).unwrap()
+            };
+            let (xw, st) = run(&inputs.y, true);
+            for (n, s) in [2, 4].into_iter().enumerate() {
+                quick[n] += (400..=410).any(|k| st[k - 1][s].unwrap().flagged) as usize;
+                found[n] += (400..=1000).any(|k| st[k - 1][s].unwrap().flagged) as usize;
+            }
+            let tail = |x: &[Vec<Vector6<f64>>]| crate::run::simulation::tail_mean(&mse_per_step(&inputs.truth, x), ss);
+            with += tail(&xw);
+            without += tail(&run(&inputs.y, false).0);
+            free += tail(&run(&clean.y, false).0);
+        }
+        eprintln!(
+            "flagged {found:?}, within 10 steps {quick:?} of 20; MSE with {with:.4} without {without:.4} fault-free {free:.4}"
+        );
+        assert_eq!(found, [20, 20], "flagged in every trial");
+        assert!(quick[0] >= 18, "{quick:?}");
+        assert!(with < 1.5 * free, "with FDI {with} vs fault-free {free}");
+        assert!(without > 1.5 * free, "without FDI {without} vs fault-free {free}");
     }
 }

@@ -16,5 +16,6 @@ pub mod measurement;
 pub mod model;
 pub mod network;
 pub mod prediction;
+pub mod quadratic_forms;
 pub mod seeds;
 pub mod system;

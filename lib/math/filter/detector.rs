@@ -7,6 +7,13 @@ use std::collections::VecDeque;
 
 use nalgebra::DMatrix;
 
+/// While a neighbour's estimate marked degraded is (or was, within the re-arm time) in the
+/// prior, a new flag needs the statistic above this multiple of its threshold
+/// ([`Detector::update`]). Measured on paper.toml (docs/fdi.md): the alarms a neighbour's
+/// isolation sets off reach at most 2.6 times the threshold, 90 % of them below 1.5, while a
+/// bias or noise fault of 5 sigma_r peaks above 1.6 times it within 15 steps.
+pub const NEIGHBOUR_ALARM_FACTOR: f64 = 1.5;
+
 /// One sensor's test: `S_i^-1` and the threshold `gamma_i`.
 #[derive(Debug, Clone)]
 pub struct SensorTest {
@@ -29,8 +36,9 @@ pub struct SensorTest {
 }
 
 /// The windowed NIS of the raw innovations, `sum_{a<L} iota^T S^-1 iota`, against its
-/// Satterthwaite threshold: run beside the whitened test, it holds the flag under a persistent
-/// bias, which the whitening predictor learns away after about `p` steps.
+/// exact threshold: run beside the whitened test, it holds the flag under a persistent bias, which
+/// the whitening predictor learns away after about `p` steps. It raises a flag only while the
+/// whitened test rests after one.
 #[derive(Debug, Clone)]
 pub struct LevelTest {
     pub S_inv: DMatrix<f64>,
@@ -77,6 +85,8 @@ pub struct Detector {
     sum: f64,
     flagged: bool,
     below: u64,
+    /// Steps since the prior last used a neighbour estimate marked degraded.
+    since_marked: u64,
 }
 
 impl Detector {
@@ -93,6 +103,7 @@ impl Detector {
             sum: 0.0,
             flagged: false,
             below: 0,
+            since_marked: u64::MAX,
         }
     }
 
@@ -100,9 +111,17 @@ impl Detector {
         self.flagged
     }
 
-    /// Tests the innovation `iota_i(k)` of step `k`.
-    pub fn update(&mut self, k: u64, iota_raw: &DMatrix<f64>) -> FdiStatus {
+    /// Tests the innovation `iota_i(k)` of step `k`; `neighbour_marked`: the prior of this step
+    /// used a neighbour's estimate marked degraded. A neighbour's isolation leaves this sensor's
+    /// prior worse for a while and so its innovations larger: while such an estimate is in the
+    /// prior and for `p + window` steps after (the re-arm time of the whitened test), a flag is
+    /// raised only above [`NEIGHBOUR_ALARM_FACTOR`] times the threshold, so that one sensor's
+    /// alarm does not set off its neighbours' while a large fault still shows. A flag already
+    /// raised is held as usual.
+    pub fn update(&mut self, k: u64, iota_raw: &DMatrix<f64>, neighbour_marked: bool) -> FdiStatus {
         let p = self.test.predictor.len();
+        self.since_marked = if neighbour_marked { 0 } else { self.since_marked.saturating_add(1) };
+        let quiet = self.since_marked >= (p + self.test.window) as u64;
         // e_i(k) = iota_i(k) - sum_l A_l iota_i(k-l); the whitened test is armed once the
         // predictor has held its p past innovations for a whole window
         if p > 0 {
@@ -133,7 +152,8 @@ impl Detector {
         // while flagged, the whitened test rests (its predictor holds no faulty innovation) and the
         // level test holds the flag
         let armed_main = armed && (p == 0 || (!self.flagged && self.fresh >= self.test.window));
-        let mut over = armed_main && self.sum > self.test.threshold;
+        let gate = if quiet { 1.0 } else { NEIGHBOUR_ALARM_FACTOR };
+        let mut over = armed_main && self.sum > gate * self.test.threshold;
         // the status shows the test nearer to (or further over) its threshold
         let (mut statistic, mut threshold) = (self.sum, self.test.threshold);
         if let Some(t) = &self.test.level {
@@ -142,7 +162,11 @@ impl Detector {
                 self.level_window.pop_front();
             }
             let z: f64 = self.level_window.iter().sum();
-            over |= armed && z > t.threshold;
+            // it holds a flag, and raises one only while the whitened test rests after a flag (the
+            // fault may go on when the flag clears); on its own it would raise alarms at a rate
+            // its time-correlated statistic makes hard to calibrate
+            let resting = self.fresh < self.test.window;
+            over |= armed && (self.flagged || resting) && z > t.threshold;
             if !armed_main || z / t.threshold > statistic / threshold {
                 (statistic, threshold) = (z, t.threshold);
             }
@@ -166,7 +190,7 @@ impl Detector {
             if !(k > self.test.warmup && fresh) {
                 continue;
             }
-            over |= z > t.threshold;
+            over |= z > if self.flagged { 1.0 } else { gate } * t.threshold;
             if z / t.threshold > statistic / threshold {
                 (statistic, threshold) = (z, t.threshold);
             }

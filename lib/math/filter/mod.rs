@@ -178,6 +178,9 @@ pub struct SensorFilter {
     fdi: Option<Detector>,
     /// The test of the last step.
     status: Option<FdiStatus>,
+    /// Whether the prior of the current step used an estimate marked degraded (FDI: a
+    /// neighbour's isolation explains an excursion of this sensor's innovations).
+    used_marked: bool,
     /// The innovation of the last step.
     innovation: DMatrix<f64>,
     /// Link model: the receiver's processing rule (`None`: the fixed-delay protocol).
@@ -240,6 +243,7 @@ impl SensorFilter {
             k: 1,
             fdi: None,
             status: None,
+            used_marked: false,
             innovation: DMatrix::zeros(m, 1),
             processing: None,
             downweight: 0.0,
@@ -423,6 +427,7 @@ impl SensorFilter {
     pub fn step(&mut self, y: &[f64]) -> Result<Vector6<f64>, FilterError> {
         self.check_step(y)?;
         let k = self.k;
+        self.used_marked = false;
         // eq. (12), with the erratum's index k-1-tau
         let mut prior;
         if let Some(p) = self.processing {
@@ -440,6 +445,7 @@ impl SensorFilter {
                     Some((_, x, d)) => (x, d),
                     None => (self.xhat_0, false),
                 };
+                self.used_marked |= marked;
                 let moved = if marked { self.downweight * l.w } else { 0.0 };
                 w_self += moved;
                 l.due = (xj, l.w - moved);
@@ -468,7 +474,7 @@ impl SensorFilter {
         // FDI: test the innovation; while flagged, the measurement is dropped (no correction)
         let isolate = match &mut self.fdi {
             Some(d) => {
-                let st = d.update(k, &self.innovation);
+                let st = d.update(k, &self.innovation, std::mem::take(&mut self.used_marked));
                 self.status = Some(st);
                 st.flagged
             }
@@ -527,6 +533,7 @@ impl SensorFilter {
                 Some((_, x, d)) => (x, d),
                 None => (self.xhat_0, false),
             };
+            self.used_marked |= marked;
             // l.due.1: the factor of W_ij (1 - d for a marked estimate, else exactly 1)
             if marked && self.downweight != 0.0 {
                 W_self += Wl * self.downweight;
@@ -584,6 +591,7 @@ impl SensorFilter {
                     Some((_, x, d)) => (x, d),
                     None => (self.xhat_0, false),
                 };
+                self.used_marked |= marked;
                 let moved = if marked { self.downweight * l.w } else { 0.0 };
                 w_self += moved;
                 due_x.push((xj, l.w - moved));
@@ -599,7 +607,7 @@ impl SensorFilter {
         }
         let isolate = match &mut self.fdi {
             Some(d) => {
-                let st = d.update(k, &innovation);
+                let st = d.update(k, &innovation, std::mem::take(&mut self.used_marked));
                 self.status = Some(st);
                 st.flagged
             }
