@@ -66,17 +66,23 @@ pub const ICEORYX2_PY: &str = "iceoryx2==0.10.0";
 /// is created (`python3 -m venv`, then pip of [`ICEORYX2_PY`]; under a lock, so concurrent
 /// callers install once). The error says why none could be had.
 pub fn python_with_iceoryx2(venv: &Path, install: bool) -> Result<PathBuf, String> {
+    python_with(venv, install, &[("iceoryx2", ICEORYX2_PY)])
+}
+
+/// The Python packages `scripts/sensor_node.py` needs: the iceoryx2 bindings and numpy.
+pub const NODE_PY: [(&str, &str); 2] = [("iceoryx2", ICEORYX2_PY), ("numpy", "numpy")];
+
+/// [`python_with_iceoryx2`] for an interpreter that imports every module of `modules`
+/// (`(module, pip requirement)`); a venv that lacks one gets it by pip.
+pub fn python_with(venv: &Path, install: bool, modules: &[(&str, &str)]) -> Result<PathBuf, String> {
+    let import = format!("import {}", modules.iter().map(|m| m.0).collect::<Vec<_>>().join(", "));
     let imports = |py: &Path| {
-        run_limited(Command::new(py).args(["-c", "import iceoryx2"]), Duration::from_secs(30))
-            .is_ok_and(|(st, _)| st.success())
+        run_limited(Command::new(py).args(["-c", &import]), Duration::from_secs(30)).is_ok_and(|(st, _)| st.success())
     };
+    let wanted: Vec<&str> = modules.iter().map(|m| m.1).collect();
     if let Some(p) = std::env::var_os("DELAYTRACK_PYTHON") {
         let p = PathBuf::from(p);
-        return if imports(&p) {
-            Ok(p)
-        } else {
-            Err(format!("DELAYTRACK_PYTHON={} cannot import iceoryx2", p.display()))
-        };
+        return if imports(&p) { Ok(p) } else { Err(format!("DELAYTRACK_PYTHON={} cannot `{import}`", p.display())) };
     }
     let system = PathBuf::from("python3");
     if imports(&system) {
@@ -87,7 +93,7 @@ pub fn python_with_iceoryx2(venv: &Path, install: bool) -> Result<PathBuf, Strin
         return Ok(py);
     }
     if !install {
-        return Err(format!("no python3 with the iceoryx2 bindings (pip install {ICEORYX2_PY}), nor {}", py.display()));
+        return Err(format!("no python3 that can `{import}` (pip install {}), nor {}", wanted.join(" "), py.display()));
     }
     let parent = venv.parent().unwrap_or(Path::new("."));
     std::fs::create_dir_all(parent).map_err(|e| format!("{}: {e}", parent.display()))?;
@@ -104,15 +110,17 @@ pub fn python_with_iceoryx2(venv: &Path, install: bool) -> Result<PathBuf, Strin
             Err(e) => Err(format!("{what}: {e}")),
         }
     };
-    step("python3 -m venv", Command::new("python3").args(["-m", "venv"]).arg(venv))?;
+    if !py.is_file() {
+        step("python3 -m venv", Command::new("python3").args(["-m", "venv"]).arg(venv))?;
+    }
     step(
-        &format!("pip install {ICEORYX2_PY}"),
-        Command::new(&py).args(["-m", "pip", "install", "-q", "--disable-pip-version-check", ICEORYX2_PY]),
+        &format!("pip install {}", wanted.join(" ")),
+        Command::new(&py).args(["-m", "pip", "install", "-q", "--disable-pip-version-check"]).args(&wanted),
     )?;
     if imports(&py) {
         Ok(py)
     } else {
-        Err(format!("{} still cannot import iceoryx2 after pip", py.display()))
+        Err(format!("{} still cannot `{import}` after pip", py.display()))
     }
 }
 

@@ -466,7 +466,7 @@ fn start_up(
         ports.beacon_in = Some(Inbox::open(node, &z.role, &cx.spec(ServiceKind::Beacon))?);
         return Ok(None);
     }
-    super::supervisor::wait_for_connections(cx, node, &cx.specs(), &ws0)?;
+    super::supervisor::wait_for_connections(cx, node, &cx.specs(), &ws0, "")?;
     let sup = cx.domain.as_ref().expect("a multi-host role has a domain").supervisor;
     let deadline = Instant::now() + cx.timeout;
     if let Some((offset, rtt)) = clock_offset(&z.session, &format!("{}/clock/{sup}", z.base), deadline) {

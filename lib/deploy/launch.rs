@@ -147,6 +147,15 @@ pub struct LaunchArgs {
     /// With --deployment: this machine's host name in the file.
     #[arg(long, value_name = "NAME", requires = "deployment")]
     pub host: Option<String>,
+    /// Start every role but sensor-node I (and J, ...): a program of your own takes its ports,
+    /// told everything through OUT/node-I.json (docs/write-a-node.md); the supervisor scores
+    /// its estimates against the reference filter.
+    #[arg(long, value_name = "I[,J...]", value_delimiter = ',', conflicts_with_all = ["hosts", "deployment"])]
+    pub external_node: Vec<usize>,
+    /// With --external-node: the largest deviation from the reference filter (per state,
+    /// absolute) an external node's estimate, and the comparison with the in-process run, may have.
+    #[arg(long, value_name = "X", default_value_t = super::DEFAULT_EXTERNAL_TOLERANCE)]
+    pub external_tolerance: f64,
 }
 
 /// `launch --trials N`: a launch runs trial 0 of the run's seed only (what `simulate --trials 1`
@@ -287,8 +296,12 @@ impl Verdict {
     /// The verdict of a run: `verification` (if compared) first, then the late ticks of a
     /// real-time `summary` against `budget`.
     pub fn of(verification: Option<&Verification>, summary: Option<&DeploymentSummary>, budget: LateBudget) -> Self {
-        if let Some(v) = verification.filter(|v| !v.identical) {
-            let files = v.files.iter().filter(|f| !f.identical).map(|f| f.file.clone()).collect();
+        if let Some(v) = verification.filter(|v| !v.identical && v.within_tolerance != Some(true)) {
+            let off = |f: &&FileCheck| match (v.tolerance, f.max_abs_difference) {
+                (Some(t), Some(d)) => d > t,
+                _ => !f.identical,
+            };
+            let files = v.files.iter().filter(off).map(|f| f.file.clone()).collect();
             return Verdict::Different { files };
         }
         if let Some(s) = summary.filter(|s| s.mode == Mode::Realtime) {
@@ -396,6 +409,10 @@ pub struct FileCheck {
     /// Where the deployment's file first differs from the in-process run's.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub first_difference: Option<output::FirstDifference>,
+    /// With external sensor-nodes: the largest absolute difference of the file's numbers
+    /// (infinite for a file of another shape).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub max_abs_difference: Option<f64>,
 }
 
 /// The deployment's files against `simulate --trials 1` with the same gains.
@@ -403,6 +420,12 @@ pub struct FileCheck {
 pub struct Verification {
     pub identical: bool,
     pub files: Vec<FileCheck>,
+    /// With external sensor-nodes: the tolerance of the numeric comparison, and whether every
+    /// file is within it (the run then passes without being byte-identical).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tolerance: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub within_tolerance: Option<bool>,
 }
 
 /// What a successful launch reports.
@@ -484,6 +507,12 @@ fn prepare_out(out: &Path) -> Result<PathBuf, IpcError> {
         let p = out.join(f);
         if std::fs::symlink_metadata(&p).is_ok() {
             std::fs::remove_file(&p).map_err(|e| IpcError::io(&p, e))?;
+        }
+    }
+    // an earlier run's node files: an external node must never read them
+    for e in std::fs::read_dir(&out).map_err(|e| IpcError::io(&out, e))?.flatten() {
+        if e.file_name().to_str().is_some_and(super::external::is_node_file) {
+            std::fs::remove_file(e.path()).map_err(|err| IpcError::io(&e.path(), err))?;
         }
     }
     let logs = out.join("logs");
@@ -575,7 +604,9 @@ fn launch_any(o: &LaunchOptions, target: Option<&DomainTarget>) -> Result<Domain
         None => None,
     };
     check_times(&o.args)?;
+    check_tolerance(o.args.external_tolerance)?;
     let gains = launch_gains(o, &sc)?;
+    super::external::check_external(&sc, &o.args.external_node, gains.W.is_some())?;
     let out = prepare_out(&o.args.out)?;
     let gains_path = out.join("gains.json");
     output::write_json(&gains_path, &gains.record)?;
@@ -607,8 +638,18 @@ fn launch_any(o: &LaunchOptions, target: Option<&DomainTarget>) -> Result<Domain
             None => None,
         },
         host: target.map(|t| t.host.clone()),
+        external_node: o.args.external_node.clone(),
+        external_tolerance: o.args.external_tolerance,
     };
     let plan = plan(o, &sc, &role, &out, domain.as_ref())?;
+    let facts = super::external::LaunchFacts {
+        mode: o.args.mode,
+        period_ns: (o.args.period_ms * 1e6).round() as u64,
+        timeout_s: o.args.timeout_s,
+        prefix: &prefix,
+        iox_config: &role.iox_config,
+    };
+    super::external::write_node_files(&out, &sc, &gains.K, &o.args.external_node, &facts, &specs)?;
 
     let result = (|| {
         // the launcher's own node creates the global management segment, which iceoryx2 makes
@@ -656,7 +697,7 @@ fn launch_any(o: &LaunchOptions, target: Option<&DomainTarget>) -> Result<Domain
     let has_supervisor = domain.as_ref().is_none_or(|d| d.has_supervisor());
     let summary = if has_supervisor { Some(read_summary(&out)?) } else { None };
     let verification = match (&o.verify, has_supervisor) {
-        (Some(v), true) => Some(verify(v, &sc, gains, &out)?),
+        (Some(v), true) => Some(verify(v, &sc, gains, &out, external_tolerance(&o.args))?),
         _ => None,
     };
     let verdict = Verdict::of(verification.as_ref(), summary.as_ref(), o.args.max_late_ticks);
@@ -704,8 +745,31 @@ fn read_summary(out: &Path) -> Result<DeploymentSummary, IpcError> {
         .map_err(|e| IpcError::Child(format!("{}: not a deployment summary: {e}", sp.display())))
 }
 
-/// Runs trial 0 in process with the same gains and compares the shared files byte for byte.
-fn verify(v: &Verifier, sc: &Scenario, gains: ResolvedGains, out: &Path) -> Result<Verification, IpcError> {
+/// `--external-tolerance` is a number >= 0.
+fn check_tolerance(t: f64) -> Result<(), IpcError> {
+    if t.is_finite() && t >= 0.0 {
+        Ok(())
+    } else {
+        Err(IpcError::Input(format!("--external-tolerance must be a number >= 0, got {t}")))
+    }
+}
+
+/// The tolerance of the comparison with the in-process run: `None` (byte for byte only) unless
+/// a sensor-node is external.
+fn external_tolerance(a: &LaunchArgs) -> Option<f64> {
+    (!a.external_node.is_empty()).then_some(a.external_tolerance)
+}
+
+/// Runs trial 0 in process with the same gains and compares the shared files byte for byte;
+/// with a `tolerance` (external sensor-nodes), a CSV that differs is also compared number for
+/// number, and passes within it.
+fn verify(
+    v: &Verifier,
+    sc: &Scenario,
+    gains: ResolvedGains,
+    out: &Path,
+    tolerance: Option<f64>,
+) -> Result<Verification, IpcError> {
     let parent = out.parent().unwrap_or(out);
     let tmp = tempfile::Builder::new()
         .prefix(".delaytrack-verify-")
@@ -716,10 +780,21 @@ fn verify(v: &Verifier, sc: &Scenario, gains: ResolvedGains, out: &Path) -> Resu
     // with FDI the supervisor also writes fdi.csv from the tests the estimates carry
     let fdi = sc.fdi.enabled.then_some("fdi.csv");
     for f in SHARED_FILES.into_iter().chain(fdi) {
-        let (bytes, first_difference) = output::compare_files(&out.join(f), &tmp.path().join(f))?;
-        files.push(FileCheck { file: f.to_string(), identical: first_difference.is_none(), bytes, first_difference });
+        let (a, b) = (out.join(f), tmp.path().join(f));
+        let (bytes, first_difference) = output::compare_files(&a, &b)?;
+        let max_abs_difference = match (tolerance, first_difference) {
+            (Some(_), Some(_)) if f.ends_with(".csv") => {
+                Some(output::max_numeric_difference(&a, &b)?.unwrap_or(f64::INFINITY))
+            }
+            (Some(_), Some(_)) => Some(f64::INFINITY),
+            (Some(_), None) => Some(0.0),
+            (None, _) => None,
+        };
+        let identical = first_difference.is_none();
+        files.push(FileCheck { file: f.to_string(), identical, bytes, first_difference, max_abs_difference });
     }
-    Ok(Verification { identical: files.iter().all(|f| f.identical), files })
+    let within = tolerance.map(|t| files.iter().all(|f| f.max_abs_difference.is_some_and(|d| d <= t)));
+    Ok(Verification { identical: files.iter().all(|f| f.identical), files, tolerance, within_tolerance: within })
 }
 
 /// One child process of a launch.
@@ -748,7 +823,8 @@ fn plan(
         // the bridge has no program of its own: always `delaytrack role bridge`
         roles.push(("bridge".into(), "bridge", vec!["--out".into(), out.display().to_string()]));
     }
-    for i in (0..sc.n()).filter(|&i| domain.is_none_or(|d| d.local(i))) {
+    let own = |i: &usize| domain.is_none_or(|d| d.local(*i)) && !o.args.external_node.contains(i);
+    for i in (0..sc.n()).filter(own) {
         roles.push((format!("sensor-node {i}"), "sensor-node", vec!["--id".into(), i.to_string()]));
     }
     let mut v = Vec::new();
@@ -969,7 +1045,8 @@ fn run_children(
     });
     let phase =
         Ui { quiet: o.quiet }.phase(&format!("running the deployment ({} processes, {} steps)", plan.len(), sc.steps));
-    let r = wait_children(o, sc, plan, out, prefix, (&children, &info), (pids, logs), running, ending, rx);
+    let watch = super::external::ExternalWatch::new(cfg, &o.args.external_node);
+    let r = wait_children(o, sc, plan, out, prefix, (&children, &info), (pids, logs), running, ending, rx, &watch);
     phase.finish_and_clear();
     observer_done.store(true, Ordering::SeqCst);
     if let Some(t) = observer {
@@ -993,6 +1070,7 @@ fn wait_children(
     mut running: BTreeSet<usize>,
     mut ending: Option<Ending>,
     rx: mpsc::Receiver<(usize, std::io::Result<ExitStatus>, Option<f64>)>,
+    watch: &super::external::ExternalWatch,
 ) -> Result<Vec<ChildInfo>, IpcError> {
     // CPU time of each child, from wait4
     let mut cpu_s: Vec<Option<f64>> = vec![None; plan.len()];
@@ -1036,6 +1114,10 @@ fn wait_children(
                     run_limit.as_secs_f64(),
                     names.join(", ")
                 )));
+                stop_all(&running);
+                stop_sent = Some(Instant::now());
+            } else if let Some(gone) = watch.poll() {
+                ending = Some(Ending::Failed(gone));
                 stop_all(&running);
                 stop_sent = Some(Instant::now());
             }
@@ -1230,9 +1312,23 @@ mod verdict_tests {
         let v = |same: bool| Verification {
             identical: same,
             files: vec![
-                FileCheck { file: "estimates.csv".into(), identical: same, bytes: 1, first_difference: None },
-                FileCheck { file: "truth.csv".into(), identical: true, bytes: 1, first_difference: None },
+                FileCheck {
+                    file: "estimates.csv".into(),
+                    identical: same,
+                    bytes: 1,
+                    first_difference: None,
+                    max_abs_difference: None,
+                },
+                FileCheck {
+                    file: "truth.csv".into(),
+                    identical: true,
+                    bytes: 1,
+                    first_difference: None,
+                    max_abs_difference: None,
+                },
             ],
+            tolerance: None,
+            within_tolerance: None,
         };
         let mut s: crate::deploy::summary::DeploymentSummary =
             serde_json::from_str(include_str!("../../tests/fixtures/summary-realtime.json")).unwrap();

@@ -21,6 +21,7 @@ pub mod bridge;
 pub mod cleanup;
 pub mod config;
 pub mod domain;
+pub mod external;
 pub mod floor;
 pub mod histogram;
 pub mod launch;
@@ -29,6 +30,7 @@ pub mod link_emulator;
 pub mod multihost;
 pub mod observer;
 pub mod payload;
+pub mod referee;
 pub mod row_writer;
 pub mod sched;
 pub mod sensor_node;
@@ -272,7 +274,18 @@ pub struct RoleArgs {
     /// Multi-host: the host (domain) of this process in the deployment file.
     #[arg(long, value_name = "NAME", requires = "deployment")]
     pub host: Option<String>,
+    /// The sensor-nodes served by external programs (`launch --external-node`): the supervisor
+    /// scores their estimates.
+    #[arg(long, value_name = "I[,J...]", value_delimiter = ',')]
+    pub external_node: Vec<usize>,
+    /// The deviation from the reference filter an external node's estimate may have.
+    #[arg(long, value_name = "X", default_value_t = DEFAULT_EXTERNAL_TOLERANCE)]
+    pub external_tolerance: f64,
 }
+
+/// Default of `--external-tolerance`: the largest deviation of an external node's estimate from
+/// the reference filter's (per state, absolute) that still passes.
+pub const DEFAULT_EXTERNAL_TOLERANCE: f64 = 1e-9;
 
 /// Default spin window of the emulator's real-time release, us.
 pub const DEFAULT_SPIN_US: u64 = 100;
@@ -292,6 +305,11 @@ impl RoleArgs {
         a.extend(["--spin-us".into(), self.spin_us.to_string()]);
         if let (Some(d), Some(h)) = (&self.deployment, &self.host) {
             a.extend(["--deployment".into(), d.display().to_string(), "--host".into(), h.clone()]);
+        }
+        if !self.external_node.is_empty() {
+            let list: Vec<String> = self.external_node.iter().map(|i| i.to_string()).collect();
+            a.extend(["--external-node".into(), list.join(",")]);
+            a.extend(["--external-tolerance".into(), self.external_tolerance.to_string()]);
         }
         a
     }

@@ -174,7 +174,7 @@ fn fail<E: std::fmt::Debug + Send + Sync + 'static>(role: &str, e: E, what: impl
 }
 
 /// Samples a subscriber may hold at once.
-const BORROWED: usize = 2;
+pub const BORROWED: usize = 2;
 
 type PubSubBuilder<T, H> = iceoryx2::service::builder::publish_subscribe::Builder<T, H, ipc::Service>;
 

@@ -22,9 +22,10 @@ use nalgebra::{Matrix6, Vector6};
 use super::histogram::Histogram;
 use super::lifecycle::{mono_ns, waitset, Timer};
 use super::payload::*;
+use super::referee::Referee;
 use super::row_writer::{RowWriter, Rows};
 use super::services::{connected, lockstep_window, settle, Inbox, Outbox, ServiceKind, ServiceSpec};
-use super::summary::{DeploymentSummary, HopLatencies};
+use super::summary::{DeploymentSummary, ExternalScore, HopLatencies};
 use super::{lost, Ctx, IpcError, Mode, RoleArgs, RoleContext};
 use crate::io::output::{self, ResolvedScenarioJson};
 use crate::math::fdi::FdiStatus;
@@ -80,6 +81,21 @@ pub struct Supervisor {
     /// The live hop percentiles of the monitor (p50, p99, max in us), refreshed every
     /// [`HOP_REFRESH`] steps rather than per sample.
     hop_live: (f64, f64, f64),
+    /// External sensor-nodes: their referees and what scoring them needs.
+    ext: Option<Externals>,
+}
+
+/// What the supervisor keeps to score the external sensor-nodes ([`Referee`]): per pending
+/// step (as `ahead`) its beacon's send time and the external sensors' measurements.
+struct Externals {
+    referees: Vec<Referee>,
+    is_external: Vec<bool>,
+    sent: VecDeque<u64>,
+    y: VecDeque<Vec<Vec<f64>>>,
+    /// The Rust sensor-nodes' step latency, and their squared errors summed over steps.
+    rust_latency: Histogram,
+    rust_sq_err: f64,
+    rust_terms: u64,
 }
 
 /// Steps between two refreshes of the monitor's live hop percentiles.
@@ -148,7 +164,73 @@ impl Supervisor {
             monitor_seq: 0,
             last_monitor: None,
             hop_live: (0.0, 0.0, 0.0),
+            ext: None,
         })
+    }
+
+    /// Scores the sensor-nodes `external` (not this program's) against the reference filter,
+    /// each estimate within `tolerance` ([`Referee`]).
+    pub fn with_external(mut self, sc: &Scenario, K: &[Matrix6<f64>], external: &[usize], tolerance: f64) -> Self {
+        if external.is_empty() {
+            return self;
+        }
+        let mut is_external = vec![false; self.n];
+        for &i in external {
+            is_external[i] = true;
+        }
+        self.ext = Some(Externals {
+            referees: external.iter().map(|&i| Referee::new(sc, K, i, tolerance)).collect(),
+            is_external,
+            sent: VecDeque::new(),
+            y: VecDeque::new(),
+            rust_latency: Histogram::default(),
+            rust_sq_err: 0.0,
+            rust_terms: 0,
+        });
+        self
+    }
+
+    /// The scores of the external sensor-nodes so far (none in an all-Rust run).
+    pub fn external_scores(&self) -> Vec<ExternalScore> {
+        let Some(x) = &self.ext else { return Vec::new() };
+        let rust_mse = x.rust_sq_err / x.rust_terms.max(1) as f64;
+        x.referees.iter().map(|r| r.score(rust_mse, &x.rust_latency)).collect()
+    }
+
+    /// The label of sensor-node `i` in a message: `3 (external)` for an external node.
+    fn node_label(&self, i: usize) -> String {
+        match &self.ext {
+            Some(x) if x.is_external[i] => format!("{i} (external)"),
+            _ => i.to_string(),
+        }
+    }
+
+    /// Scores the external nodes' estimates of the step just completed (`self.done`).
+    fn score_step(&mut self, x: &Vector6<f64>, xs: &[Vector6<f64>]) -> Result<(), IpcError> {
+        let k = self.done;
+        let Some(ext) = &mut self.ext else { return Ok(()) };
+        let ys = ext.y.pop_front().unwrap_or_default();
+        ext.sent.pop_front();
+        for (r, y) in ext.referees.iter_mut().zip(&ys) {
+            r.on_step(k, xs, y, x)?;
+        }
+        for (xi, _) in xs.iter().zip(&ext.is_external).filter(|(_, e)| !**e) {
+            ext.rust_sq_err += (x - xi).norm_squared() / 6.0;
+            ext.rust_terms += 1;
+        }
+        Ok(())
+    }
+
+    /// The step latency of an estimate of step `step` from sensor `i` received at `now_ns`.
+    fn record_step_latency(&mut self, i: usize, step: u64, now_ns: u64) {
+        let slot = step.wrapping_sub(self.done + 1) as usize;
+        let Some(ext) = &mut self.ext else { return };
+        let Some(&sent) = ext.sent.get(slot) else { return };
+        let ns = now_ns.saturating_sub(sent);
+        match ext.referees.iter_mut().find(|r| r.sensor() == i) {
+            Some(r) => r.latency.record(ns),
+            None => ext.rust_latency.record(ns),
+        }
     }
 
     /// A multi-host run: one link emulator per domain, each reporting as
@@ -186,6 +268,9 @@ impl Supervisor {
             self.values.extend_from_slice(yi);
         }
         self.ahead.push_back(s.x);
+        if let Some(ext) = &mut self.ext {
+            ext.y.push_back(ext.referees.iter().map(|r| s.y[r.sensor()].clone()).collect());
+        }
         self.rows.send(Rows::Inputs { k: s.k, x: s.x, y: s.y })
     }
 
@@ -233,6 +318,9 @@ impl Supervisor {
             }
             self.next_step(self.next_beacon)?;
             let b = self.beacon(BeaconKind::Step, self.next_beacon, tick);
+            if let Some(ext) = &mut self.ext {
+                ext.sent.push_back(b.send_time_ns);
+            }
             publish(b, &self.values)?;
             self.next_beacon += 1;
             sent += 1;
@@ -264,6 +352,7 @@ impl Supervisor {
         }
         self.next_stamp[i] += 1;
         self.next_seq[i] += 1;
+        self.record_step_latency(i, e.step, now_ns);
         let slot = (e.step - self.done - 1) as usize;
         while self.pending.len() <= slot {
             self.pending.push_back(vec![None; self.n]);
@@ -279,6 +368,7 @@ impl Supervisor {
                 role: self.role.clone(),
                 msg: format!("estimates of step {} before its beacon", self.done),
             })?;
+            self.score_step(&x, &xs)?;
             self.mse_last = mse_per_step(&[x], std::slice::from_ref(&xs))[0];
             self.mse_tail.push(self.mse_last);
             let m = self.monitor_step(x, &xs, &fdi, now_ns);
@@ -443,14 +533,14 @@ impl Supervisor {
                 .map(|p| match p.checked_sub(self.n) {
                     Some(0) if self.emulators == 1 => "link-emulator".to_string(),
                     Some(d) => format!("link-emulator of domain {d}"),
-                    None => format!("sensor-node {p}"),
+                    None => format!("sensor-node {}", self.node_label(p)),
                 })
                 .collect();
             return format!("the end-of-run reports of {}", missing.join(", "));
         }
         let missing: Vec<String> = match self.pending.front() {
-            Some(p) => p.iter().enumerate().filter(|(_, x)| x.is_none()).map(|(i, _)| i.to_string()).collect(),
-            None => (0..self.n).map(|i| i.to_string()).collect(),
+            Some(p) => p.iter().enumerate().filter(|(_, x)| x.is_none()).map(|(i, _)| self.node_label(i)).collect(),
+            None => (0..self.n).map(|i| self.node_label(i)).collect(),
         };
         format!("the estimates of step {} from sensor-node(s) {}", self.done + 1, missing.join(", "))
     }
@@ -497,6 +587,7 @@ impl Supervisor {
             interrupted_waits: self.interrupted + own.1,
             steady_state_mse: self.mse_tail.mean(),
             final_mse: self.mse_last,
+            external_nodes: self.external_scores(),
         };
         output::write_json(&out.join("summary.json"), &summary)?;
         if self.lost + self.out_of_order > 0 {
@@ -516,7 +607,12 @@ pub fn run_supervisor(args: &RoleArgs, out: &Path) -> Result<DeploymentSummary, 
     let role = "supervisor".to_string();
     let cx = RoleContext::load(&role, args)?;
     let k = cx.domain.as_ref().map_or(1, |d| d.k());
-    let mut me = Supervisor::new(&role, &cx.sc, &cx.K, cx.mode, cx.period_ns, out)?.with_emulators(k);
+    let mut me = Supervisor::new(&role, &cx.sc, &cx.K, cx.mode, cx.period_ns, out)?.with_emulators(k).with_external(
+        &cx.sc,
+        &cx.K,
+        &args.external_node,
+        args.external_tolerance,
+    );
 
     let node = cx.node("supervisor")?;
     let specs = cx.specs();
@@ -534,7 +630,7 @@ pub fn run_supervisor(args: &RoleArgs, out: &Path) -> Result<DeploymentSummary, 
 
     // start-up: every port of every process must exist before the first beacon (a notification
     // sent before a listener exists wakes nobody)
-    wait_for_connections(&cx, &node, &specs, &ws)?;
+    wait_for_connections(&cx, &node, &specs, &ws, &external_hint(&args.external_node, out))?;
 
     me.start(mono_ns());
     while !me.finished() {
@@ -621,6 +717,7 @@ pub(crate) fn wait_for_connections(
     node: &Node<ipc::Service>,
     specs: &[ServiceSpec],
     ws: &WaitSet<ipc::Service>,
+    hint: &str,
 ) -> Result<(), IpcError> {
     let counters = specs.iter().map(|s| port_counter(node, &cx.role, s)).collect::<Result<Vec<_>, _>>()?;
     let _tick = ws.attach_interval(Duration::from_millis(2)).ctx(&cx.role, "attaching the start-up tick")?;
@@ -639,8 +736,24 @@ pub(crate) fn wait_for_connections(
         if missing.is_empty() {
             return Ok(());
         }
-        waiter.wait(ws, || format!("every process to connect; missing: {}", missing.join("; ")))?;
+        waiter.wait(ws, || format!("every process to connect{hint}; missing: {}", missing.join("; ")))?;
     }
+}
+
+/// What the start-up's timeout message adds when sensor-nodes are external: which, and the node
+/// files they are to be started with.
+fn external_hint(external: &[usize], out: &Path) -> String {
+    if external.is_empty() {
+        return String::new();
+    }
+    let files: Vec<String> =
+        external.iter().map(|&i| super::external::node_file_path(out, i).display().to_string()).collect();
+    let who: Vec<String> = external.iter().map(|i| i.to_string()).collect();
+    format!(
+        " (no program took the ports of external sensor-node(s) {}: start each with its node file, {})",
+        who.join(", "),
+        files.join(", ")
+    )
 }
 
 /// Reads the publishers, subscribers, notifiers and listeners a service shows right now.

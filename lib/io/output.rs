@@ -335,6 +335,38 @@ pub fn compare_files(a: &Path, b: &Path) -> Result<(u64, Option<FirstDifference>
     }
 }
 
+/// The largest absolute difference between the numbers of two CSV files of the same shape, line
+/// by line in constant memory (a field that is not a number must be the same text); `None` when
+/// the files differ in shape (lines, fields) or in a field that is not a number.
+pub fn max_numeric_difference(a: &Path, b: &Path) -> Result<Option<f64>, OutputError> {
+    use std::io::BufRead;
+    let mut ra = std::io::BufReader::new(File::open(a).map_err(io(a))?);
+    let mut rb = std::io::BufReader::new(File::open(b).map_err(io(b))?);
+    let (mut la, mut lb) = (String::new(), String::new());
+    let mut max = 0.0f64;
+    loop {
+        la.clear();
+        lb.clear();
+        let na = ra.read_line(&mut la).map_err(io(a))?;
+        let nb = rb.read_line(&mut lb).map_err(io(b))?;
+        if na == 0 || nb == 0 {
+            return Ok((na == nb).then_some(max));
+        }
+        let (fa, fb) = (la.trim_end().split(','), lb.trim_end().split(','));
+        if fa.clone().count() != fb.clone().count() {
+            return Ok(None);
+        }
+        for (x, y) in fa.zip(fb) {
+            match (x.parse::<f64>(), y.parse::<f64>()) {
+                (Ok(u), Ok(v)) if u == v => {}
+                (Ok(u), Ok(v)) => max = max.max(if (u - v).is_nan() { f64::INFINITY } else { (u - v).abs() }),
+                _ if x == y => {}
+                _ => return Ok(None),
+            }
+        }
+    }
+}
+
 /// Shortest representation that parses back to the same `f64`.
 pub fn fmt_f64(v: f64) -> String {
     format!("{v:?}")
@@ -686,6 +718,24 @@ mod tests {
         std::fs::write(&b, &text[..at]).unwrap();
         assert_eq!(compare_files(&a, &b).unwrap(), (text.len() as u64, Some(want)));
         assert_eq!(compare_files(&b, &a).unwrap().1, Some(want));
+    }
+
+    /// The numeric comparison of two CSV files: the largest difference of their numbers (a
+    /// known one, planted), 0 for the same numbers written apart, `None` for another shape.
+    #[test]
+    fn max_numeric_difference_finds_the_largest_planted_difference() {
+        let dir = tempfile::tempdir().unwrap();
+        let (a, b) = (dir.path().join("a"), dir.path().join("b"));
+        std::fs::write(&a, "k,x,y\n0,1.5,2.0\n1,3.0,-4.25\n").unwrap();
+        std::fs::write(&b, "k,x,y\n0,1.5,2.0000000001\n1,3.0,-4.2500000003\n").unwrap();
+        let d = max_numeric_difference(&a, &b).unwrap().unwrap();
+        assert!((d - 3e-10).abs() < 1e-15, "{d}");
+        std::fs::write(&b, "k,x,y\n0,1.50,2\n1,3,-4.25\n").unwrap();
+        assert_eq!(max_numeric_difference(&a, &b).unwrap(), Some(0.0));
+        std::fs::write(&b, "k,x,y\n0,1.5,2.0\n").unwrap();
+        assert_eq!(max_numeric_difference(&a, &b).unwrap(), None);
+        std::fs::write(&b, "k,x,z\n0,1.5,2.0\n1,3.0,-4.25\n").unwrap();
+        assert_eq!(max_numeric_difference(&a, &b).unwrap(), None);
     }
 
     /// Serialises `row` with the `csv` crate's own header line (the serde field names).

@@ -161,8 +161,17 @@ pub fn launch(r: &LaunchReport) -> String {
                 "in-process run   identical, byte for byte ({})",
                 v.files.iter().map(|f| f.file.as_str()).collect::<Vec<_>>().join(", ")
             )?,
+            Some(v) if v.within_tolerance == Some(true) => writeln!(
+                o,
+                "in-process run   within {:e} (external node): max abs difference {}",
+                v.tolerance.unwrap_or(0.0),
+                max_differences(v)
+            )?,
             Some(v) => writeln!(o, "in-process run   DIFFERENT: {}", differing(v))?,
             None => writeln!(o, "in-process run   not compared (--no-verify)")?,
+        }
+        for x in &s.external_nodes {
+            external_score(o, x)?;
         }
         writeln!(o, "files in         {}", r.out.display())?;
         Ok(())
@@ -175,7 +184,7 @@ pub fn launch_json(r: &LaunchReport) -> serde_json::Value {
     let all = &s.latency_us.all;
     let code = r.verdict.exit_code();
     let num = |v: f64| if v.is_finite() { serde_json::json!(v) } else { serde_json::Value::Null };
-    serde_json::json!({
+    let mut v = serde_json::json!({
         "status": r.verdict.status(),
         "exit_code": code,
         "ended": "completed",
@@ -198,7 +207,11 @@ pub fn launch_json(r: &LaunchReport) -> serde_json::Value {
         "steady_state_mse": num(s.steady_state_mse),
         "final_mse": num(s.final_mse),
         "verification": r.verification,
-    })
+    });
+    if !s.external_nodes.is_empty() {
+        v["external_nodes"] = serde_json::json!(s.external_nodes);
+    }
+    v
 }
 
 /// `launch --hosts K --json`: the verdict, every domain and the summary of the run.
@@ -250,6 +263,44 @@ fn list(v: &[String]) -> String {
     } else {
         format!(": {}", v.join(", "))
     }
+}
+
+/// The score of one external sensor-node: its deviation from the reference filter, its MSE and
+/// its step latency beside the Rust nodes'.
+fn external_score(o: &mut String, x: &crate::deploy::summary::ExternalScore) -> std::fmt::Result {
+    let f = |v: f64| if v.is_finite() { format!("{v:.1}") } else { "-".into() };
+    let verdict = match (x.bit_identical, x.first_deviating_step) {
+        (true, _) => "bit-identical to the reference".to_string(),
+        (false, None) => {
+            format!("within {:e} (first bit difference at step {})", x.tolerance, x.first_difference_step.unwrap_or(0))
+        }
+        (false, Some(k)) => format!("DEVIATES from step {k} (tolerance {:e})", x.tolerance),
+    };
+    writeln!(
+        o,
+        "external node {}  {} steps, max deviation {:.3e} at step {}: {verdict}",
+        x.sensor, x.steps, x.max_deviation, x.max_deviation_step
+    )?;
+    writeln!(
+        o,
+        "                 MSE {:.6e} (reference filter {:.6e}, Rust nodes {:.6e})",
+        x.mse, x.reference_mse, x.rust_nodes_mse
+    )?;
+    let (a, b) = (&x.step_latency_us, &x.rust_step_latency_us);
+    writeln!(
+        o,
+        "                 step latency p50 {} us, p99 {} us (Rust nodes p50 {} us, p99 {} us)",
+        f(a.p50_us),
+        f(a.p99_us),
+        f(b.p50_us),
+        f(b.p99_us)
+    )
+}
+
+/// The files of a numeric comparison, each with its largest difference.
+fn max_differences(v: &crate::deploy::launch::Verification) -> String {
+    let d = |f: &crate::deploy::launch::FileCheck| format!("{} {:.3e}", f.file, f.max_abs_difference.unwrap_or(0.0));
+    v.files.iter().filter(|f| !f.identical).map(d).collect::<Vec<_>>().join(", ")
 }
 
 /// The files of a comparison that differ, each with where it first differs.

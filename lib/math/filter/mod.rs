@@ -216,7 +216,7 @@ impl SensorFilter {
                 }
             })
             .collect();
-        let KHt = DMatrix::from_fn(6, spec.H.nrows(), |r, c| (0..6).map(|a| spec.K[(r, a)] * spec.H[(c, a)]).sum());
+        let KHt = gain_times_h_transpose(&spec.K, &spec.H);
         let KHt_cols = (0..KHt.ncols()).map(|c| std::array::from_fn(|a| KHt[(a, c)])).collect();
         let H_rows = (0..spec.H.nrows()).map(|r| std::array::from_fn(|c| spec.H[(r, c)])).collect();
         let m = spec.H.nrows();
@@ -356,6 +356,13 @@ impl SensorFilter {
     /// The newest estimate `xhat_i(k-1)`.
     pub fn estimate(&self) -> &Vector6<f64> {
         &self.xhat
+    }
+
+    /// Replaces the newest estimate `xhat_i(k-1)` with `xhat`: the next [`SensorFilter::step`]
+    /// starts from it. A referee recomputes one step of another implementation of this sensor
+    /// from the estimate that implementation published (`deploy::referee`).
+    pub fn set_estimate(&mut self, xhat: Vector6<f64>) {
+        self.xhat = xhat;
     }
 
     /// Neighbours in link order.
@@ -617,6 +624,12 @@ impl SensorFilter {
         self.k += 1;
         Ok(xhat)
     }
+}
+
+/// `K_i H_i^T` (6 x |N_i|), each entry summed over the 6 states in order: the matrix the
+/// filter's correction uses, bit for bit (an external node is given it, `deploy::external`).
+pub fn gain_times_h_transpose(K: &Matrix6<f64>, H: &DMatrix<f64>) -> DMatrix<f64> {
+    DMatrix::from_fn(6, H.nrows(), |r, c| (0..6).map(|a| K[(r, a)] * H[(c, a)]).sum())
 }
 
 /// The offsets `c` when `Phi = [I, diag(c); 0, I]` entry for entry, the form of every power
