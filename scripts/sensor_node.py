@@ -439,6 +439,8 @@ def run(nf: dict, fault: str) -> int:
     guards = [ws.attach_notification(beacon_lis), ws.attach_notification(link_lis)]
 
     timeout = float(nf["timeout_s"])
+    # until the first beacon the launch's own start-up timeout (the supervisor's) goes first
+    limit = 2 * timeout + 1
     last_progress = time.monotonic()
     last_wait_end = time.monotonic()
     try:
@@ -473,10 +475,12 @@ def run(nf: dict, fault: str) -> int:
             # a gap between two waits: this process itself was stopped, its peers did not stall
             if progressed or now - last_wait_end > 1.0:
                 last_progress = now
+            if progressed:
+                limit = timeout
             if noticed or progressed:
                 continue
-            if now - last_progress > timeout:
-                print(f"{role}: timed out after {timeout} s waiting for {me.waiting_for()}", file=sys.stderr)
+            if now - last_progress > limit:
+                print(f"{role}: timed out after {limit} s waiting for {me.waiting_for()}", file=sys.stderr)
                 return EXIT_TIMEOUT
             if not alive(nf["launcher_pid"]):
                 print(f"{role}: the launcher (pid {nf['launcher_pid']}) is gone; stopping", file=sys.stderr)

@@ -134,7 +134,7 @@ fn simulate(dir: &Path, steps: u64) -> PathBuf {
     sim
 }
 
-/// `estimates.csv`'s rows keyed by (step, sensor).
+/// `estimates.csv`'s rows (trial, step, sensor, state) keyed by (step, sensor).
 fn estimates(file: &Path) -> HashMap<(u64, u64), Vec<f64>> {
     std::fs::read_to_string(file)
         .unwrap()
@@ -142,7 +142,7 @@ fn estimates(file: &Path) -> HashMap<(u64, u64), Vec<f64>> {
         .skip(1)
         .map(|l| {
             let f: Vec<&str> = l.split(',').collect();
-            ((f[0].parse().unwrap(), f[1].parse().unwrap()), f[2..].iter().map(|v| v.parse().unwrap()).collect())
+            ((f[1].parse().unwrap(), f[2].parse().unwrap()), f[3..].iter().map(|v| v.parse().unwrap()).collect())
         })
         .collect()
 }

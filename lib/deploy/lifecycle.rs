@@ -156,6 +156,8 @@ pub struct Waiter {
     pub recovered: u64,
     /// Waits interrupted by a signal other than a stop request (retried).
     pub interrupted: u64,
+    /// Added to the timeout until the first progress (the start-up).
+    grace: Duration,
 }
 
 impl Waiter {
@@ -170,7 +172,16 @@ impl Waiter {
             slice_end_ns: None,
             recovered: 0,
             interrupted: 0,
+            grace: Duration::ZERO,
         }
+    }
+
+    /// The start-up (until the first progress) may take `grace` longer than the timeout: with
+    /// an external sensor-node the supervisor's own start-up timeout names it, so the other
+    /// roles must not time out first waiting for the first beacon.
+    pub fn with_start_grace(mut self, grace: Duration) -> Self {
+        self.grace = grace;
+        self
     }
 
     /// Also stop when process `pid` (the launcher) is gone.
@@ -203,11 +214,11 @@ impl Waiter {
         }
         loop {
             self.check_stop()?;
-            let left = self.timeout.saturating_sub(self.idle_since.elapsed());
+            let left = (self.timeout + self.grace).saturating_sub(self.idle_since.elapsed());
             if left.is_zero() {
                 return Err(IpcError::Timeout {
                     role: self.role.clone(),
-                    secs: self.timeout.as_secs_f64(),
+                    secs: (self.timeout + self.grace).as_secs_f64(),
                     what: what(),
                 });
             }
@@ -256,6 +267,7 @@ impl Waiter {
             }
         }
         self.idle_since = Instant::now();
+        self.grace = Duration::ZERO;
     }
 }
 

@@ -355,6 +355,8 @@ pub struct RoleContext {
     pub spin_ns: u64,
     /// Multi-host: this process's domain (`None`: a one-host launch).
     pub domain: Option<domain::Domain>,
+    /// The sensor-nodes served by external programs (`--external-node`).
+    pub external: Vec<usize>,
 }
 
 impl RoleContext {
@@ -381,6 +383,7 @@ impl RoleContext {
             _ => None,
         };
         Ok(RoleContext {
+            external: a.external_node.clone(),
             domain,
             role: role.to_string(),
             sc,
@@ -419,7 +422,12 @@ impl RoleContext {
 
     /// A [`lifecycle::Waiter`] with this role's timeout that also watches the launcher.
     pub fn waiter(&self) -> lifecycle::Waiter {
-        lifecycle::Waiter::new(&self.role, self.timeout).with_parent(self.launcher_pid)
+        let w = lifecycle::Waiter::new(&self.role, self.timeout).with_parent(self.launcher_pid);
+        // with an external node the supervisor's start-up timeout names it: the others wait longer
+        match self.external.is_empty() || self.role == "supervisor" {
+            true => w,
+            false => w.with_start_grace(self.timeout + Duration::from_secs(1)),
+        }
     }
 
     pub fn protocol(&self, msg: String) -> IpcError {
