@@ -27,7 +27,7 @@ import time
 
 
 class Monitor(ctypes.Structure):
-    """`delaytrack::Monitor`, the user header (208 bytes, 8-byte aligned; README, "Payloads")."""
+    """`delaytrack::Monitor`, the user header (240 bytes, 8-byte aligned; README, "Payloads")."""
 
     _fields_ = [
         ("step", ctypes.c_uint64),
@@ -53,6 +53,11 @@ class Monitor(ctypes.Structure):
         ("lateness_p99_us", ctypes.c_double),
         ("lateness_max_us", ctypes.c_double),
         ("truth", ctypes.c_double * 6),
+        ("external_sensor", ctypes.c_uint32),
+        ("external_bit_identical", ctypes.c_uint32),
+        ("external_max_deviation", ctypes.c_double),
+        ("external_first_deviating_step", ctypes.c_uint64),
+        ("external_step_p99_us", ctypes.c_double),
     ]
 
     @staticmethod
@@ -75,7 +80,9 @@ class MonitorSensor(ctypes.Structure):
         return "delaytrack::MonitorSensor"
 
 
-assert ctypes.sizeof(Monitor) == 208, ctypes.sizeof(Monitor)
+assert ctypes.sizeof(Monitor) == 240, ctypes.sizeof(Monitor)
+# Monitor.external_sensor when no sensor-node of the run is external
+NO_EXTERNAL = 0xFFFFFFFF
 assert ctypes.sizeof(MonitorSensor) == 64, ctypes.sizeof(MonitorSensor)
 
 
@@ -101,6 +108,15 @@ def as_dict(m: Monitor, sensors) -> dict:
         "interrupted_waits": m.interrupted,
         "hop_us": {"count": m.hop_count, "p50": m.hop_p50_us, "p99": m.hop_p99_us, "max": m.hop_max_us},
         "release_lateness_us": {"p99": m.lateness_p99_us, "max": m.lateness_max_us},
+        "external": None
+        if m.external_sensor == NO_EXTERNAL
+        else {
+            "sensor": m.external_sensor,
+            "bit_identical": bool(m.external_bit_identical),
+            "max_deviation": m.external_max_deviation,
+            "first_deviating_step": m.external_first_deviating_step or None,
+            "step_p99_us": m.external_step_p99_us,
+        },
     }
 
 

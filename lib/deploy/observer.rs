@@ -25,7 +25,9 @@ use super::cleanup::{cleanup_prefix, global_mgmt_path, nodes_alive, prefix_of};
 use super::config::{base_config, base_root, launch_config, CONFIG_FILE};
 use super::launch::{LaunchJson, RunState};
 use super::lifecycle::{alive, waitset};
-use super::payload::{Monitor, MonitorKind, MonitorSample, MonitorSensor, FDI_CLEAR, FDI_ISOLATED, MONITOR_REALTIME};
+use super::payload::{
+    Monitor, MonitorKind, MonitorSample, MonitorSensor, ALL, FDI_CLEAR, FDI_ISOLATED, MONITOR_REALTIME,
+};
 use super::services::{Inbox, ServiceSpec, MONITOR_SUBSCRIBERS};
 use super::{Ctx, IpcError};
 
@@ -311,7 +313,7 @@ pub fn sample_json(sample: &MonitorSample) -> serde_json::Value {
         FDI_CLEAR => "clear",
         _ => "off",
     };
-    serde_json::json!({
+    let mut v = serde_json::json!({
         "kind": if m.kind == MonitorKind::End as u32 { "end" } else { "step" },
         "step": m.step,
         "seq": m.seq,
@@ -329,5 +331,32 @@ pub fn sample_json(sample: &MonitorSample) -> serde_json::Value {
         "recovered_wakeups": m.recovered,
         "interrupted_waits": m.interrupted,
         "hop_us": { "count": m.hop_count, "p50": m.hop_p50_us, "p99": m.hop_p99_us, "max": m.hop_max_us },
-    })
+    });
+    if m.external_sensor != ALL {
+        v["external"] = serde_json::json!({
+            "sensor": m.external_sensor,
+            "bit_identical": m.external_bit_identical == 1,
+            "max_deviation": m.external_max_deviation,
+            "first_deviating_step": (m.external_first_deviating_step > 0).then_some(m.external_first_deviating_step),
+            "step_p99_us": m.external_step_p99_us,
+        });
+    }
+    v
+}
+
+/// The external-node part of a monitor sample as one line of the view (`None`: no external
+/// sensor-node in the run).
+pub fn external_line(m: &Monitor) -> Option<String> {
+    if m.external_sensor == ALL {
+        return None;
+    }
+    let verdict = match (m.external_bit_identical, m.external_first_deviating_step) {
+        (1, _) => "bit-identical to the reference".to_string(),
+        (_, 0) => "within tolerance".to_string(),
+        (_, k) => format!("DEVIATES from step {k}"),
+    };
+    Some(format!(
+        "external node {}: {verdict}, max deviation {:.2e}, step latency p99 {:.0} us",
+        m.external_sensor, m.external_max_deviation, m.external_step_p99_us
+    ))
 }

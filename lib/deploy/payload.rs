@@ -283,6 +283,15 @@ pub struct Monitor {
     pub lateness_max_us: f64,
     /// The true state `x(k)`, `(px, py, pz, vx, vy, vz)`.
     pub truth: [f64; 6],
+    /// The external sensor-node with the largest deviation so far ([`ALL`]: none in this run),
+    /// and its score so far (`lib/deploy/referee.rs`): 1 while every estimate is bit-identical
+    /// to the reference filter's, the largest deviation, the first step past the tolerance (0:
+    /// none) and its step latency p99 in us (refreshed every 64 steps).
+    pub external_sensor: u32,
+    pub external_bit_identical: u32,
+    pub external_max_deviation: f64,
+    pub external_first_deviating_step: u64,
+    pub external_step_p99_us: f64,
 }
 
 /// One sensor's entry of a monitor sample (the slice payload of `<root>/monitor`, entry `i` is
@@ -384,7 +393,11 @@ mod tests {
         assert_eq!(size_of::<Report>(), 9296);
         assert_eq!(offset_of!(Report, recovered), 48);
         assert_eq!(offset_of!(Report, hist), 80);
-        assert_eq!((size_of::<Monitor>(), align_of::<Monitor>()), (208, 8));
+        assert_eq!((size_of::<Monitor>(), align_of::<Monitor>()), (240, 8));
+        assert_eq!(offset_of!(Monitor, external_sensor), 208);
+        assert_eq!(offset_of!(Monitor, external_max_deviation), 216);
+        assert_eq!(offset_of!(Monitor, external_first_deviating_step), 224);
+        assert_eq!(offset_of!(Monitor, external_step_p99_us), 232);
         assert_eq!((size_of::<MonitorSensor>(), align_of::<MonitorSensor>()), (64, 8));
         assert_eq!(offset_of!(MonitorSensor, sq_err), 48);
         assert_eq!(offset_of!(MonitorSensor, fdi), 56);

@@ -138,6 +138,21 @@ impl Referee {
         }
     }
 
+    /// The largest deviation so far.
+    pub fn max_deviation(&self) -> f64 {
+        self.max_dev
+    }
+
+    /// Every estimate so far bit for bit the reference's.
+    pub fn bit_identical(&self) -> bool {
+        self.first_difference.is_none()
+    }
+
+    /// The first step past the tolerance, if any.
+    pub fn first_deviating_step(&self) -> Option<u64> {
+        self.first_deviating
+    }
+
     /// How many estimates the referee keeps (constant in the run's length).
     pub fn kept(&self) -> usize {
         self.history.len()

@@ -96,6 +96,8 @@ struct Externals {
     rust_latency: Histogram,
     rust_sq_err: f64,
     rust_terms: u64,
+    /// The monitor's step latency p99 of the external node it shows: (sensor, us).
+    p99_live: (usize, f64),
 }
 
 /// Steps between two refreshes of the monitor's live hop percentiles.
@@ -186,6 +188,7 @@ impl Supervisor {
             rust_latency: Histogram::default(),
             rust_sq_err: 0.0,
             rust_terms: 0,
+            p99_live: (usize::MAX, 0.0),
         });
         self
     }
@@ -219,6 +222,24 @@ impl Supervisor {
             ext.rust_terms += 1;
         }
         Ok(())
+    }
+
+    /// The monitor's external-node fields at step `k`: the external node with the largest
+    /// deviation so far.
+    fn monitor_external(&mut self, m: &mut Monitor, k: u64) {
+        let Some(ext) = &mut self.ext else { return };
+        let Some(r) = ext.referees.iter().reduce(|a, b| if b.max_deviation() > a.max_deviation() { b } else { a })
+        else {
+            return;
+        };
+        if k % HOP_REFRESH == 1 || k == self.steps || ext.p99_live.0 != r.sensor() {
+            ext.p99_live = (r.sensor(), r.latency.summary_us().p99_us);
+        }
+        m.external_sensor = r.sensor() as u32;
+        m.external_bit_identical = r.bit_identical() as u32;
+        m.external_max_deviation = r.max_deviation();
+        m.external_first_deviating_step = r.first_deviating_step().unwrap_or(0);
+        m.external_step_p99_us = ext.p99_live.1;
     }
 
     /// The step latency of an estimate of step `step` from sensor `i` received at `now_ns`.
@@ -414,6 +435,7 @@ impl Supervisor {
         m.interrupted = self.interrupted;
         m.hop_count = self.h_sup.count;
         (m.hop_p50_us, m.hop_p99_us, m.hop_max_us) = self.hop_live;
+        self.monitor_external(&mut m, k);
         MonitorSample { head: m, sensors }
     }
 
@@ -442,6 +464,11 @@ impl Supervisor {
             lateness_p99_us: 0.0,
             lateness_max_us: 0.0,
             truth: [0.0; 6],
+            external_sensor: ALL,
+            external_bit_identical: 0,
+            external_max_deviation: 0.0,
+            external_first_deviating_step: 0,
+            external_step_p99_us: 0.0,
         };
         self.monitor_seq += 1;
         m

@@ -265,9 +265,11 @@ pub fn draw(f: &mut Frame, st: &WatchState) {
     };
     let m = &last.head;
     let ended = MonitorKind::try_from(m.kind) == Ok(MonitorKind::End);
+    // one line more for an external sensor-node's score
+    let counters = if crate::deploy::observer::external_line(m).is_some() { 6 } else { 5 };
     let rows = Layout::default()
         .direction(Direction::Vertical)
-        .constraints([Constraint::Length(3), Constraint::Length(3), Constraint::Min(6), Constraint::Length(5)])
+        .constraints([Constraint::Length(3), Constraint::Length(3), Constraint::Min(6), Constraint::Length(counters)])
         .split(area);
     draw_progress(f, st, m, ended, rows[0]);
     draw_mse(f, st, m, rows[1]);
@@ -419,6 +421,9 @@ fn draw_counters(f: &mut Frame, st: &WatchState, m: &crate::deploy::payload::Mon
     ];
     if !ended {
         lines[2].spans.push(Span::styled("   q: quit", Style::default().fg(Color::DarkGray)));
+    }
+    if let Some(x) = crate::deploy::observer::external_line(m) {
+        lines.push(Line::from(x));
     }
     let p = Paragraph::new(lines).block(Block::default().borders(Borders::ALL).title(" timing and counters "));
     f.render_widget(p, area);
