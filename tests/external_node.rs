@@ -161,8 +161,8 @@ fn no_shared_memory_left(out: &Path) {
 
 /// The CI check of issue 27: a lock-step launch of paper.toml, 300 steps, with sensor 3 served by
 /// scripts/sensor_node.py completes; the score says every estimate of sensor 3 is within 1e-9 of
-/// the reference filter's; and every sensor's estimates (the others depend on sensor 3's) equal
-/// simulate's within the same bound.
+/// the reference filter's (and in fact bit-identical); and every sensor's estimates (the others
+/// depend on sensor 3's) equal simulate's within the same bound.
 #[test]
 fn python_node_in_a_lockstep_launch_matches_the_reference_and_simulate() {
     let Some(py) = python() else { return };
@@ -175,6 +175,8 @@ fn python_node_in_a_lockstep_launch_matches_the_reference_and_simulate() {
     assert_eq!((score["sensor"].as_u64(), score["steps"].as_u64()), (Some(3), Some(300)), "{score}");
     let dev = score["max_deviation"].as_f64().unwrap();
     assert!(dev <= 1e-9 && score["within_tolerance"] == true, "{score}");
+    // docs/write-a-node.md gives the order of every sum, so the numpy node is exact
+    assert_eq!(score["bit_identical"], true, "{score}");
     eprintln!(
         "python node: max deviation {dev:e}, bit-identical {}, step latency p50 {} us / p99 {} us (Rust nodes {} / {} us)",
         score["bit_identical"],
