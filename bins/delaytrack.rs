@@ -23,7 +23,10 @@ fn run(cmd: Cmd, quiet: bool) -> anyhow::Result<()> {
     let bars = Ui { quiet };
     let _heartbeat = cmd.long_name().map(|name| bars.heartbeat(name));
     match cmd {
-        Cmd::Simulate { sc, gain, mc, out, .. } => simulate(&sc.overrides_with(&gain, mc.trials), &sc, &out, bars),
+        Cmd::Simulate { sc, gain, mc, out, record, record_trial, .. } => {
+            let record = record.record.map(|p| (p, record_trial));
+            simulate(&sc.overrides_with(&gain, mc.trials), &sc, &out, record, bars)
+        }
         Cmd::Analyze { sc, gain, json, scan_max, .. } => analyze(&sc, &gain, json, scan_max, bars),
         Cmd::Design { sc, method, alpha, weights, matrix_iterations, out, .. } => {
             design(sc, method, alpha, weights, matrix_iterations, &out, bars)
@@ -38,8 +41,19 @@ fn run(cmd: Cmd, quiet: bool) -> anyhow::Result<()> {
         #[cfg(not(feature = "plot"))]
         Cmd::Paper { .. } | Cmd::Plot { .. } => Err(commands::no_plot().into()),
         Cmd::Launch { args, .. } => launch(args, quiet),
-        Cmd::Watch { out, prefix, iox_config, json, plain, interval_ms, limit, timeout_s } => {
-            let c = ui::watch::WatchCommand { out, prefix, iox_config, json, plain, interval_ms, limit, timeout_s };
+        Cmd::Watch { out, prefix, iox_config, json, plain, interval_ms, limit, timeout_s, foxglove } => {
+            let foxglove = foxglove.foxglove;
+            let c = ui::watch::WatchCommand {
+                out,
+                prefix,
+                iox_config,
+                json,
+                plain,
+                interval_ms,
+                limit,
+                timeout_s,
+                foxglove,
+            };
             Ok(ui::watch::watch_command(&c)?)
         }
         Cmd::Smoke { out, bin_dir, require_python, json } => smoke(out, bin_dir, require_python, json),
@@ -56,11 +70,21 @@ fn run(cmd: Cmd, quiet: bool) -> anyhow::Result<()> {
     }
 }
 
-fn simulate(ov: &Overrides, sc: &ScenarioArgs, out: &Path, bars: Ui) -> anyhow::Result<()> {
+fn simulate(
+    ov: &Overrides,
+    sc: &ScenarioArgs,
+    out: &Path,
+    record: Option<(PathBuf, u64)>,
+    bars: Ui,
+) -> anyhow::Result<()> {
     let _held = hold(out)?;
     let s = commands::load(sc.scenario.as_deref(), ov)?;
-    let r = commands::simulate(&s, out, bars)?;
+    let record = record.as_ref().map(|(p, t)| (p.as_path(), *t));
+    let r = commands::simulate::simulate_recorded(&s, out, record, bars)?;
     print!("{}", ui::simulate::simulate(&r, s.n(), out));
+    if let Some((path, trial)) = record {
+        println!("recording        trial {trial} in {}", path.display());
+    }
     Ok(())
 }
 
@@ -187,7 +211,10 @@ fn launch(args: LaunchArgs, quiet: bool) -> anyhow::Result<()> {
     use delaytrack::deploy::multihost::{launch_hosts, HostsOptions};
     let _held = hold(&args.out)?;
     let json = args.json;
-    let observer = args.watch.then(ui::watch::launch_hook);
+    let observer = match &args.foxglove.foxglove {
+        Some(addr) => Some(ui::watch::foxglove_hook(addr.clone())),
+        None => args.watch.then(ui::watch::launch_hook),
+    };
     let opts = commands::launch::options(args, quiet, observer);
     let a = &opts.args;
     let launched = if let Some(k) = a.hosts {
@@ -267,8 +294,8 @@ fn role(r: RoleCmd) -> anyhow::Result<()> {
     // a role started in SCHED_FIFO (launch --rt-priority) takes no page fault in the run
     delaytrack::deploy::sched::lock_memory_if_realtime("role");
     let (role, result): (&RoleArgs, _) = match &r {
-        RoleCmd::Supervisor { out, role } => {
-            let r = supervisor::run_supervisor(role, out);
+        RoleCmd::Supervisor { out, record, role } => {
+            let r = supervisor::run_supervisor(role, out, record.record.as_deref());
             (role, r.map(|s| drop(write!(std::io::stderr(), "{}", ui::launch::supervisor(&s)))))
         }
         RoleCmd::SensorNode { id, role } => (role, sensor_node::run_sensor_node(role, *id)),

@@ -14,6 +14,8 @@ struct Cli {
     #[arg(long)]
     out: PathBuf,
     #[command(flatten)]
+    record: delaytrack::io::record::RecordArgs,
+    #[command(flatten)]
     role: RoleArgs,
 }
 
@@ -21,7 +23,7 @@ fn main() -> ExitCode {
     delaytrack::ui::init_logging();
     let cli = Cli::parse();
     delaytrack::ui::role_main(env!("CARGO_BIN_NAME"), &cli.role, || {
-        run_supervisor(&cli.role, &cli.out).map(|s| {
+        run_supervisor(&cli.role, &cli.out, cli.record.record.as_deref()).map(|s| {
             drop(std::io::Write::write_all(&mut std::io::stderr(), delaytrack::ui::launch::supervisor(&s).as_bytes()))
         })
     })

@@ -97,6 +97,56 @@ pub fn simulate(sc: &Scenario, out: &Path, ui: Ui) -> Result<SimulationSummary, 
     Ok(simulate_with(sc, gains, out, ui)?.summary)
 }
 
+/// [`simulate`], then (`record`: a file and a trial) trial `T` again into an MCAP recording
+/// ([`record_trial`]), so the run's own files are written as without it.
+pub fn simulate_recorded(
+    sc: &Scenario,
+    out: &Path,
+    record: Option<(&Path, u64)>,
+    ui: Ui,
+) -> Result<SimulationSummary, CommandError> {
+    if let Some((_, trial)) = record.filter(|&(_, t)| t >= sc.trials) {
+        return Err(CommandError::Input(format!(
+            "--record-trial {trial}: the run has {} trial(s), 0..={}",
+            sc.trials,
+            sc.trials.saturating_sub(1)
+        )));
+    }
+    let gains = resolve_gains(sc, ui)?;
+    let run = simulate_with(sc, gains, out, ui)?;
+    if let Some((path, trial)) = record {
+        record_trial(sc, &run.gains, trial, path)?;
+    }
+    Ok(run.summary)
+}
+
+/// Trial `trial` stepped once more, each step logged into the MCAP file `path`
+/// ([`crate::io::record`]): the same computation as `simulate`'s (the same streams, filters
+/// and link model), so the estimates in the file are those of `estimates.csv`; `/mse` is the
+/// trial's own squared error (`mse.csv` when the run has one trial). Log time `k T`.
+pub fn record_trial(sc: &Scenario, gains: &ResolvedGains, trial: u64, path: &Path) -> Result<(), CommandError> {
+    use crate::io::record::{step_time_ns, FdiState, Frame, Network, Recorder};
+    let sc = &*sc.with_weights_of(gains);
+    let rec = Recorder::to_file(Network::of(sc), path)?;
+    let mut stream = simulation::TrialStream::new(sc, trial);
+    let filters = simulation::make_filters(sc, &gains.K, DelayCompensation::Exact);
+    let mut runner = simulation::TrialRunner::for_trial(sc, trial, filters);
+    let T = sc.system.model.T;
+    let mse = |x: &nalgebra::Vector6<f64>, xs: &[nalgebra::Vector6<f64>]| {
+        simulation::mse_per_step(std::slice::from_ref(x), &[xs.to_vec()])[0]
+    };
+    let (x_0, xs) = (stream.x_0(), vec![sc.system.xhat_0; sc.n()]);
+    rec.record(&Frame { step: 0, time_ns: step_time_ns(0, T), truth: &x_0, xhat: &xs, fdi: &[], mse: mse(&x_0, &xs) })?;
+    while let Some(s) = stream.next_step() {
+        let (xs, status) = runner.step(&s.y)?;
+        let fdi: Vec<FdiState> = status.into_iter().map(FdiState::of).collect();
+        let f =
+            Frame { step: s.k, time_ns: step_time_ns(s.k, T), truth: &s.x, xhat: &xs, fdi: &fdi, mse: mse(&s.x, &xs) };
+        rec.record(&f)?;
+    }
+    Ok(rec.finish()?)
+}
+
 /// [`simulate`] with gains already resolved, returning the mean MSE series too. Each trial
 /// streams its rows to the files as it steps, so the memory per trial does not grow with the
 /// run's length (only the mean MSE series does, 8 bytes a step); fault detection's comparison

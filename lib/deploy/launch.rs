@@ -125,14 +125,18 @@ pub struct LaunchArgs {
     /// Real time: the emulator sleeps until this many us before a release is due, then spins (0: off).
     #[arg(long, default_value_t = super::DEFAULT_SPIN_US)]
     pub spin_us: u64,
+    #[command(flatten)]
+    pub record: crate::io::record::RecordArgs,
+    #[command(flatten)]
+    pub foxglove: super::live::FoxgloveArgs,
     /// Watch the run live in a terminal view (`delaytrack watch`); without a terminal, print
     /// a text frame of it every second. In the view, q closes it (the run goes on) and Ctrl-C
     /// stops the run.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "foxglove")]
     pub watch: bool,
     /// Run K domains on this machine, connected only through Zenoh over 127.0.0.1 (each its
     /// own iceoryx2 prefix; needs the `zenoh` feature). Results in OUT, each domain in OUT/hD.
-    #[arg(long, value_name = "K", conflicts_with_all = ["deployment", "watch"])]
+    #[arg(long, value_name = "K", conflicts_with_all = ["deployment", "watch", "foxglove", "record"])]
     pub hosts: Option<usize>,
     /// With --hosts: the domain of each sensor, e.g. 0,0,0,1,1,1 (default round-robin).
     #[arg(long, value_name = "LIST", requires = "hosts")]
@@ -142,7 +146,7 @@ pub struct LaunchArgs {
     pub zenoh_port: Option<u16>,
     /// One domain of a multi-machine run: the deployment file (TOML, see
     /// ipc_config/deployment.toml); with --host.
-    #[arg(long, value_name = "FILE", requires = "host", conflicts_with = "watch")]
+    #[arg(long, value_name = "FILE", requires = "host", conflicts_with_all = ["watch", "foxglove", "record"])]
     pub deployment: Option<PathBuf>,
     /// With --deployment: this machine's host name in the file.
     #[arg(long, value_name = "NAME", requires = "deployment")]
@@ -575,6 +579,7 @@ fn launch_any(o: &LaunchOptions, target: Option<&DomainTarget>) -> Result<Domain
         None => None,
     };
     check_times(&o.args)?;
+    check_observers(&o.args)?;
     let gains = launch_gains(o, &sc)?;
     let out = prepare_out(&o.args.out)?;
     let gains_path = out.join("gains.json");
@@ -679,6 +684,17 @@ fn sweep_before(base: &Config) {
     }
 }
 
+/// `--record FILE` can be created and `--foxglove ADDR` served, before any process starts.
+fn check_observers(a: &LaunchArgs) -> Result<(), IpcError> {
+    if let Some(addr) = &a.foxglove.foxglove {
+        super::live::check_addr(addr)?;
+    }
+    if let Some(r) = &a.record.record {
+        std::fs::File::create(r).map_err(|e| IpcError::Input(format!("--record {}: {e}", r.display())))?;
+    }
+    Ok(())
+}
+
 /// `--period-ms` (real time) and `--timeout-s` are numbers > 0.
 fn check_times(a: &LaunchArgs) -> Result<(), IpcError> {
     if a.mode == Mode::Realtime && !(a.period_ms.is_finite() && a.period_ms > 0.0) {
@@ -741,7 +757,12 @@ fn plan(
     // (name, separate program, role subcommand, extra arguments)
     let mut roles: Vec<(String, &str, Vec<String>)> = Vec::new();
     if domain.is_none_or(|d| d.has_supervisor()) {
-        roles.push(("supervisor".into(), "supervisor", vec!["--out".into(), out.display().to_string()]));
+        let mut extra = vec!["--out".into(), out.display().to_string()];
+        if let Some(r) = &o.args.record.record {
+            let r = std::path::absolute(r).map_err(|e| IpcError::io(r, e))?;
+            extra.extend(["--record".into(), r.display().to_string()]);
+        }
+        roles.push(("supervisor".into(), "supervisor", extra));
     }
     roles.push(("link-emulator".into(), "link-emulator", vec![]));
     if domain.is_some() {

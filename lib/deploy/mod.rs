@@ -9,6 +9,7 @@
 //! - [`sensor_node`]: one per sensor; waits for its beacon and the neighbour estimates due, steps
 //!   its filter, publishes its estimate;
 //! - [`link_emulator`]: a delay line per directed link, released by time stamp;
+//! - [`live`]: the live Foxglove view of a running launch (feature `foxglove`), an observer;
 //! - [`launch`]: starts them all for a scenario, waits, reaps, stops them on a signal or a
 //!   failure, cleans up ([`cleanup`]).
 //!
@@ -26,6 +27,7 @@ pub mod histogram;
 pub mod launch;
 pub mod lifecycle;
 pub mod link_emulator;
+pub mod live;
 pub mod multihost;
 pub mod observer;
 pub mod payload;

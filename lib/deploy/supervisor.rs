@@ -22,11 +22,12 @@ use nalgebra::{Matrix6, Vector6};
 use super::histogram::Histogram;
 use super::lifecycle::{mono_ns, waitset, Timer};
 use super::payload::*;
-use super::row_writer::{RowWriter, Rows};
+use super::row_writer::{Recording, RowWriter, Rows, Stamp};
 use super::services::{connected, lockstep_window, settle, Inbox, Outbox, ServiceKind, ServiceSpec};
 use super::summary::{DeploymentSummary, HopLatencies};
 use super::{lost, Ctx, IpcError, Mode, RoleArgs, RoleContext};
 use crate::io::output::{self, ResolvedScenarioJson};
+use crate::io::record::{wall_clock_ns, Hop, Network, Recorder};
 use crate::math::fdi::FdiStatus;
 use crate::run::scenario::Scenario;
 use crate::run::simulation::{mse_per_step, steady_state_start, TailMean, TrialStream};
@@ -52,6 +53,8 @@ pub struct Supervisor {
     mse_tail: TailMean,
     /// The FDI tests of the pending steps (as `pending`).
     pending_fdi: VecDeque<Vec<Option<FdiStatus>>>,
+    /// A recording (`--record`): every estimate's send and receive time, of the pending steps.
+    pending_hops: Option<VecDeque<Vec<Hop>>>,
     next_stamp: Vec<u64>,
     next_seq: Vec<u64>,
     /// Estimates of steps `done+1 ..`, per step and sensor.
@@ -86,19 +89,27 @@ pub struct Supervisor {
 const HOP_REFRESH: u64 = 64;
 
 impl Supervisor {
-    /// Starts trial 0 and the files (the scenario, step 0 of the truth and the estimates).
+    /// Starts trial 0 and the files (the scenario, step 0 of the truth and the estimates), and
+    /// the MCAP recording `record` when given.
     pub fn new(
         role: &str,
         sc: &Scenario,
         K: &[Matrix6<f64>],
-        mode: Mode,
-        period_ns: u64,
+        (mode, period_ns): (Mode, u64),
         out: &Path,
+        record: Option<&Path>,
     ) -> Result<Self, IpcError> {
         let n = sc.n();
         let stream = TrialStream::new(sc, 0);
         let nbrs = (0..n).map(|i| sc.system.graph.neighbors(i).to_vec()).collect();
-        let mut rows = RowWriter::create(out, nbrs, sc.fdi.enabled)?;
+        let recording = match record {
+            Some(p) => Some(Recording::new(Recorder::to_file(Network::of(sc), p)?, sc.system.model.T)),
+            None => None,
+        };
+        let pending_hops = recording.as_ref().map(|_| VecDeque::new());
+        let realtime = mode == Mode::Realtime;
+        let stamp = recording.as_ref().map(|_| Stamp { wall_ns: realtime.then(wall_clock_ns), hops: Vec::new() });
+        let mut rows = RowWriter::create(out, nbrs, sc.fdi.enabled, recording)?;
         output::write_json(&out.join("scenario.json"), &ResolvedScenarioJson::new(sc, K))?;
         let x_0 = stream.x_0();
         let xs = vec![sc.system.xhat_0; n];
@@ -106,8 +117,7 @@ impl Supervisor {
         let mut mse_tail = TailMean::new(steady_state_start(sc.steps));
         mse_tail.push(mse);
         rows.send(Rows::Inputs { k: 0, x: x_0, y: Vec::new() })?;
-        rows.send(Rows::Estimates { k: 0, xs, fdi: Vec::new(), mse })?;
-        let realtime = mode == Mode::Realtime;
+        rows.send(Rows::Estimates { k: 0, xs, fdi: Vec::new(), mse, stamp })?;
         Ok(Supervisor {
             role: role.to_string(),
             n,
@@ -127,6 +137,7 @@ impl Supervisor {
             mse_last: mse,
             mse_tail,
             pending_fdi: VecDeque::new(),
+            pending_hops,
             next_stamp: vec![1; n],
             next_seq: vec![0; n],
             pending: VecDeque::new(),
@@ -270,6 +281,12 @@ impl Supervisor {
         }
         self.pending[slot][i] = Some(Vector6::from_column_slice(&e.xhat));
         self.record_fdi(slot, e);
+        if let Some(h) = self.pending_hops.as_mut() {
+            while h.len() <= slot {
+                h.push_back(vec![Hop { send_ns: 0, recv_ns: 0 }; self.n]);
+            }
+            h[slot][i] = Hop { send_ns: e.send_time_ns, recv_ns: now_ns };
+        }
         while self.pending.front().is_some_and(|p| p.iter().all(Option::is_some)) {
             let xs: Vec<Vector6<f64>> =
                 self.pending.pop_front().expect("front exists").into_iter().map(|x| x.expect("checked")).collect();
@@ -283,7 +300,11 @@ impl Supervisor {
             self.mse_tail.push(self.mse_last);
             let m = self.monitor_step(x, &xs, &fdi, now_ns);
             self.monitor.push(m);
-            self.rows.send(Rows::Estimates { k: self.done, xs, fdi, mse: self.mse_last })?;
+            let stamp = self.pending_hops.as_mut().map(|h| Stamp {
+                wall_ns: self.period_ns.map(|_| wall_clock_ns()),
+                hops: h.pop_front().unwrap_or_default(),
+            });
+            self.rows.send(Rows::Estimates { k: self.done, xs, fdi, mse: self.mse_last, stamp })?;
         }
         if self.finished() && self.t_end == 0 {
             self.t_end = mono_ns();
@@ -511,12 +532,12 @@ impl Supervisor {
     }
 }
 
-/// Runs the supervisor and writes the output folder `out`.
-pub fn run_supervisor(args: &RoleArgs, out: &Path) -> Result<DeploymentSummary, IpcError> {
+/// Runs the supervisor and writes the output folder `out` (and the recording `record`).
+pub fn run_supervisor(args: &RoleArgs, out: &Path, record: Option<&Path>) -> Result<DeploymentSummary, IpcError> {
     let role = "supervisor".to_string();
     let cx = RoleContext::load(&role, args)?;
     let k = cx.domain.as_ref().map_or(1, |d| d.k());
-    let mut me = Supervisor::new(&role, &cx.sc, &cx.K, cx.mode, cx.period_ns, out)?.with_emulators(k);
+    let mut me = Supervisor::new(&role, &cx.sc, &cx.K, (cx.mode, cx.period_ns), out, record)?.with_emulators(k);
 
     let node = cx.node("supervisor")?;
     let specs = cx.specs();

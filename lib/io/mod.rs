@@ -1,6 +1,8 @@
 //! Files and figures: the CSV and JSON files every command writes and reads, the ownership of an
-//! output folder, and the figures (PNG and SVG) drawn from those files.
+//! output folder, the figures (PNG and SVG) drawn from those files, and the MCAP recordings
+//! (and live channels) of a run for Foxglove and the other tools that read MCAP.
 
 pub mod output;
 #[cfg(feature = "plot")]
 pub mod plot;
+pub mod record;

@@ -27,6 +27,9 @@ pub enum OutputError {
     /// The output path exists and is not a folder.
     #[error("--out {}: exists and is not a directory", path.display())]
     NotADirectory { path: PathBuf },
+    /// Writing the recording (or a channel of it) `path` failed in the Foxglove SDK.
+    #[error("recording {}: {msg}", path.display())]
+    Record { path: PathBuf, msg: String },
 }
 
 /// The file in an output folder whose lock the run that writes there holds.

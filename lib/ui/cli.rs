@@ -49,6 +49,11 @@ pub enum Cmd {
         /// Output folder.
         #[arg(long, default_value = "out")]
         out: PathBuf,
+        #[command(flatten)]
+        record: crate::io::record::RecordArgs,
+        /// With --record: the trial recorded (0-based, below --trials).
+        #[arg(long, value_name = "T", default_value_t = 0, requires = "record")]
+        record_trial: u64,
     },
     /// Observability, spectral radii (delay-free, augmented, worst case), Theorem 1, largest stable uniform delay.
     Analyze {
@@ -155,12 +160,14 @@ pub enum Cmd {
         #[arg(long, value_name = "FILE", requires = "prefix")]
         iox_config: Option<PathBuf>,
         /// Print every monitor sample as a JSON line instead of the view.
-        #[arg(long, conflicts_with = "plain")]
+        #[arg(long, conflicts_with_all = ["plain", "foxglove"])]
         json: bool,
         /// Print a text frame of the view every --interval-ms instead of taking the terminal
         /// (the default when stdout is not a terminal).
-        #[arg(long)]
+        #[arg(long, conflicts_with = "foxglove")]
         plain: bool,
+        #[command(flatten)]
+        foxglove: crate::deploy::live::FoxgloveArgs,
         /// Redraw interval (the view) or frame interval (--plain), ms.
         #[arg(long, default_value_t = 1000)]
         interval_ms: u64,
@@ -319,6 +326,8 @@ pub enum RoleCmd {
         /// Output folder.
         #[arg(long)]
         out: PathBuf,
+        #[command(flatten)]
+        record: crate::io::record::RecordArgs,
         #[command(flatten)]
         role: crate::deploy::RoleArgs,
     },

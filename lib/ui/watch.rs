@@ -461,6 +461,8 @@ pub struct WatchCommand {
     pub interval_ms: u64,
     pub limit: u64,
     pub timeout_s: f64,
+    /// `--foxglove ADDR`: serve the live Foxglove view instead of showing the terminal one.
+    pub foxglove: Option<String>,
 }
 
 /// `delaytrack watch`: finds the launch, shows it until the run ends (or `limit`), leaves the
@@ -477,6 +479,9 @@ pub fn watch_command(c: &WatchCommand) -> Result<(), crate::commands::CommandErr
         Some(p) => Target::from_prefix(p, c.iox_config.as_deref()),
         None => Target::from_out(&c.out, FIND_TIMEOUT),
     }?;
+    if let Some(addr) = &c.foxglove {
+        return foxglove_watch(target, addr, c.timeout_s);
+    }
     let mode = if c.json {
         WatchMode::Json
     } else if c.plain || !stdout_is_terminal() {
@@ -533,6 +538,37 @@ pub fn launch_hook() -> crate::deploy::launch::ObserverHook {
             }
             Ok(_) => {}
             Err(e) => eprintln!("warning: the live view ended: {e}"),
+        }
+    }))
+}
+
+/// `watch --foxglove ADDR`: serves the launch live in Foxglove until its run ends.
+fn foxglove_watch(target: Target, addr: &str, timeout_s: f64) -> Result<(), crate::commands::CommandError> {
+    use crate::commands::CommandError;
+    use crate::deploy::live::{serve, LiveEnd};
+    let prefix = target.prefix.clone();
+    let r = serve(target, addr, &AtomicBool::new(false), Duration::from_secs_f64(timeout_s))?;
+    println!("foxglove         served {} steps of launch {prefix}", r.served);
+    match r.end {
+        LiveEnd::Ended => Ok(()),
+        LiveEnd::LaunchGone => {
+            Err(CommandError::Failed(format!("launch {prefix} ended without finishing its run (failed or stopped)")))
+        }
+        LiveEnd::Stopped => match crate::deploy::lifecycle::stop_signal() {
+            Some(s) => Err(CommandError::Exit { code: 128 + s, msg: format!("watch stopped by signal {s}") }),
+            None => Ok(()),
+        },
+    }
+}
+
+/// The observer of `launch --foxglove ADDR`: the live Foxglove view beside the children.
+pub fn foxglove_hook(addr: String) -> crate::deploy::launch::ObserverHook {
+    use crate::deploy::observer::FIND_TIMEOUT;
+    crate::deploy::launch::ObserverHook(std::sync::Arc::new(move |out, done| {
+        let idle = Duration::from_secs(30);
+        let r = Target::from_out(&out, FIND_TIMEOUT).and_then(|t| crate::deploy::live::serve(t, &addr, &done, idle));
+        if let Err(e) = r {
+            eprintln!("warning: the Foxglove view ended: {e}");
         }
     }))
 }

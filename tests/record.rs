@@ -1,0 +1,219 @@
+//! MCAP recordings (`simulate --record`, `launch --record`) read back with the `mcap` crate, a
+//! reader independent of the writer (Foxglove's SDK): the channels and schemas are those
+//! documented in docs/conventions.md, every channel has one message per step with increasing
+//! log times, and the estimates and the truth decoded from the file are those of
+//! `estimates.csv` and `truth.csv`, bit for bit; the MSE is recomputed from the CSV files.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::process::Command;
+
+use foxglove::Decode;
+
+fn delaytrack() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_delaytrack"))
+}
+
+/// One channel of a recording: its schema name and encoding, its message encoding, and every
+/// message as (log time, data), in file order.
+#[derive(Default)]
+struct Topic {
+    schema: (String, String),
+    encoding: String,
+    messages: Vec<(u64, Vec<u8>)>,
+}
+
+fn read_mcap(path: &Path) -> BTreeMap<String, Topic> {
+    let bytes = std::fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let mut topics: BTreeMap<String, Topic> = BTreeMap::new();
+    for m in mcap::MessageStream::new(&bytes).unwrap() {
+        let m = m.unwrap();
+        let t = topics.entry(m.channel.topic.clone()).or_default();
+        let s = m.channel.schema.as_ref().expect("every channel has a schema");
+        t.schema = (s.name.clone(), s.encoding.clone());
+        t.encoding = m.channel.message_encoding.clone();
+        t.messages.push((m.log_time, m.data.into_owned()));
+    }
+    topics
+}
+
+/// The rows of a CSV file of numbers (header skipped), parsed as `f64` (the files hold the
+/// shortest round-trip form, so the parse is the written value).
+fn csv_rows(path: &Path) -> Vec<Vec<f64>> {
+    let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    text.lines().skip(1).map(|l| l.split(',').map(|v| v.parse().unwrap()).collect()).collect()
+}
+
+fn json(data: &[u8]) -> serde_json::Value {
+    serde_json::from_slice(data).unwrap()
+}
+
+fn floats(v: &serde_json::Value) -> Vec<f64> {
+    v.as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect()
+}
+
+fn bits(v: &[f64]) -> Vec<u64> {
+    v.iter().map(|x| x.to_bits()).collect()
+}
+
+/// The documented channels: topic -> (schema name, schema encoding, message encoding).
+fn documented() -> BTreeMap<&'static str, (&'static str, &'static str, &'static str)> {
+    BTreeMap::from([
+        ("/scene", ("foxglove.SceneUpdate", "protobuf", "protobuf")),
+        ("/truth", ("delaytrack.State", "jsonschema", "json")),
+        ("/estimates", ("delaytrack.Estimates", "jsonschema", "json")),
+        ("/errors", ("delaytrack.Errors", "jsonschema", "json")),
+        ("/mse", ("delaytrack.Mse", "jsonschema", "json")),
+        ("/latency", ("delaytrack.Latency", "jsonschema", "json")),
+    ])
+}
+
+/// Checks a recording of `trial` against the CSV files of `out`: channels, counts, times, and
+/// the values. Returns the FDI states seen (`/errors`).
+fn check_recording(rec: &BTreeMap<String, Topic>, out: &Path, trial: f64, steps: usize, n: usize, lockstep: bool) {
+    let doc = documented();
+    for (topic, t) in rec {
+        let (name, schema_enc, enc) = doc.get(topic.as_str()).unwrap_or_else(|| panic!("undocumented channel {topic}"));
+        assert_eq!((t.schema.0.as_str(), t.schema.1.as_str(), t.encoding.as_str()), (*name, *schema_enc, *enc));
+        let want = if topic == "/latency" { steps } else { steps + 1 };
+        assert_eq!(t.messages.len(), want, "{topic}: messages");
+        assert!(t.messages.windows(2).all(|w| w[0].0 < w[1].0), "{topic}: log times do not increase");
+        if lockstep {
+            // the step time k T, T = 0.1 s in the paper scenario
+            let first = steps + 1 - want;
+            for (k, (time, _)) in t.messages.iter().enumerate() {
+                assert_eq!(*time, ((k + first) as f64 * 0.1 * 1e9).round() as u64, "{topic}: log time of step {k}");
+            }
+        }
+    }
+    let truth: Vec<Vec<f64>> = csv_rows(&out.join("truth.csv")).into_iter().filter(|r| r[0] == trial).collect();
+    let est: Vec<Vec<f64>> = csv_rows(&out.join("estimates.csv")).into_iter().filter(|r| r[0] == trial).collect();
+    assert_eq!((truth.len(), est.len()), (steps + 1, (steps + 1) * n));
+    for k in 0..=steps {
+        let x = json(&rec["/truth"].messages[k].1);
+        assert_eq!(x["step"].as_u64(), Some(k as u64));
+        assert_eq!(bits(&floats(&x["x"])), bits(&truth[k][2..]), "truth of step {k}");
+        let e = json(&rec["/estimates"].messages[k].1);
+        let xhat = e["xhat"].as_array().unwrap();
+        assert_eq!(xhat.len(), n);
+        let mut sq = 0.0;
+        for (i, xi) in xhat.iter().enumerate() {
+            let row = &est[k * n + i];
+            assert_eq!((row[1], row[2]), (k as f64, i as f64));
+            assert_eq!(bits(&floats(xi)), bits(&row[3..]), "estimate of sensor {i}, step {k}");
+            sq += (0..6).map(|c| (row[3 + c] - truth[k][2 + c]).powi(2)).sum::<f64>();
+        }
+        let mse = json(&rec["/mse"].messages[k].1)["mse"].as_f64().unwrap();
+        let want = sq / (6 * n) as f64;
+        assert!((mse - want).abs() <= 1e-12 * want.abs().max(1e-300), "mse of step {k}: {mse} vs {want}");
+        let errs = floats(&json(&rec["/errors"].messages[k].1)["sq_err"]);
+        let mean = errs.iter().sum::<f64>() / n as f64;
+        assert!((mean - want).abs() <= 1e-12 * want.abs().max(1e-300), "sq_err of step {k}");
+        // the scene's target is the truth, and it shows every estimate
+        let scene = foxglove::messages::SceneUpdate::decode(rec["/scene"].messages[k].1.as_slice()).unwrap();
+        let target = scene.entities.iter().find(|e| e.id == "target").expect("a target entity");
+        let p = target.spheres[0].pose.unwrap().position.unwrap();
+        assert_eq!(bits(&[p.x, p.y, p.z]), bits(&truth[k][2..5]), "scene target of step {k}");
+        let shown = scene.entities.iter().find(|e| e.id == "estimates").expect("an estimates entity");
+        assert_eq!(shown.spheres.len(), n);
+    }
+    let net = rec["/scene"].messages.iter().filter(|(_, d)| {
+        let s = foxglove::messages::SceneUpdate::decode(d.as_slice()).unwrap();
+        s.entities.iter().any(|e| e.id == "network" && e.spheres.len() == n && !e.lines.is_empty())
+    });
+    assert_eq!(net.count(), steps / 64 + 1, "the network at step 0 and every 64 steps");
+}
+
+/// The FDI states of every step of a recording, `fdi[k][i]`.
+fn fdi_states(rec: &BTreeMap<String, Topic>) -> Vec<Vec<String>> {
+    rec["/errors"]
+        .messages
+        .iter()
+        .map(|(_, d)| json(d)["fdi"].as_array().unwrap().iter().map(|s| s.as_str().unwrap().to_string()).collect())
+        .collect()
+}
+
+/// `simulate --record --record-trial 2` of three trials with a fault and FDI: the recording holds
+/// trial 2 (not trial 0) as `estimates.csv` and `truth.csv` have it, bit for bit, and its FDI
+/// states are those of `fdi.csv` (isolated exactly where flagged).
+#[test]
+fn simulate_recording_holds_the_chosen_trial_bit_for_bit() {
+    let dir = tempfile::tempdir().unwrap();
+    let (out, file) = (dir.path().join("out"), dir.path().join("run.mcap"));
+    let steps = 300;
+    let o = delaytrack()
+        .args(["simulate", "--quiet", "--steps", &steps.to_string(), "--trials", "3", "--record-trial", "2"])
+        .args(["--fault", "bias:2:100:2.5", "--fdi", "on", "--record"])
+        .arg(&file)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let rec = read_mcap(&file);
+    let topics: Vec<&str> = rec.keys().map(String::as_str).collect();
+    assert_eq!(topics, ["/errors", "/estimates", "/mse", "/scene", "/truth"], "simulate records no latency");
+    check_recording(&rec, &out, 2.0, steps, 6, true);
+    let fdi = fdi_states(&rec);
+    let rows: Vec<Vec<f64>> = csv_rows(&out.join("fdi.csv")).into_iter().filter(|r| r[0] == 2.0).collect();
+    assert_eq!(rows.len(), steps * 6);
+    for r in &rows {
+        let want = if r[5] == 1.0 { "isolated" } else { "clear" };
+        assert_eq!(fdi[r[1] as usize][r[2] as usize], want, "fdi of sensor {} at step {}", r[2], r[1]);
+    }
+    assert!(fdi.iter().flatten().any(|s| s == "isolated"), "the fault was never isolated");
+    assert!(fdi[0].iter().all(|s| s == "off"), "step 0 has no test");
+}
+
+/// `--record-trial` past the trials is refused with a message naming it, and writes no file.
+#[test]
+fn simulate_refuses_a_recorded_trial_it_does_not_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("run.mcap");
+    let o = delaytrack()
+        .args(["simulate", "--quiet", "--steps", "10", "--trials", "2", "--record-trial", "2", "--record"])
+        .arg(&file)
+        .arg("--out")
+        .arg(dir.path().join("out"))
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("--record-trial 2") && err.contains("2 trial(s)"), "{err}");
+    assert!(!file.exists());
+}
+
+/// `launch --record`: the recorder in the supervisor's row-writer thread is an observer, the
+/// launch still verifies byte-identical with the in-process run; the recording holds trial 0 as
+/// the launch's files have it, bit for bit, and every estimate's hop (received after sent).
+#[test]
+fn launch_recording_matches_the_launch_files_and_it_still_verifies() {
+    let dir = tempfile::tempdir().unwrap();
+    let (out, file) = (dir.path().join("out"), dir.path().join("launch.mcap"));
+    let steps = 400;
+    let o = delaytrack()
+        .args(["launch", "--quiet", "--json", "--steps", &steps.to_string(), "--record"])
+        .arg(&file)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(o.status.success(), "{stdout}\n{}", String::from_utf8_lossy(&o.stderr));
+    let v: serde_json::Value = serde_json::from_str(stdout.trim()).unwrap();
+    let lj: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("launch.json")).unwrap()).unwrap();
+    assert_eq!(lj["verification"]["identical"], true, "{v}");
+    let rec = read_mcap(&file);
+    assert_eq!(rec.len(), 6, "every channel, /latency included");
+    check_recording(&rec, &out, 0.0, steps, 6, true);
+    for (k, (_, d)) in rec["/latency"].messages.iter().enumerate() {
+        let m = json(d);
+        assert_eq!(m["step"].as_u64(), Some(k as u64 + 1));
+        let (s, r) = (m["send_ns"].as_array().unwrap(), m["recv_ns"].as_array().unwrap());
+        assert_eq!((s.len(), r.len()), (6, 6));
+        for (s, r) in s.iter().zip(r) {
+            let (s, r) = (s.as_u64().unwrap(), r.as_u64().unwrap());
+            assert!(s > 0 && r >= s, "step {}: sent {s}, received {r}", k + 1);
+        }
+    }
+}
