@@ -140,10 +140,11 @@ fn fdi_states(rec: &BTreeMap<String, Topic>) -> Vec<Vec<String>> {
 fn simulate_recording_holds_the_chosen_trial_bit_for_bit() {
     let dir = tempfile::tempdir().unwrap();
     let (out, file) = (dir.path().join("out"), dir.path().join("run.mcap"));
-    let steps = 300;
+    // the FDI test is armed after its warm-up of 300 steps
+    let steps = 500;
     let o = delaytrack()
         .args(["simulate", "--quiet", "--steps", &steps.to_string(), "--trials", "3", "--record-trial", "2"])
-        .args(["--fault", "bias:2:100:2.5", "--fdi", "on", "--record"])
+        .args(["--fault", "bias:2:350:2.5", "--fdi", "on", "--record"])
         .arg(&file)
         .arg("--out")
         .arg(&out)
