@@ -2,7 +2,7 @@
 """Draws the scene of a delaytrack MCAP recording into a PNG, as a Foxglove 3-D panel would show
 it at one step: the sensors (grey), every directed link j -> i as the half segment at its
 receiver coloured by its delay (green 0 ... red the largest), the target's path so far (red line,
-red disc now), every sensor's estimate path (thin blue) and its estimate now (blue disc, orange
+red disc now), every sensor's estimate path over the last --trail steps (thin blue) and its estimate now (blue disc, orange
 when its measurement is isolated by FDI); below, MSE(k) on a log scale with the step marked.
 
     python3 scripts/render_scene.py --mcap run.mcap --scenario out/scenario.json --png scene.png
@@ -88,6 +88,7 @@ def main():
     ap.add_argument("--scenario", required=True, help="the run's scenario.json (sensors, links, delays)")
     ap.add_argument("--png", required=True)
     ap.add_argument("--step", type=int, default=None)
+    ap.add_argument("--trail", type=int, default=60, help="steps of each estimate's path drawn")
     ap.add_argument("--azimuth", type=float, default=35.0)
     ap.add_argument("--elevation", type=float, default=60.0)
     a = ap.parse_args()
@@ -110,7 +111,7 @@ def main():
             mid = (pos[i] + pos[j]) / 2
             cv.line(proj(pos[i]), proj(mid), (int(255 * u), int(255 * (1 - u)), 40), width=3)
     for i in range(est.shape[1]):
-        pts = [proj(p) for p in est[:, i]]
+        pts = [proj(p) for p in est[-a.trail :, i]]
         for p, q in zip(pts, pts[1:]):
             cv.line(p, q, (60, 90, 170))
     tp = [proj(p) for p in truth]

@@ -49,6 +49,8 @@ fn a_websocket_client_sees_a_live_launch_and_the_launch_still_verifies() {
     let addr = format!("127.0.0.1:{}", free_port());
     let launch = Command::new(env!("CARGO_BIN_EXE_delaytrack"))
         .args(["launch", "--quiet", "--mode", "realtime", "--period-ms", "2", "--steps", "2000", "--foxglove", &addr])
+        // the view is under test, not the machine's real-time margin (2 cores shared in CI)
+        .args(["--max-late-ticks", "100%"])
         .arg("--out")
         .arg(&out)
         .stdout(Stdio::piped())
