@@ -218,3 +218,27 @@ fn launch_recording_matches_the_launch_files_and_it_still_verifies() {
         }
     }
 }
+
+/// `launch --foxglove ADDR` checks the address before any process starts: a malformed one is
+/// refused (exit 2) naming it and what is wrong; a good one in a build without the feature is
+/// refused with the command that builds it.
+#[test]
+fn launch_refuses_a_foxglove_address_it_cannot_serve() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut cases = vec![("8765", "no port"), ("localhost:http", "not a number"), (":8765", "no host")];
+    if !cfg!(feature = "foxglove") {
+        cases.push(("127.0.0.1:0", "--features foxglove"));
+    }
+    for (addr, why) in cases {
+        let o = delaytrack()
+            .args(["launch", "--quiet", "--steps", "10", "--foxglove", addr, "--out"])
+            .arg(dir.path().join("out"))
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(2), "{addr}: {err}");
+        assert!(err.contains(&format!("--foxglove {addr}")) || err.contains("--foxglove:"), "{addr}: {err}");
+        assert!(err.contains(why), "{addr}: {err}");
+        assert!(!dir.path().join("out/launch.json").exists(), "{addr}: a launch started");
+    }
+}

@@ -128,7 +128,7 @@ pub struct LaunchArgs {
     #[command(flatten)]
     pub record: crate::io::record::RecordArgs,
     #[command(flatten)]
-    pub foxglove: super::live::FoxgloveArgs,
+    pub foxglove: super::foxglove_addr::FoxgloveArgs,
     /// Watch the run live in a terminal view (`delaytrack watch`); without a terminal, print
     /// a text frame of it every second. In the view, q closes it (the run goes on) and Ctrl-C
     /// stops the run.
@@ -687,7 +687,7 @@ fn sweep_before(base: &Config) {
 /// `--record FILE` can be created and `--foxglove ADDR` served, before any process starts.
 fn check_observers(a: &LaunchArgs) -> Result<(), IpcError> {
     if let Some(addr) = &a.foxglove.foxglove {
-        super::live::check_addr(addr)?;
+        super::foxglove_addr::check_addr(addr)?;
     }
     if let Some(r) = &a.record.record {
         std::fs::File::create(r).map_err(|e| IpcError::Input(format!("--record {}: {e}", r.display())))?;

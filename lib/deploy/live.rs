@@ -13,36 +13,11 @@ use std::time::{Duration, Instant};
 
 use nalgebra::Vector6;
 
+use super::foxglove_addr::{no_foxglove, parse_addr};
 use super::observer::{Observer, Target};
 use super::payload::{MonitorKind, MonitorSample, FDI_CLEAR, FDI_ISOLATED, MONITOR_REALTIME};
 use super::IpcError;
 use crate::io::record::{step_time_ns, wall_clock_ns, FdiState, Frame, Network, Recorder};
-
-/// `--foxglove [ADDR]` (on `launch` and `watch`).
-#[derive(clap::Args, Clone, Debug, Default)]
-pub struct FoxgloveArgs {
-    /// Serve the run live over the Foxglove WebSocket protocol on ADDR (default
-    /// 127.0.0.1:8765): open Foxglove, connect to ws://ADDR and import
-    /// docs/foxglove-layout.json (needs the `foxglove` feature). An observer: it never slows or
-    /// changes the run.
-    #[arg(long, value_name = "ADDR", num_args = 0..=1, default_missing_value = DEFAULT_ADDR)]
-    pub foxglove: Option<String>,
-}
-
-/// Where `--foxglove` serves when no address is given.
-pub const DEFAULT_ADDR: &str = "127.0.0.1:8765";
-
-/// `--foxglove ADDR` can be served here: the build has the feature, the address parses and
-/// its port is free right now (a clear error before a launch starts).
-pub fn check_addr(addr: &str) -> Result<(), IpcError> {
-    let (host, port) = parse_addr(addr)?;
-    if !cfg!(feature = "foxglove") {
-        return Err(no_foxglove());
-    }
-    std::net::TcpListener::bind((host.as_str(), port))
-        .map(drop)
-        .map_err(|e| IpcError::Input(format!("--foxglove {addr}: cannot listen there: {e}")))
-}
 
 /// How a live view ended.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -61,18 +36,6 @@ pub struct LiveReport {
     pub end: LiveEnd,
     /// Monitor samples received and served (steps).
     pub served: u64,
-}
-
-/// `HOST:PORT` of `--foxglove`.
-pub fn parse_addr(addr: &str) -> Result<(String, u16), IpcError> {
-    let bad =
-        |why: &str| IpcError::Input(format!("--foxglove {addr}: {why} (expected HOST:PORT, e.g. 127.0.0.1:8765)"));
-    let (host, port) = addr.rsplit_once(':').ok_or_else(|| bad("no port"))?;
-    let port = port.parse::<u16>().map_err(|_| bad("the port is not a number 0-65535"))?;
-    if host.is_empty() {
-        return Err(bad("no host"));
-    }
-    Ok((host.trim_start_matches('[').trim_end_matches(']').to_string(), port))
 }
 
 /// The network of the launch writing `out` (its `scenario.json`) and its sampling period;
@@ -139,14 +102,6 @@ fn stop_server(s: Server) {
 
 #[cfg(not(feature = "foxglove"))]
 fn stop_server(_: Server) {}
-
-/// The error of `--foxglove` in a build without the feature.
-pub fn no_foxglove() -> IpcError {
-    IpcError::Input(
-        "--foxglove: this build has no live Foxglove view; build with `cargo build --release --features foxglove`"
-            .into(),
-    )
-}
 
 /// Monitor samples in, frames out, until the run ends.
 fn pump(
@@ -235,21 +190,5 @@ fn frame_data(s: &MonitorSample, T: Option<f64>) -> FrameData {
         xhat: s.sensors[..n].iter().map(|e| Vector6::from_column_slice(&e.xhat)).collect(),
         fdi,
         mse: m.mse,
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    /// `--foxglove` takes HOST:PORT (IPv6 in brackets) and names what is wrong otherwise.
-    #[test]
-    fn foxglove_addresses_parse_or_name_the_problem() {
-        assert_eq!(parse_addr("127.0.0.1:8765").unwrap(), ("127.0.0.1".to_string(), 8765));
-        assert_eq!(parse_addr("[::1]:9000").unwrap(), ("::1".to_string(), 9000));
-        for (bad, why) in [("8765", "no port"), ("localhost:http", "not a number"), (":8765", "no host")] {
-            let e = parse_addr(bad).unwrap_err().to_string();
-            assert!(e.contains(why) && e.contains(bad), "{bad}: {e}");
-        }
     }
 }

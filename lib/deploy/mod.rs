@@ -9,7 +9,8 @@
 //! - [`sensor_node`]: one per sensor; waits for its beacon and the neighbour estimates due, steps
 //!   its filter, publishes its estimate;
 //! - [`link_emulator`]: a delay line per directed link, released by time stamp;
-//! - [`live`]: the live Foxglove view of a running launch (feature `foxglove`), an observer;
+//! - [`live`]: the live Foxglove view of a running launch (feature `foxglove`), an observer, and
+//!   [`foxglove_addr`] its flag and address checks;
 //! - [`launch`]: starts them all for a scenario, waits, reaps, stops them on a signal or a
 //!   failure, cleans up ([`cleanup`]).
 //!
@@ -23,6 +24,7 @@ pub mod cleanup;
 pub mod config;
 pub mod domain;
 pub mod floor;
+pub mod foxglove_addr;
 pub mod histogram;
 pub mod launch;
 pub mod lifecycle;

@@ -167,7 +167,7 @@ pub enum Cmd {
         #[arg(long, conflicts_with = "foxglove")]
         plain: bool,
         #[command(flatten)]
-        foxglove: crate::deploy::live::FoxgloveArgs,
+        foxglove: crate::deploy::foxglove_addr::FoxgloveArgs,
         /// Redraw interval (the view) or frame interval (--plain), ms.
         #[arg(long, default_value_t = 1000)]
         interval_ms: u64,
