@@ -289,7 +289,7 @@ impl Recorder {
             estimates.spheres.push(self.sphere(&x.fixed_rows::<3>(0).into(), 1.0, c));
         }
         let mut entities = vec![target, estimates];
-        if f.step % NETWORK_EVERY == 0 {
+        if f.step.is_multiple_of(NETWORK_EVERY) {
             entities.push(self.network_entity(entity("network")));
         }
         SceneUpdate { deletions: Vec::new(), entities }
