@@ -48,9 +48,10 @@ fn run(cmd: Cmd, quiet: bool) -> anyhow::Result<()> {
         Cmd::Links { sc, gain, mc, drops, out, .. } => {
             links(&sc, &sc.overrides_with(&gain, mc.trials), &drops, &out, bars)
         }
-        Cmd::Compare { sc, gain, mc, matrix_iterations, quick, out, .. } => {
-            let iterations = if quick { commands::compare::QUICK_MATRIX_ITERATIONS } else { matrix_iterations };
-            compare(&sc, &sc.overrides_with(&gain, mc.trials), iterations, quick, &out, bars)
+        Cmd::Compare { sc, gain, mc, matrix_iterations, quick, peer_rounds, out, .. } => {
+            let matrix_iterations = if quick { commands::compare::QUICK_MATRIX_ITERATIONS } else { matrix_iterations };
+            let o = commands::compare::CompareOptions { matrix_iterations, quick, peer_rounds };
+            compare(&sc, &sc.overrides_with(&gain, mc.trials), &o, &out, bars)
         }
         Cmd::Filter { sc, gain, measurements, out, .. } => filter(&sc, &gain, &measurements, &out, bars),
     }
@@ -294,15 +295,13 @@ fn links(sc: &ScenarioArgs, ov: &Overrides, drops: &[f64], out: &Path, bars: Ui)
 fn compare(
     sc: &ScenarioArgs,
     ov: &Overrides,
-    matrix_iterations: usize,
-    quick: bool,
+    o: &commands::compare::CompareOptions,
     out: &Path,
     bars: Ui,
 ) -> anyhow::Result<()> {
     let _held = hold(out)?;
     let s = commands::load(sc.scenario.as_deref(), ov)?;
-    let o = commands::compare::CompareOptions { matrix_iterations, quick };
-    let r = commands::compare::compare_opts(&s, out, bars, &o)?;
+    let r = commands::compare::compare_opts(&s, out, bars, o)?;
     print!("{}", ui::compare::compare(&r, s.n(), out));
     Ok(())
 }

@@ -30,6 +30,9 @@ pub struct CompareMethod {
     /// sent per step, for the methods that run on the network.
     pub messages_per_step: Option<usize>,
     pub scalars_per_step: Option<usize>,
+    /// Seconds of the method's offline design (its gains or weights); `null` for the methods
+    /// with none (the Kalman baselines and the peers compute their covariances online).
+    pub design_seconds: Option<f64>,
     /// Exact predicted steady-state MSE where a prediction exists (Riccati for the KF, the
     /// augmented error recursion for the exact-compensation consensus filters).
     pub predicted_mse: Option<f64>,
@@ -69,6 +72,8 @@ pub struct CompareReport {
     /// `line-search`, `iteration-cap`).
     pub optimal_stopped_by: Option<String>,
     pub methods: Vec<CompareMethod>,
+    /// Consensus rounds `L` per step of the iterating peers (`icf`, `hcmci`; `--peer-rounds`).
+    pub peer_rounds: usize,
     /// `--quick`: how the designs were bounded (absent without `--quick`).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub quick: Option<String>,
@@ -96,6 +101,13 @@ pub enum Method {
     LocalKf,
     NonlinearEkf,
     NonlinearConsensus,
+    /// The peers of the literature with the project's delays ([`crate::math::baselines::peers`];
+    /// `tdoa` noise only): the Kalman-consensus filter,
+    Kcf,
+    /// the information-weighted consensus filter,
+    Icf,
+    /// hybrid consensus on measurements and information.
+    Hcmci,
 }
 
 impl Method {
@@ -114,6 +126,9 @@ impl Method {
             Method::LocalKf => "local_kf".into(),
             Method::NonlinearEkf => "nonlinear_ekf".into(),
             Method::NonlinearConsensus => "nonlinear_consensus".into(),
+            Method::Kcf => "kcf".into(),
+            Method::Icf => "icf".into(),
+            Method::Hcmci => "hcmci".into(),
         }
     }
 
@@ -163,7 +178,13 @@ pub struct CompareOptions {
     /// `--quick`: the joint weight design capped at [`QUICK_JOINT_ITERATIONS`] (the caller
     /// also sets `matrix_iterations` to [`QUICK_MATRIX_ITERATIONS`]); the report says so.
     pub quick: bool,
+    /// Consensus rounds `L >= 1` per step of `icf` and `hcmci` (one message per link and round).
+    pub peer_rounds: usize,
 }
+
+/// The peers' consensus rounds per step without `--peer-rounds`: one exchange per link and
+/// step, as the consensus filter.
+pub const PEER_ROUNDS: usize = 1;
 
 /// [`compare`] with at most `matrix_iterations` iterations of the matrix-weight design (0: no
 /// `consensus_matrix_weights`).
@@ -173,13 +194,15 @@ pub fn compare_with(
     ui: Ui,
     matrix_iterations: usize,
 ) -> Result<CompareReport, CommandError> {
-    compare_opts(sc, out, ui, &CompareOptions { matrix_iterations, quick: false })
+    compare_opts(sc, out, ui, &CompareOptions { matrix_iterations, quick: false, peer_rounds: PEER_ROUNDS })
 }
 
 /// The designs of `compare`: the scenario's gains, the delay-aware optimal gain, the joint
 /// weights and the matrix weights (when they succeed).
 struct Designs {
     gains: crate::math::gain::ResolvedGains,
+    /// Seconds of the scenario's gains (`None` when they are the optimal gain, timed there).
+    gains_seconds: Option<f64>,
     opt_K: Vec<nalgebra::Matrix6<f64>>,
     opt_info: crate::run::gains::OptimalInfo,
     joint: Option<crate::math::gain::weights::JointDesign>,
@@ -209,12 +232,14 @@ fn design_all(sc: &Scenario, ui: Ui, o: &CompareOptions) -> Result<Designs, Comm
     let of = 2 + first + usize::from(o.matrix_iterations > 0);
     // the delay-aware optimal gain: the scenario's own when its method is `optimal`
     let design_optimal = || optimal_gains(sc, ui, std::slice::from_ref(&sc.system.delays), GainMethod::Optimal);
+    let t_gains = Instant::now();
     let gains = match is_optimal {
         true => None,
         false => Some(timed(ui, (first, of), &format!("the scenario's gains ({})", sc.gains.method.as_str()), || {
             resolve_gains(sc, ui)
         })?),
     };
+    let gains_seconds = gains.as_ref().map(|_| t_gains.elapsed().as_secs_f64());
     let (g, opt_info) = timed(ui, (1 + first, of), "delay-aware optimal gain", design_optimal)?;
     let opt_K = g.K.clone();
     let gains = gains.unwrap_or(g);
@@ -255,13 +280,18 @@ fn design_all(sc: &Scenario, ui: Ui, o: &CompareOptions) -> Result<Designs, Comm
         .and_then(|d| d.start_ab)
         .unwrap_or((0.3, 0.3)),
     };
-    Ok(Designs { gains, opt_K, opt_info, joint, sc_w, matrix, ab })
+    Ok(Designs { gains, gains_seconds, opt_K, opt_info, joint, sc_w, matrix, ab })
 }
 
 /// [`compare`] with the designs bounded by `o` ([`CompareOptions`]).
 pub fn compare_opts(sc: &Scenario, out: &Path, ui: Ui, o: &CompareOptions) -> Result<CompareReport, CommandError> {
     use crate::math::baselines::{centralized_kf::CentralizedKf, nonlinear_tdoa};
     let t0 = Instant::now();
+    if o.peer_rounds == 0 {
+        return Err(CommandError::Input(
+            "--peer-rounds: the peers need at least 1 consensus round a step, got 0".into(),
+        ));
+    }
     std::fs::create_dir_all(out).map_err(|e| OutputError::io(out, e))?;
     let is_optimal = matches!(sc.gains.method, GainMethod::Optimal);
     let d = design_all(sc, ui, o)?;
@@ -284,9 +314,13 @@ pub fn compare_opts(sc: &Scenario, out: &Path, ui: Ui, o: &CompareOptions) -> Re
         list.push(Method::MatrixWeights);
     }
     list.extend([Method::LocalKf, Method::NonlinearEkf, Method::NonlinearConsensus]);
+    if sc.system.noise_model == crate::math::measurement::NoiseModel::Tdoa {
+        list.extend([Method::Kcf, Method::Icf, Method::Hcmci]);
+    }
+
     let mut acc: Vec<Acc> = list.iter().map(|&m| Acc::new(m, m.name(&gains.record.method), sc.steps)).collect();
-    run_trials(sc, ui, &d, &kf, sigma_d, &mut acc)?;
-    let mut methods = method_rows(sc, &d, &acc, limit.as_ref(), &kf, sigma_d)?;
+    run_trials(sc, ui, &d, &kf, sigma_d, o.peer_rounds, &mut acc)?;
+    let mut methods = method_rows(sc, &d, &acc, limit.as_ref(), &kf, sigma_d, o.peer_rounds)?;
     let base = methods[0].steady_state_mse;
     for m in &mut methods {
         m.ratio_to_centralized_kf = m.steady_state_mse / base;
@@ -316,6 +350,7 @@ pub fn compare_opts(sc: &Scenario, out: &Path, ui: Ui, o: &CompareOptions) -> Re
         optimal_design_seconds: Some(opt_info.design_seconds),
         optimal_stopped_by: Some(opt_info.stopped_by.clone()),
         methods,
+        peer_rounds: o.peer_rounds,
         // link models on the same trials: MSE against the drop probability and the delay
         // variation, for hold and on-arrival (links.json, links.csv and two figures in `out`)
         links: Some({
@@ -340,8 +375,10 @@ fn run_trials(
     d: &Designs,
     kf: &crate::math::baselines::centralized_kf::CentralizedKf,
     sigma_d: f64,
+    peer_rounds: usize,
     acc: &mut [Acc],
 ) -> Result<(), CommandError> {
+    use crate::math::baselines::peers::{self, PeerInputs, PeerNet, Timing};
     use crate::math::baselines::{flooding, local, mse_single, nonlinear_tdoa};
     let Designs { gains, opt_K, joint, sc_w, matrix, ab, .. } = d;
     let ss = steady_state_start(sc.steps);
@@ -350,8 +387,15 @@ fn run_trials(
     // seeds depend on its number only and the sums below go in trial order, so the files are
     // the same bytes as a sequential run. One trial gives the MSE series of every method.
     let order: Vec<Method> = acc.iter().map(|a| a.method).collect();
+    let net = PeerNet::of(&sc.system, Timing::Delayed);
+    let eps = peers::kcf::default_epsilon(&net);
     let run_one = |trial: u64| -> Result<Vec<Vec<f64>>, CommandError> {
         let inputs = simulation::TrialInputs::generate(sc, trial);
+        let pin = order
+            .iter()
+            .any(|m| matches!(m, Method::Kcf | Method::Icf | Method::Hcmci))
+            .then(|| PeerInputs::new(&sc.system, &net, &inputs.y));
+        let peer = |xh: Vec<Vec<nalgebra::Vector6<f64>>>| simulation::mse_per_step(&inputs.truth, &xh);
         let yn = nonlinear_tdoa::measure(&sc.system, sc.seed, &inputs.truth, trial, sigma_d);
         let consensus = |sc: &Scenario, K: &[nalgebra::Matrix6<f64>], comp| -> Result<Vec<f64>, CommandError> {
             let mut f = simulation::make_filters(sc, K, comp);
@@ -385,6 +429,11 @@ fn run_trials(
                         Ok(xn) => simulation::mse_per_step(&inputs.truth, &xn),
                         Err(_) => vec![f64::INFINITY; sc.steps as usize + 1],
                     },
+                    Method::Kcf => peer(peers::kcf::run_kcf(&net, pin.as_ref().expect("peers listed"), eps)?),
+                    Method::Icf => peer(peers::icf::run_icf(&net, pin.as_ref().expect("peers listed"), peer_rounds)?),
+                    Method::Hcmci => {
+                        peer(peers::hcmci::run_hcmci(&net, pin.as_ref().expect("peers listed"), peer_rounds)?)
+                    }
                 })
             })
             .collect()
@@ -418,7 +467,9 @@ fn method_rows(
     limit: Option<&crate::math::info_limit::InfoLimit>,
     kf: &crate::math::baselines::centralized_kf::CentralizedKf,
     sigma_d: f64,
+    peer_rounds: usize,
 ) -> Result<Vec<CompareMethod>, CommandError> {
+    use crate::math::baselines::peers::{self, PeerNet, Timing};
     use crate::math::baselines::{flooding, local};
     use crate::math::prediction::MsePredictor;
     let Designs { gains, opt_K, joint, matrix, ab, .. } = d;
@@ -438,6 +489,7 @@ fn method_rows(
     let riccati = kf.riccati().and_then(|r| r.ok()).map(|r| r.mse);
     let relay = flooding::relay(&sc.system.graph, &sc.system.delays);
     let (cons_msg, cons_scalars) = flooding::consensus_messages(&sc.system.graph);
+    let net = PeerNet::of(&sc.system, Timing::Delayed);
     let mut methods = Vec::new();
     for a in acc {
         let (predicted_mse, rho_augmented, stable, note) = match a.method {
@@ -481,9 +533,21 @@ fn method_rows(
                 (None, None, None, format!("range-difference TDOA eq. (3)-(4), centralised EKF, sigma_d = {sigma_d:.4}"))
             }
             Method::NonlinearConsensus => (None, None, None, format!("range-difference TDOA, consensus with per-step tuned-family gain (a = {:.4}, b = {:.4}) from H_i(xhat)", ab.0, ab.1)),
+            Method::Kcf | Method::Icf | Method::Hcmci => peer_facts(a.method, &net, peer_rounds),
         };
         let (messages_per_step, scalars_per_step) = match a.method {
             Method::Flooding => (Some(relay.packets_per_step), Some(relay.scalars_per_step)),
+            Method::Kcf => {
+                (Some(net.messages_per_step(1)), Some(net.messages_per_step(1) * peers::kcf::SCALARS_PER_MESSAGE))
+            }
+            Method::Icf => {
+                let m = net.messages_per_step(peer_rounds);
+                (Some(m), Some(m * peers::icf::SCALARS_PER_MESSAGE))
+            }
+            Method::Hcmci => {
+                let m = net.messages_per_step(peer_rounds);
+                (Some(m), Some(m * peers::hcmci::SCALARS_PER_MESSAGE))
+            }
             m if m.on_network() => (Some(cons_msg), Some(cons_scalars)),
             _ => (None, None),
         };
@@ -495,6 +559,7 @@ fn method_rows(
             ratio_to_info_limit: limit.as_ref().map(|l| tail_mean(&a.sum, ss) / l.mse),
             messages_per_step,
             scalars_per_step,
+            design_seconds: design_seconds(a.method, d),
             predicted_mse,
             rho_augmented,
             stable,
@@ -538,4 +603,36 @@ fn matrix_facts(m: &crate::run::gains::MatrixWeightInfo) -> Facts {
             m.design_seconds
         ),
     )
+}
+
+/// The seconds of a method's offline design ([`CompareMethod::design_seconds`]).
+fn design_seconds(m: Method, d: &Designs) -> Option<f64> {
+    match m {
+        Method::ScenarioGains | Method::ScenarioGainsNaive => d.gains_seconds.or(Some(d.opt_info.design_seconds)),
+        Method::Optimal => Some(d.opt_info.design_seconds),
+        Method::OptimalWeights => d.joint.as_ref().map(|j| j.seconds),
+        Method::MatrixWeights => d.matrix.as_ref().map(|m| m.2.design_seconds),
+        _ => None,
+    }
+}
+
+/// [`Facts`] of a peer of the literature (no prediction, no certificate).
+fn peer_facts(m: Method, net: &crate::math::baselines::peers::PeerNet, rounds: usize) -> Facts {
+    use crate::math::baselines::peers::{hcmci, icf, kcf};
+    let note = match m {
+        Method::Kcf => format!(
+            "Kalman-consensus filter (Olfati-Saber, CDC 2009), eps = {:.4}; message (u_j, U_j, xbar_j) = {} numbers, delayed 1 + tau, brought over with F^(tau+1) / F^-(tau+1)",
+            kcf::default_epsilon(net),
+            kcf::SCALARS_PER_MESSAGE
+        ),
+        Method::Icf => format!(
+            "information-weighted consensus filter (Kamal, Farrell, Roy-Chowdhury, TAC 2013), L = {rounds} round(s) a step, weights W; message (v_j, V_j) = {} numbers, delayed 1 + tau, predicted over tau + 1 steps",
+            icf::SCALARS_PER_MESSAGE
+        ),
+        _ => format!(
+            "hybrid consensus on measurements and information (Battistelli et al., TAC 2015), L = {rounds} round(s) a step, omega = N, weights W; message (q, Omega, dq, dOmega) = {} numbers, delayed 1 + tau, predicted over tau + 1 steps",
+            hcmci::SCALARS_PER_MESSAGE
+        ),
+    };
+    (None, None, None, note)
 }

@@ -217,6 +217,10 @@ pub enum Cmd {
         /// after a few iterations and the matrix weights are left out; compare.json says so.
         #[arg(long)]
         quick: bool,
+        /// Consensus rounds per step of the peers `icf` and `hcmci` (one message per link and
+        /// round; `kcf` has one).
+        #[arg(long, default_value_t = crate::commands::compare::PEER_ROUNDS)]
+        peer_rounds: usize,
         /// Output folder.
         #[arg(long, default_value = "out-compare")]
         out: PathBuf,

@@ -19,8 +19,18 @@ pub fn compare(r: &CompareReport, n_sensors: usize, out: &Path) -> String {
         writeln!(o, "information limit {} (best estimator on the delayed network)", sci(r.info_limit, 4))?;
         writeln!(
             o,
-            "{:<26} {:>12} {:>10} {:>9} {:>9} {:>12} {:>10} {:>7} {:>9}",
-            "method", "ss MSE", "+/- 95%", "x KF", "x limit", "predicted", "rho aug", "stable", "msg/step"
+            "{:<26} {:>12} {:>10} {:>9} {:>9} {:>12} {:>10} {:>7} {:>9} {:>8} {:>9}",
+            "method",
+            "ss MSE",
+            "+/- 95%",
+            "x KF",
+            "x limit",
+            "predicted",
+            "rho aug",
+            "stable",
+            "msg/step",
+            "num/msg",
+            "design s"
         )?;
         for m in &r.methods {
             let st = match m.stable {
@@ -30,7 +40,7 @@ pub fn compare(r: &CompareReport, n_sensors: usize, out: &Path) -> String {
             };
             writeln!(
                 o,
-                "{:<26} {:>12.4e} {:>10} {:>9.3} {:>9} {:>12} {:>10} {:>7} {:>9}",
+                "{:<26} {:>12.4e} {:>10} {:>9.3} {:>9} {:>12} {:>10} {:>7} {:>9} {:>8} {:>9}",
                 m.method,
                 m.steady_state_mse,
                 ci_cell(m.steady_state_mse_ci95),
@@ -39,12 +49,19 @@ pub fn compare(r: &CompareReport, n_sensors: usize, out: &Path) -> String {
                 sci(m.predicted_mse, 4),
                 fixed(m.rho_augmented, 6),
                 st,
-                or_dash(m.messages_per_step)
+                or_dash(m.messages_per_step),
+                or_dash(numbers_per_message(m)),
+                fixed(m.design_seconds, 2)
             )?;
         }
         if r.trials < 2 {
             writeln!(o, "(one trial gives no 95% interval: `-` in the +/- column)")?;
         }
+        writeln!(
+            o,
+            "num/msg: numbers a message carries; design s: offline design time (`-`: none); icf and hcmci run {} consensus round(s) a step",
+            r.peer_rounds
+        )?;
         if let Some(t) = r.optimal_design_seconds {
             writeln!(
                 o,
@@ -101,6 +118,14 @@ pub fn links(r: &LinksReport, n_sensors: usize, taubar: usize, out: &Path) -> St
         writeln!(o, "files in         {}", out.display())?;
         Ok(())
     })
+}
+
+/// The numbers one message of `m` carries (its scalars over its messages per step).
+fn numbers_per_message(m: &crate::commands::compare::CompareMethod) -> Option<usize> {
+    match (m.messages_per_step, m.scalars_per_step) {
+        (Some(n), Some(s)) if n > 0 => Some(s / n),
+        _ => None,
+    }
 }
 
 /// A table cell of a 95% interval's half-width: `-` where there is none (one trial).

@@ -12,6 +12,10 @@
 //!   linearised at the estimate each step: an EKF at a fusion centre, and the consensus filter
 //!   with the gain re-normalised to the current `H_i(k)`.
 //!
+//! - [`peers`]: the distributed filters of the literature (the Kalman-consensus filter, the
+//!   information-weighted consensus filter, hybrid consensus on measurements and information)
+//!   with the project's delays and their compensation.
+//!
 //! The naive delay handling is the consensus filter itself with
 //! [`crate::math::filter::DelayCompensation::Naive`].
 
@@ -19,6 +23,7 @@ pub mod centralized_kf;
 pub mod flooding;
 pub mod local;
 pub mod nonlinear_tdoa;
+pub mod peers;
 
 use nalgebra::{DMatrix, DVector, Matrix6, Vector6};
 use thiserror::Error;
