@@ -96,19 +96,48 @@ fn every_peer_without_links_is_the_local_kf() {
     assert!(rel_gap(&run_hcmci(&net, &pin, 2).unwrap(), &local) < SAME_POSTERIOR);
 }
 
-/// KCF's special case (Olfati-Saber: without the consensus term it is the Kalman filter of the
-/// inclusive neighbourhood's measurements): with eps = 0 on a complete graph, messages in the
-/// step, every node is the centralised KF.
+/// KCF's special case (Olfati-Saber: without the consensus term each node is the Kalman filter
+/// of its inclusive neighbourhood's measurements, its "micro-KF"): with eps = 0, messages in the
+/// step, on a complete graph every node is the centralised KF, and on the 6-cycle node `i` is
+/// the Kalman filter (covariance form, written here) of the stacked `H_j`, `j in {i} u N_i`.
 #[test]
-fn kcf_with_eps_zero_on_a_complete_graph_is_the_centralized_kf() {
+fn kcf_with_eps_zero_is_the_kalman_filter_of_the_neighbourhood() {
+    use crate::math::baselines::{initial_covariance, Kalman, GQG};
+    use nalgebra::{DMatrix, DVector};
     let sc = scenario("complete", "zero", 200);
     let inp = TrialInputs::generate(&sc, 2);
     let net = PeerNet::of(&sc.system, Timing::Instant);
     let pin = PeerInputs::new(&sc.system, &net, &inp.y);
-    let ckf = centralized(&sc, &inp.y);
-    assert!(rel_gap(&run_kcf(&net, &pin, 0.0).unwrap(), &ckf) < SAME_POSTERIOR);
-    // the consensus term is on: it moves the estimate off the centralised one
-    assert!(rel_gap(&run_kcf(&net, &pin, 0.5).unwrap(), &ckf) > 1e-6);
+    assert!(rel_gap(&run_kcf(&net, &pin, 0.0).unwrap(), &centralized(&sc, &inp.y)) < SAME_POSTERIOR);
+    let sc = scenario("cycle", "zero", 200);
+    let s = &sc.system;
+    let inp = TrialInputs::generate(&sc, 3);
+    let net = PeerNet::of(s, Timing::Instant);
+    let kcf = run_kcf(&net, &PeerInputs::new(s, &net, &inp.y), 0.0).unwrap();
+    let mut micro = vec![vec![s.xhat_0; s.n()]; inp.y.len() + 1];
+    for i in 0..s.n() {
+        let J: Vec<usize> = std::iter::once(i).chain(s.graph.neighbors(i).iter().copied()).collect();
+        let rows: usize = J.iter().map(|&j| s.H[j].nrows()).sum();
+        let mut H = DMatrix::zeros(rows, 6);
+        let mut r = 0;
+        for &j in &J {
+            H.view_mut((r, 0), (s.H[j].nrows(), 6)).copy_from(&s.H[j]);
+            r += s.H[j].nrows();
+        }
+        let R = DMatrix::identity(rows, rows) * (s.sigma_r * s.sigma_r);
+        let mut kf = Kalman { x: s.xhat_0, P: initial_covariance(s) };
+        for (k0, yk) in inp.y.iter().enumerate() {
+            kf.predict(&s.F(), &GQG(s));
+            let y: Vec<f64> = J.iter().flat_map(|&j| yk[j].iter().copied()).collect();
+            let nu = DVector::from_vec(y) - &H * DVector::from_column_slice(kf.x.as_slice());
+            kf.update(&H, &R, &nu).unwrap();
+            micro[k0 + 1][i] = kf.x;
+        }
+    }
+    assert!(rel_gap(&kcf, &micro) < SAME_POSTERIOR);
+    // the consensus term is what moves it off the micro-KF
+    let kcf_eps = run_kcf(&net, &PeerInputs::new(s, &net, &inp.y), 0.3).unwrap();
+    assert!(rel_gap(&kcf_eps, &micro) > 1e-4);
 }
 
 /// The model over `d` steps one step at a time (no powers, no accumulated `Q_d`).
