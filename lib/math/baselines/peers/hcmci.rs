@@ -23,7 +23,7 @@
 
 use nalgebra::Vector6;
 
-use super::{consensus_rounds, finite, History, InfoPair, PeerInputs, PeerNet};
+use super::{consensus_rounds, finite, start, InfoPair, PeerInputs, PeerNet};
 use crate::math::baselines::BaselineError;
 
 /// Scalars in one HCMCI message: `q`, `dq` (6 each) and the symmetric `Omega`, `dOmega` (21 each).
@@ -44,11 +44,7 @@ pub fn run_hcmci(net: &PeerNet, inp: &PeerInputs, rounds: usize) -> Result<Vec<V
     let err = |k| BaselineError::Singular { what: "HCMCI", step: k };
     let info0 = InfoPair::of_estimate(&inp.xhat_0, &inp.P0).ok_or(err(0))?;
     let initial = vec![Iterate { info: info0, meas: InfoPair::zero() }; n];
-    let mut hist: Vec<History<Iterate>> =
-        (0..rounds.max(1)).map(|_| History::new(initial.clone(), net.max_latency())).collect();
-    let mut prior: Vec<_> = (0..n).map(|_| tr.predict(&inp.xhat_0, &inp.P0)).collect();
-    let mut out = Vec::with_capacity(inp.steps() + 1);
-    out.push(vec![inp.xhat_0; n]);
+    let (mut hist, mut prior, mut out) = start(net, inp, initial, rounds);
     let zero = Iterate { info: InfoPair::zero(), meas: InfoPair::zero() };
     for k in 1..=inp.steps() {
         let mut own = Vec::with_capacity(n);

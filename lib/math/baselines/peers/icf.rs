@@ -24,7 +24,7 @@
 
 use nalgebra::Vector6;
 
-use super::{consensus_rounds, finite, History, InfoPair, PeerInputs, PeerNet};
+use super::{consensus_rounds, finite, start, InfoPair, PeerInputs, PeerNet};
 use crate::math::baselines::BaselineError;
 
 /// Scalars in one ICF message: `v` (6) and the symmetric `V` (21).
@@ -38,11 +38,7 @@ pub fn run_icf(net: &PeerNet, inp: &PeerInputs, rounds: usize) -> Result<Vec<Vec
     let err = |k| BaselineError::Singular { what: "ICF", step: k };
     let J0 = InfoPair::of_estimate(&inp.xhat_0, &inp.P0).ok_or(err(0))?;
     let initial: Vec<InfoPair> = (0..n).map(|i| J0.scaled(1.0 / N[i])).collect();
-    let mut hist: Vec<History<InfoPair>> =
-        (0..rounds.max(1)).map(|_| History::new(initial.clone(), net.max_latency())).collect();
-    let mut prior: Vec<_> = (0..n).map(|_| tr.predict(&inp.xhat_0, &inp.P0)).collect();
-    let mut out = Vec::with_capacity(inp.steps() + 1);
-    out.push(vec![inp.xhat_0; n]);
+    let (mut hist, mut prior, mut out) = start(net, inp, initial, rounds);
     for k in 1..=inp.steps() {
         let mut own = Vec::with_capacity(n);
         for (i, (x, P)) in prior.iter().enumerate() {

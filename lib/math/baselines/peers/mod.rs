@@ -332,6 +332,18 @@ impl<T: Clone> History<T> {
     }
 }
 
+/// The start of a peer's run: a history of `initial` messages per round, every sensor's prior
+/// of step 1 (`xhat_0`, `P_0` predicted) and the estimates of step 0.
+type Start<T> = (Vec<History<T>>, Vec<(Vector6<f64>, Matrix6<f64>)>, Vec<Vec<Vector6<f64>>>);
+
+fn start<T: Clone>(net: &PeerNet, inp: &PeerInputs, initial: Vec<T>, rounds: usize) -> Start<T> {
+    let hist = (0..rounds.max(1)).map(|_| History::new(initial.clone(), net.max_latency())).collect();
+    let prior = (0..net.n()).map(|_| inp.transport.predict(&inp.xhat_0, &inp.P0)).collect();
+    let mut out = Vec::with_capacity(inp.steps() + 1);
+    out.push(vec![inp.xhat_0; net.n()]);
+    (hist, prior, out)
+}
+
 /// The stamp of the message `link` delivers at step `k`, and the steps `d` it is brought over.
 fn due(k: usize, link: &PeerLink) -> (i64, usize) {
     let m = k as i64 - link.latency as i64;

@@ -24,6 +24,21 @@ fn scenario(topology: &str, delays: &str, steps: u64) -> Scenario {
     Scenario::from_toml_str(&text, Source::BuiltIn, &ov).unwrap()
 }
 
+/// Trial `trial` of [`scenario`] and the peers' network and inputs with `timing`.
+fn setup(
+    topology: &str,
+    delays: &str,
+    steps: u64,
+    trial: u64,
+    timing: Timing,
+) -> (Scenario, TrialInputs, PeerNet, PeerInputs) {
+    let sc = scenario(topology, delays, steps);
+    let inp = TrialInputs::generate(&sc, trial);
+    let net = PeerNet::of(&sc.system, timing);
+    let pin = PeerInputs::new(&sc.system, &net, &inp.y);
+    (sc, inp, net, pin)
+}
+
 /// The largest `|a - b| / (1 + |b|)` over every step, sensor and state.
 fn rel_gap(a: &[Vec<Vector6<f64>>], b: &[Vec<Vector6<f64>>]) -> f64 {
     let mut g: f64 = 0.0;
@@ -53,10 +68,7 @@ const SAME_POSTERIOR: f64 = 1e-6;
 /// estimate is the centralised KF's at every step (also with 3 rounds).
 #[test]
 fn icf_and_hcmci_on_a_complete_graph_without_delays_equal_the_centralized_kf() {
-    let sc = scenario("complete", "zero", 200);
-    let inp = TrialInputs::generate(&sc, 0);
-    let net = PeerNet::of(&sc.system, Timing::Instant);
-    let pin = PeerInputs::new(&sc.system, &net, &inp.y);
+    let (sc, inp, net, pin) = setup("complete", "zero", 200, 0, Timing::Instant);
     let ckf = centralized(&sc, &inp.y);
     for L in [1, 3] {
         let g = rel_gap(&run_icf(&net, &pin, L).unwrap(), &ckf);
@@ -71,10 +83,7 @@ fn icf_and_hcmci_on_a_complete_graph_without_delays_equal_the_centralized_kf() {
 /// round they do not (the limit is the rounds', not an accident of the graph).
 #[test]
 fn icf_and_hcmci_with_many_rounds_on_the_cycle_reach_the_centralized_kf() {
-    let sc = scenario("cycle", "zero", 200);
-    let inp = TrialInputs::generate(&sc, 1);
-    let net = PeerNet::of(&sc.system, Timing::Instant);
-    let pin = PeerInputs::new(&sc.system, &net, &inp.y);
+    let (sc, inp, net, pin) = setup("cycle", "zero", 200, 1, Timing::Instant);
     let ckf = centralized(&sc, &inp.y);
     assert!(rel_gap(&run_icf(&net, &pin, 80).unwrap(), &ckf) < SAME_POSTERIOR);
     assert!(rel_gap(&run_hcmci(&net, &pin, 80).unwrap(), &ckf) < SAME_POSTERIOR);
@@ -104,10 +113,7 @@ fn every_peer_without_links_is_the_local_kf() {
 fn kcf_with_eps_zero_is_the_kalman_filter_of_the_neighbourhood() {
     use crate::math::baselines::{initial_covariance, Kalman, GQG};
     use nalgebra::{DMatrix, DVector};
-    let sc = scenario("complete", "zero", 200);
-    let inp = TrialInputs::generate(&sc, 2);
-    let net = PeerNet::of(&sc.system, Timing::Instant);
-    let pin = PeerInputs::new(&sc.system, &net, &inp.y);
+    let (sc, inp, net, pin) = setup("complete", "zero", 200, 2, Timing::Instant);
     assert!(rel_gap(&run_kcf(&net, &pin, 0.0).unwrap(), &centralized(&sc, &inp.y)) < SAME_POSTERIOR);
     let sc = scenario("cycle", "zero", 200);
     let s = &sc.system;
@@ -217,10 +223,7 @@ fn naive_hcmci(sc: &Scenario, y: &[Vec<Vec<f64>>], L: usize) -> Vec<Vec<Vector6<
 /// step): the ring of messages, the stamps, the latency 1 + tau and the transport are right.
 #[test]
 fn hcmci_with_delays_equals_a_straightforward_full_history_implementation() {
-    let sc = scenario("cycle", "uniform:20:3", 120);
-    let inp = TrialInputs::generate(&sc, 0);
-    let net = PeerNet::of(&sc.system, Timing::Delayed);
-    let pin = PeerInputs::new(&sc.system, &net, &inp.y);
+    let (sc, inp, net, pin) = setup("cycle", "uniform:20:3", 120, 0, Timing::Delayed);
     let g = rel_gap(&run_hcmci(&net, &pin, 2).unwrap(), &naive_hcmci(&sc, &inp.y, 2));
     assert!(g < SAME_POSTERIOR, "{g}");
 }
