@@ -697,3 +697,14 @@ fn a_diverging_filter_names_its_gain_and_radius() {
         assert!(err.contains(want), "{want}: {err}");
     }
 }
+
+/// `compare --peer-rounds 0` is bad input: exit code 2 and the flag named, before any design
+/// or trial runs.
+#[test]
+fn compare_refuses_zero_peer_rounds() {
+    let dir = tempfile::tempdir().unwrap();
+    let (code, _, err) = delaytrack(&["compare", "--peer-rounds", "0", "--out", "c"], dir.path());
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("--peer-rounds"), "{err}");
+    assert!(!dir.path().join("c/compare.json").exists());
+}
