@@ -14,8 +14,9 @@ the order docs/write-a-node.md gives, so its estimates are the reference filter'
 Exit codes: 0 done, 2 bad node file (another interface version, a layout this node does not
 know), 124 no progress for the launch's timeout, 125 the launcher is gone, 128 + signal when
 stopped. `--fault ignore-delays` (uses every neighbour's newest estimate, stamp k - 1, as if
-no link had a delay) and `--fault die:K` (kills itself with SIGKILL after publishing step K)
-make it a faulty node, for the tests of the supervisor's score.
+no link had a delay), `--fault die:K` (kills itself with SIGKILL after publishing step K) and
+`--fault freeze:K` (stops, alive but silent, after publishing step K) make it a faulty node, for
+the tests of the supervisor's score and of the launch's timeouts.
 """
 
 import argparse
@@ -285,6 +286,7 @@ class Node:
         self.a, self.z = nf["beacon_values"]
         self.filter = Filter(nf["filter"], fault == "ignore-delays")
         self.die_at = int(fault.split(":")[1]) if fault.startswith("die:") else None
+        self.freeze_at = int(fault.split(":")[1]) if fault.startswith("freeze:") else None
         deg = len(self.filter.nbrs)
         self.beacons = deque()  # (step, y) of steps not yet run
         self.pending = [deque() for _ in range(deg)]  # (stamp, xhat) per neighbour, oldest first
@@ -373,6 +375,9 @@ class Node:
             ran += 1
             if self.die_at is not None and k >= self.die_at:
                 os.kill(os.getpid(), signal.SIGKILL)
+            if self.freeze_at is not None and k >= self.freeze_at:
+                while True:  # frozen: alive, holding its ports, silent (the test kills it)
+                    time.sleep(3600)
         return ran
 
     def reports(self):
@@ -503,10 +508,11 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--node", required=True, help="the launch's node file, OUT/node-I.json")
     ap.add_argument("--wait", type=float, default=30.0, help="wait this many seconds for the node file to appear")
-    ap.add_argument("--fault", default="none", help="none | ignore-delays | die:K (a faulty node, for tests)")
+    ap.add_argument("--fault", default="none", help="none | ignore-delays | die:K | freeze:K (a faulty node, for tests)")
     args = ap.parse_args()
-    if not (args.fault in ("none", "ignore-delays") or (args.fault.startswith("die:") and args.fault[4:].isdigit())):
-        print(f"sensor_node.py: --fault {args.fault}: none, ignore-delays or die:K", file=sys.stderr)
+    kind, _, at = args.fault.partition(":")
+    if not (args.fault in ("none", "ignore-delays") or (kind in ("die", "freeze") and at.isdigit())):
+        print(f"sensor_node.py: --fault {args.fault}: none, ignore-delays, die:K or freeze:K", file=sys.stderr)
         return EXIT_BAD_INPUT
     try:
         import iceoryx2  # noqa: F401

@@ -273,6 +273,74 @@ fn an_external_slot_nobody_takes_times_out_naming_its_node_file() {
     no_shared_memory_left(&out);
 }
 
+/// The slot set by the scenario file, `[deployment] external_nodes = [3]`, with no flag: the
+/// launch writes node-3.json and waits for it as with `--external-node 3`, and a sensor the
+/// network lacks is refused naming the field (exit 2).
+#[test]
+fn a_scenario_file_names_its_external_node() {
+    let dir = tempfile::tempdir().unwrap();
+    let base = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/ipc_config/paper.toml")).unwrap();
+    let gains = concat!(env!("CARGO_MANIFEST_DIR"), "/ipc_config/paper-gains.json");
+    let text = base.replace("path = \"paper-gains.json\"", &format!("path = {gains:?}"));
+    assert_ne!(text, base, "paper.toml names its gains file as expected");
+    let write = |name: &str, nodes: &str| {
+        let p = dir.path().join(name);
+        std::fs::write(&p, format!("{text}\n[deployment]\nexternal_nodes = {nodes}\n")).unwrap();
+        p
+    };
+    let out = dir.path().join("launch");
+    let mut l = spawn(
+        delaytrack()
+            .args(["-q", "launch", "--steps", "50", "--timeout-s", "1", "--scenario"])
+            .arg(write("ext.toml", "[3]"))
+            .arg("--out")
+            .arg(&out),
+    );
+    let (st, _, err) = l.finish(Duration::from_secs(60));
+    assert_eq!(st.code(), Some(1), "{err}");
+    assert!(err.contains("external sensor-node(s) 3") && err.contains("node-3.json"), "{err}");
+    assert_eq!(json(&out.join("node-3.json"))["sensor"], 3);
+    no_shared_memory_left(&out);
+    let o = delaytrack()
+        .args(["-q", "launch", "--steps", "10", "--scenario"])
+        .arg(write("bad.toml", "[9]"))
+        .arg("--out")
+        .arg(dir.path().join("l2"))
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(err.contains("deployment.external_nodes") && err.contains("sensor 9"), "{err}");
+}
+
+/// A node that freezes after its estimate of step 40 (alive, ports open, silent): the run ends
+/// within the launch's timeout (2 s) naming the external sensor-node; the frozen process is the
+/// test's to kill; nothing is left in /dev/shm.
+#[test]
+fn a_frozen_external_node_is_named_within_the_timeout() {
+    let Some(py) = python() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("launch");
+    let mut launch = spawn(
+        delaytrack()
+            .args(["-q", "launch", "--json", "--steps", "2000", "--timeout-s", "2", "--external-node", "3", "--out"])
+            .arg(&out),
+    );
+    let _node = spawn(
+        Command::new(py)
+            .arg(concat!(env!("CARGO_MANIFEST_DIR"), "/scripts/sensor_node.py"))
+            .arg("--node")
+            .arg(out.join(format!("node-{SENSOR}.json")))
+            .args(["--fault", "freeze:40"]),
+    );
+    let (st, stdout, err) = launch.finish(Duration::from_secs(60));
+    assert_eq!(st.code(), Some(1), "launch: {stdout}\n{err}");
+    let v: serde_json::Value = serde_json::from_str(&stdout).unwrap();
+    let status = v["status"].as_str().unwrap();
+    assert!(status.contains("3 (external)"), "{status}");
+    no_shared_memory_left(&out);
+}
+
 /// Bad slots are refused before any process starts (exit 2, naming the flag): a sensor the
 /// scenario lacks, one given twice, and a link model the interface does not cover.
 #[test]

@@ -599,6 +599,8 @@ fn launch_any(o: &LaunchOptions, target: Option<&DomainTarget>) -> Result<Domain
     let mut sc = Scenario::load(o.args.sc.scenario.as_deref(), &o.args.sc.overrides_with(&o.args.gain, None))?;
     sc.trials = 1;
     check_limits(&sc)?;
+    let from_file = external_from_scenario(o, &sc, target)?;
+    let o = from_file.as_ref().unwrap_or(o);
     let domain = match target {
         Some(t) => {
             let d = super::domain::DeploymentFile::load(&t.deployment, sc.n())?.domain(&t.host)?;
@@ -607,9 +609,7 @@ fn launch_any(o: &LaunchOptions, target: Option<&DomainTarget>) -> Result<Domain
         }
         None => None,
     };
-    check_times(&o.args)?;
-    check_tolerance(o.args.external_tolerance)?;
-    check_observers(&o.args)?;
+    check_args(&o.args)?;
     let gains = launch_gains(o, &sc)?;
     super::external::check_external(&sc, &o.args.external_node, gains.W.is_some())?;
     let out = prepare_out(&o.args.out)?;
@@ -768,6 +768,34 @@ fn check_tolerance(t: f64) -> Result<(), IpcError> {
     } else {
         Err(IpcError::Input(format!("--external-tolerance must be a number >= 0, got {t}")))
     }
+}
+
+/// The checks of the flags alone: times, tolerance, observers.
+fn check_args(a: &LaunchArgs) -> Result<(), IpcError> {
+    check_times(a)?;
+    check_tolerance(a.external_tolerance)?;
+    check_observers(a)
+}
+
+/// The launch with the scenario's `[deployment] external_nodes` when `--external-node` is not
+/// given (the flag replaces the file's list, as every override does); `None` when nothing
+/// changes. Not across hosts (version 1 of the node interface is one host's).
+fn external_from_scenario(
+    o: &LaunchOptions,
+    sc: &Scenario,
+    target: Option<&DomainTarget>,
+) -> Result<Option<LaunchOptions>, IpcError> {
+    if sc.external_nodes.is_empty() || !o.args.external_node.is_empty() {
+        return Ok(None);
+    }
+    if target.is_some() {
+        return Err(IpcError::Input(
+            "the scenario's [deployment] external_nodes: external sensor-nodes run on one host only, not with --hosts or --deployment".into(),
+        ));
+    }
+    let mut with = o.clone();
+    with.args.external_node = sc.external_nodes.clone();
+    Ok(Some(with))
 }
 
 /// The tolerance of the comparison with the in-process run: `None` (byte for byte only) unless

@@ -156,7 +156,7 @@ pub struct Waiter {
     pub recovered: u64,
     /// Waits interrupted by a signal other than a stop request (retried).
     pub interrupted: u64,
-    /// Added to the timeout until the first progress (the start-up).
+    /// Added to the timeout of every wait ([`Waiter::with_grace`]).
     grace: Duration,
 }
 
@@ -176,10 +176,10 @@ impl Waiter {
         }
     }
 
-    /// The start-up (until the first progress) may take `grace` longer than the timeout: with
-    /// an external sensor-node the supervisor's own start-up timeout names it, so the other
-    /// roles must not time out first waiting for the first beacon.
-    pub fn with_start_grace(mut self, grace: Duration) -> Self {
+    /// Every wait may take `grace` longer than the timeout: with an external sensor-node the
+    /// supervisor's timeouts name it (not taking its slot, or frozen or silent later), so the
+    /// other roles must not time out first waiting for a beacon or an estimate it holds up.
+    pub fn with_grace(mut self, grace: Duration) -> Self {
         self.grace = grace;
         self
     }
@@ -267,7 +267,6 @@ impl Waiter {
             }
         }
         self.idle_since = Instant::now();
-        self.grace = Duration::ZERO;
     }
 }
 

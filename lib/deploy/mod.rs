@@ -427,10 +427,10 @@ impl RoleContext {
     /// A [`lifecycle::Waiter`] with this role's timeout that also watches the launcher.
     pub fn waiter(&self) -> lifecycle::Waiter {
         let w = lifecycle::Waiter::new(&self.role, self.timeout).with_parent(self.launcher_pid);
-        // with an external node the supervisor's start-up timeout names it: the others wait longer
+        // with an external node the supervisor's timeouts name it: the others wait longer
         match self.external.is_empty() || self.role == "supervisor" {
             true => w,
-            false => w.with_start_grace(self.timeout + Duration::from_secs(1)),
+            false => w.with_grace(self.timeout + Duration::from_secs(1)),
         }
     }
 

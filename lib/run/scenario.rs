@@ -455,6 +455,26 @@ pub struct ScenarioSpec {
     /// `[links]`: per-sample delay variation, packet loss, processing ([`crate::run::link_model`]).
     #[serde(default, skip_serializing_if = "LinkSpec::is_empty")]
     pub links: LinkSpec,
+    /// `[deployment]`: settings of `launch` only.
+    #[serde(default, skip_serializing_if = "DeploymentSpec::is_empty")]
+    pub deployment: DeploymentSpec,
+}
+
+/// `[deployment]`: what only `launch` reads.
+#[derive(Debug, Clone, Default, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct DeploymentSpec {
+    /// Sensors whose sensor-node is a program of the user's (`launch --external-node`, which
+    /// replaces this list): the launch starts every other role and waits for it
+    /// (docs/write-a-node.md).
+    #[serde(default)]
+    pub external_nodes: Vec<usize>,
+}
+
+impl DeploymentSpec {
+    pub fn is_empty(&self) -> bool {
+        self.external_nodes.is_empty()
+    }
 }
 
 fn default_weights() -> WeightsSpec {
@@ -519,6 +539,21 @@ pub struct Scenario {
     pub fdi: FdiSpec,
     /// The link model (`[links]`), validated; the default is the fixed-delay protocol.
     pub links: LinkModel,
+    /// `[deployment] external_nodes`, each a sensor of the network, none twice.
+    pub external_nodes: Vec<usize>,
+}
+
+/// `[deployment] external_nodes`: sensors of the network, none twice.
+fn check_external_nodes(nodes: &[usize], n: usize) -> Result<(), ScenarioError> {
+    for (k, &i) in nodes.iter().enumerate() {
+        if i >= n {
+            return Err(field("deployment.external_nodes", format!("sensor {i}: the network has {n} sensors")));
+        }
+        if nodes[..k].contains(&i) {
+            return Err(field("deployment.external_nodes", format!("sensor {i} is given twice")));
+        }
+    }
+    Ok(())
 }
 
 /// Every entry finite and within `|x| <= MAX_ABS`.
@@ -737,8 +772,10 @@ impl Scenario {
         }
         let fdi = check_fdi(&spec)?;
         let links = spec.links.resolve()?;
+        check_external_nodes(&spec.deployment.external_nodes, graph.n())?;
         Ok(Scenario {
             links,
+            external_nodes: spec.deployment.external_nodes,
             faults: spec.faults,
             fdi,
             name: spec.name.unwrap_or_else(|| "scenario".to_string()),
