@@ -91,8 +91,9 @@ impl Referee {
         // a non-finite input cannot be delivered: the step is scored as infinitely off
         let mut finite = true;
         let mut clean = |x: Vector6<f64>| {
-            finite &= x.iter().all(|v| v.is_finite());
-            if x.iter().all(|v| v.is_finite()) {
+            let ok = x.iter().all(|v| v.is_finite());
+            finite &= ok;
+            if ok {
                 x
             } else {
                 Vector6::zeros()

@@ -61,6 +61,8 @@
 //! below 1 for every single-sensor-isolated configuration does not cover arbitrary switching
 //! between them (that needs a joint spectral radius or a common Lyapunov function).
 
+use std::collections::{BTreeMap, BTreeSet};
+
 use nalgebra::{DMatrix, Matrix6};
 use serde::{Deserialize, Serialize};
 use statrs::distribution::{ChiSquared, ContinuousCDF};
@@ -278,8 +280,12 @@ impl FdiSetup {
         // the tests that can raise a flag share the false-alarm budget (Bonferroni); the level
         // test only holds a flag, so it takes none of it
         let p = spec.p_fa / (1 + combos.len()) as f64;
+        // the whitened test's threshold depends only on the window and |N_i|: once per degree
+        let degrees: BTreeSet<usize> = C.iter().map(|c| c[0].nrows()).collect();
+        let white: BTreeMap<usize, f64> =
+            degrees.into_iter().map(|m| (m, window_upcrossing_threshold(p, L, m))).collect();
         let tests = (0..C.len())
-            .map(|i| sensor_test(&spec, i, &C[i], &raw[i], predictors[i].clone(), &combos, p))
+            .map(|i| sensor_test(&spec, i, &C[i], &raw[i], predictors[i].clone(), &combos, (p, &white)))
             .collect::<Result<Vec<_>, FdiError>>()?;
         Ok(FdiSetup { spec, tests })
     }
@@ -287,7 +293,7 @@ impl FdiSetup {
 
 /// Sensor `i`'s tests. `C` are the lagged covariances of what the windowed test sees (`e_i`
 /// with whitening, else `iota_i`), `raw` those of `iota_i`, `p` each raising test's share of
-/// `p_fa`. Thresholds (module docs): the whitened test's from the upcrossing probability of a
+/// `p_fa` and `white` the whitened test's threshold for each degree `|N_i|`. Thresholds (module docs): the whitened test's from the upcrossing probability of a
 /// window of white terms (`p` is then the probability of a flag onset per step); without
 /// whitening, the exact exceedance quantile of the windowed quadratic form; the level test's,
 /// which only holds a flag, its exceedance quantile at `p_fa`.
@@ -298,7 +304,7 @@ fn sensor_test(
     raw: &[DMatrix<f64>],
     predictor: Vec<DMatrix<f64>>,
     combos: &[Vec<f64>],
-    p: f64,
+    (p, white): (f64, &BTreeMap<usize, f64>),
 ) -> Result<SensorTest, FdiError> {
     let L = spec.window.max(1);
     let m = C[0].nrows();
@@ -308,7 +314,7 @@ fn sensor_test(
     } else {
         let (S_inv_raw, _, _) = windowed_nis(raw, L, i)?;
         let threshold = windowed_form(raw, L, &S_inv_raw, i)?.quantile(spec.p_fa);
-        (window_upcrossing_threshold(p, L, m), Some(LevelTest { S_inv: S_inv_raw, threshold }))
+        (white[&m], Some(LevelTest { S_inv: S_inv_raw, threshold }))
     };
     let linear = combos
         .iter()

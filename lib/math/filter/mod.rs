@@ -434,7 +434,6 @@ impl SensorFilter {
     pub fn step(&mut self, y: &[f64]) -> Result<Vector6<f64>, FilterError> {
         self.check_step(y)?;
         let k = self.k;
-        self.used_marked = false;
         // eq. (12), with the erratum's index k-1-tau
         let mut prior;
         if let Some(p) = self.processing {
