@@ -155,6 +155,14 @@ pub fn resolve_gains(sc: &Scenario, ui: Ui) -> Result<ResolvedGains, ResolveErro
             pb.finish_and_clear();
             Ok(g)
         }
+        GainMethod::Information => {
+            let pb = ui.spinner("information weights: tuning the fusion on the predicted MSE");
+            let g = crate::math::gain::information::resolve(&sc.system, |n, j| {
+                pb.set_message(format!("information weights: {n} predictions, best MSE {j:.4e}"))
+            })?;
+            pb.finish_and_clear();
+            Ok(g)
+        }
     }
 }
 

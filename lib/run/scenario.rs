@@ -369,17 +369,22 @@ pub enum GainMethod {
     /// Each sensor's gain from its own geometry and its links' delays ([`crate::math::gain::local`]),
     /// O(N); certified afterwards by the (sparse) augmented radius.
     Local,
+    /// Matrix weights and gains from the steady state of a delayed covariance-intersection
+    /// filter, its two confidences tuned on the exact predicted MSE
+    /// ([`crate::math::gain::information`]); for networks of any size.
+    Information,
 }
 
 impl GainMethod {
     /// Every method, in the order the messages list them.
-    pub const ALL: [GainMethod; 6] = [
+    pub const ALL: [GainMethod; 7] = [
         GainMethod::Lmi,
         GainMethod::Tuned,
         GainMethod::File,
         GainMethod::Optimal,
         GainMethod::RobustOptimal,
         GainMethod::Local,
+        GainMethod::Information,
     ];
 
     /// The name used in scenario files and on the command line.
@@ -391,6 +396,7 @@ impl GainMethod {
             GainMethod::Optimal => "optimal",
             GainMethod::RobustOptimal => "robust-optimal",
             GainMethod::Local => "local",
+            GainMethod::Information => "information",
         }
     }
 }

@@ -83,6 +83,23 @@ impl StepOperator {
         StepOperator { off, rows }
     }
 
+    /// The operator of any delayed block recursion `e_i(k) = sum_l B_il e_(j_l)(k-1-tau_l)`
+    /// given per sensor `i` its links `(j, tau, B)` (the matrix-weight loop of
+    /// [`crate::math::prediction::MsePredictor::step_operator_matrix`]).
+    pub fn from_blocks(links: Vec<Vec<(usize, usize, Matrix6<f64>)>>) -> Self {
+        let n = links.len();
+        let mut hist = vec![0usize; n];
+        for &(j, tau, _) in links.iter().flatten() {
+            hist[j] = hist[j].max(tau);
+        }
+        let mut off = vec![0usize; n + 1];
+        for j in 0..n {
+            off[j + 1] = off[j] + hist[j] + 1;
+        }
+        let rows = links.into_iter().map(|l| l.into_iter().map(|(j, tau, B)| (off[j] + tau, B)).collect()).collect();
+        StepOperator { off, rows }
+    }
+
     /// The delayed closed loop for `delays` (exact compensation `F^(tau+1)`, or the naive `F`).
     pub fn delayed(cl: &ClosedLoop, delays: &Delays, naive: bool) -> Self {
         Self::build(cl, |i, j| {

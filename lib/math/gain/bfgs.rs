@@ -1,6 +1,9 @@
 //! The quasi-Newton minimiser shared by the `optimal` gain and the joint weight design: BFGS on
 //! the inverse Hessian with an Armijo backtracking line search (40 halvings) in which a step is
-//! accepted only when its point is certified (stable), so every iterate of the design is.
+//! accepted only when its point is certified (stable), so every iterate of the design is. With
+//! [`BfgsOptions::memory`] the inverse Hessian is the limited-memory one of the last pairs
+//! (L-BFGS, the two-loop recursion of Nocedal and Wright, *Numerical Optimization*, Alg. 7.4), for
+//! parameter vectors too long for a dense matrix (tens of thousands on 100 sensors).
 
 use nalgebra::{DMatrix, DVector};
 use serde::Serialize;
@@ -58,6 +61,85 @@ pub(crate) struct BfgsOptions {
     pub small_steps: usize,
     /// When the line search fails along a quasi-Newton direction, retry once along the gradient.
     pub restart_on_failure: bool,
+    /// `Some(m)`: L-BFGS with the last `m` pairs instead of the dense inverse Hessian.
+    pub memory: Option<usize>,
+}
+
+/// The inverse-Hessian approximation: dense, or the last pairs `(s, y, 1 / s^T y)`.
+enum InverseHessian {
+    Dense(DMatrix<f64>),
+    Limited { m: usize, pairs: std::collections::VecDeque<(DVector<f64>, DVector<f64>, f64)> },
+}
+
+impl InverseHessian {
+    fn new(dim: usize, memory: Option<usize>) -> Self {
+        match memory {
+            None => InverseHessian::Dense(DMatrix::identity(dim, dim)),
+            Some(m) => InverseHessian::Limited { m: m.max(1), pairs: Default::default() },
+        }
+    }
+
+    fn is_identity(&self) -> bool {
+        match self {
+            InverseHessian::Dense(H) => H.is_identity(0.0),
+            InverseHessian::Limited { pairs, .. } => pairs.is_empty(),
+        }
+    }
+
+    fn reset(&mut self) {
+        match self {
+            InverseHessian::Dense(H) => H.fill_with_identity(),
+            InverseHessian::Limited { pairs, .. } => pairs.clear(),
+        }
+    }
+
+    /// `-H g`.
+    fn direction(&self, g: &DVector<f64>) -> DVector<f64> {
+        match self {
+            InverseHessian::Dense(H) => -(H * g),
+            InverseHessian::Limited { pairs, .. } => {
+                // two-loop recursion, initial matrix (s^T y / y^T y) I of the newest pair
+                let mut q = g.clone();
+                let mut a = Vec::with_capacity(pairs.len());
+                for (s, y, rho) in pairs.iter().rev() {
+                    let ai = rho * s.dot(&q);
+                    q.axpy(-ai, y, 1.0);
+                    a.push(ai);
+                }
+                if let Some((s, y, _)) = pairs.back() {
+                    q *= s.dot(y) / y.dot(y);
+                }
+                for ((s, y, rho), ai) in pairs.iter().zip(a.iter().rev()) {
+                    let b = rho * y.dot(&q);
+                    q.axpy(ai - b, s, 1.0);
+                }
+                -q
+            }
+        }
+    }
+
+    /// The update with the step `s` and the gradient change `y` (skipped unless `s^T y > 0`).
+    fn update(&mut self, s: DVector<f64>, y: DVector<f64>) {
+        let sy = s.dot(&y);
+        if sy <= 1e-300 {
+            return;
+        }
+        let rho = 1.0 / sy;
+        match self {
+            InverseHessian::Dense(H) => {
+                let dim = s.len();
+                let I = DMatrix::<f64>::identity(dim, dim);
+                let A = &I - &s * y.transpose() * rho;
+                *H = &A * &*H * A.transpose() + &s * s.transpose() * rho;
+            }
+            InverseHessian::Limited { m, pairs } => {
+                if pairs.len() == *m {
+                    pairs.pop_front();
+                }
+                pairs.push_back((s, y, rho));
+            }
+        }
+    }
 }
 
 /// The last accepted iterate.
@@ -80,8 +162,7 @@ pub(crate) fn minimise<O: CertifiedObjective>(
     mut progress: impl FnMut(usize, f64),
 ) -> Result<BfgsResult<O::Point>, GainError> {
     let mut g = obj.gradient(&point)?;
-    let dim = th.len();
-    let mut Hinv = DMatrix::<f64>::identity(dim, dim);
+    let mut Hinv = InverseHessian::new(th.len(), opts.memory);
     let (mut iterations, mut small, mut first) = (0, 0, true);
     let stop = loop {
         if g.amax() / J <= opts.grad_tol {
@@ -90,9 +171,9 @@ pub(crate) fn minimise<O: CertifiedObjective>(
         if iterations >= opts.max_iterations {
             break StopRule::IterationCap;
         }
-        let mut dir = -(&Hinv * &g);
+        let mut dir = Hinv.direction(&g);
         if dir.dot(&g) >= 0.0 {
-            Hinv = DMatrix::identity(dim, dim);
+            Hinv.reset();
             dir = -g.clone();
         }
         let mut alpha = if first { 0.05 * th.norm().max(1e-3) / dir.norm().max(1e-300) } else { 1.0 };
@@ -111,8 +192,8 @@ pub(crate) fn minimise<O: CertifiedObjective>(
         }
         let Some((thn, Jn, pn)) = accepted else {
             // a stale quasi-Newton direction: retry once along the gradient before giving up
-            if opts.restart_on_failure && Hinv != DMatrix::identity(dim, dim) {
-                Hinv = DMatrix::identity(dim, dim);
+            if opts.restart_on_failure && !Hinv.is_identity() {
+                Hinv.reset();
                 first = true;
                 continue;
             }
@@ -121,15 +202,7 @@ pub(crate) fn minimise<O: CertifiedObjective>(
         iterations += 1;
         first = false;
         let gn = obj.gradient(&pn)?;
-        let s = &thn - &th;
-        let y = &gn - &g;
-        let sy = s.dot(&y);
-        if sy > 1e-300 {
-            let rho = 1.0 / sy;
-            let I = DMatrix::<f64>::identity(dim, dim);
-            let A = &I - &s * y.transpose() * rho;
-            Hinv = &A * &Hinv * A.transpose() + &s * s.transpose() * rho;
-        }
+        Hinv.update(&thn - &th, &gn - &g);
         let rel = (J - Jn) / J;
         obj.recycle(std::mem::replace(&mut point, pn));
         (th, J, g) = (thn, Jn, gn);

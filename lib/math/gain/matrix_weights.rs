@@ -11,7 +11,12 @@
 //! iterate is accepted only if it lowers the objective and the dense spectral radius of the
 //! homogeneous error recursion (its minimal realisation,
 //! [`crate::math::prediction::MsePredictor::augmented_matrix_weights`]) is below 1: every iterate is
-//! certified stable. For small networks (the dense radius).
+//! certified stable. For small networks ([`Evaluation::Dense`]: the dense radius and a dense
+//! quasi-Newton matrix); for large ones [`Evaluation::Sparse`] evaluates the factored prediction,
+//! sums the exact gradient over column batches
+//! ([`MsePredictor::mse_and_gradients_matrix_batched`]), certifies every iterate by the
+//! Krylov-Schur radius of the block-sparse step operator and runs L-BFGS
+//! ([`design_matrix_weights_from`]).
 #![allow(non_snake_case)]
 
 use std::time::Instant;
@@ -19,7 +24,7 @@ use std::time::Instant;
 use nalgebra::{DMatrix, DVector, Matrix6};
 
 use crate::math::network::Delays;
-use crate::math::prediction::MsePredictor;
+use crate::math::prediction::{FactoredOptions, MsePredictor};
 use crate::math::system::{MatrixWeights, System};
 
 use super::bfgs::{minimise, BfgsOptions, CertifiedObjective, StopRule};
@@ -35,7 +40,8 @@ pub struct MatrixWeightDesign {
     pub W: MatrixWeights,
     pub predicted_mse: f64,
     pub start_mse: f64,
-    /// Dense spectral radius of the final homogeneous error recursion.
+    /// Spectral radius of the final homogeneous error recursion (dense or Krylov-Schur, as the
+    /// evaluation).
     pub rho: f64,
     pub iterations: usize,
     pub evaluations: usize,
@@ -44,8 +50,26 @@ pub struct MatrixWeightDesign {
     pub seconds: f64,
 }
 
+/// How the design evaluates, differentiates and certifies its iterates.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Evaluation {
+    /// The impulse response in one store, the dense radius of the minimal realisation, BFGS.
+    Dense,
+    /// The factored prediction, the gradient by column batches of at most `max_store_bytes`,
+    /// the sparse (Krylov-Schur) radius, L-BFGS with `memory` pairs.
+    Sparse { max_store_bytes: usize, memory: usize },
+}
+
+impl Evaluation {
+    /// The sparse evaluation with batches of at most 256 MiB and 12 L-BFGS pairs.
+    pub const SPARSE: Evaluation = Evaluation::Sparse { max_store_bytes: 256 << 20, memory: 12 };
+}
+
 struct Problem {
     p: MsePredictor,
+    /// The predictor with whitened measurement factors, for the batched gradient.
+    reduced: MsePredictor,
+    mode: Evaluation,
     /// The gains' part of the parameters, first.
     params: GainParams,
     links: Vec<usize>,
@@ -94,16 +118,34 @@ impl CertifiedObjective for Problem {
     fn value(&mut self, th: &DVector<f64>) -> Result<Option<(f64, Self::Point)>, GainError> {
         let (K, W) = self.unpack(th);
         self.evaluations += 1;
-        Ok(self.p.predict_matrix(&K, &W).ok().map(|r| (r.mse, (K, W, r.horizon))))
+        let r = match self.mode {
+            Evaluation::Dense => self.p.predict_matrix(&K, &W).ok().map(|r| (r.mse, r.horizon)),
+            Evaluation::Sparse { .. } => self
+                .p
+                .predict_factored_matrix(&K, &W, FactoredOptions { tol: 1e-9, ..Default::default() })
+                .ok()
+                .map(|r| (r.mse, r.horizon)),
+        };
+        Ok(r.map(|(mse, h)| (mse, (K, W, h))))
     }
 
     fn certified(&mut self, pt: &Self::Point) -> Result<bool, GainError> {
-        let A = self.p.augmented_matrix_weights(&pt.0, &pt.1)?;
-        Ok(crate::math::linalg::spectral_radius(&A)? < 1.0)
+        match self.mode {
+            Evaluation::Dense => {
+                let A = self.p.augmented_matrix_weights(&pt.0, &pt.1)?;
+                Ok(crate::math::linalg::spectral_radius(&A)? < 1.0)
+            }
+            Evaluation::Sparse { .. } => Ok(self.p.step_operator_matrix(&pt.0, &pt.1)?.spectral_radius()?.rho < 1.0),
+        }
     }
 
     fn gradient(&mut self, pt: &Self::Point) -> Result<DVector<f64>, GainError> {
-        let (_, gK, gW) = self.p.mse_and_gradients_matrix(&pt.0, &pt.1, pt.2)?;
+        let (_, gK, gW) = match self.mode {
+            Evaluation::Dense => self.p.mse_and_gradients_matrix(&pt.0, &pt.1, pt.2)?,
+            Evaluation::Sparse { max_store_bytes, .. } => {
+                self.reduced.mse_and_gradients_matrix_batched(&pt.0, &pt.1, pt.2, max_store_bytes)?
+            }
+        };
         let mut g = vec![0.0; self.nk()];
         self.params.gradient_into(&gK, &mut g);
         for row in &gW {
@@ -123,14 +165,30 @@ pub fn design_matrix_weights(
     K0: &[Matrix6<f64>],
     W0: &DMatrix<f64>,
     opts: JointOptions,
+    progress: impl FnMut(usize, f64),
+) -> Result<MatrixWeightDesign, GainError> {
+    let p = MsePredictor::with_weights(sys, d, W0)?;
+    let Wm = p.scalar_weights_as_matrices();
+    design_matrix_weights_from(sys, d, K0, &Wm, opts, Evaluation::Dense, progress)
+}
+
+/// [`design_matrix_weights`] from matrix weights `W0` (rows summing to `I`, in
+/// [`MsePredictor::links_of`] order), evaluated as `mode` says.
+pub fn design_matrix_weights_from(
+    sys: &System,
+    d: &Delays,
+    K0: &[Matrix6<f64>],
+    W0: &MatrixWeights,
+    opts: JointOptions,
+    mode: Evaluation,
     mut progress: impl FnMut(usize, f64),
 ) -> Result<MatrixWeightDesign, GainError> {
     let t0 = Instant::now();
-    let p = MsePredictor::with_weights(sys, d, W0)?;
+    let p = MsePredictor::with_delays(sys, d)?;
     let links = (0..sys.n()).map(|i| p.links_of(i).len()).collect();
-    let Wm = p.scalar_weights_as_matrices();
-    let mut pb = Problem { p, params: GainParams::new(&sys.Dbar), links, evaluations: 0 };
-    let th = pb.pack(K0, &Wm);
+    let reduced = p.reduced();
+    let mut pb = Problem { p, reduced, mode, params: GainParams::new(&sys.Dbar), links, evaluations: 0 };
+    let th = pb.pack(K0, W0);
     let Some((J, pt)) = pb.value(&th)? else {
         return Err(GainError::Design("the matrix-weight design's start has no finite predicted MSE".into()));
     };
@@ -143,11 +201,17 @@ pub fn design_matrix_weights(
         rel_tol: opts.rel_tol,
         small_steps: opts.small_steps,
         restart_on_failure: true,
+        memory: match mode {
+            Evaluation::Dense => None,
+            Evaluation::Sparse { memory, .. } => Some(memory),
+        },
     };
     let r = minimise(&mut pb, th, J, pt, bfgs, &mut progress)?;
     let (K, W, _) = r.point;
-    let A = pb.p.augmented_matrix_weights(&K, &W)?;
-    let rho = crate::math::linalg::spectral_radius(&A)?;
+    let rho = match mode {
+        Evaluation::Dense => crate::math::linalg::spectral_radius(&pb.p.augmented_matrix_weights(&K, &W)?)?,
+        Evaluation::Sparse { .. } => pb.p.step_operator_matrix(&K, &W)?.spectral_radius()?.rho,
+    };
     Ok(MatrixWeightDesign {
         K,
         W,

@@ -8,6 +8,7 @@
 pub(crate) mod bfgs;
 #[cfg(feature = "lmi")]
 pub mod lmi;
+pub mod information;
 pub mod local;
 pub mod matrix_weights;
 pub mod optimal;

@@ -356,6 +356,7 @@ fn optimise(
         rel_tol: opts.rel_tol,
         small_steps: 3,
         restart_on_failure: false,
+        memory: None,
     };
     let r = minimise(&mut pb, th, J0, (K0, vals0, hz0, None), bfgs, &mut progress)?;
     let (iterations, stop, J, g) = (r.iterations, r.stop, r.J, r.g);

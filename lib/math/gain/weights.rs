@@ -195,6 +195,7 @@ pub fn design_joint(
         rel_tol: opts.rel_tol,
         small_steps: opts.small_steps,
         restart_on_failure: true,
+        memory: None,
     };
     let r = minimise(&mut pb, th, J, (K, W, hz, None), bfgs, &mut progress)?;
     let (iterations, stop, J, g) = (r.iterations, r.stop, r.J, r.g);

@@ -38,6 +38,7 @@ use nalgebra::{Matrix6, SymmetricEigen, Vector6};
 use rayon::prelude::*;
 
 use super::{acc_mul, Compiled, MsePredictor, Prediction, PredictionError};
+use crate::math::system::MatrixWeights;
 
 /// Settings of [`MsePredictor::predict_factored`].
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -100,6 +101,31 @@ impl MsePredictor {
         o: FactoredOptions,
     ) -> Result<FactoredPrediction, PredictionError> {
         let c = self.compile(K)?;
+        self.factored(&c, K, true, o)
+    }
+
+    /// The steady-state prediction with matrix weights (the quantity of
+    /// [`MsePredictor::predict_matrix`]) on the factored input, in batches; the links take the
+    /// general `6 x 6` product.
+    pub fn predict_factored_matrix(
+        &self,
+        K: &[Matrix6<f64>],
+        W: &MatrixWeights,
+        o: FactoredOptions,
+    ) -> Result<FactoredPrediction, PredictionError> {
+        let c = self.compile_matrix(K, W)?;
+        self.factored(&c, K, false, o)
+    }
+
+    /// The factored, batched impulse response of the compiled recursion `c` (module docs);
+    /// `scalar`: `c` has scalar weights, so the `F^p = I + p (F - I)` path may serve.
+    fn factored(
+        &self,
+        c: &Compiled,
+        K: &[Matrix6<f64>],
+        scalar: bool,
+        o: FactoredOptions,
+    ) -> Result<FactoredPrediction, PredictionError> {
         let mut cols: Vec<Column> = (0..3).map(Column::Q).collect();
         for i in 0..self.n {
             let e = SymmetricEigen::new(self.D[i]);
@@ -118,7 +144,8 @@ impl MsePredictor {
         // F^p = I + p (F - I) for every power the links use?
         let N = self.pows[1] - Matrix6::identity();
         let scale = self.pows[1].abs().max().max(1.0);
-        let nilpotent = (N * N).abs().max() <= 1e-14 * scale * scale
+        let nilpotent = scalar
+            && (N * N).abs().max() <= 1e-14 * scale * scale
             && self.pows.iter().enumerate().all(|(p, Fp)| {
                 (Fp - (Matrix6::identity() + N * p as f64)).abs().max() <= 1e-12 * scale * (p as f64 + 1.0)
             });
@@ -131,7 +158,7 @@ impl MsePredictor {
         let batch = o.batch.max(1);
         let chunks: Vec<&[Column]> = cols.chunks(batch).collect();
         let sums: Vec<Result<BatchSum, PredictionError>> =
-            chunks.par_iter().map(|ch| self.run_batch(&c, ch, nilpotent.then_some((&ikd[..], &nz[..])), o)).collect();
+            chunks.par_iter().map(|ch| self.run_batch(c, ch, nilpotent.then_some((&ikd[..], &nz[..])), o)).collect();
         let (mut total, mut horizon, mut tail) = (0.0, 0usize, 0.0);
         for s in sums {
             let (t, h, r) = s?;

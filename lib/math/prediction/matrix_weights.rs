@@ -51,7 +51,7 @@ impl MsePredictor {
         acc
     }
 
-    fn compile_matrix(&self, K: &[Matrix6<f64>], W: &MatrixWeights) -> Result<Compiled, PredictionError> {
+    pub(super) fn compile_matrix(&self, K: &[Matrix6<f64>], W: &MatrixWeights) -> Result<Compiled, PredictionError> {
         if K.len() != self.n || W.len() != self.n {
             return Err(PredictionError::Shape { expected: self.n, got: K.len().min(W.len()) });
         }
@@ -124,6 +124,24 @@ impl MsePredictor {
             gW.push(row);
         }
         Ok((J, gK, gW))
+    }
+
+    /// The homogeneous part of the matrix-weight error recursion as the block-sparse step
+    /// operator of [`crate::math::analysis::scalable`] (only the links' `6 x 6` blocks), for
+    /// the sparse radius of a large network.
+    pub fn step_operator_matrix(
+        &self,
+        K: &[Matrix6<f64>],
+        W: &MatrixWeights,
+    ) -> Result<crate::math::analysis::scalable::StepOperator, PredictionError> {
+        let c = self.compile_matrix(K, W)?;
+        let rows = self
+            .links
+            .iter()
+            .zip(c.A)
+            .map(|(l, A)| l.iter().zip(A).map(|(x, Al)| (x.j, x.tau, Al)).collect())
+            .collect();
+        Ok(crate::math::analysis::scalable::StepOperator::from_blocks(rows))
     }
 
     /// The dense homogeneous part of the matrix-weight error recursion on its minimal

@@ -37,6 +37,7 @@ use crate::math::model::MotionModel;
 use crate::math::network::Delays;
 use crate::math::system::System;
 
+mod columns;
 mod factored;
 mod matrix_weights;
 pub use crate::math::system::MatrixWeights;
