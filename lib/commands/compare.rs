@@ -410,8 +410,10 @@ fn run_trials(
                     Method::Flooding => {
                         simulation::mse_per_step(&inputs.truth, &flooding::run_flooding(&sc.system, &inputs.y)?)
                     }
-                    Method::ScenarioGains => consensus(sc, &gains.K, DelayCompensation::Exact)?,
-                    Method::ScenarioGainsNaive => consensus(sc, &gains.K, DelayCompensation::Naive)?,
+                    Method::ScenarioGains => consensus(&sc.with_weights_of(gains), &gains.K, DelayCompensation::Exact)?,
+                    Method::ScenarioGainsNaive => {
+                        consensus(&sc.with_weights_of(gains), &gains.K, DelayCompensation::Naive)?
+                    }
                     Method::Optimal => consensus(sc, opt_K, DelayCompensation::Exact)?,
                     Method::OptimalWeights => match (&joint, &sc_w) {
                         (Some(j), Some(scw)) => consensus(scw, &j.K, DelayCompensation::Exact)?,
@@ -478,8 +480,16 @@ fn method_rows(
     let pred = MsePredictor::new(&sc.system).ok();
     let predict = |K: &[nalgebra::Matrix6<f64>]| pred.as_ref().and_then(|p| p.predict(K).ok()).map(|p| p.mse);
     let cert = |K: &[nalgebra::Matrix6<f64>]| optimal::certify_with_radius(&sc.system, K, &sc.system.delays);
-    let (own_stable, own_rho) = cert(&gains.K)?;
-    let naive_rho = if sc.system.delays.max_delay() <= 30 {
+    // scenario gains that carry matrix weights: their design's prediction and certificate
+    let own_matrix = gains.W.as_ref().map(|_| {
+        let f = |k: &str| gains.record.info.get(k).and_then(|v| v.as_f64());
+        (f("predicted_mse"), f("rho_augmented"))
+    });
+    let (own_stable, own_rho) = match own_matrix {
+        Some((_, rho)) => (rho.is_some_and(|r| r < 1.0), rho),
+        None => cert(&gains.K)?,
+    };
+    let naive_rho = if own_matrix.is_none() && sc.system.delays.max_delay() <= 30 {
         Some(sc.system.closed_loop(gains.K.clone())?.rho_augmented_naive(&sc.system.delays)?)
     } else {
         None
@@ -509,7 +519,10 @@ fn method_rows(
                 "all measurements, no delay: the lower bound; predicted = trace(P_posterior)/6 of the DARE".to_string(),
             ),
             Method::ScenarioGains => (
-                predict(&gains.K),
+                match own_matrix {
+                    Some((mse, _)) => mse,
+                    None => predict(&gains.K),
+                },
                 own_rho,
                 Some(own_stable),
                 format!("scenario gains ({}), exact compensation F^(tau+1)", gains.record.method),

@@ -157,8 +157,9 @@ pub fn resolve_gains(sc: &Scenario, ui: Ui) -> Result<ResolvedGains, ResolveErro
         }
         GainMethod::Information => {
             let pb = ui.spinner("information weights: tuning the fusion on the predicted MSE");
-            let g = crate::math::gain::information::resolve(&sc.system, |n, j| {
-                pb.set_message(format!("information weights: {n} predictions, best MSE {j:.4e}"))
+            let refine = sc.gains.refine_iterations;
+            let g = crate::math::gain::information::resolve(&sc.system, refine, |stage, n, j| {
+                pb.set_message(format!("information weights: {stage} {n}, predicted MSE {j:.4e}"))
             })?;
             pb.finish_and_clear();
             Ok(g)

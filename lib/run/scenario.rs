@@ -424,6 +424,10 @@ pub struct GainSpec {
     /// LMI decay bound; default: the best found by bisection.
     #[serde(default)]
     pub alpha: Option<f64>,
+    /// `information`: iterations of the matrix-weight refinement after the confidences' search
+    /// (0: none); default [`crate::math::gain::information::default_refine_iterations`].
+    #[serde(default)]
+    pub refine_iterations: Option<usize>,
     /// `path` came from `--gains FILE` (relative to the current folder), not from the file.
     #[serde(skip)]
     pub from_flag: bool,

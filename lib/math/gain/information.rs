@@ -27,9 +27,13 @@
 
 use nalgebra::{Cholesky, Matrix6};
 
+use crate::math::prediction::FactoredOptions;
+
 use crate::math::network::Delays;
 use crate::math::system::{MatrixWeights, System};
 
+use super::matrix_weights::{design_matrix_weights_from, Evaluation};
+use super::weights::JointOptions;
 use super::{GainError, GainsFile, ResolvedGains};
 
 /// The fixed point of the delayed covariance-intersection recursion (module docs).
@@ -150,6 +154,17 @@ pub struct InformationOptions {
     pub max_evaluations: usize,
     /// The search stops when the simplex's MSE values agree to this relative spread.
     pub mse_rel_tol: f64,
+    /// The search's predictions keep the measurement noise of every `search_stride`-th sensor
+    /// ([`FactoredOptions::sensor_stride`]); the final prediction keeps all.
+    pub search_stride: usize,
+}
+
+impl InformationOptions {
+    /// The defaults for `n` sensors: above 300, the search samples about 100 sensors'
+    /// measurement noise (`search_stride = n / 100`).
+    pub fn for_network(n: usize) -> Self {
+        InformationOptions { search_stride: if n > 300 { n / 100 } else { 1 }, ..Default::default() }
+    }
 }
 
 impl Default for InformationOptions {
@@ -160,6 +175,7 @@ impl Default for InformationOptions {
             search_tol: 1e-8,
             max_evaluations: 40,
             mse_rel_tol: 2e-3,
+            search_stride: 1,
         }
     }
 }
@@ -170,10 +186,12 @@ pub struct InformationDesign {
     pub K: Vec<Matrix6<f64>>,
     pub W: MatrixWeights,
     pub confidence: Confidence,
-    /// Exact predicted steady-state MSE of the filter (factored impulse response).
+    /// Predicted steady-state MSE of the filter (factored impulse response, all columns, tail
+    /// below 1e-9 relative).
     pub predicted_mse: f64,
     pub predicted_mse_horizon: usize,
-    /// The fixed point with `kappa = gamma = 1` (plain covariance intersection), for reference.
+    /// The fixed point with `kappa = gamma = 1` (plain covariance intersection), for reference
+    /// (`None` for a sampled search, [`InformationOptions::search_stride`]).
     pub ci_mse: Option<f64>,
     pub evaluations: usize,
     pub fixed_point_iterations: usize,
@@ -189,10 +207,10 @@ pub fn design(
     o: InformationOptions,
     mut progress: impl FnMut(usize, f64),
 ) -> Result<InformationDesign, GainError> {
-    use crate::math::prediction::{FactoredOptions, MsePredictor};
+    use crate::math::prediction::MsePredictor;
     let t0 = std::time::Instant::now();
     let p = MsePredictor::with_delays(sys, delays)?;
-    let search = FactoredOptions { tol: o.search_tol, ..Default::default() };
+    let search = FactoredOptions { tol: o.search_tol, sensor_stride: o.search_stride, ..Default::default() };
     let evaluations = std::cell::Cell::new(0usize);
     let fp_iterations = std::cell::Cell::new(0usize);
     let eval = |u: [f64; 2]| -> f64 {
@@ -204,7 +222,8 @@ pub fn design(
         fp_iterations.set(fp_iterations.get() + fp.iterations);
         p.predict_factored_matrix(&fp.K, &fp.W, search).map_or(f64::INFINITY, |m| m.mse)
     };
-    let ci_mse = Some(eval([0.0, 0.0])).filter(|v| v.is_finite());
+    // a sampled search's value is an estimate, not a prediction: reported only unsampled
+    let ci_mse = Some(eval([0.0, 0.0])).filter(|v| v.is_finite() && o.search_stride <= 1);
     // Nelder-Mead on two coordinates
     let start = [0.0, 2f64.ln()];
     let mut simplex: Vec<([f64; 2], f64)> =
@@ -250,7 +269,7 @@ pub fn design(
     }
     let confidence = Confidence { kappa: u[0].exp(), gamma: u[1].exp() };
     let fp = fixed_point(sys, delays, confidence, o.fixed_point_tol, o.fixed_point_iterations)?;
-    let m = p.predict_factored_matrix(&fp.K, &fp.W, FactoredOptions::default())?;
+    let m = p.predict_factored_matrix(&fp.K, &fp.W, FactoredOptions { tol: 1e-9, ..Default::default() })?;
     Ok(InformationDesign {
         K: fp.K,
         W: fp.W,
@@ -289,7 +308,8 @@ pub fn certify(
     let p = crate::math::prediction::MsePredictor::with_delays(sys, delays)?;
     let op = p.step_operator_matrix(K, W)?;
     let order = op.order();
-    let dense_max = if sys.n() <= 10 { DENSE_FEW_SENSORS_MAX_ORDER } else { crate::math::analysis::scalable::DENSE_MAX_ORDER };
+    let dense_max =
+        if sys.n() <= 10 { DENSE_FEW_SENSORS_MAX_ORDER } else { crate::math::analysis::scalable::DENSE_MAX_ORDER };
     if order <= dense_max {
         let rho = crate::math::linalg::spectral_radius(&p.augmented_matrix_weights(K, W)?)?;
         Ok((rho, format!("dense eigen-solve of the minimal realisation (order {order})")))
@@ -299,116 +319,186 @@ pub fn certify(
     }
 }
 
-/// The scenario's information weights and gains ([`design`]) with their certificate, as a
-/// gains record carrying the matrix weights; a design that is not certified stable is an error.
-pub fn resolve(sys: &System, progress: impl FnMut(usize, f64)) -> Result<ResolvedGains, GainError> {
-    let d = design(sys, &sys.delays, InformationOptions::default(), progress)?;
+/// Iterations of the matrix-weight refinement [`resolve`] runs without `refine_iterations`:
+/// 60 up to 300 sensors, none above (there one iteration's exact gradient costs minutes).
+pub fn default_refine_iterations(n: usize) -> usize {
+    if n <= 300 {
+        60
+    } else {
+        0
+    }
+}
+
+/// The refinement's evaluation: dense (one impulse-response store, the dense radius) up to 10
+/// sensors, sparse (factored prediction, batched gradient, Krylov-Schur radius, L-BFGS) above.
+pub fn refine_evaluation(n: usize) -> Evaluation {
+    if n <= 10 {
+        Evaluation::Dense
+    } else {
+        Evaluation::SPARSE
+    }
+}
+
+/// The scenario's information weights and gains ([`design`]), refined by
+/// `refine_iterations` (default [`default_refine_iterations`]) iterations of the matrix-weight
+/// design from them ([`design_matrix_weights_from`], every iterate certified), with their
+/// certificate, as a gains record carrying the matrix weights; a design that is not certified
+/// stable is an error. `progress(stage, count, MSE)`.
+pub fn resolve(
+    sys: &System,
+    refine_iterations: Option<usize>,
+    mut progress: impl FnMut(&str, usize, f64),
+) -> Result<ResolvedGains, GainError> {
+    let d = design(sys, &sys.delays, InformationOptions::for_network(sys.n()), |n, j| progress("predictions", n, j))?;
+    let refine = refine_iterations.unwrap_or_else(|| default_refine_iterations(sys.n()));
+    let mut info = serde_json::Map::new();
+    info.insert("information_predicted_mse".into(), d.predicted_mse.into());
+    info.insert("predicted_mse_horizon".into(), d.predicted_mse_horizon.into());
+    info.insert("covariance_intersection_mse".into(), d.ci_mse.into());
+    info.insert("kappa".into(), d.confidence.kappa.into());
+    info.insert("gamma".into(), d.confidence.gamma.into());
+    info.insert("evaluations".into(), d.evaluations.into());
+    info.insert("fixed_point_iterations".into(), d.fixed_point_iterations.into());
+    info.insert("search_seconds".into(), d.search_seconds.into());
+    info.insert("refine_iterations_max".into(), refine.into());
+    let (K, W, mse, seconds) = if refine > 0 {
+        let mode = refine_evaluation(sys.n());
+        let opts = JointOptions { max_iterations: refine, ..Default::default() };
+        let r = design_matrix_weights_from(sys, &sys.delays, &d.K, &d.W, opts, mode, |k, j| {
+            progress("refinement iterations", k, j)
+        })?;
+        info.insert("refine_iterations".into(), r.iterations.into());
+        info.insert("refine_stopped_by".into(), r.stop.as_str().into());
+        info.insert("refine_relative_gradient".into(), r.relative_gradient.into());
+        info.insert("refine_seconds".into(), r.seconds.into());
+        info.insert(
+            "refine_evaluation".into(),
+            match mode {
+                Evaluation::Dense => "dense",
+                Evaluation::Sparse { .. } => "sparse",
+            }
+            .into(),
+        );
+        (r.K, r.W, r.predicted_mse, d.search_seconds + r.seconds)
+    } else {
+        (d.K, d.W, d.predicted_mse, d.search_seconds)
+    };
     let t1 = std::time::Instant::now();
-    let (rho, how) = certify(sys, &sys.delays, &d.K, &d.W)?;
+    let (rho, how) = certify(sys, &sys.delays, &K, &W)?;
     let certificate_seconds = t1.elapsed().as_secs_f64();
     if rho >= 1.0 {
         return Err(GainError::Design(format!(
             "information weights: the designed loop is not stable (spectral radius {rho} >= 1, {how})"
         )));
     }
-    let mut info = serde_json::Map::new();
-    info.insert("predicted_mse".into(), d.predicted_mse.into());
-    info.insert("predicted_mse_horizon".into(), d.predicted_mse_horizon.into());
-    info.insert("covariance_intersection_mse".into(), d.ci_mse.into());
-    info.insert("kappa".into(), d.confidence.kappa.into());
-    info.insert("gamma".into(), d.confidence.gamma.into());
+    info.insert("predicted_mse".into(), mse.into());
     info.insert("rho_augmented".into(), rho.into());
     info.insert("certified_stable".into(), true.into());
     info.insert("certificate".into(), how.into());
-    info.insert("evaluations".into(), d.evaluations.into());
-    info.insert("fixed_point_iterations".into(), d.fixed_point_iterations.into());
-    info.insert("design_seconds".into(), d.search_seconds.into());
+    info.insert("design_seconds".into(), seconds.into());
     info.insert("certificate_seconds".into(), certificate_seconds.into());
-    let record = GainsFile::new(METHOD, info, &sys.positions, &d.K).with_matrix_weights(&sys.graph, &d.W);
-    Ok(ResolvedGains { K: d.K, record, W: Some(d.W) })
+    let record = GainsFile::new(METHOD, info, &sys.positions, &K).with_matrix_weights(&sys.graph, &W);
+    Ok(ResolvedGains { K, record, W: Some(W) })
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::math::prediction::FactoredOptions;
     use crate::math::prediction::MsePredictor;
     use crate::run::scenario::{Overrides, Scenario};
 
+    fn paper(delays: &str) -> Scenario {
+        Scenario::load(None, &Overrides { delays: Some(delays.parse().unwrap()), ..Default::default() }).unwrap()
+    }
+
+    /// On paper.toml at taubar 20 with `kappa = 1.5, gamma = 3`, the fixed point solves its
+    /// defining equation (module docs), recomputed here term by term in covariance form (the
+    /// fused prior `(kappa sum_j w_ij Pi_ij^-1)^-1`, then the Kalman update with
+    /// `H^T H = gamma D_i / sigma_r^2` by the Joseph-free form `P = (I - K D) Pr`): to 1e-9
+    /// relative; the matrix weights of every sensor sum to `I`; `K_i = gamma P_i / sigma_r^2`.
     #[test]
-    #[ignore]
-    fn explore() {
-        let which = std::env::var("EXPLORE").unwrap_or("paper".into());
-        let sc = if which == "paper" {
-            let d = std::env::var("DELAYS").unwrap_or("uniform:20:3".into());
-            Scenario::load(None, &Overrides { delays: Some(d.parse().unwrap()), ..Default::default() }).unwrap()
-        } else {
-            let p = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join(&which);
-            Scenario::load(Some(&p), &Overrides::default()).unwrap()
-        };
+    fn fixed_point_solves_its_equation_and_its_weights_sum_to_identity() {
+        let sc = paper("uniform:20:3");
+        let sys = &sc.system;
+        let c = Confidence { kappa: 1.5, gamma: 3.0 };
+        let fp = fixed_point(sys, &sys.delays, c, 1e-13, 50_000).unwrap();
+        assert!(fp.residual <= 1e-13, "residual {}", fp.residual);
+        let F = sys.F();
+        let G = crate::math::model::MotionModel::G(&sys.model);
+        let GQG = G * G.transpose() * (sys.model.sigma_q * sys.model.sigma_q);
+        let r2 = sys.sigma_r * sys.sigma_r;
+        for i in 0..sys.n() {
+            // Pi_ij by its recursion Pi(tau) = F Pi(tau-1) F^T + GQG from F P_j F^T + GQG
+            let mut fused = Matrix6::zeros();
+            for (j, tau, w) in links_of(sys, &sys.delays, i) {
+                let mut Pi = F * fp.P[j] * F.transpose() + GQG;
+                for _ in 0..tau {
+                    Pi = F * Pi * F.transpose() + GQG;
+                }
+                fused += Pi.try_inverse().unwrap() * w;
+            }
+            let prior = (fused * c.kappa).try_inverse().unwrap();
+            // covariance-form update: gain Kc = Pr (I + gamma D Pr / r2)^-1 gamma / r2, P = Pr - Kc D Pr
+            let S = Matrix6::identity() + sys.Dbar[i] * prior * (c.gamma / r2);
+            let Kc = prior * S.try_inverse().unwrap() * (c.gamma / r2);
+            let P = prior - Kc * sys.Dbar[i] * prior;
+            let rel = (P - fp.P[i]).amax() / P.amax();
+            assert!(rel < 1e-9, "sensor {i}: P differs by {rel:e}");
+            let rk = (Kc - fp.K[i]).amax() / Kc.amax();
+            assert!(rk < 1e-9, "sensor {i}: K differs by {rk:e}");
+            let sum: Matrix6<f64> = fp.W[i].iter().sum();
+            assert!((sum - Matrix6::identity()).amax() < 1e-12, "sensor {i}: weights sum to {sum}");
+        }
+    }
+
+    /// The information weights through the two predictions and the two certificates: on
+    /// paper.toml at uniform:4:5 the factored matrix-weight prediction equals the dense
+    /// one-store impulse response (`predict_matrix`) at 1e-9, and the Krylov-Schur radius of the
+    /// block-sparse step operator equals the dense eigen-solve of the minimal realisation at 1e-8.
+    #[test]
+    fn information_weights_agree_across_predictions_and_certificates() {
+        let sc = paper("uniform:4:5");
+        let sys = &sc.system;
+        let fp = fixed_point(sys, &sys.delays, Confidence { kappa: 1.2, gamma: 4.0 }, 1e-12, 20_000).unwrap();
+        let p = MsePredictor::new(sys).unwrap();
+        let dense = p.predict_matrix(&fp.K, &fp.W).unwrap().mse;
+        let f = p.predict_factored_matrix(&fp.K, &fp.W, FactoredOptions::default()).unwrap().mse;
+        assert!((f / dense - 1.0).abs() < 1e-9, "factored {f} vs dense {dense}");
+        let rho_dense =
+            crate::math::linalg::spectral_radius(&p.augmented_matrix_weights(&fp.K, &fp.W).unwrap()).unwrap();
+        let rho_sparse = p.step_operator_matrix(&fp.K, &fp.W).unwrap().spectral_radius().unwrap().rho;
+        assert!(rho_dense < 1.0);
+        assert!((rho_sparse - rho_dense).abs() < 1e-8, "Krylov-Schur {rho_sparse} vs dense {rho_dense}");
+    }
+
+    /// On paper.toml at taubar 20 (limit 3.364e-3, computed independently by
+    /// [`crate::math::info_limit`]): the searched confidences beat plain covariance
+    /// intersection and lie within 1.6x of the limit (1.535x measured); refined by 60 dense
+    /// matrix-weight iterations ([`resolve`]) the certified design gains at least 15% and lies
+    /// within 1.3x of the limit (1.252x measured; 200 iterations reach 1.164x), above it, and its
+    /// record carries the weights the filter runs.
+    #[test]
+    fn information_design_and_refinement_approach_the_limit_on_the_paper_network() {
+        let sc = paper("uniform:20:3");
         let sys = &sc.system;
         let lim = crate::math::info_limit::info_limit(sys, &sys.delays).unwrap().mse;
-        let p = MsePredictor::new(sys).unwrap();
-        println!("limit {lim:.4e}");
-        let o = FactoredOptions { tol: 1e-8, ..Default::default() };
-        let grid = |v: &str, d: &str| -> Vec<f64> {
-            std::env::var(v).unwrap_or(d.into()).split(',').map(|x| x.parse().unwrap()).collect()
-        };
-        if let Ok(it) = std::env::var("REFINE") {
-            let t = std::time::Instant::now();
-            let d = design(sys, &sys.delays, InformationOptions::default(), |_, _| {}).unwrap();
-            println!(
-                "information design {:.4e} = {:.3}x, kappa {:.3} gamma {:.3}, {} evals, {:.1}s",
-                d.predicted_mse,
-                d.predicted_mse / lim,
-                d.confidence.kappa,
-                d.confidence.gamma,
-                d.evaluations,
-                t.elapsed().as_secs_f64()
-            );
-            let mode = if std::env::var("DENSE").is_ok() {
-                crate::math::gain::matrix_weights::Evaluation::Dense
-            } else {
-                crate::math::gain::matrix_weights::Evaluation::SPARSE
-            };
-            let opts = crate::math::gain::weights::JointOptions { max_iterations: it.parse().unwrap(), ..Default::default() };
-            let t = std::time::Instant::now();
-            let r = crate::math::gain::matrix_weights::design_matrix_weights_from(sys, &sys.delays, &d.K, &d.W, opts, mode, |k, j| {
-                println!("  it {k}: {j:.4e} = {:.3}x at {:.1}s", j / lim, t.elapsed().as_secs_f64())
-            })
-            .unwrap();
-            println!(
-                "refined {:.4e} = {:.3}x, rho {:.6}, {} it, stop {:?}, rel grad {:.2e}, {:.1}s",
-                r.predicted_mse,
-                r.predicted_mse / lim,
-                r.rho,
-                r.iterations,
-                r.stop,
-                r.relative_gradient,
-                r.seconds
-            );
-            return;
-        }
-        for kappa in grid("KAPPA", "0.5,1,2,4") {
-            for gamma in grid("GAMMA", "1,2,4,8,16") {
-                let t = std::time::Instant::now();
-                let fp = fixed_point(sys, &sys.delays, Confidence { kappa, gamma }, 1e-10, 20000).unwrap();
-                let t1 = t.elapsed().as_secs_f64();
-                let m = p.predict_factored_matrix(&fp.K, &fp.W, o);
-                let believed: f64 = fp.P.iter().map(|P| P.trace()).sum::<f64>() / (6.0 * sys.n() as f64);
-                match m {
-                    Ok(m) => println!(
-                        "kappa {kappa} gamma {gamma}: mse {:.4e} = {:.3}x limit, believed {:.3}x, fp {} it {t1:.2}s, predict {:.2}s h {}",
-                        m.mse,
-                        m.mse / lim,
-                        believed / lim,
-                        fp.iterations,
-                        t.elapsed().as_secs_f64() - t1,
-                        m.horizon
-                    ),
-                    Err(e) => println!("kappa {kappa} gamma {gamma}: {e}"),
-                }
-            }
-        }
+        let d = design(sys, &sys.delays, InformationOptions::default(), |_, _| {}).unwrap();
+        assert!(d.predicted_mse < d.ci_mse.unwrap(), "{} vs covariance intersection {:?}", d.predicted_mse, d.ci_mse);
+        assert!(
+            d.predicted_mse > lim && d.predicted_mse < 1.6 * lim,
+            "{} = {}x the limit",
+            d.predicted_mse,
+            d.predicted_mse / lim
+        );
+        let g = resolve(sys, Some(60), |_, _, _| {}).unwrap();
+        let mse = g.record.info["predicted_mse"].as_f64().unwrap();
+        assert!(
+            mse > lim && mse < 1.3 * lim && mse < 0.85 * d.predicted_mse,
+            "refined {mse} = {}x the limit",
+            mse / lim
+        );
+        assert!(g.record.info["rho_augmented"].as_f64().unwrap() < 1.0);
+        let W = g.record.matrix_weights("information", &sys.graph).unwrap().unwrap();
+        assert_eq!(W, g.W.unwrap());
     }
 }

@@ -6,9 +6,9 @@
 //! - a gains file (JSON) written by `delaytrack design` and read by a scenario's `file` method.
 
 pub(crate) mod bfgs;
+pub mod information;
 #[cfg(feature = "lmi")]
 pub mod lmi;
-pub mod information;
 pub mod local;
 pub mod matrix_weights;
 pub mod optimal;

@@ -49,11 +49,16 @@ pub struct FactoredOptions {
     pub batch: usize,
     /// Give up after this many steps.
     pub max_steps: usize,
+    /// Keep the measurement-noise columns of every `sensor_stride`-th sensor only (`1`: all),
+    /// each scaled by `sqrt(sensor_stride)`: a systematic-sample estimate of the MSE at
+    /// `1 / sensor_stride` of the cost, for searches on large networks (the process-noise
+    /// columns are always kept). Not the prediction: report only `sensor_stride = 1`.
+    pub sensor_stride: usize,
 }
 
 impl Default for FactoredOptions {
     fn default() -> Self {
-        FactoredOptions { tol: 1e-11, batch: 24, max_steps: 400_000 }
+        FactoredOptions { tol: 1e-11, batch: 24, max_steps: 400_000, sensor_stride: 1 }
     }
 }
 
@@ -127,18 +132,20 @@ impl MsePredictor {
         o: FactoredOptions,
     ) -> Result<FactoredPrediction, PredictionError> {
         let mut cols: Vec<Column> = (0..3).map(Column::Q).collect();
-        for i in 0..self.n {
+        let stride = o.sensor_stride.max(1);
+        let scale = (stride as f64).sqrt();
+        for i in (0..self.n).step_by(stride) {
             let e = SymmetricEigen::new(self.D[i]);
             let lmax = e.eigenvalues.max().max(0.0);
             let factor: Vec<Vector6<f64>> = (0..6)
                 .filter(|&r| e.eigenvalues[r] > 1e-13 * lmax && e.eigenvalues[r] > 0.0)
-                .map(|r| K[i] * e.eigenvectors.column(r) * (-self.sigma_r * e.eigenvalues[r].sqrt()))
+                .map(|r| K[i] * e.eigenvectors.column(r) * (-self.sigma_r * e.eigenvalues[r].sqrt() * scale))
                 .collect();
             // a sensor with fewer TDOA pairs than rank(D_i) keeps its own columns
             if factor.len() < c.Bnu[i].ncols() {
                 cols.extend(factor.into_iter().map(|v| Column::Nu(i, v)));
             } else {
-                cols.extend(c.Bnu[i].column_iter().map(|v| Column::Nu(i, v.into_owned())));
+                cols.extend(c.Bnu[i].column_iter().map(|v| Column::Nu(i, v.into_owned() * scale)));
             }
         }
         // F^p = I + p (F - I) for every power the links use?
