@@ -79,7 +79,9 @@ pub enum Cmd {
         /// Refused: `design` takes its method with `--method` (hidden, here for its message).
         #[arg(long, value_name = "METHOD", hide = true, value_parser = refuse_design_gain)]
         gain: Option<String>,
-        /// Design method: lmi (needs the `lmi` feature), tuned, optimal, robust-optimal or local.
+        /// Design method: lmi (needs the `lmi` feature), tuned, optimal, robust-optimal, local or
+        /// information (delayed covariance intersection refined with matrix weights; near the
+        /// information limit, see docs/gains.md).
         #[arg(long)]
         method: GainMethod,
         /// LMI decay bound alpha (default: best found by bisection).

@@ -320,9 +320,12 @@ pub fn certify(
 }
 
 /// Iterations of the matrix-weight refinement [`resolve`] runs without `refine_iterations`:
-/// 60 up to 300 sensors, none above (there one iteration's exact gradient costs minutes).
+/// 60 up to 10 sensors (dense evaluation, about 0.5 s an iteration on paper.toml), none above,
+/// where one L-BFGS iteration on the factored prediction costs tens of seconds (about 40 s on
+/// geo100 on a loaded 2-core machine): a scenario asks for them with `[gains]
+/// refine_iterations`.
 pub fn default_refine_iterations(n: usize) -> usize {
-    if n <= 300 {
+    if n <= 10 {
         60
     } else {
         0

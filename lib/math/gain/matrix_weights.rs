@@ -60,6 +60,12 @@ pub enum Evaluation {
     Sparse { max_store_bytes: usize, memory: usize },
 }
 
+/// The sparse evaluation gives up on a trial point whose impulse response needs more than this
+/// many times the horizon of the best point so far (such a point lies much nearer the unit
+/// circle and is rejected as not finite, so the line search backs off): without it one trial
+/// step of L-BFGS on geo100 ran the impulse response towards its 400,000-step cap for minutes.
+pub const HORIZON_FACTOR: usize = 4;
+
 impl Evaluation {
     /// The sparse evaluation with batches of at most 256 MiB and 12 L-BFGS pairs.
     pub const SPARSE: Evaluation = Evaluation::Sparse { max_store_bytes: 256 << 20, memory: 12 };
@@ -69,6 +75,10 @@ struct Problem {
     p: MsePredictor,
     /// The predictor with whitened measurement factors, for the batched gradient.
     reduced: MsePredictor,
+    /// The factored prediction's step cap ([`HORIZON_FACTOR`] x the best point's horizon).
+    horizon_cap: usize,
+    /// The lowest predicted MSE evaluated so far.
+    best_mse: f64,
     mode: Evaluation,
     /// The gains' part of the parameters, first.
     params: GainParams,
@@ -122,10 +132,21 @@ impl CertifiedObjective for Problem {
             Evaluation::Dense => self.p.predict_matrix(&K, &W).ok().map(|r| (r.mse, r.horizon)),
             Evaluation::Sparse { .. } => self
                 .p
-                .predict_factored_matrix(&K, &W, FactoredOptions { tol: 1e-9, ..Default::default() })
+                .predict_factored_matrix(
+                    &K,
+                    &W,
+                    FactoredOptions { tol: 1e-9, max_steps: self.horizon_cap, ..Default::default() },
+                )
                 .ok()
                 .map(|r| (r.mse, r.horizon)),
         };
+        if let Some((mse, h)) = r {
+            if mse < self.best_mse {
+                let cap = if self.best_mse.is_finite() { self.horizon_cap } else { 0 };
+                self.horizon_cap = cap.max(HORIZON_FACTOR * h).min(FactoredOptions::default().max_steps);
+                self.best_mse = mse;
+            }
+        }
         Ok(r.map(|(mse, h)| (mse, (K, W, h))))
     }
 
@@ -187,7 +208,16 @@ pub fn design_matrix_weights_from(
     let p = MsePredictor::with_delays(sys, d)?;
     let links = (0..sys.n()).map(|i| p.links_of(i).len()).collect();
     let reduced = p.reduced();
-    let mut pb = Problem { p, reduced, mode, params: GainParams::new(&sys.Dbar), links, evaluations: 0 };
+    let mut pb = Problem {
+        p,
+        reduced,
+        mode,
+        params: GainParams::new(&sys.Dbar),
+        links,
+        evaluations: 0,
+        horizon_cap: 400_000,
+        best_mse: f64::INFINITY,
+    };
     let th = pb.pack(K0, W0);
     let Some((J, pt)) = pb.value(&th)? else {
         return Err(GainError::Design("the matrix-weight design's start has no finite predicted MSE".into()));
