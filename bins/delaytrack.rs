@@ -299,7 +299,9 @@ fn role(r: RoleCmd) -> anyhow::Result<()> {
             let r = supervisor::run_supervisor(role, out, record.record.as_deref());
             (role, r.map(|s| drop(write!(std::io::stderr(), "{}", ui::launch::supervisor(&s)))))
         }
-        RoleCmd::SensorNode { id, role } => (role, sensor_node::run_sensor_node(role, *id)),
+        RoleCmd::SensorNode { id, link_times, role } => {
+            (role, sensor_node::run_sensor_node(role, *id, link_times.link_times.as_deref()))
+        }
         RoleCmd::LinkEmulator { role } => (role, link_emulator::run_link_emulator(role)),
         #[cfg(feature = "zenoh")]
         RoleCmd::Bridge { out, role } => (role, delaytrack::deploy::bridge::run_bridge(role, out.as_deref())),

@@ -13,11 +13,15 @@ struct Cli {
     #[arg(long)]
     id: usize,
     #[command(flatten)]
+    link_times: delaytrack::io::link_times::LinkTimesArgs,
+    #[command(flatten)]
     role: RoleArgs,
 }
 
 fn main() -> ExitCode {
     delaytrack::ui::init_logging();
     let cli = Cli::parse();
-    delaytrack::ui::role_main(env!("CARGO_BIN_NAME"), &cli.role, || run_sensor_node(&cli.role, cli.id))
+    delaytrack::ui::role_main(env!("CARGO_BIN_NAME"), &cli.role, || {
+        run_sensor_node(&cli.role, cli.id, cli.link_times.link_times.as_deref())
+    })
 }

@@ -65,6 +65,7 @@ fn documented() -> BTreeMap<&'static str, (&'static str, &'static str, &'static 
         ("/errors", ("delaytrack.Errors", "jsonschema", "json")),
         ("/mse", ("delaytrack.Mse", "jsonschema", "json")),
         ("/latency", ("delaytrack.Latency", "jsonschema", "json")),
+        ("/links", ("delaytrack.LinkTime", "jsonschema", "json")),
     ])
 }
 
@@ -75,6 +76,10 @@ fn check_recording(rec: &BTreeMap<String, Topic>, out: &Path, trial: f64, steps:
     for (topic, t) in rec {
         let (name, schema_enc, enc) = doc.get(topic.as_str()).unwrap_or_else(|| panic!("undocumented channel {topic}"));
         assert_eq!((t.schema.0.as_str(), t.schema.1.as_str(), t.encoding.as_str()), (*name, *schema_enc, *enc));
+        if topic == "/links" {
+            // one message per link sample, not per step: check_links
+            continue;
+        }
         let want = if topic == "/latency" { steps } else { steps + 1 };
         assert_eq!(t.messages.len(), want, "{topic}: messages");
         assert!(t.messages.windows(2).all(|w| w[0].0 < w[1].0), "{topic}: log times do not increase");
@@ -116,12 +121,104 @@ fn check_recording(rec: &BTreeMap<String, Topic>, out: &Path, trial: f64, steps:
         assert_eq!(bits(&[p.x, p.y, p.z]), bits(&truth[k][2..5]), "scene target of step {k}");
         let shown = scene.entities.iter().find(|e| e.id == "estimates").expect("an estimates entity");
         assert_eq!(shown.spheres.len(), n);
+        // every estimate's error ellipsoid, centred on it, the same ellipsoids every step
+        let ell = scene.entities.iter().find(|e| e.id == "ellipsoids").expect("an ellipsoids entity");
+        assert_eq!(ell.spheres.len(), n);
+        for (i, s) in ell.spheres.iter().enumerate() {
+            let c = s.pose.unwrap().position.unwrap();
+            assert_eq!(bits(&[c.x, c.y, c.z]), bits(&est[k * n + i][3..6]), "ellipsoid of sensor {i}, step {k}");
+        }
+        let first = ellipsoids(&rec["/scene"].messages[0].1);
+        assert_eq!(ellipsoids(&rec["/scene"].messages[k].1), first, "the ellipsoids of step {k}");
     }
     let net = rec["/scene"].messages.iter().filter(|(_, d)| {
         let s = foxglove::messages::SceneUpdate::decode(d.as_slice()).unwrap();
         s.entities.iter().any(|e| e.id == "network" && e.spheres.len() == n && !e.lines.is_empty())
     });
     assert_eq!(net.count(), steps / 64 + 1, "the network at step 0 and every 64 steps");
+}
+
+/// The error ellipsoids of a `/scene` message: per sensor the covariance they draw,
+/// `R diag((d / 6)^2) R^T` with `d` the diameters along the ellipsoid's axes (semi-axes
+/// `3 sqrt(lambda)`) and `R` the rotation of its orientation quaternion, computed here from the
+/// quaternion's components (not with the writer's nalgebra).
+fn ellipsoids(scene: &[u8]) -> Vec<[[f64; 3]; 3]> {
+    let scene = foxglove::messages::SceneUpdate::decode(scene).unwrap();
+    let e = scene.entities.iter().find(|e| e.id == "ellipsoids").expect("an ellipsoids entity");
+    e.spheres
+        .iter()
+        .map(|s| {
+            let q = s.pose.unwrap().orientation.unwrap();
+            let norm = (q.x * q.x + q.y * q.y + q.z * q.z + q.w * q.w).sqrt();
+            assert!((norm - 1.0).abs() < 1e-9, "orientation not a unit quaternion: {norm}");
+            let (x, y, z, w) = (q.x, q.y, q.z, q.w);
+            let r = [
+                [1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y - z * w), 2.0 * (x * z + y * w)],
+                [2.0 * (x * y + z * w), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z - x * w)],
+                [2.0 * (x * z - y * w), 2.0 * (y * z + x * w), 1.0 - 2.0 * (x * x + y * y)],
+            ];
+            let d = s.size.unwrap();
+            let l = [d.x, d.y, d.z].map(|d| (d / 6.0).powi(2));
+            let mut p = [[0.0; 3]; 3];
+            for (a, row) in p.iter_mut().enumerate() {
+                for (b, v) in row.iter_mut().enumerate() {
+                    *v = (0..3).map(|c| r[a][c] * l[c] * r[b][c]).sum();
+                }
+            }
+            p
+        })
+        .collect()
+}
+
+/// A run's `scenario.json`: its sampling period `T` and the delay `tau_ij` of every directed
+/// link `j -> i`, keyed `(i, j)`.
+fn links_of(out: &Path) -> (f64, BTreeMap<(u64, u64), u64>) {
+    let s: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("scenario.json")).unwrap()).unwrap();
+    let mut taus = BTreeMap::new();
+    for e in s["edges"].as_array().unwrap() {
+        let (a, b) = (e[0].as_u64().unwrap(), e[1].as_u64().unwrap());
+        for (i, j) in [(a, b), (b, a)] {
+            taus.insert((i, j), s["delays"][i as usize][j as usize].as_u64().unwrap());
+        }
+    }
+    (s["T"].as_f64().unwrap(), taus)
+}
+
+/// The number of link samples a run of `steps` steps uses: stamps `m <= 0` are `xhat_0` and
+/// never travel, stamp `m` on a link of delay `tau` is used at step `m + 1 + tau <= steps`, so
+/// the link carries the stamps `1..=steps - 1 - tau` (none when `tau >= steps - 1`).
+fn samples_used(taus: &BTreeMap<(u64, u64), u64>, steps: u64) -> u64 {
+    taus.values().map(|&tau| steps.saturating_sub(1 + tau)).sum()
+}
+
+/// `/links` of a fixed-delay launch of `steps` steps: one message per link sample a step used,
+/// every stamp `1..=steps - 1 - tau` of every link exactly once with the link's `tau`, its three
+/// clock readings in order (sent <= released <= read), log times in file order; returned as
+/// (log time, message) for the caller's clock checks.
+fn check_links(rec: &BTreeMap<String, Topic>, out: &Path, steps: u64) -> Vec<(u64, serde_json::Value)> {
+    let (_, taus) = links_of(out);
+    let links: Vec<(u64, serde_json::Value)> = rec["/links"].messages.iter().map(|(t, d)| (*t, json(d))).collect();
+    assert_eq!(links.len() as u64, samples_used(&taus, steps), "one /links message per link sample used");
+    assert!(links.windows(2).all(|w| w[0].0 <= w[1].0), "/links: log times decrease");
+    let mut stamps: BTreeMap<(u64, u64), Vec<u64>> = BTreeMap::new();
+    for (_, m) in &links {
+        let u = |k: &str| m[k].as_u64().unwrap_or_else(|| panic!("{k} of {m}"));
+        let (i, j, step) = (u("to"), u("from"), u("step"));
+        let tau = *taus.get(&(i, j)).unwrap_or_else(|| panic!("a sample on {j} -> {i}, not a link: {m}"));
+        assert_eq!(u("tau"), tau, "{m}");
+        assert_eq!(u("arrival_step"), step + 1 + tau, "{m}");
+        let (s, r, d) = (u("send_ns"), u("release_ns"), u("read_ns"));
+        assert!(s > 0 && s <= r && r <= d, "sent {s}, released {r}, read {d}: {m}");
+        assert_eq!(m["latency_us"].as_f64().unwrap(), (d - s) as f64 / 1e3, "{m}");
+        stamps.entry((i, j)).or_default().push(step);
+    }
+    for (link, tau) in &taus {
+        let mut got = stamps.remove(link).unwrap_or_default();
+        got.sort_unstable();
+        let want: Vec<u64> = (1..=steps.saturating_sub(1 + tau)).collect();
+        assert_eq!(got, want, "the stamps of link {} -> {}", link.1, link.0);
+    }
+    links
 }
 
 /// The FDI states of every step of a recording, `fdi[k][i]`.
@@ -186,7 +283,8 @@ fn simulate_refuses_a_recorded_trial_it_does_not_run() {
 
 /// `launch --record`: the recorder in the supervisor's row-writer thread is an observer, the
 /// launch still verifies byte-identical with the in-process run; the recording holds trial 0 as
-/// the launch's files have it, bit for bit, and every estimate's hop (received after sent).
+/// the launch's files have it, bit for bit, every estimate's hop (received after sent), and on
+/// `/links` every link sample a step used (sent <= released <= read), at its step time.
 #[test]
 fn launch_recording_matches_the_launch_files_and_it_still_verifies() {
     let dir = tempfile::tempdir().unwrap();
@@ -205,8 +303,14 @@ fn launch_recording_matches_the_launch_files_and_it_still_verifies() {
     let lj: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("launch.json")).unwrap()).unwrap();
     assert_eq!(lj["verification"]["identical"], true, "{v}");
     let rec = read_mcap(&file);
-    assert_eq!(rec.len(), 6, "every channel, /latency included");
+    assert_eq!(rec.len(), 7, "every channel, /latency and /links included");
     check_recording(&rec, &out, 0.0, steps, 6, true);
+    // lock-step: a sample's log time is the step time of the step that uses it
+    let (T, _) = links_of(&out);
+    for (time, m) in check_links(&rec, &out, steps as u64) {
+        assert_eq!(time, (m["arrival_step"].as_f64().unwrap() * T * 1e9).round() as u64, "{m}");
+    }
+    assert!(!out.join("link-times").exists(), "the nodes' link-time files were left");
     for (k, (_, d)) in rec["/latency"].messages.iter().enumerate() {
         let m = json(d);
         assert_eq!(m["step"].as_u64(), Some(k as u64 + 1));

@@ -127,7 +127,7 @@ pub fn simulate_recorded(
 pub fn record_trial(sc: &Scenario, gains: &ResolvedGains, trial: u64, path: &Path) -> Result<(), CommandError> {
     use crate::io::record::{step_time_ns, FdiState, Frame, Network, Recorder};
     let sc = &*sc.with_weights_of(gains);
-    let rec = Recorder::to_file(Network::of(sc), path)?;
+    let rec = Recorder::to_file(Network::of(sc).with_ellipsoids(sc, &gains.K), path)?;
     let mut stream = simulation::TrialStream::new(sc, trial);
     let filters = simulation::make_filters(sc, &gains.K, DelayCompensation::Exact);
     let mut runner = simulation::TrialRunner::for_trial(sc, trial, filters);

@@ -21,7 +21,9 @@
 //!   observers load it; `iox2` run in the output folder finds it there);
 //! - `launch.json`: prefix, root path, launcher pid, every child's name and pid, the outcome and
 //!   the byte-for-byte comparison with the in-process simulator;
-//! - `logs/<child>.log`: each child's stderr.
+//! - `logs/<child>.log`: each child's stderr;
+//! - with `--record FILE`, `link-times/node-<i>.bin`: each sensor-node's link times, merged
+//!   into the recording once every child is reaped (also after a failure) and then removed.
 
 use std::collections::BTreeSet;
 use std::os::unix::process::{CommandExt, ExitStatusExt};
@@ -42,7 +44,7 @@ use super::lifecycle::{self, install_stop_handler, mono_ns, proc_state, signal_n
 use super::services::ServiceSpec;
 use super::summary::DeploymentSummary;
 use super::{check_limits, Ctx, IpcError, Mode, RoleArgs, EXIT_LAUNCHER_GONE, EXIT_TIMEOUT};
-use crate::io::output;
+use crate::io::{link_times, output, record_merge};
 use crate::math::gain::ResolvedGains;
 use crate::run::gains::resolve_gains;
 use crate::run::overrides::{GainArgs, ScenarioArgs};
@@ -519,12 +521,16 @@ fn prepare_out(out: &Path) -> Result<PathBuf, IpcError> {
             std::fs::remove_file(e.path()).map_err(|err| IpcError::io(&e.path(), err))?;
         }
     }
-    let logs = out.join("logs");
-    match std::fs::symlink_metadata(&logs) {
-        Ok(m) if m.is_dir() => std::fs::remove_dir_all(&logs).map_err(|e| IpcError::io(&logs, e))?,
-        Ok(_) => std::fs::remove_file(&logs).map_err(|e| IpcError::io(&logs, e))?,
-        Err(_) => {}
+    // the logs, and the link times of an earlier recording launch that did not merge them
+    for dir in ["logs", link_times::LINK_TIMES_DIR] {
+        let d = out.join(dir);
+        match std::fs::symlink_metadata(&d) {
+            Ok(m) if m.is_dir() => std::fs::remove_dir_all(&d).map_err(|e| IpcError::io(&d, e))?,
+            Ok(_) => std::fs::remove_file(&d).map_err(|e| IpcError::io(&d, e))?,
+            Err(_) => {}
+        }
     }
+    let logs = out.join("logs");
     std::fs::create_dir(&logs).map_err(|e| IpcError::io(&logs, e))?;
     let config = out.join("config");
     std::fs::create_dir_all(&config).map_err(|e| IpcError::io(&config, e))?;
@@ -670,6 +676,10 @@ fn launch_any(o: &LaunchOptions, target: Option<&DomainTarget>) -> Result<Domain
         drop(node);
         r
     })();
+    // the recording is whole again (with the link times) whether the run succeeded or not
+    if let Some(r) = &o.args.record.record {
+        merge_recording(r, &out, &sc, o.args.mode);
+    }
     let left = cleanup_prefix(&cfg, &prefix);
     for f in &left.foreign {
         eprintln!("warning: left alone (not ours to remove): {f}");
@@ -709,6 +719,44 @@ fn launch_any(o: &LaunchOptions, target: Option<&DomainTarget>) -> Result<Domain
     output::write_json(&out.join("launch.json"), &status(verdict.status(), verification.clone()))?;
     let host = domain.map(|d| d.name().to_string()).unwrap_or_default();
     Ok(DomainReport { prefix, host, summary, out, children, verification, verdict, max_late: o.args.max_late_ticks })
+}
+
+/// After a recording launch (`--record FILE`), also a failed one: the sensor-nodes' link times
+/// merged into the supervisor's recording as `/links` ([`record_merge`]), at the step time of
+/// the step that uses each sample (lock-step) or its read time on the real clock (real time);
+/// a recording cut short (a supervisor killed mid-run) is rewritten whole with what it holds.
+/// The node files are removed once merged. A recording is an observer: what goes wrong here
+/// is a warning, never the launch's outcome.
+fn merge_recording(record: &Path, out: &Path, sc: &Scenario, mode: Mode) {
+    let files: Vec<PathBuf> = (0..sc.n()).map(|i| link_times::node_file(out, i)).collect();
+    let clock = match mode {
+        Mode::Lockstep => record_merge::LinkClock::Step { T: sc.system.model.T },
+        Mode::Realtime => record_merge::LinkClock::Wall {
+            offset_ns: crate::io::record::wall_clock_ns() as i128 - mono_ns() as i128,
+        },
+    };
+    match record_merge::merge_link_times(record, &files, clock) {
+        Ok(m) => {
+            if m.cut {
+                eprintln!(
+                    "warning: the recording {} was cut short; rewritten with its {} messages up to the cut",
+                    record.display(),
+                    m.messages
+                );
+            }
+            if m.cut_link_files > 0 {
+                eprintln!("warning: {} link-time file(s) ended in a partial record (dropped)", m.cut_link_files);
+            }
+            tracing::info!("{}: {} messages and {} link samples", record.display(), m.messages, m.links);
+        }
+        Err(e) => eprintln!("warning: the link times were not added to the recording: {e}"),
+    }
+    let dir = out.join(link_times::LINK_TIMES_DIR);
+    if let Err(e) = std::fs::remove_dir_all(&dir) {
+        if e.kind() != std::io::ErrorKind::NotFound {
+            eprintln!("warning: {}: {e}", dir.display());
+        }
+    }
 }
 
 /// Removes the shared memory of earlier launches that are gone, before a launch.
@@ -874,7 +922,12 @@ fn plan(
     }
     let own = |i: &usize| domain.is_none_or(|d| d.local(*i)) && !o.args.external_node.contains(i);
     for i in (0..sc.n()).filter(own) {
-        roles.push((format!("sensor-node {i}"), "sensor-node", vec!["--id".into(), i.to_string()]));
+        let mut extra = vec!["--id".into(), i.to_string()];
+        if o.args.record.record.is_some() {
+            // the node's link times, merged into the recording after the run
+            extra.extend(["--link-times".into(), link_times::node_file(out, i).display().to_string()]);
+        }
+        roles.push((format!("sensor-node {i}"), "sensor-node", extra));
     }
     let mut v = Vec::new();
     for (name, prog, extra) in roles {

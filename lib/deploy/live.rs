@@ -41,7 +41,7 @@ pub struct LiveReport {
 /// The network of the launch writing `out` (its `scenario.json`) and its sampling period;
 /// none when it cannot be read (the view then shows the target and the estimates only).
 fn network_of(out: Option<&Path>) -> (Network, Option<f64>) {
-    let empty = Network { positions: Vec::new(), links: Vec::new() };
+    let empty = Network { positions: Vec::new(), links: Vec::new(), covariances: Vec::new() };
     match out.map(|o| Network::from_scenario_json(&o.join("scenario.json"))) {
         Some(Ok((n, T))) => (n, Some(T)),
         Some(Err(e)) => {

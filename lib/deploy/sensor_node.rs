@@ -10,6 +10,10 @@
 //! ([`super::link_emulator::END_OF_STEP`]); step `k` runs once every link is closed for `k`, with
 //! the samples that arrived for steps `<= k` handed over by [`SensorFilter::receive`].
 //!
+//! When the launch records (`--link-times FILE`), the node appends the send, release and read
+//! time of every link sample a step uses to its file ([`crate::io::link_times`]): a 48-byte copy
+//! into a buffer per sample, written out every 1365 samples and before its end-of-run reports.
+//!
 //! [`SensorNode`] is the role as a state machine, one method per event; [`run_sensor_node`] wires
 //! it to iceoryx2.
 
@@ -23,6 +27,7 @@ use super::link_emulator::END_OF_STEP;
 use super::payload::*;
 use super::services::{settle, Inbox, Outbox, ServiceKind};
 use super::{lost, report, Ctx, Flow, IpcError, RoleArgs, RoleContext};
+use crate::io::link_times::{LinkTime, LinkTimeWriter};
 use crate::math::filter::{DelayCompensation, SensorFilter};
 use crate::run::scenario::Scenario;
 use crate::run::simulation::make_filters;
@@ -56,6 +61,10 @@ pub struct SensorNode {
     /// Link model: samples received and not yet handed over, per neighbour: (arrival step,
     /// stamp, estimate).
     arrived: Vec<VecDeque<(u64, i64, Vector6<f64>)>>,
+    /// A recording launch: the times of every link sample a step uses go to this file.
+    times: Option<LinkTimeWriter>,
+    /// The run's last step: samples arriving after it (released, never used) are not logged.
+    last_step: u64,
 }
 
 impl SensorNode {
@@ -93,7 +102,39 @@ impl SensorNode {
             h_link: Histogram::default(),
             closed: (!sc.links.is_fixed()).then(|| vec![0; deg]),
             arrived: vec![VecDeque::new(); deg],
+            times: None,
+            last_step: sc.steps,
         })
+    }
+
+    /// Appends every link sample's times to `w` (a recording launch).
+    pub fn with_link_times(mut self, w: Option<LinkTimeWriter>) -> Self {
+        self.times = w;
+        self
+    }
+
+    /// The times of a link sample read at `now_ns` go to the link-time file when a step of the
+    /// run uses it (its arrival step `m + 1 + tau` is at most the last step: in lock-step the
+    /// emulator releases later stamps too, read or not before the exit as it happens). A
+    /// recording is an observer: a write that fails is said once and the node goes on without it.
+    fn log_link_time(&mut self, m: &LinkSample, now_ns: u64) {
+        let Some(w) = self.times.as_mut() else { return };
+        if m.step.saturating_add(1).saturating_add(m.tau) > self.last_step {
+            return;
+        }
+        let t = LinkTime {
+            step: m.step,
+            tau: m.tau,
+            send_ns: m.origin_send_time_ns,
+            release_ns: m.send_time_ns,
+            read_ns: now_ns,
+            from: m.sender,
+            to: m.receiver,
+        };
+        if let Err(e) = w.append(&t) {
+            tracing::warn!("{}: {e}; no more link times recorded", self.role);
+            self.times = None;
+        }
     }
 
     fn protocol(&self, msg: String) -> IpcError {
@@ -138,6 +179,9 @@ impl SensorNode {
         };
         if m.receiver as usize != self.id {
             return Err(self.protocol(format!("link sample for sensor {} on my link service", m.receiver)));
+        }
+        if m.tau != END_OF_STEP {
+            self.log_link_time(m, now_ns);
         }
         if let Some(closed) = &mut self.closed {
             if m.seq != self.next_link_seq[l] {
@@ -240,6 +284,9 @@ impl SensorNode {
             return None;
         }
         self.reported = true;
+        if let Some(Err(e)) = self.times.as_mut().map(LinkTimeWriter::flush) {
+            tracing::warn!("{}: {e}", self.role);
+        }
         let id = self.id as u32;
         Some([
             report(done, id, ReportKind::BeaconHop, &self.h_beacon, waiter),
@@ -265,11 +312,13 @@ impl SensorNode {
     }
 }
 
-/// Runs sensor-node `id` until the supervisor's exit beacon.
-pub fn run_sensor_node(args: &RoleArgs, id: usize) -> Result<(), IpcError> {
+/// Runs sensor-node `id` until the supervisor's exit beacon (appending its link times to
+/// `link_times` when given).
+pub fn run_sensor_node(args: &RoleArgs, id: usize, link_times: Option<&std::path::Path>) -> Result<(), IpcError> {
     let role = format!("sensor-node {id}");
     let cx = RoleContext::load(&role, args)?;
-    let mut me = SensorNode::new(&role, &cx.sc, &cx.K, id)?;
+    let times = link_times.map(LinkTimeWriter::create).transpose()?;
+    let mut me = SensorNode::new(&role, &cx.sc, &cx.K, id)?.with_link_times(times);
 
     let node = cx.node(&format!("sensor-node-{id}"))?;
     let beacons = Inbox::<[f64], Beacon>::open(&node, &role, &cx.spec(ServiceKind::Beacon))?;

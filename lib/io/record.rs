@@ -15,6 +15,11 @@
 //! | `/errors` | json `delaytrack.Errors` | `{step, sq_err: [per sensor], fdi: ["off"/"clear"/"isolated" per sensor]}` |
 //! | `/mse` | json `delaytrack.Mse` | `{step, mse}` (mse.csv's value) |
 //! | `/latency` | json `delaytrack.Latency` | launches only, steps `1..=steps`: every estimate's send and receive time |
+//! | `/links` | json `delaytrack.LinkTime` | launches only, one per link sample: its send, release and read time (added after the run, [`super::record_merge`]) |
+//!
+//! With the scenario's predicted steady-state error covariances ([`Network::with_ellipsoids`]),
+//! `/scene` also draws every sensor's [`ELLIPSOID_SIGMA`]-sigma position error ellipsoid round
+//! its estimate.
 //!
 //! JSON numbers are written in their shortest round-trip form (serde_json), so an estimate
 //! decoded from the file is the `f64` of `estimates.csv`, bit for bit. The log time of a
@@ -30,7 +35,7 @@ use foxglove::messages::{
     TextPrimitive, Timestamp, Vector3,
 };
 use foxglove::{Channel, Context, McapWriterHandle, RawChannel, Schema};
-use nalgebra::Vector6;
+use nalgebra::{Matrix3, Rotation3, UnitQuaternion, Vector6};
 use serde::Serialize;
 
 use super::output::OutputError;
@@ -43,6 +48,17 @@ pub const TOPIC_ESTIMATES: &str = "/estimates";
 pub const TOPIC_ERRORS: &str = "/errors";
 pub const TOPIC_MSE: &str = "/mse";
 pub const TOPIC_LATENCY: &str = "/latency";
+/// The link samples of a launch, merged into its recording after the run.
+pub const TOPIC_LINKS: &str = "/links";
+
+/// The error ellipsoids' size in standard deviations: semi-axes `3 sqrt(lambda_k)` of the
+/// position covariance's eigenvalues (for a Gaussian error, 97.1 % of the mass: the chi-square
+/// of 3 degrees of freedom below 9).
+pub const ELLIPSOID_SIGMA: f64 = 3.0;
+
+/// MCAP chunk size of a recording: a writer killed mid-run leaves every chunk written before
+/// (a reader recovers them, [`super::record_merge`]).
+pub const CHUNK_BYTES: u64 = 32 * 1024;
 
 /// The scene's frame of reference (the scenario's coordinates, m).
 pub const FRAME: &str = "world";
@@ -57,6 +73,36 @@ pub struct Network {
     pub positions: Vec<[f64; 3]>,
     /// `(receiver i, sender j, tau_ij)` of every directed link `j -> i`.
     pub links: Vec<(usize, usize, usize)>,
+    /// Every sensor's predicted steady-state position error covariance (3 x 3), or empty: no
+    /// ellipsoids.
+    pub covariances: Vec<Matrix3<f64>>,
+}
+
+/// An error ellipsoid as a Foxglove sphere primitive: its diameters along its own axes and the
+/// rotation from the world frame to those axes.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Ellipsoid {
+    pub size: [f64; 3],
+    pub orientation: Quaternion,
+}
+
+impl Ellipsoid {
+    /// The [`ELLIPSOID_SIGMA`]-sigma ellipsoid of the covariance `P`: with `P = R diag(lambda)
+    /// R^T` (`R` a rotation, columns the eigenvectors), diameters `2 sigma sqrt(lambda_k)`
+    /// along the columns of `R`.
+    pub fn of(P: &Matrix3<f64>) -> Ellipsoid {
+        let e = nalgebra::SymmetricEigen::new(P.symmetrize());
+        let mut R = e.eigenvectors;
+        if R.determinant() < 0.0 {
+            R.column_mut(2).neg_mut();
+        }
+        let q = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(R));
+        let size = e.eigenvalues.map(|l| 2.0 * ELLIPSOID_SIGMA * l.max(0.0).sqrt());
+        Ellipsoid {
+            size: [size[0], size[1], size[2]],
+            orientation: Quaternion { x: q.i, y: q.j, z: q.k, w: q.w },
+        }
+    }
 }
 
 /// A sensor's fault detection state at a step.
@@ -146,7 +192,7 @@ struct LatencyMsg {
 }
 
 /// The JSON schema of a channel: `{"type": "object", "properties": {...}}`.
-fn json_schema(name: &str, properties: serde_json::Value) -> Schema {
+pub fn json_schema(name: &str, properties: serde_json::Value) -> Schema {
     let doc = serde_json::json!({ "title": name, "type": "object", "properties": properties });
     Schema::new(name, "jsonschema", doc.to_string().into_bytes())
 }
@@ -186,6 +232,8 @@ pub struct Recorder {
     scene: Channel<SceneUpdate>,
     json: Vec<Arc<RawChannel>>,
     network: Network,
+    /// The error ellipsoids of the sensors (empty: none).
+    ellipsoids: Vec<Ellipsoid>,
     /// The size of the scene's markers (2% of its extent).
     marker: f64,
     mcap: Option<(McapWriterHandle<BufWriter<std::fs::File>>, PathBuf)>,
@@ -207,7 +255,8 @@ impl Recorder {
             })
             .collect::<Result<_, _>>()?;
         let extent = extent(&network.positions);
-        Ok(Recorder { ctx, scene, json, network, marker: 0.02 * extent, mcap: None })
+        let ellipsoids = network.covariances.iter().map(Ellipsoid::of).collect();
+        Ok(Recorder { ctx, scene, json, network, ellipsoids, marker: 0.02 * extent, mcap: None })
     }
 
     /// [`Recorder::new`] writing into the MCAP file `path` (created or truncated).
@@ -221,6 +270,7 @@ impl Recorder {
         // uncompressed: any MCAP reader opens it, and no compression library is built
         let options = foxglove::McapWriteOptions::new()
             .compression(None)
+            .chunk_size(Some(CHUNK_BYTES))
             .library(format!("delaytrack {}", env!("CARGO_PKG_VERSION")));
         let handle = r.ctx.mcap_writer_with_options(options).create(BufWriter::new(file)).map_err(fail)?;
         r.mcap = Some((handle, path.to_path_buf()));
@@ -289,6 +339,15 @@ impl Recorder {
             estimates.spheres.push(self.sphere(&x.fixed_rows::<3>(0).into(), 1.0, c));
         }
         let mut entities = vec![target, estimates];
+        if !self.ellipsoids.is_empty() {
+            let mut e = entity("ellipsoids");
+            for (x, el) in f.xhat.iter().zip(&self.ellipsoids) {
+                let p = Pose { position: Some(Vector3 { x: x[0], y: x[1], z: x[2] }), orientation: Some(el.orientation) };
+                let size = Some(Vector3 { x: el.size[0], y: el.size[1], z: el.size[2] });
+                e.spheres.push(SpherePrimitive { pose: Some(p), size, color: Some(color(0.1, 0.4, 1.0, 0.2)) });
+            }
+            entities.push(e);
+        }
         if f.step.is_multiple_of(NETWORK_EVERY) {
             entities.push(self.network_entity(entity("network")));
         }
@@ -375,9 +434,41 @@ impl Network {
         let s = &sc.system;
         let links =
             (0..s.n()).flat_map(|i| s.graph.neighbors(i).iter().map(move |&j| (i, j, s.delays.tau(i, j)))).collect();
-        Network { positions: s.positions.clone(), links }
+        Network { positions: s.positions.clone(), links, covariances: Vec::new() }
+    }
+
+    /// With the error ellipsoids of the gains `K`: every sensor's predicted steady-state
+    /// position error covariance ([`crate::math::prediction::MsePredictor::error_covariances`]).
+    /// Left without them (and says why) where no prediction holds: a link model (drops or
+    /// varying delays), matrix consensus weights, the `range` noise model, an unstable loop, or
+    /// more than [`ELLIPSOID_MAX_SENSORS`] sensors (the prediction's cost).
+    pub fn with_ellipsoids(mut self, sc: &crate::run::scenario::Scenario, K: &[nalgebra::Matrix6<f64>]) -> Network {
+        let why = if !sc.links.is_fixed() {
+            Some("a link model".to_string())
+        } else if sc.system.matrix_weights.is_some() {
+            Some("matrix consensus weights".to_string())
+        } else if sc.n() > ELLIPSOID_MAX_SENSORS {
+            Some(format!("more than {ELLIPSOID_MAX_SENSORS} sensors"))
+        } else {
+            let P = crate::math::prediction::MsePredictor::new(&sc.system).and_then(|p| p.error_covariances(K));
+            match P {
+                Ok(P) => {
+                    self.covariances = P.iter().map(|Pi| Pi.fixed_view::<3, 3>(0, 0).into_owned()).collect();
+                    None
+                }
+                Err(e) => Some(e.to_string()),
+            }
+        };
+        if let Some(why) = why {
+            tracing::info!("recording without error ellipsoids: {why}");
+        }
+        self
     }
 }
+
+/// The largest network whose recording draws error ellipsoids (their prediction runs before the
+/// first step: for 32 sensors some tens of milliseconds).
+pub const ELLIPSOID_MAX_SENSORS: usize = 32;
 
 impl FdiState {
     /// The state of a filter's test of a step (`None`: no fault detection).
@@ -415,6 +506,6 @@ impl Network {
                 links.push((i, j, t));
             }
         }
-        Ok((Network { positions: s.positions, links }, s.T))
+        Ok((Network { positions: s.positions, links, covariances: Vec::new() }, s.T))
     }
 }

@@ -341,6 +341,8 @@ pub enum RoleCmd {
         #[arg(long)]
         id: usize,
         #[command(flatten)]
+        link_times: crate::io::link_times::LinkTimesArgs,
+        #[command(flatten)]
         role: crate::deploy::RoleArgs,
     },
     /// One delay line per directed link.

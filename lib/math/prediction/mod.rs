@@ -517,6 +517,29 @@ impl MsePredictor {
         (gA, gK)
     }
 
+    /// The steady-state error covariance of every sensor, `P_i = E[e_i(k) e_i(k)^T] =
+    /// sum_t Psi_i(t) Psi_i(t)^T` (6 x 6), over the horizon that [`MsePredictor::predict`] finds
+    /// (so `sum_i tr P_i / (6N)` is its MSE). The position block `P_i[0..3, 0..3]` is sensor
+    /// `i`'s predicted position error covariance (the error ellipsoids of a recording).
+    pub fn error_covariances(&self, K: &[Matrix6<f64>]) -> Result<Vec<Matrix6<f64>>, PredictionError> {
+        let c = self.compile(K)?;
+        let (_, horizon) = self.forward(&c, None)?;
+        let bs = 6 * self.m;
+        let L = self.tau_max + 2;
+        let mut ring: Vec<Vec<f64>> = (0..L).map(|_| vec![0.0; self.n * bs]).collect();
+        let mut P = vec![Matrix6::zeros(); self.n];
+        for t in 0..horizon {
+            let slot = t % L;
+            let mut now = std::mem::take(&mut ring[slot]);
+            for (i, out) in now.chunks_exact_mut(bs).enumerate() {
+                self.step_into(&c, t, i, out, |s, j| (s <= t).then(|| &ring[(t - s) % L][j * bs..(j + 1) * bs]));
+                acc_outer(&mut P[i], out, out);
+            }
+            ring[slot] = now;
+        }
+        Ok(P)
+    }
+
     /// The innovation covariances of every sensor in steady state, for the lags `d = 0..=max_lag`:
     /// `C_i(d) = E[iota_i(k) iota_i(k-d)^T]` with the innovation of eq. (13)
     ///
@@ -697,6 +720,31 @@ mod tests {
                 / (6.0 * sc.n() as f64);
             assert!((dense / pred.mse - 1.0).abs() < 1e-9, "{d}: dense {dense} vs impulse {}", pred.mse);
         }
+    }
+
+    /// Each sensor's error covariance from the impulse response equals its 6 x 6 block of the
+    /// dense Lyapunov fixed point (doubling on the augmented system), and their traces average
+    /// to the predicted MSE.
+    #[test]
+    fn error_covariances_equal_the_dense_lyapunov_blocks() {
+        let sc = paper("uniform:3:5");
+        let K = tuned::family(&sc.system.Dbar, 0.3, 0.3);
+        let p = MsePredictor::new(&sc.system).unwrap();
+        let P = p.error_covariances(&K).unwrap();
+        let (A, B, rows) = p.augmented_system(&K).unwrap();
+        let (mut S, mut Ak) = (&B * B.transpose(), A.clone());
+        for _ in 0..40 {
+            S = &S + &Ak * &S * Ak.transpose();
+            Ak = &Ak * &Ak;
+        }
+        for (i, &r) in rows.iter().enumerate() {
+            let block = Matrix6::from_fn(|a, b| S[(r + a, r + b)]);
+            let scale = block.norm();
+            assert!((P[i] - block).norm() <= 1e-9 * scale, "sensor {i}: {} vs {block}", P[i]);
+            assert!((P[i] - P[i].transpose()).norm() <= 1e-14 * scale);
+        }
+        let mse = P.iter().map(|Pi| Pi.trace()).sum::<f64>() / (6.0 * sc.n() as f64);
+        assert!((mse / p.predict(&K).unwrap().mse - 1.0).abs() < 1e-12);
     }
 
     /// A reused impulse-response store and adjoint buffer (left over from another gain, with
