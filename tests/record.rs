@@ -306,9 +306,9 @@ fn launch_recording_matches_the_launch_files_and_it_still_verifies() {
     assert_eq!(rec.len(), 7, "every channel, /latency and /links included");
     check_recording(&rec, &out, 0.0, steps, 6, true);
     // lock-step: a sample's log time is the step time of the step that uses it
-    let (T, _) = links_of(&out);
+    let (period, _) = links_of(&out);
     for (time, m) in check_links(&rec, &out, steps as u64) {
-        assert_eq!(time, (m["arrival_step"].as_f64().unwrap() * T * 1e9).round() as u64, "{m}");
+        assert_eq!(time, (m["arrival_step"].as_f64().unwrap() * period * 1e9).round() as u64, "{m}");
     }
     assert!(!out.join("link-times").exists(), "the nodes' link-time files were left");
     for (k, (_, d)) in rec["/latency"].messages.iter().enumerate() {
@@ -345,4 +345,205 @@ fn launch_refuses_a_foxglove_address_it_cannot_serve() {
         assert!(err.contains(why), "{addr}: {err}");
         assert!(!dir.path().join("out/launch.json").exists(), "{addr}: a launch started");
     }
+}
+
+/// `simulate --record` of a small network (`--delays uniform:3:5`): every sensor's error
+/// ellipsoid on `/scene` draws its predicted steady-state position error covariance, computed
+/// here another way: the fixed point of `Sigma = A Sigma A^T + B B^T` of the dense augmented noise
+/// system (by doubling, not the writer's impulse-response sum), its 3 x 3 position block,
+/// against the covariance rebuilt from the ellipsoid's quaternion and diameters; each semi-axis
+/// is 3 sqrt of an eigenvalue of that block.
+#[test]
+fn recorded_ellipsoids_are_the_dense_lyapunov_position_covariances() {
+    use delaytrack::math::gain::GainsFile;
+    use delaytrack::math::prediction::MsePredictor;
+    use delaytrack::run::scenario::{Overrides, Scenario};
+    let dir = tempfile::tempdir().unwrap();
+    let (out, file) = (dir.path().join("out"), dir.path().join("run.mcap"));
+    let o = delaytrack()
+        .args(["simulate", "--quiet", "--steps", "20", "--trials", "1", "--delays", "uniform:3:5", "--record"])
+        .arg(&file)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let scene = read_mcap(&file)["/scene"].messages[0].1.clone();
+    let drawn = ellipsoids(&scene);
+    let scene = foxglove::messages::SceneUpdate::decode(scene.as_slice()).unwrap();
+    let spheres = &scene.entities.iter().find(|e| e.id == "ellipsoids").expect("an ellipsoids entity").spheres;
+    let sc = Scenario::load(None, &Overrides { delays: Some("uniform:3:5".parse().unwrap()), ..Default::default() })
+        .unwrap();
+    let text = std::fs::read_to_string(out.join("gains.json")).unwrap();
+    let (_, gains) = GainsFile::parse(&text, "gains.json", sc.n()).unwrap();
+    let (a, b, rows) = MsePredictor::new(&sc.system).unwrap().augmented_system(&gains).unwrap();
+    let (mut sigma, mut a_pow) = (&b * b.transpose(), a.clone());
+    for _ in 0..40 {
+        sigma = &sigma + &a_pow * &sigma * a_pow.transpose();
+        a_pow = &a_pow * &a_pow;
+    }
+    assert!(a_pow.norm() < 1e-12, "the doubling has not converged: |A^(2^40)| = {}", a_pow.norm());
+    assert_eq!(drawn.len(), sc.n());
+    for (i, (&r, d)) in rows.iter().zip(&drawn).enumerate() {
+        let want = nalgebra::Matrix3::from_fn(|u, v| sigma[(r + u, r + v)]);
+        let got = nalgebra::Matrix3::from_fn(|u, v| d[u][v]);
+        assert!((got - want).norm() <= 1e-9 * want.norm(), "sensor {i}: drawn {got} vs dense Lyapunov {want}");
+        // the diameters are 2 * 3 sqrt of the block's eigenvalues (sorted: the axes' order is free)
+        let mut want_d: Vec<f64> =
+            nalgebra::SymmetricEigen::new(want).eigenvalues.iter().map(|l| 6.0 * l.sqrt()).collect();
+        let size = spheres[i].size.unwrap();
+        let mut got_d = vec![size.x, size.y, size.z];
+        want_d.sort_by(f64::total_cmp);
+        got_d.sort_by(f64::total_cmp);
+        for (g, w) in got_d.iter().zip(&want_d) {
+            assert!(*w > 0.0 && (g - w).abs() <= 1e-9 * w, "sensor {i}: diameters {got_d:?} vs {want_d:?}");
+        }
+    }
+}
+
+/// The nanoseconds since the Unix epoch now (`CLOCK_REALTIME`, the log time of a real-time
+/// recording).
+fn wall_ns() -> u64 {
+    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap().as_nanos() as u64
+}
+
+/// A real-time `launch --record` (200 ticks of 2 ms): the log times are the real clock, every
+/// channel's increase, and all of them lie between the test's clock readings before and after
+/// the launch; steps 1 to 200 span at least 199 periods and at most the run's wall time
+/// (`summary.json`) with 20 ms to spare; `/links` holds every link sample a step used, read
+/// while the run went.
+#[test]
+fn realtime_launch_recording_runs_on_the_real_clock() {
+    let dir = tempfile::tempdir().unwrap();
+    let (out, file) = (dir.path().join("out"), dir.path().join("rt.mcap"));
+    let steps = 200;
+    let t0 = wall_ns();
+    let o = delaytrack()
+        .args(["launch", "--quiet", "--mode", "realtime", "--period-ms", "2", "--max-late-ticks", "100%"])
+        .args(["--steps", &steps.to_string(), "--record"])
+        .arg(&file)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    let t1 = wall_ns();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let rec = read_mcap(&file);
+    assert_eq!(rec.len(), 7, "every channel, /latency and /links included");
+    check_recording(&rec, &out, 0.0, steps, 6, false);
+    for (topic, t) in &rec {
+        assert!(t.messages.iter().all(|(time, _)| (t0..=t1).contains(time)), "{topic}: a log time off the run");
+    }
+    let s: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("summary.json")).unwrap()).unwrap();
+    let wall = (s["wall_s"].as_f64().unwrap() * 1e9) as u64;
+    let mse = &rec["/mse"].messages;
+    // step 0 is stamped when the supervisor starts (before the start-up handshake), steps
+    // 1..=200 each at the end of its tick
+    let span = mse[steps].0 - mse[1].0;
+    assert!(span >= 199 * 2_000_000, "steps 1..=200, 2 ms apart, in {span} ns");
+    assert!(span <= wall + 20_000_000, "the steps span {span} ns, the run {wall} ns");
+    let links = check_links(&rec, &out, steps as u64);
+    let (first, last) = (links[0].0, links[links.len() - 1].0);
+    assert!(first >= mse[0].0 && last <= t1, "links read from {first} to {last}, steps from {}", mse[0].0);
+}
+
+/// The launcher and every child of a launch started by a test, killed by pid and reaped when the
+/// test ends (also when it fails).
+struct Running {
+    child: Option<std::process::Child>,
+    out: std::path::PathBuf,
+}
+
+impl Running {
+    /// `(name, pid)` of every child that `launch.json` names so far.
+    fn children(&self) -> Vec<(String, i32)> {
+        let Ok(t) = std::fs::read_to_string(self.out.join("launch.json")) else { return Vec::new() };
+        let v: serde_json::Value = serde_json::from_str(&t).unwrap_or_default();
+        let name_pid =
+            |c: &serde_json::Value| (c["name"].as_str().unwrap_or("").to_string(), c["pid"].as_i64().unwrap_or(0));
+        v["children"]
+            .as_array()
+            .map(|a| a.iter().map(name_pid).map(|(n, p)| (n, p as i32)).collect())
+            .unwrap_or_default()
+    }
+}
+
+impl Drop for Running {
+    fn drop(&mut self) {
+        if let Some(mut c) = self.child.take() {
+            let _ = c.kill();
+            let _ = c.wait();
+            for (_, pid) in self.children().into_iter().filter(|&(_, p)| p > 0) {
+                // SAFETY: kill(2) on a pid our (now dead) launcher started.
+                unsafe { libc::kill(pid, libc::SIGKILL) };
+            }
+        }
+    }
+}
+
+/// A recording launch that fails: sensor-node 2 killed by pid (SIGKILL) mid-run. The launch
+/// exits non-zero naming it, and its recording is a whole MCAP file (the reader reads it to its
+/// end without an error) with the steps up to the failure, in increasing log times, and the
+/// link samples that the nodes read before it; no link-time file is left.
+#[test]
+fn failed_launch_leaves_a_recording_the_reader_opens() {
+    use std::time::{Duration, Instant};
+    let dir = tempfile::tempdir().unwrap();
+    let (out, file) = (dir.path().join("out"), dir.path().join("failed.mcap"));
+    let child = delaytrack()
+        .args(["launch", "--quiet", "--mode", "realtime", "--period-ms", "2", "--max-late-ticks", "100%"])
+        .args(["--steps", "30000", "--record"])
+        .arg(&file)
+        .arg("--out")
+        .arg(&out)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut l = Running { child: Some(child), out: out.clone() };
+    let t0 = Instant::now();
+    let victim = loop {
+        let est = std::fs::metadata(out.join("estimates.csv")).map(|m| m.len()).unwrap_or(0);
+        if let Some((_, pid)) = l.children().into_iter().find(|(n, _)| n == "sensor-node 2") {
+            if est > 4096 {
+                break pid;
+            }
+        }
+        assert!(t0.elapsed() < Duration::from_secs(120), "the launch did not get going");
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    // a second of steps in the recording
+    std::thread::sleep(Duration::from_millis(1000));
+    // SAFETY: the pid of a child of our launcher (it runs until the exit beacon of a 60 s run).
+    unsafe { libc::kill(victim, libc::SIGKILL) };
+    let mut c = l.child.take().unwrap();
+    let t1 = Instant::now();
+    while c.try_wait().unwrap().is_none() {
+        if t1.elapsed() > Duration::from_secs(60) {
+            l.child = Some(c);
+            panic!("the launch did not end within 60 s of the kill");
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let o = c.wait_with_output().unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success(), "{err}");
+    assert!(err.contains(&format!("sensor-node 2 (pid {victim})")), "{err}");
+    let rec = read_mcap(&file);
+    let scene = &rec["/scene"].messages;
+    assert!(scene.len() > 100 && scene.len() < 30001, "{} steps recorded", scene.len());
+    for (topic, t) in &rec {
+        assert!(t.messages.windows(2).all(|w| w[0].0 <= w[1].0), "{topic}: log times decrease");
+    }
+    for (k, (_, d)) in rec["/truth"].messages.iter().enumerate() {
+        assert_eq!(json(d)["step"].as_u64(), Some(k as u64), "the steps recorded are 0, 1, ...");
+    }
+    let links = &rec["/links"].messages;
+    assert!(!links.is_empty(), "no link sample recorded");
+    for (_, d) in links {
+        let m = json(d);
+        let u = |k: &str| m[k].as_u64().unwrap();
+        assert!(u("send_ns") <= u("release_ns") && u("release_ns") <= u("read_ns"), "{m}");
+    }
+    assert!(!out.join("link-times").exists(), "the nodes' link-time files were left");
 }

@@ -731,9 +731,9 @@ fn merge_recording(record: &Path, out: &Path, sc: &Scenario, mode: Mode) {
     let files: Vec<PathBuf> = (0..sc.n()).map(|i| link_times::node_file(out, i)).collect();
     let clock = match mode {
         Mode::Lockstep => record_merge::LinkClock::Step { T: sc.system.model.T },
-        Mode::Realtime => record_merge::LinkClock::Wall {
-            offset_ns: crate::io::record::wall_clock_ns() as i128 - mono_ns() as i128,
-        },
+        Mode::Realtime => {
+            record_merge::LinkClock::Wall { offset_ns: crate::io::record::wall_clock_ns() as i128 - mono_ns() as i128 }
+        }
     };
     match record_merge::merge_link_times(record, &files, clock) {
         Ok(m) => {

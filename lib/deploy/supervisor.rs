@@ -121,7 +121,9 @@ impl Supervisor {
         let stream = TrialStream::new(sc, 0);
         let nbrs = (0..n).map(|i| sc.system.graph.neighbors(i).to_vec()).collect();
         let recording = match record {
-            Some(p) => Some(Recording::new(Recorder::to_file(Network::of(sc).with_ellipsoids(sc, K), p)?, sc.system.model.T)),
+            Some(p) => {
+                Some(Recording::new(Recorder::to_file(Network::of(sc).with_ellipsoids(sc, K), p)?, sc.system.model.T))
+            }
             None => None,
         };
         let pending_hops = recording.as_ref().map(|_| VecDeque::new());

@@ -91,17 +91,14 @@ impl Ellipsoid {
     /// R^T` (`R` a rotation, columns the eigenvectors), diameters `2 sigma sqrt(lambda_k)`
     /// along the columns of `R`.
     pub fn of(P: &Matrix3<f64>) -> Ellipsoid {
-        let e = nalgebra::SymmetricEigen::new(P.symmetrize());
+        let e = nalgebra::SymmetricEigen::new(P.symmetric_part());
         let mut R = e.eigenvectors;
         if R.determinant() < 0.0 {
             R.column_mut(2).neg_mut();
         }
         let q = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(R));
         let size = e.eigenvalues.map(|l| 2.0 * ELLIPSOID_SIGMA * l.max(0.0).sqrt());
-        Ellipsoid {
-            size: [size[0], size[1], size[2]],
-            orientation: Quaternion { x: q.i, y: q.j, z: q.k, w: q.w },
-        }
+        Ellipsoid { size: [size[0], size[1], size[2]], orientation: Quaternion { x: q.i, y: q.j, z: q.k, w: q.w } }
     }
 }
 
@@ -342,7 +339,8 @@ impl Recorder {
         if !self.ellipsoids.is_empty() {
             let mut e = entity("ellipsoids");
             for (x, el) in f.xhat.iter().zip(&self.ellipsoids) {
-                let p = Pose { position: Some(Vector3 { x: x[0], y: x[1], z: x[2] }), orientation: Some(el.orientation) };
+                let p =
+                    Pose { position: Some(Vector3 { x: x[0], y: x[1], z: x[2] }), orientation: Some(el.orientation) };
                 let size = Some(Vector3 { x: el.size[0], y: el.size[1], z: el.size[2] });
                 e.spheres.push(SpherePrimitive { pose: Some(p), size, color: Some(color(0.1, 0.4, 1.0, 0.2)) });
             }

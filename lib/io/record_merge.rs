@@ -97,7 +97,7 @@ pub fn links_schema() -> (String, Vec<u8>) {
 
 /// The messages of an MCAP file in file order, as far as it can be read, and whether it was
 /// cut short (or unreadable from the start: then none).
-fn read_messages(bytes: &[u8]) -> (Vec<mcap::Message<'_>>, bool) {
+fn read_messages(bytes: &[u8]) -> (Vec<mcap::Message<'static>>, bool) {
     let Ok(stream) = mcap::MessageStream::new(bytes) else { return (Vec::new(), true) };
     let mut v = Vec::new();
     for m in stream {
@@ -140,9 +140,8 @@ pub fn merge_link_times(path: &Path, link_files: &[PathBuf], clock: LinkClock) -
     });
     let tmp = path.with_extension("mcap.merging");
     let file = std::fs::File::create(&tmp).map_err(|e| OutputError::io(&tmp, e))?;
-    let options = mcap::WriteOptions::new()
-        .compression(None)
-        .library(format!("delaytrack {}", env!("CARGO_PKG_VERSION")));
+    let options =
+        mcap::WriteOptions::new().compression(None).library(format!("delaytrack {}", env!("CARGO_PKG_VERSION")));
     let mut w = options.create(BufWriter::new(file)).map_err(|e| fail(e.to_string()))?;
     let mut next = messages.iter().peekable();
     for (seq, (time, t)) in links.iter().enumerate() {
@@ -177,7 +176,11 @@ mod tests {
     use nalgebra::Vector6;
 
     fn recording(path: &Path, steps: u64) {
-        let net = Network { positions: vec![[0.0; 3], [1.0, 0.0, 0.0]], links: vec![(0, 1, 2), (1, 0, 2)], covariances: Vec::new() };
+        let net = Network {
+            positions: vec![[0.0; 3], [1.0, 0.0, 0.0]],
+            links: vec![(0, 1, 2), (1, 0, 2)],
+            covariances: Vec::new(),
+        };
         let rec = Recorder::to_file(net, path).unwrap();
         let x = Vector6::new(1.0, 2.0, 3.0, 0.1, 0.2, 0.3);
         for k in 0..=steps {
@@ -206,7 +209,15 @@ mod tests {
             let mut w = LinkTimeWriter::create(f).unwrap();
             for m in 1..=497u64 {
                 let (from, to) = (1 - i as u32, i as u32);
-                let t = LinkTime { step: m, tau: 2, send_ns: 100 * m, release_ns: 100 * m + 7, read_ns: 100 * m + 9, from, to };
+                let t = LinkTime {
+                    step: m,
+                    tau: 2,
+                    send_ns: 100 * m,
+                    release_ns: 100 * m + 7,
+                    read_ns: 100 * m + 9,
+                    from,
+                    to,
+                };
                 w.append(&t).unwrap();
             }
             w.flush().unwrap();
