@@ -374,7 +374,10 @@ fn recorded_ellipsoids_are_the_dense_lyapunov_position_covariances() {
     let spheres = &scene.entities.iter().find(|e| e.id == "ellipsoids").expect("an ellipsoids entity").spheres;
     let sc = Scenario::load(None, &Overrides { delays: Some("uniform:3:5".parse().unwrap()), ..Default::default() })
         .unwrap();
-    let text = std::fs::read_to_string(out.join("gains.json")).unwrap();
+    // the gains the run used: scenario.json's `gains` (K_i), read as a gains file
+    let resolved: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("scenario.json")).unwrap()).unwrap();
+    let text = serde_json::json!({ "method": "file", "gains": resolved["gains"] }).to_string();
     let (_, gains) = GainsFile::parse(&text, "gains.json", sc.n()).unwrap();
     let (a, b, rows) = MsePredictor::new(&sc.system).unwrap().augmented_system(&gains).unwrap();
     let (mut sigma, mut a_pow) = (&b * b.transpose(), a.clone());
