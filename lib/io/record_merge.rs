@@ -112,7 +112,6 @@ fn read_messages(bytes: &[u8]) -> (Vec<mcap::Message<'static>>, bool) {
 /// Rewrites the recording `path` with the link times of `link_files` (missing files: none) on
 /// `/links`, in log-time order with the supervisor's messages.
 pub fn merge_link_times(path: &Path, link_files: &[PathBuf], clock: LinkClock) -> Result<Merged, OutputError> {
-    let fail = |msg: String| OutputError::Record { path: path.to_path_buf(), msg };
     let bytes = match std::fs::read(path) {
         Ok(b) => b,
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => Vec::new(),
@@ -139,16 +138,35 @@ pub fn merge_link_times(path: &Path, link_files: &[PathBuf], clock: LinkClock) -
         metadata: Default::default(),
     });
     let tmp = path.with_extension("mcap.merging");
-    let file = std::fs::File::create(&tmp).map_err(|e| OutputError::io(&tmp, e))?;
+    // a merge that fails leaves the recording as it was, and no half-written file beside it
+    if let Err(e) = write_merged(&tmp, &messages, &links, &channel) {
+        let _ = std::fs::remove_file(&tmp);
+        return Err(e);
+    }
+    std::fs::rename(&tmp, path).map_err(|e| OutputError::io(path, e))?;
+    Ok(Merged { messages: messages.len(), links: links.len(), cut, cut_link_files })
+}
+
+/// Writes `messages` and the `links` (on `channel`) merged in log-time order into the new
+/// MCAP file `tmp`, synced to disk.
+fn write_merged(
+    tmp: &Path,
+    messages: &[mcap::Message<'static>],
+    links: &[(u64, LinkTime)],
+    channel: &Arc<mcap::Channel<'static>>,
+) -> Result<(), OutputError> {
+    let fail = |e: mcap::McapError| OutputError::Record { path: tmp.to_path_buf(), msg: e.to_string() };
+    let file = std::fs::File::create(tmp).map_err(|e| OutputError::io(tmp, e))?;
     let options =
         mcap::WriteOptions::new().compression(None).library(format!("delaytrack {}", env!("CARGO_PKG_VERSION")));
-    let mut w = options.create(BufWriter::new(file)).map_err(|e| fail(e.to_string()))?;
+    let mut w = options.create(BufWriter::new(file)).map_err(fail)?;
     let mut next = messages.iter().peekable();
     for (seq, (time, t)) in links.iter().enumerate() {
         while let Some(m) = next.next_if(|m| m.log_time <= *time) {
-            w.write(m).map_err(|e| fail(e.to_string()))?;
+            w.write(m).map_err(fail)?;
         }
-        let data = serde_json::to_vec(&LinkMsg::of(t)).map_err(|e| fail(e.to_string()))?;
+        let data = serde_json::to_vec(&LinkMsg::of(t))
+            .map_err(|e| OutputError::Record { path: tmp.to_path_buf(), msg: e.to_string() })?;
         let m = mcap::Message {
             channel: channel.clone(),
             sequence: seq as u32,
@@ -156,16 +174,15 @@ pub fn merge_link_times(path: &Path, link_files: &[PathBuf], clock: LinkClock) -
             publish_time: *time,
             data: data.into(),
         };
-        w.write(&m).map_err(|e| fail(e.to_string()))?;
+        w.write(&m).map_err(fail)?;
     }
     for m in next {
-        w.write(m).map_err(|e| fail(e.to_string()))?;
+        w.write(m).map_err(fail)?;
     }
-    w.finish().map_err(|e| fail(e.to_string()))?;
-    let file = w.into_inner().into_inner().map_err(|e| OutputError::io(&tmp, e.into_error()))?;
-    file.sync_all().map_err(|e| OutputError::io(&tmp, e))?;
-    std::fs::rename(&tmp, path).map_err(|e| OutputError::io(path, e))?;
-    Ok(Merged { messages: messages.len(), links: links.len(), cut, cut_link_files })
+    w.finish().map_err(fail)?;
+    let file = w.into_inner().into_inner().map_err(|e| OutputError::io(tmp, e.into_error()))?;
+    file.sync_all().map_err(|e| OutputError::io(tmp, e))?;
+    Ok(())
 }
 
 #[cfg(test)]
