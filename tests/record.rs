@@ -23,17 +23,30 @@ struct Topic {
     messages: Vec<(u64, Vec<u8>)>,
 }
 
+/// Reads a recording to its end, and checks it is a whole MCAP file: every record parses, and
+/// its summary section (written last, when the file is closed) is there and counts the
+/// messages read, channel by channel.
 fn read_mcap(path: &Path) -> BTreeMap<String, Topic> {
     let bytes = std::fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
     let mut topics: BTreeMap<String, Topic> = BTreeMap::new();
+    let mut per_channel: BTreeMap<u16, u64> = BTreeMap::new();
     for m in mcap::MessageStream::new(&bytes).unwrap() {
-        let m = m.unwrap();
+        let m = m.unwrap_or_else(|e| panic!("{}: unreadable past a point: {e}", path.display()));
+        *per_channel.entry(m.channel.id).or_default() += 1;
         let t = topics.entry(m.channel.topic.clone()).or_default();
         let s = m.channel.schema.as_ref().expect("every channel has a schema");
         t.schema = (s.name.clone(), s.encoding.clone());
         t.encoding = m.channel.message_encoding.clone();
         t.messages.push((m.log_time, m.data.into_owned()));
     }
+    let summary = mcap::Summary::read(&bytes)
+        .unwrap_or_else(|e| panic!("{}: summary: {e}", path.display()))
+        .unwrap_or_else(|| panic!("{}: no summary section (not closed)", path.display()));
+    let stats = summary.stats.unwrap_or_else(|| panic!("{}: no statistics", path.display()));
+    assert_eq!(stats.message_count, per_channel.values().sum::<u64>(), "{}: messages", path.display());
+    let counted: BTreeMap<u16, u64> =
+        stats.channel_message_counts.iter().map(|(c, n)| (*c, *n)).filter(|(_, n)| *n > 0).collect();
+    assert_eq!(counted, per_channel, "{}: messages per channel", path.display());
     topics
 }
 
@@ -221,6 +234,33 @@ fn check_links(rec: &BTreeMap<String, Topic>, out: &Path, steps: u64) -> Vec<(u6
     links
 }
 
+/// `/links` of a lock-step launch against the supervisor's own record of every estimate
+/// (`/latency`, written by another process from the estimates it received): a sample's send time
+/// is its sender's publish time of the estimate of its stamp `m`, bit for bit; the step that uses
+/// it is `tau_ij + 1` steps after its stamp, `tau_ij` from `scenario.json` (its log time, in
+/// steps, minus its stamp); and the receiving node had read it before it published the estimate
+/// of that step (`read_ns` before the receiver's send time of step `m + 1 + tau_ij`).
+fn check_links_against_latency(rec: &BTreeMap<String, Topic>, out: &Path, steps: u64) {
+    let (period, taus) = links_of(out);
+    // sent[k][i]: sensor i's publish time of its estimate of step k (k = 1..=steps)
+    let mut sent: Vec<Vec<u64>> = vec![Vec::new()];
+    for (_, d) in &rec["/latency"].messages {
+        let m = json(d);
+        assert_eq!(m["step"].as_u64(), Some(sent.len() as u64));
+        sent.push(m["send_ns"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap()).collect());
+    }
+    assert_eq!(sent.len() as u64, steps + 1);
+    for (time, m) in rec["/links"].messages.iter().map(|(t, d)| (*t, json(d))) {
+        let u = |k: &str| m[k].as_u64().unwrap();
+        let (stamp, i, j) = (u("step"), u("to") as usize, u("from") as usize);
+        let tau = taus[&(i as u64, j as u64)];
+        let used = (time as f64 / (period * 1e9)).round() as u64;
+        assert_eq!(used, stamp + tau + 1, "used at step {used}, stamp {stamp}, the link's delay {tau}: {m}");
+        assert_eq!(u("send_ns"), sent[stamp as usize][j], "the send time is not the sender's of step {stamp}: {m}");
+        assert!(u("read_ns") <= sent[used as usize][i], "read after the receiver's step {used}: {m}");
+    }
+}
+
 /// The FDI states of every step of a recording, `fdi[k][i]`.
 fn fdi_states(rec: &BTreeMap<String, Topic>) -> Vec<Vec<String>> {
     rec["/errors"]
@@ -310,6 +350,7 @@ fn launch_recording_matches_the_launch_files_and_it_still_verifies() {
     for (time, m) in check_links(&rec, &out, steps as u64) {
         assert_eq!(time, (m["arrival_step"].as_f64().unwrap() * period * 1e9).round() as u64, "{m}");
     }
+    check_links_against_latency(&rec, &out, steps as u64);
     assert!(!out.join("link-times").exists(), "the nodes' link-time files were left");
     for (k, (_, d)) in rec["/latency"].messages.iter().enumerate() {
         let m = json(d);
@@ -414,7 +455,7 @@ fn wall_ns() -> u64 {
 /// channel's increase, and all of them lie between the test's clock readings before and after
 /// the launch; steps 1 to 200 span at least 199 periods and at most the run's wall time
 /// (`summary.json`) with 20 ms to spare; `/links` holds every link sample a step used, read
-/// while the run went.
+/// while the run went, each released by the emulator at least `tau_ij` periods after its send.
 #[test]
 fn realtime_launch_recording_runs_on_the_real_clock() {
     let dir = tempfile::tempdir().unwrap();
@@ -446,6 +487,11 @@ fn realtime_launch_recording_runs_on_the_real_clock() {
     assert!(span >= 199 * 2_000_000, "steps 1..=200, 2 ms apart, in {span} ns");
     assert!(span <= wall + 20_000_000, "the steps span {span} ns, the run {wall} ns");
     let links = check_links(&rec, &out, steps as u64);
+    // real time: the emulator holds a sample tau_ij periods after its send time
+    for (_, m) in &links {
+        let u = |k: &str| m[k].as_u64().unwrap();
+        assert!(u("release_ns") - u("send_ns") >= u("tau") * 2_000_000, "released before tau periods: {m}");
+    }
     let (first, last) = (links[0].0, links[links.len() - 1].0);
     assert!(first >= mse[0].0 && last <= t1, "links read from {first} to {last}, steps from {}", mse[0].0);
 }
@@ -548,5 +594,56 @@ fn failed_launch_leaves_a_recording_the_reader_opens() {
         let u = |k: &str| m[k].as_u64().unwrap();
         assert!(u("send_ns") <= u("release_ns") && u("release_ns") <= u("read_ns"), "{m}");
     }
+    assert!(!out.join("link-times").exists(), "the nodes' link-time files were left");
+}
+
+/// A folder of role programs for `launch --bin-dir`: the real sensor-node and link-emulator, and
+/// a supervisor that is the real one run with another seed than the launcher's (as a stale or
+/// foreign supervisor program would): the run completes, and its files differ from the
+/// in-process run of the launcher's scenario.
+fn foreign_supervisor_bin_dir(dir: &Path) -> std::path::PathBuf {
+    use std::os::unix::fs::PermissionsExt;
+    let bin = dir.join("bin");
+    std::fs::create_dir_all(&bin).unwrap();
+    std::os::unix::fs::symlink(env!("CARGO_BIN_EXE_sensor-node"), bin.join("sensor-node")).unwrap();
+    std::os::unix::fs::symlink(env!("CARGO_BIN_EXE_link-emulator"), bin.join("link-emulator")).unwrap();
+    // exec: the supervisor stays the launcher's child (it checks its parent)
+    let script = format!("#!/bin/sh\nexec \"{}\" \"$@\" --seed 7\n", env!("CARGO_BIN_EXE_supervisor"));
+    let sup = bin.join("supervisor");
+    std::fs::write(&sup, script).unwrap();
+    std::fs::set_permissions(&sup, std::fs::Permissions::from_mode(0o755)).unwrap();
+    bin
+}
+
+/// A lock-step recording launch that fails its byte-for-byte comparison (its supervisor ran
+/// another seed): it exits 3 naming the files that differ, and its recording is still whole
+/// (read to its end, summary included) and complete: every channel, every step, as the
+/// launch's own files have them bit for bit, and every link sample of the run on `/links`.
+#[test]
+fn a_launch_that_fails_its_comparison_exits_3_and_leaves_a_whole_recording() {
+    let dir = tempfile::tempdir().unwrap();
+    let (out, file) = (dir.path().join("out"), dir.path().join("different.mcap"));
+    let bin = foreign_supervisor_bin_dir(dir.path());
+    let steps = 300;
+    let o = delaytrack()
+        .args(["launch", "--quiet", "--steps", &steps.to_string(), "--bin-dir"])
+        .arg(&bin)
+        .arg("--record")
+        .arg(&file)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(3), "{err}");
+    assert!(err.contains("differ from the in-process run: estimates.csv"), "{err}");
+    let lj: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("launch.json")).unwrap()).unwrap();
+    assert_eq!(lj["verification"]["identical"], false, "{lj}");
+    let rec = read_mcap(&file);
+    assert_eq!(rec.len(), 7, "every channel, /latency and /links included");
+    // the recording is the run's (the foreign supervisor's files), not the in-process run's
+    check_recording(&rec, &out, 0.0, steps, 6, true);
+    check_links(&rec, &out, steps as u64);
+    check_links_against_latency(&rec, &out, steps as u64);
     assert!(!out.join("link-times").exists(), "the nodes' link-time files were left");
 }
