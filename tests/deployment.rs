@@ -587,6 +587,102 @@ fn a_lockstep_run_longer_than_the_row_queue_with_a_1_s_timeout_matches_simulate(
     l.assert_clean();
 }
 
+/// The stop contract: a stop signal ends a launch within 0.5 s whatever it is doing. Read
+/// from the launch's own report (`stop_latency_s` in launch.json, from the signal's arrival in
+/// the launcher to the status written after the last child is reaped), not from the test's
+/// clock; the 0.5 s are the contract's, a responsiveness bound, not a measured speed.
+const STOP_CONTRACT_S: f64 = 0.5;
+
+fn assert_stopped_within_the_contract(l: &Launch, o: &Output, sig: &str) {
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(128 + if sig == "SIGINT" { libc::SIGINT } else { libc::SIGTERM }), "{err}");
+    assert_eq!(err.trim().lines().count(), 1, "{err}");
+    assert!(err.contains(&format!("stopped by {sig}")) && err.contains("s after the signal"), "{err}");
+    let info = l.info();
+    assert_eq!(info["status"], format!("stopped: {sig}"));
+    let took = info["stop_latency_s"].as_f64().unwrap_or_else(|| panic!("no stop_latency_s in {info}"));
+    assert!(took < STOP_CONTRACT_S, "the launch ended {took} s after {sig}: {info}");
+}
+
+/// SIGINT to the launcher of a long lock-step run while the supervisor's writer thread is
+/// writing rows (estimates.csv past 2 MB and growing): the run ends within the stop contract,
+/// exit 130, and what was written is whole rows: every file ends with a line break and
+/// estimates.csv holds only steps whose truth row was written (the writer flushed its queue).
+#[test]
+fn sigint_while_rows_are_written_ends_the_run_within_half_a_second() {
+    let r = reference(Some("zero"));
+    let gains = r.gains.display().to_string();
+    let mut l = Launch::start(&["--steps", "10000000", "--delays", "zero", "--gains", &gains]);
+    l.wait_running("supervisor");
+    let est = l.out.join("estimates.csv");
+    let t0 = Instant::now();
+    while std::fs::metadata(&est).map(|m| m.len()).unwrap_or(0) < 2 << 20 {
+        assert!(t0.elapsed() < Duration::from_secs(120), "estimates.csv did not reach 2 MB");
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    signal(l.pid(), libc::SIGINT);
+    let o = l.finish(Duration::from_secs(10));
+    assert_stopped_within_the_contract(&l, &o, "SIGINT");
+    assert!(!l.out.join("summary.json").exists(), "a stopped run has no summary.json");
+    let last_step = |f: &str| {
+        let text = std::fs::read(l.out.join(f)).unwrap();
+        assert_eq!(text.last(), Some(&b'\n'), "{f} ends inside a row");
+        let line = text[..text.len() - 1].rsplit(|&c| c == b'\n').next().unwrap();
+        let line = String::from_utf8_lossy(line).to_string();
+        line.split(',').nth(1).unwrap().parse::<u64>().unwrap_or_else(|_| panic!("{f}: last row {line}"))
+    };
+    let (e, t) = (last_step("estimates.csv"), last_step("truth.csv"));
+    assert!(e > 1000 && e <= t, "estimates up to step {e}, truth up to step {t}");
+    last_step("measurements.csv");
+    l.assert_clean();
+}
+
+/// SIGINT while the launcher compares the deployment with the in-process run (its supervisor
+/// ran 20 steps, the in-process run has 10^6 to go, so the comparison is long): the launch
+/// ends within the stop contract, exit 130, says the files are not verified, and leaves no
+/// in-process run's folder behind.
+#[test]
+fn sigint_during_the_comparison_with_the_in_process_run_ends_it_within_half_a_second() {
+    use std::os::unix::fs::PermissionsExt;
+    let r = reference(Some("zero"));
+    let gains = r.gains.display().to_string();
+    let dir = tempfile::tempdir().unwrap();
+    let bin = dir.path().join("bin");
+    std::fs::create_dir_all(&bin).unwrap();
+    std::os::unix::fs::symlink(env!("CARGO_BIN_EXE_sensor-node"), bin.join("sensor-node")).unwrap();
+    std::os::unix::fs::symlink(env!("CARGO_BIN_EXE_link-emulator"), bin.join("link-emulator")).unwrap();
+    // the deployment stops after 20 steps (the stop beacon names its last step); the launcher
+    // compares with its own scenario's 10^6
+    let script = format!("#!/bin/sh\nexec \"{}\" \"$@\" --steps 20\n", env!("CARGO_BIN_EXE_supervisor"));
+    std::fs::write(bin.join("supervisor"), script).unwrap();
+    std::fs::set_permissions(bin.join("supervisor"), std::fs::Permissions::from_mode(0o755)).unwrap();
+    let b = bin.display().to_string();
+    let out = dir.path().join("launch");
+    let mut l = Launch::start_at(
+        tempfile::tempdir().unwrap(),
+        out.clone(),
+        &["--steps", "1000000", "--delays", "zero", "--gains", &gains, "--bin-dir", &b],
+    );
+    let verify_dir = || {
+        std::fs::read_dir(dir.path())
+            .unwrap()
+            .flatten()
+            .any(|e| e.file_name().to_string_lossy().starts_with(delaytrack::deploy::launch::VERIFY_DIR_PREFIX))
+    };
+    let t0 = Instant::now();
+    while !verify_dir() {
+        assert!(t0.elapsed() < Duration::from_secs(120), "the comparison did not start");
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    signal(l.pid(), libc::SIGINT);
+    let o = l.finish(Duration::from_secs(10));
+    assert_stopped_within_the_contract(&l, &o, "SIGINT");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("during the in-process run of the comparison") && err.contains("not verified"), "{err}");
+    assert!(!verify_dir(), "the in-process run's folder was left");
+    l.assert_clean();
+}
+
 /// A folder of role programs for `launch --bin-dir`: the real sensor-node and link-emulator,
 /// and a supervisor that is the real one run with another seed than the launcher's (as a
 /// stale or foreign supervisor program would): the run completes, with other truth,

@@ -333,6 +333,7 @@ fn run_whole_trials(
     });
     let mut trial0 = None;
     for done in chunks {
+        stop_point()?;
         for (trial, inputs, xhat, status) in done? {
             let mse_k = simulation::mse_per_step(&inputs.truth, &xhat);
             if let Some(w) = fdi_csv.as_mut() {
@@ -446,6 +447,15 @@ impl<'a> TrialCursor<'a> {
     }
 }
 
+/// Ends the run when this process was asked to stop ([`crate::run::progress::request_stop`]:
+/// the launcher's stop signal during its comparison with this run), between blocks of steps.
+fn stop_point() -> Result<(), CommandError> {
+    match crate::run::progress::stop_requested() {
+        true => Err(CommandError::Failed("the in-process run was stopped by a stop request".into())),
+        false => Ok(()),
+    }
+}
+
 /// Steps every trial of a group takes before the group's squared errors are summed.
 const STREAM_BLOCK: u64 = 256;
 
@@ -485,6 +495,7 @@ fn stream_trials(
         mse.add(0, mse_0.into_iter())?;
         let mut k = 1;
         while k <= sc.steps {
+            stop_point()?;
             let n = STREAM_BLOCK.min(sc.steps + 1 - k);
             let block: Vec<Vec<f64>> = cursors.par_iter_mut().map(|c| c.advance(n)).collect::<Result<_, _>>()?;
             for j in 0..n {

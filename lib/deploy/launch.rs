@@ -474,6 +474,15 @@ pub struct LaunchJson {
     /// `running`, `ok`, `different: FILES`, `late: ...`, `failed: ...` or `stopped: ...`.
     pub status: String,
     pub verification: Option<Verification>,
+    /// A launch stopped by a signal: seconds from the first stop signal to the writing of this
+    /// status (every child reaped, or the comparison with the in-process run abandoned).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub stop_latency_s: Option<f64>,
+}
+
+/// [`LaunchJson::stop_latency_s`] for a launch whose status is `status`.
+fn stop_latency(status: &str) -> Option<f64> {
+    status.starts_with("stopped").then(lifecycle::since_stop_signal_s).flatten()
 }
 
 /// What a reader of `launch.json` can tell about the launch.
@@ -691,6 +700,7 @@ fn launch_any(o: &LaunchOptions, target: Option<&DomainTarget>) -> Result<Domain
         boot_id: lifecycle::boot_id(),
         root_path: cfg.global.root_path().to_string(),
         children: children.clone(),
+        stop_latency_s: stop_latency(&s),
         status: s,
         verification: v,
     };
@@ -702,7 +712,20 @@ fn launch_any(o: &LaunchOptions, target: Option<&DomainTarget>) -> Result<Domain
     let has_supervisor = domain.as_ref().is_none_or(|d| d.has_supervisor());
     let summary = if has_supervisor { Some(read_summary(&out)?) } else { None };
     let verification = match (&o.verify, has_supervisor) {
-        (Some(v), true) => Some(verify(v, &sc, gains, &out, external_tolerance(&o.args))?),
+        (Some(v), true) => match verify(v, &sc, gains, &out, external_tolerance(&o.args)) {
+            Ok(v) => Some(v),
+            Err(IpcError::Stopped(what, code)) => {
+                let s = signal_name(code - 128);
+                output::write_json(&out.join("launch.json"), &status(format!("stopped: {s}"), None))?;
+                let after = lifecycle::since_stop_signal_s().map(|t| format!(" ({t:.2} s after the signal)")).unwrap_or_default();
+                let msg = format!(
+                    "launch {prefix} stopped by {s} during {what}{after}: every process had ended, {shm}; the deployment's files are complete in {}, not verified",
+                    out.display()
+                );
+                return Err(IpcError::Stopped(msg, code));
+            }
+            Err(e) => return Err(e),
+        },
         _ => None,
     };
     let verdict = Verdict::of(verification.as_ref(), summary.as_ref(), o.args.max_late_ticks);
@@ -816,16 +839,22 @@ fn verify(
 ) -> Result<Verification, IpcError> {
     let parent = out.parent().unwrap_or(out);
     let tmp = tempfile::Builder::new()
-        .prefix(".delaytrack-verify-")
+        .prefix(VERIFY_DIR_PREFIX)
         .tempdir_in(parent)
         .map_err(|e| IpcError::io(parent, e))?;
-    (v.0)(sc, gains, tmp.path())?;
+    in_process(v, sc, gains, tmp.path())?;
     let mut files = Vec::new();
     // with FDI the supervisor also writes fdi.csv from the tests the estimates carry
     let fdi = sc.fdi.enabled.then_some("fdi.csv");
     for f in SHARED_FILES.into_iter().chain(fdi) {
         let (a, b) = (out.join(f), tmp.path().join(f));
-        let (bytes, first_difference) = output::compare_files(&a, &b)?;
+        let (bytes, first_difference) = match output::compare_files(&a, &b) {
+            Ok(r) => r,
+            Err(_) if stop_signal().is_some() => {
+                return Err(IpcError::Stopped("the comparison of the files".into(), 128 + stop_signal().unwrap_or(0)))
+            }
+            Err(e) => return Err(e.into()),
+        };
         let max_abs_difference = match (tolerance, first_difference) {
             (Some(_), Some(_)) if f.ends_with(".csv") => {
                 Some(output::max_numeric_difference(&a, &b)?.unwrap_or(f64::INFINITY))
@@ -839,6 +868,44 @@ fn verify(
     }
     let within = tolerance.map(|t| files.iter().all(|f| f.max_abs_difference.is_some_and(|d| d <= t)));
     Ok(Verification { identical: files.iter().all(|f| f.identical), files, tolerance, within_tolerance: within })
+}
+
+/// The prefix of the folder (beside the output folder) the in-process run of the comparison
+/// writes into; removed when the comparison ends.
+pub const VERIFY_DIR_PREFIX: &str = ".delaytrack-verify-";
+
+/// How long a stopped in-process run is waited for (it stops at its next block of steps).
+const STOP_JOIN: Duration = Duration::from_millis(250);
+
+/// Runs the in-process run of the comparison into `dir` on a thread of its own, so that a stop
+/// signal ends the launch at once, whatever the run's length: the signal also asks the run to
+/// stop ([`crate::run::progress::request_stop`]), which it does at its next block of steps, and
+/// it is waited for at most [`STOP_JOIN`] (a run that holds its trials whole, with fault
+/// detection's comparison, stops only between trials: it is left to the process's exit).
+fn in_process(v: &Verifier, sc: &Scenario, gains: ResolvedGains, dir: &Path) -> Result<(), IpcError> {
+    let (f, sc, dir) = (v.0.clone(), sc.clone(), dir.to_path_buf());
+    let run = std::thread::Builder::new()
+        .name("in-process run".into())
+        .spawn(move || f(&sc, gains, &dir))
+        .map_err(|e| IpcError::io(Path::new("the in-process run's thread"), e))?;
+    let stopped = |s: i32| IpcError::Stopped("the in-process run of the comparison".into(), 128 + s);
+    loop {
+        if run.is_finished() {
+            let r = run.join().unwrap_or_else(|_| Err(IpcError::Child("the in-process run panicked".into())));
+            return match stop_signal() {
+                Some(s) if r.is_err() => Err(stopped(s)),
+                _ => r,
+            };
+        }
+        if let Some(s) = stop_signal() {
+            let t0 = Instant::now();
+            while !run.is_finished() && t0.elapsed() < STOP_JOIN {
+                std::thread::sleep(Duration::from_millis(2));
+            }
+            return Err(stopped(s));
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
 }
 
 /// One child process of a launch.
@@ -1083,6 +1150,7 @@ fn run_children(
         boot_id: boot_id.clone(),
         root_path: cfg.global.root_path().to_string(),
         children: children.clone(),
+        stop_latency_s: stop_latency(&status),
         status,
         verification: None,
     };
@@ -1281,8 +1349,9 @@ fn end_of_run(
             Err(IpcError::Child(msg))
         }
         Some(Ending::Stopped(s)) => {
+            let after = lifecycle::since_stop_signal_s().map(|t| format!(" ({t:.2} s after the signal)")).unwrap_or_default();
             let msg = format!(
-                "launch {prefix} stopped by {} after {elapsed:.2} s: {} processes stopped and reaped",
+                "launch {prefix} stopped by {} after {elapsed:.2} s: {} processes stopped and reaped{after}",
                 signal_name(s),
                 children.len(),
             );

@@ -12,7 +12,7 @@
 //!   notification never made the fd readable) is counted ([`Waiter::recovered`]) and logged;
 //!   [`super::services::settle`] is what keeps that count at zero.
 
-use std::sync::atomic::{AtomicI32, Ordering};
+use std::sync::atomic::{AtomicI32, AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
 use iceoryx2::prelude::*;
@@ -26,8 +26,23 @@ use super::{Ctx, IpcError};
 /// The stop signal received, 0 for none.
 static STOP: AtomicI32 = AtomicI32::new(0);
 
+/// When the first stop signal came ([`mono_ns`]), 0 for none.
+static STOP_AT_NS: AtomicU64 = AtomicU64::new(0);
+
 fn on_stop_signal(s: FetchableSignal) {
+    // the first signal's time (clock_gettime is async-signal-safe)
+    let _ = STOP_AT_NS.compare_exchange(0, mono_ns(), Ordering::SeqCst, Ordering::SeqCst);
     STOP.store(s as i32, Ordering::SeqCst);
+    crate::run::progress::request_stop();
+}
+
+/// Seconds since the first stop signal came, if one came: how long the process took to end
+/// what it was doing (a launch stopped by a signal reports it in `launch.json`).
+pub fn since_stop_signal_s() -> Option<f64> {
+    match STOP_AT_NS.load(Ordering::SeqCst) {
+        0 => None,
+        t => Some(mono_ns().saturating_sub(t) as f64 / 1e9),
+    }
 }
 
 /// Registers SIGINT, SIGTERM and SIGHUP as stop requests for the whole process (idempotent).

@@ -296,7 +296,8 @@ pub struct FirstDifference {
 
 /// Compares the files `a` and `b` byte for byte in blocks, in constant memory whatever their
 /// length: `a`'s length and, unless they are the same bytes, where they first differ (a file
-/// that is a prefix of the other differs at the shorter one's end).
+/// that is a prefix of the other differs at the shorter one's end). A stop request
+/// ([`crate::run::progress::request_stop`]) ends it between two blocks with an interrupted read.
 pub fn compare_files(a: &Path, b: &Path) -> Result<(u64, Option<FirstDifference>), OutputError> {
     use std::io::Read;
     const BLOCK: usize = 1 << 16;
@@ -305,6 +306,10 @@ pub fn compare_files(a: &Path, b: &Path) -> Result<(u64, Option<FirstDifference>
     let (mut ba, mut bb) = (vec![0u8; BLOCK], vec![0u8; BLOCK]);
     let (mut offset, mut line, mut first) = (0u64, 1u64, None);
     loop {
+        if crate::run::progress::stop_requested() {
+            let e = std::io::Error::new(std::io::ErrorKind::Interrupted, "comparison stopped by a stop request");
+            return Err(io(a)(e));
+        }
         let na = read_full(&mut fa, &mut ba).map_err(io(a))?;
         let nb = read_full(&mut fb, &mut bb).map_err(io(b))?;
         if first.is_none() {

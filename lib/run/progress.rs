@@ -25,6 +25,21 @@ static ACTIVE: Mutex<Vec<WeakProgressBar>> = Mutex::new(Vec::new());
 /// The last [`Ui::note`]: what the heartbeat names while no bar runs.
 static LAST_NOTE: Mutex<Option<String>> = Mutex::new(None);
 
+/// A stop request for the long in-process runs ([`request_stop`]), read between blocks of steps.
+static STOP_REQUESTED: AtomicBool = AtomicBool::new(false);
+
+/// Asks the long in-process runs of this process to stop at their next block of steps: the
+/// launcher's stop handler calls it, so a stop signal during its comparison with the in-process
+/// run ends that run too. Async-signal-safe (one atomic store).
+pub fn request_stop() {
+    STOP_REQUESTED.store(true, Ordering::SeqCst);
+}
+
+/// Whether [`request_stop`] was called.
+pub fn stop_requested() -> bool {
+    STOP_REQUESTED.load(Ordering::Relaxed)
+}
+
 /// Terminal presentation: progress bars on a terminal, progress lines without one
 /// ([`Ui::heartbeat`]), nothing with `--quiet`.
 #[derive(Debug, Clone, Copy)]
