@@ -683,6 +683,56 @@ fn sigint_during_the_comparison_with_the_in_process_run_ends_it_within_half_a_se
     l.assert_clean();
 }
 
+/// SIGINT while the launcher designs the gains (`--gain tuned`: seconds of
+/// CPU that look at no signal, before any child exists): the launcher ends at once, exit 130,
+/// one line saying no process was started, no launch.json. The bound is the test's own clock
+/// and generous (2 s against the design's several seconds): a responsiveness contract.
+#[test]
+fn sigint_while_the_gains_are_designed_ends_the_launch_at_once() {
+    use std::io::BufRead;
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("launch");
+    let child = delaytrack()
+        .env("DELAYTRACK_PROGRESS_INTERVAL_MS", "20")
+        .args(["launch", "--steps", "1000", "--gain", "tuned", "--out"])
+        .arg(&out)
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut l = Launch { child: Some(child), out: out.clone(), _dir: dir };
+    let stderr = l.child.as_mut().unwrap().stderr.take().unwrap();
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        for line in std::io::BufReader::new(stderr).lines().map_while(Result::ok) {
+            let _ = tx.send(line);
+        }
+    });
+    let t0 = Instant::now();
+    loop {
+        let line = rx.recv_timeout(Duration::from_secs(60)).expect("no progress line naming the gains' design");
+        if line.contains("tuning gains") {
+            break;
+        }
+        assert!(t0.elapsed() < Duration::from_secs(60), "no progress line naming the gains' design");
+    }
+    let t1 = Instant::now();
+    signal(l.pid(), libc::SIGINT);
+    let o = l.finish(Duration::from_secs(10));
+    let took = t1.elapsed();
+    assert_eq!(o.status.code(), Some(130), "{o:?}");
+    assert!(took < Duration::from_secs(2), "the launch ended {took:?} after SIGINT");
+    let mut rest = Vec::new();
+    while let Ok(line) = rx.recv_timeout(Duration::from_secs(5)) {
+        if !line.starts_with("delaytrack launch:") {
+            rest.push(line);
+        }
+    }
+    assert_eq!(rest.len(), 1, "{rest:?}");
+    assert!(rest[0].contains("stopped by SIGINT while preparing") && rest[0].contains("no process was started"), "{rest:?}");
+    assert!(!out.join("launch.json").exists());
+}
+
 /// A folder of role programs for `launch --bin-dir`: the real sensor-node and link-emulator,
 /// and a supervisor that is the real one run with another seed than the launcher's (as a
 /// stale or foreign supervisor program would): the run completes, with other truth,

@@ -602,6 +602,7 @@ fn check_listen_free(dom: &super::domain::Domain) -> Result<(), IpcError> {
 
 fn launch_any(o: &LaunchOptions, target: Option<&DomainTarget>) -> Result<DomainReport, IpcError> {
     install_stop_handler();
+    let preparing = Preparing::watch();
     let base = base_config(o.args.iox_config.as_deref())?;
     check_root_safety(&base_root(&base))?;
     sweep_before(&base);
@@ -665,6 +666,7 @@ fn launch_any(o: &LaunchOptions, target: Option<&DomainTarget>) -> Result<Domain
     };
     super::external::write_node_files(&out, &sc, &gains.K, &o.args.external_node, &facts, &specs)?;
 
+    preparing.done();
     let result = (|| {
         // the launcher's own node creates the global management segment, which iceoryx2 makes
         // 0666: make it owner-only before any child exists
@@ -732,6 +734,62 @@ fn launch_any(o: &LaunchOptions, target: Option<&DomainTarget>) -> Result<Domain
     output::write_json(&out.join("launch.json"), &status(verdict.status(), verification.clone()))?;
     let host = domain.map(|d| d.name().to_string()).unwrap_or_default();
     Ok(DomainReport { prefix, host, summary, out, children, verification, verdict, max_late: o.args.max_late_ticks })
+}
+
+/// The launcher's preparation (the scenario, the gains' design, which can take seconds and
+/// looks at no signal, the output folder), watched by a thread of its own until [`Self::done`]
+/// or dropped: a stop signal then ends the launcher at once, exit 128 + signal, with one line,
+/// since nothing needs cleaning up yet (no child, no shared memory of this launch). `done`
+/// takes the watch's lock, so the launch goes on to create its shared memory only once the
+/// watch can no longer end the process.
+struct Preparing {
+    done: Arc<std::sync::Mutex<bool>>,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+impl Preparing {
+    fn watch() -> Self {
+        let done = Arc::new(std::sync::Mutex::new(false));
+        let d = done.clone();
+        let thread = std::thread::Builder::new()
+            .name("launch-preparing".into())
+            .spawn(move || loop {
+                {
+                    let finished = d.lock().unwrap_or_else(|e| e.into_inner());
+                    if *finished {
+                        return;
+                    }
+                    if let Some(s) = stop_signal() {
+                        let after = lifecycle::since_stop_signal_s().unwrap_or(0.0);
+                        eprintln!(
+                            "launch stopped by {} while preparing (the scenario, the gains, the output folder), {after:.2} s after the signal: no process was started",
+                            signal_name(s)
+                        );
+                        std::process::exit(128 + s);
+                    }
+                }
+                std::thread::sleep(Duration::from_millis(10));
+            })
+            .ok();
+        Preparing { done, thread }
+    }
+
+    fn done(mut self) {
+        self.finish();
+    }
+
+    fn finish(&mut self) {
+        *self.done.lock().unwrap_or_else(|e| e.into_inner()) = true;
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+impl Drop for Preparing {
+    fn drop(&mut self) {
+        self.finish();
+    }
 }
 
 /// Removes the shared memory of earlier launches that are gone, before a launch.
