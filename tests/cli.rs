@@ -241,6 +241,13 @@ fn bench_cases_print_one_json_line_each_and_leave_no_shared_memory() {
         assert_eq!(v["rounds"], 200);
         let (p50, p99) = (v["p50_us"].as_f64().unwrap(), v["p99_us"].as_f64().unwrap());
         assert!(p50 > 0.0 && p50 <= p99, "{v}");
+        // both sides' CPU over the measured rounds was read (the peer's from its last pong)
+        let cpu = &v["cpu_us_per_round_trip"];
+        for side in ["pinger", "peer"] {
+            let c = cpu[side].as_f64().unwrap();
+            assert!(c.is_finite() && c > 0.0, "{side}: {v}");
+        }
+        assert!(v["cpu_us_per_wakeup"].as_f64().unwrap() > 0.0, "{v}");
     }
     let t = lines.iter().find(|v| v["case"] == "timer-floor").unwrap();
     // 0.2 s at 1 ms: 200 periods, read in at most 200 wake-ups (fewer when a loaded machine

@@ -653,7 +653,10 @@ fn sigint_during_the_comparison_with_the_in_process_run_ends_it_within_half_a_se
     std::os::unix::fs::symlink(env!("CARGO_BIN_EXE_link-emulator"), bin.join("link-emulator")).unwrap();
     // the deployment stops after 20 steps (the stop beacon names its last step); the launcher
     // compares with its own scenario's 10^6
-    let script = format!("#!/bin/sh\nexec \"{}\" \"$@\" --steps 20\n", env!("CARGO_BIN_EXE_supervisor"));
+    let script = format!(
+        "#!/bin/bash\nargs=(); prev=\nfor a in \"$@\"; do if [ \"$prev\" = --steps ]; then args+=(20); else args+=(\"$a\"); fi; prev=$a; done\nexec \"{}\" \"${{args[@]}}\"\n",
+        env!("CARGO_BIN_EXE_supervisor")
+    );
     std::fs::write(bin.join("supervisor"), script).unwrap();
     std::fs::set_permissions(bin.join("supervisor"), std::fs::Permissions::from_mode(0o755)).unwrap();
     let b = bin.display().to_string();
@@ -729,7 +732,10 @@ fn sigint_while_the_gains_are_designed_ends_the_launch_at_once() {
         }
     }
     assert_eq!(rest.len(), 1, "{rest:?}");
-    assert!(rest[0].contains("stopped by SIGINT while preparing") && rest[0].contains("no process was started"), "{rest:?}");
+    assert!(
+        rest[0].contains("stopped by SIGINT while preparing") && rest[0].contains("no process was started"),
+        "{rest:?}"
+    );
     assert!(!out.join("launch.json").exists());
 }
 

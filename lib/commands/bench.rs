@@ -318,20 +318,24 @@ pub fn run_cases(
     let fail = |e: crate::deploy::IpcError| CommandError::Failed(e.to_string());
     let cpus = crate::deploy::sched::allowed_cpus();
     let mut floor_p50_us: Option<f64> = None;
+    let mut floor_cpu_us: Option<f64> = None;
     if has(Case::IpcFloor) || has(Case::Deploy) {
         let cross = (cpus.len() >= 2).then(|| [cpus[0], cpus[1]]);
         let payloads: &[&str] = if has(Case::IpcFloor) { &crate::deploy::floor::FLOOR_PAYLOADS } else { &["estimate"] };
         for &p in payloads {
             for place in [cross, Some([cpus[0], cpus[0]])].into_iter().flatten() {
                 let f = crate::deploy::floor::ipc_floor(p, place, o.ipc_rounds).map_err(fail)?;
-                if p == "estimate" && f.placement == "cross-core" {
+                if p == "estimate" && (f.placement == "cross-core" || floor_p50_us.is_none()) {
                     floor_p50_us = Some(f.one_way.p50_us);
+                    floor_cpu_us = Some(f.cpu_us_per_wakeup);
                 }
                 emit(json!({
                     "case": "ipc-floor", "payload": f.payload, "payload_bytes": f.payload_bytes,
                     "placement": f.placement, "cpus": f.cpus, "rounds": f.rounds,
                     "p50_us": f.one_way.p50_us, "p99_us": f.one_way.p99_us, "max_us": f.one_way.max_us,
-                    "round_trip_p50_us": f.round_trip.p50_us, "ratio_to_floor": 1.0,
+                    "round_trip_p50_us": f.round_trip.p50_us,
+                    "cpu_us_per_round_trip": { "pinger": f.cpu_us_per_round_trip.pinger, "peer": f.cpu_us_per_round_trip.peer },
+                    "cpu_us_per_wakeup": f.cpu_us_per_wakeup, "ratio_to_floor": 1.0,
                 }));
             }
         }
@@ -357,7 +361,7 @@ pub fn run_cases(
         }
     }
     if has(Case::Deploy) {
-        deploy_case(o, floor_p50_us, &mut emit)?;
+        deploy_case(o, (floor_p50_us, floor_cpu_us), &mut emit)?;
     }
     if has(Case::Realtime) {
         for &p in &o.periods_ms {
@@ -482,40 +486,72 @@ fn hosts_case(o: &CaseOptions, emit: &mut impl FnMut(serde_json::Value)) -> Resu
 
 /// The `deploy` case: lock-step throughput, hop latency and CPU per step of each role, over
 /// `o.reps` launches of `o.deploy_steps` steps; its ratio to the ipc floor.
+///
+/// CPU: every child's user + system time from wait4(2) holds its start-up (node, services, the
+/// wait for every port), which a short run does not amortise; so one more launch of a fifth of
+/// the steps is run and the CPU per step reported is the marginal one, (CPU of the long run -
+/// CPU of the short run) / (difference of the steps), per role. `cpu_ratio_to_floor` sets the
+/// whole deployment's marginal CPU per step beside `(N + 2)` wake-ups of the floor (one per
+/// process and step, each with a receive and a send: the estimate ping-pong's CPU per wake-up,
+/// measured in this run).
 fn deploy_case(
     o: &CaseOptions,
-    floor_p50_us: Option<f64>,
+    (floor_p50_us, floor_cpu_us): (Option<f64>, Option<f64>),
     emit: &mut impl FnMut(serde_json::Value),
 ) -> Result<(), CommandError> {
     use serde_json::json;
+    /// CPU seconds of one launch: supervisor, link emulator, every sensor-node summed.
+    fn role_cpu(rep: &crate::deploy::launch::LaunchReport) -> ([f64; 3], usize) {
+        let sum = |pred: &dyn Fn(&str) -> bool| -> (f64, usize) {
+            let v: Vec<f64> = rep.children.iter().filter(|c| pred(&c.name)).filter_map(|c| c.cpu_s).collect();
+            (v.iter().sum(), v.len())
+        };
+        let (nodes, count) = sum(&|n| n.starts_with("sensor-node"));
+        ([sum(&|n| n == "supervisor").0, sum(&|n| n == "link-emulator").0, nodes], count)
+    }
+    let short_steps = (o.deploy_steps / 5).max(1);
+    let short =
+        launch_once(o, &ScenarioArgs { steps: Some(short_steps), ..o.sc.clone() }, crate::deploy::Mode::Lockstep, 1.0)?;
+    let (cpu0, _) = role_cpu(&short);
     let ov = ScenarioArgs { steps: Some(o.deploy_steps), ..o.sc.clone() };
-    let (mut sps, mut p50, mut p99, mut cpu_sup, mut cpu_emu, mut cpu_node) =
-        (vec![], vec![], vec![], vec![], vec![], vec![]);
+    let (mut sps, mut p50, mut p99) = (vec![], vec![], vec![]);
+    let (mut with_startup, mut marginal): (Vec<[f64; 3]>, Vec<[f64; 3]>) = (vec![], vec![]);
+    let (mut n, mut processes) = (0, 0);
     for _ in 0..o.reps.max(1) {
         let rep = launch_once(o, &ov, crate::deploy::Mode::Lockstep, 1.0)?;
         let s = &rep.summary;
+        (n, processes) = (s.n_sensors, s.processes);
         sps.push(s.steps_per_second);
         p50.push(s.latency_us.all.p50_us);
         p99.push(s.latency_us.all.p99_us);
-        let per_step = |pred: &dyn Fn(&str) -> bool| {
-            let v: Vec<f64> = rep.children.iter().filter(|c| pred(&c.name)).filter_map(|c| c.cpu_s).collect();
-            v.iter().sum::<f64>() / v.len().max(1) as f64 / s.steps as f64 * 1e6
-        };
-        cpu_sup.push(per_step(&|n| n == "supervisor"));
-        cpu_emu.push(per_step(&|n| n == "link-emulator"));
-        cpu_node.push(per_step(&|n| n.starts_with("sensor-node")));
+        let (cpu, nodes) = role_cpu(&rep);
+        let per_node = |v: [f64; 3]| [v[0], v[1], v[2] / nodes.max(1) as f64];
+        with_startup.push(per_node(cpu.map(|c| c / s.steps as f64 * 1e6)));
+        let extra = (s.steps.saturating_sub(short_steps)).max(1) as f64;
+        marginal.push(per_node([0, 1, 2].map(|r| (cpu[r] - cpu0[r]) / extra * 1e6)));
     }
+    let col = |v: &[[f64; 3]], r: usize| median_of(&v.iter().map(|x| x[r]).collect::<Vec<_>>());
+    let total: Vec<f64> = marginal.iter().map(|m| m[0] + m[1] + m[2] * n as f64).collect();
+    let total_m = median_of(&total);
     let sps_m = median_of(&sps);
     let step_us = 1e6 / sps_m;
     emit(json!({
         "case": "deploy", "mode": "lockstep", "steps": o.deploy_steps, "runs": sps.len(),
+        "n_sensors": n, "processes": processes,
         "steps_per_second": sps_m, "step_time_us": step_us,
         "steps_per_second_runs": sps,
         "hop_p50_us": median_of(&p50), "hop_p99_us": median_of(&p99),
         "cpu_us_per_step": {
-            "supervisor": median_of(&cpu_sup), "link_emulator": median_of(&cpu_emu),
-            "sensor_node_mean": median_of(&cpu_node),
+            "supervisor": col(&marginal, 0), "link_emulator": col(&marginal, 1),
+            "sensor_node_mean": col(&marginal, 2), "total": total_m,
+            "marginal_over_steps": [short_steps, o.deploy_steps],
         },
+        "cpu_us_per_step_with_startup": {
+            "supervisor": col(&with_startup, 0), "link_emulator": col(&with_startup, 1),
+            "sensor_node_mean": col(&with_startup, 2),
+        },
+        "cpu_floor_us_per_wakeup": floor_cpu_us,
+        "cpu_ratio_to_floor": floor_cpu_us.map(|f| total_m / (processes as f64 * f)),
         "ipc_floor_p50_us": floor_p50_us,
         "ratio_to_floor": floor_p50_us.map(|f| step_us / f),
     }));
@@ -582,13 +618,14 @@ pub fn case_row(v: &serde_json::Value) -> String {
     let r = v.get("ratio_to_floor").and_then(|x| x.as_f64()).map(|x| format!("{x:.2}")).unwrap_or_else(|| "-".into());
     match v["case"].as_str().unwrap_or("") {
         "ipc-floor" => format!(
-            "ipc-floor   {:<8} {:>5} B {:<10}  one-way p50 {:>7} us  p99 {:>7} us  max {:>8} us",
+            "ipc-floor   {:<8} {:>5} B {:<10}  one-way p50 {:>7} us  p99 {:>7} us  max {:>8} us  cpu {} us/wake-up",
             v["payload"].as_str().unwrap_or(""),
             v["payload_bytes"],
             v["placement"].as_str().unwrap_or(""),
             f("p50_us"),
             f("p99_us"),
-            f("max_us")
+            f("max_us"),
+            f("cpu_us_per_wakeup")
         ),
         "timer-floor" => format!(
             "timer-floor P {:>4} ms {:<13}  lateness p50 {:>6} us  p99 {:>6} us  max {:>8} us  late {}/{}  steal {} ms",
@@ -602,7 +639,7 @@ pub fn case_row(v: &serde_json::Value) -> String {
             f("steal_ms")
         ),
         "deploy" => format!(
-            "deploy      {} steps  {:>8} steps/s  step {:>6} us  hop p50 {} / p99 {} us  cpu us/step sup {:.1} emu {:.1} node {:.1}  ratio_to_floor {r}",
+            "deploy      {} steps  {:>8} steps/s  step {:>6} us  hop p50 {} / p99 {} us  cpu us/step sup {:.1} emu {:.1} node {:.1} total {:.1} = {} x (N + 2) wake-ups  ratio_to_floor {r}",
             v["steps"],
             f("steps_per_second"),
             f("step_time_us"),
@@ -611,6 +648,8 @@ pub fn case_row(v: &serde_json::Value) -> String {
             v["cpu_us_per_step"]["supervisor"].as_f64().unwrap_or(f64::NAN),
             v["cpu_us_per_step"]["link_emulator"].as_f64().unwrap_or(f64::NAN),
             v["cpu_us_per_step"]["sensor_node_mean"].as_f64().unwrap_or(f64::NAN),
+            v["cpu_us_per_step"]["total"].as_f64().unwrap_or(f64::NAN),
+            v.get("cpu_ratio_to_floor").and_then(|x| x.as_f64()).map(|x| format!("{x:.2}")).unwrap_or_else(|| "-".into()),
         ),
         "realtime" => format!(
             "realtime  P {:>4} ms {:<13}  lateness p50 {:>6} us  p99 {:>6} us  max {:>8} us  late {}/{}  steal {} ms  ratio_to_floor {r}",

@@ -22,7 +22,7 @@ use serde::Serialize;
 use super::sched::{
     allowed_cpus, lock_memory_if_realtime, request_rt_priority, set_affinity, set_normal_priority, SchedClass,
 };
-use crate::deploy::lifecycle::{mono_ns, waitset, Waiter};
+use crate::deploy::lifecycle::{mono_ns, process_cpu_ns, thread_cpu_ns, waitset, Waiter};
 use crate::deploy::payload::{Estimate, LinkSample};
 use crate::deploy::services::{settle, Inbox, Outbox, ServiceKind, ServiceSpec};
 use crate::deploy::{Ctx, IpcError};
@@ -290,7 +290,22 @@ pub struct IpcFloor {
     pub rounds: u64,
     pub one_way: LatencyUs,
     pub round_trip: LatencyUs,
+    /// CPU of the measured rounds per round trip, us: this side's thread and the peer process.
+    pub cpu_us_per_round_trip: CpuPerRoundTrip,
+    /// The CPU one process spends on one wake-up with a receive and a send: both sides' CPU over
+    /// the measured rounds divided by twice the rounds (each round wakes each side once).
+    pub cpu_us_per_wakeup: f64,
 }
+
+/// CPU per round trip of the two sides of the ping-pong, us.
+#[derive(Debug, Clone, Copy, Default, Serialize)]
+pub struct CpuPerRoundTrip {
+    pub pinger: f64,
+    pub peer: f64,
+}
+
+/// The ping's `echo` that marks the first measured round: the peer starts its CPU clock there.
+const MEASURE_MARK: u64 = 1;
 
 /// The peer's side: answers every ping with a pong carrying the ping's receive time.
 pub fn run_floor_peer(iox_config: &Path, payload: &str, cpu: Option<usize>, parent: u32) -> Result<(), IpcError> {
@@ -328,10 +343,15 @@ fn peer<T: FloorMsg>(cfg: &Config, parent: u32) -> Result<(), IpcError> {
     let ws = waitset(role)?;
     let _g = ws.attach_notification(&pings).ctx(role, "attaching the ping inbox")?;
     let mut waiter = Waiter::new(role, FLOOR_TIMEOUT).with_parent(Some(parent));
+    let mut cpu_start = process_cpu_ns();
     loop {
         let (m, t_recv) = next(&pings, &ws, &mut waiter, "a ping")?;
+        if m.echo() == MEASURE_MARK {
+            cpu_start = process_cpu_ns();
+        }
         if m.round() == u64::MAX {
-            return Ok(());
+            // the last pong carries this process's CPU over the measured rounds, ns
+            return send(&pongs, T::make(u64::MAX, process_cpu_ns() - cpu_start, mono_ns()));
         }
         send(&pongs, T::make(m.round(), t_recv, mono_ns()))?;
     }
@@ -421,9 +441,13 @@ fn ping<T: FloorMsg>(
         let mut waiter = Waiter::new(role, FLOOR_TIMEOUT);
         let warm = rounds / 10;
         let (mut one, mut rt) = (Vec::with_capacity(2 * rounds as usize), Vec::with_capacity(rounds as usize));
+        let mut cpu_start = thread_cpu_ns();
         for r in 0..warm + rounds {
+            if r == warm {
+                cpu_start = thread_cpu_ns();
+            }
             let t_send = mono_ns();
-            send(&pings, T::make(r, 0, t_send))?;
+            send(&pings, T::make(r, if r == warm { MEASURE_MARK } else { 0 }, t_send))?;
             let (m, t_recv) = next(&pongs, &ws, &mut waiter, "a pong")?;
             if m.round() != r {
                 return Err(IpcError::Protocol {
@@ -437,7 +461,17 @@ fn ping<T: FloorMsg>(
                 rt.push(t_recv - t_send);
             }
         }
+        let pinger_ns = thread_cpu_ns() - cpu_start;
         send(&pings, T::make(u64::MAX, 0, mono_ns()))?;
+        let (last, _) = next(&pongs, &ws, &mut waiter, "the peer's CPU figure")?;
+        if last.round() != u64::MAX {
+            return Err(IpcError::Protocol {
+                role: role.into(),
+                msg: format!("pong of round {} for the stop ping", last.round()),
+            });
+        }
+        let per_rt = |ns: u64| ns as f64 / 1e3 / rounds.max(1) as f64;
+        let cpu = CpuPerRoundTrip { pinger: per_rt(pinger_ns), peer: per_rt(last.echo()) };
         Ok(IpcFloor {
             payload: payload.to_string(),
             payload_bytes: std::mem::size_of::<T>(),
@@ -446,6 +480,8 @@ fn ping<T: FloorMsg>(
             rounds,
             one_way: LatencyUs::of(one),
             round_trip: LatencyUs::of(rt),
+            cpu_us_per_round_trip: cpu,
+            cpu_us_per_wakeup: (cpu.pinger + cpu.peer) / 2.0,
         })
     })();
     // reap the peer by pid: it exits on the stop ping; if not, within a few seconds, kill it

@@ -719,7 +719,9 @@ fn launch_any(o: &LaunchOptions, target: Option<&DomainTarget>) -> Result<Domain
             Err(IpcError::Stopped(what, code)) => {
                 let s = signal_name(code - 128);
                 output::write_json(&out.join("launch.json"), &status(format!("stopped: {s}"), None))?;
-                let after = lifecycle::since_stop_signal_s().map(|t| format!(" ({t:.2} s after the signal)")).unwrap_or_default();
+                let after = lifecycle::since_stop_signal_s()
+                    .map(|t| format!(" ({t:.2} s after the signal)"))
+                    .unwrap_or_default();
                 let msg = format!(
                     "launch {prefix} stopped by {s} during {what}{after}: every process had ended, {shm}; the deployment's files are complete in {}, not verified",
                     out.display()
@@ -896,10 +898,8 @@ fn verify(
     tolerance: Option<f64>,
 ) -> Result<Verification, IpcError> {
     let parent = out.parent().unwrap_or(out);
-    let tmp = tempfile::Builder::new()
-        .prefix(VERIFY_DIR_PREFIX)
-        .tempdir_in(parent)
-        .map_err(|e| IpcError::io(parent, e))?;
+    let tmp =
+        tempfile::Builder::new().prefix(VERIFY_DIR_PREFIX).tempdir_in(parent).map_err(|e| IpcError::io(parent, e))?;
     in_process(v, sc, gains, tmp.path())?;
     let mut files = Vec::new();
     // with FDI the supervisor also writes fdi.csv from the tests the estimates carry
@@ -1407,7 +1407,8 @@ fn end_of_run(
             Err(IpcError::Child(msg))
         }
         Some(Ending::Stopped(s)) => {
-            let after = lifecycle::since_stop_signal_s().map(|t| format!(" ({t:.2} s after the signal)")).unwrap_or_default();
+            let after =
+                lifecycle::since_stop_signal_s().map(|t| format!(" ({t:.2} s after the signal)")).unwrap_or_default();
             let msg = format!(
                 "launch {prefix} stopped by {} after {elapsed:.2} s: {} processes stopped and reaped{after}",
                 signal_name(s),
