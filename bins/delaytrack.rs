@@ -155,6 +155,7 @@ fn bench(b: BenchArgs, bars: Ui) -> anyhow::Result<()> {
             rt_priority: b.rt_priority,
             cpus: b.cpus,
             spin_us: b.spin_us,
+            timeout_s: b.timeout_s,
             hosts: b.hosts.unwrap_or(0) as usize,
         };
         o.check()?;

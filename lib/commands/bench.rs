@@ -291,6 +291,8 @@ pub struct CaseOptions {
     pub rt_priority: Option<i32>,
     pub cpus: Vec<String>,
     pub spin_us: u64,
+    /// `--timeout-s` of every launch.
+    pub timeout_s: f64,
     /// Domains of the `hosts` case.
     pub hosts: usize,
 }
@@ -319,6 +321,7 @@ pub fn run_cases(
     let cpus = crate::deploy::sched::allowed_cpus();
     let mut floor_p50_us: Option<f64> = None;
     let mut floor_cpu_us: Option<f64> = None;
+    let mut floor_cpu_same_core_us: Option<f64> = None;
     if has(Case::IpcFloor) || has(Case::Deploy) {
         let cross = (cpus.len() >= 2).then(|| [cpus[0], cpus[1]]);
         let payloads: &[&str] = if has(Case::IpcFloor) { &crate::deploy::floor::FLOOR_PAYLOADS } else { &["estimate"] };
@@ -328,6 +331,9 @@ pub fn run_cases(
                 if p == "estimate" && (f.placement == "cross-core" || floor_p50_us.is_none()) {
                     floor_p50_us = Some(f.one_way.p50_us);
                     floor_cpu_us = Some(f.cpu_us_per_wakeup);
+                }
+                if p == "estimate" && f.placement == "same-core" {
+                    floor_cpu_same_core_us = Some(f.cpu_us_per_wakeup);
                 }
                 emit(json!({
                     "case": "ipc-floor", "payload": f.payload, "payload_bytes": f.payload_bytes,
@@ -361,7 +367,7 @@ pub fn run_cases(
         }
     }
     if has(Case::Deploy) {
-        deploy_case(o, (floor_p50_us, floor_cpu_us), &mut emit)?;
+        deploy_case(o, (floor_p50_us, floor_cpu_us, floor_cpu_same_core_us), &mut emit)?;
     }
     if has(Case::Realtime) {
         for &p in &o.periods_ms {
@@ -493,10 +499,11 @@ fn hosts_case(o: &CaseOptions, emit: &mut impl FnMut(serde_json::Value)) -> Resu
 /// CPU of the short run) / (difference of the steps), per role. `cpu_ratio_to_floor` sets the
 /// whole deployment's marginal CPU per step beside `(N + 2)` wake-ups of the floor (one per
 /// process and step, each with a receive and a send: the estimate ping-pong's CPU per wake-up,
-/// measured in this run).
+/// measured in this run; `cpu_ratio_to_same_core_floor` against the same-core ping-pong's, which
+/// a wake-up on a busy core, without the cross-core hand-over, costs).
 fn deploy_case(
     o: &CaseOptions,
-    (floor_p50_us, floor_cpu_us): (Option<f64>, Option<f64>),
+    (floor_p50_us, floor_cpu_us, floor_cpu_same_us): (Option<f64>, Option<f64>, Option<f64>),
     emit: &mut impl FnMut(serde_json::Value),
 ) -> Result<(), CommandError> {
     use serde_json::json;
@@ -552,6 +559,8 @@ fn deploy_case(
         },
         "cpu_floor_us_per_wakeup": floor_cpu_us,
         "cpu_ratio_to_floor": floor_cpu_us.map(|f| total_m / (processes as f64 * f)),
+        "cpu_floor_same_core_us_per_wakeup": floor_cpu_same_us,
+        "cpu_ratio_to_same_core_floor": floor_cpu_same_us.map(|f| total_m / (processes as f64 * f)),
         "ipc_floor_p50_us": floor_p50_us,
         "ratio_to_floor": floor_p50_us.map(|f| step_us / f),
     }));
@@ -605,6 +614,7 @@ fn launch_options(
         rt_priority: o.rt_priority,
         cpus: o.cpus.clone(),
         spin_us: o.spin_us,
+        timeout_s: o.timeout_s,
         // a benchmark records the late ticks; it does not fail on them
         max_late_ticks: crate::deploy::launch::LateBudget::Fraction(1.0),
         ..Default::default()
@@ -705,6 +715,9 @@ impl CaseOptions {
         }
         if let Some(p) = self.periods_ms.iter().find(|p| !(p.is_finite() && **p > 0.0)) {
             return Err(CommandError::Input(format!("--periods-ms: every period must be > 0, got {p}")));
+        }
+        if !(self.timeout_s.is_finite() && self.timeout_s > 0.0) {
+            return Err(CommandError::Input(format!("--timeout-s must be a number > 0, got {}", self.timeout_s)));
         }
         if self.ipc_rounds == 0 || self.deploy_steps == 0 {
             return Err(CommandError::Input("--ipc-rounds and --deploy-steps must be > 0".into()));

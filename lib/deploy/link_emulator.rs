@@ -48,6 +48,8 @@ struct Line {
     inflight: BTreeMap<(u64, u64), (Estimate, u64)>,
     /// Link model: the last step closed by an end-of-step mark.
     marked: u64,
+    /// Fixed delays: the newest stamp released (0: none yet).
+    released: u64,
 }
 
 /// Every link of the network as a delay line.
@@ -79,6 +81,15 @@ pub struct LinkEmulator {
     /// Senders on this emulator's own host: only their hop is recorded (the iceoryx2 hop; a
     /// remote estimate's hop is the bridge's `cross_domain_estimate_us`).
     local: Vec<bool>,
+    /// Lock-step with fixed delays on one host: a receiver is notified only when its next step's
+    /// link inputs are all released ([`LinkEmulator::release_due`]), not at every release.
+    wake_when_complete: bool,
+    /// Lines ending at each receiver.
+    in_lines: Vec<Vec<usize>>,
+    /// The newest step of each receiver whose completed inputs were notified.
+    notified_for: Vec<u64>,
+    /// Receivers to check for completed inputs: a release reached them or their clock moved.
+    dirty: Vec<bool>,
 }
 
 impl LinkEmulator {
@@ -115,8 +126,13 @@ impl LinkEmulator {
                     draws,
                     inflight: BTreeMap::new(),
                     marked: 0,
+                    released: 0,
                 });
             }
+        }
+        let mut in_lines = vec![Vec::new(); n];
+        for (l, line) in lines.iter().enumerate() {
+            in_lines[line.to].push(l);
         }
         LinkEmulator {
             role: role.to_string(),
@@ -136,6 +152,10 @@ impl LinkEmulator {
             expected,
             id: super::domain::emulator_id(dom.map_or(0, |d| d.index)),
             local: (0..n).map(|j| dom.is_none_or(|d| d.local(j))).collect(),
+            wake_when_complete: mode == Mode::Lockstep && sc.links.is_fixed() && dom.is_none(),
+            in_lines,
+            notified_for: vec![0; n],
+            dirty: vec![false; n],
         }
     }
 
@@ -181,6 +201,7 @@ impl LinkEmulator {
         }
         self.next_seq[j] += 1;
         self.clock[j] = e.step;
+        self.dirty[j] = true;
         for &l in &self.out_lines[j] {
             let line = &mut self.lines[l];
             match &mut line.draws {
@@ -277,11 +298,45 @@ impl LinkEmulator {
                     self.h_late.record(t.saturating_sub(d));
                 }
                 line.seq += 1;
+                line.released = e.step;
                 touched[line.to] = true;
                 line.queue.pop_front();
             }
         }
+        if self.wake_when_complete {
+            for (i, t) in touched.iter().enumerate().filter(|(_, t)| **t) {
+                self.dirty[i] |= *t;
+            }
+            touched = self.completed_receivers();
+        }
         Ok((touched, next_due))
+    }
+
+    /// The receivers whose next step now has every link input released and were not told yet:
+    /// one notification per receiver and step instead of one per release (the receiver can do
+    /// nothing with part of its inputs). The receiver's next step is the one after its newest
+    /// estimate seen here; it waits only for inputs of that step, since it publishes every step
+    /// it runs, and its estimate reaches this emulator before it can wait for the next.
+    fn completed_receivers(&mut self) -> Vec<bool> {
+        let mut wake = vec![false; self.n];
+        for i in 0..self.n {
+            if !std::mem::take(&mut self.dirty[i]) || !self.local[i] {
+                continue;
+            }
+            let k = self.clock[i] + 1;
+            if k <= self.notified_for[i] {
+                continue;
+            }
+            let lines = &self.lines;
+            let complete = self.in_lines[i]
+                .iter()
+                .all(|&l| crate::math::network::due_stamp(k, lines[l].tau as usize) <= lines[l].released as i64);
+            if complete {
+                self.notified_for[i] = k;
+                wake[i] = true;
+            }
+        }
+        wake
     }
 
     /// The end-of-run reports, once, when every sensor has published the last step.

@@ -320,6 +320,10 @@ pub struct BenchArgs {
     /// Spin window of the emulator's real-time release, us (as launch --spin-us).
     #[arg(long, default_value_t = crate::deploy::DEFAULT_SPIN_US)]
     pub spin_us: u64,
+    /// Every wait of every process of the deployment cases gives up after this many seconds
+    /// (as launch --timeout-s; a 64-sensor start-up on a loaded 2-core machine can need more).
+    #[arg(long, default_value_t = 10.0)]
+    pub timeout_s: f64,
 }
 
 /// The roles of a deployment.
