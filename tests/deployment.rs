@@ -13,10 +13,13 @@ use std::time::{Duration, Instant};
 
 use delaytrack::deploy::lifecycle::proc_state;
 
+#[path = "common/bin_dir.rs"]
+mod bin_dir;
 #[path = "common/matrix_weights.rs"]
 mod common;
 #[path = "common/geo64.rs"]
 mod geo64;
+use bin_dir::{foreign_supervisor_bin_dir, short_supervisor_bin_dir};
 
 const STEPS: &str = "2000";
 /// A bias of 5 sigma_r on sensor 2 from step 400, with fault detection and isolation.
@@ -643,22 +646,12 @@ fn sigint_while_rows_are_written_ends_the_run_within_half_a_second() {
 /// in-process run's folder behind.
 #[test]
 fn sigint_during_the_comparison_with_the_in_process_run_ends_it_within_half_a_second() {
-    use std::os::unix::fs::PermissionsExt;
     let r = reference(Some("zero"));
     let gains = r.gains.display().to_string();
     let dir = tempfile::tempdir().unwrap();
-    let bin = dir.path().join("bin");
-    std::fs::create_dir_all(&bin).unwrap();
-    std::os::unix::fs::symlink(env!("CARGO_BIN_EXE_sensor-node"), bin.join("sensor-node")).unwrap();
-    std::os::unix::fs::symlink(env!("CARGO_BIN_EXE_link-emulator"), bin.join("link-emulator")).unwrap();
     // the deployment stops after 20 steps (the stop beacon names its last step); the launcher
     // compares with its own scenario's 10^6
-    let script = format!(
-        "#!/bin/bash\nargs=(); prev=\nfor a in \"$@\"; do if [ \"$prev\" = --steps ]; then args+=(20); else args+=(\"$a\"); fi; prev=$a; done\nexec \"{}\" \"${{args[@]}}\"\n",
-        env!("CARGO_BIN_EXE_supervisor")
-    );
-    std::fs::write(bin.join("supervisor"), script).unwrap();
-    std::fs::set_permissions(bin.join("supervisor"), std::fs::Permissions::from_mode(0o755)).unwrap();
+    let bin = short_supervisor_bin_dir(dir.path(), 20);
     let b = bin.display().to_string();
     let out = dir.path().join("launch");
     let mut l = Launch::start_at(
@@ -737,24 +730,6 @@ fn sigint_while_the_gains_are_designed_ends_the_launch_at_once() {
         "{rest:?}"
     );
     assert!(!out.join("launch.json").exists());
-}
-
-/// A folder of role programs for `launch --bin-dir`: the real sensor-node and link-emulator,
-/// and a supervisor that is the real one run with another seed than the launcher's (as a
-/// stale or foreign supervisor program would): the run completes, with other truth,
-/// measurements and estimates than the in-process run of the launcher's scenario.
-fn foreign_supervisor_bin_dir(dir: &Path) -> PathBuf {
-    use std::os::unix::fs::PermissionsExt;
-    let bin = dir.join("bin");
-    std::fs::create_dir_all(&bin).unwrap();
-    std::os::unix::fs::symlink(env!("CARGO_BIN_EXE_sensor-node"), bin.join("sensor-node")).unwrap();
-    std::os::unix::fs::symlink(env!("CARGO_BIN_EXE_link-emulator"), bin.join("link-emulator")).unwrap();
-    // exec: the supervisor stays the launcher's child (it checks its parent)
-    let script = format!("#!/bin/sh\nexec \"{}\" \"$@\" --seed 7\n", env!("CARGO_BIN_EXE_supervisor"));
-    let sup = bin.join("supervisor");
-    std::fs::write(&sup, script).unwrap();
-    std::fs::set_permissions(&sup, std::fs::Permissions::from_mode(0o755)).unwrap();
-    bin
 }
 
 /// A launch whose files differ from the in-process run (its supervisor ran another seed)

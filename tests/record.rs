@@ -10,6 +10,10 @@ use std::process::Command;
 
 use foxglove::Decode;
 
+#[path = "common/bin_dir.rs"]
+mod bin_dir;
+use bin_dir::foreign_supervisor_bin_dir;
+
 fn delaytrack() -> Command {
     Command::new(env!("CARGO_BIN_EXE_delaytrack"))
 }
@@ -595,24 +599,6 @@ fn failed_launch_leaves_a_recording_the_reader_opens() {
         assert!(u("send_ns") <= u("release_ns") && u("release_ns") <= u("read_ns"), "{m}");
     }
     assert!(!out.join("link-times").exists(), "the nodes' link-time files were left");
-}
-
-/// A folder of role programs for `launch --bin-dir`: the real sensor-node and link-emulator, and
-/// a supervisor that is the real one run with another seed than the launcher's (as a stale or
-/// foreign supervisor program would): the run completes, and its files differ from the
-/// in-process run of the launcher's scenario.
-fn foreign_supervisor_bin_dir(dir: &Path) -> std::path::PathBuf {
-    use std::os::unix::fs::PermissionsExt;
-    let bin = dir.join("bin");
-    std::fs::create_dir_all(&bin).unwrap();
-    std::os::unix::fs::symlink(env!("CARGO_BIN_EXE_sensor-node"), bin.join("sensor-node")).unwrap();
-    std::os::unix::fs::symlink(env!("CARGO_BIN_EXE_link-emulator"), bin.join("link-emulator")).unwrap();
-    // exec: the supervisor stays the launcher's child (it checks its parent)
-    let script = format!("#!/bin/sh\nexec \"{}\" \"$@\" --seed 7\n", env!("CARGO_BIN_EXE_supervisor"));
-    let sup = bin.join("supervisor");
-    std::fs::write(&sup, script).unwrap();
-    std::fs::set_permissions(&sup, std::fs::Permissions::from_mode(0o755)).unwrap();
-    bin
 }
 
 /// A lock-step recording launch that fails its byte-for-byte comparison (its supervisor ran

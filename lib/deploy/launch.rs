@@ -606,6 +606,43 @@ fn check_listen_free(dom: &super::domain::Domain) -> Result<(), IpcError> {
     Ok(())
 }
 
+/// The launch's private iceoryx2 prefix and configuration (written to `out` too, where iceoryx2
+/// clients started in `out` look for it: `iox2` reads ./config/iceoryx2.toml), its services,
+/// and the check that /dev/shm holds them.
+fn iceoryx2_setup(
+    base: &Config,
+    out: &Path,
+    sc: &Scenario,
+    domain: Option<&super::domain::Domain>,
+) -> Result<(String, Config, PathBuf, Vec<ServiceSpec>), IpcError> {
+    let prefix = format!("{PREFIX_TAG}{}x{:06x}_", std::process::id(), (mono_ns() / 1000) & 0xff_ffff);
+    let cfg = launch_config(base, &prefix)?;
+    let cfg_path = out.join(CONFIG_FILE);
+    let text = toml::to_string(&cfg).map_err(|e| IpcError::Input(format!("iceoryx2 config: {e}")))?;
+    std::fs::write(&cfg_path, text).map_err(|e| IpcError::io(&cfg_path, e))?;
+    let specs = match domain {
+        Some(d) => super::domain::domain_specs(sc.n(), super::beacon_values(sc), d),
+        None => ServiceSpec::all(sc.n(), super::beacon_values(sc)),
+    };
+    let needed: u64 = specs.iter().map(ServiceSpec::shm_bytes).sum::<u64>() * 2 + (4 << 20);
+    check_shm_space(needed)?;
+    Ok((prefix, cfg, cfg_path, specs))
+}
+
+/// Removes the launch's shared memory; warns of files left alone (not ours); says what is left.
+fn clean_up(cfg: &Config, prefix: &str) -> (cleanup::Cleanup, String) {
+    let left = cleanup_prefix(cfg, prefix);
+    for f in &left.foreign {
+        eprintln!("warning: left alone (not ours to remove): {f}");
+    }
+    let shm = if left.left.is_empty() {
+        "shared memory removed".to_string()
+    } else {
+        format!("shared-memory files left: {}", left.left.join(", "))
+    };
+    (left, shm)
+}
+
 fn launch_any(o: &LaunchOptions, target: Option<&DomainTarget>) -> Result<DomainReport, IpcError> {
     install_stop_handler();
     let preparing = Preparing::watch();
@@ -632,18 +669,7 @@ fn launch_any(o: &LaunchOptions, target: Option<&DomainTarget>) -> Result<Domain
     let gains_path = out.join("gains.json");
     output::write_json(&gains_path, &gains.record)?;
 
-    let prefix = format!("{PREFIX_TAG}{}x{:06x}_", std::process::id(), (mono_ns() / 1000) & 0xff_ffff);
-    let cfg = launch_config(&base, &prefix)?;
-    // where iceoryx2 clients started in `out` look for it (`iox2` reads ./config/iceoryx2.toml)
-    let cfg_path = out.join(CONFIG_FILE);
-    let text = toml::to_string(&cfg).map_err(|e| IpcError::Input(format!("iceoryx2 config: {e}")))?;
-    std::fs::write(&cfg_path, text).map_err(|e| IpcError::io(&cfg_path, e))?;
-    let specs = match &domain {
-        Some(d) => super::domain::domain_specs(sc.n(), super::beacon_values(&sc), d),
-        None => ServiceSpec::all(sc.n(), super::beacon_values(&sc)),
-    };
-    let needed: u64 = specs.iter().map(ServiceSpec::shm_bytes).sum::<u64>() * 2 + (4 << 20);
-    check_shm_space(needed)?;
+    let (prefix, cfg, cfg_path, specs) = iceoryx2_setup(&base, &out, &sc, domain.as_ref())?;
 
     let role = RoleArgs {
         sc: o.args.children_sc()?,
@@ -691,15 +717,7 @@ fn launch_any(o: &LaunchOptions, target: Option<&DomainTarget>) -> Result<Domain
     if let Some(r) = &o.args.record.record {
         merge_recording(r, &out, &sc, o.args.mode);
     }
-    let left = cleanup_prefix(&cfg, &prefix);
-    for f in &left.foreign {
-        eprintln!("warning: left alone (not ours to remove): {f}");
-    }
-    let shm = if left.left.is_empty() {
-        "shared memory removed".to_string()
-    } else {
-        format!("shared-memory files left: {}", left.left.join(", "))
-    };
+    let (left, shm) = clean_up(&cfg, &prefix);
     let children = result.map_err(|e| match e {
         IpcError::Stopped(m, c) => IpcError::Stopped(format!("{m}, {shm}; partial output in {}", out.display()), c),
         IpcError::Child(m) => IpcError::Child(format!("{m}; {shm}")),
