@@ -643,6 +643,32 @@ fn clean_up(cfg: &Config, prefix: &str) -> (cleanup::Cleanup, String) {
     (left, shm)
 }
 
+/// The arguments every child role gets.
+fn role_args(
+    o: &LaunchOptions,
+    gains: PathBuf,
+    iox_config: PathBuf,
+    target: Option<&DomainTarget>,
+) -> Result<RoleArgs, IpcError> {
+    Ok(RoleArgs {
+        sc: o.args.children_sc()?,
+        gains,
+        iox_config,
+        mode: o.args.mode,
+        period_ms: o.args.period_ms,
+        timeout_s: o.args.timeout_s,
+        launcher_pid: Some(std::process::id()),
+        spin_us: o.args.spin_us,
+        deployment: match target {
+            Some(t) => Some(t.deployment.canonicalize().map_err(|e| IpcError::io(&t.deployment, e))?),
+            None => None,
+        },
+        host: target.map(|t| t.host.clone()),
+        external_node: o.args.external_node.clone(),
+        external_tolerance: o.args.external_tolerance,
+    })
+}
+
 fn launch_any(o: &LaunchOptions, target: Option<&DomainTarget>) -> Result<DomainReport, IpcError> {
     install_stop_handler();
     let preparing = Preparing::watch();
@@ -671,23 +697,7 @@ fn launch_any(o: &LaunchOptions, target: Option<&DomainTarget>) -> Result<Domain
 
     let (prefix, cfg, cfg_path, specs) = iceoryx2_setup(&base, &out, &sc, domain.as_ref())?;
 
-    let role = RoleArgs {
-        sc: o.args.children_sc()?,
-        gains: gains_path,
-        iox_config: cfg_path,
-        mode: o.args.mode,
-        period_ms: o.args.period_ms,
-        timeout_s: o.args.timeout_s,
-        launcher_pid: Some(std::process::id()),
-        spin_us: o.args.spin_us,
-        deployment: match target {
-            Some(t) => Some(t.deployment.canonicalize().map_err(|e| IpcError::io(&t.deployment, e))?),
-            None => None,
-        },
-        host: target.map(|t| t.host.clone()),
-        external_node: o.args.external_node.clone(),
-        external_tolerance: o.args.external_tolerance,
-    };
+    let role = role_args(o, gains_path, cfg_path, target)?;
     let plan = plan(o, &sc, &role, &out, domain.as_ref())?;
     let facts = super::external::LaunchFacts {
         mode: o.args.mode,
