@@ -457,8 +457,8 @@ fn wall_ns() -> u64 {
 
 /// A real-time `launch --record` (200 ticks of 2 ms): the log times are the real clock, every
 /// channel's increase, and all of them lie between the test's clock readings before and after
-/// the launch; steps 1 to 200 span at least 199 periods and at most the run's wall time
-/// (`summary.json`) with 20 ms to spare; `/links` holds every link sample a step used, read
+/// the launch; steps 1 to 200 span at least 195 periods (199 less the first step's extra lag)
+/// and at most the run's wall time (`summary.json`) with 20 ms to spare; `/links` holds every link sample a step used, read
 /// while the run went, each released by the emulator at least `tau_ij` periods after its send.
 #[test]
 fn realtime_launch_recording_runs_on_the_real_clock() {
@@ -486,9 +486,11 @@ fn realtime_launch_recording_runs_on_the_real_clock() {
     let wall = (s["wall_s"].as_f64().unwrap() * 1e9) as u64;
     let mse = &rec["/mse"].messages;
     // step 0 is stamped when the supervisor starts (before the start-up handshake), steps
-    // 1..=200 each at the end of its tick
+    // 1..=200 each when its last estimate is in, some time after its tick: 199 periods apart
+    // less what step 1 took longer than step 200 (cold caches, a loaded machine: 0.7 ms seen),
+    // allowed up to 4 periods; the step time would put them 19.9 s apart
     let span = mse[steps].0 - mse[1].0;
-    assert!(span >= 199 * 2_000_000, "steps 1..=200, 2 ms apart, in {span} ns");
+    assert!(span >= 195 * 2_000_000, "steps 1..=200, 2 ms apart, in {span} ns");
     assert!(span <= wall + 20_000_000, "the steps span {span} ns, the run {wall} ns");
     let links = check_links(&rec, &out, steps as u64);
     // real time: the emulator holds a sample tau_ij periods after its send time
