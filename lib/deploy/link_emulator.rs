@@ -304,8 +304,8 @@ impl LinkEmulator {
             }
         }
         if self.wake_when_complete {
-            for (i, t) in touched.iter().enumerate().filter(|(_, t)| **t) {
-                self.dirty[i] |= *t;
+            for (d, t) in self.dirty.iter_mut().zip(&touched) {
+                *d |= *t;
             }
             touched = self.completed_receivers();
         }
