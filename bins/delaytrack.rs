@@ -62,9 +62,14 @@ fn run(cmd: Cmd, quiet: bool) -> anyhow::Result<()> {
         Cmd::Links { sc, gain, mc, drops, out, .. } => {
             links(&sc, &sc.overrides_with(&gain, mc.trials), &drops, &out, bars)
         }
-        Cmd::Compare { sc, gain, mc, matrix_iterations, quick, peer_rounds, out, .. } => {
+        Cmd::Compare { sc, gain, mc, matrix_iterations, quick, skip_designs, peer, out, .. } => {
             let matrix_iterations = if quick { commands::compare::QUICK_MATRIX_ITERATIONS } else { matrix_iterations };
-            let o = commands::compare::CompareOptions { matrix_iterations, quick, peer_rounds };
+            let o = commands::compare::CompareOptions {
+                matrix_iterations,
+                quick,
+                peer_rounds: peer.peer_rounds,
+                skip_designs,
+            };
             compare(&sc, &sc.overrides_with(&gain, mc.trials), &o, &out, bars)
         }
         Cmd::Filter { sc, gain, measurements, out, .. } => filter(&sc, &gain, &measurements, &out, bars),

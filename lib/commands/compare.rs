@@ -77,6 +77,9 @@ pub struct CompareReport {
     /// `--quick`: how the designs were bounded (absent without `--quick`).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub quick: Option<String>,
+    /// `--skip-designs`: what was left out ([`SKIPPED_DESIGNS`]; absent without it).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub skipped_designs: Option<String>,
     pub elapsed_s: f64,
 }
 
@@ -132,6 +135,17 @@ impl Method {
         }
     }
 
+    /// The peer of the literature the method is, if it is one.
+    fn peer(self) -> Option<crate::math::baselines::peers::PeerKind> {
+        use crate::math::baselines::peers::PeerKind;
+        match self {
+            Method::Kcf => Some(PeerKind::Kcf),
+            Method::Icf => Some(PeerKind::Icf),
+            Method::Hcmci => Some(PeerKind::Hcmci),
+            _ => None,
+        }
+    }
+
     /// Whether the method sends estimates (or packets) over the network's links.
     fn on_network(self) -> bool {
         !matches!(self, Method::CentralizedKf | Method::LocalKf | Method::NonlinearEkf)
@@ -167,6 +181,10 @@ pub fn compare(sc: &Scenario, out: &Path, ui: Ui) -> Result<CompareReport, Comma
 
 /// The iteration cap of the joint weight design with `--quick` (600 without).
 pub const QUICK_JOINT_ITERATIONS: usize = 40;
+/// What `--skip-designs` leaves out (`compare.json`: `skipped_designs`, and the table).
+pub const SKIPPED_DESIGNS: &str =
+    "no delay-aware design: consensus_optimal, consensus_optimal_weights and consensus_matrix_weights left out";
+
 /// The matrix-weight design's iteration cap with `--quick`: left out.
 pub const QUICK_MATRIX_ITERATIONS: usize = 0;
 
@@ -180,11 +198,12 @@ pub struct CompareOptions {
     pub quick: bool,
     /// Consensus rounds `L >= 1` per step of `icf` and `hcmci` (one message per link and round).
     pub peer_rounds: usize,
+    /// `--skip-designs`: no delay-aware design (no `consensus_optimal`,
+    /// `consensus_optimal_weights` or `consensus_matrix_weights`): the scenario's gains, the
+    /// baselines and the peers only, so that a network of hundreds of sensors compares in
+    /// minutes; the report says so ([`CompareReport::skipped_designs`]).
+    pub skip_designs: bool,
 }
-
-/// The peers' consensus rounds per step without `--peer-rounds`: one exchange per link and
-/// step, as the consensus filter.
-pub const PEER_ROUNDS: usize = 1;
 
 /// [`compare`] with at most `matrix_iterations` iterations of the matrix-weight design (0: no
 /// `consensus_matrix_weights`).
@@ -194,7 +213,13 @@ pub fn compare_with(
     ui: Ui,
     matrix_iterations: usize,
 ) -> Result<CompareReport, CommandError> {
-    compare_opts(sc, out, ui, &CompareOptions { matrix_iterations, quick: false, peer_rounds: PEER_ROUNDS })
+    compare_opts(sc, out, ui, &CompareOptions {
+            matrix_iterations,
+            quick: false,
+            peer_rounds: crate::math::baselines::peers::node::DEFAULT_ROUNDS,
+            skip_designs: false,
+        },
+    )
 }
 
 /// The designs of `compare`: the scenario's gains, the delay-aware optimal gain, the joint
@@ -203,8 +228,9 @@ struct Designs {
     gains: crate::math::gain::ResolvedGains,
     /// Seconds of the scenario's gains (`None` when they are the optimal gain, timed there).
     gains_seconds: Option<f64>,
-    opt_K: Vec<nalgebra::Matrix6<f64>>,
-    opt_info: crate::run::gains::OptimalInfo,
+    /// The delay-aware optimal gain and its facts (`None` with `--skip-designs`, unless it is
+    /// the scenario's own gain).
+    opt: Option<(Vec<nalgebra::Matrix6<f64>>, crate::run::gains::OptimalInfo)>,
     joint: Option<crate::math::gain::weights::JointDesign>,
     /// The scenario with the joint scalar weights.
     sc_w: Option<Scenario>,
@@ -229,7 +255,10 @@ fn design_all(sc: &Scenario, ui: Ui, o: &CompareOptions) -> Result<Designs, Comm
     let is_optimal = matches!(sc.gains.method, GainMethod::Optimal);
     // design k of `of`: the scenario's gains first unless they are the optimal gain
     let first = usize::from(!is_optimal);
-    let of = 2 + first + usize::from(o.matrix_iterations > 0);
+    let of = match o.skip_designs {
+        true => 1,
+        false => 2 + first + usize::from(o.matrix_iterations > 0),
+    };
     // the delay-aware optimal gain: the scenario's own when its method is `optimal`
     let design_optimal = || optimal_gains(sc, ui, std::slice::from_ref(&sc.system.delays), GainMethod::Optimal);
     let t_gains = Instant::now();
@@ -240,12 +269,23 @@ fn design_all(sc: &Scenario, ui: Ui, o: &CompareOptions) -> Result<Designs, Comm
         })?),
     };
     let gains_seconds = gains.as_ref().map(|_| t_gains.elapsed().as_secs_f64());
-    let (g, opt_info) = timed(ui, (1 + first, of), "delay-aware optimal gain", design_optimal)?;
-    let opt_K = g.K.clone();
-    let gains = gains.unwrap_or(g);
+    // with --skip-designs only the scenario's own gains (which may be the optimal gain)
+    let (gains, opt) = match gains {
+        Some(g) if o.skip_designs => (g, None),
+        gains => {
+            let (g, opt_info) = timed(ui, ((1 + first).min(of), of), "delay-aware optimal gain", design_optimal)?;
+            let opt = Some((g.K.clone(), opt_info));
+            (gains.unwrap_or(g), opt)
+        }
+    };
     // delay-aware weights jointly with the gains, from the optimal gain and Metropolis weights
     let cap = o.quick.then_some(QUICK_JOINT_ITERATIONS);
-    let joint = timed(ui, (2 + first, of), "joint weights and gains", || joint_weights(sc, ui, &opt_K, cap));
+    let joint = match &opt {
+        Some((opt_K, _)) if !o.skip_designs => {
+            timed(ui, (2 + first, of), "joint weights and gains", || joint_weights(sc, ui, opt_K, cap))
+        }
+        _ => None,
+    };
     let sc_w = joint.as_ref().map(|j| {
         let mut s = sc.clone();
         s.system.W = j.W.clone();
@@ -280,7 +320,7 @@ fn design_all(sc: &Scenario, ui: Ui, o: &CompareOptions) -> Result<Designs, Comm
         .and_then(|d| d.start_ab)
         .unwrap_or((0.3, 0.3)),
     };
-    Ok(Designs { gains, gains_seconds, opt_K, opt_info, joint, sc_w, matrix, ab })
+    Ok(Designs { gains, gains_seconds, opt, joint, sc_w, matrix, ab })
 }
 
 /// [`compare`] with the designs bounded by `o` ([`CompareOptions`]).
@@ -295,7 +335,7 @@ pub fn compare_opts(sc: &Scenario, out: &Path, ui: Ui, o: &CompareOptions) -> Re
     std::fs::create_dir_all(out).map_err(|e| OutputError::io(out, e))?;
     let is_optimal = matches!(sc.gains.method, GainMethod::Optimal);
     let d = design_all(sc, ui, o)?;
-    let Designs { gains, opt_info, joint, matrix, .. } = &d;
+    let Designs { gains, opt, joint, matrix, .. } = &d;
     let sigma_d = nonlinear_tdoa::comparable_sigma(&sc.system);
     let kf = CentralizedKf::new(&sc.system);
     let limit = crate::math::info_limit::info_limit(&sc.system, &sc.system.delays).ok();
@@ -304,7 +344,7 @@ pub fn compare_opts(sc: &Scenario, out: &Path, ui: Ui, o: &CompareOptions) -> Re
         list.push(Method::Flooding);
     }
     list.extend([Method::ScenarioGains, Method::ScenarioGainsNaive]);
-    if !is_optimal {
+    if !is_optimal && opt.is_some() {
         list.push(Method::Optimal);
     }
     if joint.is_some() {
@@ -347,8 +387,8 @@ pub fn compare_opts(sc: &Scenario, out: &Path, ui: Ui, o: &CompareOptions) -> Re
             .as_ref()
             .map(|j| (0..sc.n()).map(|i| (0..sc.n()).map(|c| j.W[(i, c)]).collect::<Vec<f64>>()).collect::<Vec<_>>()),
         optimal_weights_stop: joint.as_ref().map(|j| j.stop.as_str().to_string()),
-        optimal_design_seconds: Some(opt_info.design_seconds),
-        optimal_stopped_by: Some(opt_info.stopped_by.clone()),
+        optimal_design_seconds: opt.as_ref().map(|(_, i)| i.design_seconds),
+        optimal_stopped_by: opt.as_ref().map(|(_, i)| i.stopped_by.clone()),
         methods,
         peer_rounds: o.peer_rounds,
         // link models on the same trials: MSE against the drop probability and the delay
@@ -361,6 +401,7 @@ pub fn compare_opts(sc: &Scenario, out: &Path, ui: Ui, o: &CompareOptions) -> Re
             let full = crate::math::gain::weights::JointOptions::default().max_iterations;
             format!("the joint weight design capped at {QUICK_JOINT_ITERATIONS} iterations ({full} without --quick), no matrix-weight design")
         }),
+        skipped_designs: o.skip_designs.then(|| SKIPPED_DESIGNS.to_string()),
         elapsed_s: t0.elapsed().as_secs_f64(),
     };
     output::write_json(&out.join("compare.json"), &report)?;
@@ -378,9 +419,9 @@ fn run_trials(
     peer_rounds: usize,
     acc: &mut [Acc],
 ) -> Result<(), CommandError> {
-    use crate::math::baselines::peers::{self, PeerInputs, PeerNet, Timing};
+    use crate::math::baselines::peers::{PeerInputs, PeerNet, PeerRun, Timing};
     use crate::math::baselines::{flooding, local, mse_single, nonlinear_tdoa};
-    let Designs { gains, opt_K, joint, sc_w, matrix, ab, .. } = d;
+    let Designs { gains, opt, joint, sc_w, matrix, ab, .. } = d;
     let ss = steady_state_start(sc.steps);
     let pb = ui.bar(sc.trials, "compare: trials");
     // trials run in parallel (rayon), a chunk at a time so memory stays bounded; each trial's
@@ -388,7 +429,6 @@ fn run_trials(
     // the same bytes as a sequential run. One trial gives the MSE series of every method.
     let order: Vec<Method> = acc.iter().map(|a| a.method).collect();
     let net = PeerNet::of(&sc.system, Timing::Delayed);
-    let eps = peers::kcf::default_epsilon(&net);
     let run_one = |trial: u64| -> Result<Vec<Vec<f64>>, CommandError> {
         let inputs = simulation::TrialInputs::generate(sc, trial);
         let pin = order
@@ -412,7 +452,10 @@ fn run_trials(
                     }
                     Method::ScenarioGains => consensus(sc, &gains.K, DelayCompensation::Exact)?,
                     Method::ScenarioGainsNaive => consensus(sc, &gains.K, DelayCompensation::Naive)?,
-                    Method::Optimal => consensus(sc, opt_K, DelayCompensation::Exact)?,
+                    Method::Optimal => match opt {
+                        Some((opt_K, _)) => consensus(sc, opt_K, DelayCompensation::Exact)?,
+                        None => unreachable!("listed only with the optimal design"),
+                    },
                     Method::OptimalWeights => match (&joint, &sc_w) {
                         (Some(j), Some(scw)) => consensus(scw, &j.K, DelayCompensation::Exact)?,
                         _ => unreachable!("listed only with the joint design"),
@@ -429,10 +472,9 @@ fn run_trials(
                         Ok(xn) => simulation::mse_per_step(&inputs.truth, &xn),
                         Err(_) => vec![f64::INFINITY; sc.steps as usize + 1],
                     },
-                    Method::Kcf => peer(peers::kcf::run_kcf(&net, pin.as_ref().expect("peers listed"), eps)?),
-                    Method::Icf => peer(peers::icf::run_icf(&net, pin.as_ref().expect("peers listed"), peer_rounds)?),
-                    Method::Hcmci => {
-                        peer(peers::hcmci::run_hcmci(&net, pin.as_ref().expect("peers listed"), peer_rounds)?)
+                    Method::Kcf | Method::Icf | Method::Hcmci => {
+                        let run = PeerRun::new(method.peer().expect("a peer"), peer_rounds);
+                        peer(run.run(&net, pin.as_ref().expect("peers listed"))?)
                     }
                 })
             })
@@ -469,10 +511,10 @@ fn method_rows(
     sigma_d: f64,
     peer_rounds: usize,
 ) -> Result<Vec<CompareMethod>, CommandError> {
-    use crate::math::baselines::peers::{self, PeerNet, Timing};
+    use crate::math::baselines::peers::{PeerNet, PeerRun, Timing};
     use crate::math::baselines::{flooding, local};
     use crate::math::prediction::MsePredictor;
-    let Designs { gains, opt_K, joint, matrix, ab, .. } = d;
+    let Designs { gains, opt, joint, matrix, ab, .. } = d;
     let ss = steady_state_start(sc.steps);
     // certificates and predictions
     let pred = MsePredictor::new(&sc.system).ok();
@@ -484,7 +526,10 @@ fn method_rows(
     } else {
         None
     };
-    let (opt_stable, opt_rho) = cert(opt_K)?;
+    let opt_cert = match opt {
+        Some((opt_K, _)) => Some(cert(opt_K)?),
+        None => None,
+    };
     let local_ok = sc.system.H.iter().all(|H| local::locally_detectable(&sc.system.F(), H));
     let riccati = kf.riccati().and_then(|r| r.ok()).map(|r| r.mse);
     let relay = flooding::relay(&sc.system.graph, &sc.system.delays);
@@ -516,9 +561,9 @@ fn method_rows(
             ),
             Method::ScenarioGainsNaive => (None, naive_rho, naive_rho.map(|r| r < 1.0), "same gains, naive F instead of F^(tau+1); rho of its homogeneous recursion (the velocity-driven error term is not stationary: no prediction)".to_string()),
             Method::Optimal => (
-                predict(opt_K),
-                opt_rho,
-                Some(opt_stable),
+                opt.as_ref().and_then(|(opt_K, _)| predict(opt_K)),
+                opt_cert.and_then(|c| c.1),
+                opt_cert.map(|c| c.0),
                 "delay-aware gains minimising the predicted MSE (gains.method = optimal)".to_string(),
             ),
             Method::OptimalWeights => joint_facts(joint.as_ref().expect("listed only with the joint design")),
@@ -537,16 +582,10 @@ fn method_rows(
         };
         let (messages_per_step, scalars_per_step) = match a.method {
             Method::Flooding => (Some(relay.packets_per_step), Some(relay.scalars_per_step)),
-            Method::Kcf => {
-                (Some(net.messages_per_step(1)), Some(net.messages_per_step(1) * peers::kcf::SCALARS_PER_MESSAGE))
-            }
-            Method::Icf => {
-                let m = net.messages_per_step(peer_rounds);
-                (Some(m), Some(m * peers::icf::SCALARS_PER_MESSAGE))
-            }
-            Method::Hcmci => {
-                let m = net.messages_per_step(peer_rounds);
-                (Some(m), Some(m * peers::hcmci::SCALARS_PER_MESSAGE))
+            Method::Kcf | Method::Icf | Method::Hcmci => {
+                let kind = a.method.peer().expect("a peer");
+                let m = PeerRun::new(kind, peer_rounds).messages_per_step(&net);
+                (Some(m), Some(m * kind.scalars_per_message()))
             }
             m if m.on_network() => (Some(cons_msg), Some(cons_scalars)),
             _ => (None, None),
@@ -608,8 +647,10 @@ fn matrix_facts(m: &crate::run::gains::MatrixWeightInfo) -> Facts {
 /// The seconds of a method's offline design ([`CompareMethod::design_seconds`]).
 fn design_seconds(m: Method, d: &Designs) -> Option<f64> {
     match m {
-        Method::ScenarioGains | Method::ScenarioGainsNaive => d.gains_seconds.or(Some(d.opt_info.design_seconds)),
-        Method::Optimal => Some(d.opt_info.design_seconds),
+        Method::ScenarioGains | Method::ScenarioGainsNaive => {
+            d.gains_seconds.or(d.opt.as_ref().map(|(_, i)| i.design_seconds))
+        }
+        Method::Optimal => d.opt.as_ref().map(|(_, i)| i.design_seconds),
         Method::OptimalWeights => d.joint.as_ref().map(|j| j.seconds),
         Method::MatrixWeights => d.matrix.as_ref().map(|m| m.2.design_seconds),
         _ => None,

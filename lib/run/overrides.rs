@@ -11,6 +11,7 @@ use std::path::PathBuf;
 
 use clap::Args;
 
+use crate::math::baselines::peers::{PeerKind, PeerRun};
 use crate::run::link_model::{Processing, Variation};
 use crate::run::scenario::{parse_on_off, DelaySpec, GainMethod, Overrides};
 
@@ -71,6 +72,60 @@ pub struct TrialsArgs {
     /// Number of Monte Carlo trials (overrides the scenario).
     #[arg(long)]
     pub trials: Option<u64>,
+}
+
+/// `--peer-rounds L`: the consensus rounds a step of the iterating peers (`compare`, `launch`
+/// and its roles).
+#[derive(Args, Clone, Copy, Debug)]
+pub struct PeerRoundsArgs {
+    /// Consensus rounds per step of the peers `icf` and `hcmci` (one message per link and
+    /// round; `kcf` has one).
+    #[arg(long, value_name = "L", default_value_t = crate::math::baselines::peers::node::DEFAULT_ROUNDS, value_parser = parse_peer_rounds)]
+    pub peer_rounds: usize,
+}
+
+impl Default for PeerRoundsArgs {
+    fn default() -> Self {
+        PeerRoundsArgs { peer_rounds: crate::math::baselines::peers::node::DEFAULT_ROUNDS }
+    }
+}
+
+/// Parses `--peer-rounds`: a whole number >= 1.
+fn parse_peer_rounds(s: &str) -> Result<usize, String> {
+    match s.parse::<usize>() {
+        Ok(0) => Err("the peers need at least 1 consensus round a step, got 0".into()),
+        Ok(l) => Ok(l),
+        Err(_) => Err(format!("`{s}` is not a whole number of rounds >= 1")),
+    }
+}
+
+/// `--peer KIND` (with `--peer-rounds`): every sensor-node of a launch runs a distributed
+/// filter of the literature instead of the consensus filter (`launch` and its roles).
+#[derive(Args, Clone, Copy, Debug, Default)]
+pub struct PeerArgs {
+    /// Run every sensor-node as this distributed filter of the literature instead of the
+    /// consensus filter: kcf (Kalman-consensus), icf (information-weighted consensus) or hcmci
+    /// (hybrid consensus on measurements and information), with the project's delays; the
+    /// in-process comparison runs the same peer (`tdoa` noise, fixed delays, no FDI).
+    #[arg(long, value_name = "kcf|icf|hcmci")]
+    pub peer: Option<PeerKind>,
+    #[command(flatten)]
+    pub rounds: PeerRoundsArgs,
+}
+
+impl PeerArgs {
+    /// The peer to run, if any.
+    pub fn run(&self) -> Option<PeerRun> {
+        self.peer.map(|k| PeerRun::new(k, self.rounds.peer_rounds))
+    }
+
+    /// The command-line form (nothing without `--peer`).
+    pub fn to_args(&self) -> Vec<String> {
+        match self.peer {
+            Some(k) => vec!["--peer".into(), k.as_str().into(), "--peer-rounds".into(), self.rounds.peer_rounds.to_string()],
+            None => Vec::new(),
+        }
+    }
 }
 
 impl ScenarioArgs {

@@ -224,10 +224,13 @@ pub enum Cmd {
         /// after a few iterations and the matrix weights are left out; compare.json says so.
         #[arg(long)]
         quick: bool,
-        /// Consensus rounds per step of the peers `icf` and `hcmci` (one message per link and
-        /// round; `kcf` has one).
-        #[arg(long, default_value_t = crate::commands::compare::PEER_ROUNDS)]
-        peer_rounds: usize,
+        /// Leave out the delay-aware designs (consensus_optimal, consensus_optimal_weights,
+        /// consensus_matrix_weights): the scenario's gains, the baselines and the peers only,
+        /// so that geo100 or geo1000 compares in minutes; compare.json says so.
+        #[arg(long, conflicts_with_all = ["quick", "matrix_iterations"])]
+        skip_designs: bool,
+        #[command(flatten)]
+        peer: crate::run::overrides::PeerRoundsArgs,
         /// Output folder.
         #[arg(long, default_value = "out-compare")]
         out: PathBuf,

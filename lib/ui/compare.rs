@@ -75,6 +75,9 @@ pub fn compare(r: &CompareReport, n_sensors: usize, out: &Path) -> String {
         if let Some(q) = &r.quick {
             writeln!(o, "--quick: {q}")?;
         }
+        if let Some(q) = &r.skipped_designs {
+            writeln!(o, "--skip-designs: {q}")?;
+        }
         writeln!(o, "elapsed {:.2} s; files in {}", r.elapsed_s, out.display())?;
         Ok(())
     })

@@ -21,58 +21,115 @@
 //! Kalman prediction, the measurement pair `(dq, dOmega)` by `F^-d`. Messages: one per link and
 //! round, each two 6-vectors and two symmetric 6 x 6 matrices (54 numbers).
 
-use nalgebra::Vector6;
+use nalgebra::{Matrix6, Vector6};
 
-use super::{consensus_rounds, finite, start, InfoPair, PeerInputs, PeerNet};
+use super::node::{run_nodes, PeerStep};
+use super::{finite, InfoPair, PeerInputs, PeerLink, PeerNet, Transport};
 use crate::math::baselines::BaselineError;
 
 /// Scalars in one HCMCI message: `q`, `dq` (6 each) and the symmetric `Omega`, `dOmega` (21 each).
 pub const SCALARS_PER_MESSAGE: usize = 54;
 
 /// One sensor's HCMCI iterate: the information pair and the measurement pair.
-#[derive(Debug, Clone, Copy)]
-struct Iterate {
-    info: InfoPair,
-    meas: InfoPair,
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Iterate {
+    pub info: InfoPair,
+    pub meas: InfoPair,
+}
+
+/// One sensor's HCMCI: its prior, `omega_i` and its iterate of the step.
+#[derive(Debug, Clone)]
+pub struct HcmciNode {
+    links: Vec<PeerLink>,
+    w_self: f64,
+    omega: f64,
+    U: Matrix6<f64>,
+    initial: Iterate,
+    prior: (Vector6<f64>, Matrix6<f64>),
+    cur: Iterate,
+}
+
+fn err(k: usize) -> BaselineError {
+    BaselineError::Singular { what: "HCMCI", step: k }
+}
+
+impl HcmciNode {
+    /// Every sensor of `net`, at step 0.
+    pub fn network(net: &PeerNet, inp: &PeerInputs) -> Result<Vec<HcmciNode>, BaselineError> {
+        let omega: Vec<f64> = net.component_sizes().iter().map(|&c| c as f64).collect();
+        let info0 = InfoPair::of_estimate(&inp.xhat_0, &inp.P0).ok_or(err(0))?;
+        let initial = Iterate { info: info0, meas: InfoPair::zero() };
+        Ok((0..net.n())
+            .map(|i| HcmciNode {
+                links: net.links[i].clone(),
+                w_self: net.w_self[i],
+                omega: omega[i],
+                U: inp.U[i],
+                initial,
+                prior: inp.transport.predict(&inp.xhat_0, &inp.P0),
+                cur: initial,
+            })
+            .collect())
+    }
+}
+
+impl PeerStep for HcmciNode {
+    type Msg = Iterate;
+    const WIRE_LEN: usize = 84;
+
+    fn encode(m: &Iterate, out: &mut [f64]) {
+        m.info.encode(&mut out[..42]);
+        m.meas.encode(&mut out[42..84]);
+    }
+
+    fn decode(v: &[f64]) -> Iterate {
+        Iterate { info: InfoPair::decode(&v[..42]), meas: InfoPair::decode(&v[42..84]) }
+    }
+
+    fn initial(&self) -> Iterate {
+        self.initial
+    }
+
+    fn links(&self) -> &[PeerLink] {
+        &self.links
+    }
+
+    fn open(&mut self, _: &Transport, k: usize, u: &Vector6<f64>) -> Result<(), BaselineError> {
+        let (x, P) = &self.prior;
+        let info = InfoPair::of_estimate(x, P).ok_or(err(k))?;
+        self.cur = Iterate { info, meas: InfoPair { q: *u, Om: self.U } };
+        Ok(())
+    }
+
+    fn message(&self) -> Iterate {
+        self.cur
+    }
+
+    fn round(&mut self, tr: &Transport, k: usize, incoming: &[(&Iterate, usize)]) -> Result<(), BaselineError> {
+        let mut acc = Iterate { info: InfoPair::zero(), meas: InfoPair::zero() };
+        acc.info.add_scaled(self.w_self, &self.cur.info);
+        acc.meas.add_scaled(self.w_self, &self.cur.meas);
+        for ((m, d), link) in incoming.iter().zip(&self.links) {
+            let info = tr.info_pair(&m.info.q, &m.info.Om, 1.0, *d).ok_or(err(k))?;
+            let meas = tr.measurement(&m.meas.q, &m.meas.Om, *d);
+            acc.info.add_scaled(link.w, &info);
+            acc.meas.add_scaled(link.w, &meas);
+        }
+        self.cur = acc;
+        Ok(())
+    }
+
+    fn close(&mut self, tr: &Transport, k: usize) -> Result<Vector6<f64>, BaselineError> {
+        let mut post = self.cur.info;
+        post.add_scaled(self.omega, &self.cur.meas);
+        let (x, P) = post.estimate().ok_or(err(k))?;
+        finite(&x, "HCMCI", k)?;
+        self.prior = tr.predict(&x, &P);
+        Ok(x)
+    }
 }
 
 /// Every sensor's HCMCI over one trial (`rounds` = `L >= 1`); returns `xhat[k][i]`, `k = 0..=steps`.
 pub fn run_hcmci(net: &PeerNet, inp: &PeerInputs, rounds: usize) -> Result<Vec<Vec<Vector6<f64>>>, BaselineError> {
-    let n = net.n();
-    let tr = &inp.transport;
-    let omega: Vec<f64> = net.component_sizes().iter().map(|&c| c as f64).collect();
-    let err = |k| BaselineError::Singular { what: "HCMCI", step: k };
-    let info0 = InfoPair::of_estimate(&inp.xhat_0, &inp.P0).ok_or(err(0))?;
-    let initial = vec![Iterate { info: info0, meas: InfoPair::zero() }; n];
-    let (mut hist, mut prior, mut out) = start(net, inp, initial, rounds);
-    let zero = Iterate { info: InfoPair::zero(), meas: InfoPair::zero() };
-    for k in 1..=inp.steps() {
-        let mut own = Vec::with_capacity(n);
-        for (i, (x, P)) in prior.iter().enumerate() {
-            let info = InfoPair::of_estimate(x, P).ok_or(err(k))?;
-            own.push(Iterate { info, meas: InfoPair { q: inp.u[k - 1][i], Om: inp.U[i] } });
-        }
-        let bring = |m: &Iterate, d: usize, _from: usize| {
-            Some(Iterate {
-                info: tr.info_pair(&m.info.q, &m.info.Om, 1.0, d)?,
-                meas: tr.measurement(&m.meas.q, &m.meas.Om, d),
-            })
-        };
-        let add = |acc: &mut Iterate, w: f64, m: &Iterate| {
-            acc.info.add_scaled(w, &m.info);
-            acc.meas.add_scaled(w, &m.meas);
-        };
-        let fin = consensus_rounds(net, k, own, &mut hist, &zero, bring, add).ok_or(err(k))?;
-        let mut xs = Vec::with_capacity(n);
-        for (i, it) in fin.iter().enumerate() {
-            let mut post = it.info;
-            post.add_scaled(omega[i], &it.meas);
-            let (x, P) = post.estimate().ok_or(err(k))?;
-            finite(&x, "HCMCI", k)?;
-            prior[i] = tr.predict(&x, &P);
-            xs.push(x);
-        }
-        out.push(xs);
-    }
-    Ok(out)
+    run_nodes(net, inp, &mut HcmciNode::network(net, inp)?, rounds)
 }

@@ -22,43 +22,106 @@
 //! `V^-1 v` with covariance `(N V)^-1`: `V <- (F^d V^-1 F^dT + N Q_d)^-1`, `v <- V F^d V_old^-1 v`.
 //! Messages: one per link and round, each `v` (6 numbers) and the symmetric `V` (21).
 
-use nalgebra::Vector6;
+use nalgebra::{Matrix6, Vector6};
 
-use super::{consensus_rounds, finite, start, InfoPair, PeerInputs, PeerNet};
+use super::node::{run_nodes, PeerStep};
+use super::{finite, InfoPair, PeerInputs, PeerLink, PeerNet, Transport};
 use crate::math::baselines::BaselineError;
 
 /// Scalars in one ICF message: `v` (6) and the symmetric `V` (21).
 pub const SCALARS_PER_MESSAGE: usize = 27;
 
+/// One sensor's ICF: its prior, its `N`, and its iterate `(v_i[l], V_i[l])` of the step.
+#[derive(Debug, Clone)]
+pub struct IcfNode {
+    links: Vec<PeerLink>,
+    w_self: f64,
+    /// `N` of this sensor and of each link's sender.
+    N: f64,
+    N_from: Vec<f64>,
+    U: Matrix6<f64>,
+    initial: InfoPair,
+    prior: (Vector6<f64>, Matrix6<f64>),
+    cur: InfoPair,
+}
+
+fn err(k: usize) -> BaselineError {
+    BaselineError::Singular { what: "ICF", step: k }
+}
+
+impl IcfNode {
+    /// Every sensor of `net`, at step 0.
+    pub fn network(net: &PeerNet, inp: &PeerInputs) -> Result<Vec<IcfNode>, BaselineError> {
+        let N: Vec<f64> = net.component_sizes().iter().map(|&c| c as f64).collect();
+        let J0 = InfoPair::of_estimate(&inp.xhat_0, &inp.P0).ok_or(err(0))?;
+        Ok((0..net.n())
+            .map(|i| IcfNode {
+                links: net.links[i].clone(),
+                w_self: net.w_self[i],
+                N: N[i],
+                N_from: net.links[i].iter().map(|l| N[l.from]).collect(),
+                U: inp.U[i],
+                initial: J0.scaled(1.0 / N[i]),
+                prior: inp.transport.predict(&inp.xhat_0, &inp.P0),
+                cur: InfoPair::zero(),
+            })
+            .collect())
+    }
+}
+
+impl PeerStep for IcfNode {
+    type Msg = InfoPair;
+    const WIRE_LEN: usize = 42;
+
+    fn encode(m: &InfoPair, out: &mut [f64]) {
+        m.encode(out);
+    }
+
+    fn decode(v: &[f64]) -> InfoPair {
+        InfoPair::decode(v)
+    }
+
+    fn initial(&self) -> InfoPair {
+        self.initial
+    }
+
+    fn links(&self) -> &[PeerLink] {
+        &self.links
+    }
+
+    fn open(&mut self, _: &Transport, k: usize, u: &Vector6<f64>) -> Result<(), BaselineError> {
+        let (x, P) = &self.prior;
+        let mut p = InfoPair::of_estimate(x, P).ok_or(err(k))?.scaled(1.0 / self.N);
+        p.add_scaled(1.0, &InfoPair { q: *u, Om: self.U });
+        self.cur = p;
+        Ok(())
+    }
+
+    fn message(&self) -> InfoPair {
+        self.cur
+    }
+
+    fn round(&mut self, tr: &Transport, k: usize, incoming: &[(&InfoPair, usize)]) -> Result<(), BaselineError> {
+        let mut acc = InfoPair::zero();
+        acc.add_scaled(self.w_self, &self.cur);
+        for ((m, d), (link, N)) in incoming.iter().zip(self.links.iter().zip(&self.N_from)) {
+            acc.add_scaled(link.w, &tr.info_pair(&m.q, &m.Om, *N, *d).ok_or(err(k))?);
+        }
+        self.cur = acc;
+        Ok(())
+    }
+
+    fn close(&mut self, tr: &Transport, k: usize) -> Result<Vector6<f64>, BaselineError> {
+        // xhat^+ = V^-1 v, (J^+)^-1 = (N V)^-1
+        let (x, Vinv) = self.cur.estimate().ok_or(err(k))?;
+        let P = Vinv / self.N;
+        finite(&x, "ICF", k)?;
+        self.prior = tr.predict(&x, &P);
+        Ok(x)
+    }
+}
+
 /// Every sensor's ICF over one trial (`rounds` = `L >= 1`); returns `xhat[k][i]`, `k = 0..=steps`.
 pub fn run_icf(net: &PeerNet, inp: &PeerInputs, rounds: usize) -> Result<Vec<Vec<Vector6<f64>>>, BaselineError> {
-    let n = net.n();
-    let tr = &inp.transport;
-    let N: Vec<f64> = net.component_sizes().iter().map(|&c| c as f64).collect();
-    let err = |k| BaselineError::Singular { what: "ICF", step: k };
-    let J0 = InfoPair::of_estimate(&inp.xhat_0, &inp.P0).ok_or(err(0))?;
-    let initial: Vec<InfoPair> = (0..n).map(|i| J0.scaled(1.0 / N[i])).collect();
-    let (mut hist, mut prior, mut out) = start(net, inp, initial, rounds);
-    for k in 1..=inp.steps() {
-        let mut own = Vec::with_capacity(n);
-        for (i, (x, P)) in prior.iter().enumerate() {
-            let mut p = InfoPair::of_estimate(x, P).ok_or(err(k))?.scaled(1.0 / N[i]);
-            p.add_scaled(1.0, &InfoPair { q: inp.u[k - 1][i], Om: inp.U[i] });
-            own.push(p);
-        }
-        let bring = |m: &InfoPair, d: usize, from: usize| tr.info_pair(&m.q, &m.Om, N[from], d);
-        let add = |acc: &mut InfoPair, w: f64, m: &InfoPair| acc.add_scaled(w, m);
-        let fin = consensus_rounds(net, k, own, &mut hist, &InfoPair::zero(), bring, add).ok_or(err(k))?;
-        let mut xs = Vec::with_capacity(n);
-        for (i, V) in fin.iter().enumerate() {
-            // xhat^+ = V^-1 v, (J^+)^-1 = (N V)^-1
-            let (x, Vinv) = V.estimate().ok_or(err(k))?;
-            let P = Vinv / N[i];
-            finite(&x, "ICF", k)?;
-            prior[i] = tr.predict(&x, &P);
-            xs.push(x);
-        }
-        out.push(xs);
-    }
-    Ok(out)
+    run_nodes(net, inp, &mut IcfNode::network(net, inp)?, rounds)
 }

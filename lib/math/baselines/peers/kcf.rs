@@ -22,7 +22,8 @@
 
 use nalgebra::{Matrix6, Vector6};
 
-use super::{due, finite, sym_inverse, History, PeerInputs, PeerNet};
+use super::node::{run_nodes, PeerStep};
+use super::{finite, sym_inverse, PeerInputs, PeerLink, PeerNet, Transport};
 use crate::math::baselines::BaselineError;
 
 /// Scalars in one KCF message: `u` (6), the symmetric `U` (21), `xbar` (6).
@@ -36,50 +37,104 @@ pub fn default_epsilon(net: &PeerNet) -> f64 {
 }
 
 /// The message of a node: `(u, U, xbar)`.
-#[derive(Debug, Clone, Copy)]
-struct Message {
-    u: Vector6<f64>,
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Message {
+    pub u: Vector6<f64>,
+    pub U: Matrix6<f64>,
+    pub xbar: Vector6<f64>,
+}
+
+/// One node's KCF: its prior `(xbar_i, P_i)`, its step's message and posterior.
+#[derive(Debug, Clone)]
+pub struct KcfNode {
+    links: Vec<PeerLink>,
+    eps: f64,
     U: Matrix6<f64>,
-    xbar: Vector6<f64>,
+    xhat_0: Vector6<f64>,
+    prior: (Vector6<f64>, Matrix6<f64>),
+    cur: Message,
+    post: Option<(Vector6<f64>, Matrix6<f64>)>,
+}
+
+impl KcfNode {
+    /// Every node of `net` with consensus gain `eps`, at step 0.
+    pub fn network(net: &PeerNet, inp: &PeerInputs, eps: f64) -> Vec<KcfNode> {
+        (0..net.n())
+            .map(|i| {
+                let prior = inp.transport.predict(&inp.xhat_0, &inp.P0);
+                let cur = Message { u: Vector6::zeros(), U: Matrix6::zeros(), xbar: inp.xhat_0 };
+                KcfNode { links: net.links[i].clone(), eps, U: inp.U[i], xhat_0: inp.xhat_0, prior, cur, post: None }
+            })
+            .collect()
+    }
+}
+
+fn err(k: usize) -> BaselineError {
+    BaselineError::Singular { what: "KCF", step: k }
+}
+
+impl PeerStep for KcfNode {
+    type Msg = Message;
+    const WIRE_LEN: usize = 48;
+
+    fn encode(m: &Message, out: &mut [f64]) {
+        out[..6].copy_from_slice(m.u.as_slice());
+        out[6..42].copy_from_slice(m.U.as_slice());
+        out[42..48].copy_from_slice(m.xbar.as_slice());
+    }
+
+    fn decode(v: &[f64]) -> Message {
+        Message {
+            u: Vector6::from_column_slice(&v[..6]),
+            U: Matrix6::from_column_slice(&v[6..42]),
+            xbar: Vector6::from_column_slice(&v[42..48]),
+        }
+    }
+
+    fn initial(&self) -> Message {
+        Message { u: Vector6::zeros(), U: Matrix6::zeros(), xbar: self.xhat_0 }
+    }
+
+    fn links(&self) -> &[PeerLink] {
+        &self.links
+    }
+
+    fn open(&mut self, _: &Transport, _: usize, u: &Vector6<f64>) -> Result<(), BaselineError> {
+        self.cur = Message { u: *u, U: self.U, xbar: self.prior.0 };
+        self.post = None;
+        Ok(())
+    }
+
+    fn message(&self) -> Message {
+        self.cur
+    }
+
+    fn round(&mut self, tr: &Transport, k: usize, incoming: &[(&Message, usize)]) -> Result<(), BaselineError> {
+        let (xbar, P) = &self.prior;
+        let (mut y, mut S) = (self.cur.u, self.cur.U);
+        let mut cons = Vector6::zeros();
+        for (msg, d) in incoming {
+            let meas = tr.measurement(&msg.u, &msg.U, *d);
+            y += meas.q;
+            S += meas.Om;
+            cons += tr.estimate(&msg.xbar, *d) - xbar;
+        }
+        let M = sym_inverse(&(sym_inverse(P).ok_or(err(k))? + S)).ok_or(err(k))?;
+        let gamma = self.eps / (1.0 + M.norm());
+        let x = xbar + M * (y - S * xbar) + M * cons * gamma;
+        finite(&x, "KCF", k)?;
+        self.post = Some((x, M));
+        Ok(())
+    }
+
+    fn close(&mut self, tr: &Transport, k: usize) -> Result<Vector6<f64>, BaselineError> {
+        let (x, M) = self.post.take().ok_or(err(k))?;
+        self.prior = tr.predict(&x, &M);
+        Ok(x)
+    }
 }
 
 /// Every node's KCF over one trial with consensus gain `eps`; returns `xhat[k][i]`, `k = 0..=steps`.
 pub fn run_kcf(net: &PeerNet, inp: &PeerInputs, eps: f64) -> Result<Vec<Vec<Vector6<f64>>>, BaselineError> {
-    let n = net.n();
-    let tr = &inp.transport;
-    let err = |k| BaselineError::Singular { what: "KCF", step: k };
-    let initial = vec![Message { u: Vector6::zeros(), U: Matrix6::zeros(), xbar: inp.xhat_0 }; n];
-    let mut hist = History::new(initial, net.max_latency());
-    let mut prior: Vec<_> = (0..n).map(|_| tr.predict(&inp.xhat_0, &inp.P0)).collect();
-    let mut out = Vec::with_capacity(inp.steps() + 1);
-    out.push(vec![inp.xhat_0; n]);
-    for k in 1..=inp.steps() {
-        // every message of step k first: a latency-0 link reads it in the same step
-        for (i, (xbar, _)) in prior.iter().enumerate() {
-            hist.set(k, i, Message { u: inp.u[k - 1][i], U: inp.U[i], xbar: *xbar });
-        }
-        let mut xs = Vec::with_capacity(n);
-        let mut next = Vec::with_capacity(n);
-        for (i, (xbar, P)) in prior.iter().enumerate() {
-            let (mut y, mut S) = (inp.u[k - 1][i], inp.U[i]);
-            let mut cons = Vector6::zeros();
-            for link in &net.links[i] {
-                let (m, d) = due(k, link);
-                let msg = &hist.at(m)[link.from];
-                let meas = tr.measurement(&msg.u, &msg.U, d);
-                y += meas.q;
-                S += meas.Om;
-                cons += tr.estimate(&msg.xbar, d) - xbar;
-            }
-            let M = sym_inverse(&(sym_inverse(P).ok_or(err(k))? + S)).ok_or(err(k))?;
-            let gamma = eps / (1.0 + M.norm());
-            let x = xbar + M * (y - S * xbar) + M * cons * gamma;
-            finite(&x, "KCF", k)?;
-            next.push(tr.predict(&x, &M));
-            xs.push(x);
-        }
-        prior = next;
-        out.push(xs);
-    }
-    Ok(out)
+    run_nodes(net, inp, &mut KcfNode::network(net, inp, eps), 1)
 }

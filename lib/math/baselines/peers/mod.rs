@@ -51,6 +51,9 @@
 pub mod hcmci;
 pub mod icf;
 pub mod kcf;
+pub mod node;
+
+pub use node::{PeerKind, PeerRun, PeerStep};
 
 use nalgebra::{Matrix6, Vector6};
 
@@ -248,6 +251,17 @@ impl InfoPair {
         Some((P * self.q, P))
     }
 
+    /// Writes `(q, Omega)` into `out[..42]` (`Omega` in full, column by column), exact `f64`s.
+    pub fn encode(&self, out: &mut [f64]) {
+        out[..6].copy_from_slice(self.q.as_slice());
+        out[6..42].copy_from_slice(self.Om.as_slice());
+    }
+
+    /// The pair [`InfoPair::encode`] wrote into `v[..42]`.
+    pub fn decode(v: &[f64]) -> Self {
+        InfoPair { q: Vector6::from_column_slice(&v[..6]), Om: Matrix6::from_column_slice(&v[6..42]) }
+    }
+
     /// The information pair of the estimate `x` with covariance `P`.
     pub fn of_estimate(x: &Vector6<f64>, P: &Matrix6<f64>) -> Option<Self> {
         let Om = sym_inverse(P)?;
@@ -279,17 +293,7 @@ impl PeerInputs {
     /// The inputs of one trial's measurements `y[k-1][i]` on `net`.
     pub fn new(sys: &System, net: &PeerNet, y: &[Vec<Vec<f64>>]) -> Self {
         let s2 = sys.sigma_r * sys.sigma_r;
-        let u = y
-            .iter()
-            .map(|yk| {
-                (0..sys.n())
-                    .map(|i| {
-                        let v = sys.H[i].transpose() * nalgebra::DVector::from_column_slice(&yk[i]) / s2;
-                        Vector6::from_fn(|r, _| v[r])
-                    })
-                    .collect()
-            })
-            .collect();
+        let u = y.iter().map(|yk| (0..sys.n()).map(|i| measurement_information(sys, i, &yk[i])).collect()).collect();
         PeerInputs {
             u,
             U: sys.Dbar.iter().map(|D| D / s2).collect(),
@@ -302,6 +306,13 @@ impl PeerInputs {
     pub fn steps(&self) -> usize {
         self.u.len()
     }
+}
+
+/// Sensor `i`'s measurement information `u_i = H_i^T y_i / sigma_r^2` of its measurement `y`.
+pub fn measurement_information(sys: &System, i: usize, y: &[f64]) -> Vector6<f64> {
+    let s2 = sys.sigma_r * sys.sigma_r;
+    let v = sys.H[i].transpose() * nalgebra::DVector::from_column_slice(y) / s2;
+    Vector6::from_fn(|r, _| v[r])
 }
 
 /// Every sensor's messages by stamp, for the last `max latency + 1` steps (a ring); stamps
@@ -332,20 +343,8 @@ impl<T: Clone> History<T> {
     }
 }
 
-/// The start of a peer's run: a history of `initial` messages per round, every sensor's prior
-/// of step 1 (`xhat_0`, `P_0` predicted) and the estimates of step 0.
-type Start<T> = (Vec<History<T>>, Vec<(Vector6<f64>, Matrix6<f64>)>, Vec<Vec<Vector6<f64>>>);
-
-fn start<T: Clone>(net: &PeerNet, inp: &PeerInputs, initial: Vec<T>, rounds: usize) -> Start<T> {
-    let hist = (0..rounds.max(1)).map(|_| History::new(initial.clone(), net.max_latency())).collect();
-    let prior = (0..net.n()).map(|_| inp.transport.predict(&inp.xhat_0, &inp.P0)).collect();
-    let mut out = Vec::with_capacity(inp.steps() + 1);
-    out.push(vec![inp.xhat_0; net.n()]);
-    (hist, prior, out)
-}
-
 /// The stamp of the message `link` delivers at step `k`, and the steps `d` it is brought over.
-fn due(k: usize, link: &PeerLink) -> (i64, usize) {
+pub fn due(k: usize, link: &PeerLink) -> (i64, usize) {
     let m = k as i64 - link.latency as i64;
     (m, k - m.max(0) as usize)
 }
@@ -356,41 +355,6 @@ fn finite(x: &Vector6<f64>, what: &'static str, k: usize) -> Result<(), Baseline
         true => Ok(()),
         false => Err(BaselineError::NotFinite { what, step: k }),
     }
-}
-
-/// Per-round consensus of pairs (ICF and HCMCI share it): for `hist.len()` rounds, every
-/// sensor mixes its own iterate (weight `w_ii`) with its neighbours' messages (weights `w_ij`)
-/// brought to step `k` by `bring(message, d, sender)`; `hist[l]` holds the round-`l` messages (the iterates after
-/// round `l - 1`), and the current step's are written before they are read (a latency-0 link
-/// reads them). `own[i]` is sensor `i`'s round-0 iterate of step `k`; returns the iterates after
-/// the last round, or `None` when a pair could not be brought (not positive definite).
-fn consensus_rounds<T: Clone>(
-    net: &PeerNet,
-    k: usize,
-    own: Vec<T>,
-    hist: &mut [History<T>],
-    zero: &T,
-    bring: impl Fn(&T, usize, usize) -> Option<T>,
-    add: impl Fn(&mut T, f64, &T),
-) -> Option<Vec<T>> {
-    let mut cur = own;
-    for h in hist.iter_mut() {
-        for (i, c) in cur.iter().enumerate() {
-            h.set(k, i, c.clone());
-        }
-        let mut next = Vec::with_capacity(cur.len());
-        for (i, c) in cur.iter().enumerate() {
-            let mut acc = zero.clone();
-            add(&mut acc, net.w_self[i], c);
-            for link in &net.links[i] {
-                let (m, d) = due(k, link);
-                add(&mut acc, link.w, &bring(&h.at(m)[link.from], d, link.from)?);
-            }
-            next.push(acc);
-        }
-        cur = next;
-    }
-    Some(cur)
 }
 
 #[cfg(test)]
