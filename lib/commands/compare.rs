@@ -213,7 +213,11 @@ pub fn compare_with(
     ui: Ui,
     matrix_iterations: usize,
 ) -> Result<CompareReport, CommandError> {
-    compare_opts(sc, out, ui, &CompareOptions {
+    compare_opts(
+        sc,
+        out,
+        ui,
+        &CompareOptions {
             matrix_iterations,
             quick: false,
             peer_rounds: crate::math::baselines::peers::node::DEFAULT_ROUNDS,

@@ -122,7 +122,9 @@ impl PeerArgs {
     /// The command-line form (nothing without `--peer`).
     pub fn to_args(&self) -> Vec<String> {
         match self.peer {
-            Some(k) => vec!["--peer".into(), k.as_str().into(), "--peer-rounds".into(), self.rounds.peer_rounds.to_string()],
+            Some(k) => {
+                vec!["--peer".into(), k.as_str().into(), "--peer-rounds".into(), self.rounds.peer_rounds.to_string()]
+            }
             None => Vec::new(),
         }
     }
