@@ -698,13 +698,16 @@ fn a_diverging_filter_names_its_gain_and_radius() {
     }
 }
 
-/// `compare --peer-rounds 0` is bad input: exit code 2 and the flag named, before any design
-/// or trial runs.
+/// `compare --peer-rounds 0` (and a non-number) is bad input: exit code 2, the flag and the
+/// reason named, before any design or trial runs, and no output folder left behind.
 #[test]
 fn compare_refuses_zero_peer_rounds() {
     let dir = tempfile::tempdir().unwrap();
-    let (code, _, err) = delaytrack(&["compare", "--peer-rounds", "0", "--out", "c"], dir.path());
-    assert_eq!(code, 2, "{err}");
-    assert!(err.contains("--peer-rounds"), "{err}");
-    assert!(!dir.path().join("c/compare.json").exists());
+    for (value, reason) in [("0", "at least 1 consensus round a step, got 0"), ("two", "`two` is not a whole number")] {
+        let (code, _, err) = delaytrack(&["compare", "--peer-rounds", value, "--out", "c"], dir.path());
+        assert_eq!(code, 2, "{value}: {err}");
+        assert!(err.contains("--peer-rounds") && err.contains(reason), "{value}: {err}");
+        assert!(!err.contains("panicked"), "{value}: {err}");
+        assert!(!dir.path().join("c").exists(), "{value}: an output folder was left behind");
+    }
 }
