@@ -67,8 +67,12 @@ class Beacon(ctypes.Structure):
         return "delaytrack::Beacon"
 
 
+# numbers of a peer's message in an estimate and a link sample (unused by this node: zeros)
+PEER_VALUES = 84
+
+
 class Estimate(ctypes.Structure):
-    """`delaytrack::Estimate` (104 bytes)."""
+    """`delaytrack::Estimate` (784 bytes)."""
 
     _fields_ = header("receiver") + [
         ("xhat", ctypes.c_double * 6),
@@ -76,6 +80,9 @@ class Estimate(ctypes.Structure):
         ("fdi_threshold", ctypes.c_double),
         ("degraded", ctypes.c_uint32),
         ("fdi", ctypes.c_uint32),
+        ("round", ctypes.c_uint32),
+        ("_pad", ctypes.c_uint32),
+        ("peer", ctypes.c_double * PEER_VALUES),
     ]
 
     @staticmethod
@@ -84,7 +91,7 @@ class Estimate(ctypes.Structure):
 
 
 class LinkSample(ctypes.Structure):
-    """`delaytrack::LinkSample` (112 bytes)."""
+    """`delaytrack::LinkSample` (784 bytes)."""
 
     _fields_ = header("receiver") + [
         ("origin_send_time_ns", ctypes.c_uint64),
@@ -92,7 +99,8 @@ class LinkSample(ctypes.Structure):
         ("tau", ctypes.c_uint64),
         ("xhat", ctypes.c_double * 6),
         ("degraded", ctypes.c_uint32),
-        ("_pad", ctypes.c_uint32),
+        ("round", ctypes.c_uint32),
+        ("peer", ctypes.c_double * PEER_VALUES),
     ]
 
     @staticmethod

@@ -1259,3 +1259,54 @@ fn matrix_weight_gains_file_matches_simulate_byte_for_byte() {
         (std::fs::read(l.out.join("estimates.csv")).unwrap(), std::fs::read(plain.out.join("estimates.csv")).unwrap());
     assert_ne!(a, b, "the matrix weights changed nothing");
 }
+
+/// `launch --peer KIND`: every sensor-node runs a distributed filter of the literature over the
+/// same services (one estimate sample per consensus round, each carrying that round's message).
+/// For ICF with L = 3 and HCMCI with L = 2 rounds a step, and KCF (one), on the paper's network
+/// with its delays: the launch completes, its files are the in-process run of the same peer byte
+/// for byte (the launcher's own comparison), and its steady-state MSE is the one `compare`
+/// computes for that peer on the same trial (another path through the library: compare's trial
+/// loop and mean), and not the consensus filter's.
+#[test]
+fn peers_as_sensor_nodes_match_their_in_process_run() {
+    use delaytrack::run::simulation::steady_state_start;
+    let steps = 300u64;
+    for (peer, rounds) in [("icf", "3"), ("hcmci", "2"), ("kcf", "1")] {
+        let mut l = Launch::start(&["--steps", &steps.to_string(), "--peer", peer, "--peer-rounds", rounds]);
+        let o = l.finish(Duration::from_secs(120));
+        assert_ok(&o, &l.out);
+        let v = &l.info()["verification"];
+        assert_eq!(v["identical"], true, "{peer}: the launcher's comparison with the in-process peer: {v}");
+        let s = json(&l.out.join("summary.json"));
+        assert_eq!((s["lost"].as_u64(), s["steps"].as_u64()), (Some(0), Some(steps)), "{peer}: {s}");
+        l.assert_clean();
+
+        let mse: Vec<f64> = std::fs::read_to_string(l.out.join("mse.csv"))
+            .unwrap()
+            .lines()
+            .skip(1)
+            .map(|r| r.split(',').nth(1).unwrap().parse().unwrap())
+            .collect();
+        let tail = &mse[steady_state_start(steps)..];
+        let launched = tail.iter().sum::<f64>() / tail.len() as f64;
+
+        let dir = tempfile::tempdir().unwrap();
+        let c = delaytrack()
+            .current_dir(dir.path())
+            .args(["-q", "compare", "--trials", "1", "--steps", &steps.to_string(), "--skip-designs"])
+            .args(["--peer-rounds", rounds, "--out", "c"])
+            .output()
+            .unwrap();
+        assert!(c.status.success(), "compare: {}", String::from_utf8_lossy(&c.stderr));
+        let report = json(&dir.path().join("c/compare.json"));
+        let of = |m: &str| {
+            report["methods"].as_array().unwrap().iter().find(|x| x["method"] == m).unwrap()["steady_state_mse"]
+                .as_f64()
+                .unwrap()
+        };
+        let own = report["methods"].as_array().unwrap().iter().find(|x| x["method"].as_str().unwrap().starts_with("consensus_"));
+        let (want, consensus) = (of(peer), of(own.unwrap()["method"].as_str().unwrap()));
+        assert!((launched - want).abs() <= 1e-12 * want, "{peer}: launch MSE {launched:e}, compare {want:e}");
+        assert!((launched - consensus).abs() > 1e-6 * consensus, "{peer}: the consensus filter's MSE {consensus:e}");
+    }
+}

@@ -155,6 +155,32 @@ pub fn simulate_with(sc: &Scenario, gains: ResolvedGains, out: &Path, ui: Ui) ->
     simulate_run(sc, gains, out, ui, false)
 }
 
+/// Trial 0 of the scenario run by the peer of the literature `run` on every sensor, in process
+/// ([`crate::math::baselines::peers`], the project's timing): the files a launch with `--peer`
+/// shares with the in-process run (`scenario.json` with the launch's gains, `truth.csv`,
+/// `measurements.csv`, `estimates.csv`, `mse.csv`), written into `out`.
+pub fn simulate_peer(
+    sc: &Scenario,
+    gains: &ResolvedGains,
+    run: crate::math::baselines::peers::PeerRun,
+    out: &Path,
+) -> Result<(), CommandError> {
+    use crate::math::baselines::peers::{PeerInputs, PeerNet, Timing};
+    let sc = &*sc.with_weights_of(gains);
+    let mut w = SeriesWriters::create(out)?;
+    output::write_json(&out.join("scenario.json"), &ResolvedScenarioJson::new(sc, &gains.K))?;
+    let inputs = simulation::TrialInputs::generate(sc, 0);
+    let net = PeerNet::of(&sc.system, Timing::Delayed);
+    let xhat = run.run(&net, &PeerInputs::new(&sc.system, &net, &inputs.y))?;
+    w.write_start(0, &inputs.truth[0], &xhat[0])?;
+    for k in 1..xhat.len() {
+        w.write_step(0, k as u64, (&inputs.truth[k], &inputs.y[k - 1]), &sc.system.graph, &xhat[k])?;
+    }
+    w.finish()?;
+    output::write_mse(&out.join("mse.csv"), &simulation::mse_per_step(&inputs.truth, &xhat))?;
+    Ok(())
+}
+
 /// [`simulate_with`], also returning trial 0 in full (truth, measurements, estimates).
 pub fn simulate_with_trial0(
     sc: &Scenario,

@@ -21,7 +21,7 @@
 //! changes an estimate. Samples go out with `CongestionControl::Block` (never dropped) and
 //! `express` (not held back by Zenoh); Zenoh keeps the order of one publisher's samples on a
 //! link. The estimates are batched by the bridge: every local estimate it finds in its inbox in
-//! one pass goes out in one Zenoh message (their 104-byte records back to back, in the order
+//! one pass goes out in one Zenoh message (their 784-byte records back to back, in the order
 //! received), so a step's estimates cost one put per domain rather than one per sensor (with
 //! express puts, each one takes a whole batch of Zenoh's transmission queue, whose
 //! [`TX_QUEUE_DATA`] batches then run out and block the bridge until Zenoh's I/O thread runs).

@@ -244,6 +244,9 @@ pub fn layouts() -> Vec<Layout> {
         field("fdi_threshold", offset_of!(Estimate, fdi_threshold), "f64"),
         field("degraded", offset_of!(Estimate, degraded), "u32"),
         field("fdi", offset_of!(Estimate, fdi), "u32"),
+        field("round", offset_of!(Estimate, round), "u32"),
+        field("_pad", offset_of!(Estimate, _pad), "u32"),
+        field("peer", offset_of!(Estimate, peer), &format!("f64[{PEER_VALUES}]")),
     ]);
     let mut link = head(offset_of!(LinkSample, seq), offset_of!(LinkSample, send_time_ns), "receiver");
     link.extend([
@@ -252,7 +255,8 @@ pub fn layouts() -> Vec<Layout> {
         field("tau", offset_of!(LinkSample, tau), "u64"),
         field("xhat", offset_of!(LinkSample, xhat), "f64[6]"),
         field("degraded", offset_of!(LinkSample, degraded), "u32"),
-        field("_pad", offset_of!(LinkSample, _pad), "u32"),
+        field("round", offset_of!(LinkSample, round), "u32"),
+        field("peer", offset_of!(LinkSample, peer), &format!("f64[{PEER_VALUES}]")),
     ]);
     let mut report = head(offset_of!(Report, seq), offset_of!(Report, send_time_ns), "kind");
     report.extend([

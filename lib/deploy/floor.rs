@@ -222,7 +222,7 @@ pub struct FloorBeacon {
     pub rest: [u64; 1043],
 }
 
-/// The deployment's payloads by size: `estimate` 104 B, `link` 112 B, `beacon` 8376 B.
+/// The deployment's payloads by size: `estimate` 784 B, `link` 784 B, `beacon` 8376 B.
 pub const FLOOR_PAYLOADS: [&str; 3] = ["estimate", "link", "beacon"];
 
 pub fn payload_bytes(name: &str) -> usize {

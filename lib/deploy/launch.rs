@@ -136,7 +136,7 @@ pub struct LaunchArgs {
     pub watch: bool,
     /// Run K domains on this machine, connected only through Zenoh over 127.0.0.1 (each its
     /// own iceoryx2 prefix; needs the `zenoh` feature). Results in OUT, each domain in OUT/hD.
-    #[arg(long, value_name = "K", conflicts_with_all = ["deployment", "watch", "foxglove", "record"])]
+    #[arg(long, value_name = "K", conflicts_with_all = ["deployment", "watch", "foxglove", "record", "peer"])]
     pub hosts: Option<usize>,
     /// With --hosts: the domain of each sensor, e.g. 0,0,0,1,1,1 (default round-robin).
     #[arg(long, value_name = "LIST", requires = "hosts")]
@@ -146,7 +146,7 @@ pub struct LaunchArgs {
     pub zenoh_port: Option<u16>,
     /// One domain of a multi-machine run: the deployment file (TOML, see
     /// ipc_config/deployment.toml); with --host.
-    #[arg(long, value_name = "FILE", requires = "host", conflicts_with_all = ["watch", "foxglove", "record"])]
+    #[arg(long, value_name = "FILE", requires = "host", conflicts_with_all = ["watch", "foxglove", "record", "peer"])]
     pub deployment: Option<PathBuf>,
     /// With --deployment: this machine's host name in the file.
     #[arg(long, value_name = "NAME", requires = "deployment")]
@@ -154,12 +154,16 @@ pub struct LaunchArgs {
     /// Start every role but sensor-node I (and J, ...): a program of your own takes its ports,
     /// told everything through OUT/node-I.json (docs/write-a-node.md); the supervisor scores
     /// its estimates against the reference filter.
-    #[arg(long, value_name = "I[,J...]", value_delimiter = ',', conflicts_with_all = ["hosts", "deployment"])]
+    #[arg(long, value_name = "I[,J...]", value_delimiter = ',', conflicts_with_all = ["hosts", "deployment", "peer"])]
     pub external_node: Vec<usize>,
     /// With --external-node: the largest deviation from the reference filter (per state,
     /// absolute) an external node's estimate, and the comparison with the in-process run, may have.
     #[arg(long, value_name = "X", default_value_t = super::DEFAULT_EXTERNAL_TOLERANCE)]
     pub external_tolerance: f64,
+    /// `--peer KIND` and `--peer-rounds L`: every sensor-node runs a distributed filter of the
+    /// literature instead of the consensus filter, compared with the same peer in process.
+    #[command(flatten)]
+    pub peer: crate::run::overrides::PeerArgs,
 }
 
 /// `launch --trials N`: a launch runs trial 0 of the run's seed only (what `simulate --trials 1`
@@ -599,6 +603,7 @@ fn launch_any(o: &LaunchOptions, target: Option<&DomainTarget>) -> Result<Domain
     let mut sc = Scenario::load(o.args.sc.scenario.as_deref(), &o.args.sc.overrides_with(&o.args.gain, None))?;
     sc.trials = 1;
     check_limits(&sc)?;
+    check_peer(&o.args, &sc, target.is_some())?;
     let from_file = external_from_scenario(o, &sc, target)?;
     let o = from_file.as_ref().unwrap_or(o);
     let domain = match target {
@@ -645,6 +650,7 @@ fn launch_any(o: &LaunchOptions, target: Option<&DomainTarget>) -> Result<Domain
         host: target.map(|t| t.host.clone()),
         external_node: o.args.external_node.clone(),
         external_tolerance: o.args.external_tolerance,
+        peer: o.args.peer,
     };
     let plan = plan(o, &sc, &role, &out, domain.as_ref())?;
     let facts = super::external::LaunchFacts {
@@ -768,6 +774,31 @@ fn check_tolerance(t: f64) -> Result<(), IpcError> {
     } else {
         Err(IpcError::Input(format!("--external-tolerance must be a number >= 0, got {t}")))
     }
+}
+
+/// `--peer` on a scenario its sensor-nodes can run as the in-process comparison does
+/// ([`crate::math::baselines::peers`]): the `tdoa` noise model, fixed delays without drops (the
+/// peers' timing is `1 + tau_ij` steps a message), no fault detection (the peers have none),
+/// one host and no external sensor-node (also from the scenario file).
+fn check_peer(a: &LaunchArgs, sc: &Scenario, across_hosts: bool) -> Result<(), IpcError> {
+    let Some(p) = a.peer.run() else { return Ok(()) };
+    let refuse = |why: &str| Err(IpcError::Input(format!("--peer {}: {why}", p.kind)));
+    if sc.system.noise_model != crate::math::measurement::NoiseModel::Tdoa {
+        return refuse("the peers run on the `tdoa` noise model (linear TDOA rows with R_i = sigma_r^2 I); the scenario's noise model is another");
+    }
+    if !sc.links.is_fixed() {
+        return refuse("the peers run on fixed delays without drops (a message is used 1 + tau_ij steps after it was sent); the scenario sets a link model");
+    }
+    if sc.fdi.enabled {
+        return refuse("the peers have no fault detection; turn it off (--fdi off)");
+    }
+    if across_hosts {
+        return refuse("the peers run on one host (not with --hosts or --deployment)");
+    }
+    if !sc.external_nodes.is_empty() && a.external_node.is_empty() {
+        return refuse("the scenario's [deployment] external_nodes run the consensus filter; a peer launch has no external sensor-node");
+    }
+    Ok(())
 }
 
 /// The checks of the flags alone: times, tolerance, observers.

@@ -57,9 +57,13 @@ pub struct LinkEmulator {
     lines: Vec<Line>,
     /// Lines leaving each sensor.
     out_lines: Vec<Vec<usize>>,
-    /// Newest stamp published by each sensor.
+    /// Newest stamp published by each sensor (all its rounds).
     clock: Vec<u64>,
     next_seq: Vec<u64>,
+    /// Samples a step per sensor (a peer's consensus rounds, else 1), and the round each
+    /// sensor's next sample must be.
+    rounds: usize,
+    next_round: Vec<usize>,
     next_beacon_seq: u64,
     stop_at: Option<u64>,
     reported: bool,
@@ -125,6 +129,8 @@ impl LinkEmulator {
             out_lines,
             clock: vec![0; n],
             next_seq: vec![0; n],
+            rounds: 1,
+            next_round: vec![0; n],
             next_beacon_seq: 0,
             stop_at: None,
             reported: false,
@@ -137,6 +143,14 @@ impl LinkEmulator {
             id: super::domain::emulator_id(dom.map_or(0, |d| d.index)),
             local: (0..n).map(|j| dom.is_none_or(|d| d.local(j))).collect(),
         }
+    }
+
+    /// Sensor-nodes that publish `rounds` samples a step, one per consensus round of a peer of
+    /// the literature ([`super::peer_node`]): each is released on its own, a stamp is complete
+    /// after its last round.
+    pub fn with_rounds(mut self, rounds: usize) -> Self {
+        self.rounds = rounds.max(1);
+        self
     }
 
     /// Samples dropped so far by the link model.
@@ -179,8 +193,19 @@ impl LinkEmulator {
         if e.seq != self.next_seq[j] || e.step != self.clock[j] + 1 {
             return Err(lost(&self.role, &format!("estimate of sensor {j} (stamp)"), e.step, self.clock[j] + 1));
         }
+        if e.round as usize != self.next_round[j] {
+            let msg = format!(
+                "estimate of sensor {j} stamped {} is round {}, expected round {} of {}",
+                e.step, e.round, self.next_round[j], self.rounds
+            );
+            return Err(IpcError::Protocol { role: self.role.clone(), msg });
+        }
         self.next_seq[j] += 1;
-        self.clock[j] = e.step;
+        self.next_round[j] += 1;
+        if self.next_round[j] == self.rounds {
+            self.next_round[j] = 0;
+            self.clock[j] = e.step;
+        }
         for &l in &self.out_lines[j] {
             let line = &mut self.lines[l];
             match &mut line.draws {
@@ -321,7 +346,8 @@ pub fn run_link_emulator(args: &RoleArgs) -> Result<(), IpcError> {
     let role = "link-emulator".to_string();
     let cx = RoleContext::load(&role, args)?;
     let n = cx.sc.n();
-    let mut me = LinkEmulator::for_domain(&role, &cx.sc, cx.mode, cx.period_ns, cx.domain.as_ref());
+    let mut me = LinkEmulator::for_domain(&role, &cx.sc, cx.mode, cx.period_ns, cx.domain.as_ref())
+        .with_rounds(cx.peer.map_or(1, |p| p.rounds));
 
     let node = cx.node("link-emulator")?;
     let beacons = Inbox::<[f64], Beacon>::open(&node, &role, &cx.spec(ServiceKind::Beacon))?;
@@ -430,9 +456,9 @@ fn link_sample(
     e: Option<(&Estimate, u64)>,
     tau: u64,
 ) -> LinkSample {
-    let (origin_send_time_ns, due_time_ns, xhat, degraded) = match e {
-        Some((e, due)) => (e.send_time_ns, due, e.xhat, e.degraded),
-        None => (0, 0, [0.0; 6], 0),
+    let (origin_send_time_ns, due_time_ns, xhat, degraded, round, peer) = match e {
+        Some((e, due)) => (e.send_time_ns, due, e.xhat, e.degraded, e.round, e.peer),
+        None => (0, 0, [0.0; 6], 0, 0, [0.0; PEER_VALUES]),
     };
     LinkSample {
         step,
@@ -445,7 +471,8 @@ fn link_sample(
         tau,
         xhat,
         degraded,
-        _pad: 0,
+        round,
+        peer,
     }
 }
 
@@ -480,6 +507,9 @@ mod tests {
                     fdi_threshold: 0.0,
                     degraded: 0,
                     fdi: 0,
+                    round: 0,
+                    _pad: 0,
+                    peer: [0.0; PEER_VALUES],
                 };
                 em.on_estimate(&e, 0).unwrap();
             }

@@ -34,6 +34,7 @@ pub mod live;
 pub mod multihost;
 pub mod observer;
 pub mod payload;
+pub mod peer_node;
 pub mod referee;
 pub mod row_writer;
 pub mod sched;
@@ -117,6 +118,14 @@ pub enum IpcError {
     Gain(#[from] GainError),
     #[error(transparent)]
     Filter(#[from] FilterError),
+    /// A sensor-node's peer of the literature (`--peer`) failed (a singular matrix, a
+    /// non-finite estimate).
+    #[error("{role}: {source}")]
+    Peer {
+        role: String,
+        #[source]
+        source: crate::math::baselines::BaselineError,
+    },
     #[error(transparent)]
     Output(#[from] OutputError),
     /// The in-process run of a launch's comparison failed ([`launch::Verifier`]); `code` is
@@ -285,6 +294,9 @@ pub struct RoleArgs {
     /// The deviation from the reference filter an external node's estimate may have.
     #[arg(long, value_name = "X", default_value_t = DEFAULT_EXTERNAL_TOLERANCE)]
     pub external_tolerance: f64,
+    /// The sensor-nodes run a peer of the literature (`launch --peer`).
+    #[command(flatten)]
+    pub peer: crate::run::overrides::PeerArgs,
 }
 
 /// Default of `--external-tolerance`: the largest deviation of an external node's estimate from
@@ -315,6 +327,7 @@ impl RoleArgs {
             a.extend(["--external-node".into(), list.join(",")]);
             a.extend(["--external-tolerance".into(), self.external_tolerance.to_string()]);
         }
+        a.extend(self.peer.to_args());
         a
     }
 
@@ -361,6 +374,8 @@ pub struct RoleContext {
     pub domain: Option<domain::Domain>,
     /// The sensor-nodes served by external programs (`--external-node`).
     pub external: Vec<usize>,
+    /// The peer of the literature every sensor-node runs (`--peer`), `None`: the consensus filter.
+    pub peer: Option<crate::math::baselines::peers::PeerRun>,
 }
 
 impl RoleContext {
@@ -387,6 +402,7 @@ impl RoleContext {
             _ => None,
         };
         Ok(RoleContext {
+            peer: a.peer.run(),
             external: a.external_node.clone(),
             domain,
             role: role.to_string(),

@@ -7,7 +7,9 @@
 //! with the same four header fields: step stamp, sender, sequence number and the sender's
 //! `CLOCK_MONOTONIC` send time in nanoseconds. Padding is explicit.
 //!
-//! Fixed-size: [`Estimate`], [`LinkSample`], [`Report`] (none depends on the sensor count).
+//! Fixed-size: [`Estimate`], [`LinkSample`], [`Report`] (none depends on the sensor count; an
+//! estimate and a link sample also carry one round's message of a peer of the literature,
+//! [`PEER_VALUES`] numbers).
 //! Sized from the scenario, with an iceoryx2 slice payload whose publisher reserves
 //! `initial_max_slice_len` elements: the beacon (user header [`Beacon`], payload `[f64]`, every
 //! measurement value of the step) and the monitor (user header [`Monitor`], payload
@@ -188,7 +190,20 @@ pub struct Estimate {
     pub degraded: u32,
     /// 1: the sensor runs FDI (the two fields above are its test of step `k`); 0: it does not.
     pub fdi: u32,
+    /// A peer of the literature (`launch --peer`): the consensus round `l` of this sample
+    /// (`0..L`, a step is `L` samples of the same `step` and `xhat`, one per round); the
+    /// consensus filter: 0 (one sample a step).
+    pub round: u32,
+    pub _pad: u32,
+    /// A peer: its round-`l` message, exact `f64`s, in its own order (`PeerStep::encode`, at
+    /// most [`PEER_VALUES`] numbers, the rest 0); the consensus filter: zeros.
+    pub peer: [f64; PEER_VALUES],
 }
+
+/// Numbers of one round's message of a peer of the literature in an [`Estimate`] and a
+/// [`LinkSample`]: the longest, HCMCI's (two 6-vectors and two 6 x 6 matrices in full, 84;
+/// KCF sends 48, ICF 42).
+pub const PEER_VALUES: usize = 84;
 
 /// The link emulator releasing a neighbour estimate to its receiver after the link delay
 /// (service `<root>/link/<receiver>`, one per receiving sensor).
@@ -216,7 +231,10 @@ pub struct LinkSample {
     pub xhat: [f64; 6],
     /// Sensor `j`'s degraded mark of stamp `m` ([`Estimate::degraded`]).
     pub degraded: u32,
-    pub _pad: u32,
+    /// [`Estimate::round`] of the estimate.
+    pub round: u32,
+    /// [`Estimate::peer`] of the estimate.
+    pub peer: [f64; PEER_VALUES],
 }
 
 /// What a [`Monitor`] sample is ([`Monitor::kind`] on the wire).
@@ -380,13 +398,17 @@ mod tests {
         assert_eq!((size_of::<Beacon>(), align_of::<Beacon>()), (48, 8));
         assert_eq!(offset_of!(Beacon, n_sensors), 40);
         assert_eq!(offset_of!(Beacon, n_values), 44);
-        assert_eq!(size_of::<Estimate>(), 104);
+        assert_eq!(size_of::<Estimate>(), 784);
+        assert_eq!(offset_of!(Estimate, round), 104);
+        assert_eq!(offset_of!(Estimate, peer), 112);
         assert_eq!(offset_of!(Estimate, xhat), 32);
         assert_eq!(offset_of!(Estimate, fdi_statistic), 80);
         assert_eq!(offset_of!(Estimate, fdi_threshold), 88);
         assert_eq!(offset_of!(Estimate, degraded), 96);
         assert_eq!(offset_of!(Estimate, fdi), 100);
-        assert_eq!(size_of::<LinkSample>(), 112);
+        assert_eq!(size_of::<LinkSample>(), 784);
+        assert_eq!(offset_of!(LinkSample, round), 108);
+        assert_eq!(offset_of!(LinkSample, peer), 112);
         assert_eq!(offset_of!(LinkSample, tau), 48);
         assert_eq!(offset_of!(LinkSample, xhat), 56);
         assert_eq!(offset_of!(LinkSample, degraded), 104);

@@ -227,6 +227,9 @@ impl SensorNode {
                 fdi_threshold: st.map_or(0.0, |s| s.threshold),
                 degraded: self.filter.degraded() as u32,
                 fdi: st.is_some() as u32,
+                round: 0,
+                _pad: 0,
+                peer: [0.0; PEER_VALUES],
             })?;
             self.seq += 1;
             ran += 1;
@@ -269,6 +272,9 @@ impl SensorNode {
 pub fn run_sensor_node(args: &RoleArgs, id: usize) -> Result<(), IpcError> {
     let role = format!("sensor-node {id}");
     let cx = RoleContext::load(&role, args)?;
+    if let Some(run) = cx.peer {
+        return super::peer_node::run_peer_node(&cx, run, id);
+    }
     let mut me = SensorNode::new(&role, &cx.sc, &cx.K, id)?;
 
     let node = cx.node(&format!("sensor-node-{id}"))?;

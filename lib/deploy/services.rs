@@ -51,6 +51,17 @@ pub fn lockstep_window(n: usize, max_tau: usize, max_degree: usize) -> u64 {
     ((max_tau + 2).min(beacon).min(link).min(estimate) as u64).max(BEACON_WINDOW)
 }
 
+/// The most steps of look-ahead the queues carry when every sensor-node publishes `rounds`
+/// samples a step (a peer of the literature, one per consensus round): a sender's estimate
+/// queue (its buffer less 2) and a receiver's link queue over its `max_degree` neighbours hold
+/// `rounds` samples of each step; at least 1.
+pub fn rounds_window(n: usize, max_degree: usize, rounds: usize) -> u64 {
+    let r = rounds.max(1);
+    let link = ServiceSpec::of(ServiceKind::Link(0), n).buffer / (max_degree.max(1) * r);
+    let estimate = (ServiceSpec::of(ServiceKind::Estimate, n).buffer - 2) / r;
+    (link.min(estimate) as u64).max(1)
+}
+
 /// One service of the deployment: its name, the payload it carries and its port counts.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct ServiceSpec {

@@ -24,7 +24,7 @@ use super::lifecycle::{mono_ns, waitset, Timer};
 use super::payload::*;
 use super::referee::Referee;
 use super::row_writer::{Recording, RowWriter, Rows, Stamp};
-use super::services::{connected, lockstep_window, settle, Inbox, Outbox, ServiceKind, ServiceSpec};
+use super::services::{connected, lockstep_window, rounds_window, settle, Inbox, Outbox, ServiceKind, ServiceSpec};
 use super::summary::{DeploymentSummary, ExternalScore, HopLatencies};
 use super::{lost, Ctx, IpcError, Mode, RoleArgs, RoleContext};
 use crate::io::output::{self, ResolvedScenarioJson};
@@ -58,6 +58,10 @@ pub struct Supervisor {
     pending_hops: Option<VecDeque<Vec<Hop>>>,
     next_stamp: Vec<u64>,
     next_seq: Vec<u64>,
+    /// Samples a step per sensor: a peer's consensus rounds `L` (`--peer`), else 1; and the
+    /// round each sensor's next sample must be.
+    rounds: usize,
+    next_round: Vec<usize>,
     /// Estimates of steps `done+1 ..`, per step and sensor.
     pending: VecDeque<Vec<Option<Vector6<f64>>>>,
     done: u64,
@@ -158,6 +162,8 @@ impl Supervisor {
             pending_hops,
             next_stamp: vec![1; n],
             next_seq: vec![0; n],
+            rounds: 1,
+            next_round: vec![0; n],
             pending: VecDeque::new(),
             done: 0,
             next_beacon: 1,
@@ -201,6 +207,18 @@ impl Supervisor {
             rust_terms: 0,
             p99_live: (usize::MAX, 0.0),
         });
+        self
+    }
+
+    /// Sensor-nodes that publish `rounds` samples a step (a peer of the literature with `L =
+    /// rounds` consensus rounds, [`super::peer_node`]): the estimate is taken from the last,
+    /// and the look-ahead is held to what the queues carry at `rounds` samples a step.
+    pub fn with_rounds(mut self, sc: &Scenario, rounds: usize) -> Self {
+        self.rounds = rounds.max(1);
+        if self.rounds > 1 {
+            let max_degree = (0..self.n).map(|i| sc.system.graph.degree(i)).max().unwrap_or(1);
+            self.window = self.window.min(rounds_window(self.n, max_degree, self.rounds));
+        }
         self
     }
 
@@ -382,8 +400,21 @@ impl Supervisor {
         if e.step != self.next_stamp[i] || e.seq != self.next_seq[i] {
             return Err(lost(&self.role, &format!("estimate of sensor {i} (stamp)"), e.step, self.next_stamp[i]));
         }
-        self.next_stamp[i] += 1;
+        if e.round as usize != self.next_round[i] {
+            let msg = format!(
+                "estimate of sensor {i} stamped {} is round {}, expected round {} of {}",
+                e.step, e.round, self.next_round[i], self.rounds
+            );
+            return Err(IpcError::Protocol { role: self.role.clone(), msg });
+        }
         self.next_seq[i] += 1;
+        if self.next_round[i] + 1 < self.rounds {
+            // a peer's earlier round: its message is for the neighbours
+            self.next_round[i] += 1;
+            return Ok(());
+        }
+        self.next_round[i] = 0;
+        self.next_stamp[i] += 1;
         self.record_step_latency(i, e.step, now_ns);
         let slot = (e.step - self.done - 1) as usize;
         while self.pending.len() <= slot {
@@ -657,7 +688,8 @@ pub fn run_supervisor(args: &RoleArgs, out: &Path, record: Option<&Path>) -> Res
     let k = cx.domain.as_ref().map_or(1, |d| d.k());
     let mut me = Supervisor::new(&role, &cx.sc, &cx.K, (cx.mode, cx.period_ns), out, record)?
         .with_emulators(k)
-        .with_external(&cx.sc, &cx.K, &args.external_node, args.external_tolerance);
+        .with_external(&cx.sc, &cx.K, &args.external_node, args.external_tolerance)
+        .with_rounds(&cx.sc, cx.peer.map_or(1, |p| p.rounds));
 
     let node = cx.node("supervisor")?;
     let specs = cx.specs();

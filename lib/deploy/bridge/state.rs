@@ -506,9 +506,12 @@ mod tests {
             fdi_threshold: 9.0,
             degraded: 1,
             fdi: 1,
+            round: 0,
+            _pad: 0,
+            peer: [0.0; PEER_VALUES],
         };
         let b = to_bytes(&e).to_vec();
-        assert_eq!(b.len(), 104);
+        assert_eq!(b.len(), 784);
         let back: Estimate = from_bytes(&b[..]).unwrap();
         assert_eq!(to_bytes(&back), &b[..]);
         for (x, y) in e.xhat.iter().zip(back.xhat) {
@@ -640,6 +643,9 @@ mod tests {
             fdi_threshold: 0.0,
             degraded: seq.is_multiple_of(5) as u32,
             fdi: 0,
+            round: 0,
+            _pad: 0,
+            peer: [0.0; PEER_VALUES],
         }
     }
 
@@ -1017,7 +1023,7 @@ mod tests {
         b.on_token(Token::Ready, 1, true).unwrap();
         b.start();
         let e = b.on_incoming(Incoming::Estimates(vec![0; 2 * ESTIMATE_BYTES + 1]), 0).unwrap_err().to_string();
-        assert!(e.contains("estimates of 209 bytes from Zenoh, not a whole number of 104-byte estimates"), "{e}");
+        assert!(e.contains("estimates of 1569 bytes from Zenoh, not a whole number of 784-byte estimates"), "{e}");
         assert!(b.on_incoming(Incoming::Report(vec![0; 10]), 0).is_err());
         let (h, v) = beacon(BeaconKind::Step, 1, 0);
         let mut bytes = beacon_to_bytes(&h, &v);

@@ -310,9 +310,23 @@ impl PeerInputs {
 
 /// Sensor `i`'s measurement information `u_i = H_i^T y_i / sigma_r^2` of its measurement `y`.
 pub fn measurement_information(sys: &System, i: usize, y: &[f64]) -> Vector6<f64> {
-    let s2 = sys.sigma_r * sys.sigma_r;
-    let v = sys.H[i].transpose() * nalgebra::DVector::from_column_slice(y) / s2;
+    measurement_information_of(&sys.H[i], sys.sigma_r, y)
+}
+
+/// `H^T y / sigma_r^2` of a sensor with measurement rows `H` ([`measurement_information`]).
+pub fn measurement_information_of(H: &nalgebra::DMatrix<f64>, sigma_r: f64, y: &[f64]) -> Vector6<f64> {
+    let s2 = sigma_r * sigma_r;
+    let v = H.transpose() * nalgebra::DVector::from_column_slice(y) / s2;
     Vector6::from_fn(|r, _| v[r])
+}
+
+/// The network's `PeerNet` with the project's timing, and every sensor's peer of `run` at step 0
+/// (no measurements yet): what a sensor-node of the deployment builds to run its own
+/// ([`node::PeerStep`]; a node takes the initial messages of its links' senders from theirs).
+pub fn peer_inputs(sys: &System) -> (PeerNet, PeerInputs) {
+    let net = PeerNet::of(sys, Timing::Delayed);
+    let inp = PeerInputs::new(sys, &net, &[]);
+    (net, inp)
 }
 
 /// Every sensor's messages by stamp, for the last `max latency + 1` steps (a ring); stamps
