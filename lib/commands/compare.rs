@@ -31,7 +31,9 @@ pub struct CompareMethod {
     pub messages_per_step: Option<usize>,
     pub scalars_per_step: Option<usize>,
     /// Seconds of the method's offline design (its gains or weights); `null` for the methods
-    /// with none (the Kalman baselines and the peers compute their covariances online).
+    /// with none (the Kalman baselines); the peers, which have no optimisation and compute
+    /// their covariances online: the seconds of their set-up (weights, `N_i`, `eps`, the
+    /// model's powers, every node at step 0).
     pub design_seconds: Option<f64>,
     /// Exact predicted steady-state MSE where a prediction exists (Riccati for the KF, the
     /// augmented error recursion for the exact-compensation consensus filters).
@@ -602,7 +604,7 @@ fn method_rows(
             ratio_to_info_limit: limit.as_ref().map(|l| tail_mean(&a.sum, ss) / l.mse),
             messages_per_step,
             scalars_per_step,
-            design_seconds: design_seconds(a.method, d),
+            design_seconds: design_seconds(a.method, d).or_else(|| a.method.peer().map(|k| peer_setup_seconds(sc, k))),
             predicted_mse,
             rho_augmented,
             stable,
@@ -659,6 +661,23 @@ fn design_seconds(m: Method, d: &Designs) -> Option<f64> {
         Method::MatrixWeights => d.matrix.as_ref().map(|m| m.2.design_seconds),
         _ => None,
     }
+}
+
+/// Seconds of a peer's set-up, its [`CompareMethod::design_seconds`]: the network with its
+/// weights and delays, `N_i`, KCF's `eps`, the model's powers `F^d`, `F^-d`, `Q_d` and every
+/// sensor's node at step 0 (what a sensor-node of the deployment builds). A peer has no offline
+/// optimisation; its covariances are computed online, inside the trials.
+fn peer_setup_seconds(sc: &Scenario, kind: crate::math::baselines::peers::PeerKind) -> f64 {
+    use crate::math::baselines::peers::{hcmci::HcmciNode, icf::IcfNode, kcf, peer_inputs, PeerKind};
+    let t = Instant::now();
+    let (net, inp) = peer_inputs(&sc.system);
+    let nodes = match kind {
+        PeerKind::Kcf => kcf::KcfNode::network(&net, &inp, kcf::default_epsilon(&net)).len(),
+        PeerKind::Icf => IcfNode::network(&net, &inp).map_or(0, |v| v.len()),
+        PeerKind::Hcmci => HcmciNode::network(&net, &inp).map_or(0, |v| v.len()),
+    };
+    std::hint::black_box(nodes);
+    t.elapsed().as_secs_f64()
 }
 
 /// [`Facts`] of a peer of the literature (no prediction, no certificate).

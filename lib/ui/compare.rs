@@ -59,7 +59,7 @@ pub fn compare(r: &CompareReport, n_sensors: usize, out: &Path) -> String {
         }
         writeln!(
             o,
-            "num/msg: numbers a message carries; design s: offline design time (`-`: none); icf and hcmci run {} consensus round(s) a step",
+            "num/msg: numbers a message carries; design s: offline design time (`-`: none; kcf, icf, hcmci: their set-up, no optimisation); icf and hcmci run {} consensus round(s) a step",
             r.peer_rounds
         )?;
         if let Some(t) = r.optimal_design_seconds {
