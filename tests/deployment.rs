@@ -1304,7 +1304,11 @@ fn peers_as_sensor_nodes_match_their_in_process_run() {
                 .as_f64()
                 .unwrap()
         };
-        let own = report["methods"].as_array().unwrap().iter().find(|x| x["method"].as_str().unwrap().starts_with("consensus_"));
+        let own = report["methods"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|x| x["method"].as_str().unwrap().starts_with("consensus_"));
         let (want, consensus) = (of(peer), of(own.unwrap()["method"].as_str().unwrap()));
         assert!((launched - want).abs() <= 1e-12 * want, "{peer}: launch MSE {launched:e}, compare {want:e}");
         assert!((launched - consensus).abs() > 1e-6 * consensus, "{peer}: the consensus filter's MSE {consensus:e}");

@@ -415,7 +415,9 @@ mod tests {
         assert_eq!((est.size, est.align), (size_of::<Estimate>(), 8));
         assert_eq!(est.fields.iter().find(|x| x.name == "xhat").unwrap().offset, 32);
         let link = f.payloads.iter().find(|l| l.type_name == "delaytrack::LinkSample").unwrap();
-        assert_eq!(link.fields.last().unwrap().offset + 4, link.size);
+        // the last field, the peer's message (f64[PEER_VALUES]), ends the payload: no trailing padding
+        let last = link.fields.last().unwrap();
+        assert_eq!((last.name.as_str(), last.offset + 8 * PEER_VALUES), ("peer", link.size));
         // the neighbours are the graph's, each F^(tau+1) with tau the scenario's delay
         let nb = &f.filter.neighbours;
         assert_eq!(nb.iter().map(|n| n.sensor).collect::<Vec<_>>(), sc.system.graph.neighbors(3).to_vec());
