@@ -62,11 +62,12 @@ pub struct PeerSensor<P: PeerStep> {
     h_link: Histogram,
 }
 
-/// Sensor `id`'s peer of `run` on the scenario `sc` as a state machine: one of the three kinds.
+/// Sensor `id`'s peer of `run` on the scenario `sc` as a state machine: one of the three kinds
+/// (boxed: the kinds differ in size by their matrices, and a process holds one).
 pub enum AnyPeerSensor {
-    Kcf(PeerSensor<KcfNode>),
-    Icf(PeerSensor<IcfNode>),
-    Hcmci(PeerSensor<HcmciNode>),
+    Kcf(Box<PeerSensor<KcfNode>>),
+    Icf(Box<PeerSensor<IcfNode>>),
+    Hcmci(Box<PeerSensor<HcmciNode>>),
 }
 
 /// Calls `$f` on the [`PeerSensor`] inside an [`AnyPeerSensor`].
@@ -91,15 +92,22 @@ impl AnyPeerSensor {
         Ok(match run.kind {
             PeerKind::Kcf => {
                 let eps = default_epsilon(&net);
-                AnyPeerSensor::Kcf(PeerSensor::new(role, sc, KcfNode::network(&net, &inp, eps), 1, id, &inp.transport))
+                AnyPeerSensor::Kcf(Box::new(PeerSensor::new(
+                    role,
+                    sc,
+                    KcfNode::network(&net, &inp, eps),
+                    1,
+                    id,
+                    &inp.transport,
+                )))
             }
             PeerKind::Icf => {
                 let nodes = IcfNode::network(&net, &inp).map_err(fail)?;
-                AnyPeerSensor::Icf(PeerSensor::new(role, sc, nodes, run.rounds, id, &inp.transport))
+                AnyPeerSensor::Icf(Box::new(PeerSensor::new(role, sc, nodes, run.rounds, id, &inp.transport)))
             }
             PeerKind::Hcmci => {
                 let nodes = HcmciNode::network(&net, &inp).map_err(fail)?;
-                AnyPeerSensor::Hcmci(PeerSensor::new(role, sc, nodes, run.rounds, id, &inp.transport))
+                AnyPeerSensor::Hcmci(Box::new(PeerSensor::new(role, sc, nodes, run.rounds, id, &inp.transport)))
             }
         })
     }
