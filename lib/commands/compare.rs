@@ -184,8 +184,12 @@ pub fn compare(sc: &Scenario, out: &Path, ui: Ui) -> Result<CompareReport, Comma
 /// The iteration cap of the joint weight design with `--quick` (600 without).
 pub const QUICK_JOINT_ITERATIONS: usize = 40;
 /// What `--skip-designs` leaves out (`compare.json`: `skipped_designs`, and the table).
-pub const SKIPPED_DESIGNS: &str =
-    "no delay-aware design: consensus_optimal, consensus_optimal_weights and consensus_matrix_weights left out";
+pub const SKIPPED_DESIGNS: &str = "no delay-aware design: consensus_optimal, consensus_optimal_weights and consensus_matrix_weights left out; nonlinear_consensus runs the tuned family at a = b = 0.3 unless the scenario's gains are tuned (no search)";
+
+/// The nonlinear consensus's tuned-family `(a, b)` when no search picks it: with
+/// `--skip-designs` (the search predicts 36 gains, minutes on geo100) and when the search finds
+/// no certified member.
+pub const SKIP_DESIGNS_AB: (f64, f64) = (0.3, 0.3);
 
 /// The matrix-weight design's iteration cap with `--quick`: left out.
 pub const QUICK_MATRIX_ITERATIONS: usize = 0;
@@ -313,8 +317,12 @@ fn design_all(sc: &Scenario, ui: Ui, o: &CompareOptions) -> Result<Designs, Comm
         }
         _ => None,
     };
+    // the nonlinear consensus's tuned-family gain: the scenario's own family member, else the
+    // certified member of lowest predicted MSE on the optimal design's grid (36 predictions: the
+    // bulk of `--skip-designs` on geo100, so that option takes the grid's fallback instead)
     let ab = match FamilyAb::of(&gains.record) {
         Some(ab) => ab,
+        None if o.skip_designs => SKIP_DESIGNS_AB,
         None => optimal::design(
             &sc.system,
             std::slice::from_ref(&sc.system.delays),
@@ -324,7 +332,7 @@ fn design_all(sc: &Scenario, ui: Ui, o: &CompareOptions) -> Result<Designs, Comm
         )
         .ok()
         .and_then(|d| d.start_ab)
-        .unwrap_or((0.3, 0.3)),
+        .unwrap_or(SKIP_DESIGNS_AB),
     };
     Ok(Designs { gains, gains_seconds, opt, joint, sc_w, matrix, ab })
 }
