@@ -533,7 +533,17 @@ fn method_rows(
     // certificates and predictions
     let pred = MsePredictor::new(&sc.system).ok();
     let predict = |K: &[nalgebra::Matrix6<f64>]| pred.as_ref().and_then(|p| p.predict(K).ok()).map(|p| p.mse);
-    let cert = |K: &[nalgebra::Matrix6<f64>]| optimal::certify_with_radius(&sc.system, K, &sc.system.delays);
+    // above COUNT_MAX_DIM / 6 sensors the root count (determinants of order 6N on the circle)
+    // takes longer than the trials (geo100: over 10 min, not finished): the sparse radius of
+    // the step operator instead, as `analyze` reports it
+    let sparse = 6 * sc.n() > crate::math::analysis::COUNT_MAX_DIM;
+    let cert = |K: &[nalgebra::Matrix6<f64>]| -> Result<(bool, Option<f64>), CommandError> {
+        if sparse {
+            let rho = sc.system.closed_loop(K.to_vec())?.rho_augmented(&sc.system.delays)?;
+            return Ok((rho < 1.0, Some(rho)));
+        }
+        Ok(optimal::certify_with_radius(&sc.system, K, &sc.system.delays)?)
+    };
     let (own_stable, own_rho) = cert(&gains.K)?;
     let naive_rho = if sc.system.delays.max_delay() <= 30 {
         Some(sc.system.closed_loop(gains.K.clone())?.rho_augmented_naive(&sc.system.delays)?)
