@@ -21,7 +21,9 @@
 //!   observers load it; `iox2` run in the output folder finds it there);
 //! - `launch.json`: prefix, root path, launcher pid, every child's name and pid, the outcome and
 //!   the byte-for-byte comparison with the in-process simulator;
-//! - `logs/<child>.log`: each child's stderr.
+//! - `logs/<child>.log`: each child's stderr;
+//! - with `--record FILE`, `link-times/node-<i>.bin`: each sensor-node's link times, merged
+//!   into the recording once every child is reaped (also after a failure) and then removed.
 
 use std::collections::BTreeSet;
 use std::os::unix::process::{CommandExt, ExitStatusExt};
@@ -42,7 +44,7 @@ use super::lifecycle::{self, install_stop_handler, mono_ns, proc_state, signal_n
 use super::services::ServiceSpec;
 use super::summary::DeploymentSummary;
 use super::{check_limits, Ctx, IpcError, Mode, RoleArgs, EXIT_LAUNCHER_GONE, EXIT_TIMEOUT};
-use crate::io::output;
+use crate::io::{link_times, output, record_merge};
 use crate::math::gain::ResolvedGains;
 use crate::run::gains::resolve_gains;
 use crate::run::overrides::{GainArgs, ScenarioArgs};
@@ -478,6 +480,15 @@ pub struct LaunchJson {
     /// `running`, `ok`, `different: FILES`, `late: ...`, `failed: ...` or `stopped: ...`.
     pub status: String,
     pub verification: Option<Verification>,
+    /// A launch stopped by a signal: seconds from the first stop signal to the writing of this
+    /// status (every child reaped, or the comparison with the in-process run abandoned).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub stop_latency_s: Option<f64>,
+}
+
+/// [`LaunchJson::stop_latency_s`] for a launch whose status is `status`.
+fn stop_latency(status: &str) -> Option<f64> {
+    status.starts_with("stopped").then(lifecycle::since_stop_signal_s).flatten()
 }
 
 /// What a reader of `launch.json` can tell about the launch.
@@ -523,12 +534,16 @@ fn prepare_out(out: &Path) -> Result<PathBuf, IpcError> {
             std::fs::remove_file(e.path()).map_err(|err| IpcError::io(&e.path(), err))?;
         }
     }
-    let logs = out.join("logs");
-    match std::fs::symlink_metadata(&logs) {
-        Ok(m) if m.is_dir() => std::fs::remove_dir_all(&logs).map_err(|e| IpcError::io(&logs, e))?,
-        Ok(_) => std::fs::remove_file(&logs).map_err(|e| IpcError::io(&logs, e))?,
-        Err(_) => {}
+    // the logs, and the link times of an earlier recording launch that did not merge them
+    for dir in ["logs", link_times::LINK_TIMES_DIR] {
+        let d = out.join(dir);
+        match std::fs::symlink_metadata(&d) {
+            Ok(m) if m.is_dir() => std::fs::remove_dir_all(&d).map_err(|e| IpcError::io(&d, e))?,
+            Ok(_) => std::fs::remove_file(&d).map_err(|e| IpcError::io(&d, e))?,
+            Err(_) => {}
+        }
     }
+    let logs = out.join("logs");
     std::fs::create_dir(&logs).map_err(|e| IpcError::io(&logs, e))?;
     let config = out.join("config");
     std::fs::create_dir_all(&config).map_err(|e| IpcError::io(&config, e))?;
@@ -595,8 +610,73 @@ fn check_listen_free(dom: &super::domain::Domain) -> Result<(), IpcError> {
     Ok(())
 }
 
+/// The launch's private iceoryx2 prefix and configuration (written to `out` too, where iceoryx2
+/// clients started in `out` look for it: `iox2` reads ./config/iceoryx2.toml), its services,
+/// and the check that /dev/shm holds them.
+fn iceoryx2_setup(
+    base: &Config,
+    out: &Path,
+    sc: &Scenario,
+    domain: Option<&super::domain::Domain>,
+) -> Result<(String, Config, PathBuf, Vec<ServiceSpec>), IpcError> {
+    let prefix = format!("{PREFIX_TAG}{}x{:06x}_", std::process::id(), (mono_ns() / 1000) & 0xff_ffff);
+    let cfg = launch_config(base, &prefix)?;
+    let cfg_path = out.join(CONFIG_FILE);
+    let text = toml::to_string(&cfg).map_err(|e| IpcError::Input(format!("iceoryx2 config: {e}")))?;
+    std::fs::write(&cfg_path, text).map_err(|e| IpcError::io(&cfg_path, e))?;
+    let specs = match domain {
+        Some(d) => super::domain::domain_specs(sc.n(), super::beacon_values(sc), d),
+        None => ServiceSpec::all(sc.n(), super::beacon_values(sc)),
+    };
+    let needed: u64 = specs.iter().map(ServiceSpec::shm_bytes).sum::<u64>() * 2 + (4 << 20);
+    check_shm_space(needed)?;
+    Ok((prefix, cfg, cfg_path, specs))
+}
+
+/// Removes the launch's shared memory; warns of files left alone (not ours); says what is left.
+fn clean_up(cfg: &Config, prefix: &str) -> (cleanup::Cleanup, String) {
+    let left = cleanup_prefix(cfg, prefix);
+    for f in &left.foreign {
+        eprintln!("warning: left alone (not ours to remove): {f}");
+    }
+    let shm = if left.left.is_empty() {
+        "shared memory removed".to_string()
+    } else {
+        format!("shared-memory files left: {}", left.left.join(", "))
+    };
+    (left, shm)
+}
+
+/// The arguments every child role gets.
+fn role_args(
+    o: &LaunchOptions,
+    gains: PathBuf,
+    iox_config: PathBuf,
+    target: Option<&DomainTarget>,
+) -> Result<RoleArgs, IpcError> {
+    Ok(RoleArgs {
+        sc: o.args.children_sc()?,
+        gains,
+        iox_config,
+        mode: o.args.mode,
+        period_ms: o.args.period_ms,
+        timeout_s: o.args.timeout_s,
+        launcher_pid: Some(std::process::id()),
+        spin_us: o.args.spin_us,
+        deployment: match target {
+            Some(t) => Some(t.deployment.canonicalize().map_err(|e| IpcError::io(&t.deployment, e))?),
+            None => None,
+        },
+        host: target.map(|t| t.host.clone()),
+        external_node: o.args.external_node.clone(),
+        external_tolerance: o.args.external_tolerance,
+        peer: o.args.peer,
+    })
+}
+
 fn launch_any(o: &LaunchOptions, target: Option<&DomainTarget>) -> Result<DomainReport, IpcError> {
     install_stop_handler();
+    let preparing = Preparing::watch();
     let base = base_config(o.args.iox_config.as_deref())?;
     check_root_safety(&base_root(&base))?;
     sweep_before(&base);
@@ -621,37 +701,9 @@ fn launch_any(o: &LaunchOptions, target: Option<&DomainTarget>) -> Result<Domain
     let gains_path = out.join("gains.json");
     output::write_json(&gains_path, &gains.record)?;
 
-    let prefix = format!("{PREFIX_TAG}{}x{:06x}_", std::process::id(), (mono_ns() / 1000) & 0xff_ffff);
-    let cfg = launch_config(&base, &prefix)?;
-    // where iceoryx2 clients started in `out` look for it (`iox2` reads ./config/iceoryx2.toml)
-    let cfg_path = out.join(CONFIG_FILE);
-    let text = toml::to_string(&cfg).map_err(|e| IpcError::Input(format!("iceoryx2 config: {e}")))?;
-    std::fs::write(&cfg_path, text).map_err(|e| IpcError::io(&cfg_path, e))?;
-    let specs = match &domain {
-        Some(d) => super::domain::domain_specs(sc.n(), super::beacon_values(&sc), d),
-        None => ServiceSpec::all(sc.n(), super::beacon_values(&sc)),
-    };
-    let needed: u64 = specs.iter().map(ServiceSpec::shm_bytes).sum::<u64>() * 2 + (4 << 20);
-    check_shm_space(needed)?;
+    let (prefix, cfg, cfg_path, specs) = iceoryx2_setup(&base, &out, &sc, domain.as_ref())?;
 
-    let role = RoleArgs {
-        sc: o.args.children_sc()?,
-        gains: gains_path,
-        iox_config: cfg_path,
-        mode: o.args.mode,
-        period_ms: o.args.period_ms,
-        timeout_s: o.args.timeout_s,
-        launcher_pid: Some(std::process::id()),
-        spin_us: o.args.spin_us,
-        deployment: match target {
-            Some(t) => Some(t.deployment.canonicalize().map_err(|e| IpcError::io(&t.deployment, e))?),
-            None => None,
-        },
-        host: target.map(|t| t.host.clone()),
-        external_node: o.args.external_node.clone(),
-        external_tolerance: o.args.external_tolerance,
-        peer: o.args.peer,
-    };
+    let role = role_args(o, gains_path, cfg_path, target)?;
     let plan = plan(o, &sc, &role, &out, domain.as_ref())?;
     let facts = super::external::LaunchFacts {
         mode: o.args.mode,
@@ -662,6 +714,7 @@ fn launch_any(o: &LaunchOptions, target: Option<&DomainTarget>) -> Result<Domain
     };
     super::external::write_node_files(&out, &sc, &gains.K, &o.args.external_node, &facts, &specs)?;
 
+    preparing.done();
     let result = (|| {
         // the launcher's own node creates the global management segment, which iceoryx2 makes
         // 0666: make it owner-only before any child exists
@@ -676,15 +729,11 @@ fn launch_any(o: &LaunchOptions, target: Option<&DomainTarget>) -> Result<Domain
         drop(node);
         r
     })();
-    let left = cleanup_prefix(&cfg, &prefix);
-    for f in &left.foreign {
-        eprintln!("warning: left alone (not ours to remove): {f}");
+    // the recording is whole again (with the link times) whether the run succeeded or not
+    if let Some(r) = &o.args.record.record {
+        merge_recording(r, &out, &sc, o.args.mode);
     }
-    let shm = if left.left.is_empty() {
-        "shared memory removed".to_string()
-    } else {
-        format!("shared-memory files left: {}", left.left.join(", "))
-    };
+    let (left, shm) = clean_up(&cfg, &prefix);
     let children = result.map_err(|e| match e {
         IpcError::Stopped(m, c) => IpcError::Stopped(format!("{m}, {shm}; partial output in {}", out.display()), c),
         IpcError::Child(m) => IpcError::Child(format!("{m}; {shm}")),
@@ -697,6 +746,7 @@ fn launch_any(o: &LaunchOptions, target: Option<&DomainTarget>) -> Result<Domain
         boot_id: lifecycle::boot_id(),
         root_path: cfg.global.root_path().to_string(),
         children: children.clone(),
+        stop_latency_s: stop_latency(&s),
         status: s,
         verification: v,
     };
@@ -708,13 +758,122 @@ fn launch_any(o: &LaunchOptions, target: Option<&DomainTarget>) -> Result<Domain
     let has_supervisor = domain.as_ref().is_none_or(|d| d.has_supervisor());
     let summary = if has_supervisor { Some(read_summary(&out)?) } else { None };
     let verification = match (&o.verify, has_supervisor) {
-        (Some(v), true) => Some(verify(v, &sc, gains, &out, external_tolerance(&o.args))?),
+        (Some(v), true) => match verify(v, &sc, gains, &out, external_tolerance(&o.args)) {
+            Ok(v) => Some(v),
+            Err(IpcError::Stopped(what, code)) => {
+                let s = signal_name(code - 128);
+                output::write_json(&out.join("launch.json"), &status(format!("stopped: {s}"), None))?;
+                let after = lifecycle::since_stop_signal_s()
+                    .map(|t| format!(" ({t:.2} s after the signal)"))
+                    .unwrap_or_default();
+                let msg = format!(
+                    "launch {prefix} stopped by {s} during {what}{after}: every process had ended, {shm}; the deployment's files are complete in {}, not verified",
+                    out.display()
+                );
+                return Err(IpcError::Stopped(msg, code));
+            }
+            Err(e) => return Err(e),
+        },
         _ => None,
     };
     let verdict = Verdict::of(verification.as_ref(), summary.as_ref(), o.args.max_late_ticks);
     output::write_json(&out.join("launch.json"), &status(verdict.status(), verification.clone()))?;
     let host = domain.map(|d| d.name().to_string()).unwrap_or_default();
     Ok(DomainReport { prefix, host, summary, out, children, verification, verdict, max_late: o.args.max_late_ticks })
+}
+
+/// After a recording launch (`--record FILE`), also a failed one: the sensor-nodes' link times
+/// merged into the supervisor's recording as `/links` ([`record_merge`]), at the step time of
+/// the step that uses each sample (lock-step) or its read time on the real clock (real time);
+/// a recording cut short (a supervisor killed mid-run) is rewritten whole with what it holds.
+/// The node files are removed once merged. A recording is an observer: what goes wrong here
+/// is a warning, never the launch's outcome.
+fn merge_recording(record: &Path, out: &Path, sc: &Scenario, mode: Mode) {
+    let files: Vec<PathBuf> = (0..sc.n()).map(|i| link_times::node_file(out, i)).collect();
+    let clock = match mode {
+        Mode::Lockstep => record_merge::LinkClock::Step { T: sc.system.model.T },
+        Mode::Realtime => {
+            record_merge::LinkClock::Wall { offset_ns: crate::io::record::wall_clock_ns() as i128 - mono_ns() as i128 }
+        }
+    };
+    match record_merge::merge_link_times(record, &files, clock) {
+        Ok(m) => {
+            if m.cut {
+                eprintln!(
+                    "warning: the recording {} was cut short; rewritten with its {} messages up to the cut",
+                    record.display(),
+                    m.messages
+                );
+            }
+            if m.cut_link_files > 0 {
+                eprintln!("warning: {} link-time file(s) ended in a partial record (dropped)", m.cut_link_files);
+            }
+            tracing::info!("{}: {} messages and {} link samples", record.display(), m.messages, m.links);
+        }
+        Err(e) => eprintln!("warning: the link times were not added to the recording: {e}"),
+    }
+    let dir = out.join(link_times::LINK_TIMES_DIR);
+    if let Err(e) = std::fs::remove_dir_all(&dir) {
+        if e.kind() != std::io::ErrorKind::NotFound {
+            eprintln!("warning: {}: {e}", dir.display());
+        }
+    }
+}
+
+/// The launcher's preparation (the scenario, the gains' design, which can take seconds and
+/// looks at no signal, the output folder), watched by a thread of its own until [`Self::done`]
+/// or dropped: a stop signal then ends the launcher at once, exit 128 + signal, with one line,
+/// since nothing needs cleaning up yet (no child, no shared memory of this launch). `done`
+/// takes the watch's lock, so the launch goes on to create its shared memory only once the
+/// watch can no longer end the process.
+struct Preparing {
+    done: Arc<std::sync::Mutex<bool>>,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+impl Preparing {
+    fn watch() -> Self {
+        let done = Arc::new(std::sync::Mutex::new(false));
+        let d = done.clone();
+        let thread = std::thread::Builder::new()
+            .name("launch-preparing".into())
+            .spawn(move || loop {
+                {
+                    let finished = d.lock().unwrap_or_else(|e| e.into_inner());
+                    if *finished {
+                        return;
+                    }
+                    if let Some(s) = stop_signal() {
+                        let after = lifecycle::since_stop_signal_s().unwrap_or(0.0);
+                        eprintln!(
+                            "launch stopped by {} while preparing (the scenario, the gains, the output folder), {after:.2} s after the signal: no process was started",
+                            signal_name(s)
+                        );
+                        std::process::exit(128 + s);
+                    }
+                }
+                std::thread::sleep(Duration::from_millis(10));
+            })
+            .ok();
+        Preparing { done, thread }
+    }
+
+    fn done(mut self) {
+        self.finish();
+    }
+
+    fn finish(&mut self) {
+        *self.done.lock().unwrap_or_else(|e| e.into_inner()) = true;
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+impl Drop for Preparing {
+    fn drop(&mut self) {
+        self.finish();
+    }
 }
 
 /// Removes the shared memory of earlier launches that are gone, before a launch.
@@ -846,17 +1005,21 @@ fn verify(
     tolerance: Option<f64>,
 ) -> Result<Verification, IpcError> {
     let parent = out.parent().unwrap_or(out);
-    let tmp = tempfile::Builder::new()
-        .prefix(".delaytrack-verify-")
-        .tempdir_in(parent)
-        .map_err(|e| IpcError::io(parent, e))?;
-    (v.0)(sc, gains, tmp.path())?;
+    let tmp =
+        tempfile::Builder::new().prefix(VERIFY_DIR_PREFIX).tempdir_in(parent).map_err(|e| IpcError::io(parent, e))?;
+    in_process(v, sc, gains, tmp.path())?;
     let mut files = Vec::new();
     // with FDI the supervisor also writes fdi.csv from the tests the estimates carry
     let fdi = sc.fdi.enabled.then_some("fdi.csv");
     for f in SHARED_FILES.into_iter().chain(fdi) {
         let (a, b) = (out.join(f), tmp.path().join(f));
-        let (bytes, first_difference) = output::compare_files(&a, &b)?;
+        let (bytes, first_difference) = match output::compare_files(&a, &b) {
+            Ok(r) => r,
+            Err(_) if stop_signal().is_some() => {
+                return Err(IpcError::Stopped("the comparison of the files".into(), 128 + stop_signal().unwrap_or(0)))
+            }
+            Err(e) => return Err(e.into()),
+        };
         let max_abs_difference = match (tolerance, first_difference) {
             (Some(_), Some(_)) if f.ends_with(".csv") => {
                 Some(output::max_numeric_difference(&a, &b)?.unwrap_or(f64::INFINITY))
@@ -870,6 +1033,44 @@ fn verify(
     }
     let within = tolerance.map(|t| files.iter().all(|f| f.max_abs_difference.is_some_and(|d| d <= t)));
     Ok(Verification { identical: files.iter().all(|f| f.identical), files, tolerance, within_tolerance: within })
+}
+
+/// The prefix of the folder (beside the output folder) the in-process run of the comparison
+/// writes into; removed when the comparison ends.
+pub const VERIFY_DIR_PREFIX: &str = ".delaytrack-verify-";
+
+/// How long a stopped in-process run is waited for (it stops at its next block of steps).
+const STOP_JOIN: Duration = Duration::from_millis(250);
+
+/// Runs the in-process run of the comparison into `dir` on a thread of its own, so that a stop
+/// signal ends the launch at once, whatever the run's length: the signal also asks the run to
+/// stop ([`crate::run::progress::request_stop`]), which it does at its next block of steps, and
+/// it is waited for at most [`STOP_JOIN`] (a run that holds its trials whole, with fault
+/// detection's comparison, stops only between trials: it is left to the process's exit).
+fn in_process(v: &Verifier, sc: &Scenario, gains: ResolvedGains, dir: &Path) -> Result<(), IpcError> {
+    let (f, sc, dir) = (v.0.clone(), sc.clone(), dir.to_path_buf());
+    let run = std::thread::Builder::new()
+        .name("in-process run".into())
+        .spawn(move || f(&sc, gains, &dir))
+        .map_err(|e| IpcError::io(Path::new("the in-process run's thread"), e))?;
+    let stopped = |s: i32| IpcError::Stopped("the in-process run of the comparison".into(), 128 + s);
+    loop {
+        if run.is_finished() {
+            let r = run.join().unwrap_or_else(|_| Err(IpcError::Child("the in-process run panicked".into())));
+            return match stop_signal() {
+                Some(s) if r.is_err() => Err(stopped(s)),
+                _ => r,
+            };
+        }
+        if let Some(s) = stop_signal() {
+            let t0 = Instant::now();
+            while !run.is_finished() && t0.elapsed() < STOP_JOIN {
+                std::thread::sleep(Duration::from_millis(2));
+            }
+            return Err(stopped(s));
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
 }
 
 /// One child process of a launch.
@@ -905,7 +1106,12 @@ fn plan(
     }
     let own = |i: &usize| domain.is_none_or(|d| d.local(*i)) && !o.args.external_node.contains(i);
     for i in (0..sc.n()).filter(own) {
-        roles.push((format!("sensor-node {i}"), "sensor-node", vec!["--id".into(), i.to_string()]));
+        let mut extra = vec!["--id".into(), i.to_string()];
+        if o.args.record.record.is_some() {
+            // the node's link times, merged into the recording after the run
+            extra.extend(["--link-times".into(), link_times::node_file(out, i).display().to_string()]);
+        }
+        roles.push((format!("sensor-node {i}"), "sensor-node", extra));
     }
     let mut v = Vec::new();
     for (name, prog, extra) in roles {
@@ -1114,6 +1320,7 @@ fn run_children(
         boot_id: boot_id.clone(),
         root_path: cfg.global.root_path().to_string(),
         children: children.clone(),
+        stop_latency_s: stop_latency(&status),
         status,
         verification: None,
     };
@@ -1312,8 +1519,10 @@ fn end_of_run(
             Err(IpcError::Child(msg))
         }
         Some(Ending::Stopped(s)) => {
+            let after =
+                lifecycle::since_stop_signal_s().map(|t| format!(" ({t:.2} s after the signal)")).unwrap_or_default();
             let msg = format!(
-                "launch {prefix} stopped by {} after {elapsed:.2} s: {} processes stopped and reaped",
+                "launch {prefix} stopped by {} after {elapsed:.2} s: {} processes stopped and reaped{after}",
                 signal_name(s),
                 children.len(),
             );

@@ -79,7 +79,9 @@ pub enum Cmd {
         /// Refused: `design` takes its method with `--method` (hidden, here for its message).
         #[arg(long, value_name = "METHOD", hide = true, value_parser = refuse_design_gain)]
         gain: Option<String>,
-        /// Design method: lmi (needs the `lmi` feature), tuned, optimal, robust-optimal or local.
+        /// Design method: lmi (needs the `lmi` feature), tuned, optimal, robust-optimal, local or
+        /// information (delayed covariance intersection refined with matrix weights; near the
+        /// information limit, see docs/gains.md).
         #[arg(long)]
         method: GainMethod,
         /// LMI decay bound alpha (default: best found by bisection).
@@ -323,6 +325,10 @@ pub struct BenchArgs {
     /// Spin window of the emulator's real-time release, us (as launch --spin-us).
     #[arg(long, default_value_t = crate::deploy::DEFAULT_SPIN_US)]
     pub spin_us: u64,
+    /// Every wait of every process of the deployment cases gives up after this many seconds
+    /// (as launch --timeout-s; a 64-sensor start-up on a loaded 2-core machine can need more).
+    #[arg(long, default_value_t = 10.0)]
+    pub timeout_s: f64,
 }
 
 /// The roles of a deployment.
@@ -343,6 +349,8 @@ pub enum RoleCmd {
         /// Sensor id (0-based).
         #[arg(long)]
         id: usize,
+        #[command(flatten)]
+        link_times: crate::io::link_times::LinkTimesArgs,
         #[command(flatten)]
         role: crate::deploy::RoleArgs,
     },

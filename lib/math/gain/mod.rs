@@ -6,6 +6,7 @@
 //! - a gains file (JSON) written by `delaytrack design` and read by a scenario's `file` method.
 
 pub(crate) mod bfgs;
+pub mod information;
 #[cfg(feature = "lmi")]
 pub mod lmi;
 pub mod local;

@@ -38,6 +38,7 @@ use nalgebra::{Matrix6, SymmetricEigen, Vector6};
 use rayon::prelude::*;
 
 use super::{acc_mul, Compiled, MsePredictor, Prediction, PredictionError};
+use crate::math::system::MatrixWeights;
 
 /// Settings of [`MsePredictor::predict_factored`].
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -48,11 +49,16 @@ pub struct FactoredOptions {
     pub batch: usize,
     /// Give up after this many steps.
     pub max_steps: usize,
+    /// Keep the measurement-noise columns of every `sensor_stride`-th sensor only (`1`: all),
+    /// each scaled by `sqrt(sensor_stride)`: a systematic-sample estimate of the MSE at
+    /// `1 / sensor_stride` of the cost, for searches on large networks (the process-noise
+    /// columns are always kept). Not the prediction: report only `sensor_stride = 1`.
+    pub sensor_stride: usize,
 }
 
 impl Default for FactoredOptions {
     fn default() -> Self {
-        FactoredOptions { tol: 1e-11, batch: 24, max_steps: 400_000 }
+        FactoredOptions { tol: 1e-11, batch: 24, max_steps: 400_000, sensor_stride: 1 }
     }
 }
 
@@ -100,25 +106,53 @@ impl MsePredictor {
         o: FactoredOptions,
     ) -> Result<FactoredPrediction, PredictionError> {
         let c = self.compile(K)?;
+        self.factored(&c, K, true, o)
+    }
+
+    /// The steady-state prediction with matrix weights (the quantity of
+    /// [`MsePredictor::predict_matrix`]) on the factored input, in batches; the links take the
+    /// general `6 x 6` product.
+    pub fn predict_factored_matrix(
+        &self,
+        K: &[Matrix6<f64>],
+        W: &MatrixWeights,
+        o: FactoredOptions,
+    ) -> Result<FactoredPrediction, PredictionError> {
+        let c = self.compile_matrix(K, W)?;
+        self.factored(&c, K, false, o)
+    }
+
+    /// The factored, batched impulse response of the compiled recursion `c` (module docs);
+    /// `scalar`: `c` has scalar weights, so the `F^p = I + p (F - I)` path may serve.
+    fn factored(
+        &self,
+        c: &Compiled,
+        K: &[Matrix6<f64>],
+        scalar: bool,
+        o: FactoredOptions,
+    ) -> Result<FactoredPrediction, PredictionError> {
         let mut cols: Vec<Column> = (0..3).map(Column::Q).collect();
-        for i in 0..self.n {
+        let stride = o.sensor_stride.max(1);
+        let scale = (stride as f64).sqrt();
+        for i in (0..self.n).step_by(stride) {
             let e = SymmetricEigen::new(self.D[i]);
             let lmax = e.eigenvalues.max().max(0.0);
             let factor: Vec<Vector6<f64>> = (0..6)
                 .filter(|&r| e.eigenvalues[r] > 1e-13 * lmax && e.eigenvalues[r] > 0.0)
-                .map(|r| K[i] * e.eigenvectors.column(r) * (-self.sigma_r * e.eigenvalues[r].sqrt()))
+                .map(|r| K[i] * e.eigenvectors.column(r) * (-self.sigma_r * e.eigenvalues[r].sqrt() * scale))
                 .collect();
             // a sensor with fewer TDOA pairs than rank(D_i) keeps its own columns
             if factor.len() < c.Bnu[i].ncols() {
                 cols.extend(factor.into_iter().map(|v| Column::Nu(i, v)));
             } else {
-                cols.extend(c.Bnu[i].column_iter().map(|v| Column::Nu(i, v.into_owned())));
+                cols.extend(c.Bnu[i].column_iter().map(|v| Column::Nu(i, v.into_owned() * scale)));
             }
         }
         // F^p = I + p (F - I) for every power the links use?
         let N = self.pows[1] - Matrix6::identity();
         let scale = self.pows[1].abs().max().max(1.0);
-        let nilpotent = (N * N).abs().max() <= 1e-14 * scale * scale
+        let nilpotent = scalar
+            && (N * N).abs().max() <= 1e-14 * scale * scale
             && self.pows.iter().enumerate().all(|(p, Fp)| {
                 (Fp - (Matrix6::identity() + N * p as f64)).abs().max() <= 1e-12 * scale * (p as f64 + 1.0)
             });
@@ -131,7 +165,7 @@ impl MsePredictor {
         let batch = o.batch.max(1);
         let chunks: Vec<&[Column]> = cols.chunks(batch).collect();
         let sums: Vec<Result<BatchSum, PredictionError>> =
-            chunks.par_iter().map(|ch| self.run_batch(&c, ch, nilpotent.then_some((&ikd[..], &nz[..])), o)).collect();
+            chunks.par_iter().map(|ch| self.run_batch(c, ch, nilpotent.then_some((&ikd[..], &nz[..])), o)).collect();
         let (mut total, mut horizon, mut tail) = (0.0, 0usize, 0.0);
         for s in sums {
             let (t, h, r) = s?;
