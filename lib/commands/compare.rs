@@ -226,7 +226,7 @@ pub fn compare_with(
         &CompareOptions {
             matrix_iterations,
             quick: false,
-            peer_rounds: crate::math::baselines::peers::node::DEFAULT_ROUNDS,
+            peer_rounds: crate::math::baselines::peers::kind::DEFAULT_ROUNDS,
             skip_designs: false,
         },
     )
@@ -527,122 +527,176 @@ fn method_rows(
     sigma_d: f64,
     peer_rounds: usize,
 ) -> Result<Vec<CompareMethod>, CommandError> {
-    use crate::math::baselines::peers::{PeerNet, PeerRun, Timing};
-    use crate::math::baselines::{flooding, local};
-    use crate::math::prediction::MsePredictor;
-    let Designs { gains, opt, joint, matrix, ab, .. } = d;
+    let cx = RowContext::new(sc, d, limit, kf, sigma_d, peer_rounds)?;
     let ss = steady_state_start(sc.steps);
-    // certificates and predictions
-    let pred = MsePredictor::new(&sc.system).ok();
-    let predict = |K: &[nalgebra::Matrix6<f64>]| pred.as_ref().and_then(|p| p.predict(K).ok()).map(|p| p.mse);
-    // above COUNT_MAX_DIM / 6 sensors the root count (determinants of order 6N on the circle)
-    // takes longer than the trials (geo100: over 10 min, not finished): the sparse radius of
-    // the step operator instead, as `analyze` reports it
-    let sparse = 6 * sc.n() > crate::math::analysis::COUNT_MAX_DIM;
-    let cert = |K: &[nalgebra::Matrix6<f64>]| -> Result<(bool, Option<f64>), CommandError> {
-        if sparse {
-            let rho = sc.system.closed_loop(K.to_vec())?.rho_augmented(&sc.system.delays)?;
-            return Ok((rho < 1.0, Some(rho)));
-        }
-        Ok(optimal::certify_with_radius(&sc.system, K, &sc.system.delays)?)
-    };
-    // scenario gains that carry matrix weights: their design's prediction and certificate
-    let own_matrix = gains.W.as_ref().map(|_| {
-        let f = |k: &str| gains.record.info.get(k).and_then(|v| v.as_f64());
-        (f("predicted_mse"), f("rho_augmented"))
-    });
-    let (own_stable, own_rho) = match own_matrix {
-        Some((_, rho)) => (rho.is_some_and(|r| r < 1.0), rho),
-        None => cert(&gains.K)?,
-    };
-    let naive_rho = if own_matrix.is_none() && sc.system.delays.max_delay() <= 30 {
-        Some(sc.system.closed_loop(gains.K.clone())?.rho_augmented_naive(&sc.system.delays)?)
-    } else {
-        None
-    };
-    let opt_cert = match opt {
-        Some((opt_K, _)) => Some(cert(opt_K)?),
-        None => None,
-    };
-    let local_ok = sc.system.H.iter().all(|H| local::locally_detectable(&sc.system.F(), H));
-    let riccati = kf.riccati().and_then(|r| r.ok()).map(|r| r.mse);
-    let relay = flooding::relay(&sc.system.graph, &sc.system.delays);
-    let (cons_msg, cons_scalars) = flooding::consensus_messages(&sc.system.graph);
-    let net = PeerNet::of(&sc.system, Timing::Delayed);
-    let mut methods = Vec::new();
-    for a in acc {
-        let (predicted_mse, rho_augmented, stable, note) = match a.method {
+    Ok(acc
+        .iter()
+        .map(|a| {
+            let (predicted_mse, rho_augmented, stable, note) = cx.facts(a.method);
+            let (messages_per_step, scalars_per_step) = cx.messages(a.method);
+            CompareMethod {
+                method: a.name.clone(),
+                steady_state_mse: tail_mean(&a.sum, ss),
+                steady_state_mse_ci95: ci95(&a.per_trial),
+                ratio_to_centralized_kf: f64::NAN,
+                ratio_to_info_limit: limit.as_ref().map(|l| tail_mean(&a.sum, ss) / l.mse),
+                messages_per_step,
+                scalars_per_step,
+                design_seconds: design_seconds(a.method, d)
+                    .or_else(|| a.method.peer().map(|k| peer_setup_seconds(sc, k))),
+                predicted_mse,
+                rho_augmented,
+                stable,
+                note,
+            }
+        })
+        .collect())
+}
+
+/// What the rows of `compare.json` share: the certificates and predictions of the designs, the
+/// message costs of the protocols.
+struct RowContext<'a> {
+    d: &'a Designs,
+    limit_mse: Option<f64>,
+    sigma_d: f64,
+    peer_rounds: usize,
+    /// The scenario gains: predicted MSE, radius, certified.
+    own: (Option<f64>, Option<f64>, bool),
+    naive_rho: Option<f64>,
+    /// The optimal gain: predicted MSE and certificate (certified, radius).
+    opt: Option<(Option<f64>, (bool, Option<f64>))>,
+    local_ok: bool,
+    riccati: Option<f64>,
+    relay: crate::math::baselines::flooding::Relay,
+    consensus_messages: (usize, usize),
+    net: crate::math::baselines::peers::PeerNet,
+}
+
+impl<'a> RowContext<'a> {
+    fn new(
+        sc: &Scenario,
+        d: &'a Designs,
+        limit: Option<&crate::math::info_limit::InfoLimit>,
+        kf: &crate::math::baselines::centralized_kf::CentralizedKf,
+        sigma_d: f64,
+        peer_rounds: usize,
+    ) -> Result<Self, CommandError> {
+        use crate::math::baselines::peers::{PeerNet, Timing};
+        use crate::math::baselines::{flooding, local};
+        use crate::math::prediction::MsePredictor;
+        let gains = &d.gains;
+        let pred = MsePredictor::new(&sc.system).ok();
+        let predict = |K: &[nalgebra::Matrix6<f64>]| pred.as_ref().and_then(|p| p.predict(K).ok()).map(|p| p.mse);
+        // above COUNT_MAX_DIM / 6 sensors the root count (determinants of order 6N on the circle)
+        // takes longer than the trials (geo100: over 10 min, not finished): the sparse radius of
+        // the step operator instead, as `analyze` reports it
+        let sparse = 6 * sc.n() > crate::math::analysis::COUNT_MAX_DIM;
+        let cert = |K: &[nalgebra::Matrix6<f64>]| -> Result<(bool, Option<f64>), CommandError> {
+            if sparse {
+                let rho = sc.system.closed_loop(K.to_vec())?.rho_augmented(&sc.system.delays)?;
+                return Ok((rho < 1.0, Some(rho)));
+            }
+            Ok(optimal::certify_with_radius(&sc.system, K, &sc.system.delays)?)
+        };
+        // scenario gains that carry matrix weights: their design's prediction and certificate
+        let own = match gains.W.as_ref() {
+            Some(_) => {
+                let f = |k: &str| gains.record.info.get(k).and_then(|v| v.as_f64());
+                let rho = f("rho_augmented");
+                (f("predicted_mse"), rho, rho.is_some_and(|r| r < 1.0))
+            }
+            None => {
+                let (stable, rho) = cert(&gains.K)?;
+                (predict(&gains.K), rho, stable)
+            }
+        };
+        let naive_rho = if gains.W.is_none() && sc.system.delays.max_delay() <= 30 {
+            Some(sc.system.closed_loop(gains.K.clone())?.rho_augmented_naive(&sc.system.delays)?)
+        } else {
+            None
+        };
+        let opt = match &d.opt {
+            Some((opt_K, _)) => Some((predict(opt_K), cert(opt_K)?)),
+            None => None,
+        };
+        Ok(RowContext {
+            d,
+            limit_mse: limit.map(|l| l.mse),
+            sigma_d,
+            peer_rounds,
+            own,
+            naive_rho,
+            opt,
+            local_ok: sc.system.H.iter().all(|H| local::locally_detectable(&sc.system.F(), H)),
+            riccati: kf.riccati().and_then(|r| r.ok()).map(|r| r.mse),
+            relay: flooding::relay(&sc.system.graph, &sc.system.delays),
+            consensus_messages: flooding::consensus_messages(&sc.system.graph),
+            net: PeerNet::of(&sc.system, Timing::Delayed),
+        })
+    }
+
+    /// The prediction, radius, certificate and note of `method`.
+    fn facts(&self, method: Method) -> Facts {
+        let d = self.d;
+        match method {
             Method::Flooding => (
-                limit.as_ref().map(|l| l.mse),
+                self.limit_mse,
                 None,
                 Some(true),
                 format!(
                     "raw time-stamped measurements relayed hop by hop (1 + tau per hop), delayed-measurement KF at every sensor: reaches the information limit; up to {} KF steps per sensor and step",
-                    relay.lags.iter().map(|l| l.iter().max().copied().unwrap_or(0) + 1).max().unwrap_or(1)
+                    self.relay.lags.iter().map(|l| l.iter().max().copied().unwrap_or(0) + 1).max().unwrap_or(1)
                 ),
             ),
             Method::CentralizedKf => (
-                riccati,
+                self.riccati,
                 None,
                 Some(true),
                 "all measurements, no delay: the lower bound; predicted = trace(P_posterior)/6 of the DARE".to_string(),
             ),
             Method::ScenarioGains => (
-                match own_matrix {
-                    Some((mse, _)) => mse,
-                    None => predict(&gains.K),
-                },
-                own_rho,
-                Some(own_stable),
-                format!("scenario gains ({}), exact compensation F^(tau+1)", gains.record.method),
+                self.own.0,
+                self.own.1,
+                Some(self.own.2),
+                format!("scenario gains ({}), exact compensation F^(tau+1)", d.gains.record.method),
             ),
-            Method::ScenarioGainsNaive => (None, naive_rho, naive_rho.map(|r| r < 1.0), "same gains, naive F instead of F^(tau+1); rho of its homogeneous recursion (the velocity-driven error term is not stationary: no prediction)".to_string()),
+            Method::ScenarioGainsNaive => (None, self.naive_rho, self.naive_rho.map(|r| r < 1.0), "same gains, naive F instead of F^(tau+1); rho of its homogeneous recursion (the velocity-driven error term is not stationary: no prediction)".to_string()),
             Method::Optimal => (
-                opt.as_ref().and_then(|(opt_K, _)| predict(opt_K)),
-                opt_cert.and_then(|c| c.1),
-                opt_cert.map(|c| c.0),
+                self.opt.and_then(|o| o.0),
+                self.opt.and_then(|o| o.1 .1),
+                self.opt.map(|o| o.1 .0),
                 "delay-aware gains minimising the predicted MSE (gains.method = optimal)".to_string(),
             ),
-            Method::OptimalWeights => joint_facts(joint.as_ref().expect("listed only with the joint design")),
-            Method::MatrixWeights => matrix_facts(&matrix.as_ref().expect("listed only with the matrix design").2),
+            Method::OptimalWeights => joint_facts(d.joint.as_ref().expect("listed only with the joint design")),
+            Method::MatrixWeights => matrix_facts(&d.matrix.as_ref().expect("listed only with the matrix design").2),
             Method::LocalKf => (
                 None,
                 None,
-                Some(local_ok),
+                Some(self.local_ok),
                 "each sensor alone with its own H_i (position rank 2): not detectable".to_string(),
             ),
             Method::NonlinearEkf => {
-                (None, None, None, format!("range-difference TDOA eq. (3)-(4), centralised EKF, sigma_d = {sigma_d:.4}"))
+                (None, None, None, format!("range-difference TDOA eq. (3)-(4), centralised EKF, sigma_d = {:.4}", self.sigma_d))
             }
-            Method::NonlinearConsensus => (None, None, None, format!("range-difference TDOA, consensus with per-step tuned-family gain (a = {:.4}, b = {:.4}) from H_i(xhat)", ab.0, ab.1)),
-            Method::Kcf | Method::Icf | Method::Hcmci => peer_facts(a.method, &net, peer_rounds),
-        };
-        let (messages_per_step, scalars_per_step) = match a.method {
-            Method::Flooding => (Some(relay.packets_per_step), Some(relay.scalars_per_step)),
+            Method::NonlinearConsensus => (None, None, None, format!("range-difference TDOA, consensus with per-step tuned-family gain (a = {:.4}, b = {:.4}) from H_i(xhat)", d.ab.0, d.ab.1)),
+            Method::Kcf | Method::Icf | Method::Hcmci => peer_facts(method, &self.net, self.peer_rounds),
+        }
+    }
+
+    /// Messages and scalars per step of `method` (`None` off the network).
+    fn messages(&self, method: Method) -> (Option<usize>, Option<usize>) {
+        use crate::math::baselines::peers::PeerRun;
+        match method {
+            Method::Flooding => (Some(self.relay.packets_per_step), Some(self.relay.scalars_per_step)),
             Method::Kcf | Method::Icf | Method::Hcmci => {
-                let kind = a.method.peer().expect("a peer");
-                let m = PeerRun::new(kind, peer_rounds).messages_per_step(&net);
+                let kind = method.peer().expect("a peer");
+                let m = PeerRun::new(kind, self.peer_rounds).messages_per_step(&self.net);
                 (Some(m), Some(m * kind.scalars_per_message()))
             }
-            m if m.on_network() => (Some(cons_msg), Some(cons_scalars)),
+            m if m.on_network() => (Some(self.consensus_messages.0), Some(self.consensus_messages.1)),
             _ => (None, None),
-        };
-        methods.push(CompareMethod {
-            method: a.name.clone(),
-            steady_state_mse: tail_mean(&a.sum, ss),
-            steady_state_mse_ci95: ci95(&a.per_trial),
-            ratio_to_centralized_kf: f64::NAN,
-            ratio_to_info_limit: limit.as_ref().map(|l| tail_mean(&a.sum, ss) / l.mse),
-            messages_per_step,
-            scalars_per_step,
-            design_seconds: design_seconds(a.method, d).or_else(|| a.method.peer().map(|k| peer_setup_seconds(sc, k))),
-            predicted_mse,
-            rho_augmented,
-            stable,
-            note,
-        });
+        }
     }
-    Ok(methods)
 }
 
 /// A method's prediction, radius, certificate and note (a row of `compare.json`).

@@ -80,13 +80,13 @@ pub struct TrialsArgs {
 pub struct PeerRoundsArgs {
     /// Consensus rounds per step of the peers `icf` and `hcmci` (one message per link and
     /// round; `kcf` has one).
-    #[arg(long, value_name = "L", default_value_t = crate::math::baselines::peers::node::DEFAULT_ROUNDS, value_parser = parse_peer_rounds)]
+    #[arg(long, value_name = "L", default_value_t = crate::math::baselines::peers::kind::DEFAULT_ROUNDS, value_parser = parse_peer_rounds)]
     pub peer_rounds: usize,
 }
 
 impl Default for PeerRoundsArgs {
     fn default() -> Self {
-        PeerRoundsArgs { peer_rounds: crate::math::baselines::peers::node::DEFAULT_ROUNDS }
+        PeerRoundsArgs { peer_rounds: crate::math::baselines::peers::kind::DEFAULT_ROUNDS }
     }
 }
 

@@ -51,9 +51,11 @@
 pub mod hcmci;
 pub mod icf;
 pub mod kcf;
+pub mod kind;
 pub mod node;
 
-pub use node::{PeerKind, PeerRun, PeerStep};
+pub use kind::{PeerKind, PeerRun};
+pub use node::PeerStep;
 
 use nalgebra::{Matrix6, Vector6};
 
