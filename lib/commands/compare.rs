@@ -31,7 +31,9 @@ pub struct CompareMethod {
     pub messages_per_step: Option<usize>,
     pub scalars_per_step: Option<usize>,
     /// Seconds of the method's offline design (its gains or weights); `null` for the methods
-    /// with none (the Kalman baselines and the peers compute their covariances online).
+    /// with none (the Kalman baselines); the peers, which have no optimisation and compute
+    /// their covariances online: the seconds of their set-up (weights, `N_i`, `eps`, the
+    /// model's powers, every node at step 0).
     pub design_seconds: Option<f64>,
     /// Exact predicted steady-state MSE where a prediction exists (Riccati for the KF, the
     /// augmented error recursion for the exact-compensation consensus filters).
@@ -77,6 +79,9 @@ pub struct CompareReport {
     /// `--quick`: how the designs were bounded (absent without `--quick`).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub quick: Option<String>,
+    /// `--skip-designs`: what was left out ([`SKIPPED_DESIGNS`]; absent without it).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub skipped_designs: Option<String>,
     pub elapsed_s: f64,
 }
 
@@ -132,6 +137,17 @@ impl Method {
         }
     }
 
+    /// The peer of the literature the method is, if it is one.
+    fn peer(self) -> Option<crate::math::baselines::peers::PeerKind> {
+        use crate::math::baselines::peers::PeerKind;
+        match self {
+            Method::Kcf => Some(PeerKind::Kcf),
+            Method::Icf => Some(PeerKind::Icf),
+            Method::Hcmci => Some(PeerKind::Hcmci),
+            _ => None,
+        }
+    }
+
     /// Whether the method sends estimates (or packets) over the network's links.
     fn on_network(self) -> bool {
         !matches!(self, Method::CentralizedKf | Method::LocalKf | Method::NonlinearEkf)
@@ -167,6 +183,14 @@ pub fn compare(sc: &Scenario, out: &Path, ui: Ui) -> Result<CompareReport, Comma
 
 /// The iteration cap of the joint weight design with `--quick` (600 without).
 pub const QUICK_JOINT_ITERATIONS: usize = 40;
+/// What `--skip-designs` leaves out (`compare.json`: `skipped_designs`, and the table).
+pub const SKIPPED_DESIGNS: &str = "no delay-aware design: consensus_optimal, consensus_optimal_weights and consensus_matrix_weights left out; nonlinear_consensus runs the tuned family at a = b = 0.3 unless the scenario's gains are tuned (no search)";
+
+/// The nonlinear consensus's tuned-family `(a, b)` when no search picks it: with
+/// `--skip-designs` (the search predicts 36 gains, minutes on geo100) and when the search finds
+/// no certified member.
+pub const SKIP_DESIGNS_AB: (f64, f64) = (0.3, 0.3);
+
 /// The matrix-weight design's iteration cap with `--quick`: left out.
 pub const QUICK_MATRIX_ITERATIONS: usize = 0;
 
@@ -180,11 +204,12 @@ pub struct CompareOptions {
     pub quick: bool,
     /// Consensus rounds `L >= 1` per step of `icf` and `hcmci` (one message per link and round).
     pub peer_rounds: usize,
+    /// `--skip-designs`: no delay-aware design (no `consensus_optimal`,
+    /// `consensus_optimal_weights` or `consensus_matrix_weights`): the scenario's gains, the
+    /// baselines and the peers only, so that a network of hundreds of sensors compares in
+    /// minutes; the report says so ([`CompareReport::skipped_designs`]).
+    pub skip_designs: bool,
 }
-
-/// The peers' consensus rounds per step without `--peer-rounds`: one exchange per link and
-/// step, as the consensus filter.
-pub const PEER_ROUNDS: usize = 1;
 
 /// [`compare`] with at most `matrix_iterations` iterations of the matrix-weight design (0: no
 /// `consensus_matrix_weights`).
@@ -194,7 +219,17 @@ pub fn compare_with(
     ui: Ui,
     matrix_iterations: usize,
 ) -> Result<CompareReport, CommandError> {
-    compare_opts(sc, out, ui, &CompareOptions { matrix_iterations, quick: false, peer_rounds: PEER_ROUNDS })
+    compare_opts(
+        sc,
+        out,
+        ui,
+        &CompareOptions {
+            matrix_iterations,
+            quick: false,
+            peer_rounds: crate::math::baselines::peers::kind::DEFAULT_ROUNDS,
+            skip_designs: false,
+        },
+    )
 }
 
 /// The designs of `compare`: the scenario's gains, the delay-aware optimal gain, the joint
@@ -203,8 +238,9 @@ struct Designs {
     gains: crate::math::gain::ResolvedGains,
     /// Seconds of the scenario's gains (`None` when they are the optimal gain, timed there).
     gains_seconds: Option<f64>,
-    opt_K: Vec<nalgebra::Matrix6<f64>>,
-    opt_info: crate::run::gains::OptimalInfo,
+    /// The delay-aware optimal gain and its facts (`None` with `--skip-designs`, unless it is
+    /// the scenario's own gain).
+    opt: Option<(Vec<nalgebra::Matrix6<f64>>, crate::run::gains::OptimalInfo)>,
     joint: Option<crate::math::gain::weights::JointDesign>,
     /// The scenario with the joint scalar weights.
     sc_w: Option<Scenario>,
@@ -229,7 +265,10 @@ fn design_all(sc: &Scenario, ui: Ui, o: &CompareOptions) -> Result<Designs, Comm
     let is_optimal = matches!(sc.gains.method, GainMethod::Optimal);
     // design k of `of`: the scenario's gains first unless they are the optimal gain
     let first = usize::from(!is_optimal);
-    let of = 2 + first + usize::from(o.matrix_iterations > 0);
+    let of = match o.skip_designs {
+        true => 1,
+        false => 2 + first + usize::from(o.matrix_iterations > 0),
+    };
     // the delay-aware optimal gain: the scenario's own when its method is `optimal`
     let design_optimal = || optimal_gains(sc, ui, std::slice::from_ref(&sc.system.delays), GainMethod::Optimal);
     let t_gains = Instant::now();
@@ -240,12 +279,23 @@ fn design_all(sc: &Scenario, ui: Ui, o: &CompareOptions) -> Result<Designs, Comm
         })?),
     };
     let gains_seconds = gains.as_ref().map(|_| t_gains.elapsed().as_secs_f64());
-    let (g, opt_info) = timed(ui, (1 + first, of), "delay-aware optimal gain", design_optimal)?;
-    let opt_K = g.K.clone();
-    let gains = gains.unwrap_or(g);
+    // with --skip-designs only the scenario's own gains (which may be the optimal gain)
+    let (gains, opt) = match gains {
+        Some(g) if o.skip_designs => (g, None),
+        gains => {
+            let (g, opt_info) = timed(ui, ((1 + first).min(of), of), "delay-aware optimal gain", design_optimal)?;
+            let opt = Some((g.K.clone(), opt_info));
+            (gains.unwrap_or(g), opt)
+        }
+    };
     // delay-aware weights jointly with the gains, from the optimal gain and Metropolis weights
     let cap = o.quick.then_some(QUICK_JOINT_ITERATIONS);
-    let joint = timed(ui, (2 + first, of), "joint weights and gains", || joint_weights(sc, ui, &opt_K, cap));
+    let joint = match &opt {
+        Some((opt_K, _)) if !o.skip_designs => {
+            timed(ui, (2 + first, of), "joint weights and gains", || joint_weights(sc, ui, opt_K, cap))
+        }
+        _ => None,
+    };
     let sc_w = joint.as_ref().map(|j| {
         let mut s = sc.clone();
         s.system.W = j.W.clone();
@@ -267,8 +317,12 @@ fn design_all(sc: &Scenario, ui: Ui, o: &CompareOptions) -> Result<Designs, Comm
         }
         _ => None,
     };
+    // the nonlinear consensus's tuned-family gain: the scenario's own family member, else the
+    // certified member of lowest predicted MSE on the optimal design's grid (36 predictions: the
+    // bulk of `--skip-designs` on geo100, so that option takes the grid's fallback instead)
     let ab = match FamilyAb::of(&gains.record) {
         Some(ab) => ab,
+        None if o.skip_designs => SKIP_DESIGNS_AB,
         None => optimal::design(
             &sc.system,
             std::slice::from_ref(&sc.system.delays),
@@ -278,9 +332,9 @@ fn design_all(sc: &Scenario, ui: Ui, o: &CompareOptions) -> Result<Designs, Comm
         )
         .ok()
         .and_then(|d| d.start_ab)
-        .unwrap_or((0.3, 0.3)),
+        .unwrap_or(SKIP_DESIGNS_AB),
     };
-    Ok(Designs { gains, gains_seconds, opt_K, opt_info, joint, sc_w, matrix, ab })
+    Ok(Designs { gains, gains_seconds, opt, joint, sc_w, matrix, ab })
 }
 
 /// [`compare`] with the designs bounded by `o` ([`CompareOptions`]).
@@ -295,7 +349,7 @@ pub fn compare_opts(sc: &Scenario, out: &Path, ui: Ui, o: &CompareOptions) -> Re
     std::fs::create_dir_all(out).map_err(|e| OutputError::io(out, e))?;
     let is_optimal = matches!(sc.gains.method, GainMethod::Optimal);
     let d = design_all(sc, ui, o)?;
-    let Designs { gains, opt_info, joint, matrix, .. } = &d;
+    let Designs { gains, opt, joint, matrix, .. } = &d;
     let sigma_d = nonlinear_tdoa::comparable_sigma(&sc.system);
     let kf = CentralizedKf::new(&sc.system);
     let limit = crate::math::info_limit::info_limit(&sc.system, &sc.system.delays).ok();
@@ -304,7 +358,7 @@ pub fn compare_opts(sc: &Scenario, out: &Path, ui: Ui, o: &CompareOptions) -> Re
         list.push(Method::Flooding);
     }
     list.extend([Method::ScenarioGains, Method::ScenarioGainsNaive]);
-    if !is_optimal {
+    if !is_optimal && opt.is_some() {
         list.push(Method::Optimal);
     }
     if joint.is_some() {
@@ -347,8 +401,8 @@ pub fn compare_opts(sc: &Scenario, out: &Path, ui: Ui, o: &CompareOptions) -> Re
             .as_ref()
             .map(|j| (0..sc.n()).map(|i| (0..sc.n()).map(|c| j.W[(i, c)]).collect::<Vec<f64>>()).collect::<Vec<_>>()),
         optimal_weights_stop: joint.as_ref().map(|j| j.stop.as_str().to_string()),
-        optimal_design_seconds: Some(opt_info.design_seconds),
-        optimal_stopped_by: Some(opt_info.stopped_by.clone()),
+        optimal_design_seconds: opt.as_ref().map(|(_, i)| i.design_seconds),
+        optimal_stopped_by: opt.as_ref().map(|(_, i)| i.stopped_by.clone()),
         methods,
         peer_rounds: o.peer_rounds,
         // link models on the same trials: MSE against the drop probability and the delay
@@ -361,6 +415,7 @@ pub fn compare_opts(sc: &Scenario, out: &Path, ui: Ui, o: &CompareOptions) -> Re
             let full = crate::math::gain::weights::JointOptions::default().max_iterations;
             format!("the joint weight design capped at {QUICK_JOINT_ITERATIONS} iterations ({full} without --quick), no matrix-weight design")
         }),
+        skipped_designs: o.skip_designs.then(|| SKIPPED_DESIGNS.to_string()),
         elapsed_s: t0.elapsed().as_secs_f64(),
     };
     output::write_json(&out.join("compare.json"), &report)?;
@@ -378,9 +433,9 @@ fn run_trials(
     peer_rounds: usize,
     acc: &mut [Acc],
 ) -> Result<(), CommandError> {
-    use crate::math::baselines::peers::{self, PeerInputs, PeerNet, Timing};
+    use crate::math::baselines::peers::{PeerInputs, PeerNet, PeerRun, Timing};
     use crate::math::baselines::{flooding, local, mse_single, nonlinear_tdoa};
-    let Designs { gains, opt_K, joint, sc_w, matrix, ab, .. } = d;
+    let Designs { gains, opt, joint, sc_w, matrix, ab, .. } = d;
     let ss = steady_state_start(sc.steps);
     let pb = ui.bar(sc.trials, "compare: trials");
     // trials run in parallel (rayon), a chunk at a time so memory stays bounded; each trial's
@@ -388,7 +443,6 @@ fn run_trials(
     // the same bytes as a sequential run. One trial gives the MSE series of every method.
     let order: Vec<Method> = acc.iter().map(|a| a.method).collect();
     let net = PeerNet::of(&sc.system, Timing::Delayed);
-    let eps = peers::kcf::default_epsilon(&net);
     let run_one = |trial: u64| -> Result<Vec<Vec<f64>>, CommandError> {
         let inputs = simulation::TrialInputs::generate(sc, trial);
         let pin = order
@@ -414,7 +468,10 @@ fn run_trials(
                     Method::ScenarioGainsNaive => {
                         consensus(&sc.with_weights_of(gains), &gains.K, DelayCompensation::Naive)?
                     }
-                    Method::Optimal => consensus(sc, opt_K, DelayCompensation::Exact)?,
+                    Method::Optimal => match opt {
+                        Some((opt_K, _)) => consensus(sc, opt_K, DelayCompensation::Exact)?,
+                        None => unreachable!("listed only with the optimal design"),
+                    },
                     Method::OptimalWeights => match (&joint, &sc_w) {
                         (Some(j), Some(scw)) => consensus(scw, &j.K, DelayCompensation::Exact)?,
                         _ => unreachable!("listed only with the joint design"),
@@ -431,10 +488,9 @@ fn run_trials(
                         Ok(xn) => simulation::mse_per_step(&inputs.truth, &xn),
                         Err(_) => vec![f64::INFINITY; sc.steps as usize + 1],
                     },
-                    Method::Kcf => peer(peers::kcf::run_kcf(&net, pin.as_ref().expect("peers listed"), eps)?),
-                    Method::Icf => peer(peers::icf::run_icf(&net, pin.as_ref().expect("peers listed"), peer_rounds)?),
-                    Method::Hcmci => {
-                        peer(peers::hcmci::run_hcmci(&net, pin.as_ref().expect("peers listed"), peer_rounds)?)
+                    Method::Kcf | Method::Icf | Method::Hcmci => {
+                        let run = PeerRun::new(method.peer().expect("a peer"), peer_rounds);
+                        peer(run.run(&net, pin.as_ref().expect("peers listed"))?)
                     }
                 })
             })
@@ -471,115 +527,176 @@ fn method_rows(
     sigma_d: f64,
     peer_rounds: usize,
 ) -> Result<Vec<CompareMethod>, CommandError> {
-    use crate::math::baselines::peers::{self, PeerNet, Timing};
-    use crate::math::baselines::{flooding, local};
-    use crate::math::prediction::MsePredictor;
-    let Designs { gains, opt_K, joint, matrix, ab, .. } = d;
+    let cx = RowContext::new(sc, d, limit, kf, sigma_d, peer_rounds)?;
     let ss = steady_state_start(sc.steps);
-    // certificates and predictions
-    let pred = MsePredictor::new(&sc.system).ok();
-    let predict = |K: &[nalgebra::Matrix6<f64>]| pred.as_ref().and_then(|p| p.predict(K).ok()).map(|p| p.mse);
-    let cert = |K: &[nalgebra::Matrix6<f64>]| optimal::certify_with_radius(&sc.system, K, &sc.system.delays);
-    // scenario gains that carry matrix weights: their design's prediction and certificate
-    let own_matrix = gains.W.as_ref().map(|_| {
-        let f = |k: &str| gains.record.info.get(k).and_then(|v| v.as_f64());
-        (f("predicted_mse"), f("rho_augmented"))
-    });
-    let (own_stable, own_rho) = match own_matrix {
-        Some((_, rho)) => (rho.is_some_and(|r| r < 1.0), rho),
-        None => cert(&gains.K)?,
-    };
-    let naive_rho = if own_matrix.is_none() && sc.system.delays.max_delay() <= 30 {
-        Some(sc.system.closed_loop(gains.K.clone())?.rho_augmented_naive(&sc.system.delays)?)
-    } else {
-        None
-    };
-    let (opt_stable, opt_rho) = cert(opt_K)?;
-    let local_ok = sc.system.H.iter().all(|H| local::locally_detectable(&sc.system.F(), H));
-    let riccati = kf.riccati().and_then(|r| r.ok()).map(|r| r.mse);
-    let relay = flooding::relay(&sc.system.graph, &sc.system.delays);
-    let (cons_msg, cons_scalars) = flooding::consensus_messages(&sc.system.graph);
-    let net = PeerNet::of(&sc.system, Timing::Delayed);
-    let mut methods = Vec::new();
-    for a in acc {
-        let (predicted_mse, rho_augmented, stable, note) = match a.method {
+    Ok(acc
+        .iter()
+        .map(|a| {
+            let (predicted_mse, rho_augmented, stable, note) = cx.facts(a.method);
+            let (messages_per_step, scalars_per_step) = cx.messages(a.method);
+            CompareMethod {
+                method: a.name.clone(),
+                steady_state_mse: tail_mean(&a.sum, ss),
+                steady_state_mse_ci95: ci95(&a.per_trial),
+                ratio_to_centralized_kf: f64::NAN,
+                ratio_to_info_limit: limit.as_ref().map(|l| tail_mean(&a.sum, ss) / l.mse),
+                messages_per_step,
+                scalars_per_step,
+                design_seconds: design_seconds(a.method, d)
+                    .or_else(|| a.method.peer().map(|k| peer_setup_seconds(sc, k))),
+                predicted_mse,
+                rho_augmented,
+                stable,
+                note,
+            }
+        })
+        .collect())
+}
+
+/// What the rows of `compare.json` share: the certificates and predictions of the designs, the
+/// message costs of the protocols.
+struct RowContext<'a> {
+    d: &'a Designs,
+    limit_mse: Option<f64>,
+    sigma_d: f64,
+    peer_rounds: usize,
+    /// The scenario gains: predicted MSE, radius, certified.
+    own: (Option<f64>, Option<f64>, bool),
+    naive_rho: Option<f64>,
+    /// The optimal gain: predicted MSE and certificate (certified, radius).
+    opt: Option<(Option<f64>, (bool, Option<f64>))>,
+    local_ok: bool,
+    riccati: Option<f64>,
+    relay: crate::math::baselines::flooding::Relay,
+    consensus_messages: (usize, usize),
+    net: crate::math::baselines::peers::PeerNet,
+}
+
+impl<'a> RowContext<'a> {
+    fn new(
+        sc: &Scenario,
+        d: &'a Designs,
+        limit: Option<&crate::math::info_limit::InfoLimit>,
+        kf: &crate::math::baselines::centralized_kf::CentralizedKf,
+        sigma_d: f64,
+        peer_rounds: usize,
+    ) -> Result<Self, CommandError> {
+        use crate::math::baselines::peers::{PeerNet, Timing};
+        use crate::math::baselines::{flooding, local};
+        use crate::math::prediction::MsePredictor;
+        let gains = &d.gains;
+        let pred = MsePredictor::new(&sc.system).ok();
+        let predict = |K: &[nalgebra::Matrix6<f64>]| pred.as_ref().and_then(|p| p.predict(K).ok()).map(|p| p.mse);
+        // above COUNT_MAX_DIM / 6 sensors the root count (determinants of order 6N on the circle)
+        // takes longer than the trials (geo100: over 10 min, not finished): the sparse radius of
+        // the step operator instead, as `analyze` reports it
+        let sparse = 6 * sc.n() > crate::math::analysis::COUNT_MAX_DIM;
+        let cert = |K: &[nalgebra::Matrix6<f64>]| -> Result<(bool, Option<f64>), CommandError> {
+            if sparse {
+                let rho = sc.system.closed_loop(K.to_vec())?.rho_augmented(&sc.system.delays)?;
+                return Ok((rho < 1.0, Some(rho)));
+            }
+            Ok(optimal::certify_with_radius(&sc.system, K, &sc.system.delays)?)
+        };
+        // scenario gains that carry matrix weights: their design's prediction and certificate
+        let own = match gains.W.as_ref() {
+            Some(_) => {
+                let f = |k: &str| gains.record.info.get(k).and_then(|v| v.as_f64());
+                let rho = f("rho_augmented");
+                (f("predicted_mse"), rho, rho.is_some_and(|r| r < 1.0))
+            }
+            None => {
+                let (stable, rho) = cert(&gains.K)?;
+                (predict(&gains.K), rho, stable)
+            }
+        };
+        let naive_rho = if gains.W.is_none() && sc.system.delays.max_delay() <= 30 {
+            Some(sc.system.closed_loop(gains.K.clone())?.rho_augmented_naive(&sc.system.delays)?)
+        } else {
+            None
+        };
+        let opt = match &d.opt {
+            Some((opt_K, _)) => Some((predict(opt_K), cert(opt_K)?)),
+            None => None,
+        };
+        Ok(RowContext {
+            d,
+            limit_mse: limit.map(|l| l.mse),
+            sigma_d,
+            peer_rounds,
+            own,
+            naive_rho,
+            opt,
+            local_ok: sc.system.H.iter().all(|H| local::locally_detectable(&sc.system.F(), H)),
+            riccati: kf.riccati().and_then(|r| r.ok()).map(|r| r.mse),
+            relay: flooding::relay(&sc.system.graph, &sc.system.delays),
+            consensus_messages: flooding::consensus_messages(&sc.system.graph),
+            net: PeerNet::of(&sc.system, Timing::Delayed),
+        })
+    }
+
+    /// The prediction, radius, certificate and note of `method`.
+    fn facts(&self, method: Method) -> Facts {
+        let d = self.d;
+        match method {
             Method::Flooding => (
-                limit.as_ref().map(|l| l.mse),
+                self.limit_mse,
                 None,
                 Some(true),
                 format!(
                     "raw time-stamped measurements relayed hop by hop (1 + tau per hop), delayed-measurement KF at every sensor: reaches the information limit; up to {} KF steps per sensor and step",
-                    relay.lags.iter().map(|l| l.iter().max().copied().unwrap_or(0) + 1).max().unwrap_or(1)
+                    self.relay.lags.iter().map(|l| l.iter().max().copied().unwrap_or(0) + 1).max().unwrap_or(1)
                 ),
             ),
             Method::CentralizedKf => (
-                riccati,
+                self.riccati,
                 None,
                 Some(true),
                 "all measurements, no delay: the lower bound; predicted = trace(P_posterior)/6 of the DARE".to_string(),
             ),
             Method::ScenarioGains => (
-                match own_matrix {
-                    Some((mse, _)) => mse,
-                    None => predict(&gains.K),
-                },
-                own_rho,
-                Some(own_stable),
-                format!("scenario gains ({}), exact compensation F^(tau+1)", gains.record.method),
+                self.own.0,
+                self.own.1,
+                Some(self.own.2),
+                format!("scenario gains ({}), exact compensation F^(tau+1)", d.gains.record.method),
             ),
-            Method::ScenarioGainsNaive => (None, naive_rho, naive_rho.map(|r| r < 1.0), "same gains, naive F instead of F^(tau+1); rho of its homogeneous recursion (the velocity-driven error term is not stationary: no prediction)".to_string()),
+            Method::ScenarioGainsNaive => (None, self.naive_rho, self.naive_rho.map(|r| r < 1.0), "same gains, naive F instead of F^(tau+1); rho of its homogeneous recursion (the velocity-driven error term is not stationary: no prediction)".to_string()),
             Method::Optimal => (
-                predict(opt_K),
-                opt_rho,
-                Some(opt_stable),
+                self.opt.and_then(|o| o.0),
+                self.opt.and_then(|o| o.1 .1),
+                self.opt.map(|o| o.1 .0),
                 "delay-aware gains minimising the predicted MSE (gains.method = optimal)".to_string(),
             ),
-            Method::OptimalWeights => joint_facts(joint.as_ref().expect("listed only with the joint design")),
-            Method::MatrixWeights => matrix_facts(&matrix.as_ref().expect("listed only with the matrix design").2),
+            Method::OptimalWeights => joint_facts(d.joint.as_ref().expect("listed only with the joint design")),
+            Method::MatrixWeights => matrix_facts(&d.matrix.as_ref().expect("listed only with the matrix design").2),
             Method::LocalKf => (
                 None,
                 None,
-                Some(local_ok),
+                Some(self.local_ok),
                 "each sensor alone with its own H_i (position rank 2): not detectable".to_string(),
             ),
             Method::NonlinearEkf => {
-                (None, None, None, format!("range-difference TDOA eq. (3)-(4), centralised EKF, sigma_d = {sigma_d:.4}"))
+                (None, None, None, format!("range-difference TDOA eq. (3)-(4), centralised EKF, sigma_d = {:.4}", self.sigma_d))
             }
-            Method::NonlinearConsensus => (None, None, None, format!("range-difference TDOA, consensus with per-step tuned-family gain (a = {:.4}, b = {:.4}) from H_i(xhat)", ab.0, ab.1)),
-            Method::Kcf | Method::Icf | Method::Hcmci => peer_facts(a.method, &net, peer_rounds),
-        };
-        let (messages_per_step, scalars_per_step) = match a.method {
-            Method::Flooding => (Some(relay.packets_per_step), Some(relay.scalars_per_step)),
-            Method::Kcf => {
-                (Some(net.messages_per_step(1)), Some(net.messages_per_step(1) * peers::kcf::SCALARS_PER_MESSAGE))
-            }
-            Method::Icf => {
-                let m = net.messages_per_step(peer_rounds);
-                (Some(m), Some(m * peers::icf::SCALARS_PER_MESSAGE))
-            }
-            Method::Hcmci => {
-                let m = net.messages_per_step(peer_rounds);
-                (Some(m), Some(m * peers::hcmci::SCALARS_PER_MESSAGE))
-            }
-            m if m.on_network() => (Some(cons_msg), Some(cons_scalars)),
-            _ => (None, None),
-        };
-        methods.push(CompareMethod {
-            method: a.name.clone(),
-            steady_state_mse: tail_mean(&a.sum, ss),
-            steady_state_mse_ci95: ci95(&a.per_trial),
-            ratio_to_centralized_kf: f64::NAN,
-            ratio_to_info_limit: limit.as_ref().map(|l| tail_mean(&a.sum, ss) / l.mse),
-            messages_per_step,
-            scalars_per_step,
-            design_seconds: design_seconds(a.method, d),
-            predicted_mse,
-            rho_augmented,
-            stable,
-            note,
-        });
+            Method::NonlinearConsensus => (None, None, None, format!("range-difference TDOA, consensus with per-step tuned-family gain (a = {:.4}, b = {:.4}) from H_i(xhat)", d.ab.0, d.ab.1)),
+            Method::Kcf | Method::Icf | Method::Hcmci => peer_facts(method, &self.net, self.peer_rounds),
+        }
     }
-    Ok(methods)
+
+    /// Messages and scalars per step of `method` (`None` off the network).
+    fn messages(&self, method: Method) -> (Option<usize>, Option<usize>) {
+        use crate::math::baselines::peers::PeerRun;
+        match method {
+            Method::Flooding => (Some(self.relay.packets_per_step), Some(self.relay.scalars_per_step)),
+            Method::Kcf | Method::Icf | Method::Hcmci => {
+                let kind = method.peer().expect("a peer");
+                let m = PeerRun::new(kind, self.peer_rounds).messages_per_step(&self.net);
+                (Some(m), Some(m * kind.scalars_per_message()))
+            }
+            m if m.on_network() => (Some(self.consensus_messages.0), Some(self.consensus_messages.1)),
+            _ => (None, None),
+        }
+    }
 }
 
 /// A method's prediction, radius, certificate and note (a row of `compare.json`).
@@ -621,12 +738,31 @@ fn matrix_facts(m: &crate::run::gains::MatrixWeightInfo) -> Facts {
 /// The seconds of a method's offline design ([`CompareMethod::design_seconds`]).
 fn design_seconds(m: Method, d: &Designs) -> Option<f64> {
     match m {
-        Method::ScenarioGains | Method::ScenarioGainsNaive => d.gains_seconds.or(Some(d.opt_info.design_seconds)),
-        Method::Optimal => Some(d.opt_info.design_seconds),
+        Method::ScenarioGains | Method::ScenarioGainsNaive => {
+            d.gains_seconds.or(d.opt.as_ref().map(|(_, i)| i.design_seconds))
+        }
+        Method::Optimal => d.opt.as_ref().map(|(_, i)| i.design_seconds),
         Method::OptimalWeights => d.joint.as_ref().map(|j| j.seconds),
         Method::MatrixWeights => d.matrix.as_ref().map(|m| m.2.design_seconds),
         _ => None,
     }
+}
+
+/// Seconds of a peer's set-up, its [`CompareMethod::design_seconds`]: the network with its
+/// weights and delays, `N_i`, KCF's `eps`, the model's powers `F^d`, `F^-d`, `Q_d` and every
+/// sensor's node at step 0 (what a sensor-node of the deployment builds). A peer has no offline
+/// optimisation; its covariances are computed online, inside the trials.
+fn peer_setup_seconds(sc: &Scenario, kind: crate::math::baselines::peers::PeerKind) -> f64 {
+    use crate::math::baselines::peers::{hcmci::HcmciNode, icf::IcfNode, kcf, peer_inputs, PeerKind};
+    let t = Instant::now();
+    let (net, inp) = peer_inputs(&sc.system);
+    let nodes = match kind {
+        PeerKind::Kcf => kcf::KcfNode::network(&net, &inp, kcf::default_epsilon(&net)).len(),
+        PeerKind::Icf => IcfNode::network(&net, &inp).map_or(0, |v| v.len()),
+        PeerKind::Hcmci => HcmciNode::network(&net, &inp).map_or(0, |v| v.len()),
+    };
+    std::hint::black_box(nodes);
+    t.elapsed().as_secs_f64()
 }
 
 /// [`Facts`] of a peer of the literature (no prediction, no certificate).

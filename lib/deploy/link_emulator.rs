@@ -59,9 +59,13 @@ pub struct LinkEmulator {
     lines: Vec<Line>,
     /// Lines leaving each sensor.
     out_lines: Vec<Vec<usize>>,
-    /// Newest stamp published by each sensor.
+    /// Newest stamp published by each sensor (all its rounds).
     clock: Vec<u64>,
     next_seq: Vec<u64>,
+    /// Samples a step per sensor (a peer's consensus rounds, else 1), and the round each
+    /// sensor's next sample must be.
+    rounds: usize,
+    next_round: Vec<usize>,
     next_beacon_seq: u64,
     stop_at: Option<u64>,
     reported: bool,
@@ -141,6 +145,8 @@ impl LinkEmulator {
             out_lines,
             clock: vec![0; n],
             next_seq: vec![0; n],
+            rounds: 1,
+            next_round: vec![0; n],
             next_beacon_seq: 0,
             stop_at: None,
             reported: false,
@@ -157,6 +163,17 @@ impl LinkEmulator {
             notified_for: vec![0; n],
             dirty: vec![false; n],
         }
+    }
+
+    /// Sensor-nodes that publish `rounds` samples a step, one per consensus round of a peer of
+    /// the literature ([`super::peer_node`]): each is released on its own, a stamp is complete
+    /// after its last round.
+    /// A peer's nodes wait for other inputs than the paper's filter (the rounds of a step), so
+    /// every release notifies its receiver (no [`LinkEmulator::completed_receivers`]).
+    pub fn with_rounds(mut self, rounds: usize) -> Self {
+        self.rounds = rounds.max(1);
+        self.wake_when_complete = false;
+        self
     }
 
     /// Samples dropped so far by the link model.
@@ -199,9 +216,20 @@ impl LinkEmulator {
         if e.seq != self.next_seq[j] || e.step != self.clock[j] + 1 {
             return Err(lost(&self.role, &format!("estimate of sensor {j} (stamp)"), e.step, self.clock[j] + 1));
         }
+        if e.round as usize != self.next_round[j] {
+            let msg = format!(
+                "estimate of sensor {j} stamped {} is round {}, expected round {} of {}",
+                e.step, e.round, self.next_round[j], self.rounds
+            );
+            return Err(IpcError::Protocol { role: self.role.clone(), msg });
+        }
         self.next_seq[j] += 1;
-        self.clock[j] = e.step;
-        self.dirty[j] = true;
+        self.next_round[j] += 1;
+        if self.next_round[j] == self.rounds {
+            self.next_round[j] = 0;
+            self.clock[j] = e.step;
+            self.dirty[j] = true;
+        }
         for &l in &self.out_lines[j] {
             let line = &mut self.lines[l];
             match &mut line.draws {
@@ -377,6 +405,9 @@ pub fn run_link_emulator(args: &RoleArgs) -> Result<(), IpcError> {
     let cx = RoleContext::load(&role, args)?;
     let n = cx.sc.n();
     let mut me = LinkEmulator::for_domain(&role, &cx.sc, cx.mode, cx.period_ns, cx.domain.as_ref());
+    if let Some(p) = cx.peer {
+        me = me.with_rounds(p.rounds);
+    }
 
     let node = cx.node("link-emulator")?;
     let beacons = Inbox::<[f64], Beacon>::open(&node, &role, &cx.spec(ServiceKind::Beacon))?;
@@ -485,9 +516,9 @@ fn link_sample(
     e: Option<(&Estimate, u64)>,
     tau: u64,
 ) -> LinkSample {
-    let (origin_send_time_ns, due_time_ns, xhat, degraded) = match e {
-        Some((e, due)) => (e.send_time_ns, due, e.xhat, e.degraded),
-        None => (0, 0, [0.0; 6], 0),
+    let (origin_send_time_ns, due_time_ns, xhat, degraded, round, peer) = match e {
+        Some((e, due)) => (e.send_time_ns, due, e.xhat, e.degraded, e.round, e.peer),
+        None => (0, 0, [0.0; 6], 0, 0, [0.0; PEER_VALUES]),
     };
     LinkSample {
         step,
@@ -500,7 +531,8 @@ fn link_sample(
         tau,
         xhat,
         degraded,
-        _pad: 0,
+        round,
+        peer,
     }
 }
 
@@ -535,6 +567,9 @@ mod tests {
                     fdi_threshold: 0.0,
                     degraded: 0,
                     fdi: 0,
+                    round: 0,
+                    _pad: 0,
+                    peer: [0.0; PEER_VALUES],
                 };
                 em.on_estimate(&e, 0).unwrap();
             }
