@@ -471,12 +471,14 @@ fn launch_refuses_trials_and_says_how_to_pick_a_run() {
     assert!(!dir.path().join("l").exists(), "nothing was launched");
 }
 
-/// An error that comes from a flag names the flag with its value, and bad input exits 2.
+/// An error that comes from a flag names the flag with its value, bad input exits 2, and a
+/// refused run leaves no `--out` folder behind.
 #[test]
 fn flag_errors_name_the_flag_and_exit_2() {
     let dir = tempfile::tempdir().unwrap();
     std::fs::write(dir.path().join("afile"), "x").unwrap();
-    let cases: [(&[&str], &str); 7] = [
+    std::fs::write(dir.path().join("broken.toml"), "steps = \"abc\"\n").unwrap();
+    let cases: [(&[&str], &str); 8] = [
         (&["simulate", "--steps", "5", "--out", "afile"], "--out afile: exists and is not a directory"),
         (&["simulate", "--steps", "0", "--out", "o"], "--steps 0: must be at least 1"),
         (&["simulate", "--steps", "5", "--trials", "0", "--out", "o"], "--trials 0: must be at least 1"),
@@ -484,11 +486,13 @@ fn flag_errors_name_the_flag_and_exit_2() {
         (&["filter", "--measurements", "nosuch.csv", "--out", "o"], "--measurements nosuch.csv: No such file"),
         (&["simulate", "--steps", "5", "--gains", "nosuch.json", "--out", "o"], "--gains nosuch.json: No such file"),
         (&["launch", "--steps", "5", "--gains", "nosuch.json", "--out", "o"], "--gains nosuch.json: No such file"),
+        (&["launch", "--scenario", "broken.toml", "--out", "o"], "invalid type: string \"abc\", expected u64"),
     ];
     for (args, want) in cases {
         let (code, _, err) = delaytrack(args, dir.path());
         assert_eq!(code, 2, "{args:?}: {err}");
         assert!(err.contains(want), "{args:?}: want {want:?}, got {err}");
+        assert!(!dir.path().join("o").exists(), "{args:?} left an --out folder behind");
     }
 }
 
@@ -657,7 +661,9 @@ fn a_second_user_gets_its_own_iceoryx2_root_and_is_told_about_another_users() {
     }
     // a run of the root user, watched by the second user
     let mut run = Command::new(env!("CARGO_BIN_EXE_delaytrack"))
-        .args(["launch", "--mode", "realtime", "--period-ms", "5", "--steps", "800", "--no-verify", "--out", "r1"])
+        // late ticks do not matter here (a loaded machine has them): the run must only go on
+        .args(["launch", "--mode", "realtime", "--period-ms", "5", "--steps", "800", "--max-late-ticks", "100%"])
+        .args(["--no-verify", "--out", "r1"])
         .current_dir(dir.path())
         .stdout(std::process::Stdio::null())
         .stderr(std::process::Stdio::null())

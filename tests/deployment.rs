@@ -304,7 +304,9 @@ fn assert_matches(launch: &Launch, r: &Reference) {
 fn sixty_four_sensors_match_simulate_byte_for_byte() {
     let dir = tempfile::tempdir().unwrap();
     let sim = geo64::simulate(dir.path());
-    let mut l = Launch::start(&["--scenario", geo64::GEO64, "--steps", geo64::STEPS]);
+    // 66 processes start before the first beacon: on a loaded 2-core machine that alone took
+    // more than the default 10 s wait of the first sensor-nodes (this test is about the bytes)
+    let mut l = Launch::start(&["--scenario", geo64::GEO64, "--steps", geo64::STEPS, "--timeout-s", "30"]);
     let o = l.finish(Duration::from_secs(180));
     assert_ok(&o, &l.out);
     for f in ["estimates.csv", "truth.csv", "measurements.csv", "mse.csv", "scenario.json"] {

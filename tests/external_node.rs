@@ -314,8 +314,9 @@ fn a_scenario_file_names_its_external_node() {
 }
 
 /// A node that freezes after its estimate of step 40 (alive, ports open, silent): the run ends
-/// within the launch's timeout (2 s) naming the external sensor-node; the frozen process is the
-/// test's to kill; nothing is left in /dev/shm.
+/// within the launch's timeout (5 s) naming the external sensor-node; the frozen process is the
+/// test's to kill; nothing is left in /dev/shm. (The timeout also bounds the start-up, in which
+/// the Python node must import the bindings and connect: 2 s was too short on a loaded machine.)
 #[test]
 fn a_frozen_external_node_is_named_within_the_timeout() {
     let Some(py) = python() else { return };
@@ -323,7 +324,7 @@ fn a_frozen_external_node_is_named_within_the_timeout() {
     let out = dir.path().join("launch");
     let mut launch = spawn(
         delaytrack()
-            .args(["-q", "launch", "--json", "--steps", "2000", "--timeout-s", "2", "--external-node", "3", "--out"])
+            .args(["-q", "launch", "--json", "--steps", "2000", "--timeout-s", "5", "--external-node", "3", "--out"])
             .arg(&out),
     );
     let _node = spawn(

@@ -42,6 +42,9 @@ pub const LOCK_FILE: &str = ".delaytrack.lock";
 pub struct OutLock {
     _file: File,
     pub dir: PathBuf,
+    /// This lock made `dir`: if the run writes nothing there (bad input found after the lock),
+    /// dropping the lock removes the folder again.
+    created: bool,
 }
 
 impl OutLock {
@@ -51,6 +54,7 @@ impl OutLock {
         if std::fs::metadata(dir).is_ok_and(|m| !m.is_dir()) {
             return Err(OutputError::NotADirectory { path: dir.to_path_buf() });
         }
+        let created = std::fs::symlink_metadata(dir).is_err();
         std::fs::create_dir_all(dir).map_err(io(dir))?;
         let path = dir.join(LOCK_FILE);
         let mut f = std::fs::OpenOptions::new()
@@ -76,7 +80,23 @@ impl OutLock {
         f.set_len(0).map_err(io(&path))?;
         f.seek(std::io::SeekFrom::Start(0)).map_err(io(&path))?;
         f.write_all(text.as_bytes()).map_err(io(&path))?;
-        Ok(OutLock { _file: f, dir: dir.to_path_buf() })
+        Ok(OutLock { _file: f, dir: dir.to_path_buf(), created })
+    }
+}
+
+impl Drop for OutLock {
+    /// A folder this lock made that holds nothing but the lock file is removed: a run refused
+    /// for bad input leaves no empty `--out` behind. Anything else in it stays.
+    fn drop(&mut self) {
+        if !self.created {
+            return;
+        }
+        let only_lock =
+            std::fs::read_dir(&self.dir).map(|es| es.flatten().all(|e| e.file_name() == LOCK_FILE)).unwrap_or(false);
+        if only_lock {
+            let _ = std::fs::remove_file(self.dir.join(LOCK_FILE));
+            let _ = std::fs::remove_dir(&self.dir);
+        }
     }
 }
 
@@ -703,6 +723,26 @@ pub fn read_measurements(path: &Path, graph: &Graph) -> Result<Recorded, OutputE
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// An `--out` folder the lock made and nobody wrote to is gone when the lock drops (a run
+    /// refused for bad input leaves nothing); one with a run's file in it stays, and so does a
+    /// folder that existed before the lock, even empty.
+    #[test]
+    fn a_lock_removes_only_the_empty_folder_it_made() {
+        let root = tempfile::tempdir().unwrap();
+        let made = root.path().join("new");
+        drop(OutLock::acquire(&made).unwrap());
+        assert!(std::fs::symlink_metadata(&made).is_err(), "the empty folder the lock made is left");
+        let written = root.path().join("written");
+        let lock = OutLock::acquire(&written).unwrap();
+        std::fs::write(written.join("mse.csv"), "step,mse\n").unwrap();
+        drop(lock);
+        assert!(written.join("mse.csv").is_file(), "a run's file was removed");
+        let existing = root.path().join("existing");
+        std::fs::create_dir(&existing).unwrap();
+        drop(OutLock::acquire(&existing).unwrap());
+        assert!(existing.is_dir(), "a folder that existed before the lock was removed");
+    }
 
     /// The block comparison finds a single changed byte far past the first block, at its byte
     /// and line (counted independently from the text), says nothing for equal files, and
