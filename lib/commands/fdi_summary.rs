@@ -27,7 +27,12 @@ pub struct FaultSummary {
     pub detection_step: Vec<Option<u64>>,
     /// `detection_step - start` over the detected trials.
     pub detection_delay_mean: f64,
+    /// The median and the 90th percentile (nearest rank) of the delays, and the trials detected
+    /// within 10 steps of `start`.
+    pub detection_delay_median: Option<u64>,
+    pub detection_delay_p90: Option<u64>,
     pub detection_delay_max: Option<u64>,
+    pub detected_within_10: u64,
 }
 
 /// `summary.json`'s `fdi` object: detection, false alarms, and the MSE with and without
@@ -62,6 +67,10 @@ pub struct FdiSummary {
     /// Flag onsets at sensors (or steps) without an active fault, per 1000 such armed
     /// sensor-steps, in the runs with the faults and FDI (neighbours pulled by the fault count).
     pub false_alarms_per_1000_with_faults: f64,
+    /// Flag onsets per sensor in the fault-free runs with FDI (armed steps), and in the runs with
+    /// the faults at sensor-steps without an active fault (false isolations, sensor by sensor).
+    pub false_alarm_onsets_per_sensor: Vec<u64>,
+    pub false_alarm_onsets_per_sensor_with_faults: Vec<u64>,
     /// Armed sensor-steps counted in each rate.
     pub sensor_steps_fault_free: u64,
     pub sensor_steps_with_faults: u64,
@@ -89,6 +98,31 @@ pub(super) struct FdiAcc {
     detection: Vec<Vec<Option<u64>>>,
     fa_clean: (u64, u64, u64),
     fa_fault: (u64, u64),
+    /// Flag onsets per sensor: fault-free with FDI, and with the faults at healthy sensor-steps.
+    onsets: [Vec<u64>; 2],
+}
+
+/// Flag onsets per sensor among the armed steps (`k > warmup`) where `counted(k, i)`.
+fn onsets_per_sensor(
+    status: &[Vec<Option<FdiStatus>>],
+    warmup: u64,
+    counted: impl Fn(u64, usize) -> bool,
+    into: &mut [u64],
+) {
+    for (k0, sk) in status.iter().enumerate().skip(warmup as usize) {
+        for (i, s) in sk.iter().enumerate() {
+            let before = k0 > 0 && status[k0 - 1][i].is_some_and(|s| s.flagged);
+            if counted(k0 as u64 + 1, i) && s.is_some_and(|s| s.flagged) && !before {
+                into[i] += 1;
+            }
+        }
+    }
+}
+
+/// The nearest-rank `q` quantile of sorted values.
+fn nearest_rank(sorted: &[u64], q: f64) -> Option<u64> {
+    let r = (q * sorted.len() as f64).ceil() as usize;
+    sorted.get(r.clamp(1, sorted.len().max(1)) - 1).copied()
 }
 
 /// Flag onsets and flagged steps among the armed steps (`k > warmup`) where `counted(k, i)`.
@@ -143,6 +177,7 @@ impl FdiAcc {
             detection: vec![Vec::new(); sc.faults.len()],
             fa_clean: (0, 0, 0),
             fa_fault: (0, 0),
+            onsets: [vec![0; sc.n()], vec![0; sc.n()]],
         }
     }
 
@@ -194,6 +229,9 @@ impl FdiAcc {
         let healthy = |k: u64, i: usize| !sc.faults.iter().any(|f| f.sensor == i && f.active(k));
         let c = count_alarms(&with.1, w, healthy);
         self.fa_fault = (self.fa_fault.0 + c.0, self.fa_fault.1 + c.2);
+        let [clean_onsets, fault_onsets] = &mut self.onsets;
+        onsets_per_sensor(&free_fdi.1, w, |_, _| true, clean_onsets);
+        onsets_per_sensor(&with.1, w, healthy, fault_onsets);
         Ok(())
     }
 
@@ -226,7 +264,8 @@ impl FdiAcc {
             .iter()
             .zip(&self.detection)
             .map(|(f, d)| {
-                let delays: Vec<u64> = d.iter().flatten().map(|k| k - f.start).collect();
+                let mut delays: Vec<u64> = d.iter().flatten().map(|k| k - f.start).collect();
+                delays.sort_unstable();
                 FaultSummary {
                     sensor: f.sensor,
                     kind: f.kind.as_str().into(),
@@ -237,7 +276,10 @@ impl FdiAcc {
                     trials: sc.trials,
                     detection_step: d.clone(),
                     detection_delay_mean: delays.iter().sum::<u64>() as f64 / delays.len() as f64,
+                    detection_delay_median: nearest_rank(&delays, 0.5),
+                    detection_delay_p90: nearest_rank(&delays, 0.9),
                     detection_delay_max: delays.iter().max().copied(),
+                    detected_within_10: delays.iter().filter(|&&d| d <= 10).count() as u64,
                 }
             })
             .collect();
@@ -260,6 +302,8 @@ impl FdiAcc {
             false_alarms_per_1000: per_1000(self.fa_clean.0, self.fa_clean.2),
             flagged_fraction_fault_free: self.fa_clean.1 as f64 / self.fa_clean.2.max(1) as f64,
             false_alarms_per_1000_with_faults: per_1000(self.fa_fault.0, self.fa_fault.1),
+            false_alarm_onsets_per_sensor: std::mem::take(&mut self.onsets[0]),
+            false_alarm_onsets_per_sensor_with_faults: std::mem::take(&mut self.onsets[1]),
             sensor_steps_fault_free: self.fa_clean.2,
             sensor_steps_with_faults: self.fa_fault.1,
             mse_with_fdi: m[0],

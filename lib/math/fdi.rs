@@ -842,36 +842,49 @@ mod tests {
     }
 
     /// Flag onsets (per armed step, by sensor) of fault-free runs with isolation on, over
-    /// `trials` trials of `steps` steps.
+    /// `trials` trials of `steps` steps (the trials on rayon's pool).
     fn onsets_by_sensor(sc: &Scenario, K: &[Matrix6<f64>], trials: u64) -> (Vec<u64>, u64) {
+        use rayon::prelude::*;
         let setup = FdiSetup::new(&sc.system, &sc.fdi, K).unwrap();
-        let mut onsets = vec![0u64; sc.n()];
-        let mut armed = 0u64;
-        for trial in 0..trials {
-            let inputs = TrialInputs::generate(sc, trial);
-            let mut f = make_filters_with(sc, K, DelayCompensation::Exact, Some(&setup));
-            let (_, st) = run_filters_fdi(&mut f, &inputs.y, sc.system.xhat_0).unwrap();
-            for k in sc.fdi.warmup as usize..st.len() {
-                armed += 1;
-                for (i, o) in onsets.iter_mut().enumerate() {
-                    *o += (st[k][i].unwrap().flagged && !st[k - 1][i].unwrap().flagged) as u64;
+        let per_trial: Vec<(Vec<u64>, u64)> = (0..trials)
+            .into_par_iter()
+            .map(|trial| {
+                let inputs = TrialInputs::generate(sc, trial);
+                let mut f = make_filters_with(sc, K, DelayCompensation::Exact, Some(&setup));
+                let (_, st) = run_filters_fdi(&mut f, &inputs.y, sc.system.xhat_0).unwrap();
+                let mut onsets = vec![0u64; sc.n()];
+                let mut armed = 0u64;
+                for k in sc.fdi.warmup as usize..st.len() {
+                    armed += 1;
+                    for (i, o) in onsets.iter_mut().enumerate() {
+                        *o += (st[k][i].unwrap().flagged && !st[k - 1][i].unwrap().flagged) as u64;
+                    }
                 }
-            }
+                (onsets, armed)
+            })
+            .collect();
+        let mut onsets = vec![0u64; sc.n()];
+        for (o, _) in &per_trial {
+            onsets.iter_mut().zip(o).for_each(|(a, b)| *a += b);
         }
-        (onsets, armed)
+        (onsets, per_trial.iter().map(|t| t.1).sum())
     }
 
     /// The false-alarm budget holds sensor by sensor: fault-free, with isolation on (so a false
     /// alarm's isolation acts on the neighbours as it would), each sensor's flag onsets per armed
-    /// step are within 0.67x-1.5x of `p_fa`. Run at `p_fa = 5e-4` (the thresholds are computed
-    /// for any `p_fa`) so that 40 trials of 3000 steps hold about 54 onsets per sensor; the
-    /// two-moment thresholds (the raw level test raising on its own) gave 0.47x-2.2x at the
-    /// default 2e-4.
+    /// step are within 0.67x-1.5x of the default `p_fa = 2e-4`, over the full Monte Carlo of the
+    /// issue (100 trials of 5000 steps, about 94 onsets budgeted per sensor; paper.toml's seed).
+    /// The band is not widened: at this size a count's binomial standard deviation is about 10 %
+    /// of the budget (more with clustered alarms), so a sensor at 1.0x lies outside the band with
+    /// negligible probability, while sensor 3's alarms set off by sensor 4's isolation (1.45x at
+    /// seed 99 with the neighbour bar 1.5 alone, 2.2x with the two-moment thresholds) would bring it
+    /// to the edge. With a neighbour's marked estimate in the prior the bar is 2
+    /// (`detector::NEIGHBOUR_MARKED_FACTOR`).
     #[test]
     fn every_sensor_meets_its_false_alarm_budget() {
-        let (mut sc, K) = paper(3000, &[]);
-        sc.fdi.p_fa = 5e-4;
-        let (onsets, armed) = onsets_by_sensor(&sc, &K, 40);
+        let (sc, K) = paper(5000, &[]);
+        assert_eq!(sc.fdi.p_fa, 2e-4);
+        let (onsets, armed) = onsets_by_sensor(&sc, &K, 100);
         let ratios: Vec<f64> = onsets.iter().map(|&o| o as f64 / armed as f64 / sc.fdi.p_fa).collect();
         eprintln!("onsets {onsets:?} in {armed} armed steps: {ratios:.2?} x p_fa");
         for (i, r) in ratios.iter().enumerate() {
@@ -879,17 +892,73 @@ mod tests {
         }
     }
 
-    /// Two biases of 5 sigma_r at once on sensors 2 and 4 (not neighbours), 20 trials: both are
-    /// flagged in every trial, sensor 2 within 10 steps in at least 18 (sensor 4's bias shows
-    /// less in its innovations: alone it is flagged within 10 steps in 30 of 100 trials, docs/fdi.md),
-    /// and isolating both keeps the steady-state MSE within 1.5x of the fault-free run, where
-    /// without FDI it is 1.5x above.
+    /// Two biases of 5 sigma_r at once on two sensors that are not neighbours, 20 trials of 1000
+    /// steps: each sensor's first flag in the fault, the flagged fraction of the fault steps of
+    /// every sensor and the healthy sensors' flag onsets (false isolations).
+    fn two_faults(pair: [usize; 2]) -> ([usize; 2], [usize; 2], [f64; 2], Vec<f64>, Vec<u64>) {
+        let faults: Vec<String> = pair.iter().map(|s| format!("bias:{s}:400:2.5")).collect();
+        let (sc, K) = paper(1000, &faults.iter().map(String::as_str).collect::<Vec<_>>());
+        let setup = FdiSetup::new(&sc.system, &sc.fdi, &K).unwrap();
+        let (mut quick, mut found, mut delay) = ([0usize; 2], [0usize; 2], [0.0; 2]);
+        let (mut flagged, mut onsets) = (vec![0.0; sc.n()], vec![0u64; sc.n()]);
+        for trial in 0..20 {
+            let inputs = TrialInputs::generate(&sc, trial);
+            let mut f = make_filters_with(&sc, &K, DelayCompensation::Exact, Some(&setup));
+            let (_, st) = run_filters_fdi(&mut f, &inputs.y, sc.system.xhat_0).unwrap();
+            let fl = |k: usize, s: usize| st[k - 1][s].unwrap().flagged;
+            for (n, &s) in pair.iter().enumerate() {
+                if let Some(k) = (400..=1000).find(|&k| fl(k, s)) {
+                    found[n] += 1;
+                    quick[n] += (k <= 410) as usize;
+                    delay[n] += (k - 400) as f64;
+                }
+            }
+            for i in 0..sc.n() {
+                flagged[i] += (400..=1000).filter(|&k| fl(k, i)).count() as f64 / (601.0 * 20.0);
+                if !pair.contains(&i) {
+                    onsets[i] += (400..=1000).filter(|&k| fl(k, i) && !fl(k - 1, i)).count() as u64;
+                }
+            }
+        }
+        for n in 0..2 {
+            delay[n] /= found[n].max(1) as f64;
+        }
+        eprintln!(
+            "faults on {pair:?}: flagged {found:?}, within 10 steps {quick:?} of 20, mean delay {delay:.2?}; \
+             fraction of the fault steps flagged per sensor {flagged:.3?}; healthy sensors' onsets {onsets:?}"
+        );
+        (found, quick, delay, flagged, onsets)
+    }
+
+    /// Two simultaneous biases, on sensors 2 and 4 and on sensors 1 and 4 (not neighbours): both
+    /// faulty sensors are flagged in every trial, the one on 1 or 2 within 10 steps in at least 18
+    /// of 20 (a bias on sensor 4 shows less in its innovations: alone it is flagged within 10
+    /// steps in 30 of 100 trials, docs/fdi.md), and the isolation is the right one: each faulty
+    /// sensor is flagged for a larger share of the fault's steps than any healthy sensor. The
+    /// healthy sensors' flag onsets during the faults (false isolations; sensor 3, between the two
+    /// faulty sensors 2 and 4, and a neighbour of the slowly found sensor 4, has most) are printed
+    /// and reported in docs/fdi.md.
     #[test]
     fn two_simultaneous_faults_are_detected_and_isolated() {
+        for pair in [[2, 4], [1, 4]] {
+            let (found, quick, _, flagged, _) = two_faults(pair);
+            assert_eq!(found, [20, 20], "{pair:?}: flagged in every trial");
+            assert!(quick[0] >= 18, "{pair:?}: {quick:?}");
+            let healthy = (0..flagged.len()).filter(|i| !pair.contains(i)).map(|i| flagged[i]).fold(0.0, f64::max);
+            for s in pair {
+                assert!(flagged[s] > healthy, "{pair:?}: sensor {s} flagged {} of the fault steps, a healthy one {healthy}", flagged[s]);
+            }
+        }
+    }
+
+    /// Isolating both biases of sensors 2 and 4 keeps the steady-state MSE within 1.5x of the
+    /// fault-free run, where without FDI it is 1.5x above (20 trials).
+    #[test]
+    fn two_simultaneous_faults_isolated_keep_the_mse() {
         let (sc, K) = paper(1000, &["bias:2:400:2.5", "bias:4:400:2.5"]);
         let setup = FdiSetup::new(&sc.system, &sc.fdi, &K).unwrap();
         let ss = crate::run::simulation::steady_state_start(sc.steps);
-        let (mut quick, mut found, mut with, mut without, mut free) = ([0usize; 2], [0usize; 2], 0.0, 0.0, 0.0);
+        let (mut with, mut without, mut free) = (0.0, 0.0, 0.0);
         for trial in 0..20 {
             let inputs = TrialInputs::generate(&sc, trial);
             let clean = TrialInputs::generate_with_faults(&sc, trial, &[]);
@@ -897,21 +966,13 @@ mod tests {
                 let mut f = make_filters_with(&sc, &K, DelayCompensation::Exact, fdi.then_some(&setup));
                 run_filters_fdi(&mut f, y, sc.system.xhat_0).unwrap()
             };
-            let (xw, st) = run(&inputs.y, true);
-            for (n, s) in [2, 4].into_iter().enumerate() {
-                quick[n] += (400..=410).any(|k| st[k - 1][s].unwrap().flagged) as usize;
-                found[n] += (400..=1000).any(|k| st[k - 1][s].unwrap().flagged) as usize;
-            }
+            let (xw, _) = run(&inputs.y, true);
             let tail = |x: &[Vec<Vector6<f64>>]| crate::run::simulation::tail_mean(&mse_per_step(&inputs.truth, x), ss);
             with += tail(&xw);
             without += tail(&run(&inputs.y, false).0);
             free += tail(&run(&clean.y, false).0);
         }
-        eprintln!(
-            "flagged {found:?}, within 10 steps {quick:?} of 20; MSE with {with:.4} without {without:.4} fault-free {free:.4}"
-        );
-        assert_eq!(found, [20, 20], "flagged in every trial");
-        assert!(quick[0] >= 18, "{quick:?}");
+        eprintln!("MSE with {with:.4} without {without:.4} fault-free {free:.4}");
         assert!(with < 1.5 * free, "with FDI {with} vs fault-free {free}");
         assert!(without > 1.5 * free, "without FDI {without} vs fault-free {free}");
     }

@@ -59,14 +59,17 @@ pub fn simulate(r: &SimulationSummary, n_sensors: usize, out: &Path) -> String {
             )?;
             for x in &f.faults {
                 writeln!(o,
-                    "fault            {} on sensor {} from step {} ({}): detected in {}/{} trials, delay mean {:.2}, max {}",
+                    "fault            {} on sensor {} from step {} ({}): detected in {}/{} trials ({} within 10 steps), delay mean {:.2}, median {}, p90 {}, max {}",
                     x.kind,
                     x.sensor,
                     x.start,
                     x.magnitude,
                     x.detected_trials,
                     x.trials,
+                    x.detected_within_10,
                     x.detection_delay_mean,
+                    or_dash(x.detection_delay_median),
+                    or_dash(x.detection_delay_p90),
                     or_dash(x.detection_delay_max)
                 )?;
             }
@@ -74,6 +77,11 @@ pub fn simulate(r: &SimulationSummary, n_sensors: usize, out: &Path) -> String {
                 o,
                 "false alarms     {:.3} per 1000 sensor-steps without faults ({} sensor-steps), {:.3} with the faults",
                 f.false_alarms_per_1000, f.sensor_steps_fault_free, f.false_alarms_per_1000_with_faults
+            )?;
+            writeln!(
+                o,
+                "flag onsets      per sensor without faults {:?}, with the faults (healthy sensors) {:?}",
+                f.false_alarm_onsets_per_sensor, f.false_alarm_onsets_per_sensor_with_faults
             )?;
             writeln!(
                 o,

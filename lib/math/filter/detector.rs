@@ -7,12 +7,19 @@ use std::collections::VecDeque;
 
 use nalgebra::DMatrix;
 
-/// While a neighbour's estimate marked degraded is (or was, within the re-arm time) in the
-/// prior, a new flag needs the statistic above this multiple of its threshold
-/// ([`Detector::update`]). Measured on paper.toml (docs/fdi.md): the alarms a neighbour's
-/// isolation sets off reach at most 2.6 times the threshold, 90 % of them below 1.5, while a
-/// bias or noise fault of 5 sigma_r peaks above 1.6 times it within 15 steps.
+/// For `p + window` steps after a neighbour's estimate marked degraded was last in the prior,
+/// a new flag needs the statistic above this multiple of its threshold ([`Detector::update`]).
+/// Measured on paper.toml (docs/fdi.md): the alarms a neighbour's isolation sets off reach at
+/// most 2.6 times the threshold, 90 % of them below 1.5, while a bias or noise fault of
+/// 5 sigma_r peaks above 1.6 times it within 15 steps.
 pub const NEIGHBOUR_ALARM_FACTOR: f64 = 1.5;
+
+/// While the prior holds a neighbour's estimate marked degraded (that neighbour's skipped
+/// corrections, extrapolated over `tau_ij + 1` steps), a new flag needs the statistic above
+/// this multiple of its threshold. On paper.toml sensor 3's alarms set off by sensor 4's
+/// isolation came at these steps (8 to 13 steps after sensor 4's onset, `tau_34 = 7`) and
+/// peaked at 1.5-2.6 times the threshold (docs/fdi.md, Calibration).
+pub const NEIGHBOUR_MARKED_FACTOR: f64 = 2.0;
 
 /// One sensor's test: `S_i^-1` and the threshold `gamma_i`.
 #[derive(Debug, Clone)]
@@ -114,10 +121,10 @@ impl Detector {
     /// Tests the innovation `iota_i(k)` of step `k`; `neighbour_marked`: the prior of this step
     /// used a neighbour's estimate marked degraded. A neighbour's isolation leaves this sensor's
     /// prior worse for a while and so its innovations larger: while such an estimate is in the
-    /// prior and for `p + window` steps after (the re-arm time of the whitened test), a flag is
-    /// raised only above [`NEIGHBOUR_ALARM_FACTOR`] times the threshold, so that one sensor's
-    /// alarm does not set off its neighbours' while a large fault still shows. A flag already
-    /// raised is held as usual.
+    /// prior a flag is raised only above [`NEIGHBOUR_MARKED_FACTOR`] times the threshold, and
+    /// for `p + window` steps after (the re-arm time of the whitened test) only above
+    /// [`NEIGHBOUR_ALARM_FACTOR`] times it, so that one sensor's alarm does not set off its
+    /// neighbours' while a large fault still shows. A flag already raised is held as usual.
     pub fn update(&mut self, k: u64, iota_raw: &DMatrix<f64>, neighbour_marked: bool) -> FdiStatus {
         let p = self.test.predictor.len();
         self.since_marked = if neighbour_marked { 0 } else { self.since_marked.saturating_add(1) };
@@ -152,7 +159,13 @@ impl Detector {
         // while flagged, the whitened test rests (its predictor holds no faulty innovation) and the
         // level test holds the flag
         let armed_main = armed && (p == 0 || (!self.flagged && self.fresh >= self.test.window));
-        let gate = if quiet { 1.0 } else { NEIGHBOUR_ALARM_FACTOR };
+        let gate = if neighbour_marked {
+            NEIGHBOUR_MARKED_FACTOR
+        } else if quiet {
+            1.0
+        } else {
+            NEIGHBOUR_ALARM_FACTOR
+        };
         let mut over = armed_main && self.sum > gate * self.test.threshold;
         // the status shows the test nearer to (or further over) its threshold
         let (mut statistic, mut threshold) = (self.sum, self.test.threshold);
