@@ -70,7 +70,12 @@ fn main() {
     let args: Vec<String> = std::env::args().collect();
     let trials: u64 = args.get(1).map_or(20, |s| s.parse().unwrap());
     let steps: u64 = args.get(2).map_or(5000, |s| s.parse().unwrap());
-    let ov = Overrides { steps: Some(steps), seed: Some(std::env::var("SEED").map_or(99, |v| v.parse().unwrap())), fdi: Some(true), ..Default::default() };
+    let ov = Overrides {
+        steps: Some(steps),
+        seed: Some(std::env::var("SEED").map_or(99, |v| v.parse().unwrap())),
+        fdi: Some(true),
+        ..Default::default()
+    };
     let mut sc = Scenario::load(None, &ov).unwrap();
     if let Some(p) = args.get(3) {
         sc.fdi.p_fa = p.parse().unwrap();
@@ -181,7 +186,8 @@ fn main() {
         let lag = |X: &DMatrix<f64>| (&Sinv * X).trace() / m;
         let raw_l: Vec<String> =
             (1..=LAGS).map(|d| format!("{:.3}/{:.3}", lag(&(&a.raw[d] / nf)), lag(&raw_pred[i][d]))).collect();
-        let wl: Vec<String> = (1..=LAGS).map(|d| format!("{:+.4}", (&t.S_inv * (&a.white[d] / nf)).trace() / m)).collect();
+        let wl: Vec<String> =
+            (1..=LAGS).map(|d| format!("{:+.4}", (&t.S_inv * (&a.white[d] / nf)).trace() / m)).collect();
         let mean = a.w_sum / nf;
         let var = a.w_sq / nf - mean * mean;
         println!(

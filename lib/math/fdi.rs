@@ -22,9 +22,14 @@
 //! var t_i = 2 sum_{a,b=0}^{L-1} tr(S_i^-1 C_i(|a-b|) S_i^-1 C_i(|a-b|)^T)
 //! ```
 //!
-//! The threshold is that of the scaled chi-square with the same mean and variance
-//! (Satterthwaite): `t_i ~ g chi2(h)`, `g = var / (2 mean)`, `h = 2 mean^2 / var`,
-//! `gamma_i = g chi2_inv(1 - p_fa, h)`; with white innovations `g = 1`, `h = L m_i`.
+//! `g = var / (2 mean)` and `h = 2 mean^2 / var` (Satterthwaite) are reported; the thresholds
+//! themselves come from the exact tails (docs/fdi.md, Calibration): the whitened test's from the
+//! probability of an upcrossing of a window of white `chi2_(m_i)` terms, the raw windowed NIS's
+//! (the level test, or the test itself with `whiten = 0`) from the saddlepoint tail of its
+//! weights ([`crate::math::quadratic_forms`]). A neighbour's isolation raises the bar for a new
+//! flag ([`crate::math::filter::detector::NEIGHBOUR_MARKED_FACTOR`] while the prior holds its
+//! marked estimate, [`crate::math::filter::detector::NEIGHBOUR_ALARM_FACTOR`] for `p + window`
+//! steps after).
 //!
 //! Whitening ([`FdiSpec::whiten`] `= p`, default 40). The slowly varying prior error can mask a
 //! bias's onset in `t_i`, so by default the windowed NIS runs on the prediction error of the best
@@ -892,10 +897,19 @@ mod tests {
         }
     }
 
+    /// What [`two_faults`] checks (it prints the mean delays and the healthy sensors' onsets
+    /// too): per faulty sensor the trials flagged and flagged within 10 steps; per sensor the
+    /// share of the fault's steps flagged.
+    struct TwoFaults {
+        found: [usize; 2],
+        quick: [usize; 2],
+        flagged: Vec<f64>,
+    }
+
     /// Two biases of 5 sigma_r at once on two sensors that are not neighbours, 20 trials of 1000
     /// steps: each sensor's first flag in the fault, the flagged fraction of the fault steps of
     /// every sensor and the healthy sensors' flag onsets (false isolations).
-    fn two_faults(pair: [usize; 2]) -> ([usize; 2], [usize; 2], [f64; 2], Vec<f64>, Vec<u64>) {
+    fn two_faults(pair: [usize; 2]) -> TwoFaults {
         let faults: Vec<String> = pair.iter().map(|s| format!("bias:{s}:400:2.5")).collect();
         let (sc, K) = paper(1000, &faults.iter().map(String::as_str).collect::<Vec<_>>());
         let setup = FdiSetup::new(&sc.system, &sc.fdi, &K).unwrap();
@@ -927,7 +941,7 @@ mod tests {
             "faults on {pair:?}: flagged {found:?}, within 10 steps {quick:?} of 20, mean delay {delay:.2?}; \
              fraction of the fault steps flagged per sensor {flagged:.3?}; healthy sensors' onsets {onsets:?}"
         );
-        (found, quick, delay, flagged, onsets)
+        TwoFaults { found, quick, flagged }
     }
 
     /// Two simultaneous biases, on sensors 2 and 4 and on sensors 1 and 4 (not neighbours): both
@@ -941,12 +955,16 @@ mod tests {
     #[test]
     fn two_simultaneous_faults_are_detected_and_isolated() {
         for pair in [[2, 4], [1, 4]] {
-            let (found, quick, _, flagged, _) = two_faults(pair);
+            let TwoFaults { found, quick, flagged } = two_faults(pair);
             assert_eq!(found, [20, 20], "{pair:?}: flagged in every trial");
             assert!(quick[0] >= 18, "{pair:?}: {quick:?}");
             let healthy = (0..flagged.len()).filter(|i| !pair.contains(i)).map(|i| flagged[i]).fold(0.0, f64::max);
             for s in pair {
-                assert!(flagged[s] > healthy, "{pair:?}: sensor {s} flagged {} of the fault steps, a healthy one {healthy}", flagged[s]);
+                assert!(
+                    flagged[s] > healthy,
+                    "{pair:?}: sensor {s} flagged {} of the fault steps, a healthy one {healthy}",
+                    flagged[s]
+                );
             }
         }
     }
