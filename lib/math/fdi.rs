@@ -420,6 +420,25 @@ mod tests {
         assert!(!s5.flagged);
     }
 
+    /// A neighbour's isolation raises the bar of a new flag: while the prior holds a marked
+    /// estimate a statistic of 1.6 gamma does not raise one and 2.5 gamma does; for
+    /// `p + window` steps after the last marked estimate 1.3 gamma does not, and once that time
+    /// is over the same window does.
+    #[test]
+    fn neighbour_isolation_raises_the_bar_while_marked_and_after() {
+        let v = |x: f64| DMatrix::from_element(1, 1, x);
+        let mut d = Detector::new(test_of(10.0, 1, 0, 1));
+        assert!(!d.update(1, &v(4.0), true).flagged, "16 < 2 x 10 while marked");
+        assert!(d.update(2, &v(5.0), true).flagged, "25 > 2 x 10 while marked");
+        assert!(!d.update(3, &v(0.0), false).flagged, "cleared after hold 1");
+        assert!(d.update(4, &v(4.0), false).flagged, "16 > 10 once p + window = 1 step has passed");
+        let mut d = Detector::new(test_of(10.0, 2, 0, 1));
+        assert!(!d.update(1, &v(0.0), true).flagged);
+        let s = d.update(2, &v(13f64.sqrt()), false); // window 0 + 13, 1 step after the mark
+        assert!(!s.flagged && (s.statistic - 13.0).abs() < 1e-9, "13 < 1.5 x 10 within p + window");
+        assert!(d.update(3, &v(0.0), false).flagged, "13 + 0 > 10 after p + window = 2 steps");
+    }
+
     /// A 2-dimensional VAR(1) `x(k) = Phi x(k-1) + w(k)` has the closed-form lagged covariances
     /// `C(d) = Phi^d G` (`G = Phi G Phi^T + Q`): its order-3 predictor is `A_1 = Phi`,
     /// `A_2 = A_3 = 0`, and the prediction error is `w`, white with covariance `Q`.
