@@ -223,6 +223,57 @@ fn sixty_four_sensors_over_two_domains_match_simulate() {
     }
 }
 
+/// The monitor crosses domains: `delaytrack watch --json` on domain h1, where the supervisor is
+/// not, of a real-time 2-domain run sees step samples with every sensor's estimate (those of
+/// domain h0 too), equal bit for bit to the run's estimates.csv at their steps, then the run's
+/// `End` sample (it exits 0); the run still matches itself byte for byte, and h1's bridge counts
+/// what it republished.
+#[test]
+fn watch_on_a_domain_without_the_supervisor_sees_every_sensor() {
+    let args =
+        ["--hosts", "2", "--mode", "realtime", "--period-ms", "2", "--max-late-ticks", "100%", "--steps", "1500"];
+    let h = Hosts::start(&args);
+    let h1 = h.out.join("h1");
+    let t0 = Instant::now();
+    while h.prefix("h1").is_none() {
+        assert!(t0.elapsed() < Duration::from_secs(60), "domain h1 wrote no launch.json");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let w = delaytrack().args(["watch", "--json", "--timeout-s", "30", "--out"]).arg(&h1).output().unwrap();
+    let (o, h) = h.wait();
+    assert!(o.status.success(), "launch --hosts 2 failed: {}", String::from_utf8_lossy(&o.stderr));
+    assert!(w.status.success(), "watch on h1: {}", String::from_utf8_lossy(&w.stderr));
+    let lines: Vec<serde_json::Value> =
+        String::from_utf8_lossy(&w.stdout).lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    let steps: Vec<&serde_json::Value> = lines.iter().filter(|l| l["kind"] == "step").collect();
+    assert!(steps.len() >= 100, "{} step samples on h1", steps.len());
+    assert_eq!(lines.last().unwrap()["kind"], "end", "the run's End sample reached h1");
+    // every sensor's estimate, read back against the supervisor's rows of the same step
+    let text = std::fs::read_to_string(h.out.join("h0").join("estimates.csv")).unwrap();
+    let rows: std::collections::HashMap<(u64, u64), Vec<f64>> = text
+        .lines()
+        .skip(1)
+        .map(|l| {
+            let v: Vec<&str> = l.split(',').collect();
+            ((v[1].parse().unwrap(), v[2].parse().unwrap()), v[3..9].iter().map(|x| x.parse().unwrap()).collect())
+        })
+        .collect();
+    for s in &steps {
+        let xhat = s["xhat"].as_array().unwrap();
+        assert_eq!(xhat.len(), 6, "every sensor in the sample of step {}", s["step"]);
+        let k = s["step"].as_u64().unwrap();
+        for (i, x) in xhat.iter().enumerate() {
+            let got: Vec<f64> = x.as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
+            assert_eq!(got, rows[&(k, i as u64)], "sensor {i} at step {k}");
+        }
+    }
+    let hj = json(&h.out.join("hosts.json"));
+    assert_eq!(hj["verification"]["identical"], true);
+    let b1 = hj["bridges"].as_array().unwrap().iter().find(|b| b["host"] == "h1").unwrap().clone();
+    assert!(b1["monitor_in"].as_u64().unwrap() >= steps.len() as u64, "{b1}");
+    assert_eq!(b1["monitor_dropped"], 0, "{b1}");
+}
+
 /// Killing every process of domain h1 (its launcher and children, SIGKILL, by pid) ends the run:
 /// the bridge of h0 sees h1's Zenoh session go (not a timeout), the launch exits non-zero naming
 /// domain 1 and host h1, and h0 and the launcher remove all shared memory (h1's too).

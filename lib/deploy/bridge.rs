@@ -7,6 +7,12 @@
 //! | `delaytrack/<run>/beacon` | the supervisor's domain (local beacons) | every other domain's beacon service |
 //! | `delaytrack/<run>/estimate/<d>` | domain `d` (its local estimates, batched) | every other domain (each keeps the senders it needs) |
 //! | `delaytrack/<run>/report/<d>` | domain `d` (local reports) | the supervisor's domain |
+//! | `delaytrack/<run>/monitor` | the supervisor's domain (its monitor samples) | every other domain's monitor service |
+//!
+//! The monitor crosses for the observers: `watch` on any host sees every sensor. Its puts use
+//! `CongestionControl::Drop` and the services stay lossy (safe overflow), so an observer, near
+//! or far, never slows the run; the `End` sample is relayed only if it comes before the
+//! bridges end (the supervisor publishes it after the exit beacon).
 //!
 //! Liveliness tokens `delaytrack/<run>/alive/<d>` (declared at start), `ready/<d>` (every local
 //! port of domain `d` is connected) and `bye/<d>` (domain `d` ends normally) tell the domains
@@ -212,6 +218,9 @@ struct ZenohSide {
     estimates: Publisher<'static>,
     beacon: Option<Publisher<'static>>,
     report: Option<Publisher<'static>>,
+    monitor: Option<Publisher<'static>>,
+    /// Failed monitor puts (logged once; observers never fail the run).
+    monitor_failures: std::cell::Cell<u64>,
 }
 
 impl ZenohSide {
@@ -252,6 +261,7 @@ impl ZenohSide {
         };
         if !sup {
             subscribe(format!("{base}/beacon"), Incoming::Beacon, false)?;
+            subscribe(format!("{base}/monitor"), Incoming::Monitor, false)?;
         }
         subscribe(format!("{base}/estimate/*"), Incoming::Estimates, true)?;
         if sup {
@@ -286,6 +296,18 @@ impl ZenohSide {
         let estimates = publisher(format!("{base}/estimate/{me}"))?;
         let beacon = if sup { Some(publisher(format!("{base}/beacon"))?) } else { None };
         let report = if sup { None } else { Some(publisher(format!("{base}/report/{me}"))?) };
+        let monitor = if sup {
+            let key = format!("{base}/monitor");
+            let p = session
+                .declare_publisher(key.clone())
+                .congestion_control(CongestionControl::Drop)
+                .express(true)
+                .wait()
+                .map_err(zerr(role, &format!("declaring the publisher of {key}")))?;
+            Some(p)
+        } else {
+            None
+        };
         // every bridge answers clock queries with its CLOCK_MONOTONIC (8 bytes, little-endian)
         let _clock = session
             .declare_queryable(format!("{base}/clock/{me}"))
@@ -309,6 +331,8 @@ impl ZenohSide {
             estimates,
             beacon,
             report,
+            monitor,
+            monitor_failures: std::cell::Cell::new(0),
         })
     }
 
@@ -320,6 +344,13 @@ impl ZenohSide {
     /// Publishes one of the bridge's puts.
     fn put(&self, o: Out) -> Result<(), IpcError> {
         let (p, b, what) = match o {
+            Out::PutMonitor(b) => {
+                let p = self.monitor.as_ref().expect("monitor samples go out only where the supervisor is");
+                if let Err(e) = p.put(b).wait() {
+                    observer_failure(&self.monitor_failures, &format!("publishing a monitor sample: {e}"));
+                }
+                return Ok(());
+            }
             Out::PutEstimates(b) => {
                 let n = b.len() / ESTIMATE_BYTES;
                 (Some(&self.estimates), b, format!("publishing a batch of {n} estimates"))
@@ -340,6 +371,15 @@ impl ZenohSide {
     }
 }
 
+/// A failure on the observers' path (the monitor): logged the first time and counted, never
+/// returned, as the supervisor's own monitor publisher does.
+fn observer_failure(count: &std::cell::Cell<u64>, what: &str) {
+    if count.get() == 0 {
+        tracing::warn!("monitor: {what} (observers only; the run goes on)");
+    }
+    count.set(count.get() + 1);
+}
+
 fn token(session: &zenoh::Session, role: &str, key: &str, what: &str) -> Result<LivelinessToken, IpcError> {
     session.liveliness().declare_token(key.to_string()).wait().map_err(zerr(role, what))
 }
@@ -355,6 +395,10 @@ struct Ports {
     beacon_in: Option<Inbox<[f64], Beacon>>,
     report_out: Option<Outbox<Report>>,
     report_in: Option<Inbox<Report>>,
+    /// The supervisor's monitor samples, read on its domain and republished elsewhere.
+    monitor_in: Option<Inbox<[MonitorSensor], Monitor>>,
+    monitor_out: Option<Outbox<[MonitorSensor], Monitor>>,
+    monitor_failures: std::cell::Cell<u64>,
 }
 
 impl Ports {
@@ -375,12 +419,16 @@ impl Ports {
                 None
             },
             report_in: if sup { None } else { Some(Inbox::open(node, role, &spec(ServiceKind::Report))?) },
+            monitor_in: if sup { Some(Inbox::open(node, role, &spec(ServiceKind::Monitor))?) } else { None },
+            monitor_out: if sup { None } else { Some(Outbox::open_lossy(node, role, &spec(ServiceKind::Monitor))?) },
+            monitor_failures: std::cell::Cell::new(0),
         })
     }
 
     fn inboxes(&self) -> Vec<&dyn Drain> {
         let mut v: Vec<&dyn Drain> = vec![&self.est_in];
         v.extend(self.report_in.as_ref().map(|r| r as &dyn Drain).or(self.beacon_in.as_ref().map(|b| b as &dyn Drain)));
+        v.extend(self.monitor_in.as_ref().map(|m| m as &dyn Drain));
         v
     }
 
@@ -399,6 +447,9 @@ impl Ports {
         if let Some(b) = &self.beacon_in {
             g.push(ws.attach_notification(b).ctx(role, "attaching the beacon inbox")?);
         }
+        if let Some(m) = &self.monitor_in {
+            g.push(ws.attach_notification(m).ctx(role, "attaching the monitor inbox")?);
+        }
         Ok(g)
     }
 
@@ -414,6 +465,26 @@ impl Ports {
             }
         }
         Ok(())
+    }
+
+    /// The supervisor's domain: every monitor sample that is there goes to the other domains.
+    fn relay_monitor(&self, me: &mut Bridge, z: &ZenohSide) -> Result<(), IpcError> {
+        if let Some(m) = &self.monitor_in {
+            while let Some(s) = m.receive()? {
+                z.put(me.on_local_monitor(s.user_header(), s.payload()))?;
+            }
+        }
+        Ok(())
+    }
+
+    /// Republishes a monitor sample for this domain's observers (a failure is logged once and
+    /// counted, never the run's).
+    fn apply_monitor(&self, o: Out) {
+        let Out::Monitor(head, sensors) = o else { return };
+        let out = self.monitor_out.as_ref().expect("monitor samples come in only where the supervisor is not");
+        if let Err(e) = out.send_slice(head, &sensors).and_then(|_| out.notify()) {
+            observer_failure(&self.monitor_failures, &e.to_string());
+        }
     }
 
     /// Carries out one of the bridge's actions.
@@ -433,6 +504,10 @@ impl Ports {
                 let out = self.report_out.as_ref().expect("reports come in only where the supervisor is");
                 out.send_with(*r)?;
                 out.notify()
+            }
+            o @ Out::Monitor(..) => {
+                self.apply_monitor(o);
+                Ok(())
             }
             o => z.put(o),
         }
@@ -475,18 +550,43 @@ fn start_up(
     Ok(Some(z.declare("ready", "declaring its ready token")?))
 }
 
+/// How long a bridge elsewhere than the supervisor's domain waits, after the exit beacon, for
+/// the supervisor's `End` monitor sample (published once the supervisor has written its files,
+/// usually a few ms later): its observers then see the run end, not a launch that went away.
+const END_SAMPLE_WAIT: Duration = Duration::from_secs(2);
+
 /// The end: say bye; where the supervisor is, wait (bounded) until every other domain has taken
-/// the exit beacon and left, so that it is never cut off before it arrives.
-fn finish(z: &ZenohSide, me: &mut Bridge, timeout: Duration) -> Result<LivelinessToken, IpcError> {
-    let bye = z.declare("bye", "saying bye")?;
+/// the exit beacon and left, so that it is never cut off before it arrives. Meanwhile the monitor
+/// still crosses (the supervisor's `End` sample comes after the exit beacon): relayed where the
+/// supervisor is; elsewhere the bridge waits for it (at most [`END_SAMPLE_WAIT`]) and
+/// republishes it before it leaves.
+fn finish(z: &ZenohSide, ports: &Ports, me: &mut Bridge, timeout: Duration) -> Result<LivelinessToken, IpcError> {
     if me.is_supervisor_domain() {
-        let until = Instant::now() + timeout.min(Duration::from_secs(5));
+        let bye = z.declare("bye", "saying bye")?;
+        let until = Instant::now() + timeout.min(Duration::from_secs(5)).max(END_SAMPLE_WAIT);
         while !me.all_gone() && Instant::now() < until {
-            if let Ok(Incoming::Token { what, d, put }) = z.rx.recv_timeout(Duration::from_millis(20)) {
+            ports.relay_monitor(me, z)?;
+            if let Ok(Incoming::Token { what, d, put }) = z.rx.recv_timeout(Duration::from_millis(5)) {
                 me.on_token(what, d, put)?;
             }
         }
+        std::thread::sleep(LINGER);
+        return Ok(bye);
     }
+    let until = Instant::now() + END_SAMPLE_WAIT;
+    while !me.monitor_ended() {
+        let Some(left) = until.checked_duration_since(Instant::now()) else { break };
+        match z.rx.recv_timeout(left) {
+            Ok(Incoming::Monitor(b)) => {
+                if let Some(o) = me.on_remote_monitor(&b) {
+                    ports.apply_monitor(o);
+                }
+            }
+            Ok(_) => {}
+            Err(_) => break,
+        }
+    }
+    let bye = z.declare("bye", "saying bye")?;
     std::thread::sleep(LINGER);
     Ok(bye)
 }
@@ -531,6 +631,7 @@ pub fn run_bridge(args: &RoleArgs, out: Option<&Path>) -> Result<(), IpcError> {
                 z.put(me.on_local_beacon(s.user_header(), s.payload()))?;
             }
         }
+        ports.relay_monitor(&mut me, &z)?;
         if me.stopping() {
             break;
         }
@@ -538,7 +639,7 @@ pub fn run_bridge(args: &RoleArgs, out: Option<&Path>) -> Result<(), IpcError> {
             waiter.wait(&ws, || me.waiting_for())?;
         }
     }
-    let _bye = finish(&z, &mut me, cx.timeout)?;
+    let _bye = finish(&z, &ports, &mut me, cx.timeout)?;
     if let Some(out) = out {
         crate::io::output::write_json(&out.join("bridge.json"), &me.stats())?;
     }

@@ -268,7 +268,9 @@ pub fn domain_spec(kind: ServiceKind, n: usize, dom: &Domain) -> ServiceSpec {
         ServiceKind::Link(_) => (1, 1),
         // nodes, emulator (and the bridge on the supervisor's domain) -> supervisor or bridge
         ServiceKind::Report => (s + 1 + sup, 1),
-        ServiceKind::Monitor => (base.publishers, base.subscribers),
+        // supervisor -> observers and, on its domain, the bridge (which relays the monitor to
+        // the other domains); elsewhere the bridge -> observers
+        ServiceKind::Monitor => (base.publishers, base.subscribers + sup),
     };
     let own_subscribers = if kind == ServiceKind::Monitor { 0 } else { subscribers };
     // nodes, emulator, bridge, supervisor, launcher
@@ -276,16 +278,14 @@ pub fn domain_spec(kind: ServiceKind, n: usize, dom: &Domain) -> ServiceSpec {
     ServiceSpec { publishers, subscribers, own_subscribers, nodes, ..base }
 }
 
-/// The services of domain `dom` (the monitor only where the supervisor is), the beacon sized
-/// for `values` measurement values per step.
+/// The services of domain `dom` (the monitor on every domain: the bridges carry it from the
+/// supervisor's), the beacon sized for `values` measurement values per step.
 pub fn domain_specs(n: usize, values: usize, dom: &Domain) -> Vec<ServiceSpec> {
     let beacon = domain_spec(ServiceKind::Beacon, n, dom).with_values(values);
     let mut v = vec![beacon, domain_spec(ServiceKind::Estimate, n, dom)];
     v.extend(dom.sensors().into_iter().map(|i| domain_spec(ServiceKind::Link(i), n, dom)));
     v.push(domain_spec(ServiceKind::Report, n, dom));
-    if dom.has_supervisor() {
-        v.push(domain_spec(ServiceKind::Monitor, n, dom));
-    }
+    v.push(domain_spec(ServiceKind::Monitor, n, dom));
     v
 }
 
@@ -362,7 +362,12 @@ mod tests {
         // every node, every emulator, and the supervisor domain's bridge
         assert_eq!(beacon_subs, 6 + 3 + 1);
         assert_eq!(domain_specs(6, 12, &doms[0]).len(), 2 + 2 + 2);
-        assert_eq!(domain_specs(6, 12, &doms[1]).len(), 2 + 2 + 1);
+        assert_eq!(domain_specs(6, 12, &doms[1]).len(), 2 + 2 + 2, "the monitor on every domain");
+        // observers' slots everywhere, and the supervisor domain's bridge besides them
+        let monitor_subs: Vec<usize> =
+            doms.iter().map(|d| domain_spec(ServiceKind::Monitor, 6, d).subscribers).collect();
+        let m = crate::deploy::services::MONITOR_SUBSCRIBERS;
+        assert_eq!(monitor_subs, vec![m + 1, m, m]);
         assert_eq!(emulator_id(0), EMULATOR_ID);
     }
 }

@@ -22,6 +22,9 @@ pub trait Wire: Copy {}
 impl Wire for Beacon {}
 impl Wire for Estimate {}
 impl Wire for Report {}
+impl Wire for Monitor {}
+impl Wire for MonitorSensor {}
+impl Wire for f64 {}
 
 /// The bytes of `x`.
 pub fn to_bytes<T: Wire>(x: &T) -> &[u8] {
@@ -40,26 +43,46 @@ pub fn from_bytes<T: Wire>(b: &[u8]) -> Option<T> {
     Some(unsafe { std::ptr::read_unaligned(b.as_ptr().cast::<T>()) })
 }
 
-/// A beacon as it crosses hosts: its header's bytes, then its values' (native f64s).
-pub fn beacon_to_bytes(head: &Beacon, values: &[f64]) -> Vec<u8> {
-    let mut b = Vec::with_capacity(std::mem::size_of::<Beacon>() + 8 * values.len());
+/// A header and its slice as they cross hosts: the header's bytes, then the elements'.
+pub fn slice_to_bytes<H: Wire, E: Wire>(head: &H, elems: &[E]) -> Vec<u8> {
+    let mut b = Vec::with_capacity(std::mem::size_of::<H>() + std::mem::size_of_val(elems));
     b.extend_from_slice(to_bytes(head));
-    for v in values {
-        b.extend_from_slice(&v.to_ne_bytes());
+    for e in elems {
+        b.extend_from_slice(to_bytes(e));
     }
     b
 }
 
-/// The beacon in `b`, if its size is the header's plus its `n_values` values.
-pub fn beacon_from_bytes(b: &[u8]) -> Option<(Beacon, Vec<f64>)> {
-    let h = std::mem::size_of::<Beacon>();
-    let head: Beacon = from_bytes(b.get(..h)?)?;
+/// The header and the `len(head)` elements in `b`, if its size is exactly theirs.
+fn slice_from_bytes<H: Wire, E: Wire>(b: &[u8], len: impl Fn(&H) -> usize) -> Option<(H, Vec<E>)> {
+    let h = std::mem::size_of::<H>();
+    let head: H = from_bytes(b.get(..h)?)?;
     let rest = &b[h..];
-    if rest.len() != 8 * head.n_values as usize {
+    let e = std::mem::size_of::<E>();
+    if rest.len() != e * len(&head) {
         return None;
     }
-    let values = rest.chunks_exact(8).map(|c| f64::from_ne_bytes(c.try_into().expect("8 bytes"))).collect();
-    Some((head, values))
+    Some((head, rest.chunks_exact(e).map(|c| from_bytes(c).expect("the element's size")).collect()))
+}
+
+/// A beacon as it crosses hosts: its header's bytes, then its values' (native f64s).
+pub fn beacon_to_bytes(head: &Beacon, values: &[f64]) -> Vec<u8> {
+    slice_to_bytes(head, values)
+}
+
+/// The beacon in `b`, if its size is the header's plus its `n_values` values.
+pub fn beacon_from_bytes(b: &[u8]) -> Option<(Beacon, Vec<f64>)> {
+    slice_from_bytes(b, |h: &Beacon| h.n_values as usize)
+}
+
+/// A monitor sample as it crosses hosts: its header's bytes, then its `n_sensors` entries'.
+pub fn monitor_to_bytes(head: &Monitor, sensors: &[MonitorSensor]) -> Vec<u8> {
+    slice_to_bytes(head, sensors)
+}
+
+/// The monitor sample in `b`, if its size is the header's plus its `n_sensors` entries.
+pub fn monitor_from_bytes(b: &[u8]) -> Option<(Monitor, Vec<MonitorSensor>)> {
+    slice_from_bytes(b, |h: &Monitor| h.n_sensors as usize)
 }
 
 /// Most remote estimates republished before the bridge notifies their receivers (an iceoryx2
@@ -85,6 +108,8 @@ pub enum Incoming {
     /// Estimates of another domain, [`ESTIMATE_BYTES`] each, back to back.
     Estimates(Vec<u8>),
     Report(Vec<u8>),
+    /// A monitor sample of the supervisor's domain (elsewhere than there).
+    Monitor(Vec<u8>),
     /// A liveliness token of domain `d` appeared (`true`) or went away (`false`).
     Token {
         what: Token,
@@ -114,10 +139,15 @@ pub enum Out {
     Beacon(Beacon, Vec<f64>),
     /// Send this report into the domain's report service and notify.
     Report(Box<Report>),
-    /// Publish on Zenoh: a pass's local estimates (whole records), a beacon, a report.
+    /// Send this monitor sample into the domain's monitor service and notify (observers only:
+    /// a failure is logged, never the run's).
+    Monitor(Monitor, Vec<MonitorSensor>),
+    /// Publish on Zenoh: a pass's local estimates (whole records), a beacon, a report, a monitor
+    /// sample (dropped by Zenoh rather than ever holding the bridge back).
     PutEstimates(Vec<u8>),
     PutBeacon(Vec<u8>),
     PutReport(Vec<u8>),
+    PutMonitor(Vec<u8>),
 }
 
 /// `bridge.json` in the domain's output folder: what crossed and how long the hop took.
@@ -131,6 +161,11 @@ pub struct BridgeStats {
     pub estimates_out: u64,
     pub beacons: u64,
     pub reports: u64,
+    /// Monitor samples sent to the other domains (the supervisor's domain) or republished here
+    /// (elsewhere), and those that came malformed and were dropped.
+    pub monitor_out: u64,
+    pub monitor_in: u64,
+    pub monitor_dropped: u64,
     /// Cross-domain hop: the sender's send time to the republication here, us (one clock:
     /// meaningful when the domains share a machine, as under `launch --hosts K`).
     pub cross_domain_estimate_us: Percentiles,
@@ -210,6 +245,8 @@ pub struct Bridge {
     /// it again at once and it would never sleep).
     notified: u64,
     exit_seen: bool,
+    /// The supervisor's `End` monitor sample passed ([`Bridge::monitor_ended`]).
+    monitor_end: bool,
     h_cross: Histogram,
     stats: BridgeStats,
 }
@@ -229,6 +266,7 @@ impl Bridge {
             batch: Vec::new(),
             notified: 0,
             exit_seen: false,
+            monitor_end: false,
             h_cross: Histogram::default(),
             stats: BridgeStats {
                 host: dom.name().to_string(),
@@ -237,6 +275,9 @@ impl Bridge {
                 estimates_out: 0,
                 beacons: 0,
                 reports: 0,
+                monitor_out: 0,
+                monitor_in: 0,
+                monitor_dropped: 0,
                 cross_domain_estimate_us: Histogram::default().summary_us(),
                 clock_offset_ns: None,
                 clock_rtt_ns: None,
@@ -267,7 +308,36 @@ impl Bridge {
             Incoming::Beacon(b) => self.on_remote_beacon(&b).map(|o| vec![o]),
             Incoming::Estimates(b) => self.on_remote_estimates(&b, now_ns),
             Incoming::Report(r) => self.on_remote_report(&r).map(|o| vec![o]),
+            Incoming::Monitor(b) => Ok(self.on_remote_monitor(&b).into_iter().collect()),
         }
+    }
+
+    /// A monitor sample from Zenoh (not on the supervisor's domain): republished for this
+    /// domain's observers; a malformed one is counted and dropped (observers never end a run).
+    pub fn on_remote_monitor(&mut self, b: &[u8]) -> Option<Out> {
+        match monitor_from_bytes(b) {
+            Some((head, sensors)) => {
+                self.stats.monitor_in += 1;
+                self.monitor_end |= head.kind == MonitorKind::End as u32;
+                Some(Out::Monitor(head, sensors))
+            }
+            None => {
+                self.stats.monitor_dropped += 1;
+                None
+            }
+        }
+    }
+
+    /// The supervisor's `End` monitor sample has passed this bridge.
+    pub fn monitor_ended(&self) -> bool {
+        self.monitor_end
+    }
+
+    /// A monitor sample of the supervisor (on its domain), for the other domains' observers.
+    pub fn on_local_monitor(&mut self, head: &Monitor, sensors: &[MonitorSensor]) -> Out {
+        self.stats.monitor_out += 1;
+        self.monitor_end |= head.kind == MonitorKind::End as u32;
+        Out::PutMonitor(monitor_to_bytes(head, sensors))
     }
 
     /// A liveliness token came or went; an `alive` gone without `bye` before the exit beacon
@@ -545,6 +615,41 @@ mod tests {
         assert_eq!(v.iter().map(|x| x.to_bits()).collect::<Vec<_>>(), values.map(f64::to_bits).to_vec());
         assert!(beacon_from_bytes(&b[..b.len() - 8]).is_none());
         assert!(beacon_from_bytes(&b[..40]).is_none());
+    }
+
+    /// A monitor sample crosses from the supervisor's domain to another as its header and its
+    /// `n_sensors` entries, bit for bit, and is republished there; a sample whose length does not
+    /// match its header is counted and dropped, never an error of the run.
+    #[test]
+    fn a_monitor_sample_crosses_bit_for_bit_and_a_malformed_one_is_dropped() {
+        let f = crate::deploy::domain::DeploymentFile::local("r", &[0, 1, 0], &[1, 2]);
+        let mut sup = Bridge::new("bridge h0", &f.domain("h0").unwrap(), vec![false, true, false]);
+        let mut other = Bridge::new("bridge h1", &f.domain("h1").unwrap(), vec![true, false, true]);
+        let head = Monitor {
+            step: 41,
+            seq: 40,
+            n_sensors: 3,
+            mse: 1.0 / 3.0,
+            truth: [0.5, -0.0, 1e-300, 2.0, 3.0, 4.0],
+            ..Default::default()
+        };
+        let sensors: Vec<MonitorSensor> = (0..3)
+            .map(|i| MonitorSensor { xhat: [i as f64 / 7.0; 6], sq_err: 1e-3 * i as f64, fdi: i, _pad: 0 })
+            .collect();
+        let Out::PutMonitor(bytes) = sup.on_local_monitor(&head, &sensors) else { panic!("not a Zenoh put") };
+        assert_eq!(bytes.len(), std::mem::size_of::<Monitor>() + 3 * std::mem::size_of::<MonitorSensor>());
+        let outs = other.on_incoming(Incoming::Monitor(bytes.clone()), 0).unwrap();
+        let [Out::Monitor(h, v)] = &outs[..] else { panic!("{outs:?}") };
+        assert_eq!(to_bytes(h), to_bytes(&head));
+        assert_eq!(v, &sensors);
+        assert!(other.on_incoming(Incoming::Monitor(bytes[..bytes.len() - 1].to_vec()), 0).unwrap().is_empty());
+        // the End sample is what a bridge elsewhere waits for before it leaves
+        assert!(!other.monitor_ended());
+        let end = Monitor { kind: MonitorKind::End as u32, ..head };
+        assert_eq!(other.on_incoming(Incoming::Monitor(monitor_to_bytes(&end, &sensors)), 0).unwrap().len(), 1);
+        assert!(other.monitor_ended());
+        let stats = (sup.stats().monitor_out, other.stats().monitor_in, other.stats().monitor_dropped);
+        assert_eq!(stats, (1, 2, 1));
     }
 
     /// A peer that leaves without `bye` is a lost domain, named with its host; after `bye`, or
