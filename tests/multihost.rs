@@ -204,7 +204,10 @@ fn three_domains_match_simulate_byte_for_byte() {
 fn sixty_four_sensors_over_two_domains_match_simulate() {
     let dir = tempfile::tempdir().unwrap();
     let sim = geo64::simulate(dir.path());
-    let (o, h) = Hosts::start_own_gains(&["--hosts", "2", "--scenario", geo64::GEO64, "--steps", geo64::STEPS]).wait();
+    // 69 processes over two domains, beside the other tests of this file: the default 10 s wait
+    // ran out on a loaded 2-core machine (this test is about the bytes)
+    let args = ["--hosts", "2", "--scenario", geo64::GEO64, "--steps", geo64::STEPS, "--timeout-s", "30"];
+    let (o, h) = Hosts::start_own_gains(&args).wait();
     assert!(o.status.success(), "launch --hosts 2 of 64 sensors failed: {}", String::from_utf8_lossy(&o.stderr));
     for f in ["estimates.csv", "truth.csv", "measurements.csv", "mse.csv", "scenario.json"] {
         let a = std::fs::read(h.out.join("h0").join(f)).unwrap();

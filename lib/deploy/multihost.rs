@@ -229,8 +229,13 @@ fn domain_args(o: &LaunchOptions, p: &Prepared, d: usize, sc_args: &[String]) ->
         ("--period-ms", o.args.period_ms.to_string()),
         ("--timeout-s", o.args.timeout_s.to_string()),
         ("--spin-us", o.args.spin_us.to_string()),
+        // each domain's launcher judges its own real-time lateness
+        ("--max-late-ticks", o.args.max_late_ticks.to_string()),
     ] {
         args.extend([k.to_string(), v]);
+    }
+    if let Some(p) = o.args.rt_priority {
+        args.extend(["--rt-priority".into(), p.to_string()]);
     }
     if let Some(c) = &o.args.iox_config {
         args.extend(["--iox-config".into(), c.display().to_string()]);

@@ -594,7 +594,14 @@ mod tests {
         assert_eq!(back.step, 7);
         assert!(from_bytes::<Estimate>(&b[1..]).is_none());
         // a batch: estimates back to back, read back in order; a partial estimate is refused
-        let batch: Vec<u8> = (0..3u32).flat_map(|i| to_bytes(&Estimate { sender: i, ..e }).to_vec()).collect();
+        // (a named copy, not `Estimate { sender: i, ..e }` inside the closure: that form hit an
+        // internal compiler error in rustc's borrow checker with the const-sized `peer` array)
+        let with_sender = |i: u32| {
+            let mut x = e;
+            x.sender = i;
+            x
+        };
+        let batch: Vec<u8> = (0..3u32).flat_map(|i| to_bytes(&with_sender(i)).to_vec()).collect();
         let back = estimates_from_bytes(&batch).unwrap();
         assert_eq!(back.iter().map(|e| e.sender).collect::<Vec<_>>(), vec![0, 1, 2]);
         assert_eq!(to_bytes(&back[2]), to_bytes(&Estimate { sender: 2, ..e }));
