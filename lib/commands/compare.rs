@@ -44,6 +44,10 @@ pub struct CompareMethod {
     /// `null` where no certificate applies (time-varying linearisation).
     pub stable: Option<bool>,
     pub note: String,
+    /// Why the method was not run (its row's figures are then `null`, never a made-up number;
+    /// `note` starts `skipped: `); absent for the methods that ran ([`skipped_methods`]).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub skipped: Option<String>,
 }
 
 /// `compare.json`.
@@ -86,7 +90,7 @@ pub struct CompareReport {
 }
 
 /// A method of `compare`, in the order of `compare.json` and the columns of `compare_mse.csv`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
 pub enum Method {
     /// All measurements, no delay (the floor).
     CentralizedKf,
@@ -159,11 +163,13 @@ struct Acc {
     name: String,
     sum: Vec<f64>,
     per_trial: Vec<f64>,
+    /// Wall seconds of the method's runs over the trials (summed over the threads).
+    seconds: f64,
 }
 
 impl Acc {
     fn new(method: Method, name: String, steps: u64) -> Self {
-        Acc { method, name, sum: vec![0.0; steps as usize + 1], per_trial: Vec::new() }
+        Acc { method, name, sum: vec![0.0; steps as usize + 1], per_trial: Vec::new(), seconds: 0.0 }
     }
     fn add(&mut self, mse: &[f64], ss: usize) {
         for (a, v) in self.sum.iter_mut().zip(mse) {
@@ -248,6 +254,8 @@ struct Designs {
     matrix: Option<(Scenario, Vec<nalgebra::Matrix6<f64>>, crate::run::gains::MatrixWeightInfo)>,
     /// The tuned family's `(a, b)` of the nonlinear consensus.
     ab: (f64, f64),
+    /// The designs not run and why (the `range` noise model: [`RANGE_NO_DESIGN`]).
+    skipped: Vec<(Method, String)>,
 }
 
 /// Runs `design` as design `k` of `of` named `name`: a line before and after without a
@@ -263,9 +271,19 @@ fn timed<T>(ui: Ui, (k, of): (usize, usize), name: &str, design: impl FnOnce() -
 /// The designs of `compare` ([`Designs`]), each announced by name ([`timed`]).
 fn design_all(sc: &Scenario, ui: Ui, o: &CompareOptions) -> Result<Designs, CommandError> {
     let is_optimal = matches!(sc.gains.method, GainMethod::Optimal);
+    // the delay-aware designs predict the MSE: not with the `range` noise model (rows say so)
+    let range = sc.system.noise_model != crate::math::measurement::NoiseModel::Tdoa;
+    let skip = o.skip_designs || range;
+    let mut skipped = Vec::new();
+    if range && !o.skip_designs && !is_optimal {
+        skipped.extend([Method::Optimal, Method::OptimalWeights].map(|m| (m, RANGE_NO_DESIGN.to_string())));
+        if o.matrix_iterations > 0 {
+            skipped.push((Method::MatrixWeights, RANGE_NO_DESIGN.to_string()));
+        }
+    }
     // design k of `of`: the scenario's gains first unless they are the optimal gain
     let first = usize::from(!is_optimal);
-    let of = match o.skip_designs {
+    let of = match skip {
         true => 1,
         false => 2 + first + usize::from(o.matrix_iterations > 0),
     };
@@ -281,7 +299,7 @@ fn design_all(sc: &Scenario, ui: Ui, o: &CompareOptions) -> Result<Designs, Comm
     let gains_seconds = gains.as_ref().map(|_| t_gains.elapsed().as_secs_f64());
     // with --skip-designs only the scenario's own gains (which may be the optimal gain)
     let (gains, opt) = match gains {
-        Some(g) if o.skip_designs => (g, None),
+        Some(g) if skip => (g, None),
         gains => {
             let (g, opt_info) = timed(ui, ((1 + first).min(of), of), "delay-aware optimal gain", design_optimal)?;
             let opt = Some((g.K.clone(), opt_info));
@@ -291,7 +309,7 @@ fn design_all(sc: &Scenario, ui: Ui, o: &CompareOptions) -> Result<Designs, Comm
     // delay-aware weights jointly with the gains, from the optimal gain and Metropolis weights
     let cap = o.quick.then_some(QUICK_JOINT_ITERATIONS);
     let joint = match &opt {
-        Some((opt_K, _)) if !o.skip_designs => {
+        Some((opt_K, _)) if !skip => {
             timed(ui, (2 + first, of), "joint weights and gains", || joint_weights(sc, ui, opt_K, cap))
         }
         _ => None,
@@ -322,7 +340,7 @@ fn design_all(sc: &Scenario, ui: Ui, o: &CompareOptions) -> Result<Designs, Comm
     // bulk of `--skip-designs` on geo100, so that option takes the grid's fallback instead)
     let ab = match FamilyAb::of(&gains.record) {
         Some(ab) => ab,
-        None if o.skip_designs => SKIP_DESIGNS_AB,
+        None if skip => SKIP_DESIGNS_AB,
         None => optimal::design(
             &sc.system,
             std::slice::from_ref(&sc.system.delays),
@@ -334,7 +352,71 @@ fn design_all(sc: &Scenario, ui: Ui, o: &CompareOptions) -> Result<Designs, Comm
         .and_then(|d| d.start_ab)
         .unwrap_or(SKIP_DESIGNS_AB),
     };
-    Ok(Designs { gains, gains_seconds, opt, joint, sc_w, matrix, ab })
+    Ok(Designs { gains, gains_seconds, opt, joint, sc_w, matrix, ab, skipped })
+}
+
+/// Sensors above which `compare` skips `flooding` (its row says so): every sensor runs a
+/// delayed-measurement KF over every relayed measurement, `L_i + 1` Kalman steps each fusing up
+/// to `N` sensors, so `O(N^2 L)` a step (`L` the largest lag, about 60 on geo100 and far more on
+/// geo1000), and the relay sends `O(N |E|)` packets a step (77 100 on geo100).
+pub const FLOODING_MAX_SENSORS: usize = 200;
+
+/// Measurement rows above which `compare` skips the centralized KF of the `range` noise model
+/// (its row says so): that `R` is not diagonal, so the update factors an `m x m` matrix each
+/// step (`O(m^3)`; the `tdoa` model's takes the information form instead,
+/// [`crate::math::baselines::DENSE_UPDATE_MAX_ROWS`]).
+pub const RANGE_KF_MAX_ROWS: usize = 1000;
+
+/// Why the delay-aware designs are not run with the `range` noise model (their rows say so).
+pub const RANGE_NO_DESIGN: &str = "the delay-aware design minimises the predicted MSE, which needs the tdoa noise model (state-independent noise); the scenario's noise.model = \"range\"";
+
+/// The methods `compare` runs, in the order of [`Method`], and those it skips with the reason
+/// (`limit_err`: why there is no information limit, if there is none).
+fn method_list(
+    sc: &Scenario,
+    d: &Designs,
+    limit_err: Option<&crate::math::info_limit::InfoLimitError>,
+    is_optimal: bool,
+) -> (Vec<Method>, Vec<(Method, String)>) {
+    let tdoa = sc.system.noise_model == crate::math::measurement::NoiseModel::Tdoa;
+    let (mut run, mut skip) = (Vec::new(), d.skipped.clone());
+    let rows: usize = sc.system.H.iter().map(|H| H.nrows()).sum();
+    match tdoa || rows <= RANGE_KF_MAX_ROWS {
+        true => run.push(Method::CentralizedKf),
+        false => skip.push((Method::CentralizedKf, format!("range noise: the update factors the m x m correlated R each step, m = {rows} > {RANGE_KF_MAX_ROWS} rows"))),
+    }
+    match limit_err {
+        Some(e) => skip.push((Method::Flooding, format!("flooding needs the information limit's lags and R = sigma_r^2 I: {e}"))),
+        None if sc.n() > FLOODING_MAX_SENSORS => skip.push((Method::Flooding, format!("a delayed-measurement KF at every sensor over every relayed measurement is O(N^2 L) a step: N = {} > {FLOODING_MAX_SENSORS} sensors", sc.n()))),
+        None => run.push(Method::Flooding),
+    }
+    run.extend([Method::ScenarioGains, Method::ScenarioGainsNaive]);
+    if !is_optimal && d.opt.is_some() {
+        run.push(Method::Optimal);
+    }
+    if d.joint.is_some() {
+        run.push(Method::OptimalWeights);
+    }
+    if d.matrix.is_some() {
+        run.push(Method::MatrixWeights);
+    }
+    run.extend([Method::LocalKf, Method::NonlinearEkf, Method::NonlinearConsensus]);
+    for m in [Method::Kcf, Method::Icf, Method::Hcmci] {
+        match tdoa {
+            true => run.push(m),
+            false => skip.push((m, "the peers are linear-TDOA filters (R = sigma_r^2 I, state independent); the scenario's noise.model = \"range\"".into())),
+        }
+    }
+    (run, skip)
+}
+
+/// Runs `f` announced as a phase of `compare` (a line before and after, with its seconds).
+fn phase<T>(ui: Ui, name: &str, f: impl FnOnce() -> T) -> T {
+    ui.note(&format!("compare: {name} ..."));
+    let t = Instant::now();
+    let r = f();
+    ui.note(&format!("compare: {name} done in {:.1} s", t.elapsed().as_secs_f64()));
+    r
 }
 
 /// [`compare`] with the designs bounded by `o` ([`CompareOptions`]).
@@ -349,32 +431,20 @@ pub fn compare_opts(sc: &Scenario, out: &Path, ui: Ui, o: &CompareOptions) -> Re
     std::fs::create_dir_all(out).map_err(|e| OutputError::io(out, e))?;
     let is_optimal = matches!(sc.gains.method, GainMethod::Optimal);
     let d = design_all(sc, ui, o)?;
-    let Designs { gains, opt, joint, matrix, .. } = &d;
+    let Designs { gains, opt, joint, .. } = &d;
     let sigma_d = nonlinear_tdoa::comparable_sigma(&sc.system);
     let kf = CentralizedKf::new(&sc.system);
-    let limit = crate::math::info_limit::info_limit(&sc.system, &sc.system.delays).ok();
-    let mut list = vec![Method::CentralizedKf];
-    if limit.is_some() {
-        list.push(Method::Flooding);
-    }
-    list.extend([Method::ScenarioGains, Method::ScenarioGainsNaive]);
-    if !is_optimal && opt.is_some() {
-        list.push(Method::Optimal);
-    }
-    if joint.is_some() {
-        list.push(Method::OptimalWeights);
-    }
-    if matrix.is_some() {
-        list.push(Method::MatrixWeights);
-    }
-    list.extend([Method::LocalKf, Method::NonlinearEkf, Method::NonlinearConsensus]);
-    if sc.system.noise_model == crate::math::measurement::NoiseModel::Tdoa {
-        list.extend([Method::Kcf, Method::Icf, Method::Hcmci]);
-    }
+    let limit = phase(ui, "the information limit", || crate::math::info_limit::info_limit(&sc.system, &sc.system.delays));
+    let (list, skipped) = method_list(sc, &d, limit.as_ref().err(), is_optimal);
+    let limit = limit.ok();
 
     let mut acc: Vec<Acc> = list.iter().map(|&m| Acc::new(m, m.name(&gains.record.method), sc.steps)).collect();
     run_trials(sc, ui, &d, &kf, sigma_d, o.peer_rounds, &mut acc)?;
-    let mut methods = method_rows(sc, &d, &acc, limit.as_ref(), &kf, sigma_d, o.peer_rounds)?;
+    let times: Vec<String> = acc.iter().map(|a| format!("{} {:.1}", a.name, a.seconds)).collect();
+    ui.note(&format!("compare: seconds of each method over the trials: {}", times.join(", ")));
+    let mut methods = phase(ui, "the certificates and predictions", || {
+        method_rows(sc, &d, (&acc, &skipped), limit.as_ref(), &kf, sigma_d, o.peer_rounds)
+    })?;
     let base = methods[0].steady_state_mse;
     for m in &mut methods {
         m.ratio_to_centralized_kf = m.steady_state_mse / base;
@@ -407,10 +477,9 @@ pub fn compare_opts(sc: &Scenario, out: &Path, ui: Ui, o: &CompareOptions) -> Re
         peer_rounds: o.peer_rounds,
         // link models on the same trials: MSE against the drop probability and the delay
         // variation, for hold and on-arrival (links.json, links.csv and two figures in `out`)
-        links: Some({
-            ui.note("compare: the link models (links.json)");
-            crate::commands::links::links(sc, &crate::commands::links::DROPS, out, ui)?
-        }),
+        links: Some(phase(ui, "the link models (links.json)", || {
+            crate::commands::links::links(sc, &crate::commands::links::DROPS, out, ui)
+        })?),
         quick: o.quick.then(|| {
             let full = crate::math::gain::weights::JointOptions::default().max_iterations;
             format!("the joint weight design capped at {QUICK_JOINT_ITERATIONS} iterations ({full} without --quick), no matrix-weight design")
@@ -443,7 +512,7 @@ fn run_trials(
     // the same bytes as a sequential run. One trial gives the MSE series of every method.
     let order: Vec<Method> = acc.iter().map(|a| a.method).collect();
     let net = PeerNet::of(&sc.system, Timing::Delayed);
-    let run_one = |trial: u64| -> Result<Vec<Vec<f64>>, CommandError> {
+    let run_one = |trial: u64| -> Result<Vec<(Vec<f64>, f64)>, CommandError> {
         let inputs = simulation::TrialInputs::generate(sc, trial);
         let pin = order
             .iter()
@@ -459,7 +528,8 @@ fn run_trials(
         order
             .iter()
             .map(|method| {
-                Ok(match method {
+                let t = Instant::now();
+                Ok((match method {
                     Method::CentralizedKf => mse_single(&inputs.truth, &kf.run(&inputs.y)?),
                     Method::Flooding => {
                         simulation::mse_per_step(&inputs.truth, &flooding::run_flooding(&sc.system, &inputs.y)?)
@@ -492,7 +562,7 @@ fn run_trials(
                         let run = PeerRun::new(method.peer().expect("a peer"), peer_rounds);
                         peer(run.run(&net, pin.as_ref().expect("peers listed"))?)
                     }
-                })
+                }, t.elapsed().as_secs_f64()))
             })
             .collect()
     };
@@ -501,8 +571,9 @@ fn run_trials(
         use rayon::prelude::*;
         let done = (c0..(c0 + chunk).min(sc.trials)).into_par_iter().map(run_one).collect::<Result<Vec<_>, _>>()?;
         for mse in done {
-            for (a, m) in acc.iter_mut().zip(&mse) {
+            for (a, (m, secs)) in acc.iter_mut().zip(&mse) {
                 a.add(m, ss);
+                a.seconds += secs;
             }
             pb.inc(1);
         }
@@ -521,7 +592,7 @@ fn run_trials(
 fn method_rows(
     sc: &Scenario,
     d: &Designs,
-    acc: &[Acc],
+    (acc, skipped): (&[Acc], &[(Method, String)]),
     limit: Option<&crate::math::info_limit::InfoLimit>,
     kf: &crate::math::baselines::centralized_kf::CentralizedKf,
     sigma_d: f64,
@@ -529,12 +600,12 @@ fn method_rows(
 ) -> Result<Vec<CompareMethod>, CommandError> {
     let cx = RowContext::new(sc, d, limit, kf, sigma_d, peer_rounds)?;
     let ss = steady_state_start(sc.steps);
-    Ok(acc
+    let mut rows: Vec<(Method, CompareMethod)> = acc
         .iter()
         .map(|a| {
             let (predicted_mse, rho_augmented, stable, note) = cx.facts(a.method);
             let (messages_per_step, scalars_per_step) = cx.messages(a.method);
-            CompareMethod {
+            let row = CompareMethod {
                 method: a.name.clone(),
                 steady_state_mse: tail_mean(&a.sum, ss),
                 steady_state_mse_ci95: ci95(&a.per_trial),
@@ -548,9 +619,36 @@ fn method_rows(
                 rho_augmented,
                 stable,
                 note,
-            }
+                skipped: None,
+            };
+            (a.method, row)
         })
-        .collect())
+        .collect();
+    let own = &d.gains.record.method;
+    rows.extend(skipped.iter().map(|(m, why)| (*m, skipped_row(*m, own, why, cx.messages(*m)))));
+    // the order of `Method` (a stable sort: the methods that ran are in that order already)
+    rows.sort_by_key(|(m, _)| *m);
+    Ok(rows.into_iter().map(|(_, r)| r).collect())
+}
+
+/// The row of a method that was not run: its name, message cost (a property of its protocol)
+/// and why; no figure from trials, prediction or certificate (`null` in `compare.json`).
+fn skipped_row(m: Method, own: &str, why: &str, (messages_per_step, scalars_per_step): (Option<usize>, Option<usize>)) -> CompareMethod {
+    CompareMethod {
+        method: m.name(own),
+        steady_state_mse: f64::NAN,
+        steady_state_mse_ci95: f64::NAN,
+        ratio_to_centralized_kf: f64::NAN,
+        ratio_to_info_limit: None,
+        messages_per_step,
+        scalars_per_step,
+        design_seconds: None,
+        predicted_mse: None,
+        rho_augmented: None,
+        stable: None,
+        note: format!("skipped: {why}"),
+        skipped: Some(why.to_string()),
+    }
 }
 
 /// What the rows of `compare.json` share: the certificates and predictions of the designs, the

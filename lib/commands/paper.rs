@@ -374,6 +374,10 @@ fn compare_markdown(m: &mut String, c: &crate::commands::CompareReport) {
     );
     let _ = writeln!(m, "|---|---|---|---|---|---|---|---|");
     for x in &c.methods {
+        if let Some(why) = &x.skipped {
+            let _ = writeln!(m, "| {} | skipped: {why} | - | - | - | - | - | - |", x.method);
+            continue;
+        }
         let o = |v: Option<f64>| v.map(|v| format!("{v:.4e}")).unwrap_or_else(|| "-".into());
         let st = match x.stable {
             Some(true) => "yes",

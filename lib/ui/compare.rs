@@ -33,6 +33,10 @@ pub fn compare(r: &CompareReport, n_sensors: usize, out: &Path) -> String {
             "design s"
         )?;
         for m in &r.methods {
+            if let Some(why) = &m.skipped {
+                writeln!(o, "{:<26} skipped: {why}", m.method)?;
+                continue;
+            }
             let st = match m.stable {
                 Some(true) => "yes",
                 Some(false) => "NO",

@@ -9,10 +9,16 @@
 //! correlated and state dependent; the filter uses its first-order covariance
 //! `R(p) = sigma_r^2 J J^T` (`J_{ij,i} = d_i`, `J_{ij,j} = -d_j`, ranges at the prior estimate)
 //! plus a small ridge, and no Riccati prediction is offered.
+//!
+//! The update: with `tdoa` noise above [`super::DENSE_UPDATE_MAX_ROWS`] rows, information form
+//! (`P_post^-1 = P_prior^-1 + H^T H / sigma_r^2`, order 6, `H^T H` computed once; linear in the
+//! rows `m = sum_i |N_i|`); otherwise the covariance (Joseph) form of [`Kalman::update`], whose
+//! innovation covariance has order `m` (`O(m^3)` a step; the `range` model's `R` is not diagonal,
+//! so it always takes this form). The Riccati recursion takes the same form as the filter.
 
 use nalgebra::{DMatrix, DVector, Matrix6, Vector6};
 
-use super::{initial_covariance, BaselineError, Kalman, GQG};
+use super::{initial_covariance, BaselineError, Kalman, UpdateForm, GQG};
 use crate::math::measurement::NoiseModel;
 use crate::math::system::System;
 
@@ -39,10 +45,26 @@ pub struct CentralizedKf {
     noise: NoiseModel,
     P0: Matrix6<f64>,
     xhat_0: Vector6<f64>,
+    form: UpdateForm,
+    /// `H^T H` (the information form's measurement information times `sigma_r^2`).
+    HtH: Matrix6<f64>,
 }
 
 impl CentralizedKf {
+    /// The filter with the form of [`UpdateForm::for_rows`] (`tdoa` noise), the covariance form
+    /// for the `range` model.
     pub fn new(sys: &System) -> Self {
+        let m: usize = sys.H.iter().map(|H| H.nrows()).sum();
+        Self::with_form(sys, UpdateForm::for_rows(m))
+    }
+
+    /// The filter with the update `form`; the `range` model's correlated `R` always takes the
+    /// covariance form.
+    pub fn with_form(sys: &System, form: UpdateForm) -> Self {
+        let form = match sys.noise_model {
+            NoiseModel::Tdoa => form,
+            NoiseModel::Range => UpdateForm::Covariance,
+        };
         let rows: Vec<(usize, usize)> =
             (0..sys.n()).flat_map(|i| sys.graph.neighbors(i).iter().map(move |&j| (i, j))).collect();
         let mut H = DMatrix::zeros(rows.len(), 6);
@@ -56,13 +78,31 @@ impl CentralizedKf {
         CentralizedKf {
             F: sys.F(),
             GQG: GQG(sys),
-            H,
             rows,
             positions: sys.positions.clone(),
             sigma_r: sys.sigma_r,
             noise: sys.noise_model,
             P0: initial_covariance(sys),
             xhat_0: sys.xhat_0,
+            form,
+            HtH: Matrix6::from_fn(|r, c| H.column(r).dot(&H.column(c))),
+            H,
+        }
+    }
+
+    /// The measurement update's form.
+    pub fn form(&self) -> UpdateForm {
+        self.form
+    }
+
+    /// The measurement update of `kf` with innovation `nu`, in the filter's form.
+    fn update(&self, kf: &mut Kalman, nu: &DVector<f64>) -> Option<()> {
+        match self.form {
+            UpdateForm::Covariance => kf.update(&self.H, &self.R(&kf.x), nu),
+            UpdateForm::Information => {
+                let Htnu = self.H.tr_mul(nu);
+                kf.update_white(&self.HtH, &Vector6::from_fn(|r, _| Htnu[r]), self.sigma_r * self.sigma_r)
+            }
         }
     }
 
@@ -104,8 +144,7 @@ impl CentralizedKf {
             kf.predict(&self.F, &self.GQG);
             let flat: Vec<f64> = yk.iter().flatten().copied().collect();
             let nu = DVector::from_vec(flat) - &self.H * DVector::from_column_slice(kf.x.as_slice());
-            let R = self.R(&kf.x);
-            kf.update(&self.H, &R, &nu).ok_or(BaselineError::Singular { what: "centralized KF", step: k0 + 1 })?;
+            self.update(&mut kf, &nu).ok_or(BaselineError::Singular { what: "centralized KF", step: k0 + 1 })?;
             if kf.x.iter().any(|v| !v.is_finite()) {
                 return Err(BaselineError::NotFinite { what: "centralized KF", step: k0 + 1 });
             }
@@ -120,7 +159,6 @@ impl CentralizedKf {
         if self.noise != NoiseModel::Tdoa {
             return None;
         }
-        let R = self.R(&self.xhat_0);
         let mut kf = Kalman { x: Vector6::zeros(), P: self.P0 };
         let nu = DVector::zeros(self.rows.len());
         let max = 1_000_000;
@@ -128,7 +166,7 @@ impl CentralizedKf {
             let before = kf.P;
             kf.predict(&self.F, &self.GQG);
             let prior = kf.P;
-            if kf.update(&self.H, &R, &nu).is_none() {
+            if self.update(&mut kf, &nu).is_none() {
                 return Some(Err(BaselineError::Singular { what: "Riccati recursion", step: it }));
             }
             if (kf.P - before).norm() <= 1e-13 * kf.P.norm() {

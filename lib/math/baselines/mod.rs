@@ -84,6 +84,58 @@ impl Kalman {
         self.P = Matrix6::from_fn(|r, c| 0.5 * (Pn[(r, c)] + Pn[(c, r)]));
         Some(())
     }
+
+    /// Measurement update for white noise `R = s2 I` in information form, from `HtH = H^T H`
+    /// and `Htnu = H^T nu`: `P_post = (P^-1 + H^T H / s2)^-1`, `x <- x + P_post H^T nu / s2`.
+    /// Order 6 whatever the number `m` of measurement rows (the caller's `H^T H`, `H^T nu` are
+    /// `O(m)`), where [`Kalman::update`] factors an `m x m` matrix. The same posterior in exact
+    /// arithmetic; other rounding.
+    pub fn update_white(&mut self, HtH: &Matrix6<f64>, Htnu: &Vector6<f64>, s2: f64) -> Option<()> {
+        let Pinv = sym(&self.P).cholesky()?.inverse();
+        let post = sym(&(Pinv + HtH / s2)).cholesky()?.inverse();
+        self.P = sym(&post);
+        self.x += self.P * Htnu / s2;
+        Some(())
+    }
+}
+
+/// `(A + A^T) / 2`.
+fn sym(A: &Matrix6<f64>) -> Matrix6<f64> {
+    (A + A.transpose()) * 0.5
+}
+
+/// Measurement rows above which the Kalman baselines with white noise (`R = s2 I`: the
+/// centralized KF with `tdoa` noise, the nonlinear EKF) update in information form
+/// ([`Kalman::update_white`], linear in the rows) instead of the covariance form
+/// ([`Kalman::update`], a Cholesky factor of order `m`, `O(m^3)` a step). At or below it the
+/// covariance form keeps the bits of the small networks' fixtures (paper.toml: 12 rows;
+/// ring20: 80). geo100 has 870 rows, geo1000 about 14 000.
+pub const DENSE_UPDATE_MAX_ROWS: usize = 100;
+
+/// How a Kalman baseline does its measurement update.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum UpdateForm {
+    /// [`Kalman::update`]: `S = H P H^T + R` of order `m` (any `R`).
+    Covariance,
+    /// [`Kalman::update_white`]: order 6 (`R = s2 I` only).
+    Information,
+}
+
+impl UpdateForm {
+    /// The form for `rows` measurement rows of white noise ([`DENSE_UPDATE_MAX_ROWS`]).
+    pub fn for_rows(rows: usize) -> Self {
+        match rows > DENSE_UPDATE_MAX_ROWS {
+            true => UpdateForm::Information,
+            false => UpdateForm::Covariance,
+        }
+    }
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            UpdateForm::Covariance => "covariance form",
+            UpdateForm::Information => "information form",
+        }
+    }
 }
 
 /// `G Q G^T` of the scenario's motion model.

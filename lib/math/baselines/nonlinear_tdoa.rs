@@ -10,7 +10,8 @@
 //! to a range-difference noise `sigma_d = sigma_r / dbar` with `dbar` the mean distance from the
 //! sensors' centroid to the sensors (a geometry-only constant, documented in `compare.json`).
 //!
-//! - [`ekf`]: a centralised EKF over all sensors' range differences, `R = sigma_d^2 I`;
+//! - [`ekf`]: a centralised EKF over all sensors' range differences, `R = sigma_d^2 I` (the
+//!   update in information form above [`super::DENSE_UPDATE_MAX_ROWS`] rows, [`ekf_with`]);
 //! - [`run_consensus`]: the delay-aware consensus filter of eq. (12)-(13) with the gain
 //!   redesigned every step as the paper describes: the tuned family's
 //!   `K_i(k) = [[a I3, 0], [b I3, 0]] / lambda_max(H_i(k)^T H_i(k))` recomputed from the current
@@ -21,7 +22,7 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
 
-use super::{initial_covariance, BaselineError, Kalman, GQG};
+use super::{initial_covariance, BaselineError, Kalman, UpdateForm, GQG};
 use crate::math::gain::tuned;
 use crate::math::seeds::{derive_seed, PURPOSE_NONLINEAR_NOISE};
 use crate::math::system::System;
@@ -85,15 +86,31 @@ fn H_i(sys: &System, i: usize, x: &Vector6<f64>) -> DMatrix<f64> {
     DMatrix::from_fn(nb.len(), 6, |r, c| H_row(x, &sys.positions[i], &sys.positions[nb[r]])[c])
 }
 
-/// The centralised EKF on every sensor's range differences; `xhat_k`, `k = 0..=steps`.
+/// The centralised EKF on every sensor's range differences; `xhat_k`, `k = 0..=steps`. The
+/// update's form: [`UpdateForm::for_rows`].
 pub fn ekf(sys: &System, y: &[Vec<Vec<f64>>], sigma_d: f64) -> Result<Vec<Vector6<f64>>, BaselineError> {
+    let m: usize = sys.H.iter().map(|H| H.nrows()).sum();
+    ekf_with(sys, y, sigma_d, UpdateForm::for_rows(m))
+}
+
+/// [`ekf`] with the update `form` (the information form from `H(xhat)^T H(xhat)`, `O(m)` a step).
+pub fn ekf_with(
+    sys: &System,
+    y: &[Vec<Vec<f64>>],
+    sigma_d: f64,
+    form: UpdateForm,
+) -> Result<Vec<Vector6<f64>>, BaselineError> {
     let F = sys.F();
     let gqg = GQG(sys);
     let mut kf = Kalman { x: sys.xhat_0, P: initial_covariance(sys) };
     let mut out = Vec::with_capacity(y.len() + 1);
     out.push(kf.x);
     let m: usize = sys.H.iter().map(|H| H.nrows()).sum();
-    let R = DMatrix::identity(m, m) * (sigma_d * sigma_d);
+    let s2 = sigma_d * sigma_d;
+    let R = match form {
+        UpdateForm::Covariance => DMatrix::identity(m, m) * s2,
+        UpdateForm::Information => DMatrix::zeros(0, 0),
+    };
     for (k0, yk) in y.iter().enumerate() {
         kf.predict(&F, &gqg);
         let mut H = DMatrix::zeros(m, 6);
@@ -106,7 +123,14 @@ pub fn ekf(sys: &System, y: &[Vec<Vec<f64>>], sigma_d: f64) -> Result<Vec<Vector
                 r += 1;
             }
         }
-        kf.update(&H, &R, &nu).ok_or(BaselineError::Singular { what: "nonlinear EKF", step: k0 + 1 })?;
+        let done = match form {
+            UpdateForm::Covariance => kf.update(&H, &R, &nu),
+            UpdateForm::Information => {
+                let (HtH, Htnu) = (H.tr_mul(&H), H.tr_mul(&nu));
+                kf.update_white(&Matrix6::from_fn(|r, c| HtH[(r, c)]), &Vector6::from_fn(|r, _| Htnu[r]), s2)
+            }
+        };
+        done.ok_or(BaselineError::Singular { what: "nonlinear EKF", step: k0 + 1 })?;
         if kf.x.iter().any(|v| !v.is_finite()) {
             return Err(BaselineError::NotFinite { what: "nonlinear EKF", step: k0 + 1 });
         }
