@@ -361,6 +361,12 @@ fn design_all(sc: &Scenario, ui: Ui, o: &CompareOptions) -> Result<Designs, Comm
 /// geo1000), and the relay sends `O(N |E|)` packets a step (77 100 on geo100).
 pub const FLOODING_MAX_SENSORS: usize = 200;
 
+/// Sensors above which `compare` gives no predicted MSE of the consensus filters (their notes
+/// say so): the factored impulse response
+/// ([`crate::math::prediction::MsePredictor::predict_factored`]) costs about `N^2` times its
+/// horizon, many minutes at 1000 sensors (the limit `bench` uses too).
+pub const PREDICTION_MAX_SENSORS: usize = 300;
+
 /// Measurement rows above which `compare` skips the centralized KF of the `range` noise model
 /// (its row says so): that `R` is not diagonal, so the update factors an `m x m` matrix each
 /// step (`O(m^3)`; the `tdoa` model's takes the information form instead,
@@ -477,8 +483,14 @@ pub fn compare_opts(sc: &Scenario, out: &Path, ui: Ui, o: &CompareOptions) -> Re
         peer_rounds: o.peer_rounds,
         // link models on the same trials: MSE against the drop probability and the delay
         // variation, for hold and on-arrival (links.json, links.csv and two figures in `out`)
+        // (the scenario's gains resolved once: on geo1000 their design takes half a minute; the
+        // optimal gain is resolved again, as before)
         links: Some(phase(ui, "the link models (links.json)", || {
-            crate::commands::links::links(sc, &crate::commands::links::DROPS, out, ui)
+            use crate::commands::links::{links, links_with, DROPS};
+            match is_optimal {
+                true => links(sc, &DROPS, out, ui),
+                false => links_with(sc, gains, &DROPS, out, ui),
+            }
         })?),
         quick: o.quick.then(|| {
             let full = crate::math::gain::weights::JointOptions::default().max_iterations;
@@ -666,6 +678,8 @@ struct RowContext<'a> {
     local_ok: bool,
     riccati: Option<f64>,
     relay: crate::math::baselines::flooding::Relay,
+    /// `; no prediction: ...` above [`PREDICTION_MAX_SENSORS`] sensors, else empty.
+    no_prediction: String,
     consensus_messages: (usize, usize),
     net: crate::math::baselines::peers::PeerNet,
 }
@@ -683,8 +697,18 @@ impl<'a> RowContext<'a> {
         use crate::math::baselines::{flooding, local};
         use crate::math::prediction::MsePredictor;
         let gains = &d.gains;
-        let pred = MsePredictor::new(&sc.system).ok();
-        let predict = |K: &[nalgebra::Matrix6<f64>]| pred.as_ref().and_then(|p| p.predict(K).ok()).map(|p| p.mse);
+        // the predicted MSE: the impulse response (the fixtures' bits) up to COUNT_MAX_DIM / 6
+        // sensors, its factored form (the same sum at 1e-9, fewer columns) up to
+        // PREDICTION_MAX_SENSORS, none above (the rows say so)
+        let n = sc.n();
+        let pred = (n <= PREDICTION_MAX_SENSORS).then(|| MsePredictor::new(&sc.system).ok()).flatten();
+        let predict = |K: &[nalgebra::Matrix6<f64>]| {
+            let p = pred.as_ref()?;
+            match 6 * n > crate::math::analysis::COUNT_MAX_DIM {
+                true => p.predict_factored(K, crate::math::prediction::FactoredOptions::default()).ok().map(|r| r.mse),
+                false => p.predict(K).ok().map(|p| p.mse),
+            }
+        };
         // above COUNT_MAX_DIM / 6 sensors the root count (determinants of order 6N on the circle)
         // takes longer than the trials (geo100: over 10 min, not finished): the sparse radius of
         // the step operator instead, as `analyze` reports it
@@ -728,6 +752,10 @@ impl<'a> RowContext<'a> {
             local_ok: sc.system.H.iter().all(|H| local::locally_detectable(&sc.system.F(), H)),
             riccati: kf.riccati().and_then(|r| r.ok()).map(|r| r.mse),
             relay: flooding::relay(&sc.system.graph, &sc.system.delays),
+            no_prediction: match n > PREDICTION_MAX_SENSORS {
+                true => format!("; no predicted MSE: the factored impulse response costs about N^2 x its horizon, N = {n} > {PREDICTION_MAX_SENSORS} sensors"),
+                false => String::new(),
+            },
             consensus_messages: flooding::consensus_messages(&sc.system.graph),
             net: PeerNet::of(&sc.system, Timing::Delayed),
         })
@@ -756,7 +784,7 @@ impl<'a> RowContext<'a> {
                 self.own.0,
                 self.own.1,
                 Some(self.own.2),
-                format!("scenario gains ({}), exact compensation F^(tau+1)", d.gains.record.method),
+                format!("scenario gains ({}), exact compensation F^(tau+1){}", d.gains.record.method, self.no_prediction),
             ),
             Method::ScenarioGainsNaive => (None, self.naive_rho, self.naive_rho.map(|r| r < 1.0), "same gains, naive F instead of F^(tau+1); rho of its homogeneous recursion (the velocity-driven error term is not stationary: no prediction)".to_string()),
             Method::Optimal => (

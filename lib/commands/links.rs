@@ -138,13 +138,29 @@ pub fn frozen_radii(sc: &Scenario, cl: &ClosedLoop, patterns: usize) -> Result<F
 /// and on-arrival; writes `links.json`, `links.csv` and the figures `links_mse_vs_drop` and
 /// `links_mse_vs_variation` (PNG and SVG) into `out`.
 pub fn links(sc: &Scenario, drops: &[f64], out: &Path, ui: Ui) -> Result<LinksReport, CommandError> {
-    for &d in drops {
-        if !(0.0..1.0).contains(&d) {
-            return Err(CommandError::Input(format!("--drops: a probability in [0, 1), got {d:?}")));
-        }
-    }
-    std::fs::create_dir_all(out).map_err(|e| crate::io::output::OutputError::io(out, e))?;
+    check_drops(drops)?;
     let gains = resolve_gains(sc, ui)?;
+    links_with(sc, &gains, drops, out, ui)
+}
+
+/// `--drops`: probabilities in `[0, 1)`.
+fn check_drops(drops: &[f64]) -> Result<(), CommandError> {
+    match drops.iter().find(|d| !(0.0..1.0).contains(*d)) {
+        Some(d) => Err(CommandError::Input(format!("--drops: a probability in [0, 1), got {d:?}"))),
+        None => Ok(()),
+    }
+}
+
+/// [`links`] with the scenario's gains already resolved (`compare` has them: no second design).
+pub fn links_with(
+    sc: &Scenario,
+    gains: &crate::math::gain::ResolvedGains,
+    drops: &[f64],
+    out: &Path,
+    ui: Ui,
+) -> Result<LinksReport, CommandError> {
+    check_drops(drops)?;
+    std::fs::create_dir_all(out).map_err(|e| crate::io::output::OutputError::io(out, e))?;
     if gains.W.is_some() {
         tracing::warn!(
             "the gains file carries matrix consensus weights; this analysis uses the scenario's scalar weights"

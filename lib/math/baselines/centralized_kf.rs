@@ -181,3 +181,98 @@ impl CentralizedKf {
         Some(Err(BaselineError::RiccatiNotConverged(max)))
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::math::baselines::{mse_single, DENSE_UPDATE_MAX_ROWS};
+    use crate::run::scenario::{Overrides, Scenario};
+    use crate::run::simulation::{ci95, steady_state_start, tail_mean, TrialInputs};
+
+    fn paper(delays: &str, steps: u64, trials: u64) -> Scenario {
+        let ov = Overrides {
+            delays: Some(delays.parse().unwrap()),
+            steps: Some(steps),
+            trials: Some(trials),
+            ..Default::default()
+        };
+        Scenario::load(None, &ov).unwrap()
+    }
+
+    fn geo100() -> Scenario {
+        let p = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("ipc_config/geo100.toml");
+        Scenario::load(Some(&p), &Overrides { steps: Some(60), ..Default::default() }).unwrap()
+    }
+
+    /// `||a - b|| / ||b||` (Frobenius).
+    fn rel(a: &Matrix6<f64>, b: &Matrix6<f64>) -> f64 {
+        (a - b).norm() / b.norm().max(1e-300)
+    }
+
+    /// The information-form update (`P^-1 + H^T H / sigma_r^2`, order 6) gives the same
+    /// estimates as the covariance (Joseph) form (`S` of order `m`) to 1e-9 relative, step by
+    /// step over a 300-step trial of paper.toml (12 rows) and a 60-step trial of geo100 (870
+    /// rows), and the same Riccati posterior: two independent computations of one posterior.
+    #[test]
+    fn information_form_equals_covariance_form() {
+        for sc in [paper("uniform:20:3", 300, 1), geo100()] {
+            let cov = CentralizedKf::with_form(&sc.system, UpdateForm::Covariance);
+            let inf = CentralizedKf::with_form(&sc.system, UpdateForm::Information);
+            let inp = TrialInputs::generate(&sc, 0);
+            let (a, b) = (cov.run(&inp.y).unwrap(), inf.run(&inp.y).unwrap());
+            for (k, (xa, xb)) in a.iter().zip(&b).enumerate() {
+                let r = (xa - xb).norm() / xa.norm().max(1.0);
+                assert!(r < 1e-9, "{}: step {k}: relative difference {r:e}", sc.name);
+            }
+            let (ra, rb) = (cov.riccati().unwrap().unwrap(), inf.riccati().unwrap().unwrap());
+            assert!(rel(&rb.P_posterior, &ra.P_posterior) < 1e-9, "{}: Riccati posteriors differ", sc.name);
+            assert!(rel(&rb.P_prior, &ra.P_prior) < 1e-9, "{}: Riccati priors differ", sc.name);
+        }
+    }
+
+    /// The form follows the documented size: the covariance form (the fixtures' bits) at or
+    /// below [`DENSE_UPDATE_MAX_ROWS`] rows (paper.toml: 12), the information form above
+    /// (geo100: 870).
+    #[test]
+    fn update_form_follows_the_row_count() {
+        let (p, g) = (paper("zero", 10, 1), geo100());
+        assert!(CentralizedKf::new(&p.system).H().nrows() <= DENSE_UPDATE_MAX_ROWS);
+        assert_eq!(CentralizedKf::new(&p.system).form(), UpdateForm::Covariance);
+        assert!(CentralizedKf::new(&g.system).H().nrows() > DENSE_UPDATE_MAX_ROWS);
+        assert_eq!(CentralizedKf::new(&g.system).form(), UpdateForm::Information);
+    }
+
+    /// The information form's Riccati steady state solves the DARE written in covariance form,
+    /// `P = F (P - P H^T (H P H^T + R)^-1 H P) F^T + G Q G^T` (residual below 1e-9 relative, on
+    /// geo100's 870 rows), and its filter's Monte Carlo steady-state MSE on paper.toml (no delay,
+    /// 20 trials x 1000 steps) lies within the 95% interval of that prediction.
+    #[test]
+    fn information_form_steady_state_equals_the_riccati_prediction() {
+        let g = geo100();
+        let kf = CentralizedKf::with_form(&g.system, UpdateForm::Information);
+        let sol = kf.riccati().unwrap().unwrap();
+        let P = DMatrix::from_fn(6, 6, |r, c| sol.P_prior[(r, c)]);
+        let H = kf.H();
+        let s2 = g.system.sigma_r * g.system.sigma_r;
+        let S = H * &P * H.transpose() + DMatrix::identity(H.nrows(), H.nrows()) * s2;
+        let post = &P - &P * H.transpose() * S.cholesky().unwrap().inverse() * H * &P;
+        let post = Matrix6::from_fn(|r, c| post[(r, c)]);
+        let next = kf.F * post * kf.F.transpose() + kf.GQG;
+        assert!(rel(&next, &sol.P_prior) < 1e-9, "DARE residual {:e}", rel(&next, &sol.P_prior));
+        assert!(rel(&post, &sol.P_posterior) < 1e-9);
+
+        let sc = paper("zero", 1000, 20);
+        let kf = CentralizedKf::with_form(&sc.system, UpdateForm::Information);
+        let pred = kf.riccati().unwrap().unwrap().mse;
+        let ss = steady_state_start(sc.steps);
+        let v: Vec<f64> = (0..sc.trials)
+            .map(|t| {
+                let inp = TrialInputs::generate(&sc, t);
+                tail_mean(&mse_single(&inp.truth, &kf.run(&inp.y).unwrap()), ss)
+            })
+            .collect();
+        let (m, ci) = (v.iter().sum::<f64>() / v.len() as f64, ci95(&v));
+        assert!((m - pred).abs() <= ci, "MC {m} +/- {ci} vs Riccati {pred}");
+        assert!(ci < 0.15 * m, "the interval is too wide to mean anything: {ci} vs {m}");
+    }
+}

@@ -204,6 +204,24 @@ mod tests {
         }
     }
 
+    /// The nonlinear EKF's information-form update gives the estimates of its covariance form
+    /// to 1e-9 relative at every step of a 300-step trial on paper.toml (taubar 20): the same
+    /// linearisation, two independent computations of its posterior.
+    #[test]
+    fn ekf_information_form_equals_covariance_form() {
+        let ov = Overrides { steps: Some(300), delays: Some("uniform:20:3".parse().unwrap()), ..Default::default() };
+        let sc = Scenario::load(None, &ov).unwrap();
+        let inp = TrialInputs::generate(&sc, 0);
+        let sd = comparable_sigma(&sc.system);
+        let y = measure(&sc.system, sc.seed, &inp.truth, 0, sd);
+        let a = ekf_with(&sc.system, &y, sd, UpdateForm::Covariance).unwrap();
+        let b = ekf_with(&sc.system, &y, sd, UpdateForm::Information).unwrap();
+        for (k, (xa, xb)) in a.iter().zip(&b).enumerate() {
+            let r = (xa - xb).norm() / xa.norm().max(1.0);
+            assert!(r < 1e-9, "step {k}: relative difference {r:e}");
+        }
+    }
+
     /// With zero noise, the measurements are exactly eq. (3) at the truth.
     #[test]
     fn noise_free_measurements_are_range_differences() {
