@@ -718,3 +718,60 @@ fn compare_refuses_zero_peer_rounds() {
         assert!(!dir.path().join("c").exists(), "{value}: an output folder was left behind");
     }
 }
+
+/// `compare` on ring20 (the `range` noise model) exits 0 instead of failing on the delay-aware
+/// design, and every method it cannot run there gets its row saying why: `flooding` (no
+/// information limit), `consensus_optimal`, `consensus_optimal_weights` and
+/// `consensus_matrix_weights` (the design predicts the MSE, which needs `tdoa` noise) and the
+/// three peers (linear-TDOA filters) carry `skipped` and a `skipped: ...` note in compare.json
+/// with `null` figures (no made-up number), and a `skipped:` line in the printed table; the
+/// methods that ran have finite figures and no `skipped` key, and compare_mse.csv has a column
+/// for each method that ran and none for a skipped one.
+#[test]
+fn compare_skipped_methods_get_their_note_rows() {
+    let dir = tempfile::tempdir().unwrap();
+    let ring20 = Path::new(env!("CARGO_MANIFEST_DIR")).join("ipc_config/ring20.toml");
+    let args = ["compare", "--scenario", ring20.to_str().unwrap(), "--gain", "local", "--steps", "30", "--trials", "1"];
+    let (code, stdout, err) = delaytrack(&[&args[..], &["--out", "c"]].concat(), dir.path());
+    assert_eq!(code, 0, "{err}");
+    let rows = json(&dir.path().join("c/compare.json"))["methods"].as_array().unwrap().clone();
+    let skipped = [
+        "flooding",
+        "consensus_optimal",
+        "consensus_optimal_weights",
+        "consensus_matrix_weights",
+        "kcf",
+        "icf",
+        "hcmci",
+    ];
+    let ran = [
+        "centralized_kf",
+        "consensus_local",
+        "consensus_local_naive",
+        "local_kf",
+        "nonlinear_ekf",
+        "nonlinear_consensus",
+    ];
+    let row = |name: &str| rows.iter().find(|r| r["method"] == name).unwrap_or_else(|| panic!("no row {name}")).clone();
+    for name in skipped {
+        let r = row(name);
+        let why = r["skipped"].as_str().unwrap_or_else(|| panic!("{name}: no reason"));
+        assert!(!why.is_empty() && r["note"] == format!("skipped: {why}"), "{name}: {r}");
+        assert!(r["steady_state_mse"].is_null() && r["ratio_to_centralized_kf"].is_null(), "{name}: {r}");
+        assert!(r["predicted_mse"].is_null() && r["stable"].is_null(), "{name}: {r}");
+        assert!(
+            stdout.lines().any(|l| l.starts_with(name) && l.contains(&format!("skipped: {why}"))),
+            "{name}: {stdout}"
+        );
+    }
+    assert!(row("kcf")["skipped"].as_str().unwrap().contains("range"));
+    assert!(row("consensus_optimal")["skipped"].as_str().unwrap().contains("tdoa"));
+    for name in ran {
+        let r = row(name);
+        assert!(r.get("skipped").is_none(), "{name}: {r}");
+        assert!(r["steady_state_mse"].as_f64().is_some_and(f64::is_finite), "{name}: {r}");
+    }
+    assert_eq!(rows.len(), skipped.len() + ran.len());
+    let csv = std::fs::read_to_string(dir.path().join("c/compare_mse.csv")).unwrap();
+    assert_eq!(csv.lines().next().unwrap(), format!("step,{}", ran.join(",")));
+}

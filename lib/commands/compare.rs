@@ -440,7 +440,8 @@ pub fn compare_opts(sc: &Scenario, out: &Path, ui: Ui, o: &CompareOptions) -> Re
     let Designs { gains, opt, joint, .. } = &d;
     let sigma_d = nonlinear_tdoa::comparable_sigma(&sc.system);
     let kf = CentralizedKf::new(&sc.system);
-    let limit = phase(ui, "the information limit", || crate::math::info_limit::info_limit(&sc.system, &sc.system.delays));
+    let limit =
+        phase(ui, "the information limit", || crate::math::info_limit::info_limit(&sc.system, &sc.system.delays));
     let (list, skipped) = method_list(sc, &d, limit.as_ref().err(), is_optimal);
     let limit = limit.ok();
 
@@ -541,40 +542,49 @@ fn run_trials(
             .iter()
             .map(|method| {
                 let t = Instant::now();
-                Ok((match method {
-                    Method::CentralizedKf => mse_single(&inputs.truth, &kf.run(&inputs.y)?),
-                    Method::Flooding => {
-                        simulation::mse_per_step(&inputs.truth, &flooding::run_flooding(&sc.system, &inputs.y)?)
-                    }
-                    Method::ScenarioGains => consensus(&sc.with_weights_of(gains), &gains.K, DelayCompensation::Exact)?,
-                    Method::ScenarioGainsNaive => {
-                        consensus(&sc.with_weights_of(gains), &gains.K, DelayCompensation::Naive)?
-                    }
-                    Method::Optimal => match opt {
-                        Some((opt_K, _)) => consensus(sc, opt_K, DelayCompensation::Exact)?,
-                        None => unreachable!("listed only with the optimal design"),
+                Ok((
+                    match method {
+                        Method::CentralizedKf => mse_single(&inputs.truth, &kf.run(&inputs.y)?),
+                        Method::Flooding => {
+                            simulation::mse_per_step(&inputs.truth, &flooding::run_flooding(&sc.system, &inputs.y)?)
+                        }
+                        Method::ScenarioGains => {
+                            consensus(&sc.with_weights_of(gains), &gains.K, DelayCompensation::Exact)?
+                        }
+                        Method::ScenarioGainsNaive => {
+                            consensus(&sc.with_weights_of(gains), &gains.K, DelayCompensation::Naive)?
+                        }
+                        Method::Optimal => match opt {
+                            Some((opt_K, _)) => consensus(sc, opt_K, DelayCompensation::Exact)?,
+                            None => unreachable!("listed only with the optimal design"),
+                        },
+                        Method::OptimalWeights => match (&joint, &sc_w) {
+                            (Some(j), Some(scw)) => consensus(scw, &j.K, DelayCompensation::Exact)?,
+                            _ => unreachable!("listed only with the joint design"),
+                        },
+                        Method::MatrixWeights => match &matrix {
+                            Some((scm, K, _)) => consensus(scm, K, DelayCompensation::Exact)?,
+                            None => unreachable!("listed only with the matrix design"),
+                        },
+                        Method::LocalKf => {
+                            simulation::mse_per_step(&inputs.truth, &local::run_local(&sc.system, &inputs.y)?)
+                        }
+                        Method::NonlinearEkf => {
+                            mse_single(&inputs.truth, &nonlinear_tdoa::ekf(&sc.system, &yn, sigma_d)?)
+                        }
+                        Method::NonlinearConsensus => {
+                            match nonlinear_tdoa::run_consensus(&sc.system, &yn, ab.0, ab.1) {
+                                Ok(xn) => simulation::mse_per_step(&inputs.truth, &xn),
+                                Err(_) => vec![f64::INFINITY; sc.steps as usize + 1],
+                            }
+                        }
+                        Method::Kcf | Method::Icf | Method::Hcmci => {
+                            let run = PeerRun::new(method.peer().expect("a peer"), peer_rounds);
+                            peer(run.run(&net, pin.as_ref().expect("peers listed"))?)
+                        }
                     },
-                    Method::OptimalWeights => match (&joint, &sc_w) {
-                        (Some(j), Some(scw)) => consensus(scw, &j.K, DelayCompensation::Exact)?,
-                        _ => unreachable!("listed only with the joint design"),
-                    },
-                    Method::MatrixWeights => match &matrix {
-                        Some((scm, K, _)) => consensus(scm, K, DelayCompensation::Exact)?,
-                        None => unreachable!("listed only with the matrix design"),
-                    },
-                    Method::LocalKf => {
-                        simulation::mse_per_step(&inputs.truth, &local::run_local(&sc.system, &inputs.y)?)
-                    }
-                    Method::NonlinearEkf => mse_single(&inputs.truth, &nonlinear_tdoa::ekf(&sc.system, &yn, sigma_d)?),
-                    Method::NonlinearConsensus => match nonlinear_tdoa::run_consensus(&sc.system, &yn, ab.0, ab.1) {
-                        Ok(xn) => simulation::mse_per_step(&inputs.truth, &xn),
-                        Err(_) => vec![f64::INFINITY; sc.steps as usize + 1],
-                    },
-                    Method::Kcf | Method::Icf | Method::Hcmci => {
-                        let run = PeerRun::new(method.peer().expect("a peer"), peer_rounds);
-                        peer(run.run(&net, pin.as_ref().expect("peers listed"))?)
-                    }
-                }, t.elapsed().as_secs_f64()))
+                    t.elapsed().as_secs_f64(),
+                ))
             })
             .collect()
     };
@@ -645,7 +655,12 @@ fn method_rows(
 
 /// The row of a method that was not run: its name, message cost (a property of its protocol)
 /// and why; no figure from trials, prediction or certificate (`null` in `compare.json`).
-fn skipped_row(m: Method, own: &str, why: &str, (messages_per_step, scalars_per_step): (Option<usize>, Option<usize>)) -> CompareMethod {
+fn skipped_row(
+    m: Method,
+    own: &str,
+    why: &str,
+    (messages_per_step, scalars_per_step): (Option<usize>, Option<usize>),
+) -> CompareMethod {
     CompareMethod {
         method: m.name(own),
         steady_state_mse: f64::NAN,
