@@ -689,7 +689,7 @@ struct RowContext<'a> {
     own: (Option<f64>, Option<f64>, bool),
     naive_rho: Option<f64>,
     /// The optimal gain: predicted MSE and certificate (certified, radius).
-    opt: Option<(Option<f64>, (bool, Option<f64>))>,
+    opt: Option<(Option<f64>, Certificate)>,
     local_ok: bool,
     riccati: Option<f64>,
     relay: crate::math::baselines::flooding::Relay,
@@ -839,6 +839,9 @@ impl<'a> RowContext<'a> {
         }
     }
 }
+
+/// A certificate: certified stable, and the augmented radius where one was computed.
+type Certificate = (bool, Option<f64>);
 
 /// A method's prediction, radius, certificate and note (a row of `compare.json`).
 type Facts = (Option<f64>, Option<f64>, Option<bool>, String);
