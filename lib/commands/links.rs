@@ -102,28 +102,32 @@ pub struct LinksReport {
 
 /// The augmented radii of frozen patterns in `[tau_min_ij, taubar_ij]` ([`FrozenRadii`]).
 pub fn frozen_radii(sc: &Scenario, cl: &ClosedLoop, patterns: usize) -> Result<FrozenRadii, CommandError> {
+    use rayon::prelude::*;
     let n = sc.n();
-    let pattern = |pick: &mut dyn FnMut(usize, usize) -> usize| -> Result<f64, CommandError> {
+    let pattern = |pick: &mut dyn FnMut(usize, usize) -> usize| -> Result<Delays, CommandError> {
         let mut m = vec![vec![0i64; n]; n];
         for i in 0..n {
             for &j in sc.system.graph.neighbors(i) {
                 m[i][j] = pick(i, j) as i64;
             }
         }
-        let d = Delays::new(&sc.system.graph, &m, sc.system.delays.taubar())
-            .map_err(|e| CommandError::Failed(e.to_string()))?;
-        Ok(cl.rho_augmented(&d)?)
+        Delays::new(&sc.system.graph, &m, sc.system.delays.taubar()).map_err(|e| CommandError::Failed(e.to_string()))
     };
-    let at_tau_min = pattern(&mut |i, j| sc.links.tau_min(&sc.system.delays, i, j))?;
-    let at_taubar = pattern(&mut |i, j| sc.system.delays.tau(i, j))?;
+    // the patterns drawn in order (the same draws as one pattern at a time), their radii in
+    // parallel (each independent; collected in order: the same numbers on any thread count)
+    let mut all = vec![
+        pattern(&mut |i, j| sc.links.tau_min(&sc.system.delays, i, j))?,
+        pattern(&mut |i, j| sc.system.delays.tau(i, j))?,
+    ];
     let mut rng = ChaCha8Rng::seed_from_u64(derive_seed(sc.seed, PURPOSE_LINK_DELAY, u64::MAX));
-    let mut random_max = f64::NAN;
     for _ in 0..patterns {
-        let r = pattern(&mut |i, j| {
+        all.push(pattern(&mut |i, j| {
             rng.random_range(sc.links.tau_min(&sc.system.delays, i, j)..=sc.system.delays.tau(i, j))
-        })?;
-        random_max = if random_max.is_nan() { r } else { random_max.max(r) };
+        })?);
     }
+    let rho: Vec<f64> = all.par_iter().map(|d| cl.rho_augmented(d)).collect::<Result<_, _>>()?;
+    let (at_tau_min, at_taubar) = (rho[0], rho[1]);
+    let random_max = rho[2..].iter().copied().fold(f64::NAN, |m, r| if m.is_nan() { r } else { m.max(r) });
     Ok(FrozenRadii {
         at_tau_min,
         at_taubar,
@@ -198,8 +202,11 @@ pub fn links_with(
     // trials in parallel (rayon), results kept in trial order: the same bytes as a sequential run
     let run_one = |trial: u64| -> Result<Vec<f64>, CommandError> {
         let inputs = TrialInputs::generate(sc, trial);
+        use rayon::prelude::*;
+        // the configurations in parallel too (one trial on geo1000 is 19 runs of minutes in
+        // all); collected in order, so the same numbers
         scenarios
-            .iter()
+            .par_iter()
             .map(|s| {
                 let mut f = make_filters(s, K, DelayCompensation::Exact);
                 let (xhat, _) = run_trial_filters(s, trial, &mut f, &inputs.y)?;
