@@ -102,28 +102,32 @@ pub struct LinksReport {
 
 /// The augmented radii of frozen patterns in `[tau_min_ij, taubar_ij]` ([`FrozenRadii`]).
 pub fn frozen_radii(sc: &Scenario, cl: &ClosedLoop, patterns: usize) -> Result<FrozenRadii, CommandError> {
+    use rayon::prelude::*;
     let n = sc.n();
-    let pattern = |pick: &mut dyn FnMut(usize, usize) -> usize| -> Result<f64, CommandError> {
+    let pattern = |pick: &mut dyn FnMut(usize, usize) -> usize| -> Result<Delays, CommandError> {
         let mut m = vec![vec![0i64; n]; n];
         for i in 0..n {
             for &j in sc.system.graph.neighbors(i) {
                 m[i][j] = pick(i, j) as i64;
             }
         }
-        let d = Delays::new(&sc.system.graph, &m, sc.system.delays.taubar())
-            .map_err(|e| CommandError::Failed(e.to_string()))?;
-        Ok(cl.rho_augmented(&d)?)
+        Delays::new(&sc.system.graph, &m, sc.system.delays.taubar()).map_err(|e| CommandError::Failed(e.to_string()))
     };
-    let at_tau_min = pattern(&mut |i, j| sc.links.tau_min(&sc.system.delays, i, j))?;
-    let at_taubar = pattern(&mut |i, j| sc.system.delays.tau(i, j))?;
+    // the patterns drawn in order (the same draws as one pattern at a time), their radii in
+    // parallel (each independent; collected in order: the same numbers on any thread count)
+    let mut all = vec![
+        pattern(&mut |i, j| sc.links.tau_min(&sc.system.delays, i, j))?,
+        pattern(&mut |i, j| sc.system.delays.tau(i, j))?,
+    ];
     let mut rng = ChaCha8Rng::seed_from_u64(derive_seed(sc.seed, PURPOSE_LINK_DELAY, u64::MAX));
-    let mut random_max = f64::NAN;
     for _ in 0..patterns {
-        let r = pattern(&mut |i, j| {
+        all.push(pattern(&mut |i, j| {
             rng.random_range(sc.links.tau_min(&sc.system.delays, i, j)..=sc.system.delays.tau(i, j))
-        })?;
-        random_max = if random_max.is_nan() { r } else { random_max.max(r) };
+        })?);
     }
+    let rho: Vec<f64> = all.par_iter().map(|d| cl.rho_augmented(d)).collect::<Result<_, _>>()?;
+    let (at_tau_min, at_taubar) = (rho[0], rho[1]);
+    let random_max = rho[2..].iter().copied().fold(f64::NAN, |m, r| if m.is_nan() { r } else { m.max(r) });
     Ok(FrozenRadii {
         at_tau_min,
         at_taubar,
@@ -138,13 +142,29 @@ pub fn frozen_radii(sc: &Scenario, cl: &ClosedLoop, patterns: usize) -> Result<F
 /// and on-arrival; writes `links.json`, `links.csv` and the figures `links_mse_vs_drop` and
 /// `links_mse_vs_variation` (PNG and SVG) into `out`.
 pub fn links(sc: &Scenario, drops: &[f64], out: &Path, ui: Ui) -> Result<LinksReport, CommandError> {
-    for &d in drops {
-        if !(0.0..1.0).contains(&d) {
-            return Err(CommandError::Input(format!("--drops: a probability in [0, 1), got {d:?}")));
-        }
-    }
-    std::fs::create_dir_all(out).map_err(|e| crate::io::output::OutputError::io(out, e))?;
+    check_drops(drops)?;
     let gains = resolve_gains(sc, ui)?;
+    links_with(sc, &gains, drops, out, ui)
+}
+
+/// `--drops`: probabilities in `[0, 1)`.
+fn check_drops(drops: &[f64]) -> Result<(), CommandError> {
+    match drops.iter().find(|d| !(0.0..1.0).contains(*d)) {
+        Some(d) => Err(CommandError::Input(format!("--drops: a probability in [0, 1), got {d:?}"))),
+        None => Ok(()),
+    }
+}
+
+/// [`links`] with the scenario's gains already resolved (`compare` has them: no second design).
+pub fn links_with(
+    sc: &Scenario,
+    gains: &crate::math::gain::ResolvedGains,
+    drops: &[f64],
+    out: &Path,
+    ui: Ui,
+) -> Result<LinksReport, CommandError> {
+    check_drops(drops)?;
+    std::fs::create_dir_all(out).map_err(|e| crate::io::output::OutputError::io(out, e))?;
     if gains.W.is_some() {
         tracing::warn!(
             "the gains file carries matrix consensus weights; this analysis uses the scenario's scalar weights"
@@ -182,8 +202,11 @@ pub fn links(sc: &Scenario, drops: &[f64], out: &Path, ui: Ui) -> Result<LinksRe
     // trials in parallel (rayon), results kept in trial order: the same bytes as a sequential run
     let run_one = |trial: u64| -> Result<Vec<f64>, CommandError> {
         let inputs = TrialInputs::generate(sc, trial);
+        use rayon::prelude::*;
+        // the configurations in parallel too (one trial on geo1000 is 19 runs of minutes in
+        // all); collected in order, so the same numbers
         scenarios
-            .iter()
+            .par_iter()
             .map(|s| {
                 let mut f = make_filters(s, K, DelayCompensation::Exact);
                 let (xhat, _) = run_trial_filters(s, trial, &mut f, &inputs.y)?;
