@@ -492,7 +492,7 @@ impl Ports {
         match o {
             Out::Republish(e) => {
                 self.collect(me, waiter)?;
-                self.est_out.send(e)
+                self.est_out.send(*e)
             }
             Out::NotifyEstimates => self.est_out.notify(),
             Out::Beacon(b, values) => {

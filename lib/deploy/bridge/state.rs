@@ -132,7 +132,7 @@ pub enum Out {
     /// estimate inbox into [`Bridge::on_local_estimate`] first: the bridge reads its own
     /// republished estimates too, so its own queue must never hold the send back (the local
     /// estimates found go out with this pass's batch).
-    Republish(Estimate),
+    Republish(Box<Estimate>),
     /// Notify the estimate service's receivers.
     NotifyEstimates,
     /// Send this beacon into the domain's beacon service and notify.
@@ -373,7 +373,7 @@ impl Bridge {
                 continue;
             }
             self.h_cross.record(now_ns.saturating_sub(e.send_time_ns));
-            out.push(Out::Republish(e));
+            out.push(Out::Republish(Box::new(e)));
             self.stats.estimates_in += 1;
             if self.stats.estimates_in - self.notified >= NOTIFY_EVERY {
                 out.push(Out::NotifyEstimates);
@@ -837,9 +837,9 @@ mod tests {
                     Out::Republish(e) => {
                         collect(sim, &mut local_read);
                         assert!(!sim.dom.local(e.sender as usize) && sim.need[e.sender as usize]);
-                        sim.republished.push(e);
+                        sim.republished.push(*e);
                         // the bridge's own inbox reads what it republished
-                        sim.est_inbox.push_back(e);
+                        sim.est_inbox.push_back(*e);
                     }
                     Out::NotifyEstimates => {}
                     Out::Beacon(b, v) => sim.beacons.push((b, v)),
