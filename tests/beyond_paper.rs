@@ -34,22 +34,27 @@ fn monte_carlo(sc: &Scenario, K: &[Matrix6<f64>]) -> (f64, f64) {
 }
 
 /// The centralised KF's Monte Carlo steady-state MSE lies within its own 95% confidence
-/// interval of the DARE's trace(P_posterior)/6.
+/// interval of the DARE's trace(P_posterior)/6, in either form of its update (the covariance
+/// form paper.toml takes by default, and the information form of large networks).
 #[test]
 fn centralized_kf_matches_its_riccati_prediction() {
+    use delaytrack::math::baselines::UpdateForm;
     let sc = paper("zero", 1000, 40);
-    let kf = CentralizedKf::new(&sc.system);
-    let pred = kf.riccati().unwrap().unwrap();
-    let ss = steady_state_start(sc.steps);
-    let v: Vec<f64> = (0..sc.trials)
-        .map(|t| {
-            let inp = TrialInputs::generate(&sc, t);
-            tail_mean(&mse_single(&inp.truth, &kf.run(&inp.y).unwrap()), ss)
-        })
-        .collect();
-    let (m, ci) = (v.iter().sum::<f64>() / v.len() as f64, ci95(&v));
-    assert!((m - pred.mse).abs() <= ci, "MC {m} +/- {ci} vs Riccati {}", pred.mse);
-    assert!(ci < 0.1 * m, "the interval is too wide to mean anything: {ci} vs {m}");
+    for form in [UpdateForm::Covariance, UpdateForm::Information] {
+        let kf = CentralizedKf::with_form(&sc.system, form);
+        let pred = kf.riccati().unwrap().unwrap();
+        let ss = steady_state_start(sc.steps);
+        let v: Vec<f64> = (0..sc.trials)
+            .map(|t| {
+                let inp = TrialInputs::generate(&sc, t);
+                tail_mean(&mse_single(&inp.truth, &kf.run(&inp.y).unwrap()), ss)
+            })
+            .collect();
+        let (m, ci) = (v.iter().sum::<f64>() / v.len() as f64, ci95(&v));
+        let f = form.as_str();
+        assert!((m - pred.mse).abs() <= ci, "{f}: MC {m} +/- {ci} vs Riccati {}", pred.mse);
+        assert!(ci < 0.1 * m, "{f}: the interval is too wide to mean anything: {ci} vs {m}");
+    }
 }
 
 /// The exact predicted MSE of the consensus filter agrees with Monte Carlo (within the Monte

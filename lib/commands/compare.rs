@@ -627,12 +627,13 @@ fn method_rows(
         .map(|a| {
             let (predicted_mse, rho_augmented, stable, note) = cx.facts(a.method);
             let (messages_per_step, scalars_per_step) = cx.messages(a.method);
+            let mse = tail_mean(&a.sum, ss);
             let row = CompareMethod {
                 method: a.name.clone(),
-                steady_state_mse: tail_mean(&a.sum, ss),
+                steady_state_mse: mse,
                 steady_state_mse_ci95: ci95(&a.per_trial),
                 ratio_to_centralized_kf: f64::NAN,
-                ratio_to_info_limit: limit.as_ref().map(|l| tail_mean(&a.sum, ss) / l.mse),
+                ratio_to_info_limit: limit.as_ref().map(|l| mse / l.mse),
                 messages_per_step,
                 scalars_per_step,
                 design_seconds: design_seconds(a.method, d)
@@ -716,19 +717,19 @@ impl<'a> RowContext<'a> {
         // sensors, its factored form (the same sum at 1e-9, fewer columns) up to
         // PREDICTION_MAX_SENSORS, none above (the rows say so)
         let n = sc.n();
+        // above COUNT_MAX_DIM / 6 sensors the root count (determinants of order 6N on the circle)
+        // takes longer than the trials (geo100: over 10 min, not finished): the sparse radius of
+        // the step operator instead, as `analyze` reports it, and the factored prediction
+        let sparse = 6 * n > crate::math::analysis::COUNT_MAX_DIM;
         let pred = (n <= PREDICTION_MAX_SENSORS).then(|| MsePredictor::new(&sc.system).ok()).flatten();
         let predict = |K: &[nalgebra::Matrix6<f64>]| {
             let p = pred.as_ref()?;
-            match 6 * n > crate::math::analysis::COUNT_MAX_DIM {
+            match sparse {
                 true => p.predict_factored(K, crate::math::prediction::FactoredOptions::default()).ok().map(|r| r.mse),
                 false => p.predict(K).ok().map(|p| p.mse),
             }
         };
-        // above COUNT_MAX_DIM / 6 sensors the root count (determinants of order 6N on the circle)
-        // takes longer than the trials (geo100: over 10 min, not finished): the sparse radius of
-        // the step operator instead, as `analyze` reports it
-        let sparse = 6 * sc.n() > crate::math::analysis::COUNT_MAX_DIM;
-        let cert = |K: &[nalgebra::Matrix6<f64>]| -> Result<(bool, Option<f64>), CommandError> {
+        let cert = |K: &[nalgebra::Matrix6<f64>]| -> Result<Certificate, CommandError> {
             if sparse {
                 let rho = sc.system.closed_loop(K.to_vec())?.rho_augmented(&sc.system.delays)?;
                 return Ok((rho < 1.0, Some(rho)));

@@ -102,34 +102,19 @@ pub(super) struct FdiAcc {
     onsets: [Vec<u64>; 2],
 }
 
-/// Flag onsets per sensor among the armed steps (`k > warmup`) where `counted(k, i)`.
-fn onsets_per_sensor(
-    status: &[Vec<Option<FdiStatus>>],
-    warmup: u64,
-    counted: impl Fn(u64, usize) -> bool,
-    into: &mut [u64],
-) {
-    for (k0, sk) in status.iter().enumerate().skip(warmup as usize) {
-        for (i, s) in sk.iter().enumerate() {
-            let before = k0 > 0 && status[k0 - 1][i].is_some_and(|s| s.flagged);
-            if counted(k0 as u64 + 1, i) && s.is_some_and(|s| s.flagged) && !before {
-                into[i] += 1;
-            }
-        }
-    }
-}
-
 /// The nearest-rank `q` quantile of sorted values.
 fn nearest_rank(sorted: &[u64], q: f64) -> Option<u64> {
     let r = (q * sorted.len() as f64).ceil() as usize;
     sorted.get(r.clamp(1, sorted.len().max(1)) - 1).copied()
 }
 
-/// Flag onsets and flagged steps among the armed steps (`k > warmup`) where `counted(k, i)`.
+/// Flag onsets and flagged steps among the armed steps (`k > warmup`) where `counted(k, i)`;
+/// each sensor's onsets are also added to `per_sensor[i]`.
 fn count_alarms(
     status: &[Vec<Option<FdiStatus>>],
     warmup: u64,
     counted: impl Fn(u64, usize) -> bool,
+    per_sensor: &mut [u64],
 ) -> (u64, u64, u64) {
     let (mut onsets, mut flagged, mut steps) = (0, 0, 0);
     for (k0, sk) in status.iter().enumerate() {
@@ -146,6 +131,7 @@ fn count_alarms(
             steps += 1;
             flagged += now as u64;
             onsets += (now && !before) as u64;
+            per_sensor[i] += (now && !before) as u64;
         }
     }
     (onsets, flagged, steps)
@@ -224,14 +210,12 @@ impl FdiAcc {
             det.push(k);
         }
         let w = self.setup.spec.warmup;
-        let c = count_alarms(&free_fdi.1, w, |_, _| true);
+        let [clean_onsets, fault_onsets] = &mut self.onsets;
+        let c = count_alarms(&free_fdi.1, w, |_, _| true, clean_onsets);
         self.fa_clean = (self.fa_clean.0 + c.0, self.fa_clean.1 + c.1, self.fa_clean.2 + c.2);
         let healthy = |k: u64, i: usize| !sc.faults.iter().any(|f| f.sensor == i && f.active(k));
-        let c = count_alarms(&with.1, w, healthy);
+        let c = count_alarms(&with.1, w, healthy, fault_onsets);
         self.fa_fault = (self.fa_fault.0 + c.0, self.fa_fault.1 + c.2);
-        let [clean_onsets, fault_onsets] = &mut self.onsets;
-        onsets_per_sensor(&free_fdi.1, w, |_, _| true, clean_onsets);
-        onsets_per_sensor(&with.1, w, healthy, fault_onsets);
         Ok(())
     }
 

@@ -219,8 +219,6 @@ struct ZenohSide {
     beacon: Option<Publisher<'static>>,
     report: Option<Publisher<'static>>,
     monitor: Option<Publisher<'static>>,
-    /// Failed monitor puts (logged once; observers never fail the run).
-    monitor_failures: std::cell::Cell<u64>,
 }
 
 impl ZenohSide {
@@ -332,7 +330,6 @@ impl ZenohSide {
             beacon,
             report,
             monitor,
-            monitor_failures: std::cell::Cell::new(0),
         })
     }
 
@@ -344,19 +341,13 @@ impl ZenohSide {
     /// Publishes one of the bridge's puts.
     fn put(&self, o: Out) -> Result<(), IpcError> {
         let (p, b, what) = match o {
-            Out::PutMonitor(b) => {
-                let p = self.monitor.as_ref().expect("monitor samples go out only where the supervisor is");
-                if let Err(e) = p.put(b).wait() {
-                    observer_failure(&self.monitor_failures, &format!("publishing a monitor sample: {e}"));
-                }
-                return Ok(());
-            }
             Out::PutEstimates(b) => {
                 let n = b.len() / ESTIMATE_BYTES;
                 (Some(&self.estimates), b, format!("publishing a batch of {n} estimates"))
             }
             Out::PutBeacon(b) => (self.beacon.as_ref(), b, "publishing a beacon".into()),
             Out::PutReport(b) => (self.report.as_ref(), b, "publishing a report".into()),
+            Out::PutMonitor(b) => (self.monitor.as_ref(), b, "publishing a monitor sample".into()),
             o => unreachable!("not a Zenoh put: {o:?}"),
         };
         let p = p.expect("a publisher for each put the bridge makes on its domain");
@@ -398,6 +389,8 @@ struct Ports {
     /// The supervisor's monitor samples, read on its domain and republished elsewhere.
     monitor_in: Option<Inbox<[MonitorSensor], Monitor>>,
     monitor_out: Option<Outbox<[MonitorSensor], Monitor>>,
+    /// Failures on the monitor's path, put or republish (logged once; observers never fail the
+    /// run).
     monitor_failures: std::cell::Cell<u64>,
 }
 
@@ -471,7 +464,9 @@ impl Ports {
     fn relay_monitor(&self, me: &mut Bridge, z: &ZenohSide) -> Result<(), IpcError> {
         if let Some(m) = &self.monitor_in {
             while let Some(s) = m.receive()? {
-                z.put(me.on_local_monitor(s.user_header(), s.payload()))?;
+                if let Err(e) = z.put(me.on_local_monitor(s.user_header(), s.payload())) {
+                    observer_failure(&self.monitor_failures, &e.to_string());
+                }
             }
         }
         Ok(())

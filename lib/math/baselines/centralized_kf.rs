@@ -95,10 +95,14 @@ impl CentralizedKf {
         self.form
     }
 
-    /// The measurement update of `kf` with innovation `nu`, in the filter's form.
-    fn update(&self, kf: &mut Kalman, nu: &DVector<f64>) -> Option<()> {
+    /// The measurement update of `kf` with innovation `nu`, in the filter's form; the covariance
+    /// form takes `R` (or the noise covariance at `kf.x` when `None`).
+    fn update(&self, kf: &mut Kalman, nu: &DVector<f64>, R: Option<&DMatrix<f64>>) -> Option<()> {
         match self.form {
-            UpdateForm::Covariance => kf.update(&self.H, &self.R(&kf.x), nu),
+            UpdateForm::Covariance => match R {
+                Some(R) => kf.update(&self.H, R, nu),
+                None => kf.update(&self.H, &self.R(&kf.x), nu),
+            },
             UpdateForm::Information => {
                 let Htnu = self.H.tr_mul(nu);
                 kf.update_white(&self.HtH, &Vector6::from_fn(|r, _| Htnu[r]), self.sigma_r * self.sigma_r)
@@ -144,7 +148,7 @@ impl CentralizedKf {
             kf.predict(&self.F, &self.GQG);
             let flat: Vec<f64> = yk.iter().flatten().copied().collect();
             let nu = DVector::from_vec(flat) - &self.H * DVector::from_column_slice(kf.x.as_slice());
-            self.update(&mut kf, &nu).ok_or(BaselineError::Singular { what: "centralized KF", step: k0 + 1 })?;
+            self.update(&mut kf, &nu, None).ok_or(BaselineError::Singular { what: "centralized KF", step: k0 + 1 })?;
             if kf.x.iter().any(|v| !v.is_finite()) {
                 return Err(BaselineError::NotFinite { what: "centralized KF", step: k0 + 1 });
             }
@@ -159,6 +163,8 @@ impl CentralizedKf {
         if self.noise != NoiseModel::Tdoa {
             return None;
         }
+        // the `tdoa` noise covariance does not depend on the state: formed once
+        let R = (self.form == UpdateForm::Covariance).then(|| self.R(&self.xhat_0));
         let mut kf = Kalman { x: Vector6::zeros(), P: self.P0 };
         let nu = DVector::zeros(self.rows.len());
         let max = 1_000_000;
@@ -166,7 +172,7 @@ impl CentralizedKf {
             let before = kf.P;
             kf.predict(&self.F, &self.GQG);
             let prior = kf.P;
-            if self.update(&mut kf, &nu).is_none() {
+            if self.update(&mut kf, &nu, R.as_ref()).is_none() {
                 return Some(Err(BaselineError::Singular { what: "Riccati recursion", step: it }));
             }
             if (kf.P - before).norm() <= 1e-13 * kf.P.norm() {
@@ -185,9 +191,9 @@ impl CentralizedKf {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::math::baselines::{mse_single, DENSE_UPDATE_MAX_ROWS};
+    use crate::math::baselines::DENSE_UPDATE_MAX_ROWS;
     use crate::run::scenario::{Overrides, Scenario};
-    use crate::run::simulation::{ci95, steady_state_start, tail_mean, TrialInputs};
+    use crate::run::simulation::TrialInputs;
 
     fn paper(delays: &str, steps: u64, trials: u64) -> Scenario {
         let ov = Overrides {
@@ -244,8 +250,8 @@ mod tests {
 
     /// The information form's Riccati steady state solves the DARE written in covariance form,
     /// `P = F (P - P H^T (H P H^T + R)^-1 H P) F^T + G Q G^T` (residual below 1e-9 relative, on
-    /// geo100's 870 rows), and its filter's Monte Carlo steady-state MSE on paper.toml (no delay,
-    /// 20 trials x 1000 steps) lies within the 95% interval of that prediction.
+    /// geo100's 870 rows). (Its filter's Monte Carlo MSE against this prediction is checked in
+    /// `tests/beyond_paper.rs`, `centralized_kf_matches_its_riccati_prediction`, in both forms.)
     #[test]
     fn information_form_steady_state_equals_the_riccati_prediction() {
         let g = geo100();
@@ -260,19 +266,5 @@ mod tests {
         let next = kf.F * post * kf.F.transpose() + kf.GQG;
         assert!(rel(&next, &sol.P_prior) < 1e-9, "DARE residual {:e}", rel(&next, &sol.P_prior));
         assert!(rel(&post, &sol.P_posterior) < 1e-9);
-
-        let sc = paper("zero", 1000, 20);
-        let kf = CentralizedKf::with_form(&sc.system, UpdateForm::Information);
-        let pred = kf.riccati().unwrap().unwrap().mse;
-        let ss = steady_state_start(sc.steps);
-        let v: Vec<f64> = (0..sc.trials)
-            .map(|t| {
-                let inp = TrialInputs::generate(&sc, t);
-                tail_mean(&mse_single(&inp.truth, &kf.run(&inp.y).unwrap()), ss)
-            })
-            .collect();
-        let (m, ci) = (v.iter().sum::<f64>() / v.len() as f64, ci95(&v));
-        assert!((m - pred).abs() <= ci, "MC {m} +/- {ci} vs Riccati {pred}");
-        assert!(ci < 0.15 * m, "the interval is too wide to mean anything: {ci} vs {m}");
     }
 }

@@ -107,10 +107,7 @@ pub fn ekf_with(
     out.push(kf.x);
     let m: usize = sys.H.iter().map(|H| H.nrows()).sum();
     let s2 = sigma_d * sigma_d;
-    let R = match form {
-        UpdateForm::Covariance => DMatrix::identity(m, m) * s2,
-        UpdateForm::Information => DMatrix::zeros(0, 0),
-    };
+    let R = (form == UpdateForm::Covariance).then(|| DMatrix::identity(m, m) * s2);
     for (k0, yk) in y.iter().enumerate() {
         kf.predict(&F, &gqg);
         let mut H = DMatrix::zeros(m, 6);
@@ -123,9 +120,9 @@ pub fn ekf_with(
                 r += 1;
             }
         }
-        let done = match form {
-            UpdateForm::Covariance => kf.update(&H, &R, &nu),
-            UpdateForm::Information => {
+        let done = match &R {
+            Some(R) => kf.update(&H, R, &nu),
+            None => {
                 let (HtH, Htnu) = (H.tr_mul(&H), H.tr_mul(&nu));
                 kf.update_white(&Matrix6::from_fn(|r, c| HtH[(r, c)]), &Vector6::from_fn(|r, _| Htnu[r]), s2)
             }
